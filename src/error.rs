@@ -1,0 +1,68 @@
+//! The library's error type: every bad input names its field, what was wrong and what is
+//! allowed, so the CLI can print it as it is and exit with status 2.
+
+use std::path::PathBuf;
+
+/// Everything the library can refuse or fail at.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A parameter is out of range or malformed.
+    #[error("invalid {field}: {problem} (allowed: {allowed})")]
+    Invalid {
+        /// The option or field, as the user wrote it (e.g. `--dt`).
+        field: String,
+        /// What was wrong with the given value.
+        problem: String,
+        /// What would have been accepted.
+        allowed: String,
+    },
+    /// A line of an input file could not be used.
+    #[error("{field} file {}: line {line}: {problem}", path.display())]
+    FileContent {
+        /// The option that named the file.
+        field: String,
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number (0 when the problem concerns the whole file).
+        line: usize,
+        /// What was wrong.
+        problem: String,
+    },
+    /// A file could not be read or written.
+    #[error("{field}: cannot access {}: {source}", path.display())]
+    Io {
+        /// The option or output the file belongs to.
+        field: String,
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// No GPU adapter could be used, or the GPU failed.
+    #[error("GPU: {0}")]
+    Gpu(String),
+}
+
+impl Error {
+    /// Shorthand for [`Error::Invalid`].
+    pub fn invalid(
+        field: impl Into<String>,
+        problem: impl Into<String>,
+        allowed: impl Into<String>,
+    ) -> Self {
+        Error::Invalid {
+            field: field.into(),
+            problem: problem.into(),
+            allowed: allowed.into(),
+        }
+    }
+
+    /// True when the error is the user's input (exit status 2) rather than a failure.
+    pub fn is_bad_input(&self) -> bool {
+        matches!(self, Error::Invalid { .. } | Error::FileContent { .. })
+    }
+}
+
+/// The library's result type.
+pub type Result<T> = std::result::Result<T, Error>;

@@ -1,0 +1,14 @@
+//! formation-ensemble: large ensembles of the annealed decentralized formation-control
+//! system of X. Chen, "Decentralized Formation Control with A Quadratic Lyapunov
+//! Function", on the GPU (wgpu/WGSL) and on the CPU.
+//!
+//! * [`model`]: the paper's equations, graphs, formations and cooling schedules;
+//! * [`rng`]: the one Philox4x32-10 noise stream and its layout;
+//! * [`cpu`]: the reference integrators.
+
+pub mod cpu;
+pub mod error;
+pub mod model;
+pub mod rng;
+
+pub use error::{Error, Result};

@@ -1,0 +1,161 @@
+//! The paper's equations, one function each, in `f64`. Labels are the paper's LaTeX
+//! labels. Edge vectors follow the paper's control law: for edge (i, j),
+//! `d = a_j − a_i` and `e = b_j − b_i`.
+
+use super::System;
+
+/// Eq. (DEFIU): `u_ij = <b_j − b_i, a_j − a_i> / |a_j − a_i|² − 1`, and 0 when `a_i = a_j`.
+#[inline]
+pub fn control_law_u(d: &[f64], e: &[f64]) -> f64 {
+    let len2: f64 = d.iter().map(|x| x * x).sum();
+    if len2 == 0.0 {
+        return 0.0;
+    }
+    let dot: f64 = d.iter().zip(e).map(|(x, y)| x * y).sum();
+    dot / len2 - 1.0
+}
+
+/// Eq. (PSIEQ): the quadratic Lyapunov function `Φ = Σ_i |a_i − b_i|²`.
+#[inline]
+pub fn lyapunov_phi(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+/// The edge vector `d = a_j − a_i` of edge (i, j), written into `d`.
+#[inline]
+pub fn edge_vector(a: &[f64], dim: usize, i: usize, j: usize, d: &mut [f64]) {
+    for k in 0..dim {
+        d[k] = a[j * dim + k] - a[i * dim + k];
+    }
+}
+
+/// Eq. (MODEL): `da_i/dt = Σ_{j ∈ V_i} u_ij (a_i − a_j)`, written into `out`.
+pub fn model_drift(sys: &System, a: &[f64], out: &mut [f64]) {
+    let dim = sys.dim();
+    out.iter_mut().for_each(|v| *v = 0.0);
+    let mut d = [0.0; 3];
+    for (k, &(i, j)) in sys.graph.edges().iter().enumerate() {
+        let (i, j) = (i as usize, j as usize);
+        edge_vector(a, dim, i, j, &mut d);
+        let u = control_law_u(&d[..dim], &sys.target_edges[k * dim..(k + 1) * dim]);
+        // a_i moves by u (a_i − a_j) = −u d, and a_j by +u d.
+        for c in 0..dim {
+            out[i * dim + c] -= u * d[c];
+            out[j * dim + c] += u * d[c];
+        }
+    }
+}
+
+/// Eq. (GRLI), exactly: `dΦ/dt = −2 Σ_{(i,j) ∈ E} u_ij² |a_i − a_j|²` (the paper drops
+/// the factor 2).
+pub fn lyapunov_derivative(sys: &System, a: &[f64]) -> f64 {
+    let dim = sys.dim();
+    let mut d = [0.0; 3];
+    let mut sum = 0.0;
+    for (k, &(i, j)) in sys.graph.edges().iter().enumerate() {
+        edge_vector(a, dim, i as usize, j as usize, &mut d);
+        let u = control_law_u(&d[..dim], &sys.target_edges[k * dim..(k + 1) * dim]);
+        let len2: f64 = d[..dim].iter().map(|x| x * x).sum();
+        sum += u * u * len2;
+    }
+    -2.0 * sum
+}
+
+/// Eq. (LAMBDA): `λ_ij(t) = σ(t) / |a_i − a_j|`, and 0 when `a_i = a_j`
+/// (σ(t) = c1·exp(−c2·t) in the paper; other schedules in [`super::Schedule`]).
+#[inline]
+pub fn noise_amplitude_lambda(sigma_t: f64, d: &[f64]) -> f64 {
+    let len: f64 = d.iter().map(|x| x * x).sum::<f64>().sqrt();
+    if len == 0.0 {
+        0.0
+    } else {
+        sigma_t / len
+    }
+}
+
+/// Eq. (SGS), one Itô Euler–Maruyama step of length `dt` from time `t`:
+/// `a_i ← a_i + Σ_j (u_ij dt + λ_ij √dt ξ_ij)(a_i − a_j)`, with one standard normal
+/// `xi[e]` per edge, shared by both ends (so the centroid never moves). Every increment
+/// is computed from the state at `t`. `scratch` has the length of `a`.
+pub fn sgs_euler_maruyama_step(sys: &System, a: &mut [f64], t: f64, dt: f64, xi: &[f64], scratch: &mut [f64]) {
+    let dim = sys.dim();
+    let sigma_t = sys.cooling.sigma(t);
+    let sqrt_dt = dt.sqrt();
+    scratch.iter_mut().for_each(|v| *v = 0.0);
+    let mut d = [0.0; 3];
+    for (k, &(i, j)) in sys.graph.edges().iter().enumerate() {
+        let (i, j) = (i as usize, j as usize);
+        edge_vector(a, dim, i, j, &mut d);
+        let u = control_law_u(&d[..dim], &sys.target_edges[k * dim..(k + 1) * dim]);
+        let lambda = noise_amplitude_lambda(sigma_t, &d[..dim]);
+        let coef = u * dt + lambda * sqrt_dt * xi[k];
+        for c in 0..dim {
+            scratch[i * dim + c] -= coef * d[c];
+            scratch[j * dim + c] += coef * d[c];
+        }
+    }
+    a.iter_mut().zip(scratch.iter()).for_each(|(x, dx)| *x += dx);
+}
+
+/// The length |a_j − a_i| of every edge, written into `out`.
+pub fn edge_lengths(sys: &System, a: &[f64], out: &mut [f64]) {
+    let dim = sys.dim();
+    let mut d = [0.0; 3];
+    for (k, &(i, j)) in sys.graph.edges().iter().enumerate() {
+        edge_vector(a, dim, i as usize, j as usize, &mut d);
+        out[k] = d[..dim].iter().map(|x| x * x).sum::<f64>().sqrt();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{Cooling, Graph, TargetSpec, Targets};
+
+    fn paper_star() -> System {
+        let t = Targets::build(&TargetSpec::Paper, 5, None, 0).unwrap();
+        System::new(Graph::star(5).unwrap(), t, Cooling::default()).unwrap()
+    }
+
+    #[test]
+    fn control_law_vanishes_on_target_and_at_collision() {
+        assert_eq!(control_law_u(&[1.0, 2.0], &[1.0, 2.0]), 0.0);
+        assert_eq!(control_law_u(&[0.0, 0.0], &[1.0, 2.0]), 0.0);
+        // Twice the target length: u = 1/2 − 1.
+        assert!((control_law_u(&[2.0, 0.0], &[1.0, 0.0]) + 0.5).abs() < 1e-15);
+    }
+
+    #[test]
+    fn target_is_an_equilibrium_with_zero_phi() {
+        let sys = paper_star();
+        let b = sys.targets.b.clone();
+        let mut f = vec![1.0; 10];
+        model_drift(&sys, &b, &mut f);
+        assert!(f.iter().all(|v| *v == 0.0));
+        assert_eq!(lyapunov_phi(&b, &b), 0.0);
+        assert_eq!(lyapunov_derivative(&sys, &b), 0.0);
+    }
+
+    #[test]
+    fn derivative_is_gradient_times_drift() {
+        // dΦ/dt = Σ_i <2(a_i − b_i), da_i/dt> must equal eq. GRLI with its factor 2.
+        let sys = paper_star();
+        let a = [1.0, 2.0, -2.0, -1.0, 1.0, -1.0, 3.0, -2.0, -3.0, 2.0];
+        let mut f = vec![0.0; 10];
+        model_drift(&sys, &a, &mut f);
+        let chain: f64 = (0..10).map(|k| 2.0 * (a[k] - sys.targets.b[k]) * f[k]).sum();
+        let grli = lyapunov_derivative(&sys, &a);
+        assert!((chain - grli).abs() < 1e-12 * grli.abs(), "{chain} vs {grli}");
+        assert!(grli < 0.0);
+    }
+
+    #[test]
+    fn em_step_conserves_the_centroid() {
+        let sys = paper_star();
+        let mut a = vec![1.0, 2.0, -2.0, -1.0, 1.0, -1.0, 3.0, -2.0, -3.0, 2.0];
+        let mut s = vec![0.0; 10];
+        sgs_euler_maruyama_step(&sys, &mut a, 0.0, 0.05, &[0.3, -1.2, 2.0, 0.7], &mut s);
+        let c = crate::model::formation::centroid(&a, 2);
+        assert!(c[0].abs() < 1e-14 && c[1].abs() < 1e-14, "{c:?}");
+    }
+}

@@ -1,0 +1,68 @@
+//! The formation-control model of Chen, "Decentralized Formation Control with A Quadratic
+//! Lyapunov Function": one function per equation, named after it, in [`equations`].
+
+pub mod equations;
+pub mod formation;
+pub mod graph;
+pub mod schedule;
+
+pub use formation::{InitSpec, InitialCondition, TargetSpec, Targets};
+pub use graph::{Graph, GraphSpec};
+pub use schedule::{Cooling, Schedule};
+
+use crate::error::{Error, Result};
+
+/// A graph with its targets and cooling schedule: everything the equations need.
+#[derive(Clone, Debug)]
+pub struct System {
+    /// The interaction graph.
+    pub graph: Graph,
+    /// The target formation q.
+    pub targets: Targets,
+    /// The cooling schedule σ(t).
+    pub cooling: Cooling,
+    /// Per edge (i, j): the target edge vector b_j − b_i, flat (|E| × n).
+    pub target_edges: Vec<f64>,
+}
+
+impl System {
+    /// Joins the parts, checking that the sizes agree.
+    pub fn new(graph: Graph, targets: Targets, cooling: Cooling) -> Result<Self> {
+        if graph.n_agents() != targets.n_agents() {
+            return Err(Error::invalid(
+                "--targets",
+                format!("{} targets for a graph of {} agents", targets.n_agents(), graph.n_agents()),
+                "one target per agent",
+            ));
+        }
+        cooling.validate()?;
+        let d = targets.dim;
+        let mut target_edges = Vec::with_capacity(graph.n_edges() * d);
+        for &(i, j) in graph.edges() {
+            for k in 0..d {
+                target_edges.push(targets.b[j as usize * d + k] - targets.b[i as usize * d + k]);
+            }
+        }
+        Ok(System {
+            graph,
+            targets,
+            cooling,
+            target_edges,
+        })
+    }
+
+    /// The space dimension n.
+    pub fn dim(&self) -> usize {
+        self.targets.dim
+    }
+
+    /// The number of agents N.
+    pub fn n_agents(&self) -> usize {
+        self.graph.n_agents()
+    }
+
+    /// The number of coordinates N·n of a configuration.
+    pub fn n_coords(&self) -> usize {
+        self.graph.n_agents() * self.targets.dim
+    }
+}

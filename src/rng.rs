@@ -1,0 +1,296 @@
+//! The one noise stream: Philox4x32-10 and the normals drawn from it.
+//!
+//! `shaders/philox.wgsl` mirrors this file function for function; keep the two in step.
+//!
+//! # Generator
+//! Philox4x32-10 (Salmon, Moraes, Dror, Shaw, "Parallel random numbers: as easy as
+//! 1, 2, 3", SC'11; the Random123 reference): a 128-bit counter and a 64-bit key give
+//! four 32-bit words through ten rounds. It is counter based, so every number below is a
+//! pure function of its coordinates and never of the order in which it was drawn.
+//!
+//! # Layout (a public contract)
+//! * key = `[seed & 0xffff_ffff, seed >> 32]` (the seed's two 32-bit halves);
+//! * counter = `[path, step, block, stream]`.
+//!
+//! | stream | what | step | block |
+//! |---|---|---|---|
+//! | [`STREAM_NOISE`] = 0 | the per-edge Wiener increment of Euler–Maruyama step `step` | step index (0-based) | `edge / 4` |
+//! | [`STREAM_INIT`] = 1 | path `path`'s random initial condition | 0 | `coordinate / 4` |
+//! | [`STREAM_TARGETS`] = 2 | random targets (shared by all paths; path = 0) | 0 | `coordinate / 4` |
+//! | [`STREAM_GRAPH`] = 3 | random tree graphs (path = 0) | 0 | `vertex / 4` |
+//!
+//! One counter gives four words `w0..w3`; word `k` belongs to index `4·block + k`.
+//! Normals come in Box–Muller pairs: `(w0, w1)` give the normals of indices `4·block`
+//! and `4·block + 1`, `(w2, w3)` those of `4·block + 2` and `4·block + 3`. A coordinate
+//! "index" is `agent · dim + axis`.
+//!
+//! Results therefore never depend on batch size, thread count, backend or sharding:
+//! path `p`, step `s`, edge `e` always sees the same standard normal.
+//!
+//! # Arithmetic
+//! Uniforms and normals are computed in `f32` with only additions, multiplications,
+//! one `sqrt` and bit manipulation (the logarithm and the sine/cosine are the Cephes
+//! single-precision polynomials, written out here and in WGSL), so the GPU computes the
+//! same numbers. The raw words are bit-identical on every backend; the normals agree to
+//! a few ulp (WGSL does not require `sqrt` to be correctly rounded and lets drivers fuse
+//! a multiply and an add).
+
+/// Philox4x32 round multiplier for counter word 0.
+pub const PHILOX_M0: u32 = 0xD251_1F53;
+/// Philox4x32 round multiplier for counter word 2.
+pub const PHILOX_M1: u32 = 0xCD9E_8D57;
+/// Weyl key increment for key word 0 (golden ratio).
+pub const PHILOX_W0: u32 = 0x9E37_79B9;
+/// Weyl key increment for key word 1 (sqrt(3) − 1).
+pub const PHILOX_W1: u32 = 0xBB67_AE85;
+
+/// Stream of the per-edge Wiener increments.
+pub const STREAM_NOISE: u32 = 0;
+/// Stream of the random initial conditions, one per path.
+pub const STREAM_INIT: u32 = 1;
+/// Stream of random target formations.
+pub const STREAM_TARGETS: u32 = 2;
+/// Stream of random graphs.
+pub const STREAM_GRAPH: u32 = 3;
+
+/// High and low 32 bits of the 64-bit product `a·b`, built from 16-bit halves exactly as
+/// WGSL must (it has no 32×32→64 multiply). Returns `(hi, lo)`.
+#[inline]
+pub fn mulhilo32(a: u32, b: u32) -> (u32, u32) {
+    let a_lo = a & 0xffff;
+    let a_hi = a >> 16;
+    let b_lo = b & 0xffff;
+    let b_hi = b >> 16;
+    let ll = a_lo * b_lo;
+    let lh = a_lo * b_hi;
+    let hl = a_hi * b_lo;
+    let hh = a_hi * b_hi;
+    // The middle column: at most 3·(2^16 − 1) + carry, far from overflow.
+    let mid = (ll >> 16) + (lh & 0xffff) + (hl & 0xffff);
+    let hi = hh + (lh >> 16) + (hl >> 16) + (mid >> 16);
+    let lo = a.wrapping_mul(b);
+    (hi, lo)
+}
+
+/// One Philox4x32 round: two multiplications, then the words are mixed with the key.
+#[inline]
+pub fn philox_round(ctr: [u32; 4], key: [u32; 2]) -> [u32; 4] {
+    let (hi0, lo0) = mulhilo32(PHILOX_M0, ctr[0]);
+    let (hi1, lo1) = mulhilo32(PHILOX_M1, ctr[2]);
+    [hi1 ^ ctr[1] ^ key[0], lo1, hi0 ^ ctr[3] ^ key[1], lo0]
+}
+
+/// Philox4x32-10: ten rounds, the key bumped by the Weyl constants between rounds.
+#[inline]
+pub fn philox4x32_10(ctr: [u32; 4], key: [u32; 2]) -> [u32; 4] {
+    let mut c = ctr;
+    let mut k = key;
+    for round in 0..10 {
+        if round > 0 {
+            k = [k[0].wrapping_add(PHILOX_W0), k[1].wrapping_add(PHILOX_W1)];
+        }
+        c = philox_round(c, k);
+    }
+    c
+}
+
+/// The Philox key of a 64-bit seed: its low and high 32-bit halves.
+#[inline]
+pub fn seed_key(seed: u64) -> [u32; 2] {
+    [seed as u32, (seed >> 32) as u32]
+}
+
+/// A uniform in the open interval (0, 1): the top 23 bits plus one half, times 2^-23.
+/// Every step is exact in `f32`; the result lies in [2^-24, 1 − 2^-24], so `ln` never
+/// sees zero.
+#[inline]
+pub fn uniform_open01(word: u32) -> f32 {
+    ((word >> 9) as f32 + 0.5) * (1.0 / 8_388_608.0)
+}
+
+/// Natural logarithm of a positive, normal `f32` (Cephes `logf`): split off the binary
+/// exponent, then a degree-9 polynomial on [√½ − 1, √2 − 1].
+#[inline]
+#[allow(clippy::excessive_precision)]
+pub fn ln_f32(x: f32) -> f32 {
+    let bits = x.to_bits();
+    // Exponent such that the mantissa m lies in [0.5, 1).
+    let mut e = ((bits >> 23) & 0xff) as i32 - 126;
+    let mut m = f32::from_bits((bits & 0x807f_ffff) | 0x3f00_0000);
+    if m < core::f32::consts::FRAC_1_SQRT_2 {
+        e -= 1;
+        m = m + m - 1.0;
+    } else {
+        m -= 1.0;
+    }
+    let z = m * m;
+    let mut y = 7.037_683_629_2e-2_f32;
+    y = y * m - 1.151_461_031_0e-1;
+    y = y * m + 1.167_699_874_0e-1;
+    y = y * m - 1.242_014_084_6e-1;
+    y = y * m + 1.424_932_278_7e-1;
+    y = y * m - 1.666_805_766_5e-1;
+    y = y * m + 2.000_071_476_5e-1;
+    y = y * m - 2.499_999_399_3e-1;
+    y = y * m + 3.333_333_117_4e-1;
+    y = y * m * z;
+    let fe = e as f32;
+    y += -2.121_944_40e-4 * fe;
+    y += -0.5 * z;
+    let mut r = m + y;
+    r += 0.693_359_375 * fe;
+    r
+}
+
+/// Sine and cosine of `2π·v` for `v` in [0, 1] (Cephes `sinf`/`cosf` polynomials on
+/// [−π/4, π/4] after an exact reduction to the nearest quarter turn). Returns `(sin, cos)`.
+#[inline]
+#[allow(clippy::excessive_precision)]
+pub fn sincos_2pi(v: f32) -> (f32, f32) {
+    // v − round(v) and the quarter-turn split are exact in f32 (Sterbenz).
+    let w = v - v.round();
+    let q = (w * 4.0).round();
+    let r = w - q * 0.25;
+    let x = r * core::f32::consts::TAU;
+    let z = x * x;
+    let mut s = -1.951_529_589_1e-4_f32;
+    s = s * z + 8.332_160_873_6e-3;
+    s = s * z - 1.666_665_461_1e-1;
+    s = s * z * x + x;
+    let mut c = 2.443_315_711_809_948e-5_f32;
+    c = c * z - 1.388_731_625_493_765e-3;
+    c = c * z + 4.166_664_568_298_827e-2;
+    c = c * z * z - 0.5 * z + 1.0;
+    // Rotate by q quarter turns, q in {−2, …, 2}.
+    match (q as i32).rem_euclid(4) {
+        0 => (s, c),
+        1 => (c, -s),
+        2 => (-s, -c),
+        _ => (-c, s),
+    }
+}
+
+/// Box–Muller: two words give two independent standard normals, both used.
+#[inline]
+pub fn box_muller(w0: u32, w1: u32) -> (f32, f32) {
+    let u1 = uniform_open01(w0);
+    let u2 = uniform_open01(w1);
+    let r = (-2.0 * ln_f32(u1)).sqrt();
+    let (s, c) = sincos_2pi(u2);
+    (r * c, r * s)
+}
+
+/// Four standard normals from one Philox block: indices `4·block .. 4·block + 3`.
+#[inline]
+pub fn normal4(seed: u64, path: u32, step: u32, block: u32, stream: u32) -> [f32; 4] {
+    let w = philox4x32_10([path, step, block, stream], seed_key(seed));
+    let (z0, z1) = box_muller(w[0], w[1]);
+    let (z2, z3) = box_muller(w[2], w[3]);
+    [z0, z1, z2, z3]
+}
+
+/// Four uniforms in (0, 1) from one Philox block: indices `4·block .. 4·block + 3`.
+#[inline]
+pub fn uniform4(seed: u64, path: u32, step: u32, block: u32, stream: u32) -> [f32; 4] {
+    let w = philox4x32_10([path, step, block, stream], seed_key(seed));
+    w.map(uniform_open01)
+}
+
+/// The standard normal ξ of edge `edge` at Euler–Maruyama step `step` of path `path`.
+#[inline]
+pub fn edge_normal(seed: u64, path: u32, step: u32, edge: u32) -> f32 {
+    normal4(seed, path, step, edge / 4, STREAM_NOISE)[(edge % 4) as usize]
+}
+
+/// Fills `out[e]` with the normals of edges `0..out.len()` at one step of one path,
+/// computing each Philox block once.
+pub fn edge_normals(seed: u64, path: u32, step: u32, out: &mut [f32]) {
+    for (block, chunk) in out.chunks_mut(4).enumerate() {
+        let z = normal4(seed, path, step, block as u32, STREAM_NOISE);
+        chunk.copy_from_slice(&z[..chunk.len()]);
+    }
+}
+
+/// Fills `out` with normals of a given stream (indices `0..out.len()`), e.g. a path's
+/// initial-condition perturbation.
+pub fn stream_normals(seed: u64, path: u32, stream: u32, out: &mut [f32]) {
+    for (block, chunk) in out.chunks_mut(4).enumerate() {
+        let z = normal4(seed, path, 0, block as u32, stream);
+        chunk.copy_from_slice(&z[..chunk.len()]);
+    }
+}
+
+/// Fills `out` with uniforms in (0, 1) of a given stream (indices `0..out.len()`).
+pub fn stream_uniforms(seed: u64, path: u32, stream: u32, out: &mut [f32]) {
+    for (block, chunk) in out.chunks_mut(4).enumerate() {
+        let u = uniform4(seed, path, 0, block as u32, stream);
+        chunk.copy_from_slice(&u[..chunk.len()]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mulhilo_matches_u64_product() {
+        let cases = [
+            (0u32, 0u32),
+            (u32::MAX, u32::MAX),
+            (PHILOX_M0, 0x1234_5678),
+            (PHILOX_M1, 0xffff_0001),
+            (0x8000_0000, 2),
+            (0xdead_beef, 0xcafe_babe),
+        ];
+        for (a, b) in cases {
+            let p = a as u64 * b as u64;
+            assert_eq!(mulhilo32(a, b), ((p >> 32) as u32, p as u32), "{a:#x}·{b:#x}");
+        }
+        // A sweep of pseudo-random pairs drawn from Philox itself.
+        for i in 0..10_000u32 {
+            let w = philox4x32_10([i, 0, 0, 0], [1, 2]);
+            let p = w[0] as u64 * w[1] as u64;
+            assert_eq!(mulhilo32(w[0], w[1]), ((p >> 32) as u32, p as u32));
+        }
+    }
+
+    #[test]
+    fn uniform_is_open_and_exact() {
+        assert_eq!(uniform_open01(0), 2f32.powi(-24));
+        assert_eq!(uniform_open01(u32::MAX), 1.0 - 2f32.powi(-24));
+        assert!(uniform_open01(u32::MAX) < 1.0);
+    }
+
+    #[test]
+    fn ln_matches_std_to_float_precision() {
+        let mut worst = 0f64;
+        for k in 1..200_000u32 {
+            let x = uniform_open01(k.wrapping_mul(2_654_435_761));
+            let err = (ln_f32(x) as f64 - (x as f64).ln()).abs();
+            worst = worst.max(err / (x as f64).ln().abs().max(1e-3));
+        }
+        assert!(worst < 4e-7, "relative error {worst}");
+    }
+
+    #[test]
+    fn sincos_matches_std_to_float_precision() {
+        let mut worst = 0f64;
+        for k in 0..=100_000u32 {
+            let v = k as f32 / 100_000.0;
+            let (s, c) = sincos_2pi(v);
+            let a = std::f64::consts::TAU * v as f64;
+            worst = worst.max((s as f64 - a.sin()).abs());
+            worst = worst.max((c as f64 - a.cos()).abs());
+        }
+        assert!(worst < 3e-7, "absolute error {worst}");
+    }
+
+    #[test]
+    fn edge_normals_agree_with_single_lookups() {
+        let mut z = [0f32; 11];
+        edge_normals(42, 7, 3, &mut z);
+        for (e, &ze) in z.iter().enumerate() {
+            assert_eq!(ze.to_bits(), edge_normal(42, 7, 3, e as u32).to_bits());
+        }
+    }
+}

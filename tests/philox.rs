@@ -1,0 +1,68 @@
+//! Philox4x32-10 against the published Random123 known-answer vectors, and the
+//! statistics of the normals drawn from it.
+
+use formation_ensemble::rng::{self, philox4x32_10};
+
+#[test]
+fn known_answer_vectors() {
+    // Random123 kat_vectors, philox4x32_10.
+    let cases: [([u32; 4], [u32; 2], [u32; 4]); 3] = [
+        ([0; 4], [0; 2], [0x6627e8d5, 0xe169c58d, 0xbc57ac4c, 0x9b00dbd8]),
+        ([u32::MAX; 4], [u32::MAX; 2], [0x408f276d, 0x41c83b0e, 0xa20bc7c6, 0x6d5451fd]),
+        (
+            [0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344],
+            [0xa4093822, 0x299f31d0],
+            [0xd16cfe09, 0x94fdcceb, 0x5001e420, 0x24126ea1],
+        ),
+    ];
+    for (ctr, key, want) in cases {
+        assert_eq!(philox4x32_10(ctr, key), want, "counter {ctr:x?} key {key:x?}");
+    }
+}
+
+#[test]
+fn normals_have_unit_moments() {
+    // 10^6 normals of one path's noise stream: 250 000 steps × 4 edges.
+    let n = 1_000_000usize;
+    let (mut s1, mut s2, mut s4) = (0f64, 0f64, 0f64);
+    let mut z = [0f32; 4];
+    for step in 0..(n / 4) as u32 {
+        rng::edge_normals(2024, 3, step, &mut z);
+        for &v in &z {
+            let v = v as f64;
+            s1 += v;
+            s2 += v * v;
+            s4 += v * v * v * v;
+        }
+    }
+    let mean = s1 / n as f64;
+    let var = s2 / n as f64 - mean * mean;
+    let kurt = s4 / n as f64;
+    // Standard errors: 1e-3 for the mean, 1.4e-3 for the variance; bounds at ~5 σ.
+    assert!(mean.abs() < 5e-3, "mean {mean}");
+    assert!((var - 1.0).abs() < 7e-3, "variance {var}");
+    assert!((kurt - 3.0).abs() < 0.05, "fourth moment {kurt}");
+}
+
+#[test]
+fn normals_are_independent_across_edges_steps_and_paths() {
+    // Correlation of neighbouring coordinates of the layout must vanish.
+    let n = 200_000u32;
+    let (mut se, mut ss, mut sp) = (0f64, 0f64, 0f64);
+    for k in 0..n {
+        let a = rng::edge_normal(7, k, 0, 0) as f64;
+        se += a * rng::edge_normal(7, k, 0, 1) as f64;
+        ss += a * rng::edge_normal(7, k, 1, 0) as f64;
+        sp += a * rng::edge_normal(7, k + n, 0, 0) as f64;
+    }
+    for (what, s) in [("edge", se), ("step", ss), ("path", sp)] {
+        let c = s / n as f64;
+        assert!(c.abs() < 0.012, "{what} correlation {c}");
+    }
+}
+
+#[test]
+fn seeds_differ() {
+    assert_ne!(rng::edge_normal(1, 0, 0, 0), rng::edge_normal(2, 0, 0, 0));
+    assert_ne!(rng::edge_normal(1 << 32, 0, 0, 0), rng::edge_normal(0, 0, 0, 0));
+}
