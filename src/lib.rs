@@ -7,8 +7,10 @@
 //! * [`cpu`]: the reference integrators.
 
 pub mod cpu;
+pub mod ensemble;
 pub mod error;
 pub mod model;
 pub mod rng;
+pub mod scenario;
 
 pub use error::{Error, Result};

@@ -216,7 +216,9 @@ impl<'a> Recorder<'a> {
                 self.close_event(e, tmin, lmin);
             }
         }
-        self.rec.near_collisions.sort_by(|x, y| x.time.total_cmp(&y.time));
+        self.rec
+            .near_collisions
+            .sort_by(|x, y| x.time.total_cmp(&y.time));
         self.rec.final_state = a.to_vec();
         self.rec
     }
@@ -224,7 +226,14 @@ impl<'a> Recorder<'a> {
 
 /// Path `path` of the SDE (eq. SGS) by `f64` Euler–Maruyama from `a0`, with the shared
 /// per-edge normals ξ of the Philox stream (seed, path, step, edge).
-pub fn simulate_sde_path(sys: &System, a0: &[f64], seed: u64, path: u32, grid: &TimeGrid, opts: &RecordOptions) -> PathRecord {
+pub fn simulate_sde_path(
+    sys: &System,
+    a0: &[f64],
+    seed: u64,
+    path: u32,
+    grid: &TimeGrid,
+    opts: &RecordOptions,
+) -> PathRecord {
     let mut a = a0.to_vec();
     let mut scratch = vec![0.0; a.len()];
     let mut xi32 = vec![0f32; sys.graph.n_edges()];
@@ -266,11 +275,20 @@ pub fn euler_step(sys: &System, a: &mut [f64], h: f64, k1: &mut [f64]) {
 pub fn rk4_step(sys: &System, a: &mut [f64], h: f64, work: &mut [Vec<f64>; 5]) {
     let [k1, k2, k3, k4, y] = work;
     model_drift(sys, a, k1);
-    y.iter_mut().zip(a.iter()).zip(k1.iter()).for_each(|((y, x), k)| *y = x + 0.5 * h * k);
+    y.iter_mut()
+        .zip(a.iter())
+        .zip(k1.iter())
+        .for_each(|((y, x), k)| *y = x + 0.5 * h * k);
     model_drift(sys, y, k2);
-    y.iter_mut().zip(a.iter()).zip(k2.iter()).for_each(|((y, x), k)| *y = x + 0.5 * h * k);
+    y.iter_mut()
+        .zip(a.iter())
+        .zip(k2.iter())
+        .for_each(|((y, x), k)| *y = x + 0.5 * h * k);
     model_drift(sys, y, k3);
-    y.iter_mut().zip(a.iter()).zip(k3.iter()).for_each(|((y, x), k)| *y = x + h * k);
+    y.iter_mut()
+        .zip(a.iter())
+        .zip(k3.iter())
+        .for_each(|((y, x), k)| *y = x + h * k);
     model_drift(sys, y, k4);
     for c in 0..a.len() {
         a[c] += h / 6.0 * (k1[c] + 2.0 * k2[c] + 2.0 * k3[c] + k4[c]);
@@ -278,7 +296,13 @@ pub fn rk4_step(sys: &System, a: &mut [f64], h: f64, work: &mut [Vec<f64>; 5]) {
 }
 
 /// The deterministic system (eq. MODEL) from `a0` on a fixed grid.
-pub fn integrate_fixed(sys: &System, a0: &[f64], method: FixedMethod, grid: &TimeGrid, opts: &RecordOptions) -> PathRecord {
+pub fn integrate_fixed(
+    sys: &System,
+    a0: &[f64],
+    method: FixedMethod,
+    grid: &TimeGrid,
+    opts: &RecordOptions,
+) -> PathRecord {
     let n = a0.len();
     let mut a = a0.to_vec();
     let mut work: [Vec<f64>; 5] = std::array::from_fn(|_| vec![0.0; n]);
@@ -330,9 +354,30 @@ const DP_A: [[f64; 6]; 7] = [
     [1.0 / 5.0, 0.0, 0.0, 0.0, 0.0, 0.0],
     [3.0 / 40.0, 9.0 / 40.0, 0.0, 0.0, 0.0, 0.0],
     [44.0 / 45.0, -56.0 / 15.0, 32.0 / 9.0, 0.0, 0.0, 0.0],
-    [19372.0 / 6561.0, -25360.0 / 2187.0, 64448.0 / 6561.0, -212.0 / 729.0, 0.0, 0.0],
-    [9017.0 / 3168.0, -355.0 / 33.0, 46732.0 / 5247.0, 49.0 / 176.0, -5103.0 / 18656.0, 0.0],
-    [35.0 / 384.0, 0.0, 500.0 / 1113.0, 125.0 / 192.0, -2187.0 / 6784.0, 11.0 / 84.0],
+    [
+        19372.0 / 6561.0,
+        -25360.0 / 2187.0,
+        64448.0 / 6561.0,
+        -212.0 / 729.0,
+        0.0,
+        0.0,
+    ],
+    [
+        9017.0 / 3168.0,
+        -355.0 / 33.0,
+        46732.0 / 5247.0,
+        49.0 / 176.0,
+        -5103.0 / 18656.0,
+        0.0,
+    ],
+    [
+        35.0 / 384.0,
+        0.0,
+        500.0 / 1113.0,
+        125.0 / 192.0,
+        -2187.0 / 6784.0,
+        11.0 / 84.0,
+    ],
 ];
 /// Fifth-order minus fourth-order weights: the embedded error estimate.
 const DP_E: [f64; 7] = [
@@ -347,7 +392,13 @@ const DP_E: [f64; 7] = [
 
 /// The deterministic system (eq. MODEL) from `a0` by adaptive Dormand–Prince 5(4),
 /// landing exactly on the checkpoint times of `grid` (its `dt` only sets them).
-pub fn integrate_adaptive(sys: &System, a0: &[f64], grid: &TimeGrid, adapt: &AdaptiveOptions, opts: &RecordOptions) -> PathRecord {
+pub fn integrate_adaptive(
+    sys: &System,
+    a0: &[f64],
+    grid: &TimeGrid,
+    adapt: &AdaptiveOptions,
+    opts: &RecordOptions,
+) -> PathRecord {
     let n = a0.len();
     let mut a = a0.to_vec();
     let mut k: [Vec<f64>; 7] = std::array::from_fn(|_| vec![0.0; n]);
@@ -364,7 +415,11 @@ pub fn integrate_adaptive(sys: &System, a0: &[f64], grid: &TimeGrid, adapt: &Ada
     let mut next_ck = 1;
     model_drift(sys, &a, &mut k[0]);
     while t < t_end {
-        let target = if next_ck < times.len() { times[next_ck] } else { t_end };
+        let target = if next_ck < times.len() {
+            times[next_ck]
+        } else {
+            t_end
+        };
         let hit_target = t + h >= target;
         let h_try = if hit_target { target - t } else { h };
         for s in 1..7 {
@@ -403,7 +458,11 @@ pub fn integrate_adaptive(sys: &System, a0: &[f64], grid: &TimeGrid, adapt: &Ada
                 break;
             }
         }
-        let factor = if norm == 0.0 { 5.0 } else { (0.9 * norm.powf(-0.2)).clamp(0.2, 5.0) };
+        let factor = if norm == 0.0 {
+            5.0
+        } else {
+            (0.9 * norm.powf(-0.2)).clamp(0.2, 5.0)
+        };
         let factor = if factor.is_finite() { factor } else { 0.2 };
         h = (h_try * factor).clamp(adapt.h_min, adapt.h_max);
         if rec.rec.steps > 200_000_000 {

@@ -102,7 +102,10 @@ impl GraphSpec {
                     if n != g.n_agents() {
                         return Err(Error::invalid(
                             "--agents",
-                            format!("{n} agents given but the edge list {p} has {}", g.n_agents()),
+                            format!(
+                                "{n} agents given but the edge list {p} has {}",
+                                g.n_agents()
+                            ),
                             "the edge list's agent count, or leave --agents out",
                         ));
                     }
@@ -207,7 +210,10 @@ impl Graph {
         if n > 4096 {
             return Err(Error::invalid(
                 "--agents",
-                format!("{n} agents for a complete graph ({} edges)", n * (n - 1) / 2),
+                format!(
+                    "{n} agents for a complete graph ({} edges)",
+                    n * (n - 1) / 2
+                ),
                 "N ≤ 4096 for the complete graph",
             ));
         }
@@ -264,12 +270,18 @@ impl Graph {
             if fields.len() != 2 {
                 return Err(bad(
                     k + 1,
-                    format!("expected two agent indices `i j`, found {} field(s)", fields.len()),
+                    format!(
+                        "expected two agent indices `i j`, found {} field(s)",
+                        fields.len()
+                    ),
                 ));
             }
             let idx = |s: &str| {
                 s.parse::<u32>().map_err(|_| {
-                    bad(k + 1, format!("'{s}' is not a non-negative integer agent index"))
+                    bad(
+                        k + 1,
+                        format!("'{s}' is not a non-negative integer agent index"),
+                    )
                 })
             };
             edges.push((idx(fields[0])?, idx(fields[1])?));
@@ -365,7 +377,10 @@ mod tests {
 
     #[test]
     fn paper_edge_orders() {
-        assert_eq!(Graph::star(5).unwrap().edges(), &[(0, 1), (0, 2), (0, 3), (0, 4)]);
+        assert_eq!(
+            Graph::star(5).unwrap().edges(),
+            &[(0, 1), (0, 2), (0, 3), (0, 4)]
+        );
         assert_eq!(
             Graph::circle(5).unwrap().edges(),
             &[(0, 1), (1, 2), (2, 3), (3, 4), (0, 4)]
@@ -374,10 +389,22 @@ mod tests {
 
     #[test]
     fn rejects_bad_graphs() {
-        assert!(Graph::new(3, vec![(0, 1)], "x").unwrap_err().to_string().contains("disconnected"));
-        assert!(Graph::new(3, vec![(0, 1), (1, 1)], "x").unwrap_err().to_string().contains("self-loop"));
-        assert!(Graph::new(3, vec![(0, 1), (1, 0), (1, 2)], "x").unwrap_err().to_string().contains("twice"));
-        assert!(Graph::new(3, vec![(0, 1), (1, 3)], "x").unwrap_err().to_string().contains("out of range"));
+        assert!(Graph::new(3, vec![(0, 1)], "x")
+            .unwrap_err()
+            .to_string()
+            .contains("disconnected"));
+        assert!(Graph::new(3, vec![(0, 1), (1, 1)], "x")
+            .unwrap_err()
+            .to_string()
+            .contains("self-loop"));
+        assert!(Graph::new(3, vec![(0, 1), (1, 0), (1, 2)], "x")
+            .unwrap_err()
+            .to_string()
+            .contains("twice"));
+        assert!(Graph::new(3, vec![(0, 1), (1, 3)], "x")
+            .unwrap_err()
+            .to_string()
+            .contains("out of range"));
         assert!(Graph::star(1).unwrap_err().to_string().contains("--agents"));
         assert!(Graph::circle(2).is_err());
         assert!("ring".parse::<GraphSpec>().is_err());
@@ -390,7 +417,10 @@ mod tests {
             assert!(g.is_tree());
             assert_eq!(g, Graph::random_tree(30, seed).unwrap());
         }
-        assert_ne!(Graph::random_tree(30, 1).unwrap(), Graph::random_tree(30, 2).unwrap());
+        assert_ne!(
+            Graph::random_tree(30, 1).unwrap(),
+            Graph::random_tree(30, 2).unwrap()
+        );
     }
 
     #[test]
@@ -414,11 +444,17 @@ mod tests {
         let g = Graph::parse_edge_list("# square\n0 1\n1 2 # side\n\n2 3\n3 0\n", p).unwrap();
         assert_eq!(g.n_agents(), 4);
         assert_eq!(g.n_edges(), 4);
-        let e = Graph::parse_edge_list("0 1\n1 x\n", p).unwrap_err().to_string();
+        let e = Graph::parse_edge_list("0 1\n1 x\n", p)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("line 2"), "{e}");
-        let e = Graph::parse_edge_list("0 1\n2 3\n", p).unwrap_err().to_string();
+        let e = Graph::parse_edge_list("0 1\n2 3\n", p)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("disconnected"), "{e}");
-        let e = Graph::parse_edge_list("0 1 2\n", p).unwrap_err().to_string();
+        let e = Graph::parse_edge_list("0 1 2\n", p)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("two agent indices"), "{e}");
     }
 }

@@ -31,7 +31,11 @@ impl System {
         if graph.n_agents() != targets.n_agents() {
             return Err(Error::invalid(
                 "--targets",
-                format!("{} targets for a graph of {} agents", targets.n_agents(), graph.n_agents()),
+                format!(
+                    "{} targets for a graph of {} agents",
+                    targets.n_agents(),
+                    graph.n_agents()
+                ),
                 "one target per agent",
             ));
         }
