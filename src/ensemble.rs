@@ -44,7 +44,18 @@ pub fn wilson_interval(k: u64, n: u64, z: f64) -> (f64, f64) {
     let denom = 1.0 + z2 / n;
     let centre = (p + z2 / (2.0 * n)) / denom;
     let half = z * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt() / denom;
-    ((centre - half).max(0.0), (centre + half).min(1.0))
+    // At k = 0 and k = n the bounds are exactly 0 and 1; keep rounding from moving them.
+    let lo = if k == 0 {
+        0.0
+    } else {
+        (centre - half).max(0.0)
+    };
+    let hi = if k as f64 == n {
+        1.0
+    } else {
+        (centre + half).min(1.0)
+    };
+    (lo, hi)
 }
 
 /// The 95% normal quantile.
@@ -226,4 +237,55 @@ mod tests {
         assert!((s.convergence[0].probability - 2.0 / 3.0).abs() < 1e-12);
         assert_eq!(s.final_phi_quantiles[6], 0.001);
     }
+}
+
+/// The outcomes of one GPU batch, in path order. Φ(T) is recomputed in `f64` from the
+/// `f32` final state; a hitting step `s` becomes the time `s·dt`.
+pub fn outcomes_from_batch(
+    res: &Resolved,
+    batch: &crate::gpu::engine::BatchResult,
+) -> Vec<PathOutcome> {
+    let nc = res.system.n_coords();
+    let b = &res.system.targets.b;
+    (0..batch.n_paths as usize)
+        .map(|k| {
+            let st = &batch.stats[k];
+            let a = &batch.final_state[k * nc..(k + 1) * nc];
+            let phi: f64 = a.iter().zip(b).map(|(&x, &y)| (x as f64 - y).powi(2)).sum();
+            PathOutcome {
+                final_phi: phi,
+                first_hit: (0..res.record.eps.len())
+                    .map(|e| {
+                        (st.hit_step[e] != crate::gpu::types::NEVER)
+                            .then(|| st.hit_step[e] as f64 * res.grid.dt)
+                    })
+                    .collect(),
+                min_edge_length: st.min_edge as f64,
+                failed: st.failed != 0 || !phi.is_finite(),
+            }
+        })
+        .collect()
+}
+
+/// Runs every path of the scenario on the GPU and returns their outcomes.
+pub fn run_gpu(
+    ctx: &crate::gpu::GpuContext,
+    res: &Resolved,
+    opts: &crate::gpu::engine::GpuRunOptions,
+    progress: &mut dyn FnMut(u64) -> bool,
+) -> crate::Result<(Vec<PathOutcome>, crate::gpu::engine::GpuRunInfo)> {
+    let mut outcomes = Vec::with_capacity(res.scenario.paths as usize);
+    let info = crate::gpu::engine::run_paths(
+        ctx,
+        res,
+        0,
+        res.scenario.paths as u32,
+        opts,
+        progress,
+        &mut |batch| {
+            outcomes.extend(outcomes_from_batch(res, &batch));
+            Ok(())
+        },
+    )?;
+    Ok((outcomes, info))
 }

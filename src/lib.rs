@@ -9,6 +9,7 @@
 pub mod cpu;
 pub mod ensemble;
 pub mod error;
+pub mod gpu;
 pub mod model;
 pub mod rng;
 pub mod scenario;

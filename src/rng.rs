@@ -54,20 +54,17 @@ pub const STREAM_TARGETS: u32 = 2;
 pub const STREAM_GRAPH: u32 = 3;
 
 /// High and low 32 bits of the 64-bit product `a·b`, built from 16-bit halves exactly as
-/// WGSL must (it has no 32×32→64 multiply). Returns `(hi, lo)`.
+/// WGSL must (it has no 32×32→64 multiply; Hacker's Delight, `mulhu`). No partial sum
+/// overflows 32 bits. Returns `(hi, lo)`.
 #[inline]
 pub fn mulhilo32(a: u32, b: u32) -> (u32, u32) {
     let a_lo = a & 0xffff;
     let a_hi = a >> 16;
     let b_lo = b & 0xffff;
     let b_hi = b >> 16;
-    let ll = a_lo * b_lo;
-    let lh = a_lo * b_hi;
-    let hl = a_hi * b_lo;
-    let hh = a_hi * b_hi;
-    // The middle column: at most 3·(2^16 − 1) + carry, far from overflow.
-    let mid = (ll >> 16) + (lh & 0xffff) + (hl & 0xffff);
-    let hi = hh + (lh >> 16) + (hl >> 16) + (mid >> 16);
+    let t = a_hi * b_lo + ((a_lo * b_lo) >> 16);
+    let w1 = a_lo * b_hi + (t & 0xffff);
+    let hi = a_hi * b_hi + (t >> 16) + (w1 >> 16);
     let lo = a.wrapping_mul(b);
     (hi, lo)
 }
@@ -147,9 +144,10 @@ pub fn ln_f32(x: f32) -> f32 {
 #[inline]
 #[allow(clippy::excessive_precision)]
 pub fn sincos_2pi(v: f32) -> (f32, f32) {
-    // v − round(v) and the quarter-turn split are exact in f32 (Sterbenz).
-    let w = v - v.round();
-    let q = (w * 4.0).round();
+    // v − round(v) and the quarter-turn split are exact in f32 (Sterbenz). Ties go to
+    // even, as WGSL's round() does.
+    let w = v - v.round_ties_even();
+    let q = (w * 4.0).round_ties_even();
     let r = w - q * 0.25;
     let x = r * core::f32::consts::TAU;
     let z = x * x;

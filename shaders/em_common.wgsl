@@ -1,0 +1,79 @@
+// Shared by the Euler–Maruyama kernels: the parameter block, the per-path statistics,
+// the cooling schedule and the model's scalar equations. Mirrors src/cpu/em_common.rs.
+// Requires (from the generated header): N_EPS.
+
+// Twin: gpu::types::EmParams (src/gpu/types.rs).
+struct Params {
+    seed_lo: u32,
+    seed_hi: u32,
+    path_offset: u32,
+    n_paths: u32,
+    step_begin: u32,
+    step_count: u32,
+    total_steps: u32,
+    checkpoint_every: u32,
+    n_checkpoints: u32,
+    schedule: u32,
+    dt: f32,
+    sqrt_dt: f32,
+    c1: f32,
+    c2: f32,
+    collision_threshold: f32,
+    paths_per_row: u32,
+    eps: array<vec4<f32>, 2>,
+}
+
+// Twin: gpu::types::PathStats (src/gpu/types.rs).
+struct PathStats {
+    min_edge: f32,
+    failed: u32,
+    near_collision_steps: u32,
+    final_step: u32,
+    hit_step: array<u32, 8>,
+}
+
+const NEVER: u32 = 0xffffffffu;
+
+// Not NaN and not infinite, by bits (immune to fast-math assumptions).
+fn is_finite_f32(x: f32) -> bool {
+    return (bitcast<u32>(x) & 0x7f800000u) != 0x7f800000u;
+}
+
+fn eps_at(params: Params, k: u32) -> f32 {
+    return params.eps[k / 4u][k % 4u];
+}
+
+// The cooling schedule sigma(t): 0 exp (eq. LAMBDA), 1 none, 2 constant, 3 log.
+fn sigma_schedule(params: Params, t: f32) -> f32 {
+    switch params.schedule {
+        case 0u: { return params.c1 * exp(-params.c2 * t); }
+        case 1u: { return 0.0; }
+        case 2u: { return params.c1; }
+        default: { return params.c1 / sqrt(log(2.7182817 + params.c2 * t)); }
+    }
+}
+
+// Eq. (DEFIU): u = <e, d>/|d|^2 - 1, and 0 when d = 0.
+fn control_law_u(d: vec3<f32>, e: vec3<f32>, len2: f32) -> f32 {
+    if (len2 == 0.0) {
+        return 0.0;
+    }
+    return dot(e, d) / len2 - 1.0;
+}
+
+// Eq. (LAMBDA) times sqrt(dt): sigma(t) sqrt(dt) / |d|, and 0 when d = 0.
+fn noise_amplitude_lambda(sigma_sqrt_dt: f32, len: f32) -> f32 {
+    if (len == 0.0) {
+        return 0.0;
+    }
+    return sigma_sqrt_dt / len;
+}
+
+// Records the first step at which phi < eps for each threshold.
+fn record_hits(params: Params, phi: f32, step: u32, st: ptr<function, PathStats>) {
+    for (var k = 0u; k < N_EPS; k++) {
+        if ((*st).hit_step[k] == NEVER && phi < eps_at(params, k)) {
+            (*st).hit_step[k] = step;
+        }
+    }
+}

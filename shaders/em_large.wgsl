@@ -1,0 +1,194 @@
+// Euler–Maruyama for large formations: one workgroup per path, the configuration in a
+// storage buffer. Each step runs in two phases split by a barrier: per edge (in blocks
+// of four, one Philox call each) the increment (u dt + lambda sqrt(dt) xi) d is written
+// once; then per agent the increments of its edges are summed over the CSR adjacency.
+// Both ends read the same edge value, so the centroid stays put without atomics.
+// Mirrors src/cpu/em_large.rs.
+// Requires (from the generated header): N_AGENTS, DIM, N_COORDS, N_EDGES, N_BLOCKS,
+// N_EPS, WORKGROUP, and the offsets of the graph and target buffers.
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read_write> state: array<f32>;
+@group(0) @binding(2) var<storage, read_write> stats: array<PathStats>;
+@group(0) @binding(3) var<storage, read_write> phi_ck: array<f32>;
+// edge_i[E], edge_j[E], csr_offsets[N + 1], csr_edges[2E] (edge id).
+@group(0) @binding(4) var<storage, read> graph: array<u32>;
+// targets b[N * DIM], then target edge vectors b_j - b_i [E * DIM].
+@group(0) @binding(5) var<storage, read> targets: array<f32>;
+// Per path and edge, the increment vector of the current step [E * DIM].
+@group(0) @binding(6) var<storage, read_write> edge_inc: array<f32>;
+
+var<workgroup> red_phi: array<f32, WORKGROUP>;
+var<workgroup> red_min: array<f32, WORKGROUP>;
+var<workgroup> wg_failed: u32;
+
+fn load_agent(base: u32, i: u32) -> vec3<f32> {
+    var v = vec3<f32>(0.0);
+    for (var k = 0u; k < DIM; k++) {
+        v[k] = state[base + i * DIM + k];
+    }
+    return v;
+}
+
+fn target_edge(e: u32) -> vec3<f32> {
+    var v = vec3<f32>(0.0);
+    for (var k = 0u; k < DIM; k++) {
+        v[k] = targets[TARGET_EDGE_OFFSET + e * DIM + k];
+    }
+    return v;
+}
+
+// Phase 1 of eq. (SGS): the increments of the edges this invocation owns; returns the
+// shortest of those edges before the step.
+fn edge_phase(base: u32, inc_base: u32, lid: u32, key: vec2<u32>, path: u32, step: u32) -> f32 {
+    let t = f32(step) * params.dt;
+    let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
+    var shortest = 3.4e38;
+    for (var b = lid; b < N_BLOCKS; b += WORKGROUP) {
+        let z = normal4(key, path, step, b, STREAM_NOISE);
+        for (var q = 0u; q < 4u; q++) {
+            let e = 4u * b + q;
+            if (e < N_EDGES) {
+                let d = load_agent(base, graph[EDGE_J_OFFSET + e]) - load_agent(base, graph[EDGE_I_OFFSET + e]);
+                let len2 = dot(d, d);
+                let len = sqrt(len2);
+                shortest = min(shortest, len);
+                let u = control_law_u(d, target_edge(e), len2);
+                let coef = u * params.dt + noise_amplitude_lambda(sigma_sqrt_dt, len) * z[q];
+                for (var k = 0u; k < DIM; k++) {
+                    edge_inc[inc_base + e * DIM + k] = coef * d[k];
+                }
+            }
+        }
+    }
+    return shortest;
+}
+
+// Phase 2: each agent this invocation owns adds its edges' increments; returns the
+// agents' share of eq. (PSIEQ).
+fn agent_phase(base: u32, inc_base: u32, lid: u32) -> f32 {
+    var phi = 0.0;
+    for (var i = lid; i < N_AGENTS; i += WORKGROUP) {
+        var sum = vec3<f32>(0.0);
+        for (var s = graph[CSR_OFFSETS_OFFSET + i]; s < graph[CSR_OFFSETS_OFFSET + i + 1u]; s++) {
+            let e = graph[CSR_EDGES_OFFSET + s];
+            var inc = vec3<f32>(0.0);
+            for (var k = 0u; k < DIM; k++) {
+                inc[k] = edge_inc[inc_base + e * DIM + k];
+            }
+            // a_i moves by -(coef d), a_j by +(coef d).
+            if (graph[EDGE_I_OFFSET + e] == i) {
+                sum -= inc;
+            } else {
+                sum += inc;
+            }
+        }
+        for (var k = 0u; k < DIM; k++) {
+            let x = state[base + i * DIM + k] + sum[k];
+            state[base + i * DIM + k] = x;
+            let r = x - targets[TARGET_OFFSET + i * DIM + k];
+            phi += r * r;
+        }
+    }
+    return phi;
+}
+
+// The share of eq. (PSIEQ) and of the shortest edge of the agents/edges this invocation owns.
+fn initial_phase(base: u32, lid: u32) -> vec2<f32> {
+    var phi = 0.0;
+    for (var c = lid; c < N_COORDS; c += WORKGROUP) {
+        let r = state[base + c] - targets[TARGET_OFFSET + c];
+        phi += r * r;
+    }
+    var shortest = 3.4e38;
+    for (var e = lid; e < N_EDGES; e += WORKGROUP) {
+        let d = load_agent(base, graph[EDGE_J_OFFSET + e]) - load_agent(base, graph[EDGE_I_OFFSET + e]);
+        shortest = min(shortest, sqrt(dot(d, d)));
+    }
+    return vec2<f32>(phi, shortest);
+}
+
+// Tree reduction of red_phi (sum) and red_min (min) into slot 0.
+fn reduce_workgroup(lid: u32) {
+    for (var width = WORKGROUP / 2u; width > 0u; width /= 2u) {
+        workgroupBarrier();
+        if (lid < width) {
+            red_phi[lid] += red_phi[lid + width];
+            red_min[lid] = min(red_min[lid], red_min[lid + width]);
+        }
+    }
+    workgroupBarrier();
+}
+
+@compute @workgroup_size(WORKGROUP)
+fn em_large(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let local = wid.x + wid.y * params.paths_per_row;
+    // Uniform across the workgroup, so the early return keeps barriers uniform.
+    if (local >= params.n_paths) {
+        return;
+    }
+    let path = params.path_offset + local;
+    let key = vec2<u32>(params.seed_lo, params.seed_hi);
+    let base = local * N_COORDS;
+    let inc_base = local * N_EDGES * DIM;
+    var st = stats[local];
+    if (lid == 0u) {
+        wg_failed = st.failed;
+    }
+    if (workgroupUniformLoad(&wg_failed) != 0u) {
+        return;
+    }
+    if (params.step_begin == 0u) {
+        let init = initial_phase(base, lid);
+        red_phi[lid] = init.x;
+        red_min[lid] = init.y;
+        reduce_workgroup(lid);
+        if (lid == 0u) {
+            phi_ck[local * params.n_checkpoints] = red_phi[0];
+            record_hits(params, red_phi[0], 0u, &st);
+        }
+    }
+    for (var s = 0u; s < params.step_count; s++) {
+        let step = params.step_begin + s;
+        let shortest = edge_phase(base, inc_base, lid, key, path, step);
+        storageBarrier();
+        let phi = agent_phase(base, inc_base, lid);
+        red_phi[lid] = phi;
+        red_min[lid] = shortest;
+        reduce_workgroup(lid);
+        if (lid == 0u) {
+            let total = red_phi[0];
+            st.min_edge = min(st.min_edge, red_min[0]);
+            if (red_min[0] < params.collision_threshold) {
+                st.near_collision_steps += 1u;
+            }
+            st.final_step = step + 1u;
+            if (!is_finite_f32(total)) {
+                st.failed = 1u;
+                wg_failed = 1u;
+            } else {
+                record_hits(params, total, step + 1u, &st);
+                if ((step + 1u) % params.checkpoint_every == 0u) {
+                    phi_ck[local * params.n_checkpoints + (step + 1u) / params.checkpoint_every] = total;
+                }
+            }
+        }
+        // The state written in phase 2 must be visible before the next step reads it.
+        storageBarrier();
+        if (workgroupUniformLoad(&wg_failed) != 0u) {
+            break;
+        }
+    }
+    if (params.step_begin + params.step_count == params.total_steps) {
+        let fin = initial_phase(base, lid);
+        red_phi[lid] = fin.x;
+        red_min[lid] = fin.y;
+        reduce_workgroup(lid);
+    }
+    if (lid == 0u) {
+        if (st.failed == 0u && params.step_begin + params.step_count == params.total_steps) {
+            st.min_edge = min(st.min_edge, red_min[0]);
+        }
+        stats[local] = st;
+    }
+}

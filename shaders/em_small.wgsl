@@ -1,0 +1,121 @@
+// Euler–Maruyama for small formations: one invocation per path, the configuration in
+// private memory, many steps per dispatch. Mirrors src/cpu/em_small.rs.
+// Requires (from the generated header): N_COORDS, DIM, N_EDGES, N_EPS, EDGE_I, EDGE_J,
+// TARGET, WORKGROUP, and em_edges(): per block of four edges one normal4() call, then
+// edge_update() for each edge of the block, unrolled with the graph's constants.
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read_write> state: array<f32>;
+@group(0) @binding(2) var<storage, read_write> stats: array<PathStats>;
+@group(0) @binding(3) var<storage, read_write> phi_ck: array<f32>;
+
+fn load_agent(a: ptr<function, array<f32, N_COORDS>>, i: u32) -> vec3<f32> {
+    var v = vec3<f32>(0.0);
+    for (var k = 0u; k < DIM; k++) {
+        v[k] = (*a)[i * DIM + k];
+    }
+    return v;
+}
+
+// Eq. (PSIEQ): phi = sum_i |a_i - b_i|^2.
+fn lyapunov_phi(a: ptr<function, array<f32, N_COORDS>>) -> f32 {
+    var phi = 0.0;
+    for (var c = 0u; c < N_COORDS; c++) {
+        let r = (*a)[c] - TARGET[c];
+        phi += r * r;
+    }
+    return phi;
+}
+
+// The shortest edge of a configuration.
+fn min_edge_length(a: ptr<function, array<f32, N_COORDS>>) -> f32 {
+    var m = 3.4e38;
+    for (var e = 0u; e < N_EDGES; e++) {
+        let d = load_agent(a, EDGE_J[e]) - load_agent(a, EDGE_I[e]);
+        m = min(m, sqrt(dot(d, d)));
+    }
+    return m;
+}
+
+// The increment of one edge (i, j) under eq. (SGS): adds -(coef d) to agent i and
+// +(coef d) to agent j, with coef = u dt + lambda sqrt(dt) xi; returns |d|. The
+// generated em_edges() calls it once per edge with constant arguments, so that every
+// index below is a compile-time constant and the configuration stays in registers.
+fn edge_update(a: ptr<function, array<f32, N_COORDS>>, inc: ptr<function, array<f32, N_COORDS>>, i: u32, j: u32, e: vec3<f32>, xi: f32, sigma_sqrt_dt: f32) -> f32 {
+    let d = load_agent(a, j) - load_agent(a, i);
+    let len2 = dot(d, d);
+    let len = sqrt(len2);
+    let u = control_law_u(d, e, len2);
+    let coef = u * params.dt + noise_amplitude_lambda(sigma_sqrt_dt, len) * xi;
+    for (var k = 0u; k < DIM; k++) {
+        (*inc)[i * DIM + k] -= coef * d[k];
+        (*inc)[j * DIM + k] += coef * d[k];
+    }
+    return len;
+}
+
+// Eq. (SGS): one Ito Euler–Maruyama step; returns the shortest edge before the step.
+fn em_step(a: ptr<function, array<f32, N_COORDS>>, key: vec2<u32>, path: u32, step: u32) -> f32 {
+    let t = f32(step) * params.dt;
+    let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
+    var inc: array<f32, N_COORDS>;
+    let shortest = em_edges(a, &inc, key, path, step, sigma_sqrt_dt);
+    for (var c = 0u; c < N_COORDS; c++) {
+        (*a)[c] += inc[c];
+    }
+    return shortest;
+}
+
+@compute @workgroup_size(WORKGROUP)
+fn em_small(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let local = gid.x + gid.y * params.paths_per_row;
+    if (local >= params.n_paths) {
+        return;
+    }
+    var st = stats[local];
+    if (st.failed != 0u) {
+        return;
+    }
+    let path = params.path_offset + local;
+    let key = vec2<u32>(params.seed_lo, params.seed_hi);
+    var a: array<f32, N_COORDS>;
+    for (var c = 0u; c < N_COORDS; c++) {
+        a[c] = state[local * N_COORDS + c];
+    }
+    if (params.step_begin == 0u) {
+        let phi0 = lyapunov_phi(&a);
+        phi_ck[local * params.n_checkpoints] = phi0;
+        record_hits(params, phi0, 0u, &st);
+    }
+    // The next checkpoint, tracked by countdown (an integer division per step is costly).
+    var ck = params.step_begin / params.checkpoint_every + 1u;
+    var until_ck = ck * params.checkpoint_every - params.step_begin;
+    for (var s = 0u; s < params.step_count; s++) {
+        let step = params.step_begin + s;
+        let shortest = em_step(&a, key, path, step);
+        st.min_edge = min(st.min_edge, shortest);
+        if (shortest < params.collision_threshold) {
+            st.near_collision_steps += 1u;
+        }
+        let phi = lyapunov_phi(&a);
+        st.final_step = step + 1u;
+        if (!is_finite_f32(phi)) {
+            st.failed = 1u;
+            break;
+        }
+        record_hits(params, phi, step + 1u, &st);
+        until_ck -= 1u;
+        if (until_ck == 0u) {
+            phi_ck[local * params.n_checkpoints + ck] = phi;
+            ck += 1u;
+            until_ck = params.checkpoint_every;
+        }
+    }
+    if (st.failed == 0u && st.final_step == params.total_steps) {
+        st.min_edge = min(st.min_edge, min_edge_length(&a));
+    }
+    for (var c = 0u; c < N_COORDS; c++) {
+        state[local * N_COORDS + c] = a[c];
+    }
+    stats[local] = st;
+}

@@ -1,0 +1,464 @@
+//! The GPU ensemble engine: the Euler–Maruyama kernels as structs that own their
+//! pipelines and encode their dispatches, and the driver that splits an ensemble into
+//! batches within the adapter's limits and each batch's steps into short dispatches.
+//!
+//! Neither split changes a number: the noise is a pure function of (seed, path, step,
+//! edge) and the state is carried exactly in `f32` from one dispatch to the next.
+
+use super::context::GpuContext;
+use super::shaders::{self, SMALL_WORKGROUP};
+use super::types::{EmParams, PathStats};
+use crate::error::{Error, Result};
+use crate::scenario::Resolved;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Which kernel runs a system.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KernelKind {
+    /// `em_small.wgsl`: one invocation per path.
+    Small,
+    /// `em_large.wgsl`: one workgroup per path.
+    Large,
+}
+
+/// Options of a GPU run.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GpuRunOptions {
+    /// Cap on paths per batch (default: none; the adapter's limits and a memory budget decide).
+    pub max_batch_paths: Option<u32>,
+    /// Device memory one batch may use, in bytes (default: 512 MiB).
+    pub memory_budget: u64,
+    /// Target length of one dispatch, in milliseconds (default: 40).
+    pub target_dispatch_ms: f64,
+    /// Force the kernel (default: small when the formation fits, else large).
+    pub kernel: Option<KernelKind>,
+}
+
+impl Default for GpuRunOptions {
+    fn default() -> Self {
+        GpuRunOptions {
+            max_batch_paths: None,
+            memory_budget: 512 << 20,
+            target_dispatch_ms: 40.0,
+            kernel: None,
+        }
+    }
+}
+
+/// What one batch of paths left behind.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BatchResult {
+    /// Global index of the first path.
+    pub path_offset: u32,
+    /// Paths in the batch.
+    pub n_paths: u32,
+    /// Final configurations, `n_paths × N·n`.
+    pub final_state: Vec<f32>,
+    /// Per-path statistics.
+    pub stats: Vec<PathStats>,
+    /// Φ at the checkpoints, `n_paths × n_checkpoints`.
+    pub phi: Vec<f32>,
+}
+
+/// An Euler–Maruyama kernel compiled for one system.
+pub struct EmKernel {
+    /// Which kernel.
+    pub kind: KernelKind,
+    pipeline: Arc<wgpu::ComputePipeline>,
+    /// Graph and target buffers of the large kernel.
+    large_inputs: Option<(wgpu::Buffer, wgpu::Buffer)>,
+    n_coords: usize,
+    n_edges: usize,
+    dim: usize,
+}
+
+impl EmKernel {
+    /// Compiles (or fetches from the cache) the kernel for `res`'s system.
+    pub fn new(ctx: &GpuContext, res: &Resolved, kind: Option<KernelKind>) -> Result<Self> {
+        let sys = &res.system;
+        let n_eps = res.record.eps.len();
+        let kind = kind.unwrap_or(if shaders::is_small(sys) {
+            KernelKind::Small
+        } else {
+            KernelKind::Large
+        });
+        let (pipeline, large_inputs) = match kind {
+            KernelKind::Small => {
+                if !shaders::is_small(sys) {
+                    return Err(Error::invalid(
+                        "kernel",
+                        format!(
+                            "{} agents, {} edges for the small kernel",
+                            sys.n_agents(),
+                            sys.graph.n_edges()
+                        ),
+                        format!(
+                            "at most {} agents and {} edges",
+                            shaders::SMALL_MAX_AGENTS,
+                            shaders::SMALL_MAX_EDGES
+                        ),
+                    ));
+                }
+                (
+                    ctx.pipeline(
+                        "em_small",
+                        &shaders::em_small_source(sys, n_eps),
+                        "em_small",
+                    )?,
+                    None,
+                )
+            }
+            KernelKind::Large => {
+                let csr = sys.graph.csr();
+                let mut graph: Vec<u32> = sys.graph.edges().iter().map(|e| e.0).collect();
+                graph.extend(sys.graph.edges().iter().map(|e| e.1));
+                graph.extend(&csr.offsets);
+                graph.extend(&csr.edge_ids);
+                let mut targets: Vec<f32> = sys.targets.b.iter().map(|&v| v as f32).collect();
+                targets.extend(sys.target_edges.iter().map(|&v| v as f32));
+                let g = ctx.storage_buffer("graph", &graph, false);
+                let t = ctx.storage_buffer("targets", &targets, false);
+                (
+                    ctx.pipeline(
+                        "em_large",
+                        &shaders::em_large_source(sys, n_eps),
+                        "em_large",
+                    )?,
+                    Some((g, t)),
+                )
+            }
+        };
+        Ok(EmKernel {
+            kind,
+            pipeline,
+            large_inputs,
+            n_coords: sys.n_coords(),
+            n_edges: sys.graph.n_edges(),
+            dim: sys.dim(),
+        })
+    }
+
+    /// Device bytes one path needs.
+    pub fn bytes_per_path(&self, n_checkpoints: usize) -> u64 {
+        let mut b =
+            (self.n_coords * 4 + std::mem::size_of::<PathStats>() + n_checkpoints * 4) as u64;
+        if self.kind == KernelKind::Large {
+            b += (self.n_edges * self.dim * 4) as u64;
+        }
+        b
+    }
+
+    /// Workgroups for `n_paths` paths as a 2-D grid within the per-dimension limit, and the
+    /// number of paths per grid row.
+    pub fn grid(&self, ctx: &GpuContext, n_paths: u32) -> (u32, u32, u32) {
+        let max = ctx.limits.max_compute_workgroups_per_dimension.max(1);
+        let (groups, per_group) = match self.kind {
+            KernelKind::Small => (n_paths.div_ceil(SMALL_WORKGROUP), SMALL_WORKGROUP),
+            KernelKind::Large => (n_paths, 1),
+        };
+        let x = groups.clamp(1, max);
+        let y = groups.div_ceil(x).max(1);
+        (x, y, x * per_group)
+    }
+
+    /// Encodes one dispatch over the batch's buffers.
+    pub fn encode(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        bind_group: &wgpu::BindGroup,
+        grid: (u32, u32),
+    ) {
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("em"),
+            timestamp_writes: None,
+        });
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, bind_group, &[]);
+        pass.dispatch_workgroups(grid.0, grid.1, 1);
+    }
+
+    fn bind_group(&self, ctx: &GpuContext, bufs: &BatchBuffers) -> wgpu::BindGroup {
+        let layout = self.pipeline.get_bind_group_layout(0);
+        let mut entries = vec![
+            wgpu::BindGroupEntry {
+                binding: 0,
+                resource: bufs.params.as_entire_binding(),
+            },
+            wgpu::BindGroupEntry {
+                binding: 1,
+                resource: bufs.state.as_entire_binding(),
+            },
+            wgpu::BindGroupEntry {
+                binding: 2,
+                resource: bufs.stats.as_entire_binding(),
+            },
+            wgpu::BindGroupEntry {
+                binding: 3,
+                resource: bufs.phi.as_entire_binding(),
+            },
+        ];
+        if let (Some((g, t)), Some(scratch)) = (&self.large_inputs, &bufs.edge_inc) {
+            entries.push(wgpu::BindGroupEntry {
+                binding: 4,
+                resource: g.as_entire_binding(),
+            });
+            entries.push(wgpu::BindGroupEntry {
+                binding: 5,
+                resource: t.as_entire_binding(),
+            });
+            entries.push(wgpu::BindGroupEntry {
+                binding: 6,
+                resource: scratch.as_entire_binding(),
+            });
+        }
+        ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("em"),
+            layout: &layout,
+            entries: &entries,
+        })
+    }
+}
+
+struct BatchBuffers {
+    params: wgpu::Buffer,
+    state: wgpu::Buffer,
+    stats: wgpu::Buffer,
+    phi: wgpu::Buffer,
+    edge_inc: Option<wgpu::Buffer>,
+}
+
+/// The parameters of a run, before the per-dispatch fields are filled in.
+pub fn base_params(res: &Resolved) -> EmParams {
+    let s = &res.scenario;
+    let mut eps = [[0f32; 4]; 2];
+    for (k, &e) in res.record.eps.iter().enumerate() {
+        eps[k / 4][k % 4] = e as f32;
+    }
+    EmParams {
+        seed_lo: s.seed as u32,
+        seed_hi: (s.seed >> 32) as u32,
+        path_offset: 0,
+        n_paths: 0,
+        step_begin: 0,
+        step_count: 0,
+        total_steps: res.grid.steps,
+        checkpoint_every: res.grid.checkpoint_every,
+        n_checkpoints: res.grid.n_checkpoints() as u32,
+        schedule: res.system.cooling.code(),
+        dt: res.grid.dt as f32,
+        sqrt_dt: res.grid.dt.sqrt() as f32,
+        c1: res.system.cooling.c1 as f32,
+        c2: res.system.cooling.c2 as f32,
+        collision_threshold: res.record.collision_threshold as f32,
+        paths_per_row: 0,
+        eps,
+    }
+}
+
+/// The largest batch the adapter's limits, the memory budget and the options allow.
+pub fn batch_paths(
+    ctx: &GpuContext,
+    kernel: &EmKernel,
+    res: &Resolved,
+    opts: &GpuRunOptions,
+) -> u32 {
+    let n_ck = res.grid.n_checkpoints();
+    let max_binding = ctx
+        .limits
+        .max_storage_buffer_binding_size
+        .min(ctx.limits.max_buffer_size);
+    let per_buffer = [
+        (kernel.n_coords * 4) as u64,
+        std::mem::size_of::<PathStats>() as u64,
+        (n_ck * 4) as u64,
+        if kernel.kind == KernelKind::Large {
+            (kernel.n_edges * kernel.dim * 4) as u64
+        } else {
+            1
+        },
+    ];
+    let mut n = per_buffer
+        .iter()
+        .map(|&b| max_binding / b.max(1))
+        .min()
+        .unwrap_or(1);
+    n = n.min(opts.memory_budget / kernel.bytes_per_path(n_ck).max(1));
+    n = n.min(res.scenario.paths).min(u32::MAX as u64);
+    if let Some(m) = opts.max_batch_paths {
+        n = n.min(m as u64);
+    }
+    n.max(1) as u32
+}
+
+/// Totals of a GPU run.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GpuRunInfo {
+    /// Batches run.
+    pub batches: u32,
+    /// Dispatches submitted.
+    pub dispatches: u64,
+    /// Paths per full batch.
+    pub batch_paths: u32,
+    /// Longest single dispatch, in seconds.
+    pub longest_dispatch_s: f64,
+    /// The kernel used.
+    pub kernel: KernelKind,
+}
+
+/// Runs the paths `first .. first + count` of the scenario on the GPU. `progress` gets the
+/// path-steps done after every dispatch and may return false to stop; `on_batch` gets
+/// each finished batch in path order.
+pub fn run_paths(
+    ctx: &GpuContext,
+    res: &Resolved,
+    first: u32,
+    count: u32,
+    opts: &GpuRunOptions,
+    progress: &mut dyn FnMut(u64) -> bool,
+    on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
+) -> Result<GpuRunInfo> {
+    let kernel = EmKernel::new(ctx, res, opts.kernel)?;
+    let batch = batch_paths(ctx, &kernel, res, opts);
+    let base = base_params(res);
+    let n_ck = res.grid.n_checkpoints();
+    let total_steps = res.grid.steps;
+    let edges = res.system.graph.n_edges().max(1) as u64;
+    let mut info = GpuRunInfo {
+        batches: 0,
+        dispatches: 0,
+        batch_paths: batch,
+        longest_dispatch_s: 0.0,
+        kernel: kernel.kind,
+    };
+    // Start small enough that even a slow adapter returns quickly, then adapt.
+    let mut steps_per_dispatch =
+        ((1u64 << 22) / (batch as u64 * edges)).clamp(1, total_steps as u64) as u32;
+    let mut offset = first;
+    let end = first as u64 + count as u64;
+    while (offset as u64) < end {
+        let n = (batch as u64).min(end - offset as u64) as u32;
+        let mut a0 = Vec::with_capacity(n as usize * kernel.n_coords);
+        for p in offset..offset + n {
+            a0.extend(
+                res.init
+                    .sample(&res.system.targets, res.scenario.seed, p)
+                    .iter()
+                    .map(|&v| v as f32),
+            );
+        }
+        let bufs = BatchBuffers {
+            params: ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("params"),
+                size: std::mem::size_of::<EmParams>() as u64,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }),
+            state: ctx.storage_buffer("state", &a0, true),
+            stats: ctx.storage_buffer("stats", &vec![PathStats::fresh(); n as usize], true),
+            phi: ctx.storage_buffer("phi", &vec![0f32; n as usize * n_ck], true),
+            edge_inc: (kernel.kind == KernelKind::Large).then(|| {
+                ctx.storage_buffer(
+                    "edge_inc",
+                    &vec![0f32; n as usize * kernel.n_edges * kernel.dim],
+                    false,
+                )
+            }),
+        };
+        let bind_group = kernel.bind_group(ctx, &bufs);
+        let (gx, gy, per_row) = kernel.grid(ctx, n);
+        let mut step = 0u32;
+        while step < total_steps {
+            let count = steps_per_dispatch.min(total_steps - step);
+            let params = EmParams {
+                path_offset: offset,
+                n_paths: n,
+                step_begin: step,
+                step_count: count,
+                paths_per_row: per_row,
+                ..base
+            };
+            ctx.queue
+                .write_buffer(&bufs.params, 0, bytemuck::bytes_of(&params));
+            let mut enc = ctx
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("em") });
+            kernel.encode(&mut enc, &bind_group, (gx, gy));
+            let t0 = Instant::now();
+            ctx.queue.submit([enc.finish()]);
+            ctx.wait()?;
+            let secs = t0.elapsed().as_secs_f64();
+            info.dispatches += 1;
+            info.longest_dispatch_s = info.longest_dispatch_s.max(secs);
+            step += count;
+            // Aim the next dispatch at the target length, growing at most fourfold.
+            let ideal = count as f64 * opts.target_dispatch_ms / (secs * 1e3).max(1e-3);
+            steps_per_dispatch = (ideal.min(count as f64 * 4.0).max(1.0) as u32).min(total_steps);
+            if !progress(n as u64 * count as u64) {
+                return Err(Error::Gpu("interrupted".into()));
+            }
+        }
+        let result = BatchResult {
+            path_offset: offset,
+            n_paths: n,
+            final_state: ctx.read_buffer(&bufs.state, n as usize * kernel.n_coords)?,
+            stats: ctx.read_buffer(&bufs.stats, n as usize)?,
+            phi: ctx.read_buffer(&bufs.phi, n as usize * n_ck)?,
+        };
+        info.batches += 1;
+        on_batch(result)?;
+        offset += n;
+    }
+    Ok(info)
+}
+
+/// Evaluates Philox4x32-10 and the normals of each query on the GPU
+/// (`shaders/philox_words.wgsl`): returns the raw words and the four normals.
+pub fn philox_words(
+    ctx: &GpuContext,
+    queries: &[super::types::PhiloxQuery],
+) -> Result<(Vec<[u32; 4]>, Vec<[f32; 4]>)> {
+    let pipeline = ctx.pipeline(
+        "philox_words",
+        &shaders::philox_words_source(),
+        "philox_words",
+    )?;
+    let n = queries.len();
+    let q = ctx.storage_buffer("queries", queries, false);
+    let w = ctx.storage_buffer("words", &vec![[0u32; 4]; n], true);
+    let z = ctx.storage_buffer("normals", &vec![[0f32; 4]; n], true);
+    let bg = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: Some("philox_words"),
+        layout: &pipeline.get_bind_group_layout(0),
+        entries: &[
+            wgpu::BindGroupEntry {
+                binding: 0,
+                resource: q.as_entire_binding(),
+            },
+            wgpu::BindGroupEntry {
+                binding: 1,
+                resource: w.as_entire_binding(),
+            },
+            wgpu::BindGroupEntry {
+                binding: 2,
+                resource: z.as_entire_binding(),
+            },
+        ],
+    });
+    let mut enc = ctx
+        .device
+        .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+            label: Some("philox_words"),
+        });
+    {
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("philox_words"),
+            timestamp_writes: None,
+        });
+        pass.set_pipeline(&pipeline);
+        pass.set_bind_group(0, &bg, &[]);
+        pass.dispatch_workgroups((n as u32).div_ceil(64), 1, 1);
+    }
+    ctx.queue.submit([enc.finish()]);
+    Ok((ctx.read_buffer(&w, n)?, ctx.read_buffer(&z, n)?))
+}

@@ -1,0 +1,298 @@
+//! The WGSL sources and their composition: a generated header of constants (sizes, and
+//! for small formations the graph and targets themselves) followed by the shared files
+//! and the kernel. Composition is plain concatenation so that every composed module can
+//! be validated by naga without an adapter.
+
+use crate::error::{Error, Result};
+use crate::model::System;
+use std::fmt::Write;
+
+/// `shaders/philox.wgsl`: the noise stream (mirrors `src/rng.rs`).
+pub const PHILOX_WGSL: &str = include_str!("../../shaders/philox.wgsl");
+/// `shaders/em_common.wgsl`: parameters, per-path statistics, scalar equations.
+pub const EM_COMMON_WGSL: &str = include_str!("../../shaders/em_common.wgsl");
+/// `shaders/em_small.wgsl`: one invocation per path.
+pub const EM_SMALL_WGSL: &str = include_str!("../../shaders/em_small.wgsl");
+/// `shaders/em_large.wgsl`: one workgroup per path.
+pub const EM_LARGE_WGSL: &str = include_str!("../../shaders/em_large.wgsl");
+/// `shaders/philox_words.wgsl`: raw Philox words for the bit-for-bit test.
+pub const PHILOX_WORDS_WGSL: &str = include_str!("../../shaders/philox_words.wgsl");
+
+/// Invocations per workgroup of the small kernel.
+pub const SMALL_WORKGROUP: u32 = 64;
+/// Invocations per workgroup of the large kernel (one workgroup per path).
+pub const LARGE_WORKGROUP: u32 = 256;
+/// Largest formation (agents) run by the small kernel.
+pub const SMALL_MAX_AGENTS: usize = 32;
+/// Largest edge count run by the small kernel.
+pub const SMALL_MAX_EDGES: usize = 64;
+
+/// An exact WGSL literal for an `f32`: hexadecimal, so no decimal rounding is involved.
+pub fn wgsl_f32(x: f32) -> String {
+    if x == 0.0 {
+        return if x.is_sign_negative() {
+            "-0.0f".into()
+        } else {
+            "0.0f".into()
+        };
+    }
+    assert!(x.is_finite(), "non-finite constant {x} in a shader");
+    let bits = x.to_bits();
+    let sign = if bits >> 31 == 1 { "-" } else { "" };
+    let exp = ((bits >> 23) & 0xff) as i32;
+    let frac = bits & 0x7f_ffff;
+    if exp == 0 {
+        // Subnormal: 0x0.fffffep-126.
+        format!("{sign}0x0.{:06x}p-126f", frac << 1)
+    } else {
+        format!("{sign}0x1.{:06x}p{}f", frac << 1, exp - 127)
+    }
+}
+
+fn array_u32(name: &str, values: impl Iterator<Item = u32>, len: usize) -> String {
+    let body: Vec<String> = values.map(|v| format!("{v}u")).collect();
+    format!("const {name} = array<u32, {len}>({});\n", body.join(", "))
+}
+
+fn array_f32(name: &str, values: impl Iterator<Item = f32>, len: usize) -> String {
+    let body: Vec<String> = values.map(wgsl_f32).collect();
+    format!("const {name} = array<f32, {len}>({});\n", body.join(", "))
+}
+
+/// True when the small (one invocation per path) kernel runs this system.
+pub fn is_small(sys: &System) -> bool {
+    sys.n_agents() <= SMALL_MAX_AGENTS && sys.graph.n_edges() <= SMALL_MAX_EDGES
+}
+
+fn size_header(sys: &System, n_eps: usize, workgroup: u32) -> String {
+    // N_BLOCKS: Philox blocks of four edges.
+    let mut h = String::new();
+    let e = sys.graph.n_edges();
+    writeln!(
+        h,
+        "// Generated for graph {} (N = {}, n = {}).",
+        sys.graph.name(),
+        sys.n_agents(),
+        sys.dim()
+    )
+    .unwrap();
+    writeln!(h, "const N_AGENTS: u32 = {}u;", sys.n_agents()).unwrap();
+    writeln!(h, "const DIM: u32 = {}u;", sys.dim()).unwrap();
+    writeln!(h, "const N_COORDS: u32 = {}u;", sys.n_coords()).unwrap();
+    writeln!(h, "const N_EDGES: u32 = {e}u;").unwrap();
+    writeln!(h, "const N_BLOCKS: u32 = {}u;", e.div_ceil(4)).unwrap();
+    writeln!(h, "const N_EPS: u32 = {n_eps}u;").unwrap();
+    writeln!(h, "const WORKGROUP: u32 = {workgroup}u;").unwrap();
+    h
+}
+
+/// The composed small kernel for a system: sizes, edges and targets baked in.
+pub fn em_small_source(sys: &System, n_eps: usize) -> String {
+    let e = sys.graph.n_edges();
+    let mut h = size_header(sys, n_eps, SMALL_WORKGROUP);
+    h += &array_u32("EDGE_I", sys.graph.edges().iter().map(|p| p.0), e);
+    h += &array_u32("EDGE_J", sys.graph.edges().iter().map(|p| p.1), e);
+    h += &array_f32(
+        "TARGET",
+        sys.targets.b.iter().map(|&v| v as f32),
+        sys.n_coords(),
+    );
+    h += &em_edges_source(sys);
+    [h.as_str(), PHILOX_WGSL, EM_COMMON_WGSL, EM_SMALL_WGSL].join("\n")
+}
+
+/// The small kernel's `em_edges()`: the loop over edges of `src/cpu/em_small.rs`,
+/// unrolled with the graph's indices and target edge vectors as constants.
+fn em_edges_source(sys: &System) -> String {
+    let dim = sys.dim();
+    let mut f = String::from(
+        "fn em_edges(a: ptr<function, array<f32, N_COORDS>>, inc: ptr<function, array<f32, N_COORDS>>, \
+         key: vec2<u32>, path: u32, step: u32, sigma_sqrt_dt: f32) -> f32 {\n    var shortest = 3.4e38;\n",
+    );
+    for (e, &(i, j)) in sys.graph.edges().iter().enumerate() {
+        if e % 4 == 0 {
+            writeln!(
+                f,
+                "    let z{} = normal4(key, path, step, {}u, STREAM_NOISE);",
+                e / 4,
+                e / 4
+            )
+            .unwrap();
+        }
+        let mut t = [0f32; 3];
+        for k in 0..dim {
+            t[k] = sys.target_edges[e * dim + k] as f32;
+        }
+        writeln!(
+            f,
+            "    shortest = min(shortest, edge_update(a, inc, {i}u, {j}u, vec3<f32>({}, {}, {}), z{}[{}], sigma_sqrt_dt));",
+            wgsl_f32(t[0]),
+            wgsl_f32(t[1]),
+            wgsl_f32(t[2]),
+            e / 4,
+            e % 4
+        )
+        .unwrap();
+    }
+    f += "    return shortest;\n}\n";
+    f
+}
+
+/// Offsets of the large kernel's graph buffer: `edge_i`, `edge_j`, CSR offsets, CSR edges.
+pub fn large_graph_offsets(sys: &System) -> [usize; 4] {
+    let e = sys.graph.n_edges();
+    [0, e, 2 * e, 2 * e + sys.n_agents() + 1]
+}
+
+/// The composed large kernel for a system's sizes (the graph and targets live in buffers).
+pub fn em_large_source(sys: &System, n_eps: usize) -> String {
+    let mut h = size_header(sys, n_eps, LARGE_WORKGROUP);
+    let [ei, ej, co, ce] = large_graph_offsets(sys);
+    writeln!(h, "const EDGE_I_OFFSET: u32 = {ei}u;").unwrap();
+    writeln!(h, "const EDGE_J_OFFSET: u32 = {ej}u;").unwrap();
+    writeln!(h, "const CSR_OFFSETS_OFFSET: u32 = {co}u;").unwrap();
+    writeln!(h, "const CSR_EDGES_OFFSET: u32 = {ce}u;").unwrap();
+    writeln!(h, "const TARGET_OFFSET: u32 = 0u;").unwrap();
+    writeln!(h, "const TARGET_EDGE_OFFSET: u32 = {}u;", sys.n_coords()).unwrap();
+    [h.as_str(), PHILOX_WGSL, EM_COMMON_WGSL, EM_LARGE_WGSL].join("\n")
+}
+
+/// The composed Philox test kernel.
+pub fn philox_words_source() -> String {
+    [PHILOX_WGSL, PHILOX_WORDS_WGSL].join("\n")
+}
+
+/// Parses and validates a WGSL module with naga, as wgpu would, and returns it with its
+/// validation info.
+pub fn validate(source: &str) -> Result<(naga::Module, naga::valid::ModuleInfo)> {
+    let module = naga::front::wgsl::parse_str(source)
+        .map_err(|e| Error::Gpu(format!("WGSL parse error: {}", e.emit_to_string(source))))?;
+    let info = naga::valid::Validator::new(
+        naga::valid::ValidationFlags::all(),
+        naga::valid::Capabilities::default(),
+    )
+    .validate(&module)
+    .map_err(|e| {
+        Error::Gpu(format!(
+            "WGSL validation error: {}",
+            e.emit_to_string(source)
+        ))
+    })?;
+    Ok((module, info))
+}
+
+/// The byte size naga computes for a named struct of a module.
+pub fn struct_size(module: &naga::Module, name: &str) -> Option<u32> {
+    let mut layouter = naga::proc::Layouter::default();
+    layouter.update(module.to_ctx()).ok()?;
+    module
+        .types
+        .iter()
+        .find(|(_, ty)| ty.name.as_deref() == Some(name))
+        .map(|(handle, _)| layouter[handle].size)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gpu::types::{EmParams, PathStats, PhiloxQuery};
+    use crate::scenario::Scenario;
+
+    fn systems() -> Vec<System> {
+        let mut v = Vec::new();
+        for (graph, agents, dim, targets) in [
+            ("star", 5, None, "paper"),
+            ("circle", 5, None, "paper"),
+            ("tree", 9, Some(3), "random"),
+            ("path", 4, Some(1), "random"),
+            ("circle", 1000, None, "polygon:100"),
+        ] {
+            let s = Scenario {
+                graph: graph.parse().unwrap(),
+                agents: Some(agents),
+                dim,
+                targets: targets.parse().unwrap(),
+                init: "gaussian:0.1".parse().unwrap(),
+                ..Scenario::default()
+            };
+            v.push(s.resolve().unwrap().system);
+        }
+        v
+    }
+
+    #[test]
+    fn every_shader_parses_and_validates() {
+        validate(&philox_words_source()).unwrap();
+        for sys in systems() {
+            if is_small(&sys) {
+                validate(&em_small_source(&sys, 3)).unwrap();
+            }
+            validate(&em_large_source(&sys, 3)).unwrap();
+        }
+    }
+
+    #[test]
+    fn pod_structs_match_their_wgsl_twins() {
+        let sys = &systems()[0];
+        let (m, _) = validate(&em_small_source(sys, 3)).unwrap();
+        assert_eq!(
+            struct_size(&m, "Params"),
+            Some(std::mem::size_of::<EmParams>() as u32)
+        );
+        assert_eq!(
+            struct_size(&m, "PathStats"),
+            Some(std::mem::size_of::<PathStats>() as u32)
+        );
+        let (m, _) = validate(&em_large_source(sys, 3)).unwrap();
+        assert_eq!(
+            struct_size(&m, "Params"),
+            Some(std::mem::size_of::<EmParams>() as u32)
+        );
+        let (m, _) = validate(&philox_words_source()).unwrap();
+        assert_eq!(
+            struct_size(&m, "PhiloxQuery"),
+            Some(std::mem::size_of::<PhiloxQuery>() as u32)
+        );
+    }
+
+    #[test]
+    fn hex_literals_are_exact() {
+        for x in [
+            1.0f32,
+            -0.1,
+            3.4e38,
+            1e-40,
+            0.70710677,
+            std::f32::consts::TAU,
+        ] {
+            let s = wgsl_f32(x);
+            let src = format!("const X: f32 = {s};");
+            let (m, _) = validate(&src).unwrap_or_else(|e| panic!("{s}: {e}"));
+            // The value naga read from the literal is exactly x.
+            let (_, c) = m.constants.iter().next().unwrap();
+            match m.global_expressions[c.init] {
+                naga::Expression::Literal(naga::Literal::F32(v)) => {
+                    assert_eq!(v.to_bits(), x.to_bits(), "{s}")
+                }
+                ref other => panic!("{s}: {other:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn decimal_literals_in_shaders_round_once() {
+        // WGSL reads a decimal literal as an abstract float (f64) and then rounds it to
+        // f32; Rust rounds straight to f32. Check that no constant lands on a double
+        // rounding where the two differ.
+        for src in [PHILOX_WGSL, EM_COMMON_WGSL, EM_SMALL_WGSL, EM_LARGE_WGSL] {
+            for tok in src.split(|c: char| !(c.is_ascii_alphanumeric() || c == '.' || c == '-')) {
+                let t = tok.trim_start_matches('-');
+                if t.contains('.') && t.chars().next().is_some_and(|c| c.is_ascii_digit()) {
+                    if let (Ok(a), Ok(b)) = (t.parse::<f32>(), t.parse::<f64>()) {
+                        assert_eq!(a, b as f32, "literal {t}");
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,88 @@
+//! `#[repr(C)]` Pod structs shared with the shaders. Each names its WGSL twin; a test
+//! checks the sizes against naga's layout of the shader.
+
+use bytemuck::{Pod, Zeroable};
+
+/// Twin of `Params` in `shaders/em_common.wgsl`: one dispatch's parameters.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct EmParams {
+    /// Low half of the seed (Philox key word 0).
+    pub seed_lo: u32,
+    /// High half of the seed (Philox key word 1).
+    pub seed_hi: u32,
+    /// Global index of the batch's first path.
+    pub path_offset: u32,
+    /// Paths in this batch.
+    pub n_paths: u32,
+    /// First step of this dispatch.
+    pub step_begin: u32,
+    /// Steps in this dispatch.
+    pub step_count: u32,
+    /// Steps of the whole run.
+    pub total_steps: u32,
+    /// Checkpoint spacing in steps.
+    pub checkpoint_every: u32,
+    /// Checkpoints per path (steps 0, c, 2c, …).
+    pub n_checkpoints: u32,
+    /// Schedule code: 0 exp, 1 none, 2 constant, 3 log.
+    pub schedule: u32,
+    /// Step length.
+    pub dt: f32,
+    /// √dt.
+    pub sqrt_dt: f32,
+    /// Noise level c1.
+    pub c1: f32,
+    /// Cooling rate c2.
+    pub c2: f32,
+    /// Near-collision threshold on edge length.
+    pub collision_threshold: f32,
+    /// Paths per row of the 2-D dispatch grid.
+    pub paths_per_row: u32,
+    /// Thresholds ε (unused slots are 0).
+    pub eps: [[f32; 4]; 2],
+}
+
+/// Twin of `PathStats` in `shaders/em_common.wgsl`: what a kernel keeps per path.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Pod, Zeroable)]
+pub struct PathStats {
+    /// Shortest edge length seen.
+    pub min_edge: f32,
+    /// 1 when a non-finite value appeared (the path stopped).
+    pub failed: u32,
+    /// Steps that began with an edge shorter than the collision threshold.
+    pub near_collision_steps: u32,
+    /// The last step completed.
+    pub final_step: u32,
+    /// For each ε, the first step with Φ < ε ([`NEVER`]: not yet).
+    pub hit_step: [u32; 8],
+}
+
+/// "Not reached" in [`PathStats::hit_step`].
+pub const NEVER: u32 = u32::MAX;
+
+impl PathStats {
+    /// The state of a path before its first step.
+    pub fn fresh() -> Self {
+        PathStats {
+            min_edge: f32::MAX,
+            failed: 0,
+            near_collision_steps: 0,
+            final_step: 0,
+            hit_step: [NEVER; 8],
+        }
+    }
+}
+
+/// Twin of `PhiloxQuery` in `shaders/philox_words.wgsl`: one counter and key to evaluate.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct PhiloxQuery {
+    /// The 128-bit counter.
+    pub ctr: [u32; 4],
+    /// The 64-bit key.
+    pub key: [u32; 2],
+    /// Padding to the WGSL struct's 16-byte alignment.
+    pub pad: [u32; 2],
+}
