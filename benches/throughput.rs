@@ -42,6 +42,28 @@ fn main() {
     let ref_rate = ref_paths as f64 * steps as f64 / t.elapsed().as_secs_f64();
     println!("  cpu-reference (f64, {} threads): {ref_rate:.3e} path-steps/s (baseline, {ref_paths} paths)", rayon::current_num_threads());
 
+    let t = Instant::now();
+    let mut done = 0u64;
+    formation_ensemble::cpu::backend::run_paths(
+        &res,
+        0,
+        paths as u32,
+        formation_ensemble::cpu::backend::CPU_BATCH_PATHS,
+        &|_| true,
+        &mut |b| {
+            done += b.n_paths as u64;
+            Ok(())
+        },
+    )
+    .expect("cpu run");
+    let rate = path_steps / t.elapsed().as_secs_f64();
+    println!(
+        "  cpu (f32 kernel twins, {} threads): {rate:.3e} path-steps/s, {:.1}× the reference",
+        rayon::current_num_threads(),
+        rate / ref_rate
+    );
+    assert_eq!(done, paths);
+
     match test_context() {
         Some(ctx) => {
             // Warm-up compiles the pipeline.

@@ -1,5 +1,5 @@
 // Test kernel: raw Philox4x32-10 words and the normals of given counters and keys, to
-// compare bit for bit with src/rng.rs. Mirrors src/cpu/philox_words.rs.
+// compare bit for bit with src/rng.rs (philox4x32_10 and normal4, its CPU counterparts).
 
 // Twin: gpu::types::PhiloxQuery (src/gpu/types.rs).
 struct PhiloxQuery {

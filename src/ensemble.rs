@@ -190,55 +190,6 @@ pub fn deterministic_baselines(res: &Resolved, a0: &[f64]) -> Vec<(&'static str,
     ]
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn wilson_matches_known_values() {
-        // Reference values (Wilson 1927; e.g. Newcombe 1998, table I): 81/263 → 0.2553..0.3662.
-        let (lo, hi) = wilson_interval(81, 263, Z95);
-        assert!(
-            (lo - 0.2553).abs() < 5e-4 && (hi - 0.3662).abs() < 5e-4,
-            "{lo} {hi}"
-        );
-        // 0 of 10 → 0 .. 0.2775; 10 of 10 → 0.7225 .. 1.
-        let (lo, hi) = wilson_interval(0, 10, Z95);
-        assert!(lo == 0.0 && (hi - 0.2775).abs() < 5e-4);
-        let (lo, hi) = wilson_interval(10, 10, Z95);
-        assert!((lo - 0.7225).abs() < 5e-4 && hi == 1.0);
-    }
-
-    #[test]
-    fn quantiles_interpolate() {
-        let v = [1.0, 2.0, 3.0, 4.0];
-        assert_eq!(quantile_sorted(&v, 0.0), 1.0);
-        assert_eq!(quantile_sorted(&v, 1.0), 4.0);
-        assert_eq!(quantile_sorted(&v, 0.5), 2.5);
-    }
-
-    #[test]
-    fn failed_paths_are_counted_not_averaged() {
-        let ok = PathOutcome {
-            final_phi: 0.001,
-            first_hit: vec![Some(1.0)],
-            min_edge_length: 1.0,
-            failed: false,
-        };
-        let bad = PathOutcome {
-            final_phi: f64::NAN,
-            first_hit: vec![None],
-            min_edge_length: f64::NAN,
-            failed: true,
-        };
-        let s = Summary::from_outcomes(&[ok.clone(), bad, ok], &[0.01], 0.05);
-        assert_eq!(s.failed, 1);
-        assert_eq!(s.convergence[0].converged, 2);
-        assert!((s.convergence[0].probability - 2.0 / 3.0).abs() < 1e-12);
-        assert_eq!(s.final_phi_quantiles[6], 0.001);
-    }
-}
-
 /// The outcomes of one GPU batch, in path order. Φ(T) is recomputed in `f64` from the
 /// `f32` final state; a hitting step `s` becomes the time `s·dt`.
 pub fn outcomes_from_batch(
@@ -288,4 +239,53 @@ pub fn run_gpu(
         },
     )?;
     Ok((outcomes, info))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_matches_known_values() {
+        // Reference values (Wilson 1927; e.g. Newcombe 1998, table I): 81/263 → 0.2553..0.3662.
+        let (lo, hi) = wilson_interval(81, 263, Z95);
+        assert!(
+            (lo - 0.2553).abs() < 5e-4 && (hi - 0.3662).abs() < 5e-4,
+            "{lo} {hi}"
+        );
+        // 0 of 10 → 0 .. 0.2775; 10 of 10 → 0.7225 .. 1.
+        let (lo, hi) = wilson_interval(0, 10, Z95);
+        assert!(lo == 0.0 && (hi - 0.2775).abs() < 5e-4);
+        let (lo, hi) = wilson_interval(10, 10, Z95);
+        assert!((lo - 0.7225).abs() < 5e-4 && hi == 1.0);
+    }
+
+    #[test]
+    fn quantiles_interpolate() {
+        let v = [1.0, 2.0, 3.0, 4.0];
+        assert_eq!(quantile_sorted(&v, 0.0), 1.0);
+        assert_eq!(quantile_sorted(&v, 1.0), 4.0);
+        assert_eq!(quantile_sorted(&v, 0.5), 2.5);
+    }
+
+    #[test]
+    fn failed_paths_are_counted_not_averaged() {
+        let ok = PathOutcome {
+            final_phi: 0.001,
+            first_hit: vec![Some(1.0)],
+            min_edge_length: 1.0,
+            failed: false,
+        };
+        let bad = PathOutcome {
+            final_phi: f64::NAN,
+            first_hit: vec![None],
+            min_edge_length: f64::NAN,
+            failed: true,
+        };
+        let s = Summary::from_outcomes(&[ok.clone(), bad, ok], &[0.01], 0.05);
+        assert_eq!(s.failed, 1);
+        assert_eq!(s.convergence[0].converged, 2);
+        assert!((s.convergence[0].probability - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(s.final_phi_quantiles[6], 0.001);
+    }
 }

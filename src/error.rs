@@ -39,6 +39,9 @@ pub enum Error {
         #[source]
         source: std::io::Error,
     },
+    /// The run was stopped (Ctrl-C or a progress callback) before it finished.
+    #[error("interrupted before the run finished")]
+    Interrupted,
     /// No GPU adapter could be used, or the GPU failed.
     #[error("GPU: {0}")]
     Gpu(String),

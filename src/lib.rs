@@ -13,5 +13,6 @@ pub mod gpu;
 pub mod model;
 pub mod rng;
 pub mod scenario;
+pub mod verify;
 
 pub use error::{Error, Result};

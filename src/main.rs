@@ -4,6 +4,7 @@
 use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
 use formation_ensemble::ensemble::{deterministic_baselines, run_reference, Summary};
+use formation_ensemble::gpu::{AdapterChoice, GpuContext};
 use formation_ensemble::model::{GraphSpec, InitSpec, Schedule, TargetSpec};
 use formation_ensemble::scenario::{Resolved, Scenario};
 use std::path::PathBuf;
@@ -31,6 +32,31 @@ struct Cli {
 enum Command {
     /// Run an ensemble (the default when no subcommand is given).
     Run(RunArgs),
+    /// Run the same paths on the GPU and on the f64 CPU reference and compare them; exits
+    /// with status 1 when they disagree beyond the tolerance.
+    Verify(VerifyArgs),
+    /// List the GPU adapters wgpu can see.
+    Adapters,
+}
+
+#[derive(Args, Debug, Clone)]
+struct VerifyArgs {
+    #[command(flatten)]
+    scenario: ScenarioArgs,
+    /// Pick the adapter whose name contains this (case-insensitive)
+    #[arg(long)]
+    adapter: Option<String>,
+    /// auto: pathwise when no reference path nears a collision, else distribution;
+    /// pathwise: every path's Φ within --tolerance of the reference; distribution:
+    /// convergence fractions within each other's 95% intervals and a KS test on final Φ
+    #[arg(long, value_enum, default_value = "auto")]
+    mode: formation_ensemble::verify::CheckMode,
+    /// Largest relative deviation of Φ per path and checkpoint in pathwise mode
+    #[arg(long, default_value_t = 1e-4)]
+    tolerance: f64,
+    /// Level of the Kolmogorov–Smirnov test in distribution mode
+    #[arg(long, default_value_t = 0.01)]
+    ks_alpha: f64,
 }
 
 /// Options that define the scenario; every one defaults to the paper's setting.
@@ -130,13 +156,27 @@ impl ScenarioArgs {
     }
 }
 
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+enum BackendArg {
+    #[default]
+    Auto,
+    Gpu,
+    Cpu,
+    Reference,
+}
+
 #[derive(Args, Debug, Clone, Default)]
 struct RunArgs {
     #[command(flatten)]
     scenario: ScenarioArgs,
-    /// Where to compute: cpu (the f64 reference, for now) [default: cpu]
-    #[arg(long, default_value = "cpu")]
-    backend: String,
+    /// Where to compute: auto (a hardware GPU if one is found, else the CPU), gpu (any
+    /// adapter, software ones included), cpu (the f32 kernels on all cores), reference
+    /// (the f64 reference integrator, slow)
+    #[arg(long, value_enum, default_value = "auto")]
+    backend: BackendArg,
+    /// Pick the GPU adapter whose name contains this (case-insensitive); implies a GPU
+    #[arg(long)]
+    adapter: Option<String>,
     /// Directory for output files
     #[arg(long)]
     out: Option<PathBuf>,
@@ -147,11 +187,13 @@ struct RunArgs {
 
 fn main() {
     let cli = Cli::parse();
-    let args = match cli.command {
-        Some(Command::Run(a)) => a,
-        None => cli.run,
+    let result = match cli.command {
+        Some(Command::Run(a)) => run(&a),
+        None => run(&cli.run),
+        Some(Command::Verify(v)) => verify(&v),
+        Some(Command::Adapters) => adapters(),
     };
-    if let Err(e) = run(&args) {
+    if let Err(e) = result {
         let bad_input = e
             .downcast_ref::<formation_ensemble::Error>()
             .is_some_and(|e| e.is_bad_input());
@@ -160,15 +202,59 @@ fn main() {
     }
 }
 
-fn run(args: &RunArgs) -> Result<()> {
-    if args.backend != "cpu" {
-        return Err(formation_ensemble::Error::invalid(
-            "--backend",
-            format!("'{}'", args.backend),
-            "cpu",
-        )
-        .into());
+fn adapters() -> Result<()> {
+    let list = formation_ensemble::gpu::context::list_adapters();
+    if list.is_empty() {
+        println!(
+            "no adapters: {}",
+            formation_ensemble::gpu::context::NO_ADAPTER_HELP
+        );
     }
+    for a in list {
+        println!("{}", formation_ensemble::gpu::context::describe_adapter(&a));
+    }
+    Ok(())
+}
+
+/// The engine chosen by --backend/--adapter.
+enum Engine {
+    Gpu(GpuContext),
+    Cpu,
+    Reference,
+}
+
+fn choose_engine(backend: BackendArg, adapter: &Option<String>, quiet: bool) -> Result<Engine> {
+    let want_gpu = backend == BackendArg::Gpu || adapter.is_some();
+    match backend {
+        BackendArg::Reference => Ok(Engine::Reference),
+        BackendArg::Cpu if adapter.is_none() => Ok(Engine::Cpu),
+        BackendArg::Auto if !want_gpu => match GpuContext::new(&AdapterChoice {
+            name: None,
+            allow_software: false,
+        }) {
+            Ok(ctx) => Ok(Engine::Gpu(ctx)),
+            Err(e) => {
+                if !quiet {
+                    eprintln!(
+                        "note: no hardware GPU adapter ({}); running on the CPU",
+                        first_line(&e.to_string())
+                    );
+                }
+                Ok(Engine::Cpu)
+            }
+        },
+        _ => Ok(Engine::Gpu(GpuContext::new(&AdapterChoice {
+            name: adapter.clone(),
+            allow_software: true,
+        })?)),
+    }
+}
+
+fn first_line(s: &str) -> &str {
+    s.split(". ").next().unwrap_or(s)
+}
+
+fn run(args: &RunArgs) -> Result<()> {
     let res = args.scenario.scenario().resolve()?;
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir)?;
@@ -176,18 +262,51 @@ fn run(args: &RunArgs) -> Result<()> {
     if res.system.cooling.is_deterministic() {
         return run_deterministic(&res);
     }
+    let engine = choose_engine(args.backend, &args.adapter, args.quiet)?;
     let start = Instant::now();
-    if !args.quiet {
-        eprintln!(
-            "running {} paths × {} steps on the CPU reference (f64)…",
-            res.scenario.paths, res.grid.steps
-        );
-    }
-    let outcomes = run_reference(&res);
+    let (outcomes, backend) = match &engine {
+        Engine::Reference => (run_reference(&res), "cpu-reference (f64)".to_string()),
+        Engine::Cpu => {
+            let mut outcomes = Vec::new();
+            formation_ensemble::cpu::backend::run_paths(
+                &res,
+                0,
+                res.scenario.paths as u32,
+                formation_ensemble::cpu::backend::CPU_BATCH_PATHS,
+                &|_| true,
+                &mut |b| {
+                    outcomes.extend(formation_ensemble::ensemble::outcomes_from_batch(&res, &b));
+                    Ok(())
+                },
+            )?;
+            (
+                outcomes,
+                format!("cpu (f32, {} threads)", rayon::current_num_threads()),
+            )
+        }
+        Engine::Gpu(ctx) => {
+            if !args.quiet {
+                eprintln!("adapter: {}", ctx.describe());
+            }
+            let (outcomes, info) =
+                formation_ensemble::ensemble::run_gpu(ctx, &res, &Default::default(), &mut |_| {
+                    true
+                })?;
+            (
+                outcomes,
+                format!(
+                    "gpu {} ({:?} kernel, {} batch(es))",
+                    ctx.describe(),
+                    info.kernel,
+                    info.batches
+                ),
+            )
+        }
+    };
     let wall = start.elapsed().as_secs_f64();
     let summary =
         Summary::from_outcomes(&outcomes, &res.record.eps, res.record.collision_threshold);
-    print_summary(&res, &summary, wall);
+    print_summary(&res, &summary, wall, &backend);
     if let Some(a0) = fixed_init(&res) {
         print_baselines(&res, &a0);
     }
@@ -220,11 +339,11 @@ fn describe(res: &Resolved) -> String {
     )
 }
 
-fn print_summary(res: &Resolved, s: &Summary, wall: f64) {
+fn print_summary(res: &Resolved, s: &Summary, wall: f64, backend: &str) {
     println!("{}", describe(res));
     let path_steps = s.paths as f64 * res.grid.steps as f64;
     println!(
-        "{} paths, {} failed; backend cpu-reference; wall {:.2} s ({:.3e} path-steps/s)",
+        "{} paths, {} failed; backend {backend}; wall {:.2} s ({:.3e} path-steps/s)",
         s.paths,
         s.failed,
         wall,
@@ -303,8 +422,95 @@ fn run_deterministic(res: &Resolved) -> Result<()> {
             }
             let s =
                 Summary::from_outcomes(&outcomes, &res.record.eps, res.record.collision_threshold);
-            print_summary(res, &s, f64::NAN);
+            print_summary(res, &s, f64::NAN, "cpu-reference (f64, RK4)");
         }
     }
     Ok(())
+}
+
+fn verify(args: &VerifyArgs) -> Result<()> {
+    use formation_ensemble::verify::{compare, reference_records, VerifyOptions};
+    let res = args.scenario.scenario().resolve()?;
+    let ctx = GpuContext::new(&AdapterChoice {
+        name: args.adapter.clone(),
+        allow_software: true,
+    })?;
+    println!("{}", describe(&res));
+    println!("adapter: {}", ctx.describe());
+    let n = res.scenario.paths as u32;
+    let mut batches = Vec::new();
+    formation_ensemble::gpu::engine::run_paths(
+        &ctx,
+        &res,
+        0,
+        n,
+        &Default::default(),
+        &mut |_| true,
+        &mut |b| {
+            batches.push(b);
+            Ok(())
+        },
+    )?;
+    let reference = reference_records(&res, 0, n);
+    let opts = VerifyOptions {
+        mode: args.mode,
+        path_tolerance: args.tolerance,
+        ks_alpha: args.ks_alpha,
+    };
+    let report = compare(&res, &batches, &reference, &opts);
+    let words = formation_ensemble::verify::philox_check(&ctx, &res)?;
+    println!("check: {:?} ({})", report.mode, report.reason);
+    println!(
+        "raw Philox words of the run: {} of {} bit-identical",
+        words.0 - words.1,
+        words.0
+    );
+    println!("relative deviation of Φ per path (GPU f32 vs CPU f64):");
+    println!("  {:>10}  {:>10}  {:>10}", "t", "max", "median");
+    let step = (report.times.len() / 10).max(1);
+    let last = report.times.len() - 1;
+    let rows = (0..last).step_by(step).chain(std::iter::once(last));
+    for k in rows {
+        println!(
+            "  {:>10.2}  {:>10.3e}  {:>10.3e}",
+            report.times[k], report.max_rel[k], report.median_rel[k]
+        );
+    }
+    println!(
+        "  minimum edge length: max relative deviation {:.3e}",
+        report.min_edge_max_rel
+    );
+    for f in &report.fractions {
+        println!(
+            "  ε = {:<8} GPU {:.4} ({:.4}–{:.4})  CPU {:.4} ({:.4}–{:.4}){}",
+            f.eps,
+            f.engine.0,
+            f.engine.1 .0,
+            f.engine.1 .1,
+            f.reference.0,
+            f.reference.1 .0,
+            f.reference.1 .1,
+            if f.agree { "" } else { "  DISAGREE" }
+        );
+    }
+    println!(
+        "  final Φ: Kolmogorov–Smirnov D = {:.4}, p = {:.3}",
+        report.ks.0, report.ks.1
+    );
+    let mut failures = report.failures.clone();
+    if words.1 > 0 {
+        failures.push(format!("{} raw Philox words differ", words.1));
+    }
+    if failures.is_empty() {
+        println!("agreement: PASS");
+        Ok(())
+    } else {
+        for f in &failures {
+            println!("  FAIL: {f}");
+        }
+        anyhow::bail!(
+            "GPU and CPU disagree beyond the tolerance ({} problem(s))",
+            failures.len()
+        )
+    }
 }

@@ -144,3 +144,62 @@ fn help_lists_every_option_with_its_default() {
             && out.contains("[default: circle]")
     );
 }
+
+#[test]
+fn verify_passes_away_from_collisions_and_fails_an_impossible_tolerance() {
+    if formation_ensemble::gpu::test_context().is_none() {
+        return;
+    }
+    let base = [
+        "verify",
+        "--paths",
+        "64",
+        "--graph",
+        "circle",
+        "--init",
+        "gaussian:0.05",
+        "--c1",
+        "0.1",
+        "--t-end",
+        "50",
+    ];
+    let o = ensemble(&base);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}{err}");
+    assert!(
+        out.contains("check: Pathwise") && out.contains("agreement: PASS"),
+        "{out}"
+    );
+    assert!(out.contains("bit-identical"), "{out}");
+    let mut strict = base.to_vec();
+    strict.extend(["--tolerance", "1e-12"]);
+    let o = ensemble(&strict);
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{out}{err}");
+    assert!(out.contains("FAIL: Φ deviates"), "{out}");
+}
+
+#[test]
+fn gpu_backend_runs_and_names_its_adapter() {
+    if formation_ensemble::gpu::test_context().is_none() {
+        return;
+    }
+    let o = ensemble(&["--paths", "100", "--t-end", "20", "--backend", "gpu"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("adapter:") && out.contains("backend gpu"),
+        "{out}{err}"
+    );
+    let o = ensemble(&[
+        "--paths",
+        "10",
+        "--t-end",
+        "5",
+        "--adapter",
+        "no-such-adapter-xyz",
+    ]);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("--adapter"), "{err}");
+}

@@ -33,7 +33,8 @@ fn gpu_philox_matches_rust_bit_for_bit() {
             pad: [0; 2],
         });
     }
-    let (words, normals) = philox_words(&ctx, &queries).unwrap();
+    let out = philox_words(&ctx, &queries).unwrap();
+    let (words, normals) = (&out.words, &out.normals);
     let kat = [
         [0x6627e8d5, 0xe169c58d, 0xbc57ac4c, 0x9b00dbd8],
         [0x408f276d, 0x41c83b0e, 0xa20bc7c6, 0x6d5451fd],

@@ -395,7 +395,7 @@ pub fn run_paths(
             let ideal = count as f64 * opts.target_dispatch_ms / (secs * 1e3).max(1e-3);
             steps_per_dispatch = (ideal.min(count as f64 * 4.0).max(1.0) as u32).min(total_steps);
             if !progress(n as u64 * count as u64) {
-                return Err(Error::Gpu("interrupted".into()));
+                return Err(Error::Interrupted);
             }
         }
         let result = BatchResult {
@@ -412,12 +412,21 @@ pub fn run_paths(
     Ok(info)
 }
 
+/// What the Philox test kernel returns per query.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PhiloxOutputs {
+    /// The raw Philox4x32-10 words.
+    pub words: Vec<[u32; 4]>,
+    /// The four normals of the same counter.
+    pub normals: Vec<[f32; 4]>,
+}
+
 /// Evaluates Philox4x32-10 and the normals of each query on the GPU
-/// (`shaders/philox_words.wgsl`): returns the raw words and the four normals.
+/// (`shaders/philox_words.wgsl`).
 pub fn philox_words(
     ctx: &GpuContext,
     queries: &[super::types::PhiloxQuery],
-) -> Result<(Vec<[u32; 4]>, Vec<[f32; 4]>)> {
+) -> Result<PhiloxOutputs> {
     let pipeline = ctx.pipeline(
         "philox_words",
         &shaders::philox_words_source(),
@@ -460,5 +469,8 @@ pub fn philox_words(
         pass.dispatch_workgroups((n as u32).div_ceil(64), 1, 1);
     }
     ctx.queue.submit([enc.finish()]);
-    Ok((ctx.read_buffer(&w, n)?, ctx.read_buffer(&z, n)?))
+    Ok(PhiloxOutputs {
+        words: ctx.read_buffer(&w, n)?,
+        normals: ctx.read_buffer(&z, n)?,
+    })
 }

@@ -120,8 +120,8 @@ fn em_edges_source(sys: &System) -> String {
             .unwrap();
         }
         let mut t = [0f32; 3];
-        for k in 0..dim {
-            t[k] = sys.target_edges[e * dim + k] as f32;
+        for (k, tk) in t.iter_mut().enumerate().take(dim) {
+            *tk = sys.target_edges[e * dim + k] as f32;
         }
         writeln!(
             f,

@@ -1,0 +1,265 @@
+//! CPU twin of `shaders/em_large.wgsl`: one path's "workgroup" emulated invocation by
+//! invocation, with the same two phases per step (edges, then agents over the CSR
+//! adjacency) and the same tree reduction of Φ and of the shortest edge.
+
+// Indexed loops and long argument lists on purpose: they mirror the WGSL line for line.
+#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+
+use super::em_common::*;
+use crate::gpu::shaders::LARGE_WORKGROUP;
+use crate::gpu::types::{EmParams, PathStats};
+use crate::model::System;
+use crate::rng;
+
+const WORKGROUP: usize = LARGE_WORKGROUP as usize;
+
+/// The graph and target buffers of the large kernel, as the shader reads them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LargeShape {
+    /// Agents N.
+    pub n_agents: usize,
+    /// Dimension n.
+    pub dim: usize,
+    /// Edges |E|.
+    pub n_edges: usize,
+    /// `edge_i[E], edge_j[E], csr_offsets[N + 1], csr_edges[2E]`.
+    pub graph: Vec<u32>,
+    /// `b[N·n]` then `b_j − b_i [E·n]`.
+    pub targets: Vec<f32>,
+    /// Number of thresholds ε.
+    pub n_eps: usize,
+}
+
+impl LargeShape {
+    /// The buffers of a system, as the GPU engine uploads them.
+    pub fn new(sys: &System, n_eps: usize) -> Self {
+        let csr = sys.graph.csr();
+        let mut graph: Vec<u32> = sys.graph.edges().iter().map(|e| e.0).collect();
+        graph.extend(sys.graph.edges().iter().map(|e| e.1));
+        graph.extend(&csr.offsets);
+        graph.extend(&csr.edge_ids);
+        let mut targets: Vec<f32> = sys.targets.b.iter().map(|&v| v as f32).collect();
+        targets.extend(sys.target_edges.iter().map(|&v| v as f32));
+        LargeShape {
+            n_agents: sys.n_agents(),
+            dim: sys.dim(),
+            n_edges: sys.graph.n_edges(),
+            graph,
+            targets,
+            n_eps,
+        }
+    }
+
+    fn offsets(&self) -> [usize; 4] {
+        let e = self.n_edges;
+        [0, e, 2 * e, 2 * e + self.n_agents + 1]
+    }
+}
+
+fn load_agent(sh: &LargeShape, a: &[f32], i: u32) -> [f32; 3] {
+    let mut v = [0f32; 3];
+    for (k, vk) in v.iter_mut().enumerate().take(sh.dim) {
+        *vk = a[i as usize * sh.dim + k];
+    }
+    v
+}
+
+fn target_edge(sh: &LargeShape, e: usize) -> [f32; 3] {
+    let base = sh.n_agents * sh.dim;
+    let mut v = [0f32; 3];
+    for (k, vk) in v.iter_mut().enumerate().take(sh.dim) {
+        *vk = sh.targets[base + e * sh.dim + k];
+    }
+    v
+}
+
+/// Phase 1 of eq. (SGS) for invocation `lid`: the increments of its edge blocks; returns
+/// the shortest of its edges before the step.
+pub fn edge_phase(
+    sh: &LargeShape,
+    params: &EmParams,
+    a: &[f32],
+    edge_inc: &mut [f32],
+    lid: usize,
+    key: u64,
+    path: u32,
+    step: u32,
+) -> f32 {
+    let [ei, ej, _, _] = sh.offsets();
+    let t = step as f32 * params.dt;
+    let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
+    let mut shortest = 3.4e38f32;
+    let n_blocks = sh.n_edges.div_ceil(4);
+    let mut b = lid;
+    while b < n_blocks {
+        let z = rng::normal4(key, path, step, b as u32, rng::STREAM_NOISE);
+        for (q, &zq) in z.iter().enumerate() {
+            let e = 4 * b + q;
+            if e < sh.n_edges {
+                let d = sub(
+                    load_agent(sh, a, sh.graph[ej + e]),
+                    load_agent(sh, a, sh.graph[ei + e]),
+                );
+                let len2 = dot(d, d);
+                let len = len2.sqrt();
+                shortest = shortest.min(len);
+                let u = control_law_u(d, target_edge(sh, e), len2);
+                let coef = u * params.dt + noise_amplitude_lambda(sigma_sqrt_dt, len) * zq;
+                for k in 0..sh.dim {
+                    edge_inc[e * sh.dim + k] = coef * d[k];
+                }
+            }
+        }
+        b += WORKGROUP;
+    }
+    shortest
+}
+
+/// Phase 2 for invocation `lid`: its agents add their edges' increments; returns their
+/// share of eq. (PSIEQ).
+pub fn agent_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize) -> f32 {
+    let [ei, _, co, ce] = sh.offsets();
+    let mut phi = 0f32;
+    let mut i = lid;
+    while i < sh.n_agents {
+        let mut sum = [0f32; 3];
+        for s in sh.graph[co + i]..sh.graph[co + i + 1] {
+            let e = sh.graph[ce + s as usize] as usize;
+            let sign = if sh.graph[ei + e] as usize == i {
+                -1.0
+            } else {
+                1.0
+            };
+            for (k, sk) in sum.iter_mut().enumerate().take(sh.dim) {
+                *sk += sign * edge_inc[e * sh.dim + k];
+            }
+        }
+        for (k, &sk) in sum.iter().enumerate().take(sh.dim) {
+            let x = a[i * sh.dim + k] + sk;
+            a[i * sh.dim + k] = x;
+            let r = x - sh.targets[i * sh.dim + k];
+            phi += r * r;
+        }
+        i += WORKGROUP;
+    }
+    phi
+}
+
+/// Invocation `lid`'s share of Φ and its shortest edge, without stepping.
+pub fn initial_phase(sh: &LargeShape, a: &[f32], lid: usize) -> (f32, f32) {
+    let [ei, ej, _, _] = sh.offsets();
+    let mut phi = 0f32;
+    let mut c = lid;
+    while c < sh.n_agents * sh.dim {
+        let r = a[c] - sh.targets[c];
+        phi += r * r;
+        c += WORKGROUP;
+    }
+    let mut shortest = 3.4e38f32;
+    let mut e = lid;
+    while e < sh.n_edges {
+        let d = sub(
+            load_agent(sh, a, sh.graph[ej + e]),
+            load_agent(sh, a, sh.graph[ei + e]),
+        );
+        shortest = shortest.min(dot(d, d).sqrt());
+        e += WORKGROUP;
+    }
+    (phi, shortest)
+}
+
+/// The shader's tree reduction: sums `red_phi` and takes the minimum of `red_min` into slot 0.
+pub fn reduce_workgroup(red_phi: &mut [f32; WORKGROUP], red_min: &mut [f32; WORKGROUP]) {
+    let mut width = WORKGROUP / 2;
+    while width > 0 {
+        for lid in 0..width {
+            red_phi[lid] += red_phi[lid + width];
+            red_min[lid] = red_min[lid].min(red_min[lid + width]);
+        }
+        width /= 2;
+    }
+}
+
+/// The kernel's entry point for one path (`local` within the batch).
+pub fn em_large(
+    sh: &LargeShape,
+    params: &EmParams,
+    local: usize,
+    state: &mut [f32],
+    st: &mut PathStats,
+    phi_ck: &mut [f32],
+    edge_inc: &mut [f32],
+) {
+    if st.failed != 0 {
+        return;
+    }
+    let path = params.path_offset + local as u32;
+    let key = ((params.seed_hi as u64) << 32) | params.seed_lo as u64;
+    let nc = sh.n_agents * sh.dim;
+    let a = &mut state[local * nc..(local + 1) * nc];
+    let n_ck = params.n_checkpoints as usize;
+    let mut red_phi = [0f32; WORKGROUP];
+    let mut red_min = [0f32; WORKGROUP];
+    if params.step_begin == 0 {
+        for lid in 0..WORKGROUP {
+            (red_phi[lid], red_min[lid]) = initial_phase(sh, a, lid);
+        }
+        reduce_workgroup(&mut red_phi, &mut red_min);
+        phi_ck[local * n_ck] = red_phi[0];
+        record_hits(params, sh.n_eps, red_phi[0], 0, st);
+    }
+    for s in 0..params.step_count {
+        let step = params.step_begin + s;
+        for lid in 0..WORKGROUP {
+            red_min[lid] = edge_phase(sh, params, a, edge_inc, lid, key, path, step);
+        }
+        for lid in 0..WORKGROUP {
+            red_phi[lid] = agent_phase(sh, a, edge_inc, lid);
+        }
+        reduce_workgroup(&mut red_phi, &mut red_min);
+        let total = red_phi[0];
+        st.min_edge = st.min_edge.min(red_min[0]);
+        if red_min[0] < params.collision_threshold {
+            st.near_collision_steps += 1;
+        }
+        st.final_step = step + 1;
+        if !is_finite_f32(total) {
+            st.failed = 1;
+            break;
+        }
+        record_hits(params, sh.n_eps, total, step + 1, st);
+        if (step + 1).is_multiple_of(params.checkpoint_every) {
+            phi_ck[local * n_ck + ((step + 1) / params.checkpoint_every) as usize] = total;
+        }
+    }
+    if st.failed == 0 && params.step_begin + params.step_count == params.total_steps {
+        for lid in 0..WORKGROUP {
+            (red_phi[lid], red_min[lid]) = initial_phase(sh, a, lid);
+        }
+        reduce_workgroup(&mut red_phi, &mut red_min);
+        st.min_edge = st.min_edge.min(red_min[0]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gpu::shaders::large_graph_offsets;
+    use crate::scenario::Scenario;
+
+    #[test]
+    fn offsets_agree_with_the_shader_header() {
+        let res = Scenario {
+            graph: "circle".parse().unwrap(),
+            agents: Some(40),
+            targets: "polygon:6".parse().unwrap(),
+            init: "gaussian:0.05".parse().unwrap(),
+            ..Scenario::default()
+        }
+        .resolve()
+        .unwrap();
+        let sh = LargeShape::new(&res.system, 3);
+        assert_eq!(sh.offsets(), large_graph_offsets(&res.system));
+        assert_eq!(sh.graph.len(), 2 * 40 + 41 + 80);
+    }
+}

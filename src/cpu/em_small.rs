@@ -1,0 +1,215 @@
+//! CPU twin of `shaders/em_small.wgsl`: one path at a time, the configuration in a local
+//! array, in `f32` with the same operations in the same order. The shader's generated
+//! `em_edges()` is the loop in [`em_edges`] unrolled with the graph's constants.
+
+// Indexed loops and long argument lists on purpose: they mirror the WGSL line for line.
+#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+
+use super::em_common::*;
+use crate::gpu::types::{EmParams, PathStats};
+use crate::model::System;
+use crate::rng;
+
+/// The formation constants the shader bakes into its header.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SmallShape {
+    /// Space dimension n.
+    pub dim: usize,
+    /// N·n.
+    pub n_coords: usize,
+    /// Edge endpoints (i, j).
+    pub edges: Vec<(u32, u32)>,
+    /// Targets b, flat.
+    pub target: Vec<f32>,
+    /// Target edge vectors b_j − b_i, padded to three components.
+    pub target_edge: Vec<[f32; 3]>,
+    /// Number of thresholds ε.
+    pub n_eps: usize,
+}
+
+impl SmallShape {
+    /// The constants of a system, rounded to `f32` as the shader header rounds them.
+    pub fn new(sys: &System, n_eps: usize) -> Self {
+        let dim = sys.dim();
+        SmallShape {
+            dim,
+            n_coords: sys.n_coords(),
+            edges: sys.graph.edges().to_vec(),
+            target: sys.targets.b.iter().map(|&v| v as f32).collect(),
+            target_edge: (0..sys.graph.n_edges())
+                .map(|e| {
+                    let mut t = [0f32; 3];
+                    for (k, tk) in t.iter_mut().enumerate().take(dim) {
+                        *tk = sys.target_edges[e * dim + k] as f32;
+                    }
+                    t
+                })
+                .collect(),
+            n_eps,
+        }
+    }
+}
+
+/// Agent `i` of a configuration as a 3-vector.
+#[inline]
+pub fn load_agent(sh: &SmallShape, a: &[f32], i: u32) -> [f32; 3] {
+    let mut v = [0f32; 3];
+    for (k, vk) in v.iter_mut().enumerate().take(sh.dim) {
+        *vk = a[i as usize * sh.dim + k];
+    }
+    v
+}
+
+/// Eq. (PSIEQ): Φ = Σ_i |a_i − b_i|².
+#[inline]
+pub fn lyapunov_phi(sh: &SmallShape, a: &[f32]) -> f32 {
+    let mut phi = 0.0f32;
+    for c in 0..sh.n_coords {
+        let r = a[c] - sh.target[c];
+        phi += r * r;
+    }
+    phi
+}
+
+/// The shortest edge of a configuration.
+pub fn min_edge_length(sh: &SmallShape, a: &[f32]) -> f32 {
+    let mut m = 3.4e38f32;
+    for &(i, j) in &sh.edges {
+        let d = sub(load_agent(sh, a, j), load_agent(sh, a, i));
+        m = m.min(dot(d, d).sqrt());
+    }
+    m
+}
+
+/// The increment of one edge (i, j) under eq. (SGS): −(coef d) to agent i and +(coef d)
+/// to agent j, coef = u dt + λ√dt ξ; returns |d|.
+#[inline]
+pub fn edge_update(
+    sh: &SmallShape,
+    params: &EmParams,
+    a: &[f32],
+    inc: &mut [f32],
+    i: u32,
+    j: u32,
+    e: [f32; 3],
+    xi: f32,
+    sigma_sqrt_dt: f32,
+) -> f32 {
+    let d = sub(load_agent(sh, a, j), load_agent(sh, a, i));
+    let len2 = dot(d, d);
+    let len = len2.sqrt();
+    let u = control_law_u(d, e, len2);
+    let coef = u * params.dt + noise_amplitude_lambda(sigma_sqrt_dt, len) * xi;
+    for k in 0..sh.dim {
+        inc[i as usize * sh.dim + k] -= coef * d[k];
+        inc[j as usize * sh.dim + k] += coef * d[k];
+    }
+    len
+}
+
+/// Every edge's increment: one `normal4` per block of four edges; returns the shortest edge.
+#[inline]
+pub fn em_edges(
+    sh: &SmallShape,
+    params: &EmParams,
+    a: &[f32],
+    inc: &mut [f32],
+    key: u64,
+    path: u32,
+    step: u32,
+    sigma_sqrt_dt: f32,
+) -> f32 {
+    let mut shortest = 3.4e38f32;
+    let mut z = [0f32; 4];
+    for (e, &(i, j)) in sh.edges.iter().enumerate() {
+        if e % 4 == 0 {
+            z = rng::normal4(key, path, step, (e / 4) as u32, rng::STREAM_NOISE);
+        }
+        shortest = shortest.min(edge_update(
+            sh,
+            params,
+            a,
+            inc,
+            i,
+            j,
+            sh.target_edge[e],
+            z[e % 4],
+            sigma_sqrt_dt,
+        ));
+    }
+    shortest
+}
+
+/// Eq. (SGS): one Itô Euler–Maruyama step; returns the shortest edge before the step.
+#[inline]
+pub fn em_step(
+    sh: &SmallShape,
+    params: &EmParams,
+    a: &mut [f32],
+    inc: &mut [f32],
+    key: u64,
+    path: u32,
+    step: u32,
+) -> f32 {
+    let t = step as f32 * params.dt;
+    let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
+    inc.iter_mut().for_each(|v| *v = 0.0);
+    let shortest = em_edges(sh, params, a, inc, key, path, step, sigma_sqrt_dt);
+    for c in 0..sh.n_coords {
+        a[c] += inc[c];
+    }
+    shortest
+}
+
+/// The kernel's entry point for one path (`local` within the batch): advances
+/// `state[local]` by `params.step_count` steps, updating `stats[local]` and `phi_ck`.
+pub fn em_small(
+    sh: &SmallShape,
+    params: &EmParams,
+    local: usize,
+    state: &mut [f32],
+    st: &mut PathStats,
+    phi_ck: &mut [f32],
+) {
+    if st.failed != 0 {
+        return;
+    }
+    let path = params.path_offset + local as u32;
+    let key = ((params.seed_hi as u64) << 32) | params.seed_lo as u64;
+    let nc = sh.n_coords;
+    let a = &mut state[local * nc..(local + 1) * nc];
+    let mut inc = [0f32; 96];
+    let inc = &mut inc[..nc];
+    let n_ck = params.n_checkpoints as usize;
+    if params.step_begin == 0 {
+        let phi0 = lyapunov_phi(sh, a);
+        phi_ck[local * n_ck] = phi0;
+        record_hits(params, sh.n_eps, phi0, 0, st);
+    }
+    let mut ck = params.step_begin / params.checkpoint_every + 1;
+    let mut until_ck = ck * params.checkpoint_every - params.step_begin;
+    for s in 0..params.step_count {
+        let step = params.step_begin + s;
+        let shortest = em_step(sh, params, a, inc, key, path, step);
+        st.min_edge = st.min_edge.min(shortest);
+        if shortest < params.collision_threshold {
+            st.near_collision_steps += 1;
+        }
+        let phi = lyapunov_phi(sh, a);
+        st.final_step = step + 1;
+        if !is_finite_f32(phi) {
+            st.failed = 1;
+            break;
+        }
+        record_hits(params, sh.n_eps, phi, step + 1, st);
+        until_ck -= 1;
+        if until_ck == 0 {
+            phi_ck[local * n_ck + ck as usize] = phi;
+            ck += 1;
+            until_ck = params.checkpoint_every;
+        }
+    }
+    if st.failed == 0 && st.final_step == params.total_steps {
+        st.min_edge = st.min_edge.min(min_edge_length(sh, a));
+    }
+}

@@ -1,0 +1,345 @@
+//! GPU-versus-CPU agreement: the same paths on an `f32` engine and on the `f64` reference,
+//! compared path by path and in distribution.
+//!
+//! # What agreement can mean
+//! Annealed paths pass near collisions, where the direction of an edge is discontinuous
+//! and `f32`-versus-`f64` rounding is amplified, so individual paths from the paper's
+//! INIT1 part ways after a few hundred steps even with identical noise. Away from
+//! collisions they stay together. Hence two checks:
+//!
+//! * **pathwise** (for collision-free settings): every path's Φ at every checkpoint within
+//!   `path_tolerance` (default 1e-4) relative of the reference, each path's minimum edge
+//!   length within the same tolerance, the same failed flags, and the raw Philox words of
+//!   the run bit-identical;
+//! * **distribution** (for any setting): for every ε, each engine's convergence fraction
+//!   inside the other's 95% Wilson interval, and a two-sample Kolmogorov–Smirnov test on
+//!   final Φ that does not reject at level `ks_alpha` (default 0.01).
+//!
+//! `auto` (the default) uses pathwise when no reference path came closer to a collision
+//! than the collision threshold, and distribution otherwise.
+
+use crate::cpu::reference::{simulate_sde_path, PathRecord};
+use crate::ensemble::{outcomes_from_batch, PathOutcome, Summary};
+use crate::gpu::engine::BatchResult;
+use crate::scenario::Resolved;
+use rayon::prelude::*;
+
+/// Which check to apply.
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum CheckMode {
+    /// Pathwise when no reference path nears a collision, else distribution.
+    Auto,
+    /// Path by path.
+    Pathwise,
+    /// In distribution.
+    Distribution,
+}
+
+/// Tolerances of [`compare`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct VerifyOptions {
+    /// Which check (default: auto).
+    pub mode: CheckMode,
+    /// Largest relative deviation of Φ and of the minimum edge length per path (default: 1e-4).
+    pub path_tolerance: f64,
+    /// Level of the Kolmogorov–Smirnov test (default: 0.01).
+    pub ks_alpha: f64,
+}
+
+impl Default for VerifyOptions {
+    fn default() -> Self {
+        VerifyOptions {
+            mode: CheckMode::Auto,
+            path_tolerance: 1e-4,
+            ks_alpha: 0.01,
+        }
+    }
+}
+
+/// Per-ε convergence fractions of both engines.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FractionCheck {
+    /// The threshold.
+    pub eps: f64,
+    /// Engine fraction and its 95% Wilson interval.
+    pub engine: (f64, (f64, f64)),
+    /// Reference fraction and its 95% Wilson interval.
+    pub reference: (f64, (f64, f64)),
+    /// Each inside the other's interval.
+    pub agree: bool,
+}
+
+/// The outcome of a comparison.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VerifyReport {
+    /// The check applied.
+    pub mode: CheckMode,
+    /// Why (for auto).
+    pub reason: String,
+    /// Checkpoint times.
+    pub times: Vec<f64>,
+    /// Per checkpoint: the largest relative deviation of Φ over paths.
+    pub max_rel: Vec<f64>,
+    /// Per checkpoint: the median relative deviation of Φ over paths.
+    pub median_rel: Vec<f64>,
+    /// The largest relative deviation of a path's minimum edge length.
+    pub min_edge_max_rel: f64,
+    /// Paths whose failed flags differ.
+    pub failed_mismatch: u64,
+    /// Per-ε fractions.
+    pub fractions: Vec<FractionCheck>,
+    /// Kolmogorov–Smirnov statistic and p-value on final Φ.
+    pub ks: (f64, f64),
+    /// What failed; empty when the check passed.
+    pub failures: Vec<String>,
+}
+
+impl VerifyReport {
+    /// True when the applied check passed.
+    pub fn passed(&self) -> bool {
+        self.failures.is_empty()
+    }
+}
+
+/// The two-sample Kolmogorov–Smirnov statistic D and its asymptotic p-value (with
+/// Stephens' small-sample correction). NaNs are ignored.
+pub fn ks_two_sample(a: &[f64], b: &[f64]) -> (f64, f64) {
+    let mut x: Vec<f64> = a.iter().copied().filter(|v| !v.is_nan()).collect();
+    let mut y: Vec<f64> = b.iter().copied().filter(|v| !v.is_nan()).collect();
+    if x.is_empty() || y.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    x.sort_by(f64::total_cmp);
+    y.sort_by(f64::total_cmp);
+    let (n, m) = (x.len(), y.len());
+    let (mut i, mut j, mut d) = (0usize, 0usize, 0f64);
+    while i < n && j < m {
+        let v = x[i].min(y[j]);
+        while i < n && x[i] <= v {
+            i += 1;
+        }
+        while j < m && y[j] <= v {
+            j += 1;
+        }
+        d = d.max((i as f64 / n as f64 - j as f64 / m as f64).abs());
+    }
+    let en = ((n * m) as f64 / (n + m) as f64).sqrt();
+    let lambda = (en + 0.12 + 0.11 / en) * d;
+    (d, kolmogorov_q(lambda))
+}
+
+/// Q_KS(λ) = 2 Σ_{k≥1} (−1)^{k−1} exp(−2k²λ²), the Kolmogorov survival function.
+pub fn kolmogorov_q(lambda: f64) -> f64 {
+    if lambda < 1e-3 {
+        return 1.0;
+    }
+    let mut sum = 0.0;
+    for k in 1..=100 {
+        let term = (-2.0 * (k * k) as f64 * lambda * lambda).exp();
+        sum += if k % 2 == 1 { term } else { -term };
+        if term < 1e-16 {
+            break;
+        }
+    }
+    (2.0 * sum).clamp(0.0, 1.0)
+}
+
+/// Runs the reference (`f64`) for paths `first .. first + count`.
+pub fn reference_records(res: &Resolved, first: u32, count: u32) -> Vec<PathRecord> {
+    (first..first + count)
+        .into_par_iter()
+        .map(|p| {
+            let a0 = res.init.sample(&res.system.targets, res.scenario.seed, p);
+            simulate_sde_path(
+                &res.system,
+                &a0,
+                res.scenario.seed,
+                p,
+                &res.grid,
+                &res.record,
+            )
+        })
+        .collect()
+}
+
+fn rel(a: f64, b: f64) -> f64 {
+    if a == b {
+        0.0
+    } else {
+        (a - b).abs() / b.abs().max(1e-30)
+    }
+}
+
+/// Compares an engine's batches (in path order, from path 0) with reference records of
+/// the same paths.
+pub fn compare(
+    res: &Resolved,
+    batches: &[BatchResult],
+    reference: &[PathRecord],
+    opts: &VerifyOptions,
+) -> VerifyReport {
+    let n_ck = res.grid.n_checkpoints();
+    let times = res.grid.checkpoint_times();
+    let mut engine_outcomes: Vec<PathOutcome> = Vec::new();
+    let mut devs: Vec<Vec<f64>> = vec![Vec::new(); n_ck];
+    let mut min_edge_max_rel = 0f64;
+    let mut failed_mismatch = 0u64;
+    let mut p = 0usize;
+    for b in batches {
+        engine_outcomes.extend(outcomes_from_batch(res, b));
+        for k in 0..b.n_paths as usize {
+            let r = &reference[p];
+            let st = &b.stats[k];
+            if (st.failed != 0) != r.failed {
+                failed_mismatch += 1;
+            }
+            if st.failed == 0 && !r.failed {
+                for (c, dev) in devs.iter_mut().enumerate().take(r.phi.len().min(n_ck)) {
+                    dev.push(rel(b.phi[k * n_ck + c] as f64, r.phi[c]));
+                }
+                min_edge_max_rel = min_edge_max_rel.max(rel(st.min_edge as f64, r.min_edge_length));
+            }
+            p += 1;
+        }
+    }
+    let ref_outcomes: Vec<PathOutcome> = reference.iter().map(PathOutcome::from).collect();
+    let (mut max_rel, mut median_rel) = (Vec::new(), Vec::new());
+    for d in &mut devs {
+        d.sort_by(f64::total_cmp);
+        max_rel.push(d.last().copied().unwrap_or(0.0));
+        median_rel.push(crate::ensemble::quantile_sorted(d, 0.5));
+    }
+    let thr = res.record.collision_threshold;
+    let eng = Summary::from_outcomes(&engine_outcomes, &res.record.eps, thr);
+    let cpu = Summary::from_outcomes(&ref_outcomes, &res.record.eps, thr);
+    let fractions: Vec<FractionCheck> = eng
+        .convergence
+        .iter()
+        .zip(&cpu.convergence)
+        .map(|(g, c)| {
+            let inside = |x: f64, ci: (f64, f64)| x >= ci.0 - 1e-12 && x <= ci.1 + 1e-12;
+            FractionCheck {
+                eps: g.eps,
+                engine: (g.probability, g.wilson95),
+                reference: (c.probability, c.wilson95),
+                agree: inside(g.probability, c.wilson95) && inside(c.probability, g.wilson95),
+            }
+        })
+        .collect();
+    let finals = |o: &[PathOutcome]| {
+        o.iter()
+            .filter(|o| !o.failed)
+            .map(|o| o.final_phi)
+            .collect::<Vec<_>>()
+    };
+    let ks = ks_two_sample(&finals(&engine_outcomes), &finals(&ref_outcomes));
+    let near = reference.iter().filter(|r| r.min_edge_length < thr).count();
+    let (mode, reason) = match opts.mode {
+        CheckMode::Auto if near == 0 => (CheckMode::Pathwise, format!("no reference path came within {thr} of a collision")),
+        CheckMode::Auto => (
+            CheckMode::Distribution,
+            format!("{near} of {} reference paths came within {thr} of a collision, where f32 and f64 paths part ways", reference.len()),
+        ),
+        m => (m, "requested".to_string()),
+    };
+    let mut failures = Vec::new();
+    if failed_mismatch > 0 {
+        failures.push(format!("{failed_mismatch} path(s) failed on one side only"));
+    }
+    match mode {
+        CheckMode::Pathwise => {
+            let worst = max_rel.iter().copied().fold(0.0, f64::max);
+            if worst > opts.path_tolerance {
+                failures.push(format!(
+                    "Φ deviates by up to {worst:.3e} relative (tolerance {:.1e})",
+                    opts.path_tolerance
+                ));
+            }
+            if min_edge_max_rel > opts.path_tolerance {
+                failures.push(format!("minimum edge lengths deviate by up to {min_edge_max_rel:.3e} relative (tolerance {:.1e})", opts.path_tolerance));
+            }
+        }
+        _ => {
+            for f in fractions.iter().filter(|f| !f.agree) {
+                failures.push(format!(
+                    "ε = {}: fractions {:.4} (engine) and {:.4} (reference) are not inside each other's 95% intervals",
+                    f.eps, f.engine.0, f.reference.0
+                ));
+            }
+            if ks.1 < opts.ks_alpha {
+                failures.push(format!("Kolmogorov–Smirnov rejects equal final-Φ distributions: D = {:.4}, p = {:.2e} < {}", ks.0, ks.1, opts.ks_alpha));
+            }
+        }
+    }
+    VerifyReport {
+        mode,
+        reason,
+        times,
+        max_rel,
+        median_rel,
+        min_edge_max_rel,
+        failed_mismatch,
+        fractions,
+        ks,
+        failures,
+    }
+}
+
+/// Evaluates on the GPU the raw Philox words of the first paths, steps and edge blocks of
+/// the run and compares them with `src/rng.rs`: returns (words checked, words differing).
+pub fn philox_check(ctx: &crate::gpu::GpuContext, res: &Resolved) -> crate::Result<(usize, usize)> {
+    use crate::gpu::types::PhiloxQuery;
+    let key = crate::rng::seed_key(res.scenario.seed);
+    let blocks = res.system.graph.n_edges().div_ceil(4) as u32;
+    let paths = (res.scenario.paths as u32).min(64);
+    let steps = res.grid.steps.min(64);
+    let mut queries = Vec::new();
+    for p in 0..paths {
+        for s in 0..steps {
+            for b in 0..blocks.min(16) {
+                queries.push(PhiloxQuery {
+                    ctr: [p, s, b, crate::rng::STREAM_NOISE],
+                    key,
+                    pad: [0; 2],
+                });
+            }
+        }
+    }
+    let out = crate::gpu::engine::philox_words(ctx, &queries)?;
+    let bad = queries
+        .iter()
+        .zip(&out.words)
+        .map(|(q, w)| {
+            let want = crate::rng::philox4x32_10(q.ctr, q.key);
+            (0..4).filter(|&k| want[k] != w[k]).count()
+        })
+        .sum();
+    Ok((queries.len() * 4, bad))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kolmogorov_survival_known_values() {
+        // Q_KS(1.36) ≈ 0.049 and Q_KS(1.63) ≈ 0.0098: the classical 5% and 1% points.
+        assert!((kolmogorov_q(1.358) - 0.05).abs() < 1e-3);
+        assert!((kolmogorov_q(1.628) - 0.01).abs() < 5e-4);
+        assert_eq!(kolmogorov_q(0.0), 1.0);
+    }
+
+    #[test]
+    fn ks_detects_a_shift_and_accepts_equal_samples() {
+        let a: Vec<f64> = (0..500).map(|k| k as f64 / 500.0).collect();
+        let b: Vec<f64> = (0..400).map(|k| (k as f64 + 0.5) / 400.0).collect();
+        let (d, p) = ks_two_sample(&a, &b);
+        assert!(d < 0.01 && p > 0.9, "{d} {p}");
+        let c: Vec<f64> = b.iter().map(|v| v + 0.2).collect();
+        let (d, p) = ks_two_sample(&a, &c);
+        assert!((d - 0.2).abs() < 0.01 && p < 1e-6, "{d} {p}");
+    }
+}
