@@ -218,7 +218,7 @@ fn adapters() -> Result<()> {
 
 /// The engine chosen by --backend/--adapter.
 enum Engine {
-    Gpu(GpuContext),
+    Gpu(Box<GpuContext>),
     Cpu,
     Reference,
 }
@@ -232,7 +232,7 @@ fn choose_engine(backend: BackendArg, adapter: &Option<String>, quiet: bool) -> 
             name: None,
             allow_software: false,
         }) {
-            Ok(ctx) => Ok(Engine::Gpu(ctx)),
+            Ok(ctx) => Ok(Engine::Gpu(Box::new(ctx))),
             Err(e) => {
                 if !quiet {
                     eprintln!(
@@ -243,10 +243,10 @@ fn choose_engine(backend: BackendArg, adapter: &Option<String>, quiet: bool) -> 
                 Ok(Engine::Cpu)
             }
         },
-        _ => Ok(Engine::Gpu(GpuContext::new(&AdapterChoice {
+        _ => Ok(Engine::Gpu(Box::new(GpuContext::new(&AdapterChoice {
             name: adapter.clone(),
             allow_software: true,
-        })?)),
+        })?))),
     }
 }
 
