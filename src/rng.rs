@@ -55,17 +55,19 @@ pub const STREAM_GRAPH: u32 = 3;
 
 /// High and low 32 bits of the 64-bit product `a·b`, built from 16-bit halves exactly as
 /// WGSL must (it has no 32×32→64 multiply; Hacker's Delight, `mulhu`). No partial sum
-/// overflows 32 bits. Returns `(hi, lo)`.
+/// overflows 32 bits, and the low word is put together from the same partial products.
+/// Returns `(hi, lo)`.
 #[inline]
 pub fn mulhilo32(a: u32, b: u32) -> (u32, u32) {
     let a_lo = a & 0xffff;
     let a_hi = a >> 16;
     let b_lo = b & 0xffff;
     let b_hi = b >> 16;
-    let t = a_hi * b_lo + ((a_lo * b_lo) >> 16);
+    let ll = a_lo * b_lo;
+    let t = a_hi * b_lo + (ll >> 16);
     let w1 = a_lo * b_hi + (t & 0xffff);
     let hi = a_hi * b_hi + (t >> 16) + (w1 >> 16);
-    let lo = a.wrapping_mul(b);
+    let lo = (w1 << 16) | (ll & 0xffff);
     (hi, lo)
 }
 
