@@ -49,6 +49,7 @@ fn main() {
         0,
         paths as u32,
         formation_ensemble::cpu::backend::CPU_BATCH_PATHS,
+        formation_ensemble::cpu::backend::Precision::F32,
         &|_| true,
         &mut |b| {
             done += b.n_paths as u64;

@@ -190,19 +190,16 @@ pub fn deterministic_baselines(res: &Resolved, a0: &[f64]) -> Vec<(&'static str,
     ]
 }
 
-/// The outcomes of one GPU batch, in path order. Φ(T) is recomputed in `f64` from the
-/// `f32` final state; a hitting step `s` becomes the time `s·dt`.
+/// The outcomes of one batch (GPU or CPU backend), in path order; a hitting step `s`
+/// becomes the time `s·dt`.
 pub fn outcomes_from_batch(
     res: &Resolved,
     batch: &crate::gpu::engine::BatchResult,
 ) -> Vec<PathOutcome> {
-    let nc = res.system.n_coords();
-    let b = &res.system.targets.b;
     (0..batch.n_paths as usize)
         .map(|k| {
             let st = &batch.stats[k];
-            let a = &batch.final_state[k * nc..(k + 1) * nc];
-            let phi: f64 = a.iter().zip(b).map(|(&x, &y)| (x as f64 - y).powi(2)).sum();
+            let phi = batch.final_phi[k];
             PathOutcome {
                 final_phi: phi,
                 first_hit: (0..res.record.eps.len())

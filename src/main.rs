@@ -273,6 +273,7 @@ fn run(args: &RunArgs) -> Result<()> {
                 0,
                 res.scenario.paths as u32,
                 formation_ensemble::cpu::backend::CPU_BATCH_PATHS,
+                formation_ensemble::cpu::backend::Precision::F32,
                 &|_| true,
                 &mut |b| {
                     outcomes.extend(formation_ensemble::ensemble::outcomes_from_batch(&res, &b));

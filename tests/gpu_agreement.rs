@@ -109,13 +109,13 @@ fn the_cpu_twins_mirror_the_gpu_kernels() {
     let Some(ctx) = test_context() else { return };
     let res = near_target("circle", 5, None, "paper");
     let gpu = concat(&gpu_batches(&ctx, &res, &GpuRunOptions::default()));
-    let mut cpu_batches = Vec::new();
-    backend::run_paths(&res, 0, 128, 50, &|_| true, &mut |b| {
-        cpu_batches.push(b);
+    let mut twin = Vec::new();
+    backend::run_twin_paths(&res, 0, 128, 50, &|_| true, &mut |b| {
+        twin.push(b);
         Ok(())
     })
     .unwrap();
-    let cpu = concat(&cpu_batches);
+    let cpu = concat(&twin);
     // Same f32 operations in the same order: differences only where a driver fused a
     // multiply-add or rounded exp/sqrt differently, then grown along the path as much
     // as f32-vs-f64 rounding grows (measured on lavapipe: median 4e-6, worst 7e-5).
@@ -125,6 +125,23 @@ fn the_cpu_twins_mirror_the_gpu_kernels() {
         worst < 1e-4 && median < 1e-5,
         "Φ of the CPU twin and the GPU differ by {worst:e} (median {median:e})"
     );
+    // The fast lane kernel is the twin's computation, lane for lane: bit-identical.
+    let mut lanes = Vec::new();
+    backend::run_paths(
+        &res,
+        0,
+        128,
+        50,
+        backend::Precision::F32,
+        &|_| true,
+        &mut |b| {
+            lanes.push(b);
+            Ok(())
+        },
+    )
+    .unwrap();
+    let lanes = concat(&lanes);
+    assert!(lanes == cpu, "the lane kernel and the em_small twin differ");
 }
 
 #[test]

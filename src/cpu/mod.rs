@@ -6,4 +6,5 @@ pub mod backend;
 pub mod em_common;
 pub mod em_large;
 pub mod em_small;
+pub mod lanes;
 pub mod reference;

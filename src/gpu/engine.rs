@@ -59,6 +59,8 @@ pub struct BatchResult {
     pub stats: Vec<PathStats>,
     /// Φ at the checkpoints, `n_paths × n_checkpoints`.
     pub phi: Vec<f32>,
+    /// Φ(T) per path, in `f64` (from the final state; exact for an `f64` engine).
+    pub final_phi: Vec<f64>,
 }
 
 /// An Euler–Maruyama kernel compiled for one system.
@@ -398,12 +400,19 @@ pub fn run_paths(
                 return Err(Error::Interrupted);
             }
         }
+        let final_state: Vec<f32> = ctx.read_buffer(&bufs.state, n as usize * kernel.n_coords)?;
+        let b = &res.system.targets.b;
+        let final_phi = final_state
+            .chunks(kernel.n_coords)
+            .map(|a| a.iter().zip(b).map(|(&x, &y)| (x as f64 - y).powi(2)).sum())
+            .collect();
         let result = BatchResult {
             path_offset: offset,
             n_paths: n,
-            final_state: ctx.read_buffer(&bufs.state, n as usize * kernel.n_coords)?,
+            final_state,
             stats: ctx.read_buffer(&bufs.stats, n as usize)?,
             phi: ctx.read_buffer(&bufs.phi, n as usize * n_ck)?,
+            final_phi,
         };
         info.batches += 1;
         on_batch(result)?;

@@ -1,0 +1,581 @@
+//! The fast CPU backend for small formations: the small kernel's step (`em_small`)
+//! laid out across [`LANES`] paths at a time (structure of arrays), so that every loop
+//! runs over lanes and the compiler vectorizes it; in `f32` (as the GPU) or `f64`.
+//!
+//! The noise is the same Philox stream, lane by lane (`normal4_lanes` is
+//! `rng::normal4` for eight consecutive paths; its 32×32→64 multiply uses a 64-bit
+//! product, which gives the same bits as the 16-bit halves the shader needs). Rust never
+//! fuses a multiply and an add on its own, so a path's numbers are the same whatever the
+//! lane, batch, thread count or CPU.
+
+// Indexed loops over lanes are what the vectorizer wants here.
+#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+
+use crate::gpu::types::{EmParams, PathStats, NEVER};
+use crate::rng::{PHILOX_M0, PHILOX_M1, PHILOX_W0, PHILOX_W1, STREAM_NOISE};
+use crate::scenario::Resolved;
+use std::ops::{Add, Div, Mul, Sub};
+
+/// Paths advanced together.
+pub const LANES: usize = 8;
+
+/// The arithmetic the lane kernel needs, for `f32` and `f64`.
+pub trait Real:
+    Copy
+    + Default
+    + PartialOrd
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Div<Output = Self>
+    + Send
+    + Sync
+    + 'static
+{
+    /// 0.
+    const ZERO: Self;
+    /// The largest finite value.
+    const MAX: Self;
+    /// Conversion from the noise's `f32`.
+    fn from_f32(x: f32) -> Self;
+    /// Conversion from a parameter's `f64`.
+    fn from_f64(x: f64) -> Self;
+    /// Widening for reports.
+    fn to_f64(self) -> f64;
+    /// Square root.
+    fn sqrt(self) -> Self;
+    /// Finite (not NaN, not infinite).
+    fn is_finite(self) -> bool;
+}
+
+impl Real for f32 {
+    const ZERO: Self = 0.0;
+    const MAX: Self = f32::MAX;
+    fn from_f32(x: f32) -> Self {
+        x
+    }
+    fn from_f64(x: f64) -> Self {
+        x as f32
+    }
+    fn to_f64(self) -> f64 {
+        self as f64
+    }
+    fn sqrt(self) -> Self {
+        f32::sqrt(self)
+    }
+    fn is_finite(self) -> bool {
+        f32::is_finite(self)
+    }
+}
+
+impl Real for f64 {
+    const ZERO: Self = 0.0;
+    const MAX: Self = f64::MAX;
+    fn from_f32(x: f32) -> Self {
+        x as f64
+    }
+    fn from_f64(x: f64) -> Self {
+        x
+    }
+    fn to_f64(self) -> f64 {
+        self
+    }
+    fn sqrt(self) -> Self {
+        f64::sqrt(self)
+    }
+    fn is_finite(self) -> bool {
+        f64::is_finite(self)
+    }
+}
+
+type U = [u32; LANES];
+type F = [f32; LANES];
+
+#[inline(always)]
+fn mulhilo_lanes(m: u32, b: &U) -> (U, U) {
+    let mut hi = [0u32; LANES];
+    let mut lo = [0u32; LANES];
+    for l in 0..LANES {
+        (hi[l], lo[l]) = crate::rng::mulhilo32(m, b[l]);
+    }
+    (hi, lo)
+}
+
+/// `rng::philox4x32_10` for LANES counters that differ only in their first word.
+#[inline(always)]
+fn philox_lanes(c0: U, c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [U; 4] {
+    let mut c = [c0, [c1; LANES], [c2; LANES], [c3; LANES]];
+    let mut k = key;
+    for round in 0..10 {
+        if round > 0 {
+            k = [k[0].wrapping_add(PHILOX_W0), k[1].wrapping_add(PHILOX_W1)];
+        }
+        let (hi0, lo0) = mulhilo_lanes(PHILOX_M0, &c[0]);
+        let (hi1, lo1) = mulhilo_lanes(PHILOX_M1, &c[2]);
+        let mut n = [[0u32; LANES]; 4];
+        for l in 0..LANES {
+            n[0][l] = hi1[l] ^ c[1][l] ^ k[0];
+            n[1][l] = lo1[l];
+            n[2][l] = hi0[l] ^ c[3][l] ^ k[1];
+            n[3][l] = lo0[l];
+        }
+        c = n;
+    }
+    c
+}
+
+/// `philox_lanes` with AVX2 intrinsics: the 32×32→64 products of even and odd lanes by
+/// `vpmuludq`, recombined by blends (half the work of the 16-bit halves). Same bits.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn philox_lanes_avx2(c0: U, c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [U; 4] {
+    use std::arch::x86_64::*;
+    #[inline(always)]
+    fn mulhilo(m: __m256i, b: __m256i) -> (__m256i, __m256i) {
+        // SAFETY: only reached from philox_lanes_avx2, which requires AVX2.
+        unsafe {
+            let even = _mm256_mul_epu32(b, m);
+            let odd = _mm256_mul_epu32(_mm256_srli_epi64::<32>(b), m);
+            let hi = _mm256_blend_epi32::<0b1010_1010>(_mm256_srli_epi64::<32>(even), odd);
+            let lo = _mm256_blend_epi32::<0b1010_1010>(even, _mm256_slli_epi64::<32>(odd));
+            (hi, lo)
+        }
+    }
+    const _: () = assert!(
+        LANES == 8,
+        "the AVX2 Philox holds eight lanes in one register"
+    );
+    let mut x0 = _mm256_loadu_si256(c0.as_ptr() as *const __m256i);
+    let mut x1 = _mm256_set1_epi32(c1 as i32);
+    let mut x2 = _mm256_set1_epi32(c2 as i32);
+    let mut x3 = _mm256_set1_epi32(c3 as i32);
+    let m0 = _mm256_set1_epi64x(PHILOX_M0 as i64);
+    let m1 = _mm256_set1_epi64x(PHILOX_M1 as i64);
+    let mut k = key;
+    for round in 0..10 {
+        if round > 0 {
+            k = [k[0].wrapping_add(PHILOX_W0), k[1].wrapping_add(PHILOX_W1)];
+        }
+        let (hi0, lo0) = mulhilo(m0, x0);
+        let (hi1, lo1) = mulhilo(m1, x2);
+        let n0 = _mm256_xor_si256(_mm256_xor_si256(hi1, x1), _mm256_set1_epi32(k[0] as i32));
+        let n2 = _mm256_xor_si256(_mm256_xor_si256(hi0, x3), _mm256_set1_epi32(k[1] as i32));
+        x0 = n0;
+        x1 = lo1;
+        x2 = n2;
+        x3 = lo0;
+    }
+    let mut out = [[0u32; LANES]; 4];
+    for (o, x) in out.iter_mut().zip([x0, x1, x2, x3]) {
+        _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, x);
+    }
+    out
+}
+
+/// Round to nearest, ties to even, for |x| < 2^22 (as WGSL's `round`).
+#[inline(always)]
+fn round_even(x: f32) -> f32 {
+    (x + 12_582_912.0) - 12_582_912.0
+}
+
+/// `rng::box_muller` on lanes, branch-free.
+#[inline(always)]
+#[allow(clippy::excessive_precision)]
+fn box_muller_lanes(w0: &U, w1: &U) -> (F, F) {
+    let mut z0 = [0f32; LANES];
+    let mut z1 = [0f32; LANES];
+    for l in 0..LANES {
+        // ln(u1), as rng::ln_f32.
+        let u1 = ((w0[l] >> 9) as f32 + 0.5) * (1.0 / 8_388_608.0);
+        let bits = u1.to_bits();
+        let e0 = ((bits >> 23) & 0xff) as i32 - 126;
+        let m0 = f32::from_bits((bits & 0x807f_ffff) | 0x3f00_0000);
+        let small = m0 < core::f32::consts::FRAC_1_SQRT_2;
+        let e = if small { e0 - 1 } else { e0 };
+        let m = if small { m0 + m0 - 1.0 } else { m0 - 1.0 };
+        let z = m * m;
+        let mut y = 7.037_683_629_2e-2_f32;
+        y = y * m - 1.151_461_031_0e-1;
+        y = y * m + 1.167_699_874_0e-1;
+        y = y * m - 1.242_014_084_6e-1;
+        y = y * m + 1.424_932_278_7e-1;
+        y = y * m - 1.666_805_766_5e-1;
+        y = y * m + 2.000_071_476_5e-1;
+        y = y * m - 2.499_999_399_3e-1;
+        y = y * m + 3.333_333_117_4e-1;
+        y = y * m * z;
+        let fe = e as f32;
+        y += -2.121_944_40e-4 * fe;
+        y += -0.5 * z;
+        let mut ln = m + y;
+        ln += 0.693_359_375 * fe;
+        let r = (-2.0 * ln).sqrt();
+        // sin and cos of 2π·u2, as rng::sincos_2pi.
+        let u2 = ((w1[l] >> 9) as f32 + 0.5) * (1.0 / 8_388_608.0);
+        let w = u2 - round_even(u2);
+        let q = round_even(w * 4.0);
+        let rr = w - q * 0.25;
+        let x = rr * core::f32::consts::TAU;
+        let zz = x * x;
+        let mut s = -1.951_529_589_1e-4_f32;
+        s = s * zz + 8.332_160_873_6e-3;
+        s = s * zz - 1.666_665_461_1e-1;
+        s = s * zz * x + x;
+        let mut c = 2.443_315_711_809_948e-5_f32;
+        c = c * zz - 1.388_731_625_493_765e-3;
+        c = c * zz + 4.166_664_568_298_827e-2;
+        c = c * zz * zz - 0.5 * zz + 1.0;
+        // Rotate by q quarter turns without branches: q odd swaps sin and cos; the
+        // signs follow (q = 0: s, c; 1: c, −s; 2: −s, −c; 3: −c, s).
+        let qi = (q as i32) as u32;
+        let swap = qi & 1 == 1;
+        let (bs, bc) = if swap { (c, s) } else { (s, c) };
+        let sin = f32::from_bits(bs.to_bits() ^ ((qi >> 1) & 1) << 31);
+        let cos = f32::from_bits(bc.to_bits() ^ ((qi.wrapping_add(1) >> 1) & 1) << 31);
+        z0[l] = r * cos;
+        z1[l] = r * sin;
+    }
+    (z0, z1)
+}
+
+/// `rng::normal4` for paths `path0 .. path0 + LANES`: `[q][lane]`. With `pairs = 1` only
+/// the first Box–Muller pair is computed (a block whose last two edges do not exist).
+/// `AVX2` selects the intrinsic Philox; it is true only where AVX2 was detected.
+#[inline(always)]
+pub fn normal4_lanes<const AVX2: bool>(
+    key: [u32; 2],
+    path0: u32,
+    step: u32,
+    block: u32,
+    pairs: usize,
+) -> [F; 4] {
+    let mut c0 = [0u32; LANES];
+    for (l, c) in c0.iter_mut().enumerate() {
+        *c = path0.wrapping_add(l as u32);
+    }
+    #[cfg(target_arch = "x86_64")]
+    let w = if AVX2 {
+        // SAFETY: AVX2 = true only in the instantiation that backend::advance_group_avx2
+        // reaches, which runs only after is_x86_feature_detected!("avx2").
+        unsafe { philox_lanes_avx2(c0, step, block, STREAM_NOISE, key) }
+    } else {
+        philox_lanes(c0, step, block, STREAM_NOISE, key)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let w = philox_lanes(c0, step, block, STREAM_NOISE, key);
+    let (z0, z1) = box_muller_lanes(&w[0], &w[1]);
+    if pairs < 2 {
+        return [z0, z1, [0.0; LANES], [0.0; LANES]];
+    }
+    let (z2, z3) = box_muller_lanes(&w[2], &w[3]);
+    [z0, z1, z2, z3]
+}
+
+/// The formation constants, in the backend's precision.
+#[derive(Clone, Debug)]
+pub struct LaneShape<T> {
+    dim: usize,
+    n_coords: usize,
+    edges: Vec<(usize, usize)>,
+    target: Vec<T>,
+    target_edge: Vec<[T; 3]>,
+    n_eps: usize,
+    eps: Vec<T>,
+    dt: T,
+    collision_threshold: T,
+}
+
+impl<T: Real> LaneShape<T> {
+    /// The constants of a resolved scenario.
+    pub fn new(res: &Resolved) -> Self {
+        let sys = &res.system;
+        let dim = sys.dim();
+        LaneShape {
+            dim,
+            n_coords: sys.n_coords(),
+            edges: sys
+                .graph
+                .edges()
+                .iter()
+                .map(|&(i, j)| (i as usize, j as usize))
+                .collect(),
+            target: sys.targets.b.iter().map(|&v| T::from_f64(v)).collect(),
+            target_edge: (0..sys.graph.n_edges())
+                .map(|e| {
+                    let mut t = [T::ZERO; 3];
+                    for k in 0..dim {
+                        t[k] = T::from_f64(sys.target_edges[e * dim + k]);
+                    }
+                    t
+                })
+                .collect(),
+            n_eps: res.record.eps.len(),
+            eps: res.record.eps.iter().map(|&e| T::from_f64(e)).collect(),
+            dt: T::from_f64(res.grid.dt),
+            collision_threshold: T::from_f64(res.record.collision_threshold),
+        }
+    }
+}
+
+/// LANES paths' state: coordinates `[coord][lane]` and the per-lane bookkeeping, kept
+/// lane-major so that it vectorizes too; [`LaneGroup::stats`] turns it into the GPU's
+/// per-path statistics.
+pub struct LaneGroup<T> {
+    /// Configuration, `[coord][lane]`.
+    pub a: Vec<[T; LANES]>,
+    /// Lanes in use (the last group of a batch may be partial).
+    pub active: usize,
+    failed: [bool; LANES],
+    min_edge: [T; LANES],
+    near_collision_steps: [u32; LANES],
+    final_step: [u32; LANES],
+    hit_step: [[u32; LANES]; 8],
+}
+
+impl<T: Real> LaneGroup<T> {
+    /// Loads up to LANES initial conditions (flat, `n_coords` each).
+    pub fn new(sh: &LaneShape<T>, init: &[f64], active: usize) -> Self {
+        let mut a = vec![[T::ZERO; LANES]; sh.n_coords];
+        for l in 0..active {
+            for c in 0..sh.n_coords {
+                // Through f32 when the GPU would: the f32 backend starts where the GPU starts.
+                a[c][l] = if std::mem::size_of::<T>() == 4 {
+                    T::from_f32(init[l * sh.n_coords + c] as f32)
+                } else {
+                    T::from_f64(init[l * sh.n_coords + c])
+                };
+            }
+        }
+        LaneGroup {
+            a,
+            active,
+            failed: [false; LANES],
+            min_edge: [T::MAX; LANES],
+            near_collision_steps: [0; LANES],
+            final_step: [0; LANES],
+            hit_step: [[NEVER; LANES]; 8],
+        }
+    }
+
+    /// Lane `l`'s statistics, as the GPU kernel keeps them.
+    pub fn stats(&self, l: usize) -> PathStats {
+        let mut st = PathStats::fresh();
+        st.min_edge = self.min_edge[l].to_f64() as f32;
+        st.failed = self.failed[l] as u32;
+        st.near_collision_steps = self.near_collision_steps[l];
+        st.final_step = self.final_step[l];
+        for k in 0..8 {
+            st.hit_step[k] = self.hit_step[k][l];
+        }
+        st
+    }
+
+    #[inline(always)]
+    fn record_hits(&mut self, sh: &LaneShape<T>, phi: &[T; LANES], step: u32) {
+        for k in 0..sh.n_eps {
+            let e = sh.eps[k];
+            for l in 0..LANES {
+                if self.hit_step[k][l] == NEVER && phi[l] < e && !self.failed[l] {
+                    self.hit_step[k][l] = step;
+                }
+            }
+        }
+    }
+
+    /// Φ per lane (eq. PSIEQ).
+    #[inline(always)]
+    pub fn lyapunov_phi(&self, sh: &LaneShape<T>) -> [T; LANES] {
+        let mut phi = [T::ZERO; LANES];
+        for c in 0..sh.n_coords {
+            for l in 0..LANES {
+                let r = self.a[c][l] - sh.target[c];
+                phi[l] = phi[l] + r * r;
+            }
+        }
+        phi
+    }
+
+    /// The shortest edge per lane.
+    #[inline(always)]
+    fn min_edge_length(&self, sh: &LaneShape<T>) -> [T; LANES] {
+        let mut m = [T::MAX; LANES];
+        for &(i, j) in &sh.edges {
+            let mut len2 = [T::ZERO; LANES];
+            for k in 0..sh.dim {
+                for l in 0..LANES {
+                    let d = self.a[j * sh.dim + k][l] - self.a[i * sh.dim + k][l];
+                    len2[l] = len2[l] + d * d;
+                }
+            }
+            for l in 0..LANES {
+                let len = len2[l].sqrt();
+                if len < m[l] {
+                    m[l] = len;
+                }
+            }
+        }
+        m
+    }
+
+    /// Eq. (SGS): one Euler–Maruyama step of every lane; returns the shortest edge before it.
+    #[inline(always)]
+    fn em_step<const AVX2: bool>(
+        &mut self,
+        sh: &LaneShape<T>,
+        inc: &mut [[T; LANES]],
+        key: [u32; 2],
+        path0: u32,
+        step: u32,
+        sigma_sqrt_dt: T,
+    ) -> [T; LANES] {
+        for v in inc.iter_mut() {
+            *v = [T::ZERO; LANES];
+        }
+        let mut shortest = [T::MAX; LANES];
+        let mut z = [[0f32; LANES]; 4];
+        for (e, &(i, j)) in sh.edges.iter().enumerate() {
+            if e % 4 == 0 {
+                let pairs = if sh.edges.len() - e > 2 { 2 } else { 1 };
+                z = normal4_lanes::<AVX2>(key, path0, step, (e / 4) as u32, pairs);
+            }
+            let xi = &z[e % 4];
+            let te = sh.target_edge[e];
+            let mut d = [[T::ZERO; LANES]; 3];
+            let mut len2 = [T::ZERO; LANES];
+            let mut dot = [T::ZERO; LANES];
+            for k in 0..sh.dim {
+                for l in 0..LANES {
+                    let dk = self.a[j * sh.dim + k][l] - self.a[i * sh.dim + k][l];
+                    d[k][l] = dk;
+                    len2[l] = len2[l] + dk * dk;
+                    dot[l] = dot[l] + te[k] * dk;
+                }
+            }
+            let mut coef = [T::ZERO; LANES];
+            for l in 0..LANES {
+                let len = len2[l].sqrt();
+                if len < shortest[l] {
+                    shortest[l] = len;
+                }
+                // Eq. (DEFIU) and eq. (LAMBDA): both 0 on a collapsed edge.
+                let (u, lam) = if len2[l] == T::ZERO {
+                    (T::ZERO, T::ZERO)
+                } else {
+                    (dot[l] / len2[l] - T::from_f32(1.0), sigma_sqrt_dt / len)
+                };
+                coef[l] = u * sh.dt + lam * T::from_f32(xi[l]);
+            }
+            for k in 0..sh.dim {
+                for l in 0..LANES {
+                    let v = coef[l] * d[k][l];
+                    inc[i * sh.dim + k][l] = inc[i * sh.dim + k][l] - v;
+                    inc[j * sh.dim + k][l] = inc[j * sh.dim + k][l] + v;
+                }
+            }
+        }
+        shortest
+    }
+}
+
+/// Advances a lane group by `params.step_count` steps from `params.step_begin`, recording
+/// Φ checkpoints into `phi_ck[lane][k]`: the small kernel's main loop.
+#[inline(always)]
+pub fn em_lanes<T: Real, const AVX2: bool>(
+    sh: &LaneShape<T>,
+    params: &EmParams,
+    sigma: &dyn Fn(u32) -> T,
+    g: &mut LaneGroup<T>,
+    phi_ck: &mut [Vec<f32>],
+) {
+    let key = [params.seed_lo, params.seed_hi];
+    let path0 = params.path_offset;
+    let mut inc = vec![[T::ZERO; LANES]; sh.n_coords];
+    if params.step_begin == 0 {
+        let phi0 = g.lyapunov_phi(sh);
+        for l in 0..g.active {
+            phi_ck[l][0] = phi0[l].to_f64() as f32;
+        }
+        g.record_hits(sh, &phi0, 0);
+    }
+    let ce = params.checkpoint_every;
+    for s in 0..params.step_count {
+        let step = params.step_begin + s;
+        let shortest = g.em_step::<AVX2>(sh, &mut inc, key, path0, step, sigma(step));
+        // A failed path stays where it failed.
+        for c in 0..sh.n_coords {
+            for l in 0..LANES {
+                if !g.failed[l] {
+                    g.a[c][l] = g.a[c][l] + inc[c][l];
+                }
+            }
+        }
+        let phi = g.lyapunov_phi(sh);
+        for l in 0..LANES {
+            if !g.failed[l] {
+                if shortest[l] < g.min_edge[l] {
+                    g.min_edge[l] = shortest[l];
+                }
+                g.near_collision_steps[l] += (shortest[l] < sh.collision_threshold) as u32;
+                g.final_step[l] = step + 1;
+                g.failed[l] = !phi[l].is_finite();
+            }
+        }
+        g.record_hits(sh, &phi, step + 1);
+        if (step + 1).is_multiple_of(ce) {
+            let k = ((step + 1) / ce) as usize;
+            for l in 0..g.active {
+                if !g.failed[l] {
+                    phi_ck[l][k] = phi[l].to_f64() as f32;
+                }
+            }
+        }
+    }
+    if params.step_begin + params.step_count == params.total_steps {
+        let m = g.min_edge_length(sh);
+        for l in 0..LANES {
+            if !g.failed[l] && m[l] < g.min_edge[l] {
+                g.min_edge[l] = m[l];
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng;
+
+    #[test]
+    fn lane_normals_equal_the_scalar_stream() {
+        for (seed, path0, step, block) in [
+            (1u64, 0u32, 0u32, 0u32),
+            (2016, 1000, 77, 3),
+            (u64::MAX, u32::MAX - 3, 5, 1),
+        ] {
+            let z = normal4_lanes::<false>(rng::seed_key(seed), path0, step, block, 2);
+            #[cfg(target_arch = "x86_64")]
+            if is_x86_feature_detected!("avx2") {
+                assert_eq!(
+                    z,
+                    normal4_lanes::<true>(rng::seed_key(seed), path0, step, block, 2)
+                );
+            }
+            for l in 0..LANES {
+                let want = rng::normal4(
+                    seed,
+                    path0.wrapping_add(l as u32),
+                    step,
+                    block,
+                    rng::STREAM_NOISE,
+                );
+                for q in 0..4 {
+                    assert_eq!(z[q][l].to_bits(), want[q].to_bits(), "lane {l} normal {q}");
+                }
+            }
+        }
+    }
+}
