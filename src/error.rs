@@ -28,8 +28,19 @@ pub enum Error {
         /// What was wrong.
         problem: String,
     },
-    /// A file could not be read or written.
-    #[error("{field}: cannot access {}: {source}", path.display())]
+    /// An input file could not be read (bad input: the user named it).
+    #[error("{field}: cannot read {}: {source}", path.display())]
+    Read {
+        /// The option that named the file.
+        field: String,
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// An output file could not be written.
+    #[error("{field}: cannot write {}: {source}", path.display())]
     Io {
         /// The option or output the file belongs to.
         field: String,
@@ -63,7 +74,10 @@ impl Error {
 
     /// True when the error is the user's input (exit status 2) rather than a failure.
     pub fn is_bad_input(&self) -> bool {
-        matches!(self, Error::Invalid { .. } | Error::FileContent { .. })
+        matches!(
+            self,
+            Error::Invalid { .. } | Error::FileContent { .. } | Error::Read { .. }
+        )
     }
 }
 

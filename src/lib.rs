@@ -11,8 +11,11 @@ pub mod ensemble;
 pub mod error;
 pub mod gpu;
 pub mod model;
+pub mod output;
 pub mod rng;
+pub mod runner;
 pub mod scenario;
+pub mod stats;
 pub mod verify;
 
 pub use error::{Error, Result};

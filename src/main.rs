@@ -1,14 +1,20 @@
 //! `ensemble`: the command line. Errors in the input exit with status 2 and a message
 //! naming the option; anything else that fails exits with status 1.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
-use formation_ensemble::ensemble::{deterministic_baselines, run_reference, Summary};
+use formation_ensemble::cpu::backend::Precision;
+use formation_ensemble::ensemble::deterministic_baselines;
 use formation_ensemble::gpu::{AdapterChoice, GpuContext};
-use formation_ensemble::model::{GraphSpec, InitSpec, Schedule, TargetSpec};
+use formation_ensemble::model::{GraphSpec, InitSpec, InitialCondition, Schedule, TargetSpec};
+use formation_ensemble::output::{self, Files, PathsCsv};
+use formation_ensemble::runner::{self, BackendChoice, Engine, RunOptions};
 use formation_ensemble::scenario::{Resolved, Scenario};
+use formation_ensemble::Error;
+use std::io::IsTerminal;
 use std::path::PathBuf;
-use std::time::Instant;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -17,7 +23,7 @@ use std::time::Instant;
     about = "Ensembles of the annealed decentralized formation-control system (X. Chen)",
     long_about = "Simulates many independent sample paths of da_i = Σ_j (u_ij dt + λ_ij dw_ij)(a_i − a_j) \
                   and reports how often, and how fast, the agents reach the target formation \
-                  (Φ = Σ|a_i − b_i|² < ε).",
+                  (Φ = Σ|a_i − b_i|² < ε).\n\nExit status: 0 success, 2 bad input, 1 anything else.",
     args_conflicts_with_subcommands = true,
     allow_negative_numbers = true
 )]
@@ -86,6 +92,13 @@ struct ScenarioArgs {
     /// Shift a file's a(0) onto the targets' centroid instead of refusing a mismatch
     #[arg(long)]
     recentre: bool,
+    /// Start from a built-in scenario: paper-star or paper-circle (the paper's examples)
+    #[arg(long, conflicts_with = "scenario")]
+    preset: Option<String>,
+    /// Start from a TOML scenario file (keys as the long options, e.g. t_end = 5000);
+    /// options given on the command line override it
+    #[arg(long)]
+    scenario: Option<PathBuf>,
     /// Noise level c1 ≥ 0 [default: 0.5]
     #[arg(long)]
     c1: Option<f64>,
@@ -120,8 +133,13 @@ struct ScenarioArgs {
 }
 
 impl ScenarioArgs {
-    fn scenario(&self) -> Scenario {
-        let mut s = Scenario::default();
+    /// Defaults, then the preset or scenario file, then the command line.
+    fn scenario(&self) -> Result<Scenario> {
+        let mut s = match (&self.preset, &self.scenario) {
+            (Some(p), _) => Scenario::preset(p)?,
+            (None, Some(f)) => Scenario::from_toml_file(f)?,
+            (None, None) => Scenario::default(),
+        };
         macro_rules! set {
             ($($f:ident),*) => { $( if let Some(v) = self.$f.clone() { s.$f = v; } )* };
         }
@@ -140,29 +158,15 @@ impl ScenarioArgs {
             eps,
             collision_threshold
         );
-        if self.agents.is_some() {
-            s.agents = self.agents;
+        macro_rules! set_opt {
+            ($($f:ident),*) => { $( if self.$f.is_some() { s.$f = self.$f; } )* };
         }
-        if self.dim.is_some() {
-            s.dim = self.dim;
+        set_opt!(agents, dim, graph_seed);
+        if self.recentre {
+            s.recentre = true;
         }
-        if self.graph_seed.is_some() {
-            s.graph_seed = self.graph_seed;
-        }
-        if let InitSpec::File { recentre, .. } = &mut s.init {
-            *recentre = self.recentre;
-        }
-        s
+        Ok(s)
     }
-}
-
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
-enum BackendArg {
-    #[default]
-    Auto,
-    Gpu,
-    Cpu,
-    Reference,
 }
 
 #[derive(Args, Debug, Clone, Default)]
@@ -170,17 +174,29 @@ struct RunArgs {
     #[command(flatten)]
     scenario: ScenarioArgs,
     /// Where to compute: auto (a hardware GPU if one is found, else the CPU), gpu (any
-    /// adapter, software ones included), cpu (the f32 kernels on all cores), reference
-    /// (the f64 reference integrator, slow)
+    /// adapter, software ones included), cpu (all cores), reference (the f64 reference
+    /// integrator, slow)
     #[arg(long, value_enum, default_value = "auto")]
-    backend: BackendArg,
+    backend: BackendChoice,
     /// Pick the GPU adapter whose name contains this (case-insensitive); implies a GPU
     #[arg(long)]
     adapter: Option<String>,
-    /// Directory for output files
+    /// Arithmetic of the CPU backend (the GPU is always f32)
+    #[arg(long, value_enum, default_value = "f32")]
+    precision: Precision,
+    /// Paths per batch [default: the backend's: adapter limits on a GPU, 4096 on the CPU]
+    #[arg(long)]
+    batch: Option<u32>,
+    /// Directory for summary.json and timeseries.csv (created if missing)
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Print only the summary
+    /// Also write paths.csv (one row per path) to --out
+    #[arg(long, requires = "out")]
+    save_paths: bool,
+    /// Print the fully resolved scenario as TOML and exit
+    #[arg(long)]
+    dump_scenario: bool,
+    /// No progress bar and no notices; only the summary
     #[arg(long)]
     quiet: bool,
 }
@@ -195,8 +211,8 @@ fn main() {
     };
     if let Err(e) = result {
         let bad_input = e
-            .downcast_ref::<formation_ensemble::Error>()
-            .is_some_and(|e| e.is_bad_input());
+            .chain()
+            .any(|c| c.downcast_ref::<Error>().is_some_and(Error::is_bad_input));
         eprintln!("error: {e:#}");
         std::process::exit(if bad_input { 2 } else { 1 });
     }
@@ -216,222 +232,159 @@ fn adapters() -> Result<()> {
     Ok(())
 }
 
-/// The engine chosen by --backend/--adapter.
-enum Engine {
-    Gpu(Box<GpuContext>),
-    Cpu,
-    Reference,
-}
-
-fn choose_engine(backend: BackendArg, adapter: &Option<String>, quiet: bool) -> Result<Engine> {
-    let want_gpu = backend == BackendArg::Gpu || adapter.is_some();
-    match backend {
-        BackendArg::Reference => Ok(Engine::Reference),
-        BackendArg::Cpu if adapter.is_none() => Ok(Engine::Cpu),
-        BackendArg::Auto if !want_gpu => match GpuContext::new(&AdapterChoice {
-            name: None,
-            allow_software: false,
-        }) {
-            Ok(ctx) => Ok(Engine::Gpu(Box::new(ctx))),
-            Err(e) => {
-                if !quiet {
-                    eprintln!(
-                        "note: no hardware GPU adapter ({}); running on the CPU",
-                        first_line(&e.to_string())
-                    );
-                }
-                Ok(Engine::Cpu)
-            }
-        },
-        _ => Ok(Engine::Gpu(Box::new(GpuContext::new(&AdapterChoice {
-            name: adapter.clone(),
-            allow_software: true,
-        })?))),
-    }
-}
-
-fn first_line(s: &str) -> &str {
-    s.split(". ").next().unwrap_or(s)
+fn bad(field: &str, problem: String, allowed: &str) -> anyhow::Error {
+    Error::invalid(field, problem, allowed).into()
 }
 
 fn run(args: &RunArgs) -> Result<()> {
-    let res = args.scenario.scenario().resolve()?;
-    if let Some(dir) = &args.out {
-        std::fs::create_dir_all(dir)?;
+    let res = args.scenario.scenario()?.resolve()?;
+    if args.dump_scenario {
+        print!("{}", res.scenario.to_toml());
+        return Ok(());
     }
-    if res.system.cooling.is_deterministic() {
+    if args.batch == Some(0) {
+        return Err(bad("--batch", "0".into(), "an integer ≥ 1"));
+    }
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("--out: cannot create {}", dir.display()))?;
+        if args.save_paths {
+            let need = res.scenario.paths * PathsCsv::bytes_per_path(res.record.eps.len());
+            if let Some(free) = output::free_bytes(dir) {
+                if need > free {
+                    return Err(bad(
+                        "--save-paths",
+                        format!("paths.csv for {} paths needs about {} MB but {} has {} MB free", res.scenario.paths, need >> 20, dir.display(), free >> 20),
+                        "fewer paths, more disk, or leave out --save-paths (the summary needs no per-path storage)",
+                    ));
+                }
+            }
+        }
+    }
+    // The noise-free system from one a(0): the three integrators and their near-collisions.
+    // (From random a(0) it runs as an ensemble like any other.)
+    if res.system.cooling.is_deterministic() && res.init.is_fixed() {
         return run_deterministic(&res);
     }
-    let engine = choose_engine(args.backend, &args.adapter, args.quiet)?;
-    let start = Instant::now();
-    let (outcomes, backend) = match &engine {
-        Engine::Reference => (run_reference(&res), "cpu-reference (f64)".to_string()),
-        Engine::Cpu => {
-            let mut outcomes = Vec::new();
-            formation_ensemble::cpu::backend::run_paths(
-                &res,
-                0,
-                res.scenario.paths as u32,
-                formation_ensemble::cpu::backend::CPU_BATCH_PATHS,
-                formation_ensemble::cpu::backend::Precision::F32,
-                &|_| true,
-                &mut |b| {
-                    outcomes.extend(formation_ensemble::ensemble::outcomes_from_batch(&res, &b));
-                    Ok(())
-                },
-            )?;
-            (
-                outcomes,
-                format!("cpu (f32, {} threads)", rayon::current_num_threads()),
-            )
-        }
-        Engine::Gpu(ctx) => {
-            if !args.quiet {
-                eprintln!("adapter: {}", ctx.describe());
+    let quiet = args.quiet;
+    let engine = Engine::choose(
+        args.backend,
+        args.adapter.as_deref(),
+        args.precision,
+        &mut |m| {
+            if !quiet {
+                eprintln!("{m}");
             }
-            let (outcomes, info) =
-                formation_ensemble::ensemble::run_gpu(ctx, &res, &Default::default(), &mut |_| {
-                    true
-                })?;
-            (
-                outcomes,
-                format!(
-                    "gpu {} ({:?} kernel, {} batch(es))",
-                    ctx.describe(),
-                    info.kernel,
-                    info.batches
-                ),
-            )
-        }
+        },
+    )?;
+    if !quiet {
+        eprintln!(
+            "running {} paths × {} steps on {}",
+            res.scenario.paths,
+            res.grid.steps,
+            engine.describe()
+        );
+    }
+    // Ctrl-C: finish nothing more, keep what is done, and say so.
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed));
+    }
+    let mut paths_csv = match (&args.out, args.save_paths) {
+        (Some(dir), true) => Some(PathsCsv::create(&dir.join("paths.csv"), &res.record.eps)?),
+        _ => None,
     };
-    let wall = start.elapsed().as_secs_f64();
-    let summary =
-        Summary::from_outcomes(&outcomes, &res.record.eps, res.record.collision_threshold);
-    print_summary(&res, &summary, wall, &backend);
-    if let Some(a0) = fixed_init(&res) {
-        print_baselines(&res, &a0);
+    let opts = RunOptions {
+        batch: args.batch,
+        stop: Some(stop),
+        progress_bar: !quiet && std::io::stderr().is_terminal(),
+        range: None,
+    };
+    let out = runner::run(&res, &engine, &opts, &mut |b| match &mut paths_csv {
+        Some(w) => w.write_batch(&res, b),
+        None => Ok(()),
+    })?;
+    if out.partial && out.paths_done == 0 {
+        anyhow::bail!("interrupted before any batch of paths finished: nothing was written");
+    }
+    let baseline = match &res.init {
+        InitialCondition::Fixed(a0) => Some(output::baseline(&deterministic_baselines(&res, a0))),
+        _ => None,
+    };
+    let files = Files {
+        timeseries: args.out.as_ref().map(|_| "timeseries.csv".to_string()),
+        paths: paths_csv.as_ref().map(|_| "paths.csv".to_string()),
+    };
+    let summary = output::summarize(&res, &engine, &out, baseline, files);
+    print!("{}", output::summary_text(&summary));
+    if let Some(dir) = &args.out {
+        if let Some(w) = paths_csv {
+            w.finish()?;
+        }
+        output::write_atomic(
+            &dir.join("timeseries.csv"),
+            output::timeseries_csv(&res, &out.acc).as_bytes(),
+        )?;
+        let json = serde_json::to_string_pretty(&summary)?;
+        output::write_atomic(&dir.join("summary.json"), json.as_bytes())?;
+        if !quiet {
+            eprintln!(
+                "wrote {}{}",
+                dir.display(),
+                if out.partial {
+                    " (partial: marked in summary.json)"
+                } else {
+                    ""
+                }
+            );
+        }
+    }
+    if out.partial {
+        anyhow::bail!(
+            "interrupted: {} of {} paths finished; the summary covers those only",
+            out.paths_done,
+            res.scenario.paths
+        );
     }
     Ok(())
 }
 
-fn fixed_init(res: &Resolved) -> Option<Vec<f64>> {
-    match &res.init {
-        formation_ensemble::model::InitialCondition::Fixed(a) => Some(a.clone()),
-        _ => None,
-    }
-}
-
-fn describe(res: &Resolved) -> String {
+fn run_deterministic(res: &Resolved) -> Result<()> {
+    let InitialCondition::Fixed(a0) = &res.init else {
+        unreachable!("called for a fixed a(0) only")
+    };
+    let b = output::baseline(&deterministic_baselines(res, a0));
     let s = &res.scenario;
-    format!(
-        "graph {} (N = {}, |E| = {}), n = {}, targets {}, init {}, schedule {} (c1 = {}, c2 = {}), T = {}, dt = {}, seed {}",
-        res.system.graph.name(),
+    println!(
+        "scenario: graph {} (N = {}), n = {}, targets {}, init {}, schedule none, T = {}",
+        s.graph,
         res.system.n_agents(),
-        res.system.graph.n_edges(),
         res.system.dim(),
         s.targets,
         s.init,
-        s.schedule,
-        s.c1,
-        s.c2,
-        res.grid.t_end(),
-        s.dt,
-        s.seed
-    )
-}
-
-fn print_summary(res: &Resolved, s: &Summary, wall: f64, backend: &str) {
-    println!("{}", describe(res));
-    let path_steps = s.paths as f64 * res.grid.steps as f64;
-    println!(
-        "{} paths, {} failed; backend {backend}; wall {:.2} s ({:.3e} path-steps/s)",
-        s.paths,
-        s.failed,
-        wall,
-        path_steps / wall.max(1e-9)
+        res.grid.t_end()
     );
-    for c in &s.convergence {
-        let hits = match c.hit_time_quantiles {
-            Some([a, b, d]) => format!("first Φ < ε at t = {a:.1} / {b:.1} / {d:.1} (10/50/90%)"),
-            None => "never reached".into(),
-        };
+    println!("deterministic system (no noise):");
+    for d in &b.runs {
         println!(
-            "  ε = {:<8} converged {:>7} ({:.4}, 95% CI {:.4}–{:.4}); {}",
-            c.eps, c.converged, c.probability, c.wilson95.0, c.wilson95.1, hits
+            "  {:<7} settles at Φ = {:.6} (min edge length {:.2e}, {} near-collision(s))",
+            d.integrator, d.final_phi, d.min_edge_length, d.near_collision_count
         );
-    }
-    let q = s.final_phi_quantiles;
-    println!(
-        "  final Φ: min {:.3e}, 5% {:.3e}, 25% {:.3e}, median {:.3e}, 75% {:.3e}, 95% {:.3e}, max {:.3e}",
-        q[0], q[1], q[2], q[3], q[4], q[5], q[6]
-    );
-    println!(
-        "  near-collisions (an edge shorter than {}): {} of {} paths; minimum edge length 5/50/95%: {:.2e} / {:.2e} / {:.2e}",
-        res.record.collision_threshold,
-        s.near_collision_paths,
-        s.paths - s.failed,
-        s.min_edge_quantiles[0],
-        s.min_edge_quantiles[1],
-        s.min_edge_quantiles[2]
-    );
-}
-
-fn print_baselines(res: &Resolved, a0: &[f64]) {
-    println!("deterministic system (no noise) from the same a(0):");
-    let mut any_collision = false;
-    for (name, r) in deterministic_baselines(res, a0) {
-        any_collision |= r.near_collision_count > 0;
-        println!(
-            "  {name:<7} settles at Φ = {:.6} (min edge length {:.2e}, {} near-collision(s){})",
-            r.final_phi,
-            r.min_edge_length,
-            r.near_collision_count,
-            if r.failed { ", FAILED" } else { "" }
-        );
-        for c in r.near_collisions.iter().take(8) {
+        for n in d.near_collisions.iter().take(8) {
             println!(
                 "          edge {} = ({}, {}) came within {:.2e} at t = {:.3}",
-                c.edge, c.agents.0, c.agents.1, c.length, c.time
+                n.edge, n.agents[0], n.agents[1], n.length, n.time
             );
         }
     }
-    if any_collision {
-        println!(
-            "  note: the deterministic paths passed near-collisions, where the vector field is \
-             discontinuous and the continuation is not unique; the plateau depends on the integrator."
-        );
-    }
-}
-
-fn run_deterministic(res: &Resolved) -> Result<()> {
-    println!("{}", describe(res));
-    match fixed_init(res) {
-        Some(a0) => print_baselines(res, &a0),
-        None => {
-            // Each path has its own a(0): integrate each deterministically (RK4).
-            let mut outcomes = Vec::new();
-            for p in 0..res.scenario.paths as u32 {
-                let a0 = res.init.sample(&res.system.targets, res.scenario.seed, p);
-                let r = formation_ensemble::cpu::reference::integrate_fixed(
-                    &res.system,
-                    &a0,
-                    formation_ensemble::cpu::reference::FixedMethod::Rk4,
-                    &res.grid,
-                    &res.record,
-                );
-                outcomes.push(formation_ensemble::ensemble::PathOutcome::from(&r));
-            }
-            let s =
-                Summary::from_outcomes(&outcomes, &res.record.eps, res.record.collision_threshold);
-            print_summary(res, &s, f64::NAN, "cpu-reference (f64, RK4)");
-        }
-    }
+    println!("  note: {}", b.note);
     Ok(())
 }
 
 fn verify(args: &VerifyArgs) -> Result<()> {
     use formation_ensemble::verify::{compare, reference_records, VerifyOptions};
-    let res = args.scenario.scenario().resolve()?;
+    let res = args.scenario.scenario()?.resolve()?;
     let ctx = GpuContext::new(&AdapterChoice {
         name: args.adapter.clone(),
         allow_software: true,
@@ -514,4 +467,22 @@ fn verify(args: &VerifyArgs) -> Result<()> {
             failures.len()
         )
     }
+}
+
+fn describe(res: &Resolved) -> String {
+    let s = &res.scenario;
+    format!(
+        "scenario: graph {} (N = {}), n = {}, targets {}, init {}, schedule {} (c1 = {}, c2 = {}), T = {}, dt = {}, seed {}",
+        s.graph,
+        res.system.n_agents(),
+        res.system.dim(),
+        s.targets,
+        s.init,
+        s.schedule,
+        s.c1,
+        s.c2,
+        res.grid.t_end(),
+        s.dt,
+        s.seed
+    )
 }

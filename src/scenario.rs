@@ -23,6 +23,9 @@ pub struct Scenario {
     pub targets: TargetSpec,
     /// Initial condition (default: paper, eq. INIT1).
     pub init: InitSpec,
+    /// Shift a file's a(0) onto the targets' centroid instead of refusing a mismatch
+    /// (default: false).
+    pub recentre: bool,
     /// Cooling schedule (default: exp).
     pub schedule: Schedule,
     /// Noise level c1 (default: 0.5).
@@ -55,6 +58,7 @@ impl Default for Scenario {
             dim: None,
             targets: TargetSpec::Paper,
             init: InitSpec::Paper,
+            recentre: false,
             schedule: c.schedule,
             c1: c.c1,
             c2: c.c2,
@@ -92,7 +96,76 @@ fn positive(field: &str, v: f64, allowed: &str) -> Result<()> {
     }
 }
 
+fn graph_n(sys: &System) -> usize {
+    sys.n_agents()
+}
+
+/// The names of the built-in scenarios.
+pub const PRESETS: &[&str] = &["paper-star", "paper-circle"];
+
 impl Scenario {
+    /// A built-in scenario: `paper-star` and `paper-circle` are the paper's two examples
+    /// (Section 4: the five targets, INIT1, c1 = 0.5, c2 = 0.001), with 10 000 paths.
+    pub fn preset(name: &str) -> Result<Scenario> {
+        let graph = match name {
+            "paper-star" => GraphSpec::Star,
+            "paper-circle" => GraphSpec::Circle,
+            _ => {
+                return Err(Error::invalid(
+                    "--preset",
+                    format!("unknown preset '{name}'"),
+                    PRESETS.join(", "),
+                ))
+            }
+        };
+        Ok(Scenario {
+            paths: 10_000,
+            graph,
+            ..Scenario::default()
+        })
+    }
+
+    /// Reads a TOML scenario file; unknown keys and bad values are errors naming the key.
+    pub fn from_toml_file(path: &std::path::Path) -> Result<Scenario> {
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
+            field: "--scenario".into(),
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml_str(&text, path)
+    }
+
+    /// Parses the text of a TOML scenario (see [`Scenario::from_toml_file`]).
+    pub fn from_toml_str(text: &str, path: &std::path::Path) -> Result<Scenario> {
+        toml::from_str(text).map_err(|e| {
+            let line = e
+                .span()
+                .map(|r| text[..r.start].matches('\n').count() + 1)
+                .unwrap_or(0);
+            Error::FileContent {
+                field: "--scenario".into(),
+                path: path.to_path_buf(),
+                line,
+                problem: e.message().to_string(),
+            }
+        })
+    }
+
+    /// The scenario as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a scenario always serializes")
+    }
+
+    /// A stable hash of the scenario (FNV-1a of its TOML), to recognize runs of the same one.
+    pub fn hash_hex(&self) -> String {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in self.to_toml().bytes() {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        format!("{h:016x}")
+    }
+
     /// Checks every field and builds the model; errors name the offending option.
     pub fn resolve(&self) -> Result<Resolved> {
         if self.paths == 0 {
@@ -167,7 +240,7 @@ impl Scenario {
         };
         let graph = self.graph.build(agents, graph_seed)?;
         let targets = Targets::build(&self.targets, graph.n_agents(), self.dim, graph_seed)?;
-        let init = InitialCondition::build(&self.init, &targets)?;
+        let init = InitialCondition::build(&self.init, &targets, self.recentre)?;
         let system = System::new(graph, targets, cooling)?;
         let grid = TimeGrid {
             dt: self.dt,
@@ -179,8 +252,14 @@ impl Scenario {
             collision_threshold: self.collision_threshold,
             ..RecordOptions::default()
         };
+        let mut scenario = self.clone();
+        // Fill in what the defaults decided, so the scenario repeats the run exactly.
+        scenario.agents = Some(graph_n(&system));
+        scenario.dim = Some(system.dim());
+        scenario.graph_seed = Some(graph_seed);
+        scenario.t_end = steps as f64 * self.dt;
         Ok(Resolved {
-            scenario: self.clone(),
+            scenario,
             system,
             init,
             grid,
@@ -203,6 +282,46 @@ mod tests {
         assert_eq!(r.grid.steps, 100_000);
         assert_eq!(r.grid.n_checkpoints(), 101);
         assert!(r.init.is_fixed());
+    }
+
+    #[test]
+    fn toml_round_trip_and_resolution_fill_in_defaults() {
+        let r = Scenario {
+            graph: GraphSpec::Tree,
+            agents: Some(7),
+            init: "gaussian:0.3".parse().unwrap(),
+            targets: "random:2".parse().unwrap(),
+            ..Scenario::default()
+        }
+        .resolve()
+        .unwrap();
+        assert_eq!(r.scenario.dim, Some(2));
+        assert_eq!(r.scenario.graph_seed, Some(1));
+        let text = r.scenario.to_toml();
+        assert!(
+            text.contains("graph = \"tree\"") && text.contains("init = \"gaussian:0.3\""),
+            "{text}"
+        );
+        let back = Scenario::from_toml_str(&text, std::path::Path::new("x.toml")).unwrap();
+        assert_eq!(back, r.scenario);
+        assert_eq!(back.resolve().unwrap().system.graph, r.system.graph);
+    }
+
+    #[test]
+    fn toml_errors_name_the_key_and_line() {
+        let p = std::path::Path::new("s.toml");
+        let e = Scenario::from_toml_str("paths = 10\ngraf = \"star\"\n", p)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("graf") && e.contains("line 2"), "{e}");
+        let e = Scenario::from_toml_str("graph = \"ring\"\n", p)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown graph"), "{e}");
+        let e = Scenario::from_toml_str("dt = \"fast\"\n", p)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("line 1"), "{e}");
     }
 
     #[test]

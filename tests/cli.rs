@@ -16,24 +16,225 @@ fn text(o: &Output) -> (String, String) {
     )
 }
 
+fn tmpdir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("fe-cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
 #[test]
 fn small_run_prints_a_summary() {
+    for backend in ["cpu", "reference"] {
+        let o = ensemble(&[
+            "--paths",
+            "8",
+            "--graph",
+            "circle",
+            "--t-end",
+            "50",
+            "--quiet",
+            "--backend",
+            backend,
+        ]);
+        let (out, err) = text(&o);
+        assert!(o.status.success(), "{err}");
+        assert!(out.contains("paths: 8 of 8, 0 failed"), "{out}");
+        assert!(out.contains("ε = 0.01"), "{out}");
+        assert!(out.contains("deterministic system"), "{out}");
+        assert!(
+            out.contains(if backend == "cpu" {
+                "backend: cpu (f32"
+            } else {
+                "backend: cpu-reference (f64"
+            }),
+            "{out}"
+        );
+    }
+}
+
+#[test]
+fn out_dir_holds_summary_json_and_csvs_with_documented_columns() {
+    let dir = tmpdir("out");
+    let d = dir.display().to_string();
     let o = ensemble(&[
         "--paths",
-        "8",
+        "40",
         "--graph",
-        "circle",
+        "star",
         "--t-end",
-        "50",
-        "--quiet",
+        "100",
+        "--checkpoints",
+        "10",
+        "--eps",
+        "0.5,0.1",
         "--backend",
         "cpu",
+        "--quiet",
+        "--out",
+        &d,
+        "--save-paths",
     ]);
-    let (out, err) = text(&o);
+    let (_, err) = text(&o);
     assert!(o.status.success(), "{err}");
-    assert!(out.contains("8 paths, 0 failed"), "{out}");
-    assert!(out.contains("ε = 0.01"), "{out}");
-    assert!(out.contains("deterministic system"), "{out}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    for key in [
+        "schema",
+        "program",
+        "scenario",
+        "scenario_hash",
+        "backend",
+        "run",
+        "convergence",
+        "final_phi",
+        "collisions",
+        "deterministic",
+        "files",
+    ] {
+        assert!(json.get(key).is_some(), "summary.json lacks {key}");
+    }
+    assert_eq!(json["schema"], "formation-ensemble/summary/v1");
+    assert_eq!(json["run"]["paths_completed"], 40);
+    assert_eq!(json["run"]["partial"], false);
+    assert_eq!(json["scenario"]["graph"], "star");
+    for key in [
+        "eps",
+        "converged",
+        "probability",
+        "wilson95",
+        "ever_reached",
+        "first_hit_time",
+    ] {
+        assert!(
+            json["convergence"][0].get(key).is_some(),
+            "convergence lacks {key}"
+        );
+    }
+    for key in ["min", "q05", "q25", "q50", "q75", "q95", "max", "mean"] {
+        assert!(json["final_phi"][key].is_number(), "final_phi.{key}");
+    }
+    assert!(json["deterministic"]["runs"].as_array().unwrap().len() == 3);
+    let ts = std::fs::read_to_string(dir.join("timeseries.csv")).unwrap();
+    let mut lines = ts.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "t,paths,q05,q25,q50,q75,q95,mean,frac_below_0.5,frac_below_0.1"
+    );
+    assert_eq!(lines.count(), 11);
+    let paths = std::fs::read_to_string(dir.join("paths.csv")).unwrap();
+    let mut lines = paths.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "path,final_phi,hit_time_0.5,hit_time_0.1,min_edge_length,failed"
+    );
+    let rows: Vec<&str> = lines.collect();
+    assert_eq!(rows.len(), 40);
+    // paths.csv and summary.json tell the same story.
+    let converged = rows
+        .iter()
+        .filter(|r| r.split(',').nth(1).unwrap().parse::<f64>().unwrap() < 0.5)
+        .count();
+    assert_eq!(json["convergence"][0]["converged"], converged as u64);
+    // No temporary files are left behind.
+    assert!(std::fs::read_dir(&dir).unwrap().all(|e| !e
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .ends_with(".tmp")));
+}
+
+#[test]
+fn same_seed_same_summary_on_any_thread_count_and_batch_size() {
+    let mut seen = Vec::new();
+    for (threads, batch) in [("1", "3"), ("2", "4096"), ("2", "17")] {
+        let dir = tmpdir(&format!("det-{threads}-{batch}"));
+        let o = Command::new(env!("CARGO_BIN_EXE_ensemble"))
+            .args([
+                "--paths",
+                "50",
+                "--t-end",
+                "40",
+                "--init",
+                "gaussian:0.4",
+                "--backend",
+                "cpu",
+                "--quiet",
+                "--batch",
+                batch,
+                "--out",
+                &dir.display().to_string(),
+                "--save-paths",
+            ])
+            .env("RAYON_NUM_THREADS", threads)
+            .output()
+            .unwrap();
+        assert!(o.status.success());
+        let mut json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
+                .unwrap();
+        // Everything but the timing and the thread count in the description.
+        json["run"]["wall_s"] = 0.into();
+        json["run"]["path_steps_per_s"] = 0.into();
+        json["backend"]["description"] = "".into();
+        seen.push((
+            json,
+            std::fs::read_to_string(dir.join("timeseries.csv")).unwrap(),
+            std::fs::read_to_string(dir.join("paths.csv")).unwrap(),
+        ));
+    }
+    assert!(
+        seen.windows(2).all(|w| w[0] == w[1]),
+        "results depend on threads or batch size"
+    );
+}
+
+#[test]
+fn scenario_files_presets_and_dump_round_trip() {
+    let dir = tmpdir("scen");
+    // The shipped scenario files are the presets.
+    for name in ["paper-star", "paper-circle"] {
+        let file = format!("{}/scenarios/{name}.toml", env!("CARGO_MANIFEST_DIR"));
+        let a = ensemble(&["--scenario", &file, "--dump-scenario"]);
+        let b = ensemble(&["--preset", name, "--dump-scenario"]);
+        assert!(a.status.success() && b.status.success());
+        assert_eq!(a.stdout, b.stdout, "{file} differs from --preset {name}");
+    }
+    // A dumped scenario repeats the run exactly; the command line overrides the file.
+    let o = ensemble(&[
+        "--graph",
+        "tree",
+        "--agents",
+        "6",
+        "--targets",
+        "random:1.5",
+        "--init",
+        "box:2",
+        "--dim",
+        "3",
+        "--c2",
+        "0.01",
+        "--dump-scenario",
+    ]);
+    let toml_text = String::from_utf8(o.stdout).unwrap();
+    let file = dir.join("s.toml");
+    std::fs::write(&file, &toml_text).unwrap();
+    let again = ensemble(&["--scenario", &file.display().to_string(), "--dump-scenario"]);
+    assert_eq!(String::from_utf8(again.stdout).unwrap(), toml_text);
+    let over = ensemble(&[
+        "--scenario",
+        &file.display().to_string(),
+        "--c2",
+        "0.5",
+        "--dump-scenario",
+    ]);
+    assert!(String::from_utf8(over.stdout).unwrap().contains("c2 = 0.5"));
+    // A bad key names itself and its line.
+    std::fs::write(&file, "paths = 10\ncooling = 3\n").unwrap();
+    let o = ensemble(&["--scenario", &file.display().to_string()]);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("cooling") && err.contains("line 2"), "{err}");
 }
 
 #[test]
@@ -42,6 +243,7 @@ fn deterministic_run_reports_plateaus_and_near_collisions() {
     let (out, err) = text(&o);
     assert!(o.status.success(), "{err}");
     assert!(out.contains("rk4     settles at Φ ="), "{out}");
+    assert!(out.contains("dopri5  settles at Φ ="), "{out}");
     assert!(out.contains("came within"), "{out}");
     assert!(out.contains("depends on the integrator"), "{out}");
 }
@@ -101,6 +303,12 @@ fn bad_input_names_the_field_and_exits_2() {
             "--dim",
         ),
         (vec!["--eps".into(), "0.1,-2".into()], "--eps"),
+        (vec!["--batch".into(), "0".into()], "--batch"),
+        (vec!["--preset".into(), "paper-triangle".into()], "--preset"),
+        (
+            vec!["--scenario".into(), "/no/such/file.toml".into()],
+            "--scenario",
+        ),
     ];
     for (args, needle) in cases {
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
@@ -187,10 +395,7 @@ fn gpu_backend_runs_and_names_its_adapter() {
     let o = ensemble(&["--paths", "100", "--t-end", "20", "--backend", "gpu"]);
     let (out, err) = text(&o);
     assert!(o.status.success(), "{err}");
-    assert!(
-        err.contains("adapter:") && out.contains("backend gpu"),
-        "{out}{err}"
-    );
+    assert!(out.contains("backend: gpu: "), "{out}{err}");
     let o = ensemble(&[
         "--paths",
         "10",

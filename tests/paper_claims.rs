@@ -188,7 +188,7 @@ fn tree_runs_end_on_the_equilibrium_spheres() {
 
 fn paper(graph: Graph, cooling: Cooling) -> (System, Vec<f64>) {
     let t = Targets::build(&TargetSpec::Paper, 5, None, 0).unwrap();
-    let a0 = InitialCondition::build(&InitSpec::Paper, &t)
+    let a0 = InitialCondition::build(&InitSpec::Paper, &t, false)
         .unwrap()
         .sample(&t, 0, 0);
     (system(graph, t, cooling), a0)

@@ -30,8 +30,7 @@ pub const PAPER_INIT1: [[f64; 2]; 5] = [
 ];
 
 /// How the targets are chosen.
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase", tag = "kind")]
+#[derive(Clone, Debug, PartialEq)]
 pub enum TargetSpec {
     /// The paper's five targets (N = 5, n = 2).
     Paper,
@@ -53,8 +52,7 @@ pub enum TargetSpec {
 }
 
 /// How each path's initial condition is chosen.
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase", tag = "kind")]
+#[derive(Clone, Debug, PartialEq)]
 pub enum InitSpec {
     /// The paper's INIT1 (N = 5, n = 2), the same for every path.
     Paper,
@@ -72,10 +70,11 @@ pub enum InitSpec {
     File {
         /// The file.
         path: String,
-        /// Shift the positions onto the target centroid instead of refusing a mismatch.
-        recentre: bool,
     },
 }
+
+crate::serde_via_str!(TargetSpec);
+crate::serde_via_str!(InitSpec);
 
 fn parse_param(
     field: &str,
@@ -154,7 +153,6 @@ impl std::str::FromStr for InitSpec {
             }),
             "file" if tail.is_some_and(|t| !t.is_empty()) => Ok(InitSpec::File {
                 path: tail.unwrap_or_default().to_string(),
-                recentre: false,
             }),
             _ => Err(Error::invalid(
                 "--init",
@@ -171,7 +169,7 @@ impl std::fmt::Display for InitSpec {
             InitSpec::Paper => write!(f, "paper"),
             InitSpec::Gaussian { sigma } => write!(f, "gaussian:{sigma}"),
             InitSpec::Box { half } => write!(f, "box:{half}"),
-            InitSpec::File { path, .. } => write!(f, "file:{path}"),
+            InitSpec::File { path } => write!(f, "file:{path}"),
         }
     }
 }
@@ -183,7 +181,7 @@ pub fn read_positions(
     n_agents: Option<usize>,
     dim: Option<usize>,
 ) -> Result<Vec<Vec<f64>>> {
-    let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
         field: field.into(),
         path: path.to_path_buf(),
         source,
@@ -379,8 +377,9 @@ pub enum InitialCondition {
 }
 
 impl InitialCondition {
-    /// Resolves the spec against the targets (the file's centroid is checked here).
-    pub fn build(spec: &InitSpec, targets: &Targets) -> Result<Self> {
+    /// Resolves the spec against the targets. A file's centroid must be the targets'
+    /// unless `recentre` asks to shift it there.
+    pub fn build(spec: &InitSpec, targets: &Targets, recentre: bool) -> Result<Self> {
         let (n, d) = (targets.n_agents(), targets.dim);
         let tc = centroid(&targets.b, d);
         match spec {
@@ -398,10 +397,10 @@ impl InitialCondition {
             }
             InitSpec::Gaussian { sigma } => Ok(InitialCondition::Gaussian { sigma: *sigma }),
             InitSpec::Box { half } => Ok(InitialCondition::Box { half: *half }),
-            InitSpec::File { path, recentre } => {
+            InitSpec::File { path } => {
                 let rows = read_positions("--init", Path::new(path), Some(n), Some(d))?;
                 let mut a: Vec<f64> = rows.into_iter().flatten().collect();
-                check_or_recentre("--init", &mut a, d, &tc, *recentre)?;
+                check_or_recentre("--init", &mut a, d, &tc, recentre)?;
                 Ok(InitialCondition::Fixed(a))
             }
         }
@@ -481,7 +480,7 @@ mod tests {
     fn paper_preset_is_centred() {
         let t = Targets::build(&TargetSpec::Paper, 5, None, 0).unwrap();
         assert_eq!(centroid(&t.b, 2), vec![0.0, 0.0]);
-        let a = InitialCondition::build(&InitSpec::Paper, &t).unwrap();
+        let a = InitialCondition::build(&InitSpec::Paper, &t, false).unwrap();
         assert_eq!(
             a.sample(&t, 0, 0),
             vec![1.0, 2.0, -2.0, -1.0, 1.0, -1.0, 3.0, -2.0, -3.0, 2.0]

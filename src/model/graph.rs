@@ -32,8 +32,7 @@ pub struct Graph {
 }
 
 /// The graph families the command line can name.
-#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub enum GraphSpec {
     /// Agent 0 in the centre, edges (0, k).
     Star,
@@ -82,6 +81,8 @@ impl std::fmt::Display for GraphSpec {
         }
     }
 }
+
+crate::serde_via_str!(GraphSpec);
 
 impl GraphSpec {
     /// Builds the graph on `n_agents` vertices; `seed` drives the random tree.
@@ -244,7 +245,7 @@ impl Graph {
     /// Reads an edge list: one `i j` pair per line (0-based), `#` starts a comment, blank
     /// lines are skipped. The agent count is the largest index plus one.
     pub fn from_edge_list_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
             field: "--graph".into(),
             path: path.to_path_buf(),
             source,

@@ -12,6 +12,30 @@ pub use schedule::{Cooling, Schedule};
 
 use crate::error::{Error, Result};
 
+/// Serializes a type through its `Display` and deserializes it through its `FromStr`, so
+/// that scenario files hold the same strings as the command line (`graph = "circle"`).
+#[macro_export]
+macro_rules! serde_via_str {
+    ($t:ty) => {
+        impl serde::Serialize for $t {
+            fn serialize<S: serde::Serializer>(
+                &self,
+                s: S,
+            ) -> std::result::Result<S::Ok, S::Error> {
+                s.collect_str(self)
+            }
+        }
+        impl<'de> serde::Deserialize<'de> for $t {
+            fn deserialize<D: serde::Deserializer<'de>>(
+                d: D,
+            ) -> std::result::Result<Self, D::Error> {
+                let s = <String as serde::Deserialize>::deserialize(d)?;
+                s.parse().map_err(serde::de::Error::custom)
+            }
+        }
+    };
+}
+
 /// A graph with its targets and cooling schedule: everything the equations need.
 #[derive(Clone, Debug)]
 pub struct System {

@@ -1,0 +1,574 @@
+//! What a run leaves behind: the summary (printed, and `summary.json` with the schema of
+//! `docs/summary-schema.md`), `timeseries.csv`, and with `--save-paths` `paths.csv`. Every
+//! file is written to a temporary name in the same directory and renamed into place, so
+//! an interrupted run never leaves a half-written file that looks whole.
+
+use crate::cpu::reference::PathRecord;
+use crate::error::{Error, Result};
+use crate::gpu::engine::BatchResult;
+use crate::gpu::types::NEVER;
+use crate::runner::{Engine, RunOutput};
+use crate::scenario::{Resolved, Scenario};
+use crate::stats::Accumulator;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// The schema tag of `summary.json`.
+pub const SUMMARY_SCHEMA: &str = "formation-ensemble/summary/v1";
+
+/// The program that wrote a file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Program {
+    /// `formation-ensemble`.
+    pub name: String,
+    /// The crate version.
+    pub version: String,
+}
+
+/// The backend that ran.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BackendInfo {
+    /// `gpu`, `cpu` or `reference`.
+    pub kind: String,
+    /// A readable description (adapter, threads, precision).
+    pub description: String,
+    /// The GPU adapter, if any.
+    pub adapter: Option<String>,
+    /// `f32` or `f64`.
+    pub precision: String,
+}
+
+/// Counts, times and rates of a run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunInfo {
+    /// Paths asked for.
+    pub paths_requested: u64,
+    /// Paths that finished (equal to the request unless `partial`).
+    pub paths_completed: u64,
+    /// True when the run was interrupted; the numbers cover the completed paths only.
+    pub partial: bool,
+    /// Paths with non-finite values (counted, never averaged).
+    pub failed: u64,
+    /// Steps per path.
+    pub steps: u32,
+    /// Step length.
+    pub dt: f64,
+    /// Horizon T = steps·dt.
+    pub t_end: f64,
+    /// The seed.
+    pub seed: u64,
+    /// Wall time, seconds.
+    pub wall_s: f64,
+    /// Completed path-steps per second.
+    pub path_steps_per_s: f64,
+}
+
+/// 10/50/90% quantiles of a first-hitting time.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct HitQuantiles {
+    /// 10%.
+    pub q10: f64,
+    /// Median.
+    pub q50: f64,
+    /// 90%.
+    pub q90: f64,
+}
+
+/// The convergence numbers of one ε.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ConvergenceInfo {
+    /// The threshold.
+    pub eps: f64,
+    /// Paths with Φ(T) < ε.
+    pub converged: u64,
+    /// converged / paths_completed.
+    pub probability: f64,
+    /// 95% Wilson score interval of the probability.
+    pub wilson95: [f64; 2],
+    /// Paths that were below ε at some checkpointed step (not necessarily at T).
+    pub ever_reached: u64,
+    /// Quantiles of the first time Φ < ε over the paths that got there (null when none).
+    pub first_hit_time: Option<HitQuantiles>,
+}
+
+/// Quantiles of Φ(T).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PhiQuantiles {
+    /// Smallest.
+    pub min: f64,
+    /// 5%.
+    pub q05: f64,
+    /// 25%.
+    pub q25: f64,
+    /// Median.
+    pub q50: f64,
+    /// 75%.
+    pub q75: f64,
+    /// 95%.
+    pub q95: f64,
+    /// Largest.
+    pub max: f64,
+    /// Mean.
+    pub mean: f64,
+}
+
+/// Near-collisions over the ensemble.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CollisionInfo {
+    /// An edge shorter than this is a near-collision.
+    pub threshold: f64,
+    /// Paths whose minimum edge length fell below it.
+    pub near_collision_paths: u64,
+    /// Their fraction of the completed paths that did not fail.
+    pub fraction: f64,
+    /// min, 5/50/95%, max of each path's minimum edge length.
+    pub min_edge_length: [f64; 5],
+}
+
+/// One near-collision of a deterministic run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NearCollisionInfo {
+    /// Edge index.
+    pub edge: usize,
+    /// Its agents (0-based).
+    pub agents: [u32; 2],
+    /// When it was shortest.
+    pub time: f64,
+    /// Its shortest length.
+    pub length: f64,
+}
+
+/// One deterministic (noise-free) run from the common a(0).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DeterministicRun {
+    /// `euler`, `rk4` or `dopri5`.
+    pub integrator: String,
+    /// Where Φ settled.
+    pub final_phi: f64,
+    /// Shortest edge seen.
+    pub min_edge_length: f64,
+    /// Number of near-collisions.
+    pub near_collision_count: usize,
+    /// The first near-collisions (at most 20).
+    pub near_collisions: Vec<NearCollisionInfo>,
+    /// The run produced non-finite values.
+    pub failed: bool,
+}
+
+/// The deterministic baseline, present when every path starts from the same a(0).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Baseline {
+    /// The runs, one per integrator.
+    pub runs: Vec<DeterministicRun>,
+    /// True when a run passed a near-collision: then the plateau depends on the
+    /// integrator and none of the values is "the" answer.
+    pub integrator_dependent: bool,
+    /// A sentence saying so.
+    pub note: String,
+}
+
+/// The output files of the run, relative to the output directory.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Files {
+    /// Φ quantiles per checkpoint.
+    pub timeseries: Option<String>,
+    /// Per-path results.
+    pub paths: Option<String>,
+}
+
+/// `summary.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// [`SUMMARY_SCHEMA`].
+    pub schema: String,
+    /// Who wrote it.
+    pub program: Program,
+    /// The fully resolved scenario.
+    pub scenario: Scenario,
+    /// FNV-1a hash of the scenario's TOML.
+    pub scenario_hash: String,
+    /// The backend.
+    pub backend: BackendInfo,
+    /// Counts and times.
+    pub run: RunInfo,
+    /// One entry per ε.
+    pub convergence: Vec<ConvergenceInfo>,
+    /// Φ(T) of the paths that did not fail.
+    pub final_phi: PhiQuantiles,
+    /// Near-collisions.
+    pub collisions: CollisionInfo,
+    /// The deterministic baseline (null unless a(0) is the same for every path).
+    pub deterministic: Option<Baseline>,
+    /// The files written.
+    pub files: Files,
+}
+
+/// The deterministic baseline from the three integrators' records.
+pub fn baseline(runs: &[(&'static str, PathRecord)]) -> Baseline {
+    let integrator_dependent = runs.iter().any(|(_, r)| r.near_collision_count > 0);
+    Baseline {
+        runs: runs
+            .iter()
+            .map(|(name, r)| DeterministicRun {
+                integrator: name.to_string(),
+                final_phi: r.final_phi,
+                min_edge_length: r.min_edge_length,
+                near_collision_count: r.near_collision_count,
+                near_collisions: r
+                    .near_collisions
+                    .iter()
+                    .take(20)
+                    .map(|c| NearCollisionInfo {
+                        edge: c.edge,
+                        agents: [c.agents.0, c.agents.1],
+                        time: c.time,
+                        length: c.length,
+                    })
+                    .collect(),
+                failed: r.failed,
+            })
+            .collect(),
+        integrator_dependent,
+        note: if integrator_dependent {
+            "the deterministic runs passed near-collisions, where the vector field is discontinuous and the continuation is not unique: the plateau depends on the integrator".into()
+        } else {
+            "no near-collision: the integrators agree on the equilibrium reached".into()
+        },
+    }
+}
+
+/// Builds the summary of a run.
+pub fn summarize(
+    res: &Resolved,
+    engine: &Engine,
+    out: &RunOutput,
+    baseline: Option<Baseline>,
+    files: Files,
+) -> Summary {
+    let acc = &out.acc;
+    let precision = match engine {
+        Engine::Cpu(crate::cpu::backend::Precision::F64) | Engine::Reference => "f64",
+        _ => "f32",
+    };
+    let q = acc.final_quantiles();
+    let mq = acc.min_edge_quantiles();
+    let ok = acc.ok();
+    Summary {
+        schema: SUMMARY_SCHEMA.into(),
+        program: Program {
+            name: env!("CARGO_PKG_NAME").into(),
+            version: env!("CARGO_PKG_VERSION").into(),
+        },
+        scenario: res.scenario.clone(),
+        scenario_hash: res.scenario.hash_hex(),
+        backend: BackendInfo {
+            kind: engine.kind().into(),
+            description: engine.describe(),
+            adapter: engine.adapter(),
+            precision: precision.into(),
+        },
+        run: RunInfo {
+            paths_requested: res.scenario.paths,
+            paths_completed: out.paths_done,
+            partial: out.partial,
+            failed: acc.failed,
+            steps: res.grid.steps,
+            dt: res.grid.dt,
+            t_end: res.grid.t_end(),
+            seed: res.scenario.seed,
+            wall_s: out.wall_s,
+            path_steps_per_s: out.paths_done as f64 * res.grid.steps as f64 / out.wall_s.max(1e-9),
+        },
+        convergence: (0..acc.eps.len())
+            .map(|k| {
+                let (c, p, ci) = acc.convergence(k);
+                ConvergenceInfo {
+                    eps: acc.eps[k],
+                    converged: c,
+                    probability: p,
+                    wilson95: [ci.0, ci.1],
+                    ever_reached: acc.hits[k].total(),
+                    first_hit_time: acc.hit_time_quantiles(k).map(|[a, b, c]| HitQuantiles {
+                        q10: a,
+                        q50: b,
+                        q90: c,
+                    }),
+                }
+            })
+            .collect(),
+        final_phi: PhiQuantiles {
+            min: q[0],
+            q05: q[1],
+            q25: q[2],
+            q50: q[3],
+            q75: q[4],
+            q95: q[5],
+            max: q[6],
+            mean: if ok > 0 {
+                acc.final_sum.value() / ok as f64
+            } else {
+                f64::NAN
+            },
+        },
+        collisions: CollisionInfo {
+            threshold: acc.collision_threshold,
+            near_collision_paths: acc.near_collision_paths,
+            fraction: acc.near_collision_paths as f64 / ok.max(1) as f64,
+            min_edge_length: [acc.min_edge_min, mq[0], mq[1], mq[2], acc.min_edge_max],
+        },
+        deterministic: baseline,
+        files,
+    }
+}
+
+/// The summary as the text printed at the end of a run.
+pub fn summary_text(s: &Summary) -> String {
+    let mut t = String::new();
+    let sc = &s.scenario;
+    let r = &s.run;
+    t += &format!(
+        "scenario: graph {} (N = {}), n = {}, targets {}, init {}, schedule {} (c1 = {}, c2 = {}), T = {}, dt = {}, seed {}\n",
+        sc.graph,
+        sc.agents.unwrap_or(0),
+        sc.dim.unwrap_or(0),
+        sc.targets,
+        sc.init,
+        sc.schedule,
+        sc.c1,
+        sc.c2,
+        r.t_end,
+        r.dt,
+        r.seed
+    );
+    t += &format!("backend: {}\n", s.backend.description);
+    t +=
+        &format!(
+        "paths: {} of {}{}, {} failed; {} steps each; wall {:.2} s ({:.3e} path-steps/s); {} {}\n",
+        r.paths_completed,
+        r.paths_requested,
+        if r.partial { " (PARTIAL: interrupted)" } else { "" },
+        r.failed,
+        r.steps,
+        r.wall_s,
+        r.path_steps_per_s,
+        s.program.name,
+        s.program.version
+    );
+    t += "convergence, Φ(T) < ε:\n";
+    for c in &s.convergence {
+        let hits = match &c.first_hit_time {
+            Some(h) => format!(
+                "first Φ < ε at t = {:.1} / {:.1} / {:.1} (10/50/90%, {} paths got there)",
+                h.q10, h.q50, h.q90, c.ever_reached
+            ),
+            None => "never below ε".into(),
+        };
+        t += &format!(
+            "  ε = {:<8} {:>8} paths, p = {:.4} (95% CI {:.4}–{:.4}); {}\n",
+            c.eps, c.converged, c.probability, c.wilson95[0], c.wilson95[1], hits
+        );
+    }
+    let f = &s.final_phi;
+    t += &format!(
+        "final Φ: min {:.3e}, 5% {:.3e}, 25% {:.3e}, median {:.3e}, 75% {:.3e}, 95% {:.3e}, max {:.3e}, mean {:.3e}\n",
+        f.min, f.q05, f.q25, f.q50, f.q75, f.q95, f.max, f.mean
+    );
+    let c = &s.collisions;
+    t += &format!(
+        "near-collisions (an edge shorter than {}): {} paths ({:.1}%); minimum edge length 5/50/95%: {:.2e} / {:.2e} / {:.2e}\n",
+        c.threshold,
+        c.near_collision_paths,
+        100.0 * c.fraction,
+        c.min_edge_length[1],
+        c.min_edge_length[2],
+        c.min_edge_length[3]
+    );
+    if let Some(b) = &s.deterministic {
+        t += "deterministic system (no noise) from the same a(0) — the baseline annealing must beat:\n";
+        for d in &b.runs {
+            t += &format!(
+                "  {:<7} settles at Φ = {:.6} (min edge length {:.2e}, {} near-collision(s){})\n",
+                d.integrator,
+                d.final_phi,
+                d.min_edge_length,
+                d.near_collision_count,
+                if d.failed { ", FAILED" } else { "" }
+            );
+            for n in d.near_collisions.iter().take(6) {
+                t += &format!(
+                    "          edge {} = ({}, {}) came within {:.2e} at t = {:.3}\n",
+                    n.edge, n.agents[0], n.agents[1], n.length, n.time
+                );
+            }
+        }
+        t += &format!("  note: {}\n", b.note);
+    }
+    t
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file beside it, synced, then renamed.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = temp_name(path);
+    let io = |source| Error::Io {
+        field: "--out".into(),
+        path: path.to_path_buf(),
+        source,
+    };
+    {
+        let mut f = std::fs::File::create(&tmp).map_err(io)?;
+        f.write_all(bytes).map_err(io)?;
+        f.sync_all().map_err(io)?;
+    }
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+fn temp_name(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
+}
+
+/// Column-friendly name of a threshold, e.g. `0.01` → `0.01`.
+fn eps_name(e: f64) -> String {
+    format!("{e}")
+}
+
+/// `timeseries.csv`: per checkpoint the time, the paths counted, Φ quantiles, the mean,
+/// and the fraction below each ε.
+pub fn timeseries_csv(res: &Resolved, acc: &Accumulator) -> String {
+    let mut t = String::from("t,paths,q05,q25,q50,q75,q95,mean");
+    for &e in &acc.eps {
+        t += &format!(",frac_below_{}", eps_name(e));
+    }
+    t.push('\n');
+    for (k, (cp, time)) in acc
+        .checkpoints
+        .iter()
+        .zip(res.grid.checkpoint_times())
+        .enumerate()
+    {
+        let _ = k;
+        let n = cp.phi.total();
+        let q = |p: f64| cp.phi.quantile(p, cp.min, cp.max);
+        let mean = if n > 0 {
+            cp.sum.value() / n as f64
+        } else {
+            f64::NAN
+        };
+        t += &format!(
+            "{time},{n},{},{},{},{},{},{}",
+            num(q(0.05)),
+            num(q(0.25)),
+            num(q(0.5)),
+            num(q(0.75)),
+            num(q(0.95)),
+            num(mean)
+        );
+        for &b in &cp.below {
+            t += &format!(",{}", num(b as f64 / n.max(1) as f64));
+        }
+        t.push('\n');
+    }
+    t
+}
+
+/// A number for CSV: empty for NaN (read as missing by pandas, polars and R).
+fn num(x: f64) -> String {
+    if x.is_finite() {
+        format!("{x:e}")
+    } else {
+        String::new()
+    }
+}
+
+/// `paths.csv`, written as the batches arrive and renamed into place at the end.
+pub struct PathsCsv {
+    tmp: PathBuf,
+    path: PathBuf,
+    w: std::io::BufWriter<std::fs::File>,
+}
+
+impl PathsCsv {
+    /// Starts the file with its header.
+    pub fn create(path: &Path, eps: &[f64]) -> Result<Self> {
+        let tmp = temp_name(path);
+        let io = |source| Error::Io {
+            field: "--save-paths".into(),
+            path: path.to_path_buf(),
+            source,
+        };
+        let mut w = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(io)?);
+        let mut h = String::from("path,final_phi");
+        for &e in eps {
+            h += &format!(",hit_time_{}", eps_name(e));
+        }
+        h += ",min_edge_length,failed\n";
+        w.write_all(h.as_bytes()).map_err(io)?;
+        Ok(PathsCsv {
+            tmp,
+            path: path.to_path_buf(),
+            w,
+        })
+    }
+
+    /// Appends a batch.
+    pub fn write_batch(&mut self, res: &Resolved, b: &BatchResult) -> Result<()> {
+        let mut t = String::new();
+        for k in 0..b.n_paths as usize {
+            let st = &b.stats[k];
+            let failed = st.failed != 0 || !b.final_phi[k].is_finite();
+            t += &format!(
+                "{},{}",
+                b.path_offset as u64 + k as u64,
+                if failed {
+                    String::new()
+                } else {
+                    format!("{:e}", b.final_phi[k])
+                }
+            );
+            for e in 0..res.record.eps.len() {
+                let h = st.hit_step[e];
+                t += &if h == NEVER || failed {
+                    ",".to_string()
+                } else {
+                    format!(",{}", h as f64 * res.grid.dt)
+                };
+            }
+            t += &format!(",{:e},{}\n", st.min_edge, failed as u8);
+        }
+        self.w.write_all(t.as_bytes()).map_err(|source| Error::Io {
+            field: "--save-paths".into(),
+            path: self.path.clone(),
+            source,
+        })
+    }
+
+    /// Flushes and renames the file into place.
+    pub fn finish(self) -> Result<()> {
+        let io = |source| Error::Io {
+            field: "--save-paths".into(),
+            path: self.path.clone(),
+            source,
+        };
+        let f = self.w.into_inner().map_err(|e| io(e.into_error()))?;
+        f.sync_all().map_err(io)?;
+        std::fs::rename(&self.tmp, &self.path).map_err(io)
+    }
+
+    /// Bytes one path takes in the file, roughly, for disk estimates.
+    pub fn bytes_per_path(n_eps: usize) -> u64 {
+        32 + 14 * n_eps as u64 + 16
+    }
+}
+
+/// Free bytes on the filesystem holding `dir` (None when unknown).
+pub fn free_bytes(dir: &Path) -> Option<u64> {
+    let c = std::ffi::CString::new(dir.as_os_str().as_encoded_bytes()).ok()?;
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: c is a valid NUL-terminated path and st a properly sized out-parameter.
+    let rc = unsafe { libc::statvfs(c.as_ptr(), &mut st) };
+    (rc == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
+}

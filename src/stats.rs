@@ -1,0 +1,523 @@
+//! Ensemble statistics reduced as the run goes: fixed-bin histograms and exact integer
+//! sums, so that memory does not grow with the number of paths and two partial
+//! accumulations merge into exactly what one accumulation of all paths gives, in any
+//! order (the bins depend only on the scenario, never on the data).
+
+use crate::ensemble::{wilson_interval, Z95};
+use serde::{Deserialize, Serialize};
+
+/// Log-spaced bins: `per_decade` bins per factor of 10 from `10^lo_exp` to `10^hi_exp`,
+/// plus an underflow bin (values below, zero included) and an overflow bin.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LogHistogram {
+    /// Exponent of the lowest edge (default: −16).
+    pub lo_exp: i32,
+    /// Exponent of the highest edge (default: 8).
+    pub hi_exp: i32,
+    /// Bins per decade (default: 100, i.e. 2.3% wide).
+    pub per_decade: u32,
+    /// Counts of the regular bins.
+    pub counts: Vec<u64>,
+    /// Values below `10^lo_exp` (and zeros).
+    pub underflow: u64,
+    /// Values at or above `10^hi_exp`.
+    pub overflow: u64,
+}
+
+impl Default for LogHistogram {
+    fn default() -> Self {
+        LogHistogram::new(-16, 8, 100)
+    }
+}
+
+impl LogHistogram {
+    /// Empty bins.
+    pub fn new(lo_exp: i32, hi_exp: i32, per_decade: u32) -> Self {
+        LogHistogram {
+            lo_exp,
+            hi_exp,
+            per_decade,
+            counts: vec![0; ((hi_exp - lo_exp) as u32 * per_decade) as usize],
+            underflow: 0,
+            overflow: 0,
+        }
+    }
+
+    /// Lower edge of bin `k`.
+    pub fn edge(&self, k: usize) -> f64 {
+        10f64.powf(self.lo_exp as f64 + k as f64 / self.per_decade as f64)
+    }
+
+    /// Adds a finite, non-negative value.
+    pub fn add(&mut self, x: f64) {
+        // NaN and values below the lowest edge (zero included) underflow.
+        if x.is_nan() || x < 10f64.powi(self.lo_exp) {
+            self.underflow += 1;
+            return;
+        }
+        let pos = (x.log10() - self.lo_exp as f64) * self.per_decade as f64;
+        let k = pos.floor() as usize;
+        if k >= self.counts.len() {
+            self.overflow += 1;
+        } else {
+            // log10 may round across an edge; the edges themselves decide.
+            let k = if x < self.edge(k) {
+                k.saturating_sub(1)
+            } else if k + 1 < self.counts.len() && x >= self.edge(k + 1) {
+                k + 1
+            } else {
+                k
+            };
+            self.counts[k] += 1;
+        }
+    }
+
+    /// Total count.
+    pub fn total(&self) -> u64 {
+        self.underflow + self.overflow + self.counts.iter().sum::<u64>()
+    }
+
+    /// Adds another histogram with the same bins.
+    pub fn merge(&mut self, other: &LogHistogram) {
+        assert_eq!(
+            (self.lo_exp, self.hi_exp, self.per_decade),
+            (other.lo_exp, other.hi_exp, other.per_decade),
+            "histogram bins differ"
+        );
+        self.underflow += other.underflow;
+        self.overflow += other.overflow;
+        for (a, b) in self.counts.iter_mut().zip(&other.counts) {
+            *a += b;
+        }
+    }
+
+    /// The `q`-quantile, interpolated geometrically inside its bin; the underflow bin
+    /// reports its upper edge and the overflow bin its lower edge (clamped by `min`/`max`).
+    pub fn quantile(&self, q: f64, min: f64, max: f64) -> f64 {
+        let n = self.total();
+        if n == 0 {
+            return f64::NAN;
+        }
+        // Rank in [0, n): the same convention as linear interpolation of order statistics.
+        let target = q.clamp(0.0, 1.0) * (n - 1) as f64;
+        let mut below = self.underflow as f64;
+        if target < below {
+            return 10f64.powi(self.lo_exp).min(max).max(min);
+        }
+        for (k, &c) in self.counts.iter().enumerate() {
+            if c == 0 {
+                continue;
+            }
+            if target < below + c as f64 {
+                let frac = (target - below + 0.5) / c as f64;
+                let lo = self.edge(k).max(min);
+                let hi = self.edge(k + 1).min(max);
+                return if hi > lo {
+                    lo * (hi / lo).powf(frac.clamp(0.0, 1.0))
+                } else {
+                    lo
+                };
+            }
+            below += c as f64;
+        }
+        10f64.powi(self.hi_exp).max(min).min(max)
+    }
+}
+
+/// Equal bins over an integer range `[0, hi]` of steps.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StepHistogram {
+    /// Steps per bin.
+    pub width: u64,
+    /// Counts.
+    pub counts: Vec<u64>,
+}
+
+impl StepHistogram {
+    /// At most `max_bins` bins covering steps `0 ..= hi`.
+    pub fn new(hi: u64, max_bins: u64) -> Self {
+        let width = (hi + 1).div_ceil(max_bins.max(1)).max(1);
+        StepHistogram {
+            width,
+            counts: vec![0; (hi + 1).div_ceil(width) as usize],
+        }
+    }
+
+    /// Adds a step.
+    pub fn add(&mut self, step: u64) {
+        let k = ((step / self.width) as usize).min(self.counts.len() - 1);
+        self.counts[k] += 1;
+    }
+
+    /// Total count.
+    pub fn total(&self) -> u64 {
+        self.counts.iter().sum()
+    }
+
+    /// Adds another histogram with the same bins.
+    pub fn merge(&mut self, other: &StepHistogram) {
+        assert_eq!(
+            (self.width, self.counts.len()),
+            (other.width, other.counts.len()),
+            "histogram bins differ"
+        );
+        for (a, b) in self.counts.iter_mut().zip(&other.counts) {
+            *a += b;
+        }
+    }
+
+    /// The `q`-quantile in steps, interpolated linearly inside its bin (exact when a bin
+    /// is one step wide).
+    pub fn quantile(&self, q: f64) -> f64 {
+        let n = self.total();
+        if n == 0 {
+            return f64::NAN;
+        }
+        let target = q.clamp(0.0, 1.0) * (n - 1) as f64;
+        let mut below = 0f64;
+        for (k, &c) in self.counts.iter().enumerate() {
+            if c > 0 && target < below + c as f64 {
+                if self.width == 1 {
+                    return k as f64;
+                }
+                let frac = (target - below + 0.5) / c as f64;
+                return (k as f64 + frac) * self.width as f64;
+            }
+            below += c as f64;
+        }
+        ((self.counts.len() - 1) as u64 * self.width) as f64
+    }
+}
+
+/// A sum of non-negative reals in fixed point (2^-32 units), exact and order-independent.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FixedSum(#[serde(with = "i128_string")] pub i128);
+
+impl FixedSum {
+    const SCALE: f64 = 4_294_967_296.0;
+
+    /// Adds a finite value (rounded to 2^-32).
+    pub fn add(&mut self, x: f64) {
+        self.0 += (x * Self::SCALE).round() as i128;
+    }
+
+    /// The sum as a real.
+    pub fn value(&self) -> f64 {
+        self.0 as f64 / Self::SCALE
+    }
+}
+
+mod i128_string {
+    use serde::{Deserialize, Deserializer, Serializer};
+    pub fn serialize<S: Serializer>(v: &i128, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&v.to_string())
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<i128, D::Error> {
+        String::deserialize(d)?
+            .parse()
+            .map_err(serde::de::Error::custom)
+    }
+}
+
+/// The statistics of one checkpoint time.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointStats {
+    /// Φ over the paths alive at this checkpoint.
+    pub phi: LogHistogram,
+    /// Σ Φ over those paths.
+    pub sum: FixedSum,
+    /// Per ε: paths with Φ < ε here.
+    pub below: Vec<u64>,
+    /// Smallest and largest Φ here.
+    pub min: f64,
+    /// See `min`.
+    pub max: f64,
+}
+
+/// Everything the summary reports, reduced path by path.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Accumulator {
+    /// Thresholds ε.
+    pub eps: Vec<f64>,
+    /// Edge length of a near-collision.
+    pub collision_threshold: f64,
+    /// Step length, to turn steps into times.
+    pub dt: f64,
+    /// Paths seen.
+    pub paths: u64,
+    /// Paths that failed (non-finite values): counted, never averaged.
+    pub failed: u64,
+    /// Per checkpoint.
+    pub checkpoints: Vec<CheckpointStats>,
+    /// Φ(T) of the paths that did not fail.
+    pub final_phi: LogHistogram,
+    /// Σ Φ(T).
+    pub final_sum: FixedSum,
+    /// Smallest Φ(T).
+    pub final_min: f64,
+    /// Largest Φ(T).
+    pub final_max: f64,
+    /// Per ε: paths with Φ(T) < ε.
+    pub converged: Vec<u64>,
+    /// Per ε: first hitting steps of the paths that ever got below ε.
+    pub hits: Vec<StepHistogram>,
+    /// Each path's minimum edge length.
+    pub min_edge: LogHistogram,
+    /// Smallest minimum edge length.
+    pub min_edge_min: f64,
+    /// Largest minimum edge length.
+    pub min_edge_max: f64,
+    /// Paths whose minimum edge length fell below the collision threshold.
+    pub near_collision_paths: u64,
+}
+
+/// One path's numbers, as any backend reports them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PathRow<'a> {
+    /// Φ at each checkpoint (only those reached when the path failed).
+    pub phi: &'a [f32],
+    /// Φ(T).
+    pub final_phi: f64,
+    /// Per ε: first step with Φ < ε.
+    pub hit_step: &'a [Option<u64>],
+    /// Minimum edge length.
+    pub min_edge: f64,
+    /// Non-finite values appeared.
+    pub failed: bool,
+    /// Last step completed.
+    pub final_step: u64,
+}
+
+impl Accumulator {
+    /// An empty accumulator for `n_checkpoints` checkpoints of every `checkpoint_every`
+    /// steps, `steps` in all.
+    pub fn new(
+        eps: &[f64],
+        collision_threshold: f64,
+        dt: f64,
+        steps: u64,
+        n_checkpoints: usize,
+    ) -> Self {
+        let cp = CheckpointStats {
+            phi: LogHistogram::default(),
+            sum: FixedSum::default(),
+            below: vec![0; eps.len()],
+            min: f64::INFINITY,
+            max: f64::NEG_INFINITY,
+        };
+        Accumulator {
+            eps: eps.to_vec(),
+            collision_threshold,
+            dt,
+            paths: 0,
+            failed: 0,
+            checkpoints: vec![cp; n_checkpoints],
+            final_phi: LogHistogram::default(),
+            final_sum: FixedSum::default(),
+            final_min: f64::INFINITY,
+            final_max: f64::NEG_INFINITY,
+            converged: vec![0; eps.len()],
+            hits: vec![StepHistogram::new(steps, 10_000); eps.len()],
+            min_edge: LogHistogram::new(-12, 4, 100),
+            min_edge_min: f64::INFINITY,
+            min_edge_max: f64::NEG_INFINITY,
+            near_collision_paths: 0,
+        }
+    }
+
+    /// Adds one path. A failed path is only counted; checkpoints it reached before failing
+    /// still count at those times.
+    pub fn add(&mut self, row: &PathRow<'_>, checkpoint_every: u64) {
+        self.paths += 1;
+        for (k, cp) in self.checkpoints.iter_mut().enumerate() {
+            // A failed path's checkpoints from its failing step on were never written.
+            if row.failed && (k as u64) * checkpoint_every >= row.final_step {
+                break;
+            }
+            let phi = row.phi[k] as f64;
+            if !phi.is_finite() {
+                continue;
+            }
+            cp.phi.add(phi);
+            cp.sum.add(phi);
+            cp.min = cp.min.min(phi);
+            cp.max = cp.max.max(phi);
+            for (b, &e) in cp.below.iter_mut().zip(&self.eps) {
+                *b += (phi < e) as u64;
+            }
+        }
+        if row.failed || !row.final_phi.is_finite() {
+            self.failed += 1;
+            return;
+        }
+        self.final_phi.add(row.final_phi);
+        self.final_sum.add(row.final_phi);
+        self.final_min = self.final_min.min(row.final_phi);
+        self.final_max = self.final_max.max(row.final_phi);
+        for (k, &e) in self.eps.iter().enumerate() {
+            self.converged[k] += (row.final_phi < e) as u64;
+            if let Some(s) = row.hit_step[k] {
+                self.hits[k].add(s);
+            }
+        }
+        self.min_edge.add(row.min_edge);
+        self.min_edge_min = self.min_edge_min.min(row.min_edge);
+        self.min_edge_max = self.min_edge_max.max(row.min_edge);
+        self.near_collision_paths += (row.min_edge < self.collision_threshold) as u64;
+    }
+
+    /// Adds another accumulator of the same scenario.
+    pub fn merge(&mut self, o: &Accumulator) {
+        assert_eq!(self.eps, o.eps, "thresholds differ");
+        assert_eq!(
+            self.checkpoints.len(),
+            o.checkpoints.len(),
+            "checkpoints differ"
+        );
+        self.paths += o.paths;
+        self.failed += o.failed;
+        for (a, b) in self.checkpoints.iter_mut().zip(&o.checkpoints) {
+            a.phi.merge(&b.phi);
+            a.sum.0 += b.sum.0;
+            a.min = a.min.min(b.min);
+            a.max = a.max.max(b.max);
+            for (x, y) in a.below.iter_mut().zip(&b.below) {
+                *x += y;
+            }
+        }
+        self.final_phi.merge(&o.final_phi);
+        self.final_sum.0 += o.final_sum.0;
+        self.final_min = self.final_min.min(o.final_min);
+        self.final_max = self.final_max.max(o.final_max);
+        for k in 0..self.eps.len() {
+            self.converged[k] += o.converged[k];
+            self.hits[k].merge(&o.hits[k]);
+        }
+        self.min_edge.merge(&o.min_edge);
+        self.min_edge_min = self.min_edge_min.min(o.min_edge_min);
+        self.min_edge_max = self.min_edge_max.max(o.min_edge_max);
+        self.near_collision_paths += o.near_collision_paths;
+    }
+
+    /// Paths that did not fail.
+    pub fn ok(&self) -> u64 {
+        self.paths - self.failed
+    }
+
+    /// The convergence numbers of threshold `k`: (converged, probability, Wilson 95%).
+    pub fn convergence(&self, k: usize) -> (u64, f64, (f64, f64)) {
+        let c = self.converged[k];
+        (
+            c,
+            c as f64 / self.paths.max(1) as f64,
+            wilson_interval(c, self.paths, Z95),
+        )
+    }
+
+    /// The 10/50/90% quantiles of the first time Φ < ε_k, or `None` when no path got there.
+    pub fn hit_time_quantiles(&self, k: usize) -> Option<[f64; 3]> {
+        let h = &self.hits[k];
+        (h.total() > 0).then(|| [0.1, 0.5, 0.9].map(|q| h.quantile(q) * self.dt))
+    }
+
+    /// min, 5/25/50/75/95%, max of Φ(T).
+    pub fn final_quantiles(&self) -> [f64; 7] {
+        let (lo, hi) = (self.final_min, self.final_max);
+        if self.ok() == 0 {
+            return [f64::NAN; 7];
+        }
+        [
+            lo,
+            self.final_phi.quantile(0.05, lo, hi),
+            self.final_phi.quantile(0.25, lo, hi),
+            self.final_phi.quantile(0.5, lo, hi),
+            self.final_phi.quantile(0.75, lo, hi),
+            self.final_phi.quantile(0.95, lo, hi),
+            hi,
+        ]
+    }
+
+    /// 5/50/95% of the paths' minimum edge lengths.
+    pub fn min_edge_quantiles(&self) -> [f64; 3] {
+        [0.05, 0.5, 0.95].map(|q| {
+            self.min_edge
+                .quantile(q, self.min_edge_min, self.min_edge_max)
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn log_histogram_quantiles_are_within_a_bin() {
+        let mut h = LogHistogram::default();
+        let xs: Vec<f64> = (1..=10_000).map(|k| 1e-6 * (k as f64).powf(1.7)).collect();
+        for &x in &xs {
+            h.add(x);
+        }
+        for q in [0.05, 0.25, 0.5, 0.75, 0.95] {
+            let exact = crate::ensemble::quantile_sorted(&xs, q);
+            let approx = h.quantile(q, xs[0], xs[xs.len() - 1]);
+            assert!(
+                (approx / exact - 1.0).abs() < 0.012,
+                "q {q}: {approx} vs {exact}"
+            );
+        }
+        h.add(0.0);
+        h.add(1e12);
+        assert_eq!((h.underflow, h.overflow, h.total()), (1, 1, 10_002));
+    }
+
+    #[test]
+    fn step_histogram_is_exact_at_unit_width() {
+        let mut h = StepHistogram::new(100, 10_000);
+        for s in [3, 5, 7, 9, 11] {
+            h.add(s);
+        }
+        assert_eq!(h.width, 1);
+        assert_eq!(h.quantile(0.5), 7.0);
+        assert_eq!(h.quantile(0.0), 3.0);
+        assert_eq!(h.quantile(1.0), 11.0);
+    }
+
+    #[test]
+    #[allow(clippy::type_complexity)]
+    fn merging_equals_one_accumulation_in_any_order() {
+        let rows: Vec<(Vec<f32>, f64, Vec<Option<u64>>, f64, bool)> = (0..500)
+            .map(|k| {
+                let x = ((k * 7919) % 1000) as f64 / 1000.0;
+                (
+                    vec![1.0 + x as f32, x as f32, (x * x) as f32],
+                    x * x * 0.01,
+                    vec![Some(k % 50), None],
+                    0.01 + x,
+                    k % 97 == 0,
+                )
+            })
+            .collect();
+        let add = |acc: &mut Accumulator, r: &(Vec<f32>, f64, Vec<Option<u64>>, f64, bool)| {
+            acc.add(
+                &PathRow {
+                    phi: &r.0,
+                    final_phi: r.1,
+                    hit_step: &r.2,
+                    min_edge: r.3,
+                    failed: r.4,
+                    final_step: 100,
+                },
+                50,
+            )
+        };
+        let mut whole = Accumulator::new(&[0.01, 0.001], 0.05, 0.1, 100, 3);
+        rows.iter().for_each(|r| add(&mut whole, r));
+        let mut a = Accumulator::new(&[0.01, 0.001], 0.05, 0.1, 100, 3);
+        let mut b = a.clone();
+        rows.iter().rev().take(123).for_each(|r| add(&mut b, r));
+        rows.iter().take(377).for_each(|r| add(&mut a, r));
+        b.merge(&a);
+        assert_eq!(b, whole);
+        assert_eq!(whole.failed, 6);
+    }
+}
