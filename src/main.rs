@@ -196,6 +196,10 @@ struct RunArgs {
     /// Print the fully resolved scenario as TOML and exit
     #[arg(long)]
     dump_scenario: bool,
+    /// Also run the scenario at dt/2 (same seed) and report whether the convergence
+    /// probabilities move beyond their 95% intervals (costs twice the run again)
+    #[arg(long)]
+    dt_check: bool,
     /// No progress bar and no notices; only the summary
     #[arg(long)]
     quiet: bool,
@@ -316,8 +320,25 @@ fn run(args: &RunArgs) -> Result<()> {
         timeseries: args.out.as_ref().map(|_| "timeseries.csv".to_string()),
         paths: paths_csv.as_ref().map(|_| "paths.csv".to_string()),
     };
-    let summary = output::summarize(&res, &engine, &out, baseline, files);
+    let mut summary = output::summarize(&res, &engine, &out, baseline, files);
     print!("{}", output::summary_text(&summary));
+    if args.dt_check && !out.partial {
+        let half = Scenario {
+            dt: res.scenario.dt / 2.0,
+            ..res.scenario.clone()
+        }
+        .resolve()?;
+        if !quiet {
+            eprintln!("step-size check: rerunning at dt = {}", half.grid.dt);
+        }
+        let out_half = runner::run(&half, &engine, &opts, &mut |_| Ok(()))?;
+        if out_half.partial {
+            anyhow::bail!("interrupted during the step-size check");
+        }
+        let check = output::dt_check(res.grid.dt, &out.acc, &out_half.acc);
+        print!("{}", output::dt_check_text(&check));
+        summary.dt_check = Some(check);
+    }
     if let Some(dir) = &args.out {
         if let Some(w) = paths_csv {
             w.finish()?;

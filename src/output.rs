@@ -202,6 +202,100 @@ pub struct Summary {
     pub deterministic: Option<Baseline>,
     /// The files written.
     pub files: Files,
+    /// The step-size check (`--dt-check`), when asked for.
+    pub dt_check: Option<DtCheck>,
+}
+
+/// One ε of the step-size check.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DtCheckRow {
+    /// The threshold.
+    pub eps: f64,
+    /// Probability at dt and its 95% interval.
+    pub p_dt: f64,
+    /// 95% Wilson interval at dt.
+    pub ci_dt: [f64; 2],
+    /// Probability at dt/2.
+    pub p_half: f64,
+    /// 95% Wilson interval at dt/2.
+    pub ci_half: [f64; 2],
+    /// p(dt/2) − p(dt) in units of its standard error (two independent proportions).
+    pub z: f64,
+    /// |z| > 1.96: halving dt moved the answer beyond the intervals.
+    pub moved: bool,
+}
+
+/// The step-size check: the same scenario rerun at dt/2 (same seed, independent noise).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DtCheck {
+    /// The step of the main run.
+    pub dt: f64,
+    /// Per ε.
+    pub rows: Vec<DtCheckRow>,
+    /// No probability moved.
+    pub stable: bool,
+}
+
+/// Compares the convergence of a run at dt with a run at dt/2.
+pub fn dt_check(dt: f64, at_dt: &Accumulator, at_half: &Accumulator) -> DtCheck {
+    let rows: Vec<DtCheckRow> = (0..at_dt.eps.len())
+        .map(|k| {
+            let (_, p1, c1) = at_dt.convergence(k);
+            let (_, p2, c2) = at_half.convergence(k);
+            let (n1, n2) = (at_dt.paths.max(1) as f64, at_half.paths.max(1) as f64);
+            let se = (p1 * (1.0 - p1) / n1 + p2 * (1.0 - p2) / n2).sqrt();
+            let z = if se > 0.0 {
+                (p2 - p1) / se
+            } else if p1 == p2 {
+                0.0
+            } else {
+                f64::INFINITY
+            };
+            DtCheckRow {
+                eps: at_dt.eps[k],
+                p_dt: p1,
+                ci_dt: [c1.0, c1.1],
+                p_half: p2,
+                ci_half: [c2.0, c2.1],
+                z,
+                moved: z.abs() > crate::ensemble::Z95,
+            }
+        })
+        .collect();
+    DtCheck {
+        dt,
+        stable: rows.iter().all(|r| !r.moved),
+        rows,
+    }
+}
+
+/// The step-size check as text.
+pub fn dt_check_text(c: &DtCheck) -> String {
+    let mut t = format!(
+        "step-size check: dt = {} against dt/2 = {} (same seed, independent noise):\n",
+        c.dt,
+        c.dt / 2.0
+    );
+    for r in &c.rows {
+        t += &format!(
+            "  ε = {:<8} p = {:.4} ({:.4}–{:.4}) at dt, {:.4} ({:.4}–{:.4}) at dt/2: z = {:+.2}{}\n",
+            r.eps,
+            r.p_dt,
+            r.ci_dt[0],
+            r.ci_dt[1],
+            r.p_half,
+            r.ci_half[0],
+            r.ci_half[1],
+            r.z,
+            if r.moved { "  MOVED" } else { "" }
+        );
+    }
+    t += if c.stable {
+        "  verdict: halving dt did not move the convergence probabilities beyond their 95% intervals\n"
+    } else {
+        "  verdict: halving dt MOVED the convergence probability; the answer is not converged in dt (take a smaller dt, and check again)\n"
+    };
+    t
 }
 
 /// The deterministic baseline from the three integrators' records.
@@ -319,6 +413,7 @@ pub fn summarize(
         },
         deterministic: baseline,
         files,
+        dt_check: None,
     }
 }
 

@@ -408,3 +408,59 @@ fn gpu_backend_runs_and_names_its_adapter() {
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("--adapter"), "{err}");
 }
+
+#[test]
+fn dt_check_reports_a_step_size_that_moves_the_answer_and_one_that_does_not() {
+    // A coarse dt on the star: halving it moves p well beyond the intervals (z ≈ −5).
+    let dir = tmpdir("dtcheck");
+    let o = ensemble(&[
+        "--graph",
+        "star",
+        "--paths",
+        "400",
+        "--t-end",
+        "1000",
+        "--dt",
+        "0.2",
+        "--c2",
+        "0.005",
+        "--eps",
+        "0.1,0.05",
+        "--dt-check",
+        "--quiet",
+        "--backend",
+        "cpu",
+        "--out",
+        &dir.display().to_string(),
+    ]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        out.contains("MOVED") && out.contains("not converged in dt"),
+        "{out}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(json["dt_check"]["stable"], false);
+    assert_eq!(json["dt_check"]["rows"].as_array().unwrap().len(), 2);
+    // Near the target with little noise every path converges at both steps.
+    let o = ensemble(&[
+        "--paths",
+        "64",
+        "--t-end",
+        "20",
+        "--init",
+        "gaussian:0.02",
+        "--c1",
+        "0.01",
+        "--eps",
+        "1",
+        "--dt-check",
+        "--quiet",
+        "--backend",
+        "cpu",
+    ]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(out.contains("did not move"), "{out}");
+}

@@ -1,0 +1,115 @@
+//! The runner end to end: backends agree in distribution, a stopped run keeps what it
+//! finished and says so, huge requests are refused before anything is written.
+
+use formation_ensemble::cpu::backend::Precision;
+use formation_ensemble::gpu::test_context;
+use formation_ensemble::runner::{run, Engine, RunOptions};
+use formation_ensemble::scenario::Scenario;
+use formation_ensemble::stats::Accumulator;
+use std::process::Command;
+
+fn accumulate(engine: &Engine, s: &Scenario) -> Accumulator {
+    let res = s.resolve().unwrap();
+    run(&res, engine, &RunOptions::default(), &mut |_| Ok(()))
+        .unwrap()
+        .acc
+}
+
+/// Each estimate inside the other's 95% Wilson interval, for every ε.
+fn agree(a: &Accumulator, b: &Accumulator) -> bool {
+    let inside = |p: f64, ci: (f64, f64)| p >= ci.0 - 1e-12 && p <= ci.1 + 1e-12;
+    (0..a.eps.len()).all(|k| {
+        let (_, pa, ca) = a.convergence(k);
+        let (_, pb, cb) = b.convergence(k);
+        inside(pa, cb) && inside(pb, ca)
+    })
+}
+
+#[test]
+fn backends_agree_within_their_confidence_intervals() {
+    let s = Scenario {
+        paths: 400,
+        graph: "star".parse().unwrap(),
+        t_end: 1500.0,
+        checkpoints: 10,
+        eps: vec![0.2, 0.1, 0.05],
+        ..Scenario::default()
+    };
+    let reference = accumulate(&Engine::Reference, &s);
+    let f32_cpu = accumulate(&Engine::Cpu(Precision::F32), &s);
+    let f64_cpu = accumulate(&Engine::Cpu(Precision::F64), &s);
+    // The fractions are informative (neither 0 nor 1) for at least one ε.
+    assert!((0..3).any(|k| reference.convergence(k).1 > 0.05 && reference.convergence(k).1 < 0.95));
+    assert!(agree(&f32_cpu, &reference), "cpu f32 vs reference");
+    assert!(agree(&f64_cpu, &reference), "cpu f64 vs reference");
+    if let Some(ctx) = test_context() {
+        let gpu = accumulate(&Engine::Gpu(Box::new(ctx)), &s);
+        assert!(agree(&gpu, &f32_cpu), "gpu vs cpu");
+    }
+}
+
+#[test]
+fn interrupted_run_keeps_finished_batches_and_marks_them_partial() {
+    let dir = std::env::temp_dir().join(format!("fe-runner-int-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_ensemble"))
+        .args([
+            "--paths",
+            "2000000",
+            "--batch",
+            "64",
+            "--t-end",
+            "50",
+            "--backend",
+            "cpu",
+            "--quiet",
+            "--save-paths",
+            "--out",
+            &dir.display().to_string(),
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    // SAFETY: sending SIGINT to our own child process.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("interrupted"), "{err}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(json["run"]["partial"], true);
+    let done = json["run"]["paths_completed"].as_u64().unwrap();
+    assert!(done > 0 && done < 2_000_000 && done % 64 == 0, "{done}");
+    let rows = std::fs::read_to_string(dir.join("paths.csv"))
+        .unwrap()
+        .lines()
+        .count()
+        - 1;
+    assert_eq!(
+        rows as u64, done,
+        "paths.csv holds exactly the finished paths"
+    );
+}
+
+#[test]
+fn huge_save_paths_request_is_refused_before_running() {
+    let dir = std::env::temp_dir().join(format!("fe-runner-huge-{}", std::process::id()));
+    let o = Command::new(env!("CARGO_BIN_EXE_ensemble"))
+        .args([
+            "--paths",
+            "4294967295",
+            "--save-paths",
+            "--out",
+            &dir.display().to_string(),
+            "--quiet",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("--save-paths") && err.contains("MB"), "{err}");
+    assert!(!dir.join("summary.json").exists() && !dir.join("paths.csv").exists());
+}
