@@ -52,7 +52,7 @@ fn backends_agree_within_their_confidence_intervals() {
 fn interrupted_run_keeps_finished_batches_and_marks_them_partial() {
     let dir = std::env::temp_dir().join(format!("fe-runner-int-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let mut child = Command::new(env!("CARGO_BIN_EXE_ensemble"))
+    let child = Command::new(env!("CARGO_BIN_EXE_ensemble"))
         .args([
             "--paths",
             "2000000",
@@ -82,7 +82,10 @@ fn interrupted_run_keeps_finished_batches_and_marks_them_partial() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     assert_eq!(json["run"]["partial"], true);
     let done = json["run"]["paths_completed"].as_u64().unwrap();
-    assert!(done > 0 && done < 2_000_000 && done % 64 == 0, "{done}");
+    assert!(
+        done > 0 && done < 2_000_000 && done.is_multiple_of(64),
+        "{done}"
+    );
     let rows = std::fs::read_to_string(dir.join("paths.csv"))
         .unwrap()
         .lines()
