@@ -1,94 +1,76 @@
 //! Path-steps per second for the paper's circle (10 000 paths) on each backend, with the
-//! f64 CPU reference as the in-process baseline. Run: `cargo bench --bench throughput`
-//! (`-- --paths N --steps S` to change the size).
+//! f64 CPU reference as the baseline run in the same process. Run:
+//! `cargo bench --bench throughput` (`-- --paths N --steps S --graph G` to change it).
 
-use formation_ensemble::ensemble::{run_gpu, run_reference};
-use formation_ensemble::gpu::{engine::GpuRunOptions, test_context};
+use formation_ensemble::cpu::backend::Precision;
+use formation_ensemble::gpu::test_context;
+use formation_ensemble::runner::{run, Engine, RunOptions};
 use formation_ensemble::scenario::Scenario;
-use std::time::Instant;
 
-fn arg(name: &str, default: u64) -> u64 {
+fn arg(name: &str) -> Option<String> {
     let args: Vec<String> = std::env::args().collect();
     args.iter()
         .position(|a| a == name)
         .and_then(|i| args.get(i + 1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
+        .cloned()
+}
+
+/// Path-steps per second of one engine on `paths` paths.
+fn rate(engine: &Engine, scenario: &Scenario, paths: u64) -> f64 {
+    let res = Scenario {
+        paths,
+        ..scenario.clone()
+    }
+    .resolve()
+    .expect("scenario");
+    let out = run(&res, engine, &RunOptions::default(), &mut |_| Ok(())).expect("run");
+    assert_eq!(out.paths_done, paths);
+    paths as f64 * res.grid.steps as f64 / out.wall_s
 }
 
 fn main() {
-    let paths = arg("--paths", 10_000);
-    let steps = arg("--steps", 2_000);
+    let paths: u64 = arg("--paths")
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(10_000);
+    let steps: u64 = arg("--steps").and_then(|v| v.parse().ok()).unwrap_or(1_000);
+    let graph = arg("--graph").unwrap_or_else(|| "circle".into());
     let scenario = Scenario {
-        paths,
+        graph: graph.parse().expect("graph"),
         t_end: steps as f64 * 0.05,
         checkpoints: 20,
         ..Scenario::default()
     };
-    let res = scenario.resolve().expect("scenario");
-    let path_steps = paths as f64 * steps as f64;
-    println!("paper circle: {paths} paths × {steps} steps (dt = 0.05)");
-
-    // Baseline: the f64 reference on a slice of the paths (it is slow), scaled per path-step.
-    let ref_paths = (paths / 20).max(64);
-    let ref_res = Scenario {
-        paths: ref_paths,
-        ..scenario.clone()
-    }
-    .resolve()
-    .unwrap();
-    let t = Instant::now();
-    let _ = run_reference(&ref_res);
-    let ref_rate = ref_paths as f64 * steps as f64 / t.elapsed().as_secs_f64();
-    println!("  cpu-reference (f64, {} threads): {ref_rate:.3e} path-steps/s (baseline, {ref_paths} paths)", rayon::current_num_threads());
-
-    let t = Instant::now();
-    let mut done = 0u64;
-    formation_ensemble::cpu::backend::run_paths(
-        &res,
-        0,
-        paths as u32,
-        formation_ensemble::cpu::backend::CPU_BATCH_PATHS,
-        formation_ensemble::cpu::backend::Precision::F32,
-        &|_| true,
-        &mut |b| {
-            done += b.n_paths as u64;
-            Ok(())
-        },
-    )
-    .expect("cpu run");
-    let rate = path_steps / t.elapsed().as_secs_f64();
     println!(
-        "  cpu (f32 kernel twins, {} threads): {rate:.3e} path-steps/s, {:.1}× the reference",
-        rayon::current_num_threads(),
-        rate / ref_rate
+        "paper {graph}: {paths} paths × {steps} steps (dt = 0.05), {} threads",
+        rayon::current_num_threads()
     );
-    assert_eq!(done, paths);
-
+    // The baseline: the f64 reference on a slice of the paths (it is slow).
+    let base = rate(&Engine::Reference, &scenario, (paths / 20).max(64));
+    println!("  reference (f64)        {base:10.3e} path-steps/s  1.0×");
+    for p in [Precision::F32, Precision::F64] {
+        let r = rate(&Engine::Cpu(p), &scenario, paths);
+        println!(
+            "  cpu ({p:?})              {r:10.3e} path-steps/s  {:.1}×",
+            r / base
+        );
+    }
     match test_context() {
         Some(ctx) => {
-            // Warm-up compiles the pipeline.
-            let warm = Scenario {
-                paths: 64,
-                t_end: 0.05,
-                checkpoints: 1,
-                ..scenario.clone()
-            }
-            .resolve()
-            .unwrap();
-            let _ = run_gpu(&ctx, &warm, &GpuRunOptions::default(), &mut |_| true).unwrap();
-            let t = Instant::now();
-            let (_, info) =
-                run_gpu(&ctx, &res, &GpuRunOptions::default(), &mut |_| true).expect("gpu run");
-            let secs = t.elapsed().as_secs_f64();
-            let rate = path_steps / secs;
+            let desc = ctx.describe();
+            let engine = Engine::Gpu(Box::new(ctx));
+            let _ = rate(
+                &engine,
+                &Scenario {
+                    t_end: 0.05,
+                    checkpoints: 1,
+                    ..scenario.clone()
+                },
+                64,
+            ); // compiles the pipeline
+            let r = rate(&engine, &scenario, paths);
             println!(
-                "  gpu {} ({:?} kernel, {} dispatches, longest {:.1} ms): {rate:.3e} path-steps/s, {:.1}× the reference",
-                ctx.describe(),
-                info.kernel,
-                info.dispatches,
-                info.longest_dispatch_s * 1e3,
-                rate / ref_rate
+                "  gpu                    {r:10.3e} path-steps/s  {:.1}×  ({desc})",
+                r / base
             );
         }
         None => println!("  gpu: no adapter"),

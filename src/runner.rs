@@ -3,7 +3,7 @@
 //! progress, stops cleanly on request, and reports what it ran.
 
 use crate::cpu::backend::{self, Precision, CPU_BATCH_PATHS};
-use crate::cpu::reference::simulate_sde_path;
+use crate::cpu::reference::{simulate_sde_path, PathRecord};
 use crate::error::{Error, Result};
 use crate::gpu::engine::{self, BatchResult, GpuRunOptions};
 use crate::gpu::types::{PathStats, NEVER};
@@ -114,6 +114,40 @@ impl Engine {
     }
 }
 
+/// Reference records of consecutive paths from `offset` as a batch of the engines' shape
+/// (Φ checkpoints rounded to `f32`; hitting times turned back into steps).
+pub fn batch_from_records(res: &Resolved, offset: u32, records: &[PathRecord]) -> BatchResult {
+    let n_ck = res.grid.n_checkpoints();
+    let dt = res.grid.dt;
+    let mut out = BatchResult {
+        path_offset: offset,
+        n_paths: records.len() as u32,
+        final_state: Vec::with_capacity(records.len() * res.system.n_coords()),
+        stats: Vec::with_capacity(records.len()),
+        phi: Vec::with_capacity(records.len() * n_ck),
+        final_phi: Vec::with_capacity(records.len()),
+    };
+    for r in records {
+        out.final_state
+            .extend(r.final_state.iter().map(|&v| v as f32));
+        let mut st = PathStats::fresh();
+        st.min_edge = r.min_edge_length as f32;
+        st.failed = r.failed as u32;
+        st.final_step = r.steps as u32;
+        for (k, h) in r.first_hit.iter().enumerate() {
+            st.hit_step[k] = h.map_or(NEVER, |t| (t / dt).round() as u32);
+        }
+        out.stats.push(st);
+        let mut phi = vec![0f32; n_ck];
+        for (k, &v) in r.phi.iter().enumerate().take(n_ck) {
+            phi[k] = v as f32;
+        }
+        out.phi.extend(phi);
+        out.final_phi.push(r.final_phi);
+    }
+    out
+}
+
 /// The reference integrator's paths as batches of the engines' shape.
 pub fn run_reference_paths(
     res: &Resolved,
@@ -123,9 +157,6 @@ pub fn run_reference_paths(
     progress: &(dyn Fn(u64) -> bool + Sync),
     on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
 ) -> Result<()> {
-    let nc = res.system.n_coords();
-    let n_ck = res.grid.n_checkpoints();
-    let dt = res.grid.dt;
     let mut offset = first;
     let end = first as u64 + count as u64;
     let stopped = AtomicBool::new(false);
@@ -155,32 +186,8 @@ pub fn run_reference_paths(
         if stopped.load(Ordering::Relaxed) {
             return Err(Error::Interrupted);
         }
-        let mut out = BatchResult {
-            path_offset: offset,
-            n_paths: n,
-            final_state: Vec::with_capacity(n as usize * nc),
-            stats: Vec::new(),
-            phi: Vec::new(),
-            final_phi: Vec::new(),
-        };
-        for r in records.into_iter().flatten() {
-            out.final_state
-                .extend(r.final_state.iter().map(|&v| v as f32));
-            let mut st = PathStats::fresh();
-            st.min_edge = r.min_edge_length as f32;
-            st.failed = r.failed as u32;
-            st.final_step = r.steps as u32;
-            for (k, h) in r.first_hit.iter().enumerate() {
-                st.hit_step[k] = h.map_or(NEVER, |t| (t / dt).round() as u32);
-            }
-            out.stats.push(st);
-            let mut phi = vec![0f32; n_ck];
-            for (k, &v) in r.phi.iter().enumerate().take(n_ck) {
-                phi[k] = v as f32;
-            }
-            out.phi.extend(phi);
-            out.final_phi.push(r.final_phi);
-        }
+        let records: Vec<PathRecord> = records.into_iter().flatten().collect();
+        let out = batch_from_records(res, offset, &records);
         on_batch(out)?;
         offset += n;
     }

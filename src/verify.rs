@@ -19,9 +19,10 @@
 //! than the collision threshold, and distribution otherwise.
 
 use crate::cpu::reference::{simulate_sde_path, PathRecord};
-use crate::ensemble::{outcomes_from_batch, PathOutcome, Summary};
 use crate::gpu::engine::BatchResult;
+use crate::runner::{accumulate, batch_from_records};
 use crate::scenario::Resolved;
+use crate::stats::Accumulator;
 use rayon::prelude::*;
 
 /// Which check to apply.
@@ -183,13 +184,22 @@ pub fn compare(
 ) -> VerifyReport {
     let n_ck = res.grid.n_checkpoints();
     let times = res.grid.checkpoint_times();
-    let mut engine_outcomes: Vec<PathOutcome> = Vec::new();
     let mut devs: Vec<Vec<f64>> = vec![Vec::new(); n_ck];
     let mut min_edge_max_rel = 0f64;
     let mut failed_mismatch = 0u64;
+    let new_acc = || {
+        Accumulator::new(
+            &res.record.eps,
+            res.record.collision_threshold,
+            res.grid.dt,
+            res.grid.steps as u64,
+            n_ck,
+        )
+    };
+    let (mut eng, mut cpu) = (new_acc(), new_acc());
     let mut p = 0usize;
     for b in batches {
-        engine_outcomes.extend(outcomes_from_batch(res, b));
+        accumulate(res, &mut eng, b);
         for k in 0..b.n_paths as usize {
             let r = &reference[p];
             let st = &b.stats[k];
@@ -205,37 +215,43 @@ pub fn compare(
             p += 1;
         }
     }
-    let ref_outcomes: Vec<PathOutcome> = reference.iter().map(PathOutcome::from).collect();
+    accumulate(res, &mut cpu, &batch_from_records(res, 0, reference));
     let (mut max_rel, mut median_rel) = (Vec::new(), Vec::new());
     for d in &mut devs {
         d.sort_by(f64::total_cmp);
         max_rel.push(d.last().copied().unwrap_or(0.0));
         median_rel.push(crate::ensemble::quantile_sorted(d, 0.5));
     }
-    let thr = res.record.collision_threshold;
-    let eng = Summary::from_outcomes(&engine_outcomes, &res.record.eps, thr);
-    let cpu = Summary::from_outcomes(&ref_outcomes, &res.record.eps, thr);
-    let fractions: Vec<FractionCheck> = eng
-        .convergence
-        .iter()
-        .zip(&cpu.convergence)
-        .map(|(g, c)| {
+    let fractions: Vec<FractionCheck> = (0..res.record.eps.len())
+        .map(|k| {
+            let (_, pg, cg) = eng.convergence(k);
+            let (_, pc, cc) = cpu.convergence(k);
             let inside = |x: f64, ci: (f64, f64)| x >= ci.0 - 1e-12 && x <= ci.1 + 1e-12;
             FractionCheck {
-                eps: g.eps,
-                engine: (g.probability, g.wilson95),
-                reference: (c.probability, c.wilson95),
-                agree: inside(g.probability, c.wilson95) && inside(c.probability, g.wilson95),
+                eps: res.record.eps[k],
+                engine: (pg, cg),
+                reference: (pc, cc),
+                agree: inside(pg, cc) && inside(pc, cg),
             }
         })
         .collect();
-    let finals = |o: &[PathOutcome]| {
-        o.iter()
-            .filter(|o| !o.failed)
-            .map(|o| o.final_phi)
-            .collect::<Vec<_>>()
-    };
-    let ks = ks_two_sample(&finals(&engine_outcomes), &finals(&ref_outcomes));
+    let engine_finals: Vec<f64> = batches
+        .iter()
+        .flat_map(|b| {
+            b.final_phi
+                .iter()
+                .zip(&b.stats)
+                .filter(|(_, st)| st.failed == 0)
+                .map(|(&f, _)| f)
+        })
+        .collect();
+    let ref_finals: Vec<f64> = reference
+        .iter()
+        .filter(|r| !r.failed)
+        .map(|r| r.final_phi)
+        .collect();
+    let ks = ks_two_sample(&engine_finals, &ref_finals);
+    let thr = res.record.collision_threshold;
     let near = reference.iter().filter(|r| r.min_edge_length < thr).count();
     let (mode, reason) = match opts.mode {
         CheckMode::Auto if near == 0 => (CheckMode::Pathwise, format!("no reference path came within {thr} of a collision")),

@@ -4,7 +4,6 @@
 //! FORMATION_REQUIRE_GPU=1 makes a missing one a failure).
 
 use formation_ensemble::cpu::backend;
-use formation_ensemble::ensemble::{outcomes_from_batch, Summary};
 use formation_ensemble::gpu::engine::{run_paths, BatchResult, GpuRunOptions, KernelKind};
 use formation_ensemble::gpu::{test_context, GpuContext};
 use formation_ensemble::scenario::{Resolved, Scenario};
@@ -308,15 +307,25 @@ fn a_path_that_blows_up_is_counted_as_failed() {
     .resolve()
     .unwrap();
     let batches = gpu_batches(&ctx, &res, &GpuRunOptions::default());
-    let outcomes: Vec<_> = batches
-        .iter()
-        .flat_map(|b| outcomes_from_batch(&res, b))
-        .collect();
-    let s = Summary::from_outcomes(&outcomes, &res.record.eps, res.record.collision_threshold);
-    assert_eq!(s.failed, 70);
+    let mut acc = formation_ensemble::stats::Accumulator::new(
+        &res.record.eps,
+        res.record.collision_threshold,
+        res.grid.dt,
+        res.grid.steps as u64,
+        res.grid.n_checkpoints(),
+    );
+    for b in &batches {
+        formation_ensemble::runner::accumulate(&res, &mut acc, b);
+    }
+    assert_eq!((acc.paths, acc.failed), (70, 70));
     assert!(
         batches[0].stats[0].final_step < 200,
         "the path stopped where it failed"
     );
-    assert!(s.convergence.iter().all(|c| c.converged == 0));
+    assert!(acc.converged.iter().all(|&c| c == 0));
+    assert_eq!(
+        acc.final_phi.total(),
+        0,
+        "a failed path's Φ is never averaged"
+    );
 }
