@@ -38,7 +38,10 @@ fn main() {
         graph: graph.parse().expect("graph"),
         t_end: steps as f64 * 0.05,
         checkpoints: 20,
-        ..Scenario::default()
+        ..Scenario {
+            dt: 0.05,
+            ..Scenario::default()
+        }
     };
     println!(
         "paper {graph}: {paths} paths × {steps} steps (dt = 0.05), {} threads",

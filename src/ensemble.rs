@@ -47,7 +47,8 @@ pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
 }
 
 /// The deterministic (noise-free) runs from one initial condition, by three integrators:
-/// explicit Euler and RK4 on the run's grid, and Dormand–Prince 5(4) at a tight tolerance.
+/// explicit Euler and RK4 on the run's grid, and Dormand–Prince 5(4) at the scenario's
+/// `rtol` (absolute tolerance 1% of it).
 /// Where they passed near-collisions their plateaus differ; none of them is "the" answer.
 pub fn deterministic_baselines(res: &Resolved, a0: &[f64]) -> Vec<(&'static str, PathRecord)> {
     let mut sys = res.system.clone();
@@ -67,7 +68,11 @@ pub fn deterministic_baselines(res: &Resolved, a0: &[f64]) -> Vec<(&'static str,
                 &sys,
                 a0,
                 &res.grid,
-                &AdaptiveOptions::default(),
+                &AdaptiveOptions {
+                    rtol: res.scenario.rtol,
+                    atol: res.scenario.rtol * 1e-2,
+                    ..AdaptiveOptions::default()
+                },
                 &res.record,
             ),
         ),

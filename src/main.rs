@@ -112,7 +112,7 @@ struct ScenarioArgs {
     /// Horizon T > 0 [default: 5000]
     #[arg(long = "t-end")]
     t_end: Option<f64>,
-    /// Step length dt > 0 [default: 0.05]
+    /// Step length dt > 0 [default: 0.005]
     #[arg(long)]
     dt: Option<f64>,
     /// Number of Φ checkpoints after t = 0 [default: 100]
@@ -130,6 +130,10 @@ struct ScenarioArgs {
     /// Edge length below which a near-collision is recorded [default: 0.05]
     #[arg(long = "collision-threshold")]
     collision_threshold: Option<f64>,
+    /// Relative tolerance of the adaptive (Dormand–Prince 5(4)) deterministic baseline;
+    /// the absolute tolerance is 1% of it [default: 1e-8]
+    #[arg(long)]
+    rtol: Option<f64>,
 }
 
 impl ScenarioArgs {
@@ -156,7 +160,8 @@ impl ScenarioArgs {
             checkpoints,
             seed,
             eps,
-            collision_threshold
+            collision_threshold,
+            rtol
         );
         macro_rules! set_opt {
             ($($f:ident),*) => { $( if self.$f.is_some() { s.$f = self.$f; } )* };

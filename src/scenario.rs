@@ -34,7 +34,7 @@ pub struct Scenario {
     pub c2: f64,
     /// Horizon T (default: 5000).
     pub t_end: f64,
-    /// Step length dt (default: 0.05).
+    /// Step length dt (default: 0.005; see the README on why it is this small).
     pub dt: f64,
     /// Number of Φ checkpoints after t = 0 (default: 100).
     pub checkpoints: u32,
@@ -46,6 +46,9 @@ pub struct Scenario {
     pub eps: Vec<f64>,
     /// Edge length below which a near-collision is recorded (default: 0.05).
     pub collision_threshold: f64,
+    /// Relative tolerance of the adaptive Dormand–Prince run of the deterministic
+    /// baseline (default: 1e-8).
+    pub rtol: f64,
 }
 
 impl Default for Scenario {
@@ -63,12 +66,13 @@ impl Default for Scenario {
             c1: c.c1,
             c2: c.c2,
             t_end: 5000.0,
-            dt: 0.05,
+            dt: 0.005,
             checkpoints: 100,
             seed: 1,
             graph_seed: None,
             eps: vec![0.1, 0.01, 0.001],
             collision_threshold: 0.05,
+            rtol: 1e-8,
         }
     }
 }
@@ -222,6 +226,13 @@ impl Scenario {
             self.collision_threshold,
             "a finite number > 0",
         )?;
+        if !(self.rtol.is_finite() && self.rtol > 0.0 && self.rtol < 1.0) {
+            return Err(Error::invalid(
+                "--rtol",
+                format!("{}", self.rtol),
+                "a number in (0, 1), e.g. 1e-8",
+            ));
+        }
         if let Some(d) = self.dim {
             if !(1..=3).contains(&d) {
                 return Err(Error::invalid("--dim", format!("{d}"), "1, 2 or 3"));
@@ -279,7 +290,7 @@ mod tests {
             r.system.graph.edges(),
             &[(0, 1), (1, 2), (2, 3), (3, 4), (0, 4)]
         );
-        assert_eq!(r.grid.steps, 100_000);
+        assert_eq!(r.grid.steps, 1_000_000);
         assert_eq!(r.grid.n_checkpoints(), 101);
         assert!(r.init.is_fixed());
     }

@@ -304,6 +304,7 @@ fn bad_input_names_the_field_and_exits_2() {
         ),
         (vec!["--eps".into(), "0.1,-2".into()], "--eps"),
         (vec!["--batch".into(), "0".into()], "--batch"),
+        (vec!["--rtol".into(), "2".into()], "--rtol"),
         (vec!["--preset".into(), "paper-triangle".into()], "--preset"),
         (
             vec!["--scenario".into(), "/no/such/file.toml".into()],

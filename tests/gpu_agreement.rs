@@ -64,7 +64,10 @@ fn near_target(graph: &str, agents: usize, dim: Option<usize>, targets: &str) ->
         t_end: 100.0, // 2000 steps of dt = 0.05
         checkpoints: 40,
         graph_seed: Some(3),
-        ..Scenario::default()
+        ..Scenario {
+            dt: 0.05,
+            ..Scenario::default()
+        }
     }
     .resolve()
     .unwrap()
@@ -227,7 +230,10 @@ fn distribution_agreement_in_the_papers_setting() {
             t_end: 2000.0,
             checkpoints: 20,
             eps: vec![0.1, 0.05, 0.02],
-            ..Scenario::default()
+            ..Scenario {
+                dt: 0.05,
+                ..Scenario::default()
+            }
         }
         .resolve()
         .unwrap();
@@ -256,7 +262,10 @@ fn batch_split_and_dispatch_length_change_nothing() {
         t_end: 60.0,
         checkpoints: 12,
         init: "box:2".parse().unwrap(),
-        ..Scenario::default()
+        ..Scenario {
+            dt: 0.05,
+            ..Scenario::default()
+        }
     }
     .resolve()
     .unwrap();
@@ -302,7 +311,10 @@ fn a_path_that_blows_up_is_counted_as_failed() {
         dt: 1e6,
         t_end: 2e8,
         checkpoints: 10,
-        ..Scenario::default()
+        ..Scenario {
+            dt: 0.05,
+            ..Scenario::default()
+        }
     }
     .resolve()
     .unwrap();

@@ -33,7 +33,10 @@ fn backends_agree_within_their_confidence_intervals() {
         t_end: 1500.0,
         checkpoints: 10,
         eps: vec![0.2, 0.1, 0.05],
-        ..Scenario::default()
+        ..Scenario {
+            dt: 0.05,
+            ..Scenario::default()
+        }
     };
     let reference = accumulate(&Engine::Reference, &s);
     let f32_cpu = accumulate(&Engine::Cpu(Precision::F32), &s);

@@ -45,20 +45,20 @@ impl Default for RecordOptions {
 /// `checkpoint_every` steps (at steps 0, c, 2c, … ≤ steps).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TimeGrid {
-    /// Step length (default: 0.05).
+    /// Step length (default: 0.005).
     pub dt: f64,
-    /// Number of steps (default: 100 000, i.e. t_end = 5000).
+    /// Number of steps (default: 1 000 000, i.e. t_end = 5000).
     pub steps: u32,
-    /// Checkpoint spacing in steps (default: 1000).
+    /// Checkpoint spacing in steps (default: 10 000).
     pub checkpoint_every: u32,
 }
 
 impl Default for TimeGrid {
     fn default() -> Self {
         TimeGrid {
-            dt: 0.05,
-            steps: 100_000,
-            checkpoint_every: 1000,
+            dt: 0.005,
+            steps: 1_000_000,
+            checkpoint_every: 10_000,
         }
     }
 }
