@@ -371,6 +371,8 @@ fn verify_passes_away_from_collisions_and_fails_an_impossible_tolerance() {
         "0.1",
         "--t-end",
         "50",
+        "--dt",
+        "0.05",
     ];
     let o = ensemble(&base);
     let (out, err) = text(&o);
