@@ -1,9 +1,7 @@
 //! Small statistics shared by the runner and the checks (Wilson intervals, sample
 //! quantiles) and the deterministic baselines of a run.
 
-use crate::cpu::reference::{
-    integrate_adaptive, integrate_fixed, AdaptiveOptions, FixedMethod, PathRecord,
-};
+use crate::cpu::reference::{integrate_adaptive, integrate_fixed, AdaptiveOptions, FixedMethod, PathRecord};
 use crate::scenario::Resolved;
 
 /// The Wilson score interval for `k` successes in `n` trials at normal quantile `z`
@@ -19,16 +17,8 @@ pub fn wilson_interval(k: u64, n: u64, z: f64) -> (f64, f64) {
     let centre = (p + z2 / (2.0 * n)) / denom;
     let half = z * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt() / denom;
     // At k = 0 and k = n the bounds are exactly 0 and 1; keep rounding from moving them.
-    let lo = if k == 0 {
-        0.0
-    } else {
-        (centre - half).max(0.0)
-    };
-    let hi = if k as f64 == n {
-        1.0
-    } else {
-        (centre + half).min(1.0)
-    };
+    let lo = if k == 0 { 0.0 } else { (centre - half).max(0.0) };
+    let hi = if k as f64 == n { 1.0 } else { (centre + half).min(1.0) };
     (lo, hi)
 }
 
@@ -54,25 +44,15 @@ pub fn deterministic_baselines(res: &Resolved, a0: &[f64]) -> Vec<(&'static str,
     let mut sys = res.system.clone();
     sys.cooling.schedule = crate::model::Schedule::None;
     vec![
-        (
-            "euler",
-            integrate_fixed(&sys, a0, FixedMethod::Euler, &res.grid, &res.record),
-        ),
-        (
-            "rk4",
-            integrate_fixed(&sys, a0, FixedMethod::Rk4, &res.grid, &res.record),
-        ),
+        ("euler", integrate_fixed(&sys, a0, FixedMethod::Euler, &res.grid, &res.record)),
+        ("rk4", integrate_fixed(&sys, a0, FixedMethod::Rk4, &res.grid, &res.record)),
         (
             "dopri5",
             integrate_adaptive(
                 &sys,
                 a0,
                 &res.grid,
-                &AdaptiveOptions {
-                    rtol: res.scenario.rtol,
-                    atol: res.scenario.rtol * 1e-2,
-                    ..AdaptiveOptions::default()
-                },
+                &AdaptiveOptions { rtol: res.scenario.rtol, atol: res.scenario.rtol * 1e-2, ..AdaptiveOptions::default() },
                 &res.record,
             ),
         ),
@@ -87,10 +67,7 @@ mod tests {
     fn wilson_matches_known_values() {
         // Reference values (Wilson 1927; e.g. Newcombe 1998, table I): 81/263 → 0.2553..0.3662.
         let (lo, hi) = wilson_interval(81, 263, Z95);
-        assert!(
-            (lo - 0.2553).abs() < 5e-4 && (hi - 0.3662).abs() < 5e-4,
-            "{lo} {hi}"
-        );
+        assert!((lo - 0.2553).abs() < 5e-4 && (hi - 0.3662).abs() < 5e-4, "{lo} {hi}");
         // 0 of 10 → 0 .. 0.2775; 10 of 10 → 0.7225 .. 1.
         let (lo, hi) = wilson_interval(0, 10, Z95);
         assert!(lo == 0.0 && (hi - 0.2775).abs() < 5e-4);

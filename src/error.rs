@@ -53,6 +53,9 @@ pub enum Error {
     /// The run was stopped (Ctrl-C or a progress callback) before it finished.
     #[error("interrupted before the run finished")]
     Interrupted,
+    /// A figure could not be drawn.
+    #[error("plot: {0}")]
+    Plot(String),
     /// No GPU adapter could be used, or the GPU failed.
     #[error("GPU: {0}")]
     Gpu(String),
@@ -60,24 +63,13 @@ pub enum Error {
 
 impl Error {
     /// Shorthand for [`Error::Invalid`].
-    pub fn invalid(
-        field: impl Into<String>,
-        problem: impl Into<String>,
-        allowed: impl Into<String>,
-    ) -> Self {
-        Error::Invalid {
-            field: field.into(),
-            problem: problem.into(),
-            allowed: allowed.into(),
-        }
+    pub fn invalid(field: impl Into<String>, problem: impl Into<String>, allowed: impl Into<String>) -> Self {
+        Error::Invalid { field: field.into(), problem: problem.into(), allowed: allowed.into() }
     }
 
     /// True when the error is the user's input (exit status 2) rather than a failure.
     pub fn is_bad_input(&self) -> bool {
-        matches!(
-            self,
-            Error::Invalid { .. } | Error::FileContent { .. } | Error::Read { .. }
-        )
+        matches!(self, Error::Invalid { .. } | Error::FileContent { .. } | Error::Read { .. })
     }
 }
 

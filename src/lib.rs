@@ -9,9 +9,11 @@
 pub mod cpu;
 pub mod ensemble;
 pub mod error;
+pub mod figures;
 pub mod gpu;
 pub mod model;
 pub mod output;
+pub mod plot;
 pub mod rng;
 pub mod runner;
 pub mod scenario;

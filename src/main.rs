@@ -147,22 +147,7 @@ impl ScenarioArgs {
         macro_rules! set {
             ($($f:ident),*) => { $( if let Some(v) = self.$f.clone() { s.$f = v; } )* };
         }
-        set!(
-            paths,
-            graph,
-            targets,
-            init,
-            c1,
-            c2,
-            schedule,
-            t_end,
-            dt,
-            checkpoints,
-            seed,
-            eps,
-            collision_threshold,
-            rtol
-        );
+        set!(paths, graph, targets, init, c1, c2, schedule, t_end, dt, checkpoints, seed, eps, collision_threshold, rtol);
         macro_rules! set_opt {
             ($($f:ident),*) => { $( if self.$f.is_some() { s.$f = self.$f; } )* };
         }
@@ -219,9 +204,7 @@ fn main() {
         Some(Command::Adapters) => adapters(),
     };
     if let Err(e) = result {
-        let bad_input = e
-            .chain()
-            .any(|c| c.downcast_ref::<Error>().is_some_and(Error::is_bad_input));
+        let bad_input = e.chain().any(|c| c.downcast_ref::<Error>().is_some_and(Error::is_bad_input));
         eprintln!("error: {e:#}");
         std::process::exit(if bad_input { 2 } else { 1 });
     }
@@ -230,10 +213,7 @@ fn main() {
 fn adapters() -> Result<()> {
     let list = formation_ensemble::gpu::context::list_adapters();
     if list.is_empty() {
-        println!(
-            "no adapters: {}",
-            formation_ensemble::gpu::context::NO_ADAPTER_HELP
-        );
+        println!("no adapters: {}", formation_ensemble::gpu::context::NO_ADAPTER_HELP);
     }
     for a in list {
         println!("{}", formation_ensemble::gpu::context::describe_adapter(&a));
@@ -255,15 +235,20 @@ fn run(args: &RunArgs) -> Result<()> {
         return Err(bad("--batch", "0".into(), "an integer ≥ 1"));
     }
     if let Some(dir) = &args.out {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("--out: cannot create {}", dir.display()))?;
+        std::fs::create_dir_all(dir).with_context(|| format!("--out: cannot create {}", dir.display()))?;
         if args.save_paths {
             let need = res.scenario.paths * PathsCsv::bytes_per_path(res.record.eps.len());
             if let Some(free) = output::free_bytes(dir) {
                 if need > free {
                     return Err(bad(
                         "--save-paths",
-                        format!("paths.csv for {} paths needs about {} MB but {} has {} MB free", res.scenario.paths, need >> 20, dir.display(), free >> 20),
+                        format!(
+                            "paths.csv for {} paths needs about {} MB but {} has {} MB free",
+                            res.scenario.paths,
+                            need >> 20,
+                            dir.display(),
+                            free >> 20
+                        ),
                         "fewer paths, more disk, or leave out --save-paths (the summary needs no per-path storage)",
                     ));
                 }
@@ -276,23 +261,13 @@ fn run(args: &RunArgs) -> Result<()> {
         return run_deterministic(&res);
     }
     let quiet = args.quiet;
-    let engine = Engine::choose(
-        args.backend,
-        args.adapter.as_deref(),
-        args.precision,
-        &mut |m| {
-            if !quiet {
-                eprintln!("{m}");
-            }
-        },
-    )?;
+    let engine = Engine::choose(args.backend, args.adapter.as_deref(), args.precision, &mut |m| {
+        if !quiet {
+            eprintln!("{m}");
+        }
+    })?;
     if !quiet {
-        eprintln!(
-            "running {} paths × {} steps on {}",
-            res.scenario.paths,
-            res.grid.steps,
-            engine.describe()
-        );
+        eprintln!("running {} paths × {} steps on {}", res.scenario.paths, res.grid.steps, engine.describe());
     }
     // Ctrl-C: finish nothing more, keep what is done, and say so.
     let stop = Arc::new(AtomicBool::new(false));
@@ -304,12 +279,7 @@ fn run(args: &RunArgs) -> Result<()> {
         (Some(dir), true) => Some(PathsCsv::create(&dir.join("paths.csv"), &res.record.eps)?),
         _ => None,
     };
-    let opts = RunOptions {
-        batch: args.batch,
-        stop: Some(stop),
-        progress_bar: !quiet && std::io::stderr().is_terminal(),
-        range: None,
-    };
+    let opts = RunOptions { batch: args.batch, stop: Some(stop), progress_bar: !quiet && std::io::stderr().is_terminal(), range: None };
     let out = runner::run(&res, &engine, &opts, &mut |b| match &mut paths_csv {
         Some(w) => w.write_batch(&res, b),
         None => Ok(()),
@@ -328,11 +298,7 @@ fn run(args: &RunArgs) -> Result<()> {
     let mut summary = output::summarize(&res, &engine, &out, baseline, files);
     print!("{}", output::summary_text(&summary));
     if args.dt_check && !out.partial {
-        let half = Scenario {
-            dt: res.scenario.dt / 2.0,
-            ..res.scenario.clone()
-        }
-        .resolve()?;
+        let half = Scenario { dt: res.scenario.dt / 2.0, ..res.scenario.clone() }.resolve()?;
         if !quiet {
             eprintln!("step-size check: rerunning at dt = {}", half.grid.dt);
         }
@@ -348,38 +314,21 @@ fn run(args: &RunArgs) -> Result<()> {
         if let Some(w) = paths_csv {
             w.finish()?;
         }
-        output::write_atomic(
-            &dir.join("timeseries.csv"),
-            output::timeseries_csv(&res, &out.acc).as_bytes(),
-        )?;
+        output::write_atomic(&dir.join("timeseries.csv"), output::timeseries_csv(&res, &out.acc).as_bytes())?;
         let json = serde_json::to_string_pretty(&summary)?;
         output::write_atomic(&dir.join("summary.json"), json.as_bytes())?;
         if !quiet {
-            eprintln!(
-                "wrote {}{}",
-                dir.display(),
-                if out.partial {
-                    " (partial: marked in summary.json)"
-                } else {
-                    ""
-                }
-            );
+            eprintln!("wrote {}{}", dir.display(), if out.partial { " (partial: marked in summary.json)" } else { "" });
         }
     }
     if out.partial {
-        anyhow::bail!(
-            "interrupted: {} of {} paths finished; the summary covers those only",
-            out.paths_done,
-            res.scenario.paths
-        );
+        anyhow::bail!("interrupted: {} of {} paths finished; the summary covers those only", out.paths_done, res.scenario.paths);
     }
     Ok(())
 }
 
 fn run_deterministic(res: &Resolved) -> Result<()> {
-    let InitialCondition::Fixed(a0) = &res.init else {
-        unreachable!("called for a fixed a(0) only")
-    };
+    let InitialCondition::Fixed(a0) = &res.init else { unreachable!("called for a fixed a(0) only") };
     let b = output::baseline(&deterministic_baselines(res, a0));
     let s = &res.scenario;
     println!(
@@ -398,10 +347,7 @@ fn run_deterministic(res: &Resolved) -> Result<()> {
             d.integrator, d.final_phi, d.min_edge_length, d.near_collision_count
         );
         for n in d.near_collisions.iter().take(8) {
-            println!(
-                "          edge {} = ({}, {}) came within {:.2e} at t = {:.3}",
-                n.edge, n.agents[0], n.agents[1], n.length, n.time
-            );
+            println!("          edge {} = ({}, {}) came within {:.2e} at t = {:.3}", n.edge, n.agents[0], n.agents[1], n.length, n.time);
         }
     }
     println!("  note: {}", b.note);
@@ -411,55 +357,30 @@ fn run_deterministic(res: &Resolved) -> Result<()> {
 fn verify(args: &VerifyArgs) -> Result<()> {
     use formation_ensemble::verify::{compare, reference_records, VerifyOptions};
     let res = args.scenario.scenario()?.resolve()?;
-    let ctx = GpuContext::new(&AdapterChoice {
-        name: args.adapter.clone(),
-        allow_software: true,
-    })?;
+    let ctx = GpuContext::new(&AdapterChoice { name: args.adapter.clone(), allow_software: true })?;
     println!("{}", describe(&res));
     println!("adapter: {}", ctx.describe());
     let n = res.scenario.paths as u32;
     let mut batches = Vec::new();
-    formation_ensemble::gpu::engine::run_paths(
-        &ctx,
-        &res,
-        0,
-        n,
-        &Default::default(),
-        &mut |_| true,
-        &mut |b| {
-            batches.push(b);
-            Ok(())
-        },
-    )?;
+    formation_ensemble::gpu::engine::run_paths(&ctx, &res, 0, n, &Default::default(), &mut |_| true, &mut |b| {
+        batches.push(b);
+        Ok(())
+    })?;
     let reference = reference_records(&res, 0, n);
-    let opts = VerifyOptions {
-        mode: args.mode,
-        path_tolerance: args.tolerance,
-        ks_alpha: args.ks_alpha,
-    };
+    let opts = VerifyOptions { mode: args.mode, path_tolerance: args.tolerance, ks_alpha: args.ks_alpha };
     let report = compare(&res, &batches, &reference, &opts);
     let words = formation_ensemble::verify::philox_check(&ctx, &res)?;
     println!("check: {:?} ({})", report.mode, report.reason);
-    println!(
-        "raw Philox words of the run: {} of {} bit-identical",
-        words.0 - words.1,
-        words.0
-    );
+    println!("raw Philox words of the run: {} of {} bit-identical", words.0 - words.1, words.0);
     println!("relative deviation of Φ per path (GPU f32 vs CPU f64):");
     println!("  {:>10}  {:>10}  {:>10}", "t", "max", "median");
     let step = (report.times.len() / 10).max(1);
     let last = report.times.len() - 1;
     let rows = (0..last).step_by(step).chain(std::iter::once(last));
     for k in rows {
-        println!(
-            "  {:>10.2}  {:>10.3e}  {:>10.3e}",
-            report.times[k], report.max_rel[k], report.median_rel[k]
-        );
+        println!("  {:>10.2}  {:>10.3e}  {:>10.3e}", report.times[k], report.max_rel[k], report.median_rel[k]);
     }
-    println!(
-        "  minimum edge length: max relative deviation {:.3e}",
-        report.min_edge_max_rel
-    );
+    println!("  minimum edge length: max relative deviation {:.3e}", report.min_edge_max_rel);
     for f in &report.fractions {
         println!(
             "  ε = {:<8} GPU {:.4} ({:.4}–{:.4})  CPU {:.4} ({:.4}–{:.4}){}",
@@ -473,10 +394,7 @@ fn verify(args: &VerifyArgs) -> Result<()> {
             if f.agree { "" } else { "  DISAGREE" }
         );
     }
-    println!(
-        "  final Φ: Kolmogorov–Smirnov D = {:.4}, p = {:.3}",
-        report.ks.0, report.ks.1
-    );
+    println!("  final Φ: Kolmogorov–Smirnov D = {:.4}, p = {:.3}", report.ks.0, report.ks.1);
     let mut failures = report.failures.clone();
     if words.1 > 0 {
         failures.push(format!("{} raw Philox words differ", words.1));
@@ -488,10 +406,7 @@ fn verify(args: &VerifyArgs) -> Result<()> {
         for f in &failures {
             println!("  FAIL: {f}");
         }
-        anyhow::bail!(
-            "GPU and CPU disagree beyond the tolerance ({} problem(s))",
-            failures.len()
-        )
+        anyhow::bail!("GPU and CPU disagree beyond the tolerance ({} problem(s))", failures.len())
     }
 }
 

@@ -262,20 +262,12 @@ pub fn dt_check(dt: f64, at_dt: &Accumulator, at_half: &Accumulator) -> DtCheck 
             }
         })
         .collect();
-    DtCheck {
-        dt,
-        stable: rows.iter().all(|r| !r.moved),
-        rows,
-    }
+    DtCheck { dt, stable: rows.iter().all(|r| !r.moved), rows }
 }
 
 /// The step-size check as text.
 pub fn dt_check_text(c: &DtCheck) -> String {
-    let mut t = format!(
-        "step-size check: dt = {} against dt/2 = {} (same seed, independent noise):\n",
-        c.dt,
-        c.dt / 2.0
-    );
+    let mut t = format!("step-size check: dt = {} against dt/2 = {} (same seed, independent noise):\n", c.dt, c.dt / 2.0);
     for r in &c.rows {
         t += &format!(
             "  ε = {:<8} p = {:.4} ({:.4}–{:.4}) at dt, {:.4} ({:.4}–{:.4}) at dt/2: z = {:+.2}{}\n",
@@ -313,12 +305,7 @@ pub fn baseline(runs: &[(&'static str, PathRecord)]) -> Baseline {
                     .near_collisions
                     .iter()
                     .take(20)
-                    .map(|c| NearCollisionInfo {
-                        edge: c.edge,
-                        agents: [c.agents.0, c.agents.1],
-                        time: c.time,
-                        length: c.length,
-                    })
+                    .map(|c| NearCollisionInfo { edge: c.edge, agents: [c.agents.0, c.agents.1], time: c.time, length: c.length })
                     .collect(),
                 failed: r.failed,
             })
@@ -333,13 +320,7 @@ pub fn baseline(runs: &[(&'static str, PathRecord)]) -> Baseline {
 }
 
 /// Builds the summary of a run.
-pub fn summarize(
-    res: &Resolved,
-    engine: &Engine,
-    out: &RunOutput,
-    baseline: Option<Baseline>,
-    files: Files,
-) -> Summary {
+pub fn summarize(res: &Resolved, engine: &Engine, out: &RunOutput, baseline: Option<Baseline>, files: Files) -> Summary {
     let acc = &out.acc;
     let precision = match engine {
         Engine::Cpu(crate::cpu::backend::Precision::F64) | Engine::Reference => "f64",
@@ -350,10 +331,7 @@ pub fn summarize(
     let ok = acc.ok();
     Summary {
         schema: SUMMARY_SCHEMA.into(),
-        program: Program {
-            name: env!("CARGO_PKG_NAME").into(),
-            version: env!("CARGO_PKG_VERSION").into(),
-        },
+        program: Program { name: env!("CARGO_PKG_NAME").into(), version: env!("CARGO_PKG_VERSION").into() },
         scenario: res.scenario.clone(),
         scenario_hash: res.scenario.hash_hex(),
         backend: BackendInfo {
@@ -383,11 +361,7 @@ pub fn summarize(
                     probability: p,
                     wilson95: [ci.0, ci.1],
                     ever_reached: acc.hits[k].total(),
-                    first_hit_time: acc.hit_time_quantiles(k).map(|[a, b, c]| HitQuantiles {
-                        q10: a,
-                        q50: b,
-                        q90: c,
-                    }),
+                    first_hit_time: acc.hit_time_quantiles(k).map(|[a, b, c]| HitQuantiles { q10: a, q50: b, q90: c }),
                 }
             })
             .collect(),
@@ -399,11 +373,7 @@ pub fn summarize(
             q75: q[4],
             q95: q[5],
             max: q[6],
-            mean: if ok > 0 {
-                acc.final_sum.value() / ok as f64
-            } else {
-                f64::NAN
-            },
+            mean: if ok > 0 { acc.final_sum.value() / ok as f64 } else { f64::NAN },
         },
         collisions: CollisionInfo {
             threshold: acc.collision_threshold,
@@ -437,8 +407,7 @@ pub fn summary_text(s: &Summary) -> String {
         r.seed
     );
     t += &format!("backend: {}\n", s.backend.description);
-    t +=
-        &format!(
+    t += &format!(
         "paths: {} of {}{}, {} failed; {} steps each; wall {:.2} s ({:.3e} path-steps/s); {} {}\n",
         r.paths_completed,
         r.paths_requested,
@@ -453,10 +422,9 @@ pub fn summary_text(s: &Summary) -> String {
     t += "convergence, Φ(T) < ε:\n";
     for c in &s.convergence {
         let hits = match &c.first_hit_time {
-            Some(h) => format!(
-                "first Φ < ε at t = {:.1} / {:.1} / {:.1} (10/50/90%, {} paths got there)",
-                h.q10, h.q50, h.q90, c.ever_reached
-            ),
+            Some(h) => {
+                format!("first Φ < ε at t = {:.1} / {:.1} / {:.1} (10/50/90%, {} paths got there)", h.q10, h.q50, h.q90, c.ever_reached)
+            }
             None => "never below ε".into(),
         };
         t += &format!(
@@ -505,11 +473,7 @@ pub fn summary_text(s: &Summary) -> String {
 /// Writes `bytes` to `path` atomically: a temporary file beside it, synced, then renamed.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = temp_name(path);
-    let io = |source| Error::Io {
-        field: "--out".into(),
-        path: path.to_path_buf(),
-        source,
-    };
+    let io = |source| Error::Io { field: "--out".into(), path: path.to_path_buf(), source };
     {
         let mut f = std::fs::File::create(&tmp).map_err(io)?;
         f.write_all(bytes).map_err(io)?;
@@ -519,10 +483,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 fn temp_name(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
 }
 
@@ -539,29 +500,12 @@ pub fn timeseries_csv(res: &Resolved, acc: &Accumulator) -> String {
         t += &format!(",frac_below_{}", eps_name(e));
     }
     t.push('\n');
-    for (k, (cp, time)) in acc
-        .checkpoints
-        .iter()
-        .zip(res.grid.checkpoint_times())
-        .enumerate()
-    {
+    for (k, (cp, time)) in acc.checkpoints.iter().zip(res.grid.checkpoint_times()).enumerate() {
         let _ = k;
         let n = cp.phi.total();
         let q = |p: f64| cp.phi.quantile(p, cp.min, cp.max);
-        let mean = if n > 0 {
-            cp.sum.value() / n as f64
-        } else {
-            f64::NAN
-        };
-        t += &format!(
-            "{time},{n},{},{},{},{},{},{}",
-            num(q(0.05)),
-            num(q(0.25)),
-            num(q(0.5)),
-            num(q(0.75)),
-            num(q(0.95)),
-            num(mean)
-        );
+        let mean = if n > 0 { cp.sum.value() / n as f64 } else { f64::NAN };
+        t += &format!("{time},{n},{},{},{},{},{},{}", num(q(0.05)), num(q(0.25)), num(q(0.5)), num(q(0.75)), num(q(0.95)), num(mean));
         for &b in &cp.below {
             t += &format!(",{}", num(b as f64 / n.max(1) as f64));
         }
@@ -590,11 +534,7 @@ impl PathsCsv {
     /// Starts the file with its header.
     pub fn create(path: &Path, eps: &[f64]) -> Result<Self> {
         let tmp = temp_name(path);
-        let io = |source| Error::Io {
-            field: "--save-paths".into(),
-            path: path.to_path_buf(),
-            source,
-        };
+        let io = |source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), source };
         let mut w = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(io)?);
         let mut h = String::from("path,final_phi");
         for &e in eps {
@@ -602,11 +542,7 @@ impl PathsCsv {
         }
         h += ",min_edge_length,failed\n";
         w.write_all(h.as_bytes()).map_err(io)?;
-        Ok(PathsCsv {
-            tmp,
-            path: path.to_path_buf(),
-            w,
-        })
+        Ok(PathsCsv { tmp, path: path.to_path_buf(), w })
     }
 
     /// Appends a batch.
@@ -615,39 +551,19 @@ impl PathsCsv {
         for k in 0..b.n_paths as usize {
             let st = &b.stats[k];
             let failed = st.failed != 0 || !b.final_phi[k].is_finite();
-            t += &format!(
-                "{},{}",
-                b.path_offset as u64 + k as u64,
-                if failed {
-                    String::new()
-                } else {
-                    format!("{:e}", b.final_phi[k])
-                }
-            );
+            t += &format!("{},{}", b.path_offset as u64 + k as u64, if failed { String::new() } else { format!("{:e}", b.final_phi[k]) });
             for e in 0..res.record.eps.len() {
                 let h = st.hit_step[e];
-                t += &if h == NEVER || failed {
-                    ",".to_string()
-                } else {
-                    format!(",{}", h as f64 * res.grid.dt)
-                };
+                t += &if h == NEVER || failed { ",".to_string() } else { format!(",{}", h as f64 * res.grid.dt) };
             }
             t += &format!(",{:e},{}\n", st.min_edge, failed as u8);
         }
-        self.w.write_all(t.as_bytes()).map_err(|source| Error::Io {
-            field: "--save-paths".into(),
-            path: self.path.clone(),
-            source,
-        })
+        self.w.write_all(t.as_bytes()).map_err(|source| Error::Io { field: "--save-paths".into(), path: self.path.clone(), source })
     }
 
     /// Flushes and renames the file into place.
     pub fn finish(self) -> Result<()> {
-        let io = |source| Error::Io {
-            field: "--save-paths".into(),
-            path: self.path.clone(),
-            source,
-        };
+        let io = |source| Error::Io { field: "--save-paths".into(), path: self.path.clone(), source };
         let f = self.w.into_inner().map_err(|e| io(e.into_error()))?;
         f.sync_all().map_err(io)?;
         std::fs::rename(&self.tmp, &self.path).map_err(io)

@@ -244,11 +244,7 @@ mod tests {
         ];
         for (a, b) in cases {
             let p = a as u64 * b as u64;
-            assert_eq!(
-                mulhilo32(a, b),
-                ((p >> 32) as u32, p as u32),
-                "{a:#x}·{b:#x}"
-            );
+            assert_eq!(mulhilo32(a, b), ((p >> 32) as u32, p as u32), "{a:#x}·{b:#x}");
         }
         // A sweep of pseudo-random pairs drawn from Philox itself.
         for i in 0..10_000u32 {

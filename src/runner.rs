@@ -26,17 +26,7 @@ pub enum Engine {
 }
 
 /// The `--backend` choices.
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    Default,
-    PartialEq,
-    Eq,
-    serde::Serialize,
-    serde::Deserialize,
-    clap::ValueEnum,
-)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum BackendChoice {
     /// A hardware GPU if one is found, else the CPU (with a one-line notice).
@@ -53,29 +43,22 @@ pub enum BackendChoice {
 impl Engine {
     /// Resolves `--backend`, `--adapter` and `--precision`. `notice` receives the one-line
     /// message printed when `auto` falls back to the CPU.
-    pub fn choose(
-        backend: BackendChoice,
-        adapter: Option<&str>,
-        precision: Precision,
-        notice: &mut dyn FnMut(String),
-    ) -> Result<Engine> {
+    pub fn choose(backend: BackendChoice, adapter: Option<&str>, precision: Precision, notice: &mut dyn FnMut(String)) -> Result<Engine> {
         let gpu = |allow_software: bool| {
-            GpuContext::new(&AdapterChoice {
-                name: adapter.map(str::to_string),
-                allow_software,
-            })
-            .map(|c| Engine::Gpu(Box::new(c)))
+            GpuContext::new(&AdapterChoice { name: adapter.map(str::to_string), allow_software }).map(|c| Engine::Gpu(Box::new(c)))
         };
         match backend {
             BackendChoice::Reference => Ok(Engine::Reference),
             BackendChoice::Cpu if adapter.is_none() => Ok(Engine::Cpu(precision)),
-            BackendChoice::Auto if adapter.is_none() => match gpu(false) {
-                Ok(e) => Ok(e),
-                Err(_) => {
-                    notice("note: no hardware GPU adapter found; running on the CPU (--backend gpu uses a software adapter such as lavapipe)".into());
-                    Ok(Engine::Cpu(precision))
+            BackendChoice::Auto if adapter.is_none() => {
+                match gpu(false) {
+                    Ok(e) => Ok(e),
+                    Err(_) => {
+                        notice("note: no hardware GPU adapter found; running on the CPU (--backend gpu uses a software adapter such as lavapipe)".into());
+                        Ok(Engine::Cpu(precision))
+                    }
                 }
-            },
+            }
             _ => gpu(true),
         }
     }
@@ -84,15 +67,10 @@ impl Engine {
     pub fn describe(&self) -> String {
         match self {
             Engine::Gpu(ctx) => format!("gpu: {}", ctx.describe()),
-            Engine::Cpu(p) => format!(
-                "cpu ({}, {} threads)",
-                if *p == Precision::F64 { "f64" } else { "f32" },
-                rayon::current_num_threads()
-            ),
-            Engine::Reference => format!(
-                "cpu-reference (f64, {} threads)",
-                rayon::current_num_threads()
-            ),
+            Engine::Cpu(p) => {
+                format!("cpu ({}, {} threads)", if *p == Precision::F64 { "f64" } else { "f32" }, rayon::current_num_threads())
+            }
+            Engine::Reference => format!("cpu-reference (f64, {} threads)", rayon::current_num_threads()),
         }
     }
 
@@ -128,8 +106,7 @@ pub fn batch_from_records(res: &Resolved, offset: u32, records: &[PathRecord]) -
         final_phi: Vec::with_capacity(records.len()),
     };
     for r in records {
-        out.final_state
-            .extend(r.final_state.iter().map(|&v| v as f32));
+        out.final_state.extend(r.final_state.iter().map(|&v| v as f32));
         let mut st = PathStats::fresh();
         st.min_edge = r.min_edge_length as f32;
         st.failed = r.failed as u32;
@@ -169,14 +146,7 @@ pub fn run_reference_paths(
                     return None;
                 }
                 let a0 = res.init.sample(&res.system.targets, res.scenario.seed, p);
-                let r = simulate_sde_path(
-                    &res.system,
-                    &a0,
-                    res.scenario.seed,
-                    p,
-                    &res.grid,
-                    &res.record,
-                );
+                let r = simulate_sde_path(&res.system, &a0, res.scenario.seed, p, &res.grid, &res.record);
                 if !progress(res.grid.steps as u64) {
                     stopped.store(true, Ordering::Relaxed);
                 }
@@ -246,29 +216,17 @@ pub fn accumulate(res: &Resolved, acc: &mut Accumulator, b: &BatchResult) {
 /// Runs the scenario's paths on `engine`, reducing them into an accumulator; `sink` sees
 /// every finished batch in path order (for `paths.csv`). A stop request ends the run after
 /// the batches already finished, which are kept, and marks it partial.
-pub fn run(
-    res: &Resolved,
-    engine: &Engine,
-    opts: &RunOptions,
-    sink: &mut dyn FnMut(&BatchResult) -> Result<()>,
-) -> Result<RunOutput> {
+pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn FnMut(&BatchResult) -> Result<()>) -> Result<RunOutput> {
     let (first, count) = opts.range.unwrap_or((0, res.scenario.paths as u32));
-    let mut acc = Accumulator::new(
-        &res.record.eps,
-        res.record.collision_threshold,
-        res.grid.dt,
-        res.grid.steps as u64,
-        res.grid.n_checkpoints(),
-    );
+    let mut acc =
+        Accumulator::new(&res.record.eps, res.record.collision_threshold, res.grid.dt, res.grid.steps as u64, res.grid.n_checkpoints());
     let total = count as u64 * res.grid.steps as u64;
     let bar = if opts.progress_bar {
         let b = indicatif::ProgressBar::new(total);
         b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:30}] {percent:>3}% {msg} {per_sec} path-steps, eta {eta}",
-            )
-            .expect("progress template")
-            .progress_chars("=> "),
+            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {percent:>3}% {msg} {per_sec} path-steps, eta {eta}")
+                .expect("progress template")
+                .progress_chars("=> "),
         );
         Some(b)
     } else {
@@ -295,38 +253,11 @@ pub fn run(
     let result = match engine {
         Engine::Gpu(ctx) => {
             let mut gpu_progress = |n: u64| progress(n);
-            let gopts = GpuRunOptions {
-                max_batch_paths: opts.batch,
-                ..GpuRunOptions::default()
-            };
-            engine::run_paths(
-                ctx,
-                res,
-                first,
-                count,
-                &gopts,
-                &mut gpu_progress,
-                &mut on_batch,
-            )
-            .map(|_| ())
+            let gopts = GpuRunOptions { max_batch_paths: opts.batch, ..GpuRunOptions::default() };
+            engine::run_paths(ctx, res, first, count, &gopts, &mut gpu_progress, &mut on_batch).map(|_| ())
         }
-        Engine::Cpu(p) => backend::run_paths(
-            res,
-            first,
-            count,
-            opts.batch.unwrap_or(CPU_BATCH_PATHS),
-            *p,
-            &progress,
-            &mut on_batch,
-        ),
-        Engine::Reference => run_reference_paths(
-            res,
-            first,
-            count,
-            opts.batch.unwrap_or(256),
-            &progress,
-            &mut on_batch,
-        ),
+        Engine::Cpu(p) => backend::run_paths(res, first, count, opts.batch.unwrap_or(CPU_BATCH_PATHS), *p, &progress, &mut on_batch),
+        Engine::Reference => run_reference_paths(res, first, count, opts.batch.unwrap_or(256), &progress, &mut on_batch),
     };
     if let Some(b) = &bar {
         b.finish_and_clear();
@@ -336,10 +267,5 @@ pub fn run(
         Err(Error::Interrupted) => true,
         Err(e) => return Err(e),
     };
-    Ok(RunOutput {
-        acc,
-        paths_done,
-        partial,
-        wall_s: start.elapsed().as_secs_f64(),
-    })
+    Ok(RunOutput { acc, paths_done, partial, wall_s: start.elapsed().as_secs_f64() })
 }

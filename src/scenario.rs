@@ -3,9 +3,7 @@
 
 use crate::cpu::reference::{RecordOptions, TimeGrid};
 use crate::error::{Error, Result};
-use crate::model::{
-    Cooling, GraphSpec, InitSpec, InitialCondition, Schedule, System, TargetSpec, Targets,
-};
+use crate::model::{Cooling, GraphSpec, InitSpec, InitialCondition, Schedule, System, TargetSpec, Targets};
 
 /// Everything that defines an ensemble run.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -114,44 +112,23 @@ impl Scenario {
         let graph = match name {
             "paper-star" => GraphSpec::Star,
             "paper-circle" => GraphSpec::Circle,
-            _ => {
-                return Err(Error::invalid(
-                    "--preset",
-                    format!("unknown preset '{name}'"),
-                    PRESETS.join(", "),
-                ))
-            }
+            _ => return Err(Error::invalid("--preset", format!("unknown preset '{name}'"), PRESETS.join(", "))),
         };
-        Ok(Scenario {
-            paths: 10_000,
-            graph,
-            ..Scenario::default()
-        })
+        Ok(Scenario { paths: 10_000, graph, ..Scenario::default() })
     }
 
     /// Reads a TOML scenario file; unknown keys and bad values are errors naming the key.
     pub fn from_toml_file(path: &std::path::Path) -> Result<Scenario> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
-            field: "--scenario".into(),
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| Error::Read { field: "--scenario".into(), path: path.to_path_buf(), source })?;
         Self::from_toml_str(&text, path)
     }
 
     /// Parses the text of a TOML scenario (see [`Scenario::from_toml_file`]).
     pub fn from_toml_str(text: &str, path: &std::path::Path) -> Result<Scenario> {
         toml::from_str(text).map_err(|e| {
-            let line = e
-                .span()
-                .map(|r| text[..r.start].matches('\n').count() + 1)
-                .unwrap_or(0);
-            Error::FileContent {
-                field: "--scenario".into(),
-                path: path.to_path_buf(),
-                line,
-                problem: e.message().to_string(),
-            }
+            let line = e.span().map(|r| text[..r.start].matches('\n').count() + 1).unwrap_or(0);
+            Error::FileContent { field: "--scenario".into(), path: path.to_path_buf(), line, problem: e.message().to_string() }
         })
     }
 
@@ -185,27 +162,15 @@ impl Scenario {
         positive("--dt", self.dt, "a finite number > 0")?;
         positive("--t-end", self.t_end, "a finite number > 0")?;
         if self.dt > self.t_end {
-            return Err(Error::invalid(
-                "--dt",
-                format!("{} is longer than --t-end {}", self.dt, self.t_end),
-                "dt ≤ t-end",
-            ));
+            return Err(Error::invalid("--dt", format!("{} is longer than --t-end {}", self.dt, self.t_end), "dt ≤ t-end"));
         }
         let steps = (self.t_end / self.dt).round();
         if steps > u32::MAX as f64 {
-            return Err(Error::invalid(
-                "--t-end",
-                format!("{steps} steps of dt = {}", self.dt),
-                "at most 2^32 − 1 steps",
-            ));
+            return Err(Error::invalid("--t-end", format!("{steps} steps of dt = {}", self.dt), "at most 2^32 − 1 steps"));
         }
         let steps = steps as u32;
         if self.checkpoints == 0 || self.checkpoints > steps {
-            return Err(Error::invalid(
-                "--checkpoints",
-                format!("{}", self.checkpoints),
-                format!("1 ..= the number of steps ({steps})"),
-            ));
+            return Err(Error::invalid("--checkpoints", format!("{}", self.checkpoints), format!("1 ..= the number of steps ({steps})")));
         }
         if self.eps.is_empty() || self.eps.iter().any(|e| !(e.is_finite() && *e > 0.0)) {
             return Err(Error::invalid(
@@ -215,34 +180,18 @@ impl Scenario {
             ));
         }
         if self.eps.len() > 8 {
-            return Err(Error::invalid(
-                "--eps",
-                format!("{} thresholds", self.eps.len()),
-                "at most 8 thresholds",
-            ));
+            return Err(Error::invalid("--eps", format!("{} thresholds", self.eps.len()), "at most 8 thresholds"));
         }
-        positive(
-            "--collision-threshold",
-            self.collision_threshold,
-            "a finite number > 0",
-        )?;
+        positive("--collision-threshold", self.collision_threshold, "a finite number > 0")?;
         if !(self.rtol.is_finite() && self.rtol > 0.0 && self.rtol < 1.0) {
-            return Err(Error::invalid(
-                "--rtol",
-                format!("{}", self.rtol),
-                "a number in (0, 1), e.g. 1e-8",
-            ));
+            return Err(Error::invalid("--rtol", format!("{}", self.rtol), "a number in (0, 1), e.g. 1e-8"));
         }
         if let Some(d) = self.dim {
             if !(1..=3).contains(&d) {
                 return Err(Error::invalid("--dim", format!("{d}"), "1, 2 or 3"));
             }
         }
-        let cooling = Cooling {
-            schedule: self.schedule,
-            c1: self.c1,
-            c2: self.c2,
-        };
+        let cooling = Cooling { schedule: self.schedule, c1: self.c1, c2: self.c2 };
         cooling.validate()?;
         let graph_seed = self.graph_seed.unwrap_or(self.seed);
         let agents = match (&self.graph, self.agents) {
@@ -253,29 +202,15 @@ impl Scenario {
         let targets = Targets::build(&self.targets, graph.n_agents(), self.dim, graph_seed)?;
         let init = InitialCondition::build(&self.init, &targets, self.recentre)?;
         let system = System::new(graph, targets, cooling)?;
-        let grid = TimeGrid {
-            dt: self.dt,
-            steps,
-            checkpoint_every: (steps / self.checkpoints).max(1),
-        };
-        let record = RecordOptions {
-            eps: self.eps.clone(),
-            collision_threshold: self.collision_threshold,
-            ..RecordOptions::default()
-        };
+        let grid = TimeGrid { dt: self.dt, steps, checkpoint_every: (steps / self.checkpoints).max(1) };
+        let record = RecordOptions { eps: self.eps.clone(), collision_threshold: self.collision_threshold, ..RecordOptions::default() };
         let mut scenario = self.clone();
         // Fill in what the defaults decided, so the scenario repeats the run exactly.
         scenario.agents = Some(graph_n(&system));
         scenario.dim = Some(system.dim());
         scenario.graph_seed = Some(graph_seed);
         scenario.t_end = steps as f64 * self.dt;
-        Ok(Resolved {
-            scenario,
-            system,
-            init,
-            grid,
-            record,
-        })
+        Ok(Resolved { scenario, system, init, grid, record })
     }
 }
 
@@ -286,10 +221,7 @@ mod tests {
     #[test]
     fn defaults_are_the_papers_circle() {
         let r = Scenario::default().resolve().unwrap();
-        assert_eq!(
-            r.system.graph.edges(),
-            &[(0, 1), (1, 2), (2, 3), (3, 4), (0, 4)]
-        );
+        assert_eq!(r.system.graph.edges(), &[(0, 1), (1, 2), (2, 3), (3, 4), (0, 4)]);
         assert_eq!(r.grid.steps, 1_000_000);
         assert_eq!(r.grid.n_checkpoints(), 101);
         assert!(r.init.is_fixed());
@@ -309,10 +241,7 @@ mod tests {
         assert_eq!(r.scenario.dim, Some(2));
         assert_eq!(r.scenario.graph_seed, Some(1));
         let text = r.scenario.to_toml();
-        assert!(
-            text.contains("graph = \"tree\"") && text.contains("init = \"gaussian:0.3\""),
-            "{text}"
-        );
+        assert!(text.contains("graph = \"tree\"") && text.contains("init = \"gaussian:0.3\""), "{text}");
         let back = Scenario::from_toml_str(&text, std::path::Path::new("x.toml")).unwrap();
         assert_eq!(back, r.scenario);
         assert_eq!(back.resolve().unwrap().system.graph, r.system.graph);
@@ -321,87 +250,26 @@ mod tests {
     #[test]
     fn toml_errors_name_the_key_and_line() {
         let p = std::path::Path::new("s.toml");
-        let e = Scenario::from_toml_str("paths = 10\ngraf = \"star\"\n", p)
-            .unwrap_err()
-            .to_string();
+        let e = Scenario::from_toml_str("paths = 10\ngraf = \"star\"\n", p).unwrap_err().to_string();
         assert!(e.contains("graf") && e.contains("line 2"), "{e}");
-        let e = Scenario::from_toml_str("graph = \"ring\"\n", p)
-            .unwrap_err()
-            .to_string();
+        let e = Scenario::from_toml_str("graph = \"ring\"\n", p).unwrap_err().to_string();
         assert!(e.contains("unknown graph"), "{e}");
-        let e = Scenario::from_toml_str("dt = \"fast\"\n", p)
-            .unwrap_err()
-            .to_string();
+        let e = Scenario::from_toml_str("dt = \"fast\"\n", p).unwrap_err().to_string();
         assert!(e.contains("line 1"), "{e}");
     }
 
     #[test]
     fn bad_fields_are_named() {
         let cases: Vec<(Scenario, &str)> = vec![
-            (
-                Scenario {
-                    paths: 0,
-                    ..Default::default()
-                },
-                "--paths",
-            ),
-            (
-                Scenario {
-                    dt: 0.0,
-                    ..Default::default()
-                },
-                "--dt",
-            ),
-            (
-                Scenario {
-                    dt: f64::NAN,
-                    ..Default::default()
-                },
-                "--dt",
-            ),
-            (
-                Scenario {
-                    t_end: -1.0,
-                    ..Default::default()
-                },
-                "--t-end",
-            ),
-            (
-                Scenario {
-                    eps: vec![0.1, -1.0],
-                    ..Default::default()
-                },
-                "--eps",
-            ),
-            (
-                Scenario {
-                    agents: Some(1),
-                    graph: GraphSpec::Star,
-                    ..Default::default()
-                },
-                "--agents",
-            ),
-            (
-                Scenario {
-                    agents: Some(6),
-                    ..Default::default()
-                },
-                "--targets",
-            ),
-            (
-                Scenario {
-                    dim: Some(4),
-                    ..Default::default()
-                },
-                "--dim",
-            ),
-            (
-                Scenario {
-                    c1: -0.5,
-                    ..Default::default()
-                },
-                "--c1",
-            ),
+            (Scenario { paths: 0, ..Default::default() }, "--paths"),
+            (Scenario { dt: 0.0, ..Default::default() }, "--dt"),
+            (Scenario { dt: f64::NAN, ..Default::default() }, "--dt"),
+            (Scenario { t_end: -1.0, ..Default::default() }, "--t-end"),
+            (Scenario { eps: vec![0.1, -1.0], ..Default::default() }, "--eps"),
+            (Scenario { agents: Some(1), graph: GraphSpec::Star, ..Default::default() }, "--agents"),
+            (Scenario { agents: Some(6), ..Default::default() }, "--targets"),
+            (Scenario { dim: Some(4), ..Default::default() }, "--dim"),
+            (Scenario { c1: -0.5, ..Default::default() }, "--c1"),
         ];
         for (s, field) in cases {
             let e = s.resolve().unwrap_err();

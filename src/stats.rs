@@ -79,11 +79,7 @@ impl LogHistogram {
 
     /// Adds another histogram with the same bins.
     pub fn merge(&mut self, other: &LogHistogram) {
-        assert_eq!(
-            (self.lo_exp, self.hi_exp, self.per_decade),
-            (other.lo_exp, other.hi_exp, other.per_decade),
-            "histogram bins differ"
-        );
+        assert_eq!((self.lo_exp, self.hi_exp, self.per_decade), (other.lo_exp, other.hi_exp, other.per_decade), "histogram bins differ");
         self.underflow += other.underflow;
         self.overflow += other.overflow;
         for (a, b) in self.counts.iter_mut().zip(&other.counts) {
@@ -112,11 +108,7 @@ impl LogHistogram {
                 let frac = (target - below + 0.5) / c as f64;
                 let lo = self.edge(k).max(min);
                 let hi = self.edge(k + 1).min(max);
-                return if hi > lo {
-                    lo * (hi / lo).powf(frac.clamp(0.0, 1.0))
-                } else {
-                    lo
-                };
+                return if hi > lo { lo * (hi / lo).powf(frac.clamp(0.0, 1.0)) } else { lo };
             }
             below += c as f64;
         }
@@ -137,10 +129,7 @@ impl StepHistogram {
     /// At most `max_bins` bins covering steps `0 ..= hi`.
     pub fn new(hi: u64, max_bins: u64) -> Self {
         let width = (hi + 1).div_ceil(max_bins.max(1)).max(1);
-        StepHistogram {
-            width,
-            counts: vec![0; (hi + 1).div_ceil(width) as usize],
-        }
+        StepHistogram { width, counts: vec![0; (hi + 1).div_ceil(width) as usize] }
     }
 
     /// Adds a step.
@@ -156,11 +145,7 @@ impl StepHistogram {
 
     /// Adds another histogram with the same bins.
     pub fn merge(&mut self, other: &StepHistogram) {
-        assert_eq!(
-            (self.width, self.counts.len()),
-            (other.width, other.counts.len()),
-            "histogram bins differ"
-        );
+        assert_eq!((self.width, self.counts.len()), (other.width, other.counts.len()), "histogram bins differ");
         for (a, b) in self.counts.iter_mut().zip(&other.counts) {
             *a += b;
         }
@@ -213,9 +198,7 @@ mod i128_string {
         s.serialize_str(&v.to_string())
     }
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<i128, D::Error> {
-        String::deserialize(d)?
-            .parse()
-            .map_err(serde::de::Error::custom)
+        String::deserialize(d)?.parse().map_err(serde::de::Error::custom)
     }
 }
 
@@ -291,13 +274,7 @@ pub struct PathRow<'a> {
 impl Accumulator {
     /// An empty accumulator for `n_checkpoints` checkpoints of every `checkpoint_every`
     /// steps, `steps` in all.
-    pub fn new(
-        eps: &[f64],
-        collision_threshold: f64,
-        dt: f64,
-        steps: u64,
-        n_checkpoints: usize,
-    ) -> Self {
+    pub fn new(eps: &[f64], collision_threshold: f64, dt: f64, steps: u64, n_checkpoints: usize) -> Self {
         let cp = CheckpointStats {
             phi: LogHistogram::default(),
             sum: FixedSum::default(),
@@ -369,11 +346,7 @@ impl Accumulator {
     /// Adds another accumulator of the same scenario.
     pub fn merge(&mut self, o: &Accumulator) {
         assert_eq!(self.eps, o.eps, "thresholds differ");
-        assert_eq!(
-            self.checkpoints.len(),
-            o.checkpoints.len(),
-            "checkpoints differ"
-        );
+        assert_eq!(self.checkpoints.len(), o.checkpoints.len(), "checkpoints differ");
         self.paths += o.paths;
         self.failed += o.failed;
         for (a, b) in self.checkpoints.iter_mut().zip(&o.checkpoints) {
@@ -407,11 +380,7 @@ impl Accumulator {
     /// The convergence numbers of threshold `k`: (converged, probability, Wilson 95%).
     pub fn convergence(&self, k: usize) -> (u64, f64, (f64, f64)) {
         let c = self.converged[k];
-        (
-            c,
-            c as f64 / self.paths.max(1) as f64,
-            wilson_interval(c, self.paths, Z95),
-        )
+        (c, c as f64 / self.paths.max(1) as f64, wilson_interval(c, self.paths, Z95))
     }
 
     /// The 10/50/90% quantiles of the first time Φ < ε_k, or `None` when no path got there.
@@ -439,10 +408,7 @@ impl Accumulator {
 
     /// 5/50/95% of the paths' minimum edge lengths.
     pub fn min_edge_quantiles(&self) -> [f64; 3] {
-        [0.05, 0.5, 0.95].map(|q| {
-            self.min_edge
-                .quantile(q, self.min_edge_min, self.min_edge_max)
-        })
+        [0.05, 0.5, 0.95].map(|q| self.min_edge.quantile(q, self.min_edge_min, self.min_edge_max))
     }
 }
 
@@ -460,10 +426,7 @@ mod tests {
         for q in [0.05, 0.25, 0.5, 0.75, 0.95] {
             let exact = crate::ensemble::quantile_sorted(&xs, q);
             let approx = h.quantile(q, xs[0], xs[xs.len() - 1]);
-            assert!(
-                (approx / exact - 1.0).abs() < 0.012,
-                "q {q}: {approx} vs {exact}"
-            );
+            assert!((approx / exact - 1.0).abs() < 0.012, "q {q}: {approx} vs {exact}");
         }
         h.add(0.0);
         h.add(1e12);
@@ -488,27 +451,11 @@ mod tests {
         let rows: Vec<(Vec<f32>, f64, Vec<Option<u64>>, f64, bool)> = (0..500)
             .map(|k| {
                 let x = ((k * 7919) % 1000) as f64 / 1000.0;
-                (
-                    vec![1.0 + x as f32, x as f32, (x * x) as f32],
-                    x * x * 0.01,
-                    vec![Some(k % 50), None],
-                    0.01 + x,
-                    k % 97 == 0,
-                )
+                (vec![1.0 + x as f32, x as f32, (x * x) as f32], x * x * 0.01, vec![Some(k % 50), None], 0.01 + x, k % 97 == 0)
             })
             .collect();
         let add = |acc: &mut Accumulator, r: &(Vec<f32>, f64, Vec<Option<u64>>, f64, bool)| {
-            acc.add(
-                &PathRow {
-                    phi: &r.0,
-                    final_phi: r.1,
-                    hit_step: &r.2,
-                    min_edge: r.3,
-                    failed: r.4,
-                    final_step: 100,
-                },
-                50,
-            )
+            acc.add(&PathRow { phi: &r.0, final_phi: r.1, hit_step: &r.2, min_edge: r.3, failed: r.4, final_step: 100 }, 50)
         };
         let mut whole = Accumulator::new(&[0.01, 0.001], 0.05, 0.1, 100, 3);
         rows.iter().for_each(|r| add(&mut whole, r));

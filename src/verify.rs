@@ -26,9 +26,7 @@ use crate::stats::Accumulator;
 use rayon::prelude::*;
 
 /// Which check to apply.
-#[derive(
-    Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum CheckMode {
     /// Pathwise when no reference path nears a collision, else distribution.
@@ -52,11 +50,7 @@ pub struct VerifyOptions {
 
 impl Default for VerifyOptions {
     fn default() -> Self {
-        VerifyOptions {
-            mode: CheckMode::Auto,
-            path_tolerance: 1e-4,
-            ks_alpha: 0.01,
-        }
+        VerifyOptions { mode: CheckMode::Auto, path_tolerance: 1e-4, ks_alpha: 0.01 }
     }
 }
 
@@ -154,14 +148,7 @@ pub fn reference_records(res: &Resolved, first: u32, count: u32) -> Vec<PathReco
         .into_par_iter()
         .map(|p| {
             let a0 = res.init.sample(&res.system.targets, res.scenario.seed, p);
-            simulate_sde_path(
-                &res.system,
-                &a0,
-                res.scenario.seed,
-                p,
-                &res.grid,
-                &res.record,
-            )
+            simulate_sde_path(&res.system, &a0, res.scenario.seed, p, &res.grid, &res.record)
         })
         .collect()
 }
@@ -176,26 +163,13 @@ fn rel(a: f64, b: f64) -> f64 {
 
 /// Compares an engine's batches (in path order, from path 0) with reference records of
 /// the same paths.
-pub fn compare(
-    res: &Resolved,
-    batches: &[BatchResult],
-    reference: &[PathRecord],
-    opts: &VerifyOptions,
-) -> VerifyReport {
+pub fn compare(res: &Resolved, batches: &[BatchResult], reference: &[PathRecord], opts: &VerifyOptions) -> VerifyReport {
     let n_ck = res.grid.n_checkpoints();
     let times = res.grid.checkpoint_times();
     let mut devs: Vec<Vec<f64>> = vec![Vec::new(); n_ck];
     let mut min_edge_max_rel = 0f64;
     let mut failed_mismatch = 0u64;
-    let new_acc = || {
-        Accumulator::new(
-            &res.record.eps,
-            res.record.collision_threshold,
-            res.grid.dt,
-            res.grid.steps as u64,
-            n_ck,
-        )
-    };
+    let new_acc = || Accumulator::new(&res.record.eps, res.record.collision_threshold, res.grid.dt, res.grid.steps as u64, n_ck);
     let (mut eng, mut cpu) = (new_acc(), new_acc());
     let mut p = 0usize;
     for b in batches {
@@ -227,29 +201,12 @@ pub fn compare(
             let (_, pg, cg) = eng.convergence(k);
             let (_, pc, cc) = cpu.convergence(k);
             let inside = |x: f64, ci: (f64, f64)| x >= ci.0 - 1e-12 && x <= ci.1 + 1e-12;
-            FractionCheck {
-                eps: res.record.eps[k],
-                engine: (pg, cg),
-                reference: (pc, cc),
-                agree: inside(pg, cc) && inside(pc, cg),
-            }
+            FractionCheck { eps: res.record.eps[k], engine: (pg, cg), reference: (pc, cc), agree: inside(pg, cc) && inside(pc, cg) }
         })
         .collect();
-    let engine_finals: Vec<f64> = batches
-        .iter()
-        .flat_map(|b| {
-            b.final_phi
-                .iter()
-                .zip(&b.stats)
-                .filter(|(_, st)| st.failed == 0)
-                .map(|(&f, _)| f)
-        })
-        .collect();
-    let ref_finals: Vec<f64> = reference
-        .iter()
-        .filter(|r| !r.failed)
-        .map(|r| r.final_phi)
-        .collect();
+    let engine_finals: Vec<f64> =
+        batches.iter().flat_map(|b| b.final_phi.iter().zip(&b.stats).filter(|(_, st)| st.failed == 0).map(|(&f, _)| f)).collect();
+    let ref_finals: Vec<f64> = reference.iter().filter(|r| !r.failed).map(|r| r.final_phi).collect();
     let ks = ks_two_sample(&engine_finals, &ref_finals);
     let thr = res.record.collision_threshold;
     let near = reference.iter().filter(|r| r.min_edge_length < thr).count();
@@ -269,13 +226,13 @@ pub fn compare(
         CheckMode::Pathwise => {
             let worst = max_rel.iter().copied().fold(0.0, f64::max);
             if worst > opts.path_tolerance {
-                failures.push(format!(
-                    "Φ deviates by up to {worst:.3e} relative (tolerance {:.1e})",
-                    opts.path_tolerance
-                ));
+                failures.push(format!("Φ deviates by up to {worst:.3e} relative (tolerance {:.1e})", opts.path_tolerance));
             }
             if min_edge_max_rel > opts.path_tolerance {
-                failures.push(format!("minimum edge lengths deviate by up to {min_edge_max_rel:.3e} relative (tolerance {:.1e})", opts.path_tolerance));
+                failures.push(format!(
+                    "minimum edge lengths deviate by up to {min_edge_max_rel:.3e} relative (tolerance {:.1e})",
+                    opts.path_tolerance
+                ));
             }
         }
         _ => {
@@ -286,22 +243,14 @@ pub fn compare(
                 ));
             }
             if ks.1 < opts.ks_alpha {
-                failures.push(format!("Kolmogorov–Smirnov rejects equal final-Φ distributions: D = {:.4}, p = {:.2e} < {}", ks.0, ks.1, opts.ks_alpha));
+                failures.push(format!(
+                    "Kolmogorov–Smirnov rejects equal final-Φ distributions: D = {:.4}, p = {:.2e} < {}",
+                    ks.0, ks.1, opts.ks_alpha
+                ));
             }
         }
     }
-    VerifyReport {
-        mode,
-        reason,
-        times,
-        max_rel,
-        median_rel,
-        min_edge_max_rel,
-        failed_mismatch,
-        fractions,
-        ks,
-        failures,
-    }
+    VerifyReport { mode, reason, times, max_rel, median_rel, min_edge_max_rel, failed_mismatch, fractions, ks, failures }
 }
 
 /// Evaluates on the GPU the raw Philox words of the first paths, steps and edge blocks of
@@ -316,11 +265,7 @@ pub fn philox_check(ctx: &crate::gpu::GpuContext, res: &Resolved) -> crate::Resu
     for p in 0..paths {
         for s in 0..steps {
             for b in 0..blocks.min(16) {
-                queries.push(PhiloxQuery {
-                    ctr: [p, s, b, crate::rng::STREAM_NOISE],
-                    key,
-                    pad: [0; 2],
-                });
+                queries.push(PhiloxQuery { ctr: [p, s, b, crate::rng::STREAM_NOISE], key, pad: [0; 2] });
             }
         }
     }

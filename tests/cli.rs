@@ -3,17 +3,11 @@
 use std::process::{Command, Output};
 
 fn ensemble(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ensemble"))
-        .args(args)
-        .output()
-        .expect("run ensemble")
+    Command::new(env!("CARGO_BIN_EXE_ensemble")).args(args).output().expect("run ensemble")
 }
 
 fn text(o: &Output) -> (String, String) {
-    (
-        String::from_utf8_lossy(&o.stdout).into_owned(),
-        String::from_utf8_lossy(&o.stderr).into_owned(),
-    )
+    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
 }
 
 fn tmpdir(name: &str) -> std::path::PathBuf {
@@ -26,30 +20,13 @@ fn tmpdir(name: &str) -> std::path::PathBuf {
 #[test]
 fn small_run_prints_a_summary() {
     for backend in ["cpu", "reference"] {
-        let o = ensemble(&[
-            "--paths",
-            "8",
-            "--graph",
-            "circle",
-            "--t-end",
-            "50",
-            "--quiet",
-            "--backend",
-            backend,
-        ]);
+        let o = ensemble(&["--paths", "8", "--graph", "circle", "--t-end", "50", "--quiet", "--backend", backend]);
         let (out, err) = text(&o);
         assert!(o.status.success(), "{err}");
         assert!(out.contains("paths: 8 of 8, 0 failed"), "{out}");
         assert!(out.contains("ε = 0.01"), "{out}");
         assert!(out.contains("deterministic system"), "{out}");
-        assert!(
-            out.contains(if backend == "cpu" {
-                "backend: cpu (f32"
-            } else {
-                "backend: cpu-reference (f64"
-            }),
-            "{out}"
-        );
+        assert!(out.contains(if backend == "cpu" { "backend: cpu (f32" } else { "backend: cpu-reference (f64" }), "{out}");
     }
 }
 
@@ -77,8 +54,7 @@ fn out_dir_holds_summary_json_and_csvs_with_documented_columns() {
     ]);
     let (_, err) = text(&o);
     assert!(o.status.success(), "{err}");
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     for key in [
         "schema",
         "program",
@@ -98,18 +74,8 @@ fn out_dir_holds_summary_json_and_csvs_with_documented_columns() {
     assert_eq!(json["run"]["paths_completed"], 40);
     assert_eq!(json["run"]["partial"], false);
     assert_eq!(json["scenario"]["graph"], "star");
-    for key in [
-        "eps",
-        "converged",
-        "probability",
-        "wilson95",
-        "ever_reached",
-        "first_hit_time",
-    ] {
-        assert!(
-            json["convergence"][0].get(key).is_some(),
-            "convergence lacks {key}"
-        );
+    for key in ["eps", "converged", "probability", "wilson95", "ever_reached", "first_hit_time"] {
+        assert!(json["convergence"][0].get(key).is_some(), "convergence lacks {key}");
     }
     for key in ["min", "q05", "q25", "q50", "q75", "q95", "max", "mean"] {
         assert!(json["final_phi"][key].is_number(), "final_phi.{key}");
@@ -117,31 +83,18 @@ fn out_dir_holds_summary_json_and_csvs_with_documented_columns() {
     assert!(json["deterministic"]["runs"].as_array().unwrap().len() == 3);
     let ts = std::fs::read_to_string(dir.join("timeseries.csv")).unwrap();
     let mut lines = ts.lines();
-    assert_eq!(
-        lines.next().unwrap(),
-        "t,paths,q05,q25,q50,q75,q95,mean,frac_below_0.5,frac_below_0.1"
-    );
+    assert_eq!(lines.next().unwrap(), "t,paths,q05,q25,q50,q75,q95,mean,frac_below_0.5,frac_below_0.1");
     assert_eq!(lines.count(), 11);
     let paths = std::fs::read_to_string(dir.join("paths.csv")).unwrap();
     let mut lines = paths.lines();
-    assert_eq!(
-        lines.next().unwrap(),
-        "path,final_phi,hit_time_0.5,hit_time_0.1,min_edge_length,failed"
-    );
+    assert_eq!(lines.next().unwrap(), "path,final_phi,hit_time_0.5,hit_time_0.1,min_edge_length,failed");
     let rows: Vec<&str> = lines.collect();
     assert_eq!(rows.len(), 40);
     // paths.csv and summary.json tell the same story.
-    let converged = rows
-        .iter()
-        .filter(|r| r.split(',').nth(1).unwrap().parse::<f64>().unwrap() < 0.5)
-        .count();
+    let converged = rows.iter().filter(|r| r.split(',').nth(1).unwrap().parse::<f64>().unwrap() < 0.5).count();
     assert_eq!(json["convergence"][0]["converged"], converged as u64);
     // No temporary files are left behind.
-    assert!(std::fs::read_dir(&dir).unwrap().all(|e| !e
-        .unwrap()
-        .file_name()
-        .to_string_lossy()
-        .ends_with(".tmp")));
+    assert!(std::fs::read_dir(&dir).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().ends_with(".tmp")));
 }
 
 #[test]
@@ -170,9 +123,7 @@ fn same_seed_same_summary_on_any_thread_count_and_batch_size() {
             .output()
             .unwrap();
         assert!(o.status.success());
-        let mut json: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
-                .unwrap();
+        let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
         // Everything but the timing and the thread count in the description.
         json["run"]["wall_s"] = 0.into();
         json["run"]["path_steps_per_s"] = 0.into();
@@ -183,10 +134,7 @@ fn same_seed_same_summary_on_any_thread_count_and_batch_size() {
             std::fs::read_to_string(dir.join("paths.csv")).unwrap(),
         ));
     }
-    assert!(
-        seen.windows(2).all(|w| w[0] == w[1]),
-        "results depend on threads or batch size"
-    );
+    assert!(seen.windows(2).all(|w| w[0] == w[1]), "results depend on threads or batch size");
 }
 
 #[test]
@@ -221,13 +169,7 @@ fn scenario_files_presets_and_dump_round_trip() {
     std::fs::write(&file, &toml_text).unwrap();
     let again = ensemble(&["--scenario", &file.display().to_string(), "--dump-scenario"]);
     assert_eq!(String::from_utf8(again.stdout).unwrap(), toml_text);
-    let over = ensemble(&[
-        "--scenario",
-        &file.display().to_string(),
-        "--c2",
-        "0.5",
-        "--dump-scenario",
-    ]);
+    let over = ensemble(&["--scenario", &file.display().to_string(), "--c2", "0.5", "--dump-scenario"]);
     assert!(String::from_utf8(over.stdout).unwrap().contains("c2 = 0.5"));
     // A bad key names itself and its line.
     std::fs::write(&file, "paths = 10\ncooling = 3\n").unwrap();
@@ -263,63 +205,27 @@ fn bad_input_names_the_field_and_exits_2() {
     let p = |x: &std::path::Path| x.display().to_string();
     let cases: Vec<(Vec<String>, &str)> = vec![
         (vec!["--graph".into(), "ring".into()], "--graph"),
-        (
-            vec![
-                "--graph".into(),
-                "star".into(),
-                "--agents".into(),
-                "1".into(),
-            ],
-            "--agents",
-        ),
-        (
-            vec!["--graph".into(), format!("file:{}", p(&disconnected))],
-            "disconnected",
-        ),
-        (
-            vec!["--graph".into(), format!("file:{}", p(&out_of_range))],
-            "line 2",
-        ),
+        (vec!["--graph".into(), "star".into(), "--agents".into(), "1".into()], "--agents"),
+        (vec!["--graph".into(), format!("file:{}", p(&disconnected))], "disconnected"),
+        (vec!["--graph".into(), format!("file:{}", p(&out_of_range))], "line 2"),
         (vec!["--dt".into(), "0".into()], "--dt"),
         (vec!["--dt".into(), "-0.1".into()], "--dt"),
         (vec!["--paths".into(), "0".into()], "--paths"),
-        (
-            vec!["--init".into(), format!("file:{}", p(&nan_init))],
-            "not a finite number",
-        ),
-        (
-            vec!["--init".into(), format!("file:{}", p(&wrong_dim))],
-            "dimension is 2",
-        ),
-        (
-            vec![
-                "--dim".into(),
-                "4".into(),
-                "--targets".into(),
-                "random".into(),
-                "--init".into(),
-                "gaussian".into(),
-            ],
-            "--dim",
-        ),
+        (vec!["--init".into(), format!("file:{}", p(&nan_init))], "not a finite number"),
+        (vec!["--init".into(), format!("file:{}", p(&wrong_dim))], "dimension is 2"),
+        (vec!["--dim".into(), "4".into(), "--targets".into(), "random".into(), "--init".into(), "gaussian".into()], "--dim"),
         (vec!["--eps".into(), "0.1,-2".into()], "--eps"),
         (vec!["--batch".into(), "0".into()], "--batch"),
         (vec!["--rtol".into(), "2".into()], "--rtol"),
         (vec!["--preset".into(), "paper-triangle".into()], "--preset"),
-        (
-            vec!["--scenario".into(), "/no/such/file.toml".into()],
-            "--scenario",
-        ),
+        (vec!["--scenario".into(), "/no/such/file.toml".into()], "--scenario"),
     ];
     for (args, needle) in cases {
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let o = ensemble(&args);
         let (_, err) = text(&o);
         assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
-        assert!(
-            err.contains(needle),
-            "{args:?}: expected '{needle}' in: {err}"
-        );
+        assert!(err.contains(needle), "{args:?}: expected '{needle}' in: {err}");
     }
 }
 
@@ -347,11 +253,7 @@ fn help_lists_every_option_with_its_default() {
     ] {
         assert!(out.contains(opt), "--help lacks {opt}");
     }
-    assert!(
-        out.contains("[default: 0.5]")
-            && out.contains("[default: 0.001]")
-            && out.contains("[default: circle]")
-    );
+    assert!(out.contains("[default: 0.5]") && out.contains("[default: 0.001]") && out.contains("[default: circle]"));
 }
 
 #[test]
@@ -359,28 +261,11 @@ fn verify_passes_away_from_collisions_and_fails_an_impossible_tolerance() {
     if formation_ensemble::gpu::test_context().is_none() {
         return;
     }
-    let base = [
-        "verify",
-        "--paths",
-        "64",
-        "--graph",
-        "circle",
-        "--init",
-        "gaussian:0.05",
-        "--c1",
-        "0.1",
-        "--t-end",
-        "50",
-        "--dt",
-        "0.05",
-    ];
+    let base = ["verify", "--paths", "64", "--graph", "circle", "--init", "gaussian:0.05", "--c1", "0.1", "--t-end", "50", "--dt", "0.05"];
     let o = ensemble(&base);
     let (out, err) = text(&o);
     assert!(o.status.success(), "{out}{err}");
-    assert!(
-        out.contains("check: Pathwise") && out.contains("agreement: PASS"),
-        "{out}"
-    );
+    assert!(out.contains("check: Pathwise") && out.contains("agreement: PASS"), "{out}");
     assert!(out.contains("bit-identical"), "{out}");
     let mut strict = base.to_vec();
     strict.extend(["--tolerance", "1e-12"]);
@@ -399,14 +284,7 @@ fn gpu_backend_runs_and_names_its_adapter() {
     let (out, err) = text(&o);
     assert!(o.status.success(), "{err}");
     assert!(out.contains("backend: gpu: "), "{out}{err}");
-    let o = ensemble(&[
-        "--paths",
-        "10",
-        "--t-end",
-        "5",
-        "--adapter",
-        "no-such-adapter-xyz",
-    ]);
+    let o = ensemble(&["--paths", "10", "--t-end", "5", "--adapter", "no-such-adapter-xyz"]);
     let (_, err) = text(&o);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("--adapter"), "{err}");
@@ -438,12 +316,8 @@ fn dt_check_reports_a_step_size_that_moves_the_answer_and_one_that_does_not() {
     ]);
     let (out, err) = text(&o);
     assert!(o.status.success(), "{err}");
-    assert!(
-        out.contains("MOVED") && out.contains("not converged in dt"),
-        "{out}"
-    );
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    assert!(out.contains("MOVED") && out.contains("not converged in dt"), "{out}");
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     assert_eq!(json["dt_check"]["stable"], false);
     assert_eq!(json["dt_check"]["rows"].as_array().unwrap().len(), 2);
     // Near the target with little noise every path converges at both steps.

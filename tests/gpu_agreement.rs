@@ -7,24 +7,14 @@ use formation_ensemble::cpu::backend;
 use formation_ensemble::gpu::engine::{run_paths, BatchResult, GpuRunOptions, KernelKind};
 use formation_ensemble::gpu::{test_context, GpuContext};
 use formation_ensemble::scenario::{Resolved, Scenario};
-use formation_ensemble::verify::{
-    compare, philox_check, reference_records, CheckMode, VerifyOptions,
-};
+use formation_ensemble::verify::{compare, philox_check, reference_records, CheckMode, VerifyOptions};
 
 fn gpu_batches(ctx: &GpuContext, res: &Resolved, opts: &GpuRunOptions) -> Vec<BatchResult> {
     let mut out = Vec::new();
-    run_paths(
-        ctx,
-        res,
-        0,
-        res.scenario.paths as u32,
-        opts,
-        &mut |_| true,
-        &mut |b| {
-            out.push(b);
-            Ok(())
-        },
-    )
+    run_paths(ctx, res, 0, res.scenario.paths as u32, opts, &mut |_| true, &mut |b| {
+        out.push(b);
+        Ok(())
+    })
     .unwrap();
     out
 }
@@ -36,11 +26,7 @@ fn concat(batches: &[BatchResult]) -> (Vec<f32>, Vec<f32>, Vec<u32>) {
     for b in batches {
         state.extend(&b.final_state);
         phi.extend(&b.phi);
-        stats.extend(
-            b.stats
-                .iter()
-                .flat_map(|s| bytemuck::cast::<_, [u32; 12]>(*s)),
-        );
+        stats.extend(b.stats.iter().flat_map(|s| bytemuck::cast::<_, [u32; 12]>(*s)));
     }
     (state, phi, stats)
 }
@@ -64,10 +50,7 @@ fn near_target(graph: &str, agents: usize, dim: Option<usize>, targets: &str) ->
         t_end: 100.0, // 2000 steps of dt = 0.05
         checkpoints: 40,
         graph_seed: Some(3),
-        ..Scenario {
-            dt: 0.05,
-            ..Scenario::default()
-        }
+        ..Scenario { dt: 0.05, ..Scenario::default() }
     }
     .resolve()
     .unwrap()
@@ -76,11 +59,9 @@ fn near_target(graph: &str, agents: usize, dim: Option<usize>, targets: &str) ->
 #[test]
 fn pathwise_agreement_away_from_collisions() {
     let Some(ctx) = test_context() else { return };
-    for res in [
-        near_target("star", 5, None, "paper"),
-        near_target("circle", 5, None, "paper"),
-        near_target("tree", 7, Some(3), "random:1.5"),
-    ] {
+    for res in
+        [near_target("star", 5, None, "paper"), near_target("circle", 5, None, "paper"), near_target("tree", 7, Some(3), "random:1.5")]
+    {
         let batches = gpu_batches(&ctx, &res, &GpuRunOptions::default());
         let reference = reference_records(&res, 0, res.scenario.paths as u32);
         let report = compare(&res, &batches, &reference, &VerifyOptions::default());
@@ -92,17 +73,9 @@ fn pathwise_agreement_away_from_collisions() {
             report.min_edge_max_rel
         );
         assert_eq!(report.mode, CheckMode::Pathwise, "{}", report.reason);
-        assert!(
-            report.passed(),
-            "{}: {:?}",
-            res.system.graph.name(),
-            report.failures
-        );
+        assert!(report.passed(), "{}: {:?}", res.system.graph.name(), report.failures);
         let (checked, bad) = philox_check(&ctx, &res).unwrap();
-        assert!(
-            checked > 0 && bad == 0,
-            "{bad} of {checked} Philox words differ"
-        );
+        assert!(checked > 0 && bad == 0, "{bad} of {checked} Philox words differ");
     }
 }
 
@@ -123,24 +96,13 @@ fn the_cpu_twins_mirror_the_gpu_kernels() {
     // as f32-vs-f64 rounding grows (measured on lavapipe: median 4e-6, worst 7e-5).
     let (worst, median) = deviations(&gpu.1, &cpu.1);
     println!("CPU twin vs GPU: worst {worst:e}, median {median:e}");
-    assert!(
-        worst < 1e-4 && median < 1e-5,
-        "Φ of the CPU twin and the GPU differ by {worst:e} (median {median:e})"
-    );
+    assert!(worst < 1e-4 && median < 1e-5, "Φ of the CPU twin and the GPU differ by {worst:e} (median {median:e})");
     // The fast lane kernel is the twin's computation, lane for lane: bit-identical.
     let mut lanes = Vec::new();
-    backend::run_paths(
-        &res,
-        0,
-        128,
-        50,
-        backend::Precision::F32,
-        &|_| true,
-        &mut |b| {
-            lanes.push(b);
-            Ok(())
-        },
-    )
+    backend::run_paths(&res, 0, 128, 50, backend::Precision::F32, &|_| true, &mut |b| {
+        lanes.push(b);
+        Ok(())
+    })
     .unwrap();
     let lanes = concat(&lanes);
     assert!(lanes == cpu, "the lane kernel and the em_small twin differ");
@@ -151,38 +113,20 @@ fn large_kernel_on_a_thousand_agent_circle() {
     let Some(ctx) = test_context() else { return };
     // Edges of length ≈ 1: a circle of radius 1000/2π.
     let mut res = near_target("circle", 1000, None, "polygon:159.1549");
-    res = Scenario {
-        paths: 6,
-        t_end: 15.0,
-        checkpoints: 10,
-        ..res.scenario
-    }
-    .resolve()
-    .unwrap();
-    let opts = GpuRunOptions {
-        kernel: Some(KernelKind::Large),
-        ..GpuRunOptions::default()
-    };
+    res = Scenario { paths: 6, t_end: 15.0, checkpoints: 10, ..res.scenario }.resolve().unwrap();
+    let opts = GpuRunOptions { kernel: Some(KernelKind::Large), ..GpuRunOptions::default() };
     let batches = gpu_batches(&ctx, &res, &opts);
     let reference = reference_records(&res, 0, 6);
     // f32 rounding summed over a thousand agents: allow 1e-4 over these 300 steps.
     let report = compare(&res, &batches, &reference, &VerifyOptions::default());
-    println!(
-        "N = 1000: worst Φ deviation {:.3e}",
-        report.max_rel.iter().copied().fold(0.0, f64::max)
-    );
+    println!("N = 1000: worst Φ deviation {:.3e}", report.max_rel.iter().copied().fold(0.0, f64::max));
     assert!(report.passed(), "{:?}", report.failures);
     // The centroid stays put without atomics.
     for b in &batches {
         for k in 0..b.n_paths as usize {
             let a = &b.final_state[k * 2000..(k + 1) * 2000];
-            let (cx, cy) = a
-                .chunks(2)
-                .fold((0f64, 0f64), |s, p| (s.0 + p[0] as f64, s.1 + p[1] as f64));
-            assert!(
-                cx.abs() / 1000.0 < 1e-4 && cy.abs() / 1000.0 < 1e-4,
-                "centroid moved to ({cx}, {cy})/N"
-            );
+            let (cx, cy) = a.chunks(2).fold((0f64, 0f64), |s, p| (s.0 + p[0] as f64, s.1 + p[1] as f64));
+            assert!(cx.abs() / 1000.0 < 1e-4 && cy.abs() / 1000.0 < 1e-4, "centroid moved to ({cx}, {cy})/N");
         }
     }
 }
@@ -190,34 +134,12 @@ fn large_kernel_on_a_thousand_agent_circle() {
 #[test]
 fn large_and_small_kernels_agree_on_the_paper_circle() {
     let Some(ctx) = test_context() else { return };
-    let res = Scenario {
-        paths: 32,
-        ..near_target("circle", 5, None, "paper").scenario
-    }
-    .resolve()
-    .unwrap();
-    let small = concat(&gpu_batches(
-        &ctx,
-        &res,
-        &GpuRunOptions {
-            kernel: Some(KernelKind::Small),
-            ..Default::default()
-        },
-    ));
-    let large = concat(&gpu_batches(
-        &ctx,
-        &res,
-        &GpuRunOptions {
-            kernel: Some(KernelKind::Large),
-            ..Default::default()
-        },
-    ));
+    let res = Scenario { paths: 32, ..near_target("circle", 5, None, "paper").scenario }.resolve().unwrap();
+    let small = concat(&gpu_batches(&ctx, &res, &GpuRunOptions { kernel: Some(KernelKind::Small), ..Default::default() }));
+    let large = concat(&gpu_batches(&ctx, &res, &GpuRunOptions { kernel: Some(KernelKind::Large), ..Default::default() }));
     let (worst, median) = deviations(&small.1, &large.1);
     println!("small vs large kernel: worst {worst:e}, median {median:e}");
-    assert!(
-        worst < 1e-4 && median < 1e-5,
-        "small and large kernels differ by {worst:e} (median {median:e})"
-    );
+    assert!(worst < 1e-4 && median < 1e-5, "small and large kernels differ by {worst:e} (median {median:e})");
 }
 
 #[test]
@@ -230,10 +152,7 @@ fn distribution_agreement_in_the_papers_setting() {
             t_end: 2000.0,
             checkpoints: 20,
             eps: vec![0.1, 0.05, 0.02],
-            ..Scenario {
-                dt: 0.05,
-                ..Scenario::default()
-            }
+            ..Scenario { dt: 0.05, ..Scenario::default() }
         }
         .resolve()
         .unwrap();
@@ -243,14 +162,7 @@ fn distribution_agreement_in_the_papers_setting() {
         assert_eq!(report.mode, CheckMode::Distribution, "{}", report.reason);
         assert!(report.passed(), "{graph}: {:?}", report.failures);
         // The check has teeth: the fractions are neither 0 nor 1.
-        assert!(
-            report
-                .fractions
-                .iter()
-                .any(|f| f.reference.0 > 0.05 && f.reference.0 < 0.95),
-            "{:?}",
-            report.fractions
-        );
+        assert!(report.fractions.iter().any(|f| f.reference.0 > 0.05 && f.reference.0 < 0.95), "{:?}", report.fractions);
     }
 }
 
@@ -262,41 +174,20 @@ fn batch_split_and_dispatch_length_change_nothing() {
         t_end: 60.0,
         checkpoints: 12,
         init: "box:2".parse().unwrap(),
-        ..Scenario {
-            dt: 0.05,
-            ..Scenario::default()
-        }
+        ..Scenario { dt: 0.05, ..Scenario::default() }
     }
     .resolve()
     .unwrap();
     let whole = concat(&gpu_batches(&ctx, &res, &GpuRunOptions::default()));
-    let split = concat(&gpu_batches(
-        &ctx,
-        &res,
-        &GpuRunOptions {
-            max_batch_paths: Some(37),
-            target_dispatch_ms: 0.5,
-            ..Default::default()
-        },
-    ));
-    assert!(
-        whole == split,
-        "a different batch split changed the results"
-    );
+    let split =
+        concat(&gpu_batches(&ctx, &res, &GpuRunOptions { max_batch_paths: Some(37), target_dispatch_ms: 0.5, ..Default::default() }));
+    assert!(whole == split, "a different batch split changed the results");
     // Paths 100..200 run alone are the same paths.
     let mut part = Vec::new();
-    run_paths(
-        &ctx,
-        &res,
-        100,
-        100,
-        &GpuRunOptions::default(),
-        &mut |_| true,
-        &mut |b| {
-            part.push(b);
-            Ok(())
-        },
-    )
+    run_paths(&ctx, &res, 100, 100, &GpuRunOptions::default(), &mut |_| true, &mut |b| {
+        part.push(b);
+        Ok(())
+    })
     .unwrap();
     let part = concat(&part);
     assert_eq!(&part.1[..], &whole.1[100 * 13..200 * 13]);
@@ -306,18 +197,8 @@ fn batch_split_and_dispatch_length_change_nothing() {
 fn a_path_that_blows_up_is_counted_as_failed() {
     let Some(ctx) = test_context() else { return };
     // dt = 1e6: each step multiplies the edge lengths until f32 overflows.
-    let res = Scenario {
-        paths: 70,
-        dt: 1e6,
-        t_end: 2e8,
-        checkpoints: 10,
-        ..Scenario {
-            dt: 0.05,
-            ..Scenario::default()
-        }
-    }
-    .resolve()
-    .unwrap();
+    let res =
+        Scenario { paths: 70, dt: 1e6, t_end: 2e8, checkpoints: 10, ..Scenario { dt: 0.05, ..Scenario::default() } }.resolve().unwrap();
     let batches = gpu_batches(&ctx, &res, &GpuRunOptions::default());
     let mut acc = formation_ensemble::stats::Accumulator::new(
         &res.record.eps,
@@ -330,14 +211,7 @@ fn a_path_that_blows_up_is_counted_as_failed() {
         formation_ensemble::runner::accumulate(&res, &mut acc, b);
     }
     assert_eq!((acc.paths, acc.failed), (70, 70));
-    assert!(
-        batches[0].stats[0].final_step < 200,
-        "the path stopped where it failed"
-    );
+    assert!(batches[0].stats[0].final_step < 200, "the path stopped where it failed");
     assert!(acc.converged.iter().all(|&c| c == 0));
-    assert_eq!(
-        acc.final_phi.total(),
-        0,
-        "a failed path's Φ is never averaged"
-    );
+    assert_eq!(acc.final_phi.total(), 0, "a failed path's Φ is never averaged");
 }

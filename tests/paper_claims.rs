@@ -12,10 +12,7 @@ fn system(graph: Graph, targets: Targets, cooling: Cooling) -> System {
 }
 
 fn deterministic() -> Cooling {
-    Cooling {
-        schedule: Schedule::None,
-        ..Cooling::default()
-    }
+    Cooling { schedule: Schedule::None, ..Cooling::default() }
 }
 
 fn min_edge(sys: &System, a: &[f64]) -> f64 {
@@ -38,13 +35,7 @@ fn lyapunov_decreases_along_rk4_solutions() {
     let mut checked_fd = 0;
     for (gk, g) in graphs.into_iter().enumerate() {
         for dim in [2, 3] {
-            let targets = Targets::build(
-                &TargetSpec::Random { scale: 1.0 },
-                6,
-                Some(dim),
-                10 + gk as u64,
-            )
-            .unwrap();
+            let targets = Targets::build(&TargetSpec::Random { scale: 1.0 }, 6, Some(dim), 10 + gk as u64).unwrap();
             let sys = system(g.clone(), targets.clone(), deterministic());
             for path in 0..4 {
                 let mut a = InitialCondition::Gaussian { sigma: 0.4 }.sample(&targets, 77, path);
@@ -71,13 +62,9 @@ fn lyapunov_decreases_along_rk4_solutions() {
                         let (mut fwd, mut bwd) = (before.clone(), before.clone());
                         rk4_step(&sys, &mut fwd, eps, &mut work);
                         rk4_step(&sys, &mut bwd, -eps, &mut work);
-                        let fd = (lyapunov_phi(&fwd, &targets.b) - lyapunov_phi(&bwd, &targets.b))
-                            / (2.0 * eps);
+                        let fd = (lyapunov_phi(&fwd, &targets.b) - lyapunov_phi(&bwd, &targets.b)) / (2.0 * eps);
                         let exact = lyapunov_derivative(&sys, &before);
-                        assert!(
-                            (fd - exact).abs() <= 1e-6 * exact.abs().max(1e-3),
-                            "dΦ/dt {exact} vs finite difference {fd}"
-                        );
+                        assert!((fd - exact).abs() <= 1e-6 * exact.abs().max(1e-3), "dΦ/dt {exact} vs finite difference {fd}");
                         checked_fd += 1;
                     }
                     phi = next;
@@ -91,39 +78,20 @@ fn lyapunov_decreases_along_rk4_solutions() {
 /// Theorem 2: the centroid of the SDE never moves (10^5 Euler–Maruyama steps).
 #[test]
 fn centroid_is_invariant_under_the_sde() {
-    for (g, dim) in [
-        (Graph::circle(5).unwrap(), 2),
-        (Graph::random_tree(7, 5).unwrap(), 3),
-    ] {
+    for (g, dim) in [(Graph::circle(5).unwrap(), 2), (Graph::random_tree(7, 5).unwrap(), 3)] {
         let n = g.n_agents();
         let targets = if n == 5 {
             Targets::build(&TargetSpec::Paper, 5, None, 0).unwrap()
         } else {
             Targets::build(&TargetSpec::Random { scale: 1.0 }, n, Some(dim), 2).unwrap()
         };
-        let sys = system(
-            g,
-            targets.clone(),
-            Cooling {
-                c1: 1.0,
-                ..Cooling::default()
-            },
-        );
+        let sys = system(g, targets.clone(), Cooling { c1: 1.0, ..Cooling::default() });
         let a0 = InitialCondition::Box { half: 3.0 }.sample(&targets, 4, 0);
-        let grid = TimeGrid {
-            dt: 0.05,
-            steps: 100_000,
-            checkpoint_every: 10_000,
-        };
+        let grid = TimeGrid { dt: 0.05, steps: 100_000, checkpoint_every: 10_000 };
         let r = simulate_sde_path(&sys, &a0, 9, 0, &grid, &RecordOptions::default());
         assert!(!r.failed);
         let (c0, c1) = (centroid(&a0, dim), centroid(&r.final_state, dim));
-        let moved: f64 = c0
-            .iter()
-            .zip(&c1)
-            .map(|(x, y)| (x - y).powi(2))
-            .sum::<f64>()
-            .sqrt();
+        let moved: f64 = c0.iter().zip(&c1).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
         assert!(moved < 1e-9, "centroid moved by {moved}");
         // The path really moved: Φ changed.
         assert!((r.phi[0] - r.final_phi).abs() > 1e-3);
@@ -139,24 +107,13 @@ fn tree_runs_end_on_the_equilibrium_spheres() {
         for dim in [1, 2, 3] {
             let n = 5 + seed as usize;
             let g = Graph::random_tree(n, seed).unwrap();
-            let targets =
-                Targets::build(&TargetSpec::Random { scale: 1.0 }, n, Some(dim), seed).unwrap();
+            let targets = Targets::build(&TargetSpec::Random { scale: 1.0 }, n, Some(dim), seed).unwrap();
             let sys = system(g, targets.clone(), deterministic());
             let a0 = InitialCondition::Gaussian { sigma: 0.8 }.sample(&targets, seed, dim as u32);
             // RK4 at a fixed step: its fixed points are exactly the equilibria of eq. MODEL,
             // so u_ij → 0 to rounding once the path settles.
-            let grid = TimeGrid {
-                dt: 0.01,
-                steps: 20_000,
-                checkpoint_every: 20_000,
-            };
-            let r = integrate_fixed(
-                &sys,
-                &a0,
-                FixedMethod::Rk4,
-                &grid,
-                &RecordOptions::default(),
-            );
+            let grid = TimeGrid { dt: 0.01, steps: 20_000, checkpoint_every: 20_000 };
+            let r = integrate_fixed(&sys, &a0, FixedMethod::Rk4, &grid, &RecordOptions::default());
             assert!(!r.failed);
             let a = &r.final_state;
             for (k, &(i, j)) in sys.graph.edges().iter().enumerate() {
@@ -165,15 +122,9 @@ fn tree_runs_end_on_the_equilibrium_spheres() {
                 let e = &sys.target_edges[k * dim..(k + 1) * dim];
                 let u = control_law_u(&d[..dim], e);
                 let e_len = e.iter().map(|x| x * x).sum::<f64>().sqrt();
-                let off = (0..dim)
-                    .map(|c| (d[c] - e[c] / 2.0).powi(2))
-                    .sum::<f64>()
-                    .sqrt();
+                let off = (0..dim).map(|c| (d[c] - e[c] / 2.0).powi(2)).sum::<f64>().sqrt();
                 let len = d[..dim].iter().map(|x| x * x).sum::<f64>().sqrt();
-                assert!(
-                    u.abs() < 1e-6,
-                    "tree seed {seed} dim {dim} edge {k}: u = {u}"
-                );
+                assert!(u.abs() < 1e-6, "tree seed {seed} dim {dim} edge {k}: u = {u}");
                 assert!(
                     len == 0.0 || (off - e_len / 2.0).abs() < 1e-6 * e_len.max(1.0),
                     "edge {k} off the sphere by {}",
@@ -188,9 +139,7 @@ fn tree_runs_end_on_the_equilibrium_spheres() {
 
 fn paper(graph: Graph, cooling: Cooling) -> (System, Vec<f64>) {
     let t = Targets::build(&TargetSpec::Paper, 5, None, 0).unwrap();
-    let a0 = InitialCondition::build(&InitSpec::Paper, &t, false)
-        .unwrap()
-        .sample(&t, 0, 0);
+    let a0 = InitialCondition::build(&InitSpec::Paper, &t, false).unwrap().sample(&t, 0, 0);
     (system(graph, t, cooling), a0)
 }
 
@@ -203,11 +152,7 @@ fn paper_examples_star_and_circle() {
     for g in [Graph::star(5).unwrap(), Graph::circle(5).unwrap()] {
         let (det, a0) = paper(g.clone(), deterministic());
         assert_eq!(lyapunov_phi(&a0, &det.targets.b), 32.0);
-        let grid = TimeGrid {
-            dt: 0.01,
-            steps: 10_000,
-            checkpoint_every: 1000,
-        };
+        let grid = TimeGrid { dt: 0.01, steps: 10_000, checkpoint_every: 1000 };
         let mut plateaus = vec![];
         for r in [
             integrate_fixed(&det, &a0, FixedMethod::Euler, &grid, &opts),
@@ -215,34 +160,18 @@ fn paper_examples_star_and_circle() {
             integrate_adaptive(&det, &a0, &grid, &AdaptiveOptions::default(), &opts),
         ] {
             assert!(!r.failed);
-            assert!(
-                r.final_phi > 0.5,
-                "{}: deterministic Φ(T) = {}",
-                g.name(),
-                r.final_phi
-            );
+            assert!(r.final_phi > 0.5, "{}: deterministic Φ(T) = {}", g.name(), r.final_phi);
             // It settled: Φ no longer changes over the last half of the horizon.
             let half = r.phi[r.phi.len() / 2];
             assert!((half - r.final_phi).abs() < 1e-6 * r.final_phi);
-            assert!(
-                !r.near_collisions.is_empty(),
-                "{}: no near-collision reported",
-                g.name()
-            );
-            assert!(r
-                .near_collisions
-                .iter()
-                .all(|c| c.time < 20.0 && c.length < opts.collision_threshold));
+            assert!(!r.near_collisions.is_empty(), "{}: no near-collision reported", g.name());
+            assert!(r.near_collisions.iter().all(|c| c.time < 20.0 && c.length < opts.collision_threshold));
             plateaus.push(r.final_phi);
         }
         let floor = plateaus.iter().copied().fold(f64::INFINITY, f64::min);
 
         let (annealed, a0) = paper(g.clone(), Cooling::default());
-        let grid = TimeGrid {
-            dt: 0.05,
-            steps: 40_000,
-            checkpoint_every: 4000,
-        };
+        let grid = TimeGrid { dt: 0.05, steps: 40_000, checkpoint_every: 4000 };
         let paths = 24;
         let below = (0..paths)
             .filter(|&p| {
@@ -250,11 +179,6 @@ fn paper_examples_star_and_circle() {
                 !r.failed && r.final_phi < 0.1 * floor
             })
             .count();
-        assert!(
-            below >= paths as usize * 4 / 5,
-            "{}: only {below}/{paths} annealed paths below {}",
-            g.name(),
-            0.1 * floor
-        );
+        assert!(below >= paths as usize * 4 / 5, "{}: only {below}/{paths} annealed paths below {}", g.name(), 0.1 * floor);
     }
 }

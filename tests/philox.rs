@@ -7,28 +7,12 @@ use formation_ensemble::rng::{self, philox4x32_10};
 fn known_answer_vectors() {
     // Random123 kat_vectors, philox4x32_10.
     let cases: [([u32; 4], [u32; 2], [u32; 4]); 3] = [
-        (
-            [0; 4],
-            [0; 2],
-            [0x6627e8d5, 0xe169c58d, 0xbc57ac4c, 0x9b00dbd8],
-        ),
-        (
-            [u32::MAX; 4],
-            [u32::MAX; 2],
-            [0x408f276d, 0x41c83b0e, 0xa20bc7c6, 0x6d5451fd],
-        ),
-        (
-            [0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344],
-            [0xa4093822, 0x299f31d0],
-            [0xd16cfe09, 0x94fdcceb, 0x5001e420, 0x24126ea1],
-        ),
+        ([0; 4], [0; 2], [0x6627e8d5, 0xe169c58d, 0xbc57ac4c, 0x9b00dbd8]),
+        ([u32::MAX; 4], [u32::MAX; 2], [0x408f276d, 0x41c83b0e, 0xa20bc7c6, 0x6d5451fd]),
+        ([0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344], [0xa4093822, 0x299f31d0], [0xd16cfe09, 0x94fdcceb, 0x5001e420, 0x24126ea1]),
     ];
     for (ctr, key, want) in cases {
-        assert_eq!(
-            philox4x32_10(ctr, key),
-            want,
-            "counter {ctr:x?} key {key:x?}"
-        );
+        assert_eq!(philox4x32_10(ctr, key), want, "counter {ctr:x?} key {key:x?}");
     }
 }
 
@@ -76,8 +60,5 @@ fn normals_are_independent_across_edges_steps_and_paths() {
 #[test]
 fn seeds_differ() {
     assert_ne!(rng::edge_normal(1, 0, 0, 0), rng::edge_normal(2, 0, 0, 0));
-    assert_ne!(
-        rng::edge_normal(1 << 32, 0, 0, 0),
-        rng::edge_normal(0, 0, 0, 0)
-    );
+    assert_ne!(rng::edge_normal(1 << 32, 0, 0, 0), rng::edge_normal(0, 0, 0, 0));
 }

@@ -10,9 +10,7 @@ use std::process::Command;
 
 fn accumulate(engine: &Engine, s: &Scenario) -> Accumulator {
     let res = s.resolve().unwrap();
-    run(&res, engine, &RunOptions::default(), &mut |_| Ok(()))
-        .unwrap()
-        .acc
+    run(&res, engine, &RunOptions::default(), &mut |_| Ok(())).unwrap().acc
 }
 
 /// Each estimate inside the other's 95% Wilson interval, for every ε.
@@ -33,10 +31,7 @@ fn backends_agree_within_their_confidence_intervals() {
         t_end: 1500.0,
         checkpoints: 10,
         eps: vec![0.2, 0.1, 0.05],
-        ..Scenario {
-            dt: 0.05,
-            ..Scenario::default()
-        }
+        ..Scenario { dt: 0.05, ..Scenario::default() }
     };
     let reference = accumulate(&Engine::Reference, &s);
     let f32_cpu = accumulate(&Engine::Cpu(Precision::F32), &s);
@@ -81,37 +76,19 @@ fn interrupted_run_keeps_finished_batches_and_marks_them_partial() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(err.contains("interrupted"), "{err}");
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     assert_eq!(json["run"]["partial"], true);
     let done = json["run"]["paths_completed"].as_u64().unwrap();
-    assert!(
-        done > 0 && done < 2_000_000 && done.is_multiple_of(64),
-        "{done}"
-    );
-    let rows = std::fs::read_to_string(dir.join("paths.csv"))
-        .unwrap()
-        .lines()
-        .count()
-        - 1;
-    assert_eq!(
-        rows as u64, done,
-        "paths.csv holds exactly the finished paths"
-    );
+    assert!(done > 0 && done < 2_000_000 && done.is_multiple_of(64), "{done}");
+    let rows = std::fs::read_to_string(dir.join("paths.csv")).unwrap().lines().count() - 1;
+    assert_eq!(rows as u64, done, "paths.csv holds exactly the finished paths");
 }
 
 #[test]
 fn huge_save_paths_request_is_refused_before_running() {
     let dir = std::env::temp_dir().join(format!("fe-runner-huge-{}", std::process::id()));
     let o = Command::new(env!("CARGO_BIN_EXE_ensemble"))
-        .args([
-            "--paths",
-            "4294967295",
-            "--save-paths",
-            "--out",
-            &dir.display().to_string(),
-            "--quiet",
-        ])
+        .args(["--paths", "4294967295", "--save-paths", "--out", &dir.display().to_string(), "--quiet"])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);

@@ -21,17 +21,7 @@ pub const CPU_BATCH_PATHS: u32 = 4096;
 const STEPS_PER_CHUNK: u32 = 2048;
 
 /// Arithmetic of the CPU backend.
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    Default,
-    PartialEq,
-    Eq,
-    serde::Serialize,
-    serde::Deserialize,
-    clap::ValueEnum,
-)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     /// Single precision, as the GPU (default).
@@ -92,12 +82,7 @@ fn advance_group<T: Real, const AVX2: bool>(
     let mut step = 0;
     while step < total {
         let c = STEPS_PER_CHUNK.min(total - step);
-        let params = EmParams {
-            path_offset: path0,
-            step_begin: step,
-            step_count: c,
-            ..*base
-        };
+        let params = EmParams { path_offset: path0, step_begin: step, step_count: c, ..*base };
         em_lanes::<T, AVX2>(sh, &params, sigma, g, ph);
         step += c;
         if !progress(c as u64 * g.active as u64) {
@@ -140,10 +125,7 @@ fn run_lanes<T: Real>(
     let end = first as u64 + count as u64;
     while (offset as u64) < end {
         let n = (batch.max(1) as u64).min(end - offset as u64) as u32;
-        let groups: Vec<(u32, usize)> = (0..n)
-            .step_by(LANES)
-            .map(|g| (offset + g, (n - g).min(LANES as u32) as usize))
-            .collect();
+        let groups: Vec<(u32, usize)> = (0..n).step_by(LANES).map(|g| (offset + g, (n - g).min(LANES as u32) as usize)).collect();
         let stopped = std::sync::atomic::AtomicBool::new(false);
         let done: Vec<(LaneGroup<T>, Vec<Vec<f32>>)> = groups
             .par_iter()
@@ -158,18 +140,12 @@ fn run_lanes<T: Real>(
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: AVX2 was detected on this CPU just above.
                     let ok = if avx2 {
-                        unsafe {
-                            advance_group_avx2(&sh, &base, &sigma, &mut g, &mut ph, path0, progress)
-                        }
+                        unsafe { advance_group_avx2(&sh, &base, &sigma, &mut g, &mut ph, path0, progress) }
                     } else {
-                        advance_group::<T, false>(
-                            &sh, &base, &sigma, &mut g, &mut ph, path0, progress,
-                        )
+                        advance_group::<T, false>(&sh, &base, &sigma, &mut g, &mut ph, path0, progress)
                     };
                     #[cfg(not(target_arch = "x86_64"))]
-                    let ok = advance_group::<T, false>(
-                        &sh, &base, &sigma, &mut g, &mut ph, path0, progress,
-                    );
+                    let ok = advance_group::<T, false>(&sh, &base, &sigma, &mut g, &mut ph, path0, progress);
                     if !ok {
                         stopped.store(true, std::sync::atomic::Ordering::Relaxed);
                     }
@@ -191,8 +167,7 @@ fn run_lanes<T: Real>(
         for (g, ph) in done {
             let phi = g.lyapunov_phi(&sh);
             for l in 0..g.active {
-                out.final_state
-                    .extend((0..nc).map(|c| g.a[c][l].to_f64() as f32));
+                out.final_state.extend((0..nc).map(|c| g.a[c][l].to_f64() as f32));
                 out.stats.push(g.stats(l));
                 out.phi.extend(&ph[l]);
                 out.final_phi.push(phi[l].to_f64());
@@ -230,67 +205,37 @@ pub fn run_twin_paths(
         let n = (batch.max(1) as u64).min(end - offset as u64) as u32;
         let mut state: Vec<f32> = Vec::with_capacity(n as usize * nc);
         for p in offset..offset + n {
-            state.extend(
-                res.init
-                    .sample(&res.system.targets, res.scenario.seed, p)
-                    .iter()
-                    .map(|&v| v as f32),
-            );
+            state.extend(res.init.sample(&res.system.targets, res.scenario.seed, p).iter().map(|&v| v as f32));
         }
         let mut stats = vec![PathStats::fresh(); n as usize];
         let mut phi = vec![0f32; n as usize * n_ck];
         let stopped = std::sync::atomic::AtomicBool::new(false);
         // Each path runs in chunks of steps, exactly like the GPU's dispatches.
-        state
-            .par_chunks_mut(nc)
-            .zip(stats.par_iter_mut())
-            .zip(phi.par_chunks_mut(n_ck))
-            .enumerate()
-            .for_each(|(k, ((a, st), ph))| {
-                let mut edge_inc = vec![0f32; n_edges * dim];
-                let mut step = 0;
-                while step < total {
-                    if stopped.load(std::sync::atomic::Ordering::Relaxed) {
-                        return;
-                    }
-                    let c = STEPS_PER_CHUNK.min(total - step);
-                    let params = EmParams {
-                        path_offset: offset + k as u32,
-                        n_paths: 1,
-                        step_begin: step,
-                        step_count: c,
-                        ..base
-                    };
-                    match &small {
-                        Some(sh) => em_small(sh, &params, 0, a, st, ph),
-                        None => em_large(&large, &params, 0, a, st, ph, &mut edge_inc),
-                    }
-                    step += c;
-                    if !progress(c as u64) {
-                        stopped.store(true, std::sync::atomic::Ordering::Relaxed);
-                    }
+        state.par_chunks_mut(nc).zip(stats.par_iter_mut()).zip(phi.par_chunks_mut(n_ck)).enumerate().for_each(|(k, ((a, st), ph))| {
+            let mut edge_inc = vec![0f32; n_edges * dim];
+            let mut step = 0;
+            while step < total {
+                if stopped.load(std::sync::atomic::Ordering::Relaxed) {
+                    return;
                 }
-            });
+                let c = STEPS_PER_CHUNK.min(total - step);
+                let params = EmParams { path_offset: offset + k as u32, n_paths: 1, step_begin: step, step_count: c, ..base };
+                match &small {
+                    Some(sh) => em_small(sh, &params, 0, a, st, ph),
+                    None => em_large(&large, &params, 0, a, st, ph, &mut edge_inc),
+                }
+                step += c;
+                if !progress(c as u64) {
+                    stopped.store(true, std::sync::atomic::Ordering::Relaxed);
+                }
+            }
+        });
         if stopped.into_inner() {
             return Err(Error::Interrupted);
         }
-        let final_phi = state
-            .chunks(nc)
-            .map(|a| {
-                a.iter()
-                    .zip(&res.system.targets.b)
-                    .map(|(&x, &y)| (x as f64 - y).powi(2))
-                    .sum()
-            })
-            .collect();
-        on_batch(BatchResult {
-            path_offset: offset,
-            n_paths: n,
-            final_state: state,
-            stats,
-            phi,
-            final_phi,
-        })?;
+        let final_phi =
+            state.chunks(nc).map(|a| a.iter().zip(&res.system.targets.b).map(|(&x, &y)| (x as f64 - y).powi(2)).sum()).collect();
+        on_batch(BatchResult { path_offset: offset, n_paths: n, final_state: state, stats, phi, final_phi })?;
         offset += n;
     }
     Ok(())

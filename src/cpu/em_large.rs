@@ -40,14 +40,7 @@ impl LargeShape {
         graph.extend(&csr.edge_ids);
         let mut targets: Vec<f32> = sys.targets.b.iter().map(|&v| v as f32).collect();
         targets.extend(sys.target_edges.iter().map(|&v| v as f32));
-        LargeShape {
-            n_agents: sys.n_agents(),
-            dim: sys.dim(),
-            n_edges: sys.graph.n_edges(),
-            graph,
-            targets,
-            n_eps,
-        }
+        LargeShape { n_agents: sys.n_agents(), dim: sys.dim(), n_edges: sys.graph.n_edges(), graph, targets, n_eps }
     }
 
     fn offsets(&self) -> [usize; 4] {
@@ -75,16 +68,7 @@ fn target_edge(sh: &LargeShape, e: usize) -> [f32; 3] {
 
 /// Phase 1 of eq. (SGS) for invocation `lid`: the increments of its edge blocks; returns
 /// the shortest of its edges before the step.
-pub fn edge_phase(
-    sh: &LargeShape,
-    params: &EmParams,
-    a: &[f32],
-    edge_inc: &mut [f32],
-    lid: usize,
-    key: u64,
-    path: u32,
-    step: u32,
-) -> f32 {
+pub fn edge_phase(sh: &LargeShape, params: &EmParams, a: &[f32], edge_inc: &mut [f32], lid: usize, key: u64, path: u32, step: u32) -> f32 {
     let [ei, ej, _, _] = sh.offsets();
     let t = step as f32 * params.dt;
     let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
@@ -96,10 +80,7 @@ pub fn edge_phase(
         for (q, &zq) in z.iter().enumerate() {
             let e = 4 * b + q;
             if e < sh.n_edges {
-                let d = sub(
-                    load_agent(sh, a, sh.graph[ej + e]),
-                    load_agent(sh, a, sh.graph[ei + e]),
-                );
+                let d = sub(load_agent(sh, a, sh.graph[ej + e]), load_agent(sh, a, sh.graph[ei + e]));
                 let len2 = dot(d, d);
                 let len = len2.sqrt();
                 shortest = shortest.min(len);
@@ -125,11 +106,7 @@ pub fn agent_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize)
         let mut sum = [0f32; 3];
         for s in sh.graph[co + i]..sh.graph[co + i + 1] {
             let e = sh.graph[ce + s as usize] as usize;
-            let sign = if sh.graph[ei + e] as usize == i {
-                -1.0
-            } else {
-                1.0
-            };
+            let sign = if sh.graph[ei + e] as usize == i { -1.0 } else { 1.0 };
             for (k, sk) in sum.iter_mut().enumerate().take(sh.dim) {
                 *sk += sign * edge_inc[e * sh.dim + k];
             }
@@ -158,10 +135,7 @@ pub fn initial_phase(sh: &LargeShape, a: &[f32], lid: usize) -> (f32, f32) {
     let mut shortest = 3.4e38f32;
     let mut e = lid;
     while e < sh.n_edges {
-        let d = sub(
-            load_agent(sh, a, sh.graph[ej + e]),
-            load_agent(sh, a, sh.graph[ei + e]),
-        );
+        let d = sub(load_agent(sh, a, sh.graph[ej + e]), load_agent(sh, a, sh.graph[ei + e]));
         shortest = shortest.min(dot(d, d).sqrt());
         e += WORKGROUP;
     }

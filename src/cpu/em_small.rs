@@ -109,48 +109,21 @@ pub fn edge_update(
 
 /// Every edge's increment: one `normal4` per block of four edges; returns the shortest edge.
 #[inline]
-pub fn em_edges(
-    sh: &SmallShape,
-    params: &EmParams,
-    a: &[f32],
-    inc: &mut [f32],
-    key: u64,
-    path: u32,
-    step: u32,
-    sigma_sqrt_dt: f32,
-) -> f32 {
+pub fn em_edges(sh: &SmallShape, params: &EmParams, a: &[f32], inc: &mut [f32], key: u64, path: u32, step: u32, sigma_sqrt_dt: f32) -> f32 {
     let mut shortest = 3.4e38f32;
     let mut z = [0f32; 4];
     for (e, &(i, j)) in sh.edges.iter().enumerate() {
         if e % 4 == 0 {
             z = rng::normal4(key, path, step, (e / 4) as u32, rng::STREAM_NOISE);
         }
-        shortest = shortest.min(edge_update(
-            sh,
-            params,
-            a,
-            inc,
-            i,
-            j,
-            sh.target_edge[e],
-            z[e % 4],
-            sigma_sqrt_dt,
-        ));
+        shortest = shortest.min(edge_update(sh, params, a, inc, i, j, sh.target_edge[e], z[e % 4], sigma_sqrt_dt));
     }
     shortest
 }
 
 /// Eq. (SGS): one Itô Euler–Maruyama step; returns the shortest edge before the step.
 #[inline]
-pub fn em_step(
-    sh: &SmallShape,
-    params: &EmParams,
-    a: &mut [f32],
-    inc: &mut [f32],
-    key: u64,
-    path: u32,
-    step: u32,
-) -> f32 {
+pub fn em_step(sh: &SmallShape, params: &EmParams, a: &mut [f32], inc: &mut [f32], key: u64, path: u32, step: u32) -> f32 {
     let t = step as f32 * params.dt;
     let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
     inc.iter_mut().for_each(|v| *v = 0.0);
@@ -163,14 +136,7 @@ pub fn em_step(
 
 /// The kernel's entry point for one path (`local` within the batch): advances
 /// `state[local]` by `params.step_count` steps, updating `stats[local]` and `phi_ck`.
-pub fn em_small(
-    sh: &SmallShape,
-    params: &EmParams,
-    local: usize,
-    state: &mut [f32],
-    st: &mut PathStats,
-    phi_ck: &mut [f32],
-) {
+pub fn em_small(sh: &SmallShape, params: &EmParams, local: usize, state: &mut [f32], st: &mut PathStats, phi_ck: &mut [f32]) {
     if st.failed != 0 {
         return;
     }

@@ -21,16 +21,7 @@ pub const LANES: usize = 8;
 
 /// The arithmetic the lane kernel needs, for `f32` and `f64`.
 pub trait Real:
-    Copy
-    + Default
-    + PartialOrd
-    + Add<Output = Self>
-    + Sub<Output = Self>
-    + Mul<Output = Self>
-    + Div<Output = Self>
-    + Send
-    + Sync
-    + 'static
+    Copy + Default + PartialOrd + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Div<Output = Self> + Send + Sync + 'static
 {
     /// 0.
     const ZERO: Self;
@@ -145,10 +136,7 @@ unsafe fn philox_lanes_avx2(c0: U, c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> 
             (hi, lo)
         }
     }
-    const _: () = assert!(
-        LANES == 8,
-        "the AVX2 Philox holds eight lanes in one register"
-    );
+    const _: () = assert!(LANES == 8, "the AVX2 Philox holds eight lanes in one register");
     let mut x0 = _mm256_loadu_si256(c0.as_ptr() as *const __m256i);
     let mut x1 = _mm256_set1_epi32(c1 as i32);
     let mut x2 = _mm256_set1_epi32(c2 as i32);
@@ -246,13 +234,7 @@ fn box_muller_lanes(w0: &U, w1: &U) -> (F, F) {
 /// the first Box–Muller pair is computed (a block whose last two edges do not exist).
 /// `AVX2` selects the intrinsic Philox; it is true only where AVX2 was detected.
 #[inline(always)]
-pub fn normal4_lanes<const AVX2: bool>(
-    key: [u32; 2],
-    path0: u32,
-    step: u32,
-    block: u32,
-    pairs: usize,
-) -> [F; 4] {
+pub fn normal4_lanes<const AVX2: bool>(key: [u32; 2], path0: u32, step: u32, block: u32, pairs: usize) -> [F; 4] {
     let mut c0 = [0u32; LANES];
     for (l, c) in c0.iter_mut().enumerate() {
         *c = path0.wrapping_add(l as u32);
@@ -297,12 +279,7 @@ impl<T: Real> LaneShape<T> {
         LaneShape {
             dim,
             n_coords: sys.n_coords(),
-            edges: sys
-                .graph
-                .edges()
-                .iter()
-                .map(|&(i, j)| (i as usize, j as usize))
-                .collect(),
+            edges: sys.graph.edges().iter().map(|&(i, j)| (i as usize, j as usize)).collect(),
             target: sys.targets.b.iter().map(|&v| T::from_f64(v)).collect(),
             target_edge: (0..sys.graph.n_edges())
                 .map(|e| {
@@ -462,11 +439,8 @@ impl<T: Real> LaneGroup<T> {
                     shortest[l] = len;
                 }
                 // Eq. (DEFIU) and eq. (LAMBDA): both 0 on a collapsed edge.
-                let (u, lam) = if len2[l] == T::ZERO {
-                    (T::ZERO, T::ZERO)
-                } else {
-                    (dot[l] / len2[l] - T::from_f32(1.0), sigma_sqrt_dt / len)
-                };
+                let (u, lam) =
+                    if len2[l] == T::ZERO { (T::ZERO, T::ZERO) } else { (dot[l] / len2[l] - T::from_f32(1.0), sigma_sqrt_dt / len) };
                 coef[l] = u * sh.dt + lam * T::from_f32(xi[l]);
             }
             for k in 0..sh.dim {
@@ -551,27 +525,14 @@ mod tests {
 
     #[test]
     fn lane_normals_equal_the_scalar_stream() {
-        for (seed, path0, step, block) in [
-            (1u64, 0u32, 0u32, 0u32),
-            (2016, 1000, 77, 3),
-            (u64::MAX, u32::MAX - 3, 5, 1),
-        ] {
+        for (seed, path0, step, block) in [(1u64, 0u32, 0u32, 0u32), (2016, 1000, 77, 3), (u64::MAX, u32::MAX - 3, 5, 1)] {
             let z = normal4_lanes::<false>(rng::seed_key(seed), path0, step, block, 2);
             #[cfg(target_arch = "x86_64")]
             if is_x86_feature_detected!("avx2") {
-                assert_eq!(
-                    z,
-                    normal4_lanes::<true>(rng::seed_key(seed), path0, step, block, 2)
-                );
+                assert_eq!(z, normal4_lanes::<true>(rng::seed_key(seed), path0, step, block, 2));
             }
             for l in 0..LANES {
-                let want = rng::normal4(
-                    seed,
-                    path0.wrapping_add(l as u32),
-                    step,
-                    block,
-                    rng::STREAM_NOISE,
-                );
+                let want = rng::normal4(seed, path0.wrapping_add(l as u32), step, block, rng::STREAM_NOISE);
                 for q in 0..4 {
                     assert_eq!(z[q][l].to_bits(), want[q].to_bits(), "lane {l} normal {q}");
                 }

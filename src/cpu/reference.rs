@@ -29,15 +29,13 @@ pub struct RecordOptions {
     /// At most this many near-collision events are kept per path; the rest are counted
     /// (default: 1000).
     pub max_events: usize,
+    /// Keep the configuration at every checkpoint in [`PathRecord::states`] (default: false).
+    pub record_states: bool,
 }
 
 impl Default for RecordOptions {
     fn default() -> Self {
-        RecordOptions {
-            eps: vec![0.1, 0.01, 0.001],
-            collision_threshold: 0.05,
-            max_events: 1000,
-        }
+        RecordOptions { eps: vec![0.1, 0.01, 0.001], collision_threshold: 0.05, max_events: 1000, record_states: false }
     }
 }
 
@@ -55,11 +53,7 @@ pub struct TimeGrid {
 
 impl Default for TimeGrid {
     fn default() -> Self {
-        TimeGrid {
-            dt: 0.005,
-            steps: 1_000_000,
-            checkpoint_every: 10_000,
-        }
+        TimeGrid { dt: 0.005, steps: 1_000_000, checkpoint_every: 10_000 }
     }
 }
 
@@ -76,9 +70,7 @@ impl TimeGrid {
 
     /// The checkpoint times.
     pub fn checkpoint_times(&self) -> Vec<f64> {
-        (0..self.n_checkpoints())
-            .map(|k| (k as u64 * self.checkpoint_every as u64) as f64 * self.dt)
-            .collect()
+        (0..self.n_checkpoints()).map(|k| (k as u64 * self.checkpoint_every as u64) as f64 * self.dt).collect()
     }
 }
 
@@ -122,6 +114,8 @@ pub struct PathRecord {
     pub steps: u64,
     /// Adaptive steps accepted at `h_min` despite their error estimate.
     pub forced_steps: u64,
+    /// The configuration at each checkpoint, when asked for.
+    pub states: Vec<Vec<f64>>,
 }
 
 /// Watches a path's states and keeps what [`PathRecord`] reports.
@@ -153,6 +147,7 @@ impl<'a> Recorder<'a> {
                 failed: false,
                 steps: 0,
                 forced_steps: 0,
+                states: Vec::new(),
             },
         }
     }
@@ -169,6 +164,9 @@ impl<'a> Recorder<'a> {
         if checkpoint {
             self.rec.phi.push(phi);
             self.rec.checkpoint_times.push(t);
+            if self.opts.record_states {
+                self.rec.states.push(a.to_vec());
+            }
         }
         for (hit, &eps) in self.rec.first_hit.iter_mut().zip(&self.opts.eps) {
             if hit.is_none() && phi < eps {
@@ -201,12 +199,7 @@ impl<'a> Recorder<'a> {
     fn close_event(&mut self, edge: usize, time: f64, length: f64) {
         self.rec.near_collision_count += 1;
         if self.rec.near_collisions.len() < self.opts.max_events {
-            self.rec.near_collisions.push(NearCollision {
-                edge,
-                agents: self.sys.graph.edges()[edge],
-                time,
-                length,
-            });
+            self.rec.near_collisions.push(NearCollision { edge, agents: self.sys.graph.edges()[edge], time, length });
         }
     }
 
@@ -216,9 +209,7 @@ impl<'a> Recorder<'a> {
                 self.close_event(e, tmin, lmin);
             }
         }
-        self.rec
-            .near_collisions
-            .sort_by(|x, y| x.time.total_cmp(&y.time));
+        self.rec.near_collisions.sort_by(|x, y| x.time.total_cmp(&y.time));
         self.rec.final_state = a.to_vec();
         self.rec
     }
@@ -226,14 +217,7 @@ impl<'a> Recorder<'a> {
 
 /// Path `path` of the SDE (eq. SGS) by `f64` Euler–Maruyama from `a0`, with the shared
 /// per-edge normals ξ of the Philox stream (seed, path, step, edge).
-pub fn simulate_sde_path(
-    sys: &System,
-    a0: &[f64],
-    seed: u64,
-    path: u32,
-    grid: &TimeGrid,
-    opts: &RecordOptions,
-) -> PathRecord {
+pub fn simulate_sde_path(sys: &System, a0: &[f64], seed: u64, path: u32, grid: &TimeGrid, opts: &RecordOptions) -> PathRecord {
     let mut a = a0.to_vec();
     let mut scratch = vec![0.0; a.len()];
     let mut xi32 = vec![0f32; sys.graph.n_edges()];
@@ -275,20 +259,11 @@ pub fn euler_step(sys: &System, a: &mut [f64], h: f64, k1: &mut [f64]) {
 pub fn rk4_step(sys: &System, a: &mut [f64], h: f64, work: &mut [Vec<f64>; 5]) {
     let [k1, k2, k3, k4, y] = work;
     model_drift(sys, a, k1);
-    y.iter_mut()
-        .zip(a.iter())
-        .zip(k1.iter())
-        .for_each(|((y, x), k)| *y = x + 0.5 * h * k);
+    y.iter_mut().zip(a.iter()).zip(k1.iter()).for_each(|((y, x), k)| *y = x + 0.5 * h * k);
     model_drift(sys, y, k2);
-    y.iter_mut()
-        .zip(a.iter())
-        .zip(k2.iter())
-        .for_each(|((y, x), k)| *y = x + 0.5 * h * k);
+    y.iter_mut().zip(a.iter()).zip(k2.iter()).for_each(|((y, x), k)| *y = x + 0.5 * h * k);
     model_drift(sys, y, k3);
-    y.iter_mut()
-        .zip(a.iter())
-        .zip(k3.iter())
-        .for_each(|((y, x), k)| *y = x + h * k);
+    y.iter_mut().zip(a.iter()).zip(k3.iter()).for_each(|((y, x), k)| *y = x + h * k);
     model_drift(sys, y, k4);
     for c in 0..a.len() {
         a[c] += h / 6.0 * (k1[c] + 2.0 * k2[c] + 2.0 * k3[c] + k4[c]);
@@ -296,13 +271,7 @@ pub fn rk4_step(sys: &System, a: &mut [f64], h: f64, work: &mut [Vec<f64>; 5]) {
 }
 
 /// The deterministic system (eq. MODEL) from `a0` on a fixed grid.
-pub fn integrate_fixed(
-    sys: &System,
-    a0: &[f64],
-    method: FixedMethod,
-    grid: &TimeGrid,
-    opts: &RecordOptions,
-) -> PathRecord {
+pub fn integrate_fixed(sys: &System, a0: &[f64], method: FixedMethod, grid: &TimeGrid, opts: &RecordOptions) -> PathRecord {
     let n = a0.len();
     let mut a = a0.to_vec();
     let mut work: [Vec<f64>; 5] = std::array::from_fn(|_| vec![0.0; n]);
@@ -339,12 +308,7 @@ pub struct AdaptiveOptions {
 
 impl Default for AdaptiveOptions {
     fn default() -> Self {
-        AdaptiveOptions {
-            rtol: 1e-8,
-            atol: 1e-10,
-            h_min: 1e-12,
-            h_max: 1.0,
-        }
+        AdaptiveOptions { rtol: 1e-8, atol: 1e-10, h_min: 1e-12, h_max: 1.0 }
     }
 }
 
@@ -354,51 +318,16 @@ const DP_A: [[f64; 6]; 7] = [
     [1.0 / 5.0, 0.0, 0.0, 0.0, 0.0, 0.0],
     [3.0 / 40.0, 9.0 / 40.0, 0.0, 0.0, 0.0, 0.0],
     [44.0 / 45.0, -56.0 / 15.0, 32.0 / 9.0, 0.0, 0.0, 0.0],
-    [
-        19372.0 / 6561.0,
-        -25360.0 / 2187.0,
-        64448.0 / 6561.0,
-        -212.0 / 729.0,
-        0.0,
-        0.0,
-    ],
-    [
-        9017.0 / 3168.0,
-        -355.0 / 33.0,
-        46732.0 / 5247.0,
-        49.0 / 176.0,
-        -5103.0 / 18656.0,
-        0.0,
-    ],
-    [
-        35.0 / 384.0,
-        0.0,
-        500.0 / 1113.0,
-        125.0 / 192.0,
-        -2187.0 / 6784.0,
-        11.0 / 84.0,
-    ],
+    [19372.0 / 6561.0, -25360.0 / 2187.0, 64448.0 / 6561.0, -212.0 / 729.0, 0.0, 0.0],
+    [9017.0 / 3168.0, -355.0 / 33.0, 46732.0 / 5247.0, 49.0 / 176.0, -5103.0 / 18656.0, 0.0],
+    [35.0 / 384.0, 0.0, 500.0 / 1113.0, 125.0 / 192.0, -2187.0 / 6784.0, 11.0 / 84.0],
 ];
 /// Fifth-order minus fourth-order weights: the embedded error estimate.
-const DP_E: [f64; 7] = [
-    71.0 / 57600.0,
-    0.0,
-    -71.0 / 16695.0,
-    71.0 / 1920.0,
-    -17253.0 / 339200.0,
-    22.0 / 525.0,
-    -1.0 / 40.0,
-];
+const DP_E: [f64; 7] = [71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 / 339200.0, 22.0 / 525.0, -1.0 / 40.0];
 
 /// The deterministic system (eq. MODEL) from `a0` by adaptive Dormand–Prince 5(4),
 /// landing exactly on the checkpoint times of `grid` (its `dt` only sets them).
-pub fn integrate_adaptive(
-    sys: &System,
-    a0: &[f64],
-    grid: &TimeGrid,
-    adapt: &AdaptiveOptions,
-    opts: &RecordOptions,
-) -> PathRecord {
+pub fn integrate_adaptive(sys: &System, a0: &[f64], grid: &TimeGrid, adapt: &AdaptiveOptions, opts: &RecordOptions) -> PathRecord {
     let n = a0.len();
     let mut a = a0.to_vec();
     let mut k: [Vec<f64>; 7] = std::array::from_fn(|_| vec![0.0; n]);
@@ -415,11 +344,7 @@ pub fn integrate_adaptive(
     let mut next_ck = 1;
     model_drift(sys, &a, &mut k[0]);
     while t < t_end {
-        let target = if next_ck < times.len() {
-            times[next_ck]
-        } else {
-            t_end
-        };
+        let target = if next_ck < times.len() { times[next_ck] } else { t_end };
         let hit_target = t + h >= target;
         let h_try = if hit_target { target - t } else { h };
         for s in 1..7 {
@@ -458,11 +383,7 @@ pub fn integrate_adaptive(
                 break;
             }
         }
-        let factor = if norm == 0.0 {
-            5.0
-        } else {
-            (0.9 * norm.powf(-0.2)).clamp(0.2, 5.0)
-        };
+        let factor = if norm == 0.0 { 5.0 } else { (0.9 * norm.powf(-0.2)).clamp(0.2, 5.0) };
         let factor = if factor.is_finite() { factor } else { 0.2 };
         h = (h_try * factor).clamp(adapt.h_min, adapt.h_max);
         if rec.rec.steps > 200_000_000 {

@@ -16,8 +16,7 @@ pub struct AdapterChoice {
 }
 
 /// How to get an adapter, for error messages.
-pub const NO_ADAPTER_HELP: &str =
-    "no usable GPU adapter was found. On Linux without a GPU, install the software \
+pub const NO_ADAPTER_HELP: &str = "no usable GPU adapter was found. On Linux without a GPU, install the software \
      Vulkan adapter (`apt-get install mesa-vulkan-drivers`, which provides lavapipe); check with \
      `ensemble adapters`. WGPU_BACKEND (e.g. vulkan, metal, dx12) restricts the backends searched";
 
@@ -60,18 +59,12 @@ fn rank(info: &wgpu::AdapterInfo) -> u32 {
 pub fn list_adapters() -> Vec<wgpu::AdapterInfo> {
     let inst = instance();
     let backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::PRIMARY);
-    pollster::block_on(inst.enumerate_adapters(backends))
-        .iter()
-        .map(|a| a.get_info())
-        .collect()
+    pollster::block_on(inst.enumerate_adapters(backends)).iter().map(|a| a.get_info()).collect()
 }
 
 /// A one-line description of an adapter.
 pub fn describe_adapter(info: &wgpu::AdapterInfo) -> String {
-    format!(
-        "{} ({:?}, {:?}, driver {} {})",
-        info.name, info.device_type, info.backend, info.driver, info.driver_info
-    )
+    format!("{} ({:?}, {:?}, driver {} {})", info.name, info.device_type, info.backend, info.driver, info.driver_info)
 }
 
 impl GpuContext {
@@ -87,36 +80,24 @@ impl GpuContext {
         let adapter = match &choice.name {
             Some(name) => {
                 let want = name.to_lowercase();
-                let pos = adapters
-                    .iter()
-                    .position(|a| a.get_info().name.to_lowercase().contains(&want));
+                let pos = adapters.iter().position(|a| a.get_info().name.to_lowercase().contains(&want));
                 match pos {
                     Some(p) => adapters.swap_remove(p),
                     None => {
                         return Err(Error::invalid(
                             "--adapter",
                             format!("no adapter name contains '{name}'"),
-                            if seen.is_empty() {
-                                "(no adapters found)".to_string()
-                            } else {
-                                seen.join(", ")
-                            },
+                            if seen.is_empty() { "(no adapters found)".to_string() } else { seen.join(", ") },
                         ))
                     }
                 }
             }
             None => {
-                let pos = adapters
-                    .iter()
-                    .position(|a| choice.allow_software || !is_software(&a.get_info()));
+                let pos = adapters.iter().position(|a| choice.allow_software || !is_software(&a.get_info()));
                 match pos {
                     Some(p) => adapters.swap_remove(p),
                     None => {
-                        let extra = if seen.is_empty() {
-                            String::new()
-                        } else {
-                            format!(" (software adapters seen: {})", seen.join(", "))
-                        };
+                        let extra = if seen.is_empty() { String::new() } else { format!(" (software adapters seen: {})", seen.join(", ")) };
                         return Err(Error::Gpu(format!("{NO_ADAPTER_HELP}{extra}")));
                     }
                 }
@@ -133,14 +114,7 @@ impl GpuContext {
             trace: wgpu::Trace::Off,
         }))
         .map_err(|e| Error::Gpu(format!("cannot create a device on {}: {e}", info.name)))?;
-        Ok(GpuContext {
-            adapter,
-            device,
-            queue,
-            info,
-            limits,
-            pipelines: Mutex::new(HashMap::new()),
-        })
+        Ok(GpuContext { adapter, device, queue, info, limits, pipelines: Mutex::new(HashMap::new()) })
     }
 
     /// A one-line description of the adapter in use.
@@ -154,12 +128,7 @@ impl GpuContext {
     }
 
     /// The compute pipeline of a composed WGSL source, compiled once and cached.
-    pub fn pipeline(
-        &self,
-        label: &str,
-        source: &str,
-        entry: &str,
-    ) -> Result<Arc<wgpu::ComputePipeline>> {
+    pub fn pipeline(&self, label: &str, source: &str, entry: &str) -> Result<Arc<wgpu::ComputePipeline>> {
         let key = format!("{entry}\n{source}");
         if let Some(p) = self.pipelines.lock().expect("pipeline cache").get(&key) {
             return Ok(p.clone());
@@ -169,45 +138,30 @@ impl GpuContext {
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let module = self
             .device
-            .create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(label),
-                source: wgpu::ShaderSource::Wgsl(source.into()),
-            });
-        let pipeline = self
-            .device
-            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(label),
-                layout: None,
-                module: &module,
-                entry_point: Some(entry),
-                compilation_options: wgpu::PipelineCompilationOptions::default(),
-                cache: None,
-            });
+            .create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(label), source: wgpu::ShaderSource::Wgsl(source.into()) });
+        let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(label),
+            layout: None,
+            module: &module,
+            entry_point: Some(entry),
+            compilation_options: wgpu::PipelineCompilationOptions::default(),
+            cache: None,
+        });
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Gpu(format!("creating pipeline {label}: {e}")));
         }
         let pipeline = Arc::new(pipeline);
-        self.pipelines
-            .lock()
-            .expect("pipeline cache")
-            .insert(key, pipeline.clone());
+        self.pipelines.lock().expect("pipeline cache").insert(key, pipeline.clone());
         Ok(pipeline)
     }
 
     /// Blocks until the queue is idle.
     pub fn wait(&self) -> Result<()> {
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map(|_| ())
-            .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))
     }
 
     /// Copies a storage buffer back to the host.
-    pub fn read_buffer<T: bytemuck::Pod>(
-        &self,
-        buffer: &wgpu::Buffer,
-        len: usize,
-    ) -> Result<Vec<T>> {
+    pub fn read_buffer<T: bytemuck::Pod>(&self, buffer: &wgpu::Buffer, len: usize) -> Result<Vec<T>> {
         let bytes = (len * std::mem::size_of::<T>()) as u64;
         if bytes == 0 {
             return Ok(Vec::new());
@@ -218,11 +172,7 @@ impl GpuContext {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let mut enc = self
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                label: Some("readback"),
-            });
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
         enc.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes);
         self.queue.submit([enc.finish()]);
         let (tx, rx) = std::sync::mpsc::channel();
@@ -233,10 +183,7 @@ impl GpuContext {
         rx.recv()
             .map_err(|_| Error::Gpu("readback callback never ran".into()))?
             .map_err(|e| Error::Gpu(format!("mapping a readback buffer: {e}")))?;
-        let view = staging
-            .slice(..)
-            .get_mapped_range()
-            .map_err(|e| Error::Gpu(format!("reading a readback buffer: {e}")))?;
+        let view = staging.slice(..).get_mapped_range().map_err(|e| Error::Gpu(format!("reading a readback buffer: {e}")))?;
         let out = bytemuck::cast_slice::<u8, T>(&view).to_vec();
         drop(view);
         staging.unmap();
@@ -244,24 +191,14 @@ impl GpuContext {
     }
 
     /// A storage buffer holding `data`.
-    pub fn storage_buffer<T: bytemuck::Pod>(
-        &self,
-        label: &str,
-        data: &[T],
-        read_back: bool,
-    ) -> wgpu::Buffer {
+    pub fn storage_buffer<T: bytemuck::Pod>(&self, label: &str, data: &[T], read_back: bool) -> wgpu::Buffer {
         let bytes: &[u8] = bytemuck::cast_slice(data);
         let size = (bytes.len() as u64).max(4).next_multiple_of(4);
         let mut usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST;
         if read_back {
             usage |= wgpu::BufferUsages::COPY_SRC;
         }
-        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some(label),
-            size,
-            usage,
-            mapped_at_creation: false,
-        });
+        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: false });
         if !bytes.is_empty() {
             self.queue.write_buffer(&buffer, 0, bytes);
         }

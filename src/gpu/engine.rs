@@ -37,12 +37,7 @@ pub struct GpuRunOptions {
 
 impl Default for GpuRunOptions {
     fn default() -> Self {
-        GpuRunOptions {
-            max_batch_paths: None,
-            memory_budget: 512 << 20,
-            target_dispatch_ms: 40.0,
-            kernel: None,
-        }
+        GpuRunOptions { max_batch_paths: None, memory_budget: 512 << 20, target_dispatch_ms: 40.0, kernel: None }
     }
 }
 
@@ -80,36 +75,17 @@ impl EmKernel {
     pub fn new(ctx: &GpuContext, res: &Resolved, kind: Option<KernelKind>) -> Result<Self> {
         let sys = &res.system;
         let n_eps = res.record.eps.len();
-        let kind = kind.unwrap_or(if shaders::is_small(sys) {
-            KernelKind::Small
-        } else {
-            KernelKind::Large
-        });
+        let kind = kind.unwrap_or(if shaders::is_small(sys) { KernelKind::Small } else { KernelKind::Large });
         let (pipeline, large_inputs) = match kind {
             KernelKind::Small => {
                 if !shaders::is_small(sys) {
                     return Err(Error::invalid(
                         "kernel",
-                        format!(
-                            "{} agents, {} edges for the small kernel",
-                            sys.n_agents(),
-                            sys.graph.n_edges()
-                        ),
-                        format!(
-                            "at most {} agents and {} edges",
-                            shaders::SMALL_MAX_AGENTS,
-                            shaders::SMALL_MAX_EDGES
-                        ),
+                        format!("{} agents, {} edges for the small kernel", sys.n_agents(), sys.graph.n_edges()),
+                        format!("at most {} agents and {} edges", shaders::SMALL_MAX_AGENTS, shaders::SMALL_MAX_EDGES),
                     ));
                 }
-                (
-                    ctx.pipeline(
-                        "em_small",
-                        &shaders::em_small_source(sys, n_eps),
-                        "em_small",
-                    )?,
-                    None,
-                )
+                (ctx.pipeline("em_small", &shaders::em_small_source(sys, n_eps), "em_small")?, None)
             }
             KernelKind::Large => {
                 let csr = sys.graph.csr();
@@ -121,30 +97,15 @@ impl EmKernel {
                 targets.extend(sys.target_edges.iter().map(|&v| v as f32));
                 let g = ctx.storage_buffer("graph", &graph, false);
                 let t = ctx.storage_buffer("targets", &targets, false);
-                (
-                    ctx.pipeline(
-                        "em_large",
-                        &shaders::em_large_source(sys, n_eps),
-                        "em_large",
-                    )?,
-                    Some((g, t)),
-                )
+                (ctx.pipeline("em_large", &shaders::em_large_source(sys, n_eps), "em_large")?, Some((g, t)))
             }
         };
-        Ok(EmKernel {
-            kind,
-            pipeline,
-            large_inputs,
-            n_coords: sys.n_coords(),
-            n_edges: sys.graph.n_edges(),
-            dim: sys.dim(),
-        })
+        Ok(EmKernel { kind, pipeline, large_inputs, n_coords: sys.n_coords(), n_edges: sys.graph.n_edges(), dim: sys.dim() })
     }
 
     /// Device bytes one path needs.
     pub fn bytes_per_path(&self, n_checkpoints: usize) -> u64 {
-        let mut b =
-            (self.n_coords * 4 + std::mem::size_of::<PathStats>() + n_checkpoints * 4) as u64;
+        let mut b = (self.n_coords * 4 + std::mem::size_of::<PathStats>() + n_checkpoints * 4) as u64;
         if self.kind == KernelKind::Large {
             b += (self.n_edges * self.dim * 4) as u64;
         }
@@ -165,16 +126,8 @@ impl EmKernel {
     }
 
     /// Encodes one dispatch over the batch's buffers.
-    pub fn encode(
-        &self,
-        enc: &mut wgpu::CommandEncoder,
-        bind_group: &wgpu::BindGroup,
-        grid: (u32, u32),
-    ) {
-        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-            label: Some("em"),
-            timestamp_writes: None,
-        });
+    pub fn encode(&self, enc: &mut wgpu::CommandEncoder, bind_group: &wgpu::BindGroup, grid: (u32, u32)) {
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("em"), timestamp_writes: None });
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, bind_group, &[]);
         pass.dispatch_workgroups(grid.0, grid.1, 1);
@@ -183,42 +136,17 @@ impl EmKernel {
     fn bind_group(&self, ctx: &GpuContext, bufs: &BatchBuffers) -> wgpu::BindGroup {
         let layout = self.pipeline.get_bind_group_layout(0);
         let mut entries = vec![
-            wgpu::BindGroupEntry {
-                binding: 0,
-                resource: bufs.params.as_entire_binding(),
-            },
-            wgpu::BindGroupEntry {
-                binding: 1,
-                resource: bufs.state.as_entire_binding(),
-            },
-            wgpu::BindGroupEntry {
-                binding: 2,
-                resource: bufs.stats.as_entire_binding(),
-            },
-            wgpu::BindGroupEntry {
-                binding: 3,
-                resource: bufs.phi.as_entire_binding(),
-            },
+            wgpu::BindGroupEntry { binding: 0, resource: bufs.params.as_entire_binding() },
+            wgpu::BindGroupEntry { binding: 1, resource: bufs.state.as_entire_binding() },
+            wgpu::BindGroupEntry { binding: 2, resource: bufs.stats.as_entire_binding() },
+            wgpu::BindGroupEntry { binding: 3, resource: bufs.phi.as_entire_binding() },
         ];
         if let (Some((g, t)), Some(scratch)) = (&self.large_inputs, &bufs.edge_inc) {
-            entries.push(wgpu::BindGroupEntry {
-                binding: 4,
-                resource: g.as_entire_binding(),
-            });
-            entries.push(wgpu::BindGroupEntry {
-                binding: 5,
-                resource: t.as_entire_binding(),
-            });
-            entries.push(wgpu::BindGroupEntry {
-                binding: 6,
-                resource: scratch.as_entire_binding(),
-            });
+            entries.push(wgpu::BindGroupEntry { binding: 4, resource: g.as_entire_binding() });
+            entries.push(wgpu::BindGroupEntry { binding: 5, resource: t.as_entire_binding() });
+            entries.push(wgpu::BindGroupEntry { binding: 6, resource: scratch.as_entire_binding() });
         }
-        ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("em"),
-            layout: &layout,
-            entries: &entries,
-        })
+        ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some("em"), layout: &layout, entries: &entries })
     }
 }
 
@@ -259,32 +187,16 @@ pub fn base_params(res: &Resolved) -> EmParams {
 }
 
 /// The largest batch the adapter's limits, the memory budget and the options allow.
-pub fn batch_paths(
-    ctx: &GpuContext,
-    kernel: &EmKernel,
-    res: &Resolved,
-    opts: &GpuRunOptions,
-) -> u32 {
+pub fn batch_paths(ctx: &GpuContext, kernel: &EmKernel, res: &Resolved, opts: &GpuRunOptions) -> u32 {
     let n_ck = res.grid.n_checkpoints();
-    let max_binding = ctx
-        .limits
-        .max_storage_buffer_binding_size
-        .min(ctx.limits.max_buffer_size);
+    let max_binding = ctx.limits.max_storage_buffer_binding_size.min(ctx.limits.max_buffer_size);
     let per_buffer = [
         (kernel.n_coords * 4) as u64,
         std::mem::size_of::<PathStats>() as u64,
         (n_ck * 4) as u64,
-        if kernel.kind == KernelKind::Large {
-            (kernel.n_edges * kernel.dim * 4) as u64
-        } else {
-            1
-        },
+        if kernel.kind == KernelKind::Large { (kernel.n_edges * kernel.dim * 4) as u64 } else { 1 },
     ];
-    let mut n = per_buffer
-        .iter()
-        .map(|&b| max_binding / b.max(1))
-        .min()
-        .unwrap_or(1);
+    let mut n = per_buffer.iter().map(|&b| max_binding / b.max(1)).min().unwrap_or(1);
     n = n.min(opts.memory_budget / kernel.bytes_per_path(n_ck).max(1));
     n = n.min(res.scenario.paths).min(u32::MAX as u64);
     if let Some(m) = opts.max_batch_paths {
@@ -326,28 +238,16 @@ pub fn run_paths(
     let n_ck = res.grid.n_checkpoints();
     let total_steps = res.grid.steps;
     let edges = res.system.graph.n_edges().max(1) as u64;
-    let mut info = GpuRunInfo {
-        batches: 0,
-        dispatches: 0,
-        batch_paths: batch,
-        longest_dispatch_s: 0.0,
-        kernel: kernel.kind,
-    };
+    let mut info = GpuRunInfo { batches: 0, dispatches: 0, batch_paths: batch, longest_dispatch_s: 0.0, kernel: kernel.kind };
     // Start small enough that even a slow adapter returns quickly, then adapt.
-    let mut steps_per_dispatch =
-        ((1u64 << 22) / (batch as u64 * edges)).clamp(1, total_steps as u64) as u32;
+    let mut steps_per_dispatch = ((1u64 << 22) / (batch as u64 * edges)).clamp(1, total_steps as u64) as u32;
     let mut offset = first;
     let end = first as u64 + count as u64;
     while (offset as u64) < end {
         let n = (batch as u64).min(end - offset as u64) as u32;
         let mut a0 = Vec::with_capacity(n as usize * kernel.n_coords);
         for p in offset..offset + n {
-            a0.extend(
-                res.init
-                    .sample(&res.system.targets, res.scenario.seed, p)
-                    .iter()
-                    .map(|&v| v as f32),
-            );
+            a0.extend(res.init.sample(&res.system.targets, res.scenario.seed, p).iter().map(|&v| v as f32));
         }
         let bufs = BatchBuffers {
             params: ctx.device.create_buffer(&wgpu::BufferDescriptor {
@@ -359,32 +259,17 @@ pub fn run_paths(
             state: ctx.storage_buffer("state", &a0, true),
             stats: ctx.storage_buffer("stats", &vec![PathStats::fresh(); n as usize], true),
             phi: ctx.storage_buffer("phi", &vec![0f32; n as usize * n_ck], true),
-            edge_inc: (kernel.kind == KernelKind::Large).then(|| {
-                ctx.storage_buffer(
-                    "edge_inc",
-                    &vec![0f32; n as usize * kernel.n_edges * kernel.dim],
-                    false,
-                )
-            }),
+            edge_inc: (kernel.kind == KernelKind::Large)
+                .then(|| ctx.storage_buffer("edge_inc", &vec![0f32; n as usize * kernel.n_edges * kernel.dim], false)),
         };
         let bind_group = kernel.bind_group(ctx, &bufs);
         let (gx, gy, per_row) = kernel.grid(ctx, n);
         let mut step = 0u32;
         while step < total_steps {
             let count = steps_per_dispatch.min(total_steps - step);
-            let params = EmParams {
-                path_offset: offset,
-                n_paths: n,
-                step_begin: step,
-                step_count: count,
-                paths_per_row: per_row,
-                ..base
-            };
-            ctx.queue
-                .write_buffer(&bufs.params, 0, bytemuck::bytes_of(&params));
-            let mut enc = ctx
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("em") });
+            let params = EmParams { path_offset: offset, n_paths: n, step_begin: step, step_count: count, paths_per_row: per_row, ..base };
+            ctx.queue.write_buffer(&bufs.params, 0, bytemuck::bytes_of(&params));
+            let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("em") });
             kernel.encode(&mut enc, &bind_group, (gx, gy));
             let t0 = Instant::now();
             ctx.queue.submit([enc.finish()]);
@@ -402,10 +287,7 @@ pub fn run_paths(
         }
         let final_state: Vec<f32> = ctx.read_buffer(&bufs.state, n as usize * kernel.n_coords)?;
         let b = &res.system.targets.b;
-        let final_phi = final_state
-            .chunks(kernel.n_coords)
-            .map(|a| a.iter().zip(b).map(|(&x, &y)| (x as f64 - y).powi(2)).sum())
-            .collect();
+        let final_phi = final_state.chunks(kernel.n_coords).map(|a| a.iter().zip(b).map(|(&x, &y)| (x as f64 - y).powi(2)).sum()).collect();
         let result = BatchResult {
             path_offset: offset,
             n_paths: n,
@@ -432,15 +314,8 @@ pub struct PhiloxOutputs {
 
 /// Evaluates Philox4x32-10 and the normals of each query on the GPU
 /// (`shaders/philox_words.wgsl`).
-pub fn philox_words(
-    ctx: &GpuContext,
-    queries: &[super::types::PhiloxQuery],
-) -> Result<PhiloxOutputs> {
-    let pipeline = ctx.pipeline(
-        "philox_words",
-        &shaders::philox_words_source(),
-        "philox_words",
-    )?;
+pub fn philox_words(ctx: &GpuContext, queries: &[super::types::PhiloxQuery]) -> Result<PhiloxOutputs> {
+    let pipeline = ctx.pipeline("philox_words", &shaders::philox_words_source(), "philox_words")?;
     let n = queries.len();
     let q = ctx.storage_buffer("queries", queries, false);
     let w = ctx.storage_buffer("words", &vec![[0u32; 4]; n], true);
@@ -449,37 +324,18 @@ pub fn philox_words(
         label: Some("philox_words"),
         layout: &pipeline.get_bind_group_layout(0),
         entries: &[
-            wgpu::BindGroupEntry {
-                binding: 0,
-                resource: q.as_entire_binding(),
-            },
-            wgpu::BindGroupEntry {
-                binding: 1,
-                resource: w.as_entire_binding(),
-            },
-            wgpu::BindGroupEntry {
-                binding: 2,
-                resource: z.as_entire_binding(),
-            },
+            wgpu::BindGroupEntry { binding: 0, resource: q.as_entire_binding() },
+            wgpu::BindGroupEntry { binding: 1, resource: w.as_entire_binding() },
+            wgpu::BindGroupEntry { binding: 2, resource: z.as_entire_binding() },
         ],
     });
-    let mut enc = ctx
-        .device
-        .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-            label: Some("philox_words"),
-        });
+    let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("philox_words") });
     {
-        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-            label: Some("philox_words"),
-            timestamp_writes: None,
-        });
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("philox_words"), timestamp_writes: None });
         pass.set_pipeline(&pipeline);
         pass.set_bind_group(0, &bg, &[]);
         pass.dispatch_workgroups((n as u32).div_ceil(64), 1, 1);
     }
     ctx.queue.submit([enc.finish()]);
-    Ok(PhiloxOutputs {
-        words: ctx.read_buffer(&w, n)?,
-        normals: ctx.read_buffer(&z, n)?,
-    })
+    Ok(PhiloxOutputs { words: ctx.read_buffer(&w, n)?, normals: ctx.read_buffer(&z, n)? })
 }

@@ -16,10 +16,7 @@ pub const REQUIRE_GPU_ENV: &str = "FORMATION_REQUIRE_GPU";
 /// reason printed, when there is none — unless [`REQUIRE_GPU_ENV`] is set, which makes
 /// that a panic so CI can never skip the GPU tests silently.
 pub fn test_context() -> Option<GpuContext> {
-    match GpuContext::new(&AdapterChoice {
-        name: std::env::var("FORMATION_ADAPTER").ok(),
-        allow_software: true,
-    }) {
+    match GpuContext::new(&AdapterChoice { name: std::env::var("FORMATION_ADAPTER").ok(), allow_software: true }) {
         Ok(ctx) => Some(ctx),
         Err(e) => {
             if std::env::var_os(REQUIRE_GPU_ENV).is_some_and(|v| !v.is_empty() && v != "0") {

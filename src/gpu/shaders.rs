@@ -30,11 +30,7 @@ pub const SMALL_MAX_EDGES: usize = 64;
 /// An exact WGSL literal for an `f32`: hexadecimal, so no decimal rounding is involved.
 pub fn wgsl_f32(x: f32) -> String {
     if x == 0.0 {
-        return if x.is_sign_negative() {
-            "-0.0f".into()
-        } else {
-            "0.0f".into()
-        };
+        return if x.is_sign_negative() { "-0.0f".into() } else { "0.0f".into() };
     }
     assert!(x.is_finite(), "non-finite constant {x} in a shader");
     let bits = x.to_bits();
@@ -68,14 +64,7 @@ fn size_header(sys: &System, n_eps: usize, workgroup: u32) -> String {
     // N_BLOCKS: Philox blocks of four edges.
     let mut h = String::new();
     let e = sys.graph.n_edges();
-    writeln!(
-        h,
-        "// Generated for graph {} (N = {}, n = {}).",
-        sys.graph.name(),
-        sys.n_agents(),
-        sys.dim()
-    )
-    .unwrap();
+    writeln!(h, "// Generated for graph {} (N = {}, n = {}).", sys.graph.name(), sys.n_agents(), sys.dim()).unwrap();
     writeln!(h, "const N_AGENTS: u32 = {}u;", sys.n_agents()).unwrap();
     writeln!(h, "const DIM: u32 = {}u;", sys.dim()).unwrap();
     writeln!(h, "const N_COORDS: u32 = {}u;", sys.n_coords()).unwrap();
@@ -92,11 +81,7 @@ pub fn em_small_source(sys: &System, n_eps: usize) -> String {
     let mut h = size_header(sys, n_eps, SMALL_WORKGROUP);
     h += &array_u32("EDGE_I", sys.graph.edges().iter().map(|p| p.0), e);
     h += &array_u32("EDGE_J", sys.graph.edges().iter().map(|p| p.1), e);
-    h += &array_f32(
-        "TARGET",
-        sys.targets.b.iter().map(|&v| v as f32),
-        sys.n_coords(),
-    );
+    h += &array_f32("TARGET", sys.targets.b.iter().map(|&v| v as f32), sys.n_coords());
     h += &em_edges_source(sys);
     [h.as_str(), PHILOX_WGSL, EM_COMMON_WGSL, EM_SMALL_WGSL].join("\n")
 }
@@ -111,13 +96,7 @@ fn em_edges_source(sys: &System) -> String {
     );
     for (e, &(i, j)) in sys.graph.edges().iter().enumerate() {
         if e % 4 == 0 {
-            writeln!(
-                f,
-                "    let z{} = normal4(key, path, step, {}u, STREAM_NOISE);",
-                e / 4,
-                e / 4
-            )
-            .unwrap();
+            writeln!(f, "    let z{} = normal4(key, path, step, {}u, STREAM_NOISE);", e / 4, e / 4).unwrap();
         }
         let mut t = [0f32; 3];
         for (k, tk) in t.iter_mut().enumerate().take(dim) {
@@ -165,19 +144,10 @@ pub fn philox_words_source() -> String {
 /// Parses and validates a WGSL module with naga, as wgpu would, and returns it with its
 /// validation info.
 pub fn validate(source: &str) -> Result<(naga::Module, naga::valid::ModuleInfo)> {
-    let module = naga::front::wgsl::parse_str(source)
-        .map_err(|e| Error::Gpu(format!("WGSL parse error: {}", e.emit_to_string(source))))?;
-    let info = naga::valid::Validator::new(
-        naga::valid::ValidationFlags::all(),
-        naga::valid::Capabilities::default(),
-    )
-    .validate(&module)
-    .map_err(|e| {
-        Error::Gpu(format!(
-            "WGSL validation error: {}",
-            e.emit_to_string(source)
-        ))
-    })?;
+    let module = naga::front::wgsl::parse_str(source).map_err(|e| Error::Gpu(format!("WGSL parse error: {}", e.emit_to_string(source))))?;
+    let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::default())
+        .validate(&module)
+        .map_err(|e| Error::Gpu(format!("WGSL validation error: {}", e.emit_to_string(source))))?;
     Ok((module, info))
 }
 
@@ -185,11 +155,7 @@ pub fn validate(source: &str) -> Result<(naga::Module, naga::valid::ModuleInfo)>
 pub fn struct_size(module: &naga::Module, name: &str) -> Option<u32> {
     let mut layouter = naga::proc::Layouter::default();
     layouter.update(module.to_ctx()).ok()?;
-    module
-        .types
-        .iter()
-        .find(|(_, ty)| ty.name.as_deref() == Some(name))
-        .map(|(handle, _)| layouter[handle].size)
+    module.types.iter().find(|(_, ty)| ty.name.as_deref() == Some(name)).map(|(handle, _)| layouter[handle].size)
 }
 
 #[cfg(test)]
@@ -235,36 +201,17 @@ mod tests {
     fn pod_structs_match_their_wgsl_twins() {
         let sys = &systems()[0];
         let (m, _) = validate(&em_small_source(sys, 3)).unwrap();
-        assert_eq!(
-            struct_size(&m, "Params"),
-            Some(std::mem::size_of::<EmParams>() as u32)
-        );
-        assert_eq!(
-            struct_size(&m, "PathStats"),
-            Some(std::mem::size_of::<PathStats>() as u32)
-        );
+        assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
+        assert_eq!(struct_size(&m, "PathStats"), Some(std::mem::size_of::<PathStats>() as u32));
         let (m, _) = validate(&em_large_source(sys, 3)).unwrap();
-        assert_eq!(
-            struct_size(&m, "Params"),
-            Some(std::mem::size_of::<EmParams>() as u32)
-        );
+        assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
         let (m, _) = validate(&philox_words_source()).unwrap();
-        assert_eq!(
-            struct_size(&m, "PhiloxQuery"),
-            Some(std::mem::size_of::<PhiloxQuery>() as u32)
-        );
+        assert_eq!(struct_size(&m, "PhiloxQuery"), Some(std::mem::size_of::<PhiloxQuery>() as u32));
     }
 
     #[test]
     fn hex_literals_are_exact() {
-        for x in [
-            1.0f32,
-            -0.1,
-            3.4e38,
-            1e-40,
-            0.70710677,
-            std::f32::consts::TAU,
-        ] {
+        for x in [1.0f32, -0.1, 3.4e38, 1e-40, 0.70710677, std::f32::consts::TAU] {
             let s = wgsl_f32(x);
             let src = format!("const X: f32 = {s};");
             let (m, _) = validate(&src).unwrap_or_else(|e| panic!("{s}: {e}"));

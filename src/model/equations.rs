@@ -77,14 +77,7 @@ pub fn noise_amplitude_lambda(sigma_t: f64, d: &[f64]) -> f64 {
 /// `a_i ← a_i + Σ_j (u_ij dt + λ_ij √dt ξ_ij)(a_i − a_j)`, with one standard normal
 /// `xi[e]` per edge, shared by both ends (so the centroid never moves). Every increment
 /// is computed from the state at `t`. `scratch` has the length of `a`.
-pub fn sgs_euler_maruyama_step(
-    sys: &System,
-    a: &mut [f64],
-    t: f64,
-    dt: f64,
-    xi: &[f64],
-    scratch: &mut [f64],
-) {
+pub fn sgs_euler_maruyama_step(sys: &System, a: &mut [f64], t: f64, dt: f64, xi: &[f64], scratch: &mut [f64]) {
     let dim = sys.dim();
     let sigma_t = sys.cooling.sigma(t);
     let sqrt_dt = dt.sqrt();
@@ -101,9 +94,7 @@ pub fn sgs_euler_maruyama_step(
             scratch[j * dim + c] += coef * d[c];
         }
     }
-    a.iter_mut()
-        .zip(scratch.iter())
-        .for_each(|(x, dx)| *x += dx);
+    a.iter_mut().zip(scratch.iter()).for_each(|(x, dx)| *x += dx);
 }
 
 /// The length |a_j − a_i| of every edge, written into `out`.
@@ -152,14 +143,9 @@ mod tests {
         let a = [1.0, 2.0, -2.0, -1.0, 1.0, -1.0, 3.0, -2.0, -3.0, 2.0];
         let mut f = vec![0.0; 10];
         model_drift(&sys, &a, &mut f);
-        let chain: f64 = (0..10)
-            .map(|k| 2.0 * (a[k] - sys.targets.b[k]) * f[k])
-            .sum();
+        let chain: f64 = (0..10).map(|k| 2.0 * (a[k] - sys.targets.b[k]) * f[k]).sum();
         let grli = lyapunov_derivative(&sys, &a);
-        assert!(
-            (chain - grli).abs() < 1e-12 * grli.abs(),
-            "{chain} vs {grli}"
-        );
+        assert!((chain - grli).abs() < 1e-12 * grli.abs(), "{chain} vs {grli}");
         assert!(grli < 0.0);
     }
 

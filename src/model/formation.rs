@@ -12,22 +12,10 @@ use crate::rng;
 use std::path::Path;
 
 /// The paper's targets b_1..b_5 in R² (Section 4, "Examples").
-pub const PAPER_TARGETS: [[f64; 2]; 5] = [
-    [0.0, 0.0],
-    [-1.0, 1.0],
-    [1.0, 1.0],
-    [1.0, -1.0],
-    [-1.0, -1.0],
-];
+pub const PAPER_TARGETS: [[f64; 2]; 5] = [[0.0, 0.0], [-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]];
 
 /// The paper's initial condition a_1(0)..a_5(0) (eq. INIT1).
-pub const PAPER_INIT1: [[f64; 2]; 5] = [
-    [1.0, 2.0],
-    [-2.0, -1.0],
-    [1.0, -1.0],
-    [3.0, -2.0],
-    [-3.0, 2.0],
-];
+pub const PAPER_INIT1: [[f64; 2]; 5] = [[1.0, 2.0], [-2.0, -1.0], [1.0, -1.0], [3.0, -2.0], [-3.0, 2.0]];
 
 /// How the targets are chosen.
 #[derive(Clone, Debug, PartialEq)]
@@ -76,22 +64,12 @@ pub enum InitSpec {
 crate::serde_via_str!(TargetSpec);
 crate::serde_via_str!(InitSpec);
 
-fn parse_param(
-    field: &str,
-    spec: &str,
-    value: Option<&str>,
-    default: f64,
-    allowed: &str,
-) -> Result<f64> {
+fn parse_param(field: &str, spec: &str, value: Option<&str>, default: f64, allowed: &str) -> Result<f64> {
     match value {
         None => Ok(default),
         Some(v) => match v.parse::<f64>() {
             Ok(x) if x.is_finite() && x > 0.0 => Ok(x),
-            _ => Err(Error::invalid(
-                field,
-                format!("'{v}' in '{spec}' is not a positive finite number"),
-                allowed,
-            )),
+            _ => Err(Error::invalid(field, format!("'{v}' in '{spec}' is not a positive finite number"), allowed)),
         },
     }
 }
@@ -106,20 +84,10 @@ impl std::str::FromStr for TargetSpec {
         };
         match head {
             "paper" if tail.is_none() => Ok(TargetSpec::Paper),
-            "polygon" => Ok(TargetSpec::Polygon {
-                radius: parse_param("--targets", s, tail, 1.0, ALLOWED)?,
-            }),
-            "random" => Ok(TargetSpec::Random {
-                scale: parse_param("--targets", s, tail, 1.0, ALLOWED)?,
-            }),
-            "file" if tail.is_some_and(|t| !t.is_empty()) => Ok(TargetSpec::File {
-                path: tail.unwrap_or_default().to_string(),
-            }),
-            _ => Err(Error::invalid(
-                "--targets",
-                format!("unknown targets '{s}'"),
-                ALLOWED,
-            )),
+            "polygon" => Ok(TargetSpec::Polygon { radius: parse_param("--targets", s, tail, 1.0, ALLOWED)? }),
+            "random" => Ok(TargetSpec::Random { scale: parse_param("--targets", s, tail, 1.0, ALLOWED)? }),
+            "file" if tail.is_some_and(|t| !t.is_empty()) => Ok(TargetSpec::File { path: tail.unwrap_or_default().to_string() }),
+            _ => Err(Error::invalid("--targets", format!("unknown targets '{s}'"), ALLOWED)),
         }
     }
 }
@@ -145,20 +113,10 @@ impl std::str::FromStr for InitSpec {
         };
         match head {
             "paper" if tail.is_none() => Ok(InitSpec::Paper),
-            "gaussian" => Ok(InitSpec::Gaussian {
-                sigma: parse_param("--init", s, tail, 0.5, ALLOWED)?,
-            }),
-            "box" => Ok(InitSpec::Box {
-                half: parse_param("--init", s, tail, 2.0, ALLOWED)?,
-            }),
-            "file" if tail.is_some_and(|t| !t.is_empty()) => Ok(InitSpec::File {
-                path: tail.unwrap_or_default().to_string(),
-            }),
-            _ => Err(Error::invalid(
-                "--init",
-                format!("unknown initial condition '{s}'"),
-                ALLOWED,
-            )),
+            "gaussian" => Ok(InitSpec::Gaussian { sigma: parse_param("--init", s, tail, 0.5, ALLOWED)? }),
+            "box" => Ok(InitSpec::Box { half: parse_param("--init", s, tail, 2.0, ALLOWED)? }),
+            "file" if tail.is_some_and(|t| !t.is_empty()) => Ok(InitSpec::File { path: tail.unwrap_or_default().to_string() }),
+            _ => Err(Error::invalid("--init", format!("unknown initial condition '{s}'"), ALLOWED)),
         }
     }
 }
@@ -175,34 +133,14 @@ impl std::fmt::Display for InitSpec {
 }
 
 /// Reads N rows of `dim` finite numbers (whitespace separated, `#` comments).
-pub fn read_positions(
-    field: &str,
-    path: &Path,
-    n_agents: Option<usize>,
-    dim: Option<usize>,
-) -> Result<Vec<Vec<f64>>> {
-    let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
-        field: field.into(),
-        path: path.to_path_buf(),
-        source,
-    })?;
+pub fn read_positions(field: &str, path: &Path, n_agents: Option<usize>, dim: Option<usize>) -> Result<Vec<Vec<f64>>> {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Read { field: field.into(), path: path.to_path_buf(), source })?;
     parse_positions(field, &text, path, n_agents, dim)
 }
 
 /// Parses the text of a positions file (see [`read_positions`]).
-pub fn parse_positions(
-    field: &str,
-    text: &str,
-    path: &Path,
-    n_agents: Option<usize>,
-    dim: Option<usize>,
-) -> Result<Vec<Vec<f64>>> {
-    let bad = |line: usize, problem: String| Error::FileContent {
-        field: field.into(),
-        path: path.to_path_buf(),
-        line,
-        problem,
-    };
+pub fn parse_positions(field: &str, text: &str, path: &Path, n_agents: Option<usize>, dim: Option<usize>) -> Result<Vec<Vec<f64>>> {
+    let bad = |line: usize, problem: String| Error::FileContent { field: field.into(), path: path.to_path_buf(), line, problem };
     let mut rows: Vec<Vec<f64>> = Vec::new();
     for (k, raw) in text.lines().enumerate() {
         let line = raw.split('#').next().unwrap_or("").trim();
@@ -210,10 +148,7 @@ pub fn parse_positions(
             continue;
         }
         let mut row = Vec::new();
-        for tok in line
-            .split(|c: char| c.is_whitespace() || c == ',')
-            .filter(|t| !t.is_empty())
-        {
+        for tok in line.split(|c: char| c.is_whitespace() || c == ',').filter(|t| !t.is_empty()) {
             match tok.parse::<f64>() {
                 Ok(x) if x.is_finite() => row.push(x),
                 _ => return Err(bad(k + 1, format!("'{tok}' is not a finite number"))),
@@ -221,16 +156,10 @@ pub fn parse_positions(
         }
         let want = dim.or(rows.first().map(Vec::len)).unwrap_or(row.len());
         if row.len() != want {
-            return Err(bad(
-                k + 1,
-                format!("{} coordinate(s) where the dimension is {want}", row.len()),
-            ));
+            return Err(bad(k + 1, format!("{} coordinate(s) where the dimension is {want}", row.len())));
         }
         if !(1..=3).contains(&row.len()) {
-            return Err(bad(
-                k + 1,
-                format!("dimension {} (allowed: 1, 2 or 3)", row.len()),
-            ));
+            return Err(bad(k + 1, format!("dimension {} (allowed: 1, 2 or 3)", row.len())));
         }
         rows.push(row);
     }
@@ -239,10 +168,7 @@ pub fn parse_positions(
     }
     if let Some(n) = n_agents {
         if rows.len() != n {
-            return Err(bad(
-                0,
-                format!("{} agents in the file where the graph has {n}", rows.len()),
-            ));
+            return Err(bad(0, format!("{} agents in the file where the graph has {n}", rows.len())));
         }
     }
     Ok(rows)
@@ -284,47 +210,28 @@ fn check_dim(dim: usize) -> Result<()> {
     if (1..=3).contains(&dim) {
         Ok(())
     } else {
-        Err(Error::invalid(
-            "--dim",
-            format!("dimension {dim}"),
-            "1, 2 or 3",
-        ))
+        Err(Error::invalid("--dim", format!("dimension {dim}"), "1, 2 or 3"))
     }
 }
 
 impl Targets {
     /// Builds the targets for `n_agents` agents in dimension `dim` (`None`: the spec's own).
-    pub fn build(
-        spec: &TargetSpec,
-        n_agents: usize,
-        dim: Option<usize>,
-        seed: u64,
-    ) -> Result<Self> {
+    pub fn build(spec: &TargetSpec, n_agents: usize, dim: Option<usize>, seed: u64) -> Result<Self> {
         let n = n_agents;
         match spec {
             TargetSpec::Paper => {
                 if n != 5 || dim.is_some_and(|d| d != 2) {
                     return Err(Error::invalid(
                         "--targets",
-                        format!(
-                            "the paper's targets are 5 agents in 2-D, not {n} agents in {}-D",
-                            dim.unwrap_or(2)
-                        ),
+                        format!("the paper's targets are 5 agents in 2-D, not {n} agents in {}-D", dim.unwrap_or(2)),
                         "--agents 5 --dim 2 with --targets paper, or polygon/random/file",
                     ));
                 }
-                Ok(Targets {
-                    dim: 2,
-                    b: PAPER_TARGETS.iter().flatten().copied().collect(),
-                })
+                Ok(Targets { dim: 2, b: PAPER_TARGETS.iter().flatten().copied().collect() })
             }
             TargetSpec::Polygon { radius } => {
                 if dim.is_some_and(|d| d != 2) {
-                    return Err(Error::invalid(
-                        "--targets",
-                        "polygon targets are planar",
-                        "--dim 2 with polygon",
-                    ));
+                    return Err(Error::invalid("--targets", "polygon targets are planar", "--dim 2 with polygon"));
                 }
                 let b = (0..n)
                     .flat_map(|k| {
@@ -345,10 +252,7 @@ impl Targets {
             }
             TargetSpec::File { path } => {
                 let rows = read_positions("--targets", Path::new(path), Some(n), dim)?;
-                Ok(Targets {
-                    dim: rows[0].len(),
-                    b: rows.into_iter().flatten().collect(),
-                })
+                Ok(Targets { dim: rows[0].len(), b: rows.into_iter().flatten().collect() })
             }
         }
     }
@@ -419,12 +323,7 @@ impl InitialCondition {
             InitialCondition::Gaussian { sigma } => {
                 let mut z = vec![0f32; targets.b.len()];
                 rng::stream_normals(seed, path, rng::STREAM_INIT, &mut z);
-                let mut a: Vec<f64> = targets
-                    .b
-                    .iter()
-                    .zip(&z)
-                    .map(|(b, z)| b + sigma * *z as f64)
-                    .collect();
+                let mut a: Vec<f64> = targets.b.iter().zip(&z).map(|(b, z)| b + sigma * *z as f64).collect();
                 shift_centroid(&mut a, d, &centroid(&targets.b, d));
                 a
             }
@@ -440,20 +339,9 @@ impl InitialCondition {
 }
 
 /// Refuses (or, when asked, removes) a centroid mismatch between `a` and the targets.
-fn check_or_recentre(
-    field: &str,
-    a: &mut [f64],
-    dim: usize,
-    target_centroid: &[f64],
-    recentre: bool,
-) -> Result<()> {
+fn check_or_recentre(field: &str, a: &mut [f64], dim: usize, target_centroid: &[f64], recentre: bool) -> Result<()> {
     let c = centroid(a, dim);
-    let off: f64 = c
-        .iter()
-        .zip(target_centroid)
-        .map(|(x, y)| (x - y).powi(2))
-        .sum::<f64>()
-        .sqrt();
+    let off: f64 = c.iter().zip(target_centroid).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
     let scale = a.iter().fold(1.0f64, |m, v| m.max(v.abs()));
     if off > 1e-12 * scale {
         if recentre {
@@ -481,19 +369,13 @@ mod tests {
         let t = Targets::build(&TargetSpec::Paper, 5, None, 0).unwrap();
         assert_eq!(centroid(&t.b, 2), vec![0.0, 0.0]);
         let a = InitialCondition::build(&InitSpec::Paper, &t, false).unwrap();
-        assert_eq!(
-            a.sample(&t, 0, 0),
-            vec![1.0, 2.0, -2.0, -1.0, 1.0, -1.0, 3.0, -2.0, -3.0, 2.0]
-        );
+        assert_eq!(a.sample(&t, 0, 0), vec![1.0, 2.0, -2.0, -1.0, 1.0, -1.0, 3.0, -2.0, -3.0, 2.0]);
     }
 
     #[test]
     fn random_initial_conditions_share_the_target_centroid() {
         let t = Targets::build(&TargetSpec::Random { scale: 2.0 }, 7, Some(3), 9).unwrap();
-        for init in [
-            InitialCondition::Gaussian { sigma: 0.7 },
-            InitialCondition::Box { half: 3.0 },
-        ] {
+        for init in [InitialCondition::Gaussian { sigma: 0.7 }, InitialCondition::Box { half: 3.0 }] {
             let a = init.sample(&t, 5, 11);
             let (ca, cb) = (centroid(&a, 3), centroid(&t.b, 3));
             for k in 0..3 {
@@ -509,8 +391,7 @@ mod tests {
         let t = Targets::build(&TargetSpec::Paper, 5, None, 0).unwrap();
         let mut a: Vec<f64> = PAPER_INIT1.iter().flatten().copied().collect();
         a[0] += 0.5;
-        let e =
-            check_or_recentre("--init", &mut a.clone(), 2, &centroid(&t.b, 2), false).unwrap_err();
+        let e = check_or_recentre("--init", &mut a.clone(), 2, &centroid(&t.b, 2), false).unwrap_err();
         assert!(e.to_string().contains("0.100000 away"), "{e}");
         check_or_recentre("--init", &mut a, 2, &centroid(&t.b, 2), true).unwrap();
         assert!(centroid(&a, 2).iter().all(|c| c.abs() < 1e-12));
@@ -519,12 +400,7 @@ mod tests {
     #[test]
     fn positions_files_are_checked() {
         let p = Path::new("a.txt");
-        assert_eq!(
-            parse_positions("--init", "1 2\n3 4\n", p, Some(2), Some(2))
-                .unwrap()
-                .len(),
-            2
-        );
+        assert_eq!(parse_positions("--init", "1 2\n3 4\n", p, Some(2), Some(2)).unwrap().len(), 2);
         let e = parse_positions("--init", "1 2\n3 NaN\n", p, Some(2), Some(2)).unwrap_err();
         assert!(e.to_string().contains("line 2"), "{e}");
         let e = parse_positions("--init", "1 2 3\n", p, Some(1), Some(2)).unwrap_err();
@@ -535,14 +411,8 @@ mod tests {
 
     #[test]
     fn specs_parse() {
-        assert_eq!(
-            "gaussian:0.25".parse::<InitSpec>().unwrap(),
-            InitSpec::Gaussian { sigma: 0.25 }
-        );
-        assert_eq!(
-            "polygon".parse::<TargetSpec>().unwrap(),
-            TargetSpec::Polygon { radius: 1.0 }
-        );
+        assert_eq!("gaussian:0.25".parse::<InitSpec>().unwrap(), InitSpec::Gaussian { sigma: 0.25 });
+        assert_eq!("polygon".parse::<TargetSpec>().unwrap(), TargetSpec::Polygon { radius: 1.0 });
         assert!("gaussian:-1".parse::<InitSpec>().is_err());
         assert!("blob".parse::<TargetSpec>().is_err());
     }

@@ -88,9 +88,7 @@ impl GraphSpec {
     /// Builds the graph on `n_agents` vertices; `seed` drives the random tree.
     /// A file graph takes its size from the file and checks it against `n_agents` when given.
     pub fn build(&self, n_agents: Option<usize>, seed: u64) -> Result<Graph> {
-        let need = |n: Option<usize>| {
-            n.ok_or_else(|| Error::invalid("--agents", "missing", "an integer N ≥ 2"))
-        };
+        let need = |n: Option<usize>| n.ok_or_else(|| Error::invalid("--agents", "missing", "an integer N ≥ 2"));
         match self {
             GraphSpec::Star => Graph::star(need(n_agents)?),
             GraphSpec::Circle => Graph::circle(need(n_agents)?),
@@ -103,10 +101,7 @@ impl GraphSpec {
                     if n != g.n_agents() {
                         return Err(Error::invalid(
                             "--agents",
-                            format!(
-                                "{n} agents given but the edge list {p} has {}",
-                                g.n_agents()
-                            ),
+                            format!("{n} agents given but the edge list {p} has {}", g.n_agents()),
                             "the edge list's agent count, or leave --agents out",
                         ));
                     }
@@ -119,18 +114,10 @@ impl GraphSpec {
 
 fn check_size(n: usize, min: usize, what: &str) -> Result<()> {
     if n < min {
-        return Err(Error::invalid(
-            "--agents",
-            format!("{n} agents for a {what}"),
-            format!("N ≥ {min}"),
-        ));
+        return Err(Error::invalid("--agents", format!("{n} agents for a {what}"), format!("N ≥ {min}")));
     }
     if n > u32::MAX as usize / 2 {
-        return Err(Error::invalid(
-            "--agents",
-            format!("{n} agents"),
-            "fewer than 2^31",
-        ));
+        return Err(Error::invalid("--agents", format!("{n} agents"), "fewer than 2^31"));
     }
     Ok(())
 }
@@ -157,26 +144,15 @@ impl Graph {
                 ));
             }
             if !seen.insert((i.min(j), i.max(j))) {
-                return Err(Error::invalid(
-                    "--graph",
-                    format!("edge {k} = ({i}, {j}) appears twice"),
-                    "each undirected edge once",
-                ));
+                return Err(Error::invalid("--graph", format!("edge {k} = ({i}, {j}) appears twice"), "each undirected edge once"));
             }
         }
-        let g = Graph {
-            n_agents,
-            edges,
-            name: name.into(),
-        };
+        let g = Graph { n_agents, edges, name: name.into() };
         let unreached = g.unreached_from_zero();
         if let Some(&v) = unreached.first() {
             return Err(Error::invalid(
                 "--graph",
-                format!(
-                    "the graph is disconnected: {} agent(s) cannot be reached from agent 0, e.g. agent {v}",
-                    unreached.len()
-                ),
+                format!("the graph is disconnected: {} agent(s) cannot be reached from agent 0, e.g. agent {v}", unreached.len()),
                 "a connected graph",
             ));
         }
@@ -211,10 +187,7 @@ impl Graph {
         if n > 4096 {
             return Err(Error::invalid(
                 "--agents",
-                format!(
-                    "{n} agents for a complete graph ({} edges)",
-                    n * (n - 1) / 2
-                ),
+                format!("{n} agents for a complete graph ({} edges)", n * (n - 1) / 2),
                 "N ≤ 4096 for the complete graph",
             ));
         }
@@ -245,22 +218,14 @@ impl Graph {
     /// Reads an edge list: one `i j` pair per line (0-based), `#` starts a comment, blank
     /// lines are skipped. The agent count is the largest index plus one.
     pub fn from_edge_list_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
-            field: "--graph".into(),
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| Error::Read { field: "--graph".into(), path: path.to_path_buf(), source })?;
         Self::parse_edge_list(&text, path)
     }
 
     /// Parses the text of an edge-list file (see [`Graph::from_edge_list_file`]).
     pub fn parse_edge_list(text: &str, path: &Path) -> Result<Self> {
-        let bad = |line: usize, problem: String| Error::FileContent {
-            field: "--graph".into(),
-            path: path.to_path_buf(),
-            line,
-            problem,
-        };
+        let bad = |line: usize, problem: String| Error::FileContent { field: "--graph".into(), path: path.to_path_buf(), line, problem };
         let mut edges = Vec::new();
         for (k, raw) in text.lines().enumerate() {
             let line = raw.split('#').next().unwrap_or("").trim();
@@ -269,22 +234,9 @@ impl Graph {
             }
             let fields: Vec<&str> = line.split_whitespace().collect();
             if fields.len() != 2 {
-                return Err(bad(
-                    k + 1,
-                    format!(
-                        "expected two agent indices `i j`, found {} field(s)",
-                        fields.len()
-                    ),
-                ));
+                return Err(bad(k + 1, format!("expected two agent indices `i j`, found {} field(s)", fields.len())));
             }
-            let idx = |s: &str| {
-                s.parse::<u32>().map_err(|_| {
-                    bad(
-                        k + 1,
-                        format!("'{s}' is not a non-negative integer agent index"),
-                    )
-                })
-            };
+            let idx = |s: &str| s.parse::<u32>().map_err(|_| bad(k + 1, format!("'{s}' is not a non-negative integer agent index")));
             edges.push((idx(fields[0])?, idx(fields[1])?));
         }
         if edges.is_empty() {
@@ -364,11 +316,7 @@ impl Graph {
                 fill[a as usize] += 1;
             }
         }
-        Csr {
-            offsets,
-            neighbours,
-            edge_ids,
-        }
+        Csr { offsets, neighbours, edge_ids }
     }
 }
 
@@ -378,34 +326,16 @@ mod tests {
 
     #[test]
     fn paper_edge_orders() {
-        assert_eq!(
-            Graph::star(5).unwrap().edges(),
-            &[(0, 1), (0, 2), (0, 3), (0, 4)]
-        );
-        assert_eq!(
-            Graph::circle(5).unwrap().edges(),
-            &[(0, 1), (1, 2), (2, 3), (3, 4), (0, 4)]
-        );
+        assert_eq!(Graph::star(5).unwrap().edges(), &[(0, 1), (0, 2), (0, 3), (0, 4)]);
+        assert_eq!(Graph::circle(5).unwrap().edges(), &[(0, 1), (1, 2), (2, 3), (3, 4), (0, 4)]);
     }
 
     #[test]
     fn rejects_bad_graphs() {
-        assert!(Graph::new(3, vec![(0, 1)], "x")
-            .unwrap_err()
-            .to_string()
-            .contains("disconnected"));
-        assert!(Graph::new(3, vec![(0, 1), (1, 1)], "x")
-            .unwrap_err()
-            .to_string()
-            .contains("self-loop"));
-        assert!(Graph::new(3, vec![(0, 1), (1, 0), (1, 2)], "x")
-            .unwrap_err()
-            .to_string()
-            .contains("twice"));
-        assert!(Graph::new(3, vec![(0, 1), (1, 3)], "x")
-            .unwrap_err()
-            .to_string()
-            .contains("out of range"));
+        assert!(Graph::new(3, vec![(0, 1)], "x").unwrap_err().to_string().contains("disconnected"));
+        assert!(Graph::new(3, vec![(0, 1), (1, 1)], "x").unwrap_err().to_string().contains("self-loop"));
+        assert!(Graph::new(3, vec![(0, 1), (1, 0), (1, 2)], "x").unwrap_err().to_string().contains("twice"));
+        assert!(Graph::new(3, vec![(0, 1), (1, 3)], "x").unwrap_err().to_string().contains("out of range"));
         assert!(Graph::star(1).unwrap_err().to_string().contains("--agents"));
         assert!(Graph::circle(2).is_err());
         assert!("ring".parse::<GraphSpec>().is_err());
@@ -418,10 +348,7 @@ mod tests {
             assert!(g.is_tree());
             assert_eq!(g, Graph::random_tree(30, seed).unwrap());
         }
-        assert_ne!(
-            Graph::random_tree(30, 1).unwrap(),
-            Graph::random_tree(30, 2).unwrap()
-        );
+        assert_ne!(Graph::random_tree(30, 1).unwrap(), Graph::random_tree(30, 2).unwrap());
     }
 
     #[test]
@@ -445,17 +372,11 @@ mod tests {
         let g = Graph::parse_edge_list("# square\n0 1\n1 2 # side\n\n2 3\n3 0\n", p).unwrap();
         assert_eq!(g.n_agents(), 4);
         assert_eq!(g.n_edges(), 4);
-        let e = Graph::parse_edge_list("0 1\n1 x\n", p)
-            .unwrap_err()
-            .to_string();
+        let e = Graph::parse_edge_list("0 1\n1 x\n", p).unwrap_err().to_string();
         assert!(e.contains("line 2"), "{e}");
-        let e = Graph::parse_edge_list("0 1\n2 3\n", p)
-            .unwrap_err()
-            .to_string();
+        let e = Graph::parse_edge_list("0 1\n2 3\n", p).unwrap_err().to_string();
         assert!(e.contains("disconnected"), "{e}");
-        let e = Graph::parse_edge_list("0 1 2\n", p)
-            .unwrap_err()
-            .to_string();
+        let e = Graph::parse_edge_list("0 1 2\n", p).unwrap_err().to_string();
         assert!(e.contains("two agent indices"), "{e}");
     }
 }

@@ -18,17 +18,12 @@ use crate::error::{Error, Result};
 macro_rules! serde_via_str {
     ($t:ty) => {
         impl serde::Serialize for $t {
-            fn serialize<S: serde::Serializer>(
-                &self,
-                s: S,
-            ) -> std::result::Result<S::Ok, S::Error> {
+            fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
                 s.collect_str(self)
             }
         }
         impl<'de> serde::Deserialize<'de> for $t {
-            fn deserialize<D: serde::Deserializer<'de>>(
-                d: D,
-            ) -> std::result::Result<Self, D::Error> {
+            fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
                 let s = <String as serde::Deserialize>::deserialize(d)?;
                 s.parse().map_err(serde::de::Error::custom)
             }
@@ -55,11 +50,7 @@ impl System {
         if graph.n_agents() != targets.n_agents() {
             return Err(Error::invalid(
                 "--targets",
-                format!(
-                    "{} targets for a graph of {} agents",
-                    targets.n_agents(),
-                    graph.n_agents()
-                ),
+                format!("{} targets for a graph of {} agents", targets.n_agents(), graph.n_agents()),
                 "one target per agent",
             ));
         }
@@ -71,12 +62,7 @@ impl System {
                 target_edges.push(targets.b[j as usize * d + k] - targets.b[i as usize * d + k]);
             }
         }
-        Ok(System {
-            graph,
-            targets,
-            cooling,
-            target_edges,
-        })
+        Ok(System { graph, targets, cooling, target_edges })
     }
 
     /// The space dimension n.

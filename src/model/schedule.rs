@@ -31,11 +31,7 @@ pub struct Cooling {
 
 impl Default for Cooling {
     fn default() -> Self {
-        Cooling {
-            schedule: Schedule::Exp,
-            c1: 0.5,
-            c2: 0.001,
-        }
+        Cooling { schedule: Schedule::Exp, c1: 0.5, c2: 0.001 }
     }
 }
 
@@ -113,21 +109,10 @@ mod tests {
         let c = Cooling::default();
         assert_eq!(c.sigma(0.0), 0.5);
         assert!((c.sigma(1000.0) - 0.5 * (-1.0f64).exp()).abs() < 1e-15);
-        let log = Cooling {
-            schedule: Schedule::Log,
-            c1: 1.0,
-            c2: 1.0,
-        };
+        let log = Cooling { schedule: Schedule::Log, c1: 1.0, c2: 1.0 };
         assert!((log.sigma(0.0) - 1.0).abs() < 1e-15);
         assert!(log.sigma(100.0) < log.sigma(10.0));
-        assert_eq!(
-            Cooling {
-                schedule: Schedule::None,
-                ..c
-            }
-            .sigma(3.0),
-            0.0
-        );
+        assert_eq!(Cooling { schedule: Schedule::None, ..c }.sigma(3.0), 0.0);
         assert!(Cooling { c1: -1.0, ..c }.validate().is_err());
         assert!("fast".parse::<Schedule>().is_err());
     }

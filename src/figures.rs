@@ -1,0 +1,219 @@
+//! The figures of a run directory (`ensemble plot DIR`, `--plot`) and the paper's two
+//! figures (`ensemble figure paper-star|paper-circle`), built from what a run writes.
+
+use crate::cpu::reference::{simulate_sde_path, RecordOptions};
+use crate::error::{Error, Result};
+use crate::output::Summary;
+use crate::plot::{self, Bars, ConvergenceChart, FigureOptions, FormationPicture, Line, PhiChart};
+use crate::scenario::Resolved;
+use crate::stats::Accumulator;
+use std::path::{Path, PathBuf};
+
+/// Extra files a run writes for its figures and for merging.
+pub const STATS_FILE: &str = "stats.json";
+/// The formation picture's data (2-D scenarios).
+pub const FORMATION_FILE: &str = "formation.json";
+
+/// Paths whose final positions the formation picture shows.
+pub const FORMATION_FINALS: usize = 6;
+
+fn planar(x: &[f64]) -> Vec<[f64; 2]> {
+    x.chunks_exact(2).map(|p| [p[0], p[1]]).collect()
+}
+
+/// The formation picture of a 2-D run: `finals` are the first paths' final states (flat);
+/// path 0 is traced with the `f64` reference; `deterministic` is where the noise-free
+/// run settled (when a(0) is shared).
+pub fn formation_picture(res: &Resolved, finals: &[Vec<f64>], deterministic: Option<&[f64]>) -> Option<FormationPicture> {
+    if res.system.dim() != 2 {
+        return None;
+    }
+    let a0 = res.init.sample(&res.system.targets, res.scenario.seed, 0);
+    let opts = RecordOptions { record_states: true, ..res.record.clone() };
+    let traced = simulate_sde_path(&res.system, &a0, res.scenario.seed, 0, &res.grid, &opts);
+    Some(FormationPicture {
+        targets: planar(&res.system.targets.b),
+        edges: res.system.graph.edges().to_vec(),
+        initial: planar(&a0),
+        deterministic: deterministic.map(planar),
+        finals: finals.iter().map(|f| planar(f)).collect(),
+        trajectory: traced.states.iter().map(|s| planar(s)).collect(),
+    })
+}
+
+fn read(dir: &Path, name: &str) -> Result<String> {
+    let path = dir.join(name);
+    std::fs::read_to_string(&path).map_err(|source| Error::Read { field: "plot DIR".into(), path, source })
+}
+
+fn malformed(dir: &Path, name: &str, line: usize, problem: impl Into<String>) -> Error {
+    Error::FileContent { field: "plot DIR".into(), path: dir.join(name), line, problem: problem.into() }
+}
+
+/// Reads `timeseries.csv`: per row t, q05, q25, q50, q75, q95.
+pub fn read_timeseries(dir: &Path) -> Result<Vec<[f64; 6]>> {
+    let text = read(dir, "timeseries.csv")?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let col = |name: &str| {
+        header.iter().position(|h| *h == name).ok_or_else(|| malformed(dir, "timeseries.csv", 1, format!("no column '{name}'")))
+    };
+    let idx = [col("t")?, col("q05")?, col("q25")?, col("q50")?, col("q75")?, col("q95")?];
+    let mut rows = Vec::new();
+    for (k, line) in lines.enumerate() {
+        let fields: Vec<&str> = line.split(',').collect();
+        let mut r = [f64::NAN; 6];
+        for (slot, &i) in r.iter_mut().zip(&idx) {
+            let f = fields.get(i).ok_or_else(|| malformed(dir, "timeseries.csv", k + 2, "too few columns"))?;
+            *slot = if f.is_empty() {
+                f64::NAN
+            } else {
+                f.parse().map_err(|_| malformed(dir, "timeseries.csv", k + 2, format!("'{f}' is not a number")))?
+            };
+        }
+        rows.push(r);
+    }
+    if rows.is_empty() {
+        return Err(malformed(dir, "timeseries.csv", 0, "no rows"));
+    }
+    Ok(rows)
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(dir: &Path, name: &str) -> Result<T> {
+    let text = read(dir, name)?;
+    serde_json::from_str(&text).map_err(|e| malformed(dir, name, e.line(), e.to_string()))
+}
+
+/// Hitting-time bars: the step histograms of each ε, merged into about 60 bars.
+pub fn hit_time_bars(acc: &Accumulator, caption: &str) -> Bars {
+    let mut bars = Vec::new();
+    for (si, h) in acc.hits.iter().enumerate() {
+        let group = h.counts.len().div_ceil(60).max(1);
+        for (g, chunk) in h.counts.chunks(group).enumerate() {
+            let lo = (g * group) as f64 * h.width as f64 * acc.dt;
+            let hi = ((g * group + chunk.len()) as f64) * h.width as f64 * acc.dt;
+            bars.push((si, lo, hi, chunk.iter().sum()));
+        }
+    }
+    Bars {
+        title: "First time Φ < ε".into(),
+        caption: caption.into(),
+        x_desc: "t".into(),
+        log_x: false,
+        series: acc.eps.iter().map(|e| format!("ε = {e}")).collect(),
+        bars,
+    }
+}
+
+/// Final-Φ bars: the log histogram in tenths of a decade, over the range that has counts.
+pub fn final_phi_bars(acc: &Accumulator, caption: &str) -> Bars {
+    let h = &acc.final_phi;
+    let group = (h.per_decade / 10).max(1) as usize;
+    let mut bars: Vec<(usize, f64, f64, u64)> =
+        h.counts.chunks(group).enumerate().map(|(g, c)| (0, h.edge(g * group), h.edge(g * group + c.len()), c.iter().sum())).collect();
+    let first = bars.iter().position(|b| b.3 > 0).unwrap_or(0);
+    let last = bars.iter().rposition(|b| b.3 > 0).unwrap_or(0);
+    bars = bars[first..=last.max(first)].to_vec();
+    Bars {
+        title: "Φ(T) over the ensemble".into(),
+        caption: caption.into(),
+        x_desc: "Φ(T) (log bins, 10 per decade)".into(),
+        log_x: true,
+        series: vec![format!("{} paths", acc.ok())],
+        bars,
+    }
+}
+
+fn caption(s: &Summary) -> String {
+    let sc = &s.scenario;
+    format!(
+        "{} (N = {}), c1 = {}, c2 = {}, schedule {}, dt = {}, T = {}, {} paths, seed {}, {}",
+        sc.graph,
+        sc.agents.unwrap_or(0),
+        sc.c1,
+        sc.c2,
+        sc.schedule,
+        s.run.dt,
+        s.run.t_end,
+        s.run.paths_completed,
+        s.run.seed,
+        s.backend.kind
+    )
+}
+
+/// Draws every figure of a run directory into it; returns the files written.
+pub fn plot_run(dir: &Path, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
+    if !dir.is_dir() {
+        return Err(Error::invalid("plot DIR", format!("{} is not a directory", dir.display()), "the --out directory of a run"));
+    }
+    let summary: Summary = read_json(dir, "summary.json")?;
+    let acc: Accumulator = read_json(dir, STATS_FILE)?;
+    let band = read_timeseries(dir)?;
+    let cap = caption(&summary);
+    let mut files = Vec::new();
+    files.extend(plot::phi_chart(
+        dir,
+        "phi_band",
+        &PhiChart { title: "Φ(t) over the ensemble".into(), caption: cap.clone(), band, lines: vec![] },
+        opts,
+    )?);
+    let rows = summary.convergence.iter().map(|c| [c.eps, c.probability, c.wilson95[0], c.wilson95[1]]).collect();
+    files.extend(plot::convergence_chart(
+        dir,
+        "convergence",
+        &ConvergenceChart { title: "Convergence probability".into(), caption: cap.clone(), rows },
+        opts,
+    )?);
+    files.extend(plot::bars_chart(dir, "hit_times", &hit_time_bars(&acc, &cap), opts)?);
+    files.extend(plot::bars_chart(dir, "final_phi", &final_phi_bars(&acc, &cap), opts)?);
+    if dir.join(FORMATION_FILE).exists() {
+        let f: FormationPicture = read_json(dir, FORMATION_FILE)?;
+        files.extend(plot::formation_chart(dir, "formation", &f, "The formation", &cap, opts)?);
+    }
+    Ok(files)
+}
+
+/// The paper's Figure 1 (`star`) or 2 (`circle`): Φ(t) of the deterministic solution,
+/// one annealed sample path (path 0), and the ensemble's median and bands.
+pub fn paper_figure(
+    res: &Resolved,
+    summary: &Summary,
+    acc: &Accumulator,
+    sample_path: &[f32],
+    deterministic: &[f64],
+    dir: &Path,
+    name: &str,
+    opts: &FigureOptions,
+) -> Result<Vec<PathBuf>> {
+    let times = res.grid.checkpoint_times();
+    let band: Vec<[f64; 6]> = acc
+        .checkpoints
+        .iter()
+        .zip(&times)
+        .map(|(cp, &t)| {
+            let q = |p: f64| cp.phi.quantile(p, cp.min, cp.max);
+            [t, q(0.05), q(0.25), q(0.5), q(0.75), q(0.95)]
+        })
+        .collect();
+    let figure = if res.system.graph.name() == "star" { 1 } else { 2 };
+    let chart = PhiChart {
+        title: format!("Figure {figure}: |p(t) − q|² on the {}, from INIT1", res.system.graph.name()),
+        caption: caption(summary),
+        band,
+        lines: vec![
+            Line {
+                label: "deterministic (RK4)".into(),
+                color: (40, 150, 70),
+                points: times.iter().zip(deterministic).map(|(&t, &p)| (t, p)).collect(),
+                width: 3,
+            },
+            Line {
+                label: "one annealed path".into(),
+                color: (200, 40, 40),
+                points: times.iter().zip(sample_path).map(|(&t, &p)| (t, p as f64)).collect(),
+                width: 1,
+            },
+        ],
+    };
+    plot::phi_chart(dir, name, &chart, opts)
+}

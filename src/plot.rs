@@ -1,0 +1,531 @@
+//! Pictures of ensemble results (plotters), as PNG and SVG, each with the CSV of the
+//! numbers it plots beside it. Text is drawn with the DejaVu Sans font embedded in the
+//! binary (the `dejavu` crate; its licence is the Bitstream Vera/DejaVu licence), so PNGs
+//! render on a machine without any system fonts.
+
+use crate::error::{Error, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::path::{Path, PathBuf};
+use std::sync::Once;
+
+/// Image formats.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Format {
+    /// PNG only.
+    Png,
+    /// SVG only.
+    Svg,
+    /// Both (default).
+    #[default]
+    Both,
+}
+
+impl Format {
+    fn extensions(self) -> &'static [&'static str] {
+        match self {
+            Format::Png => &["png"],
+            Format::Svg => &["svg"],
+            Format::Both => &["png", "svg"],
+        }
+    }
+}
+
+/// Size and format of the figures.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FigureOptions {
+    /// Width in pixels (default: 900).
+    pub width: u32,
+    /// Height in pixels (default: 560).
+    pub height: u32,
+    /// Formats (default: both).
+    pub format: Format,
+}
+
+impl Default for FigureOptions {
+    fn default() -> Self {
+        FigureOptions { width: 900, height: 560, format: Format::Both }
+    }
+}
+
+static FONTS: Once = Once::new();
+
+/// Registers the embedded font as plotters' `sans-serif` (once per process).
+pub fn init_fonts() {
+    FONTS.call_once(|| {
+        for style in [FontStyle::Normal, FontStyle::Bold, FontStyle::Italic, FontStyle::Oblique] {
+            let bytes = match style {
+                FontStyle::Bold => dejavu::sans::bold(),
+                FontStyle::Italic | FontStyle::Oblique => dejavu::sans::oblique(),
+                FontStyle::Normal => dejavu::sans::regular(),
+            };
+            // The bytes are a valid TTF shipped by the crate.
+            let _ = plotters::style::register_font("sans-serif", style, bytes);
+        }
+    });
+}
+
+fn plot_err<E: std::error::Error>(e: E) -> Error {
+    Error::Plot(e.to_string())
+}
+
+/// Renders one figure into `dir/name.{png,svg}` (each format requested), drawing into a
+/// temporary file that is renamed into place; evaluates to the paths written.
+macro_rules! render {
+    ($dir:expr, $name:expr, $opts:expr, |$root:ident| $body:expr) => {{
+        init_fonts();
+        let mut written: Vec<PathBuf> = Vec::new();
+        for ext in $opts.format.extensions() {
+            let path = $dir.join(format!("{}.{}", $name, ext));
+            let tmp = $dir.join(format!(".{}.{}.tmp.{}", $name, std::process::id(), ext));
+            let size = ($opts.width, $opts.height);
+            if *ext == "png" {
+                let $root = BitMapBackend::new(&tmp, size).into_drawing_area();
+                $body?;
+            } else {
+                let $root = SVGBackend::new(&tmp, size).into_drawing_area();
+                $body?;
+            }
+            std::fs::rename(&tmp, &path).map_err(|source| Error::Io { field: "plot".into(), path: path.clone(), source })?;
+            written.push(path);
+        }
+        Ok::<Vec<PathBuf>, Error>(written)
+    }};
+}
+
+/// A line on a chart.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Line {
+    /// Legend text.
+    pub label: String,
+    /// RGB colour.
+    pub color: (u8, u8, u8),
+    /// Points (x, y).
+    pub points: Vec<(f64, f64)>,
+    /// Stroke width.
+    pub width: u32,
+}
+
+/// The Φ(t) chart: a 5–95% band, the 25–75% band, the median, and extra lines, on a
+/// logarithmic Φ axis.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PhiChart {
+    /// Title.
+    pub title: String,
+    /// Caption under the chart (the constants).
+    pub caption: String,
+    /// Per checkpoint: t, q05, q25, q50, q75, q95.
+    pub band: Vec<[f64; 6]>,
+    /// Extra lines (deterministic solution, a sample path).
+    pub lines: Vec<Line>,
+}
+
+fn log_range(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for v in values.filter(|v| v.is_finite() && *v > 0.0) {
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    if !lo.is_finite() {
+        return 1e-3..1.0;
+    }
+    let lo = 10f64.powf(lo.log10().floor());
+    let hi = 10f64.powf(hi.log10().ceil()).max(lo * 10.0);
+    lo..hi
+}
+
+fn draw_phi_chart<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, c: &PhiChart) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(plot_err)?;
+    let (h, _) = (root.dim_in_pixel().1, ());
+    let (upper, lower) = root.split_vertically(h.saturating_sub(28));
+    let t_max = c.band.iter().map(|r| r[0]).chain(c.lines.iter().flat_map(|l| l.points.iter().map(|p| p.0))).fold(0f64, f64::max).max(1e-9);
+    let y = log_range(c.band.iter().flat_map(|r| r[1..].to_vec()).chain(c.lines.iter().flat_map(|l| l.points.iter().map(|p| p.1))));
+    let mut chart = ChartBuilder::on(&upper)
+        .caption(&c.title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0f64..t_max, y.clone().log_scale())
+        .map_err(plot_err)?;
+    chart.configure_mesh().x_desc("t").y_desc("Φ = |p(t) − q|²").y_label_formatter(&|v| format!("{v:.0e}")).draw().map_err(plot_err)?;
+    let clamp = |v: f64| v.max(y.start).min(y.end);
+    let band = |lo: usize, hi: usize| -> Vec<(f64, f64)> {
+        let mut pts: Vec<(f64, f64)> = c.band.iter().filter(|r| r[lo].is_finite()).map(|r| (r[0], clamp(r[hi]))).collect();
+        pts.extend(c.band.iter().rev().filter(|r| r[lo].is_finite()).map(|r| (r[0], clamp(r[lo]))));
+        pts
+    };
+    if !c.band.is_empty() {
+        chart
+            .draw_series(std::iter::once(Polygon::new(band(1, 5), RGBColor(70, 110, 200).mix(0.18).filled())))
+            .map_err(plot_err)?
+            .label("ensemble 5–95%")
+            .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 18, y + 5)], RGBColor(70, 110, 200).mix(0.18).filled()));
+        chart
+            .draw_series(std::iter::once(Polygon::new(band(2, 4), RGBColor(70, 110, 200).mix(0.35).filled())))
+            .map_err(plot_err)?
+            .label("ensemble 25–75%")
+            .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 18, y + 5)], RGBColor(70, 110, 200).mix(0.35).filled()));
+        let blue = RGBColor(30, 60, 160);
+        chart
+            .draw_series(LineSeries::new(c.band.iter().filter(|r| r[3].is_finite()).map(|r| (r[0], clamp(r[3]))), blue.stroke_width(2)))
+            .map_err(plot_err)?
+            .label("ensemble median")
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], blue.stroke_width(2)));
+    }
+    for l in &c.lines {
+        let col = RGBColor(l.color.0, l.color.1, l.color.2);
+        let w = l.width;
+        chart
+            .draw_series(LineSeries::new(l.points.iter().filter(|p| p.1.is_finite()).map(|p| (p.0, clamp(p.1))), col.stroke_width(w)))
+            .map_err(plot_err)?
+            .label(l.label.as_str())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(w)));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(plot_err)?;
+    lower.draw_text(&c.caption, &("sans-serif", 14).into_text_style(&lower), (12, 6)).map_err(plot_err)?;
+    root.present().map_err(plot_err)?;
+    Ok(())
+}
+
+fn csv_name(label: &str) -> String {
+    label
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '_' })
+        .collect::<String>()
+        .trim_matches('_')
+        .to_string()
+}
+
+fn write_csv(path: &Path, text: &str) -> Result<()> {
+    crate::output::write_atomic(path, text.as_bytes())
+}
+
+fn num(x: f64) -> String {
+    if x.is_finite() {
+        format!("{x:e}")
+    } else {
+        String::new()
+    }
+}
+
+/// Writes the Φ chart as `name.{png,svg}` and its numbers as `name.csv`
+/// (`t,q05,q25,q50,q75,q95` and one column per extra line, on the band's times).
+pub fn phi_chart(dir: &Path, name: &str, c: &PhiChart, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
+    let mut csv = String::from("t,q05,q25,q50,q75,q95");
+    for l in &c.lines {
+        csv += &format!(",{}", csv_name(&l.label));
+    }
+    csv.push('\n');
+    for (k, r) in c.band.iter().enumerate() {
+        csv += &format!("{},{},{},{},{},{}", r[0], num(r[1]), num(r[2]), num(r[3]), num(r[4]), num(r[5]));
+        for l in &c.lines {
+            csv += &format!(",{}", l.points.get(k).map_or(String::new(), |p| num(p.1)));
+        }
+        csv.push('\n');
+    }
+    write_csv(&dir.join(format!("{name}.csv")), &csv)?;
+    let mut files = render!(dir, name, opts, |root| draw_phi_chart(root, c))?;
+    files.push(dir.join(format!("{name}.csv")));
+    Ok(files)
+}
+
+/// Convergence probability against ε with its 95% Wilson intervals.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ConvergenceChart {
+    /// Title.
+    pub title: String,
+    /// Caption.
+    pub caption: String,
+    /// (ε, probability, low, high).
+    pub rows: Vec<[f64; 4]>,
+}
+
+fn draw_convergence<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, c: &ConvergenceChart) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(plot_err)?;
+    let h = root.dim_in_pixel().1;
+    let (upper, lower) = root.split_vertically(h.saturating_sub(28));
+    let x = log_range(c.rows.iter().map(|r| r[0]));
+    let x = (x.start / 2.0)..(x.end * 2.0);
+    let mut chart = ChartBuilder::on(&upper)
+        .caption(&c.title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x.log_scale(), 0f64..1.0)
+        .map_err(plot_err)?;
+    chart.configure_mesh().x_desc("ε").y_desc("P(Φ(T) < ε)").x_label_formatter(&|v| format!("{v:.0e}")).draw().map_err(plot_err)?;
+    let col = RGBColor(30, 60, 160);
+    chart.draw_series(c.rows.iter().map(|r| ErrorBar::new_vertical(r[0], r[2], r[1], r[3], col.stroke_width(2), 10))).map_err(plot_err)?;
+    chart
+        .draw_series(LineSeries::new(c.rows.iter().map(|r| (r[0], r[1])), col.stroke_width(2)).point_size(4))
+        .map_err(plot_err)?
+        .label("probability with 95% Wilson interval")
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(plot_err)?;
+    lower.draw_text(&c.caption, &("sans-serif", 14).into_text_style(&lower), (12, 6)).map_err(plot_err)?;
+    root.present().map_err(plot_err)?;
+    Ok(())
+}
+
+/// Writes the convergence chart and `name.csv` (`eps,probability,wilson95_lo,wilson95_hi`).
+pub fn convergence_chart(dir: &Path, name: &str, c: &ConvergenceChart, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
+    let mut csv = String::from("eps,probability,wilson95_lo,wilson95_hi\n");
+    for r in &c.rows {
+        csv += &format!("{},{},{},{}\n", r[0], r[1], r[2], r[3]);
+    }
+    write_csv(&dir.join(format!("{name}.csv")), &csv)?;
+    let mut files = render!(dir, name, opts, |root| draw_convergence(root, c))?;
+    files.push(dir.join(format!("{name}.csv")));
+    Ok(files)
+}
+
+/// Histograms (one or more series of bars) on a linear or logarithmic x axis.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Bars {
+    /// Title.
+    pub title: String,
+    /// Caption.
+    pub caption: String,
+    /// x axis label.
+    pub x_desc: String,
+    /// Logarithmic x axis.
+    pub log_x: bool,
+    /// Series names.
+    pub series: Vec<String>,
+    /// Bars: (series, low edge, high edge, count).
+    pub bars: Vec<(usize, f64, f64, u64)>,
+}
+
+const PALETTE: [(u8, u8, u8); 6] = [(30, 60, 160), (200, 60, 40), (40, 150, 70), (150, 80, 170), (220, 150, 30), (60, 160, 180)];
+
+fn draw_bars_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters::coord::ranged1d::ValueFormatter<f64>>(
+    upper: &DrawingArea<DB, Shift>,
+    c: &Bars,
+    x: X,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let top = c.bars.iter().map(|b| b.3).max().unwrap_or(1).max(1) as f64 * 1.1;
+    let mut chart = ChartBuilder::on(upper)
+        .caption(&c.title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x, 0f64..top)
+        .map_err(plot_err)?;
+    chart.configure_mesh().x_desc(c.x_desc.as_str()).y_desc("paths").draw().map_err(plot_err)?;
+    for (si, name) in c.series.iter().enumerate() {
+        let (r, g, b) = PALETTE[si % PALETTE.len()];
+        let col = RGBColor(r, g, b);
+        chart
+            .draw_series(
+                c.bars
+                    .iter()
+                    .filter(|b| b.0 == si && b.3 > 0)
+                    .map(|b| Rectangle::new([(b.1, 0.0), (b.2, b.3 as f64)], col.mix(0.45).filled())),
+            )
+            .map_err(plot_err)?
+            .label(name.as_str())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 18, y + 5)], col.mix(0.45).filled()));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(plot_err)?;
+    Ok(())
+}
+
+fn draw_bars<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, c: &Bars) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(plot_err)?;
+    let h = root.dim_in_pixel().1;
+    let (upper, lower) = root.split_vertically(h.saturating_sub(28));
+    let lo = c.bars.iter().map(|b| b.1).fold(f64::INFINITY, f64::min);
+    let hi = c.bars.iter().map(|b| b.2).fold(f64::NEG_INFINITY, f64::max);
+    let (lo, hi) = if lo.is_finite() && hi > lo { (lo, hi) } else { (0.0, 1.0) };
+    if c.log_x {
+        draw_bars_in(&upper, c, plotters::coord::combinators::LogCoord::<f64>::from((lo.max(1e-300)..hi).log_scale()))?;
+    } else {
+        draw_bars_in(&upper, c, plotters::coord::types::RangedCoordf64::from(lo..hi))?;
+    }
+    lower.draw_text(&c.caption, &("sans-serif", 14).into_text_style(&lower), (12, 6)).map_err(plot_err)?;
+    root.present().map_err(plot_err)?;
+    Ok(())
+}
+
+/// Writes a histogram chart and `name.csv` (`series,bin_lo,bin_hi,count`).
+pub fn bars_chart(dir: &Path, name: &str, c: &Bars, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
+    let mut csv = String::from("series,bin_lo,bin_hi,count\n");
+    for b in &c.bars {
+        csv += &format!("{},{},{},{}\n", c.series[b.0], b.1, b.2, b.3);
+    }
+    write_csv(&dir.join(format!("{name}.csv")), &csv)?;
+    let mut files = render!(dir, name, opts, |root| draw_bars(root, c))?;
+    files.push(dir.join(format!("{name}.csv")));
+    Ok(files)
+}
+
+/// A planar formation: targets and edges, initial positions, where the deterministic run
+/// settled, final positions of a few annealed paths, one path's trajectory.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FormationPicture {
+    /// Target positions b_i.
+    pub targets: Vec<[f64; 2]>,
+    /// Edges (i, j).
+    pub edges: Vec<(u32, u32)>,
+    /// a(0) of the traced path.
+    pub initial: Vec<[f64; 2]>,
+    /// Where the deterministic (RK4) run settled, when a(0) is shared.
+    pub deterministic: Option<Vec<[f64; 2]>>,
+    /// Final positions of the first few paths.
+    pub finals: Vec<Vec<[f64; 2]>>,
+    /// The traced path's configuration at each checkpoint.
+    pub trajectory: Vec<Vec<[f64; 2]>>,
+}
+
+fn draw_formation<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &FormationPicture, title: &str, caption: &str) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(plot_err)?;
+    let h = root.dim_in_pixel().1;
+    let (upper, lower) = root.split_vertically(h.saturating_sub(28));
+    let all = f
+        .targets
+        .iter()
+        .chain(&f.initial)
+        .chain(f.finals.iter().flatten())
+        .chain(f.trajectory.iter().flatten())
+        .chain(f.deterministic.iter().flatten());
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    for p in all {
+        x0 = x0.min(p[0]);
+        x1 = x1.max(p[0]);
+        y0 = y0.min(p[1]);
+        y1 = y1.max(p[1]);
+    }
+    let pad = 0.08 * (x1 - x0).max(y1 - y0).max(1e-6);
+    let mut chart = ChartBuilder::on(&upper)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(35)
+        .y_label_area_size(45)
+        .build_cartesian_2d((x0 - pad)..(x1 + pad), (y0 - pad)..(y1 + pad))
+        .map_err(plot_err)?;
+    chart.configure_mesh().x_desc("x").y_desc("y").draw().map_err(plot_err)?;
+    let grey = RGBColor(150, 150, 150);
+    chart
+        .draw_series(f.edges.iter().map(|&(i, j)| {
+            PathElement::new(
+                vec![(f.targets[i as usize][0], f.targets[i as usize][1]), (f.targets[j as usize][0], f.targets[j as usize][1])],
+                grey.stroke_width(2),
+            )
+        }))
+        .map_err(plot_err)?;
+    let traj_col = RGBColor(220, 150, 30);
+    for agent in 0..f.targets.len() {
+        let pts: Vec<(f64, f64)> = f.trajectory.iter().filter_map(|c| c.get(agent)).map(|p| (p[0], p[1])).collect();
+        let s = chart.draw_series(LineSeries::new(pts, traj_col.mix(0.7).stroke_width(1))).map_err(plot_err)?;
+        if agent == 0 {
+            s.label("trajectory of path 0").legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], traj_col.stroke_width(2)));
+        }
+    }
+    let fin = RGBColor(40, 150, 70);
+    chart
+        .draw_series(f.finals.iter().flatten().map(|p| Circle::new((p[0], p[1]), 3, fin.filled())))
+        .map_err(plot_err)?
+        .label("final positions (annealed paths)")
+        .legend(move |(x, y)| Circle::new((x + 9, y), 3, fin.filled()));
+    let init = RGBColor(30, 60, 160);
+    chart
+        .draw_series(f.initial.iter().map(|p| Circle::new((p[0], p[1]), 6, init.stroke_width(2))))
+        .map_err(plot_err)?
+        .label("initial positions a(0)")
+        .legend(move |(x, y)| Circle::new((x + 9, y), 6, init.stroke_width(2)));
+    if let Some(d) = &f.deterministic {
+        let red = RGBColor(200, 40, 40);
+        chart
+            .draw_series(d.iter().map(|p| Cross::new((p[0], p[1]), 7, red.stroke_width(3))))
+            .map_err(plot_err)?
+            .label("deterministic run settled here")
+            .legend(move |(x, y)| Cross::new((x + 9, y), 6, red.stroke_width(3)));
+    }
+    chart
+        .draw_series(f.targets.iter().map(|p| {
+            Rectangle::new([(p[0] - pad * 0.12, p[1] - pad * 0.12), (p[0] + pad * 0.12, p[1] + pad * 0.12)], BLACK.stroke_width(2))
+        }))
+        .map_err(plot_err)?
+        .label("targets b and the graph's edges")
+        .legend(|(x, y)| Rectangle::new([(x + 3, y - 5), (x + 13, y + 5)], BLACK.stroke_width(2)));
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()
+        .map_err(plot_err)?;
+    lower.draw_text(caption, &("sans-serif", 14).into_text_style(&lower), (12, 6)).map_err(plot_err)?;
+    root.present().map_err(plot_err)?;
+    Ok(())
+}
+
+/// Writes the formation picture and `name.csv` (`kind,index,agent,x,y`).
+pub fn formation_chart(
+    dir: &Path,
+    name: &str,
+    f: &FormationPicture,
+    title: &str,
+    caption: &str,
+    opts: &FigureOptions,
+) -> Result<Vec<PathBuf>> {
+    let mut csv = String::from("kind,index,agent,x,y\n");
+    let mut rows = |kind: &str, index: usize, pts: &[[f64; 2]]| {
+        for (a, p) in pts.iter().enumerate() {
+            csv += &format!("{kind},{index},{a},{},{}\n", p[0], p[1]);
+        }
+    };
+    rows("target", 0, &f.targets);
+    rows("initial", 0, &f.initial);
+    if let Some(d) = &f.deterministic {
+        rows("deterministic", 0, d);
+    }
+    for (k, c) in f.finals.iter().enumerate() {
+        rows("final", k, c);
+    }
+    for (k, c) in f.trajectory.iter().enumerate() {
+        rows("trajectory", k, c);
+    }
+    write_csv(&dir.join(format!("{name}.csv")), &csv)?;
+    let mut files = render!(dir, name, opts, |root| draw_formation(root, f, title, caption))?;
+    files.push(dir.join(format!("{name}.csv")));
+    Ok(files)
+}
