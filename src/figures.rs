@@ -173,14 +173,21 @@ pub fn plot_run(dir: &Path, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
     Ok(files)
 }
 
+/// The two curves of the paper's figures, at the run's checkpoints.
+pub struct PaperCurves<'a> {
+    /// Φ of one annealed sample path (path 0).
+    pub sample_path: &'a [f32],
+    /// Φ of the deterministic solution (RK4).
+    pub deterministic: &'a [f64],
+}
+
 /// The paper's Figure 1 (`star`) or 2 (`circle`): Φ(t) of the deterministic solution,
 /// one annealed sample path (path 0), and the ensemble's median and bands.
 pub fn paper_figure(
     res: &Resolved,
     summary: &Summary,
     acc: &Accumulator,
-    sample_path: &[f32],
-    deterministic: &[f64],
+    curves: &PaperCurves<'_>,
     dir: &Path,
     name: &str,
     opts: &FigureOptions,
@@ -204,13 +211,13 @@ pub fn paper_figure(
             Line {
                 label: "deterministic (RK4)".into(),
                 color: (40, 150, 70),
-                points: times.iter().zip(deterministic).map(|(&t, &p)| (t, p)).collect(),
+                points: times.iter().zip(curves.deterministic).map(|(&t, &p)| (t, p)).collect(),
                 width: 3,
             },
             Line {
                 label: "one annealed path".into(),
                 color: (200, 40, 40),
-                points: times.iter().zip(sample_path).map(|(&t, &p)| (t, p as f64)).collect(),
+                points: times.iter().zip(curves.sample_path).map(|(&t, &p)| (t, p as f64)).collect(),
                 width: 1,
             },
         ],

@@ -10,7 +10,7 @@ use formation_ensemble::model::{GraphSpec, InitSpec, InitialCondition, Schedule,
 use formation_ensemble::output::{self, Files, PathsCsv};
 use formation_ensemble::runner::{self, BackendChoice, Engine, RunOptions};
 use formation_ensemble::scenario::{Resolved, Scenario};
-use formation_ensemble::Error;
+use formation_ensemble::{figures, Error};
 use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -43,6 +43,65 @@ enum Command {
     Verify(VerifyArgs),
     /// List the GPU adapters wgpu can see.
     Adapters,
+    /// Draw the figures of a run directory (written by --out): the Φ band over time,
+    /// convergence against ε, first-hitting times, final Φ, and (2-D) the formation.
+    Plot(PlotArgs),
+    /// Reproduce the paper's Figure 1 (paper-star) or Figure 2 (paper-circle), with the
+    /// ensemble's median and 5–95% band added.
+    Figure(FigureArgs),
+}
+
+#[derive(Args, Debug, Clone)]
+struct FigureFlags {
+    /// Image format(s)
+    #[arg(long, value_enum, default_value = "both")]
+    format: formation_ensemble::plot::Format,
+    /// Width in pixels
+    #[arg(long, default_value_t = 900)]
+    width: u32,
+    /// Height in pixels
+    #[arg(long, default_value_t = 560)]
+    height: u32,
+}
+
+impl FigureFlags {
+    fn options(&self) -> Result<formation_ensemble::plot::FigureOptions> {
+        if !(100..=8000).contains(&self.width) || !(100..=8000).contains(&self.height) {
+            return Err(bad("--width/--height", format!("{}×{}", self.width, self.height), "100 ..= 8000 pixels each"));
+        }
+        Ok(formation_ensemble::plot::FigureOptions { width: self.width, height: self.height, format: self.format })
+    }
+}
+
+#[derive(Args, Debug, Clone)]
+struct PlotArgs {
+    /// The run directory (the --out of a run)
+    dir: PathBuf,
+    #[command(flatten)]
+    figure: FigureFlags,
+}
+
+#[derive(Args, Debug, Clone)]
+struct FigureArgs {
+    /// paper-star (Figure 1) or paper-circle (Figure 2)
+    name: String,
+    /// Paths of the ensemble behind the band
+    #[arg(long, default_value_t = 1000)]
+    paths: u64,
+    /// Step length
+    #[arg(long, default_value_t = 0.005)]
+    dt: f64,
+    /// Seed
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Where to write NAME.png/.svg and NAME.csv
+    #[arg(long, default_value = ".")]
+    out: PathBuf,
+    /// Where to compute (as for a run)
+    #[arg(long, value_enum, default_value = "auto")]
+    backend: BackendChoice,
+    #[command(flatten)]
+    figure: FigureFlags,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -183,6 +242,9 @@ struct RunArgs {
     /// Also write paths.csv (one row per path) to --out
     #[arg(long, requires = "out")]
     save_paths: bool,
+    /// Also draw the run's figures (PNG and SVG) into --out, as `ensemble plot` does
+    #[arg(long, requires = "out")]
+    plot: bool,
     /// Print the fully resolved scenario as TOML and exit
     #[arg(long)]
     dump_scenario: bool,
@@ -202,6 +264,8 @@ fn main() {
         None => run(&cli.run),
         Some(Command::Verify(v)) => verify(&v),
         Some(Command::Adapters) => adapters(),
+        Some(Command::Plot(p)) => plot_dir(&p),
+        Some(Command::Figure(f)) => figure(&f),
     };
     if let Err(e) = result {
         let bad_input = e.chain().any(|c| c.downcast_ref::<Error>().is_some_and(Error::is_bad_input));
@@ -280,17 +344,27 @@ fn run(args: &RunArgs) -> Result<()> {
         _ => None,
     };
     let opts = RunOptions { batch: args.batch, stop: Some(stop), progress_bar: !quiet && std::io::stderr().is_terminal(), range: None };
-    let out = runner::run(&res, &engine, &opts, &mut |b| match &mut paths_csv {
-        Some(w) => w.write_batch(&res, b),
-        None => Ok(()),
+    let nc = res.system.n_coords();
+    let mut finals: Vec<Vec<f64>> = Vec::new();
+    let out = runner::run(&res, &engine, &opts, &mut |b| {
+        for k in 0..b.n_paths as usize {
+            if (b.path_offset as usize + k) < figures::FORMATION_FINALS && finals.len() < figures::FORMATION_FINALS {
+                finals.push(b.final_state[k * nc..(k + 1) * nc].iter().map(|&v| v as f64).collect());
+            }
+        }
+        match &mut paths_csv {
+            Some(w) => w.write_batch(&res, b),
+            None => Ok(()),
+        }
     })?;
     if out.partial && out.paths_done == 0 {
         anyhow::bail!("interrupted before any batch of paths finished: nothing was written");
     }
-    let baseline = match &res.init {
-        InitialCondition::Fixed(a0) => Some(output::baseline(&deterministic_baselines(&res, a0))),
+    let runs = match &res.init {
+        InitialCondition::Fixed(a0) => Some(deterministic_baselines(&res, a0)),
         _ => None,
     };
+    let baseline = runs.as_ref().map(|r| output::baseline(r));
     let files = Files {
         timeseries: args.out.as_ref().map(|_| "timeseries.csv".to_string()),
         paths: paths_csv.as_ref().map(|_| "paths.csv".to_string()),
@@ -315,10 +389,21 @@ fn run(args: &RunArgs) -> Result<()> {
             w.finish()?;
         }
         output::write_atomic(&dir.join("timeseries.csv"), output::timeseries_csv(&res, &out.acc).as_bytes())?;
+        output::write_atomic(&dir.join(figures::STATS_FILE), serde_json::to_string(&out.acc)?.as_bytes())?;
+        let rk4 = runs.as_ref().and_then(|r| r.iter().find(|(n, _)| *n == "rk4")).map(|(_, r)| r.final_state.as_slice());
+        if let Some(f) = figures::formation_picture(&res, &finals, rk4) {
+            output::write_atomic(&dir.join(figures::FORMATION_FILE), serde_json::to_string(&f)?.as_bytes())?;
+        }
         let json = serde_json::to_string_pretty(&summary)?;
         output::write_atomic(&dir.join("summary.json"), json.as_bytes())?;
         if !quiet {
             eprintln!("wrote {}{}", dir.display(), if out.partial { " (partial: marked in summary.json)" } else { "" });
+        }
+        if args.plot {
+            let files = figures::plot_run(dir, &formation_ensemble::plot::FigureOptions::default())?;
+            if !quiet {
+                eprintln!("drew {} figure files", files.len());
+            }
         }
     }
     if out.partial {
@@ -426,4 +511,51 @@ fn describe(res: &Resolved) -> String {
         s.dt,
         s.seed
     )
+}
+
+fn plot_dir(args: &PlotArgs) -> Result<()> {
+    let files = figures::plot_run(&args.dir, &args.figure.options()?)?;
+    for f in files {
+        println!("{}", f.display());
+    }
+    Ok(())
+}
+
+fn figure(args: &FigureArgs) -> Result<()> {
+    let opts = args.figure.options()?;
+    let mut scenario =
+        Scenario::preset(&args.name).map_err(|_| bad("figure NAME", format!("'{}'", args.name), "paper-star, paper-circle"))?;
+    scenario.paths = args.paths;
+    scenario.dt = args.dt;
+    scenario.seed = args.seed;
+    scenario.checkpoints = 500;
+    let res = scenario.resolve()?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
+    let engine = Engine::choose(args.backend, None, Precision::F32, &mut |m| eprintln!("{m}"))?;
+    eprintln!("figure {}: {} paths × {} steps on {}", args.name, res.scenario.paths, res.grid.steps, engine.describe());
+    let n_ck = res.grid.n_checkpoints();
+    let mut sample = Vec::new();
+    let out = runner::run(&res, &engine, &RunOptions::default(), &mut |b| {
+        if b.path_offset == 0 {
+            sample = b.phi[..n_ck].to_vec();
+        }
+        Ok(())
+    })?;
+    let InitialCondition::Fixed(a0) = &res.init else { unreachable!("the paper's presets share INIT1") };
+    let runs = deterministic_baselines(&res, a0);
+    let rk4 = &runs.iter().find(|(n, _)| *n == "rk4").expect("rk4 run").1;
+    let summary = output::summarize(&res, &engine, &out, Some(output::baseline(&runs)), Files { timeseries: None, paths: None });
+    let files = figures::paper_figure(
+        &res,
+        &summary,
+        &out.acc,
+        &figures::PaperCurves { sample_path: &sample, deterministic: &rk4.phi },
+        &args.out,
+        &args.name,
+        &opts,
+    )?;
+    for f in files {
+        println!("{}", f.display());
+    }
+    Ok(())
 }

@@ -198,13 +198,10 @@ where
     Ok(())
 }
 
+/// A column name from a legend label: lowercase ASCII words joined by `_`.
 fn csv_name(label: &str) -> String {
-    label
-        .chars()
-        .map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '_' })
-        .collect::<String>()
-        .trim_matches('_')
-        .to_string()
+    let mapped: String = label.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { ' ' }).collect();
+    mapped.split_whitespace().collect::<Vec<_>>().join("_")
 }
 
 fn write_csv(path: &Path, text: &str) -> Result<()> {

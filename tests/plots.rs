@@ -1,0 +1,161 @@
+//! Figures: produced for every result, decodable at the requested size, with text drawn
+//! from the embedded font (no system font is ever looked up), and the CSV beside each
+//! equal to the run's own numbers.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn ensemble(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_ensemble")).args(args).output().expect("run ensemble")
+}
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("fe-plots-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Decodes a PNG, checks its size, and returns the share of non-white pixels in its top
+/// 40 rows (where the title is drawn).
+fn png_title_ink(path: &Path, w: u32, h: u32) -> f64 {
+    let img = image::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).to_rgb8();
+    assert_eq!((img.width(), img.height()), (w, h), "{}", path.display());
+    let mut ink = 0;
+    for y in 0..40 {
+        for x in 0..w {
+            let p = img.get_pixel(x, y);
+            if p[0] < 128 && p[1] < 128 && p[2] < 128 {
+                ink += 1;
+            }
+        }
+    }
+    ink as f64 / (40 * w) as f64
+}
+
+fn csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut lines = text.lines();
+    let header = lines.next().unwrap().split(',').map(String::from).collect();
+    (header, lines.map(|l| l.split(',').map(String::from).collect()).collect())
+}
+
+fn column(data: &(Vec<String>, Vec<Vec<String>>), name: &str) -> Vec<f64> {
+    let i = data.0.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name} in {:?}", data.0));
+    data.1.iter().map(|r| r[i].parse().unwrap_or(f64::NAN)).collect()
+}
+
+#[test]
+fn every_result_is_a_picture_with_its_numbers_beside_it() {
+    let dir = tmpdir("run");
+    let d = dir.display().to_string();
+    let o = ensemble(&[
+        "--paths",
+        "120",
+        "--graph",
+        "star",
+        "--dt",
+        "0.05",
+        "--t-end",
+        "400",
+        "--checkpoints",
+        "40",
+        "--eps",
+        "0.5,0.2,0.1",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        &d,
+        "--plot",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Redraw at another size with `ensemble plot`.
+    let o = ensemble(&["plot", &d, "--width", "640", "--height", "400"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for name in ["phi_band", "convergence", "hit_times", "final_phi", "formation"] {
+        let ink = png_title_ink(&dir.join(format!("{name}.png")), 640, 400);
+        assert!(ink > 0.002, "{name}.png has no title text ({ink})");
+        let svg = std::fs::read_to_string(dir.join(format!("{name}.svg"))).unwrap();
+        assert!(svg.starts_with("<svg") && svg.contains("width=\"640\""), "{name}.svg");
+        assert!(dir.join(format!("{name}.csv")).exists());
+    }
+    // The band's CSV is the run's timeseries.
+    let band = csv(&dir.join("phi_band.csv"));
+    let ts = csv(&dir.join("timeseries.csv"));
+    for q in ["t", "q05", "q25", "q50", "q75", "q95"] {
+        let (a, b) = (column(&band, q), column(&ts, q));
+        assert_eq!(a.len(), b.len());
+        assert!(a.iter().zip(&b).all(|(x, y)| (x.is_nan() && y.is_nan()) || (x - y).abs() <= 1e-12 * y.abs()), "{q} differs");
+    }
+    // The convergence CSV is summary.json's.
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let conv = csv(&dir.join("convergence.csv"));
+    for (k, p) in column(&conv, "probability").iter().enumerate() {
+        assert_eq!(*p, json["convergence"][k]["probability"].as_f64().unwrap());
+        assert_eq!(column(&conv, "wilson95_lo")[k], json["convergence"][k]["wilson95"][0].as_f64().unwrap());
+    }
+    // The final-Φ histogram counts every path that did not fail, the hitting-time one
+    // every path that got below each ε.
+    let fin = csv(&dir.join("final_phi.csv"));
+    let ok = json["run"]["paths_completed"].as_u64().unwrap() - json["run"]["failed"].as_u64().unwrap();
+    assert_eq!(column(&fin, "count").iter().sum::<f64>() as u64, ok);
+    let hits = csv(&dir.join("hit_times.csv"));
+    let per_eps: f64 = hits.1.iter().filter(|r| r[0] == "ε = 0.5").map(|r| r[3].parse::<f64>().unwrap()).sum();
+    assert_eq!(per_eps as u64, json["convergence"][0]["ever_reached"].as_u64().unwrap());
+    // The formation CSV has the five targets, a(0), the deterministic run and a trajectory.
+    let f = std::fs::read_to_string(dir.join("formation.csv")).unwrap();
+    for kind in ["target,", "initial,", "deterministic,", "final,", "trajectory,"] {
+        assert!(f.contains(kind), "formation.csv lacks {kind}");
+    }
+    assert!(f.contains("target,0,4,-1,-1"), "the paper's fifth target");
+}
+
+#[test]
+fn paper_figure_comes_out_of_one_command() {
+    let dir = tmpdir("paper");
+    let d = dir.display().to_string();
+    let o = ensemble(&[
+        "figure",
+        "paper-star",
+        "--paths",
+        "64",
+        "--dt",
+        "0.05",
+        "--backend",
+        "cpu",
+        "--out",
+        &d,
+        "--width",
+        "800",
+        "--height",
+        "500",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(png_title_ink(&dir.join("paper-star.png"), 800, 500) > 0.002);
+    assert!(std::fs::read_to_string(dir.join("paper-star.svg")).unwrap().contains("Figure 1"));
+    let data = csv(&dir.join("paper-star.csv"));
+    assert_eq!(data.0, ["t", "q05", "q25", "q50", "q75", "q95", "deterministic_rk4", "one_annealed_path"]);
+    let det = column(&data, "deterministic_rk4");
+    let path = column(&data, "one_annealed_path");
+    assert_eq!(det[0], 32.0, "Φ of INIT1");
+    // The smooth curve levels off above zero; the annealed path falls well below it.
+    assert!(*det.last().unwrap() > 0.5);
+    assert!(*path.last().unwrap() < 0.1 * det.last().unwrap());
+}
+
+#[test]
+fn missing_or_malformed_run_directories_fail_clearly() {
+    let o = ensemble(&["plot", "/no/such/run/dir"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("/no/such/run/dir") && err.contains("not a directory"), "{err}");
+    let dir = tmpdir("bad");
+    std::fs::write(dir.join("summary.json"), "{ \"schema\": 3 ").unwrap();
+    let o = ensemble(&["plot", &dir.display().to_string()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("summary.json"), "{err}");
+    let o = ensemble(&["figure", "paper-triangle"]);
+    assert_eq!(o.status.code(), Some(2));
+}
