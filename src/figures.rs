@@ -4,7 +4,7 @@
 use crate::cpu::reference::{simulate_sde_path, RecordOptions};
 use crate::error::{Error, Result};
 use crate::output::Summary;
-use crate::plot::{self, Bars, ConvergenceChart, FigureOptions, FormationPicture, Line, PhiChart};
+use crate::plot::{self, Bars, FigureOptions, FormationPicture, Line, PhiChart, ProbabilityChart};
 use crate::scenario::Resolved;
 use crate::stats::Accumulator;
 use std::path::{Path, PathBuf};
@@ -158,12 +158,15 @@ pub fn plot_run(dir: &Path, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
         opts,
     )?);
     let rows = summary.convergence.iter().map(|c| [c.eps, c.probability, c.wilson95[0], c.wilson95[1]]).collect();
-    files.extend(plot::convergence_chart(
-        dir,
-        "convergence",
-        &ConvergenceChart { title: "Convergence probability".into(), caption: cap.clone(), rows },
-        opts,
-    )?);
+    let chart = ProbabilityChart {
+        title: "Convergence probability".into(),
+        caption: cap.clone(),
+        x_desc: "ε".into(),
+        y_desc: "P(Φ(T) < ε)".into(),
+        log_x: true,
+        series: vec![("probability with 95% Wilson interval".into(), rows)],
+    };
+    files.extend(plot::probability_chart(dir, "convergence", &chart, opts)?);
     files.extend(plot::bars_chart(dir, "hit_times", &hit_time_bars(&acc, &cap), opts)?);
     files.extend(plot::bars_chart(dir, "final_phi", &final_phi_bars(&acc, &cap), opts)?);
     if dir.join(FORMATION_FILE).exists() {
@@ -223,4 +226,76 @@ pub fn paper_figure(
         ],
     };
     plot::phi_chart(dir, name, &chart, opts)
+}
+
+fn sweep_column(p: crate::sweep::Param) -> &'static str {
+    use crate::sweep::Param::*;
+    match p {
+        Graph => "graph",
+        Agents => "agents",
+        Dim => "dim",
+        Schedule => "schedule",
+        C1 => "c1",
+        C2 => "c2",
+        InitSpread => "init",
+        Dt => "dt",
+        TEnd => "t_end",
+    }
+}
+
+/// The sweep's plot (`sweep_plot.{png,svg,csv}`): P(Φ(T) < ε) against the first numeric swept parameter, one line per
+/// combination of the other swept values, with the 95% intervals.
+pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
+    let text = read(dir, "sweep.csv")?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let col =
+        |name: &str| header.iter().position(|h| *h == name).ok_or_else(|| malformed(dir, "sweep.csv", 1, format!("no column '{name}'")));
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    let eps_col = col("eps")?;
+    let eps_values: Vec<f64> = rows.iter().filter_map(|r| r[eps_col].parse().ok()).collect();
+    let eps = plot_eps
+        .or_else(|| eps_values.iter().copied().find(|&e| e == 0.01))
+        .or_else(|| eps_values.first().copied())
+        .ok_or_else(|| malformed(dir, "sweep.csv", 0, "no rows"))?;
+    let swept: Vec<_> = grid.axes.iter().filter(|(_, v)| v.len() > 1).map(|(p, _)| *p).collect();
+    let x_param = swept.iter().copied().find(|p| !matches!(p, crate::sweep::Param::Graph | crate::sweep::Param::Schedule));
+    let Some(x_param) = x_param else {
+        return Ok(Vec::new()); // nothing numeric to plot against
+    };
+    let xc = col(sweep_column(x_param))?;
+    let (pc, lo, hi) = (col("probability")?, col("wilson95_lo")?, col("wilson95_hi")?);
+    let others: Vec<usize> = swept.iter().filter(|p| **p != x_param).map(|p| col(sweep_column(*p))).collect::<Result<_>>()?;
+    let x_of = |r: &[&str]| -> f64 {
+        let v = r[xc];
+        v.rsplit(':').next().unwrap_or(v).parse().unwrap_or(f64::NAN)
+    };
+    let mut series: Vec<(String, Vec<[f64; 4]>)> = Vec::new();
+    for r in rows.iter().filter(|r| r[eps_col].parse::<f64>().ok() == Some(eps)) {
+        let name = if others.is_empty() {
+            format!("ε = {eps}")
+        } else {
+            others.iter().map(|&c| format!("{}={}", header[c], r[c])).collect::<Vec<_>>().join("; ")
+        };
+        let p = |c: usize| r[c].parse::<f64>().unwrap_or(f64::NAN);
+        let point = [x_of(r), p(pc), p(lo), p(hi)];
+        match series.iter_mut().find(|(n, _)| *n == name) {
+            Some((_, v)) => v.push(point),
+            None => series.push((name, vec![point])),
+        }
+    }
+    let xs: Vec<f64> = series.iter().flat_map(|(_, v)| v.iter().map(|p| p[0])).collect();
+    let (xmin, xmax) = xs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+    let chart = ProbabilityChart {
+        title: format!("P(Φ(T) < {eps}) against {}", x_param.name()),
+        caption: format!(
+            "sweep of {}; 95% Wilson intervals; common random numbers across cells",
+            swept.iter().map(|p| p.name()).collect::<Vec<_>>().join(" × ")
+        ),
+        x_desc: x_param.name().into(),
+        y_desc: format!("P(Φ(T) < {eps})"),
+        log_x: xmin > 0.0 && xmax / xmin >= 20.0,
+        series,
+    };
+    plot::probability_chart(dir, "sweep_plot", &chart, opts)
 }

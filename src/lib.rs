@@ -18,6 +18,7 @@ pub mod rng;
 pub mod runner;
 pub mod scenario;
 pub mod stats;
+pub mod sweep;
 pub mod verify;
 
 pub use error::{Error, Result};

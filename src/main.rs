@@ -49,6 +49,89 @@ enum Command {
     /// Reproduce the paper's Figure 1 (paper-star) or Figure 2 (paper-circle), with the
     /// ensemble's median and 5–95% band added.
     Figure(FigureArgs),
+    /// Run an ensemble for every cell of a parameter grid into DIR/sweep.csv (one row per
+    /// cell and ε), resumable, with a plot of the probability against the swept parameter.
+    Sweep(SweepArgs),
+}
+
+/// A sweep: the base scenario, and lists or ranges for the swept parameters. A list is
+/// `a,b,c`; a range is `lo..hi:N`, `lo..hi:lin:N` or `lo..hi:log:N`.
+#[derive(Args, Debug, Clone)]
+struct SweepArgs {
+    /// Base scenario: a built-in one (paper-star, paper-circle)
+    #[arg(long, conflicts_with = "scenario")]
+    preset: Option<String>,
+    /// Base scenario: a TOML file
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    /// Paths per cell [default: the base's]
+    #[arg(long)]
+    paths: Option<u64>,
+    /// Seed of every cell (common random numbers) [default: the base's]
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Thresholds ε [default: the base's]
+    #[arg(long, value_delimiter = ',')]
+    eps: Option<Vec<f64>>,
+    /// Initial condition of the base (e.g. gaussian:0.5, to sweep --init-spread)
+    #[arg(long)]
+    init: Option<InitSpec>,
+    /// Targets of the base
+    #[arg(long)]
+    targets: Option<TargetSpec>,
+    /// Graphs, e.g. star,circle
+    #[arg(long)]
+    graph: Option<String>,
+    /// Numbers of agents
+    #[arg(long)]
+    agents: Option<String>,
+    /// Dimensions
+    #[arg(long)]
+    dim: Option<String>,
+    /// Schedules, e.g. none,exp
+    #[arg(long)]
+    schedule: Option<String>,
+    /// Noise levels c1
+    #[arg(long)]
+    c1: Option<String>,
+    /// Cooling rates c2, e.g. 1e-4..1e-1:log:13
+    #[arg(long)]
+    c2: Option<String>,
+    /// Initial-condition spreads (σ of gaussian, half-width of box)
+    #[arg(long = "init-spread")]
+    init_spread: Option<String>,
+    /// Step lengths
+    #[arg(long)]
+    dt: Option<String>,
+    /// Horizons
+    #[arg(long = "t-end", conflicts_with = "horizon_c2")]
+    t_end: Option<String>,
+    /// Horizon T = K/c2 in every cell (the noise falls to c1·e^−K), e.g. 5
+    #[arg(long = "horizon-c2")]
+    horizon_c2: Option<f64>,
+    /// Output directory (sweep.csv, and the plot sweep_plot.png/.svg/.csv)
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the sweep in --out, skipping cells already in sweep.csv
+    #[arg(long)]
+    resume: bool,
+    /// Stop after this many newly run cells (to split a long sweep into sessions)
+    #[arg(long)]
+    max_cells: Option<usize>,
+    /// The ε whose probability the plot shows [default: 0.01 when swept, else the first]
+    #[arg(long)]
+    plot_eps: Option<f64>,
+    /// Where to compute
+    #[arg(long, value_enum, default_value = "auto")]
+    backend: BackendChoice,
+    /// Arithmetic of the CPU backend
+    #[arg(long, value_enum, default_value = "f32")]
+    precision: Precision,
+    /// No progress bar and no notices
+    #[arg(long)]
+    quiet: bool,
+    #[command(flatten)]
+    figure: FigureFlags,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -266,6 +349,7 @@ fn main() {
         Some(Command::Adapters) => adapters(),
         Some(Command::Plot(p)) => plot_dir(&p),
         Some(Command::Figure(f)) => figure(&f),
+        Some(Command::Sweep(w)) => sweep(&w),
     };
     if let Err(e) = result {
         let bad_input = e.chain().any(|c| c.downcast_ref::<Error>().is_some_and(Error::is_bad_input));
@@ -343,7 +427,8 @@ fn run(args: &RunArgs) -> Result<()> {
         (Some(dir), true) => Some(PathsCsv::create(&dir.join("paths.csv"), &res.record.eps)?),
         _ => None,
     };
-    let opts = RunOptions { batch: args.batch, stop: Some(stop), progress_bar: !quiet && std::io::stderr().is_terminal(), range: None };
+    let opts =
+        RunOptions { batch: args.batch, stop: Some(stop), progress_bar: !quiet && std::io::stderr().is_terminal(), range: None, bar: None };
     let nc = res.system.n_coords();
     let mut finals: Vec<Vec<f64>> = Vec::new();
     let out = runner::run(&res, &engine, &opts, &mut |b| {
@@ -556,6 +641,129 @@ fn figure(args: &FigureArgs) -> Result<()> {
     )?;
     for f in files {
         println!("{}", f.display());
+    }
+    Ok(())
+}
+
+fn sweep(args: &SweepArgs) -> Result<()> {
+    use formation_ensemble::sweep::{parse_values, run_sweep, Grid, Param, SweepOptions};
+    let mut base = match (&args.preset, &args.scenario) {
+        (Some(p), _) => Scenario::preset(p)?,
+        (None, Some(f)) => Scenario::from_toml_file(f)?,
+        (None, None) => Scenario::default(),
+    };
+    if let Some(v) = args.paths {
+        base.paths = v;
+    }
+    if let Some(v) = args.seed {
+        base.seed = v;
+    }
+    if let Some(v) = &args.eps {
+        base.eps = v.clone();
+    }
+    if let Some(v) = &args.init {
+        base.init = v.clone();
+    }
+    if let Some(v) = &args.targets {
+        base.targets = v.clone();
+    }
+    let mut grid = Grid { horizon_c2: args.horizon_c2, ..Grid::default() };
+    for (p, v) in [
+        (Param::Graph, &args.graph),
+        (Param::Agents, &args.agents),
+        (Param::Dim, &args.dim),
+        (Param::Schedule, &args.schedule),
+        (Param::C1, &args.c1),
+        (Param::C2, &args.c2),
+        (Param::InitSpread, &args.init_spread),
+        (Param::Dt, &args.dt),
+        (Param::TEnd, &args.t_end),
+    ] {
+        if let Some(text) = v {
+            grid.set(p, parse_values(p, text)?);
+        }
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
+    // Resolve every cell up front (bad cells are refused before anything runs) and add up the cost.
+    let mut path_steps = 0u64;
+    for k in 0..grid.len() {
+        let r = grid.scenario(&base, k)?.resolve()?;
+        path_steps += r.scenario.paths * r.grid.steps as u64;
+    }
+    let quiet = args.quiet;
+    let engine = Engine::choose(args.backend, None, args.precision, &mut |m| {
+        if !quiet {
+            eprintln!("{m}");
+        }
+    })?;
+    // The cost: measured on a short pilot of the first cell.
+    let pilot =
+        Scenario { paths: 256.min(base.paths), t_end: grid.scenario(&base, 0)?.dt * 2000.0, checkpoints: 1, ..grid.scenario(&base, 0)? }
+            .resolve()?;
+    let p = runner::run(&pilot, &engine, &RunOptions::default(), &mut |_| Ok(()))?;
+    let rate = (p.paths_done as f64 * pilot.grid.steps as f64 / p.wall_s.max(1e-6)).max(1.0);
+    let secs = path_steps as f64 / rate;
+    eprintln!(
+        "sweep: {} cells, {:.3e} path-steps, about {} on {} ({:.2e} path-steps/s measured)",
+        grid.len(),
+        path_steps as f64,
+        if secs < 120.0 {
+            format!("{secs:.0} s")
+        } else if secs < 7200.0 {
+            format!("{:.0} min", secs / 60.0)
+        } else {
+            format!("{:.1} h", secs / 3600.0)
+        },
+        engine.describe(),
+        rate
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed));
+    }
+    let bar = (!quiet && std::io::stderr().is_terminal()).then(|| {
+        let b = indicatif::ProgressBar::new(path_steps);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {percent:>3}% {per_sec} path-steps, eta {eta}")
+                .expect("template")
+                .progress_chars("=> "),
+        );
+        b
+    });
+    let mut on_cell = |k: usize, s: &Scenario, acc: &formation_ensemble::stats::Accumulator| {
+        if !quiet {
+            let summary: Vec<String> = (0..acc.eps.len()).map(|e| format!("P(Φ<{}) = {:.3}", acc.eps[e], acc.convergence(e).1)).collect();
+            let line = format!("cell {k}: graph {} c1 {} c2 {} dt {} T {}: {}", s.graph, s.c1, s.c2, s.dt, s.t_end, summary.join(", "));
+            match &bar {
+                Some(b) => b.println(line),
+                None => eprintln!("{line}"),
+            }
+        }
+    };
+    let report = run_sweep(
+        &base,
+        &grid,
+        &engine,
+        &args.out,
+        SweepOptions { resume: args.resume, max_cells: args.max_cells, bar: bar.clone(), stop: Some(stop), on_cell: &mut on_cell },
+    )?;
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    println!(
+        "sweep: {} cells, {} run now, {} already done{}; {}",
+        report.cells,
+        report.ran,
+        report.skipped,
+        if report.partial { " (stopped early: --resume continues)" } else { "" },
+        args.out.join("sweep.csv").display()
+    );
+    if !report.partial {
+        let files = figures::plot_sweep(&args.out, &grid, args.plot_eps, &args.figure.options()?)?;
+        for f in files {
+            println!("{}", f.display());
+        }
     }
     Ok(())
 }

@@ -237,41 +237,52 @@ pub fn phi_chart(dir: &Path, name: &str, c: &PhiChart, opts: &FigureOptions) -> 
     Ok(files)
 }
 
-/// Convergence probability against ε with its 95% Wilson intervals.
+/// Probabilities with their 95% intervals against a parameter, one line per series:
+/// convergence against ε, or a sweep's probability against the swept parameter.
 #[derive(Clone, Debug, PartialEq)]
-pub struct ConvergenceChart {
+pub struct ProbabilityChart {
     /// Title.
     pub title: String,
     /// Caption.
     pub caption: String,
-    /// (ε, probability, low, high).
-    pub rows: Vec<[f64; 4]>,
+    /// x axis label.
+    pub x_desc: String,
+    /// y axis label.
+    pub y_desc: String,
+    /// Logarithmic x axis.
+    pub log_x: bool,
+    /// (name, rows of [x, probability, low, high]).
+    pub series: Vec<(String, Vec<[f64; 4]>)>,
 }
 
-fn draw_convergence<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, c: &ConvergenceChart) -> Result<()>
+fn draw_probability_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters::coord::ranged1d::ValueFormatter<f64>>(
+    upper: &DrawingArea<DB, Shift>,
+    c: &ProbabilityChart,
+    x: X,
+) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE).map_err(plot_err)?;
-    let h = root.dim_in_pixel().1;
-    let (upper, lower) = root.split_vertically(h.saturating_sub(28));
-    let x = log_range(c.rows.iter().map(|r| r[0]));
-    let x = (x.start / 2.0)..(x.end * 2.0);
-    let mut chart = ChartBuilder::on(&upper)
+    let mut chart = ChartBuilder::on(upper)
         .caption(&c.title, ("sans-serif", 22))
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(60)
-        .build_cartesian_2d(x.log_scale(), 0f64..1.0)
+        .build_cartesian_2d(x, 0f64..1.0)
         .map_err(plot_err)?;
-    chart.configure_mesh().x_desc("ε").y_desc("P(Φ(T) < ε)").x_label_formatter(&|v| format!("{v:.0e}")).draw().map_err(plot_err)?;
-    let col = RGBColor(30, 60, 160);
-    chart.draw_series(c.rows.iter().map(|r| ErrorBar::new_vertical(r[0], r[2], r[1], r[3], col.stroke_width(2), 10))).map_err(plot_err)?;
-    chart
-        .draw_series(LineSeries::new(c.rows.iter().map(|r| (r[0], r[1])), col.stroke_width(2)).point_size(4))
-        .map_err(plot_err)?
-        .label("probability with 95% Wilson interval")
-        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+    chart.configure_mesh().x_desc(c.x_desc.as_str()).y_desc(c.y_desc.as_str()).draw().map_err(plot_err)?;
+    for (si, (name, rows)) in c.series.iter().enumerate() {
+        let (r, g, b) = PALETTE[si % PALETTE.len()];
+        let col = RGBColor(r, g, b);
+        chart
+            .draw_series(rows.iter().map(|r| ErrorBar::new_vertical(r[0], r[2], r[1], r[3], col.stroke_width(2), 10)))
+            .map_err(plot_err)?;
+        chart
+            .draw_series(LineSeries::new(rows.iter().map(|r| (r[0], r[1])), col.stroke_width(2)).point_size(4))
+            .map_err(plot_err)?
+            .label(name.as_str())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
+    }
     chart
         .configure_series_labels()
         .position(SeriesLabelPosition::UpperLeft)
@@ -280,19 +291,48 @@ where
         .label_font(("sans-serif", 14))
         .draw()
         .map_err(plot_err)?;
+    Ok(())
+}
+
+fn draw_probability<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, c: &ProbabilityChart) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(plot_err)?;
+    let h = root.dim_in_pixel().1;
+    let (upper, lower) = root.split_vertically(h.saturating_sub(28));
+    let xs = || c.series.iter().flat_map(|(_, r)| r.iter().map(|r| r[0]));
+    if c.log_x {
+        let x = log_range(xs());
+        draw_probability_in(&upper, c, plotters::coord::combinators::LogCoord::<f64>::from(((x.start / 2.0)..(x.end * 2.0)).log_scale()))?;
+    } else {
+        let lo = xs().fold(f64::INFINITY, f64::min);
+        let hi = xs().fold(f64::NEG_INFINITY, f64::max);
+        let (lo, hi) = if lo.is_finite() && hi > lo {
+            (lo, hi)
+        } else if lo.is_finite() {
+            (lo - 1.0, lo + 1.0)
+        } else {
+            (0.0, 1.0)
+        };
+        let pad = 0.05 * (hi - lo);
+        draw_probability_in(&upper, c, plotters::coord::types::RangedCoordf64::from((lo - pad)..(hi + pad)))?;
+    }
     lower.draw_text(&c.caption, &("sans-serif", 14).into_text_style(&lower), (12, 6)).map_err(plot_err)?;
     root.present().map_err(plot_err)?;
     Ok(())
 }
 
-/// Writes the convergence chart and `name.csv` (`eps,probability,wilson95_lo,wilson95_hi`).
-pub fn convergence_chart(dir: &Path, name: &str, c: &ConvergenceChart, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
-    let mut csv = String::from("eps,probability,wilson95_lo,wilson95_hi\n");
-    for r in &c.rows {
-        csv += &format!("{},{},{},{}\n", r[0], r[1], r[2], r[3]);
+/// Writes a probability chart and `name.csv` (`series,x,probability,wilson95_lo,wilson95_hi`).
+pub fn probability_chart(dir: &Path, name: &str, c: &ProbabilityChart, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
+    let mut csv = String::from("series,x,probability,wilson95_lo,wilson95_hi\n");
+    for (n, rows) in &c.series {
+        for r in rows {
+            csv += &format!("{n},{},{},{},{}\n", r[0], r[1], r[2], r[3]);
+        }
     }
     write_csv(&dir.join(format!("{name}.csv")), &csv)?;
-    let mut files = render!(dir, name, opts, |root| draw_convergence(root, c))?;
+    let mut files = render!(dir, name, opts, |root| draw_probability(root, c))?;
     files.push(dir.join(format!("{name}.csv")));
     Ok(files)
 }

@@ -175,6 +175,9 @@ pub struct RunOptions {
     pub progress_bar: bool,
     /// First path and number of paths (default: all of the scenario's).
     pub range: Option<(u32, u32)>,
+    /// A progress bar owned by the caller (a sweep's), advanced by path-steps
+    /// (default: none).
+    pub bar: Option<indicatif::ProgressBar>,
 }
 
 /// What a run produced.
@@ -221,7 +224,10 @@ pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn Fn
     let mut acc =
         Accumulator::new(&res.record.eps, res.record.collision_threshold, res.grid.dt, res.grid.steps as u64, res.grid.n_checkpoints());
     let total = count as u64 * res.grid.steps as u64;
-    let bar = if opts.progress_bar {
+    let own = opts.bar.is_none();
+    let bar = if let Some(b) = &opts.bar {
+        Some(b.clone())
+    } else if opts.progress_bar {
         let b = indicatif::ProgressBar::new(total);
         b.set_style(
             indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {percent:>3}% {msg} {per_sec} path-steps, eta {eta}")
@@ -238,8 +244,12 @@ pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn Fn
     let progress = |n: u64| {
         let d = done.fetch_add(n, Ordering::Relaxed) + n;
         if let Some(b) = &bar {
-            b.set_position(d);
-            b.set_message(format!("{} paths", d / steps.max(1)));
+            if own {
+                b.set_position(d);
+                b.set_message(format!("{} paths", d / steps.max(1)));
+            } else {
+                b.inc(n);
+            }
         }
         !stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed))
     };
@@ -259,7 +269,7 @@ pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn Fn
         Engine::Cpu(p) => backend::run_paths(res, first, count, opts.batch.unwrap_or(CPU_BATCH_PATHS), *p, &progress, &mut on_batch),
         Engine::Reference => run_reference_paths(res, first, count, opts.batch.unwrap_or(256), &progress, &mut on_batch),
     };
-    if let Some(b) = &bar {
+    if let (Some(b), true) = (&bar, own) {
         b.finish_and_clear();
     }
     let partial = match result {

@@ -1,0 +1,138 @@
+//! Sweeps: grid parsing, resumption that gives the same file as an uninterrupted sweep,
+//! the CSV's columns, and a case whose answer is certain.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn ensemble(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_ensemble")).args(args).output().expect("run ensemble")
+}
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("fe-sweep-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// sweep.csv without its wall-time column.
+fn rows_without_wall(dir: &std::path::Path) -> Vec<String> {
+    let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
+    text.lines().map(|l| l.rsplit_once(',').unwrap().0.to_string()).collect()
+}
+
+const GRID: [&str; 14] = [
+    "sweep",
+    "--preset",
+    "paper-star",
+    "--graph",
+    "star,circle",
+    "--c2",
+    "1e-2..1e-1:log:3",
+    "--horizon-c2",
+    "4",
+    "--dt",
+    "0.05",
+    "--paths",
+    "48",
+    "--quiet",
+];
+
+#[test]
+fn resumed_sweep_equals_an_uninterrupted_one() {
+    let (a, b) = (tmpdir("a"), tmpdir("b"));
+    let run = |dir: &PathBuf, extra: &[&str]| {
+        let mut args: Vec<&str> = GRID.to_vec();
+        let d = dir.display().to_string();
+        args.extend(["--backend", "cpu", "--out", &d]);
+        args.extend(extra);
+        let o = ensemble(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).unwrap()
+    };
+    let out = run(&a, &[]);
+    assert!(out.contains("6 cells, 6 run now"), "{out}");
+    let out = run(&b, &["--max-cells", "2"]);
+    assert!(out.contains("2 run now") && out.contains("stopped early"), "{out}");
+    assert_eq!(rows_without_wall(&b).len(), 1 + 2 * 3, "two cells of three ε each");
+    let out = run(&b, &["--resume"]);
+    assert!(out.contains("4 run now, 2 already done"), "{out}");
+    assert_eq!(rows_without_wall(&a), rows_without_wall(&b));
+    // The columns, and the plot with its numbers.
+    let header = std::fs::read_to_string(a.join("sweep.csv")).unwrap().lines().next().unwrap().to_string();
+    assert_eq!(header, formation_ensemble::sweep::SWEEP_COLUMNS);
+    for f in ["sweep_plot.png", "sweep_plot.svg", "sweep_plot.csv"] {
+        assert!(a.join(f).exists(), "{f}");
+    }
+    // Without --resume an existing sweep is not overwritten.
+    let mut args: Vec<&str> = GRID.to_vec();
+    let d = a.display().to_string();
+    args.extend(["--backend", "cpu", "--out", &d]);
+    let o = ensemble(&args);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--resume"));
+}
+
+#[test]
+fn the_deterministic_schedule_never_converges_from_init1_on_the_star() {
+    let dir = tmpdir("none");
+    let d = dir.display().to_string();
+    let o = ensemble(&[
+        "sweep",
+        "--preset",
+        "paper-star",
+        "--schedule",
+        "none,exp",
+        "--dt",
+        "0.05",
+        "--t-end",
+        "2000",
+        "--paths",
+        "64",
+        "--eps",
+        "0.5,0.1",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        &d,
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let col = |n: &str| header.iter().position(|h| *h == n).unwrap();
+    let (sched, prob) = (col("schedule"), col("probability"));
+    let mut seen = (0, 0);
+    for line in text.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let p: f64 = f[prob].parse().unwrap();
+        if f[sched] == "none" {
+            assert_eq!(p, 0.0, "the noise-free system reached Φ < ε: {line}");
+            seen.0 += 1;
+        } else {
+            seen.1 += 1;
+            if f[col("eps")] == "0.5" {
+                assert!(p > 0.9, "annealing fails where it should not: {line}");
+            }
+        }
+    }
+    assert_eq!(seen, (2, 2));
+}
+
+#[test]
+fn bad_grids_are_refused_before_anything_runs() {
+    for (flag, value, needle) in [
+        ("--c2", "1e-4..1e-1:log:1", "--c2"),
+        ("--c1", "0.5,x", "--c1"),
+        ("--graph", "star,ring", "--graph"),
+        ("--dt", "0..1:lin:3", "--dt"),
+        ("--agents", "2.5", "--agents"),
+    ] {
+        let dir = tmpdir("bad");
+        let d = dir.display().to_string();
+        let o = ensemble(&["sweep", "--preset", "paper-star", flag, value, "--paths", "8", "--quiet", "--backend", "cpu", "--out", &d]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{flag} {value}: {err}");
+        assert!(err.contains(needle), "{flag} {value}: {err}");
+        assert!(!dir.join("sweep.csv").exists());
+    }
+}
