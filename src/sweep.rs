@@ -106,7 +106,7 @@ pub fn parse_values(param: Param, text: &str) -> Result<Vec<Value>> {
             return Err(bad(format!("{n} values")));
         }
         let values = match kind {
-            "lin" => (0..n).map(|k| lo + (hi - lo) * k as f64 / (n - 1) as f64).collect::<Vec<_>>(),
+            "lin" => (0..n).map(|k| round_sig(lo + (hi - lo) * k as f64 / (n - 1) as f64)).collect::<Vec<_>>(),
             "log" => {
                 if lo <= 0.0 || hi <= 0.0 {
                     return Err(bad(format!("a log range needs lo, hi > 0, not {lo}..{hi}")));
@@ -399,7 +399,7 @@ mod tests {
         assert_eq!(parse_values(Param::C1, "0.1,0.5").unwrap(), vec![Value::Num(0.1), Value::Num(0.5)]);
         let v = parse_values(Param::C2, "1e-4..1e-1:log:4").unwrap();
         assert_eq!(v, vec![Value::Num(1e-4), Value::Num(1e-3), Value::Num(1e-2), Value::Num(1e-1)]);
-        assert_eq!(parse_values(Param::Dt, "0.1..0.3:3").unwrap(), vec![Value::Num(0.1), Value::Num(0.2), Value::Num(0.30000000000000004)]);
+        assert_eq!(parse_values(Param::Dt, "0.1..0.3:3").unwrap(), vec![Value::Num(0.1), Value::Num(0.2), Value::Num(0.3)]);
         assert_eq!(parse_values(Param::Graph, "star,circle").unwrap(), vec![Value::Word("star".into()), Value::Word("circle".into())]);
     }
 
