@@ -17,6 +17,7 @@ pub mod plot;
 pub mod rng;
 pub mod runner;
 pub mod scenario;
+pub mod shard;
 pub mod stats;
 pub mod sweep;
 pub mod verify;

@@ -52,6 +52,48 @@ enum Command {
     /// Run an ensemble for every cell of a parameter grid into DIR/sweep.csv (one row per
     /// cell and ε), resumable, with a plot of the probability against the swept parameter.
     Sweep(SweepArgs),
+    /// Merge the shards of one ensemble (directories written by --shard K/M) into OUT:
+    /// the same summary.json, timeseries.csv and stats.json as one run of all paths.
+    Merge(MergeArgs),
+    /// Write (and with --submit, submit) a Slurm job array running the shards of an
+    /// ensemble, and a merge job that runs after it succeeded.
+    Slurm(SlurmArgs),
+}
+
+#[derive(Args, Debug, Clone)]
+struct MergeArgs {
+    /// Output directory
+    out: PathBuf,
+    /// Shard directories (or their shard.json files)
+    #[arg(required = true)]
+    shards: Vec<PathBuf>,
+}
+
+#[derive(Args, Debug, Clone)]
+struct SlurmArgs {
+    #[command(flatten)]
+    scenario: ScenarioArgs,
+    /// Number of array tasks (shards)
+    #[arg(long)]
+    shards: u32,
+    /// Directory for the scripts, the shards (shard-K) and the merged result (merged)
+    #[arg(long)]
+    out: PathBuf,
+    /// Slurm partition
+    #[arg(long)]
+    partition: Option<String>,
+    /// GPUs per array task
+    #[arg(long)]
+    gpus_per_task: Option<u32>,
+    /// Time limit per task, HH:MM:SS
+    #[arg(long)]
+    time: Option<String>,
+    /// Backend of the tasks
+    #[arg(long, value_enum, default_value = "auto")]
+    backend: BackendChoice,
+    /// Submit the array and the merge job (sbatch) instead of only writing them
+    #[arg(long)]
+    submit: bool,
 }
 
 /// A sweep: the base scenario, and lists or ranges for the swept parameters. A list is
@@ -328,6 +370,10 @@ struct RunArgs {
     /// Also draw the run's figures (PNG and SVG) into --out, as `ensemble plot` does
     #[arg(long, requires = "out")]
     plot: bool,
+    /// Run only shard K of M (paths split into M contiguous slices) and write its
+    /// statistics to --out/shard.json for `ensemble merge`; K is e.g. $SLURM_ARRAY_TASK_ID
+    #[arg(long, requires = "out", conflicts_with_all = ["save_paths", "plot", "dt_check"])]
+    shard: Option<formation_ensemble::shard::ShardSpec>,
     /// Print the fully resolved scenario as TOML and exit
     #[arg(long)]
     dump_scenario: bool,
@@ -350,6 +396,8 @@ fn main() {
         Some(Command::Plot(p)) => plot_dir(&p),
         Some(Command::Figure(f)) => figure(&f),
         Some(Command::Sweep(w)) => sweep(&w),
+        Some(Command::Merge(m)) => merge(&m),
+        Some(Command::Slurm(a)) => slurm(&a),
     };
     if let Err(e) = result {
         let bad_input = e.chain().any(|c| c.downcast_ref::<Error>().is_some_and(Error::is_bad_input));
@@ -408,6 +456,9 @@ fn run(args: &RunArgs) -> Result<()> {
     if res.system.cooling.is_deterministic() && res.init.is_fixed() {
         return run_deterministic(&res);
     }
+    if let Some(spec) = args.shard {
+        return run_shard(args, &res, spec);
+    }
     let quiet = args.quiet;
     let engine = Engine::choose(args.backend, args.adapter.as_deref(), args.precision, &mut |m| {
         if !quiet {
@@ -454,7 +505,7 @@ fn run(args: &RunArgs) -> Result<()> {
         timeseries: args.out.as_ref().map(|_| "timeseries.csv".to_string()),
         paths: paths_csv.as_ref().map(|_| "paths.csv".to_string()),
     };
-    let mut summary = output::summarize(&res, &engine, &out, baseline, files);
+    let mut summary = output::summarize(&res, output::BackendInfo::of(&engine), &out, baseline, files);
     print!("{}", output::summary_text(&summary));
     if args.dt_check && !out.partial {
         let half = Scenario { dt: res.scenario.dt / 2.0, ..res.scenario.clone() }.resolve()?;
@@ -629,7 +680,13 @@ fn figure(args: &FigureArgs) -> Result<()> {
     let InitialCondition::Fixed(a0) = &res.init else { unreachable!("the paper's presets share INIT1") };
     let runs = deterministic_baselines(&res, a0);
     let rk4 = &runs.iter().find(|(n, _)| *n == "rk4").expect("rk4 run").1;
-    let summary = output::summarize(&res, &engine, &out, Some(output::baseline(&runs)), Files { timeseries: None, paths: None });
+    let summary = output::summarize(
+        &res,
+        output::BackendInfo::of(&engine),
+        &out,
+        Some(output::baseline(&runs)),
+        Files { timeseries: None, paths: None },
+    );
     let files = figures::paper_figure(
         &res,
         &summary,
@@ -765,5 +822,119 @@ fn sweep(args: &SweepArgs) -> Result<()> {
             println!("{}", f.display());
         }
     }
+    Ok(())
+}
+
+fn run_shard(args: &RunArgs, res: &Resolved, spec: formation_ensemble::shard::ShardSpec) -> Result<()> {
+    use formation_ensemble::shard::{read_shard, ShardFile, ShardInfo, SHARD_FILE, SHARD_SCHEMA};
+    let dir = args.out.as_ref().expect("clap requires --out with --shard");
+    let file = dir.join(SHARD_FILE);
+    if file.exists() {
+        // A rerun of a finished array task: keep the shard, never write it twice.
+        let done = read_shard(&file)?;
+        if done.scenario_hash == res.scenario.hash_hex() && done.shard.spec == spec {
+            println!("shard {spec} is already done: {}", file.display());
+            return Ok(());
+        }
+        return Err(bad(
+            "--shard",
+            format!("{} holds shard {} of scenario {}", file.display(), done.shard.spec, done.scenario_hash),
+            "an empty directory per shard",
+        ));
+    }
+    let (first, count) = spec.range(res.scenario.paths);
+    let quiet = args.quiet;
+    let engine = Engine::choose(args.backend, args.adapter.as_deref(), args.precision, &mut |m| {
+        if !quiet {
+            eprintln!("{m}");
+        }
+    })?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed));
+    }
+    let opts = RunOptions {
+        batch: args.batch,
+        stop: Some(stop),
+        progress_bar: !quiet && std::io::stderr().is_terminal(),
+        range: Some((first, count)),
+        bar: None,
+    };
+    let out = runner::run(res, &engine, &opts, &mut |_| Ok(()))?;
+    if out.partial {
+        anyhow::bail!("interrupted: shard {spec} was not written (rerun the task)");
+    }
+    let shard = ShardFile {
+        schema: SHARD_SCHEMA.into(),
+        program: output::Program { name: env!("CARGO_PKG_NAME").into(), version: env!("CARGO_PKG_VERSION").into() },
+        scenario: res.scenario.clone(),
+        scenario_hash: res.scenario.hash_hex(),
+        shard: ShardInfo { spec, first_path: first, paths: count },
+        backend: output::BackendInfo::of(&engine),
+        wall_s: out.wall_s,
+        stats: out.acc,
+    };
+    output::write_atomic(&file, serde_json::to_string(&shard)?.as_bytes())?;
+    println!("shard {spec}: paths {first}..{} done in {:.2} s: {}", first as u64 + count as u64, out.wall_s, file.display());
+    Ok(())
+}
+
+fn merge(args: &MergeArgs) -> Result<()> {
+    use formation_ensemble::shard::{merge, read_shard};
+    let shards = args.shards.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<formation_ensemble::Result<Vec<_>>>()?;
+    let (scenario, acc, backend, wall_s) = merge(&shards)?;
+    let res = scenario.resolve()?;
+    let runs = match &res.init {
+        InitialCondition::Fixed(a0) => Some(deterministic_baselines(&res, a0)),
+        _ => None,
+    };
+    let out = runner::RunOutput { paths_done: acc.paths, acc, partial: false, wall_s };
+    let files = Files { timeseries: Some("timeseries.csv".into()), paths: None };
+    let summary = output::summarize(&res, backend, &out, runs.as_ref().map(|r| output::baseline(r)), files);
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    output::write_atomic(&args.out.join("timeseries.csv"), output::timeseries_csv(&res, &out.acc).as_bytes())?;
+    output::write_atomic(&args.out.join(figures::STATS_FILE), serde_json::to_string(&out.acc)?.as_bytes())?;
+    output::write_atomic(&args.out.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    print!("{}", output::summary_text(&summary));
+    eprintln!("merged {} shards into {}", shards.len(), args.out.display());
+    Ok(())
+}
+
+fn slurm(args: &SlurmArgs) -> Result<()> {
+    use formation_ensemble::shard::{write_slurm, SlurmOptions};
+    if args.shards == 0 {
+        return Err(bad("--shards", "0".into(), "an integer ≥ 1"));
+    }
+    let res = args.scenario.scenario()?.resolve()?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
+    let exe = std::env::current_exe().context("cannot locate the ensemble binary")?;
+    let backend = format!("{:?}", args.backend).to_lowercase();
+    let opts = SlurmOptions { partition: args.partition.clone(), gpus_per_task: args.gpus_per_task, time: args.time.clone(), backend };
+    let (array, merge_job) = write_slurm(&args.out, &res.scenario, args.shards, &exe, &opts)?;
+    println!("wrote {} and {}", array.display(), merge_job.display());
+    if !args.submit {
+        println!("submit with: id=$(sbatch --parsable {}) && sbatch --dependency=afterok:$id {}", array.display(), merge_job.display());
+        return Ok(());
+    }
+    let sbatch = |extra: &[String], script: &std::path::Path| -> Result<String> {
+        let o = std::process::Command::new("sbatch")
+            .arg("--parsable")
+            .args(extra)
+            .arg(script)
+            .output()
+            .context("cannot run sbatch (is Slurm installed and on PATH?)")?;
+        if !o.status.success() {
+            anyhow::bail!("sbatch {} failed: {}", script.display(), String::from_utf8_lossy(&o.stderr).trim());
+        }
+        Ok(String::from_utf8_lossy(&o.stdout).trim().split(';').next().unwrap_or("").to_string())
+    };
+    let id = sbatch(&[], &array)?;
+    let mid = sbatch(&[format!("--dependency=afterok:{id}")], &merge_job)?;
+    println!(
+        "submitted array job {id} ({} tasks) and merge job {mid} (afterok:{id}); the merged result will be in {}",
+        args.shards,
+        args.out.join("merged").display()
+    );
     Ok(())
 }

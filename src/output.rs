@@ -39,6 +39,17 @@ pub struct BackendInfo {
     pub precision: String,
 }
 
+impl BackendInfo {
+    /// The description of an engine.
+    pub fn of(engine: &Engine) -> Self {
+        let precision = match engine {
+            Engine::Cpu(crate::cpu::backend::Precision::F64) | Engine::Reference => "f64",
+            _ => "f32",
+        };
+        BackendInfo { kind: engine.kind().into(), description: engine.describe(), adapter: engine.adapter(), precision: precision.into() }
+    }
+}
+
 /// Counts, times and rates of a run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunInfo {
@@ -320,12 +331,8 @@ pub fn baseline(runs: &[(&'static str, PathRecord)]) -> Baseline {
 }
 
 /// Builds the summary of a run.
-pub fn summarize(res: &Resolved, engine: &Engine, out: &RunOutput, baseline: Option<Baseline>, files: Files) -> Summary {
+pub fn summarize(res: &Resolved, backend: BackendInfo, out: &RunOutput, baseline: Option<Baseline>, files: Files) -> Summary {
     let acc = &out.acc;
-    let precision = match engine {
-        Engine::Cpu(crate::cpu::backend::Precision::F64) | Engine::Reference => "f64",
-        _ => "f32",
-    };
     let q = acc.final_quantiles();
     let mq = acc.min_edge_quantiles();
     let ok = acc.ok();
@@ -334,12 +341,7 @@ pub fn summarize(res: &Resolved, engine: &Engine, out: &RunOutput, baseline: Opt
         program: Program { name: env!("CARGO_PKG_NAME").into(), version: env!("CARGO_PKG_VERSION").into() },
         scenario: res.scenario.clone(),
         scenario_hash: res.scenario.hash_hex(),
-        backend: BackendInfo {
-            kind: engine.kind().into(),
-            description: engine.describe(),
-            adapter: engine.adapter(),
-            precision: precision.into(),
-        },
+        backend,
         run: RunInfo {
             paths_requested: res.scenario.paths,
             paths_completed: out.paths_done,

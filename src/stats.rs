@@ -192,6 +192,40 @@ impl FixedSum {
     }
 }
 
+/// Extended reals in JSON: finite values as numbers, ±∞ and NaN as strings ("inf",
+/// "-inf", "nan"), so that empty minima and maxima survive a round trip.
+mod ext_f64 {
+    use serde::{Deserialize, Deserializer, Serializer};
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() {
+            s.serialize_f64(*v)
+        } else if v.is_nan() {
+            s.serialize_str("nan")
+        } else if *v > 0.0 {
+            s.serialize_str("inf")
+        } else {
+            s.serialize_str("-inf")
+        }
+    }
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Repr {
+        Num(f64),
+        Word(String),
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        match Repr::deserialize(d)? {
+            Repr::Num(x) => Ok(x),
+            Repr::Word(w) => match w.as_str() {
+                "inf" => Ok(f64::INFINITY),
+                "-inf" => Ok(f64::NEG_INFINITY),
+                "nan" => Ok(f64::NAN),
+                other => Err(serde::de::Error::custom(format!("'{other}' is not a number"))),
+            },
+        }
+    }
+}
+
 mod i128_string {
     use serde::{Deserialize, Deserializer, Serializer};
     pub fn serialize<S: Serializer>(v: &i128, s: S) -> Result<S::Ok, S::Error> {
@@ -212,8 +246,10 @@ pub struct CheckpointStats {
     /// Per ε: paths with Φ < ε here.
     pub below: Vec<u64>,
     /// Smallest and largest Φ here.
+    #[serde(with = "ext_f64")]
     pub min: f64,
     /// See `min`.
+    #[serde(with = "ext_f64")]
     pub max: f64,
 }
 
@@ -237,8 +273,10 @@ pub struct Accumulator {
     /// Σ Φ(T).
     pub final_sum: FixedSum,
     /// Smallest Φ(T).
+    #[serde(with = "ext_f64")]
     pub final_min: f64,
     /// Largest Φ(T).
+    #[serde(with = "ext_f64")]
     pub final_max: f64,
     /// Per ε: paths with Φ(T) < ε.
     pub converged: Vec<u64>,
@@ -247,8 +285,10 @@ pub struct Accumulator {
     /// Each path's minimum edge length.
     pub min_edge: LogHistogram,
     /// Smallest minimum edge length.
+    #[serde(with = "ext_f64")]
     pub min_edge_min: f64,
     /// Largest minimum edge length.
+    #[serde(with = "ext_f64")]
     pub min_edge_max: f64,
     /// Paths whose minimum edge length fell below the collision threshold.
     pub near_collision_paths: u64,
@@ -341,6 +381,36 @@ impl Accumulator {
         self.min_edge_min = self.min_edge_min.min(row.min_edge);
         self.min_edge_max = self.min_edge_max.max(row.min_edge);
         self.near_collision_paths += (row.min_edge < self.collision_threshold) as u64;
+    }
+
+    /// An empty accumulator with the same bins (for merging into).
+    pub fn cleared(&self) -> Accumulator {
+        let mut e = self.clone();
+        e.paths = 0;
+        e.failed = 0;
+        for cp in &mut e.checkpoints {
+            cp.phi.counts.iter_mut().for_each(|c| *c = 0);
+            cp.phi.underflow = 0;
+            cp.phi.overflow = 0;
+            cp.sum = FixedSum::default();
+            cp.below.iter_mut().for_each(|c| *c = 0);
+            cp.min = f64::INFINITY;
+            cp.max = f64::NEG_INFINITY;
+        }
+        for h in [&mut e.final_phi, &mut e.min_edge] {
+            h.counts.iter_mut().for_each(|c| *c = 0);
+            h.underflow = 0;
+            h.overflow = 0;
+        }
+        e.final_sum = FixedSum::default();
+        e.final_min = f64::INFINITY;
+        e.final_max = f64::NEG_INFINITY;
+        e.converged.iter_mut().for_each(|c| *c = 0);
+        e.hits.iter_mut().for_each(|h| h.counts.iter_mut().for_each(|c| *c = 0));
+        e.min_edge_min = f64::INFINITY;
+        e.min_edge_max = f64::NEG_INFINITY;
+        e.near_collision_paths = 0;
+        e
     }
 
     /// Adds another accumulator of the same scenario.
@@ -464,7 +534,13 @@ mod tests {
         rows.iter().rev().take(123).for_each(|r| add(&mut b, r));
         rows.iter().take(377).for_each(|r| add(&mut a, r));
         b.merge(&a);
-        assert_eq!(b, whole);
+        assert!(b == whole, "merged and whole accumulations differ");
+        // An empty accumulator (infinite minima) survives JSON.
+        let empty = Accumulator::new(&[0.01], 0.05, 0.1, 100, 3);
+        let back: Accumulator = serde_json::from_str(&serde_json::to_string(&empty).unwrap()).unwrap();
+        assert!(back == empty, "an empty accumulator changed in JSON");
+        let back: Accumulator = serde_json::from_str(&serde_json::to_string(&whole).unwrap()).unwrap();
+        assert!(back == whole, "an accumulator changed in JSON");
         assert_eq!(whole.failed, 6);
     }
 }

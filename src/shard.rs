@@ -1,0 +1,243 @@
+//! Sharded ensembles: shard K of M runs a contiguous slice of the paths and writes its
+//! mergeable statistics to `shard.json`; merging all M shards gives exactly what one run
+//! of every path gives, because noise and initial conditions are pure functions of
+//! (seed, path) and the statistics are fixed-bin histograms and integer sums. Also the
+//! Slurm job-array scripts that run the shards and the merge on a cluster.
+
+use crate::error::{Error, Result};
+use crate::output::{BackendInfo, Program};
+use crate::scenario::Scenario;
+use crate::stats::Accumulator;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The schema tag of `shard.json`.
+pub const SHARD_SCHEMA: &str = "formation-ensemble/shard/v1";
+/// The file a shard writes into its directory.
+pub const SHARD_FILE: &str = "shard.json";
+
+/// Shard `index` of `count` (0-based), as `--shard K/M`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShardSpec {
+    /// K.
+    pub index: u32,
+    /// M.
+    pub count: u32,
+}
+
+impl std::str::FromStr for ShardSpec {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let bad = || Error::invalid("--shard", format!("'{s}'"), "K/M with 0 ≤ K < M, e.g. 0/4 (K is SLURM_ARRAY_TASK_ID)");
+        let (k, m) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count): (u32, u32) = (k.trim().parse().map_err(|_| bad())?, m.trim().parse().map_err(|_| bad())?);
+        if count == 0 || index >= count {
+            return Err(bad());
+        }
+        Ok(ShardSpec { index, count })
+    }
+}
+
+impl std::fmt::Display for ShardSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
+    }
+}
+
+impl ShardSpec {
+    /// The paths of this shard: `(first, count)`, contiguous, covering all paths once.
+    pub fn range(&self, paths: u64) -> (u32, u32) {
+        let lo = paths * self.index as u64 / self.count as u64;
+        let hi = paths * (self.index as u64 + 1) / self.count as u64;
+        (lo as u32, (hi - lo) as u32)
+    }
+}
+
+/// Where a shard sits in its ensemble.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShardInfo {
+    /// K and M.
+    pub spec: ShardSpec,
+    /// Its first path.
+    pub first_path: u32,
+    /// Its number of paths.
+    pub paths: u32,
+}
+
+/// `shard.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShardFile {
+    /// [`SHARD_SCHEMA`].
+    pub schema: String,
+    /// Who wrote it.
+    pub program: Program,
+    /// The whole ensemble's resolved scenario.
+    pub scenario: Scenario,
+    /// Its hash.
+    pub scenario_hash: String,
+    /// Which shard.
+    pub shard: ShardInfo,
+    /// The backend that ran it.
+    pub backend: BackendInfo,
+    /// Wall time, seconds.
+    pub wall_s: f64,
+    /// The shard's statistics.
+    pub stats: Accumulator,
+}
+
+/// Reads a shard from its directory (or its `shard.json` itself).
+pub fn read_shard(path: &Path) -> Result<ShardFile> {
+    let file = if path.is_dir() { path.join(SHARD_FILE) } else { path.to_path_buf() };
+    let text = std::fs::read_to_string(&file).map_err(|source| Error::Read { field: "merge SHARD".into(), path: file.clone(), source })?;
+    let s: ShardFile = serde_json::from_str(&text).map_err(|e| Error::FileContent {
+        field: "merge SHARD".into(),
+        path: file.clone(),
+        line: e.line(),
+        problem: e.to_string(),
+    })?;
+    if s.schema != SHARD_SCHEMA {
+        return Err(Error::FileContent {
+            field: "merge SHARD".into(),
+            path: file,
+            line: 0,
+            problem: format!("schema '{}', expected '{SHARD_SCHEMA}'", s.schema),
+        });
+    }
+    Ok(s)
+}
+
+/// Checks that the shards are one ensemble, each shard exactly once, and merges them.
+pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, BackendInfo, f64)> {
+    let Some((p0, first)) = shards.first() else {
+        return Err(Error::invalid("merge SHARD", "no shards given", "the shard directories of one ensemble"));
+    };
+    let m = first.shard.spec.count;
+    for (p, s) in shards {
+        if s.scenario_hash != first.scenario_hash || s.scenario != first.scenario {
+            return Err(Error::invalid(
+                "merge SHARD",
+                format!("{} belongs to scenario {}, not {} of {}", p.display(), s.scenario_hash, first.scenario_hash, p0.display()),
+                "shards of one scenario",
+            ));
+        }
+        if s.shard.spec.count != m {
+            return Err(Error::invalid(
+                "merge SHARD",
+                format!("{} is shard {} but {} is of {m}", p.display(), s.shard.spec, p0.display()),
+                "shards of one split",
+            ));
+        }
+    }
+    let mut by_index: Vec<Option<&(PathBuf, ShardFile)>> = vec![None; m as usize];
+    for entry in shards {
+        let k = entry.1.shard.spec.index as usize;
+        if let Some(prev) = by_index[k] {
+            return Err(Error::invalid(
+                "merge SHARD",
+                format!("shard {} appears twice: {} and {}", entry.1.shard.spec, prev.0.display(), entry.0.display()),
+                "each shard once",
+            ));
+        }
+        by_index[k] = Some(entry);
+    }
+    let missing: Vec<String> = by_index.iter().enumerate().filter(|(_, e)| e.is_none()).map(|(k, _)| format!("{k}/{m}")).collect();
+    if !missing.is_empty() {
+        return Err(Error::invalid("merge SHARD", format!("shard(s) {} missing", missing.join(", ")), format!("all {m} shards")));
+    }
+    let mut acc = first.stats.cleared();
+    let mut wall = 0f64;
+    for e in by_index.into_iter().flatten() {
+        acc.merge(&e.1.stats);
+        wall = wall.max(e.1.wall_s);
+    }
+    if acc.paths != first.scenario.paths {
+        return Err(Error::invalid(
+            "merge SHARD",
+            format!("the shards hold {} paths, the scenario {}", acc.paths, first.scenario.paths),
+            "complete shards",
+        ));
+    }
+    Ok((first.scenario.clone(), acc, first.backend.clone(), wall))
+}
+
+/// Options of the Slurm scripts.
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct SlurmOptions {
+    /// `--partition` (default: the cluster's).
+    pub partition: Option<String>,
+    /// `--gpus-per-task` (default: none).
+    pub gpus_per_task: Option<u32>,
+    /// `--time` limit of each task, HH:MM:SS (default: the cluster's).
+    pub time: Option<String>,
+    /// `--backend` of the tasks (default: auto).
+    pub backend: String,
+}
+
+fn sbatch_header(name: &str, o: &SlurmOptions, log: &Path) -> String {
+    let mut h = format!("#!/bin/bash\n#SBATCH --job-name={name}\n#SBATCH --output={}\n", log.display());
+    if let Some(p) = &o.partition {
+        h += &format!("#SBATCH --partition={p}\n");
+    }
+    if let Some(t) = &o.time {
+        h += &format!("#SBATCH --time={t}\n");
+    }
+    h
+}
+
+/// Writes `DIR/scenario.toml`, `DIR/shards.sbatch` (a job array of `count` tasks, each
+/// running shard `$SLURM_ARRAY_TASK_ID` into `DIR/shard-K`) and `DIR/merge.sbatch` (the
+/// merge into `DIR/merged`); returns the two scripts.
+pub fn write_slurm(dir: &Path, scenario: &Scenario, count: u32, exe: &Path, o: &SlurmOptions) -> Result<(PathBuf, PathBuf)> {
+    if let Some(t) = &o.time {
+        let ok = t.split(':').count() == 3 && t.split(':').all(|f| !f.is_empty() && f.chars().all(|c| c.is_ascii_digit()));
+        if !ok {
+            return Err(Error::invalid("--time", format!("'{t}'"), "HH:MM:SS, e.g. 02:00:00"));
+        }
+    }
+    let dir = std::path::absolute(dir).map_err(|source| Error::Io { field: "--out".into(), path: dir.to_path_buf(), source })?;
+    let scen = dir.join("scenario.toml");
+    crate::output::write_atomic(&scen, scenario.to_toml().as_bytes())?;
+    let mut shards = sbatch_header("fe-shards", o, &dir.join("shard-%a.log"));
+    shards += &format!("#SBATCH --array=0-{}\n", count - 1);
+    if let Some(g) = o.gpus_per_task {
+        shards += &format!("#SBATCH --gpus-per-task={g}\n");
+    }
+    shards += &format!(
+        "# Shard K of {count} of one ensemble; rerunning a task is safe: a finished shard is kept.\nset -euo pipefail\nK=\"$SLURM_ARRAY_TASK_ID\"\n\"{}\" --scenario \"{}\" --shard \"$K/{count}\" --backend {} --quiet --out \"{}/shard-$K\"\n",
+        exe.display(),
+        scen.display(),
+        o.backend,
+        dir.display()
+    );
+    let mut merge = sbatch_header("fe-merge", o, &dir.join("merge.log"));
+    merge += &format!(
+        "# Merges the {count} shards once the array has succeeded (submitted with --dependency=afterok).\nset -euo pipefail\n\"{}\" merge \"{}/merged\" {}\n",
+        exe.display(),
+        dir.display(),
+        (0..count).map(|k| format!("\"{}/shard-{k}\"", dir.display())).collect::<Vec<_>>().join(" ")
+    );
+    let (a, b) = (dir.join("shards.sbatch"), dir.join("merge.sbatch"));
+    crate::output::write_atomic(&a, shards.as_bytes())?;
+    crate::output::write_atomic(&b, merge.as_bytes())?;
+    Ok((a, b))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_cover_every_path_once() {
+        for (paths, m) in [(10u64, 3u32), (1, 4), (1000, 7), (5, 5)] {
+            let mut next = 0u64;
+            for k in 0..m {
+                let (first, n) = ShardSpec { index: k, count: m }.range(paths);
+                assert_eq!(first as u64, next);
+                next += n as u64;
+            }
+            assert_eq!(next, paths);
+        }
+        assert!("4/4".parse::<ShardSpec>().is_err() && "1/0".parse::<ShardSpec>().is_err() && "x".parse::<ShardSpec>().is_err());
+        assert_eq!("2/5".parse::<ShardSpec>().unwrap(), ShardSpec { index: 2, count: 5 });
+    }
+}

@@ -1,0 +1,140 @@
+//! Sharded ensembles: the merge of all shards writes exactly what one run of every path
+//! writes, and a wrong set of shards is refused by name.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn ensemble(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_ensemble")).args(args).output().expect("run ensemble")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("fe-shard-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+const SCENARIO: [&str; 12] =
+    ["--paths", "203", "--graph", "circle", "--init", "gaussian:0.8", "--dt", "0.05", "--t-end", "150", "--backend", "cpu"];
+
+/// summary.json without what legitimately differs between runs: timings and thread counts.
+fn numbers(dir: &Path) -> serde_json::Value {
+    let mut j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    j["run"]["wall_s"] = 0.into();
+    j["run"]["path_steps_per_s"] = 0.into();
+    j["backend"]["description"] = "".into();
+    j
+}
+
+fn run_shards(base: &Path, m: u32) -> Vec<String> {
+    (0..m)
+        .map(|k| {
+            let d = base.join(format!("shard-{k}"));
+            let mut args = SCENARIO.to_vec();
+            let (spec, out) = (format!("{k}/{m}"), d.display().to_string());
+            args.extend(["--quiet", "--shard", &spec, "--out", &out]);
+            let o = ensemble(&args);
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            out
+        })
+        .collect()
+}
+
+#[test]
+fn merged_shards_equal_one_run_exactly() {
+    let whole = tmp("whole");
+    let mut args = SCENARIO.to_vec();
+    let w = whole.display().to_string();
+    args.extend(["--quiet", "--out", &w]);
+    assert!(ensemble(&args).status.success());
+    let base = tmp("parts");
+    let shards = run_shards(&base, 4);
+    let merged = base.join("merged");
+    let mut margs = vec!["merge", merged.to_str().unwrap()];
+    // Any order.
+    margs.extend(shards.iter().rev().map(String::as_str));
+    let o = ensemble(&margs);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(numbers(&whole), numbers(&merged));
+    for f in ["timeseries.csv", "stats.json"] {
+        assert_eq!(std::fs::read(whole.join(f)).unwrap(), std::fs::read(merged.join(f)).unwrap(), "{f} differs");
+    }
+    // Rerunning a finished array task keeps the shard as it was.
+    let before = std::fs::read(base.join("shard-2/shard.json")).unwrap();
+    let mut args = SCENARIO.to_vec();
+    let out = base.join("shard-2").display().to_string();
+    args.extend(["--quiet", "--shard", "2/4", "--out", &out]);
+    let o = ensemble(&args);
+    assert!(o.status.success() && String::from_utf8_lossy(&o.stdout).contains("already done"));
+    assert_eq!(before, std::fs::read(base.join("shard-2/shard.json")).unwrap());
+}
+
+#[test]
+fn missing_repeated_or_foreign_shards_are_named() {
+    let base = tmp("bad");
+    let shards = run_shards(&base, 3);
+    let out = base.join("merged").display().to_string();
+    let check = |extra: &[&str], needle: &str| {
+        let mut args = vec!["merge", out.as_str()];
+        args.extend(extra);
+        let o = ensemble(&args);
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(needle), "expected '{needle}' in: {err}");
+    };
+    check(&[&shards[0], &shards[2]], "1/3 missing");
+    check(&[&shards[0], &shards[1], &shards[1], &shards[2]], "appears twice");
+    // A shard of another scenario (another seed).
+    let other = base.join("other").display().to_string();
+    let mut args = SCENARIO.to_vec();
+    args.extend(["--seed", "9", "--quiet", "--shard", "1/3", "--out", &other]);
+    assert!(ensemble(&args).status.success());
+    check(&[&shards[0], &other, &shards[2]], "belongs to scenario");
+    check(&["/no/such/shard"], "/no/such/shard");
+}
+
+#[test]
+fn slurm_scripts_run_an_array_and_a_dependent_merge() {
+    let dir = tmp("slurm");
+    let d = dir.display().to_string();
+    let o = ensemble(&[
+        "slurm",
+        "--paths",
+        "1000",
+        "--graph",
+        "star",
+        "--shards",
+        "4",
+        "--partition",
+        "gpu",
+        "--gpus-per-task",
+        "1",
+        "--time",
+        "01:30:00",
+        "--backend",
+        "gpu",
+        "--out",
+        &d,
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let array = std::fs::read_to_string(dir.join("shards.sbatch")).unwrap();
+    for needle in [
+        "#SBATCH --array=0-3",
+        "SLURM_ARRAY_TASK_ID",
+        "--shard \"$K/4\"",
+        "#SBATCH --partition=gpu",
+        "#SBATCH --gpus-per-task=1",
+        "#SBATCH --time=01:30:00",
+        "--backend gpu",
+    ] {
+        assert!(array.contains(needle), "shards.sbatch lacks {needle}:\n{array}");
+    }
+    let merge = std::fs::read_to_string(dir.join("merge.sbatch")).unwrap();
+    assert!(merge.contains(" merge ") && merge.contains("shard-3"), "{merge}");
+    assert!(String::from_utf8_lossy(&o.stdout).contains("--dependency=afterok"));
+    // The scenario the tasks read is the resolved one.
+    let scen = std::fs::read_to_string(dir.join("scenario.toml")).unwrap();
+    assert!(scen.contains("paths = 1000") && scen.contains("graph = \"star\""));
+    let o = ensemble(&["slurm", "--shards", "2", "--time", "90min", "--out", &d]);
+    assert_eq!(o.status.code(), Some(2));
+}
