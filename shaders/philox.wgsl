@@ -95,13 +95,14 @@ fn sincos_2pi(v: f32) -> vec2<f32> {
     c = c * z - 1.388731625493765e-3;
     c = c * z + 4.166664568298827e-2;
     c = c * z * z - 0.5 * z + 1.0;
-    let quadrant = ((i32(q) % 4) + 4) % 4;
-    switch quadrant {
-        case 0: { return vec2<f32>(s, c); }
-        case 1: { return vec2<f32>(c, -s); }
-        case 2: { return vec2<f32>(-s, -c); }
-        default: { return vec2<f32>(-c, s); }
-    }
+    // Rotate by q quarter turns without branches: q odd swaps sin and cos.
+    let qi = bitcast<u32>(i32(q));
+    let swap = (qi & 1u) == 1u;
+    let bs = select(s, c, swap);
+    let bc = select(c, s, swap);
+    let sin_v = bitcast<f32>(bitcast<u32>(bs) ^ (((qi >> 1u) & 1u) << 31u));
+    let cos_v = bitcast<f32>(bitcast<u32>(bc) ^ ((((qi + 1u) >> 1u) & 1u) << 31u));
+    return vec2<f32>(sin_v, cos_v);
 }
 
 fn box_muller(w0: u32, w1: u32) -> vec2<f32> {

@@ -263,6 +263,11 @@ pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, 
     let Some(x_param) = x_param else {
         return Ok(Vec::new()); // nothing numeric to plot against
     };
+    let numeric: Vec<_> =
+        swept.iter().copied().filter(|p| !matches!(p, crate::sweep::Param::Graph | crate::sweep::Param::Schedule)).collect();
+    if numeric.len() == 2 && swept.len() == 2 {
+        return plot_sweep_heatmap(dir, &header, &rows, eps, eps_col, numeric[0], numeric[1], opts);
+    }
     let xc = col(sweep_column(x_param))?;
     let (pc, lo, hi) = (col("probability")?, col("wilson95_lo")?, col("wilson95_hi")?);
     let others: Vec<usize> = swept.iter().filter(|p| **p != x_param).map(|p| col(sweep_column(*p))).collect::<Result<_>>()?;
@@ -298,4 +303,56 @@ pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, 
         series,
     };
     plot::probability_chart(dir, "sweep_plot", &chart, opts)
+}
+
+/// The sweep of two numeric parameters as a heatmap of P(Φ(T) < ε).
+#[allow(clippy::too_many_arguments)]
+fn plot_sweep_heatmap(
+    dir: &Path,
+    header: &[&str],
+    rows: &[Vec<&str>],
+    eps: f64,
+    eps_col: usize,
+    px: crate::sweep::Param,
+    py: crate::sweep::Param,
+    opts: &FigureOptions,
+) -> Result<Vec<PathBuf>> {
+    let col =
+        |name: &str| header.iter().position(|h| *h == name).ok_or_else(|| malformed(dir, "sweep.csv", 1, format!("no column '{name}'")));
+    let (xc, yc) = (col(sweep_column(px))?, col(sweep_column(py))?);
+    let (pc, lo, hi) = (col("probability")?, col("wilson95_lo")?, col("wilson95_hi")?);
+    let value = |v: &str| v.rsplit(':').next().unwrap_or(v).parse::<f64>().unwrap_or(f64::NAN);
+    let mut xs: Vec<f64> = Vec::new();
+    let mut ys: Vec<f64> = Vec::new();
+    let selected: Vec<&Vec<&str>> = rows.iter().filter(|r| r[eps_col].parse::<f64>().ok() == Some(eps)).collect();
+    for r in &selected {
+        let (x, y) = (value(r[xc]), value(r[yc]));
+        if !xs.contains(&x) {
+            xs.push(x);
+        }
+        if !ys.contains(&y) {
+            ys.push(y);
+        }
+    }
+    let mut cells = vec![vec![[f64::NAN; 3]; xs.len()]; ys.len()];
+    for r in &selected {
+        let xi = xs.iter().position(|&v| v == value(r[xc])).unwrap_or(0);
+        let yi = ys.iter().position(|&v| v == value(r[yc])).unwrap_or(0);
+        let p = |c: usize| r[c].parse::<f64>().unwrap_or(f64::NAN);
+        cells[yi][xi] = [p(pc), p(lo), p(hi)];
+    }
+    let chart = plot::Heatmap {
+        title: format!("P(Φ(T) < {eps})"),
+        caption: format!(
+            "sweep of {} × {}; the 95% intervals are in sweep_plot.csv; common random numbers across cells",
+            px.name(),
+            py.name()
+        ),
+        x_desc: px.name().into(),
+        y_desc: py.name().into(),
+        xs,
+        ys,
+        cells,
+    };
+    plot::heatmap_chart(dir, "sweep_plot", &chart, opts)
 }

@@ -566,3 +566,106 @@ pub fn formation_chart(
     files.push(dir.join(format!("{name}.csv")));
     Ok(files)
 }
+
+/// A probability over a grid of two parameters, one coloured cell per grid cell.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Heatmap {
+    /// Title.
+    pub title: String,
+    /// Caption.
+    pub caption: String,
+    /// x axis label.
+    pub x_desc: String,
+    /// y axis label.
+    pub y_desc: String,
+    /// The x values (columns).
+    pub xs: Vec<f64>,
+    /// The y values (rows).
+    pub ys: Vec<f64>,
+    /// `cells[row][column]` = [probability, low, high].
+    pub cells: Vec<Vec<[f64; 3]>>,
+}
+
+fn heat_color(p: f64) -> RGBColor {
+    // White (0) to deep blue (1).
+    let t = if p.is_finite() { p.clamp(0.0, 1.0) } else { 0.0 };
+    let lerp = |a: f64, b: f64| (a + (b - a) * t).round() as u8;
+    RGBColor(lerp(255.0, 20.0), lerp(255.0, 60.0), lerp(255.0, 160.0))
+}
+
+fn draw_heatmap<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, c: &Heatmap) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(plot_err)?;
+    let h = root.dim_in_pixel().1;
+    let (upper, lower) = root.split_vertically(h.saturating_sub(28));
+    let (nx, ny) = (c.xs.len(), c.ys.len());
+    let xs = c.xs.clone();
+    let ys = c.ys.clone();
+    let mut chart = ChartBuilder::on(&upper)
+        .caption(&c.title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0f64..nx as f64, 0f64..ny as f64)
+        .map_err(plot_err)?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_desc(c.x_desc.as_str())
+        .y_desc(c.y_desc.as_str())
+        .x_labels(nx * 2 + 1)
+        .y_labels(ny * 2 + 1)
+        .x_label_formatter(&|v| {
+            let k = (*v - 0.5).round();
+            if (v - 0.5 - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < xs.len() {
+                format!("{}", xs[k as usize])
+            } else {
+                String::new()
+            }
+        })
+        .y_label_formatter(&|v| {
+            let k = (*v - 0.5).round();
+            if (v - 0.5 - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < ys.len() {
+                format!("{}", ys[k as usize])
+            } else {
+                String::new()
+            }
+        })
+        .draw()
+        .map_err(plot_err)?;
+    for (yi, row) in c.cells.iter().enumerate() {
+        for (xi, cell) in row.iter().enumerate() {
+            let (x, y) = (xi as f64, yi as f64);
+            chart
+                .draw_series(std::iter::once(Rectangle::new([(x, y), (x + 1.0, y + 1.0)], heat_color(cell[0]).filled())))
+                .map_err(plot_err)?;
+            let ink = if cell[0] > 0.55 { WHITE } else { BLACK };
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    format!("{:.2}", cell[0]),
+                    (x + 0.38, y + 0.55),
+                    ("sans-serif", 14).into_font().color(&ink),
+                )))
+                .map_err(plot_err)?;
+        }
+    }
+    lower.draw_text(&c.caption, &("sans-serif", 14).into_text_style(&lower), (12, 6)).map_err(plot_err)?;
+    root.present().map_err(plot_err)?;
+    Ok(())
+}
+
+/// Writes a heatmap and `name.csv` (`x,y,probability,wilson95_lo,wilson95_hi`).
+pub fn heatmap_chart(dir: &Path, name: &str, c: &Heatmap, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
+    let mut csv = String::from("x,y,probability,wilson95_lo,wilson95_hi\n");
+    for (yi, row) in c.cells.iter().enumerate() {
+        for (xi, cell) in row.iter().enumerate() {
+            csv += &format!("{},{},{},{},{}\n", c.xs[xi], c.ys[yi], num(cell[0]), num(cell[1]), num(cell[2]));
+        }
+    }
+    write_csv(&dir.join(format!("{name}.csv")), &csv)?;
+    let mut files = render!(dir, name, opts, |root| draw_heatmap(root, c))?;
+    files.push(dir.join(format!("{name}.csv")));
+    Ok(files)
+}

@@ -148,8 +148,8 @@ pub fn ln_f32(x: f32) -> f32 {
 pub fn sincos_2pi(v: f32) -> (f32, f32) {
     // v − round(v) and the quarter-turn split are exact in f32 (Sterbenz). Ties go to
     // even, as WGSL's round() does.
-    let w = v - v.round_ties_even();
-    let q = (w * 4.0).round_ties_even();
+    let w = v - round_ties_even_small(v);
+    let q = round_ties_even_small(w * 4.0);
     let r = w - q * 0.25;
     let x = r * core::f32::consts::TAU;
     let z = x * x;
@@ -161,13 +161,22 @@ pub fn sincos_2pi(v: f32) -> (f32, f32) {
     c = c * z - 1.388_731_625_493_765e-3;
     c = c * z + 4.166_664_568_298_827e-2;
     c = c * z * z - 0.5 * z + 1.0;
-    // Rotate by q quarter turns, q in {−2, …, 2}.
-    match (q as i32).rem_euclid(4) {
-        0 => (s, c),
-        1 => (c, -s),
-        2 => (-s, -c),
-        _ => (-c, s),
-    }
+    // Rotate by q quarter turns, q in {−2, …, 2}, without branches (so that loops over
+    // many normals vectorize): q odd swaps sin and cos; q = 0: (s, c), 1: (c, −s),
+    // 2: (−s, −c), 3: (−c, s).
+    let qi = (q as i32) as u32;
+    let swap = qi & 1 == 1;
+    let (bs, bc) = if swap { (c, s) } else { (s, c) };
+    let sin = f32::from_bits(bs.to_bits() ^ (((qi >> 1) & 1) << 31));
+    let cos = f32::from_bits(bc.to_bits() ^ (((qi.wrapping_add(1) >> 1) & 1) << 31));
+    (sin, cos)
+}
+
+/// Round to nearest, ties to even, for |x| < 2^22 (as WGSL's `round`), by adding and
+/// subtracting 1.5·2^23: exact, and free of library calls.
+#[inline]
+pub fn round_ties_even_small(x: f32) -> f32 {
+    (x + 12_582_912.0) - 12_582_912.0
 }
 
 /// Box–Muller: two words give two independent standard normals, both used.

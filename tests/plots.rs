@@ -5,8 +5,26 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+/// Runs `ensemble` with a fontconfig that knows no fonts at all, as on a bare machine: the
+/// text of the PNGs must come from the embedded font.
 fn ensemble(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ensemble")).args(args).output().expect("run ensemble")
+    let conf = std::env::temp_dir().join(format!("fe-plots-{}-fonts.conf", std::process::id()));
+    std::fs::write(&conf, "<?xml version=\"1.0\"?>\n<fontconfig></fontconfig>\n").unwrap();
+    Command::new(env!("CARGO_BIN_EXE_ensemble"))
+        .args(args)
+        .env("FONTCONFIG_FILE", &conf)
+        .env("XDG_DATA_HOME", "/nonexistent")
+        .output()
+        .expect("run ensemble")
+}
+
+#[test]
+fn the_binary_does_not_use_fontconfig() {
+    // Where ldd exists, the binary must not link libfontconfig or libfreetype.
+    if let Ok(o) = Command::new("ldd").arg(env!("CARGO_BIN_EXE_ensemble")).output() {
+        let libs = String::from_utf8_lossy(&o.stdout);
+        assert!(!libs.contains("fontconfig") && !libs.contains("freetype"), "{libs}");
+    }
 }
 
 fn tmpdir(name: &str) -> PathBuf {

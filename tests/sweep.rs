@@ -136,3 +136,35 @@ fn bad_grids_are_refused_before_anything_runs() {
         assert!(!dir.join("sweep.csv").exists());
     }
 }
+
+#[test]
+fn two_numeric_parameters_give_a_heatmap() {
+    let dir = tmpdir("heat");
+    let d = dir.display().to_string();
+    let o = ensemble(&[
+        "sweep",
+        "--preset",
+        "paper-star",
+        "--c1",
+        "0.2,0.5",
+        "--c2",
+        "0.001,0.01,0.1",
+        "--horizon-c2",
+        "3",
+        "--dt",
+        "0.05",
+        "--paths",
+        "24",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        &d,
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let plot = std::fs::read_to_string(dir.join("sweep_plot.csv")).unwrap();
+    let mut lines = plot.lines();
+    assert_eq!(lines.next().unwrap(), "x,y,probability,wilson95_lo,wilson95_hi");
+    assert_eq!(lines.count(), 6, "one cell per (c1, c2)");
+    assert!(dir.join("sweep_plot.png").exists() && dir.join("sweep_plot.svg").exists());
+}

@@ -164,68 +164,13 @@ unsafe fn philox_lanes_avx2(c0: U, c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> 
     out
 }
 
-/// Round to nearest, ties to even, for |x| < 2^22 (as WGSL's `round`).
+/// `rng::box_muller` on lanes (its functions are branch-free, so this loop vectorizes).
 #[inline(always)]
-fn round_even(x: f32) -> f32 {
-    (x + 12_582_912.0) - 12_582_912.0
-}
-
-/// `rng::box_muller` on lanes, branch-free.
-#[inline(always)]
-#[allow(clippy::excessive_precision)]
 fn box_muller_lanes(w0: &U, w1: &U) -> (F, F) {
     let mut z0 = [0f32; LANES];
     let mut z1 = [0f32; LANES];
     for l in 0..LANES {
-        // ln(u1), as rng::ln_f32.
-        let u1 = ((w0[l] >> 9) as f32 + 0.5) * (1.0 / 8_388_608.0);
-        let bits = u1.to_bits();
-        let e0 = ((bits >> 23) & 0xff) as i32 - 126;
-        let m0 = f32::from_bits((bits & 0x807f_ffff) | 0x3f00_0000);
-        let small = m0 < core::f32::consts::FRAC_1_SQRT_2;
-        let e = if small { e0 - 1 } else { e0 };
-        let m = if small { m0 + m0 - 1.0 } else { m0 - 1.0 };
-        let z = m * m;
-        let mut y = 7.037_683_629_2e-2_f32;
-        y = y * m - 1.151_461_031_0e-1;
-        y = y * m + 1.167_699_874_0e-1;
-        y = y * m - 1.242_014_084_6e-1;
-        y = y * m + 1.424_932_278_7e-1;
-        y = y * m - 1.666_805_766_5e-1;
-        y = y * m + 2.000_071_476_5e-1;
-        y = y * m - 2.499_999_399_3e-1;
-        y = y * m + 3.333_333_117_4e-1;
-        y = y * m * z;
-        let fe = e as f32;
-        y += -2.121_944_40e-4 * fe;
-        y += -0.5 * z;
-        let mut ln = m + y;
-        ln += 0.693_359_375 * fe;
-        let r = (-2.0 * ln).sqrt();
-        // sin and cos of 2π·u2, as rng::sincos_2pi.
-        let u2 = ((w1[l] >> 9) as f32 + 0.5) * (1.0 / 8_388_608.0);
-        let w = u2 - round_even(u2);
-        let q = round_even(w * 4.0);
-        let rr = w - q * 0.25;
-        let x = rr * core::f32::consts::TAU;
-        let zz = x * x;
-        let mut s = -1.951_529_589_1e-4_f32;
-        s = s * zz + 8.332_160_873_6e-3;
-        s = s * zz - 1.666_665_461_1e-1;
-        s = s * zz * x + x;
-        let mut c = 2.443_315_711_809_948e-5_f32;
-        c = c * zz - 1.388_731_625_493_765e-3;
-        c = c * zz + 4.166_664_568_298_827e-2;
-        c = c * zz * zz - 0.5 * zz + 1.0;
-        // Rotate by q quarter turns without branches: q odd swaps sin and cos; the
-        // signs follow (q = 0: s, c; 1: c, −s; 2: −s, −c; 3: −c, s).
-        let qi = (q as i32) as u32;
-        let swap = qi & 1 == 1;
-        let (bs, bc) = if swap { (c, s) } else { (s, c) };
-        let sin = f32::from_bits(bs.to_bits() ^ ((qi >> 1) & 1) << 31);
-        let cos = f32::from_bits(bc.to_bits() ^ ((qi.wrapping_add(1) >> 1) & 1) << 31);
-        z0[l] = r * cos;
-        z1[l] = r * sin;
+        (z0[l], z1[l]) = crate::rng::box_muller(w0[l], w1[l]);
     }
     (z0, z1)
 }
