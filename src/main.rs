@@ -64,7 +64,7 @@ enum Command {
 struct MergeArgs {
     /// Output directory
     out: PathBuf,
-    /// Shard directories (or their shard.json files)
+    /// Shard directories (or their shard.json files); sweep shards hold sweep.json
     #[arg(required = true)]
     shards: Vec<PathBuf>,
 }
@@ -160,6 +160,9 @@ struct SweepArgs {
     /// Stop after this many newly run cells (to split a long sweep into sessions)
     #[arg(long)]
     max_cells: Option<usize>,
+    /// Run only the cells k with k mod M = K (for a job array; `ensemble merge` joins them)
+    #[arg(long)]
+    shard: Option<formation_ensemble::shard::ShardSpec>,
     /// The ε whose probability the plot shows [default: 0.01 when swept, else the first]
     #[arg(long)]
     plot_eps: Option<f64>,
@@ -803,7 +806,14 @@ fn sweep(args: &SweepArgs) -> Result<()> {
         &grid,
         &engine,
         &args.out,
-        SweepOptions { resume: args.resume, max_cells: args.max_cells, bar: bar.clone(), stop: Some(stop), on_cell: &mut on_cell },
+        SweepOptions {
+            resume: args.resume,
+            max_cells: args.max_cells,
+            bar: bar.clone(),
+            stop: Some(stop),
+            on_cell: &mut on_cell,
+            shard: args.shard,
+        },
     )?;
     if let Some(b) = &bar {
         b.finish_and_clear();
@@ -816,7 +826,7 @@ fn sweep(args: &SweepArgs) -> Result<()> {
         if report.partial { " (stopped early: --resume continues)" } else { "" },
         args.out.join("sweep.csv").display()
     );
-    if !report.partial {
+    if !report.partial && args.shard.is_none() {
         let files = figures::plot_sweep(&args.out, &grid, args.plot_eps, &args.figure.options()?)?;
         for f in files {
             println!("{}", f.display());
@@ -882,6 +892,14 @@ fn run_shard(args: &RunArgs, res: &Resolved, spec: formation_ensemble::shard::Sh
 
 fn merge(args: &MergeArgs) -> Result<()> {
     use formation_ensemble::shard::{merge, read_shard};
+    if args.shards.iter().all(|d| d.join(formation_ensemble::sweep::SWEEP_META).exists()) {
+        let grid = formation_ensemble::sweep::merge_sweep(&args.out, &args.shards)?;
+        println!("merged {} sweep shards into {}", args.shards.len(), args.out.join("sweep.csv").display());
+        for f in figures::plot_sweep(&args.out, &grid, None, &formation_ensemble::plot::FigureOptions::default())? {
+            println!("{}", f.display());
+        }
+        return Ok(());
+    }
     let shards = args.shards.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<formation_ensemble::Result<Vec<_>>>()?;
     let (scenario, acc, backend, wall_s) = merge(&shards)?;
     let res = scenario.resolve()?;

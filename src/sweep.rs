@@ -54,6 +54,13 @@ impl Param {
         }
     }
 
+    /// The parameter of an option name.
+    pub fn from_name(name: &str) -> Option<Param> {
+        [Param::Graph, Param::Agents, Param::Dim, Param::Schedule, Param::C1, Param::C2, Param::InitSpread, Param::Dt, Param::TEnd]
+            .into_iter()
+            .find(|p| p.name() == name)
+    }
+
     fn numeric(self) -> bool {
         !matches!(self, Param::Graph | Param::Schedule)
     }
@@ -305,6 +312,139 @@ pub fn read_sweep(path: &Path) -> Result<Vec<(usize, String, Vec<String>)>> {
     Ok(cells)
 }
 
+/// The file beside `sweep.csv` that says which sweep (and which shard of it) it holds.
+pub const SWEEP_META: &str = "sweep.json";
+
+/// `sweep.json`: the grid, the hash of every cell's resolved scenario, and the shard.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SweepMeta {
+    /// `formation-ensemble/sweep/v1`.
+    pub schema: String,
+    /// The base scenario.
+    pub base: Scenario,
+    /// The swept parameters and their values, as given (`["c2", ["0.001", "0.01"]]`).
+    pub axes: Vec<(String, Vec<String>)>,
+    /// T = K/c2 per cell, when set.
+    pub horizon_c2: Option<f64>,
+    /// FNV-1a hash of all cells' scenario hashes: the sweep's identity.
+    pub grid_hash: String,
+    /// Number of cells.
+    pub cells: usize,
+    /// Which shard this directory holds (none: all cells).
+    pub shard: Option<crate::shard::ShardSpec>,
+}
+
+impl SweepMeta {
+    fn new(base: &Scenario, grid: &Grid, cells: &[crate::scenario::Resolved], shard: Option<crate::shard::ShardSpec>) -> Self {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for c in cells {
+            for b in c.scenario.hash_hex().bytes() {
+                h ^= b as u64;
+                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        }
+        SweepMeta {
+            schema: "formation-ensemble/sweep/v1".into(),
+            base: base.clone(),
+            axes: grid.axes.iter().map(|(p, v)| (p.name().to_string(), v.iter().map(|x| x.to_string()).collect())).collect(),
+            horizon_c2: grid.horizon_c2,
+            grid_hash: format!("{h:016x}"),
+            cells: cells.len(),
+            shard,
+        }
+    }
+
+    /// The grid back from its description.
+    pub fn grid(&self) -> Result<Grid> {
+        let mut g = Grid { horizon_c2: self.horizon_c2, ..Grid::default() };
+        for (name, values) in &self.axes {
+            let p = Param::from_name(name)
+                .ok_or_else(|| Error::invalid("sweep.json", format!("unknown parameter '{name}'"), "the parameters of `ensemble sweep`"))?;
+            g.set(p, parse_values(p, &values.join(","))?);
+        }
+        Ok(g)
+    }
+}
+
+/// Merges the shard directories of one sweep into `out/sweep.csv`: all shards of the same
+/// grid, each once, every cell present. Returns the grid (for the plot).
+pub fn merge_sweep(out: &Path, shards: &[std::path::PathBuf]) -> Result<Grid> {
+    let read_meta = |d: &Path| -> Result<SweepMeta> {
+        let path = d.join(SWEEP_META);
+        let text =
+            std::fs::read_to_string(&path).map_err(|source| Error::Read { field: "merge SHARD".into(), path: path.clone(), source })?;
+        serde_json::from_str(&text).map_err(|e| Error::FileContent {
+            field: "merge SHARD".into(),
+            path,
+            line: e.line(),
+            problem: e.to_string(),
+        })
+    };
+    let metas: Vec<SweepMeta> = shards.iter().map(|d| read_meta(d)).collect::<Result<_>>()?;
+    let first = &metas[0];
+    let m = first.shard.map_or(1, |s| s.count);
+    let mut seen: Vec<Option<&Path>> = vec![None; m as usize];
+    for (d, meta) in shards.iter().zip(&metas) {
+        if meta.grid_hash != first.grid_hash {
+            return Err(Error::invalid(
+                "merge SHARD",
+                format!("{} is a shard of sweep {}, not {} of {}", d.display(), meta.grid_hash, first.grid_hash, shards[0].display()),
+                "shards of one sweep",
+            ));
+        }
+        let spec = meta.shard.unwrap_or(crate::shard::ShardSpec { index: 0, count: 1 });
+        if spec.count != m {
+            return Err(Error::invalid(
+                "merge SHARD",
+                format!("{} is shard {spec} but {} is of {m}", d.display(), shards[0].display()),
+                "shards of one split",
+            ));
+        }
+        if let Some(prev) = seen[spec.index as usize] {
+            return Err(Error::invalid(
+                "merge SHARD",
+                format!("shard {spec} appears twice: {} and {}", prev.display(), d.display()),
+                "each shard once",
+            ));
+        }
+        seen[spec.index as usize] = Some(d);
+    }
+    let missing: Vec<String> = seen.iter().enumerate().filter(|(_, s)| s.is_none()).map(|(k, _)| format!("{k}/{m}")).collect();
+    if !missing.is_empty() {
+        return Err(Error::invalid("merge SHARD", format!("shard(s) {} missing", missing.join(", ")), format!("all {m} shards")));
+    }
+    let mut cells: Vec<(usize, String, Vec<String>)> = Vec::new();
+    for d in shards {
+        cells.extend(read_sweep(&d.join("sweep.csv"))?);
+    }
+    cells.sort_by_key(|(c, _, _)| *c);
+    let have: Vec<usize> = cells.iter().map(|(c, _, _)| *c).collect();
+    let absent: Vec<String> = (0..first.cells).filter(|k| !have.contains(k)).map(|k| k.to_string()).collect();
+    if !absent.is_empty() {
+        return Err(Error::invalid(
+            "merge SHARD",
+            format!("cell(s) {} not finished in any shard", absent.join(", ")),
+            "finished shards (rerun a shard with --resume)",
+        ));
+    }
+    let mut text = String::from(SWEEP_COLUMNS);
+    text.push('\n');
+    for (_, _, rows) in &cells {
+        for r in rows {
+            text += r;
+            text.push('\n');
+        }
+    }
+    std::fs::create_dir_all(out).map_err(|source| Error::Io { field: "merge OUT".into(), path: out.to_path_buf(), source })?;
+    crate::output::write_atomic(&out.join("sweep.csv"), text.as_bytes())?;
+    let merged = SweepMeta { shard: None, ..first.clone() };
+    crate::output::write_atomic(
+        &out.join(SWEEP_META),
+        serde_json::to_string_pretty(&merged).map_err(|e| Error::Plot(e.to_string()))?.as_bytes(),
+    )?;
+    first.grid()
+}
+
 /// Options of a sweep.
 pub struct SweepOptions<'a> {
     /// Skip cells already in `sweep.csv` with the same resolved scenario.
@@ -317,6 +457,8 @@ pub struct SweepOptions<'a> {
     pub stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
     /// Called with each finished cell's scenario and statistics.
     pub on_cell: &'a mut dyn FnMut(usize, &Scenario, &Accumulator),
+    /// Run only the cells k with k mod M = K (default: all).
+    pub shard: Option<crate::shard::ShardSpec>,
 }
 
 /// What a sweep did.
@@ -351,7 +493,15 @@ pub fn run_sweep(base: &Scenario, grid: &Grid, engine: &Engine, dir: &Path, opts
         cells.push(res);
     }
     let mut report = SweepReport { cells: cells.len(), ran: 0, skipped: 0, partial: false };
+    let meta = SweepMeta::new(base, grid, &cells, opts.shard);
+    crate::output::write_atomic(
+        &dir.join(SWEEP_META),
+        serde_json::to_string_pretty(&meta).map_err(|e| Error::Plot(e.to_string()))?.as_bytes(),
+    )?;
     for (k, res) in cells.iter().enumerate() {
+        if opts.shard.is_some_and(|s| k as u32 % s.count != s.index) {
+            continue;
+        }
         let hash = res.scenario.hash_hex();
         if done.iter().any(|(c, h, _)| *c == k && *h == hash) {
             report.skipped += 1;

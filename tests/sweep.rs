@@ -168,3 +168,33 @@ fn two_numeric_parameters_give_a_heatmap() {
     assert_eq!(lines.count(), 6, "one cell per (c1, c2)");
     assert!(dir.join("sweep_plot.png").exists() && dir.join("sweep_plot.svg").exists());
 }
+
+#[test]
+fn sweep_shards_merge_into_the_whole_sweep() {
+    let whole = tmpdir("sw-whole");
+    let run = |dir: &PathBuf, extra: &[&str]| {
+        let mut args: Vec<&str> = GRID.to_vec();
+        let d = dir.display().to_string();
+        args.extend(["--backend", "cpu", "--out", &d]);
+        args.extend(extra);
+        let o = ensemble(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    run(&whole, &[]);
+    let parts: Vec<PathBuf> = (0..3).map(|k| tmpdir(&format!("sw-part{k}"))).collect();
+    for (k, p) in parts.iter().enumerate() {
+        run(p, &["--shard", &format!("{k}/3")]);
+    }
+    let merged = tmpdir("sw-merged");
+    let mut args = vec!["merge".to_string(), merged.display().to_string()];
+    args.extend(parts.iter().map(|p| p.display().to_string()));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let o = ensemble(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(rows_without_wall(&whole), rows_without_wall(&merged));
+    assert!(merged.join("sweep_plot.png").exists());
+    // A missing shard is named.
+    let o = ensemble(&["merge", merged.to_str().unwrap(), parts[0].to_str().unwrap(), parts[2].to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("1/3 missing"));
+}
