@@ -84,4 +84,17 @@ print("slurm: 4 array tasks + merge == one process (%d paths)" % a["run"]["paths
 PY
 cmp "$WORK/single/timeseries.csv" "$WORK/run/merged/timeseries.csv"
 cmp "$WORK/single/stats.json" "$WORK/run/merged/stats.json"
+
+# A sweep (4 cells) as 2 array tasks plus the merge, against the same sweep in one process.
+SWEEP=(--graph star,circle --c2 0.02,0.05 --horizon-c2 3 --dt 0.05 --paths 64 --init gaussian:0.6)
+"$BIN" slurm --shards 2 --partition ci --time 00:10:00 --backend cpu --out "$WORK/sweep" --submit sweep "${SWEEP[@]}"
+"$BIN" sweep "${SWEEP[@]}" --backend cpu --quiet --out "$WORK/sweep-single" > /dev/null
+for _ in $(seq 180); do
+  [ -f "$WORK/sweep/merged/sweep.csv" ] && [ -z "$(squeue -h 2>/dev/null)" ] && break
+  sleep 1
+done
+[ -f "$WORK/sweep/merged/sweep.csv" ] || { echo "slurm: no merged sweep"; tail -n 30 /var/log/slurm/*.log "$WORK"/sweep/*.log 2>/dev/null; exit 1; }
+# Equal but for the last column, the wall time of each cell.
+cmp <(sed 's/,[^,]*$//' "$WORK/sweep-single/sweep.csv") <(sed 's/,[^,]*$//' "$WORK/sweep/merged/sweep.csv")
+echo "slurm: 2 sweep array tasks + merge == one process ($(($(wc -l < "$WORK/sweep/merged/sweep.csv") - 1)) rows)"
 echo "slurm cluster check: ok"

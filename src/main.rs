@@ -94,6 +94,30 @@ struct SlurmArgs {
     /// Submit the array and the merge job (sbatch) instead of only writing them
     #[arg(long)]
     submit: bool,
+    /// Shard a sweep instead of one ensemble
+    #[command(subcommand)]
+    job: Option<SlurmJobArgs>,
+}
+
+#[derive(Subcommand, Debug, Clone)]
+enum SlurmJobArgs {
+    /// Shard a sweep: `ensemble slurm --shards M --out DIR [slurm options] sweep [sweep
+    /// options]`; each task runs the cells k with k mod M = K, the merge job joins them
+    /// into DIR/merged/sweep.csv and draws the plot. The sweep's own --out, --shard,
+    /// --resume, --max-cells, --backend and --quiet are set by the tasks.
+    Sweep {
+        /// The options of `ensemble sweep`
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+}
+
+/// `ensemble sweep`'s options on their own, to check a sweep handed to `ensemble slurm`.
+#[derive(Parser, Debug)]
+#[command(name = "ensemble sweep")]
+struct SweepCli {
+    #[command(flatten)]
+    args: SweepArgs,
 }
 
 /// A sweep: the base scenario, and lists or ranges for the swept parameters. A list is
@@ -705,8 +729,10 @@ fn figure(args: &FigureArgs) -> Result<()> {
     Ok(())
 }
 
-fn sweep(args: &SweepArgs) -> Result<()> {
-    use formation_ensemble::sweep::{parse_values, run_sweep, Grid, Param, SweepOptions};
+/// The base scenario and the grid of a sweep, every cell resolved (so a bad cell is
+/// refused before anything runs); also the total path-steps.
+fn sweep_setup(args: &SweepArgs) -> Result<(Scenario, formation_ensemble::sweep::Grid, u64)> {
+    use formation_ensemble::sweep::{parse_values, Grid, Param};
     let mut base = match (&args.preset, &args.scenario) {
         (Some(p), _) => Scenario::preset(p)?,
         (None, Some(f)) => Scenario::from_toml_file(f)?,
@@ -743,13 +769,18 @@ fn sweep(args: &SweepArgs) -> Result<()> {
             grid.set(p, parse_values(p, text)?);
         }
     }
-    std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
-    // Resolve every cell up front (bad cells are refused before anything runs) and add up the cost.
     let mut path_steps = 0u64;
     for k in 0..grid.len() {
         let r = grid.scenario(&base, k)?.resolve()?;
         path_steps += r.scenario.paths * r.grid.steps as u64;
     }
+    Ok((base, grid, path_steps))
+}
+
+fn sweep(args: &SweepArgs) -> Result<()> {
+    use formation_ensemble::sweep::{run_sweep, SweepOptions};
+    let (base, grid, path_steps) = sweep_setup(args)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
     let quiet = args.quiet;
     let engine = Engine::choose(args.backend, None, args.precision, &mut |m| {
         if !quiet {
@@ -833,6 +864,41 @@ fn sweep(args: &SweepArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The sweep options of `ensemble slurm … sweep` as the array tasks pass them on: the
+/// options the tasks set themselves are refused, and a --scenario file is made absolute
+/// (a task need not start in this directory).
+fn sweep_task_args(tokens: &[String]) -> Result<Vec<String>> {
+    const SET_BY_TASKS: [&str; 6] = ["--out", "--shard", "--resume", "--max-cells", "--backend", "--quiet"];
+    let mut out = Vec::with_capacity(tokens.len());
+    let mut it = tokens.iter();
+    while let Some(t) = it.next() {
+        let name = t.split('=').next().unwrap_or(t);
+        if SET_BY_TASKS.contains(&name) {
+            return Err(bad(
+                "slurm sweep",
+                format!("{name} among the sweep's options"),
+                "--backend before `sweep`; the others are set by each task",
+            ));
+        }
+        let file = if name == "--scenario" {
+            match t.split_once('=') {
+                Some((_, f)) => Some(f.to_string()),
+                None => it.next().cloned(),
+            }
+        } else {
+            None
+        };
+        match file {
+            Some(f) => {
+                let abs = std::path::absolute(&f).with_context(|| format!("--scenario: cannot resolve {f}"))?;
+                out.extend(["--scenario".to_string(), abs.display().to_string()]);
+            }
+            None => out.push(t.clone()),
+        }
+    }
+    Ok(out)
 }
 
 fn run_shard(args: &RunArgs, res: &Resolved, spec: formation_ensemble::shard::ShardSpec) -> Result<()> {
@@ -920,16 +986,42 @@ fn merge(args: &MergeArgs) -> Result<()> {
 }
 
 fn slurm(args: &SlurmArgs) -> Result<()> {
-    use formation_ensemble::shard::{write_slurm, SlurmOptions};
+    use formation_ensemble::shard::{write_slurm, SlurmJob, SlurmOptions};
     if args.shards == 0 {
         return Err(bad("--shards", "0".into(), "an integer ≥ 1"));
     }
-    let res = args.scenario.scenario()?.resolve()?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
     let exe = std::env::current_exe().context("cannot locate the ensemble binary")?;
     let backend = format!("{:?}", args.backend).to_lowercase();
     let opts = SlurmOptions { partition: args.partition.clone(), gpus_per_task: args.gpus_per_task, time: args.time.clone(), backend };
-    let (array, merge_job) = write_slurm(&args.out, &res.scenario, args.shards, &exe, &opts)?;
+    let (array, merge_job) = match &args.job {
+        None => {
+            let res = args.scenario.scenario()?.resolve()?;
+            write_slurm(&args.out, &SlurmJob::Run(&res.scenario), args.shards, &exe, &opts)?
+        }
+        Some(SlurmJobArgs::Sweep { args: tokens }) => {
+            // The scenario of a sweep comes from the sweep's options; run options given
+            // before `sweep` would be silently unused.
+            if format!("{:?}", args.scenario) != format!("{:?}", ScenarioArgs::default()) {
+                return Err(bad(
+                    "slurm sweep",
+                    "run options (e.g. --paths, --graph) given before `sweep`".into(),
+                    "the sweep's options after `sweep`, e.g. `slurm --shards 4 --out DIR sweep --preset paper-star --c2 1e-4..1e-1:log:13`",
+                ));
+            }
+            let tokens = sweep_task_args(tokens)?;
+            let mut check = vec!["ensemble sweep".to_string()];
+            check.extend(tokens.iter().cloned());
+            check.extend(["--out".to_string(), args.out.join("shard-0").display().to_string()]);
+            let cli = SweepCli::try_parse_from(&check)
+                .map_err(|e| bad("slurm sweep", e.to_string().trim().to_string(), "the options of `ensemble sweep`"))?;
+            let (_, grid, _) = sweep_setup(&cli.args)?;
+            if args.shards as usize > grid.len() {
+                return Err(bad("--shards", format!("{} for a sweep of {} cells", args.shards, grid.len()), "at most one shard per cell"));
+            }
+            write_slurm(&args.out, &SlurmJob::Sweep(&tokens), args.shards, &exe, &opts)?
+        }
+    };
     println!("wrote {} and {}", array.display(), merge_job.display());
     if !args.submit {
         println!("submit with: id=$(sbatch --parsable {}) && sbatch --dependency=afterok:$id {}", array.display(), merge_job.display());

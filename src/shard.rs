@@ -184,10 +184,31 @@ fn sbatch_header(name: &str, o: &SlurmOptions, log: &Path) -> String {
     h
 }
 
-/// Writes `DIR/scenario.toml`, `DIR/shards.sbatch` (a job array of `count` tasks, each
-/// running shard `$SLURM_ARRAY_TASK_ID` into `DIR/shard-K`) and `DIR/merge.sbatch` (the
-/// merge into `DIR/merged`); returns the two scripts.
-pub fn write_slurm(dir: &Path, scenario: &Scenario, count: u32, exe: &Path, o: &SlurmOptions) -> Result<(PathBuf, PathBuf)> {
+/// What the array tasks of [`write_slurm`] run.
+#[derive(Debug, Clone, Copy)]
+pub enum SlurmJob<'a> {
+    /// Shard K of one ensemble: the paths of [`ShardSpec::range`].
+    Run(&'a Scenario),
+    /// Shard K of a sweep: the cells k with k mod M = K. The options of `ensemble sweep`,
+    /// without --out, --shard, --resume, --backend and --quiet, which each task sets.
+    Sweep(&'a [String]),
+}
+
+/// One word for bash: as it is when it holds nothing bash would interpret, else quoted.
+fn sh_word(w: &str) -> String {
+    let plain = !w.is_empty() && w.chars().all(|c| c.is_ascii_alphanumeric() || "_-./:,=+@%".contains(c));
+    if plain {
+        w.to_string()
+    } else {
+        format!("'{}'", w.replace('\'', "'\\''"))
+    }
+}
+
+/// Writes `DIR/shards.sbatch` (a job array of `count` tasks, each running shard
+/// `$SLURM_ARRAY_TASK_ID` into `DIR/shard-K`) and `DIR/merge.sbatch` (the merge into
+/// `DIR/merged`), and for an ensemble `DIR/scenario.toml`, which the tasks read; returns
+/// the two scripts.
+pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &SlurmOptions) -> Result<(PathBuf, PathBuf)> {
     if let Some(t) = &o.time {
         let ok = t.split(':').count() == 3 && t.split(':').all(|f| !f.is_empty() && f.chars().all(|c| c.is_ascii_digit()));
         if !ok {
@@ -195,26 +216,35 @@ pub fn write_slurm(dir: &Path, scenario: &Scenario, count: u32, exe: &Path, o: &
         }
     }
     let dir = std::path::absolute(dir).map_err(|source| Error::Io { field: "--out".into(), path: dir.to_path_buf(), source })?;
-    let scen = dir.join("scenario.toml");
-    crate::output::write_atomic(&scen, scenario.to_toml().as_bytes())?;
+    let exe_w = sh_word(&exe.display().to_string());
+    let dir_w = sh_word(&dir.display().to_string());
+    let task = match job {
+        SlurmJob::Run(scenario) => {
+            let scen = dir.join("scenario.toml");
+            crate::output::write_atomic(&scen, scenario.to_toml().as_bytes())?;
+            format!(
+                "# Shard K of {count} of one ensemble; rerunning a task is safe: a finished shard is kept.\n{exe_w} --scenario {} --shard \"$K/{count}\" --backend {} --quiet --out {dir_w}/shard-\"$K\"\n",
+                sh_word(&scen.display().to_string()),
+                o.backend
+            )
+        }
+        SlurmJob::Sweep(args) => format!(
+            "# The cells k mod {count} = K of a sweep; rerunning a task is safe: --resume skips the cells it finished.\n{exe_w} sweep {} --shard \"$K/{count}\" --backend {} --quiet --resume --out {dir_w}/shard-\"$K\"\n",
+            args.iter().map(|a| sh_word(a)).collect::<Vec<_>>().join(" "),
+            o.backend
+        ),
+    };
     let mut shards = sbatch_header("fe-shards", o, &dir.join("shard-%a.log"));
     shards += &format!("#SBATCH --array=0-{}\n", count - 1);
     if let Some(g) = o.gpus_per_task {
         shards += &format!("#SBATCH --gpus-per-task={g}\n");
     }
-    shards += &format!(
-        "# Shard K of {count} of one ensemble; rerunning a task is safe: a finished shard is kept.\nset -euo pipefail\nK=\"$SLURM_ARRAY_TASK_ID\"\n\"{}\" --scenario \"{}\" --shard \"$K/{count}\" --backend {} --quiet --out \"{}/shard-$K\"\n",
-        exe.display(),
-        scen.display(),
-        o.backend,
-        dir.display()
-    );
+    shards += "set -euo pipefail\nK=\"$SLURM_ARRAY_TASK_ID\"\n";
+    shards += &task;
     let mut merge = sbatch_header("fe-merge", o, &dir.join("merge.log"));
     merge += &format!(
-        "# Merges the {count} shards once the array has succeeded (submitted with --dependency=afterok).\nset -euo pipefail\n\"{}\" merge \"{}/merged\" {}\n",
-        exe.display(),
-        dir.display(),
-        (0..count).map(|k| format!("\"{}/shard-{k}\"", dir.display())).collect::<Vec<_>>().join(" ")
+        "# Merges the {count} shards once the array has succeeded (submitted with --dependency=afterok).\nset -euo pipefail\n{exe_w} merge {dir_w}/merged {}\n",
+        (0..count).map(|k| format!("{dir_w}/shard-{k}")).collect::<Vec<_>>().join(" ")
     );
     let (a, b) = (dir.join("shards.sbatch"), dir.join("merge.sbatch"));
     crate::output::write_atomic(&a, shards.as_bytes())?;
@@ -239,5 +269,13 @@ mod tests {
         }
         assert!("4/4".parse::<ShardSpec>().is_err() && "1/0".parse::<ShardSpec>().is_err() && "x".parse::<ShardSpec>().is_err());
         assert_eq!("2/5".parse::<ShardSpec>().unwrap(), ShardSpec { index: 2, count: 5 });
+    }
+
+    #[test]
+    fn shell_words_survive_bash() {
+        for w in ["plain/path-1.toml", "1e-4..1e-1:log:13", "with space", "it's", "$HOME", "a\"b", ""] {
+            let out = std::process::Command::new("bash").arg("-c").arg(format!("printf %s {}", sh_word(w))).output().unwrap();
+            assert_eq!(String::from_utf8_lossy(&out.stdout), w, "{}", sh_word(w));
+        }
     }
 }

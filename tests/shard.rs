@@ -138,3 +138,87 @@ fn slurm_scripts_run_an_array_and_a_dependent_merge() {
     let o = ensemble(&["slurm", "--shards", "2", "--time", "90min", "--out", &d]);
     assert_eq!(o.status.code(), Some(2));
 }
+
+/// Runs the scripts `ensemble slurm` wrote as Slurm would (each array task with its
+/// SLURM_ARRAY_TASK_ID, then the merge), without Slurm.
+fn run_scripts(dir: &Path, tasks: u32) {
+    for k in 0..tasks {
+        let o = Command::new("bash").arg(dir.join("shards.sbatch")).env("SLURM_ARRAY_TASK_ID", k.to_string()).output().unwrap();
+        assert!(o.status.success(), "task {k}: {}", String::from_utf8_lossy(&o.stderr));
+    }
+    let o = Command::new("bash").arg(dir.join("merge.sbatch")).output().unwrap();
+    assert!(o.status.success(), "merge: {}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
+    let dir = tmp("slurm-run");
+    let d = dir.display().to_string();
+    let mut args = vec!["slurm", "--shards", "3", "--out", &d];
+    args.extend(&SCENARIO[..SCENARIO.len() - 2]);
+    let o = ensemble(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let scripts = std::fs::read_to_string(dir.join("shards.sbatch")).unwrap();
+    assert!(scripts.contains("--backend auto"), "{scripts}");
+    // The tasks on this machine: the CPU (`auto` would take a software adapter).
+    std::fs::write(dir.join("shards.sbatch"), scripts.replace("--backend auto", "--backend cpu")).unwrap();
+    run_scripts(&dir, 3);
+    // A rerun of every task and of the merge changes nothing.
+    let before = std::fs::read(dir.join("merged/stats.json")).unwrap();
+    run_scripts(&dir, 3);
+    assert_eq!(before, std::fs::read(dir.join("merged/stats.json")).unwrap());
+    let whole = tmp("slurm-run-whole");
+    let mut args = SCENARIO.to_vec();
+    let w = whole.display().to_string();
+    args.extend(["--quiet", "--out", &w]);
+    assert!(ensemble(&args).status.success());
+    assert_eq!(numbers(&whole), numbers(&dir.join("merged")));
+}
+
+/// sweep.csv without its wall-time column.
+fn sweep_rows(dir: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
+    text.lines().map(|l| l.rsplit_once(',').unwrap().0.to_string()).collect()
+}
+
+#[test]
+fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
+    let sweep =
+        ["--graph", "star,circle", "--c2", "0.02,0.05", "--horizon-c2", "3", "--dt", "0.05", "--paths", "40", "--init", "gaussian:0.6"];
+    let dir = tmp("slurm-sweep");
+    let d = dir.display().to_string();
+    let mut args = vec!["slurm", "--shards", "3", "--backend", "cpu", "--out", &d, "sweep"];
+    args.extend(sweep);
+    let o = ensemble(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let script = std::fs::read_to_string(dir.join("shards.sbatch")).unwrap();
+    assert!(script.contains(" sweep --graph star,circle") && script.contains("--resume"), "{script}");
+    run_scripts(&dir, 3);
+    // Rerunning a finished task runs no cell again.
+    let o = Command::new("bash").arg(dir.join("shards.sbatch")).env("SLURM_ARRAY_TASK_ID", "1").output().unwrap();
+    assert!(String::from_utf8_lossy(&o.stdout).contains("0 run now"), "{}", String::from_utf8_lossy(&o.stdout));
+    let whole = tmp("slurm-sweep-whole");
+    let w = whole.display().to_string();
+    let mut args = vec!["sweep", "--backend", "cpu", "--quiet", "--out", &w];
+    args.extend(sweep);
+    assert!(ensemble(&args).status.success());
+    assert_eq!(sweep_rows(&whole), sweep_rows(&dir.join("merged")));
+    assert!(dir.join("merged/sweep_plot.png").exists());
+
+    // What cannot work is refused before anything is written, naming the option.
+    let bad = |extra: &[&str], needle: &str| {
+        let d = tmp("slurm-sweep-bad").display().to_string();
+        let mut args = vec!["slurm", "--shards", "3", "--out", &d];
+        args.extend(extra);
+        let o = ensemble(&args);
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(needle), "expected '{needle}' in: {err}");
+        assert!(!Path::new(&d).join("shards.sbatch").exists());
+    };
+    bad(&["sweep", "--c2", "0.01,0.02", "--out", "/tmp/x"], "--out among the sweep's options");
+    bad(&["--paths", "10", "sweep", "--c2", "0.01,0.02,0.03"], "before `sweep`");
+    bad(&["sweep", "--c2", "0.01,0.02"], "for a sweep of 2 cells");
+    bad(&["sweep", "--c2", "0.01..x:3"], "--c2");
+    bad(&["sweep", "--no-such-option", "1"], "--no-such-option");
+}
