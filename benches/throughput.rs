@@ -23,6 +23,7 @@ fn rate(engine: &Engine, scenario: &Scenario, paths: u64) -> f64 {
 fn main() {
     let paths: u64 = arg("--paths").and_then(|v| v.parse().ok()).unwrap_or(10_000);
     let steps: u64 = arg("--steps").and_then(|v| v.parse().ok()).unwrap_or(1_000);
+    let reps: usize = arg("--reps").and_then(|v| v.parse().ok()).unwrap_or(3).max(1);
     let graph = arg("--graph").unwrap_or_else(|| "circle".into());
     let scenario = Scenario {
         graph: graph.parse().expect("graph"),
@@ -30,22 +31,36 @@ fn main() {
         checkpoints: 20,
         ..Scenario { dt: 0.05, ..Scenario::default() }
     };
-    println!("paper {graph}: {paths} paths × {steps} steps (dt = 0.05), {} threads", rayon::current_num_threads());
-    // The baseline: the f64 reference on a slice of the paths (it is slow).
-    let base = rate(&Engine::Reference, &scenario, (paths / 20).max(64));
-    println!("  reference (f64)        {base:10.3e} path-steps/s  1.0×");
-    for p in [Precision::F32, Precision::F64] {
-        let r = rate(&Engine::Cpu(p), &scenario, paths);
-        println!("  cpu ({p:?})              {r:10.3e} path-steps/s  {:.1}×", r / base);
-    }
+    println!(
+        "paper {graph}: {paths} paths × {steps} steps (dt = 0.05), {} threads; best of {reps} interleaved runs",
+        rayon::current_num_threads()
+    );
+    let mut engines: Vec<(String, Engine, u64)> = vec![
+        // The baseline: the f64 reference on a slice of the paths (it is slow).
+        ("reference (f64)".into(), Engine::Reference, (paths / 20).max(64)),
+        ("cpu (f32)".into(), Engine::Cpu(Precision::F32), paths),
+        ("cpu (f64)".into(), Engine::Cpu(Precision::F64), paths),
+    ];
     match test_context() {
         Some(ctx) => {
-            let desc = ctx.describe();
+            let name = format!("gpu ({})", ctx.describe());
             let engine = Engine::Gpu(Box::new(ctx));
             let _ = rate(&engine, &Scenario { t_end: 0.05, checkpoints: 1, ..scenario.clone() }, 64); // compiles the pipeline
-            let r = rate(&engine, &scenario, paths);
-            println!("  gpu                    {r:10.3e} path-steps/s  {:.1}×  ({desc})", r / base);
+            engines.push((name, engine, paths));
         }
         None => println!("  gpu: no adapter"),
+    }
+    // Interleaved repetitions, best of each: a shared machine's noise only ever slows a run.
+    let mut best = vec![0f64; engines.len()];
+    for _ in 0..reps {
+        for (b, (_, engine, n)) in best.iter_mut().zip(&engines) {
+            *b = b.max(rate(engine, &scenario, *n));
+        }
+    }
+    for ((name, _, _), r) in engines.iter().zip(&best) {
+        println!("  {name:<16} {r:10.3e} path-steps/s  {:5.1}× reference", r / best[0]);
+    }
+    if engines.len() == 4 {
+        println!("  cpu (f32) / gpu: {:.2}", best[1] / best[3]);
     }
 }

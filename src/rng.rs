@@ -149,7 +149,10 @@ pub fn sincos_2pi(v: f32) -> (f32, f32) {
     // v − round(v) and the quarter-turn split are exact in f32 (Sterbenz). Ties go to
     // even, as WGSL's round() does.
     let w = v - round_ties_even_small(v);
-    let q = round_ties_even_small(w * 4.0);
+    // round(4w) as a float, and as an integer read off the same sum's bits (its low
+    // mantissa bits, two's complement around 1.5·2^23): no float-to-int conversion.
+    let q_magic = w * 4.0 + 12_582_912.0;
+    let q = q_magic - 12_582_912.0;
     let r = w - q * 0.25;
     let x = r * core::f32::consts::TAU;
     let z = x * x;
@@ -164,7 +167,7 @@ pub fn sincos_2pi(v: f32) -> (f32, f32) {
     // Rotate by q quarter turns, q in {−2, …, 2}, without branches (so that loops over
     // many normals vectorize): q odd swaps sin and cos; q = 0: (s, c), 1: (c, −s),
     // 2: (−s, −c), 3: (−c, s).
-    let qi = (q as i32) as u32;
+    let qi = q_magic.to_bits().wrapping_sub(0x4b40_0000);
     let swap = qi & 1 == 1;
     let (bs, bc) = if swap { (c, s) } else { (s, c) };
     let sin = f32::from_bits(bs.to_bits() ^ (((qi >> 1) & 1) << 31));

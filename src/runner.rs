@@ -192,12 +192,38 @@ pub struct RunOutput {
     pub wall_s: f64,
 }
 
-/// Streams one batch into the accumulator.
+/// Streams one batch into the accumulator: in parallel over chunks of paths, each into an
+/// empty copy of the bins, merged in order. The merge is exact (counts, integer sums,
+/// min/max), so the result does not depend on the chunks.
 pub fn accumulate(res: &Resolved, acc: &mut Accumulator, b: &BatchResult) {
+    use rayon::prelude::*;
+    // Below this many paths per chunk, copying the (empty) bins costs more than it saves.
+    const MIN_CHUNK: usize = 1024;
+    let n = b.n_paths as usize;
+    let chunks = (n / MIN_CHUNK).clamp(1, rayon::current_num_threads());
+    if chunks == 1 {
+        accumulate_range(res, acc, b, 0..n);
+        return;
+    }
+    let size = n.div_ceil(chunks);
+    let parts: Vec<Accumulator> = (0..chunks)
+        .into_par_iter()
+        .map(|c| {
+            let mut part = acc.cleared();
+            accumulate_range(res, &mut part, b, c * size..((c + 1) * size).min(n));
+            part
+        })
+        .collect();
+    for part in &parts {
+        acc.merge(part);
+    }
+}
+
+fn accumulate_range(res: &Resolved, acc: &mut Accumulator, b: &BatchResult, paths: std::ops::Range<usize>) {
     let n_ck = res.grid.n_checkpoints();
     let n_eps = res.record.eps.len();
     let mut hits = vec![None; n_eps];
-    for k in 0..b.n_paths as usize {
+    for k in paths {
         let st = &b.stats[k];
         for (e, h) in hits.iter_mut().enumerate() {
             *h = (st.hit_step[e] != NEVER).then_some(st.hit_step[e] as u64);

@@ -60,8 +60,13 @@ impl LogHistogram {
         if k >= self.counts.len() {
             self.overflow += 1;
         } else {
-            // log10 may round across an edge; the edges themselves decide.
-            let k = if x < self.edge(k) {
+            // log10 may round across an edge; the edges themselves decide. log10 and the
+            // edges are good to a few ulp, so a position more than 1e-9 of a bin from an
+            // edge (a factor 1 + 2e-11 and more) cannot be on the wrong side.
+            let frac = pos - pos.floor();
+            let k = if frac > 1e-9 && frac < 1.0 - 1e-9 {
+                k
+            } else if x < self.edge(k) {
                 k.saturating_sub(1)
             } else if k + 1 < self.counts.len() && x >= self.edge(k + 1) {
                 k + 1

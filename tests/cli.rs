@@ -100,14 +100,18 @@ fn out_dir_holds_summary_json_and_csvs_with_documented_columns() {
 #[test]
 fn same_seed_same_summary_on_any_thread_count_and_batch_size() {
     let mut seen = Vec::new();
-    for (threads, batch) in [("1", "3"), ("2", "4096"), ("2", "17")] {
+    // 3100 paths: a 4096-path batch is accumulated in 2 or 3 parallel chunks, a 17-path
+    // batch in one.
+    for (threads, batch) in [("1", "3"), ("2", "4096"), ("3", "4096"), ("2", "17")] {
         let dir = tmpdir(&format!("det-{threads}-{batch}"));
         let o = Command::new(env!("CARGO_BIN_EXE_ensemble"))
             .args([
                 "--paths",
-                "50",
+                "3100",
                 "--t-end",
                 "40",
+                "--dt",
+                "0.02",
                 "--init",
                 "gaussian:0.4",
                 "--backend",

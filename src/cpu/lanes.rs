@@ -300,10 +300,10 @@ impl<T: Real> LaneGroup<T> {
     fn record_hits(&mut self, sh: &LaneShape<T>, phi: &[T; LANES], step: u32) {
         for k in 0..sh.n_eps {
             let e = sh.eps[k];
+            // Branch-free selects, so that the lanes stay in one vector.
             for l in 0..LANES {
-                if self.hit_step[k][l] == NEVER && phi[l] < e && !self.failed[l] {
-                    self.hit_step[k][l] = step;
-                }
+                let first = (self.hit_step[k][l] == NEVER) & (phi[l] < e) & !self.failed[l];
+                self.hit_step[k][l] = if first { step } else { self.hit_step[k][l] };
             }
         }
     }
@@ -424,24 +424,21 @@ pub fn em_lanes<T: Real, const AVX2: bool>(
     for s in 0..params.step_count {
         let step = params.step_begin + s;
         let shortest = g.em_step::<AVX2>(sh, &mut inc, key, path0, step, sigma(step));
-        // A failed path stays where it failed.
+        // A failed path stays where it failed. Selects rather than branches, so that the
+        // lanes stay in one vector.
         for c in 0..sh.n_coords {
             for l in 0..LANES {
-                if !g.failed[l] {
-                    g.a[c][l] = g.a[c][l] + inc[c][l];
-                }
+                let moved = g.a[c][l] + inc[c][l];
+                g.a[c][l] = if g.failed[l] { g.a[c][l] } else { moved };
             }
         }
         let phi = g.lyapunov_phi(sh);
         for l in 0..LANES {
-            if !g.failed[l] {
-                if shortest[l] < g.min_edge[l] {
-                    g.min_edge[l] = shortest[l];
-                }
-                g.near_collision_steps[l] += (shortest[l] < sh.collision_threshold) as u32;
-                g.final_step[l] = step + 1;
-                g.failed[l] = !phi[l].is_finite();
-            }
+            let live = !g.failed[l];
+            g.min_edge[l] = if live & (shortest[l] < g.min_edge[l]) { shortest[l] } else { g.min_edge[l] };
+            g.near_collision_steps[l] += (live & (shortest[l] < sh.collision_threshold)) as u32;
+            g.final_step[l] = if live { step + 1 } else { g.final_step[l] };
+            g.failed[l] |= !phi[l].is_finite();
         }
         g.record_hits(sh, &phi, step + 1);
         if (step + 1).is_multiple_of(ce) {
