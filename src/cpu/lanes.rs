@@ -298,11 +298,12 @@ impl<T: Real> LaneGroup<T> {
 
     #[inline(always)]
     fn record_hits(&mut self, sh: &LaneShape<T>, phi: &[T; LANES], step: u32) {
+        let failed = self.failed;
         for k in 0..sh.n_eps {
             let e = sh.eps[k];
             // Branch-free selects, so that the lanes stay in one vector.
             for l in 0..LANES {
-                let first = (self.hit_step[k][l] == NEVER) & (phi[l] < e) & !self.failed[l];
+                let first = (self.hit_step[k][l] == NEVER) & (phi[l] < e) & !failed[l];
                 self.hit_step[k][l] = if first { step } else { self.hit_step[k][l] };
             }
         }
@@ -426,10 +427,11 @@ pub fn em_lanes<T: Real, const AVX2: bool>(
         let shortest = g.em_step::<AVX2>(sh, &mut inc, key, path0, step, sigma(step));
         // A failed path stays where it failed. Selects rather than branches, so that the
         // lanes stay in one vector.
-        for c in 0..sh.n_coords {
+        let failed = g.failed;
+        for (a, inc) in g.a.iter_mut().zip(&inc) {
             for l in 0..LANES {
-                let moved = g.a[c][l] + inc[c][l];
-                g.a[c][l] = if g.failed[l] { g.a[c][l] } else { moved };
+                let moved = a[l] + inc[l];
+                a[l] = if failed[l] { a[l] } else { moved };
             }
         }
         let phi = g.lyapunov_phi(sh);
