@@ -95,7 +95,9 @@ fn sincos_2pi(v: f32) -> vec2<f32> {
     c = c * z - 1.388731625493765e-3;
     c = c * z + 4.166664568298827e-2;
     c = c * z * z - 0.5 * z + 1.0;
-    // Rotate by q quarter turns without branches: q odd swaps sin and cos.
+    // Rotate by q quarter turns without branches: q odd swaps sin and cos. (src/rng.rs
+    // reads the same integer off the bits of its rounding sum; here round() and i32(),
+    // which no driver may fold away.)
     let qi = bitcast<u32>(i32(q));
     let swap = (qi & 1u) == 1u;
     let bs = select(s, c, swap);
