@@ -277,7 +277,7 @@ struct VerifyArgs {
 }
 
 /// Options that define the scenario; every one defaults to the paper's setting.
-#[derive(Args, Debug, Clone, Default)]
+#[derive(Args, Debug, Clone, Default, PartialEq)]
 struct ScenarioArgs {
     /// Number of sample paths [default: 1000]
     #[arg(long)]
@@ -990,7 +990,6 @@ fn slurm(args: &SlurmArgs) -> Result<()> {
     if args.shards == 0 {
         return Err(bad("--shards", "0".into(), "an integer ≥ 1"));
     }
-    std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
     let exe = std::env::current_exe().context("cannot locate the ensemble binary")?;
     let backend = format!("{:?}", args.backend).to_lowercase();
     let opts = SlurmOptions { partition: args.partition.clone(), gpus_per_task: args.gpus_per_task, time: args.time.clone(), backend };
@@ -1002,7 +1001,7 @@ fn slurm(args: &SlurmArgs) -> Result<()> {
         Some(SlurmJobArgs::Sweep { args: tokens }) => {
             // The scenario of a sweep comes from the sweep's options; run options given
             // before `sweep` would be silently unused.
-            if format!("{:?}", args.scenario) != format!("{:?}", ScenarioArgs::default()) {
+            if args.scenario != ScenarioArgs::default() {
                 return Err(bad(
                     "slurm sweep",
                     "run options (e.g. --paths, --graph) given before `sweep`".into(),

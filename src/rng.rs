@@ -151,8 +151,8 @@ pub fn sincos_2pi(v: f32) -> (f32, f32) {
     let w = v - round_ties_even_small(v);
     // round(4w) as a float, and as an integer read off the same sum's bits (its low
     // mantissa bits, two's complement around 1.5·2^23): no float-to-int conversion.
-    let q_magic = w * 4.0 + 12_582_912.0;
-    let q = q_magic - 12_582_912.0;
+    let q_magic = w * 4.0 + ROUND_MAGIC;
+    let q = q_magic - ROUND_MAGIC;
     let r = w - q * 0.25;
     let x = r * core::f32::consts::TAU;
     let z = x * x;
@@ -167,7 +167,7 @@ pub fn sincos_2pi(v: f32) -> (f32, f32) {
     // Rotate by q quarter turns, q in {−2, …, 2}, without branches (so that loops over
     // many normals vectorize): q odd swaps sin and cos; q = 0: (s, c), 1: (c, −s),
     // 2: (−s, −c), 3: (−c, s).
-    let qi = q_magic.to_bits().wrapping_sub(0x4b40_0000);
+    let qi = q_magic.to_bits().wrapping_sub(ROUND_MAGIC.to_bits());
     let swap = qi & 1 == 1;
     let (bs, bc) = if swap { (c, s) } else { (s, c) };
     let sin = f32::from_bits(bs.to_bits() ^ (((qi >> 1) & 1) << 31));
@@ -179,8 +179,11 @@ pub fn sincos_2pi(v: f32) -> (f32, f32) {
 /// subtracting 1.5·2^23: exact, and free of library calls.
 #[inline]
 pub fn round_ties_even_small(x: f32) -> f32 {
-    (x + 12_582_912.0) - 12_582_912.0
+    (x + ROUND_MAGIC) - ROUND_MAGIC
 }
+
+/// 1.5·2^23: adding it rounds an `f32` below 2^22 in magnitude to an integer.
+const ROUND_MAGIC: f32 = 12_582_912.0;
 
 /// Box–Muller: two words give two independent standard normals, both used.
 #[inline]

@@ -215,7 +215,9 @@ pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &Slurm
             return Err(Error::invalid("--time", format!("'{t}'"), "HH:MM:SS, e.g. 02:00:00"));
         }
     }
-    let dir = std::path::absolute(dir).map_err(|source| Error::Io { field: "--out".into(), path: dir.to_path_buf(), source })?;
+    let io = |source| Error::Io { field: "--out".into(), path: dir.to_path_buf(), source };
+    std::fs::create_dir_all(dir).map_err(io)?;
+    let dir = std::path::absolute(dir).map_err(io)?;
     let exe_w = sh_word(&exe.display().to_string());
     let dir_w = sh_word(&dir.display().to_string());
     let task = match job {

@@ -56,14 +56,15 @@ impl LogHistogram {
             return;
         }
         let pos = (x.log10() - self.lo_exp as f64) * self.per_decade as f64;
-        let k = pos.floor() as usize;
+        let floor = pos.floor();
+        let k = floor as usize;
         if k >= self.counts.len() {
             self.overflow += 1;
         } else {
             // log10 may round across an edge; the edges themselves decide. log10 and the
             // edges are good to a few ulp, so a position more than 1e-9 of a bin from an
             // edge (a factor 1 + 2e-11 and more) cannot be on the wrong side.
-            let frac = pos - pos.floor();
+            let frac = pos - floor;
             let k = if frac > 1e-9 && frac < 1.0 - 1e-9 {
                 k
             } else if x < self.edge(k) {
