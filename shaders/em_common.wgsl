@@ -2,7 +2,7 @@
 // the cooling schedule and the model's scalar equations. Mirrors src/cpu/em_common.rs.
 // Requires (from the generated header): N_EPS.
 
-// Twin: gpu::types::EmParams (src/gpu/types.rs).
+// Twin: kernel::types::EmParams (src/kernel/types.rs).
 struct Params {
     seed_lo: u32,
     seed_hi: u32,
@@ -23,7 +23,7 @@ struct Params {
     eps: array<vec4<f32>, 2>,
 }
 
-// Twin: gpu::types::PathStats (src/gpu/types.rs).
+// Twin: kernel::types::PathStats (src/kernel/types.rs).
 struct PathStats {
     min_edge: f32,
     failed: u32,
@@ -67,6 +67,12 @@ fn noise_amplitude_lambda(sigma_sqrt_dt: f32, len: f32) -> f32 {
         return 0.0;
     }
     return sigma_sqrt_dt / len;
+}
+
+// Eq. (SGS) for one edge: the coefficient of d in its Euler–Maruyama increment,
+// u dt + lambda sqrt(dt) xi (-coef d to agent i, +coef d to agent j).
+fn edge_coefficient(d: vec3<f32>, e: vec3<f32>, len2: f32, len: f32, dt: f32, sigma_sqrt_dt: f32, xi: f32) -> f32 {
+    return control_law_u(d, e, len2) * dt + noise_amplitude_lambda(sigma_sqrt_dt, len) * xi;
 }
 
 // Records the first step at which phi < eps for each threshold.

@@ -45,8 +45,7 @@ fn edge_update(a: ptr<function, array<f32, N_COORDS>>, inc: ptr<function, array<
     let d = load_agent(a, j) - load_agent(a, i);
     let len2 = dot(d, d);
     let len = sqrt(len2);
-    let u = control_law_u(d, e, len2);
-    let coef = u * params.dt + noise_amplitude_lambda(sigma_sqrt_dt, len) * xi;
+    let coef = edge_coefficient(d, e, len2, len, params.dt, sigma_sqrt_dt, xi);
     for (var k = 0u; k < DIM; k++) {
         (*inc)[i * DIM + k] -= coef * d[k];
         (*inc)[j * DIM + k] += coef * d[k];

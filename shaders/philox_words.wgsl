@@ -1,7 +1,7 @@
 // Test kernel: raw Philox4x32-10 words and the normals of given counters and keys, to
 // compare bit for bit with src/rng.rs (philox4x32_10 and normal4, its CPU counterparts).
 
-// Twin: gpu::types::PhiloxQuery (src/gpu/types.rs).
+// Twin: kernel::types::PhiloxQuery (src/kernel/types.rs).
 struct PhiloxQuery {
     ctr: vec4<u32>,
     key: vec2<u32>,

@@ -4,13 +4,16 @@
 //!
 //! * [`model`]: the paper's equations, graphs, formations and cooling schedules;
 //! * [`rng`]: the one Philox4x32-10 noise stream and its layout;
-//! * [`cpu`]: the reference integrators.
+//! * [`kernel`]: the backend-neutral kernel interface and the batch driver;
+//! * [`cpu`]: the `f64` reference and the CPU kernels; [`gpu`]: the WGSL kernels.
 
 pub mod cpu;
 pub mod ensemble;
 pub mod error;
 pub mod figures;
+#[cfg(feature = "gpu")]
 pub mod gpu;
+pub mod kernel;
 pub mod model;
 pub mod output;
 pub mod plot;

@@ -5,8 +5,7 @@
 
 use crate::cpu::reference::PathRecord;
 use crate::error::{Error, Result};
-use crate::gpu::engine::BatchResult;
-use crate::gpu::types::NEVER;
+use crate::kernel::{BatchResult, NEVER};
 use crate::runner::{Engine, RunOutput};
 use crate::scenario::{Resolved, Scenario};
 use crate::stats::Accumulator;
@@ -42,11 +41,12 @@ pub struct BackendInfo {
 impl BackendInfo {
     /// The description of an engine.
     pub fn of(engine: &Engine) -> Self {
-        let precision = match engine {
-            Engine::Cpu(crate::cpu::backend::Precision::F64) | Engine::Reference => "f64",
-            _ => "f32",
-        };
-        BackendInfo { kind: engine.kind().into(), description: engine.describe(), adapter: engine.adapter(), precision: precision.into() }
+        BackendInfo {
+            kind: engine.kind().into(),
+            description: engine.describe(),
+            adapter: engine.adapter(),
+            precision: engine.precision().name().into(),
+        }
     }
 }
 

@@ -2,15 +2,13 @@
 //! [`Accumulator`](crate::stats::Accumulator) (and, when asked, into `paths.csv`), shows
 //! progress, stops cleanly on request, and reports what it ran.
 
-use crate::cpu::backend::{self, Precision, CPU_BATCH_PATHS};
-use crate::cpu::reference::{simulate_sde_path, PathRecord};
+use crate::cpu::backend::{CpuKernel, Precision, ReferenceKernel};
 use crate::error::{Error, Result};
-use crate::gpu::engine::{self, BatchResult, GpuRunOptions};
-use crate::gpu::types::{PathStats, NEVER};
-use crate::gpu::{AdapterChoice, GpuContext};
+#[cfg(feature = "gpu")]
+use crate::gpu::{engine::GpuKernel, engine::GpuRunOptions, AdapterChoice, GpuContext};
+use crate::kernel::{drive, BatchResult, PathKernel, NEVER};
 use crate::scenario::Resolved;
 use crate::stats::{Accumulator, PathRow};
-use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
@@ -18,6 +16,7 @@ use std::time::Instant;
 /// Where the paths are computed.
 pub enum Engine {
     /// The WGSL kernels on a GPU adapter.
+    #[cfg(feature = "gpu")]
     Gpu(Box<GpuContext>),
     /// The CPU backend (lane kernel or large-kernel twin), in the given precision.
     Cpu(Precision),
@@ -40,36 +39,54 @@ pub enum BackendChoice {
     Reference,
 }
 
+/// What a build without the `gpu` feature says when a GPU is asked for.
+#[cfg(not(feature = "gpu"))]
+pub const NO_GPU_BUILD: &str = "this ensemble was built without the `gpu` feature (cargo build --no-default-features)";
+
 impl Engine {
     /// Resolves `--backend`, `--adapter` and `--precision`. `notice` receives the one-line
     /// message printed when `auto` falls back to the CPU.
     pub fn choose(backend: BackendChoice, adapter: Option<&str>, precision: Precision, notice: &mut dyn FnMut(String)) -> Result<Engine> {
-        let gpu = |allow_software: bool| {
-            GpuContext::new(&AdapterChoice { name: adapter.map(str::to_string), allow_software }).map(|c| Engine::Gpu(Box::new(c)))
-        };
         match backend {
             BackendChoice::Reference => Ok(Engine::Reference),
             BackendChoice::Cpu if adapter.is_none() => Ok(Engine::Cpu(precision)),
-            BackendChoice::Auto if adapter.is_none() => {
-                match gpu(false) {
-                    Ok(e) => Ok(e),
-                    Err(_) => {
-                        notice("note: no hardware GPU adapter found; running on the CPU (--backend gpu uses a software adapter such as lavapipe)".into());
-                        Ok(Engine::Cpu(precision))
-                    }
+            BackendChoice::Auto if adapter.is_none() => match Self::gpu(adapter, false) {
+                Ok(e) => Ok(e),
+                Err(_) => {
+                    notice("note: no hardware GPU adapter found; running on the CPU (--backend gpu uses a software adapter such as lavapipe)".into());
+                    Ok(Engine::Cpu(precision))
                 }
-            }
-            _ => gpu(true),
+            },
+            _ => Self::gpu(adapter, true),
         }
+    }
+
+    #[cfg(feature = "gpu")]
+    fn gpu(adapter: Option<&str>, allow_software: bool) -> Result<Engine> {
+        GpuContext::new(&AdapterChoice { name: adapter.map(str::to_string), allow_software }).map(|c| Engine::Gpu(Box::new(c)))
+    }
+
+    #[cfg(not(feature = "gpu"))]
+    fn gpu(adapter: Option<&str>, _allow_software: bool) -> Result<Engine> {
+        Err(Error::invalid(if adapter.is_some() { "--adapter" } else { "--backend" }, "a GPU was asked for", NO_GPU_BUILD.to_string() + "; use --backend cpu or reference"))
+    }
+
+    /// The backend's kernel for one run of `res`, ready for the batch driver.
+    pub fn kernel(&self, res: &Resolved) -> Result<Box<dyn PathKernel + '_>> {
+        Ok(match self {
+            #[cfg(feature = "gpu")]
+            Engine::Gpu(ctx) => Box::new(GpuKernel::new(ctx, res, &GpuRunOptions::default())?),
+            Engine::Cpu(p) => Box::new(CpuKernel::new(res, *p)?),
+            Engine::Reference => Box::new(ReferenceKernel),
+        })
     }
 
     /// A one-line description for reports.
     pub fn describe(&self) -> String {
         match self {
+            #[cfg(feature = "gpu")]
             Engine::Gpu(ctx) => format!("gpu: {}", ctx.describe()),
-            Engine::Cpu(p) => {
-                format!("cpu ({}, {} threads)", if *p == Precision::F64 { "f64" } else { "f32" }, rayon::current_num_threads())
-            }
+            Engine::Cpu(p) => format!("cpu ({}, {} threads)", p.name(), rayon::current_num_threads()),
             Engine::Reference => format!("cpu-reference (f64, {} threads)", rayon::current_num_threads()),
         }
     }
@@ -77,6 +94,7 @@ impl Engine {
     /// The short name of the backend: gpu, cpu or reference.
     pub fn kind(&self) -> &'static str {
         match self {
+            #[cfg(feature = "gpu")]
             Engine::Gpu(_) => "gpu",
             Engine::Cpu(_) => "cpu",
             Engine::Reference => "reference",
@@ -86,82 +104,21 @@ impl Engine {
     /// The adapter's name, for a GPU engine.
     pub fn adapter(&self) -> Option<String> {
         match self {
+            #[cfg(feature = "gpu")]
             Engine::Gpu(ctx) => Some(ctx.describe()),
             _ => None,
         }
     }
-}
 
-/// Reference records of consecutive paths from `offset` as a batch of the engines' shape
-/// (Φ checkpoints rounded to `f32`; hitting times turned back into steps).
-pub fn batch_from_records(res: &Resolved, offset: u32, records: &[PathRecord]) -> BatchResult {
-    let n_ck = res.grid.n_checkpoints();
-    let dt = res.grid.dt;
-    let mut out = BatchResult {
-        path_offset: offset,
-        n_paths: records.len() as u32,
-        final_state: Vec::with_capacity(records.len() * res.system.n_coords()),
-        stats: Vec::with_capacity(records.len()),
-        phi: Vec::with_capacity(records.len() * n_ck),
-        final_phi: Vec::with_capacity(records.len()),
-    };
-    for r in records {
-        out.final_state.extend(r.final_state.iter().map(|&v| v as f32));
-        let mut st = PathStats::fresh();
-        st.min_edge = r.min_edge_length as f32;
-        st.failed = r.failed as u32;
-        st.final_step = r.steps as u32;
-        for (k, h) in r.first_hit.iter().enumerate() {
-            st.hit_step[k] = h.map_or(NEVER, |t| (t / dt).round() as u32);
+    /// The arithmetic: `f32` or `f64`.
+    pub fn precision(&self) -> Precision {
+        match self {
+            Engine::Cpu(p) => *p,
+            Engine::Reference => Precision::F64,
+            #[cfg(feature = "gpu")]
+            Engine::Gpu(_) => Precision::F32,
         }
-        out.stats.push(st);
-        let mut phi = vec![0f32; n_ck];
-        for (k, &v) in r.phi.iter().enumerate().take(n_ck) {
-            phi[k] = v as f32;
-        }
-        out.phi.extend(phi);
-        out.final_phi.push(r.final_phi);
     }
-    out
-}
-
-/// The reference integrator's paths as batches of the engines' shape.
-pub fn run_reference_paths(
-    res: &Resolved,
-    first: u32,
-    count: u32,
-    batch: u32,
-    progress: &(dyn Fn(u64) -> bool + Sync),
-    on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
-) -> Result<()> {
-    let mut offset = first;
-    let end = first as u64 + count as u64;
-    let stopped = AtomicBool::new(false);
-    while (offset as u64) < end {
-        let n = (batch.max(1) as u64).min(end - offset as u64) as u32;
-        let records: Vec<_> = (offset..offset + n)
-            .into_par_iter()
-            .map(|p| {
-                if stopped.load(Ordering::Relaxed) {
-                    return None;
-                }
-                let a0 = res.init.sample(&res.system.targets, res.scenario.seed, p);
-                let r = simulate_sde_path(&res.system, &a0, res.scenario.seed, p, &res.grid, &res.record);
-                if !progress(res.grid.steps as u64) {
-                    stopped.store(true, Ordering::Relaxed);
-                }
-                Some(r)
-            })
-            .collect();
-        if stopped.load(Ordering::Relaxed) {
-            return Err(Error::Interrupted);
-        }
-        let records: Vec<PathRecord> = records.into_iter().flatten().collect();
-        let out = batch_from_records(res, offset, &records);
-        on_batch(out)?;
-        offset += n;
-    }
-    Ok(())
 }
 
 /// Options of [`run`].
@@ -286,15 +243,7 @@ pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn Fn
         paths_done += b.n_paths as u64;
         sink(&b)
     };
-    let result = match engine {
-        Engine::Gpu(ctx) => {
-            let mut gpu_progress = |n: u64| progress(n);
-            let gopts = GpuRunOptions { max_batch_paths: opts.batch, ..GpuRunOptions::default() };
-            engine::run_paths(ctx, res, first, count, &gopts, &mut gpu_progress, &mut on_batch).map(|_| ())
-        }
-        Engine::Cpu(p) => backend::run_paths(res, first, count, opts.batch.unwrap_or(CPU_BATCH_PATHS), *p, &progress, &mut on_batch),
-        Engine::Reference => run_reference_paths(res, first, count, opts.batch.unwrap_or(256), &progress, &mut on_batch),
-    };
+    let result = engine.kernel(res).and_then(|mut k| drive(res, k.as_mut(), first, count, opts.batch, &progress, &mut on_batch));
     if let (Some(b), true) = (&bar, own) {
         b.finish_and_clear();
     }

@@ -19,8 +19,9 @@
 //! than the collision threshold, and distribution otherwise.
 
 use crate::cpu::reference::{simulate_sde_path, PathRecord};
-use crate::gpu::engine::BatchResult;
-use crate::runner::{accumulate, batch_from_records};
+use crate::cpu::backend::batch_from_records;
+use crate::kernel::BatchResult;
+use crate::runner::accumulate;
 use crate::scenario::Resolved;
 use crate::stats::Accumulator;
 use rayon::prelude::*;
@@ -255,8 +256,9 @@ pub fn compare(res: &Resolved, batches: &[BatchResult], reference: &[PathRecord]
 
 /// Evaluates on the GPU the raw Philox words of the first paths, steps and edge blocks of
 /// the run and compares them with `src/rng.rs`: returns (words checked, words differing).
+#[cfg(feature = "gpu")]
 pub fn philox_check(ctx: &crate::gpu::GpuContext, res: &Resolved) -> crate::Result<(usize, usize)> {
-    use crate::gpu::types::PhiloxQuery;
+    use crate::kernel::PhiloxQuery;
     let key = crate::rng::seed_key(res.scenario.seed);
     let blocks = res.system.graph.n_edges().div_ceil(4) as u32;
     let paths = (res.scenario.paths as u32).min(64);

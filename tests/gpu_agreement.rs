@@ -3,15 +3,27 @@
 //! itself across batch splits. Needs an adapter (lavapipe in CI, where
 //! FORMATION_REQUIRE_GPU=1 makes a missing one a failure).
 
-use formation_ensemble::cpu::backend;
-use formation_ensemble::gpu::engine::{run_paths, BatchResult, GpuRunOptions, KernelKind};
+use formation_ensemble::cpu::backend::{CpuKernel, Precision, TwinKernel};
+use formation_ensemble::gpu::engine::{run_paths, GpuRunOptions};
 use formation_ensemble::gpu::{test_context, GpuContext};
+use formation_ensemble::kernel::{drive, BatchResult, KernelKind, PathKernel};
 use formation_ensemble::scenario::{Resolved, Scenario};
 use formation_ensemble::verify::{compare, philox_check, reference_records, CheckMode, VerifyOptions};
 
 fn gpu_batches(ctx: &GpuContext, res: &Resolved, opts: &GpuRunOptions) -> Vec<BatchResult> {
     let mut out = Vec::new();
-    run_paths(ctx, res, 0, res.scenario.paths as u32, opts, &mut |_| true, &mut |b| {
+    run_paths(ctx, res, 0, res.scenario.paths as u32, opts, &|_| true, &mut |b| {
+        out.push(b);
+        Ok(())
+    })
+    .unwrap();
+    out
+}
+
+/// A CPU kernel's batches of `batch` paths under the batch driver.
+fn cpu_batches(kernel: &mut dyn PathKernel, res: &Resolved, batch: u32) -> Vec<BatchResult> {
+    let mut out = Vec::new();
+    drive(res, kernel, 0, res.scenario.paths as u32, Some(batch), &|_| true, &mut |b| {
         out.push(b);
         Ok(())
     })
@@ -84,13 +96,7 @@ fn the_cpu_twins_mirror_the_gpu_kernels() {
     let Some(ctx) = test_context() else { return };
     let res = near_target("circle", 5, None, "paper");
     let gpu = concat(&gpu_batches(&ctx, &res, &GpuRunOptions::default()));
-    let mut twin = Vec::new();
-    backend::run_twin_paths(&res, 0, 128, 50, &|_| true, &mut |b| {
-        twin.push(b);
-        Ok(())
-    })
-    .unwrap();
-    let cpu = concat(&twin);
+    let cpu = concat(&cpu_batches(&mut TwinKernel, &res, 50));
     // Same f32 operations in the same order: differences only where a driver fused a
     // multiply-add or rounded exp/sqrt differently, then grown along the path as much
     // as f32-vs-f64 rounding grows (measured on lavapipe: median 4e-6, worst 7e-5).
@@ -98,13 +104,7 @@ fn the_cpu_twins_mirror_the_gpu_kernels() {
     println!("CPU twin vs GPU: worst {worst:e}, median {median:e}");
     assert!(worst < 1e-4 && median < 1e-5, "Φ of the CPU twin and the GPU differ by {worst:e} (median {median:e})");
     // The fast lane kernel is the twin's computation, lane for lane: bit-identical.
-    let mut lanes = Vec::new();
-    backend::run_paths(&res, 0, 128, 50, backend::Precision::F32, &|_| true, &mut |b| {
-        lanes.push(b);
-        Ok(())
-    })
-    .unwrap();
-    let lanes = concat(&lanes);
+    let lanes = concat(&cpu_batches(&mut CpuKernel::new(&res, Precision::F32).unwrap(), &res, 50));
     assert!(lanes == cpu, "the lane kernel and the em_small twin differ");
 }
 
@@ -184,7 +184,7 @@ fn batch_split_and_dispatch_length_change_nothing() {
     assert!(whole == split, "a different batch split changed the results");
     // Paths 100..200 run alone are the same paths.
     let mut part = Vec::new();
-    run_paths(&ctx, &res, 100, 100, &GpuRunOptions::default(), &mut |_| true, &mut |b| {
+    run_paths(&ctx, &res, 100, 100, &GpuRunOptions::default(), &|_| true, &mut |b| {
         part.push(b);
         Ok(())
     })

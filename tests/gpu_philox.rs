@@ -1,7 +1,8 @@
 //! The WGSL Philox (`shaders/philox.wgsl`) against the Rust one (`src/rng.rs`): raw words
 //! bit for bit, including the published known-answer vectors, and the normals.
 
-use formation_ensemble::gpu::{engine::philox_words, test_context, types::PhiloxQuery};
+use formation_ensemble::gpu::{engine::philox_words, test_context};
+use formation_ensemble::kernel::PhiloxQuery;
 use formation_ensemble::rng;
 
 #[test]

@@ -1,24 +1,30 @@
-//! The CPU backend: small formations on the lane kernel ([`super::lanes`], eight paths
-//! at a time, vectorized, `f32` or `f64`), large ones on the twin of the large kernel;
-//! in parallel over paths (rayon), producing what the GPU engine produces per batch.
-//! Each path is independent and its noise a pure function of (seed, path, step, edge),
-//! so the thread count and the batch size never change a number.
+//! The CPU backends as kernels of the batch driver: small formations on the lane kernel
+//! ([`super::lanes`], eight paths at a time, vectorized, `f32` or `f64`), large ones on
+//! the twin of the large kernel ([`CpuKernel`]); the one-path twins of the WGSL kernels
+//! ([`TwinKernel`]); and the `f64` reference integrator ([`ReferenceKernel`]). All run in
+//! parallel over paths (rayon). Each path is independent and its noise a pure function
+//! of (seed, path, step, edge), so the thread count and the batch size never change a
+//! number.
 
-use super::em_large::{em_large, LargeShape};
-use super::em_small::{em_small, SmallShape};
-use super::lanes::{em_lanes, LaneGroup, LaneShape, Real, LANES};
+use super::em_common::{sigma_schedule, Real};
+use super::em_large::em_large;
+use super::em_small::em_small;
+use super::lanes::{advance_group, Isa, LaneGroup, LaneShape, LANES, STEPS_PER_CHUNK};
+use super::reference::{simulate_sde_path, PathRecord};
 use crate::error::{Error, Result};
-use crate::gpu::engine::{base_params, BatchResult};
-use crate::gpu::shaders::is_small;
-use crate::gpu::types::{EmParams, PathStats};
+use crate::kernel::{
+    base_params, check_fits_f32, final_phi_of, is_small, BatchResult, EmParams, LargeShape, PathKernel, PathStats, Progress, SmallShape,
+    NEVER,
+};
 use crate::scenario::Resolved;
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Paths per batch of the CPU backend (default batch size).
 pub const CPU_BATCH_PATHS: u32 = 4096;
 
-/// Steps per progress report.
-const STEPS_PER_CHUNK: u32 = 2048;
+/// Paths per batch of the reference backend (default batch size).
+pub const REFERENCE_BATCH_PATHS: u32 = 256;
 
 /// Arithmetic of the CPU backend.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
@@ -31,25 +37,51 @@ pub enum Precision {
     F64,
 }
 
-/// Runs the paths `first .. first + count` on the CPU, in batches of `batch` paths;
-/// `progress` gets path-steps done (return false to stop), `on_batch` each finished batch
-/// in path order.
-pub fn run_paths(
-    res: &Resolved,
-    first: u32,
-    count: u32,
-    batch: u32,
-    precision: Precision,
-    progress: &(dyn Fn(u64) -> bool + Sync),
-    on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
-) -> Result<()> {
-    if is_small(&res.system) {
-        return match precision {
-            Precision::F32 => run_lanes::<f32>(res, first, count, batch, progress, on_batch),
-            Precision::F64 => run_lanes::<f64>(res, first, count, batch, progress, on_batch),
-        };
+impl Precision {
+    /// `f32` or `f64`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::F64 => "f64",
+        }
     }
-    run_twin_paths(res, first, count, batch, progress, on_batch)
+}
+
+/// The CPU backend: the lane kernel for small formations, the large kernel's twin
+/// otherwise (always `f32`, as the GPU).
+#[derive(Clone, Copy, Debug)]
+pub struct CpuKernel {
+    /// Arithmetic of the lane kernel.
+    pub precision: Precision,
+    /// Instruction set of the lane kernel (default: the best the CPU has).
+    pub isa: Isa,
+}
+
+impl CpuKernel {
+    /// The backend in `precision` on the best instruction set of this CPU; refuses a
+    /// scenario whose constants do not fit the `f32` kernels.
+    pub fn new(res: &Resolved, precision: Precision) -> Result<Self> {
+        if precision == Precision::F32 || !is_small(&res.system) {
+            check_fits_f32(res)?;
+        }
+        Ok(CpuKernel { precision, isa: Isa::detect() })
+    }
+}
+
+impl PathKernel for CpuKernel {
+    fn default_batch(&self, _res: &Resolved) -> u32 {
+        CPU_BATCH_PATHS
+    }
+
+    fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+        if !is_small(&res.system) {
+            return run_twins(res, offset, init, progress);
+        }
+        match self.precision {
+            Precision::F32 => run_lanes::<f32>(self.isa, res, offset, init, progress),
+            Precision::F64 => run_lanes::<f64>(self.isa, res, offset, init, progress),
+        }
+    }
 }
 
 /// σ(t)·√dt at each step, in the backend's precision (f32 as the shader computes it).
@@ -60,183 +92,178 @@ fn sigma_fn<T: Real>(res: &Resolved) -> impl Fn(u32) -> T + Sync {
     move |step: u32| {
         if std::mem::size_of::<T>() == 4 {
             let t = step as f32 * params.dt;
-            T::from_f32(super::em_common::sigma_schedule(&params, t) * params.sqrt_dt)
+            T::from_f32(sigma_schedule(&params, t) * params.sqrt_dt)
         } else {
             T::from_f64(cooling.sigma(step as f64 * dt) * dt.sqrt())
         }
     }
 }
 
-/// Advances one lane group through every step, in chunks; false when stopped.
-#[inline(always)]
-fn advance_group<T: Real, const AVX2: bool>(
-    sh: &LaneShape<T>,
-    base: &EmParams,
-    sigma: &(dyn Fn(u32) -> T + Sync),
-    g: &mut LaneGroup<T>,
-    ph: &mut [Vec<f32>],
-    path0: u32,
-    progress: &(dyn Fn(u64) -> bool + Sync),
-) -> bool {
-    let total = base.total_steps;
-    let mut step = 0;
-    while step < total {
-        let c = STEPS_PER_CHUNK.min(total - step);
-        let params = EmParams { path_offset: path0, step_begin: step, step_count: c, ..*base };
-        em_lanes::<T, AVX2>(sh, &params, sigma, g, ph);
-        step += c;
-        if !progress(c as u64 * g.active as u64) {
-            return false;
-        }
-    }
-    true
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn advance_group_avx2<T: Real>(
-    sh: &LaneShape<T>,
-    base: &EmParams,
-    sigma: &(dyn Fn(u32) -> T + Sync),
-    g: &mut LaneGroup<T>,
-    ph: &mut [Vec<f32>],
-    path0: u32,
-    progress: &(dyn Fn(u64) -> bool + Sync),
-) -> bool {
-    advance_group::<T, true>(sh, base, sigma, g, ph, path0, progress)
-}
-
-fn run_lanes<T: Real>(
-    res: &Resolved,
-    first: u32,
-    count: u32,
-    batch: u32,
-    progress: &(dyn Fn(u64) -> bool + Sync),
-    on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
-) -> Result<()> {
+fn run_lanes<T: Real>(isa: Isa, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
     let sh = LaneShape::<T>::new(res);
     let base = base_params(res);
     let sigma = sigma_fn::<T>(res);
     let nc = res.system.n_coords();
     let n_ck = res.grid.n_checkpoints();
-    #[cfg(target_arch = "x86_64")]
-    let avx2 = is_x86_feature_detected!("avx2");
-    let mut offset = first;
-    let end = first as u64 + count as u64;
-    while (offset as u64) < end {
-        let n = (batch.max(1) as u64).min(end - offset as u64) as u32;
-        let groups: Vec<(u32, usize)> = (0..n).step_by(LANES).map(|g| (offset + g, (n - g).min(LANES as u32) as usize)).collect();
-        let stopped = std::sync::atomic::AtomicBool::new(false);
-        let done: Vec<(LaneGroup<T>, Vec<Vec<f32>>)> = groups
-            .par_iter()
-            .map(|&(path0, active)| {
-                let mut init = Vec::with_capacity(active * nc);
-                for p in path0..path0 + active as u32 {
-                    init.extend(res.init.sample(&res.system.targets, res.scenario.seed, p));
-                }
-                let mut g = LaneGroup::new(&sh, &init, active);
-                let mut ph = vec![vec![0f32; n_ck]; LANES];
-                if !stopped.load(std::sync::atomic::Ordering::Relaxed) {
-                    #[cfg(target_arch = "x86_64")]
-                    // SAFETY: AVX2 was detected on this CPU just above.
-                    let ok = if avx2 {
-                        unsafe { advance_group_avx2(&sh, &base, &sigma, &mut g, &mut ph, path0, progress) }
-                    } else {
-                        advance_group::<T, false>(&sh, &base, &sigma, &mut g, &mut ph, path0, progress)
-                    };
-                    #[cfg(not(target_arch = "x86_64"))]
-                    let ok = advance_group::<T, false>(&sh, &base, &sigma, &mut g, &mut ph, path0, progress);
-                    if !ok {
-                        stopped.store(true, std::sync::atomic::Ordering::Relaxed);
-                    }
-                }
-                (g, ph)
-            })
-            .collect();
-        if stopped.into_inner() {
-            return Err(Error::Interrupted);
-        }
-        let mut out = BatchResult {
-            path_offset: offset,
-            n_paths: n,
-            final_state: Vec::with_capacity(n as usize * nc),
-            stats: Vec::with_capacity(n as usize),
-            phi: Vec::with_capacity(n as usize * n_ck),
-            final_phi: Vec::with_capacity(n as usize),
-        };
-        for (g, ph) in done {
-            let phi = g.lyapunov_phi(&sh);
-            for l in 0..g.active {
-                out.final_state.extend((0..nc).map(|c| g.a[c][l].to_f64() as f32));
-                out.stats.push(g.stats(l));
-                out.phi.extend(&ph[l]);
-                out.final_phi.push(phi[l].to_f64());
+    let n = (init.len() / nc) as u32;
+    let stopped = AtomicBool::new(false);
+    let done: Vec<(LaneGroup<T>, Vec<Vec<f32>>)> = (0..n)
+        .step_by(LANES)
+        .collect::<Vec<_>>()
+        .into_par_iter()
+        .map(|g0| {
+            let active = (n - g0).min(LANES as u32) as usize;
+            let mut g = LaneGroup::new(&sh, &init[g0 as usize * nc..(g0 as usize + active) * nc], active);
+            let mut ph = vec![vec![0f32; n_ck]; LANES];
+            if !stopped.load(Ordering::Relaxed) && !advance_group(isa, &sh, &base, &sigma, &mut g, &mut ph, offset + g0, progress) {
+                stopped.store(true, Ordering::Relaxed);
             }
-        }
-        on_batch(out)?;
-        offset += n;
+            (g, ph)
+        })
+        .collect();
+    if stopped.into_inner() {
+        return Err(Error::Interrupted);
     }
-    Ok(())
+    let mut out = BatchResult {
+        path_offset: offset,
+        n_paths: n,
+        final_state: Vec::with_capacity(n as usize * nc),
+        stats: Vec::with_capacity(n as usize),
+        phi: Vec::with_capacity(n as usize * n_ck),
+        final_phi: Vec::with_capacity(n as usize),
+    };
+    for (g, ph) in done {
+        let phi = g.lyapunov_phi(&sh);
+        for l in 0..g.active {
+            out.final_state.extend((0..nc).map(|c| g.a[c][l].to_f64() as f32));
+            out.stats.push(g.stats(l));
+            out.phi.extend(&ph[l]);
+            out.final_phi.push(phi[l].to_f64());
+        }
+    }
+    Ok(out)
 }
 
-/// Runs paths on the one-path-at-a-time `f32` twins of the WGSL kernels (`em_small` for
-/// small formations, `em_large` otherwise), the structural mirror of the GPU engine.
-/// The fast path for large formations; for small ones a cross-check of the lane kernel.
-pub fn run_twin_paths(
-    res: &Resolved,
-    first: u32,
-    count: u32,
-    batch: u32,
-    progress: &(dyn Fn(u64) -> bool + Sync),
-    on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
-) -> Result<()> {
+/// The one-path-at-a-time `f32` twins of the WGSL kernels (`em_small` for small
+/// formations, `em_large` otherwise): the structural mirror of the GPU engine, and for
+/// small formations a cross-check of the lane kernel.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct TwinKernel;
+
+impl PathKernel for TwinKernel {
+    fn default_batch(&self, _res: &Resolved) -> u32 {
+        CPU_BATCH_PATHS
+    }
+
+    fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+        check_fits_f32(res)?;
+        run_twins(res, offset, init, progress)
+    }
+}
+
+fn run_twins(res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
     let n_eps = res.record.eps.len();
     let small = is_small(&res.system).then(|| SmallShape::new(&res.system, n_eps));
     let large = LargeShape::new(&res.system, n_eps);
     let nc = res.system.n_coords();
     let n_ck = res.grid.n_checkpoints();
+    let n = init.len() / nc;
     let base = base_params(res);
     let total = res.grid.steps;
-    let n_edges = res.system.graph.n_edges();
-    let dim = res.system.dim();
-    let mut offset = first;
-    let end = first as u64 + count as u64;
-    while (offset as u64) < end {
-        let n = (batch.max(1) as u64).min(end - offset as u64) as u32;
-        let mut state: Vec<f32> = Vec::with_capacity(n as usize * nc);
-        for p in offset..offset + n {
-            state.extend(res.init.sample(&res.system.targets, res.scenario.seed, p).iter().map(|&v| v as f32));
-        }
-        let mut stats = vec![PathStats::fresh(); n as usize];
-        let mut phi = vec![0f32; n as usize * n_ck];
-        let stopped = std::sync::atomic::AtomicBool::new(false);
-        // Each path runs in chunks of steps, exactly like the GPU's dispatches.
-        state.par_chunks_mut(nc).zip(stats.par_iter_mut()).zip(phi.par_chunks_mut(n_ck)).enumerate().for_each(|(k, ((a, st), ph))| {
-            let mut edge_inc = vec![0f32; n_edges * dim];
-            let mut step = 0;
-            while step < total {
-                if stopped.load(std::sync::atomic::Ordering::Relaxed) {
-                    return;
-                }
-                let c = STEPS_PER_CHUNK.min(total - step);
-                let params = EmParams { path_offset: offset + k as u32, n_paths: 1, step_begin: step, step_count: c, ..base };
-                match &small {
-                    Some(sh) => em_small(sh, &params, 0, a, st, ph),
-                    None => em_large(&large, &params, 0, a, st, ph, &mut edge_inc),
-                }
-                step += c;
-                if !progress(c as u64) {
-                    stopped.store(true, std::sync::atomic::Ordering::Relaxed);
-                }
+    let mut state: Vec<f32> = init.iter().map(|&v| v as f32).collect();
+    let mut stats = vec![PathStats::fresh(); n];
+    let mut phi = vec![0f32; n * n_ck];
+    let stopped = AtomicBool::new(false);
+    // Each path runs in chunks of steps, exactly like the GPU's dispatches.
+    state.par_chunks_mut(nc).zip(stats.par_iter_mut()).zip(phi.par_chunks_mut(n_ck)).enumerate().for_each(|(k, ((a, st), ph))| {
+        let mut edge_inc = vec![0f32; large.n_edges * large.dim];
+        let mut step = 0;
+        while step < total {
+            if stopped.load(Ordering::Relaxed) {
+                return;
             }
-        });
+            let c = STEPS_PER_CHUNK.min(total - step);
+            let params = EmParams { path_offset: offset + k as u32, n_paths: 1, step_begin: step, step_count: c, ..base };
+            match &small {
+                Some(sh) => em_small(sh, &params, 0, a, st, ph),
+                None => em_large(&large, &params, 0, a, st, ph, &mut edge_inc),
+            }
+            step += c;
+            if !progress(c as u64) {
+                stopped.store(true, Ordering::Relaxed);
+            }
+        }
+    });
+    if stopped.into_inner() {
+        return Err(Error::Interrupted);
+    }
+    let final_phi = final_phi_of(res, &state);
+    Ok(BatchResult { path_offset: offset, n_paths: n as u32, final_state: state, stats, phi, final_phi })
+}
+
+/// The `f64` reference integrator as a backend, one path per task.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ReferenceKernel;
+
+impl PathKernel for ReferenceKernel {
+    fn default_batch(&self, _res: &Resolved) -> u32 {
+        REFERENCE_BATCH_PATHS
+    }
+
+    fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+        let nc = res.system.n_coords();
+        let stopped = AtomicBool::new(false);
+        let records: Vec<Option<PathRecord>> = init
+            .par_chunks(nc)
+            .enumerate()
+            .map(|(k, a0)| {
+                if stopped.load(Ordering::Relaxed) {
+                    return None;
+                }
+                let r = simulate_sde_path(&res.system, a0, res.scenario.seed, offset + k as u32, &res.grid, &res.record);
+                if !progress(res.grid.steps as u64) {
+                    stopped.store(true, Ordering::Relaxed);
+                }
+                Some(r)
+            })
+            .collect();
         if stopped.into_inner() {
             return Err(Error::Interrupted);
         }
-        let final_phi =
-            state.chunks(nc).map(|a| a.iter().zip(&res.system.targets.b).map(|(&x, &y)| (x as f64 - y).powi(2)).sum()).collect();
-        on_batch(BatchResult { path_offset: offset, n_paths: n, final_state: state, stats, phi, final_phi })?;
-        offset += n;
+        let records: Vec<PathRecord> = records.into_iter().flatten().collect();
+        Ok(batch_from_records(res, offset, &records))
     }
-    Ok(())
+}
+
+/// Reference records of consecutive paths from `offset` as a batch of the engines' shape
+/// (Φ checkpoints rounded to `f32`; hitting times turned back into steps).
+pub fn batch_from_records(res: &Resolved, offset: u32, records: &[PathRecord]) -> BatchResult {
+    let n_ck = res.grid.n_checkpoints();
+    let dt = res.grid.dt;
+    let mut out = BatchResult {
+        path_offset: offset,
+        n_paths: records.len() as u32,
+        final_state: Vec::with_capacity(records.len() * res.system.n_coords()),
+        stats: Vec::with_capacity(records.len()),
+        phi: Vec::with_capacity(records.len() * n_ck),
+        final_phi: Vec::with_capacity(records.len()),
+    };
+    for r in records {
+        out.final_state.extend(r.final_state.iter().map(|&v| v as f32));
+        let mut st = PathStats::fresh();
+        st.min_edge = r.min_edge_length as f32;
+        st.failed = r.failed as u32;
+        st.final_step = r.steps as u32;
+        for (k, h) in r.first_hit.iter().enumerate() {
+            st.hit_step[k] = h.map_or(NEVER, |t| (t / dt).round() as u32);
+        }
+        out.stats.push(st);
+        let mut phi = vec![0f32; n_ck];
+        for (k, &v) in r.phi.iter().enumerate().take(n_ck) {
+            phi[k] = v as f32;
+        }
+        out.phi.extend(phi);
+        out.final_phi.push(r.final_phi);
+    }
+    out
 }

@@ -1,7 +1,65 @@
 //! CPU twin of `shaders/em_common.wgsl`: the cooling schedule, the scalar equations and
-//! the per-path bookkeeping shared by the Euler–Maruyama kernels, in `f32`.
+//! the per-path bookkeeping shared by the Euler–Maruyama kernels. The equations are
+//! generic over [`Real`] so that the lane kernel (`f32` or `f64`) calls the same
+//! formulas as the one-path twins; in `f32` they are the shader's operations in the
+//! shader's order.
 
-use crate::gpu::types::{EmParams, PathStats, NEVER};
+use crate::kernel::{EmParams, PathStats, NEVER};
+use std::ops::{Add, Div, Mul, Sub};
+
+/// The arithmetic the CPU kernels need, for `f32` and `f64`.
+pub trait Real:
+    Copy + Default + PartialOrd + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Div<Output = Self> + Send + Sync + 'static
+{
+    /// 0.
+    const ZERO: Self;
+    /// 1.
+    const ONE: Self;
+    /// The largest finite value.
+    const MAX: Self;
+    /// Conversion from the noise's `f32`.
+    fn from_f32(x: f32) -> Self;
+    /// Conversion from a parameter's `f64`.
+    fn from_f64(x: f64) -> Self;
+    /// Widening for reports.
+    fn to_f64(self) -> f64;
+    /// Square root.
+    fn sqrt(self) -> Self;
+    /// Finite (not NaN, not infinite).
+    fn is_finite(self) -> bool;
+}
+
+macro_rules! impl_real {
+    ($t:ty) => {
+        impl Real for $t {
+            const ZERO: Self = 0.0;
+            const ONE: Self = 1.0;
+            const MAX: Self = <$t>::MAX;
+            #[inline(always)]
+            fn from_f32(x: f32) -> Self {
+                x as $t
+            }
+            #[inline(always)]
+            fn from_f64(x: f64) -> Self {
+                x as $t
+            }
+            #[inline(always)]
+            fn to_f64(self) -> f64 {
+                self as f64
+            }
+            #[inline(always)]
+            fn sqrt(self) -> Self {
+                <$t>::sqrt(self)
+            }
+            #[inline(always)]
+            fn is_finite(self) -> bool {
+                <$t>::is_finite(self)
+            }
+        }
+    };
+}
+impl_real!(f32);
+impl_real!(f64);
 
 /// Not NaN and not infinite, by bits (as the shader tests it).
 #[inline]
@@ -27,22 +85,29 @@ pub fn sigma_schedule(params: &EmParams, t: f32) -> f32 {
 }
 
 /// Eq. (DEFIU): u = <e, d>/|d|² − 1, and 0 when d = 0 (`len2` = |d|²).
-#[inline]
-pub fn control_law_u(d: [f32; 3], e: [f32; 3], len2: f32) -> f32 {
-    if len2 == 0.0 {
-        return 0.0;
+#[inline(always)]
+pub fn control_law_u<T: Real>(d: [T; 3], e: [T; 3], len2: T) -> T {
+    if len2 == T::ZERO {
+        return T::ZERO;
     }
-    dot(e, d) / len2 - 1.0
+    dot(e, d) / len2 - T::ONE
 }
 
 /// Eq. (LAMBDA) times √dt: σ(t)√dt / |d|, and 0 when d = 0.
-#[inline]
-pub fn noise_amplitude_lambda(sigma_sqrt_dt: f32, len: f32) -> f32 {
-    if len == 0.0 {
-        0.0
+#[inline(always)]
+pub fn noise_amplitude_lambda<T: Real>(sigma_sqrt_dt: T, len: T) -> T {
+    if len == T::ZERO {
+        T::ZERO
     } else {
         sigma_sqrt_dt / len
     }
+}
+
+/// Eq. (SGS) for one edge: the coefficient of `d` in its Euler–Maruyama increment,
+/// `u dt + λ√dt ξ` (−coef·d to agent i, +coef·d to agent j).
+#[inline(always)]
+pub fn edge_coefficient<T: Real>(d: [T; 3], e: [T; 3], len2: T, len: T, dt: T, sigma_sqrt_dt: T, xi: T) -> T {
+    control_law_u(d, e, len2) * dt + noise_amplitude_lambda(sigma_sqrt_dt, len) * xi
 }
 
 /// Records the first step at which Φ < ε for each of the `n_eps` thresholds.
@@ -56,13 +121,13 @@ pub fn record_hits(params: &EmParams, n_eps: usize, phi: f32, step: u32, st: &mu
 }
 
 /// The dot product of two 3-vectors (unused components are 0).
-#[inline]
-pub fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
+#[inline(always)]
+pub fn dot<T: Real>(a: [T; 3], b: [T; 3]) -> T {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
 /// `a − b` componentwise.
-#[inline]
-pub fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+#[inline(always)]
+pub fn sub<T: Real>(a: [T; 3], b: [T; 3]) -> [T; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }

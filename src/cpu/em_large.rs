@@ -6,48 +6,10 @@
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
 use super::em_common::*;
-use crate::gpu::shaders::LARGE_WORKGROUP;
-use crate::gpu::types::{EmParams, PathStats};
-use crate::model::System;
+use crate::kernel::{EmParams, LargeShape, PathStats, LARGE_WORKGROUP};
 use crate::rng;
 
 const WORKGROUP: usize = LARGE_WORKGROUP as usize;
-
-/// The graph and target buffers of the large kernel, as the shader reads them.
-#[derive(Clone, Debug, PartialEq)]
-pub struct LargeShape {
-    /// Agents N.
-    pub n_agents: usize,
-    /// Dimension n.
-    pub dim: usize,
-    /// Edges |E|.
-    pub n_edges: usize,
-    /// `edge_i[E], edge_j[E], csr_offsets[N + 1], csr_edges[2E]`.
-    pub graph: Vec<u32>,
-    /// `b[N·n]` then `b_j − b_i [E·n]`.
-    pub targets: Vec<f32>,
-    /// Number of thresholds ε.
-    pub n_eps: usize,
-}
-
-impl LargeShape {
-    /// The buffers of a system, as the GPU engine uploads them.
-    pub fn new(sys: &System, n_eps: usize) -> Self {
-        let csr = sys.graph.csr();
-        let mut graph: Vec<u32> = sys.graph.edges().iter().map(|e| e.0).collect();
-        graph.extend(sys.graph.edges().iter().map(|e| e.1));
-        graph.extend(&csr.offsets);
-        graph.extend(&csr.edge_ids);
-        let mut targets: Vec<f32> = sys.targets.b.iter().map(|&v| v as f32).collect();
-        targets.extend(sys.target_edges.iter().map(|&v| v as f32));
-        LargeShape { n_agents: sys.n_agents(), dim: sys.dim(), n_edges: sys.graph.n_edges(), graph, targets, n_eps }
-    }
-
-    fn offsets(&self) -> [usize; 4] {
-        let e = self.n_edges;
-        [0, e, 2 * e, 2 * e + self.n_agents + 1]
-    }
-}
 
 fn load_agent(sh: &LargeShape, a: &[f32], i: u32) -> [f32; 3] {
     let mut v = [0f32; 3];
@@ -84,8 +46,7 @@ pub fn edge_phase(sh: &LargeShape, params: &EmParams, a: &[f32], edge_inc: &mut 
                 let len2 = dot(d, d);
                 let len = len2.sqrt();
                 shortest = shortest.min(len);
-                let u = control_law_u(d, target_edge(sh, e), len2);
-                let coef = u * params.dt + noise_amplitude_lambda(sigma_sqrt_dt, len) * zq;
+                let coef = edge_coefficient(d, target_edge(sh, e), len2, len, params.dt, sigma_sqrt_dt, zq);
                 for k in 0..sh.dim {
                     edge_inc[e * sh.dim + k] = coef * d[k];
                 }
@@ -212,28 +173,5 @@ pub fn em_large(
         }
         reduce_workgroup(&mut red_phi, &mut red_min);
         st.min_edge = st.min_edge.min(red_min[0]);
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::gpu::shaders::large_graph_offsets;
-    use crate::scenario::Scenario;
-
-    #[test]
-    fn offsets_agree_with_the_shader_header() {
-        let res = Scenario {
-            graph: "circle".parse().unwrap(),
-            agents: Some(40),
-            targets: "polygon:6".parse().unwrap(),
-            init: "gaussian:0.05".parse().unwrap(),
-            ..Scenario::default()
-        }
-        .resolve()
-        .unwrap();
-        let sh = LargeShape::new(&res.system, 3);
-        assert_eq!(sh.offsets(), large_graph_offsets(&res.system));
-        assert_eq!(sh.graph.len(), 2 * 40 + 41 + 80);
     }
 }

@@ -6,49 +6,8 @@
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
 use super::em_common::*;
-use crate::gpu::types::{EmParams, PathStats};
-use crate::model::System;
+use crate::kernel::{EmParams, PathStats, SmallShape};
 use crate::rng;
-
-/// The formation constants the shader bakes into its header.
-#[derive(Clone, Debug, PartialEq)]
-pub struct SmallShape {
-    /// Space dimension n.
-    pub dim: usize,
-    /// N·n.
-    pub n_coords: usize,
-    /// Edge endpoints (i, j).
-    pub edges: Vec<(u32, u32)>,
-    /// Targets b, flat.
-    pub target: Vec<f32>,
-    /// Target edge vectors b_j − b_i, padded to three components.
-    pub target_edge: Vec<[f32; 3]>,
-    /// Number of thresholds ε.
-    pub n_eps: usize,
-}
-
-impl SmallShape {
-    /// The constants of a system, rounded to `f32` as the shader header rounds them.
-    pub fn new(sys: &System, n_eps: usize) -> Self {
-        let dim = sys.dim();
-        SmallShape {
-            dim,
-            n_coords: sys.n_coords(),
-            edges: sys.graph.edges().to_vec(),
-            target: sys.targets.b.iter().map(|&v| v as f32).collect(),
-            target_edge: (0..sys.graph.n_edges())
-                .map(|e| {
-                    let mut t = [0f32; 3];
-                    for (k, tk) in t.iter_mut().enumerate().take(dim) {
-                        *tk = sys.target_edges[e * dim + k] as f32;
-                    }
-                    t
-                })
-                .collect(),
-            n_eps,
-        }
-    }
-}
 
 /// Agent `i` of a configuration as a 3-vector.
 #[inline]
@@ -98,8 +57,7 @@ pub fn edge_update(
     let d = sub(load_agent(sh, a, j), load_agent(sh, a, i));
     let len2 = dot(d, d);
     let len = len2.sqrt();
-    let u = control_law_u(d, e, len2);
-    let coef = u * params.dt + noise_amplitude_lambda(sigma_sqrt_dt, len) * xi;
+    let coef = edge_coefficient(d, e, len2, len, params.dt, sigma_sqrt_dt, xi);
     for k in 0..sh.dim {
         inc[i as usize * sh.dim + k] -= coef * d[k];
         inc[j as usize * sh.dim + k] += coef * d[k];

@@ -11,73 +11,14 @@
 // Indexed loops over lanes are what the vectorizer wants here.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
-use crate::gpu::types::{EmParams, PathStats, NEVER};
+use super::em_common::{edge_coefficient, Real};
+use crate::kernel::shape::target_edge_padded;
+use crate::kernel::{EmParams, PathStats, Progress, NEVER};
 use crate::rng::{PHILOX_M0, PHILOX_M1, PHILOX_W0, PHILOX_W1, STREAM_NOISE};
 use crate::scenario::Resolved;
-use std::ops::{Add, Div, Mul, Sub};
 
 /// Paths advanced together.
 pub const LANES: usize = 8;
-
-/// The arithmetic the lane kernel needs, for `f32` and `f64`.
-pub trait Real:
-    Copy + Default + PartialOrd + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Div<Output = Self> + Send + Sync + 'static
-{
-    /// 0.
-    const ZERO: Self;
-    /// The largest finite value.
-    const MAX: Self;
-    /// Conversion from the noise's `f32`.
-    fn from_f32(x: f32) -> Self;
-    /// Conversion from a parameter's `f64`.
-    fn from_f64(x: f64) -> Self;
-    /// Widening for reports.
-    fn to_f64(self) -> f64;
-    /// Square root.
-    fn sqrt(self) -> Self;
-    /// Finite (not NaN, not infinite).
-    fn is_finite(self) -> bool;
-}
-
-impl Real for f32 {
-    const ZERO: Self = 0.0;
-    const MAX: Self = f32::MAX;
-    fn from_f32(x: f32) -> Self {
-        x
-    }
-    fn from_f64(x: f64) -> Self {
-        x as f32
-    }
-    fn to_f64(self) -> f64 {
-        self as f64
-    }
-    fn sqrt(self) -> Self {
-        f32::sqrt(self)
-    }
-    fn is_finite(self) -> bool {
-        f32::is_finite(self)
-    }
-}
-
-impl Real for f64 {
-    const ZERO: Self = 0.0;
-    const MAX: Self = f64::MAX;
-    fn from_f32(x: f32) -> Self {
-        x as f64
-    }
-    fn from_f64(x: f64) -> Self {
-        x
-    }
-    fn to_f64(self) -> f64 {
-        self
-    }
-    fn sqrt(self) -> Self {
-        f64::sqrt(self)
-    }
-    fn is_finite(self) -> bool {
-        f64::is_finite(self)
-    }
-}
 
 type U = [u32; LANES];
 type F = [f32; LANES];
@@ -177,17 +118,18 @@ fn box_muller_lanes(w0: &U, w1: &U) -> (F, F) {
 
 /// `rng::normal4` for paths `path0 .. path0 + LANES`: `[q][lane]`. With `pairs = 1` only
 /// the first Box–Muller pair is computed (a block whose last two edges do not exist).
-/// `AVX2` selects the intrinsic Philox; it is true only where AVX2 was detected.
+/// `AVX2` selects the intrinsic Philox; private, and instantiated with `true` only from
+/// [`advance_group`] after `is_x86_feature_detected!("avx2")`.
 #[inline(always)]
-pub fn normal4_lanes<const AVX2: bool>(key: [u32; 2], path0: u32, step: u32, block: u32, pairs: usize) -> [F; 4] {
+fn normal4_lanes<const AVX2: bool>(key: [u32; 2], path0: u32, step: u32, block: u32, pairs: usize) -> [F; 4] {
     let mut c0 = [0u32; LANES];
     for (l, c) in c0.iter_mut().enumerate() {
         *c = path0.wrapping_add(l as u32);
     }
     #[cfg(target_arch = "x86_64")]
     let w = if AVX2 {
-        // SAFETY: AVX2 = true only in the instantiation that backend::advance_group_avx2
-        // reaches, which runs only after is_x86_feature_detected!("avx2").
+        // SAFETY: AVX2 = true only in the instantiation that advance_group_avx2 reaches,
+        // which advance_group calls only after is_x86_feature_detected!("avx2").
         unsafe { philox_lanes_avx2(c0, step, block, STREAM_NOISE, key) }
     } else {
         philox_lanes(c0, step, block, STREAM_NOISE, key)
@@ -226,15 +168,7 @@ impl<T: Real> LaneShape<T> {
             n_coords: sys.n_coords(),
             edges: sys.graph.edges().iter().map(|&(i, j)| (i as usize, j as usize)).collect(),
             target: sys.targets.b.iter().map(|&v| T::from_f64(v)).collect(),
-            target_edge: (0..sys.graph.n_edges())
-                .map(|e| {
-                    let mut t = [T::ZERO; 3];
-                    for k in 0..dim {
-                        t[k] = T::from_f64(sys.target_edges[e * dim + k]);
-                    }
-                    t
-                })
-                .collect(),
+            target_edge: (0..sys.graph.n_edges()).map(|e| target_edge_padded(sys, e, T::from_f64)).collect(),
             n_eps: res.record.eps.len(),
             eps: res.record.eps.iter().map(|&e| T::from_f64(e)).collect(),
             dt: T::from_f64(res.grid.dt),
@@ -369,13 +303,11 @@ impl<T: Real> LaneGroup<T> {
             let te = sh.target_edge[e];
             let mut d = [[T::ZERO; LANES]; 3];
             let mut len2 = [T::ZERO; LANES];
-            let mut dot = [T::ZERO; LANES];
             for k in 0..sh.dim {
                 for l in 0..LANES {
                     let dk = self.a[j * sh.dim + k][l] - self.a[i * sh.dim + k][l];
                     d[k][l] = dk;
                     len2[l] = len2[l] + dk * dk;
-                    dot[l] = dot[l] + te[k] * dk;
                 }
             }
             let mut coef = [T::ZERO; LANES];
@@ -384,10 +316,8 @@ impl<T: Real> LaneGroup<T> {
                 if len < shortest[l] {
                     shortest[l] = len;
                 }
-                // Eq. (DEFIU) and eq. (LAMBDA): both 0 on a collapsed edge.
-                let (u, lam) =
-                    if len2[l] == T::ZERO { (T::ZERO, T::ZERO) } else { (dot[l] / len2[l] - T::from_f32(1.0), sigma_sqrt_dt / len) };
-                coef[l] = u * sh.dt + lam * T::from_f32(xi[l]);
+                // The twin's eq. (DEFIU) and (LAMBDA), lane by lane.
+                coef[l] = edge_coefficient([d[0][l], d[1][l], d[2][l]], te, len2[l], len, sh.dt, sigma_sqrt_dt, T::from_f32(xi[l]));
             }
             for k in 0..sh.dim {
                 for l in 0..LANES {
@@ -402,9 +332,10 @@ impl<T: Real> LaneGroup<T> {
 }
 
 /// Advances a lane group by `params.step_count` steps from `params.step_begin`, recording
-/// Φ checkpoints into `phi_ck[lane][k]`: the small kernel's main loop.
+/// Φ checkpoints into `phi_ck[lane][k]`: the small kernel's main loop. Private: `AVX2`
+/// is `true` only in the instantiation [`advance_group`] reaches after detecting AVX2.
 #[inline(always)]
-pub fn em_lanes<T: Real, const AVX2: bool>(
+fn em_lanes<T: Real, const AVX2: bool>(
     sh: &LaneShape<T>,
     params: &EmParams,
     sigma: &dyn Fn(u32) -> T,
@@ -460,6 +391,108 @@ pub fn em_lanes<T: Real, const AVX2: bool>(
             }
         }
     }
+}
+
+/// Instruction sets the lane kernel can run on; every one gives the same bits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    /// Portable Rust (whatever the compiler vectorizes for the build target).
+    Scalar,
+    /// AVX2 (x86-64), the Philox multiplies by `vpmuludq`.
+    Avx2,
+}
+
+impl Isa {
+    /// The best instruction set this CPU offers.
+    pub fn detect() -> Isa {
+        if Isa::Avx2.available() {
+            Isa::Avx2
+        } else {
+            Isa::Scalar
+        }
+    }
+
+    /// True when this CPU can run `self`.
+    pub fn available(self) -> bool {
+        match self {
+            Isa::Scalar => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => is_x86_feature_detected!("avx2"),
+            #[cfg(not(target_arch = "x86_64"))]
+            Isa::Avx2 => false,
+        }
+    }
+
+    /// Its name, for reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Scalar => "scalar",
+            Isa::Avx2 => "avx2",
+        }
+    }
+}
+
+/// Steps per progress report.
+pub const STEPS_PER_CHUNK: u32 = 2048;
+
+/// Advances a lane group through every step of the run, in chunks of
+/// [`STEPS_PER_CHUNK`], on `isa` where the CPU has it (else the scalar code, same bits);
+/// false when `progress` asked to stop.
+pub fn advance_group<T: Real>(
+    isa: Isa,
+    sh: &LaneShape<T>,
+    base: &EmParams,
+    sigma: &(dyn Fn(u32) -> T + Sync),
+    g: &mut LaneGroup<T>,
+    ph: &mut [Vec<f32>],
+    path0: u32,
+    progress: &Progress<'_>,
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx2 && is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 was detected on this CPU just above.
+        return unsafe { advance_group_avx2(sh, base, sigma, g, ph, path0, progress) };
+    }
+    let _ = isa;
+    advance_group_on::<T, false>(sh, base, sigma, g, ph, path0, progress)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn advance_group_avx2<T: Real>(
+    sh: &LaneShape<T>,
+    base: &EmParams,
+    sigma: &(dyn Fn(u32) -> T + Sync),
+    g: &mut LaneGroup<T>,
+    ph: &mut [Vec<f32>],
+    path0: u32,
+    progress: &Progress<'_>,
+) -> bool {
+    advance_group_on::<T, true>(sh, base, sigma, g, ph, path0, progress)
+}
+
+#[inline(always)]
+fn advance_group_on<T: Real, const AVX2: bool>(
+    sh: &LaneShape<T>,
+    base: &EmParams,
+    sigma: &(dyn Fn(u32) -> T + Sync),
+    g: &mut LaneGroup<T>,
+    ph: &mut [Vec<f32>],
+    path0: u32,
+    progress: &Progress<'_>,
+) -> bool {
+    let total = base.total_steps;
+    let mut step = 0;
+    while step < total {
+        let c = STEPS_PER_CHUNK.min(total - step);
+        let params = EmParams { path_offset: path0, step_begin: step, step_count: c, ..*base };
+        em_lanes::<T, AVX2>(sh, &params, sigma, g, ph);
+        step += c;
+        if !progress(c as u64 * g.active as u64) {
+            return false;
+        }
+    }
+    true
 }
 
 #[cfg(test)]

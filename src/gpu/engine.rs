@@ -1,26 +1,21 @@
 //! The GPU ensemble engine: the Euler–Maruyama kernels as structs that own their
-//! pipelines and encode their dispatches, and the driver that splits an ensemble into
-//! batches within the adapter's limits and each batch's steps into short dispatches.
+//! pipelines and encode their dispatches ([`EmKernel`]), and the backend the batch
+//! driver runs ([`GpuKernel`]): batches within the adapter's limits, each batch's steps
+//! split into short dispatches.
 //!
 //! Neither split changes a number: the noise is a pure function of (seed, path, step,
 //! edge) and the state is carried exactly in `f32` from one dispatch to the next.
 
 use super::context::GpuContext;
-use super::shaders::{self, SMALL_WORKGROUP};
-use super::types::{EmParams, PathStats};
+use super::shaders;
 use crate::error::{Error, Result};
+use crate::kernel::{
+    base_params, check_fits_f32, drive, final_phi_of, BatchResult, EmParams, KernelKind, LargeShape, PathKernel, PathStats, PhiloxQuery,
+    Progress, SmallShape, SMALL_WORKGROUP,
+};
 use crate::scenario::Resolved;
 use std::sync::Arc;
 use std::time::Instant;
-
-/// Which kernel runs a system.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum KernelKind {
-    /// `em_small.wgsl`: one invocation per path.
-    Small,
-    /// `em_large.wgsl`: one workgroup per path.
-    Large,
-}
 
 /// Options of a GPU run.
 #[derive(Clone, Debug, PartialEq)]
@@ -41,23 +36,6 @@ impl Default for GpuRunOptions {
     }
 }
 
-/// What one batch of paths left behind.
-#[derive(Clone, Debug, PartialEq)]
-pub struct BatchResult {
-    /// Global index of the first path.
-    pub path_offset: u32,
-    /// Paths in the batch.
-    pub n_paths: u32,
-    /// Final configurations, `n_paths × N·n`.
-    pub final_state: Vec<f32>,
-    /// Per-path statistics.
-    pub stats: Vec<PathStats>,
-    /// Φ at the checkpoints, `n_paths × n_checkpoints`.
-    pub phi: Vec<f32>,
-    /// Φ(T) per path, in `f64` (from the final state; exact for an `f64` engine).
-    pub final_phi: Vec<f64>,
-}
-
 /// An Euler–Maruyama kernel compiled for one system.
 pub struct EmKernel {
     /// Which kernel.
@@ -73,31 +51,17 @@ pub struct EmKernel {
 impl EmKernel {
     /// Compiles (or fetches from the cache) the kernel for `res`'s system.
     pub fn new(ctx: &GpuContext, res: &Resolved, kind: Option<KernelKind>) -> Result<Self> {
+        check_fits_f32(res)?;
         let sys = &res.system;
         let n_eps = res.record.eps.len();
-        let kind = kind.unwrap_or(if shaders::is_small(sys) { KernelKind::Small } else { KernelKind::Large });
+        let kind = KernelKind::check(kind.unwrap_or(KernelKind::for_system(sys)), sys)?;
         let (pipeline, large_inputs) = match kind {
-            KernelKind::Small => {
-                if !shaders::is_small(sys) {
-                    return Err(Error::invalid(
-                        "kernel",
-                        format!("{} agents, {} edges for the small kernel", sys.n_agents(), sys.graph.n_edges()),
-                        format!("at most {} agents and {} edges", shaders::SMALL_MAX_AGENTS, shaders::SMALL_MAX_EDGES),
-                    ));
-                }
-                (ctx.pipeline("em_small", &shaders::em_small_source(sys, n_eps), "em_small")?, None)
-            }
+            KernelKind::Small => (ctx.pipeline("em_small", &shaders::em_small_source(&SmallShape::new(sys, n_eps)), "em_small")?, None),
             KernelKind::Large => {
-                let csr = sys.graph.csr();
-                let mut graph: Vec<u32> = sys.graph.edges().iter().map(|e| e.0).collect();
-                graph.extend(sys.graph.edges().iter().map(|e| e.1));
-                graph.extend(&csr.offsets);
-                graph.extend(&csr.edge_ids);
-                let mut targets: Vec<f32> = sys.targets.b.iter().map(|&v| v as f32).collect();
-                targets.extend(sys.target_edges.iter().map(|&v| v as f32));
-                let g = ctx.storage_buffer("graph", &graph, false);
-                let t = ctx.storage_buffer("targets", &targets, false);
-                (ctx.pipeline("em_large", &shaders::em_large_source(sys, n_eps), "em_large")?, Some((g, t)))
+                let sh = LargeShape::new(sys, n_eps);
+                let g = ctx.storage_buffer("graph", &sh.graph, false);
+                let t = ctx.storage_buffer("targets", &sh.targets, false);
+                (ctx.pipeline("em_large", &shaders::em_large_source(&sh), "em_large")?, Some((g, t)))
             }
         };
         Ok(EmKernel { kind, pipeline, large_inputs, n_coords: sys.n_coords(), n_edges: sys.graph.n_edges(), dim: sys.dim() })
@@ -158,34 +122,6 @@ struct BatchBuffers {
     edge_inc: Option<wgpu::Buffer>,
 }
 
-/// The parameters of a run, before the per-dispatch fields are filled in.
-pub fn base_params(res: &Resolved) -> EmParams {
-    let s = &res.scenario;
-    let mut eps = [[0f32; 4]; 2];
-    for (k, &e) in res.record.eps.iter().enumerate() {
-        eps[k / 4][k % 4] = e as f32;
-    }
-    EmParams {
-        seed_lo: s.seed as u32,
-        seed_hi: (s.seed >> 32) as u32,
-        path_offset: 0,
-        n_paths: 0,
-        step_begin: 0,
-        step_count: 0,
-        total_steps: res.grid.steps,
-        checkpoint_every: res.grid.checkpoint_every,
-        n_checkpoints: res.grid.n_checkpoints() as u32,
-        schedule: res.system.cooling.code(),
-        dt: res.grid.dt as f32,
-        sqrt_dt: res.grid.dt.sqrt() as f32,
-        c1: res.system.cooling.c1 as f32,
-        c2: res.system.cooling.c2 as f32,
-        collision_threshold: res.record.collision_threshold as f32,
-        paths_per_row: 0,
-        eps,
-    }
-}
-
 /// The largest batch the adapter's limits, the memory budget and the options allow.
 pub fn batch_paths(ctx: &GpuContext, kernel: &EmKernel, res: &Resolved, opts: &GpuRunOptions) -> u32 {
     let n_ck = res.grid.n_checkpoints();
@@ -198,7 +134,7 @@ pub fn batch_paths(ctx: &GpuContext, kernel: &EmKernel, res: &Resolved, opts: &G
     ];
     let mut n = per_buffer.iter().map(|&b| max_binding / b.max(1)).min().unwrap_or(1);
     n = n.min(opts.memory_budget / kernel.bytes_per_path(n_ck).max(1));
-    n = n.min(res.scenario.paths).min(u32::MAX as u64);
+    n = n.min(u32::MAX as u64);
     if let Some(m) = opts.max_batch_paths {
         n = n.min(m as u64);
     }
@@ -220,35 +156,47 @@ pub struct GpuRunInfo {
     pub kernel: KernelKind,
 }
 
-/// Runs the paths `first .. first + count` of the scenario on the GPU. `progress` gets the
-/// path-steps done after every dispatch and may return false to stop; `on_batch` gets
-/// each finished batch in path order.
-pub fn run_paths(
-    ctx: &GpuContext,
-    res: &Resolved,
-    first: u32,
-    count: u32,
-    opts: &GpuRunOptions,
-    progress: &mut dyn FnMut(u64) -> bool,
-    on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
-) -> Result<GpuRunInfo> {
-    let kernel = EmKernel::new(ctx, res, opts.kernel)?;
-    let batch = batch_paths(ctx, &kernel, res, opts);
-    let base = base_params(res);
-    let n_ck = res.grid.n_checkpoints();
-    let total_steps = res.grid.steps;
-    let edges = res.system.graph.n_edges().max(1) as u64;
-    let mut info = GpuRunInfo { batches: 0, dispatches: 0, batch_paths: batch, longest_dispatch_s: 0.0, kernel: kernel.kind };
-    // Start small enough that even a slow adapter returns quickly, then adapt.
-    let mut steps_per_dispatch = ((1u64 << 22) / (batch as u64 * edges)).clamp(1, total_steps as u64) as u32;
-    let mut offset = first;
-    let end = first as u64 + count as u64;
-    while (offset as u64) < end {
-        let n = (batch as u64).min(end - offset as u64) as u32;
-        let mut a0 = Vec::with_capacity(n as usize * kernel.n_coords);
-        for p in offset..offset + n {
-            a0.extend(res.init.sample(&res.system.targets, res.scenario.seed, p).iter().map(|&v| v as f32));
-        }
+/// The GPU backend for one run: the compiled kernel and the dispatch length it has
+/// adapted to, kept across batches.
+pub struct GpuKernel<'a> {
+    ctx: &'a GpuContext,
+    kernel: EmKernel,
+    opts: GpuRunOptions,
+    steps_per_dispatch: Option<u32>,
+    /// Totals so far.
+    pub info: GpuRunInfo,
+}
+
+impl<'a> GpuKernel<'a> {
+    /// Compiles the kernel for `res` (cached pipelines make this cheap after the first).
+    pub fn new(ctx: &'a GpuContext, res: &Resolved, opts: &GpuRunOptions) -> Result<Self> {
+        let kernel = EmKernel::new(ctx, res, opts.kernel)?;
+        let batch = batch_paths(ctx, &kernel, res, opts);
+        let info = GpuRunInfo { batches: 0, dispatches: 0, batch_paths: batch, longest_dispatch_s: 0.0, kernel: kernel.kind };
+        Ok(GpuKernel { ctx, kernel, opts: opts.clone(), steps_per_dispatch: None, info })
+    }
+}
+
+impl PathKernel for GpuKernel<'_> {
+    fn default_batch(&self, _res: &Resolved) -> u32 {
+        self.info.batch_paths
+    }
+
+    fn max_batch(&self, res: &Resolved) -> u32 {
+        batch_paths(self.ctx, &self.kernel, res, &GpuRunOptions { max_batch_paths: None, ..self.opts.clone() })
+    }
+
+    fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+        let (ctx, kernel) = (self.ctx, &self.kernel);
+        let base = base_params(res);
+        let n_ck = res.grid.n_checkpoints();
+        let total_steps = res.grid.steps;
+        let n = (init.len() / kernel.n_coords) as u32;
+        let edges = res.system.graph.n_edges().max(1) as u64;
+        // Start small enough that even a slow adapter returns quickly, then adapt.
+        let mut steps_per_dispatch =
+            self.steps_per_dispatch.unwrap_or(((1u64 << 22) / (n as u64 * edges)).clamp(1, total_steps as u64) as u32).min(total_steps);
+        let a0: Vec<f32> = init.iter().map(|&v| v as f32).collect();
         let bufs = BatchBuffers {
             params: ctx.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("params"),
@@ -275,32 +223,46 @@ pub fn run_paths(
             ctx.queue.submit([enc.finish()]);
             ctx.wait()?;
             let secs = t0.elapsed().as_secs_f64();
-            info.dispatches += 1;
-            info.longest_dispatch_s = info.longest_dispatch_s.max(secs);
+            self.info.dispatches += 1;
+            self.info.longest_dispatch_s = self.info.longest_dispatch_s.max(secs);
             step += count;
             // Aim the next dispatch at the target length, growing at most fourfold.
-            let ideal = count as f64 * opts.target_dispatch_ms / (secs * 1e3).max(1e-3);
+            let ideal = count as f64 * self.opts.target_dispatch_ms / (secs * 1e3).max(1e-3);
             steps_per_dispatch = (ideal.min(count as f64 * 4.0).max(1.0) as u32).min(total_steps);
             if !progress(n as u64 * count as u64) {
                 return Err(Error::Interrupted);
             }
         }
+        self.steps_per_dispatch = Some(steps_per_dispatch);
         let final_state: Vec<f32> = ctx.read_buffer(&bufs.state, n as usize * kernel.n_coords)?;
-        let b = &res.system.targets.b;
-        let final_phi = final_state.chunks(kernel.n_coords).map(|a| a.iter().zip(b).map(|(&x, &y)| (x as f64 - y).powi(2)).sum()).collect();
-        let result = BatchResult {
+        let final_phi = final_phi_of(res, &final_state);
+        self.info.batches += 1;
+        Ok(BatchResult {
             path_offset: offset,
             n_paths: n,
             final_state,
             stats: ctx.read_buffer(&bufs.stats, n as usize)?,
             phi: ctx.read_buffer(&bufs.phi, n as usize * n_ck)?,
             final_phi,
-        };
-        info.batches += 1;
-        on_batch(result)?;
-        offset += n;
+        })
     }
-    Ok(info)
+}
+
+/// Runs the paths `first .. first + count` of the scenario on the GPU under the batch
+/// driver. `progress` gets the path-steps done after every dispatch and may return false
+/// to stop; `on_batch` gets each finished batch in path order.
+pub fn run_paths(
+    ctx: &GpuContext,
+    res: &Resolved,
+    first: u32,
+    count: u32,
+    opts: &GpuRunOptions,
+    progress: &Progress<'_>,
+    on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
+) -> Result<GpuRunInfo> {
+    let mut k = GpuKernel::new(ctx, res, opts)?;
+    drive(res, &mut k, first, count, None, progress, on_batch)?;
+    Ok(k.info)
 }
 
 /// What the Philox test kernel returns per query.
@@ -314,7 +276,7 @@ pub struct PhiloxOutputs {
 
 /// Evaluates Philox4x32-10 and the normals of each query on the GPU
 /// (`shaders/philox_words.wgsl`).
-pub fn philox_words(ctx: &GpuContext, queries: &[super::types::PhiloxQuery]) -> Result<PhiloxOutputs> {
+pub fn philox_words(ctx: &GpuContext, queries: &[PhiloxQuery]) -> Result<PhiloxOutputs> {
     let pipeline = ctx.pipeline("philox_words", &shaders::philox_words_source(), "philox_words")?;
     let n = queries.len();
     let q = ctx.storage_buffer("queries", queries, false);

@@ -4,7 +4,7 @@
 //! be validated by naga without an adapter.
 
 use crate::error::{Error, Result};
-use crate::model::System;
+use crate::kernel::{LargeShape, SmallShape, LARGE_WORKGROUP, SMALL_WORKGROUP};
 use std::fmt::Write;
 
 /// `shaders/philox.wgsl`: the noise stream (mirrors `src/rng.rs`).
@@ -17,15 +17,6 @@ pub const EM_SMALL_WGSL: &str = include_str!("../../shaders/em_small.wgsl");
 pub const EM_LARGE_WGSL: &str = include_str!("../../shaders/em_large.wgsl");
 /// `shaders/philox_words.wgsl`: raw Philox words for the bit-for-bit test.
 pub const PHILOX_WORDS_WGSL: &str = include_str!("../../shaders/philox_words.wgsl");
-
-/// Invocations per workgroup of the small kernel.
-pub const SMALL_WORKGROUP: u32 = 64;
-/// Invocations per workgroup of the large kernel (one workgroup per path).
-pub const LARGE_WORKGROUP: u32 = 256;
-/// Largest formation (agents) run by the small kernel.
-pub const SMALL_MAX_AGENTS: usize = 32;
-/// Largest edge count run by the small kernel.
-pub const SMALL_MAX_EDGES: usize = 64;
 
 /// An exact WGSL literal for an `f32`: hexadecimal, so no decimal rounding is involved.
 pub fn wgsl_f32(x: f32) -> String {
@@ -55,52 +46,41 @@ fn array_f32(name: &str, values: impl Iterator<Item = f32>, len: usize) -> Strin
     format!("const {name} = array<f32, {len}>({});\n", body.join(", "))
 }
 
-/// True when the small (one invocation per path) kernel runs this system.
-pub fn is_small(sys: &System) -> bool {
-    sys.n_agents() <= SMALL_MAX_AGENTS && sys.graph.n_edges() <= SMALL_MAX_EDGES
-}
-
-fn size_header(sys: &System, n_eps: usize, workgroup: u32) -> String {
+fn size_header(n_agents: usize, dim: usize, n_edges: usize, n_eps: usize, workgroup: u32) -> String {
     // N_BLOCKS: Philox blocks of four edges.
     let mut h = String::new();
-    let e = sys.graph.n_edges();
-    writeln!(h, "// Generated for graph {} (N = {}, n = {}).", sys.graph.name(), sys.n_agents(), sys.dim()).unwrap();
-    writeln!(h, "const N_AGENTS: u32 = {}u;", sys.n_agents()).unwrap();
-    writeln!(h, "const DIM: u32 = {}u;", sys.dim()).unwrap();
-    writeln!(h, "const N_COORDS: u32 = {}u;", sys.n_coords()).unwrap();
-    writeln!(h, "const N_EDGES: u32 = {e}u;").unwrap();
-    writeln!(h, "const N_BLOCKS: u32 = {}u;", e.div_ceil(4)).unwrap();
+    writeln!(h, "// Generated for N = {n_agents}, n = {dim}, |E| = {n_edges}.").unwrap();
+    writeln!(h, "const N_AGENTS: u32 = {n_agents}u;").unwrap();
+    writeln!(h, "const DIM: u32 = {dim}u;").unwrap();
+    writeln!(h, "const N_COORDS: u32 = {}u;", n_agents * dim).unwrap();
+    writeln!(h, "const N_EDGES: u32 = {n_edges}u;").unwrap();
+    writeln!(h, "const N_BLOCKS: u32 = {}u;", n_edges.div_ceil(4)).unwrap();
     writeln!(h, "const N_EPS: u32 = {n_eps}u;").unwrap();
     writeln!(h, "const WORKGROUP: u32 = {workgroup}u;").unwrap();
     h
 }
 
-/// The composed small kernel for a system: sizes, edges and targets baked in.
-pub fn em_small_source(sys: &System, n_eps: usize) -> String {
-    let e = sys.graph.n_edges();
-    let mut h = size_header(sys, n_eps, SMALL_WORKGROUP);
-    h += &array_u32("EDGE_I", sys.graph.edges().iter().map(|p| p.0), e);
-    h += &array_u32("EDGE_J", sys.graph.edges().iter().map(|p| p.1), e);
-    h += &array_f32("TARGET", sys.targets.b.iter().map(|&v| v as f32), sys.n_coords());
-    h += &em_edges_source(sys);
+/// The composed small kernel for a formation: sizes, edges and targets baked in.
+pub fn em_small_source(sh: &SmallShape) -> String {
+    let e = sh.edges.len();
+    let mut h = size_header(sh.n_coords / sh.dim, sh.dim, e, sh.n_eps, SMALL_WORKGROUP);
+    h += &array_u32("EDGE_I", sh.edges.iter().map(|p| p.0), e);
+    h += &array_u32("EDGE_J", sh.edges.iter().map(|p| p.1), e);
+    h += &array_f32("TARGET", sh.target.iter().copied(), sh.n_coords);
+    h += &em_edges_source(sh);
     [h.as_str(), PHILOX_WGSL, EM_COMMON_WGSL, EM_SMALL_WGSL].join("\n")
 }
 
 /// The small kernel's `em_edges()`: the loop over edges of `src/cpu/em_small.rs`,
 /// unrolled with the graph's indices and target edge vectors as constants.
-fn em_edges_source(sys: &System) -> String {
-    let dim = sys.dim();
+fn em_edges_source(sh: &SmallShape) -> String {
     let mut f = String::from(
         "fn em_edges(a: ptr<function, array<f32, N_COORDS>>, inc: ptr<function, array<f32, N_COORDS>>, \
          key: vec2<u32>, path: u32, step: u32, sigma_sqrt_dt: f32) -> f32 {\n    var shortest = 3.4e38;\n",
     );
-    for (e, &(i, j)) in sys.graph.edges().iter().enumerate() {
+    for (e, (&(i, j), t)) in sh.edges.iter().zip(&sh.target_edge).enumerate() {
         if e % 4 == 0 {
             writeln!(f, "    let z{} = normal4(key, path, step, {}u, STREAM_NOISE);", e / 4, e / 4).unwrap();
-        }
-        let mut t = [0f32; 3];
-        for (k, tk) in t.iter_mut().enumerate().take(dim) {
-            *tk = sys.target_edges[e * dim + k] as f32;
         }
         writeln!(
             f,
@@ -117,22 +97,17 @@ fn em_edges_source(sys: &System) -> String {
     f
 }
 
-/// Offsets of the large kernel's graph buffer: `edge_i`, `edge_j`, CSR offsets, CSR edges.
-pub fn large_graph_offsets(sys: &System) -> [usize; 4] {
-    let e = sys.graph.n_edges();
-    [0, e, 2 * e, 2 * e + sys.n_agents() + 1]
-}
-
-/// The composed large kernel for a system's sizes (the graph and targets live in buffers).
-pub fn em_large_source(sys: &System, n_eps: usize) -> String {
-    let mut h = size_header(sys, n_eps, LARGE_WORKGROUP);
-    let [ei, ej, co, ce] = large_graph_offsets(sys);
+/// The composed large kernel for a formation's sizes (the graph and targets live in
+/// buffers laid out as [`LargeShape`] says).
+pub fn em_large_source(sh: &LargeShape) -> String {
+    let mut h = size_header(sh.n_agents, sh.dim, sh.n_edges, sh.n_eps, LARGE_WORKGROUP);
+    let [ei, ej, co, ce] = sh.offsets();
     writeln!(h, "const EDGE_I_OFFSET: u32 = {ei}u;").unwrap();
     writeln!(h, "const EDGE_J_OFFSET: u32 = {ej}u;").unwrap();
     writeln!(h, "const CSR_OFFSETS_OFFSET: u32 = {co}u;").unwrap();
     writeln!(h, "const CSR_EDGES_OFFSET: u32 = {ce}u;").unwrap();
     writeln!(h, "const TARGET_OFFSET: u32 = 0u;").unwrap();
-    writeln!(h, "const TARGET_EDGE_OFFSET: u32 = {}u;", sys.n_coords()).unwrap();
+    writeln!(h, "const TARGET_EDGE_OFFSET: u32 = {}u;", sh.n_coords()).unwrap();
     [h.as_str(), PHILOX_WGSL, EM_COMMON_WGSL, EM_LARGE_WGSL].join("\n")
 }
 
@@ -161,7 +136,8 @@ pub fn struct_size(module: &naga::Module, name: &str) -> Option<u32> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::gpu::types::{EmParams, PathStats, PhiloxQuery};
+    use crate::kernel::{is_small, EmParams, PathStats, PhiloxQuery};
+    use crate::model::System;
     use crate::scenario::Scenario;
 
     fn systems() -> Vec<System> {
@@ -191,19 +167,19 @@ mod tests {
         validate(&philox_words_source()).unwrap();
         for sys in systems() {
             if is_small(&sys) {
-                validate(&em_small_source(&sys, 3)).unwrap();
+                validate(&em_small_source(&SmallShape::new(&sys, 3))).unwrap();
             }
-            validate(&em_large_source(&sys, 3)).unwrap();
+            validate(&em_large_source(&LargeShape::new(&sys, 3))).unwrap();
         }
     }
 
     #[test]
     fn pod_structs_match_their_wgsl_twins() {
         let sys = &systems()[0];
-        let (m, _) = validate(&em_small_source(sys, 3)).unwrap();
+        let (m, _) = validate(&em_small_source(&SmallShape::new(sys, 3))).unwrap();
         assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
         assert_eq!(struct_size(&m, "PathStats"), Some(std::mem::size_of::<PathStats>() as u32));
-        let (m, _) = validate(&em_large_source(sys, 3)).unwrap();
+        let (m, _) = validate(&em_large_source(&LargeShape::new(sys, 3))).unwrap();
         assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
         let (m, _) = validate(&philox_words_source()).unwrap();
         assert_eq!(struct_size(&m, "PhiloxQuery"), Some(std::mem::size_of::<PhiloxQuery>() as u32));

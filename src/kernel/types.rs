@@ -1,4 +1,4 @@
-//! `#[repr(C)]` Pod structs shared with the shaders. Each names its WGSL twin; a test
+//! `#[repr(C)]` Pod structs shared by the CPU twins and the shaders. Each names its WGSL twin; a test
 //! checks the sizes against naga's layout of the shader.
 
 use bytemuck::{Pod, Zeroable};
