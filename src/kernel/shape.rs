@@ -184,7 +184,9 @@ mod tests {
 
     #[test]
     fn targets_beyond_f32_are_refused_not_a_panic() {
-        let res = Scenario { targets: "polygon:1e39".parse().unwrap(), ..Scenario::default() }.resolve().unwrap();
+        let res = Scenario { targets: "polygon:1e39".parse().unwrap(), init: "gaussian:1".parse().unwrap(), ..Scenario::default() }
+            .resolve()
+            .unwrap();
         let e = check_fits_f32(&res).unwrap_err();
         assert!(e.is_bad_input() && e.to_string().contains("--targets"), "{e}");
         let ok = Scenario::default().resolve().unwrap();
