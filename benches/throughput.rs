@@ -2,8 +2,11 @@
 //! f64 CPU reference as the baseline run in the same process. Run:
 //! `cargo bench --bench throughput` (`-- --paths N --steps S --graph G` to change it).
 
+#[path = "../tests/common/mod.rs"]
+mod common;
+
 use formation_ensemble::cpu::backend::Precision;
-use formation_ensemble::gpu::test_context;
+use formation_ensemble::cpu::lanes::Isa;
 use formation_ensemble::runner::{run, Engine, RunOptions};
 use formation_ensemble::scenario::Scenario;
 
@@ -32,8 +35,9 @@ fn main() {
         ..Scenario { dt: 0.05, ..Scenario::default() }
     };
     println!(
-        "paper {graph}: {paths} paths × {steps} steps (dt = 0.05), {} threads; best of {reps} interleaved runs",
-        rayon::current_num_threads()
+        "paper {graph}: {paths} paths × {steps} steps (dt = 0.05), {} threads, lane kernel on {}; best of {reps} interleaved runs",
+        rayon::current_num_threads(),
+        Isa::detect().name()
     );
     let mut engines: Vec<(String, Engine, u64)> = vec![
         // The baseline: the f64 reference on a slice of the paths (it is slow).
@@ -41,7 +45,8 @@ fn main() {
         ("cpu (f32)".into(), Engine::Cpu(Precision::F32), paths),
         ("cpu (f64)".into(), Engine::Cpu(Precision::F64), paths),
     ];
-    match test_context() {
+    #[cfg(feature = "gpu")]
+    match common::test_context() {
         Some(ctx) => {
             let name = format!("gpu ({})", ctx.describe());
             let engine = Engine::Gpu(Box::new(ctx));

@@ -1,7 +1,8 @@
 //! The figures of a run directory (`ensemble plot DIR`, `--plot`) and the paper's two
 //! figures (`ensemble figure paper-star|paper-circle`), built from what a run writes.
 
-use crate::cpu::reference::{simulate_sde_path, RecordOptions};
+use crate::cpu::reference::simulate_sde_path;
+use crate::scenario::RecordOptions;
 use crate::error::{Error, Result};
 use crate::output::Summary;
 use crate::plot::{self, Bars, FigureOptions, FormationPicture, Line, PhiChart, ProbabilityChart};

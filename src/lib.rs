@@ -8,7 +8,6 @@
 //! * [`cpu`]: the `f64` reference and the CPU kernels; [`gpu`]: the WGSL kernels.
 
 pub mod cpu;
-pub mod ensemble;
 pub mod error;
 pub mod figures;
 #[cfg(feature = "gpu")]

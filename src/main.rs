@@ -4,7 +4,7 @@
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use formation_ensemble::cpu::backend::Precision;
-use formation_ensemble::ensemble::deterministic_baselines;
+use formation_ensemble::cpu::reference::DeterministicBaselines;
 use formation_ensemble::gpu::{AdapterChoice, GpuContext};
 use formation_ensemble::model::{GraphSpec, InitSpec, InitialCondition, Schedule, TargetSpec};
 use formation_ensemble::output::{self, Files, PathsCsv};
@@ -524,7 +524,7 @@ fn run(args: &RunArgs) -> Result<()> {
         anyhow::bail!("interrupted before any batch of paths finished: nothing was written");
     }
     let runs = match &res.init {
-        InitialCondition::Fixed(a0) => Some(deterministic_baselines(&res, a0)),
+        InitialCondition::Fixed(a0) => Some(DeterministicBaselines::run(&res, a0)),
         _ => None,
     };
     let baseline = runs.as_ref().map(|r| output::baseline(r));
@@ -553,7 +553,7 @@ fn run(args: &RunArgs) -> Result<()> {
         }
         output::write_atomic(&dir.join("timeseries.csv"), output::timeseries_csv(&res, &out.acc).as_bytes())?;
         output::write_atomic(&dir.join(figures::STATS_FILE), serde_json::to_string(&out.acc)?.as_bytes())?;
-        let rk4 = runs.as_ref().and_then(|r| r.iter().find(|(n, _)| *n == "rk4")).map(|(_, r)| r.final_state.as_slice());
+        let rk4 = runs.as_ref().map(|r| r.rk4.final_state.as_slice());
         if let Some(f) = figures::formation_picture(&res, &finals, rk4) {
             output::write_atomic(&dir.join(figures::FORMATION_FILE), serde_json::to_string(&f)?.as_bytes())?;
         }
@@ -577,7 +577,7 @@ fn run(args: &RunArgs) -> Result<()> {
 
 fn run_deterministic(res: &Resolved) -> Result<()> {
     let InitialCondition::Fixed(a0) = &res.init else { unreachable!("called for a fixed a(0) only") };
-    let b = output::baseline(&deterministic_baselines(res, a0));
+    let b = output::baseline(&DeterministicBaselines::run(res, a0));
     let s = &res.scenario;
     println!(
         "scenario: graph {} (N = {}), n = {}, targets {}, init {}, schedule none, T = {}",
@@ -705,8 +705,8 @@ fn figure(args: &FigureArgs) -> Result<()> {
         Ok(())
     })?;
     let InitialCondition::Fixed(a0) = &res.init else { unreachable!("the paper's presets share INIT1") };
-    let runs = deterministic_baselines(&res, a0);
-    let rk4 = &runs.iter().find(|(n, _)| *n == "rk4").expect("rk4 run").1;
+    let runs = DeterministicBaselines::run(&res, a0);
+    let rk4 = &runs.rk4;
     let summary = output::summarize(
         &res,
         output::BackendInfo::of(&engine),
@@ -970,7 +970,7 @@ fn merge(args: &MergeArgs) -> Result<()> {
     let (scenario, acc, backend, wall_s) = merge(&shards)?;
     let res = scenario.resolve()?;
     let runs = match &res.init {
-        InitialCondition::Fixed(a0) => Some(deterministic_baselines(&res, a0)),
+        InitialCondition::Fixed(a0) => Some(DeterministicBaselines::run(&res, a0)),
         _ => None,
     };
     let out = runner::RunOutput { paths_done: acc.paths, acc, partial: false, wall_s };

@@ -3,7 +3,7 @@
 //! file is written to a temporary name in the same directory and renamed into place, so
 //! an interrupted run never leaves a half-written file that looks whole.
 
-use crate::cpu::reference::PathRecord;
+use crate::cpu::reference::DeterministicBaselines;
 use crate::error::{Error, Result};
 use crate::kernel::{BatchResult, NEVER};
 use crate::runner::{Engine, RunOutput};
@@ -253,15 +253,7 @@ pub fn dt_check(dt: f64, at_dt: &Accumulator, at_half: &Accumulator) -> DtCheck 
         .map(|k| {
             let (_, p1, c1) = at_dt.convergence(k);
             let (_, p2, c2) = at_half.convergence(k);
-            let (n1, n2) = (at_dt.paths.max(1) as f64, at_half.paths.max(1) as f64);
-            let se = (p1 * (1.0 - p1) / n1 + p2 * (1.0 - p2) / n2).sqrt();
-            let z = if se > 0.0 {
-                (p2 - p1) / se
-            } else if p1 == p2 {
-                0.0
-            } else {
-                f64::INFINITY
-            };
+            let z = crate::stats::two_proportion_z(p1, at_dt.paths, p2, at_half.paths);
             DtCheckRow {
                 eps: at_dt.eps[k],
                 p_dt: p1,
@@ -269,7 +261,7 @@ pub fn dt_check(dt: f64, at_dt: &Accumulator, at_half: &Accumulator) -> DtCheck 
                 p_half: p2,
                 ci_half: [c2.0, c2.1],
                 z,
-                moved: z.abs() > crate::ensemble::Z95,
+                moved: z.abs() > crate::stats::Z95,
             }
         })
         .collect();
@@ -302,7 +294,8 @@ pub fn dt_check_text(c: &DtCheck) -> String {
 }
 
 /// The deterministic baseline from the three integrators' records.
-pub fn baseline(runs: &[(&'static str, PathRecord)]) -> Baseline {
+pub fn baseline(b: &DeterministicBaselines) -> Baseline {
+    let runs = b.named();
     let integrator_dependent = runs.iter().any(|(_, r)| r.near_collision_count > 0);
     Baseline {
         runs: runs

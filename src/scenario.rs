@@ -1,7 +1,6 @@
 //! A scenario: every option of a run, with documented defaults that reproduce the
 //! paper's setting, and its resolution into the model's objects.
 
-use crate::cpu::reference::{RecordOptions, TimeGrid};
 use crate::error::{Error, Result};
 use crate::model::{Cooling, GraphSpec, InitSpec, InitialCondition, Schedule, System, TargetSpec, Targets};
 
@@ -72,6 +71,61 @@ impl Default for Scenario {
             collision_threshold: 0.05,
             rtol: 1e-8,
         }
+    }
+}
+
+/// What to record along a path.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RecordOptions {
+    /// Thresholds ε for the first time Φ < ε (default: 0.1, 0.01, 0.001).
+    pub eps: Vec<f64>,
+    /// An edge shorter than this is a near-collision (default: 0.05).
+    pub collision_threshold: f64,
+    /// At most this many near-collision events are kept per path; the rest are counted
+    /// (default: 1000).
+    pub max_events: usize,
+    /// Keep the configuration at every checkpoint in [`PathRecord::states`] (default: false).
+    pub record_states: bool,
+}
+
+impl Default for RecordOptions {
+    fn default() -> Self {
+        RecordOptions { eps: vec![0.1, 0.01, 0.001], collision_threshold: 0.05, max_events: 1000, record_states: false }
+    }
+}
+
+/// The fixed time grid of a run: `steps` steps of length `dt`, Φ recorded every
+/// `checkpoint_every` steps (at steps 0, c, 2c, … ≤ steps).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TimeGrid {
+    /// Step length (default: 0.005).
+    pub dt: f64,
+    /// Number of steps (default: 1 000 000, i.e. t_end = 5000).
+    pub steps: u32,
+    /// Checkpoint spacing in steps (default: 10 000).
+    pub checkpoint_every: u32,
+}
+
+impl Default for TimeGrid {
+    fn default() -> Self {
+        TimeGrid { dt: 0.005, steps: 1_000_000, checkpoint_every: 10_000 }
+    }
+}
+
+impl TimeGrid {
+    /// The horizon T = steps·dt.
+    pub fn t_end(&self) -> f64 {
+        self.steps as f64 * self.dt
+    }
+
+    /// The number of checkpoints (steps 0, c, 2c, …).
+    pub fn n_checkpoints(&self) -> usize {
+        (self.steps / self.checkpoint_every) as usize + 1
+    }
+
+    /// The checkpoint times.
+    pub fn checkpoint_times(&self) -> Vec<f64> {
+        (0..self.n_checkpoints()).map(|k| (k as u64 * self.checkpoint_every as u64) as f64 * self.dt).collect()
     }
 }
 

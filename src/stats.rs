@@ -3,7 +3,6 @@
 //! accumulations merge into exactly what one accumulation of all paths gives, in any
 //! order (the bins depend only on the scenario, never on the data).
 
-use crate::ensemble::{wilson_interval, Z95};
 use serde::{Deserialize, Serialize};
 
 /// Log-spaced bins: `per_decade` bins per factor of 10 from `10^lo_exp` to `10^hi_exp`,
@@ -488,6 +487,96 @@ impl Accumulator {
     }
 }
 
+/// The Wilson score interval for `k` successes in `n` trials at normal quantile `z`
+/// (1.959964 for 95%). Returns `(low, high)`; `(0, 1)` when `n = 0`.
+pub fn wilson_interval(k: u64, n: u64, z: f64) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let n = n as f64;
+    let p = k as f64 / n;
+    let z2 = z * z;
+    let denom = 1.0 + z2 / n;
+    let centre = (p + z2 / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt() / denom;
+    // At k = 0 and k = n the bounds are exactly 0 and 1; keep rounding from moving them.
+    let lo = if k == 0 { 0.0 } else { (centre - half).max(0.0) };
+    let hi = if k as f64 == n { 1.0 } else { (centre + half).min(1.0) };
+    (lo, hi)
+}
+
+/// The 95% normal quantile.
+pub const Z95: f64 = 1.959_963_984_540_054;
+
+/// The `q`-quantile of sorted data (linear interpolation between order statistics).
+pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let pos = q.clamp(0.0, 1.0) * (sorted.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = pos.ceil() as usize;
+    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
+}
+
+/// The two-sample Kolmogorov–Smirnov statistic D and its asymptotic p-value (with
+/// Stephens' small-sample correction). NaNs are ignored.
+pub fn ks_two_sample(a: &[f64], b: &[f64]) -> (f64, f64) {
+    let mut x: Vec<f64> = a.iter().copied().filter(|v| !v.is_nan()).collect();
+    let mut y: Vec<f64> = b.iter().copied().filter(|v| !v.is_nan()).collect();
+    if x.is_empty() || y.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    x.sort_by(f64::total_cmp);
+    y.sort_by(f64::total_cmp);
+    let (n, m) = (x.len(), y.len());
+    let (mut i, mut j, mut d) = (0usize, 0usize, 0f64);
+    while i < n && j < m {
+        let v = x[i].min(y[j]);
+        while i < n && x[i] <= v {
+            i += 1;
+        }
+        while j < m && y[j] <= v {
+            j += 1;
+        }
+        d = d.max((i as f64 / n as f64 - j as f64 / m as f64).abs());
+    }
+    let en = ((n * m) as f64 / (n + m) as f64).sqrt();
+    let lambda = (en + 0.12 + 0.11 / en) * d;
+    (d, kolmogorov_q(lambda))
+}
+
+/// Q_KS(λ) = 2 Σ_{k≥1} (−1)^{k−1} exp(−2k²λ²), the Kolmogorov survival function.
+pub fn kolmogorov_q(lambda: f64) -> f64 {
+    if lambda < 1e-3 {
+        return 1.0;
+    }
+    let mut sum = 0.0;
+    for k in 1..=100 {
+        let term = (-2.0 * (k * k) as f64 * lambda * lambda).exp();
+        sum += if k % 2 == 1 { term } else { -term };
+        if term < 1e-16 {
+            break;
+        }
+    }
+    (2.0 * sum).clamp(0.0, 1.0)
+}
+
+/// The z statistic of the difference of two independent proportions `p2 − p1` (sample
+/// sizes `n1`, `n2`): 0 when both are equal and certain, ±∞ when they differ but neither
+/// varies.
+pub fn two_proportion_z(p1: f64, n1: u64, p2: f64, n2: u64) -> f64 {
+    let (n1, n2) = (n1.max(1) as f64, n2.max(1) as f64);
+    let se = (p1 * (1.0 - p1) / n1 + p2 * (1.0 - p2) / n2).sqrt();
+    if se > 0.0 {
+        (p2 - p1) / se
+    } else if p1 == p2 {
+        0.0
+    } else {
+        f64::INFINITY.copysign(p2 - p1)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -500,7 +589,7 @@ mod tests {
             h.add(x);
         }
         for q in [0.05, 0.25, 0.5, 0.75, 0.95] {
-            let exact = crate::ensemble::quantile_sorted(&xs, q);
+            let exact = quantile_sorted(&xs, q);
             let approx = h.quantile(q, xs[0], xs[xs.len() - 1]);
             assert!((approx / exact - 1.0).abs() < 0.012, "q {q}: {approx} vs {exact}");
         }
@@ -548,5 +637,44 @@ mod tests {
         let back: Accumulator = serde_json::from_str(&serde_json::to_string(&whole).unwrap()).unwrap();
         assert!(back == whole, "an accumulator changed in JSON");
         assert_eq!(whole.failed, 6);
+    }
+
+    #[test]
+    fn wilson_matches_known_values() {
+        // Reference values (Wilson 1927; e.g. Newcombe 1998, table I): 81/263 → 0.2553..0.3662.
+        let (lo, hi) = wilson_interval(81, 263, Z95);
+        assert!((lo - 0.2553).abs() < 5e-4 && (hi - 0.3662).abs() < 5e-4, "{lo} {hi}");
+        // 0 of 10 → 0 .. 0.2775; 10 of 10 → 0.7225 .. 1.
+        let (lo, hi) = wilson_interval(0, 10, Z95);
+        assert!(lo == 0.0 && (hi - 0.2775).abs() < 5e-4);
+        let (lo, hi) = wilson_interval(10, 10, Z95);
+        assert!((lo - 0.7225).abs() < 5e-4 && hi == 1.0);
+    }
+
+    #[test]
+    fn quantiles_interpolate() {
+        let v = [1.0, 2.0, 3.0, 4.0];
+        assert_eq!(quantile_sorted(&v, 0.0), 1.0);
+        assert_eq!(quantile_sorted(&v, 1.0), 4.0);
+        assert_eq!(quantile_sorted(&v, 0.5), 2.5);
+    }
+
+    #[test]
+    fn kolmogorov_survival_known_values() {
+        // Q_KS(1.36) ≈ 0.049 and Q_KS(1.63) ≈ 0.0098: the classical 5% and 1% points.
+        assert!((kolmogorov_q(1.358) - 0.05).abs() < 1e-3);
+        assert!((kolmogorov_q(1.628) - 0.01).abs() < 5e-4);
+        assert_eq!(kolmogorov_q(0.0), 1.0);
+    }
+
+    #[test]
+    fn ks_detects_a_shift_and_accepts_equal_samples() {
+        let a: Vec<f64> = (0..500).map(|k| k as f64 / 500.0).collect();
+        let b: Vec<f64> = (0..400).map(|k| (k as f64 + 0.5) / 400.0).collect();
+        let (d, p) = ks_two_sample(&a, &b);
+        assert!(d < 0.01 && p > 0.9, "{d} {p}");
+        let c: Vec<f64> = b.iter().map(|v| v + 0.2).collect();
+        let (d, p) = ks_two_sample(&a, &c);
+        assert!((d - 0.2).abs() < 0.01 && p < 1e-6, "{d} {p}");
     }
 }

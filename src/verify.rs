@@ -23,7 +23,7 @@ use crate::cpu::backend::batch_from_records;
 use crate::kernel::BatchResult;
 use crate::runner::accumulate;
 use crate::scenario::Resolved;
-use crate::stats::Accumulator;
+use crate::stats::{ks_two_sample, Accumulator};
 use rayon::prelude::*;
 
 /// Which check to apply.
@@ -100,49 +100,6 @@ impl VerifyReport {
     }
 }
 
-/// The two-sample Kolmogorov–Smirnov statistic D and its asymptotic p-value (with
-/// Stephens' small-sample correction). NaNs are ignored.
-pub fn ks_two_sample(a: &[f64], b: &[f64]) -> (f64, f64) {
-    let mut x: Vec<f64> = a.iter().copied().filter(|v| !v.is_nan()).collect();
-    let mut y: Vec<f64> = b.iter().copied().filter(|v| !v.is_nan()).collect();
-    if x.is_empty() || y.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    x.sort_by(f64::total_cmp);
-    y.sort_by(f64::total_cmp);
-    let (n, m) = (x.len(), y.len());
-    let (mut i, mut j, mut d) = (0usize, 0usize, 0f64);
-    while i < n && j < m {
-        let v = x[i].min(y[j]);
-        while i < n && x[i] <= v {
-            i += 1;
-        }
-        while j < m && y[j] <= v {
-            j += 1;
-        }
-        d = d.max((i as f64 / n as f64 - j as f64 / m as f64).abs());
-    }
-    let en = ((n * m) as f64 / (n + m) as f64).sqrt();
-    let lambda = (en + 0.12 + 0.11 / en) * d;
-    (d, kolmogorov_q(lambda))
-}
-
-/// Q_KS(λ) = 2 Σ_{k≥1} (−1)^{k−1} exp(−2k²λ²), the Kolmogorov survival function.
-pub fn kolmogorov_q(lambda: f64) -> f64 {
-    if lambda < 1e-3 {
-        return 1.0;
-    }
-    let mut sum = 0.0;
-    for k in 1..=100 {
-        let term = (-2.0 * (k * k) as f64 * lambda * lambda).exp();
-        sum += if k % 2 == 1 { term } else { -term };
-        if term < 1e-16 {
-            break;
-        }
-    }
-    (2.0 * sum).clamp(0.0, 1.0)
-}
-
 /// Runs the reference (`f64`) for paths `first .. first + count`.
 pub fn reference_records(res: &Resolved, first: u32, count: u32) -> Vec<PathRecord> {
     (first..first + count)
@@ -195,7 +152,7 @@ pub fn compare(res: &Resolved, batches: &[BatchResult], reference: &[PathRecord]
     for d in &mut devs {
         d.sort_by(f64::total_cmp);
         max_rel.push(d.last().copied().unwrap_or(0.0));
-        median_rel.push(crate::ensemble::quantile_sorted(d, 0.5));
+        median_rel.push(crate::stats::quantile_sorted(d, 0.5));
     }
     let fractions: Vec<FractionCheck> = (0..res.record.eps.len())
         .map(|k| {
@@ -283,26 +240,3 @@ pub fn philox_check(ctx: &crate::gpu::GpuContext, res: &Resolved) -> crate::Resu
     Ok((queries.len() * 4, bad))
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn kolmogorov_survival_known_values() {
-        // Q_KS(1.36) ≈ 0.049 and Q_KS(1.63) ≈ 0.0098: the classical 5% and 1% points.
-        assert!((kolmogorov_q(1.358) - 0.05).abs() < 1e-3);
-        assert!((kolmogorov_q(1.628) - 0.01).abs() < 5e-4);
-        assert_eq!(kolmogorov_q(0.0), 1.0);
-    }
-
-    #[test]
-    fn ks_detects_a_shift_and_accepts_equal_samples() {
-        let a: Vec<f64> = (0..500).map(|k| k as f64 / 500.0).collect();
-        let b: Vec<f64> = (0..400).map(|k| (k as f64 + 0.5) / 400.0).collect();
-        let (d, p) = ks_two_sample(&a, &b);
-        assert!(d < 0.01 && p > 0.9, "{d} {p}");
-        let c: Vec<f64> = b.iter().map(|v| v + 0.2).collect();
-        let (d, p) = ks_two_sample(&a, &c);
-        assert!((d - 0.2).abs() < 0.01 && p < 1e-6, "{d} {p}");
-    }
-}

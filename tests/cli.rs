@@ -1,21 +1,13 @@
 //! End-to-end tests of the `ensemble` command line.
 
-use std::process::{Command, Output};
+mod common;
+#[allow(unused_imports)]
+use common::*;
 
-fn ensemble(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ensemble")).args(args).output().expect("run ensemble")
-}
+use std::process::Command;
 
-fn text(o: &Output) -> (String, String) {
-    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
-}
 
-fn tmpdir(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("fe-cli-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+
 
 #[test]
 fn small_run_prints_a_summary() {
@@ -196,8 +188,7 @@ fn deterministic_run_reports_plateaus_and_near_collisions() {
 
 #[test]
 fn bad_input_names_the_field_and_exits_2() {
-    let dir = std::env::temp_dir().join(format!("fe-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = tmpdir("bad-input");
     let disconnected = dir.join("disc.edges");
     std::fs::write(&disconnected, "0 1\n2 3\n").unwrap();
     let out_of_range = dir.join("bad.edges");
@@ -261,8 +252,9 @@ fn help_lists_every_option_with_its_default() {
 }
 
 #[test]
+#[cfg(feature = "gpu")]
 fn verify_passes_away_from_collisions_and_fails_an_impossible_tolerance() {
-    if formation_ensemble::gpu::test_context().is_none() {
+    if test_context().is_none() {
         return;
     }
     let base = ["verify", "--paths", "64", "--graph", "circle", "--init", "gaussian:0.05", "--c1", "0.1", "--t-end", "50", "--dt", "0.05"];
@@ -280,8 +272,9 @@ fn verify_passes_away_from_collisions_and_fails_an_impossible_tolerance() {
 }
 
 #[test]
+#[cfg(feature = "gpu")]
 fn gpu_backend_runs_and_names_its_adapter() {
-    if formation_ensemble::gpu::test_context().is_none() {
+    if test_context().is_none() {
         return;
     }
     let o = ensemble(&["--paths", "100", "--t-end", "20", "--backend", "gpu"]);

@@ -3,9 +3,14 @@
 //! itself across batch splits. Needs an adapter (lavapipe in CI, where
 //! FORMATION_REQUIRE_GPU=1 makes a missing one a failure).
 
+#![cfg(feature = "gpu")]
+
+mod common;
+use common::test_context;
+
 use formation_ensemble::cpu::backend::{CpuKernel, Precision, TwinKernel};
 use formation_ensemble::gpu::engine::{run_paths, GpuRunOptions};
-use formation_ensemble::gpu::{test_context, GpuContext};
+use formation_ensemble::gpu::GpuContext;
 use formation_ensemble::kernel::{drive, BatchResult, KernelKind, PathKernel};
 use formation_ensemble::scenario::{Resolved, Scenario};
 use formation_ensemble::verify::{compare, philox_check, reference_records, CheckMode, VerifyOptions};

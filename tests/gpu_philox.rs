@@ -1,7 +1,12 @@
 //! The WGSL Philox (`shaders/philox.wgsl`) against the Rust one (`src/rng.rs`): raw words
 //! bit for bit, including the published known-answer vectors, and the normals.
 
-use formation_ensemble::gpu::{engine::philox_words, test_context};
+#![cfg(feature = "gpu")]
+
+mod common;
+use common::test_context;
+
+use formation_ensemble::gpu::engine::philox_words;
 use formation_ensemble::kernel::PhiloxQuery;
 use formation_ensemble::rng;
 

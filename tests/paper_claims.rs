@@ -6,6 +6,7 @@ use formation_ensemble::cpu::reference::*;
 use formation_ensemble::model::equations::*;
 use formation_ensemble::model::formation::centroid;
 use formation_ensemble::model::*;
+use formation_ensemble::scenario::{RecordOptions, TimeGrid};
 
 fn system(graph: Graph, targets: Targets, cooling: Cooling) -> System {
     System::new(graph, targets, cooling).unwrap()

@@ -2,20 +2,20 @@
 //! from the embedded font (no system font is ever looked up), and the CSV beside each
 //! equal to the run's own numbers.
 
-use std::path::{Path, PathBuf};
+mod common;
+#[allow(unused_imports)]
+use common::*;
+
+use std::path::Path;
 use std::process::{Command, Output};
 
 /// Runs `ensemble` with a fontconfig that knows no fonts at all, as on a bare machine: the
 /// text of the PNGs must come from the embedded font.
 fn ensemble(args: &[&str]) -> Output {
-    let conf = std::env::temp_dir().join(format!("fe-plots-{}-fonts.conf", std::process::id()));
+    let conf = tmpdir("fonts").join("fonts.conf");
     std::fs::write(&conf, "<?xml version=\"1.0\"?>\n<fontconfig></fontconfig>\n").unwrap();
-    Command::new(env!("CARGO_BIN_EXE_ensemble"))
-        .args(args)
-        .env("FONTCONFIG_FILE", &conf)
-        .env("XDG_DATA_HOME", "/nonexistent")
-        .output()
-        .expect("run ensemble")
+    let out = ensemble_with_env(args, &[("FONTCONFIG_FILE", conf.as_os_str()), ("XDG_DATA_HOME", "/nonexistent".as_ref())]);
+    out
 }
 
 #[test]
@@ -27,12 +27,6 @@ fn the_binary_does_not_use_fontconfig() {
     }
 }
 
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fe-plots-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 /// Decodes a PNG, checks its size, and returns the share of non-white pixels in its top
 /// 40 rows (where the title is drawn).

@@ -1,8 +1,11 @@
 //! The runner end to end: backends agree in distribution, a stopped run keeps what it
 //! finished and says so, huge requests are refused before anything is written.
 
+mod common;
+#[allow(unused_imports)]
+use common::*;
+
 use formation_ensemble::cpu::backend::Precision;
-use formation_ensemble::gpu::test_context;
 use formation_ensemble::runner::{run, Engine, RunOptions};
 use formation_ensemble::scenario::Scenario;
 use formation_ensemble::stats::Accumulator;
@@ -40,6 +43,7 @@ fn backends_agree_within_their_confidence_intervals() {
     assert!((0..3).any(|k| reference.convergence(k).1 > 0.05 && reference.convergence(k).1 < 0.95));
     assert!(agree(&f32_cpu, &reference), "cpu f32 vs reference");
     assert!(agree(&f64_cpu, &reference), "cpu f64 vs reference");
+    #[cfg(feature = "gpu")]
     if let Some(ctx) = test_context() {
         let gpu = accumulate(&Engine::Gpu(Box::new(ctx)), &s);
         assert!(agree(&gpu, &f32_cpu), "gpu vs cpu");
@@ -48,8 +52,7 @@ fn backends_agree_within_their_confidence_intervals() {
 
 #[test]
 fn interrupted_run_keeps_finished_batches_and_marks_them_partial() {
-    let dir = std::env::temp_dir().join(format!("fe-runner-int-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = tmp_absent("runner-int");
     let child = Command::new(env!("CARGO_BIN_EXE_ensemble"))
         .args([
             "--paths",
@@ -86,7 +89,7 @@ fn interrupted_run_keeps_finished_batches_and_marks_them_partial() {
 
 #[test]
 fn huge_save_paths_request_is_refused_before_running() {
-    let dir = std::env::temp_dir().join(format!("fe-runner-huge-{}", std::process::id()));
+    let dir = tmp_absent("runner-huge");
     let o = Command::new(env!("CARGO_BIN_EXE_ensemble"))
         .args(["--paths", "4294967295", "--save-paths", "--out", &dir.display().to_string(), "--quiet"])
         .output()

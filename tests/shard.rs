@@ -1,18 +1,14 @@
 //! Sharded ensembles: the merge of all shards writes exactly what one run of every path
 //! writes, and a wrong set of shards is refused by name.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
+#[allow(unused_imports)]
+use common::*;
 
-fn ensemble(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ensemble")).args(args).output().expect("run ensemble")
-}
+use std::path::Path;
+use std::process::Command;
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fe-shard-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
+
 
 const SCENARIO: [&str; 12] =
     ["--paths", "203", "--graph", "circle", "--init", "gaussian:0.8", "--dt", "0.05", "--t-end", "150", "--backend", "cpu"];
@@ -42,12 +38,12 @@ fn run_shards(base: &Path, m: u32) -> Vec<String> {
 
 #[test]
 fn merged_shards_equal_one_run_exactly() {
-    let whole = tmp("whole");
+    let whole = tmp_absent("whole");
     let mut args = SCENARIO.to_vec();
     let w = whole.display().to_string();
     args.extend(["--quiet", "--out", &w]);
     assert!(ensemble(&args).status.success());
-    let base = tmp("parts");
+    let base = tmp_absent("parts");
     let shards = run_shards(&base, 4);
     let merged = base.join("merged");
     let mut margs = vec!["merge", merged.to_str().unwrap()];
@@ -71,7 +67,7 @@ fn merged_shards_equal_one_run_exactly() {
 
 #[test]
 fn missing_repeated_or_foreign_shards_are_named() {
-    let base = tmp("bad");
+    let base = tmp_absent("bad");
     let shards = run_shards(&base, 3);
     let out = base.join("merged").display().to_string();
     let check = |extra: &[&str], needle: &str| {
@@ -95,7 +91,7 @@ fn missing_repeated_or_foreign_shards_are_named() {
 
 #[test]
 fn slurm_scripts_run_an_array_and_a_dependent_merge() {
-    let dir = tmp("slurm");
+    let dir = tmp_absent("slurm");
     let d = dir.display().to_string();
     let o = ensemble(&[
         "slurm",
@@ -152,7 +148,7 @@ fn run_scripts(dir: &Path, tasks: u32) {
 
 #[test]
 fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
-    let dir = tmp("slurm-run");
+    let dir = tmp_absent("slurm-run");
     let d = dir.display().to_string();
     let mut args = vec!["slurm", "--shards", "3", "--out", &d];
     args.extend(&SCENARIO[..SCENARIO.len() - 2]);
@@ -167,7 +163,7 @@ fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
     let before = std::fs::read(dir.join("merged/stats.json")).unwrap();
     run_scripts(&dir, 3);
     assert_eq!(before, std::fs::read(dir.join("merged/stats.json")).unwrap());
-    let whole = tmp("slurm-run-whole");
+    let whole = tmp_absent("slurm-run-whole");
     let mut args = SCENARIO.to_vec();
     let w = whole.display().to_string();
     args.extend(["--quiet", "--out", &w]);
@@ -185,7 +181,7 @@ fn sweep_rows(dir: &Path) -> Vec<String> {
 fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     let sweep =
         ["--graph", "star,circle", "--c2", "0.02,0.05", "--horizon-c2", "3", "--dt", "0.05", "--paths", "40", "--init", "gaussian:0.6"];
-    let dir = tmp("slurm-sweep");
+    let dir = tmp_absent("slurm-sweep");
     let d = dir.display().to_string();
     let mut args = vec!["slurm", "--shards", "3", "--backend", "cpu", "--out", &d, "sweep"];
     args.extend(sweep);
@@ -197,7 +193,7 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     // Rerunning a finished task runs no cell again.
     let o = Command::new("bash").arg(dir.join("shards.sbatch")).env("SLURM_ARRAY_TASK_ID", "1").output().unwrap();
     assert!(String::from_utf8_lossy(&o.stdout).contains("0 run now"), "{}", String::from_utf8_lossy(&o.stdout));
-    let whole = tmp("slurm-sweep-whole");
+    let whole = tmp_absent("slurm-sweep-whole");
     let w = whole.display().to_string();
     let mut args = vec!["sweep", "--backend", "cpu", "--quiet", "--out", &w];
     args.extend(sweep);
@@ -207,7 +203,7 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
 
     // What cannot work is refused before anything is written, naming the option.
     let bad = |extra: &[&str], needle: &str| {
-        let d = tmp("slurm-sweep-bad").display().to_string();
+        let d = tmp_absent("slurm-sweep-bad").display().to_string();
         let mut args = vec!["slurm", "--shards", "3", "--out", &d];
         args.extend(extra);
         let o = ensemble(&args);

@@ -1,18 +1,14 @@
 //! Sweeps: grid parsing, resumption that gives the same file as an uninterrupted sweep,
 //! the CSV's columns, and a case whose answer is certain.
 
-use std::path::PathBuf;
-use std::process::{Command, Output};
+mod common;
+#[allow(unused_imports)]
+use common::*;
 
-fn ensemble(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ensemble")).args(args).output().expect("run ensemble")
-}
+use std::path::Path;
 
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fe-sweep-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
+
+
 
 /// sweep.csv without its wall-time column.
 fn rows_without_wall(dir: &std::path::Path) -> Vec<String> {
@@ -39,8 +35,8 @@ const GRID: [&str; 14] = [
 
 #[test]
 fn resumed_sweep_equals_an_uninterrupted_one() {
-    let (a, b) = (tmpdir("a"), tmpdir("b"));
-    let run = |dir: &PathBuf, extra: &[&str]| {
+    let (a, b) = (tmp_absent("a"), tmp_absent("b"));
+    let run = |dir: &Path, extra: &[&str]| {
         let mut args: Vec<&str> = GRID.to_vec();
         let d = dir.display().to_string();
         args.extend(["--backend", "cpu", "--out", &d]);
@@ -74,7 +70,7 @@ fn resumed_sweep_equals_an_uninterrupted_one() {
 
 #[test]
 fn the_deterministic_schedule_never_converges_from_init1_on_the_star() {
-    let dir = tmpdir("none");
+    let dir = tmp_absent("none");
     let d = dir.display().to_string();
     let o = ensemble(&[
         "sweep",
@@ -127,7 +123,7 @@ fn bad_grids_are_refused_before_anything_runs() {
         ("--dt", "0..1:lin:3", "--dt"),
         ("--agents", "2.5", "--agents"),
     ] {
-        let dir = tmpdir("bad");
+        let dir = tmp_absent("bad");
         let d = dir.display().to_string();
         let o = ensemble(&["sweep", "--preset", "paper-star", flag, value, "--paths", "8", "--quiet", "--backend", "cpu", "--out", &d]);
         let err = String::from_utf8_lossy(&o.stderr);
@@ -139,7 +135,7 @@ fn bad_grids_are_refused_before_anything_runs() {
 
 #[test]
 fn two_numeric_parameters_give_a_heatmap() {
-    let dir = tmpdir("heat");
+    let dir = tmp_absent("heat");
     let d = dir.display().to_string();
     let o = ensemble(&[
         "sweep",
@@ -171,8 +167,8 @@ fn two_numeric_parameters_give_a_heatmap() {
 
 #[test]
 fn sweep_shards_merge_into_the_whole_sweep() {
-    let whole = tmpdir("sw-whole");
-    let run = |dir: &PathBuf, extra: &[&str]| {
+    let whole = tmp_absent("sw-whole");
+    let run = |dir: &Path, extra: &[&str]| {
         let mut args: Vec<&str> = GRID.to_vec();
         let d = dir.display().to_string();
         args.extend(["--backend", "cpu", "--out", &d]);
@@ -181,11 +177,11 @@ fn sweep_shards_merge_into_the_whole_sweep() {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     };
     run(&whole, &[]);
-    let parts: Vec<PathBuf> = (0..3).map(|k| tmpdir(&format!("sw-part{k}"))).collect();
+    let parts: Vec<TestDir> = (0..3).map(|k| tmp_absent(&format!("sw-part{k}"))).collect();
     for (k, p) in parts.iter().enumerate() {
         run(p, &["--shard", &format!("{k}/3")]);
     }
-    let merged = tmpdir("sw-merged");
+    let merged = tmp_absent("sw-merged");
     let mut args = vec!["merge".to_string(), merged.display().to_string()];
     args.extend(parts.iter().map(|p| p.display().to_string()));
     let args: Vec<&str> = args.iter().map(String::as_str).collect();

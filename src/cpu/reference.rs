@@ -18,61 +18,7 @@
 use crate::model::equations::{edge_lengths, lyapunov_phi, model_drift, sgs_euler_maruyama_step};
 use crate::model::System;
 use crate::rng;
-
-/// What to record along a path.
-#[derive(Clone, Debug, PartialEq)]
-pub struct RecordOptions {
-    /// Thresholds ε for the first time Φ < ε (default: 0.1, 0.01, 0.001).
-    pub eps: Vec<f64>,
-    /// An edge shorter than this is a near-collision (default: 0.05).
-    pub collision_threshold: f64,
-    /// At most this many near-collision events are kept per path; the rest are counted
-    /// (default: 1000).
-    pub max_events: usize,
-    /// Keep the configuration at every checkpoint in [`PathRecord::states`] (default: false).
-    pub record_states: bool,
-}
-
-impl Default for RecordOptions {
-    fn default() -> Self {
-        RecordOptions { eps: vec![0.1, 0.01, 0.001], collision_threshold: 0.05, max_events: 1000, record_states: false }
-    }
-}
-
-/// The fixed time grid of a run: `steps` steps of length `dt`, Φ recorded every
-/// `checkpoint_every` steps (at steps 0, c, 2c, … ≤ steps).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct TimeGrid {
-    /// Step length (default: 0.005).
-    pub dt: f64,
-    /// Number of steps (default: 1 000 000, i.e. t_end = 5000).
-    pub steps: u32,
-    /// Checkpoint spacing in steps (default: 10 000).
-    pub checkpoint_every: u32,
-}
-
-impl Default for TimeGrid {
-    fn default() -> Self {
-        TimeGrid { dt: 0.005, steps: 1_000_000, checkpoint_every: 10_000 }
-    }
-}
-
-impl TimeGrid {
-    /// The horizon T = steps·dt.
-    pub fn t_end(&self) -> f64 {
-        self.steps as f64 * self.dt
-    }
-
-    /// The number of checkpoints (steps 0, c, 2c, …).
-    pub fn n_checkpoints(&self) -> usize {
-        (self.steps / self.checkpoint_every) as usize + 1
-    }
-
-    /// The checkpoint times.
-    pub fn checkpoint_times(&self) -> Vec<f64> {
-        (0..self.n_checkpoints()).map(|k| (k as u64 * self.checkpoint_every as u64) as f64 * self.dt).collect()
-    }
-}
+use crate::scenario::{RecordOptions, Resolved, TimeGrid};
 
 /// One excursion of an edge below the collision threshold.
 #[derive(Clone, Debug, PartialEq)]
@@ -391,4 +337,37 @@ pub fn integrate_adaptive(sys: &System, a0: &[f64], grid: &TimeGrid, adapt: &Ada
         }
     }
     rec.finish(&a)
+}
+
+/// The deterministic (noise-free) runs from one initial condition by three integrators:
+/// explicit Euler and RK4 on the run's grid, and Dormand–Prince 5(4) at the scenario's
+/// `rtol` (absolute tolerance 1% of it). Where they passed near-collisions their plateaus
+/// differ; none of them is "the" answer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DeterministicBaselines {
+    /// Explicit Euler on the run's grid.
+    pub euler: PathRecord,
+    /// Classical RK4 on the run's grid.
+    pub rk4: PathRecord,
+    /// Adaptive Dormand–Prince 5(4).
+    pub dopri5: PathRecord,
+}
+
+impl DeterministicBaselines {
+    /// Runs the three integrators on `res`'s system with the noise switched off.
+    pub fn run(res: &Resolved, a0: &[f64]) -> Self {
+        let mut sys = res.system.clone();
+        sys.cooling.schedule = crate::model::Schedule::None;
+        let adapt = AdaptiveOptions { rtol: res.scenario.rtol, atol: res.scenario.rtol * 1e-2, ..AdaptiveOptions::default() };
+        DeterministicBaselines {
+            euler: integrate_fixed(&sys, a0, FixedMethod::Euler, &res.grid, &res.record),
+            rk4: integrate_fixed(&sys, a0, FixedMethod::Rk4, &res.grid, &res.record),
+            dopri5: integrate_adaptive(&sys, a0, &res.grid, &adapt, &res.record),
+        }
+    }
+
+    /// The runs with their integrators' names, in report order.
+    pub fn named(&self) -> [(&'static str, &PathRecord); 3] {
+        [("euler", &self.euler), ("rk4", &self.rk4), ("dopri5", &self.dopri5)]
+    }
 }

@@ -8,22 +8,3 @@ pub mod engine;
 pub mod shaders;
 
 pub use context::{AdapterChoice, GpuContext};
-
-/// The environment variable that turns "no adapter" into a test failure (set in CI).
-pub const REQUIRE_GPU_ENV: &str = "FORMATION_REQUIRE_GPU";
-
-/// A context on any adapter (software included) for tests and benches: `None`, with the
-/// reason printed, when there is none — unless [`REQUIRE_GPU_ENV`] is set, which makes
-/// that a panic so CI can never skip the GPU tests silently.
-pub fn test_context() -> Option<GpuContext> {
-    match GpuContext::new(&AdapterChoice { name: std::env::var("FORMATION_ADAPTER").ok(), allow_software: true }) {
-        Ok(ctx) => Some(ctx),
-        Err(e) => {
-            if std::env::var_os(REQUIRE_GPU_ENV).is_some_and(|v| !v.is_empty() && v != "0") {
-                panic!("{REQUIRE_GPU_ENV} is set but no adapter could be used: {e}");
-            }
-            eprintln!("skipping GPU test: {e}");
-            None
-        }
-    }
-}

@@ -1,0 +1,98 @@
+//! Helpers shared by the integration tests: running the `ensemble` binary, temporary
+//! directories that remove themselves, and a GPU context for the adapter tests.
+
+// Each test crate uses a different subset of these helpers.
+#![allow(dead_code)]
+
+use std::ffi::OsStr;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// Runs the `ensemble` binary with `args`.
+pub fn ensemble(args: &[&str]) -> Output {
+    ensemble_with_env(args, &[])
+}
+
+/// Runs the `ensemble` binary with `args` and extra environment variables.
+pub fn ensemble_with_env(args: &[&str], env: &[(&str, &OsStr)]) -> Output {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_ensemble"));
+    c.args(args);
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    c.output().expect("run ensemble")
+}
+
+/// Standard output and standard error as text.
+pub fn text(o: &Output) -> (String, String) {
+    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+}
+
+/// A path inside a fresh temporary directory, removed with everything in it on drop.
+pub struct TestDir {
+    _root: tempfile::TempDir,
+    path: PathBuf,
+}
+
+impl std::ops::Deref for TestDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl AsRef<Path> for TestDir {
+    fn as_ref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl TestDir {
+    /// The path as an owned `PathBuf`.
+    pub fn to_path_buf(&self) -> PathBuf {
+        self.path.clone()
+    }
+}
+
+fn test_root(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new().prefix(&format!("fe-{name}-")).tempdir().expect("create a temporary directory")
+}
+
+/// An empty directory that exists.
+pub fn tmpdir(name: &str) -> TestDir {
+    let root = test_root(name);
+    let path = root.path().join(name);
+    std::fs::create_dir_all(&path).unwrap();
+    TestDir { _root: root, path }
+}
+
+/// A path that does not exist yet, in a temporary directory (for outputs the program
+/// creates itself).
+pub fn tmp_absent(name: &str) -> TestDir {
+    let root = test_root(name);
+    let path = root.path().join(name);
+    TestDir { _root: root, path }
+}
+
+/// A context on any adapter (software included): `None`, with the reason printed, when
+/// there is none — unless `FORMATION_REQUIRE_GPU` is set (as in CI), which makes that a
+/// panic so the GPU tests can never be skipped silently.
+#[cfg(feature = "gpu")]
+pub fn test_context() -> Option<formation_ensemble::gpu::GpuContext> {
+    use formation_ensemble::gpu::{AdapterChoice, GpuContext};
+    match GpuContext::new(&AdapterChoice { name: std::env::var("FORMATION_ADAPTER").ok(), allow_software: true }) {
+        Ok(ctx) => Some(ctx),
+        Err(e) => {
+            if gpu_required() {
+                panic!("FORMATION_REQUIRE_GPU is set but no adapter could be used: {e}");
+            }
+            eprintln!("skipping GPU test: {e}");
+            None
+        }
+    }
+}
+
+/// True when `FORMATION_REQUIRE_GPU` is set to something other than empty or 0.
+pub fn gpu_required() -> bool {
+    std::env::var_os("FORMATION_REQUIRE_GPU").is_some_and(|v| !v.is_empty() && v != "0")
+}
