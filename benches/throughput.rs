@@ -39,6 +39,7 @@ fn main() {
         rayon::current_num_threads(),
         Isa::detect().name()
     );
+    #[cfg_attr(not(feature = "gpu"), allow(unused_mut))]
     let mut engines: Vec<(String, Engine, u64)> = vec![
         // The baseline: the f64 reference on a slice of the paths (it is slow).
         ("reference (f64)".into(), Engine::Reference, (paths / 20).max(64)),

@@ -1,19 +1,13 @@
 //! The figures of a run directory (`ensemble plot DIR`, `--plot`) and the paper's two
 //! figures (`ensemble figure paper-star|paper-circle`), built from what a run writes.
 
-use crate::cpu::reference::simulate_sde_path;
-use crate::scenario::RecordOptions;
-use crate::error::{Error, Result};
-use crate::output::Summary;
+use crate::error::Result;
 use crate::plot::{self, Bars, FigureOptions, FormationPicture, Line, PhiChart, ProbabilityChart};
+use crate::report::Summary;
+use crate::rundir::RunDir;
 use crate::scenario::Resolved;
 use crate::stats::Accumulator;
 use std::path::{Path, PathBuf};
-
-/// Extra files a run writes for its figures and for merging.
-pub const STATS_FILE: &str = "stats.json";
-/// The formation picture's data (2-D scenarios).
-pub const FORMATION_FILE: &str = "formation.json";
 
 /// Paths whose final positions the formation picture shows.
 pub const FORMATION_FINALS: usize = 6;
@@ -22,67 +16,28 @@ fn planar(x: &[f64]) -> Vec<[f64; 2]> {
     x.chunks_exact(2).map(|p| [p[0], p[1]]).collect()
 }
 
-/// The formation picture of a 2-D run: `finals` are the first paths' final states (flat);
-/// path 0 is traced with the `f64` reference; `deterministic` is where the noise-free
-/// run settled (when a(0) is shared).
-pub fn formation_picture(res: &Resolved, finals: &[Vec<f64>], deterministic: Option<&[f64]>) -> Option<FormationPicture> {
+/// The formation picture of a 2-D run (None otherwise): `finals` are the first paths'
+/// final states (flat), `trajectory` path 0's states at the checkpoints (the `f64`
+/// reference's trace), `deterministic` where the noise-free run settled (when a(0) is
+/// shared).
+pub fn formation_picture(
+    res: &Resolved,
+    finals: &[Vec<f64>],
+    trajectory: &[Vec<f64>],
+    deterministic: Option<&[f64]>,
+) -> Option<FormationPicture> {
     if res.system.dim() != 2 {
         return None;
     }
     let a0 = res.init.sample(&res.system.targets, res.scenario.seed, 0);
-    let opts = RecordOptions { record_states: true, ..res.record.clone() };
-    let traced = simulate_sde_path(&res.system, &a0, res.scenario.seed, 0, &res.grid, &opts);
     Some(FormationPicture {
         targets: planar(&res.system.targets.b),
         edges: res.system.graph.edges().to_vec(),
         initial: planar(&a0),
         deterministic: deterministic.map(planar),
         finals: finals.iter().map(|f| planar(f)).collect(),
-        trajectory: traced.states.iter().map(|s| planar(s)).collect(),
+        trajectory: trajectory.iter().map(|s| planar(s)).collect(),
     })
-}
-
-fn read(dir: &Path, name: &str) -> Result<String> {
-    let path = dir.join(name);
-    std::fs::read_to_string(&path).map_err(|source| Error::Read { field: "plot DIR".into(), path, source })
-}
-
-fn malformed(dir: &Path, name: &str, line: usize, problem: impl Into<String>) -> Error {
-    Error::FileContent { field: "plot DIR".into(), path: dir.join(name), line, problem: problem.into() }
-}
-
-/// Reads `timeseries.csv`: per row t, q05, q25, q50, q75, q95.
-pub fn read_timeseries(dir: &Path) -> Result<Vec<[f64; 6]>> {
-    let text = read(dir, "timeseries.csv")?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-    let col = |name: &str| {
-        header.iter().position(|h| *h == name).ok_or_else(|| malformed(dir, "timeseries.csv", 1, format!("no column '{name}'")))
-    };
-    let idx = [col("t")?, col("q05")?, col("q25")?, col("q50")?, col("q75")?, col("q95")?];
-    let mut rows = Vec::new();
-    for (k, line) in lines.enumerate() {
-        let fields: Vec<&str> = line.split(',').collect();
-        let mut r = [f64::NAN; 6];
-        for (slot, &i) in r.iter_mut().zip(&idx) {
-            let f = fields.get(i).ok_or_else(|| malformed(dir, "timeseries.csv", k + 2, "too few columns"))?;
-            *slot = if f.is_empty() {
-                f64::NAN
-            } else {
-                f.parse().map_err(|_| malformed(dir, "timeseries.csv", k + 2, format!("'{f}' is not a number")))?
-            };
-        }
-        rows.push(r);
-    }
-    if rows.is_empty() {
-        return Err(malformed(dir, "timeseries.csv", 0, "no rows"));
-    }
-    Ok(rows)
-}
-
-fn read_json<T: serde::de::DeserializeOwned>(dir: &Path, name: &str) -> Result<T> {
-    let text = read(dir, name)?;
-    serde_json::from_str(&text).map_err(|e| malformed(dir, name, e.line(), e.to_string()))
 }
 
 /// Hitting-time bars: the step histograms of each ε, merged into about 60 bars.
@@ -143,13 +98,12 @@ fn caption(s: &Summary) -> String {
 }
 
 /// Draws every figure of a run directory into it; returns the files written.
-pub fn plot_run(dir: &Path, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
-    if !dir.is_dir() {
-        return Err(Error::invalid("plot DIR", format!("{} is not a directory", dir.display()), "the --out directory of a run"));
-    }
-    let summary: Summary = read_json(dir, "summary.json")?;
-    let acc: Accumulator = read_json(dir, STATS_FILE)?;
-    let band = read_timeseries(dir)?;
+pub fn plot_run(dir: &RunDir, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
+    let summary = dir.read_summary()?;
+    let acc = dir.read_stats()?;
+    let band = dir.read_timeseries()?;
+    let formation = dir.read_formation()?;
+    let dir = dir.path();
     let cap = caption(&summary);
     let mut files = Vec::new();
     files.extend(plot::phi_chart(
@@ -170,8 +124,7 @@ pub fn plot_run(dir: &Path, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
     files.extend(plot::probability_chart(dir, "convergence", &chart, opts)?);
     files.extend(plot::bars_chart(dir, "hit_times", &hit_time_bars(&acc, &cap), opts)?);
     files.extend(plot::bars_chart(dir, "final_phi", &final_phi_bars(&acc, &cap), opts)?);
-    if dir.join(FORMATION_FILE).exists() {
-        let f: FormationPicture = read_json(dir, FORMATION_FILE)?;
+    if let Some(f) = formation {
         files.extend(plot::formation_chart(dir, "formation", &f, "The formation", &cap, opts)?);
     }
     Ok(files)
@@ -247,18 +200,23 @@ fn sweep_column(p: crate::sweep::Param) -> &'static str {
 /// The sweep's plot (`sweep_plot.{png,svg,csv}`): P(Φ(T) < ε) against the first numeric swept parameter, one line per
 /// combination of the other swept values, with the 95% intervals.
 pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
-    let text = read(dir, "sweep.csv")?;
+    let rd = RunDir::open(dir, "sweep DIR")?;
+    let text = rd.read("sweep.csv")?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-    let col =
-        |name: &str| header.iter().position(|h| *h == name).ok_or_else(|| malformed(dir, "sweep.csv", 1, format!("no column '{name}'")));
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .ok_or_else(|| RunDir::malformed_at(dir, "sweep DIR", "sweep.csv", 1, format!("no column '{name}'")))
+    };
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
     let eps_col = col("eps")?;
     let eps_values: Vec<f64> = rows.iter().filter_map(|r| r[eps_col].parse().ok()).collect();
     let eps = plot_eps
         .or_else(|| eps_values.iter().copied().find(|&e| e == 0.01))
         .or_else(|| eps_values.first().copied())
-        .ok_or_else(|| malformed(dir, "sweep.csv", 0, "no rows"))?;
+        .ok_or_else(|| RunDir::malformed_at(dir, "sweep DIR", "sweep.csv", 0, "no rows"))?;
     let swept: Vec<_> = grid.axes.iter().filter(|(_, v)| v.len() > 1).map(|(p, _)| *p).collect();
     let x_param = swept.iter().copied().find(|p| !matches!(p, crate::sweep::Param::Graph | crate::sweep::Param::Schedule));
     let Some(x_param) = x_param else {
@@ -318,8 +276,12 @@ fn plot_sweep_heatmap(
     py: crate::sweep::Param,
     opts: &FigureOptions,
 ) -> Result<Vec<PathBuf>> {
-    let col =
-        |name: &str| header.iter().position(|h| *h == name).ok_or_else(|| malformed(dir, "sweep.csv", 1, format!("no column '{name}'")));
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .ok_or_else(|| RunDir::malformed_at(dir, "sweep DIR", "sweep.csv", 1, format!("no column '{name}'")))
+    };
     let (xc, yc) = (col(sweep_column(px))?, col(sweep_column(py))?);
     let (pc, lo, hi) = (col("probability")?, col("wilson95_lo")?, col("wilson95_hi")?);
     let value = |v: &str| v.rsplit(':').next().unwrap_or(v).parse::<f64>().unwrap_or(f64::NAN);

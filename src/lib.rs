@@ -12,11 +12,13 @@ pub mod error;
 pub mod figures;
 #[cfg(feature = "gpu")]
 pub mod gpu;
+pub mod job;
 pub mod kernel;
 pub mod model;
-pub mod output;
 pub mod plot;
+pub mod report;
 pub mod rng;
+pub mod rundir;
 pub mod runner;
 pub mod scenario;
 pub mod shard;

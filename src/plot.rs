@@ -205,7 +205,7 @@ fn csv_name(label: &str) -> String {
 }
 
 fn write_csv(path: &Path, text: &str) -> Result<()> {
-    crate::output::write_atomic(path, text.as_bytes())
+    crate::rundir::write_atomic(path, text.as_bytes())
 }
 
 fn num(x: f64) -> String {

@@ -50,13 +50,15 @@ impl Engine {
         match backend {
             BackendChoice::Reference => Ok(Engine::Reference),
             BackendChoice::Cpu if adapter.is_none() => Ok(Engine::Cpu(precision)),
-            BackendChoice::Auto if adapter.is_none() => match Self::gpu(adapter, false) {
-                Ok(e) => Ok(e),
-                Err(_) => {
-                    notice("note: no hardware GPU adapter found; running on the CPU (--backend gpu uses a software adapter such as lavapipe)".into());
-                    Ok(Engine::Cpu(precision))
+            BackendChoice::Auto if adapter.is_none() => {
+                match Self::gpu(adapter, false) {
+                    Ok(e) => Ok(e),
+                    Err(_) => {
+                        notice("note: no hardware GPU adapter found; running on the CPU (--backend gpu uses a software adapter such as lavapipe)".into());
+                        Ok(Engine::Cpu(precision))
+                    }
                 }
-            },
+            }
             _ => Self::gpu(adapter, true),
         }
     }
@@ -68,7 +70,11 @@ impl Engine {
 
     #[cfg(not(feature = "gpu"))]
     fn gpu(adapter: Option<&str>, _allow_software: bool) -> Result<Engine> {
-        Err(Error::invalid(if adapter.is_some() { "--adapter" } else { "--backend" }, "a GPU was asked for", NO_GPU_BUILD.to_string() + "; use --backend cpu or reference"))
+        Err(Error::invalid(
+            if adapter.is_some() { "--adapter" } else { "--backend" },
+            "a GPU was asked for",
+            NO_GPU_BUILD.to_string() + "; use --backend cpu or reference",
+        ))
     }
 
     /// The backend's kernel for one run of `res`, ready for the batch driver.
@@ -149,6 +155,19 @@ pub struct RunOutput {
     pub wall_s: f64,
 }
 
+/// The progress bar of every subcommand, over `total` path-steps (with the paths done
+/// in its message when `paths`).
+pub fn progress_bar(total: u64, paths: bool) -> indicatif::ProgressBar {
+    let b = indicatif::ProgressBar::new(total);
+    let template = if paths {
+        "{elapsed_precise} [{bar:30}] {percent:>3}% {msg} {per_sec} path-steps, eta {eta}"
+    } else {
+        "{elapsed_precise} [{bar:30}] {percent:>3}% {per_sec} path-steps, eta {eta}"
+    };
+    b.set_style(indicatif::ProgressStyle::with_template(template).expect("progress template").progress_chars("=> "));
+    b
+}
+
 /// Streams one batch into the accumulator: in parallel over chunks of paths, each into an
 /// empty copy of the bins, merged in order. The merge is exact (counts, integer sums,
 /// min/max), so the result does not depend on the chunks.
@@ -208,18 +227,10 @@ pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn Fn
         Accumulator::new(&res.record.eps, res.record.collision_threshold, res.grid.dt, res.grid.steps as u64, res.grid.n_checkpoints());
     let total = count as u64 * res.grid.steps as u64;
     let own = opts.bar.is_none();
-    let bar = if let Some(b) = &opts.bar {
-        Some(b.clone())
-    } else if opts.progress_bar {
-        let b = indicatif::ProgressBar::new(total);
-        b.set_style(
-            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {percent:>3}% {msg} {per_sec} path-steps, eta {eta}")
-                .expect("progress template")
-                .progress_chars("=> "),
-        );
-        Some(b)
-    } else {
-        None
+    let bar = match (&opts.bar, opts.progress_bar) {
+        (Some(b), _) => Some(b.clone()),
+        (None, true) => Some(progress_bar(total, true)),
+        (None, false) => None,
     };
     let done = AtomicU64::new(0);
     let steps = res.grid.steps as u64;

@@ -4,9 +4,12 @@
 //! (seed, path) and the statistics are fixed-bin histograms and integer sums. Also the
 //! Slurm job-array scripts that run the shards and the merge on a cluster.
 
+use crate::cpu::reference::DeterministicBaselines;
 use crate::error::{Error, Result};
-use crate::output::{BackendInfo, Program};
-use crate::scenario::Scenario;
+use crate::report::{BackendInfo, Files, Program, Summary};
+use crate::rundir::{RunDir, TIMESERIES_FILE};
+use crate::runner::{Engine, RunOptions, RunOutput};
+use crate::scenario::{Resolved, Scenario};
 use crate::stats::Accumulator;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -106,47 +109,64 @@ pub fn read_shard(path: &Path) -> Result<ShardFile> {
     Ok(s)
 }
 
-/// Checks that the shards are one ensemble, each shard exactly once, and merges them.
-pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, BackendInfo, f64)> {
-    let Some((p0, first)) = shards.first() else {
-        return Err(Error::invalid("merge SHARD", "no shards given", "the shard directories of one ensemble"));
+/// The checks every merge makes of a set of shards: one identity (the scenario's or the
+/// sweep's hash, named `what`), one split, each shard exactly once, none missing.
+/// `entries` are (where it came from, identity, spec); returns the positions of the
+/// entries in shard order.
+pub fn check_split(entries: &[(&Path, &str, ShardSpec)], what: &str) -> Result<Vec<usize>> {
+    let Some(&(p0, id0, spec0)) = entries.first() else {
+        return Err(Error::invalid("merge SHARD", "no shards given", "the shard directories of one ensemble or sweep"));
     };
-    let m = first.shard.spec.count;
-    for (p, s) in shards {
-        if s.scenario_hash != first.scenario_hash || s.scenario != first.scenario {
+    let m = spec0.count;
+    let mut by_index: Vec<Option<usize>> = vec![None; m as usize];
+    for (pos, &(p, id, spec)) in entries.iter().enumerate() {
+        if id != id0 {
             return Err(Error::invalid(
                 "merge SHARD",
-                format!("{} belongs to scenario {}, not {} of {}", p.display(), s.scenario_hash, first.scenario_hash, p0.display()),
-                "shards of one scenario",
+                format!("{} belongs to {what} {id}, not {id0} of {}", p.display(), p0.display()),
+                format!("shards of one {what}"),
             ));
         }
-        if s.shard.spec.count != m {
+        if spec.count != m || spec.index >= m {
             return Err(Error::invalid(
                 "merge SHARD",
-                format!("{} is shard {} but {} is of {m}", p.display(), s.shard.spec, p0.display()),
+                format!("{} is shard {spec} but {} is of {m}", p.display(), p0.display()),
                 "shards of one split",
             ));
         }
-    }
-    let mut by_index: Vec<Option<&(PathBuf, ShardFile)>> = vec![None; m as usize];
-    for entry in shards {
-        let k = entry.1.shard.spec.index as usize;
-        if let Some(prev) = by_index[k] {
+        if let Some(prev) = by_index[spec.index as usize] {
             return Err(Error::invalid(
                 "merge SHARD",
-                format!("shard {} appears twice: {} and {}", entry.1.shard.spec, prev.0.display(), entry.0.display()),
+                format!("shard {spec} appears twice: {} and {}", entries[prev].0.display(), p.display()),
                 "each shard once",
             ));
         }
-        by_index[k] = Some(entry);
+        by_index[spec.index as usize] = Some(pos);
     }
     let missing: Vec<String> = by_index.iter().enumerate().filter(|(_, e)| e.is_none()).map(|(k, _)| format!("{k}/{m}")).collect();
     if !missing.is_empty() {
         return Err(Error::invalid("merge SHARD", format!("shard(s) {} missing", missing.join(", ")), format!("all {m} shards")));
     }
+    Ok(by_index.into_iter().flatten().collect())
+}
+
+/// Checks that the shards are one ensemble, each shard exactly once, and merges them.
+pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, BackendInfo, f64)> {
+    let entries: Vec<(&Path, &str, ShardSpec)> =
+        shards.iter().map(|(p, s)| (p.as_path(), s.scenario_hash.as_str(), s.shard.spec)).collect();
+    let order = check_split(&entries, "scenario")?;
+    let first = &shards[order[0]].1;
+    if let Some((p, _)) = shards.iter().find(|(_, s)| s.scenario != first.scenario) {
+        return Err(Error::invalid(
+            "merge SHARD",
+            format!("{} has the scenario hash of the others but another scenario", p.display()),
+            "shards of one scenario",
+        ));
+    }
+    let by_index = order.iter().map(|&k| &shards[k]);
     let mut acc = first.stats.cleared();
     let mut wall = 0f64;
-    for e in by_index.into_iter().flatten() {
+    for e in by_index {
         acc.merge(&e.1.stats);
         wall = wall.max(e.1.wall_s);
     }
@@ -158,6 +178,68 @@ pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, 
         ));
     }
     Ok((first.scenario.clone(), acc, first.backend.clone(), wall))
+}
+
+/// What [`run_shard`] did.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ShardOutcome {
+    /// The shard ran and `shard.json` was written.
+    Written(Box<ShardFile>),
+    /// The directory already held this shard of this scenario: kept, not run again.
+    AlreadyDone,
+}
+
+/// Runs shard `spec` of `res`'s paths and writes `shard.json` into `dir`; a rerun of a
+/// finished array task keeps the shard; a directory holding another shard is refused.
+pub fn run_shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir, opts: &RunOptions) -> Result<ShardOutcome> {
+    let file = dir.file(SHARD_FILE);
+    if file.exists() {
+        let done = read_shard(&file)?;
+        if done.scenario_hash == res.scenario.hash_hex() && done.shard.spec == spec {
+            return Ok(ShardOutcome::AlreadyDone);
+        }
+        return Err(Error::invalid(
+            "--shard",
+            format!("{} holds shard {} of scenario {}", file.display(), done.shard.spec, done.scenario_hash),
+            "an empty directory per shard",
+        ));
+    }
+    let (first, count) = spec.range(res.scenario.paths);
+    let out = crate::runner::run(res, engine, &RunOptions { range: Some((first, count)), ..opts.clone() }, &mut |_| Ok(()))?;
+    if out.partial {
+        return Err(Error::Interrupted);
+    }
+    let shard = ShardFile {
+        schema: SHARD_SCHEMA.into(),
+        program: Program::this(),
+        scenario: res.scenario.clone(),
+        scenario_hash: res.scenario.hash_hex(),
+        shard: ShardInfo { spec, first_path: first, paths: count },
+        backend: BackendInfo::of(engine),
+        wall_s: out.wall_s,
+        stats: out.acc,
+    };
+    dir.write_json(SHARD_FILE, &shard, false)?;
+    Ok(ShardOutcome::Written(Box::new(shard)))
+}
+
+/// Merges the shards of one ensemble into `out` as one run of all paths would have
+/// written it (`summary.json`, `timeseries.csv`, `stats.json`); returns the summary.
+pub fn merge_into(out: &RunDir, shard_paths: &[PathBuf]) -> Result<Summary> {
+    let shards = shard_paths.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<Result<Vec<_>>>()?;
+    let (scenario, acc, backend, wall_s) = merge(&shards)?;
+    let res = scenario.resolve()?;
+    let baselines = match &res.init {
+        crate::model::InitialCondition::Fixed(a0) => Some(DeterministicBaselines::run(&res, a0)),
+        _ => None,
+    };
+    let output = RunOutput { paths_done: acc.paths, acc, partial: false, wall_s };
+    let files = Files { timeseries: Some(TIMESERIES_FILE.into()), paths: None };
+    let summary = crate::report::summarize(&res, backend, &output, baselines.as_ref().map(crate::report::baseline), files);
+    out.write_timeseries(&res, &output.acc)?;
+    out.write_stats(&output.acc)?;
+    out.write_summary(&summary)?;
+    Ok(summary)
 }
 
 /// Options of the Slurm scripts.
@@ -223,7 +305,7 @@ pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &Slurm
     let task = match job {
         SlurmJob::Run(scenario) => {
             let scen = dir.join("scenario.toml");
-            crate::output::write_atomic(&scen, scenario.to_toml().as_bytes())?;
+            crate::rundir::write_atomic(&scen, scenario.to_toml().as_bytes())?;
             format!(
                 "# Shard K of {count} of one ensemble; rerunning a task is safe: a finished shard is kept.\n{exe_w} --scenario {} --shard \"$K/{count}\" --backend {} --quiet --out {dir_w}/shard-\"$K\"\n",
                 sh_word(&scen.display().to_string()),
@@ -249,8 +331,8 @@ pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &Slurm
         (0..count).map(|k| format!("{dir_w}/shard-{k}")).collect::<Vec<_>>().join(" ")
     );
     let (a, b) = (dir.join("shards.sbatch"), dir.join("merge.sbatch"));
-    crate::output::write_atomic(&a, shards.as_bytes())?;
-    crate::output::write_atomic(&b, merge.as_bytes())?;
+    crate::rundir::write_atomic(&a, shards.as_bytes())?;
+    crate::rundir::write_atomic(&b, merge.as_bytes())?;
     Ok((a, b))
 }
 

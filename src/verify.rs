@@ -18,8 +18,8 @@
 //! `auto` (the default) uses pathwise when no reference path came closer to a collision
 //! than the collision threshold, and distribution otherwise.
 
-use crate::cpu::reference::{simulate_sde_path, PathRecord};
 use crate::cpu::backend::batch_from_records;
+use crate::cpu::reference::{simulate_sde_path, PathRecord};
 use crate::kernel::BatchResult;
 use crate::runner::accumulate;
 use crate::scenario::Resolved;
@@ -239,4 +239,3 @@ pub fn philox_check(ctx: &crate::gpu::GpuContext, res: &Resolved) -> crate::Resu
         .sum();
     Ok((queries.len() * 4, bad))
 }
-

@@ -6,9 +6,6 @@ use common::*;
 
 use std::process::Command;
 
-
-
-
 #[test]
 fn small_run_prints_a_summary() {
     for backend in ["cpu", "reference"] {

@@ -12,10 +12,10 @@ use std::process::{Command, Output};
 /// Runs `ensemble` with a fontconfig that knows no fonts at all, as on a bare machine: the
 /// text of the PNGs must come from the embedded font.
 fn ensemble(args: &[&str]) -> Output {
-    let conf = tmpdir("fonts").join("fonts.conf");
+    let fonts = tmpdir("fonts");
+    let conf = fonts.join("fonts.conf");
     std::fs::write(&conf, "<?xml version=\"1.0\"?>\n<fontconfig></fontconfig>\n").unwrap();
-    let out = ensemble_with_env(args, &[("FONTCONFIG_FILE", conf.as_os_str()), ("XDG_DATA_HOME", "/nonexistent".as_ref())]);
-    out
+    ensemble_with_env(args, &[("FONTCONFIG_FILE", conf.as_os_str()), ("XDG_DATA_HOME", "/nonexistent".as_ref())])
 }
 
 #[test]
@@ -26,7 +26,6 @@ fn the_binary_does_not_use_fontconfig() {
         assert!(!libs.contains("fontconfig") && !libs.contains("freetype"), "{libs}");
     }
 }
-
 
 /// Decodes a PNG, checks its size, and returns the share of non-white pixels in its top
 /// 40 rows (where the title is drawn).

@@ -8,8 +8,6 @@ use common::*;
 use std::path::Path;
 use std::process::Command;
 
-
-
 const SCENARIO: [&str; 12] =
     ["--paths", "203", "--graph", "circle", "--init", "gaussian:0.8", "--dt", "0.05", "--t-end", "150", "--backend", "cpu"];
 

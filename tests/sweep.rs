@@ -7,9 +7,6 @@ use common::*;
 
 use std::path::Path;
 
-
-
-
 /// sweep.csv without its wall-time column.
 fn rows_without_wall(dir: &std::path::Path) -> Vec<String> {
     let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();

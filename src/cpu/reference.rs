@@ -339,6 +339,14 @@ pub fn integrate_adaptive(sys: &System, a0: &[f64], grid: &TimeGrid, adapt: &Ada
     rec.finish(&a)
 }
 
+/// Path `path` of a run traced by the `f64` reference, its state kept at every checkpoint
+/// (for the formation picture).
+pub fn trace_path(res: &Resolved, path: u32) -> PathRecord {
+    let a0 = res.init.sample(&res.system.targets, res.scenario.seed, path);
+    let opts = RecordOptions { record_states: true, ..res.record.clone() };
+    simulate_sde_path(&res.system, &a0, res.scenario.seed, path, &res.grid, &opts)
+}
+
 /// The deterministic (noise-free) runs from one initial condition by three integrators:
 /// explicit Euler and RK4 on the run's grid, and Dormand–Prince 5(4) at the scenario's
 /// `rtol` (absolute tolerance 1% of it). Where they passed near-collisions their plateaus

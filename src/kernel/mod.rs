@@ -11,7 +11,9 @@ pub mod shape;
 pub mod types;
 
 pub use driver::{drive, sample_initial_conditions, PathKernel, Progress};
-pub use shape::{check_fits_f32, is_small, KernelKind, LargeShape, SmallShape, LARGE_WORKGROUP, SMALL_MAX_AGENTS, SMALL_MAX_EDGES, SMALL_WORKGROUP};
+pub use shape::{
+    check_fits_f32, is_small, KernelKind, LargeShape, SmallShape, LARGE_WORKGROUP, SMALL_MAX_AGENTS, SMALL_MAX_EDGES, SMALL_WORKGROUP,
+};
 pub use types::{EmParams, PathStats, PhiloxQuery, NEVER};
 
 use crate::scenario::Resolved;

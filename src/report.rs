@@ -1,17 +1,11 @@
-//! What a run leaves behind: the summary (printed, and `summary.json` with the schema of
-//! `docs/summary-schema.md`), `timeseries.csv`, and with `--save-paths` `paths.csv`. Every
-//! file is written to a temporary name in the same directory and renamed into place, so
-//! an interrupted run never leaves a half-written file that looks whole.
+//! The report of a run: the schema of `summary.json` (documented in
+//! `docs/summary-schema.md`), how it is built from a run's statistics, and its text.
 
 use crate::cpu::reference::DeterministicBaselines;
-use crate::error::{Error, Result};
-use crate::kernel::{BatchResult, NEVER};
 use crate::runner::{Engine, RunOutput};
 use crate::scenario::{Resolved, Scenario};
 use crate::stats::Accumulator;
 use serde::{Deserialize, Serialize};
-use std::io::Write;
-use std::path::{Path, PathBuf};
 
 /// The schema tag of `summary.json`.
 pub const SUMMARY_SCHEMA: &str = "formation-ensemble/summary/v1";
@@ -23,6 +17,13 @@ pub struct Program {
     pub name: String,
     /// The crate version.
     pub version: String,
+}
+
+impl Program {
+    /// This program.
+    pub fn this() -> Self {
+        Program { name: env!("CARGO_PKG_NAME").into(), version: env!("CARGO_PKG_VERSION").into() }
+    }
 }
 
 /// The backend that ran.
@@ -331,7 +332,7 @@ pub fn summarize(res: &Resolved, backend: BackendInfo, out: &RunOutput, baseline
     let ok = acc.ok();
     Summary {
         schema: SUMMARY_SCHEMA.into(),
-        program: Program { name: env!("CARGO_PKG_NAME").into(), version: env!("CARGO_PKG_VERSION").into() },
+        program: Program::this(),
         scenario: res.scenario.clone(),
         scenario_hash: res.scenario.hash_hex(),
         backend,
@@ -465,116 +466,32 @@ pub fn summary_text(s: &Summary) -> String {
     t
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file beside it, synced, then renamed.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = temp_name(path);
-    let io = |source| Error::Io { field: "--out".into(), path: path.to_path_buf(), source };
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(io)?;
-        f.write_all(bytes).map_err(io)?;
-        f.sync_all().map_err(io)?;
-    }
-    std::fs::rename(&tmp, path).map_err(io)
-}
-
-fn temp_name(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
-}
-
-/// Column-friendly name of a threshold, e.g. `0.01` → `0.01`.
-fn eps_name(e: f64) -> String {
-    format!("{e}")
-}
-
-/// `timeseries.csv`: per checkpoint the time, the paths counted, Φ quantiles, the mean,
-/// and the fraction below each ε.
-pub fn timeseries_csv(res: &Resolved, acc: &Accumulator) -> String {
-    let mut t = String::from("t,paths,q05,q25,q50,q75,q95,mean");
-    for &e in &acc.eps {
-        t += &format!(",frac_below_{}", eps_name(e));
-    }
-    t.push('\n');
-    for (k, (cp, time)) in acc.checkpoints.iter().zip(res.grid.checkpoint_times()).enumerate() {
-        let _ = k;
-        let n = cp.phi.total();
-        let q = |p: f64| cp.phi.quantile(p, cp.min, cp.max);
-        let mean = if n > 0 { cp.sum.value() / n as f64 } else { f64::NAN };
-        t += &format!("{time},{n},{},{},{},{},{},{}", num(q(0.05)), num(q(0.25)), num(q(0.5)), num(q(0.75)), num(q(0.95)), num(mean));
-        for &b in &cp.below {
-            t += &format!(",{}", num(b as f64 / n.max(1) as f64));
+/// The report of the noise-free system from one a(0) (`--schedule none` with a fixed
+/// a(0)): the three integrators and their near-collisions.
+pub fn deterministic_text(res: &Resolved, b: &Baseline) -> String {
+    let s = &res.scenario;
+    let mut t = format!(
+        "scenario: graph {} (N = {}), n = {}, targets {}, init {}, schedule none, T = {}\n",
+        s.graph,
+        res.system.n_agents(),
+        res.system.dim(),
+        s.targets,
+        s.init,
+        res.grid.t_end()
+    );
+    t += "deterministic system (no noise):\n";
+    for d in &b.runs {
+        t += &format!(
+            "  {:<7} settles at Φ = {:.6} (min edge length {:.2e}, {} near-collision(s))\n",
+            d.integrator, d.final_phi, d.min_edge_length, d.near_collision_count
+        );
+        for n in d.near_collisions.iter().take(8) {
+            t += &format!(
+                "          edge {} = ({}, {}) came within {:.2e} at t = {:.3}\n",
+                n.edge, n.agents[0], n.agents[1], n.length, n.time
+            );
         }
-        t.push('\n');
     }
+    t += &format!("  note: {}\n", b.note);
     t
-}
-
-/// A number for CSV: empty for NaN (read as missing by pandas, polars and R).
-fn num(x: f64) -> String {
-    if x.is_finite() {
-        format!("{x:e}")
-    } else {
-        String::new()
-    }
-}
-
-/// `paths.csv`, written as the batches arrive and renamed into place at the end.
-pub struct PathsCsv {
-    tmp: PathBuf,
-    path: PathBuf,
-    w: std::io::BufWriter<std::fs::File>,
-}
-
-impl PathsCsv {
-    /// Starts the file with its header.
-    pub fn create(path: &Path, eps: &[f64]) -> Result<Self> {
-        let tmp = temp_name(path);
-        let io = |source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), source };
-        let mut w = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(io)?);
-        let mut h = String::from("path,final_phi");
-        for &e in eps {
-            h += &format!(",hit_time_{}", eps_name(e));
-        }
-        h += ",min_edge_length,failed\n";
-        w.write_all(h.as_bytes()).map_err(io)?;
-        Ok(PathsCsv { tmp, path: path.to_path_buf(), w })
-    }
-
-    /// Appends a batch.
-    pub fn write_batch(&mut self, res: &Resolved, b: &BatchResult) -> Result<()> {
-        let mut t = String::new();
-        for k in 0..b.n_paths as usize {
-            let st = &b.stats[k];
-            let failed = st.failed != 0 || !b.final_phi[k].is_finite();
-            t += &format!("{},{}", b.path_offset as u64 + k as u64, if failed { String::new() } else { format!("{:e}", b.final_phi[k]) });
-            for e in 0..res.record.eps.len() {
-                let h = st.hit_step[e];
-                t += &if h == NEVER || failed { ",".to_string() } else { format!(",{}", h as f64 * res.grid.dt) };
-            }
-            t += &format!(",{:e},{}\n", st.min_edge, failed as u8);
-        }
-        self.w.write_all(t.as_bytes()).map_err(|source| Error::Io { field: "--save-paths".into(), path: self.path.clone(), source })
-    }
-
-    /// Flushes and renames the file into place.
-    pub fn finish(self) -> Result<()> {
-        let io = |source| Error::Io { field: "--save-paths".into(), path: self.path.clone(), source };
-        let f = self.w.into_inner().map_err(|e| io(e.into_error()))?;
-        f.sync_all().map_err(io)?;
-        std::fs::rename(&self.tmp, &self.path).map_err(io)
-    }
-
-    /// Bytes one path takes in the file, roughly, for disk estimates.
-    pub fn bytes_per_path(n_eps: usize) -> u64 {
-        32 + 14 * n_eps as u64 + 16
-    }
-}
-
-/// Free bytes on the filesystem holding `dir` (None when unknown).
-pub fn free_bytes(dir: &Path) -> Option<u64> {
-    let c = std::ffi::CString::new(dir.as_os_str().as_encoded_bytes()).ok()?;
-    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
-    // SAFETY: c is a valid NUL-terminated path and st a properly sized out-parameter.
-    let rc = unsafe { libc::statvfs(c.as_ptr(), &mut st) };
-    (rc == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
 }

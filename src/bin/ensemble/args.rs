@@ -1,0 +1,429 @@
+//! The command line's arguments: one struct per subcommand, with the scenario flags
+//! ([`ScenarioArgs`], its source [`ScenarioSource`]) and the engine flags
+//! ([`EngineArgs`]) shared by every subcommand that takes them.
+
+use anyhow::Result;
+use clap::{Args, Parser, Subcommand};
+use formation_ensemble::cpu::backend::Precision;
+use formation_ensemble::model::{GraphSpec, InitSpec, Schedule, TargetSpec};
+use formation_ensemble::runner::BackendChoice;
+use formation_ensemble::scenario::Scenario;
+use formation_ensemble::Error;
+use std::path::PathBuf;
+
+/// A bad-input error (exit status 2) naming the option.
+pub fn bad(field: &str, problem: String, allowed: &str) -> anyhow::Error {
+    Error::invalid(field, problem, allowed).into()
+}
+
+/// Where a scenario starts from, before the other options override it.
+#[derive(Args, Debug, Clone, Default, PartialEq)]
+pub struct ScenarioSource {
+    /// Start from a built-in scenario: paper-star or paper-circle (the paper's examples)
+    #[arg(long, conflicts_with = "scenario")]
+    pub preset: Option<String>,
+    /// Start from a TOML scenario file (keys as the long options, e.g. t_end = 5000);
+    /// options given on the command line override it
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+}
+
+impl ScenarioSource {
+    /// The preset, the scenario file, or the defaults.
+    pub fn base(&self) -> Result<Scenario> {
+        Ok(match (&self.preset, &self.scenario) {
+            (Some(p), _) => Scenario::preset(p)?,
+            (None, Some(f)) => Scenario::from_toml_file(f)?,
+            (None, None) => Scenario::default(),
+        })
+    }
+}
+
+/// Where and how the paths are computed.
+#[derive(Args, Debug, Clone, Default, PartialEq)]
+pub struct EngineArgs {
+    /// Where to compute: auto (a hardware GPU if one is found, else the CPU), gpu (any
+    /// adapter, software ones included), cpu (all cores), reference (the f64 reference
+    /// integrator, slow)
+    #[arg(long, value_enum, default_value = "auto")]
+    pub backend: BackendChoice,
+    /// Pick the GPU adapter whose name contains this (case-insensitive); implies a GPU
+    #[arg(long)]
+    pub adapter: Option<String>,
+    /// Arithmetic of the CPU backend (the GPU is always f32)
+    #[arg(long, value_enum, default_value = "f32")]
+    pub precision: Precision,
+    /// Paths per batch [default: the backend's: adapter limits on a GPU, 4096 on the CPU]
+    #[arg(long)]
+    pub batch: Option<u32>,
+}
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "ensemble",
+    version,
+    about = "Ensembles of the annealed decentralized formation-control system (X. Chen)",
+    long_about = "Simulates many independent sample paths of da_i = Σ_j (u_ij dt + λ_ij dw_ij)(a_i − a_j) \
+                  and reports how often, and how fast, the agents reach the target formation \
+                  (Φ = Σ|a_i − b_i|² < ε).\n\nExit status: 0 success, 2 bad input, 1 anything else.",
+    args_conflicts_with_subcommands = true,
+    allow_negative_numbers = true
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
+    #[command(flatten)]
+    pub run: RunArgs,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Run an ensemble (the default when no subcommand is given).
+    Run(RunArgs),
+    /// Run the same paths on the GPU and on the f64 CPU reference and compare them; exits
+    /// with status 1 when they disagree beyond the tolerance.
+    Verify(VerifyArgs),
+    /// List the GPU adapters wgpu can see.
+    Adapters,
+    /// Draw the figures of a run directory (written by --out): the Φ band over time,
+    /// convergence against ε, first-hitting times, final Φ, and (2-D) the formation.
+    Plot(PlotArgs),
+    /// Reproduce the paper's Figure 1 (paper-star) or Figure 2 (paper-circle), with the
+    /// ensemble's median and 5–95% band added.
+    Figure(FigureArgs),
+    /// Run an ensemble for every cell of a parameter grid into DIR/sweep.csv (one row per
+    /// cell and ε), resumable, with a plot of the probability against the swept parameter.
+    Sweep(SweepArgs),
+    /// Merge the shards of one ensemble (directories written by --shard K/M) into OUT:
+    /// the same summary.json, timeseries.csv and stats.json as one run of all paths.
+    Merge(MergeArgs),
+    /// Write (and with --submit, submit) a Slurm job array running the shards of an
+    /// ensemble, and a merge job that runs after it succeeded.
+    Slurm(SlurmArgs),
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct MergeArgs {
+    /// Output directory
+    pub out: PathBuf,
+    /// Shard directories (or their shard.json files); sweep shards hold sweep.json
+    #[arg(required = true)]
+    pub shards: Vec<PathBuf>,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct SlurmArgs {
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    /// Number of array tasks (shards)
+    #[arg(long)]
+    pub shards: u32,
+    /// Directory for the scripts, the shards (shard-K) and the merged result (merged)
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Slurm partition
+    #[arg(long)]
+    pub partition: Option<String>,
+    /// GPUs per array task
+    #[arg(long)]
+    pub gpus_per_task: Option<u32>,
+    /// Time limit per task, HH:MM:SS
+    #[arg(long)]
+    pub time: Option<String>,
+    /// Backend of the tasks
+    #[arg(long, value_enum, default_value = "auto")]
+    pub backend: BackendChoice,
+    /// Submit the array and the merge job (sbatch) instead of only writing them
+    #[arg(long)]
+    pub submit: bool,
+    /// Shard a sweep instead of one ensemble
+    #[command(subcommand)]
+    pub job: Option<SlurmJobArgs>,
+}
+
+#[derive(Subcommand, Debug, Clone)]
+pub enum SlurmJobArgs {
+    /// Shard a sweep: `ensemble slurm --shards M --out DIR [slurm options] sweep [sweep
+    /// options]`; each task runs the cells k with k mod M = K, the merge job joins them
+    /// into DIR/merged/sweep.csv and draws the plot. The sweep's own --out, --shard,
+    /// --resume, --max-cells, --backend and --quiet are set by the tasks.
+    Sweep {
+        /// The options of `ensemble sweep`
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+}
+
+/// `ensemble sweep`'s options on their own, to check a sweep handed to `ensemble slurm`.
+#[derive(Parser, Debug)]
+#[command(name = "ensemble sweep")]
+pub struct SweepCli {
+    #[command(flatten)]
+    pub args: SweepArgs,
+}
+
+/// A sweep: the base scenario, and lists or ranges for the swept parameters. A list is
+/// `a,b,c`; a range is `lo..hi:N`, `lo..hi:lin:N` or `lo..hi:log:N`.
+#[derive(Args, Debug, Clone)]
+pub struct SweepArgs {
+    #[command(flatten)]
+    pub source: ScenarioSource,
+    /// Paths per cell [default: the base's]
+    #[arg(long)]
+    pub paths: Option<u64>,
+    /// Seed of every cell (common random numbers) [default: the base's]
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Thresholds ε [default: the base's]
+    #[arg(long, value_delimiter = ',')]
+    pub eps: Option<Vec<f64>>,
+    /// Initial condition of the base (e.g. gaussian:0.5, to sweep --init-spread)
+    #[arg(long)]
+    pub init: Option<InitSpec>,
+    /// Targets of the base
+    #[arg(long)]
+    pub targets: Option<TargetSpec>,
+    /// Graphs, e.g. star,circle
+    #[arg(long)]
+    pub graph: Option<String>,
+    /// Numbers of agents
+    #[arg(long)]
+    pub agents: Option<String>,
+    /// Dimensions
+    #[arg(long)]
+    pub dim: Option<String>,
+    /// Schedules, e.g. none,exp
+    #[arg(long)]
+    pub schedule: Option<String>,
+    /// Noise levels c1
+    #[arg(long)]
+    pub c1: Option<String>,
+    /// Cooling rates c2, e.g. 1e-4..1e-1:log:13
+    #[arg(long)]
+    pub c2: Option<String>,
+    /// Initial-condition spreads (σ of gaussian, half-width of box)
+    #[arg(long = "init-spread")]
+    pub init_spread: Option<String>,
+    /// Step lengths
+    #[arg(long)]
+    pub dt: Option<String>,
+    /// Horizons
+    #[arg(long = "t-end", conflicts_with = "horizon_c2")]
+    pub t_end: Option<String>,
+    /// Horizon T = K/c2 in every cell (the noise falls to c1·e^−K), e.g. 5
+    #[arg(long = "horizon-c2")]
+    pub horizon_c2: Option<f64>,
+    /// Output directory (sweep.csv, and the plot sweep_plot.png/.svg/.csv)
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue the sweep in --out, skipping cells already in sweep.csv
+    #[arg(long)]
+    pub resume: bool,
+    /// Stop after this many newly run cells (to split a long sweep into sessions)
+    #[arg(long)]
+    pub max_cells: Option<usize>,
+    /// Run only the cells k with k mod M = K (for a job array; `ensemble merge` joins them)
+    #[arg(long)]
+    pub shard: Option<formation_ensemble::shard::ShardSpec>,
+    /// The ε whose probability the plot shows [default: 0.01 when swept, else the first]
+    #[arg(long)]
+    pub plot_eps: Option<f64>,
+    #[command(flatten)]
+    pub engine: EngineArgs,
+    /// No progress bar and no notices
+    #[arg(long)]
+    pub quiet: bool,
+    #[command(flatten)]
+    pub figure: FigureFlags,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct FigureFlags {
+    /// Image format(s)
+    #[arg(long, value_enum, default_value = "both")]
+    pub format: formation_ensemble::plot::Format,
+    /// Width in pixels
+    #[arg(long, default_value_t = 900)]
+    pub width: u32,
+    /// Height in pixels
+    #[arg(long, default_value_t = 560)]
+    pub height: u32,
+}
+
+impl FigureFlags {
+    pub fn options(&self) -> Result<formation_ensemble::plot::FigureOptions> {
+        if !(100..=8000).contains(&self.width) || !(100..=8000).contains(&self.height) {
+            return Err(bad("--width/--height", format!("{}×{}", self.width, self.height), "100 ..= 8000 pixels each"));
+        }
+        Ok(formation_ensemble::plot::FigureOptions { width: self.width, height: self.height, format: self.format })
+    }
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct PlotArgs {
+    /// The run directory (the --out of a run)
+    pub dir: PathBuf,
+    #[command(flatten)]
+    pub figure: FigureFlags,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct FigureArgs {
+    /// paper-star (Figure 1) or paper-circle (Figure 2)
+    pub name: String,
+    /// Paths of the ensemble behind the band
+    #[arg(long, default_value_t = 1000)]
+    pub paths: u64,
+    /// Step length
+    #[arg(long, default_value_t = 0.005)]
+    pub dt: f64,
+    /// Seed
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Where to write NAME.png/.svg and NAME.csv
+    #[arg(long, default_value = ".")]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub engine: EngineArgs,
+    /// No progress bar and no notices
+    #[arg(long)]
+    pub quiet: bool,
+    #[command(flatten)]
+    pub figure: FigureFlags,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct VerifyArgs {
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    /// Pick the adapter whose name contains this (case-insensitive)
+    #[arg(long)]
+    pub adapter: Option<String>,
+    /// auto: pathwise when no reference path nears a collision, else distribution;
+    /// pathwise: every path's Φ within --tolerance of the reference; distribution:
+    /// convergence fractions within each other's 95% intervals and a KS test on final Φ
+    #[arg(long, value_enum, default_value = "auto")]
+    pub mode: formation_ensemble::verify::CheckMode,
+    /// Largest relative deviation of Φ per path and checkpoint in pathwise mode
+    #[arg(long, default_value_t = 1e-4)]
+    pub tolerance: f64,
+    /// Level of the Kolmogorov–Smirnov test in distribution mode
+    #[arg(long, default_value_t = 0.01)]
+    pub ks_alpha: f64,
+}
+
+/// Options that define the scenario; every one defaults to the paper's setting.
+#[derive(Args, Debug, Clone, Default, PartialEq)]
+pub struct ScenarioArgs {
+    /// Number of sample paths [default: 1000]
+    #[arg(long)]
+    pub paths: Option<u64>,
+    /// Interaction graph: star, circle, path, complete, tree (random, from --graph-seed), or
+    /// file:PATH (an edge list, `i j` per line, 0-based, # comments) [default: circle]
+    #[arg(long)]
+    pub graph: Option<GraphSpec>,
+    /// Number of agents N ≥ 2 (3 for a circle) [default: 5; a file graph takes its own]
+    #[arg(long)]
+    pub agents: Option<usize>,
+    /// Space dimension n: 1, 2 or 3 [default: that of the targets; 2 for paper and polygon]
+    #[arg(long)]
+    pub dim: Option<usize>,
+    /// Targets b: paper (the paper's five), polygon[:RADIUS] (regular, 2-D),
+    /// random[:SCALE] (normals, centroid 0), file:PATH (N lines of n numbers) [default: paper]
+    #[arg(long)]
+    pub targets: Option<TargetSpec>,
+    /// Initial condition a(0): paper (eq. INIT1), gaussian[:SIGMA] (targets plus noise, per
+    /// path), box[:HALF] (uniform, per path), file:PATH (N lines of n numbers) [default: paper]
+    #[arg(long)]
+    pub init: Option<InitSpec>,
+    /// Shift a file's a(0) onto the targets' centroid instead of refusing a mismatch
+    #[arg(long)]
+    pub recentre: bool,
+    #[command(flatten)]
+    pub source: ScenarioSource,
+    /// Noise level c1 ≥ 0 [default: 0.5]
+    #[arg(long)]
+    pub c1: Option<f64>,
+    /// Cooling rate c2 ≥ 0 [default: 0.001]
+    #[arg(long)]
+    pub c2: Option<f64>,
+    /// Cooling schedule σ(t): exp (c1·exp(−c2·t), the paper's), none (deterministic),
+    /// constant (c1), log (c1/sqrt(ln(e + c2·t))) [default: exp]
+    #[arg(long)]
+    pub schedule: Option<Schedule>,
+    /// Horizon T > 0 [default: 5000]
+    #[arg(long = "t-end")]
+    pub t_end: Option<f64>,
+    /// Step length dt > 0 [default: 0.005]
+    #[arg(long)]
+    pub dt: Option<f64>,
+    /// Number of Φ checkpoints after t = 0 [default: 100]
+    #[arg(long)]
+    pub checkpoints: Option<u32>,
+    /// Seed of all random streams [default: 1]
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Seed of the random tree and random targets [default: --seed]
+    #[arg(long = "graph-seed")]
+    pub graph_seed: Option<u64>,
+    /// Convergence thresholds ε, comma-separated [default: 0.1,0.01,0.001]
+    #[arg(long, value_delimiter = ',')]
+    pub eps: Option<Vec<f64>>,
+    /// Edge length below which a near-collision is recorded [default: 0.05]
+    #[arg(long = "collision-threshold")]
+    pub collision_threshold: Option<f64>,
+    /// Relative tolerance of the adaptive (Dormand–Prince 5(4)) deterministic baseline;
+    /// the absolute tolerance is 1% of it [default: 1e-8]
+    #[arg(long)]
+    pub rtol: Option<f64>,
+}
+
+impl ScenarioArgs {
+    /// Defaults, then the preset or scenario file, then the command line.
+    pub fn scenario(&self) -> Result<Scenario> {
+        let mut s = self.source.base()?;
+        macro_rules! set {
+            ($($f:ident),*) => { $( if let Some(v) = self.$f.clone() { s.$f = v; } )* };
+        }
+        set!(paths, graph, targets, init, c1, c2, schedule, t_end, dt, checkpoints, seed, eps, collision_threshold, rtol);
+        macro_rules! set_opt {
+            ($($f:ident),*) => { $( if self.$f.is_some() { s.$f = self.$f; } )* };
+        }
+        set_opt!(agents, dim, graph_seed);
+        if self.recentre {
+            s.recentre = true;
+        }
+        Ok(s)
+    }
+}
+
+#[derive(Args, Debug, Clone, Default)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    #[command(flatten)]
+    pub engine: EngineArgs,
+    /// Directory for summary.json and timeseries.csv (created if missing)
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Also write paths.csv (one row per path) to --out
+    #[arg(long, requires = "out")]
+    pub save_paths: bool,
+    /// Also draw the run's figures (PNG and SVG) into --out, as `ensemble plot` does
+    #[arg(long, requires = "out")]
+    pub plot: bool,
+    /// Run only shard K of M (paths split into M contiguous slices) and write its
+    /// statistics to --out/shard.json for `ensemble merge`; K is e.g. $SLURM_ARRAY_TASK_ID
+    #[arg(long, requires = "out", conflicts_with_all = ["save_paths", "plot", "dt_check"])]
+    pub shard: Option<formation_ensemble::shard::ShardSpec>,
+    /// Print the fully resolved scenario as TOML and exit
+    #[arg(long)]
+    pub dump_scenario: bool,
+    /// Also run the scenario at dt/2 (same seed) and report whether the convergence
+    /// probabilities move beyond their 95% intervals (costs twice the run again)
+    #[arg(long)]
+    pub dt_check: bool,
+    /// No progress bar and no notices; only the summary
+    #[arg(long)]
+    pub quiet: bool,
+}

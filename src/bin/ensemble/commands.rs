@@ -1,0 +1,498 @@
+//! The subcommands: each parses nothing and computes nothing itself; it turns its
+//! arguments into library calls and prints what they return.
+
+use crate::args::*;
+use anyhow::{Context, Result};
+use clap::Parser;
+use formation_ensemble::job::{run_ensemble, step_size_check};
+use formation_ensemble::plot::FigureOptions;
+use formation_ensemble::report::{self, summary_text};
+use formation_ensemble::rundir::RunDir;
+use formation_ensemble::runner::{Engine, RunOptions};
+use formation_ensemble::scenario::{Resolved, Scenario};
+use formation_ensemble::shard::{ShardOutcome, ShardSpec};
+use formation_ensemble::{figures, Error};
+use std::io::IsTerminal;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
+
+/// The one Ctrl-C handler: sets the returned flag, which every run polls between batches.
+fn stop_on_ctrl_c() -> Arc<AtomicBool> {
+    static STOP: OnceLock<Arc<AtomicBool>> = OnceLock::new();
+    STOP.get_or_init(|| {
+        let stop = Arc::new(AtomicBool::new(false));
+        let s = stop.clone();
+        let _ = ctrlc::set_handler(move || s.store(true, Ordering::Relaxed));
+        stop
+    })
+    .clone()
+}
+
+/// The engine the flags ask for; the fallback notice is printed unless `quiet`.
+fn choose_engine(e: &EngineArgs, quiet: bool) -> Result<Engine> {
+    if e.batch == Some(0) {
+        return Err(bad("--batch", "0".into(), "an integer ≥ 1"));
+    }
+    Ok(Engine::choose(e.backend, e.adapter.as_deref(), e.precision, &mut |m| {
+        if !quiet {
+            eprintln!("{m}");
+        }
+    })?)
+}
+
+/// Run options with Ctrl-C and, on a terminal and unless `quiet`, a progress bar.
+fn run_options(e: &EngineArgs, quiet: bool) -> RunOptions {
+    RunOptions {
+        batch: e.batch,
+        stop: Some(stop_on_ctrl_c()),
+        progress_bar: !quiet && std::io::stderr().is_terminal(),
+        ..RunOptions::default()
+    }
+}
+
+/// `ensemble [run]`.
+pub fn run(args: &RunArgs) -> Result<()> {
+    let res = args.scenario.scenario()?.resolve()?;
+    if args.dump_scenario {
+        print!("{}", res.scenario.to_toml());
+        return Ok(());
+    }
+    // The noise-free system from one a(0): the three integrators and their
+    // near-collisions. (From random a(0) it runs as an ensemble like any other.)
+    if let (true, formation_ensemble::model::InitialCondition::Fixed(a0)) = (res.system.cooling.is_deterministic(), &res.init) {
+        let b = formation_ensemble::cpu::reference::DeterministicBaselines::run(&res, a0);
+        print!("{}", report::deterministic_text(&res, &report::baseline(&b)));
+        return Ok(());
+    }
+    let dir = args.out.as_deref().map(|d| RunDir::create(d, "--out")).transpose()?;
+    let quiet = args.quiet;
+    let engine = choose_engine(&args.engine, quiet)?;
+    let opts = run_options(&args.engine, quiet);
+    if let Some(spec) = args.shard {
+        return shard(&res, &engine, spec, dir.as_ref().expect("clap requires --out with --shard"), &opts);
+    }
+    if !quiet {
+        eprintln!("running {} paths × {} steps on {}", res.scenario.paths, res.grid.steps, engine.describe());
+    }
+    let mut ens = match run_ensemble(&res, &engine, &opts, dir.as_ref(), args.save_paths) {
+        Err(Error::Interrupted) => anyhow::bail!("interrupted before any batch of paths finished: nothing was written"),
+        r => r?,
+    };
+    print!("{}", summary_text(&ens.summary));
+    let partial = ens.output.partial;
+    if args.dt_check && !partial {
+        if !quiet {
+            eprintln!("step-size check: rerunning at dt = {}", res.grid.dt / 2.0);
+        }
+        let check = match step_size_check(&res, &engine, &opts, &ens.output.acc) {
+            Err(Error::Interrupted) => anyhow::bail!("interrupted during the step-size check"),
+            r => r?,
+        };
+        print!("{}", report::dt_check_text(&check));
+        ens.summary.dt_check = Some(check);
+    }
+    if let Some(dir) = &dir {
+        ens.write(&res, dir)?;
+        if !quiet {
+            eprintln!("wrote {}{}", dir.path().display(), if partial { " (partial: marked in summary.json)" } else { "" });
+        }
+        if args.plot {
+            let files = figures::plot_run(dir, &FigureOptions::default())?;
+            if !quiet {
+                eprintln!("drew {} figure files", files.len());
+            }
+        }
+    }
+    if partial {
+        anyhow::bail!("interrupted: {} of {} paths finished; the summary covers those only", ens.output.paths_done, res.scenario.paths);
+    }
+    Ok(())
+}
+
+fn shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir, opts: &RunOptions) -> Result<()> {
+    match formation_ensemble::shard::run_shard(res, engine, spec, dir, opts) {
+        Ok(ShardOutcome::AlreadyDone) => {
+            println!("shard {spec} is already done: {}", dir.file(formation_ensemble::shard::SHARD_FILE).display())
+        }
+        Ok(ShardOutcome::Written(s)) => println!(
+            "shard {spec}: paths {}..{} done in {:.2} s: {}",
+            s.shard.first_path,
+            s.shard.first_path as u64 + s.shard.paths as u64,
+            s.wall_s,
+            dir.file(formation_ensemble::shard::SHARD_FILE).display()
+        ),
+        Err(Error::Interrupted) => anyhow::bail!("interrupted: shard {spec} was not written (rerun the task)"),
+        Err(e) => return Err(e.into()),
+    }
+    Ok(())
+}
+
+/// `ensemble adapters`.
+#[cfg(feature = "gpu")]
+pub fn adapters() -> Result<()> {
+    use formation_ensemble::gpu::context::{describe_adapter, list_adapters, NO_ADAPTER_HELP};
+    let list = list_adapters();
+    if list.is_empty() {
+        println!("no adapters: {NO_ADAPTER_HELP}");
+    }
+    for a in list {
+        println!("{}", describe_adapter(&a));
+    }
+    Ok(())
+}
+
+/// `ensemble adapters` in a build without the `gpu` feature.
+#[cfg(not(feature = "gpu"))]
+pub fn adapters() -> Result<()> {
+    println!("no adapters: {}", formation_ensemble::runner::NO_GPU_BUILD);
+    Ok(())
+}
+
+/// `ensemble plot DIR`.
+pub fn plot(args: &PlotArgs) -> Result<()> {
+    for f in figures::plot_run(&RunDir::open(&args.dir, "plot DIR")?, &args.figure.options()?)? {
+        println!("{}", f.display());
+    }
+    Ok(())
+}
+
+/// `ensemble figure NAME`.
+pub fn figure(args: &FigureArgs) -> Result<()> {
+    let opts = args.figure.options()?;
+    let mut scenario =
+        Scenario::preset(&args.name).map_err(|_| bad("figure NAME", format!("'{}'", args.name), "paper-star, paper-circle"))?;
+    scenario.paths = args.paths;
+    scenario.dt = args.dt;
+    scenario.seed = args.seed;
+    scenario.checkpoints = 500;
+    let res = scenario.resolve()?;
+    let out = RunDir::create(&args.out, "--out")?;
+    let engine = choose_engine(&args.engine, args.quiet)?;
+    if !args.quiet {
+        eprintln!("figure {}: {} paths × {} steps on {}", args.name, res.scenario.paths, res.grid.steps, engine.describe());
+    }
+    let ens = run_ensemble(&res, &engine, &run_options(&args.engine, args.quiet), None, false)?;
+    if ens.output.partial {
+        anyhow::bail!("interrupted: the figure was not drawn");
+    }
+    let (sample, deterministic) = (ens.sample_phi.as_slice(), &ens.baselines.as_ref().expect("the paper's presets share INIT1").rk4.phi);
+    let curves = figures::PaperCurves { sample_path: sample, deterministic };
+    for f in figures::paper_figure(&res, &ens.summary, &ens.output.acc, &curves, out.path(), &args.name, &opts)? {
+        println!("{f}", f = f.display());
+    }
+    Ok(())
+}
+
+/// `ensemble sweep`: the base scenario and every cell resolved (a bad cell is refused
+/// before anything runs).
+fn sweep_setup(args: &SweepArgs) -> Result<(Scenario, formation_ensemble::sweep::Grid, Vec<Resolved>)> {
+    use formation_ensemble::sweep::{parse_values, Grid, Param};
+    let mut base = args.source.base()?;
+    if let Some(v) = args.paths {
+        base.paths = v;
+    }
+    if let Some(v) = args.seed {
+        base.seed = v;
+    }
+    if let Some(v) = &args.eps {
+        base.eps = v.clone();
+    }
+    if let Some(v) = &args.init {
+        base.init = v.clone();
+    }
+    if let Some(v) = &args.targets {
+        base.targets = v.clone();
+    }
+    let mut grid = Grid { horizon_c2: args.horizon_c2, ..Grid::default() };
+    for (p, v) in [
+        (Param::Graph, &args.graph),
+        (Param::Agents, &args.agents),
+        (Param::Dim, &args.dim),
+        (Param::Schedule, &args.schedule),
+        (Param::C1, &args.c1),
+        (Param::C2, &args.c2),
+        (Param::InitSpread, &args.init_spread),
+        (Param::Dt, &args.dt),
+        (Param::TEnd, &args.t_end),
+    ] {
+        if let Some(text) = v {
+            grid.set(p, parse_values(p, text)?);
+        }
+    }
+    let cells = grid.resolve_cells(&base)?;
+    Ok((base, grid, cells))
+}
+
+fn duration(secs: f64) -> String {
+    if secs < 120.0 {
+        format!("{secs:.0} s")
+    } else if secs < 7200.0 {
+        format!("{:.0} min", secs / 60.0)
+    } else {
+        format!("{:.1} h", secs / 3600.0)
+    }
+}
+
+/// `ensemble sweep`.
+pub fn sweep(args: &SweepArgs) -> Result<()> {
+    use formation_ensemble::sweep::{estimate_cost, run_sweep, SweepOptions};
+    let (base, grid, cells) = sweep_setup(args)?;
+    let dir = RunDir::create(&args.out, "sweep --out")?;
+    let quiet = args.quiet;
+    let engine = choose_engine(&args.engine, quiet)?;
+    let cost = estimate_cost(&cells, &engine)?;
+    if !quiet {
+        eprintln!(
+            "sweep: {} cells, {:.3e} path-steps, about {} on {} ({:.2e} path-steps/s measured)",
+            cells.len(),
+            cost.path_steps as f64,
+            duration(cost.seconds()),
+            engine.describe(),
+            cost.rate
+        );
+    }
+    let opts = run_options(&args.engine, quiet);
+    let bar = opts.progress_bar.then(|| formation_ensemble::runner::progress_bar(cost.path_steps, false));
+    let mut on_cell = |k: usize, s: &Scenario, acc: &formation_ensemble::stats::Accumulator| {
+        if !quiet {
+            let summary: Vec<String> = (0..acc.eps.len()).map(|e| format!("P(Φ<{}) = {:.3}", acc.eps[e], acc.convergence(e).1)).collect();
+            let line = format!("cell {k}: graph {} c1 {} c2 {} dt {} T {}: {}", s.graph, s.c1, s.c2, s.dt, s.t_end, summary.join(", "));
+            match &bar {
+                Some(b) => b.println(line),
+                None => eprintln!("{line}"),
+            }
+        }
+    };
+    let report = run_sweep(
+        &base,
+        &grid,
+        &cells,
+        &engine,
+        &dir,
+        SweepOptions {
+            resume: args.resume,
+            max_cells: args.max_cells,
+            run: RunOptions { bar: bar.clone(), progress_bar: false, ..opts },
+            on_cell: &mut on_cell,
+            shard: args.shard,
+        },
+    )?;
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    println!(
+        "sweep: {} cells, {} run now, {} already done{}; {}",
+        report.cells,
+        report.ran,
+        report.skipped,
+        if report.partial { " (stopped early: --resume continues)" } else { "" },
+        dir.file(formation_ensemble::sweep::SWEEP_FILE).display()
+    );
+    if !report.partial && args.shard.is_none() {
+        for f in figures::plot_sweep(dir.path(), &grid, args.plot_eps, &args.figure.options()?)? {
+            println!("{}", f.display());
+        }
+    }
+    Ok(())
+}
+
+/// `ensemble merge OUT SHARD…`.
+pub fn merge(args: &MergeArgs) -> Result<()> {
+    let out = RunDir::create(&args.out, "merge OUT")?;
+    if args.shards.iter().all(|d| d.join(formation_ensemble::sweep::SWEEP_META).exists()) {
+        let grid = formation_ensemble::sweep::merge_sweep(&out, &args.shards)?;
+        println!("merged {} sweep shards into {}", args.shards.len(), out.file(formation_ensemble::sweep::SWEEP_FILE).display());
+        for f in figures::plot_sweep(out.path(), &grid, None, &FigureOptions::default())? {
+            println!("{}", f.display());
+        }
+        return Ok(());
+    }
+    let summary = formation_ensemble::shard::merge_into(&out, &args.shards)?;
+    print!("{}", summary_text(&summary));
+    eprintln!("merged {} shards into {}", args.shards.len(), out.path().display());
+    Ok(())
+}
+/// `ensemble verify`.
+pub fn verify(args: &VerifyArgs) -> Result<()> {
+    use formation_ensemble::runner::BackendChoice;
+    use formation_ensemble::verify::{compare, reference_records, VerifyOptions};
+    let res = args.scenario.scenario()?.resolve()?;
+    let engine = Engine::choose(BackendChoice::Gpu, args.adapter.as_deref(), Default::default(), &mut |_| {})?;
+    println!("{}", describe(&res));
+    println!("adapter: {}", engine.adapter().unwrap_or_default());
+    let n = res.scenario.paths as u32;
+    let mut batches = Vec::new();
+    formation_ensemble::kernel::drive(&res, engine.kernel(&res)?.as_mut(), 0, n, None, &|_| true, &mut |b| {
+        batches.push(b);
+        Ok(())
+    })?;
+    let reference = reference_records(&res, 0, n);
+    let opts = VerifyOptions { mode: args.mode, path_tolerance: args.tolerance, ks_alpha: args.ks_alpha };
+    let report = compare(&res, &batches, &reference, &opts);
+    let words = philox_words(&engine, &res)?;
+    println!("check: {:?} ({})", report.mode, report.reason);
+    println!("raw Philox words of the run: {} of {} bit-identical", words.0 - words.1, words.0);
+    println!("relative deviation of Φ per path (GPU f32 vs CPU f64):");
+    println!("  {:>10}  {:>10}  {:>10}", "t", "max", "median");
+    let step = (report.times.len() / 10).max(1);
+    let last = report.times.len() - 1;
+    let rows = (0..last).step_by(step).chain(std::iter::once(last));
+    for k in rows {
+        println!("  {:>10.2}  {:>10.3e}  {:>10.3e}", report.times[k], report.max_rel[k], report.median_rel[k]);
+    }
+    println!("  minimum edge length: max relative deviation {:.3e}", report.min_edge_max_rel);
+    for f in &report.fractions {
+        println!(
+            "  ε = {:<8} GPU {:.4} ({:.4}–{:.4})  CPU {:.4} ({:.4}–{:.4}){}",
+            f.eps,
+            f.engine.0,
+            f.engine.1 .0,
+            f.engine.1 .1,
+            f.reference.0,
+            f.reference.1 .0,
+            f.reference.1 .1,
+            if f.agree { "" } else { "  DISAGREE" }
+        );
+    }
+    println!("  final Φ: Kolmogorov–Smirnov D = {:.4}, p = {:.3}", report.ks.0, report.ks.1);
+    let mut failures = report.failures.clone();
+    if words.1 > 0 {
+        failures.push(format!("{} raw Philox words differ", words.1));
+    }
+    if failures.is_empty() {
+        println!("agreement: PASS");
+        Ok(())
+    } else {
+        for f in &failures {
+            println!("  FAIL: {f}");
+        }
+        anyhow::bail!("GPU and CPU disagree beyond the tolerance ({} problem(s))", failures.len())
+    }
+}
+
+fn describe(res: &Resolved) -> String {
+    let s = &res.scenario;
+    format!(
+        "scenario: graph {} (N = {}), n = {}, targets {}, init {}, schedule {} (c1 = {}, c2 = {}), T = {}, dt = {}, seed {}",
+        s.graph,
+        res.system.n_agents(),
+        res.system.dim(),
+        s.targets,
+        s.init,
+        s.schedule,
+        s.c1,
+        s.c2,
+        res.grid.t_end(),
+        s.dt,
+        s.seed
+    )
+}
+/// Raw Philox words of the run on the GPU against Rust's: (checked, differing).
+#[cfg(feature = "gpu")]
+fn philox_words(engine: &Engine, res: &Resolved) -> Result<(usize, usize)> {
+    match engine {
+        Engine::Gpu(ctx) => Ok(formation_ensemble::verify::philox_check(ctx, res)?),
+        _ => Ok((0, 0)),
+    }
+}
+
+#[cfg(not(feature = "gpu"))]
+fn philox_words(_engine: &Engine, _res: &Resolved) -> Result<(usize, usize)> {
+    Ok((0, 0))
+}
+
+/// `ensemble slurm`.
+pub fn slurm(args: &SlurmArgs) -> Result<()> {
+    use formation_ensemble::shard::{write_slurm, SlurmJob, SlurmOptions};
+    if args.shards == 0 {
+        return Err(bad("--shards", "0".into(), "an integer ≥ 1"));
+    }
+    let exe = std::env::current_exe().context("cannot locate the ensemble binary")?;
+    let backend = format!("{:?}", args.backend).to_lowercase();
+    let opts = SlurmOptions { partition: args.partition.clone(), gpus_per_task: args.gpus_per_task, time: args.time.clone(), backend };
+    let (array, merge_job) = match &args.job {
+        None => {
+            let res = args.scenario.scenario()?.resolve()?;
+            write_slurm(&args.out, &SlurmJob::Run(&res.scenario), args.shards, &exe, &opts)?
+        }
+        Some(SlurmJobArgs::Sweep { args: tokens }) => {
+            // The scenario of a sweep comes from the sweep's options; run options given
+            // before `sweep` would be silently unused.
+            if args.scenario != ScenarioArgs::default() {
+                return Err(bad(
+                    "slurm sweep",
+                    "run options (e.g. --paths, --graph) given before `sweep`".into(),
+                    "the sweep's options after `sweep`, e.g. `slurm --shards 4 --out DIR sweep --preset paper-star --c2 1e-4..1e-1:log:13`",
+                ));
+            }
+            let tokens = sweep_task_args(tokens)?;
+            let mut check = vec!["ensemble sweep".to_string()];
+            check.extend(tokens.iter().cloned());
+            check.extend(["--out".to_string(), args.out.join("shard-0").display().to_string()]);
+            let cli = SweepCli::try_parse_from(&check)
+                .map_err(|e| bad("slurm sweep", e.to_string().trim().to_string(), "the options of `ensemble sweep`"))?;
+            let (_, grid, _) = sweep_setup(&cli.args)?;
+            if args.shards as usize > grid.len() {
+                return Err(bad("--shards", format!("{} for a sweep of {} cells", args.shards, grid.len()), "at most one shard per cell"));
+            }
+            write_slurm(&args.out, &SlurmJob::Sweep(&tokens), args.shards, &exe, &opts)?
+        }
+    };
+    println!("wrote {} and {}", array.display(), merge_job.display());
+    if !args.submit {
+        println!("submit with: id=$(sbatch --parsable {}) && sbatch --dependency=afterok:$id {}", array.display(), merge_job.display());
+        return Ok(());
+    }
+    let sbatch = |extra: &[String], script: &std::path::Path| -> Result<String> {
+        let o = std::process::Command::new("sbatch")
+            .arg("--parsable")
+            .args(extra)
+            .arg(script)
+            .output()
+            .context("cannot run sbatch (is Slurm installed and on PATH?)")?;
+        if !o.status.success() {
+            anyhow::bail!("sbatch {} failed: {}", script.display(), String::from_utf8_lossy(&o.stderr).trim());
+        }
+        Ok(String::from_utf8_lossy(&o.stdout).trim().split(';').next().unwrap_or("").to_string())
+    };
+    let id = sbatch(&[], &array)?;
+    let mid = sbatch(&[format!("--dependency=afterok:{id}")], &merge_job)?;
+    println!(
+        "submitted array job {id} ({} tasks) and merge job {mid} (afterok:{id}); the merged result will be in {}",
+        args.shards,
+        args.out.join("merged").display()
+    );
+    Ok(())
+}
+
+fn sweep_task_args(tokens: &[String]) -> Result<Vec<String>> {
+    const SET_BY_TASKS: [&str; 6] = ["--out", "--shard", "--resume", "--max-cells", "--backend", "--quiet"];
+    let mut out = Vec::with_capacity(tokens.len());
+    let mut it = tokens.iter();
+    while let Some(t) = it.next() {
+        let name = t.split('=').next().unwrap_or(t);
+        if SET_BY_TASKS.contains(&name) {
+            return Err(bad(
+                "slurm sweep",
+                format!("{name} among the sweep's options"),
+                "--backend before `sweep`; the others are set by each task",
+            ));
+        }
+        let file = if name == "--scenario" {
+            match t.split_once('=') {
+                Some((_, f)) => Some(f.to_string()),
+                None => it.next().cloned(),
+            }
+        } else {
+            None
+        };
+        match file {
+            Some(f) => {
+                let abs = std::path::absolute(&f).with_context(|| format!("--scenario: cannot resolve {f}"))?;
+                out.extend(["--scenario".to_string(), abs.display().to_string()]);
+            }
+            None => out.push(t.clone()),
+        }
+    }
+    Ok(out)
+}

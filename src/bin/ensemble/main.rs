@@ -1,0 +1,32 @@
+//! `ensemble`: the command line. Errors in the input exit with status 2 and a message
+//! naming the option; anything else that fails exits with status 1.
+//!
+//! [`args`] holds the arguments, [`commands`] one thin function per subcommand; the work
+//! is the library's.
+
+mod args;
+mod commands;
+
+use args::{Cli, Command};
+use clap::Parser;
+use formation_ensemble::Error;
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Some(Command::Run(a)) => commands::run(&a),
+        None => commands::run(&cli.run),
+        Some(Command::Verify(v)) => commands::verify(&v),
+        Some(Command::Adapters) => commands::adapters(),
+        Some(Command::Plot(p)) => commands::plot(&p),
+        Some(Command::Figure(f)) => commands::figure(&f),
+        Some(Command::Sweep(w)) => commands::sweep(&w),
+        Some(Command::Merge(m)) => commands::merge(&m),
+        Some(Command::Slurm(a)) => commands::slurm(&a),
+    };
+    if let Err(e) = result {
+        let bad_input = e.chain().any(|c| c.downcast_ref::<Error>().is_some_and(Error::is_bad_input));
+        eprintln!("error: {e:#}");
+        std::process::exit(if bad_input { 2 } else { 1 });
+    }
+}

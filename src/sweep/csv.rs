@@ -1,0 +1,168 @@
+//! The files of a sweep: `sweep.csv` (one row per cell and ε, in cell order) with its
+//! reader, and `sweep.json` (which grid, which shard).
+
+use super::grid::{parse_values, Grid, Param};
+use crate::error::{Error, Result};
+use crate::scenario::{Resolved, Scenario};
+use crate::shard::ShardSpec;
+use crate::stats::Accumulator;
+use std::path::Path;
+
+/// The header of `sweep.csv`.
+pub const SWEEP_COLUMNS: &str = "cell,graph,agents,dim,init,schedule,c1,c2,dt,t_end,seed,paths,eps,converged,probability,wilson95_lo,wilson95_hi,hit_time_q10,hit_time_q50,hit_time_q90,final_phi_q05,final_phi_q50,final_phi_q95,failed,scenario_hash,wall_s";
+
+fn num(x: f64) -> String {
+    if x.is_finite() {
+        format!("{x}")
+    } else {
+        String::new()
+    }
+}
+
+/// The rows of one finished cell, one per ε.
+pub fn cell_rows(cell: usize, s: &Scenario, acc: &Accumulator, wall_s: f64) -> Vec<String> {
+    let fq = acc.final_quantiles();
+    (0..acc.eps.len())
+        .map(|k| {
+            let (c, p, ci) = acc.convergence(k);
+            let h = acc.hit_time_quantiles(k).unwrap_or([f64::NAN; 3]);
+            format!(
+                "{cell},{},{},{},{},{},{},{},{},{},{},{},{},{c},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
+                s.graph,
+                s.agents.unwrap_or(0),
+                s.dim.unwrap_or(0),
+                s.init,
+                s.schedule,
+                s.c1,
+                s.c2,
+                s.dt,
+                s.t_end,
+                s.seed,
+                s.paths,
+                acc.eps[k],
+                num(p),
+                num(ci.0),
+                num(ci.1),
+                num(h[0]),
+                num(h[1]),
+                num(h[2]),
+                num(fq[1]),
+                num(fq[3]),
+                num(fq[5]),
+                acc.failed,
+                s.hash_hex(),
+                wall_s
+            )
+        })
+        .collect()
+}
+
+/// The finished cells of an existing `sweep.csv`: (cell index, scenario hash, its rows).
+pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
+    let text =
+        std::fs::read_to_string(path).map_err(|source| Error::Read { field: "--resume".into(), path: path.to_path_buf(), source })?;
+    let mut lines = text.lines();
+    if lines.next() != Some(SWEEP_COLUMNS) {
+        return Err(Error::FileContent {
+            field: "--resume".into(),
+            path: path.to_path_buf(),
+            line: 1,
+            problem: "not a sweep.csv of this version (its header differs)".into(),
+        });
+    }
+    let mut cells: Vec<CellRows> = Vec::new();
+    for (k, line) in lines.enumerate() {
+        let fields: Vec<&str> = line.split(',').collect();
+        let bad =
+            || Error::FileContent { field: "--resume".into(), path: path.to_path_buf(), line: k + 2, problem: "malformed row".into() };
+        if fields.len() != SWEEP_COLUMNS.split(',').count() {
+            return Err(bad());
+        }
+        let cell: usize = fields[0].parse().map_err(|_| bad())?;
+        let hash = fields[fields.len() - 2].to_string();
+        match cells.last_mut() {
+            Some((c, _, rows)) if *c == cell => rows.push(line.to_string()),
+            _ => cells.push((cell, hash, vec![line.to_string()])),
+        }
+    }
+    Ok(cells)
+}
+
+/// The sweep's table.
+pub const SWEEP_FILE: &str = "sweep.csv";
+
+/// The file beside `sweep.csv` that says which sweep (and which shard of it) it holds.
+pub const SWEEP_META: &str = "sweep.json";
+
+/// `sweep.json`: the grid, the hash of every cell's resolved scenario, and the shard.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SweepMeta {
+    /// `formation-ensemble/sweep/v1`.
+    pub schema: String,
+    /// The base scenario.
+    pub base: Scenario,
+    /// The swept parameters and their values, as given (`["c2", ["0.001", "0.01"]]`).
+    pub axes: Vec<(String, Vec<String>)>,
+    /// T = K/c2 per cell, when set.
+    pub horizon_c2: Option<f64>,
+    /// FNV-1a hash of all cells' scenario hashes: the sweep's identity.
+    pub grid_hash: String,
+    /// Number of cells.
+    pub cells: usize,
+    /// Which shard this directory holds (none: all cells).
+    pub shard: Option<ShardSpec>,
+}
+
+impl SweepMeta {
+    /// The description of a sweep of `cells` on `base` (this shard of it, if any).
+    pub fn new(base: &Scenario, grid: &Grid, cells: &[Resolved], shard: Option<ShardSpec>) -> Self {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for c in cells {
+            for b in c.scenario.hash_hex().bytes() {
+                h ^= b as u64;
+                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        }
+        SweepMeta {
+            schema: "formation-ensemble/sweep/v1".into(),
+            base: base.clone(),
+            axes: grid.axes.iter().map(|(p, v)| (p.name().to_string(), v.iter().map(|x| x.to_string()).collect())).collect(),
+            horizon_c2: grid.horizon_c2,
+            grid_hash: format!("{h:016x}"),
+            cells: cells.len(),
+            shard,
+        }
+    }
+
+    /// The grid back from its description.
+    pub fn grid(&self) -> Result<Grid> {
+        let mut g = Grid { horizon_c2: self.horizon_c2, ..Grid::default() };
+        for (name, values) in &self.axes {
+            let p = Param::from_name(name)
+                .ok_or_else(|| Error::invalid("sweep.json", format!("unknown parameter '{name}'"), "the parameters of `ensemble sweep`"))?;
+            g.set(p, parse_values(p, &values.join(","))?);
+        }
+        Ok(g)
+    }
+}
+
+/// A finished cell of `sweep.csv`: its index, its scenario's hash, its rows (one per ε).
+pub type CellRows = (usize, String, Vec<String>);
+
+/// Writes `sweep.csv` atomically from finished cells in cell order.
+pub fn write_sweep(path: &Path, cells: &[CellRows]) -> Result<()> {
+    let mut text = String::from(SWEEP_COLUMNS);
+    text.push('\n');
+    for (_, _, rows) in cells {
+        for r in rows {
+            text += r;
+            text.push('\n');
+        }
+    }
+    crate::rundir::write_atomic(path, text.as_bytes())
+}
+
+/// Reads `sweep.json` from a sweep directory.
+pub fn read_meta(dir: &Path, field: &str) -> Result<SweepMeta> {
+    crate::rundir::RunDir::open(dir, field)?.read_json(SWEEP_META)
+}

@@ -1,0 +1,278 @@
+//! The grid of a sweep: the parameters it can vary, their lists and ranges
+//! (`a,b,c`, `lo..hi:N`, `lo..hi:lin:N`, `lo..hi:log:N`), and the cells' scenarios.
+
+use crate::error::{Error, Result};
+use crate::model::{GraphSpec, InitSpec, Schedule};
+use crate::scenario::{Resolved, Scenario};
+
+/// A parameter a sweep can vary.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Param {
+    /// The graph.
+    Graph,
+    /// The number of agents.
+    Agents,
+    /// The dimension.
+    Dim,
+    /// The schedule.
+    Schedule,
+    /// Noise level c1.
+    C1,
+    /// Cooling rate c2.
+    C2,
+    /// The initial-condition spread (σ of `gaussian`, half-width of `box`).
+    InitSpread,
+    /// The step.
+    Dt,
+    /// The horizon.
+    TEnd,
+}
+
+impl Param {
+    /// The option name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Param::Graph => "graph",
+            Param::Agents => "agents",
+            Param::Dim => "dim",
+            Param::Schedule => "schedule",
+            Param::C1 => "c1",
+            Param::C2 => "c2",
+            Param::InitSpread => "init-spread",
+            Param::Dt => "dt",
+            Param::TEnd => "t-end",
+        }
+    }
+
+    /// The parameter of an option name.
+    pub fn from_name(name: &str) -> Option<Param> {
+        [Param::Graph, Param::Agents, Param::Dim, Param::Schedule, Param::C1, Param::C2, Param::InitSpread, Param::Dt, Param::TEnd]
+            .into_iter()
+            .find(|p| p.name() == name)
+    }
+
+    fn numeric(self) -> bool {
+        !matches!(self, Param::Graph | Param::Schedule)
+    }
+}
+
+/// One value of a swept parameter.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Value {
+    /// A number.
+    Num(f64),
+    /// A word (graph or schedule).
+    Word(String),
+}
+
+impl std::fmt::Display for Value {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Value::Num(x) => write!(f, "{x}"),
+            Value::Word(w) => f.write_str(w),
+        }
+    }
+}
+
+/// Parses a list (`a,b,c`) or a range (`lo..hi:N`, `lo..hi:lin:N`, `lo..hi:log:N`).
+pub fn parse_values(param: Param, text: &str) -> Result<Vec<Value>> {
+    let field = format!("--{}", param.name());
+    let allowed = if param.numeric() {
+        "a comma-separated list (0.1,0.5) or a range lo..hi:N, lo..hi:lin:N or lo..hi:log:N (N ≥ 2; log needs lo > 0)"
+    } else {
+        "a comma-separated list"
+    };
+    let bad = |problem: String| Error::invalid(field.clone(), problem, allowed);
+    if text.trim().is_empty() {
+        return Err(bad("an empty list".into()));
+    }
+    if let Some((lo, rest)) = text.split_once("..") {
+        if !param.numeric() {
+            return Err(bad(format!("'{text}' is a range")));
+        }
+        let parts: Vec<&str> = rest.split(':').collect();
+        let (hi, kind, n) = match parts.as_slice() {
+            [hi, n] => (*hi, "lin", *n),
+            [hi, kind, n] => (*hi, *kind, *n),
+            _ => return Err(bad(format!("'{text}' is not lo..hi:N or lo..hi:lin|log:N"))),
+        };
+        let num = |s: &str| s.trim().parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| bad(format!("'{s}' is not a number")));
+        let (lo, hi) = (num(lo)?, num(hi)?);
+        let n: usize = n.trim().parse().ok().filter(|&n| n >= 2).ok_or_else(|| bad(format!("'{n}' is not a count ≥ 2")))?;
+        if n > 10_000 {
+            return Err(bad(format!("{n} values")));
+        }
+        let values = match kind {
+            "lin" => (0..n).map(|k| round_sig(lo + (hi - lo) * k as f64 / (n - 1) as f64)).collect::<Vec<_>>(),
+            "log" => {
+                if lo <= 0.0 || hi <= 0.0 {
+                    return Err(bad(format!("a log range needs lo, hi > 0, not {lo}..{hi}")));
+                }
+                (0..n).map(|k| 10f64.powf(lo.log10() + (hi.log10() - lo.log10()) * k as f64 / (n - 1) as f64)).map(round_sig).collect()
+            }
+            other => return Err(bad(format!("'{other}' is neither lin nor log"))),
+        };
+        return Ok(values.into_iter().map(Value::Num).collect());
+    }
+    text.split(',')
+        .map(|t| {
+            let t = t.trim();
+            if param.numeric() {
+                t.parse::<f64>().ok().filter(|v| v.is_finite()).map(Value::Num).ok_or_else(|| bad(format!("'{t}' is not a number")))
+            } else if t.is_empty() {
+                Err(bad("an empty item".into()))
+            } else {
+                Ok(Value::Word(t.to_string()))
+            }
+        })
+        .collect()
+}
+
+/// Twelve significant digits, so that log-spaced values print as 0.001, not 0.0009999999.
+fn round_sig(x: f64) -> f64 {
+    format!("{x:.11e}").parse().unwrap_or(x)
+}
+
+/// The grid: parameters in a fixed order, each with its values.
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct Grid {
+    /// (parameter, values), in [`Param`] order.
+    pub axes: Vec<(Param, Vec<Value>)>,
+    /// T = horizon_c2 / c2 in every cell, when set (noise down to c1·e^−K at T).
+    pub horizon_c2: Option<f64>,
+}
+
+impl Grid {
+    /// Adds an axis (replacing an earlier one of the same parameter).
+    pub fn set(&mut self, p: Param, values: Vec<Value>) {
+        self.axes.retain(|(q, _)| *q != p);
+        self.axes.push((p, values));
+        self.axes.sort_by_key(|(q, _)| *q);
+    }
+
+    /// Number of cells.
+    pub fn len(&self) -> usize {
+        self.axes.iter().map(|(_, v)| v.len()).product()
+    }
+
+    /// True when there is no cell (never: an empty grid has one cell, the base).
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The values of cell `k` (the last axis varies fastest).
+    pub fn cell(&self, mut k: usize) -> Vec<(Param, Value)> {
+        let mut out = vec![];
+        for (p, vals) in self.axes.iter().rev() {
+            out.push((*p, vals[k % vals.len()].clone()));
+            k /= vals.len();
+        }
+        out.reverse();
+        out
+    }
+
+    /// The scenario of cell `k` on `base`.
+    pub fn scenario(&self, base: &Scenario, k: usize) -> Result<Scenario> {
+        let mut s = base.clone();
+        for (p, v) in self.cell(k) {
+            let num = match &v {
+                Value::Num(x) => *x,
+                Value::Word(_) => f64::NAN,
+            };
+            let word = v.to_string();
+            match p {
+                Param::Graph => s.graph = word.parse::<GraphSpec>()?,
+                Param::Schedule => s.schedule = word.parse::<Schedule>()?,
+                Param::Agents => s.agents = Some(integer("--agents", num)?),
+                Param::Dim => s.dim = Some(integer("--dim", num)?),
+                Param::C1 => s.c1 = num,
+                Param::C2 => s.c2 = num,
+                Param::Dt => s.dt = num,
+                Param::TEnd => s.t_end = num,
+                Param::InitSpread => {
+                    s.init = match s.init {
+                        InitSpec::Gaussian { .. } => InitSpec::Gaussian { sigma: num },
+                        InitSpec::Box { .. } => InitSpec::Box { half: num },
+                        _ => {
+                            return Err(Error::invalid(
+                                "--init-spread",
+                                "the initial condition is not random",
+                                "--init gaussian or --init box in the base scenario",
+                            ))
+                        }
+                    }
+                }
+            }
+        }
+        if let Some(k) = self.horizon_c2 {
+            if s.c2.is_nan() || s.c2 <= 0.0 {
+                return Err(Error::invalid("--horizon-c2", format!("c2 = {} in a cell", s.c2), "c2 > 0 in every cell"));
+            }
+            s.t_end = k / s.c2;
+        }
+        Ok(s)
+    }
+}
+
+fn integer(field: &str, x: f64) -> Result<usize> {
+    if x.fract() == 0.0 && (1.0..1e9).contains(&x) {
+        Ok(x as usize)
+    } else {
+        Err(Error::invalid(field, format!("{x}"), "a positive integer"))
+    }
+}
+
+impl Grid {
+    /// Every cell's scenario on `base`, resolved: a bad cell is refused before anything
+    /// runs.
+    pub fn resolve_cells(&self, base: &Scenario) -> Result<Vec<Resolved>> {
+        (0..self.len()).map(|k| self.scenario(base, k)?.resolve()).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lists_and_ranges_parse() {
+        assert_eq!(parse_values(Param::C1, "0.1,0.5").unwrap(), vec![Value::Num(0.1), Value::Num(0.5)]);
+        let v = parse_values(Param::C2, "1e-4..1e-1:log:4").unwrap();
+        assert_eq!(v, vec![Value::Num(1e-4), Value::Num(1e-3), Value::Num(1e-2), Value::Num(1e-1)]);
+        assert_eq!(parse_values(Param::Dt, "0.1..0.3:3").unwrap(), vec![Value::Num(0.1), Value::Num(0.2), Value::Num(0.3)]);
+        assert_eq!(parse_values(Param::Graph, "star,circle").unwrap(), vec![Value::Word("star".into()), Value::Word("circle".into())]);
+    }
+
+    #[test]
+    fn bad_ranges_are_refused_with_the_option_named() {
+        for (p, text) in [
+            (Param::C2, "1e-4..1e-1:log:1"),
+            (Param::C2, "0..1:log:3"),
+            (Param::C2, "1..2:cubic:3"),
+            (Param::C1, "a,b"),
+            (Param::C1, ""),
+            (Param::Graph, "star..circle:2"),
+            (Param::Dt, "0.1..:3"),
+            (Param::Dt, "1..2:3:4:5"),
+        ] {
+            let e = parse_values(p, text).unwrap_err().to_string();
+            assert!(e.contains(&format!("--{}", p.name())), "{text}: {e}");
+        }
+    }
+
+    #[test]
+    fn cells_enumerate_the_product_last_axis_fastest() {
+        let mut g = Grid::default();
+        g.set(Param::Graph, parse_values(Param::Graph, "star,circle").unwrap());
+        g.set(Param::C2, parse_values(Param::C2, "0.001,0.01,0.1").unwrap());
+        assert_eq!(g.len(), 6);
+        assert_eq!(g.cell(1), vec![(Param::Graph, Value::Word("star".into())), (Param::C2, Value::Num(0.01))]);
+        assert_eq!(g.cell(3), vec![(Param::Graph, Value::Word("circle".into())), (Param::C2, Value::Num(0.001))]);
+        g.horizon_c2 = Some(5.0);
+        let s = g.scenario(&Scenario::default(), 5).unwrap();
+        assert_eq!((s.graph.to_string().as_str(), s.c2, s.t_end), ("circle", 0.1, 50.0));
+        let mut g = Grid::default();
+        g.set(Param::InitSpread, vec![Value::Num(0.3)]);
+        assert!(g.scenario(&Scenario::default(), 0).unwrap_err().to_string().contains("--init-spread"));
+    }
+}

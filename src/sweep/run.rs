@@ -1,0 +1,155 @@
+//! Running a sweep: the grid's cells one after another on one engine, each finished
+//! cell written to `sweep.csv` at once, resumable; the cost estimate from a short pilot;
+//! and the merge of a sweep's shards.
+
+use super::csv::{cell_rows, read_meta, read_sweep, write_sweep, CellRows, SweepMeta, SWEEP_FILE, SWEEP_META};
+use super::grid::Grid;
+use crate::error::{Error, Result};
+use crate::rundir::RunDir;
+use crate::runner::{self, Engine, RunOptions};
+use crate::scenario::{Resolved, Scenario};
+use crate::shard::{check_split, ShardSpec};
+use crate::stats::Accumulator;
+use std::path::{Path, PathBuf};
+
+/// Options of a sweep.
+pub struct SweepOptions<'a> {
+    /// Skip cells already in `sweep.csv` with the same resolved scenario.
+    pub resume: bool,
+    /// Stop after this many newly run cells (default: none).
+    pub max_cells: Option<usize>,
+    /// How each cell runs: batch size, stop request (Ctrl-C), a progress bar over the
+    /// whole sweep (its `range` is ignored).
+    pub run: RunOptions,
+    /// Called with each finished cell's scenario and statistics.
+    pub on_cell: &'a mut dyn FnMut(usize, &Scenario, &Accumulator),
+    /// Run only the cells k with k mod M = K (default: all).
+    pub shard: Option<crate::shard::ShardSpec>,
+}
+
+/// What a sweep did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SweepReport {
+    /// Cells in the grid.
+    pub cells: usize,
+    /// Cells run now.
+    pub ran: usize,
+    /// Cells found finished in `sweep.csv`.
+    pub skipped: usize,
+    /// True when stopped before the grid was done.
+    pub partial: bool,
+}
+
+/// Runs the grid on `base` into `dir/sweep.csv`.
+pub fn run_sweep(
+    base: &Scenario,
+    grid: &Grid,
+    cells: &[Resolved],
+    engine: &Engine,
+    dir: &RunDir,
+    opts: SweepOptions<'_>,
+) -> Result<SweepReport> {
+    let path = dir.file(SWEEP_FILE);
+    let mut done: Vec<CellRows> = if opts.resume && path.exists() { read_sweep(&path)? } else { Vec::new() };
+    if !opts.resume && path.exists() {
+        return Err(Error::invalid(
+            "sweep --out",
+            format!("{} already exists", path.display()),
+            "--resume to continue it, or another directory",
+        ));
+    }
+    let mut report = SweepReport { cells: cells.len(), ran: 0, skipped: 0, partial: false };
+    dir.write_json(SWEEP_META, &SweepMeta::new(base, grid, cells, opts.shard), true)?;
+    for (k, res) in cells.iter().enumerate() {
+        if opts.shard.is_some_and(|s| k as u32 % s.count != s.index) {
+            continue;
+        }
+        let hash = res.scenario.hash_hex();
+        if done.iter().any(|(c, h, _)| *c == k && *h == hash) {
+            report.skipped += 1;
+            if let Some(b) = &opts.run.bar {
+                b.inc(res.scenario.paths * res.grid.steps as u64);
+            }
+            continue;
+        }
+        if opts.max_cells.is_some_and(|m| report.ran >= m)
+            || opts.run.stop.as_ref().is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed))
+        {
+            report.partial = true;
+            break;
+        }
+        let ropts = RunOptions { range: None, ..opts.run.clone() };
+        let out = runner::run(res, engine, &ropts, &mut |_| Ok(()))?;
+        if out.partial {
+            report.partial = true;
+            break;
+        }
+        (opts.on_cell)(k, &res.scenario, &out.acc);
+        done.retain(|(c, _, _)| *c != k);
+        done.push((k, hash, cell_rows(k, &res.scenario, &out.acc, out.wall_s)));
+        done.sort_by_key(|(c, _, _)| *c);
+        write_sweep(&path, &done)?;
+        report.ran += 1;
+    }
+    Ok(report)
+}
+
+/// The measured cost of a sweep.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CostEstimate {
+    /// Path-steps of all cells.
+    pub path_steps: u64,
+    /// Path-steps per second measured on the pilot.
+    pub rate: f64,
+}
+
+impl CostEstimate {
+    /// Estimated wall time, seconds.
+    pub fn seconds(&self) -> f64 {
+        self.path_steps as f64 / self.rate
+    }
+}
+
+/// Estimates the cost of `cells` from a short pilot of the first cell (at most 256 paths
+/// × 2000 steps) on `engine`.
+pub fn estimate_cost(cells: &[Resolved], engine: &Engine) -> Result<CostEstimate> {
+    let path_steps = cells.iter().map(|r| r.scenario.paths * r.grid.steps as u64).sum();
+    let Some(first) = cells.first() else {
+        return Ok(CostEstimate { path_steps, rate: 1.0 });
+    };
+    let s = &first.scenario;
+    let pilot = Scenario { paths: 256.min(s.paths), t_end: s.dt * 2000.0, checkpoints: 1, ..s.clone() }.resolve()?;
+    let p = runner::run(&pilot, engine, &RunOptions::default(), &mut |_| Ok(()))?;
+    let rate = (p.paths_done as f64 * pilot.grid.steps as f64 / p.wall_s.max(1e-6)).max(1.0);
+    Ok(CostEstimate { path_steps, rate })
+}
+
+/// Merges the shard directories of one sweep into `out/sweep.csv`: all shards of the same
+/// grid, each once, every cell present. Returns the grid (for the plot).
+pub fn merge_sweep(out: &RunDir, shards: &[PathBuf]) -> Result<Grid> {
+    let metas: Vec<SweepMeta> = shards.iter().map(|d| read_meta(d, "merge SHARD")).collect::<Result<_>>()?;
+    let entries: Vec<(&Path, &str, ShardSpec)> = shards
+        .iter()
+        .zip(&metas)
+        .map(|(d, m)| (d.as_path(), m.grid_hash.as_str(), m.shard.unwrap_or(ShardSpec { index: 0, count: 1 })))
+        .collect();
+    check_split(&entries, "sweep")?;
+    let first = &metas[0];
+    let mut cells: Vec<CellRows> = Vec::new();
+    for d in shards {
+        cells.extend(read_sweep(&d.join(SWEEP_FILE))?);
+    }
+    cells.sort_by_key(|(c, _, _)| *c);
+    let have: Vec<usize> = cells.iter().map(|(c, _, _)| *c).collect();
+    let absent: Vec<String> = (0..first.cells).filter(|k| !have.contains(k)).map(|k| k.to_string()).collect();
+    if !absent.is_empty() {
+        return Err(Error::invalid(
+            "merge SHARD",
+            format!("cell(s) {} not finished in any shard", absent.join(", ")),
+            "finished shards (rerun a shard with --resume)",
+        ));
+    }
+    write_sweep(&out.file(SWEEP_FILE), &cells)?;
+    out.write_json(SWEEP_META, &SweepMeta { shard: None, ..first.clone() }, true)?;
+    first.grid()
+}
