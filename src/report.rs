@@ -200,6 +200,10 @@ pub struct Summary {
     pub scenario: Scenario,
     /// FNV-1a hash of the scenario's TOML.
     pub scenario_hash: String,
+    /// The noise-stream layout the numbers were drawn with ([`crate::rng::STREAM_VERSION`];
+    /// files written before it was recorded read as 1).
+    #[serde(default = "crate::rng::stream_version_1")]
+    pub stream_version: u32,
     /// The backend.
     pub backend: BackendInfo,
     /// Counts and times.
@@ -335,6 +339,7 @@ pub fn summarize(res: &Resolved, backend: BackendInfo, out: &RunOutput, baseline
         program: Program::this(),
         scenario: res.scenario.clone(),
         scenario_hash: res.scenario.hash_hex(),
+        stream_version: crate::rng::STREAM_VERSION,
         backend,
         run: RunInfo {
             paths_requested: res.scenario.paths,

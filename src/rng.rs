@@ -15,14 +15,18 @@
 //! | stream | what | step | block |
 //! |---|---|---|---|
 //! | [`STREAM_NOISE`] = 0 | the per-edge Wiener increment of Euler–Maruyama step `step` | step index (0-based) | `edge / 4` |
-//! | [`STREAM_INIT`] = 1 | path `path`'s random initial condition | 0 | `coordinate / 4` |
-//! | [`STREAM_TARGETS`] = 2 | random targets (shared by all paths; path = 0) | 0 | `coordinate / 4` |
-//! | [`STREAM_GRAPH`] = 3 | random tree graphs (path = 0) | 0 | `vertex / 4` |
+//! | [`STREAM_INIT`] = 1 | path `path`'s random initial condition | block (high word) | block (low word) |
+//! | [`STREAM_TARGETS`] = 2 | random targets (shared by all paths; path = 0) | block (high word) | block (low word) |
+//! | [`STREAM_GRAPH`] = 3 | random tree graphs (path = 0) | block (high word) | block (low word) |
 //!
-//! One counter gives four words `w0..w3`; word `k` belongs to index `4·block + k`.
-//! Normals come in Box–Muller pairs: `(w0, w1)` give the normals of indices `4·block`
-//! and `4·block + 1`, `(w2, w3)` those of `4·block + 2` and `4·block + 3`. A coordinate
-//! "index" is `agent · dim + axis`.
+//! For the noise, one counter gives four words `w0..w3`; word `k` belongs to edge
+//! `4·block + k`. Normals come in Box–Muller pairs: `(w0, w1)` give the normals of edges
+//! `4·block` and `4·block + 1`, `(w2, w3)` those of `4·block + 2` and `4·block + 3`.
+//! The host-side streams 1–3 are read as a [`PhiloxRng`] (words in counter order, blocks
+//! 0, 1, 2, …) through `rand`'s distributions: `rand_distr::StandardNormal` for Gaussian
+//! initial conditions and random targets (coordinate `agent · dim + axis` in order),
+//! `rand::distr::Uniform` for box initial conditions and the parents of a random tree.
+//! [`STREAM_VERSION`] names this layout.
 //!
 //! Results therefore never depend on batch size, thread count, backend or sharding:
 //! path `p`, step `s`, edge `e` always sees the same standard normal.
@@ -243,6 +247,79 @@ pub fn stream_uniforms(seed: u64, path: u32, stream: u32, out: &mut [f32]) {
     }
 }
 
+/// The version of the stream layout, recorded in `summary.json` and `shard.json` so
+/// that results of different layouts are never mixed silently. 1: the first release
+/// (initial conditions, random targets and trees from `f32` Box–Muller/uniform words);
+/// 2: those host-side draws through [`PhiloxRng`] and `rand_distr` (the per-step edge
+/// noise is unchanged).
+pub const STREAM_VERSION: u32 = 2;
+
+/// The stream version of files that do not record one (serde's default).
+pub fn stream_version_1() -> u32 {
+    1
+}
+
+/// A Philox4x32-10 stream as a [`rand_core::RngCore`], for the host-side draws
+/// (initial conditions, random targets, random trees): keyed by the seed, its counter
+/// `[path, block_hi, block_lo, stream]` runs through the blocks of one (path, stream),
+/// four words each, in order. A pure function of (seed, path, stream) like every other
+/// number here: path p's initial condition never depends on the batch it runs in.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct PhiloxRng {
+    key: [u32; 2],
+    path: u32,
+    stream: u32,
+    block: u64,
+    words: [u32; 4],
+    used: usize,
+}
+
+impl PhiloxRng {
+    /// The stream `stream` of path `path` under `seed`.
+    pub fn new(seed: u64, path: u32, stream: u32) -> Self {
+        PhiloxRng { key: seed_key(seed), path, stream, block: 0, words: [0; 4], used: 4 }
+    }
+
+    fn refill(&mut self) {
+        let ctr = [self.path, (self.block >> 32) as u32, self.block as u32, self.stream];
+        self.words = philox4x32_10(ctr, self.key);
+        self.block = self.block.wrapping_add(1);
+        self.used = 0;
+    }
+}
+
+impl rand_core::RngCore for PhiloxRng {
+    fn next_u32(&mut self) -> u32 {
+        if self.used == 4 {
+            self.refill();
+        }
+        self.used += 1;
+        self.words[self.used - 1]
+    }
+
+    fn next_u64(&mut self) -> u64 {
+        let lo = self.next_u32() as u64;
+        (self.next_u32() as u64) << 32 | lo
+    }
+
+    fn fill_bytes(&mut self, dst: &mut [u8]) {
+        for chunk in dst.chunks_mut(4) {
+            let w = self.next_u32().to_le_bytes();
+            chunk.copy_from_slice(&w[..chunk.len()]);
+        }
+    }
+}
+
+impl rand_core::SeedableRng for PhiloxRng {
+    /// 16 little-endian bytes: the seed (8), the path (4), the stream (4).
+    type Seed = [u8; 16];
+
+    fn from_seed(s: Self::Seed) -> Self {
+        let word = |k: usize| u32::from_le_bytes([s[k], s[k + 1], s[k + 2], s[k + 3]]);
+        PhiloxRng::new(word(0) as u64 | (word(4) as u64) << 32, word(8), word(12))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -307,5 +384,29 @@ mod tests {
         for (e, &ze) in z.iter().enumerate() {
             assert_eq!(ze.to_bits(), edge_normal(42, 7, 3, e as u32).to_bits());
         }
+    }
+
+    #[test]
+    fn philox_rng_reads_the_counter_blocks_in_order() {
+        use rand_core::{RngCore, SeedableRng};
+        let (seed, path, stream) = (0x0123_4567_89ab_cdefu64, 77u32, STREAM_INIT);
+        let mut r = PhiloxRng::new(seed, path, stream);
+        let want: Vec<u32> = (0..3u32).flat_map(|b| philox4x32_10([path, 0, b, stream], seed_key(seed))).collect();
+        let got: Vec<u32> = (0..12).map(|_| r.next_u32()).collect();
+        assert_eq!(got, want);
+        // The seed bytes give the same stream, and next_u64 is two words, low first.
+        let mut bytes = [0u8; 16];
+        bytes[..8].copy_from_slice(&seed.to_le_bytes());
+        bytes[8..12].copy_from_slice(&path.to_le_bytes());
+        bytes[12..].copy_from_slice(&stream.to_le_bytes());
+        let mut s = PhiloxRng::from_seed(bytes);
+        assert_eq!(s.next_u64(), want[0] as u64 | (want[1] as u64) << 32);
+        let mut buf = [0u8; 6];
+        s.fill_bytes(&mut buf);
+        assert_eq!(buf[..4], want[2].to_le_bytes());
+        assert_eq!(buf[4..], want[3].to_le_bytes()[..2]);
+        // Another path or stream is another sequence.
+        assert_ne!(PhiloxRng::new(seed, path + 1, stream).next_u32(), want[0]);
+        assert_ne!(PhiloxRng::new(seed, path, STREAM_GRAPH).next_u32(), want[0]);
     }
 }

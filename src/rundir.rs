@@ -296,3 +296,30 @@ impl PathsCsv {
         32 + 14 * n_eps as u64 + 16
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn free_space_is_known_and_a_file_is_not_a_run_directory() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = RunDir::create(&tmp.path().join("run"), "--out").unwrap();
+        assert!(dir.free_bytes().is_some_and(|b| b > 0));
+        let file = tmp.path().join("file");
+        std::fs::write(&file, "x").unwrap();
+        let e = RunDir::create(&file, "--out").unwrap_err();
+        assert!(e.is_bad_input() && e.to_string().contains("not a directory"), "{e}");
+    }
+
+    #[test]
+    fn an_unfinished_paths_csv_leaves_no_temporary() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = RunDir::create(tmp.path(), "--out").unwrap();
+        drop(dir.paths_csv(&[0.1]).unwrap());
+        assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 0);
+        dir.paths_csv(&[0.1]).unwrap().finish().unwrap();
+        let names: Vec<_> = std::fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(names, [PATHS_FILE]);
+    }
+}

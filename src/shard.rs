@@ -76,6 +76,11 @@ pub struct ShardFile {
     pub program: Program,
     /// The whole ensemble's resolved scenario.
     pub scenario: Scenario,
+    /// The noise-stream layout the numbers were drawn with ([`crate::rng::STREAM_VERSION`];
+    /// files written before it was recorded read as 1).
+    #[serde(default = "crate::rng::stream_version_1")]
+    pub stream_version: u32,
+
     /// Its hash.
     pub scenario_hash: String,
     /// Which shard.
@@ -151,7 +156,9 @@ pub fn check_split(entries: &[(&Path, &str, ShardSpec)], what: &str) -> Result<V
 }
 
 /// Checks that the shards are one ensemble, each shard exactly once, and merges them.
-pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, BackendInfo, f64)> {
+/// Returns the scenario, the merged statistics, the first shard's backend, the longest
+/// wall time and the stream version.
+pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, BackendInfo, f64, u32)> {
     let entries: Vec<(&Path, &str, ShardSpec)> =
         shards.iter().map(|(p, s)| (p.as_path(), s.scenario_hash.as_str(), s.shard.spec)).collect();
     let order = check_split(&entries, "scenario")?;
@@ -161,6 +168,19 @@ pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, 
             "merge SHARD",
             format!("{} has the scenario hash of the others but another scenario", p.display()),
             "shards of one scenario",
+        ));
+    }
+    if let Some((p, s)) = shards.iter().find(|(_, s)| s.stream_version != first.stream_version) {
+        return Err(Error::invalid(
+            "merge SHARD",
+            format!(
+                "{} was drawn with noise-stream version {}, {} with version {}",
+                p.display(),
+                s.stream_version,
+                shards[order[0]].0.display(),
+                first.stream_version
+            ),
+            "shards written by versions of the program with the same noise stream (rerun the odd ones)",
         ));
     }
     let by_index = order.iter().map(|&k| &shards[k]);
@@ -177,7 +197,7 @@ pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, 
             "complete shards",
         ));
     }
-    Ok((first.scenario.clone(), acc, first.backend.clone(), wall))
+    Ok((first.scenario.clone(), acc, first.backend.clone(), wall, first.stream_version))
 }
 
 /// What [`run_shard`] did.
@@ -214,6 +234,7 @@ pub fn run_shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir,
         program: Program::this(),
         scenario: res.scenario.clone(),
         scenario_hash: res.scenario.hash_hex(),
+        stream_version: crate::rng::STREAM_VERSION,
         shard: ShardInfo { spec, first_path: first, paths: count },
         backend: BackendInfo::of(engine),
         wall_s: out.wall_s,
@@ -227,7 +248,7 @@ pub fn run_shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir,
 /// written it (`summary.json`, `timeseries.csv`, `stats.json`); returns the summary.
 pub fn merge_into(out: &RunDir, shard_paths: &[PathBuf]) -> Result<Summary> {
     let shards = shard_paths.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<Result<Vec<_>>>()?;
-    let (scenario, acc, backend, wall_s) = merge(&shards)?;
+    let (scenario, acc, backend, wall_s, stream_version) = merge(&shards)?;
     let res = scenario.resolve()?;
     let baselines = match &res.init {
         crate::model::InitialCondition::Fixed(a0) => Some(DeterministicBaselines::run(&res, a0)),
@@ -235,7 +256,8 @@ pub fn merge_into(out: &RunDir, shard_paths: &[PathBuf]) -> Result<Summary> {
     };
     let output = RunOutput { paths_done: acc.paths, acc, partial: false, wall_s };
     let files = Files { timeseries: Some(TIMESERIES_FILE.into()), paths: None };
-    let summary = crate::report::summarize(&res, backend, &output, baselines.as_ref().map(crate::report::baseline), files);
+    let mut summary = crate::report::summarize(&res, backend, &output, baselines.as_ref().map(crate::report::baseline), files);
+    summary.stream_version = stream_version;
     out.write_timeseries(&res, &output.acc)?;
     out.write_stats(&output.acc)?;
     out.write_summary(&summary)?;

@@ -211,6 +211,11 @@ fn bad_input_names_the_field_and_exits_2() {
         (vec!["--rtol".into(), "2".into()], "--rtol"),
         (vec!["--preset".into(), "paper-triangle".into()], "--preset"),
         (vec!["--scenario".into(), "/no/such/file.toml".into()], "--scenario"),
+        // Finite in f64, infinite in the f32 kernels: refused, not a panic.
+        (
+            vec!["--targets".into(), "polygon:1e39".into(), "--init".into(), "gaussian:1".into(), "--backend".into(), "cpu".into()],
+            "--targets",
+        ),
     ];
     for (args, needle) in cases {
         let args: Vec<&str> = args.iter().map(String::as_str).collect();

@@ -7,6 +7,7 @@ use formation_ensemble::model::equations::*;
 use formation_ensemble::model::formation::centroid;
 use formation_ensemble::model::*;
 use formation_ensemble::scenario::{RecordOptions, TimeGrid};
+use nalgebra::DVector;
 
 fn system(graph: Graph, targets: Targets, cooling: Cooling) -> System {
     System::new(graph, targets, cooling).unwrap()
@@ -39,17 +40,17 @@ fn lyapunov_decreases_along_rk4_solutions() {
             let targets = Targets::build(&TargetSpec::Random { scale: 1.0 }, 6, Some(dim), 10 + gk as u64).unwrap();
             let sys = system(g.clone(), targets.clone(), deterministic());
             for path in 0..4 {
-                let mut a = InitialCondition::Gaussian { sigma: 0.4 }.sample(&targets, 77, path);
-                let mut work: [Vec<f64>; 5] = std::array::from_fn(|_| vec![0.0; a.len()]);
+                let mut a = DVector::from_vec(InitialCondition::Gaussian { sigma: 0.4 }.sample(&targets, 77, path));
+                let mut work = rk4_work(a.len());
                 let h = 0.005;
-                let mut phi = lyapunov_phi(&a, &targets.b);
+                let mut phi = lyapunov_phi(a.as_slice(), &targets.b);
                 for step in 0..4000 {
                     let before = a.clone();
                     rk4_step(&sys, &mut a, h, &mut work);
-                    let next = lyapunov_phi(&a, &targets.b);
+                    let next = lyapunov_phi(a.as_slice(), &targets.b);
                     // Where an edge is nearly collapsed the field is discontinuous and a
                     // fixed step can overshoot; Theorem 1 concerns the smooth flow.
-                    let smooth = min_edge(&sys, &before).min(min_edge(&sys, &a)) > 0.05;
+                    let smooth = min_edge(&sys, before.as_slice()).min(min_edge(&sys, a.as_slice())) > 0.05;
                     if smooth {
                         assert!(
                             next <= phi * (1.0 + 1e-12) + 1e-15,
@@ -63,8 +64,8 @@ fn lyapunov_decreases_along_rk4_solutions() {
                         let (mut fwd, mut bwd) = (before.clone(), before.clone());
                         rk4_step(&sys, &mut fwd, eps, &mut work);
                         rk4_step(&sys, &mut bwd, -eps, &mut work);
-                        let fd = (lyapunov_phi(&fwd, &targets.b) - lyapunov_phi(&bwd, &targets.b)) / (2.0 * eps);
-                        let exact = lyapunov_derivative(&sys, &before);
+                        let fd = (lyapunov_phi(fwd.as_slice(), &targets.b) - lyapunov_phi(bwd.as_slice(), &targets.b)) / (2.0 * eps);
+                        let exact = lyapunov_derivative(&sys, before.as_slice());
                         assert!((fd - exact).abs() <= 1e-6 * exact.abs().max(1e-3), "dΦ/dt {exact} vs finite difference {fd}");
                         checked_fd += 1;
                     }
@@ -118,13 +119,12 @@ fn tree_runs_end_on_the_equilibrium_spheres() {
             assert!(!r.failed);
             let a = &r.final_state;
             for (k, &(i, j)) in sys.graph.edges().iter().enumerate() {
-                let mut d = [0.0; 3];
-                edge_vector(a, dim, i as usize, j as usize, &mut d);
-                let e = &sys.target_edges[k * dim..(k + 1) * dim];
-                let u = control_law_u(&d[..dim], e);
-                let e_len = e.iter().map(|x| x * x).sum::<f64>().sqrt();
-                let off = (0..dim).map(|c| (d[c] - e[c] / 2.0).powi(2)).sum::<f64>().sqrt();
-                let len = d[..dim].iter().map(|x| x * x).sum::<f64>().sqrt();
+                let d = edge_vector(a, dim, i as usize, j as usize);
+                let e = target_edge_vector(&sys, k);
+                let u = control_law_u(&d, &e);
+                let e_len = e.norm();
+                let off = (d - e / 2.0).norm();
+                let len = d.norm();
                 assert!(u.abs() < 1e-6, "tree seed {seed} dim {dim} edge {k}: u = {u}");
                 assert!(
                     len == 0.0 || (off - e_len / 2.0).abs() < 1e-6 * e_len.max(1.0),

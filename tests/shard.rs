@@ -84,6 +84,14 @@ fn missing_repeated_or_foreign_shards_are_named() {
     args.extend(["--seed", "9", "--quiet", "--shard", "1/3", "--out", &other]);
     assert!(ensemble(&args).status.success());
     check(&[&shards[0], &other, &shards[2]], "belongs to scenario");
+    // A shard drawn with another noise-stream layout is never merged with these.
+    let old = base.join("old");
+    std::fs::create_dir_all(&old).unwrap();
+    let mut j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(base.join("shard-1/shard.json")).unwrap()).unwrap();
+    assert_eq!(j["stream_version"], formation_ensemble::rng::STREAM_VERSION);
+    j.as_object_mut().unwrap().remove("stream_version"); // as written before versions were recorded
+    std::fs::write(old.join("shard.json"), j.to_string()).unwrap();
+    check(&[&shards[0], old.to_str().unwrap(), &shards[2]], "noise-stream version 1");
     check(&["/no/such/shard"], "/no/such/shard");
 }
 

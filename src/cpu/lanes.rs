@@ -516,4 +516,40 @@ mod tests {
             }
         }
     }
+
+    #[test]
+    fn every_instruction_set_gives_the_same_bits() {
+        use crate::scenario::Scenario;
+        let res = Scenario {
+            paths: 11,
+            t_end: 30.0,
+            checkpoints: 6,
+            init: "gaussian:0.5".parse().unwrap(),
+            ..Scenario { dt: 0.05, ..Scenario::default() }
+        }
+        .resolve()
+        .unwrap();
+        let init = crate::kernel::sample_initial_conditions(&res, 0, LANES as u32);
+        let sh = LaneShape::<f32>::new(&res);
+        let base = crate::kernel::base_params(&res);
+        let sigma = |s: u32| sigma_schedule_f32(&base, s);
+        let run = |isa: Isa| {
+            let mut g = LaneGroup::new(&sh, &init, LANES);
+            let mut ph = vec![vec![0f32; res.grid.n_checkpoints()]; LANES];
+            assert!(advance_group(isa, &sh, &base, &sigma, &mut g, &mut ph, 0, &|_| true));
+            (g.a.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>(), ph, (0..LANES).map(|l| g.stats(l)).collect::<Vec<_>>())
+        };
+        let scalar = run(Isa::Scalar);
+        for isa in [Isa::Avx2] {
+            if isa.available() {
+                assert!(run(isa) == scalar, "{} differs from the scalar kernel", isa.name());
+            } else {
+                println!("{} not available on this CPU: not compared", isa.name());
+            }
+        }
+    }
+
+    fn sigma_schedule_f32(p: &EmParams, step: u32) -> f32 {
+        super::super::em_common::sigma_schedule(p, step as f32 * p.dt) * p.sqrt_dt
+    }
 }

@@ -19,6 +19,7 @@ use crate::model::equations::{edge_lengths, lyapunov_phi, model_drift, sgs_euler
 use crate::model::System;
 use crate::rng;
 use crate::scenario::{RecordOptions, Resolved, TimeGrid};
+use nalgebra::DVector;
 
 /// One excursion of an edge below the collision threshold.
 #[derive(Clone, Debug, PartialEq)]
@@ -164,26 +165,26 @@ impl<'a> Recorder<'a> {
 /// Path `path` of the SDE (eq. SGS) by `f64` Euler–Maruyama from `a0`, with the shared
 /// per-edge normals ξ of the Philox stream (seed, path, step, edge).
 pub fn simulate_sde_path(sys: &System, a0: &[f64], seed: u64, path: u32, grid: &TimeGrid, opts: &RecordOptions) -> PathRecord {
-    let mut a = a0.to_vec();
-    let mut scratch = vec![0.0; a.len()];
+    let mut a = DVector::from_column_slice(a0);
+    let mut scratch = DVector::zeros(a.len());
     let mut xi32 = vec![0f32; sys.graph.n_edges()];
-    let mut xi = vec![0f64; sys.graph.n_edges()];
+    let mut xi = DVector::zeros(sys.graph.n_edges());
     let mut rec = Recorder::new(sys, opts, a0);
-    if !rec.observe(0.0, &a, true) {
-        return rec.finish(&a);
+    if !rec.observe(0.0, a.as_slice(), true) {
+        return rec.finish(a.as_slice());
     }
     for step in 0..grid.steps {
         let t = step as f64 * grid.dt;
         rng::edge_normals(seed, path, step, &mut xi32);
         xi.iter_mut().zip(&xi32).for_each(|(x, z)| *x = *z as f64);
-        sgs_euler_maruyama_step(sys, &mut a, t, grid.dt, &xi, &mut scratch);
+        sgs_euler_maruyama_step(sys, a.as_mut_slice(), t, grid.dt, xi.as_slice(), scratch.as_mut_slice());
         rec.rec.steps += 1;
         let done = step + 1;
-        if !rec.observe(done as f64 * grid.dt, &a, done % grid.checkpoint_every == 0) {
+        if !rec.observe(done as f64 * grid.dt, a.as_slice(), done % grid.checkpoint_every == 0) {
             break;
         }
     }
-    rec.finish(&a)
+    rec.finish(a.as_slice())
 }
 
 /// A fixed-step integrator of the deterministic system (eq. MODEL).
@@ -196,34 +197,47 @@ pub enum FixedMethod {
 }
 
 /// One explicit Euler step of eq. MODEL.
-pub fn euler_step(sys: &System, a: &mut [f64], h: f64, k1: &mut [f64]) {
-    model_drift(sys, a, k1);
-    a.iter_mut().zip(k1.iter()).for_each(|(x, k)| *x += h * k);
+pub fn euler_step(sys: &System, a: &mut DVector<f64>, h: f64, k1: &mut DVector<f64>) {
+    model_drift(sys, a.as_slice(), k1.as_mut_slice());
+    a.axpy(h, k1, 1.0);
+}
+
+/// Stage storage of [`rk4_step`]: k1..k4 and the stage point.
+pub type Rk4Work = [DVector<f64>; 5];
+
+/// Zeroed [`Rk4Work`] for `n` coordinates.
+pub fn rk4_work(n: usize) -> Rk4Work {
+    std::array::from_fn(|_| DVector::zeros(n))
 }
 
 /// One classical RK4 step of eq. MODEL.
-pub fn rk4_step(sys: &System, a: &mut [f64], h: f64, work: &mut [Vec<f64>; 5]) {
+pub fn rk4_step(sys: &System, a: &mut DVector<f64>, h: f64, work: &mut Rk4Work) {
     let [k1, k2, k3, k4, y] = work;
-    model_drift(sys, a, k1);
-    y.iter_mut().zip(a.iter()).zip(k1.iter()).for_each(|((y, x), k)| *y = x + 0.5 * h * k);
-    model_drift(sys, y, k2);
-    y.iter_mut().zip(a.iter()).zip(k2.iter()).for_each(|((y, x), k)| *y = x + 0.5 * h * k);
-    model_drift(sys, y, k3);
-    y.iter_mut().zip(a.iter()).zip(k3.iter()).for_each(|((y, x), k)| *y = x + h * k);
-    model_drift(sys, y, k4);
-    for c in 0..a.len() {
-        a[c] += h / 6.0 * (k1[c] + 2.0 * k2[c] + 2.0 * k3[c] + k4[c]);
-    }
+    model_drift(sys, a.as_slice(), k1.as_mut_slice());
+    y.copy_from(a);
+    y.axpy(0.5 * h, k1, 1.0);
+    model_drift(sys, y.as_slice(), k2.as_mut_slice());
+    y.copy_from(a);
+    y.axpy(0.5 * h, k2, 1.0);
+    model_drift(sys, y.as_slice(), k3.as_mut_slice());
+    y.copy_from(a);
+    y.axpy(h, k3, 1.0);
+    model_drift(sys, y.as_slice(), k4.as_mut_slice());
+    // a += h/6 (k1 + 2 k2 + 2 k3 + k4), the weights summed left to right.
+    y.copy_from(k1);
+    y.axpy(2.0, k2, 1.0);
+    y.axpy(2.0, k3, 1.0);
+    y.axpy(1.0, k4, 1.0);
+    a.axpy(h / 6.0, y, 1.0);
 }
 
 /// The deterministic system (eq. MODEL) from `a0` on a fixed grid.
 pub fn integrate_fixed(sys: &System, a0: &[f64], method: FixedMethod, grid: &TimeGrid, opts: &RecordOptions) -> PathRecord {
-    let n = a0.len();
-    let mut a = a0.to_vec();
-    let mut work: [Vec<f64>; 5] = std::array::from_fn(|_| vec![0.0; n]);
+    let mut a = DVector::from_column_slice(a0);
+    let mut work = rk4_work(a0.len());
     let mut rec = Recorder::new(sys, opts, a0);
-    if !rec.observe(0.0, &a, true) {
-        return rec.finish(&a);
+    if !rec.observe(0.0, a.as_slice(), true) {
+        return rec.finish(a.as_slice());
     }
     for step in 0..grid.steps {
         match method {
@@ -232,11 +246,11 @@ pub fn integrate_fixed(sys: &System, a0: &[f64], method: FixedMethod, grid: &Tim
         }
         rec.rec.steps += 1;
         let done = step + 1;
-        if !rec.observe(done as f64 * grid.dt, &a, done % grid.checkpoint_every == 0) {
+        if !rec.observe(done as f64 * grid.dt, a.as_slice(), done % grid.checkpoint_every == 0) {
             break;
         }
     }
-    rec.finish(&a)
+    rec.finish(a.as_slice())
 }
 
 /// Options of the adaptive Dormand–Prince 5(4) integrator.
@@ -275,41 +289,40 @@ const DP_E: [f64; 7] = [71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17
 /// landing exactly on the checkpoint times of `grid` (its `dt` only sets them).
 pub fn integrate_adaptive(sys: &System, a0: &[f64], grid: &TimeGrid, adapt: &AdaptiveOptions, opts: &RecordOptions) -> PathRecord {
     let n = a0.len();
-    let mut a = a0.to_vec();
-    let mut k: [Vec<f64>; 7] = std::array::from_fn(|_| vec![0.0; n]);
-    let mut y = vec![0.0; n];
-    let mut err = vec![0.0; n];
+    let mut a = DVector::from_column_slice(a0);
+    let mut k: [DVector<f64>; 7] = std::array::from_fn(|_| DVector::zeros(n));
+    let mut y = DVector::zeros(n);
+    let mut err = DVector::zeros(n);
     let mut rec = Recorder::new(sys, opts, a0);
-    if !rec.observe(0.0, &a, true) {
-        return rec.finish(&a);
+    if !rec.observe(0.0, a.as_slice(), true) {
+        return rec.finish(a.as_slice());
     }
     let times = grid.checkpoint_times();
     let t_end = grid.t_end();
     let mut t = 0.0;
     let mut h = (grid.dt).min(adapt.h_max);
     let mut next_ck = 1;
-    model_drift(sys, &a, &mut k[0]);
+    model_drift(sys, a.as_slice(), k[0].as_mut_slice());
     while t < t_end {
         let target = if next_ck < times.len() { times[next_ck] } else { t_end };
         let hit_target = t + h >= target;
         let h_try = if hit_target { target - t } else { h };
         for s in 1..7 {
-            for c in 0..n {
-                let mut acc = a[c];
-                for (r, kr) in k.iter().take(s).enumerate() {
-                    acc += h_try * DP_A[s][r] * kr[c];
-                }
-                y[c] = acc;
+            y.copy_from(&a);
+            for r in 0..s {
+                y.axpy(h_try * DP_A[s][r], &k[r], 1.0);
             }
-            model_drift(sys, &y, &mut k[s]);
+            model_drift(sys, y.as_slice(), k[s].as_mut_slice());
         }
         // y now holds the fifth-order solution (row 7 of the tableau is its weights).
-        let mut norm = 0.0;
-        for c in 0..n {
-            let e: f64 = (0..7).map(|s| DP_E[s] * k[s][c]).sum::<f64>() * h_try;
-            err[c] = e;
-            let scale = adapt.atol + adapt.rtol * a[c].abs().max(y[c].abs());
-            norm += (e / scale).powi(2);
+        err.fill(0.0);
+        for (s, ks) in k.iter().enumerate() {
+            err.axpy(DP_E[s], ks, 1.0);
+        }
+        err *= h_try;
+        let mut norm = 0.0f64;
+        for ((e, x), yc) in err.iter().zip(a.iter()).zip(y.iter()) {
+            norm += (e / (adapt.atol + adapt.rtol * x.abs().max(yc.abs()))).powi(2);
         }
         let norm = (norm / n as f64).sqrt();
         let forced = h_try <= adapt.h_min;
@@ -318,14 +331,14 @@ pub fn integrate_adaptive(sys: &System, a0: &[f64], grid: &TimeGrid, adapt: &Ada
                 rec.rec.forced_steps += 1;
             }
             t = if hit_target { target } else { t + h_try };
-            a.copy_from_slice(&y);
+            a.copy_from(&y);
             k.swap(0, 6); // first-same-as-last
             rec.rec.steps += 1;
             let is_ck = hit_target && next_ck < times.len();
             if is_ck {
                 next_ck += 1;
             }
-            if !rec.observe(t, &a, is_ck) {
+            if !rec.observe(t, a.as_slice(), is_ck) {
                 break;
             }
         }
@@ -336,7 +349,7 @@ pub fn integrate_adaptive(sys: &System, a0: &[f64], grid: &TimeGrid, adapt: &Ada
             break;
         }
     }
-    rec.finish(&a)
+    rec.finish(a.as_slice())
 }
 
 /// Path `path` of a run traced by the `f64` reference, its state kept at every checkpoint

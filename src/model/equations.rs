@@ -3,29 +3,53 @@
 //! `d = a_j − a_i` and `e = b_j − b_i`.
 
 use super::System;
+use nalgebra::{DVectorView, Vector3};
+
+/// Position of agent `i` of a flat configuration as a 3-vector (unused components 0).
+#[inline]
+pub fn agent_position(a: &[f64], dim: usize, i: usize) -> Vector3<f64> {
+    let mut v = Vector3::zeros();
+    v.as_mut_slice()[..dim].copy_from_slice(&a[i * dim..(i + 1) * dim]);
+    v
+}
+
+/// The edge vector `d = a_j − a_i` of edge (i, j).
+#[inline]
+pub fn edge_vector(a: &[f64], dim: usize, i: usize, j: usize) -> Vector3<f64> {
+    agent_position(a, dim, j) - agent_position(a, dim, i)
+}
+
+/// The target edge vector `e = b_j − b_i` of edge `k`.
+#[inline]
+pub fn target_edge_vector(sys: &System, k: usize) -> Vector3<f64> {
+    let dim = sys.dim();
+    let mut v = Vector3::zeros();
+    v.as_mut_slice()[..dim].copy_from_slice(&sys.target_edges[k * dim..(k + 1) * dim]);
+    v
+}
 
 /// Eq. (DEFIU): `u_ij = <b_j − b_i, a_j − a_i> / |a_j − a_i|² − 1`, and 0 when `a_i = a_j`.
 #[inline]
-pub fn control_law_u(d: &[f64], e: &[f64]) -> f64 {
-    let len2: f64 = d.iter().map(|x| x * x).sum();
+pub fn control_law_u(d: &Vector3<f64>, e: &Vector3<f64>) -> f64 {
+    let len2 = d.norm_squared();
     if len2 == 0.0 {
         return 0.0;
     }
-    let dot: f64 = d.iter().zip(e).map(|(x, y)| x * y).sum();
-    dot / len2 - 1.0
+    e.dot(d) / len2 - 1.0
 }
 
 /// Eq. (PSIEQ): the quadratic Lyapunov function `Φ = Σ_i |a_i − b_i|²`.
 #[inline]
 pub fn lyapunov_phi(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+    DVectorView::from(a).zip_fold(&DVectorView::from(b), 0.0, |acc, x, y| acc + (x - y) * (x - y))
 }
 
-/// The edge vector `d = a_j − a_i` of edge (i, j), written into `d`.
+/// Adds `coef·d` to agent j and subtracts it from agent i (the two ends of one edge).
 #[inline]
-pub fn edge_vector(a: &[f64], dim: usize, i: usize, j: usize, d: &mut [f64]) {
-    for k in 0..dim {
-        d[k] = a[j * dim + k] - a[i * dim + k];
+fn add_to_edge_ends(out: &mut [f64], dim: usize, i: usize, j: usize, coef: f64, d: &Vector3<f64>) {
+    for c in 0..dim {
+        out[i * dim + c] -= coef * d[c];
+        out[j * dim + c] += coef * d[c];
     }
 }
 
@@ -33,16 +57,12 @@ pub fn edge_vector(a: &[f64], dim: usize, i: usize, j: usize, d: &mut [f64]) {
 pub fn model_drift(sys: &System, a: &[f64], out: &mut [f64]) {
     let dim = sys.dim();
     out.iter_mut().for_each(|v| *v = 0.0);
-    let mut d = [0.0; 3];
     for (k, &(i, j)) in sys.graph.edges().iter().enumerate() {
         let (i, j) = (i as usize, j as usize);
-        edge_vector(a, dim, i, j, &mut d);
-        let u = control_law_u(&d[..dim], &sys.target_edges[k * dim..(k + 1) * dim]);
+        let d = edge_vector(a, dim, i, j);
+        let u = control_law_u(&d, &target_edge_vector(sys, k));
         // a_i moves by u (a_i − a_j) = −u d, and a_j by +u d.
-        for c in 0..dim {
-            out[i * dim + c] -= u * d[c];
-            out[j * dim + c] += u * d[c];
-        }
+        add_to_edge_ends(out, dim, i, j, u, &d);
     }
 }
 
@@ -50,13 +70,11 @@ pub fn model_drift(sys: &System, a: &[f64], out: &mut [f64]) {
 /// the factor 2).
 pub fn lyapunov_derivative(sys: &System, a: &[f64]) -> f64 {
     let dim = sys.dim();
-    let mut d = [0.0; 3];
     let mut sum = 0.0;
     for (k, &(i, j)) in sys.graph.edges().iter().enumerate() {
-        edge_vector(a, dim, i as usize, j as usize, &mut d);
-        let u = control_law_u(&d[..dim], &sys.target_edges[k * dim..(k + 1) * dim]);
-        let len2: f64 = d[..dim].iter().map(|x| x * x).sum();
-        sum += u * u * len2;
+        let d = edge_vector(a, dim, i as usize, j as usize);
+        let u = control_law_u(&d, &target_edge_vector(sys, k));
+        sum += u * u * d.norm_squared();
     }
     -2.0 * sum
 }
@@ -64,8 +82,8 @@ pub fn lyapunov_derivative(sys: &System, a: &[f64]) -> f64 {
 /// Eq. (LAMBDA): `λ_ij(t) = σ(t) / |a_i − a_j|`, and 0 when `a_i = a_j`
 /// (σ(t) = c1·exp(−c2·t) in the paper; other schedules in [`super::Schedule`]).
 #[inline]
-pub fn noise_amplitude_lambda(sigma_t: f64, d: &[f64]) -> f64 {
-    let len: f64 = d.iter().map(|x| x * x).sum::<f64>().sqrt();
+pub fn noise_amplitude_lambda(sigma_t: f64, d: &Vector3<f64>) -> f64 {
+    let len = d.norm();
     if len == 0.0 {
         0.0
     } else {
@@ -82,17 +100,12 @@ pub fn sgs_euler_maruyama_step(sys: &System, a: &mut [f64], t: f64, dt: f64, xi:
     let sigma_t = sys.cooling.sigma(t);
     let sqrt_dt = dt.sqrt();
     scratch.iter_mut().for_each(|v| *v = 0.0);
-    let mut d = [0.0; 3];
     for (k, &(i, j)) in sys.graph.edges().iter().enumerate() {
         let (i, j) = (i as usize, j as usize);
-        edge_vector(a, dim, i, j, &mut d);
-        let u = control_law_u(&d[..dim], &sys.target_edges[k * dim..(k + 1) * dim]);
-        let lambda = noise_amplitude_lambda(sigma_t, &d[..dim]);
-        let coef = u * dt + lambda * sqrt_dt * xi[k];
-        for c in 0..dim {
-            scratch[i * dim + c] -= coef * d[c];
-            scratch[j * dim + c] += coef * d[c];
-        }
+        let d = edge_vector(a, dim, i, j);
+        let u = control_law_u(&d, &target_edge_vector(sys, k));
+        let lambda = noise_amplitude_lambda(sigma_t, &d);
+        add_to_edge_ends(scratch, dim, i, j, u * dt + lambda * sqrt_dt * xi[k], &d);
     }
     a.iter_mut().zip(scratch.iter()).for_each(|(x, dx)| *x += dx);
 }
@@ -100,10 +113,8 @@ pub fn sgs_euler_maruyama_step(sys: &System, a: &mut [f64], t: f64, dt: f64, xi:
 /// The length |a_j − a_i| of every edge, written into `out`.
 pub fn edge_lengths(sys: &System, a: &[f64], out: &mut [f64]) {
     let dim = sys.dim();
-    let mut d = [0.0; 3];
     for (k, &(i, j)) in sys.graph.edges().iter().enumerate() {
-        edge_vector(a, dim, i as usize, j as usize, &mut d);
-        out[k] = d[..dim].iter().map(|x| x * x).sum::<f64>().sqrt();
+        out[k] = edge_vector(a, dim, i as usize, j as usize).norm();
     }
 }
 
@@ -119,10 +130,11 @@ mod tests {
 
     #[test]
     fn control_law_vanishes_on_target_and_at_collision() {
-        assert_eq!(control_law_u(&[1.0, 2.0], &[1.0, 2.0]), 0.0);
-        assert_eq!(control_law_u(&[0.0, 0.0], &[1.0, 2.0]), 0.0);
+        let v = |x: f64, y: f64| Vector3::new(x, y, 0.0);
+        assert_eq!(control_law_u(&v(1.0, 2.0), &v(1.0, 2.0)), 0.0);
+        assert_eq!(control_law_u(&v(0.0, 0.0), &v(1.0, 2.0)), 0.0);
         // Twice the target length: u = 1/2 − 1.
-        assert!((control_law_u(&[2.0, 0.0], &[1.0, 0.0]) + 0.5).abs() < 1e-15);
+        assert!((control_law_u(&v(2.0, 0.0), &v(1.0, 0.0)) + 0.5).abs() < 1e-15);
     }
 
     #[test]

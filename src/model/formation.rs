@@ -9,6 +9,9 @@
 
 use crate::error::{Error, Result};
 use crate::rng;
+use rand::distr::Uniform;
+use rand::Rng;
+use rand_distr::StandardNormal;
 use std::path::Path;
 
 /// The paper's targets b_1..b_5 in R² (Section 4, "Examples").
@@ -174,17 +177,10 @@ pub fn parse_positions(field: &str, text: &str, path: &Path, n_agents: Option<us
     Ok(rows)
 }
 
-/// The centroid (1/N)·Σ x_i of a flat position vector.
+/// The centroid (1/N)·Σ x_i of a flat position vector (agents as the columns of an
+/// n × N matrix).
 pub fn centroid(x: &[f64], dim: usize) -> Vec<f64> {
-    let n = x.len() / dim;
-    let mut c = vec![0.0; dim];
-    for p in x.chunks_exact(dim) {
-        for k in 0..dim {
-            c[k] += p[k];
-        }
-    }
-    c.iter_mut().for_each(|v| *v /= n as f64);
-    c
+    nalgebra::DMatrixView::from_slice(x, dim, x.len() / dim).column_mean().as_slice().to_vec()
 }
 
 /// Shifts `x` so that its centroid equals `target`.
@@ -244,9 +240,8 @@ impl Targets {
             TargetSpec::Random { scale } => {
                 let d = dim.unwrap_or(2);
                 check_dim(d)?;
-                let mut z = vec![0f32; n * d];
-                rng::stream_normals(seed, 0, rng::STREAM_TARGETS, &mut z);
-                let mut b: Vec<f64> = z.iter().map(|&v| scale * v as f64).collect();
+                let mut r = rng::PhiloxRng::new(seed, 0, rng::STREAM_TARGETS);
+                let mut b: Vec<f64> = (0..n * d).map(|_| scale * r.sample::<f64, _>(StandardNormal)).collect();
                 shift_centroid(&mut b, d, &vec![0.0; d]);
                 Ok(Targets { dim: d, b })
             }
@@ -299,8 +294,9 @@ impl InitialCondition {
                 check_or_recentre("--init", &mut a, d, &tc, false)?;
                 Ok(InitialCondition::Fixed(a))
             }
-            InitSpec::Gaussian { sigma } => Ok(InitialCondition::Gaussian { sigma: *sigma }),
-            InitSpec::Box { half } => Ok(InitialCondition::Box { half: *half }),
+            // Specs parsed from text are positive already; a sweep's --init-spread is not.
+            InitSpec::Gaussian { sigma } => Ok(InitialCondition::Gaussian { sigma: spread("σ of gaussian", *sigma)? }),
+            InitSpec::Box { half } => Ok(InitialCondition::Box { half: spread("half-width of box", *half)? }),
             InitSpec::File { path } => {
                 let rows = read_positions("--init", Path::new(path), Some(n), Some(d))?;
                 let mut a: Vec<f64> = rows.into_iter().flatten().collect();
@@ -321,20 +317,27 @@ impl InitialCondition {
         match self {
             InitialCondition::Fixed(a) => a.clone(),
             InitialCondition::Gaussian { sigma } => {
-                let mut z = vec![0f32; targets.b.len()];
-                rng::stream_normals(seed, path, rng::STREAM_INIT, &mut z);
-                let mut a: Vec<f64> = targets.b.iter().zip(&z).map(|(b, z)| b + sigma * *z as f64).collect();
+                let mut r = rng::PhiloxRng::new(seed, path, rng::STREAM_INIT);
+                let mut a: Vec<f64> = targets.b.iter().map(|b| b + sigma * r.sample::<f64, _>(StandardNormal)).collect();
                 shift_centroid(&mut a, d, &centroid(&targets.b, d));
                 a
             }
             InitialCondition::Box { half } => {
-                let mut u = vec![0f32; targets.b.len()];
-                rng::stream_uniforms(seed, path, rng::STREAM_INIT, &mut u);
-                let mut a: Vec<f64> = u.iter().map(|&u| half * (2.0 * u as f64 - 1.0)).collect();
+                let mut r = rng::PhiloxRng::new(seed, path, rng::STREAM_INIT);
+                let box_ = Uniform::new_inclusive(-half, *half).expect("half > 0 and finite, checked in build()");
+                let mut a: Vec<f64> = (0..targets.b.len()).map(|_| r.sample(box_)).collect();
                 shift_centroid(&mut a, d, &centroid(&targets.b, d));
                 a
             }
         }
+    }
+}
+
+fn spread(what: &str, x: f64) -> Result<f64> {
+    if x.is_finite() && x > 0.0 {
+        Ok(x)
+    } else {
+        Err(Error::invalid("--init", format!("{what} = {x}"), "a positive finite number (also for --init-spread)"))
     }
 }
 

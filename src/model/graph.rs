@@ -200,18 +200,13 @@ impl Graph {
         Graph::new(n, edges, "complete")
     }
 
-    /// A random recursive tree: agent k ≥ 1 joins agent ⌊u_k·k⌋, with u_k the k-th uniform
-    /// of the graph stream of `seed`. Edge k−1 is (parent, k).
+    /// A random recursive tree: agent k ≥ 1 joins a parent drawn uniformly from 0..k by
+    /// the graph stream of `seed`. Edge k−1 is (parent, k).
     pub fn random_tree(n: usize, seed: u64) -> Result<Self> {
+        use rand::Rng;
         check_size(n, 2, "tree")?;
-        let mut u = vec![0f32; n];
-        rng::stream_uniforms(seed, 0, rng::STREAM_GRAPH, &mut u);
-        let edges = (1..n)
-            .map(|k| {
-                let parent = ((u[k] as f64 * k as f64) as u32).min(k as u32 - 1);
-                (parent, k as u32)
-            })
-            .collect();
+        let mut r = rng::PhiloxRng::new(seed, 0, rng::STREAM_GRAPH);
+        let edges = (1..n as u32).map(|k| (r.random_range(0..k), k)).collect();
         Graph::new(n, edges, "tree")
     }
 

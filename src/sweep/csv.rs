@@ -101,6 +101,11 @@ pub struct SweepMeta {
     pub schema: String,
     /// The base scenario.
     pub base: Scenario,
+    /// The noise-stream layout the numbers were drawn with ([`crate::rng::STREAM_VERSION`];
+    /// files written before it was recorded read as 1).
+    #[serde(default = "crate::rng::stream_version_1")]
+    pub stream_version: u32,
+
     /// The swept parameters and their values, as given (`["c2", ["0.001", "0.01"]]`).
     pub axes: Vec<(String, Vec<String>)>,
     /// T = K/c2 per cell, when set.
@@ -126,6 +131,7 @@ impl SweepMeta {
         SweepMeta {
             schema: "formation-ensemble/sweep/v1".into(),
             base: base.clone(),
+            stream_version: crate::rng::STREAM_VERSION,
             axes: grid.axes.iter().map(|(p, v)| (p.name().to_string(), v.iter().map(|x| x.to_string()).collect())).collect(),
             horizon_c2: grid.horizon_c2,
             grid_hash: format!("{h:016x}"),

@@ -51,6 +51,21 @@ pub fn run_sweep(
 ) -> Result<SweepReport> {
     let path = dir.file(SWEEP_FILE);
     let mut done: Vec<CellRows> = if opts.resume && path.exists() { read_sweep(&path)? } else { Vec::new() };
+    if !done.is_empty() && dir.file(SWEEP_META).exists() {
+        let old = read_meta(dir.path(), "--resume")?;
+        if old.stream_version != crate::rng::STREAM_VERSION {
+            return Err(Error::invalid(
+                "--resume",
+                format!(
+                    "{} was drawn with noise-stream version {}, this program draws version {}",
+                    path.display(),
+                    old.stream_version,
+                    crate::rng::STREAM_VERSION
+                ),
+                "a new --out directory (cells of two noise streams are never mixed)",
+            ));
+        }
+    }
     if !opts.resume && path.exists() {
         return Err(Error::invalid(
             "sweep --out",
@@ -135,6 +150,19 @@ pub fn merge_sweep(out: &RunDir, shards: &[PathBuf]) -> Result<Grid> {
         .collect();
     check_split(&entries, "sweep")?;
     let first = &metas[0];
+    if let Some((d, m)) = shards.iter().zip(&metas).find(|(_, m)| m.stream_version != first.stream_version) {
+        return Err(Error::invalid(
+            "merge SHARD",
+            format!(
+                "{} was drawn with noise-stream version {}, {} with version {}",
+                d.display(),
+                m.stream_version,
+                shards[0].display(),
+                first.stream_version
+            ),
+            "shards of one noise stream",
+        ));
+    }
     let mut cells: Vec<CellRows> = Vec::new();
     for d in shards {
         cells.extend(read_sweep(&d.join(SWEEP_FILE))?);

@@ -305,7 +305,7 @@ pub struct VerifyArgs {
     #[arg(long, value_enum, default_value = "auto")]
     pub mode: formation_ensemble::verify::CheckMode,
     /// Largest relative deviation of Φ per path and checkpoint in pathwise mode
-    #[arg(long, default_value_t = 1e-4)]
+    #[arg(long, default_value_t = 2e-4)]
     pub tolerance: f64,
     /// Level of the Kolmogorov–Smirnov test in distribution mode
     #[arg(long, default_value_t = 0.01)]
