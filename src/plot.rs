@@ -94,6 +94,52 @@ macro_rules! render {
     }};
 }
 
+/// The frame every chart shares: a white page, the chart above a 28-pixel caption strip,
+/// drawn by `body` into the upper area.
+fn framed<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    caption: &str,
+    body: impl FnOnce(&DrawingArea<DB, Shift>) -> Result<()>,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(plot_err)?;
+    let h = root.dim_in_pixel().1;
+    let (upper, lower) = root.split_vertically(h.saturating_sub(28));
+    body(&upper)?;
+    lower.draw_text(caption, &("sans-serif", 14).into_text_style(&lower), (12, 6)).map_err(plot_err)?;
+    root.present().map_err(plot_err)?;
+    Ok(())
+}
+
+/// The legend every chart shares, at `position`.
+fn draw_legend<'a, DB: DrawingBackend + 'a, CT: plotters::coord::CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    position: SeriesLabelPosition,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(plot_err)
+}
+
+/// Writes a chart's numbers as `dir/name.csv` beside its pictures; returns every file.
+fn with_csv(dir: &Path, name: &str, csv: &str, pictures: Result<Vec<PathBuf>>) -> Result<Vec<PathBuf>> {
+    let mut files = pictures?;
+    let path = dir.join(format!("{name}.csv"));
+    write_csv(&path, csv)?;
+    files.push(path);
+    Ok(files)
+}
+
 /// A line on a chart.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Line {
@@ -139,63 +185,54 @@ fn draw_phi_chart<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, c: &PhiChart
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE).map_err(plot_err)?;
-    let (h, _) = (root.dim_in_pixel().1, ());
-    let (upper, lower) = root.split_vertically(h.saturating_sub(28));
-    let t_max = c.band.iter().map(|r| r[0]).chain(c.lines.iter().flat_map(|l| l.points.iter().map(|p| p.0))).fold(0f64, f64::max).max(1e-9);
-    let y = log_range(c.band.iter().flat_map(|r| r[1..].to_vec()).chain(c.lines.iter().flat_map(|l| l.points.iter().map(|p| p.1))));
-    let mut chart = ChartBuilder::on(&upper)
-        .caption(&c.title, ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(70)
-        .build_cartesian_2d(0f64..t_max, y.clone().log_scale())
-        .map_err(plot_err)?;
-    chart.configure_mesh().x_desc("t").y_desc("Φ = |p(t) − q|²").y_label_formatter(&|v| format!("{v:.0e}")).draw().map_err(plot_err)?;
-    let clamp = |v: f64| v.max(y.start).min(y.end);
-    let band = |lo: usize, hi: usize| -> Vec<(f64, f64)> {
-        let mut pts: Vec<(f64, f64)> = c.band.iter().filter(|r| r[lo].is_finite()).map(|r| (r[0], clamp(r[hi]))).collect();
-        pts.extend(c.band.iter().rev().filter(|r| r[lo].is_finite()).map(|r| (r[0], clamp(r[lo]))));
-        pts
-    };
-    if !c.band.is_empty() {
-        chart
-            .draw_series(std::iter::once(Polygon::new(band(1, 5), RGBColor(70, 110, 200).mix(0.18).filled())))
-            .map_err(plot_err)?
-            .label("ensemble 5–95%")
-            .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 18, y + 5)], RGBColor(70, 110, 200).mix(0.18).filled()));
-        chart
-            .draw_series(std::iter::once(Polygon::new(band(2, 4), RGBColor(70, 110, 200).mix(0.35).filled())))
-            .map_err(plot_err)?
-            .label("ensemble 25–75%")
-            .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 18, y + 5)], RGBColor(70, 110, 200).mix(0.35).filled()));
-        let blue = RGBColor(30, 60, 160);
-        chart
-            .draw_series(LineSeries::new(c.band.iter().filter(|r| r[3].is_finite()).map(|r| (r[0], clamp(r[3]))), blue.stroke_width(2)))
-            .map_err(plot_err)?
-            .label("ensemble median")
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], blue.stroke_width(2)));
-    }
-    for l in &c.lines {
-        let col = RGBColor(l.color.0, l.color.1, l.color.2);
-        let w = l.width;
-        chart
-            .draw_series(LineSeries::new(l.points.iter().filter(|p| p.1.is_finite()).map(|p| (p.0, clamp(p.1))), col.stroke_width(w)))
-            .map_err(plot_err)?
-            .label(l.label.as_str())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(w)));
-    }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()
-        .map_err(plot_err)?;
-    lower.draw_text(&c.caption, &("sans-serif", 14).into_text_style(&lower), (12, 6)).map_err(plot_err)?;
-    root.present().map_err(plot_err)?;
-    Ok(())
+    framed(root, &c.caption, |upper| {
+        let t_max =
+            c.band.iter().map(|r| r[0]).chain(c.lines.iter().flat_map(|l| l.points.iter().map(|p| p.0))).fold(0f64, f64::max).max(1e-9);
+        let y = log_range(c.band.iter().flat_map(|r| r[1..].to_vec()).chain(c.lines.iter().flat_map(|l| l.points.iter().map(|p| p.1))));
+        let mut chart = ChartBuilder::on(upper)
+            .caption(&c.title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d(0f64..t_max, y.clone().log_scale())
+            .map_err(plot_err)?;
+        chart.configure_mesh().x_desc("t").y_desc("Φ = |p(t) − q|²").y_label_formatter(&|v| format!("{v:.0e}")).draw().map_err(plot_err)?;
+        let clamp = |v: f64| v.max(y.start).min(y.end);
+        let band = |lo: usize, hi: usize| -> Vec<(f64, f64)> {
+            let mut pts: Vec<(f64, f64)> = c.band.iter().filter(|r| r[lo].is_finite()).map(|r| (r[0], clamp(r[hi]))).collect();
+            pts.extend(c.band.iter().rev().filter(|r| r[lo].is_finite()).map(|r| (r[0], clamp(r[lo]))));
+            pts
+        };
+        if !c.band.is_empty() {
+            chart
+                .draw_series(std::iter::once(Polygon::new(band(1, 5), RGBColor(70, 110, 200).mix(0.18).filled())))
+                .map_err(plot_err)?
+                .label("ensemble 5–95%")
+                .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 18, y + 5)], RGBColor(70, 110, 200).mix(0.18).filled()));
+            chart
+                .draw_series(std::iter::once(Polygon::new(band(2, 4), RGBColor(70, 110, 200).mix(0.35).filled())))
+                .map_err(plot_err)?
+                .label("ensemble 25–75%")
+                .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 18, y + 5)], RGBColor(70, 110, 200).mix(0.35).filled()));
+            let blue = RGBColor(30, 60, 160);
+            chart
+                .draw_series(LineSeries::new(c.band.iter().filter(|r| r[3].is_finite()).map(|r| (r[0], clamp(r[3]))), blue.stroke_width(2)))
+                .map_err(plot_err)?
+                .label("ensemble median")
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], blue.stroke_width(2)));
+        }
+        for l in &c.lines {
+            let col = RGBColor(l.color.0, l.color.1, l.color.2);
+            let w = l.width;
+            chart
+                .draw_series(LineSeries::new(l.points.iter().filter(|p| p.1.is_finite()).map(|p| (p.0, clamp(p.1))), col.stroke_width(w)))
+                .map_err(plot_err)?
+                .label(l.label.as_str())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(w)));
+        }
+        draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
+        Ok(())
+    })
 }
 
 /// A column name from a legend label: lowercase ASCII words joined by `_`.
@@ -231,10 +268,7 @@ pub fn phi_chart(dir: &Path, name: &str, c: &PhiChart, opts: &FigureOptions) -> 
         }
         csv.push('\n');
     }
-    write_csv(&dir.join(format!("{name}.csv")), &csv)?;
-    let mut files = render!(dir, name, opts, |root| draw_phi_chart(root, c))?;
-    files.push(dir.join(format!("{name}.csv")));
-    Ok(files)
+    with_csv(dir, name, &csv, render!(dir, name, opts, |root| draw_phi_chart(root, c)))
 }
 
 /// Probabilities with their 95% intervals against a parameter, one line per series:
@@ -283,14 +317,7 @@ where
             .label(name.as_str())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()
-        .map_err(plot_err)?;
+    draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
     Ok(())
 }
 
@@ -298,29 +325,30 @@ fn draw_probability<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, c: &Probab
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE).map_err(plot_err)?;
-    let h = root.dim_in_pixel().1;
-    let (upper, lower) = root.split_vertically(h.saturating_sub(28));
-    let xs = || c.series.iter().flat_map(|(_, r)| r.iter().map(|r| r[0]));
-    if c.log_x {
-        let x = log_range(xs());
-        draw_probability_in(&upper, c, plotters::coord::combinators::LogCoord::<f64>::from(((x.start / 2.0)..(x.end * 2.0)).log_scale()))?;
-    } else {
-        let lo = xs().fold(f64::INFINITY, f64::min);
-        let hi = xs().fold(f64::NEG_INFINITY, f64::max);
-        let (lo, hi) = if lo.is_finite() && hi > lo {
-            (lo, hi)
-        } else if lo.is_finite() {
-            (lo - 1.0, lo + 1.0)
+    framed(root, &c.caption, |upper| {
+        let xs = || c.series.iter().flat_map(|(_, r)| r.iter().map(|r| r[0]));
+        if c.log_x {
+            let x = log_range(xs());
+            draw_probability_in(
+                upper,
+                c,
+                plotters::coord::combinators::LogCoord::<f64>::from(((x.start / 2.0)..(x.end * 2.0)).log_scale()),
+            )?;
         } else {
-            (0.0, 1.0)
-        };
-        let pad = 0.05 * (hi - lo);
-        draw_probability_in(&upper, c, plotters::coord::types::RangedCoordf64::from((lo - pad)..(hi + pad)))?;
-    }
-    lower.draw_text(&c.caption, &("sans-serif", 14).into_text_style(&lower), (12, 6)).map_err(plot_err)?;
-    root.present().map_err(plot_err)?;
-    Ok(())
+            let lo = xs().fold(f64::INFINITY, f64::min);
+            let hi = xs().fold(f64::NEG_INFINITY, f64::max);
+            let (lo, hi) = if lo.is_finite() && hi > lo {
+                (lo, hi)
+            } else if lo.is_finite() {
+                (lo - 1.0, lo + 1.0)
+            } else {
+                (0.0, 1.0)
+            };
+            let pad = 0.05 * (hi - lo);
+            draw_probability_in(upper, c, plotters::coord::types::RangedCoordf64::from((lo - pad)..(hi + pad)))?;
+        }
+        Ok(())
+    })
 }
 
 /// Writes a probability chart and `name.csv` (`series,x,probability,wilson95_lo,wilson95_hi`).
@@ -331,10 +359,7 @@ pub fn probability_chart(dir: &Path, name: &str, c: &ProbabilityChart, opts: &Fi
             csv += &format!("{n},{},{},{},{}\n", r[0], r[1], r[2], r[3]);
         }
     }
-    write_csv(&dir.join(format!("{name}.csv")), &csv)?;
-    let mut files = render!(dir, name, opts, |root| draw_probability(root, c))?;
-    files.push(dir.join(format!("{name}.csv")));
-    Ok(files)
+    with_csv(dir, name, &csv, render!(dir, name, opts, |root| draw_probability(root, c)))
 }
 
 /// Histograms (one or more series of bars) on a linear or logarithmic x axis.
@@ -387,14 +412,7 @@ where
             .label(name.as_str())
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 18, y + 5)], col.mix(0.45).filled()));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()
-        .map_err(plot_err)?;
+    draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
     Ok(())
 }
 
@@ -402,20 +420,17 @@ fn draw_bars<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, c: &Bars) -> Resu
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE).map_err(plot_err)?;
-    let h = root.dim_in_pixel().1;
-    let (upper, lower) = root.split_vertically(h.saturating_sub(28));
-    let lo = c.bars.iter().map(|b| b.1).fold(f64::INFINITY, f64::min);
-    let hi = c.bars.iter().map(|b| b.2).fold(f64::NEG_INFINITY, f64::max);
-    let (lo, hi) = if lo.is_finite() && hi > lo { (lo, hi) } else { (0.0, 1.0) };
-    if c.log_x {
-        draw_bars_in(&upper, c, plotters::coord::combinators::LogCoord::<f64>::from((lo.max(1e-300)..hi).log_scale()))?;
-    } else {
-        draw_bars_in(&upper, c, plotters::coord::types::RangedCoordf64::from(lo..hi))?;
-    }
-    lower.draw_text(&c.caption, &("sans-serif", 14).into_text_style(&lower), (12, 6)).map_err(plot_err)?;
-    root.present().map_err(plot_err)?;
-    Ok(())
+    framed(root, &c.caption, |upper| {
+        let lo = c.bars.iter().map(|b| b.1).fold(f64::INFINITY, f64::min);
+        let hi = c.bars.iter().map(|b| b.2).fold(f64::NEG_INFINITY, f64::max);
+        let (lo, hi) = if lo.is_finite() && hi > lo { (lo, hi) } else { (0.0, 1.0) };
+        if c.log_x {
+            draw_bars_in(upper, c, plotters::coord::combinators::LogCoord::<f64>::from((lo.max(1e-300)..hi).log_scale()))?;
+        } else {
+            draw_bars_in(upper, c, plotters::coord::types::RangedCoordf64::from(lo..hi))?;
+        }
+        Ok(())
+    })
 }
 
 /// Writes a histogram chart and `name.csv` (`series,bin_lo,bin_hi,count`).
@@ -424,10 +439,7 @@ pub fn bars_chart(dir: &Path, name: &str, c: &Bars, opts: &FigureOptions) -> Res
     for b in &c.bars {
         csv += &format!("{},{},{},{}\n", c.series[b.0], b.1, b.2, b.3);
     }
-    write_csv(&dir.join(format!("{name}.csv")), &csv)?;
-    let mut files = render!(dir, name, opts, |root| draw_bars(root, c))?;
-    files.push(dir.join(format!("{name}.csv")));
-    Ok(files)
+    with_csv(dir, name, &csv, render!(dir, name, opts, |root| draw_bars(root, c)))
 }
 
 /// A planar formation: targets and edges, initial positions, where the deterministic run
@@ -452,87 +464,84 @@ fn draw_formation<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &Formatio
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE).map_err(plot_err)?;
-    let h = root.dim_in_pixel().1;
-    let (upper, lower) = root.split_vertically(h.saturating_sub(28));
-    let all = f
-        .targets
-        .iter()
-        .chain(&f.initial)
-        .chain(f.finals.iter().flatten())
-        .chain(f.trajectory.iter().flatten())
-        .chain(f.deterministic.iter().flatten());
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
-    for p in all {
-        x0 = x0.min(p[0]);
-        x1 = x1.max(p[0]);
-        y0 = y0.min(p[1]);
-        y1 = y1.max(p[1]);
-    }
-    let pad = 0.08 * (x1 - x0).max(y1 - y0).max(1e-6);
-    let mut chart = ChartBuilder::on(&upper)
-        .caption(title, ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(35)
-        .y_label_area_size(45)
-        .build_cartesian_2d((x0 - pad)..(x1 + pad), (y0 - pad)..(y1 + pad))
-        .map_err(plot_err)?;
-    chart.configure_mesh().x_desc("x").y_desc("y").draw().map_err(plot_err)?;
-    let grey = RGBColor(150, 150, 150);
-    chart
-        .draw_series(f.edges.iter().map(|&(i, j)| {
-            PathElement::new(
-                vec![(f.targets[i as usize][0], f.targets[i as usize][1]), (f.targets[j as usize][0], f.targets[j as usize][1])],
-                grey.stroke_width(2),
-            )
-        }))
-        .map_err(plot_err)?;
-    let traj_col = RGBColor(220, 150, 30);
-    for agent in 0..f.targets.len() {
-        let pts: Vec<(f64, f64)> = f.trajectory.iter().filter_map(|c| c.get(agent)).map(|p| (p[0], p[1])).collect();
-        let s = chart.draw_series(LineSeries::new(pts, traj_col.mix(0.7).stroke_width(1))).map_err(plot_err)?;
-        if agent == 0 {
-            s.label("trajectory of path 0").legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], traj_col.stroke_width(2)));
+    framed(root, caption, |upper| {
+        let all = f
+            .targets
+            .iter()
+            .chain(&f.initial)
+            .chain(f.finals.iter().flatten())
+            .chain(f.trajectory.iter().flatten())
+            .chain(f.deterministic.iter().flatten());
+        let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        for p in all {
+            x0 = x0.min(p[0]);
+            x1 = x1.max(p[0]);
+            y0 = y0.min(p[1]);
+            y1 = y1.max(p[1]);
         }
-    }
-    let fin = RGBColor(40, 150, 70);
-    chart
-        .draw_series(f.finals.iter().flatten().map(|p| Circle::new((p[0], p[1]), 3, fin.filled())))
-        .map_err(plot_err)?
-        .label("final positions (annealed paths)")
-        .legend(move |(x, y)| Circle::new((x + 9, y), 3, fin.filled()));
-    let init = RGBColor(30, 60, 160);
-    chart
-        .draw_series(f.initial.iter().map(|p| Circle::new((p[0], p[1]), 6, init.stroke_width(2))))
-        .map_err(plot_err)?
-        .label("initial positions a(0)")
-        .legend(move |(x, y)| Circle::new((x + 9, y), 6, init.stroke_width(2)));
-    if let Some(d) = &f.deterministic {
-        let red = RGBColor(200, 40, 40);
+        let pad = 0.08 * (x1 - x0).max(y1 - y0).max(1e-6);
+        let mut chart = ChartBuilder::on(upper)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(35)
+            .y_label_area_size(45)
+            .build_cartesian_2d((x0 - pad)..(x1 + pad), (y0 - pad)..(y1 + pad))
+            .map_err(plot_err)?;
+        chart.configure_mesh().x_desc("x").y_desc("y").draw().map_err(plot_err)?;
+        let grey = RGBColor(150, 150, 150);
         chart
-            .draw_series(d.iter().map(|p| Cross::new((p[0], p[1]), 7, red.stroke_width(3))))
+            .draw_series(f.edges.iter().map(|&(i, j)| {
+                PathElement::new(
+                    vec![(f.targets[i as usize][0], f.targets[i as usize][1]), (f.targets[j as usize][0], f.targets[j as usize][1])],
+                    grey.stroke_width(2),
+                )
+            }))
+            .map_err(plot_err)?;
+        let traj_col = RGBColor(220, 150, 30);
+        for agent in 0..f.targets.len() {
+            let pts: Vec<(f64, f64)> = f.trajectory.iter().filter_map(|c| c.get(agent)).map(|p| (p[0], p[1])).collect();
+            let s = chart.draw_series(LineSeries::new(pts, traj_col.mix(0.7).stroke_width(1))).map_err(plot_err)?;
+            if agent == 0 {
+                s.label("trajectory of path 0").legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], traj_col.stroke_width(2)));
+            }
+        }
+        let fin = RGBColor(40, 150, 70);
+        chart
+            .draw_series(f.finals.iter().flatten().map(|p| Circle::new((p[0], p[1]), 3, fin.filled())))
             .map_err(plot_err)?
-            .label("deterministic run settled here")
-            .legend(move |(x, y)| Cross::new((x + 9, y), 6, red.stroke_width(3)));
-    }
-    chart
-        .draw_series(f.targets.iter().map(|p| {
-            Rectangle::new([(p[0] - pad * 0.12, p[1] - pad * 0.12), (p[0] + pad * 0.12, p[1] + pad * 0.12)], BLACK.stroke_width(2))
-        }))
-        .map_err(plot_err)?
-        .label("targets b and the graph's edges")
-        .legend(|(x, y)| Rectangle::new([(x + 3, y - 5), (x + 13, y + 5)], BLACK.stroke_width(2)));
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 13))
-        .draw()
-        .map_err(plot_err)?;
-    lower.draw_text(caption, &("sans-serif", 14).into_text_style(&lower), (12, 6)).map_err(plot_err)?;
-    root.present().map_err(plot_err)?;
-    Ok(())
+            .label("final positions (annealed paths)")
+            .legend(move |(x, y)| Circle::new((x + 9, y), 3, fin.filled()));
+        let init = RGBColor(30, 60, 160);
+        chart
+            .draw_series(f.initial.iter().map(|p| Circle::new((p[0], p[1]), 6, init.stroke_width(2))))
+            .map_err(plot_err)?
+            .label("initial positions a(0)")
+            .legend(move |(x, y)| Circle::new((x + 9, y), 6, init.stroke_width(2)));
+        if let Some(d) = &f.deterministic {
+            let red = RGBColor(200, 40, 40);
+            chart
+                .draw_series(d.iter().map(|p| Cross::new((p[0], p[1]), 7, red.stroke_width(3))))
+                .map_err(plot_err)?
+                .label("deterministic run settled here")
+                .legend(move |(x, y)| Cross::new((x + 9, y), 6, red.stroke_width(3)));
+        }
+        chart
+            .draw_series(f.targets.iter().map(|p| {
+                Rectangle::new([(p[0] - pad * 0.12, p[1] - pad * 0.12), (p[0] + pad * 0.12, p[1] + pad * 0.12)], BLACK.stroke_width(2))
+            }))
+            .map_err(plot_err)?
+            .label("targets b and the graph's edges")
+            .legend(|(x, y)| Rectangle::new([(x + 3, y - 5), (x + 13, y + 5)], BLACK.stroke_width(2)));
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 13))
+            .draw()
+            .map_err(plot_err)?;
+        Ok(())
+    })
 }
 
 /// Writes the formation picture and `name.csv` (`kind,index,agent,x,y`).
@@ -561,10 +570,7 @@ pub fn formation_chart(
     for (k, c) in f.trajectory.iter().enumerate() {
         rows("trajectory", k, c);
     }
-    write_csv(&dir.join(format!("{name}.csv")), &csv)?;
-    let mut files = render!(dir, name, opts, |root| draw_formation(root, f, title, caption))?;
-    files.push(dir.join(format!("{name}.csv")));
-    Ok(files)
+    with_csv(dir, name, &csv, render!(dir, name, opts, |root| draw_formation(root, f, title, caption)))
 }
 
 /// A probability over a grid of two parameters, one coloured cell per grid cell.
@@ -597,63 +603,60 @@ fn draw_heatmap<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, c: &Heatmap) -
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE).map_err(plot_err)?;
-    let h = root.dim_in_pixel().1;
-    let (upper, lower) = root.split_vertically(h.saturating_sub(28));
-    let (nx, ny) = (c.xs.len(), c.ys.len());
-    let xs = c.xs.clone();
-    let ys = c.ys.clone();
-    let mut chart = ChartBuilder::on(&upper)
-        .caption(&c.title, ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(70)
-        .build_cartesian_2d(0f64..nx as f64, 0f64..ny as f64)
-        .map_err(plot_err)?;
-    chart
-        .configure_mesh()
-        .disable_mesh()
-        .x_desc(c.x_desc.as_str())
-        .y_desc(c.y_desc.as_str())
-        .x_labels(nx * 2 + 1)
-        .y_labels(ny * 2 + 1)
-        .x_label_formatter(&|v| {
-            let k = (*v - 0.5).round();
-            if (v - 0.5 - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < xs.len() {
-                format!("{}", xs[k as usize])
-            } else {
-                String::new()
+    framed(root, &c.caption, |upper| {
+        let (nx, ny) = (c.xs.len(), c.ys.len());
+        let xs = c.xs.clone();
+        let ys = c.ys.clone();
+        let mut chart = ChartBuilder::on(upper)
+            .caption(&c.title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d(0f64..nx as f64, 0f64..ny as f64)
+            .map_err(plot_err)?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc(c.x_desc.as_str())
+            .y_desc(c.y_desc.as_str())
+            .x_labels(nx * 2 + 1)
+            .y_labels(ny * 2 + 1)
+            .x_label_formatter(&|v| {
+                let k = (*v - 0.5).round();
+                if (v - 0.5 - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < xs.len() {
+                    format!("{}", xs[k as usize])
+                } else {
+                    String::new()
+                }
+            })
+            .y_label_formatter(&|v| {
+                let k = (*v - 0.5).round();
+                if (v - 0.5 - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < ys.len() {
+                    format!("{}", ys[k as usize])
+                } else {
+                    String::new()
+                }
+            })
+            .draw()
+            .map_err(plot_err)?;
+        for (yi, row) in c.cells.iter().enumerate() {
+            for (xi, cell) in row.iter().enumerate() {
+                let (x, y) = (xi as f64, yi as f64);
+                chart
+                    .draw_series(std::iter::once(Rectangle::new([(x, y), (x + 1.0, y + 1.0)], heat_color(cell[0]).filled())))
+                    .map_err(plot_err)?;
+                let ink = if cell[0] > 0.55 { WHITE } else { BLACK };
+                chart
+                    .draw_series(std::iter::once(Text::new(
+                        format!("{:.2}", cell[0]),
+                        (x + 0.38, y + 0.55),
+                        ("sans-serif", 14).into_font().color(&ink),
+                    )))
+                    .map_err(plot_err)?;
             }
-        })
-        .y_label_formatter(&|v| {
-            let k = (*v - 0.5).round();
-            if (v - 0.5 - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < ys.len() {
-                format!("{}", ys[k as usize])
-            } else {
-                String::new()
-            }
-        })
-        .draw()
-        .map_err(plot_err)?;
-    for (yi, row) in c.cells.iter().enumerate() {
-        for (xi, cell) in row.iter().enumerate() {
-            let (x, y) = (xi as f64, yi as f64);
-            chart
-                .draw_series(std::iter::once(Rectangle::new([(x, y), (x + 1.0, y + 1.0)], heat_color(cell[0]).filled())))
-                .map_err(plot_err)?;
-            let ink = if cell[0] > 0.55 { WHITE } else { BLACK };
-            chart
-                .draw_series(std::iter::once(Text::new(
-                    format!("{:.2}", cell[0]),
-                    (x + 0.38, y + 0.55),
-                    ("sans-serif", 14).into_font().color(&ink),
-                )))
-                .map_err(plot_err)?;
         }
-    }
-    lower.draw_text(&c.caption, &("sans-serif", 14).into_text_style(&lower), (12, 6)).map_err(plot_err)?;
-    root.present().map_err(plot_err)?;
-    Ok(())
+        Ok(())
+    })
 }
 
 /// Writes a heatmap and `name.csv` (`x,y,probability,wilson95_lo,wilson95_hi`).
@@ -664,8 +667,5 @@ pub fn heatmap_chart(dir: &Path, name: &str, c: &Heatmap, opts: &FigureOptions) 
             csv += &format!("{},{},{},{},{}\n", c.xs[xi], c.ys[yi], num(cell[0]), num(cell[1]), num(cell[2]));
         }
     }
-    write_csv(&dir.join(format!("{name}.csv")), &csv)?;
-    let mut files = render!(dir, name, opts, |root| draw_heatmap(root, c))?;
-    files.push(dir.join(format!("{name}.csv")));
-    Ok(files)
+    with_csv(dir, name, &csv, render!(dir, name, opts, |root| draw_heatmap(root, c)))
 }

@@ -388,13 +388,10 @@ pub fn summarize(res: &Resolved, backend: BackendInfo, out: &RunOutput, baseline
     }
 }
 
-/// The summary as the text printed at the end of a run.
-pub fn summary_text(s: &Summary) -> String {
-    let mut t = String::new();
-    let sc = &s.scenario;
-    let r = &s.run;
-    t += &format!(
-        "scenario: graph {} (N = {}), n = {}, targets {}, init {}, schedule {} (c1 = {}, c2 = {}), T = {}, dt = {}, seed {}\n",
+/// One line naming a resolved scenario: graph, sizes, targets, start, schedule, T, dt, seed.
+pub fn scenario_line(sc: &Scenario) -> String {
+    format!(
+        "scenario: graph {} (N = {}), n = {}, targets {}, init {}, schedule {} (c1 = {}, c2 = {}), T = {}, dt = {}, seed {}",
         sc.graph,
         sc.agents.unwrap_or(0),
         sc.dim.unwrap_or(0),
@@ -403,10 +400,19 @@ pub fn summary_text(s: &Summary) -> String {
         sc.schedule,
         sc.c1,
         sc.c2,
-        r.t_end,
-        r.dt,
-        r.seed
-    );
+        sc.t_end,
+        sc.dt,
+        sc.seed
+    )
+}
+
+/// The summary as the text printed at the end of a run.
+pub fn summary_text(s: &Summary) -> String {
+    let mut t = String::new();
+    let sc = &s.scenario;
+    let r = &s.run;
+    t += &scenario_line(sc);
+    t.push('\n');
     t += &format!("backend: {}\n", s.backend.description);
     t += &format!(
         "paths: {} of {}{}, {} failed; {} steps each; wall {:.2} s ({:.3e} path-steps/s); {} {}\n",

@@ -264,6 +264,29 @@ pub fn merge_into(out: &RunDir, shard_paths: &[PathBuf]) -> Result<Summary> {
     Ok(summary)
 }
 
+/// Submits the array script and the merge script with `--dependency=afterok` on the
+/// array; returns the two job ids.
+pub fn submit_slurm(array: &Path, merge_job: &Path) -> Result<(String, String)> {
+    let sbatch = |extra: &[String], script: &Path| -> Result<String> {
+        let o = std::process::Command::new("sbatch").arg("--parsable").args(extra).arg(script).output().map_err(|e| Error::Io {
+            field: "--submit".into(),
+            path: "sbatch".into(),
+            source: std::io::Error::new(e.kind(), format!("cannot run sbatch (is Slurm installed and on PATH?): {e}")),
+        })?;
+        if !o.status.success() {
+            return Err(Error::Io {
+                field: "--submit".into(),
+                path: script.to_path_buf(),
+                source: std::io::Error::other(format!("sbatch failed: {}", String::from_utf8_lossy(&o.stderr).trim())),
+            });
+        }
+        Ok(String::from_utf8_lossy(&o.stdout).trim().split(';').next().unwrap_or("").to_string())
+    };
+    let id = sbatch(&[], array)?;
+    let mid = sbatch(&[format!("--dependency=afterok:{id}")], merge_job)?;
+    Ok((id, mid))
+}
+
 /// Options of the Slurm scripts.
 #[derive(Clone, Debug, PartialEq, Default)]
 pub struct SlurmOptions {

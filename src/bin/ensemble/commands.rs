@@ -318,7 +318,7 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     use formation_ensemble::verify::{compare, reference_records, VerifyOptions};
     let res = args.scenario.scenario()?.resolve()?;
     let engine = Engine::choose(BackendChoice::Gpu, args.adapter.as_deref(), Default::default(), &mut |_| {})?;
-    println!("{}", describe(&res));
+    println!("{}", report::scenario_line(&res.scenario));
     println!("adapter: {}", engine.adapter().unwrap_or_default());
     let n = res.scenario.paths as u32;
     let mut batches = Vec::new();
@@ -370,23 +370,6 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     }
 }
 
-fn describe(res: &Resolved) -> String {
-    let s = &res.scenario;
-    format!(
-        "scenario: graph {} (N = {}), n = {}, targets {}, init {}, schedule {} (c1 = {}, c2 = {}), T = {}, dt = {}, seed {}",
-        s.graph,
-        res.system.n_agents(),
-        res.system.dim(),
-        s.targets,
-        s.init,
-        s.schedule,
-        s.c1,
-        s.c2,
-        res.grid.t_end(),
-        s.dt,
-        s.seed
-    )
-}
 /// Raw Philox words of the run on the GPU against Rust's: (checked, differing).
 #[cfg(feature = "gpu")]
 fn philox_words(engine: &Engine, res: &Resolved) -> Result<(usize, usize)> {
@@ -443,20 +426,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
         println!("submit with: id=$(sbatch --parsable {}) && sbatch --dependency=afterok:$id {}", array.display(), merge_job.display());
         return Ok(());
     }
-    let sbatch = |extra: &[String], script: &std::path::Path| -> Result<String> {
-        let o = std::process::Command::new("sbatch")
-            .arg("--parsable")
-            .args(extra)
-            .arg(script)
-            .output()
-            .context("cannot run sbatch (is Slurm installed and on PATH?)")?;
-        if !o.status.success() {
-            anyhow::bail!("sbatch {} failed: {}", script.display(), String::from_utf8_lossy(&o.stderr).trim());
-        }
-        Ok(String::from_utf8_lossy(&o.stdout).trim().split(';').next().unwrap_or("").to_string())
-    };
-    let id = sbatch(&[], &array)?;
-    let mid = sbatch(&[format!("--dependency=afterok:{id}")], &merge_job)?;
+    let (id, mid) = formation_ensemble::shard::submit_slurm(&array, &merge_job)?;
     println!(
         "submitted array job {id} ({} tasks) and merge job {mid} (afterok:{id}); the merged result will be in {}",
         args.shards,
