@@ -17,9 +17,9 @@ fn planar(x: &[f64]) -> Vec<[f64; 2]> {
 }
 
 /// The formation picture of a 2-D run (None otherwise): `finals` are the first paths'
-/// final states (flat), `trajectory` path 0's states at the checkpoints (the `f64`
-/// reference's trace), `deterministic` where the noise-free run settled (when a(0) is
-/// shared).
+/// final states (flat), `trajectory` path 0's states at the checkpoints from t = 0 (the
+/// `f64` reference's trace), `deterministic` where the noise-free run settled (when a(0)
+/// is shared).
 pub fn formation_picture(
     res: &Resolved,
     finals: &[Vec<f64>],
@@ -29,11 +29,10 @@ pub fn formation_picture(
     if res.system.dim() != 2 {
         return None;
     }
-    let a0 = res.init.sample(&res.system.targets, res.scenario.seed, 0);
     Some(FormationPicture {
         targets: planar(&res.system.targets.b),
         edges: res.system.graph.edges().to_vec(),
-        initial: planar(&a0),
+        initial: trajectory.first().map(|a0| planar(a0)).unwrap_or_default(),
         deterministic: deterministic.map(planar),
         finals: finals.iter().map(|f| planar(f)).collect(),
         trajectory: trajectory.iter().map(|s| planar(s)).collect(),

@@ -20,7 +20,7 @@
 
 use crate::cpu::backend::batch_from_records;
 use crate::cpu::reference::{simulate_sde_path, PathRecord};
-use crate::kernel::BatchResult;
+use crate::kernel::{sample_initial_conditions, BatchResult};
 use crate::runner::accumulate;
 use crate::scenario::Resolved;
 use crate::stats::{ks_two_sample, Accumulator};
@@ -104,12 +104,11 @@ impl VerifyReport {
 
 /// Runs the reference (`f64`) for paths `first .. first + count`.
 pub fn reference_records(res: &Resolved, first: u32, count: u32) -> Vec<PathRecord> {
-    (first..first + count)
-        .into_par_iter()
-        .map(|p| {
-            let a0 = res.init.sample(&res.system.targets, res.scenario.seed, p);
-            simulate_sde_path(&res.system, &a0, res.scenario.seed, p, &res.grid, &res.record)
-        })
+    let nc = res.system.n_coords();
+    sample_initial_conditions(res, first, count)
+        .par_chunks(nc)
+        .enumerate()
+        .map(|(k, a0)| simulate_sde_path(&res.system, a0, res.scenario.seed, first + k as u32, &res.grid, &res.record))
         .collect()
 }
 

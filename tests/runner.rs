@@ -51,6 +51,7 @@ fn backends_agree_within_their_confidence_intervals() {
 }
 
 #[test]
+#[cfg(unix)]
 fn interrupted_run_keeps_finished_batches_and_marks_them_partial() {
     let dir = tmp_absent("runner-int");
     let child = Command::new(env!("CARGO_BIN_EXE_ensemble"))
