@@ -17,7 +17,7 @@ pub enum Error {
         allowed: String,
     },
     /// A line of an input file could not be used.
-    #[error("{field} file {}: line {line}: {problem}", path.display())]
+    #[error("{field} file {}: {}{problem}", path.display(), if *line > 0 { format!("line {line}: ") } else { String::new() })]
     FileContent {
         /// The option that named the file.
         field: String,
@@ -29,26 +29,26 @@ pub enum Error {
         problem: String,
     },
     /// An input file could not be read (bad input: the user named it).
-    #[error("{field}: cannot read {}: {source}", path.display())]
+    // The OS error is part of the message and deliberately not a source, so that a chain
+    // printed with `{:#}` says it once.
+    #[error("{field}: cannot read {}: {err}", path.display())]
     Read {
         /// The option that named the file.
         field: String,
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        /// The underlying error (not named `source`, which would chain it a second time).
+        err: std::io::Error,
     },
     /// An output file could not be written.
-    #[error("{field}: cannot write {}: {source}", path.display())]
+    #[error("{field}: cannot write {}: {err}", path.display())]
     Io {
         /// The option or output the file belongs to.
         field: String,
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        #[source]
-        source: std::io::Error,
+        /// The underlying error (not named `source`, which would chain it a second time).
+        err: std::io::Error,
     },
     /// The run was stopped (Ctrl-C or a progress callback) before it finished.
     #[error("interrupted before the run finished")]

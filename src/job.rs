@@ -59,8 +59,9 @@ pub fn run_ensemble(res: &Resolved, engine: &Engine, opts: &RunOptions, dir: Opt
         // Dropping the unfinished paths.csv removes its temporary file.
         return Err(Error::Interrupted);
     }
-    if let Some(w) = paths_csv {
+    if let (Some(w), Some(d)) = (paths_csv, dir) {
         w.finish()?;
+        d.record(PATHS_FILE);
     }
     let baselines = match &res.init {
         InitialCondition::Fixed(a0) => Some(DeterministicBaselines::run(res, a0)),

@@ -87,7 +87,7 @@ macro_rules! render {
                 let $root = SVGBackend::new(&tmp, size).into_drawing_area();
                 $body?;
             }
-            std::fs::rename(&tmp, &path).map_err(|source| Error::Io { field: "plot".into(), path: path.clone(), source })?;
+            std::fs::rename(&tmp, &path).map_err(|source| Error::Io { field: "plot".into(), path: path.clone(), err: source })?;
             written.push(path);
         }
         Ok::<Vec<PathBuf>, Error>(written)

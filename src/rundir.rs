@@ -25,12 +25,31 @@ pub const FORMATION_FILE: &str = "formation.json";
 /// `paths.csv`: one row per path (`--save-paths`).
 pub const PATHS_FILE: &str = "paths.csv";
 
-/// A run's output directory.
-#[derive(Clone, Debug, PartialEq)]
+/// `manifest.json`: the files the last run wrote into the directory.
+pub const MANIFEST_FILE: &str = "manifest.json";
+
+/// What a directory held before manifests were written: a run's own file names and the
+/// stems of its figures (each with `.png`, `.svg`, `.csv`).
+const LEGACY_FILES: [&str; 6] = [SUMMARY_FILE, TIMESERIES_FILE, STATS_FILE, FORMATION_FILE, PATHS_FILE, "shard.json"];
+const LEGACY_FIGURES: [&str; 5] = ["phi_band", "convergence", "hit_times", "final_phi", "formation"];
+
+/// `manifest.json`.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Manifest {
+    /// The files of the run in this directory, relative to it.
+    pub files: Vec<String>,
+}
+
+/// A run's output directory. A run into a directory that held another run leaves only
+/// its own files there: it records what it wrote in `manifest.json`
+/// ([`RunDir::finish_run`]) and removes the files of the earlier run that it did not
+/// write again.
+#[derive(Debug)]
 pub struct RunDir {
     path: PathBuf,
     /// The option that named it, for error messages (e.g. `--out`).
     field: String,
+    written: std::sync::Mutex<Vec<String>>,
 }
 
 impl RunDir {
@@ -44,8 +63,101 @@ impl RunDir {
                 "a directory (created if missing)",
             ));
         }
-        std::fs::create_dir_all(path).map_err(|source| Error::Io { field: field.into(), path: path.to_path_buf(), source })?;
-        Ok(RunDir { path: path.to_path_buf(), field: field.into() })
+        std::fs::create_dir_all(path).map_err(|source| {
+            Error::invalid(field, format!("cannot create {}: {source}", path.display()), "a directory this user can create and write")
+        })?;
+        let dir = RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default() };
+        dir.check_writable()?;
+        dir.remove_stale_temporaries();
+        Ok(dir)
+    }
+
+    /// Refuses a directory this process cannot write into (bad input), by creating and
+    /// removing a probe file.
+    pub fn check_writable(&self) -> Result<()> {
+        let probe = self.path.join(format!(".probe.{}.tmp", std::process::id()));
+        let r = std::fs::File::create(&probe).and_then(|f| {
+            drop(f);
+            std::fs::remove_file(&probe)
+        });
+        r.map_err(|source| {
+            Error::invalid(&self.field, format!("{} is not writable: {source}", self.path.display()), "a directory this user can write")
+        })
+    }
+
+    /// Removes `.NAME.PID.tmp` (and `.NAME.tmp.PID.EXT`) files whose process is gone: the
+    /// leftovers of runs killed while writing (SIGKILL skips every clean-up).
+    fn remove_stale_temporaries(&self) {
+        let Ok(entries) = std::fs::read_dir(&self.path) else { return };
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if let Some(pid) = temp_owner(&name) {
+                if pid != std::process::id() && !process_alive(pid) {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+    }
+
+    /// Records that this run wrote `name` (files written through [`RunDir::write`] are
+    /// recorded by it).
+    pub fn record(&self, name: &str) {
+        let mut w = self.written.lock().unwrap_or_else(|p| p.into_inner());
+        if !w.iter().any(|n| n == name) {
+            w.push(name.to_string());
+        }
+    }
+
+    /// Records files written into this directory by path (figures).
+    pub fn record_paths(&self, paths: &[PathBuf]) {
+        for p in paths {
+            if let Some(n) = p.strip_prefix(&self.path).ok().and_then(|r| r.to_str()) {
+                self.record(n);
+            }
+        }
+    }
+
+    /// The manifest this directory holds: `manifest.json`, or for a directory written
+    /// before manifests existed, the run files it holds by name.
+    fn previous_manifest(&self) -> Manifest {
+        if let Ok(m) = self.read_json::<Manifest>(MANIFEST_FILE) {
+            return m;
+        }
+        if !self.file(SUMMARY_FILE).exists() && !self.file("shard.json").exists() {
+            return Manifest::default();
+        }
+        let mut files: Vec<String> = LEGACY_FILES.iter().map(|s| s.to_string()).collect();
+        for stem in LEGACY_FIGURES {
+            files.extend(["png", "svg", "csv"].map(|ext| format!("{stem}.{ext}")));
+        }
+        Manifest { files }
+    }
+
+    /// Ends a run: removes the files of the directory's previous run that this run did
+    /// not write, and writes `manifest.json` listing this run's files.
+    pub fn finish_run(&self) -> Result<()> {
+        let written = self.written.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        for old in self.previous_manifest().files {
+            // Only plain names inside the directory, never a path elsewhere.
+            let plain = !old.is_empty() && !old.contains(['/', '\\']) && old != ".." && old != ".";
+            if plain && !written.contains(&old) {
+                let _ = std::fs::remove_file(self.file(&old));
+            }
+        }
+        self.write_json(MANIFEST_FILE, &Manifest { files: written }, true)
+    }
+
+    /// Adds files to the manifest of the run already in this directory (the figures
+    /// `ensemble plot` draws).
+    pub fn add_to_manifest(&self, paths: &[PathBuf]) -> Result<()> {
+        let mut m = self.previous_manifest();
+        self.record_paths(paths);
+        for n in self.written.lock().unwrap_or_else(|p| p.into_inner()).iter() {
+            if !m.files.contains(n) {
+                m.files.push(n.clone());
+            }
+        }
+        self.write_json(MANIFEST_FILE, &m, true)
     }
 
     /// An existing run directory, for reading; `field` names the argument.
@@ -53,7 +165,7 @@ impl RunDir {
         if !path.is_dir() {
             return Err(Error::invalid(field, format!("{} is not a directory", path.display()), "the --out directory of a run"));
         }
-        Ok(RunDir { path: path.to_path_buf(), field: field.into() })
+        Ok(RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default() })
     }
 
     /// The directory.
@@ -71,22 +183,26 @@ impl RunDir {
         fs4::available_space(&self.path).ok()
     }
 
-    /// Writes `name` atomically.
+    /// Writes `name` atomically and records it as this run's.
     pub fn write(&self, name: &str, bytes: &[u8]) -> Result<()> {
-        write_atomic_as(&self.field, &self.file(name), bytes)
+        write_atomic_as(&self.field, &self.file(name), bytes)?;
+        if name != MANIFEST_FILE {
+            self.record(name);
+        }
+        Ok(())
     }
 
     /// Writes a JSON file atomically (pretty when `pretty`).
     pub fn write_json<T: serde::Serialize>(&self, name: &str, value: &T, pretty: bool) -> Result<()> {
         let text = if pretty { serde_json::to_string_pretty(value) } else { serde_json::to_string(value) };
-        let text = text.map_err(|e| Error::Io { field: self.field.clone(), path: self.file(name), source: std::io::Error::other(e) })?;
+        let text = text.map_err(|e| Error::Io { field: self.field.clone(), path: self.file(name), err: std::io::Error::other(e) })?;
         self.write(name, text.as_bytes())
     }
 
     /// Reads a file as text.
     pub fn read(&self, name: &str) -> Result<String> {
         let path = self.file(name);
-        std::fs::read_to_string(&path).map_err(|source| Error::Read { field: self.field.clone(), path, source })
+        std::fs::read_to_string(&path).map_err(|source| Error::Read { field: self.field.clone(), path, err: source })
     }
 
     /// Reads and parses a JSON file; a malformed one is bad input naming the file and line.
@@ -119,9 +235,11 @@ impl RunDir {
         self.write_json(STATS_FILE, acc, false)
     }
 
-    /// Reads `stats.json`.
+    /// Reads `stats.json`, checking that its numbers are consistent.
     pub fn read_stats(&self) -> Result<Accumulator> {
-        self.read_json(STATS_FILE)
+        let acc: Accumulator = self.read_json(STATS_FILE)?;
+        acc.validate(acc.paths).map_err(|e| self.malformed(STATS_FILE, 0, e))?;
+        Ok(acc)
     }
 
     /// Writes `formation.json`.
@@ -183,13 +301,36 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 fn write_atomic_as(field: &str, path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = temp_name(path);
-    let io = |source| Error::Io { field: field.into(), path: path.to_path_buf(), source };
+    let io = |source| Error::Io { field: field.into(), path: path.to_path_buf(), err: source };
     {
         let mut f = std::fs::File::create(&tmp).map_err(io)?;
         f.write_all(bytes).map_err(io)?;
         f.sync_all().map_err(io)?;
     }
     std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// The process id in a temporary file's name: `.NAME.PID.tmp` or `.NAME.tmp.PID.EXT`
+/// (the figures'), else None.
+fn temp_owner(name: &str) -> Option<u32> {
+    let parts: Vec<&str> = name.strip_prefix('.')?.split('.').collect();
+    let n = parts.len();
+    let pid = match parts.as_slice() {
+        [.., "tmp"] if n >= 3 => parts[n - 2],
+        [.., "tmp", _ext] if n >= 4 => parts[n - 3],
+        _ => return None,
+    };
+    pid.parse().ok()
+}
+
+/// Whether process `pid` exists (Linux: /proc; elsewhere assumed alive, so nothing of a
+/// running process is ever removed).
+fn process_alive(pid: u32) -> bool {
+    if Path::new("/proc/self").exists() {
+        Path::new(&format!("/proc/{pid}")).exists()
+    } else {
+        true
+    }
 }
 
 fn temp_name(path: &Path) -> PathBuf {
@@ -253,7 +394,7 @@ impl PathsCsv {
     /// Starts the file with its header.
     pub fn create(path: &Path, eps: &[f64]) -> Result<Self> {
         let tmp = temp_name(path);
-        let io = |source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), source };
+        let io = |source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source };
         let mut w = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(io)?);
         let mut h = String::from("path,final_phi");
         for &e in eps {
@@ -277,13 +418,13 @@ impl PathsCsv {
             }
             t += &format!(",{:e},{}\n", st.min_edge, failed as u8);
         }
-        self.w.write_all(t.as_bytes()).map_err(|source| Error::Io { field: "--save-paths".into(), path: self.path.clone(), source })
+        self.w.write_all(t.as_bytes()).map_err(|source| Error::Io { field: "--save-paths".into(), path: self.path.clone(), err: source })
     }
 
     /// Flushes and renames the file into place.
     pub fn finish(mut self) -> Result<()> {
         let path = self.path.clone();
-        let io = |source| Error::Io { field: "--save-paths".into(), path: path.clone(), source };
+        let io = |source| Error::Io { field: "--save-paths".into(), path: path.clone(), err: source };
         self.w.flush().map_err(io)?;
         self.w.get_ref().sync_all().map_err(io)?;
         std::fs::rename(&self.tmp, &self.path).map_err(io)?;

@@ -155,16 +155,32 @@ pub struct RunOutput {
     pub wall_s: f64,
 }
 
-/// The progress bar of every subcommand, over `total` path-steps (with the paths done
-/// in its message when `paths`).
+/// A rate as the summary prints it: `3.85e7 path-steps/s`.
+pub fn format_rate(per_sec: f64) -> String {
+    format!("{per_sec:.2e} path-steps/s")
+}
+
+/// The progress bar's style: as wide as the terminal (the bar takes what the text
+/// leaves), the rate as the summary prints it, with the paths done in its message when
+/// `paths`.
+pub fn progress_style(paths: bool) -> indicatif::ProgressStyle {
+    let template = if paths {
+        "{elapsed_precise} [{wide_bar}] {percent:>3}% {msg} {rate}, eta {eta}"
+    } else {
+        "{elapsed_precise} [{wide_bar}] {percent:>3}% {rate}, eta {eta}"
+    };
+    indicatif::ProgressStyle::with_template(template)
+        .expect("progress template")
+        .with_key("rate", |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+            let _ = w.write_str(&format_rate(s.per_sec()));
+        })
+        .progress_chars("=> ")
+}
+
+/// The progress bar of every subcommand, over `total` path-steps (see [`progress_style`]).
 pub fn progress_bar(total: u64, paths: bool) -> indicatif::ProgressBar {
     let b = indicatif::ProgressBar::new(total);
-    let template = if paths {
-        "{elapsed_precise} [{bar:30}] {percent:>3}% {msg} {per_sec} path-steps, eta {eta}"
-    } else {
-        "{elapsed_precise} [{bar:30}] {percent:>3}% {per_sec} path-steps, eta {eta}"
-    };
-    b.set_style(indicatif::ProgressStyle::with_template(template).expect("progress template").progress_chars("=> "));
+    b.set_style(progress_style(paths));
     b
 }
 
@@ -240,7 +256,7 @@ pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn Fn
         if let Some(b) = &bar {
             if own {
                 b.set_position(d);
-                b.set_message(format!("{} paths", d / steps.max(1)));
+                b.set_message(format!("{} paths,", d / steps.max(1)));
             } else {
                 b.inc(n);
             }
@@ -264,4 +280,29 @@ pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn Fn
         Err(e) => return Err(e),
     };
     Ok(RunOutput { acc, paths_done, partial, wall_s: start.elapsed().as_secs_f64() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rates_print_as_in_the_summary_and_the_bar_fits_the_terminal() {
+        assert_eq!(format_rate(38_547_645.458_6), "3.85e7 path-steps/s");
+        for cols in [80u16, 60] {
+            let term = indicatif::InMemoryTerm::new(3, cols);
+            let bar = indicatif::ProgressBar::with_draw_target(
+                Some(10_000_000),
+                indicatif::ProgressDrawTarget::term_like(Box::new(term.clone())),
+            );
+            bar.set_style(progress_style(true));
+            bar.set_message("123456 paths,");
+            bar.set_position(4_321_000);
+            bar.tick();
+            let screen = term.contents();
+            let line = screen.lines().next().unwrap_or("");
+            assert!(line.contains("path-steps/s") && line.contains("123456 paths"), "{screen:?}");
+            assert!(line.chars().count() <= cols as usize, "{} columns on a {cols}-column terminal: {line}", line.chars().count());
+        }
+    }
 }

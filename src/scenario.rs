@@ -173,8 +173,11 @@ impl Scenario {
 
     /// Reads a TOML scenario file; unknown keys and bad values are errors naming the key.
     pub fn from_toml_file(path: &std::path::Path) -> Result<Scenario> {
-        let text =
-            std::fs::read_to_string(path).map_err(|source| Error::Read { field: "--scenario".into(), path: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
+            field: "--scenario".into(),
+            path: path.to_path_buf(),
+            err: source,
+        })?;
         Self::from_toml_str(&text, path)
     }
 
@@ -226,12 +229,15 @@ impl Scenario {
         if self.checkpoints == 0 || self.checkpoints > steps {
             return Err(Error::invalid("--checkpoints", format!("{}", self.checkpoints), format!("1 ..= the number of steps ({steps})")));
         }
-        if self.eps.is_empty() || self.eps.iter().any(|e| !(e.is_finite() && *e > 0.0)) {
-            return Err(Error::invalid(
-                "--eps",
-                format!("{:?}", self.eps),
-                "a comma-separated list of positive numbers, e.g. 0.1,0.01,0.001",
-            ));
+        const EPS_ALLOWED: &str = "a comma-separated list of distinct positive numbers, e.g. 0.1,0.01,0.001";
+        if self.eps.is_empty() {
+            return Err(Error::invalid("--eps", "no threshold", EPS_ALLOWED));
+        }
+        if let Some(e) = self.eps.iter().find(|e| !(e.is_finite() && **e > 0.0)) {
+            return Err(Error::invalid("--eps", format!("{e} is not a positive number"), EPS_ALLOWED));
+        }
+        if let Some((k, e)) = self.eps.iter().enumerate().find(|(k, e)| self.eps[..*k].contains(e)) {
+            return Err(Error::invalid("--eps", format!("{e} is given twice (threshold {} of {})", k + 1, self.eps.len()), EPS_ALLOWED));
         }
         if self.eps.len() > 8 {
             return Err(Error::invalid("--eps", format!("{} thresholds", self.eps.len()), "at most 8 thresholds"));

@@ -96,7 +96,8 @@ pub struct ShardFile {
 /// Reads a shard from its directory (or its `shard.json` itself).
 pub fn read_shard(path: &Path) -> Result<ShardFile> {
     let file = if path.is_dir() { path.join(SHARD_FILE) } else { path.to_path_buf() };
-    let text = std::fs::read_to_string(&file).map_err(|source| Error::Read { field: "merge SHARD".into(), path: file.clone(), source })?;
+    let text =
+        std::fs::read_to_string(&file).map_err(|source| Error::Read { field: "merge SHARD".into(), path: file.clone(), err: source })?;
     let s: ShardFile = serde_json::from_str(&text).map_err(|e| Error::FileContent {
         field: "merge SHARD".into(),
         path: file.clone(),
@@ -183,6 +184,24 @@ pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, 
             "shards written by versions of the program with the same noise stream (rerun the odd ones)",
         ));
     }
+    // Every shard's numbers must fit the scenario and the shard's own path count, so that
+    // a damaged or edited file is refused by name rather than merged into nonsense.
+    let res = first.scenario.resolve()?;
+    let fresh =
+        Accumulator::new(&res.record.eps, res.record.collision_threshold, res.grid.dt, res.grid.steps as u64, res.grid.n_checkpoints());
+    for (p, s) in shards {
+        let file = if p.is_dir() { p.join(SHARD_FILE) } else { p.clone() };
+        let bad = |problem: String| Error::FileContent { field: "merge SHARD".into(), path: file.clone(), line: 0, problem };
+        let (lo, n) = s.shard.spec.range(first.scenario.paths);
+        if (s.shard.first_path, s.shard.paths) != (lo, n) {
+            return Err(bad(format!(
+                "shard.first_path/paths = {}/{} but shard {} of {} paths is {lo}/{n}",
+                s.shard.first_path, s.shard.paths, s.shard.spec, first.scenario.paths
+            )));
+        }
+        fresh.check_same_bins(&s.stats).map_err(|e| bad(format!("stats: {e}")))?;
+        s.stats.validate(s.shard.paths as u64).map_err(|e| bad(format!("stats.{e}")))?;
+    }
     let by_index = order.iter().map(|&k| &shards[k]);
     let mut acc = first.stats.cleared();
     let mut wall = 0f64;
@@ -241,6 +260,7 @@ pub fn run_shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir,
         stats: out.acc,
     };
     dir.write_json(SHARD_FILE, &shard, false)?;
+    dir.finish_run()?;
     Ok(ShardOutcome::Written(Box::new(shard)))
 }
 
@@ -261,6 +281,7 @@ pub fn merge_into(out: &RunDir, shard_paths: &[PathBuf]) -> Result<Summary> {
     out.write_timeseries(&res, &output.acc)?;
     out.write_stats(&output.acc)?;
     out.write_summary(&summary)?;
+    out.finish_run()?;
     Ok(summary)
 }
 
@@ -271,13 +292,13 @@ pub fn submit_slurm(array: &Path, merge_job: &Path) -> Result<(String, String)> 
         let o = std::process::Command::new("sbatch").arg("--parsable").args(extra).arg(script).output().map_err(|e| Error::Io {
             field: "--submit".into(),
             path: "sbatch".into(),
-            source: std::io::Error::new(e.kind(), format!("cannot run sbatch (is Slurm installed and on PATH?): {e}")),
+            err: std::io::Error::new(e.kind(), format!("cannot run sbatch (is Slurm installed and on PATH?): {e}")),
         })?;
         if !o.status.success() {
             return Err(Error::Io {
                 field: "--submit".into(),
                 path: script.to_path_buf(),
-                source: std::io::Error::other(format!("sbatch failed: {}", String::from_utf8_lossy(&o.stderr).trim())),
+                err: std::io::Error::other(format!("sbatch failed: {}", String::from_utf8_lossy(&o.stderr).trim())),
             });
         }
         Ok(String::from_utf8_lossy(&o.stdout).trim().split(';').next().unwrap_or("").to_string())
@@ -342,7 +363,7 @@ pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &Slurm
             return Err(Error::invalid("--time", format!("'{t}'"), "HH:MM:SS, e.g. 02:00:00"));
         }
     }
-    let io = |source| Error::Io { field: "--out".into(), path: dir.to_path_buf(), source };
+    let io = |source| Error::Io { field: "--out".into(), path: dir.to_path_buf(), err: source };
     std::fs::create_dir_all(dir).map_err(io)?;
     let dir = std::path::absolute(dir).map_err(io)?;
     let exe_w = sh_word(&exe.display().to_string());

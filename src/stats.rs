@@ -447,6 +447,96 @@ impl Accumulator {
         self.near_collision_paths += o.near_collision_paths;
     }
 
+    /// Checks that the numbers could come from `paths` paths: every count within what
+    /// the paths allow, every histogram's total its count, every array of its length.
+    /// Returns the field and what is wrong (for a file read back, e.g. a shard).
+    pub fn validate(&self, paths: u64) -> std::result::Result<(), String> {
+        let total = |counts: &[u64], extra: &[u64], what: &str| -> std::result::Result<u64, String> {
+            counts.iter().chain(extra).try_fold(0u64, |a, &c| a.checked_add(c)).ok_or_else(|| format!("{what}: counts overflow"))
+        };
+        let log_ok = |h: &LogHistogram, what: &str| -> std::result::Result<u64, String> {
+            let expected = (h.hi_exp as i64 - h.lo_exp as i64) * h.per_decade as i64;
+            if h.per_decade == 0 || expected <= 0 || expected > 1 << 20 || h.counts.len() as i64 != expected {
+                return Err(format!(
+                    "{what}: {} bins for exponents {}..{} at {} per decade",
+                    h.counts.len(),
+                    h.lo_exp,
+                    h.hi_exp,
+                    h.per_decade
+                ));
+            }
+            total(&h.counts, &[h.underflow, h.overflow], what)
+        };
+        let sum_ok = |x: &FixedSum, what: &str| {
+            if x.0 < 0 || x.0 > i128::MAX >> 20 {
+                Err(format!("{what}: {} is not a sum of non-negative values", x.value()))
+            } else {
+                Ok(())
+            }
+        };
+        let at_most = |v: u64, max: u64, what: &str| if v > max { Err(format!("{what} = {v} exceeds {max}")) } else { Ok(()) };
+        let n_eps = self.eps.len();
+        if self.paths != paths {
+            return Err(format!("paths = {} where the file holds {paths}", self.paths));
+        }
+        if self.converged.len() != n_eps || self.hits.len() != n_eps {
+            return Err(format!("converged/hits hold {}/{} entries for {n_eps} thresholds", self.converged.len(), self.hits.len()));
+        }
+        at_most(self.failed, paths, "failed")?;
+        let ok = paths - self.failed;
+        let finals = log_ok(&self.final_phi, "final_phi")?;
+        if finals != ok {
+            return Err(format!("final_phi counts {finals} paths where {ok} did not fail"));
+        }
+        let edges = log_ok(&self.min_edge, "min_edge")?;
+        if edges != ok {
+            return Err(format!("min_edge counts {edges} paths where {ok} did not fail"));
+        }
+        sum_ok(&self.final_sum, "final_sum")?;
+        at_most(self.near_collision_paths, ok, "near_collision_paths")?;
+        for k in 0..n_eps {
+            at_most(self.converged[k], ok, &format!("converged[{k}]"))?;
+            let h = &self.hits[k];
+            if h.width == 0 || h.counts.is_empty() {
+                return Err(format!("hits[{k}]: {} bins of width {}", h.counts.len(), h.width));
+            }
+            at_most(total(&h.counts, &[], &format!("hits[{k}]"))?, ok, &format!("hits[{k}] total"))?;
+        }
+        for (c, cp) in self.checkpoints.iter().enumerate() {
+            let n = log_ok(&cp.phi, &format!("checkpoints[{c}].phi"))?;
+            at_most(n, paths, &format!("checkpoints[{c}].phi total"))?;
+            if cp.below.len() != n_eps {
+                return Err(format!("checkpoints[{c}].below holds {} entries for {n_eps} thresholds", cp.below.len()));
+            }
+            for (k, &b) in cp.below.iter().enumerate() {
+                at_most(b, n, &format!("checkpoints[{c}].below[{k}]"))?;
+            }
+            sum_ok(&cp.sum, &format!("checkpoints[{c}].sum"))?;
+        }
+        Ok(())
+    }
+
+    /// Checks that `other` has the same thresholds, checkpoints and bins as `self` (so
+    /// that [`Accumulator::merge`] can add them).
+    pub fn check_same_bins(&self, other: &Accumulator) -> std::result::Result<(), String> {
+        let shape = |a: &Accumulator| {
+            (
+                a.eps.clone(),
+                a.checkpoints.iter().map(|c| (c.phi.lo_exp, c.phi.hi_exp, c.phi.per_decade, c.phi.counts.len())).collect::<Vec<_>>(),
+                (a.final_phi.lo_exp, a.final_phi.hi_exp, a.final_phi.per_decade, a.final_phi.counts.len()),
+                (a.min_edge.lo_exp, a.min_edge.hi_exp, a.min_edge.per_decade, a.min_edge.counts.len()),
+                a.hits.iter().map(|h| (h.width, h.counts.len())).collect::<Vec<_>>(),
+            )
+        };
+        if shape(self) != shape(other) {
+            return Err("its thresholds, checkpoints or histogram bins differ from the scenario's".into());
+        }
+        if self.dt.to_bits() != other.dt.to_bits() || self.collision_threshold.to_bits() != other.collision_threshold.to_bits() {
+            return Err("its dt or collision threshold differs from the scenario's".into());
+        }
+        Ok(())
+    }
+
     /// Paths that did not fail.
     pub fn ok(&self) -> u64 {
         self.paths - self.failed

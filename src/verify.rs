@@ -20,11 +20,12 @@
 
 use crate::cpu::backend::batch_from_records;
 use crate::cpu::reference::{simulate_sde_path, PathRecord};
-use crate::kernel::{sample_initial_conditions, BatchResult};
+use crate::kernel::{sample_initial_conditions, BatchResult, Progress};
 use crate::runner::accumulate;
 use crate::scenario::Resolved;
 use crate::stats::{ks_two_sample, Accumulator};
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Which check to apply.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
@@ -104,12 +105,32 @@ impl VerifyReport {
 
 /// Runs the reference (`f64`) for paths `first .. first + count`.
 pub fn reference_records(res: &Resolved, first: u32, count: u32) -> Vec<PathRecord> {
+    reference_records_with(res, first, count, &|_| true).expect("never stopped")
+}
+
+/// [`reference_records`] reporting path-steps done to `progress`; None when it asked
+/// to stop.
+pub fn reference_records_with(res: &Resolved, first: u32, count: u32, progress: &Progress<'_>) -> Option<Vec<PathRecord>> {
     let nc = res.system.n_coords();
-    sample_initial_conditions(res, first, count)
+    let stopped = AtomicBool::new(false);
+    let records: Vec<Option<PathRecord>> = sample_initial_conditions(res, first, count)
         .par_chunks(nc)
         .enumerate()
-        .map(|(k, a0)| simulate_sde_path(&res.system, a0, res.scenario.seed, first + k as u32, &res.grid, &res.record))
-        .collect()
+        .map(|(k, a0)| {
+            if stopped.load(Ordering::Relaxed) {
+                return None;
+            }
+            let r = simulate_sde_path(&res.system, a0, res.scenario.seed, first + k as u32, &res.grid, &res.record);
+            if !progress(res.grid.steps as u64) {
+                stopped.store(true, Ordering::Relaxed);
+            }
+            Some(r)
+        })
+        .collect();
+    if stopped.into_inner() {
+        return None;
+    }
+    records.into_iter().collect()
 }
 
 fn rel(a: f64, b: f64) -> f64 {

@@ -259,7 +259,23 @@ fn verify_passes_away_from_collisions_and_fails_an_impossible_tolerance() {
     if test_context().is_none() {
         return;
     }
-    let base = ["verify", "--paths", "64", "--graph", "circle", "--init", "gaussian:0.05", "--c1", "0.1", "--t-end", "50", "--dt", "0.05"];
+    let base = [
+        "verify",
+        "--backend",
+        "gpu",
+        "--paths",
+        "64",
+        "--graph",
+        "circle",
+        "--init",
+        "gaussian:0.05",
+        "--c1",
+        "0.1",
+        "--t-end",
+        "50",
+        "--dt",
+        "0.05",
+    ];
     let o = ensemble(&base);
     let (out, err) = text(&o);
     assert!(o.status.success(), "{out}{err}");

@@ -112,12 +112,33 @@ impl GraphSpec {
     }
 }
 
+/// What is wrong with an edge list, and at which edge.
+struct GraphProblem {
+    edge: Option<usize>,
+    problem: String,
+    allowed: String,
+}
+
+/// A component for messages: its agents, the middle elided when there are many.
+fn describe_component(c: &[usize]) -> String {
+    let list = |s: &[usize]| s.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(", ");
+    if c.len() <= 8 {
+        format!("{{{}}}", list(c))
+    } else {
+        format!("{{{}, … ({} agents), {}}}", list(&c[..4]), c.len(), list(&c[c.len() - 2..]))
+    }
+}
+
+/// Largest number of agents a graph may have (the per-path state and the CSR adjacency
+/// are allocated per agent).
+pub const MAX_AGENTS: usize = 1 << 24;
+
 fn check_size(n: usize, min: usize, what: &str) -> Result<()> {
     if n < min {
         return Err(Error::invalid("--agents", format!("{n} agents for a {what}"), format!("N ≥ {min}")));
     }
-    if n > u32::MAX as usize / 2 {
-        return Err(Error::invalid("--agents", format!("{n} agents"), "fewer than 2^31"));
+    if n > MAX_AGENTS {
+        return Err(Error::invalid("--agents", format!("{n} agents"), format!("at most {MAX_AGENTS}")));
     }
     Ok(())
 }
@@ -127,36 +148,77 @@ impl Graph {
     /// no self-loops, no duplicates (in either orientation), connected.
     pub fn new(n_agents: usize, edges: Vec<Edge>, name: impl Into<String>) -> Result<Self> {
         check_size(n_agents, 2, "graph")?;
-        let mut seen = std::collections::HashSet::with_capacity(edges.len());
-        for (k, &(i, j)) in edges.iter().enumerate() {
+        let g = Graph { n_agents, edges, name: name.into() };
+        match g.problem() {
+            None => Ok(g),
+            Some(GraphProblem { problem, allowed, .. }) => Err(Error::invalid("--graph", problem, allowed)),
+        }
+    }
+
+    /// The first thing wrong with the edge list, naming the edge (by index) where there
+    /// is one: an index out of range, a self-loop, a repeated edge, or — for the whole
+    /// graph — its connected components when there are several.
+    fn problem(&self) -> Option<GraphProblem> {
+        let n_agents = self.n_agents;
+        let mut seen = std::collections::HashMap::with_capacity(self.edges.len());
+        for (k, &(i, j)) in self.edges.iter().enumerate() {
+            let at = |problem: String, allowed: String| Some(GraphProblem { edge: Some(k), problem, allowed });
             if i as usize >= n_agents || j as usize >= n_agents {
-                return Err(Error::invalid(
-                    "--graph",
+                return at(
                     format!("edge {k} = ({i}, {j}) has an index out of range"),
                     format!("agent indices 0..={} (0-based)", n_agents - 1),
-                ));
+                );
             }
             if i == j {
-                return Err(Error::invalid(
-                    "--graph",
-                    format!("edge {k} = ({i}, {j}) is a self-loop"),
-                    "edges between two different agents",
-                ));
+                return at(format!("edge {k} = ({i}, {j}) is a self-loop"), "edges between two different agents".into());
             }
-            if !seen.insert((i.min(j), i.max(j))) {
-                return Err(Error::invalid("--graph", format!("edge {k} = ({i}, {j}) appears twice"), "each undirected edge once"));
+            if let Some(first) = seen.insert((i.min(j), i.max(j)), k) {
+                return at(
+                    format!("edge {k} = ({i}, {j}) repeats edge {first} (the same undirected edge twice)"),
+                    "each undirected edge once".into(),
+                );
             }
         }
-        let g = Graph { n_agents, edges, name: name.into() };
-        let unreached = g.unreached_from_zero();
-        if let Some(&v) = unreached.first() {
-            return Err(Error::invalid(
-                "--graph",
-                format!("the graph is disconnected: {} agent(s) cannot be reached from agent 0, e.g. agent {v}", unreached.len()),
-                "a connected graph",
-            ));
+        let components = self.components();
+        if components.len() > 1 {
+            let shown: Vec<String> = components.iter().take(4).map(|c| describe_component(c)).collect();
+            let more = if components.len() > 4 { format!(" and {} more", components.len() - 4) } else { String::new() };
+            return Some(GraphProblem {
+                edge: None,
+                problem: format!("the graph is disconnected: {} components, {}{more}", components.len(), shown.join(", ")),
+                allowed: "a connected graph".into(),
+            });
         }
-        Ok(g)
+        None
+    }
+
+    /// The connected components, each sorted, in order of their smallest agent.
+    fn components(&self) -> Vec<Vec<usize>> {
+        let csr = self.csr();
+        let mut comp = vec![usize::MAX; self.n_agents];
+        let mut out: Vec<Vec<usize>> = Vec::new();
+        for start in 0..self.n_agents {
+            if comp[start] != usize::MAX {
+                continue;
+            }
+            let id = out.len();
+            let mut members = vec![start];
+            comp[start] = id;
+            let mut stack = vec![start];
+            while let Some(v) = stack.pop() {
+                for k in csr.offsets[v]..csr.offsets[v + 1] {
+                    let w = csr.neighbours[k as usize] as usize;
+                    if comp[w] == usize::MAX {
+                        comp[w] = id;
+                        members.push(w);
+                        stack.push(w);
+                    }
+                }
+            }
+            members.sort_unstable();
+            out.push(members);
+        }
+        out
     }
 
     /// Star: agent 0 is the centre, edges (0, k) for k = 1..N−1 (eq. STAR for N = 5).
@@ -213,8 +275,11 @@ impl Graph {
     /// Reads an edge list: one `i j` pair per line (0-based), `#` starts a comment, blank
     /// lines are skipped. The agent count is the largest index plus one.
     pub fn from_edge_list_file(path: &Path) -> Result<Self> {
-        let text =
-            std::fs::read_to_string(path).map_err(|source| Error::Read { field: "--graph".into(), path: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
+            field: "--graph".into(),
+            path: path.to_path_buf(),
+            err: source,
+        })?;
         Self::parse_edge_list(&text, path)
     }
 
@@ -222,6 +287,7 @@ impl Graph {
     pub fn parse_edge_list(text: &str, path: &Path) -> Result<Self> {
         let bad = |line: usize, problem: String| Error::FileContent { field: "--graph".into(), path: path.to_path_buf(), line, problem };
         let mut edges = Vec::new();
+        let mut lines = Vec::new();
         for (k, raw) in text.lines().enumerate() {
             let line = raw.split('#').next().unwrap_or("").trim();
             if line.is_empty() {
@@ -233,33 +299,22 @@ impl Graph {
             }
             let idx = |s: &str| s.parse::<u32>().map_err(|_| bad(k + 1, format!("'{s}' is not a non-negative integer agent index")));
             edges.push((idx(fields[0])?, idx(fields[1])?));
+            lines.push(k + 1);
         }
         if edges.is_empty() {
             return Err(bad(0, "no edges".into()));
         }
         let n = edges.iter().map(|&(i, j)| i.max(j)).max().unwrap_or(0) as usize + 1;
-        Graph::new(n, edges, format!("file:{}", path.display())).map_err(|e| match e {
-            Error::Invalid { problem, .. } => bad(0, problem),
+        check_size(n, 2, "graph").map_err(|e| match e {
+            Error::Invalid { problem, allowed, .. } => bad(0, format!("the largest agent index makes {problem} (allowed: {allowed})")),
             other => other,
-        })
-    }
-
-    /// Agents not reachable from agent 0 (empty when connected).
-    fn unreached_from_zero(&self) -> Vec<usize> {
-        let csr = self.csr();
-        let mut seen = vec![false; self.n_agents];
-        let mut stack = vec![0usize];
-        seen[0] = true;
-        while let Some(v) = stack.pop() {
-            for k in csr.offsets[v]..csr.offsets[v + 1] {
-                let w = csr.neighbours[k as usize] as usize;
-                if !seen[w] {
-                    seen[w] = true;
-                    stack.push(w);
-                }
-            }
+        })?;
+        let g = Graph { n_agents: n, edges, name: format!("file:{}", path.display()) };
+        match g.problem() {
+            None => Ok(g),
+            // A problem with an edge is on that edge's line; one with the whole graph on none.
+            Some(p) => Err(bad(p.edge.map_or(0, |e| lines[e]), p.problem)),
         }
-        (0..self.n_agents).filter(|&v| !seen[v]).collect()
     }
 
     /// Number of agents N.

@@ -60,7 +60,7 @@ pub fn cell_rows(cell: usize, s: &Scenario, acc: &Accumulator, wall_s: f64) -> V
 /// The finished cells of an existing `sweep.csv`: (cell index, scenario hash, its rows).
 pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
     let text =
-        std::fs::read_to_string(path).map_err(|source| Error::Read { field: "--resume".into(), path: path.to_path_buf(), source })?;
+        std::fs::read_to_string(path).map_err(|source| Error::Read { field: "--resume".into(), path: path.to_path_buf(), err: source })?;
     let mut lines = text.lines();
     if lines.next() != Some(SWEEP_COLUMNS) {
         return Err(Error::FileContent {
@@ -70,23 +70,48 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
             problem: "not a sweep.csv of this version (its header differs)".into(),
         });
     }
+    if !text.is_empty() && !text.ends_with('\n') {
+        let last = text.lines().count();
+        return Err(Error::FileContent {
+            field: "--resume".into(),
+            path: path.to_path_buf(),
+            line: last,
+            problem: "the last line is incomplete (the file was cut); remove it to resume".into(),
+        });
+    }
     let mut cells: Vec<CellRows> = Vec::new();
     for (k, line) in lines.enumerate() {
         let fields: Vec<&str> = line.split(',').collect();
         let bad =
-            || Error::FileContent { field: "--resume".into(), path: path.to_path_buf(), line: k + 2, problem: "malformed row".into() };
+            |problem: &str| Error::FileContent { field: "--resume".into(), path: path.to_path_buf(), line: k + 2, problem: problem.into() };
         if fields.len() != SWEEP_COLUMNS.split(',').count() {
-            return Err(bad());
+            return Err(bad("malformed row (wrong number of columns)"));
         }
-        let cell: usize = fields[0].parse().map_err(|_| bad())?;
+        let cell: usize = fields[0].parse().map_err(|_| bad("malformed row (cell is not an index)"))?;
+        if fields[EPS_COLUMN].parse::<f64>().is_err() {
+            return Err(bad("malformed row (eps is not a number)"));
+        }
         let hash = fields[fields.len() - 2].to_string();
         match cells.last_mut() {
-            Some((c, _, rows)) if *c == cell => rows.push(line.to_string()),
-            _ => cells.push((cell, hash, vec![line.to_string()])),
+            Some((c, h, rows)) if *c == cell => {
+                if *h != hash {
+                    return Err(bad("rows of one cell with different scenario hashes"));
+                }
+                rows.push(line.to_string())
+            }
+            _ => {
+                if cells.iter().any(|(c, _, _)| *c == cell) {
+                    return Err(bad("a cell's rows are not together (cell repeated)"));
+                }
+                cells.push((cell, hash, vec![line.to_string()]))
+            }
         }
     }
     Ok(cells)
 }
+
+/// The column of ε in `sweep.csv`.
+pub const EPS_COLUMN: usize = 12;
 
 /// The sweep's table.
 pub const SWEEP_FILE: &str = "sweep.csv";

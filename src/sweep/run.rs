@@ -2,7 +2,7 @@
 //! cell written to `sweep.csv` at once, resumable; the cost estimate from a short pilot;
 //! and the merge of a sweep's shards.
 
-use super::csv::{cell_rows, read_meta, read_sweep, write_sweep, CellRows, SweepMeta, SWEEP_FILE, SWEEP_META};
+use super::csv::{cell_rows, read_meta, read_sweep, write_sweep, CellRows, SweepMeta, EPS_COLUMN, SWEEP_FILE, SWEEP_META};
 use super::grid::Grid;
 use crate::error::{Error, Result};
 use crate::rundir::RunDir;
@@ -14,8 +14,9 @@ use std::path::{Path, PathBuf};
 
 /// Options of a sweep.
 pub struct SweepOptions<'a> {
-    /// Skip cells already in `sweep.csv` with the same resolved scenario.
-    pub resume: bool,
+    /// The cells already finished in `sweep.csv` (from [`load_finished`]), skipped when
+    /// their resolved scenario is the same.
+    pub finished: Vec<CellRows>,
     /// Stop after this many newly run cells (default: none).
     pub max_cells: Option<usize>,
     /// How each cell runs: batch size, stop request (Ctrl-C), a progress bar over the
@@ -50,29 +51,7 @@ pub fn run_sweep(
     opts: SweepOptions<'_>,
 ) -> Result<SweepReport> {
     let path = dir.file(SWEEP_FILE);
-    let mut done: Vec<CellRows> = if opts.resume && path.exists() { read_sweep(&path)? } else { Vec::new() };
-    if !done.is_empty() && dir.file(SWEEP_META).exists() {
-        let old = read_meta(dir.path(), "--resume")?;
-        if old.stream_version != crate::rng::STREAM_VERSION {
-            return Err(Error::invalid(
-                "--resume",
-                format!(
-                    "{} was drawn with noise-stream version {}, this program draws version {}",
-                    path.display(),
-                    old.stream_version,
-                    crate::rng::STREAM_VERSION
-                ),
-                "a new --out directory (cells of two noise streams are never mixed)",
-            ));
-        }
-    }
-    if !opts.resume && path.exists() {
-        return Err(Error::invalid(
-            "sweep --out",
-            format!("{} already exists", path.display()),
-            "--resume to continue it, or another directory",
-        ));
-    }
+    let mut done = opts.finished;
     let mut report = SweepReport { cells: cells.len(), ran: 0, skipped: 0, partial: false };
     dir.write_json(SWEEP_META, &SweepMeta::new(base, grid, cells, opts.shard), true)?;
     for (k, res) in cells.iter().enumerate() {
@@ -80,7 +59,16 @@ pub fn run_sweep(
             continue;
         }
         let hash = res.scenario.hash_hex();
-        if done.iter().any(|(c, h, _)| *c == k && *h == hash) {
+        // Done only when every ε row of the cell is there (a file cut at a line boundary
+        // can hold some of them).
+        let complete = |rows: &[String]| {
+            rows.len() == res.scenario.eps.len()
+                && rows
+                    .iter()
+                    .zip(&res.scenario.eps)
+                    .all(|(r, e)| r.split(',').nth(EPS_COLUMN).and_then(|v| v.parse::<f64>().ok()) == Some(*e))
+        };
+        if done.iter().any(|(c, h, rows)| *c == k && *h == hash && complete(rows)) {
             report.skipped += 1;
             if let Some(b) = &opts.run.bar {
                 b.inc(res.scenario.paths * res.grid.steps as u64);
@@ -107,6 +95,40 @@ pub fn run_sweep(
         report.ran += 1;
     }
     Ok(report)
+}
+
+/// The finished cells of the sweep in `dir` to resume (`resume`), checked before anything
+/// runs: a torn or malformed `sweep.csv`, one drawn with another noise stream, or an
+/// existing one without `resume` is refused.
+pub fn load_finished(dir: &RunDir, resume: bool) -> Result<Vec<CellRows>> {
+    let path = dir.file(SWEEP_FILE);
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    if !resume {
+        return Err(Error::invalid(
+            "sweep --out",
+            format!("{} already exists", path.display()),
+            "--resume to continue it, or another directory",
+        ));
+    }
+    let done = read_sweep(&path)?;
+    if !done.is_empty() && dir.file(SWEEP_META).exists() {
+        let old = read_meta(dir.path(), "--resume")?;
+        if old.stream_version != crate::rng::STREAM_VERSION {
+            return Err(Error::invalid(
+                "--resume",
+                format!(
+                    "{} was drawn with noise-stream version {}, this program draws version {}",
+                    path.display(),
+                    old.stream_version,
+                    crate::rng::STREAM_VERSION
+                ),
+                "a new --out directory (cells of two noise streams are never mixed)",
+            ));
+        }
+    }
+    Ok(done)
 }
 
 /// The measured cost of a sweep.
@@ -168,6 +190,10 @@ pub fn merge_sweep(out: &RunDir, shards: &[PathBuf]) -> Result<Grid> {
         cells.extend(read_sweep(&d.join(SWEEP_FILE))?);
     }
     cells.sort_by_key(|(c, _, _)| *c);
+    // A cell counts only with all its ε rows, once; cells beyond the grid are foreign.
+    let n_eps = first.base.eps.len();
+    cells.retain(|(c, _, rows)| rows.len() == n_eps && *c < first.cells);
+    cells.dedup_by_key(|(c, _, _)| *c);
     let have: Vec<usize> = cells.iter().map(|(c, _, _)| *c).collect();
     let absent: Vec<String> = (0..first.cells).filter(|k| !have.contains(k)).map(|k| k.to_string()).collect();
     if !absent.is_empty() {

@@ -109,6 +109,9 @@ pub struct MergeArgs {
     /// Shard directories (or their shard.json files); sweep shards hold sweep.json
     #[arg(required = true)]
     pub shards: Vec<PathBuf>,
+    /// No notices; only the merged summary
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -177,6 +180,9 @@ pub struct SweepArgs {
     /// Thresholds ε [default: the base's]
     #[arg(long, value_delimiter = ',')]
     pub eps: Option<Vec<f64>>,
+    /// Number of Φ checkpoints after t = 0 in every cell [default: the base's]
+    #[arg(long)]
+    pub checkpoints: Option<u32>,
     /// Initial condition of the base (e.g. gaussian:0.5, to sweep --init-spread)
     #[arg(long)]
     pub init: Option<InitSpec>,
@@ -225,7 +231,7 @@ pub struct SweepArgs {
     /// Run only the cells k with k mod M = K (for a job array; `ensemble merge` joins them)
     #[arg(long)]
     pub shard: Option<formation_ensemble::shard::ShardSpec>,
-    /// The ε whose probability the plot shows [default: 0.01 when swept, else the first]
+    /// The ε whose probability the plot shows [default: 0.01 if it is among --eps, else the first ε]
     #[arg(long)]
     pub plot_eps: Option<f64>,
     #[command(flatten)]
@@ -263,6 +269,9 @@ impl FigureFlags {
 pub struct PlotArgs {
     /// The run directory (the --out of a run)
     pub dir: PathBuf,
+    /// No notices; only the list of files drawn
+    #[arg(long)]
+    pub quiet: bool,
     #[command(flatten)]
     pub figure: FigureFlags,
 }
@@ -296,9 +305,11 @@ pub struct FigureArgs {
 pub struct VerifyArgs {
     #[command(flatten)]
     pub scenario: ScenarioArgs,
-    /// Pick the adapter whose name contains this (case-insensitive)
+    #[command(flatten)]
+    pub engine: EngineArgs,
+    /// No progress bar and no notices; only the report
     #[arg(long)]
-    pub adapter: Option<String>,
+    pub quiet: bool,
     /// auto: pathwise when no reference path nears a collision, else distribution;
     /// pathwise: every path's Φ within --tolerance of the reference; distribution:
     /// convergence fractions within each other's 95% intervals and a KS test on final Φ

@@ -69,6 +69,12 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let engine = choose_engine(&args.engine, quiet)?;
     let opts = run_options(&args.engine, quiet);
     if let Some(spec) = args.shard {
+        if spec.range(res.scenario.paths).1 == 0 && !quiet {
+            eprintln!(
+                "note: shard {spec} holds no paths ({} paths split {} ways); it writes an empty shard, which the merge accepts",
+                res.scenario.paths, spec.count
+            );
+        }
         return shard(&res, &engine, spec, dir.as_ref().expect("clap requires --out with --shard"), &opts);
     }
     if !quiet {
@@ -98,10 +104,12 @@ pub fn run(args: &RunArgs) -> Result<()> {
         }
         if args.plot {
             let files = figures::plot_run(dir, &FigureOptions::default())?;
+            dir.record_paths(&files);
             if !quiet {
                 eprintln!("drew {} figure files", files.len());
             }
         }
+        dir.finish_run()?;
     }
     if partial {
         anyhow::bail!("interrupted: {} of {} paths finished; the summary covers those only", ens.output.paths_done, res.scenario.paths);
@@ -150,7 +158,11 @@ pub fn adapters() -> Result<()> {
 
 /// `ensemble plot DIR`.
 pub fn plot(args: &PlotArgs) -> Result<()> {
-    for f in figures::plot_run(&RunDir::open(&args.dir, "plot DIR")?, &args.figure.options()?)? {
+    let dir = RunDir::open(&args.dir, "plot DIR")?;
+    dir.check_writable()?;
+    let files = figures::plot_run(&dir, &args.figure.options()?)?;
+    dir.add_to_manifest(&files)?;
+    for f in files {
         println!("{}", f.display());
     }
     Ok(())
@@ -197,6 +209,9 @@ fn sweep_setup(args: &SweepArgs) -> Result<(Scenario, formation_ensemble::sweep:
     if let Some(v) = &args.eps {
         base.eps = v.clone();
     }
+    if let Some(v) = args.checkpoints {
+        base.checkpoints = v;
+    }
     if let Some(v) = &args.init {
         base.init = v.clone();
     }
@@ -235,9 +250,11 @@ fn duration(secs: f64) -> String {
 
 /// `ensemble sweep`.
 pub fn sweep(args: &SweepArgs) -> Result<()> {
-    use formation_ensemble::sweep::{estimate_cost, run_sweep, SweepOptions};
+    use formation_ensemble::sweep::{estimate_cost, load_finished, run_sweep, SweepOptions};
     let (base, grid, cells) = sweep_setup(args)?;
     let dir = RunDir::create(&args.out, "sweep --out")?;
+    // A torn or foreign sweep.csv is refused before the pilot run.
+    let finished = load_finished(&dir, args.resume)?;
     let quiet = args.quiet;
     let engine = choose_engine(&args.engine, quiet)?;
     let cost = estimate_cost(&cells, &engine)?;
@@ -270,7 +287,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         &engine,
         &dir,
         SweepOptions {
-            resume: args.resume,
+            finished,
             max_cells: args.max_cells,
             run: RunOptions { bar: bar.clone(), progress_bar: false, ..opts },
             on_cell: &mut on_cell,
@@ -298,6 +315,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
 
 /// `ensemble merge OUT SHARD…`.
 pub fn merge(args: &MergeArgs) -> Result<()> {
+    let quiet = args.quiet;
     let out = RunDir::create(&args.out, "merge OUT")?;
     if args.shards.iter().all(|d| d.join(formation_ensemble::sweep::SWEEP_META).exists()) {
         let grid = formation_ensemble::sweep::merge_sweep(&out, &args.shards)?;
@@ -309,29 +327,50 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
     }
     let summary = formation_ensemble::shard::merge_into(&out, &args.shards)?;
     print!("{}", summary_text(&summary));
-    eprintln!("merged {} shards into {}", args.shards.len(), out.path().display());
+    if !quiet {
+        eprintln!("merged {} shards into {}", args.shards.len(), out.path().display());
+    }
     Ok(())
 }
 /// `ensemble verify`.
 pub fn verify(args: &VerifyArgs) -> Result<()> {
-    use formation_ensemble::runner::BackendChoice;
-    use formation_ensemble::verify::{compare, reference_records, VerifyOptions};
+    use formation_ensemble::verify::{compare, reference_records_with, VerifyOptions};
     let res = args.scenario.scenario()?.resolve()?;
-    let engine = Engine::choose(BackendChoice::Gpu, args.adapter.as_deref(), Default::default(), &mut |_| {})?;
+    let engine = choose_engine(&args.engine, args.quiet)?;
     println!("{}", report::scenario_line(&res.scenario));
-    println!("adapter: {}", engine.adapter().unwrap_or_default());
+    println!("backend: {}", engine.describe());
     let n = res.scenario.paths as u32;
+    let opts = run_options(&args.engine, args.quiet);
+    // One bar over both: the engine's paths, then the reference's.
+    let total = 2 * res.scenario.paths * res.grid.steps as u64;
+    let bar = opts.progress_bar.then(|| formation_ensemble::runner::progress_bar(total, false));
     let mut batches = Vec::new();
-    formation_ensemble::kernel::drive(&res, engine.kernel(&res)?.as_mut(), 0, n, None, &|_| true, &mut |b| {
-        batches.push(b);
+    let run = RunOptions { bar: bar.clone(), progress_bar: false, ..opts };
+    let out = formation_ensemble::runner::run(&res, &engine, &run, &mut |b| {
+        batches.push(b.clone());
         Ok(())
     })?;
-    let reference = reference_records(&res, 0, n);
+    if out.partial {
+        anyhow::bail!("interrupted: nothing was compared");
+    }
+    let stop = stop_on_ctrl_c();
+    let reference = reference_records_with(&res, 0, n, &|k| {
+        if let Some(b) = &bar {
+            b.inc(k);
+        }
+        !stop.load(Ordering::Relaxed)
+    })
+    .ok_or_else(|| anyhow::anyhow!("interrupted: nothing was compared"))?;
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
     let opts = VerifyOptions { mode: args.mode, path_tolerance: args.tolerance, ks_alpha: args.ks_alpha };
     let report = compare(&res, &batches, &reference, &opts);
     let words = philox_words(&engine, &res)?;
     println!("check: {:?} ({})", report.mode, report.reason);
-    println!("raw Philox words of the run: {} of {} bit-identical", words.0 - words.1, words.0);
+    if words.0 > 0 {
+        println!("raw Philox words of the run: {} of {} bit-identical", words.0 - words.1, words.0);
+    }
     println!("relative deviation of Φ per path (GPU f32 vs CPU f64):");
     println!("  {:>10}  {:>10}  {:>10}", "t", "max", "median");
     let step = (report.times.len() / 10).max(1);

@@ -1,0 +1,295 @@
+//! What a new user ran into (issue 11), each reproduced: reused and damaged files, late
+//! failures, leftovers of interrupted runs, messages and exit codes, and flags that every
+//! computing subcommand shares.
+
+mod common;
+use common::*;
+
+use std::path::Path;
+
+const QUICK: [&str; 12] =
+    ["--paths", "40", "--init", "gaussian:0.5", "--dt", "0.05", "--t-end", "5", "--checkpoints", "5", "--backend", "cpu"];
+
+fn ok(args: &[&str]) -> (String, String) {
+    let o = ensemble(args);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{args:?}: {err}");
+    (out, err)
+}
+
+fn bad_input(args: &[&str], needle: &str) -> String {
+    let o = ensemble(args);
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{args:?}: {out}{err}");
+    assert!(err.contains(needle), "{args:?}: expected '{needle}' in: {err}");
+    err
+}
+
+fn names(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn a_reused_out_directory_holds_only_the_last_runs_files() {
+    let dir = tmpdir("reuse");
+    let d = dir.display().to_string();
+    // A 2-D run with paths.csv and its figures, then a 3-D run without either.
+    let mut first = QUICK.to_vec();
+    first.extend(["--quiet", "--save-paths", "--plot", "--out", &d]);
+    ok(&first);
+    assert!(dir.join("paths.csv").exists() && dir.join("formation.json").exists() && dir.join("phi_band.png").exists());
+    std::fs::write(dir.join("notes.txt"), "mine").unwrap();
+    let mut second = QUICK.to_vec();
+    second.extend(["--targets", "random", "--dim", "3", "--quiet", "--out", &d]);
+    ok(&second);
+    let have = names(&dir);
+    assert_eq!(have, ["manifest.json", "notes.txt", "stats.json", "summary.json", "timeseries.csv"], "{have:?}");
+    let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["files"].as_array().unwrap().len(), 3);
+    // Plotting it draws no formation (the 3-D run has none) and records its figures.
+    let (out, _) = ok(&["plot", &d, "--quiet"]);
+    assert!(!out.contains("formation") && !dir.join("formation.png").exists(), "{out}");
+    let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    assert!(manifest["files"].as_array().unwrap().iter().any(|f| f == "phi_band.png"));
+}
+
+#[test]
+fn merge_refuses_counts_that_no_shard_could_hold() {
+    let base = tmpdir("merge-counts");
+    let dirs: Vec<String> = (0..2).map(|k| base.join(format!("s{k}")).display().to_string()).collect();
+    for (k, d) in dirs.iter().enumerate() {
+        let mut args = QUICK.to_vec();
+        let spec = format!("{k}/2");
+        args.extend(["--quiet", "--shard", &spec, "--out", d]);
+        ok(&args);
+    }
+    let file = Path::new(&dirs[1]).join("shard.json");
+    let mut j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+    j["stats"]["converged"][0] = 5000.into();
+    std::fs::write(&file, j.to_string()).unwrap();
+    let out = base.join("merged").display().to_string();
+    let err = bad_input(&["merge", &out, &dirs[0], &dirs[1]], "converged[0]");
+    assert!(err.contains("s1/shard.json"), "{err}");
+    // An index beyond the split is a clean error, not a panic.
+    j["stats"]["converged"][0] = 0.into();
+    j["shard"]["spec"]["index"] = 5.into();
+    std::fs::write(&file, j.to_string()).unwrap();
+    bad_input(&["merge", &out, &dirs[0], &dirs[1]], "shard 5/2");
+}
+
+#[test]
+fn resume_counts_a_cell_done_only_with_all_its_rows_and_refuses_a_torn_file_first() {
+    let sweep =
+        ["sweep", "--paths", "16", "--graph", "star,circle", "--init", "gaussian:0.5", "--dt", "0.05", "--t-end", "5", "--backend", "cpu"];
+    let whole = tmp_absent("sw-whole");
+    let cut = tmp_absent("sw-cut");
+    for d in [&whole, &cut] {
+        let mut a = sweep.to_vec();
+        let d = d.display().to_string();
+        a.extend(["--quiet", "--out", &d]);
+        ok(&a);
+    }
+    // Cut at a line boundary inside cell 1: its first ε row only.
+    let text = std::fs::read_to_string(cut.join("sweep.csv")).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 1 + 2 * 3);
+    std::fs::write(cut.join("sweep.csv"), lines[..5].join("\n") + "\n").unwrap();
+    let mut a = sweep.to_vec();
+    let d = cut.display().to_string();
+    a.extend(["--quiet", "--resume", "--out", &d]);
+    let (out, _) = ok(&a);
+    assert!(out.contains("1 run now, 1 already done"), "{out}");
+    let rows = |p: &Path| -> Vec<String> {
+        std::fs::read_to_string(p.join("sweep.csv")).unwrap().lines().map(|l| l.rsplit_once(',').unwrap().0.to_string()).collect()
+    };
+    assert_eq!(rows(&whole), rows(&cut));
+    // A line cut in the middle is reported before the pilot run's cost estimate.
+    let text = std::fs::read_to_string(cut.join("sweep.csv")).unwrap();
+    std::fs::write(cut.join("sweep.csv"), &text[..text.len() - 7]).unwrap();
+    let mut a = sweep.to_vec();
+    a.extend(["--resume", "--out", &d]);
+    let err = bad_input(&a, "incomplete");
+    assert!(!err.contains("path-steps"), "the cost line came first: {err}");
+}
+
+#[test]
+fn an_unwritable_out_directory_is_refused_before_any_path_runs() {
+    let huge = ["--paths", "100000000", "--backend", "cpu", "--quiet"];
+    let mut dirs = Vec::new();
+    // /proc refuses new files even to root; a 0555 directory does for other users.
+    if Path::new("/proc/self").exists() {
+        dirs.push(std::path::PathBuf::from("/proc"));
+    }
+    #[cfg(unix)]
+    let ro = tmpdir("read-only");
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        // SAFETY: geteuid has no preconditions.
+        if unsafe { libc::geteuid() } != 0 {
+            std::fs::set_permissions(&*ro, std::fs::Permissions::from_mode(0o555)).unwrap();
+            dirs.push(ro.to_path_buf());
+        }
+    }
+    if dirs.is_empty() {
+        println!("no unwritable directory to try on this system");
+    }
+    for dir in dirs {
+        let d = dir.display().to_string();
+        let started = std::time::Instant::now();
+        let mut a = huge.to_vec();
+        a.extend(["--out", &d]);
+        bad_input(&a, "not writable");
+        assert!(started.elapsed().as_secs() < 20, "it ran before refusing");
+        bad_input(&["sweep", "--paths", "1000000", "--c1", "0.1,0.2", "--quiet", "--out", &d], "not writable");
+        bad_input(&["figure", "paper-star", "--quiet", "--out", &d], "not writable");
+    }
+}
+
+#[test]
+#[cfg(unix)]
+fn interrupted_and_killed_runs_leave_no_temporaries_behind() {
+    use std::process::{Command, Stdio};
+    let dir = tmpdir("temps");
+    // A killed run's temporary (no such process: pid 4194305 exceeds Linux's pid_max)
+    // and a live one (this test's own process).
+    let dead = dir.join(".paths.csv.4194305.tmp");
+    let alive = dir.join(format!(".paths.csv.{}.tmp", std::process::id()));
+    std::fs::write(&dead, "x").unwrap();
+    std::fs::write(&alive, "x").unwrap();
+    // SIGINT before the first batch finishes: nothing written, no temporary left.
+    let d = dir.display().to_string();
+    let child = Command::new(env!("CARGO_BIN_EXE_ensemble"))
+        .args(["--paths", "100000", "--batch", "100000", "--backend", "cpu", "--quiet", "--save-paths", "--out", &d])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    // SAFETY: sending SIGINT to our own child process.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("nothing was written"), "{err}");
+    let have = names(&dir);
+    assert_eq!(have, [alive.file_name().unwrap().to_string_lossy().into_owned()], "{have:?}");
+}
+
+#[test]
+fn graph_file_errors_name_their_line_and_the_components() {
+    let dir = tmpdir("graphs");
+    let cases = [
+        ("self.edges", "0 1\n1 1\n1 2\n", "line 2: edge 1 = (1, 1) is a self-loop"),
+        ("dup.edges", "# a comment\n0 1\n1 2\n\n2 1\n", "line 5: edge 2 = (2, 1) repeats edge 1"),
+        ("disc.edges", "0 1\n2 3\n3 4\n", "disconnected: 2 components, {0, 1}, {2, 3, 4}"),
+    ];
+    for (name, text, needle) in cases {
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        let g = format!("file:{}", p.display());
+        let err = bad_input(&["--graph", &g, "--targets", "random", "--init", "gaussian", "--quiet"], needle);
+        assert!(!err.contains("line 0"), "{err}");
+    }
+}
+
+#[test]
+fn messages_and_exit_codes() {
+    let dir = tmpdir("msgs");
+    let file = dir.join("a-file");
+    std::fs::write(&file, "x").unwrap();
+    let f = file.display().to_string();
+    // --out naming a regular file is bad input.
+    bad_input(&["--paths", "5", "--out", &f], "not a directory");
+    bad_input(&["sweep", "--c1", "0.1,0.2", "--out", &f], "not a directory");
+    // An OS error is said once.
+    let err = bad_input(&["--scenario", "/no/such/file.toml"], "No such file or directory");
+    assert_eq!(err.matches("No such file or directory").count(), 1, "{err}");
+    // Thresholds: distinct and positive, named as given.
+    bad_input(&["--eps", "0.1,0.1"], "0.1 is given twice");
+    let err = bad_input(&["--eps", "0"], "0 is not a positive number");
+    assert!(!err.contains("[0.0]"), "{err}");
+    // An empty shard is allowed, with a notice.
+    let out = dir.join("empty-shard").display().to_string();
+    let mut a = QUICK.to_vec();
+    a.extend(["--shard", "0/1000", "--out", &out]);
+    let (_, err) = ok(&a);
+    assert!(err.contains("holds no paths"), "{err}");
+}
+
+#[test]
+fn every_subcommand_that_computes_takes_the_same_flags() {
+    let dir = tmpdir("flags");
+    let run = dir.join("run").display().to_string();
+    let mut a = QUICK.to_vec();
+    a.extend(["--quiet", "--out", &run]);
+    ok(&a);
+    // --quiet everywhere; with it nothing but results and errors is printed.
+    let (_, err) = ok(&["plot", &run, "--quiet"]);
+    assert!(err.is_empty(), "{err}");
+    let sweep = dir.join("sweep").display().to_string();
+    let (_, err) = ok(&[
+        "sweep",
+        "--paths",
+        "8",
+        "--c1",
+        "0.1,0.2",
+        "--dt",
+        "0.05",
+        "--t-end",
+        "5",
+        "--checkpoints",
+        "2",
+        "--batch",
+        "3",
+        "--backend",
+        "cpu",
+        "--precision",
+        "f64",
+        "--quiet",
+        "--out",
+        &sweep,
+    ]);
+    assert!(err.is_empty(), "sweep --quiet printed: {err}");
+    let csv = std::fs::read_to_string(Path::new(&sweep).join("sweep.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 2 * 3);
+    let fig = dir.join("fig").display().to_string();
+    let (_, err) =
+        ok(&["figure", "paper-star", "--paths", "8", "--dt", "0.5", "--backend", "cpu", "--batch", "4", "--quiet", "--out", &fig]);
+    assert!(err.is_empty(), "{err}");
+    let (out, err) = ok(&[
+        "verify",
+        "--paths",
+        "16",
+        "--init",
+        "gaussian:0.05",
+        "--c1",
+        "0.1",
+        "--t-end",
+        "5",
+        "--dt",
+        "0.05",
+        "--backend",
+        "cpu",
+        "--quiet",
+    ]);
+    assert!(out.contains("agreement: PASS") && out.contains("backend: cpu"), "{out}{err}");
+    assert!(err.is_empty(), "{err}");
+    let merged = dir.join("merged").display().to_string();
+    let s0 = dir.join("s0").display().to_string();
+    let mut a = QUICK.to_vec();
+    a.extend(["--quiet", "--shard", "0/1", "--out", &s0]);
+    ok(&a);
+    let (out, err) = ok(&["merge", &merged, &s0, "--quiet"]);
+    assert!(out.contains("convergence") && err.is_empty(), "{out}{err}");
+    // The sweep's plot-ε help says what it does.
+    let (out, _) = ok(&["sweep", "--help"]);
+    assert!(!out.contains("when swept"), "{out}");
+    for sub in ["sweep", "figure", "verify"] {
+        let (out, _) = ok(&[sub, "--help"]);
+        for flag in ["--backend", "--adapter", "--precision", "--batch", "--quiet"] {
+            assert!(out.contains(flag), "{sub} --help lacks {flag}");
+        }
+    }
+}
