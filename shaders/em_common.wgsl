@@ -55,10 +55,15 @@ fn sigma_schedule(params: Params, t: f32) -> f32 {
 
 // Eq. (DEFIU): u = <e, d>/|d|^2 - 1, and 0 when d = 0.
 fn control_law_u(d: vec3<f32>, e: vec3<f32>, len2: f32) -> f32 {
+    return control_law_u_of_dot(dot(e, d), len2);
+}
+
+// Eq. (DEFIU) from <e, d> and |d|^2.
+fn control_law_u_of_dot(e_dot_d: f32, len2: f32) -> f32 {
     if (len2 == 0.0) {
         return 0.0;
     }
-    return dot(e, d) / len2 - 1.0;
+    return e_dot_d / len2 - 1.0;
 }
 
 // Eq. (LAMBDA) times sqrt(dt): sigma(t) sqrt(dt) / |d|, and 0 when d = 0.
@@ -71,8 +76,8 @@ fn noise_amplitude_lambda(sigma_sqrt_dt: f32, len: f32) -> f32 {
 
 // Eq. (SGS) for one edge: the coefficient of d in its Euler–Maruyama increment,
 // u dt + lambda sqrt(dt) xi (-coef d to agent i, +coef d to agent j).
-fn edge_coefficient(d: vec3<f32>, e: vec3<f32>, len2: f32, len: f32, dt: f32, sigma_sqrt_dt: f32, xi: f32) -> f32 {
-    return control_law_u(d, e, len2) * dt + noise_amplitude_lambda(sigma_sqrt_dt, len) * xi;
+fn edge_coefficient(u: f32, lambda_sqrt_dt: f32, dt: f32, xi: f32) -> f32 {
+    return u * dt + lambda_sqrt_dt * xi;
 }
 
 // Records the first step at which phi < eps for each threshold.

@@ -53,7 +53,8 @@ fn edge_phase(base: u32, inc_base: u32, lid: u32, key: vec2<u32>, path: u32, ste
                 let len2 = dot(d, d);
                 let len = sqrt(len2);
                 shortest = min(shortest, len);
-                let coef = edge_coefficient(d, target_edge(e), len2, len, params.dt, sigma_sqrt_dt, z[q]);
+                let u = control_law_u(d, target_edge(e), len2);
+                let coef = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), params.dt, z[q]);
                 for (var k = 0u; k < DIM; k++) {
                     edge_inc[inc_base + e * DIM + k] = coef * d[k];
                 }

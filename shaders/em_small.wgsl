@@ -45,7 +45,7 @@ fn edge_update(a: ptr<function, array<f32, N_COORDS>>, inc: ptr<function, array<
     let d = load_agent(a, j) - load_agent(a, i);
     let len2 = dot(d, d);
     let len = sqrt(len2);
-    let coef = edge_coefficient(d, e, len2, len, params.dt, sigma_sqrt_dt, xi);
+    let coef = edge_coefficient(control_law_u(d, e, len2), noise_amplitude_lambda(sigma_sqrt_dt, len), params.dt, xi);
     for (var k = 0u; k < DIM; k++) {
         (*inc)[i * DIM + k] -= coef * d[k];
         (*inc)[j * DIM + k] += coef * d[k];

@@ -87,10 +87,17 @@ pub fn sigma_schedule(params: &EmParams, t: f32) -> f32 {
 /// Eq. (DEFIU): u = <e, d>/|d|² − 1, and 0 when d = 0 (`len2` = |d|²).
 #[inline(always)]
 pub fn control_law_u<T: Real>(d: [T; 3], e: [T; 3], len2: T) -> T {
+    control_law_u_of_dot(dot(e, d), len2)
+}
+
+/// Eq. (DEFIU) from `<e, d>` and `|d|²` (the lane kernel accumulates both per lane).
+#[inline(always)]
+pub fn control_law_u_of_dot<T: Real>(e_dot_d: T, len2: T) -> T {
     if len2 == T::ZERO {
-        return T::ZERO;
+        T::ZERO
+    } else {
+        e_dot_d / len2 - T::ONE
     }
-    dot(e, d) / len2 - T::ONE
 }
 
 /// Eq. (LAMBDA) times √dt: σ(t)√dt / |d|, and 0 when d = 0.
@@ -106,8 +113,8 @@ pub fn noise_amplitude_lambda<T: Real>(sigma_sqrt_dt: T, len: T) -> T {
 /// Eq. (SGS) for one edge: the coefficient of `d` in its Euler–Maruyama increment,
 /// `u dt + λ√dt ξ` (−coef·d to agent i, +coef·d to agent j).
 #[inline(always)]
-pub fn edge_coefficient<T: Real>(d: [T; 3], e: [T; 3], len2: T, len: T, dt: T, sigma_sqrt_dt: T, xi: T) -> T {
-    control_law_u(d, e, len2) * dt + noise_amplitude_lambda(sigma_sqrt_dt, len) * xi
+pub fn edge_coefficient<T: Real>(u: T, lambda_sqrt_dt: T, dt: T, xi: T) -> T {
+    u * dt + lambda_sqrt_dt * xi
 }
 
 /// Records the first step at which Φ < ε for each of the `n_eps` thresholds.

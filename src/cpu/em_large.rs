@@ -46,7 +46,8 @@ pub fn edge_phase(sh: &LargeShape, params: &EmParams, a: &[f32], edge_inc: &mut 
                 let len2 = dot(d, d);
                 let len = len2.sqrt();
                 shortest = shortest.min(len);
-                let coef = edge_coefficient(d, target_edge(sh, e), len2, len, params.dt, sigma_sqrt_dt, zq);
+                let u = control_law_u(d, target_edge(sh, e), len2);
+                let coef = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), params.dt, zq);
                 for k in 0..sh.dim {
                     edge_inc[e * sh.dim + k] = coef * d[k];
                 }

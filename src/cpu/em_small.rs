@@ -57,7 +57,7 @@ pub fn edge_update(
     let d = sub(load_agent(sh, a, j), load_agent(sh, a, i));
     let len2 = dot(d, d);
     let len = len2.sqrt();
-    let coef = edge_coefficient(d, e, len2, len, params.dt, sigma_sqrt_dt, xi);
+    let coef = edge_coefficient(control_law_u(d, e, len2), noise_amplitude_lambda(sigma_sqrt_dt, len), params.dt, xi);
     for k in 0..sh.dim {
         inc[i as usize * sh.dim + k] -= coef * d[k];
         inc[j as usize * sh.dim + k] += coef * d[k];

@@ -11,7 +11,7 @@
 // Indexed loops over lanes are what the vectorizer wants here.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
-use super::em_common::{edge_coefficient, Real};
+use super::em_common::{control_law_u_of_dot, edge_coefficient, noise_amplitude_lambda, Real};
 use crate::kernel::shape::target_edge_padded;
 use crate::kernel::{EmParams, PathStats, Progress, NEVER};
 use crate::rng::{PHILOX_M0, PHILOX_M1, PHILOX_W0, PHILOX_W1, STREAM_NOISE};
@@ -303,11 +303,13 @@ impl<T: Real> LaneGroup<T> {
             let te = sh.target_edge[e];
             let mut d = [[T::ZERO; LANES]; 3];
             let mut len2 = [T::ZERO; LANES];
+            let mut dot = [T::ZERO; LANES];
             for k in 0..sh.dim {
                 for l in 0..LANES {
                     let dk = self.a[j * sh.dim + k][l] - self.a[i * sh.dim + k][l];
                     d[k][l] = dk;
                     len2[l] = len2[l] + dk * dk;
+                    dot[l] = dot[l] + te[k] * dk;
                 }
             }
             let mut coef = [T::ZERO; LANES];
@@ -317,7 +319,8 @@ impl<T: Real> LaneGroup<T> {
                     shortest[l] = len;
                 }
                 // The twin's eq. (DEFIU) and (LAMBDA), lane by lane.
-                coef[l] = edge_coefficient([d[0][l], d[1][l], d[2][l]], te, len2[l], len, sh.dt, sigma_sqrt_dt, T::from_f32(xi[l]));
+                let u = control_law_u_of_dot(dot[l], len2[l]);
+                coef[l] = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), sh.dt, T::from_f32(xi[l]));
             }
             for k in 0..sh.dim {
                 for l in 0..LANES {

@@ -8,8 +8,11 @@ use nalgebra::{DVectorView, Vector3};
 /// Position of agent `i` of a flat configuration as a 3-vector (unused components 0).
 #[inline]
 pub fn agent_position(a: &[f64], dim: usize, i: usize) -> Vector3<f64> {
+    // Component by component: a slice copy of 1–3 values would be a memcpy call.
     let mut v = Vector3::zeros();
-    v.as_mut_slice()[..dim].copy_from_slice(&a[i * dim..(i + 1) * dim]);
+    for k in 0..dim {
+        v[k] = a[i * dim + k];
+    }
     v
 }
 
@@ -22,10 +25,7 @@ pub fn edge_vector(a: &[f64], dim: usize, i: usize, j: usize) -> Vector3<f64> {
 /// The target edge vector `e = b_j − b_i` of edge `k`.
 #[inline]
 pub fn target_edge_vector(sys: &System, k: usize) -> Vector3<f64> {
-    let dim = sys.dim();
-    let mut v = Vector3::zeros();
-    v.as_mut_slice()[..dim].copy_from_slice(&sys.target_edges[k * dim..(k + 1) * dim]);
-    v
+    agent_position(&sys.target_edges, sys.dim(), k)
 }
 
 /// Eq. (DEFIU): `u_ij = <b_j − b_i, a_j − a_i> / |a_j − a_i|² − 1`, and 0 when `a_i = a_j`.
