@@ -9,7 +9,7 @@
 use super::em_common::{sigma_schedule, Real};
 use super::em_large::em_large;
 use super::em_small::em_small;
-use super::lanes::{advance_group, Isa, LaneGroup, LaneShape, LANES, STEPS_PER_CHUNK};
+use super::lanes::{advance_group, Isa, LaneGroup, LaneShape, LANES, LANES_512, STEPS_PER_CHUNK};
 use super::reference::{simulate_sde_path, PathRecord};
 use crate::error::{Error, Result};
 use crate::kernel::{
@@ -77,9 +77,11 @@ impl PathKernel for CpuKernel {
         if !is_small(&res.system) {
             return run_twins(res, offset, init, progress);
         }
-        match self.precision {
-            Precision::F32 => run_lanes::<f32>(self.isa, res, offset, init, progress),
-            Precision::F64 => run_lanes::<f64>(self.isa, res, offset, init, progress),
+        match (self.precision, self.isa.lanes()) {
+            (Precision::F32, LANES_512) => run_lanes::<f32, LANES_512>(self.isa, res, offset, init, progress),
+            (Precision::F64, LANES_512) => run_lanes::<f64, LANES_512>(self.isa, res, offset, init, progress),
+            (Precision::F32, _) => run_lanes::<f32, LANES>(self.isa, res, offset, init, progress),
+            (Precision::F64, _) => run_lanes::<f64, LANES>(self.isa, res, offset, init, progress),
         }
     }
 }
@@ -99,7 +101,7 @@ fn sigma_fn<T: Real>(res: &Resolved) -> impl Fn(u32) -> T + Sync {
     }
 }
 
-fn run_lanes<T: Real>(isa: Isa, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+fn run_lanes<T: Real, const L: usize>(isa: Isa, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
     let sh = LaneShape::<T>::new(res);
     let base = base_params(res);
     let sigma = sigma_fn::<T>(res);
@@ -107,14 +109,14 @@ fn run_lanes<T: Real>(isa: Isa, res: &Resolved, offset: u32, init: &[f64], progr
     let n_ck = res.grid.n_checkpoints();
     let n = (init.len() / nc) as u32;
     let stopped = AtomicBool::new(false);
-    let done: Vec<(LaneGroup<T>, Vec<Vec<f32>>)> = (0..n)
-        .step_by(LANES)
+    let done: Vec<(LaneGroup<T, L>, Vec<Vec<f32>>)> = (0..n)
+        .step_by(L)
         .collect::<Vec<_>>()
         .into_par_iter()
         .map(|g0| {
-            let active = (n - g0).min(LANES as u32) as usize;
+            let active = (n - g0).min(L as u32) as usize;
             let mut g = LaneGroup::new(&sh, &init[g0 as usize * nc..(g0 as usize + active) * nc], active);
-            let mut ph = vec![vec![0f32; n_ck]; LANES];
+            let mut ph = vec![vec![0f32; n_ck]; L];
             if !stopped.load(Ordering::Relaxed) && !advance_group(isa, &sh, &base, &sigma, &mut g, &mut ph, offset + g0, progress) {
                 stopped.store(true, Ordering::Relaxed);
             }
@@ -266,4 +268,64 @@ pub fn batch_from_records(res: &Resolved, offset: u32, records: &[PathRecord]) -
         out.final_phi.push(r.final_phi);
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernel::drive;
+    use crate::scenario::Scenario;
+
+    fn batches(kernel: &mut dyn PathKernel, res: &Resolved, batch: u32) -> Vec<BatchResult> {
+        let mut out = Vec::new();
+        drive(res, kernel, 0, res.scenario.paths as u32, Some(batch), &|_| true, &mut |b| {
+            out.push(b);
+            Ok(())
+        })
+        .unwrap();
+        out
+    }
+
+    fn concat(bs: &[BatchResult]) -> (Vec<u32>, Vec<u32>, Vec<PathStats>, Vec<u64>) {
+        (
+            bs.iter().flat_map(|b| b.final_state.iter().map(|x| x.to_bits())).collect(),
+            bs.iter().flat_map(|b| b.phi.iter().map(|x| x.to_bits())).collect(),
+            bs.iter().flat_map(|b| b.stats.iter().copied()).collect(),
+            bs.iter().flat_map(|b| b.final_phi.iter().map(|x| x.to_bits())).collect(),
+        )
+    }
+
+    /// Every instruction set this CPU has (forced one by one), and the one-path twin,
+    /// give the same bits for every path, whatever the lane count and the batch split.
+    #[test]
+    fn every_instruction_set_gives_the_same_bits() {
+        let res = Scenario {
+            paths: 37,
+            t_end: 30.0,
+            checkpoints: 6,
+            init: "gaussian:0.5".parse().unwrap(),
+            ..Scenario { dt: 0.05, ..Scenario::default() }
+        }
+        .resolve()
+        .unwrap();
+        for precision in [Precision::F32, Precision::F64] {
+            let scalar = concat(&batches(&mut CpuKernel { precision, isa: Isa::Scalar }, &res, 37));
+            for isa in Isa::ALL {
+                if !isa.available() {
+                    println!("{} not available on this CPU: not compared", isa.name());
+                    continue;
+                }
+                for batch in [37, 20] {
+                    let got = concat(&batches(&mut CpuKernel { precision, isa }, &res, batch));
+                    assert!(got == scalar, "{} ({precision:?}, batch {batch}) differs from the portable kernel", isa.name());
+                }
+            }
+            if precision == Precision::F32 {
+                // The twin's Φ(T) is summed in f64 from its f32 state, the lane kernel's is
+                // its f32 Φ widened: compare everything else.
+                let twin = concat(&batches(&mut TwinKernel, &res, 37));
+                assert!((&twin.0, &twin.1, &twin.2) == (&scalar.0, &scalar.1, &scalar.2), "the lane kernel and the em_small twin differ");
+            }
+        }
+    }
 }

@@ -1,12 +1,15 @@
 //! The fast CPU backend for small formations: the small kernel's step (`em_small`)
-//! laid out across [`LANES`] paths at a time (structure of arrays), so that every loop
+//! laid out across `L` paths at a time (structure of arrays: [`LANES`] = 8 on portable
+//! code and AVX2, [`LANES_512`] = 16 in AVX-512's 512-bit registers), so that every loop
 //! runs over lanes and the compiler vectorizes it; in `f32` (as the GPU) or `f64`.
 //!
-//! The noise is the same Philox stream, lane by lane (`normal4_lanes` is
-//! `rng::normal4` for eight consecutive paths; its 32×32→64 multiply uses a 64-bit
-//! product, which gives the same bits as the 16-bit halves the shader needs). Rust never
-//! fuses a multiply and an add on its own, so a path's numbers are the same whatever the
-//! lane, batch, thread count or CPU.
+//! The noise is the same Philox stream, lane by lane (`normal4_lanes` is `rng::normal4`
+//! for `L` consecutive paths; its 32×32→64 multiplies are 64-bit products, which give the
+//! same bits as the 16-bit halves the shader needs and which the compiler turns into
+//! `vpmuludq`). The instruction set is chosen at run time ([`Isa`]); Rust never fuses a
+//! multiply and an add on its own and every operation used is correctly rounded, so a
+//! path's numbers are the same whatever the lane, lane count, instruction set, batch,
+//! thread count or CPU.
 
 // Indexed loops over lanes are what the vectorizer wants here.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
@@ -15,28 +18,31 @@ use super::em_common::{control_law_u_of_dot, edge_coefficient, noise_amplitude_l
 use crate::kernel::shape::target_edge_padded;
 use crate::kernel::{EmParams, PathStats, Progress, NEVER};
 use crate::rng::{PHILOX_M0, PHILOX_M1, PHILOX_W0, PHILOX_W1, STREAM_NOISE};
+
 use crate::scenario::Resolved;
 
-/// Paths advanced together.
+/// Paths advanced together by the portable and AVX2 code (a 256-bit register of `f32`).
 pub const LANES: usize = 8;
+/// Paths advanced together by the AVX-512 code.
+pub const LANES_512: usize = 16;
 
-type U = [u32; LANES];
-type F = [f32; LANES];
-
+/// `mulhilo32` of one multiplier and `L` words, by 64-bit products (same bits).
 #[inline(always)]
-fn mulhilo_lanes(m: u32, b: &U) -> (U, U) {
-    let mut hi = [0u32; LANES];
-    let mut lo = [0u32; LANES];
-    for l in 0..LANES {
-        (hi[l], lo[l]) = crate::rng::mulhilo32(m, b[l]);
+fn mulhilo_lanes<const L: usize>(m: u32, b: &[u32; L]) -> ([u32; L], [u32; L]) {
+    let mut hi = [0u32; L];
+    let mut lo = [0u32; L];
+    for l in 0..L {
+        let p = m as u64 * b[l] as u64;
+        hi[l] = (p >> 32) as u32;
+        lo[l] = p as u32;
     }
     (hi, lo)
 }
 
-/// `rng::philox4x32_10` for LANES counters that differ only in their first word.
+/// `rng::philox4x32_10` for `L` counters that differ only in their first word.
 #[inline(always)]
-fn philox_lanes(c0: U, c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [U; 4] {
-    let mut c = [c0, [c1; LANES], [c2; LANES], [c3; LANES]];
+fn philox_lanes<const L: usize>(c0: [u32; L], c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [[u32; L]; 4] {
+    let mut c = [c0, [c1; L], [c2; L], [c3; L]];
     let mut k = key;
     for round in 0..10 {
         if round > 0 {
@@ -44,8 +50,8 @@ fn philox_lanes(c0: U, c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [U; 4] {
         }
         let (hi0, lo0) = mulhilo_lanes(PHILOX_M0, &c[0]);
         let (hi1, lo1) = mulhilo_lanes(PHILOX_M1, &c[2]);
-        let mut n = [[0u32; LANES]; 4];
-        for l in 0..LANES {
+        let mut n = [[0u32; L]; 4];
+        for l in 0..L {
             n[0][l] = hi1[l] ^ c[1][l] ^ k[0];
             n[1][l] = lo1[l];
             n[2][l] = hi0[l] ^ c[3][l] ^ k[1];
@@ -56,89 +62,29 @@ fn philox_lanes(c0: U, c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [U; 4] {
     c
 }
 
-/// `philox_lanes` with AVX2 intrinsics: the 32×32→64 products of even and odd lanes by
-/// `vpmuludq`, recombined by blends (half the work of the 16-bit halves). Same bits.
-///
-/// # Safety
-/// The CPU must support AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[inline]
-unsafe fn philox_lanes_avx2(c0: U, c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [U; 4] {
-    use std::arch::x86_64::*;
-    #[inline(always)]
-    fn mulhilo(m: __m256i, b: __m256i) -> (__m256i, __m256i) {
-        // SAFETY: only reached from philox_lanes_avx2, which requires AVX2.
-        unsafe {
-            let even = _mm256_mul_epu32(b, m);
-            let odd = _mm256_mul_epu32(_mm256_srli_epi64::<32>(b), m);
-            let hi = _mm256_blend_epi32::<0b1010_1010>(_mm256_srli_epi64::<32>(even), odd);
-            let lo = _mm256_blend_epi32::<0b1010_1010>(even, _mm256_slli_epi64::<32>(odd));
-            (hi, lo)
-        }
-    }
-    const _: () = assert!(LANES == 8, "the AVX2 Philox holds eight lanes in one register");
-    let mut x0 = _mm256_loadu_si256(c0.as_ptr() as *const __m256i);
-    let mut x1 = _mm256_set1_epi32(c1 as i32);
-    let mut x2 = _mm256_set1_epi32(c2 as i32);
-    let mut x3 = _mm256_set1_epi32(c3 as i32);
-    let m0 = _mm256_set1_epi64x(PHILOX_M0 as i64);
-    let m1 = _mm256_set1_epi64x(PHILOX_M1 as i64);
-    let mut k = key;
-    for round in 0..10 {
-        if round > 0 {
-            k = [k[0].wrapping_add(PHILOX_W0), k[1].wrapping_add(PHILOX_W1)];
-        }
-        let (hi0, lo0) = mulhilo(m0, x0);
-        let (hi1, lo1) = mulhilo(m1, x2);
-        let n0 = _mm256_xor_si256(_mm256_xor_si256(hi1, x1), _mm256_set1_epi32(k[0] as i32));
-        let n2 = _mm256_xor_si256(_mm256_xor_si256(hi0, x3), _mm256_set1_epi32(k[1] as i32));
-        x0 = n0;
-        x1 = lo1;
-        x2 = n2;
-        x3 = lo0;
-    }
-    let mut out = [[0u32; LANES]; 4];
-    for (o, x) in out.iter_mut().zip([x0, x1, x2, x3]) {
-        _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, x);
-    }
-    out
-}
-
 /// `rng::box_muller` on lanes (its functions are branch-free, so this loop vectorizes).
 #[inline(always)]
-fn box_muller_lanes(w0: &U, w1: &U) -> (F, F) {
-    let mut z0 = [0f32; LANES];
-    let mut z1 = [0f32; LANES];
-    for l in 0..LANES {
+fn box_muller_lanes<const L: usize>(w0: &[u32; L], w1: &[u32; L]) -> ([f32; L], [f32; L]) {
+    let mut z0 = [0f32; L];
+    let mut z1 = [0f32; L];
+    for l in 0..L {
         (z0[l], z1[l]) = crate::rng::box_muller(w0[l], w1[l]);
     }
     (z0, z1)
 }
 
-/// `rng::normal4` for paths `path0 .. path0 + LANES`: `[q][lane]`. With `pairs = 1` only
-/// the first Box–Muller pair is computed (a block whose last two edges do not exist).
-/// `AVX2` selects the intrinsic Philox; private, and instantiated with `true` only from
-/// [`advance_group`] after `is_x86_feature_detected!("avx2")`.
+/// `rng::normal4` for paths `path0 .. path0 + L`: `[q][lane]`. With `pairs = 1` only the
+/// first Box–Muller pair is computed (a block whose last two edges do not exist).
 #[inline(always)]
-fn normal4_lanes<const AVX2: bool>(key: [u32; 2], path0: u32, step: u32, block: u32, pairs: usize) -> [F; 4] {
-    let mut c0 = [0u32; LANES];
+fn normal4_lanes<const L: usize>(key: [u32; 2], path0: u32, step: u32, block: u32, pairs: usize) -> [[f32; L]; 4] {
+    let mut c0 = [0u32; L];
     for (l, c) in c0.iter_mut().enumerate() {
         *c = path0.wrapping_add(l as u32);
     }
-    #[cfg(target_arch = "x86_64")]
-    let w = if AVX2 {
-        // SAFETY: AVX2 = true only in the instantiation that advance_group_avx2 reaches,
-        // which advance_group calls only after is_x86_feature_detected!("avx2").
-        unsafe { philox_lanes_avx2(c0, step, block, STREAM_NOISE, key) }
-    } else {
-        philox_lanes(c0, step, block, STREAM_NOISE, key)
-    };
-    #[cfg(not(target_arch = "x86_64"))]
     let w = philox_lanes(c0, step, block, STREAM_NOISE, key);
     let (z0, z1) = box_muller_lanes(&w[0], &w[1]);
     if pairs < 2 {
-        return [z0, z1, [0.0; LANES], [0.0; LANES]];
+        return [z0, z1, [0.0; L], [0.0; L]];
     }
     let (z2, z3) = box_muller_lanes(&w[2], &w[3]);
     [z0, z1, z2, z3]
@@ -177,25 +123,25 @@ impl<T: Real> LaneShape<T> {
     }
 }
 
-/// LANES paths' state: coordinates `[coord][lane]` and the per-lane bookkeeping, kept
+/// `L` paths' state: coordinates `[coord][lane]` and the per-lane bookkeeping, kept
 /// lane-major so that it vectorizes too; [`LaneGroup::stats`] turns it into the GPU's
 /// per-path statistics.
-pub struct LaneGroup<T> {
+pub struct LaneGroup<T, const L: usize> {
     /// Configuration, `[coord][lane]`.
-    pub a: Vec<[T; LANES]>,
+    pub a: Vec<[T; L]>,
     /// Lanes in use (the last group of a batch may be partial).
     pub active: usize,
-    failed: [bool; LANES],
-    min_edge: [T; LANES],
-    near_collision_steps: [u32; LANES],
-    final_step: [u32; LANES],
-    hit_step: [[u32; LANES]; 8],
+    failed: [bool; L],
+    min_edge: [T; L],
+    near_collision_steps: [u32; L],
+    final_step: [u32; L],
+    hit_step: [[u32; L]; 8],
 }
 
-impl<T: Real> LaneGroup<T> {
-    /// Loads up to LANES initial conditions (flat, `n_coords` each).
+impl<T: Real, const L: usize> LaneGroup<T, L> {
+    /// Loads up to `L` initial conditions (flat, `n_coords` each).
     pub fn new(sh: &LaneShape<T>, init: &[f64], active: usize) -> Self {
-        let mut a = vec![[T::ZERO; LANES]; sh.n_coords];
+        let mut a = vec![[T::ZERO; L]; sh.n_coords];
         for l in 0..active {
             for c in 0..sh.n_coords {
                 // Through f32 when the GPU would: the f32 backend starts where the GPU starts.
@@ -209,11 +155,11 @@ impl<T: Real> LaneGroup<T> {
         LaneGroup {
             a,
             active,
-            failed: [false; LANES],
-            min_edge: [T::MAX; LANES],
-            near_collision_steps: [0; LANES],
-            final_step: [0; LANES],
-            hit_step: [[NEVER; LANES]; 8],
+            failed: [false; L],
+            min_edge: [T::MAX; L],
+            near_collision_steps: [0; L],
+            final_step: [0; L],
+            hit_step: [[NEVER; L]; 8],
         }
     }
 
@@ -231,12 +177,12 @@ impl<T: Real> LaneGroup<T> {
     }
 
     #[inline(always)]
-    fn record_hits(&mut self, sh: &LaneShape<T>, phi: &[T; LANES], step: u32) {
+    fn record_hits(&mut self, sh: &LaneShape<T>, phi: &[T; L], step: u32) {
         let failed = self.failed;
         for k in 0..sh.n_eps {
             let e = sh.eps[k];
             // Branch-free selects, so that the lanes stay in one vector.
-            for l in 0..LANES {
+            for l in 0..L {
                 let first = (self.hit_step[k][l] == NEVER) & (phi[l] < e) & !failed[l];
                 self.hit_step[k][l] = if first { step } else { self.hit_step[k][l] };
             }
@@ -245,10 +191,10 @@ impl<T: Real> LaneGroup<T> {
 
     /// Φ per lane (eq. PSIEQ).
     #[inline(always)]
-    pub fn lyapunov_phi(&self, sh: &LaneShape<T>) -> [T; LANES] {
-        let mut phi = [T::ZERO; LANES];
+    pub fn lyapunov_phi(&self, sh: &LaneShape<T>) -> [T; L] {
+        let mut phi = [T::ZERO; L];
         for c in 0..sh.n_coords {
-            for l in 0..LANES {
+            for l in 0..L {
                 let r = self.a[c][l] - sh.target[c];
                 phi[l] = phi[l] + r * r;
             }
@@ -258,17 +204,17 @@ impl<T: Real> LaneGroup<T> {
 
     /// The shortest edge per lane.
     #[inline(always)]
-    fn min_edge_length(&self, sh: &LaneShape<T>) -> [T; LANES] {
-        let mut m = [T::MAX; LANES];
+    fn min_edge_length(&self, sh: &LaneShape<T>) -> [T; L] {
+        let mut m = [T::MAX; L];
         for &(i, j) in &sh.edges {
-            let mut len2 = [T::ZERO; LANES];
+            let mut len2 = [T::ZERO; L];
             for k in 0..sh.dim {
-                for l in 0..LANES {
+                for l in 0..L {
                     let d = self.a[j * sh.dim + k][l] - self.a[i * sh.dim + k][l];
                     len2[l] = len2[l] + d * d;
                 }
             }
-            for l in 0..LANES {
+            for l in 0..L {
                 let len = len2[l].sqrt();
                 if len < m[l] {
                     m[l] = len;
@@ -280,40 +226,32 @@ impl<T: Real> LaneGroup<T> {
 
     /// Eq. (SGS): one Euler–Maruyama step of every lane; returns the shortest edge before it.
     #[inline(always)]
-    fn em_step<const AVX2: bool>(
-        &mut self,
-        sh: &LaneShape<T>,
-        inc: &mut [[T; LANES]],
-        key: [u32; 2],
-        path0: u32,
-        step: u32,
-        sigma_sqrt_dt: T,
-    ) -> [T; LANES] {
+    fn em_step(&mut self, sh: &LaneShape<T>, inc: &mut [[T; L]], key: [u32; 2], path0: u32, step: u32, sigma_sqrt_dt: T) -> [T; L] {
         for v in inc.iter_mut() {
-            *v = [T::ZERO; LANES];
+            *v = [T::ZERO; L];
         }
-        let mut shortest = [T::MAX; LANES];
-        let mut z = [[0f32; LANES]; 4];
+        let mut shortest = [T::MAX; L];
+        let mut z = [[0f32; L]; 4];
         for (e, &(i, j)) in sh.edges.iter().enumerate() {
             if e % 4 == 0 {
                 let pairs = if sh.edges.len() - e > 2 { 2 } else { 1 };
-                z = normal4_lanes::<AVX2>(key, path0, step, (e / 4) as u32, pairs);
+                z = normal4_lanes::<L>(key, path0, step, (e / 4) as u32, pairs);
             }
             let xi = &z[e % 4];
             let te = sh.target_edge[e];
-            let mut d = [[T::ZERO; LANES]; 3];
-            let mut len2 = [T::ZERO; LANES];
-            let mut dot = [T::ZERO; LANES];
+            let mut d = [[T::ZERO; L]; 3];
+            let mut len2 = [T::ZERO; L];
+            let mut dot = [T::ZERO; L];
             for k in 0..sh.dim {
-                for l in 0..LANES {
+                for l in 0..L {
                     let dk = self.a[j * sh.dim + k][l] - self.a[i * sh.dim + k][l];
                     d[k][l] = dk;
                     len2[l] = len2[l] + dk * dk;
                     dot[l] = dot[l] + te[k] * dk;
                 }
             }
-            let mut coef = [T::ZERO; LANES];
-            for l in 0..LANES {
+            let mut coef = [T::ZERO; L];
+            for l in 0..L {
                 let len = len2[l].sqrt();
                 if len < shortest[l] {
                     shortest[l] = len;
@@ -323,7 +261,7 @@ impl<T: Real> LaneGroup<T> {
                 coef[l] = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), sh.dt, T::from_f32(xi[l]));
             }
             for k in 0..sh.dim {
-                for l in 0..LANES {
+                for l in 0..L {
                     let v = coef[l] * d[k][l];
                     inc[i * sh.dim + k][l] = inc[i * sh.dim + k][l] - v;
                     inc[j * sh.dim + k][l] = inc[j * sh.dim + k][l] + v;
@@ -335,19 +273,18 @@ impl<T: Real> LaneGroup<T> {
 }
 
 /// Advances a lane group by `params.step_count` steps from `params.step_begin`, recording
-/// Φ checkpoints into `phi_ck[lane][k]`: the small kernel's main loop. Private: `AVX2`
-/// is `true` only in the instantiation [`advance_group`] reaches after detecting AVX2.
+/// Φ checkpoints into `phi_ck[lane][k]`: the small kernel's main loop.
 #[inline(always)]
-fn em_lanes<T: Real, const AVX2: bool>(
+fn em_lanes<T: Real, const L: usize>(
     sh: &LaneShape<T>,
     params: &EmParams,
     sigma: &dyn Fn(u32) -> T,
-    g: &mut LaneGroup<T>,
+    g: &mut LaneGroup<T, L>,
     phi_ck: &mut [Vec<f32>],
 ) {
     let key = [params.seed_lo, params.seed_hi];
     let path0 = params.path_offset;
-    let mut inc = vec![[T::ZERO; LANES]; sh.n_coords];
+    let mut inc = vec![[T::ZERO; L]; sh.n_coords];
     if params.step_begin == 0 {
         let phi0 = g.lyapunov_phi(sh);
         for l in 0..g.active {
@@ -358,18 +295,18 @@ fn em_lanes<T: Real, const AVX2: bool>(
     let ce = params.checkpoint_every;
     for s in 0..params.step_count {
         let step = params.step_begin + s;
-        let shortest = g.em_step::<AVX2>(sh, &mut inc, key, path0, step, sigma(step));
+        let shortest = g.em_step(sh, &mut inc, key, path0, step, sigma(step));
         // A failed path stays where it failed. Selects rather than branches, so that the
         // lanes stay in one vector.
         let failed = g.failed;
         for (a, inc) in g.a.iter_mut().zip(&inc) {
-            for l in 0..LANES {
+            for l in 0..L {
                 let moved = a[l] + inc[l];
                 a[l] = if failed[l] { a[l] } else { moved };
             }
         }
         let phi = g.lyapunov_phi(sh);
-        for l in 0..LANES {
+        for l in 0..L {
             let live = !g.failed[l];
             g.min_edge[l] = if live & (shortest[l] < g.min_edge[l]) { shortest[l] } else { g.min_edge[l] };
             g.near_collision_steps[l] += (live & (shortest[l] < sh.collision_threshold)) as u32;
@@ -388,7 +325,7 @@ fn em_lanes<T: Real, const AVX2: bool>(
     }
     if params.step_begin + params.step_count == params.total_steps {
         let m = g.min_edge_length(sh);
-        for l in 0..LANES {
+        for l in 0..L {
             if !g.failed[l] && m[l] < g.min_edge[l] {
                 g.min_edge[l] = m[l];
             }
@@ -399,20 +336,21 @@ fn em_lanes<T: Real, const AVX2: bool>(
 /// Instruction sets the lane kernel can run on; every one gives the same bits.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Isa {
-    /// Portable Rust (whatever the compiler vectorizes for the build target).
+    /// Portable Rust (whatever the compiler vectorizes for the build target), 8 lanes.
     Scalar,
-    /// AVX2 (x86-64), the Philox multiplies by `vpmuludq`.
+    /// AVX2 (x86-64), 8 lanes in 256-bit registers.
     Avx2,
+    /// AVX-512 (F, VL, DQ, BW; x86-64), 16 lanes in 512-bit registers.
+    Avx512,
 }
 
 impl Isa {
+    /// Every instruction set, slowest first.
+    pub const ALL: [Isa; 3] = [Isa::Scalar, Isa::Avx2, Isa::Avx512];
+
     /// The best instruction set this CPU offers.
     pub fn detect() -> Isa {
-        if Isa::Avx2.available() {
-            Isa::Avx2
-        } else {
-            Isa::Scalar
-        }
+        Isa::ALL.into_iter().rev().find(|i| i.available()).unwrap_or(Isa::Scalar)
     }
 
     /// True when this CPU can run `self`.
@@ -421,8 +359,15 @@ impl Isa {
             Isa::Scalar => true,
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => is_x86_feature_detected!("avx2"),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => {
+                is_x86_feature_detected!("avx512f")
+                    && is_x86_feature_detected!("avx512vl")
+                    && is_x86_feature_detected!("avx512dq")
+                    && is_x86_feature_detected!("avx512bw")
+            }
             #[cfg(not(target_arch = "x86_64"))]
-            Isa::Avx2 => false,
+            _ => false,
         }
     }
 
@@ -431,6 +376,15 @@ impl Isa {
         match self {
             Isa::Scalar => "scalar",
             Isa::Avx2 => "avx2",
+            Isa::Avx512 => "avx512",
+        }
+    }
+
+    /// Paths per lane group.
+    pub fn lanes(self) -> usize {
+        match self {
+            Isa::Avx512 => LANES_512,
+            _ => LANES,
         }
     }
 }
@@ -439,47 +393,67 @@ impl Isa {
 pub const STEPS_PER_CHUNK: u32 = 2048;
 
 /// Advances a lane group through every step of the run, in chunks of
-/// [`STEPS_PER_CHUNK`], on `isa` where the CPU has it (else the scalar code, same bits);
-/// false when `progress` asked to stop.
-pub fn advance_group<T: Real>(
+/// [`STEPS_PER_CHUNK`], compiled for `isa` where the CPU has it (else the portable code,
+/// same bits); false when `progress` asked to stop.
+pub fn advance_group<T: Real, const L: usize>(
     isa: Isa,
     sh: &LaneShape<T>,
     base: &EmParams,
     sigma: &(dyn Fn(u32) -> T + Sync),
-    g: &mut LaneGroup<T>,
+    g: &mut LaneGroup<T, L>,
     ph: &mut [Vec<f32>],
     path0: u32,
     progress: &Progress<'_>,
 ) -> bool {
     #[cfg(target_arch = "x86_64")]
-    if isa == Isa::Avx2 && is_x86_feature_detected!("avx2") {
-        // SAFETY: AVX2 was detected on this CPU just above.
-        return unsafe { advance_group_avx2(sh, base, sigma, g, ph, path0, progress) };
+    {
+        if isa == Isa::Avx512 && Isa::Avx512.available() {
+            // SAFETY: the AVX-512 features were detected on this CPU just above.
+            return unsafe { advance_group_avx512(sh, base, sigma, g, ph, path0, progress) };
+        }
+        if isa != Isa::Scalar && Isa::Avx2.available() {
+            // SAFETY: AVX2 was detected on this CPU just above.
+            return unsafe { advance_group_avx2(sh, base, sigma, g, ph, path0, progress) };
+        }
     }
     let _ = isa;
-    advance_group_on::<T, false>(sh, base, sigma, g, ph, path0, progress)
+    advance_group_on(sh, base, sigma, g, ph, path0, progress)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn advance_group_avx2<T: Real>(
+fn advance_group_avx2<T: Real, const L: usize>(
     sh: &LaneShape<T>,
     base: &EmParams,
     sigma: &(dyn Fn(u32) -> T + Sync),
-    g: &mut LaneGroup<T>,
+    g: &mut LaneGroup<T, L>,
     ph: &mut [Vec<f32>],
     path0: u32,
     progress: &Progress<'_>,
 ) -> bool {
-    advance_group_on::<T, true>(sh, base, sigma, g, ph, path0, progress)
+    advance_group_on(sh, base, sigma, g, ph, path0, progress)
 }
 
-#[inline(always)]
-fn advance_group_on<T: Real, const AVX2: bool>(
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw")]
+fn advance_group_avx512<T: Real, const L: usize>(
     sh: &LaneShape<T>,
     base: &EmParams,
     sigma: &(dyn Fn(u32) -> T + Sync),
-    g: &mut LaneGroup<T>,
+    g: &mut LaneGroup<T, L>,
+    ph: &mut [Vec<f32>],
+    path0: u32,
+    progress: &Progress<'_>,
+) -> bool {
+    advance_group_on(sh, base, sigma, g, ph, path0, progress)
+}
+
+#[inline(always)]
+fn advance_group_on<T: Real, const L: usize>(
+    sh: &LaneShape<T>,
+    base: &EmParams,
+    sigma: &(dyn Fn(u32) -> T + Sync),
+    g: &mut LaneGroup<T, L>,
     ph: &mut [Vec<f32>],
     path0: u32,
     progress: &Progress<'_>,
@@ -489,7 +463,7 @@ fn advance_group_on<T: Real, const AVX2: bool>(
     while step < total {
         let c = STEPS_PER_CHUNK.min(total - step);
         let params = EmParams { path_offset: path0, step_begin: step, step_count: c, ..*base };
-        em_lanes::<T, AVX2>(sh, &params, sigma, g, ph);
+        em_lanes(sh, &params, sigma, g, ph);
         step += c;
         if !progress(c as u64 * g.active as u64) {
             return false;
@@ -506,53 +480,13 @@ mod tests {
     #[test]
     fn lane_normals_equal_the_scalar_stream() {
         for (seed, path0, step, block) in [(1u64, 0u32, 0u32, 0u32), (2016, 1000, 77, 3), (u64::MAX, u32::MAX - 3, 5, 1)] {
-            let z = normal4_lanes::<false>(rng::seed_key(seed), path0, step, block, 2);
-            #[cfg(target_arch = "x86_64")]
-            if is_x86_feature_detected!("avx2") {
-                assert_eq!(z, normal4_lanes::<true>(rng::seed_key(seed), path0, step, block, 2));
-            }
-            for l in 0..LANES {
+            let z = normal4_lanes::<LANES_512>(rng::seed_key(seed), path0, step, block, 2);
+            for l in 0..LANES_512 {
                 let want = rng::normal4(seed, path0.wrapping_add(l as u32), step, block, rng::STREAM_NOISE);
                 for q in 0..4 {
                     assert_eq!(z[q][l].to_bits(), want[q].to_bits(), "lane {l} normal {q}");
                 }
             }
         }
-    }
-
-    #[test]
-    fn every_instruction_set_gives_the_same_bits() {
-        use crate::scenario::Scenario;
-        let res = Scenario {
-            paths: 11,
-            t_end: 30.0,
-            checkpoints: 6,
-            init: "gaussian:0.5".parse().unwrap(),
-            ..Scenario { dt: 0.05, ..Scenario::default() }
-        }
-        .resolve()
-        .unwrap();
-        let init = crate::kernel::sample_initial_conditions(&res, 0, LANES as u32);
-        let sh = LaneShape::<f32>::new(&res);
-        let base = crate::kernel::base_params(&res);
-        let sigma = |s: u32| sigma_schedule_f32(&base, s);
-        let run = |isa: Isa| {
-            let mut g = LaneGroup::new(&sh, &init, LANES);
-            let mut ph = vec![vec![0f32; res.grid.n_checkpoints()]; LANES];
-            assert!(advance_group(isa, &sh, &base, &sigma, &mut g, &mut ph, 0, &|_| true));
-            (g.a.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>(), ph, (0..LANES).map(|l| g.stats(l)).collect::<Vec<_>>())
-        };
-        let scalar = run(Isa::Scalar);
-        for isa in [Isa::Avx2] {
-            if isa.available() {
-                assert!(run(isa) == scalar, "{} differs from the scalar kernel", isa.name());
-            } else {
-                println!("{} not available on this CPU: not compared", isa.name());
-            }
-        }
-    }
-
-    fn sigma_schedule_f32(p: &EmParams, step: u32) -> f32 {
-        super::super::em_common::sigma_schedule(p, step as f32 * p.dt) * p.sqrt_dt
     }
 }
