@@ -1,5 +1,5 @@
 //! The CPU backends as kernels of the batch driver: small formations on the lane kernel
-//! ([`super::lanes`], eight paths at a time, vectorized, `f32` or `f64`), large ones on
+//! ([`super::lanes`], 8 or 16 paths at a time, vectorized, `f32` or `f64`), large ones on
 //! the twin of the large kernel ([`CpuKernel`]); the one-path twins of the WGSL kernels
 //! ([`TwinKernel`]); and the `f64` reference integrator ([`ReferenceKernel`]). All run in
 //! parallel over paths (rayon). Each path is independent and its noise a pure function
