@@ -296,18 +296,21 @@ mod tests {
     }
 
     /// Every instruction set this CPU has (forced one by one), and the one-path twin,
-    /// give the same bits for every path, whatever the lane count and the batch split.
+    /// give the same bits for every path, whatever the lane count and the batch split —
+    /// on the compiled-in paper graphs and on a graph known only at run time.
     #[test]
     fn every_instruction_set_gives_the_same_bits() {
-        let res = Scenario {
-            paths: 37,
-            t_end: 30.0,
-            checkpoints: 6,
-            init: "gaussian:0.5".parse().unwrap(),
-            ..Scenario { dt: 0.05, ..Scenario::default() }
+        let base =
+            Scenario { paths: 37, t_end: 30.0, checkpoints: 6, init: "gaussian:0.5".parse().unwrap(), dt: 0.05, ..Scenario::default() };
+        let tree =
+            Scenario { graph: "tree".parse().unwrap(), agents: Some(7), dim: Some(3), targets: "random".parse().unwrap(), ..base.clone() };
+        for scenario in [base.clone(), Scenario { graph: "star".parse().unwrap(), ..base }, tree] {
+            check_isas(&scenario.resolve().unwrap());
         }
-        .resolve()
-        .unwrap();
+    }
+
+    fn check_isas(res: &Resolved) {
+        let res = res.clone();
         for precision in [Precision::F32, Precision::F64] {
             let scalar = concat(&batches(&mut CpuKernel { precision, isa: Isa::Scalar }, &res, 37));
             for isa in Isa::ALL {

@@ -102,9 +102,28 @@ pub struct LaneShape<T> {
     eps: Vec<T>,
     dt: T,
     collision_threshold: T,
+    preset: Option<Preset>,
 }
 
 impl<T: Real> LaneShape<T> {
+    /// The compiled-in graph this is, if any (same edges in the same order, in 2-D).
+    fn preset(dim: usize, edges: &[(u32, u32)]) -> Option<Preset> {
+        let same = |p: &[(usize, usize)]| {
+            dim == 2 && edges.len() == p.len() && edges.iter().zip(p).all(|(a, b)| (a.0 as usize, a.1 as usize) == *b)
+        };
+        if same(&PAPER_STAR) {
+            Some(Preset::PaperStar)
+        } else if same(&PAPER_CIRCLE) {
+            Some(Preset::PaperCircle)
+        } else {
+            None
+        }
+    }
+
+    fn dynamic(&self) -> Dynamic<'_> {
+        Dynamic { dim: self.dim, edges: &self.edges }
+    }
+
     /// The constants of a resolved scenario.
     pub fn new(res: &Resolved) -> Self {
         let sys = &res.system;
@@ -119,23 +138,85 @@ impl<T: Real> LaneShape<T> {
             eps: res.record.eps.iter().map(|&e| T::from_f64(e)).collect(),
             dt: T::from_f64(res.grid.dt),
             collision_threshold: T::from_f64(res.record.collision_threshold),
+            preset: Self::preset(dim, sys.graph.edges()),
         }
     }
 }
 
-/// `L` paths' state: coordinates `[coord][lane]` and the per-lane bookkeeping, kept
-/// lane-major so that it vectorizes too; [`LaneGroup::stats`] turns it into the GPU's
-/// per-path statistics.
-pub struct LaneGroup<T, const L: usize> {
-    /// Configuration, `[coord][lane]`.
-    pub a: Vec<[T; L]>,
-    /// Lanes in use (the last group of a batch may be partial).
-    pub active: usize,
+/// Where the kernel reads the graph: sizes and edges known at run time ([`Dynamic`]), or
+/// fixed at compile time for the preset graphs ([`Fixed`]), so that every index is a
+/// constant and the configuration can live in registers. Both run the same code.
+pub trait Topology: Copy {
+    /// Space dimension n.
+    fn dim(&self) -> usize;
+    /// The edges (i, j).
+    fn edges(&self) -> &[(usize, usize)];
+}
+
+/// A graph known at run time.
+#[derive(Clone, Copy, Debug)]
+pub struct Dynamic<'a> {
+    dim: usize,
+    edges: &'a [(usize, usize)],
+}
+
+impl Topology for Dynamic<'_> {
+    #[inline(always)]
+    fn dim(&self) -> usize {
+        self.dim
+    }
+    #[inline(always)]
+    fn edges(&self) -> &[(usize, usize)] {
+        self.edges
+    }
+}
+
+/// A graph fixed at compile time: `DIM`, `NC` = N·n (the size of the arrays it runs on)
+/// and its `E` edges as constants.
+#[derive(Clone, Copy, Debug)]
+pub struct Fixed<const DIM: usize, const NC: usize, const E: usize>(&'static [(usize, usize); E]);
+
+impl<const DIM: usize, const NC: usize, const E: usize> Topology for Fixed<DIM, NC, E> {
+    #[inline(always)]
+    fn dim(&self) -> usize {
+        DIM
+    }
+    #[inline(always)]
+    fn edges(&self) -> &[(usize, usize)] {
+        self.0
+    }
+}
+
+/// The paper's star (eq. STAR), five agents in the plane.
+const PAPER_STAR: [(usize, usize); 4] = [(0, 1), (0, 2), (0, 3), (0, 4)];
+/// The paper's circle (eq. CIRC), five agents in the plane.
+const PAPER_CIRCLE: [(usize, usize); 5] = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 4)];
+
+/// The compiled-in graphs the kernel recognizes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Preset {
+    PaperStar,
+    PaperCircle,
+}
+
+/// Per-lane bookkeeping, lane-major so that it vectorizes.
+#[derive(Clone, Debug)]
+struct LaneStats<T, const L: usize> {
     failed: [bool; L],
     min_edge: [T; L],
     near_collision_steps: [u32; L],
     final_step: [u32; L],
     hit_step: [[u32; L]; 8],
+}
+
+/// `L` paths' state: coordinates `[coord][lane]` and the per-lane bookkeeping;
+/// [`LaneGroup::stats`] turns it into the GPU's per-path statistics.
+pub struct LaneGroup<T, const L: usize> {
+    /// Configuration, `[coord][lane]`.
+    pub a: Vec<[T; L]>,
+    /// Lanes in use (the last group of a batch may be partial).
+    pub active: usize,
+    st: LaneStats<T, L>,
 }
 
 impl<T: Real, const L: usize> LaneGroup<T, L> {
@@ -152,30 +233,36 @@ impl<T: Real, const L: usize> LaneGroup<T, L> {
                 };
             }
         }
-        LaneGroup {
-            a,
-            active,
+        let st = LaneStats {
             failed: [false; L],
             min_edge: [T::MAX; L],
             near_collision_steps: [0; L],
             final_step: [0; L],
             hit_step: [[NEVER; L]; 8],
-        }
+        };
+        LaneGroup { a, active, st }
     }
 
     /// Lane `l`'s statistics, as the GPU kernel keeps them.
     pub fn stats(&self, l: usize) -> PathStats {
         let mut st = PathStats::fresh();
-        st.min_edge = self.min_edge[l].to_f64() as f32;
-        st.failed = self.failed[l] as u32;
-        st.near_collision_steps = self.near_collision_steps[l];
-        st.final_step = self.final_step[l];
+        st.min_edge = self.st.min_edge[l].to_f64() as f32;
+        st.failed = self.st.failed[l] as u32;
+        st.near_collision_steps = self.st.near_collision_steps[l];
+        st.final_step = self.st.final_step[l];
         for k in 0..8 {
-            st.hit_step[k] = self.hit_step[k][l];
+            st.hit_step[k] = self.st.hit_step[k][l];
         }
         st
     }
 
+    /// Φ per lane (eq. PSIEQ).
+    pub fn lyapunov_phi(&self, sh: &LaneShape<T>) -> [T; L] {
+        lyapunov_phi(sh, &self.a)
+    }
+}
+
+impl<T: Real, const L: usize> LaneStats<T, L> {
     #[inline(always)]
     fn record_hits(&mut self, sh: &LaneShape<T>, phi: &[T; L], step: u32) {
         let failed = self.failed;
@@ -188,146 +275,163 @@ impl<T: Real, const L: usize> LaneGroup<T, L> {
             }
         }
     }
-
-    /// Φ per lane (eq. PSIEQ).
-    #[inline(always)]
-    pub fn lyapunov_phi(&self, sh: &LaneShape<T>) -> [T; L] {
-        let mut phi = [T::ZERO; L];
-        for c in 0..sh.n_coords {
-            for l in 0..L {
-                let r = self.a[c][l] - sh.target[c];
-                phi[l] = phi[l] + r * r;
-            }
-        }
-        phi
-    }
-
-    /// The shortest edge per lane.
-    #[inline(always)]
-    fn min_edge_length(&self, sh: &LaneShape<T>) -> [T; L] {
-        let mut m = [T::MAX; L];
-        for &(i, j) in &sh.edges {
-            let mut len2 = [T::ZERO; L];
-            for k in 0..sh.dim {
-                for l in 0..L {
-                    let d = self.a[j * sh.dim + k][l] - self.a[i * sh.dim + k][l];
-                    len2[l] = len2[l] + d * d;
-                }
-            }
-            for l in 0..L {
-                let len = len2[l].sqrt();
-                if len < m[l] {
-                    m[l] = len;
-                }
-            }
-        }
-        m
-    }
-
-    /// Eq. (SGS): one Euler–Maruyama step of every lane; returns the shortest edge before it.
-    #[inline(always)]
-    fn em_step(&mut self, sh: &LaneShape<T>, inc: &mut [[T; L]], key: [u32; 2], path0: u32, step: u32, sigma_sqrt_dt: T) -> [T; L] {
-        for v in inc.iter_mut() {
-            *v = [T::ZERO; L];
-        }
-        let mut shortest = [T::MAX; L];
-        let mut z = [[0f32; L]; 4];
-        for (e, &(i, j)) in sh.edges.iter().enumerate() {
-            if e % 4 == 0 {
-                let pairs = if sh.edges.len() - e > 2 { 2 } else { 1 };
-                z = normal4_lanes::<L>(key, path0, step, (e / 4) as u32, pairs);
-            }
-            let xi = &z[e % 4];
-            let te = sh.target_edge[e];
-            let mut d = [[T::ZERO; L]; 3];
-            let mut len2 = [T::ZERO; L];
-            let mut dot = [T::ZERO; L];
-            for k in 0..sh.dim {
-                for l in 0..L {
-                    let dk = self.a[j * sh.dim + k][l] - self.a[i * sh.dim + k][l];
-                    d[k][l] = dk;
-                    len2[l] = len2[l] + dk * dk;
-                    dot[l] = dot[l] + te[k] * dk;
-                }
-            }
-            let mut coef = [T::ZERO; L];
-            for l in 0..L {
-                let len = len2[l].sqrt();
-                if len < shortest[l] {
-                    shortest[l] = len;
-                }
-                // The twin's eq. (DEFIU) and (LAMBDA), lane by lane.
-                let u = control_law_u_of_dot(dot[l], len2[l]);
-                coef[l] = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), sh.dt, T::from_f32(xi[l]));
-            }
-            for k in 0..sh.dim {
-                for l in 0..L {
-                    let v = coef[l] * d[k][l];
-                    inc[i * sh.dim + k][l] = inc[i * sh.dim + k][l] - v;
-                    inc[j * sh.dim + k][l] = inc[j * sh.dim + k][l] + v;
-                }
-            }
-        }
-        shortest
-    }
 }
 
-/// Advances a lane group by `params.step_count` steps from `params.step_begin`, recording
-/// Φ checkpoints into `phi_ck[lane][k]`: the small kernel's main loop.
+/// Φ per lane (eq. PSIEQ).
 #[inline(always)]
-fn em_lanes<T: Real, const L: usize>(
+fn lyapunov_phi<T: Real, const L: usize>(sh: &LaneShape<T>, a: &[[T; L]]) -> [T; L] {
+    let mut phi = [T::ZERO; L];
+    for (c, ac) in a.iter().enumerate() {
+        for l in 0..L {
+            let r = ac[l] - sh.target[c];
+            phi[l] = phi[l] + r * r;
+        }
+    }
+    phi
+}
+
+/// The shortest edge per lane.
+#[inline(always)]
+fn min_edge_length<T: Real, const L: usize, G: Topology>(g: &G, a: &[[T; L]]) -> [T; L] {
+    let dim = g.dim();
+    let mut m = [T::MAX; L];
+    for &(i, j) in g.edges() {
+        let mut len2 = [T::ZERO; L];
+        for k in 0..dim {
+            for l in 0..L {
+                let d = a[j * dim + k][l] - a[i * dim + k][l];
+                len2[l] = len2[l] + d * d;
+            }
+        }
+        for l in 0..L {
+            let len = len2[l].sqrt();
+            if len < m[l] {
+                m[l] = len;
+            }
+        }
+    }
+    m
+}
+
+/// Eq. (SGS): one Euler–Maruyama step of every lane: the increments of `a` into `inc`;
+/// returns the shortest edge before the step.
+#[inline(always)]
+fn em_step<T: Real, const L: usize, G: Topology>(
     sh: &LaneShape<T>,
+    g: &G,
+    a: &[[T; L]],
+    inc: &mut [[T; L]],
+    key: [u32; 2],
+    path0: u32,
+    step: u32,
+    sigma_sqrt_dt: T,
+) -> [T; L] {
+    let dim = g.dim();
+    let edges = g.edges();
+    for v in inc.iter_mut() {
+        *v = [T::ZERO; L];
+    }
+    let mut shortest = [T::MAX; L];
+    let mut z = [[0f32; L]; 4];
+    for (e, &(i, j)) in edges.iter().enumerate() {
+        if e % 4 == 0 {
+            let pairs = if edges.len() - e > 2 { 2 } else { 1 };
+            z = normal4_lanes::<L>(key, path0, step, (e / 4) as u32, pairs);
+        }
+        let xi = &z[e % 4];
+        let te = sh.target_edge[e];
+        let mut d = [[T::ZERO; L]; 3];
+        let mut len2 = [T::ZERO; L];
+        let mut dot = [T::ZERO; L];
+        for k in 0..dim {
+            for l in 0..L {
+                let dk = a[j * dim + k][l] - a[i * dim + k][l];
+                d[k][l] = dk;
+                len2[l] = len2[l] + dk * dk;
+                dot[l] = dot[l] + te[k] * dk;
+            }
+        }
+        let mut coef = [T::ZERO; L];
+        for l in 0..L {
+            let len = len2[l].sqrt();
+            if len < shortest[l] {
+                shortest[l] = len;
+            }
+            // The twin's eq. (DEFIU) and (LAMBDA), lane by lane.
+            let u = control_law_u_of_dot(dot[l], len2[l]);
+            coef[l] = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), sh.dt, T::from_f32(xi[l]));
+        }
+        for k in 0..dim {
+            for l in 0..L {
+                let v = coef[l] * d[k][l];
+                inc[i * dim + k][l] = inc[i * dim + k][l] - v;
+                inc[j * dim + k][l] = inc[j * dim + k][l] + v;
+            }
+        }
+    }
+    shortest
+}
+
+/// Advances lanes `a` by `params.step_count` steps from `params.step_begin`, recording Φ
+/// checkpoints into `phi_ck[lane][k]`: the small kernel's main loop. `inc` is scratch of
+/// `a`'s size.
+#[inline(always)]
+fn em_lanes<T: Real, const L: usize, G: Topology>(
+    sh: &LaneShape<T>,
+    g: &G,
     params: &EmParams,
     sigma: &dyn Fn(u32) -> T,
-    g: &mut LaneGroup<T, L>,
+    a: &mut [[T; L]],
+    inc: &mut [[T; L]],
+    st: &mut LaneStats<T, L>,
+    active: usize,
     phi_ck: &mut [Vec<f32>],
 ) {
     let key = [params.seed_lo, params.seed_hi];
     let path0 = params.path_offset;
-    let mut inc = vec![[T::ZERO; L]; sh.n_coords];
     if params.step_begin == 0 {
-        let phi0 = g.lyapunov_phi(sh);
-        for l in 0..g.active {
+        let phi0 = lyapunov_phi(sh, a);
+        for l in 0..active {
             phi_ck[l][0] = phi0[l].to_f64() as f32;
         }
-        g.record_hits(sh, &phi0, 0);
+        st.record_hits(sh, &phi0, 0);
     }
     let ce = params.checkpoint_every;
     for s in 0..params.step_count {
         let step = params.step_begin + s;
-        let shortest = g.em_step(sh, &mut inc, key, path0, step, sigma(step));
+        let shortest = em_step(sh, g, a, inc, key, path0, step, sigma(step));
         // A failed path stays where it failed. Selects rather than branches, so that the
         // lanes stay in one vector.
-        let failed = g.failed;
-        for (a, inc) in g.a.iter_mut().zip(&inc) {
+        let failed = st.failed;
+        for (a, inc) in a.iter_mut().zip(inc.iter()) {
             for l in 0..L {
                 let moved = a[l] + inc[l];
                 a[l] = if failed[l] { a[l] } else { moved };
             }
         }
-        let phi = g.lyapunov_phi(sh);
+        let phi = lyapunov_phi(sh, a);
         for l in 0..L {
-            let live = !g.failed[l];
-            g.min_edge[l] = if live & (shortest[l] < g.min_edge[l]) { shortest[l] } else { g.min_edge[l] };
-            g.near_collision_steps[l] += (live & (shortest[l] < sh.collision_threshold)) as u32;
-            g.final_step[l] = if live { step + 1 } else { g.final_step[l] };
-            g.failed[l] |= !phi[l].is_finite();
+            let live = !st.failed[l];
+            st.min_edge[l] = if live & (shortest[l] < st.min_edge[l]) { shortest[l] } else { st.min_edge[l] };
+            st.near_collision_steps[l] += (live & (shortest[l] < sh.collision_threshold)) as u32;
+            st.final_step[l] = if live { step + 1 } else { st.final_step[l] };
+            st.failed[l] |= !phi[l].is_finite();
         }
-        g.record_hits(sh, &phi, step + 1);
+        st.record_hits(sh, &phi, step + 1);
         if (step + 1).is_multiple_of(ce) {
             let k = ((step + 1) / ce) as usize;
-            for l in 0..g.active {
-                if !g.failed[l] {
+            for l in 0..active {
+                if !st.failed[l] {
                     phi_ck[l][k] = phi[l].to_f64() as f32;
                 }
             }
         }
     }
     if params.step_begin + params.step_count == params.total_steps {
-        let m = g.min_edge_length(sh);
+        let m = min_edge_length(g, a);
         for l in 0..L {
-            if !g.failed[l] && m[l] < g.min_edge[l] {
-                g.min_edge[l] = m[l];
+            if !st.failed[l] && m[l] < st.min_edge[l] {
+                st.min_edge[l] = m[l];
             }
         }
     }
@@ -458,14 +562,63 @@ fn advance_group_on<T: Real, const L: usize>(
     path0: u32,
     progress: &Progress<'_>,
 ) -> bool {
+    match sh.preset {
+        Some(Preset::PaperStar) => advance_fixed::<T, L, 10, 4>(Fixed::<2, 10, 4>(&PAPER_STAR), sh, base, sigma, g, ph, path0, progress),
+        Some(Preset::PaperCircle) => {
+            advance_fixed::<T, L, 10, 5>(Fixed::<2, 10, 5>(&PAPER_CIRCLE), sh, base, sigma, g, ph, path0, progress)
+        }
+        None => {
+            let mut inc = vec![[T::ZERO; L]; sh.n_coords];
+            let (a, st, active) = (&mut g.a, &mut g.st, g.active);
+            advance_chunks(&sh.dynamic(), sh, base, sigma, a, &mut inc, st, active, ph, path0, progress)
+        }
+    }
+}
+
+/// A compiled-in graph: the configuration and its increments in arrays of constant size
+/// (registers, where they fit), the same kernel code as any other graph.
+#[inline(always)]
+fn advance_fixed<T: Real, const L: usize, const NC: usize, const E: usize>(
+    topo: Fixed<2, NC, E>,
+    sh: &LaneShape<T>,
+    base: &EmParams,
+    sigma: &(dyn Fn(u32) -> T + Sync),
+    g: &mut LaneGroup<T, L>,
+    ph: &mut [Vec<f32>],
+    path0: u32,
+    progress: &Progress<'_>,
+) -> bool {
+    let mut a = [[T::ZERO; L]; NC];
+    a.copy_from_slice(&g.a);
+    let mut inc = [[T::ZERO; L]; NC];
+    let ok = advance_chunks(&topo, sh, base, sigma, &mut a, &mut inc, &mut g.st, g.active, ph, path0, progress);
+    g.a.copy_from_slice(&a);
+    ok
+}
+
+/// Every step of the run in chunks of [`STEPS_PER_CHUNK`], reporting progress after each.
+#[inline(always)]
+fn advance_chunks<T: Real, const L: usize, G: Topology>(
+    topo: &G,
+    sh: &LaneShape<T>,
+    base: &EmParams,
+    sigma: &(dyn Fn(u32) -> T + Sync),
+    a: &mut [[T; L]],
+    inc: &mut [[T; L]],
+    st: &mut LaneStats<T, L>,
+    active: usize,
+    ph: &mut [Vec<f32>],
+    path0: u32,
+    progress: &Progress<'_>,
+) -> bool {
     let total = base.total_steps;
     let mut step = 0;
     while step < total {
         let c = STEPS_PER_CHUNK.min(total - step);
         let params = EmParams { path_offset: path0, step_begin: step, step_count: c, ..*base };
-        em_lanes(sh, &params, sigma, g, ph);
+        em_lanes(sh, topo, &params, sigma, a, inc, st, active, ph);
         step += c;
-        if !progress(c as u64 * g.active as u64) {
+        if !progress(c as u64 * active as u64) {
             return false;
         }
     }
