@@ -19,13 +19,11 @@
 //! than the collision threshold, and distribution otherwise.
 
 use crate::cpu::backend::batch_from_records;
-use crate::cpu::reference::{simulate_sde_path, PathRecord};
+use crate::cpu::reference::{simulate_paths, PathRecord};
 use crate::kernel::{sample_initial_conditions, BatchResult, Progress};
 use crate::runner::accumulate;
 use crate::scenario::Resolved;
 use crate::stats::{ks_two_sample, Accumulator};
-use rayon::prelude::*;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Which check to apply.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
@@ -111,26 +109,7 @@ pub fn reference_records(res: &Resolved, first: u32, count: u32) -> Vec<PathReco
 /// [`reference_records`] reporting path-steps done to `progress`; None when it asked
 /// to stop.
 pub fn reference_records_with(res: &Resolved, first: u32, count: u32, progress: &Progress<'_>) -> Option<Vec<PathRecord>> {
-    let nc = res.system.n_coords();
-    let stopped = AtomicBool::new(false);
-    let records: Vec<Option<PathRecord>> = sample_initial_conditions(res, first, count)
-        .par_chunks(nc)
-        .enumerate()
-        .map(|(k, a0)| {
-            if stopped.load(Ordering::Relaxed) {
-                return None;
-            }
-            let r = simulate_sde_path(&res.system, a0, res.scenario.seed, first + k as u32, &res.grid, &res.record);
-            if !progress(res.grid.steps as u64) {
-                stopped.store(true, Ordering::Relaxed);
-            }
-            Some(r)
-        })
-        .collect();
-    if stopped.into_inner() {
-        return None;
-    }
-    records.into_iter().collect()
+    simulate_paths(res, first, &sample_initial_conditions(res, first, count), progress)
 }
 
 fn rel(a: f64, b: f64) -> f64 {

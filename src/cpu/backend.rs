@@ -10,7 +10,7 @@ use super::em_common::{sigma_schedule, Real};
 use super::em_large::em_large;
 use super::em_small::em_small;
 use super::lanes::{advance_group, Isa, LaneGroup, LaneShape, LANES, LANES_512, STEPS_PER_CHUNK};
-use super::reference::{simulate_sde_path, PathRecord};
+use super::reference::{simulate_paths, PathRecord};
 use crate::error::{Error, Result};
 use crate::kernel::{
     base_params, check_fits_f32, final_phi_of, is_small, BatchResult, EmParams, LargeShape, PathKernel, PathStats, Progress, SmallShape,
@@ -213,26 +213,7 @@ impl PathKernel for ReferenceKernel {
     }
 
     fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
-        let nc = res.system.n_coords();
-        let stopped = AtomicBool::new(false);
-        let records: Vec<Option<PathRecord>> = init
-            .par_chunks(nc)
-            .enumerate()
-            .map(|(k, a0)| {
-                if stopped.load(Ordering::Relaxed) {
-                    return None;
-                }
-                let r = simulate_sde_path(&res.system, a0, res.scenario.seed, offset + k as u32, &res.grid, &res.record);
-                if !progress(res.grid.steps as u64) {
-                    stopped.store(true, Ordering::Relaxed);
-                }
-                Some(r)
-            })
-            .collect();
-        if stopped.into_inner() {
-            return Err(Error::Interrupted);
-        }
-        let records: Vec<PathRecord> = records.into_iter().flatten().collect();
+        let records = simulate_paths(res, offset, init, progress).ok_or(Error::Interrupted)?;
         Ok(batch_from_records(res, offset, &records))
     }
 }

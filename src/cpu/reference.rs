@@ -352,6 +352,32 @@ pub fn integrate_adaptive(sys: &System, a0: &[f64], grid: &TimeGrid, adapt: &Ada
     rec.finish(a.as_slice())
 }
 
+/// Paths `first ..` of a run from their initial conditions `init` (flat, `N·n` each), in
+/// parallel; `progress` gets path-steps done and may return false to stop (then None).
+pub fn simulate_paths(res: &Resolved, first: u32, init: &[f64], progress: &crate::kernel::Progress<'_>) -> Option<Vec<PathRecord>> {
+    use rayon::prelude::*;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let stopped = AtomicBool::new(false);
+    let records: Vec<Option<PathRecord>> = init
+        .par_chunks(res.system.n_coords())
+        .enumerate()
+        .map(|(k, a0)| {
+            if stopped.load(Ordering::Relaxed) {
+                return None;
+            }
+            let r = simulate_sde_path(&res.system, a0, res.scenario.seed, first + k as u32, &res.grid, &res.record);
+            if !progress(res.grid.steps as u64) {
+                stopped.store(true, Ordering::Relaxed);
+            }
+            Some(r)
+        })
+        .collect();
+    if stopped.into_inner() {
+        return None;
+    }
+    records.into_iter().collect()
+}
+
 /// Path `path` of a run traced by the `f64` reference, its state kept at every checkpoint
 /// (for the formation picture).
 pub fn trace_path(res: &Resolved, path: u32) -> PathRecord {
