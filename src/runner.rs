@@ -1,5 +1,5 @@
 //! The ensemble runner: picks an engine, streams its batches into the
-//! [`Accumulator`](crate::stats::Accumulator) (and, when asked, into `paths.csv`), shows
+//! [`Accumulator`] (and, when asked, into `paths.csv`), shows
 //! progress, stops cleanly on request, and reports what it ran.
 
 use crate::cpu::backend::{CpuKernel, Precision, ReferenceKernel};

@@ -84,7 +84,7 @@ pub struct RecordOptions {
     /// At most this many near-collision events are kept per path; the rest are counted
     /// (default: 1000).
     pub max_events: usize,
-    /// Keep the configuration at every checkpoint in [`PathRecord::states`] (default: false).
+    /// Keep the configuration at every checkpoint in [`crate::cpu::reference::PathRecord::states`] (default: false).
     pub record_states: bool,
 }
 

@@ -51,10 +51,16 @@ impl Precision {
 /// otherwise (always `f32`, as the GPU).
 #[derive(Clone, Copy, Debug)]
 pub struct CpuKernel {
-    /// Arithmetic of the lane kernel.
+    /// Arithmetic of the lane kernel (default: f32).
     pub precision: Precision,
     /// Instruction set of the lane kernel (default: the best the CPU has).
     pub isa: Isa,
+}
+
+impl Default for CpuKernel {
+    fn default() -> Self {
+        CpuKernel { precision: Precision::F32, isa: Isa::detect() }
+    }
 }
 
 impl CpuKernel {

@@ -1,6 +1,7 @@
-//! CPU integrators: the `f64` reference ([`reference`]), one path at a time, and the `f32`
+//! The CPU side: the `f64` reference ([`mod@reference`]), one path at a time; the `f32`
 //! twins of the WGSL kernels ([`em_small`], [`em_large`], [`em_common`]) with the same
-//! names and structure as `shaders/*.wgsl`.
+//! names and structure as `shaders/*.wgsl`; the lane kernel ([`lanes`]); and the CPU
+//! backends as kernels of the batch driver ([`backend`]).
 
 pub mod backend;
 pub mod em_common;
