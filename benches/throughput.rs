@@ -52,6 +52,10 @@ fn main() {
             let name = format!("gpu ({})", ctx.describe());
             let engine = Engine::Gpu(Box::new(ctx));
             let _ = rate(&engine, &Scenario { t_end: 0.05, checkpoints: 1, ..scenario.clone() }, 64); // compiles the pipeline
+            if let Engine::Gpu(ctx) = &engine {
+                let m = ctx.philox_mul().map_or("none", |m| m.name());
+                println!("  gpu: Philox multiply {m} (measured among {:?})", ctx.philox_muls());
+            }
             engines.push((name, engine, paths));
         }
         None => println!("  gpu: no adapter"),

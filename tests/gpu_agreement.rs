@@ -220,3 +220,23 @@ fn a_path_that_blows_up_is_counted_as_failed() {
     assert!(acc.converged.iter().all(|&c| c == 0));
     assert_eq!(acc.final_phi.total(), 0, "a failed path's Φ is never averaged");
 }
+
+/// The small kernel with Philox's multiply as one 64-bit product (where the adapter has
+/// SHADER_INT64) is the same computation as with 16-bit halves: identical results.
+#[test]
+fn int64_philox_kernel_equals_the_halves_kernel() {
+    use formation_ensemble::gpu::shaders::PhiloxMul;
+    let Some(ctx) = test_context() else { return };
+    if !ctx.int64 {
+        println!("{}: no SHADER_INT64, nothing to compare", ctx.describe());
+        return;
+    }
+    let res = near_target("circle", 5, None, "paper");
+    let halves = concat(&gpu_batches(&ctx, &res, &GpuRunOptions { philox_mul: Some(PhiloxMul::Halves), ..Default::default() }));
+    let int64 = concat(&gpu_batches(&ctx, &res, &GpuRunOptions { philox_mul: Some(PhiloxMul::Int64), ..Default::default() }));
+    assert!(halves == int64, "the int64 and halves kernels differ");
+    // The choice made by measurement is one of the two, and sticks.
+    let chosen = formation_ensemble::gpu::engine::choose_philox_mul(&ctx, &res).unwrap();
+    println!("{}: measured choice {}", ctx.describe(), chosen.name());
+    assert_eq!(ctx.philox_mul(), Some(chosen));
+}

@@ -6,7 +6,7 @@
 mod common;
 use common::test_context;
 
-use formation_ensemble::gpu::engine::philox_words;
+use formation_ensemble::gpu::engine::{philox_words, philox_words_with};
 use formation_ensemble::kernel::PhiloxQuery;
 use formation_ensemble::rng;
 
@@ -54,4 +54,24 @@ fn gpu_philox_matches_rust_bit_for_bit() {
     // Most are identical; the rest differ in the last bits where the driver fused a
     // multiply-add or rounded sqrt differently (measured on lavapipe: 81% identical).
     assert!(exact * 2 >= total, "only {exact}/{total} normals bit-identical");
+}
+
+/// Both ways of building Philox's multiply (16-bit halves, and one 64-bit product where
+/// the adapter has SHADER_INT64) give the same raw words and the same normals.
+#[test]
+fn both_philox_multiplies_give_the_same_bits() {
+    let Some(ctx) = test_context() else { return };
+    let queries: Vec<PhiloxQuery> = (0..50_000u32)
+        .map(|k| PhiloxQuery { ctr: [k.wrapping_mul(2_654_435_761), k, k ^ 0xdead_beef, k % 4], key: [k, !k], pad: [0; 2] })
+        .collect();
+    let muls = ctx.philox_muls();
+    println!("{}: multiplies {:?}", ctx.describe(), muls);
+    let reference = philox_words_with(&ctx, &queries, muls[0]).unwrap();
+    for (q, w) in queries.iter().zip(&reference.words) {
+        assert_eq!(*w, rng::philox4x32_10(q.ctr, q.key));
+    }
+    for &m in &muls[1..] {
+        let other = philox_words_with(&ctx, &queries, m).unwrap();
+        assert!(other == reference, "{} and {} differ", m.name(), muls[0].name());
+    }
 }

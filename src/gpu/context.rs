@@ -32,6 +32,11 @@ pub struct GpuContext {
     pub info: wgpu::AdapterInfo,
     /// The limits the device was created with (the adapter's own).
     pub limits: wgpu::Limits,
+    /// True when the device was created with `SHADER_INT64` (the adapter offers it).
+    pub int64: bool,
+    /// The Philox multiply chosen for this adapter (by [`GpuContext::set_philox_mul`],
+    /// else measured on first use by the engine).
+    philox_mul: Mutex<Option<crate::gpu::shaders::PhiloxMul>>,
     pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
 }
 
@@ -105,16 +110,17 @@ impl GpuContext {
         };
         let info = adapter.get_info();
         let limits = adapter.limits();
+        let int64 = adapter.features().contains(wgpu::Features::SHADER_INT64);
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("formation-ensemble"),
-            required_features: wgpu::Features::empty(),
+            required_features: if int64 { wgpu::Features::SHADER_INT64 } else { wgpu::Features::empty() },
             required_limits: limits.clone(),
             experimental_features: wgpu::ExperimentalFeatures::disabled(),
             memory_hints: wgpu::MemoryHints::Performance,
             trace: wgpu::Trace::Off,
         }))
         .map_err(|e| Error::Gpu(format!("cannot create a device on {}: {e}", info.name)))?;
-        Ok(GpuContext { adapter, device, queue, info, limits, pipelines: Mutex::new(HashMap::new()) })
+        Ok(GpuContext { adapter, device, queue, info, limits, int64, philox_mul: Mutex::new(None), pipelines: Mutex::new(HashMap::new()) })
     }
 
     /// A one-line description of the adapter in use.
@@ -127,6 +133,35 @@ impl GpuContext {
         is_software(&self.info)
     }
 
+    /// The Philox multiplies this adapter can run.
+    pub fn philox_muls(&self) -> Vec<crate::gpu::shaders::PhiloxMul> {
+        use crate::gpu::shaders::PhiloxMul;
+        if self.int64 {
+            vec![PhiloxMul::Halves, PhiloxMul::Int64]
+        } else {
+            vec![PhiloxMul::Halves]
+        }
+    }
+
+    /// The Philox multiply chosen for this adapter, if one was.
+    pub fn philox_mul(&self) -> Option<crate::gpu::shaders::PhiloxMul> {
+        *self.philox_mul.lock().expect("philox choice")
+    }
+
+    /// Fixes the Philox multiply for every later kernel of this context; refuses one the
+    /// adapter cannot run.
+    pub fn set_philox_mul(&self, mul: crate::gpu::shaders::PhiloxMul) -> Result<()> {
+        if !self.philox_muls().contains(&mul) {
+            return Err(Error::invalid(
+                "philox multiply",
+                format!("{} on {}", mul.name(), self.info.name),
+                "an adapter with SHADER_INT64 for int64",
+            ));
+        }
+        *self.philox_mul.lock().expect("philox choice") = Some(mul);
+        Ok(())
+    }
+
     /// The compute pipeline of a composed WGSL source, compiled once and cached.
     pub fn pipeline(&self, label: &str, source: &str, entry: &str) -> Result<Arc<wgpu::ComputePipeline>> {
         let key = format!("{entry}\n{source}");
@@ -134,7 +169,8 @@ impl GpuContext {
             return Ok(p.clone());
         }
         // Validate with naga first: its messages are clearer than a device error.
-        crate::gpu::shaders::validate(source)?;
+        let caps = if self.int64 { crate::gpu::shaders::PhiloxMul::Int64.capabilities() } else { naga::valid::Capabilities::default() };
+        crate::gpu::shaders::validate_with(source, caps)?;
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let module = self
             .device

@@ -7,7 +7,7 @@
 //! edge) and the state is carried exactly in `f32` from one dispatch to the next.
 
 use super::context::GpuContext;
-use super::shaders;
+use super::shaders::{self, PhiloxMul};
 use crate::error::{Error, Result};
 use crate::kernel::{
     base_params, check_fits_f32, drive, final_phi_of, BatchResult, EmParams, KernelKind, LargeShape, PathKernel, PathStats, PhiloxQuery,
@@ -28,11 +28,13 @@ pub struct GpuRunOptions {
     pub target_dispatch_ms: f64,
     /// Force the kernel (default: small when the formation fits, else large).
     pub kernel: Option<KernelKind>,
+    /// Force Philox's multiply (default: the context's choice, see [`choose_philox_mul`]).
+    pub philox_mul: Option<PhiloxMul>,
 }
 
 impl Default for GpuRunOptions {
     fn default() -> Self {
-        GpuRunOptions { max_batch_paths: None, memory_budget: 512 << 20, target_dispatch_ms: 40.0, kernel: None }
+        GpuRunOptions { max_batch_paths: None, memory_budget: 512 << 20, target_dispatch_ms: 40.0, kernel: None, philox_mul: None }
     }
 }
 
@@ -49,19 +51,28 @@ pub struct EmKernel {
 }
 
 impl EmKernel {
-    /// Compiles (or fetches from the cache) the kernel for `res`'s system.
+    /// Compiles (or fetches from the cache) the kernel for `res`'s system with the
+    /// context's Philox multiply (measured on first use: [`choose_philox_mul`]).
     pub fn new(ctx: &GpuContext, res: &Resolved, kind: Option<KernelKind>) -> Result<Self> {
+        let mul = choose_philox_mul(ctx, res)?;
+        Self::with_mul(ctx, res, kind, mul)
+    }
+
+    /// [`EmKernel::new`] with a given Philox multiply.
+    pub fn with_mul(ctx: &GpuContext, res: &Resolved, kind: Option<KernelKind>, mul: PhiloxMul) -> Result<Self> {
         check_fits_f32(res)?;
         let sys = &res.system;
         let n_eps = res.record.eps.len();
         let kind = KernelKind::check(kind.unwrap_or(KernelKind::for_system(sys)), sys)?;
         let (pipeline, large_inputs) = match kind {
-            KernelKind::Small => (ctx.pipeline("em_small", &shaders::em_small_source(&SmallShape::new(sys, n_eps)), "em_small")?, None),
+            KernelKind::Small => {
+                (ctx.pipeline("em_small", &shaders::em_small_source(&SmallShape::new(sys, n_eps), mul), "em_small")?, None)
+            }
             KernelKind::Large => {
                 let sh = LargeShape::new(sys, n_eps);
                 let g = ctx.storage_buffer("graph", &sh.graph, false);
                 let t = ctx.storage_buffer("targets", &sh.targets, false);
-                (ctx.pipeline("em_large", &shaders::em_large_source(&sh), "em_large")?, Some((g, t)))
+                (ctx.pipeline("em_large", &shaders::em_large_source(&sh, mul), "em_large")?, Some((g, t)))
             }
         };
         Ok(EmKernel { kind, pipeline, large_inputs, n_coords: sys.n_coords(), n_edges: sys.graph.n_edges(), dim: sys.dim() })
@@ -156,6 +167,43 @@ pub struct GpuRunInfo {
     pub kernel: KernelKind,
 }
 
+/// The Philox multiply of this context: the one set, else — where the adapter offers
+/// `SHADER_INT64` — the faster of the two on a short dispatch of `res`'s small kernel
+/// (both give the same bits; on lavapipe the 64-bit product was slower), remembered for
+/// later kernels. Never assumed from the adapter's name or type.
+pub fn choose_philox_mul(ctx: &GpuContext, res: &Resolved) -> Result<PhiloxMul> {
+    if let Some(m) = ctx.philox_mul() {
+        return Ok(m);
+    }
+    let muls = ctx.philox_muls();
+    let chosen = if muls.len() == 1 || !crate::kernel::is_small(&res.system) {
+        PhiloxMul::Halves
+    } else {
+        let probe =
+            crate::scenario::Scenario { paths: 4096, t_end: res.grid.dt * 256.0, checkpoints: 1, ..res.scenario.clone() }.resolve()?;
+        let mut best = (f64::INFINITY, PhiloxMul::Halves);
+        for &m in &muls {
+            let mut k = GpuKernel::with_kernel(
+                ctx,
+                EmKernel::with_mul(ctx, &probe, Some(KernelKind::Small), m)?,
+                &probe,
+                &GpuRunOptions::default(),
+            );
+            let init = crate::kernel::sample_initial_conditions(&probe, 0, 4096);
+            k.run_batch(&probe, 0, &init, &|_| true)?; // warm-up: pipeline creation, first dispatch
+            let t0 = Instant::now();
+            k.run_batch(&probe, 0, &init, &|_| true)?;
+            let secs = t0.elapsed().as_secs_f64();
+            if secs < best.0 {
+                best = (secs, m);
+            }
+        }
+        best.1
+    };
+    ctx.set_philox_mul(chosen)?;
+    Ok(chosen)
+}
+
 /// The GPU backend for one run: the compiled kernel and the dispatch length it has
 /// adapted to, kept across batches.
 pub struct GpuKernel<'a> {
@@ -170,10 +218,18 @@ pub struct GpuKernel<'a> {
 impl<'a> GpuKernel<'a> {
     /// Compiles the kernel for `res` (cached pipelines make this cheap after the first).
     pub fn new(ctx: &'a GpuContext, res: &Resolved, opts: &GpuRunOptions) -> Result<Self> {
-        let kernel = EmKernel::new(ctx, res, opts.kernel)?;
+        let kernel = match opts.philox_mul {
+            Some(m) => EmKernel::with_mul(ctx, res, opts.kernel, m)?,
+            None => EmKernel::new(ctx, res, opts.kernel)?,
+        };
+        Ok(Self::with_kernel(ctx, kernel, res, opts))
+    }
+
+    /// The backend around a compiled kernel.
+    pub fn with_kernel(ctx: &'a GpuContext, kernel: EmKernel, res: &Resolved, opts: &GpuRunOptions) -> Self {
         let batch = batch_paths(ctx, &kernel, res, opts);
         let info = GpuRunInfo { batches: 0, dispatches: 0, batch_paths: batch, longest_dispatch_s: 0.0, kernel: kernel.kind };
-        Ok(GpuKernel { ctx, kernel, opts: opts.clone(), steps_per_dispatch: None, info })
+        GpuKernel { ctx, kernel, opts: opts.clone(), steps_per_dispatch: None, info }
     }
 }
 
@@ -277,7 +333,12 @@ pub struct PhiloxOutputs {
 /// Evaluates Philox4x32-10 and the normals of each query on the GPU
 /// (`shaders/philox_words.wgsl`).
 pub fn philox_words(ctx: &GpuContext, queries: &[PhiloxQuery]) -> Result<PhiloxOutputs> {
-    let pipeline = ctx.pipeline("philox_words", &shaders::philox_words_source(), "philox_words")?;
+    philox_words_with(ctx, queries, ctx.philox_mul().unwrap_or(PhiloxMul::Halves))
+}
+
+/// [`philox_words`] with a given Philox multiply.
+pub fn philox_words_with(ctx: &GpuContext, queries: &[PhiloxQuery], mul: PhiloxMul) -> Result<PhiloxOutputs> {
+    let pipeline = ctx.pipeline("philox_words", &shaders::philox_words_source(mul), "philox_words")?;
     let n = queries.len();
     let q = ctx.storage_buffer("queries", queries, false);
     let w = ctx.storage_buffer("words", &vec![[0u32; 4]; n], true);

@@ -9,6 +9,45 @@ use std::fmt::Write;
 
 /// `shaders/philox.wgsl`: the noise stream (mirrors `src/rng.rs`).
 pub const PHILOX_WGSL: &str = include_str!("../../shaders/philox.wgsl");
+/// `shaders/philox_mul_halves.wgsl`: Philox's multiply from 16-bit halves (any adapter).
+pub const PHILOX_MUL_HALVES_WGSL: &str = include_str!("../../shaders/philox_mul_halves.wgsl");
+/// `shaders/philox_mul_int64.wgsl`: Philox's multiply as a 64-bit product (`SHADER_INT64`).
+pub const PHILOX_MUL_INT64_WGSL: &str = include_str!("../../shaders/philox_mul_int64.wgsl");
+
+/// How the shaders build Philox's 32×32→64 multiply; both give the same bits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum PhiloxMul {
+    /// From 16-bit halves: plain WGSL, every adapter.
+    Halves,
+    /// One `u64` product: adapters with `SHADER_INT64` (about five times fewer
+    /// instructions per Philox call; not always faster, so chosen by measurement).
+    Int64,
+}
+
+impl PhiloxMul {
+    fn source(self) -> &'static str {
+        match self {
+            PhiloxMul::Halves => PHILOX_MUL_HALVES_WGSL,
+            PhiloxMul::Int64 => PHILOX_MUL_INT64_WGSL,
+        }
+    }
+
+    /// The naga capabilities a module with this multiply needs.
+    pub fn capabilities(self) -> naga::valid::Capabilities {
+        match self {
+            PhiloxMul::Halves => naga::valid::Capabilities::default(),
+            PhiloxMul::Int64 => naga::valid::Capabilities::default() | naga::valid::Capabilities::SHADER_INT64,
+        }
+    }
+
+    /// Its name, for reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            PhiloxMul::Halves => "16-bit halves",
+            PhiloxMul::Int64 => "int64",
+        }
+    }
+}
 /// `shaders/em_common.wgsl`: parameters, per-path statistics, scalar equations.
 pub const EM_COMMON_WGSL: &str = include_str!("../../shaders/em_common.wgsl");
 /// `shaders/em_small.wgsl`: one invocation per path.
@@ -61,14 +100,14 @@ fn size_header(n_agents: usize, dim: usize, n_edges: usize, n_eps: usize, workgr
 }
 
 /// The composed small kernel for a formation: sizes, edges and targets baked in.
-pub fn em_small_source(sh: &SmallShape) -> String {
+pub fn em_small_source(sh: &SmallShape, mul: PhiloxMul) -> String {
     let e = sh.edges.len();
     let mut h = size_header(sh.n_coords / sh.dim, sh.dim, e, sh.n_eps, SMALL_WORKGROUP);
     h += &array_u32("EDGE_I", sh.edges.iter().map(|p| p.0), e);
     h += &array_u32("EDGE_J", sh.edges.iter().map(|p| p.1), e);
     h += &array_f32("TARGET", sh.target.iter().copied(), sh.n_coords);
     h += &em_edges_source(sh);
-    [h.as_str(), PHILOX_WGSL, EM_COMMON_WGSL, EM_SMALL_WGSL].join("\n")
+    [h.as_str(), mul.source(), PHILOX_WGSL, EM_COMMON_WGSL, EM_SMALL_WGSL].join("\n")
 }
 
 /// The small kernel's `em_edges()`: the loop over edges of `src/cpu/em_small.rs`,
@@ -99,7 +138,7 @@ fn em_edges_source(sh: &SmallShape) -> String {
 
 /// The composed large kernel for a formation's sizes (the graph and targets live in
 /// buffers laid out as [`LargeShape`] says).
-pub fn em_large_source(sh: &LargeShape) -> String {
+pub fn em_large_source(sh: &LargeShape, mul: PhiloxMul) -> String {
     let mut h = size_header(sh.n_agents, sh.dim, sh.n_edges, sh.n_eps, LARGE_WORKGROUP);
     let [ei, ej, co, ce] = sh.offsets();
     writeln!(h, "const EDGE_I_OFFSET: u32 = {ei}u;").unwrap();
@@ -108,19 +147,24 @@ pub fn em_large_source(sh: &LargeShape) -> String {
     writeln!(h, "const CSR_EDGES_OFFSET: u32 = {ce}u;").unwrap();
     writeln!(h, "const TARGET_OFFSET: u32 = 0u;").unwrap();
     writeln!(h, "const TARGET_EDGE_OFFSET: u32 = {}u;", sh.n_coords()).unwrap();
-    [h.as_str(), PHILOX_WGSL, EM_COMMON_WGSL, EM_LARGE_WGSL].join("\n")
+    [h.as_str(), mul.source(), PHILOX_WGSL, EM_COMMON_WGSL, EM_LARGE_WGSL].join("\n")
 }
 
 /// The composed Philox test kernel.
-pub fn philox_words_source() -> String {
-    [PHILOX_WGSL, PHILOX_WORDS_WGSL].join("\n")
+pub fn philox_words_source(mul: PhiloxMul) -> String {
+    [mul.source(), PHILOX_WGSL, PHILOX_WORDS_WGSL].join("\n")
 }
 
 /// Parses and validates a WGSL module with naga, as wgpu would, and returns it with its
 /// validation info.
 pub fn validate(source: &str) -> Result<(naga::Module, naga::valid::ModuleInfo)> {
+    validate_with(source, naga::valid::Capabilities::default())
+}
+
+/// [`validate`] with extra capabilities (e.g. `SHADER_INT64` for [`PhiloxMul::Int64`]).
+pub fn validate_with(source: &str, capabilities: naga::valid::Capabilities) -> Result<(naga::Module, naga::valid::ModuleInfo)> {
     let module = naga::front::wgsl::parse_str(source).map_err(|e| Error::Gpu(format!("WGSL parse error: {}", e.emit_to_string(source))))?;
-    let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::default())
+    let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), capabilities)
         .validate(&module)
         .map_err(|e| Error::Gpu(format!("WGSL validation error: {}", e.emit_to_string(source))))?;
     Ok((module, info))
@@ -164,24 +208,29 @@ mod tests {
 
     #[test]
     fn every_shader_parses_and_validates() {
-        validate(&philox_words_source()).unwrap();
-        for sys in systems() {
-            if is_small(&sys) {
-                validate(&em_small_source(&SmallShape::new(&sys, 3))).unwrap();
+        for mul in [PhiloxMul::Halves, PhiloxMul::Int64] {
+            let caps = mul.capabilities();
+            validate_with(&philox_words_source(mul), caps).unwrap();
+            for sys in systems() {
+                if is_small(&sys) {
+                    validate_with(&em_small_source(&SmallShape::new(&sys, 3), mul), caps).unwrap();
+                }
+                validate_with(&em_large_source(&LargeShape::new(&sys, 3), mul), caps).unwrap();
             }
-            validate(&em_large_source(&LargeShape::new(&sys, 3))).unwrap();
         }
+        // The 64-bit product needs the capability: without it naga refuses the module.
+        assert!(validate(&philox_words_source(PhiloxMul::Int64)).is_err());
     }
 
     #[test]
     fn pod_structs_match_their_wgsl_twins() {
         let sys = &systems()[0];
-        let (m, _) = validate(&em_small_source(&SmallShape::new(sys, 3))).unwrap();
+        let (m, _) = validate(&em_small_source(&SmallShape::new(sys, 3), PhiloxMul::Halves)).unwrap();
         assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
         assert_eq!(struct_size(&m, "PathStats"), Some(std::mem::size_of::<PathStats>() as u32));
-        let (m, _) = validate(&em_large_source(&LargeShape::new(sys, 3))).unwrap();
+        let (m, _) = validate(&em_large_source(&LargeShape::new(sys, 3), PhiloxMul::Halves)).unwrap();
         assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
-        let (m, _) = validate(&philox_words_source()).unwrap();
+        let (m, _) = validate(&philox_words_source(PhiloxMul::Halves)).unwrap();
         assert_eq!(struct_size(&m, "PhiloxQuery"), Some(std::mem::size_of::<PhiloxQuery>() as u32));
     }
 
@@ -207,7 +256,7 @@ mod tests {
         // WGSL reads a decimal literal as an abstract float (f64) and then rounds it to
         // f32; Rust rounds straight to f32. Check that no constant lands on a double
         // rounding where the two differ.
-        for src in [PHILOX_WGSL, EM_COMMON_WGSL, EM_SMALL_WGSL, EM_LARGE_WGSL] {
+        for src in [PHILOX_WGSL, PHILOX_MUL_HALVES_WGSL, PHILOX_MUL_INT64_WGSL, EM_COMMON_WGSL, EM_SMALL_WGSL, EM_LARGE_WGSL] {
             for tok in src.split(|c: char| !(c.is_ascii_alphanumeric() || c == '.' || c == '-')) {
                 let t = tok.trim_start_matches('-');
                 if t.contains('.') && t.chars().next().is_some_and(|c| c.is_ascii_digit()) {
