@@ -332,13 +332,24 @@ fn em_step<T: Real, const L: usize, G: Topology>(
         *v = [T::ZERO; L];
     }
     let mut shortest = [T::MAX; L];
+    // Up to eight edges (the compiled-in graphs): every Philox block of the step first,
+    // then the edges, so that the generator's work is one straight run. Larger graphs
+    // draw a block when their edge loop reaches it. Same numbers either way.
+    let early = edges.len() <= 8;
+    let mut zz = [[[0f32; L]; 4]; 2];
+    if early {
+        for (b, zb) in zz.iter_mut().enumerate().take(edges.len().div_ceil(4)) {
+            let pairs = if edges.len() - 4 * b > 2 { 2 } else { 1 };
+            *zb = normal4_lanes::<L>(key, path0, step, b as u32, pairs);
+        }
+    }
     let mut z = [[0f32; L]; 4];
     for (e, &(i, j)) in edges.iter().enumerate() {
-        if e % 4 == 0 {
+        if !early && e % 4 == 0 {
             let pairs = if edges.len() - e > 2 { 2 } else { 1 };
             z = normal4_lanes::<L>(key, path0, step, (e / 4) as u32, pairs);
         }
-        let xi = &z[e % 4];
+        let xi = if early { &zz[e / 4][e % 4] } else { &z[e % 4] };
         let te = sh.target_edge[e];
         let mut d = [[T::ZERO; L]; 3];
         let mut len2 = [T::ZERO; L];
