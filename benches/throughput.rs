@@ -55,6 +55,11 @@ fn main() {
             if let Engine::Gpu(ctx) = &engine {
                 let m = ctx.philox_mul().map_or("none", |m| m.name());
                 println!("  gpu: Philox multiply {m} (measured among {:?})", ctx.philox_muls());
+                // What a batch copies back to the host, per path.
+                let res = Scenario { paths: 256, ..scenario.clone() }.resolve().expect("scenario");
+                let info = formation_ensemble::gpu::engine::run_paths(ctx, &res, 0, 256, &Default::default(), &|_| true, &mut |_| Ok(()))
+                    .expect("gpu run");
+                println!("  gpu: {:.0} bytes read back per path ({} checkpoints)", info.bytes_read_per_path(), res.grid.n_checkpoints());
             }
             engines.push((name, engine, paths));
         }

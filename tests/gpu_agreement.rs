@@ -187,6 +187,10 @@ fn batch_split_and_dispatch_length_change_nothing() {
     let split =
         concat(&gpu_batches(&ctx, &res, &GpuRunOptions { max_batch_paths: Some(37), target_dispatch_ms: 0.5, ..Default::default() }));
     assert!(whole == split, "a different batch split changed the results");
+    // What came back to the host: state, statistics and Φ checkpoints of every path.
+    let info = run_paths(&ctx, &res, 0, 300, &GpuRunOptions::default(), &|_| true, &mut |_| Ok(())).unwrap();
+    let per_path = res.system.n_coords() * 4 + std::mem::size_of::<formation_ensemble::kernel::PathStats>() + res.grid.n_checkpoints() * 4;
+    assert_eq!((info.paths, info.bytes_read), (300, 300 * per_path as u64));
     // Paths 100..200 run alone are the same paths.
     let mut part = Vec::new();
     run_paths(&ctx, &res, 100, 100, &GpuRunOptions::default(), &|_| true, &mut |b| {

@@ -165,6 +165,17 @@ pub struct GpuRunInfo {
     pub longest_dispatch_s: f64,
     /// The kernel used.
     pub kernel: KernelKind,
+    /// Bytes copied from the device to the host (final states, statistics, Φ checkpoints).
+    pub bytes_read: u64,
+    /// Paths run.
+    pub paths: u64,
+}
+
+impl GpuRunInfo {
+    /// Bytes read back per path.
+    pub fn bytes_read_per_path(&self) -> f64 {
+        self.bytes_read as f64 / self.paths.max(1) as f64
+    }
 }
 
 /// The Philox multiply of this context: the one set, else — where the adapter offers
@@ -228,7 +239,15 @@ impl<'a> GpuKernel<'a> {
     /// The backend around a compiled kernel.
     pub fn with_kernel(ctx: &'a GpuContext, kernel: EmKernel, res: &Resolved, opts: &GpuRunOptions) -> Self {
         let batch = batch_paths(ctx, &kernel, res, opts);
-        let info = GpuRunInfo { batches: 0, dispatches: 0, batch_paths: batch, longest_dispatch_s: 0.0, kernel: kernel.kind };
+        let info = GpuRunInfo {
+            batches: 0,
+            dispatches: 0,
+            batch_paths: batch,
+            longest_dispatch_s: 0.0,
+            kernel: kernel.kind,
+            bytes_read: 0,
+            paths: 0,
+        };
         GpuKernel { ctx, kernel, opts: opts.clone(), steps_per_dispatch: None, info }
     }
 }
@@ -292,15 +311,13 @@ impl PathKernel for GpuKernel<'_> {
         self.steps_per_dispatch = Some(steps_per_dispatch);
         let final_state: Vec<f32> = ctx.read_buffer(&bufs.state, n as usize * kernel.n_coords)?;
         let final_phi = final_phi_of(res, &final_state);
+        let stats: Vec<PathStats> = ctx.read_buffer(&bufs.stats, n as usize)?;
+        let phi: Vec<f32> = ctx.read_buffer(&bufs.phi, n as usize * n_ck)?;
         self.info.batches += 1;
-        Ok(BatchResult {
-            path_offset: offset,
-            n_paths: n,
-            final_state,
-            stats: ctx.read_buffer(&bufs.stats, n as usize)?,
-            phi: ctx.read_buffer(&bufs.phi, n as usize * n_ck)?,
-            final_phi,
-        })
+        self.info.paths += n as u64;
+        self.info.bytes_read +=
+            (std::mem::size_of_val(&final_state[..]) + std::mem::size_of_val(&stats[..]) + std::mem::size_of_val(&phi[..])) as u64;
+        Ok(BatchResult { path_offset: offset, n_paths: n, final_state, stats, phi, final_phi })
     }
 }
 
