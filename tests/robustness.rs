@@ -293,3 +293,18 @@ fn every_subcommand_that_computes_takes_the_same_flags() {
         }
     }
 }
+
+#[test]
+#[cfg(not(feature = "gpu"))]
+fn a_cpu_only_build_refuses_the_gpu_clearly() {
+    for args in [["--backend", "gpu", "--paths", "5"], ["--adapter", "any", "--paths", "5"]] {
+        bad_input(&args, "without the `gpu` feature");
+    }
+    let (out, _) = ok(&["adapters"]);
+    assert!(out.contains("without the `gpu` feature"), "{out}");
+    // auto falls back to the CPU with its notice.
+    let mut a = QUICK.to_vec();
+    a.retain(|x| *x != "--backend" && *x != "cpu");
+    let (out, err) = ok(&a);
+    assert!(out.contains("backend: cpu") && err.contains("running on the CPU"), "{out}{err}");
+}
