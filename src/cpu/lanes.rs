@@ -535,33 +535,27 @@ pub fn advance_group<T: Real, const L: usize>(
     advance_group_on(sh, base, sigma, g, ph, path0, progress)
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn advance_group_avx2<T: Real, const L: usize>(
-    sh: &LaneShape<T>,
-    base: &EmParams,
-    sigma: &(dyn Fn(u32) -> T + Sync),
-    g: &mut LaneGroup<T, L>,
-    ph: &mut [Vec<f32>],
-    path0: u32,
-    progress: &Progress<'_>,
-) -> bool {
-    advance_group_on(sh, base, sigma, g, ph, path0, progress)
+/// [`advance_group_on`] compiled with the target features `$features` (the caller
+/// checks them at run time).
+macro_rules! advance_group_with {
+    ($name:ident, $features:literal) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        fn $name<T: Real, const L: usize>(
+            sh: &LaneShape<T>,
+            base: &EmParams,
+            sigma: &(dyn Fn(u32) -> T + Sync),
+            g: &mut LaneGroup<T, L>,
+            ph: &mut [Vec<f32>],
+            path0: u32,
+            progress: &Progress<'_>,
+        ) -> bool {
+            advance_group_on(sh, base, sigma, g, ph, path0, progress)
+        }
+    };
 }
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw")]
-fn advance_group_avx512<T: Real, const L: usize>(
-    sh: &LaneShape<T>,
-    base: &EmParams,
-    sigma: &(dyn Fn(u32) -> T + Sync),
-    g: &mut LaneGroup<T, L>,
-    ph: &mut [Vec<f32>],
-    path0: u32,
-    progress: &Progress<'_>,
-) -> bool {
-    advance_group_on(sh, base, sigma, g, ph, path0, progress)
-}
+advance_group_with!(advance_group_avx2, "avx2");
+advance_group_with!(advance_group_avx512, "avx512f,avx512vl,avx512dq,avx512bw");
 
 #[inline(always)]
 fn advance_group_on<T: Real, const L: usize>(
