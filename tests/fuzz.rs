@@ -71,11 +71,6 @@ fn fuzz(name: &str, seed_text: &[u8], seed: u64, mut f: impl FnMut(&[u8])) {
     }
 }
 
-fn run(args: &[&str]) {
-    let o = ensemble(args);
-    assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
-}
-
 const SMALL: [&str; 14] = [
     "--paths",
     "30",
@@ -101,7 +96,7 @@ fn shard_files_never_panic_the_merge() {
         let mut args = SMALL.to_vec();
         let (spec, out) = (format!("{k}/3"), d.display().to_string());
         args.extend(["--quiet", "--shard", &spec, "--out", &out]);
-        run(&args);
+        ensemble_ok(&args);
     }
     let good: Vec<_> = dirs.iter().map(|d| (d.clone(), read_shard(d).unwrap())).collect();
     assert!(merge(&good).is_ok());
@@ -127,7 +122,7 @@ fn run_directory_files_never_panic_the_readers() {
     let d = dir.display().to_string();
     let mut args = SMALL.to_vec();
     args.extend(["--quiet", "--out", &d]);
-    run(&args);
+    ensemble_ok(&args);
     let rd = RunDir::open(&dir, "plot DIR").unwrap();
     for (file, seed) in [("stats.json", 2u64), ("summary.json", 3), ("timeseries.csv", 4)] {
         let original = std::fs::read(dir.join(file)).unwrap();
@@ -157,7 +152,7 @@ fn sweep_csv_never_panics_resume_or_merge() {
     let d = dir.display().to_string();
     let mut args = vec!["sweep", "--paths", "16", "--graph", "star,circle", "--init", "gaussian:0.5", "--dt", "0.05", "--t-end", "5"];
     args.extend(["--checkpoints", "2", "--backend", "cpu", "--quiet", "--out", &d]);
-    run(&args);
+    ensemble_ok(&args);
     let original = std::fs::read(dir.join("sweep.csv")).unwrap();
     let copy = dir.join("copy.csv");
     fuzz("sweep.csv", &original, 5, |input| {

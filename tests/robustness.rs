@@ -10,13 +10,6 @@ use std::path::Path;
 const QUICK: [&str; 12] =
     ["--paths", "40", "--init", "gaussian:0.5", "--dt", "0.05", "--t-end", "5", "--checkpoints", "5", "--backend", "cpu"];
 
-fn ok(args: &[&str]) -> (String, String) {
-    let o = ensemble(args);
-    let (out, err) = text(&o);
-    assert!(o.status.success(), "{args:?}: {err}");
-    (out, err)
-}
-
 fn bad_input(args: &[&str], needle: &str) -> String {
     let o = ensemble(args);
     let (out, err) = text(&o);
@@ -38,18 +31,18 @@ fn a_reused_out_directory_holds_only_the_last_runs_files() {
     // A 2-D run with paths.csv and its figures, then a 3-D run without either.
     let mut first = QUICK.to_vec();
     first.extend(["--quiet", "--save-paths", "--plot", "--out", &d]);
-    ok(&first);
+    ensemble_ok(&first);
     assert!(dir.join("paths.csv").exists() && dir.join("formation.json").exists() && dir.join("phi_band.png").exists());
     std::fs::write(dir.join("notes.txt"), "mine").unwrap();
     let mut second = QUICK.to_vec();
     second.extend(["--targets", "random", "--dim", "3", "--quiet", "--out", &d]);
-    ok(&second);
+    ensemble_ok(&second);
     let have = names(&dir);
     assert_eq!(have, ["manifest.json", "notes.txt", "stats.json", "summary.json", "timeseries.csv"], "{have:?}");
     let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["files"].as_array().unwrap().len(), 3);
     // Plotting it draws no formation (the 3-D run has none) and records its figures.
-    let (out, _) = ok(&["plot", &d, "--quiet"]);
+    let (out, _) = ensemble_ok(&["plot", &d, "--quiet"]);
     assert!(!out.contains("formation") && !dir.join("formation.png").exists(), "{out}");
     let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
     assert!(manifest["files"].as_array().unwrap().iter().any(|f| f == "phi_band.png"));
@@ -63,7 +56,7 @@ fn merge_refuses_counts_that_no_shard_could_hold() {
         let mut args = QUICK.to_vec();
         let spec = format!("{k}/2");
         args.extend(["--quiet", "--shard", &spec, "--out", d]);
-        ok(&args);
+        ensemble_ok(&args);
     }
     let file = Path::new(&dirs[1]).join("shard.json");
     let mut j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
@@ -89,7 +82,7 @@ fn resume_counts_a_cell_done_only_with_all_its_rows_and_refuses_a_torn_file_firs
         let mut a = sweep.to_vec();
         let d = d.display().to_string();
         a.extend(["--quiet", "--out", &d]);
-        ok(&a);
+        ensemble_ok(&a);
     }
     // Cut at a line boundary inside cell 1: its first ε row only.
     let text = std::fs::read_to_string(cut.join("sweep.csv")).unwrap();
@@ -99,7 +92,7 @@ fn resume_counts_a_cell_done_only_with_all_its_rows_and_refuses_a_torn_file_firs
     let mut a = sweep.to_vec();
     let d = cut.display().to_string();
     a.extend(["--quiet", "--resume", "--out", &d]);
-    let (out, _) = ok(&a);
+    let (out, _) = ensemble_ok(&a);
     assert!(out.contains("1 run now, 1 already done"), "{out}");
     let rows = |p: &Path| -> Vec<String> {
         std::fs::read_to_string(p.join("sweep.csv")).unwrap().lines().map(|l| l.rsplit_once(',').unwrap().0.to_string()).collect()
@@ -151,7 +144,6 @@ fn an_unwritable_out_directory_is_refused_before_any_path_runs() {
 #[test]
 #[cfg(unix)]
 fn interrupted_and_killed_runs_leave_no_temporaries_behind() {
-    use std::process::{Command, Stdio};
     let dir = tmpdir("temps");
     // A killed run's temporary (no such process: pid 4194305 exceeds Linux's pid_max)
     // and a live one (this test's own process).
@@ -161,16 +153,10 @@ fn interrupted_and_killed_runs_leave_no_temporaries_behind() {
     std::fs::write(&alive, "x").unwrap();
     // SIGINT before the first batch finishes: nothing written, no temporary left.
     let d = dir.display().to_string();
-    let child = Command::new(env!("CARGO_BIN_EXE_ensemble"))
-        .args(["--paths", "100000", "--batch", "100000", "--backend", "cpu", "--quiet", "--save-paths", "--out", &d])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    std::thread::sleep(std::time::Duration::from_millis(1500));
-    // SAFETY: sending SIGINT to our own child process.
-    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
-    let o = child.wait_with_output().unwrap();
+    let o = ensemble_interrupted_after(
+        &["--paths", "100000", "--batch", "100000", "--backend", "cpu", "--quiet", "--save-paths", "--out", &d],
+        1500,
+    );
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("nothing was written"), "{err}");
     let have = names(&dir);
@@ -214,7 +200,7 @@ fn messages_and_exit_codes() {
     let out = dir.join("empty-shard").display().to_string();
     let mut a = QUICK.to_vec();
     a.extend(["--shard", "0/1000", "--out", &out]);
-    let (_, err) = ok(&a);
+    let (_, err) = ensemble_ok(&a);
     assert!(err.contains("holds no paths"), "{err}");
 }
 
@@ -224,12 +210,12 @@ fn every_subcommand_that_computes_takes_the_same_flags() {
     let run = dir.join("run").display().to_string();
     let mut a = QUICK.to_vec();
     a.extend(["--quiet", "--out", &run]);
-    ok(&a);
+    ensemble_ok(&a);
     // --quiet everywhere; with it nothing but results and errors is printed.
-    let (_, err) = ok(&["plot", &run, "--quiet"]);
+    let (_, err) = ensemble_ok(&["plot", &run, "--quiet"]);
     assert!(err.is_empty(), "{err}");
     let sweep = dir.join("sweep").display().to_string();
-    let (_, err) = ok(&[
+    let (_, err) = ensemble_ok(&[
         "sweep",
         "--paths",
         "8",
@@ -256,9 +242,9 @@ fn every_subcommand_that_computes_takes_the_same_flags() {
     assert_eq!(csv.lines().count(), 1 + 2 * 3);
     let fig = dir.join("fig").display().to_string();
     let (_, err) =
-        ok(&["figure", "paper-star", "--paths", "8", "--dt", "0.5", "--backend", "cpu", "--batch", "4", "--quiet", "--out", &fig]);
+        ensemble_ok(&["figure", "paper-star", "--paths", "8", "--dt", "0.5", "--backend", "cpu", "--batch", "4", "--quiet", "--out", &fig]);
     assert!(err.is_empty(), "{err}");
-    let (out, err) = ok(&[
+    let (out, err) = ensemble_ok(&[
         "verify",
         "--paths",
         "16",
@@ -280,14 +266,14 @@ fn every_subcommand_that_computes_takes_the_same_flags() {
     let s0 = dir.join("s0").display().to_string();
     let mut a = QUICK.to_vec();
     a.extend(["--quiet", "--shard", "0/1", "--out", &s0]);
-    ok(&a);
-    let (out, err) = ok(&["merge", &merged, &s0, "--quiet"]);
+    ensemble_ok(&a);
+    let (out, err) = ensemble_ok(&["merge", &merged, &s0, "--quiet"]);
     assert!(out.contains("convergence") && err.is_empty(), "{out}{err}");
     // The sweep's plot-ε help says what it does.
-    let (out, _) = ok(&["sweep", "--help"]);
+    let (out, _) = ensemble_ok(&["sweep", "--help"]);
     assert!(!out.contains("when swept"), "{out}");
     for sub in ["sweep", "figure", "verify"] {
-        let (out, _) = ok(&[sub, "--help"]);
+        let (out, _) = ensemble_ok(&[sub, "--help"]);
         for flag in ["--backend", "--adapter", "--precision", "--batch", "--quiet"] {
             assert!(out.contains(flag), "{sub} --help lacks {flag}");
         }
@@ -300,11 +286,11 @@ fn a_cpu_only_build_refuses_the_gpu_clearly() {
     for args in [["--backend", "gpu", "--paths", "5"], ["--adapter", "any", "--paths", "5"]] {
         bad_input(&args, "without the `gpu` feature");
     }
-    let (out, _) = ok(&["adapters"]);
+    let (out, _) = ensemble_ok(&["adapters"]);
     assert!(out.contains("without the `gpu` feature"), "{out}");
     // auto falls back to the CPU with its notice.
     let mut a = QUICK.to_vec();
     a.retain(|x| *x != "--backend" && *x != "cpu");
-    let (out, err) = ok(&a);
+    let (out, err) = ensemble_ok(&a);
     assert!(out.contains("backend: cpu") && err.contains("running on the CPU"), "{out}{err}");
 }

@@ -54,29 +54,11 @@ fn backends_agree_within_their_confidence_intervals() {
 #[cfg(unix)]
 fn interrupted_run_keeps_finished_batches_and_marks_them_partial() {
     let dir = tmp_absent("runner-int");
-    let child = Command::new(env!("CARGO_BIN_EXE_ensemble"))
-        .args([
-            "--paths",
-            "2000000",
-            "--batch",
-            "64",
-            "--t-end",
-            "50",
-            "--backend",
-            "cpu",
-            "--quiet",
-            "--save-paths",
-            "--out",
-            &dir.display().to_string(),
-        ])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    std::thread::sleep(std::time::Duration::from_millis(1500));
-    // SAFETY: sending SIGINT to our own child process.
-    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
-    let o = child.wait_with_output().unwrap();
+    let d = dir.display().to_string();
+    let o = ensemble_interrupted_after(
+        &["--paths", "2000000", "--batch", "64", "--t-end", "50", "--backend", "cpu", "--quiet", "--save-paths", "--out", &d],
+        1500,
+    );
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(err.contains("interrupted"), "{err}");

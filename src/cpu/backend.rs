@@ -9,7 +9,7 @@
 use super::em_common::{sigma_schedule, Real};
 use super::em_large::em_large;
 use super::em_small::em_small;
-use super::lanes::{advance_group, Isa, LaneGroup, LaneShape, LANES, LANES_512, STEPS_PER_CHUNK};
+use super::lanes::{advance_group, GroupRun, Isa, LaneGroup, LaneShape, LANES, LANES_512, STEPS_PER_CHUNK};
 use super::reference::{simulate_paths, PathRecord};
 use crate::error::{Error, Result};
 use crate::kernel::{
@@ -111,6 +111,7 @@ fn run_lanes<T: Real, const L: usize>(isa: Isa, res: &Resolved, offset: u32, ini
     let sh = LaneShape::<T>::new(res);
     let base = base_params(res);
     let sigma = sigma_fn::<T>(res);
+    let run = GroupRun { sh: &sh, base: &base, sigma: &sigma, progress };
     let nc = res.system.n_coords();
     let n_ck = res.grid.n_checkpoints();
     let n = (init.len() / nc) as u32;
@@ -123,7 +124,7 @@ fn run_lanes<T: Real, const L: usize>(isa: Isa, res: &Resolved, offset: u32, ini
             let active = (n - g0).min(L as u32) as usize;
             let mut g = LaneGroup::new(&sh, &init[g0 as usize * nc..(g0 as usize + active) * nc], active);
             let mut ph = vec![vec![0f32; n_ck]; L];
-            if !stopped.load(Ordering::Relaxed) && !advance_group(isa, &sh, &base, &sigma, &mut g, &mut ph, offset + g0, progress) {
+            if !stopped.load(Ordering::Relaxed) && !advance_group(isa, &run, &mut g, &mut ph, offset + g0) {
                 stopped.store(true, Ordering::Relaxed);
             }
             (g, ph)

@@ -507,32 +507,42 @@ impl Isa {
 /// Steps per progress report.
 pub const STEPS_PER_CHUNK: u32 = 2048;
 
-/// Advances a lane group through every step of the run, in chunks of
-/// [`STEPS_PER_CHUNK`], compiled for `isa` where the CPU has it (else the portable code,
-/// same bits); false when `progress` asked to stop.
+/// What every lane group of a batch runs with: the constants, the run's parameters, σ√dt
+/// per step, and the progress callback.
+pub struct GroupRun<'a, T> {
+    /// The formation constants.
+    pub sh: &'a LaneShape<T>,
+    /// The run's parameter block (the per-dispatch fields are set per chunk).
+    pub base: &'a EmParams,
+    /// σ(t)·√dt at each step.
+    pub sigma: &'a (dyn Fn(u32) -> T + Sync),
+    /// Gets path-steps done; false stops the run.
+    pub progress: &'a Progress<'a>,
+}
+
+/// Advances a lane group (first path `path0`) through every step of the run, in chunks
+/// of [`STEPS_PER_CHUNK`], compiled for `isa` where the CPU has it (else the portable
+/// code, same bits); false when `progress` asked to stop.
 pub fn advance_group<T: Real, const L: usize>(
     isa: Isa,
-    sh: &LaneShape<T>,
-    base: &EmParams,
-    sigma: &(dyn Fn(u32) -> T + Sync),
+    run: &GroupRun<'_, T>,
     g: &mut LaneGroup<T, L>,
     ph: &mut [Vec<f32>],
     path0: u32,
-    progress: &Progress<'_>,
 ) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         if isa == Isa::Avx512 && Isa::Avx512.available() {
             // SAFETY: the AVX-512 features were detected on this CPU just above.
-            return unsafe { advance_group_avx512(sh, base, sigma, g, ph, path0, progress) };
+            return unsafe { advance_group_avx512(run, g, ph, path0) };
         }
         if isa != Isa::Scalar && Isa::Avx2.available() {
             // SAFETY: AVX2 was detected on this CPU just above.
-            return unsafe { advance_group_avx2(sh, base, sigma, g, ph, path0, progress) };
+            return unsafe { advance_group_avx2(run, g, ph, path0) };
         }
     }
     let _ = isa;
-    advance_group_on(sh, base, sigma, g, ph, path0, progress)
+    advance_group_on(run, g, ph, path0)
 }
 
 /// [`advance_group_on`] compiled with the target features `$features` (the caller
@@ -541,16 +551,8 @@ macro_rules! advance_group_with {
     ($name:ident, $features:literal) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
-        fn $name<T: Real, const L: usize>(
-            sh: &LaneShape<T>,
-            base: &EmParams,
-            sigma: &(dyn Fn(u32) -> T + Sync),
-            g: &mut LaneGroup<T, L>,
-            ph: &mut [Vec<f32>],
-            path0: u32,
-            progress: &Progress<'_>,
-        ) -> bool {
-            advance_group_on(sh, base, sigma, g, ph, path0, progress)
+        fn $name<T: Real, const L: usize>(run: &GroupRun<'_, T>, g: &mut LaneGroup<T, L>, ph: &mut [Vec<f32>], path0: u32) -> bool {
+            advance_group_on(run, g, ph, path0)
         }
     };
 }
@@ -558,24 +560,14 @@ advance_group_with!(advance_group_avx2, "avx2");
 advance_group_with!(advance_group_avx512, "avx512f,avx512vl,avx512dq,avx512bw");
 
 #[inline(always)]
-fn advance_group_on<T: Real, const L: usize>(
-    sh: &LaneShape<T>,
-    base: &EmParams,
-    sigma: &(dyn Fn(u32) -> T + Sync),
-    g: &mut LaneGroup<T, L>,
-    ph: &mut [Vec<f32>],
-    path0: u32,
-    progress: &Progress<'_>,
-) -> bool {
-    match sh.preset {
-        Some(Preset::PaperStar) => advance_fixed::<T, L, 10, 4>(Fixed::<2, 10, 4>(&PAPER_STAR), sh, base, sigma, g, ph, path0, progress),
-        Some(Preset::PaperCircle) => {
-            advance_fixed::<T, L, 10, 5>(Fixed::<2, 10, 5>(&PAPER_CIRCLE), sh, base, sigma, g, ph, path0, progress)
-        }
+fn advance_group_on<T: Real, const L: usize>(run: &GroupRun<'_, T>, g: &mut LaneGroup<T, L>, ph: &mut [Vec<f32>], path0: u32) -> bool {
+    match run.sh.preset {
+        Some(Preset::PaperStar) => advance_fixed(Fixed::<2, 10, 4>(&PAPER_STAR), run, g, ph, path0),
+        Some(Preset::PaperCircle) => advance_fixed(Fixed::<2, 10, 5>(&PAPER_CIRCLE), run, g, ph, path0),
         None => {
-            let mut inc = vec![[T::ZERO; L]; sh.n_coords];
+            let mut inc = vec![[T::ZERO; L]; run.sh.n_coords];
             let (a, st, active) = (&mut g.a, &mut g.st, g.active);
-            advance_chunks(&sh.dynamic(), sh, base, sigma, a, &mut inc, st, active, ph, path0, progress)
+            advance_chunks(&run.sh.dynamic(), run, a, &mut inc, st, active, ph, path0)
         }
     }
 }
@@ -585,18 +577,15 @@ fn advance_group_on<T: Real, const L: usize>(
 #[inline(always)]
 fn advance_fixed<T: Real, const L: usize, const NC: usize, const E: usize>(
     topo: Fixed<2, NC, E>,
-    sh: &LaneShape<T>,
-    base: &EmParams,
-    sigma: &(dyn Fn(u32) -> T + Sync),
+    run: &GroupRun<'_, T>,
     g: &mut LaneGroup<T, L>,
     ph: &mut [Vec<f32>],
     path0: u32,
-    progress: &Progress<'_>,
 ) -> bool {
     let mut a = [[T::ZERO; L]; NC];
     a.copy_from_slice(&g.a);
     let mut inc = [[T::ZERO; L]; NC];
-    let ok = advance_chunks(&topo, sh, base, sigma, &mut a, &mut inc, &mut g.st, g.active, ph, path0, progress);
+    let ok = advance_chunks(&topo, run, &mut a, &mut inc, &mut g.st, g.active, ph, path0);
     g.a.copy_from_slice(&a);
     ok
 }
@@ -605,25 +594,22 @@ fn advance_fixed<T: Real, const L: usize, const NC: usize, const E: usize>(
 #[inline(always)]
 fn advance_chunks<T: Real, const L: usize, G: Topology>(
     topo: &G,
-    sh: &LaneShape<T>,
-    base: &EmParams,
-    sigma: &(dyn Fn(u32) -> T + Sync),
+    run: &GroupRun<'_, T>,
     a: &mut [[T; L]],
     inc: &mut [[T; L]],
     st: &mut LaneStats<T, L>,
     active: usize,
     ph: &mut [Vec<f32>],
     path0: u32,
-    progress: &Progress<'_>,
 ) -> bool {
-    let total = base.total_steps;
+    let total = run.base.total_steps;
     let mut step = 0;
     while step < total {
         let c = STEPS_PER_CHUNK.min(total - step);
-        let params = EmParams { path_offset: path0, step_begin: step, step_count: c, ..*base };
-        em_lanes(sh, topo, &params, sigma, a, inc, st, active, ph);
+        let params = EmParams { path_offset: path0, step_begin: step, step_count: c, ..*run.base };
+        em_lanes(run.sh, topo, &params, run.sigma, a, inc, st, active, ph);
         step += c;
-        if !progress(c as u64 * active as u64) {
+        if !(run.progress)(c as u64 * active as u64) {
             return false;
         }
     }

@@ -23,6 +23,31 @@ pub fn ensemble_with_env(args: &[&str], env: &[(&str, &OsStr)]) -> Output {
     c.output().expect("run ensemble")
 }
 
+/// Runs the `ensemble` binary, requires success, and returns (stdout, stderr).
+pub fn ensemble_ok(args: &[&str]) -> (String, String) {
+    let o = ensemble(args);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{args:?}: {err}");
+    (out, err)
+}
+
+/// Starts the `ensemble` binary, sends it SIGINT (Ctrl-C) after `ms` milliseconds, and
+/// returns what it printed and its status.
+#[cfg(unix)]
+pub fn ensemble_interrupted_after(args: &[&str], ms: u64) -> Output {
+    use std::process::Stdio;
+    let child = Command::new(env!("CARGO_BIN_EXE_ensemble"))
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start ensemble");
+    std::thread::sleep(std::time::Duration::from_millis(ms));
+    // SAFETY: kill has no memory-safety preconditions; the pid is our own child's.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    child.wait_with_output().expect("wait for ensemble")
+}
+
 /// Standard output and standard error as text.
 pub fn text(o: &Output) -> (String, String) {
     (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
