@@ -20,8 +20,17 @@ struct Params {
     c2: f32,
     collision_threshold: f32,
     paths_per_row: u32,
+    // Bit 0 (SCHEME_AVERAGED_NOISE): the normals averaged over two steps; bit 1
+    // (SCHEME_TRAPEZOIDAL_DRIFT): Heun's trapezoidal drift.
+    scheme: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
     eps: array<vec4<f32>, 2>,
 }
+
+const SCHEME_AVERAGED_NOISE: u32 = 1u;
+const SCHEME_TRAPEZOIDAL_DRIFT: u32 = 2u;
 
 // Twin: kernel::types::PathStats (src/kernel/types.rs).
 struct PathStats {
@@ -78,6 +87,26 @@ fn noise_amplitude_lambda(sigma_sqrt_dt: f32, len: f32) -> f32 {
 // u dt + lambda sqrt(dt) xi (-coef d to agent i, +coef d to agent j).
 fn edge_coefficient(u: f32, lambda_sqrt_dt: f32, dt: f32, xi: f32) -> f32 {
     return u * dt + lambda_sqrt_dt * xi;
+}
+
+// The four normals of Philox block `block` at step `step` as the scheme uses them: xi_n,
+// or with averaged noise (Leimkuhler–Matthews) (xi_n + xi_{n+1})/2.
+fn noise4(params: Params, key: vec2<u32>, path: u32, step: u32, block: u32) -> vec4<f32> {
+    let z = normal4(key, path, step, block, STREAM_NOISE);
+    if ((params.scheme & SCHEME_AVERAGED_NOISE) == 0u) {
+        return z;
+    }
+    let w = normal4(key, path, step + 1u, block, STREAM_NOISE);
+    return 0.5 * (z + w);
+}
+
+fn trapezoidal_drift(params: Params) -> bool {
+    return (params.scheme & SCHEME_TRAPEZOIDAL_DRIFT) != 0u;
+}
+
+// Heun's corrector: the predicted point moved by half the change of the drift increment.
+fn heun_corrector(xbar: f32, drift_at_xbar: f32, drift_at_x: f32) -> f32 {
+    return xbar + 0.5 * (drift_at_xbar - drift_at_x);
 }
 
 // Records the first step at which phi < eps for each threshold.

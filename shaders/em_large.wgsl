@@ -15,7 +15,9 @@
 @group(0) @binding(4) var<storage, read> graph: array<u32>;
 // targets b[N * DIM], then target edge vectors b_j - b_i [E * DIM].
 @group(0) @binding(5) var<storage, read> targets: array<f32>;
-// Per path and edge, the increment vector of the current step [E * DIM].
+// Per path two slots of [E * DIM]: A, the increment vector of each edge in the current
+// step (with the trapezoidal drift, in the corrector phase its drift at the predicted
+// point); B, the drift part of each edge's increment (trapezoidal drift only).
 @group(0) @binding(6) var<storage, read_write> edge_inc: array<f32>;
 
 var<workgroup> red_phi: array<f32, WORKGROUP>;
@@ -45,7 +47,7 @@ fn edge_phase(base: u32, inc_base: u32, lid: u32, key: vec2<u32>, path: u32, ste
     let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
     var shortest = 3.4e38;
     for (var b = lid; b < N_BLOCKS; b += WORKGROUP) {
-        let z = normal4(key, path, step, b, STREAM_NOISE);
+        let z = noise4(params, key, path, step, b);
         for (var q = 0u; q < 4u; q++) {
             let e = 4u * b + q;
             if (e < N_EDGES) {
@@ -57,6 +59,12 @@ fn edge_phase(base: u32, inc_base: u32, lid: u32, key: vec2<u32>, path: u32, ste
                 let coef = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), params.dt, z[q]);
                 for (var k = 0u; k < DIM; k++) {
                     edge_inc[inc_base + e * DIM + k] = coef * d[k];
+                }
+                if (trapezoidal_drift(params)) {
+                    let ud = u * params.dt;
+                    for (var k = 0u; k < DIM; k++) {
+                        edge_inc[inc_base + N_EDGES * DIM + e * DIM + k] = ud * d[k];
+                    }
                 }
             }
         }
@@ -85,6 +93,52 @@ fn agent_phase(base: u32, inc_base: u32, lid: u32) -> f32 {
         }
         for (var k = 0u; k < DIM; k++) {
             let x = state[base + i * DIM + k] + sum[k];
+            state[base + i * DIM + k] = x;
+            let r = x - targets[TARGET_OFFSET + i * DIM + k];
+            phi += r * r;
+        }
+    }
+    return phi;
+}
+
+// Heun's second drift evaluation, at the predicted point: slot A of each edge this
+// invocation owns becomes its drift part (u dt) d there.
+fn drift_phase(base: u32, inc_base: u32, lid: u32) {
+    for (var e = lid; e < N_EDGES; e += WORKGROUP) {
+        let d = load_agent(base, graph[EDGE_J_OFFSET + e]) - load_agent(base, graph[EDGE_I_OFFSET + e]);
+        let ud = control_law_u(d, target_edge(e), dot(d, d)) * params.dt;
+        for (var k = 0u; k < DIM; k++) {
+            edge_inc[inc_base + e * DIM + k] = ud * d[k];
+        }
+    }
+}
+
+// Heun's corrector for the agents this invocation owns: the predicted point plus half
+// the change of the summed drift (slot A at the predicted point, slot B at the start);
+// returns their share of eq. (PSIEQ).
+fn corrector_phase(base: u32, inc_base: u32, lid: u32) -> f32 {
+    var phi = 0.0;
+    for (var i = lid; i < N_AGENTS; i += WORKGROUP) {
+        var at_xbar = vec3<f32>(0.0);
+        var at_x = vec3<f32>(0.0);
+        for (var s = graph[CSR_OFFSETS_OFFSET + i]; s < graph[CSR_OFFSETS_OFFSET + i + 1u]; s++) {
+            let e = graph[CSR_EDGES_OFFSET + s];
+            var ga = vec3<f32>(0.0);
+            var gb = vec3<f32>(0.0);
+            for (var k = 0u; k < DIM; k++) {
+                ga[k] = edge_inc[inc_base + e * DIM + k];
+                gb[k] = edge_inc[inc_base + N_EDGES * DIM + e * DIM + k];
+            }
+            if (graph[EDGE_I_OFFSET + e] == i) {
+                at_xbar -= ga;
+                at_x -= gb;
+            } else {
+                at_xbar += ga;
+                at_x += gb;
+            }
+        }
+        for (var k = 0u; k < DIM; k++) {
+            let x = heun_corrector(state[base + i * DIM + k], at_xbar[k], at_x[k]);
             state[base + i * DIM + k] = x;
             let r = x - targets[TARGET_OFFSET + i * DIM + k];
             phi += r * r;
@@ -130,7 +184,7 @@ fn em_large(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
     let path = params.path_offset + local;
     let key = vec2<u32>(params.seed_lo, params.seed_hi);
     let base = local * N_COORDS;
-    let inc_base = local * N_EDGES * DIM;
+    let inc_base = local * 2u * N_EDGES * DIM;
     var st = stats[local];
     if (lid == 0u) {
         wg_failed = st.failed;
@@ -152,7 +206,13 @@ fn em_large(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
         let step = params.step_begin + s;
         let shortest = edge_phase(base, inc_base, lid, key, path, step);
         storageBarrier();
-        let phi = agent_phase(base, inc_base, lid);
+        var phi = agent_phase(base, inc_base, lid);
+        if (trapezoidal_drift(params)) {
+            storageBarrier();
+            drift_phase(base, inc_base, lid);
+            storageBarrier();
+            phi = corrector_phase(base, inc_base, lid);
+        }
         red_phi[lid] = phi;
         red_min[lid] = shortest;
         reduce_workgroup(lid);

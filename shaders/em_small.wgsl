@@ -1,8 +1,9 @@
 // Euler–Maruyama for small formations: one invocation per path, the configuration in
 // private memory, many steps per dispatch. Mirrors src/cpu/em_small.rs.
 // Requires (from the generated header): N_COORDS, DIM, N_EDGES, N_EPS, EDGE_I, EDGE_J,
-// TARGET, WORKGROUP, and em_edges(): per block of four edges one normal4() call, then
-// edge_update() for each edge of the block, unrolled with the graph's constants.
+// TARGET, WORKGROUP, em_edges(): per block of four edges one noise4() call, then
+// edge_update() for each edge of the block, and drift_edges(): edge_drift() for each
+// edge, both unrolled with the graph's constants.
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read_write> state: array<f32>;
@@ -38,29 +39,59 @@ fn min_edge_length(a: ptr<function, array<f32, N_COORDS>>) -> f32 {
 }
 
 // The increment of one edge (i, j) under eq. (SGS): adds -(coef d) to agent i and
-// +(coef d) to agent j, with coef = u dt + lambda sqrt(dt) xi; returns |d|. The
-// generated em_edges() calls it once per edge with constant arguments, so that every
-// index below is a compile-time constant and the configuration stays in registers.
-fn edge_update(a: ptr<function, array<f32, N_COORDS>>, inc: ptr<function, array<f32, N_COORDS>>, i: u32, j: u32, e: vec3<f32>, xi: f32, sigma_sqrt_dt: f32) -> f32 {
+// +(coef d) to agent j, with coef = u dt + lambda sqrt(dt) xi, and with the trapezoidal
+// drift its drift part (u dt) d into drift; returns |d|. The generated em_edges() calls
+// it once per edge with constant arguments, so that every index below is a compile-time
+// constant and the configuration stays in registers.
+fn edge_update(a: ptr<function, array<f32, N_COORDS>>, inc: ptr<function, array<f32, N_COORDS>>, drift: ptr<function, array<f32, N_COORDS>>, i: u32, j: u32, e: vec3<f32>, xi: f32, sigma_sqrt_dt: f32) -> f32 {
     let d = load_agent(a, j) - load_agent(a, i);
     let len2 = dot(d, d);
     let len = sqrt(len2);
-    let coef = edge_coefficient(control_law_u(d, e, len2), noise_amplitude_lambda(sigma_sqrt_dt, len), params.dt, xi);
+    let u = control_law_u(d, e, len2);
+    let coef = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), params.dt, xi);
     for (var k = 0u; k < DIM; k++) {
         (*inc)[i * DIM + k] -= coef * d[k];
         (*inc)[j * DIM + k] += coef * d[k];
     }
+    if (trapezoidal_drift(params)) {
+        let ud = u * params.dt;
+        for (var k = 0u; k < DIM; k++) {
+            (*drift)[i * DIM + k] -= ud * d[k];
+            (*drift)[j * DIM + k] += ud * d[k];
+        }
+    }
     return len;
 }
 
-// Eq. (SGS): one Ito Euler–Maruyama step; returns the shortest edge before the step.
+// The drift part of one edge's increment, (u dt) d: Heun's second drift evaluation,
+// called by the generated drift_edges().
+fn edge_drift(a: ptr<function, array<f32, N_COORDS>>, out: ptr<function, array<f32, N_COORDS>>, i: u32, j: u32, e: vec3<f32>) {
+    let d = load_agent(a, j) - load_agent(a, i);
+    let ud = control_law_u(d, e, dot(d, d)) * params.dt;
+    for (var k = 0u; k < DIM; k++) {
+        (*out)[i * DIM + k] -= ud * d[k];
+        (*out)[j * DIM + k] += ud * d[k];
+    }
+}
+
+// Eq. (SGS): one step of the scheme (Ito Euler–Maruyama, with averaged noise and/or
+// Heun's trapezoidal drift); returns the shortest edge before the step.
 fn em_step(a: ptr<function, array<f32, N_COORDS>>, key: vec2<u32>, path: u32, step: u32) -> f32 {
     let t = f32(step) * params.dt;
     let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
     var inc: array<f32, N_COORDS>;
-    let shortest = em_edges(a, &inc, key, path, step, sigma_sqrt_dt);
+    var drift: array<f32, N_COORDS>;
+    let shortest = em_edges(a, &inc, &drift, key, path, step, sigma_sqrt_dt);
     for (var c = 0u; c < N_COORDS; c++) {
         (*a)[c] += inc[c];
+    }
+    if (trapezoidal_drift(params)) {
+        // a is the predicted point; drift_at holds the drift there.
+        var drift_at: array<f32, N_COORDS>;
+        drift_edges(a, &drift_at);
+        for (var c = 0u; c < N_COORDS; c++) {
+            (*a)[c] = heun_corrector((*a)[c], drift_at[c], drift[c]);
+        }
     }
     return shortest;
 }

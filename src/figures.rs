@@ -192,6 +192,7 @@ fn sweep_column(p: crate::sweep::Param) -> &'static str {
         C2 => "c2",
         InitSpread => "init",
         Dt => "dt",
+        Scheme => "scheme",
         TEnd => "t_end",
     }
 }

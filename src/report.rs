@@ -388,10 +388,11 @@ pub fn summarize(res: &Resolved, backend: BackendInfo, out: &RunOutput, baseline
     }
 }
 
-/// One line naming a resolved scenario: graph, sizes, targets, start, schedule, T, dt, seed.
+/// One line naming a resolved scenario: graph, sizes, targets, start, schedule, T, dt,
+/// scheme, seed.
 pub fn scenario_line(sc: &Scenario) -> String {
     format!(
-        "scenario: graph {} (N = {}), n = {}, targets {}, init {}, schedule {} (c1 = {}, c2 = {}), T = {}, dt = {}, seed {}",
+        "scenario: graph {} (N = {}), n = {}, targets {}, init {}, schedule {} (c1 = {}, c2 = {}), T = {}, dt = {}, scheme {}, seed {}",
         sc.graph,
         sc.agents.unwrap_or(0),
         sc.dim.unwrap_or(0),
@@ -402,6 +403,7 @@ pub fn scenario_line(sc: &Scenario) -> String {
         sc.c2,
         sc.t_end,
         sc.dt,
+        sc.scheme,
         sc.seed
     )
 }

@@ -2,7 +2,7 @@
 //! paper's setting, and its resolution into the model's objects.
 
 use crate::error::{Error, Result};
-use crate::model::{Cooling, GraphSpec, InitSpec, InitialCondition, Schedule, System, TargetSpec, Targets};
+use crate::model::{Cooling, GraphSpec, InitSpec, InitialCondition, Schedule, Scheme, System, TargetSpec, Targets};
 
 /// Everything that defines an ensemble run.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -33,6 +33,8 @@ pub struct Scenario {
     pub t_end: f64,
     /// Step length dt (default: 0.005; see the README on why it is this small).
     pub dt: f64,
+    /// Time-stepping scheme: em, lm, heun or lm-heun (default: em; see [`Scheme`]).
+    pub scheme: Scheme,
     /// Number of Φ checkpoints after t = 0 (default: 100).
     pub checkpoints: u32,
     /// Seed of every random stream (default: 1).
@@ -64,6 +66,7 @@ impl Default for Scenario {
             c2: c.c2,
             t_end: 5000.0,
             dt: 0.005,
+            scheme: Scheme::Em,
             checkpoints: 100,
             seed: 1,
             graph_seed: None,

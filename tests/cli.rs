@@ -210,6 +210,7 @@ fn bad_input_names_the_field_and_exits_2() {
         (vec!["--batch".into(), "0".into()], "--batch"),
         (vec!["--rtol".into(), "2".into()], "--rtol"),
         (vec!["--preset".into(), "paper-triangle".into()], "--preset"),
+        (vec!["--scheme".into(), "rk4".into()], "--scheme"),
         (vec!["--scenario".into(), "/no/such/file.toml".into()], "--scenario"),
         // Finite in f64, infinite in the f32 kernels: refused, not a panic.
         (
@@ -355,4 +356,84 @@ fn dt_check_reports_a_step_size_that_moves_the_answer_and_one_that_does_not() {
     let (out, err) = text(&o);
     assert!(o.status.success(), "{err}");
     assert!(out.contains("did not move"), "{out}");
+}
+
+/// `--scheme` reaches the kernels and the files: the scenario line and summary.json name
+/// it, a different scheme gives different numbers from the same noise, and the
+/// step-size check reruns the same scheme at dt/2.
+#[test]
+fn scheme_is_recorded_and_changes_the_paths() {
+    let dir = tmpdir("scheme");
+    let run = |scheme: &str, extra: &[&str]| {
+        let out = dir.join(scheme);
+        let mut args = vec![
+            "--graph",
+            "star",
+            "--paths",
+            "200",
+            "--t-end",
+            "200",
+            "--dt",
+            "0.05",
+            "--c2",
+            "0.02",
+            "--eps",
+            "0.1,0.05",
+            "--scheme",
+            scheme,
+            "--quiet",
+            "--backend",
+            "cpu",
+        ];
+        args.extend(extra);
+        let out_s = out.display().to_string();
+        args.extend(["--out", &out_s]);
+        let o = ensemble(&args);
+        let (stdout, err) = text(&o);
+        assert!(o.status.success(), "{scheme}: {err}");
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+        (stdout, json)
+    };
+    let (em_out, em) = run("em", &[]);
+    let (lm_out, lm) = run("lm", &["--dt-check"]);
+    assert!(em_out.contains("scheme em,") && lm_out.contains("scheme lm,"), "{em_out}\n{lm_out}");
+    assert_eq!(em["scenario"]["scheme"], "em");
+    assert_eq!(lm["scenario"]["scheme"], "lm");
+    assert_ne!(em["final_phi"], lm["final_phi"], "the scheme changed nothing");
+    assert!(lm["dt_check"]["rows"].as_array().is_some_and(|r| r.len() == 2), "{}", lm["dt_check"]);
+    // Scenario files take the key too.
+    let toml = dir.join("s.toml");
+    std::fs::write(&toml, "scheme = \"heun\"\ngraph = \"star\"\n").unwrap();
+    let (out, _) = ensemble_ok(&["--scenario", &toml.display().to_string(), "--paths", "8", "--t-end", "5", "--quiet", "--backend", "cpu"]);
+    assert!(out.contains("scheme heun,"), "{out}");
+}
+
+/// `ensemble verify` compares each scheme's CPU f32 run with the f64 reference of the
+/// same scheme.
+#[test]
+fn verify_passes_for_every_scheme_on_the_cpu() {
+    for scheme in ["em", "lm", "heun", "lm-heun"] {
+        let (out, _) = ensemble_ok(&[
+            "verify",
+            "--backend",
+            "cpu",
+            "--paths",
+            "32",
+            "--graph",
+            "circle",
+            "--init",
+            "gaussian:0.05",
+            "--c1",
+            "0.1",
+            "--t-end",
+            "50",
+            "--dt",
+            "0.05",
+            "--scheme",
+            scheme,
+            "--quiet",
+        ]);
+        assert!(out.contains("check: Pathwise") && out.contains("agreement: PASS"), "{scheme}: {out}");
+        assert!(out.contains(&format!("scheme {scheme},")), "{scheme}: {out}");
+    }
 }

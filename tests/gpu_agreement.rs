@@ -12,6 +12,7 @@ use formation_ensemble::cpu::backend::{CpuKernel, Precision, TwinKernel};
 use formation_ensemble::gpu::engine::{run_paths, GpuRunOptions};
 use formation_ensemble::gpu::GpuContext;
 use formation_ensemble::kernel::{drive, BatchResult, KernelKind, PathKernel};
+use formation_ensemble::model::Scheme;
 use formation_ensemble::scenario::{Resolved, Scenario};
 use formation_ensemble::verify::{compare, philox_check, reference_records, CheckMode, VerifyOptions};
 
@@ -111,6 +112,35 @@ fn the_cpu_twins_mirror_the_gpu_kernels() {
     // The fast lane kernel is the twin's computation, lane for lane: bit-identical.
     let lanes = concat(&cpu_batches(&mut CpuKernel::new(&res, Precision::F32).unwrap(), &res, 50));
     assert!(lanes == cpu, "the lane kernel and the em_small twin differ");
+}
+
+/// Each scheme's WGSL against its CPU twin and the `f64` reference: the small kernel on
+/// the star and the circle, the large kernel on the circle (forced) and on a 40-agent
+/// circle (where the twin is the large one).
+#[test]
+fn every_scheme_mirrors_its_twin_and_agrees_with_the_reference() {
+    let Some(ctx) = test_context() else { return };
+    for scheme in Scheme::ALL {
+        let cases = [
+            (near_target("star", 5, None, "paper"), KernelKind::Small),
+            (near_target("circle", 5, None, "paper"), KernelKind::Small),
+            (near_target("circle", 5, None, "paper"), KernelKind::Large),
+            (near_target("circle", 40, None, "polygon:6.37"), KernelKind::Large),
+        ];
+        for (res, kind) in cases {
+            let res = Scenario { scheme, paths: 48, ..res.scenario }.resolve().unwrap();
+            let name = format!("{scheme}, {} of {}, {kind:?} kernel", res.system.graph.name(), res.system.n_agents());
+            let batches = gpu_batches(&ctx, &res, &GpuRunOptions { kernel: Some(kind), ..Default::default() });
+            let reference = reference_records(&res, 0, 48);
+            let report = compare(&res, &batches, &reference, &VerifyOptions { mode: CheckMode::Pathwise, ..Default::default() });
+            assert!(report.passed(), "{name}: {:?}", report.failures);
+            if (kind == KernelKind::Small) == formation_ensemble::kernel::is_small(&res.system) {
+                let (worst, median) = deviations(&concat(&batches).1, &concat(&cpu_batches(&mut TwinKernel, &res, 48)).1);
+                println!("{name}: CPU twin vs GPU worst {worst:e}, median {median:e}");
+                assert!(worst < 1e-4 && median < 1e-5, "{name}: twin and GPU differ by {worst:e} (median {median:e})");
+            }
+        }
+    }
 }
 
 #[test]

@@ -90,7 +90,7 @@ fn centroid_is_invariant_under_the_sde() {
         let sys = system(g, targets.clone(), Cooling { c1: 1.0, ..Cooling::default() });
         let a0 = InitialCondition::Box { half: 3.0 }.sample(&targets, 4, 0);
         let grid = TimeGrid { dt: 0.05, steps: 100_000, checkpoint_every: 10_000 };
-        let r = simulate_sde_path(&sys, &a0, 9, 0, &grid, &RecordOptions::default());
+        let r = simulate_sde_path(&sys, &a0, 9, 0, &grid, Scheme::Em, &RecordOptions::default());
         assert!(!r.failed);
         let (c0, c1) = (centroid(&a0, dim), centroid(&r.final_state, dim));
         let moved: f64 = c0.iter().zip(&c1).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
@@ -176,7 +176,7 @@ fn paper_examples_star_and_circle() {
         let paths = 24;
         let below = (0..paths)
             .filter(|&p| {
-                let r = simulate_sde_path(&annealed, &a0, 2016, p, &grid, &opts);
+                let r = simulate_sde_path(&annealed, &a0, 2016, p, &grid, Scheme::Em, &opts);
                 !r.failed && r.final_phi < 0.1 * floor
             })
             .count();

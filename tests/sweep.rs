@@ -119,6 +119,8 @@ fn bad_grids_are_refused_before_anything_runs() {
         ("--graph", "star,ring", "--graph"),
         ("--dt", "0..1:lin:3", "--dt"),
         ("--agents", "2.5", "--agents"),
+        ("--scheme", "em,rk4", "--scheme"),
+        ("--scheme", "em..lm:3", "--scheme"),
     ] {
         let dir = tmp_absent("bad");
         let d = dir.display().to_string();
@@ -190,4 +192,40 @@ fn sweep_shards_merge_into_the_whole_sweep() {
     let o = ensemble(&["merge", merged.to_str().unwrap(), parts[0].to_str().unwrap(), parts[2].to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("1/3 missing"));
+}
+
+#[test]
+fn schemes_are_a_sweep_axis_with_their_own_column() {
+    let dir = tmpdir("sweep-scheme");
+    let d = dir.display().to_string();
+    ensemble_ok(&[
+        "sweep",
+        "--preset",
+        "paper-star",
+        "--scheme",
+        "em,lm,heun",
+        "--t-end",
+        "100",
+        "--dt",
+        "0.05",
+        "--paths",
+        "64",
+        "--quiet",
+        "--backend",
+        "cpu",
+        "--out",
+        &d,
+    ]);
+    let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let col = header.iter().position(|&h| h == "scheme").expect("a scheme column");
+    let q_col = header.iter().position(|&h| h == "final_phi_q50").unwrap();
+    let rows: Vec<Vec<&str>> = text.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    let schemes: Vec<&str> = rows.iter().map(|r| r[col]).collect();
+    assert_eq!(schemes.iter().filter(|&&s| s == "em").count(), 3, "{text}");
+    assert!(schemes.contains(&"lm") && schemes.contains(&"heun"), "{text}");
+    // Different schemes, different answers from the same noise.
+    let medians: Vec<&str> = rows.iter().map(|r| r[q_col]).collect();
+    assert_ne!(medians[0], medians[3], "{text}");
+    assert_ne!(medians[3], medians[6], "{text}");
 }

@@ -185,7 +185,7 @@ fn run_twins(res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>)
     let stopped = AtomicBool::new(false);
     // Each path runs in chunks of steps, exactly like the GPU's dispatches.
     state.par_chunks_mut(nc).zip(stats.par_iter_mut()).zip(phi.par_chunks_mut(n_ck)).enumerate().for_each(|(k, ((a, st), ph))| {
-        let mut edge_inc = vec![0f32; large.n_edges * large.dim];
+        let mut edge_inc = vec![0f32; 2 * large.n_edges * large.dim];
         let mut step = 0;
         while step < total {
             if stopped.load(Ordering::Relaxed) {
@@ -262,6 +262,7 @@ pub fn batch_from_records(res: &Resolved, offset: u32, records: &[PathRecord]) -
 mod tests {
     use super::*;
     use crate::kernel::drive;
+    use crate::model::Scheme;
     use crate::scenario::Scenario;
 
     fn batches(kernel: &mut dyn PathKernel, res: &Resolved, batch: u32) -> Vec<BatchResult> {
@@ -285,7 +286,8 @@ mod tests {
 
     /// Every instruction set this CPU has (forced one by one), and the one-path twin,
     /// give the same bits for every path, whatever the lane count and the batch split —
-    /// on the compiled-in paper graphs and on a graph known only at run time.
+    /// on the compiled-in paper graphs and on a graph known only at run time, for every
+    /// scheme.
     #[test]
     fn every_instruction_set_gives_the_same_bits() {
         let base =
@@ -293,7 +295,9 @@ mod tests {
         let tree =
             Scenario { graph: "tree".parse().unwrap(), agents: Some(7), dim: Some(3), targets: "random".parse().unwrap(), ..base.clone() };
         for scenario in [base.clone(), Scenario { graph: "star".parse().unwrap(), ..base }, tree] {
-            check_isas(&scenario.resolve().unwrap());
+            for scheme in Scheme::ALL {
+                check_isas(&Scenario { scheme, ..scenario.clone() }.resolve().unwrap());
+            }
         }
     }
 
@@ -308,14 +312,23 @@ mod tests {
                 }
                 for batch in [37, 20] {
                     let got = concat(&batches(&mut CpuKernel { precision, isa }, &res, batch));
-                    assert!(got == scalar, "{} ({precision:?}, batch {batch}) differs from the portable kernel", isa.name());
+                    assert!(
+                        got == scalar,
+                        "{} ({precision:?}, batch {batch}, {}) differs from the portable kernel",
+                        isa.name(),
+                        res.scenario.scheme
+                    );
                 }
             }
             if precision == Precision::F32 {
                 // The twin's Φ(T) is summed in f64 from its f32 state, the lane kernel's is
                 // its f32 Φ widened: compare everything else.
                 let twin = concat(&batches(&mut TwinKernel, &res, 37));
-                assert!((&twin.0, &twin.1, &twin.2) == (&scalar.0, &scalar.1, &scalar.2), "the lane kernel and the em_small twin differ");
+                assert!(
+                    (&twin.0, &twin.1, &twin.2) == (&scalar.0, &scalar.1, &scalar.2),
+                    "the lane kernel and the em_small twin differ ({})",
+                    res.scenario.scheme
+                );
             }
         }
     }

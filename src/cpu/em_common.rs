@@ -5,6 +5,8 @@
 //! shader's order.
 
 use crate::kernel::{EmParams, PathStats, NEVER};
+use crate::model::scheme::{averaged_normal, SCHEME_AVERAGED_NOISE, SCHEME_TRAPEZOIDAL_DRIFT};
+use crate::rng;
 use std::ops::{Add, Div, Mul, Sub};
 
 /// The arithmetic the CPU kernels need, for `f32` and `f64`.
@@ -115,6 +117,31 @@ pub fn noise_amplitude_lambda<T: Real>(sigma_sqrt_dt: T, len: T) -> T {
 #[inline(always)]
 pub fn edge_coefficient<T: Real>(u: T, lambda_sqrt_dt: T, dt: T, xi: T) -> T {
     u * dt + lambda_sqrt_dt * xi
+}
+
+/// The four normals of Philox block `block` at step `step` as the scheme uses them: ξ_n,
+/// or with averaged noise (Leimkuhler–Matthews) (ξ_n + ξ_{n+1})/2.
+#[inline]
+pub fn noise4(params: &EmParams, key: u64, path: u32, step: u32, block: u32) -> [f32; 4] {
+    let z = rng::normal4(key, path, step, block, rng::STREAM_NOISE);
+    if params.scheme & SCHEME_AVERAGED_NOISE == 0 {
+        return z;
+    }
+    let w = rng::normal4(key, path, step + 1, block, rng::STREAM_NOISE);
+    [averaged_normal(z[0], w[0]), averaged_normal(z[1], w[1]), averaged_normal(z[2], w[2]), averaged_normal(z[3], w[3])]
+}
+
+/// True when the scheme corrects the drift at the predicted point (Heun).
+#[inline]
+pub fn trapezoidal_drift(params: &EmParams) -> bool {
+    params.scheme & SCHEME_TRAPEZOIDAL_DRIFT != 0
+}
+
+/// Heun's corrector: the predicted point `xbar` moved by half the change of the drift
+/// increment, `x̄ + ½(f(x̄)dt − f(x)dt)`.
+#[inline(always)]
+pub fn heun_corrector<T: Real>(xbar: T, drift_at_xbar: T, drift_at_x: T) -> T {
+    xbar + T::from_f32(0.5) * (drift_at_xbar - drift_at_x)
 }
 
 /// Records the first step at which Φ < ε for each of the `n_eps` thresholds.

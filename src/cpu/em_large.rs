@@ -7,7 +7,6 @@
 
 use super::em_common::*;
 use crate::kernel::{EmParams, LargeShape, PathStats, LARGE_WORKGROUP};
-use crate::rng;
 
 const WORKGROUP: usize = LARGE_WORKGROUP as usize;
 
@@ -38,7 +37,7 @@ pub fn edge_phase(sh: &LargeShape, params: &EmParams, a: &[f32], edge_inc: &mut 
     let n_blocks = sh.n_edges.div_ceil(4);
     let mut b = lid;
     while b < n_blocks {
-        let z = rng::normal4(key, path, step, b as u32, rng::STREAM_NOISE);
+        let z = noise4(params, key, path, step, b as u32);
         for (q, &zq) in z.iter().enumerate() {
             let e = 4 * b + q;
             if e < sh.n_edges {
@@ -50,6 +49,12 @@ pub fn edge_phase(sh: &LargeShape, params: &EmParams, a: &[f32], edge_inc: &mut 
                 let coef = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), params.dt, zq);
                 for k in 0..sh.dim {
                     edge_inc[e * sh.dim + k] = coef * d[k];
+                }
+                if trapezoidal_drift(params) {
+                    let ud = u * params.dt;
+                    for k in 0..sh.dim {
+                        edge_inc[(sh.n_edges + e) * sh.dim + k] = ud * d[k];
+                    }
                 }
             }
         }
@@ -75,6 +80,51 @@ pub fn agent_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize)
         }
         for (k, &sk) in sum.iter().enumerate().take(sh.dim) {
             let x = a[i * sh.dim + k] + sk;
+            a[i * sh.dim + k] = x;
+            let r = x - sh.targets[i * sh.dim + k];
+            phi += r * r;
+        }
+        i += WORKGROUP;
+    }
+    phi
+}
+
+/// Heun's second drift evaluation for invocation `lid`: slot A of each of its edges
+/// becomes the edge's drift part (u dt) d at the predicted point.
+pub fn drift_phase(sh: &LargeShape, params: &EmParams, a: &[f32], edge_inc: &mut [f32], lid: usize) {
+    let [ei, ej, _, _] = sh.offsets();
+    let mut e = lid;
+    while e < sh.n_edges {
+        let d = sub(load_agent(sh, a, sh.graph[ej + e]), load_agent(sh, a, sh.graph[ei + e]));
+        let ud = control_law_u(d, target_edge(sh, e), dot(d, d)) * params.dt;
+        for k in 0..sh.dim {
+            edge_inc[e * sh.dim + k] = ud * d[k];
+        }
+        e += WORKGROUP;
+    }
+}
+
+/// Heun's corrector for invocation `lid`'s agents: the predicted point plus half the
+/// change of the summed drift (slot A at the predicted point, slot B at the start);
+/// returns their share of eq. (PSIEQ).
+pub fn corrector_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize) -> f32 {
+    let [ei, _, co, ce] = sh.offsets();
+    let slot_b = sh.n_edges * sh.dim;
+    let mut phi = 0f32;
+    let mut i = lid;
+    while i < sh.n_agents {
+        let mut at_xbar = [0f32; 3];
+        let mut at_x = [0f32; 3];
+        for s in sh.graph[co + i]..sh.graph[co + i + 1] {
+            let e = sh.graph[ce + s as usize] as usize;
+            let sign = if sh.graph[ei + e] as usize == i { -1.0 } else { 1.0 };
+            for k in 0..sh.dim {
+                at_xbar[k] += sign * edge_inc[e * sh.dim + k];
+                at_x[k] += sign * edge_inc[slot_b + e * sh.dim + k];
+            }
+        }
+        for k in 0..sh.dim {
+            let x = heun_corrector(a[i * sh.dim + k], at_xbar[k], at_x[k]);
             a[i * sh.dim + k] = x;
             let r = x - sh.targets[i * sh.dim + k];
             phi += r * r;
@@ -116,7 +166,8 @@ pub fn reduce_workgroup(red_phi: &mut [f32; WORKGROUP], red_min: &mut [f32; WORK
     }
 }
 
-/// The kernel's entry point for one path (`local` within the batch).
+/// The kernel's entry point for one path (`local` within the batch); `edge_inc` holds
+/// the shader's two slots of `E·n` per path.
 pub fn em_large(
     sh: &LargeShape,
     params: &EmParams,
@@ -151,6 +202,14 @@ pub fn em_large(
         }
         for lid in 0..WORKGROUP {
             red_phi[lid] = agent_phase(sh, a, edge_inc, lid);
+        }
+        if trapezoidal_drift(params) {
+            for lid in 0..WORKGROUP {
+                drift_phase(sh, params, a, edge_inc, lid);
+            }
+            for lid in 0..WORKGROUP {
+                red_phi[lid] = corrector_phase(sh, a, edge_inc, lid);
+            }
         }
         reduce_workgroup(&mut red_phi, &mut red_min);
         let total = red_phi[0];

@@ -7,7 +7,6 @@
 
 use super::em_common::*;
 use crate::kernel::{EmParams, PathStats, SmallShape};
-use crate::rng;
 
 /// Agent `i` of a configuration as a 3-vector.
 #[inline]
@@ -41,13 +40,15 @@ pub fn min_edge_length(sh: &SmallShape, a: &[f32]) -> f32 {
 }
 
 /// The increment of one edge (i, j) under eq. (SGS): −(coef d) to agent i and +(coef d)
-/// to agent j, coef = u dt + λ√dt ξ; returns |d|.
+/// to agent j, coef = u dt + λ√dt ξ; with the trapezoidal drift also its drift part
+/// (u dt) d into `drift`. Returns |d|.
 #[inline]
 pub fn edge_update(
     sh: &SmallShape,
     params: &EmParams,
     a: &[f32],
     inc: &mut [f32],
+    drift: &mut [f32],
     i: u32,
     j: u32,
     e: [f32; 3],
@@ -57,37 +58,94 @@ pub fn edge_update(
     let d = sub(load_agent(sh, a, j), load_agent(sh, a, i));
     let len2 = dot(d, d);
     let len = len2.sqrt();
-    let coef = edge_coefficient(control_law_u(d, e, len2), noise_amplitude_lambda(sigma_sqrt_dt, len), params.dt, xi);
+    let u = control_law_u(d, e, len2);
+    let coef = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), params.dt, xi);
     for k in 0..sh.dim {
         inc[i as usize * sh.dim + k] -= coef * d[k];
         inc[j as usize * sh.dim + k] += coef * d[k];
     }
+    if trapezoidal_drift(params) {
+        let ud = u * params.dt;
+        for k in 0..sh.dim {
+            drift[i as usize * sh.dim + k] -= ud * d[k];
+            drift[j as usize * sh.dim + k] += ud * d[k];
+        }
+    }
     len
 }
 
-/// Every edge's increment: one `normal4` per block of four edges; returns the shortest edge.
+/// The drift part of one edge's increment, (u dt) d (−to agent i, + to agent j): Heun's
+/// second drift evaluation.
 #[inline]
-pub fn em_edges(sh: &SmallShape, params: &EmParams, a: &[f32], inc: &mut [f32], key: u64, path: u32, step: u32, sigma_sqrt_dt: f32) -> f32 {
+pub fn edge_drift(sh: &SmallShape, params: &EmParams, a: &[f32], out: &mut [f32], i: u32, j: u32, e: [f32; 3]) {
+    let d = sub(load_agent(sh, a, j), load_agent(sh, a, i));
+    let ud = control_law_u(d, e, dot(d, d)) * params.dt;
+    for k in 0..sh.dim {
+        out[i as usize * sh.dim + k] -= ud * d[k];
+        out[j as usize * sh.dim + k] += ud * d[k];
+    }
+}
+
+/// Every edge's increment: one `noise4` per block of four edges; returns the shortest edge.
+#[inline]
+pub fn em_edges(
+    sh: &SmallShape,
+    params: &EmParams,
+    a: &[f32],
+    inc: &mut [f32],
+    drift: &mut [f32],
+    key: u64,
+    path: u32,
+    step: u32,
+    sigma_sqrt_dt: f32,
+) -> f32 {
     let mut shortest = 3.4e38f32;
     let mut z = [0f32; 4];
     for (e, &(i, j)) in sh.edges.iter().enumerate() {
         if e % 4 == 0 {
-            z = rng::normal4(key, path, step, (e / 4) as u32, rng::STREAM_NOISE);
+            z = noise4(params, key, path, step, (e / 4) as u32);
         }
-        shortest = shortest.min(edge_update(sh, params, a, inc, i, j, sh.target_edge[e], z[e % 4], sigma_sqrt_dt));
+        shortest = shortest.min(edge_update(sh, params, a, inc, drift, i, j, sh.target_edge[e], z[e % 4], sigma_sqrt_dt));
     }
     shortest
 }
 
-/// Eq. (SGS): one Itô Euler–Maruyama step; returns the shortest edge before the step.
+/// Every edge's drift part at `a` (Heun's corrector).
 #[inline]
-pub fn em_step(sh: &SmallShape, params: &EmParams, a: &mut [f32], inc: &mut [f32], key: u64, path: u32, step: u32) -> f32 {
+pub fn drift_edges(sh: &SmallShape, params: &EmParams, a: &[f32], out: &mut [f32]) {
+    for (e, &(i, j)) in sh.edges.iter().enumerate() {
+        edge_drift(sh, params, a, out, i, j, sh.target_edge[e]);
+    }
+}
+
+/// Eq. (SGS): one step of the scheme (Itô Euler–Maruyama, with averaged noise and/or
+/// Heun's trapezoidal drift); returns the shortest edge before the step.
+#[inline]
+pub fn em_step(
+    sh: &SmallShape,
+    params: &EmParams,
+    a: &mut [f32],
+    inc: &mut [f32],
+    drift: &mut [f32],
+    key: u64,
+    path: u32,
+    step: u32,
+) -> f32 {
     let t = step as f32 * params.dt;
     let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
     inc.iter_mut().for_each(|v| *v = 0.0);
-    let shortest = em_edges(sh, params, a, inc, key, path, step, sigma_sqrt_dt);
+    drift.iter_mut().for_each(|v| *v = 0.0);
+    let shortest = em_edges(sh, params, a, inc, drift, key, path, step, sigma_sqrt_dt);
     for c in 0..sh.n_coords {
         a[c] += inc[c];
+    }
+    if trapezoidal_drift(params) {
+        // `a` is the predicted point x̄; `inc` now takes the drift there.
+        inc.iter_mut().for_each(|v| *v = 0.0);
+        drift_edges(sh, params, a, inc);
+        for c in 0..sh.n_coords {
+            a[c] = heun_corrector(a[c], inc[c], drift[c]);
+        }
     }
     shortest
 }
@@ -104,6 +162,8 @@ pub fn em_small(sh: &SmallShape, params: &EmParams, local: usize, state: &mut [f
     let a = &mut state[local * nc..(local + 1) * nc];
     let mut inc = [0f32; 96];
     let inc = &mut inc[..nc];
+    let mut drift = [0f32; 96];
+    let drift = &mut drift[..nc];
     let n_ck = params.n_checkpoints as usize;
     if params.step_begin == 0 {
         let phi0 = lyapunov_phi(sh, a);
@@ -114,7 +174,7 @@ pub fn em_small(sh: &SmallShape, params: &EmParams, local: usize, state: &mut [f
     let mut until_ck = ck * params.checkpoint_every - params.step_begin;
     for s in 0..params.step_count {
         let step = params.step_begin + s;
-        let shortest = em_step(sh, params, a, inc, key, path, step);
+        let shortest = em_step(sh, params, a, inc, drift, key, path, step);
         st.min_edge = st.min_edge.min(shortest);
         if shortest < params.collision_threshold {
             st.near_collision_steps += 1;

@@ -14,9 +14,11 @@
 // Indexed loops over lanes are what the vectorizer wants here.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
-use super::em_common::{control_law_u_of_dot, edge_coefficient, noise_amplitude_lambda, Real};
+use super::em_common::{control_law_u_of_dot, edge_coefficient, heun_corrector, noise_amplitude_lambda, Real};
 use crate::kernel::shape::target_edge_padded;
 use crate::kernel::{EmParams, PathStats, Progress, NEVER};
+use crate::model::scheme::averaged_normal;
+use crate::model::Scheme;
 use crate::rng::{PHILOX_M0, PHILOX_M1, PHILOX_W0, PHILOX_W1, STREAM_NOISE};
 
 use crate::scenario::Resolved;
@@ -103,6 +105,7 @@ pub struct LaneShape<T> {
     dt: T,
     collision_threshold: T,
     preset: Option<Preset>,
+    scheme: Scheme,
 }
 
 impl<T: Real> LaneShape<T> {
@@ -139,6 +142,7 @@ impl<T: Real> LaneShape<T> {
             dt: T::from_f64(res.grid.dt),
             collision_threshold: T::from_f64(res.record.collision_threshold),
             preset: Self::preset(dim, sys.graph.edges()),
+            scheme: res.scenario.scheme,
         }
     }
 }
@@ -313,43 +317,81 @@ fn min_edge_length<T: Real, const L: usize, G: Topology>(g: &G, a: &[[T; L]]) ->
     m
 }
 
-/// Eq. (SGS): one Euler–Maruyama step of every lane: the increments of `a` into `inc`;
-/// returns the shortest edge before the step.
+/// The normals of one step for graphs of up to eight edges: every Philox block first,
+/// so that the generator's work is one straight run; `[block][q][lane]`.
 #[inline(always)]
-fn em_step<T: Real, const L: usize, G: Topology>(
+fn step_normals<const L: usize>(key: [u32; 2], path0: u32, step: u32, n_edges: usize) -> [[[f32; L]; 4]; 2] {
+    let mut zz = [[[0f32; L]; 4]; 2];
+    for (b, zb) in zz.iter_mut().enumerate().take(n_edges.div_ceil(4)) {
+        let pairs = if n_edges - 4 * b > 2 { 2 } else { 1 };
+        *zb = normal4_lanes::<L>(key, path0, step, b as u32, pairs);
+    }
+    zz
+}
+
+/// [`averaged_normal`] of two steps' normals, lane by lane.
+#[inline(always)]
+fn averaged_lanes<const L: usize, const B: usize>(z: &[[[f32; L]; 4]; B], w: &[[[f32; L]; 4]; B]) -> [[[f32; L]; 4]; B] {
+    let mut out = [[[0f32; L]; 4]; B];
+    for b in 0..B {
+        for q in 0..4 {
+            for l in 0..L {
+                out[b][q][l] = averaged_normal(z[b][q][l], w[b][q][l]);
+            }
+        }
+    }
+    out
+}
+
+/// Per-step scratch of the configuration's size: the increments, and for the trapezoidal
+/// drift the drift part at the start and the predicted point.
+struct Scratch<'s, T, const L: usize> {
+    inc: &'s mut [[T; L]],
+    drift: &'s mut [[T; L]],
+    xbar: &'s mut [[T; L]],
+}
+
+/// Eq. (SGS): one step's increments of every lane into `sc.inc` (and with `TRAP` the
+/// drift part into `sc.drift`); returns the shortest edge before the step. `zz`: the
+/// step's normals, already drawn (graphs of up to eight edges); otherwise each block is
+/// drawn when the edge loop reaches it (averaged over two steps with `AVG`).
+#[inline(always)]
+fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bool>(
     sh: &LaneShape<T>,
     g: &G,
     a: &[[T; L]],
-    inc: &mut [[T; L]],
+    sc: &mut Scratch<'_, T, L>,
     key: [u32; 2],
     path0: u32,
     step: u32,
     sigma_sqrt_dt: T,
+    zz: Option<&[[[f32; L]; 4]; 2]>,
 ) -> [T; L] {
     let dim = g.dim();
     let edges = g.edges();
-    for v in inc.iter_mut() {
+    for v in sc.inc.iter_mut() {
         *v = [T::ZERO; L];
     }
-    let mut shortest = [T::MAX; L];
-    // Up to eight edges (the compiled-in graphs): every Philox block of the step first,
-    // then the edges, so that the generator's work is one straight run. Larger graphs
-    // draw a block when their edge loop reaches it. Same numbers either way.
-    let early = edges.len() <= 8;
-    let mut zz = [[[0f32; L]; 4]; 2];
-    if early {
-        for (b, zb) in zz.iter_mut().enumerate().take(edges.len().div_ceil(4)) {
-            let pairs = if edges.len() - 4 * b > 2 { 2 } else { 1 };
-            *zb = normal4_lanes::<L>(key, path0, step, b as u32, pairs);
+    if TRAP {
+        for v in sc.drift.iter_mut() {
+            *v = [T::ZERO; L];
         }
     }
+    let mut shortest = [T::MAX; L];
     let mut z = [[0f32; L]; 4];
     for (e, &(i, j)) in edges.iter().enumerate() {
-        if !early && e % 4 == 0 {
+        if zz.is_none() && e % 4 == 0 {
             let pairs = if edges.len() - e > 2 { 2 } else { 1 };
             z = normal4_lanes::<L>(key, path0, step, (e / 4) as u32, pairs);
+            if AVG {
+                let w = normal4_lanes::<L>(key, path0, step + 1, (e / 4) as u32, pairs);
+                z = averaged_lanes(&[z], &[w])[0];
+            }
         }
-        let xi = if early { &zz[e / 4][e % 4] } else { &z[e % 4] };
+        let xi = match zz {
+            Some(zz) => &zz[e / 4][e % 4],
+            None => &z[e % 4],
+        };
         let te = sh.target_edge[e];
         let mut d = [[T::ZERO; L]; 3];
         let mut len2 = [T::ZERO; L];
@@ -363,6 +405,7 @@ fn em_step<T: Real, const L: usize, G: Topology>(
             }
         }
         let mut coef = [T::ZERO; L];
+        let mut ud = [T::ZERO; L];
         for l in 0..L {
             let len = len2[l].sqrt();
             if len < shortest[l] {
@@ -371,29 +414,72 @@ fn em_step<T: Real, const L: usize, G: Topology>(
             // The twin's eq. (DEFIU) and (LAMBDA), lane by lane.
             let u = control_law_u_of_dot(dot[l], len2[l]);
             coef[l] = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), sh.dt, T::from_f32(xi[l]));
+            ud[l] = u * sh.dt;
         }
         for k in 0..dim {
             for l in 0..L {
                 let v = coef[l] * d[k][l];
-                inc[i * dim + k][l] = inc[i * dim + k][l] - v;
-                inc[j * dim + k][l] = inc[j * dim + k][l] + v;
+                sc.inc[i * dim + k][l] = sc.inc[i * dim + k][l] - v;
+                sc.inc[j * dim + k][l] = sc.inc[j * dim + k][l] + v;
+            }
+            if TRAP {
+                for l in 0..L {
+                    let v = ud[l] * d[k][l];
+                    sc.drift[i * dim + k][l] = sc.drift[i * dim + k][l] - v;
+                    sc.drift[j * dim + k][l] = sc.drift[j * dim + k][l] + v;
+                }
             }
         }
     }
     shortest
 }
 
-/// Advances lanes `a` by `params.step_count` steps from `params.step_begin`, recording Φ
-/// checkpoints into `phi_ck[lane][k]`: the small kernel's main loop. `inc` is scratch of
-/// `a`'s size.
+/// The drift part (u dt) d of every edge at `a`, summed into `out` (Heun's second drift
+/// evaluation; the twin's `drift_edges`).
 #[inline(always)]
-fn em_lanes<T: Real, const L: usize, G: Topology>(
+fn drift_lanes<T: Real, const L: usize, G: Topology>(sh: &LaneShape<T>, g: &G, a: &[[T; L]], out: &mut [[T; L]]) {
+    let dim = g.dim();
+    for v in out.iter_mut() {
+        *v = [T::ZERO; L];
+    }
+    for (e, &(i, j)) in g.edges().iter().enumerate() {
+        let te = sh.target_edge[e];
+        let mut d = [[T::ZERO; L]; 3];
+        let mut len2 = [T::ZERO; L];
+        let mut dot = [T::ZERO; L];
+        for k in 0..dim {
+            for l in 0..L {
+                let dk = a[j * dim + k][l] - a[i * dim + k][l];
+                d[k][l] = dk;
+                len2[l] = len2[l] + dk * dk;
+                dot[l] = dot[l] + te[k] * dk;
+            }
+        }
+        let mut ud = [T::ZERO; L];
+        for l in 0..L {
+            ud[l] = control_law_u_of_dot(dot[l], len2[l]) * sh.dt;
+        }
+        for k in 0..dim {
+            for l in 0..L {
+                let v = ud[l] * d[k][l];
+                out[i * dim + k][l] = out[i * dim + k][l] - v;
+                out[j * dim + k][l] = out[j * dim + k][l] + v;
+            }
+        }
+    }
+}
+
+/// Advances lanes `a` by `params.step_count` steps from `params.step_begin`, recording Φ
+/// checkpoints into `phi_ck[lane][k]`: the small kernel's main loop, for the scheme
+/// `AVG` (averaged noise) × `TRAP` (trapezoidal drift).
+#[inline(always)]
+fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bool>(
     sh: &LaneShape<T>,
     g: &G,
     params: &EmParams,
     sigma: &dyn Fn(u32) -> T,
     a: &mut [[T; L]],
-    inc: &mut [[T; L]],
+    sc: &mut Scratch<'_, T, L>,
     st: &mut LaneStats<T, L>,
     active: usize,
     phi_ck: &mut [Vec<f32>],
@@ -408,16 +494,46 @@ fn em_lanes<T: Real, const L: usize, G: Topology>(
         st.record_hits(sh, &phi0, 0);
     }
     let ce = params.checkpoint_every;
+    let n_edges = g.edges().len();
+    let early = n_edges <= 8;
+    // With averaged noise the next step's normals are carried over, so that each step
+    // draws one fresh set, as Euler–Maruyama does.
+    let mut next = if AVG && early { step_normals::<L>(key, path0, params.step_begin, n_edges) } else { [[[0f32; L]; 4]; 2] };
     for s in 0..params.step_count {
         let step = params.step_begin + s;
-        let shortest = em_step(sh, g, a, inc, key, path0, step, sigma(step));
+        let zz = if !early {
+            None
+        } else if AVG {
+            let cur = next;
+            next = step_normals::<L>(key, path0, step + 1, n_edges);
+            Some(averaged_lanes(&cur, &next))
+        } else {
+            Some(step_normals::<L>(key, path0, step, n_edges))
+        };
+        let shortest = em_step::<T, L, G, AVG, TRAP>(sh, g, a, sc, key, path0, step, sigma(step), zz.as_ref());
         // A failed path stays where it failed. Selects rather than branches, so that the
         // lanes stay in one vector.
         let failed = st.failed;
-        for (a, inc) in a.iter_mut().zip(inc.iter()) {
-            for l in 0..L {
-                let moved = a[l] + inc[l];
-                a[l] = if failed[l] { a[l] } else { moved };
+        if TRAP {
+            // The twin's predicted point x̄ = a + inc, then its corrector.
+            for c in 0..a.len() {
+                for l in 0..L {
+                    sc.xbar[c][l] = a[c][l] + sc.inc[c][l];
+                }
+            }
+            drift_lanes(sh, g, sc.xbar, sc.inc);
+            for c in 0..a.len() {
+                for l in 0..L {
+                    let moved = heun_corrector(sc.xbar[c][l], sc.inc[c][l], sc.drift[c][l]);
+                    a[c][l] = if failed[l] { a[c][l] } else { moved };
+                }
+            }
+        } else {
+            for (a, inc) in a.iter_mut().zip(sc.inc.iter()) {
+                for l in 0..L {
+                    let moved = a[l] + inc[l];
+                    a[l] = if failed[l] { a[l] } else { moved };
+                }
             }
         }
         let phi = lyapunov_phi(sh, a);
@@ -565,9 +681,11 @@ fn advance_group_on<T: Real, const L: usize>(run: &GroupRun<'_, T>, g: &mut Lane
         Some(Preset::PaperStar) => advance_fixed(Fixed::<2, 10, 4>(&PAPER_STAR), run, g, ph, path0),
         Some(Preset::PaperCircle) => advance_fixed(Fixed::<2, 10, 5>(&PAPER_CIRCLE), run, g, ph, path0),
         None => {
-            let mut inc = vec![[T::ZERO; L]; run.sh.n_coords];
+            let nc = run.sh.n_coords;
+            let (mut inc, mut drift, mut xbar) = (vec![[T::ZERO; L]; nc], vec![[T::ZERO; L]; nc], vec![[T::ZERO; L]; nc]);
+            let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar };
             let (a, st, active) = (&mut g.a, &mut g.st, g.active);
-            advance_chunks(&run.sh.dynamic(), run, a, &mut inc, st, active, ph, path0)
+            advance_chunks(&run.sh.dynamic(), run, a, &mut sc, st, active, ph, path0)
         }
     }
 }
@@ -584,8 +702,9 @@ fn advance_fixed<T: Real, const L: usize, const NC: usize, const E: usize>(
 ) -> bool {
     let mut a = [[T::ZERO; L]; NC];
     a.copy_from_slice(&g.a);
-    let mut inc = [[T::ZERO; L]; NC];
-    let ok = advance_chunks(&topo, run, &mut a, &mut inc, &mut g.st, g.active, ph, path0);
+    let (mut inc, mut drift, mut xbar) = ([[T::ZERO; L]; NC], [[T::ZERO; L]; NC], [[T::ZERO; L]; NC]);
+    let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar };
+    let ok = advance_chunks(&topo, run, &mut a, &mut sc, &mut g.st, g.active, ph, path0);
     g.a.copy_from_slice(&a);
     ok
 }
@@ -596,7 +715,7 @@ fn advance_chunks<T: Real, const L: usize, G: Topology>(
     topo: &G,
     run: &GroupRun<'_, T>,
     a: &mut [[T; L]],
-    inc: &mut [[T; L]],
+    sc: &mut Scratch<'_, T, L>,
     st: &mut LaneStats<T, L>,
     active: usize,
     ph: &mut [Vec<f32>],
@@ -607,7 +726,12 @@ fn advance_chunks<T: Real, const L: usize, G: Topology>(
     while step < total {
         let c = STEPS_PER_CHUNK.min(total - step);
         let params = EmParams { path_offset: path0, step_begin: step, step_count: c, ..*run.base };
-        em_lanes(run.sh, topo, &params, run.sigma, a, inc, st, active, ph);
+        match run.sh.scheme {
+            Scheme::Em => em_lanes::<T, L, G, false, false>(run.sh, topo, &params, run.sigma, a, sc, st, active, ph),
+            Scheme::Lm => em_lanes::<T, L, G, true, false>(run.sh, topo, &params, run.sigma, a, sc, st, active, ph),
+            Scheme::Heun => em_lanes::<T, L, G, false, true>(run.sh, topo, &params, run.sigma, a, sc, st, active, ph),
+            Scheme::LmHeun => em_lanes::<T, L, G, true, true>(run.sh, topo, &params, run.sigma, a, sc, st, active, ph),
+        }
         step += c;
         if !(run.progress)(c as u64 * active as u64) {
             return false;

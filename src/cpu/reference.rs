@@ -15,8 +15,9 @@
 //! through a collision and can settle at different equilibria: every record lists its
 //! near-collisions so that a report can say so.
 
-use crate::model::equations::{edge_lengths, lyapunov_phi, model_drift, sgs_euler_maruyama_step};
-use crate::model::System;
+use crate::model::equations::{edge_lengths, lyapunov_phi, model_drift, sgs_euler_maruyama_step, sgs_heun_step};
+use crate::model::scheme::averaged_normal;
+use crate::model::{Scheme, System};
 use crate::rng;
 use crate::scenario::{RecordOptions, Resolved, TimeGrid};
 use nalgebra::DVector;
@@ -162,12 +163,23 @@ impl<'a> Recorder<'a> {
     }
 }
 
-/// Path `path` of the SDE (eq. SGS) by `f64` Euler–Maruyama from `a0`, with the shared
-/// per-edge normals ξ of the Philox stream (seed, path, step, edge).
-pub fn simulate_sde_path(sys: &System, a0: &[f64], seed: u64, path: u32, grid: &TimeGrid, opts: &RecordOptions) -> PathRecord {
+/// Path `path` of the SDE (eq. SGS) in `f64` from `a0` by `scheme` (Euler–Maruyama, or
+/// its variants in [`Scheme`]), with the shared per-edge normals ξ of the Philox stream
+/// (seed, path, step, edge).
+pub fn simulate_sde_path(
+    sys: &System,
+    a0: &[f64],
+    seed: u64,
+    path: u32,
+    grid: &TimeGrid,
+    scheme: Scheme,
+    opts: &RecordOptions,
+) -> PathRecord {
+    let n = a0.len();
     let mut a = DVector::from_column_slice(a0);
-    let mut scratch = DVector::zeros(a.len());
+    let (mut scratch, mut f0, mut f1) = (DVector::zeros(n), DVector::zeros(n), DVector::zeros(n));
     let mut xi32 = vec![0f32; sys.graph.n_edges()];
+    let mut next32 = vec![0f32; sys.graph.n_edges()];
     let mut xi = DVector::zeros(sys.graph.n_edges());
     let mut rec = Recorder::new(sys, opts, a0);
     if !rec.observe(0.0, a.as_slice(), true) {
@@ -176,8 +188,16 @@ pub fn simulate_sde_path(sys: &System, a0: &[f64], seed: u64, path: u32, grid: &
     for step in 0..grid.steps {
         let t = step as f64 * grid.dt;
         rng::edge_normals(seed, path, step, &mut xi32);
+        if scheme.averaged_noise() {
+            rng::edge_normals(seed, path, step + 1, &mut next32);
+            xi32.iter_mut().zip(&next32).for_each(|(x, &y)| *x = averaged_normal(*x, y));
+        }
         xi.iter_mut().zip(&xi32).for_each(|(x, z)| *x = *z as f64);
-        sgs_euler_maruyama_step(sys, a.as_mut_slice(), t, grid.dt, xi.as_slice(), scratch.as_mut_slice());
+        if scheme.trapezoidal_drift() {
+            sgs_heun_step(sys, a.as_mut_slice(), t, grid.dt, xi.as_slice(), scratch.as_mut_slice(), f0.as_mut_slice(), f1.as_mut_slice());
+        } else {
+            sgs_euler_maruyama_step(sys, a.as_mut_slice(), t, grid.dt, xi.as_slice(), scratch.as_mut_slice());
+        }
         rec.rec.steps += 1;
         let done = step + 1;
         if !rec.observe(done as f64 * grid.dt, a.as_slice(), done % grid.checkpoint_every == 0) {
@@ -365,7 +385,7 @@ pub fn simulate_paths(res: &Resolved, first: u32, init: &[f64], progress: &crate
             if stopped.load(Ordering::Relaxed) {
                 return None;
             }
-            let r = simulate_sde_path(&res.system, a0, res.scenario.seed, first + k as u32, &res.grid, &res.record);
+            let r = simulate_sde_path(&res.system, a0, res.scenario.seed, first + k as u32, &res.grid, res.scenario.scheme, &res.record);
             if !progress(res.grid.steps as u64) {
                 stopped.store(true, Ordering::Relaxed);
             }
@@ -383,7 +403,7 @@ pub fn simulate_paths(res: &Resolved, first: u32, init: &[f64], progress: &crate
 pub fn trace_path(res: &Resolved, path: u32) -> PathRecord {
     let a0 = res.init.sample(&res.system.targets, res.scenario.seed, path);
     let opts = RecordOptions { record_states: true, ..res.record.clone() };
-    simulate_sde_path(&res.system, &a0, res.scenario.seed, path, &res.grid, &opts)
+    simulate_sde_path(&res.system, &a0, res.scenario.seed, path, &res.grid, res.scenario.scheme, &opts)
 }
 
 /// The deterministic (noise-free) runs from one initial condition by three integrators:

@@ -82,7 +82,7 @@ impl EmKernel {
     pub fn bytes_per_path(&self, n_checkpoints: usize) -> u64 {
         let mut b = (self.n_coords * 4 + std::mem::size_of::<PathStats>() + n_checkpoints * 4) as u64;
         if self.kind == KernelKind::Large {
-            b += (self.n_edges * self.dim * 4) as u64;
+            b += (2 * self.n_edges * self.dim * 4) as u64;
         }
         b
     }
@@ -141,7 +141,8 @@ pub fn batch_paths(ctx: &GpuContext, kernel: &EmKernel, res: &Resolved, opts: &G
         (kernel.n_coords * 4) as u64,
         std::mem::size_of::<PathStats>() as u64,
         (n_ck * 4) as u64,
-        if kernel.kind == KernelKind::Large { (kernel.n_edges * kernel.dim * 4) as u64 } else { 1 },
+        // The large kernel's two edge slots per path (see shaders/em_large.wgsl).
+        if kernel.kind == KernelKind::Large { (2 * kernel.n_edges * kernel.dim * 4) as u64 } else { 1 },
     ];
     let mut n = per_buffer.iter().map(|&b| max_binding / b.max(1)).min().unwrap_or(1);
     n = n.min(opts.memory_budget / kernel.bytes_per_path(n_ck).max(1));
@@ -283,7 +284,7 @@ impl PathKernel for GpuKernel<'_> {
             stats: ctx.storage_buffer("stats", &vec![PathStats::fresh(); n as usize], true),
             phi: ctx.storage_buffer("phi", &vec![0f32; n as usize * n_ck], true),
             edge_inc: (kernel.kind == KernelKind::Large)
-                .then(|| ctx.storage_buffer("edge_inc", &vec![0f32; n as usize * kernel.n_edges * kernel.dim], false)),
+                .then(|| ctx.storage_buffer("edge_inc", &vec![0f32; n as usize * 2 * kernel.n_edges * kernel.dim], false)),
         };
         let bind_group = kernel.bind_group(ctx, &bufs);
         let (gx, gy, per_row) = kernel.grid(ctx, n);

@@ -110,30 +110,27 @@ pub fn em_small_source(sh: &SmallShape, mul: PhiloxMul) -> String {
     [h.as_str(), mul.source(), PHILOX_WGSL, EM_COMMON_WGSL, EM_SMALL_WGSL].join("\n")
 }
 
-/// The small kernel's `em_edges()`: the loop over edges of `src/cpu/em_small.rs`,
-/// unrolled with the graph's indices and target edge vectors as constants.
+/// The small kernel's `em_edges()` and `drift_edges()`: the loops over edges of
+/// `src/cpu/em_small.rs`, unrolled with the graph's indices and target edge vectors as
+/// constants.
 fn em_edges_source(sh: &SmallShape) -> String {
-    let mut f = String::from(
-        "fn em_edges(a: ptr<function, array<f32, N_COORDS>>, inc: ptr<function, array<f32, N_COORDS>>, \
-         key: vec2<u32>, path: u32, step: u32, sigma_sqrt_dt: f32) -> f32 {\n    var shortest = 3.4e38;\n",
+    let arr = "ptr<function, array<f32, N_COORDS>>";
+    let mut f = format!(
+        "fn em_edges(a: {arr}, inc: {arr}, drift: {arr}, key: vec2<u32>, path: u32, step: u32, sigma_sqrt_dt: f32) -> f32 {{\n    var shortest = 3.4e38;\n"
     );
+    let mut g = format!("fn drift_edges(a: {arr}, out: {arr}) {{\n");
     for (e, (&(i, j), t)) in sh.edges.iter().zip(&sh.target_edge).enumerate() {
+        let tv = format!("vec3<f32>({}, {}, {})", wgsl_f32(t[0]), wgsl_f32(t[1]), wgsl_f32(t[2]));
         if e % 4 == 0 {
-            writeln!(f, "    let z{} = normal4(key, path, step, {}u, STREAM_NOISE);", e / 4, e / 4).unwrap();
+            writeln!(f, "    let z{} = noise4(params, key, path, step, {}u);", e / 4, e / 4).unwrap();
         }
-        writeln!(
-            f,
-            "    shortest = min(shortest, edge_update(a, inc, {i}u, {j}u, vec3<f32>({}, {}, {}), z{}[{}], sigma_sqrt_dt));",
-            wgsl_f32(t[0]),
-            wgsl_f32(t[1]),
-            wgsl_f32(t[2]),
-            e / 4,
-            e % 4
-        )
-        .unwrap();
+        writeln!(f, "    shortest = min(shortest, edge_update(a, inc, drift, {i}u, {j}u, {tv}, z{}[{}], sigma_sqrt_dt));", e / 4, e % 4)
+            .unwrap();
+        writeln!(g, "    edge_drift(a, out, {i}u, {j}u, {tv});").unwrap();
     }
     f += "    return shortest;\n}\n";
-    f
+    g += "}\n";
+    f + &g
 }
 
 /// The composed large kernel for a formation's sizes (the graph and targets live in

@@ -65,6 +65,8 @@ pub fn base_params(res: &Resolved) -> EmParams {
         c2: res.system.cooling.c2 as f32,
         collision_threshold: res.record.collision_threshold as f32,
         paths_per_row: 0,
+        scheme: s.scheme.code(),
+        pad: [0; 3],
         eps,
     }
 }

@@ -39,6 +39,11 @@ pub struct EmParams {
     pub collision_threshold: f32,
     /// Paths per row of the 2-D dispatch grid.
     pub paths_per_row: u32,
+    /// Time-stepping scheme ([`crate::model::Scheme::code`]: bit 0 averaged noise, bit 1
+    /// trapezoidal drift).
+    pub scheme: u32,
+    /// Padding to the WGSL struct's 16-byte alignment of `eps`.
+    pub pad: [u32; 3],
     /// Thresholds ε (unused slots are 0).
     pub eps: [[f32; 4]; 2],
 }

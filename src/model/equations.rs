@@ -110,6 +110,18 @@ pub fn sgs_euler_maruyama_step(sys: &System, a: &mut [f64], t: f64, dt: f64, xi:
     a.iter_mut().zip(scratch.iter()).for_each(|(x, dx)| *x += dx);
 }
 
+/// Eq. (SGS) by Heun's trapezoidal drift ([`super::Scheme::Heun`]): the Euler–Maruyama
+/// step gives `x̄`, then `a ← x̄ + dt/2·(f(x̄) − f(a))` with `f` the drift of eq. (MODEL);
+/// the noise term is the Euler–Maruyama one, `g(a)·ΔW`. `f0` and `f1` have the length of `a`.
+// One argument per buffer, as the kernels' twins have them.
+#[allow(clippy::too_many_arguments)]
+pub fn sgs_heun_step(sys: &System, a: &mut [f64], t: f64, dt: f64, xi: &[f64], scratch: &mut [f64], f0: &mut [f64], f1: &mut [f64]) {
+    model_drift(sys, a, f0);
+    sgs_euler_maruyama_step(sys, a, t, dt, xi, scratch);
+    model_drift(sys, a, f1);
+    a.iter_mut().zip(f1.iter().zip(f0.iter())).for_each(|(x, (g1, g0))| *x += 0.5 * dt * (g1 - g0));
+}
+
 /// The length |a_j − a_i| of every edge, written into `out`.
 pub fn edge_lengths(sys: &System, a: &[f64], out: &mut [f64]) {
     let dim = sys.dim();
@@ -169,5 +181,43 @@ mod tests {
         sgs_euler_maruyama_step(&sys, &mut a, 0.0, 0.05, &[0.3, -1.2, 2.0, 0.7], &mut s);
         let c = crate::model::formation::centroid(&a, 2);
         assert!(c[0].abs() < 1e-14 && c[1].abs() < 1e-14, "{c:?}");
+    }
+
+    #[test]
+    fn heun_step_conserves_the_centroid() {
+        let sys = paper_star();
+        let mut a = vec![1.0, 2.0, -2.0, -1.0, 1.0, -1.0, 3.0, -2.0, -3.0, 2.0];
+        let (mut s, mut f0, mut f1) = (vec![0.0; 10], vec![0.0; 10], vec![0.0; 10]);
+        sgs_heun_step(&sys, &mut a, 0.0, 0.05, &[0.3, -1.2, 2.0, 0.7], &mut s, &mut f0, &mut f1);
+        let c = crate::model::formation::centroid(&a, 2);
+        assert!(c[0].abs() < 1e-14 && c[1].abs() < 1e-14, "{c:?}");
+    }
+
+    /// Without noise the Heun step is the explicit trapezoidal rule, second order: halving
+    /// h divides the error at t = 1 by about 4 (Euler–Maruyama's: by about 2).
+    #[test]
+    fn heun_drift_is_second_order_without_noise() {
+        let mut sys = paper_star();
+        sys.cooling.schedule = crate::model::Schedule::None;
+        let a0 = vec![1.0, 2.0, -2.0, -1.0, 1.0, -1.0, 3.0, -2.0, -3.0, 2.0];
+        let run = |h: f64, heun: bool| {
+            let mut a = a0.clone();
+            let (mut s, mut f0, mut f1) = (vec![0.0; 10], vec![0.0; 10], vec![0.0; 10]);
+            let xi = [0.0; 4];
+            for k in 0..(1.0 / h).round() as usize {
+                if heun {
+                    sgs_heun_step(&sys, &mut a, k as f64 * h, h, &xi, &mut s, &mut f0, &mut f1);
+                } else {
+                    sgs_euler_maruyama_step(&sys, &mut a, k as f64 * h, h, &xi, &mut s);
+                }
+            }
+            a
+        };
+        let exact = run(1e-4, true);
+        let err = |h, heun| run(h, heun).iter().zip(&exact).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        let heun_ratio = err(0.02, true) / err(0.01, true);
+        let em_ratio = err(0.02, false) / err(0.01, false);
+        assert!((3.5..4.5).contains(&heun_ratio), "Heun error ratio {heun_ratio}");
+        assert!((1.7..2.3).contains(&em_ratio), "Euler error ratio {em_ratio}");
     }
 }

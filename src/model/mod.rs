@@ -5,10 +5,12 @@ pub mod equations;
 pub mod formation;
 pub mod graph;
 pub mod schedule;
+pub mod scheme;
 
 pub use formation::{InitSpec, InitialCondition, TargetSpec, Targets};
 pub use graph::{Graph, GraphSpec};
 pub use schedule::{Cooling, Schedule};
+pub use scheme::Scheme;
 
 use crate::error::{Error, Result};
 

@@ -9,7 +9,7 @@ use crate::stats::Accumulator;
 use std::path::Path;
 
 /// The header of `sweep.csv`.
-pub const SWEEP_COLUMNS: &str = "cell,graph,agents,dim,init,schedule,c1,c2,dt,t_end,seed,paths,eps,converged,probability,wilson95_lo,wilson95_hi,hit_time_q10,hit_time_q50,hit_time_q90,final_phi_q05,final_phi_q50,final_phi_q95,failed,scenario_hash,wall_s";
+pub const SWEEP_COLUMNS: &str = "cell,graph,agents,dim,init,schedule,c1,c2,dt,scheme,t_end,seed,paths,eps,converged,probability,wilson95_lo,wilson95_hi,hit_time_q10,hit_time_q50,hit_time_q90,final_phi_q05,final_phi_q50,final_phi_q95,failed,scenario_hash,wall_s";
 
 fn num(x: f64) -> String {
     if x.is_finite() {
@@ -27,7 +27,7 @@ pub fn cell_rows(cell: usize, s: &Scenario, acc: &Accumulator, wall_s: f64) -> V
             let (c, p, ci) = acc.convergence(k);
             let h = acc.hit_time_quantiles(k).unwrap_or([f64::NAN; 3]);
             format!(
-                "{cell},{},{},{},{},{},{},{},{},{},{},{},{},{c},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
+                "{cell},{},{},{},{},{},{},{},{},{},{},{},{},{},{c},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
                 s.graph,
                 s.agents.unwrap_or(0),
                 s.dim.unwrap_or(0),
@@ -36,6 +36,7 @@ pub fn cell_rows(cell: usize, s: &Scenario, acc: &Accumulator, wall_s: f64) -> V
                 s.c1,
                 s.c2,
                 s.dt,
+                s.scheme,
                 s.t_end,
                 s.seed,
                 s.paths,
@@ -111,7 +112,7 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
 }
 
 /// The column of ε in `sweep.csv`.
-pub const EPS_COLUMN: usize = 12;
+pub const EPS_COLUMN: usize = 13;
 
 /// The sweep's table.
 pub const SWEEP_FILE: &str = "sweep.csv";

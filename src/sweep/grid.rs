@@ -2,7 +2,7 @@
 //! (`a,b,c`, `lo..hi:N`, `lo..hi:lin:N`, `lo..hi:log:N`), and the cells' scenarios.
 
 use crate::error::{Error, Result};
-use crate::model::{GraphSpec, InitSpec, Schedule};
+use crate::model::{GraphSpec, InitSpec, Schedule, Scheme};
 use crate::scenario::{Resolved, Scenario};
 
 /// A parameter a sweep can vary.
@@ -24,6 +24,8 @@ pub enum Param {
     InitSpread,
     /// The step.
     Dt,
+    /// The time-stepping scheme.
+    Scheme,
     /// The horizon.
     TEnd,
 }
@@ -40,19 +42,31 @@ impl Param {
             Param::C2 => "c2",
             Param::InitSpread => "init-spread",
             Param::Dt => "dt",
+            Param::Scheme => "scheme",
             Param::TEnd => "t-end",
         }
     }
 
     /// The parameter of an option name.
     pub fn from_name(name: &str) -> Option<Param> {
-        [Param::Graph, Param::Agents, Param::Dim, Param::Schedule, Param::C1, Param::C2, Param::InitSpread, Param::Dt, Param::TEnd]
-            .into_iter()
-            .find(|p| p.name() == name)
+        [
+            Param::Graph,
+            Param::Agents,
+            Param::Dim,
+            Param::Schedule,
+            Param::C1,
+            Param::C2,
+            Param::InitSpread,
+            Param::Dt,
+            Param::Scheme,
+            Param::TEnd,
+        ]
+        .into_iter()
+        .find(|p| p.name() == name)
     }
 
     fn numeric(self) -> bool {
-        !matches!(self, Param::Graph | Param::Schedule)
+        !matches!(self, Param::Graph | Param::Schedule | Param::Scheme)
     }
 }
 
@@ -61,7 +75,7 @@ impl Param {
 pub enum Value {
     /// A number.
     Num(f64),
-    /// A word (graph or schedule).
+    /// A word (graph, schedule or scheme).
     Word(String),
 }
 
@@ -183,6 +197,7 @@ impl Grid {
             match p {
                 Param::Graph => s.graph = word.parse::<GraphSpec>()?,
                 Param::Schedule => s.schedule = word.parse::<Schedule>()?,
+                Param::Scheme => s.scheme = word.parse::<Scheme>()?,
                 Param::Agents => s.agents = Some(integer("--agents", num)?),
                 Param::Dim => s.dim = Some(integer("--dim", num)?),
                 Param::C1 => s.c1 = num,

@@ -5,7 +5,7 @@
 use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
 use formation_ensemble::cpu::backend::Precision;
-use formation_ensemble::model::{GraphSpec, InitSpec, Schedule, TargetSpec};
+use formation_ensemble::model::{GraphSpec, InitSpec, Schedule, Scheme, TargetSpec};
 use formation_ensemble::runner::BackendChoice;
 use formation_ensemble::scenario::Scenario;
 use formation_ensemble::Error;
@@ -213,6 +213,9 @@ pub struct SweepArgs {
     /// Step lengths
     #[arg(long)]
     pub dt: Option<String>,
+    /// Time-stepping schemes, e.g. em,lm,heun
+    #[arg(long)]
+    pub scheme: Option<String>,
     /// Horizons
     #[arg(long = "t-end", conflicts_with = "horizon_c2")]
     pub t_end: Option<String>,
@@ -368,6 +371,10 @@ pub struct ScenarioArgs {
     /// Step length dt > 0 [default: 0.005]
     #[arg(long)]
     pub dt: Option<f64>,
+    /// Time-stepping scheme: em (Euler–Maruyama), lm (Leimkuhler–Matthews noise
+    /// averaging), heun (trapezoidal drift), lm-heun (both) [default: em]
+    #[arg(long)]
+    pub scheme: Option<Scheme>,
     /// Number of Φ checkpoints after t = 0 [default: 100]
     #[arg(long)]
     pub checkpoints: Option<u32>,
@@ -396,7 +403,7 @@ impl ScenarioArgs {
         macro_rules! set {
             ($($f:ident),*) => { $( if let Some(v) = self.$f.clone() { s.$f = v; } )* };
         }
-        set!(paths, graph, targets, init, c1, c2, schedule, t_end, dt, checkpoints, seed, eps, collision_threshold, rtol);
+        set!(paths, graph, targets, init, c1, c2, schedule, t_end, dt, scheme, checkpoints, seed, eps, collision_threshold, rtol);
         macro_rules! set_opt {
             ($($f:ident),*) => { $( if self.$f.is_some() { s.$f = self.$f; } )* };
         }

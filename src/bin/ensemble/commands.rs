@@ -228,6 +228,7 @@ fn sweep_setup(args: &SweepArgs) -> Result<(Scenario, formation_ensemble::sweep:
         (Param::C2, &args.c2),
         (Param::InitSpread, &args.init_spread),
         (Param::Dt, &args.dt),
+        (Param::Scheme, &args.scheme),
         (Param::TEnd, &args.t_end),
     ] {
         if let Some(text) = v {
