@@ -1,5 +1,6 @@
 //! Path-steps per second for the paper's circle (10 000 paths) on each backend, with the
-//! f64 CPU reference as the baseline run in the same process. Run:
+//! f64 CPU reference as the baseline run in the same process, then the cost of each
+//! time-stepping scheme on the CPU backend against Euler–Maruyama's. Run:
 //! `cargo bench --bench throughput` (`-- --paths N --steps S --graph G` to change it).
 
 #[path = "../tests/common/mod.rs"]
@@ -7,6 +8,7 @@ mod common;
 
 use formation_ensemble::cpu::backend::Precision;
 use formation_ensemble::cpu::lanes::Isa;
+use formation_ensemble::model::Scheme;
 use formation_ensemble::runner::{run, Engine, RunOptions};
 use formation_ensemble::scenario::Scenario;
 
@@ -77,5 +79,16 @@ fn main() {
     }
     if engines.len() == 4 {
         println!("  cpu (f32) / gpu: {:.2}", best[1] / best[3]);
+    }
+    // Each scheme's path-steps per second on the CPU backend, as a ratio to Euler–Maruyama's.
+    let cpu = Engine::Cpu(Precision::F32);
+    let mut best = [0f64; 4];
+    for _ in 0..reps {
+        for (b, scheme) in best.iter_mut().zip(Scheme::ALL) {
+            *b = b.max(rate(&cpu, &Scenario { scheme, ..scenario.clone() }, paths));
+        }
+    }
+    for (scheme, r) in Scheme::ALL.iter().zip(&best) {
+        println!("  cpu (f32) {:<8} {r:10.3e} path-steps/s  {:5.2}× em", scheme.name(), r / best[0]);
     }
 }

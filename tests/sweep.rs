@@ -229,3 +229,37 @@ fn schemes_are_a_sweep_axis_with_their_own_column() {
     assert_ne!(medians[0], medians[3], "{text}");
     assert_ne!(medians[3], medians[6], "{text}");
 }
+
+#[test]
+fn dt_check_reruns_each_cell_at_half_the_step_and_records_it() {
+    let dir = tmpdir("sweep-dtcheck");
+    let d = dir.display().to_string();
+    let grid = ["sweep", "--graph", "star", "--dt", "0.2,0.1", "--t-end", "400", "--c2", "0.01", "--eps", "0.1,0.05", "--paths", "200"];
+    let with = |extra: &[&str]| {
+        let mut a = grid.to_vec();
+        a.extend(["--quiet", "--backend", "cpu", "--out", &d]);
+        a.extend(extra);
+        ensemble_ok(&a).0
+    };
+    // Unchecked first; asking for the check on resume reruns every cell, checked.
+    let out = with(&[]);
+    assert!(out.contains("2 run now"), "{out}");
+    let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|&h| h == name).unwrap();
+    let (ph, z, moved) = (col("probability_half_dt"), col("z_half_dt"), col("moved_half_dt"));
+    assert!(text.lines().skip(1).all(|l| l.split(',').nth(ph) == Some("")), "{text}");
+    let out = with(&["--resume", "--dt-check"]);
+    assert!(out.contains("2 run now, 0 already done"), "{out}");
+    let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
+    for row in text.lines().skip(1) {
+        let f: Vec<&str> = row.split(',').collect();
+        let p: f64 = f[ph].parse().unwrap_or_else(|_| panic!("{row}"));
+        assert!((0.0..=1.0).contains(&p), "{row}");
+        let z: f64 = f[z].parse().unwrap();
+        assert_eq!(f[moved], (z.abs() > 1.96).to_string(), "{row}");
+    }
+    // A checked sweep resumed is complete, with or without the flag.
+    assert!(with(&["--resume", "--dt-check"]).contains("0 run now, 2 already done"));
+    assert!(with(&["--resume"]).contains("0 run now, 2 already done"));
+}

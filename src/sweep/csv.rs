@@ -3,13 +3,14 @@
 
 use super::grid::{parse_values, Grid, Param};
 use crate::error::{Error, Result};
+use crate::report::DtCheck;
 use crate::scenario::{Resolved, Scenario};
 use crate::shard::ShardSpec;
 use crate::stats::Accumulator;
 use std::path::Path;
 
 /// The header of `sweep.csv`.
-pub const SWEEP_COLUMNS: &str = "cell,graph,agents,dim,init,schedule,c1,c2,dt,scheme,t_end,seed,paths,eps,converged,probability,wilson95_lo,wilson95_hi,hit_time_q10,hit_time_q50,hit_time_q90,final_phi_q05,final_phi_q50,final_phi_q95,failed,scenario_hash,wall_s";
+pub const SWEEP_COLUMNS: &str = "cell,graph,agents,dim,init,schedule,c1,c2,dt,scheme,t_end,seed,paths,eps,converged,probability,wilson95_lo,wilson95_hi,probability_half_dt,z_half_dt,moved_half_dt,hit_time_q10,hit_time_q50,hit_time_q90,final_phi_q05,final_phi_q50,final_phi_q95,failed,scenario_hash,wall_s";
 
 fn num(x: f64) -> String {
     if x.is_finite() {
@@ -19,15 +20,20 @@ fn num(x: f64) -> String {
     }
 }
 
-/// The rows of one finished cell, one per ε.
-pub fn cell_rows(cell: usize, s: &Scenario, acc: &Accumulator, wall_s: f64) -> Vec<String> {
+/// The rows of one finished cell, one per ε; with the cell's step-size check (`sweep
+/// --dt-check`) the probability at dt/2, its z and whether it moved (else empty).
+pub fn cell_rows(cell: usize, s: &Scenario, acc: &Accumulator, check: Option<&DtCheck>, wall_s: f64) -> Vec<String> {
     let fq = acc.final_quantiles();
     (0..acc.eps.len())
         .map(|k| {
             let (c, p, ci) = acc.convergence(k);
             let h = acc.hit_time_quantiles(k).unwrap_or([f64::NAN; 3]);
+            let half = check.map_or(",,".to_string(), |c| {
+                let r = &c.rows[k];
+                format!("{},{},{}", num(r.p_half), num(r.z), r.moved)
+            });
             format!(
-                "{cell},{},{},{},{},{},{},{},{},{},{},{},{},{},{c},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
+                "{cell},{},{},{},{},{},{},{},{},{},{},{},{},{},{c},{},{},{},{half},{},{},{},{},{},{},{},{},{:.3}",
                 s.graph,
                 s.agents.unwrap_or(0),
                 s.dim.unwrap_or(0),
@@ -113,6 +119,8 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
 
 /// The column of ε in `sweep.csv`.
 pub const EPS_COLUMN: usize = 13;
+/// The column of the probability at dt/2 (empty unless the sweep ran `--dt-check`).
+pub const HALF_DT_COLUMN: usize = 18;
 
 /// The sweep's table.
 pub const SWEEP_FILE: &str = "sweep.csv";
@@ -197,4 +205,21 @@ pub fn write_sweep(path: &Path, cells: &[CellRows]) -> Result<()> {
 /// Reads `sweep.json` from a sweep directory.
 pub fn read_meta(dir: &Path, field: &str) -> Result<SweepMeta> {
     crate::rundir::RunDir::open(dir, field)?.read_json(SWEEP_META)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn column_indices_name_their_columns() {
+        let cols: Vec<&str> = SWEEP_COLUMNS.split(',').collect();
+        assert_eq!(cols[EPS_COLUMN], "eps");
+        assert_eq!(cols[HALF_DT_COLUMN], "probability_half_dt");
+        let s = Scenario::default();
+        let acc = Accumulator::new(&s.eps, 0.05, s.dt, 10, 2);
+        for row in cell_rows(3, &s, &acc, None, 1.0) {
+            assert_eq!(row.split(',').count(), cols.len(), "{row}");
+        }
+    }
 }

@@ -2,7 +2,7 @@
 //! cell written to `sweep.csv` at once, resumable; the cost estimate from a short pilot;
 //! and the merge of a sweep's shards.
 
-use super::csv::{cell_rows, read_meta, read_sweep, write_sweep, CellRows, SweepMeta, EPS_COLUMN, SWEEP_FILE, SWEEP_META};
+use super::csv::{cell_rows, read_meta, read_sweep, write_sweep, CellRows, SweepMeta, EPS_COLUMN, HALF_DT_COLUMN, SWEEP_FILE, SWEEP_META};
 use super::grid::Grid;
 use crate::error::{Error, Result};
 use crate::rundir::RunDir;
@@ -11,6 +11,9 @@ use crate::scenario::{Resolved, Scenario};
 use crate::shard::{check_split, ShardSpec};
 use crate::stats::Accumulator;
 use std::path::{Path, PathBuf};
+
+/// Called with each finished cell's index, scenario, statistics and step-size check.
+pub type OnCell<'a> = dyn FnMut(usize, &Scenario, &Accumulator, Option<&crate::report::DtCheck>) + 'a;
 
 /// Options of a sweep.
 pub struct SweepOptions<'a> {
@@ -23,9 +26,11 @@ pub struct SweepOptions<'a> {
     /// whole sweep (its `range` is ignored).
     pub run: RunOptions,
     /// Called with each finished cell's scenario and statistics.
-    pub on_cell: &'a mut dyn FnMut(usize, &Scenario, &Accumulator),
+    pub on_cell: &'a mut OnCell<'a>,
     /// Run only the cells k with k mod M = K (default: all).
     pub shard: Option<crate::shard::ShardSpec>,
+    /// Rerun every cell at dt/2 and record whether its probabilities moved (default: false).
+    pub dt_check: bool,
 }
 
 /// What a sweep did.
@@ -61,17 +66,18 @@ pub fn run_sweep(
         let hash = res.scenario.hash_hex();
         // Done only when every ε row of the cell is there (a file cut at a line boundary
         // can hold some of them).
+        // With --dt-check, only a checked cell is done.
         let complete = |rows: &[String]| {
             rows.len() == res.scenario.eps.len()
-                && rows
-                    .iter()
-                    .zip(&res.scenario.eps)
-                    .all(|(r, e)| r.split(',').nth(EPS_COLUMN).and_then(|v| v.parse::<f64>().ok()) == Some(*e))
+                && rows.iter().zip(&res.scenario.eps).all(|(r, e)| {
+                    r.split(',').nth(EPS_COLUMN).and_then(|v| v.parse::<f64>().ok()) == Some(*e)
+                        && (!opts.dt_check || r.split(',').nth(HALF_DT_COLUMN).is_some_and(|v| !v.is_empty()))
+                })
         };
         if done.iter().any(|(c, h, rows)| *c == k && *h == hash && complete(rows)) {
             report.skipped += 1;
             if let Some(b) = &opts.run.bar {
-                b.inc(res.scenario.paths * res.grid.steps as u64);
+                b.inc(cell_cost(res, opts.dt_check));
             }
             continue;
         }
@@ -87,9 +93,21 @@ pub fn run_sweep(
             report.partial = true;
             break;
         }
-        (opts.on_cell)(k, &res.scenario, &out.acc);
+        let check = if opts.dt_check {
+            match crate::job::step_size_check(res, engine, &ropts, &out.acc) {
+                Ok(c) => Some(c),
+                Err(Error::Interrupted) => {
+                    report.partial = true;
+                    break;
+                }
+                Err(e) => return Err(e),
+            }
+        } else {
+            None
+        };
+        (opts.on_cell)(k, &res.scenario, &out.acc, check.as_ref());
         done.retain(|(c, _, _)| *c != k);
-        done.push((k, hash, cell_rows(k, &res.scenario, &out.acc, out.wall_s)));
+        done.push((k, hash, cell_rows(k, &res.scenario, &out.acc, check.as_ref(), out.wall_s)));
         done.sort_by_key(|(c, _, _)| *c);
         write_sweep(&path, &done)?;
         report.ran += 1;
@@ -131,6 +149,16 @@ pub fn load_finished(dir: &RunDir, resume: bool) -> Result<Vec<CellRows>> {
     Ok(done)
 }
 
+/// Path-steps of one cell: its run, and with the step-size check the run at dt/2.
+pub fn cell_cost(res: &Resolved, dt_check: bool) -> u64 {
+    let steps = res.scenario.paths * res.grid.steps as u64;
+    if dt_check {
+        3 * steps
+    } else {
+        steps
+    }
+}
+
 /// The measured cost of a sweep.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct CostEstimate {
@@ -147,10 +175,10 @@ impl CostEstimate {
     }
 }
 
-/// Estimates the cost of `cells` from a short pilot of the first cell (at most 256 paths
-/// × 2000 steps) on `engine`.
-pub fn estimate_cost(cells: &[Resolved], engine: &Engine) -> Result<CostEstimate> {
-    let path_steps = cells.iter().map(|r| r.scenario.paths * r.grid.steps as u64).sum();
+/// Estimates the cost of `cells` (each rerun at dt/2 with `dt_check`) from a short pilot
+/// of the first cell (at most 256 paths × 2000 steps) on `engine`.
+pub fn estimate_cost(cells: &[Resolved], engine: &Engine, dt_check: bool) -> Result<CostEstimate> {
+    let path_steps = cells.iter().map(|r| cell_cost(r, dt_check)).sum();
     let Some(first) = cells.first() else {
         return Ok(CostEstimate { path_steps, rate: 1.0 });
     };

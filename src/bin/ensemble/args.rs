@@ -228,6 +228,10 @@ pub struct SweepArgs {
     /// Continue the sweep in --out, skipping cells already in sweep.csv
     #[arg(long)]
     pub resume: bool,
+    /// Also run every cell at dt/2 (same seed) and record in sweep.csv whether its
+    /// probabilities moved beyond their 95% intervals (costs twice the sweep again)
+    #[arg(long)]
+    pub dt_check: bool,
     /// Stop after this many newly run cells (to split a long sweep into sessions)
     #[arg(long)]
     pub max_cells: Option<usize>,

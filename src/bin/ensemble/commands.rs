@@ -258,7 +258,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     let finished = load_finished(&dir, args.resume)?;
     let quiet = args.quiet;
     let engine = choose_engine(&args.engine, quiet)?;
-    let cost = estimate_cost(&cells, &engine)?;
+    let cost = estimate_cost(&cells, &engine, args.dt_check)?;
     if !quiet {
         eprintln!(
             "sweep: {} cells, {:.3e} path-steps, about {} on {} ({:.2e} path-steps/s measured)",
@@ -271,10 +271,24 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     }
     let opts = run_options(&args.engine, quiet);
     let bar = opts.progress_bar.then(|| formation_ensemble::runner::progress_bar(cost.path_steps, false));
-    let mut on_cell = |k: usize, s: &Scenario, acc: &formation_ensemble::stats::Accumulator| {
+    let mut on_cell = |k: usize, s: &Scenario, acc: &formation_ensemble::stats::Accumulator, check: Option<&report::DtCheck>| {
         if !quiet {
             let summary: Vec<String> = (0..acc.eps.len()).map(|e| format!("P(Φ<{}) = {:.3}", acc.eps[e], acc.convergence(e).1)).collect();
-            let line = format!("cell {k}: graph {} c1 {} c2 {} dt {} T {}: {}", s.graph, s.c1, s.c2, s.dt, s.t_end, summary.join(", "));
+            let verdict = match check {
+                Some(c) if c.stable => "; dt/2 did not move it",
+                Some(_) => "; dt/2 MOVED it",
+                None => "",
+            };
+            let line = format!(
+                "cell {k}: graph {} c1 {} c2 {} dt {} ({}) T {}: {}{verdict}",
+                s.graph,
+                s.c1,
+                s.c2,
+                s.dt,
+                s.scheme,
+                s.t_end,
+                summary.join(", ")
+            );
             match &bar {
                 Some(b) => b.println(line),
                 None => eprintln!("{line}"),
@@ -293,6 +307,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             run: RunOptions { bar: bar.clone(), progress_bar: false, ..opts },
             on_cell: &mut on_cell,
             shard: args.shard,
+            dt_check: args.dt_check,
         },
     )?;
     if let Some(b) = &bar {
