@@ -1,17 +1,29 @@
 #!/usr/bin/env bash
 # The README's scheme study: P(Φ(T) < 0.1 / 0.01 / 0.001) for the paper's star and
 # circle (INIT1, c1 = 0.5, c2 = 0.001, T = 5000) against the time-stepping scheme and the
-# step, 4000 paths per cell, against Euler–Maruyama at dt 0.005 (the default) and 0.0025
-# (the reference answer). Writes study-schemes/coarse/sweep.csv (every scheme at dt
-# 0.05, 0.025, 0.01) and study-schemes/fine/sweep.csv (Euler–Maruyama at 0.005, 0.0025);
-# rerun with --resume after an interruption. About 12 minutes on 2 CPU cores.
+# step, 4000 paths per cell:
+#   study-schemes/coarse   every scheme at dt 0.05, 0.025, 0.01;
+#   study-schemes/fine     Euler–Maruyama and noise averaging at dt 0.005, 0.0025;
+#   study-schemes/finest   both at dt 0.00125 on the star;
+#   study-schemes/ts-*     the star's run directories (timeseries.csv: the fraction of
+#                          paths below each ε at every checkpoint) for em at 0.0025,
+#                          em at 0.05 and lm at 0.05;
+# then study-schemes/table.md and study-schemes/timeseries.md, the README's tables. Rerun
+# with --resume after an interruption (the sweeps continue; the three runs rerun).
+# About 25 minutes on 2 CPU cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-common=(--preset paper-star --graph star,circle --paths 4000 --checkpoints 100)
-cargo run --release -- sweep "${common[@]}" --scheme em,lm,heun,lm-heun --dt 0.05,0.025,0.01 --out study-schemes/coarse "$@"
-cargo run --release -- sweep "${common[@]}" --scheme em --dt 0.005,0.0025 --out study-schemes/fine "$@"
-# The README's table: one row per graph, scheme and dt, with P(Φ(T) < ε) for each ε and
-# the 95% interval for ε = 0.01.
+cargo build --release
+ens=target/release/ensemble
+common=(--preset paper-star --paths 4000 --checkpoints 100)
+$ens sweep "${common[@]}" --graph star,circle --scheme em,lm,heun,lm-heun --dt 0.05,0.025,0.01 --out study-schemes/coarse "$@"
+$ens sweep "${common[@]}" --graph star,circle --scheme em,lm --dt 0.005,0.0025 --out study-schemes/fine "$@"
+$ens sweep "${common[@]}" --graph star --scheme em,lm --dt 0.00125 --out study-schemes/finest "$@"
+for run in em:0.0025 em:0.05 lm:0.05; do
+    $ens run "${common[@]}" --scheme "${run%:*}" --dt "${run#*:}" --quiet --out "study-schemes/ts-${run%:*}-${run#*:}" > /dev/null
+done
+
+# One row per graph, scheme and dt: P(Φ(T) < ε) for each ε, the 95% interval for 0.01.
 {
     echo "| graph | scheme | dt | steps/path | P(Φ<0.1) | P(Φ<0.01) [95%] | P(Φ<0.001) |"
     echo "|---|---|---|---|---|---|---|"
@@ -25,6 +37,19 @@ cargo run --release -- sweep "${common[@]}" --scheme em --dt 0.005,0.0025 --out 
             cells[key] = cells[key] " | " p
         }
         END { for (k = 1; k <= n; k++) print "| " order[k] cells[order[k]] " |" }' \
-        study-schemes/coarse/sweep.csv study-schemes/fine/sweep.csv | sort -t'|' -k2,2 -k3,3 -s
+        study-schemes/{coarse,fine,finest}/sweep.csv | sort -t'|' -k2,2 -k3,3 -s
 } > study-schemes/table.md
-cat study-schemes/table.md
+
+# The star over time: fraction of paths with Φ < 0.1 and median Φ at chosen checkpoints.
+{
+    echo "| t | em 0.0025: P(Φ<0.1), median Φ | em 0.05 | lm 0.05 |"
+    echo "|---|---|---|---|"
+    awk -F, '
+        FNR == 1 { file++; for (i = 1; i <= NF; i++) col[$i] = i; next }
+        $1 == 500 || $1 == 1000 || $1 == 1500 || $1 == 2000 || $1 == 3000 || $1 == 5000 {
+            v[$1, file] = sprintf("%.3f, %.4f", $col["frac_below_0.1"], $col["q50"]); t[$1] = 1
+        }
+        END { for (x = 500; x <= 5000; x += 500) if (x in t) print "| " x " | " v[x, 1] " | " v[x, 2] " | " v[x, 3] " |" }' \
+        study-schemes/ts-em-0.0025/timeseries.csv study-schemes/ts-em-0.05/timeseries.csv study-schemes/ts-lm-0.05/timeseries.csv
+} > study-schemes/timeseries.md
+cat study-schemes/table.md study-schemes/timeseries.md
