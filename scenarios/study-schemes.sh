@@ -5,12 +5,16 @@
 #   study-schemes/coarse   every scheme at dt 0.05, 0.025, 0.01;
 #   study-schemes/fine     Euler–Maruyama and noise averaging at dt 0.005, 0.0025;
 #   study-schemes/finest   both at dt 0.00125 on the star;
+#   study-schemes/tree8, study-schemes/star-c2   the same two schemes on a random tree of
+#                          8 agents (random targets, a(0) uniform in a box of half-width
+#                          2, 2000 paths) and on the star cooled three times faster
+#                          (c2 = 0.003, T = 5/c2), at dt 0.05, 0.025, 0.005, 0.0025;
 #   study-schemes/ts-*     the star's run directories (timeseries.csv: the fraction of
 #                          paths below each ε at every checkpoint) for em at 0.0025,
 #                          em at 0.05 and lm at 0.05;
 # then study-schemes/table.md and study-schemes/timeseries.md, the README's tables. Rerun
 # with --resume after an interruption (the sweeps continue; the three runs rerun).
-# About 25 minutes on 2 CPU cores.
+# About 30 minutes on 2 CPU cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release
@@ -19,25 +23,29 @@ common=(--preset paper-star --paths 4000 --checkpoints 100)
 $ens sweep "${common[@]}" --graph star,circle --scheme em,lm,heun,lm-heun --dt 0.05,0.025,0.01 --out study-schemes/coarse "$@"
 $ens sweep "${common[@]}" --graph star,circle --scheme em,lm --dt 0.005,0.0025 --out study-schemes/fine "$@"
 $ens sweep "${common[@]}" --graph star --scheme em,lm --dt 0.00125 --out study-schemes/finest "$@"
+$ens sweep --preset paper-star --graph tree --agents 8 --targets random --init box:2 --paths 2000 --checkpoints 100 \
+    --scheme em,lm --dt 0.05,0.025,0.005,0.0025 --out study-schemes/tree8 "$@"
+$ens sweep "${common[@]}" --graph star --c2 0.003 --horizon-c2 5 --scheme em,lm --dt 0.05,0.025,0.005,0.0025 \
+    --out study-schemes/star-c2 "$@"
 for run in em:0.0025 em:0.05 lm:0.05; do
     $ens run "${common[@]}" --scheme "${run%:*}" --dt "${run#*:}" --quiet --out "study-schemes/ts-${run%:*}-${run#*:}" > /dev/null
 done
 
-# One row per graph, scheme and dt: P(Φ(T) < ε) for each ε, the 95% interval for 0.01.
+# One row per graph, c2, scheme and dt: P(Φ(T) < ε) for each ε, the 95% interval for 0.01.
 {
-    echo "| graph | scheme | dt | steps/path | P(Φ<0.1) | P(Φ<0.01) [95%] | P(Φ<0.001) |"
-    echo "|---|---|---|---|---|---|---|"
+    echo "| graph | c2 | scheme | dt | steps/path | P(Φ<0.1) | P(Φ<0.01) [95%] | P(Φ<0.001) |"
+    echo "|---|---|---|---|---|---|---|---|"
     awk -F, '
         FNR == 1 { for (i = 1; i <= NF; i++) col[$i] = i; next }
         {
-            key = $col["graph"] " | " $col["scheme"] " | " $col["dt"] " | " sprintf("%.0f", $col["t_end"] / $col["dt"])
+            key = $col["graph"] " | " $col["c2"] " | " $col["scheme"] " | " $col["dt"] " | " sprintf("%.0f", $col["t_end"] / $col["dt"])
             if (!(key in seen)) { seen[key] = 1; order[++n] = key }
             p = sprintf("%.3f", $col["probability"])
             if ($col["eps"] == 0.01) p = p sprintf(" [%.3f, %.3f]", $col["wilson95_lo"], $col["wilson95_hi"])
             cells[key] = cells[key] " | " p
         }
         END { for (k = 1; k <= n; k++) print "| " order[k] cells[order[k]] " |" }' \
-        study-schemes/{coarse,fine,finest}/sweep.csv | sort -t'|' -k2,2 -k3,3 -s
+        study-schemes/{coarse,fine,finest,tree8,star-c2}/sweep.csv | sort -t'|' -k2,2 -k3,3 -k4,4 -s
 } > study-schemes/table.md
 
 # The star over time: fraction of paths with Φ < 0.1 and median Φ at chosen checkpoints.

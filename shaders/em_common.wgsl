@@ -1,6 +1,6 @@
 // Shared by the Euler–Maruyama kernels: the parameter block, the per-path statistics,
 // the cooling schedule and the model's scalar equations. Mirrors src/cpu/em_common.rs.
-// Requires (from the generated header): N_EPS.
+// Requires (from the generated header): N_EPS, SCHEME.
 
 // Twin: kernel::types::EmParams (src/kernel/types.rs).
 struct Params {
@@ -21,7 +21,8 @@ struct Params {
     collision_threshold: f32,
     paths_per_row: u32,
     // Bit 0 (SCHEME_AVERAGED_NOISE): the normals averaged over two steps; bit 1
-    // (SCHEME_TRAPEZOIDAL_DRIFT): Heun's trapezoidal drift.
+    // (SCHEME_TRAPEZOIDAL_DRIFT): Heun's trapezoidal drift. The shader runs the SCHEME of
+    // its generated header, built from the same scenario; the CPU twins read this field.
     scheme: u32,
     pad0: u32,
     pad1: u32,
@@ -91,17 +92,17 @@ fn edge_coefficient(u: f32, lambda_sqrt_dt: f32, dt: f32, xi: f32) -> f32 {
 
 // The four normals of Philox block `block` at step `step` as the scheme uses them: xi_n,
 // or with averaged noise (Leimkuhler–Matthews) (xi_n + xi_{n+1})/2.
-fn noise4(params: Params, key: vec2<u32>, path: u32, step: u32, block: u32) -> vec4<f32> {
+fn noise4(key: vec2<u32>, path: u32, step: u32, block: u32) -> vec4<f32> {
     let z = normal4(key, path, step, block, STREAM_NOISE);
-    if ((params.scheme & SCHEME_AVERAGED_NOISE) == 0u) {
+    if ((SCHEME & SCHEME_AVERAGED_NOISE) == 0u) {
         return z;
     }
     let w = normal4(key, path, step + 1u, block, STREAM_NOISE);
     return 0.5 * (z + w);
 }
 
-fn trapezoidal_drift(params: Params) -> bool {
-    return (params.scheme & SCHEME_TRAPEZOIDAL_DRIFT) != 0u;
+fn trapezoidal_drift() -> bool {
+    return (SCHEME & SCHEME_TRAPEZOIDAL_DRIFT) != 0u;
 }
 
 // Heun's corrector: the predicted point moved by half the change of the drift increment.

@@ -47,7 +47,7 @@ fn edge_phase(base: u32, inc_base: u32, lid: u32, key: vec2<u32>, path: u32, ste
     let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
     var shortest = 3.4e38;
     for (var b = lid; b < N_BLOCKS; b += WORKGROUP) {
-        let z = noise4(params, key, path, step, b);
+        let z = noise4(key, path, step, b);
         for (var q = 0u; q < 4u; q++) {
             let e = 4u * b + q;
             if (e < N_EDGES) {
@@ -60,7 +60,7 @@ fn edge_phase(base: u32, inc_base: u32, lid: u32, key: vec2<u32>, path: u32, ste
                 for (var k = 0u; k < DIM; k++) {
                     edge_inc[inc_base + e * DIM + k] = coef * d[k];
                 }
-                if (trapezoidal_drift(params)) {
+                if (trapezoidal_drift()) {
                     let ud = u * params.dt;
                     for (var k = 0u; k < DIM; k++) {
                         edge_inc[inc_base + N_EDGES * DIM + e * DIM + k] = ud * d[k];
@@ -207,7 +207,7 @@ fn em_large(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
         let shortest = edge_phase(base, inc_base, lid, key, path, step);
         storageBarrier();
         var phi = agent_phase(base, inc_base, lid);
-        if (trapezoidal_drift(params)) {
+        if (trapezoidal_drift()) {
             storageBarrier();
             drift_phase(base, inc_base, lid);
             storageBarrier();

@@ -53,7 +53,7 @@ fn edge_update(a: ptr<function, array<f32, N_COORDS>>, inc: ptr<function, array<
         (*inc)[i * DIM + k] -= coef * d[k];
         (*inc)[j * DIM + k] += coef * d[k];
     }
-    if (trapezoidal_drift(params)) {
+    if (trapezoidal_drift()) {
         let ud = u * params.dt;
         for (var k = 0u; k < DIM; k++) {
             (*drift)[i * DIM + k] -= ud * d[k];
@@ -85,7 +85,7 @@ fn em_step(a: ptr<function, array<f32, N_COORDS>>, key: vec2<u32>, path: u32, st
     for (var c = 0u; c < N_COORDS; c++) {
         (*a)[c] += inc[c];
     }
-    if (trapezoidal_drift(params)) {
+    if (trapezoidal_drift()) {
         // a is the predicted point; drift_at holds the drift there.
         var drift_at: array<f32, N_COORDS>;
         drift_edges(a, &drift_at);

@@ -131,7 +131,8 @@ pub fn noise4(params: &EmParams, key: u64, path: u32, step: u32, block: u32) -> 
     [averaged_normal(z[0], w[0]), averaged_normal(z[1], w[1]), averaged_normal(z[2], w[2]), averaged_normal(z[3], w[3])]
 }
 
-/// True when the scheme corrects the drift at the predicted point (Heun).
+/// True when the scheme corrects the drift at the predicted point (Heun). (The shader
+/// has the scheme compiled in as `SCHEME`; the twin reads it from `params.scheme`.)
 #[inline]
 pub fn trapezoidal_drift(params: &EmParams) -> bool {
     params.scheme & SCHEME_TRAPEZOIDAL_DRIFT != 0

@@ -351,6 +351,35 @@ struct Scratch<'s, T, const L: usize> {
     xbar: &'s mut [[T; L]],
 }
 
+/// Edge (i, j)'s vector d = a_j − a_i per lane, |d|² and <b_j − b_i, d> (`te`).
+#[inline(always)]
+fn edge_geometry<T: Real, const L: usize>(a: &[[T; L]], dim: usize, i: usize, j: usize, te: &[T; 3]) -> ([[T; L]; 3], [T; L], [T; L]) {
+    let mut d = [[T::ZERO; L]; 3];
+    let mut len2 = [T::ZERO; L];
+    let mut dot = [T::ZERO; L];
+    for k in 0..dim {
+        for l in 0..L {
+            let dk = a[j * dim + k][l] - a[i * dim + k][l];
+            d[k][l] = dk;
+            len2[l] = len2[l] + dk * dk;
+            dot[l] = dot[l] + te[k] * dk;
+        }
+    }
+    (d, len2, dot)
+}
+
+/// −coef·d to agent i and +coef·d to agent j, lane by lane (the twins' order).
+#[inline(always)]
+fn add_to_edge_ends<T: Real, const L: usize>(out: &mut [[T; L]], dim: usize, i: usize, j: usize, coef: &[T; L], d: &[[T; L]; 3]) {
+    for k in 0..dim {
+        for l in 0..L {
+            let v = coef[l] * d[k][l];
+            out[i * dim + k][l] = out[i * dim + k][l] - v;
+            out[j * dim + k][l] = out[j * dim + k][l] + v;
+        }
+    }
+}
+
 /// Eq. (SGS): one step's increments of every lane into `sc.inc` (and with `TRAP` the
 /// drift part into `sc.drift`); returns the shortest edge before the step. `zz`: the
 /// step's normals, already drawn (graphs of up to eight edges); otherwise each block is
@@ -392,18 +421,7 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
             Some(zz) => &zz[e / 4][e % 4],
             None => &z[e % 4],
         };
-        let te = sh.target_edge[e];
-        let mut d = [[T::ZERO; L]; 3];
-        let mut len2 = [T::ZERO; L];
-        let mut dot = [T::ZERO; L];
-        for k in 0..dim {
-            for l in 0..L {
-                let dk = a[j * dim + k][l] - a[i * dim + k][l];
-                d[k][l] = dk;
-                len2[l] = len2[l] + dk * dk;
-                dot[l] = dot[l] + te[k] * dk;
-            }
-        }
+        let (d, len2, dot) = edge_geometry(a, dim, i, j, &sh.target_edge[e]);
         let mut coef = [T::ZERO; L];
         let mut ud = [T::ZERO; L];
         for l in 0..L {
@@ -416,19 +434,9 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
             coef[l] = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), sh.dt, T::from_f32(xi[l]));
             ud[l] = u * sh.dt;
         }
-        for k in 0..dim {
-            for l in 0..L {
-                let v = coef[l] * d[k][l];
-                sc.inc[i * dim + k][l] = sc.inc[i * dim + k][l] - v;
-                sc.inc[j * dim + k][l] = sc.inc[j * dim + k][l] + v;
-            }
-            if TRAP {
-                for l in 0..L {
-                    let v = ud[l] * d[k][l];
-                    sc.drift[i * dim + k][l] = sc.drift[i * dim + k][l] - v;
-                    sc.drift[j * dim + k][l] = sc.drift[j * dim + k][l] + v;
-                }
-            }
+        add_to_edge_ends(sc.inc, dim, i, j, &coef, &d);
+        if TRAP {
+            add_to_edge_ends(sc.drift, dim, i, j, &ud, &d);
         }
     }
     shortest
@@ -443,29 +451,12 @@ fn drift_lanes<T: Real, const L: usize, G: Topology>(sh: &LaneShape<T>, g: &G, a
         *v = [T::ZERO; L];
     }
     for (e, &(i, j)) in g.edges().iter().enumerate() {
-        let te = sh.target_edge[e];
-        let mut d = [[T::ZERO; L]; 3];
-        let mut len2 = [T::ZERO; L];
-        let mut dot = [T::ZERO; L];
-        for k in 0..dim {
-            for l in 0..L {
-                let dk = a[j * dim + k][l] - a[i * dim + k][l];
-                d[k][l] = dk;
-                len2[l] = len2[l] + dk * dk;
-                dot[l] = dot[l] + te[k] * dk;
-            }
-        }
+        let (d, len2, dot) = edge_geometry(a, dim, i, j, &sh.target_edge[e]);
         let mut ud = [T::ZERO; L];
         for l in 0..L {
             ud[l] = control_law_u_of_dot(dot[l], len2[l]) * sh.dt;
         }
-        for k in 0..dim {
-            for l in 0..L {
-                let v = ud[l] * d[k][l];
-                out[i * dim + k][l] = out[i * dim + k][l] - v;
-                out[j * dim + k][l] = out[j * dim + k][l] + v;
-            }
-        }
+        add_to_edge_ends(out, dim, i, j, &ud, &d);
     }
 }
 

@@ -65,14 +65,15 @@ impl EmKernel {
         let n_eps = res.record.eps.len();
         let kind = KernelKind::check(kind.unwrap_or(KernelKind::for_system(sys)), sys)?;
         let (pipeline, large_inputs) = match kind {
-            KernelKind::Small => {
-                (ctx.pipeline("em_small", &shaders::em_small_source(&SmallShape::new(sys, n_eps), mul), "em_small")?, None)
-            }
+            KernelKind::Small => (
+                ctx.pipeline("em_small", &shaders::em_small_source(&SmallShape::new(sys, n_eps), mul, res.scenario.scheme), "em_small")?,
+                None,
+            ),
             KernelKind::Large => {
                 let sh = LargeShape::new(sys, n_eps);
                 let g = ctx.storage_buffer("graph", &sh.graph, false);
                 let t = ctx.storage_buffer("targets", &sh.targets, false);
-                (ctx.pipeline("em_large", &shaders::em_large_source(&sh, mul), "em_large")?, Some((g, t)))
+                (ctx.pipeline("em_large", &shaders::em_large_source(&sh, mul, res.scenario.scheme), "em_large")?, Some((g, t)))
             }
         };
         Ok(EmKernel { kind, pipeline, large_inputs, n_coords: sys.n_coords(), n_edges: sys.graph.n_edges(), dim: sys.dim() })

@@ -5,6 +5,7 @@
 
 use crate::error::{Error, Result};
 use crate::kernel::{LargeShape, SmallShape, LARGE_WORKGROUP, SMALL_WORKGROUP};
+use crate::model::Scheme;
 use std::fmt::Write;
 
 /// `shaders/philox.wgsl`: the noise stream (mirrors `src/rng.rs`).
@@ -85,7 +86,7 @@ fn array_f32(name: &str, values: impl Iterator<Item = f32>, len: usize) -> Strin
     format!("const {name} = array<f32, {len}>({});\n", body.join(", "))
 }
 
-fn size_header(n_agents: usize, dim: usize, n_edges: usize, n_eps: usize, workgroup: u32) -> String {
+fn size_header(n_agents: usize, dim: usize, n_edges: usize, n_eps: usize, workgroup: u32, scheme: Scheme) -> String {
     // N_BLOCKS: Philox blocks of four edges.
     let mut h = String::new();
     writeln!(h, "// Generated for N = {n_agents}, n = {dim}, |E| = {n_edges}.").unwrap();
@@ -96,13 +97,16 @@ fn size_header(n_agents: usize, dim: usize, n_edges: usize, n_eps: usize, workgr
     writeln!(h, "const N_BLOCKS: u32 = {}u;", n_edges.div_ceil(4)).unwrap();
     writeln!(h, "const N_EPS: u32 = {n_eps}u;").unwrap();
     writeln!(h, "const WORKGROUP: u32 = {workgroup}u;").unwrap();
+    // The scheme is compiled in, so that a switched-off part costs nothing.
+    writeln!(h, "const SCHEME: u32 = {}u; // {scheme}", scheme.code()).unwrap();
     h
 }
 
-/// The composed small kernel for a formation: sizes, edges and targets baked in.
-pub fn em_small_source(sh: &SmallShape, mul: PhiloxMul) -> String {
+/// The composed small kernel for a formation and scheme: sizes, edges, targets and the
+/// scheme baked in.
+pub fn em_small_source(sh: &SmallShape, mul: PhiloxMul, scheme: Scheme) -> String {
     let e = sh.edges.len();
-    let mut h = size_header(sh.n_coords / sh.dim, sh.dim, e, sh.n_eps, SMALL_WORKGROUP);
+    let mut h = size_header(sh.n_coords / sh.dim, sh.dim, e, sh.n_eps, SMALL_WORKGROUP, scheme);
     h += &array_u32("EDGE_I", sh.edges.iter().map(|p| p.0), e);
     h += &array_u32("EDGE_J", sh.edges.iter().map(|p| p.1), e);
     h += &array_f32("TARGET", sh.target.iter().copied(), sh.n_coords);
@@ -122,7 +126,7 @@ fn em_edges_source(sh: &SmallShape) -> String {
     for (e, (&(i, j), t)) in sh.edges.iter().zip(&sh.target_edge).enumerate() {
         let tv = format!("vec3<f32>({}, {}, {})", wgsl_f32(t[0]), wgsl_f32(t[1]), wgsl_f32(t[2]));
         if e % 4 == 0 {
-            writeln!(f, "    let z{} = noise4(params, key, path, step, {}u);", e / 4, e / 4).unwrap();
+            writeln!(f, "    let z{} = noise4(key, path, step, {}u);", e / 4, e / 4).unwrap();
         }
         writeln!(f, "    shortest = min(shortest, edge_update(a, inc, drift, {i}u, {j}u, {tv}, z{}[{}], sigma_sqrt_dt));", e / 4, e % 4)
             .unwrap();
@@ -133,10 +137,10 @@ fn em_edges_source(sh: &SmallShape) -> String {
     f + &g
 }
 
-/// The composed large kernel for a formation's sizes (the graph and targets live in
-/// buffers laid out as [`LargeShape`] says).
-pub fn em_large_source(sh: &LargeShape, mul: PhiloxMul) -> String {
-    let mut h = size_header(sh.n_agents, sh.dim, sh.n_edges, sh.n_eps, LARGE_WORKGROUP);
+/// The composed large kernel for a formation's sizes and a scheme (the graph and
+/// targets live in buffers laid out as [`LargeShape`] says).
+pub fn em_large_source(sh: &LargeShape, mul: PhiloxMul, scheme: Scheme) -> String {
+    let mut h = size_header(sh.n_agents, sh.dim, sh.n_edges, sh.n_eps, LARGE_WORKGROUP, scheme);
     let [ei, ej, co, ce] = sh.offsets();
     writeln!(h, "const EDGE_I_OFFSET: u32 = {ei}u;").unwrap();
     writeln!(h, "const EDGE_J_OFFSET: u32 = {ej}u;").unwrap();
@@ -209,10 +213,12 @@ mod tests {
             let caps = mul.capabilities();
             validate_with(&philox_words_source(mul), caps).unwrap();
             for sys in systems() {
-                if is_small(&sys) {
-                    validate_with(&em_small_source(&SmallShape::new(&sys, 3), mul), caps).unwrap();
+                for scheme in Scheme::ALL {
+                    if is_small(&sys) {
+                        validate_with(&em_small_source(&SmallShape::new(&sys, 3), mul, scheme), caps).unwrap();
+                    }
+                    validate_with(&em_large_source(&LargeShape::new(&sys, 3), mul, scheme), caps).unwrap();
                 }
-                validate_with(&em_large_source(&LargeShape::new(&sys, 3), mul), caps).unwrap();
             }
         }
         // The 64-bit product needs the capability: without it naga refuses the module.
@@ -222,10 +228,10 @@ mod tests {
     #[test]
     fn pod_structs_match_their_wgsl_twins() {
         let sys = &systems()[0];
-        let (m, _) = validate(&em_small_source(&SmallShape::new(sys, 3), PhiloxMul::Halves)).unwrap();
+        let (m, _) = validate(&em_small_source(&SmallShape::new(sys, 3), PhiloxMul::Halves, Scheme::Em)).unwrap();
         assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
         assert_eq!(struct_size(&m, "PathStats"), Some(std::mem::size_of::<PathStats>() as u32));
-        let (m, _) = validate(&em_large_source(&LargeShape::new(sys, 3), PhiloxMul::Halves)).unwrap();
+        let (m, _) = validate(&em_large_source(&LargeShape::new(sys, 3), PhiloxMul::Halves, Scheme::LmHeun)).unwrap();
         assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
         let (m, _) = validate(&philox_words_source(PhiloxMul::Halves)).unwrap();
         assert_eq!(struct_size(&m, "PhiloxQuery"), Some(std::mem::size_of::<PhiloxQuery>() as u32));
