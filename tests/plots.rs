@@ -170,3 +170,31 @@ fn missing_or_malformed_run_directories_fail_clearly() {
     let o = ensemble(&["figure", "paper-triangle"]);
     assert_eq!(o.status.code(), Some(2));
 }
+
+#[test]
+fn figure_takes_the_scheme() {
+    let path_of = |scheme: &str| {
+        let dir = tmpdir(&format!("figure-{scheme}"));
+        let d = dir.display().to_string();
+        ensemble_ok(&[
+            "figure",
+            "paper-circle",
+            "--paths",
+            "16",
+            "--dt",
+            "0.05",
+            "--scheme",
+            scheme,
+            "--backend",
+            "cpu",
+            "--format",
+            "svg",
+            "--out",
+            &d,
+        ]);
+        column(&csv(&dir.join("paper-circle.csv")), "one_annealed_path")
+    };
+    let (em, lm) = (path_of("em"), path_of("lm"));
+    assert_eq!(em[0], lm[0], "same start");
+    assert_ne!(em, lm, "the annealed path ignored --scheme");
+}

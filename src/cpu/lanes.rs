@@ -317,10 +317,13 @@ fn min_edge_length<T: Real, const L: usize, G: Topology>(g: &G, a: &[[T; L]]) ->
     m
 }
 
+/// One step's normals of up to eight edges, `[block][q][lane]`.
+type StepNormals<const L: usize> = [[[f32; L]; 4]; 2];
+
 /// The normals of one step for graphs of up to eight edges: every Philox block first,
 /// so that the generator's work is one straight run; `[block][q][lane]`.
 #[inline(always)]
-fn step_normals<const L: usize>(key: [u32; 2], path0: u32, step: u32, n_edges: usize) -> [[[f32; L]; 4]; 2] {
+fn step_normals<const L: usize>(key: [u32; 2], path0: u32, step: u32, n_edges: usize) -> StepNormals<L> {
     let mut zz = [[[0f32; L]; 4]; 2];
     for (b, zb) in zz.iter_mut().enumerate().take(n_edges.div_ceil(4)) {
         let pairs = if n_edges - 4 * b > 2 { 2 } else { 1 };
@@ -394,7 +397,7 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
     path0: u32,
     step: u32,
     sigma_sqrt_dt: T,
-    zz: Option<&[[[f32; L]; 4]; 2]>,
+    zz: Option<(&StepNormals<L>, &StepNormals<L>)>,
 ) -> [T; L] {
     let dim = g.dim();
     let edges = g.edges();
@@ -417,10 +420,18 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
                 z = averaged_lanes(&[z], &[w])[0];
             }
         }
-        let xi = match zz {
-            Some(zz) => &zz[e / 4][e % 4],
-            None => &z[e % 4],
-        };
+        // With averaged noise the mean of this step's and the next step's normal, formed
+        // here rather than stored (measured: storing the averaged set cost a third).
+        let mut xi = [0f32; L];
+        match zz {
+            Some((cur, next)) if AVG => {
+                for l in 0..L {
+                    xi[l] = averaged_normal(cur[e / 4][e % 4][l], next[e / 4][e % 4][l]);
+                }
+            }
+            Some((cur, _)) => xi = cur[e / 4][e % 4],
+            None => xi = z[e % 4],
+        }
         let (d, len2, dot) = edge_geometry(a, dim, i, j, &sh.target_edge[e]);
         let mut coef = [T::ZERO; L];
         let mut ud = [T::ZERO; L];
@@ -492,16 +503,16 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
     let mut next = if AVG && early { step_normals::<L>(key, path0, params.step_begin, n_edges) } else { [[[0f32; L]; 4]; 2] };
     for s in 0..params.step_count {
         let step = params.step_begin + s;
+        let cur = if AVG { next } else { [[[0f32; L]; 4]; 2] };
         let zz = if !early {
             None
         } else if AVG {
-            let cur = next;
             next = step_normals::<L>(key, path0, step + 1, n_edges);
-            Some(averaged_lanes(&cur, &next))
+            Some((cur, next))
         } else {
-            Some(step_normals::<L>(key, path0, step, n_edges))
+            Some((step_normals::<L>(key, path0, step, n_edges), cur))
         };
-        let shortest = em_step::<T, L, G, AVG, TRAP>(sh, g, a, sc, key, path0, step, sigma(step), zz.as_ref());
+        let shortest = em_step::<T, L, G, AVG, TRAP>(sh, g, a, sc, key, path0, step, sigma(step), zz.as_ref().map(|(c, n)| (c, n)));
         // A failed path stays where it failed. Selects rather than branches, so that the
         // lanes stay in one vector.
         let failed = st.failed;

@@ -293,6 +293,9 @@ pub struct FigureArgs {
     /// Step length
     #[arg(long, default_value_t = 0.005)]
     pub dt: f64,
+    /// Time-stepping scheme: em, lm, heun, lm-heun
+    #[arg(long, default_value = "em")]
+    pub scheme: Scheme,
     /// Seed
     #[arg(long, default_value_t = 1)]
     pub seed: u64,

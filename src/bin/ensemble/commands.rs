@@ -175,6 +175,7 @@ pub fn figure(args: &FigureArgs) -> Result<()> {
         Scenario::preset(&args.name).map_err(|_| bad("figure NAME", format!("'{}'", args.name), "paper-star, paper-circle"))?;
     scenario.paths = args.paths;
     scenario.dt = args.dt;
+    scenario.scheme = args.scheme;
     scenario.seed = args.seed;
     scenario.checkpoints = 500;
     let res = scenario.resolve()?;
