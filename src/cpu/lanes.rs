@@ -510,6 +510,7 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
             next = step_normals::<L>(key, path0, step + 1, n_edges);
             Some((cur, next))
         } else {
+            // Euler–Maruyama reads only this step's set.
             Some((step_normals::<L>(key, path0, step, n_edges), cur))
         };
         let shortest = em_step::<T, L, G, AVG, TRAP>(sh, g, a, sc, key, path0, step, sigma(step), zz.as_ref().map(|(c, n)| (c, n)));
