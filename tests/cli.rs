@@ -254,29 +254,18 @@ fn help_lists_every_option_with_its_default() {
     assert!(out.contains("[default: 0.5]") && out.contains("[default: 0.001]") && out.contains("[default: circle]"));
 }
 
+/// A circle near its target with little noise: no path nears a collision, so `verify`
+/// checks path by path.
+const NEAR_TARGET: [&str; 10] = ["--graph", "circle", "--init", "gaussian:0.05", "--c1", "0.1", "--t-end", "50", "--dt", "0.05"];
+
 #[test]
 #[cfg(feature = "gpu")]
 fn verify_passes_away_from_collisions_and_fails_an_impossible_tolerance() {
     if test_context().is_none() {
         return;
     }
-    let base = [
-        "verify",
-        "--backend",
-        "gpu",
-        "--paths",
-        "64",
-        "--graph",
-        "circle",
-        "--init",
-        "gaussian:0.05",
-        "--c1",
-        "0.1",
-        "--t-end",
-        "50",
-        "--dt",
-        "0.05",
-    ];
+    let mut base = vec!["verify", "--backend", "gpu", "--paths", "64"];
+    base.extend(NEAR_TARGET);
     let o = ensemble(&base);
     let (out, err) = text(&o);
     assert!(o.status.success(), "{out}{err}");
@@ -413,26 +402,9 @@ fn scheme_is_recorded_and_changes_the_paths() {
 #[test]
 fn verify_passes_for_every_scheme_on_the_cpu() {
     for scheme in ["em", "lm", "heun", "lm-heun"] {
-        let (out, _) = ensemble_ok(&[
-            "verify",
-            "--backend",
-            "cpu",
-            "--paths",
-            "32",
-            "--graph",
-            "circle",
-            "--init",
-            "gaussian:0.05",
-            "--c1",
-            "0.1",
-            "--t-end",
-            "50",
-            "--dt",
-            "0.05",
-            "--scheme",
-            scheme,
-            "--quiet",
-        ]);
+        let mut args = vec!["verify", "--backend", "cpu", "--paths", "32", "--scheme", scheme, "--quiet"];
+        args.extend(NEAR_TARGET);
+        let (out, _) = ensemble_ok(&args);
         assert!(out.contains("check: Pathwise") && out.contains("agreement: PASS"), "{scheme}: {out}");
         assert!(out.contains(&format!("scheme {scheme},")), "{scheme}: {out}");
     }
