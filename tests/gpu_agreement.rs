@@ -11,7 +11,7 @@ use common::test_context;
 use formation_ensemble::cpu::backend::{CpuKernel, Precision, TwinKernel};
 use formation_ensemble::gpu::engine::{run_paths, GpuRunOptions};
 use formation_ensemble::gpu::GpuContext;
-use formation_ensemble::kernel::{drive, BatchResult, KernelKind, PathKernel};
+use formation_ensemble::kernel::{drive_all, BatchResult, KernelKind, PathKernel};
 use formation_ensemble::model::Scheme;
 use formation_ensemble::scenario::{Resolved, Scenario};
 use formation_ensemble::verify::{compare, philox_check, reference_records, CheckMode, VerifyOptions};
@@ -28,13 +28,7 @@ fn gpu_batches(ctx: &GpuContext, res: &Resolved, opts: &GpuRunOptions) -> Vec<Ba
 
 /// A CPU kernel's batches of `batch` paths under the batch driver.
 fn cpu_batches(kernel: &mut dyn PathKernel, res: &Resolved, batch: u32) -> Vec<BatchResult> {
-    let mut out = Vec::new();
-    drive(res, kernel, 0, res.scenario.paths as u32, Some(batch), &|_| true, &mut |b| {
-        out.push(b);
-        Ok(())
-    })
-    .unwrap();
-    out
+    drive_all(res, kernel, Some(batch)).unwrap()
 }
 
 fn concat(batches: &[BatchResult]) -> (Vec<f32>, Vec<f32>, Vec<u32>) {

@@ -4,19 +4,13 @@
 //! Euler–Maruyama grows with the step while that of the averaged schemes does not.
 
 use formation_ensemble::cpu::backend::{CpuKernel, Precision};
-use formation_ensemble::kernel::{drive, BatchResult, PathKernel};
+use formation_ensemble::kernel::{drive_all, BatchResult, PathKernel};
 use formation_ensemble::model::Scheme;
 use formation_ensemble::scenario::{Resolved, Scenario};
 use formation_ensemble::verify::{compare, reference_records, CheckMode, VerifyOptions};
 
 fn batches(kernel: &mut dyn PathKernel, res: &Resolved) -> Vec<BatchResult> {
-    let mut out = Vec::new();
-    drive(res, kernel, 0, res.scenario.paths as u32, None, &|_| true, &mut |b| {
-        out.push(b);
-        Ok(())
-    })
-    .unwrap();
-    out
+    drive_all(res, kernel, None).unwrap()
 }
 
 fn near_target(graph: &str, scheme: Scheme) -> Resolved {

@@ -261,18 +261,12 @@ pub fn batch_from_records(res: &Resolved, offset: u32, records: &[PathRecord]) -
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernel::drive;
+    use crate::kernel::drive_all;
     use crate::model::Scheme;
     use crate::scenario::Scenario;
 
     fn batches(kernel: &mut dyn PathKernel, res: &Resolved, batch: u32) -> Vec<BatchResult> {
-        let mut out = Vec::new();
-        drive(res, kernel, 0, res.scenario.paths as u32, Some(batch), &|_| true, &mut |b| {
-            out.push(b);
-            Ok(())
-        })
-        .unwrap();
-        out
+        drive_all(res, kernel, Some(batch)).unwrap()
     }
 
     fn concat(bs: &[BatchResult]) -> (Vec<u32>, Vec<u32>, Vec<PathStats>, Vec<u64>) {

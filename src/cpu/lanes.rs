@@ -332,15 +332,13 @@ fn step_normals<const L: usize>(key: [u32; 2], path0: u32, step: u32, n_edges: u
     zz
 }
 
-/// [`averaged_normal`] of two steps' normals, lane by lane.
+/// [`averaged_normal`] of two steps' normals of one block, lane by lane.
 #[inline(always)]
-fn averaged_lanes<const L: usize, const B: usize>(z: &[[[f32; L]; 4]; B], w: &[[[f32; L]; 4]; B]) -> [[[f32; L]; 4]; B] {
-    let mut out = [[[0f32; L]; 4]; B];
-    for b in 0..B {
-        for q in 0..4 {
-            for l in 0..L {
-                out[b][q][l] = averaged_normal(z[b][q][l], w[b][q][l]);
-            }
+fn averaged_lanes<const L: usize>(z: &[[f32; L]; 4], w: &[[f32; L]; 4]) -> [[f32; L]; 4] {
+    let mut out = [[0f32; L]; 4];
+    for q in 0..4 {
+        for l in 0..L {
+            out[q][l] = averaged_normal(z[q][l], w[q][l]);
         }
     }
     out
@@ -417,7 +415,7 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
             z = normal4_lanes::<L>(key, path0, step, (e / 4) as u32, pairs);
             if AVG {
                 let w = normal4_lanes::<L>(key, path0, step + 1, (e / 4) as u32, pairs);
-                z = averaged_lanes(&[z], &[w])[0];
+                z = averaged_lanes(&z, &w);
             }
         }
         // With averaged noise the mean of this step's and the next step's normal, formed
@@ -503,17 +501,15 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
     let mut next = if AVG && early { step_normals::<L>(key, path0, params.step_begin, n_edges) } else { [[[0f32; L]; 4]; 2] };
     for s in 0..params.step_count {
         let step = params.step_begin + s;
-        let cur = if AVG { next } else { [[[0f32; L]; 4]; 2] };
-        let zz = if !early {
+        let now = if !early {
             None
         } else if AVG {
-            next = step_normals::<L>(key, path0, step + 1, n_edges);
-            Some((cur, next))
+            Some(std::mem::replace(&mut next, step_normals::<L>(key, path0, step + 1, n_edges)))
         } else {
-            // Euler–Maruyama reads only this step's set.
-            Some((step_normals::<L>(key, path0, step, n_edges), cur))
+            Some(step_normals::<L>(key, path0, step, n_edges))
         };
-        let shortest = em_step::<T, L, G, AVG, TRAP>(sh, g, a, sc, key, path0, step, sigma(step), zz.as_ref().map(|(c, n)| (c, n)));
+        // Euler–Maruyama reads only this step's set (`next` stays unused there).
+        let shortest = em_step::<T, L, G, AVG, TRAP>(sh, g, a, sc, key, path0, step, sigma(step), now.as_ref().map(|c| (c, &next)));
         // A failed path stays where it failed. Selects rather than branches, so that the
         // lanes stay in one vector.
         let failed = st.failed;

@@ -185,12 +185,18 @@ pub fn simulate_sde_path(
     if !rec.observe(0.0, a.as_slice(), true) {
         return rec.finish(a.as_slice());
     }
+    // With averaged noise `next32` carries step s + 1's normals into step s + 1.
+    if scheme.averaged_noise() {
+        rng::edge_normals(seed, path, 0, &mut next32);
+    }
     for step in 0..grid.steps {
         let t = step as f64 * grid.dt;
-        rng::edge_normals(seed, path, step, &mut xi32);
         if scheme.averaged_noise() {
+            std::mem::swap(&mut xi32, &mut next32);
             rng::edge_normals(seed, path, step + 1, &mut next32);
             xi32.iter_mut().zip(&next32).for_each(|(x, &y)| *x = averaged_normal(*x, y));
+        } else {
+            rng::edge_normals(seed, path, step, &mut xi32);
         }
         xi.iter_mut().zip(&xi32).for_each(|(x, z)| *x = *z as f64);
         if scheme.trapezoidal_drift() {

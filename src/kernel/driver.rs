@@ -59,3 +59,15 @@ pub fn drive(
     }
     Ok(())
 }
+
+/// Every path of the run (`0 .. paths`) on `kernel` in batches of `batch` (default: the
+/// kernel's choice), the batches collected in path order (for tests and checks that
+/// need the raw results).
+pub fn drive_all(res: &Resolved, kernel: &mut dyn PathKernel, batch: Option<u32>) -> Result<Vec<BatchResult>> {
+    let mut out = Vec::new();
+    drive(res, kernel, 0, res.scenario.paths as u32, batch, &|_| true, &mut |b| {
+        out.push(b);
+        Ok(())
+    })?;
+    Ok(out)
+}

@@ -10,7 +10,7 @@ pub mod driver;
 pub mod shape;
 pub mod types;
 
-pub use driver::{drive, sample_initial_conditions, PathKernel, Progress};
+pub use driver::{drive, drive_all, sample_initial_conditions, PathKernel, Progress};
 pub use shape::{
     check_fits_f32, is_small, KernelKind, LargeShape, SmallShape, LARGE_WORKGROUP, SMALL_MAX_AGENTS, SMALL_MAX_EDGES, SMALL_WORKGROUP,
 };
