@@ -86,11 +86,13 @@ fn em_step(a: ptr<function, array<f32, N_COORDS>>, key: vec2<u32>, path: u32, st
         (*a)[c] += inc[c];
     }
     if (trapezoidal_drift()) {
-        // a is the predicted point; drift_at holds the drift there.
-        var drift_at: array<f32, N_COORDS>;
-        drift_edges(a, &drift_at);
+        // a is the predicted point; inc now takes the drift there.
         for (var c = 0u; c < N_COORDS; c++) {
-            (*a)[c] = heun_corrector((*a)[c], drift_at[c], drift[c]);
+            inc[c] = 0.0;
+        }
+        drift_edges(a, &inc);
+        for (var c = 0u; c < N_COORDS; c++) {
+            (*a)[c] = heun_corrector((*a)[c], inc[c], drift[c]);
         }
     }
     return shortest;
