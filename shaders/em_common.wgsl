@@ -90,15 +90,52 @@ fn edge_coefficient(u: f32, lambda_sqrt_dt: f32, dt: f32, xi: f32) -> f32 {
     return u * dt + lambda_sqrt_dt * xi;
 }
 
-// The four normals of Philox block `block` at step `step` as the scheme uses them: xi_n,
-// or with averaged noise (Leimkuhler–Matthews) (xi_n + xi_{n+1})/2.
-fn noise4(key: vec2<u32>, path: u32, step: u32, block: u32) -> vec4<f32> {
-    let z = normal4(key, path, step, block, STREAM_NOISE);
-    if ((SCHEME & SCHEME_AVERAGED_NOISE) == 0u) {
+// The normals of edges first_edge .. first_edge + 3 at step `step`: numbers
+// (step mod G) E + e of noise group step / G (G = STEPS_PER_GROUP), so one or two Philox
+// blocks (see src/rng.rs).
+fn step_normals4(key: vec2<u32>, path: u32, step: u32, first_edge: u32) -> vec4<f32> {
+    let group = step / STEPS_PER_GROUP;
+    let k = (step % STEPS_PER_GROUP) * N_EDGES + first_edge;
+    let z = normal4(key, path, group, k / 4u, STREAM_NOISE);
+    let r = k % 4u;
+    if (r == 0u) {
         return z;
     }
-    let w = normal4(key, path, step + 1u, block, STREAM_NOISE);
-    return 0.5 * (z + w);
+    let w = normal4(key, path, group, k / 4u + 1u, STREAM_NOISE);
+    var out = vec4<f32>(0.0);
+    for (var q = 0u; q < 4u; q++) {
+        let i = r + q;
+        if (i < 4u) {
+            out[q] = z[i];
+        } else {
+            out[q] = w[i - 4u];
+        }
+    }
+    return out;
+}
+
+fn averaged_noise() -> bool {
+    return (SCHEME & SCHEME_AVERAGED_NOISE) != 0u;
+}
+
+// The normal an edge uses: xi_n, or with averaged noise (Leimkuhler–Matthews)
+// (xi_n + xi_{n+1})/2.
+fn scheme_normal(now: f32, next: f32) -> f32 {
+    if (averaged_noise()) {
+        return 0.5 * (now + next);
+    }
+    return now;
+}
+
+// The normals of edges first_edge .. first_edge + 3 at step `step` as the scheme uses
+// them.
+fn noise4(key: vec2<u32>, path: u32, step: u32, first_edge: u32) -> vec4<f32> {
+    let z = step_normals4(key, path, step, first_edge);
+    if (!averaged_noise()) {
+        return z;
+    }
+    let w = step_normals4(key, path, step + 1u, first_edge);
+    return vec4<f32>(scheme_normal(z.x, w.x), scheme_normal(z.y, w.y), scheme_normal(z.z, w.z), scheme_normal(z.w, w.w));
 }
 
 fn trapezoidal_drift() -> bool {

@@ -1,6 +1,6 @@
 // Euler–Maruyama for large formations: one workgroup per path, the configuration in a
 // storage buffer. Each step runs in two phases split by a barrier: per edge (in blocks
-// of four, one Philox call each) the increment (u dt + lambda sqrt(dt) xi) d is written
+// of four, one or two Philox calls each) the increment (u dt + lambda sqrt(dt) xi) d is written
 // once; then per agent the increments of its edges are summed over the CSR adjacency.
 // Both ends read the same edge value, so the centroid stays put without atomics.
 // Mirrors src/cpu/em_large.rs.
@@ -47,7 +47,7 @@ fn edge_phase(base: u32, inc_base: u32, lid: u32, key: vec2<u32>, path: u32, ste
     let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
     var shortest = 3.4e38;
     for (var b = lid; b < N_BLOCKS; b += WORKGROUP) {
-        let z = noise4(key, path, step, b);
+        let z = noise4(key, path, step, 4u * b);
         for (var q = 0u; q < 4u; q++) {
             let e = 4u * b + q;
             if (e < N_EDGES) {

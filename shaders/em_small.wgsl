@@ -1,9 +1,9 @@
 // Euler–Maruyama for small formations: one invocation per path, the configuration in
 // private memory, many steps per dispatch. Mirrors src/cpu/em_small.rs.
 // Requires (from the generated header): N_COORDS, DIM, N_EDGES, N_EPS, EDGE_I, EDGE_J,
-// TARGET, WORKGROUP, em_edges(): per block of four edges one noise4() call, then
-// edge_update() for each edge of the block, and drift_edges(): edge_drift() for each
-// edge, both unrolled with the graph's constants.
+// TARGET, STEPS_PER_GROUP, GROUP_NORMALS, em_edges(): for step gs of a noise group
+// edge_update() for each edge with its normal from the group's array, and
+// drift_edges(): edge_drift() for each edge, both unrolled with the graph's constants.
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read_write> state: array<f32>;
@@ -74,14 +74,27 @@ fn edge_drift(a: ptr<function, array<f32, N_COORDS>>, out: ptr<function, array<f
     }
 }
 
+// The normals of noise group `group`, in the order the steps consume them.
+fn group_normals(key: vec2<u32>, path: u32, group: u32) -> array<f32, GROUP_NORMALS> {
+    var z: array<f32, GROUP_NORMALS>;
+    for (var b = 0u; b < GROUP_NORMALS / 4u; b++) {
+        let w = normal4(key, path, group, b, STREAM_NOISE);
+        for (var q = 0u; q < 4u; q++) {
+            z[4u * b + q] = w[q];
+        }
+    }
+    return z;
+}
+
 // Eq. (SGS): one step of the scheme (Ito Euler–Maruyama, with averaged noise and/or
-// Heun's trapezoidal drift); returns the shortest edge before the step.
-fn em_step(a: ptr<function, array<f32, N_COORDS>>, key: vec2<u32>, path: u32, step: u32) -> f32 {
+// Heun's trapezoidal drift), step gs of its noise group (normals zc, and the next
+// group's zn); returns the shortest edge before the step.
+fn em_step(a: ptr<function, array<f32, N_COORDS>>, zc: ptr<function, array<f32, GROUP_NORMALS>>, zn: ptr<function, array<f32, GROUP_NORMALS>>, step: u32) -> f32 {
     let t = f32(step) * params.dt;
     let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
     var inc: array<f32, N_COORDS>;
     var drift: array<f32, N_COORDS>;
-    let shortest = em_edges(a, &inc, &drift, key, path, step, sigma_sqrt_dt);
+    let shortest = em_edges(a, &inc, &drift, zc, zn, step % STEPS_PER_GROUP, sigma_sqrt_dt);
     for (var c = 0u; c < N_COORDS; c++) {
         (*a)[c] += inc[c];
     }
@@ -122,9 +135,25 @@ fn em_small(@builtin(global_invocation_id) gid: vec3<u32>) {
     // The next checkpoint, tracked by countdown (an integer division per step is costly).
     var ck = params.step_begin / params.checkpoint_every + 1u;
     var until_ck = ck * params.checkpoint_every - params.step_begin;
+    // A dispatch starts on a noise-group boundary (the host's step counts are multiples
+    // of NOISE_GROUP_ALIGN), so the group is drawn at its first step.
+    var zc: array<f32, GROUP_NORMALS>;
+    var zn: array<f32, GROUP_NORMALS>;
     for (var s = 0u; s < params.step_count; s++) {
         let step = params.step_begin + s;
-        let shortest = em_step(&a, key, path, step);
+        if (step % STEPS_PER_GROUP == 0u) {
+            let group = step / STEPS_PER_GROUP;
+            if (averaged_noise()) {
+                if (s == 0u) {
+                    zn = group_normals(key, path, group);
+                }
+                zc = zn;
+                zn = group_normals(key, path, group + 1u);
+            } else {
+                zc = group_normals(key, path, group);
+            }
+        }
+        let shortest = em_step(&a, &zc, &zn, step);
         st.min_edge = min(st.min_edge, shortest);
         if (shortest < params.collision_threshold) {
             st.near_collision_steps += 1u;

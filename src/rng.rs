@@ -14,14 +14,20 @@
 //!
 //! | stream | what | step | block |
 //! |---|---|---|---|
-//! | [`STREAM_NOISE`] = 0 | the per-edge Wiener increment of Euler–Maruyama step `step` | step index (0-based) | `edge / 4` |
+//! | [`STREAM_NOISE`] = 0 | the per-edge Wiener increments of a group of steps | group index | block within the group |
 //! | [`STREAM_INIT`] = 1 | path `path`'s random initial condition | block (high word) | block (low word) |
 //! | [`STREAM_TARGETS`] = 2 | random targets (shared by all paths; path = 0) | block (high word) | block (low word) |
 //! | [`STREAM_GRAPH`] = 3 | random tree graphs (path = 0) | block (high word) | block (low word) |
 //!
-//! For the noise, one counter gives four words `w0..w3`; word `k` belongs to edge
-//! `4·block + k`. Normals come in Box–Muller pairs: `(w0, w1)` give the normals of edges
-//! `4·block` and `4·block + 1`, `(w2, w3)` those of `4·block + 2` and `4·block + 3`.
+//! For the noise, one counter gives four words `w0..w3` and Box–Muller turns them into
+//! four normals (`(w0, w1)` the first two, `(w2, w3)` the last two). A graph with E
+//! edges consumes them contiguously, in groups of G = 4 / gcd(E, 4) steps
+//! ([`noise_group_steps`]) that use exactly B = E·G/4 whole blocks: the normal of edge
+//! `e` at step `s` is number `k = (s mod G)·E + e` of group `s / G`, i.e. normal `k mod 4`
+//! of block `k / 4` (counter `[path, s / G, k / 4, 0]`). No word is drawn and thrown
+//! away; when 4 divides E (G = 1) this is counter `[path, s, e / 4, 0]`, the layout of
+//! stream versions 1 and 2. Kernels that draw a whole group at once must start their
+//! dispatches on group boundaries (a multiple of [`NOISE_GROUP_ALIGN`] steps).
 //! The host-side streams 1–3 are read as a [`PhiloxRng`] (words in counter order, blocks
 //! 0, 1, 2, …) through `rand`'s distributions: `rand_distr::StandardNormal` for Gaussian
 //! initial conditions and random targets (coordinate `agent · dim + axis` in order),
@@ -29,7 +35,8 @@
 //! [`STREAM_VERSION`] names this layout.
 //!
 //! Results therefore never depend on batch size, thread count, backend or sharding:
-//! path `p`, step `s`, edge `e` always sees the same standard normal.
+//! path `p`, step `s`, edge `e` of a graph with E edges always sees the same standard
+//! normal.
 //!
 //! # Arithmetic
 //! Uniforms and normals are computed in `f32` with only additions, multiplications,
@@ -215,18 +222,62 @@ pub fn uniform4(seed: u64, path: u32, step: u32, block: u32, stream: u32) -> [f3
     w.map(uniform_open01)
 }
 
-/// The standard normal ξ of edge `edge` at Euler–Maruyama step `step` of path `path`.
+/// Steps per noise group of a graph with `n_edges` edges: G = 4 / gcd(E, 4), the fewest
+/// steps whose normals fill whole Philox blocks (1, 2 or 4).
 #[inline]
-pub fn edge_normal(seed: u64, path: u32, step: u32, edge: u32) -> f32 {
-    normal4(seed, path, step, edge / 4, STREAM_NOISE)[(edge % 4) as usize]
+pub const fn noise_group_steps(n_edges: usize) -> u32 {
+    match n_edges % 4 {
+        0 => 1,
+        2 => 2,
+        _ => 4,
+    }
 }
 
-/// Fills `out[e]` with the normals of edges `0..out.len()` at one step of one path,
-/// computing each Philox block once.
-pub fn edge_normals(seed: u64, path: u32, step: u32, out: &mut [f32]) {
+/// Philox blocks per noise group: B = E·G/4.
+#[inline]
+pub const fn noise_group_blocks(n_edges: usize) -> u32 {
+    (n_edges as u32 * noise_group_steps(n_edges)) / 4
+}
+
+/// Every dispatch or chunk of steps starts at a multiple of this (the largest
+/// [`noise_group_steps`]), so that it starts on a group boundary for every graph.
+pub const NOISE_GROUP_ALIGN: u32 = 4;
+
+/// Fills `out` (E·G normals, whole blocks) with the normals of noise group `group` of
+/// path `path`, in consumption order.
+pub fn group_normals(seed: u64, path: u32, group: u32, out: &mut [f32]) {
     for (block, chunk) in out.chunks_mut(4).enumerate() {
-        let z = normal4(seed, path, step, block as u32, STREAM_NOISE);
+        let z = normal4(seed, path, group, block as u32, STREAM_NOISE);
         chunk.copy_from_slice(&z[..chunk.len()]);
+    }
+}
+
+/// The standard normal ξ of edge `edge` at Euler–Maruyama step `step` of path `path`, for
+/// a graph of `n_edges` edges.
+#[inline]
+pub fn edge_normal(seed: u64, path: u32, step: u32, edge: u32, n_edges: usize) -> f32 {
+    let g = noise_group_steps(n_edges);
+    let k = (step % g) * n_edges as u32 + edge;
+    normal4(seed, path, step / g, k / 4, STREAM_NOISE)[(k % 4) as usize]
+}
+
+/// Fills `out[e]` with the normals of edges `0..out.len()` (the graph's E edges) at one
+/// step of one path, computing each Philox block it touches once.
+pub fn edge_normals(seed: u64, path: u32, step: u32, out: &mut [f32]) {
+    let n = out.len();
+    if n == 0 {
+        return;
+    }
+    let g = noise_group_steps(n);
+    let k0 = (step % g) as usize * n;
+    for block in k0 / 4..=(k0 + n - 1) / 4 {
+        let z = normal4(seed, path, step / g, block as u32, STREAM_NOISE);
+        for (q, &zq) in z.iter().enumerate() {
+            let k = 4 * block + q;
+            if (k0..k0 + n).contains(&k) {
+                out[k - k0] = zq;
+            }
+        }
     }
 }
 
@@ -251,8 +302,9 @@ pub fn stream_uniforms(seed: u64, path: u32, stream: u32, out: &mut [f32]) {
 /// that results of different layouts are never mixed silently. 1: the first release
 /// (initial conditions, random targets and trees from `f32` Box–Muller/uniform words);
 /// 2: those host-side draws through [`PhiloxRng`] and `rand_distr` (the per-step edge
-/// noise is unchanged).
-pub const STREAM_VERSION: u32 = 2;
+/// noise is unchanged); 3: the edge noise consumed contiguously in groups of steps
+/// ([`noise_group_steps`]; unchanged for graphs whose edge count 4 divides).
+pub const STREAM_VERSION: u32 = 3;
 
 /// The stream version of files that do not record one (serde's default).
 pub fn stream_version_1() -> u32 {
@@ -379,11 +431,46 @@ mod tests {
 
     #[test]
     fn edge_normals_agree_with_single_lookups() {
-        let mut z = [0f32; 11];
-        edge_normals(42, 7, 3, &mut z);
-        for (e, &ze) in z.iter().enumerate() {
-            assert_eq!(ze.to_bits(), edge_normal(42, 7, 3, e as u32).to_bits());
+        for n in 1..=13 {
+            let mut z = vec![0f32; n];
+            for step in 0..9 {
+                edge_normals(42, 7, step, &mut z);
+                for (e, &ze) in z.iter().enumerate() {
+                    assert_eq!(ze.to_bits(), edge_normal(42, 7, step, e as u32, n).to_bits(), "E = {n}, step {step}, edge {e}");
+                }
+            }
         }
+    }
+
+    #[test]
+    fn noise_groups_use_every_normal_of_whole_blocks_once() {
+        for n in 1..=13usize {
+            let g = noise_group_steps(n);
+            assert_eq!((n * g as usize) % 4, 0, "E = {n}");
+            assert!(g <= NOISE_GROUP_ALIGN && NOISE_GROUP_ALIGN % g == 0);
+            // Steps 0..2G read groups 0 and 1 in order, each normal once.
+            let mut group = vec![0f32; 2 * n * g as usize];
+            let half = n * g as usize;
+            group_normals(5, 3, 0, &mut group[..half]);
+            group_normals(5, 3, 1, &mut group[half..]);
+            let mut seen = Vec::new();
+            for step in 0..2 * g {
+                let mut z = vec![0f32; n];
+                edge_normals(5, 3, step, &mut z);
+                seen.extend(z);
+            }
+            assert_eq!(seen.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), group.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+            assert_eq!(noise_group_blocks(n) as usize * 4, half);
+        }
+        // Edge counts that 4 divides keep the counter (path, step, edge / 4, 0).
+        let mut z = [0f32; 8];
+        edge_normals(9, 2, 6, &mut z);
+        assert_eq!(z[5].to_bits(), normal4(9, 2, 6, 1, STREAM_NOISE)[1].to_bits());
+        // The circle (E = 5): step 1 starts at the second normal of group 0's block 1.
+        let mut c = [0f32; 5];
+        edge_normals(9, 2, 1, &mut c);
+        assert_eq!(c[0].to_bits(), normal4(9, 2, 0, 1, STREAM_NOISE)[1].to_bits());
+        assert_eq!(c[4].to_bits(), normal4(9, 2, 0, 2, STREAM_NOISE)[1].to_bits());
     }
 
     #[test]

@@ -17,6 +17,29 @@ fn known_answer_vectors() {
 }
 
 #[test]
+fn noise_layout_known_answers() {
+    // Seed 0, path 0: noise group 0's block 0 is counter 0 under key 0, Random123's first
+    // vector; its words give the first four normals of the group, for the star (E = 4) and
+    // the circle (E = 5) alike.
+    let w = [0x6627e8d5u32, 0xe169c58d, 0xbc57ac4c, 0x9b00dbd8];
+    let (z0, z1) = rng::box_muller(w[0], w[1]);
+    let (z2, z3) = rng::box_muller(w[2], w[3]);
+    for n_edges in [4usize, 5] {
+        for (e, z) in [z0, z1, z2, z3].into_iter().enumerate() {
+            assert_eq!(rng::edge_normal(0, 0, 0, e as u32, n_edges).to_bits(), z.to_bits(), "E = {n_edges}, edge {e}");
+        }
+    }
+    // The circle's fifth edge at step 0 and steps 1..3 read blocks 1..4 of group 0, the
+    // steps 4.. group 1 (counter word 1); the star's step s is counter (path, s, 0, 0).
+    let normal = |group: u32, block: u32, q: usize| rng::normal4(0, 0, group, block, rng::STREAM_NOISE)[q].to_bits();
+    assert_eq!(rng::edge_normal(0, 0, 0, 4, 5).to_bits(), normal(0, 1, 0));
+    assert_eq!(rng::edge_normal(0, 0, 1, 0, 5).to_bits(), normal(0, 1, 1));
+    assert_eq!(rng::edge_normal(0, 0, 3, 4, 5).to_bits(), normal(0, 4, 3));
+    assert_eq!(rng::edge_normal(0, 0, 4, 0, 5).to_bits(), normal(1, 0, 0));
+    assert_eq!(rng::edge_normal(0, 0, 7, 3, 4).to_bits(), normal(7, 0, 3));
+}
+
+#[test]
 fn normals_have_unit_moments() {
     // 10^6 normals of one path's noise stream: 250 000 steps × 4 edges.
     let n = 1_000_000usize;
@@ -42,14 +65,15 @@ fn normals_have_unit_moments() {
 
 #[test]
 fn normals_are_independent_across_edges_steps_and_paths() {
-    // Correlation of neighbouring coordinates of the layout must vanish.
+    // Correlation of neighbouring coordinates of the layout must vanish (the circle's
+    // E = 5: step 1 shares group 0 with step 0).
     let n = 200_000u32;
     let (mut se, mut ss, mut sp) = (0f64, 0f64, 0f64);
     for k in 0..n {
-        let a = rng::edge_normal(7, k, 0, 0) as f64;
-        se += a * rng::edge_normal(7, k, 0, 1) as f64;
-        ss += a * rng::edge_normal(7, k, 1, 0) as f64;
-        sp += a * rng::edge_normal(7, k + n, 0, 0) as f64;
+        let a = rng::edge_normal(7, k, 0, 0, 5) as f64;
+        se += a * rng::edge_normal(7, k, 0, 1, 5) as f64;
+        ss += a * rng::edge_normal(7, k, 1, 0, 5) as f64;
+        sp += a * rng::edge_normal(7, k + n, 0, 0, 5) as f64;
     }
     for (what, s) in [("edge", se), ("step", ss), ("path", sp)] {
         let c = s / n as f64;
@@ -59,6 +83,6 @@ fn normals_are_independent_across_edges_steps_and_paths() {
 
 #[test]
 fn seeds_differ() {
-    assert_ne!(rng::edge_normal(1, 0, 0, 0), rng::edge_normal(2, 0, 0, 0));
-    assert_ne!(rng::edge_normal(1 << 32, 0, 0, 0), rng::edge_normal(0, 0, 0, 0));
+    assert_ne!(rng::edge_normal(1, 0, 0, 0, 4), rng::edge_normal(2, 0, 0, 0, 4));
+    assert_ne!(rng::edge_normal(1 << 32, 0, 0, 0, 4), rng::edge_normal(0, 0, 0, 0, 4));
 }

@@ -119,16 +119,54 @@ pub fn edge_coefficient<T: Real>(u: T, lambda_sqrt_dt: T, dt: T, xi: T) -> T {
     u * dt + lambda_sqrt_dt * xi
 }
 
-/// The four normals of Philox block `block` at step `step` as the scheme uses them: ξ_n,
-/// or with averaged noise (Leimkuhler–Matthews) (ξ_n + ξ_{n+1})/2.
+/// The normals of edges `first_edge .. first_edge + 3` (of `n_edges`) at step `step`:
+/// numbers (step mod G)·E + e of noise group step / G, so one or two Philox blocks
+/// (see [`rng`]).
 #[inline]
-pub fn noise4(params: &EmParams, key: u64, path: u32, step: u32, block: u32) -> [f32; 4] {
-    let z = rng::normal4(key, path, step, block, rng::STREAM_NOISE);
-    if params.scheme & SCHEME_AVERAGED_NOISE == 0 {
+pub fn step_normals4(key: u64, path: u32, step: u32, first_edge: u32, n_edges: usize) -> [f32; 4] {
+    let g = rng::noise_group_steps(n_edges);
+    let (group, k) = (step / g, (step % g) * n_edges as u32 + first_edge);
+    let z = rng::normal4(key, path, group, k / 4, rng::STREAM_NOISE);
+    let r = (k % 4) as usize;
+    if r == 0 {
         return z;
     }
-    let w = rng::normal4(key, path, step + 1, block, rng::STREAM_NOISE);
-    [averaged_normal(z[0], w[0]), averaged_normal(z[1], w[1]), averaged_normal(z[2], w[2]), averaged_normal(z[3], w[3])]
+    let w = rng::normal4(key, path, group, k / 4 + 1, rng::STREAM_NOISE);
+    let mut out = [0f32; 4];
+    for (q, o) in out.iter_mut().enumerate() {
+        let i = r + q;
+        *o = if i < 4 { z[i] } else { w[i - 4] };
+    }
+    out
+}
+
+/// True when the scheme averages each normal with the next step's.
+#[inline]
+pub fn averaged_noise(params: &EmParams) -> bool {
+    params.scheme & SCHEME_AVERAGED_NOISE != 0
+}
+
+/// The normal an edge uses: ξ_n, or with averaged noise (Leimkuhler–Matthews)
+/// (ξ_n + ξ_{n+1})/2.
+#[inline(always)]
+pub fn scheme_normal(params: &EmParams, now: f32, next: f32) -> f32 {
+    if averaged_noise(params) {
+        averaged_normal(now, next)
+    } else {
+        now
+    }
+}
+
+/// The normals of edges `first_edge .. first_edge + 3` at step `step` as the scheme uses
+/// them.
+#[inline]
+pub fn noise4(params: &EmParams, key: u64, path: u32, step: u32, first_edge: u32, n_edges: usize) -> [f32; 4] {
+    let z = step_normals4(key, path, step, first_edge, n_edges);
+    if !averaged_noise(params) {
+        return z;
+    }
+    let w = step_normals4(key, path, step + 1, first_edge, n_edges);
+    [0, 1, 2, 3].map(|q| scheme_normal(params, z[q], w[q]))
 }
 
 /// True when the scheme corrects the drift at the predicted point (Heun). (The shader

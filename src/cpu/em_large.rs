@@ -37,7 +37,7 @@ pub fn edge_phase(sh: &LargeShape, params: &EmParams, a: &[f32], edge_inc: &mut 
     let n_blocks = sh.n_edges.div_ceil(4);
     let mut b = lid;
     while b < n_blocks {
-        let z = noise4(params, key, path, step, b as u32);
+        let z = noise4(params, key, path, step, 4 * b as u32, sh.n_edges);
         for (q, &zq) in z.iter().enumerate() {
             let e = 4 * b + q;
             if e < sh.n_edges {

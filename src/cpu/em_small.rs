@@ -6,7 +6,11 @@
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
 use super::em_common::*;
-use crate::kernel::{EmParams, PathStats, SmallShape};
+use crate::kernel::{EmParams, PathStats, SmallShape, SMALL_MAX_EDGES};
+use crate::rng;
+
+/// The most normals one noise group of a small formation holds (E·G ≤ 4E).
+const GROUP_NORMALS_MAX: usize = 4 * SMALL_MAX_EDGES;
 
 /// Agent `i` of a configuration as a 3-vector.
 #[inline]
@@ -86,7 +90,8 @@ pub fn edge_drift(sh: &SmallShape, params: &EmParams, a: &[f32], out: &mut [f32]
     }
 }
 
-/// Every edge's increment: one `noise4` per block of four edges; returns the shortest edge.
+/// Every edge's increment at step `gs` of a noise group (normals `zc`, the next group's
+/// `zn`); returns the shortest edge.
 #[inline]
 pub fn em_edges(
     sh: &SmallShape,
@@ -94,18 +99,20 @@ pub fn em_edges(
     a: &[f32],
     inc: &mut [f32],
     drift: &mut [f32],
-    key: u64,
-    path: u32,
-    step: u32,
+    zc: &[f32],
+    zn: &[f32],
+    gs: u32,
     sigma_sqrt_dt: f32,
 ) -> f32 {
+    let n = sh.edges.len();
+    let per_group = n * rng::noise_group_steps(n) as usize;
     let mut shortest = 3.4e38f32;
-    let mut z = [0f32; 4];
     for (e, &(i, j)) in sh.edges.iter().enumerate() {
-        if e % 4 == 0 {
-            z = noise4(params, key, path, step, (e / 4) as u32);
-        }
-        shortest = shortest.min(edge_update(sh, params, a, inc, drift, i, j, sh.target_edge[e], z[e % 4], sigma_sqrt_dt));
+        // This step's normal and the next step's (in the next group after the last step).
+        let (k, k1) = (gs as usize * n + e, (gs as usize + 1) * n + e);
+        let next = if k1 < per_group { zc[k1] } else { zn[k1 - per_group] };
+        let xi = scheme_normal(params, zc[k], next);
+        shortest = shortest.min(edge_update(sh, params, a, inc, drift, i, j, sh.target_edge[e], xi, sigma_sqrt_dt));
     }
     shortest
 }
@@ -118,8 +125,15 @@ pub fn drift_edges(sh: &SmallShape, params: &EmParams, a: &[f32], out: &mut [f32
     }
 }
 
+/// The normals of noise group `group`, in the order the steps consume them.
+#[inline]
+pub fn group_normals(key: u64, path: u32, group: u32, z: &mut [f32]) {
+    rng::group_normals(key, path, group, z);
+}
+
 /// Eq. (SGS): one step of the scheme (Itô Euler–Maruyama, with averaged noise and/or
-/// Heun's trapezoidal drift); returns the shortest edge before the step.
+/// Heun's trapezoidal drift), a step of its noise group (normals `zc`, and the next
+/// group's `zn`); returns the shortest edge before the step.
 #[inline]
 pub fn em_step(
     sh: &SmallShape,
@@ -127,15 +141,16 @@ pub fn em_step(
     a: &mut [f32],
     inc: &mut [f32],
     drift: &mut [f32],
-    key: u64,
-    path: u32,
+    zc: &[f32],
+    zn: &[f32],
     step: u32,
 ) -> f32 {
     let t = step as f32 * params.dt;
     let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
     inc.iter_mut().for_each(|v| *v = 0.0);
     drift.iter_mut().for_each(|v| *v = 0.0);
-    let shortest = em_edges(sh, params, a, inc, drift, key, path, step, sigma_sqrt_dt);
+    let gs = step % rng::noise_group_steps(sh.edges.len());
+    let shortest = em_edges(sh, params, a, inc, drift, zc, zn, gs, sigma_sqrt_dt);
     for c in 0..sh.n_coords {
         a[c] += inc[c];
     }
@@ -172,9 +187,27 @@ pub fn em_small(sh: &SmallShape, params: &EmParams, local: usize, state: &mut [f
     }
     let mut ck = params.step_begin / params.checkpoint_every + 1;
     let mut until_ck = ck * params.checkpoint_every - params.step_begin;
+    // A chunk starts on a noise-group boundary, so the group is drawn at its first step.
+    let steps_per_group = rng::noise_group_steps(sh.edges.len());
+    debug_assert_eq!(params.step_begin % steps_per_group, 0, "a chunk must start on a noise-group boundary");
+    let per_group = (4 * rng::noise_group_blocks(sh.edges.len()) as usize).max(4);
+    let (mut zc, mut zn) = ([0f32; GROUP_NORMALS_MAX], [0f32; GROUP_NORMALS_MAX]);
+    let (zc, zn) = (&mut zc[..per_group], &mut zn[..per_group]);
     for s in 0..params.step_count {
         let step = params.step_begin + s;
-        let shortest = em_step(sh, params, a, inc, drift, key, path, step);
+        if step.is_multiple_of(steps_per_group) {
+            let group = step / steps_per_group;
+            if averaged_noise(params) {
+                if s == 0 {
+                    group_normals(key, path, group, zn);
+                }
+                zc.copy_from_slice(zn);
+                group_normals(key, path, group + 1, zn);
+            } else {
+                group_normals(key, path, group, zc);
+            }
+        }
+        let shortest = em_step(sh, params, a, inc, drift, zc, zn, step);
         st.min_edge = st.min_edge.min(shortest);
         if shortest < params.collision_threshold {
             st.near_collision_steps += 1;

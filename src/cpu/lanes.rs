@@ -19,7 +19,7 @@ use crate::kernel::shape::target_edge_padded;
 use crate::kernel::{EmParams, PathStats, Progress, NEVER};
 use crate::model::scheme::averaged_normal;
 use crate::model::Scheme;
-use crate::rng::{PHILOX_M0, PHILOX_M1, PHILOX_W0, PHILOX_W1, STREAM_NOISE};
+use crate::rng::{self, PHILOX_M0, PHILOX_M1, PHILOX_W0, PHILOX_W1, STREAM_NOISE};
 
 use crate::scenario::Resolved;
 
@@ -75,21 +75,27 @@ fn box_muller_lanes<const L: usize>(w0: &[u32; L], w1: &[u32; L]) -> ([f32; L], 
     (z0, z1)
 }
 
-/// `rng::normal4` for paths `path0 .. path0 + L`: `[q][lane]`. With `pairs = 1` only the
-/// first Box–Muller pair is computed (a block whose last two edges do not exist).
+/// `rng::normal4` for paths `path0 .. path0 + L`: `[q][lane]`.
 #[inline(always)]
-fn normal4_lanes<const L: usize>(key: [u32; 2], path0: u32, step: u32, block: u32, pairs: usize) -> [[f32; L]; 4] {
+fn normal4_lanes<const L: usize>(key: [u32; 2], path0: u32, group: u32, block: u32) -> [[f32; L]; 4] {
     let mut c0 = [0u32; L];
     for (l, c) in c0.iter_mut().enumerate() {
         *c = path0.wrapping_add(l as u32);
     }
-    let w = philox_lanes(c0, step, block, STREAM_NOISE, key);
+    let w = philox_lanes(c0, group, block, STREAM_NOISE, key);
     let (z0, z1) = box_muller_lanes(&w[0], &w[1]);
-    if pairs < 2 {
-        return [z0, z1, [0.0; L], [0.0; L]];
-    }
     let (z2, z3) = box_muller_lanes(&w[2], &w[3]);
     [z0, z1, z2, z3]
+}
+
+/// `rng::group_normals` for paths `path0 .. path0 + L`: noise group `group`'s normals in
+/// consumption order, `out[k][lane]` (every Philox block first, so that the
+/// generator's work is one straight run).
+#[inline(always)]
+fn group_normals_lanes<const L: usize>(key: [u32; 2], path0: u32, group: u32, out: &mut [[f32; L]]) {
+    for (b, chunk) in out.chunks_exact_mut(4).enumerate() {
+        chunk.copy_from_slice(&normal4_lanes::<L>(key, path0, group, b as u32));
+    }
 }
 
 /// The formation constants, in the backend's precision.
@@ -317,39 +323,15 @@ fn min_edge_length<T: Real, const L: usize, G: Topology>(g: &G, a: &[[T; L]]) ->
     m
 }
 
-/// One step's normals of up to eight edges, `[block][q][lane]`.
-type StepNormals<const L: usize> = [[[f32; L]; 4]; 2];
-
-/// The normals of one step for graphs of up to eight edges: every Philox block first,
-/// so that the generator's work is one straight run; `[block][q][lane]`.
-#[inline(always)]
-fn step_normals<const L: usize>(key: [u32; 2], path0: u32, step: u32, n_edges: usize) -> StepNormals<L> {
-    let mut zz = [[[0f32; L]; 4]; 2];
-    for (b, zb) in zz.iter_mut().enumerate().take(n_edges.div_ceil(4)) {
-        let pairs = if n_edges - 4 * b > 2 { 2 } else { 1 };
-        *zb = normal4_lanes::<L>(key, path0, step, b as u32, pairs);
-    }
-    zz
-}
-
-/// [`averaged_normal`] of two steps' normals of one block, lane by lane.
-#[inline(always)]
-fn averaged_lanes<const L: usize>(z: &[[f32; L]; 4], w: &[[f32; L]; 4]) -> [[f32; L]; 4] {
-    let mut out = [[0f32; L]; 4];
-    for q in 0..4 {
-        for l in 0..L {
-            out[q][l] = averaged_normal(z[q][l], w[q][l]);
-        }
-    }
-    out
-}
-
 /// Per-step scratch of the configuration's size: the increments, and for the trapezoidal
-/// drift the drift part at the start and the predicted point.
+/// drift the drift part at the start and the predicted point; and the normals of the
+/// current noise group (`zc`) and, with averaged noise, of the next (`zn`), E·G each.
 struct Scratch<'s, T, const L: usize> {
     inc: &'s mut [[T; L]],
     drift: &'s mut [[T; L]],
     xbar: &'s mut [[T; L]],
+    zc: &'s mut [[f32; L]],
+    zn: &'s mut [[f32; L]],
 }
 
 /// Edge (i, j)'s vector d = a_j − a_i per lane, |d|² and <b_j − b_i, d> (`te`).
@@ -382,23 +364,20 @@ fn add_to_edge_ends<T: Real, const L: usize>(out: &mut [[T; L]], dim: usize, i: 
 }
 
 /// Eq. (SGS): one step's increments of every lane into `sc.inc` (and with `TRAP` the
-/// drift part into `sc.drift`); returns the shortest edge before the step. `zz`: the
-/// step's normals, already drawn (graphs of up to eight edges); otherwise each block is
-/// drawn when the edge loop reaches it (averaged over two steps with `AVG`).
+/// drift part into `sc.drift`), the step `gs` of its noise group; returns the shortest
+/// edge before the step.
 #[inline(always)]
 fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bool>(
     sh: &LaneShape<T>,
     g: &G,
     a: &[[T; L]],
     sc: &mut Scratch<'_, T, L>,
-    key: [u32; 2],
-    path0: u32,
-    step: u32,
+    gs: usize,
     sigma_sqrt_dt: T,
-    zz: Option<(&StepNormals<L>, &StepNormals<L>)>,
 ) -> [T; L] {
     let dim = g.dim();
     let edges = g.edges();
+    let (n, per_group) = (edges.len(), sc.zc.len());
     for v in sc.inc.iter_mut() {
         *v = [T::ZERO; L];
     }
@@ -408,28 +387,20 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
         }
     }
     let mut shortest = [T::MAX; L];
-    let mut z = [[0f32; L]; 4];
     for (e, &(i, j)) in edges.iter().enumerate() {
-        if zz.is_none() && e % 4 == 0 {
-            let pairs = if edges.len() - e > 2 { 2 } else { 1 };
-            z = normal4_lanes::<L>(key, path0, step, (e / 4) as u32, pairs);
-            if AVG {
-                let w = normal4_lanes::<L>(key, path0, step + 1, (e / 4) as u32, pairs);
-                z = averaged_lanes(&z, &w);
+        let k = gs * n + e;
+        // With averaged noise the mean of this step's and the next step's normal (in the
+        // next group after the group's last step), formed where it is used.
+        let xi = if AVG {
+            let next = if k + n < per_group { &sc.zc[k + n] } else { &sc.zn[k + n - per_group] };
+            let mut xi = [0f32; L];
+            for l in 0..L {
+                xi[l] = averaged_normal(sc.zc[k][l], next[l]);
             }
-        }
-        // With averaged noise the mean of this step's and the next step's normal, formed
-        // here rather than stored (measured: storing the averaged set cost a third).
-        let mut xi = [0f32; L];
-        match zz {
-            Some((cur, next)) if AVG => {
-                for l in 0..L {
-                    xi[l] = averaged_normal(cur[e / 4][e % 4][l], next[e / 4][e % 4][l]);
-                }
-            }
-            Some((cur, _)) => xi = cur[e / 4][e % 4],
-            None => xi = z[e % 4],
-        }
+            xi
+        } else {
+            sc.zc[k]
+        };
         let (d, len2, dot) = edge_geometry(a, dim, i, j, &sh.target_edge[e]);
         let mut coef = [T::ZERO; L];
         let mut ud = [T::ZERO; L];
@@ -494,22 +465,27 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
         st.record_hits(sh, &phi0, 0);
     }
     let ce = params.checkpoint_every;
-    let n_edges = g.edges().len();
-    let early = n_edges <= 8;
-    // With averaged noise the next step's normals are carried over, so that each step
-    // draws one fresh set, as Euler–Maruyama does.
-    let mut next = if AVG && early { step_normals::<L>(key, path0, params.step_begin, n_edges) } else { [[[0f32; L]; 4]; 2] };
+    // A chunk starts on a noise-group boundary: each group is drawn at its first step
+    // (with averaged noise the next group too, carried over, so that every group is
+    // drawn once, as Euler–Maruyama draws it).
+    let steps_per_group = rng::noise_group_steps(g.edges().len());
+    debug_assert_eq!(params.step_begin % steps_per_group, 0, "a chunk must start on a noise-group boundary");
     for s in 0..params.step_count {
         let step = params.step_begin + s;
-        let now = if !early {
-            None
-        } else if AVG {
-            Some(std::mem::replace(&mut next, step_normals::<L>(key, path0, step + 1, n_edges)))
-        } else {
-            Some(step_normals::<L>(key, path0, step, n_edges))
-        };
-        // Euler–Maruyama reads only this step's set (`next` stays unused there).
-        let shortest = em_step::<T, L, G, AVG, TRAP>(sh, g, a, sc, key, path0, step, sigma(step), now.as_ref().map(|c| (c, &next)));
+        if step.is_multiple_of(steps_per_group) {
+            let group = step / steps_per_group;
+            if AVG {
+                if s == 0 {
+                    group_normals_lanes(key, path0, group, sc.zn);
+                }
+                std::mem::swap(&mut sc.zc, &mut sc.zn);
+                group_normals_lanes(key, path0, group + 1, sc.zn);
+            } else {
+                group_normals_lanes(key, path0, group, sc.zc);
+            }
+        }
+        let gs = (step % steps_per_group) as usize;
+        let shortest = em_step::<T, L, G, AVG, TRAP>(sh, g, a, sc, gs, sigma(step));
         // A failed path stays where it failed. Selects rather than branches, so that the
         // lanes stay in one vector.
         let failed = st.failed;
@@ -619,8 +595,13 @@ impl Isa {
     }
 }
 
-/// Steps per progress report.
+/// Steps per progress report (a multiple of [`rng::NOISE_GROUP_ALIGN`], so that every
+/// chunk starts on a noise-group boundary).
 pub const STEPS_PER_CHUNK: u32 = 2048;
+const _: () = assert!(STEPS_PER_CHUNK.is_multiple_of(rng::NOISE_GROUP_ALIGN));
+
+/// The most normals of one noise group of a compiled-in graph (the circle: 5 edges × 4 steps).
+const FIXED_GROUP_NORMALS: usize = 20;
 
 /// What every lane group of a batch runs with: the constants, the run's parameters, σ√dt
 /// per step, and the progress callback.
@@ -681,8 +662,10 @@ fn advance_group_on<T: Real, const L: usize>(run: &GroupRun<'_, T>, g: &mut Lane
         Some(Preset::PaperCircle) => advance_fixed(Fixed::<2, 10, 5>(&PAPER_CIRCLE), run, g, ph, path0),
         None => {
             let nc = run.sh.n_coords;
+            let per_group = 4 * rng::noise_group_blocks(run.sh.edges.len()) as usize;
             let (mut inc, mut drift, mut xbar) = (vec![[T::ZERO; L]; nc], vec![[T::ZERO; L]; nc], vec![[T::ZERO; L]; nc]);
-            let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar };
+            let (mut zc, mut zn) = (vec![[0f32; L]; per_group], vec![[0f32; L]; per_group]);
+            let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar, zc: &mut zc, zn: &mut zn };
             let (a, st, active) = (&mut g.a, &mut g.st, g.active);
             advance_chunks(&run.sh.dynamic(), run, a, &mut sc, st, active, ph, path0)
         }
@@ -702,7 +685,9 @@ fn advance_fixed<T: Real, const L: usize, const NC: usize, const E: usize>(
     let mut a = [[T::ZERO; L]; NC];
     a.copy_from_slice(&g.a);
     let (mut inc, mut drift, mut xbar) = ([[T::ZERO; L]; NC], [[T::ZERO; L]; NC], [[T::ZERO; L]; NC]);
-    let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar };
+    let per_group = 4 * rng::noise_group_blocks(E) as usize;
+    let (mut zc, mut zn) = ([[0f32; L]; FIXED_GROUP_NORMALS], [[0f32; L]; FIXED_GROUP_NORMALS]);
+    let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar, zc: &mut zc[..per_group], zn: &mut zn[..per_group] };
     let ok = advance_chunks(&topo, run, &mut a, &mut sc, &mut g.st, g.active, ph, path0);
     g.a.copy_from_slice(&a);
     ok
@@ -742,12 +727,11 @@ fn advance_chunks<T: Real, const L: usize, G: Topology>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng;
 
     #[test]
     fn lane_normals_equal_the_scalar_stream() {
         for (seed, path0, step, block) in [(1u64, 0u32, 0u32, 0u32), (2016, 1000, 77, 3), (u64::MAX, u32::MAX - 3, 5, 1)] {
-            let z = normal4_lanes::<LANES_512>(rng::seed_key(seed), path0, step, block, 2);
+            let z = normal4_lanes::<LANES_512>(rng::seed_key(seed), path0, step, block);
             for l in 0..LANES_512 {
                 let want = rng::normal4(seed, path0.wrapping_add(l as u32), step, block, rng::STREAM_NOISE);
                 for q in 0..4 {

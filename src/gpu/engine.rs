@@ -13,6 +13,7 @@ use crate::kernel::{
     base_params, check_fits_f32, drive, final_phi_of, BatchResult, EmParams, KernelKind, LargeShape, PathKernel, PathStats, PhiloxQuery,
     Progress, SmallShape, SMALL_WORKGROUP,
 };
+use crate::rng;
 use crate::scenario::Resolved;
 use std::sync::Arc;
 use std::time::Instant;
@@ -254,6 +255,12 @@ impl<'a> GpuKernel<'a> {
     }
 }
 
+/// A dispatch length that keeps every dispatch on a noise-group boundary: a positive
+/// multiple of [`rng::NOISE_GROUP_ALIGN`] (the last dispatch of a run may be shorter).
+fn noise_aligned(steps: u32) -> u32 {
+    (steps / rng::NOISE_GROUP_ALIGN).max(1) * rng::NOISE_GROUP_ALIGN
+}
+
 impl PathKernel for GpuKernel<'_> {
     fn default_batch(&self, _res: &Resolved) -> u32 {
         self.info.batch_paths
@@ -271,8 +278,9 @@ impl PathKernel for GpuKernel<'_> {
         let n = (init.len() / kernel.n_coords) as u32;
         let edges = res.system.graph.n_edges().max(1) as u64;
         // Start small enough that even a slow adapter returns quickly, then adapt.
-        let mut steps_per_dispatch =
-            self.steps_per_dispatch.unwrap_or(((1u64 << 22) / (n as u64 * edges)).clamp(1, total_steps as u64) as u32).min(total_steps);
+        let mut steps_per_dispatch = noise_aligned(
+            self.steps_per_dispatch.unwrap_or(((1u64 << 22) / (n as u64 * edges)).clamp(1, total_steps as u64) as u32).min(total_steps),
+        );
         let a0: Vec<f32> = init.iter().map(|&v| v as f32).collect();
         let bufs = BatchBuffers {
             params: ctx.device.create_buffer(&wgpu::BufferDescriptor {
@@ -305,7 +313,7 @@ impl PathKernel for GpuKernel<'_> {
             step += count;
             // Aim the next dispatch at the target length, growing at most fourfold.
             let ideal = count as f64 * self.opts.target_dispatch_ms / (secs * 1e3).max(1e-3);
-            steps_per_dispatch = (ideal.min(count as f64 * 4.0).max(1.0) as u32).min(total_steps);
+            steps_per_dispatch = noise_aligned((ideal.min(count as f64 * 4.0).max(1.0) as u32).min(total_steps));
             if !progress(n as u64 * count as u64) {
                 return Err(Error::Interrupted);
             }

@@ -6,6 +6,7 @@
 use crate::error::{Error, Result};
 use crate::kernel::{LargeShape, SmallShape, LARGE_WORKGROUP, SMALL_WORKGROUP};
 use crate::model::Scheme;
+use crate::rng;
 use std::fmt::Write;
 
 /// `shaders/philox.wgsl`: the noise stream (mirrors `src/rng.rs`).
@@ -95,6 +96,9 @@ fn size_header(n_agents: usize, dim: usize, n_edges: usize, n_eps: usize, workgr
     writeln!(h, "const N_COORDS: u32 = {}u;", n_agents * dim).unwrap();
     writeln!(h, "const N_EDGES: u32 = {n_edges}u;").unwrap();
     writeln!(h, "const N_BLOCKS: u32 = {}u;", n_edges.div_ceil(4)).unwrap();
+    // The noise layout (src/rng.rs): steps per group and the normals of one group.
+    writeln!(h, "const STEPS_PER_GROUP: u32 = {}u;", rng::noise_group_steps(n_edges)).unwrap();
+    writeln!(h, "const GROUP_NORMALS: u32 = {}u;", (4 * rng::noise_group_blocks(n_edges)).max(4)).unwrap();
     writeln!(h, "const N_EPS: u32 = {n_eps}u;").unwrap();
     writeln!(h, "const WORKGROUP: u32 = {workgroup}u;").unwrap();
     // The scheme is compiled in, so that a switched-off part costs nothing.
@@ -116,23 +120,39 @@ pub fn em_small_source(sh: &SmallShape, mul: PhiloxMul, scheme: Scheme) -> Strin
 
 /// The small kernel's `em_edges()` and `drift_edges()`: the loops over edges of
 /// `src/cpu/em_small.rs`, unrolled with the graph's indices and target edge vectors as
-/// constants.
+/// constants; `em_edges()` has one case per step of a noise group, so that every normal
+/// is read at a constant index of the group's array.
 fn em_edges_source(sh: &SmallShape) -> String {
     let arr = "ptr<function, array<f32, N_COORDS>>";
+    let zarr = "ptr<function, array<f32, GROUP_NORMALS>>";
+    let n = sh.edges.len();
+    let steps = rng::noise_group_steps(n) as usize;
+    let per_group = n * steps;
     let mut f = format!(
-        "fn em_edges(a: {arr}, inc: {arr}, drift: {arr}, key: vec2<u32>, path: u32, step: u32, sigma_sqrt_dt: f32) -> f32 {{\n    var shortest = 3.4e38;\n"
+        "fn em_edges(a: {arr}, inc: {arr}, drift: {arr}, zc: {zarr}, zn: {zarr}, gs: u32, sigma_sqrt_dt: f32) -> f32 {{\n    var shortest = 3.4e38;\n    switch gs {{\n"
     );
-    let mut g = format!("fn drift_edges(a: {arr}, out: {arr}) {{\n");
-    for (e, (&(i, j), t)) in sh.edges.iter().zip(&sh.target_edge).enumerate() {
-        let tv = format!("vec3<f32>({}, {}, {})", wgsl_f32(t[0]), wgsl_f32(t[1]), wgsl_f32(t[2]));
-        if e % 4 == 0 {
-            writeln!(f, "    let z{} = noise4(key, path, step, {}u);", e / 4, e / 4).unwrap();
-        }
-        writeln!(f, "    shortest = min(shortest, edge_update(a, inc, drift, {i}u, {j}u, {tv}, z{}[{}], sigma_sqrt_dt));", e / 4, e % 4)
+    for s in 0..steps {
+        let label = if s + 1 == steps { format!("{s}u, default") } else { format!("{s}u") };
+        writeln!(f, "        case {label}: {{").unwrap();
+        for (e, (&(i, j), t)) in sh.edges.iter().zip(&sh.target_edge).enumerate() {
+            let tv = format!("vec3<f32>({}, {}, {})", wgsl_f32(t[0]), wgsl_f32(t[1]), wgsl_f32(t[2]));
+            // This step's normal and the next step's (in the next group after the last step).
+            let (k, k1) = (s * n + e, (s + 1) * n + e);
+            let next = if k1 < per_group { format!("(*zc)[{k1}]") } else { format!("(*zn)[{}]", k1 - per_group) };
+            writeln!(
+                f,
+                "            shortest = min(shortest, edge_update(a, inc, drift, {i}u, {j}u, {tv}, scheme_normal((*zc)[{k}], {next}), sigma_sqrt_dt));"
+            )
             .unwrap();
+        }
+        f += "        }\n";
+    }
+    f += "    }\n    return shortest;\n}\n";
+    let mut g = format!("fn drift_edges(a: {arr}, out: {arr}) {{\n");
+    for (&(i, j), t) in sh.edges.iter().zip(&sh.target_edge) {
+        let tv = format!("vec3<f32>({}, {}, {})", wgsl_f32(t[0]), wgsl_f32(t[1]), wgsl_f32(t[2]));
         writeln!(g, "    edge_drift(a, out, {i}u, {j}u, {tv});").unwrap();
     }
-    f += "    return shortest;\n}\n";
     g += "}\n";
     f + &g
 }
