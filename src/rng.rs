@@ -447,7 +447,7 @@ mod tests {
         for n in 1..=13usize {
             let g = noise_group_steps(n);
             assert_eq!((n * g as usize) % 4, 0, "E = {n}");
-            assert!(g <= NOISE_GROUP_ALIGN && NOISE_GROUP_ALIGN % g == 0);
+            assert!(g <= NOISE_GROUP_ALIGN && NOISE_GROUP_ALIGN.is_multiple_of(g));
             // Steps 0..2G read groups 0 and 1 in order, each normal once.
             let mut group = vec![0f32; 2 * n * g as usize];
             let half = n * g as usize;
