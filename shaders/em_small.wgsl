@@ -1,9 +1,13 @@
 // Euler–Maruyama for small formations: one invocation per path, the configuration in
 // private memory, many steps per dispatch. Mirrors src/cpu/em_small.rs.
 // Requires (from the generated header): N_COORDS, DIM, N_EDGES, N_EPS, EDGE_I, EDGE_J,
-// TARGET, STEPS_PER_GROUP, GROUP_NORMALS, em_edges(): for step gs of a noise group
-// edge_update() for each edge with its normal from the group's array, and
-// drift_edges(): edge_drift() for each edge, both unrolled with the graph's constants.
+// TARGET, STEPS_PER_GROUP, GROUP_NORMALS, GROUP_WINDOW, em_edges(): for step gs of a
+// noise group edge_update() for each edge with its normal from the noise window, and
+// drift_edges(): edge_drift() for each edge, both unrolled with the graph's constants;
+// group_normals(): one normal4() per block of the group, stored at constant indices;
+// shift_window(); and group_steps(): group_step() for gs = 0 .. STEPS_PER_GROUP - 1.
+// (Every call has constant arguments, so that after inlining every index into the
+// window is a constant and it stays in registers: no dynamic indexing, no branches.)
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read_write> state: array<f32>;
@@ -74,27 +78,15 @@ fn edge_drift(a: ptr<function, array<f32, N_COORDS>>, out: ptr<function, array<f
     }
 }
 
-// The normals of noise group `group`, in the order the steps consume them.
-fn group_normals(key: vec2<u32>, path: u32, group: u32) -> array<f32, GROUP_NORMALS> {
-    var z: array<f32, GROUP_NORMALS>;
-    for (var b = 0u; b < GROUP_NORMALS / 4u; b++) {
-        let w = normal4(key, path, group, b, STREAM_NOISE);
-        for (var q = 0u; q < 4u; q++) {
-            z[4u * b + q] = w[q];
-        }
-    }
-    return z;
-}
-
 // Eq. (SGS): one step of the scheme (Ito Euler–Maruyama, with averaged noise and/or
-// Heun's trapezoidal drift), step gs of its noise group (normals zc, and the next
-// group's zn); returns the shortest edge before the step.
-fn em_step(a: ptr<function, array<f32, N_COORDS>>, zc: ptr<function, array<f32, GROUP_NORMALS>>, zn: ptr<function, array<f32, GROUP_NORMALS>>, step: u32) -> f32 {
+// Heun's trapezoidal drift), step gs of the noise group in the window zw; returns the
+// shortest edge before the step.
+fn em_step(a: ptr<function, array<f32, N_COORDS>>, zw: ptr<function, array<f32, GROUP_WINDOW>>, gs: u32, step: u32) -> f32 {
     let t = f32(step) * params.dt;
     let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
     var inc: array<f32, N_COORDS>;
     var drift: array<f32, N_COORDS>;
-    let shortest = em_edges(a, &inc, &drift, zc, zn, step % STEPS_PER_GROUP, sigma_sqrt_dt);
+    let shortest = em_edges(a, &inc, &drift, zw, gs, sigma_sqrt_dt);
     for (var c = 0u; c < N_COORDS; c++) {
         (*a)[c] += inc[c];
     }
@@ -109,6 +101,40 @@ fn em_step(a: ptr<function, array<f32, N_COORDS>>, zc: ptr<function, array<f32, 
         }
     }
     return shortest;
+}
+
+// Step gs of the noise group that starts s steps into the dispatch, and its
+// bookkeeping. A failed path runs on but keeps the state and statistics of its failure
+// (no early exit: the loops stay uniform).
+fn group_step(a: ptr<function, array<f32, N_COORDS>>, zw: ptr<function, array<f32, GROUP_WINDOW>>, st: ptr<function, PathStats>, ck: ptr<function, u32>, until_ck: ptr<function, u32>, local: u32, s: u32, gs: u32) {
+    if (s + gs >= params.step_count) {
+        return;
+    }
+    let step = params.step_begin + s + gs;
+    var next = *a;
+    let shortest = em_step(&next, zw, gs, step);
+    let phi = lyapunov_phi(&next);
+    if ((*st).failed == 0u) {
+        *a = next;
+        (*st).min_edge = min((*st).min_edge, shortest);
+        if (shortest < params.collision_threshold) {
+            (*st).near_collision_steps += 1u;
+        }
+        (*st).final_step = step + 1u;
+        if (!is_finite_f32(phi)) {
+            (*st).failed = 1u;
+        } else {
+            record_hits(params, phi, step + 1u, st);
+        }
+    }
+    *until_ck -= 1u;
+    if (*until_ck == 0u) {
+        if ((*st).failed == 0u) {
+            phi_ck[local * params.n_checkpoints + *ck] = phi;
+        }
+        *ck += 1u;
+        *until_ck = params.checkpoint_every;
+    }
 }
 
 @compute @workgroup_size(WORKGROUP)
@@ -136,41 +162,22 @@ fn em_small(@builtin(global_invocation_id) gid: vec3<u32>) {
     var ck = params.step_begin / params.checkpoint_every + 1u;
     var until_ck = ck * params.checkpoint_every - params.step_begin;
     // A dispatch starts on a noise-group boundary (the host's step counts are multiples
-    // of NOISE_GROUP_ALIGN), so the group is drawn at its first step.
-    var zc: array<f32, GROUP_NORMALS>;
-    var zn: array<f32, GROUP_NORMALS>;
-    for (var s = 0u; s < params.step_count; s++) {
-        let step = params.step_begin + s;
-        if (step % STEPS_PER_GROUP == 0u) {
-            let group = step / STEPS_PER_GROUP;
-            if (averaged_noise()) {
-                if (s == 0u) {
-                    zn = group_normals(key, path, group);
-                }
-                zc = zn;
-                zn = group_normals(key, path, group + 1u);
-            } else {
-                zc = group_normals(key, path, group);
-            }
+    // of NOISE_GROUP_ALIGN), so it runs whole groups (the last one perhaps cut short).
+    var zw: array<f32, GROUP_WINDOW>;
+    let group0 = params.step_begin / STEPS_PER_GROUP;
+    if (averaged_noise()) {
+        group_normals(&zw, 1u, key, path, group0);
+    }
+    for (var s = 0u; s < params.step_count; s += STEPS_PER_GROUP) {
+        let group = group0 + s / STEPS_PER_GROUP;
+        if (averaged_noise()) {
+            // The next group becomes the current one.
+            shift_window(&zw);
+            group_normals(&zw, 1u, key, path, group + 1u);
+        } else {
+            group_normals(&zw, 0u, key, path, group);
         }
-        let shortest = em_step(&a, &zc, &zn, step);
-        st.min_edge = min(st.min_edge, shortest);
-        if (shortest < params.collision_threshold) {
-            st.near_collision_steps += 1u;
-        }
-        let phi = lyapunov_phi(&a);
-        st.final_step = step + 1u;
-        if (!is_finite_f32(phi)) {
-            st.failed = 1u;
-            break;
-        }
-        record_hits(params, phi, step + 1u, &st);
-        until_ck -= 1u;
-        if (until_ck == 0u) {
-            phi_ck[local * params.n_checkpoints + ck] = phi;
-            ck += 1u;
-            until_ck = params.checkpoint_every;
-        }
+        group_steps(&a, &zw, &st, &ck, &until_ck, local, s);
     }
     if (st.failed == 0u && st.final_step == params.total_steps) {
         st.min_edge = min(st.min_edge, min_edge_length(&a));

@@ -90,8 +90,8 @@ pub fn edge_drift(sh: &SmallShape, params: &EmParams, a: &[f32], out: &mut [f32]
     }
 }
 
-/// Every edge's increment at step `gs` of a noise group (normals `zc`, the next group's
-/// `zn`); returns the shortest edge.
+/// Every edge's increment at step `gs` of the noise group in the window `zw`; returns
+/// the shortest edge.
 #[inline]
 pub fn em_edges(
     sh: &SmallShape,
@@ -99,19 +99,16 @@ pub fn em_edges(
     a: &[f32],
     inc: &mut [f32],
     drift: &mut [f32],
-    zc: &[f32],
-    zn: &[f32],
+    zw: &[f32],
     gs: u32,
     sigma_sqrt_dt: f32,
 ) -> f32 {
     let n = sh.edges.len();
-    let per_group = n * rng::noise_group_steps(n) as usize;
+    let k = gs as usize * n;
     let mut shortest = 3.4e38f32;
     for (e, &(i, j)) in sh.edges.iter().enumerate() {
         // This step's normal and the next step's (in the next group after the last step).
-        let (k, k1) = (gs as usize * n + e, (gs as usize + 1) * n + e);
-        let next = if k1 < per_group { zc[k1] } else { zn[k1 - per_group] };
-        let xi = scheme_normal(params, zc[k], next);
+        let xi = scheme_normal(params, zw[k + e], zw[k + n + e]);
         shortest = shortest.min(edge_update(sh, params, a, inc, drift, i, j, sh.target_edge[e], xi, sigma_sqrt_dt));
     }
     shortest
@@ -125,15 +122,18 @@ pub fn drift_edges(sh: &SmallShape, params: &EmParams, a: &[f32], out: &mut [f32
     }
 }
 
-/// The normals of noise group `group`, in the order the steps consume them.
+/// The noise window: the normals of the current noise group (in the order the steps
+/// consume them), then with averaged noise those of the next group. Fills half `half`
+/// (0 or 1) with noise group `group`'s normals.
 #[inline]
-pub fn group_normals(key: u64, path: u32, group: u32, z: &mut [f32]) {
-    rng::group_normals(key, path, group, z);
+pub fn group_normals(zw: &mut [f32], half: usize, key: u64, path: u32, group: u32) {
+    let per_group = zw.len() / 2;
+    rng::group_normals(key, path, group, &mut zw[half * per_group..(half + 1) * per_group]);
 }
 
 /// Eq. (SGS): one step of the scheme (Itô Euler–Maruyama, with averaged noise and/or
-/// Heun's trapezoidal drift), a step of its noise group (normals `zc`, and the next
-/// group's `zn`); returns the shortest edge before the step.
+/// Heun's trapezoidal drift), step `gs` of the noise group in the window `zw`; returns
+/// the shortest edge before the step.
 #[inline]
 pub fn em_step(
     sh: &SmallShape,
@@ -141,16 +141,15 @@ pub fn em_step(
     a: &mut [f32],
     inc: &mut [f32],
     drift: &mut [f32],
-    zc: &[f32],
-    zn: &[f32],
+    zw: &[f32],
+    gs: u32,
     step: u32,
 ) -> f32 {
     let t = step as f32 * params.dt;
     let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
     inc.iter_mut().for_each(|v| *v = 0.0);
     drift.iter_mut().for_each(|v| *v = 0.0);
-    let gs = step % rng::noise_group_steps(sh.edges.len());
-    let shortest = em_edges(sh, params, a, inc, drift, zc, zn, gs, sigma_sqrt_dt);
+    let shortest = em_edges(sh, params, a, inc, drift, zw, gs, sigma_sqrt_dt);
     for c in 0..sh.n_coords {
         a[c] += inc[c];
     }
@@ -163,6 +162,93 @@ pub fn em_step(
         }
     }
     shortest
+}
+
+/// The shader's per-path bookkeeping variables, which its `group_step()` takes by pointer.
+pub struct Bookkeeping<'a> {
+    /// The path's statistics.
+    pub st: &'a mut PathStats,
+    /// The next checkpoint's index.
+    pub ck: u32,
+    /// Steps until that checkpoint.
+    pub until_ck: u32,
+    /// The batch's Φ checkpoints.
+    pub phi_ck: &'a mut [f32],
+    /// The path within the batch.
+    pub local: usize,
+}
+
+/// The window's next group becomes the current one.
+#[inline]
+pub fn shift_window(zw: &mut [f32]) {
+    let per_group = zw.len() / 2;
+    zw.copy_within(per_group.., 0);
+}
+
+/// Step `gs` of the noise group that starts `s` steps into the chunk, and its
+/// bookkeeping. A failed path runs on but keeps the state and statistics of its failure
+/// (no early exit, as in the shader).
+#[inline]
+pub fn group_step(
+    sh: &SmallShape,
+    params: &EmParams,
+    a: &mut [f32],
+    inc: &mut [f32],
+    drift: &mut [f32],
+    zw: &[f32],
+    bk: &mut Bookkeeping<'_>,
+    s: u32,
+    gs: u32,
+) {
+    if s + gs >= params.step_count {
+        return;
+    }
+    let step = params.step_begin + s + gs;
+    let mut next = [0f32; 96];
+    let next = &mut next[..sh.n_coords];
+    next.copy_from_slice(a);
+    let shortest = em_step(sh, params, next, inc, drift, zw, gs, step);
+    let phi = lyapunov_phi(sh, next);
+    let st = &mut *bk.st;
+    if st.failed == 0 {
+        a.copy_from_slice(next);
+        st.min_edge = st.min_edge.min(shortest);
+        if shortest < params.collision_threshold {
+            st.near_collision_steps += 1;
+        }
+        st.final_step = step + 1;
+        if !is_finite_f32(phi) {
+            st.failed = 1;
+        } else {
+            record_hits(params, sh.n_eps, phi, step + 1, st);
+        }
+    }
+    bk.until_ck -= 1;
+    if bk.until_ck == 0 {
+        if st.failed == 0 {
+            bk.phi_ck[bk.local * params.n_checkpoints as usize + bk.ck as usize] = phi;
+        }
+        bk.ck += 1;
+        bk.until_ck = params.checkpoint_every;
+    }
+}
+
+/// Every step of a noise group ([`group_step`] for gs = 0 .. G − 1; the shader's is
+/// generated unrolled).
+#[inline]
+pub fn group_steps(
+    sh: &SmallShape,
+    params: &EmParams,
+    a: &mut [f32],
+    inc: &mut [f32],
+    drift: &mut [f32],
+    zw: &[f32],
+    bk: &mut Bookkeeping<'_>,
+    s: u32,
+) {
+    for gs in 0..rng::noise_group_steps(sh.edges.len()) {
+        group_step(sh, params, a, inc, drift, zw, bk, s, gs);
+    }
 }
 
 /// The kernel's entry point for one path (`local` within the batch): advances
@@ -185,47 +271,32 @@ pub fn em_small(sh: &SmallShape, params: &EmParams, local: usize, state: &mut [f
         phi_ck[local * n_ck] = phi0;
         record_hits(params, sh.n_eps, phi0, 0, st);
     }
-    let mut ck = params.step_begin / params.checkpoint_every + 1;
-    let mut until_ck = ck * params.checkpoint_every - params.step_begin;
-    // A chunk starts on a noise-group boundary, so the group is drawn at its first step.
+    let ck = params.step_begin / params.checkpoint_every + 1;
+    let until_ck = ck * params.checkpoint_every - params.step_begin;
+    // A chunk starts on a noise-group boundary, so it runs whole groups (the last one
+    // perhaps cut short).
     let steps_per_group = rng::noise_group_steps(sh.edges.len());
     debug_assert_eq!(params.step_begin % steps_per_group, 0, "a chunk must start on a noise-group boundary");
     let per_group = (4 * rng::noise_group_blocks(sh.edges.len()) as usize).max(4);
-    let (mut zc, mut zn) = ([0f32; GROUP_NORMALS_MAX], [0f32; GROUP_NORMALS_MAX]);
-    let (zc, zn) = (&mut zc[..per_group], &mut zn[..per_group]);
-    for s in 0..params.step_count {
-        let step = params.step_begin + s;
-        if step.is_multiple_of(steps_per_group) {
-            let group = step / steps_per_group;
-            if averaged_noise(params) {
-                if s == 0 {
-                    group_normals(key, path, group, zn);
-                }
-                zc.copy_from_slice(zn);
-                group_normals(key, path, group + 1, zn);
-            } else {
-                group_normals(key, path, group, zc);
-            }
-        }
-        let shortest = em_step(sh, params, a, inc, drift, zc, zn, step);
-        st.min_edge = st.min_edge.min(shortest);
-        if shortest < params.collision_threshold {
-            st.near_collision_steps += 1;
-        }
-        let phi = lyapunov_phi(sh, a);
-        st.final_step = step + 1;
-        if !is_finite_f32(phi) {
-            st.failed = 1;
-            break;
-        }
-        record_hits(params, sh.n_eps, phi, step + 1, st);
-        until_ck -= 1;
-        if until_ck == 0 {
-            phi_ck[local * n_ck + ck as usize] = phi;
-            ck += 1;
-            until_ck = params.checkpoint_every;
-        }
+    let mut zw = [0f32; 2 * GROUP_NORMALS_MAX];
+    let zw = &mut zw[..2 * per_group];
+    let group0 = params.step_begin / steps_per_group;
+    if averaged_noise(params) {
+        group_normals(zw, 1, key, path, group0);
     }
+    let mut bk = Bookkeeping { st, ck, until_ck, phi_ck, local };
+    for s in (0..params.step_count).step_by(steps_per_group as usize) {
+        let group = group0 + s / steps_per_group;
+        if averaged_noise(params) {
+            // The next group becomes the current one.
+            shift_window(zw);
+            group_normals(zw, 1, key, path, group + 1);
+        } else {
+            group_normals(zw, 0, key, path, group);
+        }
+        group_steps(sh, params, a, inc, drift, zw, &mut bk, s);
+    }
+    let st = bk.st;
     if st.failed == 0 && st.final_step == params.total_steps {
         st.min_edge = st.min_edge.min(min_edge_length(sh, a));
     }

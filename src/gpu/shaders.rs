@@ -98,7 +98,9 @@ fn size_header(n_agents: usize, dim: usize, n_edges: usize, n_eps: usize, workgr
     writeln!(h, "const N_BLOCKS: u32 = {}u;", n_edges.div_ceil(4)).unwrap();
     // The noise layout (src/rng.rs): steps per group and the normals of one group.
     writeln!(h, "const STEPS_PER_GROUP: u32 = {}u;", rng::noise_group_steps(n_edges)).unwrap();
-    writeln!(h, "const GROUP_NORMALS: u32 = {}u;", (4 * rng::noise_group_blocks(n_edges)).max(4)).unwrap();
+    let group_normals = (4 * rng::noise_group_blocks(n_edges)).max(4);
+    writeln!(h, "const GROUP_NORMALS: u32 = {group_normals}u;").unwrap();
+    writeln!(h, "const GROUP_WINDOW: u32 = {}u;", 2 * group_normals).unwrap();
     writeln!(h, "const N_EPS: u32 = {n_eps}u;").unwrap();
     writeln!(h, "const WORKGROUP: u32 = {workgroup}u;").unwrap();
     // The scheme is compiled in, so that a switched-off part costs nothing.
@@ -120,41 +122,63 @@ pub fn em_small_source(sh: &SmallShape, mul: PhiloxMul, scheme: Scheme) -> Strin
 
 /// The small kernel's `em_edges()` and `drift_edges()`: the loops over edges of
 /// `src/cpu/em_small.rs`, unrolled with the graph's indices and target edge vectors as
-/// constants; `em_edges()` has one case per step of a noise group, so that every normal
-/// is read at a constant index of the group's array.
+/// constants.
 fn em_edges_source(sh: &SmallShape) -> String {
     let arr = "ptr<function, array<f32, N_COORDS>>";
-    let zarr = "ptr<function, array<f32, GROUP_NORMALS>>";
-    let n = sh.edges.len();
-    let steps = rng::noise_group_steps(n) as usize;
-    let per_group = n * steps;
     let mut f = format!(
-        "fn em_edges(a: {arr}, inc: {arr}, drift: {arr}, zc: {zarr}, zn: {zarr}, gs: u32, sigma_sqrt_dt: f32) -> f32 {{\n    var shortest = 3.4e38;\n    switch gs {{\n"
+        "fn em_edges(a: {arr}, inc: {arr}, drift: {arr}, zw: ptr<function, array<f32, GROUP_WINDOW>>, gs: u32, sigma_sqrt_dt: f32) -> f32 {{\n    var shortest = 3.4e38;\n    let k = gs * N_EDGES;\n"
     );
-    for s in 0..steps {
-        let label = if s + 1 == steps { format!("{s}u, default") } else { format!("{s}u") };
-        writeln!(f, "        case {label}: {{").unwrap();
-        for (e, (&(i, j), t)) in sh.edges.iter().zip(&sh.target_edge).enumerate() {
-            let tv = format!("vec3<f32>({}, {}, {})", wgsl_f32(t[0]), wgsl_f32(t[1]), wgsl_f32(t[2]));
-            // This step's normal and the next step's (in the next group after the last step).
-            let (k, k1) = (s * n + e, (s + 1) * n + e);
-            let next = if k1 < per_group { format!("(*zc)[{k1}]") } else { format!("(*zn)[{}]", k1 - per_group) };
-            writeln!(
-                f,
-                "            shortest = min(shortest, edge_update(a, inc, drift, {i}u, {j}u, {tv}, scheme_normal((*zc)[{k}], {next}), sigma_sqrt_dt));"
-            )
-            .unwrap();
-        }
-        f += "        }\n";
-    }
-    f += "    }\n    return shortest;\n}\n";
     let mut g = format!("fn drift_edges(a: {arr}, out: {arr}) {{\n");
-    for (&(i, j), t) in sh.edges.iter().zip(&sh.target_edge) {
+    for (e, (&(i, j), t)) in sh.edges.iter().zip(&sh.target_edge).enumerate() {
         let tv = format!("vec3<f32>({}, {}, {})", wgsl_f32(t[0]), wgsl_f32(t[1]), wgsl_f32(t[2]));
+        // This step's normal and the next step's (in the next group after the last step).
+        writeln!(
+            f,
+            "    shortest = min(shortest, edge_update(a, inc, drift, {i}u, {j}u, {tv}, scheme_normal((*zw)[k + {e}u], (*zw)[k + N_EDGES + {e}u]), sigma_sqrt_dt));"
+        )
+        .unwrap();
         writeln!(g, "    edge_drift(a, out, {i}u, {j}u, {tv});").unwrap();
     }
+    f += "    return shortest;\n}\n";
     g += "}\n";
-    f + &g
+    f + &g + &noise_window_source(sh.edges.len())
+}
+
+/// The small kernel's noise-window functions for a graph of `n_edges` edges, unrolled
+/// (the loops of `src/cpu/em_small.rs`): `group_normals()`, `shift_window()` and
+/// `group_steps()`.
+fn noise_window_source(n_edges: usize) -> String {
+    let zw = "zw: ptr<function, array<f32, GROUP_WINDOW>>";
+    let blocks = rng::noise_group_blocks(n_edges) as usize;
+    let per_group = 4 * blocks;
+    let mut f = format!("fn group_normals({zw}, half: u32, key: vec2<u32>, path: u32, group: u32) {{\n    let o = half * GROUP_NORMALS;\n");
+    for b in 0..blocks {
+        writeln!(f, "    let w{b} = normal4(key, path, group, {b}u, STREAM_NOISE);").unwrap();
+        for q in 0..4 {
+            writeln!(f, "    (*zw)[o + {}u] = w{b}[{q}];", 4 * b + q).unwrap();
+        }
+    }
+    f += "}\n";
+    writeln!(f, "fn shift_window({zw}) {{").unwrap();
+    for k in 0..per_group {
+        writeln!(f, "    (*zw)[{k}] = (*zw)[{}];", per_group + k).unwrap();
+    }
+    f += "}\n";
+    let ptr = |t: &str| format!("ptr<function, {t}>");
+    writeln!(
+        f,
+        "fn group_steps(a: {}, {zw}, st: {}, ck: {}, until_ck: {}, local: u32, s: u32) {{",
+        ptr("array<f32, N_COORDS>"),
+        ptr("PathStats"),
+        ptr("u32"),
+        ptr("u32")
+    )
+    .unwrap();
+    for gs in 0..rng::noise_group_steps(n_edges) {
+        writeln!(f, "    group_step(a, zw, st, ck, until_ck, local, s, {gs}u);").unwrap();
+    }
+    f += "}\n";
+    f
 }
 
 /// The composed large kernel for a formation's sizes and a scheme (the graph and
