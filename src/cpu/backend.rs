@@ -9,7 +9,7 @@
 use super::em_common::{sigma_schedule, Real};
 use super::em_large::em_large;
 use super::em_small::em_small;
-use super::lanes::{advance_group, GroupRun, Isa, LaneGroup, LaneShape, LANES, LANES_512, STEPS_PER_CHUNK};
+use super::lanes::{advance_group, GroupRun, Isa, LaneGroup, LaneShape, Sigma, LANES, LANES_512, STEPS_PER_CHUNK};
 use super::reference::{simulate_paths, PathRecord};
 use crate::error::{Error, Result};
 use crate::kernel::{
@@ -92,6 +92,9 @@ impl PathKernel for CpuKernel {
     }
 }
 
+/// The longest run whose σ(t)·√dt the lane kernel reads from a table.
+const SIGMA_TABLE_MAX_STEPS: u32 = 1 << 23;
+
 /// σ(t)·√dt at each step, in the backend's precision (f32 as the shader computes it).
 fn sigma_fn<T: Real>(res: &Resolved) -> impl Fn(u32) -> T + Sync {
     let params = base_params(res);
@@ -111,7 +114,13 @@ fn run_lanes<T: Real, const L: usize>(isa: Isa, res: &Resolved, offset: u32, ini
     let sh = LaneShape::<T>::new(res);
     let base = base_params(res);
     let sigma = sigma_fn::<T>(res);
-    let run = GroupRun { sh: &sh, base: &base, sigma: &sigma, progress };
+    // Tabulated once per batch and shared by its lane groups, up to 2^23 steps (32 MiB in f32).
+    let table: Option<Vec<T>> = (res.grid.steps <= SIGMA_TABLE_MAX_STEPS).then(|| (0..res.grid.steps).map(&sigma).collect());
+    let sigma = match &table {
+        Some(t) => Sigma::Table(t),
+        None => Sigma::Fn(&sigma),
+    };
+    let run = GroupRun { sh: &sh, base: &base, sigma, progress };
     let nc = res.system.n_coords();
     let n_ck = res.grid.n_checkpoints();
     let n = (init.len() / nc) as u32;

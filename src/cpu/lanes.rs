@@ -64,6 +64,84 @@ fn philox_lanes<const L: usize>(c0: [u32; L], c1: u32, c2: u32, c3: u32, key: [u
     c
 }
 
+/// [`philox_lanes`], by [`philox16_avx512`] where `L` = 16 and the CPU has AVX-512F
+/// (same bits; the compiler's own code for the 32×32→64 multiplies of 16 lanes widens,
+/// multiplies and packs back half a register at a time).
+#[inline(always)]
+fn philox_any_lanes<const L: usize>(c0: [u32; L], c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [[u32; L]; 4] {
+    #[cfg(target_arch = "x86_64")]
+    if L == LANES_512 && is_x86_feature_detected!("avx512f") {
+        let mut c = [0u32; LANES_512];
+        c.copy_from_slice(&c0);
+        // SAFETY: AVX-512F was detected on this CPU just above.
+        let w = unsafe { philox16_avx512(&c, c1, c2, c3, key) };
+        let mut out = [[0u32; L]; 4];
+        for (o, wq) in out.iter_mut().zip(&w) {
+            o.copy_from_slice(wq);
+        }
+        return out;
+    }
+    philox_lanes(c0, c1, c2, c3, key)
+}
+
+/// `rng::philox4x32_10` for 16 counters that differ only in their first word, in
+/// AVX-512 registers: each 32×32→64 multiply is two `vpmuludq` (even and odd lanes) and
+/// two blends; rounds 0 and 1 multiply one lane-uniform word, done once as a scalar.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn philox16_avx512(c0: &[u32; LANES_512], c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [[u32; LANES_512]; 4] {
+    use std::arch::x86_64::*;
+    let scalar = |m: u32, x: u32| {
+        let p = m as u64 * x as u64;
+        ((p >> 32) as u32, p as u32)
+    };
+    let (m0, m1) = (_mm512_set1_epi32(PHILOX_M0 as i32), _mm512_set1_epi32(PHILOX_M1 as i32));
+    let mut k = key;
+    // Round 0: words 1–3 are lane-uniform.
+    let x0: __m512i = bytemuck::cast(*c0);
+    let (hi0, lo0) = mulhilo16_avx512(m0, x0);
+    let (h1, l1) = scalar(PHILOX_M1, c2);
+    let r0_0 = h1 ^ c1 ^ k[0];
+    let r0_2 = _mm512_xor_si512(hi0, _mm512_set1_epi32((c3 ^ k[1]) as i32));
+    let (r0_1, r0_3) = (l1, lo0);
+    // Round 1: word 0 (r0_0) is lane-uniform.
+    k = [k[0].wrapping_add(PHILOX_W0), k[1].wrapping_add(PHILOX_W1)];
+    let (h0, l0) = scalar(PHILOX_M0, r0_0);
+    let (hi1, lo1) = mulhilo16_avx512(m1, r0_2);
+    let mut c = [
+        _mm512_xor_si512(hi1, _mm512_set1_epi32((r0_1 ^ k[0]) as i32)),
+        lo1,
+        _mm512_xor_si512(_mm512_set1_epi32((h0 ^ k[1]) as i32), r0_3),
+        _mm512_set1_epi32(l0 as i32),
+    ];
+    for _ in 2..10 {
+        k = [k[0].wrapping_add(PHILOX_W0), k[1].wrapping_add(PHILOX_W1)];
+        let (hi0, lo0) = mulhilo16_avx512(m0, c[0]);
+        let (hi1, lo1) = mulhilo16_avx512(m1, c[2]);
+        // hi ^ word ^ key in one ternary-logic instruction (0x96: three-way xor).
+        let (k0, k1) = (_mm512_set1_epi32(k[0] as i32), _mm512_set1_epi32(k[1] as i32));
+        c = [_mm512_ternarylogic_epi32::<0x96>(hi1, c[1], k0), lo1, _mm512_ternarylogic_epi32::<0x96>(hi0, c[3], k1), lo0];
+    }
+    c.map(bytemuck::cast)
+}
+
+/// (hi, lo) of the 32×32→64 product m·x in each of 16 lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn mulhilo16_avx512(
+    m: std::arch::x86_64::__m512i,
+    x: std::arch::x86_64::__m512i,
+) -> (std::arch::x86_64::__m512i, std::arch::x86_64::__m512i) {
+    use std::arch::x86_64::*;
+    let even = _mm512_mul_epu32(m, x);
+    let odd = _mm512_mul_epu32(m, _mm512_srli_epi64::<32>(x));
+    let hi = _mm512_mask_blend_epi32(0xaaaa, _mm512_srli_epi64::<32>(even), odd);
+    let lo = _mm512_mask_blend_epi32(0xaaaa, even, _mm512_slli_epi64::<32>(odd));
+    (hi, lo)
+}
+
 /// `rng::box_muller` on lanes (its functions are branch-free, so this loop vectorizes).
 #[inline(always)]
 fn box_muller_lanes<const L: usize>(w0: &[u32; L], w1: &[u32; L]) -> ([f32; L], [f32; L]) {
@@ -82,7 +160,7 @@ fn normal4_lanes<const L: usize>(key: [u32; 2], path0: u32, group: u32, block: u
     for (l, c) in c0.iter_mut().enumerate() {
         *c = path0.wrapping_add(l as u32);
     }
-    let w = philox_lanes(c0, group, block, STREAM_NOISE, key);
+    let w = philox_any_lanes(c0, group, block, STREAM_NOISE, key);
     let (z0, z1) = box_muller_lanes(&w[0], &w[1]);
     let (z2, z3) = box_muller_lanes(&w[2], &w[3]);
     [z0, z1, z2, z3]
@@ -448,7 +526,7 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
     sh: &LaneShape<T>,
     g: &G,
     params: &EmParams,
-    sigma: &dyn Fn(u32) -> T,
+    sigma: &Sigma<'_, T>,
     a: &mut [[T; L]],
     sc: &mut Scratch<'_, T, L>,
     st: &mut LaneStats<T, L>,
@@ -485,7 +563,7 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
             }
         }
         let gs = (step % steps_per_group) as usize;
-        let shortest = em_step::<T, L, G, AVG, TRAP>(sh, g, a, sc, gs, sigma(step));
+        let shortest = em_step::<T, L, G, AVG, TRAP>(sh, g, a, sc, gs, sigma.at(step));
         // A failed path stays where it failed. Selects rather than branches, so that the
         // lanes stay in one vector.
         let failed = st.failed;
@@ -595,6 +673,26 @@ impl Isa {
     }
 }
 
+/// σ(t)·√dt of each step: a table of the run's steps (one lookup per step instead of an
+/// `exp` through a function pointer), or the function itself for runs too long to tabulate.
+pub enum Sigma<'a, T> {
+    /// `table[step]`.
+    Table(&'a [T]),
+    /// The schedule, called per step.
+    Fn(&'a (dyn Fn(u32) -> T + Sync)),
+}
+
+impl<T: Copy> Sigma<'_, T> {
+    /// σ(t)·√dt at `step`.
+    #[inline(always)]
+    pub fn at(&self, step: u32) -> T {
+        match self {
+            Sigma::Table(t) => t[step as usize],
+            Sigma::Fn(f) => f(step),
+        }
+    }
+}
+
 /// Steps per progress report (a multiple of [`rng::NOISE_GROUP_ALIGN`], so that every
 /// chunk starts on a noise-group boundary).
 pub const STEPS_PER_CHUNK: u32 = 2048;
@@ -611,7 +709,7 @@ pub struct GroupRun<'a, T> {
     /// The run's parameter block (the per-dispatch fields are set per chunk).
     pub base: &'a EmParams,
     /// σ(t)·√dt at each step.
-    pub sigma: &'a (dyn Fn(u32) -> T + Sync),
+    pub sigma: Sigma<'a, T>,
     /// Gets path-steps done; false stops the run.
     pub progress: &'a Progress<'a>,
 }
@@ -711,10 +809,10 @@ fn advance_chunks<T: Real, const L: usize, G: Topology>(
         let c = STEPS_PER_CHUNK.min(total - step);
         let params = EmParams { path_offset: path0, step_begin: step, step_count: c, ..*run.base };
         match run.sh.scheme {
-            Scheme::Em => em_lanes::<T, L, G, false, false>(run.sh, topo, &params, run.sigma, a, sc, st, active, ph),
-            Scheme::Lm => em_lanes::<T, L, G, true, false>(run.sh, topo, &params, run.sigma, a, sc, st, active, ph),
-            Scheme::Heun => em_lanes::<T, L, G, false, true>(run.sh, topo, &params, run.sigma, a, sc, st, active, ph),
-            Scheme::LmHeun => em_lanes::<T, L, G, true, true>(run.sh, topo, &params, run.sigma, a, sc, st, active, ph),
+            Scheme::Em => em_lanes::<T, L, G, false, false>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
+            Scheme::Lm => em_lanes::<T, L, G, true, false>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
+            Scheme::Heun => em_lanes::<T, L, G, false, true>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
+            Scheme::LmHeun => em_lanes::<T, L, G, true, true>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
         }
         step += c;
         if !(run.progress)(c as u64 * active as u64) {
