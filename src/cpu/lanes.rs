@@ -402,14 +402,13 @@ fn min_edge_length<T: Real, const L: usize, G: Topology>(g: &G, a: &[[T; L]]) ->
 }
 
 /// Per-step scratch of the configuration's size: the increments, and for the trapezoidal
-/// drift the drift part at the start and the predicted point; and the normals of the
-/// current noise group (`zc`) and, with averaged noise, of the next (`zn`), E·G each.
+/// drift the drift part at the start and the predicted point; and the noise window: the
+/// normals of the current noise group and, with averaged noise, of the next (E·G each).
 struct Scratch<'s, T, const L: usize> {
     inc: &'s mut [[T; L]],
     drift: &'s mut [[T; L]],
     xbar: &'s mut [[T; L]],
-    zc: &'s mut [[f32; L]],
-    zn: &'s mut [[f32; L]],
+    zw: &'s mut [[f32; L]],
 }
 
 /// Edge (i, j)'s vector d = a_j − a_i per lane, |d|² and <b_j − b_i, d> (`te`).
@@ -455,7 +454,7 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
 ) -> [T; L] {
     let dim = g.dim();
     let edges = g.edges();
-    let (n, per_group) = (edges.len(), sc.zc.len());
+    let n = edges.len();
     for v in sc.inc.iter_mut() {
         *v = [T::ZERO; L];
     }
@@ -470,14 +469,13 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
         // With averaged noise the mean of this step's and the next step's normal (in the
         // next group after the group's last step), formed where it is used.
         let xi = if AVG {
-            let next = if k + n < per_group { &sc.zc[k + n] } else { &sc.zn[k + n - per_group] };
             let mut xi = [0f32; L];
             for l in 0..L {
-                xi[l] = averaged_normal(sc.zc[k][l], next[l]);
+                xi[l] = averaged_normal(sc.zw[k][l], sc.zw[k + n][l]);
             }
             xi
         } else {
-            sc.zc[k]
+            sc.zw[k]
         };
         let (d, len2, dot) = edge_geometry(a, dim, i, j, &sh.target_edge[e]);
         let mut coef = [T::ZERO; L];
@@ -552,14 +550,16 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
         let step = params.step_begin + s;
         if step.is_multiple_of(steps_per_group) {
             let group = step / steps_per_group;
+            let per_group = sc.zw.len() / 2;
             if AVG {
                 if s == 0 {
-                    group_normals_lanes(key, path0, group, sc.zn);
+                    group_normals_lanes(key, path0, group, &mut sc.zw[per_group..]);
                 }
-                std::mem::swap(&mut sc.zc, &mut sc.zn);
-                group_normals_lanes(key, path0, group + 1, sc.zn);
+                // The next group becomes the current one.
+                sc.zw.copy_within(per_group.., 0);
+                group_normals_lanes(key, path0, group + 1, &mut sc.zw[per_group..]);
             } else {
-                group_normals_lanes(key, path0, group, sc.zc);
+                group_normals_lanes(key, path0, group, &mut sc.zw[..per_group]);
             }
         }
         let gs = (step % steps_per_group) as usize;
@@ -762,8 +762,8 @@ fn advance_group_on<T: Real, const L: usize>(run: &GroupRun<'_, T>, g: &mut Lane
             let nc = run.sh.n_coords;
             let per_group = 4 * rng::noise_group_blocks(run.sh.edges.len()) as usize;
             let (mut inc, mut drift, mut xbar) = (vec![[T::ZERO; L]; nc], vec![[T::ZERO; L]; nc], vec![[T::ZERO; L]; nc]);
-            let (mut zc, mut zn) = (vec![[0f32; L]; per_group], vec![[0f32; L]; per_group]);
-            let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar, zc: &mut zc, zn: &mut zn };
+            let mut zw = vec![[0f32; L]; 2 * per_group];
+            let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar, zw: &mut zw };
             let (a, st, active) = (&mut g.a, &mut g.st, g.active);
             advance_chunks(&run.sh.dynamic(), run, a, &mut sc, st, active, ph, path0)
         }
@@ -784,8 +784,8 @@ fn advance_fixed<T: Real, const L: usize, const NC: usize, const E: usize>(
     a.copy_from_slice(&g.a);
     let (mut inc, mut drift, mut xbar) = ([[T::ZERO; L]; NC], [[T::ZERO; L]; NC], [[T::ZERO; L]; NC]);
     let per_group = 4 * rng::noise_group_blocks(E) as usize;
-    let (mut zc, mut zn) = ([[0f32; L]; FIXED_GROUP_NORMALS], [[0f32; L]; FIXED_GROUP_NORMALS]);
-    let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar, zc: &mut zc[..per_group], zn: &mut zn[..per_group] };
+    let mut zw = [[0f32; L]; 2 * FIXED_GROUP_NORMALS];
+    let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar, zw: &mut zw[..2 * per_group] };
     let ok = advance_chunks(&topo, run, &mut a, &mut sc, &mut g.st, g.active, ph, path0);
     g.a.copy_from_slice(&a);
     ok
