@@ -6,7 +6,9 @@
 //! The noise is the same Philox stream, lane by lane (`normal4_lanes` is `rng::normal4`
 //! for `L` consecutive paths; its 32×32→64 multiplies are 64-bit products, which give the
 //! same bits as the 16-bit halves the shader needs and which the compiler turns into
-//! `vpmuludq`). The instruction set is chosen at run time ([`Isa`]); Rust never fuses a
+//! `vpmuludq`; for 16 lanes on AVX-512 they are written in intrinsics, `philox16_avx512`).
+//! Each noise group's normals are drawn at the group's first step into a noise window
+//! (with averaged noise the next group's too). The instruction set is chosen at run time ([`Isa`]); Rust never fuses a
 //! multiply and an add on its own and every operation used is correctly rounded, so a
 //! path's numbers are the same whatever the lane, lane count, instruction set, batch,
 //! thread count or CPU.
@@ -698,8 +700,15 @@ impl<T: Copy> Sigma<'_, T> {
 pub const STEPS_PER_CHUNK: u32 = 2048;
 const _: () = assert!(STEPS_PER_CHUNK.is_multiple_of(rng::NOISE_GROUP_ALIGN));
 
-/// The most normals of one noise group of a compiled-in graph (the circle: 5 edges × 4 steps).
-const FIXED_GROUP_NORMALS: usize = 20;
+/// The most normals of one noise group of a compiled-in graph (the circle's: 5 edges × 4 steps).
+const FIXED_GROUP_NORMALS: usize = {
+    let (star, circle) = (4 * rng::noise_group_blocks(PAPER_STAR.len()), 4 * rng::noise_group_blocks(PAPER_CIRCLE.len()));
+    if star > circle {
+        star as usize
+    } else {
+        circle as usize
+    }
+};
 
 /// What every lane group of a batch runs with: the constants, the run's parameters, σ√dt
 /// per step, and the progress callback.
