@@ -227,6 +227,29 @@ fn batch_split_and_dispatch_length_change_nothing() {
 }
 
 #[test]
+fn queued_batches_arrive_in_order_and_a_stop_keeps_the_finished_ones() {
+    let Some(ctx) = test_context() else { return };
+    let res = Scenario { paths: 200, t_end: 20.0, checkpoints: 4, ..Scenario { dt: 0.05, ..Scenario::default() } }.resolve().unwrap();
+    let opts = GpuRunOptions { max_batch_paths: Some(50), target_dispatch_ms: 0.5, ..Default::default() };
+    // Two batches resident and two dispatches queued: the same numbers as one batch.
+    let queued = gpu_batches(&ctx, &res, &opts);
+    assert_eq!(queued.iter().map(|b| (b.path_offset, b.n_paths)).collect::<Vec<_>>(), vec![(0, 50), (50, 50), (100, 50), (150, 50)]);
+    assert!(concat(&queued) == concat(&gpu_batches(&ctx, &res, &GpuRunOptions::default())));
+    // A stop after a batch and a half: the run fails as interrupted, and every batch
+    // handed on before is whole and in order.
+    let done = std::sync::atomic::AtomicU64::new(0);
+    let stop_at = 50 * res.grid.steps as u64 * 3 / 2;
+    let mut kept = Vec::new();
+    let r = run_paths(&ctx, &res, 0, 200, &opts, &|n| done.fetch_add(n, std::sync::atomic::Ordering::Relaxed) + n < stop_at, &mut |b| {
+        kept.push(b);
+        Ok(())
+    });
+    assert!(matches!(r, Err(formation_ensemble::Error::Interrupted)), "{:?}", r.err());
+    assert!(!kept.is_empty() && kept.len() < 4, "{} batches kept", kept.len());
+    assert!(concat(&kept).1[..] == concat(&queued[..kept.len()]).1[..]);
+}
+
+#[test]
 fn a_path_that_blows_up_is_counted_as_failed() {
     let Some(ctx) = test_context() else { return };
     // dt = 1e6: each step multiplies the edge lengths until f32 overflows.

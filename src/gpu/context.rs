@@ -196,34 +196,39 @@ impl GpuContext {
         self.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))
     }
 
-    /// Copies a storage buffer back to the host.
-    pub fn read_buffer<T: bytemuck::Pod>(&self, buffer: &wgpu::Buffer, len: usize) -> Result<Vec<T>> {
+    /// Blocks until the submission `index` (and every one before it) has completed and
+    /// its callbacks have run; later submissions may still be running.
+    pub fn wait_for(&self, index: wgpu::SubmissionIndex) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::Wait { submission_index: Some(index), timeout: None })
+            .map(|_| ())
+            .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))
+    }
+
+    /// Encodes a copy of the first `len` values of `src` into a new host-readable buffer;
+    /// after the submit, [`Staged::map`] it.
+    pub fn encode_copy_out<T: bytemuck::Pod>(&self, enc: &mut wgpu::CommandEncoder, src: &wgpu::Buffer, len: usize) -> Staged {
         let bytes = (len * std::mem::size_of::<T>()) as u64;
-        if bytes == 0 {
-            return Ok(Vec::new());
-        }
-        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
-            size: bytes,
+            size: bytes.max(4),
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
+        if bytes > 0 {
+            enc.copy_buffer_to_buffer(src, 0, &buffer, 0, bytes);
+        }
+        Staged { buffer, bytes, mapped: None }
+    }
+
+    /// Copies a storage buffer back to the host.
+    pub fn read_buffer<T: bytemuck::Pod>(&self, buffer: &wgpu::Buffer, len: usize) -> Result<Vec<T>> {
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
-        enc.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes);
-        self.queue.submit([enc.finish()]);
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        self.wait()?;
-        rx.recv()
-            .map_err(|_| Error::Gpu("readback callback never ran".into()))?
-            .map_err(|e| Error::Gpu(format!("mapping a readback buffer: {e}")))?;
-        let view = staging.slice(..).get_mapped_range().map_err(|e| Error::Gpu(format!("reading a readback buffer: {e}")))?;
-        let out = bytemuck::cast_slice::<u8, T>(&view).to_vec();
-        drop(view);
-        staging.unmap();
-        Ok(out)
+        let mut staged = self.encode_copy_out::<T>(&mut enc, buffer, len);
+        let index = self.queue.submit([enc.finish()]);
+        staged.map();
+        self.wait_for(index)?;
+        staged.read()
     }
 
     /// A storage buffer holding `data`.
@@ -239,5 +244,39 @@ impl GpuContext {
             self.queue.write_buffer(&buffer, 0, bytes);
         }
         buffer
+    }
+}
+
+/// A host-readable copy of a device buffer, filled by a submitted copy
+/// ([`GpuContext::encode_copy_out`]): mapped with [`Staged::map`] after that submit, read
+/// with [`Staged::read`] once it has completed ([`GpuContext::wait_for`]).
+pub struct Staged {
+    buffer: wgpu::Buffer,
+    bytes: u64,
+    mapped: Option<std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>>,
+}
+
+impl Staged {
+    /// Asks for the mapping, which happens when the submission that fills the buffer
+    /// completes (a buffer may not be mapped before the submit that uses it).
+    pub fn map(&mut self) {
+        let (tx, rx) = std::sync::mpsc::channel();
+        self.buffer.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.mapped = Some(rx);
+    }
+
+    /// The copied values; the filling submission must have completed and been waited for.
+    pub fn read<T: bytemuck::Pod>(self) -> Result<Vec<T>> {
+        let rx = self.mapped.as_ref().ok_or_else(|| Error::Gpu("a readback buffer was read before it was mapped".into()))?;
+        rx.try_recv()
+            .map_err(|_| Error::Gpu("a readback buffer was read before its submission completed".into()))?
+            .map_err(|e| Error::Gpu(format!("mapping a readback buffer: {e}")))?;
+        let view = self.buffer.slice(..).get_mapped_range().map_err(|e| Error::Gpu(format!("reading a readback buffer: {e}")))?;
+        let out = bytemuck::cast_slice::<u8, T>(&view[..self.bytes as usize]).to_vec();
+        drop(view);
+        self.buffer.unmap();
+        Ok(out)
     }
 }

@@ -6,12 +6,12 @@
 //! Neither split changes a number: the noise is a pure function of (seed, path, step,
 //! edge) and the state is carried exactly in `f32` from one dispatch to the next.
 
-use super::context::GpuContext;
+use super::context::{GpuContext, Staged};
 use super::shaders::{self, PhiloxMul};
 use crate::error::{Error, Result};
 use crate::kernel::{
-    base_params, check_fits_f32, drive, final_phi_of, BatchResult, EmParams, KernelKind, LargeShape, PathKernel, PathStats, PhiloxQuery,
-    Progress, SmallShape, SMALL_WORKGROUP,
+    base_params, check_fits_f32, drive, final_phi_of, sample_initial_conditions, BatchResult, EmParams, KernelKind, LargeShape, PathKernel,
+    PathStats, PhiloxQuery, Progress, SmallShape, SMALL_WORKGROUP,
 };
 use crate::rng;
 use crate::scenario::Resolved;
@@ -23,7 +23,8 @@ use std::time::Instant;
 pub struct GpuRunOptions {
     /// Cap on paths per batch (default: none; the adapter's limits and a memory budget decide).
     pub max_batch_paths: Option<u32>,
-    /// Device memory one batch may use, in bytes (default: 512 MiB).
+    /// Device memory the resident batches may use together, in bytes; two are resident at
+    /// a time, so one batch gets half (default: 512 MiB).
     pub memory_budget: u64,
     /// Target length of one dispatch, in milliseconds (default: 40).
     pub target_dispatch_ms: f64,
@@ -135,6 +136,22 @@ struct BatchBuffers {
     edge_inc: Option<wgpu::Buffer>,
 }
 
+/// Paths that keep a large GPU busy in one dispatch: at least 8 warps of 32 on each of
+/// ~500 warp schedulers of a datacenter GPU is ~1.3e5 invocations (wgpu reports no
+/// scheduler count, so this is a floor, not a measurement).
+pub const FULL_DEVICE_PATHS: u32 = 1 << 18;
+
+/// Paths per batch of a run of `paths` paths when the caller does not choose: the whole
+/// run while it is under two full dispatches ([`FULL_DEVICE_PATHS`]), else at least two
+/// batches of at least that many, so that one is read back while the next runs; never
+/// above `max` (the adapter's limits and the memory budget, [`batch_paths`]).
+pub fn default_batch_paths(paths: u64, max: u32) -> u32 {
+    if paths < 2 * FULL_DEVICE_PATHS as u64 {
+        return max;
+    }
+    (paths.div_ceil(2).max(FULL_DEVICE_PATHS as u64)).min(max as u64) as u32
+}
+
 /// The largest batch the adapter's limits, the memory budget and the options allow.
 pub fn batch_paths(ctx: &GpuContext, kernel: &EmKernel, res: &Resolved, opts: &GpuRunOptions) -> u32 {
     let n_ck = res.grid.n_checkpoints();
@@ -147,7 +164,7 @@ pub fn batch_paths(ctx: &GpuContext, kernel: &EmKernel, res: &Resolved, opts: &G
         if kernel.kind == KernelKind::Large { (2 * kernel.n_edges * kernel.dim * 4) as u64 } else { 1 },
     ];
     let mut n = per_buffer.iter().map(|&b| max_binding / b.max(1)).min().unwrap_or(1);
-    n = n.min(opts.memory_budget / kernel.bytes_per_path(n_ck).max(1));
+    n = n.min(opts.memory_budget / 2 / kernel.bytes_per_path(n_ck).max(1));
     n = n.min(u32::MAX as u64);
     if let Some(m) = opts.max_batch_paths {
         n = n.min(m as u64);
@@ -162,7 +179,8 @@ pub struct GpuRunInfo {
     pub batches: u32,
     /// Dispatches submitted.
     pub dispatches: u64,
-    /// Paths per full batch.
+    /// Paths per full batch (the most the limits allow until a batch has run; then the
+    /// largest batch run).
     pub batch_paths: u32,
     /// Longest single dispatch, in seconds.
     pub longest_dispatch_s: f64,
@@ -224,7 +242,7 @@ pub struct GpuKernel<'a> {
     ctx: &'a GpuContext,
     kernel: EmKernel,
     opts: GpuRunOptions,
-    steps_per_dispatch: Option<u32>,
+    lengths: Option<DispatchLength>,
     /// Totals so far.
     pub info: GpuRunInfo,
 }
@@ -251,7 +269,66 @@ impl<'a> GpuKernel<'a> {
             bytes_read: 0,
             paths: 0,
         };
-        GpuKernel { ctx, kernel, opts: opts.clone(), steps_per_dispatch: None, info }
+        GpuKernel { ctx, kernel, opts: opts.clone(), lengths: None, info }
+    }
+}
+
+/// The longest dispatch timed to try a longer one (far below the ~2 s after which some
+/// drivers reset a device).
+const MAX_PROBE_S: f64 = 0.5;
+
+/// The length of the next dispatch, from the times of the last ones. A dispatch costs a
+/// fixed part (launch, per-invocation set-up: about 0.3 µs per path on lavapipe, several
+/// steps' worth) and a part per step; both are fitted from the last two dispatches of
+/// different lengths, and the next dispatch aims at the target time while keeping the
+/// fixed part at most a quarter of it. Growth is at most fourfold per dispatch; while
+/// every dispatch so far had one length, a longer one is tried so that the fit has two.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DispatchLength {
+    target_s: f64,
+    max_steps: u32,
+    next: u32,
+    /// The last dispatch, and the last one of another length before it.
+    last: Option<(u32, f64)>,
+    other: Option<(u32, f64)>,
+}
+
+impl DispatchLength {
+    /// Starts at `first` steps (rounded to a noise group), never beyond `max_steps`,
+    /// aiming at dispatches of `target_s` seconds.
+    pub fn new(first: u32, max_steps: u32, target_s: f64) -> Self {
+        DispatchLength { target_s, max_steps, next: noise_aligned(first.min(max_steps)), last: None, other: None }
+    }
+
+    /// Steps of the next dispatch (a positive multiple of [`rng::NOISE_GROUP_ALIGN`]).
+    pub fn next(&self) -> u32 {
+        self.next
+    }
+
+    /// The fitted (fixed seconds, seconds per step), when two lengths have been timed
+    /// and the longer took longer.
+    pub fn fit(&self) -> Option<(f64, f64)> {
+        let ((s2, t2), (s1, t1)) = (self.last?, self.other?);
+        let per_step = (t2 - t1) / (s2 as f64 - s1 as f64);
+        (per_step > 0.0).then(|| ((t2 - per_step * s2 as f64).max(0.0), per_step))
+    }
+
+    /// Records that a dispatch of `steps` steps took `secs` and picks the next length.
+    pub fn record(&mut self, steps: u32, secs: f64) {
+        if let Some(last) = self.last.filter(|l| l.0 != steps) {
+            self.other = Some(last);
+        }
+        self.last = Some((steps, secs.max(1e-6)));
+        let (fixed, per_step) = self.fit().unwrap_or((0.0, secs.max(1e-6) / steps.max(1) as f64));
+        let ideal = (self.target_s - fixed).max(3.0 * fixed) / per_step;
+        let mut next = ideal.min(4.0 * steps as f64).max(1.0) as u32;
+        let shortest = steps <= rng::NOISE_GROUP_ALIGN;
+        if self.other.is_none() && noise_aligned(next) <= steps && (secs < 2.0 * self.target_s || shortest) && secs < MAX_PROBE_S {
+            // One length so far, and about on target (or as short as a dispatch can be):
+            // time a longer one to see the fixed part.
+            next = 2 * steps;
+        }
+        self.next = noise_aligned(next.min(self.max_steps));
     }
 }
 
@@ -261,26 +338,37 @@ fn noise_aligned(steps: u32) -> u32 {
     (steps / rng::NOISE_GROUP_ALIGN).max(1) * rng::NOISE_GROUP_ALIGN
 }
 
-impl PathKernel for GpuKernel<'_> {
-    fn default_batch(&self, _res: &Resolved) -> u32 {
-        self.info.batch_paths
-    }
+/// A batch resident on the device: its buffers, how many of its steps have been
+/// submitted, and once its last dispatch is submitted the copies that bring it back.
+struct DeviceBatch {
+    offset: u32,
+    n: u32,
+    bufs: BatchBuffers,
+    bind_group: wgpu::BindGroup,
+    grid: (u32, u32, u32),
+    submitted_steps: u32,
+    readback: Option<[Staged; 3]>,
+}
 
-    fn max_batch(&self, res: &Resolved) -> u32 {
-        batch_paths(self.ctx, &self.kernel, res, &GpuRunOptions { max_batch_paths: None, ..self.opts.clone() })
-    }
+/// One submitted dispatch.
+struct Submitted {
+    index: wgpu::SubmissionIndex,
+    path_steps: u64,
+    steps: u32,
+    last_of_batch: bool,
+    at: Instant,
+}
 
-    fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+/// Dispatches kept queued on the device: while one runs the next is already submitted,
+/// so the device does not wait for the host between dispatches (or between batches).
+const QUEUED_DISPATCHES: usize = 2;
+
+impl GpuKernel<'_> {
+    /// Uploads a batch's initial conditions and fresh statistics.
+    fn upload(&self, res: &Resolved, offset: u32, init: &[f64]) -> DeviceBatch {
         let (ctx, kernel) = (self.ctx, &self.kernel);
-        let base = base_params(res);
         let n_ck = res.grid.n_checkpoints();
-        let total_steps = res.grid.steps;
         let n = (init.len() / kernel.n_coords) as u32;
-        let edges = res.system.graph.n_edges().max(1) as u64;
-        // Start small enough that even a slow adapter returns quickly, then adapt.
-        let mut steps_per_dispatch = noise_aligned(
-            self.steps_per_dispatch.unwrap_or(((1u64 << 22) / (n as u64 * edges)).clamp(1, total_steps as u64) as u32).min(total_steps),
-        );
         let a0: Vec<f32> = init.iter().map(|&v| v as f32).collect();
         let bufs = BatchBuffers {
             params: ctx.device.create_buffer(&wgpu::BufferDescriptor {
@@ -296,38 +384,149 @@ impl PathKernel for GpuKernel<'_> {
                 .then(|| ctx.storage_buffer("edge_inc", &vec![0f32; n as usize * 2 * kernel.n_edges * kernel.dim], false)),
         };
         let bind_group = kernel.bind_group(ctx, &bufs);
-        let (gx, gy, per_row) = kernel.grid(ctx, n);
-        let mut step = 0u32;
-        while step < total_steps {
-            let count = steps_per_dispatch.min(total_steps - step);
-            let params = EmParams { path_offset: offset, n_paths: n, step_begin: step, step_count: count, paths_per_row: per_row, ..base };
-            ctx.queue.write_buffer(&bufs.params, 0, bytemuck::bytes_of(&params));
-            let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("em") });
-            kernel.encode(&mut enc, &bind_group, (gx, gy));
-            let t0 = Instant::now();
-            ctx.queue.submit([enc.finish()]);
-            ctx.wait()?;
-            let secs = t0.elapsed().as_secs_f64();
-            self.info.dispatches += 1;
-            self.info.longest_dispatch_s = self.info.longest_dispatch_s.max(secs);
-            step += count;
-            // Aim the next dispatch at the target length, growing at most fourfold.
-            let ideal = count as f64 * self.opts.target_dispatch_ms / (secs * 1e3).max(1e-3);
-            steps_per_dispatch = noise_aligned((ideal.min(count as f64 * 4.0).max(1.0) as u32).min(total_steps));
-            if !progress(n as u64 * count as u64) {
-                return Err(Error::Interrupted);
-            }
+        let grid = kernel.grid(ctx, n);
+        DeviceBatch { offset, n, bufs, bind_group, grid, submitted_steps: 0, readback: None }
+    }
+
+    /// Submits the batch's next dispatch (the adapted number of steps, on a noise-group
+    /// boundary); the last one also copies the batch's results out.
+    fn submit_next(&mut self, res: &Resolved, b: &mut DeviceBatch) -> Submitted {
+        let (ctx, kernel) = (self.ctx, &self.kernel);
+        let total_steps = res.grid.steps;
+        let edges = res.system.graph.n_edges().max(1) as u64;
+        // Start small enough that even a slow adapter returns quickly, then adapt.
+        let target_s = self.opts.target_dispatch_ms / 1e3;
+        let first = ((1u64 << 22) / (b.n as u64 * edges)).clamp(1, total_steps as u64) as u32;
+        let per_dispatch = self.lengths.get_or_insert_with(|| DispatchLength::new(first, total_steps, target_s)).next();
+        let count = per_dispatch.min(total_steps - b.submitted_steps);
+        let params = EmParams {
+            path_offset: b.offset,
+            n_paths: b.n,
+            step_begin: b.submitted_steps,
+            step_count: count,
+            paths_per_row: b.grid.2,
+            ..base_params(res)
+        };
+        ctx.queue.write_buffer(&b.bufs.params, 0, bytemuck::bytes_of(&params));
+        let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("em") });
+        kernel.encode(&mut enc, &b.bind_group, (b.grid.0, b.grid.1));
+        b.submitted_steps += count;
+        let last_of_batch = b.submitted_steps == total_steps;
+        if last_of_batch {
+            let n = b.n as usize;
+            b.readback = Some([
+                ctx.encode_copy_out::<f32>(&mut enc, &b.bufs.state, n * kernel.n_coords),
+                ctx.encode_copy_out::<PathStats>(&mut enc, &b.bufs.stats, n),
+                ctx.encode_copy_out::<f32>(&mut enc, &b.bufs.phi, n * res.grid.n_checkpoints()),
+            ]);
         }
-        self.steps_per_dispatch = Some(steps_per_dispatch);
-        let final_state: Vec<f32> = ctx.read_buffer(&bufs.state, n as usize * kernel.n_coords)?;
+        let at = Instant::now();
+        let index = ctx.queue.submit([enc.finish()]);
+        if let Some(r) = &mut b.readback {
+            r.iter_mut().for_each(Staged::map);
+        }
+        Submitted { index, path_steps: b.n as u64 * count as u64, steps: count, last_of_batch, at }
+    }
+
+    /// Counts a dispatch of `steps` steps that took `secs` and adapts the later ones.
+    fn adapt(&mut self, steps: u32, secs: f64) {
+        self.info.dispatches += 1;
+        self.info.longest_dispatch_s = self.info.longest_dispatch_s.max(secs);
+        if let Some(l) = &mut self.lengths {
+            l.record(steps, secs);
+        }
+    }
+
+    /// A batch whose last dispatch has completed, read back.
+    fn finish(&mut self, res: &Resolved, b: DeviceBatch) -> Result<BatchResult> {
+        let [state, stats, phi] = b.readback.ok_or_else(|| Error::Gpu("a batch was read back before its last dispatch".into()))?;
+        let final_state: Vec<f32> = state.read()?;
+        let stats: Vec<PathStats> = stats.read()?;
+        let phi: Vec<f32> = phi.read()?;
         let final_phi = final_phi_of(res, &final_state);
-        let stats: Vec<PathStats> = ctx.read_buffer(&bufs.stats, n as usize)?;
-        let phi: Vec<f32> = ctx.read_buffer(&bufs.phi, n as usize * n_ck)?;
         self.info.batches += 1;
-        self.info.paths += n as u64;
+        self.info.paths += b.n as u64;
         self.info.bytes_read +=
             (std::mem::size_of_val(&final_state[..]) + std::mem::size_of_val(&stats[..]) + std::mem::size_of_val(&phi[..])) as u64;
-        Ok(BatchResult { path_offset: offset, n_paths: n, final_state, stats, phi, final_phi })
+        Ok(BatchResult { path_offset: b.offset, n_paths: b.n, final_state, stats, phi, final_phi })
+    }
+
+    /// Runs `batches` with [`QUEUED_DISPATCHES`] dispatches queued and up to two batches
+    /// resident: the next batch's initial conditions are sampled and uploaded, and the
+    /// previous batch is read back and handed on, while the device runs.
+    fn run_queued(
+        &mut self,
+        res: &Resolved,
+        batches: &[(u32, u32)],
+        init_of: &mut dyn FnMut(usize) -> Vec<f64>,
+        progress: &Progress<'_>,
+        on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
+    ) -> Result<()> {
+        let total_steps = res.grid.steps;
+        if let Some(n) = batches.iter().map(|b| b.1).max() {
+            self.info.batch_paths = if self.info.batches == 0 { n } else { self.info.batch_paths.max(n) };
+        }
+        let mut resident: std::collections::VecDeque<DeviceBatch> = Default::default();
+        let mut queued: std::collections::VecDeque<Submitted> = Default::default();
+        let mut next = 0;
+        let mut last_done = Instant::now();
+        loop {
+            while queued.len() < QUEUED_DISPATCHES {
+                if let Some(b) = resident.back_mut().filter(|b| b.submitted_steps < total_steps) {
+                    queued.push_back(self.submit_next(res, b));
+                } else if next < batches.len() && resident.len() < 2 {
+                    let init = init_of(next);
+                    resident.push_back(self.upload(res, batches[next].0, &init));
+                    next += 1;
+                } else {
+                    break;
+                }
+            }
+            let Some(d) = queued.pop_front() else { break };
+            self.ctx.wait_for(d.index)?;
+            let now = Instant::now();
+            // Queued behind the previous dispatch, it ran from that one's end.
+            self.adapt(d.steps, now.duration_since(d.at.max(last_done)).as_secs_f64());
+            last_done = now;
+            if !progress(d.path_steps) {
+                return Err(Error::Interrupted);
+            }
+            if d.last_of_batch {
+                let b = resident.pop_front().expect("the batch of a finished dispatch is resident");
+                on_batch(self.finish(res, b)?)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+impl PathKernel for GpuKernel<'_> {
+    fn default_batch(&self, res: &Resolved) -> u32 {
+        default_batch_paths(res.scenario.paths, self.info.batch_paths)
+    }
+
+    fn max_batch(&self, res: &Resolved) -> u32 {
+        batch_paths(self.ctx, &self.kernel, res, &GpuRunOptions { max_batch_paths: None, ..self.opts.clone() })
+    }
+
+    fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+        let n = (init.len() / self.kernel.n_coords) as u32;
+        let mut out = None;
+        self.run_queued(res, &[(offset, n)], &mut |_| init.to_vec(), progress, &mut |b| {
+            out = Some(b);
+            Ok(())
+        })?;
+        out.ok_or_else(|| Error::Gpu("a batch never finished".into()))
+    }
+
+    fn run_batches(
+        &mut self,
+        res: &Resolved,
+        batches: &[(u32, u32)],
+        progress: &Progress<'_>,
+        on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
+    ) -> Result<()> {
+        self.run_queued(res, batches, &mut |k| sample_initial_conditions(res, batches[k].0, batches[k].1), progress, on_batch)
     }
 }
 
@@ -388,4 +587,62 @@ pub fn philox_words_with(ctx: &GpuContext, queries: &[PhiloxQuery], mul: PhiloxM
     }
     ctx.queue.submit([enc.finish()]);
     Ok(PhiloxOutputs { words: ctx.read_buffer(&w, n)?, normals: ctx.read_buffer(&z, n)? })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{default_batch_paths, DispatchLength, FULL_DEVICE_PATHS};
+
+    /// The lengths chosen for dispatches that cost `fixed + per_step·steps` seconds.
+    fn lengths(first: u32, fixed: f64, per_step: f64, n: usize) -> Vec<u32> {
+        let mut l = DispatchLength::new(first, 1_000_000, 0.040);
+        (0..n)
+            .map(|_| {
+                let s = l.next();
+                l.record(s, fixed + per_step * s as f64);
+                s
+            })
+            .collect()
+    }
+
+    #[test]
+    fn dispatches_grow_to_the_target_length() {
+        // No fixed part: 1 ms per step reaches 40 steps, growing at most fourfold.
+        let l = lengths(4, 0.0, 1e-3, 8);
+        assert!(l.windows(2).all(|w| w[1] <= 4 * w[0]), "{l:?}");
+        assert_eq!(*l.last().unwrap(), 40, "{l:?}");
+        assert!(l.iter().all(|s| s % 4 == 0), "{l:?}");
+    }
+
+    #[test]
+    fn a_large_fixed_part_is_amortized() {
+        // lavapipe with 60 000 paths: ~24 ms per dispatch plus ~3.1 ms per step. The
+        // proportional rule stayed at 4 steps (36 ms, two thirds of it fixed).
+        let (fixed, per_step) = (0.024, 0.0031);
+        let l = lengths(4, fixed, per_step, 8);
+        let s = *l.last().unwrap() as f64;
+        assert!(s >= 16.0, "{l:?}");
+        assert!(fixed / (fixed + per_step * s) < 1.0 / 3.0, "{l:?}");
+        // …and then stays where it is.
+        assert_eq!(l[l.len() - 1], l[l.len() - 2], "{l:?}");
+        // 300 000 paths: even the shortest dispatch is over the target, mostly fixed cost.
+        let (fixed, per_step) = (0.12, 0.015);
+        let l = lengths(4, fixed, per_step, 8);
+        let s = *l.last().unwrap() as f64;
+        assert!(fixed / (fixed + per_step * s) < 1.0 / 3.0, "{l:?}");
+    }
+
+    #[test]
+    fn large_runs_split_into_full_batches_small_ones_do_not() {
+        let full = FULL_DEVICE_PATHS as u64;
+        // Under two full dispatches: one batch, as large as allowed.
+        assert_eq!(default_batch_paths(10_000, 3_000_000), 3_000_000);
+        assert_eq!(default_batch_paths(2 * full - 1, 3_000_000), 3_000_000);
+        // Two halves, each at least a full dispatch.
+        assert_eq!(default_batch_paths(2 * full, 3_000_000) as u64, full);
+        assert_eq!(default_batch_paths(1_000_000, 3_000_000), 500_000);
+        // The limit wins over both.
+        assert_eq!(default_batch_paths(10_000_000, 1_500_000), 1_500_000);
+        assert_eq!(default_batch_paths(1_000_000, 100_000), 100_000);
+    }
 }

@@ -27,6 +27,24 @@ pub trait PathKernel {
     /// `progress` is called with path-steps done; when it returns false the kernel stops
     /// and returns [`crate::Error::Interrupted`].
     fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult>;
+
+    /// Runs the batches `(first path, paths)` in order, handing each finished one to
+    /// `on_batch`: by default one at a time (sample its initial conditions, run it, hand
+    /// it on). A backend that can overlap a batch's device work with the host's work on
+    /// its neighbours overrides this; a path's numbers are the same either way.
+    fn run_batches(
+        &mut self,
+        res: &Resolved,
+        batches: &[(u32, u32)],
+        progress: &Progress<'_>,
+        on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
+    ) -> Result<()> {
+        for &(offset, n) in batches {
+            let init = sample_initial_conditions(res, offset, n);
+            on_batch(self.run_batch(res, offset, &init, progress)?)?;
+        }
+        Ok(())
+    }
 }
 
 /// The initial conditions of paths `first .. first + n`, flat (`n × N·n`).
@@ -47,17 +65,27 @@ pub fn drive(
     on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
 ) -> Result<()> {
     let batch = batch.unwrap_or_else(|| kernel.default_batch(res)).min(kernel.max_batch(res)).max(1);
+    let batches = split_batches(first, count, batch);
+    let mut next = 0;
+    kernel.run_batches(res, &batches, progress, &mut |b| {
+        assert_eq!((b.path_offset, b.n_paths), batches[next], "a backend handed on a batch out of order");
+        next += 1;
+        on_batch(b)
+    })
+}
+
+/// Paths `first .. first + count` as consecutive batches `(first path, paths)` of
+/// `batch` paths (the last one shorter).
+pub fn split_batches(first: u32, count: u32, batch: u32) -> Vec<(u32, u32)> {
     let end = first as u64 + count as u64;
-    let mut offset = first;
-    while (offset as u64) < end {
-        let n = (batch as u64).min(end - offset as u64) as u32;
-        let init = sample_initial_conditions(res, offset, n);
-        let b = kernel.run_batch(res, offset, &init, progress)?;
-        debug_assert_eq!((b.path_offset, b.n_paths), (offset, n));
-        on_batch(b)?;
+    let mut out = Vec::new();
+    let mut offset = first as u64;
+    while offset < end {
+        let n = (batch.max(1) as u64).min(end - offset);
+        out.push((offset as u32, n as u32));
         offset += n;
     }
-    Ok(())
+    out
 }
 
 /// Every path of the run (`0 .. paths`) on `kernel` in batches of `batch` (default: the
@@ -70,4 +98,18 @@ pub fn drive_all(res: &Resolved, kernel: &mut dyn PathKernel, batch: Option<u32>
         Ok(())
     })?;
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::split_batches;
+
+    #[test]
+    fn batches_cover_the_range_once_in_order() {
+        assert_eq!(split_batches(10, 25, 10), vec![(10, 10), (20, 10), (30, 5)]);
+        assert_eq!(split_batches(0, 7, 100), vec![(0, 7)]);
+        assert!(split_batches(3, 0, 5).is_empty());
+        // The last path index u32::MAX − 1 still fits.
+        assert_eq!(split_batches(u32::MAX - 3, 3, 2), vec![(u32::MAX - 3, 2), (u32::MAX - 1, 2 - 1)]);
+    }
 }
