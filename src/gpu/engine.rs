@@ -273,9 +273,10 @@ impl<'a> GpuKernel<'a> {
     }
 }
 
-/// The longest dispatch timed to try a longer one (far below the ~2 s after which some
-/// drivers reset a device).
+/// The longest dispatch timed to try a longer one, and the longest aimed at whatever the
+/// fixed part (below the ~2 s after which some drivers reset a device).
 const MAX_PROBE_S: f64 = 0.5;
+const MAX_DISPATCH_S: f64 = 1.0;
 
 /// The length of the next dispatch, from the times of the last ones. A dispatch costs a
 /// fixed part (launch, per-invocation set-up: about 0.3 µs per path on lavapipe, several
@@ -320,7 +321,7 @@ impl DispatchLength {
         }
         self.last = Some((steps, secs.max(1e-6)));
         let (fixed, per_step) = self.fit().unwrap_or((0.0, secs.max(1e-6) / steps.max(1) as f64));
-        let ideal = (self.target_s - fixed).max(3.0 * fixed) / per_step;
+        let ideal = ((self.target_s - fixed).max(3.0 * fixed).min(MAX_DISPATCH_S - fixed)) / per_step;
         let mut next = ideal.min(4.0 * steps as f64).max(1.0) as u32;
         let shortest = steps <= rng::NOISE_GROUP_ALIGN;
         if self.other.is_none() && noise_aligned(next) <= steps && (secs < 2.0 * self.target_s || shortest) && secs < MAX_PROBE_S {
@@ -630,6 +631,9 @@ mod tests {
         let l = lengths(4, fixed, per_step, 8);
         let s = *l.last().unwrap() as f64;
         assert!(fixed / (fixed + per_step * s) < 1.0 / 3.0, "{l:?}");
+        // A fixed part of 0.4 s: dispatches stay under a second.
+        let l = lengths(4, 0.4, 0.01, 8);
+        assert!(l.iter().all(|&s| 0.4 + 0.01 * s as f64 <= 1.0), "{l:?}");
     }
 
     #[test]
