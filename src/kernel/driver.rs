@@ -1,6 +1,7 @@
-//! The one batch driver: splits a range of paths into batches, samples their initial
-//! conditions, hands each batch to a backend's kernel ("run these paths") and passes the
-//! results on in path order. Every backend — the GPU engine, the CPU lane kernel and
+//! The one batch driver: splits a range of paths into batches and hands them to a
+//! backend's kernel, which samples their initial conditions and runs them ("run these
+//! paths"; one at a time, or overlapped where the backend can) and passes the results
+//! on in path order. Every backend — the GPU engine, the CPU lane kernel and
 //! twins, the `f64` reference — runs under it, so batching behaves the same everywhere.
 
 use super::BatchResult;
