@@ -178,9 +178,10 @@ pub struct Bookkeeping<'a> {
     pub local: usize,
 }
 
-/// The window's next group becomes the current one.
+/// The window's next group becomes the current one (also for the lane kernel's window
+/// of lane vectors).
 #[inline]
-pub fn shift_window(zw: &mut [f32]) {
+pub fn shift_window<Z: Copy>(zw: &mut [Z]) {
     let per_group = zw.len() / 2;
     zw.copy_within(per_group.., 0);
 }

@@ -8,15 +8,16 @@
 //! same bits as the 16-bit halves the shader needs and which the compiler turns into
 //! `vpmuludq`; for 16 lanes on AVX-512 they are written in intrinsics, `philox16_avx512`).
 //! Each noise group's normals are drawn at the group's first step into a noise window
-//! (with averaged noise the next group's too). The instruction set is chosen at run time ([`Isa`]); Rust never fuses a
-//! multiply and an add on its own and every operation used is correctly rounded, so a
-//! path's numbers are the same whatever the lane, lane count, instruction set, batch,
-//! thread count or CPU.
+//! (with averaged noise the next group's too). The instruction set is chosen at run time
+//! ([`Isa`]); Rust never fuses a multiply and an add on its own and every operation used
+//! is correctly rounded, so a path's numbers are the same whatever the lane, lane count,
+//! instruction set, batch, thread count or CPU.
 
 // Indexed loops over lanes are what the vectorizer wants here.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
 use super::em_common::{control_law_u_of_dot, edge_coefficient, heun_corrector, noise_amplitude_lambda, Real};
+use super::em_small::shift_window;
 use crate::kernel::shape::target_edge_padded;
 use crate::kernel::{EmParams, PathStats, Progress, NEVER};
 use crate::model::scheme::averaged_normal;
@@ -557,8 +558,7 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
                 if s == 0 {
                     group_normals_lanes(key, path0, group, &mut sc.zw[per_group..]);
                 }
-                // The next group becomes the current one.
-                sc.zw.copy_within(per_group.., 0);
+                shift_window(sc.zw);
                 group_normals_lanes(key, path0, group + 1, &mut sc.zw[per_group..]);
             } else {
                 group_normals_lanes(key, path0, group, &mut sc.zw[..per_group]);

@@ -347,6 +347,8 @@ struct DeviceBatch {
     bufs: BatchBuffers,
     bind_group: wgpu::BindGroup,
     grid: (u32, u32, u32),
+    /// The run's parameter block, before the per-dispatch fields.
+    base: EmParams,
     submitted_steps: u32,
     readback: Option<[Staged; 3]>,
 }
@@ -386,7 +388,7 @@ impl GpuKernel<'_> {
         };
         let bind_group = kernel.bind_group(ctx, &bufs);
         let grid = kernel.grid(ctx, n);
-        DeviceBatch { offset, n, bufs, bind_group, grid, submitted_steps: 0, readback: None }
+        DeviceBatch { offset, n, bufs, bind_group, grid, base: base_params(res), submitted_steps: 0, readback: None }
     }
 
     /// Submits the batch's next dispatch (the adapted number of steps, on a noise-group
@@ -394,11 +396,15 @@ impl GpuKernel<'_> {
     fn submit_next(&mut self, res: &Resolved, b: &mut DeviceBatch) -> Submitted {
         let (ctx, kernel) = (self.ctx, &self.kernel);
         let total_steps = res.grid.steps;
-        let edges = res.system.graph.n_edges().max(1) as u64;
-        // Start small enough that even a slow adapter returns quickly, then adapt.
-        let target_s = self.opts.target_dispatch_ms / 1e3;
-        let first = ((1u64 << 22) / (b.n as u64 * edges)).clamp(1, total_steps as u64) as u32;
-        let per_dispatch = self.lengths.get_or_insert_with(|| DispatchLength::new(first, total_steps, target_s)).next();
+        let per_dispatch = self
+            .lengths
+            .get_or_insert_with(|| {
+                // Start small enough that even a slow adapter returns quickly, then adapt.
+                let edges = res.system.graph.n_edges().max(1) as u64;
+                let first = ((1u64 << 22) / (b.n as u64 * edges)).clamp(1, total_steps as u64) as u32;
+                DispatchLength::new(first, total_steps, self.opts.target_dispatch_ms / 1e3)
+            })
+            .next();
         let count = per_dispatch.min(total_steps - b.submitted_steps);
         let params = EmParams {
             path_offset: b.offset,
@@ -406,7 +412,7 @@ impl GpuKernel<'_> {
             step_begin: b.submitted_steps,
             step_count: count,
             paths_per_row: b.grid.2,
-            ..base_params(res)
+            ..b.base
         };
         ctx.queue.write_buffer(&b.bufs.params, 0, bytemuck::bytes_of(&params));
         let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("em") });
