@@ -33,8 +33,9 @@ fn philox4x32_10(ctr: vec4<u32>, key: vec2<u32>) -> vec4<u32> {
     return c;
 }
 
+// (k + 1/2) * 2^-23 for the top 23 bits k: 1 + k * 2^-23 minus 1 - 2^-24, exact.
 fn uniform_open01(word: u32) -> f32 {
-    return (f32(word >> 9u) + 0.5) * (1.0 / 8388608.0);
+    return bitcast<f32>((word >> 9u) | 0x3f800000u) - bitcast<f32>(0x3f7fffffu);
 }
 
 // Cephes logf for positive normal x.
@@ -69,9 +70,9 @@ fn ln_f32(x: f32) -> f32 {
 
 // Sine and cosine of 2*pi*v for v in [0, 1]: returns (sin, cos).
 fn sincos_2pi(v: f32) -> vec2<f32> {
-    let w = v - round(v);
-    let q = round(w * 4.0);
-    let r = w - q * 0.25;
+    // The nearest quarter turn q in {0, ..., 4}; v - q / 4 is exact (Sterbenz).
+    let q = round(v * 4.0);
+    let r = v - q * 0.25;
     let x = r * 6.2831855;
     let z = x * x;
     var s = -1.9515295891e-4;

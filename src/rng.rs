@@ -110,13 +110,17 @@ pub fn seed_key(seed: u64) -> [u32; 2] {
     [seed as u32, (seed >> 32) as u32]
 }
 
-/// A uniform in the open interval (0, 1): the top 23 bits plus one half, times 2^-23.
-/// Every step is exact in `f32`; the result lies in [2^-24, 1 − 2^-24], so `ln` never
-/// sees zero.
+/// A uniform in the open interval (0, 1): the top 23 bits k, (k + ½)·2^-23. Built as
+/// the float 1 + k·2^-23 (k as its mantissa) minus 1 − 2^-24: the difference
+/// (2k + 1)·2^-24 has at most 24 significant bits, so the subtraction is exact; the
+/// result lies in [2^-24, 1 − 2^-24], so `ln` never sees zero.
 #[inline]
 pub fn uniform_open01(word: u32) -> f32 {
-    ((word >> 9) as f32 + 0.5) * (1.0 / 8_388_608.0)
+    f32::from_bits((word >> 9) | 0x3f80_0000) - ONE_MINUS_HALF_ULP
 }
+
+/// 1 − 2^-24, the largest `f32` below one.
+const ONE_MINUS_HALF_ULP: f32 = f32::from_bits(0x3f7f_ffff);
 
 /// Natural logarithm of a positive, normal `f32` (Cephes `logf`): split off the binary
 /// exponent, then a degree-9 polynomial on [√½ − 1, √2 − 1].
@@ -157,14 +161,13 @@ pub fn ln_f32(x: f32) -> f32 {
 #[inline]
 #[allow(clippy::excessive_precision)]
 pub fn sincos_2pi(v: f32) -> (f32, f32) {
-    // v − round(v) and the quarter-turn split are exact in f32 (Sterbenz). Ties go to
-    // even, as WGSL's round() does.
-    let w = v - round_ties_even_small(v);
-    // round(4w) as a float, and as an integer read off the same sum's bits (its low
-    // mantissa bits, two's complement around 1.5·2^23): no float-to-int conversion.
-    let q_magic = w * 4.0 + ROUND_MAGIC;
+    // The nearest quarter turn q = round(4v) in {0, …, 4} (ties to even, as WGSL's
+    // round() does), as a float and as an integer read off the same sum's bits (its low
+    // mantissa bits around 1.5·2^23): no float-to-int conversion. r = v − q/4 is exact
+    // in f32 (Sterbenz: q/4 and v are within a factor of two, or q = 0).
+    let q_magic = v * 4.0 + ROUND_MAGIC;
     let q = q_magic - ROUND_MAGIC;
-    let r = w - q * 0.25;
+    let r = v - q * 0.25;
     let x = r * core::f32::consts::TAU;
     let z = x * x;
     let mut s = -1.951_529_589_1e-4_f32;
@@ -175,7 +178,7 @@ pub fn sincos_2pi(v: f32) -> (f32, f32) {
     c = c * z - 1.388_731_625_493_765e-3;
     c = c * z + 4.166_664_568_298_827e-2;
     c = c * z * z - 0.5 * z + 1.0;
-    // Rotate by q quarter turns, q in {−2, …, 2}, without branches (so that loops over
+    // Rotate by q quarter turns (q mod 4 is all that counts) without branches (so that loops over
     // many normals vectorize): q odd swaps sin and cos; q = 0: (s, c), 1: (c, −s),
     // 2: (−s, −c), 3: (−c, s).
     let qi = q_magic.to_bits().wrapping_sub(ROUND_MAGIC.to_bits());
@@ -186,14 +189,7 @@ pub fn sincos_2pi(v: f32) -> (f32, f32) {
     (sin, cos)
 }
 
-/// Round to nearest, ties to even, for |x| < 2^22 (as WGSL's `round`), by adding and
-/// subtracting 1.5·2^23: exact, and free of library calls.
-#[inline]
-pub fn round_ties_even_small(x: f32) -> f32 {
-    (x + ROUND_MAGIC) - ROUND_MAGIC
-}
-
-/// 1.5·2^23: adding it rounds an `f32` below 2^22 in magnitude to an integer.
+/// 1.5·2^23: adding it rounds an `f32` below 2^22 in magnitude to an integer (ties to even).
 const ROUND_MAGIC: f32 = 12_582_912.0;
 
 /// Box–Muller: two words give two independent standard normals, both used.
