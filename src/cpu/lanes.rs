@@ -88,8 +88,12 @@ fn philox_any_lanes<const L: usize>(c0: [u32; L], c1: u32, c2: u32, c3: u32, key
 }
 
 /// `rng::philox4x32_10` for 16 counters that differ only in their first word, in
-/// AVX-512 registers: each 32×32→64 multiply is two `vpmuludq` (even and odd lanes) and
-/// two blends; rounds 0 and 1 multiply one lane-uniform word, done once as a scalar.
+/// AVX-512 registers. Each word is kept as two registers of eight 64-bit lanes (lanes
+/// 0–7 and 8–15, the word in each lane's low half), so that a 32×32→64 multiply is one
+/// `vpmuludq` per register whose product is the next round's low word as it stands
+/// (`vpmuludq` reads only the low halves, so what the high halves hold never matters)
+/// and whose high word is one shift; the words are packed back into 16 lanes at the end.
+/// Rounds 0 and 1 multiply one lane-uniform word, done once as a scalar.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
@@ -99,50 +103,49 @@ fn philox16_avx512(c0: &[u32; LANES_512], c1: u32, c2: u32, c3: u32, key: [u32; 
         let p = m as u64 * x as u64;
         ((p >> 32) as u32, p as u32)
     };
-    let (m0, m1) = (_mm512_set1_epi32(PHILOX_M0 as i32), _mm512_set1_epi32(PHILOX_M1 as i32));
+    let set1 = |x: u32| _mm512_set1_epi32(x as i32);
+    let (m0, m1) = (set1(PHILOX_M0), set1(PHILOX_M1));
     let mut k = key;
-    // Round 0: words 1–3 are lane-uniform.
+    // Word 0 widened into its two halves (no closures from here on: they would not
+    // inherit this function's target features).
     let x0: __m512i = bytemuck::cast(*c0);
-    let (hi0, lo0) = mulhilo16_avx512(m0, x0);
+    let x = [_mm512_cvtepu32_epi64(_mm512_castsi512_si256(x0)), _mm512_cvtepu32_epi64(_mm512_extracti64x4_epi64::<1>(x0))];
+    // Round 0: words 1–3 are lane-uniform.
     let (h1, l1) = scalar(PHILOX_M1, c2);
     let r0_0 = h1 ^ c1 ^ k[0];
-    let r0_2 = _mm512_xor_si512(hi0, _mm512_set1_epi32((c3 ^ k[1]) as i32));
-    let (r0_1, r0_3) = (l1, lo0);
+    let r0_2x = set1(c3 ^ k[1]);
     // Round 1: word 0 (r0_0) is lane-uniform.
     k = [k[0].wrapping_add(PHILOX_W0), k[1].wrapping_add(PHILOX_W1)];
     let (h0, l0) = scalar(PHILOX_M0, r0_0);
-    let (hi1, lo1) = mulhilo16_avx512(m1, r0_2);
-    let mut c = [
-        _mm512_xor_si512(hi1, _mm512_set1_epi32((r0_1 ^ k[0]) as i32)),
-        lo1,
-        _mm512_xor_si512(_mm512_set1_epi32((h0 ^ k[1]) as i32), r0_3),
-        _mm512_set1_epi32(l0 as i32),
-    ];
+    let mut c = [[_mm512_setzero_si512(); 4]; 2];
+    for (c, &x) in c.iter_mut().zip(&x) {
+        let p0 = _mm512_mul_epu32(m0, x);
+        let r0_2 = _mm512_xor_si512(_mm512_srli_epi64::<32>(p0), r0_2x);
+        let p1 = _mm512_mul_epu32(m1, r0_2);
+        *c = [_mm512_xor_si512(_mm512_srli_epi64::<32>(p1), set1(l1 ^ k[0])), p1, _mm512_xor_si512(set1(h0 ^ k[1]), p0), set1(l0)];
+    }
     for _ in 2..10 {
         k = [k[0].wrapping_add(PHILOX_W0), k[1].wrapping_add(PHILOX_W1)];
-        let (hi0, lo0) = mulhilo16_avx512(m0, c[0]);
-        let (hi1, lo1) = mulhilo16_avx512(m1, c[2]);
         // hi ^ word ^ key in one ternary-logic instruction (0x96: three-way xor).
-        let (k0, k1) = (_mm512_set1_epi32(k[0] as i32), _mm512_set1_epi32(k[1] as i32));
-        c = [_mm512_ternarylogic_epi32::<0x96>(hi1, c[1], k0), lo1, _mm512_ternarylogic_epi32::<0x96>(hi0, c[3], k1), lo0];
+        let (k0, k1) = (set1(k[0]), set1(k[1]));
+        for c in c.iter_mut() {
+            let p0 = _mm512_mul_epu32(m0, c[0]);
+            let p1 = _mm512_mul_epu32(m1, c[2]);
+            *c = [
+                _mm512_ternarylogic_epi32::<0x96>(_mm512_srli_epi64::<32>(p1), c[1], k0),
+                p1,
+                _mm512_ternarylogic_epi32::<0x96>(_mm512_srli_epi64::<32>(p0), c[3], k1),
+                p0,
+            ];
+        }
     }
-    c.map(bytemuck::cast)
-}
-
-/// (hi, lo) of the 32×32→64 product m·x in each of 16 lanes.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-fn mulhilo16_avx512(
-    m: std::arch::x86_64::__m512i,
-    x: std::arch::x86_64::__m512i,
-) -> (std::arch::x86_64::__m512i, std::arch::x86_64::__m512i) {
-    use std::arch::x86_64::*;
-    let even = _mm512_mul_epu32(m, x);
-    let odd = _mm512_mul_epu32(m, _mm512_srli_epi64::<32>(x));
-    let hi = _mm512_mask_blend_epi32(0xaaaa, _mm512_srli_epi64::<32>(even), odd);
-    let lo = _mm512_mask_blend_epi32(0xaaaa, even, _mm512_slli_epi64::<32>(odd));
-    (hi, lo)
+    // The low halves of the two registers back into 16 lanes, in order.
+    let pack = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let mut out = [[0u32; LANES_512]; 4];
+    for (o, q) in out.iter_mut().zip(0..4) {
+        *o = bytemuck::cast(_mm512_permutex2var_epi32(c[0][q], pack, c[1][q]));
+    }
+    out
 }
 
 /// `rng::box_muller` on lanes (its functions are branch-free, so this loop vectorizes).
@@ -425,7 +428,9 @@ fn edge_geometry<T: Real, const L: usize>(a: &[[T; L]], dim: usize, i: usize, j:
             let dk = a[j * dim + k][l] - a[i * dim + k][l];
             d[k][l] = dk;
             len2[l] = len2[l] + dk * dk;
-            dot[l] = dot[l] + te[k] * dk;
+            // The first term as it is (0 + x would cost an add, since it turns −0 into
+            // +0); the sign of a zero <e, d> never reaches u = <e, d>/|d|² − 1.
+            dot[l] = if k == 0 { te[k] * dk } else { dot[l] + te[k] * dk };
         }
     }
     (d, len2, dot)
