@@ -6,7 +6,8 @@
 //! The noise is the same Philox stream, lane by lane (`normal4_lanes` is `rng::normal4`
 //! for `L` consecutive paths; its 32×32→64 multiplies are 64-bit products, which give the
 //! same bits as the 16-bit halves the shader needs and which the compiler turns into
-//! `vpmuludq`; for 16 lanes on AVX-512 they are written in intrinsics, `philox16_avx512`).
+//! `vpmuludq`; on AVX-512 and AVX2 the generator is written in intrinsics,
+//! `philox16_avx512` and `philox8_avx2`, each word in two registers of 64-bit lanes).
 //! Each noise group's normals are drawn at the group's first step into a noise window
 //! (with averaged noise the next group's too). The instruction set is chosen at run time
 //! ([`Isa`]); Rust never fuses a multiply and an add on its own and every operation used
@@ -67,24 +68,92 @@ fn philox_lanes<const L: usize>(c0: [u32; L], c1: u32, c2: u32, c3: u32, key: [u
     c
 }
 
-/// [`philox_lanes`], by [`philox16_avx512`] where `L` = 16 and the CPU has AVX-512F
-/// (same bits; the compiler's own code for the 32×32→64 multiplies of 16 lanes widens,
-/// multiplies and packs back half a register at a time).
+/// [`philox_lanes`], by [`philox16_avx512`] where `L` = 16 and the CPU has AVX-512F, and
+/// by [`philox8_avx2`] where `L` = 8, `SIMD` (the caller runs an instruction set with
+/// vectors, not the portable code) and the CPU has AVX2 (same bits; the compiler's own
+/// code for the 32×32→64 multiplies widens, multiplies and packs back each round).
 #[inline(always)]
-fn philox_any_lanes<const L: usize>(c0: [u32; L], c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [[u32; L]; 4] {
+fn philox_any_lanes<const L: usize, const SIMD: bool>(c0: [u32; L], c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [[u32; L]; 4] {
     #[cfg(target_arch = "x86_64")]
-    if L == LANES_512 && is_x86_feature_detected!("avx512f") {
-        let mut c = [0u32; LANES_512];
-        c.copy_from_slice(&c0);
-        // SAFETY: AVX-512F was detected on this CPU just above.
-        let w = unsafe { philox16_avx512(&c, c1, c2, c3, key) };
+    {
         let mut out = [[0u32; L]; 4];
-        for (o, wq) in out.iter_mut().zip(&w) {
-            o.copy_from_slice(wq);
+        if L == LANES_512 && is_x86_feature_detected!("avx512f") {
+            let mut c = [0u32; LANES_512];
+            c.copy_from_slice(&c0);
+            // SAFETY: AVX-512F was detected on this CPU just above.
+            let w = unsafe { philox16_avx512(&c, c1, c2, c3, key) };
+            for (o, wq) in out.iter_mut().zip(&w) {
+                o.copy_from_slice(wq);
+            }
+            return out;
         }
-        return out;
+        if SIMD && L == LANES && is_x86_feature_detected!("avx2") {
+            let mut c = [0u32; LANES];
+            c.copy_from_slice(&c0);
+            // SAFETY: AVX2 was detected on this CPU just above.
+            let w = unsafe { philox8_avx2(&c, c1, c2, c3, key) };
+            for (o, wq) in out.iter_mut().zip(&w) {
+                o.copy_from_slice(wq);
+            }
+            return out;
+        }
     }
     philox_lanes(c0, c1, c2, c3, key)
+}
+
+/// [`philox16_avx512`] for 8 lanes in AVX2 registers: each word as two registers of four
+/// 64-bit lanes (lanes 0–3 and 4–7), the same rounds, packed back once at the end.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn philox8_avx2(c0: &[u32; LANES], c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [[u32; LANES]; 4] {
+    use std::arch::x86_64::*;
+    let scalar = |m: u32, x: u32| {
+        let p = m as u64 * x as u64;
+        ((p >> 32) as u32, p as u32)
+    };
+    let set1 = |x: u32| _mm256_set1_epi32(x as i32);
+    let (m0, m1) = (set1(PHILOX_M0), set1(PHILOX_M1));
+    let mut k = key;
+    let x0: __m256i = bytemuck::cast(*c0);
+    let x = [_mm256_cvtepu32_epi64(_mm256_castsi256_si128(x0)), _mm256_cvtepu32_epi64(_mm256_extracti128_si256::<1>(x0))];
+    // Rounds 0 and 1 as in `philox16_avx512`.
+    let (h1, l1) = scalar(PHILOX_M1, c2);
+    let r0_0 = h1 ^ c1 ^ k[0];
+    let r0_2x = set1(c3 ^ k[1]);
+    k = [k[0].wrapping_add(PHILOX_W0), k[1].wrapping_add(PHILOX_W1)];
+    let (h0, l0) = scalar(PHILOX_M0, r0_0);
+    let mut c = [[_mm256_setzero_si256(); 4]; 2];
+    for (c, &x) in c.iter_mut().zip(&x) {
+        let p0 = _mm256_mul_epu32(m0, x);
+        let r0_2 = _mm256_xor_si256(_mm256_srli_epi64::<32>(p0), r0_2x);
+        let p1 = _mm256_mul_epu32(m1, r0_2);
+        *c = [_mm256_xor_si256(_mm256_srli_epi64::<32>(p1), set1(l1 ^ k[0])), p1, _mm256_xor_si256(set1(h0 ^ k[1]), p0), set1(l0)];
+    }
+    for _ in 2..10 {
+        k = [k[0].wrapping_add(PHILOX_W0), k[1].wrapping_add(PHILOX_W1)];
+        let (k0, k1) = (set1(k[0]), set1(k[1]));
+        for c in c.iter_mut() {
+            let p0 = _mm256_mul_epu32(m0, c[0]);
+            let p1 = _mm256_mul_epu32(m1, c[2]);
+            *c = [
+                _mm256_xor_si256(_mm256_xor_si256(_mm256_srli_epi64::<32>(p1), c[1]), k0),
+                p1,
+                _mm256_xor_si256(_mm256_xor_si256(_mm256_srli_epi64::<32>(p0), c[3]), k1),
+                p0,
+            ];
+        }
+    }
+    // The low halves of the two registers back into 8 lanes, in order: the even 32-bit
+    // elements of each register, then the two registers' 128-bit halves in order.
+    let pick = _mm256_setr_epi32(0, 2, 4, 6, 1, 3, 5, 7);
+    let mut out = [[0u32; LANES]; 4];
+    for (o, q) in out.iter_mut().zip(0..4) {
+        let a = _mm256_permutevar8x32_epi32(c[0][q], pick);
+        let b = _mm256_permutevar8x32_epi32(c[1][q], pick);
+        *o = bytemuck::cast(_mm256_permute2x128_si256::<0x20>(a, b));
+    }
+    out
 }
 
 /// `rng::philox4x32_10` for 16 counters that differ only in their first word, in
@@ -106,8 +175,7 @@ fn philox16_avx512(c0: &[u32; LANES_512], c1: u32, c2: u32, c3: u32, key: [u32; 
     let set1 = |x: u32| _mm512_set1_epi32(x as i32);
     let (m0, m1) = (set1(PHILOX_M0), set1(PHILOX_M1));
     let mut k = key;
-    // Word 0 widened into its two halves (no closures from here on: they would not
-    // inherit this function's target features).
+    // Word 0 widened into its two halves.
     let x0: __m512i = bytemuck::cast(*c0);
     let x = [_mm512_cvtepu32_epi64(_mm512_castsi512_si256(x0)), _mm512_cvtepu32_epi64(_mm512_extracti64x4_epi64::<1>(x0))];
     // Round 0: words 1–3 are lane-uniform.
@@ -161,12 +229,12 @@ fn box_muller_lanes<const L: usize>(w0: &[u32; L], w1: &[u32; L]) -> ([f32; L], 
 
 /// `rng::normal4` for paths `path0 .. path0 + L`: `[q][lane]`.
 #[inline(always)]
-fn normal4_lanes<const L: usize>(key: [u32; 2], path0: u32, group: u32, block: u32) -> [[f32; L]; 4] {
+fn normal4_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u32, group: u32, block: u32) -> [[f32; L]; 4] {
     let mut c0 = [0u32; L];
     for (l, c) in c0.iter_mut().enumerate() {
         *c = path0.wrapping_add(l as u32);
     }
-    let w = philox_any_lanes(c0, group, block, STREAM_NOISE, key);
+    let w = philox_any_lanes::<L, SIMD>(c0, group, block, STREAM_NOISE, key);
     let (z0, z1) = box_muller_lanes(&w[0], &w[1]);
     let (z2, z3) = box_muller_lanes(&w[2], &w[3]);
     [z0, z1, z2, z3]
@@ -176,9 +244,9 @@ fn normal4_lanes<const L: usize>(key: [u32; 2], path0: u32, group: u32, block: u
 /// consumption order, `out[k][lane]` (every Philox block first, so that the
 /// generator's work is one straight run).
 #[inline(always)]
-fn group_normals_lanes<const L: usize>(key: [u32; 2], path0: u32, group: u32, out: &mut [[f32; L]]) {
+fn group_normals_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u32, group: u32, out: &mut [[f32; L]]) {
     for (b, chunk) in out.chunks_exact_mut(4).enumerate() {
-        chunk.copy_from_slice(&normal4_lanes::<L>(key, path0, group, b as u32));
+        chunk.copy_from_slice(&normal4_lanes::<L, SIMD>(key, path0, group, b as u32));
     }
 }
 
@@ -528,7 +596,7 @@ fn drift_lanes<T: Real, const L: usize, G: Topology>(sh: &LaneShape<T>, g: &G, a
 /// checkpoints into `phi_ck[lane][k]`: the small kernel's main loop, for the scheme
 /// `AVG` (averaged noise) × `TRAP` (trapezoidal drift).
 #[inline(always)]
-fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bool>(
+fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bool, const SIMD: bool>(
     sh: &LaneShape<T>,
     g: &G,
     params: &EmParams,
@@ -561,12 +629,12 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
             let per_group = sc.zw.len() / 2;
             if AVG {
                 if s == 0 {
-                    group_normals_lanes(key, path0, group, &mut sc.zw[per_group..]);
+                    group_normals_lanes::<L, SIMD>(key, path0, group, &mut sc.zw[per_group..]);
                 }
                 shift_window(sc.zw);
-                group_normals_lanes(key, path0, group + 1, &mut sc.zw[per_group..]);
+                group_normals_lanes::<L, SIMD>(key, path0, group + 1, &mut sc.zw[per_group..]);
             } else {
-                group_normals_lanes(key, path0, group, &mut sc.zw[..per_group]);
+                group_normals_lanes::<L, SIMD>(key, path0, group, &mut sc.zw[..per_group]);
             }
         }
         let gs = (step % steps_per_group) as usize;
@@ -750,7 +818,7 @@ pub fn advance_group<T: Real, const L: usize>(
         }
     }
     let _ = isa;
-    advance_group_on(run, g, ph, path0)
+    advance_group_on::<T, L, false>(run, g, ph, path0)
 }
 
 /// [`advance_group_on`] compiled with the target features `$features` (the caller
@@ -760,7 +828,7 @@ macro_rules! advance_group_with {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
         fn $name<T: Real, const L: usize>(run: &GroupRun<'_, T>, g: &mut LaneGroup<T, L>, ph: &mut [Vec<f32>], path0: u32) -> bool {
-            advance_group_on(run, g, ph, path0)
+            advance_group_on::<T, L, true>(run, g, ph, path0)
         }
     };
 }
@@ -768,10 +836,15 @@ advance_group_with!(advance_group_avx2, "avx2");
 advance_group_with!(advance_group_avx512, "avx512f,avx512vl,avx512dq,avx512bw");
 
 #[inline(always)]
-fn advance_group_on<T: Real, const L: usize>(run: &GroupRun<'_, T>, g: &mut LaneGroup<T, L>, ph: &mut [Vec<f32>], path0: u32) -> bool {
+fn advance_group_on<T: Real, const L: usize, const SIMD: bool>(
+    run: &GroupRun<'_, T>,
+    g: &mut LaneGroup<T, L>,
+    ph: &mut [Vec<f32>],
+    path0: u32,
+) -> bool {
     match run.sh.preset {
-        Some(Preset::PaperStar) => advance_fixed(Fixed::<2, 10, 4>(&PAPER_STAR), run, g, ph, path0),
-        Some(Preset::PaperCircle) => advance_fixed(Fixed::<2, 10, 5>(&PAPER_CIRCLE), run, g, ph, path0),
+        Some(Preset::PaperStar) => advance_fixed::<T, L, 10, 4, SIMD>(Fixed(&PAPER_STAR), run, g, ph, path0),
+        Some(Preset::PaperCircle) => advance_fixed::<T, L, 10, 5, SIMD>(Fixed(&PAPER_CIRCLE), run, g, ph, path0),
         None => {
             let nc = run.sh.n_coords;
             let per_group = 4 * rng::noise_group_blocks(run.sh.edges.len()) as usize;
@@ -779,7 +852,7 @@ fn advance_group_on<T: Real, const L: usize>(run: &GroupRun<'_, T>, g: &mut Lane
             let mut zw = vec![[0f32; L]; 2 * per_group];
             let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar, zw: &mut zw };
             let (a, st, active) = (&mut g.a, &mut g.st, g.active);
-            advance_chunks(&run.sh.dynamic(), run, a, &mut sc, st, active, ph, path0)
+            advance_chunks::<T, L, _, SIMD>(&run.sh.dynamic(), run, a, &mut sc, st, active, ph, path0)
         }
     }
 }
@@ -787,7 +860,7 @@ fn advance_group_on<T: Real, const L: usize>(run: &GroupRun<'_, T>, g: &mut Lane
 /// A compiled-in graph: the configuration and its increments in arrays of constant size
 /// (registers, where they fit), the same kernel code as any other graph.
 #[inline(always)]
-fn advance_fixed<T: Real, const L: usize, const NC: usize, const E: usize>(
+fn advance_fixed<T: Real, const L: usize, const NC: usize, const E: usize, const SIMD: bool>(
     topo: Fixed<2, NC, E>,
     run: &GroupRun<'_, T>,
     g: &mut LaneGroup<T, L>,
@@ -800,14 +873,14 @@ fn advance_fixed<T: Real, const L: usize, const NC: usize, const E: usize>(
     let per_group = 4 * rng::noise_group_blocks(E) as usize;
     let mut zw = [[0f32; L]; 2 * FIXED_GROUP_NORMALS];
     let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar, zw: &mut zw[..2 * per_group] };
-    let ok = advance_chunks(&topo, run, &mut a, &mut sc, &mut g.st, g.active, ph, path0);
+    let ok = advance_chunks::<T, L, _, SIMD>(&topo, run, &mut a, &mut sc, &mut g.st, g.active, ph, path0);
     g.a.copy_from_slice(&a);
     ok
 }
 
 /// Every step of the run in chunks of [`STEPS_PER_CHUNK`], reporting progress after each.
 #[inline(always)]
-fn advance_chunks<T: Real, const L: usize, G: Topology>(
+fn advance_chunks<T: Real, const L: usize, G: Topology, const SIMD: bool>(
     topo: &G,
     run: &GroupRun<'_, T>,
     a: &mut [[T; L]],
@@ -823,10 +896,10 @@ fn advance_chunks<T: Real, const L: usize, G: Topology>(
         let c = STEPS_PER_CHUNK.min(total - step);
         let params = EmParams { path_offset: path0, step_begin: step, step_count: c, ..*run.base };
         match run.sh.scheme {
-            Scheme::Em => em_lanes::<T, L, G, false, false>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
-            Scheme::Lm => em_lanes::<T, L, G, true, false>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
-            Scheme::Heun => em_lanes::<T, L, G, false, true>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
-            Scheme::LmHeun => em_lanes::<T, L, G, true, true>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
+            Scheme::Em => em_lanes::<T, L, G, false, false, SIMD>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
+            Scheme::Lm => em_lanes::<T, L, G, true, false, SIMD>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
+            Scheme::Heun => em_lanes::<T, L, G, false, true, SIMD>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
+            Scheme::LmHeun => em_lanes::<T, L, G, true, true, SIMD>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
         }
         step += c;
         if !(run.progress)(c as u64 * active as u64) {
@@ -843,7 +916,7 @@ mod tests {
     #[test]
     fn lane_normals_equal_the_scalar_stream() {
         for (seed, path0, step, block) in [(1u64, 0u32, 0u32, 0u32), (2016, 1000, 77, 3), (u64::MAX, u32::MAX - 3, 5, 1)] {
-            let z = normal4_lanes::<LANES_512>(rng::seed_key(seed), path0, step, block);
+            let z = normal4_lanes::<LANES_512, true>(rng::seed_key(seed), path0, step, block);
             for l in 0..LANES_512 {
                 let want = rng::normal4(seed, path0.wrapping_add(l as u32), step, block, rng::STREAM_NOISE);
                 for q in 0..4 {
