@@ -913,6 +913,25 @@ fn advance_chunks<T: Real, const L: usize, G: Topology, const SIMD: bool>(
 mod tests {
     use super::*;
 
+    /// The 8-lane generator (AVX2 intrinsics where the CPU has AVX2, with `SIMD`; the
+    /// portable code without) gives the scalar stream's bits.
+    #[test]
+    fn eight_lane_normals_equal_the_scalar_stream() {
+        for (seed, path0, step, block) in [(7u64, 0u32, 0u32, 0u32), (2016, 999, 78, 2), (u64::MAX, u32::MAX - 5, 9, 4)] {
+            let (simd, portable) = (
+                normal4_lanes::<LANES, true>(rng::seed_key(seed), path0, step, block),
+                normal4_lanes::<LANES, false>(rng::seed_key(seed), path0, step, block),
+            );
+            for l in 0..LANES {
+                let want = rng::normal4(seed, path0.wrapping_add(l as u32), step, block, rng::STREAM_NOISE);
+                for q in 0..4 {
+                    assert_eq!(simd[q][l].to_bits(), want[q].to_bits(), "SIMD lane {l} normal {q}");
+                    assert_eq!(portable[q][l].to_bits(), want[q].to_bits(), "portable lane {l} normal {q}");
+                }
+            }
+        }
+    }
+
     #[test]
     fn lane_normals_equal_the_scalar_stream() {
         for (seed, path0, step, block) in [(1u64, 0u32, 0u32, 0u32), (2016, 1000, 77, 3), (u64::MAX, u32::MAX - 3, 5, 1)] {
