@@ -76,29 +76,31 @@ fn philox_lanes<const L: usize>(c0: [u32; L], c1: u32, c2: u32, c3: u32, key: [u
 fn philox_any_lanes<const L: usize, const SIMD: bool>(c0: [u32; L], c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [[u32; L]; 4] {
     #[cfg(target_arch = "x86_64")]
     {
-        let mut out = [[0u32; L]; 4];
         if L == LANES_512 && is_x86_feature_detected!("avx512f") {
-            let mut c = [0u32; LANES_512];
-            c.copy_from_slice(&c0);
             // SAFETY: AVX-512F was detected on this CPU just above.
-            let w = unsafe { philox16_avx512(&c, c1, c2, c3, key) };
-            for (o, wq) in out.iter_mut().zip(&w) {
-                o.copy_from_slice(wq);
-            }
-            return out;
+            return as_lanes(&c0, |c| unsafe { philox16_avx512(c, c1, c2, c3, key) });
         }
         if SIMD && L == LANES && is_x86_feature_detected!("avx2") {
-            let mut c = [0u32; LANES];
-            c.copy_from_slice(&c0);
             // SAFETY: AVX2 was detected on this CPU just above.
-            let w = unsafe { philox8_avx2(&c, c1, c2, c3, key) };
-            for (o, wq) in out.iter_mut().zip(&w) {
-                o.copy_from_slice(wq);
-            }
-            return out;
+            return as_lanes(&c0, |c| unsafe { philox8_avx2(c, c1, c2, c3, key) });
         }
     }
     philox_lanes(c0, c1, c2, c3, key)
+}
+
+/// A generator written for exactly `M` lanes, run on `L` (= `M`, which the caller has
+/// checked) lanes: the counters copied in and the words out, copies the compiler removes.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn as_lanes<const L: usize, const M: usize>(c0: &[u32; L], generate: impl FnOnce(&[u32; M]) -> [[u32; M]; 4]) -> [[u32; L]; 4] {
+    let mut c = [0u32; M];
+    c.copy_from_slice(c0);
+    let w = generate(&c);
+    let mut out = [[0u32; L]; 4];
+    for (o, wq) in out.iter_mut().zip(&w) {
+        o.copy_from_slice(wq);
+    }
+    out
 }
 
 /// [`philox16_avx512`] for 8 lanes in AVX2 registers: each word as two registers of four
