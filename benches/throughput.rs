@@ -57,11 +57,23 @@ fn main() {
             if let Engine::Gpu(ctx) = &engine {
                 let m = ctx.philox_mul().map_or("none", |m| m.name());
                 println!("  gpu: Philox multiply {m} (measured among {:?})", ctx.philox_muls());
-                // What a batch copies back to the host, per path.
-                let res = Scenario { paths: 256, ..scenario.clone() }.resolve().expect("scenario");
-                let info = formation_ensemble::gpu::engine::run_paths(ctx, &res, 0, 256, &Default::default(), &|_| true, &mut |_| Ok(()))
-                    .expect("gpu run");
-                println!("  gpu: {:.0} bytes read back per path ({} checkpoints)", info.bytes_read_per_path(), res.grid.n_checkpoints());
+                // What a batch copies back to the host, per path: every path's checkpoint Φ,
+                // and binned on the device (the default for batches of this size).
+                use formation_ensemble::gpu::engine::{run_paths, CheckpointReadback, GpuRunOptions};
+                let res = Scenario { paths, t_end: 0.05 * 40.0, ..scenario.clone() }.resolve().expect("scenario");
+                let read = |checkpoints| {
+                    let opts = GpuRunOptions { checkpoints, ..Default::default() };
+                    run_paths(ctx, &res, 0, paths as u32, &opts, &|_| true, &mut |_| Ok(())).expect("gpu run")
+                };
+                let (per_path, auto) = (read(CheckpointReadback::PerPath), read(CheckpointReadback::Auto));
+                println!(
+                    "  gpu: bytes read back per path at {} checkpoints: {:.0} with every path's Φ, {:.1} as run ({} of {} batches binned on the device)",
+                    res.grid.n_checkpoints(),
+                    per_path.bytes_read_per_path(),
+                    auto.bytes_read_per_path(),
+                    auto.binned_batches,
+                    auto.batches
+                );
             }
             engines.push((name, engine, paths));
         }

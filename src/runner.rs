@@ -5,7 +5,10 @@
 use crate::cpu::backend::{CpuKernel, Precision, ReferenceKernel};
 use crate::error::{Error, Result};
 #[cfg(feature = "gpu")]
-use crate::gpu::{engine::GpuKernel, engine::GpuRunOptions, AdapterChoice, GpuContext};
+use crate::gpu::{
+    engine::{CheckpointReadback, GpuKernel, GpuRunOptions},
+    AdapterChoice, GpuContext,
+};
 use crate::kernel::{drive, BatchResult, PathKernel, NEVER};
 use crate::scenario::Resolved;
 use crate::stats::{Accumulator, PathRow};
@@ -77,11 +80,18 @@ impl Engine {
         ))
     }
 
-    /// The backend's kernel for one run of `res`, ready for the batch driver.
-    pub fn kernel(&self, res: &Resolved) -> Result<Box<dyn PathKernel + '_>> {
+    /// The backend's kernel for one run of `res`, ready for the batch driver; with
+    /// `per_path_phi` every batch keeps every path's checkpoint Φ (a GPU otherwise bins
+    /// large batches' on the device: [`crate::gpu::engine::CheckpointReadback`]).
+    pub fn kernel(&self, res: &Resolved, per_path_phi: bool) -> Result<Box<dyn PathKernel + '_>> {
+        #[cfg(not(feature = "gpu"))]
+        let _ = per_path_phi; // only a GPU bins checkpoints
         Ok(match self {
             #[cfg(feature = "gpu")]
-            Engine::Gpu(ctx) => Box::new(GpuKernel::new(ctx, res, &GpuRunOptions::default())?),
+            Engine::Gpu(ctx) => {
+                let checkpoints = if per_path_phi { CheckpointReadback::PerPath } else { CheckpointReadback::Auto };
+                Box::new(GpuKernel::new(ctx, res, &GpuRunOptions { checkpoints, ..GpuRunOptions::default() })?)
+            }
             Engine::Cpu(p) => Box::new(CpuKernel::new(res, *p)?),
             Engine::Reference => Box::new(ReferenceKernel),
         })
@@ -141,6 +151,9 @@ pub struct RunOptions {
     /// A progress bar owned by the caller (a sweep's), advanced by path-steps
     /// (default: none).
     pub bar: Option<indicatif::ProgressBar>,
+    /// Hand `sink` every path's checkpoint Φ (default: false: a batch binned on the
+    /// device carries only its first path's; the statistics are the same bits).
+    pub per_path_phi: bool,
 }
 
 /// What a run produced.
@@ -184,13 +197,17 @@ pub fn progress_bar(total: u64, paths: bool) -> indicatif::ProgressBar {
     b
 }
 
-/// Streams one batch into the accumulator: in parallel over chunks of paths, each into an
-/// empty copy of the bins, merged in order. The merge is exact (counts, integer sums,
+/// Streams one batch into the accumulator: its device-binned checkpoints if it has them,
+/// then in parallel over chunks of paths, each into an empty copy of the bins, merged in
+/// order. The merge is exact (counts, integer sums,
 /// min/max), so the result does not depend on the chunks.
 pub fn accumulate(res: &Resolved, acc: &mut Accumulator, b: &BatchResult) {
     use rayon::prelude::*;
     // Below this many paths per chunk, copying the (empty) bins costs more than it saves.
     const MIN_CHUNK: usize = 1024;
+    if let Some(bins) = &b.binned {
+        acc.merge_checkpoints(bins);
+    }
     let n = b.n_paths as usize;
     let chunks = (n / MIN_CHUNK).clamp(1, rayon::current_num_threads());
     if chunks == 1 {
@@ -211,6 +228,8 @@ pub fn accumulate(res: &Resolved, acc: &mut Accumulator, b: &BatchResult) {
     }
 }
 
+/// Adds paths `paths` of the batch: their checkpoints from `phi` (unless the batch's
+/// checkpoints were binned on the device) and their outcomes.
 fn accumulate_range(res: &Resolved, acc: &mut Accumulator, b: &BatchResult, paths: std::ops::Range<usize>) {
     let n_ck = res.grid.n_checkpoints();
     let n_eps = res.record.eps.len();
@@ -220,17 +239,18 @@ fn accumulate_range(res: &Resolved, acc: &mut Accumulator, b: &BatchResult, path
         for (e, h) in hits.iter_mut().enumerate() {
             *h = (st.hit_step[e] != NEVER).then_some(st.hit_step[e] as u64);
         }
-        acc.add(
-            &PathRow {
-                phi: &b.phi[k * n_ck..(k + 1) * n_ck],
-                final_phi: b.final_phi[k],
-                hit_step: &hits,
-                min_edge: st.min_edge as f64,
-                failed: st.failed != 0 || !b.final_phi[k].is_finite(),
-                final_step: st.final_step as u64,
-            },
-            res.grid.checkpoint_every as u64,
-        );
+        let row = PathRow {
+            phi: if b.binned.is_some() { &[] } else { &b.phi[k * n_ck..(k + 1) * n_ck] },
+            final_phi: b.final_phi[k],
+            hit_step: &hits,
+            min_edge: st.min_edge as f64,
+            failed: st.failed != 0 || !b.final_phi[k].is_finite(),
+            final_step: st.final_step as u64,
+        };
+        if b.binned.is_none() {
+            acc.add_checkpoints(&row, res.grid.checkpoint_every as u64);
+        }
+        acc.add_outcome(&row);
     }
 }
 
@@ -270,7 +290,8 @@ pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn Fn
         paths_done += b.n_paths as u64;
         sink(&b)
     };
-    let result = engine.kernel(res).and_then(|mut k| drive(res, k.as_mut(), first, count, opts.batch, &progress, &mut on_batch));
+    let result =
+        engine.kernel(res, opts.per_path_phi).and_then(|mut k| drive(res, k.as_mut(), first, count, opts.batch, &progress, &mut on_batch));
     if let (Some(b), true) = (&bar, own) {
         b.finish_and_clear();
     }

@@ -49,32 +49,75 @@ impl LogHistogram {
 
     /// Adds a finite, non-negative value.
     pub fn add(&mut self, x: f64) {
+        let slot = self.slot(x);
+        self.add_to_slot(slot, 1);
+    }
+
+    /// Slots: 0 the underflow bin, `1 ..= counts.len()` the regular bins, then overflow.
+    pub fn n_slots(&self) -> usize {
+        self.counts.len() + 2
+    }
+
+    /// The slot [`LogHistogram::add`] counts `x` in (see [`LogHistogram::n_slots`]).
+    pub fn slot(&self, x: f64) -> usize {
         // NaN and values below the lowest edge (zero included) underflow.
         if x.is_nan() || x < 10f64.powi(self.lo_exp) {
-            self.underflow += 1;
-            return;
+            return 0;
         }
         let pos = (x.log10() - self.lo_exp as f64) * self.per_decade as f64;
         let floor = pos.floor();
         let k = floor as usize;
         if k >= self.counts.len() {
-            self.overflow += 1;
-        } else {
-            // log10 may round across an edge; the edges themselves decide. log10 and the
-            // edges are good to a few ulp, so a position more than 1e-9 of a bin from an
-            // edge (a factor 1 + 2e-11 and more) cannot be on the wrong side.
-            let frac = pos - floor;
-            let k = if frac > 1e-9 && frac < 1.0 - 1e-9 {
-                k
-            } else if x < self.edge(k) {
-                k.saturating_sub(1)
-            } else if k + 1 < self.counts.len() && x >= self.edge(k + 1) {
-                k + 1
-            } else {
-                k
-            };
-            self.counts[k] += 1;
+            return self.counts.len() + 1;
         }
+        // log10 may round across an edge; the edges themselves decide. log10 and the
+        // edges are good to a few ulp, so a position more than 1e-9 of a bin from an
+        // edge (a factor 1 + 2e-11 and more) cannot be on the wrong side.
+        let frac = pos - floor;
+        let k = if frac > 1e-9 && frac < 1.0 - 1e-9 {
+            k
+        } else if x < self.edge(k) {
+            k.saturating_sub(1)
+        } else if k + 1 < self.counts.len() && x >= self.edge(k + 1) {
+            k + 1
+        } else {
+            k
+        };
+        k + 1
+    }
+
+    /// Adds `count` values to a slot (see [`LogHistogram::n_slots`]).
+    pub fn add_to_slot(&mut self, slot: usize, count: u64) {
+        match slot {
+            0 => self.underflow += count,
+            s if s <= self.counts.len() => self.counts[s - 1] += count,
+            _ => self.overflow += count,
+        }
+    }
+
+    /// The slots of `f32` values as thresholds: element `j − 1` is the smallest
+    /// non-negative `f32` that [`LogHistogram::slot`] puts in slot `j` or above, so an
+    /// `f32` value's slot is the number of thresholds at or below it (`n_slots − 1`
+    /// thresholds). Exact for every `f32` because `slot` never decreases as `x` grows
+    /// (tested around every threshold), so a device can bin `f32` values with compares
+    /// alone and land where the host would.
+    pub fn f32_thresholds(&self) -> Vec<f32> {
+        let slot_of_bits = |b: u32| self.slot(f32::from_bits(b) as f64);
+        (1..self.n_slots())
+            .map(|j| {
+                // The smallest bit pattern of 0 ..= +∞ (ordered as the values are) whose slot is ≥ j.
+                let (mut lo, mut hi) = (0u32, f32::INFINITY.to_bits());
+                while lo < hi {
+                    let mid = lo + (hi - lo) / 2;
+                    if slot_of_bits(mid) >= j {
+                        hi = mid;
+                    } else {
+                        lo = mid + 1;
+                    }
+                }
+                f32::from_bits(lo)
+            })
+            .collect()
     }
 
     /// Total count.
@@ -258,6 +301,42 @@ pub struct CheckpointStats {
     pub max: f64,
 }
 
+impl CheckpointStats {
+    /// No paths yet, with the default Φ bins and `n_eps` thresholds.
+    pub fn empty(n_eps: usize) -> Self {
+        CheckpointStats {
+            phi: LogHistogram::default(),
+            sum: FixedSum::default(),
+            below: vec![0; n_eps],
+            min: f64::INFINITY,
+            max: f64::NEG_INFINITY,
+        }
+    }
+
+    /// Adds the statistics of other paths at the same checkpoint (same bins).
+    pub fn merge(&mut self, o: &CheckpointStats) {
+        assert_eq!(self.below.len(), o.below.len(), "thresholds differ");
+        self.phi.merge(&o.phi);
+        self.sum.0 += o.sum.0;
+        self.min = self.min.min(o.min);
+        self.max = self.max.max(o.max);
+        for (x, y) in self.below.iter_mut().zip(&o.below) {
+            *x += y;
+        }
+    }
+}
+
+/// The `f32` threshold that decides `x < e` for every `f32` `x` exactly as `(x as f64) < e`
+/// does: the smallest `f32` at or above `e` (there is no `f32` between `e` and it).
+pub fn f32_below_threshold(e: f64) -> f32 {
+    let t = e as f32;
+    if (t as f64) < e {
+        t.next_up()
+    } else {
+        t
+    }
+}
+
 /// Everything the summary reports, reduced path by path.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Accumulator {
@@ -320,13 +399,7 @@ impl Accumulator {
     /// An empty accumulator for `n_checkpoints` checkpoints of every `checkpoint_every`
     /// steps, `steps` in all.
     pub fn new(eps: &[f64], collision_threshold: f64, dt: f64, steps: u64, n_checkpoints: usize) -> Self {
-        let cp = CheckpointStats {
-            phi: LogHistogram::default(),
-            sum: FixedSum::default(),
-            below: vec![0; eps.len()],
-            min: f64::INFINITY,
-            max: f64::NEG_INFINITY,
-        };
+        let cp = CheckpointStats::empty(eps.len());
         Accumulator {
             eps: eps.to_vec(),
             collision_threshold,
@@ -350,7 +423,12 @@ impl Accumulator {
     /// Adds one path. A failed path is only counted; checkpoints it reached before failing
     /// still count at those times.
     pub fn add(&mut self, row: &PathRow<'_>, checkpoint_every: u64) {
-        self.paths += 1;
+        self.add_checkpoints(row, checkpoint_every);
+        self.add_outcome(row);
+    }
+
+    /// Adds one path's Φ at the checkpoints (the checkpoints it reached, when it failed).
+    pub fn add_checkpoints(&mut self, row: &PathRow<'_>, checkpoint_every: u64) {
         for (k, cp) in self.checkpoints.iter_mut().enumerate() {
             // A failed path's checkpoints from its failing step on were never written.
             if row.failed && (k as u64) * checkpoint_every >= row.final_step {
@@ -368,6 +446,22 @@ impl Accumulator {
                 *b += (phi < e) as u64;
             }
         }
+    }
+
+    /// Adds the checkpoints of paths reduced elsewhere (e.g. binned on a device), one
+    /// [`CheckpointStats`] per checkpoint with this accumulator's bins; their paths'
+    /// outcomes go in with [`Accumulator::add_outcome`].
+    pub fn merge_checkpoints(&mut self, checkpoints: &[CheckpointStats]) {
+        assert_eq!(self.checkpoints.len(), checkpoints.len(), "checkpoints differ");
+        for (a, b) in self.checkpoints.iter_mut().zip(checkpoints) {
+            a.merge(b);
+        }
+    }
+
+    /// Counts one path and adds what it ended with (Φ(T), hitting steps, minimum edge
+    /// length), unless it failed.
+    pub fn add_outcome(&mut self, row: &PathRow<'_>) {
+        self.paths += 1;
         if row.failed || !row.final_phi.is_finite() {
             self.failed += 1;
             return;
@@ -425,13 +519,7 @@ impl Accumulator {
         self.paths += o.paths;
         self.failed += o.failed;
         for (a, b) in self.checkpoints.iter_mut().zip(&o.checkpoints) {
-            a.phi.merge(&b.phi);
-            a.sum.0 += b.sum.0;
-            a.min = a.min.min(b.min);
-            a.max = a.max.max(b.max);
-            for (x, y) in a.below.iter_mut().zip(&b.below) {
-                *x += y;
-            }
+            a.merge(b);
         }
         self.final_phi.merge(&o.final_phi);
         self.final_sum.0 += o.final_sum.0;
@@ -686,6 +774,39 @@ mod tests {
         h.add(0.0);
         h.add(1e12);
         assert_eq!((h.underflow, h.overflow, h.total()), (1, 1, 10_002));
+    }
+
+    #[test]
+    fn f32_thresholds_bin_every_f32_as_the_host_does() {
+        let h = LogHistogram::default();
+        let t = h.f32_thresholds();
+        assert_eq!(t.len(), h.n_slots() - 1);
+        assert!(t.windows(2).all(|w| w[0] < w[1]));
+        let by_thresholds = |x: f32| t.partition_point(|&u| u <= x);
+        // Around every threshold (where a slot changes), 64 ulp either side…
+        for &u in &t {
+            for d in -64i64..=64 {
+                let x = f32::from_bits((u.to_bits() as i64 + d) as u32);
+                assert_eq!(by_thresholds(x), h.slot(x as f64), "{x:e} near {u:e}");
+            }
+        }
+        // …and across the whole range, subnormals and ∞ included.
+        for b in (0..=f32::INFINITY.to_bits()).step_by(9973) {
+            let x = f32::from_bits(b);
+            assert_eq!(by_thresholds(x), h.slot(x as f64), "{x:e}");
+        }
+        assert_eq!(by_thresholds(-1.0), 0);
+    }
+
+    #[test]
+    fn below_thresholds_decide_as_the_f64_compare() {
+        for e in [0.1, 0.01, 1e-3, 0.5, 1.0, 1e-40, 3.5e38, 1e300] {
+            let t = f32_below_threshold(e);
+            for d in -3i64..=3 {
+                let x = f32::from_bits((t.to_bits() as i64 + d).clamp(0, f32::INFINITY.to_bits() as i64) as u32);
+                assert_eq!(x < t, (x as f64) < e, "{x:e} vs {e:e}");
+            }
+        }
     }
 
     #[test]

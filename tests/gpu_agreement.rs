@@ -9,16 +9,19 @@ mod common;
 use common::test_context;
 
 use formation_ensemble::cpu::backend::{CpuKernel, Precision, TwinKernel};
-use formation_ensemble::gpu::engine::{run_paths, GpuRunOptions};
+use formation_ensemble::gpu::engine::{bin_on_device, run_paths, CheckpointReadback, GpuRunOptions};
 use formation_ensemble::gpu::GpuContext;
 use formation_ensemble::kernel::{drive_all, BatchResult, KernelKind, PathKernel};
 use formation_ensemble::model::Scheme;
+use formation_ensemble::runner::{self, Engine, RunOptions};
 use formation_ensemble::scenario::{Resolved, Scenario};
 use formation_ensemble::verify::{compare, philox_check, reference_records, CheckMode, VerifyOptions};
 
+/// The GPU's batches with every path's checkpoint Φ (compared path by path here).
 fn gpu_batches(ctx: &GpuContext, res: &Resolved, opts: &GpuRunOptions) -> Vec<BatchResult> {
     let mut out = Vec::new();
-    run_paths(ctx, res, 0, res.scenario.paths as u32, opts, &|_| true, &mut |b| {
+    let opts = GpuRunOptions { checkpoints: CheckpointReadback::PerPath, ..opts.clone() };
+    run_paths(ctx, res, 0, res.scenario.paths as u32, &opts, &|_| true, &mut |b| {
         out.push(b);
         Ok(())
     })
@@ -290,4 +293,53 @@ fn int64_philox_kernel_equals_the_halves_kernel() {
     let chosen = formation_ensemble::gpu::engine::choose_philox_mul(&ctx, &res).unwrap();
     println!("{}: measured choice {}", ctx.describe(), chosen.name());
     assert_eq!(ctx.philox_mul(), Some(chosen));
+}
+
+/// The binning kernel against its CPU twin, word for word, on values that probe every
+/// case (slot and ε thresholds ± 1 ulp, ±0, subnormals, NaN, ∞, failed paths), then on a
+/// real run: a binned run's statistics are the per-path run's, bit for bit.
+#[test]
+fn checkpoints_binned_on_the_device_are_the_hosts_statistics() {
+    use formation_ensemble::cpu::bin_checkpoints::{bin_batch, probe_values};
+    use formation_ensemble::kernel::bins::BinLayout;
+    use formation_ensemble::kernel::PathStats;
+    use formation_ensemble::stats::{f32_below_threshold, LogHistogram};
+    let Some(ctx) = test_context() else { return };
+    let h = LogHistogram::default();
+    let (thresholds, layout) = (h.f32_thresholds(), BinLayout::of(&h));
+    let n = 9000usize; // three workgroups per checkpoint, the last partial
+    let res = Scenario { paths: n as u64, t_end: 1.0, dt: 0.05, checkpoints: 5, eps: vec![0.1, 1e-3, 2.5e-7], ..Scenario::default() }
+        .resolve()
+        .unwrap();
+    let below: Vec<f32> = res.record.eps.iter().map(|&e| f32_below_threshold(e)).collect();
+    let phi = probe_values(&thresholds, &below, n * res.grid.n_checkpoints(), 11);
+    let stats: Vec<PathStats> =
+        (0..n).map(|k| PathStats { failed: (k % 7 == 3) as u32, final_step: (k as u32 * 5) % 21, ..PathStats::fresh() }).collect();
+    let device = bin_on_device(&ctx, &res, &stats, &phi).unwrap();
+    let twin = bin_batch(&res, &stats, &phi, &thresholds, layout);
+    assert!(device == twin, "the device's words differ from the CPU twin's");
+    // Values at or above 2^64 are among the probes: the words say so.
+    assert_eq!(layout.decode(&device, &h, 3), None);
+
+    // A real run, in batches of which the first two are binned and the last is not.
+    let res = Scenario { paths: 6000, t_end: 2.0, checkpoints: 8, ..near_target("circle", 5, None, "paper").scenario }.resolve().unwrap();
+    let engine = Engine::Gpu(Box::new(ctx));
+    let run = |per_path_phi: bool| {
+        let mut first_phi = Vec::new();
+        let out = runner::run(&res, &engine, &RunOptions { batch: Some(2500), per_path_phi, ..RunOptions::default() }, &mut |b| {
+            if b.path_offset == 0 {
+                first_phi = b.phi[..res.grid.n_checkpoints()].to_vec();
+            }
+            Ok(())
+        })
+        .unwrap();
+        (out.acc, first_phi)
+    };
+    let (binned, per_path) = (run(false), run(true));
+    assert!(binned == per_path, "binned and per-path statistics differ");
+    let Engine::Gpu(ctx) = &engine else { unreachable!() };
+    let info =
+        run_paths(ctx, &res, 0, 6000, &GpuRunOptions { max_batch_paths: Some(2500), ..Default::default() }, &|_| true, &mut |_| Ok(()))
+            .unwrap();
+    assert_eq!((info.batches, info.binned_batches), (3, 2));
 }

@@ -149,6 +149,7 @@ fn run_lanes<T: Real, const L: usize>(isa: Isa, res: &Resolved, offset: u32, ini
         stats: Vec::with_capacity(n as usize),
         phi: Vec::with_capacity(n as usize * n_ck),
         final_phi: Vec::with_capacity(n as usize),
+        binned: None,
     };
     for (g, ph) in done {
         let phi = g.lyapunov_phi(&sh);
@@ -216,7 +217,7 @@ fn run_twins(res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>)
         return Err(Error::Interrupted);
     }
     let final_phi = final_phi_of(res, &state);
-    Ok(BatchResult { path_offset: offset, n_paths: n as u32, final_state: state, stats, phi, final_phi })
+    Ok(BatchResult { path_offset: offset, n_paths: n as u32, final_state: state, stats, phi, final_phi, binned: None })
 }
 
 /// The `f64` reference integrator as a backend, one path per task.
@@ -246,6 +247,7 @@ pub fn batch_from_records(res: &Resolved, offset: u32, records: &[PathRecord]) -
         stats: Vec::with_capacity(records.len()),
         phi: Vec::with_capacity(records.len() * n_ck),
         final_phi: Vec::with_capacity(records.len()),
+        binned: None,
     };
     for r in records {
         out.final_state.extend(r.final_state.iter().map(|&v| v as f32));

@@ -9,12 +9,14 @@
 use super::context::{GpuContext, Staged};
 use super::shaders::{self, PhiloxMul};
 use crate::error::{Error, Result};
+use crate::kernel::bins::{self, BinLayout};
 use crate::kernel::{
-    base_params, check_fits_f32, drive, final_phi_of, sample_initial_conditions, BatchResult, EmParams, KernelKind, LargeShape, PathKernel,
-    PathStats, PhiloxQuery, Progress, SmallShape, SMALL_WORKGROUP,
+    base_params, check_fits_f32, drive, final_phi_of, sample_initial_conditions, BatchResult, BinParams, EmParams, KernelKind, LargeShape,
+    PathKernel, PathStats, PhiloxQuery, Progress, SmallShape, SMALL_WORKGROUP,
 };
 use crate::rng;
 use crate::scenario::Resolved;
+use crate::stats::{CheckpointStats, LogHistogram};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -32,12 +34,124 @@ pub struct GpuRunOptions {
     pub kernel: Option<KernelKind>,
     /// Force Philox's multiply (default: the context's choice, see [`choose_philox_mul`]).
     pub philox_mul: Option<PhiloxMul>,
+    /// How checkpoint Φ comes back (default: auto, see [`CheckpointReadback`]).
+    pub checkpoints: CheckpointReadback,
 }
 
 impl Default for GpuRunOptions {
     fn default() -> Self {
-        GpuRunOptions { max_batch_paths: None, memory_budget: 512 << 20, target_dispatch_ms: 40.0, kernel: None, philox_mul: None }
+        GpuRunOptions {
+            max_batch_paths: None,
+            memory_budget: 512 << 20,
+            target_dispatch_ms: 40.0,
+            kernel: None,
+            philox_mul: None,
+            checkpoints: CheckpointReadback::Auto,
+        }
     }
+}
+
+/// How a batch's checkpoint Φ comes back to the host. The run's statistics are the same
+/// bits either way; binned, only the batch's first path's values come back per path.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum CheckpointReadback {
+    /// Binned on the device ([`BinKernel`]) when that reads back fewer words than the
+    /// paths' values (batches of more paths than a checkpoint has words, about 2400),
+    /// else every path's values.
+    #[default]
+    Auto,
+    /// Every path's values (for path-by-path comparisons).
+    PerPath,
+    /// Binned whenever the device can (the words fit its limits), whatever the batch size.
+    Binned,
+}
+
+/// The checkpoint-binning kernel (`shaders/bin_checkpoints.wgsl`): its pipeline, the
+/// histogram slots' `f32` thresholds on the device, and the words' layout.
+pub struct BinKernel {
+    pipeline: Arc<wgpu::ComputePipeline>,
+    thresholds: wgpu::Buffer,
+    /// The words of one checkpoint.
+    pub layout: BinLayout,
+    template: LogHistogram,
+}
+
+impl BinKernel {
+    /// The kernel for the accumulator's Φ bins; an error when the adapter's workgroup
+    /// memory cannot hold one checkpoint's words.
+    pub fn new(ctx: &GpuContext) -> Result<Self> {
+        let template = LogHistogram::default();
+        let layout = BinLayout::of(&template);
+        let need = (layout.stride() * 4) as u32;
+        if need > ctx.limits.max_compute_workgroup_storage_size {
+            return Err(Error::Gpu(format!(
+                "checkpoint binning needs {need} bytes of workgroup memory; {} offers {}",
+                ctx.info.name, ctx.limits.max_compute_workgroup_storage_size
+            )));
+        }
+        let pipeline = ctx.pipeline("bin_checkpoints", &shaders::bin_checkpoints_source(&layout), "bin_checkpoints")?;
+        let thresholds = ctx.storage_buffer("thresholds", &template.f32_thresholds(), false);
+        Ok(BinKernel { pipeline, thresholds, layout, template })
+    }
+
+    /// Encodes the binning of a batch (after its last Euler–Maruyama dispatch).
+    pub fn encode(&self, enc: &mut wgpu::CommandEncoder, bind_group: &wgpu::BindGroup, grid: (u32, u32)) {
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("bin_checkpoints"), timestamp_writes: None });
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, bind_group, &[]);
+        pass.dispatch_workgroups(grid.0, grid.1, 1);
+    }
+
+    /// The buffers and bind group that bin a batch of `n` paths whose statistics and Φ are
+    /// in `stats` and `phi`.
+    fn batch(&self, ctx: &GpuContext, res: &Resolved, n: u32, stats: &wgpu::Buffer, phi: &wgpu::Buffer) -> BatchBins {
+        let (params, grid) = bins::bin_params(res, n, ctx.limits.max_compute_workgroups_per_dimension);
+        let params_buf = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("bin_params"),
+            size: std::mem::size_of::<BinParams>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        ctx.queue.write_buffer(&params_buf, 0, bytemuck::bytes_of(&params));
+        let words = ctx.storage_buffer("bins", &self.layout.empty(res.grid.n_checkpoints()), true);
+        let entries = [
+            wgpu::BindGroupEntry { binding: 0, resource: params_buf.as_entire_binding() },
+            wgpu::BindGroupEntry { binding: 1, resource: stats.as_entire_binding() },
+            wgpu::BindGroupEntry { binding: 2, resource: phi.as_entire_binding() },
+            wgpu::BindGroupEntry { binding: 3, resource: self.thresholds.as_entire_binding() },
+            wgpu::BindGroupEntry { binding: 4, resource: words.as_entire_binding() },
+        ];
+        let layout = self.pipeline.get_bind_group_layout(0);
+        let bind_group =
+            ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some("bin_checkpoints"), layout: &layout, entries: &entries });
+        BatchBins { _params: params_buf, words, bind_group, grid }
+    }
+
+    /// Whether a batch of `n` paths is binned under `mode`: the words must fit one
+    /// buffer, and under auto be fewer than the paths' values.
+    pub fn bins_batch(&self, ctx: &GpuContext, mode: CheckpointReadback, n: u32, n_checkpoints: usize) -> bool {
+        let bytes = (n_checkpoints * self.layout.stride() * 4) as u64;
+        let fits = bytes <= ctx.limits.max_storage_buffer_binding_size.min(ctx.limits.max_buffer_size);
+        match mode {
+            CheckpointReadback::PerPath => false,
+            CheckpointReadback::Binned => fits,
+            CheckpointReadback::Auto => fits && n as usize > self.layout.stride(),
+        }
+    }
+
+    /// The words read back, decoded in the accumulator's bins (None: a value outside the
+    /// exact range, see [`BinLayout::decode`]).
+    pub fn decode(&self, words: &[u32], n_eps: usize) -> Option<Vec<CheckpointStats>> {
+        self.layout.decode(words, &self.template, n_eps)
+    }
+}
+
+/// A batch's binning: its parameters, words and bind group, and the grid.
+struct BatchBins {
+    _params: wgpu::Buffer,
+    words: wgpu::Buffer,
+    bind_group: wgpu::BindGroup,
+    grid: (u32, u32),
 }
 
 /// An Euler–Maruyama kernel compiled for one system.
@@ -188,6 +302,8 @@ pub struct GpuRunInfo {
     pub kernel: KernelKind,
     /// Bytes copied from the device to the host (final states, statistics, Φ checkpoints).
     pub bytes_read: u64,
+    /// Batches whose checkpoint Φ was binned on the device.
+    pub binned_batches: u32,
     /// Paths run.
     pub paths: u64,
 }
@@ -241,6 +357,7 @@ pub fn choose_philox_mul(ctx: &GpuContext, res: &Resolved) -> Result<PhiloxMul> 
 pub struct GpuKernel<'a> {
     ctx: &'a GpuContext,
     kernel: EmKernel,
+    bins: Option<BinKernel>,
     opts: GpuRunOptions,
     lengths: Option<DispatchLength>,
     /// Totals so far.
@@ -267,9 +384,13 @@ impl<'a> GpuKernel<'a> {
             longest_dispatch_s: 0.0,
             kernel: kernel.kind,
             bytes_read: 0,
+            binned_batches: 0,
             paths: 0,
         };
-        GpuKernel { ctx, kernel, opts: opts.clone(), lengths: None, info }
+        // Without the binning kernel (an adapter with too little workgroup memory) every
+        // batch comes back per path: slower to read, the same numbers.
+        let bins = (opts.checkpoints != CheckpointReadback::PerPath).then(|| BinKernel::new(ctx).ok()).flatten();
+        GpuKernel { ctx, kernel, bins, opts: opts.clone(), lengths: None, info }
     }
 }
 
@@ -350,7 +471,24 @@ struct DeviceBatch {
     /// The run's parameter block, before the per-dispatch fields.
     base: EmParams,
     submitted_steps: u32,
-    readback: Option<[Staged; 3]>,
+    /// Its binning on the device, when it is binned.
+    bins: Option<BatchBins>,
+    readback: Option<Readback>,
+}
+
+/// The copies that bring a finished batch back.
+struct Readback {
+    state: Staged,
+    stats: Staged,
+    /// Every path's Φ, or only the first path's when the batch is binned.
+    phi: Staged,
+    bins: Option<Staged>,
+}
+
+impl Readback {
+    fn map(&mut self) {
+        [&mut self.state, &mut self.stats, &mut self.phi].into_iter().chain(self.bins.as_mut()).for_each(Staged::map);
+    }
 }
 
 /// One submitted dispatch.
@@ -388,7 +526,12 @@ impl GpuKernel<'_> {
         };
         let bind_group = kernel.bind_group(ctx, &bufs);
         let grid = kernel.grid(ctx, n);
-        DeviceBatch { offset, n, bufs, bind_group, grid, base: base_params(res), submitted_steps: 0, readback: None }
+        let bins = self
+            .bins
+            .as_ref()
+            .filter(|k| k.bins_batch(ctx, self.opts.checkpoints, n, n_ck))
+            .map(|k| k.batch(ctx, res, n, &bufs.stats, &bufs.phi));
+        DeviceBatch { offset, n, bufs, bind_group, grid, base: base_params(res), submitted_steps: 0, bins, readback: None }
     }
 
     /// Submits the batch's next dispatch (the adapted number of steps, on a noise-group
@@ -420,17 +563,25 @@ impl GpuKernel<'_> {
         b.submitted_steps += count;
         let last_of_batch = b.submitted_steps == total_steps;
         if last_of_batch {
-            let n = b.n as usize;
-            b.readback = Some([
-                ctx.encode_copy_out::<f32>(&mut enc, &b.bufs.state, n * kernel.n_coords),
-                ctx.encode_copy_out::<PathStats>(&mut enc, &b.bufs.stats, n),
-                ctx.encode_copy_out::<f32>(&mut enc, &b.bufs.phi, n * res.grid.n_checkpoints()),
-            ]);
+            let (n, n_ck) = (b.n as usize, res.grid.n_checkpoints());
+            if let (Some(k), Some(bb)) = (&self.bins, &b.bins) {
+                k.encode(&mut enc, &bb.bind_group, bb.grid);
+            }
+            b.readback = Some(Readback {
+                state: ctx.encode_copy_out::<f32>(&mut enc, &b.bufs.state, n * kernel.n_coords),
+                stats: ctx.encode_copy_out::<PathStats>(&mut enc, &b.bufs.stats, n),
+                // Binned, the first path's values still come back (a sample path for figures).
+                phi: ctx.encode_copy_out::<f32>(&mut enc, &b.bufs.phi, if b.bins.is_some() { n_ck.min(n * n_ck) } else { n * n_ck }),
+                bins: b
+                    .bins
+                    .as_ref()
+                    .map(|bb| ctx.encode_copy_out::<u32>(&mut enc, &bb.words, n_ck * self.bins.as_ref().map_or(0, |k| k.layout.stride()))),
+            });
         }
         let at = Instant::now();
         let index = ctx.queue.submit([enc.finish()]);
         if let Some(r) = &mut b.readback {
-            r.iter_mut().for_each(Staged::map);
+            r.map();
         }
         Submitted { index, path_steps: b.n as u64 * count as u64, steps: count, last_of_batch, at }
     }
@@ -445,17 +596,33 @@ impl GpuKernel<'_> {
     }
 
     /// A batch whose last dispatch has completed, read back.
-    fn finish(&mut self, res: &Resolved, b: DeviceBatch) -> Result<BatchResult> {
-        let [state, stats, phi] = b.readback.ok_or_else(|| Error::Gpu("a batch was read back before its last dispatch".into()))?;
-        let final_state: Vec<f32> = state.read()?;
-        let stats: Vec<PathStats> = stats.read()?;
-        let phi: Vec<f32> = phi.read()?;
+    fn finish(&mut self, res: &Resolved, mut b: DeviceBatch) -> Result<BatchResult> {
+        let r = b.readback.take().ok_or_else(|| Error::Gpu("a batch was read back before its last dispatch".into()))?;
+        let final_state: Vec<f32> = r.state.read()?;
+        let stats: Vec<PathStats> = r.stats.read()?;
+        let mut phi: Vec<f32> = r.phi.read()?;
         let final_phi = final_phi_of(res, &final_state);
+        let mut bytes = std::mem::size_of_val(&final_state[..]) + std::mem::size_of_val(&stats[..]) + std::mem::size_of_val(&phi[..]);
+        let mut binned = None;
+        if let (Some(k), Some(words)) = (&self.bins, r.bins) {
+            let words: Vec<u32> = words.read()?;
+            bytes += std::mem::size_of_val(&words[..]);
+            // The device skips a failed path's later checkpoints by its `failed` flag; the
+            // host also counts a path as failed when its final Φ is not finite.
+            let same_failures = stats.iter().zip(&final_phi).all(|(st, f)| st.failed != 0 || f.is_finite());
+            binned = k.decode(&words, res.record.eps.len()).filter(|_| same_failures);
+            if binned.is_some() {
+                self.info.binned_batches += 1;
+            } else {
+                // A value the words cannot hold exactly: reduce every path's values on the host.
+                phi = self.ctx.read_buffer(&b.bufs.phi, b.n as usize * res.grid.n_checkpoints())?;
+                bytes += std::mem::size_of_val(&phi[..]);
+            }
+        }
         self.info.batches += 1;
         self.info.paths += b.n as u64;
-        self.info.bytes_read +=
-            (std::mem::size_of_val(&final_state[..]) + std::mem::size_of_val(&stats[..]) + std::mem::size_of_val(&phi[..])) as u64;
-        Ok(BatchResult { path_offset: b.offset, n_paths: b.n, final_state, stats, phi, final_phi })
+        self.info.bytes_read += bytes as u64;
+        Ok(BatchResult { path_offset: b.offset, n_paths: b.n, final_state, stats, phi, final_phi, binned })
     }
 
     /// Runs `batches` with [`QUEUED_DISPATCHES`] dispatches queued and up to two batches
@@ -552,6 +719,21 @@ pub fn run_paths(
     let mut k = GpuKernel::new(ctx, res, opts)?;
     drive(res, &mut k, first, count, None, progress, on_batch)?;
     Ok(k.info)
+}
+
+/// Bins given statistics and Φ (`stats.len() × n_checkpoints` of `res`) on the device and
+/// returns the words (`shaders/bin_checkpoints.wgsl`; for the check against the CPU twin,
+/// [`crate::cpu::bin_checkpoints`]).
+pub fn bin_on_device(ctx: &GpuContext, res: &Resolved, stats: &[PathStats], phi: &[f32]) -> Result<Vec<u32>> {
+    let k = BinKernel::new(ctx)?;
+    let n = stats.len() as u32;
+    let stats_buf = ctx.storage_buffer("stats", stats, false);
+    let phi_buf = ctx.storage_buffer("phi", phi, false);
+    let bb = k.batch(ctx, res, n, &stats_buf, &phi_buf);
+    let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("bin_checkpoints") });
+    k.encode(&mut enc, &bb.bind_group, bb.grid);
+    ctx.queue.submit([enc.finish()]);
+    ctx.read_buffer(&bb.words, res.grid.n_checkpoints() * k.layout.stride())
 }
 
 /// What the Philox test kernel returns per query.

@@ -4,6 +4,7 @@
 //! be validated by naga without an adapter.
 
 use crate::error::{Error, Result};
+use crate::kernel::bins::{self, BinLayout};
 use crate::kernel::{LargeShape, SmallShape, LARGE_WORKGROUP, SMALL_WORKGROUP};
 use crate::model::Scheme;
 use crate::rng;
@@ -56,6 +57,8 @@ pub const EM_COMMON_WGSL: &str = include_str!("../../shaders/em_common.wgsl");
 pub const EM_SMALL_WGSL: &str = include_str!("../../shaders/em_small.wgsl");
 /// `shaders/em_large.wgsl`: one workgroup per path.
 pub const EM_LARGE_WGSL: &str = include_str!("../../shaders/em_large.wgsl");
+/// `shaders/bin_checkpoints.wgsl`: a batch's checkpoint Φ binned on the device.
+pub const BIN_CHECKPOINTS_WGSL: &str = include_str!("../../shaders/bin_checkpoints.wgsl");
 /// `shaders/philox_words.wgsl`: raw Philox words for the bit-for-bit test.
 pub const PHILOX_WORDS_WGSL: &str = include_str!("../../shaders/philox_words.wgsl");
 
@@ -195,6 +198,29 @@ pub fn em_large_source(sh: &LargeShape, mul: PhiloxMul, scheme: Scheme) -> Strin
     [h.as_str(), mul.source(), PHILOX_WGSL, EM_COMMON_WGSL, EM_LARGE_WGSL].join("\n")
 }
 
+/// The composed checkpoint-binning kernel for checkpoints laid out as `layout` says.
+pub fn bin_checkpoints_source(layout: &BinLayout) -> String {
+    let mut h = String::new();
+    writeln!(h, "// Generated for {} histogram slots.", layout.n_slots).unwrap();
+    for (name, v) in [
+        ("N_SLOTS", layout.n_slots),
+        ("SUM_OFFSET", layout.sum()),
+        ("SUM_LIMBS", bins::SUM_LIMBS),
+        ("BELOW_OFFSET", layout.below()),
+        ("MIN_OFFSET", layout.min()),
+        ("MAX_OFFSET", layout.max()),
+        ("OUT_OF_RANGE_OFFSET", layout.out_of_range()),
+        ("STRIDE", layout.stride()),
+        ("WORKGROUP", bins::BIN_WORKGROUP as usize),
+        ("PATH_STATS_WORDS", bins::PATH_STATS_WORDS),
+        ("FAILED_WORD", bins::FAILED_WORD),
+        ("FINAL_STEP_WORD", bins::FINAL_STEP_WORD),
+    ] {
+        writeln!(h, "const {name}: u32 = {v}u;").unwrap();
+    }
+    [h.as_str(), BIN_CHECKPOINTS_WGSL].join("\n")
+}
+
 /// The composed Philox test kernel.
 pub fn philox_words_source(mul: PhiloxMul) -> String {
     [mul.source(), PHILOX_WGSL, PHILOX_WORDS_WGSL].join("\n")
@@ -225,7 +251,7 @@ pub fn struct_size(module: &naga::Module, name: &str) -> Option<u32> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernel::{is_small, EmParams, PathStats, PhiloxQuery};
+    use crate::kernel::{is_small, BinParams, EmParams, PathStats, PhiloxQuery};
     use crate::model::System;
     use crate::scenario::Scenario;
 
@@ -265,6 +291,7 @@ mod tests {
                 }
             }
         }
+        validate(&bin_checkpoints_source(&BinLayout::of(&crate::stats::LogHistogram::default()))).unwrap();
         // The 64-bit product needs the capability: without it naga refuses the module.
         assert!(validate(&philox_words_source(PhiloxMul::Int64)).is_err());
     }
@@ -279,6 +306,8 @@ mod tests {
         assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
         let (m, _) = validate(&philox_words_source(PhiloxMul::Halves)).unwrap();
         assert_eq!(struct_size(&m, "PhiloxQuery"), Some(std::mem::size_of::<PhiloxQuery>() as u32));
+        let (m, _) = validate(&bin_checkpoints_source(&BinLayout::of(&crate::stats::LogHistogram::default()))).unwrap();
+        assert_eq!(struct_size(&m, "BinParams"), Some(std::mem::size_of::<BinParams>() as u32));
     }
 
     #[test]
@@ -303,7 +332,9 @@ mod tests {
         // WGSL reads a decimal literal as an abstract float (f64) and then rounds it to
         // f32; Rust rounds straight to f32. Check that no constant lands on a double
         // rounding where the two differ.
-        for src in [PHILOX_WGSL, PHILOX_MUL_HALVES_WGSL, PHILOX_MUL_INT64_WGSL, EM_COMMON_WGSL, EM_SMALL_WGSL, EM_LARGE_WGSL] {
+        for src in
+            [PHILOX_WGSL, PHILOX_MUL_HALVES_WGSL, PHILOX_MUL_INT64_WGSL, EM_COMMON_WGSL, EM_SMALL_WGSL, EM_LARGE_WGSL, BIN_CHECKPOINTS_WGSL]
+        {
             for tok in src.split(|c: char| !(c.is_ascii_alphanumeric() || c == '.' || c == '-')) {
                 let t = tok.trim_start_matches('-');
                 if t.contains('.') && t.chars().next().is_some_and(|c| c.is_ascii_digit()) {

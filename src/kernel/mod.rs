@@ -1,11 +1,12 @@
 //! The backend-neutral kernel interface: the parameter block and per-path statistics
 //! shared with the shaders ([`types`]), the formation constants a kernel is built from
 //! and the choice between the small and the large kernel ([`shape`]), what a batch
-//! leaves behind ([`BatchResult`]), and the one batch driver every backend runs under
-//! ([`driver`]).
+//! leaves behind ([`BatchResult`]), the layout of checkpoint Φ binned on a device
+//! ([`bins`]), and the one batch driver every backend runs under ([`driver`]).
 //!
 //! `cpu/` and `gpu/` both depend on this module and never on each other.
 
+pub mod bins;
 pub mod driver;
 pub mod shape;
 pub mod types;
@@ -14,9 +15,10 @@ pub use driver::{drive, drive_all, sample_initial_conditions, PathKernel, Progre
 pub use shape::{
     check_fits_f32, is_small, KernelKind, LargeShape, SmallShape, LARGE_WORKGROUP, SMALL_MAX_AGENTS, SMALL_MAX_EDGES, SMALL_WORKGROUP,
 };
-pub use types::{EmParams, PathStats, PhiloxQuery, NEVER};
+pub use types::{BinParams, EmParams, PathStats, PhiloxQuery, NEVER};
 
 use crate::scenario::Resolved;
+use crate::stats::CheckpointStats;
 
 /// What one batch of paths left behind.
 #[derive(Clone, Debug, PartialEq)]
@@ -29,8 +31,11 @@ pub struct BatchResult {
     pub final_state: Vec<f32>,
     /// Per-path statistics.
     pub stats: Vec<PathStats>,
-    /// Φ at the checkpoints, `n_paths × n_checkpoints`.
+    /// Φ at the checkpoints, `n_paths × n_checkpoints`; only the batch's first path's
+    /// (`n_checkpoints`) when the backend binned them on the device (`binned`).
     pub phi: Vec<f32>,
+    /// The batch's checkpoint statistics, reduced on the device (None: reduce `phi`).
+    pub binned: Option<Vec<CheckpointStats>>,
     /// Φ(T) per path, in `f64` (from the final state; exact for an `f64` engine).
     pub final_phi: Vec<f64>,
 }

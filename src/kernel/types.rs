@@ -85,3 +85,28 @@ pub struct PhiloxQuery {
     /// Padding to the WGSL struct's 16-byte alignment.
     pub pad: [u32; 2],
 }
+
+/// Twin of `BinParams` in `shaders/bin_checkpoints.wgsl`: what the checkpoint-binning
+/// kernel needs besides the batch's buffers.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct BinParams {
+    /// Paths in the batch.
+    pub n_paths: u32,
+    /// Checkpoints per path.
+    pub n_checkpoints: u32,
+    /// Checkpoint spacing in steps.
+    pub checkpoint_every: u32,
+    /// Thresholds ε in use.
+    pub n_eps: u32,
+    /// Paths one workgroup bins (at one checkpoint).
+    pub paths_per_group: u32,
+    /// Workgroups per checkpoint.
+    pub groups_per_checkpoint: u32,
+    /// Workgroups per row of the 2-D dispatch grid.
+    pub groups_per_row: u32,
+    /// Padding to the WGSL struct's 16-byte alignment of `below`.
+    pub pad: u32,
+    /// Per ε, the `f32` threshold of `Φ < ε` ([`crate::stats::f32_below_threshold`]).
+    pub below: [[f32; 4]; 2],
+}

@@ -362,7 +362,8 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     let total = 2 * res.scenario.paths * res.grid.steps as u64;
     let bar = opts.progress_bar.then(|| formation_ensemble::runner::progress_bar(total, false));
     let mut batches = Vec::new();
-    let run = RunOptions { bar: bar.clone(), progress_bar: false, ..opts };
+    // Compared path by path: every path's checkpoints, never device-binned.
+    let run = RunOptions { bar: bar.clone(), progress_bar: false, per_path_phi: true, ..opts };
     let out = formation_ensemble::runner::run(&res, &engine, &run, &mut |b| {
         batches.push(b.clone());
         Ok(())
