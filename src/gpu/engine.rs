@@ -1,7 +1,7 @@
-//! The GPU ensemble engine: the Euler–Maruyama kernels as structs that own their
-//! pipelines and encode their dispatches ([`EmKernel`]), and the backend the batch
-//! driver runs ([`GpuKernel`]): batches within the adapter's limits, each batch's steps
-//! split into short dispatches.
+//! The GPU ensemble engine: the Euler–Maruyama kernels and the checkpoint binning as
+//! structs that own their pipelines and encode their dispatches ([`EmKernel`],
+//! [`BinKernel`]), and the backend the batch driver runs ([`GpuKernel`]): batches within
+//! the adapter's limits, each batch's steps split into short dispatches.
 //!
 //! Neither split changes a number: the noise is a pure function of (seed, path, step,
 //! edge) and the state is carried exactly in `f32` from one dispatch to the next.
@@ -77,21 +77,17 @@ pub struct BinKernel {
 }
 
 impl BinKernel {
-    /// The kernel for the accumulator's Φ bins; an error when the adapter's workgroup
-    /// memory cannot hold one checkpoint's words.
-    pub fn new(ctx: &GpuContext) -> Result<Self> {
+    /// The kernel for the accumulator's Φ bins; None when the adapter's workgroup memory
+    /// cannot hold one checkpoint's words (then batches come back per path).
+    pub fn new(ctx: &GpuContext) -> Result<Option<Self>> {
         let template = LogHistogram::default();
         let layout = BinLayout::of(&template);
-        let need = (layout.stride() * 4) as u32;
-        if need > ctx.limits.max_compute_workgroup_storage_size {
-            return Err(Error::Gpu(format!(
-                "checkpoint binning needs {need} bytes of workgroup memory; {} offers {}",
-                ctx.info.name, ctx.limits.max_compute_workgroup_storage_size
-            )));
+        if (layout.stride() * 4) as u64 > ctx.limits.max_compute_workgroup_storage_size as u64 {
+            return Ok(None);
         }
         let pipeline = ctx.pipeline("bin_checkpoints", &shaders::bin_checkpoints_source(&layout), "bin_checkpoints")?;
         let thresholds = ctx.storage_buffer("thresholds", &template.f32_thresholds(), false);
-        Ok(BinKernel { pipeline, thresholds, layout, template })
+        Ok(Some(BinKernel { pipeline, thresholds, layout, template }))
     }
 
     /// Encodes the binning of a batch (after its last Euler–Maruyama dispatch).
@@ -113,7 +109,8 @@ impl BinKernel {
             mapped_at_creation: false,
         });
         ctx.queue.write_buffer(&params_buf, 0, bytemuck::bytes_of(&params));
-        let words = ctx.storage_buffer("bins", &self.layout.empty(res.grid.n_checkpoints()), true);
+        let empty = self.layout.empty(res.grid.n_checkpoints());
+        let words = ctx.storage_buffer("bins", &empty, true);
         let entries = [
             wgpu::BindGroupEntry { binding: 0, resource: params_buf.as_entire_binding() },
             wgpu::BindGroupEntry { binding: 1, resource: stats.as_entire_binding() },
@@ -124,7 +121,7 @@ impl BinKernel {
         let layout = self.pipeline.get_bind_group_layout(0);
         let bind_group =
             ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some("bin_checkpoints"), layout: &layout, entries: &entries });
-        BatchBins { _params: params_buf, words, bind_group, grid }
+        BatchBins { _params: params_buf, words, n_words: empty.len(), bind_group, grid }
     }
 
     /// Whether a batch of `n` paths is binned under `mode`: the words must fit one
@@ -150,6 +147,7 @@ impl BinKernel {
 struct BatchBins {
     _params: wgpu::Buffer,
     words: wgpu::Buffer,
+    n_words: usize,
     bind_group: wgpu::BindGroup,
     grid: (u32, u32),
 }
@@ -335,8 +333,9 @@ pub fn choose_philox_mul(ctx: &GpuContext, res: &Resolved) -> Result<PhiloxMul> 
                 ctx,
                 EmKernel::with_mul(ctx, &probe, Some(KernelKind::Small), m)?,
                 &probe,
-                &GpuRunOptions::default(),
-            );
+                // The multiply alone is timed: no binning (the same work for both).
+                &GpuRunOptions { checkpoints: CheckpointReadback::PerPath, ..GpuRunOptions::default() },
+            )?;
             let init = crate::kernel::sample_initial_conditions(&probe, 0, 4096);
             k.run_batch(&probe, 0, &init, &|_| true)?; // warm-up: pipeline creation, first dispatch
             let t0 = Instant::now();
@@ -371,11 +370,12 @@ impl<'a> GpuKernel<'a> {
             Some(m) => EmKernel::with_mul(ctx, res, opts.kernel, m)?,
             None => EmKernel::new(ctx, res, opts.kernel)?,
         };
-        Ok(Self::with_kernel(ctx, kernel, res, opts))
+        Self::with_kernel(ctx, kernel, res, opts)
     }
 
-    /// The backend around a compiled kernel.
-    pub fn with_kernel(ctx: &'a GpuContext, kernel: EmKernel, res: &Resolved, opts: &GpuRunOptions) -> Self {
+    /// The backend around a compiled kernel (and the binning kernel, unless every path's
+    /// checkpoints are asked for).
+    pub fn with_kernel(ctx: &'a GpuContext, kernel: EmKernel, res: &Resolved, opts: &GpuRunOptions) -> Result<Self> {
         let batch = batch_paths(ctx, &kernel, res, opts);
         let info = GpuRunInfo {
             batches: 0,
@@ -389,8 +389,8 @@ impl<'a> GpuKernel<'a> {
         };
         // Without the binning kernel (an adapter with too little workgroup memory) every
         // batch comes back per path: slower to read, the same numbers.
-        let bins = (opts.checkpoints != CheckpointReadback::PerPath).then(|| BinKernel::new(ctx).ok()).flatten();
-        GpuKernel { ctx, kernel, bins, opts: opts.clone(), lengths: None, info }
+        let bins = if opts.checkpoints == CheckpointReadback::PerPath { None } else { BinKernel::new(ctx)? };
+        Ok(GpuKernel { ctx, kernel, bins, opts: opts.clone(), lengths: None, info })
     }
 }
 
@@ -572,10 +572,7 @@ impl GpuKernel<'_> {
                 stats: ctx.encode_copy_out::<PathStats>(&mut enc, &b.bufs.stats, n),
                 // Binned, the first path's values still come back (a sample path for figures).
                 phi: ctx.encode_copy_out::<f32>(&mut enc, &b.bufs.phi, if b.bins.is_some() { n_ck.min(n * n_ck) } else { n * n_ck }),
-                bins: b
-                    .bins
-                    .as_ref()
-                    .map(|bb| ctx.encode_copy_out::<u32>(&mut enc, &bb.words, n_ck * self.bins.as_ref().map_or(0, |k| k.layout.stride()))),
+                bins: b.bins.as_ref().map(|bb| ctx.encode_copy_out::<u32>(&mut enc, &bb.words, bb.n_words)),
             });
         }
         let at = Instant::now();
@@ -725,7 +722,8 @@ pub fn run_paths(
 /// returns the words (`shaders/bin_checkpoints.wgsl`; for the check against the CPU twin,
 /// [`crate::cpu::bin_checkpoints`]).
 pub fn bin_on_device(ctx: &GpuContext, res: &Resolved, stats: &[PathStats], phi: &[f32]) -> Result<Vec<u32>> {
-    let k = BinKernel::new(ctx)?;
+    let k =
+        BinKernel::new(ctx)?.ok_or_else(|| Error::Gpu(format!("{} has too little workgroup memory to bin checkpoints", ctx.info.name)))?;
     let n = stats.len() as u32;
     let stats_buf = ctx.storage_buffer("stats", stats, false);
     let phi_buf = ctx.storage_buffer("phi", phi, false);
