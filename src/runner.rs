@@ -199,8 +199,8 @@ pub fn progress_bar(total: u64, paths: bool) -> indicatif::ProgressBar {
 
 /// Streams one batch into the accumulator: its device-binned checkpoints if it has them,
 /// then in parallel over chunks of paths, each into an empty copy of the bins, merged in
-/// order. The merge is exact (counts, integer sums,
-/// min/max), so the result does not depend on the chunks.
+/// order. The merge is exact (counts, integer sums, min/max), so the result does not
+/// depend on the chunks.
 pub fn accumulate(res: &Resolved, acc: &mut Accumulator, b: &BatchResult) {
     use rayon::prelude::*;
     // Below this many paths per chunk, copying the (empty) bins costs more than it saves.

@@ -98,9 +98,9 @@ impl LogHistogram {
     /// The slots of `f32` values as thresholds: element `j − 1` is the smallest
     /// non-negative `f32` that [`LogHistogram::slot`] puts in slot `j` or above, so an
     /// `f32` value's slot is the number of thresholds at or below it (`n_slots − 1`
-    /// thresholds). Exact for every `f32` because `slot` never decreases as `x` grows
-    /// (tested around every threshold), so a device can bin `f32` values with compares
-    /// alone and land where the host would.
+    /// thresholds). That is exact as long as `slot` never decreases as `x` grows, which a
+    /// test checks within 64 ulp of every threshold and across the whole `f32` range; so
+    /// a device can bin `f32` values with compares alone and land where the host would.
     pub fn f32_thresholds(&self) -> Vec<f32> {
         let slot_of_bits = |b: u32| self.slot(f32::from_bits(b) as f64);
         (1..self.n_slots())
