@@ -86,6 +86,11 @@ impl LogHistogram {
         k + 1
     }
 
+    /// The same bins, empty.
+    pub fn cleared(&self) -> Self {
+        LogHistogram::new(self.lo_exp, self.hi_exp, self.per_decade)
+    }
+
     /// Adds `count` values to a slot (see [`LogHistogram::n_slots`]).
     pub fn add_to_slot(&mut self, slot: usize, count: u64) {
         match slot {
@@ -488,18 +493,14 @@ impl Accumulator {
         e.paths = 0;
         e.failed = 0;
         for cp in &mut e.checkpoints {
-            cp.phi.counts.iter_mut().for_each(|c| *c = 0);
-            cp.phi.underflow = 0;
-            cp.phi.overflow = 0;
+            cp.phi = cp.phi.cleared();
             cp.sum = FixedSum::default();
             cp.below.iter_mut().for_each(|c| *c = 0);
             cp.min = f64::INFINITY;
             cp.max = f64::NEG_INFINITY;
         }
         for h in [&mut e.final_phi, &mut e.min_edge] {
-            h.counts.iter_mut().for_each(|c| *c = 0);
-            h.underflow = 0;
-            h.overflow = 0;
+            *h = h.cleared();
         }
         e.final_sum = FixedSum::default();
         e.final_min = f64::INFINITY;

@@ -70,7 +70,9 @@ pub fn fixed_point_limbs(bits: u32) -> [u32; 4] {
     out
 }
 
-/// Adds `v` to limb `limb` of the sum at `words[sum..]`, carrying into the limbs above.
+/// Adds `v` to limb `limb` of the sum at `words[sum..]`, carrying into the limbs above
+/// (the shader's `add_fixed_wg` and `add_fixed`, one per address space: workgroup words
+/// and the batch's).
 pub fn add_fixed(words: &mut [u32], sum: usize, limb: u32, v: u32) {
     let mut i = limb;
     let mut add = v;
@@ -172,6 +174,7 @@ pub fn bin_checkpoints(inp: &BinInputs<'_>, grid: (u32, u32), bins: &mut [u32]) 
 
 /// [`bin_checkpoints`] of a batch's statistics and Φ, from empty words.
 pub fn bin_batch(res: &crate::scenario::Resolved, stats: &[PathStats], phi: &[f32], thresholds: &[f32], layout: BinLayout) -> Vec<u32> {
+    // WebGPU's default limit of workgroups per grid dimension (the grid changes no word).
     let (params, grid) = crate::kernel::bins::bin_params(res, stats.len() as u32, 65_535);
     let inp =
         BinInputs { params: &params, stats_words: bytemuck::cast_slice(stats), phi_bits: bytemuck::cast_slice(phi), thresholds, layout };

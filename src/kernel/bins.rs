@@ -123,9 +123,7 @@ impl BinLayout {
                 if w[self.out_of_range()] != 0 {
                     return None;
                 }
-                let mut phi = template.clone();
-                phi.counts.iter_mut().for_each(|c| *c = 0);
-                (phi.underflow, phi.overflow) = (0, 0);
+                let mut phi = template.cleared();
                 for (slot, &c) in w[..self.n_slots].iter().enumerate() {
                     phi.add_to_slot(slot, c as u64);
                 }
