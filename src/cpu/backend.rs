@@ -299,10 +299,29 @@ mod tests {
             Scenario { paths: 37, t_end: 30.0, checkpoints: 6, init: "gaussian:0.5".parse().unwrap(), dt: 0.05, ..Scenario::default() };
         let tree =
             Scenario { graph: "tree".parse().unwrap(), agents: Some(7), dim: Some(3), targets: "random".parse().unwrap(), ..base.clone() };
-        for scenario in [base.clone(), Scenario { graph: "star".parse().unwrap(), ..base }, tree] {
+        for scenario in [base.clone(), Scenario { graph: "star".parse().unwrap(), ..base.clone() }, tree] {
             for scheme in Scheme::ALL {
                 check_isas(&Scenario { scheme, ..scenario.clone() }.resolve().unwrap());
             }
+        }
+        // Steps too long for some of the paths: lanes that fail mid-run beside lanes
+        // that go on (a failed lane must stay where it failed, bit for bit).
+        let blow_up = |graph: &str, dt: f64, init: &str| Scenario {
+            graph: graph.parse().unwrap(),
+            dt,
+            t_end: 60.0 * dt,
+            init: init.parse().unwrap(),
+            ..base.clone()
+        };
+        for scenario in [blow_up("circle", 0.85, "gaussian:1"), blow_up("star", 0.65, "gaussian:0.2")] {
+            let res = scenario.resolve().unwrap();
+            let failed = concat(&batches(&mut CpuKernel { precision: Precision::F32, isa: Isa::Scalar }, &res, 37))
+                .2
+                .iter()
+                .filter(|s| s.failed != 0)
+                .count();
+            assert!(failed > 0 && failed < 37, "{}: {failed} of 37 paths failed, not some", res.scenario.graph);
+            check_isas(&res);
         }
     }
 

@@ -19,6 +19,8 @@ pub trait Real:
     const ONE: Self;
     /// The largest finite value.
     const MAX: Self;
+    /// −0, the additive identity of every value (x + (−0) = x, −0 and NaN included).
+    const NEG_ZERO: Self;
     /// Conversion from the noise's `f32`.
     fn from_f32(x: f32) -> Self;
     /// Conversion from a parameter's `f64`.
@@ -27,6 +29,8 @@ pub trait Real:
     fn to_f64(self) -> f64;
     /// Square root.
     fn sqrt(self) -> Self;
+    /// The smaller of two values; the other where one is NaN (IEEE minNum).
+    fn min(self, other: Self) -> Self;
     /// Finite (not NaN, not infinite).
     fn is_finite(self) -> bool;
 }
@@ -37,6 +41,7 @@ macro_rules! impl_real {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
             const MAX: Self = <$t>::MAX;
+            const NEG_ZERO: Self = -0.0;
             #[inline(always)]
             fn from_f32(x: f32) -> Self {
                 x as $t
@@ -52,6 +57,10 @@ macro_rules! impl_real {
             #[inline(always)]
             fn sqrt(self) -> Self {
                 <$t>::sqrt(self)
+            }
+            #[inline(always)]
+            fn min(self, other: Self) -> Self {
+                <$t>::min(self, other)
             }
             #[inline(always)]
             fn is_finite(self) -> bool {

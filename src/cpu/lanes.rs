@@ -432,10 +432,13 @@ impl<T: Real, const L: usize> LaneStats<T, L> {
         let failed = self.failed;
         for k in 0..sh.n_eps {
             let e = sh.eps[k];
-            // Branch-free selects, so that the lanes stay in one vector.
+            // Branch-free, so that the lanes stay in one vector: the first hit as a
+            // minimum (an earlier hit is a smaller step, none is NEVER), since a select
+            // of the stored value would become a masked store, slow on AVX2
+            // (microcoded on AMD Zen 1–3).
             for l in 0..L {
-                let first = (self.hit_step[k][l] == NEVER) & (phi[l] < e) & !failed[l];
-                self.hit_step[k][l] = if first { step } else { self.hit_step[k][l] };
+                let hit = (phi[l] < e) & !failed[l];
+                self.hit_step[k][l] = self.hit_step[k][l].min(if hit { step } else { NEVER });
             }
         }
     }
@@ -659,19 +662,28 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
                 }
             }
         } else {
+            // A failed lane adds −0, which leaves every value as it is (−0 and NaN
+            // included): the same bits as keeping it, without a select of the stored
+            // value (which becomes a masked store, slow on AVX2).
             for (a, inc) in a.iter_mut().zip(sc.inc.iter()) {
                 for l in 0..L {
-                    let moved = a[l] + inc[l];
-                    a[l] = if failed[l] { a[l] } else { moved };
+                    // Loaded before the select, so that it stays a select.
+                    let d = inc[l];
+                    a[l] = a[l] + if failed[l] { T::NEG_ZERO } else { d };
                 }
             }
         }
         let phi = lyapunov_phi(sh, a);
         for l in 0..L {
             let live = !st.failed[l];
-            st.min_edge[l] = if live & (shortest[l] < st.min_edge[l]) { shortest[l] } else { st.min_edge[l] };
+            // A minimum, not a select of the stored value (see above): a dead lane
+            // offers MAX, a NaN shortest edge is ignored as `<` would ignore it.
+            st.min_edge[l] = st.min_edge[l].min(if live { shortest[l] } else { T::MAX });
             st.near_collision_steps[l] += (live & (shortest[l] < sh.collision_threshold)) as u32;
-            st.final_step[l] = if live { step + 1 } else { st.final_step[l] };
+            // final_step is `step` while the lane lives, so + 1 is step + 1 (an add,
+            // not a select of the stored value; see above).
+            debug_assert!(!live || st.final_step[l] == step);
+            st.final_step[l] += live as u32;
             st.failed[l] |= !phi[l].is_finite();
         }
         st.record_hits(sh, &phi, step + 1);
