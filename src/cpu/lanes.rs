@@ -243,12 +243,33 @@ fn normal4_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u32, gr
 }
 
 /// `rng::group_normals` for paths `path0 .. path0 + L`: noise group `group`'s normals in
-/// consumption order, `out[k][lane]` (every Philox block first, so that the
-/// generator's work is one straight run).
+/// consumption order, `out[k][lane]`.
 #[inline(always)]
 fn group_normals_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u32, group: u32, out: &mut [[f32; L]]) {
+    if out.len() == 4 || L != LANES {
+        // Block by block: with one block (the star) 1.2× faster than the split below on
+        // AVX2; the 16-lane AVX-512 code keeps the form it was measured in.
+        for (b, chunk) in out.chunks_exact_mut(4).enumerate() {
+            chunk.copy_from_slice(&normal4_lanes::<L, SIMD>(key, path0, group, b as u32));
+        }
+        return;
+    }
+    // Every block's words first (kept in `out` as bits), then Box–Muller over all the
+    // pairs: independent chains back to back, which the CPU overlaps (the circle's five
+    // blocks in 8 lanes: measured 1.05× on AVX2, AMD EPYC Zen 3).
+    let mut c0 = [0u32; L];
+    for (l, c) in c0.iter_mut().enumerate() {
+        *c = path0.wrapping_add(l as u32);
+    }
     for (b, chunk) in out.chunks_exact_mut(4).enumerate() {
-        chunk.copy_from_slice(&normal4_lanes::<L, SIMD>(key, path0, group, b as u32));
+        let w = philox_any_lanes::<L, SIMD>(c0, group, b as u32, STREAM_NOISE, key);
+        for (o, wq) in chunk.iter_mut().zip(&w) {
+            *o = wq.map(f32::from_bits);
+        }
+    }
+    for pair in out.chunks_exact_mut(2) {
+        let (z0, z1) = box_muller_lanes(&pair[0].map(f32::to_bits), &pair[1].map(f32::to_bits));
+        (pair[0], pair[1]) = (z0, z1);
     }
 }
 
