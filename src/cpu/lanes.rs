@@ -387,7 +387,9 @@ enum Preset {
 /// Per-lane bookkeeping, lane-major so that it vectorizes.
 #[derive(Clone, Debug)]
 struct LaneStats<T, const L: usize> {
-    failed: [bool; L],
+    /// 1 where the path failed (a word per lane rather than a `bool`: bytes in memory
+    /// cost a scalar unpacking into vector masks at every use on AVX2).
+    failed: [u32; L],
     min_edge: [T; L],
     near_collision_steps: [u32; L],
     final_step: [u32; L],
@@ -419,7 +421,7 @@ impl<T: Real, const L: usize> LaneGroup<T, L> {
             }
         }
         let st = LaneStats {
-            failed: [false; L],
+            failed: [0; L],
             min_edge: [T::MAX; L],
             near_collision_steps: [0; L],
             final_step: [0; L],
@@ -432,7 +434,7 @@ impl<T: Real, const L: usize> LaneGroup<T, L> {
     pub fn stats(&self, l: usize) -> PathStats {
         let mut st = PathStats::fresh();
         st.min_edge = self.st.min_edge[l].to_f64() as f32;
-        st.failed = self.st.failed[l] as u32;
+        st.failed = self.st.failed[l];
         st.near_collision_steps = self.st.near_collision_steps[l];
         st.final_step = self.st.final_step[l];
         for k in 0..8 {
@@ -458,7 +460,7 @@ impl<T: Real, const L: usize> LaneStats<T, L> {
             // of the stored value would become a masked store, slow on AVX2
             // (microcoded on AMD Zen 1–3).
             for l in 0..L {
-                let hit = (phi[l] < e) & !failed[l];
+                let hit = (phi[l] < e) & (failed[l] == 0);
                 self.hit_step[k][l] = self.hit_step[k][l].min(if hit { step } else { NEVER });
             }
         }
@@ -679,7 +681,7 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
             for c in 0..a.len() {
                 for l in 0..L {
                     let moved = heun_corrector(sc.xbar[c][l], sc.inc[c][l], sc.drift[c][l]);
-                    a[c][l] = if failed[l] { a[c][l] } else { moved };
+                    a[c][l] = if failed[l] != 0 { a[c][l] } else { moved };
                 }
             }
         } else {
@@ -690,13 +692,13 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
                 for l in 0..L {
                     // Loaded before the select, so that it stays a select.
                     let d = inc[l];
-                    a[l] = a[l] + if failed[l] { T::NEG_ZERO } else { d };
+                    a[l] = a[l] + if failed[l] != 0 { T::NEG_ZERO } else { d };
                 }
             }
         }
         let phi = lyapunov_phi(sh, a);
         for l in 0..L {
-            let live = !st.failed[l];
+            let live = st.failed[l] == 0;
             // A minimum, not a select of the stored value (see above): a dead lane
             // offers MAX, a NaN shortest edge is ignored as `<` would ignore it.
             st.min_edge[l] = st.min_edge[l].min(if live { shortest[l] } else { T::MAX });
@@ -705,13 +707,13 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
             // not a select of the stored value; see above).
             debug_assert!(!live || st.final_step[l] == step);
             st.final_step[l] += live as u32;
-            st.failed[l] |= !phi[l].is_finite();
+            st.failed[l] |= !phi[l].is_finite() as u32;
         }
         st.record_hits(sh, &phi, step + 1);
         if (step + 1).is_multiple_of(ce) {
             let k = ((step + 1) / ce) as usize;
             for l in 0..active {
-                if !st.failed[l] {
+                if st.failed[l] == 0 {
                     phi_ck[l][k] = phi[l].to_f64() as f32;
                 }
             }
@@ -720,7 +722,7 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
     if params.step_begin + params.step_count == params.total_steps {
         let m = min_edge_length(g, a);
         for l in 0..L {
-            if !st.failed[l] && m[l] < st.min_edge[l] {
+            if st.failed[l] == 0 && m[l] < st.min_edge[l] {
                 st.min_edge[l] = m[l];
             }
         }
