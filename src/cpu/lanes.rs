@@ -256,7 +256,7 @@ fn group_normals_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u
     }
     // Every block's words first (kept in `out` as bits), then Box–Muller over all the
     // pairs: independent chains back to back, which the CPU overlaps (the circle's five
-    // blocks in 8 lanes: measured 1.05× on AVX2, AMD EPYC Zen 3).
+    // blocks in 8 lanes: measured 1.06× on AVX2, AMD EPYC Zen 3).
     let mut c0 = [0u32; L];
     for (l, c) in c0.iter_mut().enumerate() {
         *c = path0.wrapping_add(l as u32);
