@@ -25,6 +25,14 @@ fn rate(engine: &Engine, scenario: &Scenario, paths: u64) -> f64 {
     paths as f64 * res.grid.steps as f64 / out.wall_s
 }
 
+/// The CPU's model name (Linux's /proc/cpuinfo), for the figures' machine.
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|m| m.trim().to_string()))
+        .unwrap_or_else(|| "CPU model unknown".into())
+}
+
 fn main() {
     let paths: u64 = arg("--paths").and_then(|v| v.parse().ok()).unwrap_or(10_000);
     let steps: u64 = arg("--steps").and_then(|v| v.parse().ok()).unwrap_or(1_000);
@@ -37,9 +45,10 @@ fn main() {
         ..Scenario { dt: 0.05, ..Scenario::default() }
     };
     println!(
-        "paper {graph}: {paths} paths × {steps} steps (dt = 0.05), {} threads, lane kernel on {}; best of {reps} interleaved runs",
+        "paper {graph}: {paths} paths × {steps} steps (dt = 0.05), {} threads, lane kernel on {} ({}); best of {reps} interleaved runs",
         rayon::current_num_threads(),
-        Isa::detect().name()
+        Isa::detect().name(),
+        cpu_model()
     );
     #[cfg_attr(not(feature = "gpu"), allow(unused_mut))]
     let mut engines: Vec<(String, Engine, u64)> = vec![

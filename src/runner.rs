@@ -102,7 +102,11 @@ impl Engine {
         match self {
             #[cfg(feature = "gpu")]
             Engine::Gpu(ctx) => format!("gpu: {}", ctx.describe()),
-            Engine::Cpu(p) => format!("cpu ({}, {} threads)", p.name(), rayon::current_num_threads()),
+            // The instruction set the lane kernel picks on this CPU, so that every figure
+            // says what ran it.
+            Engine::Cpu(p) => {
+                format!("cpu ({}, {}, {} threads)", p.name(), crate::cpu::lanes::Isa::detect().name(), rayon::current_num_threads())
+            }
             Engine::Reference => format!("cpu-reference (f64, {} threads)", rayon::current_num_threads()),
         }
     }

@@ -16,6 +16,11 @@ fn small_run_prints_a_summary() {
         assert!(out.contains("ε = 0.01"), "{out}");
         assert!(out.contains("deterministic system"), "{out}");
         assert!(out.contains(if backend == "cpu" { "backend: cpu (f32" } else { "backend: cpu-reference (f64" }), "{out}");
+        if backend == "cpu" {
+            // The instruction set the lane kernel ran on is named.
+            let isa = formation_ensemble::cpu::lanes::Isa::detect().name();
+            assert!(out.contains(&format!("backend: cpu (f32, {isa}, ")), "{out}");
+        }
     }
 }
 
