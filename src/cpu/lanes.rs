@@ -229,14 +229,21 @@ fn box_muller_lanes<const L: usize>(w0: &[u32; L], w1: &[u32; L]) -> ([f32; L], 
     (z0, z1)
 }
 
-/// `rng::normal4` for paths `path0 .. path0 + L`: `[q][lane]`.
+/// The Philox words of noise block `block` of group `group` for paths `path0 .. path0 + L`
+/// (the words `rng::normal4` transforms): `[q][lane]`.
 #[inline(always)]
-fn normal4_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u32, group: u32, block: u32) -> [[f32; L]; 4] {
+fn block_words_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u32, group: u32, block: u32) -> [[u32; L]; 4] {
     let mut c0 = [0u32; L];
     for (l, c) in c0.iter_mut().enumerate() {
         *c = path0.wrapping_add(l as u32);
     }
-    let w = philox_any_lanes::<L, SIMD>(c0, group, block, STREAM_NOISE, key);
+    philox_any_lanes::<L, SIMD>(c0, group, block, STREAM_NOISE, key)
+}
+
+/// `rng::normal4` for paths `path0 .. path0 + L`: `[q][lane]`.
+#[inline(always)]
+fn normal4_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u32, group: u32, block: u32) -> [[f32; L]; 4] {
+    let w = block_words_lanes::<L, SIMD>(key, path0, group, block);
     let (z0, z1) = box_muller_lanes(&w[0], &w[1]);
     let (z2, z3) = box_muller_lanes(&w[2], &w[3]);
     [z0, z1, z2, z3]
@@ -256,13 +263,10 @@ fn group_normals_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u
     }
     // Every block's words first (kept in `out` as bits), then Box–Muller over all the
     // pairs: independent chains back to back, which the CPU overlaps (the circle's five
-    // blocks in 8 lanes: measured 1.06× on AVX2, AMD EPYC Zen 3).
-    let mut c0 = [0u32; L];
-    for (l, c) in c0.iter_mut().enumerate() {
-        *c = path0.wrapping_add(l as u32);
-    }
+    // blocks in 8 lanes: measured 1.06× on AVX2, AMD EPYC Zen 3). `from_bits`/`to_bits`
+    // carry every pattern through unchanged.
     for (b, chunk) in out.chunks_exact_mut(4).enumerate() {
-        let w = philox_any_lanes::<L, SIMD>(c0, group, b as u32, STREAM_NOISE, key);
+        let w = block_words_lanes::<L, SIMD>(key, path0, group, b as u32);
         for (o, wq) in chunk.iter_mut().zip(&w) {
             *o = wq.map(f32::from_bits);
         }
