@@ -1,5 +1,5 @@
 // Bins a batch's checkpoint Phi on the device into the run's histograms, so that the host
-// reads back one block of words per checkpoint instead of every path's values (layout:
+// reads back one block of words per checkpoint (and sweep cell) instead of every path's values (layout:
 // src/kernel/bins.rs). Each workgroup bins up to paths_per_group paths of one checkpoint
 // into workgroup memory and adds that block to the batch's words once. Mirrors
 // src/cpu/bin_checkpoints.rs.
@@ -16,7 +16,8 @@ struct BinParams {
     paths_per_group: u32,
     groups_per_checkpoint: u32,
     groups_per_row: u32,
-    pad: u32,
+    // Sweep cells: paths c n_paths .. are cell c's, binned into its own words.
+    n_cells: u32,
     below: array<vec4<f32>, 2>,
 }
 
@@ -183,17 +184,19 @@ fn flush_workgroup_bins(base: u32, lid: u32) {
 @compute @workgroup_size(WORKGROUP)
 fn bin_checkpoints(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let group = wid.y * params.groups_per_row + wid.x;
-    let ck = group / params.groups_per_checkpoint;
-    if (ck >= params.n_checkpoints) {
+    let per_cell = params.groups_per_checkpoint * params.n_checkpoints;
+    let cell = group / per_cell;
+    if (cell >= params.n_cells) {
         return;
     }
+    let ck = (group % per_cell) / params.groups_per_checkpoint;
     let first = (group % params.groups_per_checkpoint) * params.paths_per_group;
     let end = first + min(params.paths_per_group, params.n_paths - min(first, params.n_paths));
     clear_workgroup_bins(lid);
     workgroupBarrier();
     for (var p = first + lid; p < end; p += WORKGROUP) {
-        bin_value(p, ck);
+        bin_value(cell * params.n_paths + p, ck);
     }
     workgroupBarrier();
-    flush_workgroup_bins(ck * STRIDE, lid);
+    flush_workgroup_bins((cell * params.n_checkpoints + ck) * STRIDE, lid);
 }

@@ -16,18 +16,35 @@ struct Params {
     schedule: u32,
     dt: f32,
     sqrt_dt: f32,
-    c1: f32,
-    c2: f32,
+    // Sweep cells in this dispatch: invocation `local` runs path
+    // path_offset + local % n_paths of cell local / n_paths.
+    n_cells: u32,
     collision_threshold: f32,
     paths_per_row: u32,
     // Bit 0 (SCHEME_AVERAGED_NOISE): the normals averaged over two steps; bit 1
     // (SCHEME_TRAPEZOIDAL_DRIFT): Heun's trapezoidal drift. The shader runs the SCHEME of
     // its generated header, built from the same scenario; the CPU twins read this field.
     scheme: u32,
+    eps: array<vec4<f32>, 2>,
+}
+
+// Twin: kernel::types::CellParams (src/kernel/types.rs). What differs between the sweep
+// cells that share a dispatch: the cooling schedule's constants.
+struct Cell {
+    c1: f32,
+    c2: f32,
     pad0: u32,
     pad1: u32,
-    pad2: u32,
-    eps: array<vec4<f32>, 2>,
+}
+
+// The sweep cell of invocation `local` (its index in the batch's buffers).
+fn cell_of(params: Params, local: u32) -> u32 {
+    return local / params.n_paths;
+}
+
+// The path (its global index, the noise's counter) of invocation `local`.
+fn path_of(params: Params, local: u32) -> u32 {
+    return params.path_offset + local % params.n_paths;
 }
 
 const SCHEME_AVERAGED_NOISE: u32 = 1u;
@@ -53,13 +70,13 @@ fn eps_at(params: Params, k: u32) -> f32 {
     return params.eps[k / 4u][k % 4u];
 }
 
-// The cooling schedule sigma(t): 0 exp (eq. LAMBDA), 1 none, 2 constant, 3 log.
-fn sigma_schedule(params: Params, t: f32) -> f32 {
+// The cooling schedule sigma(t) of a cell: 0 exp (eq. LAMBDA), 1 none, 2 constant, 3 log.
+fn sigma_schedule(params: Params, cell: Cell, t: f32) -> f32 {
     switch params.schedule {
-        case 0u: { return params.c1 * exp(-params.c2 * t); }
+        case 0u: { return cell.c1 * exp(-cell.c2 * t); }
         case 1u: { return 0.0; }
-        case 2u: { return params.c1; }
-        default: { return params.c1 / sqrt(log(2.7182817 + params.c2 * t)); }
+        case 2u: { return cell.c1; }
+        default: { return cell.c1 / sqrt(log(2.7182817 + cell.c2 * t)); }
     }
 }
 

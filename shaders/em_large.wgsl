@@ -19,6 +19,8 @@
 // step (with the trapezoidal drift, in the corrector phase its drift at the predicted
 // point); B, the drift part of each edge's increment (trapezoidal drift only).
 @group(0) @binding(6) var<storage, read_write> edge_inc: array<f32>;
+// Each sweep cell's parameters (n_cells of them).
+@group(0) @binding(7) var<storage, read> cells: array<Cell>;
 
 var<workgroup> red_phi: array<f32, WORKGROUP>;
 var<workgroup> red_min: array<f32, WORKGROUP>;
@@ -41,10 +43,10 @@ fn target_edge(e: u32) -> vec3<f32> {
 }
 
 // Phase 1 of eq. (SGS): the increments of the edges this invocation owns; returns the
-// shortest of those edges before the step.
-fn edge_phase(base: u32, inc_base: u32, lid: u32, key: vec2<u32>, path: u32, step: u32) -> f32 {
+// shortest of those edges before the step (with the cell's cooling constants).
+fn edge_phase(base: u32, inc_base: u32, lid: u32, key: vec2<u32>, path: u32, step: u32, cell: Cell) -> f32 {
     let t = f32(step) * params.dt;
-    let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
+    let sigma_sqrt_dt = sigma_schedule(params, cell, t) * params.sqrt_dt;
     var shortest = 3.4e38;
     for (var b = lid; b < N_BLOCKS; b += WORKGROUP) {
         let z = noise4(key, path, step, 4u * b);
@@ -178,10 +180,11 @@ fn reduce_workgroup(lid: u32) {
 fn em_large(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let local = wid.x + wid.y * params.paths_per_row;
     // Uniform across the workgroup, so the early return keeps barriers uniform.
-    if (local >= params.n_paths) {
+    if (local >= params.n_paths * params.n_cells) {
         return;
     }
-    let path = params.path_offset + local;
+    let cell = cells[cell_of(params, local)];
+    let path = path_of(params, local);
     let key = vec2<u32>(params.seed_lo, params.seed_hi);
     let base = local * N_COORDS;
     let inc_base = local * 2u * N_EDGES * DIM;
@@ -204,7 +207,7 @@ fn em_large(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
     }
     for (var s = 0u; s < params.step_count; s++) {
         let step = params.step_begin + s;
-        let shortest = edge_phase(base, inc_base, lid, key, path, step);
+        let shortest = edge_phase(base, inc_base, lid, key, path, step, cell);
         storageBarrier();
         var phi = agent_phase(base, inc_base, lid);
         if (trapezoidal_drift()) {

@@ -13,6 +13,8 @@
 @group(0) @binding(1) var<storage, read_write> state: array<f32>;
 @group(0) @binding(2) var<storage, read_write> stats: array<PathStats>;
 @group(0) @binding(3) var<storage, read_write> phi_ck: array<f32>;
+// Each sweep cell's parameters (n_cells of them).
+@group(0) @binding(7) var<storage, read> cells: array<Cell>;
 
 fn load_agent(a: ptr<function, array<f32, N_COORDS>>, i: u32) -> vec3<f32> {
     var v = vec3<f32>(0.0);
@@ -80,10 +82,10 @@ fn edge_drift(a: ptr<function, array<f32, N_COORDS>>, out: ptr<function, array<f
 
 // Eq. (SGS): one step of the scheme (Ito Euler–Maruyama, with averaged noise and/or
 // Heun's trapezoidal drift), step gs of the noise group in the window zw; returns the
-// shortest edge before the step.
-fn em_step(a: ptr<function, array<f32, N_COORDS>>, zw: ptr<function, array<f32, GROUP_WINDOW>>, gs: u32, step: u32) -> f32 {
+// shortest edge before the step (with the cell's cooling constants).
+fn em_step(a: ptr<function, array<f32, N_COORDS>>, zw: ptr<function, array<f32, GROUP_WINDOW>>, gs: u32, step: u32, cell: Cell) -> f32 {
     let t = f32(step) * params.dt;
-    let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
+    let sigma_sqrt_dt = sigma_schedule(params, cell, t) * params.sqrt_dt;
     var inc: array<f32, N_COORDS>;
     var drift: array<f32, N_COORDS>;
     let shortest = em_edges(a, &inc, &drift, zw, gs, sigma_sqrt_dt);
@@ -106,13 +108,13 @@ fn em_step(a: ptr<function, array<f32, N_COORDS>>, zw: ptr<function, array<f32, 
 // Step gs of the noise group that starts s steps into the dispatch, and its
 // bookkeeping. A failed path runs on but keeps the state and statistics of its failure
 // (no early exit: the loops stay uniform).
-fn group_step(a: ptr<function, array<f32, N_COORDS>>, zw: ptr<function, array<f32, GROUP_WINDOW>>, st: ptr<function, PathStats>, ck: ptr<function, u32>, until_ck: ptr<function, u32>, local: u32, s: u32, gs: u32) {
+fn group_step(a: ptr<function, array<f32, N_COORDS>>, zw: ptr<function, array<f32, GROUP_WINDOW>>, st: ptr<function, PathStats>, ck: ptr<function, u32>, until_ck: ptr<function, u32>, local: u32, cell: Cell, s: u32, gs: u32) {
     if (s + gs >= params.step_count) {
         return;
     }
     let step = params.step_begin + s + gs;
     var next = *a;
-    let shortest = em_step(&next, zw, gs, step);
+    let shortest = em_step(&next, zw, gs, step, cell);
     let phi = lyapunov_phi(&next);
     if ((*st).failed == 0u) {
         *a = next;
@@ -140,14 +142,15 @@ fn group_step(a: ptr<function, array<f32, N_COORDS>>, zw: ptr<function, array<f3
 @compute @workgroup_size(WORKGROUP)
 fn em_small(@builtin(global_invocation_id) gid: vec3<u32>) {
     let local = gid.x + gid.y * params.paths_per_row;
-    if (local >= params.n_paths) {
+    if (local >= params.n_paths * params.n_cells) {
         return;
     }
     var st = stats[local];
     if (st.failed != 0u) {
         return;
     }
-    let path = params.path_offset + local;
+    let cell = cells[cell_of(params, local)];
+    let path = path_of(params, local);
     let key = vec2<u32>(params.seed_lo, params.seed_hi);
     var a: array<f32, N_COORDS>;
     for (var c = 0u; c < N_COORDS; c++) {
@@ -177,7 +180,7 @@ fn em_small(@builtin(global_invocation_id) gid: vec3<u32>) {
         } else {
             group_normals(&zw, 0u, key, path, group);
         }
-        group_steps(&a, &zw, &st, &ck, &until_ck, local, s);
+        group_steps(&a, &zw, &st, &ck, &until_ck, local, cell, s);
     }
     if (st.failed == 0u && st.final_step == params.total_steps) {
         st.min_edge = min(st.min_edge, min_edge_length(&a));

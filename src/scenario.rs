@@ -197,6 +197,15 @@ impl Scenario {
         toml::to_string(self).expect("a scenario always serializes")
     }
 
+    /// True when the two scenarios' paths can run in one GPU dispatch as sweep cells: they
+    /// differ at most in what a cell carries on its own (c1, c2 and the initial
+    /// condition), so that both compile to the same kernel, step on the same grid and
+    /// draw the same paths' noise.
+    pub fn shares_dispatch(&self, other: &Scenario) -> bool {
+        let strip = |s: &Scenario| Scenario { c1: 0.0, c2: 0.0, init: InitSpec::Paper, ..s.clone() };
+        strip(self) == strip(other)
+    }
+
     /// A stable hash of the scenario (FNV-1a of its TOML), to recognize runs of the same one.
     pub fn hash_hex(&self) -> String {
         let mut h: u64 = 0xcbf2_9ce4_8422_2325;

@@ -315,9 +315,13 @@ fn checkpoints_binned_on_the_device_are_the_hosts_statistics() {
     let phi = probe_values(&thresholds, &below, n * res.grid.n_checkpoints(), 11);
     let stats: Vec<PathStats> =
         (0..n).map(|k| PathStats { failed: (k % 7 == 3) as u32, final_step: (k as u32 * 5) % 21, ..PathStats::fresh() }).collect();
-    let device = bin_on_device(&ctx, &res, &stats, &phi).unwrap();
-    let twin = bin_batch(&res, &stats, &phi, &thresholds, layout);
+    let device = bin_on_device(&ctx, &res, 1, &stats, &phi).unwrap();
+    let twin = bin_batch(&res, 1, &stats, &phi, &thresholds, layout);
     assert!(device == twin, "the device's words differ from the CPU twin's");
+    // The same values as three sweep cells of 3000 paths: the twin's words per cell.
+    let cells = bin_on_device(&ctx, &res, 3, &stats, &phi).unwrap();
+    assert_eq!(cells.len(), 3 * res.grid.n_checkpoints() * layout.stride());
+    assert!(cells == bin_batch(&res, 3, &stats, &phi, &thresholds, layout), "the device's cell words differ from the CPU twin's");
     // Values at or above 2^64 are among the probes: the words say so.
     assert_eq!(layout.decode(&device, &h, 3), None);
 
@@ -342,4 +346,52 @@ fn checkpoints_binned_on_the_device_are_the_hosts_statistics() {
         run_paths(ctx, &res, 0, 6000, &GpuRunOptions { max_batch_paths: Some(2500), ..Default::default() }, &|_| true, &mut |_| Ok(()))
             .unwrap();
     assert_eq!((info.batches, info.binned_batches), (3, 2));
+}
+
+/// Sweep cells run together in one dispatch (c1, c2 and the initial spread differing):
+/// each cell's paths are the cell run alone, bit for bit, on both kernels, with every
+/// path's Φ or binned on the device, over several batches.
+#[test]
+fn sweep_cells_in_one_dispatch_are_each_the_cell_run_alone() {
+    use formation_ensemble::gpu::engine::run_cells;
+    let Some(ctx) = test_context() else { return };
+    let base = Scenario { paths: 300, t_end: 5.0, dt: 0.05, checkpoints: 5, ..Scenario::default() };
+    let cells: Vec<Resolved> = [
+        Scenario { c1: 0.1, ..base.clone() },
+        Scenario { c1: 0.8, c2: 0.05, ..base.clone() },
+        Scenario { init: "gaussian:0.5".parse().unwrap(), ..base.clone() },
+    ]
+    .iter()
+    .map(|s| s.resolve().unwrap())
+    .collect();
+    let refs: Vec<&Resolved> = cells.iter().collect();
+    for kind in [KernelKind::Small, KernelKind::Large] {
+        for checkpoints in [CheckpointReadback::PerPath, CheckpointReadback::Binned] {
+            let opts = GpuRunOptions { kernel: Some(kind), checkpoints, target_dispatch_ms: 0.5, ..Default::default() };
+            let mut got: Vec<Vec<BatchResult>> = (0..3).map(|_| Vec::new()).collect();
+            let info = run_cells(&ctx, &refs, 0, 300, Some(125), &opts, &|_| true, &mut |c, b| {
+                got[c].push(b);
+                Ok(())
+            })
+            .unwrap();
+            assert_eq!((info.batches, info.paths), (3, 900), "{kind:?} {checkpoints:?}");
+            for (c, res) in cells.iter().enumerate() {
+                let mut alone = Vec::new();
+                run_paths(&ctx, res, 0, 300, &GpuRunOptions { max_batch_paths: Some(125), ..opts.clone() }, &|_| true, &mut |b| {
+                    alone.push(b);
+                    Ok(())
+                })
+                .unwrap();
+                assert_eq!(got[c].len(), 3);
+                assert!(got[c] == alone, "{kind:?} {checkpoints:?}: cell {c} differs from the cell run alone");
+                assert_eq!(checkpoints == CheckpointReadback::Binned, got[c].iter().all(|b| b.binned.is_some()));
+            }
+            // Not trivially: the cells' paths differ.
+            assert!(concat(&got[0]).0 != concat(&got[1]).0 && concat(&got[0]).0 != concat(&got[2]).0);
+        }
+    }
+    // Cells that need another kernel or time grid are refused.
+    let other = Scenario { dt: 0.1, ..base.clone() }.resolve().unwrap();
+    let err = run_cells(&ctx, &[&cells[0], &other], 0, 10, None, &GpuRunOptions::default(), &|_| true, &mut |_, _| Ok(()));
+    assert!(matches!(err, Err(formation_ensemble::Error::Invalid { .. })), "{:?}", err.err());
 }

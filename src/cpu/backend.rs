@@ -13,8 +13,8 @@ use super::lanes::{advance_group, GroupRun, Isa, LaneGroup, LaneShape, Sigma, LA
 use super::reference::{simulate_paths, PathRecord};
 use crate::error::{Error, Result};
 use crate::kernel::{
-    base_params, check_fits_f32, final_phi_of, is_small, BatchResult, EmParams, LargeShape, PathKernel, PathStats, Progress, SmallShape,
-    NEVER,
+    base_params, cell_params, check_fits_f32, final_phi_of, is_small, BatchResult, EmParams, LargeShape, PathKernel, PathStats, Progress,
+    SmallShape, NEVER,
 };
 use crate::scenario::Resolved;
 use rayon::prelude::*;
@@ -98,12 +98,13 @@ const SIGMA_TABLE_MAX_STEPS: u32 = 1 << 23;
 /// σ(t)·√dt at each step, in the backend's precision (f32 as the shader computes it).
 fn sigma_fn<T: Real>(res: &Resolved) -> impl Fn(u32) -> T + Sync {
     let params = base_params(res);
+    let cell = cell_params(res);
     let cooling = res.system.cooling;
     let dt = res.grid.dt;
     move |step: u32| {
         if std::mem::size_of::<T>() == 4 {
             let t = step as f32 * params.dt;
-            T::from_f32(sigma_schedule(&params, t) * params.sqrt_dt)
+            T::from_f32(sigma_schedule(&params, &cell, t) * params.sqrt_dt)
         } else {
             T::from_f64(cooling.sigma(step as f64 * dt) * dt.sqrt())
         }
@@ -188,6 +189,7 @@ fn run_twins(res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>)
     let n_ck = res.grid.n_checkpoints();
     let n = init.len() / nc;
     let base = base_params(res);
+    let cells = [cell_params(res)];
     let total = res.grid.steps;
     let mut state: Vec<f32> = init.iter().map(|&v| v as f32).collect();
     let mut stats = vec![PathStats::fresh(); n];
@@ -204,8 +206,8 @@ fn run_twins(res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>)
             let c = STEPS_PER_CHUNK.min(total - step);
             let params = EmParams { path_offset: offset + k as u32, n_paths: 1, step_begin: step, step_count: c, ..base };
             match &small {
-                Some(sh) => em_small(sh, &params, 0, a, st, ph),
-                None => em_large(&large, &params, 0, a, st, ph, &mut edge_inc),
+                Some(sh) => em_small(sh, &params, &cells, 0, a, st, ph),
+                None => em_large(&large, &params, &cells, 0, a, st, ph, &mut edge_inc),
             }
             step += c;
             if !progress(c as u64) {
@@ -272,7 +274,7 @@ pub fn batch_from_records(res: &Resolved, offset: u32, records: &[PathRecord]) -
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernel::drive_all;
+    use crate::kernel::{drive_all, CellParams};
     use crate::model::Scheme;
     use crate::scenario::Scenario;
 
@@ -287,6 +289,57 @@ mod tests {
             bs.iter().flat_map(|b| b.stats.iter().copied()).collect(),
             bs.iter().flat_map(|b| b.final_phi.iter().map(|x| x.to_bits())).collect(),
         )
+    }
+
+    /// The twins run a batch of several sweep cells as the shaders do (invocation `local`
+    /// is path `local mod n` of cell `local / n`, with that cell's c1 and c2): each cell's
+    /// paths are the cell run alone, on the small and the large twin.
+    #[test]
+    fn the_twins_index_sweep_cells_as_the_shaders_do() {
+        let base =
+            Scenario { paths: 6, t_end: 5.0, checkpoints: 4, dt: 0.05, init: "gaussian:0.3".parse().unwrap(), ..Scenario::default() };
+        let cells: Vec<Resolved> = [Scenario { c1: 0.1, ..base.clone() }, Scenario { c1: 0.9, c2: 0.3, ..base.clone() }]
+            .iter()
+            .map(|s| s.resolve().unwrap())
+            .collect();
+        let res = &cells[0];
+        let (nc, n_ck, n) = (res.system.n_coords(), res.grid.n_checkpoints(), 6usize);
+        let params =
+            EmParams { path_offset: 0, n_paths: n as u32, n_cells: 2, step_begin: 0, step_count: res.grid.steps, ..base_params(res) };
+        let small = SmallShape::new(&res.system, res.record.eps.len());
+        let large = LargeShape::new(&res.system, res.record.eps.len());
+        // One batch of `cells` on the small or the large twin: states, statistics, checkpoints.
+        let run = |use_small: bool, cells: &[&Resolved]| {
+            let k = cells.len();
+            let params = EmParams { n_cells: k as u32, ..params };
+            let cells_p: Vec<CellParams> = cells.iter().map(|c| cell_params(c)).collect();
+            let mut state: Vec<f32> =
+                cells.iter().flat_map(|c| crate::kernel::sample_initial_conditions(c, 0, n as u32)).map(|v| v as f32).collect();
+            let mut stats = vec![PathStats::fresh(); k * n];
+            let mut phi = vec![0f32; k * n * n_ck];
+            let mut edge_inc = vec![0f32; 2 * large.n_edges * large.dim];
+            for (local, st) in stats.iter_mut().enumerate() {
+                if use_small {
+                    em_small(&small, &params, &cells_p, local, &mut state, st, &mut phi);
+                } else {
+                    em_large(&large, &params, &cells_p, local, &mut state, st, &mut phi, &mut edge_inc);
+                }
+            }
+            (state, stats, phi)
+        };
+        for use_small in [true, false] {
+            let (state, stats, phi) = run(use_small, &[&cells[0], &cells[1]]);
+            for (c, cell) in cells.iter().enumerate() {
+                let alone = run(use_small, &[cell]);
+                assert!(state[c * n * nc..(c + 1) * n * nc] == alone.0[..], "small {use_small}: cell {c}'s states");
+                assert!(stats[c * n..(c + 1) * n] == alone.1[..], "small {use_small}: cell {c}'s statistics");
+                assert!(phi[c * n * n_ck..(c + 1) * n * n_ck] == alone.2[..], "small {use_small}: cell {c}'s checkpoints");
+            }
+            assert!(state[..n * nc] != state[n * nc..], "the two cells' paths differ");
+        }
+        // Alone, the small twin's batch is the backend's one-path twin.
+        let alone = run_twins(&cells[1], 0, &crate::kernel::sample_initial_conditions(&cells[1], 0, n as u32), &|_| true).unwrap();
+        assert!(run(true, &[&cells[1]]).0 == alone.final_state);
     }
 
     /// Every instruction set this CPU has (forced one by one), and the one-path twin,

@@ -153,32 +153,42 @@ pub fn bin_checkpoints(inp: &BinInputs<'_>, grid: (u32, u32), bins: &mut [u32]) 
     for wy in 0..grid.1 {
         for wx in 0..grid.0 {
             let group = wy * params.groups_per_row + wx;
-            let ck = group / params.groups_per_checkpoint;
-            if ck >= params.n_checkpoints {
+            let per_cell = params.groups_per_checkpoint * params.n_checkpoints;
+            let cell = group / per_cell;
+            if cell >= params.n_cells {
                 continue;
             }
+            let ck = (group % per_cell) / params.groups_per_checkpoint;
             let first = (group % params.groups_per_checkpoint) * params.paths_per_group;
             let end = first + params.paths_per_group.min(params.n_paths.saturating_sub(first));
             clear_workgroup_bins(l, &mut wg_bins);
             for lid in 0..BIN_WORKGROUP {
                 let mut p = first + lid;
                 while p < end {
-                    bin_value(inp, &mut wg_bins, p, ck);
+                    bin_value(inp, &mut wg_bins, cell * params.n_paths + p, ck);
                     p += BIN_WORKGROUP;
                 }
             }
-            flush_workgroup_bins(l, &wg_bins, bins, ck as usize * l.stride());
+            flush_workgroup_bins(l, &wg_bins, bins, (cell * params.n_checkpoints + ck) as usize * l.stride());
         }
     }
 }
 
-/// [`bin_checkpoints`] of a batch's statistics and Φ, from empty words.
-pub fn bin_batch(res: &crate::scenario::Resolved, stats: &[PathStats], phi: &[f32], thresholds: &[f32], layout: BinLayout) -> Vec<u32> {
+/// [`bin_checkpoints`] of a batch's statistics and Φ (`n_cells` cells of equally many
+/// paths, one after another), from empty words: each cell's checkpoints in turn.
+pub fn bin_batch(
+    res: &crate::scenario::Resolved,
+    n_cells: u32,
+    stats: &[PathStats],
+    phi: &[f32],
+    thresholds: &[f32],
+    layout: BinLayout,
+) -> Vec<u32> {
     // WebGPU's default limit of workgroups per grid dimension (the grid changes no word).
-    let (params, grid) = crate::kernel::bins::bin_params(res, stats.len() as u32, 65_535);
+    let (params, grid) = crate::kernel::bins::bin_params(res, stats.len() as u32 / n_cells.max(1), n_cells, 65_535);
     let inp =
         BinInputs { params: &params, stats_words: bytemuck::cast_slice(stats), phi_bits: bytemuck::cast_slice(phi), thresholds, layout };
-    let mut bins = layout.empty(params.n_checkpoints as usize);
+    let mut bins = layout.empty(n_cells.max(1) as usize * params.n_checkpoints as usize);
     bin_checkpoints(&inp, grid, &mut bins);
     bins
 }
@@ -268,7 +278,7 @@ mod tests {
         phi.iter_mut().filter(|x| x.is_finite() && x.abs() >= 1.8446744e19).for_each(|x| *x = 2.0);
         phi.iter_mut().filter(|x| x.is_sign_negative() && **x != 0.0).for_each(|x| *x = x.abs());
         let stats = stats_of(n, res.grid.steps);
-        let words = bin_batch(&res, &stats, &phi, &thresholds, layout);
+        let words = bin_batch(&res, 1, &stats, &phi, &thresholds, layout);
         let decoded = layout.decode(&words, &h, res.record.eps.len()).expect("all values in range");
         let expected = host(&res, &stats, &phi);
         assert_eq!(decoded, expected.checkpoints);
@@ -276,6 +286,19 @@ mod tests {
         let cp = &decoded[1];
         assert!(cp.phi.underflow > 0 && cp.phi.overflow > 0 && cp.below.iter().all(|&b| b > 0), "{:?}", cp.below);
         assert!(cp.sum.0 > 1 << 96, "the sum reaches the top limb: {}", cp.sum.0);
+        // The same values as three sweep cells of a third each (the last workgroup of
+        // each cell partial): each cell's block of words is that cell binned alone.
+        let third = n / 3;
+        let (stats, phi) = (&stats[..3 * third], &phi[..3 * third * n_ck]);
+        let words = bin_batch(&res, 3, stats, phi, &thresholds, layout);
+        let per_cell = n_ck * layout.stride();
+        assert_eq!(words.len(), 3 * per_cell);
+        for c in 0..3 {
+            let alone =
+                bin_batch(&res, 1, &stats[c * third..(c + 1) * third], &phi[c * third * n_ck..(c + 1) * third * n_ck], &thresholds, layout);
+            assert_eq!(words[c * per_cell..(c + 1) * per_cell], alone[..], "cell {c}");
+        }
+        assert_ne!(words[..per_cell], words[per_cell..2 * per_cell], "the cells hold different values");
     }
 
     #[test]
@@ -288,13 +311,13 @@ mod tests {
         for bad in [1.8446744e19f32, -1.0, -1e-40] {
             let mut phi = vec![0.5f32; 10 * n_ck];
             phi[n_ck + 2] = bad;
-            let words = bin_batch(&res, &stats, &phi, &thresholds, layout);
+            let words = bin_batch(&res, 1, &stats, &phi, &thresholds, layout);
             assert_eq!(layout.decode(&words, &h, 3), None, "{bad}");
         }
         // Just under 2^64 is exact.
         let mut phi = vec![0.5f32; 10 * n_ck];
         phi[n_ck + 2] = 1.8446743e19;
-        let words = bin_batch(&res, &stats, &phi, &thresholds, layout);
+        let words = bin_batch(&res, 1, &stats, &phi, &thresholds, layout);
         assert_eq!(layout.decode(&words, &h, 3).unwrap(), host(&res, &stats, &phi).checkpoints);
     }
 

@@ -4,7 +4,7 @@
 //! formulas as the one-path twins; in `f32` they are the shader's operations in the
 //! shader's order.
 
-use crate::kernel::{EmParams, PathStats, NEVER};
+use crate::kernel::{CellParams, EmParams, PathStats, NEVER};
 use crate::model::scheme::{averaged_normal, SCHEME_AVERAGED_NOISE, SCHEME_TRAPEZOIDAL_DRIFT};
 use crate::rng;
 use std::ops::{Add, Div, Mul, Sub};
@@ -84,15 +84,27 @@ pub fn eps_at(params: &EmParams, k: usize) -> f32 {
     params.eps[k / 4][k % 4]
 }
 
-/// The cooling schedule σ(t): 0 exp (eq. LAMBDA), 1 none, 2 constant, 3 log.
+/// The cooling schedule σ(t) of a cell: 0 exp (eq. LAMBDA), 1 none, 2 constant, 3 log.
 #[inline]
-pub fn sigma_schedule(params: &EmParams, t: f32) -> f32 {
+pub fn sigma_schedule(params: &EmParams, cell: &CellParams, t: f32) -> f32 {
     match params.schedule {
-        0 => params.c1 * (-params.c2 * t).exp(),
+        0 => cell.c1 * (-cell.c2 * t).exp(),
         1 => 0.0,
-        2 => params.c1,
-        _ => params.c1 / (std::f32::consts::E + params.c2 * t).ln().sqrt(),
+        2 => cell.c1,
+        _ => cell.c1 / (std::f32::consts::E + cell.c2 * t).ln().sqrt(),
     }
+}
+
+/// The sweep cell of invocation `local` (its index in the batch's buffers).
+#[inline]
+pub fn cell_of(params: &EmParams, local: u32) -> u32 {
+    local / params.n_paths
+}
+
+/// The path (its global index, the noise's counter) of invocation `local`.
+#[inline]
+pub fn path_of(params: &EmParams, local: u32) -> u32 {
+    params.path_offset + local % params.n_paths
 }
 
 /// Eq. (DEFIU): u = <e, d>/|d|² − 1, and 0 when d = 0 (`len2` = |d|²).

@@ -6,7 +6,7 @@
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
 use super::em_common::*;
-use crate::kernel::{EmParams, LargeShape, PathStats, LARGE_WORKGROUP};
+use crate::kernel::{CellParams, EmParams, LargeShape, PathStats, LARGE_WORKGROUP};
 
 const WORKGROUP: usize = LARGE_WORKGROUP as usize;
 
@@ -28,11 +28,21 @@ fn target_edge(sh: &LargeShape, e: usize) -> [f32; 3] {
 }
 
 /// Phase 1 of eq. (SGS) for invocation `lid`: the increments of its edge blocks; returns
-/// the shortest of its edges before the step.
-pub fn edge_phase(sh: &LargeShape, params: &EmParams, a: &[f32], edge_inc: &mut [f32], lid: usize, key: u64, path: u32, step: u32) -> f32 {
+/// the shortest of its edges before the step (with the cell's cooling constants).
+pub fn edge_phase(
+    sh: &LargeShape,
+    params: &EmParams,
+    a: &[f32],
+    edge_inc: &mut [f32],
+    lid: usize,
+    key: u64,
+    path: u32,
+    step: u32,
+    cell: &CellParams,
+) -> f32 {
     let [ei, ej, _, _] = sh.offsets();
     let t = step as f32 * params.dt;
-    let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
+    let sigma_sqrt_dt = sigma_schedule(params, cell, t) * params.sqrt_dt;
     let mut shortest = 3.4e38f32;
     let n_blocks = sh.n_edges.div_ceil(4);
     let mut b = lid;
@@ -166,11 +176,12 @@ pub fn reduce_workgroup(red_phi: &mut [f32; WORKGROUP], red_min: &mut [f32; WORK
     }
 }
 
-/// The kernel's entry point for one path (`local` within the batch); `edge_inc` holds
-/// the shader's two slots of `E·n` per path.
+/// The kernel's entry point for one invocation (`local` within the batch, a path of one
+/// of `cells`); `edge_inc` holds the shader's two slots of `E·n` per path.
 pub fn em_large(
     sh: &LargeShape,
     params: &EmParams,
+    cells: &[CellParams],
     local: usize,
     state: &mut [f32],
     st: &mut PathStats,
@@ -180,7 +191,8 @@ pub fn em_large(
     if st.failed != 0 {
         return;
     }
-    let path = params.path_offset + local as u32;
+    let cell = &cells[cell_of(params, local as u32) as usize];
+    let path = path_of(params, local as u32);
     let key = ((params.seed_hi as u64) << 32) | params.seed_lo as u64;
     let nc = sh.n_agents * sh.dim;
     let a = &mut state[local * nc..(local + 1) * nc];
@@ -198,7 +210,7 @@ pub fn em_large(
     for s in 0..params.step_count {
         let step = params.step_begin + s;
         for lid in 0..WORKGROUP {
-            red_min[lid] = edge_phase(sh, params, a, edge_inc, lid, key, path, step);
+            red_min[lid] = edge_phase(sh, params, a, edge_inc, lid, key, path, step, cell);
         }
         for lid in 0..WORKGROUP {
             red_phi[lid] = agent_phase(sh, a, edge_inc, lid);

@@ -6,7 +6,7 @@
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
 use super::em_common::*;
-use crate::kernel::{EmParams, PathStats, SmallShape, SMALL_MAX_EDGES};
+use crate::kernel::{CellParams, EmParams, PathStats, SmallShape, SMALL_MAX_EDGES};
 use crate::rng;
 
 /// The most normals one noise group of a small formation holds (E·G ≤ 4E).
@@ -133,7 +133,7 @@ pub fn group_normals(zw: &mut [f32], half: usize, key: u64, path: u32, group: u3
 
 /// Eq. (SGS): one step of the scheme (Itô Euler–Maruyama, with averaged noise and/or
 /// Heun's trapezoidal drift), step `gs` of the noise group in the window `zw`; returns
-/// the shortest edge before the step.
+/// the shortest edge before the step (with the cell's cooling constants).
 #[inline]
 pub fn em_step(
     sh: &SmallShape,
@@ -144,9 +144,10 @@ pub fn em_step(
     zw: &[f32],
     gs: u32,
     step: u32,
+    cell: &CellParams,
 ) -> f32 {
     let t = step as f32 * params.dt;
-    let sigma_sqrt_dt = sigma_schedule(params, t) * params.sqrt_dt;
+    let sigma_sqrt_dt = sigma_schedule(params, cell, t) * params.sqrt_dt;
     inc.iter_mut().for_each(|v| *v = 0.0);
     drift.iter_mut().for_each(|v| *v = 0.0);
     let shortest = em_edges(sh, params, a, inc, drift, zw, gs, sigma_sqrt_dt);
@@ -198,6 +199,7 @@ pub fn group_step(
     drift: &mut [f32],
     zw: &[f32],
     bk: &mut Bookkeeping<'_>,
+    cell: &CellParams,
     s: u32,
     gs: u32,
 ) {
@@ -208,7 +210,7 @@ pub fn group_step(
     let mut next = [0f32; 96];
     let next = &mut next[..sh.n_coords];
     next.copy_from_slice(a);
-    let shortest = em_step(sh, params, next, inc, drift, zw, gs, step);
+    let shortest = em_step(sh, params, next, inc, drift, zw, gs, step, cell);
     let phi = lyapunov_phi(sh, next);
     let st = &mut *bk.st;
     if st.failed == 0 {
@@ -245,20 +247,31 @@ pub fn group_steps(
     drift: &mut [f32],
     zw: &[f32],
     bk: &mut Bookkeeping<'_>,
+    cell: &CellParams,
     s: u32,
 ) {
     for gs in 0..rng::noise_group_steps(sh.edges.len()) {
-        group_step(sh, params, a, inc, drift, zw, bk, s, gs);
+        group_step(sh, params, a, inc, drift, zw, bk, cell, s, gs);
     }
 }
 
-/// The kernel's entry point for one path (`local` within the batch): advances
-/// `state[local]` by `params.step_count` steps, updating `stats[local]` and `phi_ck`.
-pub fn em_small(sh: &SmallShape, params: &EmParams, local: usize, state: &mut [f32], st: &mut PathStats, phi_ck: &mut [f32]) {
+/// The kernel's entry point for one invocation (`local` within the batch, a path of one
+/// of `cells`): advances `state[local]` by `params.step_count` steps, updating
+/// `stats[local]` and `phi_ck`.
+pub fn em_small(
+    sh: &SmallShape,
+    params: &EmParams,
+    cells: &[CellParams],
+    local: usize,
+    state: &mut [f32],
+    st: &mut PathStats,
+    phi_ck: &mut [f32],
+) {
     if st.failed != 0 {
         return;
     }
-    let path = params.path_offset + local as u32;
+    let cell = &cells[cell_of(params, local as u32) as usize];
+    let path = path_of(params, local as u32);
     let key = ((params.seed_hi as u64) << 32) | params.seed_lo as u64;
     let nc = sh.n_coords;
     let a = &mut state[local * nc..(local + 1) * nc];
@@ -295,7 +308,7 @@ pub fn em_small(sh: &SmallShape, params: &EmParams, local: usize, state: &mut [f
         } else {
             group_normals(zw, 0, key, path, group);
         }
-        group_steps(sh, params, a, inc, drift, zw, &mut bk, s);
+        group_steps(sh, params, a, inc, drift, zw, &mut bk, cell, s);
     }
     let st = bk.st;
     if st.failed == 0 && st.final_step == params.total_steps {

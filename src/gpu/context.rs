@@ -208,15 +208,29 @@ impl GpuContext {
     /// Encodes a copy of the first `len` values of `src` into a new host-readable buffer;
     /// after the submit, [`Staged::map`] it.
     pub fn encode_copy_out<T: bytemuck::Pod>(&self, enc: &mut wgpu::CommandEncoder, src: &wgpu::Buffer, len: usize) -> Staged {
-        let bytes = (len * std::mem::size_of::<T>()) as u64;
+        self.encode_copy_ranges_out::<T>(enc, src, &[(0, len)])
+    }
+
+    /// Encodes a copy of the ranges `(first value, values)` of `src`, back to back, into a
+    /// new host-readable buffer; after the submit, [`Staged::map`] it.
+    pub fn encode_copy_ranges_out<T: bytemuck::Pod>(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        src: &wgpu::Buffer,
+        ranges: &[(usize, usize)],
+    ) -> Staged {
+        let size = std::mem::size_of::<T>() as u64;
+        let bytes = ranges.iter().map(|r| r.1 as u64 * size).sum::<u64>();
         let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
             size: bytes.max(4),
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        if bytes > 0 {
-            enc.copy_buffer_to_buffer(src, 0, &buffer, 0, bytes);
+        let mut at = 0;
+        for &(first, len) in ranges.iter().filter(|r| r.1 > 0) {
+            enc.copy_buffer_to_buffer(src, first as u64 * size, &buffer, at, len as u64 * size);
+            at += len as u64 * size;
         }
         Staged { buffer, bytes, mapped: None }
     }

@@ -11,8 +11,8 @@ use super::shaders::{self, PhiloxMul};
 use crate::error::{Error, Result};
 use crate::kernel::bins::{self, BinLayout};
 use crate::kernel::{
-    base_params, check_fits_f32, drive, final_phi_of, sample_initial_conditions, BatchResult, BinParams, EmParams, KernelKind, LargeShape,
-    PathKernel, PathStats, PhiloxQuery, Progress, SmallShape, SMALL_WORKGROUP,
+    base_params, cell_params, check_fits_f32, drive, final_phi_of, sample_initial_conditions, split_batches, BatchResult, BinParams,
+    CellParams, EmParams, KernelKind, LargeShape, PathKernel, PathStats, PhiloxQuery, Progress, SmallShape, SMALL_WORKGROUP,
 };
 use crate::rng;
 use crate::scenario::Resolved;
@@ -98,10 +98,10 @@ impl BinKernel {
         pass.dispatch_workgroups(grid.0, grid.1, 1);
     }
 
-    /// The buffers and bind group that bin a batch of `n` paths whose statistics and Φ are
-    /// in `stats` and `phi`.
-    fn batch(&self, ctx: &GpuContext, res: &Resolved, n: u32, stats: &wgpu::Buffer, phi: &wgpu::Buffer) -> BatchBins {
-        let (params, grid) = bins::bin_params(res, n, ctx.limits.max_compute_workgroups_per_dimension);
+    /// The buffers and bind group that bin a batch of `n_cells` cells of `n` paths each
+    /// whose statistics and Φ are in `stats` and `phi`.
+    fn batch(&self, ctx: &GpuContext, res: &Resolved, n: u32, n_cells: u32, stats: &wgpu::Buffer, phi: &wgpu::Buffer) -> BatchBins {
+        let (params, grid) = bins::bin_params(res, n, n_cells, ctx.limits.max_compute_workgroups_per_dimension);
         let params_buf = ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("bin_params"),
             size: std::mem::size_of::<BinParams>() as u64,
@@ -109,7 +109,7 @@ impl BinKernel {
             mapped_at_creation: false,
         });
         ctx.queue.write_buffer(&params_buf, 0, bytemuck::bytes_of(&params));
-        let empty = self.layout.empty(res.grid.n_checkpoints());
+        let empty = self.layout.empty(n_cells as usize * res.grid.n_checkpoints());
         let words = ctx.storage_buffer("bins", &empty, true);
         let entries = [
             wgpu::BindGroupEntry { binding: 0, resource: params_buf.as_entire_binding() },
@@ -124,10 +124,10 @@ impl BinKernel {
         BatchBins { _params: params_buf, words, n_words: empty.len(), bind_group, grid }
     }
 
-    /// Whether a batch of `n` paths is binned under `mode`: the words must fit one
-    /// buffer, and under auto be fewer than the paths' values.
-    pub fn bins_batch(&self, ctx: &GpuContext, mode: CheckpointReadback, n: u32, n_checkpoints: usize) -> bool {
-        let bytes = (n_checkpoints * self.layout.stride() * 4) as u64;
+    /// Whether a batch of `n_cells` cells of `n` paths each is binned under `mode`: the
+    /// words must fit one buffer, and under auto be fewer than the paths' values.
+    pub fn bins_batch(&self, ctx: &GpuContext, mode: CheckpointReadback, n: u32, n_cells: u32, n_checkpoints: usize) -> bool {
+        let bytes = (n_cells as usize * n_checkpoints * self.layout.stride() * 4) as u64;
         let fits = bytes <= ctx.limits.max_storage_buffer_binding_size.min(ctx.limits.max_buffer_size);
         match mode {
             CheckpointReadback::PerPath => false,
@@ -202,8 +202,8 @@ impl EmKernel {
         b
     }
 
-    /// Workgroups for `n_paths` paths as a 2-D grid within the per-dimension limit, and the
-    /// number of paths per grid row.
+    /// Workgroups for `n_paths` invocations (paths of every cell) as a 2-D grid within the
+    /// per-dimension limit, and the number of invocations per grid row.
     pub fn grid(&self, ctx: &GpuContext, n_paths: u32) -> (u32, u32, u32) {
         let max = ctx.limits.max_compute_workgroups_per_dimension.max(1);
         let (groups, per_group) = match self.kind {
@@ -230,6 +230,7 @@ impl EmKernel {
             wgpu::BindGroupEntry { binding: 1, resource: bufs.state.as_entire_binding() },
             wgpu::BindGroupEntry { binding: 2, resource: bufs.stats.as_entire_binding() },
             wgpu::BindGroupEntry { binding: 3, resource: bufs.phi.as_entire_binding() },
+            wgpu::BindGroupEntry { binding: 7, resource: bufs.cells.as_entire_binding() },
         ];
         if let (Some((g, t)), Some(scratch)) = (&self.large_inputs, &bufs.edge_inc) {
             entries.push(wgpu::BindGroupEntry { binding: 4, resource: g.as_entire_binding() });
@@ -242,6 +243,7 @@ impl EmKernel {
 
 struct BatchBuffers {
     params: wgpu::Buffer,
+    cells: wgpu::Buffer,
     state: wgpu::Buffer,
     stats: wgpu::Buffer,
     phi: wgpu::Buffer,
@@ -351,11 +353,14 @@ pub fn choose_philox_mul(ctx: &GpuContext, res: &Resolved) -> Result<PhiloxMul> 
     Ok(chosen)
 }
 
-/// The GPU backend for one run: the compiled kernel and the dispatch length it has
-/// adapted to, kept across batches.
+/// The GPU backend for one run, or for several sweep cells run together: the compiled
+/// kernel, the cells' parameters and the dispatch length it has adapted to, kept across
+/// batches.
 pub struct GpuKernel<'a> {
     ctx: &'a GpuContext,
     kernel: EmKernel,
+    /// The cells of every batch (one for a plain run); a batch holds the same paths of each.
+    cells: Vec<CellParams>,
     bins: Option<BinKernel>,
     opts: GpuRunOptions,
     lengths: Option<DispatchLength>,
@@ -390,7 +395,13 @@ impl<'a> GpuKernel<'a> {
         // Without the binning kernel (an adapter with too little workgroup memory) every
         // batch comes back per path: slower to read, the same numbers.
         let bins = if opts.checkpoints == CheckpointReadback::PerPath { None } else { BinKernel::new(ctx)? };
-        Ok(GpuKernel { ctx, kernel, bins, opts: opts.clone(), lengths: None, info })
+        Ok(GpuKernel { ctx, kernel, cells: vec![cell_params(res)], bins, opts: opts.clone(), lengths: None, info })
+    }
+
+    /// Paths of each cell per batch at most: the invocation limit shared by the cells.
+    fn max_cell_batch(&self, res: &Resolved) -> u32 {
+        let n = batch_paths(self.ctx, &self.kernel, res, &GpuRunOptions { max_batch_paths: None, ..self.opts.clone() });
+        (n / self.cells.len() as u32).max(1)
     }
 }
 
@@ -464,7 +475,9 @@ fn noise_aligned(steps: u32) -> u32 {
 /// submitted, and once its last dispatch is submitted the copies that bring it back.
 struct DeviceBatch {
     offset: u32,
+    /// Paths of each cell.
     n: u32,
+    n_cells: u32,
     bufs: BatchBuffers,
     bind_group: wgpu::BindGroup,
     grid: (u32, u32, u32),
@@ -505,11 +518,14 @@ struct Submitted {
 const QUEUED_DISPATCHES: usize = 2;
 
 impl GpuKernel<'_> {
-    /// Uploads a batch's initial conditions and fresh statistics.
+    /// Uploads a batch's initial conditions (each cell's paths in turn) and fresh
+    /// statistics.
     fn upload(&self, res: &Resolved, offset: u32, init: &[f64]) -> DeviceBatch {
         let (ctx, kernel) = (self.ctx, &self.kernel);
         let n_ck = res.grid.n_checkpoints();
-        let n = (init.len() / kernel.n_coords) as u32;
+        let n_cells = self.cells.len() as u32;
+        let total = init.len() / kernel.n_coords;
+        let n = (total / n_cells as usize) as u32;
         let a0: Vec<f32> = init.iter().map(|&v| v as f32).collect();
         let bufs = BatchBuffers {
             params: ctx.device.create_buffer(&wgpu::BufferDescriptor {
@@ -518,20 +534,22 @@ impl GpuKernel<'_> {
                 usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             }),
+            cells: ctx.storage_buffer("cells", &self.cells, false),
             state: ctx.storage_buffer("state", &a0, true),
-            stats: ctx.storage_buffer("stats", &vec![PathStats::fresh(); n as usize], true),
-            phi: ctx.storage_buffer("phi", &vec![0f32; n as usize * n_ck], true),
+            stats: ctx.storage_buffer("stats", &vec![PathStats::fresh(); total], true),
+            phi: ctx.storage_buffer("phi", &vec![0f32; total * n_ck], true),
             edge_inc: (kernel.kind == KernelKind::Large)
-                .then(|| ctx.storage_buffer("edge_inc", &vec![0f32; n as usize * 2 * kernel.n_edges * kernel.dim], false)),
+                .then(|| ctx.storage_buffer("edge_inc", &vec![0f32; total * 2 * kernel.n_edges * kernel.dim], false)),
         };
         let bind_group = kernel.bind_group(ctx, &bufs);
-        let grid = kernel.grid(ctx, n);
+        let grid = kernel.grid(ctx, total as u32);
         let bins = self
             .bins
             .as_ref()
-            .filter(|k| k.bins_batch(ctx, self.opts.checkpoints, n, n_ck))
-            .map(|k| k.batch(ctx, res, n, &bufs.stats, &bufs.phi));
-        DeviceBatch { offset, n, bufs, bind_group, grid, base: base_params(res), submitted_steps: 0, bins, readback: None }
+            .filter(|k| k.bins_batch(ctx, self.opts.checkpoints, n, n_cells, n_ck))
+            .map(|k| k.batch(ctx, res, n, n_cells, &bufs.stats, &bufs.phi));
+        let base = EmParams { n_cells, ..base_params(res) };
+        DeviceBatch { offset, n, n_cells, bufs, bind_group, grid, base, submitted_steps: 0, bins, readback: None }
     }
 
     /// Submits the batch's next dispatch (the adapted number of steps, on a noise-group
@@ -544,7 +562,7 @@ impl GpuKernel<'_> {
             .get_or_insert_with(|| {
                 // Start small enough that even a slow adapter returns quickly, then adapt.
                 let edges = res.system.graph.n_edges().max(1) as u64;
-                let first = ((1u64 << 22) / (b.n as u64 * edges)).clamp(1, total_steps as u64) as u32;
+                let first = ((1u64 << 22) / (b.n as u64 * b.n_cells as u64 * edges)).clamp(1, total_steps as u64) as u32;
                 DispatchLength::new(first, total_steps, self.opts.target_dispatch_ms / 1e3)
             })
             .next();
@@ -563,15 +581,21 @@ impl GpuKernel<'_> {
         b.submitted_steps += count;
         let last_of_batch = b.submitted_steps == total_steps;
         if last_of_batch {
-            let (n, n_ck) = (b.n as usize, res.grid.n_checkpoints());
+            let (n, n_ck) = (b.n as usize * b.n_cells as usize, res.grid.n_checkpoints());
             if let (Some(k), Some(bb)) = (&self.bins, &b.bins) {
                 k.encode(&mut enc, &bb.bind_group, bb.grid);
             }
             b.readback = Some(Readback {
                 state: ctx.encode_copy_out::<f32>(&mut enc, &b.bufs.state, n * kernel.n_coords),
                 stats: ctx.encode_copy_out::<PathStats>(&mut enc, &b.bufs.stats, n),
-                // Binned, the first path's values still come back (a sample path for figures).
-                phi: ctx.encode_copy_out::<f32>(&mut enc, &b.bufs.phi, if b.bins.is_some() { n_ck.min(n * n_ck) } else { n * n_ck }),
+                // Binned, each cell's first path's values still come back (a sample path for
+                // figures).
+                phi: if b.bins.is_some() {
+                    let firsts: Vec<(usize, usize)> = (0..b.n_cells as usize).map(|c| (c * b.n as usize * n_ck, n_ck)).collect();
+                    ctx.encode_copy_ranges_out::<f32>(&mut enc, &b.bufs.phi, &firsts)
+                } else {
+                    ctx.encode_copy_out::<f32>(&mut enc, &b.bufs.phi, n * n_ck)
+                },
                 bins: b.bins.as_ref().map(|bb| ctx.encode_copy_out::<u32>(&mut enc, &bb.words, bb.n_words)),
             });
         }
@@ -580,7 +604,7 @@ impl GpuKernel<'_> {
         if let Some(r) = &mut b.readback {
             r.map();
         }
-        Submitted { index, path_steps: b.n as u64 * count as u64, steps: count, last_of_batch, at }
+        Submitted { index, path_steps: b.n as u64 * b.n_cells as u64 * count as u64, steps: count, last_of_batch, at }
     }
 
     /// Counts a dispatch of `steps` steps that took `secs` and adapts the later ones.
@@ -592,46 +616,72 @@ impl GpuKernel<'_> {
         }
     }
 
-    /// A batch whose last dispatch has completed, read back.
-    fn finish(&mut self, res: &Resolved, mut b: DeviceBatch) -> Result<BatchResult> {
+    /// A batch whose last dispatch has completed, read back: one result per cell.
+    fn finish(&mut self, res: &Resolved, mut b: DeviceBatch) -> Result<Vec<BatchResult>> {
         let r = b.readback.take().ok_or_else(|| Error::Gpu("a batch was read back before its last dispatch".into()))?;
         let final_state: Vec<f32> = r.state.read()?;
         let stats: Vec<PathStats> = r.stats.read()?;
-        let mut phi: Vec<f32> = r.phi.read()?;
+        let phi: Vec<f32> = r.phi.read()?;
         let final_phi = final_phi_of(res, &final_state);
         let mut bytes = std::mem::size_of_val(&final_state[..]) + std::mem::size_of_val(&stats[..]) + std::mem::size_of_val(&phi[..]);
-        let mut binned = None;
-        if let (Some(k), Some(words)) = (&self.bins, r.bins) {
-            let words: Vec<u32> = words.read()?;
-            bytes += std::mem::size_of_val(&words[..]);
-            // The device skips a failed path's later checkpoints by its `failed` flag; the
-            // host also counts a path as failed when its final Φ is not finite.
-            let same_failures = stats.iter().zip(&final_phi).all(|(st, f)| st.failed != 0 || f.is_finite());
-            binned = k.decode(&words, res.record.eps.len()).filter(|_| same_failures);
-            if binned.is_some() {
-                self.info.binned_batches += 1;
-            } else {
-                // A value the words cannot hold exactly: reduce every path's values on the host.
-                phi = self.ctx.read_buffer(&b.bufs.phi, b.n as usize * res.grid.n_checkpoints())?;
-                bytes += std::mem::size_of_val(&phi[..]);
+        let (n, n_ck, nc) = (b.n as usize, res.grid.n_checkpoints(), self.kernel.n_coords);
+        let words: Option<Vec<u32>> = r.bins.map(|w| w.read()).transpose()?;
+        if let Some(w) = &words {
+            bytes += std::mem::size_of_val(&w[..]);
+        }
+        let mut all_phi: Option<Vec<f32>> = None;
+        let mut out = Vec::with_capacity(b.n_cells as usize);
+        for c in 0..b.n_cells as usize {
+            let paths = c * n..(c + 1) * n;
+            let mut binned = None;
+            let mut cell_phi =
+                if words.is_some() { phi[c * n_ck..(c + 1) * n_ck].to_vec() } else { phi[paths.start * n_ck..paths.end * n_ck].to_vec() };
+            if let (Some(k), Some(w)) = (&self.bins, &words) {
+                let per_cell = n_ck * k.layout.stride();
+                // The device skips a failed path's later checkpoints by its `failed` flag; the
+                // host also counts a path as failed when its final Φ is not finite.
+                let same_failures =
+                    stats[paths.clone()].iter().zip(&final_phi[paths.clone()]).all(|(st, f)| st.failed != 0 || f.is_finite());
+                binned = k.decode(&w[c * per_cell..(c + 1) * per_cell], res.record.eps.len()).filter(|_| same_failures);
+                if binned.is_some() {
+                    self.info.binned_batches += 1;
+                } else {
+                    // A value the words cannot hold exactly: reduce every path's values on the host.
+                    if all_phi.is_none() {
+                        let v: Vec<f32> = self.ctx.read_buffer(&b.bufs.phi, b.n_cells as usize * n * n_ck)?;
+                        bytes += std::mem::size_of_val(&v[..]);
+                        all_phi = Some(v);
+                    }
+                    cell_phi = all_phi.as_ref().map_or(cell_phi, |v| v[paths.start * n_ck..paths.end * n_ck].to_vec());
+                }
             }
+            out.push(BatchResult {
+                path_offset: b.offset,
+                n_paths: b.n,
+                final_state: final_state[paths.start * nc..paths.end * nc].to_vec(),
+                stats: stats[paths.clone()].to_vec(),
+                phi: cell_phi,
+                final_phi: final_phi[paths].to_vec(),
+                binned,
+            });
         }
         self.info.batches += 1;
-        self.info.paths += b.n as u64;
+        self.info.paths += b.n as u64 * b.n_cells as u64;
         self.info.bytes_read += bytes as u64;
-        Ok(BatchResult { path_offset: b.offset, n_paths: b.n, final_state, stats, phi, final_phi, binned })
+        Ok(out)
     }
 
     /// Runs `batches` with [`QUEUED_DISPATCHES`] dispatches queued and up to two batches
-    /// resident: the next batch's initial conditions are sampled and uploaded, and the
-    /// previous batch is read back and handed on, while the device runs.
+    /// resident: the next batch's initial conditions (each cell's in turn) are sampled and
+    /// uploaded, and the previous batch is read back and handed on cell by cell, while the
+    /// device runs.
     fn run_queued(
         &mut self,
         res: &Resolved,
         batches: &[(u32, u32)],
         init_of: &mut dyn FnMut(usize) -> Vec<f64>,
         progress: &Progress<'_>,
-        on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
+        on_batch: &mut dyn FnMut(usize, BatchResult) -> Result<()>,
     ) -> Result<()> {
         let total_steps = res.grid.steps;
         if let Some(n) = batches.iter().map(|b| b.1).max() {
@@ -664,7 +714,9 @@ impl GpuKernel<'_> {
             }
             if d.last_of_batch {
                 let b = resident.pop_front().expect("the batch of a finished dispatch is resident");
-                on_batch(self.finish(res, b)?)?;
+                for (c, r) in self.finish(res, b)?.into_iter().enumerate() {
+                    on_batch(c, r)?;
+                }
             }
         }
         Ok(())
@@ -677,13 +729,14 @@ impl PathKernel for GpuKernel<'_> {
     }
 
     fn max_batch(&self, res: &Resolved) -> u32 {
-        batch_paths(self.ctx, &self.kernel, res, &GpuRunOptions { max_batch_paths: None, ..self.opts.clone() })
+        self.max_cell_batch(res)
     }
 
     fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+        self.cells = vec![cell_params(res)];
         let n = (init.len() / self.kernel.n_coords) as u32;
         let mut out = None;
-        self.run_queued(res, &[(offset, n)], &mut |_| init.to_vec(), progress, &mut |b| {
+        self.run_queued(res, &[(offset, n)], &mut |_| init.to_vec(), progress, &mut |_, b| {
             out = Some(b);
             Ok(())
         })?;
@@ -697,8 +750,56 @@ impl PathKernel for GpuKernel<'_> {
         progress: &Progress<'_>,
         on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
     ) -> Result<()> {
-        self.run_queued(res, batches, &mut |k| sample_initial_conditions(res, batches[k].0, batches[k].1), progress, on_batch)
+        self.cells = vec![cell_params(res)];
+        self.run_queued(res, batches, &mut |k| sample_initial_conditions(res, batches[k].0, batches[k].1), progress, &mut |_, b| {
+            on_batch(b)
+        })
     }
+}
+
+/// Runs the paths `first .. first + count` of every one of `cells` — sweep cells that
+/// share a dispatch ([`crate::scenario::Scenario::shares_dispatch`]) — together: each
+/// batch holds the same paths of every cell, so that a large GPU gets enough invocations
+/// from cells that are small on their own. A cell's numbers are the same bits as when it
+/// runs alone. `on_batch` gets each finished batch as (cell index, that cell's paths), in
+/// path order within a cell; `batch` caps the paths of each cell per batch (default: the
+/// adapter's limits and the memory budget, shared by the cells).
+#[allow(clippy::too_many_arguments)] // run_paths' arguments and the cells
+pub fn run_cells(
+    ctx: &GpuContext,
+    cells: &[&Resolved],
+    first: u32,
+    count: u32,
+    batch: Option<u32>,
+    opts: &GpuRunOptions,
+    progress: &Progress<'_>,
+    on_batch: &mut dyn FnMut(usize, BatchResult) -> Result<()>,
+) -> Result<GpuRunInfo> {
+    let Some(res) = cells.first().copied() else {
+        return Err(Error::invalid("sweep cells", "none were given", "at least one cell"));
+    };
+    if let Some(c) = cells.iter().position(|c| !c.scenario.shares_dispatch(&res.scenario)) {
+        return Err(Error::invalid(
+            "sweep cells",
+            format!("cell {c} differs from cell 0 in more than c1, c2 and the initial condition"),
+            "cells that share one kernel and time grid",
+        ));
+    }
+    let mut k = GpuKernel::new(ctx, res, opts)?;
+    k.cells = cells.iter().map(|c| cell_params(c)).collect();
+    let per_cell = batch.unwrap_or_else(|| default_batch_paths(count as u64 * cells.len() as u64, u32::MAX) / cells.len() as u32);
+    let batches = split_batches(first, count, per_cell.min(k.max_cell_batch(res)).max(1));
+    k.run_queued(
+        res,
+        &batches,
+        &mut |b| {
+            let (offset, n) = batches[b];
+            cells.iter().flat_map(|c| sample_initial_conditions(c, offset, n)).collect()
+        },
+        progress,
+        on_batch,
+    )?;
+    Ok(k.info)
 }
 
 /// Runs the paths `first .. first + count` of the scenario on the GPU under the batch
@@ -718,20 +819,22 @@ pub fn run_paths(
     Ok(k.info)
 }
 
-/// Bins given statistics and Φ (`stats.len() × n_checkpoints` of `res`) on the device and
-/// returns the words (`shaders/bin_checkpoints.wgsl`; for the check against the CPU twin,
+/// Bins given statistics and Φ (`stats.len() × n_checkpoints` of `res`, `n_cells` cells
+/// of equally many paths one after another) on the device and returns the words
+/// (`shaders/bin_checkpoints.wgsl`; for the check against the CPU twin,
 /// [`crate::cpu::bin_checkpoints`]).
-pub fn bin_on_device(ctx: &GpuContext, res: &Resolved, stats: &[PathStats], phi: &[f32]) -> Result<Vec<u32>> {
+pub fn bin_on_device(ctx: &GpuContext, res: &Resolved, n_cells: u32, stats: &[PathStats], phi: &[f32]) -> Result<Vec<u32>> {
     let k =
         BinKernel::new(ctx)?.ok_or_else(|| Error::Gpu(format!("{} has too little workgroup memory to bin checkpoints", ctx.info.name)))?;
-    let n = stats.len() as u32;
+    let n_cells = n_cells.max(1);
+    let n = stats.len() as u32 / n_cells;
     let stats_buf = ctx.storage_buffer("stats", stats, false);
     let phi_buf = ctx.storage_buffer("phi", phi, false);
-    let bb = k.batch(ctx, res, n, &stats_buf, &phi_buf);
+    let bb = k.batch(ctx, res, n, n_cells, &stats_buf, &phi_buf);
     let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("bin_checkpoints") });
     k.encode(&mut enc, &bb.bind_group, bb.grid);
     ctx.queue.submit([enc.finish()]);
-    ctx.read_buffer(&bb.words, res.grid.n_checkpoints() * k.layout.stride())
+    ctx.read_buffer(&bb.words, n_cells as usize * res.grid.n_checkpoints() * k.layout.stride())
 }
 
 /// What the Philox test kernel returns per query.

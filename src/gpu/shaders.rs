@@ -170,7 +170,7 @@ fn noise_window_source(n_edges: usize) -> String {
     let ptr = |t: &str| format!("ptr<function, {t}>");
     writeln!(
         f,
-        "fn group_steps(a: {}, {zw}, st: {}, ck: {}, until_ck: {}, local: u32, s: u32) {{",
+        "fn group_steps(a: {}, {zw}, st: {}, ck: {}, until_ck: {}, local: u32, cell: Cell, s: u32) {{",
         ptr("array<f32, N_COORDS>"),
         ptr("PathStats"),
         ptr("u32"),
@@ -178,7 +178,7 @@ fn noise_window_source(n_edges: usize) -> String {
     )
     .unwrap();
     for gs in 0..rng::noise_group_steps(n_edges) {
-        writeln!(f, "    group_step(a, zw, st, ck, until_ck, local, s, {gs}u);").unwrap();
+        writeln!(f, "    group_step(a, zw, st, ck, until_ck, local, cell, s, {gs}u);").unwrap();
     }
     f += "}\n";
     f
@@ -302,6 +302,7 @@ mod tests {
         let (m, _) = validate(&em_small_source(&SmallShape::new(sys, 3), PhiloxMul::Halves, Scheme::Em)).unwrap();
         assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
         assert_eq!(struct_size(&m, "PathStats"), Some(std::mem::size_of::<PathStats>() as u32));
+        assert_eq!(struct_size(&m, "Cell"), Some(std::mem::size_of::<crate::kernel::CellParams>() as u32));
         let (m, _) = validate(&em_large_source(&LargeShape::new(sys, 3), PhiloxMul::Halves, Scheme::LmHeun)).unwrap();
         assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
         let (m, _) = validate(&philox_words_source(PhiloxMul::Halves)).unwrap();

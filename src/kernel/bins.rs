@@ -32,12 +32,13 @@ pub const FAILED_WORD: usize = std::mem::offset_of!(PathStats, failed) / 4;
 /// See [`PATH_STATS_WORDS`].
 pub const FINAL_STEP_WORD: usize = std::mem::offset_of!(PathStats, final_step) / 4;
 
-/// The binning kernel's parameters for a batch of `n_paths` paths of `res`, and its grid
-/// of workgroups (`x` at most `max_per_dimension`).
-pub fn bin_params(res: &Resolved, n_paths: u32, max_per_dimension: u32) -> (BinParams, (u32, u32)) {
+/// The binning kernel's parameters for a batch of `n_cells` cells of `n_paths` paths each
+/// (of `res`'s grid and thresholds), and its grid of workgroups (`x` at most
+/// `max_per_dimension`).
+pub fn bin_params(res: &Resolved, n_paths: u32, n_cells: u32, max_per_dimension: u32) -> (BinParams, (u32, u32)) {
     let n_ck = res.grid.n_checkpoints() as u32;
     let groups_per_checkpoint = n_paths.div_ceil(BIN_PATHS_PER_GROUP).max(1);
-    let total = groups_per_checkpoint as u64 * n_ck as u64;
+    let total = groups_per_checkpoint as u64 * n_ck as u64 * n_cells.max(1) as u64;
     let x = total.clamp(1, max_per_dimension.max(1) as u64) as u32;
     let y = total.div_ceil(x as u64).max(1) as u32;
     let mut below = [[0f32; 4]; 2];
@@ -52,7 +53,7 @@ pub fn bin_params(res: &Resolved, n_paths: u32, max_per_dimension: u32) -> (BinP
         paths_per_group: BIN_PATHS_PER_GROUP,
         groups_per_checkpoint,
         groups_per_row: x,
-        pad: 0,
+        n_cells: n_cells.max(1),
         below,
     };
     (params, (x, y))

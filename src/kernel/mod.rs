@@ -11,11 +11,11 @@ pub mod driver;
 pub mod shape;
 pub mod types;
 
-pub use driver::{drive, drive_all, sample_initial_conditions, PathKernel, Progress};
+pub use driver::{drive, drive_all, sample_initial_conditions, split_batches, PathKernel, Progress};
 pub use shape::{
     check_fits_f32, is_small, KernelKind, LargeShape, SmallShape, LARGE_WORKGROUP, SMALL_MAX_AGENTS, SMALL_MAX_EDGES, SMALL_WORKGROUP,
 };
-pub use types::{BinParams, EmParams, PathStats, PhiloxQuery, NEVER};
+pub use types::{BinParams, CellParams, EmParams, PathStats, PhiloxQuery, NEVER};
 
 use crate::scenario::Resolved;
 use crate::stats::CheckpointStats;
@@ -66,12 +66,15 @@ pub fn base_params(res: &Resolved) -> EmParams {
         schedule: res.system.cooling.code(),
         dt: res.grid.dt as f32,
         sqrt_dt: res.grid.dt.sqrt() as f32,
-        c1: res.system.cooling.c1 as f32,
-        c2: res.system.cooling.c2 as f32,
+        n_cells: 1,
         collision_threshold: res.record.collision_threshold as f32,
         paths_per_row: 0,
         scheme: s.scheme.code(),
-        pad: [0; 3],
         eps,
     }
+}
+
+/// The cell parameters of `res`: its cooling constants in `f32`.
+pub fn cell_params(res: &Resolved) -> CellParams {
+    CellParams { c1: res.system.cooling.c1 as f32, c2: res.system.cooling.c2 as f32, pad: [0; 2] }
 }

@@ -13,7 +13,7 @@ pub struct EmParams {
     pub seed_hi: u32,
     /// Global index of the batch's first path.
     pub path_offset: u32,
-    /// Paths in this batch.
+    /// Paths of each cell in this batch.
     pub n_paths: u32,
     /// First step of this dispatch.
     pub step_begin: u32,
@@ -31,21 +31,31 @@ pub struct EmParams {
     pub dt: f32,
     /// √dt.
     pub sqrt_dt: f32,
-    /// Noise level c1.
-    pub c1: f32,
-    /// Cooling rate c2.
-    pub c2: f32,
+    /// Sweep cells in this dispatch ([`CellParams`] each): invocation `local` runs path
+    /// `path_offset + local mod n_paths` of cell `local / n_paths`.
+    pub n_cells: u32,
     /// Near-collision threshold on edge length.
     pub collision_threshold: f32,
-    /// Paths per row of the 2-D dispatch grid.
+    /// Invocations per row of the 2-D dispatch grid.
     pub paths_per_row: u32,
     /// Time-stepping scheme ([`crate::model::Scheme::code`]: bit 0 averaged noise, bit 1
     /// trapezoidal drift).
     pub scheme: u32,
-    /// Padding to the WGSL struct's 16-byte alignment of `eps`.
-    pub pad: [u32; 3],
     /// Thresholds ε (unused slots are 0).
     pub eps: [[f32; 4]; 2],
+}
+
+/// Twin of `Cell` in `shaders/em_common.wgsl`: what differs between the sweep cells that
+/// share a dispatch (the cooling schedule's constants; everything else is the same).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct CellParams {
+    /// Noise level c1.
+    pub c1: f32,
+    /// Cooling rate c2.
+    pub c2: f32,
+    /// Padding to the WGSL struct's 16-byte array stride.
+    pub pad: [u32; 2],
 }
 
 /// Twin of `PathStats` in `shaders/em_common.wgsl`: what a kernel keeps per path.
@@ -91,7 +101,7 @@ pub struct PhiloxQuery {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct BinParams {
-    /// Paths in the batch.
+    /// Paths of each cell in the batch.
     pub n_paths: u32,
     /// Checkpoints per path.
     pub n_checkpoints: u32,
@@ -105,8 +115,9 @@ pub struct BinParams {
     pub groups_per_checkpoint: u32,
     /// Workgroups per row of the 2-D dispatch grid.
     pub groups_per_row: u32,
-    /// Padding to the WGSL struct's 16-byte alignment of `below`.
-    pub pad: u32,
+    /// Sweep cells in the batch: paths `c·n_paths ..` are cell c's, binned into its own
+    /// block of words.
+    pub n_cells: u32,
     /// Per ε, the `f32` threshold of `Φ < ε` ([`crate::stats::f32_below_threshold`]).
     pub below: [[f32; 4]; 2],
 }
