@@ -307,6 +307,65 @@ pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn Fn
     Ok(RunOutput { acc, paths_done, partial, wall_s: start.elapsed().as_secs_f64() })
 }
 
+/// Runs several sweep cells that share a dispatch
+/// ([`crate::scenario::Scenario::shares_dispatch`]) on `engine`: on a GPU together, each
+/// batch holding the same paths of every cell ([`crate::gpu::engine::run_cells`]), else one
+/// after another with [`run`]. Each cell's statistics are the same bits either way. A cell
+/// run with others gets an equal share of their wall time. A stop request ends the run
+/// after the batches already finished and marks every unfinished cell partial.
+pub fn run_cells(cells: &[&Resolved], engine: &Engine, opts: &RunOptions) -> Result<Vec<RunOutput>> {
+    #[cfg(feature = "gpu")]
+    if let (Engine::Gpu(ctx), true) = (engine, cells.len() > 1) {
+        return run_cells_gpu(cells, ctx, opts);
+    }
+    cells.iter().map(|res| run(res, engine, &RunOptions { range: None, ..opts.clone() }, &mut |_| Ok(()))).collect()
+}
+
+#[cfg(feature = "gpu")]
+fn run_cells_gpu(cells: &[&Resolved], ctx: &GpuContext, opts: &RunOptions) -> Result<Vec<RunOutput>> {
+    let res = cells[0];
+    let count = res.scenario.paths as u32;
+    let mut accs: Vec<Accumulator> = cells
+        .iter()
+        .map(|r| Accumulator::new(&r.record.eps, r.record.collision_threshold, r.grid.dt, r.grid.steps as u64, r.grid.n_checkpoints()))
+        .collect();
+    let mut done = vec![0u64; cells.len()];
+    let stop = opts.stop.clone();
+    let bar = opts
+        .bar
+        .clone()
+        .or_else(|| opts.progress_bar.then(|| progress_bar(count as u64 * cells.len() as u64 * res.grid.steps as u64, false)));
+    let progress = |n: u64| {
+        if let Some(b) = &bar {
+            b.inc(n);
+        }
+        !stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed))
+    };
+    let start = Instant::now();
+    let gpu = GpuRunOptions {
+        checkpoints: if opts.per_path_phi { CheckpointReadback::PerPath } else { CheckpointReadback::Auto },
+        ..GpuRunOptions::default()
+    };
+    let result = crate::gpu::engine::run_cells(ctx, cells, 0, count, opts.batch, &gpu, &progress, &mut |c, b| {
+        accumulate(cells[c], &mut accs[c], &b);
+        done[c] += b.n_paths as u64;
+        Ok(())
+    });
+    if let (Some(b), None) = (&bar, &opts.bar) {
+        b.finish_and_clear();
+    }
+    match result {
+        Ok(_) | Err(Error::Interrupted) => {}
+        Err(e) => return Err(e),
+    }
+    let wall_s = start.elapsed().as_secs_f64() / cells.len() as f64;
+    Ok(accs
+        .into_iter()
+        .zip(done)
+        .map(|(acc, paths_done)| RunOutput { acc, paths_done, partial: paths_done < count as u64, wall_s })
+        .collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

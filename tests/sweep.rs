@@ -263,3 +263,64 @@ fn dt_check_reruns_each_cell_at_half_the_step_and_records_it() {
     assert!(with(&["--resume", "--dt-check"]).contains("0 run now, 2 already done"));
     assert!(with(&["--resume"]).contains("0 run now, 2 already done"));
 }
+
+/// On a GPU, cells that differ only in c1 and c2 share dispatches (by default, and as
+/// many as --cells-per-dispatch allows): the same sweep.csv as one cell at a time, also
+/// when stopped and resumed mid-grid. Cells of another graph never join them.
+#[test]
+#[cfg(feature = "gpu")]
+fn cells_sharing_a_dispatch_give_the_same_sweep_as_one_at_a_time() {
+    if test_context().is_none() {
+        return;
+    }
+    let (one, auto, three) = (tmp_absent("cells-1"), tmp_absent("cells-auto"), tmp_absent("cells-3"));
+    let run = |dir: &Path, extra: &[&str]| {
+        let d = dir.display().to_string();
+        let mut args = vec![
+            "sweep",
+            "--graph",
+            "star,circle",
+            "--c1",
+            "0.2,0.6",
+            "--c2",
+            "1e-2,1e-1",
+            "--t-end",
+            "10",
+            "--dt",
+            "0.05",
+            "--paths",
+            "300",
+            "--checkpoints",
+            "5",
+            "--quiet",
+            "--backend",
+            "gpu",
+            "--out",
+            &d,
+        ];
+        args.extend(extra);
+        let o = ensemble(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).unwrap()
+    };
+    let out = run(&one, &["--cells-per-dispatch", "1"]);
+    assert!(out.contains("8 run now,"), "{out}");
+    // Default: all four cells of a graph together (two groups).
+    let out = run(&auto, &[]);
+    assert!(out.contains("8 run now (in 2 groups sharing a dispatch)"), "{out}");
+    assert_eq!(rows_without_wall(&one), rows_without_wall(&auto));
+    // Three at a time, stopped after five cells (the star's 3 + 1, then one circle cell)
+    // and resumed (the circle's other three together).
+    let out = run(&three, &["--cells-per-dispatch", "3", "--max-cells", "5"]);
+    assert!(out.contains("5 run now (in 3 groups") && out.contains("stopped early"), "{out}");
+    let out = run(&three, &["--cells-per-dispatch", "3", "--resume"]);
+    assert!(out.contains("3 run now (in 1 group sharing") && out.contains("5 already done"), "{out}");
+    assert_eq!(rows_without_wall(&one), rows_without_wall(&three));
+    // Not trivially: the cells' answers differ.
+    let rows = rows_without_wall(&one);
+    assert_ne!(rows[1].split(',').nth(24), rows[4].split(',').nth(24), "{rows:?}");
+    // A group size of 0 is refused.
+    let o = ensemble(&["sweep", "--c1", "0.2,0.6", "--cells-per-dispatch", "0", "--out", &one.display().to_string()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--cells-per-dispatch"));
+}

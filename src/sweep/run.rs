@@ -31,6 +31,21 @@ pub struct SweepOptions<'a> {
     pub shard: Option<crate::shard::ShardSpec>,
     /// Rerun every cell at dt/2 and record whether its probabilities moved (default: false).
     pub dt_check: bool,
+    /// At most this many consecutive cells that can share a dispatch run together on a
+    /// GPU (default: 1; see [`auto_cells_per_dispatch`]).
+    pub cells_per_dispatch: usize,
+}
+
+/// Cells per GPU dispatch when the user does not choose: enough cells of `paths` paths
+/// that a batch reaches [`crate::gpu::engine::FULL_DEVICE_PATHS`] invocations, at most
+/// 64; 1 on the CPU (which gains nothing from it) and for cells that fill a device alone.
+pub fn auto_cells_per_dispatch(engine: &Engine, paths: u64) -> usize {
+    #[cfg(feature = "gpu")]
+    if engine.kind() == "gpu" {
+        return (crate::gpu::engine::FULL_DEVICE_PATHS as u64).div_ceil(paths.max(1)).clamp(1, 64) as usize;
+    }
+    let _ = (engine, paths);
+    1
 }
 
 /// What a sweep did.
@@ -42,6 +57,9 @@ pub struct SweepReport {
     pub ran: usize,
     /// Cells found finished in `sweep.csv`.
     pub skipped: usize,
+    /// Groups the cells run now ran in (cells that shared their dispatches; as many as
+    /// `ran` when every cell ran alone).
+    pub groups: usize,
     /// True when stopped before the grid was done.
     pub partial: bool,
 }
@@ -57,8 +75,10 @@ pub fn run_sweep(
 ) -> Result<SweepReport> {
     let path = dir.file(SWEEP_FILE);
     let mut done = opts.finished;
-    let mut report = SweepReport { cells: cells.len(), ran: 0, skipped: 0, partial: false };
+    let mut report = SweepReport { cells: cells.len(), ran: 0, skipped: 0, groups: 0, partial: false };
     dir.write_json(SWEEP_META, &SweepMeta::new(base, grid, cells, opts.shard), true)?;
+    // The cells this run must compute, in grid order.
+    let mut pending = Vec::new();
     for (k, res) in cells.iter().enumerate() {
         if opts.shard.is_some_and(|s| k as u32 % s.count != s.index) {
             continue;
@@ -79,38 +99,59 @@ pub fn run_sweep(
             if let Some(b) = &opts.run.bar {
                 b.inc(cell_cost(res, opts.dt_check));
             }
-            continue;
+        } else {
+            pending.push(k);
         }
+    }
+    let mut next = 0;
+    while next < pending.len() {
         if opts.max_cells.is_some_and(|m| report.ran >= m)
             || opts.run.stop.as_ref().is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed))
         {
             report.partial = true;
             break;
         }
+        // The next pending cells that can share its dispatch, up to the group size (and
+        // what --max-cells still allows). Only a GPU shares dispatches: elsewhere each cell
+        // runs, and is written, on its own.
+        let size = if engine.kind() == "gpu" { opts.cells_per_dispatch.max(1) } else { 1 };
+        let room = size.min(opts.max_cells.map_or(usize::MAX, |m| m - report.ran));
+        let first = &cells[pending[next]].scenario;
+        let group: Vec<usize> =
+            pending[next..].iter().copied().take_while(|&k| cells[k].scenario.shares_dispatch(first)).take(room).collect();
+        next += group.len();
         let ropts = RunOptions { range: None, ..opts.run.clone() };
-        let out = runner::run(res, engine, &ropts, &mut |_| Ok(()))?;
-        if out.partial {
-            report.partial = true;
+        let members: Vec<&Resolved> = group.iter().map(|&k| &cells[k]).collect();
+        let outs = runner::run_cells(&members, engine, &ropts)?;
+        report.groups += 1;
+        for (&k, out) in group.iter().zip(&outs) {
+            let res = &cells[k];
+            if out.partial {
+                report.partial = true;
+                break;
+            }
+            let check = if opts.dt_check {
+                match crate::job::step_size_check(res, engine, &ropts, &out.acc) {
+                    Ok(c) => Some(c),
+                    Err(Error::Interrupted) => {
+                        report.partial = true;
+                        break;
+                    }
+                    Err(e) => return Err(e),
+                }
+            } else {
+                None
+            };
+            (opts.on_cell)(k, &res.scenario, &out.acc, check.as_ref());
+            done.retain(|(c, _, _)| *c != k);
+            done.push((k, res.scenario.hash_hex(), cell_rows(k, &res.scenario, &out.acc, check.as_ref(), out.wall_s)));
+            done.sort_by_key(|(c, _, _)| *c);
+            write_sweep(&path, &done)?;
+            report.ran += 1;
+        }
+        if report.partial {
             break;
         }
-        let check = if opts.dt_check {
-            match crate::job::step_size_check(res, engine, &ropts, &out.acc) {
-                Ok(c) => Some(c),
-                Err(Error::Interrupted) => {
-                    report.partial = true;
-                    break;
-                }
-                Err(e) => return Err(e),
-            }
-        } else {
-            None
-        };
-        (opts.on_cell)(k, &res.scenario, &out.acc, check.as_ref());
-        done.retain(|(c, _, _)| *c != k);
-        done.push((k, hash, cell_rows(k, &res.scenario, &out.acc, check.as_ref(), out.wall_s)));
-        done.sort_by_key(|(c, _, _)| *c);
-        write_sweep(&path, &done)?;
-        report.ran += 1;
     }
     Ok(report)
 }

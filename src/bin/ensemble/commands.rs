@@ -309,13 +309,22 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             on_cell: &mut on_cell,
             shard: args.shard,
             dt_check: args.dt_check,
+            cells_per_dispatch: args.cells_per_dispatch.map_or_else(
+                || formation_ensemble::sweep::auto_cells_per_dispatch(&engine, cells.first().map_or(1, |c| c.scenario.paths)),
+                |n| n as usize,
+            ),
         },
     )?;
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
+    let groups = if report.groups < report.ran {
+        format!(" (in {} group{} sharing a dispatch)", report.groups, if report.groups == 1 { "" } else { "s" })
+    } else {
+        String::new()
+    };
     println!(
-        "sweep: {} cells, {} run now, {} already done{}; {}",
+        "sweep: {} cells, {} run now{groups}, {} already done{}; {}",
         report.cells,
         report.ran,
         report.skipped,
