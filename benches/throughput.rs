@@ -1,6 +1,7 @@
 //! Path-steps per second for the paper's circle (10 000 paths) on each backend, with the
 //! f64 CPU reference as the baseline run in the same process, then the cost of each
-//! time-stepping scheme on the CPU backend against Euler–Maruyama's. Run:
+//! time-stepping scheme on the CPU backend against Euler–Maruyama's, and on a GPU eight
+//! small sweep cells sharing dispatches against one at a time. Run:
 //! `cargo bench --bench throughput` (`-- --paths N --steps S --graph G` to change it).
 
 #[path = "../tests/common/mod.rs"]
@@ -100,6 +101,39 @@ fn main() {
     }
     if engines.len() == 4 {
         println!("  cpu (f32) / gpu: {:.2}", best[1] / best[3]);
+    }
+    // Sweep cells too small for the device alone: 8 cells (c1 = 0.1 … 0.8) of paths/8
+    // paths each, one cell at a time and sharing dispatches, as a ratio.
+    #[cfg(feature = "gpu")]
+    if let Some((_, gpu @ Engine::Gpu(_), _)) = engines.get(3) {
+        use formation_ensemble::runner::run_cells;
+        let n = (paths / 8).max(1);
+        let cells: Vec<_> =
+            (1..=8).map(|k| Scenario { paths: n, c1: 0.1 * k as f64, ..scenario.clone() }.resolve().expect("scenario")).collect();
+        let refs: Vec<_> = cells.iter().collect();
+        let total = 8.0 * n as f64 * cells[0].grid.steps as f64;
+        let timed = |together: bool| {
+            let t0 = std::time::Instant::now();
+            if together {
+                run_cells(&refs, gpu, &RunOptions::default()).expect("cells");
+            } else {
+                for c in &refs {
+                    run(c, gpu, &RunOptions::default(), &mut |_| Ok(())).expect("cell");
+                }
+            }
+            total / t0.elapsed().as_secs_f64()
+        };
+        let mut best = [0f64; 2];
+        for _ in 0..reps {
+            best[0] = best[0].max(timed(false));
+            best[1] = best[1].max(timed(true));
+        }
+        println!(
+            "  gpu: 8 sweep cells of {n} paths: {:.3e} path-steps/s one at a time, {:.3e} sharing dispatches ({:.2}×)",
+            best[0],
+            best[1],
+            best[1] / best[0]
+        );
     }
     // Each scheme's path-steps per second on the CPU backend, as a ratio to Euler–Maruyama's.
     let cpu = Engine::Cpu(Precision::F32);
