@@ -109,10 +109,16 @@ impl Ensemble {
     }
 }
 
+/// The scenario at dt/2 (same seed, the same horizon in twice the steps): the rerun of
+/// the step-size check.
+pub fn half_step(res: &Resolved) -> Result<Resolved> {
+    Scenario { dt: res.scenario.dt / 2.0, ..res.scenario.clone() }.resolve()
+}
+
 /// The step-size check: reruns the scenario at dt/2 (same seed) on `engine` and compares
 /// its convergence probabilities with `at_dt`'s.
 pub fn step_size_check(res: &Resolved, engine: &Engine, opts: &RunOptions, at_dt: &Accumulator) -> Result<DtCheck> {
-    let half = Scenario { dt: res.scenario.dt / 2.0, ..res.scenario.clone() }.resolve()?;
+    let half = half_step(res)?;
     let out = runner::run(&half, engine, opts, &mut |_| Ok(()))?;
     if out.partial {
         return Err(Error::Interrupted);

@@ -265,8 +265,9 @@ fn dt_check_reruns_each_cell_at_half_the_step_and_records_it() {
 }
 
 /// On a GPU, cells that differ only in c1 and c2 share dispatches (by default, and as
-/// many as --cells-per-dispatch allows): the same sweep.csv as one cell at a time, also
-/// when stopped and resumed mid-grid. Cells of another graph never join them.
+/// many as --cells-per-dispatch allows), and so do their reruns at dt/2: the same
+/// sweep.csv as one cell at a time, also when stopped and resumed mid-grid. Cells of
+/// another graph never join them.
 #[test]
 #[cfg(feature = "gpu")]
 fn cells_sharing_a_dispatch_give_the_same_sweep_as_one_at_a_time() {
@@ -292,6 +293,7 @@ fn cells_sharing_a_dispatch_give_the_same_sweep_as_one_at_a_time() {
             "300",
             "--checkpoints",
             "5",
+            "--dt-check",
             "--quiet",
             "--backend",
             "gpu",
@@ -316,8 +318,9 @@ fn cells_sharing_a_dispatch_give_the_same_sweep_as_one_at_a_time() {
     let out = run(&three, &["--cells-per-dispatch", "3", "--resume"]);
     assert!(out.contains("3 run now (in 1 group sharing") && out.contains("5 already done"), "{out}");
     assert_eq!(rows_without_wall(&one), rows_without_wall(&three));
-    // Not trivially: the cells' answers differ.
+    // Not trivially: every cell was checked at dt/2, and the cells' answers differ.
     let rows = rows_without_wall(&one);
+    assert!(rows[1..].iter().all(|r| !r.split(',').nth(18).unwrap().is_empty()), "{rows:?}");
     assert_ne!(rows[1].split(',').nth(24), rows[4].split(',').nth(24), "{rows:?}");
     // A group size of 0 is refused.
     let o = ensemble(&["sweep", "--c1", "0.2,0.6", "--cells-per-dispatch", "0", "--out", &one.display().to_string()]);

@@ -5,6 +5,7 @@
 use super::csv::{cell_rows, read_meta, read_sweep, write_sweep, CellRows, SweepMeta, EPS_COLUMN, HALF_DT_COLUMN, SWEEP_FILE, SWEEP_META};
 use super::grid::Grid;
 use crate::error::{Error, Result};
+use crate::report::DtCheck;
 use crate::rundir::RunDir;
 use crate::runner::{self, Engine, RunOptions};
 use crate::scenario::{Resolved, Scenario};
@@ -124,24 +125,24 @@ pub fn run_sweep(
         let members: Vec<&Resolved> = group.iter().map(|&k| &cells[k]).collect();
         let outs = runner::run_cells(&members, engine, &ropts)?;
         report.groups += 1;
-        for (&k, out) in group.iter().zip(&outs) {
+        // With --dt-check, the group's reruns at dt/2 share their dispatches too.
+        let checks: Vec<Option<DtCheck>> = if opts.dt_check && outs.iter().all(|o| !o.partial) {
+            let halves: Vec<Resolved> = members.iter().map(|r| crate::job::half_step(r)).collect::<Result<_>>()?;
+            let halves: Vec<&Resolved> = halves.iter().collect();
+            runner::run_cells(&halves, engine, &ropts)?
+                .iter()
+                .zip(members.iter().zip(&outs))
+                .map(|(h, (r, o))| (!h.partial).then(|| crate::report::dt_check(r.grid.dt, &o.acc, &h.acc)))
+                .collect()
+        } else {
+            vec![None; group.len()]
+        };
+        for ((&k, out), check) in group.iter().zip(&outs).zip(checks) {
             let res = &cells[k];
-            if out.partial {
+            if out.partial || (opts.dt_check && check.is_none()) {
                 report.partial = true;
                 break;
             }
-            let check = if opts.dt_check {
-                match crate::job::step_size_check(res, engine, &ropts, &out.acc) {
-                    Ok(c) => Some(c),
-                    Err(Error::Interrupted) => {
-                        report.partial = true;
-                        break;
-                    }
-                    Err(e) => return Err(e),
-                }
-            } else {
-                None
-            };
             (opts.on_cell)(k, &res.scenario, &out.acc, check.as_ref());
             done.retain(|(c, _, _)| *c != k);
             done.push((k, res.scenario.hash_hex(), cell_rows(k, &res.scenario, &out.acc, check.as_ref(), out.wall_s)));
