@@ -274,7 +274,7 @@ fn cells_sharing_a_dispatch_give_the_same_sweep_as_one_at_a_time() {
     if test_context().is_none() {
         return;
     }
-    let (one, auto, three) = (tmp_absent("cells-1"), tmp_absent("cells-auto"), tmp_absent("cells-3"));
+    let (one, all, three) = (tmp_absent("cells-1"), tmp_absent("cells-64"), tmp_absent("cells-3"));
     let run = |dir: &Path, extra: &[&str]| {
         let d = dir.display().to_string();
         let mut args = vec![
@@ -307,10 +307,11 @@ fn cells_sharing_a_dispatch_give_the_same_sweep_as_one_at_a_time() {
     };
     let out = run(&one, &["--cells-per-dispatch", "1"]);
     assert!(out.contains("8 run now,"), "{out}");
-    // Default: all four cells of a graph together (two groups).
-    let out = run(&auto, &[]);
+    // Up to 64: all four cells of a graph together (two groups). (The default is that
+    // on a hardware GPU, and one at a time on lavapipe.)
+    let out = run(&all, &["--cells-per-dispatch", "64"]);
     assert!(out.contains("8 run now (in 2 groups sharing a dispatch)"), "{out}");
-    assert_eq!(rows_without_wall(&one), rows_without_wall(&auto));
+    assert_eq!(rows_without_wall(&one), rows_without_wall(&all));
     // Three at a time, stopped after five cells (the star's 3 + 1, then one circle cell)
     // and resumed (the circle's other three together).
     let out = run(&three, &["--cells-per-dispatch", "3", "--max-cells", "5"]);

@@ -250,10 +250,7 @@ struct BatchBuffers {
     edge_inc: Option<wgpu::Buffer>,
 }
 
-/// Paths that keep a large GPU busy in one dispatch: at least 8 warps of 32 on each of
-/// ~500 warp schedulers of a datacenter GPU is ~1.3e5 invocations (wgpu reports no
-/// scheduler count, so this is a floor, not a measurement).
-pub const FULL_DEVICE_PATHS: u32 = 1 << 18;
+pub use crate::kernel::FULL_DEVICE_PATHS;
 
 /// Paths per batch of a run of `paths` paths when the caller does not choose: the whole
 /// run while it is under two full dispatches ([`FULL_DEVICE_PATHS`]), else at least two

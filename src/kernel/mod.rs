@@ -74,6 +74,11 @@ pub fn base_params(res: &Resolved) -> EmParams {
     }
 }
 
+/// Paths that keep a large GPU busy in one dispatch: at least 8 warps of 32 on each of
+/// ~500 warp schedulers of a datacenter GPU is ~1.3e5 invocations (wgpu reports no
+/// scheduler count, so this is a floor, not a measurement).
+pub const FULL_DEVICE_PATHS: u32 = 1 << 18;
+
 /// The cell parameters of `res`: its cooling constants in `f32`.
 pub fn cell_params(res: &Resolved) -> CellParams {
     CellParams { c1: res.system.cooling.c1 as f32, c2: res.system.cooling.c2 as f32, pad: [0; 2] }

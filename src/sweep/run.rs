@@ -37,16 +37,41 @@ pub struct SweepOptions<'a> {
     pub cells_per_dispatch: usize,
 }
 
-/// Cells per GPU dispatch when the user does not choose: enough cells of `paths` paths
-/// that a batch reaches [`crate::gpu::engine::FULL_DEVICE_PATHS`] invocations, at most
-/// 64; 1 on the CPU (which gains nothing from it) and for cells that fill a device alone.
+/// Cells per GPU dispatch when the user does not choose: on a hardware GPU enough cells
+/// of `paths` paths that a batch reaches [`crate::kernel::FULL_DEVICE_PATHS`]
+/// invocations, at most 64 (1 for cells that fill the device alone); 1 on the CPU and on
+/// a software adapter such as lavapipe, which gain nothing from it (lavapipe: 1.03× on
+/// the circle, 0.92× on the star, in the bench) while a stopped group keeps none of its
+/// cells.
 pub fn auto_cells_per_dispatch(engine: &Engine, paths: u64) -> usize {
     #[cfg(feature = "gpu")]
-    if engine.kind() == "gpu" {
-        return (crate::gpu::engine::FULL_DEVICE_PATHS as u64).div_ceil(paths.max(1)).clamp(1, 64) as usize;
+    if let Engine::Gpu(ctx) = engine {
+        if !ctx.is_software() {
+            return cells_to_fill_a_device(paths);
+        }
     }
     let _ = (engine, paths);
     1
+}
+
+/// Cells of `paths` paths for [`crate::kernel::FULL_DEVICE_PATHS`] invocations, 1 to 64.
+pub fn cells_to_fill_a_device(paths: u64) -> usize {
+    (crate::kernel::FULL_DEVICE_PATHS as u64).div_ceil(paths.max(1)).clamp(1, 64) as usize
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_cells_are_grouped_to_fill_a_device_large_ones_run_alone() {
+        assert_eq!(cells_to_fill_a_device(100_000), 3);
+        assert_eq!(cells_to_fill_a_device(10_000), 27);
+        assert_eq!(cells_to_fill_a_device(1_000), 64, "at most 64");
+        assert_eq!(cells_to_fill_a_device(1 << 18), 1);
+        assert_eq!(cells_to_fill_a_device(1 << 22), 1);
+        assert_eq!(auto_cells_per_dispatch(&Engine::Cpu(crate::cpu::backend::Precision::F32), 1_000), 1, "the CPU runs cells alone");
+    }
 }
 
 /// What a sweep did.

@@ -236,8 +236,8 @@ pub struct SweepArgs {
     #[arg(long)]
     pub max_cells: Option<usize>,
     /// On a GPU, run up to this many consecutive cells that differ only in c1, c2 or the
-    /// initial spread in one dispatch (the same numbers as one at a time) [default: enough
-    /// cells for 2^18 paths per dispatch, at most 64; 1 on the CPU]
+    /// initial spread in one dispatch (the same numbers as one at a time) [default: on a
+    /// hardware GPU enough cells for 2^18 paths per dispatch, at most 64; else 1]
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
     pub cells_per_dispatch: Option<u32>,
     /// Run only the cells k with k mod M = K (for a job array; `ensemble merge` joins them)
