@@ -104,10 +104,8 @@ impl Engine {
             Engine::Gpu(ctx) => format!("gpu: {}", ctx.describe()),
             // The instruction set the lane kernel picks on this CPU, so that every figure
             // says what ran it.
-            Engine::Cpu(p) => {
-                format!("cpu ({}, {}, {} threads)", p.name(), crate::cpu::lanes::Isa::detect().name(), rayon::current_num_threads())
-            }
-            Engine::Reference => format!("cpu-reference (f64, {} threads)", rayon::current_num_threads()),
+            Engine::Cpu(p) => format!("cpu ({}, {}, {})", p.name(), crate::cpu::lanes::Isa::detect().name(), threads()),
+            Engine::Reference => format!("cpu-reference (f64, {})", threads()),
         }
     }
 
@@ -138,6 +136,14 @@ impl Engine {
             #[cfg(feature = "gpu")]
             Engine::Gpu(_) => Precision::F32,
         }
+    }
+}
+
+/// The worker threads, as the descriptions say it: "1 thread", "2 threads".
+fn threads() -> String {
+    match rayon::current_num_threads() {
+        1 => "1 thread".into(),
+        n => format!("{n} threads"),
     }
 }
 

@@ -123,6 +123,9 @@ fn same_seed_same_summary_on_any_thread_count_and_batch_size() {
         assert!(o.status.success());
         let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
         // Everything but the timing and the thread count in the description.
+        let desc = json["backend"]["description"].as_str().unwrap().to_string();
+        let says = if threads == "1" { ", 1 thread)".to_string() } else { format!(", {threads} threads)") };
+        assert!(desc.ends_with(&says), "{desc}");
         json["run"]["wall_s"] = 0.into();
         json["run"]["path_steps_per_s"] = 0.into();
         json["backend"]["description"] = "".into();
