@@ -374,7 +374,8 @@ fn sweep_cells_in_one_dispatch_are_each_the_cell_run_alone() {
                 Ok(())
             })
             .unwrap();
-            assert_eq!((info.batches, info.paths), (3, 900), "{kind:?} {checkpoints:?}");
+            let binned = if checkpoints == CheckpointReadback::Binned { 3 } else { 0 };
+            assert_eq!((info.batches, info.paths, info.binned_batches), (3, 900, binned), "{kind:?} {checkpoints:?}");
             for (c, res) in cells.iter().enumerate() {
                 let mut alone = Vec::new();
                 run_paths(&ctx, res, 0, 300, &GpuRunOptions { max_batch_paths: Some(125), ..opts.clone() }, &|_| true, &mut |b| {

@@ -286,7 +286,7 @@ pub fn batch_paths(ctx: &GpuContext, kernel: &EmKernel, res: &Resolved, opts: &G
 /// Totals of a GPU run.
 #[derive(Clone, Debug, PartialEq)]
 pub struct GpuRunInfo {
-    /// Batches run.
+    /// Batches run (each with the same paths of every cell).
     pub batches: u32,
     /// Dispatches submitted.
     pub dispatches: u64,
@@ -299,7 +299,7 @@ pub struct GpuRunInfo {
     pub kernel: KernelKind,
     /// Bytes copied from the device to the host (final states, statistics, Φ checkpoints).
     pub bytes_read: u64,
-    /// Batches whose checkpoint Φ was binned on the device.
+    /// Batches whose checkpoint Φ was binned on the device (every cell's).
     pub binned_batches: u32,
     /// Paths run.
     pub paths: u64,
@@ -640,9 +640,7 @@ impl GpuKernel<'_> {
                 let same_failures =
                     stats[paths.clone()].iter().zip(&final_phi[paths.clone()]).all(|(st, f)| st.failed != 0 || f.is_finite());
                 binned = k.decode(&w[c * per_cell..(c + 1) * per_cell], res.record.eps.len()).filter(|_| same_failures);
-                if binned.is_some() {
-                    self.info.binned_batches += 1;
-                } else {
+                if binned.is_none() {
                     // A value the words cannot hold exactly: reduce every path's values on the host.
                     if all_phi.is_none() {
                         let v: Vec<f32> = self.ctx.read_buffer(&b.bufs.phi, b.n_cells as usize * n * n_ck)?;
@@ -663,6 +661,9 @@ impl GpuKernel<'_> {
             });
         }
         self.info.batches += 1;
+        if words.is_some() && out.iter().all(|r| r.binned.is_some()) {
+            self.info.binned_batches += 1;
+        }
         self.info.paths += b.n as u64 * b.n_cells as u64;
         self.info.bytes_read += bytes as u64;
         Ok(out)
