@@ -1,8 +1,8 @@
 // Bins a batch's checkpoint Phi on the device into the run's histograms, so that the host
-// reads back one block of words per checkpoint (and sweep cell) instead of every path's values (layout:
-// src/kernel/bins.rs). Each workgroup bins up to paths_per_group paths of one checkpoint
-// into workgroup memory and adds that block to the batch's words once. Mirrors
-// src/cpu/bin_checkpoints.rs.
+// reads back one block of words per checkpoint (and sweep cell) instead of every path's
+// values (layout: src/kernel/bins.rs). Each workgroup bins up to paths_per_group paths
+// of one checkpoint of one cell into workgroup memory and adds that block to the
+// batch's words once. Mirrors src/cpu/bin_checkpoints.rs.
 // Requires (from the generated header): N_SLOTS, SUM_OFFSET, SUM_LIMBS, BELOW_OFFSET,
 // MIN_OFFSET, MAX_OFFSET, OUT_OF_RANGE_OFFSET, STRIDE, WORKGROUP, PATH_STATS_WORDS,
 // FAILED_WORD, FINAL_STEP_WORD.

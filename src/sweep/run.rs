@@ -59,21 +59,6 @@ pub fn cells_to_fill_a_device(paths: u64) -> usize {
     (crate::kernel::FULL_DEVICE_PATHS as u64).div_ceil(paths.max(1)).clamp(1, 64) as usize
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn small_cells_are_grouped_to_fill_a_device_large_ones_run_alone() {
-        assert_eq!(cells_to_fill_a_device(100_000), 3);
-        assert_eq!(cells_to_fill_a_device(10_000), 27);
-        assert_eq!(cells_to_fill_a_device(1_000), 64, "at most 64");
-        assert_eq!(cells_to_fill_a_device(1 << 18), 1);
-        assert_eq!(cells_to_fill_a_device(1 << 22), 1);
-        assert_eq!(auto_cells_per_dispatch(&Engine::Cpu(crate::cpu::backend::Precision::F32), 1_000), 1, "the CPU runs cells alone");
-    }
-}
-
 /// What a sweep did.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SweepReport {
@@ -301,4 +286,19 @@ pub fn merge_sweep(out: &RunDir, shards: &[PathBuf]) -> Result<Grid> {
     write_sweep(&out.file(SWEEP_FILE), &cells)?;
     out.write_json(SWEEP_META, &SweepMeta { shard: None, ..first.clone() }, true)?;
     first.grid()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_cells_are_grouped_to_fill_a_device_large_ones_run_alone() {
+        assert_eq!(cells_to_fill_a_device(100_000), 3);
+        assert_eq!(cells_to_fill_a_device(10_000), 27);
+        assert_eq!(cells_to_fill_a_device(1_000), 64, "at most 64");
+        assert_eq!(cells_to_fill_a_device(1 << 18), 1);
+        assert_eq!(cells_to_fill_a_device(1 << 22), 1);
+        assert_eq!(auto_cells_per_dispatch(&Engine::Cpu(crate::cpu::backend::Precision::F32), 1_000), 1, "the CPU runs cells alone");
+    }
 }
