@@ -228,7 +228,7 @@ impl CostEstimate {
 }
 
 /// Estimates the cost of `cells` (each rerun at dt/2 with `dt_check`) from a short pilot
-/// of the first cell (at most 256 paths × 2000 steps) on `engine`.
+/// of the first cell (at most 256 paths × 2000 steps, run twice) on `engine`.
 pub fn estimate_cost(cells: &[Resolved], engine: &Engine, dt_check: bool) -> Result<CostEstimate> {
     let path_steps = cells.iter().map(|r| cell_cost(r, dt_check)).sum();
     let Some(first) = cells.first() else {
@@ -236,8 +236,14 @@ pub fn estimate_cost(cells: &[Resolved], engine: &Engine, dt_check: bool) -> Res
     };
     let s = &first.scenario;
     let pilot = Scenario { paths: 256.min(s.paths), t_end: s.dt * 2000.0, checkpoints: 1, ..s.clone() }.resolve()?;
-    let p = runner::run(&pilot, engine, &RunOptions::default(), &mut |_| Ok(()))?;
-    let rate = (p.paths_done as f64 * pilot.grid.steps as f64 / p.wall_s.max(1e-6)).max(1.0);
+    // Twice, the faster counting: on a GPU the first run also compiles the kernel and
+    // times the Philox multiplies (on lavapipe, once, it estimated 17 s for a sweep of
+    // 1.2 s; twice, 0.2 s of kernel time).
+    let mut rate = 1.0f64;
+    for _ in 0..2 {
+        let p = runner::run(&pilot, engine, &RunOptions::default(), &mut |_| Ok(()))?;
+        rate = rate.max(p.paths_done as f64 * pilot.grid.steps as f64 / p.wall_s.max(1e-6));
+    }
     Ok(CostEstimate { path_steps, rate })
 }
 
