@@ -395,4 +395,15 @@ fn sweep_cells_in_one_dispatch_are_each_the_cell_run_alone() {
     let other = Scenario { dt: 0.1, ..base.clone() }.resolve().unwrap();
     let err = run_cells(&ctx, &[&cells[0], &other], 0, 10, None, &GpuRunOptions::default(), &|_| true, &mut |_, _| Ok(()));
     assert!(matches!(err, Err(formation_ensemble::Error::Invalid { .. })), "{:?}", err.err());
+    // Through the runner: all three cells as run alone; a stop request mid-group leaves
+    // every cell of the group partial (so a sweep writes none of them).
+    let engine = Engine::Gpu(Box::new(ctx));
+    let together = runner::run_cells(&refs, &engine, &RunOptions::default()).unwrap();
+    for (t, res) in together.iter().zip(&cells) {
+        let alone = runner::run(res, &engine, &RunOptions::default(), &mut |_| Ok(())).unwrap();
+        assert!(!t.partial && t.paths_done == 300 && t.acc == alone.acc, "a cell's statistics differ from the cell run alone");
+    }
+    let stop = Some(std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true)));
+    let stopped = runner::run_cells(&refs, &engine, &RunOptions { stop, batch: Some(125), ..RunOptions::default() }).unwrap();
+    assert!(stopped.iter().all(|o| o.partial && o.paths_done < 300), "{:?}", stopped.iter().map(|o| o.paths_done).collect::<Vec<_>>());
 }
