@@ -88,10 +88,7 @@ impl Engine {
         let _ = per_path_phi; // only a GPU bins checkpoints
         Ok(match self {
             #[cfg(feature = "gpu")]
-            Engine::Gpu(ctx) => {
-                let checkpoints = if per_path_phi { CheckpointReadback::PerPath } else { CheckpointReadback::Auto };
-                Box::new(GpuKernel::new(ctx, res, &GpuRunOptions { checkpoints, ..GpuRunOptions::default() })?)
-            }
+            Engine::Gpu(ctx) => Box::new(GpuKernel::new(ctx, res, &gpu_run_options(per_path_phi))?),
             Engine::Cpu(p) => Box::new(CpuKernel::new(res, *p)?),
             Engine::Reference => Box::new(ReferenceKernel),
         })
@@ -137,6 +134,19 @@ impl Engine {
             Engine::Gpu(_) => Precision::F32,
         }
     }
+}
+
+/// The GPU options of a run: every path's checkpoint Φ with `per_path_phi`, else binned
+/// on the device where that reads back less.
+#[cfg(feature = "gpu")]
+fn gpu_run_options(per_path_phi: bool) -> GpuRunOptions {
+    let checkpoints = if per_path_phi { CheckpointReadback::PerPath } else { CheckpointReadback::Auto };
+    GpuRunOptions { checkpoints, ..GpuRunOptions::default() }
+}
+
+/// An empty accumulator for `res`'s thresholds, collision threshold and time grid.
+pub fn new_accumulator(res: &Resolved) -> Accumulator {
+    Accumulator::new(&res.record.eps, res.record.collision_threshold, res.grid.dt, res.grid.steps as u64, res.grid.n_checkpoints())
 }
 
 /// The worker threads, as the descriptions say it: "1 thread", "2 threads".
@@ -269,8 +279,7 @@ fn accumulate_range(res: &Resolved, acc: &mut Accumulator, b: &BatchResult, path
 /// the batches already finished, which are kept, and marks it partial.
 pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn FnMut(&BatchResult) -> Result<()>) -> Result<RunOutput> {
     let (first, count) = opts.range.unwrap_or((0, res.scenario.paths as u32));
-    let mut acc =
-        Accumulator::new(&res.record.eps, res.record.collision_threshold, res.grid.dt, res.grid.steps as u64, res.grid.n_checkpoints());
+    let mut acc = new_accumulator(res);
     let total = count as u64 * res.grid.steps as u64;
     let own = opts.bar.is_none();
     let bar = match (&opts.bar, opts.progress_bar) {
@@ -331,10 +340,7 @@ pub fn run_cells(cells: &[&Resolved], engine: &Engine, opts: &RunOptions) -> Res
 fn run_cells_gpu(cells: &[&Resolved], ctx: &GpuContext, opts: &RunOptions) -> Result<Vec<RunOutput>> {
     let res = cells[0];
     let count = res.scenario.paths as u32;
-    let mut accs: Vec<Accumulator> = cells
-        .iter()
-        .map(|r| Accumulator::new(&r.record.eps, r.record.collision_threshold, r.grid.dt, r.grid.steps as u64, r.grid.n_checkpoints()))
-        .collect();
+    let mut accs: Vec<Accumulator> = cells.iter().map(|r| new_accumulator(r)).collect();
     let mut done = vec![0u64; cells.len()];
     let stop = opts.stop.clone();
     let bar = opts
@@ -348,15 +354,12 @@ fn run_cells_gpu(cells: &[&Resolved], ctx: &GpuContext, opts: &RunOptions) -> Re
         !stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed))
     };
     let start = Instant::now();
-    let gpu = GpuRunOptions {
-        checkpoints: if opts.per_path_phi { CheckpointReadback::PerPath } else { CheckpointReadback::Auto },
-        ..GpuRunOptions::default()
-    };
-    let result = crate::gpu::engine::run_cells(ctx, cells, 0, count, opts.batch, &gpu, &progress, &mut |c, b| {
-        accumulate(cells[c], &mut accs[c], &b);
-        done[c] += b.n_paths as u64;
-        Ok(())
-    });
+    let result =
+        crate::gpu::engine::run_cells(ctx, cells, 0, count, opts.batch, &gpu_run_options(opts.per_path_phi), &progress, &mut |c, b| {
+            accumulate(cells[c], &mut accs[c], &b);
+            done[c] += b.n_paths as u64;
+            Ok(())
+        });
     if let (Some(b), None) = (&bar, &opts.bar) {
         b.finish_and_clear();
     }

@@ -187,8 +187,7 @@ pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, 
     // Every shard's numbers must fit the scenario and the shard's own path count, so that
     // a damaged or edited file is refused by name rather than merged into nonsense.
     let res = first.scenario.resolve()?;
-    let fresh =
-        Accumulator::new(&res.record.eps, res.record.collision_threshold, res.grid.dt, res.grid.steps as u64, res.grid.n_checkpoints());
+    let fresh = crate::runner::new_accumulator(&res);
     for (p, s) in shards {
         let file = if p.is_dir() { p.join(SHARD_FILE) } else { p.clone() };
         let bad = |problem: String| Error::FileContent { field: "merge SHARD".into(), path: file.clone(), line: 0, problem };

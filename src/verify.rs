@@ -23,7 +23,7 @@ use crate::cpu::reference::{simulate_paths, PathRecord};
 use crate::kernel::{sample_initial_conditions, BatchResult, Progress};
 use crate::runner::accumulate;
 use crate::scenario::Resolved;
-use crate::stats::{ks_two_sample, Accumulator};
+use crate::stats::ks_two_sample;
 
 /// Which check to apply.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
@@ -128,7 +128,7 @@ pub fn compare(res: &Resolved, batches: &[BatchResult], reference: &[PathRecord]
     let mut devs: Vec<Vec<f64>> = vec![Vec::new(); n_ck];
     let mut min_edge_max_rel = 0f64;
     let mut failed_mismatch = 0u64;
-    let new_acc = || Accumulator::new(&res.record.eps, res.record.collision_threshold, res.grid.dt, res.grid.steps as u64, n_ck);
+    let new_acc = || crate::runner::new_accumulator(res);
     let (mut eng, mut cpu) = (new_acc(), new_acc());
     let mut p = 0usize;
     for b in batches {

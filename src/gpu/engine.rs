@@ -641,13 +641,15 @@ impl GpuKernel<'_> {
                     stats[paths.clone()].iter().zip(&final_phi[paths.clone()]).all(|(st, f)| st.failed != 0 || f.is_finite());
                 binned = k.decode(&w[c * per_cell..(c + 1) * per_cell], res.record.eps.len()).filter(|_| same_failures);
                 if binned.is_none() {
-                    // A value the words cannot hold exactly: reduce every path's values on the host.
+                    // A value the words cannot hold exactly: reduce every path's values on
+                    // the host (read once for all the batch's cells).
                     if all_phi.is_none() {
                         let v: Vec<f32> = self.ctx.read_buffer(&b.bufs.phi, b.n_cells as usize * n * n_ck)?;
                         bytes += std::mem::size_of_val(&v[..]);
                         all_phi = Some(v);
                     }
-                    cell_phi = all_phi.as_ref().map_or(cell_phi, |v| v[paths.start * n_ck..paths.end * n_ck].to_vec());
+                    let v = all_phi.as_deref().expect("read just above");
+                    cell_phi = v[paths.start * n_ck..paths.end * n_ck].to_vec();
                 }
             }
             out.push(BatchResult {

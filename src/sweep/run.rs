@@ -111,9 +111,10 @@ pub fn run_sweep(
                 b.inc(cell_cost(res, opts.dt_check));
             }
         } else {
-            pending.push(k);
+            pending.push((k, hash));
         }
     }
+    let ropts = RunOptions { range: None, ..opts.run.clone() };
     let mut next = 0;
     while next < pending.len() {
         if opts.max_cells.is_some_and(|m| report.ran >= m)
@@ -127,12 +128,11 @@ pub fn run_sweep(
         // runs, and is written, on its own.
         let size = if engine.kind() == "gpu" { opts.cells_per_dispatch.max(1) } else { 1 };
         let room = size.min(opts.max_cells.map_or(usize::MAX, |m| m - report.ran));
-        let first = &cells[pending[next]].scenario;
-        let group: Vec<usize> =
-            pending[next..].iter().copied().take_while(|&k| cells[k].scenario.shares_dispatch(first)).take(room).collect();
+        let first = &cells[pending[next].0].scenario;
+        let group: Vec<&(usize, String)> =
+            pending[next..].iter().take_while(|(k, _)| cells[*k].scenario.shares_dispatch(first)).take(room).collect();
         next += group.len();
-        let ropts = RunOptions { range: None, ..opts.run.clone() };
-        let members: Vec<&Resolved> = group.iter().map(|&k| &cells[k]).collect();
+        let members: Vec<&Resolved> = group.iter().map(|(k, _)| &cells[*k]).collect();
         let outs = runner::run_cells(&members, engine, &ropts)?;
         report.groups += 1;
         // With --dt-check, the group's reruns at dt/2 share their dispatches too.
@@ -147,18 +147,22 @@ pub fn run_sweep(
         } else {
             vec![None; group.len()]
         };
-        for ((&k, out), check) in group.iter().zip(&outs).zip(checks) {
-            let res = &cells[k];
+        let ran_before = report.ran;
+        for ((&(k, hash), out), check) in group.iter().zip(&outs).zip(checks) {
+            let res = &cells[*k];
             if out.partial || (opts.dt_check && check.is_none()) {
                 report.partial = true;
                 break;
             }
-            (opts.on_cell)(k, &res.scenario, &out.acc, check.as_ref());
-            done.retain(|(c, _, _)| *c != k);
-            done.push((k, res.scenario.hash_hex(), cell_rows(k, &res.scenario, &out.acc, check.as_ref(), out.wall_s)));
+            (opts.on_cell)(*k, &res.scenario, &out.acc, check.as_ref());
+            done.retain(|(c, _, _)| c != k);
+            done.push((*k, hash.clone(), cell_rows(*k, &res.scenario, &out.acc, check.as_ref(), out.wall_s)));
+            report.ran += 1;
+        }
+        // The group's finished cells, written together (they finished together).
+        if report.ran > ran_before {
             done.sort_by_key(|(c, _, _)| *c);
             write_sweep(&path, &done)?;
-            report.ran += 1;
         }
         if report.partial {
             break;
