@@ -35,6 +35,8 @@ fn cpu_model() -> String {
 }
 
 fn main() {
+    #[cfg(feature = "gpu")]
+    formation_ensemble::gpu::context::quiet_device_select_without_session();
     let paths: u64 = arg("--paths").and_then(|v| v.parse().ok()).unwrap_or(10_000);
     let steps: u64 = arg("--steps").and_then(|v| v.parse().ok()).unwrap_or(1_000);
     let reps: usize = arg("--reps").and_then(|v| v.parse().ok()).unwrap_or(3).max(1);

@@ -417,3 +417,30 @@ fn verify_passes_for_every_scheme_on_the_cpu() {
         assert!(out.contains(&format!("scheme {scheme},")), "{scheme}: {out}");
     }
 }
+
+/// Without a desktop session (no `XDG_RUNTIME_DIR`: containers, ssh, Slurm), looking for
+/// an adapter prints nothing of Mesa's device-selection layer, whose failed attempt to
+/// reach a Wayland compositor would print `error: XDG_RUNTIME_DIR is invalid or not set`
+/// twice (lines that read as this program's errors).
+#[test]
+fn no_stray_layer_errors_without_a_desktop_session() {
+    let layer = ["/usr/share/vulkan/implicit_layer.d", "/etc/vulkan/implicit_layer.d"]
+        .iter()
+        .any(|d| std::path::Path::new(d).join("VkLayer_MESA_device_select.json").exists());
+    if !layer {
+        println!("note: Mesa's device-select layer is not installed here, so it cannot print anything");
+    }
+    for args in [&["adapters"][..], &["--paths", "8", "--t-end", "1", "--quiet"]] {
+        let o = Command::new(env!("CARGO_BIN_EXE_ensemble"))
+            .args(args)
+            .env_remove("XDG_RUNTIME_DIR")
+            .env_remove("NODEVICE_SELECT")
+            .env_remove("MESA_VK_DEVICE_SELECT")
+            .env_remove("DRI_PRIME")
+            .output()
+            .unwrap();
+        let (_, err) = text(&o);
+        assert!(o.status.success(), "{args:?}: {err}");
+        assert!(!err.contains("XDG_RUNTIME_DIR"), "{args:?} printed the layer's error: {err}");
+    }
+}

@@ -40,6 +40,23 @@ pub struct GpuContext {
     pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
 }
 
+/// Turns off Mesa's Vulkan device-selection layer (`VK_LAYER_MESA_device_select`, which
+/// `mesa-vulkan-drivers` installs as an implicit layer) where there is no desktop session,
+/// unless the user configured it. Without `XDG_RUNTIME_DIR` the layer's attempt to ask the
+/// Wayland compositor for its GPU prints `error: XDG_RUNTIME_DIR is invalid or not set in
+/// the environment.` twice on every run that looks for an adapter (in containers, over
+/// ssh, under Slurm), lines that read as this program's errors; without a session the
+/// layer has nothing to learn, and the adapter is chosen here by type and `--adapter`.
+/// It sets `NODEVICE_SELECT=1`, so call it first thing in `main`, before any thread exists
+/// (the environment is not safe to change while other threads read it).
+pub fn quiet_device_select_without_session() {
+    let session = std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| d.to_string_lossy().starts_with('/'));
+    let configured = ["NODEVICE_SELECT", "MESA_VK_DEVICE_SELECT", "DRI_PRIME"].iter().any(|v| std::env::var_os(v).is_some());
+    if !session && !configured {
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
+}
+
 fn instance() -> wgpu::Instance {
     let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
     desc.backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::PRIMARY);

@@ -12,6 +12,8 @@ use clap::Parser;
 use formation_ensemble::Error;
 
 fn main() {
+    #[cfg(feature = "gpu")]
+    formation_ensemble::gpu::context::quiet_device_select_without_session();
     let cli = Cli::parse();
     let result = match cli.command {
         Some(Command::Run(a)) => commands::run(&a),
