@@ -34,6 +34,22 @@ fn cpu_model() -> String {
         .unwrap_or_else(|| "CPU model unknown".into())
 }
 
+/// Logical CPUs and cores of the first package (Linux's /proc/cpuinfo `siblings` and
+/// `cpu cores`): whether the threads of the figures shared cores.
+fn cpu_topology() -> String {
+    let text = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |name: &str| -> Option<u32> {
+        text.lines()
+            .find(|l| l.split(':').next().map(str::trim) == Some(name))
+            .and_then(|l| l.split(':').nth(1))
+            .and_then(|v| v.trim().parse().ok())
+    };
+    match (field("siblings"), field("cpu cores")) {
+        (Some(s), Some(c)) => format!("{s} logical CPUs on {c} cores"),
+        _ => "CPU topology unknown".into(),
+    }
+}
+
 fn main() {
     #[cfg(feature = "gpu")]
     formation_ensemble::gpu::context::quiet_device_select_without_session();
@@ -48,10 +64,11 @@ fn main() {
         ..Scenario { dt: 0.05, ..Scenario::default() }
     };
     println!(
-        "paper {graph}: {paths} paths × {steps} steps (dt = 0.05), {} threads, lane kernel on {} ({}); best of {reps} interleaved runs",
+        "paper {graph}: {paths} paths × {steps} steps (dt = 0.05), {} threads, lane kernel on {} ({}, {}); best of {reps} interleaved runs",
         rayon::current_num_threads(),
         Isa::detect().name(),
-        cpu_model()
+        cpu_model(),
+        cpu_topology()
     );
     #[cfg_attr(not(feature = "gpu"), allow(unused_mut))]
     let mut engines: Vec<(String, Engine, u64)> = vec![
@@ -147,5 +164,17 @@ fn main() {
     }
     for (scheme, r) in Scheme::ALL.iter().zip(&best) {
         println!("  cpu (f32) {:<8} {r:10.3e} path-steps/s  {:5.2}× em", scheme.name(), r / best[0]);
+    }
+    // How the CPU backend scales: one thread against all of them, interleaved. On a
+    // machine whose logical CPUs share cores this is well below the thread count.
+    let threads = rayon::current_num_threads();
+    if threads > 1 {
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("one-thread pool");
+        let mut best = [0f64; 2];
+        for _ in 0..reps {
+            best[0] = best[0].max(one.install(|| rate(&cpu, &scenario, paths)));
+            best[1] = best[1].max(rate(&cpu, &scenario, paths));
+        }
+        println!("  cpu (f32) on 1 thread {:10.3e} path-steps/s, on {threads}: {:.2}× that", best[0], best[1] / best[0]);
     }
 }
