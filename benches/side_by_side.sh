@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# Two builds of `ensemble` run side by side, one thread each, pinned to the first two
+# CPUs, so that both see the same machine at the same time (a shared machine's speed
+# moves by more than many of the gains measured here, so runs one after the other are
+# not comparable). Then the cores are swapped and the pair run again.
+#
+#   benches/side_by_side.sh REV [ENSEMBLE ARGS...]
+#
+# REV is a git revision (the baseline) built in a worktree of its own; the other build
+# is the working tree's. Without ENSEMBLE ARGS it runs the README's main job
+# (`--paths 10000 --graph circle`, a million steps per path) on the CPU backend. Prints
+# each run's wall time and whether the two builds printed the same summary. Needs Linux
+# (`taskset`) and at least two CPUs; the worktree and its target directory are kept
+# under ${SIDE_BY_SIDE_DIR:-/tmp/side-by-side} for the next call.
+set -euo pipefail
+
+if [ $# -lt 1 ]; then
+    echo "usage: $0 REV [ENSEMBLE ARGS...]" >&2
+    exit 2
+fi
+rev=$1
+shift
+args=("$@")
+if [ ${#args[@]} -eq 0 ]; then
+    args=(--paths 10000 --graph circle --backend cpu)
+fi
+command -v taskset > /dev/null || { echo "$0: needs taskset (util-linux)" >&2; exit 2; }
+[ "$(nproc)" -ge 2 ] || { echo "$0: needs two CPUs" >&2; exit 2; }
+
+root=$(git rev-parse --show-toplevel)
+work=${SIDE_BY_SIDE_DIR:-/tmp/side-by-side}
+base_sha=$(git -C "$root" rev-parse --verify "$rev^{commit}")
+tree=$work/$base_sha
+mkdir -p "$work"
+if [ ! -d "$tree" ]; then
+    git -C "$root" worktree add --detach "$tree" "$base_sha" > /dev/null
+fi
+echo "building $rev ($base_sha) and the working tree" >&2
+(cd "$tree" && CARGO_TARGET_DIR=$work/target-$base_sha cargo build --release --quiet)
+(cd "$root" && cargo build --release --quiet)
+base_bin=$work/target-$base_sha/release/ensemble
+cur_bin=$root/target/release/ensemble
+
+# One run: the binary, the CPU, the label; its summary (stdout, progress-free) to a file.
+one() {
+    local bin=$1 cpu=$2 label=$3
+    local start end
+    start=$(date +%s%N)
+    RAYON_NUM_THREADS=1 taskset -c "$cpu" "$bin" "${args[@]}" > "$work/$label.out" 2> "$work/$label.err"
+    end=$(date +%s%N)
+    awk -v l="$label" -v ns=$((end - start)) 'BEGIN { printf "%-14s %8.2f s\n", l, ns / 1e9 }'
+}
+
+echo "running: ensemble ${args[*]} (RAYON_NUM_THREADS=1 each)" >&2
+for pair in "0 1" "1 0"; do
+    set -- $pair
+    one "$cur_bin" "$1" "current-cpu$1" &
+    one "$base_bin" "$2" "base-cpu$2" &
+    wait
+done | sort
+echo "(base = $rev, $base_sha)"
+# The lines that hold results (the wall-time line and the backend line differ by build).
+same() { grep -v -E "^(paths:|backend:|running|note:)" "$1"; }
+if diff <(same "$work/current-cpu0.out") <(same "$work/base-cpu1.out") > /dev/null; then
+    echo "summaries: the same (wall-time and backend lines aside)"
+else
+    echo "summaries: differ (see $work/*.out)"
+fi
