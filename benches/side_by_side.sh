@@ -59,8 +59,8 @@ for pair in "0 1" "1 0"; do
     wait
 done | sort
 echo "(base = $rev, $base_sha)"
-# The lines that hold results (the wall-time line and the backend line differ by build).
-same() { grep -v -E "^(paths:|backend:|running|note:)" "$1"; }
+# The lines that hold results (the scenario, backend and wall-time lines differ in form by build).
+same() { grep -v -E "^(scenario:|paths:|backend:|running|note:)" "$1"; }
 if diff <(same "$work/current-cpu0.out") <(same "$work/base-cpu1.out") > /dev/null; then
     echo "summaries: the same (wall-time and backend lines aside)"
 else
