@@ -11,7 +11,8 @@
 # (`--paths 10000 --graph circle`, a million steps per path) on the CPU backend. Prints
 # each run's wall time and whether the two builds printed the same summary. Needs Linux
 # (`taskset`) and at least two CPUs; the worktree and its target directory are kept
-# under ${SIDE_BY_SIDE_DIR:-/tmp/side-by-side} for the next call.
+# under ${SIDE_BY_SIDE_DIR:-/tmp/side-by-side} for the next call (`git worktree remove
+# DIR` removes a worktree, `git worktree prune` forgets one whose folder is gone).
 set -euo pipefail
 
 if [ $# -lt 1 ]; then
