@@ -42,28 +42,38 @@ echo "building $rev ($base_sha) and the working tree" >&2
 base_bin=$work/target-$base_sha/release/ensemble
 cur_bin=$root/target/release/ensemble
 
-# One run: the binary, the CPU, the label; its summary (stdout, progress-free) to a file.
+# One run: the binary, the CPU, the label; its stdout (the summary) and stderr to files,
+# its wall time to stdout. A failed run prints its stderr and fails.
 one() {
     local bin=$1 cpu=$2 label=$3
     local start end
     start=$(date +%s%N)
-    RAYON_NUM_THREADS=1 taskset -c "$cpu" "$bin" "${args[@]}" > "$work/$label.out" 2> "$work/$label.err"
+    if ! RAYON_NUM_THREADS=1 taskset -c "$cpu" "$bin" "${args[@]}" > "$work/$label.out" 2> "$work/$label.err"; then
+        echo "$label failed:" >&2
+        cat "$work/$label.err" >&2
+        return 1
+    fi
     end=$(date +%s%N)
     awk -v l="$label" -v ns=$((end - start)) 'BEGIN { printf "%-14s %8.2f s\n", l, ns / 1e9 }'
 }
 
 echo "running: ensemble ${args[*]} (RAYON_NUM_THREADS=1 each)" >&2
 for pair in "0 1" "1 0"; do
-    set -- $pair
-    one "$cur_bin" "$1" "current-cpu$1" &
-    one "$base_bin" "$2" "base-cpu$2" &
-    wait
+    read -r a b <<< "$pair"
+    one "$cur_bin" "$a" "current-cpu$a" &
+    cur_pid=$!
+    one "$base_bin" "$b" "base-cpu$b" &
+    base_pid=$!
+    status=0
+    wait "$cur_pid" || status=1
+    wait "$base_pid" || status=1
+    [ "$status" -eq 0 ] || exit 1
 done | sort
 echo "(base = $rev, $base_sha)"
 # The lines that hold results (the scenario, backend and wall-time lines differ in form by build).
 same() { grep -v -E "^(scenario:|paths:|backend:|running|note:)" "$1"; }
 if diff <(same "$work/current-cpu0.out") <(same "$work/base-cpu1.out") > /dev/null; then
-    echo "summaries: the same (wall-time and backend lines aside)"
+    echo "summaries: the same (scenario, backend and wall-time lines aside)"
 else
     echo "summaries: differ (see $work/*.out)"
 fi
