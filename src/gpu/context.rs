@@ -92,7 +92,10 @@ pub fn describe_adapter(info: &wgpu::AdapterInfo) -> String {
 impl GpuContext {
     /// Picks an adapter and creates its device. With a name, the first adapter whose name
     /// contains it; otherwise the best by type (discrete, integrated, virtual, other, and
-    /// software only when allowed).
+    /// software only when allowed). A program that may run without a desktop session
+    /// calls [`quiet_device_select_without_session`] first thing in `main`, as the
+    /// `ensemble` binary and the bench do, or Mesa's device-select layer prints its own
+    /// error lines here.
     pub fn new(choice: &AdapterChoice) -> Result<Self> {
         let inst = instance();
         let backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::PRIMARY);
