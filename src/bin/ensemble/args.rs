@@ -2,6 +2,10 @@
 //! ([`ScenarioArgs`], its source [`ScenarioSource`]) and the engine flags
 //! ([`EngineArgs`]) shared by every subcommand that takes them.
 
+// The field docs are clap's help text, printed as written: their `[:NAME]` are optional
+// parts of a value, not links.
+#![allow(rustdoc::broken_intra_doc_links)]
+
 use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
 use formation_ensemble::cpu::backend::Precision;
