@@ -26,27 +26,20 @@ fn rate(engine: &Engine, scenario: &Scenario, paths: u64) -> f64 {
     paths as f64 * res.grid.steps as f64 / out.wall_s
 }
 
-/// The CPU's model name (Linux's /proc/cpuinfo), for the figures' machine.
-fn cpu_model() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|m| m.trim().to_string()))
-        .unwrap_or_else(|| "CPU model unknown".into())
+/// The first value of a /proc/cpuinfo field (Linux), e.g. `model name`.
+fn cpuinfo_field<'a>(cpuinfo: &'a str, name: &str) -> Option<&'a str> {
+    cpuinfo.lines().find_map(|l| l.split_once(':').filter(|(k, _)| k.trim() == name).map(|(_, v)| v.trim()))
 }
 
-/// Logical CPUs and cores of the first package (Linux's /proc/cpuinfo `siblings` and
-/// `cpu cores`): whether the threads of the figures shared cores.
-fn cpu_topology() -> String {
+/// The machine of the figures: the CPU's model, and its logical CPUs and cores (from the
+/// first package's `siblings` and `cpu cores`: whether the threads shared cores).
+fn cpu_description() -> String {
     let text = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let field = |name: &str| -> Option<u32> {
-        text.lines()
-            .find(|l| l.split(':').next().map(str::trim) == Some(name))
-            .and_then(|l| l.split(':').nth(1))
-            .and_then(|v| v.trim().parse().ok())
-    };
-    match (field("siblings"), field("cpu cores")) {
-        (Some(s), Some(c)) => format!("{s} logical CPUs on {c} cores"),
-        _ => "CPU topology unknown".into(),
+    let model = cpuinfo_field(&text, "model name").unwrap_or("CPU model unknown");
+    let count = |name| cpuinfo_field(&text, name).and_then(|v| v.parse::<u32>().ok());
+    match (count("siblings"), count("cpu cores")) {
+        (Some(s), Some(c)) => format!("{model}, {s} logical CPUs on {c} cores"),
+        _ => format!("{model}, CPU topology unknown"),
     }
 }
 
@@ -64,11 +57,10 @@ fn main() {
         ..Scenario { dt: 0.05, ..Scenario::default() }
     };
     println!(
-        "paper {graph}: {paths} paths × {steps} steps (dt = 0.05), {} threads, lane kernel on {} ({}, {}); best of {reps} interleaved runs",
+        "paper {graph}: {paths} paths × {steps} steps (dt = 0.05), {} threads, lane kernel on {} ({}); best of {reps} interleaved runs",
         rayon::current_num_threads(),
         Isa::detect().name(),
-        cpu_model(),
-        cpu_topology()
+        cpu_description()
     );
     #[cfg_attr(not(feature = "gpu"), allow(unused_mut))]
     let mut engines: Vec<(String, Engine, u64)> = vec![
