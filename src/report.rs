@@ -49,6 +49,58 @@ impl BackendInfo {
             precision: engine.precision().name().into(),
         }
     }
+
+    /// True when two backends do the same arithmetic, so that a path's numbers are the
+    /// same bits on both: the same kind, precision and adapter (thread counts and the
+    /// lane kernel's instruction set change no bits).
+    pub fn same_arithmetic(&self, other: &BackendInfo) -> bool {
+        (&self.kind, &self.precision, &self.adapter) == (&other.kind, &other.precision, &other.adapter)
+    }
+
+    /// The backend of a merge of shards, given as (shard index, its backend) in shard
+    /// order: the shards' own where they agree; where they differ, `kind` and `precision`
+    /// are `mixed`, `adapter` lists the distinct adapters, and `description` lists each
+    /// distinct description with the shards that ran on it.
+    pub fn of_shards(shards: &[(u32, &BackendInfo)]) -> BackendInfo {
+        let Some(&(_, first)) = shards.first() else {
+            return BackendInfo { kind: "mixed".into(), description: "no shards".into(), adapter: None, precision: "mixed".into() };
+        };
+        let common = |f: &dyn Fn(&BackendInfo) -> &String| {
+            if shards.iter().all(|(_, b)| f(b) == f(first)) {
+                f(first).clone()
+            } else {
+                "mixed".to_string()
+            }
+        };
+        let mut groups: Vec<(&str, Vec<u32>)> = Vec::new();
+        for &(k, b) in shards {
+            match groups.iter_mut().find(|(d, _)| *d == b.description) {
+                Some((_, ks)) => ks.push(k),
+                None => groups.push((&b.description, vec![k])),
+            }
+        }
+        let description = if groups.len() == 1 {
+            first.description.clone()
+        } else {
+            let part = |(d, ks): &(&str, Vec<u32>)| {
+                let list: Vec<String> = ks.iter().map(|k| k.to_string()).collect();
+                format!("{d} for shard{} {}", if ks.len() == 1 { "" } else { "s" }, list.join(", "))
+            };
+            groups.iter().map(part).collect::<Vec<_>>().join("; ")
+        };
+        let mut adapters: Vec<&str> = Vec::new();
+        for a in shards.iter().filter_map(|(_, b)| b.adapter.as_deref()) {
+            if !adapters.contains(&a) {
+                adapters.push(a);
+            }
+        }
+        let adapter = if shards.iter().all(|(_, b)| b.adapter == first.adapter) {
+            first.adapter.clone()
+        } else {
+            Some(adapters.join("; ")).filter(|a| !a.is_empty())
+        };
+        BackendInfo { kind: common(&|b| &b.kind), description, adapter, precision: common(&|b| &b.precision) }
+    }
 }
 
 /// Counts, times and rates of a run.
@@ -507,4 +559,33 @@ pub fn deterministic_text(res: &Resolved, b: &Baseline) -> String {
     }
     t += &format!("  note: {}\n", b.note);
     t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn info(kind: &str, description: &str, adapter: Option<&str>, precision: &str) -> BackendInfo {
+        BackendInfo { kind: kind.into(), description: description.into(), adapter: adapter.map(Into::into), precision: precision.into() }
+    }
+
+    #[test]
+    fn shards_of_one_backend_keep_it_and_mixed_ones_are_named() {
+        let cpu2 = info("cpu", "cpu (f32, avx2, 2 threads)", None, "f32");
+        let cpu16 = info("cpu", "cpu (f32, avx512, 16 threads)", None, "f32");
+        let gpu = info("gpu", "gpu: H100", Some("H100"), "f32");
+        let f64 = info("reference", "cpu-reference (f64, 2 threads)", None, "f64");
+        assert_eq!(BackendInfo::of_shards(&[(0, &cpu2), (1, &cpu2)]), cpu2);
+        // Thread counts and instruction sets change no bits: listed, but one arithmetic.
+        assert!(cpu2.same_arithmetic(&cpu16) && !cpu2.same_arithmetic(&gpu) && !cpu2.same_arithmetic(&f64));
+        let m = BackendInfo::of_shards(&[(0, &cpu2), (1, &cpu16), (2, &cpu2)]);
+        assert_eq!((m.kind.as_str(), m.precision.as_str(), m.adapter.as_deref()), ("cpu", "f32", None));
+        assert_eq!(m.description, "cpu (f32, avx2, 2 threads) for shards 0, 2; cpu (f32, avx512, 16 threads) for shard 1");
+        let m = BackendInfo::of_shards(&[(0, &gpu), (1, &f64), (2, &cpu2)]);
+        assert_eq!((m.kind.as_str(), m.precision.as_str(), m.adapter.as_deref()), ("mixed", "mixed", Some("H100")));
+        assert_eq!(
+            m.description,
+            "gpu: H100 for shard 0; cpu-reference (f64, 2 threads) for shard 1; cpu (f32, avx2, 2 threads) for shard 2"
+        );
+    }
 }

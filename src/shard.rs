@@ -157,8 +157,8 @@ pub fn check_split(entries: &[(&Path, &str, ShardSpec)], what: &str) -> Result<V
 }
 
 /// Checks that the shards are one ensemble, each shard exactly once, and merges them.
-/// Returns the scenario, the merged statistics, the first shard's backend, the longest
-/// wall time and the stream version.
+/// Returns the scenario, the merged statistics, the shards' backend
+/// ([`BackendInfo::of_shards`]), the longest wall time and the stream version.
 pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, BackendInfo, f64, u32)> {
     let entries: Vec<(&Path, &str, ShardSpec)> =
         shards.iter().map(|(p, s)| (p.as_path(), s.scenario_hash.as_str(), s.shard.spec)).collect();
@@ -215,7 +215,8 @@ pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, 
             "complete shards",
         ));
     }
-    Ok((first.scenario.clone(), acc, first.backend.clone(), wall, first.stream_version))
+    let backends: Vec<(u32, &BackendInfo)> = order.iter().map(|&k| (shards[k].1.shard.spec.index, &shards[k].1.backend)).collect();
+    Ok((first.scenario.clone(), acc, BackendInfo::of_shards(&backends), wall, first.stream_version))
 }
 
 /// What [`run_shard`] did.
@@ -263,11 +264,26 @@ pub fn run_shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir,
     Ok(ShardOutcome::Written(Box::new(shard)))
 }
 
-/// Merges the shards of one ensemble into `out` as one run of all paths would have
-/// written it (`summary.json`, `timeseries.csv`, `stats.json`); returns the summary.
-pub fn merge_into(out: &RunDir, shard_paths: &[PathBuf]) -> Result<Summary> {
+/// What [`merge_into`] wrote.
+#[derive(Clone, Debug)]
+pub struct Merged {
+    /// The merged summary.
+    pub summary: Summary,
+    /// False when the shards ran on backends of different arithmetic (kind, precision
+    /// or adapter; see [`BackendInfo::same_arithmetic`]): the merge then agrees with a
+    /// run of all paths on any one of them in distribution, not bit for bit.
+    pub one_arithmetic: bool,
+}
+
+/// Merges the shards of one ensemble into the directory `out` (`field` names it in
+/// errors) as one run of all paths would have written it (`summary.json`,
+/// `timeseries.csv`, `stats.json`). The shards are checked before `out` is created, so
+/// a refused merge leaves nothing behind.
+pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf]) -> Result<Merged> {
     let shards = shard_paths.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<Result<Vec<_>>>()?;
     let (scenario, acc, backend, wall_s, stream_version) = merge(&shards)?;
+    let one_arithmetic = shards.iter().all(|(_, s)| s.backend.same_arithmetic(&shards[0].1.backend));
+    let out = RunDir::create(out, field)?;
     let res = scenario.resolve()?;
     let baselines = match &res.init {
         crate::model::InitialCondition::Fixed(a0) => Some(DeterministicBaselines::run(&res, a0)),
@@ -281,7 +297,7 @@ pub fn merge_into(out: &RunDir, shard_paths: &[PathBuf]) -> Result<Summary> {
     out.write_stats(&output.acc)?;
     out.write_summary(&summary)?;
     out.finish_run()?;
-    Ok(summary)
+    Ok(Merged { summary, one_arithmetic })
 }
 
 /// Submits the array script and the merge script with `--dependency=afterok` on the

@@ -53,6 +53,16 @@ fn merged_shards_equal_one_run_exactly() {
     for f in ["timeseries.csv", "stats.json"] {
         assert_eq!(std::fs::read(whole.join(f)).unwrap(), std::fs::read(merged.join(f)).unwrap(), "{f} differs");
     }
+    // OUT given with --out, as run takes it: the same merge.
+    let flagged = base.join("merged-flag");
+    let mut fargs = vec!["merge", "--quiet", "--out", flagged.to_str().unwrap()];
+    fargs.extend(shards.iter().map(String::as_str));
+    ensemble_ok(&fargs);
+    assert_eq!(numbers(&merged), numbers(&flagged));
+    assert_eq!(std::fs::read(merged.join("stats.json")).unwrap(), std::fs::read(flagged.join("stats.json")).unwrap());
+    let o = ensemble(&["merge", flagged.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no shard directory given"));
     // Rerunning a finished array task keeps the shard as it was.
     let before = std::fs::read(base.join("shard-2/shard.json")).unwrap();
     let mut args = SCENARIO.to_vec();
@@ -93,6 +103,29 @@ fn missing_repeated_or_foreign_shards_are_named() {
     std::fs::write(old.join("shard.json"), j.to_string()).unwrap();
     check(&[&shards[0], old.to_str().unwrap(), &shards[2]], "noise-stream version 1");
     check(&["/no/such/shard"], "/no/such/shard");
+    // A refused merge creates nothing.
+    assert!(!base.join("merged").exists(), "a refused merge left its OUT behind");
+}
+
+/// Shards run on backends of different arithmetic merge, but the summary says so: its
+/// backend is `mixed`, named shard by shard, with a note on stderr.
+#[test]
+fn shards_of_different_backends_are_recorded_as_mixed() {
+    let base = tmp_absent("mixed");
+    let mut shards = run_shards(&base, 2);
+    let f64_shard = base.join("shard-1-f64").display().to_string();
+    let mut args = SCENARIO.to_vec();
+    args.extend(["--precision", "f64", "--quiet", "--shard", "1/2", "--out", &f64_shard]);
+    assert!(ensemble(&args).status.success());
+    shards[1] = f64_shard;
+    let out = base.join("merged");
+    let (_, err) = ensemble_ok(&["merge", out.to_str().unwrap(), &shards[0], &shards[1]]);
+    assert!(err.contains("different arithmetic"), "{err}");
+    let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let b = &j["backend"];
+    assert_eq!((b["kind"].as_str(), b["precision"].as_str()), (Some("cpu"), Some("mixed")), "{b}");
+    let d = b["description"].as_str().unwrap();
+    assert!(d.contains("f32") && d.contains("for shard 0;") && d.contains("f64") && d.ends_with("for shard 1"), "{d}");
 }
 
 #[test]

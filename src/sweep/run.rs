@@ -251,9 +251,10 @@ pub fn estimate_cost(cells: &[Resolved], engine: &Engine, dt_check: bool) -> Res
     Ok(CostEstimate { path_steps, rate })
 }
 
-/// Merges the shard directories of one sweep into `out/sweep.csv`: all shards of the same
-/// grid, each once, every cell present. Returns the grid (for the plot).
-pub fn merge_sweep(out: &RunDir, shards: &[PathBuf]) -> Result<Grid> {
+/// Merges the shard directories of one sweep into `out/sweep.csv` (`field` names `out`
+/// in errors): all shards of the same grid, each once, every cell present, checked
+/// before `out` is created. Returns the grid (for the plot).
+pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf]) -> Result<Grid> {
     let metas: Vec<SweepMeta> = shards.iter().map(|d| read_meta(d, "merge SHARD")).collect::<Result<_>>()?;
     let entries: Vec<(&Path, &str, ShardSpec)> = shards
         .iter()
@@ -293,6 +294,7 @@ pub fn merge_sweep(out: &RunDir, shards: &[PathBuf]) -> Result<Grid> {
             "finished shards (rerun a shard with --resume)",
         ));
     }
+    let out = RunDir::create(out, field)?;
     write_sweep(&out.file(SWEEP_FILE), &cells)?;
     out.write_json(SWEEP_META, &SweepMeta { shard: None, ..first.clone() }, true)?;
     first.grid()

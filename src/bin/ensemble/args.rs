@@ -107,15 +107,32 @@ pub enum Command {
 }
 
 #[derive(Args, Debug, Clone)]
+#[command(override_usage = "ensemble merge [OPTIONS] <OUT> <SHARDS>...\n       ensemble merge [OPTIONS] --out <OUT> <SHARDS>...")]
 pub struct MergeArgs {
-    /// Output directory
-    pub out: PathBuf,
-    /// Shard directories (or their shard.json files); sweep shards hold sweep.json
-    #[arg(required = true)]
-    pub shards: Vec<PathBuf>,
+    /// Output directory, as run and sweep take it (instead of the first of PATHS)
+    #[arg(long = "out", value_name = "OUT")]
+    pub out: Option<PathBuf>,
+    /// The output directory OUT (unless --out gives it), then the shard directories (or
+    /// their shard.json files); sweep shards hold sweep.json
+    #[arg(required = true, value_name = "PATHS")]
+    pub paths: Vec<PathBuf>,
     /// No notices; only the merged summary
     #[arg(long)]
     pub quiet: bool,
+}
+
+impl MergeArgs {
+    /// The output directory and the shards.
+    pub fn out_and_shards(&self) -> anyhow::Result<(PathBuf, &[PathBuf])> {
+        let (out, shards) = match &self.out {
+            Some(out) => (out.clone(), &self.paths[..]),
+            None => (self.paths[0].clone(), &self.paths[1..]),
+        };
+        if shards.is_empty() {
+            return Err(bad("merge SHARD", "no shard directory given".into(), "OUT, then one or more shard directories"));
+        }
+        Ok((out, shards))
+    }
 }
 
 #[derive(Args, Debug, Clone)]

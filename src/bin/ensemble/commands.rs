@@ -342,19 +342,26 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
 /// `ensemble merge OUT SHARD…`.
 pub fn merge(args: &MergeArgs) -> Result<()> {
     let quiet = args.quiet;
-    let out = RunDir::create(&args.out, "merge OUT")?;
-    if args.shards.iter().all(|d| d.join(formation_ensemble::sweep::SWEEP_META).exists()) {
-        let grid = formation_ensemble::sweep::merge_sweep(&out, &args.shards)?;
-        println!("merged {} sweep shards into {}", args.shards.len(), out.file(formation_ensemble::sweep::SWEEP_FILE).display());
-        for f in figures::plot_sweep(out.path(), &grid, None, &FigureOptions::default())? {
+    let (out, shards) = args.out_and_shards()?;
+    let out = out.as_path();
+    if shards.iter().all(|d| d.join(formation_ensemble::sweep::SWEEP_META).exists()) {
+        let grid = formation_ensemble::sweep::merge_sweep(out, "merge OUT", shards)?;
+        println!("merged {} sweep shards into {}", shards.len(), out.join(formation_ensemble::sweep::SWEEP_FILE).display());
+        for f in figures::plot_sweep(out, &grid, None, &FigureOptions::default())? {
             println!("{}", f.display());
         }
         return Ok(());
     }
-    let summary = formation_ensemble::shard::merge_into(&out, &args.shards)?;
-    print!("{}", summary_text(&summary));
+    let merged = formation_ensemble::shard::merge_into(out, "merge OUT", shards)?;
+    print!("{}", summary_text(&merged.summary));
     if !quiet {
-        eprintln!("merged {} shards into {}", args.shards.len(), out.path().display());
+        if !merged.one_arithmetic {
+            eprintln!(
+                "note: the shards ran on backends of different arithmetic ({}): the merge agrees with one run of all paths in distribution, not bit for bit",
+                merged.summary.backend.description
+            );
+        }
+        eprintln!("merged {} shards into {}", shards.len(), out.display());
     }
     Ok(())
 }
