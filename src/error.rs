@@ -75,3 +75,30 @@ impl Error {
 
 /// The library's result type.
 pub type Result<T> = std::result::Result<T, Error>;
+
+/// A number as an error message shows it: as Rust writes it, but in exponent form where
+/// that would take more than a dozen digits (1e-300, not 0.000…1 with 300 zeros).
+pub fn show_num(x: f64) -> String {
+    if x == 0.0 || !x.is_finite() || (1e-4..1e12).contains(&x.abs()) {
+        format!("{x}")
+    } else {
+        format!("{x:e}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn numbers_in_messages_stay_short() {
+        assert_eq!(show_num(0.005), "0.005");
+        assert_eq!(show_num(5000.0), "5000");
+        assert_eq!(show_num(-2.5), "-2.5");
+        assert_eq!(show_num(0.0), "0");
+        assert_eq!(show_num(f64::NAN), "NaN");
+        assert_eq!(show_num(1e-300), "1e-300");
+        assert_eq!(show_num(-3e-9), "-3e-9");
+        assert_eq!(show_num(2e14), "2e14");
+    }
+}

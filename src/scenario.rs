@@ -1,7 +1,7 @@
 //! A scenario: every option of a run, with documented defaults that reproduce the
 //! paper's setting, and its resolution into the model's objects.
 
-use crate::error::{Error, Result};
+use crate::error::{show_num, Error, Result};
 use crate::model::{Cooling, GraphSpec, InitSpec, InitialCondition, Schedule, Scheme, System, TargetSpec, Targets};
 
 /// Everything that defines an ensemble run.
@@ -151,7 +151,7 @@ fn positive(field: &str, v: f64, allowed: &str) -> Result<()> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
-        Err(Error::invalid(field, format!("{v}"), allowed))
+        Err(Error::invalid(field, show_num(v), allowed))
     }
 }
 
@@ -231,11 +231,19 @@ impl Scenario {
         positive("--dt", self.dt, "a finite number > 0")?;
         positive("--t-end", self.t_end, "a finite number > 0")?;
         if self.dt > self.t_end {
-            return Err(Error::invalid("--dt", format!("{} is longer than --t-end {}", self.dt, self.t_end), "dt ≤ t-end"));
+            return Err(Error::invalid(
+                "--dt",
+                format!("{} is longer than --t-end {}", show_num(self.dt), show_num(self.t_end)),
+                "dt ≤ t-end",
+            ));
         }
         let steps = (self.t_end / self.dt).round();
         if steps > u32::MAX as f64 {
-            return Err(Error::invalid("--t-end", format!("{steps} steps of dt = {}", self.dt), "at most 2^32 − 1 steps"));
+            return Err(Error::invalid(
+                "--t-end",
+                format!("{} steps of dt = {}", show_num(steps), show_num(self.dt)),
+                "at most 2^32 − 1 steps",
+            ));
         }
         let steps = steps as u32;
         if self.checkpoints == 0 || self.checkpoints > steps {
@@ -246,17 +254,21 @@ impl Scenario {
             return Err(Error::invalid("--eps", "no threshold", EPS_ALLOWED));
         }
         if let Some(e) = self.eps.iter().find(|e| !(e.is_finite() && **e > 0.0)) {
-            return Err(Error::invalid("--eps", format!("{e} is not a positive number"), EPS_ALLOWED));
+            return Err(Error::invalid("--eps", format!("{} is not a positive number", show_num(*e)), EPS_ALLOWED));
         }
         if let Some((k, e)) = self.eps.iter().enumerate().find(|(k, e)| self.eps[..*k].contains(e)) {
-            return Err(Error::invalid("--eps", format!("{e} is given twice (threshold {} of {})", k + 1, self.eps.len()), EPS_ALLOWED));
+            return Err(Error::invalid(
+                "--eps",
+                format!("{} is given twice (threshold {} of {})", show_num(*e), k + 1, self.eps.len()),
+                EPS_ALLOWED,
+            ));
         }
         if self.eps.len() > 8 {
             return Err(Error::invalid("--eps", format!("{} thresholds", self.eps.len()), "at most 8 thresholds"));
         }
         positive("--collision-threshold", self.collision_threshold, "a finite number > 0")?;
         if !(self.rtol.is_finite() && self.rtol > 0.0 && self.rtol < 1.0) {
-            return Err(Error::invalid("--rtol", format!("{}", self.rtol), "a number in (0, 1), e.g. 1e-8"));
+            return Err(Error::invalid("--rtol", show_num(self.rtol), "a number in (0, 1), e.g. 1e-8"));
         }
         if let Some(d) = self.dim {
             if !(1..=3).contains(&d) {

@@ -338,7 +338,11 @@ fn spread(what: &str, x: f64) -> Result<f64> {
     if x.is_finite() && x > 0.0 {
         Ok(x)
     } else {
-        Err(Error::invalid("--init", format!("{what} = {x}"), "a positive finite number (also for --init-spread)"))
+        Err(Error::invalid(
+            "--init",
+            format!("{what} = {}", crate::error::show_num(x)),
+            "a positive finite number (also for --init-spread)",
+        ))
     }
 }
 
