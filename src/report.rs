@@ -57,6 +57,16 @@ impl BackendInfo {
         (&self.kind, &self.precision, &self.adapter) == (&other.kind, &other.precision, &other.adapter)
     }
 
+    /// What decides a path's bits, in one CSV field: kind, precision and adapter
+    /// (`cpu f32`, `gpu f32 on llvmpipe (…)`), commas turned into semicolons.
+    pub fn arithmetic(&self) -> String {
+        let mut s = format!("{} {}", self.kind, self.precision);
+        if let Some(a) = &self.adapter {
+            s += &format!(" on {a}");
+        }
+        s.replace([',', '\n', '\r'], ";")
+    }
+
     /// The backend of a merge of shards, given as (shard index, its backend) in shard
     /// order: the shards' own where they agree; where they differ, `kind` and `precision`
     /// are `mixed`, `adapter` lists the distinct adapters, and `description` lists each
@@ -578,6 +588,9 @@ mod tests {
         assert_eq!(BackendInfo::of_shards(&[(0, &cpu2), (1, &cpu2)]), cpu2);
         // Thread counts and instruction sets change no bits: listed, but one arithmetic.
         assert!(cpu2.same_arithmetic(&cpu16) && !cpu2.same_arithmetic(&gpu) && !cpu2.same_arithmetic(&f64));
+        assert_eq!((cpu2.arithmetic(), cpu16.arithmetic()), ("cpu f32".to_string(), "cpu f32".to_string()));
+        let lavapipe = info("gpu", "gpu: llvmpipe", Some("llvmpipe (LLVM 15.0.6, 256 bits)"), "f32");
+        assert_eq!(lavapipe.arithmetic(), "gpu f32 on llvmpipe (LLVM 15.0.6; 256 bits)");
         let m = BackendInfo::of_shards(&[(0, &cpu2), (1, &cpu16), (2, &cpu2)]);
         assert_eq!((m.kind.as_str(), m.precision.as_str(), m.adapter.as_deref()), ("cpu", "f32", None));
         assert_eq!(m.description, "cpu (f32, avx2, 2 threads) for shards 0, 2; cpu (f32, avx512, 16 threads) for shard 1");

@@ -10,7 +10,11 @@ use crate::stats::Accumulator;
 use std::path::Path;
 
 /// The header of `sweep.csv`.
-pub const SWEEP_COLUMNS: &str = "cell,graph,agents,dim,init,schedule,c1,c2,dt,scheme,t_end,seed,paths,eps,converged,probability,wilson95_lo,wilson95_hi,probability_half_dt,z_half_dt,moved_half_dt,hit_time_q10,hit_time_q50,hit_time_q90,final_phi_q05,final_phi_q50,final_phi_q95,failed,scenario_hash,wall_s";
+pub const SWEEP_COLUMNS: &str = "cell,graph,agents,dim,init,schedule,c1,c2,dt,scheme,t_end,seed,paths,eps,converged,probability,wilson95_lo,wilson95_hi,probability_half_dt,z_half_dt,moved_half_dt,hit_time_q10,hit_time_q50,hit_time_q90,final_phi_q05,final_phi_q50,final_phi_q95,failed,scenario_hash,backend,wall_s";
+
+/// The header of a `sweep.csv` written before the `backend` column (its rows are read
+/// with that field empty: not recorded).
+const SWEEP_COLUMNS_WITHOUT_BACKEND: &str = "cell,graph,agents,dim,init,schedule,c1,c2,dt,scheme,t_end,seed,paths,eps,converged,probability,wilson95_lo,wilson95_hi,probability_half_dt,z_half_dt,moved_half_dt,hit_time_q10,hit_time_q50,hit_time_q90,final_phi_q05,final_phi_q50,final_phi_q95,failed,scenario_hash,wall_s";
 
 fn num(x: f64) -> String {
     if x.is_finite() {
@@ -21,8 +25,9 @@ fn num(x: f64) -> String {
 }
 
 /// The rows of one finished cell, one per ε; with the cell's step-size check (`sweep
-/// --dt-check`) the probability at dt/2, its z and whether it moved (else empty).
-pub fn cell_rows(cell: usize, s: &Scenario, acc: &Accumulator, check: Option<&DtCheck>, wall_s: f64) -> Vec<String> {
+/// --dt-check`) the probability at dt/2, its z and whether it moved (else empty);
+/// `backend` is [`crate::report::BackendInfo::arithmetic`] of the backend that ran it.
+pub fn cell_rows(cell: usize, s: &Scenario, acc: &Accumulator, check: Option<&DtCheck>, backend: &str, wall_s: f64) -> Vec<String> {
     let fq = acc.final_quantiles();
     (0..acc.eps.len())
         .map(|k| {
@@ -33,7 +38,7 @@ pub fn cell_rows(cell: usize, s: &Scenario, acc: &Accumulator, check: Option<&Dt
                 format!("{},{},{}", num(r.p_half), num(r.z), r.moved)
             });
             format!(
-                "{cell},{},{},{},{},{},{},{},{},{},{},{},{},{},{c},{},{},{},{half},{},{},{},{},{},{},{},{},{:.3}",
+                "{cell},{},{},{},{},{},{},{},{},{},{},{},{},{},{c},{},{},{},{half},{},{},{},{},{},{},{},{},{},{:.3}",
                 s.graph,
                 s.agents.unwrap_or(0),
                 s.dim.unwrap_or(0),
@@ -58,6 +63,7 @@ pub fn cell_rows(cell: usize, s: &Scenario, acc: &Accumulator, check: Option<&Dt
                 num(fq[5]),
                 acc.failed,
                 s.hash_hex(),
+                backend.replace(',', ";"),
                 wall_s
             )
         })
@@ -69,7 +75,9 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
     let text =
         std::fs::read_to_string(path).map_err(|source| Error::Read { field: "--resume".into(), path: path.to_path_buf(), err: source })?;
     let mut lines = text.lines();
-    if lines.next() != Some(SWEEP_COLUMNS) {
+    let header = lines.next();
+    let without_backend = header == Some(SWEEP_COLUMNS_WITHOUT_BACKEND);
+    if header != Some(SWEEP_COLUMNS) && !without_backend {
         return Err(Error::FileContent {
             field: "--resume".into(),
             path: path.to_path_buf(),
@@ -88,6 +96,12 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
     }
     let mut cells: Vec<CellRows> = Vec::new();
     for (k, line) in lines.enumerate() {
+        // An older file's row gets an empty backend before its wall time.
+        let line = match (without_backend, line.rsplit_once(',')) {
+            (true, Some((head, wall))) => format!("{head},,{wall}"),
+            _ => line.to_string(),
+        };
+        let line = line.as_str();
         let fields: Vec<&str> = line.split(',').collect();
         let bad =
             |problem: &str| Error::FileContent { field: "--resume".into(), path: path.to_path_buf(), line: k + 2, problem: problem.into() };
@@ -98,7 +112,7 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
         if fields[EPS_COLUMN].parse::<f64>().is_err() {
             return Err(bad("malformed row (eps is not a number)"));
         }
-        let hash = fields[fields.len() - 2].to_string();
+        let hash = fields[HASH_COLUMN].to_string();
         match cells.last_mut() {
             Some((c, h, rows)) if *c == cell => {
                 if *h != hash {
@@ -121,6 +135,8 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
 pub const EPS_COLUMN: usize = 13;
 /// The column of the probability at dt/2 (empty unless the sweep ran `--dt-check`).
 pub const HALF_DT_COLUMN: usize = 18;
+/// The column of the cell's scenario hash.
+const HASH_COLUMN: usize = 28;
 
 /// The sweep's table.
 pub const SWEEP_FILE: &str = "sweep.csv";
@@ -216,10 +232,15 @@ mod tests {
         let cols: Vec<&str> = SWEEP_COLUMNS.split(',').collect();
         assert_eq!(cols[EPS_COLUMN], "eps");
         assert_eq!(cols[HALF_DT_COLUMN], "probability_half_dt");
+        assert_eq!(cols[HASH_COLUMN], "scenario_hash");
         let s = Scenario::default();
         let acc = Accumulator::new(&s.eps, 0.05, s.dt, 10, 2);
-        for row in cell_rows(3, &s, &acc, None, 1.0) {
+        for row in cell_rows(3, &s, &acc, None, "gpu f32 on a, b", 1.0) {
             assert_eq!(row.split(',').count(), cols.len(), "{row}");
+            assert!(row.ends_with(",gpu f32 on a; b,1.000"), "{row}");
         }
+        // A file from before the backend column reads with that field empty.
+        let old: Vec<&str> = SWEEP_COLUMNS_WITHOUT_BACKEND.split(',').collect();
+        assert_eq!(old, cols.iter().filter(|c| **c != "backend").copied().collect::<Vec<_>>());
     }
 }

@@ -85,6 +85,7 @@ pub fn run_sweep(
     opts: SweepOptions<'_>,
 ) -> Result<SweepReport> {
     let path = dir.file(SWEEP_FILE);
+    let backend = crate::report::BackendInfo::of(engine).arithmetic();
     let mut done = opts.finished;
     let mut report = SweepReport { cells: cells.len(), ran: 0, skipped: 0, groups: 0, partial: false };
     dir.write_json(SWEEP_META, &SweepMeta::new(base, grid, cells, opts.shard), true)?;
@@ -156,7 +157,7 @@ pub fn run_sweep(
             }
             (opts.on_cell)(*k, &res.scenario, &out.acc, check.as_ref());
             done.retain(|(c, _, _)| c != k);
-            done.push((*k, hash.clone(), cell_rows(*k, &res.scenario, &out.acc, check.as_ref(), out.wall_s)));
+            done.push((*k, hash.clone(), cell_rows(*k, &res.scenario, &out.acc, check.as_ref(), &backend, out.wall_s)));
             report.ran += 1;
         }
         // The group's finished cells, written together (they finished together).
