@@ -5,6 +5,7 @@
 use crate::cpu::reference::{trace_path, DeterministicBaselines};
 use crate::error::{Error, Result};
 use crate::figures::{formation_picture, FORMATION_FINALS};
+use crate::kernel::BatchResult;
 use crate::model::InitialCondition;
 use crate::report::{self, BackendInfo, DtCheck, Files, Summary};
 use crate::rundir::{PathsCsv, RunDir, PATHS_FILE, TIMESERIES_FILE};
@@ -37,19 +38,14 @@ pub fn run_ensemble(res: &Resolved, engine: &Engine, opts: &RunOptions, dir: Opt
         }
         _ => None,
     };
-    let nc = res.system.n_coords();
-    let mut finals: Vec<Vec<f64>> = Vec::new();
+    let mut finals: Vec<(u32, Vec<f64>)> = Vec::new();
     let mut sample_phi = Vec::new();
     let n_ck = res.grid.n_checkpoints();
     let output = runner::run(res, engine, opts, &mut |b| {
         if b.path_offset == 0 && b.n_paths > 0 {
             sample_phi = b.phi[..n_ck].to_vec();
         }
-        for k in 0..b.n_paths as usize {
-            if (b.path_offset as usize + k) < FORMATION_FINALS && finals.len() < FORMATION_FINALS {
-                finals.push(b.final_state[k * nc..(k + 1) * nc].iter().map(|&v| v as f64).collect());
-            }
-        }
+        collect_finals(res, b, &mut finals);
         match &mut paths_csv {
             Some(w) => w.write_batch(res, b),
             None => Ok(()),
@@ -72,7 +68,42 @@ pub fn run_ensemble(res: &Resolved, engine: &Engine, opts: &RunOptions, dir: Opt
         paths: (dir.is_some() && save_paths).then(|| PATHS_FILE.to_string()),
     };
     let summary = report::summarize(res, BackendInfo::of(engine), &output, baselines.as_ref().map(report::baseline), files);
+    let finals = first_finals(finals).unwrap_or_default();
     Ok(Ensemble { output, summary, finals, sample_phi, baselines })
+}
+
+/// Keeps the final states (path, state) of a batch's paths among the first
+/// [`FORMATION_FINALS`], for the formation picture.
+pub fn collect_finals(res: &Resolved, b: &BatchResult, finals: &mut Vec<(u32, Vec<f64>)>) {
+    let nc = res.system.n_coords();
+    for k in 0..b.n_paths as usize {
+        let path = b.path_offset as usize + k;
+        if path < FORMATION_FINALS {
+            finals.push((path as u32, b.final_state[k * nc..(k + 1) * nc].iter().map(|&v| v as f64).collect()));
+        }
+    }
+}
+
+/// The formation picture's final states in path order, from finals collected in any
+/// order (by [`collect_finals`], perhaps from several shards): None unless they are
+/// exactly the first paths, each once.
+pub fn first_finals(mut finals: Vec<(u32, Vec<f64>)>) -> Option<Vec<Vec<f64>>> {
+    finals.sort_by_key(|(p, _)| *p);
+    finals.iter().enumerate().all(|(k, (p, _))| *p as usize == k).then(|| finals.into_iter().map(|(_, f)| f).collect())
+}
+
+/// Writes `formation.json` of a 2-D scenario: `finals` the first paths' final states,
+/// path 0 traced again by the `f64` reference, and the RK4 plateau when a(0) is shared.
+pub fn write_formation(res: &Resolved, dir: &RunDir, finals: &[Vec<f64>], baselines: Option<&DeterministicBaselines>) -> Result<()> {
+    if res.system.dim() != 2 {
+        return Ok(());
+    }
+    let traced = trace_path(res, 0);
+    let rk4 = baselines.map(|b| b.rk4.final_state.as_slice());
+    match formation_picture(res, finals, &traced.states, rk4) {
+        Some(f) => dir.write_formation(&f),
+        None => Ok(()),
+    }
 }
 
 fn check_disk(res: &Resolved, dir: &RunDir) -> Result<()> {
@@ -98,13 +129,7 @@ impl Ensemble {
     pub fn write(&self, res: &Resolved, dir: &RunDir) -> Result<()> {
         dir.write_timeseries(res, &self.output.acc)?;
         dir.write_stats(&self.output.acc)?;
-        if res.system.dim() == 2 {
-            let traced = trace_path(res, 0);
-            let rk4 = self.baselines.as_ref().map(|b| b.rk4.final_state.as_slice());
-            if let Some(f) = formation_picture(res, &self.finals, &traced.states, rk4) {
-                dir.write_formation(&f)?;
-            }
-        }
+        write_formation(res, dir, &self.finals, self.baselines.as_ref())?;
         dir.write_summary(&self.summary)
     }
 }
@@ -124,4 +149,19 @@ pub fn step_size_check(res: &Resolved, engine: &Engine, opts: &RunOptions, at_dt
         return Err(Error::Interrupted);
     }
     Ok(report::dt_check(res.grid.dt, at_dt, &out.acc))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn first_finals_are_the_first_paths_in_order_or_none() {
+        let f = |p: u32| (p, vec![p as f64]);
+        // From two shards, in any order.
+        assert_eq!(first_finals(vec![f(5), f(3), f(4), f(0), f(1), f(2)]), Some((0..6).map(|p| vec![p as f64]).collect()));
+        assert_eq!(first_finals(Vec::new()), Some(Vec::new()));
+        assert_eq!(first_finals(vec![f(1), f(2)]), None, "path 0 missing");
+        assert_eq!(first_finals(vec![f(0), f(0), f(1)]), None, "path 0 twice");
+    }
 }

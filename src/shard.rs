@@ -91,6 +91,11 @@ pub struct ShardFile {
     pub wall_s: f64,
     /// The shard's statistics.
     pub stats: Accumulator,
+    /// The final states (path, state) of its paths among the whole ensemble's first
+    /// [`crate::figures::FORMATION_FINALS`], for the merged formation picture (empty in
+    /// most shards, and in files written before it was recorded).
+    #[serde(default)]
+    pub finals: Vec<(u32, Vec<f64>)>,
 }
 
 /// Reads a shard from its directory (or its `shard.json` itself).
@@ -244,7 +249,11 @@ pub fn run_shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir,
         ));
     }
     let (first, count) = spec.range(res.scenario.paths);
-    let out = crate::runner::run(res, engine, &RunOptions { range: Some((first, count)), ..opts.clone() }, &mut |_| Ok(()))?;
+    let mut finals = Vec::new();
+    let out = crate::runner::run(res, engine, &RunOptions { range: Some((first, count)), ..opts.clone() }, &mut |b| {
+        crate::job::collect_finals(res, b, &mut finals);
+        Ok(())
+    })?;
     if out.partial {
         return Err(Error::Interrupted);
     }
@@ -258,6 +267,7 @@ pub fn run_shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir,
         backend: BackendInfo::of(engine),
         wall_s: out.wall_s,
         stats: out.acc,
+        finals,
     };
     dir.write_json(SHARD_FILE, &shard, false)?;
     dir.finish_run()?;
@@ -277,7 +287,8 @@ pub struct Merged {
 
 /// Merges the shards of one ensemble into the directory `out` (`field` names it in
 /// errors) as one run of all paths would have written it (`summary.json`,
-/// `timeseries.csv`, `stats.json`). The shards are checked before `out` is created, so
+/// `timeseries.csv`, `stats.json`, and in 2-D `formation.json` when the shards recorded
+/// the first paths' final states). The shards are checked before `out` is created, so
 /// a refused merge leaves nothing behind.
 pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf]) -> Result<Merged> {
     let shards = shard_paths.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<Result<Vec<_>>>()?;
@@ -295,6 +306,11 @@ pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf]) -> Result<Me
     summary.stream_version = stream_version;
     out.write_timeseries(&res, &output.acc)?;
     out.write_stats(&output.acc)?;
+    let finals = crate::job::first_finals(shards.iter().flat_map(|(_, s)| s.finals.iter().cloned()).collect());
+    let expected = (scenario.paths as usize).min(crate::figures::FORMATION_FINALS);
+    if let Some(finals) = finals.filter(|f| f.len() == expected) {
+        crate::job::write_formation(&res, &out, &finals, baselines.as_ref())?;
+    }
     out.write_summary(&summary)?;
     out.finish_run()?;
     Ok(Merged { summary, one_arithmetic })

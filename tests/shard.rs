@@ -50,7 +50,7 @@ fn merged_shards_equal_one_run_exactly() {
     let o = ensemble(&margs);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(numbers(&whole), numbers(&merged));
-    for f in ["timeseries.csv", "stats.json"] {
+    for f in ["timeseries.csv", "stats.json", "formation.json"] {
         assert_eq!(std::fs::read(whole.join(f)).unwrap(), std::fs::read(merged.join(f)).unwrap(), "{f} differs");
     }
     // OUT given with --out, as run takes it: the same merge.
@@ -105,6 +105,36 @@ fn missing_repeated_or_foreign_shards_are_named() {
     check(&["/no/such/shard"], "/no/such/shard");
     // A refused merge creates nothing.
     assert!(!base.join("merged").exists(), "a refused merge left its OUT behind");
+}
+
+/// The merged formation picture takes the first paths' final states from whichever
+/// shards hold them: here shards of 3 paths, so shards 0 and 1.
+#[test]
+fn the_formation_picture_of_a_merge_spans_shards() {
+    let base = tmp_absent("formation");
+    let mut sc = SCENARIO.to_vec();
+    sc[1] = "9";
+    let run = |extra: &[&str]| {
+        let mut args = sc.clone();
+        args.extend(["--quiet"]);
+        args.extend(extra);
+        ensemble_ok(&args);
+    };
+    let whole = base.join("whole").display().to_string();
+    run(&["--out", &whole]);
+    let shards: Vec<String> = (0..3).map(|k| base.join(format!("shard-{k}")).display().to_string()).collect();
+    for (k, d) in shards.iter().enumerate() {
+        run(&["--shard", &format!("{k}/3"), "--out", d]);
+    }
+    let merged = base.join("merged");
+    let mut margs = vec!["merge", "--quiet", merged.to_str().unwrap()];
+    margs.extend(shards.iter().map(String::as_str));
+    ensemble_ok(&margs);
+    let read = |d: &Path| std::fs::read(d.join("formation.json")).unwrap();
+    assert_eq!(read(Path::new(&whole)), read(&merged));
+    // So `plot` draws every figure of the merge, the formation too.
+    ensemble_ok(&["plot", "--quiet", merged.to_str().unwrap()]);
+    assert!(merged.join("formation.png").exists() && merged.join("phi_band.png").exists());
 }
 
 /// Shards run on backends of different arithmetic merge, but the summary says so: its

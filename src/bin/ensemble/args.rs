@@ -99,7 +99,8 @@ pub enum Command {
     /// cell and ε), resumable, with a plot of the probability against the swept parameter.
     Sweep(SweepArgs),
     /// Merge the shards of one ensemble (directories written by --shard K/M) into OUT:
-    /// the same summary.json, timeseries.csv and stats.json as one run of all paths.
+    /// the same summary.json, timeseries.csv, stats.json and (2-D) formation.json as one
+    /// run of all paths.
     Merge(MergeArgs),
     /// Write (and with --submit, submit) a Slurm job array running the shards of an
     /// ensemble, and a merge job that runs after it succeeded.
