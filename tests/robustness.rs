@@ -261,6 +261,8 @@ fn every_subcommand_that_computes_takes_the_same_flags() {
         "--quiet",
     ]);
     assert!(out.contains("agreement: PASS") && out.contains("backend: cpu"), "{out}{err}");
+    // The report names the backend that ran, not the GPU.
+    assert!(out.contains("(cpu f32 vs the f64 reference)") && out.contains(" cpu f32 0.") && !out.contains("GPU"), "{out}");
     assert!(err.is_empty(), "{err}");
     let merged = dir.join("merged").display().to_string();
     let s0 = dir.join("s0").display().to_string();

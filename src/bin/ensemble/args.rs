@@ -84,8 +84,9 @@ pub struct Cli {
 pub enum Command {
     /// Run an ensemble (the default when no subcommand is given).
     Run(RunArgs),
-    /// Run the same paths on the GPU and on the f64 CPU reference and compare them; exits
-    /// with status 1 when they disagree beyond the tolerance.
+    /// Run the same paths on the chosen backend (--backend; the GPU where there is one)
+    /// and on the f64 CPU reference and compare them; exits with status 1 when they
+    /// disagree beyond the tolerance.
     Verify(VerifyArgs),
     /// List the GPU adapters wgpu can see.
     Adapters,

@@ -405,7 +405,9 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     if words.0 > 0 {
         println!("raw Philox words of the run: {} of {} bit-identical", words.0 - words.1, words.0);
     }
-    println!("relative deviation of Φ per path (GPU f32 vs CPU f64):");
+    // The engine's own name: verify runs on whichever backend was chosen.
+    let label = format!("{} {}", engine.kind(), engine.precision().name());
+    println!("relative deviation of Φ per path ({label} vs the f64 reference):");
     println!("  {:>10}  {:>10}  {:>10}", "t", "max", "median");
     let step = (report.times.len() / 10).max(1);
     let last = report.times.len() - 1;
@@ -416,7 +418,7 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     println!("  minimum edge length: max relative deviation {:.3e}", report.min_edge_max_rel);
     for f in &report.fractions {
         println!(
-            "  ε = {:<8} GPU {:.4} ({:.4}–{:.4})  CPU {:.4} ({:.4}–{:.4}){}",
+            "  ε = {:<8} {label} {:.4} ({:.4}–{:.4})  reference {:.4} ({:.4}–{:.4}){}",
             f.eps,
             f.engine.0,
             f.engine.1 .0,
@@ -439,7 +441,7 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
         for f in &failures {
             println!("  FAIL: {f}");
         }
-        anyhow::bail!("GPU and CPU disagree beyond the tolerance ({} problem(s))", failures.len())
+        anyhow::bail!("{label} and the f64 reference disagree beyond the tolerance ({} problem(s))", failures.len())
     }
 }
 
