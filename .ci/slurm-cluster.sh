@@ -6,7 +6,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN="$PWD/target/release/ensemble"
-WORK="$(mktemp -d /tmp/fe-slurm.XXXXXX)"
+# A directory name with a space, "#" and "%", which the #SBATCH lines must quote and escape.
+WORK="$(mktemp -d "/tmp/fe slurm #%.XXXXXX")"
 HOST="$(hostname -s)"
 
 cleanup() {
@@ -71,6 +72,10 @@ for _ in $(seq 180); do
 done
 squeue || true
 [ -f "$WORK/run/merged/summary.json" ] || { echo "slurm: no merged summary"; tail -n 30 /var/log/slurm/*.log "$WORK"/run/*.log 2>/dev/null; exit 1; }
+# The logs landed where the #SBATCH --output lines said, in the odd directory name.
+for log in shard-0.log shard-3.log merge.log; do
+  [ -f "$WORK/run/$log" ] || { echo "slurm: no $log in $WORK/run"; ls -la "$WORK/run"; exit 1; }
+done
 
 python3 - "$WORK/single/summary.json" "$WORK/run/merged/summary.json" <<'PY'
 import json, sys

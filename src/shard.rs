@@ -352,10 +352,23 @@ pub struct SlurmOptions {
     pub backend: String,
 }
 
-fn sbatch_header(name: &str, o: &SlurmOptions, log: &Path) -> String {
-    let mut h = format!("#!/bin/bash\n#SBATCH --job-name={name}\n#SBATCH --output={}\n", log.display());
+/// A value for an `#SBATCH` line as sbatch reads it: in double quotes, since unquoted
+/// whitespace ends the value and an unquoted `#` starts a comment, with `"` and `\`
+/// escaped by a backslash.
+fn sbatch_value(v: &str) -> String {
+    format!("\"{}\"", v.replace('\\', "\\\\").replace('"', "\\\""))
+}
+
+/// The log file `name` (an sbatch file-name pattern such as `shard-%a.log`) in `dir`,
+/// the directory's own `%` doubled so that sbatch replaces only the pattern's.
+fn log_pattern(dir: &Path, name: &str) -> String {
+    format!("{}/{name}", dir.display().to_string().replace('%', "%%"))
+}
+
+fn sbatch_header(name: &str, o: &SlurmOptions, log: &str) -> String {
+    let mut h = format!("#!/bin/bash\n#SBATCH --job-name={name}\n#SBATCH --output={}\n", sbatch_value(log));
     if let Some(p) = &o.partition {
-        h += &format!("#SBATCH --partition={p}\n");
+        h += &format!("#SBATCH --partition={}\n", sbatch_value(p));
     }
     if let Some(t) = &o.time {
         h += &format!("#SBATCH --time={t}\n");
@@ -374,7 +387,7 @@ pub enum SlurmJob<'a> {
 }
 
 /// One word for bash: as it is when it holds nothing bash would interpret, else quoted.
-fn sh_word(w: &str) -> String {
+pub fn sh_word(w: &str) -> String {
     let plain = !w.is_empty() && w.chars().all(|c| c.is_ascii_alphanumeric() || "_-./:,=+@%".contains(c));
     if plain {
         w.to_string()
@@ -415,14 +428,14 @@ pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &Slurm
             o.backend
         ),
     };
-    let mut shards = sbatch_header("fe-shards", o, &dir.join("shard-%a.log"));
+    let mut shards = sbatch_header("fe-shards", o, &log_pattern(&dir, "shard-%a.log"));
     shards += &format!("#SBATCH --array=0-{}\n", count - 1);
     if let Some(g) = o.gpus_per_task {
         shards += &format!("#SBATCH --gpus-per-task={g}\n");
     }
     shards += "set -euo pipefail\nK=\"$SLURM_ARRAY_TASK_ID\"\n";
     shards += &task;
-    let mut merge = sbatch_header("fe-merge", o, &dir.join("merge.log"));
+    let mut merge = sbatch_header("fe-merge", o, &log_pattern(&dir, "merge.log"));
     merge += &format!(
         "# Merges the {count} shards once the array has succeeded (submitted with --dependency=afterok).\nset -euo pipefail\n{exe_w} merge {dir_w}/merged {}\n",
         (0..count).map(|k| format!("{dir_w}/shard-{k}")).collect::<Vec<_>>().join(" ")
@@ -450,6 +463,14 @@ mod tests {
         }
         assert!("4/4".parse::<ShardSpec>().is_err() && "1/0".parse::<ShardSpec>().is_err() && "x".parse::<ShardSpec>().is_err());
         assert_eq!("2/5".parse::<ShardSpec>().unwrap(), ShardSpec { index: 2, count: 5 });
+    }
+
+    #[test]
+    fn sbatch_lines_quote_what_sbatch_would_split_or_drop() {
+        assert_eq!(sbatch_value("/plain/dir/shard-%a.log"), "\"/plain/dir/shard-%a.log\"");
+        // Whitespace and `#` inside the quotes; `"` and `\` escaped.
+        assert_eq!(sbatch_value(r#"/a b/c#d/e"f\g"#), r#""/a b/c#d/e\"f\\g""#);
+        assert_eq!(log_pattern(Path::new("/runs/100%/x"), "shard-%a.log"), "/runs/100%%/x/shard-%a.log");
     }
 
     #[test]

@@ -498,7 +498,8 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
     };
     println!("wrote {} and {}", array.display(), merge_job.display());
     if !args.submit {
-        println!("submit with: id=$(sbatch --parsable {}) && sbatch --dependency=afterok:$id {}", array.display(), merge_job.display());
+        let word = |p: &std::path::Path| formation_ensemble::shard::sh_word(&p.display().to_string());
+        println!("submit with: id=$(sbatch --parsable {}) && sbatch --dependency=afterok:$id {}", word(&array), word(&merge_job));
         return Ok(());
     }
     let (id, mid) = formation_ensemble::shard::submit_slurm(&array, &merge_job)?;
