@@ -187,7 +187,7 @@ fn slurm_scripts_run_an_array_and_a_dependent_merge() {
         "#SBATCH --array=0-3",
         "SLURM_ARRAY_TASK_ID",
         "--shard \"$K/4\"",
-        "#SBATCH --partition=gpu",
+        "#SBATCH --partition=\"gpu\"",
         "#SBATCH --gpus-per-task=1",
         "#SBATCH --time=01:30:00",
         "--backend gpu",
