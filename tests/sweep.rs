@@ -92,6 +92,28 @@ fn resumed_sweep_equals_an_uninterrupted_one() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("--resume"));
 }
 
+/// A sweep resumed on a backend of other arithmetic keeps both kinds of rows, each
+/// named in its backend column, and says so.
+#[test]
+fn a_sweep_resumed_on_another_backend_says_so() {
+    let dir = tmp_absent("mixed");
+    let d = dir.display().to_string();
+    let run = |extra: &[&str]| {
+        let mut args: Vec<&str> = GRID.iter().copied().filter(|a| *a != "--quiet").collect();
+        args.extend(["--backend", "cpu", "--out", &d]);
+        args.extend(extra);
+        ensemble_ok(&args)
+    };
+    let (_, err) = run(&["--max-cells", "2"]);
+    assert!(!err.contains("different arithmetic"), "{err}");
+    let (_, err) = run(&["--resume", "--precision", "f64"]);
+    assert!(err.contains("different arithmetic (cpu f32, cpu f64;"), "{err}");
+    let col = formation_ensemble::sweep::SWEEP_COLUMNS.split(',').position(|c| c == "backend").unwrap();
+    let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
+    let backends: Vec<&str> = text.lines().skip(1).map(|l| l.split(',').nth(col).unwrap()).collect();
+    assert_eq!(backends, [vec!["cpu f32"; 6], vec!["cpu f64"; 12]].concat());
+}
+
 #[test]
 fn the_deterministic_schedule_never_converges_from_init1_on_the_star() {
     let dir = tmp_absent("none");
@@ -215,6 +237,19 @@ fn sweep_shards_merge_into_the_whole_sweep() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(rows_without_wall(&whole), rows_without_wall(&merged));
     assert!(merged.join("sweep_plot.png").exists());
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("different arithmetic"));
+    // A shard run in f64 merges with the others, with a note.
+    let f64_part = tmp_absent("sw-part1-f64");
+    run(&f64_part, &["--shard", "1/3", "--precision", "f64"]);
+    let mixed = tmp_absent("sw-mixed");
+    let o =
+        ensemble(&["merge", mixed.to_str().unwrap(), parts[0].to_str().unwrap(), f64_part.to_str().unwrap(), parts[2].to_str().unwrap()]);
+    assert!(o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("different arithmetic (cpu f32, cpu f64;"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     // A missing shard is named.
     let o = ensemble(&["merge", merged.to_str().unwrap(), parts[0].to_str().unwrap(), parts[2].to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));

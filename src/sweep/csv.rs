@@ -205,6 +205,22 @@ impl SweepMeta {
 /// A finished cell of `sweep.csv`: its index, its scenario's hash, its rows (one per ε).
 pub type CellRows = (usize, String, Vec<String>);
 
+/// The column of the backend's arithmetic.
+const BACKEND_COLUMN: usize = 29;
+
+/// The distinct backends (the `backend` column, where recorded) of finished cells, in
+/// order of first appearance.
+pub fn row_backends(cells: &[CellRows]) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    for r in cells.iter().flat_map(|(_, _, rows)| rows) {
+        match r.split(',').nth(BACKEND_COLUMN) {
+            Some(b) if !b.is_empty() && !out.iter().any(|o| o == b) => out.push(b.to_string()),
+            _ => {}
+        }
+    }
+    out
+}
+
 /// Writes `sweep.csv` atomically from finished cells in cell order.
 pub fn write_sweep(path: &Path, cells: &[CellRows]) -> Result<()> {
     let mut text = String::from(SWEEP_COLUMNS);
@@ -233,12 +249,19 @@ mod tests {
         assert_eq!(cols[EPS_COLUMN], "eps");
         assert_eq!(cols[HALF_DT_COLUMN], "probability_half_dt");
         assert_eq!(cols[HASH_COLUMN], "scenario_hash");
+        assert_eq!(cols[BACKEND_COLUMN], "backend");
         let s = Scenario::default();
         let acc = Accumulator::new(&s.eps, 0.05, s.dt, 10, 2);
         for row in cell_rows(3, &s, &acc, None, "gpu f32 on a, b", 1.0) {
             assert_eq!(row.split(',').count(), cols.len(), "{row}");
             assert!(row.ends_with(",gpu f32 on a; b,1.000"), "{row}");
         }
+        let cells: Vec<CellRows> = ["cpu f32", "", "gpu f32 on a", "cpu f32"]
+            .iter()
+            .enumerate()
+            .map(|(k, b)| (k, String::new(), cell_rows(k, &s, &acc, None, b, 1.0)))
+            .collect();
+        assert_eq!(row_backends(&cells), ["cpu f32", "gpu f32 on a"], "distinct, in order, an empty one not counted");
         // A file from before the backend column reads with that field empty.
         let old: Vec<&str> = SWEEP_COLUMNS_WITHOUT_BACKEND.split(',').collect();
         assert_eq!(old, cols.iter().filter(|c| **c != "backend").copied().collect::<Vec<_>>());

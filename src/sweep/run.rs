@@ -254,8 +254,9 @@ pub fn estimate_cost(cells: &[Resolved], engine: &Engine, dt_check: bool) -> Res
 
 /// Merges the shard directories of one sweep into `out/sweep.csv` (`field` names `out`
 /// in errors): all shards of the same grid, each once, every cell present, checked
-/// before `out` is created. Returns the grid (for the plot).
-pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf]) -> Result<Grid> {
+/// before `out` is created. Returns the grid (for the plot) and the distinct backends of
+/// the merged rows ([`super::row_backends`]).
+pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf]) -> Result<(Grid, Vec<String>)> {
     let metas: Vec<SweepMeta> = shards.iter().map(|d| read_meta(d, "merge SHARD")).collect::<Result<_>>()?;
     let entries: Vec<(&Path, &str, ShardSpec)> = shards
         .iter()
@@ -298,7 +299,7 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf]) -> Result<Grid> 
     let out = RunDir::create(out, field)?;
     write_sweep(&out.file(SWEEP_FILE), &cells)?;
     out.write_json(SWEEP_META, &SweepMeta { shard: None, ..first.clone() }, true)?;
-    first.grid()
+    Ok((first.grid()?, super::row_backends(&cells)))
 }
 
 #[cfg(test)]

@@ -331,6 +331,14 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         if report.partial { " (stopped early: --resume continues)" } else { "" },
         dir.file(formation_ensemble::sweep::SWEEP_FILE).display()
     );
+    // Cells of the file computed on other backends (a --resume elsewhere), said once.
+    let table = dir.file(formation_ensemble::sweep::SWEEP_FILE);
+    if table.exists() && !args.quiet {
+        let backends = formation_ensemble::sweep::row_backends(&formation_ensemble::sweep::read_sweep(&table)?);
+        if backends.len() > 1 {
+            eprintln!("note: {}", mixed_cells_note(&backends));
+        }
+    }
     if !report.partial && args.shard.is_none() {
         for f in figures::plot_sweep(dir.path(), &grid, args.plot_eps, &args.figure.options()?)? {
             println!("{}", f.display());
@@ -339,13 +347,24 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     Ok(())
 }
 
+/// The note on a sweep whose cells ran on backends of different arithmetic.
+fn mixed_cells_note(backends: &[String]) -> String {
+    format!(
+        "the cells of this sweep ran on backends of different arithmetic ({}; per row in the backend column of sweep.csv): cells agree with a sweep on one of them in distribution, not bit for bit",
+        backends.join(", ")
+    )
+}
+
 /// `ensemble merge OUT SHARD…`.
 pub fn merge(args: &MergeArgs) -> Result<()> {
     let quiet = args.quiet;
     let (out, shards) = args.out_and_shards()?;
     let out = out.as_path();
     if shards.iter().all(|d| d.join(formation_ensemble::sweep::SWEEP_META).exists()) {
-        let grid = formation_ensemble::sweep::merge_sweep(out, "merge OUT", shards)?;
+        let (grid, backends) = formation_ensemble::sweep::merge_sweep(out, "merge OUT", shards)?;
+        if backends.len() > 1 && !quiet {
+            eprintln!("note: {}", mixed_cells_note(&backends));
+        }
         println!("merged {} sweep shards into {}", shards.len(), out.join(formation_ensemble::sweep::SWEEP_FILE).display());
         for f in figures::plot_sweep(out, &grid, None, &FigureOptions::default())? {
             println!("{}", f.display());
