@@ -137,6 +137,8 @@ pub const EPS_COLUMN: usize = 13;
 pub const HALF_DT_COLUMN: usize = 18;
 /// The column of the cell's scenario hash.
 const HASH_COLUMN: usize = 28;
+/// The column of the backend's arithmetic.
+const BACKEND_COLUMN: usize = 29;
 
 /// The sweep's table.
 pub const SWEEP_FILE: &str = "sweep.csv";
@@ -204,9 +206,6 @@ impl SweepMeta {
 
 /// A finished cell of `sweep.csv`: its index, its scenario's hash, its rows (one per ε).
 pub type CellRows = (usize, String, Vec<String>);
-
-/// The column of the backend's arithmetic.
-const BACKEND_COLUMN: usize = 29;
 
 /// The distinct backends (the `backend` column, where recorded) of finished cells, in
 /// order of first appearance.
