@@ -205,6 +205,26 @@ fn messages_and_exit_codes() {
 }
 
 #[test]
+fn a_negative_value_reaches_the_options_own_check_in_every_subcommand() {
+    let dir = tmpdir("negative");
+    let out = dir.join("out");
+    let o = out.display().to_string();
+    // Lists, ranges and infinities that start with `-` are the option's values, not
+    // unknown arguments, before and after a subcommand and in a sweep handed to Slurm.
+    bad_input(&["--eps", "-0.1,0.01"], "invalid --eps: -0.1 is not a positive number");
+    bad_input(&["run", "--eps", "-0.1,0.01"], "invalid --eps: -0.1 is not a positive number");
+    bad_input(&["run", "--c1", "-inf"], "invalid --c1: -inf");
+    bad_input(&["verify", "--c2", "-.5"], "invalid --c2: -0.5");
+    bad_input(&["figure", "paper-circle", "--dt", "-3", "--out", &o], "invalid --dt: -3");
+    bad_input(&["sweep", "--c2", "-1..1:3", "--out", &o], "invalid --c2: -1");
+    bad_input(&["sweep", "--t-end", "-5,10", "--out", &o], "invalid --t-end: -5");
+    bad_input(&["slurm", "--shards", "2", "--out", &o, "sweep", "--c1", "-1,2"], "invalid --c1: -1");
+    // An option without its value is still said to be one.
+    bad_input(&["run", "--eps", "--paths", "10"], "a value is required for '--eps");
+    assert!(!out.exists(), "a refused command wrote {}", out.display());
+}
+
+#[test]
 fn every_subcommand_that_computes_takes_the_same_flags() {
     let dir = tmpdir("flags");
     let run = dir.join("run").display().to_string();

@@ -20,6 +20,48 @@ pub fn bad(field: &str, problem: String, allowed: &str) -> anyhow::Error {
     Error::invalid(field, problem, allowed).into()
 }
 
+/// The command line with a negative number after a long option joined to it
+/// (`--c2 -1..1:3` → `--c2=-1..1:3`): clap takes a token that starts with `-` for an
+/// option unless it is a plain number, so a negative list, range or infinity would be
+/// refused as an unknown argument instead of reaching the option's own check, which says
+/// what the option allows. Tokens after a bare `--` are left as they are.
+pub fn with_negative_values_joined<I, T>(args: I) -> Vec<std::ffi::OsString>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString>,
+{
+    fn negative(t: &str) -> bool {
+        let Some(rest) = t.strip_prefix('-') else { return false };
+        let lower = rest.to_ascii_lowercase();
+        rest.starts_with(|c: char| c.is_ascii_digit())
+            || rest.strip_prefix('.').is_some_and(|r| r.starts_with(|c: char| c.is_ascii_digit()))
+            || lower.starts_with("inf")
+            || lower.starts_with("nan")
+    }
+    let args: Vec<std::ffi::OsString> = args.into_iter().map(Into::into).collect();
+    let mut out = Vec::with_capacity(args.len());
+    let mut k = 0;
+    while k < args.len() {
+        let a = args[k].to_str().unwrap_or("");
+        if a == "--" {
+            out.extend_from_slice(&args[k..]);
+            break;
+        }
+        let next = args.get(k + 1).and_then(|v| v.to_str());
+        match next {
+            Some(v) if a.len() > 2 && a.starts_with("--") && !a.contains('=') && negative(v) => {
+                out.push(format!("{a}={v}").into());
+                k += 2;
+            }
+            _ => {
+                out.push(args[k].clone());
+                k += 1;
+            }
+        }
+    }
+    out
+}
+
 /// Where a scenario starts from, before the other options override it.
 #[derive(Args, Debug, Clone, Default, PartialEq)]
 pub struct ScenarioSource {
@@ -479,4 +521,36 @@ pub struct RunArgs {
     /// No progress bar and no notices; only the summary
     #[arg(long)]
     pub quiet: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn joined(args: &[&str]) -> Vec<String> {
+        with_negative_values_joined(args).into_iter().map(|a| a.into_string().unwrap()).collect()
+    }
+
+    #[test]
+    fn a_negative_value_is_joined_to_its_long_option_and_nothing_else_moves() {
+        assert_eq!(
+            joined(&["ensemble", "sweep", "--c2", "-1..1:3", "--quiet", "--c1", "-.5", "--eps", "-0.1,0.2"]),
+            ["ensemble", "sweep", "--c2=-1..1:3", "--quiet", "--c1=-.5", "--eps=-0.1,0.2"]
+        );
+        assert_eq!(joined(&["ensemble", "--c1", "-inf", "--t-end", "-NaN"]), ["ensemble", "--c1=-inf", "--t-end=-NaN"]);
+        // Not negative numbers: options, an option's own `=` value, a short option, and
+        // anything after `--`.
+        let kept = ["ensemble", "--eps", "--paths", "10", "--dt=-1", "-h", "--seed", "-x", "--", "--c1", "-1"];
+        assert_eq!(joined(&kept), kept);
+    }
+
+    #[test]
+    fn joined_negative_values_reach_the_options_checks() {
+        let cli = Cli::try_parse_from(with_negative_values_joined(["ensemble", "run", "--c2", "-1", "--eps", "-0.1,0.2"])).unwrap();
+        let Some(Command::Run(run)) = cli.command else { panic!("not a run") };
+        assert_eq!(run.scenario.c2, Some(-1.0));
+        assert_eq!(run.scenario.eps, Some(vec![-0.1, 0.2]));
+        let sweep = SweepCli::try_parse_from(with_negative_values_joined(["ensemble sweep", "--out", "d", "--c2", "-1..1:3"])).unwrap();
+        assert_eq!(sweep.args.c2.as_deref(), Some("-1..1:3"));
+    }
 }

@@ -506,7 +506,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             let mut check = vec!["ensemble sweep".to_string()];
             check.extend(tokens.iter().cloned());
             check.extend(["--out".to_string(), args.out.join("shard-0").display().to_string()]);
-            let cli = SweepCli::try_parse_from(&check)
+            let cli = SweepCli::try_parse_from(with_negative_values_joined(&check))
                 .map_err(|e| bad("slurm sweep", e.to_string().trim().to_string(), "the options of `ensemble sweep`"))?;
             let (_, grid, _) = sweep_setup(&cli.args)?;
             if args.shards as usize > grid.len() {

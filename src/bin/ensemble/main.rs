@@ -14,7 +14,7 @@ use formation_ensemble::Error;
 fn main() {
     #[cfg(feature = "gpu")]
     formation_ensemble::gpu::context::quiet_device_select_without_session();
-    let cli = Cli::parse();
+    let cli = Cli::parse_from(args::with_negative_values_joined(std::env::args_os()));
     let result = match cli.command {
         Some(Command::Run(a)) => commands::run(&a),
         None => commands::run(&cli.run),
