@@ -197,6 +197,19 @@ fn sweep_column(p: crate::sweep::Param) -> &'static str {
     }
 }
 
+/// Refuses a `--plot-eps` that is not one of the sweep's thresholds `eps` (its plot would
+/// have no points).
+pub fn check_plot_eps(plot_eps: Option<f64>, eps: &[f64]) -> Result<()> {
+    match plot_eps {
+        Some(e) if !eps.contains(&e) => Err(crate::Error::invalid(
+            "--plot-eps",
+            format!("{} is not one of the sweep's thresholds", crate::error::show_num(e)),
+            format!("one of --eps: {}", eps.iter().map(|e| crate::error::show_num(*e)).collect::<Vec<_>>().join(", ")),
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// The sweep's plot (`sweep_plot.{png,svg,csv}`): P(Φ(T) < ε) against the first numeric swept parameter, one line per
 /// combination of the other swept values, with the 95% intervals.
 pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
@@ -211,8 +224,21 @@ pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, 
             .ok_or_else(|| RunDir::malformed_at(dir, "sweep DIR", "sweep.csv", 1, format!("no column '{name}'")))
     };
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    // Every row as wide as the header, so that the columns below index every row (a
+    // damaged file handed to `ensemble plot`).
+    if let Some(k) = rows.iter().position(|r| r.len() != header.len()) {
+        return Err(RunDir::malformed_at(dir, "sweep DIR", "sweep.csv", k + 2, "malformed row (wrong number of columns)"));
+    }
     let eps_col = col("eps")?;
-    let eps_values: Vec<f64> = rows.iter().filter_map(|r| r[eps_col].parse().ok()).collect();
+    let mut eps_values: Vec<f64> = Vec::new();
+    for e in rows.iter().filter_map(|r| r[eps_col].parse::<f64>().ok()) {
+        if !eps_values.contains(&e) {
+            eps_values.push(e);
+        }
+    }
+    if !eps_values.is_empty() {
+        check_plot_eps(plot_eps, &eps_values)?;
+    }
     let eps = plot_eps
         .or_else(|| eps_values.iter().copied().find(|&e| e == 0.01))
         .or_else(|| eps_values.first().copied())

@@ -150,7 +150,8 @@ fn run_directory_files_never_panic_the_readers() {
 fn sweep_csv_never_panics_resume_or_merge() {
     let dir = tmp_absent("fuzz-sweep");
     let d = dir.display().to_string();
-    let mut args = vec!["sweep", "--paths", "16", "--graph", "star,circle", "--init", "gaussian:0.5", "--dt", "0.05", "--t-end", "5"];
+    let mut args = vec!["sweep", "--paths", "16", "--graph", "star,circle", "--c1", "0.3,0.5", "--init", "gaussian:0.5", "--dt", "0.05"];
+    args.extend(["--t-end", "5"]);
     args.extend(["--checkpoints", "2", "--backend", "cpu", "--quiet", "--out", &d]);
     ensemble_ok(&args);
     let original = std::fs::read(dir.join("sweep.csv")).unwrap();
@@ -158,6 +159,13 @@ fn sweep_csv_never_panics_resume_or_merge() {
     fuzz("sweep.csv", &original, 5, |input| {
         std::fs::write(&copy, input).unwrap();
         let _ = read_sweep(&copy);
+    });
+    // The sweep's plot, as `ensemble plot DIR` draws it from whatever sweep.csv holds.
+    let grid = formation_ensemble::sweep::read_meta(&dir, "DIR").unwrap().grid().unwrap();
+    let opts = formation_ensemble::plot::FigureOptions { width: 200, height: 150, format: formation_ensemble::plot::Format::Svg };
+    fuzz("sweep.csv plot", &original, 9, |input| {
+        std::fs::write(dir.join("sweep.csv"), input).unwrap();
+        let _ = formation_ensemble::figures::plot_sweep(&dir, &grid, None, &opts);
     });
 }
 

@@ -182,6 +182,59 @@ fn bad_grids_are_refused_before_anything_runs() {
 }
 
 #[test]
+fn plot_redraws_a_sweep_finished_or_not_at_any_of_its_thresholds() {
+    let dir = tmp_absent("plot-sweep");
+    let d = dir.display().to_string();
+    let sweep = |extra: &[&str]| {
+        let mut args = vec!["sweep", "--preset", "paper-star", "--c2", "0.001,0.01,0.1", "--horizon-c2", "3", "--dt", "0.05"];
+        args.extend(["--paths", "24", "--eps", "0.5,0.1,0.01", "--backend", "cpu", "--quiet", "--out", &d]);
+        args.extend(extra);
+        ensemble(&args)
+    };
+    // A threshold the sweep does not have is refused before anything runs.
+    let o = sweep(&["--plot-eps", "0.2"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("invalid --plot-eps: 0.2 is not one of the sweep's thresholds (allowed: one of --eps: 0.5, 0.1, 0.01)"), "{err}");
+    assert!(!dir.exists(), "a refused sweep created {d}");
+    // Two of three cells, then `plot`: the rows so far, at the default ε (0.01).
+    assert!(sweep(&["--max-cells", "2"]).status.success());
+    assert!(!dir.join("sweep_plot.csv").exists(), "an unfinished sweep draws no plot itself");
+    let (out, _) = ensemble_ok(&["plot", &d, "--quiet"]);
+    assert!(out.contains("sweep_plot.png") && out.contains("sweep_plot.svg"), "{out}");
+    let points = |dir: &Path| -> Vec<String> {
+        std::fs::read_to_string(dir.join("sweep_plot.csv")).unwrap().lines().skip(1).map(String::from).collect()
+    };
+    let so_far = points(&dir);
+    assert_eq!(so_far.len(), 2, "{so_far:?}");
+    assert!(so_far.iter().all(|l| l.starts_with("ε = 0.01,")), "{so_far:?}");
+    // Finished with --plot-eps 0.5: plot without it draws 0.01 again, with it the sweep's own plot.
+    assert!(sweep(&["--resume", "--plot-eps", "0.5"]).status.success());
+    let own = points(&dir);
+    assert_eq!(own.len(), 3, "{own:?}");
+    assert!(own.iter().all(|l| l.starts_with("ε = 0.5,")), "{own:?}");
+    ensemble_ok(&["plot", &d, "--quiet"]);
+    assert!(points(&dir).iter().all(|l| l.starts_with("ε = 0.01,")));
+    ensemble_ok(&["plot", &d, "--quiet", "--plot-eps", "0.5"]);
+    assert_eq!(points(&dir), own);
+    // A threshold the sweep does not have, --plot-eps on a run, and a directory holding
+    // neither, are bad input naming what is wrong.
+    let o = ensemble(&["plot", &d, "--plot-eps", "0.001"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("invalid --plot-eps: 0.001 is not one of the sweep's thresholds"));
+    let run = tmp_absent("plot-sweep-run");
+    let r = run.display().to_string();
+    ensemble_ok(&["--paths", "8", "--t-end", "5", "--dt", "0.05", "--checkpoints", "5", "--backend", "cpu", "--quiet", "--out", &r]);
+    let o = ensemble(&["plot", &r, "--plot-eps", "0.01"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("invalid --plot-eps: given for the run directory"));
+    let empty = tmpdir("plot-sweep-empty");
+    let o = ensemble(&["plot", empty.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("holds neither a run (summary.json) nor a sweep (sweep.json)"));
+}
+
+#[test]
 fn two_numeric_parameters_give_a_heatmap() {
     let dir = tmp_absent("heat");
     let d = dir.display().to_string();

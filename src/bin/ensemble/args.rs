@@ -133,7 +133,8 @@ pub enum Command {
     /// List the GPU adapters wgpu can see.
     Adapters,
     /// Draw the figures of a run directory (written by --out): the Φ band over time,
-    /// convergence against ε, first-hitting times, final Φ, and (2-D) the formation.
+    /// convergence against ε, first-hitting times, final Φ, and (2-D) the formation; or
+    /// of a sweep directory, its plot of the probability against the swept parameter.
     Plot(PlotArgs),
     /// Reproduce the paper's Figure 1 (paper-star) or Figure 2 (paper-circle), with the
     /// ensemble's median and 5–95% band added.
@@ -344,11 +345,16 @@ impl FigureFlags {
 
 #[derive(Args, Debug, Clone)]
 pub struct PlotArgs {
-    /// The run directory (the --out of a run)
+    /// The directory: the --out of a run, a merge or a sweep (a sweep's may be
+    /// unfinished or one shard of it)
     pub dir: PathBuf,
     /// No notices; only the list of files drawn
     #[arg(long)]
     pub quiet: bool,
+    /// For a sweep: the ε whose probability the plot shows [default: 0.01 if it is among
+    /// the sweep's --eps, else the first ε]
+    #[arg(long)]
+    pub plot_eps: Option<f64>,
     #[command(flatten)]
     pub figure: FigureFlags,
 }

@@ -7,7 +7,7 @@ use clap::Parser;
 use formation_ensemble::job::{run_ensemble, step_size_check};
 use formation_ensemble::plot::FigureOptions;
 use formation_ensemble::report::{self, summary_text};
-use formation_ensemble::rundir::RunDir;
+use formation_ensemble::rundir::{self, RunDir};
 use formation_ensemble::runner::{Engine, RunOptions};
 use formation_ensemble::scenario::{Resolved, Scenario};
 use formation_ensemble::shard::{ShardOutcome, ShardSpec};
@@ -158,9 +158,37 @@ pub fn adapters() -> Result<()> {
 
 /// `ensemble plot DIR`.
 pub fn plot(args: &PlotArgs) -> Result<()> {
+    use formation_ensemble::sweep::{read_meta, SWEEP_FILE, SWEEP_META};
     let dir = RunDir::open(&args.dir, "plot DIR")?;
+    let opts = args.figure.options()?;
+    let (run, sweep) = (dir.file(rundir::SUMMARY_FILE).exists(), dir.file(SWEEP_META).exists());
+    if !run && !sweep {
+        return Err(bad(
+            "plot DIR",
+            format!("{} holds neither a run ({}) nor a sweep ({SWEEP_META})", dir.path().display(), rundir::SUMMARY_FILE),
+            "the --out directory of a run, a merge or a sweep",
+        ));
+    }
     dir.check_writable()?;
-    let files = figures::plot_run(&dir, &args.figure.options()?)?;
+    if !run {
+        // A sweep, finished or not (the rows it has so far); its files are sweep.csv's.
+        if !dir.file(SWEEP_FILE).exists() {
+            return Err(bad(
+                "plot DIR",
+                format!("the sweep in {} has no finished cell yet (no {SWEEP_FILE})", dir.path().display()),
+                "a sweep with at least one finished cell",
+            ));
+        }
+        let grid = read_meta(dir.path(), "plot DIR")?.grid()?;
+        for f in figures::plot_sweep(dir.path(), &grid, args.plot_eps, &opts)? {
+            println!("{}", f.display());
+        }
+        return Ok(());
+    }
+    if args.plot_eps.is_some() {
+        return Err(bad("--plot-eps", format!("given for the run directory {}", dir.path().display()), "only with a sweep directory"));
+    }
+    let files = figures::plot_run(&dir, &opts)?;
     dir.add_to_manifest(&files)?;
     for f in files {
         println!("{}", f.display());
@@ -237,6 +265,7 @@ fn sweep_setup(args: &SweepArgs) -> Result<(Scenario, formation_ensemble::sweep:
         }
     }
     let cells = grid.resolve_cells(&base)?;
+    figures::check_plot_eps(args.plot_eps, &base.eps)?;
     Ok((base, grid, cells))
 }
 
