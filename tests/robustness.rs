@@ -225,6 +225,31 @@ fn a_negative_value_reaches_the_options_own_check_in_every_subcommand() {
 }
 
 #[test]
+fn counts_take_exponent_form_and_say_what_they_allow() {
+    // 1e2 paths are 100 paths, in a run and in a sweep; the same seed in either form
+    // gives the same summary.
+    let mut a = QUICK.to_vec();
+    a.extend(["--seed", "7"]);
+    a[1] = "1e2";
+    let (one, _) = ensemble_ok(&a);
+    assert!(one.contains("paths: 100 of 100"), "{one}");
+    let last = a.len() - 1;
+    a[last] = "7e0";
+    let (again, _) = ensemble_ok(&a);
+    let body = |s: &str| s.lines().filter(|l| !l.contains("wall")).collect::<Vec<_>>().join("\n");
+    assert_eq!(body(&one), body(&again));
+    for (flag, value, problem) in [
+        ("--paths", "1.5", "not a whole number"),
+        ("--seed", "-1", "negative"),
+        ("--checkpoints", "1e10", "too large"),
+        ("--batch", "x", "not a number"),
+    ] {
+        let err = bad_input(&["run", flag, value], &format!("invalid value '{value}' for '{flag} "));
+        assert!(err.contains(&format!(": {problem} (allowed: a whole number 0 ..= ")), "{err}");
+    }
+}
+
+#[test]
 fn every_subcommand_that_computes_takes_the_same_flags() {
     let dir = tmpdir("flags");
     let run = dir.join("run").display().to_string();

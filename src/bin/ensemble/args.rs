@@ -62,6 +62,47 @@ where
     out
 }
 
+/// An unsigned integer type a count option parses into (`value_parser = whole::<T>`).
+pub trait WholeNumber: TryFrom<u64> + Clone + Send + Sync + 'static {
+    /// The largest value, as u64.
+    const MAX: u64;
+}
+impl WholeNumber for u32 {
+    const MAX: u64 = u32::MAX as u64;
+}
+impl WholeNumber for u64 {
+    const MAX: u64 = u64::MAX;
+}
+impl WholeNumber for usize {
+    const MAX: u64 = usize::MAX as u64;
+}
+
+/// A count or seed: digits, or a whole number in decimal or exponent form up to 2^53
+/// (`1e6`, `2.5e3`; every integer up to 2^53 is exact in f64, so none is rounded), within
+/// `T`'s range; the error says what was wrong and what is allowed.
+pub fn whole<T: WholeNumber>(s: &str) -> std::result::Result<T, String> {
+    const EXACT: u64 = 1 << 53;
+    let exponent = if T::MAX > EXACT { ", or e.g. 1e6 up to 2^53" } else { " or e.g. 1e6" };
+    let allowed = format!("(allowed: a whole number 0 ..= {}, in digits{exponent})", T::MAX);
+    let t = s.trim();
+    let v = match t.parse::<u64>() {
+        Ok(v) => v,
+        Err(_) => match t.parse::<f64>() {
+            Ok(x) if !x.is_finite() => return Err(format!("not a finite number {allowed}")),
+            Ok(x) if x < 0.0 => return Err(format!("negative {allowed}")),
+            Ok(x) if x.fract() != 0.0 => return Err(format!("not a whole number {allowed}")),
+            Ok(x) if x <= EXACT as f64 => x as u64,
+            Ok(_) if t.bytes().all(|b| b.is_ascii_digit()) => return Err(format!("too large {allowed}")),
+            Ok(_) => return Err(format!("too large for exponent form {allowed}")),
+            Err(_) => return Err(format!("not a number {allowed}")),
+        },
+    };
+    if v > T::MAX {
+        return Err(format!("too large {allowed}"));
+    }
+    T::try_from(v).map_err(|_| format!("too large {allowed}"))
+}
+
 /// Where a scenario starts from, before the other options override it.
 #[derive(Args, Debug, Clone, Default, PartialEq)]
 pub struct ScenarioSource {
@@ -100,7 +141,7 @@ pub struct EngineArgs {
     #[arg(long, value_enum, default_value = "f32")]
     pub precision: Precision,
     /// Paths per batch [default: the backend's: adapter limits on a GPU, 4096 on the CPU]
-    #[arg(long)]
+    #[arg(long, value_parser = whole::<u32>)]
     pub batch: Option<u32>,
 }
 
@@ -185,7 +226,7 @@ pub struct SlurmArgs {
     #[command(flatten)]
     pub scenario: ScenarioArgs,
     /// Number of array tasks (shards)
-    #[arg(long)]
+    #[arg(long, value_parser = whole::<u32>)]
     pub shards: u32,
     /// Directory for the scripts, the shards (shard-K) and the merged result (merged)
     #[arg(long)]
@@ -194,7 +235,7 @@ pub struct SlurmArgs {
     #[arg(long)]
     pub partition: Option<String>,
     /// GPUs per array task
-    #[arg(long)]
+    #[arg(long, value_parser = whole::<u32>)]
     pub gpus_per_task: Option<u32>,
     /// Time limit per task, HH:MM:SS
     #[arg(long)]
@@ -238,16 +279,16 @@ pub struct SweepArgs {
     #[command(flatten)]
     pub source: ScenarioSource,
     /// Paths per cell [default: the base's]
-    #[arg(long)]
+    #[arg(long, value_parser = whole::<u64>)]
     pub paths: Option<u64>,
     /// Seed of every cell (common random numbers) [default: the base's]
-    #[arg(long)]
+    #[arg(long, value_parser = whole::<u64>)]
     pub seed: Option<u64>,
     /// Thresholds ε [default: the base's]
     #[arg(long, value_delimiter = ',')]
     pub eps: Option<Vec<f64>>,
     /// Number of Φ checkpoints after t = 0 in every cell [default: the base's]
-    #[arg(long)]
+    #[arg(long, value_parser = whole::<u32>)]
     pub checkpoints: Option<u32>,
     /// Initial condition of the base (e.g. gaussian:0.5, to sweep --init-spread)
     #[arg(long)]
@@ -299,7 +340,7 @@ pub struct SweepArgs {
     #[arg(long)]
     pub dt_check: bool,
     /// Stop after this many newly run cells (to split a long sweep into sessions)
-    #[arg(long)]
+    #[arg(long, value_parser = whole::<usize>)]
     pub max_cells: Option<usize>,
     /// On a GPU, run up to this many consecutive cells that differ only in c1, c2 or the
     /// initial spread in one dispatch (the same numbers as one at a time) [default: on a
@@ -327,10 +368,10 @@ pub struct FigureFlags {
     #[arg(long, value_enum, default_value = "both")]
     pub format: formation_ensemble::plot::Format,
     /// Width in pixels
-    #[arg(long, default_value_t = 900)]
+    #[arg(long, value_parser = whole::<u32>, default_value_t = 900)]
     pub width: u32,
     /// Height in pixels
-    #[arg(long, default_value_t = 560)]
+    #[arg(long, value_parser = whole::<u32>, default_value_t = 560)]
     pub height: u32,
 }
 
@@ -364,7 +405,7 @@ pub struct FigureArgs {
     /// paper-star (Figure 1) or paper-circle (Figure 2)
     pub name: String,
     /// Paths of the ensemble behind the band
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, value_parser = whole::<u64>, default_value_t = 1000)]
     pub paths: u64,
     /// Step length
     #[arg(long, default_value_t = 0.005)]
@@ -373,7 +414,7 @@ pub struct FigureArgs {
     #[arg(long, default_value = "em")]
     pub scheme: Scheme,
     /// Seed
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, value_parser = whole::<u64>, default_value_t = 1)]
     pub seed: u64,
     /// Where to write NAME.png/.svg and NAME.csv
     #[arg(long, default_value = ".")]
@@ -413,17 +454,17 @@ pub struct VerifyArgs {
 #[derive(Args, Debug, Clone, Default, PartialEq)]
 pub struct ScenarioArgs {
     /// Number of sample paths [default: 1000]
-    #[arg(long)]
+    #[arg(long, value_parser = whole::<u64>)]
     pub paths: Option<u64>,
     /// Interaction graph: star, circle, path, complete, tree (random, from --graph-seed), or
     /// file:PATH (an edge list, `i j` per line, 0-based, # comments) [default: circle]
     #[arg(long)]
     pub graph: Option<GraphSpec>,
     /// Number of agents N ≥ 2 (3 for a circle) [default: 5; a file graph takes its own]
-    #[arg(long)]
+    #[arg(long, value_parser = whole::<usize>)]
     pub agents: Option<usize>,
     /// Space dimension n: 1, 2 or 3 [default: that of the targets; 2 for paper and polygon]
-    #[arg(long)]
+    #[arg(long, value_parser = whole::<usize>)]
     pub dim: Option<usize>,
     /// Targets b: paper (the paper's five), polygon[:RADIUS] (regular, 2-D),
     /// random[:SCALE] (normals, centroid 0), file:PATH (N lines of n numbers) [default: paper]
@@ -459,13 +500,13 @@ pub struct ScenarioArgs {
     #[arg(long)]
     pub scheme: Option<Scheme>,
     /// Number of Φ checkpoints after t = 0 [default: 100]
-    #[arg(long)]
+    #[arg(long, value_parser = whole::<u32>)]
     pub checkpoints: Option<u32>,
     /// Seed of all random streams [default: 1]
-    #[arg(long)]
+    #[arg(long, value_parser = whole::<u64>)]
     pub seed: Option<u64>,
     /// Seed of the random tree and random targets [default: --seed]
-    #[arg(long = "graph-seed")]
+    #[arg(long = "graph-seed", value_parser = whole::<u64>)]
     pub graph_seed: Option<u64>,
     /// Convergence thresholds ε, comma-separated [default: 0.1,0.01,0.001]
     #[arg(long, value_delimiter = ',')]
@@ -548,6 +589,38 @@ mod tests {
         // anything after `--`.
         let kept = ["ensemble", "--eps", "--paths", "10", "--dt=-1", "-h", "--seed", "-x", "--", "--c1", "-1"];
         assert_eq!(joined(&kept), kept);
+    }
+
+    #[test]
+    fn whole_numbers_in_digits_or_exact_exponent_form() {
+        assert_eq!(whole::<u64>("10000"), Ok(10_000));
+        assert_eq!(whole::<u64>("1e6"), Ok(1_000_000));
+        assert_eq!(whole::<u32>("2.5e3"), Ok(2500));
+        assert_eq!(whole::<u64>("18446744073709551615"), Ok(u64::MAX));
+        assert_eq!(whole::<u64>("9007199254740992"), Ok(1 << 53));
+        assert_eq!(whole::<u64>("9.007199254740992e15"), Ok(1 << 53));
+        assert_eq!(whole::<u32>("4294967295"), Ok(u32::MAX));
+        for (text, problem) in [
+            ("1.5", "not a whole number"),
+            ("-1", "negative"),
+            ("-1e3", "negative"),
+            ("x", "not a number"),
+            ("", "not a number"),
+            ("inf", "not a finite number"),
+            ("NaN", "not a finite number"),
+            ("4294967296", "too large"),
+            ("1e10", "too large"),
+        ] {
+            let e = whole::<u32>(text).unwrap_err();
+            assert!(e.starts_with(problem), "{text}: {e}");
+            assert!(e.contains("(allowed: a whole number 0 ..= 4294967295, in digits or e.g. 1e6)"), "{text}: {e}");
+        }
+        // Past 2^53 exponent form could stand for a rounded integer; digits are exact.
+        assert!(whole::<u64>("1e16").unwrap_err().starts_with("too large for exponent form"));
+        assert_eq!(
+            whole::<u64>("18446744073709551616").unwrap_err(),
+            "too large (allowed: a whole number 0 ..= 18446744073709551615, in digits, or e.g. 1e6 up to 2^53)"
+        );
     }
 
     #[test]
