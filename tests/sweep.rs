@@ -291,6 +291,10 @@ fn sweep_shards_merge_into_the_whole_sweep() {
     assert_eq!(rows_without_wall(&whole), rows_without_wall(&merged));
     assert!(merged.join("sweep_plot.png").exists());
     assert!(!String::from_utf8_lossy(&o.stderr).contains("different arithmetic"));
+    // One shard's directory draws its own cells' plot with `plot`.
+    assert!(!parts[0].join("sweep_plot.csv").exists());
+    ensemble_ok(&["plot", parts[0].to_str().unwrap(), "--quiet"]);
+    assert!(std::fs::read_to_string(parts[0].join("sweep_plot.csv")).unwrap().lines().count() > 1);
     // A shard run in f64 merges with the others, with a note.
     let f64_part = tmp_absent("sw-part1-f64");
     run(&f64_part, &["--shard", "1/3", "--precision", "f64"]);

@@ -73,6 +73,9 @@ pub struct SweepReport {
     pub groups: usize,
     /// True when stopped before the grid was done.
     pub partial: bool,
+    /// The distinct backends of the rows now in `sweep.csv` ([`super::row_backends`]):
+    /// more than one when a `--resume` ran on another backend's arithmetic.
+    pub backends: Vec<String>,
 }
 
 /// Runs the grid on `base` into `dir/sweep.csv`.
@@ -87,7 +90,7 @@ pub fn run_sweep(
     let path = dir.file(SWEEP_FILE);
     let backend = crate::report::BackendInfo::of(engine).arithmetic();
     let mut done = opts.finished;
-    let mut report = SweepReport { cells: cells.len(), ran: 0, skipped: 0, groups: 0, partial: false };
+    let mut report = SweepReport { cells: cells.len(), ran: 0, skipped: 0, groups: 0, partial: false, backends: Vec::new() };
     dir.write_json(SWEEP_META, &SweepMeta::new(base, grid, cells, opts.shard), true)?;
     // The cells this run must compute, in grid order.
     let mut pending = Vec::new();
@@ -169,6 +172,7 @@ pub fn run_sweep(
             break;
         }
     }
+    report.backends = super::row_backends(&done);
     Ok(report)
 }
 

@@ -97,9 +97,6 @@ pub fn whole<T: WholeNumber>(s: &str) -> std::result::Result<T, String> {
             Err(_) => return Err(format!("not a number {allowed}")),
         },
     };
-    if v > T::MAX {
-        return Err(format!("too large {allowed}"));
-    }
     T::try_from(v).map_err(|_| format!("too large {allowed}"))
 }
 

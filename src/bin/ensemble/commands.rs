@@ -156,6 +156,14 @@ pub fn adapters() -> Result<()> {
     Ok(())
 }
 
+/// The figure files drawn, one per line on stdout (what `plot`, `figure`, `sweep` and
+/// `merge` print).
+fn print_files(files: &[std::path::PathBuf]) {
+    for f in files {
+        println!("{}", f.display());
+    }
+}
+
 /// `ensemble plot DIR`.
 pub fn plot(args: &PlotArgs) -> Result<()> {
     use formation_ensemble::sweep::{read_meta, SWEEP_FILE, SWEEP_META};
@@ -180,9 +188,7 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
             ));
         }
         let grid = read_meta(dir.path(), "plot DIR")?.grid()?;
-        for f in figures::plot_sweep(dir.path(), &grid, args.plot_eps, &opts)? {
-            println!("{}", f.display());
-        }
+        print_files(&figures::plot_sweep(dir.path(), &grid, args.plot_eps, &opts)?);
         return Ok(());
     }
     if args.plot_eps.is_some() {
@@ -190,9 +196,7 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
     }
     let files = figures::plot_run(&dir, &opts)?;
     dir.add_to_manifest(&files)?;
-    for f in files {
-        println!("{}", f.display());
-    }
+    print_files(&files);
     Ok(())
 }
 
@@ -218,9 +222,7 @@ pub fn figure(args: &FigureArgs) -> Result<()> {
     }
     let (sample, deterministic) = (ens.sample_phi.as_slice(), &ens.baselines.as_ref().expect("the paper's presets share INIT1").rk4.phi);
     let curves = figures::PaperCurves { sample_path: sample, deterministic };
-    for f in figures::paper_figure(&res, &ens.summary, &ens.output.acc, &curves, out.path(), &args.name, &opts)? {
-        println!("{f}", f = f.display());
-    }
+    print_files(&figures::paper_figure(&res, &ens.summary, &ens.output.acc, &curves, out.path(), &args.name, &opts)?);
     Ok(())
 }
 
@@ -361,17 +363,11 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         dir.file(formation_ensemble::sweep::SWEEP_FILE).display()
     );
     // Cells of the file computed on other backends (a --resume elsewhere), said once.
-    let table = dir.file(formation_ensemble::sweep::SWEEP_FILE);
-    if table.exists() && !args.quiet {
-        let backends = formation_ensemble::sweep::row_backends(&formation_ensemble::sweep::read_sweep(&table)?);
-        if backends.len() > 1 {
-            eprintln!("note: {}", mixed_cells_note(&backends));
-        }
+    if report.backends.len() > 1 && !args.quiet {
+        eprintln!("note: {}", mixed_cells_note(&report.backends));
     }
     if !report.partial && args.shard.is_none() {
-        for f in figures::plot_sweep(dir.path(), &grid, args.plot_eps, &args.figure.options()?)? {
-            println!("{}", f.display());
-        }
+        print_files(&figures::plot_sweep(dir.path(), &grid, args.plot_eps, &args.figure.options()?)?);
     }
     Ok(())
 }
@@ -395,9 +391,7 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
             eprintln!("note: {}", mixed_cells_note(&backends));
         }
         println!("merged {} sweep shards into {}", shards.len(), out.join(formation_ensemble::sweep::SWEEP_FILE).display());
-        for f in figures::plot_sweep(out, &grid, None, &FigureOptions::default())? {
-            println!("{}", f.display());
-        }
+        print_files(&figures::plot_sweep(out, &grid, None, &FigureOptions::default())?);
         return Ok(());
     }
     let merged = formation_ensemble::shard::merge_into(out, "merge OUT", shards)?;
