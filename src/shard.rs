@@ -381,9 +381,11 @@ fn sbatch_header(name: &str, o: &SlurmOptions, log: &str) -> String {
 pub enum SlurmJob<'a> {
     /// Shard K of one ensemble: the paths of [`ShardSpec::range`].
     Run(&'a Scenario),
-    /// Shard K of a sweep: the cells k with k mod M = K. The options of `ensemble sweep`,
-    /// without --out, --shard, --resume, --backend and --quiet, which each task sets.
-    Sweep(&'a [String]),
+    /// Shard K of a sweep: the cells k with k mod M = K. `task`: the options of `ensemble
+    /// sweep`, without --out, --shard, --resume, --backend and --quiet, which each task
+    /// sets; `merge`: the options of the merge that draws the plot (the sweep's
+    /// --plot-eps, --format, --width, --height).
+    Sweep { task: &'a [String], merge: &'a [String] },
 }
 
 /// One word for bash: as it is when it holds nothing bash would interpret, else quoted.
@@ -422,7 +424,7 @@ pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &Slurm
                 o.backend
             )
         }
-        SlurmJob::Sweep(args) => format!(
+        SlurmJob::Sweep { task: args, .. } => format!(
             "# The cells k mod {count} = K of a sweep; rerunning a task is safe: --resume skips the cells it finished.\n{exe_w} sweep {} --shard \"$K/{count}\" --backend {} --quiet --resume --out {dir_w}/shard-\"$K\"\n",
             args.iter().map(|a| sh_word(a)).collect::<Vec<_>>().join(" "),
             o.backend
@@ -435,9 +437,13 @@ pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &Slurm
     }
     shards += "set -euo pipefail\nK=\"$SLURM_ARRAY_TASK_ID\"\n";
     shards += &task;
+    let merge_opts: String = match job {
+        SlurmJob::Sweep { merge, .. } => merge.iter().map(|a| format!(" {}", sh_word(a))).collect(),
+        SlurmJob::Run(_) => String::new(),
+    };
     let mut merge = sbatch_header("fe-merge", o, &log_pattern(&dir, "merge.log"));
     merge += &format!(
-        "# Merges the {count} shards once the array has succeeded (submitted with --dependency=afterok).\nset -euo pipefail\n{exe_w} merge {dir_w}/merged {}\n",
+        "# Merges the {count} shards once the array has succeeded (submitted with --dependency=afterok).\nset -euo pipefail\n{exe_w} merge{merge_opts} {dir_w}/merged {}\n",
         (0..count).map(|k| format!("{dir_w}/shard-{k}")).collect::<Vec<_>>().join(" ")
     );
     let (a, b) = (dir.join("shards.sbatch"), dir.join("merge.sbatch"));

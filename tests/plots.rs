@@ -123,6 +123,39 @@ fn every_result_is_a_picture_with_its_numbers_beside_it() {
 }
 
 #[test]
+fn run_plot_takes_the_figure_options_and_refuses_them_without_plot() {
+    let dir = tmp_absent("run-plot-svg");
+    let d = dir.display().to_string();
+    let run = ["--paths", "40", "--graph", "star", "--dt", "0.05", "--t-end", "50", "--backend", "cpu", "--quiet", "--out", &d];
+    // Without --plot the options would do nothing: refused before the run writes anything.
+    let mut args = run.to_vec();
+    args.extend(["--format", "svg"]);
+    let o = ensemble(&args);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--format/--width/--height") && err.contains("given without --plot"), "{err}");
+    assert!(!dir.exists(), "a refused run wrote {d}");
+    // A bad size is refused before the run, not after it.
+    let mut args = run.to_vec();
+    args.extend(["--plot", "--width", "50"]);
+    let o = ensemble(&args);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("100 ..= 8000 pixels"));
+    assert!(!dir.exists());
+    let mut args = run.to_vec();
+    args.extend(["--plot", "--format", "svg", "--width", "640", "--height", "400"]);
+    let o = ensemble(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for name in ["phi_band", "convergence", "hit_times", "final_phi", "formation"] {
+        let svg = std::fs::read_to_string(dir.join(format!("{name}.svg"))).unwrap();
+        assert!(svg.contains("width=\"640\"") && svg.contains("height=\"400\""), "{name}.svg");
+        assert!(!dir.join(format!("{name}.png")).exists(), "{name}.png drawn with --format svg");
+    }
+    let manifest = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
+    assert!(manifest.contains("phi_band.svg") && !manifest.contains(".png"), "{manifest}");
+}
+
+#[test]
 fn paper_figure_comes_out_of_one_command() {
     let dir = tmpdir("paper");
     let d = dir.display().to_string();

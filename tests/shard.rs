@@ -74,6 +74,46 @@ fn merged_shards_equal_one_run_exactly() {
 }
 
 #[test]
+fn merge_draws_the_merged_ensembles_figures_with_plot() {
+    let base = tmp_absent("merge-plot");
+    let shards = run_shards(&base, 2);
+    let merged = base.join("merged");
+    let m = merged.to_str().unwrap();
+    let with = |extra: &[&str]| {
+        let mut args = vec!["merge", "--quiet"];
+        args.extend(extra);
+        args.push(m);
+        args.extend(shards.iter().map(String::as_str));
+        ensemble(&args)
+    };
+    // Options that would draw nothing, or belong to a sweep, are refused before OUT exists.
+    for (extra, needle) in [
+        (&["--format", "png"][..], "given without --plot"),
+        (&["--plot-eps", "0.01"][..], "only when merging the shards of a sweep"),
+        (&["--plot", "--height", "9000"][..], "100 ..= 8000 pixels"),
+    ] {
+        let o = with(extra);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{extra:?}: {err}");
+        assert!(err.contains(needle), "{extra:?}: expected '{needle}' in {err}");
+        assert!(!merged.exists(), "{extra:?} created OUT");
+    }
+    let o = with(&["--plot", "--format", "png", "--width", "500", "--height", "300"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for name in ["phi_band", "convergence", "hit_times", "final_phi", "formation"] {
+        let png = std::fs::read(merged.join(format!("{name}.png"))).unwrap();
+        // The PNG header's width and height (big-endian, bytes 16..24).
+        assert_eq!((&png[16..20], &png[20..24]), (&500u32.to_be_bytes()[..], &300u32.to_be_bytes()[..]), "{name}.png");
+        assert!(!merged.join(format!("{name}.svg")).exists());
+    }
+    let manifest = std::fs::read_to_string(merged.join("manifest.json")).unwrap();
+    assert!(manifest.contains("formation.png") && manifest.contains("stats.json"), "{manifest}");
+    // A merge again without --plot removes the figures the earlier one drew (the manifest).
+    assert!(with(&[]).status.success());
+    assert!(!merged.join("phi_band.png").exists());
+}
+
+#[test]
 fn missing_repeated_or_foreign_shards_are_named() {
     let base = tmp_absent("bad");
     let shards = run_shards(&base, 3);
@@ -250,14 +290,19 @@ fn sweep_rows(dir: &Path) -> Vec<String> {
 fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     let sweep =
         ["--graph", "star,circle", "--c2", "0.02,0.05", "--horizon-c2", "3", "--dt", "0.05", "--paths", "40", "--init", "gaussian:0.6"];
+    // The plot options reach the merge job, which draws the plot.
+    let plot = ["--plot-eps", "0.1", "--format", "svg", "--width", "700"];
     let dir = tmp_absent("slurm-sweep");
     let d = dir.display().to_string();
     let mut args = vec!["slurm", "--shards", "3", "--backend", "cpu", "--out", &d, "sweep"];
     args.extend(sweep);
+    args.extend(plot);
     let o = ensemble(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let script = std::fs::read_to_string(dir.join("shards.sbatch")).unwrap();
     assert!(script.contains(" sweep --graph star,circle") && script.contains("--resume"), "{script}");
+    let merge = std::fs::read_to_string(dir.join("merge.sbatch")).unwrap();
+    assert!(merge.contains(" merge --plot-eps=1e-1 --format=svg --width=700 --height=560 "), "{merge}");
     run_scripts(&dir, 3);
     // Rerunning a finished task runs no cell again.
     let o = Command::new("bash").arg(dir.join("shards.sbatch")).env("SLURM_ARRAY_TASK_ID", "1").output().unwrap();
@@ -266,9 +311,14 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     let w = whole.display().to_string();
     let mut args = vec!["sweep", "--backend", "cpu", "--quiet", "--out", &w];
     args.extend(sweep);
+    args.extend(plot);
     assert!(ensemble(&args).status.success());
     assert_eq!(sweep_rows(&whole), sweep_rows(&dir.join("merged")));
-    assert!(dir.join("merged/sweep_plot.png").exists());
+    // The merged plot is the one the whole sweep drew: at ε = 0.1, as SVG, 700 wide.
+    let svg = std::fs::read_to_string(dir.join("merged/sweep_plot.svg")).unwrap();
+    assert!(svg.contains("width=\"700\""));
+    assert!(!dir.join("merged/sweep_plot.png").exists());
+    assert_eq!(std::fs::read(whole.join("sweep_plot.csv")).unwrap(), std::fs::read(dir.join("merged/sweep_plot.csv")).unwrap());
 
     // What cannot work is refused before anything is written, naming the option.
     let bad = |extra: &[&str], needle: &str| {

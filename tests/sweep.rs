@@ -290,6 +290,25 @@ fn sweep_shards_merge_into_the_whole_sweep() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(rows_without_wall(&whole), rows_without_wall(&merged));
     assert!(merged.join("sweep_plot.png").exists());
+    // The merge draws the plot at the threshold and in the format asked for, and refuses
+    // a threshold the sweep does not have before it writes anything.
+    let again = tmp_absent("sw-merged-eps");
+    let mut args = vec!["merge", "--plot-eps", "0.5", "--format", "svg", again.to_str().unwrap()];
+    args.extend(parts.iter().map(|p| p.to_str().unwrap()));
+    let o = ensemble(&args);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("0.5 is not one of the sweep's thresholds"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(!again.exists());
+    args[2] = "0.1";
+    ensemble_ok(&args);
+    assert!(again.join("sweep_plot.svg").exists() && !again.join("sweep_plot.png").exists());
+    ensemble_ok(&["plot", whole.to_str().unwrap(), "--plot-eps", "0.1", "--quiet"]);
+    assert_eq!(std::fs::read(whole.join("sweep_plot.csv")).unwrap(), std::fs::read(again.join("sweep_plot.csv")).unwrap());
+    assert_ne!(std::fs::read(merged.join("sweep_plot.csv")).unwrap(), std::fs::read(again.join("sweep_plot.csv")).unwrap());
     assert!(!String::from_utf8_lossy(&o.stderr).contains("different arithmetic"));
     // One shard's directory draws its own cells' plot with `plot`.
     assert!(!parts[0].join("sweep_plot.csv").exists());

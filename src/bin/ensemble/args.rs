@@ -202,6 +202,16 @@ pub struct MergeArgs {
     /// No notices; only the merged summary
     #[arg(long)]
     pub quiet: bool,
+    /// Also draw the merged ensemble's figures into OUT, as `run --plot` does (the merge
+    /// of a sweep's shards always draws its plot)
+    #[arg(long)]
+    pub plot: bool,
+    /// For sweep shards: the ε whose probability the plot shows [default: 0.01 if it is
+    /// among the sweep's --eps, else the first ε]
+    #[arg(long)]
+    pub plot_eps: Option<f64>,
+    #[command(flatten)]
+    pub figure: FigureFlags,
 }
 
 impl MergeArgs {
@@ -359,7 +369,9 @@ pub struct SweepArgs {
     pub figure: FigureFlags,
 }
 
-#[derive(Args, Debug, Clone)]
+/// The figure options every subcommand that draws takes (`plot`, `figure`, `sweep`,
+/// `run --plot`, `merge`).
+#[derive(Args, Debug, Clone, PartialEq)]
 pub struct FigureFlags {
     /// Image format(s)
     #[arg(long, value_enum, default_value = "both")]
@@ -372,7 +384,28 @@ pub struct FigureFlags {
     pub height: u32,
 }
 
+impl Default for FigureFlags {
+    /// The flags' defaults, those of [`formation_ensemble::plot::FigureOptions`].
+    fn default() -> Self {
+        let o = formation_ensemble::plot::FigureOptions::default();
+        FigureFlags { format: o.format, width: o.width, height: o.height }
+    }
+}
+
 impl FigureFlags {
+    /// Refuses figure options given to a command that will draw nothing (`what` names
+    /// the flag that would make it draw, e.g. "--plot").
+    pub fn check_used(&self, draws: bool, what: &str) -> Result<()> {
+        if !draws && *self != FigureFlags::default() {
+            return Err(bad(
+                "--format/--width/--height",
+                format!("given without {what}"),
+                &format!("with {what}, which draws the figures"),
+            ));
+        }
+        Ok(())
+    }
+
     pub fn options(&self) -> Result<formation_ensemble::plot::FigureOptions> {
         if !(100..=8000).contains(&self.width) || !(100..=8000).contains(&self.height) {
             return Err(bad("--width/--height", format!("{}×{}", self.width, self.height), "100 ..= 8000 pixels each"));
@@ -548,7 +581,8 @@ pub struct RunArgs {
     /// Also write paths.csv (one row per path) to --out
     #[arg(long, requires = "out")]
     pub save_paths: bool,
-    /// Also draw the run's figures (PNG and SVG) into --out, as `ensemble plot` does
+    /// Also draw the run's figures into --out (--format, --width, --height), as `ensemble
+    /// plot` does
     #[arg(long, requires = "out")]
     pub plot: bool,
     /// Run only shard K of M (paths split into M contiguous slices) and write its
@@ -565,6 +599,8 @@ pub struct RunArgs {
     /// No progress bar and no notices; only the summary
     #[arg(long)]
     pub quiet: bool,
+    #[command(flatten)]
+    pub figure: FigureFlags,
 }
 
 #[cfg(test)]
@@ -618,6 +654,21 @@ mod tests {
             whole::<u64>("18446744073709551616").unwrap_err(),
             "too large (allowed: a whole number 0 ..= 18446744073709551615, in digits, or e.g. 1e6 up to 2^53)"
         );
+    }
+
+    #[test]
+    fn figure_flags_default_to_the_figure_options_defaults() {
+        // clap's default values and the Default impl that check_used compares with.
+        let cli = Cli::try_parse_from(["ensemble", "plot", "dir"]).unwrap();
+        let Some(Command::Plot(plot)) = cli.command else { panic!("not a plot") };
+        assert_eq!(plot.figure, FigureFlags::default());
+        let o = plot.figure.options().unwrap();
+        assert_eq!((o.width, o.height, o.format), (900, 560, formation_ensemble::plot::Format::Both));
+        assert_eq!(Cli::try_parse_from(["ensemble", "--paths", "5"]).unwrap().run.figure, FigureFlags::default());
+        assert!(FigureFlags::default().check_used(false, "--plot").is_ok());
+        let svg = FigureFlags { format: formation_ensemble::plot::Format::Svg, ..FigureFlags::default() };
+        assert!(svg.check_used(true, "--plot").is_ok());
+        assert!(svg.check_used(false, "--plot").unwrap_err().to_string().contains("given without --plot"));
     }
 
     #[test]

@@ -5,7 +5,6 @@ use crate::args::*;
 use anyhow::{Context, Result};
 use clap::Parser;
 use formation_ensemble::job::{run_ensemble, step_size_check};
-use formation_ensemble::plot::FigureOptions;
 use formation_ensemble::report::{self, summary_text};
 use formation_ensemble::rundir::{self, RunDir};
 use formation_ensemble::runner::{Engine, RunOptions};
@@ -52,6 +51,9 @@ fn run_options(e: &EngineArgs, quiet: bool) -> RunOptions {
 
 /// `ensemble [run]`.
 pub fn run(args: &RunArgs) -> Result<()> {
+    // The figure options are checked before the run, not after it.
+    args.figure.check_used(args.plot, "--plot")?;
+    let figure = args.figure.options()?;
     let res = args.scenario.scenario()?.resolve()?;
     if args.dump_scenario {
         print!("{}", res.scenario.to_toml());
@@ -103,7 +105,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
             eprintln!("wrote {}{}", dir.path().display(), if partial { " (partial: marked in summary.json)" } else { "" });
         }
         if args.plot {
-            let files = figures::plot_run(dir, &FigureOptions::default())?;
+            let files = figures::plot_run(dir, &figure)?;
             dir.record_paths(&files);
             if !quiet {
                 eprintln!("drew {} figure files", files.len());
@@ -382,18 +384,27 @@ fn mixed_cells_note(backends: &[String]) -> String {
 
 /// `ensemble merge OUT SHARD…`.
 pub fn merge(args: &MergeArgs) -> Result<()> {
+    use formation_ensemble::sweep::{read_meta, SWEEP_FILE, SWEEP_META};
     let quiet = args.quiet;
     let (out, shards) = args.out_and_shards()?;
     let out = out.as_path();
-    if shards.iter().all(|d| d.join(formation_ensemble::sweep::SWEEP_META).exists()) {
+    let figure = args.figure.options()?;
+    if shards.iter().all(|d| d.join(SWEEP_META).exists()) {
+        // Checked before anything is merged; merge_sweep checks that every shard has
+        // the first's grid, and so its thresholds.
+        figures::check_plot_eps(args.plot_eps, &read_meta(&shards[0], "merge SHARD")?.base.eps)?;
         let (grid, backends) = formation_ensemble::sweep::merge_sweep(out, "merge OUT", shards)?;
         if backends.len() > 1 && !quiet {
             eprintln!("note: {}", mixed_cells_note(&backends));
         }
-        println!("merged {} sweep shards into {}", shards.len(), out.join(formation_ensemble::sweep::SWEEP_FILE).display());
-        print_files(&figures::plot_sweep(out, &grid, None, &FigureOptions::default())?);
+        println!("merged {} sweep shards into {}", shards.len(), out.join(SWEEP_FILE).display());
+        print_files(&figures::plot_sweep(out, &grid, args.plot_eps, &figure)?);
         return Ok(());
     }
+    if args.plot_eps.is_some() {
+        return Err(bad("--plot-eps", "given for the shards of an ensemble".into(), "only when merging the shards of a sweep"));
+    }
+    args.figure.check_used(args.plot, "--plot")?;
     let merged = formation_ensemble::shard::merge_into(out, "merge OUT", shards)?;
     print!("{}", summary_text(&merged.summary));
     if !quiet {
@@ -404,6 +415,14 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
             );
         }
         eprintln!("merged {} shards into {}", shards.len(), out.display());
+    }
+    if args.plot {
+        let dir = RunDir::open(out, "merge OUT")?;
+        let files = figures::plot_run(&dir, &figure)?;
+        dir.add_to_manifest(&files)?;
+        if !quiet {
+            eprintln!("drew {} figure files", files.len());
+        }
     }
     Ok(())
 }
@@ -535,7 +554,9 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             if args.shards as usize > grid.len() {
                 return Err(bad("--shards", format!("{} for a sweep of {} cells", args.shards, grid.len()), "at most one shard per cell"));
             }
-            write_slurm(&args.out, &SlurmJob::Sweep(&tokens), args.shards, &exe, &opts)?
+            // The merge job draws the plot the sweep asks for.
+            let merge = merge_figure_args(&cli.args);
+            write_slurm(&args.out, &SlurmJob::Sweep { task: &tokens, merge: &merge }, args.shards, &exe, &opts)?
         }
     };
     println!("wrote {} and {}", array.display(), merge_job.display());
@@ -551,6 +572,22 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
         args.out.join("merged").display()
     );
     Ok(())
+}
+
+/// The `ensemble merge` options that draw a sweep's plot as `sweep` would: its
+/// --plot-eps and figure options, where they are not the defaults.
+fn merge_figure_args(sweep: &SweepArgs) -> Vec<String> {
+    let mut out = Vec::new();
+    if let Some(e) = sweep.plot_eps {
+        out.push(format!("--plot-eps={e:e}"));
+    }
+    let f = &sweep.figure;
+    if *f != FigureFlags::default() {
+        use clap::ValueEnum;
+        let format = f.format.to_possible_value().expect("every format has a name");
+        out.extend([format!("--format={}", format.get_name()), format!("--width={}", f.width), format!("--height={}", f.height)]);
+    }
+    out
 }
 
 fn sweep_task_args(tokens: &[String]) -> Result<Vec<String>> {
