@@ -25,5 +25,6 @@ pub mod shard;
 pub mod stats;
 pub mod sweep;
 pub mod verify;
+pub mod whole;
 
 pub use error::{Error, Result};

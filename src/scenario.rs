@@ -9,12 +9,15 @@ use crate::model::{Cooling, GraphSpec, InitSpec, InitialCondition, Schedule, Sch
 #[serde(default, deny_unknown_fields)]
 pub struct Scenario {
     /// Number of sample paths (default: 1000).
+    #[serde(deserialize_with = "crate::whole::deserialize")]
     pub paths: u64,
     /// The interaction graph (default: circle).
     pub graph: GraphSpec,
     /// Number of agents N (default: 5; a file graph takes its own).
+    #[serde(deserialize_with = "crate::whole::deserialize_option")]
     pub agents: Option<usize>,
     /// Space dimension n (default: that of the targets, 2 for the paper's).
+    #[serde(deserialize_with = "crate::whole::deserialize_option")]
     pub dim: Option<usize>,
     /// Target formation (default: paper).
     pub targets: TargetSpec,
@@ -36,10 +39,13 @@ pub struct Scenario {
     /// Time-stepping scheme: em, lm, heun or lm-heun (default: em; see [`Scheme`]).
     pub scheme: Scheme,
     /// Number of Φ checkpoints after t = 0 (default: 100).
+    #[serde(deserialize_with = "crate::whole::deserialize")]
     pub checkpoints: u32,
     /// Seed of every random stream (default: 1).
+    #[serde(deserialize_with = "crate::whole::deserialize")]
     pub seed: u64,
     /// Seed of the random tree and random targets (default: the seed).
+    #[serde(deserialize_with = "crate::whole::deserialize_option")]
     pub graph_seed: Option<u64>,
     /// Convergence thresholds ε on Φ (default: 0.1, 0.01, 0.001).
     pub eps: Vec<f64>,

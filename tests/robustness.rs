@@ -247,6 +247,23 @@ fn counts_take_exponent_form_and_say_what_they_allow() {
         let err = bad_input(&["run", flag, value], &format!("invalid value '{value}' for '{flag} "));
         assert!(err.contains(&format!(": {problem} (allowed: a whole number 0 ..= ")), "{err}");
     }
+    // A scenario file takes the same forms (TOML reads 1e2 as a float) and says the same.
+    let dir = tmpdir("whole-toml");
+    let file = dir.join("s.toml");
+    std::fs::write(&file, "paths = 1e2\nseed = 7.0\ncheckpoints = 2e1\ngraph_seed = 3e0\n").unwrap();
+    let (toml, _) = ensemble_ok(&["--scenario", file.to_str().unwrap(), "--dump-scenario"]);
+    for line in ["paths = 100", "seed = 7", "checkpoints = 20", "graph_seed = 3"] {
+        assert!(toml.lines().any(|l| l == line), "{line} not in {toml}");
+    }
+    for (text, problem) in
+        [("paths = 1.5", "not a whole number"), ("seed = 1\nagents = -5", "negative"), ("checkpoints = 1e10", "too large")]
+    {
+        std::fs::write(&file, text).unwrap();
+        let line = text.lines().count();
+        let err =
+            bad_input(&["--scenario", file.to_str().unwrap()], &format!("s.toml: line {line}: {problem} (allowed: a whole number 0 ..= "));
+        assert!(!err.contains("expected u"), "{err}");
+    }
 }
 
 #[test]

@@ -62,43 +62,9 @@ where
     out
 }
 
-/// An unsigned integer type a count option parses into (`value_parser = whole::<T>`).
-pub trait WholeNumber: TryFrom<u64> + Clone + Send + Sync + 'static {
-    /// The largest value, as u64.
-    const MAX: u64;
-}
-impl WholeNumber for u32 {
-    const MAX: u64 = u32::MAX as u64;
-}
-impl WholeNumber for u64 {
-    const MAX: u64 = u64::MAX;
-}
-impl WholeNumber for usize {
-    const MAX: u64 = usize::MAX as u64;
-}
-
-/// A count or seed: digits, or a whole number in decimal or exponent form up to 2^53
-/// (`1e6`, `2.5e3`; every integer up to 2^53 is exact in f64, so none is rounded), within
-/// `T`'s range; the error says what was wrong and what is allowed.
-pub fn whole<T: WholeNumber>(s: &str) -> std::result::Result<T, String> {
-    const EXACT: u64 = 1 << 53;
-    let exponent = if T::MAX > EXACT { ", or e.g. 1e6 up to 2^53" } else { " or e.g. 1e6" };
-    let allowed = format!("(allowed: a whole number 0 ..= {}, in digits{exponent})", T::MAX);
-    let t = s.trim();
-    let v = match t.parse::<u64>() {
-        Ok(v) => v,
-        Err(_) => match t.parse::<f64>() {
-            Ok(x) if !x.is_finite() => return Err(format!("not a finite number {allowed}")),
-            Ok(x) if x < 0.0 => return Err(format!("negative {allowed}")),
-            Ok(x) if x.fract() != 0.0 => return Err(format!("not a whole number {allowed}")),
-            Ok(x) if x <= EXACT as f64 => x as u64,
-            Ok(_) if t.bytes().all(|b| b.is_ascii_digit()) => return Err(format!("too large {allowed}")),
-            Ok(_) => return Err(format!("too large for exponent form {allowed}")),
-            Err(_) => return Err(format!("not a number {allowed}")),
-        },
-    };
-    T::try_from(v).map_err(|_| format!("too large {allowed}"))
-}
+/// A count or seed (`value_parser = whole::<T>`): digits, or e.g. `1e6`, as scenario
+/// files take them ([`formation_ensemble::whole::parse`]).
+pub use formation_ensemble::whole::parse as whole;
 
 /// Where a scenario starts from, before the other options override it.
 #[derive(Args, Debug, Clone, Default, PartialEq)]
@@ -622,38 +588,6 @@ mod tests {
         // anything after `--`.
         let kept = ["ensemble", "--eps", "--paths", "10", "--dt=-1", "-h", "--seed", "-x", "--", "--c1", "-1"];
         assert_eq!(joined(&kept), kept);
-    }
-
-    #[test]
-    fn whole_numbers_in_digits_or_exact_exponent_form() {
-        assert_eq!(whole::<u64>("10000"), Ok(10_000));
-        assert_eq!(whole::<u64>("1e6"), Ok(1_000_000));
-        assert_eq!(whole::<u32>("2.5e3"), Ok(2500));
-        assert_eq!(whole::<u64>("18446744073709551615"), Ok(u64::MAX));
-        assert_eq!(whole::<u64>("9007199254740992"), Ok(1 << 53));
-        assert_eq!(whole::<u64>("9.007199254740992e15"), Ok(1 << 53));
-        assert_eq!(whole::<u32>("4294967295"), Ok(u32::MAX));
-        for (text, problem) in [
-            ("1.5", "not a whole number"),
-            ("-1", "negative"),
-            ("-1e3", "negative"),
-            ("x", "not a number"),
-            ("", "not a number"),
-            ("inf", "not a finite number"),
-            ("NaN", "not a finite number"),
-            ("4294967296", "too large"),
-            ("1e10", "too large"),
-        ] {
-            let e = whole::<u32>(text).unwrap_err();
-            assert!(e.starts_with(problem), "{text}: {e}");
-            assert!(e.contains("(allowed: a whole number 0 ..= 4294967295, in digits or e.g. 1e6)"), "{text}: {e}");
-        }
-        // Past 2^53 exponent form could stand for a rounded integer; digits are exact.
-        assert!(whole::<u64>("1e16").unwrap_err().starts_with("too large for exponent form"));
-        assert_eq!(
-            whole::<u64>("18446744073709551616").unwrap_err(),
-            "too large (allowed: a whole number 0 ..= 18446744073709551615, in digits, or e.g. 1e6 up to 2^53)"
-        );
     }
 
     #[test]
