@@ -101,6 +101,21 @@ pub struct ShardFile {
 /// Reads a shard from its directory (or its `shard.json` itself).
 pub fn read_shard(path: &Path) -> Result<ShardFile> {
     let file = if path.is_dir() { path.join(SHARD_FILE) } else { path.to_path_buf() };
+    if path.is_dir() && !file.exists() {
+        // Say what the directory is instead, when it is something else this tool wrote.
+        let what = if path.join(crate::sweep::SWEEP_META).exists() {
+            "a sweep's directory (sweep.json), among shards of an ensemble"
+        } else if path.join(crate::rundir::SUMMARY_FILE).exists() {
+            "a run's directory (summary.json), not a shard"
+        } else {
+            "no shard"
+        };
+        return Err(Error::invalid(
+            "merge SHARD",
+            format!("{} holds no {SHARD_FILE}: {what}", path.display()),
+            "the --out directories of `ensemble --shard K/M` (or all of one sweep's `sweep --shard K/M`)",
+        ));
+    }
     let text =
         std::fs::read_to_string(&file).map_err(|source| Error::Read { field: "merge SHARD".into(), path: file.clone(), err: source })?;
     let s: ShardFile = serde_json::from_str(&text).map_err(|e| Error::FileContent {

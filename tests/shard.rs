@@ -143,6 +143,31 @@ fn missing_repeated_or_foreign_shards_are_named() {
     std::fs::write(old.join("shard.json"), j.to_string()).unwrap();
     check(&[&shards[0], old.to_str().unwrap(), &shards[2]], "noise-stream version 1");
     check(&["/no/such/shard"], "/no/such/shard");
+    // A directory that is not a shard says what it is.
+    let run = base.join("a-run").display().to_string();
+    let mut args = SCENARIO.to_vec();
+    args.extend(["--quiet", "--out", &run]);
+    assert!(ensemble(&args).status.success());
+    check(&[&shards[0], &run, &shards[2]], "a-run holds no shard.json: a run's directory (summary.json), not a shard");
+    let sweep = base.join("a-sweep").display().to_string();
+    ensemble_ok(&[
+        "sweep",
+        "--c1",
+        "0.1,0.2",
+        "--paths",
+        "4",
+        "--dt",
+        "0.05",
+        "--t-end",
+        "5",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        &sweep,
+    ]);
+    check(&[&shards[0], &sweep], "a-sweep holds no shard.json: a sweep's directory (sweep.json), among shards of an ensemble");
+    check(&[base.to_str().unwrap()], "holds no shard.json: no shard");
     // A refused merge creates nothing.
     assert!(!base.join("merged").exists(), "a refused merge left its OUT behind");
 }
