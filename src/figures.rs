@@ -119,6 +119,7 @@ pub fn plot_run(dir: &RunDir, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
         y_desc: "P(Φ(T) < ε)".into(),
         log_x: true,
         series: vec![("probability with 95% Wilson interval".into(), rows)],
+        x_labels: vec![],
     };
     files.extend(plot::probability_chart(dir, "convergence", &chart, opts)?);
     files.extend(plot::bars_chart(dir, "hit_times", &hit_time_bars(&acc, &cap), opts)?);
@@ -244,21 +245,31 @@ pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, 
         .or_else(|| eps_values.first().copied())
         .ok_or_else(|| RunDir::malformed_at(dir, "sweep DIR", "sweep.csv", 0, "no rows"))?;
     let swept: Vec<_> = grid.axes.iter().filter(|(_, v)| v.len() > 1).map(|(p, _)| *p).collect();
-    let x_param = swept.iter().copied().find(|p| !matches!(p, crate::sweep::Param::Graph | crate::sweep::Param::Schedule));
-    let Some(x_param) = x_param else {
-        return Ok(Vec::new()); // nothing numeric to plot against
+    let numeric: Vec<_> = swept.iter().copied().filter(|p| p.numeric()).collect();
+    // Against the first numeric parameter; with none, over the values of the first
+    // categorical one (graphs, schedules, schemes).
+    let Some(&x_param) = numeric.first().or(swept.first()) else {
+        return Ok(Vec::new()); // one cell: nothing to plot against
     };
-    let numeric: Vec<_> =
-        swept.iter().copied().filter(|p| !matches!(p, crate::sweep::Param::Graph | crate::sweep::Param::Schedule)).collect();
     if numeric.len() == 2 && swept.len() == 2 {
         return plot_sweep_heatmap(dir, &header, &rows, eps, eps_col, numeric[0], numeric[1], opts);
     }
     let xc = col(sweep_column(x_param))?;
+    // The categories in the grid's order.
+    let x_labels: Vec<String> = if x_param.numeric() {
+        Vec::new()
+    } else {
+        grid.axes.iter().find(|(p, _)| *p == x_param).map(|(_, v)| v.iter().map(|v| v.to_string()).collect()).unwrap_or_default()
+    };
     let (pc, lo, hi) = (col("probability")?, col("wilson95_lo")?, col("wilson95_hi")?);
     let others: Vec<usize> = swept.iter().filter(|p| **p != x_param).map(|p| col(sweep_column(*p))).collect::<Result<_>>()?;
     let x_of = |r: &[&str]| -> f64 {
         let v = r[xc];
-        v.rsplit(':').next().unwrap_or(v).parse().unwrap_or(f64::NAN)
+        if x_param.numeric() {
+            v.rsplit(':').next().unwrap_or(v).parse().unwrap_or(f64::NAN)
+        } else {
+            x_labels.iter().position(|l| l == v).map_or(f64::NAN, |k| k as f64)
+        }
     };
     let mut series: Vec<(String, Vec<[f64; 4]>)> = Vec::new();
     for r in rows.iter().filter(|r| r[eps_col].parse::<f64>().ok() == Some(eps)) {
@@ -284,8 +295,9 @@ pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, 
         ),
         x_desc: x_param.name().into(),
         y_desc: format!("P(Φ(T) < {eps})"),
-        log_x: xmin > 0.0 && xmax / xmin >= 20.0,
+        log_x: x_param.numeric() && xmin > 0.0 && xmax / xmin >= 20.0,
         series,
+        x_labels,
     };
     plot::probability_chart(dir, "sweep_plot", &chart, opts)
 }

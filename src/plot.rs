@@ -287,6 +287,61 @@ pub struct ProbabilityChart {
     pub log_x: bool,
     /// (name, rows of [x, probability, low, high]).
     pub series: Vec<(String, Vec<[f64; 4]>)>,
+    /// For a categorical x (graphs, schedules, schemes): the categories, row x = k
+    /// standing for `x_labels[k]`, drawn as markers with their intervals, unjoined
+    /// (empty: x is a number).
+    pub x_labels: Vec<String>,
+}
+
+/// The probability chart over categories: one slot per label, each series' markers and
+/// intervals side by side within the slot.
+fn draw_probability_categories<DB: DrawingBackend>(upper: &DrawingArea<DB, Shift>, c: &ProbabilityChart) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let n = c.x_labels.len() as i32;
+    let mut chart = ChartBuilder::on(upper)
+        .caption(&c.title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(-0.5f64..(n as f64 - 0.5), 0f64..1.0)
+        .map_err(plot_err)?;
+    let label = |x: &f64| {
+        let k = x.round();
+        // Only at the slots' centres (the mesh puts its ticks where it likes).
+        if (x - k).abs() < 1e-9 && k >= 0.0 && (k as usize) < c.x_labels.len() {
+            c.x_labels[k as usize].clone()
+        } else {
+            String::new()
+        }
+    };
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(4 * c.x_labels.len() + 1)
+        .x_label_formatter(&label)
+        .x_desc(c.x_desc.as_str())
+        .y_desc(c.y_desc.as_str())
+        .draw()
+        .map_err(plot_err)?;
+    // Each series a little apart within the slot, so that intervals do not overlap.
+    let m = c.series.len().max(1) as f64;
+    let offset = |si: usize| if m > 1.0 { (si as f64 / (m - 1.0) - 0.5) * 0.4 } else { 0.0 };
+    for (si, (name, rows)) in c.series.iter().enumerate() {
+        let (r, g, b) = PALETTE[si % PALETTE.len()];
+        let col = RGBColor(r, g, b);
+        let dx = offset(si);
+        chart
+            .draw_series(rows.iter().map(|r| ErrorBar::new_vertical(r[0] + dx, r[2], r[1], r[3], col.stroke_width(2), 10)))
+            .map_err(plot_err)?;
+        chart
+            .draw_series(rows.iter().map(|r| Circle::new((r[0] + dx, r[1]), 5, col.filled())))
+            .map_err(plot_err)?
+            .label(name.as_str())
+            .legend(move |(x, y)| Circle::new((x + 9, y), 5, col.filled()));
+    }
+    draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)
 }
 
 fn draw_probability_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters::coord::ranged1d::ValueFormatter<f64>>(
@@ -326,6 +381,9 @@ where
     DB::ErrorType: 'static,
 {
     framed(root, &c.caption, |upper| {
+        if !c.x_labels.is_empty() {
+            return draw_probability_categories(upper, c);
+        }
         let xs = || c.series.iter().flat_map(|(_, r)| r.iter().map(|r| r[0]));
         if c.log_x {
             let x = log_range(xs());
@@ -356,7 +414,9 @@ pub fn probability_chart(dir: &Path, name: &str, c: &ProbabilityChart, opts: &Fi
     let mut csv = String::from("series,x,probability,wilson95_lo,wilson95_hi\n");
     for (n, rows) in &c.series {
         for r in rows {
-            csv += &format!("{n},{},{},{},{}\n", r[0], r[1], r[2], r[3]);
+            // A category by its name.
+            let x = c.x_labels.get(r[0] as usize).filter(|_| r[0] >= 0.0).cloned().unwrap_or_else(|| r[0].to_string());
+            csv += &format!("{n},{x},{},{},{}\n", r[1], r[2], r[3]);
         }
     }
     with_csv(dir, name, &csv, render!(dir, name, opts, |root| draw_probability(root, c)))

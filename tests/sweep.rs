@@ -368,6 +368,77 @@ fn schemes_are_a_sweep_axis_with_their_own_column() {
     assert_ne!(medians[3], medians[6], "{text}");
 }
 
+/// sweep_plot.csv's rows, each as (series, x, probability), and the sweep.csv rows at
+/// ε = 0.01 as (scheme, graph, probability).
+type Triples = Vec<(String, String, String)>;
+
+fn plot_and_sweep_rows(dir: &Path) -> (Triples, Triples) {
+    let plot = std::fs::read_to_string(dir.join("sweep_plot.csv")).unwrap();
+    let plot = plot
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(String::from).collect::<Vec<_>>())
+        .map(|r| (r[0].clone(), r[1].clone(), r[2].clone()));
+    let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let c = |name: &str| header.iter().position(|&h| h == name).unwrap();
+    let rows = text.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).filter(|r| r[c("eps")] == "0.01");
+    (plot.collect(), rows.map(|r| (r[c("scheme")].to_string(), r[c("graph")].to_string(), r[c("probability")].to_string())).collect())
+}
+
+#[test]
+fn a_sweep_of_graphs_or_schemes_only_is_plotted_by_category() {
+    let dir = tmpdir("sweep-categories");
+    let d = dir.display().to_string();
+    let base = ["sweep", "--init", "gaussian:0.2", "--c2", "0.02", "--t-end", "150", "--dt", "0.05", "--paths", "60", "--quiet"];
+    let run = |extra: &[&str]| {
+        let mut a = base.to_vec();
+        a.extend(["--backend", "cpu", "--out", &d]);
+        a.extend(extra);
+        ensemble_ok(&a)
+    };
+    // Schemes only: one point per scheme, named, in the order given (not NaN).
+    run(&["--scheme", "lm,em,heun"]);
+    let (plot, cells) = plot_and_sweep_rows(&dir);
+    assert_eq!(plot.iter().map(|r| r.1.as_str()).collect::<Vec<_>>(), ["lm", "em", "heun"], "{plot:?}");
+    for (p, c) in plot.iter().zip(&cells) {
+        assert_eq!((&p.1, &p.2), (&c.0, &c.2), "the plot's probability is the cell's");
+    }
+    assert!(cells.iter().any(|c| c.2 != "0"), "{cells:?}: nothing converged, the check would be empty");
+    // Graphs × schemes: categories on x, one series per scheme (no heatmap of words).
+    std::fs::remove_dir_all(&dir).unwrap();
+    run(&["--graph", "star,circle", "--scheme", "em,lm"]);
+    let (plot, cells) = plot_and_sweep_rows(&dir);
+    assert_eq!(plot.len(), 4, "{plot:?}");
+    for c in &cells {
+        assert!(plot.contains(&(format!("scheme={}", c.0), c.1.clone(), c.2.clone())), "{c:?} not in {plot:?}");
+    }
+    // A scheme beside one numeric parameter: lines against it, one per scheme.
+    std::fs::remove_dir_all(&dir).unwrap();
+    run(&["--scheme", "em,lm", "--c1", "0.3,0.5"]);
+    let (plot, _) = plot_and_sweep_rows(&dir);
+    assert_eq!(
+        plot.iter().map(|r| (r.0.as_str(), r.1.as_str())).collect::<Vec<_>>(),
+        [("scheme=em", "0.3"), ("scheme=em", "0.5"), ("scheme=lm", "0.3"), ("scheme=lm", "0.5")]
+    );
+    // One cell: no plot, and a note that says why.
+    std::fs::remove_dir_all(&dir).unwrap();
+    let mut a = base.to_vec();
+    a.retain(|&x| x != "--quiet");
+    a.extend(["--backend", "cpu", "--out", &d]);
+    let (_, err) = ensemble_ok(&a);
+    assert!(err.contains("no sweep plot: the sweep varies no parameter"), "{err}");
+    assert!(!dir.join("sweep_plot.csv").exists());
+    // A bad figure size is refused before any cell runs.
+    std::fs::remove_dir_all(&dir).unwrap();
+    let mut a = base.to_vec();
+    a.extend(["--backend", "cpu", "--out", &d, "--c1", "0.1,0.2", "--height", "20"]);
+    let o = ensemble(&a);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("100 ..= 8000 pixels"));
+    assert!(!dir.exists(), "a refused sweep ran");
+}
+
 #[test]
 fn dt_check_reruns_each_cell_at_half_the_step_and_records_it() {
     let dir = tmpdir("sweep-dtcheck");

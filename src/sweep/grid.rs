@@ -65,7 +65,9 @@ impl Param {
         .find(|p| p.name() == name)
     }
 
-    fn numeric(self) -> bool {
+    /// True for a parameter whose values are numbers (false for graphs, schedules and
+    /// schemes).
+    pub fn numeric(self) -> bool {
         !matches!(self, Param::Graph | Param::Schedule | Param::Scheme)
     }
 }

@@ -166,6 +166,14 @@ fn print_files(files: &[std::path::PathBuf]) {
     }
 }
 
+/// The files of a sweep's plot, or (unless `quiet`) why there is none.
+fn print_sweep_plot(files: &[std::path::PathBuf], quiet: bool) {
+    if files.is_empty() && !quiet {
+        eprintln!("note: no sweep plot: the sweep varies no parameter (one cell), so there is nothing to plot it against");
+    }
+    print_files(files);
+}
+
 /// `ensemble plot DIR`.
 pub fn plot(args: &PlotArgs) -> Result<()> {
     use formation_ensemble::sweep::{read_meta, SWEEP_FILE, SWEEP_META};
@@ -190,7 +198,7 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
             ));
         }
         let grid = read_meta(dir.path(), "plot DIR")?.grid()?;
-        print_files(&figures::plot_sweep(dir.path(), &grid, args.plot_eps, &opts)?);
+        print_sweep_plot(&figures::plot_sweep(dir.path(), &grid, args.plot_eps, &opts)?, args.quiet);
         return Ok(());
     }
     if args.plot_eps.is_some() {
@@ -269,7 +277,9 @@ fn sweep_setup(args: &SweepArgs) -> Result<(Scenario, formation_ensemble::sweep:
         }
     }
     let cells = grid.resolve_cells(&base)?;
+    // The plot's options before any cell runs, not after the last.
     figures::check_plot_eps(args.plot_eps, &base.eps)?;
+    args.figure.options()?;
     Ok((base, grid, cells))
 }
 
@@ -369,7 +379,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         eprintln!("note: {}", mixed_cells_note(&report.backends));
     }
     if !report.partial && args.shard.is_none() {
-        print_files(&figures::plot_sweep(dir.path(), &grid, args.plot_eps, &args.figure.options()?)?);
+        print_sweep_plot(&figures::plot_sweep(dir.path(), &grid, args.plot_eps, &args.figure.options()?)?, args.quiet);
     }
     Ok(())
 }
@@ -398,7 +408,7 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
             eprintln!("note: {}", mixed_cells_note(&backends));
         }
         println!("merged {} sweep shards into {}", shards.len(), out.join(SWEEP_FILE).display());
-        print_files(&figures::plot_sweep(out, &grid, args.plot_eps, &figure)?);
+        print_sweep_plot(&figures::plot_sweep(out, &grid, args.plot_eps, &figure)?, quiet);
         return Ok(());
     }
     if args.plot_eps.is_some() {
