@@ -146,9 +146,9 @@ pub enum Command {
     /// Run an ensemble for every cell of a parameter grid into DIR/sweep.csv (one row per
     /// cell and ε), resumable, with a plot of the probability against the swept parameter.
     Sweep(SweepArgs),
-    /// Merge the shards of one ensemble (directories written by --shard K/M) into OUT:
-    /// the same summary.json, timeseries.csv, stats.json and (2-D) formation.json as one
-    /// run of all paths.
+    /// Merge the shards of one ensemble or one sweep (directories written by --shard K/M)
+    /// into OUT: for an ensemble the same summary.json, timeseries.csv, stats.json and
+    /// (2-D) formation.json as one run of all paths; for a sweep its sweep.csv and plot.
     Merge(MergeArgs),
     /// Write (and with --submit, submit) a Slurm job array running the shards of an
     /// ensemble, and a merge job that runs after it succeeded.
