@@ -394,8 +394,9 @@ fn sbatch_header(name: &str, o: &SlurmOptions, log: &str) -> String {
 /// What the array tasks of [`write_slurm`] run.
 #[derive(Debug, Clone, Copy)]
 pub enum SlurmJob<'a> {
-    /// Shard K of one ensemble: the paths of [`ShardSpec::range`].
-    Run(&'a Scenario),
+    /// Shard K of one ensemble: the paths of [`ShardSpec::range`]; `merge`: the options
+    /// of the merge (e.g. `--plot` and the figure options).
+    Run { scenario: &'a Scenario, merge: &'a [String] },
     /// Shard K of a sweep: the cells k with k mod M = K. `task`: the options of `ensemble
     /// sweep`, without --out, --shard, --resume, --backend and --quiet, which each task
     /// sets; `merge`: the options of the merge that draws the plot (the sweep's
@@ -430,7 +431,7 @@ pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &Slurm
     let exe_w = sh_word(&exe.display().to_string());
     let dir_w = sh_word(&dir.display().to_string());
     let task = match job {
-        SlurmJob::Run(scenario) => {
+        SlurmJob::Run { scenario, .. } => {
             let scen = dir.join("scenario.toml");
             crate::rundir::write_atomic(&scen, scenario.to_toml().as_bytes())?;
             format!(
@@ -452,10 +453,8 @@ pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &Slurm
     }
     shards += "set -euo pipefail\nK=\"$SLURM_ARRAY_TASK_ID\"\n";
     shards += &task;
-    let merge_opts: String = match job {
-        SlurmJob::Sweep { merge, .. } => merge.iter().map(|a| format!(" {}", sh_word(a))).collect(),
-        SlurmJob::Run(_) => String::new(),
-    };
+    let (SlurmJob::Run { merge, .. } | SlurmJob::Sweep { merge, .. }) = job;
+    let merge_opts: String = merge.iter().map(|a| format!(" {}", sh_word(a))).collect();
     let mut merge = sbatch_header("fe-merge", o, &log_pattern(&dir, "merge.log"));
     merge += &format!(
         "# Merges the {count} shards once the array has succeeded (submitted with --dependency=afterok).\nset -euo pipefail\n{exe_w} merge{merge_opts} {dir_w}/merged {}\n",

@@ -286,8 +286,16 @@ fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
     let d = dir.display().to_string();
     let mut args = vec!["slurm", "--shards", "3", "--out", &d];
     args.extend(&SCENARIO[..SCENARIO.len() - 2]);
+    // Figure options without --plot would draw nothing: refused before anything is written.
+    let o = ensemble(&[&args[..], &["--format", "svg"]].concat());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("given without --plot"));
+    assert!(!dir.exists());
+    args.extend(["--plot", "--format", "svg"]);
     let o = ensemble(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let merge = std::fs::read_to_string(dir.join("merge.sbatch")).unwrap();
+    assert!(merge.contains(" merge --plot --format=svg --width=900 --height=560 "), "{merge}");
     let scripts = std::fs::read_to_string(dir.join("shards.sbatch")).unwrap();
     assert!(scripts.contains("--backend auto"), "{scripts}");
     // The tasks on this machine: the CPU (`auto` would take a software adapter).
@@ -303,6 +311,8 @@ fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
     args.extend(["--quiet", "--out", &w]);
     assert!(ensemble(&args).status.success());
     assert_eq!(numbers(&whole), numbers(&dir.join("merged")));
+    // The merge job drew the merged ensemble's figures, as SVG only.
+    assert!(dir.join("merged/phi_band.svg").exists() && !dir.join("merged/phi_band.png").exists());
 }
 
 /// sweep.csv without its wall-time column.
@@ -358,6 +368,9 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     };
     bad(&["sweep", "--c2", "0.01,0.02", "--out", "/tmp/x"], "--out among the sweep's options");
     bad(&["--paths", "10", "sweep", "--c2", "0.01,0.02,0.03"], "before `sweep`");
+    bad(&["--plot", "sweep", "--c2", "0.01,0.02,0.03"], "--plot or figure options given before `sweep`");
+    bad(&["--width", "700", "sweep", "--c2", "0.01,0.02,0.03"], "after `sweep`");
+    bad(&["sweep", "--c2", "0.01,0.02,0.03", "--width", "20"], "100 ..= 8000 pixels");
     bad(&["sweep", "--c2", "0.01,0.02"], "for a sweep of 2 cells");
     bad(&["sweep", "--c2", "0.01..x:3"], "--c2");
     bad(&["sweep", "--no-such-option", "1"], "--no-such-option");

@@ -219,6 +219,13 @@ pub struct SlurmArgs {
     /// Submit the array and the merge job (sbatch) instead of only writing them
     #[arg(long)]
     pub submit: bool,
+    /// The merge job also draws the merged ensemble's figures (--format, --width,
+    /// --height), as `run --plot` does (a sweep's merge always draws its plot: give its
+    /// options after `sweep`)
+    #[arg(long)]
+    pub plot: bool,
+    #[command(flatten)]
+    pub figure: FigureFlags,
     /// Shard a sweep instead of one ensemble
     #[command(subcommand)]
     pub job: Option<SlurmJobArgs>,

@@ -541,10 +541,24 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
     let opts = SlurmOptions { partition: args.partition.clone(), gpus_per_task: args.gpus_per_task, time: args.time.clone(), backend };
     let (array, merge_job) = match &args.job {
         None => {
+            args.figure.check_used(args.plot, "--plot")?;
+            args.figure.options()?;
             let res = args.scenario.scenario()?.resolve()?;
-            write_slurm(&args.out, &SlurmJob::Run(&res.scenario), args.shards, &exe, &opts)?
+            let mut merge = Vec::new();
+            if args.plot {
+                merge.push("--plot".to_string());
+                merge.extend(figure_args(&args.figure));
+            }
+            write_slurm(&args.out, &SlurmJob::Run { scenario: &res.scenario, merge: &merge }, args.shards, &exe, &opts)?
         }
         Some(SlurmJobArgs::Sweep { args: tokens }) => {
+            if args.plot || args.figure != FigureFlags::default() {
+                return Err(bad(
+                    "slurm sweep",
+                    "--plot or figure options given before `sweep`".into(),
+                    "the plot's options (--plot-eps, --format, --width, --height) after `sweep`; a sweep's merge always draws its plot",
+                ));
+            }
             // The scenario of a sweep comes from the sweep's options; run options given
             // before `sweep` would be silently unused.
             if args.scenario != ScenarioArgs::default() {
@@ -591,13 +605,18 @@ fn merge_figure_args(sweep: &SweepArgs) -> Vec<String> {
     if let Some(e) = sweep.plot_eps {
         out.push(format!("--plot-eps={e:e}"));
     }
-    let f = &sweep.figure;
-    if *f != FigureFlags::default() {
-        use clap::ValueEnum;
-        let format = f.format.to_possible_value().expect("every format has a name");
-        out.extend([format!("--format={}", format.get_name()), format!("--width={}", f.width), format!("--height={}", f.height)]);
-    }
+    out.extend(figure_args(&sweep.figure));
     out
+}
+
+/// The figure options as flags, where they are not the defaults.
+fn figure_args(f: &FigureFlags) -> Vec<String> {
+    if *f == FigureFlags::default() {
+        return Vec::new();
+    }
+    use clap::ValueEnum;
+    let format = f.format.to_possible_value().expect("every format has a name");
+    vec![format!("--format={}", format.get_name()), format!("--width={}", f.width), format!("--height={}", f.height)]
 }
 
 fn sweep_task_args(tokens: &[String]) -> Result<Vec<String>> {
