@@ -100,8 +100,9 @@ pub struct ShardFile {
 
 /// Reads a shard from its directory (or its `shard.json` itself).
 pub fn read_shard(path: &Path) -> Result<ShardFile> {
-    let file = if path.is_dir() { path.join(SHARD_FILE) } else { path.to_path_buf() };
-    if path.is_dir() && !file.exists() {
+    let dir = path.is_dir();
+    let file = if dir { path.join(SHARD_FILE) } else { path.to_path_buf() };
+    if dir && !file.exists() {
         // Say what the directory is instead, when it is something else this tool wrote.
         let what = if path.join(crate::sweep::SWEEP_META).exists() {
             "a sweep's directory (sweep.json), among shards of an ensemble"

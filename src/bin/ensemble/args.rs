@@ -10,6 +10,7 @@ use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
 use formation_ensemble::cpu::backend::Precision;
 use formation_ensemble::model::{GraphSpec, InitSpec, Schedule, Scheme, TargetSpec};
+use formation_ensemble::plot::FigureOptions;
 use formation_ensemble::runner::BackendChoice;
 use formation_ensemble::scenario::Scenario;
 use formation_ensemble::Error;
@@ -347,20 +348,20 @@ pub struct SweepArgs {
 #[derive(Args, Debug, Clone, PartialEq)]
 pub struct FigureFlags {
     /// Image format(s)
-    #[arg(long, value_enum, default_value = "both")]
+    #[arg(long, value_enum, default_value_t = FigureOptions::default().format)]
     pub format: formation_ensemble::plot::Format,
     /// Width in pixels
-    #[arg(long, value_parser = whole::<u32>, default_value_t = 900)]
+    #[arg(long, value_parser = whole::<u32>, default_value_t = FigureOptions::default().width)]
     pub width: u32,
     /// Height in pixels
-    #[arg(long, value_parser = whole::<u32>, default_value_t = 560)]
+    #[arg(long, value_parser = whole::<u32>, default_value_t = FigureOptions::default().height)]
     pub height: u32,
 }
 
 impl Default for FigureFlags {
-    /// The flags' defaults, those of [`formation_ensemble::plot::FigureOptions`].
+    /// The flags' defaults, those of [`FigureOptions`].
     fn default() -> Self {
-        let o = formation_ensemble::plot::FigureOptions::default();
+        let o = FigureOptions::default();
         FigureFlags { format: o.format, width: o.width, height: o.height }
     }
 }
@@ -379,11 +380,11 @@ impl FigureFlags {
         Ok(())
     }
 
-    pub fn options(&self) -> Result<formation_ensemble::plot::FigureOptions> {
+    pub fn options(&self) -> Result<FigureOptions> {
         if !(100..=8000).contains(&self.width) || !(100..=8000).contains(&self.height) {
             return Err(bad("--width/--height", format!("{}×{}", self.width, self.height), "100 ..= 8000 pixels each"));
         }
-        Ok(formation_ensemble::plot::FigureOptions { width: self.width, height: self.height, format: self.format })
+        Ok(FigureOptions { width: self.width, height: self.height, format: self.format })
     }
 }
 
