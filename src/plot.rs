@@ -181,6 +181,81 @@ fn log_range(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
     lo..hi
 }
 
+/// A tick value in at most three significant digits, without binary noise ("0.3", not
+/// "0.30000000000000004"): fixed notation from 0.001 to 9999, exponent form outside.
+fn short_number(v: f64) -> String {
+    number_in_digits(v, 3)
+}
+
+/// `v` rounded to `digits` significant digits, trailing zeros dropped (see
+/// [`short_number`]).
+fn number_in_digits(v: f64, digits: usize) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return format!("{v}");
+    }
+    let digits = digits.max(1);
+    let e = v.abs().log10().floor() as i32;
+    if (-3..=3).contains(&e) {
+        let s = format!("{:.*}", (digits as i32 - 1 - e).max(0) as usize, v);
+        if s.contains('.') {
+            s.trim_end_matches('0').trim_end_matches('.').to_string()
+        } else {
+            s
+        }
+    } else {
+        let s = format!("{:.*e}", digits - 1, v);
+        let (m, x) = s.split_once('e').unwrap_or((&s, "0"));
+        let m = if m.contains('.') { m.trim_end_matches('0').trim_end_matches('.') } else { m };
+        format!("{m}e{x}")
+    }
+}
+
+/// Labels for grid values: as short as [`short_number`], with more digits where that
+/// would give two different values the same label (a sweep's 1e-4..1e-1:log:7 holds
+/// 0.0031622776601683794, which does not fit beside the axis; its label is 0.00316).
+fn distinct_labels(values: &[f64]) -> Vec<String> {
+    use std::collections::HashSet;
+    let different = values.iter().map(|v| v.to_bits()).collect::<HashSet<_>>().len();
+    for digits in 3..17 {
+        let labels: Vec<String> = values.iter().map(|v| number_in_digits(*v, digits)).collect();
+        if labels.iter().collect::<HashSet<_>>().len() == different {
+            return labels;
+        }
+    }
+    values.iter().map(|v| format!("{v}")).collect()
+}
+
+/// 1, 2 or 5 times a power of ten (within rounding).
+fn is_one_two_five(v: f64) -> bool {
+    if !(v.is_finite() && v > 0.0) {
+        return false;
+    }
+    let m = v / 10f64.powf(v.log10().floor());
+    [1.0, 2.0, 5.0, 10.0].iter().any(|k| (m - k).abs() < 1e-6 * k)
+}
+
+/// The label of a tick at `v` on a logarithmic axis over `lo..hi`. Plotters puts a tick at
+/// every digit of a decade, whose labels run into each other near the decade's end; where
+/// the range holds at least two ticks at 1, 2 or 5 times a power of ten only those are
+/// labelled.
+fn log_tick_label(v: f64, lo: f64, hi: f64) -> String {
+    let (lo, hi) = (lo.min(hi), lo.max(hi));
+    let few = if lo > 0.0 && hi.is_finite() {
+        let mut n = 0;
+        for k in (lo.log10().floor() as i32)..=(hi.log10().ceil() as i32) {
+            n += [1.0, 2.0, 5.0].iter().filter(|m| (lo..=hi).contains(&(*m * 10f64.powi(k)))).count();
+        }
+        n < 2
+    } else {
+        true
+    };
+    if few || is_one_two_five(v) {
+        short_number(v)
+    } else {
+        String::new()
+    }
+}
+
 fn draw_phi_chart<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, c: &PhiChart) -> Result<()>
 where
     DB::ErrorType: 'static,
@@ -196,7 +271,13 @@ where
             .y_label_area_size(70)
             .build_cartesian_2d(0f64..t_max, y.clone().log_scale())
             .map_err(plot_err)?;
-        chart.configure_mesh().x_desc("t").y_desc("Φ = |p(t) − q|²").y_label_formatter(&|v| format!("{v:.0e}")).draw().map_err(plot_err)?;
+        chart
+            .configure_mesh()
+            .x_desc("t")
+            .y_desc("Φ = |p(t) − q|²")
+            .y_label_formatter(&|v| log_tick_label(*v, y.start, y.end))
+            .draw()
+            .map_err(plot_err)?;
         let clamp = |v: f64| v.max(y.start).min(y.end);
         let band = |lo: usize, hi: usize| -> Vec<(f64, f64)> {
             let mut pts: Vec<(f64, f64)> = c.band.iter().filter(|r| r[lo].is_finite()).map(|r| (r[0], clamp(r[hi]))).collect();
@@ -348,6 +429,7 @@ fn draw_probability_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters
     upper: &DrawingArea<DB, Shift>,
     c: &ProbabilityChart,
     x: X,
+    x_label: Option<&dyn Fn(&f64) -> String>,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
@@ -359,7 +441,12 @@ where
         .y_label_area_size(60)
         .build_cartesian_2d(x, 0f64..1.0)
         .map_err(plot_err)?;
-    chart.configure_mesh().x_desc(c.x_desc.as_str()).y_desc(c.y_desc.as_str()).draw().map_err(plot_err)?;
+    let mut mesh = chart.configure_mesh();
+    mesh.x_desc(c.x_desc.as_str()).y_desc(c.y_desc.as_str());
+    if let Some(f) = x_label {
+        mesh.x_label_formatter(f);
+    }
+    mesh.draw().map_err(plot_err)?;
     for (si, (name, rows)) in c.series.iter().enumerate() {
         let (r, g, b) = PALETTE[si % PALETTE.len()];
         let col = RGBColor(r, g, b);
@@ -387,11 +474,9 @@ where
         let xs = || c.series.iter().flat_map(|(_, r)| r.iter().map(|r| r[0]));
         if c.log_x {
             let x = log_range(xs());
-            draw_probability_in(
-                upper,
-                c,
-                plotters::coord::combinators::LogCoord::<f64>::from(((x.start / 2.0)..(x.end * 2.0)).log_scale()),
-            )?;
+            let (lo, hi) = (x.start / 2.0, x.end * 2.0);
+            let label = |v: &f64| log_tick_label(*v, lo, hi);
+            draw_probability_in(upper, c, plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale()), Some(&label))?;
         } else {
             let lo = xs().fold(f64::INFINITY, f64::min);
             let hi = xs().fold(f64::NEG_INFINITY, f64::max);
@@ -403,7 +488,7 @@ where
                 (0.0, 1.0)
             };
             let pad = 0.05 * (hi - lo);
-            draw_probability_in(upper, c, plotters::coord::types::RangedCoordf64::from((lo - pad)..(hi + pad)))?;
+            draw_probability_in(upper, c, plotters::coord::types::RangedCoordf64::from((lo - pad)..(hi + pad)), None)?;
         }
         Ok(())
     })
@@ -445,28 +530,33 @@ fn draw_bars_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters::coord
     upper: &DrawingArea<DB, Shift>,
     c: &Bars,
     x: X,
+    x_label: Option<&dyn Fn(&f64) -> String>,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
-    let top = c.bars.iter().map(|b| b.3).max().unwrap_or(1).max(1) as f64 * 1.1;
+    // Counts on an integer axis, so that its ticks are whole numbers of paths.
+    let max = c.bars.iter().map(|b| b.3).max().unwrap_or(1).max(1);
+    let top = max + (max / 10).max(1);
     let mut chart = ChartBuilder::on(upper)
         .caption(&c.title, ("sans-serif", 22))
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(60)
-        .build_cartesian_2d(x, 0f64..top)
+        .build_cartesian_2d(x, 0u64..top)
         .map_err(plot_err)?;
-    chart.configure_mesh().x_desc(c.x_desc.as_str()).y_desc("paths").draw().map_err(plot_err)?;
+    let mut mesh = chart.configure_mesh();
+    mesh.x_desc(c.x_desc.as_str()).y_desc("paths");
+    if let Some(f) = x_label {
+        mesh.x_label_formatter(f);
+    }
+    mesh.draw().map_err(plot_err)?;
     for (si, name) in c.series.iter().enumerate() {
         let (r, g, b) = PALETTE[si % PALETTE.len()];
         let col = RGBColor(r, g, b);
         chart
             .draw_series(
-                c.bars
-                    .iter()
-                    .filter(|b| b.0 == si && b.3 > 0)
-                    .map(|b| Rectangle::new([(b.1, 0.0), (b.2, b.3 as f64)], col.mix(0.45).filled())),
+                c.bars.iter().filter(|b| b.0 == si && b.3 > 0).map(|b| Rectangle::new([(b.1, 0), (b.2, b.3)], col.mix(0.45).filled())),
             )
             .map_err(plot_err)?
             .label(name.as_str())
@@ -485,9 +575,11 @@ where
         let hi = c.bars.iter().map(|b| b.2).fold(f64::NEG_INFINITY, f64::max);
         let (lo, hi) = if lo.is_finite() && hi > lo { (lo, hi) } else { (0.0, 1.0) };
         if c.log_x {
-            draw_bars_in(upper, c, plotters::coord::combinators::LogCoord::<f64>::from((lo.max(1e-300)..hi).log_scale()))?;
+            let lo = lo.max(1e-300);
+            let label = |v: &f64| log_tick_label(*v, lo, hi);
+            draw_bars_in(upper, c, plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale()), Some(&label))?;
         } else {
-            draw_bars_in(upper, c, plotters::coord::types::RangedCoordf64::from(lo..hi))?;
+            draw_bars_in(upper, c, plotters::coord::types::RangedCoordf64::from(lo..hi), None)?;
         }
         Ok(())
     })
@@ -665,8 +757,8 @@ where
 {
     framed(root, &c.caption, |upper| {
         let (nx, ny) = (c.xs.len(), c.ys.len());
-        let xs = c.xs.clone();
-        let ys = c.ys.clone();
+        let xs = distinct_labels(&c.xs);
+        let ys = distinct_labels(&c.ys);
         let mut chart = ChartBuilder::on(upper)
             .caption(&c.title, ("sans-serif", 22))
             .margin(12)
@@ -684,7 +776,7 @@ where
             .x_label_formatter(&|v| {
                 let k = (*v - 0.5).round();
                 if (v - 0.5 - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < xs.len() {
-                    format!("{}", xs[k as usize])
+                    xs[k as usize].clone()
                 } else {
                     String::new()
                 }
@@ -692,7 +784,7 @@ where
             .y_label_formatter(&|v| {
                 let k = (*v - 0.5).round();
                 if (v - 0.5 - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < ys.len() {
-                    format!("{}", ys[k as usize])
+                    ys[k as usize].clone()
                 } else {
                     String::new()
                 }
@@ -728,4 +820,54 @@ pub fn heatmap_chart(dir: &Path, name: &str, c: &Heatmap, opts: &FigureOptions) 
         }
     }
     with_csv(dir, name, &csv, render!(dir, name, opts, |root| draw_heatmap(root, c)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tick_numbers_are_short_and_free_of_binary_noise() {
+        assert_eq!(short_number(0.30000000000000004), "0.3");
+        assert_eq!(short_number(0.7000000000000001), "0.7");
+        assert_eq!(short_number(1.0), "1");
+        assert_eq!(short_number(50.0), "50");
+        assert_eq!(short_number(2500.0), "2500");
+        assert_eq!(short_number(0.001), "0.001");
+        assert_eq!(short_number(0.0025), "0.0025");
+        assert_eq!(short_number(1.5e-5), "1.5e-5");
+        assert_eq!(short_number(1e-7), "1e-7");
+        assert_eq!(short_number(2e4), "2e4");
+        assert_eq!(short_number(0.0), "0");
+        assert_eq!(number_in_digits(0.0031622776601683794, 4), "0.003162");
+        assert_eq!(number_in_digits(31622.776601683792, 2), "3.2e4");
+    }
+
+    #[test]
+    fn grid_labels_are_short_but_tell_the_values_apart() {
+        let log7: Vec<f64> = (0..7).map(|k| 10f64.powf(-4.0 + 0.5 * k as f64)).collect();
+        assert_eq!(distinct_labels(&log7), ["1e-4", "3.16e-4", "0.001", "0.00316", "0.01", "0.0316", "0.1"]);
+        // Three and four digits would print 0.001 twice.
+        assert_eq!(distinct_labels(&[0.001, 0.0010004, 0.002]), ["0.001", "0.0010004", "0.002"]);
+        // A repeated value is not a reason for more digits.
+        assert_eq!(distinct_labels(&[0.5, 0.5, 1.0 / 3.0]), ["0.5", "0.5", "0.333"]);
+    }
+
+    #[test]
+    fn a_log_axis_labels_one_two_five_where_it_has_two_of_them() {
+        // 0.02 ..= 2 holds 0.02, 0.05, 0.1, 0.2, 0.5, 1, 2: the digits between are bare.
+        let l = |v: f64| log_tick_label(v, 0.02, 2.0);
+        assert_eq!(l(0.1), "0.1");
+        assert_eq!(l(0.2), "0.2");
+        assert_eq!(l(0.5), "0.5");
+        assert_eq!(l(1.0000000000000002), "1");
+        assert_eq!(l(0.30000000000000004), "");
+        assert_eq!(l(0.7000000000000001), "");
+        assert_eq!(l(0.9), "");
+        // Within 0.3 ..= 0.45 there is no 1-2-5 tick at all: every tick is labelled.
+        assert_eq!(log_tick_label(0.4, 0.3, 0.45), "0.4");
+        // One 1-2-5 tick (0.5 in 0.45 ..= 0.9) is not enough either.
+        assert_eq!(log_tick_label(0.7000000000000001, 0.45, 0.9), "0.7");
+        assert!(is_one_two_five(5e-9) && is_one_two_five(100.0) && !is_one_two_five(3.0) && !is_one_two_five(0.0));
+    }
 }

@@ -56,6 +56,19 @@ fn column(data: &(Vec<String>, Vec<Vec<String>>), name: &str) -> Vec<f64> {
     data.1.iter().map(|r| r[i].parse().unwrap_or(f64::NAN)).collect()
 }
 
+/// The texts of an SVG's `<text>` elements, with whether each is right-aligned (the y
+/// axis's tick labels are).
+fn svg_texts(svg: &str) -> Vec<(bool, String)> {
+    svg.split("<text")
+        .skip(1)
+        .filter_map(|t| {
+            let (attrs, rest) = t.split_once('>')?;
+            let body = rest.split("</text>").next()?.trim();
+            Some((attrs.contains("text-anchor=\"end\""), body.to_string()))
+        })
+        .collect()
+}
+
 #[test]
 fn every_result_is_a_picture_with_its_numbers_beside_it() {
     let dir = tmpdir("run");
@@ -90,6 +103,18 @@ fn every_result_is_a_picture_with_its_numbers_beside_it() {
         let svg = std::fs::read_to_string(dir.join(format!("{name}.svg"))).unwrap();
         assert!(svg.starts_with("<svg") && svg.contains("width=\"640\""), "{name}.svg");
         assert!(dir.join(format!("{name}.csv")).exists());
+        // Tick labels are short numbers, never binary noise like 0.30000000000000004, and
+        // a histogram counts whole paths.
+        let texts = svg_texts(&svg);
+        assert!(texts.len() > 5, "{name}.svg: {texts:?}");
+        for (right, t) in &texts {
+            if t.parse::<f64>().is_ok() {
+                assert!(t.len() <= 7, "{name}.svg: tick label {t}");
+            }
+            if *right && ["hit_times", "final_phi"].contains(&name) {
+                assert!(t.parse::<u64>().is_ok(), "{name}.svg: count label {t}");
+            }
+        }
     }
     // The band's CSV is the run's timeseries.
     let band = csv(&dir.join("phi_band.csv"));

@@ -245,7 +245,7 @@ fn two_numeric_parameters_give_a_heatmap() {
         "--c1",
         "0.2,0.5",
         "--c2",
-        "0.001,0.01,0.1",
+        "1e-3..1e-2:log:3",
         "--horizon-c2",
         "3",
         "--dt",
@@ -263,7 +263,15 @@ fn two_numeric_parameters_give_a_heatmap() {
     let mut lines = plot.lines();
     assert_eq!(lines.next().unwrap(), "x,y,probability,wilson95_lo,wilson95_hi");
     assert_eq!(lines.count(), 6, "one cell per (c1, c2)");
-    assert!(dir.join("sweep_plot.png").exists() && dir.join("sweep_plot.svg").exists());
+    assert!(dir.join("sweep_plot.png").exists());
+    // The log grid's middle value, 0.0031622776601683794, is labelled short enough to fit
+    // beside the axis.
+    let svg = std::fs::read_to_string(dir.join("sweep_plot.svg")).unwrap();
+    let labels: Vec<&str> = svg.split("</text>").filter_map(|t| t.rsplit('>').next()).map(str::trim).collect();
+    for want in ["0.001", "0.00316", "0.01", "0.2", "0.5"] {
+        assert!(labels.contains(&want), "no label {want} in {labels:?}");
+    }
+    assert!(!svg.contains("0.0031622"), "a grid value's full digits as a label");
 }
 
 #[test]
