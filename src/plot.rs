@@ -210,6 +210,21 @@ fn number_in_digits(v: f64, digits: usize) -> String {
     }
 }
 
+/// The label of a tick on a linear axis: plotters' ticks are round numbers, so nine
+/// decimals hold them exactly; the zeros after them are dropped ("500", not "500.0").
+fn linear_tick_label(v: f64) -> String {
+    if v != 0.0 && v.abs() < 1e-6 {
+        return short_number(v);
+    }
+    let s = format!("{v:.9}");
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    if s == "-0" {
+        "0".into()
+    } else {
+        s.into()
+    }
+}
+
 /// Labels for grid values: as short as [`short_number`], with more digits where that
 /// would give two different values the same label (a sweep's 1e-4..1e-1:log:7 holds
 /// 0.0031622776601683794, which does not fit beside the axis; its label is 0.00316).
@@ -267,6 +282,7 @@ where
         let mut chart = ChartBuilder::on(upper)
             .caption(&c.title, ("sans-serif", 22))
             .margin(12)
+            .margin_right(28)
             .x_label_area_size(40)
             .y_label_area_size(70)
             .build_cartesian_2d(0f64..t_max, y.clone().log_scale())
@@ -275,6 +291,7 @@ where
             .configure_mesh()
             .x_desc("t")
             .y_desc("Φ = |p(t) − q|²")
+            .x_label_formatter(&|v| linear_tick_label(*v))
             .y_label_formatter(&|v| log_tick_label(*v, y.start, y.end))
             .draw()
             .map_err(plot_err)?;
@@ -384,6 +401,7 @@ where
     let mut chart = ChartBuilder::on(upper)
         .caption(&c.title, ("sans-serif", 22))
         .margin(12)
+        .margin_right(28)
         .x_label_area_size(40)
         .y_label_area_size(60)
         .build_cartesian_2d(-0.5f64..(n as f64 - 0.5), 0f64..1.0)
@@ -429,7 +447,7 @@ fn draw_probability_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters
     upper: &DrawingArea<DB, Shift>,
     c: &ProbabilityChart,
     x: X,
-    x_label: Option<&dyn Fn(&f64) -> String>,
+    x_label: &dyn Fn(&f64) -> String,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
@@ -437,15 +455,14 @@ where
     let mut chart = ChartBuilder::on(upper)
         .caption(&c.title, ("sans-serif", 22))
         .margin(12)
+        .margin_right(28)
         .x_label_area_size(40)
         .y_label_area_size(60)
         .build_cartesian_2d(x, 0f64..1.0)
         .map_err(plot_err)?;
     let mut mesh = chart.configure_mesh();
     mesh.x_desc(c.x_desc.as_str()).y_desc(c.y_desc.as_str());
-    if let Some(f) = x_label {
-        mesh.x_label_formatter(f);
-    }
+    mesh.x_label_formatter(x_label);
     mesh.draw().map_err(plot_err)?;
     for (si, (name, rows)) in c.series.iter().enumerate() {
         let (r, g, b) = PALETTE[si % PALETTE.len()];
@@ -476,7 +493,7 @@ where
             let x = log_range(xs());
             let (lo, hi) = (x.start / 2.0, x.end * 2.0);
             let label = |v: &f64| log_tick_label(*v, lo, hi);
-            draw_probability_in(upper, c, plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale()), Some(&label))?;
+            draw_probability_in(upper, c, plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale()), &label)?;
         } else {
             let lo = xs().fold(f64::INFINITY, f64::min);
             let hi = xs().fold(f64::NEG_INFINITY, f64::max);
@@ -488,7 +505,9 @@ where
                 (0.0, 1.0)
             };
             let pad = 0.05 * (hi - lo);
-            draw_probability_in(upper, c, plotters::coord::types::RangedCoordf64::from((lo - pad)..(hi + pad)), None)?;
+            draw_probability_in(upper, c, plotters::coord::types::RangedCoordf64::from((lo - pad)..(hi + pad)), &|v| {
+                linear_tick_label(*v)
+            })?;
         }
         Ok(())
     })
@@ -530,7 +549,7 @@ fn draw_bars_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters::coord
     upper: &DrawingArea<DB, Shift>,
     c: &Bars,
     x: X,
-    x_label: Option<&dyn Fn(&f64) -> String>,
+    x_label: &dyn Fn(&f64) -> String,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
@@ -541,15 +560,14 @@ where
     let mut chart = ChartBuilder::on(upper)
         .caption(&c.title, ("sans-serif", 22))
         .margin(12)
+        .margin_right(28)
         .x_label_area_size(40)
         .y_label_area_size(60)
         .build_cartesian_2d(x, 0u64..top)
         .map_err(plot_err)?;
     let mut mesh = chart.configure_mesh();
     mesh.x_desc(c.x_desc.as_str()).y_desc("paths");
-    if let Some(f) = x_label {
-        mesh.x_label_formatter(f);
-    }
+    mesh.x_label_formatter(x_label);
     mesh.draw().map_err(plot_err)?;
     for (si, name) in c.series.iter().enumerate() {
         let (r, g, b) = PALETTE[si % PALETTE.len()];
@@ -577,9 +595,9 @@ where
         if c.log_x {
             let lo = lo.max(1e-300);
             let label = |v: &f64| log_tick_label(*v, lo, hi);
-            draw_bars_in(upper, c, plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale()), Some(&label))?;
+            draw_bars_in(upper, c, plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale()), &label)?;
         } else {
-            draw_bars_in(upper, c, plotters::coord::types::RangedCoordf64::from(lo..hi), None)?;
+            draw_bars_in(upper, c, plotters::coord::types::RangedCoordf64::from(lo..hi), &|v| linear_tick_label(*v))?;
         }
         Ok(())
     })
@@ -635,11 +653,19 @@ where
         let mut chart = ChartBuilder::on(upper)
             .caption(title, ("sans-serif", 22))
             .margin(12)
+            .margin_right(28)
             .x_label_area_size(35)
             .y_label_area_size(45)
             .build_cartesian_2d((x0 - pad)..(x1 + pad), (y0 - pad)..(y1 + pad))
             .map_err(plot_err)?;
-        chart.configure_mesh().x_desc("x").y_desc("y").draw().map_err(plot_err)?;
+        chart
+            .configure_mesh()
+            .x_desc("x")
+            .y_desc("y")
+            .x_label_formatter(&|v| linear_tick_label(*v))
+            .y_label_formatter(&|v| linear_tick_label(*v))
+            .draw()
+            .map_err(plot_err)?;
         let grey = RGBColor(150, 150, 150);
         chart
             .draw_series(f.edges.iter().map(|&(i, j)| {
@@ -762,6 +788,7 @@ where
         let mut chart = ChartBuilder::on(upper)
             .caption(&c.title, ("sans-serif", 22))
             .margin(12)
+            .margin_right(28)
             .x_label_area_size(40)
             .y_label_area_size(70)
             .build_cartesian_2d(0f64..nx as f64, 0f64..ny as f64)
@@ -840,6 +867,12 @@ mod tests {
         assert_eq!(short_number(2e4), "2e4");
         assert_eq!(short_number(0.0), "0");
         assert_eq!(number_in_digits(0.0031622776601683794, 4), "0.003162");
+        assert_eq!(linear_tick_label(5000.0), "5000");
+        assert_eq!(linear_tick_label(0.30000000000000004), "0.3");
+        assert_eq!(linear_tick_label(-2.5), "-2.5");
+        assert_eq!(linear_tick_label(-0.0), "0");
+        assert_eq!(linear_tick_label(0.005), "0.005");
+        assert_eq!(linear_tick_label(2e-8), "2e-8");
         assert_eq!(number_in_digits(31622.776601683792, 2), "3.2e4");
     }
 
