@@ -64,8 +64,8 @@ sinfo
 
 # The ensemble as 4 array tasks plus the merge, and the same ensemble in one process.
 SCEN=(--paths 400 --graph circle --init gaussian:0.8 --dt 0.05 --t-end 100 --seed 7)
-"$BIN" slurm "${SCEN[@]}" --shards 4 --partition ci --time 00:10:00 --backend cpu --out "$WORK/run" --submit
-"$BIN" "${SCEN[@]}" --backend cpu --quiet --out "$WORK/single" > /dev/null
+"$BIN" slurm "${SCEN[@]}" --shards 4 --partition ci --time 00:10:00 --backend cpu --save-paths --out "$WORK/run" --submit
+"$BIN" "${SCEN[@]}" --backend cpu --quiet --save-paths --out "$WORK/single" > /dev/null
 for _ in $(seq 180); do
   [ -f "$WORK/run/merged/summary.json" ] && [ -z "$(squeue -h 2>/dev/null)" ] && break
   sleep 1
@@ -89,6 +89,7 @@ print("slurm: 4 array tasks + merge == one process (%d paths)" % a["run"]["paths
 PY
 cmp "$WORK/single/timeseries.csv" "$WORK/run/merged/timeseries.csv"
 cmp "$WORK/single/stats.json" "$WORK/run/merged/stats.json"
+cmp "$WORK/single/paths.csv" "$WORK/run/merged/paths.csv"
 
 # A sweep (4 cells) as 2 array tasks plus the merge, against the same sweep in one process.
 SWEEP=(--graph star,circle --c2 0.02,0.05 --horizon-c2 3 --dt 0.05 --paths 64 --init gaussian:0.6)

@@ -33,7 +33,7 @@ pub struct Ensemble {
 pub fn run_ensemble(res: &Resolved, engine: &Engine, opts: &RunOptions, dir: Option<&RunDir>, save_paths: bool) -> Result<Ensemble> {
     let mut paths_csv = match (dir, save_paths) {
         (Some(d), true) => {
-            check_disk(res, d)?;
+            check_disk(res, d, res.scenario.paths)?;
             Some(d.paths_csv(&res.record.eps)?)
         }
         _ => None,
@@ -106,18 +106,14 @@ pub fn write_formation(res: &Resolved, dir: &RunDir, finals: &[Vec<f64>], baseli
     }
 }
 
-fn check_disk(res: &Resolved, dir: &RunDir) -> Result<()> {
-    let need = res.scenario.paths * PathsCsv::bytes_per_path(res.record.eps.len());
+/// Refuses `--save-paths` for `paths` paths before any runs when `dir`'s disk cannot hold
+/// their `paths.csv`.
+pub fn check_disk(res: &Resolved, dir: &RunDir, paths: u64) -> Result<()> {
+    let need = paths * PathsCsv::bytes_per_path(res.record.eps.len());
     match dir.free_bytes() {
         Some(free) if need > free => Err(Error::invalid(
             "--save-paths",
-            format!(
-                "paths.csv for {} paths needs about {} MB but {} has {} MB free",
-                res.scenario.paths,
-                need >> 20,
-                dir.path().display(),
-                free >> 20
-            ),
+            format!("paths.csv for {} paths needs about {} MB but {} has {} MB free", paths, need >> 20, dir.path().display(), free >> 20),
             "fewer paths, more disk, or leave out --save-paths (the summary needs no per-path storage)",
         )),
         _ => Ok(()),

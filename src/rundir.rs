@@ -378,6 +378,7 @@ pub struct PathsCsv {
     tmp: PathBuf,
     path: PathBuf,
     w: std::io::BufWriter<std::fs::File>,
+    header: String,
     finished: bool,
 }
 
@@ -396,13 +397,53 @@ impl PathsCsv {
         let tmp = temp_name(path);
         let io = |source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source };
         let mut w = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(io)?);
+        let header = Self::header(eps);
+        w.write_all(header.as_bytes()).map_err(io)?;
+        Ok(PathsCsv { tmp, path: path.to_path_buf(), w, header, finished: false })
+    }
+
+    /// The header line (with its newline) of a file for thresholds `eps`.
+    pub fn header(eps: &[f64]) -> String {
         let mut h = String::from("path,final_phi");
         for &e in eps {
             h += &format!(",hit_time_{}", eps_name(e));
         }
-        h += ",min_edge_length,failed\n";
-        w.write_all(h.as_bytes()).map_err(io)?;
-        Ok(PathsCsv { tmp, path: path.to_path_buf(), w, finished: false })
+        h + ",min_edge_length,failed\n"
+    }
+
+    /// Appends the rows of another `paths.csv` (a shard's), which must have this file's
+    /// header and exactly the rows of paths `first .. first + count` in order; `field`
+    /// names the part in errors. The rows are copied as they are, so the merged file is
+    /// the one a run of all paths writes.
+    pub fn append_part(&mut self, part: &Path, first: u64, count: u64, field: &str) -> Result<()> {
+        use std::io::BufRead;
+        let bad = |line: usize, problem: String| Error::FileContent { field: field.into(), path: part.to_path_buf(), line, problem };
+        let f = std::fs::File::open(part).map_err(|source| Error::Read { field: field.into(), path: part.to_path_buf(), err: source })?;
+        let mut r = std::io::BufReader::new(f);
+        let mut line = String::new();
+        let read = |r: &mut std::io::BufReader<std::fs::File>, line: &mut String| {
+            line.clear();
+            r.read_line(line).map_err(|source| Error::Read { field: field.into(), path: part.to_path_buf(), err: source })
+        };
+        read(&mut r, &mut line)?;
+        if line != self.header {
+            return Err(bad(1, format!("header '{}', expected '{}'", line.trim_end(), self.header.trim_end())));
+        }
+        let out = |source| Error::Io { field: "merge OUT".into(), path: self.path.clone(), err: source };
+        for k in 0..count {
+            if read(&mut r, &mut line)? == 0 || !line.ends_with('\n') {
+                return Err(bad(k as usize + 2, format!("ends after {k} of its {count} rows")));
+            }
+            let path = first + k;
+            if line.split(',').next() != Some(path.to_string().as_str()) {
+                return Err(bad(k as usize + 2, format!("row {} is not path {path}", k + 1)));
+            }
+            self.w.write_all(line.as_bytes()).map_err(out)?;
+        }
+        if read(&mut r, &mut line)? != 0 {
+            return Err(bad(count as usize + 2, format!("more rows than its {count} paths")));
+        }
+        Ok(())
     }
 
     /// Appends a batch.
@@ -462,5 +503,32 @@ mod tests {
         dir.paths_csv(&[0.1]).unwrap().finish().unwrap();
         let names: Vec<_> = std::fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(names, [PATHS_FILE]);
+    }
+
+    #[test]
+    fn joined_parts_must_have_the_header_and_exactly_their_paths() {
+        let tmp = tempfile::tempdir().unwrap();
+        let part = tmp.path().join("part.csv");
+        let header = PathsCsv::header(&[0.1]);
+        let row = |p: u32| format!("{p},1e-1,,2e-2,0\n");
+        let join = |text: &str, first: u64, count: u64| {
+            std::fs::write(&part, text).unwrap();
+            let dir = RunDir::create(&tmp.path().join("out"), "merge OUT").unwrap();
+            let mut w = dir.paths_csv(&[0.1]).unwrap();
+            w.append_part(&part, first, count, "merge SHARD").map(|_| w.finish().unwrap()).map_err(|e| e.to_string())
+        };
+        let good = format!("{header}{}{}", row(5), row(6));
+        assert_eq!(join(&good, 5, 2), Ok(()));
+        assert_eq!(std::fs::read_to_string(tmp.path().join("out/paths.csv")).unwrap(), good);
+        let err = |text: &str, first: u64, count: u64| join(text, first, count).unwrap_err();
+        assert!(err(&good.replace("hit_time_0.1", "hit_time_0.2"), 5, 2).contains("line 1: header"));
+        assert!(err(&good, 4, 2).contains("line 2: row 1 is not path 4"));
+        assert!(err(&good, 5, 3).contains("ends after 2 of its 3 rows"));
+        assert!(err(&good, 5, 1).contains("more rows than its 1 paths"));
+        // A last row cut off mid-line (a full disk) is not a row.
+        assert!(err(&good[..good.len() - 3], 5, 2).contains("line 3: ends after 1 of its 2 rows"));
+        // A refused part leaves no paths.csv behind.
+        std::fs::remove_file(tmp.path().join("out/paths.csv")).unwrap();
+        assert!(err(&good, 5, 3).contains("3 rows") && !tmp.path().join("out/paths.csv").exists());
     }
 }

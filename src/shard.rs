@@ -7,7 +7,7 @@
 use crate::cpu::reference::DeterministicBaselines;
 use crate::error::{Error, Result};
 use crate::report::{BackendInfo, Files, Program, Summary};
-use crate::rundir::{RunDir, TIMESERIES_FILE};
+use crate::rundir::{RunDir, PATHS_FILE, TIMESERIES_FILE};
 use crate::runner::{Engine, RunOptions, RunOutput};
 use crate::scenario::{Resolved, Scenario};
 use crate::stats::Accumulator;
@@ -96,6 +96,19 @@ pub struct ShardFile {
     /// most shards, and in files written before it was recorded).
     #[serde(default)]
     pub finals: Vec<(u32, Vec<f64>)>,
+    /// The shard's `paths.csv` beside `shard.json` (its paths' rows, `--save-paths`), which
+    /// the merge joins into one; None without it (and in files written before it).
+    #[serde(default)]
+    pub paths_file: Option<String>,
+}
+
+impl ShardFile {
+    /// Where this shard's `paths.csv` is, read from `path` (its directory or its
+    /// `shard.json`); None when it ran without `--save-paths`.
+    pub fn paths_csv(&self, path: &Path) -> Option<PathBuf> {
+        let dir = if path.is_dir() { path } else { path.parent().unwrap_or(Path::new(".")) };
+        self.paths_file.as_ref().map(|name| dir.join(name))
+    }
 }
 
 /// Reads a shard from its directory (or its `shard.json` itself).
@@ -249,29 +262,56 @@ pub enum ShardOutcome {
     AlreadyDone,
 }
 
-/// Runs shard `spec` of `res`'s paths and writes `shard.json` into `dir`; a rerun of a
-/// finished array task keeps the shard; a directory holding another shard is refused.
-pub fn run_shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir, opts: &RunOptions) -> Result<ShardOutcome> {
+/// Runs shard `spec` of `res`'s paths and writes `shard.json` into `dir`, with
+/// `save_paths` also its paths' rows in `paths.csv` (written before `shard.json`, so a
+/// shard that is there is whole). A rerun of a finished array task keeps the shard (and
+/// runs it again only when it now asks for `paths.csv` and the shard has none); a
+/// directory holding another shard is refused.
+pub fn run_shard(
+    res: &Resolved,
+    engine: &Engine,
+    spec: ShardSpec,
+    dir: &RunDir,
+    opts: &RunOptions,
+    save_paths: bool,
+) -> Result<ShardOutcome> {
     let file = dir.file(SHARD_FILE);
     if file.exists() {
         let done = read_shard(&file)?;
         if done.scenario_hash == res.scenario.hash_hex() && done.shard.spec == spec {
-            return Ok(ShardOutcome::AlreadyDone);
+            if !save_paths || done.paths_csv(dir.path()).is_some_and(|p| p.exists()) {
+                return Ok(ShardOutcome::AlreadyDone);
+            }
+        } else {
+            return Err(Error::invalid(
+                "--shard",
+                format!("{} holds shard {} of scenario {}", file.display(), done.shard.spec, done.scenario_hash),
+                "an empty directory per shard",
+            ));
         }
-        return Err(Error::invalid(
-            "--shard",
-            format!("{} holds shard {} of scenario {}", file.display(), done.shard.spec, done.scenario_hash),
-            "an empty directory per shard",
-        ));
     }
     let (first, count) = spec.range(res.scenario.paths);
+    let mut paths_csv = if save_paths {
+        crate::job::check_disk(res, dir, count as u64)?;
+        Some(dir.paths_csv(&res.record.eps)?)
+    } else {
+        None
+    };
     let mut finals = Vec::new();
     let out = crate::runner::run(res, engine, &RunOptions { range: Some((first, count)), ..opts.clone() }, &mut |b| {
         crate::job::collect_finals(res, b, &mut finals);
-        Ok(())
+        match &mut paths_csv {
+            Some(w) => w.write_batch(res, b),
+            None => Ok(()),
+        }
     })?;
     if out.partial {
+        // Dropping the unfinished paths.csv removes its temporary file.
         return Err(Error::Interrupted);
+    }
+    if let Some(w) = paths_csv {
+        w.finish()?;
+        dir.record(PATHS_FILE);
     }
     let shard = ShardFile {
         schema: SHARD_SCHEMA.into(),
@@ -284,6 +324,7 @@ pub fn run_shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir,
         wall_s: out.wall_s,
         stats: out.acc,
         finals,
+        paths_file: save_paths.then(|| PATHS_FILE.to_string()),
     };
     dir.write_json(SHARD_FILE, &shard, false)?;
     dir.finish_run()?;
@@ -303,21 +344,27 @@ pub struct Merged {
 
 /// Merges the shards of one ensemble into the directory `out` (`field` names it in
 /// errors) as one run of all paths would have written it (`summary.json`,
-/// `timeseries.csv`, `stats.json`, and in 2-D `formation.json` when the shards recorded
-/// the first paths' final states). The shards are checked before `out` is created, so
-/// a refused merge leaves nothing behind.
-pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf]) -> Result<Merged> {
+/// `timeseries.csv`, `stats.json`, in 2-D `formation.json` when the shards recorded
+/// the first paths' final states, and unless `without_paths` `paths.csv` when every
+/// shard wrote one). The shards are checked before `out` is created, so a refused merge
+/// leaves nothing behind (the rows of the shards' `paths.csv` are checked as they are
+/// copied: a damaged one leaves `out` without `paths.csv` and without a summary).
+pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_paths: bool) -> Result<Merged> {
     let shards = shard_paths.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<Result<Vec<_>>>()?;
     let (scenario, acc, backend, wall_s, stream_version) = merge(&shards)?;
     let one_arithmetic = shards.iter().all(|(_, s)| s.backend.same_arithmetic(&shards[0].1.backend));
+    let parts = if without_paths { None } else { paths_parts(&shards)? };
     let out = RunDir::create(out, field)?;
     let res = scenario.resolve()?;
+    if let Some(parts) = &parts {
+        join_paths(&res, &out, parts)?;
+    }
     let baselines = match &res.init {
         crate::model::InitialCondition::Fixed(a0) => Some(DeterministicBaselines::run(&res, a0)),
         _ => None,
     };
     let output = RunOutput { paths_done: acc.paths, acc, partial: false, wall_s };
-    let files = Files { timeseries: Some(TIMESERIES_FILE.into()), paths: None };
+    let files = Files { timeseries: Some(TIMESERIES_FILE.into()), paths: parts.is_some().then(|| PATHS_FILE.into()) };
     let mut summary = crate::report::summarize(&res, backend, &output, baselines.as_ref().map(crate::report::baseline), files);
     summary.stream_version = stream_version;
     out.write_timeseries(&res, &output.acc)?;
@@ -330,6 +377,58 @@ pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf]) -> Result<Me
     out.write_summary(&summary)?;
     out.finish_run()?;
     Ok(Merged { summary, one_arithmetic })
+}
+
+/// The shards' `paths.csv` in shard order with their paths (file, first, count), when
+/// every shard wrote one; None when none did; refused when only some did, or when one
+/// is missing.
+fn paths_parts(shards: &[(PathBuf, ShardFile)]) -> Result<Option<Vec<(PathBuf, u64, u64)>>> {
+    let with: Vec<&Path> = shards.iter().filter(|(_, s)| s.paths_file.is_some()).map(|(p, _)| p.as_path()).collect();
+    if with.is_empty() {
+        return Ok(None);
+    }
+    if with.len() < shards.len() {
+        let without: Vec<String> = shards.iter().filter(|(_, s)| s.paths_file.is_none()).map(|(p, _)| p.display().to_string()).collect();
+        return Err(Error::invalid(
+            "merge SHARD",
+            format!("{} wrote paths.csv (--save-paths) but {} did not", with[0].display(), without.join(", ")),
+            "shards that all ran with --save-paths (rerun the others with it: a finished shard runs again only to add paths.csv), or merge --no-paths",
+        ));
+    }
+    let mut parts: Vec<(u32, PathBuf, u64, u64)> = Vec::new();
+    for (p, s) in shards {
+        let file = s.paths_csv(p).expect("every shard has paths_file");
+        if !file.is_file() {
+            return Err(Error::invalid(
+                "merge SHARD",
+                format!("{} names {} but it is not there", p.display(), file.display()),
+                "the shard's directory as its task left it",
+            ));
+        }
+        parts.push((s.shard.spec.index, file, s.shard.first_path as u64, s.shard.paths as u64));
+    }
+    parts.sort_by_key(|p| p.0);
+    Ok(Some(parts.into_iter().map(|(_, f, a, n)| (f, a, n)).collect()))
+}
+
+/// Joins the shards' `paths.csv` into `out`'s, refused before anything is written when
+/// its disk cannot hold them.
+fn join_paths(res: &Resolved, out: &RunDir, parts: &[(PathBuf, u64, u64)]) -> Result<()> {
+    let need: u64 = parts.iter().map(|(f, _, _)| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0)).sum();
+    if let Some(free) = out.free_bytes().filter(|&free| need > free) {
+        return Err(Error::invalid(
+            "merge OUT",
+            format!("the shards' paths.csv take {} MB but {} has {} MB free", need >> 20, out.path().display(), free >> 20),
+            "more disk, or merge --no-paths (the summary needs no per-path storage)",
+        ));
+    }
+    let mut w = out.paths_csv(&res.record.eps)?;
+    for (file, first, count) in parts {
+        w.append_part(file, *first, *count, "merge SHARD")?;
+    }
+    w.finish()?;
+    out.record(PATHS_FILE);
+    Ok(())
 }
 
 /// Submits the array script and the merge script with `--dependency=afterok` on the
@@ -395,9 +494,10 @@ fn sbatch_header(name: &str, o: &SlurmOptions, log: &str) -> String {
 /// What the array tasks of [`write_slurm`] run.
 #[derive(Debug, Clone, Copy)]
 pub enum SlurmJob<'a> {
-    /// Shard K of one ensemble: the paths of [`ShardSpec::range`]; `merge`: the options
-    /// of the merge (e.g. `--plot` and the figure options).
-    Run { scenario: &'a Scenario, merge: &'a [String] },
+    /// Shard K of one ensemble: the paths of [`ShardSpec::range`]; `task`: options each
+    /// task adds (e.g. `--save-paths`); `merge`: the options of the merge (e.g. `--plot`
+    /// and the figure options).
+    Run { scenario: &'a Scenario, task: &'a [String], merge: &'a [String] },
     /// Shard K of a sweep: the cells k with k mod M = K. `task`: the options of `ensemble
     /// sweep`, without --out, --shard, --resume, --backend and --quiet, which each task
     /// sets; `merge`: the options of the merge that draws the plot (the sweep's
@@ -432,13 +532,14 @@ pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &Slurm
     let exe_w = sh_word(&exe.display().to_string());
     let dir_w = sh_word(&dir.display().to_string());
     let task = match job {
-        SlurmJob::Run { scenario, .. } => {
+        SlurmJob::Run { scenario, task: extra, .. } => {
             let scen = dir.join("scenario.toml");
             crate::rundir::write_atomic(&scen, scenario.to_toml().as_bytes())?;
             format!(
-                "# Shard K of {count} of one ensemble; rerunning a task is safe: a finished shard is kept.\n{exe_w} --scenario {} --shard \"$K/{count}\" --backend {} --quiet --out {dir_w}/shard-\"$K\"\n",
+                "# Shard K of {count} of one ensemble; rerunning a task is safe: a finished shard is kept.\n{exe_w} --scenario {} --shard \"$K/{count}\" --backend {}{} --quiet --out {dir_w}/shard-\"$K\"\n",
                 sh_word(&scen.display().to_string()),
-                o.backend
+                o.backend,
+                extra.iter().map(|a| format!(" {}", sh_word(a))).collect::<String>()
             )
         }
         SlurmJob::Sweep { task: args, .. } => format!(

@@ -168,8 +168,66 @@ fn missing_repeated_or_foreign_shards_are_named() {
     ]);
     check(&[&shards[0], &sweep], "a-sweep holds no shard.json: a sweep's directory (sweep.json), among shards of an ensemble");
     check(&[base.to_str().unwrap()], "holds no shard.json: no shard");
+    check(&["--no-paths", &sweep], "--no-paths");
     // A refused merge creates nothing.
     assert!(!base.join("merged").exists(), "a refused merge left its OUT behind");
+}
+
+/// `--save-paths` with `--shard`: each shard writes its paths' rows, and the merge joins
+/// them into the `paths.csv` one run of all paths writes, byte for byte; a set of shards
+/// of which only some wrote one, or a damaged one, is refused by name.
+#[test]
+fn shards_with_save_paths_merge_into_one_runs_paths_csv() {
+    let whole = tmp_absent("paths-whole");
+    let w = whole.display().to_string();
+    ensemble_ok(&[&SCENARIO[..], &["--quiet", "--save-paths", "--out", &w]].concat());
+    let base = tmp_absent("paths-parts");
+    let shard = |k: u32, extra: &[&str]| {
+        let out = base.join(format!("shard-{k}")).display().to_string();
+        let spec = format!("{k}/3");
+        let o = ensemble(&[&SCENARIO[..], &["--quiet", "--shard", &spec, "--out", &out], extra].concat());
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        (out, String::from_utf8_lossy(&o.stdout).into_owned())
+    };
+    let s0 = shard(0, &["--save-paths"]).0;
+    let s2 = shard(2, &["--save-paths"]).0;
+    // Shard 1 without: the merge refuses before OUT exists, or merges only the
+    // statistics with --no-paths.
+    let s1 = shard(1, &[]).0;
+    let merged = base.join("merged");
+    let m = merged.display().to_string();
+    let o = ensemble(&["merge", &m, &s0, &s1, &s2]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("wrote paths.csv (--save-paths) but") && err.contains("shard-1 did not") && err.contains("--no-paths"), "{err}");
+    assert!(!merged.exists());
+    let stats_only = base.join("stats-only");
+    ensemble_ok(&["merge", "--quiet", "--no-paths", stats_only.to_str().unwrap(), &s0, &s1, &s2]);
+    assert!(!stats_only.join("paths.csv").exists());
+    assert_eq!(numbers(&stats_only)["files"]["paths"], serde_json::Value::Null);
+    // Rerun with --save-paths, the finished shard runs again to add its rows; once more,
+    // it is kept.
+    let (_, out) = shard(1, &["--save-paths"]);
+    assert!(out.contains("shard 1/3: paths 67..135 done"), "{out}");
+    let (_, out) = shard(1, &["--save-paths"]);
+    assert!(out.contains("already done"), "{out}");
+    ensemble_ok(&["merge", "--quiet", &m, &s2, &s0, &s1]);
+    assert_eq!(std::fs::read(whole.join("paths.csv")).unwrap(), std::fs::read(merged.join("paths.csv")).unwrap());
+    assert_eq!(numbers(&merged), numbers(&whole));
+    let manifest = std::fs::read_to_string(merged.join("manifest.json")).unwrap();
+    assert!(manifest.contains("\"paths.csv\""), "{manifest}");
+    // A shard's paths.csv with a row lost is refused by file and line.
+    let part = base.join("shard-1/paths.csv");
+    let text = std::fs::read_to_string(&part).unwrap();
+    let mut lines: Vec<&str> = text.lines().collect();
+    lines.remove(5);
+    std::fs::write(&part, lines.join("\n") + "\n").unwrap();
+    let again = base.join("again");
+    let o = ensemble(&["merge", again.to_str().unwrap(), &s0, &s1, &s2]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("shard-1/paths.csv") && err.contains("line 6") && err.contains("is not path 71"), "{err}");
+    assert!(!again.join("summary.json").exists() && !again.join("paths.csv").exists());
 }
 
 /// The merged formation picture takes the first paths' final states from whichever
@@ -291,13 +349,13 @@ fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("given without --plot"));
     assert!(!dir.exists());
-    args.extend(["--plot", "--format", "svg"]);
+    args.extend(["--plot", "--format", "svg", "--save-paths"]);
     let o = ensemble(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let merge = std::fs::read_to_string(dir.join("merge.sbatch")).unwrap();
     assert!(merge.contains(" merge --plot --format=svg --width=900 --height=560 "), "{merge}");
     let scripts = std::fs::read_to_string(dir.join("shards.sbatch")).unwrap();
-    assert!(scripts.contains("--backend auto"), "{scripts}");
+    assert!(scripts.contains("--backend auto --save-paths"), "{scripts}");
     // The tasks on this machine: the CPU (`auto` would take a software adapter).
     std::fs::write(dir.join("shards.sbatch"), scripts.replace("--backend auto", "--backend cpu")).unwrap();
     run_scripts(&dir, 3);
@@ -308,9 +366,11 @@ fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
     let whole = tmp_absent("slurm-run-whole");
     let mut args = SCENARIO.to_vec();
     let w = whole.display().to_string();
-    args.extend(["--quiet", "--out", &w]);
+    args.extend(["--quiet", "--save-paths", "--out", &w]);
     assert!(ensemble(&args).status.success());
     assert_eq!(numbers(&whole), numbers(&dir.join("merged")));
+    // The tasks wrote their paths' rows (--save-paths) and the merge joined them.
+    assert_eq!(std::fs::read(whole.join("paths.csv")).unwrap(), std::fs::read(dir.join("merged/paths.csv")).unwrap());
     // The merge job drew the merged ensemble's figures, as SVG only.
     assert!(dir.join("merged/phi_band.svg").exists() && !dir.join("merged/phi_band.png").exists());
 }
@@ -370,6 +430,7 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     bad(&["--paths", "10", "sweep", "--c2", "0.01,0.02,0.03"], "before `sweep`");
     bad(&["--plot", "sweep", "--c2", "0.01,0.02,0.03"], "--plot or figure options given before `sweep`");
     bad(&["--width", "700", "sweep", "--c2", "0.01,0.02,0.03"], "after `sweep`");
+    bad(&["--save-paths", "sweep", "--c2", "0.01,0.02,0.03"], "--save-paths given for a sweep");
     bad(&["sweep", "--c2", "0.01,0.02,0.03", "--width", "20"], "100 ..= 8000 pixels");
     bad(&["sweep", "--c2", "0.01,0.02"], "for a sweep of 2 cells");
     bad(&["sweep", "--c2", "0.01..x:3"], "--c2");

@@ -177,6 +177,9 @@ pub struct MergeArgs {
     /// among the sweep's --eps, else the first ε]
     #[arg(long)]
     pub plot_eps: Option<f64>,
+    /// Leave the shards' paths.csv (--save-paths) out of the merge: only the statistics
+    #[arg(long)]
+    pub no_paths: bool,
     #[command(flatten)]
     pub figure: FigureFlags,
 }
@@ -225,6 +228,10 @@ pub struct SlurmArgs {
     /// options after `sweep`)
     #[arg(long)]
     pub plot: bool,
+    /// Each task also writes its paths' paths.csv (as run --save-paths does), which the
+    /// merge job joins into merged/paths.csv
+    #[arg(long)]
+    pub save_paths: bool,
     #[command(flatten)]
     pub figure: FigureFlags,
     /// Shard a sweep instead of one ensemble
@@ -552,7 +559,8 @@ pub struct RunArgs {
     /// Directory for summary.json and timeseries.csv (created if missing)
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Also write paths.csv (one row per path) to --out
+    /// Also write paths.csv (one row per path) to --out (with --shard the shard's paths,
+    /// which `ensemble merge` joins into one)
     #[arg(long, requires = "out")]
     pub save_paths: bool,
     /// Also draw the run's figures into --out (--format, --width, --height), as `ensemble
@@ -561,7 +569,7 @@ pub struct RunArgs {
     pub plot: bool,
     /// Run only shard K of M (paths split into M contiguous slices) and write its
     /// statistics to --out/shard.json for `ensemble merge`; K is e.g. $SLURM_ARRAY_TASK_ID
-    #[arg(long, requires = "out", conflicts_with_all = ["save_paths", "plot", "dt_check"])]
+    #[arg(long, requires = "out", conflicts_with_all = ["plot", "dt_check"])]
     pub shard: Option<formation_ensemble::shard::ShardSpec>,
     /// Print the fully resolved scenario as TOML and exit
     #[arg(long)]

@@ -77,7 +77,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
                 res.scenario.paths, spec.count
             );
         }
-        return shard(&res, &engine, spec, dir.as_ref().expect("clap requires --out with --shard"), &opts);
+        return shard(&res, &engine, spec, dir.as_ref().expect("clap requires --out with --shard"), &opts, args.save_paths);
     }
     if !quiet {
         eprintln!("running {} paths × {} steps on {}", res.scenario.paths, res.grid.steps, engine.describe());
@@ -119,8 +119,8 @@ pub fn run(args: &RunArgs) -> Result<()> {
     Ok(())
 }
 
-fn shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir, opts: &RunOptions) -> Result<()> {
-    match formation_ensemble::shard::run_shard(res, engine, spec, dir, opts) {
+fn shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir, opts: &RunOptions, save_paths: bool) -> Result<()> {
+    match formation_ensemble::shard::run_shard(res, engine, spec, dir, opts, save_paths) {
         Ok(ShardOutcome::AlreadyDone) => {
             println!("shard {spec} is already done: {}", dir.file(formation_ensemble::shard::SHARD_FILE).display())
         }
@@ -400,6 +400,9 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
     let out = out.as_path();
     let figure = args.figure.options()?;
     if shards.iter().all(|d| d.join(SWEEP_META).exists()) {
+        if args.no_paths {
+            return Err(bad("--no-paths", "given for the shards of a sweep".into(), "only when merging the shards of an ensemble"));
+        }
         // Checked before anything is merged; merge_sweep checks that every shard has
         // the first's grid, and so its thresholds.
         figures::check_plot_eps(args.plot_eps, &read_meta(&shards[0], "merge SHARD")?.base.eps)?;
@@ -415,7 +418,7 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
         return Err(bad("--plot-eps", "given for the shards of an ensemble".into(), "only when merging the shards of a sweep"));
     }
     args.figure.check_used(args.plot, "--plot")?;
-    let merged = formation_ensemble::shard::merge_into(out, "merge OUT", shards)?;
+    let merged = formation_ensemble::shard::merge_into(out, "merge OUT", shards, args.no_paths)?;
     print!("{}", summary_text(&merged.summary));
     if !quiet {
         if !merged.one_arithmetic {
@@ -549,9 +552,13 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
                 merge.push("--plot".to_string());
                 merge.extend(figure_args(&args.figure));
             }
-            write_slurm(&args.out, &SlurmJob::Run { scenario: &res.scenario, merge: &merge }, args.shards, &exe, &opts)?
+            let task: Vec<String> = if args.save_paths { vec!["--save-paths".into()] } else { vec![] };
+            write_slurm(&args.out, &SlurmJob::Run { scenario: &res.scenario, task: &task, merge: &merge }, args.shards, &exe, &opts)?
         }
         Some(SlurmJobArgs::Sweep { args: tokens }) => {
+            if args.save_paths {
+                return Err(bad("slurm sweep", "--save-paths given for a sweep".into(), "--save-paths for the shards of one ensemble"));
+            }
             if args.plot || args.figure != FigureFlags::default() {
                 return Err(bad(
                     "slurm sweep",
