@@ -394,6 +394,99 @@ fn plot_and_sweep_rows(dir: &Path) -> (Triples, Triples) {
     (plot.collect(), rows.map(|r| (r[c("scheme")].to_string(), r[c("graph")].to_string(), r[c("probability")].to_string())).collect())
 }
 
+/// `--graph-seed` reaches every cell: a cell of a sweep of random trees is the run of
+/// the same options, and another graph seed another scenario.
+#[test]
+fn the_graph_seed_reaches_every_cell() {
+    let sweep = |seed: &str| {
+        let dir = tmp_absent("graph-seed");
+        let d = dir.display().to_string();
+        ensemble_ok(&[
+            "sweep",
+            "--graph",
+            "tree",
+            "--agents",
+            "6",
+            "--targets",
+            "random",
+            "--init",
+            "gaussian:0.5",
+            "--graph-seed",
+            seed,
+            "--c1",
+            "0.3,0.5",
+            "--dt",
+            "0.05",
+            "--t-end",
+            "100",
+            "--paths",
+            "64",
+            "--backend",
+            "cpu",
+            "--quiet",
+            "--out",
+            &d,
+        ]);
+        let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
+        let header: Vec<String> = text.lines().next().unwrap().split(',').map(String::from).collect();
+        let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+        let row: Vec<String> = text.lines().nth(1).unwrap().split(',').map(String::from).collect();
+        (row[col("c1")].clone(), row[col("eps")].clone(), row[col("converged")].clone(), row[col("scenario_hash")].clone())
+    };
+    let (c1, eps, converged, hash) = sweep("3");
+    assert_eq!((c1.as_str(), eps.as_str()), ("0.3", "0.1"));
+    let run = tmp_absent("graph-seed-run");
+    let r = run.display().to_string();
+    ensemble_ok(&[
+        "--graph",
+        "tree",
+        "--agents",
+        "6",
+        "--targets",
+        "random",
+        "--init",
+        "gaussian:0.5",
+        "--graph-seed",
+        "3",
+        "--c1",
+        "0.3",
+        "--dt",
+        "0.05",
+        "--t-end",
+        "100",
+        "--paths",
+        "64",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        &r,
+    ]);
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["scenario_hash"].as_str().unwrap(), hash);
+    assert_eq!(summary["convergence"][0]["converged"].as_u64().unwrap().to_string(), converged);
+    assert_ne!(sweep("4").3, hash, "another graph seed, another tree and targets");
+}
+
+/// `--recentre` reaches the cells, as it reaches a run: a file's a(0) off the targets'
+/// centroid is refused without it.
+#[test]
+fn a_sweep_takes_recentre() {
+    let dir = tmp_absent("recentre");
+    let a0 = dir.with_extension("txt");
+    std::fs::write(&a0, "0 0\n1 0\n0 1\n1 1\n3 3\n").unwrap();
+    let init = format!("file:{}", a0.display());
+    let d = dir.display().to_string();
+    let args = ["sweep", "--init", &init, "--c1", "0.3,0.5", "--paths", "8", "--t-end", "10", "--dt", "0.05"];
+    let tail = ["--backend", "cpu", "--quiet", "--out", &d];
+    let o = ensemble(&[&args[..], &tail].concat());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("--recentre"), "{err}");
+    ensemble_ok(&[&args[..], &["--recentre"], &tail].concat());
+    assert_eq!(rows_without_wall(&dir).len(), 1 + 2 * 3, "two cells, three thresholds");
+}
+
 #[test]
 fn a_sweep_of_graphs_or_schemes_only_is_plotted_by_category() {
     let dir = tmpdir("sweep-categories");

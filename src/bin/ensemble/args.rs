@@ -284,6 +284,12 @@ pub struct SweepArgs {
     /// Targets of the base
     #[arg(long)]
     pub targets: Option<TargetSpec>,
+    /// Seed of the random tree and random targets in every cell [default: the base's]
+    #[arg(long = "graph-seed", value_parser = whole::<u64>)]
+    pub graph_seed: Option<u64>,
+    /// Shift a file's a(0) onto the targets' centroid instead of refusing a mismatch
+    #[arg(long)]
+    pub recentre: bool,
     /// Graphs, e.g. star,circle
     #[arg(long)]
     pub graph: Option<String>,

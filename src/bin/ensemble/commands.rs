@@ -259,6 +259,12 @@ fn sweep_setup(args: &SweepArgs) -> Result<(Scenario, formation_ensemble::sweep:
     if let Some(v) = &args.targets {
         base.targets = v.clone();
     }
+    if let Some(v) = args.graph_seed {
+        base.graph_seed = Some(v);
+    }
+    if args.recentre {
+        base.recentre = true;
+    }
     let mut grid = Grid { horizon_c2: args.horizon_c2, ..Grid::default() };
     for (p, v) in [
         (Param::Graph, &args.graph),
