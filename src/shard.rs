@@ -190,6 +190,24 @@ pub fn check_split(entries: &[(&Path, &str, ShardSpec)], what: &str) -> Result<V
     Ok(by_index.into_iter().flatten().collect())
 }
 
+/// Refuses a merge's `out` (named `field`) that is one of the shards (as in `merge
+/// run/shard-*` without OUT, whose first shard would become OUT): writing the merge
+/// there would replace that shard's files.
+pub fn check_out_apart(out: &Path, field: &str, shards: &[PathBuf]) -> Result<()> {
+    let Ok(out_real) = out.canonicalize() else { return Ok(()) };
+    for p in shards {
+        let dir = if p.is_dir() { p.as_path() } else { p.parent().unwrap_or(Path::new(".")) };
+        if dir.canonicalize().is_ok_and(|d| d == out_real) {
+            return Err(Error::invalid(
+                field,
+                format!("{} is the shard {} itself: the merge would replace its files", out.display(), p.display()),
+                "a directory of its own for the merged result, e.g. run/merged (`merge run/merged run/shard-*`)",
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Checks that the shards are one ensemble, each shard exactly once, and merges them.
 /// Returns the scenario, the merged statistics, the shards' backend
 /// ([`BackendInfo::of_shards`]), the longest wall time and the stream version.
@@ -352,6 +370,14 @@ pub struct Merged {
 pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_paths: bool) -> Result<Merged> {
     let shards = shard_paths.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<Result<Vec<_>>>()?;
     let (scenario, acc, backend, wall_s, stream_version) = merge(&shards)?;
+    check_out_apart(out, field, shard_paths)?;
+    if out.join(SHARD_FILE).exists() {
+        return Err(Error::invalid(
+            field,
+            format!("{} holds a shard ({SHARD_FILE}), which the merge would delete", out.display()),
+            "a directory of its own for the merged result, e.g. run/merged",
+        ));
+    }
     let one_arithmetic = shards.iter().all(|(_, s)| s.backend.same_arithmetic(&shards[0].1.backend));
     let parts = if without_paths { None } else { paths_parts(&shards)? };
     let out = RunDir::create(out, field)?;

@@ -171,6 +171,20 @@ fn missing_repeated_or_foreign_shards_are_named() {
     check(&["--no-paths", &sweep], "--no-paths");
     // A refused merge creates nothing.
     assert!(!base.join("merged").exists(), "a refused merge left its OUT behind");
+    // OUT forgotten (`merge run/shard-*`): the first shard would be OUT and lose its
+    // shard.json; refused, and so is OUT holding another shard.
+    let first = std::fs::read(base.join("shard-0/shard.json")).unwrap();
+    let o = ensemble(&["merge", &shards[0], &shards[0], &shards[1], &shards[2]]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("shard-0 is the shard") && err.contains("would replace its files"), "{err}");
+    assert_eq!(std::fs::read(base.join("shard-0/shard.json")).unwrap(), first);
+    assert!(!base.join("shard-0/summary.json").exists());
+    let o = ensemble(&["merge", &other, &shards[0], &shards[1], &shards[2]]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("holds a shard (shard.json), which the merge would delete"), "{err}");
+    assert!(base.join("other/shard.json").exists() && !base.join("other/summary.json").exists());
 }
 
 /// `--save-paths` with `--shard`: each shard writes its paths' rows, and the merge joins

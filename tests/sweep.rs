@@ -338,6 +338,22 @@ fn sweep_shards_merge_into_the_whole_sweep() {
     let o = ensemble(&["merge", merged.to_str().unwrap(), parts[0].to_str().unwrap(), parts[2].to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("1/3 missing"));
+    // OUT forgotten: the first shard would become OUT, or OUT is another shard; both are
+    // refused and leave the shard as it was. A merged sweep can be merged into again.
+    let p = |k: usize| parts[k].to_str().unwrap();
+    let before = std::fs::read(parts[0].join("sweep.csv")).unwrap();
+    for (args, needle) in [
+        (vec!["merge", p(0), p(0), p(1), p(2)], "is the shard"),
+        (vec!["merge", f64_part.to_str().unwrap(), p(0), p(1), p(2)], "holds shard 1/3 of a sweep, which the merge would replace"),
+    ] {
+        let o = ensemble(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(needle), "expected '{needle}' in: {err}");
+    }
+    assert_eq!(std::fs::read(parts[0].join("sweep.csv")).unwrap(), before);
+    ensemble_ok(&["merge", "--quiet", merged.to_str().unwrap(), p(0), p(1), p(2)]);
+    assert_eq!(rows_without_wall(&whole), rows_without_wall(&merged));
 }
 
 #[test]

@@ -268,6 +268,14 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf]) -> Result<(Grid,
         .map(|(d, m)| (d.as_path(), m.grid_hash.as_str(), m.shard.unwrap_or(ShardSpec { index: 0, count: 1 })))
         .collect();
     check_split(&entries, "sweep")?;
+    crate::shard::check_out_apart(out, field, shards)?;
+    if let Some(spec) = read_meta(out, field).ok().and_then(|m| m.shard) {
+        return Err(Error::invalid(
+            field,
+            format!("{} holds shard {spec} of a sweep, which the merge would replace", out.display()),
+            "a directory of its own for the merged sweep, e.g. study/merged",
+        ));
+    }
     let first = &metas[0];
     if let Some((d, m)) = shards.iter().zip(&metas).find(|(_, m)| m.stream_version != first.stream_version) {
         return Err(Error::invalid(
