@@ -225,6 +225,14 @@ fn missing_or_malformed_run_directories_fail_clearly() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("summary.json"), "{err}");
+    // A shard's directory says to plot the merge.
+    let shard = tmp_absent("a-shard");
+    let s = shard.display().to_string();
+    ensemble_ok(&["--paths", "20", "--t-end", "5", "--dt", "0.05", "--backend", "cpu", "--quiet", "--shard", "0/2", "--out", &s]);
+    let o = ensemble(&["plot", &s]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("one shard of an ensemble") && err.contains("ensemble merge"), "{err}");
     let o = ensemble(&["figure", "paper-triangle"]);
     assert_eq!(o.status.code(), Some(2));
 }

@@ -181,6 +181,13 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
     let opts = args.figure.options()?;
     let (run, sweep) = (dir.file(rundir::SUMMARY_FILE).exists(), dir.file(SWEEP_META).exists());
     if !run && !sweep {
+        if dir.file(formation_ensemble::shard::SHARD_FILE).exists() {
+            return Err(bad(
+                "plot DIR",
+                format!("{} holds one shard of an ensemble (shard.json), which has no figures of its own", dir.path().display()),
+                "the directory `ensemble merge` wrote from all the shards (or `merge --plot`)",
+            ));
+        }
         return Err(bad(
             "plot DIR",
             format!("{} holds neither a run ({}) nor a sweep ({SWEEP_META})", dir.path().display(), rundir::SUMMARY_FILE),
