@@ -541,6 +541,42 @@ pub fn sh_word(w: &str) -> String {
     }
 }
 
+/// Refuses a Slurm directory whose `shard-K` directories hold the shards of another job
+/// (another `what`, e.g. scenario, than `id`, or another number of shards than `count`),
+/// before any script is written: every task would fail on its directory. `found` reads
+/// the identity and shard of a directory (None where it holds no shard). Shards of this
+/// same job are fine: its tasks keep them.
+pub fn check_slurm_shards(
+    dir: &Path,
+    count: u32,
+    what: &str,
+    id: &str,
+    found: impl Fn(&Path) -> Option<(String, ShardSpec)>,
+) -> Result<()> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Ok(()) };
+    let mut names: Vec<PathBuf> = entries
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.is_dir()
+                && p.file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_prefix("shard-")).is_some_and(|k| k.parse::<u32>().is_ok())
+        })
+        .collect();
+    names.sort();
+    for p in names {
+        if let Some((other, spec)) = found(&p) {
+            if other != id || spec.count != count {
+                return Err(Error::invalid(
+                    "--out",
+                    format!("{} holds shard {spec} of {what} {other}, not one of this {what} {id} in {count} shards", p.display()),
+                    "a new --out (or the same job as before: its finished shards are kept)",
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Writes `DIR/shards.sbatch` (a job array of `count` tasks, each running shard
 /// `$SLURM_ARRAY_TASK_ID` into `DIR/shard-K`) and `DIR/merge.sbatch` (the merge into
 /// `DIR/merged`), and for an ensemble `DIR/scenario.toml`, which the tasks read; returns

@@ -387,6 +387,21 @@ fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
     assert_eq!(std::fs::read(whole.join("paths.csv")).unwrap(), std::fs::read(dir.join("merged/paths.csv")).unwrap());
     // The merge job drew the merged ensemble's figures, as SVG only.
     assert!(dir.join("merged/phi_band.svg").exists() && !dir.join("merged/phi_band.png").exists());
+    // The same job again into the same directory is fine (its shards are kept); another
+    // scenario or another split is refused before the scripts change.
+    let base = vec!["slurm", "--out", &d];
+    ensemble_ok(&[&base[..], &["--shards", "3"], &SCENARIO[..SCENARIO.len() - 2]].concat());
+    let scripts = std::fs::read(dir.join("shards.sbatch")).unwrap();
+    for (extra, needle) in [
+        (vec!["--shards", "3", "--seed", "9"], "shard-0 holds shard 0/3 of scenario "),
+        (vec!["--shards", "4"], "not one of this scenario"),
+    ] {
+        let o = ensemble(&[&base[..], &extra[..], &SCENARIO[..SCENARIO.len() - 2]].concat());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(needle) && err.contains("a new --out"), "expected '{needle}' in: {err}");
+    }
+    assert_eq!(std::fs::read(dir.join("shards.sbatch")).unwrap(), scripts);
 }
 
 /// sweep.csv without its wall-time column.
@@ -428,6 +443,17 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     assert!(svg.contains("width=\"700\""));
     assert!(!dir.join("merged/sweep_plot.png").exists());
     assert_eq!(std::fs::read(whole.join("sweep_plot.csv")).unwrap(), std::fs::read(dir.join("merged/sweep_plot.csv")).unwrap());
+    // The same sweep again into the same directory is fine; another grid there is
+    // refused before the scripts change.
+    let again = |grid: &[&str]| ensemble(&[&["slurm", "--shards", "3", "--backend", "cpu", "--out", &d, "sweep"], grid].concat());
+    assert!(again(&sweep).status.success());
+    let scripts = std::fs::read(dir.join("shards.sbatch")).unwrap();
+    let other: Vec<&str> = sweep.iter().map(|a| if *a == "0.02,0.05" { "0.02,0.06" } else { a }).collect();
+    let o = again(&other);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("shard-0 holds shard 0/3 of sweep ") && err.contains("not one of this sweep"), "{err}");
+    assert_eq!(std::fs::read(dir.join("shards.sbatch")).unwrap(), scripts);
 
     // What cannot work is refused before anything is written, naming the option.
     let bad = |extra: &[&str], needle: &str| {

@@ -560,6 +560,9 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             args.figure.check_used(args.plot, "--plot")?;
             args.figure.options()?;
             let res = args.scenario.scenario()?.resolve()?;
+            formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "scenario", &res.scenario.hash_hex(), |p| {
+                formation_ensemble::shard::read_shard(p).ok().map(|s| (s.scenario_hash, s.shard.spec))
+            })?;
             let mut merge = Vec::new();
             if args.plot {
                 merge.push("--plot".to_string());
@@ -594,10 +597,16 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             check.extend(["--out".to_string(), args.out.join("shard-0").display().to_string()]);
             let cli = SweepCli::try_parse_from(with_negative_values_joined(&check))
                 .map_err(|e| bad("slurm sweep", e.to_string().trim().to_string(), "the options of `ensemble sweep`"))?;
-            let (_, grid, _) = sweep_setup(&cli.args)?;
+            let (base, grid, cells) = sweep_setup(&cli.args)?;
             if args.shards as usize > grid.len() {
                 return Err(bad("--shards", format!("{} for a sweep of {} cells", args.shards, grid.len()), "at most one shard per cell"));
             }
+            let id = formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, None).grid_hash;
+            formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "sweep", &id, |p| {
+                formation_ensemble::sweep::read_meta(p, "slurm --out")
+                    .ok()
+                    .map(|m| (m.grid_hash, m.shard.unwrap_or(ShardSpec { index: 0, count: 1 })))
+            })?;
             // The merge job draws the plot the sweep asks for.
             let merge = merge_figure_args(&cli.args);
             write_slurm(&args.out, &SlurmJob::Sweep { task: &tokens, merge: &merge }, args.shards, &exe, &opts)?
