@@ -389,7 +389,7 @@ fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
     assert!(dir.join("merged/phi_band.svg").exists() && !dir.join("merged/phi_band.png").exists());
     // The same job again into the same directory is fine (its shards are kept); another
     // scenario or another split is refused before the scripts change.
-    let base = vec!["slurm", "--out", &d];
+    let base = ["slurm", "--out", &d];
     ensemble_ok(&[&base[..], &["--shards", "3"], &SCENARIO[..SCENARIO.len() - 2]].concat());
     let scripts = std::fs::read(dir.join("shards.sbatch")).unwrap();
     for (extra, needle) in [
