@@ -414,35 +414,12 @@ fn plot_and_sweep_rows(dir: &Path) -> (Triples, Triples) {
 /// the same options, and another graph seed another scenario.
 #[test]
 fn the_graph_seed_reaches_every_cell() {
+    let tree = ["--graph", "tree", "--agents", "6", "--targets", "random", "--init", "gaussian:0.5"];
+    let rest = ["--dt", "0.05", "--t-end", "100", "--paths", "64", "--backend", "cpu", "--quiet"];
     let sweep = |seed: &str| {
         let dir = tmp_absent("graph-seed");
         let d = dir.display().to_string();
-        ensemble_ok(&[
-            "sweep",
-            "--graph",
-            "tree",
-            "--agents",
-            "6",
-            "--targets",
-            "random",
-            "--init",
-            "gaussian:0.5",
-            "--graph-seed",
-            seed,
-            "--c1",
-            "0.3,0.5",
-            "--dt",
-            "0.05",
-            "--t-end",
-            "100",
-            "--paths",
-            "64",
-            "--backend",
-            "cpu",
-            "--quiet",
-            "--out",
-            &d,
-        ]);
+        ensemble_ok(&[&["sweep"], &tree[..], &["--graph-seed", seed, "--c1", "0.3,0.5"], &rest, &["--out", &d]].concat());
         let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
         let header: Vec<String> = text.lines().next().unwrap().split(',').map(String::from).collect();
         let col = |name: &str| header.iter().position(|h| h == name).unwrap();
@@ -453,31 +430,7 @@ fn the_graph_seed_reaches_every_cell() {
     assert_eq!((c1.as_str(), eps.as_str()), ("0.3", "0.1"));
     let run = tmp_absent("graph-seed-run");
     let r = run.display().to_string();
-    ensemble_ok(&[
-        "--graph",
-        "tree",
-        "--agents",
-        "6",
-        "--targets",
-        "random",
-        "--init",
-        "gaussian:0.5",
-        "--graph-seed",
-        "3",
-        "--c1",
-        "0.3",
-        "--dt",
-        "0.05",
-        "--t-end",
-        "100",
-        "--paths",
-        "64",
-        "--backend",
-        "cpu",
-        "--quiet",
-        "--out",
-        &r,
-    ]);
+    ensemble_ok(&[&tree[..], &["--graph-seed", "3", "--c1", "0.3"], &rest, &["--out", &r]].concat());
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["scenario_hash"].as_str().unwrap(), hash);
     assert_eq!(summary["convergence"][0]["converged"].as_u64().unwrap().to_string(), converged);
