@@ -366,7 +366,7 @@ pub struct Merged {
 /// the first paths' final states, and unless `without_paths` `paths.csv` when every
 /// shard wrote one). The shards are checked before `out` is created, so a refused merge
 /// leaves nothing behind (the rows of the shards' `paths.csv` are checked as they are
-/// copied: a damaged one leaves `out` without `paths.csv` and without a summary).
+/// copied: a damaged one is refused before any file of the merge is written into `out`).
 pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_paths: bool) -> Result<Merged> {
     let shards = shard_paths.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<Result<Vec<_>>>()?;
     let (scenario, acc, backend, wall_s, stream_version) = merge(&shards)?;
@@ -423,6 +423,14 @@ fn paths_parts(shards: &[(PathBuf, ShardFile)]) -> Result<Option<Vec<(PathBuf, u
     }
     let mut parts: Vec<(u32, PathBuf, u64, u64)> = Vec::new();
     for (p, s) in shards {
+        let name = s.paths_file.as_deref().unwrap_or_default();
+        if name.is_empty() || name.contains(['/', '\\']) || name == ".." {
+            return Err(Error::invalid(
+                "merge SHARD",
+                format!("{} names paths_file '{name}'", p.display()),
+                "the name of a file beside shard.json (paths.csv)",
+            ));
+        }
         let file = s.paths_csv(p).expect("every shard has paths_file");
         if !file.is_file() {
             return Err(Error::invalid(

@@ -242,6 +242,16 @@ fn shards_with_save_paths_merge_into_one_runs_paths_csv() {
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("shard-1/paths.csv") && err.contains("line 6") && err.contains("is not path 71"), "{err}");
     assert!(!again.join("summary.json").exists() && !again.join("paths.csv").exists());
+    // shard.json's paths_file names a file beside it, never one elsewhere.
+    let json = base.join("shard-1/shard.json");
+    let mut j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(j["paths_file"], "paths.csv");
+    j["paths_file"] = "../shard-0/paths.csv".into();
+    std::fs::write(&json, j.to_string()).unwrap();
+    let o = ensemble(&["merge", again.to_str().unwrap(), &s0, &s1, &s2]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("names paths_file '../shard-0/paths.csv'"), "{err}");
 }
 
 /// The merged formation picture takes the first paths' final states from whichever
