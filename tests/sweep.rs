@@ -170,6 +170,8 @@ fn bad_grids_are_refused_before_anything_runs() {
         ("--agents", "2.5", "--agents"),
         ("--scheme", "em,rk4", "--scheme"),
         ("--scheme", "em..lm:3", "--scheme"),
+        ("--c2", "0.01,0.02,0.01", "0.01 is given twice"),
+        ("--graph", "star,circle,star", "star is given twice"),
     ] {
         let dir = tmp_absent("bad");
         let d = dir.display().to_string();

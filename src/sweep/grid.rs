@@ -128,9 +128,10 @@ pub fn parse_values(param: Param, text: &str) -> Result<Vec<Value>> {
             }
             other => return Err(bad(format!("'{other}' is neither lin nor log"))),
         };
-        return Ok(values.into_iter().map(Value::Num).collect());
+        return no_repeats(values.into_iter().map(Value::Num).collect(), bad);
     }
-    text.split(',')
+    let values = text
+        .split(',')
         .map(|t| {
             let t = t.trim();
             if param.numeric() {
@@ -141,7 +142,24 @@ pub fn parse_values(param: Param, text: &str) -> Result<Vec<Value>> {
                 Ok(Value::Word(t.to_string()))
             }
         })
-        .collect()
+        .collect::<Result<Vec<_>>>()?;
+    no_repeats(values, bad)
+}
+
+/// Refuses a value given twice: its cells would be the same scenario run twice, with the
+/// same paths (every cell draws from the same seed).
+fn no_repeats(values: Vec<Value>, bad: impl Fn(String) -> Error) -> Result<Vec<Value>> {
+    for (k, v) in values.iter().enumerate() {
+        if let Some(j) = values[..k].iter().position(|w| w == v) {
+            return Err(bad(format!(
+                "{v} is given twice (values {} and {} of {}), which would run the same cell twice",
+                j + 1,
+                k + 1,
+                values.len()
+            )));
+        }
+    }
+    Ok(values)
 }
 
 /// Twelve significant digits, so that log-spaced values print as 0.001, not 0.0009999999.
@@ -271,10 +289,19 @@ mod tests {
             (Param::Graph, "star..circle:2"),
             (Param::Dt, "0.1..:3"),
             (Param::Dt, "1..2:3:4:5"),
+            (Param::Dt, "0.05,0.05"),
+            (Param::Graph, "star, star"),
+            (Param::C1, "0.1..0.1:3"),
         ] {
             let e = parse_values(p, text).unwrap_err().to_string();
             assert!(e.contains(&format!("--{}", p.name())), "{text}: {e}");
         }
+    }
+
+    #[test]
+    fn a_value_given_twice_is_refused_by_its_place() {
+        let e = parse_values(Param::Agents, "4,5,4.0").unwrap_err().to_string();
+        assert!(e.contains("--agents") && e.contains("4 is given twice (values 1 and 3 of 3)"), "{e}");
     }
 
     #[test]
