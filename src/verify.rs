@@ -56,6 +56,21 @@ impl Default for VerifyOptions {
     }
 }
 
+impl VerifyOptions {
+    /// Refuses a tolerance that is not a positive number and a test level outside (0, 1)
+    /// (a level of 1 or more fails every comparison, one of 0 or less none).
+    pub fn check(&self) -> crate::error::Result<()> {
+        use crate::error::Error;
+        if !(self.path_tolerance.is_finite() && self.path_tolerance > 0.0) {
+            return Err(Error::invalid("--tolerance", crate::error::show_num(self.path_tolerance), "a finite number > 0, e.g. 2e-4"));
+        }
+        if !(self.ks_alpha > 0.0 && self.ks_alpha < 1.0) {
+            return Err(Error::invalid("--ks-alpha", crate::error::show_num(self.ks_alpha), "a level in (0, 1), e.g. 0.01"));
+        }
+        Ok(())
+    }
+}
+
 /// Per-ε convergence fractions of both engines.
 #[derive(Clone, Debug, PartialEq)]
 pub struct FractionCheck {

@@ -215,6 +215,17 @@ fn a_negative_value_reaches_the_options_own_check_in_every_subcommand() {
     bad_input(&["run", "--eps", "-0.1,0.01"], "invalid --eps: -0.1 is not a positive number");
     bad_input(&["run", "--c1", "-inf"], "invalid --c1: -inf");
     bad_input(&["verify", "--c2", "-.5"], "invalid --c2: -0.5");
+    // verify's own thresholds, refused before its run (which would have passed or failed
+    // every comparison): no scenario line is printed.
+    for (args, needle) in [
+        (["verify", "--tolerance", "-1"], "invalid --tolerance: -1"),
+        (["verify", "--tolerance", "nan"], "invalid --tolerance: NaN"),
+        (["verify", "--ks-alpha", "2"], "invalid --ks-alpha: 2 (allowed: a level in (0, 1)"),
+        (["verify", "--ks-alpha", "0"], "invalid --ks-alpha: 0"),
+    ] {
+        bad_input(&args, needle);
+        assert!(!text(&ensemble(&args)).0.contains("scenario:"), "{args:?} ran");
+    }
     bad_input(&["figure", "paper-circle", "--dt", "-3", "--out", &o], "invalid --dt: -3");
     bad_input(&["sweep", "--c2", "-1..1:3", "--out", &o], "invalid --c2: -1");
     bad_input(&["sweep", "--t-end", "-5,10", "--out", &o], "invalid --t-end: -5");

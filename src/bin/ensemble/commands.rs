@@ -455,6 +455,9 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
 /// `ensemble verify`.
 pub fn verify(args: &VerifyArgs) -> Result<()> {
     use formation_ensemble::verify::{compare, reference_records_with, VerifyOptions};
+    let verify_opts = VerifyOptions { mode: args.mode, path_tolerance: args.tolerance, ks_alpha: args.ks_alpha };
+    // Before the run, not after it.
+    verify_opts.check()?;
     let res = args.scenario.scenario()?.resolve()?;
     let engine = choose_engine(&args.engine, args.quiet)?;
     println!("{}", report::scenario_line(&res.scenario));
@@ -485,8 +488,7 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
-    let opts = VerifyOptions { mode: args.mode, path_tolerance: args.tolerance, ks_alpha: args.ks_alpha };
-    let report = compare(&res, &batches, &reference, &opts);
+    let report = compare(&res, &batches, &reference, &verify_opts);
     let words = philox_words(&engine, &res)?;
     println!("check: {:?} ({})", report.mode, report.reason);
     if words.0 > 0 {
