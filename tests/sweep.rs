@@ -172,6 +172,7 @@ fn bad_grids_are_refused_before_anything_runs() {
         ("--scheme", "em..lm:3", "--scheme"),
         ("--c2", "0.01,0.02,0.01", "0.01 is given twice"),
         ("--graph", "star,circle,star", "star is given twice"),
+        ("--max-cells", "0", "invalid --max-cells: 0"),
     ] {
         let dir = tmp_absent("bad");
         let d = dir.display().to_string();

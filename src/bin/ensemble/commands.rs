@@ -310,6 +310,9 @@ fn duration(secs: f64) -> String {
 pub fn sweep(args: &SweepArgs) -> Result<()> {
     use formation_ensemble::sweep::{estimate_cost, load_finished, run_sweep, SweepOptions};
     let (base, grid, cells) = sweep_setup(args)?;
+    if args.max_cells == Some(0) {
+        return Err(bad("--max-cells", "0".into(), "an integer ≥ 1 (leave it out to run every cell)"));
+    }
     let dir = RunDir::create(&args.out, "sweep --out")?;
     // A torn or foreign sweep.csv is refused before the pilot run.
     let finished = load_finished(&dir, args.resume)?;
