@@ -196,17 +196,21 @@ fn number_in_digits(v: f64, digits: usize) -> String {
     let digits = digits.max(1);
     let e = v.abs().log10().floor() as i32;
     if (-3..=3).contains(&e) {
-        let s = format!("{:.*}", (digits as i32 - 1 - e).max(0) as usize, v);
-        if s.contains('.') {
-            s.trim_end_matches('0').trim_end_matches('.').to_string()
-        } else {
-            s
-        }
+        trim_zeros(&format!("{:.*}", (digits as i32 - 1 - e).max(0) as usize, v)).to_string()
     } else {
         let s = format!("{:.*e}", digits - 1, v);
         let (m, x) = s.split_once('e').unwrap_or((&s, "0"));
-        let m = if m.contains('.') { m.trim_end_matches('0').trim_end_matches('.') } else { m };
-        format!("{m}e{x}")
+        format!("{}e{x}", trim_zeros(m))
+    }
+}
+
+/// A decimal without the zeros after its last significant digit (and without a bare
+/// point): "0.300" → "0.3", "5.00" → "5"; a number without a point is left alone.
+fn trim_zeros(s: &str) -> &str {
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.')
+    } else {
+        s
     }
 }
 
@@ -217,11 +221,22 @@ fn linear_tick_label(v: f64) -> String {
         return short_number(v);
     }
     let s = format!("{v:.9}");
-    let s = s.trim_end_matches('0').trim_end_matches('.');
+    let s = trim_zeros(&s);
     if s == "-0" {
         "0".into()
     } else {
         s.into()
+    }
+}
+
+/// The label of slot k at a tick on its centre `k + centre`, nothing at other ticks (the
+/// mesh puts its ticks where it likes): for categories and heatmap cells.
+fn slot_label(v: f64, centre: f64, labels: &[String]) -> String {
+    let k = (v - centre).round();
+    if (v - centre - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < labels.len() {
+        labels[k as usize].clone()
+    } else {
+        String::new()
     }
 }
 
@@ -406,15 +421,7 @@ where
         .y_label_area_size(60)
         .build_cartesian_2d(-0.5f64..(n as f64 - 0.5), 0f64..1.0)
         .map_err(plot_err)?;
-    let label = |x: &f64| {
-        let k = x.round();
-        // Only at the slots' centres (the mesh puts its ticks where it likes).
-        if (x - k).abs() < 1e-9 && k >= 0.0 && (k as usize) < c.x_labels.len() {
-            c.x_labels[k as usize].clone()
-        } else {
-            String::new()
-        }
-    };
+    let label = |x: &f64| slot_label(*x, 0.0, &c.x_labels);
     chart
         .configure_mesh()
         .disable_x_mesh()
@@ -800,22 +807,8 @@ where
             .y_desc(c.y_desc.as_str())
             .x_labels(nx * 2 + 1)
             .y_labels(ny * 2 + 1)
-            .x_label_formatter(&|v| {
-                let k = (*v - 0.5).round();
-                if (v - 0.5 - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < xs.len() {
-                    xs[k as usize].clone()
-                } else {
-                    String::new()
-                }
-            })
-            .y_label_formatter(&|v| {
-                let k = (*v - 0.5).round();
-                if (v - 0.5 - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < ys.len() {
-                    ys[k as usize].clone()
-                } else {
-                    String::new()
-                }
-            })
+            .x_label_formatter(&|v| slot_label(*v, 0.5, &xs))
+            .y_label_formatter(&|v| slot_label(*v, 0.5, &ys))
             .draw()
             .map_err(plot_err)?;
         for (yi, row) in c.cells.iter().enumerate() {

@@ -106,16 +106,32 @@ impl ShardFile {
     /// Where this shard's `paths.csv` is, read from `path` (its directory or its
     /// `shard.json`); None when it ran without `--save-paths`.
     pub fn paths_csv(&self, path: &Path) -> Option<PathBuf> {
-        let dir = if path.is_dir() { path } else { path.parent().unwrap_or(Path::new(".")) };
-        self.paths_file.as_ref().map(|name| dir.join(name))
+        self.paths_file.as_ref().map(|name| shard_dir(path).join(name))
+    }
+}
+
+/// A shard's directory, from the directory or its `shard.json` as a merge is given it.
+fn shard_dir(path: &Path) -> &Path {
+    if path.is_dir() {
+        path
+    } else {
+        path.parent().unwrap_or(Path::new("."))
+    }
+}
+
+/// A shard's `shard.json`, from its directory or the file itself.
+fn shard_json(path: &Path) -> PathBuf {
+    if path.is_dir() {
+        path.join(SHARD_FILE)
+    } else {
+        path.to_path_buf()
     }
 }
 
 /// Reads a shard from its directory (or its `shard.json` itself).
 pub fn read_shard(path: &Path) -> Result<ShardFile> {
-    let dir = path.is_dir();
-    let file = if dir { path.join(SHARD_FILE) } else { path.to_path_buf() };
-    if dir && !file.exists() {
+    let file = shard_json(path);
+    if path.is_dir() && !file.exists() {
         // Say what the directory is instead, when it is something else this tool wrote.
         let what = if path.join(crate::sweep::SWEEP_META).exists() {
             "a sweep's directory (sweep.json), among shards of an ensemble"
@@ -196,8 +212,7 @@ pub fn check_split(entries: &[(&Path, &str, ShardSpec)], what: &str) -> Result<V
 pub fn check_out_apart(out: &Path, field: &str, shards: &[PathBuf]) -> Result<()> {
     let Ok(out_real) = out.canonicalize() else { return Ok(()) };
     for p in shards {
-        let dir = if p.is_dir() { p.as_path() } else { p.parent().unwrap_or(Path::new(".")) };
-        if dir.canonicalize().is_ok_and(|d| d == out_real) {
+        if shard_dir(p).canonicalize().is_ok_and(|d| d == out_real) {
             return Err(Error::invalid(
                 field,
                 format!("{} is the shard {} itself: the merge would replace its files", out.display(), p.display()),
@@ -241,7 +256,7 @@ pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, 
     let res = first.scenario.resolve()?;
     let fresh = crate::runner::new_accumulator(&res);
     for (p, s) in shards {
-        let file = if p.is_dir() { p.join(SHARD_FILE) } else { p.clone() };
+        let file = shard_json(p);
         let bad = |problem: String| Error::FileContent { field: "merge SHARD".into(), path: file.clone(), line: 0, problem };
         let (lo, n) = s.shard.spec.range(first.scenario.paths);
         if (s.shard.first_path, s.shard.paths) != (lo, n) {

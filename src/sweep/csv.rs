@@ -171,6 +171,11 @@ pub struct SweepMeta {
 }
 
 impl SweepMeta {
+    /// Which shard this directory holds: 0/1 for a whole sweep.
+    pub fn shard_spec(&self) -> ShardSpec {
+        self.shard.unwrap_or(ShardSpec { index: 0, count: 1 })
+    }
+
     /// The description of a sweep of `cells` on `base` (this shard of it, if any).
     pub fn new(base: &Scenario, grid: &Grid, cells: &[Resolved], shard: Option<ShardSpec>) -> Self {
         let mut h: u64 = 0xcbf2_9ce4_8422_2325;

@@ -262,11 +262,8 @@ pub fn estimate_cost(cells: &[Resolved], engine: &Engine, dt_check: bool) -> Res
 /// the merged rows ([`super::row_backends`]).
 pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf]) -> Result<(Grid, Vec<String>)> {
     let metas: Vec<SweepMeta> = shards.iter().map(|d| read_meta(d, "merge SHARD")).collect::<Result<_>>()?;
-    let entries: Vec<(&Path, &str, ShardSpec)> = shards
-        .iter()
-        .zip(&metas)
-        .map(|(d, m)| (d.as_path(), m.grid_hash.as_str(), m.shard.unwrap_or(ShardSpec { index: 0, count: 1 })))
-        .collect();
+    let entries: Vec<(&Path, &str, ShardSpec)> =
+        shards.iter().zip(&metas).map(|(d, m)| (d.as_path(), m.grid_hash.as_str(), m.shard_spec())).collect();
     check_split(&entries, "sweep")?;
     crate::shard::check_out_apart(out, field, shards)?;
     if let Some(spec) = read_meta(out, field).ok().and_then(|m| m.shard) {

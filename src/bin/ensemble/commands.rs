@@ -608,9 +608,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             }
             let id = formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, None).grid_hash;
             formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "sweep", &id, |p| {
-                formation_ensemble::sweep::read_meta(p, "slurm --out")
-                    .ok()
-                    .map(|m| (m.grid_hash, m.shard.unwrap_or(ShardSpec { index: 0, count: 1 })))
+                formation_ensemble::sweep::read_meta(p, "slurm --out").ok().map(|m| (m.grid_hash.clone(), m.shard_spec()))
             })?;
             // The merge job draws the plot the sweep asks for.
             let merge = merge_figure_args(&cli.args);
