@@ -86,9 +86,30 @@ pub fn show_num(x: f64) -> String {
     }
 }
 
+/// A number computed from the user's (T = steps·dt), shown as [`show_num`] does after
+/// rounding to 12 significant digits, so that the last bits of rounding noise do not
+/// print (0.9, not 0.8999999999999999).
+pub fn show_rounded(x: f64) -> String {
+    if x == 0.0 || !x.is_finite() {
+        return show_num(x);
+    }
+    show_num(format!("{x:.11e}").parse().unwrap_or(x))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn computed_numbers_drop_their_rounding_noise() {
+        assert_eq!(show_rounded(3.0 * 0.3), "0.9");
+        assert_eq!(show_rounded(0.1 + 0.2), "0.3");
+        assert_eq!(show_rounded(5000.0), "5000");
+        assert_eq!(show_rounded(1.0 / 3.0), "0.333333333333");
+        assert_eq!(show_rounded(27777.775), "27777.775");
+        assert_eq!(show_rounded(-2e-9 / 3.0), "-6.66666666667e-10");
+        assert_eq!(show_rounded(f64::INFINITY), "inf");
+    }
 
     #[test]
     fn numbers_in_messages_stay_short() {

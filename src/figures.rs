@@ -89,7 +89,7 @@ fn caption(s: &Summary) -> String {
         sc.c2,
         sc.schedule,
         s.run.dt,
-        s.run.t_end,
+        crate::error::show_rounded(s.run.t_end),
         s.run.paths_completed,
         s.run.seed,
         s.backend.kind

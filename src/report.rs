@@ -463,7 +463,7 @@ pub fn scenario_line(sc: &Scenario) -> String {
         sc.schedule,
         sc.c1,
         sc.c2,
-        sc.t_end,
+        crate::error::show_rounded(sc.t_end),
         sc.dt,
         sc.scheme,
         sc.seed
@@ -552,7 +552,7 @@ pub fn deterministic_text(res: &Resolved, b: &Baseline) -> String {
         res.system.dim(),
         s.targets,
         s.init,
-        res.grid.t_end()
+        crate::error::show_rounded(res.grid.t_end())
     );
     t += "deterministic system (no noise):\n";
     for d in &b.runs {

@@ -42,17 +42,54 @@ pub enum BackendChoice {
     Reference,
 }
 
+impl BackendChoice {
+    /// The name `--backend` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            BackendChoice::Auto => "auto",
+            BackendChoice::Gpu => "gpu",
+            BackendChoice::Cpu => "cpu",
+            BackendChoice::Reference => "reference",
+        }
+    }
+
+    /// Refuses `--adapter` and `--precision` where the backend would not use them: an
+    /// adapter picks a GPU (auto or gpu), and f64 is the CPU's arithmetic (the GPU kernels
+    /// are f32), so it goes with cpu, reference (always f64) or auto without an adapter,
+    /// which then runs on the CPU.
+    pub fn check(self, adapter: Option<&str>, precision: Precision) -> Result<()> {
+        if let (BackendChoice::Cpu | BackendChoice::Reference, Some(a)) = (self, adapter) {
+            return Err(Error::invalid(
+                "--adapter",
+                format!("'{a}' with --backend {}", self.name()),
+                "--adapter with --backend auto or gpu (it picks the GPU adapter)",
+            ));
+        }
+        if precision == Precision::F64 && (self == BackendChoice::Gpu || adapter.is_some()) {
+            return Err(Error::invalid(
+                "--precision",
+                format!("f64 with {}", if adapter.is_some() { "--adapter" } else { "--backend gpu" }),
+                "f64 on the CPU (--backend cpu, or auto without --adapter); the GPU kernels are f32",
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// What a build without the `gpu` feature says when a GPU is asked for.
 #[cfg(not(feature = "gpu"))]
 pub const NO_GPU_BUILD: &str = "this ensemble was built without the `gpu` feature (cargo build --no-default-features)";
 
 impl Engine {
-    /// Resolves `--backend`, `--adapter` and `--precision`. `notice` receives the one-line
-    /// message printed when `auto` falls back to the CPU.
+    /// Resolves `--backend`, `--adapter` and `--precision` (checked by
+    /// [`BackendChoice::check`]; auto with f64 is the CPU). `notice` receives the
+    /// one-line message printed when `auto` falls back to the CPU.
     pub fn choose(backend: BackendChoice, adapter: Option<&str>, precision: Precision, notice: &mut dyn FnMut(String)) -> Result<Engine> {
+        backend.check(adapter, precision)?;
         match backend {
             BackendChoice::Reference => Ok(Engine::Reference),
-            BackendChoice::Cpu if adapter.is_none() => Ok(Engine::Cpu(precision)),
+            BackendChoice::Cpu => Ok(Engine::Cpu(precision)),
+            BackendChoice::Auto if precision == Precision::F64 => Ok(Engine::Cpu(precision)),
             BackendChoice::Auto if adapter.is_none() => {
                 match Self::gpu(adapter, false) {
                     Ok(e) => Ok(e),

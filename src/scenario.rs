@@ -38,7 +38,8 @@ pub struct Scenario {
     pub dt: f64,
     /// Time-stepping scheme: em, lm, heun or lm-heun (default: em; see [`Scheme`]).
     pub scheme: Scheme,
-    /// Number of Φ checkpoints after t = 0 (default: 100).
+    /// Number of Φ checkpoints after t = 0, at most one per step: a run of fewer steps
+    /// records Φ at every step (default: 100).
     #[serde(deserialize_with = "crate::whole::deserialize")]
     pub checkpoints: u32,
     /// Seed of every random stream (default: 1).
@@ -153,6 +154,25 @@ pub struct Resolved {
     pub record: RecordOptions,
 }
 
+impl Resolved {
+    /// What to tell the user when the horizon asked for, `asked`, is not a whole number of
+    /// steps of dt: the run takes the nearest whole number and ends there; None when it is.
+    pub fn horizon_note(&self, asked: f64) -> Option<String> {
+        let got = self.grid.t_end();
+        if (got - asked).abs() <= 1e-9 * asked.abs() {
+            return None;
+        }
+        Some(format!(
+            "note: --t-end {} is {} steps of dt = {}; the run takes the nearest whole number, {} steps, and ends at T = {}",
+            show_num(asked),
+            crate::error::show_rounded((asked / self.grid.dt * 100.0).round() / 100.0),
+            show_num(self.grid.dt),
+            self.grid.steps,
+            crate::error::show_rounded(got)
+        ))
+    }
+}
+
 fn positive(field: &str, v: f64, allowed: &str) -> Result<()> {
     if v.is_finite() && v > 0.0 {
         Ok(())
@@ -252,8 +272,8 @@ impl Scenario {
             ));
         }
         let steps = steps as u32;
-        if self.checkpoints == 0 || self.checkpoints > steps {
-            return Err(Error::invalid("--checkpoints", format!("{}", self.checkpoints), format!("1 ..= the number of steps ({steps})")));
+        if self.checkpoints == 0 {
+            return Err(Error::invalid("--checkpoints", "0", "an integer ≥ 1 (a number above the steps records every step)"));
         }
         const EPS_ALLOWED: &str = "a comma-separated list of distinct positive numbers, e.g. 0.1,0.01,0.001";
         if self.eps.is_empty() {
@@ -300,6 +320,8 @@ impl Scenario {
         scenario.dim = Some(system.dim());
         scenario.graph_seed = Some(graph_seed);
         scenario.t_end = steps as f64 * self.dt;
+        // More checkpoints than steps is every step (the default 100 on a short run).
+        scenario.checkpoints = self.checkpoints.min(steps);
         Ok(Resolved { scenario, system, init, grid, record })
     }
 }
@@ -315,6 +337,35 @@ mod tests {
         assert_eq!(r.grid.steps, 1_000_000);
         assert_eq!(r.grid.n_checkpoints(), 101);
         assert!(r.init.is_fixed());
+    }
+
+    #[test]
+    fn a_horizon_between_two_steps_is_told() {
+        let asked = Scenario { t_end: 1.0, dt: 0.3, checkpoints: 3, ..Scenario::default() };
+        let r = asked.resolve().unwrap();
+        assert_eq!(r.grid.steps, 3);
+        let note = r.horizon_note(asked.t_end).expect("T = 1 is not a whole number of steps of 0.3");
+        assert!(note.contains("--t-end 1 is 3.33 steps of dt = 0.3") && note.ends_with("3 steps, and ends at T = 0.9"), "{note}");
+        // A whole number of steps, up to the rounding of steps·dt, says nothing.
+        for (t_end, dt) in [(5000.0, 0.005), (0.9, 0.3), (27777.775, 0.005), (1.0, 0.1)] {
+            let asked = Scenario { t_end, dt, checkpoints: 1, ..Scenario::default() };
+            assert_eq!(asked.resolve().unwrap().horizon_note(t_end), None, "{t_end} {dt}");
+        }
+    }
+
+    #[test]
+    fn a_run_shorter_than_its_checkpoints_records_every_step() {
+        // The default 100 checkpoints on a 20-step run: Φ at every step, and the
+        // resolved scenario says so (so that it resolves to the same grid again).
+        let r = Scenario { t_end: 1.0, dt: 0.05, ..Scenario::default() }.resolve().unwrap();
+        assert_eq!((r.grid.steps, r.grid.checkpoint_every, r.grid.n_checkpoints()), (20, 1, 21));
+        assert_eq!(r.scenario.checkpoints, 20);
+        assert_eq!(r.scenario.resolve().unwrap().grid, r.grid);
+        // Fewer checkpoints than steps are kept as given.
+        let r = Scenario { t_end: 1.0, dt: 0.05, checkpoints: 4, ..Scenario::default() }.resolve().unwrap();
+        assert_eq!((r.scenario.checkpoints, r.grid.checkpoint_every, r.grid.n_checkpoints()), (4, 5, 5));
+        let e = Scenario { checkpoints: 0, ..Scenario::default() }.resolve().unwrap_err().to_string();
+        assert!(e.contains("--checkpoints") && e.contains("≥ 1"), "{e}");
     }
 
     #[test]

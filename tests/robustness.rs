@@ -347,7 +347,7 @@ fn every_subcommand_that_computes_takes_the_same_flags() {
     // The sweep's plot-ε help says what it does.
     let (out, _) = ensemble_ok(&["sweep", "--help"]);
     assert!(!out.contains("when swept"), "{out}");
-    for sub in ["sweep", "figure", "verify"] {
+    for sub in ["sweep", "figure", "verify", "slurm"] {
         let (out, _) = ensemble_ok(&[sub, "--help"]);
         for flag in ["--backend", "--adapter", "--precision", "--batch", "--quiet"] {
             assert!(out.contains(flag), "{sub} --help lacks {flag}");
@@ -368,4 +368,68 @@ fn a_cpu_only_build_refuses_the_gpu_clearly() {
     a.retain(|x| *x != "--backend" && *x != "cpu");
     let (out, err) = ensemble_ok(&a);
     assert!(out.contains("backend: cpu") && err.contains("running on the CPU"), "{out}{err}");
+}
+
+#[test]
+fn engine_options_the_backend_would_not_use_are_refused_before_anything_is_written() {
+    let dir = tmp_absent("engine-flags");
+    let d = dir.display().to_string();
+    let quick = &QUICK[..10];
+    for (flags, needle) in [
+        (&["--backend", "cpu", "--adapter", "llvm"][..], "invalid --adapter: 'llvm' with --backend cpu"),
+        (&["--backend", "reference", "--adapter", "llvm"][..], "with --backend reference"),
+        (&["--backend", "gpu", "--precision", "f64"][..], "invalid --precision: f64 with --backend gpu"),
+        (&["--adapter", "llvm", "--precision", "f64"][..], "f64 with --adapter"),
+    ] {
+        for sub in [&[][..], &["sweep", "--c1", "0.1,0.2"][..], &["verify"][..]] {
+            let mut args = sub.to_vec();
+            args.extend(quick);
+            args.extend(flags);
+            if sub.first() != Some(&"verify") {
+                args.extend(["--out", &d]);
+            }
+            bad_input(&args, needle);
+            assert!(!dir.exists(), "{args:?} created --out");
+        }
+        let mut args = vec!["slurm", "--shards", "2", "--out", &d];
+        args.extend(quick);
+        args.extend(flags);
+        bad_input(&args, needle);
+        assert!(!dir.exists(), "{args:?} wrote scripts");
+    }
+    // f64 is the CPU's: auto runs it there, without looking for a GPU (no fallback notice).
+    let mut args = quick.to_vec();
+    args.extend(["--precision", "f64"]);
+    let (out, err) = ensemble_ok(&args);
+    assert!(out.contains("backend: cpu (f64,") && !err.contains("no hardware GPU"), "{out}{err}");
+}
+
+#[test]
+fn a_horizon_between_two_steps_is_told_and_short_runs_take_the_default_checkpoints() {
+    // T = 1 at dt = 0.3: 3 steps, to T = 0.9, said once (and not under --quiet); the
+    // default 100 checkpoints on a 3-step run are every step.
+    let args = ["--paths", "4", "--t-end", "1", "--dt", "0.3", "--backend", "cpu"];
+    let (out, err) = ensemble_ok(&args);
+    assert!(
+        err.contains("note: --t-end 1 is 3.33 steps of dt = 0.3; the run takes the nearest whole number, 3 steps, and ends at T = 0.9"),
+        "{err}"
+    );
+    assert!(out.contains(", T = 0.9, dt = 0.3,") && out.contains("3 steps each"), "{out}");
+    let (_, err) = ensemble_ok(&[&args[..], &["--quiet"]].concat());
+    assert!(err.is_empty(), "{err}");
+    let (toml, _) = ensemble_ok(&[&args[..], &["--dump-scenario", "--quiet"]].concat());
+    assert!(toml.contains("checkpoints = 3\n"), "{toml}");
+    // So does slurm, whose tasks run the same 3 steps; its --quiet leaves only what it wrote.
+    let d = tmp_absent("slurm-horizon");
+    let d = d.display().to_string();
+    let slurm = [&["slurm", "--shards", "2", "--out", &d][..], &args[..]].concat();
+    let (out, err) = ensemble_ok(&slurm);
+    assert!(err.contains("the run takes the nearest whole number, 3 steps") && out.starts_with("wrote "), "{out}{err}");
+    let (out, err) = ensemble_ok(&[&slurm[..], &["--quiet"]].concat());
+    assert!(err.is_empty() && out.starts_with("wrote ") && out.contains("submit with:"), "{out}{err}");
+    // A whole number of steps says nothing.
+    let (_, err) = ensemble_ok(&["--paths", "4", "--t-end", "0.9", "--dt", "0.3", "--backend", "cpu"]);
+    assert!(!err.contains("steps of dt"), "{err}");
+    // An explicit 0 is still refused.
+    bad_input(&["--paths", "4", "--checkpoints", "0"], "invalid --checkpoints: 0");
 }

@@ -373,13 +373,15 @@ fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("given without --plot"));
     assert!(!dir.exists());
-    args.extend(["--plot", "--format", "svg", "--save-paths"]);
+    // The engine options reach the tasks: f64 (so the numbers below are the f64 run's)
+    // and the batch.
+    args.extend(["--plot", "--format", "svg", "--save-paths", "--precision", "f64", "--batch", "50"]);
     let o = ensemble(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let merge = std::fs::read_to_string(dir.join("merge.sbatch")).unwrap();
     assert!(merge.contains(" merge --plot --format=svg --width=900 --height=560 "), "{merge}");
     let scripts = std::fs::read_to_string(dir.join("shards.sbatch")).unwrap();
-    assert!(scripts.contains("--backend auto --save-paths"), "{scripts}");
+    assert!(scripts.contains("--backend auto --precision f64 --batch 50 --save-paths"), "{scripts}");
     // The tasks on this machine: the CPU (`auto` would take a software adapter).
     std::fs::write(dir.join("shards.sbatch"), scripts.replace("--backend auto", "--backend cpu")).unwrap();
     run_scripts(&dir, 3);
@@ -390,9 +392,11 @@ fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
     let whole = tmp_absent("slurm-run-whole");
     let mut args = SCENARIO.to_vec();
     let w = whole.display().to_string();
-    args.extend(["--quiet", "--save-paths", "--out", &w]);
+    args.extend(["--quiet", "--save-paths", "--precision", "f64", "--out", &w]);
     assert!(ensemble(&args).status.success());
     assert_eq!(numbers(&whole), numbers(&dir.join("merged")));
+    let summary = std::fs::read_to_string(dir.join("merged/summary.json")).unwrap();
+    assert!(summary.contains("\"precision\": \"f64\""), "{summary}");
     // The tasks wrote their paths' rows (--save-paths) and the merge joined them.
     assert_eq!(std::fs::read(whole.join("paths.csv")).unwrap(), std::fs::read(dir.join("merged/paths.csv")).unwrap());
     // The merge job drew the merged ensemble's figures, as SVG only.
@@ -485,4 +489,13 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     bad(&["sweep", "--c2", "0.01,0.02"], "for a sweep of 2 cells");
     bad(&["sweep", "--c2", "0.01..x:3"], "--c2");
     bad(&["sweep", "--no-such-option", "1"], "--no-such-option");
+    // The engine options before `sweep` reach its tasks; once, and as the backend takes them.
+    bad(&["--batch", "5", "sweep", "--c2", "0.01,0.02,0.03", "--batch=6"], "--batch given both before and after `sweep`");
+    bad(&["--backend", "cpu", "sweep", "--c2", "0.01,0.02,0.03", "--adapter", "x"], "--adapter: 'x' with --backend cpu");
+    bad(&["--backend", "gpu", "--precision", "f64", "sweep", "--c2", "0.01,0.02,0.03"], "f64 with --backend gpu");
+    let d = tmp_absent("slurm-sweep-engine");
+    let o = ensemble(&["slurm", "--shards", "3", "--out", &d.display().to_string(), "--batch", "5", "sweep", "--c2", "0.01,0.02,0.03"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let script = std::fs::read_to_string(d.join("shards.sbatch")).unwrap();
+    assert!(script.contains(" sweep --c2 0.01,0.02,0.03 --batch 5 --shard"), "{script}");
 }

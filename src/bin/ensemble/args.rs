@@ -99,14 +99,27 @@ pub struct EngineArgs {
     #[arg(long, value_enum, default_value = "auto")]
     pub backend: BackendChoice,
     /// Pick the GPU adapter whose name contains this (case-insensitive); implies a GPU
+    /// (with --backend auto or gpu)
     #[arg(long)]
     pub adapter: Option<String>,
-    /// Arithmetic of the CPU backend (the GPU is always f32)
+    /// Arithmetic of the CPU backend: f64 runs on the CPU (auto then picks it; refused
+    /// with --backend gpu or --adapter, since the GPU is always f32)
     #[arg(long, value_enum, default_value = "f32")]
     pub precision: Precision,
     /// Paths per batch [default: the backend's: adapter limits on a GPU, 4096 on the CPU]
     #[arg(long, value_parser = whole::<u32>)]
     pub batch: Option<u32>,
+}
+
+impl EngineArgs {
+    /// Refuses a --batch of 0 and an --adapter or --precision the backend would not use
+    /// ([`BackendChoice::check`]), before anything is written.
+    pub fn check(&self) -> anyhow::Result<()> {
+        if self.batch == Some(0) {
+            return Err(bad("--batch", "0".into(), "an integer ≥ 1"));
+        }
+        Ok(self.backend.check(self.adapter.as_deref(), self.precision)?)
+    }
 }
 
 #[derive(Parser, Debug)]
@@ -217,9 +230,12 @@ pub struct SlurmArgs {
     /// Time limit per task, HH:MM:SS
     #[arg(long)]
     pub time: Option<String>,
-    /// Backend of the tasks
-    #[arg(long, value_enum, default_value = "auto")]
-    pub backend: BackendChoice,
+    /// The tasks' --backend, --adapter, --precision and --batch, as `run` takes them
+    #[command(flatten)]
+    pub engine: EngineArgs,
+    /// No notices; only what was written (and submitted)
+    #[arg(long)]
+    pub quiet: bool,
     /// Submit the array and the merge job (sbatch) instead of only writing them
     #[arg(long)]
     pub submit: bool,
@@ -244,7 +260,8 @@ pub enum SlurmJobArgs {
     /// Shard a sweep: `ensemble slurm --shards M --out DIR [slurm options] sweep [sweep
     /// options]`; each task runs the cells k with k mod M = K, the merge job joins them
     /// into DIR/merged/sweep.csv and draws the plot. The sweep's own --out, --shard,
-    /// --resume, --max-cells, --backend and --quiet are set by the tasks.
+    /// --resume, --max-cells, --backend and --quiet are set by the tasks; --adapter,
+    /// --precision and --batch go before or after `sweep`, not both.
     Sweep {
         /// The options of `ensemble sweep`
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
@@ -516,7 +533,8 @@ pub struct ScenarioArgs {
     /// averaging), heun (trapezoidal drift), lm-heun (both) [default: em]
     #[arg(long)]
     pub scheme: Option<Scheme>,
-    /// Number of Φ checkpoints after t = 0 [default: 100]
+    /// Number of Φ checkpoints after t = 0, at most one per step (more records every
+    /// step) [default: 100]
     #[arg(long, value_parser = whole::<u32>)]
     pub checkpoints: Option<u32>,
     /// Seed of all random streams [default: 1]

@@ -29,9 +29,7 @@ fn stop_on_ctrl_c() -> Arc<AtomicBool> {
 
 /// The engine the flags ask for; the fallback notice is printed unless `quiet`.
 fn choose_engine(e: &EngineArgs, quiet: bool) -> Result<Engine> {
-    if e.batch == Some(0) {
-        return Err(bad("--batch", "0".into(), "an integer ≥ 1"));
-    }
+    e.check()?;
     Ok(Engine::choose(e.backend, e.adapter.as_deref(), e.precision, &mut |m| {
         if !quiet {
             eprintln!("{m}");
@@ -49,12 +47,25 @@ fn run_options(e: &EngineArgs, quiet: bool) -> RunOptions {
     }
 }
 
+/// The flags' scenario resolved, with a notice (unless `quiet`) where its horizon is not
+/// a whole number of steps.
+fn resolve(scenario: &ScenarioArgs, quiet: bool) -> Result<Resolved> {
+    let asked = scenario.scenario()?;
+    let res = asked.resolve()?;
+    match res.horizon_note(asked.t_end) {
+        Some(note) if !quiet => eprintln!("{note}"),
+        _ => {}
+    }
+    Ok(res)
+}
+
 /// `ensemble [run]`.
 pub fn run(args: &RunArgs) -> Result<()> {
     // The figure options are checked before the run, not after it.
     args.figure.check_used(args.plot, "--plot")?;
     let figure = args.figure.options()?;
-    let res = args.scenario.scenario()?.resolve()?;
+    args.engine.check()?;
+    let res = resolve(&args.scenario, args.quiet)?;
     if args.dump_scenario {
         print!("{}", res.scenario.to_toml());
         return Ok(());
@@ -228,6 +239,7 @@ pub fn figure(args: &FigureArgs) -> Result<()> {
     scenario.seed = args.seed;
     scenario.checkpoints = 500;
     let res = scenario.resolve()?;
+    args.engine.check()?;
     let out = RunDir::create(&args.out, "--out")?;
     let engine = choose_engine(&args.engine, args.quiet)?;
     if !args.quiet {
@@ -313,6 +325,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     if args.max_cells == Some(0) {
         return Err(bad("--max-cells", "0".into(), "an integer ≥ 1 (leave it out to run every cell)"));
     }
+    args.engine.check()?;
     let dir = RunDir::create(&args.out, "sweep --out")?;
     // A torn or foreign sweep.csv is refused before the pilot run.
     let finished = load_finished(&dir, args.resume)?;
@@ -461,7 +474,7 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     let verify_opts = VerifyOptions { mode: args.mode, path_tolerance: args.tolerance, ks_alpha: args.ks_alpha };
     // Before the run, not after it.
     verify_opts.check()?;
-    let res = args.scenario.scenario()?.resolve()?;
+    let res = resolve(&args.scenario, args.quiet)?;
     let engine = choose_engine(&args.engine, args.quiet)?;
     println!("{}", report::scenario_line(&res.scenario));
     println!("backend: {}", engine.describe());
@@ -558,13 +571,19 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
         return Err(bad("--shards", "0".into(), "an integer ≥ 1"));
     }
     let exe = std::env::current_exe().context("cannot locate the ensemble binary")?;
-    let backend = format!("{:?}", args.backend).to_lowercase();
-    let opts = SlurmOptions { partition: args.partition.clone(), gpus_per_task: args.gpus_per_task, time: args.time.clone(), backend };
+    let engine = &args.engine;
+    let opts = SlurmOptions {
+        partition: args.partition.clone(),
+        gpus_per_task: args.gpus_per_task,
+        time: args.time.clone(),
+        backend: engine.backend.name().to_string(),
+    };
     let (array, merge_job) = match &args.job {
         None => {
             args.figure.check_used(args.plot, "--plot")?;
             args.figure.options()?;
-            let res = args.scenario.scenario()?.resolve()?;
+            engine.check()?;
+            let res = resolve(&args.scenario, args.quiet)?;
             formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "scenario", &res.scenario.hash_hex(), |p| {
                 formation_ensemble::shard::read_shard(p).ok().map(|s| (s.scenario_hash, s.shard.spec))
             })?;
@@ -573,7 +592,10 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
                 merge.push("--plot".to_string());
                 merge.extend(figure_args(&args.figure));
             }
-            let task: Vec<String> = if args.save_paths { vec!["--save-paths".into()] } else { vec![] };
+            let mut task = engine_task_args(engine);
+            if args.save_paths {
+                task.push("--save-paths".into());
+            }
             write_slurm(&args.out, &SlurmJob::Run { scenario: &res.scenario, task: &task, merge: &merge }, args.shards, &exe, &opts)?
         }
         Some(SlurmJobArgs::Sweep { args: tokens }) => {
@@ -596,12 +618,25 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
                     "the sweep's options after `sweep`, e.g. `slurm --shards 4 --out DIR sweep --preset paper-star --c2 1e-4..1e-1:log:13`",
                 ));
             }
-            let tokens = sweep_task_args(tokens)?;
+            let mut tokens = sweep_task_args(tokens)?;
+            // The engine options given before `sweep` go to the sweep's tasks.
+            for flag in engine_task_args(engine).chunks(2) {
+                if tokens.iter().any(|t| t.split('=').next() == Some(flag[0].as_str())) {
+                    return Err(bad(
+                        "slurm sweep",
+                        format!("{} given both before and after `sweep`", flag[0]),
+                        "--adapter, --precision and --batch once, before or after `sweep`",
+                    ));
+                }
+                tokens.extend(flag.iter().cloned());
+            }
             let mut check = vec!["ensemble sweep".to_string()];
             check.extend(tokens.iter().cloned());
             check.extend(["--out".to_string(), args.out.join("shard-0").display().to_string()]);
             let cli = SweepCli::try_parse_from(with_negative_values_joined(&check))
                 .map_err(|e| bad("slurm sweep", e.to_string().trim().to_string(), "the options of `ensemble sweep`"))?;
+            // The tasks' backend is the one before `sweep`.
+            EngineArgs { backend: engine.backend, ..cli.args.engine.clone() }.check()?;
             let (base, grid, cells) = sweep_setup(&cli.args)?;
             if args.shards as usize > grid.len() {
                 return Err(bad("--shards", format!("{} for a sweep of {} cells", args.shards, grid.len()), "at most one shard per cell"));
@@ -628,6 +663,22 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
         args.out.join("merged").display()
     );
     Ok(())
+}
+
+/// The engine options other than --backend (which the task line sets) as flag and
+/// value pairs, where they are not the defaults.
+fn engine_task_args(e: &EngineArgs) -> Vec<String> {
+    let mut out = Vec::new();
+    if let Some(a) = &e.adapter {
+        out.extend(["--adapter".to_string(), a.clone()]);
+    }
+    if e.precision != formation_ensemble::cpu::backend::Precision::default() {
+        out.extend(["--precision".to_string(), e.precision.name().to_string()]);
+    }
+    if let Some(b) = e.batch {
+        out.extend(["--batch".to_string(), b.to_string()]);
+    }
+    out
 }
 
 /// The `ensemble merge` options that draw a sweep's plot as `sweep` would: its
