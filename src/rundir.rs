@@ -391,6 +391,9 @@ impl Drop for PathsCsv {
     }
 }
 
+/// Rows copied between two updates of the merge's progress bar.
+const ROWS_PER_TICK: u64 = 4096;
+
 impl PathsCsv {
     /// Starts the file with its header.
     pub fn create(path: &Path, eps: &[f64]) -> Result<Self> {
@@ -414,8 +417,8 @@ impl PathsCsv {
     /// Appends the rows of another `paths.csv` (a shard's), which must have this file's
     /// header and exactly the rows of paths `first .. first + count` in order; `field`
     /// names the part in errors. The rows are copied as they are, so the merged file is
-    /// the one a run of all paths writes.
-    pub fn append_part(&mut self, part: &Path, first: u64, count: u64, field: &str) -> Result<()> {
+    /// the one a run of all paths writes. `bar`, if any, counts the rows.
+    pub fn append_part(&mut self, part: &Path, first: u64, count: u64, field: &str, bar: Option<&indicatif::ProgressBar>) -> Result<()> {
         use std::io::BufRead;
         let bad = |line: usize, problem: String| Error::FileContent { field: field.into(), path: part.to_path_buf(), line, problem };
         let f = std::fs::File::open(part).map_err(|source| Error::Read { field: field.into(), path: part.to_path_buf(), err: source })?;
@@ -439,6 +442,13 @@ impl PathsCsv {
                 return Err(bad(k as usize + 2, format!("row {} is not path {path}", k + 1)));
             }
             self.w.write_all(line.as_bytes()).map_err(out)?;
+            // Counted in blocks: a bar update per row would cost more than the copy.
+            if let Some(bar) = bar.filter(|_| (k + 1) % ROWS_PER_TICK == 0) {
+                bar.inc(ROWS_PER_TICK);
+            }
+        }
+        if let Some(bar) = bar {
+            bar.inc(count % ROWS_PER_TICK);
         }
         if read(&mut r, &mut line)? != 0 {
             return Err(bad(count as usize + 2, format!("more rows than its {count} paths")));
@@ -515,11 +525,22 @@ mod tests {
             std::fs::write(&part, text).unwrap();
             let dir = RunDir::create(&tmp.path().join("out"), "merge OUT").unwrap();
             let mut w = dir.paths_csv(&[0.1]).unwrap();
-            w.append_part(&part, first, count, "merge SHARD").map(|_| w.finish().unwrap()).map_err(|e| e.to_string())
+            w.append_part(&part, first, count, "merge SHARD", None).map(|_| w.finish().unwrap()).map_err(|e| e.to_string())
         };
         let good = format!("{header}{}{}", row(5), row(6));
         assert_eq!(join(&good, 5, 2), Ok(()));
         assert_eq!(std::fs::read_to_string(tmp.path().join("out/paths.csv")).unwrap(), good);
+        // The progress bar counts every row, also past a block of ROWS_PER_TICK.
+        let n = ROWS_PER_TICK + 3;
+        std::fs::write(&part, (0..n as u32).map(row).fold(header.clone(), |t, r| t + &r)).unwrap();
+        let dir = RunDir::create(&tmp.path().join("out"), "merge OUT").unwrap();
+        let mut w = dir.paths_csv(&[0.1]).unwrap();
+        let bar = indicatif::ProgressBar::hidden();
+        w.append_part(&part, 0, n, "merge SHARD", Some(&bar)).unwrap();
+        assert_eq!(bar.position(), n);
+        // A part refused at its first row adds none.
+        w.append_part(&part, 1, n, "merge SHARD", Some(&bar)).unwrap_err();
+        assert_eq!(bar.position(), n);
         let err = |text: &str, first: u64, count: u64| join(text, first, count).unwrap_err();
         assert!(err(&good.replace("hit_time_0.1", "hit_time_0.2"), 5, 2).contains("line 1: header"));
         assert!(err(&good, 4, 2).contains("line 2: row 1 is not path 4"));

@@ -254,6 +254,16 @@ pub fn progress_bar(total: u64, paths: bool) -> indicatif::ProgressBar {
     b
 }
 
+/// The progress bar of a job counted in rows, `total` of them (the merge's join of the
+/// shards' `paths.csv`), as wide as the terminal like [`progress_style`]'s.
+pub fn row_progress_bar(total: u64) -> indicatif::ProgressBar {
+    let style =
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{wide_bar}] {percent:>3}% {human_pos}/{human_len} rows, eta {eta}")
+            .expect("progress template")
+            .progress_chars("=> ");
+    indicatif::ProgressBar::new(total).with_style(style)
+}
+
 /// Streams one batch into the accumulator: its device-binned checkpoints if it has them,
 /// then in parallel over chunks of paths, each into an empty copy of the bins, merged in
 /// order. The merge is exact (counts, integer sums, min/max), so the result does not

@@ -382,7 +382,7 @@ pub struct Merged {
 /// shard wrote one). The shards are checked before `out` is created, so a refused merge
 /// leaves nothing behind (the rows of the shards' `paths.csv` are checked as they are
 /// copied: a damaged one is refused before any file of the merge is written into `out`).
-pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_paths: bool) -> Result<Merged> {
+pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_paths: bool, progress_bar: bool) -> Result<Merged> {
     let shards = shard_paths.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<Result<Vec<_>>>()?;
     let (scenario, acc, backend, wall_s, stream_version) = merge(&shards)?;
     check_out_apart(out, field, shard_paths)?;
@@ -398,7 +398,7 @@ pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_path
     let out = RunDir::create(out, field)?;
     let res = scenario.resolve()?;
     if let Some(parts) = &parts {
-        join_paths(&res, &out, parts)?;
+        join_paths(&res, &out, parts, progress_bar)?;
     }
     let baselines = match &res.init {
         crate::model::InitialCondition::Fixed(a0) => Some(DeterministicBaselines::run(&res, a0)),
@@ -461,8 +461,8 @@ fn paths_parts(shards: &[(PathBuf, ShardFile)]) -> Result<Option<Vec<(PathBuf, u
 }
 
 /// Joins the shards' `paths.csv` into `out`'s, refused before anything is written when
-/// its disk cannot hold them.
-fn join_paths(res: &Resolved, out: &RunDir, parts: &[(PathBuf, u64, u64)]) -> Result<()> {
+/// its disk cannot hold them; with `progress_bar`, a bar counts the rows.
+fn join_paths(res: &Resolved, out: &RunDir, parts: &[(PathBuf, u64, u64)], progress_bar: bool) -> Result<()> {
     let need: u64 = parts.iter().map(|(f, _, _)| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0)).sum();
     if let Some(free) = out.free_bytes().filter(|&free| need > free) {
         return Err(Error::invalid(
@@ -472,8 +472,12 @@ fn join_paths(res: &Resolved, out: &RunDir, parts: &[(PathBuf, u64, u64)]) -> Re
         ));
     }
     let mut w = out.paths_csv(&res.record.eps)?;
+    let bar = progress_bar.then(|| crate::runner::row_progress_bar(parts.iter().map(|p| p.2).sum()));
     for (file, first, count) in parts {
-        w.append_part(file, *first, *count, "merge SHARD")?;
+        w.append_part(file, *first, *count, "merge SHARD", bar.as_ref())?;
+    }
+    if let Some(b) = bar {
+        b.finish_and_clear();
     }
     w.finish()?;
     out.record(PATHS_FILE);

@@ -447,7 +447,9 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
         return Err(bad("--plot-eps", "given for the shards of an ensemble".into(), "only when merging the shards of a sweep"));
     }
     args.figure.check_used(args.plot, "--plot")?;
-    let merged = formation_ensemble::shard::merge_into(out, "merge OUT", shards, args.no_paths)?;
+    // A bar for the join of the shards' paths.csv, which can be gigabytes.
+    let bar = !quiet && std::io::stderr().is_terminal();
+    let merged = formation_ensemble::shard::merge_into(out, "merge OUT", shards, args.no_paths, bar)?;
     print!("{}", summary_text(&merged.summary));
     if !quiet {
         if !merged.one_arithmetic {
