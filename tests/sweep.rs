@@ -610,3 +610,27 @@ fn cells_sharing_a_dispatch_give_the_same_sweep_as_one_at_a_time() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--cells-per-dispatch"));
 }
+
+/// A sweep of dt at one --t-end: the cells whose T is not a whole number of steps say so
+/// (their horizon differs from the others'), and each cell's line shows the T it ran.
+#[test]
+fn a_sweep_tells_which_cells_horizon_moved() {
+    let dir = tmp_absent("horizon");
+    let d = dir.display().to_string();
+    let args = ["sweep", "--dt", "0.3,0.25", "--t-end", "1", "--paths", "4", "--backend", "cpu", "--out", &d];
+    let (_, err) = ensemble_ok(&args);
+    assert!(
+        err.contains("note: in 1 of 2 cells --t-end is not a whole number of steps of dt")
+            && err.contains("cell 0 (dt = 0.3) ends at T = 0.9 for 1 ("),
+        "{err}"
+    );
+    assert!(err.contains("dt 0.3 (em) T 0.9: ") && err.contains("dt 0.25 (em) T 1: "), "{err}");
+    let (_, err) = ensemble_ok(&[&args[..], &["--quiet", "--resume"]].concat());
+    assert!(err.is_empty(), "{err}");
+    // --horizon-c2 rounds T = K/c2 by design and says nothing.
+    let other = tmp_absent("horizon-c2");
+    let o = other.display().to_string();
+    let (_, err) =
+        ensemble_ok(&["sweep", "--c2", "0.3,0.7", "--horizon-c2", "5", "--dt", "0.5", "--paths", "4", "--backend", "cpu", "--out", &o]);
+    assert!(!err.contains("whole number of steps"), "{err}");
+}

@@ -1,7 +1,7 @@
 //! The grid of a sweep: the parameters it can vary, their lists and ranges
 //! (`a,b,c`, `lo..hi:N`, `lo..hi:lin:N`, `lo..hi:log:N`), and the cells' scenarios.
 
-use crate::error::{Error, Result};
+use crate::error::{show_num, Error, Result};
 use crate::model::{GraphSpec, InitSpec, Schedule, Scheme};
 use crate::scenario::{Resolved, Scenario};
 
@@ -172,7 +172,8 @@ fn round_sig(x: f64) -> f64 {
 pub struct Grid {
     /// (parameter, values), in [`Param`] order.
     pub axes: Vec<(Param, Vec<Value>)>,
-    /// T = horizon_c2 / c2 in every cell, when set (noise down to c1·e^−K at T).
+    /// T = horizon_c2 / c2 in every cell, to the nearest whole step, when set (noise
+    /// down to c1·e^−K at T).
     pub horizon_c2: Option<f64>,
 }
 
@@ -263,6 +264,39 @@ impl Grid {
     pub fn resolve_cells(&self, base: &Scenario) -> Result<Vec<Resolved>> {
         (0..self.len()).map(|k| self.scenario(base, k)?.resolve()).collect()
     }
+
+    /// One notice for the cells whose `--t-end` is not a whole number of steps of their dt
+    /// (each ends at the nearest whole step, so the horizons differ from the one asked
+    /// for), naming the first three; None when there are none, or with `--horizon-c2`,
+    /// whose T = K/c2 is rounded to a whole step by design. `cells` are
+    /// [`Grid::resolve_cells`]'s.
+    pub fn horizon_note(&self, base: &Scenario, cells: &[Resolved]) -> Result<Option<String>> {
+        if self.horizon_c2.is_some() {
+            return Ok(None);
+        }
+        let mut moved = Vec::new();
+        for (k, cell) in cells.iter().enumerate() {
+            let asked = self.scenario(base, k)?.t_end;
+            if cell.horizon_note(asked).is_some() {
+                moved.push(format!(
+                    "cell {k} (dt = {}) ends at T = {} for {}",
+                    show_num(cell.grid.dt),
+                    crate::error::show_rounded(cell.grid.t_end()),
+                    show_num(asked)
+                ));
+            }
+        }
+        if moved.is_empty() {
+            return Ok(None);
+        }
+        let more = if moved.len() > 3 { format!(", and {} more", moved.len() - 3) } else { String::new() };
+        Ok(Some(format!(
+            "note: in {} of {} cells --t-end is not a whole number of steps of dt, so the cell ends at the nearest whole step: {}{more} (sweep.csv's t_end is each cell's horizon)",
+            moved.len(),
+            cells.len(),
+            moved[..moved.len().min(3)].join("; ")
+        )))
+    }
 }
 
 #[cfg(test)]
@@ -318,5 +352,26 @@ mod tests {
         let mut g = Grid::default();
         g.set(Param::InitSpread, vec![Value::Num(0.3)]);
         assert!(g.scenario(&Scenario::default(), 0).unwrap_err().to_string().contains("--init-spread"));
+    }
+
+    #[test]
+    fn cells_whose_horizon_is_not_a_whole_step_are_told_unless_horizon_c2_set_it() {
+        let base = Scenario { t_end: 1.0, checkpoints: 2, ..Scenario::default() };
+        let mut g = Grid::default();
+        g.set(Param::Dt, parse_values(Param::Dt, "0.3,0.25,0.4,0.45,0.35").unwrap());
+        let cells = g.resolve_cells(&base).unwrap();
+        let note = g.horizon_note(&base, &cells).unwrap().expect("four cells end early or late");
+        assert!(note.starts_with("note: in 4 of 5 cells --t-end is not a whole number of steps of dt"), "{note}");
+        assert!(note.contains(": cell 0 (dt = 0.3) ends at T = 0.9 for 1; cell 2 (dt = 0.4) ends at T = 1.2 for 1;"), "{note}");
+        assert!(note.contains("cell 3 (dt = 0.45) ends at T = 0.9 for 1, and 1 more (sweep.csv"), "{note}");
+        g.set(Param::Dt, parse_values(Param::Dt, "0.25,0.5").unwrap());
+        assert_eq!(g.horizon_note(&base, &g.resolve_cells(&base).unwrap()).unwrap(), None);
+        // T = K/c2 is rounded by design: no note.
+        let mut g = Grid { horizon_c2: Some(5.0), ..Grid::default() };
+        g.set(Param::C2, parse_values(Param::C2, "0.3,0.7").unwrap());
+        let base = Scenario { dt: 0.5, checkpoints: 2, ..Scenario::default() };
+        let cells = g.resolve_cells(&base).unwrap();
+        assert!(cells[0].horizon_note(5.0 / 0.3).is_some(), "16.67 is not a whole number of steps of 0.5");
+        assert_eq!(g.horizon_note(&base, &cells).unwrap(), None);
     }
 }

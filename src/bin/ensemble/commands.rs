@@ -322,6 +322,9 @@ fn duration(secs: f64) -> String {
 pub fn sweep(args: &SweepArgs) -> Result<()> {
     use formation_ensemble::sweep::{estimate_cost, load_finished, run_sweep, SweepOptions};
     let (base, grid, cells) = sweep_setup(args)?;
+    if let (Some(note), false) = (grid.horizon_note(&base, &cells)?, args.quiet) {
+        eprintln!("{note}");
+    }
     if args.max_cells == Some(0) {
         return Err(bad("--max-cells", "0".into(), "an integer ≥ 1 (leave it out to run every cell)"));
     }
@@ -359,7 +362,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
                 s.c2,
                 s.dt,
                 s.scheme,
-                s.t_end,
+                formation_ensemble::error::show_rounded(s.t_end),
                 summary.join(", ")
             );
             match &bar {
@@ -640,6 +643,9 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             // The tasks' backend is the one before `sweep`.
             EngineArgs { backend: engine.backend, ..cli.args.engine.clone() }.check()?;
             let (base, grid, cells) = sweep_setup(&cli.args)?;
+            if let (Some(note), false) = (grid.horizon_note(&base, &cells)?, args.quiet) {
+                eprintln!("{note}");
+            }
             if args.shards as usize > grid.len() {
                 return Err(bad("--shards", format!("{} for a sweep of {} cells", args.shards, grid.len()), "at most one shard per cell"));
             }
