@@ -163,7 +163,7 @@ impl Resolved {
             return None;
         }
         Some(format!(
-            "note: --t-end {} is {} steps of dt = {}; the run takes the nearest whole number, {} steps, and ends at T = {}",
+            "note: T = {} is {} steps of dt = {}; the run takes the nearest whole number, {} steps, and ends at T = {}",
             show_num(asked),
             crate::error::show_rounded((asked / self.grid.dt * 100.0).round() / 100.0),
             show_num(self.grid.dt),
@@ -345,7 +345,7 @@ mod tests {
         let r = asked.resolve().unwrap();
         assert_eq!(r.grid.steps, 3);
         let note = r.horizon_note(asked.t_end).expect("T = 1 is not a whole number of steps of 0.3");
-        assert!(note.contains("--t-end 1 is 3.33 steps of dt = 0.3") && note.ends_with("3 steps, and ends at T = 0.9"), "{note}");
+        assert!(note.contains("T = 1 is 3.33 steps of dt = 0.3") && note.ends_with("3 steps, and ends at T = 0.9"), "{note}");
         // A whole number of steps, up to the rounding of steps·dt, says nothing.
         for (t_end, dt) in [(5000.0, 0.005), (0.9, 0.3), (27777.775, 0.005), (1.0, 0.1)] {
             let asked = Scenario { t_end, dt, checkpoints: 1, ..Scenario::default() };

@@ -411,7 +411,7 @@ fn a_horizon_between_two_steps_is_told_and_short_runs_take_the_default_checkpoin
     let args = ["--paths", "4", "--t-end", "1", "--dt", "0.3", "--backend", "cpu"];
     let (out, err) = ensemble_ok(&args);
     assert!(
-        err.contains("note: --t-end 1 is 3.33 steps of dt = 0.3; the run takes the nearest whole number, 3 steps, and ends at T = 0.9"),
+        err.contains("note: T = 1 is 3.33 steps of dt = 0.3; the run takes the nearest whole number, 3 steps, and ends at T = 0.9"),
         "{err}"
     );
     assert!(out.contains(", T = 0.9, dt = 0.3,") && out.contains("3 steps each"), "{out}");
@@ -427,6 +427,11 @@ fn a_horizon_between_two_steps_is_told_and_short_runs_take_the_default_checkpoin
     assert!(err.contains("the run takes the nearest whole number, 3 steps") && out.starts_with("wrote "), "{out}{err}");
     let (out, err) = ensemble_ok(&[&slurm[..], &["--quiet"]].concat());
     assert!(err.is_empty() && out.starts_with("wrote ") && out.contains("submit with:"), "{out}{err}");
+    // And figure, whose T is the paper's 5000.
+    let fig = tmp_absent("figure-horizon");
+    let (_, err) =
+        ensemble_ok(&["figure", "paper-star", "--dt", "0.3", "--paths", "2", "--backend", "cpu", "--out", &fig.display().to_string()]);
+    assert!(err.contains("note: T = 5000 is 16666.67 steps of dt = 0.3;") && err.contains("16667 steps, and ends at T = 5000.1"), "{err}");
     // A whole number of steps says nothing.
     let (_, err) = ensemble_ok(&["--paths", "4", "--t-end", "0.9", "--dt", "0.3", "--backend", "cpu"]);
     assert!(!err.contains("steps of dt"), "{err}");

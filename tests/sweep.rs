@@ -620,7 +620,7 @@ fn a_sweep_tells_which_cells_horizon_moved() {
     let args = ["sweep", "--dt", "0.3,0.25", "--t-end", "1", "--paths", "4", "--backend", "cpu", "--out", &d];
     let (_, err) = ensemble_ok(&args);
     assert!(
-        err.contains("note: in 1 of 2 cells --t-end is not a whole number of steps of dt")
+        err.contains("note: in 1 of 2 cells T is not a whole number of steps of dt")
             && err.contains("cell 0 (dt = 0.3) ends at T = 0.9 for 1 ("),
         "{err}"
     );

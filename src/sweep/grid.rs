@@ -291,7 +291,7 @@ impl Grid {
         }
         let more = if moved.len() > 3 { format!(", and {} more", moved.len() - 3) } else { String::new() };
         Ok(Some(format!(
-            "note: in {} of {} cells --t-end is not a whole number of steps of dt, so the cell ends at the nearest whole step: {}{more} (sweep.csv's t_end is each cell's horizon)",
+            "note: in {} of {} cells T is not a whole number of steps of dt, so the cell ends at the nearest whole step: {}{more} (sweep.csv's t_end is each cell's horizon)",
             moved.len(),
             cells.len(),
             moved[..moved.len().min(3)].join("; ")
@@ -361,7 +361,7 @@ mod tests {
         g.set(Param::Dt, parse_values(Param::Dt, "0.3,0.25,0.4,0.45,0.35").unwrap());
         let cells = g.resolve_cells(&base).unwrap();
         let note = g.horizon_note(&base, &cells).unwrap().expect("four cells end early or late");
-        assert!(note.starts_with("note: in 4 of 5 cells --t-end is not a whole number of steps of dt"), "{note}");
+        assert!(note.starts_with("note: in 4 of 5 cells T is not a whole number of steps of dt"), "{note}");
         assert!(note.contains(": cell 0 (dt = 0.3) ends at T = 0.9 for 1; cell 2 (dt = 0.4) ends at T = 1.2 for 1;"), "{note}");
         assert!(note.contains("cell 3 (dt = 0.45) ends at T = 0.9 for 1, and 1 more (sweep.csv"), "{note}");
         g.set(Param::Dt, parse_values(Param::Dt, "0.25,0.5").unwrap());

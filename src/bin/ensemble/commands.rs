@@ -50,7 +50,11 @@ fn run_options(e: &EngineArgs, quiet: bool) -> RunOptions {
 /// The flags' scenario resolved, with a notice (unless `quiet`) where its horizon is not
 /// a whole number of steps.
 fn resolve(scenario: &ScenarioArgs, quiet: bool) -> Result<Resolved> {
-    let asked = scenario.scenario()?;
+    resolve_told(&scenario.scenario()?, quiet)
+}
+
+/// `asked` resolved, with [`resolve`]'s notice.
+fn resolve_told(asked: &Scenario, quiet: bool) -> Result<Resolved> {
     let res = asked.resolve()?;
     match res.horizon_note(asked.t_end) {
         Some(note) if !quiet => eprintln!("{note}"),
@@ -238,7 +242,7 @@ pub fn figure(args: &FigureArgs) -> Result<()> {
     scenario.scheme = args.scheme;
     scenario.seed = args.seed;
     scenario.checkpoints = 500;
-    let res = scenario.resolve()?;
+    let res = resolve_told(&scenario, args.quiet)?;
     args.engine.check()?;
     let out = RunDir::create(&args.out, "--out")?;
     let engine = choose_engine(&args.engine, args.quiet)?;
