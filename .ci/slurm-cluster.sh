@@ -93,8 +93,8 @@ cmp "$WORK/single/paths.csv" "$WORK/run/merged/paths.csv"
 
 # A sweep (4 cells) as 2 array tasks plus the merge, against the same sweep in one process.
 SWEEP=(--graph star,circle --c2 0.02,0.05 --horizon-c2 3 --dt 0.05 --paths 64 --init gaussian:0.6)
-"$BIN" slurm --shards 2 --partition ci --time 00:10:00 --backend cpu --out "$WORK/sweep" --submit sweep "${SWEEP[@]}"
-"$BIN" sweep "${SWEEP[@]}" --backend cpu --quiet --out "$WORK/sweep-single" > /dev/null
+"$BIN" slurm --shards 2 --partition ci --time 00:10:00 --backend cpu --save-paths --out "$WORK/sweep" --submit sweep "${SWEEP[@]}"
+"$BIN" sweep "${SWEEP[@]}" --backend cpu --save-paths --quiet --out "$WORK/sweep-single" > /dev/null
 for _ in $(seq 180); do
   [ -f "$WORK/sweep/merged/sweep.csv" ] && [ -z "$(squeue -h 2>/dev/null)" ] && break
   sleep 1
@@ -102,5 +102,7 @@ done
 [ -f "$WORK/sweep/merged/sweep.csv" ] || { echo "slurm: no merged sweep"; tail -n 30 /var/log/slurm/*.log "$WORK"/sweep/*.log 2>/dev/null; exit 1; }
 # Equal but for the last column, the wall time of each cell.
 cmp <(sed 's/,[^,]*$//' "$WORK/sweep-single/sweep.csv") <(sed 's/,[^,]*$//' "$WORK/sweep/merged/sweep.csv")
+# Each cell's paths (--save-paths), written by its task and copied by the merge.
+for k in 0 1 2 3; do cmp "$WORK/sweep-single/paths-cell-$k.csv" "$WORK/sweep/merged/paths-cell-$k.csv"; done
 echo "slurm: 2 sweep array tasks + merge == one process ($(($(wc -l < "$WORK/sweep/merged/sweep.csv") - 1)) rows)"
 echo "slurm cluster check: ok"

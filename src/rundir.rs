@@ -310,6 +310,20 @@ fn write_atomic_as(field: &str, path: &Path, bytes: &[u8]) -> Result<()> {
     std::fs::rename(&tmp, path).map_err(io)
 }
 
+/// Copies `from` to `to` atomically (a temporary file beside `to`, synced, then renamed);
+/// `field` names `to` in errors.
+pub fn copy_atomic(field: &str, from: &Path, to: &Path) -> Result<()> {
+    let tmp = temp_name(to);
+    let io = |source| Error::Io { field: field.into(), path: to.to_path_buf(), err: source };
+    std::fs::copy(from, &tmp).map_err(|source| Error::Read { field: field.into(), path: from.to_path_buf(), err: source })?;
+    let synced = std::fs::File::open(&tmp).and_then(|f| f.sync_all()).and_then(|_| std::fs::rename(&tmp, to));
+    if let Err(e) = synced {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(io(e));
+    }
+    Ok(())
+}
+
 /// The process id in a temporary file's name: `.NAME.PID.tmp` or `.NAME.tmp.PID.EXT`
 /// (the figures'), else None.
 fn temp_owner(name: &str) -> Option<u32> {

@@ -376,15 +376,31 @@ pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn Fn
 /// run with others gets an equal share of their wall time. A stop request ends the run
 /// after the batches already finished and marks every unfinished cell partial.
 pub fn run_cells(cells: &[&Resolved], engine: &Engine, opts: &RunOptions) -> Result<Vec<RunOutput>> {
+    run_cells_with(cells, engine, opts, &mut |_, _| Ok(()))
+}
+
+/// [`run_cells`], handing each batch to `sink` with the index of its cell among `cells`
+/// (a cell's batches in path order, as [`run`] hands them).
+pub fn run_cells_with(
+    cells: &[&Resolved],
+    engine: &Engine,
+    opts: &RunOptions,
+    sink: &mut dyn FnMut(usize, &BatchResult) -> Result<()>,
+) -> Result<Vec<RunOutput>> {
     #[cfg(feature = "gpu")]
     if let (Engine::Gpu(ctx), true) = (engine, cells.len() > 1) {
-        return run_cells_gpu(cells, ctx, opts);
+        return run_cells_gpu(cells, ctx, opts, sink);
     }
-    cells.iter().map(|res| run(res, engine, &RunOptions { range: None, ..opts.clone() }, &mut |_| Ok(()))).collect()
+    cells.iter().enumerate().map(|(c, res)| run(res, engine, &RunOptions { range: None, ..opts.clone() }, &mut |b| sink(c, b))).collect()
 }
 
 #[cfg(feature = "gpu")]
-fn run_cells_gpu(cells: &[&Resolved], ctx: &GpuContext, opts: &RunOptions) -> Result<Vec<RunOutput>> {
+fn run_cells_gpu(
+    cells: &[&Resolved],
+    ctx: &GpuContext,
+    opts: &RunOptions,
+    sink: &mut dyn FnMut(usize, &BatchResult) -> Result<()>,
+) -> Result<Vec<RunOutput>> {
     let res = cells[0];
     let count = res.scenario.paths as u32;
     let mut accs: Vec<Accumulator> = cells.iter().map(|r| new_accumulator(r)).collect();
@@ -405,7 +421,7 @@ fn run_cells_gpu(cells: &[&Resolved], ctx: &GpuContext, opts: &RunOptions) -> Re
         crate::gpu::engine::run_cells(ctx, cells, 0, count, opts.batch, &gpu_run_options(opts.per_path_phi), &progress, &mut |c, b| {
             accumulate(cells[c], &mut accs[c], &b);
             done[c] += b.n_paths as u64;
-            Ok(())
+            sink(c, &b)
         });
     if let (Some(b), None) = (&bar, &opts.bar) {
         b.finish_and_clear();

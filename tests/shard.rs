@@ -168,7 +168,6 @@ fn missing_repeated_or_foreign_shards_are_named() {
     ]);
     check(&[&shards[0], &sweep], "a-sweep holds no shard.json: a sweep's directory (sweep.json), among shards of an ensemble");
     check(&[base.to_str().unwrap()], "holds no shard.json: no shard");
-    check(&["--no-paths", &sweep], "--no-paths");
     // A refused merge creates nothing.
     assert!(!base.join("merged").exists(), "a refused merge left its OUT behind");
     // OUT forgotten (`merge run/shard-*`): the first shard would be OUT and lose its
@@ -484,7 +483,7 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     bad(&["--paths", "10", "sweep", "--c2", "0.01,0.02,0.03"], "before `sweep`");
     bad(&["--plot", "sweep", "--c2", "0.01,0.02,0.03"], "--plot or figure options given before `sweep`");
     bad(&["--width", "700", "sweep", "--c2", "0.01,0.02,0.03"], "after `sweep`");
-    bad(&["--save-paths", "sweep", "--c2", "0.01,0.02,0.03"], "--save-paths given for a sweep");
+    bad(&["--save-paths", "sweep", "--c2", "0.01,0.02,0.03", "--save-paths"], "--save-paths given both before and after `sweep`");
     bad(&["sweep", "--c2", "0.01,0.02,0.03", "--width", "20"], "100 ..= 8000 pixels");
     bad(&["sweep", "--c2", "0.01,0.02"], "for a sweep of 2 cells");
     bad(&["sweep", "--c2", "0.01..x:3"], "--c2");
@@ -494,8 +493,20 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     bad(&["--backend", "cpu", "sweep", "--c2", "0.01,0.02,0.03", "--adapter", "x"], "--adapter: 'x' with --backend cpu");
     bad(&["--backend", "gpu", "--precision", "f64", "sweep", "--c2", "0.01,0.02,0.03"], "f64 with --backend gpu");
     let d = tmp_absent("slurm-sweep-engine");
-    let o = ensemble(&["slurm", "--shards", "3", "--out", &d.display().to_string(), "--batch", "5", "sweep", "--c2", "0.01,0.02,0.03"]);
+    let o = ensemble(&[
+        "slurm",
+        "--shards",
+        "3",
+        "--out",
+        &d.display().to_string(),
+        "--batch",
+        "5",
+        "--save-paths",
+        "sweep",
+        "--c2",
+        "0.01,0.02,0.03",
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let script = std::fs::read_to_string(d.join("shards.sbatch")).unwrap();
-    assert!(script.contains(" sweep --c2 0.01,0.02,0.03 --batch 5 --shard"), "{script}");
+    assert!(script.contains(" sweep --c2 0.01,0.02,0.03 --batch 5 --save-paths --shard"), "{script}");
 }

@@ -576,6 +576,7 @@ fn cells_sharing_a_dispatch_give_the_same_sweep_as_one_at_a_time() {
             "--checkpoints",
             "5",
             "--dt-check",
+            "--save-paths",
             "--quiet",
             "--backend",
             "gpu",
@@ -601,6 +602,13 @@ fn cells_sharing_a_dispatch_give_the_same_sweep_as_one_at_a_time() {
     let out = run(&three, &["--cells-per-dispatch", "3", "--resume"]);
     assert!(out.contains("3 run now (in 1 group sharing") && out.contains("5 already done"), "{out}");
     assert_eq!(rows_without_wall(&one), rows_without_wall(&three));
+    // Each cell's paths, streamed from the group's batches, are the cell's run alone.
+    for k in 0..8 {
+        let name = formation_ensemble::sweep::cell_paths_name(k);
+        let alone = std::fs::read(one.join(&name)).unwrap();
+        assert_eq!(alone.iter().filter(|b| **b == b'\n').count(), 301, "cell {k}");
+        assert!(std::fs::read(all.join(&name)).unwrap() == alone && std::fs::read(three.join(&name)).unwrap() == alone, "cell {k}");
+    }
     // Not trivially: every cell was checked at dt/2, and the cells' answers differ.
     let rows = rows_without_wall(&one);
     assert!(rows[1..].iter().all(|r| !r.split(',').nth(18).unwrap().is_empty()), "{rows:?}");
@@ -633,4 +641,60 @@ fn a_sweep_tells_which_cells_horizon_moved() {
     let (_, err) =
         ensemble_ok(&["sweep", "--c2", "0.3,0.7", "--horizon-c2", "5", "--dt", "0.5", "--paths", "4", "--backend", "cpu", "--out", &o]);
     assert!(!err.contains("whole number of steps"), "{err}");
+}
+
+/// `sweep --save-paths`: each cell's paths.csv is the run of that cell's scenario with
+/// --save-paths, byte for byte; a finished cell without one runs again on --resume; shards
+/// of such a sweep merge with every cell's file, and only some of them is refused.
+#[test]
+fn a_sweep_saves_each_cells_paths() {
+    const CELLS: [&str; 13] =
+        ["sweep", "--c1", "0.1,0.3", "--paths", "50", "--init", "gaussian:0.5", "--t-end", "5", "--dt", "0.05", "--checkpoints", "5"];
+    let sweep = |dir: &Path, extra: &[&str]| {
+        let d = dir.display().to_string();
+        ensemble_ok(&[&CELLS[..], &["--backend", "cpu", "--quiet", "--out", &d], extra].concat()).0
+    };
+    let (whole, alone) = (tmp_absent("sp-whole"), tmp_absent("sp-alone"));
+    let out = sweep(&whole, &["--save-paths", "--max-cells", "1"]);
+    assert!(out.contains("paths-cell-K.csv (each finished cell's paths, K = 0..1)"), "{out}");
+    assert!(whole.join("paths-cell-0.csv").exists() && !whole.join("paths-cell-1.csv").exists(), "only the cell that ran");
+    let out = sweep(&whole, &["--save-paths", "--resume"]);
+    assert!(out.contains("1 run now, 1 already done"), "{out}");
+    let a = alone.display().to_string();
+    ensemble_ok(&[&CELLS[3..], &["--c1", "0.3", "--backend", "cpu", "--quiet", "--save-paths", "--out", &a]].concat());
+    let cell1 = std::fs::read(whole.join("paths-cell-1.csv")).unwrap();
+    assert_eq!(cell1, std::fs::read(alone.join("paths.csv")).unwrap());
+    // A finished cell that lost its file runs again to write it; without --save-paths
+    // nothing runs.
+    std::fs::remove_file(whole.join("paths-cell-1.csv")).unwrap();
+    assert!(sweep(&whole, &["--resume"]).contains("0 run now, 2 already done"));
+    assert!(sweep(&whole, &["--resume", "--save-paths"]).contains("1 run now, 1 already done"));
+    assert_eq!(std::fs::read(whole.join("paths-cell-1.csv")).unwrap(), cell1);
+
+    // Shards: each writes its cells' files; the merge copies every cell's.
+    let parts: Vec<_> = (0..2).map(|k| tmp_absent(&format!("sp-part{k}"))).collect();
+    for (k, p) in parts.iter().enumerate() {
+        sweep(p, &["--save-paths", "--shard", &format!("{k}/2")]);
+    }
+    let merged = tmp_absent("sp-merged");
+    let m = merged.display().to_string();
+    let shards: Vec<String> = parts.iter().map(|p| p.display().to_string()).collect();
+    let (out, _) = ensemble_ok(&["merge", &m, &shards[0], &shards[1], "--quiet"]);
+    assert!(out.contains("paths-cell-K.csv (each cell's paths)"), "{out}");
+    for k in 0..2 {
+        let name = format!("paths-cell-{k}.csv");
+        assert_eq!(std::fs::read(merged.join(&name)).unwrap(), std::fs::read(whole.join(&name)).unwrap(), "{name}");
+    }
+    // A shard without its cells' files: refused, naming them; --no-paths merges sweep.csv alone.
+    std::fs::remove_file(parts[1].join("paths-cell-1.csv")).unwrap();
+    let again = tmp_absent("sp-again");
+    let g = again.display().to_string();
+    let o = ensemble(&["merge", &g, &shards[0], &shards[1]]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("1 cells have their paths-cell-K.csv (sweep --save-paths) but cell(s) 1 have none"), "{err}");
+    assert!(!again.exists(), "a refused merge creates nothing");
+    ensemble_ok(&["merge", &g, &shards[0], &shards[1], "--no-paths", "--quiet"]);
+    assert!(again.join("sweep.csv").exists() && !again.join("paths-cell-0.csv").exists());
+    assert_eq!(rows_without_wall(&again), rows_without_wall(&whole));
 }

@@ -146,6 +146,12 @@ pub const SWEEP_FILE: &str = "sweep.csv";
 /// The file beside `sweep.csv` that says which sweep (and which shard of it) it holds.
 pub const SWEEP_META: &str = "sweep.json";
 
+/// The name of cell `k`'s `paths.csv` (its paths' rows, `sweep --save-paths`) in a sweep
+/// directory: `paths-cell-K.csv`.
+pub fn cell_paths_name(k: usize) -> String {
+    format!("paths-cell-{k}.csv")
+}
+
 /// `sweep.json`: the grid, the hash of every cell's resolved scenario, and the shard.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SweepMeta {

@@ -2,11 +2,13 @@
 //! cell written to `sweep.csv` at once, resumable; the cost estimate from a short pilot;
 //! and the merge of a sweep's shards.
 
-use super::csv::{cell_rows, read_meta, read_sweep, write_sweep, CellRows, SweepMeta, EPS_COLUMN, HALF_DT_COLUMN, SWEEP_FILE, SWEEP_META};
+use super::csv::{
+    cell_paths_name, cell_rows, read_meta, read_sweep, write_sweep, CellRows, SweepMeta, EPS_COLUMN, HALF_DT_COLUMN, SWEEP_FILE, SWEEP_META,
+};
 use super::grid::Grid;
 use crate::error::{Error, Result};
 use crate::report::DtCheck;
-use crate::rundir::RunDir;
+use crate::rundir::{PathsCsv, RunDir};
 use crate::runner::{self, Engine, RunOptions};
 use crate::scenario::{Resolved, Scenario};
 use crate::shard::{check_split, ShardSpec};
@@ -35,6 +37,10 @@ pub struct SweepOptions<'a> {
     /// At most this many consecutive cells that can share a dispatch run together on a
     /// GPU (default: 1; see [`auto_cells_per_dispatch`]).
     pub cells_per_dispatch: usize,
+    /// Also write each cell's `paths.csv` ([`cell_paths_name`]), one row per path as a run
+    /// with `--save-paths` writes it; a finished cell without one runs again (default:
+    /// false).
+    pub save_paths: bool,
 }
 
 /// Cells per GPU dispatch when the user does not choose: on a hardware GPU enough cells
@@ -109,7 +115,7 @@ pub fn run_sweep(
                         && (!opts.dt_check || r.split(',').nth(HALF_DT_COLUMN).is_some_and(|v| !v.is_empty()))
                 })
         };
-        if done.iter().any(|(c, h, rows)| *c == k && *h == hash && complete(rows)) {
+        if done.iter().any(|(c, h, rows)| *c == k && *h == hash && complete(rows)) && (!opts.save_paths || has_paths(dir, k, res)) {
             report.skipped += 1;
             if let Some(b) = &opts.run.bar {
                 b.inc(cell_cost(res, opts.dt_check));
@@ -117,6 +123,10 @@ pub fn run_sweep(
         } else {
             pending.push((k, hash));
         }
+    }
+    if let (true, Some((k, _))) = (opts.save_paths, pending.first()) {
+        // The cells share their thresholds, so every row has the same size.
+        crate::job::check_disk(&cells[*k], dir, pending.iter().map(|(k, _)| cells[*k].scenario.paths).sum())?;
     }
     let ropts = RunOptions { range: None, ..opts.run.clone() };
     let mut next = 0;
@@ -137,7 +147,16 @@ pub fn run_sweep(
             pending[next..].iter().take_while(|(k, _)| cells[*k].scenario.shares_dispatch(first)).take(room).collect();
         next += group.len();
         let members: Vec<&Resolved> = group.iter().map(|(k, _)| &cells[*k]).collect();
-        let outs = runner::run_cells(&members, engine, &ropts)?;
+        // With --save-paths each cell streams its rows into its own file, renamed into
+        // place only when the cell is written to sweep.csv.
+        let mut writers: Vec<Option<PathsCsv>> = Vec::new();
+        for (k, _) in &group {
+            writers.push(opts.save_paths.then(|| PathsCsv::create(&dir.file(&cell_paths_name(*k)), &cells[*k].record.eps)).transpose()?);
+        }
+        let outs = runner::run_cells_with(&members, engine, &ropts, &mut |c, b| match &mut writers[c] {
+            Some(w) => w.write_batch(members[c], b),
+            None => Ok(()),
+        })?;
         report.groups += 1;
         // With --dt-check, the group's reruns at dt/2 share their dispatches too.
         let checks: Vec<Option<DtCheck>> = if opts.dt_check && outs.iter().all(|o| !o.partial) {
@@ -152,11 +171,14 @@ pub fn run_sweep(
             vec![None; group.len()]
         };
         let ran_before = report.ran;
-        for ((&(k, hash), out), check) in group.iter().zip(&outs).zip(checks) {
+        for (((&(k, hash), out), check), writer) in group.iter().zip(&outs).zip(checks).zip(writers) {
             let res = &cells[*k];
             if out.partial || (opts.dt_check && check.is_none()) {
                 report.partial = true;
                 break;
+            }
+            if let Some(w) = writer {
+                w.finish()?;
             }
             (opts.on_cell)(*k, &res.scenario, &out.acc, check.as_ref());
             done.retain(|(c, _, _)| c != k);
@@ -174,6 +196,18 @@ pub fn run_sweep(
     }
     report.backends = super::row_backends(&done);
     Ok(report)
+}
+
+/// Whether `dir` holds cell `k`'s `paths.csv` for `res`'s thresholds (it is renamed into
+/// place whole, and a cell of another scenario runs again anyway: the header is what is
+/// left to check).
+fn has_paths(dir: &RunDir, k: usize, res: &Resolved) -> bool {
+    use std::io::BufRead;
+    let Ok(f) = std::fs::File::open(dir.file(&cell_paths_name(k))) else {
+        return false;
+    };
+    let mut first = String::new();
+    std::io::BufReader::new(f).read_line(&mut first).is_ok() && first == PathsCsv::header(&res.record.eps)
 }
 
 /// The finished cells of the sweep in `dir` to resume (`resume`), checked before anything
@@ -258,9 +292,9 @@ pub fn estimate_cost(cells: &[Resolved], engine: &Engine, dt_check: bool) -> Res
 
 /// Merges the shard directories of one sweep into `out/sweep.csv` (`field` names `out`
 /// in errors): all shards of the same grid, each once, every cell present, checked
-/// before `out` is created. Returns the grid (for the plot) and the distinct backends of
-/// the merged rows ([`super::row_backends`]).
-pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf]) -> Result<(Grid, Vec<String>)> {
+/// before `out` is created; the cells' `paths.csv` are copied beside it when every cell
+/// has one (refused when only some do), unless `without_paths`.
+pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: bool) -> Result<MergedSweep> {
     let metas: Vec<SweepMeta> = shards.iter().map(|d| read_meta(d, "merge SHARD")).collect::<Result<_>>()?;
     let entries: Vec<(&Path, &str, ShardSpec)> =
         shards.iter().zip(&metas).map(|(d, m)| (d.as_path(), m.grid_hash.as_str(), m.shard_spec())).collect();
@@ -287,16 +321,17 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf]) -> Result<(Grid,
             "shards of one noise stream",
         ));
     }
-    let mut cells: Vec<CellRows> = Vec::new();
+    // Each cell with the shard that holds it.
+    let mut cells: Vec<(CellRows, &Path)> = Vec::new();
     for d in shards {
-        cells.extend(read_sweep(&d.join(SWEEP_FILE))?);
+        cells.extend(read_sweep(&d.join(SWEEP_FILE))?.into_iter().map(|c| (c, d.as_path())));
     }
-    cells.sort_by_key(|(c, _, _)| *c);
+    cells.sort_by_key(|((c, _, _), _)| *c);
     // A cell counts only with all its ε rows, once; cells beyond the grid are foreign.
     let n_eps = first.base.eps.len();
-    cells.retain(|(c, _, rows)| rows.len() == n_eps && *c < first.cells);
-    cells.dedup_by_key(|(c, _, _)| *c);
-    let have: Vec<usize> = cells.iter().map(|(c, _, _)| *c).collect();
+    cells.retain(|((c, _, rows), _)| rows.len() == n_eps && *c < first.cells);
+    cells.dedup_by_key(|((c, _, _), _)| *c);
+    let have: Vec<usize> = cells.iter().map(|((c, _, _), _)| *c).collect();
     let absent: Vec<String> = (0..first.cells).filter(|k| !have.contains(k)).map(|k| k.to_string()).collect();
     if !absent.is_empty() {
         return Err(Error::invalid(
@@ -305,10 +340,47 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf]) -> Result<(Grid,
             "finished shards (rerun a shard with --resume)",
         ));
     }
+    // The cells' paths.csv (sweep --save-paths): all of them or none.
+    let parts: Vec<(usize, PathBuf)> = cells.iter().map(|((c, _, _), d)| (*c, d.join(cell_paths_name(*c)))).collect();
+    let with = parts.iter().filter(|(_, f)| f.is_file()).count();
+    let copy = !without_paths && with > 0;
+    if copy && with < parts.len() {
+        let without: Vec<String> = parts.iter().filter(|(_, f)| !f.is_file()).map(|(c, _)| c.to_string()).collect();
+        return Err(Error::invalid(
+            "merge SHARD",
+            format!("{with} cells have their paths-cell-K.csv (sweep --save-paths) but cell(s) {} have none", without.join(", ")),
+            "shards that all ran with --save-paths (rerun the others with it and --resume), or merge --no-paths",
+        ));
+    }
     let out = RunDir::create(out, field)?;
+    if copy {
+        let need: u64 = parts.iter().map(|(_, f)| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0)).sum();
+        if let Some(free) = out.free_bytes().filter(|&free| need > free) {
+            return Err(Error::invalid(
+                field,
+                format!("the cells' paths.csv take {} MB but {} has {} MB free", need >> 20, out.path().display(), free >> 20),
+                "more disk, or merge --no-paths (sweep.csv needs no per-path storage)",
+            ));
+        }
+        for (c, f) in &parts {
+            crate::rundir::copy_atomic(field, f, &out.file(&cell_paths_name(*c)))?;
+        }
+    }
+    let cells: Vec<CellRows> = cells.into_iter().map(|(c, _)| c).collect();
     write_sweep(&out.file(SWEEP_FILE), &cells)?;
     out.write_json(SWEEP_META, &SweepMeta { shard: None, ..first.clone() }, true)?;
-    Ok((first.grid()?, super::row_backends(&cells)))
+    Ok(MergedSweep { grid: first.grid()?, backends: super::row_backends(&cells), cell_paths: copy })
+}
+
+/// What [`merge_sweep`] wrote.
+#[derive(Clone, Debug)]
+pub struct MergedSweep {
+    /// The grid (for the plot).
+    pub grid: Grid,
+    /// The distinct backends of the merged rows ([`super::row_backends`]).
+    pub backends: Vec<String>,
+    /// True when the cells' `paths.csv` were copied beside the merged `sweep.csv`.
+    pub cell_paths: bool,
 }
 
 #[cfg(test)]

@@ -190,7 +190,8 @@ pub struct MergeArgs {
     /// among the sweep's --eps, else the first ε]
     #[arg(long)]
     pub plot_eps: Option<f64>,
-    /// Leave the shards' paths.csv (--save-paths) out of the merge: only the statistics
+    /// Leave the shards' paths.csv (--save-paths; a sweep's paths-cell-K.csv) out of the
+    /// merge: only the statistics
     #[arg(long)]
     pub no_paths: bool,
     #[command(flatten)]
@@ -245,7 +246,8 @@ pub struct SlurmArgs {
     #[arg(long)]
     pub plot: bool,
     /// Each task also writes its paths' paths.csv (as run --save-paths does), which the
-    /// merge job joins into merged/paths.csv
+    /// merge job joins into merged/paths.csv (for a sweep: each cell's paths-cell-K.csv,
+    /// copied into merged/)
     #[arg(long)]
     pub save_paths: bool,
     #[command(flatten)]
@@ -261,7 +263,7 @@ pub enum SlurmJobArgs {
     /// options]`; each task runs the cells k with k mod M = K, the merge job joins them
     /// into DIR/merged/sweep.csv and draws the plot. The sweep's own --out, --shard,
     /// --resume, --max-cells, --backend and --quiet are set by the tasks; --adapter,
-    /// --precision and --batch go before or after `sweep`, not both.
+    /// --precision, --batch and --save-paths go before or after `sweep`, not both.
     Sweep {
         /// The options of `ensemble sweep`
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
@@ -350,6 +352,10 @@ pub struct SweepArgs {
     /// probabilities moved beyond their 95% intervals (costs twice the sweep again)
     #[arg(long)]
     pub dt_check: bool,
+    /// Also write each cell's paths.csv (one row per path, as run --save-paths) as
+    /// paths-cell-K.csv; with --resume a finished cell without one runs again
+    #[arg(long)]
+    pub save_paths: bool,
     /// Stop after this many newly run cells (to split a long sweep into sessions)
     #[arg(long, value_parser = whole::<usize>)]
     pub max_cells: Option<usize>,

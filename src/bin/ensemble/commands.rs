@@ -392,6 +392,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
                 || formation_ensemble::sweep::auto_cells_per_dispatch(&engine, cells.first().map_or(1, |c| c.scenario.paths)),
                 |n| n as usize,
             ),
+            save_paths: args.save_paths,
         },
     )?;
     if let Some(b) = &bar {
@@ -410,6 +411,9 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         if report.partial { " (stopped early: --resume continues)" } else { "" },
         dir.file(formation_ensemble::sweep::SWEEP_FILE).display()
     );
+    if args.save_paths {
+        println!("{} (each finished cell's paths, K = 0..{})", dir.file("paths-cell-K.csv").display(), report.cells - 1);
+    }
     // Cells of the file computed on other backends (a --resume elsewhere), said once.
     if report.backends.len() > 1 && !args.quiet {
         eprintln!("note: {}", mixed_cells_note(&report.backends));
@@ -436,18 +440,18 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
     let out = out.as_path();
     let figure = args.figure.options()?;
     if shards.iter().all(|d| d.join(SWEEP_META).exists()) {
-        if args.no_paths {
-            return Err(bad("--no-paths", "given for the shards of a sweep".into(), "only when merging the shards of an ensemble"));
-        }
         // Checked before anything is merged; merge_sweep checks that every shard has
         // the first's grid, and so its thresholds.
         figures::check_plot_eps(args.plot_eps, &read_meta(&shards[0], "merge SHARD")?.base.eps)?;
-        let (grid, backends) = formation_ensemble::sweep::merge_sweep(out, "merge OUT", shards)?;
-        if backends.len() > 1 && !quiet {
-            eprintln!("note: {}", mixed_cells_note(&backends));
+        let merged = formation_ensemble::sweep::merge_sweep(out, "merge OUT", shards, args.no_paths)?;
+        if merged.backends.len() > 1 && !quiet {
+            eprintln!("note: {}", mixed_cells_note(&merged.backends));
         }
         println!("merged {} sweep shards into {}", shards.len(), out.join(SWEEP_FILE).display());
-        print_sweep_plot(&figures::plot_sweep(out, &grid, args.plot_eps, &figure)?, quiet);
+        if merged.cell_paths {
+            println!("{} (each cell's paths)", out.join("paths-cell-K.csv").display());
+        }
+        print_sweep_plot(&figures::plot_sweep(out, &merged.grid, args.plot_eps, &figure)?, quiet);
         return Ok(());
     }
     if args.plot_eps.is_some() {
@@ -608,9 +612,6 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             write_slurm(&args.out, &SlurmJob::Run { scenario: &res.scenario, task: &task, merge: &merge }, args.shards, &exe, &opts)?
         }
         Some(SlurmJobArgs::Sweep { args: tokens }) => {
-            if args.save_paths {
-                return Err(bad("slurm sweep", "--save-paths given for a sweep".into(), "--save-paths for the shards of one ensemble"));
-            }
             if args.plot || args.figure != FigureFlags::default() {
                 return Err(bad(
                     "slurm sweep",
@@ -628,16 +629,21 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
                 ));
             }
             let mut tokens = sweep_task_args(tokens)?;
-            // The engine options given before `sweep` go to the sweep's tasks.
-            for flag in engine_task_args(engine).chunks(2) {
+            // The engine options and --save-paths given before `sweep` go to the sweep's
+            // tasks.
+            let mut before: Vec<Vec<String>> = engine_task_args(engine).chunks(2).map(<[String]>::to_vec).collect();
+            if args.save_paths {
+                before.push(vec!["--save-paths".into()]);
+            }
+            for flag in before {
                 if tokens.iter().any(|t| t.split('=').next() == Some(flag[0].as_str())) {
                     return Err(bad(
                         "slurm sweep",
                         format!("{} given both before and after `sweep`", flag[0]),
-                        "--adapter, --precision and --batch once, before or after `sweep`",
+                        "--adapter, --precision, --batch and --save-paths once, before or after `sweep`",
                     ));
                 }
-                tokens.extend(flag.iter().cloned());
+                tokens.extend(flag);
             }
             let mut check = vec!["ensemble sweep".to_string()];
             check.extend(tokens.iter().cloned());
