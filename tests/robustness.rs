@@ -438,3 +438,28 @@ fn a_horizon_between_two_steps_is_told_and_short_runs_take_the_default_checkpoin
     // An explicit 0 is still refused.
     bad_input(&["--paths", "4", "--checkpoints", "0"], "invalid --checkpoints: 0");
 }
+
+/// A reader that goes away (`ensemble … | head -1`) does not stop the command: it writes
+/// its files and exits 0, with no panic on stderr (print! would have panicked on the
+/// broken pipe, before summary.json was written).
+#[test]
+fn a_closed_stdout_does_not_stop_the_command_or_lose_its_files() {
+    use std::process::{Command, Stdio};
+    let dir = tmp_absent("closed-stdout");
+    let d = dir.display().to_string();
+    let sweep = tmp_absent("closed-stdout-sweep");
+    let s = sweep.display().to_string();
+    let mut run = QUICK[2..].to_vec();
+    run.extend(["--paths", "2000", "--out", &d]);
+    let sweep_args = ["sweep", "--c1", "0.1,0.2", "--paths", "500", "--dt", "0.05", "--t-end", "5", "--backend", "cpu", "--out", &s];
+    for (args, file) in [(&run[..], dir.join("summary.json")), (&sweep_args[..], sweep.join("sweep_plot.csv"))] {
+        let mut child =
+            Command::new(env!("CARGO_BIN_EXE_ensemble")).args(args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        // The read end closed before the command prints anything.
+        drop(child.stdout.take());
+        let o = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success() && !err.contains("panicked"), "{args:?}: {:?} {err}", o.status);
+        assert!(file.exists(), "{args:?} did not write {}", file.display());
+    }
+}

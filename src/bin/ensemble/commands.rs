@@ -15,6 +15,27 @@ use std::io::IsTerminal;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 
+/// Writes results to stdout; a reader that has gone away (`ensemble … | head`) does not
+/// stop the command, which still writes its files and exits as it would (`print!` would
+/// panic there), and another write error is said on stderr.
+fn write_out(args: std::fmt::Arguments) {
+    use std::io::Write;
+    match std::io::stdout().write_fmt(args) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => eprintln!("error: cannot write to stdout: {e}"),
+        _ => {}
+    }
+}
+
+/// `print!` through [`write_out`].
+macro_rules! out {
+    ($($t:tt)*) => { write_out(format_args!($($t)*)) };
+}
+
+/// `println!` through [`write_out`].
+macro_rules! outln {
+    ($($t:tt)*) => { write_out(format_args!("{}\n", format_args!($($t)*))) };
+}
+
 /// The one Ctrl-C handler: sets the returned flag, which every run polls between batches.
 fn stop_on_ctrl_c() -> Arc<AtomicBool> {
     static STOP: OnceLock<Arc<AtomicBool>> = OnceLock::new();
@@ -71,14 +92,14 @@ pub fn run(args: &RunArgs) -> Result<()> {
     args.engine.check()?;
     let res = resolve(&args.scenario, args.quiet)?;
     if args.dump_scenario {
-        print!("{}", res.scenario.to_toml());
+        out!("{}", res.scenario.to_toml());
         return Ok(());
     }
     // The noise-free system from one a(0): the three integrators and their
     // near-collisions. (From random a(0) it runs as an ensemble like any other.)
     if let (true, formation_ensemble::model::InitialCondition::Fixed(a0)) = (res.system.cooling.is_deterministic(), &res.init) {
         let b = formation_ensemble::cpu::reference::DeterministicBaselines::run(&res, a0);
-        print!("{}", report::deterministic_text(&res, &report::baseline(&b)));
+        out!("{}", report::deterministic_text(&res, &report::baseline(&b)));
         return Ok(());
     }
     let dir = args.out.as_deref().map(|d| RunDir::create(d, "--out")).transpose()?;
@@ -101,7 +122,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
         Err(Error::Interrupted) => anyhow::bail!("interrupted before any batch of paths finished: nothing was written"),
         r => r?,
     };
-    print!("{}", summary_text(&ens.summary));
+    out!("{}", summary_text(&ens.summary));
     let partial = ens.output.partial;
     if args.dt_check && !partial {
         if !quiet {
@@ -111,7 +132,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
             Err(Error::Interrupted) => anyhow::bail!("interrupted during the step-size check"),
             r => r?,
         };
-        print!("{}", report::dt_check_text(&check));
+        out!("{}", report::dt_check_text(&check));
         ens.summary.dt_check = Some(check);
     }
     if let Some(dir) = &dir {
@@ -137,9 +158,9 @@ pub fn run(args: &RunArgs) -> Result<()> {
 fn shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir, opts: &RunOptions, save_paths: bool) -> Result<()> {
     match formation_ensemble::shard::run_shard(res, engine, spec, dir, opts, save_paths) {
         Ok(ShardOutcome::AlreadyDone) => {
-            println!("shard {spec} is already done: {}", dir.file(formation_ensemble::shard::SHARD_FILE).display())
+            outln!("shard {spec} is already done: {}", dir.file(formation_ensemble::shard::SHARD_FILE).display())
         }
-        Ok(ShardOutcome::Written(s)) => println!(
+        Ok(ShardOutcome::Written(s)) => outln!(
             "shard {spec}: paths {}..{} done in {:.2} s: {}",
             s.shard.first_path,
             s.shard.first_path as u64 + s.shard.paths as u64,
@@ -158,10 +179,10 @@ pub fn adapters() -> Result<()> {
     use formation_ensemble::gpu::context::{describe_adapter, list_adapters, NO_ADAPTER_HELP};
     let list = list_adapters();
     if list.is_empty() {
-        println!("no adapters: {NO_ADAPTER_HELP}");
+        outln!("no adapters: {NO_ADAPTER_HELP}");
     }
     for a in list {
-        println!("{}", describe_adapter(&a));
+        outln!("{}", describe_adapter(&a));
     }
     Ok(())
 }
@@ -169,7 +190,7 @@ pub fn adapters() -> Result<()> {
 /// `ensemble adapters` in a build without the `gpu` feature.
 #[cfg(not(feature = "gpu"))]
 pub fn adapters() -> Result<()> {
-    println!("no adapters: {}", formation_ensemble::runner::NO_GPU_BUILD);
+    outln!("no adapters: {}", formation_ensemble::runner::NO_GPU_BUILD);
     Ok(())
 }
 
@@ -177,7 +198,7 @@ pub fn adapters() -> Result<()> {
 /// `merge` print).
 fn print_files(files: &[std::path::PathBuf]) {
     for f in files {
-        println!("{}", f.display());
+        outln!("{}", f.display());
     }
 }
 
@@ -403,7 +424,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     } else {
         String::new()
     };
-    println!(
+    outln!(
         "sweep: {} cells, {} run now{groups}, {} already done{}; {}",
         report.cells,
         report.ran,
@@ -412,7 +433,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         dir.file(formation_ensemble::sweep::SWEEP_FILE).display()
     );
     if args.save_paths {
-        println!("{} (each finished cell's paths, K = 0..{})", dir.file("paths-cell-K.csv").display(), report.cells - 1);
+        outln!("{} (each finished cell's paths, K = 0..{})", dir.file("paths-cell-K.csv").display(), report.cells - 1);
     }
     // Cells of the file computed on other backends (a --resume elsewhere), said once.
     if report.backends.len() > 1 && !args.quiet {
@@ -447,9 +468,9 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
         if merged.backends.len() > 1 && !quiet {
             eprintln!("note: {}", mixed_cells_note(&merged.backends));
         }
-        println!("merged {} sweep shards into {}", shards.len(), out.join(SWEEP_FILE).display());
+        outln!("merged {} sweep shards into {}", shards.len(), out.join(SWEEP_FILE).display());
         if merged.cell_paths {
-            println!("{} (each cell's paths)", out.join("paths-cell-K.csv").display());
+            outln!("{} (each cell's paths)", out.join("paths-cell-K.csv").display());
         }
         print_sweep_plot(&figures::plot_sweep(out, &merged.grid, args.plot_eps, &figure)?, quiet);
         return Ok(());
@@ -461,7 +482,7 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
     // A bar for the join of the shards' paths.csv, which can be gigabytes.
     let bar = !quiet && std::io::stderr().is_terminal();
     let merged = formation_ensemble::shard::merge_into(out, "merge OUT", shards, args.no_paths, bar)?;
-    print!("{}", summary_text(&merged.summary));
+    out!("{}", summary_text(&merged.summary));
     if !quiet {
         if !merged.one_arithmetic {
             eprintln!(
@@ -489,8 +510,8 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     verify_opts.check()?;
     let res = resolve(&args.scenario, args.quiet)?;
     let engine = choose_engine(&args.engine, args.quiet)?;
-    println!("{}", report::scenario_line(&res.scenario));
-    println!("backend: {}", engine.describe());
+    outln!("{}", report::scenario_line(&res.scenario));
+    outln!("backend: {}", engine.describe());
     let n = res.scenario.paths as u32;
     let opts = run_options(&args.engine, args.quiet);
     // One bar over both: the engine's paths, then the reference's.
@@ -519,23 +540,23 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     }
     let report = compare(&res, &batches, &reference, &verify_opts);
     let words = philox_words(&engine, &res)?;
-    println!("check: {:?} ({})", report.mode, report.reason);
+    outln!("check: {:?} ({})", report.mode, report.reason);
     if words.0 > 0 {
-        println!("raw Philox words of the run: {} of {} bit-identical", words.0 - words.1, words.0);
+        outln!("raw Philox words of the run: {} of {} bit-identical", words.0 - words.1, words.0);
     }
     // The engine's own name: verify runs on whichever backend was chosen.
     let label = format!("{} {}", engine.kind(), engine.precision().name());
-    println!("relative deviation of Φ per path ({label} vs the f64 reference):");
-    println!("  {:>10}  {:>10}  {:>10}", "t", "max", "median");
+    outln!("relative deviation of Φ per path ({label} vs the f64 reference):");
+    outln!("  {:>10}  {:>10}  {:>10}", "t", "max", "median");
     let step = (report.times.len() / 10).max(1);
     let last = report.times.len() - 1;
     let rows = (0..last).step_by(step).chain(std::iter::once(last));
     for k in rows {
-        println!("  {:>10.2}  {:>10.3e}  {:>10.3e}", report.times[k], report.max_rel[k], report.median_rel[k]);
+        outln!("  {:>10.2}  {:>10.3e}  {:>10.3e}", report.times[k], report.max_rel[k], report.median_rel[k]);
     }
-    println!("  minimum edge length: max relative deviation {:.3e}", report.min_edge_max_rel);
+    outln!("  minimum edge length: max relative deviation {:.3e}", report.min_edge_max_rel);
     for f in &report.fractions {
-        println!(
+        outln!(
             "  ε = {:<8} {label} {:.4} ({:.4}–{:.4})  reference {:.4} ({:.4}–{:.4}){}",
             f.eps,
             f.engine.0,
@@ -547,17 +568,17 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
             if f.agree { "" } else { "  DISAGREE" }
         );
     }
-    println!("  final Φ: Kolmogorov–Smirnov D = {:.4}, p = {:.3}", report.ks.0, report.ks.1);
+    outln!("  final Φ: Kolmogorov–Smirnov D = {:.4}, p = {:.3}", report.ks.0, report.ks.1);
     let mut failures = report.failures.clone();
     if words.1 > 0 {
         failures.push(format!("{} raw Philox words differ", words.1));
     }
     if failures.is_empty() {
-        println!("agreement: PASS");
+        outln!("agreement: PASS");
         Ok(())
     } else {
         for f in &failures {
-            println!("  FAIL: {f}");
+            outln!("  FAIL: {f}");
         }
         anyhow::bail!("{label} and the f64 reference disagree beyond the tolerance ({} problem(s))", failures.len())
     }
@@ -668,14 +689,14 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             write_slurm(&args.out, &SlurmJob::Sweep { task: &tokens, merge: &merge }, args.shards, &exe, &opts)?
         }
     };
-    println!("wrote {} and {}", array.display(), merge_job.display());
+    outln!("wrote {} and {}", array.display(), merge_job.display());
     if !args.submit {
         let word = |p: &std::path::Path| formation_ensemble::shard::sh_word(&p.display().to_string());
-        println!("submit with: id=$(sbatch --parsable {}) && sbatch --dependency=afterok:$id {}", word(&array), word(&merge_job));
+        outln!("submit with: id=$(sbatch --parsable {}) && sbatch --dependency=afterok:$id {}", word(&array), word(&merge_job));
         return Ok(());
     }
     let (id, mid) = formation_ensemble::shard::submit_slurm(&array, &merge_job)?;
-    println!(
+    outln!(
         "submitted array job {id} ({} tasks) and merge job {mid} (afterok:{id}); the merged result will be in {}",
         args.shards,
         args.out.join("merged").display()
