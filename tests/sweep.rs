@@ -697,4 +697,7 @@ fn a_sweep_saves_each_cells_paths() {
     ensemble_ok(&["merge", &g, &shards[0], &shards[1], "--no-paths", "--quiet"]);
     assert!(again.join("sweep.csv").exists() && !again.join("paths-cell-0.csv").exists());
     assert_eq!(rows_without_wall(&again), rows_without_wall(&whole));
+    // Merged again without the files, a merge that had them keeps none of the old ones.
+    ensemble_ok(&["merge", &m, &shards[0], &shards[1], "--no-paths", "--quiet"]);
+    assert!(!merged.join("paths-cell-0.csv").exists() && !merged.join("paths-cell-1.csv").exists());
 }

@@ -365,11 +365,31 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
         for (c, f) in &parts {
             crate::rundir::copy_atomic(field, f, &out.file(&cell_paths_name(*c)))?;
         }
+    } else {
+        // An earlier merge's cell files do not belong beside this sweep.csv.
+        for k in 0..stale_cells(out.path()) {
+            let f = out.file(&cell_paths_name(k));
+            if f.is_file() {
+                std::fs::remove_file(&f).map_err(|err| Error::Io { field: field.into(), path: f, err })?;
+            }
+        }
     }
     let cells: Vec<CellRows> = cells.into_iter().map(|(c, _)| c).collect();
     write_sweep(&out.file(SWEEP_FILE), &cells)?;
     out.write_json(SWEEP_META, &SweepMeta { shard: None, ..first.clone() }, true)?;
     Ok(MergedSweep { grid: first.grid()?, backends: super::row_backends(&cells), cell_paths: copy })
+}
+
+/// One past the highest K of the `paths-cell-K.csv` in `dir` (0 when none).
+fn stale_cells(dir: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    entries
+        .filter_map(|e| e.ok()?.file_name().to_str()?.strip_prefix("paths-cell-")?.strip_suffix(".csv")?.parse::<usize>().ok())
+        .map(|k| k + 1)
+        .max()
+        .unwrap_or(0)
 }
 
 /// What [`merge_sweep`] wrote.
