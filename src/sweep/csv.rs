@@ -146,10 +146,19 @@ pub const SWEEP_FILE: &str = "sweep.csv";
 /// The file beside `sweep.csv` that says which sweep (and which shard of it) it holds.
 pub const SWEEP_META: &str = "sweep.json";
 
-/// The name of cell `k`'s `paths.csv` (its paths' rows, `sweep --save-paths`) in a sweep
-/// directory: `paths-cell-K.csv`.
+/// How the cells' `paths.csv` are named in a sweep directory, K the cell's number
+/// (`sweep --save-paths`; [`cell_paths_name`]).
+pub const CELL_PATHS_PATTERN: &str = "paths-cell-K.csv";
+
+/// The name of cell `k`'s `paths.csv` (its paths' rows) in a sweep directory.
 pub fn cell_paths_name(k: usize) -> String {
-    format!("paths-cell-{k}.csv")
+    CELL_PATHS_PATTERN.replace('K', &k.to_string())
+}
+
+/// The cell whose `paths.csv` `name` is ([`cell_paths_name`]), if it is one.
+pub fn cell_of_paths_name(name: &str) -> Option<usize> {
+    let (prefix, suffix) = CELL_PATHS_PATTERN.split_once('K')?;
+    name.strip_prefix(prefix)?.strip_suffix(suffix)?.parse().ok()
 }
 
 /// `sweep.json`: the grid, the hash of every cell's resolved scenario, and the shard.
@@ -252,6 +261,15 @@ pub fn read_meta(dir: &Path, field: &str) -> Result<SweepMeta> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cell_paths_names_read_back() {
+        assert_eq!(cell_paths_name(17), "paths-cell-17.csv");
+        assert_eq!(cell_of_paths_name("paths-cell-17.csv"), Some(17));
+        for other in ["paths.csv", "paths-cell-.csv", "paths-cell-x.csv", ".paths-cell-3.csv.99.tmp"] {
+            assert_eq!(cell_of_paths_name(other), None, "{other}");
+        }
+    }
 
     #[test]
     fn column_indices_name_their_columns() {

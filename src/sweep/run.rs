@@ -3,7 +3,8 @@
 //! and the merge of a sweep's shards.
 
 use super::csv::{
-    cell_paths_name, cell_rows, read_meta, read_sweep, write_sweep, CellRows, SweepMeta, EPS_COLUMN, HALF_DT_COLUMN, SWEEP_FILE, SWEEP_META,
+    cell_of_paths_name, cell_paths_name, cell_rows, read_meta, read_sweep, write_sweep, CellRows, SweepMeta, CELL_PATHS_PATTERN,
+    EPS_COLUMN, HALF_DT_COLUMN, SWEEP_FILE, SWEEP_META,
 };
 use super::grid::Grid;
 use crate::error::{Error, Result};
@@ -348,7 +349,7 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
         let without: Vec<String> = parts.iter().filter(|(_, f)| !f.is_file()).map(|(c, _)| c.to_string()).collect();
         return Err(Error::invalid(
             "merge SHARD",
-            format!("{with} cells have their paths-cell-K.csv (sweep --save-paths) but cell(s) {} have none", without.join(", ")),
+            format!("{with} cells have their {CELL_PATHS_PATTERN} (sweep --save-paths) but cell(s) {} have none", without.join(", ")),
             "shards that all ran with --save-paths (rerun the others with it and --resume), or merge --no-paths",
         ));
     }
@@ -385,11 +386,7 @@ fn stale_cells(dir: &Path) -> usize {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return 0;
     };
-    entries
-        .filter_map(|e| e.ok()?.file_name().to_str()?.strip_prefix("paths-cell-")?.strip_suffix(".csv")?.parse::<usize>().ok())
-        .map(|k| k + 1)
-        .max()
-        .unwrap_or(0)
+    entries.filter_map(|e| cell_of_paths_name(e.ok()?.file_name().to_str()?)).map(|k| k + 1).max().unwrap_or(0)
 }
 
 /// What [`merge_sweep`] wrote.

@@ -433,7 +433,11 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         dir.file(formation_ensemble::sweep::SWEEP_FILE).display()
     );
     if args.save_paths {
-        outln!("{} (each finished cell's paths, K = 0..{})", dir.file("paths-cell-K.csv").display(), report.cells - 1);
+        outln!(
+            "{} (each finished cell's paths, K = 0..{})",
+            dir.file(formation_ensemble::sweep::CELL_PATHS_PATTERN).display(),
+            report.cells - 1
+        );
     }
     // Cells of the file computed on other backends (a --resume elsewhere), said once.
     if report.backends.len() > 1 && !args.quiet {
@@ -470,7 +474,7 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
         }
         outln!("merged {} sweep shards into {}", shards.len(), out.join(SWEEP_FILE).display());
         if merged.cell_paths {
-            outln!("{} (each cell's paths)", out.join("paths-cell-K.csv").display());
+            outln!("{} (each cell's paths)", out.join(formation_ensemble::sweep::CELL_PATHS_PATTERN).display());
         }
         print_sweep_plot(&figures::plot_sweep(out, &merged.grid, args.plot_eps, &figure)?, quiet);
         return Ok(());
