@@ -183,6 +183,22 @@ impl RunDir {
         fs4::available_space(&self.path).ok()
     }
 
+    /// Refuses, before `out` is created, files of `need` bytes that its disk cannot hold:
+    /// the free space of its nearest existing ancestor (nothing refused when unknown).
+    /// `field` names `out`, `what` the files and `instead` what to do.
+    pub fn check_space_before(out: &Path, need: u64, field: &str, what: &str, instead: &str) -> Result<()> {
+        let abs = std::path::absolute(out).unwrap_or_else(|_| out.to_path_buf());
+        let free = abs.ancestors().find(|p| p.exists()).and_then(|p| fs4::available_space(p).ok());
+        match free {
+            Some(free) if need > free => Err(Error::invalid(
+                field,
+                format!("{what} take {} MB but {} has {} MB free", need >> 20, out.display(), free >> 20),
+                instead,
+            )),
+            _ => Ok(()),
+        }
+    }
+
     /// Writes `name` atomically and records it as this run's.
     pub fn write(&self, name: &str, bytes: &[u8]) -> Result<()> {
         write_atomic_as(&self.field, &self.file(name), bytes)?;
@@ -527,6 +543,16 @@ mod tests {
         dir.paths_csv(&[0.1]).unwrap().finish().unwrap();
         let names: Vec<_> = std::fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(names, [PATHS_FILE]);
+    }
+
+    #[test]
+    fn space_is_checked_before_the_directory_exists() {
+        let tmp = tempfile::tempdir().unwrap();
+        let out = tmp.path().join("not/yet/there");
+        let e = RunDir::check_space_before(&out, u64::MAX, "merge OUT", "the files", "more disk").unwrap_err().to_string();
+        assert!(e.contains("invalid merge OUT: the files take") && e.contains("not/yet/there has") && e.contains("more disk"), "{e}");
+        assert!(!tmp.path().join("not").exists());
+        RunDir::check_space_before(&out, 1, "merge OUT", "the files", "more disk").unwrap();
     }
 
     #[test]

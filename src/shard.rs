@@ -395,6 +395,16 @@ pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_path
     }
     let one_arithmetic = shards.iter().all(|(_, s)| s.backend.same_arithmetic(&shards[0].1.backend));
     let parts = if without_paths { None } else { paths_parts(&shards)? };
+    if let Some(parts) = &parts {
+        let need = parts.iter().map(|(f, _, _)| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0)).sum();
+        RunDir::check_space_before(
+            out,
+            need,
+            "merge OUT",
+            "the shards' paths.csv",
+            "more disk, or merge --no-paths (the summary needs no per-path storage)",
+        )?;
+    }
     let out = RunDir::create(out, field)?;
     let res = scenario.resolve()?;
     if let Some(parts) = &parts {
@@ -460,17 +470,9 @@ fn paths_parts(shards: &[(PathBuf, ShardFile)]) -> Result<Option<Vec<(PathBuf, u
     Ok(Some(parts.into_iter().map(|(_, f, a, n)| (f, a, n)).collect()))
 }
 
-/// Joins the shards' `paths.csv` into `out`'s, refused before anything is written when
-/// its disk cannot hold them; with `progress_bar`, a bar counts the rows.
+/// Joins the shards' `paths.csv` into `out`'s (its disk checked before `out` was
+/// created); with `progress_bar`, a bar counts the rows.
 fn join_paths(res: &Resolved, out: &RunDir, parts: &[(PathBuf, u64, u64)], progress_bar: bool) -> Result<()> {
-    let need: u64 = parts.iter().map(|(f, _, _)| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0)).sum();
-    if let Some(free) = out.free_bytes().filter(|&free| need > free) {
-        return Err(Error::invalid(
-            "merge OUT",
-            format!("the shards' paths.csv take {} MB but {} has {} MB free", need >> 20, out.path().display(), free >> 20),
-            "more disk, or merge --no-paths (the summary needs no per-path storage)",
-        ));
-    }
     let mut w = out.paths_csv(&res.record.eps)?;
     let bar = progress_bar.then(|| crate::runner::row_progress_bar(parts.iter().map(|p| p.2).sum()));
     for (file, first, count) in parts {

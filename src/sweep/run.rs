@@ -353,16 +353,13 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
             "shards that all ran with --save-paths (rerun the others with it and --resume), or merge --no-paths",
         ));
     }
+    if copy {
+        let need = parts.iter().map(|(_, f)| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0)).sum();
+        let instead = "more disk, or merge --no-paths (sweep.csv needs no per-path storage)";
+        RunDir::check_space_before(out, need, field, "the cells' paths.csv", instead)?;
+    }
     let out = RunDir::create(out, field)?;
     if copy {
-        let need: u64 = parts.iter().map(|(_, f)| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0)).sum();
-        if let Some(free) = out.free_bytes().filter(|&free| need > free) {
-            return Err(Error::invalid(
-                field,
-                format!("the cells' paths.csv take {} MB but {} has {} MB free", need >> 20, out.path().display(), free >> 20),
-                "more disk, or merge --no-paths (sweep.csv needs no per-path storage)",
-            ));
-        }
         for (c, f) in &parts {
             crate::rundir::copy_atomic(field, f, &out.file(&cell_paths_name(*c)))?;
         }
