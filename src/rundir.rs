@@ -183,10 +183,17 @@ impl RunDir {
         fs4::available_space(&self.path).ok()
     }
 
-    /// Refuses, before `out` is created, files of `need` bytes that its disk cannot hold:
-    /// the free space of its nearest existing ancestor (nothing refused when unknown).
-    /// `field` names `out`, `what` the files and `instead` what to do.
-    pub fn check_space_before(out: &Path, need: u64, field: &str, what: &str, instead: &str) -> Result<()> {
+    /// Refuses, before `out` is created, copies of `files` that its disk cannot hold: the
+    /// free space of its nearest existing ancestor (nothing refused when unknown). `field`
+    /// names `out`, `what` the files and `instead` what to do.
+    pub fn check_space_before<'a>(
+        out: &Path,
+        files: impl IntoIterator<Item = &'a Path>,
+        field: &str,
+        what: &str,
+        instead: &str,
+    ) -> Result<()> {
+        let need: u64 = files.into_iter().map(|f| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0)).sum();
         let abs = std::path::absolute(out).unwrap_or_else(|_| out.to_path_buf());
         let free = abs.ancestors().find(|p| p.exists()).and_then(|p| fs4::available_space(p).ok());
         match free {
@@ -549,10 +556,17 @@ mod tests {
     fn space_is_checked_before_the_directory_exists() {
         let tmp = tempfile::tempdir().unwrap();
         let out = tmp.path().join("not/yet/there");
-        let e = RunDir::check_space_before(&out, u64::MAX, "merge OUT", "the files", "more disk").unwrap_err().to_string();
+        // A sparse file larger than the disk's free space, and a small one.
+        let (huge, small) = (tmp.path().join("huge"), tmp.path().join("small"));
+        let free = fs4::available_space(tmp.path()).unwrap();
+        std::fs::File::create(&huge).unwrap().set_len(free + (1 << 20)).unwrap();
+        std::fs::write(&small, "x").unwrap();
+        let e = RunDir::check_space_before(&out, [small.as_path(), huge.as_path()], "merge OUT", "the files", "more disk")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("invalid merge OUT: the files take") && e.contains("not/yet/there has") && e.contains("more disk"), "{e}");
         assert!(!tmp.path().join("not").exists());
-        RunDir::check_space_before(&out, 1, "merge OUT", "the files", "more disk").unwrap();
+        RunDir::check_space_before(&out, [small.as_path()], "merge OUT", "the files", "more disk").unwrap();
     }
 
     #[test]

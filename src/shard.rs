@@ -396,14 +396,9 @@ pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_path
     let one_arithmetic = shards.iter().all(|(_, s)| s.backend.same_arithmetic(&shards[0].1.backend));
     let parts = if without_paths { None } else { paths_parts(&shards)? };
     if let Some(parts) = &parts {
-        let need = parts.iter().map(|(f, _, _)| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0)).sum();
-        RunDir::check_space_before(
-            out,
-            need,
-            "merge OUT",
-            "the shards' paths.csv",
-            "more disk, or merge --no-paths (the summary needs no per-path storage)",
-        )?;
+        let files = parts.iter().map(|(f, _, _)| f.as_path());
+        let instead = "more disk, or merge --no-paths (the summary needs no per-path storage)";
+        RunDir::check_space_before(out, files, field, "the shards' paths.csv", instead)?;
     }
     let out = RunDir::create(out, field)?;
     let res = scenario.resolve()?;

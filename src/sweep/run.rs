@@ -343,10 +343,10 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
     }
     // The cells' paths.csv (sweep --save-paths): all of them or none.
     let parts: Vec<(usize, PathBuf)> = cells.iter().map(|((c, _, _), d)| (*c, d.join(cell_paths_name(*c)))).collect();
-    let with = parts.iter().filter(|(_, f)| f.is_file()).count();
+    let without: Vec<String> = parts.iter().filter(|(_, f)| !f.is_file()).map(|(c, _)| c.to_string()).collect();
+    let with = parts.len() - without.len();
     let copy = !without_paths && with > 0;
     if copy && with < parts.len() {
-        let without: Vec<String> = parts.iter().filter(|(_, f)| !f.is_file()).map(|(c, _)| c.to_string()).collect();
         return Err(Error::invalid(
             "merge SHARD",
             format!("{with} cells have their {CELL_PATHS_PATTERN} (sweep --save-paths) but cell(s) {} have none", without.join(", ")),
@@ -354,9 +354,8 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
         ));
     }
     if copy {
-        let need = parts.iter().map(|(_, f)| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0)).sum();
         let instead = "more disk, or merge --no-paths (sweep.csv needs no per-path storage)";
-        RunDir::check_space_before(out, need, field, "the cells' paths.csv", instead)?;
+        RunDir::check_space_before(out, parts.iter().map(|(_, f)| f.as_path()), field, "the cells' paths.csv", instead)?;
     }
     let out = RunDir::create(out, field)?;
     if copy {

@@ -77,11 +77,15 @@ fn resolve(scenario: &ScenarioArgs, quiet: bool) -> Result<Resolved> {
 /// `asked` resolved, with [`resolve`]'s notice.
 fn resolve_told(asked: &Scenario, quiet: bool) -> Result<Resolved> {
     let res = asked.resolve()?;
-    match res.horizon_note(asked.t_end) {
-        Some(note) if !quiet => eprintln!("{note}"),
-        _ => {}
-    }
+    tell(res.horizon_note(asked.t_end), quiet);
     Ok(res)
+}
+
+/// Prints a notice on stderr, if there is one, unless `quiet`.
+fn tell(note: Option<String>, quiet: bool) {
+    if let (Some(note), false) = (note, quiet) {
+        eprintln!("{note}");
+    }
 }
 
 /// `ensemble [run]`.
@@ -347,9 +351,7 @@ fn duration(secs: f64) -> String {
 pub fn sweep(args: &SweepArgs) -> Result<()> {
     use formation_ensemble::sweep::{estimate_cost, load_finished, run_sweep, SweepOptions};
     let (base, grid, cells) = sweep_setup(args)?;
-    if let (Some(note), false) = (grid.horizon_note(&base, &cells)?, args.quiet) {
-        eprintln!("{note}");
-    }
+    tell(grid.horizon_note(&base, &cells)?, args.quiet);
     if args.max_cells == Some(0) {
         return Err(bad("--max-cells", "0".into(), "an integer ≥ 1 (leave it out to run every cell)"));
     }
@@ -630,7 +632,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
                 merge.push("--plot".to_string());
                 merge.extend(figure_args(&args.figure));
             }
-            let mut task = engine_task_args(engine);
+            let mut task = engine_task_args(engine).concat();
             if args.save_paths {
                 task.push("--save-paths".into());
             }
@@ -656,7 +658,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             let mut tokens = sweep_task_args(tokens)?;
             // The engine options and --save-paths given before `sweep` go to the sweep's
             // tasks.
-            let mut before: Vec<Vec<String>> = engine_task_args(engine).chunks(2).map(<[String]>::to_vec).collect();
+            let mut before = engine_task_args(engine);
             if args.save_paths {
                 before.push(vec!["--save-paths".into()]);
             }
@@ -678,9 +680,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             // The tasks' backend is the one before `sweep`.
             EngineArgs { backend: engine.backend, ..cli.args.engine.clone() }.check()?;
             let (base, grid, cells) = sweep_setup(&cli.args)?;
-            if let (Some(note), false) = (grid.horizon_note(&base, &cells)?, args.quiet) {
-                eprintln!("{note}");
-            }
+            tell(grid.horizon_note(&base, &cells)?, args.quiet);
             if args.shards as usize > grid.len() {
                 return Err(bad("--shards", format!("{} for a sweep of {} cells", args.shards, grid.len()), "at most one shard per cell"));
             }
@@ -708,18 +708,18 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
     Ok(())
 }
 
-/// The engine options other than --backend (which the task line sets) as flag and
-/// value pairs, where they are not the defaults.
-fn engine_task_args(e: &EngineArgs) -> Vec<String> {
+/// The engine options other than --backend (which the task line sets), each as its
+/// flag and value, where they are not the defaults.
+fn engine_task_args(e: &EngineArgs) -> Vec<Vec<String>> {
     let mut out = Vec::new();
     if let Some(a) = &e.adapter {
-        out.extend(["--adapter".to_string(), a.clone()]);
+        out.push(vec!["--adapter".to_string(), a.clone()]);
     }
     if e.precision != formation_ensemble::cpu::backend::Precision::default() {
-        out.extend(["--precision".to_string(), e.precision.name().to_string()]);
+        out.push(vec!["--precision".to_string(), e.precision.name().to_string()]);
     }
     if let Some(b) = e.batch {
-        out.extend(["--batch".to_string(), b.to_string()]);
+        out.push(vec!["--batch".to_string(), b.to_string()]);
     }
     out
 }
