@@ -50,7 +50,7 @@ pub enum Error {
         /// The underlying error (not named `source`, which would chain it a second time).
         err: std::io::Error,
     },
-    /// The run was stopped (Ctrl-C or a progress callback) before it finished.
+    /// The run was stopped (Ctrl-C, SIGTERM, SIGHUP or a progress callback) before it finished.
     #[error("interrupted before the run finished")]
     Interrupted,
     /// A figure could not be drawn.

@@ -71,6 +71,43 @@ fn interrupted_run_keeps_finished_batches_and_marks_them_partial() {
 }
 
 #[test]
+#[cfg(unix)]
+fn sigterm_and_sighup_stop_a_run_as_ctrl_c_does_and_a_second_signal_at_once() {
+    // A Slurm time limit and `scancel` send SIGTERM, a closed terminal SIGHUP: the run
+    // keeps its finished batches as after Ctrl-C, instead of dying with nothing written
+    // and a temporary left in --out.
+    for signal in [libc::SIGTERM, libc::SIGHUP] {
+        let dir = tmp_absent("runner-term");
+        let d = dir.display().to_string();
+        let o = ensemble_signalled(
+            &["--paths", "2000000", "--batch", "64", "--t-end", "50", "--backend", "cpu", "--quiet", "--save-paths", "--out", &d],
+            &[(1500, signal)],
+        );
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "signal {signal}: {err}");
+        assert!(err.contains("interrupted"), "{err}");
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+        assert_eq!(json["run"]["partial"], true);
+        let done = json["run"]["paths_completed"].as_u64().unwrap();
+        let rows = std::fs::read_to_string(dir.join("paths.csv")).unwrap().lines().count() - 1;
+        assert!(done > 0 && rows as u64 == done, "{done} paths, {rows} rows");
+        let temps: Vec<_> =
+            std::fs::read_dir(&dir).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().ends_with(".tmp")).collect();
+        assert!(temps.is_empty(), "{temps:?}");
+    }
+    // The reference backend stops between paths; with paths of 2e7 steps the first
+    // signal waits for one, and a second ends the process at once (130, not the
+    // interrupted run's 1 after its path).
+    let o = ensemble_signalled(
+        &["--paths", "4", "--t-end", "100000", "--backend", "reference", "--quiet", "--checkpoints", "10"],
+        &[(1000, libc::SIGINT), (300, libc::SIGTERM)],
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(130), "{err}");
+    assert!(err.contains("interrupted again: stopped at once"), "{err}");
+}
+
+#[test]
 fn huge_save_paths_request_is_refused_before_running() {
     let dir = tmp_absent("runner-huge");
     let o = Command::new(env!("CARGO_BIN_EXE_ensemble"))

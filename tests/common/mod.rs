@@ -35,6 +35,12 @@ pub fn ensemble_ok(args: &[&str]) -> (String, String) {
 /// returns what it printed and its status.
 #[cfg(unix)]
 pub fn ensemble_interrupted_after(args: &[&str], ms: u64) -> Output {
+    ensemble_signalled(args, &[(ms, libc::SIGINT)])
+}
+
+/// Runs `ensemble` and sends it each `(ms, signal)` in turn, `ms` after the one before.
+#[cfg(unix)]
+pub fn ensemble_signalled(args: &[&str], signals: &[(u64, i32)]) -> Output {
     use std::process::Stdio;
     let child = Command::new(env!("CARGO_BIN_EXE_ensemble"))
         .args(args)
@@ -42,9 +48,11 @@ pub fn ensemble_interrupted_after(args: &[&str], ms: u64) -> Output {
         .stderr(Stdio::piped())
         .spawn()
         .expect("start ensemble");
-    std::thread::sleep(std::time::Duration::from_millis(ms));
-    // SAFETY: kill has no memory-safety preconditions; the pid is our own child's.
-    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    for &(ms, signal) in signals {
+        std::thread::sleep(std::time::Duration::from_millis(ms));
+        // SAFETY: kill has no memory-safety preconditions; the pid is our own child's.
+        unsafe { libc::kill(child.id() as i32, signal) };
+    }
     child.wait_with_output().expect("wait for ensemble")
 }
 

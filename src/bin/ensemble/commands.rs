@@ -36,13 +36,20 @@ macro_rules! outln {
     ($($t:tt)*) => { write_out(format_args!("{}\n", format_args!($($t)*))) };
 }
 
-/// The one Ctrl-C handler: sets the returned flag, which every run polls between batches.
-fn stop_on_ctrl_c() -> Arc<AtomicBool> {
+/// The one handler of Ctrl-C, SIGTERM and SIGHUP (what a Slurm time limit, `scancel`,
+/// `timeout` and a closed terminal send): the first sets the returned flag, which every
+/// run polls between batches; a second ends the process at once (exit status 130).
+fn stop_on_signal() -> Arc<AtomicBool> {
     static STOP: OnceLock<Arc<AtomicBool>> = OnceLock::new();
     STOP.get_or_init(|| {
         let stop = Arc::new(AtomicBool::new(false));
         let s = stop.clone();
-        let _ = ctrlc::set_handler(move || s.store(true, Ordering::Relaxed));
+        let _ = ctrlc::set_handler(move || {
+            if s.swap(true, Ordering::Relaxed) {
+                eprintln!("\nerror: interrupted again: stopped at once, without writing what had finished");
+                std::process::exit(130);
+            }
+        });
         stop
     })
     .clone()
@@ -58,11 +65,12 @@ fn choose_engine(e: &EngineArgs, quiet: bool) -> Result<Engine> {
     })?)
 }
 
-/// Run options with Ctrl-C and, on a terminal and unless `quiet`, a progress bar.
+/// Run options with the stop on a signal ([`stop_on_signal`]) and, on a terminal and
+/// unless `quiet`, a progress bar.
 fn run_options(e: &EngineArgs, quiet: bool) -> RunOptions {
     RunOptions {
         batch: e.batch,
-        stop: Some(stop_on_ctrl_c()),
+        stop: Some(stop_on_signal()),
         progress_bar: !quiet && std::io::stderr().is_terminal(),
         ..RunOptions::default()
     }
@@ -533,7 +541,7 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     if out.partial {
         anyhow::bail!("interrupted: nothing was compared");
     }
-    let stop = stop_on_ctrl_c();
+    let stop = stop_on_signal();
     let reference = reference_records_with(&res, 0, n, &|k| {
         if let Some(b) = &bar {
             b.inc(k);
