@@ -8,7 +8,7 @@ use crate::figures::{formation_picture, FORMATION_FINALS};
 use crate::kernel::BatchResult;
 use crate::model::InitialCondition;
 use crate::report::{self, BackendInfo, DtCheck, Files, Summary};
-use crate::rundir::{PathsCsv, RunDir, PATHS_FILE, TIMESERIES_FILE};
+use crate::rundir::{PathsCsv, RunDir, PATHS_FILE, STATS_FILE, SUMMARY_FILE, TIMESERIES_FILE};
 use crate::runner::{self, Engine, RunOptions, RunOutput};
 use crate::scenario::{Resolved, Scenario};
 use crate::stats::Accumulator;
@@ -27,21 +27,148 @@ pub struct Ensemble {
     pub baselines: Option<DeterministicBaselines>,
 }
 
+/// The paths an interrupted run finished, as its directory holds them: what `run
+/// --resume` continues from ([`earlier_run`]).
+#[derive(Clone, Debug)]
+pub struct Continued {
+    /// Paths `0 .. paths_done` finished.
+    pub paths_done: u64,
+    /// Their statistics (`stats.json`).
+    pub acc: Accumulator,
+    /// The final states (path, state) of those among the first [`FORMATION_FINALS`]
+    /// (`formation.json`, 2-D only).
+    pub finals: Vec<(u32, Vec<f64>)>,
+    /// Its wall time, seconds.
+    pub wall_s: f64,
+    /// True when it wrote their rows into `paths.csv`.
+    pub paths_csv: bool,
+}
+
+/// What `run --resume` found in the run directory.
+#[derive(Clone, Debug)]
+pub enum Earlier {
+    /// No run: every path runs.
+    Nothing,
+    /// A complete run of this scenario: its summary.
+    Complete(Box<Summary>),
+    /// An interrupted run of this scenario, to continue.
+    Partial(Box<Continued>),
+}
+
+/// Reads the run in `dir` for `run --resume` on `engine` (with `save_paths`, as this run
+/// asks): nothing, a complete run, or an interrupted one to continue. Refused (field
+/// `--resume`), before anything runs, when the directory's run is of another scenario
+/// (naming the keys that differ), of another noise stream, ran on a backend of other
+/// arithmetic (the continued paths would not be the bits of one run), or wrote
+/// `paths.csv` where this run does not ask for it, or the other way round.
+pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bool) -> Result<Earlier> {
+    if !dir.file(SUMMARY_FILE).exists() {
+        return Ok(Earlier::Nothing);
+    }
+    let s: Summary = dir.read_json(SUMMARY_FILE)?;
+    let there = dir.path().display();
+    let refuse = |problem: String, allowed: &str| Err(Error::invalid("--resume", problem, allowed));
+    if s.scenario_hash != res.scenario.hash_hex() || s.scenario != res.scenario {
+        let differ = scenario_differences(&s.scenario, &res.scenario);
+        return refuse(
+            format!("{there} holds a run of another scenario ({})", differ.join("; ")),
+            "the options of the run it continues (its summary.json has them), or another --out",
+        );
+    }
+    if s.stream_version != crate::rng::STREAM_VERSION {
+        return refuse(
+            format!(
+                "{there} holds paths of noise-stream version {}, this program draws version {}",
+                s.stream_version,
+                crate::rng::STREAM_VERSION
+            ),
+            "a run written by a program with the same noise stream, or a run without --resume",
+        );
+    }
+    let here = BackendInfo::of(engine);
+    if !s.backend.same_arithmetic(&here) {
+        return refuse(
+            format!("{there} holds paths of {}, this run is on {}", s.backend.arithmetic(), here.arithmetic()),
+            "the backend, precision and adapter of the run it continues",
+        );
+    }
+    let had_paths = s.files.paths.is_some();
+    if had_paths != save_paths {
+        let problem = if had_paths {
+            format!("{there} holds the finished paths' rows in paths.csv, and this run is without --save-paths")
+        } else {
+            format!("{there} holds no paths.csv of the finished paths, and this run asks for --save-paths")
+        };
+        return refuse(problem, if had_paths { "--resume --save-paths" } else { "--resume without --save-paths" });
+    }
+    if !s.run.partial {
+        return Ok(Earlier::Complete(Box::new(s)));
+    }
+    let acc = dir.read_stats()?;
+    let done = s.run.paths_completed;
+    let bad = |name: &str, problem: String| RunDir::malformed_at(dir.path(), "--resume", name, 0, problem);
+    runner::new_accumulator(res).check_same_bins(&acc).map_err(|e| bad(STATS_FILE, e))?;
+    if acc.paths != done || done == 0 || done >= res.scenario.paths {
+        return Err(bad(STATS_FILE, format!("{} paths, but summary.json says {done} of {} finished", acc.paths, res.scenario.paths)));
+    }
+    let finals = match dir.read_formation()? {
+        Some(f) => f.finals.iter().enumerate().map(|(p, xy)| (p as u32, xy.iter().flatten().copied().collect())).collect(),
+        None => Vec::new(),
+    };
+    Ok(Earlier::Partial(Box::new(Continued { paths_done: done, acc, finals, wall_s: s.run.wall_s, paths_csv: had_paths })))
+}
+
+/// The keys of two scenarios' TOML whose values differ, as `key: A there, B here`.
+fn scenario_differences(there: &Scenario, here: &Scenario) -> Vec<String> {
+    let table = |s: &Scenario| -> std::collections::BTreeMap<String, String> {
+        s.to_toml().lines().filter_map(|l| l.split_once(" = ")).map(|(k, v)| (k.to_string(), v.to_string())).collect()
+    };
+    let (a, b) = (table(there), table(here));
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    let none = "none".to_string();
+    let differ: Vec<String> = keys
+        .into_iter()
+        .filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| format!("{k}: {} there, {} here", a.get(k).unwrap_or(&none), b.get(k).unwrap_or(&none)))
+        .collect();
+    if differ.is_empty() {
+        vec!["the same options, another hash".into()]
+    } else {
+        differ
+    }
+}
+
 /// Runs the scenario's paths on `engine` into a report; with `dir` and `save_paths`,
 /// streams `paths.csv` into `dir` (refused before any path runs when the disk cannot hold
-/// it). Nothing else is written here: see [`Ensemble::write`].
-pub fn run_ensemble(res: &Resolved, engine: &Engine, opts: &RunOptions, dir: Option<&RunDir>, save_paths: bool) -> Result<Ensemble> {
+/// it). With `from`, only the paths after those of the interrupted run it describes,
+/// whose statistics, final states, wall time and `paths.csv` rows the report then
+/// includes: the same numbers as one run of every path. Nothing else is written here:
+/// see [`Ensemble::write`].
+pub fn run_ensemble(
+    res: &Resolved,
+    engine: &Engine,
+    opts: &RunOptions,
+    dir: Option<&RunDir>,
+    save_paths: bool,
+    from: Option<&Continued>,
+) -> Result<Ensemble> {
+    let done = from.map_or(0, |c| c.paths_done);
     let mut paths_csv = match (dir, save_paths) {
         (Some(d), true) => {
             check_disk(res, d, res.scenario.paths)?;
-            Some(d.paths_csv(&res.record.eps)?)
+            let mut w = d.paths_csv(&res.record.eps)?;
+            if let Some(c) = from.filter(|c| c.paths_csv) {
+                w.append_part(&d.file(PATHS_FILE), 0, c.paths_done, "--resume", None)?;
+            }
+            Some(w)
         }
         _ => None,
     };
-    let mut finals: Vec<(u32, Vec<f64>)> = Vec::new();
+    let mut finals: Vec<(u32, Vec<f64>)> = from.map(|c| c.finals.clone()).unwrap_or_default();
     let mut sample_phi = Vec::new();
     let n_ck = res.grid.n_checkpoints();
-    let output = runner::run(res, engine, opts, &mut |b| {
+    let opts = &RunOptions { range: from.map(|_| (done as u32, (res.scenario.paths - done) as u32)).or(opts.range), ..opts.clone() };
+    let mut output = runner::run(res, engine, opts, &mut |b| {
         if b.path_offset == 0 && b.n_paths > 0 {
             sample_phi = b.phi[..n_ck].to_vec();
         }
@@ -54,6 +181,12 @@ pub fn run_ensemble(res: &Resolved, engine: &Engine, opts: &RunOptions, dir: Opt
     if output.partial && output.paths_done == 0 {
         // Dropping the unfinished paths.csv removes its temporary file.
         return Err(Error::Interrupted);
+    }
+    if let Some(c) = from {
+        // Exact sums and counts: the same statistics as one run of every path.
+        let mut acc = c.acc.clone();
+        acc.merge(&output.acc);
+        output = RunOutput { acc, paths_done: c.paths_done + output.paths_done, partial: output.partial, wall_s: c.wall_s + output.wall_s };
     }
     if let (Some(w), Some(d)) = (paths_csv, dir) {
         w.finish()?;
@@ -159,5 +292,13 @@ mod tests {
         assert_eq!(first_finals(Vec::new()), Some(Vec::new()));
         assert_eq!(first_finals(vec![f(1), f(2)]), None, "path 0 missing");
         assert_eq!(first_finals(vec![f(0), f(0), f(1)]), None, "path 0 twice");
+    }
+
+    #[test]
+    fn scenario_differences_name_each_key_with_both_values() {
+        let a = Scenario::default();
+        let b = Scenario { c2: 0.002, paths: 7, ..Scenario::default() };
+        assert_eq!(scenario_differences(&a, &b), ["c2: 0.001 there, 0.002 here", "paths: 1000 there, 7 here"]);
+        assert_eq!(scenario_differences(&a, &a), ["the same options, another hash"]);
     }
 }

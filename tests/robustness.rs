@@ -10,14 +10,6 @@ use std::path::Path;
 const QUICK: [&str; 12] =
     ["--paths", "40", "--init", "gaussian:0.5", "--dt", "0.05", "--t-end", "5", "--checkpoints", "5", "--backend", "cpu"];
 
-fn bad_input(args: &[&str], needle: &str) -> String {
-    let o = ensemble(args);
-    let (out, err) = text(&o);
-    assert_eq!(o.status.code(), Some(2), "{args:?}: {out}{err}");
-    assert!(err.contains(needle), "{args:?}: expected '{needle}' in: {err}");
-    err
-}
-
 fn names(dir: &Path) -> Vec<String> {
     let mut v: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     v.sort();

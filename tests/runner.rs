@@ -119,3 +119,85 @@ fn huge_save_paths_request_is_refused_before_running() {
     assert!(err.contains("--save-paths") && err.contains("MB"), "{err}");
     assert!(!dir.join("summary.json").exists() && !dir.join("paths.csv").exists());
 }
+
+/// summary.json without its wall times (which differ between any two runs).
+fn summary_without_times(dir: &std::path::Path) -> serde_json::Value {
+    let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let run = json["run"].as_object_mut().unwrap();
+    run.remove("wall_s");
+    run.remove("path_steps_per_s");
+    json
+}
+
+#[test]
+#[cfg(unix)]
+fn an_interrupted_run_resumes_to_the_files_of_one_run() {
+    let (stopped, whole) = (tmp_absent("resume-stopped"), tmp_absent("resume-whole"));
+    let (s, w) = (stopped.display().to_string(), whole.display().to_string());
+    let args = ["--paths", "4000", "--batch", "64", "--t-end", "400", "--backend", "cpu", "--save-paths", "--quiet"];
+    fn with<'a>(args: &[&'a str], out: &'a str, more: &[&'a str]) -> Vec<&'a str> {
+        [args, &["--out", out], more].concat()
+    }
+    let o = ensemble_signalled(&with(&args, &s, &[]), &[(1500, libc::SIGTERM)]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("(--resume continues it)"), "{err}");
+    let done = summary_without_times(&stopped)["run"]["paths_completed"].as_u64().unwrap();
+    assert!(done > 0 && done < 4000, "stopped after {done} paths: choose a run that the signal stops midway");
+    // Refused before anything runs, the directory as it was: another scenario (naming
+    // the keys), another arithmetic, or paths.csv where the run had none or the other
+    // way round.
+    let before = std::fs::read(stopped.join("summary.json")).unwrap();
+    let resume = with(&args, &s, &["--resume"]);
+    let on_reference: Vec<&str> = resume.iter().map(|&a| if a == "cpu" { "reference" } else { a }).collect();
+    bad_input(&[&resume[..], &["--c2", "0.002"]].concat(), "another scenario (c2: 0.001 there, 0.002 here)");
+    bad_input(&[&resume[..], &["--precision", "f64"]].concat(), "holds paths of cpu f32, this run is on cpu f64");
+    bad_input(&on_reference, "holds paths of cpu f32, this run is on reference f64");
+    let no_paths: Vec<&str> = with(&args, &s, &["--resume"]).into_iter().filter(|a| *a != "--save-paths").collect();
+    bad_input(&no_paths, "holds the finished paths' rows in paths.csv, and this run is without --save-paths");
+    assert_eq!(std::fs::read(stopped.join("summary.json")).unwrap(), before, "a refused resume changed the run");
+    // Resumed: the files of one uninterrupted run, byte for byte (summary.json but for
+    // its wall time), whatever the batches in between.
+    let (resumed, _) = ensemble_ok(&with(&args, &s, &["--resume"]));
+    let (one, _) = ensemble_ok(&with(&args, &w, &[]));
+    let no_wall = |t: &str| t.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>().join("\n");
+    assert_eq!(no_wall(&resumed), no_wall(&one));
+    for f in ["paths.csv", "stats.json", "timeseries.csv", "formation.json"] {
+        assert!(std::fs::read(stopped.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+    }
+    assert_eq!(summary_without_times(&stopped), summary_without_times(&whole));
+    assert_eq!(summary_without_times(&stopped)["run"]["partial"], false);
+}
+
+#[test]
+fn resuming_a_complete_run_keeps_it_and_adds_a_missing_step_size_check() {
+    let dir = tmp_absent("resume-complete");
+    let d = dir.display().to_string();
+    let args = ["--paths", "300", "--t-end", "20", "--dt", "0.05", "--backend", "cpu", "--quiet", "--out", &d];
+    let (first, _) = ensemble_ok(&args);
+    let stats = std::fs::read(dir.join("stats.json")).unwrap();
+    let summary = summary_without_times(&dir);
+    // Nothing runs again: the same summary printed, the same files.
+    let (again, err) = ensemble_ok(&[&args[..], &["--resume"]].concat());
+    assert_eq!(again, first);
+    assert!(err.is_empty(), "{err}");
+    assert_eq!(std::fs::read(dir.join("stats.json")).unwrap(), stats);
+    // --dt-check adds the check the run lacked, and keeps every file of the run.
+    let (checked, _) = ensemble_ok(&[&args[..], &["--resume", "--dt-check"]].concat());
+    assert!(checked.starts_with(&first) && checked.contains("dt/2"), "{checked}");
+    let mut with_check = summary_without_times(&dir);
+    assert!(with_check["dt_check"].is_object());
+    with_check["dt_check"] = serde_json::Value::Null;
+    assert_eq!(with_check, summary);
+    for f in ["stats.json", "timeseries.csv", "formation.json"] {
+        assert!(dir.join(f).exists(), "{f} removed");
+    }
+    // And an empty directory runs every path.
+    let fresh = tmp_absent("resume-fresh");
+    let f = fresh.display().to_string();
+    let (all, _) =
+        ensemble_ok(&["--paths", "300", "--t-end", "20", "--dt", "0.05", "--backend", "cpu", "--quiet", "--out", &f, "--resume"]);
+    assert_eq!(
+        all.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>(),
+        first.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>()
+    );
+}

@@ -56,6 +56,16 @@ pub fn ensemble_signalled(args: &[&str], signals: &[(u64, i32)]) -> Output {
     child.wait_with_output().expect("wait for ensemble")
 }
 
+/// Runs `ensemble`, requires exit status 2 (bad input) with `needle` in its message, and
+/// returns the message.
+pub fn bad_input(args: &[&str], needle: &str) -> String {
+    let o = ensemble(args);
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{args:?}: {out}{err}");
+    assert!(err.contains(needle), "{args:?}: expected '{needle}' in: {err}");
+    err
+}
+
 /// Standard output and standard error as text.
 pub fn text(o: &Output) -> (String, String) {
     (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())

@@ -601,6 +601,11 @@ pub struct RunArgs {
     /// statistics to --out/shard.json for `ensemble merge`; K is e.g. $SLURM_ARRAY_TASK_ID
     #[arg(long, requires = "out", conflicts_with_all = ["plot", "dt_check"])]
     pub shard: Option<formation_ensemble::shard::ShardSpec>,
+    /// Continue the interrupted run in --out (the same options): run only the paths it
+    /// had not finished and write what one run of every path writes; a complete run
+    /// there is kept, and no run there runs every path
+    #[arg(long, requires = "out", conflicts_with = "shard")]
+    pub resume: bool,
     /// Print the fully resolved scenario as TOML and exit
     #[arg(long)]
     pub dump_scenario: bool,

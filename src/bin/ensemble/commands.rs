@@ -4,8 +4,8 @@
 use crate::args::*;
 use anyhow::{Context, Result};
 use clap::Parser;
-use formation_ensemble::job::{run_ensemble, step_size_check};
-use formation_ensemble::report::{self, summary_text};
+use formation_ensemble::job::{earlier_run, run_ensemble, step_size_check, Earlier};
+use formation_ensemble::report::{self, summary_text, Summary};
 use formation_ensemble::rundir::{self, RunDir};
 use formation_ensemble::runner::{Engine, RunOptions};
 use formation_ensemble::scenario::{Resolved, Scenario};
@@ -127,10 +127,32 @@ pub fn run(args: &RunArgs) -> Result<()> {
         }
         return shard(&res, &engine, spec, dir.as_ref().expect("clap requires --out with --shard"), &opts, args.save_paths);
     }
+    let earlier = match &dir {
+        Some(d) if args.resume => earlier_run(&res, d, &engine, args.save_paths)?,
+        _ => Earlier::Nothing,
+    };
+    let from = match earlier {
+        Earlier::Complete(s) => return keep_complete(args, &res, &engine, &opts, dir.as_ref().expect("--resume requires --out"), *s),
+        Earlier::Partial(c) => Some(*c),
+        Earlier::Nothing => None,
+    };
     if !quiet {
-        eprintln!("running {} paths × {} steps on {}", res.scenario.paths, res.grid.steps, engine.describe());
+        match &from {
+            Some(c) => eprintln!(
+                "resuming: {} of {} paths had finished; running the other {} paths × {} steps on {}",
+                c.paths_done,
+                res.scenario.paths,
+                res.scenario.paths - c.paths_done,
+                res.grid.steps,
+                engine.describe()
+            ),
+            None => eprintln!("running {} paths × {} steps on {}", res.scenario.paths, res.grid.steps, engine.describe()),
+        }
     }
-    let mut ens = match run_ensemble(&res, &engine, &opts, dir.as_ref(), args.save_paths) {
+    let mut ens = match run_ensemble(&res, &engine, &opts, dir.as_ref(), args.save_paths, from.as_ref()) {
+        Err(Error::Interrupted) if from.is_some() => {
+            anyhow::bail!("interrupted before any further batch of paths finished: the run in --out is as it was (resume it again)")
+        }
         Err(Error::Interrupted) => anyhow::bail!("interrupted before any batch of paths finished: nothing was written"),
         r => r?,
     };
@@ -162,8 +184,46 @@ pub fn run(args: &RunArgs) -> Result<()> {
         dir.finish_run()?;
     }
     if partial {
-        anyhow::bail!("interrupted: {} of {} paths finished; the summary covers those only", ens.output.paths_done, res.scenario.paths);
+        anyhow::bail!(
+            "interrupted: {} of {} paths finished; the summary covers those only{}",
+            ens.output.paths_done,
+            res.scenario.paths,
+            if dir.is_some() { " (--resume continues it)" } else { "" }
+        );
     }
+    Ok(())
+}
+
+/// `run --resume` where --out already holds the complete run: its summary again, the
+/// step-size check added if asked for and missing, its figures drawn with --plot.
+fn keep_complete(args: &RunArgs, res: &Resolved, engine: &Engine, opts: &RunOptions, dir: &RunDir, mut s: Summary) -> Result<()> {
+    if !args.quiet {
+        eprintln!("note: {} already holds this run, complete ({} paths); no path runs again", dir.path().display(), s.run.paths_completed);
+    }
+    out!("{}", summary_text(&s));
+    if let Some(check) = &s.dt_check {
+        out!("{}", report::dt_check_text(check));
+    } else if args.dt_check {
+        if !args.quiet {
+            eprintln!("step-size check: rerunning at dt = {}", res.grid.dt / 2.0);
+        }
+        let check = match step_size_check(res, engine, opts, &dir.read_stats()?) {
+            Err(Error::Interrupted) => anyhow::bail!("interrupted during the step-size check"),
+            r => r?,
+        };
+        out!("{}", report::dt_check_text(&check));
+        s.dt_check = Some(check);
+        dir.write_summary(&s)?;
+    }
+    let mut files = Vec::new();
+    if args.plot {
+        files = figures::plot_run(dir, &args.figure.options()?)?;
+        if !args.quiet {
+            eprintln!("drew {} figure files", files.len());
+        }
+    }
+    // Keeps every file of the run and adds what was written now.
+    dir.add_to_manifest(&files)?;
     Ok(())
 }
 
@@ -282,7 +342,7 @@ pub fn figure(args: &FigureArgs) -> Result<()> {
     if !args.quiet {
         eprintln!("figure {}: {} paths × {} steps on {}", args.name, res.scenario.paths, res.grid.steps, engine.describe());
     }
-    let ens = run_ensemble(&res, &engine, &run_options(&args.engine, args.quiet), None, false)?;
+    let ens = run_ensemble(&res, &engine, &run_options(&args.engine, args.quiet), None, false, None)?;
     if ens.output.partial {
         anyhow::bail!("interrupted: the figure was not drawn");
     }
