@@ -100,6 +100,11 @@ pub struct ShardFile {
     /// the merge joins into one; None without it (and in files written before it).
     #[serde(default)]
     pub paths_file: Option<String>,
+    /// The paths an interrupted shard finished (its first ones, whose statistics, final
+    /// states and rows it holds); its task's rerun runs the others, and the merge refuses
+    /// it until then. Absent when the shard is whole.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub paths_done: Option<u32>,
 }
 
 impl ShardFile {
@@ -227,6 +232,14 @@ pub fn check_out_apart(out: &Path, field: &str, shards: &[PathBuf]) -> Result<()
 /// Returns the scenario, the merged statistics, the shards' backend
 /// ([`BackendInfo::of_shards`]), the longest wall time and the stream version.
 pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, BackendInfo, f64, u32)> {
+    // An interrupted shard first: its rerun is what it needs, whatever else is missing.
+    if let Some((p, s, k)) = shards.iter().find_map(|(p, s)| s.paths_done.map(|k| (p, s, k))) {
+        return Err(Error::invalid(
+            "merge SHARD",
+            format!("{} is shard {}, interrupted after {k} of its {} paths", p.display(), s.shard.spec, s.shard.paths),
+            "whole shards: rerun its task (the same `--shard` command into the same directory runs the paths it lacks)",
+        ));
+    }
     let entries: Vec<(&Path, &str, ShardSpec)> =
         shards.iter().map(|(p, s)| (p.as_path(), s.scenario_hash.as_str(), s.shard.spec)).collect();
     let order = check_split(&entries, "scenario")?;
@@ -293,13 +306,20 @@ pub enum ShardOutcome {
     Written(Box<ShardFile>),
     /// The directory already held this shard of this scenario: kept, not run again.
     AlreadyDone,
+    /// Stopped after some batches: `shard.json` holds the paths it finished
+    /// (`paths_done`), for the rerun to continue.
+    Stopped(Box<ShardFile>),
 }
 
 /// Runs shard `spec` of `res`'s paths and writes `shard.json` into `dir`, with
-/// `save_paths` also its paths' rows in `paths.csv` (written before `shard.json`, so a
-/// shard that is there is whole). A rerun of a finished array task keeps the shard (and
+/// `save_paths` also its paths' rows in `paths.csv` (written before `shard.json`, so the
+/// rows a shard names are there). A rerun of a finished array task keeps the shard (and
 /// runs it again only when it now asks for `paths.csv` and the shard has none); a
-/// directory holding another shard is refused.
+/// directory holding another shard is refused. A shard stopped after some of its
+/// batches (a Slurm time limit, `scancel`) keeps them: `shard.json` says how many paths
+/// it finished (`paths_done`), and its rerun runs only the others, to the bits of an
+/// uninterrupted shard (from the start instead where they would not be: another
+/// backend's arithmetic, or `paths.csv` asked for that the kept paths did not write).
 pub fn run_shard(
     res: &Resolved,
     engine: &Engine,
@@ -309,11 +329,32 @@ pub fn run_shard(
     save_paths: bool,
 ) -> Result<ShardOutcome> {
     let file = dir.file(SHARD_FILE);
+    let mut kept: Option<ShardFile> = None;
     if file.exists() {
         let done = read_shard(&file)?;
         if done.scenario_hash == res.scenario.hash_hex() && done.shard.spec == spec {
-            if !save_paths || done.paths_csv(dir.path()).is_some_and(|p| p.exists()) {
-                return Ok(ShardOutcome::AlreadyDone);
+            let has_paths = done.paths_csv(dir.path()).is_some_and(|p| p.exists());
+            match done.paths_done {
+                None if !save_paths || has_paths => return Ok(ShardOutcome::AlreadyDone),
+                None => {}
+                Some(k) => {
+                    let fresh = crate::runner::new_accumulator(res);
+                    let sound = fresh.check_same_bins(&done.stats).is_ok()
+                        && done.stats.validate(k as u64).is_ok()
+                        && k < done.shard.paths
+                        && (done.shard.first_path, done.shard.paths) == spec.range(res.scenario.paths);
+                    if !sound {
+                        return Err(Error::FileContent {
+                            field: "--shard".into(),
+                            path: file,
+                            line: 0,
+                            problem: format!("an interrupted shard whose statistics do not fit its {k} finished paths"),
+                        });
+                    }
+                    if done.backend.same_arithmetic(&BackendInfo::of(engine)) && (has_paths || !save_paths) {
+                        kept = Some(done);
+                    }
+                }
             }
         } else {
             return Err(Error::invalid(
@@ -324,28 +365,41 @@ pub fn run_shard(
         }
     }
     let (first, count) = spec.range(res.scenario.paths);
+    let before = kept.as_ref().and_then(|k| k.paths_done).unwrap_or(0);
     let mut paths_csv = if save_paths {
         crate::job::check_disk(res, dir, count as u64)?;
-        Some(dir.paths_csv(&res.record.eps)?)
+        let mut w = dir.paths_csv(&res.record.eps)?;
+        if before > 0 {
+            w.append_part(&dir.file(PATHS_FILE), first as u64, before as u64, "--shard", None)?;
+        }
+        Some(w)
     } else {
         None
     };
-    let mut finals = Vec::new();
-    let out = crate::runner::run(res, engine, &RunOptions { range: Some((first, count)), ..opts.clone() }, &mut |b| {
+    let mut finals = kept.as_ref().map(|k| k.finals.clone()).unwrap_or_default();
+    let rest = RunOptions { range: Some((first + before, count - before)), ..opts.clone() };
+    let mut out = crate::runner::run(res, engine, &rest, &mut |b| {
         crate::job::collect_finals(res, b, &mut finals);
         match &mut paths_csv {
             Some(w) => w.write_batch(res, b),
             None => Ok(()),
         }
     })?;
-    if out.partial {
-        // Dropping the unfinished paths.csv removes its temporary file.
+    if out.partial && out.paths_done == 0 {
+        // Nothing more finished: the directory stays as it was (dropping the unfinished
+        // paths.csv removes its temporary file).
         return Err(Error::Interrupted);
+    }
+    if let Some(k) = &kept {
+        let mut acc = k.stats.clone();
+        acc.merge(&out.acc);
+        out = RunOutput { acc, paths_done: before as u64 + out.paths_done, partial: out.partial, wall_s: k.wall_s + out.wall_s };
     }
     if let Some(w) = paths_csv {
         w.finish()?;
         dir.record(PATHS_FILE);
     }
+    let partial = out.partial;
     let shard = ShardFile {
         schema: SHARD_SCHEMA.into(),
         program: Program::this(),
@@ -358,10 +412,11 @@ pub fn run_shard(
         stats: out.acc,
         finals,
         paths_file: save_paths.then(|| PATHS_FILE.to_string()),
+        paths_done: partial.then_some(out.paths_done as u32),
     };
     dir.write_json(SHARD_FILE, &shard, false)?;
     dir.finish_run()?;
-    Ok(ShardOutcome::Written(Box::new(shard)))
+    Ok(if partial { ShardOutcome::Stopped(Box::new(shard)) } else { ShardOutcome::Written(Box::new(shard)) })
 }
 
 /// What [`merge_into`] wrote.

@@ -510,3 +510,38 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     let script = std::fs::read_to_string(d.join("shards.sbatch")).unwrap();
     assert!(script.contains(" sweep --c2 0.01,0.02,0.03 --batch 5 --save-paths --shard"), "{script}");
 }
+
+#[test]
+#[cfg(unix)]
+fn an_interrupted_shard_keeps_its_finished_paths_and_its_rerun_runs_the_others() {
+    let (stopped, whole, merged) = (tmp_absent("shard-stopped"), tmp_absent("shard-whole"), tmp_absent("shard-merged"));
+    let (s, w, m) = (stopped.display().to_string(), whole.display().to_string(), merged.display().to_string());
+    let args = ["--paths", "3000", "--batch", "64", "--t-end", "1000", "--backend", "cpu", "--save-paths", "--quiet", "--shard", "0/2"];
+    let shard_json = |d: &Path| -> serde_json::Value {
+        let mut j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("shard.json")).unwrap()).unwrap();
+        j["wall_s"] = 0.into();
+        j
+    };
+    // SIGTERM, as a Slurm time limit sends it: the finished batches are kept.
+    let o = ensemble_signalled(&[&args[..], &["--out", &s]].concat(), &[(800, libc::SIGTERM)]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("rerun the task to run the others"), "{err}");
+    let done = shard_json(&stopped)["paths_done"].as_u64().expect("paths_done in an interrupted shard.json");
+    assert!(done > 0 && done < 1500 && done.is_multiple_of(64), "stopped after {done} paths: choose a shard the signal stops midway");
+    let rows = std::fs::read_to_string(stopped.join("paths.csv")).unwrap().lines().count() - 1;
+    assert_eq!(rows as u64, done);
+    // The merge refuses it, by name, before the missing shard 1 and before creating OUT.
+    let o = ensemble(&["merge", &m, &s]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains(&format!("is shard 0/2, interrupted after {done} of its 1500 paths")), "{err}");
+    assert!(!merged.exists());
+    // The rerun runs the other paths: the shard of an uninterrupted task, bit for bit.
+    let (out, _) = ensemble_ok(&[&args[..], &["--out", &s]].concat());
+    assert!(out.contains("paths 0..1500 done"), "{out}");
+    ensemble_ok(&[&args[..], &["--out", &w]].concat());
+    assert_eq!(shard_json(&stopped), shard_json(&whole));
+    assert!(shard_json(&stopped).get("paths_done").is_none());
+    assert!(std::fs::read(stopped.join("paths.csv")).unwrap() == std::fs::read(whole.join("paths.csv")).unwrap());
+}

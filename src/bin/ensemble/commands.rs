@@ -239,7 +239,15 @@ fn shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir, opts: &
             s.wall_s,
             dir.file(formation_ensemble::shard::SHARD_FILE).display()
         ),
-        Err(Error::Interrupted) => anyhow::bail!("interrupted: shard {spec} was not written (rerun the task)"),
+        Ok(ShardOutcome::Stopped(s)) => anyhow::bail!(
+            "interrupted: shard {spec} kept the {} of its {} paths that finished in {}; rerun the task to run the others",
+            s.paths_done.unwrap_or(0),
+            s.shard.paths,
+            dir.file(formation_ensemble::shard::SHARD_FILE).display()
+        ),
+        Err(Error::Interrupted) => {
+            anyhow::bail!("interrupted: no further batch of shard {spec} had finished, so nothing was written (rerun the task)")
+        }
         Err(e) => return Err(e.into()),
     }
     Ok(())
