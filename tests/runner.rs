@@ -134,11 +134,12 @@ fn summary_without_times(dir: &std::path::Path) -> serde_json::Value {
 fn an_interrupted_run_resumes_to_the_files_of_one_run() {
     let (stopped, whole) = (tmp_absent("resume-stopped"), tmp_absent("resume-whole"));
     let (s, w) = (stopped.display().to_string(), whole.display().to_string());
-    let args = ["--paths", "4000", "--batch", "64", "--t-end", "400", "--backend", "cpu", "--save-paths", "--quiet"];
+    let args = ["--paths", "4000", "--batch", "64", "--t-end", "100", "--backend", "cpu", "--save-paths", "--quiet"];
     fn with<'a>(args: &[&'a str], out: &'a str, more: &[&'a str]) -> Vec<&'a str> {
         [args, &["--out", out], more].concat()
     }
-    let o = ensemble_signalled(&with(&args, &s, &[]), &[(1500, libc::SIGTERM)]);
+    // Stopped once batches have finished (their rows reach the disk).
+    let o = ensemble_signalled_when(&with(&args, &s, &[]), libc::SIGTERM, |_| paths_csv_growing(&stopped, 8192));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("(--resume continues it)"), "{err}");
     let done = summary_without_times(&stopped)["run"]["paths_completed"].as_u64().unwrap();
@@ -200,4 +201,27 @@ fn resuming_a_complete_run_keeps_it_and_adds_a_missing_step_size_check() {
         all.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>(),
         first.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>()
     );
+}
+
+#[test]
+#[cfg(unix)]
+fn a_stop_during_the_step_size_check_keeps_the_finished_run() {
+    let dir = tmp_absent("check-stopped");
+    let d = dir.display().to_string();
+    let args = ["--paths", "20000", "--t-end", "100", "--dt", "0.05", "--backend", "cpu", "--dt-check", "--out", &d];
+    let o = ensemble_signalled_when(&args, libc::SIGTERM, |err| err.contains("step-size check: rerunning"));
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("interrupted during the step-size check: the run is written without it (--resume --dt-check adds it)"), "{err}");
+    let summary = summary_without_times(&dir);
+    assert_eq!((summary["run"]["paths_completed"].as_u64(), summary["run"]["partial"].as_bool()), (Some(20000), Some(false)));
+    assert!(summary["dt_check"].is_null());
+    assert!(out.contains("convergence") && !out.contains("step-size check"), "{out}");
+    // --resume --dt-check runs the check alone and adds it.
+    let (again, _) = ensemble_ok(&[&args[..], &["--resume", "--quiet"]].concat());
+    assert!(again.contains("step-size check: dt = 0.05 against dt/2 = 0.025"), "{again}");
+    let mut checked = summary_without_times(&dir);
+    assert!(checked["dt_check"].is_object());
+    checked["dt_check"] = serde_json::Value::Null;
+    assert_eq!(checked, summary);
 }

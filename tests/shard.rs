@@ -516,14 +516,14 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
 fn an_interrupted_shard_keeps_its_finished_paths_and_its_rerun_runs_the_others() {
     let (stopped, whole, merged) = (tmp_absent("shard-stopped"), tmp_absent("shard-whole"), tmp_absent("shard-merged"));
     let (s, w, m) = (stopped.display().to_string(), whole.display().to_string(), merged.display().to_string());
-    let args = ["--paths", "3000", "--batch", "64", "--t-end", "1000", "--backend", "cpu", "--save-paths", "--quiet", "--shard", "0/2"];
+    let args = ["--paths", "3000", "--batch", "64", "--t-end", "200", "--backend", "cpu", "--save-paths", "--quiet", "--shard", "0/2"];
     let shard_json = |d: &Path| -> serde_json::Value {
         let mut j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("shard.json")).unwrap()).unwrap();
         j["wall_s"] = 0.into();
         j
     };
     // SIGTERM, as a Slurm time limit sends it: the finished batches are kept.
-    let o = ensemble_signalled(&[&args[..], &["--out", &s]].concat(), &[(800, libc::SIGTERM)]);
+    let o = ensemble_signalled_when(&[&args[..], &["--out", &s]].concat(), libc::SIGTERM, |_| paths_csv_growing(&stopped, 8192));
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(err.contains("rerun the task to run the others"), "{err}");

@@ -56,6 +56,55 @@ pub fn ensemble_signalled(args: &[&str], signals: &[(u64, i32)]) -> Output {
     child.wait_with_output().expect("wait for ensemble")
 }
 
+/// Runs `ensemble` and sends it `signal` once `ready` (polled every 10 ms with its
+/// standard error so far) says so: at a point of the run, not after a guessed time. A run
+/// that ends first (or after two minutes) gets no signal, which the caller's checks
+/// then catch. Returns what it printed and its status.
+#[cfg(unix)]
+pub fn ensemble_signalled_when(args: &[&str], signal: i32, mut ready: impl FnMut(&str) -> bool) -> Output {
+    use std::io::BufRead;
+    use std::process::Stdio;
+    use std::sync::{Arc, Mutex};
+    let mut child = Command::new(env!("CARGO_BIN_EXE_ensemble"))
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start ensemble");
+    let seen = Arc::new(Mutex::new(String::new()));
+    let (stderr, into) = (child.stderr.take().expect("piped stderr"), seen.clone());
+    let reader = std::thread::spawn(move || {
+        let mut r = std::io::BufReader::new(stderr);
+        let mut line = String::new();
+        while r.read_line(&mut line).is_ok_and(|n| n > 0) {
+            into.lock().unwrap().push_str(&line);
+            line.clear();
+        }
+    });
+    let start = std::time::Instant::now();
+    while child.try_wait().expect("poll ensemble").is_none() && start.elapsed().as_secs() < 120 {
+        if ready(&seen.lock().unwrap()) {
+            // SAFETY: kill has no memory-safety preconditions; the pid is our own child's.
+            unsafe { libc::kill(child.id() as i32, signal) };
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    let out = child.wait_with_output().expect("wait for ensemble");
+    reader.join().expect("stderr reader");
+    let stderr = seen.lock().unwrap().clone().into_bytes();
+    Output { status: out.status, stdout: out.stdout, stderr }
+}
+
+/// True when `dir` holds a `paths.csv` being written (its temporary) with at least
+/// `bytes` in it: batches have finished (the writer flushes in blocks of 8 KiB).
+pub fn paths_csv_growing(dir: &Path, bytes: u64) -> bool {
+    std::fs::read_dir(dir).into_iter().flatten().flatten().any(|e| {
+        let name = e.file_name().to_string_lossy().into_owned();
+        name.starts_with(".paths.csv.") && name.ends_with(".tmp") && e.metadata().is_ok_and(|m| m.len() >= bytes)
+    })
+}
+
 /// Runs `ensemble`, requires exit status 2 (bad input) with `needle` in its message, and
 /// returns the message.
 pub fn bad_input(args: &[&str], needle: &str) -> String {

@@ -158,16 +158,20 @@ pub fn run(args: &RunArgs) -> Result<()> {
     };
     out!("{}", summary_text(&ens.summary));
     let partial = ens.output.partial;
+    let mut check_stopped = false;
     if args.dt_check && !partial {
         if !quiet {
             eprintln!("step-size check: rerunning at dt = {}", res.grid.dt / 2.0);
         }
-        let check = match step_size_check(&res, &engine, &opts, &ens.output.acc) {
-            Err(Error::Interrupted) => anyhow::bail!("interrupted during the step-size check"),
-            r => r?,
-        };
-        out!("{}", report::dt_check_text(&check));
-        ens.summary.dt_check = Some(check);
+        // A stop during the check keeps the finished run: it is written without the check.
+        match step_size_check(&res, &engine, &opts, &ens.output.acc) {
+            Err(Error::Interrupted) => check_stopped = true,
+            r => {
+                let check = r?;
+                out!("{}", report::dt_check_text(&check));
+                ens.summary.dt_check = Some(check);
+            }
+        }
     }
     if let Some(dir) = &dir {
         ens.write(&res, dir)?;
@@ -182,6 +186,12 @@ pub fn run(args: &RunArgs) -> Result<()> {
             }
         }
         dir.finish_run()?;
+    }
+    if check_stopped {
+        anyhow::bail!(
+            "interrupted during the step-size check: {}",
+            if dir.is_some() { "the run is written without it (--resume --dt-check adds it)" } else { "the run's summary above is whole" }
+        );
     }
     if partial {
         anyhow::bail!(
