@@ -372,6 +372,7 @@ fn engine_options_the_backend_would_not_use_are_refused_before_anything_is_writt
         (&["--backend", "reference", "--adapter", "llvm"][..], "with --backend reference"),
         (&["--backend", "gpu", "--precision", "f64"][..], "invalid --precision: f64 with --backend gpu"),
         (&["--adapter", "llvm", "--precision", "f64"][..], "f64 with --adapter"),
+        (&["--backend", "reference", "--precision", "f32"][..], "invalid --precision: f32 with --backend reference"),
     ] {
         for sub in [&[][..], &["sweep", "--c1", "0.1,0.2"][..], &["verify"][..]] {
             let mut args = sub.to_vec();

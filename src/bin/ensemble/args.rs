@@ -103,22 +103,36 @@ pub struct EngineArgs {
     #[arg(long)]
     pub adapter: Option<String>,
     /// Arithmetic of the CPU backend: f64 runs on the CPU (auto then picks it; refused
-    /// with --backend gpu or --adapter, since the GPU is always f32)
-    #[arg(long, value_enum, default_value = "f32")]
-    pub precision: Precision,
+    /// with --backend gpu or --adapter, since the GPU is always f32; f32 is refused with
+    /// --backend reference, which is always f64) [default: f32]
+    #[arg(long, value_enum)]
+    pub precision: Option<Precision>,
     /// Paths per batch [default: the backend's: adapter limits on a GPU, 4096 on the CPU]
     #[arg(long, value_parser = whole::<u32>)]
     pub batch: Option<u32>,
 }
 
 impl EngineArgs {
+    /// --precision, or its default (f32).
+    pub fn precision(&self) -> Precision {
+        self.precision.unwrap_or_default()
+    }
+
     /// Refuses a --batch of 0 and an --adapter or --precision the backend would not use
-    /// ([`BackendChoice::check`]), before anything is written.
+    /// ([`BackendChoice::check`]; an explicit f32 with the f64 reference), before anything
+    /// is written.
     pub fn check(&self) -> anyhow::Result<()> {
         if self.batch == Some(0) {
             return Err(bad("--batch", "0".into(), "an integer ≥ 1"));
         }
-        Ok(self.backend.check(self.adapter.as_deref(), self.precision)?)
+        if (self.backend, self.precision) == (BackendChoice::Reference, Some(Precision::F32)) {
+            return Err(bad(
+                "--precision",
+                "f32 with --backend reference".into(),
+                "f32 on --backend cpu, gpu or auto; the reference integrator is always f64",
+            ));
+        }
+        Ok(self.backend.check(self.adapter.as_deref(), self.precision())?)
     }
 }
 

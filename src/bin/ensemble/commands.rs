@@ -58,7 +58,7 @@ fn stop_on_signal() -> Arc<AtomicBool> {
 /// The engine the flags ask for; the fallback notice is printed unless `quiet`.
 fn choose_engine(e: &EngineArgs, quiet: bool) -> Result<Engine> {
     e.check()?;
-    Ok(Engine::choose(e.backend, e.adapter.as_deref(), e.precision, &mut |m| {
+    Ok(Engine::choose(e.backend, e.adapter.as_deref(), e.precision(), &mut |m| {
         if !quiet {
             eprintln!("{m}");
         }
@@ -801,8 +801,8 @@ fn engine_task_args(e: &EngineArgs) -> Vec<Vec<String>> {
     if let Some(a) = &e.adapter {
         out.push(vec!["--adapter".to_string(), a.clone()]);
     }
-    if e.precision != formation_ensemble::cpu::backend::Precision::default() {
-        out.push(vec!["--precision".to_string(), e.precision.name().to_string()]);
+    if let Some(p) = e.precision.filter(|p| *p != formation_ensemble::cpu::backend::Precision::default()) {
+        out.push(vec!["--precision".to_string(), p.name().to_string()]);
     }
     if let Some(b) = e.batch {
         out.push(vec!["--batch".to_string(), b.to_string()]);
