@@ -510,12 +510,18 @@ impl PathsCsv {
     }
 
     /// Flushes and renames the file into place.
-    pub fn finish(mut self) -> Result<()> {
+    pub fn finish(self) -> Result<()> {
         let path = self.path.clone();
-        let io = |source| Error::Io { field: "--save-paths".into(), path: path.clone(), err: source };
+        self.finish_as(&path)
+    }
+
+    /// Flushes and renames the file to `path` instead (an interrupted sweep cell's rows,
+    /// kept for its resume).
+    pub fn finish_as(mut self, path: &Path) -> Result<()> {
+        let io = |source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source };
         self.w.flush().map_err(io)?;
         self.w.get_ref().sync_all().map_err(io)?;
-        std::fs::rename(&self.tmp, &self.path).map_err(io)?;
+        std::fs::rename(&self.tmp, path).map_err(io)?;
         self.finished = true;
         Ok(())
     }

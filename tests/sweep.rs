@@ -701,3 +701,42 @@ fn a_sweep_saves_each_cells_paths() {
     ensemble_ok(&["merge", &m, &shards[0], &shards[1], "--no-paths", "--quiet"]);
     assert!(!merged.join("paths-cell-0.csv").exists() && !merged.join("paths-cell-1.csv").exists());
 }
+
+#[test]
+#[cfg(unix)]
+fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
+    let (stopped, whole) = (tmp_absent("sweep-stopped"), tmp_absent("sweep-whole"));
+    let (s, w) = (stopped.display().to_string(), whole.display().to_string());
+    let args = ["sweep", "--c2", "0.001,0.002", "--paths", "3000", "--batch", "64", "--t-end", "200", "--backend", "cpu", "--save-paths"];
+    fn at<'a>(args: &[&'a str], d: &'a str) -> Vec<&'a str> {
+        [args, &["--quiet", "--out", d]].concat()
+    }
+    // SIGTERM while cell 1 runs: once cell 0 is in sweep.csv and cell 1's rows reach the disk.
+    let growing = |dir: &std::path::Path| {
+        std::fs::read_dir(dir).into_iter().flatten().flatten().any(|e| {
+            let n = e.file_name().to_string_lossy().into_owned();
+            n.starts_with(".paths-cell-1.csv.") && n.ends_with(".tmp") && e.metadata().is_ok_and(|m| m.len() >= 8192)
+        })
+    };
+    let o = ensemble_signalled_when(&[&args[..], &["--out", &s]].concat(), libc::SIGTERM, |_| {
+        stopped.join("sweep.csv").exists() && growing(&stopped)
+    });
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "a sweep stopped by a signal fails: {out}{err}");
+    assert!(out.contains("1 run now") && err.contains("interrupted: the sweep stopped"), "{out}{err}");
+    assert!(err.contains("cell 1: stopped after"), "{err}");
+    let kept: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(stopped.join("cell-1.partial.json")).unwrap()).unwrap();
+    let done = kept["paths_done"].as_u64().unwrap();
+    assert!(done > 0 && done < 3000, "{done}");
+    let rows = std::fs::read_to_string(stopped.join("paths-cell-1.partial.csv")).unwrap().lines().count() - 1;
+    assert_eq!(rows as u64, done);
+    // Resumed: cell 1 runs its other paths, to the sweep of an uninterrupted run.
+    let (out, _) = ensemble_ok(&[&at(&args, &s)[..], &["--resume"]].concat());
+    assert!(out.contains("1 run now, 1 already done"), "{out}");
+    ensemble_ok(&at(&args, &w));
+    assert_eq!(rows_without_wall(&stopped), rows_without_wall(&whole));
+    for f in ["paths-cell-0.csv", "paths-cell-1.csv"] {
+        assert!(std::fs::read(stopped.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+    }
+    assert!(!stopped.join("cell-1.partial.json").exists() && !stopped.join("paths-cell-1.partial.csv").exists());
+}

@@ -42,6 +42,68 @@ pub struct SweepOptions<'a> {
     /// with `--save-paths` writes it; a finished cell without one runs again (default:
     /// false).
     pub save_paths: bool,
+    /// Continue the cells that an earlier, stopped sweep left part-done
+    /// ([`CELL_PARTIAL_PATTERN`]) instead of running them from the start (default: false).
+    pub resume: bool,
+}
+
+/// The file an interrupted cell K leaves in the sweep directory: the paths it finished
+/// ([`CellPartial`]), which `--resume` continues.
+pub const CELL_PARTIAL_PATTERN: &str = "cell-K.partial.json";
+
+/// Cell `k`'s [`CELL_PARTIAL_PATTERN`] file, and the file of its finished paths' rows
+/// (with `--save-paths`; not a name [`cell_of_paths_name`] takes for a finished cell's).
+fn partial_names(k: usize) -> (String, String) {
+    (CELL_PARTIAL_PATTERN.replace('K', &k.to_string()), format!("paths-cell-{k}.partial.csv"))
+}
+
+/// What an interrupted cell had finished: paths `0 .. paths_done` (all of them when only
+/// its step-size check was stopped), their statistics and wall time.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CellPartial {
+    /// `formation-ensemble/cell-partial/v1`.
+    pub schema: String,
+    /// The cell's resolved scenario's hash.
+    pub scenario_hash: String,
+    /// The noise stream the paths were drawn with.
+    pub stream_version: u32,
+    /// The backend that ran them.
+    pub backend: crate::report::BackendInfo,
+    /// Paths finished, the first ones.
+    pub paths_done: u64,
+    /// Their wall time, seconds.
+    pub wall_s: f64,
+    /// Their statistics.
+    pub stats: Accumulator,
+    /// True when their rows are in the cell's partial `paths.csv`.
+    pub rows: bool,
+}
+
+const CELL_PARTIAL_SCHEMA: &str = "formation-ensemble/cell-partial/v1";
+
+/// Cell `k`'s partial state in `dir`, when it continues exactly: the same scenario,
+/// noise stream and arithmetic, statistics that fit, and (with `save_paths`) its rows.
+/// Anything else is None, and the cell runs from the start.
+fn usable_partial(dir: &RunDir, k: usize, res: &Resolved, engine: &Engine, save_paths: bool) -> Option<CellPartial> {
+    let (json, rows) = partial_names(k);
+    let p: CellPartial = serde_json::from_str(&std::fs::read_to_string(dir.file(&json)).ok()?).ok()?;
+    let fits = p.schema == CELL_PARTIAL_SCHEMA
+        && p.scenario_hash == res.scenario.hash_hex()
+        && p.stream_version == crate::rng::STREAM_VERSION
+        && p.backend.same_arithmetic(&crate::report::BackendInfo::of(engine))
+        && p.paths_done > 0
+        && p.paths_done <= res.scenario.paths
+        && runner::new_accumulator(res).check_same_bins(&p.stats).is_ok()
+        && p.stats.validate(p.paths_done).is_ok()
+        && (!save_paths || (p.rows && dir.file(&rows).exists()));
+    fits.then_some(p)
+}
+
+/// Removes cell `k`'s partial state (it finished, or starts again).
+fn remove_partial(dir: &RunDir, k: usize) {
+    let (json, rows) = partial_names(k);
+    let _ = std::fs::remove_file(dir.file(&json));
+    let _ = std::fs::remove_file(dir.file(&rows));
 }
 
 /// Cells per GPU dispatch when the user does not choose: on a hardware GPU enough cells
@@ -80,6 +142,9 @@ pub struct SweepReport {
     pub groups: usize,
     /// True when stopped before the grid was done.
     pub partial: bool,
+    /// The stopped cells that kept the paths they finished for `--resume`: (cell, paths
+    /// finished, paths of the cell).
+    pub kept: Vec<(usize, u64, u64)>,
     /// The distinct backends of the rows now in `sweep.csv` ([`super::row_backends`]):
     /// more than one when a `--resume` ran on another backend's arithmetic.
     pub backends: Vec<String>,
@@ -97,7 +162,8 @@ pub fn run_sweep(
     let path = dir.file(SWEEP_FILE);
     let backend = crate::report::BackendInfo::of(engine).arithmetic();
     let mut done = opts.finished;
-    let mut report = SweepReport { cells: cells.len(), ran: 0, skipped: 0, groups: 0, partial: false, backends: Vec::new() };
+    let mut report =
+        SweepReport { cells: cells.len(), ran: 0, skipped: 0, groups: 0, partial: false, kept: Vec::new(), backends: Vec::new() };
     dir.write_json(SWEEP_META, &SweepMeta::new(base, grid, cells, opts.shard), true)?;
     // The cells this run must compute, in grid order.
     let mut pending = Vec::new();
@@ -144,8 +210,18 @@ pub fn run_sweep(
         let size = if engine.kind() == "gpu" { opts.cells_per_dispatch.max(1) } else { 1 };
         let room = size.min(opts.max_cells.map_or(usize::MAX, |m| m - report.ran));
         let first = &cells[pending[next].0].scenario;
-        let group: Vec<&(usize, String)> =
-            pending[next..].iter().take_while(|(k, _)| cells[*k].scenario.shares_dispatch(first)).take(room).collect();
+        // A cell an earlier sweep left part-done continues on its own, from its paths.
+        let partial_of = |k: usize| opts.resume.then(|| usable_partial(dir, k, &cells[k], engine, opts.save_paths)).flatten();
+        let from = partial_of(pending[next].0);
+        let group: Vec<&(usize, String)> = if from.is_some() {
+            vec![&pending[next]]
+        } else {
+            pending[next..]
+                .iter()
+                .take_while(|(k, _)| cells[*k].scenario.shares_dispatch(first) && partial_of(*k).is_none())
+                .take(room)
+                .collect()
+        };
         next += group.len();
         let members: Vec<&Resolved> = group.iter().map(|(k, _)| &cells[*k]).collect();
         // With --save-paths each cell streams its rows into its own file, renamed into
@@ -154,10 +230,39 @@ pub fn run_sweep(
         for (k, _) in &group {
             writers.push(opts.save_paths.then(|| PathsCsv::create(&dir.file(&cell_paths_name(*k)), &cells[*k].record.eps)).transpose()?);
         }
-        let outs = runner::run_cells_with(&members, engine, &ropts, &mut |c, b| match &mut writers[c] {
-            Some(w) => w.write_batch(members[c], b),
-            None => Ok(()),
-        })?;
+        let outs = match &from {
+            Some(p) => {
+                let (k, res) = (group[0].0, members[0]);
+                if let Some(w) = &mut writers[0] {
+                    w.append_part(&dir.file(&partial_names(k).1), 0, p.paths_done, "--resume", None)?;
+                }
+                if let Some(b) = &opts.run.bar {
+                    b.inc(p.paths_done * res.grid.steps as u64);
+                }
+                let rest = res.scenario.paths - p.paths_done;
+                let out = if rest == 0 {
+                    runner::RunOutput { acc: runner::new_accumulator(res), paths_done: 0, partial: false, wall_s: 0.0 }
+                } else {
+                    let range = RunOptions { range: Some((p.paths_done as u32, rest as u32)), ..ropts.clone() };
+                    runner::run(res, engine, &range, &mut |b| match &mut writers[0] {
+                        Some(w) => w.write_batch(res, b),
+                        None => Ok(()),
+                    })?
+                };
+                let mut acc = p.stats.clone();
+                acc.merge(&out.acc);
+                vec![runner::RunOutput {
+                    acc,
+                    paths_done: p.paths_done + out.paths_done,
+                    partial: out.partial,
+                    wall_s: p.wall_s + out.wall_s,
+                }]
+            }
+            None => runner::run_cells_with(&members, engine, &ropts, &mut |c, b| match &mut writers[c] {
+                Some(w) => w.write_batch(members[c], b),
+                None => Ok(()),
+            })?,
+        };
         report.groups += 1;
         // With --dt-check, the group's reruns at dt/2 share their dispatches too.
         let checks: Vec<Option<DtCheck>> = if opts.dt_check && outs.iter().all(|o| !o.partial) {
@@ -176,11 +281,32 @@ pub fn run_sweep(
             let res = &cells[*k];
             if out.partial || (opts.dt_check && check.is_none()) {
                 report.partial = true;
-                break;
+                // The paths it finished (all of them when only the check was stopped) are
+                // kept for --resume.
+                if out.paths_done > 0 {
+                    let (json, rows) = partial_names(*k);
+                    let kept = CellPartial {
+                        schema: CELL_PARTIAL_SCHEMA.into(),
+                        scenario_hash: hash.clone(),
+                        stream_version: crate::rng::STREAM_VERSION,
+                        backend: crate::report::BackendInfo::of(engine),
+                        paths_done: out.paths_done,
+                        wall_s: out.wall_s,
+                        stats: out.acc.clone(),
+                        rows: writer.is_some(),
+                    };
+                    if let Some(w) = writer {
+                        w.finish_as(&dir.file(&rows))?;
+                    }
+                    dir.write_json(&json, &kept, false)?;
+                    report.kept.push((*k, out.paths_done, res.scenario.paths));
+                }
+                continue;
             }
             if let Some(w) = writer {
                 w.finish()?;
             }
+            remove_partial(dir, *k);
             (opts.on_cell)(*k, &res.scenario, &out.acc, check.as_ref());
             done.retain(|(c, _, _)| c != k);
             done.push((*k, hash.clone(), cell_rows(*k, &res.scenario, &out.acc, check.as_ref(), &backend, out.wall_s)));

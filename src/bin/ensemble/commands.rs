@@ -502,10 +502,20 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
                 |n| n as usize,
             ),
             save_paths: args.save_paths,
+            resume: args.resume,
         },
     )?;
     if let Some(b) = &bar {
         b.finish_and_clear();
+    }
+    for (k, done, paths) in &report.kept {
+        if !quiet {
+            if done == paths {
+                eprintln!("cell {k}: its step-size check was stopped; its {paths} paths are kept for --resume");
+            } else {
+                eprintln!("cell {k}: stopped after {done} of its {paths} paths, kept for --resume");
+            }
+        }
     }
     let groups = if report.groups < report.ran {
         format!(" (in {} group{} sharing a dispatch)", report.groups, if report.groups == 1 { "" } else { "s" })
@@ -533,6 +543,11 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     }
     if !report.partial && args.shard.is_none() {
         print_sweep_plot(&figures::plot_sweep(dir.path(), &grid, args.plot_eps, &args.figure.options()?)?, args.quiet);
+    }
+    // Stopped by a signal, not by --max-cells: a failure, as for a run (a Slurm task
+    // stopped by its time limit must not let the merge job start).
+    if report.partial && stop_on_signal().load(Ordering::Relaxed) {
+        anyhow::bail!("interrupted: the sweep stopped before its grid was done (--resume continues it)");
     }
     Ok(())
 }
