@@ -52,31 +52,11 @@ fn backends_agree_within_their_confidence_intervals() {
 
 #[test]
 #[cfg(unix)]
-fn interrupted_run_keeps_finished_batches_and_marks_them_partial() {
-    let dir = tmp_absent("runner-int");
-    let d = dir.display().to_string();
-    let o = ensemble_interrupted_after(
-        &["--paths", "2000000", "--batch", "64", "--t-end", "50", "--backend", "cpu", "--quiet", "--save-paths", "--out", &d],
-        1500,
-    );
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(1), "{err}");
-    assert!(err.contains("interrupted"), "{err}");
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(json["run"]["partial"], true);
-    let done = json["run"]["paths_completed"].as_u64().unwrap();
-    assert!(done > 0 && done < 2_000_000 && done.is_multiple_of(64), "{done}");
-    let rows = std::fs::read_to_string(dir.join("paths.csv")).unwrap().lines().count() - 1;
-    assert_eq!(rows as u64, done, "paths.csv holds exactly the finished paths");
-}
-
-#[test]
-#[cfg(unix)]
 fn sigterm_and_sighup_stop_a_run_as_ctrl_c_does_and_a_second_signal_at_once() {
-    // A Slurm time limit and `scancel` send SIGTERM, a closed terminal SIGHUP: the run
-    // keeps its finished batches as after Ctrl-C, instead of dying with nothing written
-    // and a temporary left in --out.
-    for signal in [libc::SIGTERM, libc::SIGHUP] {
+    // Ctrl-C; a Slurm time limit and `scancel` send SIGTERM, a closed terminal SIGHUP:
+    // the run keeps its finished batches, marked partial, instead of dying with nothing
+    // written and a temporary left in --out.
+    for signal in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
         let dir = tmp_absent("runner-term");
         let d = dir.display().to_string();
         let o = ensemble_signalled(
@@ -90,7 +70,8 @@ fn sigterm_and_sighup_stop_a_run_as_ctrl_c_does_and_a_second_signal_at_once() {
         assert_eq!(json["run"]["partial"], true);
         let done = json["run"]["paths_completed"].as_u64().unwrap();
         let rows = std::fs::read_to_string(dir.join("paths.csv")).unwrap().lines().count() - 1;
-        assert!(done > 0 && rows as u64 == done, "{done} paths, {rows} rows");
+        assert!(done > 0 && done < 2_000_000 && done.is_multiple_of(64), "{done}");
+        assert_eq!(rows as u64, done, "paths.csv holds exactly the finished paths");
         let temps: Vec<_> =
             std::fs::read_dir(&dir).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().ends_with(".tmp")).collect();
         assert!(temps.is_empty(), "{temps:?}");
