@@ -113,9 +113,25 @@ fn summary_without_times(dir: &std::path::Path) -> serde_json::Value {
 #[test]
 #[cfg(unix)]
 fn an_interrupted_run_resumes_to_the_files_of_one_run() {
+    stop_and_resume("cpu", true);
+}
+
+#[test]
+#[cfg(all(unix, feature = "gpu"))]
+fn an_interrupted_gpu_run_resumes_to_the_files_of_one_run() {
+    if test_context().is_none() {
+        return;
+    }
+    stop_and_resume("gpu", false);
+}
+
+/// A run on `backend` stopped by SIGTERM midway, then resumed, against one run of every
+/// path; with `refusals`, the resumes that are refused first.
+#[cfg(unix)]
+fn stop_and_resume(backend: &str, refusals: bool) {
     let (stopped, whole) = (tmp_absent("resume-stopped"), tmp_absent("resume-whole"));
     let (s, w) = (stopped.display().to_string(), whole.display().to_string());
-    let args = ["--paths", "4000", "--batch", "64", "--t-end", "100", "--backend", "cpu", "--save-paths", "--quiet"];
+    let args = ["--paths", "4000", "--batch", "64", "--t-end", "100", "--backend", backend, "--save-paths", "--quiet"];
     fn with<'a>(args: &[&'a str], out: &'a str, more: &[&'a str]) -> Vec<&'a str> {
         [args, &["--out", out], more].concat()
     }
@@ -128,15 +144,17 @@ fn an_interrupted_run_resumes_to_the_files_of_one_run() {
     // Refused before anything runs, the directory as it was: another scenario (naming
     // the keys), another arithmetic, or paths.csv where the run had none or the other
     // way round.
-    let before = std::fs::read(stopped.join("summary.json")).unwrap();
-    let resume = with(&args, &s, &["--resume"]);
-    let on_reference: Vec<&str> = resume.iter().map(|&a| if a == "cpu" { "reference" } else { a }).collect();
-    bad_input(&[&resume[..], &["--c2", "0.002"]].concat(), "another scenario (c2: 0.001 there, 0.002 here)");
-    bad_input(&[&resume[..], &["--precision", "f64"]].concat(), "holds paths of cpu f32, this run is on cpu f64");
-    bad_input(&on_reference, "holds paths of cpu f32, this run is on reference f64");
-    let no_paths: Vec<&str> = with(&args, &s, &["--resume"]).into_iter().filter(|a| *a != "--save-paths").collect();
-    bad_input(&no_paths, "holds the finished paths' rows in paths.csv, and this run is without --save-paths");
-    assert_eq!(std::fs::read(stopped.join("summary.json")).unwrap(), before, "a refused resume changed the run");
+    if refusals {
+        let before = std::fs::read(stopped.join("summary.json")).unwrap();
+        let resume = with(&args, &s, &["--resume"]);
+        let on_reference: Vec<&str> = resume.iter().map(|&a| if a == "cpu" { "reference" } else { a }).collect();
+        bad_input(&[&resume[..], &["--c2", "0.002"]].concat(), "another scenario (c2: 0.001 there, 0.002 here)");
+        bad_input(&[&resume[..], &["--precision", "f64"]].concat(), "holds paths of cpu f32, this run is on cpu f64");
+        bad_input(&on_reference, "holds paths of cpu f32, this run is on reference f64");
+        let no_paths: Vec<&str> = with(&args, &s, &["--resume"]).into_iter().filter(|a| *a != "--save-paths").collect();
+        bad_input(&no_paths, "holds the finished paths' rows in paths.csv, and this run is without --save-paths");
+        assert_eq!(std::fs::read(stopped.join("summary.json")).unwrap(), before, "a refused resume changed the run");
+    }
     // Resumed: the files of one uninterrupted run, byte for byte (summary.json but for
     // its wall time), whatever the batches in between.
     let (resumed, _) = ensemble_ok(&with(&args, &s, &["--resume"]));
