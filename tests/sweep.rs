@@ -739,4 +739,15 @@ fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
         assert!(std::fs::read(stopped.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
     }
     assert!(!stopped.join("cell-1.partial.json").exists() && !stopped.join("paths-cell-1.partial.csv").exists());
+    // Stopped in its first cell, a sweep names no sweep.csv it has not written.
+    let first = tmp_absent("sweep-first");
+    let f = first.display().to_string();
+    let growing0 = |dir: &std::path::Path| {
+        std::fs::read_dir(dir).into_iter().flatten().flatten().any(|e| e.file_name().to_string_lossy().starts_with(".paths-cell-0.csv."))
+    };
+    let o = ensemble_signalled_when(&[&args[..], &["--out", &f]].concat(), libc::SIGTERM, |_| growing0(&first));
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{out}{err}");
+    assert!(out.contains("0 run now, 0 already done (stopped early: --resume continues); no cell finished yet, so no sweep.csv"), "{out}");
+    assert!(!out.contains("paths-cell-K.csv") && !first.join("sweep.csv").exists(), "{out}");
 }

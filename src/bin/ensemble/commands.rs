@@ -522,15 +522,18 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     } else {
         String::new()
     };
+    let csv = dir.file(formation_ensemble::sweep::SWEEP_FILE);
+    // A sweep stopped before its first cell has no sweep.csv to name.
+    let written = csv.exists();
     outln!(
         "sweep: {} cells, {} run now{groups}, {} already done{}; {}",
         report.cells,
         report.ran,
         report.skipped,
         if report.partial { " (stopped early: --resume continues)" } else { "" },
-        dir.file(formation_ensemble::sweep::SWEEP_FILE).display()
+        if written { csv.display().to_string() } else { "no cell finished yet, so no sweep.csv".into() }
     );
-    if args.save_paths {
+    if args.save_paths && written {
         outln!(
             "{} (each finished cell's paths, K = 0..{})",
             dir.file(formation_ensemble::sweep::CELL_PATHS_PATTERN).display(),
