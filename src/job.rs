@@ -183,10 +183,7 @@ pub fn run_ensemble(
         return Err(Error::Interrupted);
     }
     if let Some(c) = from {
-        // Exact sums and counts: the same statistics as one run of every path.
-        let mut acc = c.acc.clone();
-        acc.merge(&output.acc);
-        output = RunOutput { acc, paths_done: c.paths_done + output.paths_done, partial: output.partial, wall_s: c.wall_s + output.wall_s };
+        output = RunOutput::after(&c.acc, c.paths_done, c.wall_s, output);
     }
     if let (Some(w), Some(d)) = (paths_csv, dir) {
         w.finish()?;

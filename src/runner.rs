@@ -225,6 +225,17 @@ pub struct RunOutput {
     pub wall_s: f64,
 }
 
+impl RunOutput {
+    /// The paths `kept` from an interrupted run (its first `kept_paths`, in `kept_wall_s`
+    /// seconds) followed by `rest`, the run of the others: the statistics are exact sums
+    /// and counts, so the same as one run of every path.
+    pub fn after(kept: &Accumulator, kept_paths: u64, kept_wall_s: f64, rest: RunOutput) -> RunOutput {
+        let mut acc = kept.clone();
+        acc.merge(&rest.acc);
+        RunOutput { acc, paths_done: kept_paths + rest.paths_done, partial: rest.partial, wall_s: kept_wall_s + rest.wall_s }
+    }
+}
+
 /// A rate as the summary prints it: `3.85e7 path-steps/s`.
 pub fn format_rate(per_sec: f64) -> String {
     format!("{per_sec:.2e} path-steps/s")

@@ -391,9 +391,7 @@ pub fn run_shard(
         return Err(Error::Interrupted);
     }
     if let Some(k) = &kept {
-        let mut acc = k.stats.clone();
-        acc.merge(&out.acc);
-        out = RunOutput { acc, paths_done: before as u64 + out.paths_done, partial: out.partial, wall_s: k.wall_s + out.wall_s };
+        out = RunOutput::after(&k.stats, before as u64, k.wall_s, out);
     }
     if let Some(w) = paths_csv {
         w.finish()?;

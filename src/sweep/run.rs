@@ -249,14 +249,7 @@ pub fn run_sweep(
                         None => Ok(()),
                     })?
                 };
-                let mut acc = p.stats.clone();
-                acc.merge(&out.acc);
-                vec![runner::RunOutput {
-                    acc,
-                    paths_done: p.paths_done + out.paths_done,
-                    partial: out.partial,
-                    wall_s: p.wall_s + out.wall_s,
-                }]
+                vec![runner::RunOutput::after(&p.stats, p.paths_done, p.wall_s, out)]
             }
             None => runner::run_cells_with(&members, engine, &ropts, &mut |c, b| match &mut writers[c] {
                 Some(w) => w.write_batch(members[c], b),
