@@ -93,16 +93,25 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
         );
     }
     let had_paths = s.files.paths.is_some();
+    // A complete run keeps its paths.csv whatever this run asks; only one without it
+    // cannot give what --save-paths asks.
+    if !s.run.partial && (had_paths || !save_paths) {
+        return Ok(Earlier::Complete(Box::new(s)));
+    }
     if had_paths != save_paths {
         let problem = if had_paths {
             format!("{there} holds the finished paths' rows in paths.csv, and this run is without --save-paths")
         } else {
             format!("{there} holds no paths.csv of the finished paths, and this run asks for --save-paths")
         };
-        return refuse(problem, if had_paths { "--resume --save-paths" } else { "--resume without --save-paths" });
-    }
-    if !s.run.partial {
-        return Ok(Earlier::Complete(Box::new(s)));
+        let allowed = if had_paths {
+            "--resume --save-paths"
+        } else if s.run.partial {
+            "--resume without --save-paths"
+        } else {
+            "a run without --resume, which runs every path again and writes paths.csv"
+        };
+        return refuse(problem, allowed);
     }
     let acc = dir.read_stats()?;
     let done = s.run.paths_completed;

@@ -166,6 +166,10 @@ fn stop_and_resume(backend: &str, refusals: bool) {
     }
     assert_eq!(summary_without_times(&stopped), summary_without_times(&whole));
     assert_eq!(summary_without_times(&stopped)["run"]["partial"], false);
+    // Complete now: resumed without --save-paths, it is kept with its paths.csv.
+    let no_paths: Vec<&str> = with(&args, &s, &["--resume"]).into_iter().filter(|a| *a != "--save-paths").collect();
+    ensemble_ok(&no_paths);
+    assert!(std::fs::read(stopped.join("paths.csv")).unwrap() == std::fs::read(whole.join("paths.csv")).unwrap());
 }
 
 #[test]
@@ -181,6 +185,8 @@ fn resuming_a_complete_run_keeps_it_and_adds_a_missing_step_size_check() {
     assert_eq!(again, first);
     assert!(err.is_empty(), "{err}");
     assert_eq!(std::fs::read(dir.join("stats.json")).unwrap(), stats);
+    // paths.csv for a complete run without one needs its paths run again.
+    bad_input(&[&args[..], &["--resume", "--save-paths"]].concat(), "holds no paths.csv of the finished paths");
     // --dt-check adds the check the run lacked, and keeps every file of the run.
     let (checked, _) = ensemble_ok(&[&args[..], &["--resume", "--dt-check"]].concat());
     assert!(checked.starts_with(&first) && checked.contains("dt/2"), "{checked}");
