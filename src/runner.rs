@@ -225,6 +225,13 @@ pub struct RunOutput {
     pub wall_s: f64,
 }
 
+/// Checks statistics kept from an interrupted run of `res` (a `--resume`, a shard's or a
+/// sweep cell's rerun): the scenario's bins, and counts that fit `paths` paths.
+pub fn check_kept(res: &Resolved, kept: &Accumulator, paths: u64) -> std::result::Result<(), String> {
+    new_accumulator(res).check_same_bins(kept)?;
+    kept.validate(paths)
+}
+
 impl RunOutput {
     /// The paths `kept` from an interrupted run (its first `kept_paths`, in `kept_wall_s`
     /// seconds) followed by `rest`, the run of the others: the statistics are exact sums

@@ -338,9 +338,7 @@ pub fn run_shard(
                 None if !save_paths || has_paths => return Ok(ShardOutcome::AlreadyDone),
                 None => {}
                 Some(k) => {
-                    let fresh = crate::runner::new_accumulator(res);
-                    let sound = fresh.check_same_bins(&done.stats).is_ok()
-                        && done.stats.validate(k as u64).is_ok()
+                    let sound = crate::runner::check_kept(res, &done.stats, k as u64).is_ok()
                         && k < done.shard.paths
                         && (done.shard.first_path, done.shard.paths) == spec.range(res.scenario.paths);
                     if !sound {

@@ -136,7 +136,7 @@ fn stop_and_resume(backend: &str, refusals: bool) {
         [args, &["--out", out], more].concat()
     }
     // Stopped once batches have finished (their rows reach the disk).
-    let o = ensemble_signalled_when(&with(&args, &s, &[]), libc::SIGTERM, |_| paths_csv_growing(&stopped, 8192));
+    let o = ensemble_signalled_when(&with(&args, &s, &[]), libc::SIGTERM, |_| temp_file_growing(&stopped, "paths.csv", 8192));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("(--resume continues it)"), "{err}");
     let done = summary_without_times(&stopped)["run"]["paths_completed"].as_u64().unwrap();

@@ -523,7 +523,8 @@ fn an_interrupted_shard_keeps_its_finished_paths_and_its_rerun_runs_the_others()
         j
     };
     // SIGTERM, as a Slurm time limit sends it: the finished batches are kept.
-    let o = ensemble_signalled_when(&[&args[..], &["--out", &s]].concat(), libc::SIGTERM, |_| paths_csv_growing(&stopped, 8192));
+    let o =
+        ensemble_signalled_when(&[&args[..], &["--out", &s]].concat(), libc::SIGTERM, |_| temp_file_growing(&stopped, "paths.csv", 8192));
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(err.contains("rerun the task to run the others"), "{err}");

@@ -712,14 +712,8 @@ fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
         [args, &["--quiet", "--out", d]].concat()
     }
     // SIGTERM while cell 1 runs: once cell 0 is in sweep.csv and cell 1's rows reach the disk.
-    let growing = |dir: &std::path::Path| {
-        std::fs::read_dir(dir).into_iter().flatten().flatten().any(|e| {
-            let n = e.file_name().to_string_lossy().into_owned();
-            n.starts_with(".paths-cell-1.csv.") && n.ends_with(".tmp") && e.metadata().is_ok_and(|m| m.len() >= 8192)
-        })
-    };
     let o = ensemble_signalled_when(&[&args[..], &["--out", &s]].concat(), libc::SIGTERM, |_| {
-        stopped.join("sweep.csv").exists() && growing(&stopped)
+        stopped.join("sweep.csv").exists() && temp_file_growing(&stopped, "paths-cell-1.csv", 8192)
     });
     let (out, err) = text(&o);
     assert_eq!(o.status.code(), Some(1), "a sweep stopped by a signal fails: {out}{err}");
@@ -742,10 +736,8 @@ fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
     // Stopped in its first cell, a sweep names no sweep.csv it has not written.
     let first = tmp_absent("sweep-first");
     let f = first.display().to_string();
-    let growing0 = |dir: &std::path::Path| {
-        std::fs::read_dir(dir).into_iter().flatten().flatten().any(|e| e.file_name().to_string_lossy().starts_with(".paths-cell-0.csv."))
-    };
-    let o = ensemble_signalled_when(&[&args[..], &["--out", &f]].concat(), libc::SIGTERM, |_| growing0(&first));
+    let o =
+        ensemble_signalled_when(&[&args[..], &["--out", &f]].concat(), libc::SIGTERM, |_| temp_file_growing(&first, "paths-cell-0.csv", 0));
     let (out, err) = text(&o);
     assert_eq!(o.status.code(), Some(1), "{out}{err}");
     assert!(out.contains("0 run now, 0 already done (stopped early: --resume continues); no cell finished yet, so no sweep.csv"), "{out}");

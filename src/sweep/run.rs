@@ -93,8 +93,7 @@ fn usable_partial(dir: &RunDir, k: usize, res: &Resolved, engine: &Engine, save_
         && p.backend.same_arithmetic(&crate::report::BackendInfo::of(engine))
         && p.paths_done > 0
         && p.paths_done <= res.scenario.paths
-        && runner::new_accumulator(res).check_same_bins(&p.stats).is_ok()
-        && p.stats.validate(p.paths_done).is_ok()
+        && runner::check_kept(res, &p.stats, p.paths_done).is_ok()
         && (!save_paths || (p.rows && dir.file(&rows).exists()));
     fits.then_some(p)
 }

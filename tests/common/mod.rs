@@ -96,12 +96,14 @@ pub fn ensemble_signalled_when(args: &[&str], signal: i32, mut ready: impl FnMut
     Output { status: out.status, stdout: out.stdout, stderr }
 }
 
-/// True when `dir` holds a `paths.csv` being written (its temporary) with at least
-/// `bytes` in it: batches have finished (the writer flushes in blocks of 8 KiB).
-pub fn paths_csv_growing(dir: &Path, bytes: u64) -> bool {
+/// True when `dir` holds the file `name` being written (its temporary `.NAME.PID.tmp`)
+/// with at least `bytes` in it: for a paths file, batches have finished (the writer
+/// flushes in blocks of 8 KiB).
+pub fn temp_file_growing(dir: &Path, name: &str, bytes: u64) -> bool {
+    let prefix = format!(".{name}.");
     std::fs::read_dir(dir).into_iter().flatten().flatten().any(|e| {
-        let name = e.file_name().to_string_lossy().into_owned();
-        name.starts_with(".paths.csv.") && name.ends_with(".tmp") && e.metadata().is_ok_and(|m| m.len() >= bytes)
+        let n = e.file_name().to_string_lossy().into_owned();
+        n.starts_with(&prefix) && n.ends_with(".tmp") && e.metadata().is_ok_and(|m| m.len() >= bytes)
     })
 }
 

@@ -5,11 +5,12 @@ use crate::args::*;
 use anyhow::{Context, Result};
 use clap::Parser;
 use formation_ensemble::job::{earlier_run, run_ensemble, step_size_check, Earlier};
-use formation_ensemble::report::{self, summary_text, Summary};
+use formation_ensemble::report::{self, summary_text, DtCheck, Summary};
 use formation_ensemble::rundir::{self, RunDir};
 use formation_ensemble::runner::{Engine, RunOptions};
 use formation_ensemble::scenario::{Resolved, Scenario};
 use formation_ensemble::shard::{ShardOutcome, ShardSpec};
+use formation_ensemble::stats::Accumulator;
 use formation_ensemble::{figures, Error};
 use std::io::IsTerminal;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -132,7 +133,9 @@ pub fn run(args: &RunArgs) -> Result<()> {
         _ => Earlier::Nothing,
     };
     let from = match earlier {
-        Earlier::Complete(s) => return keep_complete(args, &res, &engine, &opts, dir.as_ref().expect("--resume requires --out"), *s),
+        Earlier::Complete(s) => {
+            return keep_complete(args, &figure, &res, &engine, &opts, dir.as_ref().expect("--resume requires --out"), *s)
+        }
         Earlier::Partial(c) => Some(*c),
         Earlier::Nothing => None,
     };
@@ -160,18 +163,9 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let partial = ens.output.partial;
     let mut check_stopped = false;
     if args.dt_check && !partial {
-        if !quiet {
-            eprintln!("step-size check: rerunning at dt = {}", res.grid.dt / 2.0);
-        }
         // A stop during the check keeps the finished run: it is written without the check.
-        match step_size_check(&res, &engine, &opts, &ens.output.acc) {
-            Err(Error::Interrupted) => check_stopped = true,
-            r => {
-                let check = r?;
-                out!("{}", report::dt_check_text(&check));
-                ens.summary.dt_check = Some(check);
-            }
-        }
+        ens.summary.dt_check = dt_check_now(&res, &engine, &opts, &ens.output.acc, quiet)?;
+        check_stopped = ens.summary.dt_check.is_none();
     }
     if let Some(dir) = &dir {
         ens.write(&res, dir)?;
@@ -204,9 +198,33 @@ pub fn run(args: &RunArgs) -> Result<()> {
     Ok(())
 }
 
+/// The step-size check of a finished run whose statistics are `at_dt`, printed; None
+/// when a stop request ended it.
+fn dt_check_now(res: &Resolved, engine: &Engine, opts: &RunOptions, at_dt: &Accumulator, quiet: bool) -> Result<Option<DtCheck>> {
+    if !quiet {
+        eprintln!("step-size check: rerunning at dt = {}", res.grid.dt / 2.0);
+    }
+    match step_size_check(res, engine, opts, at_dt) {
+        Err(Error::Interrupted) => Ok(None),
+        r => {
+            let check = r?;
+            out!("{}", report::dt_check_text(&check));
+            Ok(Some(check))
+        }
+    }
+}
+
 /// `run --resume` where --out already holds the complete run: its summary again, the
 /// step-size check added if asked for and missing, its figures drawn with --plot.
-fn keep_complete(args: &RunArgs, res: &Resolved, engine: &Engine, opts: &RunOptions, dir: &RunDir, mut s: Summary) -> Result<()> {
+fn keep_complete(
+    args: &RunArgs,
+    figure: &formation_ensemble::plot::FigureOptions,
+    res: &Resolved,
+    engine: &Engine,
+    opts: &RunOptions,
+    dir: &RunDir,
+    mut s: Summary,
+) -> Result<()> {
     if !args.quiet {
         eprintln!("note: {} already holds this run, complete ({} paths); no path runs again", dir.path().display(), s.run.paths_completed);
     }
@@ -214,20 +232,15 @@ fn keep_complete(args: &RunArgs, res: &Resolved, engine: &Engine, opts: &RunOpti
     if let Some(check) = &s.dt_check {
         out!("{}", report::dt_check_text(check));
     } else if args.dt_check {
-        if !args.quiet {
-            eprintln!("step-size check: rerunning at dt = {}", res.grid.dt / 2.0);
-        }
-        let check = match step_size_check(res, engine, opts, &dir.read_stats()?) {
-            Err(Error::Interrupted) => anyhow::bail!("interrupted during the step-size check"),
-            r => r?,
+        let Some(check) = dt_check_now(res, engine, opts, &dir.read_stats()?, args.quiet)? else {
+            anyhow::bail!("interrupted during the step-size check");
         };
-        out!("{}", report::dt_check_text(&check));
         s.dt_check = Some(check);
         dir.write_summary(&s)?;
     }
     let mut files = Vec::new();
     if args.plot {
-        files = figures::plot_run(dir, &args.figure.options()?)?;
+        files = figures::plot_run(dir, figure)?;
         if !args.quiet {
             eprintln!("drew {} figure files", files.len());
         }
@@ -460,7 +473,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     }
     let opts = run_options(&args.engine, quiet);
     let bar = opts.progress_bar.then(|| formation_ensemble::runner::progress_bar(cost.path_steps, false));
-    let mut on_cell = |k: usize, s: &Scenario, acc: &formation_ensemble::stats::Accumulator, check: Option<&report::DtCheck>| {
+    let mut on_cell = |k: usize, s: &Scenario, acc: &Accumulator, check: Option<&DtCheck>| {
         if !quiet {
             let summary: Vec<String> = (0..acc.eps.len()).map(|e| format!("P(Φ<{}) = {:.3}", acc.eps[e], acc.convergence(e).1)).collect();
             let verdict = match check {
@@ -508,13 +521,11 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
-    for (k, done, paths) in &report.kept {
-        if !quiet {
-            if done == paths {
-                eprintln!("cell {k}: its step-size check was stopped; its {paths} paths are kept for --resume");
-            } else {
-                eprintln!("cell {k}: stopped after {done} of its {paths} paths, kept for --resume");
-            }
+    for (k, done, paths) in report.kept.iter().filter(|_| !quiet) {
+        if done == paths {
+            eprintln!("cell {k}: its step-size check was stopped; its {paths} paths are kept for --resume");
+        } else {
+            eprintln!("cell {k}: stopped after {done} of its {paths} paths, kept for --resume");
         }
     }
     let groups = if report.groups < report.ran {
