@@ -320,6 +320,7 @@ pub enum ShardOutcome {
 /// it finished (`paths_done`), and its rerun runs only the others, to the bits of an
 /// uninterrupted shard (from the start instead where they would not be: another
 /// backend's arithmetic, or `paths.csv` asked for that the kept paths did not write).
+/// `notice` hears, before the run, why kept paths are run again.
 pub fn run_shard(
     res: &Resolved,
     engine: &Engine,
@@ -327,6 +328,7 @@ pub fn run_shard(
     dir: &RunDir,
     opts: &RunOptions,
     save_paths: bool,
+    notice: &mut dyn FnMut(String),
 ) -> Result<ShardOutcome> {
     let file = dir.file(SHARD_FILE);
     let mut kept: Option<ShardFile> = None;
@@ -336,7 +338,12 @@ pub fn run_shard(
             let has_paths = done.paths_csv(dir.path()).is_some_and(|p| p.exists());
             match done.paths_done {
                 None if !save_paths || has_paths => return Ok(ShardOutcome::AlreadyDone),
-                None => {}
+                None => notice(format!(
+                    "note: shard {spec} is done but has no {} in {}; running its {} paths again to write it",
+                    PATHS_FILE,
+                    dir.path().display(),
+                    done.shard.paths
+                )),
                 Some(k) => {
                     let sound = crate::runner::check_kept(res, &done.stats, k as u64).is_ok()
                         && k < done.shard.paths
@@ -349,7 +356,22 @@ pub fn run_shard(
                             problem: format!("an interrupted shard whose statistics do not fit its {k} finished paths"),
                         });
                     }
-                    if done.backend.same_arithmetic(&BackendInfo::of(engine)) && (has_paths || !save_paths) {
+                    let here = BackendInfo::of(engine);
+                    if !done.backend.same_arithmetic(&here) {
+                        notice(format!(
+                            "note: the {k} finished paths of interrupted shard {spec} ran on {}, this run on {}, so its {} paths run again from the start",
+                            done.backend.arithmetic(),
+                            here.arithmetic(),
+                            done.shard.paths
+                        ));
+                    } else if save_paths && !has_paths {
+                        notice(format!(
+                            "note: the {k} finished paths of interrupted shard {spec} have no {} in {}, so its {} paths run again from the start to write it",
+                            PATHS_FILE,
+                            dir.path().display(),
+                            done.shard.paths
+                        ));
+                    } else {
                         kept = Some(done);
                     }
                 }

@@ -198,9 +198,9 @@ fn shards_with_save_paths_merge_into_one_runs_paths_csv() {
     let shard = |k: u32, extra: &[&str]| {
         let out = base.join(format!("shard-{k}")).display().to_string();
         let spec = format!("{k}/3");
-        let o = ensemble(&[&SCENARIO[..], &["--quiet", "--shard", &spec, "--out", &out], extra].concat());
+        let o = ensemble(&[&SCENARIO[..], &["--shard", &spec, "--out", &out], extra].concat());
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        (out, String::from_utf8_lossy(&o.stdout).into_owned())
+        (out, String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr))
     };
     let s0 = shard(0, &["--save-paths"]).0;
     let s2 = shard(2, &["--save-paths"]).0;
@@ -222,6 +222,7 @@ fn shards_with_save_paths_merge_into_one_runs_paths_csv() {
     // it is kept.
     let (_, out) = shard(1, &["--save-paths"]);
     assert!(out.contains("shard 1/3: paths 67..135 done"), "{out}");
+    assert!(out.contains(&format!("shard 1/3 is done but has no paths.csv in {s1}; running its 68 paths again to write it")), "{out}");
     let (_, out) = shard(1, &["--save-paths"]);
     assert!(out.contains("already done"), "{out}");
     ensemble_ok(&["merge", "--quiet", &m, &s2, &s0, &s1]);
@@ -544,5 +545,50 @@ fn an_interrupted_shard_keeps_its_finished_paths_and_its_rerun_runs_the_others()
     ensemble_ok(&[&args[..], &["--out", &w]].concat());
     assert_eq!(shard_json(&stopped), shard_json(&whole));
     assert!(shard_json(&stopped).get("paths_done").is_none());
+    assert!(std::fs::read(stopped.join("paths.csv")).unwrap() == std::fs::read(whole.join("paths.csv")).unwrap());
+}
+
+#[cfg(unix)]
+#[test]
+fn an_interrupted_shard_that_cannot_continue_says_why_and_runs_again_from_the_start() {
+    let (stopped, whole) = (tmp_absent("shard-restart"), tmp_absent("shard-restart-whole"));
+    let (s, w) = (stopped.display().to_string(), whole.display().to_string());
+    let args = ["--paths", "3000", "--batch", "64", "--t-end", "200", "--backend", "cpu", "--save-paths", "--shard", "0/2"];
+    let shard_json = |d: &Path| -> serde_json::Value {
+        let mut j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("shard.json")).unwrap()).unwrap();
+        j["wall_s"] = 0.into();
+        j
+    };
+    let stop = || {
+        let o = ensemble_signalled_when(&[&args[..], &["--quiet", "--out", &s]].concat(), libc::SIGTERM, |_| {
+            temp_file_growing(&stopped, "paths.csv", 8192)
+        });
+        assert_eq!(o.status.code(), Some(1), "{}", String::from_utf8_lossy(&o.stderr));
+        shard_json(&stopped)["paths_done"].as_u64().expect("an interrupted shard")
+    };
+    // Kept f32 paths cannot continue in f64: the rerun says so and runs every path.
+    let done = stop();
+    let (_, err) = ensemble_ok(&[&args[..], &["--precision", "f64", "--out", &s]].concat());
+    assert!(
+        err.contains(&format!("the {done} finished paths of interrupted shard 0/2 ran on cpu f32, this run on cpu f64, so its 1500 paths run again from the start")),
+        "{err}"
+    );
+    ensemble_ok(&[&args[..], &["--precision", "f64", "--quiet", "--out", &w]].concat());
+    assert_eq!(shard_json(&stopped), shard_json(&whole));
+    assert!(std::fs::read(stopped.join("paths.csv")).unwrap() == std::fs::read(whole.join("paths.csv")).unwrap());
+    // Kept paths whose rows are gone cannot give a paths.csv: the same, with that reason.
+    std::fs::remove_dir_all(&stopped).unwrap();
+    let done = stop();
+    std::fs::remove_file(stopped.join("paths.csv")).unwrap();
+    let (_, err) = ensemble_ok(&[&args[..], &["--out", &s]].concat());
+    assert!(
+        err.contains(&format!(
+            "the {done} finished paths of interrupted shard 0/2 have no paths.csv in {s}, so its 1500 paths run again from the start to write it"
+        )),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&whole).unwrap();
+    ensemble_ok(&[&args[..], &["--quiet", "--out", &w]].concat());
+    assert_eq!(shard_json(&stopped), shard_json(&whole));
     assert!(std::fs::read(stopped.join("paths.csv")).unwrap() == std::fs::read(whole.join("paths.csv")).unwrap());
 }

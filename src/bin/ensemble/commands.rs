@@ -126,7 +126,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
                 res.scenario.paths, spec.count
             );
         }
-        return shard(&res, &engine, spec, dir.as_ref().expect("clap requires --out with --shard"), &opts, args.save_paths);
+        return shard(&res, &engine, spec, dir.as_ref().expect("clap requires --out with --shard"), &opts, args.save_paths, quiet);
     }
     let earlier = match &dir {
         Some(d) if args.resume => earlier_run(&res, d, &engine, args.save_paths)?,
@@ -250,8 +250,8 @@ fn keep_complete(
     Ok(())
 }
 
-fn shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir, opts: &RunOptions, save_paths: bool) -> Result<()> {
-    match formation_ensemble::shard::run_shard(res, engine, spec, dir, opts, save_paths) {
+fn shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir, opts: &RunOptions, save_paths: bool, quiet: bool) -> Result<()> {
+    match formation_ensemble::shard::run_shard(res, engine, spec, dir, opts, save_paths, &mut |n| tell(Some(n), quiet)) {
         Ok(ShardOutcome::AlreadyDone) => {
             outln!("shard {spec} is already done: {}", dir.file(formation_ensemble::shard::SHARD_FILE).display())
         }
