@@ -743,3 +743,71 @@ fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
     assert!(out.contains("0 run now, 0 already done (stopped early: --resume continues); no cell finished yet, so no sweep.csv"), "{out}");
     assert!(!out.contains("paths-cell-K.csv") && !first.join("sweep.csv").exists(), "{out}");
 }
+
+/// A sweep stopped in a cell's step-size check keeps the cell's paths (all of them) and
+/// `--resume` runs the check alone, to the sweep.csv and paths file of an uninterrupted
+/// sweep. The library's sweep, stopped through its stop flag once the progress bar is past
+/// the cell's own paths (a signal cannot be timed into the check from outside).
+#[test]
+fn a_sweep_stopped_in_a_step_size_check_keeps_the_cells_paths_and_resume_runs_the_check() {
+    use formation_ensemble::cpu::backend::Precision;
+    use formation_ensemble::rundir::RunDir;
+    use formation_ensemble::runner::{Engine, RunOptions};
+    use formation_ensemble::scenario::Scenario;
+    use formation_ensemble::sweep::{load_finished, parse_values, run_sweep, Grid, Param, SweepOptions};
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    let base = Scenario { paths: 1000, t_end: 100.0, ..Scenario::default() };
+    let mut grid = Grid::default();
+    grid.set(Param::C2, parse_values(Param::C2, "0.001").unwrap());
+    let cells = grid.resolve_cells(&base).unwrap();
+    let engine = Engine::Cpu(Precision::F32);
+    let own = base.paths * cells[0].grid.steps as u64;
+    let sweep = |d: &Path, stop_in_check: bool, resume: bool| {
+        let dir = RunDir::create(d, "sweep --out").unwrap();
+        let stop = Arc::new(AtomicBool::new(false));
+        let bar = indicatif::ProgressBar::hidden();
+        let watch = stop_in_check.then(|| {
+            let (stop, bar) = (stop.clone(), bar.clone());
+            std::thread::spawn(move || {
+                while bar.position() <= own && !bar.is_finished() {
+                    std::thread::sleep(std::time::Duration::from_millis(1));
+                }
+                stop.store(true, Ordering::Relaxed);
+            })
+        });
+        let mut on_cell =
+            |_: usize, _: &Scenario, _: &formation_ensemble::stats::Accumulator, _: Option<&formation_ensemble::report::DtCheck>| {};
+        let opts = SweepOptions {
+            finished: load_finished(&dir, resume).unwrap(),
+            max_cells: None,
+            run: RunOptions { batch: Some(32), stop: Some(stop), bar: Some(bar.clone()), ..RunOptions::default() },
+            on_cell: &mut on_cell,
+            shard: None,
+            dt_check: true,
+            cells_per_dispatch: 1,
+            save_paths: true,
+            resume,
+        };
+        let report = run_sweep(&base, &grid, &cells, &engine, &dir, opts).unwrap();
+        bar.finish();
+        if let Some(w) = watch {
+            w.join().unwrap();
+        }
+        report
+    };
+    let (stopped, whole) = (tmp_absent("sweep-check-stopped"), tmp_absent("sweep-check-whole"));
+    let report = sweep(&stopped, true, false);
+    assert!(report.partial && report.ran == 0, "stopped in the check: {} ran", report.ran);
+    assert_eq!(report.kept, vec![(0, 1000, 1000)], "the cell's paths are all kept");
+    assert!(!stopped.join("sweep.csv").exists() && !stopped.join("paths-cell-0.csv").exists());
+    let rows = std::fs::read_to_string(stopped.join("paths-cell-0.partial.csv")).unwrap().lines().count() - 1;
+    assert_eq!(rows, 1000);
+    let report = sweep(&stopped, false, true);
+    assert!(!report.partial && report.ran == 1, "resumed");
+    sweep(&whole, false, false);
+    assert_eq!(rows_without_wall(&stopped), rows_without_wall(&whole));
+    assert!(rows_without_wall(&whole)[1].split(',').any(|v| v == "true" || v == "false"), "the row holds a check");
+    assert!(std::fs::read(stopped.join("paths-cell-0.csv")).unwrap() == std::fs::read(whole.join("paths-cell-0.csv")).unwrap());
+    assert!(!stopped.join("cell-0.partial.json").exists() && !stopped.join("paths-cell-0.partial.csv").exists());
+}
