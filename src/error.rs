@@ -96,9 +96,22 @@ pub fn show_rounded(x: f64) -> String {
     show_num(format!("{x:.11e}").parse().unwrap_or(x))
 }
 
+/// `n` things in words: `1 cell`, `2 cells` (`noun` is the singular; the plural adds s).
+pub fn counted(n: impl Into<u64>, noun: &str) -> String {
+    let n = n.into();
+    format!("{n} {noun}{}", if n == 1 { "" } else { "s" })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn one_thing_is_singular_others_plural() {
+        assert_eq!(counted(1u32, "cell"), "1 cell");
+        assert_eq!(counted(0u32, "cell"), "0 cells");
+        assert_eq!(counted(2u64, "group"), "2 groups");
+    }
 
     #[test]
     fn computed_numbers_drop_their_rounding_noise() {

@@ -692,7 +692,7 @@ fn a_sweep_saves_each_cells_paths() {
     let o = ensemble(&["merge", &g, &shards[0], &shards[1]]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("1 cells have their paths-cell-K.csv (sweep --save-paths) but cell(s) 1 have none"), "{err}");
+    assert!(err.contains("1 cell has its paths-cell-K.csv (sweep --save-paths) but cell 1 has none"), "{err}");
     assert!(!again.exists(), "a refused merge creates nothing");
     ensemble_ok(&["merge", &g, &shards[0], &shards[1], "--no-paths", "--quiet"]);
     assert!(again.join("sweep.csv").exists() && !again.join("paths-cell-0.csv").exists());

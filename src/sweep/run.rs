@@ -465,9 +465,15 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
     let with = parts.len() - without.len();
     let copy = !without_paths && with > 0;
     if copy && with < parts.len() {
+        let have = if with == 1 { "has its" } else { "have their" };
+        let (cells_none, none) = if without.len() == 1 { ("cell", "has") } else { ("cells", "have") };
         return Err(Error::invalid(
             "merge SHARD",
-            format!("{with} cells have their {CELL_PATHS_PATTERN} (sweep --save-paths) but cell(s) {} have none", without.join(", ")),
+            format!(
+                "{} {have} {CELL_PATHS_PATTERN} (sweep --save-paths) but {cells_none} {} {none} none",
+                crate::error::counted(with as u64, "cell"),
+                without.join(", ")
+            ),
             "shards that all ran with --save-paths (rerun the others with it and --resume), or merge --no-paths",
         ));
     }

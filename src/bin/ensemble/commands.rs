@@ -4,6 +4,7 @@
 use crate::args::*;
 use anyhow::{Context, Result};
 use clap::Parser;
+use formation_ensemble::error::counted;
 use formation_ensemble::job::{earlier_run, run_ensemble, step_size_check, Earlier};
 use formation_ensemble::report::{self, summary_text, DtCheck, Summary};
 use formation_ensemble::rundir::{self, RunDir};
@@ -463,8 +464,8 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     let cost = estimate_cost(&cells, &engine, args.dt_check)?;
     if !quiet {
         eprintln!(
-            "sweep: {} cells, {:.3e} path-steps, about {} on {} ({:.2e} path-steps/s measured)",
-            cells.len(),
+            "sweep: {}, {:.3e} path-steps, about {} on {} ({:.2e} path-steps/s measured)",
+            counted(cells.len() as u64, "cell"),
             cost.path_steps as f64,
             duration(cost.seconds()),
             engine.describe(),
@@ -529,7 +530,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         }
     }
     let groups = if report.groups < report.ran {
-        format!(" (in {} group{} sharing a dispatch)", report.groups, if report.groups == 1 { "" } else { "s" })
+        format!(" (in {} sharing a dispatch)", counted(report.groups as u64, "group"))
     } else {
         String::new()
     };
@@ -537,8 +538,8 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     // A sweep stopped before its first cell has no sweep.csv to name.
     let written = csv.exists();
     outln!(
-        "sweep: {} cells, {} run now{groups}, {} already done{}; {}",
-        report.cells,
+        "sweep: {}, {} run now{groups}, {} already done{}; {}",
+        counted(report.cells as u64, "cell"),
         report.ran,
         report.skipped,
         if report.partial { " (stopped early: --resume continues)" } else { "" },
@@ -797,7 +798,11 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             let (base, grid, cells) = sweep_setup(&cli.args)?;
             tell(grid.horizon_note(&base, &cells)?, args.quiet);
             if args.shards as usize > grid.len() {
-                return Err(bad("--shards", format!("{} for a sweep of {} cells", args.shards, grid.len()), "at most one shard per cell"));
+                return Err(bad(
+                    "--shards",
+                    format!("{} for a sweep of {}", args.shards, counted(grid.len() as u64, "cell")),
+                    "at most one shard per cell",
+                ));
             }
             let id = formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, None).grid_hash;
             formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "sweep", &id, |p| {
