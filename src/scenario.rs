@@ -280,7 +280,7 @@ impl Scenario {
             return Err(Error::invalid("--eps", "no threshold", EPS_ALLOWED));
         }
         if let Some(e) = self.eps.iter().find(|e| !(e.is_finite() && **e > 0.0)) {
-            return Err(Error::invalid("--eps", format!("{} is not a positive number", show_num(*e)), EPS_ALLOWED));
+            return Err(Error::invalid("--eps", format!("{} is not a finite positive number", show_num(*e)), EPS_ALLOWED));
         }
         if let Some((k, e)) = self.eps.iter().enumerate().find(|(k, e)| self.eps[..*k].contains(e)) {
             return Err(Error::invalid(

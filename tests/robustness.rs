@@ -186,8 +186,15 @@ fn messages_and_exit_codes() {
     assert_eq!(err.matches("No such file or directory").count(), 1, "{err}");
     // Thresholds: distinct and positive, named as given.
     bad_input(&["--eps", "0.1,0.1"], "0.1 is given twice");
-    let err = bad_input(&["--eps", "0"], "0 is not a positive number");
+    let err = bad_input(&["--eps", "0"], "0 is not a finite positive number");
     assert!(!err.contains("[0.0]"), "{err}");
+    // An empty item, a word and an overflow are named as such, in run and sweep alike.
+    for sub in [&["run"][..], &["sweep", "--c1", "0.1,0.2", "--out", &f]] {
+        bad_input(&[sub, &["--eps", "0.1,"]].concat(), "an empty threshold (two commas in a row, or one at either end)");
+        bad_input(&[sub, &["--eps", "0.1,,0.01"]].concat(), "an empty threshold");
+        bad_input(&[sub, &["--eps", "0.1,ten"]].concat(), "'ten' is not a number (allowed: a comma-separated list");
+        bad_input(&[sub, &["--eps", "1e400"]].concat(), "'1e400' is not a finite number");
+    }
     // An empty shard is allowed, with a notice.
     let out = dir.join("empty-shard").display().to_string();
     let mut a = QUICK.to_vec();
@@ -203,8 +210,8 @@ fn a_negative_value_reaches_the_options_own_check_in_every_subcommand() {
     let o = out.display().to_string();
     // Lists, ranges and infinities that start with `-` are the option's values, not
     // unknown arguments, before and after a subcommand and in a sweep handed to Slurm.
-    bad_input(&["--eps", "-0.1,0.01"], "invalid --eps: -0.1 is not a positive number");
-    bad_input(&["run", "--eps", "-0.1,0.01"], "invalid --eps: -0.1 is not a positive number");
+    bad_input(&["--eps", "-0.1,0.01"], "invalid --eps: -0.1 is not a finite positive number");
+    bad_input(&["run", "--eps", "-0.1,0.01"], "invalid --eps: -0.1 is not a finite positive number");
     bad_input(&["run", "--c1", "-inf"], "invalid --c1: -inf");
     bad_input(&["verify", "--c2", "-.5"], "invalid --c2: -0.5");
     // verify's own thresholds, refused before its run (which would have passed or failed

@@ -67,6 +67,22 @@ where
 /// files take them ([`formation_ensemble::whole::parse`]).
 pub use formation_ensemble::whole::parse as whole;
 
+/// One threshold of `--eps` (`value_parser = threshold`): a number, with an error for an
+/// empty item (`0.1,,0.01`, a trailing comma) that says so instead of the float parser's
+/// "cannot parse float from empty string". The list's other checks are the scenario's.
+fn threshold(text: &str) -> std::result::Result<f64, String> {
+    const ALLOWED: &str = "(allowed: a comma-separated list of distinct positive numbers, e.g. 0.1,0.01,0.001)";
+    if text.trim().is_empty() {
+        return Err(format!("an empty threshold (two commas in a row, or one at either end) {ALLOWED}"));
+    }
+    match text.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() => Ok(v),
+        // 1e400 reads as inf: name what was typed.
+        Ok(_) => Err(format!("'{text}' is not a finite number {ALLOWED}")),
+        Err(_) => Err(format!("'{text}' is not a number {ALLOWED}")),
+    }
+}
+
 /// Where a scenario starts from, before the other options override it.
 #[derive(Args, Debug, Clone, Default, PartialEq)]
 pub struct ScenarioSource {
@@ -306,7 +322,7 @@ pub struct SweepArgs {
     #[arg(long, value_parser = whole::<u64>)]
     pub seed: Option<u64>,
     /// Thresholds ε [default: the base's]
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_parser = threshold)]
     pub eps: Option<Vec<f64>>,
     /// Number of Φ checkpoints after t = 0 in every cell [default: the base's]
     #[arg(long, value_parser = whole::<u32>)]
@@ -564,7 +580,7 @@ pub struct ScenarioArgs {
     #[arg(long = "graph-seed", value_parser = whole::<u64>)]
     pub graph_seed: Option<u64>,
     /// Convergence thresholds ε, comma-separated [default: 0.1,0.01,0.001]
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_parser = threshold)]
     pub eps: Option<Vec<f64>>,
     /// Edge length below which a near-collision is recorded [default: 0.05]
     #[arg(long = "collision-threshold")]
