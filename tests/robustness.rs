@@ -439,6 +439,27 @@ fn a_horizon_between_two_steps_is_told_and_short_runs_take_the_default_checkpoin
     bad_input(&["--paths", "4", "--checkpoints", "0"], "invalid --checkpoints: 0");
 }
 
+/// A stdout that cannot be written (`> FILE` on a full disk; /dev/full answers every
+/// write with ENOSPC) fails the command, said once on stderr, after it wrote its files.
+#[cfg(target_os = "linux")]
+#[test]
+fn a_stdout_that_cannot_be_written_fails_the_command_after_its_files() {
+    use std::process::{Command, Stdio};
+    let dir = tmp_absent("full-stdout");
+    let d = dir.display().to_string();
+    let mut run = QUICK[2..].to_vec();
+    run.extend(["--paths", "200", "--out", &d]);
+    for args in [&run[..], &["--dump-scenario"][..]] {
+        let full = std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap();
+        let o = Command::new(env!("CARGO_BIN_EXE_ensemble")).args(args).stdout(Stdio::from(full)).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{args:?}: {err}");
+        assert_eq!(err.matches("cannot write to stdout: No space left on device").count(), 1, "said once: {err}");
+        assert!(err.contains("the results printed to stdout are incomplete"), "{err}");
+    }
+    assert!(dir.join("summary.json").exists() && dir.join("stats.json").exists());
+}
+
 /// A reader that goes away (`ensemble … | head -1`) does not stop the command: it writes
 /// its files and exits 0, with no panic on stderr (print! would have panicked on the
 /// broken pipe, before summary.json was written).

@@ -17,15 +17,35 @@ use std::io::IsTerminal;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 
+/// Set when stdout failed other than by its reader going away: the command still
+/// writes its files, but the results it printed are incomplete, so it exits 1.
+static STDOUT_FAILED: AtomicBool = AtomicBool::new(false);
+
 /// Writes results to stdout; a reader that has gone away (`ensemble … | head`) does not
 /// stop the command, which still writes its files and exits as it would (`print!` would
-/// panic there), and another write error is said on stderr.
+/// panic there). Another write error (a full disk under `> FILE`) is said on stderr once,
+/// and [`stdout_lost`] makes the command fail at its end.
 fn write_out(args: std::fmt::Arguments) {
     use std::io::Write;
-    match std::io::stdout().write_fmt(args) {
-        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => eprintln!("error: cannot write to stdout: {e}"),
-        _ => {}
+    if let Err(e) = std::io::stdout().write_fmt(args) {
+        stdout_error(e);
     }
+}
+
+fn stdout_error(e: std::io::Error) {
+    if e.kind() != std::io::ErrorKind::BrokenPipe && !STDOUT_FAILED.swap(true, Ordering::Relaxed) {
+        eprintln!("error: cannot write to stdout: {e}");
+    }
+}
+
+/// Flushes stdout and says whether any of the command's results failed to reach it
+/// (a reader that went away is not a failure).
+pub fn stdout_lost() -> bool {
+    use std::io::Write;
+    if let Err(e) = std::io::stdout().flush() {
+        stdout_error(e);
+    }
+    STDOUT_FAILED.load(Ordering::Relaxed)
 }
 
 /// `print!` through [`write_out`].

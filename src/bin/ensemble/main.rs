@@ -26,9 +26,16 @@ fn main() {
         Some(Command::Merge(m)) => commands::merge(&m),
         Some(Command::Slurm(a)) => commands::slurm(&a),
     };
+    // Results that did not reach stdout (a full disk under `> FILE`) fail the command,
+    // which has still written its files.
+    let lost = commands::stdout_lost();
     if let Err(e) = result {
         let bad_input = e.chain().any(|c| c.downcast_ref::<Error>().is_some_and(Error::is_bad_input));
         eprintln!("error: {e:#}");
         std::process::exit(if bad_input { 2 } else { 1 });
+    }
+    if lost {
+        eprintln!("error: the results printed to stdout are incomplete (see above)");
+        std::process::exit(1);
     }
 }
