@@ -440,10 +440,11 @@ fn a_horizon_between_two_steps_is_told_and_short_runs_take_the_default_checkpoin
 }
 
 /// A stdout that cannot be written (`> FILE` on a full disk; /dev/full answers every
-/// write with ENOSPC) fails the command, said once on stderr, after it wrote its files.
+/// write with ENOSPC) fails the command, said once on stderr, after it wrote its files;
+/// a stderr that cannot be written fails nothing.
 #[cfg(target_os = "linux")]
 #[test]
-fn a_stdout_that_cannot_be_written_fails_the_command_after_its_files() {
+fn a_stdout_that_cannot_be_written_fails_the_command_after_its_files_a_stderr_nothing() {
     use std::process::{Command, Stdio};
     let dir = tmp_absent("full-stdout");
     let d = dir.display().to_string();
@@ -458,6 +459,17 @@ fn a_stdout_that_cannot_be_written_fails_the_command_after_its_files() {
         assert!(err.contains("the results printed to stdout are incomplete"), "{err}");
     }
     assert!(dir.join("summary.json").exists() && dir.join("stats.json").exists());
+    // A stderr that cannot be written (notices, progress) neither panics nor stops the
+    // command: its results still reach stdout and its files the disk.
+    let other = tmp_absent("full-stderr");
+    let mut run = QUICK[2..].to_vec();
+    let d = other.display().to_string();
+    run.extend(["--paths", "200", "--out", &d]);
+    let full = std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_ensemble")).args(&run).stderr(Stdio::from(full)).output().unwrap();
+    assert!(o.status.success(), "{:?}", o.status);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("convergence, Φ(T) < ε"));
+    assert!(other.join("summary.json").exists());
 }
 
 /// A reader that goes away (`ensemble … | head -1`) does not stop the command: it writes

@@ -34,7 +34,7 @@ fn write_out(args: std::fmt::Arguments) {
 
 fn stdout_error(e: std::io::Error) {
     if e.kind() != std::io::ErrorKind::BrokenPipe && !STDOUT_FAILED.swap(true, Ordering::Relaxed) {
-        eprintln!("error: cannot write to stdout: {e}");
+        errln!("error: cannot write to stdout: {e}");
     }
 }
 
@@ -68,7 +68,7 @@ fn stop_on_signal() -> Arc<AtomicBool> {
         let s = stop.clone();
         let _ = ctrlc::set_handler(move || {
             if s.swap(true, Ordering::Relaxed) {
-                eprintln!("\nerror: interrupted again: stopped at once, without writing what had finished");
+                errln!("\nerror: interrupted again: stopped at once, without writing what had finished");
                 std::process::exit(130);
             }
         });
@@ -82,7 +82,7 @@ fn choose_engine(e: &EngineArgs, quiet: bool) -> Result<Engine> {
     e.check()?;
     Ok(Engine::choose(e.backend, e.adapter.as_deref(), e.precision(), &mut |m| {
         if !quiet {
-            eprintln!("{m}");
+            errln!("{m}");
         }
     })?)
 }
@@ -114,7 +114,7 @@ fn resolve_told(asked: &Scenario, quiet: bool) -> Result<Resolved> {
 /// Prints a notice on stderr, if there is one, unless `quiet`.
 fn tell(note: Option<String>, quiet: bool) {
     if let (Some(note), false) = (note, quiet) {
-        eprintln!("{note}");
+        errln!("{note}");
     }
 }
 
@@ -142,9 +142,10 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let opts = run_options(&args.engine, quiet);
     if let Some(spec) = args.shard {
         if spec.range(res.scenario.paths).1 == 0 && !quiet {
-            eprintln!(
+            errln!(
                 "note: shard {spec} holds no paths ({} paths split {} ways); it writes an empty shard, which the merge accepts",
-                res.scenario.paths, spec.count
+                res.scenario.paths,
+                spec.count
             );
         }
         return shard(&res, &engine, spec, dir.as_ref().expect("clap requires --out with --shard"), &opts, args.save_paths, quiet);
@@ -162,7 +163,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
     };
     if !quiet {
         match &from {
-            Some(c) => eprintln!(
+            Some(c) => errln!(
                 "resuming: {} of {} paths had finished; running the other {} paths × {} steps on {}",
                 c.paths_done,
                 res.scenario.paths,
@@ -170,7 +171,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
                 res.grid.steps,
                 engine.describe()
             ),
-            None => eprintln!("running {} paths × {} steps on {}", res.scenario.paths, res.grid.steps, engine.describe()),
+            None => errln!("running {} paths × {} steps on {}", res.scenario.paths, res.grid.steps, engine.describe()),
         }
     }
     let mut ens = match run_ensemble(&res, &engine, &opts, dir.as_ref(), args.save_paths, from.as_ref()) {
@@ -191,13 +192,13 @@ pub fn run(args: &RunArgs) -> Result<()> {
     if let Some(dir) = &dir {
         ens.write(&res, dir)?;
         if !quiet {
-            eprintln!("wrote {}{}", dir.path().display(), if partial { " (partial: marked in summary.json)" } else { "" });
+            errln!("wrote {}{}", dir.path().display(), if partial { " (partial: marked in summary.json)" } else { "" });
         }
         if args.plot {
             let files = figures::plot_run(dir, &figure)?;
             dir.record_paths(&files);
             if !quiet {
-                eprintln!("drew {} figure files", files.len());
+                errln!("drew {} figure files", files.len());
             }
         }
         dir.finish_run()?;
@@ -223,7 +224,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
 /// when a stop request ended it.
 fn dt_check_now(res: &Resolved, engine: &Engine, opts: &RunOptions, at_dt: &Accumulator, quiet: bool) -> Result<Option<DtCheck>> {
     if !quiet {
-        eprintln!("step-size check: rerunning at dt = {}", res.grid.dt / 2.0);
+        errln!("step-size check: rerunning at dt = {}", res.grid.dt / 2.0);
     }
     match step_size_check(res, engine, opts, at_dt) {
         Err(Error::Interrupted) => Ok(None),
@@ -247,7 +248,7 @@ fn keep_complete(
     mut s: Summary,
 ) -> Result<()> {
     if !args.quiet {
-        eprintln!("note: {} already holds this run, complete ({} paths); no path runs again", dir.path().display(), s.run.paths_completed);
+        errln!("note: {} already holds this run, complete ({} paths); no path runs again", dir.path().display(), s.run.paths_completed);
     }
     out!("{}", summary_text(&s));
     if let Some(check) = &s.dt_check {
@@ -263,7 +264,7 @@ fn keep_complete(
     if args.plot {
         files = figures::plot_run(dir, figure)?;
         if !args.quiet {
-            eprintln!("drew {} figure files", files.len());
+            errln!("drew {} figure files", files.len());
         }
     }
     // Keeps every file of the run and adds what was written now.
@@ -329,7 +330,7 @@ fn print_files(files: &[std::path::PathBuf]) {
 /// The files of a sweep's plot, or (unless `quiet`) why there is none.
 fn print_sweep_plot(files: &[std::path::PathBuf], quiet: bool) {
     if files.is_empty() && !quiet {
-        eprintln!("note: no sweep plot: the sweep varies no parameter (one cell), so there is nothing to plot it against");
+        errln!("note: no sweep plot: the sweep varies no parameter (one cell), so there is nothing to plot it against");
     }
     print_files(files);
 }
@@ -392,7 +393,7 @@ pub fn figure(args: &FigureArgs) -> Result<()> {
     let out = RunDir::create(&args.out, "--out")?;
     let engine = choose_engine(&args.engine, args.quiet)?;
     if !args.quiet {
-        eprintln!("figure {}: {} paths × {} steps on {}", args.name, res.scenario.paths, res.grid.steps, engine.describe());
+        errln!("figure {}: {} paths × {} steps on {}", args.name, res.scenario.paths, res.grid.steps, engine.describe());
     }
     let ens = run_ensemble(&res, &engine, &run_options(&args.engine, args.quiet), None, false, None)?;
     if ens.output.partial {
@@ -483,7 +484,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     let engine = choose_engine(&args.engine, quiet)?;
     let cost = estimate_cost(&cells, &engine, args.dt_check)?;
     if !quiet {
-        eprintln!(
+        errln!(
             "sweep: {}, {:.3e} path-steps, about {} on {} ({:.2e} path-steps/s measured)",
             counted(cells.len() as u64, "cell"),
             cost.path_steps as f64,
@@ -514,7 +515,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             );
             match &bar {
                 Some(b) => b.println(line),
-                None => eprintln!("{line}"),
+                None => errln!("{line}"),
             }
         }
     };
@@ -544,9 +545,9 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     }
     for (k, done, paths) in report.kept.iter().filter(|_| !quiet) {
         if done == paths {
-            eprintln!("cell {k}: its step-size check was stopped; its {paths} paths are kept for --resume");
+            errln!("cell {k}: its step-size check was stopped; its {paths} paths are kept for --resume");
         } else {
-            eprintln!("cell {k}: stopped after {done} of its {paths} paths, kept for --resume");
+            errln!("cell {k}: stopped after {done} of its {paths} paths, kept for --resume");
         }
     }
     let groups = if report.groups < report.ran {
@@ -574,7 +575,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     }
     // Cells of the file computed on other backends (a --resume elsewhere), said once.
     if report.backends.len() > 1 && !args.quiet {
-        eprintln!("note: {}", mixed_cells_note(&report.backends));
+        errln!("note: {}", mixed_cells_note(&report.backends));
     }
     if !report.partial && args.shard.is_none() {
         print_sweep_plot(&figures::plot_sweep(dir.path(), &grid, args.plot_eps, &args.figure.options()?)?, args.quiet);
@@ -608,7 +609,7 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
         figures::check_plot_eps(args.plot_eps, &read_meta(&shards[0], "merge SHARD")?.base.eps)?;
         let merged = formation_ensemble::sweep::merge_sweep(out, "merge OUT", shards, args.no_paths)?;
         if merged.backends.len() > 1 && !quiet {
-            eprintln!("note: {}", mixed_cells_note(&merged.backends));
+            errln!("note: {}", mixed_cells_note(&merged.backends));
         }
         outln!("merged {} sweep shards into {}", shards.len(), out.join(SWEEP_FILE).display());
         if merged.cell_paths {
@@ -627,19 +628,19 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
     out!("{}", summary_text(&merged.summary));
     if !quiet {
         if !merged.one_arithmetic {
-            eprintln!(
+            errln!(
                 "note: the shards ran on backends of different arithmetic ({}): the merge agrees with one run of all paths in distribution, not bit for bit",
                 merged.summary.backend.description
             );
         }
-        eprintln!("merged {} shards into {}", shards.len(), out.display());
+        errln!("merged {} shards into {}", shards.len(), out.display());
     }
     if args.plot {
         let dir = RunDir::open(out, "merge OUT")?;
         let files = figures::plot_run(&dir, &figure)?;
         dir.add_to_manifest(&files)?;
         if !quiet {
-            eprintln!("drew {} figure files", files.len());
+            errln!("drew {} figure files", files.len());
         }
     }
     Ok(())

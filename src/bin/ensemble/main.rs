@@ -4,6 +4,16 @@
 //! [`args`] holds the arguments, [`commands`] one thin function per subcommand; the work
 //! is the library's.
 
+/// `eprintln!` that a failing stderr (a full disk under `2> FILE`, as a Slurm job's
+/// error file can be) does not turn into a panic: notices and progress are not the
+/// results, so the command goes on and writes its files.
+macro_rules! errln {
+    ($($t:tt)*) => {{
+        use std::io::Write;
+        let _ = writeln!(std::io::stderr(), $($t)*);
+    }};
+}
+
 mod args;
 mod commands;
 
@@ -31,11 +41,11 @@ fn main() {
     let lost = commands::stdout_lost();
     if let Err(e) = result {
         let bad_input = e.chain().any(|c| c.downcast_ref::<Error>().is_some_and(Error::is_bad_input));
-        eprintln!("error: {e:#}");
+        errln!("error: {e:#}");
         std::process::exit(if bad_input { 2 } else { 1 });
     }
     if lost {
-        eprintln!("error: the results printed to stdout are incomplete (see above)");
+        errln!("error: the results printed to stdout are incomplete (see above)");
         std::process::exit(1);
     }
 }
