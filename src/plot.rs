@@ -71,26 +71,40 @@ fn plot_err<E: std::error::Error>(e: E) -> Error {
 }
 
 /// Renders one figure into `dir/name.{png,svg}` (each format requested), drawing into a
-/// temporary file that is renamed into place; evaluates to the paths written.
+/// temporary file that is renamed into place (and removed when drawing or renaming fails,
+/// e.g. on a full disk); evaluates to the paths written.
 macro_rules! render {
     ($dir:expr, $name:expr, $opts:expr, |$root:ident| $body:expr) => {{
         init_fonts();
-        let mut written: Vec<PathBuf> = Vec::new();
-        for ext in $opts.format.extensions() {
-            let path = $dir.join(format!("{}.{}", $name, ext));
-            let tmp = $dir.join(format!(".{}.{}.tmp.{}", $name, std::process::id(), ext));
-            let size = ($opts.width, $opts.height);
-            if *ext == "png" {
-                let $root = BitMapBackend::new(&tmp, size).into_drawing_area();
-                $body?;
-            } else {
-                let $root = SVGBackend::new(&tmp, size).into_drawing_area();
-                $body?;
+        (|| {
+            let mut written: Vec<PathBuf> = Vec::new();
+            for ext in $opts.format.extensions() {
+                let path = $dir.join(format!("{}.{}", $name, ext));
+                let tmp = $dir.join(format!(".{}.{}.tmp.{}", $name, std::process::id(), ext));
+                let size = ($opts.width, $opts.height);
+                let drawn: Result<()> = if *ext == "png" {
+                    let $root = BitMapBackend::new(&tmp, size).into_drawing_area();
+                    $body
+                } else {
+                    let $root = SVGBackend::new(&tmp, size).into_drawing_area();
+                    $body
+                };
+                // Name the file: plotters' own message does not (a full disk, say).
+                let drawn = drawn.map_err(|e| match e {
+                    Error::Plot(m) => Error::Plot(format!("cannot draw {}: {m}", path.display())),
+                    e => e,
+                });
+                let placed = drawn.and_then(|()| {
+                    std::fs::rename(&tmp, &path).map_err(|source| Error::Io { field: "plot".into(), path: path.clone(), err: source })
+                });
+                if let Err(e) = placed {
+                    let _ = std::fs::remove_file(&tmp);
+                    return Err(e);
+                }
+                written.push(path);
             }
-            std::fs::rename(&tmp, &path).map_err(|source| Error::Io { field: "plot".into(), path: path.clone(), err: source })?;
-            written.push(path);
-        }
-        Ok::<Vec<PathBuf>, Error>(written)
+            Ok::<Vec<PathBuf>, Error>(written)
+        })()
     }};
 }
 
@@ -845,6 +859,31 @@ pub fn heatmap_chart(dir: &Path, name: &str, c: &Heatmap, opts: &FigureOptions) 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_figure_that_cannot_be_put_in_place_leaves_no_temporary_and_names_its_file() {
+        let tmp = tempfile::tempdir().unwrap();
+        let bars = Bars {
+            title: "t".into(),
+            caption: "c".into(),
+            x_desc: "x".into(),
+            log_x: false,
+            series: vec!["s".into()],
+            bars: vec![(0, 0.0, 1.0, 3), (0, 1.0, 2.0, 5)],
+        };
+        // A directory where the SVG goes: its rename fails after the drawing.
+        std::fs::create_dir(tmp.path().join("b.svg")).unwrap();
+        let e = bars_chart(tmp.path(), "b", &bars, &FigureOptions::default()).unwrap_err();
+        assert!(e.to_string().contains("b.svg"), "{e}");
+        let mut left: Vec<String> =
+            std::fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        left.sort();
+        assert_eq!(left, ["b.png", "b.svg"], "the PNG drawn before, no temporary");
+        // Drawing into a directory that is gone fails naming the figure's file.
+        let gone = tmp.path().join("gone");
+        let e = bars_chart(&gone, "b", &bars, &FigureOptions::default()).unwrap_err();
+        assert!(e.to_string().contains("cannot draw") && e.to_string().contains("b.png"), "{e}");
+    }
 
     #[test]
     fn tick_numbers_are_short_and_free_of_binary_noise() {
