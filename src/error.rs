@@ -102,9 +102,37 @@ pub fn counted(n: impl Into<u64>, noun: &str) -> String {
     format!("{n} {noun}{}", if n == 1 { "" } else { "s" })
 }
 
+/// A size on disk in words: bytes below 1 KiB, else KiB, MiB or GiB with three
+/// significant digits at most (a small disk's 60 KiB free, not "0 MB").
+pub fn show_bytes(n: u64) -> String {
+    const UNITS: [&str; 4] = ["bytes", "KiB", "MiB", "GiB"];
+    let mut x = n as f64;
+    let mut unit = 0;
+    while x >= 1024.0 && unit < UNITS.len() - 1 {
+        x /= 1024.0;
+        unit += 1;
+    }
+    match unit {
+        0 => format!("{n} bytes"),
+        _ if x < 10.0 => format!("{x:.1} {}", UNITS[unit]),
+        _ => format!("{x:.0} {}", UNITS[unit]),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sizes_show_in_the_unit_that_keeps_them_readable() {
+        assert_eq!(show_bytes(0), "0 bytes");
+        assert_eq!(show_bytes(1023), "1023 bytes");
+        assert_eq!(show_bytes(61_440), "60 KiB");
+        assert_eq!(show_bytes(1536), "1.5 KiB");
+        assert_eq!(show_bytes(5 << 20), "5.0 MiB");
+        assert_eq!(show_bytes(300 << 30), "300 GiB");
+        assert_eq!(show_bytes(5000 << 30), "5000 GiB");
+    }
 
     #[test]
     fn one_thing_is_singular_others_plural() {

@@ -195,8 +195,7 @@ pub fn run_ensemble(
         output = RunOutput::after(&c.acc, c.paths_done, c.wall_s, output);
     }
     if let (Some(w), Some(d)) = (paths_csv, dir) {
-        w.finish()?;
-        d.record(PATHS_FILE);
+        w.finish_in(d, PATHS_FILE)?;
     }
     let baselines = match &res.init {
         InitialCondition::Fixed(a0) => Some(DeterministicBaselines::run(res, a0)),
@@ -252,7 +251,13 @@ pub fn check_disk(res: &Resolved, dir: &RunDir, paths: u64) -> Result<()> {
     match dir.free_bytes() {
         Some(free) if need > free => Err(Error::invalid(
             "--save-paths",
-            format!("paths.csv for {} paths needs about {} MB but {} has {} MB free", paths, need >> 20, dir.path().display(), free >> 20),
+            format!(
+                "paths.csv for {} paths needs about {} but {} has {} free",
+                paths,
+                crate::error::show_bytes(need),
+                dir.path().display(),
+                crate::error::show_bytes(free)
+            ),
             "fewer paths, more disk, or leave out --save-paths (the summary needs no per-path storage)",
         )),
         _ => Ok(()),

@@ -50,6 +50,20 @@ pub struct RunDir {
     /// The option that named it, for error messages (e.g. `--out`).
     field: String,
     written: std::sync::Mutex<Vec<String>>,
+    /// With [`RunDir::stage_writes`]: the files written so far, (temporary, final name).
+    staged: std::sync::Mutex<Option<Vec<(PathBuf, PathBuf)>>>,
+}
+
+impl Drop for RunDir {
+    /// Staged files never committed (the run failed before [`RunDir::finish_run`]) leave
+    /// no temporaries behind.
+    fn drop(&mut self) {
+        if let Some(staged) = self.staged.lock().unwrap_or_else(|p| p.into_inner()).take() {
+            for (tmp, _) in staged {
+                let _ = std::fs::remove_file(tmp);
+            }
+        }
+    }
 }
 
 impl RunDir {
@@ -66,7 +80,7 @@ impl RunDir {
         std::fs::create_dir_all(path).map_err(|source| {
             Error::invalid(field, format!("cannot create {}: {source}", path.display()), "a directory this user can create and write")
         })?;
-        let dir = RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default() };
+        let dir = RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default(), staged: Default::default() };
         dir.check_writable()?;
         dir.remove_stale_temporaries();
         Ok(dir)
@@ -136,6 +150,7 @@ impl RunDir {
     /// Ends a run: removes the files of the directory's previous run that this run did
     /// not write, and writes `manifest.json` listing this run's files.
     pub fn finish_run(&self) -> Result<()> {
+        self.commit()?;
         let written = self.written.lock().unwrap_or_else(|p| p.into_inner()).clone();
         for old in self.previous_manifest().files {
             // Only plain names inside the directory, never a path elsewhere.
@@ -165,7 +180,7 @@ impl RunDir {
         if !path.is_dir() {
             return Err(Error::invalid(field, format!("{} is not a directory", path.display()), "the --out directory of a run"));
         }
-        Ok(RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default() })
+        Ok(RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default(), staged: Default::default() })
     }
 
     /// The directory.
@@ -199,18 +214,58 @@ impl RunDir {
         match free {
             Some(free) if need > free => Err(Error::invalid(
                 field,
-                format!("{what} take {} MB but {} has {} MB free", need >> 20, out.display(), free >> 20),
+                format!("{what} take {} but {} has {} free", crate::error::show_bytes(need), out.display(), crate::error::show_bytes(free)),
                 instead,
             )),
             _ => Ok(()),
         }
     }
 
-    /// Writes `name` atomically and records it as this run's.
+    /// Writes `name` atomically and records it as this run's (held at its temporary name
+    /// until [`RunDir::finish_run`] while [`RunDir::stage_writes`] is on).
     pub fn write(&self, name: &str, bytes: &[u8]) -> Result<()> {
-        write_atomic_as(&self.field, &self.file(name), bytes)?;
+        let path = self.file(name);
+        let tmp = write_temporary(&self.field, &path, bytes)?;
+        self.put(tmp, path)?;
         if name != MANIFEST_FILE {
             self.record(name);
+        }
+        Ok(())
+    }
+
+    /// From now on, holds every file this run writes through the directory ([`RunDir::write`],
+    /// [`PathsCsv::finish_in`]) at its temporary name, and renames them all into place in
+    /// [`RunDir::finish_run`]: a run whose files cannot all be written (a full disk) leaves
+    /// the directory as it was, never the new files beside an earlier run's. A directory
+    /// dropped before that removes the temporaries.
+    pub fn stage_writes(&self) {
+        self.staged.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert_with(Vec::new);
+    }
+
+    /// Puts a written temporary file in place: at once, or when staged at
+    /// [`RunDir::finish_run`].
+    fn put(&self, tmp: PathBuf, path: PathBuf) -> Result<()> {
+        match self.staged.lock().unwrap_or_else(|p| p.into_inner()).as_mut() {
+            Some(staged) => {
+                staged.retain(|(_, p)| *p != path);
+                staged.push((tmp, path));
+                Ok(())
+            }
+            None => rename_or_remove(&self.field, &tmp, &path),
+        }
+    }
+
+    /// Renames the staged files into place and ends staging.
+    fn commit(&self) -> Result<()> {
+        let staged = self.staged.lock().unwrap_or_else(|p| p.into_inner()).take().unwrap_or_default();
+        let mut pending = staged.into_iter();
+        for (tmp, path) in pending.by_ref() {
+            if let Err(e) = rename_or_remove(&self.field, &tmp, &path) {
+                for (tmp, _) in pending {
+                    let _ = std::fs::remove_file(tmp);
+                }
+                return Err(e);
+            }
         }
         Ok(())
     }
@@ -323,14 +378,33 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 fn write_atomic_as(field: &str, path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = write_temporary(field, path, bytes)?;
+    rename_or_remove(field, &tmp, path)
+}
+
+/// Writes `bytes` to a synced temporary file beside `path` and returns its name; a
+/// failed write (a full disk) removes it.
+fn write_temporary(field: &str, path: &Path, bytes: &[u8]) -> Result<PathBuf> {
     let tmp = temp_name(path);
-    let io = |source| Error::Io { field: field.into(), path: path.to_path_buf(), err: source };
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(io)?;
-        f.write_all(bytes).map_err(io)?;
-        f.sync_all().map_err(io)?;
+    let written = std::fs::File::create(&tmp).and_then(|mut f| {
+        f.write_all(bytes)?;
+        f.sync_all()
+    });
+    match written {
+        Ok(()) => Ok(tmp),
+        Err(source) => {
+            let _ = std::fs::remove_file(&tmp);
+            Err(Error::Io { field: field.into(), path: path.to_path_buf(), err: source })
+        }
     }
-    std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// Renames `tmp` to `path`, removing `tmp` when that fails.
+fn rename_or_remove(field: &str, tmp: &Path, path: &Path) -> Result<()> {
+    std::fs::rename(tmp, path).map_err(|source| {
+        let _ = std::fs::remove_file(tmp);
+        Error::Io { field: field.into(), path: path.to_path_buf(), err: source }
+    })
 }
 
 /// Copies `from` to `to` atomically (a temporary file beside `to`, synced, then renamed);
@@ -515,15 +589,26 @@ impl PathsCsv {
         self.finish_as(&path)
     }
 
+    /// Flushes the file and puts it in place in `dir`, recorded as `name` (at once, or
+    /// with the run's other files when `dir` stages its writes).
+    pub fn finish_in(mut self, dir: &RunDir, name: &str) -> Result<()> {
+        let io = |source| Error::Io { field: "--save-paths".into(), path: self.path.clone(), err: source };
+        self.w.flush().map_err(io)?;
+        self.w.get_ref().sync_all().map_err(io)?;
+        self.finished = true;
+        dir.put(self.tmp.clone(), self.path.clone())?;
+        dir.record(name);
+        Ok(())
+    }
+
     /// Flushes and renames the file to `path` instead (an interrupted sweep cell's rows,
     /// kept for its resume).
     pub fn finish_as(mut self, path: &Path) -> Result<()> {
         let io = |source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source };
         self.w.flush().map_err(io)?;
         self.w.get_ref().sync_all().map_err(io)?;
-        std::fs::rename(&self.tmp, path).map_err(io)?;
         self.finished = true;
-        Ok(())
+        rename_or_remove("--save-paths", &self.tmp, path)
     }
 
     /// Bytes one path takes in the file, roughly, for disk estimates.
@@ -535,6 +620,66 @@ impl PathsCsv {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn names_in(path: &Path) -> Vec<String> {
+        let mut n: Vec<String> = std::fs::read_dir(path).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        n.sort();
+        n
+    }
+
+    #[test]
+    fn staged_files_go_into_place_together_at_finish_run() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("run");
+        let old = RunDir::create(&path, "--out").unwrap();
+        for name in ["a.txt", "b.txt", "c.txt"] {
+            old.write(name, b"old").unwrap();
+        }
+        old.finish_run().unwrap();
+        let dir = RunDir::create(&path, "--out").unwrap();
+        dir.stage_writes();
+        dir.write("a.txt", b"new a").unwrap();
+        dir.write("b.txt", b"new b").unwrap();
+        let rows = dir.paths_csv(&[0.1]).unwrap();
+        rows.finish_in(&dir, PATHS_FILE).unwrap();
+        // Nothing is in place before finish_run.
+        assert_eq!(std::fs::read(path.join("a.txt")).unwrap(), b"old");
+        assert!(!path.join(PATHS_FILE).exists());
+        dir.finish_run().unwrap();
+        assert_eq!(std::fs::read(path.join("a.txt")).unwrap(), b"new a");
+        assert_eq!(std::fs::read(path.join("b.txt")).unwrap(), b"new b");
+        assert_eq!(std::fs::read_to_string(path.join(PATHS_FILE)).unwrap(), PathsCsv::header(&[0.1]));
+        // c.txt was the earlier run's only.
+        assert_eq!(names_in(&path), ["a.txt", "b.txt", MANIFEST_FILE, PATHS_FILE]);
+    }
+
+    #[test]
+    fn a_staged_run_that_fails_to_write_a_file_leaves_the_earlier_run_and_no_temporaries() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("run");
+        let old = RunDir::create(&path, "--out").unwrap();
+        old.write("a.txt", b"old a").unwrap();
+        old.write("b.txt", b"old b").unwrap();
+        old.finish_run().unwrap();
+        let before = names_in(&path);
+        let dir = RunDir::create(&path, "--out").unwrap();
+        dir.stage_writes();
+        dir.write("a.txt", b"new a").unwrap();
+        // b.txt's temporary cannot be created (as on a full disk, the write fails).
+        let blocked = temp_name(&path.join("b.txt"));
+        std::fs::create_dir(&blocked).unwrap();
+        let e = dir.write("b.txt", b"new b").unwrap_err();
+        assert!(e.to_string().contains("b.txt"), "{e}");
+        std::fs::remove_dir(&blocked).unwrap();
+        drop(dir);
+        assert_eq!(names_in(&path), before, "no temporaries, no new files");
+        assert_eq!(std::fs::read(path.join("a.txt")).unwrap(), b"old a");
+        // Unstaged, a failed write leaves no temporary either.
+        let plain = RunDir::create(&path, "--out").unwrap();
+        std::fs::create_dir(path.join("d.txt")).unwrap();
+        plain.write("d.txt", b"d").unwrap_err();
+        assert_eq!(names_in(&path), ["a.txt", "b.txt", "d.txt", MANIFEST_FILE], "only the directory in d.txt's way");
+    }
 
     #[test]
     fn free_space_is_known_and_a_file_is_not_a_run_directory() {

@@ -386,6 +386,9 @@ pub fn run_shard(
     }
     let (first, count) = spec.range(res.scenario.paths);
     let before = kept.as_ref().and_then(|k| k.paths_done).unwrap_or(0);
+    // paths.csv and shard.json go into place together: a shard that cannot write both
+    // keeps what the directory held.
+    dir.stage_writes();
     let mut paths_csv = if save_paths {
         crate::job::check_disk(res, dir, count as u64)?;
         let mut w = dir.paths_csv(&res.record.eps)?;
@@ -414,8 +417,7 @@ pub fn run_shard(
         out = RunOutput::after(&k.stats, before as u64, k.wall_s, out);
     }
     if let Some(w) = paths_csv {
-        w.finish()?;
-        dir.record(PATHS_FILE);
+        w.finish_in(dir, PATHS_FILE)?;
     }
     let partial = out.partial;
     let shard = ShardFile {
@@ -474,6 +476,8 @@ pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_path
         RunDir::check_space_before(out, files, field, "the shards' paths.csv", instead)?;
     }
     let out = RunDir::create(out, field)?;
+    // All of the merge's files or none: an earlier merge in OUT stays whole otherwise.
+    out.stage_writes();
     let res = scenario.resolve()?;
     if let Some(parts) = &parts {
         join_paths(&res, &out, parts, progress_bar)?;
@@ -549,9 +553,7 @@ fn join_paths(res: &Resolved, out: &RunDir, parts: &[(PathBuf, u64, u64)], progr
     if let Some(b) = bar {
         b.finish_and_clear();
     }
-    w.finish()?;
-    out.record(PATHS_FILE);
-    Ok(())
+    w.finish_in(out, PATHS_FILE)
 }
 
 /// Submits the array script and the merge script with `--dependency=afterok` on the

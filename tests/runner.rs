@@ -97,7 +97,7 @@ fn huge_save_paths_request_is_refused_before_running() {
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("--save-paths") && err.contains("MB"), "{err}");
+    assert!(err.contains("--save-paths") && err.contains("paths needs about 360 GiB but") && err.contains("GiB free"), "{err}");
     assert!(!dir.join("summary.json").exists() && !dir.join("paths.csv").exists());
 }
 

@@ -174,6 +174,11 @@ pub fn run(args: &RunArgs) -> Result<()> {
             None => errln!("running {} paths × {} steps on {}", res.scenario.paths, res.grid.steps, engine.describe()),
         }
     }
+    if let Some(d) = &dir {
+        // The run's files go into place together, in finish_run: a run that cannot write
+        // them all (a full disk) leaves --out as it was.
+        d.stage_writes();
+    }
     let mut ens = match run_ensemble(&res, &engine, &opts, dir.as_ref(), args.save_paths, from.as_ref()) {
         Err(Error::Interrupted) if from.is_some() => {
             anyhow::bail!("interrupted before any further batch of paths finished: the run in --out is as it was (resume it again)")
@@ -191,17 +196,18 @@ pub fn run(args: &RunArgs) -> Result<()> {
     }
     if let Some(dir) = &dir {
         ens.write(&res, dir)?;
+        dir.finish_run()?;
         if !quiet {
             errln!("wrote {}{}", dir.path().display(), if partial { " (partial: marked in summary.json)" } else { "" });
         }
+        // Drawn from the files in place; figures that cannot be written leave the run whole.
         if args.plot {
             let files = figures::plot_run(dir, &figure)?;
-            dir.record_paths(&files);
+            dir.add_to_manifest(&files)?;
             if !quiet {
                 errln!("drew {} figure files", files.len());
             }
         }
-        dir.finish_run()?;
     }
     if check_stopped {
         anyhow::bail!(
