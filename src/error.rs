@@ -102,10 +102,10 @@ pub fn counted(n: impl Into<u64>, noun: &str) -> String {
     format!("{n} {noun}{}", if n == 1 { "" } else { "s" })
 }
 
-/// A size on disk in words: bytes below 1 KiB, else KiB, MiB or GiB with three
+/// A size in words: bytes below 1 KiB, else KiB, MiB, GiB or TiB with three
 /// significant digits at most (a small disk's 60 KiB free, not "0 MB").
 pub fn show_bytes(n: u64) -> String {
-    const UNITS: [&str; 4] = ["bytes", "KiB", "MiB", "GiB"];
+    const UNITS: [&str; 5] = ["bytes", "KiB", "MiB", "GiB", "TiB"];
     let mut x = n as f64;
     let mut unit = 0;
     while x >= 1024.0 && unit < UNITS.len() - 1 {
@@ -131,7 +131,8 @@ mod tests {
         assert_eq!(show_bytes(1536), "1.5 KiB");
         assert_eq!(show_bytes(5 << 20), "5.0 MiB");
         assert_eq!(show_bytes(300 << 30), "300 GiB");
-        assert_eq!(show_bytes(5000 << 30), "5000 GiB");
+        assert_eq!(show_bytes(300 << 40), "300 TiB");
+        assert_eq!(show_bytes(5000 << 40), "5000 TiB");
     }
 
     #[test]

@@ -147,8 +147,9 @@ impl RunDir {
         Manifest { files }
     }
 
-    /// Ends a run: removes the files of the directory's previous run that this run did
-    /// not write, and writes `manifest.json` listing this run's files.
+    /// Ends a run: puts its staged files in place ([`RunDir::stage_writes`]), removes the
+    /// files of the directory's previous run that this run did not write, and writes
+    /// `manifest.json` listing this run's files.
     pub fn finish_run(&self) -> Result<()> {
         self.commit()?;
         let written = self.written.lock().unwrap_or_else(|p| p.into_inner()).clone();

@@ -339,11 +339,55 @@ fn accumulate_range(res: &Resolved, acc: &mut Accumulator, b: &BatchResult, path
     }
 }
 
+/// Memory the statistics of one run of `res` take, about: its per-checkpoint Φ
+/// histograms (some 2400 counts, 19 KiB, per checkpoint) dominate.
+pub fn statistics_bytes(res: &Resolved) -> u64 {
+    let one = crate::stats::CheckpointStats::empty(res.record.eps.len());
+    let per_checkpoint = std::mem::size_of_val(&one) + (one.phi.counts.len() + one.below.len()) * 8;
+    res.grid.n_checkpoints() as u64 * per_checkpoint as u64
+}
+
+/// The memory the system can still give this process (Linux: `MemAvailable` in
+/// /proc/meminfo), None where unknown.
+pub fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+/// Refuses, before anything is allocated, a run of `cells` whose statistics would not fit
+/// in the memory available now: so many checkpoints (`--checkpoints 1e6` takes 19 GiB)
+/// would otherwise get the process killed mid-run, with nothing written. Nothing is
+/// refused where the available memory is unknown.
+pub fn check_statistics_memory(cells: &[&Resolved]) -> Result<()> {
+    let need: u64 = cells.iter().map(|r| statistics_bytes(r)).sum();
+    match available_memory() {
+        Some(free) if need > free => {
+            let res = cells[0];
+            let per = statistics_bytes(res) / res.grid.n_checkpoints().max(1) as u64;
+            Err(Error::invalid(
+                "--checkpoints",
+                format!(
+                    "{} checkpoints{} need about {} of memory for their statistics, but {} is available",
+                    res.scenario.checkpoints,
+                    if cells.len() > 1 { format!(" in each of {} cells", cells.len()) } else { String::new() },
+                    crate::error::show_bytes(need),
+                    crate::error::show_bytes(free)
+                ),
+                format!("fewer checkpoints: each takes about {} of memory", crate::error::show_bytes(per)),
+            ))
+        }
+        _ => Ok(()),
+    }
+}
+
 /// Runs the scenario's paths on `engine`, reducing them into an accumulator; `sink` sees
 /// every finished batch in path order (for `paths.csv`). A stop request ends the run after
 /// the batches already finished, which are kept, and marks it partial.
 pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn FnMut(&BatchResult) -> Result<()>) -> Result<RunOutput> {
     let (first, count) = opts.range.unwrap_or((0, res.scenario.paths as u32));
+    check_statistics_memory(&[res])?;
     let mut acc = new_accumulator(res);
     let total = count as u64 * res.grid.steps as u64;
     let own = opts.bar.is_none();
@@ -421,6 +465,7 @@ fn run_cells_gpu(
 ) -> Result<Vec<RunOutput>> {
     let res = cells[0];
     let count = res.scenario.paths as u32;
+    check_statistics_memory(cells)?;
     let mut accs: Vec<Accumulator> = cells.iter().map(|r| new_accumulator(r)).collect();
     let mut done = vec![0u64; cells.len()];
     let stop = opts.stop.clone();

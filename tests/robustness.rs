@@ -496,3 +496,20 @@ fn a_closed_stdout_does_not_stop_the_command_or_lose_its_files() {
         assert!(file.exists(), "{args:?} did not write {}", file.display());
     }
 }
+
+/// Statistics that would not fit in memory (a billion checkpoints: some 18 TiB of Φ
+/// histograms) are refused before anything runs or is written, as bad input naming
+/// --checkpoints, instead of the process being killed for memory mid-run.
+#[cfg(target_os = "linux")]
+#[test]
+fn checkpoints_whose_statistics_cannot_fit_in_memory_are_refused_before_anything_is_written() {
+    let (run, sweep) = (tmp_absent("huge-checkpoints"), tmp_absent("huge-checkpoints-sweep"));
+    let (r, s) = (run.display().to_string(), sweep.display().to_string());
+    let huge = ["--paths", "10", "--t-end", "1e6", "--dt", "0.001", "--checkpoints", "1e9", "--backend", "cpu"];
+    for args in [&[&huge[..], &["--out", &r]].concat()[..], &[&["sweep", "--c1", "0.1,0.2", "--out", &s], &huge[..]].concat()[..]] {
+        let err = bad_input(args, "invalid --checkpoints: 1000000000 checkpoints need about");
+        assert!(err.contains("TiB of memory for their statistics, but") && err.contains("each takes about 19 KiB of memory"), "{err}");
+    }
+    assert_eq!(std::fs::read_dir(&run).unwrap().count(), 0, "the run wrote nothing");
+    assert_eq!(std::fs::read_dir(&sweep).unwrap().count(), 0, "the sweep wrote nothing, not even sweep.json");
+}

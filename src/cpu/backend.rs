@@ -26,6 +26,18 @@ pub const CPU_BATCH_PATHS: u32 = 4096;
 /// Paths per batch of the reference backend (default batch size).
 pub const REFERENCE_BATCH_PATHS: u32 = 256;
 
+/// The most memory a default batch's per-path checkpoint Φ may take (256 MiB): with many
+/// checkpoints (`--checkpoints 1e6` is 4 MB a path) batches get fewer paths.
+pub const BATCH_PHI_BYTES: u64 = 256 << 20;
+
+/// A default batch of at most `paths` paths, fewer where its checkpoint Φ at
+/// `bytes_per_value` bytes each would pass [`BATCH_PHI_BYTES`], never under 64 paths
+/// (eight lane groups of 8, enough to keep the threads busy).
+pub fn batch_within_memory(res: &Resolved, paths: u32, bytes_per_value: u64) -> u32 {
+    let per_path = res.grid.n_checkpoints() as u64 * bytes_per_value;
+    (BATCH_PHI_BYTES / per_path.max(1)).clamp(64, paths as u64) as u32
+}
+
 /// Arithmetic of the CPU backend.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -75,8 +87,8 @@ impl CpuKernel {
 }
 
 impl PathKernel for CpuKernel {
-    fn default_batch(&self, _res: &Resolved) -> u32 {
-        CPU_BATCH_PATHS
+    fn default_batch(&self, res: &Resolved) -> u32 {
+        batch_within_memory(res, CPU_BATCH_PATHS, 4)
     }
 
     fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
@@ -171,8 +183,8 @@ fn run_lanes<T: Real, const L: usize>(isa: Isa, res: &Resolved, offset: u32, ini
 pub struct TwinKernel;
 
 impl PathKernel for TwinKernel {
-    fn default_batch(&self, _res: &Resolved) -> u32 {
-        CPU_BATCH_PATHS
+    fn default_batch(&self, res: &Resolved) -> u32 {
+        batch_within_memory(res, CPU_BATCH_PATHS, 4)
     }
 
     fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
@@ -227,8 +239,9 @@ fn run_twins(res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>)
 pub struct ReferenceKernel;
 
 impl PathKernel for ReferenceKernel {
-    fn default_batch(&self, _res: &Resolved) -> u32 {
-        REFERENCE_BATCH_PATHS
+    fn default_batch(&self, res: &Resolved) -> u32 {
+        // Each path's record holds its f64 Φ, and the batch their f32 copy.
+        batch_within_memory(res, REFERENCE_BATCH_PATHS, 12)
     }
 
     fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
@@ -294,6 +307,20 @@ mod tests {
     /// The twins run a batch of several sweep cells as the shaders do (invocation `local`
     /// is path `local mod n` of cell `local / n`, with that cell's c1 and c2): each cell's
     /// paths are the cell run alone, on the small and the large twin.
+    #[test]
+    fn many_checkpoints_make_default_batches_smaller_within_their_memory() {
+        let with = |checkpoints: u32| Scenario { t_end: 50_000.0, checkpoints, ..Scenario::default() }.resolve().unwrap();
+        let cpu = CpuKernel::default();
+        assert_eq!(cpu.default_batch(&with(100)), CPU_BATCH_PATHS, "the default 101 checkpoints: 404 bytes a path");
+        // 1e5 + 1 checkpoints of 4 bytes: 256 MiB holds 671 paths.
+        assert_eq!(cpu.default_batch(&with(100_000)), 671);
+        assert_eq!(cpu.default_batch(&with(1_000_000)), 67);
+        assert_eq!(cpu.default_batch(&with(10_000_000)), 64, "never under 64 paths");
+        assert_eq!(TwinKernel.default_batch(&with(100_000)), 671);
+        assert_eq!(ReferenceKernel.default_batch(&with(100)), REFERENCE_BATCH_PATHS);
+        assert_eq!(ReferenceKernel.default_batch(&with(100_000)), 223);
+    }
+
     #[test]
     fn the_twins_index_sweep_cells_as_the_shaders_do() {
         let base =

@@ -149,6 +149,16 @@ pub struct SweepReport {
     pub backends: Vec<String>,
 }
 
+/// Refuses a grid whose largest cell's statistics would not fit in memory
+/// ([`runner::check_statistics_memory`]) before anything runs or is written. (With
+/// `--dt-check` a cell's rerun at dt/2 has as many checkpoints.)
+fn check_memory(cells: &[Resolved]) -> Result<()> {
+    match cells.iter().max_by_key(|r| runner::statistics_bytes(r)) {
+        Some(largest) => runner::check_statistics_memory(&[largest]),
+        None => Ok(()),
+    }
+}
+
 /// Runs the grid on `base` into `dir/sweep.csv`.
 pub fn run_sweep(
     base: &Scenario,
@@ -163,6 +173,7 @@ pub fn run_sweep(
     let mut done = opts.finished;
     let mut report =
         SweepReport { cells: cells.len(), ran: 0, skipped: 0, groups: 0, partial: false, kept: Vec::new(), backends: Vec::new() };
+    check_memory(cells)?;
     dir.write_json(SWEEP_META, &SweepMeta::new(base, grid, cells, opts.shard), true)?;
     // The cells this run must compute, in grid order.
     let mut pending = Vec::new();
@@ -392,6 +403,7 @@ impl CostEstimate {
 /// Estimates the cost of `cells` (each rerun at dt/2 with `dt_check`) from a short pilot
 /// of the first cell (at most 256 paths × 2000 steps, run twice) on `engine`.
 pub fn estimate_cost(cells: &[Resolved], engine: &Engine, dt_check: bool) -> Result<CostEstimate> {
+    check_memory(cells)?;
     let path_steps = cells.iter().map(|r| cell_cost(r, dt_check)).sum();
     let Some(first) = cells.first() else {
         return Ok(CostEstimate { path_steps, rate: 1.0 });
