@@ -52,6 +52,10 @@ pub struct RunDir {
     written: std::sync::Mutex<Vec<String>>,
     /// With [`RunDir::stage_writes`]: the files written so far, (temporary, final name).
     staged: std::sync::Mutex<Option<Vec<(PathBuf, PathBuf)>>>,
+    /// The directory itself, opened and exclusively locked while this process writes it
+    /// ([`RunDir::create`]; released when dropped); None for a reader ([`RunDir::open`])
+    /// or where the file system cannot lock.
+    _lock: Option<std::fs::File>,
 }
 
 impl Drop for RunDir {
@@ -80,7 +84,9 @@ impl RunDir {
         std::fs::create_dir_all(path).map_err(|source| {
             Error::invalid(field, format!("cannot create {}: {source}", path.display()), "a directory this user can create and write")
         })?;
-        let dir = RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default(), staged: Default::default() };
+        let lock = lock_directory(path, field)?;
+        let dir =
+            RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default(), staged: Default::default(), _lock: lock };
         dir.check_writable()?;
         dir.remove_stale_temporaries();
         Ok(dir)
@@ -181,7 +187,7 @@ impl RunDir {
         if !path.is_dir() {
             return Err(Error::invalid(field, format!("{} is not a directory", path.display()), "the --out directory of a run"));
         }
-        Ok(RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default(), staged: Default::default() })
+        Ok(RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default(), staged: Default::default(), _lock: None })
     }
 
     /// The directory.
@@ -370,6 +376,24 @@ impl RunDir {
     /// Starts `paths.csv` (renamed into place by [`PathsCsv::finish`]).
     pub fn paths_csv(&self, eps: &[f64]) -> Result<PathsCsv> {
         PathsCsv::create(&self.file(PATHS_FILE), eps)
+    }
+}
+
+/// Takes an exclusive advisory lock on the directory `path` itself (no lock file is
+/// left behind), held as long as the returned handle: a second process that would write
+/// the same directory (two sweeps resuming it at once, two runs given one `--out`) is
+/// refused instead of the two overwriting each other's files. None where the directory
+/// cannot be opened as a file or its file system has no locks (nothing refused there).
+fn lock_directory(path: &Path, field: &str) -> Result<Option<std::fs::File>> {
+    let Ok(handle) = std::fs::File::open(path) else { return Ok(None) };
+    match handle.try_lock() {
+        Ok(()) => Ok(Some(handle)),
+        Err(std::fs::TryLockError::WouldBlock) => Err(Error::invalid(
+            field,
+            format!("{} is being written by another ensemble process", path.display()),
+            "another directory, or this one once that process has finished (or was stopped)",
+        )),
+        Err(std::fs::TryLockError::Error(_)) => Ok(None),
     }
 }
 
@@ -629,6 +653,20 @@ mod tests {
     }
 
     #[test]
+    fn a_directory_is_written_by_one_run_at_a_time() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("run");
+        let first = RunDir::create(&path, "sweep --out").unwrap();
+        let e = RunDir::create(&path, "sweep --out").unwrap_err();
+        assert!(e.is_bad_input() && e.to_string().contains("is being written by another ensemble process"), "{e}");
+        // Readers are not refused, and the lock goes with the writer.
+        RunDir::open(&path, "plot DIR").unwrap();
+        drop(first);
+        RunDir::create(&path, "sweep --out").unwrap();
+        assert_eq!(names_in(&path), Vec::<String>::new(), "no lock file is left");
+    }
+
+    #[test]
     fn staged_files_go_into_place_together_at_finish_run() {
         let tmp = tempfile::tempdir().unwrap();
         let path = tmp.path().join("run");
@@ -637,6 +675,7 @@ mod tests {
             old.write(name, b"old").unwrap();
         }
         old.finish_run().unwrap();
+        drop(old);
         let dir = RunDir::create(&path, "--out").unwrap();
         dir.stage_writes();
         dir.write("a.txt", b"new a").unwrap();
@@ -662,6 +701,7 @@ mod tests {
         old.write("a.txt", b"old a").unwrap();
         old.write("b.txt", b"old b").unwrap();
         old.finish_run().unwrap();
+        drop(old);
         let before = names_in(&path);
         let dir = RunDir::create(&path, "--out").unwrap();
         dir.stage_writes();
@@ -747,6 +787,7 @@ mod tests {
         // A part refused at its first row adds none.
         w.append_part(&part, 1, n, "merge SHARD", Some(&bar)).unwrap_err();
         assert_eq!(bar.position(), n);
+        drop((w, dir));
         let err = |text: &str, first: u64, count: u64| join(text, first, count).unwrap_err();
         assert!(err(&good.replace("hit_time_0.1", "hit_time_0.2"), 5, 2).contains("line 1: header"));
         assert!(err(&good, 4, 2).contains("line 2: row 1 is not path 4"));

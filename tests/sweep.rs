@@ -811,3 +811,48 @@ fn a_sweep_stopped_in_a_step_size_check_keeps_the_cells_paths_and_resume_runs_th
     assert!(std::fs::read(stopped.join("paths-cell-0.csv")).unwrap() == std::fs::read(whole.join("paths-cell-0.csv")).unwrap());
     assert!(!stopped.join("cell-0.partial.json").exists() && !stopped.join("paths-cell-0.partial.csv").exists());
 }
+
+/// Two processes never write one directory: a second sweep (or run) into the directory
+/// of a sweep still running is refused as bad input before it does anything, so two
+/// resumes at once cannot overwrite each other's rows; once the first has stopped, the
+/// directory is free again.
+#[cfg(unix)]
+#[test]
+fn a_directory_a_sweep_is_writing_is_refused_to_a_second_process() {
+    let dir = tmp_absent("sweep-busy");
+    let d = dir.display().to_string();
+    let args = [
+        "sweep",
+        "--c2",
+        "0.001,0.002",
+        "--paths",
+        "3000",
+        "--batch",
+        "64",
+        "--t-end",
+        "200",
+        "--backend",
+        "cpu",
+        "--save-paths",
+        "--out",
+        &d,
+    ];
+    let mut second = None;
+    let o = ensemble_signalled_when(&args, libc::SIGTERM, |_| {
+        if !temp_file_growing(&dir, "paths-cell-0.csv", 0) {
+            return false;
+        }
+        second =
+            Some((ensemble(&[&args[..], &["--resume", "--quiet"]].concat()), ensemble(&["run", "--paths", "10", "--out", &d, "--quiet"])));
+        true
+    });
+    assert_eq!(o.status.code(), Some(1), "the first sweep, stopped: {}", String::from_utf8_lossy(&o.stderr));
+    let (sweep, run) = second.expect("the second commands ran while the sweep did");
+    for o in [sweep, run] {
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(&format!("{d} is being written by another ensemble process")), "{err}");
+    }
+    ensemble_ok(&[&args[..], &["--resume", "--quiet"]].concat());
+    assert!(dir.join("sweep.csv").exists());
+}
