@@ -190,6 +190,15 @@ impl RunDir {
         Ok(RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default(), staged: Default::default(), _lock: None })
     }
 
+    /// An existing run directory to add files to (`ensemble plot`'s figures): as
+    /// [`RunDir::open`], holding the directory's lock as [`RunDir::create`] does, so a run
+    /// writing it meanwhile is not raced.
+    pub fn open_to_add(path: &Path, field: &str) -> Result<RunDir> {
+        let mut dir = RunDir::open(path, field)?;
+        dir._lock = lock_directory(path, field)?;
+        Ok(dir)
+    }
+
     /// The directory.
     pub fn path(&self) -> &Path {
         &self.path
@@ -659,8 +668,9 @@ mod tests {
         let first = RunDir::create(&path, "sweep --out").unwrap();
         let e = RunDir::create(&path, "sweep --out").unwrap_err();
         assert!(e.is_bad_input() && e.to_string().contains("is being written by another ensemble process"), "{e}");
-        // Readers are not refused, and the lock goes with the writer.
+        // Readers are not refused, one adding files is, and the lock goes with the writer.
         RunDir::open(&path, "plot DIR").unwrap();
+        assert!(RunDir::open_to_add(&path, "plot DIR").unwrap_err().to_string().contains("another ensemble process"));
         drop(first);
         RunDir::create(&path, "sweep --out").unwrap();
         assert_eq!(names_in(&path), Vec::<String>::new(), "no lock file is left");

@@ -344,7 +344,7 @@ fn print_sweep_plot(files: &[std::path::PathBuf], quiet: bool) {
 /// `ensemble plot DIR`.
 pub fn plot(args: &PlotArgs) -> Result<()> {
     use formation_ensemble::sweep::{read_meta, SWEEP_FILE, SWEEP_META};
-    let dir = RunDir::open(&args.dir, "plot DIR")?;
+    let dir = RunDir::open_to_add(&args.dir, "plot DIR")?;
     let opts = args.figure.options()?;
     let (run, sweep) = (dir.file(rundir::SUMMARY_FILE).exists(), dir.file(SWEEP_META).exists());
     if !run && !sweep {
@@ -642,7 +642,7 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
         errln!("merged {} shards into {}", shards.len(), out.display());
     }
     if args.plot {
-        let dir = RunDir::open(out, "merge OUT")?;
+        let dir = RunDir::open_to_add(out, "merge OUT")?;
         let files = figures::plot_run(&dir, &figure)?;
         dir.add_to_manifest(&files)?;
         if !quiet {
