@@ -84,9 +84,7 @@ impl RunDir {
         std::fs::create_dir_all(path).map_err(|source| {
             Error::invalid(field, format!("cannot create {}: {source}", path.display()), "a directory this user can create and write")
         })?;
-        let lock = lock_directory(path, field)?;
-        let dir =
-            RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default(), staged: Default::default(), _lock: lock };
+        let dir = RunDir::at(path, field, lock_directory(path, field)?);
         dir.check_writable()?;
         dir.remove_stale_temporaries();
         Ok(dir)
@@ -187,7 +185,11 @@ impl RunDir {
         if !path.is_dir() {
             return Err(Error::invalid(field, format!("{} is not a directory", path.display()), "the --out directory of a run"));
         }
-        Ok(RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default(), staged: Default::default(), _lock: None })
+        Ok(RunDir::at(path, field, None))
+    }
+
+    fn at(path: &Path, field: &str, lock: Option<std::fs::File>) -> RunDir {
+        RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default(), staged: Default::default(), _lock: lock }
     }
 
     /// An existing run directory to add files to (`ensemble plot`'s figures): as
@@ -626,11 +628,9 @@ impl PathsCsv {
     /// Flushes the file and puts it in place in `dir`, recorded as `name` (at once, or
     /// with the run's other files when `dir` stages its writes).
     pub fn finish_in(mut self, dir: &RunDir, name: &str) -> Result<()> {
-        let io = |source| Error::Io { field: "--save-paths".into(), path: self.path.clone(), err: source };
-        self.w.flush().map_err(io)?;
-        self.w.get_ref().sync_all().map_err(io)?;
-        self.finished = true;
-        dir.put(self.tmp.clone(), self.path.clone())?;
+        let path = self.path.clone();
+        self.flush_synced(&path)?;
+        dir.put(self.tmp.clone(), path)?;
         dir.record(name);
         Ok(())
     }
@@ -638,11 +638,18 @@ impl PathsCsv {
     /// Flushes and renames the file to `path` instead (an interrupted sweep cell's rows,
     /// kept for its resume).
     pub fn finish_as(mut self, path: &Path) -> Result<()> {
+        self.flush_synced(path)?;
+        rename_or_remove("--save-paths", &self.tmp, path)
+    }
+
+    /// Flushes and syncs the temporary file, whose fate is then the caller's (a failure
+    /// leaves it to the drop, which removes it); `path` names it in errors.
+    fn flush_synced(&mut self, path: &Path) -> Result<()> {
         let io = |source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source };
         self.w.flush().map_err(io)?;
         self.w.get_ref().sync_all().map_err(io)?;
         self.finished = true;
-        rename_or_remove("--save-paths", &self.tmp, path)
+        Ok(())
     }
 
     /// Bytes one path takes in the file, roughly, for disk estimates.

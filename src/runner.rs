@@ -342,9 +342,13 @@ fn accumulate_range(res: &Resolved, acc: &mut Accumulator, b: &BatchResult, path
 /// Memory the statistics of one run of `res` take, about: its per-checkpoint Φ
 /// histograms (some 2400 counts, 19 KiB, per checkpoint) dominate.
 pub fn statistics_bytes(res: &Resolved) -> u64 {
+    res.grid.n_checkpoints() as u64 * checkpoint_bytes(res)
+}
+
+/// Memory one checkpoint's statistics take.
+fn checkpoint_bytes(res: &Resolved) -> u64 {
     let one = crate::stats::CheckpointStats::empty(res.record.eps.len());
-    let per_checkpoint = std::mem::size_of_val(&one) + (one.phi.counts.len() + one.below.len()) * 8;
-    res.grid.n_checkpoints() as u64 * per_checkpoint as u64
+    (std::mem::size_of_val(&one) + (one.phi.counts.len() + one.below.len()) * 8) as u64
 }
 
 /// The memory the system can still give this process (Linux: `MemAvailable` in
@@ -365,7 +369,6 @@ pub fn check_statistics_memory(cells: &[&Resolved]) -> Result<()> {
     match available_memory() {
         Some(free) if need > free => {
             let res = cells[0];
-            let per = statistics_bytes(res) / res.grid.n_checkpoints().max(1) as u64;
             Err(Error::invalid(
                 "--checkpoints",
                 format!(
@@ -375,7 +378,7 @@ pub fn check_statistics_memory(cells: &[&Resolved]) -> Result<()> {
                     crate::error::show_bytes(need),
                     crate::error::show_bytes(free)
                 ),
-                format!("fewer checkpoints: each takes about {} of memory", crate::error::show_bytes(per)),
+                format!("fewer checkpoints: each takes about {} of memory", crate::error::show_bytes(checkpoint_bytes(res))),
             ))
         }
         _ => Ok(()),

@@ -4,6 +4,9 @@
 use crate::error::{show_num, Error, Result};
 use crate::model::{Cooling, GraphSpec, InitSpec, InitialCondition, Schedule, Scheme, System, TargetSpec, Targets};
 
+/// What `--eps` allows, as every refusal of it says.
+pub const EPS_ALLOWED: &str = "a comma-separated list of distinct positive numbers, e.g. 0.1,0.01,0.001";
+
 /// Everything that defines an ensemble run.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -275,7 +278,6 @@ impl Scenario {
         if self.checkpoints == 0 {
             return Err(Error::invalid("--checkpoints", "0", "an integer ≥ 1 (a number above the steps records every step)"));
         }
-        const EPS_ALLOWED: &str = "a comma-separated list of distinct positive numbers, e.g. 0.1,0.01,0.001";
         if self.eps.is_empty() {
             return Err(Error::invalid("--eps", "no threshold", EPS_ALLOWED));
         }

@@ -356,23 +356,21 @@ pub fn run_shard(
                             problem: format!("an interrupted shard whose statistics do not fit its {k} finished paths"),
                         });
                     }
+                    // Why the kept paths cannot continue exactly, and what running again gives.
                     let here = BackendInfo::of(engine);
-                    if !done.backend.same_arithmetic(&here) {
-                        notice(format!(
-                            "note: the {k} finished paths of interrupted shard {spec} ran on {}, this run on {}, so its {} paths run again from the start",
-                            done.backend.arithmetic(),
-                            here.arithmetic(),
-                            done.shard.paths
-                        ));
+                    let restart = if !done.backend.same_arithmetic(&here) {
+                        Some((format!("ran on {}, this run on {}", done.backend.arithmetic(), here.arithmetic()), ""))
                     } else if save_paths && !has_paths {
-                        notice(format!(
-                            "note: the {k} finished paths of interrupted shard {spec} have no {} in {}, so its {} paths run again from the start to write it",
-                            PATHS_FILE,
-                            dir.path().display(),
-                            done.shard.paths
-                        ));
+                        Some((format!("have no {PATHS_FILE} in {}", dir.path().display()), " to write it"))
                     } else {
-                        kept = Some(done);
+                        None
+                    };
+                    match restart {
+                        Some((why, what)) => notice(format!(
+                            "note: the {k} finished paths of interrupted shard {spec} {why}, so its {} paths run again from the start{what}",
+                            done.shard.paths
+                        )),
+                        None => kept = Some(done),
                     }
                 }
             }

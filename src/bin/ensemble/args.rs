@@ -71,16 +71,17 @@ pub use formation_ensemble::whole::parse as whole;
 /// empty item (`0.1,,0.01`, a trailing comma) that says so instead of the float parser's
 /// "cannot parse float from empty string". The list's other checks are the scenario's.
 fn threshold(text: &str) -> std::result::Result<f64, String> {
-    const ALLOWED: &str = "(allowed: a comma-separated list of distinct positive numbers, e.g. 0.1,0.01,0.001)";
-    if text.trim().is_empty() {
-        return Err(format!("an empty threshold (two commas in a row, or one at either end) {ALLOWED}"));
-    }
-    match text.trim().parse::<f64>() {
-        Ok(v) if v.is_finite() => Ok(v),
-        // 1e400 reads as inf: name what was typed.
-        Ok(_) => Err(format!("'{text}' is not a finite number {ALLOWED}")),
-        Err(_) => Err(format!("'{text}' is not a number {ALLOWED}")),
-    }
+    use formation_ensemble::scenario::EPS_ALLOWED;
+    let problem = match text.trim() {
+        "" => "an empty threshold (two commas in a row, or one at either end)".to_string(),
+        t => match t.parse::<f64>() {
+            Ok(v) if v.is_finite() => return Ok(v),
+            // 1e400 reads as inf: name what was typed.
+            Ok(_) => format!("'{text}' is not a finite number"),
+            Err(_) => format!("'{text}' is not a number"),
+        },
+    };
+    Err(format!("{problem} (allowed: {EPS_ALLOWED})"))
 }
 
 /// Where a scenario starts from, before the other options override it.
@@ -123,7 +124,8 @@ pub struct EngineArgs {
     /// --backend reference, which is always f64) [default: f32]
     #[arg(long, value_enum)]
     pub precision: Option<Precision>,
-    /// Paths per batch [default: the backend's: adapter limits on a GPU, 4096 on the CPU]
+    /// Paths per batch [default: the backend's: adapter limits on a GPU, 4096 on the CPU,
+    /// fewer where so many checkpoints would take more than 256 MiB a batch]
     #[arg(long, value_parser = whole::<u32>)]
     pub batch: Option<u32>,
 }
