@@ -128,7 +128,7 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
 }
 
 /// The keys of two scenarios' TOML whose values differ, as `key: A there, B here`.
-fn scenario_differences(there: &Scenario, here: &Scenario) -> Vec<String> {
+pub(crate) fn scenario_differences(there: &Scenario, here: &Scenario) -> Vec<String> {
     let table = |s: &Scenario| -> std::collections::BTreeMap<String, String> {
         s.to_toml().lines().filter_map(|l| l.split_once(" = ")).map(|(k, v)| (k.to_string(), v.to_string())).collect()
     };

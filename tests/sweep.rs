@@ -724,6 +724,46 @@ fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
     assert!(done > 0 && done < 3000, "{done}");
     let rows = std::fs::read_to_string(stopped.join("paths-cell-1.partial.csv")).unwrap().lines().count() - 1;
     assert_eq!(rows as u64, done);
+    // What cannot continue the kept paths, on copies of the stopped sweep. Another grid, a
+    // run without --resume (also with only the kept cell, no sweep.csv) are refused
+    // before anything changes.
+    let copy = tmp_absent("sweep-stopped-copy");
+    let c = copy.display().to_string();
+    copy_dir(&stopped, &copy);
+    let before = dir_contents(&copy);
+    let with = |i: usize, v: &'static str| {
+        let mut a = [&at(&args, &c)[..], &["--resume"]].concat();
+        a[i] = v;
+        a
+    };
+    assert_eq!((args[2], args[4]), ("0.001,0.002", "3000"));
+    bad_input(&with(2, "0.001,0.003"), "holds another sweep (--c2: 0.001,0.002 there, 0.001,0.003 here)");
+    bad_input(&with(4, "2000"), "(base paths: 3000 there, 2000 here)");
+    bad_input(&[&at(&args, &c)[..], &["--resume", "--shard", "0/2"]].concat(), "(--shard: none there, 0/2 here)");
+    bad_input(&at(&args, &c), "sweep.csv already exists");
+    std::fs::remove_file(copy.join("sweep.csv")).unwrap();
+    bad_input(&at(&args, &c), "holds the kept paths of an interrupted sweep");
+    assert!(dir_contents(&copy).len() == before.len() - 1 && dir_contents(&copy).iter().all(|(f, b)| before[f] == *b));
+    // Kept paths of other arithmetic, or an unreadable kept file, are said to run again.
+    let (copy, torn) = (tmp_absent("sweep-stopped-f64"), tmp_absent("sweep-stopped-torn"));
+    let (c, t) = (copy.display().to_string(), torn.display().to_string());
+    copy_dir(&stopped, &copy);
+    copy_dir(&stopped, &torn);
+    std::fs::write(torn.join("cell-1.partial.json"), "{\"schema\": ").unwrap();
+    let noted = |d: &str, extra: &[&str]| {
+        let mut a: Vec<&str> = [&args[..], &["--out", d, "--resume"], extra].concat();
+        a.retain(|x| *x != "--save-paths");
+        let (out, err) = ensemble_ok(&a);
+        assert!(out.contains("1 run now, 1 already done"), "{out}");
+        err
+    };
+    let err = noted(&c, &["--precision", "f64"]);
+    let says =
+        format!("note: the {done} kept paths of cell 1 ran on cpu f32, this sweep on cpu f64, so its 3000 paths run again from the start");
+    assert!(err.contains(&says), "{err}");
+    let err = noted(&t, &[]);
+    assert!(err.contains("note: cell 1's cell-1.partial.json cannot be read (") && err.contains("so its 3000 paths run again"), "{err}");
+    assert!(!torn.join("cell-1.partial.json").exists() && !copy.join("cell-1.partial.json").exists());
     // Resumed: cell 1 runs its other paths, to the sweep of an uninterrupted run.
     let (out, _) = ensemble_ok(&[&at(&args, &s)[..], &["--resume"]].concat());
     assert!(out.contains("1 run now, 1 already done"), "{out}");
@@ -779,7 +819,7 @@ fn a_sweep_stopped_in_a_step_size_check_keeps_the_cells_paths_and_resume_runs_th
         let mut on_cell =
             |_: usize, _: &Scenario, _: &formation_ensemble::stats::Accumulator, _: Option<&formation_ensemble::report::DtCheck>| {};
         let opts = SweepOptions {
-            finished: load_finished(&dir, resume).unwrap(),
+            finished: load_finished(&dir, resume, &formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, None)).unwrap(),
             max_cells: None,
             run: RunOptions { batch: Some(32), stop: Some(stop), bar: Some(bar.clone()), ..RunOptions::default() },
             on_cell: &mut on_cell,
@@ -788,6 +828,7 @@ fn a_sweep_stopped_in_a_step_size_check_keeps_the_cells_paths_and_resume_runs_th
             cells_per_dispatch: 1,
             save_paths: true,
             resume,
+            notice: &mut |line| panic!("no kept paths start over here: {line}"),
         };
         let report = run_sweep(&base, &grid, &cells, &engine, &dir, opts).unwrap();
         bar.finish();

@@ -212,6 +212,40 @@ impl SweepMeta {
         }
     }
 
+    /// What differs between the sweep described `there` (a directory's `sweep.json`) and
+    /// this one, as `key: A there, B here` (the base's keys, the swept parameters, the
+    /// horizon and the shard); empty when both are the same sweep.
+    pub fn differences(&self, here: &SweepMeta) -> Vec<String> {
+        if self.grid_hash == here.grid_hash && self.shard == here.shard && self.cells == here.cells {
+            return Vec::new();
+        }
+        let mut differ: Vec<String> = Vec::new();
+        if self.base != here.base {
+            differ.extend(crate::job::scenario_differences(&self.base, &here.base).into_iter().map(|d| format!("base {d}")));
+        }
+        let axes = |m: &SweepMeta| -> std::collections::BTreeMap<String, String> {
+            m.axes.iter().map(|(p, v)| (p.clone(), v.join(","))).collect()
+        };
+        let (a, b) = (axes(self), axes(here));
+        let names: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+        let unswept = "not swept".to_string();
+        for n in names.into_iter().filter(|n| a.get(*n) != b.get(*n)) {
+            differ.push(format!("--{n}: {} there, {} here", a.get(n).unwrap_or(&unswept), b.get(n).unwrap_or(&unswept)));
+        }
+        let show = |h: Option<f64>| h.map_or_else(|| "none".to_string(), |k| k.to_string());
+        if self.horizon_c2 != here.horizon_c2 {
+            differ.push(format!("--horizon-c2: {} there, {} here", show(self.horizon_c2), show(here.horizon_c2)));
+        }
+        if self.shard != here.shard {
+            let show = |s: Option<ShardSpec>| s.map_or_else(|| "none".to_string(), |s| s.to_string());
+            differ.push(format!("--shard: {} there, {} here", show(self.shard), show(here.shard)));
+        }
+        if differ.is_empty() {
+            differ.push("the same options, other cells (written by another version of this program)".into());
+        }
+        differ
+    }
+
     /// The grid back from its description.
     pub fn grid(&self) -> Result<Grid> {
         let mut g = Grid { horizon_c2: self.horizon_c2, ..Grid::default() };
@@ -269,6 +303,32 @@ mod tests {
         for other in ["paths.csv", "paths-cell-.csv", "paths-cell-x.csv", ".paths-cell-3.csv.99.tmp"] {
             assert_eq!(cell_of_paths_name(other), None, "{other}");
         }
+    }
+
+    #[test]
+    fn two_sweeps_differ_in_what_their_options_change() {
+        let base = Scenario { paths: 10, ..Scenario::default() };
+        let meta = |base: &Scenario, axes: &[(Param, &str)], horizon: Option<f64>, shard: Option<ShardSpec>| {
+            let mut g = Grid { horizon_c2: horizon, ..Grid::default() };
+            for (p, v) in axes {
+                g.set(*p, crate::sweep::parse_values(*p, v).unwrap());
+            }
+            SweepMeta::new(base, &g, &g.resolve_cells(base).unwrap(), shard)
+        };
+        let there = meta(&base, &[(Param::C2, "0.01,0.02")], None, None);
+        assert!(there.differences(&there.clone()).is_empty());
+        let here = meta(&base, &[(Param::C2, "0.01,0.02"), (Param::Graph, "star")], None, None);
+        assert_eq!(there.differences(&here), ["--graph: not swept there, star here"]);
+        let here =
+            meta(&Scenario { seed: 7, ..base.clone() }, &[(Param::C2, "0.01,0.02")], Some(4.0), Some(ShardSpec { index: 1, count: 2 }));
+        assert_eq!(
+            there.differences(&here),
+            ["base seed: 1 there, 7 here", "--horizon-c2: none there, 4 here", "--shard: none there, 1/2 here"]
+        );
+        // The same options whose cells hash otherwise (another program version).
+        let other = SweepMeta { grid_hash: "0".into(), ..there.clone() };
+        assert_eq!(other.differences(&there).len(), 1);
+        assert!(other.differences(&there)[0].contains("other cells"));
     }
 
     #[test]

@@ -45,6 +45,10 @@ pub struct SweepOptions<'a> {
     /// Continue the cells that an earlier, stopped sweep left part-done
     /// ([`CELL_PARTIAL_PATTERN`]) instead of running them from the start (default: false).
     pub resume: bool,
+    /// Hears, before anything runs, why a cell's kept paths cannot continue (another
+    /// backend's arithmetic, rows `save_paths` needs and they lack, an unreadable file):
+    /// that cell runs from the start.
+    pub notice: &'a mut dyn FnMut(String),
 }
 
 /// The file an interrupted cell K leaves in the sweep directory: the paths it finished
@@ -81,21 +85,44 @@ pub struct CellPartial {
 
 const CELL_PARTIAL_SCHEMA: &str = "formation-ensemble/cell-partial/v1";
 
-/// Cell `k`'s partial state in `dir`, when it continues exactly: the same scenario,
-/// noise stream and arithmetic, statistics that fit, and (with `save_paths`) its rows.
-/// Anything else is None, and the cell runs from the start.
-fn usable_partial(dir: &RunDir, k: usize, res: &Resolved, engine: &Engine, save_paths: bool) -> Option<CellPartial> {
+/// Cell `k`'s kept paths in `dir` ([`CELL_PARTIAL_PATTERN`]): none, kept paths that
+/// continue exactly (the same scenario, noise stream and arithmetic, statistics that fit,
+/// and with `save_paths` their rows), or why they cannot, and the cell runs from the start.
+fn partial_state(
+    dir: &RunDir,
+    k: usize,
+    res: &Resolved,
+    engine: &Engine,
+    save_paths: bool,
+) -> Option<std::result::Result<CellPartial, String>> {
     let (json, rows) = partial_names(k);
-    let p: CellPartial = serde_json::from_str(&std::fs::read_to_string(dir.file(&json)).ok()?).ok()?;
-    let fits = p.schema == CELL_PARTIAL_SCHEMA
-        && p.scenario_hash == res.scenario.hash_hex()
-        && p.stream_version == crate::rng::STREAM_VERSION
-        && p.backend.same_arithmetic(&crate::report::BackendInfo::of(engine))
-        && p.paths_done > 0
-        && p.paths_done <= res.scenario.paths
-        && runner::check_kept(res, &p.stats, p.paths_done).is_ok()
-        && (!save_paths || (p.rows && dir.file(&rows).exists()));
-    fits.then_some(p)
+    let text = std::fs::read_to_string(dir.file(&json)).ok()?;
+    let p: CellPartial = match serde_json::from_str(&text) {
+        Ok(p) => p,
+        Err(e) => return Some(Err(format!("cell {k}'s {json} cannot be read ({e})"))),
+    };
+    let n = p.paths_done;
+    let here = crate::report::BackendInfo::of(engine);
+    let why = if p.schema != CELL_PARTIAL_SCHEMA {
+        format!("cell {k}'s {json} is of another format ({})", p.schema)
+    } else if p.scenario_hash != res.scenario.hash_hex() {
+        format!("the {n} kept paths of cell {k} are of another scenario")
+    } else if p.stream_version != crate::rng::STREAM_VERSION {
+        format!(
+            "the {n} kept paths of cell {k} were drawn with noise-stream version {}, this program draws version {}",
+            p.stream_version,
+            crate::rng::STREAM_VERSION
+        )
+    } else if !p.backend.same_arithmetic(&here) {
+        format!("the {n} kept paths of cell {k} ran on {}, this sweep on {}", p.backend.arithmetic(), here.arithmetic())
+    } else if n == 0 || n > res.scenario.paths || runner::check_kept(res, &p.stats, n).is_err() {
+        format!("cell {k}'s {json} holds statistics that do not fit its {n} kept paths")
+    } else if save_paths && !(p.rows && dir.file(&rows).exists()) {
+        format!("the {n} kept paths of cell {k} have no rows in {rows} for --save-paths")
+    } else {
+        return Some(Ok(p));
+    };
+    Some(Err(why))
 }
 
 /// Removes cell `k`'s partial state (it finished, or starts again).
@@ -205,6 +232,18 @@ pub fn run_sweep(
         // The cells share their thresholds, so every row has the same size.
         crate::job::check_disk(&cells[*k], dir, pending.iter().map(|(k, _)| cells[*k].scenario.paths).sum())?;
     }
+    // The kept paths of interrupted cells that continue; why the others cannot is said
+    // before anything runs (those cells run from the start).
+    let mut kept = std::collections::BTreeMap::new();
+    for (k, _) in pending.iter().filter(|_| opts.resume) {
+        match partial_state(dir, *k, &cells[*k], engine, opts.save_paths) {
+            Some(Ok(p)) => {
+                kept.insert(*k, p);
+            }
+            Some(Err(why)) => (opts.notice)(format!("note: {why}, so its {} paths run again from the start", cells[*k].scenario.paths)),
+            None => {}
+        }
+    }
     let ropts = RunOptions { range: None, ..opts.run.clone() };
     let mut next = 0;
     while next < pending.len() {
@@ -221,14 +260,13 @@ pub fn run_sweep(
         let room = size.min(opts.max_cells.map_or(usize::MAX, |m| m - report.ran));
         let first = &cells[pending[next].0].scenario;
         // A cell an earlier sweep left part-done continues on its own, from its paths.
-        let partial_of = |k: usize| opts.resume.then(|| usable_partial(dir, k, &cells[k], engine, opts.save_paths)).flatten();
-        let from = partial_of(pending[next].0);
+        let from = kept.remove(&pending[next].0);
         let group: Vec<&(usize, String)> = if from.is_some() {
             vec![&pending[next]]
         } else {
             pending[next..]
                 .iter()
-                .take_while(|(k, _)| cells[*k].scenario.shares_dispatch(first) && partial_of(*k).is_none())
+                .take_while(|(k, _)| cells[*k].scenario.shares_dispatch(first) && !kept.contains_key(k))
                 .take(room)
                 .collect()
         };
@@ -340,24 +378,43 @@ fn has_paths(dir: &RunDir, k: usize, res: &Resolved) -> bool {
     std::io::BufReader::new(f).read_line(&mut first).is_ok() && first == PathsCsv::header(&res.record.eps)
 }
 
-/// The finished cells of the sweep in `dir` to resume (`resume`), checked before anything
-/// runs: a torn or malformed `sweep.csv`, one drawn with another noise stream, or an
-/// existing one without `resume` is refused.
-pub fn load_finished(dir: &RunDir, resume: bool) -> Result<Vec<CellRows>> {
+/// The finished cells of the sweep in `dir` to resume (`resume`) as the sweep `here`,
+/// checked before anything runs (refused, field `--resume` or `sweep --out`): a torn or
+/// malformed `sweep.csv`, one drawn with another noise stream, finished or kept cells of
+/// another sweep (another base, grid, horizon or shard: naming what differs), and a
+/// `sweep.csv` or kept cells ([`CELL_PARTIAL_PATTERN`]) without `resume`, which would
+/// be lost.
+pub fn load_finished(dir: &RunDir, resume: bool, here: &SweepMeta) -> Result<Vec<CellRows>> {
     let path = dir.file(SWEEP_FILE);
-    if !path.exists() {
+    let kept = kept_cells(dir);
+    if !path.exists() && kept.is_empty() {
         return Ok(Vec::new());
     }
     if !resume {
-        return Err(Error::invalid(
-            "sweep --out",
-            format!("{} already exists", path.display()),
-            "--resume to continue it, or another directory",
-        ));
+        let what = if path.exists() {
+            format!("{} already exists", path.display())
+        } else {
+            let name = dir.file(&partial_names(kept[0]).0);
+            format!("{} holds the kept paths of an interrupted sweep ({})", dir.path().display(), name.display())
+        };
+        return Err(Error::invalid("sweep --out", what, "--resume to continue it, or another directory"));
+    }
+    let there = dir.file(SWEEP_META).exists().then(|| read_meta(dir.path(), "--resume")).transpose()?;
+    if let Some(there) = &there {
+        let differ = there.differences(here);
+        if !differ.is_empty() {
+            return Err(Error::invalid(
+                "--resume",
+                format!("{} holds another sweep ({})", dir.path().display(), differ.join("; ")),
+                "the options of the sweep it continues (its sweep.json has them), or another --out",
+            ));
+        }
+    }
+    if !path.exists() {
+        return Ok(Vec::new());
     }
     let done = read_sweep(&path)?;
-    if !done.is_empty() && dir.file(SWEEP_META).exists() {
-        let old = read_meta(dir.path(), "--resume")?;
+    if let (false, Some(old)) = (done.is_empty(), &there) {
         if old.stream_version != crate::rng::STREAM_VERSION {
             return Err(Error::invalid(
                 "--resume",
@@ -372,6 +429,19 @@ pub fn load_finished(dir: &RunDir, resume: bool) -> Result<Vec<CellRows>> {
         }
     }
     Ok(done)
+}
+
+/// The cells whose kept paths ([`CELL_PARTIAL_PATTERN`]) are in `dir`, in order.
+fn kept_cells(dir: &RunDir) -> Vec<usize> {
+    let (prefix, suffix) = CELL_PARTIAL_PATTERN.split_once('K').expect("the pattern holds K");
+    let mut cells: Vec<usize> = std::fs::read_dir(dir.path())
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| e.file_name().to_str()?.strip_prefix(prefix)?.strip_suffix(suffix)?.parse().ok())
+        .collect();
+    cells.sort_unstable();
+    cells
 }
 
 /// Path-steps of one cell: its run, and with the step-size check the run at dt/2.

@@ -117,6 +117,25 @@ pub fn bad_input(args: &[&str], needle: &str) -> String {
     err
 }
 
+/// Every file in `dir` (not its subdirectories) by name, with its bytes: to compare a
+/// directory before and after a command that must leave it as it was.
+pub fn dir_contents(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.path().is_file())
+        .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
+        .collect()
+}
+
+/// Copies the files of `from` (not its subdirectories) into a new directory `to`.
+pub fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for (name, bytes) in dir_contents(from) {
+        std::fs::write(to.join(name), bytes).unwrap();
+    }
+}
+
 /// Standard output and standard error as text.
 pub fn text(o: &Output) -> (String, String) {
     (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())

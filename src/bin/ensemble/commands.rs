@@ -485,7 +485,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     args.engine.check()?;
     let dir = RunDir::create(&args.out, "sweep --out")?;
     // A torn or foreign sweep.csv is refused before the pilot run.
-    let finished = load_finished(&dir, args.resume)?;
+    let finished = load_finished(&dir, args.resume, &formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, args.shard))?;
     let quiet = args.quiet;
     let engine = choose_engine(&args.engine, quiet)?;
     let cost = estimate_cost(&cells, &engine, args.dt_check)?;
@@ -544,6 +544,11 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             ),
             save_paths: args.save_paths,
             resume: args.resume,
+            notice: &mut |line| match (&bar, quiet) {
+                (_, true) => {}
+                (Some(b), _) => b.println(line),
+                (None, _) => errln!("{line}"),
+            },
         },
     )?;
     if let Some(b) = &bar {
