@@ -251,6 +251,22 @@ impl RunDir {
         Ok(())
     }
 
+    /// Copies `from` into the directory as `name`, atomically, and records it as this
+    /// run's (staged as [`RunDir::write`] is).
+    pub fn copy_in(&self, from: &Path, name: &str) -> Result<()> {
+        let path = self.file(name);
+        let tmp = copy_temporary(&self.field, from, &path)?;
+        self.put(tmp, path)?;
+        self.record(name);
+        Ok(())
+    }
+
+    /// Puts the staged files in place ([`RunDir::stage_writes`]) without the run's
+    /// manifest: for a directory that keeps none (a merged sweep).
+    pub fn commit_staged(&self) -> Result<()> {
+        self.commit()
+    }
+
     /// From now on, holds every file this run writes through the directory ([`RunDir::write`],
     /// [`PathsCsv::finish_in`]) at its temporary name, and renames them all into place in
     /// [`RunDir::finish_run`]: a run whose files cannot all be written (a full disk) leaves
@@ -443,18 +459,22 @@ fn rename_or_remove(field: &str, tmp: &Path, path: &Path) -> Result<()> {
     })
 }
 
-/// Copies `from` to `to` atomically (a temporary file beside `to`, synced, then renamed);
-/// `field` names `to` in errors.
-pub fn copy_atomic(field: &str, from: &Path, to: &Path) -> Result<()> {
+/// Copies `from` to a synced temporary file beside `to` and returns its name; a failed
+/// copy (a full disk) removes it. `field` names `to` in errors.
+fn copy_temporary(field: &str, from: &Path, to: &Path) -> Result<PathBuf> {
     let tmp = temp_name(to);
-    let io = |source| Error::Io { field: field.into(), path: to.to_path_buf(), err: source };
-    std::fs::copy(from, &tmp).map_err(|source| Error::Read { field: field.into(), path: from.to_path_buf(), err: source })?;
-    let synced = std::fs::File::open(&tmp).and_then(|f| f.sync_all()).and_then(|_| std::fs::rename(&tmp, to));
-    if let Err(e) = synced {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(io(e));
+    let copied = match std::fs::copy(from, &tmp) {
+        Ok(_) => std::fs::File::open(&tmp).and_then(|f| f.sync_all()),
+        Err(source) if !from.is_file() => return Err(Error::Read { field: field.into(), path: from.to_path_buf(), err: source }),
+        Err(source) => Err(source),
+    };
+    match copied {
+        Ok(()) => Ok(tmp),
+        Err(source) => {
+            let _ = std::fs::remove_file(&tmp);
+            Err(Error::Io { field: field.into(), path: to.to_path_buf(), err: source })
+        }
     }
-    Ok(())
 }
 
 /// The process id in a temporary file's name: `.NAME.PID.tmp` or `.NAME.tmp.PID.EXT`

@@ -700,6 +700,19 @@ fn a_sweep_saves_each_cells_paths() {
     // Merged again without the files, a merge that had them keeps none of the old ones.
     ensemble_ok(&["merge", &m, &shards[0], &shards[1], "--no-paths", "--quiet"]);
     assert!(!merged.join("paths-cell-0.csv").exists() && !merged.join("paths-cell-1.csv").exists());
+    // A merge that cannot write all its files (sweep.json's temporary blocked, as on a full
+    // disk) leaves OUT as it was: no cell file copied in beside the earlier sweep.csv.
+    std::fs::copy(whole.join("paths-cell-1.csv"), parts[1].join("paths-cell-1.csv")).unwrap();
+    let before = dir_contents(&merged);
+    let blocked = merged.join(format!(".sweep.json.{}.tmp", std::process::id()));
+    std::fs::create_dir(&blocked).unwrap();
+    let dirs = [parts[0].to_path_buf(), parts[1].to_path_buf()];
+    let e = formation_ensemble::sweep::merge_sweep(&merged, "merge OUT", &dirs, false).unwrap_err();
+    assert!(e.to_string().contains("sweep.json"), "{e}");
+    std::fs::remove_dir(&blocked).unwrap();
+    assert_eq!(dir_contents(&merged), before, "OUT changed, or a temporary was left");
+    formation_ensemble::sweep::merge_sweep(&merged, "merge OUT", &dirs, false).unwrap();
+    assert_eq!(std::fs::read(merged.join("paths-cell-1.csv")).unwrap(), cell1);
 }
 
 #[test]

@@ -276,6 +276,11 @@ pub fn row_backends(cells: &[CellRows]) -> Vec<String> {
 
 /// Writes `sweep.csv` atomically from finished cells in cell order.
 pub fn write_sweep(path: &Path, cells: &[CellRows]) -> Result<()> {
+    crate::rundir::write_atomic(path, sweep_text(cells).as_bytes())
+}
+
+/// `sweep.csv`'s text: the header and the cells' rows.
+pub fn sweep_text(cells: &[CellRows]) -> String {
     let mut text = String::from(SWEEP_COLUMNS);
     text.push('\n');
     for (_, _, rows) in cells {
@@ -284,7 +289,7 @@ pub fn write_sweep(path: &Path, cells: &[CellRows]) -> Result<()> {
             text.push('\n');
         }
     }
-    crate::rundir::write_atomic(path, text.as_bytes())
+    text
 }
 
 /// Reads `sweep.json` from a sweep directory.

@@ -3,8 +3,8 @@
 //! and the merge of a sweep's shards.
 
 use super::csv::{
-    cell_of_paths_name, cell_paths_name, cell_rows, read_meta, read_sweep, write_sweep, CellRows, SweepMeta, CELL_PATHS_PATTERN,
-    EPS_COLUMN, HALF_DT_COLUMN, SWEEP_FILE, SWEEP_META,
+    cell_of_paths_name, cell_paths_name, cell_rows, read_meta, read_sweep, sweep_text, write_sweep, CellRows, SweepMeta,
+    CELL_PATHS_PATTERN, EPS_COLUMN, HALF_DT_COLUMN, SWEEP_FILE, SWEEP_META,
 };
 use super::grid::Grid;
 use crate::error::{Error, Result};
@@ -564,11 +564,19 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
         RunDir::check_space_before(out, parts.iter().map(|(_, f)| f.as_path()), field, "the cells' paths.csv", instead)?;
     }
     let out = RunDir::create(out, field)?;
+    // The cells' files, sweep.csv and sweep.json go into place together: a merge that
+    // cannot write them all (a full disk) leaves OUT as it was.
+    out.stage_writes();
     if copy {
         for (c, f) in &parts {
-            crate::rundir::copy_atomic(field, f, &out.file(&cell_paths_name(*c)))?;
+            out.copy_in(f, &cell_paths_name(*c))?;
         }
-    } else {
+    }
+    let cells: Vec<CellRows> = cells.into_iter().map(|(c, _)| c).collect();
+    out.write(SWEEP_FILE, sweep_text(&cells).as_bytes())?;
+    out.write_json(SWEEP_META, &SweepMeta { shard: None, ..first.clone() }, true)?;
+    out.commit_staged()?;
+    if !copy {
         // An earlier merge's cell files do not belong beside this sweep.csv.
         for k in 0..stale_cells(out.path()) {
             let f = out.file(&cell_paths_name(k));
@@ -577,9 +585,6 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
             }
         }
     }
-    let cells: Vec<CellRows> = cells.into_iter().map(|(c, _)| c).collect();
-    write_sweep(&out.file(SWEEP_FILE), &cells)?;
-    out.write_json(SWEEP_META, &SweepMeta { shard: None, ..first.clone() }, true)?;
     Ok(MergedSweep { grid: first.grid()?, backends: super::row_backends(&cells), cell_paths: copy })
 }
 
