@@ -127,6 +127,22 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
     Ok(Earlier::Partial(Box::new(Continued { paths_done: done, acc, finals, wall_s: s.run.wall_s, paths_csv: had_paths })))
 }
 
+/// For a run without `--resume` into `dir`: when `dir` holds an interrupted run of the
+/// same scenario, a note that this run replaces it and runs its finished paths again
+/// (`--resume` would continue it); None otherwise (a run of another scenario is replaced
+/// as the user asked).
+pub fn replaced_interrupted_note(res: &Resolved, dir: &RunDir) -> Option<String> {
+    let s: Summary = dir.read_json(SUMMARY_FILE).ok()?;
+    (s.run.partial && s.scenario_hash == res.scenario.hash_hex()).then(|| {
+        format!(
+            "note: {} holds an interrupted run of this scenario ({} of {} paths finished); this run replaces it and runs every path (--resume continues it instead)",
+            dir.path().display(),
+            s.run.paths_completed,
+            s.run.paths_requested
+        )
+    })
+}
+
 /// The keys of two scenarios' TOML whose values differ, as `key: A there, B here`.
 pub(crate) fn scenario_differences(there: &Scenario, here: &Scenario) -> Vec<String> {
     let table = |s: &Scenario| -> std::collections::BTreeMap<String, String> {

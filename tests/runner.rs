@@ -154,6 +154,17 @@ fn stop_and_resume(backend: &str, refusals: bool) {
         let no_paths: Vec<&str> = with(&args, &s, &["--resume"]).into_iter().filter(|a| *a != "--save-paths").collect();
         bad_input(&no_paths, "holds the finished paths' rows in paths.csv, and this run is without --save-paths");
         assert_eq!(std::fs::read(stopped.join("summary.json")).unwrap(), before, "a refused resume changed the run");
+        // Without --resume, a copy is replaced by a run of every path, with a note saying so.
+        let copy = tmp_absent("resume-replaced");
+        let c = copy.display().to_string();
+        copy_dir(&stopped, &copy);
+        let loud: Vec<&str> = with(&args, &c, &[]).into_iter().filter(|a| *a != "--quiet").collect();
+        let (_, err) = ensemble_ok(&loud);
+        let says = format!("holds an interrupted run of this scenario ({done} of 4000 paths finished); this run replaces it and runs every path (--resume continues it instead)");
+        assert!(err.contains(&says), "{err}");
+        assert_eq!(summary_without_times(&copy)["run"]["paths_completed"], 4000);
+        let (_, err) = ensemble_ok(&loud);
+        assert!(!err.contains("interrupted run"), "a complete run is replaced without a note: {err}");
     }
     // Resumed: the files of one uninterrupted run, byte for byte (summary.json but for
     // its wall time), whatever the batches in between.

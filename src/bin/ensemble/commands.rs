@@ -152,7 +152,11 @@ pub fn run(args: &RunArgs) -> Result<()> {
     }
     let earlier = match &dir {
         Some(d) if args.resume => earlier_run(&res, d, &engine, args.save_paths)?,
-        _ => Earlier::Nothing,
+        Some(d) => {
+            tell(formation_ensemble::job::replaced_interrupted_note(&res, d), quiet);
+            Earlier::Nothing
+        }
+        None => Earlier::Nothing,
     };
     let from = match earlier {
         Earlier::Complete(s) => {
