@@ -797,6 +797,24 @@ fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
     assert!(!out.contains("paths-cell-K.csv") && !first.join("sweep.csv").exists(), "{out}");
 }
 
+/// Ctrl-C in the pilot run of the cost estimate (long for a large system) stops the sweep
+/// with its own message and status 1, before any cell runs or any file is written.
+#[test]
+#[cfg(unix)]
+fn a_sweep_stopped_in_its_cost_estimate_says_so_and_writes_nothing() {
+    let dir = tmp_absent("sweep-pilot-stopped");
+    let d = dir.display().to_string();
+    let args = ["sweep", "--graph", "circle", "--agents", "2000", "--targets", "polygon", "--init", "gaussian:0.5", "--c2", "0.01,0.02"];
+    let args = [&args[..], &["--paths", "2000", "--t-end", "100", "--backend", "cpu", "--out", &d]].concat();
+    // The directory exists before the pilot starts, and the stop is in place before it.
+    let o = ensemble_signalled_when(&args, libc::SIGINT, |_| dir.exists());
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{out}{err}");
+    assert!(err.contains("interrupted during the sweep's cost estimate, before any cell ran: nothing was written"), "{err}");
+    assert!(!err.contains("path-steps") && out.is_empty(), "{out}{err}");
+    assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0, "nothing written");
+}
+
 /// A sweep stopped in a cell's step-size check keeps the cell's paths (all of them) and
 /// `--resume` runs the check alone, to the sweep.csv and paths file of an uninterrupted
 /// sweep. The library's sweep, stopped through its stop flag once the progress bar is past

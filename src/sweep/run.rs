@@ -471,8 +471,15 @@ impl CostEstimate {
 }
 
 /// Estimates the cost of `cells` (each rerun at dt/2 with `dt_check`) from a short pilot
-/// of the first cell (at most 256 paths × 2000 steps, run twice) on `engine`.
-pub fn estimate_cost(cells: &[Resolved], engine: &Engine, dt_check: bool) -> Result<CostEstimate> {
+/// of the first cell (at most 256 paths × 2000 steps, run twice) on `engine`. A `stop`
+/// raised meanwhile (Ctrl-C; the pilot of a large system takes a while) ends it with
+/// [`Error::Interrupted`].
+pub fn estimate_cost(
+    cells: &[Resolved],
+    engine: &Engine,
+    dt_check: bool,
+    stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
+) -> Result<CostEstimate> {
     check_memory(cells)?;
     let path_steps = cells.iter().map(|r| cell_cost(r, dt_check)).sum();
     let Some(first) = cells.first() else {
@@ -484,8 +491,12 @@ pub fn estimate_cost(cells: &[Resolved], engine: &Engine, dt_check: bool) -> Res
     // times the Philox multiplies (on lavapipe, once, it estimated 17 s for a sweep of
     // 1.2 s; twice, 0.2 s of kernel time).
     let mut rate = 1.0f64;
+    let opts = RunOptions { stop, ..RunOptions::default() };
     for _ in 0..2 {
-        let p = runner::run(&pilot, engine, &RunOptions::default(), &mut |_| Ok(()))?;
+        let p = runner::run(&pilot, engine, &opts, &mut |_| Ok(()))?;
+        if p.partial {
+            return Err(Error::Interrupted);
+        }
         rate = rate.max(p.paths_done as f64 * pilot.grid.steps as f64 / p.wall_s.max(1e-6));
     }
     Ok(CostEstimate { path_steps, rate })

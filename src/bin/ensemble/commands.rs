@@ -487,12 +487,17 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         return Err(bad("--max-cells", "0".into(), "an integer ≥ 1 (leave it out to run every cell)"));
     }
     args.engine.check()?;
+    let quiet = args.quiet;
+    // The stop on a signal is in place before anything is written or run.
+    let opts = run_options(&args.engine, quiet);
     let dir = RunDir::create(&args.out, "sweep --out")?;
     // A torn or foreign sweep.csv is refused before the pilot run.
     let finished = load_finished(&dir, args.resume, &formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, args.shard))?;
-    let quiet = args.quiet;
     let engine = choose_engine(&args.engine, quiet)?;
-    let cost = estimate_cost(&cells, &engine, args.dt_check)?;
+    let cost = match estimate_cost(&cells, &engine, args.dt_check, opts.stop.clone()) {
+        Err(Error::Interrupted) => anyhow::bail!("interrupted during the sweep's cost estimate, before any cell ran: nothing was written"),
+        r => r?,
+    };
     if !quiet {
         errln!(
             "sweep: {}, {:.3e} path-steps, about {} on {} ({:.2e} path-steps/s measured)",
@@ -503,7 +508,6 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             cost.rate
         );
     }
-    let opts = run_options(&args.engine, quiet);
     let bar = opts.progress_bar.then(|| formation_ensemble::runner::progress_bar(cost.path_steps, false));
     let mut on_cell = |k: usize, s: &Scenario, acc: &Accumulator, check: Option<&DtCheck>| {
         if !quiet {
