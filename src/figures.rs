@@ -96,18 +96,41 @@ fn caption(s: &Summary) -> String {
     )
 }
 
-/// Draws every figure of a run directory into it; returns the files written.
+/// The figures of a run directory ([`plot_run`]), each `NAME.png` and/or `NAME.svg` (as
+/// `--format` asks) with its numbers in `NAME.csv`; `formation` only where the run wrote
+/// `formation.json`.
+pub const RUN_FIGURES: [&str; 5] = ["phi_band", "convergence", "hit_times", "final_phi", "formation"];
+
+/// Draws every figure of a run directory into it and adds them to its manifest; returns
+/// the files written. Where one cannot be drawn (a full disk), those drawn before it are
+/// added too, so that a later run in the directory removes them with the rest of this one.
 pub fn plot_run(dir: &RunDir, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
+    let drawn = draw_run(dir, opts);
+    let files: Vec<PathBuf> = match &drawn {
+        Ok(files) => files.clone(),
+        Err(_) => RUN_FIGURES
+            .iter()
+            .flat_map(|n| ["png", "svg", "csv"].map(|ext| dir.file(&format!("{n}.{ext}"))))
+            .filter(|f| f.is_file())
+            .collect(),
+    };
+    let listed = dir.add_to_manifest(&files);
+    drawn.and_then(|files| listed.map(|()| files))
+}
+
+/// Draws the figures of [`plot_run`]; returns the files written.
+fn draw_run(dir: &RunDir, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
     let summary = dir.read_summary()?;
     let acc = dir.read_stats()?;
     let band = dir.read_timeseries()?;
     let formation = dir.read_formation()?;
     let dir = dir.path();
     let cap = caption(&summary);
+    let [band_name, convergence, hit_times, final_phi, formation_name] = RUN_FIGURES;
     let mut files = Vec::new();
     files.extend(plot::phi_chart(
         dir,
-        "phi_band",
+        band_name,
         &PhiChart { title: "Φ(t) over the ensemble".into(), caption: cap.clone(), band, lines: vec![] },
         opts,
     )?);
@@ -121,11 +144,11 @@ pub fn plot_run(dir: &RunDir, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
         series: vec![("probability with 95% Wilson interval".into(), rows)],
         x_labels: vec![],
     };
-    files.extend(plot::probability_chart(dir, "convergence", &chart, opts)?);
-    files.extend(plot::bars_chart(dir, "hit_times", &hit_time_bars(&acc, &cap), opts)?);
-    files.extend(plot::bars_chart(dir, "final_phi", &final_phi_bars(&acc, &cap), opts)?);
+    files.extend(plot::probability_chart(dir, convergence, &chart, opts)?);
+    files.extend(plot::bars_chart(dir, hit_times, &hit_time_bars(&acc, &cap), opts)?);
+    files.extend(plot::bars_chart(dir, final_phi, &final_phi_bars(&acc, &cap), opts)?);
     if let Some(f) = formation {
-        files.extend(plot::formation_chart(dir, "formation", &f, "The formation", &cap, opts)?);
+        files.extend(plot::formation_chart(dir, formation_name, &f, "The formation", &cap, opts)?);
     }
     Ok(files)
 }

@@ -180,6 +180,34 @@ fn run_plot_takes_the_figure_options_and_refuses_them_without_plot() {
     assert!(manifest.contains("phi_band.svg") && !manifest.contains(".png"), "{manifest}");
 }
 
+/// `ensemble plot DIR` that cannot draw one figure (its file blocked, as a full disk would)
+/// fails naming it, and lists the figures it drew before in the manifest, so that the next
+/// run in DIR removes them with the rest of this run.
+#[test]
+fn figures_drawn_before_one_that_fails_belong_to_the_run() {
+    let dir = tmp_absent("plot-fails");
+    let d = dir.display().to_string();
+    let run = ["--paths", "40", "--graph", "star", "--dt", "0.05", "--t-end", "50", "--backend", "cpu", "--quiet", "--out", &d];
+    let o = ensemble(&run);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    std::fs::create_dir(dir.join("final_phi.svg")).unwrap();
+    let o = ensemble(&["plot", &d]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("final_phi.svg"), "{err}");
+    let manifest = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
+    for f in ["phi_band.png", "phi_band.csv", "hit_times.svg", "final_phi.png"] {
+        assert!(dir.join(f).is_file() && manifest.contains(&format!("\"{f}\"")), "{f} not listed: {manifest}");
+    }
+    assert!(!manifest.contains("final_phi.svg") && !dir.join("formation.png").exists(), "{manifest}");
+    std::fs::remove_dir(dir.join("final_phi.svg")).unwrap();
+    // The next run (another scenario, no figures) leaves none of them.
+    let o = ensemble(&[&run[..], &["--c2", "0.002"]].concat());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in ["phi_band.png", "phi_band.csv", "hit_times.svg", "final_phi.png"] {
+        assert!(!dir.join(f).exists(), "{f} of the earlier run left beside the new one");
+    }
+}
+
 #[test]
 fn paper_figure_comes_out_of_one_command() {
     let dir = tmpdir("paper");

@@ -207,7 +207,6 @@ pub fn run(args: &RunArgs) -> Result<()> {
         // Drawn from the files in place; figures that cannot be written leave the run whole.
         if args.plot {
             let files = figures::plot_run(dir, &figure)?;
-            dir.add_to_manifest(&files)?;
             if !quiet {
                 errln!("drew {} figure files", files.len());
             }
@@ -270,15 +269,15 @@ fn keep_complete(
         s.dt_check = Some(check);
         dir.write_summary(&s)?;
     }
-    let mut files = Vec::new();
     if args.plot {
-        files = figures::plot_run(dir, figure)?;
+        // plot_run adds its figures to the manifest.
+        let files = figures::plot_run(dir, figure)?;
         if !args.quiet {
             errln!("drew {} figure files", files.len());
         }
     }
-    // Keeps every file of the run and adds what was written now.
-    dir.add_to_manifest(&files)?;
+    // Keeps every file of the run and adds what was written now (the summary's check).
+    dir.add_to_manifest(&[])?;
     Ok(())
 }
 
@@ -383,7 +382,6 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
         return Err(bad("--plot-eps", format!("given for the run directory {}", dir.path().display()), "only with a sweep directory"));
     }
     let files = figures::plot_run(&dir, &opts)?;
-    dir.add_to_manifest(&files)?;
     print_files(&files);
     Ok(())
 }
@@ -657,7 +655,6 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
     if args.plot {
         let dir = RunDir::open_to_add(out, "merge OUT")?;
         let files = figures::plot_run(&dir, &figure)?;
-        dir.add_to_manifest(&files)?;
         if !quiet {
             errln!("drew {} figure files", files.len());
         }
