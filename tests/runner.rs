@@ -56,12 +56,14 @@ fn sigterm_and_sighup_stop_a_run_as_ctrl_c_does_and_a_second_signal_at_once() {
     // Ctrl-C; a Slurm time limit and `scancel` send SIGTERM, a closed terminal SIGHUP:
     // the run keeps its finished batches, marked partial, instead of dying with nothing
     // written and a temporary left in --out.
+    // Each signal is sent twice at once, as GNU `timeout` does (to the process, then to
+    // its process group): one stop, not a second one.
     for signal in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
         let dir = tmp_absent("runner-term");
         let d = dir.display().to_string();
         let o = ensemble_signalled(
             &["--paths", "2000000", "--batch", "64", "--t-end", "50", "--backend", "cpu", "--quiet", "--save-paths", "--out", &d],
-            &[(1500, signal)],
+            &[(1500, signal), (1, signal)],
         );
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(1), "signal {signal}: {err}");
@@ -77,11 +79,12 @@ fn sigterm_and_sighup_stop_a_run_as_ctrl_c_does_and_a_second_signal_at_once() {
         assert!(temps.is_empty(), "{temps:?}");
     }
     // The reference backend stops between paths; with paths of 2e7 steps the first
-    // signal waits for one, and a second ends the process at once (130, not the
-    // interrupted run's 1 after its path).
+    // signal waits for one, and a second (more than half a second later, unlike the
+    // twin of the first sent at once) ends the process at once (130, not the interrupted
+    // run's 1 after its path).
     let o = ensemble_signalled(
         &["--paths", "4", "--t-end", "100000", "--backend", "reference", "--quiet", "--checkpoints", "10"],
-        &[(1000, libc::SIGINT), (300, libc::SIGTERM)],
+        &[(1000, libc::SIGINT), (1, libc::SIGINT), (700, libc::SIGTERM)],
     );
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(130), "{err}");

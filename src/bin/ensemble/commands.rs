@@ -58,16 +58,28 @@ macro_rules! outln {
     ($($t:tt)*) => { write_out(format_args!("{}\n", format_args!($($t)*))) };
 }
 
+/// How long after the first signal another one counts as the same stop: GNU `timeout`
+/// signals the process and then its process group, so one stop arrives twice within
+/// microseconds (and was taken for a second, at-once stop that lost the finished batches).
+const SAME_STOP: std::time::Duration = std::time::Duration::from_millis(500);
+
 /// The one handler of Ctrl-C, SIGTERM and SIGHUP (what a Slurm time limit, `scancel`,
 /// `timeout` and a closed terminal send): the first sets the returned flag, which every
-/// run polls between batches; a second ends the process at once (exit status 130).
+/// run polls between batches; a second, [`SAME_STOP`] or more later, ends the process at
+/// once (exit status 130).
 fn stop_on_signal() -> Arc<AtomicBool> {
     static STOP: OnceLock<Arc<AtomicBool>> = OnceLock::new();
     STOP.get_or_init(|| {
         let stop = Arc::new(AtomicBool::new(false));
         let s = stop.clone();
-        let _ = ctrlc::set_handler(move || {
-            if s.swap(true, Ordering::Relaxed) {
+        let mut first: Option<std::time::Instant> = None;
+        let _ = ctrlc::set_handler(move || match first {
+            None => {
+                first = Some(std::time::Instant::now());
+                s.store(true, Ordering::Relaxed);
+            }
+            Some(t) if t.elapsed() < SAME_STOP => {}
+            Some(_) => {
                 errln!("\nerror: interrupted again: stopped at once, without writing what had finished");
                 std::process::exit(130);
             }
