@@ -116,6 +116,38 @@ impl VerifyReport {
     }
 }
 
+/// The memory `ensemble verify` holds for `res`, at least: every path's Φ at every
+/// checkpoint from the engine (`f32`) and from the reference (`f64`, with its checkpoint
+/// times), both final states, and the run's statistics. (Near-collision records come on
+/// top, a few per path.)
+pub fn memory_bytes(res: &Resolved) -> u64 {
+    let checkpoints = res.grid.n_checkpoints() as u64;
+    let coords = res.system.n_coords() as u64;
+    let per_path = checkpoints * (4 + 8 + 8) + coords * (4 + 8) + std::mem::size_of::<PathRecord>() as u64;
+    res.scenario.paths * per_path + crate::runner::statistics_bytes(res)
+}
+
+/// Refuses, before anything runs, a comparison whose per-path records ([`memory_bytes`])
+/// would not fit in the memory available now (the process would be killed midway);
+/// nothing is refused where that is unknown.
+pub fn check_memory(res: &Resolved) -> crate::error::Result<()> {
+    let need = memory_bytes(res);
+    match crate::runner::available_memory() {
+        Some(free) if need > free => Err(crate::error::Error::invalid(
+            "--paths",
+            format!(
+                "verify keeps every path's Φ at each of its {} checkpoints from both backends: {} paths need about {} of memory, but {} is available",
+                res.grid.n_checkpoints(),
+                res.scenario.paths,
+                crate::error::show_bytes(need),
+                crate::error::show_bytes(free)
+            ),
+            "fewer --paths or --checkpoints (the statistics of a run need no per-path memory)",
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// Runs the reference (`f64`) for paths `first .. first + count`.
 pub fn reference_records(res: &Resolved, first: u32, count: u32) -> Vec<PathRecord> {
     reference_records_with(res, first, count, &|_| true).expect("never stopped")

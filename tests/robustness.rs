@@ -512,4 +512,16 @@ fn checkpoints_whose_statistics_cannot_fit_in_memory_are_refused_before_anything
     }
     assert_eq!(std::fs::read_dir(&run).unwrap().count(), 0, "the run wrote nothing");
     assert_eq!(std::fs::read_dir(&sweep).unwrap().count(), 0, "the sweep wrote nothing, not even sweep.json");
+    // verify keeps every path's checkpoints from both backends: refused before it runs
+    // (its statistics alone, 10^5 checkpoints of 19 KiB, would fit).
+    let o = ensemble(&["verify", "--paths", "1e8", "--t-end", "500", "--checkpoints", "1e5", "--backend", "cpu"]);
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{out}{err}");
+    assert!(
+        err.contains(
+            "invalid --paths: verify keeps every path's Φ at each of its 100001 checkpoints from both backends: 100000000 paths need about"
+        ),
+        "{err}"
+    );
+    assert!(err.contains("TiB of memory, but") && out.is_empty(), "{out}{err}");
 }

@@ -680,6 +680,7 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     // Before the run, not after it.
     verify_opts.check()?;
     let res = resolve(&args.scenario, args.quiet)?;
+    formation_ensemble::verify::check_memory(&res)?;
     let engine = choose_engine(&args.engine, args.quiet)?;
     outln!("{}", report::scenario_line(&res.scenario));
     outln!("backend: {}", engine.describe());
