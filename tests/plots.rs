@@ -241,6 +241,21 @@ fn paper_figure_comes_out_of_one_command() {
     assert!(*path.last().unwrap() < 0.1 * det.last().unwrap());
 }
 
+/// A figure stopped by a signal (before or after its first batch) says it was not drawn
+/// and leaves no figure file.
+#[test]
+#[cfg(unix)]
+fn a_stopped_figure_says_it_was_not_drawn() {
+    let dir = tmp_absent("paper-stopped");
+    let d = dir.display().to_string();
+    let args = ["figure", "paper-circle", "--paths", "3000", "--backend", "cpu", "--out", &d];
+    let o = ensemble_signalled_when(&args, libc::SIGINT, |_| dir.exists());
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{out}{err}");
+    assert!(err.contains("error: interrupted: the figure was not drawn"), "{err}");
+    assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0, "a figure file was written");
+}
+
 #[test]
 fn missing_or_malformed_run_directories_fail_clearly() {
     let o = ensemble(&["plot", "/no/such/run/dir"]);

@@ -148,10 +148,11 @@ pub fn run(args: &RunArgs) -> Result<()> {
         out!("{}", report::deterministic_text(&res, &report::baseline(&b)));
         return Ok(());
     }
-    let dir = args.out.as_deref().map(|d| RunDir::create(d, "--out")).transpose()?;
     let quiet = args.quiet;
-    let engine = choose_engine(&args.engine, quiet)?;
+    // The stop on a signal is in place before anything is written or run.
     let opts = run_options(&args.engine, quiet);
+    let dir = args.out.as_deref().map(|d| RunDir::create(d, "--out")).transpose()?;
+    let engine = choose_engine(&args.engine, quiet)?;
     if let Some(spec) = args.shard {
         if spec.range(res.scenario.paths).1 == 0 && !quiet {
             errln!(
@@ -410,15 +411,21 @@ pub fn figure(args: &FigureArgs) -> Result<()> {
     scenario.checkpoints = 500;
     let res = resolve_told(&scenario, args.quiet)?;
     args.engine.check()?;
+    // The stop on a signal is in place before anything is written or run.
+    let run = run_options(&args.engine, args.quiet);
     let out = RunDir::create(&args.out, "--out")?;
     let engine = choose_engine(&args.engine, args.quiet)?;
     if !args.quiet {
         errln!("figure {}: {} paths × {} steps on {}", args.name, res.scenario.paths, res.grid.steps, engine.describe());
     }
-    let ens = run_ensemble(&res, &engine, &run_options(&args.engine, args.quiet), None, false, None)?;
-    if ens.output.partial {
+    // Stopped before or after its first batch, the figure (of every path) is not drawn.
+    let ens = match run_ensemble(&res, &engine, &run, None, false, None) {
+        Err(Error::Interrupted) => None,
+        r => Some(r?),
+    };
+    let Some(ens) = ens.filter(|e| !e.output.partial) else {
         anyhow::bail!("interrupted: the figure was not drawn");
-    }
+    };
     let (sample, deterministic) = (ens.sample_phi.as_slice(), &ens.baselines.as_ref().expect("the paper's presets share INIT1").rk4.phi);
     let curves = figures::PaperCurves { sample_path: sample, deterministic };
     print_files(&figures::paper_figure(&res, &ens.summary, &ens.output.acc, &curves, out.path(), &args.name, &opts)?);
