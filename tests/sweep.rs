@@ -928,3 +928,22 @@ fn a_directory_a_sweep_is_writing_is_refused_to_a_second_process() {
     ensemble_ok(&[&args[..], &["--resume", "--quiet"]].concat());
     assert!(dir.join("sweep.csv").exists());
 }
+
+/// `ensemble plot` draws a sweep's plot while the sweep still writes its directory (so a
+/// long sweep can be looked at), and refuses to add figures to a run another process is
+/// writing (they go into its manifest). The writers here hold the directories' locks.
+#[test]
+fn a_running_sweep_can_be_plotted_and_a_running_run_cannot() {
+    use formation_ensemble::rundir::RunDir;
+    let (sweep, run) = (tmp_absent("plot-busy-sweep"), tmp_absent("plot-busy-run"));
+    let (s, r) = (sweep.display().to_string(), run.display().to_string());
+    let small = ["--paths", "32", "--t-end", "5", "--dt", "0.05", "--backend", "cpu", "--quiet"];
+    ensemble_ok(&[&["sweep", "--c2", "0.01,0.02", "--out", &s][..], &small[..]].concat());
+    ensemble_ok(&[&["run", "--out", &r][..], &small[..]].concat());
+    std::fs::remove_file(sweep.join("sweep_plot.png")).unwrap();
+    let _writers = (RunDir::create(&sweep, "sweep --out").unwrap(), RunDir::create(&run, "--out").unwrap());
+    let (out, _) = ensemble_ok(&["plot", &s]);
+    assert!(out.contains("sweep_plot.png") && sweep.join("sweep_plot.png").exists(), "{out}");
+    bad_input(&["plot", &r], "is being written by another ensemble process");
+    assert!(!run.join("phi_band.png").exists());
+}

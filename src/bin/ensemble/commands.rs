@@ -360,7 +360,10 @@ fn print_sweep_plot(files: &[std::path::PathBuf], quiet: bool) {
 /// `ensemble plot DIR`.
 pub fn plot(args: &PlotArgs) -> Result<()> {
     use formation_ensemble::sweep::{read_meta, SWEEP_FILE, SWEEP_META};
-    let dir = RunDir::open_to_add(&args.dir, "plot DIR")?;
+    // A sweep's plot is drawn without the directory's lock, so a running sweep can be
+    // looked at (its sweep.csv and plot files are each replaced whole, and it keeps no
+    // manifest); a run's figures are added to its manifest under the lock.
+    let dir = RunDir::open(&args.dir, "plot DIR")?;
     let opts = args.figure.options()?;
     let (run, sweep) = (dir.file(rundir::SUMMARY_FILE).exists(), dir.file(SWEEP_META).exists());
     if !run && !sweep {
@@ -394,6 +397,7 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
     if args.plot_eps.is_some() {
         return Err(bad("--plot-eps", format!("given for the run directory {}", dir.path().display()), "only with a sweep directory"));
     }
+    let dir = RunDir::open_to_add(&args.dir, "plot DIR")?;
     let files = figures::plot_run(&dir, &opts)?;
     print_files(&files);
     Ok(())
