@@ -103,6 +103,21 @@ impl RunDir {
         })
     }
 
+    /// Refuses the directory where it holds any of `files` (name, what it is): a run's
+    /// files never go beside a sweep's, nor the other way round, where `plot` and
+    /// `merge` would read the one for the other and neither run's clean-up removes the
+    /// other's files.
+    pub fn check_holds_none(&self, files: &[(&str, &str)]) -> Result<()> {
+        match files.iter().find(|(name, _)| self.file(name).exists()) {
+            Some((name, what)) => Err(Error::invalid(
+                &self.field,
+                format!("{} holds {what} ({name})", self.path.display()),
+                "another directory (a run and a sweep never share one)",
+            )),
+            None => Ok(()),
+        }
+    }
+
     /// Removes `.NAME.PID.tmp` (and `.NAME.tmp.PID.EXT`) files whose process is gone: the
     /// leftovers of runs killed while writing (SIGKILL skips every clean-up).
     fn remove_stale_temporaries(&self) {

@@ -525,3 +525,39 @@ fn checkpoints_whose_statistics_cannot_fit_in_memory_are_refused_before_anything
     );
     assert!(err.contains("TiB of memory, but") && out.is_empty(), "{out}{err}");
 }
+
+/// A run (or a shard, or a merge of shards) is never written into a sweep's directory nor
+/// a sweep (or a sweep merge) into a run's: refused before anything is written, the
+/// directory as it was. (Mixed, `plot` drew the run alone and neither kind's clean-up
+/// removed the other's files.)
+#[test]
+fn a_run_and_a_sweep_never_share_a_directory() {
+    let root = tmpdir("mixed-dirs");
+    let at = |name: &str| root.join(name).display().to_string();
+    const SMALL: [&str; 7] = ["--paths", "32", "--t-end", "5", "--backend", "cpu", "--quiet"];
+    fn sweep<'a>(out: &'a str, more: &[&'a str]) -> Vec<&'a str> {
+        [&["sweep", "--c2", "0.01,0.02", "--out", out][..], &SMALL[..], more].concat()
+    }
+    fn run<'a>(out: &'a str, more: &[&'a str]) -> Vec<&'a str> {
+        [&["run", "--out", out][..], &SMALL[..], more].concat()
+    }
+    let (s, r, k) = (at("sweep"), at("run"), at("shard"));
+    ensemble_ok(&sweep(&s, &[]));
+    ensemble_ok(&run(&r, &[]));
+    ensemble_ok(&run(&k, &["--shard", "0/2"]));
+    let (run_shards, sweep_shards) = ([at("r0"), at("r1")], [at("s0"), at("s1")]);
+    for (i, (a, b)) in run_shards.iter().zip(&sweep_shards).enumerate() {
+        let spec = format!("{i}/2");
+        ensemble_ok(&run(a, &["--shard", &spec]));
+        ensemble_ok(&sweep(b, &["--shard", &spec]));
+    }
+    let before: Vec<_> = [&s, &r, &k].iter().map(|d| dir_contents(Path::new(d))).collect();
+    bad_input(&run(&s, &[]), &format!("invalid --out: {s} holds a sweep (sweep.json)"));
+    bad_input(&run(&s, &["--shard", "1/2"]), "holds a sweep (sweep.json)");
+    bad_input(&sweep(&r, &[]), &format!("invalid sweep --out: {r} holds a run (summary.json)"));
+    bad_input(&sweep(&k, &["--resume"]), "holds a shard of a run (shard.json)");
+    bad_input(&["merge", &s, &run_shards[0], &run_shards[1]], "invalid merge OUT: ");
+    bad_input(&["merge", &r, &sweep_shards[0], &sweep_shards[1]], "holds a run (summary.json)");
+    let after: Vec<_> = [&s, &r, &k].iter().map(|d| dir_contents(Path::new(d))).collect();
+    assert!(before == after, "a refused command changed a directory");
+}

@@ -51,6 +51,10 @@ pub struct SweepOptions<'a> {
     pub notice: &'a mut dyn FnMut(String),
 }
 
+/// The files that mark a run's directory, which a sweep is never written into
+/// ([`RunDir::check_holds_none`]).
+pub const RUN_FILES: &[(&str, &str)] = &[(crate::rundir::SUMMARY_FILE, "a run"), (crate::shard::SHARD_FILE, "a shard of a run")];
+
 /// The file an interrupted cell K leaves in the sweep directory: the paths it finished
 /// ([`CellPartial`]), which `--resume` continues.
 pub const CELL_PARTIAL_PATTERN: &str = "cell-K.partial.json";
@@ -575,6 +579,7 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
         RunDir::check_space_before(out, parts.iter().map(|(_, f)| f.as_path()), field, "the cells' paths.csv", instead)?;
     }
     let out = RunDir::create(out, field)?;
+    out.check_holds_none(RUN_FILES)?;
     // The cells' files, sweep.csv and sweep.json go into place together: a merge that
     // cannot write them all (a full disk) leaves OUT as it was.
     out.stage_writes();
