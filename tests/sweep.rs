@@ -737,9 +737,9 @@ fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
     assert!(done > 0 && done < 3000, "{done}");
     let rows = std::fs::read_to_string(stopped.join("paths-cell-1.partial.csv")).unwrap().lines().count() - 1;
     assert_eq!(rows as u64, done);
-    // What cannot continue the kept paths, on copies of the stopped sweep. Another grid, a
-    // run without --resume (also with only the kept cell, no sweep.csv) are refused
-    // before anything changes.
+    // What cannot continue the kept paths, on copies of the stopped sweep. Another grid,
+    // and a sweep without --resume (also with only the kept cell, no sweep.csv), are
+    // refused before anything changes.
     let copy = tmp_absent("sweep-stopped-copy");
     let c = copy.display().to_string();
     copy_dir(&stopped, &copy);
