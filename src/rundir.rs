@@ -16,6 +16,10 @@ use std::path::{Path, PathBuf};
 
 /// `summary.json`.
 pub const SUMMARY_FILE: &str = "summary.json";
+
+/// The files that mark a run's (or a shard's) directory, with what they are: a sweep is
+/// never written beside them ([`RunDir::check_holds_none`]).
+pub const RUN_FILES: &[(&str, &str)] = &[(SUMMARY_FILE, "a run"), (crate::shard::SHARD_FILE, "a shard of a run")];
 /// `timeseries.csv`.
 pub const TIMESERIES_FILE: &str = "timeseries.csv";
 /// `stats.json`: the mergeable statistics behind the summary and the figures.
@@ -170,7 +174,7 @@ impl RunDir {
     /// files of the directory's previous run that this run did not write, and writes
     /// `manifest.json` listing this run's files.
     pub fn finish_run(&self) -> Result<()> {
-        self.commit()?;
+        self.commit_staged()?;
         let written = self.written.lock().unwrap_or_else(|p| p.into_inner()).clone();
         for old in self.previous_manifest().files {
             // Only plain names inside the directory, never a path elsewhere.
@@ -276,12 +280,6 @@ impl RunDir {
         Ok(())
     }
 
-    /// Puts the staged files in place ([`RunDir::stage_writes`]) without the run's
-    /// manifest: for a directory that keeps none (a merged sweep).
-    pub fn commit_staged(&self) -> Result<()> {
-        self.commit()
-    }
-
     /// From now on, holds every file this run writes through the directory ([`RunDir::write`],
     /// [`PathsCsv::finish_in`]) at its temporary name, and renames them all into place in
     /// [`RunDir::finish_run`]: a run whose files cannot all be written (a full disk) leaves
@@ -304,8 +302,10 @@ impl RunDir {
         }
     }
 
-    /// Renames the staged files into place and ends staging.
-    fn commit(&self) -> Result<()> {
+    /// Renames the staged files into place ([`RunDir::stage_writes`]) and ends staging;
+    /// [`RunDir::finish_run`] does it before the manifest, a directory that keeps none (a
+    /// merged sweep) on its own.
+    pub fn commit_staged(&self) -> Result<()> {
         let staged = self.staged.lock().unwrap_or_else(|p| p.into_inner()).take().unwrap_or_default();
         let mut pending = staged.into_iter();
         for (tmp, path) in pending.by_ref() {
@@ -457,6 +457,12 @@ fn write_temporary(field: &str, path: &Path, bytes: &[u8]) -> Result<PathBuf> {
         f.write_all(bytes)?;
         f.sync_all()
     });
+    kept_or_removed(field, tmp, path, written)
+}
+
+/// The temporary `tmp` for `path` when it was written whole (`written`), else removed and
+/// the error, naming `path`.
+fn kept_or_removed(field: &str, tmp: PathBuf, path: &Path, written: std::io::Result<()>) -> Result<PathBuf> {
     match written {
         Ok(()) => Ok(tmp),
         Err(source) => {
@@ -483,13 +489,7 @@ fn copy_temporary(field: &str, from: &Path, to: &Path) -> Result<PathBuf> {
         Err(source) if !from.is_file() => return Err(Error::Read { field: field.into(), path: from.to_path_buf(), err: source }),
         Err(source) => Err(source),
     };
-    match copied {
-        Ok(()) => Ok(tmp),
-        Err(source) => {
-            let _ = std::fs::remove_file(&tmp);
-            Err(Error::Io { field: field.into(), path: to.to_path_buf(), err: source })
-        }
-    }
+    kept_or_removed(field, tmp, to, copied)
 }
 
 /// The process id in a temporary file's name: `.NAME.PID.tmp` or `.NAME.tmp.PID.EXT`

@@ -360,14 +360,20 @@ pub fn available_memory() -> Option<u64> {
     Some(kib * 1024)
 }
 
+/// The memory available now ([`available_memory`]) when `need` bytes would not fit in it;
+/// None when they fit or the available memory is unknown (nothing is refused then).
+pub fn memory_short_of(need: u64) -> Option<u64> {
+    available_memory().filter(|free| need > *free)
+}
+
 /// Refuses, before anything is allocated, a run of `cells` whose statistics would not fit
 /// in the memory available now: so many checkpoints (`--checkpoints 1e6` takes 19 GiB)
 /// would otherwise get the process killed mid-run, with nothing written. Nothing is
 /// refused where the available memory is unknown.
 pub fn check_statistics_memory(cells: &[&Resolved]) -> Result<()> {
     let need: u64 = cells.iter().map(|r| statistics_bytes(r)).sum();
-    match available_memory() {
-        Some(free) if need > free => {
+    match memory_short_of(need) {
+        Some(free) => {
             let res = cells[0];
             Err(Error::invalid(
                 "--checkpoints",
@@ -381,7 +387,7 @@ pub fn check_statistics_memory(cells: &[&Resolved]) -> Result<()> {
                 format!("fewer checkpoints: each takes about {} of memory", crate::error::show_bytes(checkpoint_bytes(res))),
             ))
         }
-        _ => Ok(()),
+        None => Ok(()),
     }
 }
 

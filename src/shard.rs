@@ -474,7 +474,7 @@ pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_path
         RunDir::check_space_before(out, files, field, "the shards' paths.csv", instead)?;
     }
     let out = RunDir::create(out, field)?;
-    out.check_holds_none(&[(crate::sweep::SWEEP_META, "a sweep")])?;
+    out.check_holds_none(crate::sweep::csv::SWEEP_FILES)?;
     // All of the merge's files or none: an earlier merge in OUT stays whole otherwise.
     out.stage_writes();
     let res = scenario.resolve()?;

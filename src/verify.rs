@@ -132,8 +132,8 @@ pub fn memory_bytes(res: &Resolved) -> u64 {
 /// nothing is refused where that is unknown.
 pub fn check_memory(res: &Resolved) -> crate::error::Result<()> {
     let need = memory_bytes(res);
-    match crate::runner::available_memory() {
-        Some(free) if need > free => Err(crate::error::Error::invalid(
+    match crate::runner::memory_short_of(need) {
+        Some(free) => Err(crate::error::Error::invalid(
             "--paths",
             format!(
                 "verify keeps every path's Φ at each of its {} checkpoints from both backends: {} paths need about {} of memory, but {} is available",
@@ -144,7 +144,7 @@ pub fn check_memory(res: &Resolved) -> crate::error::Result<()> {
             ),
             "fewer --paths or --checkpoints (the statistics of a run need no per-path memory)",
         )),
-        _ => Ok(()),
+        None => Ok(()),
     }
 }
 

@@ -304,9 +304,6 @@ mod tests {
         )
     }
 
-    /// The twins run a batch of several sweep cells as the shaders do (invocation `local`
-    /// is path `local mod n` of cell `local / n`, with that cell's c1 and c2): each cell's
-    /// paths are the cell run alone, on the small and the large twin.
     #[test]
     fn many_checkpoints_make_default_batches_smaller_within_their_memory() {
         let with = |checkpoints: u32| Scenario { t_end: 50_000.0, checkpoints, ..Scenario::default() }.resolve().unwrap();
@@ -321,6 +318,9 @@ mod tests {
         assert_eq!(ReferenceKernel.default_batch(&with(100_000)), 223);
     }
 
+    /// The twins run a batch of several sweep cells as the shaders do (invocation `local`
+    /// is path `local mod n` of cell `local / n`, with that cell's c1 and c2): each cell's
+    /// paths are the cell run alone, on the small and the large twin.
     #[test]
     fn the_twins_index_sweep_cells_as_the_shaders_do() {
         let base =

@@ -146,6 +146,10 @@ pub const SWEEP_FILE: &str = "sweep.csv";
 /// The file beside `sweep.csv` that says which sweep (and which shard of it) it holds.
 pub const SWEEP_META: &str = "sweep.json";
 
+/// The file that marks a sweep's directory, with what it is: a run is never written
+/// beside it ([`crate::rundir::RunDir::check_holds_none`]).
+pub const SWEEP_FILES: &[(&str, &str)] = &[(SWEEP_META, "a sweep")];
+
 /// How the cells' `paths.csv` are named in a sweep directory, K the cell's number
 /// (`sweep --save-paths`; [`cell_paths_name`]).
 pub const CELL_PATHS_PATTERN: &str = "paths-cell-K.csv";
@@ -157,7 +161,13 @@ pub fn cell_paths_name(k: usize) -> String {
 
 /// The cell whose `paths.csv` `name` is ([`cell_paths_name`]), if it is one.
 pub fn cell_of_paths_name(name: &str) -> Option<usize> {
-    let (prefix, suffix) = CELL_PATHS_PATTERN.split_once('K')?;
+    cell_in_name(CELL_PATHS_PATTERN, name)
+}
+
+/// The cell K of a file `name` that follows `pattern` (a cell's file name with K for its
+/// number), if it does.
+pub fn cell_in_name(pattern: &str, name: &str) -> Option<usize> {
+    let (prefix, suffix) = pattern.split_once('K')?;
     name.strip_prefix(prefix)?.strip_suffix(suffix)?.parse().ok()
 }
 

@@ -3,7 +3,7 @@
 //! and the merge of a sweep's shards.
 
 use super::csv::{
-    cell_of_paths_name, cell_paths_name, cell_rows, read_meta, read_sweep, sweep_text, write_sweep, CellRows, SweepMeta,
+    cell_in_name, cell_of_paths_name, cell_paths_name, cell_rows, read_meta, read_sweep, sweep_text, write_sweep, CellRows, SweepMeta,
     CELL_PATHS_PATTERN, EPS_COLUMN, HALF_DT_COLUMN, SWEEP_FILE, SWEEP_META,
 };
 use super::grid::Grid;
@@ -50,10 +50,6 @@ pub struct SweepOptions<'a> {
     /// that cell runs from the start.
     pub notice: &'a mut dyn FnMut(String),
 }
-
-/// The files that mark a run's directory, which a sweep is never written into
-/// ([`RunDir::check_holds_none`]).
-pub const RUN_FILES: &[(&str, &str)] = &[(crate::rundir::SUMMARY_FILE, "a run"), (crate::shard::SHARD_FILE, "a shard of a run")];
 
 /// The file an interrupted cell K leaves in the sweep directory: the paths it finished
 /// ([`CellPartial`]), which `--resume` continues.
@@ -437,12 +433,11 @@ pub fn load_finished(dir: &RunDir, resume: bool, here: &SweepMeta) -> Result<Vec
 
 /// The cells whose kept paths ([`CELL_PARTIAL_PATTERN`]) are in `dir`, in order.
 fn kept_cells(dir: &RunDir) -> Vec<usize> {
-    let (prefix, suffix) = CELL_PARTIAL_PATTERN.split_once('K').expect("the pattern holds K");
     let mut cells: Vec<usize> = std::fs::read_dir(dir.path())
         .into_iter()
         .flatten()
         .flatten()
-        .filter_map(|e| e.file_name().to_str()?.strip_prefix(prefix)?.strip_suffix(suffix)?.parse().ok())
+        .filter_map(|e| cell_in_name(CELL_PARTIAL_PATTERN, e.file_name().to_str()?))
         .collect();
     cells.sort_unstable();
     cells
@@ -579,7 +574,7 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
         RunDir::check_space_before(out, parts.iter().map(|(_, f)| f.as_path()), field, "the cells' paths.csv", instead)?;
     }
     let out = RunDir::create(out, field)?;
-    out.check_holds_none(RUN_FILES)?;
+    out.check_holds_none(crate::rundir::RUN_FILES)?;
     // The cells' files, sweep.csv and sweep.json go into place together: a merge that
     // cannot write them all (a full disk) leaves OUT as it was.
     out.stage_writes();

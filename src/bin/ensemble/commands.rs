@@ -153,7 +153,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let opts = run_options(&args.engine, quiet);
     let dir = args.out.as_deref().map(|d| RunDir::create(d, "--out")).transpose()?;
     if let Some(d) = &dir {
-        d.check_holds_none(&[(formation_ensemble::sweep::SWEEP_META, "a sweep")])?;
+        d.check_holds_none(formation_ensemble::sweep::csv::SWEEP_FILES)?;
     }
     let engine = choose_engine(&args.engine, quiet)?;
     if let Some(spec) = args.shard {
@@ -515,7 +515,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     // The stop on a signal is in place before anything is written or run.
     let opts = run_options(&args.engine, quiet);
     let dir = RunDir::create(&args.out, "sweep --out")?;
-    dir.check_holds_none(formation_ensemble::sweep::run::RUN_FILES)?;
+    dir.check_holds_none(rundir::RUN_FILES)?;
     // A torn or foreign sweep.csv is refused before the pilot run.
     let finished = load_finished(&dir, args.resume, &formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, args.shard))?;
     let engine = choose_engine(&args.engine, quiet)?;
