@@ -64,11 +64,15 @@ pub fn hit_time_bars(acc: &Accumulator, caption: &str) -> Bars {
 pub fn final_phi_bars(acc: &Accumulator, caption: &str) -> Bars {
     let h = &acc.final_phi;
     let group = (h.per_decade / 10).max(1) as usize;
-    let mut bars: Vec<(usize, f64, f64, u64)> =
-        h.counts.chunks(group).enumerate().map(|(g, c)| (0, h.edge(g * group), h.edge(g * group + c.len()), c.iter().sum())).collect();
-    let first = bars.iter().position(|b| b.3 > 0).unwrap_or(0);
-    let last = bars.iter().rposition(|b| b.3 > 0).unwrap_or(0);
-    bars = bars[first..=last.max(first)].to_vec();
+    // The groups from the first with a count to the last (the lowest one when none has).
+    let (first, counts) = h.span();
+    let groups = first / group..=(first + counts.len().max(1) - 1) / group;
+    let bars: Vec<(usize, f64, f64, u64)> = groups
+        .map(|g| {
+            let bins = g * group..((g + 1) * group).min(h.n_bins());
+            (0, h.edge(bins.start), h.edge(bins.end), bins.map(|k| h.count(k)).sum())
+        })
+        .collect();
     Bars {
         title: "Φ(T) over the ensemble".into(),
         caption: caption.into(),

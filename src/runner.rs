@@ -282,65 +282,46 @@ pub fn row_progress_bar(total: u64) -> indicatif::ProgressBar {
     indicatif::ProgressBar::new(total).with_style(style)
 }
 
-/// Streams one batch into the accumulator: its device-binned checkpoints if it has them,
-/// then in parallel over chunks of paths, each into an empty copy of the bins, merged in
-/// order. The merge is exact (counts, integer sums, min/max), so the result does not
-/// depend on the chunks.
+/// Streams one batch into the accumulator: its checkpoints (binned on the device, or
+/// added here in parallel over blocks of checkpoints, [`Accumulator::add_checkpoints_of`]),
+/// then its paths' outcomes in order. Every reduction is exact (counts, integer sums,
+/// min/max), so the result does not depend on how the work is shared out.
 pub fn accumulate(res: &Resolved, acc: &mut Accumulator, b: &BatchResult) {
-    use rayon::prelude::*;
-    // Below this many paths per chunk, copying the (empty) bins costs more than it saves.
-    const MIN_CHUNK: usize = 1024;
-    if let Some(bins) = &b.binned {
-        acc.merge_checkpoints(bins);
-    }
-    let n = b.n_paths as usize;
-    let chunks = (n / MIN_CHUNK).clamp(1, rayon::current_num_threads());
-    if chunks == 1 {
-        accumulate_range(res, acc, b, 0..n);
-        return;
-    }
-    let size = n.div_ceil(chunks);
-    let parts: Vec<Accumulator> = (0..chunks)
-        .into_par_iter()
-        .map(|c| {
-            let mut part = acc.cleared();
-            accumulate_range(res, &mut part, b, c * size..((c + 1) * size).min(n));
-            part
-        })
-        .collect();
-    for part in &parts {
-        acc.merge(part);
-    }
-}
-
-/// Adds paths `paths` of the batch: their checkpoints from `phi` (unless the batch's
-/// checkpoints were binned on the device) and their outcomes.
-fn accumulate_range(res: &Resolved, acc: &mut Accumulator, b: &BatchResult, paths: std::ops::Range<usize>) {
     let n_ck = res.grid.n_checkpoints();
-    let n_eps = res.record.eps.len();
-    let mut hits = vec![None; n_eps];
+    let paths = 0..b.n_paths as usize;
+    match &b.binned {
+        Some(bins) => acc.merge_checkpoints(bins),
+        None => {
+            let rows: Vec<PathRow> = paths.clone().map(|k| path_row(b, n_ck, k, &[])).collect();
+            acc.add_checkpoints_of(&rows, res.grid.checkpoint_every as u64);
+        }
+    }
+    let mut hits = vec![None; res.record.eps.len()];
     for k in paths {
         let st = &b.stats[k];
         for (e, h) in hits.iter_mut().enumerate() {
             *h = (st.hit_step[e] != NEVER).then_some(st.hit_step[e] as u64);
         }
-        let row = PathRow {
-            phi: if b.binned.is_some() { &[] } else { &b.phi[k * n_ck..(k + 1) * n_ck] },
-            final_phi: b.final_phi[k],
-            hit_step: &hits,
-            min_edge: st.min_edge as f64,
-            failed: st.failed != 0 || !b.final_phi[k].is_finite(),
-            final_step: st.final_step as u64,
-        };
-        if b.binned.is_none() {
-            acc.add_checkpoints(&row, res.grid.checkpoint_every as u64);
-        }
-        acc.add_outcome(&row);
+        acc.add_outcome(&path_row(b, n_ck, k, &hits));
     }
 }
 
-/// Memory the statistics of one run of `res` take, about: its per-checkpoint Φ
-/// histograms (some 2400 counts, 19 KiB, per checkpoint) dominate.
+/// Path `k` of the batch as a row (no checkpoints where the device binned them).
+fn path_row<'a>(b: &'a BatchResult, n_ck: usize, k: usize, hit_step: &'a [Option<u64>]) -> PathRow<'a> {
+    let st = &b.stats[k];
+    PathRow {
+        phi: if b.binned.is_some() { &[] } else { &b.phi[k * n_ck..(k + 1) * n_ck] },
+        final_phi: b.final_phi[k],
+        hit_step,
+        min_edge: st.min_edge as f64,
+        failed: st.failed != 0 || !b.final_phi[k].is_finite(),
+        final_step: st.final_step as u64,
+    }
+}
+
+/// Memory the statistics of one run of `res` take at most: its per-checkpoint Φ
+/// histograms dominate, 19 KiB a checkpoint when its Φ fill all 2400 bins (they hold only
+/// the bins from the lowest Φ to the highest, a few hundred on the paper's scenarios).
 pub fn statistics_bytes(res: &Resolved) -> u64 {
     res.grid.n_checkpoints() as u64 * checkpoint_bytes(res)
 }
@@ -348,7 +329,7 @@ pub fn statistics_bytes(res: &Resolved) -> u64 {
 /// Memory one checkpoint's statistics take.
 fn checkpoint_bytes(res: &Resolved) -> u64 {
     let one = crate::stats::CheckpointStats::empty(res.record.eps.len());
-    (std::mem::size_of_val(&one) + (one.phi.counts.len() + one.below.len()) * 8) as u64
+    (std::mem::size_of_val(&one) + (one.phi.n_bins() + one.below.len()) * 8) as u64
 }
 
 /// The memory the system can still give this process (Linux: `MemAvailable` in

@@ -7,7 +7,14 @@ use serde::{Deserialize, Serialize};
 
 /// Log-spaced bins: `per_decade` bins per factor of 10 from `10^lo_exp` to `10^hi_exp`,
 /// plus an underflow bin (values below, zero included) and an overflow bin.
+///
+/// Only the regular bins from the lowest one with a count to the highest are held (and
+/// written): Φ at one time spans a few decades of the 24, so a run's many checkpoint
+/// histograms take a few hundred counts each instead of 2400. The span is always exactly
+/// that (empty when no regular bin has a count), so two histograms of the same counts
+/// are equal field by field and write the same bytes.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(from = "LogHistogramFile")]
 pub struct LogHistogram {
     /// Exponent of the lowest edge (default: −16).
     pub lo_exp: i32,
@@ -15,12 +22,54 @@ pub struct LogHistogram {
     pub hi_exp: i32,
     /// Bins per decade (default: 100, i.e. 2.3% wide).
     pub per_decade: u32,
-    /// Counts of the regular bins.
-    pub counts: Vec<u64>,
+    /// The regular bin `counts` starts at (default: 0).
+    first: usize,
+    /// Counts of regular bins `first ..`, the first and the last not zero.
+    counts: Vec<u64>,
     /// Values below `10^lo_exp` (and zeros).
     pub underflow: u64,
     /// Values at or above `10^hi_exp`.
     pub overflow: u64,
+}
+
+/// A [`LogHistogram`] as a file holds it: `first` may be missing (files written before
+/// only the span was kept hold every bin from 0) and the ends may be zero.
+#[derive(Deserialize)]
+struct LogHistogramFile {
+    lo_exp: i32,
+    hi_exp: i32,
+    per_decade: u32,
+    #[serde(default)]
+    first: usize,
+    counts: Vec<u64>,
+    underflow: u64,
+    overflow: u64,
+}
+
+impl From<LogHistogramFile> for LogHistogram {
+    fn from(f: LogHistogramFile) -> Self {
+        let mut h = LogHistogram {
+            lo_exp: f.lo_exp,
+            hi_exp: f.hi_exp,
+            per_decade: f.per_decade,
+            first: f.first,
+            counts: f.counts,
+            underflow: f.underflow,
+            overflow: f.overflow,
+        };
+        // Trim zero ends (a span past the last bin is left for `validate` to name).
+        let lead = h.counts.iter().take_while(|&&c| c == 0).count();
+        if lead == h.counts.len() {
+            h.counts.clear();
+            h.first = 0;
+        } else {
+            h.counts.drain(..lead);
+            h.first = h.first.saturating_add(lead);
+            let trail = h.counts.iter().rev().take_while(|&&c| c == 0).count();
+            h.counts.truncate(h.counts.len() - trail);
+        }
+        h
+    }
 }
 
 impl Default for LogHistogram {
@@ -32,13 +81,39 @@ impl Default for LogHistogram {
 impl LogHistogram {
     /// Empty bins.
     pub fn new(lo_exp: i32, hi_exp: i32, per_decade: u32) -> Self {
-        LogHistogram {
-            lo_exp,
-            hi_exp,
-            per_decade,
-            counts: vec![0; ((hi_exp - lo_exp) as u32 * per_decade) as usize],
-            underflow: 0,
-            overflow: 0,
+        LogHistogram { lo_exp, hi_exp, per_decade, first: 0, counts: Vec::new(), underflow: 0, overflow: 0 }
+    }
+
+    /// Number of regular bins, `(hi_exp − lo_exp) · per_decade` (0 for bins that make no
+    /// sense, which [`Accumulator::validate`] names).
+    pub fn n_bins(&self) -> usize {
+        ((self.hi_exp as i64 - self.lo_exp as i64) * self.per_decade as i64).clamp(0, 1 << 40) as usize
+    }
+
+    /// The regular bins held: the first one's index and the counts from it on (the first
+    /// and the last not zero; empty when no regular bin has a count).
+    pub fn span(&self) -> (usize, &[u64]) {
+        (self.first, &self.counts)
+    }
+
+    /// The count of regular bin `k`.
+    pub fn count(&self, k: usize) -> u64 {
+        k.checked_sub(self.first).and_then(|i| self.counts.get(i)).copied().unwrap_or(0)
+    }
+
+    /// Holds regular bins `lo .. hi` (and those it held).
+    fn cover(&mut self, lo: usize, hi: usize) {
+        if self.counts.is_empty() {
+            self.first = lo;
+            self.counts.resize(hi - lo, 0);
+            return;
+        }
+        if lo < self.first {
+            self.counts.splice(0..0, std::iter::repeat_n(0, self.first - lo));
+            self.first = lo;
+        }
+        if hi > self.first + self.counts.len() {
+            self.counts.resize(hi - self.first, 0);
         }
     }
 
@@ -53,9 +128,9 @@ impl LogHistogram {
         self.add_to_slot(slot, 1);
     }
 
-    /// Slots: 0 the underflow bin, `1 ..= counts.len()` the regular bins, then overflow.
+    /// Slots: 0 the underflow bin, `1 ..= n_bins` the regular bins, then overflow.
     pub fn n_slots(&self) -> usize {
-        self.counts.len() + 2
+        self.n_bins() + 2
     }
 
     /// The slot [`LogHistogram::add`] counts `x` in (see [`LogHistogram::n_slots`]).
@@ -67,8 +142,9 @@ impl LogHistogram {
         let pos = (x.log10() - self.lo_exp as f64) * self.per_decade as f64;
         let floor = pos.floor();
         let k = floor as usize;
-        if k >= self.counts.len() {
-            return self.counts.len() + 1;
+        let n_bins = self.n_bins();
+        if k >= n_bins {
+            return n_bins + 1;
         }
         // log10 may round across an edge; the edges themselves decide. log10 and the
         // edges are good to a few ulp, so a position more than 1e-9 of a bin from an
@@ -78,7 +154,7 @@ impl LogHistogram {
             k
         } else if x < self.edge(k) {
             k.saturating_sub(1)
-        } else if k + 1 < self.counts.len() && x >= self.edge(k + 1) {
+        } else if k + 1 < n_bins && x >= self.edge(k + 1) {
             k + 1
         } else {
             k
@@ -94,8 +170,13 @@ impl LogHistogram {
     /// Adds `count` values to a slot (see [`LogHistogram::n_slots`]).
     pub fn add_to_slot(&mut self, slot: usize, count: u64) {
         match slot {
+            // Nothing to add: the span stays that of the bins with counts.
+            _ if count == 0 => {}
             0 => self.underflow += count,
-            s if s <= self.counts.len() => self.counts[s - 1] += count,
+            s if s <= self.n_bins() => {
+                self.cover(s - 1, s);
+                self.counts[s - 1 - self.first] += count;
+            }
             _ => self.overflow += count,
         }
     }
@@ -125,6 +206,18 @@ impl LogHistogram {
             .collect()
     }
 
+    /// The slots of `f32` values by table lookup, for adding many of them (see
+    /// [`F32Slots`]); the default bins' table is built once per process.
+    pub fn f32_slots(&self) -> std::sync::Arc<F32Slots> {
+        static DEFAULT: std::sync::OnceLock<std::sync::Arc<F32Slots>> = std::sync::OnceLock::new();
+        let bins = |h: &LogHistogram| (h.lo_exp, h.hi_exp, h.per_decade);
+        if bins(self) == bins(&LogHistogram::default()) {
+            DEFAULT.get_or_init(|| std::sync::Arc::new(F32Slots::of(self))).clone()
+        } else {
+            std::sync::Arc::new(F32Slots::of(self))
+        }
+    }
+
     /// Total count.
     pub fn total(&self) -> u64 {
         self.underflow + self.overflow + self.counts.iter().sum::<u64>()
@@ -135,7 +228,12 @@ impl LogHistogram {
         assert_eq!((self.lo_exp, self.hi_exp, self.per_decade), (other.lo_exp, other.hi_exp, other.per_decade), "histogram bins differ");
         self.underflow += other.underflow;
         self.overflow += other.overflow;
-        for (a, b) in self.counts.iter_mut().zip(&other.counts) {
+        if other.counts.is_empty() {
+            return;
+        }
+        self.cover(other.first, other.first + other.counts.len());
+        let at = other.first - self.first;
+        for (a, b) in self.counts[at..].iter_mut().zip(&other.counts) {
             *a += b;
         }
     }
@@ -153,7 +251,8 @@ impl LogHistogram {
         if target < below {
             return 10f64.powi(self.lo_exp).min(max).max(min);
         }
-        for (k, &c) in self.counts.iter().enumerate() {
+        for (i, &c) in self.counts.iter().enumerate() {
+            let k = self.first + i;
             if c == 0 {
                 continue;
             }
@@ -166,6 +265,44 @@ impl LogHistogram {
             below += c as f64;
         }
         10f64.powi(self.hi_exp).max(min).min(max)
+    }
+}
+
+/// [`LogHistogram::slot`] of `f32` values without a logarithm: the slot of the smallest
+/// value of each run of 2¹⁶ bit patterns (a 0.8% span, a third of a bin), then the
+/// [`LogHistogram::f32_thresholds`] from there, so the same slot as `slot` gives (the
+/// thresholds' own test) for a compare or two. Adding a long run's checkpoints spent more
+/// time in `log10` than in stepping the paths.
+#[derive(Clone, Debug)]
+pub struct F32Slots {
+    thresholds: Vec<f32>,
+    /// Per `bits >> 16` of a non-negative `f32`: how many thresholds are at or below the
+    /// smallest value with those bits.
+    start: Vec<u16>,
+}
+
+impl F32Slots {
+    /// The table of `h`'s bins.
+    pub fn of(h: &LogHistogram) -> Self {
+        let thresholds = h.f32_thresholds();
+        assert!(thresholds.len() < u16::MAX as usize, "too many bins for the table");
+        let start =
+            (0..=(f32::INFINITY.to_bits() >> 16)).map(|i| thresholds.partition_point(|&u| u <= f32::from_bits(i << 16)) as u16).collect();
+        F32Slots { thresholds, start }
+    }
+
+    /// The slot `x` goes in, as [`LogHistogram::slot`]`(x as f64)`.
+    pub fn slot(&self, x: f32) -> usize {
+        let bits = x.to_bits();
+        // Negative values (−0 included) and NaN underflow, as in `slot`; −0 is 0.
+        if x.is_nan() || bits >> 31 != 0 {
+            return 0;
+        }
+        let mut k = self.start[(bits >> 16) as usize] as usize;
+        while k < self.thresholds.len() && x >= self.thresholds[k] {
+            k += 1;
+        }
+        k
     }
 }
 
@@ -236,7 +373,17 @@ impl FixedSum {
 
     /// Adds a finite value (rounded to 2^-32).
     pub fn add(&mut self, x: f64) {
-        self.0 += (x * Self::SCALE).round() as i128;
+        let v = x * Self::SCALE;
+        // round() (half away from zero) without its libm call and an i128 conversion,
+        // which were an eighth of adding a checkpoint: below 2⁵² through i64 and the
+        // exact fraction, from there on v is whole.
+        self.0 += if v.abs() < 4_503_599_627_370_496.0 {
+            let t = v as i64;
+            let f = v - t as f64;
+            (t + (f >= 0.5) as i64 - (f <= -0.5) as i64) as i128
+        } else {
+            v as i128
+        };
     }
 
     /// The sum as a real.
@@ -383,6 +530,37 @@ pub struct Accumulator {
     pub near_collision_paths: u64,
 }
 
+/// Adds one path's Φ at checkpoints `first ..` to `block`, those checkpoints' statistics
+/// (only those it reached, when it failed).
+fn add_checkpoint_range(
+    block: &mut [CheckpointStats],
+    first: usize,
+    eps: &[f64],
+    slots: &F32Slots,
+    row: &PathRow<'_>,
+    checkpoint_every: u64,
+) {
+    for (i, cp) in block.iter_mut().enumerate() {
+        let k = first + i;
+        // A failed path's checkpoints from its failing step on were never written.
+        if row.failed && (k as u64) * checkpoint_every >= row.final_step {
+            break;
+        }
+        let x = row.phi[k];
+        if !x.is_finite() {
+            continue;
+        }
+        let phi = x as f64;
+        cp.phi.add_to_slot(slots.slot(x), 1);
+        cp.sum.add(phi);
+        cp.min = cp.min.min(phi);
+        cp.max = cp.max.max(phi);
+        for (b, &e) in cp.below.iter_mut().zip(eps) {
+            *b += (phi < e) as u64;
+        }
+    }
+}
+
 /// One path's numbers, as any backend reports them.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PathRow<'a> {
@@ -434,23 +612,30 @@ impl Accumulator {
 
     /// Adds one path's Φ at the checkpoints (the checkpoints it reached, when it failed).
     pub fn add_checkpoints(&mut self, row: &PathRow<'_>, checkpoint_every: u64) {
-        for (k, cp) in self.checkpoints.iter_mut().enumerate() {
-            // A failed path's checkpoints from its failing step on were never written.
-            if row.failed && (k as u64) * checkpoint_every >= row.final_step {
-                break;
+        self.add_checkpoints_of(std::slice::from_ref(row), checkpoint_every);
+    }
+
+    /// Adds the checkpoints of many paths, with the same result as
+    /// [`Accumulator::add_checkpoints`] for each of `rows` (counts, integer sums, min and
+    /// max do not depend on the order). It goes a block of checkpoints at a time over all
+    /// the paths, so that those checkpoints' bins stay in cache: path by path, each of a
+    /// long run's many checkpoints was a cache miss, and adding 1e5 checkpoints took ten
+    /// times as long as stepping the paths.
+    pub fn add_checkpoints_of(&mut self, rows: &[PathRow<'_>], checkpoint_every: u64) {
+        // 64 checkpoints' bins fit in a core's L2, and each path's 64 values are four
+        // cache lines (16 went 1.1x slower at 1e5 checkpoints, 256 no faster). The blocks
+        // are independent, so they are shared out among the threads with no copy of the
+        // bins.
+        use rayon::prelude::*;
+        const BLOCK: usize = 64;
+        let Some(first) = self.checkpoints.first() else { return };
+        let slots = first.phi.f32_slots();
+        let eps = &self.eps;
+        self.checkpoints.par_chunks_mut(BLOCK).enumerate().for_each(|(b, block)| {
+            for row in rows {
+                add_checkpoint_range(block, b * BLOCK, eps, &slots, row, checkpoint_every);
             }
-            let phi = row.phi[k] as f64;
-            if !phi.is_finite() {
-                continue;
-            }
-            cp.phi.add(phi);
-            cp.sum.add(phi);
-            cp.min = cp.min.min(phi);
-            cp.max = cp.max.max(phi);
-            for (b, &e) in cp.below.iter_mut().zip(&self.eps) {
-                *b += (phi < e) as u64;
-            }
-        }
+        });
     }
 
     /// Adds the checkpoints of paths reduced elsewhere (e.g. binned on a device), one
@@ -545,16 +730,20 @@ impl Accumulator {
         };
         let log_ok = |h: &LogHistogram, what: &str| -> std::result::Result<u64, String> {
             let expected = (h.hi_exp as i64 - h.lo_exp as i64) * h.per_decade as i64;
-            if h.per_decade == 0 || expected <= 0 || expected > 1 << 20 || h.counts.len() as i64 != expected {
+            if h.per_decade == 0 || expected <= 0 || expected > 1 << 20 {
+                return Err(format!("{what}: no bins for exponents {}..{} at {} per decade", h.lo_exp, h.hi_exp, h.per_decade));
+            }
+            let (first, counts) = h.span();
+            if first.saturating_add(counts.len()) as i64 > expected {
                 return Err(format!(
-                    "{what}: {} bins for exponents {}..{} at {} per decade",
-                    h.counts.len(),
+                    "{what}: counts for bins {first}..{} where exponents {}..{} at {} per decade make {expected}",
+                    first.saturating_add(counts.len()),
                     h.lo_exp,
                     h.hi_exp,
                     h.per_decade
                 ));
             }
-            total(&h.counts, &[h.underflow, h.overflow], what)
+            total(counts, &[h.underflow, h.overflow], what)
         };
         let sum_ok = |x: &FixedSum, what: &str| {
             if x.0 < 0 || x.0 > i128::MAX >> 20 {
@@ -611,9 +800,9 @@ impl Accumulator {
         let shape = |a: &Accumulator| {
             (
                 a.eps.clone(),
-                a.checkpoints.iter().map(|c| (c.phi.lo_exp, c.phi.hi_exp, c.phi.per_decade, c.phi.counts.len())).collect::<Vec<_>>(),
-                (a.final_phi.lo_exp, a.final_phi.hi_exp, a.final_phi.per_decade, a.final_phi.counts.len()),
-                (a.min_edge.lo_exp, a.min_edge.hi_exp, a.min_edge.per_decade, a.min_edge.counts.len()),
+                a.checkpoints.iter().map(|c| (c.phi.lo_exp, c.phi.hi_exp, c.phi.per_decade)).collect::<Vec<_>>(),
+                (a.final_phi.lo_exp, a.final_phi.hi_exp, a.final_phi.per_decade),
+                (a.min_edge.lo_exp, a.min_edge.hi_exp, a.min_edge.per_decade),
                 a.hits.iter().map(|h| (h.width, h.counts.len())).collect::<Vec<_>>(),
             )
         };
@@ -797,6 +986,172 @@ mod tests {
             assert_eq!(by_thresholds(x), h.slot(x as f64), "{x:e}");
         }
         assert_eq!(by_thresholds(-1.0), 0);
+    }
+
+    #[test]
+    fn a_histogram_holds_only_the_bins_from_its_lowest_count_to_its_highest() {
+        let mut h = LogHistogram::default();
+        assert_eq!(h.span(), (0, &[][..]));
+        // Values in one decade, 1 to 10: the bins 1600 .. 1700 at most.
+        for k in 0..500 {
+            h.add(1.0 + 9.0 * k as f64 / 500.0);
+        }
+        let (first, counts) = h.span();
+        assert_eq!(first, 1600);
+        assert!(counts.len() <= 100 && counts[0] > 0 && counts[counts.len() - 1] > 0, "{}", counts.len());
+        // A count below the span and one above widen it; counts of 0 do not.
+        let mut wide = h.clone();
+        wide.add(1e-3);
+        wide.add(1e4);
+        wide.add_to_slot(5, 0);
+        wide.add_to_slot(2300, 0);
+        assert_eq!(wide.span().0, 1300);
+        assert_eq!(wide.span().0 + wide.span().1.len(), 2001);
+        assert_eq!((wide.count(1300), wide.count(2000), wide.count(1450), wide.total()), (1, 1, 0, 502));
+        // Merging in either order gives the same fields, so the same file.
+        let mut low = LogHistogram::default();
+        low.add(1e-3);
+        let mut high = LogHistogram::default();
+        high.add(1e4);
+        let (mut a, mut b) = (h.clone(), low.clone());
+        a.merge(&low);
+        a.merge(&high);
+        b.merge(&high);
+        b.merge(&h);
+        assert_eq!(a, wide);
+        assert_eq!(b, wide);
+        assert_eq!(serde_json::to_string(&a).unwrap(), serde_json::to_string(&b).unwrap());
+        assert_eq!(serde_json::from_str::<LogHistogram>(&serde_json::to_string(&a).unwrap()).unwrap(), a);
+    }
+
+    #[test]
+    fn a_histogram_written_with_every_bin_reads_back_as_its_span() {
+        // Files written before only the span was kept (shards, resumable runs) hold all
+        // 2400 counts and no `first`.
+        let mut h = LogHistogram::default();
+        h.add(0.5);
+        h.add(0.5);
+        h.add(3e-7);
+        h.add(0.0);
+        let dense: Vec<u64> = (0..h.n_bins()).map(|k| h.count(k)).collect();
+        let old = format!(r#"{{"lo_exp":-16,"hi_exp":8,"per_decade":100,"counts":{dense:?},"underflow":1,"overflow":0}}"#);
+        let read: LogHistogram = serde_json::from_str(&old).unwrap();
+        assert_eq!(read, h);
+        // Zero ends and an empty histogram too.
+        let empty: LogHistogram =
+            serde_json::from_str(r#"{"lo_exp":-16,"hi_exp":8,"per_decade":100,"first":7,"counts":[0,0],"underflow":0,"overflow":0}"#)
+                .unwrap();
+        assert_eq!(empty, LogHistogram::default());
+    }
+
+    #[test]
+    fn counts_past_the_last_bin_are_refused_by_name() {
+        let mut acc = Accumulator::new(&[0.1], 0.05, 0.01, 100, 2);
+        acc.add(&PathRow { phi: &[0.5, 0.05], final_phi: 0.05, hit_step: &[Some(3)], min_edge: 0.5, failed: false, final_step: 100 }, 50);
+        acc.validate(1).unwrap();
+        let mut text = serde_json::to_value(&acc).unwrap();
+        text["checkpoints"][1]["phi"]["first"] = serde_json::json!(2400);
+        let bad: Accumulator = serde_json::from_value(text).unwrap();
+        let e = bad.validate(1).unwrap_err();
+        assert!(e.starts_with("checkpoints[1].phi: counts for bins 2400..2401 where exponents -16..8 at 100 per decade make 2400"), "{e}");
+    }
+
+    #[test]
+    fn fixed_sums_round_half_away_from_zero() {
+        let halves = (0..2000i64).flat_map(|k| {
+            let v = (k * 7919 - 4_000_000) as f64 + 0.5;
+            [v, v - 1e-6, v + 1e-6, v.next_up(), v.next_down()]
+        });
+        let edges = [0.0, -0.0, 4503599627370495.5, 4503599627370496.0, -4503599627370495.5, 9.3e18, -9.3e18, 1e30, f64::NAN];
+        for v in halves.chain(edges) {
+            let x = v / FixedSum::SCALE;
+            let mut s = FixedSum::default();
+            s.add(x);
+            assert_eq!(s.0, (x * FixedSum::SCALE).round() as i128, "{v}");
+        }
+    }
+
+    #[test]
+    fn the_slot_table_bins_every_f32_as_the_host_does() {
+        let h = LogHistogram::default();
+        let table = h.f32_slots();
+        // Around every threshold, 64 ulp either side…
+        for &u in &h.f32_thresholds() {
+            for d in -64i64..=64 {
+                let x = f32::from_bits((u.to_bits() as i64 + d) as u32);
+                assert_eq!(table.slot(x), h.slot(x as f64), "{x:e} near {u:e}");
+            }
+        }
+        // …across the whole range, subnormals, ∞ and each table cell's first value
+        // included, and what underflows.
+        for b in (0..=f32::INFINITY.to_bits()).step_by(4099).chain((0..=f32::INFINITY.to_bits()).step_by(1 << 16)) {
+            let x = f32::from_bits(b);
+            assert_eq!(table.slot(x), h.slot(x as f64), "{x:e}");
+        }
+        for x in [-0.0f32, -1.0, f32::NEG_INFINITY, f32::NAN] {
+            assert_eq!(table.slot(x), h.slot(x as f64), "{x:e}");
+        }
+        // Other bins get their own table.
+        let other = LogHistogram::new(-3, 2, 7);
+        for b in (0..=f32::INFINITY.to_bits()).step_by(65_537) {
+            let x = f32::from_bits(b);
+            assert_eq!(other.f32_slots().slot(x), other.slot(x as f64), "{x:e}");
+        }
+    }
+
+    #[test]
+    fn checkpoints_added_together_count_as_added_one_path_at_a_time() {
+        // Paths of 150 checkpoints (blocks of 64, the last one partial), some failed part
+        // way, with values across the bins, zeros and non-finite ones among them.
+        let (n_ck, every) = (150usize, 5u64);
+        let phi: Vec<Vec<f32>> = (0..300u32)
+            .map(|p| {
+                (0..n_ck as u32)
+                    .map(|k| match (p * 31 + k * 7) % 53 {
+                        0 => 0.0,
+                        1 => f32::NAN,
+                        2 => f32::INFINITY,
+                        r => 10f32.powf((r as f32 * 0.37 + p as f32 * 0.011) % 24.0 - 16.0),
+                    })
+                    .collect()
+            })
+            .collect();
+        let rows: Vec<PathRow> = phi
+            .iter()
+            .enumerate()
+            .map(|(p, v)| PathRow {
+                phi: v,
+                final_phi: 1.0,
+                hit_step: &[],
+                min_edge: 1.0,
+                failed: p % 9 == 4,
+                final_step: (p as u64 * 13) % 760,
+            })
+            .collect();
+        let mut one_by_one = Accumulator::new(&[0.1, 1e-3], 0.05, 0.01, 745, n_ck);
+        let mut together = one_by_one.clone();
+        for row in &rows {
+            // The path-by-path reduction the block one replaces, written out.
+            for (k, cp) in one_by_one.checkpoints.iter_mut().enumerate() {
+                if row.failed && k as u64 * every >= row.final_step {
+                    break;
+                }
+                let x = row.phi[k] as f64;
+                if x.is_finite() {
+                    cp.phi.add(x);
+                    cp.sum.add(x);
+                    cp.min = cp.min.min(x);
+                    cp.max = cp.max.max(x);
+                    for (b, e) in cp.below.iter_mut().zip([0.1, 1e-3]) {
+                        *b += (x < e) as u64;
+                    }
+                }
+            }
+        }
+        together.add_checkpoints_of(&rows, every);
+        assert_eq!(together, one_by_one);
+        assert!(together.checkpoints.iter().all(|c| c.phi.total() > 0));
+        assert!(together.checkpoints[149].phi.total() < together.checkpoints[0].phi.total());
     }
 
     #[test]
