@@ -364,31 +364,206 @@ impl StepHistogram {
     }
 }
 
-/// A sum of non-negative reals in fixed point (2^-32 units), exact and order-independent.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct FixedSum(#[serde(with = "i128_string")] pub i128);
+/// A sum of reals in fixed point (2^-32 units): each term rounded to a multiple of 2^-32
+/// (half away from zero), then added exactly, so the sum does not depend on the order.
+/// Its 1152 bits (two's complement) hold any finite `f64` term, 2^1024 and less, with
+/// room for 2^95 of them: a path whose Φ blows up to 1e32 without overflowing counts at
+/// its value (an `i128` of 2^-32 units held Φ up to 4e28 and wrapped beyond, so the
+/// reported mean came out as any number, negative ones included).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FixedSum {
+    /// Little-endian 64-bit limbs.
+    limbs: [u64; FixedSum::LIMBS],
+}
 
 impl FixedSum {
     const SCALE: f64 = 4_294_967_296.0;
+    const LIMBS: usize = 18;
 
-    /// Adds a finite value (rounded to 2^-32).
+    /// Adds a finite value (rounded to 2^-32); a non-finite one adds nothing.
     pub fn add(&mut self, x: f64) {
         let v = x * Self::SCALE;
-        // round() (half away from zero) without its libm call and an i128 conversion,
-        // which were an eighth of adding a checkpoint: below 2⁵² through i64 and the
-        // exact fraction, from there on v is whole.
-        self.0 += if v.abs() < 4_503_599_627_370_496.0 {
+        // round() (half away from zero) without its libm call, which was an eighth of
+        // adding a checkpoint: below 2⁵² through i64 and the exact fraction.
+        if v.abs() < 4_503_599_627_370_496.0 {
             let t = v as i64;
             let f = v - t as f64;
-            (t + (f >= 0.5) as i64 - (f <= -0.5) as i64) as i128
+            self.add_i128((t + (f >= 0.5) as i64 - (f <= -0.5) as i64) as i128);
+            return;
+        }
+        if !x.is_finite() {
+            return;
+        }
+        // From 2⁵² on x·2³² is whole: its mantissa shifted by its exponent (taken from
+        // x's bits, since x·2³² itself overflows near f64::MAX).
+        let bits = x.to_bits();
+        let exp = ((bits >> 52) & 0x7ff) as i64;
+        let mant = (bits & ((1 << 52) - 1)) | (1 << 52);
+        // x = mant·2^(exp − 1075), so x·2³² = mant·2^(exp − 1043), a shift ≥ 0 here.
+        let shift = (exp - 1043) as usize;
+        let wide = (mant as u128) << (shift % 64);
+        let mut term = [0u64; Self::LIMBS];
+        term[shift / 64] = wide as u64;
+        if shift / 64 + 1 < Self::LIMBS {
+            term[shift / 64 + 1] = (wide >> 64) as u64;
+        }
+        let term = FixedSum { limbs: term };
+        if x < 0.0 {
+            self.merge(&term.negated());
         } else {
-            v as i128
-        };
+            self.merge(&term);
+        }
     }
 
-    /// The sum as a real.
+    /// Adds an integer number of 2^-32 units.
+    fn add_i128(&mut self, t: i128) {
+        let (lo, hi) = (t as u64, (t >> 64) as u64);
+        let fill = if t < 0 { u64::MAX } else { 0 };
+        let (l0, c0) = self.limbs[0].overflowing_add(lo);
+        self.limbs[0] = l0;
+        let (l1, c1) = adc(self.limbs[1], hi, c0);
+        self.limbs[1] = l1;
+        let mut carry = c1;
+        // The limbs above take the term's sign extension and the carry; for the usual
+        // non-negative term with no carry they stay as they are.
+        for limb in &mut self.limbs[2..] {
+            if fill == 0 && !carry {
+                break;
+            }
+            (*limb, carry) = adc(*limb, fill, carry);
+        }
+    }
+
+    /// Adds another sum.
+    pub fn merge(&mut self, other: &FixedSum) {
+        let mut carry = false;
+        for (a, &b) in self.limbs.iter_mut().zip(&other.limbs) {
+            (*a, carry) = adc(*a, b, carry);
+        }
+    }
+
+    /// A sum of `units` 2^-32 units (a device's limbs).
+    pub fn from_units(units: u128) -> Self {
+        let mut s = FixedSum::default();
+        s.limbs[0] = units as u64;
+        s.limbs[1] = (units >> 64) as u64;
+        s
+    }
+
+    fn negated(&self) -> Self {
+        let mut n = FixedSum { limbs: self.limbs.map(|l| !l) };
+        n.add_i128(1);
+        n
+    }
+
+    /// Whether the sum is below zero.
+    pub fn is_negative(&self) -> bool {
+        self.limbs[Self::LIMBS - 1] >> 63 != 0
+    }
+
+    /// Whether |sum| in 2^-32 units takes more than `bits` bits.
+    pub fn exceeds_bits(&self, bits: u32) -> bool {
+        let m = if self.is_negative() { self.negated() } else { *self };
+        let top = m.limbs.iter().rposition(|&l| l != 0).map_or(0, |i| 64 * i as u32 + 64 - m.limbs[i].leading_zeros());
+        top > bits
+    }
+
+    /// The sum in 2^-32 units, where it fits an `i128`.
+    pub fn units(&self) -> Option<i128> {
+        let fill = if self.is_negative() { u64::MAX } else { 0 };
+        let v = (self.limbs[1] as i128) << 64 | self.limbs[0] as i128;
+        (self.limbs[2..].iter().all(|&l| l == fill) && (v < 0) == self.is_negative()).then_some(v)
+    }
+
+    /// The sum as a real (±∞ beyond `f64`).
     pub fn value(&self) -> f64 {
-        self.0 as f64 / Self::SCALE
+        let m = if self.is_negative() { self.negated() } else { *self };
+        // From the top limb down; the limbs are exact, so this is the same for any order
+        // of the terms.
+        // (Zero limbs skipped: the top ones' weights are ∞ in f64.)
+        let v = m
+            .limbs
+            .iter()
+            .enumerate()
+            .rev()
+            .filter(|(_, &l)| l != 0)
+            .fold(0.0f64, |acc, (i, &l)| acc + l as f64 * 2f64.powi(64 * i as i32 - 32));
+        if self.is_negative() {
+            -v
+        } else {
+            v
+        }
+    }
+
+    /// |sum| as decimal digits, in 2^-32 units.
+    fn magnitude_digits(&self) -> String {
+        let mut m = if self.is_negative() { self.negated() } else { *self }.limbs;
+        const CHUNK: u64 = 10_000_000_000_000_000_000;
+        let mut chunks = Vec::new();
+        while m.iter().any(|&l| l != 0) {
+            let mut rem = 0u128;
+            for l in m.iter_mut().rev() {
+                let cur = (rem << 64) | *l as u128;
+                *l = (cur / CHUNK as u128) as u64;
+                rem = cur % CHUNK as u128;
+            }
+            chunks.push(rem as u64);
+        }
+        match chunks.split_last() {
+            None => "0".into(),
+            Some((top, rest)) => {
+                let mut out = top.to_string();
+                for c in rest.iter().rev() {
+                    out.push_str(&format!("{c:019}"));
+                }
+                out
+            }
+        }
+    }
+}
+
+/// a + b + carry and the carry out (`u64::carrying_add`, which is newer than our MSRV).
+fn adc(a: u64, b: u64, carry: bool) -> (u64, bool) {
+    let (s, c1) = a.overflowing_add(b);
+    let (s, c2) = s.overflowing_add(carry as u64);
+    (s, c1 || c2)
+}
+
+/// A [`FixedSum`] in JSON: its 2^-32 units as a decimal string (an `i128`'s digits for
+/// every sum an `i128` held, so files written before read back the same).
+impl Serialize for FixedSum {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let sign = if self.is_negative() { "-" } else { "" };
+        s.serialize_str(&format!("{sign}{}", self.magnitude_digits()))
+    }
+}
+
+impl<'de> Deserialize<'de> for FixedSum {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let text = String::deserialize(d)?;
+        let (negative, digits) = match text.strip_prefix('-') {
+            Some(rest) => (true, rest),
+            None => (false, text.as_str()),
+        };
+        let bad = || serde::de::Error::custom(format!("'{text}' is not a sum in 2^-32 units"));
+        if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) || digits.len() > 400 {
+            return Err(bad());
+        }
+        let mut m = [0u64; FixedSum::LIMBS];
+        for chunk in digits.as_bytes().chunks(19) {
+            let (mul, add) = (10u128.pow(chunk.len() as u32), std::str::from_utf8(chunk).unwrap().parse::<u64>().unwrap() as u128);
+            let mut carry = add;
+            for l in m.iter_mut() {
+                let cur = *l as u128 * mul + carry;
+                *l = cur as u64;
+                carry = cur >> 64;
+            }
+            if carry != 0 || m[FixedSum::LIMBS - 1] >> 63 != 0 {
+                return Err(bad());
+            }
+        }
+        let s = FixedSum { limbs: m };
+        Ok(if negative { s.negated() } else { s })
     }
 }
 
@@ -426,16 +601,6 @@ mod ext_f64 {
     }
 }
 
-mod i128_string {
-    use serde::{Deserialize, Deserializer, Serializer};
-    pub fn serialize<S: Serializer>(v: &i128, s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_str(&v.to_string())
-    }
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<i128, D::Error> {
-        String::deserialize(d)?.parse().map_err(serde::de::Error::custom)
-    }
-}
-
 /// The statistics of one checkpoint time.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CheckpointStats {
@@ -469,7 +634,7 @@ impl CheckpointStats {
     pub fn merge(&mut self, o: &CheckpointStats) {
         assert_eq!(self.below.len(), o.below.len(), "thresholds differ");
         self.phi.merge(&o.phi);
-        self.sum.0 += o.sum.0;
+        self.sum.merge(&o.sum);
         self.min = self.min.min(o.min);
         self.max = self.max.max(o.max);
         for (x, y) in self.below.iter_mut().zip(&o.below) {
@@ -708,7 +873,7 @@ impl Accumulator {
             a.merge(b);
         }
         self.final_phi.merge(&o.final_phi);
-        self.final_sum.0 += o.final_sum.0;
+        self.final_sum.merge(&o.final_sum);
         self.final_min = self.final_min.min(o.final_min);
         self.final_max = self.final_max.max(o.final_max);
         for k in 0..self.eps.len() {
@@ -746,8 +911,9 @@ impl Accumulator {
             total(counts, &[h.underflow, h.overflow], what)
         };
         let sum_ok = |x: &FixedSum, what: &str| {
-            if x.0 < 0 || x.0 > i128::MAX >> 20 {
-                Err(format!("{what}: {} is not a sum of non-negative values", x.value()))
+            // Terms below 2^1056 units, at most 2^64 of them.
+            if x.is_negative() || x.exceeds_bits(1120) {
+                Err(format!("{what}: {:e} is not a sum of paths' Φ", x.value()))
             } else {
                 Ok(())
             }
@@ -1067,7 +1233,65 @@ mod tests {
             let x = v / FixedSum::SCALE;
             let mut s = FixedSum::default();
             s.add(x);
-            assert_eq!(s.0, (x * FixedSum::SCALE).round() as i128, "{v}");
+            let expected = if v.is_nan() { 0 } else { (x * FixedSum::SCALE).round() as i128 };
+            assert_eq!(s.units(), Some(expected), "{v}");
+        }
+    }
+
+    #[test]
+    fn fixed_sums_hold_any_finite_value_in_any_order() {
+        // Φ of blown-up paths (past 4e28, where an i128 of 2^-32 units wrapped), with
+        // ordinary ones, f64's largest and a value with bits below 2^-32.
+        let xs = [3.0552221e34, 6.2266206e34, 18.5, 1e-12, 1.7976931348623157e308, 2.5, 4.1e28, 1.0 + 2f64.powi(-40)];
+        let sum_of = |order: &[usize]| {
+            let mut s = FixedSum::default();
+            order.iter().for_each(|&i| s.add(xs[i]));
+            s
+        };
+        let forward = sum_of(&[0, 1, 2, 3, 4, 5, 6, 7]);
+        assert_eq!(sum_of(&[7, 4, 6, 5, 3, 1, 0, 2]), forward);
+        // Two halves merged give the same bits.
+        let mut halves = sum_of(&[1, 3, 5, 7]);
+        halves.merge(&sum_of(&[0, 2, 4, 6]));
+        assert_eq!(halves, forward);
+        // Without f64::MAX the value is the real sum, to f64's precision.
+        let finite = sum_of(&[0, 1, 2, 3, 5, 6, 7]);
+        let exact = 3.0552221e34 + 6.2266206e34 + 4.1e28 + 22.0;
+        assert!((finite.value() / exact - 1.0).abs() < 1e-15, "{}", finite.value());
+        assert!(!finite.is_negative() && finite.units().is_none() && finite.exceeds_bits(140) && !finite.exceeds_bits(160));
+        assert!(forward.value() == f64::MAX && forward.exceeds_bits(1050) && !forward.exceeds_bits(1100), "{}", forward.value());
+        // Adding the negatives takes it back to 0 (non-finite values add nothing).
+        let mut back = finite;
+        [0, 1, 2, 3, 5, 6, 7].iter().for_each(|&i| back.add(-xs[i]));
+        back.add(f64::INFINITY);
+        back.add(f64::NAN);
+        assert_eq!(back, FixedSum::default());
+        back.add(-2.5);
+        assert!(back.is_negative());
+        assert_eq!((back.value(), back.units()), (-2.5, Some(-10_737_418_240)));
+    }
+
+    #[test]
+    fn fixed_sums_are_written_as_their_digits_and_read_back() {
+        let mut big = FixedSum::default();
+        big.add(6.2266206e34);
+        big.add(0.75);
+        let mut negative = FixedSum::default();
+        negative.add(-1.5e30);
+        for s in [FixedSum::default(), big, negative, FixedSum::from_units(u128::MAX)] {
+            let text = serde_json::to_string(&s).unwrap();
+            assert_eq!(serde_json::from_str::<FixedSum>(&text).unwrap(), s, "{text}");
+        }
+        // The digits of the units: 0.75 · 2^32 and 6.2266206e34 · 2^32 (exactly).
+        let mut small = FixedSum::default();
+        small.add(0.75);
+        assert_eq!(serde_json::to_string(&small).unwrap(), r#""3221225472""#);
+        assert_eq!(serde_json::to_string(&big).unwrap(), r#""267431318415998971635235508796889329022533632""#);
+        assert_eq!(serde_json::to_string(&FixedSum::from_units(u128::MAX)).unwrap(), format!(r#""{}""#, u128::MAX));
+        // Files written when the sum was an i128 hold its digits.
+        assert_eq!(serde_json::from_str::<FixedSum>(r#""-170141183460469231731687303715884105728""#).unwrap().units(), Some(i128::MIN));
+        for bad in [r#""""#, r#""-""#, r#""12a""#, r#""+5""#, r#""1e5""#, &format!(r#""{}""#, "9".repeat(400))] {
+            assert!(serde_json::from_str::<FixedSum>(bad).is_err(), "{bad}");
         }
     }
 

@@ -561,3 +561,61 @@ fn a_run_and_a_sweep_never_share_a_directory() {
     let after: Vec<_> = [&s, &r, &k].iter().map(|d| dir_contents(Path::new(d))).collect();
     assert!(before == after, "a refused command changed a directory");
 }
+
+/// Paths that blew up to Φ ~ 1e34 without overflowing f32 (a complete graph of 40 agents at
+/// too long a step): the mean of final Φ and of Φ at every checkpoint lies within the
+/// values it averages. It came out as −2.3e-10 when Φ passed 4e28 (the fixed-point sum
+/// wrapped), and two shards merge into the same numbers as one run.
+#[test]
+fn the_mean_of_blown_up_paths_lies_within_their_values() {
+    let base = tmpdir("blown-up");
+    let scenario = [
+        "--agents",
+        "40",
+        "--graph",
+        "complete",
+        "--targets",
+        "random",
+        "--init",
+        "gaussian",
+        "--paths",
+        "8",
+        "--t-end",
+        "4",
+        "--dt",
+        "0.2",
+    ];
+    for backend in ["cpu", "reference"] {
+        let out = base.join(backend);
+        let mut args = scenario.to_vec();
+        args.extend(["--backend", backend, "--quiet", "--out", out.to_str().unwrap()]);
+        ensemble_ok(&args);
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+        let f = &json["final_phi"];
+        let (min, mean, max) = (f["min"].as_f64().unwrap(), f["mean"].as_f64().unwrap(), f["max"].as_f64().unwrap());
+        assert!(min > 1e30 && min <= mean && mean <= max, "{backend}: final Φ {min:e} / {mean:e} / {max:e}");
+        let csv = std::fs::read_to_string(out.join("timeseries.csv")).unwrap();
+        let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+        let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+        for line in csv.lines().skip(1) {
+            let v: Vec<f64> = line.split(',').map(|x| x.parse().unwrap()).collect();
+            assert!(v[col("mean")] >= v[col("q05")] * (1.0 - 1e-6), "{backend}: {line}");
+        }
+        assert!(csv.lines().last().unwrap().split(',').nth(col("mean")).unwrap().parse::<f64>().unwrap() > 1e30);
+    }
+    let shards: Vec<String> = (0..2)
+        .map(|k| {
+            let dir = base.join(format!("s{k}")).display().to_string();
+            let spec = format!("{k}/2");
+            let mut args = scenario.to_vec();
+            args.extend(["--backend", "cpu", "--quiet", "--shard", &spec, "--out", &dir]);
+            ensemble_ok(&args);
+            dir
+        })
+        .collect();
+    let merged = base.join("merged");
+    ensemble_ok(&["merge", merged.to_str().unwrap(), &shards[0], &shards[1], "--quiet"]);
+    for file in ["stats.json", "timeseries.csv"] {
+        assert_eq!(std::fs::read(merged.join(file)).unwrap(), std::fs::read(base.join("cpu").join(file)).unwrap(), "{file}");
+    }
+}

@@ -285,7 +285,7 @@ mod tests {
         // Not trivially: every kind of slot and threshold count is populated.
         let cp = &decoded[1];
         assert!(cp.phi.underflow > 0 && cp.phi.overflow > 0 && cp.below.iter().all(|&b| b > 0), "{:?}", cp.below);
-        assert!(cp.sum.0 > 1 << 96, "the sum reaches the top limb: {}", cp.sum.0);
+        assert!(cp.sum.exceeds_bits(96), "the sum reaches the top limb: {:?}", cp.sum);
         // The same values as three sweep cells of a third each (the last workgroup of
         // each cell partial): each cell's block of words is that cell binned alone.
         let third = n / 3;
@@ -328,7 +328,7 @@ mod tests {
             let v = limbs.iter().rev().fold(0u128, |a, &l| (a << 32) | l as u128);
             let mut f = crate::stats::FixedSum::default();
             f.add(x as f64);
-            assert_eq!(v as i128, f.0, "{x}");
+            assert_eq!(Some(v as i128), f.units(), "{x}");
         }
         let mut w = [u32::MAX, u32::MAX, 0, 0];
         add_fixed(&mut w, 0, 0, 1);

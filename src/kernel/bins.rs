@@ -68,7 +68,7 @@ pub struct BinLayout {
 }
 
 impl BinLayout {
-    /// The layout for histograms with `h`'s bins.
+    /// The layout for histograms with `h`'s bins, all of them.
     pub fn of(h: &LogHistogram) -> Self {
         BinLayout { n_slots: h.n_slots() }
     }
@@ -132,7 +132,7 @@ impl BinLayout {
                 let empty = phi.total() == 0;
                 Some(CheckpointStats {
                     phi,
-                    sum: FixedSum(i128::try_from(sum).ok()?),
+                    sum: FixedSum::from_units(sum),
                     below: w[self.below()..self.below() + n_eps].iter().map(|&c| c as u64).collect(),
                     min: if empty { f64::INFINITY } else { f32::from_bits(value_of_order_key(w[self.min()])) as f64 },
                     max: if empty { f64::NEG_INFINITY } else { f32::from_bits(value_of_order_key(w[self.max()])) as f64 },
