@@ -320,7 +320,7 @@ fn path_row<'a>(b: &'a BatchResult, n_ck: usize, k: usize, hit_step: &'a [Option
 }
 
 /// Memory the statistics of one run of `res` take at most: its per-checkpoint Φ
-/// histograms dominate, 19 KiB a checkpoint when its Φ fill all 2400 bins (they hold only
+/// histograms dominate, 42 KiB a checkpoint when its Φ fill all 5400 bins (they hold only
 /// the bins from the lowest Φ to the highest, a few hundred on the paper's scenarios).
 pub fn statistics_bytes(res: &Resolved) -> u64 {
     res.grid.n_checkpoints() as u64 * checkpoint_bytes(res)
@@ -359,13 +359,13 @@ pub fn check_statistics_memory(cells: &[&Resolved]) -> Result<()> {
             Err(Error::invalid(
                 "--checkpoints",
                 format!(
-                    "{} checkpoints{} need about {} of memory for their statistics, but {} is available",
+                    "{} checkpoints{} may need {} of memory for their statistics, but {} is available",
                     res.scenario.checkpoints,
                     if cells.len() > 1 { format!(" in each of {} cells", cells.len()) } else { String::new() },
                     crate::error::show_bytes(need),
                     crate::error::show_bytes(free)
                 ),
-                format!("fewer checkpoints: each takes about {} of memory", crate::error::show_bytes(checkpoint_bytes(res))),
+                format!("fewer checkpoints: each takes up to {} of memory", crate::error::show_bytes(checkpoint_bytes(res))),
             ))
         }
         None => Ok(()),

@@ -18,7 +18,9 @@ use serde::{Deserialize, Serialize};
 pub struct LogHistogram {
     /// Exponent of the lowest edge (default: −16).
     pub lo_exp: i32,
-    /// Exponent of the highest edge (default: 8).
+    /// Exponent of the highest edge (default: 38, within a factor 3.4 of the largest
+    /// `f32`: a large formation's Φ of 1e9 has its quantiles; with 8, every Φ above 1e8
+    /// shared the overflow bin, and each quantile there came out as the smallest Φ).
     pub hi_exp: i32,
     /// Bins per decade (default: 100, i.e. 2.3% wide).
     pub per_decade: u32,
@@ -74,7 +76,7 @@ impl From<LogHistogramFile> for LogHistogram {
 
 impl Default for LogHistogram {
     fn default() -> Self {
-        LogHistogram::new(-16, 8, 100)
+        LogHistogram::new(-16, 38, 100)
     }
 }
 
@@ -973,6 +975,15 @@ impl Accumulator {
             )
         };
         if shape(self) != shape(other) {
+            // Φ's bins are this build's, not the scenario's: say so where they differ.
+            let bins = |h: &LogHistogram| (h.lo_exp, h.hi_exp, h.per_decade);
+            if let Some(h) = other.checkpoints.iter().map(|c| &c.phi).chain([&other.final_phi]).find(|h| bins(h) != bins(&self.final_phi)) {
+                return Err(format!(
+                    "its Φ histograms have bins from 1e{} to 1e{} at {} per decade where this version's run from 1e{} to 1e{} at {} \
+                     (written by another version of formation-ensemble: run it again with this one)",
+                    h.lo_exp, h.hi_exp, h.per_decade, self.final_phi.lo_exp, self.final_phi.hi_exp, self.final_phi.per_decade
+                ));
+            }
             return Err("its thresholds, checkpoints or histogram bins differ from the scenario's".into());
         }
         if self.dt.to_bits() != other.dt.to_bits() || self.collision_threshold.to_bits() != other.collision_threshold.to_bits() {
@@ -1129,7 +1140,9 @@ mod tests {
         }
         h.add(0.0);
         h.add(1e12);
-        assert_eq!((h.underflow, h.overflow, h.total()), (1, 1, 10_002));
+        h.add(1e38);
+        assert_eq!((h.underflow, h.overflow, h.total()), (1, 1, 10_003));
+        assert_eq!(h.count(2800), 1);
     }
 
     #[test]
@@ -1192,22 +1205,45 @@ mod tests {
 
     #[test]
     fn a_histogram_written_with_every_bin_reads_back_as_its_span() {
-        // Files written before only the span was kept (shards, resumable runs) hold all
-        // 2400 counts and no `first`.
+        // Files written before only the span was kept (shards, resumable runs) hold a
+        // count for every bin and no `first`.
         let mut h = LogHistogram::default();
         h.add(0.5);
         h.add(0.5);
         h.add(3e-7);
         h.add(0.0);
         let dense: Vec<u64> = (0..h.n_bins()).map(|k| h.count(k)).collect();
-        let old = format!(r#"{{"lo_exp":-16,"hi_exp":8,"per_decade":100,"counts":{dense:?},"underflow":1,"overflow":0}}"#);
+        let old = format!(r#"{{"lo_exp":-16,"hi_exp":38,"per_decade":100,"counts":{dense:?},"underflow":1,"overflow":0}}"#);
         let read: LogHistogram = serde_json::from_str(&old).unwrap();
         assert_eq!(read, h);
         // Zero ends and an empty histogram too.
         let empty: LogHistogram =
-            serde_json::from_str(r#"{"lo_exp":-16,"hi_exp":8,"per_decade":100,"first":7,"counts":[0,0],"underflow":0,"overflow":0}"#)
+            serde_json::from_str(r#"{"lo_exp":-16,"hi_exp":38,"per_decade":100,"first":7,"counts":[0,0],"underflow":0,"overflow":0}"#)
                 .unwrap();
         assert_eq!(empty, LogHistogram::default());
+    }
+
+    #[test]
+    fn statistics_of_other_bins_are_refused_naming_them() {
+        let acc = Accumulator::new(&[0.1], 0.05, 0.01, 100, 2);
+        // As a version with bins up to 1e8 wrote them.
+        let mut text = serde_json::to_value(&acc).unwrap();
+        for c in 0..2 {
+            text["checkpoints"][c]["phi"]["hi_exp"] = serde_json::json!(8);
+        }
+        text["final_phi"]["hi_exp"] = serde_json::json!(8);
+        let old: Accumulator = serde_json::from_value(text).unwrap();
+        let e = acc.check_same_bins(&old).unwrap_err();
+        assert!(
+            e.starts_with(
+                "its Φ histograms have bins from 1e-16 to 1e8 at 100 per decade where this version's run from 1e-16 to 1e38 at 100"
+            ),
+            "{e}"
+        );
+        acc.check_same_bins(&acc.cleared()).unwrap();
+        // Other thresholds are the scenario's.
+        let e = acc.check_same_bins(&Accumulator::new(&[0.2], 0.05, 0.01, 100, 2)).unwrap_err();
+        assert!(e.starts_with("its thresholds, checkpoints"), "{e}");
     }
 
     #[test]
@@ -1216,10 +1252,10 @@ mod tests {
         acc.add(&PathRow { phi: &[0.5, 0.05], final_phi: 0.05, hit_step: &[Some(3)], min_edge: 0.5, failed: false, final_step: 100 }, 50);
         acc.validate(1).unwrap();
         let mut text = serde_json::to_value(&acc).unwrap();
-        text["checkpoints"][1]["phi"]["first"] = serde_json::json!(2400);
+        text["checkpoints"][1]["phi"]["first"] = serde_json::json!(5400);
         let bad: Accumulator = serde_json::from_value(text).unwrap();
         let e = bad.validate(1).unwrap_err();
-        assert!(e.starts_with("checkpoints[1].phi: counts for bins 2400..2401 where exponents -16..8 at 100 per decade make 2400"), "{e}");
+        assert!(e.starts_with("checkpoints[1].phi: counts for bins 5400..5401 where exponents -16..38 at 100 per decade make 5400"), "{e}");
     }
 
     #[test]

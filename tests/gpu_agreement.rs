@@ -306,7 +306,10 @@ fn checkpoints_binned_on_the_device_are_the_hosts_statistics() {
     use formation_ensemble::stats::{f32_below_threshold, LogHistogram};
     let Some(ctx) = test_context() else { return };
     let h = LogHistogram::default();
-    let (thresholds, layout) = (h.f32_thresholds(), BinLayout::of(&h));
+    // The device's layout: the default's first slots, the last for every value above.
+    let layout = BinLayout::device(&h);
+    let thresholds = layout.thresholds(&h);
+    assert!(layout.n_slots < h.n_slots());
     let n = 9000usize; // three workgroups per checkpoint, the last partial
     let res = Scenario { paths: n as u64, t_end: 1.0, dt: 0.05, checkpoints: 5, eps: vec![0.1, 1e-3, 2.5e-7], ..Scenario::default() }
         .resolve()

@@ -507,8 +507,8 @@ fn checkpoints_whose_statistics_cannot_fit_in_memory_are_refused_before_anything
     let (r, s) = (run.display().to_string(), sweep.display().to_string());
     let huge = ["--paths", "10", "--t-end", "1e6", "--dt", "0.001", "--checkpoints", "1e9", "--backend", "cpu"];
     for args in [&[&huge[..], &["--out", &r]].concat()[..], &[&["sweep", "--c1", "0.1,0.2", "--out", &s], &huge[..]].concat()[..]] {
-        let err = bad_input(args, "invalid --checkpoints: 1000000000 checkpoints need about");
-        assert!(err.contains("TiB of memory for their statistics, but") && err.contains("each takes about 19 KiB of memory"), "{err}");
+        let err = bad_input(args, "invalid --checkpoints: 1000000000 checkpoints may need");
+        assert!(err.contains("TiB of memory for their statistics, but") && err.contains("each takes up to 42 KiB of memory"), "{err}");
     }
     assert_eq!(std::fs::read_dir(&run).unwrap().count(), 0, "the run wrote nothing");
     assert_eq!(std::fs::read_dir(&sweep).unwrap().count(), 0, "the sweep wrote nothing, not even sweep.json");
@@ -617,5 +617,55 @@ fn the_mean_of_blown_up_paths_lies_within_their_values() {
     ensemble_ok(&["merge", merged.to_str().unwrap(), &shards[0], &shards[1], "--quiet"]);
     for file in ["stats.json", "timeseries.csv"] {
         assert_eq!(std::fs::read(merged.join(file)).unwrap(), std::fs::read(base.join("cpu").join(file)).unwrap(), "{file}");
+    }
+}
+
+/// A formation 3000 wide has Φ of 1e8 to 1e9: its quantiles spread over its values, on
+/// the CPU and (binned there below 1e8, on the host from there up) the GPU. Every Φ above
+/// 1e8 used to share the histogram's overflow bin, where each quantile came out as the
+/// smallest Φ.
+#[test]
+fn a_large_formations_quantiles_spread_over_its_values() {
+    let base = tmpdir("large-formation");
+    #[allow(unused_mut)]
+    let mut backends = vec!["cpu", "reference"];
+    #[cfg(feature = "gpu")]
+    if test_context().is_some() {
+        backends.push("gpu");
+    }
+    for backend in backends {
+        let out = base.join(backend);
+        ensemble_ok(&[
+            "--agents",
+            "20",
+            "--graph",
+            "circle",
+            "--targets",
+            "random:3000",
+            "--init",
+            "gaussian:6000",
+            "--paths",
+            "3000",
+            "--t-end",
+            "0.5",
+            "--dt",
+            "0.01",
+            "--checkpoints",
+            "2",
+            "--backend",
+            backend,
+            "--quiet",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+        let f = &json["final_phi"];
+        let q: Vec<f64> = ["min", "q05", "q25", "q50", "q75", "q95", "max"].iter().map(|k| f[k].as_f64().unwrap()).collect();
+        assert!(q[0] > 1e8, "{backend}: {q:?}");
+        assert!(q.windows(2).all(|w| w[0] < w[1]), "{backend}: final Φ quantiles {q:?}");
+        let csv = std::fs::read_to_string(out.join("timeseries.csv")).unwrap();
+        let last: Vec<f64> = csv.lines().last().unwrap().split(',').map(|x| x.parse().unwrap()).collect();
+        // t, paths, q05, q25, q50, q75, q95, …
+        assert!(last[2..7].windows(2).all(|w| w[0] < w[1]), "{backend}: {last:?}");
     }
 }

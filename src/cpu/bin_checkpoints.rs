@@ -284,7 +284,9 @@ mod tests {
         assert_eq!(decoded, expected.checkpoints);
         // Not trivially: every kind of slot and threshold count is populated.
         let cp = &decoded[1];
-        assert!(cp.phi.underflow > 0 && cp.phi.overflow > 0 && cp.below.iter().all(|&b| b > 0), "{:?}", cp.below);
+        assert!(cp.phi.underflow > 0 && cp.below.iter().all(|&b| b > 0), "{:?}", cp.below);
+        // (No overflow below 2^64; the bins above the device's 1e8 have counts.)
+        assert!((2400..h.n_bins()).any(|k| cp.phi.count(k) > 0));
         assert!(cp.sum.exceeds_bits(96), "the sum reaches the top limb: {:?}", cp.sum);
         // The same values as three sweep cells of a third each (the last workgroup of
         // each cell partial): each cell's block of words is that cell binned alone.
@@ -299,6 +301,39 @@ mod tests {
             assert_eq!(words[c * per_cell..(c + 1) * per_cell], alone[..], "cell {c}");
         }
         assert_ne!(words[..per_cell], words[per_cell..2 * per_cell], "the cells hold different values");
+    }
+
+    #[test]
+    fn the_devices_first_slots_bin_as_the_host_below_1e8_and_give_way_above() {
+        let h = LogHistogram::default();
+        let layout = BinLayout::device(&h);
+        let thresholds = layout.thresholds(&h);
+        assert!(layout.n_slots < h.n_slots() && thresholds.len() == layout.n_slots - 1);
+        let n = crate::kernel::bins::BIN_PATHS_PER_GROUP as usize + 50;
+        let res = scenario(n as u64);
+        let n_ck = res.grid.n_checkpoints();
+        let below: Vec<f32> = res.record.eps.iter().map(|&e| f32_below_threshold(e)).collect();
+        // Probes of every slot the device holds, the last threshold's ±1 ulp among them,
+        // and none from the last threshold (1e8) up.
+        let top = thresholds[thresholds.len() - 1];
+        let mut phi = probe_values(&thresholds, &below, n * n_ck, 5);
+        phi.iter_mut().filter(|x| x.is_nan() || x.abs() >= top || x.is_sign_negative()).for_each(|x| *x = top.next_down());
+        let stats = stats_of(n, res.grid.steps);
+        let words = bin_batch(&res, 1, &stats, &phi, &thresholds, layout);
+        let decoded = layout.decode(&words, &h, res.record.eps.len()).expect("all values below the device's last slot");
+        assert_eq!(decoded, host(&res, &stats, &phi).checkpoints);
+        // One value of 1e8 or more (the last threshold itself is 1e8): the host reduces.
+        assert_eq!(top as f64, 1e8);
+        for big in [top, 3.1e9] {
+            let mut phi = phi.clone();
+            phi[n_ck + 1] = big;
+            let words = bin_batch(&res, 1, &stats, &phi, &thresholds, layout);
+            assert_eq!(layout.decode(&words, &h, res.record.eps.len()), None, "{big}");
+            // Binned with all the host's slots, it is the host's reduction.
+            let full = BinLayout::of(&h);
+            let words = bin_batch(&res, 1, &stats, &phi, &h.f32_thresholds(), full);
+            assert_eq!(full.decode(&words, &h, res.record.eps.len()).unwrap(), host(&res, &stats, &phi).checkpoints, "{big}");
+        }
     }
 
     #[test]

@@ -81,12 +81,12 @@ impl BinKernel {
     /// cannot hold one checkpoint's words (then batches come back per path).
     pub fn new(ctx: &GpuContext) -> Result<Option<Self>> {
         let template = LogHistogram::default();
-        let layout = BinLayout::of(&template);
+        let layout = BinLayout::device(&template);
         if (layout.stride() * 4) as u64 > ctx.limits.max_compute_workgroup_storage_size as u64 {
             return Ok(None);
         }
         let pipeline = ctx.pipeline("bin_checkpoints", &shaders::bin_checkpoints_source(&layout), "bin_checkpoints")?;
-        let thresholds = ctx.storage_buffer("thresholds", &template.f32_thresholds(), false);
+        let thresholds = ctx.storage_buffer("thresholds", &layout.thresholds(&template), false);
         Ok(Some(BinKernel { pipeline, thresholds, layout, template }))
     }
 

@@ -291,7 +291,7 @@ mod tests {
                 }
             }
         }
-        validate(&bin_checkpoints_source(&BinLayout::of(&crate::stats::LogHistogram::default()))).unwrap();
+        validate(&bin_checkpoints_source(&BinLayout::device(&crate::stats::LogHistogram::default()))).unwrap();
         // The 64-bit product needs the capability: without it naga refuses the module.
         assert!(validate(&philox_words_source(PhiloxMul::Int64)).is_err());
     }
@@ -307,7 +307,7 @@ mod tests {
         assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
         let (m, _) = validate(&philox_words_source(PhiloxMul::Halves)).unwrap();
         assert_eq!(struct_size(&m, "PhiloxQuery"), Some(std::mem::size_of::<PhiloxQuery>() as u32));
-        let (m, _) = validate(&bin_checkpoints_source(&BinLayout::of(&crate::stats::LogHistogram::default()))).unwrap();
+        let (m, _) = validate(&bin_checkpoints_source(&BinLayout::device(&crate::stats::LogHistogram::default()))).unwrap();
         assert_eq!(struct_size(&m, "BinParams"), Some(std::mem::size_of::<BinParams>() as u32));
     }
 

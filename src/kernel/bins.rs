@@ -67,10 +67,31 @@ pub struct BinLayout {
     pub n_slots: usize,
 }
 
+/// Slots a device bins a checkpoint into at most (the underflow bin, the default's
+/// bins below 1e8, and the last for every value from there up): 9.7 KB of workgroup
+/// memory with the other words, within the 16 KiB every adapter offers, where all the
+/// default's 5502 slots would not be. Φ of 1e8 and more is rare (a blown-up path or a
+/// very large formation); a batch that has one is reduced on the host.
+pub const DEVICE_SLOTS: usize = 2402;
+
 impl BinLayout {
     /// The layout for histograms with `h`'s bins, all of them.
     pub fn of(h: &LogHistogram) -> Self {
         BinLayout { n_slots: h.n_slots() }
+    }
+
+    /// The layout a device bins `h`'s values into: its first [`DEVICE_SLOTS`] slots, the
+    /// last of them counting every value above (see [`BinLayout::decode`]).
+    pub fn device(h: &LogHistogram) -> Self {
+        BinLayout { n_slots: h.n_slots().min(DEVICE_SLOTS) }
+    }
+
+    /// The thresholds of this layout's slots in `h` ([`LogHistogram::f32_thresholds`],
+    /// the first `n_slots − 1`): below the last, a value's slot is `h`'s.
+    pub fn thresholds(&self, h: &LogHistogram) -> Vec<f32> {
+        let mut t = h.f32_thresholds();
+        t.truncate(self.n_slots - 1);
+        t
     }
 
     /// First word of the fixed-point sum (low limb first).
@@ -113,15 +134,20 @@ impl BinLayout {
     }
 
     /// The checkpoints' statistics from their words, in `template`'s bins with `n_eps`
-    /// thresholds; None when a value was outside the exact range (then the caller reduces
-    /// the per-path values itself).
+    /// thresholds; None when a value was outside the exact range, or, where the layout
+    /// holds fewer slots than `template` ([`BinLayout::device`]), in its last slot (then
+    /// the caller reduces the per-path values itself).
     pub fn decode(&self, words: &[u32], template: &LogHistogram, n_eps: usize) -> Option<Vec<CheckpointStats>> {
-        assert_eq!(template.n_slots(), self.n_slots, "histogram bins differ from the layout");
+        assert!(template.n_slots() >= self.n_slots, "histogram bins differ from the layout");
+        let truncated = template.n_slots() > self.n_slots;
         assert_eq!(words.len() % self.stride(), 0, "not a whole number of checkpoints");
         words
             .chunks(self.stride())
             .map(|w| {
                 if w[self.out_of_range()] != 0 {
+                    return None;
+                }
+                if truncated && w[self.n_slots - 1] != 0 {
                     return None;
                 }
                 let mut phi = template.cleared();
