@@ -9,8 +9,8 @@ use serde::{Deserialize, Serialize};
 /// plus an underflow bin (values below, zero included) and an overflow bin.
 ///
 /// Only the regular bins from the lowest one with a count to the highest are held (and
-/// written): Φ at one time spans a few decades of the 24, so a run's many checkpoint
-/// histograms take a few hundred counts each instead of 2400. The span is always exactly
+/// written): Φ at one time spans a few decades of the 54, so a run's many checkpoint
+/// histograms take a few hundred counts each instead of 5400. The span is always exactly
 /// that (empty when no regular bin has a count), so two histograms of the same counts
 /// are equal field by field and write the same bytes.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]

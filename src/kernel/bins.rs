@@ -70,7 +70,7 @@ pub struct BinLayout {
 /// Slots a device bins a checkpoint into at most (the underflow bin, the default's
 /// bins below 1e8, and the last for every value from there up): 9.7 KB of workgroup
 /// memory with the other words, within the 16 KiB every adapter offers, where all the
-/// default's 5502 slots would not be. Φ of 1e8 and more is rare (a blown-up path or a
+/// default's 5402 slots would not be. Φ of 1e8 and more is rare (a blown-up path or a
 /// very large formation); a batch that has one is reduced on the host.
 pub const DEVICE_SLOTS: usize = 2402;
 
