@@ -59,7 +59,21 @@ pub struct RunDir {
     /// The directory itself, opened and exclusively locked while this process writes it
     /// ([`RunDir::create`]; released when dropped); None for a reader ([`RunDir::open`])
     /// or where the file system cannot lock.
-    _lock: Option<std::fs::File>,
+    _lock: Option<DirLock>,
+}
+
+/// A directory's exclusive advisory lock ([`lock_directory`]), released when dropped.
+#[derive(Debug)]
+struct DirLock(std::fs::File);
+
+impl Drop for DirLock {
+    /// Unlocks before the handle closes: a child process started meanwhile by any thread
+    /// (between its fork and its exec) holds a copy of the handle, and the lock would last
+    /// until that copy closed too. Tests that spawned processes beside a test that drops
+    /// one directory and locks it again made that one fail now and then.
+    fn drop(&mut self) {
+        let _ = self.0.unlock();
+    }
 }
 
 impl Drop for RunDir {
@@ -207,7 +221,7 @@ impl RunDir {
         Ok(RunDir::at(path, field, None))
     }
 
-    fn at(path: &Path, field: &str, lock: Option<std::fs::File>) -> RunDir {
+    fn at(path: &Path, field: &str, lock: Option<DirLock>) -> RunDir {
         RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default(), staged: Default::default(), _lock: lock }
     }
 
@@ -426,10 +440,10 @@ impl RunDir {
 /// the same directory (two sweeps resuming it at once, two runs given one `--out`) is
 /// refused instead of the two overwriting each other's files. None where the directory
 /// cannot be opened as a file or its file system has no locks (nothing refused there).
-fn lock_directory(path: &Path, field: &str) -> Result<Option<std::fs::File>> {
+fn lock_directory(path: &Path, field: &str) -> Result<Option<DirLock>> {
     let Ok(handle) = std::fs::File::open(path) else { return Ok(None) };
     match handle.try_lock() {
-        Ok(()) => Ok(Some(handle)),
+        Ok(()) => Ok(Some(DirLock(handle))),
         Err(std::fs::TryLockError::WouldBlock) => Err(Error::invalid(
             field,
             format!("{} is being written by another ensemble process", path.display()),
@@ -716,6 +730,13 @@ mod tests {
         drop(first);
         RunDir::create(&path, "sweep --out").unwrap();
         assert_eq!(names_in(&path), Vec::<String>::new(), "no lock file is left");
+        // A copy of the handle (as a child process holds between its fork and its exec)
+        // does not keep the lock once the writer is done.
+        let writer = RunDir::create(&path, "sweep --out").unwrap();
+        let copy = writer._lock.as_ref().expect("locked").0.try_clone().unwrap();
+        drop(writer);
+        RunDir::create(&path, "sweep --out").unwrap();
+        drop(copy);
     }
 
     #[test]
