@@ -390,7 +390,8 @@ impl FixedSum {
         if v.abs() < 4_503_599_627_370_496.0 {
             let t = v as i64;
             let f = v - t as f64;
-            self.add_i128((t + (f >= 0.5) as i64 - (f <= -0.5) as i64) as i128);
+            let t = t + (f >= 0.5) as i64 - (f <= -0.5) as i64;
+            self.add_wide(0, t.unsigned_abs() as u128, t < 0);
             return;
         }
         if !x.is_finite() {
@@ -403,36 +404,20 @@ impl FixedSum {
         let mant = (bits & ((1 << 52) - 1)) | (1 << 52);
         // x = mant·2^(exp − 1075), so x·2³² = mant·2^(exp − 1043), a shift ≥ 0 here.
         let shift = (exp - 1043) as usize;
-        let wide = (mant as u128) << (shift % 64);
-        let mut term = [0u64; Self::LIMBS];
-        term[shift / 64] = wide as u64;
-        if shift / 64 + 1 < Self::LIMBS {
-            term[shift / 64 + 1] = (wide >> 64) as u64;
-        }
-        let term = FixedSum { limbs: term };
-        if x < 0.0 {
-            self.merge(&term.negated());
-        } else {
-            self.merge(&term);
-        }
+        self.add_wide(shift / 64, (mant as u128) << (shift % 64), x < 0.0);
     }
 
-    /// Adds an integer number of 2^-32 units.
-    fn add_i128(&mut self, t: i128) {
-        let (lo, hi) = (t as u64, (t >> 64) as u64);
-        let fill = if t < 0 { u64::MAX } else { 0 };
-        let (l0, c0) = self.limbs[0].overflowing_add(lo);
-        self.limbs[0] = l0;
-        let (l1, c1) = adc(self.limbs[1], hi, c0);
-        self.limbs[1] = l1;
-        let mut carry = c1;
-        // The limbs above take the term's sign extension and the carry; for the usual
-        // non-negative term with no carry they stay as they are.
-        for limb in &mut self.limbs[2..] {
-            if fill == 0 && !carry {
+    /// Adds (`negative`: subtracts) `wide` units at limb `limb` and up, carrying
+    /// (borrowing) only as far as there is a carry: a term touches two limbs, not all 18.
+    fn add_wide(&mut self, limb: usize, wide: u128, negative: bool) {
+        let parts = [wide as u64, (wide >> 64) as u64];
+        let mut carry = false;
+        for (i, l) in self.limbs[limb..].iter_mut().enumerate() {
+            if i >= parts.len() && !carry {
                 break;
             }
-            (*limb, carry) = adc(*limb, fill, carry);
+            let b = parts.get(i).copied().unwrap_or(0);
+            (*l, carry) = if negative { sbb(*l, b, carry) } else { adc(*l, b, carry) };
         }
     }
 
@@ -454,8 +439,17 @@ impl FixedSum {
 
     fn negated(&self) -> Self {
         let mut n = FixedSum { limbs: self.limbs.map(|l| !l) };
-        n.add_i128(1);
+        n.add_wide(0, 1, false);
         n
+    }
+
+    /// |sum|.
+    fn magnitude(&self) -> Self {
+        if self.is_negative() {
+            self.negated()
+        } else {
+            *self
+        }
     }
 
     /// Whether the sum is below zero.
@@ -465,7 +459,7 @@ impl FixedSum {
 
     /// Whether |sum| in 2^-32 units takes more than `bits` bits.
     pub fn exceeds_bits(&self, bits: u32) -> bool {
-        let m = if self.is_negative() { self.negated() } else { *self };
+        let m = self.magnitude();
         let top = m.limbs.iter().rposition(|&l| l != 0).map_or(0, |i| 64 * i as u32 + 64 - m.limbs[i].leading_zeros());
         top > bits
     }
@@ -479,7 +473,7 @@ impl FixedSum {
 
     /// The sum as a real (±∞ beyond `f64`).
     pub fn value(&self) -> f64 {
-        let m = if self.is_negative() { self.negated() } else { *self };
+        let m = self.magnitude();
         // From the top limb down; the limbs are exact, so this is the same for any order
         // of the terms.
         // (Zero limbs skipped: the top ones' weights are ∞ in f64.)
@@ -499,7 +493,7 @@ impl FixedSum {
 
     /// |sum| as decimal digits, in 2^-32 units.
     fn magnitude_digits(&self) -> String {
-        let mut m = if self.is_negative() { self.negated() } else { *self }.limbs;
+        let mut m = self.magnitude().limbs;
         const CHUNK: u64 = 10_000_000_000_000_000_000;
         let mut chunks = Vec::new();
         while m.iter().any(|&l| l != 0) {
@@ -529,6 +523,13 @@ fn adc(a: u64, b: u64, carry: bool) -> (u64, bool) {
     let (s, c1) = a.overflowing_add(b);
     let (s, c2) = s.overflowing_add(carry as u64);
     (s, c1 || c2)
+}
+
+/// a − b − borrow and the borrow out.
+fn sbb(a: u64, b: u64, borrow: bool) -> (u64, bool) {
+    let (d, b1) = a.overflowing_sub(b);
+    let (d, b2) = d.overflowing_sub(borrow as u64);
+    (d, b1 || b2)
 }
 
 /// A [`FixedSum`] in JSON: its 2^-32 units as a decimal string (an `i128`'s digits for
