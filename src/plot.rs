@@ -181,6 +181,23 @@ pub struct PhiChart {
     pub lines: Vec<Line>,
 }
 
+/// Plotters' default light-line limit, kept on linear axes.
+const LINEAR_LIGHT_LINES: usize = 10;
+
+/// Plotters' default number of labels on an axis (its mesh's `x_labels`, `y_labels`).
+const MESH_LABELS: usize = 11;
+
+/// The light-line limit (the mesh's `x_max_light_lines`) for a log axis from `lo` to
+/// `hi` with [`MESH_LABELS`] labels: plotters' default of 10 gives an axis spanning less
+/// than two decades 99 evenly spaced light lines per decade (a dark smear towards each
+/// decade's top) where 9 are meant (2, 3, …, 9 × 10^k); wider axes keep the default.
+fn log_light_lines(lo: f64, hi: f64) -> usize {
+    // Plotters draws 10^k − 1 light lines per decade, 10^k the largest power of ten at
+    // most 1 + (labels·limit − d)/d, d the whole decades spanned (at least 1).
+    let d = ((hi / lo).log10().abs().floor() as usize).max(1);
+    ((100 * d - 1) / MESH_LABELS).min(10)
+}
+
 fn log_range(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for v in values.filter(|v| v.is_finite() && *v > 0.0) {
@@ -322,6 +339,7 @@ where
             .y_desc("Φ = |p(t) − q|²")
             .x_label_formatter(&|v| linear_tick_label(*v))
             .y_label_formatter(&|v| log_tick_label(*v, y.start, y.end))
+            .y_max_light_lines(log_light_lines(y.start, y.end))
             .draw()
             .map_err(plot_err)?;
         let clamp = |v: f64| v.max(y.start).min(y.end);
@@ -469,6 +487,7 @@ fn draw_probability_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters
     c: &ProbabilityChart,
     x: X,
     x_label: &dyn Fn(&f64) -> String,
+    x_light_lines: usize,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
@@ -483,7 +502,7 @@ where
         .map_err(plot_err)?;
     let mut mesh = chart.configure_mesh();
     mesh.x_desc(c.x_desc.as_str()).y_desc(c.y_desc.as_str());
-    mesh.x_label_formatter(x_label);
+    mesh.x_label_formatter(x_label).x_max_light_lines(x_light_lines);
     mesh.draw().map_err(plot_err)?;
     for (si, (name, rows)) in c.series.iter().enumerate() {
         let (r, g, b) = PALETTE[si % PALETTE.len()];
@@ -514,7 +533,8 @@ where
             let x = log_range(xs());
             let (lo, hi) = (x.start / 2.0, x.end * 2.0);
             let label = |v: &f64| log_tick_label(*v, lo, hi);
-            draw_probability_in(upper, c, plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale()), &label)?;
+            let x = plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale());
+            draw_probability_in(upper, c, x, &label, log_light_lines(lo, hi))?;
         } else {
             let lo = xs().fold(f64::INFINITY, f64::min);
             let hi = xs().fold(f64::NEG_INFINITY, f64::max);
@@ -526,9 +546,8 @@ where
                 (0.0, 1.0)
             };
             let pad = 0.05 * (hi - lo);
-            draw_probability_in(upper, c, plotters::coord::types::RangedCoordf64::from((lo - pad)..(hi + pad)), &|v| {
-                linear_tick_label(*v)
-            })?;
+            let x = plotters::coord::types::RangedCoordf64::from((lo - pad)..(hi + pad));
+            draw_probability_in(upper, c, x, &|v| linear_tick_label(*v), LINEAR_LIGHT_LINES)?;
         }
         Ok(())
     })
@@ -571,6 +590,7 @@ fn draw_bars_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters::coord
     c: &Bars,
     x: X,
     x_label: &dyn Fn(&f64) -> String,
+    x_light_lines: usize,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
@@ -588,7 +608,7 @@ where
         .map_err(plot_err)?;
     let mut mesh = chart.configure_mesh();
     mesh.x_desc(c.x_desc.as_str()).y_desc("paths");
-    mesh.x_label_formatter(x_label);
+    mesh.x_label_formatter(x_label).x_max_light_lines(x_light_lines);
     mesh.draw().map_err(plot_err)?;
     for (si, name) in c.series.iter().enumerate() {
         let (r, g, b) = PALETTE[si % PALETTE.len()];
@@ -616,9 +636,10 @@ where
         if c.log_x {
             let lo = lo.max(1e-300);
             let label = |v: &f64| log_tick_label(*v, lo, hi);
-            draw_bars_in(upper, c, plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale()), &label)?;
+            let x = plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale());
+            draw_bars_in(upper, c, x, &label, log_light_lines(lo, hi))?;
         } else {
-            draw_bars_in(upper, c, plotters::coord::types::RangedCoordf64::from(lo..hi), &|v| linear_tick_label(*v))?;
+            draw_bars_in(upper, c, plotters::coord::types::RangedCoordf64::from(lo..hi), &|v| linear_tick_label(*v), LINEAR_LIGHT_LINES)?;
         }
         Ok(())
     })
@@ -883,6 +904,38 @@ mod tests {
         let gone = tmp.path().join("gone");
         let e = bars_chart(&gone, "b", &bars, &FigureOptions::default()).unwrap_err();
         assert!(e.to_string().contains("cannot draw") && e.to_string().contains("b.png"), "{e}");
+    }
+
+    /// The grid lines plotters draws on a log axis from `lo` to `hi` with the limit
+    /// [`log_light_lines`] chooses (its light points include the bold ones), as distinct
+    /// values counted per decade (`floor(log10)` of each, rounded against binary noise).
+    fn grid_lines_per_decade(lo: f64, hi: f64) -> std::collections::BTreeMap<i32, usize> {
+        use plotters::coord::ranged1d::{LightPoints, Ranged};
+        let axis = plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale());
+        let mut points: Vec<f64> = axis.key_points(LightPoints::new(MESH_LABELS, MESH_LABELS * log_light_lines(lo, hi)));
+        points.sort_by(f64::total_cmp);
+        points.dedup_by(|a, b| (*a / *b - 1.0).abs() < 1e-9);
+        let mut per = std::collections::BTreeMap::new();
+        for v in points {
+            *per.entry((v.log10() + 1e-9).floor() as i32).or_insert(0) += 1;
+        }
+        per
+    }
+
+    #[test]
+    fn a_log_axis_has_at_most_the_nine_light_lines_of_a_decade() {
+        // Φ(T) of the star at T = 200 spans 0.045 .. 3.3: with plotters' default limit
+        // each of its decades got 99 evenly spaced lines (the bold one and 99 light).
+        for (lo, hi) in [(0.045, 3.3), (0.5, 0.9), (1e-3, 1.0), (0.02, 2.0), (1e-16, 1e38), (3e-7, 4e-6)] {
+            let per = grid_lines_per_decade(lo, hi);
+            assert!(per.values().all(|&n| n <= 9), "{lo}..{hi}: {per:?}");
+            // A decade the axis holds whole still gets its light lines: 1, 2, …, 9 × 10^k.
+            if hi / lo >= 100.0 && hi / lo < 1e10 {
+                assert!(per.values().any(|&n| n == 9), "{lo}..{hi}: {per:?}");
+            }
+        }
+        let per = grid_lines_per_decade(0.045, 3.3);
+        assert_eq!(per, [(-1, 9), (0, 3)].into(), "0.1, 0.2, …, 0.9, then 1, 2, 3");
     }
 
     #[test]
