@@ -37,6 +37,17 @@ pub enum CheckMode {
     Distribution,
 }
 
+impl CheckMode {
+    /// Its `--mode` value, for reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            CheckMode::Auto => "auto",
+            CheckMode::Pathwise => "pathwise",
+            CheckMode::Distribution => "distribution",
+        }
+    }
+}
+
 /// Tolerances of [`compare`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct VerifyOptions {
@@ -286,4 +297,17 @@ pub fn philox_check(ctx: &crate::gpu::GpuContext, res: &Resolved) -> crate::Resu
         })
         .sum();
     Ok((queries.len() * 4, bad))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_check_is_reported_by_its_mode_value() {
+        use clap::ValueEnum;
+        for m in CheckMode::value_variants() {
+            assert_eq!(m.name(), m.to_possible_value().unwrap().get_name());
+        }
+    }
 }

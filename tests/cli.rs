@@ -277,7 +277,7 @@ fn verify_passes_away_from_collisions_and_fails_an_impossible_tolerance() {
     let o = ensemble(&base);
     let (out, err) = text(&o);
     assert!(o.status.success(), "{out}{err}");
-    assert!(out.contains("check: Pathwise") && out.contains("agreement: PASS"), "{out}");
+    assert!(out.contains("check: pathwise") && out.contains("agreement: PASS"), "{out}");
     assert!(out.contains("bit-identical"), "{out}");
     let mut strict = base.to_vec();
     strict.extend(["--tolerance", "1e-12"]);
@@ -413,7 +413,7 @@ fn verify_passes_for_every_scheme_on_the_cpu() {
         let mut args = vec!["verify", "--backend", "cpu", "--paths", "32", "--scheme", scheme, "--quiet"];
         args.extend(NEAR_TARGET);
         let (out, _) = ensemble_ok(&args);
-        assert!(out.contains("check: Pathwise") && out.contains("agreement: PASS"), "{scheme}: {out}");
+        assert!(out.contains("check: pathwise") && out.contains("agreement: PASS"), "{scheme}: {out}");
         assert!(out.contains(&format!("scheme {scheme},")), "{scheme}: {out}");
     }
 }

@@ -727,7 +727,7 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     }
     let report = compare(&res, &batches, &reference, &verify_opts);
     let words = philox_words(&engine, &res)?;
-    outln!("check: {:?} ({})", report.mode, report.reason);
+    outln!("check: {} ({})", report.mode.name(), report.reason);
     if words.0 > 0 {
         outln!("raw Philox words of the run: {} of {} bit-identical", words.0 - words.1, words.0);
     }
