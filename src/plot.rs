@@ -181,6 +181,19 @@ pub struct PhiChart {
     pub lines: Vec<Line>,
 }
 
+/// A chart's builder in the figures' shared frame: `title` above, the same margins, and
+/// label areas of `x_area` and `y_area` pixels.
+fn chart_frame<'a, 'b, DB: DrawingBackend>(
+    upper: &'a DrawingArea<DB, Shift>,
+    title: &'b str,
+    x_area: u32,
+    y_area: u32,
+) -> ChartBuilder<'a, 'b, DB> {
+    let mut b = ChartBuilder::on(upper);
+    b.caption(title, ("sans-serif", 22)).margin(12).margin_right(28).x_label_area_size(x_area).y_label_area_size(y_area);
+    b
+}
+
 /// Plotters' default light-line limit, kept on linear axes.
 const LINEAR_LIGHT_LINES: usize = 10;
 
@@ -325,14 +338,7 @@ where
         let t_max =
             c.band.iter().map(|r| r[0]).chain(c.lines.iter().flat_map(|l| l.points.iter().map(|p| p.0))).fold(0f64, f64::max).max(1e-9);
         let y = log_range(c.band.iter().flat_map(|r| r[1..].to_vec()).chain(c.lines.iter().flat_map(|l| l.points.iter().map(|p| p.1))));
-        let mut chart = ChartBuilder::on(upper)
-            .caption(&c.title, ("sans-serif", 22))
-            .margin(12)
-            .margin_right(28)
-            .x_label_area_size(40)
-            .y_label_area_size(70)
-            .build_cartesian_2d(0f64..t_max, y.clone().log_scale())
-            .map_err(plot_err)?;
+        let mut chart = chart_frame(upper, &c.title, 40, 70).build_cartesian_2d(0f64..t_max, y.clone().log_scale()).map_err(plot_err)?;
         chart
             .configure_mesh()
             .x_desc("t")
@@ -445,14 +451,7 @@ where
     DB::ErrorType: 'static,
 {
     let n = c.x_labels.len() as i32;
-    let mut chart = ChartBuilder::on(upper)
-        .caption(&c.title, ("sans-serif", 22))
-        .margin(12)
-        .margin_right(28)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(-0.5f64..(n as f64 - 0.5), 0f64..1.0)
-        .map_err(plot_err)?;
+    let mut chart = chart_frame(upper, &c.title, 40, 60).build_cartesian_2d(-0.5f64..(n as f64 - 0.5), 0f64..1.0).map_err(plot_err)?;
     let label = |x: &f64| slot_label(*x, 0.0, &c.x_labels);
     chart
         .configure_mesh()
@@ -492,14 +491,7 @@ fn draw_probability_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters
 where
     DB::ErrorType: 'static,
 {
-    let mut chart = ChartBuilder::on(upper)
-        .caption(&c.title, ("sans-serif", 22))
-        .margin(12)
-        .margin_right(28)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(x, 0f64..1.0)
-        .map_err(plot_err)?;
+    let mut chart = chart_frame(upper, &c.title, 40, 60).build_cartesian_2d(x, 0f64..1.0).map_err(plot_err)?;
     let mut mesh = chart.configure_mesh();
     mesh.x_desc(c.x_desc.as_str()).y_desc(c.y_desc.as_str());
     mesh.x_label_formatter(x_label).x_max_light_lines(x_light_lines);
@@ -598,14 +590,7 @@ where
     // Counts on an integer axis, so that its ticks are whole numbers of paths.
     let max = c.bars.iter().map(|b| b.3).max().unwrap_or(1).max(1);
     let top = max + (max / 10).max(1);
-    let mut chart = ChartBuilder::on(upper)
-        .caption(&c.title, ("sans-serif", 22))
-        .margin(12)
-        .margin_right(28)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(x, 0u64..top)
-        .map_err(plot_err)?;
+    let mut chart = chart_frame(upper, &c.title, 40, 60).build_cartesian_2d(x, 0u64..top).map_err(plot_err)?;
     let mut mesh = chart.configure_mesh();
     mesh.x_desc(c.x_desc.as_str()).y_desc("paths");
     mesh.x_label_formatter(x_label).x_max_light_lines(x_light_lines);
@@ -692,14 +677,8 @@ where
             y1 = y1.max(p[1]);
         }
         let pad = 0.08 * (x1 - x0).max(y1 - y0).max(1e-6);
-        let mut chart = ChartBuilder::on(upper)
-            .caption(title, ("sans-serif", 22))
-            .margin(12)
-            .margin_right(28)
-            .x_label_area_size(35)
-            .y_label_area_size(45)
-            .build_cartesian_2d((x0 - pad)..(x1 + pad), (y0 - pad)..(y1 + pad))
-            .map_err(plot_err)?;
+        let mut chart =
+            chart_frame(upper, title, 35, 45).build_cartesian_2d((x0 - pad)..(x1 + pad), (y0 - pad)..(y1 + pad)).map_err(plot_err)?;
         chart
             .configure_mesh()
             .x_desc("x")
@@ -827,14 +806,7 @@ where
         let (nx, ny) = (c.xs.len(), c.ys.len());
         let xs = distinct_labels(&c.xs);
         let ys = distinct_labels(&c.ys);
-        let mut chart = ChartBuilder::on(upper)
-            .caption(&c.title, ("sans-serif", 22))
-            .margin(12)
-            .margin_right(28)
-            .x_label_area_size(40)
-            .y_label_area_size(70)
-            .build_cartesian_2d(0f64..nx as f64, 0f64..ny as f64)
-            .map_err(plot_err)?;
+        let mut chart = chart_frame(upper, &c.title, 40, 70).build_cartesian_2d(0f64..nx as f64, 0f64..ny as f64).map_err(plot_err)?;
         chart
             .configure_mesh()
             .disable_mesh()
