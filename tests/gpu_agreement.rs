@@ -410,3 +410,37 @@ fn sweep_cells_in_one_dispatch_are_each_the_cell_run_alone() {
     let stopped = runner::run_cells(&refs, &engine, &RunOptions { stop, batch: Some(125), ..RunOptions::default() }).unwrap();
     assert!(stopped.iter().all(|o| o.partial && o.paths_done < 300), "{:?}", stopped.iter().map(|o| o.paths_done).collect::<Vec<_>>());
 }
+
+/// Mesa's llvmpipe (lavapipe) ends every loop of an invocation once it has run 65535
+/// loop iterations in all: a 30-agent tree's 800 steps in one dispatch came back
+/// stopped at step 536 (its later checkpoints never written) and passed for a result.
+/// Its dispatches now stay under the limit, and a live path cut short is an error.
+#[test]
+fn a_large_formations_long_run_takes_every_step_on_the_device() {
+    let Some(ctx) = test_context() else { return };
+    let res = Scenario {
+        paths: 8,
+        graph: "tree".parse().unwrap(),
+        agents: Some(30),
+        targets: "random".parse().unwrap(),
+        init: "gaussian:0.2".parse().unwrap(),
+        seed: 2,
+        t_end: 8.0,
+        checkpoints: 80,
+        ..Scenario { dt: 0.01, ..Scenario::default() }
+    }
+    .resolve()
+    .unwrap();
+    let gpu = gpu_batches(&ctx, &res, &GpuRunOptions::default());
+    for st in gpu.iter().flat_map(|b| &b.stats) {
+        assert!(st.failed == 0 && st.final_step == res.grid.steps, "{st:?}");
+    }
+    let (g, t) = (concat(&gpu).1, concat(&cpu_batches(&mut TwinKernel, &res, 8)).1);
+    assert!(g.iter().all(|&x| x > 0.0), "every checkpoint written");
+    // The first checkpoints before f32 differences grow along the paths (later ones
+    // part ways near collisions): the twin's.
+    let n_ck = res.grid.n_checkpoints();
+    let early = |v: &[f32]| v.chunks(n_ck).flat_map(|p| p[..20].to_vec()).collect::<Vec<f32>>();
+    let (worst, _) = deviations(&early(&g), &early(&t));
+    assert!(worst < 1e-3, "the twin's Φ differs by {worst:e}");
+}

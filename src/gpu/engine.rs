@@ -164,7 +164,37 @@ pub struct EmKernel {
     dim: usize,
 }
 
+/// Loop iterations Mesa's llvmpipe (lavapipe) lets one invocation run: every loop of a
+/// shader shares one counter, and once it has counted this many iterations every loop
+/// ends at once, silently (gallivm's `LP_MAX_TGSI_LOOP_ITERATIONS`). A dispatch longer
+/// than that came back cut short: a 30-agent tree's paths stopped at step 536 of 800.
+pub const LLVMPIPE_LOOP_ITERATIONS: u64 = 65_535;
+
+/// The most loop iterations `ctx`'s driver lets one invocation run, where it has a limit.
+pub fn loop_iteration_limit(ctx: &GpuContext) -> Option<u64> {
+    ctx.info.name.to_lowercase().contains("llvmpipe").then_some(LLVMPIPE_LOOP_ITERATIONS)
+}
+
 impl EmKernel {
+    /// An upper bound on the loop iterations one invocation runs per step, counting
+    /// every loop of the kernel as if none were unrolled: per coordinate (clearing the
+    /// increments and the drift, Φ, Heun's predicted point), per edge and dimension
+    /// (the edge's vector, the agents it moves, Heun's second drift), per ε, per noise
+    /// block, and for the large kernel per agent's edges and the workgroup reduction.
+    pub fn loop_iterations_per_step(&self, n_eps: usize) -> u64 {
+        let (c, e, d) = (self.n_coords as u64, self.n_edges as u64, self.dim as u64);
+        let per = match self.kind {
+            KernelKind::Small => 6 * c + e * (8 * d + 4) + n_eps as u64 + 8,
+            // One workgroup per path: an invocation handles every WORKGROUP-th agent,
+            // edge and block, but an agent's edges (CSR) may be all of them.
+            KernelKind::Large => {
+                let strided = |x: u64| x.div_ceil(crate::kernel::LARGE_WORKGROUP as u64);
+                6 * strided(c) + 4 * e * (2 * d + 2) + strided(e) * (8 * d + 4) + n_eps as u64 + 32
+            }
+        };
+        per.max(1)
+    }
+
     /// Compiles (or fetches from the cache) the kernel for `res`'s system with the
     /// context's Philox multiply (measured on first use: [`choose_philox_mul`]).
     pub fn new(ctx: &GpuContext, res: &Resolved, kind: Option<KernelKind>) -> Result<Self> {
@@ -560,7 +590,12 @@ impl GpuKernel<'_> {
                 // Start small enough that even a slow adapter returns quickly, then adapt.
                 let edges = res.system.graph.n_edges().max(1) as u64;
                 let first = ((1u64 << 22) / (b.n as u64 * b.n_cells as u64 * edges)).clamp(1, total_steps as u64) as u32;
-                DispatchLength::new(first, total_steps, self.opts.target_dispatch_ms / 1e3)
+                // Under a driver's loop limit (less the last step's final edge lengths).
+                let max_steps = loop_iteration_limit(ctx).map_or(total_steps, |limit| {
+                    let per_step = kernel.loop_iterations_per_step(res.record.eps.len());
+                    (limit.saturating_sub(per_step) / per_step).min(total_steps as u64) as u32
+                });
+                DispatchLength::new(first, max_steps.max(1), self.opts.target_dispatch_ms / 1e3)
             })
             .next();
         let count = per_dispatch.min(total_steps - b.submitted_steps);
@@ -618,6 +653,15 @@ impl GpuKernel<'_> {
         let r = b.readback.take().ok_or_else(|| Error::Gpu("a batch was read back before its last dispatch".into()))?;
         let final_state: Vec<f32> = r.state.read()?;
         let stats: Vec<PathStats> = r.stats.read()?;
+        // Every path that did not fail ran every step: a driver that ends a kernel's loops
+        // early (see LLVMPIPE_LOOP_ITERATIONS) must not pass for a result.
+        if let Some(st) = stats.iter().find(|st| st.failed == 0 && st.final_step != res.grid.steps) {
+            return Err(Error::Gpu(format!(
+                "the adapter stopped a path after {} of {} steps without a failure: its driver ended the kernel's loops early (llvmpipe \
+                 ends them after {LLVMPIPE_LOOP_ITERATIONS} loop iterations per invocation); nothing of this batch is used",
+                st.final_step, res.grid.steps
+            )));
+        }
         let phi: Vec<f32> = r.phi.read()?;
         let final_phi = final_phi_of(res, &final_state);
         let mut bytes = std::mem::size_of_val(&final_state[..]) + std::mem::size_of_val(&stats[..]) + std::mem::size_of_val(&phi[..]);
