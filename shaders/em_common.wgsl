@@ -60,6 +60,8 @@ struct PathStats {
 }
 
 const NEVER: u32 = 0xffffffffu;
+// PathStats.failed of a path whose dispatch ended its steps early (see check_ran_every_step).
+const CUT_SHORT: u32 = 2u;
 
 // Not NaN and not infinite, by bits (immune to fast-math assumptions).
 fn is_finite_f32(x: f32) -> bool {
@@ -162,6 +164,16 @@ fn trapezoidal_drift() -> bool {
 // Heun's corrector: the predicted point moved by half the change of the drift increment.
 fn heun_corrector(xbar: f32, drift_at_xbar: f32, drift_at_x: f32) -> f32 {
     return xbar + 0.5 * (drift_at_xbar - drift_at_x);
+}
+
+// A live path that did not complete every step of the dispatch was cut short by the
+// driver (llvmpipe ends every loop after a fixed count of iterations): it is marked so
+// that later dispatches skip it and the host refuses the batch, even when a later
+// dispatch runs to the end.
+fn check_ran_every_step(params: Params, st: ptr<function, PathStats>) {
+    if ((*st).failed == 0u && (*st).final_step != params.step_begin + params.step_count) {
+        (*st).failed = CUT_SHORT;
+    }
 }
 
 // Records the first step at which phi < eps for each threshold.

@@ -249,6 +249,7 @@ fn em_large(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
         reduce_workgroup(lid);
     }
     if (lid == 0u) {
+        check_ran_every_step(params, &st);
         if (st.failed == 0u && params.step_begin + params.step_count == params.total_steps) {
             st.min_edge = min(st.min_edge, red_min[0]);
         }

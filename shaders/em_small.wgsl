@@ -182,6 +182,7 @@ fn em_small(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
         group_steps(&a, &zw, &st, &ck, &until_ck, local, cell, s);
     }
+    check_ran_every_step(params, &st);
     if (st.failed == 0u && st.final_step == params.total_steps) {
         st.min_edge = min(st.min_edge, min_edge_length(&a));
     }

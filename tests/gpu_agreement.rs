@@ -444,3 +444,88 @@ fn a_large_formations_long_run_takes_every_step_on_the_device() {
     let (worst, _) = deviations(&early(&g), &early(&t));
     assert!(worst < 1e-3, "the twin's Φ differs by {worst:e}");
 }
+
+/// A large formation on the large kernel (one workgroup per path), one path.
+fn large(graph: &str, agents: usize, dim: usize, scheme: Scheme, t_end: f64) -> Resolved {
+    Scenario {
+        paths: 1,
+        graph: graph.parse().unwrap(),
+        agents: Some(agents),
+        dim: Some(dim),
+        targets: "random".parse().unwrap(),
+        init: "gaussian:0.05".parse().unwrap(),
+        schedule: "none".parse().unwrap(),
+        scheme,
+        t_end,
+        checkpoints: 40,
+        ..Scenario { dt: 0.001, ..Scenario::default() }
+    }
+    .resolve()
+    .unwrap()
+}
+
+/// The large kernel's bound on its loop iterations per step holds where llvmpipe's loop
+/// limit bites (a hub's edges in one invocation, many agents per invocation, a dense
+/// graph, Heun's extra phases in 3-D), and is close enough to let dispatches run
+/// hundreds of steps (the bound once counted every edge per invocation: a 1000-agent
+/// circle ran 4 steps per dispatch). Each run takes three dispatches at the bound's
+/// length and runs every step as the CPU twin does.
+#[test]
+fn large_formations_run_every_step_within_the_loop_limit() {
+    use formation_ensemble::gpu::engine::{loop_iteration_limit, EmKernel, LLVMPIPE_LOOP_ITERATIONS};
+    use formation_ensemble::gpu::shaders::PhiloxMul;
+    let Some(ctx) = test_context() else { return };
+    for (graph, agents, dim, scheme) in [
+        ("star", 300, 2, Scheme::Em),
+        ("circle", 1000, 2, Scheme::Em),
+        ("complete", 40, 2, Scheme::Lm),
+        ("path", 600, 1, Scheme::Em),
+        ("circle", 200, 3, Scheme::LmHeun),
+    ] {
+        let probe = large(graph, agents, dim, scheme, 1.0);
+        let kernel = EmKernel::with_mul(&ctx, &probe, Some(KernelKind::Large), PhiloxMul::Halves).unwrap();
+        let per_dispatch = kernel.steps_within_loop_limit(LLVMPIPE_LOOP_ITERATIONS, probe.record.eps.len());
+        if graph == "circle" && agents == 1000 {
+            assert!(per_dispatch >= 256, "a 1000-agent circle's dispatches under llvmpipe's limit: {per_dispatch} steps");
+        }
+        // Three dispatches of the bound's length (where there is a limit), the last one short.
+        let steps = loop_iteration_limit(&ctx).map_or(300, |_| 2 * per_dispatch + per_dispatch / 2);
+        let res = large(graph, agents, dim, scheme, steps as f64 * 0.001);
+        assert_eq!(res.grid.steps as u64, steps);
+        let opts = GpuRunOptions { kernel: Some(KernelKind::Large), philox_mul: Some(PhiloxMul::Halves), ..GpuRunOptions::default() };
+        let gpu = gpu_batches(&ctx, &res, &opts);
+        let st = &gpu[0].stats[0];
+        assert!(st.failed == 0 && st.final_step == res.grid.steps, "{graph} N = {agents}: {st:?}");
+        let (g, t) = (concat(&gpu).1, concat(&cpu_batches(&mut TwinKernel, &res, 1)).1);
+        assert!(g.iter().all(|&x| x > 0.0), "{graph} N = {agents}: every checkpoint written");
+        let (worst, _) = deviations(&g, &t);
+        assert!(worst < 1e-3, "{graph} N = {agents}: the twin's Φ differs by {worst:e}");
+    }
+}
+
+/// A dispatch that llvmpipe's loop limit cuts short marks its live paths, so that the
+/// batch is refused even when a later dispatch of the batch runs to its end (the final
+/// step alone would then look complete): on each kernel, a first dispatch past the limit
+/// and a short last one within it. A 300-agent star's hub sums 299 edges a step, so 400
+/// steps are past the limit; the paper's circle on the small kernel (its loops unrolled but
+/// one per noise group of four steps), 300,000 steps.
+#[test]
+fn a_dispatch_cut_short_by_the_driver_is_an_error_even_when_a_later_one_completes() {
+    use formation_ensemble::gpu::engine::loop_iteration_limit;
+    let Some(ctx) = test_context() else { return };
+    let circle = Scenario { paths: 1, t_end: 300.1, ..Scenario { dt: 0.001, ..Scenario::default() } }.resolve().unwrap();
+    for (res, kind, first) in [(large("star", 300, 2, Scheme::Em, 0.5), KernelKind::Large, 400), (circle, KernelKind::Small, 300_000)] {
+        assert!(res.grid.steps > first);
+        let opts = GpuRunOptions { kernel: Some(kind), dispatch_steps: Some(first), ..GpuRunOptions::default() };
+        let out = run_paths(&ctx, &res, 0, 1, &opts, &|_| true, &mut |_| Ok(()));
+        match loop_iteration_limit(&ctx) {
+            Some(_) => {
+                let err = out.expect_err("a dispatch past the loop limit must not pass for a result").to_string();
+                assert!(err.contains("without a failure") && err.contains(&format!("of {}", res.grid.steps)), "{err}");
+            }
+            None => {
+                out.unwrap();
+            }
+        }
+    }
+}

@@ -4,7 +4,7 @@
 //! formulas as the one-path twins; in `f32` they are the shader's operations in the
 //! shader's order.
 
-use crate::kernel::{CellParams, EmParams, PathStats, NEVER};
+use crate::kernel::{CellParams, EmParams, PathStats, CUT_SHORT, NEVER};
 use crate::model::scheme::{averaged_normal, SCHEME_AVERAGED_NOISE, SCHEME_TRAPEZOIDAL_DRIFT};
 use crate::rng;
 use std::ops::{Add, Div, Mul, Sub};
@@ -204,6 +204,15 @@ pub fn heun_corrector<T: Real>(xbar: T, drift_at_xbar: T, drift_at_x: T) -> T {
     xbar + T::from_f32(0.5) * (drift_at_xbar - drift_at_x)
 }
 
+/// Marks a live path that did not complete every step of the dispatch [`CUT_SHORT`]
+/// (on the CPU it never happens; a driver that ends a shader's loops early does it).
+#[inline]
+pub fn check_ran_every_step(params: &EmParams, st: &mut PathStats) {
+    if st.failed == 0 && st.final_step != params.step_begin + params.step_count {
+        st.failed = CUT_SHORT;
+    }
+}
+
 /// Records the first step at which Φ < ε for each of the `n_eps` thresholds.
 #[inline]
 pub fn record_hits(params: &EmParams, n_eps: usize, phi: f32, step: u32, st: &mut PathStats) {
@@ -224,4 +233,22 @@ pub fn dot<T: Real>(a: [T; 3], b: [T; 3]) -> T {
 #[inline(always)]
 pub fn sub<T: Real>(a: [T; 3], b: [T; 3]) -> [T; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_live_path_short_of_its_dispatch_is_marked_cut_short() {
+        let params = EmParams { step_begin: 8, step_count: 4, ..bytemuck::Zeroable::zeroed() };
+        let after = |failed: u32, final_step: u32| {
+            let mut st = PathStats { failed, final_step, ..PathStats::fresh() };
+            check_ran_every_step(&params, &mut st);
+            st.failed
+        };
+        assert_eq!(after(0, 12), 0, "every step run");
+        assert_eq!(after(0, 10), CUT_SHORT, "two steps short");
+        assert_eq!(after(1, 10), 1, "a failure stays a failure");
+    }
 }

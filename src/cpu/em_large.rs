@@ -239,6 +239,7 @@ pub fn em_large(
             phi_ck[local * n_ck + ((step + 1) / params.checkpoint_every) as usize] = total;
         }
     }
+    check_ran_every_step(params, st);
     if st.failed == 0 && params.step_begin + params.step_count == params.total_steps {
         for lid in 0..WORKGROUP {
             (red_phi[lid], red_min[lid]) = initial_phase(sh, a, lid);

@@ -311,6 +311,7 @@ pub fn em_small(
         group_steps(sh, params, a, inc, drift, zw, &mut bk, cell, s);
     }
     let st = bk.st;
+    check_ran_every_step(params, st);
     if st.failed == 0 && st.final_step == params.total_steps {
         st.min_edge = st.min_edge.min(min_edge_length(sh, a));
     }

@@ -12,7 +12,7 @@ use crate::error::{Error, Result};
 use crate::kernel::bins::{self, BinLayout};
 use crate::kernel::{
     base_params, cell_params, check_fits_f32, drive, final_phi_of, sample_initial_conditions, split_batches, BatchResult, BinParams,
-    CellParams, EmParams, KernelKind, LargeShape, PathKernel, PathStats, PhiloxQuery, Progress, SmallShape, SMALL_WORKGROUP,
+    CellParams, EmParams, KernelKind, LargeShape, PathKernel, PathStats, PhiloxQuery, Progress, SmallShape, CUT_SHORT, SMALL_WORKGROUP,
 };
 use crate::rng;
 use crate::scenario::Resolved;
@@ -30,6 +30,10 @@ pub struct GpuRunOptions {
     pub memory_budget: u64,
     /// Target length of one dispatch, in milliseconds (default: 40).
     pub target_dispatch_ms: f64,
+    /// Steps of every dispatch, rounded down to a noise group (default: none: adapted to
+    /// `target_dispatch_ms` within the driver's loop limit). A fixed length is run as
+    /// asked, even beyond a driver's loop limit: a path cut short there is an error.
+    pub dispatch_steps: Option<u32>,
     /// Force the kernel (default: small when the formation fits, else large).
     pub kernel: Option<KernelKind>,
     /// Force Philox's multiply (default: the context's choice, see [`choose_philox_mul`]).
@@ -44,6 +48,7 @@ impl Default for GpuRunOptions {
             max_batch_paths: None,
             memory_budget: 512 << 20,
             target_dispatch_ms: 40.0,
+            dispatch_steps: None,
             kernel: None,
             philox_mul: None,
             checkpoints: CheckpointReadback::Auto,
@@ -162,6 +167,22 @@ pub struct EmKernel {
     n_coords: usize,
     n_edges: usize,
     dim: usize,
+    /// Large kernel: per step and CSR loop, the iterations of the busiest lanes (see
+    /// [`csr_loop_iterations`]).
+    csr_iterations: u64,
+    /// The scheme's trapezoidal drift (Heun's two more phases a step).
+    trapezoidal: bool,
+}
+
+/// The iterations a CSR loop of the large kernel runs per step in lanes that execute
+/// together: invocation `lid` sums the edges of agents `lid`, `lid + W`, … (W the
+/// workgroup size), and lanes run each of those rounds as long as their busiest agent,
+/// so Σ over rounds of the largest degree in the round (a hub's degree, not 2|E|).
+pub fn csr_loop_iterations(sys: &crate::model::System) -> u64 {
+    let csr = sys.graph.csr();
+    let w = crate::kernel::LARGE_WORKGROUP as usize;
+    let degrees: Vec<u64> = csr.offsets.windows(2).map(|o| (o[1] - o[0]) as u64).collect();
+    degrees.chunks(w).map(|round| round.iter().copied().max().unwrap_or(0)).sum()
 }
 
 /// Loop iterations Mesa's llvmpipe (lavapipe) lets one invocation run: every loop of a
@@ -182,17 +203,48 @@ impl EmKernel {
     /// (the edge's vector, the agents it moves, Heun's second drift), per ε, per noise
     /// block, and for the large kernel per agent's edges and the workgroup reduction.
     pub fn loop_iterations_per_step(&self, n_eps: usize) -> u64 {
-        let (c, e, d) = (self.n_coords as u64, self.n_edges as u64, self.dim as u64);
+        let (c, e, d, n_eps) = (self.n_coords as u64, self.n_edges as u64, self.dim as u64, n_eps as u64);
         let per = match self.kind {
-            KernelKind::Small => 6 * c + e * (8 * d + 4) + n_eps as u64 + 8,
-            // One workgroup per path: an invocation handles every WORKGROUP-th agent,
-            // edge and block, but an agent's edges (CSR) may be all of them.
+            KernelKind::Small => 6 * c + e * (8 * d + 4) + n_eps + 8,
+            // One workgroup per path: an invocation handles every W-th noise block (its
+            // normals, twice four with averaged noise, and per edge its vector, target,
+            // increment and drift: 5 per dimension), every W-th agent (its update, and its
+            // edges: `csr_iterations`) in the agent phase, with Heun's drift also every
+            // W-th edge in its second drift and every W-th agent in its corrector; then
+            // the workgroup reduction and the ε loop.
             KernelKind::Large => {
-                let strided = |x: u64| x.div_ceil(crate::kernel::LARGE_WORKGROUP as u64);
-                6 * strided(c) + 4 * e * (2 * d + 2) + strided(e) * (8 * d + 4) + n_eps as u64 + 32
+                let w = crate::kernel::LARGE_WORKGROUP as u64;
+                let (blocks, agents, edges) = (e.div_ceil(4).div_ceil(w), (c / d.max(1)).div_ceil(w), e.div_ceil(w));
+                let agent_phase = (agents + self.csr_iterations) * (1 + d);
+                let heun = if self.trapezoidal { edges * (1 + 3 * d) + agent_phase } else { 0 };
+                1 + blocks * (9 + 4 * (1 + 5 * d)) + agent_phase + heun + (w.ilog2() as u64 + 1) + n_eps + 1
             }
         };
         per.max(1)
+    }
+
+    /// An upper bound on the loop iterations of a dispatch outside its steps (Φ and the
+    /// shortest edge before the first step and after the last, loading and storing the
+    /// configuration), counted as [`EmKernel::loop_iterations_per_step`] counts.
+    pub fn loop_iterations_per_dispatch(&self, n_eps: usize) -> u64 {
+        let (c, e, d, n_eps) = (self.n_coords as u64, self.n_edges as u64, self.dim as u64, n_eps as u64);
+        match self.kind {
+            // Load, Φ and store, the shortest edge, the first noise group and ε: fewer
+            // loops than a step has.
+            KernelKind::Small => self.loop_iterations_per_step(n_eps as usize),
+            // Twice (first and last step) Φ over the invocation's coordinates, the
+            // shortest of its edges, and the reduction.
+            KernelKind::Large => {
+                let w = crate::kernel::LARGE_WORKGROUP as u64;
+                2 * (c.div_ceil(w) + e.div_ceil(w) * (1 + 2 * d) + w.ilog2() as u64 + 1) + n_eps + 1
+            }
+        }
+    }
+
+    /// The most steps one dispatch may run under a driver's loop limit of `limit`
+    /// iterations per invocation (at least 0).
+    pub fn steps_within_loop_limit(&self, limit: u64, n_eps: usize) -> u64 {
+        limit.saturating_sub(self.loop_iterations_per_dispatch(n_eps)) / self.loop_iterations_per_step(n_eps)
     }
 
     /// Compiles (or fetches from the cache) the kernel for `res`'s system with the
@@ -220,7 +272,17 @@ impl EmKernel {
                 (ctx.pipeline("em_large", &shaders::em_large_source(&sh, mul, res.scenario.scheme), "em_large")?, Some((g, t)))
             }
         };
-        Ok(EmKernel { kind, pipeline, large_inputs, n_coords: sys.n_coords(), n_edges: sys.graph.n_edges(), dim: sys.dim() })
+        let csr_iterations = if kind == KernelKind::Large { csr_loop_iterations(sys) } else { 0 };
+        Ok(EmKernel {
+            kind,
+            pipeline,
+            large_inputs,
+            n_coords: sys.n_coords(),
+            n_edges: sys.graph.n_edges(),
+            dim: sys.dim(),
+            csr_iterations,
+            trapezoidal: res.scenario.scheme.trapezoidal_drift(),
+        })
     }
 
     /// Device bytes one path needs.
@@ -590,15 +652,14 @@ impl GpuKernel<'_> {
                 // Start small enough that even a slow adapter returns quickly, then adapt.
                 let edges = res.system.graph.n_edges().max(1) as u64;
                 let first = ((1u64 << 22) / (b.n as u64 * b.n_cells as u64 * edges)).clamp(1, total_steps as u64) as u32;
-                // Under a driver's loop limit (less the last step's final edge lengths).
+                // Under a driver's loop limit.
                 let max_steps = loop_iteration_limit(ctx).map_or(total_steps, |limit| {
-                    let per_step = kernel.loop_iterations_per_step(res.record.eps.len());
-                    (limit.saturating_sub(per_step) / per_step).min(total_steps as u64) as u32
+                    kernel.steps_within_loop_limit(limit, res.record.eps.len()).min(total_steps as u64) as u32
                 });
                 DispatchLength::new(first, max_steps.max(1), self.opts.target_dispatch_ms / 1e3)
             })
             .next();
-        let count = per_dispatch.min(total_steps - b.submitted_steps);
+        let count = self.opts.dispatch_steps.map_or(per_dispatch, noise_aligned).min(total_steps - b.submitted_steps);
         let params = EmParams {
             path_offset: b.offset,
             n_paths: b.n,
@@ -653,11 +714,11 @@ impl GpuKernel<'_> {
         let r = b.readback.take().ok_or_else(|| Error::Gpu("a batch was read back before its last dispatch".into()))?;
         let final_state: Vec<f32> = r.state.read()?;
         let stats: Vec<PathStats> = r.stats.read()?;
-        // Every path that did not fail ran every step: a driver that ends a kernel's loops
-        // early (see LLVMPIPE_LOOP_ITERATIONS) must not pass for a result.
-        if let Some(st) = stats.iter().find(|st| st.failed == 0 && st.final_step != res.grid.steps) {
+        // Every path that did not fail ran every step of every dispatch: a driver that ends
+        // a kernel's loops early (see LLVMPIPE_LOOP_ITERATIONS) must not pass for a result.
+        if let Some(st) = stats.iter().find(|st| st.failed == CUT_SHORT || (st.failed == 0 && st.final_step != res.grid.steps)) {
             return Err(Error::Gpu(format!(
-                "the adapter stopped a path after {} of {} steps without a failure: its driver ended the kernel's loops early (llvmpipe \
+                "the adapter stopped a path after step {} of {} without a failure: its driver ended the kernel's loops early (llvmpipe \
                  ends them after {LLVMPIPE_LOOP_ITERATIONS} loop iterations per invocation); nothing of this batch is used",
                 st.final_step, res.grid.steps
             )));

@@ -312,6 +312,21 @@ mod tests {
     }
 
     #[test]
+    fn path_stats_markers_match_their_wgsl_twins() {
+        let sys = &systems()[0];
+        let (m, _) = validate(&em_small_source(&SmallShape::new(sys, 3), PhiloxMul::Halves, Scheme::Em)).unwrap();
+        let constant = |name: &str| {
+            let (_, c) = m.constants.iter().find(|(_, c)| c.name.as_deref() == Some(name)).unwrap_or_else(|| panic!("no {name}"));
+            match m.global_expressions[c.init] {
+                naga::Expression::Literal(naga::Literal::U32(v)) => v,
+                ref other => panic!("{name}: {other:?}"),
+            }
+        };
+        assert_eq!(constant("NEVER"), crate::kernel::NEVER);
+        assert_eq!(constant("CUT_SHORT"), crate::kernel::CUT_SHORT);
+    }
+
+    #[test]
     fn hex_literals_are_exact() {
         for x in [1.0f32, -0.1, 3.4e38, 1e-40, 0.70710677, std::f32::consts::TAU] {
             let s = wgsl_f32(x);

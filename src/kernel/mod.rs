@@ -15,7 +15,7 @@ pub use driver::{drive, drive_all, sample_initial_conditions, split_batches, Pat
 pub use shape::{
     check_fits_f32, is_small, KernelKind, LargeShape, SmallShape, LARGE_WORKGROUP, SMALL_MAX_AGENTS, SMALL_MAX_EDGES, SMALL_WORKGROUP,
 };
-pub use types::{BinParams, CellParams, EmParams, PathStats, PhiloxQuery, NEVER};
+pub use types::{BinParams, CellParams, EmParams, PathStats, PhiloxQuery, CUT_SHORT, NEVER};
 
 use crate::scenario::Resolved;
 use crate::stats::CheckpointStats;

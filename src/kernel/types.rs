@@ -64,7 +64,8 @@ pub struct CellParams {
 pub struct PathStats {
     /// Shortest edge length seen.
     pub min_edge: f32,
-    /// 1 when a non-finite value appeared (the path stopped).
+    /// 0 while the path runs, 1 when a non-finite value appeared (the path stopped),
+    /// [`CUT_SHORT`] when a dispatch ended its steps early without a failure.
     pub failed: u32,
     /// Steps that began with an edge shorter than the collision threshold.
     pub near_collision_steps: u32,
@@ -76,6 +77,13 @@ pub struct PathStats {
 
 /// "Not reached" in [`PathStats::hit_step`].
 pub const NEVER: u32 = u32::MAX;
+
+/// [`PathStats::failed`] of a path that neither failed nor ran every step of a dispatch:
+/// the driver ended the kernel's loops early (see `gpu::LLVMPIPE_LOOP_ITERATIONS`). Later
+/// dispatches skip it like a failed path, and the host refuses its batch.
+pub const CUT_SHORT: u32 = 2;
+// Neither 0 (running) nor 1 (non-finite).
+const _: () = assert!(CUT_SHORT > 1);
 
 impl PathStats {
     /// The state of a path before its first step.
