@@ -416,8 +416,9 @@ pub fn choose_philox_mul(ctx: &GpuContext, res: &Resolved) -> Result<PhiloxMul> 
     let chosen = if muls.len() == 1 || !crate::kernel::is_small(&res.system) {
         PhiloxMul::Halves
     } else {
-        let probe =
-            crate::scenario::Scenario { paths: 4096, t_end: res.grid.dt * 256.0, checkpoints: 1, ..res.scenario.clone() }.resolve()?;
+        let steps = probe_steps(res.system.graph.n_edges());
+        let probe = crate::scenario::Scenario { paths: 4096, t_end: res.grid.dt * steps as f64, checkpoints: 1, ..res.scenario.clone() }
+            .resolve()?;
         let mut best = (f64::INFINITY, PhiloxMul::Halves);
         for &m in &muls {
             let mut k = GpuKernel::with_kernel(
@@ -440,6 +441,14 @@ pub fn choose_philox_mul(ctx: &GpuContext, res: &Resolved) -> Result<PhiloxMul> 
     };
     ctx.set_philox_mul(chosen)?;
     Ok(chosen)
+}
+
+/// Steps of the multiply probe's dispatches for a formation of `n_edges` edges: about the
+/// paper circle's 4096 paths × 256 steps of edge work whatever the edges (256 steps of a
+/// 29-edge tree took 18 s of start-up on lavapipe), in whole noise groups.
+pub fn probe_steps(n_edges: usize) -> u32 {
+    let steps = (256 * 5 / n_edges.max(1) as u32).clamp(16, 256);
+    steps / rng::NOISE_GROUP_ALIGN * rng::NOISE_GROUP_ALIGN
 }
 
 /// The GPU backend for one run, or for several sweep cells run together: the compiled
@@ -986,7 +995,19 @@ pub fn philox_words_with(ctx: &GpuContext, queries: &[PhiloxQuery], mul: PhiloxM
 
 #[cfg(test)]
 mod tests {
-    use super::{default_batch_paths, DispatchLength, FULL_DEVICE_PATHS};
+    use super::{default_batch_paths, probe_steps, DispatchLength, FULL_DEVICE_PATHS};
+
+    #[test]
+    fn the_multiply_probe_does_about_the_same_edge_work_for_every_formation() {
+        assert_eq!(probe_steps(5), 256, "the paper circle's probe as it was");
+        for e in 1..=64usize {
+            let s = probe_steps(e);
+            assert!(s.is_multiple_of(crate::rng::NOISE_GROUP_ALIGN) && (16..=256).contains(&s), "{e} edges: {s} steps");
+            // Within a noise group of the circle's edge work, or at the shortest probe.
+            let work = s as usize * e;
+            assert!(work <= 256 * 5 && (work + 4 * e >= 256 * 5 || s == 16 || s == 256), "{e} edges: {s} steps");
+        }
+    }
 
     /// The lengths chosen for dispatches that cost `fixed + per_step·steps` seconds.
     fn lengths(first: u32, fixed: f64, per_step: f64, n: usize) -> Vec<u32> {
