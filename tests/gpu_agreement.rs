@@ -522,6 +522,7 @@ fn a_dispatch_cut_short_by_the_driver_is_an_error_even_when_a_later_one_complete
             Some(_) => {
                 let err = out.expect_err("a dispatch past the loop limit must not pass for a result").to_string();
                 assert!(err.contains("without a failure") && err.contains(&format!("of {}", res.grid.steps)), "{err}");
+                assert!(err.contains("--backend cpu"), "the error names a backend that runs it: {err}");
             }
             None => {
                 out.unwrap();

@@ -728,7 +728,7 @@ impl GpuKernel<'_> {
         if let Some(st) = stats.iter().find(|st| st.failed == CUT_SHORT || (st.failed == 0 && st.final_step != res.grid.steps)) {
             return Err(Error::Gpu(format!(
                 "the adapter stopped a path after step {} of {} without a failure: its driver ended the kernel's loops early (llvmpipe \
-                 ends them after {LLVMPIPE_LOOP_ITERATIONS} loop iterations per invocation); nothing of this batch is used",
+                 ends them after {LLVMPIPE_LOOP_ITERATIONS} loop iterations per invocation); nothing of this batch is used (the CPU backend, --backend cpu, runs it)",
                 st.final_step, res.grid.steps
             )));
         }
