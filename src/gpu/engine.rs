@@ -179,14 +179,12 @@ pub struct EmKernel {
 /// workgroup size), and lanes run each of those rounds as long as their busiest agent,
 /// so Σ over rounds of the largest degree in the round (a hub's degree, not 2|E|).
 pub fn csr_loop_iterations(sys: &crate::model::System) -> u64 {
-    let csr = sys.graph.csr();
     let w = crate::kernel::LARGE_WORKGROUP as usize;
-    let degrees: Vec<u64> = csr.offsets.windows(2).map(|o| (o[1] - o[0]) as u64).collect();
-    degrees.chunks(w).map(|round| round.iter().copied().max().unwrap_or(0)).sum()
+    sys.graph.degrees().chunks(w).map(|round| round.iter().copied().max().unwrap_or(0) as u64).sum()
 }
 
-/// Loop iterations Mesa's llvmpipe (lavapipe) lets one invocation run: every loop of a
-/// shader shares one counter, and once it has counted this many iterations every loop
+/// Loop iterations Mesa's llvmpipe (lavapipe) lets one invocation run: the invocations it
+/// runs together in one SIMD register share one counter for all their loops, and once it has counted this many iterations every loop
 /// ends at once, silently (gallivm's `LP_MAX_TGSI_LOOP_ITERATIONS`). A dispatch longer
 /// than that came back cut short: a 30-agent tree's paths stopped at step 536 of 800.
 pub const LLVMPIPE_LOOP_ITERATIONS: u64 = 65_535;
@@ -197,8 +195,9 @@ pub fn loop_iteration_limit(ctx: &GpuContext) -> Option<u64> {
 }
 
 impl EmKernel {
-    /// An upper bound on the loop iterations one invocation runs per step, counting
-    /// every loop of the kernel as if none were unrolled: per coordinate (clearing the
+    /// An upper bound on the loop iterations one invocation (and the invocations run
+    /// together with it) runs per step, counting every loop of the kernel as if none
+    /// were unrolled: per coordinate (clearing the
     /// increments and the drift, Φ, Heun's predicted point), per edge and dimension
     /// (the edge's vector, the agents it moves, Heun's second drift), per ε, per noise
     /// block, and for the large kernel per agent's edges and the workgroup reduction.

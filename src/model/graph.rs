@@ -342,14 +342,20 @@ impl Graph {
         self.edges.len() + 1 == self.n_agents
     }
 
-    /// The CSR adjacency; neighbours of each agent in edge order.
-    pub fn csr(&self) -> Csr {
-        let n = self.n_agents;
-        let mut degree = vec![0u32; n];
+    /// The degree of each agent (its number of edges).
+    pub fn degrees(&self) -> Vec<u32> {
+        let mut degree = vec![0u32; self.n_agents];
         for &(i, j) in &self.edges {
             degree[i as usize] += 1;
             degree[j as usize] += 1;
         }
+        degree
+    }
+
+    /// The CSR adjacency; neighbours of each agent in edge order.
+    pub fn csr(&self) -> Csr {
+        let n = self.n_agents;
+        let degree = self.degrees();
         let mut offsets = vec![0u32; n + 1];
         for v in 0..n {
             offsets[v + 1] = offsets[v] + degree[v];
