@@ -77,7 +77,8 @@ fn main() {
             let _ = rate(&engine, &Scenario { t_end: 0.05, checkpoints: 1, ..scenario.clone() }, 64); // compiles the pipeline
             if let Engine::Gpu(ctx) = &engine {
                 let m = ctx.philox_mul().map_or("none", |m| m.name());
-                println!("  gpu: Philox multiply {m} (measured among {:?})", ctx.philox_muls());
+                let timed: Vec<String> = ctx.philox_timings().iter().map(|(m, s)| format!("{} {s:.3} s", m.name())).collect();
+                println!("  gpu: Philox multiply {m} (measured among {:?}: {})", ctx.philox_muls(), timed.join(", "));
                 // What a batch copies back to the host, per path: every path's checkpoint Φ,
                 // and binned on the device (the default for batches of this size).
                 use formation_ensemble::gpu::engine::{run_paths, CheckpointReadback, GpuRunOptions};

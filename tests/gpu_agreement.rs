@@ -289,9 +289,49 @@ fn int64_philox_kernel_equals_the_halves_kernel() {
     let halves = concat(&gpu_batches(&ctx, &res, &GpuRunOptions { philox_mul: Some(PhiloxMul::Halves), ..Default::default() }));
     let int64 = concat(&gpu_batches(&ctx, &res, &GpuRunOptions { philox_mul: Some(PhiloxMul::Int64), ..Default::default() }));
     assert!(halves == int64, "the int64 and halves kernels differ");
+    // The large kernel too (a formation the measured choice now reaches).
+    let res = Scenario { paths: 6, ..near_target("circle", 40, None, "polygon:6.37").scenario }.resolve().unwrap();
+    let run =
+        |m| concat(&gpu_batches(&ctx, &res, &GpuRunOptions { kernel: Some(KernelKind::Large), philox_mul: Some(m), ..Default::default() }));
+    assert!(run(PhiloxMul::Halves) == run(PhiloxMul::Int64), "the int64 and halves large kernels differ");
     // The choice made by measurement is one of the two, and sticks.
-    let chosen = formation_ensemble::gpu::engine::choose_philox_mul(&ctx, &res).unwrap();
-    println!("{}: measured choice {}", ctx.describe(), chosen.name());
+    let chosen = formation_ensemble::gpu::engine::choose_philox_mul(&ctx).unwrap();
+    println!("{}: measured choice {} ({:?})", ctx.describe(), chosen.name(), ctx.philox_timings());
+    assert_eq!(ctx.philox_mul(), Some(chosen));
+}
+
+/// The multiply is measured once per context, on the paper circle whatever the run's
+/// formation: a large formation gets a measured choice (not Halves by assumption), and a
+/// small formation's kernel is compiled once, with the chosen multiply only.
+#[test]
+fn the_philox_multiply_is_measured_once_on_the_circle_whatever_the_formation() {
+    use formation_ensemble::gpu::engine::EmKernel;
+    let Some(ctx) = test_context() else { return };
+    let muls = ctx.philox_muls();
+    // A large formation first: before, it took Halves unmeasured.
+    let large = near_target("circle", 40, None, "polygon:6.37");
+    let k = EmKernel::new(&ctx, &large, None).unwrap();
+    assert_eq!(k.kind, KernelKind::Large);
+    let chosen = ctx.philox_mul().expect("a multiply is chosen");
+    let timings = ctx.philox_timings();
+    println!("{}: {} from {timings:?}", ctx.describe(), chosen.name());
+    if muls.len() > 1 {
+        assert_eq!(timings.iter().map(|t| t.0).collect::<Vec<_>>(), muls, "every multiply timed");
+        assert!(timings.iter().all(|t| t.1.is_finite() && t.1 > 0.0), "{timings:?}");
+        let fastest = timings.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap().0;
+        assert_eq!(chosen, fastest, "the faster one chosen");
+        // The probe's two circle kernels and the formation's.
+        assert_eq!(ctx.cached_pipelines(), 3);
+    } else {
+        assert!(timings.is_empty(), "nothing to time with one multiply");
+        assert_eq!(ctx.cached_pipelines(), 1);
+    }
+    // A small formation later: no second probe, its kernel compiled once.
+    let before = ctx.cached_pipelines();
+    let small = near_target("tree", 7, Some(3), "random:1.5");
+    assert_eq!(EmKernel::new(&ctx, &small, None).unwrap().kind, KernelKind::Small);
+    assert_eq!(ctx.cached_pipelines(), before + 1, "one more kernel: the tree's with the chosen multiply");
+    assert_eq!(ctx.philox_timings(), timings, "measured once");
     assert_eq!(ctx.philox_mul(), Some(chosen));
 }
 

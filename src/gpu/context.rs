@@ -37,6 +37,8 @@ pub struct GpuContext {
     /// The Philox multiply chosen for this adapter (by [`GpuContext::set_philox_mul`],
     /// else measured on first use by the engine).
     philox_mul: Mutex<Option<crate::gpu::shaders::PhiloxMul>>,
+    /// The probe's seconds per multiply, where the choice was measured.
+    philox_timings: Mutex<Vec<(crate::gpu::shaders::PhiloxMul, f64)>>,
     pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
 }
 
@@ -140,7 +142,17 @@ impl GpuContext {
             trace: wgpu::Trace::Off,
         }))
         .map_err(|e| Error::Gpu(format!("cannot create a device on {}: {e}", info.name)))?;
-        Ok(GpuContext { adapter, device, queue, info, limits, int64, philox_mul: Mutex::new(None), pipelines: Mutex::new(HashMap::new()) })
+        Ok(GpuContext {
+            adapter,
+            device,
+            queue,
+            info,
+            limits,
+            int64,
+            philox_mul: Mutex::new(None),
+            philox_timings: Mutex::new(Vec::new()),
+            pipelines: Mutex::new(HashMap::new()),
+        })
     }
 
     /// A one-line description of the adapter in use.
@@ -180,6 +192,22 @@ impl GpuContext {
         }
         *self.philox_mul.lock().expect("philox choice") = Some(mul);
         Ok(())
+    }
+
+    /// The seconds the probe took with each multiply, where [`crate::gpu::engine::choose_philox_mul`]
+    /// measured them (empty where the choice was set, or the adapter has one multiply).
+    pub fn philox_timings(&self) -> Vec<(crate::gpu::shaders::PhiloxMul, f64)> {
+        self.philox_timings.lock().expect("philox timings").clone()
+    }
+
+    /// Records the probe's timings (see [`GpuContext::philox_timings`]).
+    pub fn set_philox_timings(&self, timings: Vec<(crate::gpu::shaders::PhiloxMul, f64)>) {
+        *self.philox_timings.lock().expect("philox timings") = timings;
+    }
+
+    /// Pipelines compiled so far (each distinct source once).
+    pub fn cached_pipelines(&self) -> usize {
+        self.pipelines.lock().expect("pipeline cache").len()
     }
 
     /// The compute pipeline of a composed WGSL source, compiled once and cached.

@@ -249,7 +249,7 @@ impl EmKernel {
     /// Compiles (or fetches from the cache) the kernel for `res`'s system with the
     /// context's Philox multiply (measured on first use: [`choose_philox_mul`]).
     pub fn new(ctx: &GpuContext, res: &Resolved, kind: Option<KernelKind>) -> Result<Self> {
-        let mul = choose_philox_mul(ctx, res)?;
+        let mul = choose_philox_mul(ctx)?;
         Self::with_mul(ctx, res, kind, mul)
     }
 
@@ -403,51 +403,60 @@ impl GpuRunInfo {
     }
 }
 
+/// Paths and steps of the Philox-multiply probe: workload P's paper circle, 4096 paths ×
+/// 256 steps (one dispatch each).
+pub const PROBE_PATHS: u64 = 4096;
+/// See [`PROBE_PATHS`].
+pub const PROBE_STEPS: u32 = 256;
+/// Timed runs of the probe per multiply (the best counts), after one warm-up run.
+pub const PROBE_ROUNDS: usize = 3;
+
 /// The Philox multiply of this context: the one set, else — where the adapter offers
-/// `SHADER_INT64` — the faster of the two on a short dispatch of `res`'s small kernel
-/// (both give the same bits; on lavapipe the 64-bit product was slower), remembered for
-/// later kernels. Never assumed from the adapter's name or type.
-pub fn choose_philox_mul(ctx: &GpuContext, res: &Resolved) -> Result<PhiloxMul> {
+/// `SHADER_INT64` — the faster of the two (the same bits) on short runs of the paper
+/// circle's small kernel, the best of [`PROBE_ROUNDS`] each, interleaved; remembered with
+/// its timings ([`GpuContext::philox_timings`]) for every later kernel.
+/// A property of the adapter, so measured on one fixed formation whatever the run's: a
+/// large formation gets a measured choice too, and a formation slow to compile is not
+/// compiled once per multiply (a 30-agent tree's small kernel takes 6–8 s on lavapipe,
+/// the circle's 0.4 s). Never assumed from the adapter's name or type.
+pub fn choose_philox_mul(ctx: &GpuContext) -> Result<PhiloxMul> {
     if let Some(m) = ctx.philox_mul() {
         return Ok(m);
     }
     let muls = ctx.philox_muls();
-    let chosen = if muls.len() == 1 || !crate::kernel::is_small(&res.system) {
-        PhiloxMul::Halves
-    } else {
-        let steps = probe_steps(res.system.graph.n_edges());
-        let probe = crate::scenario::Scenario { paths: 4096, t_end: res.grid.dt * steps as f64, checkpoints: 1, ..res.scenario.clone() }
-            .resolve()?;
-        let mut best = (f64::INFINITY, PhiloxMul::Halves);
-        for &m in &muls {
-            let mut k = GpuKernel::with_kernel(
-                ctx,
-                EmKernel::with_mul(ctx, &probe, Some(KernelKind::Small), m)?,
-                &probe,
-                // The multiply alone is timed: no binning (the same work for both).
-                &GpuRunOptions { checkpoints: CheckpointReadback::PerPath, ..GpuRunOptions::default() },
-            )?;
-            let init = crate::kernel::sample_initial_conditions(&probe, 0, 4096);
-            k.run_batch(&probe, 0, &init, &|_| true)?; // warm-up: pipeline creation, first dispatch
+    if muls.len() == 1 {
+        ctx.set_philox_mul(muls[0])?;
+        return Ok(muls[0]);
+    }
+    let circle = crate::scenario::Scenario::preset("paper-circle")?;
+    let probe =
+        crate::scenario::Scenario { paths: PROBE_PATHS, t_end: circle.dt * PROBE_STEPS as f64, checkpoints: 1, ..circle }.resolve()?;
+    let init = crate::kernel::sample_initial_conditions(&probe, 0, PROBE_PATHS as u32);
+    let mut kernels = Vec::new();
+    for &m in &muls {
+        let mut k = GpuKernel::with_kernel(
+            ctx,
+            EmKernel::with_mul(ctx, &probe, Some(KernelKind::Small), m)?,
+            &probe,
+            // The multiply alone is timed: no binning (the same work for both), one dispatch.
+            &GpuRunOptions { checkpoints: CheckpointReadback::PerPath, dispatch_steps: Some(PROBE_STEPS), ..GpuRunOptions::default() },
+        )?;
+        k.run_batch(&probe, 0, &init, &|_| true)?; // warm-up: pipeline creation, first dispatch
+        kernels.push((m, k, f64::INFINITY));
+    }
+    // Best of three, interleaved, so that a passing slowdown of the machine does not decide.
+    for _ in 0..PROBE_ROUNDS {
+        for (_, k, best) in &mut kernels {
             let t0 = Instant::now();
             k.run_batch(&probe, 0, &init, &|_| true)?;
-            let secs = t0.elapsed().as_secs_f64();
-            if secs < best.0 {
-                best = (secs, m);
-            }
+            *best = best.min(t0.elapsed().as_secs_f64());
         }
-        best.1
-    };
+    }
+    let timings: Vec<(PhiloxMul, f64)> = kernels.into_iter().map(|(m, _, best)| (m, best)).collect();
+    let chosen = timings.iter().min_by(|a, b| a.1.total_cmp(&b.1)).map(|t| t.0).unwrap_or(PhiloxMul::Halves);
+    ctx.set_philox_timings(timings);
     ctx.set_philox_mul(chosen)?;
     Ok(chosen)
-}
-
-/// Steps of the multiply probe's dispatches for a formation of `n_edges` edges: about the
-/// paper circle's 4096 paths × 256 steps of edge work whatever the edges (256 steps of a
-/// 29-edge tree took 18 s of start-up on lavapipe), in whole noise groups.
-pub fn probe_steps(n_edges: usize) -> u32 {
-    let steps = (256 * 5 / n_edges.max(1) as u32).clamp(16, 256);
-    steps / rng::NOISE_GROUP_ALIGN * rng::NOISE_GROUP_ALIGN
 }
 
 /// The GPU backend for one run, or for several sweep cells run together: the compiled
@@ -994,19 +1003,7 @@ pub fn philox_words_with(ctx: &GpuContext, queries: &[PhiloxQuery], mul: PhiloxM
 
 #[cfg(test)]
 mod tests {
-    use super::{default_batch_paths, probe_steps, DispatchLength, FULL_DEVICE_PATHS};
-
-    #[test]
-    fn the_multiply_probe_does_about_the_same_edge_work_for_every_formation() {
-        assert_eq!(probe_steps(5), 256, "the paper circle's probe as it was");
-        for e in 1..=64usize {
-            let s = probe_steps(e);
-            assert!(s.is_multiple_of(crate::rng::NOISE_GROUP_ALIGN) && (16..=256).contains(&s), "{e} edges: {s} steps");
-            // Within a noise group of the circle's edge work, or at the shortest probe.
-            let work = s as usize * e;
-            assert!(work <= 256 * 5 && (work + 4 * e >= 256 * 5 || s == 16 || s == 256), "{e} edges: {s} steps");
-        }
-    }
+    use super::{default_batch_paths, DispatchLength, FULL_DEVICE_PATHS};
 
     /// The lengths chosen for dispatches that cost `fixed + per_step·steps` seconds.
     fn lengths(first: u32, fixed: f64, per_step: f64, n: usize) -> Vec<u32> {
