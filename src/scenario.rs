@@ -310,8 +310,19 @@ impl Scenario {
             (GraphSpec::File(_), a) => a,
             (_, a) => Some(a.unwrap_or(5)),
         };
+        // Where the agent count is known without the graph, the targets first: a bad
+        // --targets is reported at once, not after building a large graph (a complete
+        // graph of 4096 agents takes seconds).
+        let known = match &self.graph {
+            GraphSpec::File(_) => None,
+            _ => agents.filter(|n| (2..=crate::model::graph::MAX_AGENTS).contains(n)),
+        };
+        let early = known.map(|n| Targets::build(&self.targets, n, self.dim, graph_seed)).transpose()?;
         let graph = self.graph.build(agents, graph_seed)?;
-        let targets = Targets::build(&self.targets, graph.n_agents(), self.dim, graph_seed)?;
+        let targets = match early {
+            Some(t) => t,
+            None => Targets::build(&self.targets, graph.n_agents(), self.dim, graph_seed)?,
+        };
         let init = InitialCondition::build(&self.init, &targets, self.recentre)?;
         let system = System::new(graph, targets, cooling)?;
         let grid = TimeGrid { dt: self.dt, steps, checkpoint_every: (steps / self.checkpoints).max(1) };
@@ -339,6 +350,39 @@ mod tests {
         assert_eq!(r.grid.steps, 1_000_000);
         assert_eq!(r.grid.n_checkpoints(), 101);
         assert!(r.init.is_fixed());
+    }
+
+    #[test]
+    fn the_targets_are_checked_before_the_graph_is_built() {
+        // A complete graph of 5000 agents is refused, but the paper's targets for it are
+        // the first mistake told: the targets are built before the graph.
+        let bad = |graph: &str, agents| {
+            Scenario { graph: graph.parse().unwrap(), agents: Some(agents), ..Scenario::default() }.resolve().unwrap_err().to_string()
+        };
+        let e = bad("complete", 5000);
+        assert!(e.contains("invalid --targets") && e.contains("not 5000 agents"), "{e}");
+        // The graph's own errors stand where the targets are fine or cannot be built first.
+        let e =
+            Scenario { graph: "complete".parse().unwrap(), agents: Some(5000), targets: "random".parse().unwrap(), ..Scenario::default() }
+                .resolve()
+                .unwrap_err()
+                .to_string();
+        assert!(e.contains("invalid --agents") && e.contains("N ≤ 4096"), "{e}");
+        let e = bad("star", 1);
+        assert!(e.contains("invalid --agents") && e.contains("N ≥ 2"), "{e}");
+        // The early targets are the ones the run uses.
+        for graph in ["star", "circle", "path", "complete", "tree"] {
+            let s = Scenario {
+                graph: graph.parse().unwrap(),
+                agents: Some(7),
+                targets: "random".parse().unwrap(),
+                init: "box".parse().unwrap(),
+                ..Scenario::default()
+            };
+            let r = s.resolve().unwrap();
+            let late = Targets::build(&s.targets, r.system.graph.n_agents(), None, r.scenario.graph_seed.unwrap()).unwrap();
+            assert_eq!(r.system.targets.b, late.b, "{graph}");
+        }
     }
 
     #[test]
