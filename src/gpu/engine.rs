@@ -184,8 +184,9 @@ pub fn csr_loop_iterations(sys: &crate::model::System) -> u64 {
 }
 
 /// Loop iterations Mesa's llvmpipe (lavapipe) lets one invocation run: the invocations it
-/// runs together in one SIMD register share one counter for all their loops, and once it has counted this many iterations every loop
-/// ends at once, silently (gallivm's `LP_MAX_TGSI_LOOP_ITERATIONS`). A dispatch longer
+/// runs together in one SIMD register share one counter for all their loops, and once it
+/// has counted this many iterations every loop ends at once, silently (gallivm's
+/// `LP_MAX_TGSI_LOOP_ITERATIONS`). A dispatch longer
 /// than that came back cut short: a 30-agent tree's paths stopped at step 536 of 800.
 pub const LLVMPIPE_LOOP_ITERATIONS: u64 = 65_535;
 
@@ -404,7 +405,7 @@ impl GpuRunInfo {
 }
 
 /// Paths and steps of the Philox-multiply probe: workload P's paper circle, 4096 paths ×
-/// 256 steps (one dispatch each).
+/// 256 steps, each run one dispatch.
 pub const PROBE_PATHS: u64 = 4096;
 /// See [`PROBE_PATHS`].
 pub const PROBE_STEPS: u32 = 256;
@@ -453,7 +454,7 @@ pub fn choose_philox_mul(ctx: &GpuContext) -> Result<PhiloxMul> {
         }
     }
     let timings: Vec<(PhiloxMul, f64)> = kernels.into_iter().map(|(m, _, best)| (m, best)).collect();
-    let chosen = timings.iter().min_by(|a, b| a.1.total_cmp(&b.1)).map(|t| t.0).unwrap_or(PhiloxMul::Halves);
+    let chosen = timings.iter().min_by(|a, b| a.1.total_cmp(&b.1)).expect("two multiplies timed").0;
     ctx.set_philox_timings(timings);
     ctx.set_philox_mul(chosen)?;
     Ok(chosen)
