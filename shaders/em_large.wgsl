@@ -3,21 +3,29 @@
 // of four, one or two Philox calls each) the increment (u dt + lambda sqrt(dt) xi) d is written
 // once; then per agent the increments of its edges are summed over the CSR adjacency.
 // Both ends read the same edge value, so the centroid stays put without atomics.
+// A hub (an agent of degree above HUB_SEGMENT) is not summed by one invocation: in the
+// agent phase its edges are summed in segments of HUB_SEGMENT by all invocations, and
+// after one more barrier the hub's owner adds the segments' partial sums (hub_phase), so
+// that a star's centre costs about D / WORKGROUP of each instead of D.
 // Mirrors src/cpu/em_large.rs.
 // Requires (from the generated header): N_AGENTS, DIM, N_COORDS, N_EDGES, N_BLOCKS,
-// N_EPS, WORKGROUP, and the offsets of the graph and target buffers.
+// N_EPS, WORKGROUP, N_HUBS, N_SEGMENTS, HUB_SEGMENT, and the offsets of the graph and
+// target buffers.
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read_write> state: array<f32>;
 @group(0) @binding(2) var<storage, read_write> stats: array<PathStats>;
 @group(0) @binding(3) var<storage, read_write> phi_ck: array<f32>;
-// edge_i[E], edge_j[E], csr_offsets[N + 1], csr_edges[2E] (edge id).
+// edge_i[E], edge_j[E], csr_offsets[N + 1], csr_edges[2E] (edge id), hub_agent[H],
+// hub_segments[H + 1] (first segment of each hub), segment_agent[S], segment_begin[S]
+// (first CSR slot of each segment).
 @group(0) @binding(4) var<storage, read> graph: array<u32>;
 // targets b[N * DIM], then target edge vectors b_j - b_i [E * DIM].
 @group(0) @binding(5) var<storage, read> targets: array<f32>;
 // Per path two slots of [E * DIM]: A, the increment vector of each edge in the current
 // step (with the trapezoidal drift, in the corrector phase its drift at the predicted
-// point); B, the drift part of each edge's increment (trapezoidal drift only).
+// point); B, the drift part of each edge's increment (trapezoidal drift only); then two
+// slots of [S * DIM]: each hub segment's partial sums of slot A and of slot B.
 @group(0) @binding(6) var<storage, read_write> edge_inc: array<f32>;
 // Each sweep cell's parameters (n_cells of them).
 @group(0) @binding(7) var<storage, read> cells: array<Cell>;
@@ -74,25 +82,88 @@ fn edge_phase(base: u32, inc_base: u32, lid: u32, key: vec2<u32>, path: u32, ste
     return shortest;
 }
 
-// Phase 2: each agent this invocation owns adds its edges' increments; returns the
-// agents' share of eq. (PSIEQ).
+fn is_hub(i: u32) -> bool {
+    return N_HUBS > 0u && graph[CSR_OFFSETS_OFFSET + i + 1u] - graph[CSR_OFFSETS_OFFSET + i] > HUB_SEGMENT;
+}
+
+// The signed sum of slot `slot`'s edge vectors over CSR slots [begin, end) of agent i.
+fn csr_sum(inc_base: u32, slot: u32, i: u32, begin: u32, end: u32) -> vec3<f32> {
+    var sum = vec3<f32>(0.0);
+    for (var s = begin; s < end; s++) {
+        let e = graph[CSR_EDGES_OFFSET + s];
+        var inc = vec3<f32>(0.0);
+        for (var k = 0u; k < DIM; k++) {
+            inc[k] = edge_inc[inc_base + slot * N_EDGES * DIM + e * DIM + k];
+        }
+        // a_i moves by -(coef d), a_j by +(coef d).
+        if (graph[EDGE_I_OFFSET + e] == i) {
+            sum -= inc;
+        } else {
+            sum += inc;
+        }
+    }
+    return sum;
+}
+
+// The partial sums of slot A (and with `both` of slot B) over the hub segments this
+// invocation owns, into the segments' scratch.
+fn segment_phase(inc_base: u32, lid: u32, both: bool) {
+    for (var g = lid; g < N_SEGMENTS; g += WORKGROUP) {
+        let i = graph[SEGMENT_AGENT_OFFSET + g];
+        let begin = graph[SEGMENT_BEGIN_OFFSET + g];
+        let end = min(begin + HUB_SEGMENT, graph[CSR_OFFSETS_OFFSET + i + 1u]);
+        for (var slot = 0u; slot < select(1u, 2u, both); slot++) {
+            let sum = csr_sum(inc_base, slot, i, begin, end);
+            for (var k = 0u; k < DIM; k++) {
+                edge_inc[inc_base + (2u * N_EDGES + slot * N_SEGMENTS + g) * DIM + k] = sum[k];
+            }
+        }
+    }
+}
+
+// Slot `slot`'s partial sums of hub h's segments, in order.
+fn hub_sum(inc_base: u32, slot: u32, h: u32) -> vec3<f32> {
+    let first = graph[HUB_SEGMENTS_OFFSET + h];
+    var sum = vec3<f32>(0.0);
+    for (var k = 0u; k < DIM; k++) {
+        sum[k] = edge_inc[inc_base + (2u * N_EDGES + slot * N_SEGMENTS + first) * DIM + k];
+    }
+    for (var g = first + 1u; g < graph[HUB_SEGMENTS_OFFSET + h + 1u]; g++) {
+        for (var k = 0u; k < DIM; k++) {
+            sum[k] += edge_inc[inc_base + (2u * N_EDGES + slot * N_SEGMENTS + g) * DIM + k];
+        }
+    }
+    return sum;
+}
+
+// Phase 2: each agent this invocation owns adds its edges' increments (a hub's are left
+// to hub_phase; the hub segments it owns are summed instead); returns the agents' share
+// of eq. (PSIEQ).
 fn agent_phase(base: u32, inc_base: u32, lid: u32) -> f32 {
     var phi = 0.0;
     for (var i = lid; i < N_AGENTS; i += WORKGROUP) {
-        var sum = vec3<f32>(0.0);
-        for (var s = graph[CSR_OFFSETS_OFFSET + i]; s < graph[CSR_OFFSETS_OFFSET + i + 1u]; s++) {
-            let e = graph[CSR_EDGES_OFFSET + s];
-            var inc = vec3<f32>(0.0);
-            for (var k = 0u; k < DIM; k++) {
-                inc[k] = edge_inc[inc_base + e * DIM + k];
-            }
-            // a_i moves by -(coef d), a_j by +(coef d).
-            if (graph[EDGE_I_OFFSET + e] == i) {
-                sum -= inc;
-            } else {
-                sum += inc;
-            }
+        if (is_hub(i)) {
+            continue;
         }
+        let sum = csr_sum(inc_base, 0u, i, graph[CSR_OFFSETS_OFFSET + i], graph[CSR_OFFSETS_OFFSET + i + 1u]);
+        for (var k = 0u; k < DIM; k++) {
+            let x = state[base + i * DIM + k] + sum[k];
+            state[base + i * DIM + k] = x;
+            let r = x - targets[TARGET_OFFSET + i * DIM + k];
+            phi += r * r;
+        }
+    }
+    segment_phase(inc_base, lid, false);
+    return phi;
+}
+
+// Phase 3 (formations with hubs): each hub this invocation owns adds its segments'
+// partial sums; returns the hubs' share of eq. (PSIEQ).
+fn hub_phase(base: u32, inc_base: u32, lid: u32) -> f32 {
+    var phi = 0.0;
+    for (var h = lid; h < N_HUBS; h += WORKGROUP) {
+        let i = graph[HUB_AGENT_OFFSET + h];
+        let sum = hub_sum(inc_base, 0u, h);
         for (var k = 0u; k < DIM; k++) {
             let x = state[base + i * DIM + k] + sum[k];
             state[base + i * DIM + k] = x;
@@ -121,6 +192,10 @@ fn drift_phase(base: u32, inc_base: u32, lid: u32) {
 fn corrector_phase(base: u32, inc_base: u32, lid: u32) -> f32 {
     var phi = 0.0;
     for (var i = lid; i < N_AGENTS; i += WORKGROUP) {
+        if (is_hub(i)) {
+            continue;
+        }
+        // Both slots in one loop (as csr_sum sums each).
         var at_xbar = vec3<f32>(0.0);
         var at_x = vec3<f32>(0.0);
         for (var s = graph[CSR_OFFSETS_OFFSET + i]; s < graph[CSR_OFFSETS_OFFSET + i + 1u]; s++) {
@@ -139,6 +214,24 @@ fn corrector_phase(base: u32, inc_base: u32, lid: u32) -> f32 {
                 at_x += gb;
             }
         }
+        for (var k = 0u; k < DIM; k++) {
+            let x = heun_corrector(state[base + i * DIM + k], at_xbar[k], at_x[k]);
+            state[base + i * DIM + k] = x;
+            let r = x - targets[TARGET_OFFSET + i * DIM + k];
+            phi += r * r;
+        }
+    }
+    segment_phase(inc_base, lid, true);
+    return phi;
+}
+
+// Heun's corrector for the hubs this invocation owns, from their segments' partial sums.
+fn hub_corrector_phase(base: u32, inc_base: u32, lid: u32) -> f32 {
+    var phi = 0.0;
+    for (var h = lid; h < N_HUBS; h += WORKGROUP) {
+        let i = graph[HUB_AGENT_OFFSET + h];
+        let at_xbar = hub_sum(inc_base, 0u, h);
+        let at_x = hub_sum(inc_base, 1u, h);
         for (var k = 0u; k < DIM; k++) {
             let x = heun_corrector(state[base + i * DIM + k], at_xbar[k], at_x[k]);
             state[base + i * DIM + k] = x;
@@ -187,7 +280,7 @@ fn em_large(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
     let path = path_of(params, local);
     let key = vec2<u32>(params.seed_lo, params.seed_hi);
     let base = local * N_COORDS;
-    let inc_base = local * 2u * N_EDGES * DIM;
+    let inc_base = local * 2u * (N_EDGES + N_SEGMENTS) * DIM;
     var st = stats[local];
     if (lid == 0u) {
         wg_failed = st.failed;
@@ -210,11 +303,19 @@ fn em_large(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
         let shortest = edge_phase(base, inc_base, lid, key, path, step, cell);
         storageBarrier();
         var phi = agent_phase(base, inc_base, lid);
+        if (N_HUBS > 0u) {
+            storageBarrier();
+            phi += hub_phase(base, inc_base, lid);
+        }
         if (trapezoidal_drift()) {
             storageBarrier();
             drift_phase(base, inc_base, lid);
             storageBarrier();
             phi = corrector_phase(base, inc_base, lid);
+            if (N_HUBS > 0u) {
+                storageBarrier();
+                phi += hub_corrector_phase(base, inc_base, lid);
+            }
         }
         red_phi[lid] = phi;
         red_min[lid] = shortest;

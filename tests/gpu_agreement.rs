@@ -112,8 +112,9 @@ fn the_cpu_twins_mirror_the_gpu_kernels() {
 }
 
 /// Each scheme's WGSL against its CPU twin and the `f64` reference: the small kernel on
-/// the star and the circle, the large kernel on the circle (forced) and on a 40-agent
-/// circle (where the twin is the large one).
+/// the star and the circle, the large kernel on the circle (forced), on a 40-agent
+/// circle (where the twin is the large one) and on a 300-agent star (its centre a hub,
+/// summed in segments; dt = 0.002, as its centre's 299 edges make the drift stiff).
 #[test]
 fn every_scheme_mirrors_its_twin_and_agrees_with_the_reference() {
     let Some(ctx) = test_context() else { return };
@@ -123,6 +124,10 @@ fn every_scheme_mirrors_its_twin_and_agrees_with_the_reference() {
             (near_target("circle", 5, None, "paper"), KernelKind::Small),
             (near_target("circle", 5, None, "paper"), KernelKind::Large),
             (near_target("circle", 40, None, "polygon:6.37"), KernelKind::Large),
+            (
+                Scenario { dt: 0.002, t_end: 4.0, ..near_target("star", 300, None, "random:5").scenario }.resolve().unwrap(),
+                KernelKind::Large,
+            ),
         ];
         for (res, kind) in cases {
             let res = Scenario { scheme, paths: 48, ..res.scenario }.resolve().unwrap();
@@ -485,8 +490,13 @@ fn a_large_formations_long_run_takes_every_step_on_the_device() {
     assert!(worst < 1e-3, "the twin's Φ differs by {worst:e}");
 }
 
-/// A large formation on the large kernel (one workgroup per path), one path.
+/// A large formation on the large kernel (one workgroup per path), one path, dt = 0.001.
 fn large(graph: &str, agents: usize, dim: usize, scheme: Scheme, t_end: f64) -> Resolved {
+    large_dt(graph, agents, dim, scheme, t_end, 0.001)
+}
+
+/// [`large`] with steps of `dt`.
+fn large_dt(graph: &str, agents: usize, dim: usize, scheme: Scheme, t_end: f64, dt: f64) -> Resolved {
     Scenario {
         paths: 1,
         graph: graph.parse().unwrap(),
@@ -498,39 +508,49 @@ fn large(graph: &str, agents: usize, dim: usize, scheme: Scheme, t_end: f64) -> 
         scheme,
         t_end,
         checkpoints: 40,
-        ..Scenario { dt: 0.001, ..Scenario::default() }
+        ..Scenario { dt, ..Scenario::default() }
     }
     .resolve()
     .unwrap()
 }
 
 /// The large kernel's bound on its loop iterations per step holds where llvmpipe's loop
-/// limit bites (a hub's edges in one invocation, many agents per invocation, a dense
-/// graph, Heun's extra phases in 3-D), and is close enough to let dispatches run
-/// hundreds of steps (the bound once counted every edge per invocation: a 1000-agent
-/// circle ran 4 steps per dispatch). Each run takes three dispatches at the bound's
-/// length and runs every step as the CPU twin does.
+/// limit bites (a hub's edges in one invocation, a hub's edges in segments, many agents
+/// per invocation, a dense graph, Heun's extra phases in 3-D, with a hub too, a star
+/// of 40 000 agents that did not fit one noise group before hub segments), and is
+/// close enough to let dispatches run hundreds of steps (the bound once counted every
+/// edge per invocation: a 1000-agent circle ran 4 steps per dispatch). Each run takes
+/// three dispatches at the bound's length and runs every step as the CPU twin does.
 #[test]
 fn large_formations_run_every_step_within_the_loop_limit() {
     use formation_ensemble::gpu::engine::{loop_iteration_limit, EmKernel, LLVMPIPE_LOOP_ITERATIONS};
     use formation_ensemble::gpu::shaders::PhiloxMul;
     let Some(ctx) = test_context() else { return };
-    for (graph, agents, dim, scheme) in [
-        ("star", 300, 2, Scheme::Em),
-        ("circle", 1000, 2, Scheme::Em),
-        ("complete", 40, 2, Scheme::Lm),
-        ("path", 600, 1, Scheme::Em),
-        ("circle", 200, 3, Scheme::LmHeun),
+    // A star's centre makes the drift stiff (about its degree): steps short enough.
+    for (graph, agents, dim, scheme, dt) in [
+        ("star", 250, 2, Scheme::Em, 0.001),
+        ("star", 1500, 2, Scheme::Em, 0.0002),
+        ("circle", 1000, 2, Scheme::Em, 0.001),
+        ("complete", 40, 2, Scheme::Lm, 0.001),
+        ("path", 600, 1, Scheme::Em, 0.001),
+        ("circle", 200, 3, Scheme::LmHeun, 0.001),
+        ("star", 700, 3, Scheme::LmHeun, 0.0005),
+        ("star", 40_000, 2, Scheme::Em, 0.00001),
     ] {
-        let probe = large(graph, agents, dim, scheme, 1.0);
+        let probe = large_dt(graph, agents, dim, scheme, 1.0, dt);
         let kernel = EmKernel::with_mul(&ctx, &probe, Some(KernelKind::Large), PhiloxMul::Halves).unwrap();
         let per_dispatch = kernel.steps_within_loop_limit(LLVMPIPE_LOOP_ITERATIONS, probe.record.eps.len());
         if graph == "circle" && agents == 1000 {
             assert!(per_dispatch >= 256, "a 1000-agent circle's dispatches under llvmpipe's limit: {per_dispatch} steps");
         }
+        if graph == "star" && agents == 40_000 {
+            // Its centre summed alone, llvmpipe cut it short at step 2 of a dispatch; a
+            // dispatch is at least one noise group.
+            assert!(per_dispatch >= formation_ensemble::rng::NOISE_GROUP_ALIGN as u64, "a 40 000-agent star: {per_dispatch} steps");
+        }
         // Three dispatches of the bound's length (where there is a limit), the last one short.
         let steps = loop_iteration_limit(&ctx).map_or(300, |_| 2 * per_dispatch + per_dispatch / 2);
-        let res = large(graph, agents, dim, scheme, steps as f64 * 0.001);
+        let res = large_dt(graph, agents, dim, scheme, steps as f64 * dt, dt);
         assert_eq!(res.grid.steps as u64, steps);
         let opts = GpuRunOptions { kernel: Some(KernelKind::Large), philox_mul: Some(PhiloxMul::Halves), ..GpuRunOptions::default() };
         let gpu = gpu_batches(&ctx, &res, &opts);
@@ -546,8 +566,8 @@ fn large_formations_run_every_step_within_the_loop_limit() {
 /// A dispatch that llvmpipe's loop limit cuts short marks its live paths, so that the
 /// batch is refused even when a later dispatch of the batch runs to its end (the final
 /// step alone would then look complete): on each kernel, a first dispatch past the limit
-/// and a short last one within it. A 300-agent star's hub sums 299 edges a step, so 400
-/// steps are past the limit; the paper's circle on the small kernel (its loops unrolled but
+/// and a short last one within it. A 300-agent star's hub segment sums 256 edges a step,
+/// so 400 steps are past the limit; the paper's circle on the small kernel (its loops unrolled but
 /// one per noise group of four steps), 300,000 steps.
 #[test]
 fn a_dispatch_cut_short_by_the_driver_is_an_error_even_when_a_later_one_completes() {

@@ -209,7 +209,7 @@ fn run_twins(res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>)
     let stopped = AtomicBool::new(false);
     // Each path runs in chunks of steps, exactly like the GPU's dispatches.
     state.par_chunks_mut(nc).zip(stats.par_iter_mut()).zip(phi.par_chunks_mut(n_ck)).enumerate().for_each(|(k, ((a, st), ph))| {
-        let mut edge_inc = vec![0f32; 2 * large.n_edges * large.dim];
+        let mut edge_inc = vec![0f32; large.scratch_per_path()];
         let mut step = 0;
         while step < total {
             if stopped.load(Ordering::Relaxed) {
@@ -344,7 +344,7 @@ mod tests {
                 cells.iter().flat_map(|c| crate::kernel::sample_initial_conditions(c, 0, n as u32)).map(|v| v as f32).collect();
             let mut stats = vec![PathStats::fresh(); k * n];
             let mut phi = vec![0f32; k * n * n_ck];
-            let mut edge_inc = vec![0f32; 2 * large.n_edges * large.dim];
+            let mut edge_inc = vec![0f32; large.scratch_per_path()];
             for (local, st) in stats.iter_mut().enumerate() {
                 if use_small {
                     em_small(&small, &params, &cells_p, local, &mut state, st, &mut phi);
@@ -402,6 +402,44 @@ mod tests {
                 .count();
             assert!(failed > 0 && failed < 37, "{}: {failed} of 37 paths failed, not some", res.scenario.graph);
             check_isas(&res);
+        }
+    }
+
+    /// A hub's edges summed in segments (the large twin, as `em_large.wgsl` sums them)
+    /// move the formation as the `f64` reference does, up to `f32` rounding: stars whose
+    /// centre has 2, 3 and 6 segments (and one of 200 agents with no hub), in 2-D with
+    /// Euler–Maruyama and in 3-D with Heun's drift (whose corrector sums the segments of
+    /// both slots). A segment left out moves Φ by far more than the tolerance.
+    #[test]
+    fn hub_segments_sum_a_hubs_edges_as_the_reference_does() {
+        for (agents, dim, scheme) in [(200, 2, Scheme::Em), (300, 2, Scheme::Em), (700, 3, Scheme::LmHeun), (1500, 2, Scheme::Em)] {
+            let res = Scenario {
+                paths: 3,
+                graph: "star".parse().unwrap(),
+                agents: Some(agents),
+                dim: Some(dim),
+                targets: "random:10".parse().unwrap(),
+                init: "gaussian:0.5".parse().unwrap(),
+                scheme,
+                t_end: 0.02,
+                checkpoints: 4,
+                dt: 0.0005,
+                ..Scenario::default()
+            }
+            .resolve()
+            .unwrap();
+            let sh = crate::kernel::LargeShape::new(&res.system, res.record.eps.len());
+            assert_eq!(sh.n_segments, (agents - 1).div_ceil(crate::kernel::HUB_SEGMENT) * (agents > 257) as usize);
+            let twin = batches(&mut TwinKernel, &res, 3);
+            let reference = batches(&mut ReferenceKernel, &res, 3);
+            let (t, r) = (&twin[0].phi, &reference[0].phi);
+            let mut worst = 0f32;
+            for (a, b) in t.iter().zip(r) {
+                worst = worst.max((a - b).abs() / b.abs());
+            }
+            println!("star of {agents}, {scheme}: twin against the reference, worst relative Φ deviation {worst:e}");
+            assert!(worst < 2e-5, "star of {agents}, {scheme}: Φ deviates by {worst:e}: {t:?} against {r:?}");
+            assert!((t[4] - t[0]).abs() > 1e-3 * t[0], "the formation moved: {t:?}");
         }
     }
 

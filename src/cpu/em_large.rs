@@ -1,12 +1,13 @@
 //! CPU twin of `shaders/em_large.wgsl`: one path's "workgroup" emulated invocation by
-//! invocation, with the same two phases per step (edges, then agents over the CSR
-//! adjacency) and the same tree reduction of Φ and of the shortest edge.
+//! invocation, with the same phases per step (edges, then agents over the CSR adjacency
+//! and the hubs' segments, then the hubs) and the same tree reduction of Φ and of the
+//! shortest edge.
 
 // Indexed loops and long argument lists on purpose: they mirror the WGSL line for line.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
 use super::em_common::*;
-use crate::kernel::{CellParams, EmParams, LargeShape, PathStats, LARGE_WORKGROUP};
+use crate::kernel::{CellParams, EmParams, LargeShape, PathStats, HUB_SEGMENT, LARGE_WORKGROUP};
 
 const WORKGROUP: usize = LARGE_WORKGROUP as usize;
 
@@ -73,21 +74,74 @@ pub fn edge_phase(
     shortest
 }
 
-/// Phase 2 for invocation `lid`: its agents add their edges' increments; returns their
+/// The signed sum of slot `slot`'s edge vectors over CSR slots `begin..end` of agent `i`.
+fn csr_sum(sh: &LargeShape, edge_inc: &[f32], slot: usize, i: usize, begin: u32, end: u32) -> [f32; 3] {
+    let [ei, _, _, ce] = sh.offsets();
+    let mut sum = [0f32; 3];
+    for s in begin..end {
+        let e = sh.graph[ce + s as usize] as usize;
+        // a_i moves by −(coef d), a_j by +(coef d).
+        let sign = if sh.graph[ei + e] as usize == i { -1.0 } else { 1.0 };
+        for (k, sk) in sum.iter_mut().enumerate().take(sh.dim) {
+            *sk += sign * edge_inc[(slot * sh.n_edges + e) * sh.dim + k];
+        }
+    }
+    sum
+}
+
+/// Where hub segment `g`'s partial sum of slot `slot` starts in a path's scratch.
+fn partial_at(sh: &LargeShape, slot: usize, g: usize) -> usize {
+    (2 * sh.n_edges + slot * sh.n_segments + g) * sh.dim
+}
+
+/// The partial sums of slot A (and with `both` of slot B) over invocation `lid`'s hub
+/// segments, into the segments' scratch.
+fn segment_phase(sh: &LargeShape, edge_inc: &mut [f32], lid: usize, both: bool) {
+    let [_, _, sa, sb] = sh.hub_offsets();
+    let co = sh.offsets()[2];
+    let mut g = lid;
+    while g < sh.n_segments {
+        let i = sh.graph[sa + g] as usize;
+        let begin = sh.graph[sb + g];
+        let end = (begin + HUB_SEGMENT as u32).min(sh.graph[co + i + 1]);
+        for slot in 0..if both { 2 } else { 1 } {
+            let sum = csr_sum(sh, edge_inc, slot, i, begin, end);
+            let at = partial_at(sh, slot, g);
+            edge_inc[at..at + sh.dim].copy_from_slice(&sum[..sh.dim]);
+        }
+        g += WORKGROUP;
+    }
+}
+
+/// Slot `slot`'s partial sums of hub `h`'s segments, in order.
+fn hub_sum(sh: &LargeShape, edge_inc: &[f32], slot: usize, h: usize) -> [f32; 3] {
+    let hs = sh.hub_offsets()[1];
+    let (first, end) = (sh.graph[hs + h] as usize, sh.graph[hs + h + 1] as usize);
+    let mut sum = [0f32; 3];
+    let at = partial_at(sh, slot, first);
+    sum[..sh.dim].copy_from_slice(&edge_inc[at..at + sh.dim]);
+    for g in first + 1..end {
+        let at = partial_at(sh, slot, g);
+        for k in 0..sh.dim {
+            sum[k] += edge_inc[at + k];
+        }
+    }
+    sum
+}
+
+/// Phase 2 for invocation `lid`: its agents add their edges' increments (a hub's are
+/// left to [`hub_phase`]; the hub segments it owns are summed instead); returns their
 /// share of eq. (PSIEQ).
-pub fn agent_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize) -> f32 {
-    let [ei, _, co, ce] = sh.offsets();
+pub fn agent_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &mut [f32], lid: usize) -> f32 {
+    let co = sh.offsets()[2];
     let mut phi = 0f32;
     let mut i = lid;
     while i < sh.n_agents {
-        let mut sum = [0f32; 3];
-        for s in sh.graph[co + i]..sh.graph[co + i + 1] {
-            let e = sh.graph[ce + s as usize] as usize;
-            let sign = if sh.graph[ei + e] as usize == i { -1.0 } else { 1.0 };
-            for (k, sk) in sum.iter_mut().enumerate().take(sh.dim) {
-                *sk += sign * edge_inc[e * sh.dim + k];
-            }
+        if sh.n_hubs > 0 && sh.is_hub(i) {
+            i += WORKGROUP;
+            continue;
         }
+        let sum = csr_sum(sh, edge_inc, 0, i, sh.graph[co + i], sh.graph[co + i + 1]);
         for (k, &sk) in sum.iter().enumerate().take(sh.dim) {
             let x = a[i * sh.dim + k] + sk;
             a[i * sh.dim + k] = x;
@@ -95,6 +149,27 @@ pub fn agent_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize)
             phi += r * r;
         }
         i += WORKGROUP;
+    }
+    segment_phase(sh, edge_inc, lid, false);
+    phi
+}
+
+/// Phase 3 (formations with hubs) for invocation `lid`: its hubs add their segments'
+/// partial sums; returns their share of eq. (PSIEQ).
+pub fn hub_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize) -> f32 {
+    let ha = sh.hub_offsets()[0];
+    let mut phi = 0f32;
+    let mut h = lid;
+    while h < sh.n_hubs {
+        let i = sh.graph[ha + h] as usize;
+        let sum = hub_sum(sh, edge_inc, 0, h);
+        for (k, &sk) in sum.iter().enumerate().take(sh.dim) {
+            let x = a[i * sh.dim + k] + sk;
+            a[i * sh.dim + k] = x;
+            let r = x - sh.targets[i * sh.dim + k];
+            phi += r * r;
+        }
+        h += WORKGROUP;
     }
     phi
 }
@@ -117,22 +192,18 @@ pub fn drift_phase(sh: &LargeShape, params: &EmParams, a: &[f32], edge_inc: &mut
 /// Heun's corrector for invocation `lid`'s agents: the predicted point plus half the
 /// change of the summed drift (slot A at the predicted point, slot B at the start);
 /// returns their share of eq. (PSIEQ).
-pub fn corrector_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize) -> f32 {
-    let [ei, _, co, ce] = sh.offsets();
-    let slot_b = sh.n_edges * sh.dim;
+pub fn corrector_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &mut [f32], lid: usize) -> f32 {
+    let co = sh.offsets()[2];
     let mut phi = 0f32;
     let mut i = lid;
     while i < sh.n_agents {
-        let mut at_xbar = [0f32; 3];
-        let mut at_x = [0f32; 3];
-        for s in sh.graph[co + i]..sh.graph[co + i + 1] {
-            let e = sh.graph[ce + s as usize] as usize;
-            let sign = if sh.graph[ei + e] as usize == i { -1.0 } else { 1.0 };
-            for k in 0..sh.dim {
-                at_xbar[k] += sign * edge_inc[e * sh.dim + k];
-                at_x[k] += sign * edge_inc[slot_b + e * sh.dim + k];
-            }
+        if sh.n_hubs > 0 && sh.is_hub(i) {
+            i += WORKGROUP;
+            continue;
         }
+        let (begin, end) = (sh.graph[co + i], sh.graph[co + i + 1]);
+        let at_xbar = csr_sum(sh, edge_inc, 0, i, begin, end);
+        let at_x = csr_sum(sh, edge_inc, 1, i, begin, end);
         for k in 0..sh.dim {
             let x = heun_corrector(a[i * sh.dim + k], at_xbar[k], at_x[k]);
             a[i * sh.dim + k] = x;
@@ -140,6 +211,27 @@ pub fn corrector_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: us
             phi += r * r;
         }
         i += WORKGROUP;
+    }
+    segment_phase(sh, edge_inc, lid, true);
+    phi
+}
+
+/// Heun's corrector for invocation `lid`'s hubs, from their segments' partial sums;
+/// returns their share of eq. (PSIEQ).
+pub fn hub_corrector_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize) -> f32 {
+    let ha = sh.hub_offsets()[0];
+    let mut phi = 0f32;
+    let mut h = lid;
+    while h < sh.n_hubs {
+        let i = sh.graph[ha + h] as usize;
+        let (at_xbar, at_x) = (hub_sum(sh, edge_inc, 0, h), hub_sum(sh, edge_inc, 1, h));
+        for k in 0..sh.dim {
+            let x = heun_corrector(a[i * sh.dim + k], at_xbar[k], at_x[k]);
+            a[i * sh.dim + k] = x;
+            let r = x - sh.targets[i * sh.dim + k];
+            phi += r * r;
+        }
+        h += WORKGROUP;
     }
     phi
 }
@@ -177,7 +269,8 @@ pub fn reduce_workgroup(red_phi: &mut [f32; WORKGROUP], red_min: &mut [f32; WORK
 }
 
 /// The kernel's entry point for one invocation (`local` within the batch, a path of one
-/// of `cells`); `edge_inc` holds the shader's two slots of `E·n` per path.
+/// of `cells`); `edge_inc` holds the shader's scratch of one path
+/// ([`LargeShape::scratch_per_path`]).
 pub fn em_large(
     sh: &LargeShape,
     params: &EmParams,
@@ -215,12 +308,22 @@ pub fn em_large(
         for lid in 0..WORKGROUP {
             red_phi[lid] = agent_phase(sh, a, edge_inc, lid);
         }
+        if sh.n_hubs > 0 {
+            for lid in 0..WORKGROUP {
+                red_phi[lid] += hub_phase(sh, a, edge_inc, lid);
+            }
+        }
         if trapezoidal_drift(params) {
             for lid in 0..WORKGROUP {
                 drift_phase(sh, params, a, edge_inc, lid);
             }
             for lid in 0..WORKGROUP {
                 red_phi[lid] = corrector_phase(sh, a, edge_inc, lid);
+            }
+            if sh.n_hubs > 0 {
+                for lid in 0..WORKGROUP {
+                    red_phi[lid] += hub_corrector_phase(sh, a, edge_inc, lid);
+                }
             }
         }
         reduce_workgroup(&mut red_phi, &mut red_min);

@@ -12,7 +12,8 @@ use crate::error::{Error, Result};
 use crate::kernel::bins::{self, BinLayout};
 use crate::kernel::{
     base_params, cell_params, check_fits_f32, drive, final_phi_of, sample_initial_conditions, split_batches, BatchResult, BinParams,
-    CellParams, EmParams, KernelKind, LargeShape, PathKernel, PathStats, PhiloxQuery, Progress, SmallShape, CUT_SHORT, SMALL_WORKGROUP,
+    CellParams, EmParams, KernelKind, LargeShape, PathKernel, PathStats, PhiloxQuery, Progress, SmallShape, CUT_SHORT, HUB_SEGMENT,
+    SMALL_WORKGROUP,
 };
 use crate::rng;
 use crate::scenario::Resolved;
@@ -167,20 +168,35 @@ pub struct EmKernel {
     n_coords: usize,
     n_edges: usize,
     dim: usize,
-    /// Large kernel: per step and CSR loop, the iterations of the busiest lanes (see
-    /// [`csr_loop_iterations`]).
+    /// Large kernel: per step, the iterations of the busiest lanes in the CSR loops over
+    /// agents and hubs, and in those over hub segments (see [`csr_loop_iterations`]).
     csr_iterations: u64,
+    segment_iterations: u64,
+    /// Large kernel: the `f32`s of scratch per path ([`LargeShape::scratch_per_path`]).
+    scratch_per_path: usize,
     /// The scheme's trapezoidal drift (Heun's two more phases a step).
     trapezoidal: bool,
 }
 
-/// The iterations a CSR loop of the large kernel runs per step in lanes that execute
-/// together: invocation `lid` sums the edges of agents `lid`, `lid + W`, … (W the
-/// workgroup size), and lanes run each of those rounds as long as their busiest agent,
-/// so Σ over rounds of the largest degree in the round (a hub's degree, not 2|E|).
-pub fn csr_loop_iterations(sys: &crate::model::System) -> u64 {
+/// The iterations the CSR loops of the large kernel run per step in lanes that execute
+/// together, over agents and hubs, and over hub segments (once per slot summed).
+/// Invocation `lid` sums the edges of agents `lid`, `lid + W`, … (W the workgroup size),
+/// and lanes run each of those rounds as long as their busiest agent: Σ over rounds of
+/// the largest degree in the round, a hub counting none (before hub segments, a hub's
+/// degree); the hub phase likewise runs Σ over rounds of hubs of the most segments in the
+/// round; and each round of hub segments at most [`HUB_SEGMENT`] edges. Each loop counts
+/// one more for its exit.
+pub fn csr_loop_iterations(sh: &LargeShape) -> (u64, u64) {
     let w = crate::kernel::LARGE_WORKGROUP as usize;
-    sys.graph.degrees().chunks(w).map(|round| round.iter().copied().max().unwrap_or(0) as u64).sum()
+    let co = sh.offsets()[2];
+    let degree = |i: usize| if sh.is_hub(i) { 0 } else { (sh.graph[co + i + 1] - sh.graph[co + i]) as u64 };
+    let rounds = sh.n_agents.div_ceil(w);
+    let agents: u64 = (0..rounds).map(|r| (r * w..((r + 1) * w).min(sh.n_agents)).map(degree).max().unwrap_or(0) + 1).sum();
+    let hs = sh.hub_offsets()[1];
+    let per_hub: Vec<u64> = (0..sh.n_hubs).map(|h| (sh.graph[hs + h + 1] - sh.graph[hs + h]) as u64).collect();
+    let hubs: u64 = per_hub.chunks(w).map(|r| r.iter().copied().max().unwrap_or(0) + 1).sum::<u64>() + 1;
+    let segments = (sh.n_segments.div_ceil(w) * (HUB_SEGMENT + 1)) as u64 + 1;
+    (agents + hubs, segments)
 }
 
 /// Loop iterations Mesa's llvmpipe (lavapipe) lets one invocation run: the invocations it
@@ -209,14 +225,16 @@ impl EmKernel {
             // One workgroup per path: an invocation handles every W-th noise block (its
             // normals, twice four with averaged noise, and per edge its vector, target,
             // increment and drift: 5 per dimension), every W-th agent (its update, and its
-            // edges: `csr_iterations`) in the agent phase, with Heun's drift also every
-            // W-th edge in its second drift and every W-th agent in its corrector; then
-            // the workgroup reduction and the ε loop.
+            // edges: `csr_iterations`) and every W-th hub segment (`segment_iterations`)
+            // in the agent phase, then every W-th hub, with Heun's drift also every W-th
+            // edge in its second drift and every W-th agent, segment (both slots) and hub
+            // in its corrector; then the workgroup reduction and the ε loop.
             KernelKind::Large => {
                 let w = crate::kernel::LARGE_WORKGROUP as u64;
                 let (blocks, agents, edges) = (e.div_ceil(4).div_ceil(w), (c / d.max(1)).div_ceil(w), e.div_ceil(w));
-                let agent_phase = (agents + self.csr_iterations) * (1 + d);
-                let heun = if self.trapezoidal { edges * (1 + 3 * d) + agent_phase } else { 0 };
+                let agent_phase = (agents + self.csr_iterations + self.segment_iterations) * (1 + d);
+                let corrector = agent_phase + self.segment_iterations * (1 + d);
+                let heun = if self.trapezoidal { edges * (1 + 3 * d) + corrector } else { 0 };
                 1 + blocks * (9 + 4 * (1 + 5 * d)) + agent_phase + heun + (w.ilog2() as u64 + 1) + n_eps + 1
             }
         };
@@ -260,19 +278,21 @@ impl EmKernel {
         let sys = &res.system;
         let n_eps = res.record.eps.len();
         let kind = KernelKind::check(kind.unwrap_or(KernelKind::for_system(sys)), sys)?;
-        let (pipeline, large_inputs) = match kind {
+        let (pipeline, large_inputs, (csr_iterations, segment_iterations), scratch_per_path) = match kind {
             KernelKind::Small => (
                 ctx.pipeline("em_small", &shaders::em_small_source(&SmallShape::new(sys, n_eps), mul, res.scenario.scheme), "em_small")?,
                 None,
+                (0, 0),
+                0,
             ),
             KernelKind::Large => {
                 let sh = LargeShape::new(sys, n_eps);
                 let g = ctx.storage_buffer("graph", &sh.graph, false);
                 let t = ctx.storage_buffer("targets", &sh.targets, false);
-                (ctx.pipeline("em_large", &shaders::em_large_source(&sh, mul, res.scenario.scheme), "em_large")?, Some((g, t)))
+                let pipeline = ctx.pipeline("em_large", &shaders::em_large_source(&sh, mul, res.scenario.scheme), "em_large")?;
+                (pipeline, Some((g, t)), csr_loop_iterations(&sh), sh.scratch_per_path())
             }
         };
-        let csr_iterations = if kind == KernelKind::Large { csr_loop_iterations(sys) } else { 0 };
         Ok(EmKernel {
             kind,
             pipeline,
@@ -281,6 +301,8 @@ impl EmKernel {
             n_edges: sys.graph.n_edges(),
             dim: sys.dim(),
             csr_iterations,
+            segment_iterations,
+            scratch_per_path,
             trapezoidal: res.scenario.scheme.trapezoidal_drift(),
         })
     }
@@ -289,7 +311,7 @@ impl EmKernel {
     pub fn bytes_per_path(&self, n_checkpoints: usize) -> u64 {
         let mut b = (self.n_coords * 4 + std::mem::size_of::<PathStats>() + n_checkpoints * 4) as u64;
         if self.kind == KernelKind::Large {
-            b += (2 * self.n_edges * self.dim * 4) as u64;
+            b += (self.scratch_per_path * 4) as u64;
         }
         b
     }
@@ -363,8 +385,8 @@ pub fn batch_paths(ctx: &GpuContext, kernel: &EmKernel, res: &Resolved, opts: &G
         (kernel.n_coords * 4) as u64,
         std::mem::size_of::<PathStats>() as u64,
         (n_ck * 4) as u64,
-        // The large kernel's two edge slots per path (see shaders/em_large.wgsl).
-        if kernel.kind == KernelKind::Large { (2 * kernel.n_edges * kernel.dim * 4) as u64 } else { 1 },
+        // The large kernel's scratch per path (see shaders/em_large.wgsl).
+        if kernel.kind == KernelKind::Large { (kernel.scratch_per_path * 4) as u64 } else { 1 },
     ];
     let mut n = per_buffer.iter().map(|&b| max_binding / b.max(1)).min().unwrap_or(1);
     n = n.min(opts.memory_budget / 2 / kernel.bytes_per_path(n_ck).max(1));
@@ -646,7 +668,7 @@ impl GpuKernel<'_> {
             stats: ctx.storage_buffer("stats", &vec![PathStats::fresh(); total], true),
             phi: ctx.storage_buffer("phi", &vec![0f32; total * n_ck], true),
             edge_inc: (kernel.kind == KernelKind::Large)
-                .then(|| ctx.storage_buffer("edge_inc", &vec![0f32; total * 2 * kernel.n_edges * kernel.dim], false)),
+                .then(|| ctx.storage_buffer("edge_inc", &vec![0f32; total * kernel.scratch_per_path], false)),
         };
         let bind_group = kernel.bind_group(ctx, &bufs);
         let grid = kernel.grid(ctx, total as u32);

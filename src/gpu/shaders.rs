@@ -5,7 +5,7 @@
 
 use crate::error::{Error, Result};
 use crate::kernel::bins::{self, BinLayout};
-use crate::kernel::{LargeShape, SmallShape, LARGE_WORKGROUP, SMALL_WORKGROUP};
+use crate::kernel::{LargeShape, SmallShape, HUB_SEGMENT, LARGE_WORKGROUP, SMALL_WORKGROUP};
 use crate::model::Scheme;
 use crate::rng;
 use std::fmt::Write;
@@ -193,6 +193,14 @@ pub fn em_large_source(sh: &LargeShape, mul: PhiloxMul, scheme: Scheme) -> Strin
     writeln!(h, "const EDGE_J_OFFSET: u32 = {ej}u;").unwrap();
     writeln!(h, "const CSR_OFFSETS_OFFSET: u32 = {co}u;").unwrap();
     writeln!(h, "const CSR_EDGES_OFFSET: u32 = {ce}u;").unwrap();
+    let [ha, hs, sa, sb] = sh.hub_offsets();
+    writeln!(h, "const N_HUBS: u32 = {}u;", sh.n_hubs).unwrap();
+    writeln!(h, "const N_SEGMENTS: u32 = {}u;", sh.n_segments).unwrap();
+    writeln!(h, "const HUB_SEGMENT: u32 = {HUB_SEGMENT}u;").unwrap();
+    writeln!(h, "const HUB_AGENT_OFFSET: u32 = {ha}u;").unwrap();
+    writeln!(h, "const HUB_SEGMENTS_OFFSET: u32 = {hs}u;").unwrap();
+    writeln!(h, "const SEGMENT_AGENT_OFFSET: u32 = {sa}u;").unwrap();
+    writeln!(h, "const SEGMENT_BEGIN_OFFSET: u32 = {sb}u;").unwrap();
     writeln!(h, "const TARGET_OFFSET: u32 = 0u;").unwrap();
     writeln!(h, "const TARGET_EDGE_OFFSET: u32 = {}u;", sh.n_coords()).unwrap();
     [h.as_str(), mul.source(), PHILOX_WGSL, EM_COMMON_WGSL, EM_LARGE_WGSL].join("\n")

@@ -13,7 +13,8 @@ pub mod types;
 
 pub use driver::{drive, drive_all, sample_initial_conditions, split_batches, PathKernel, Progress};
 pub use shape::{
-    check_fits_f32, is_small, KernelKind, LargeShape, SmallShape, LARGE_WORKGROUP, SMALL_MAX_AGENTS, SMALL_MAX_EDGES, SMALL_WORKGROUP,
+    check_fits_f32, is_small, KernelKind, LargeShape, SmallShape, HUB_SEGMENT, LARGE_WORKGROUP, SMALL_MAX_AGENTS, SMALL_MAX_EDGES,
+    SMALL_WORKGROUP,
 };
 pub use types::{BinParams, CellParams, EmParams, PathStats, PhiloxQuery, CUT_SHORT, NEVER};
 

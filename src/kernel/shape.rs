@@ -10,6 +10,11 @@ use crate::scenario::Resolved;
 pub const SMALL_WORKGROUP: u32 = 64;
 /// Invocations per workgroup of the large kernel (one workgroup per path).
 pub const LARGE_WORKGROUP: u32 = 256;
+/// Edges of a hub's segment in the large kernel: an agent of higher degree (a hub) has
+/// its edges summed in segments of this many by several invocations at once, then its
+/// owner adds the segments' partial sums (as many segments as a workgroup has
+/// invocations balances the two: a hub of degree D costs about D/256 of each).
+pub const HUB_SEGMENT: usize = LARGE_WORKGROUP as usize;
 /// Largest formation (agents) run by the small kernel.
 pub const SMALL_MAX_AGENTS: usize = 32;
 /// Largest edge count run by the small kernel.
@@ -125,8 +130,16 @@ pub struct LargeShape {
     pub dim: usize,
     /// Edges |E|.
     pub n_edges: usize,
-    /// `edge_i[E], edge_j[E], csr_offsets[N + 1], csr_edges[2E]`.
+    /// `edge_i[E], edge_j[E], csr_offsets[N + 1], csr_edges[2E]`, then the hubs
+    /// (agents of degree above [`HUB_SEGMENT`]): `hub_agent[H], hub_segments[H + 1]`
+    /// (each hub's first segment; the last entry is S), `segment_agent[S],
+    /// segment_begin[S]` (a segment's hub and first CSR slot; it ends [`HUB_SEGMENT`]
+    /// slots later or at the hub's last edge).
     pub graph: Vec<u32>,
+    /// Hubs H.
+    pub n_hubs: usize,
+    /// Hub segments S.
+    pub n_segments: usize,
     /// `b[N·n]` then `b_j − b_i [E·n]`.
     pub targets: Vec<f32>,
     /// Number of thresholds ε.
@@ -141,9 +154,15 @@ impl LargeShape {
         graph.extend(sys.graph.edges().iter().map(|e| e.1));
         graph.extend(&csr.offsets);
         graph.extend(&csr.edge_ids);
+        let hubs = hub_segments(&csr.offsets);
+        let (n_hubs, n_segments) = (hubs.agent.len(), hubs.segment_agent.len());
+        graph.extend(&hubs.agent);
+        graph.extend(&hubs.first_segment);
+        graph.extend(&hubs.segment_agent);
+        graph.extend(&hubs.segment_begin);
         let mut targets: Vec<f32> = sys.targets.b.iter().map(|&v| v as f32).collect();
         targets.extend(sys.target_edges.iter().map(|&v| v as f32));
-        LargeShape { n_agents: sys.n_agents(), dim: sys.dim(), n_edges: sys.graph.n_edges(), graph, targets, n_eps }
+        LargeShape { n_agents: sys.n_agents(), dim: sys.dim(), n_edges: sys.graph.n_edges(), graph, n_hubs, n_segments, targets, n_eps }
     }
 
     /// Offsets in [`LargeShape::graph`] of `edge_i`, `edge_j`, the CSR offsets and the CSR
@@ -153,10 +172,56 @@ impl LargeShape {
         [0, e, 2 * e, 2 * e + self.n_agents + 1]
     }
 
+    /// Offsets in [`LargeShape::graph`] of `hub_agent`, `hub_segments`, `segment_agent`
+    /// and `segment_begin` (the shader header's `HUB_*`/`SEGMENT_*` offsets).
+    pub fn hub_offsets(&self) -> [usize; 4] {
+        let hub_agent = 4 * self.n_edges + self.n_agents + 1;
+        let hub_segments = hub_agent + self.n_hubs;
+        let segment_agent = hub_segments + self.n_hubs + 1;
+        [hub_agent, hub_segments, segment_agent, segment_agent + self.n_segments]
+    }
+
+    /// True when agent `i` is a hub (degree above [`HUB_SEGMENT`]).
+    pub fn is_hub(&self, i: usize) -> bool {
+        let co = self.offsets()[2];
+        (self.graph[co + i + 1] - self.graph[co + i]) as usize > HUB_SEGMENT
+    }
+
+    /// `f32`s of scratch one path needs on the device: two slots of `E·n` (each edge's
+    /// increment, and Heun's drift part) and two of `S·n` (each hub segment's partial
+    /// sums of those).
+    pub fn scratch_per_path(&self) -> usize {
+        2 * (self.n_edges + self.n_segments) * self.dim
+    }
+
     /// N·n.
     pub fn n_coords(&self) -> usize {
         self.n_agents * self.dim
     }
+}
+
+/// The hubs of a CSR adjacency and their segments (see [`LargeShape::graph`]).
+struct HubSegments {
+    agent: Vec<u32>,
+    first_segment: Vec<u32>,
+    segment_agent: Vec<u32>,
+    segment_begin: Vec<u32>,
+}
+
+fn hub_segments(csr_offsets: &[u32]) -> HubSegments {
+    let mut h = HubSegments { agent: vec![], first_segment: vec![], segment_agent: vec![], segment_begin: vec![] };
+    for (i, w) in csr_offsets.windows(2).enumerate() {
+        if (w[1] - w[0]) as usize > HUB_SEGMENT {
+            h.agent.push(i as u32);
+            h.first_segment.push(h.segment_agent.len() as u32);
+            for begin in (w[0]..w[1]).step_by(HUB_SEGMENT) {
+                h.segment_agent.push(i as u32);
+                h.segment_begin.push(begin);
+            }
+        }
+    }
+    h.first_segment.push(h.segment_agent.len() as u32);
+    h
 }
 
 #[cfg(test)]
@@ -177,9 +242,69 @@ mod tests {
         .unwrap();
         let sh = LargeShape::new(&res.system, 3);
         assert_eq!(sh.offsets(), [0, 40, 80, 121]);
-        assert_eq!(sh.graph.len(), 2 * 40 + 41 + 80);
+        assert_eq!(sh.graph.len(), 2 * 40 + 41 + 80 + 1);
+        assert_eq!((sh.n_hubs, sh.n_segments), (0, 0));
+        assert_eq!(sh.scratch_per_path(), 2 * 40 * 2);
         assert_eq!(KernelKind::for_system(&res.system), KernelKind::Large);
         assert!(KernelKind::check(KernelKind::Small, &res.system).is_err());
+    }
+
+    /// A star's hub (degree 2·256 + 88) gets three segments, the second hub of a star of
+    /// stars none at degree 256; the tables point into the CSR adjacency as documented.
+    #[test]
+    fn hubs_are_split_into_segments_of_their_csr_edges() {
+        let star = Scenario {
+            graph: "star".parse().unwrap(),
+            agents: Some(2 * HUB_SEGMENT + 89),
+            targets: "random".parse().unwrap(),
+            init: "gaussian:0.05".parse().unwrap(),
+            ..Scenario::default()
+        }
+        .resolve()
+        .unwrap();
+        let sh = LargeShape::new(&star.system, 3);
+        let [ha, hs, sa, sb] = sh.hub_offsets();
+        let co = sh.offsets()[2];
+        assert_eq!((sh.n_hubs, sh.n_segments), (1, 3));
+        assert_eq!(sh.graph.len(), sb + 3);
+        assert_eq!(sh.graph[ha], 0, "the star's centre is agent 0");
+        assert_eq!(&sh.graph[hs..hs + 2], &[0, 3]);
+        assert_eq!(&sh.graph[sa..sa + 3], &[0, 0, 0]);
+        let first = sh.graph[co];
+        assert_eq!(&sh.graph[sb..sb + 3], &[first, first + HUB_SEGMENT as u32, first + 2 * HUB_SEGMENT as u32]);
+        assert!(sh.is_hub(0) && !sh.is_hub(1));
+        assert_eq!(sh.scratch_per_path(), 2 * (2 * HUB_SEGMENT + 88 + 3) * 2);
+
+        // Edges as a file: agent 0 of degree exactly 256 (no hub), agent 300 of 258.
+        let dir = std::env::temp_dir().join(format!("hubs-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("edges.txt");
+        let mut text = String::new();
+        for j in 1..=256 {
+            text += &format!("0 {j}\n");
+        }
+        text += "256 300\n";
+        for j in 257..300 {
+            text += &format!("300 {j}\n");
+        }
+        for j in 301..515 {
+            text += &format!("300 {j}\n");
+        }
+        std::fs::write(&file, text).unwrap();
+        let res = Scenario {
+            graph: format!("file:{}", file.display()).parse().unwrap(),
+            targets: "random".parse().unwrap(),
+            init: "gaussian:0.05".parse().unwrap(),
+            ..Scenario::default()
+        }
+        .resolve()
+        .unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+        let sh = LargeShape::new(&res.system, 1);
+        assert!(!sh.is_hub(0) && sh.is_hub(300));
+        let [ha, hs, sa, _] = sh.hub_offsets();
+        assert_eq!((sh.n_hubs, sh.n_segments), (1, 2));
+        assert_eq!((sh.graph[ha], &sh.graph[hs..hs + 2], &sh.graph[sa..sa + 2]), (300, &[0u32, 2][..], &[300u32, 300][..]));
     }
 
     #[test]
