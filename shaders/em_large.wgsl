@@ -146,30 +146,38 @@ fn agent_phase(base: u32, inc_base: u32, lid: u32) -> f32 {
             continue;
         }
         let sum = csr_sum(inc_base, 0u, i, graph[CSR_OFFSETS_OFFSET + i], graph[CSR_OFFSETS_OFFSET + i + 1u]);
-        for (var k = 0u; k < DIM; k++) {
-            let x = state[base + i * DIM + k] + sum[k];
-            state[base + i * DIM + k] = x;
-            let r = x - targets[TARGET_OFFSET + i * DIM + k];
-            phi += r * r;
-        }
+        phi = move_agent(base, i, sum, vec3<f32>(0.0), false, phi);
     }
     segment_phase(inc_base, lid, false);
     return phi;
 }
 
+// Agent i's new position written: its summed increment `sum` added, or with `corrector`
+// Heun's corrector of its summed drifts (`sum` at the predicted point, `at_x` at the
+// start); returns `phi` plus its share of eq. (PSIEQ).
+fn move_agent(base: u32, i: u32, sum: vec3<f32>, at_x: vec3<f32>, corrector: bool, phi: f32) -> f32 {
+    var total = phi;
+    for (var k = 0u; k < DIM; k++) {
+        let a = state[base + i * DIM + k];
+        let x = select(a + sum[k], heun_corrector(a, sum[k], at_x[k]), corrector);
+        state[base + i * DIM + k] = x;
+        let r = x - targets[TARGET_OFFSET + i * DIM + k];
+        total += r * r;
+    }
+    return total;
+}
+
 // Phase 3 (formations with hubs): each hub this invocation owns adds its segments'
-// partial sums; returns the hubs' share of eq. (PSIEQ).
-fn hub_phase(base: u32, inc_base: u32, lid: u32) -> f32 {
+// partial sums (with `corrector`, Heun's corrector of both slots'); returns the hubs'
+// share of eq. (PSIEQ).
+fn hub_phase(base: u32, inc_base: u32, lid: u32, corrector: bool) -> f32 {
     var phi = 0.0;
     for (var h = lid; h < N_HUBS; h += WORKGROUP) {
-        let i = graph[HUB_AGENT_OFFSET + h];
-        let sum = hub_sum(inc_base, 0u, h);
-        for (var k = 0u; k < DIM; k++) {
-            let x = state[base + i * DIM + k] + sum[k];
-            state[base + i * DIM + k] = x;
-            let r = x - targets[TARGET_OFFSET + i * DIM + k];
-            phi += r * r;
+        var at_x = vec3<f32>(0.0);
+        if (corrector) {
+            at_x = hub_sum(inc_base, 1u, h);
         }
+        phi = move_agent(base, graph[HUB_AGENT_OFFSET + h], hub_sum(inc_base, 0u, h), at_x, corrector, phi);
     }
     return phi;
 }
@@ -214,31 +222,9 @@ fn corrector_phase(base: u32, inc_base: u32, lid: u32) -> f32 {
                 at_x += gb;
             }
         }
-        for (var k = 0u; k < DIM; k++) {
-            let x = heun_corrector(state[base + i * DIM + k], at_xbar[k], at_x[k]);
-            state[base + i * DIM + k] = x;
-            let r = x - targets[TARGET_OFFSET + i * DIM + k];
-            phi += r * r;
-        }
+        phi = move_agent(base, i, at_xbar, at_x, true, phi);
     }
     segment_phase(inc_base, lid, true);
-    return phi;
-}
-
-// Heun's corrector for the hubs this invocation owns, from their segments' partial sums.
-fn hub_corrector_phase(base: u32, inc_base: u32, lid: u32) -> f32 {
-    var phi = 0.0;
-    for (var h = lid; h < N_HUBS; h += WORKGROUP) {
-        let i = graph[HUB_AGENT_OFFSET + h];
-        let at_xbar = hub_sum(inc_base, 0u, h);
-        let at_x = hub_sum(inc_base, 1u, h);
-        for (var k = 0u; k < DIM; k++) {
-            let x = heun_corrector(state[base + i * DIM + k], at_xbar[k], at_x[k]);
-            state[base + i * DIM + k] = x;
-            let r = x - targets[TARGET_OFFSET + i * DIM + k];
-            phi += r * r;
-        }
-    }
     return phi;
 }
 
@@ -305,7 +291,7 @@ fn em_large(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
         var phi = agent_phase(base, inc_base, lid);
         if (N_HUBS > 0u) {
             storageBarrier();
-            phi += hub_phase(base, inc_base, lid);
+            phi += hub_phase(base, inc_base, lid, false);
         }
         if (trapezoidal_drift()) {
             storageBarrier();
@@ -314,7 +300,7 @@ fn em_large(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
             phi = corrector_phase(base, inc_base, lid);
             if (N_HUBS > 0u) {
                 storageBarrier();
-                phi += hub_corrector_phase(base, inc_base, lid);
+                phi += hub_phase(base, inc_base, lid, true);
             }
         }
         red_phi[lid] = phi;

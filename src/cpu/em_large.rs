@@ -142,33 +142,38 @@ pub fn agent_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &mut [f32], lid: us
             continue;
         }
         let sum = csr_sum(sh, edge_inc, 0, i, sh.graph[co + i], sh.graph[co + i + 1]);
-        for (k, &sk) in sum.iter().enumerate().take(sh.dim) {
-            let x = a[i * sh.dim + k] + sk;
-            a[i * sh.dim + k] = x;
-            let r = x - sh.targets[i * sh.dim + k];
-            phi += r * r;
-        }
+        phi = move_agent(sh, a, i, sum, [0f32; 3], false, phi);
         i += WORKGROUP;
     }
     segment_phase(sh, edge_inc, lid, false);
     phi
 }
 
+/// Agent `i`'s new position written: its summed increment `sum` added, or with
+/// `corrector` Heun's corrector of its summed drifts (`sum` at the predicted point, `at_x`
+/// at the start); returns `phi` plus its share of eq. (PSIEQ).
+fn move_agent(sh: &LargeShape, a: &mut [f32], i: usize, sum: [f32; 3], at_x: [f32; 3], corrector: bool, phi: f32) -> f32 {
+    let mut total = phi;
+    for k in 0..sh.dim {
+        let ak = a[i * sh.dim + k];
+        let x = if corrector { heun_corrector(ak, sum[k], at_x[k]) } else { ak + sum[k] };
+        a[i * sh.dim + k] = x;
+        let r = x - sh.targets[i * sh.dim + k];
+        total += r * r;
+    }
+    total
+}
+
 /// Phase 3 (formations with hubs) for invocation `lid`: its hubs add their segments'
-/// partial sums; returns their share of eq. (PSIEQ).
-pub fn hub_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize) -> f32 {
+/// partial sums (with `corrector`, Heun's corrector of both slots'); returns their share
+/// of eq. (PSIEQ).
+pub fn hub_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize, corrector: bool) -> f32 {
     let ha = sh.hub_offsets()[0];
     let mut phi = 0f32;
     let mut h = lid;
     while h < sh.n_hubs {
-        let i = sh.graph[ha + h] as usize;
-        let sum = hub_sum(sh, edge_inc, 0, h);
-        for (k, &sk) in sum.iter().enumerate().take(sh.dim) {
-            let x = a[i * sh.dim + k] + sk;
-            a[i * sh.dim + k] = x;
-            let r = x - sh.targets[i * sh.dim + k];
-            phi += r * r;
-        }
+        let at_x = if corrector { hub_sum(sh, edge_inc, 1, h) } else { [0f32; 3] };
+        phi = move_agent(sh, a, sh.graph[ha + h] as usize, hub_sum(sh, edge_inc, 0, h), at_x, corrector, phi);
         h += WORKGROUP;
     }
     phi
@@ -204,35 +209,10 @@ pub fn corrector_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &mut [f32], lid
         let (begin, end) = (sh.graph[co + i], sh.graph[co + i + 1]);
         let at_xbar = csr_sum(sh, edge_inc, 0, i, begin, end);
         let at_x = csr_sum(sh, edge_inc, 1, i, begin, end);
-        for k in 0..sh.dim {
-            let x = heun_corrector(a[i * sh.dim + k], at_xbar[k], at_x[k]);
-            a[i * sh.dim + k] = x;
-            let r = x - sh.targets[i * sh.dim + k];
-            phi += r * r;
-        }
+        phi = move_agent(sh, a, i, at_xbar, at_x, true, phi);
         i += WORKGROUP;
     }
     segment_phase(sh, edge_inc, lid, true);
-    phi
-}
-
-/// Heun's corrector for invocation `lid`'s hubs, from their segments' partial sums;
-/// returns their share of eq. (PSIEQ).
-pub fn hub_corrector_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize) -> f32 {
-    let ha = sh.hub_offsets()[0];
-    let mut phi = 0f32;
-    let mut h = lid;
-    while h < sh.n_hubs {
-        let i = sh.graph[ha + h] as usize;
-        let (at_xbar, at_x) = (hub_sum(sh, edge_inc, 0, h), hub_sum(sh, edge_inc, 1, h));
-        for k in 0..sh.dim {
-            let x = heun_corrector(a[i * sh.dim + k], at_xbar[k], at_x[k]);
-            a[i * sh.dim + k] = x;
-            let r = x - sh.targets[i * sh.dim + k];
-            phi += r * r;
-        }
-        h += WORKGROUP;
-    }
     phi
 }
 
@@ -310,7 +290,7 @@ pub fn em_large(
         }
         if sh.n_hubs > 0 {
             for lid in 0..WORKGROUP {
-                red_phi[lid] += hub_phase(sh, a, edge_inc, lid);
+                red_phi[lid] += hub_phase(sh, a, edge_inc, lid, false);
             }
         }
         if trapezoidal_drift(params) {
@@ -322,7 +302,7 @@ pub fn em_large(
             }
             if sh.n_hubs > 0 {
                 for lid in 0..WORKGROUP {
-                    red_phi[lid] += hub_corrector_phase(sh, a, edge_inc, lid);
+                    red_phi[lid] += hub_phase(sh, a, edge_inc, lid, true);
                 }
             }
         }
