@@ -169,8 +169,9 @@ pub struct EmKernel {
     n_edges: usize,
     dim: usize,
     /// Large kernel: per step, the iterations of the busiest lanes in the CSR loops over
-    /// agents and hubs, and in those over hub segments (see [`csr_loop_iterations`]).
+    /// agents and hubs (see [`csr_loop_iterations`]).
     csr_iterations: u64,
+    /// Large kernel: the same in the loops over hub segments, per slot summed.
     segment_iterations: u64,
     /// Large kernel: the `f32`s of scratch per path ([`LargeShape::scratch_per_path`]).
     scratch_per_path: usize,
@@ -184,18 +185,18 @@ pub struct EmKernel {
 /// and lanes run each of those rounds as long as their busiest agent: Σ over rounds of
 /// the largest degree in the round, a hub counting none (before hub segments, a hub's
 /// degree); the hub phase likewise runs Σ over rounds of hubs of the most segments in the
-/// round; and each round of hub segments at most [`HUB_SEGMENT`] edges. Each loop counts
-/// one more for its exit.
+/// round; and each round of hub segments at most [`HUB_SEGMENT`] edges. Without hubs
+/// the last two are 0 (their loops are compiled out).
 pub fn csr_loop_iterations(sh: &LargeShape) -> (u64, u64) {
     let w = crate::kernel::LARGE_WORKGROUP as usize;
     let co = sh.offsets()[2];
     let degree = |i: usize| if sh.is_hub(i) { 0 } else { (sh.graph[co + i + 1] - sh.graph[co + i]) as u64 };
     let rounds = sh.n_agents.div_ceil(w);
-    let agents: u64 = (0..rounds).map(|r| (r * w..((r + 1) * w).min(sh.n_agents)).map(degree).max().unwrap_or(0) + 1).sum();
+    let agents: u64 = (0..rounds).map(|r| (r * w..((r + 1) * w).min(sh.n_agents)).map(degree).max().unwrap_or(0)).sum();
     let hs = sh.hub_offsets()[1];
     let per_hub: Vec<u64> = (0..sh.n_hubs).map(|h| (sh.graph[hs + h + 1] - sh.graph[hs + h]) as u64).collect();
-    let hubs: u64 = per_hub.chunks(w).map(|r| r.iter().copied().max().unwrap_or(0) + 1).sum::<u64>() + 1;
-    let segments = (sh.n_segments.div_ceil(w) * (HUB_SEGMENT + 1)) as u64 + 1;
+    let hubs: u64 = per_hub.chunks(w).map(|r| r.iter().copied().max().unwrap_or(0)).sum();
+    let segments = (sh.n_segments.div_ceil(w) * HUB_SEGMENT) as u64;
     (agents + hubs, segments)
 }
 
