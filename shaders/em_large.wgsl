@@ -105,6 +105,11 @@ fn csr_sum(inc_base: u32, slot: u32, i: u32, begin: u32, end: u32) -> vec3<f32> 
     return sum;
 }
 
+// Where hub segment g's partial sum of slot `slot` starts in a path's scratch.
+fn partial_at(slot: u32, g: u32) -> u32 {
+    return (2u * N_EDGES + slot * N_SEGMENTS + g) * DIM;
+}
+
 // The partial sums of slot A (and with `both` of slot B) over the hub segments this
 // invocation owns, into the segments' scratch.
 fn segment_phase(inc_base: u32, lid: u32, both: bool) {
@@ -115,7 +120,7 @@ fn segment_phase(inc_base: u32, lid: u32, both: bool) {
         for (var slot = 0u; slot < select(1u, 2u, both); slot++) {
             let sum = csr_sum(inc_base, slot, i, begin, end);
             for (var k = 0u; k < DIM; k++) {
-                edge_inc[inc_base + (2u * N_EDGES + slot * N_SEGMENTS + g) * DIM + k] = sum[k];
+                edge_inc[inc_base + partial_at(slot, g) + k] = sum[k];
             }
         }
     }
@@ -126,11 +131,11 @@ fn hub_sum(inc_base: u32, slot: u32, h: u32) -> vec3<f32> {
     let first = graph[HUB_SEGMENTS_OFFSET + h];
     var sum = vec3<f32>(0.0);
     for (var k = 0u; k < DIM; k++) {
-        sum[k] = edge_inc[inc_base + (2u * N_EDGES + slot * N_SEGMENTS + first) * DIM + k];
+        sum[k] = edge_inc[inc_base + partial_at(slot, first) + k];
     }
     for (var g = first + 1u; g < graph[HUB_SEGMENTS_OFFSET + h + 1u]; g++) {
         for (var k = 0u; k < DIM; k++) {
-            sum[k] += edge_inc[inc_base + (2u * N_EDGES + slot * N_SEGMENTS + g) * DIM + k];
+            sum[k] += edge_inc[inc_base + partial_at(slot, g) + k];
         }
     }
     return sum;

@@ -137,7 +137,7 @@ pub fn agent_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &mut [f32], lid: us
     let mut phi = 0f32;
     let mut i = lid;
     while i < sh.n_agents {
-        if sh.n_hubs > 0 && sh.is_hub(i) {
+        if sh.is_hub(i) {
             i += WORKGROUP;
             continue;
         }
@@ -198,17 +198,25 @@ pub fn drift_phase(sh: &LargeShape, params: &EmParams, a: &[f32], edge_inc: &mut
 /// change of the summed drift (slot A at the predicted point, slot B at the start);
 /// returns their share of eq. (PSIEQ).
 pub fn corrector_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &mut [f32], lid: usize) -> f32 {
-    let co = sh.offsets()[2];
+    let [ei, _, co, ce] = sh.offsets();
     let mut phi = 0f32;
     let mut i = lid;
     while i < sh.n_agents {
-        if sh.n_hubs > 0 && sh.is_hub(i) {
+        if sh.is_hub(i) {
             i += WORKGROUP;
             continue;
         }
-        let (begin, end) = (sh.graph[co + i], sh.graph[co + i + 1]);
-        let at_xbar = csr_sum(sh, edge_inc, 0, i, begin, end);
-        let at_x = csr_sum(sh, edge_inc, 1, i, begin, end);
+        // Both slots in one loop (as csr_sum sums each).
+        let mut at_xbar = [0f32; 3];
+        let mut at_x = [0f32; 3];
+        for s in sh.graph[co + i]..sh.graph[co + i + 1] {
+            let e = sh.graph[ce + s as usize] as usize;
+            let sign = if sh.graph[ei + e] as usize == i { -1.0 } else { 1.0 };
+            for k in 0..sh.dim {
+                at_xbar[k] += sign * edge_inc[e * sh.dim + k];
+                at_x[k] += sign * edge_inc[(sh.n_edges + e) * sh.dim + k];
+            }
+        }
         phi = move_agent(sh, a, i, at_xbar, at_x, true, phi);
         i += WORKGROUP;
     }

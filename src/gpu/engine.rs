@@ -189,8 +189,7 @@ pub struct EmKernel {
 /// the last two are 0 (their loops are compiled out).
 pub fn csr_loop_iterations(sh: &LargeShape) -> (u64, u64) {
     let w = crate::kernel::LARGE_WORKGROUP as usize;
-    let co = sh.offsets()[2];
-    let degree = |i: usize| if sh.is_hub(i) { 0 } else { (sh.graph[co + i + 1] - sh.graph[co + i]) as u64 };
+    let degree = |i: usize| if sh.is_hub(i) { 0 } else { sh.degree(i) as u64 };
     let rounds = sh.n_agents.div_ceil(w);
     let agents: u64 = (0..rounds).map(|r| (r * w..((r + 1) * w).min(sh.n_agents)).map(degree).max().unwrap_or(0)).sum();
     let hs = sh.hub_offsets()[1];

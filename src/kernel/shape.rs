@@ -181,10 +181,16 @@ impl LargeShape {
         [hub_agent, hub_segments, segment_agent, segment_agent + self.n_segments]
     }
 
-    /// True when agent `i` is a hub (degree above [`HUB_SEGMENT`]).
-    pub fn is_hub(&self, i: usize) -> bool {
+    /// Agent `i`'s degree (from the CSR offsets).
+    pub fn degree(&self, i: usize) -> u32 {
         let co = self.offsets()[2];
-        (self.graph[co + i + 1] - self.graph[co + i]) as usize > HUB_SEGMENT
+        self.graph[co + i + 1] - self.graph[co + i]
+    }
+
+    /// True when agent `i` is a hub (degree above [`HUB_SEGMENT`]), as the shader's
+    /// `is_hub` asks it (no lookup without hubs).
+    pub fn is_hub(&self, i: usize) -> bool {
+        self.n_hubs > 0 && is_hub_degree(self.degree(i))
     }
 
     /// `f32`s of scratch one path needs on the device: two slots of `E·n` (each edge's
@@ -208,10 +214,15 @@ struct HubSegments {
     segment_begin: Vec<u32>,
 }
 
+/// True for a hub's degree: above [`HUB_SEGMENT`].
+fn is_hub_degree(degree: u32) -> bool {
+    degree as usize > HUB_SEGMENT
+}
+
 fn hub_segments(csr_offsets: &[u32]) -> HubSegments {
     let mut h = HubSegments { agent: vec![], first_segment: vec![], segment_agent: vec![], segment_begin: vec![] };
     for (i, w) in csr_offsets.windows(2).enumerate() {
-        if (w[1] - w[0]) as usize > HUB_SEGMENT {
+        if is_hub_degree(w[1] - w[0]) {
             h.agent.push(i as u32);
             h.first_segment.push(h.segment_agent.len() as u32);
             for begin in (w[0]..w[1]).step_by(HUB_SEGMENT) {
@@ -249,8 +260,9 @@ mod tests {
         assert!(KernelKind::check(KernelKind::Small, &res.system).is_err());
     }
 
-    /// A star's hub (degree 2·256 + 88) gets three segments, the second hub of a star of
-    /// stars none at degree 256; the tables point into the CSR adjacency as documented.
+    /// A star's hub (degree 2·256 + 88) gets three segments; in an edge-list graph an
+    /// agent of degree 256 is no hub and one of 258 has two segments; the tables point
+    /// into the CSR adjacency as documented.
     #[test]
     fn hubs_are_split_into_segments_of_their_csr_edges() {
         let star = Scenario {
