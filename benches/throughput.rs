@@ -1,7 +1,8 @@
 //! Path-steps per second for the paper's circle (10 000 paths) on each backend, with the
 //! f64 CPU reference as the baseline run in the same process, then the cost of each
 //! time-stepping scheme on the CPU backend against Euler–Maruyama's, and on a GPU eight
-//! small sweep cells sharing dispatches against one at a time. Run:
+//! small sweep cells sharing dispatches against one at a time, and a formation too large
+//! for the small kernel on the CPU's lane kernel against the large kernel's twin. Run:
 //! `cargo bench --bench throughput` (`-- --paths N --steps S --graph G` to change it).
 
 #[path = "../tests/common/mod.rs"]
@@ -157,6 +158,43 @@ fn main() {
     }
     for (scheme, r) in Scheme::ALL.iter().zip(&best) {
         println!("  cpu (f32) {:<8} {r:10.3e} path-steps/s  {:5.2}× em", scheme.name(), r / best[0]);
+    }
+    // A formation too large for the small kernel, on the CPU backend's lane kernel and
+    // on the large kernel's one-path f32 twin (what the backend ran before), as a ratio:
+    // a 1000-agent circle, 64 paths × 200 steps.
+    {
+        use formation_ensemble::cpu::backend::{CpuKernel, TwinKernel};
+        use formation_ensemble::kernel::{drive_all, PathKernel};
+        let res = Scenario {
+            paths: 64,
+            graph: "circle".parse().expect("graph"),
+            agents: Some(1000),
+            targets: "polygon:100".parse().expect("targets"),
+            init: "gaussian:0.3".parse().expect("init"),
+            t_end: 1.0,
+            dt: 0.005,
+            checkpoints: 20,
+            ..Scenario::default()
+        }
+        .resolve()
+        .expect("scenario");
+        let total = res.scenario.paths as f64 * res.grid.steps as f64;
+        let timed = |kernel: &mut dyn PathKernel| {
+            let t0 = std::time::Instant::now();
+            drive_all(&res, kernel, None).expect("large formation");
+            total / t0.elapsed().as_secs_f64()
+        };
+        let mut best = [0f64; 2];
+        for _ in 0..reps {
+            best[0] = best[0].max(timed(&mut TwinKernel));
+            best[1] = best[1].max(timed(&mut CpuKernel::new(&res, Precision::F32).expect("cpu kernel")));
+        }
+        println!(
+            "  cpu (f32), 1000-agent circle: {:.3e} path-steps/s on the lane kernel, {:.3e} on the large twin ({:.1}×)",
+            best[1],
+            best[0],
+            best[1] / best[0]
+        );
     }
     // How the CPU backend scales: one thread against all of them, interleaved. On a
     // machine whose logical CPUs share cores this is well below the thread count.

@@ -21,7 +21,7 @@ pub enum Engine {
     /// The WGSL kernels on a GPU adapter.
     #[cfg(feature = "gpu")]
     Gpu(Box<GpuContext>),
-    /// The CPU backend (lane kernel or large-kernel twin), in the given precision.
+    /// The CPU backend (the lane kernel, any formation), in the given precision.
     Cpu(Precision),
     /// The `f64` reference integrator, one path at a time (slow; for checking).
     Reference,

@@ -47,6 +47,31 @@ fn every_scheme_agrees_with_the_reference_path_by_path() {
     }
 }
 
+/// Formations larger than the small kernel takes run on the lane kernel too, in the
+/// precision asked for: a 40-agent circle and a 60-agent path graph in the plane agree
+/// path by path with the reference in `f64` as closely as the small ones do (the large
+/// kernel's `f32` twin, which the CPU backend ran them on before, misses 1e-6 by far).
+#[test]
+fn large_formations_agree_with_the_reference_in_either_precision() {
+    for scheme in Scheme::ALL {
+        for (graph, agents) in [("circle", 40), ("path", 60)] {
+            let res = Scenario { agents: Some(agents), targets: "polygon:6".parse().unwrap(), ..near_target(graph, scheme).scenario }
+                .resolve()
+                .unwrap();
+            assert!(!formation_ensemble::kernel::is_small(&res.system));
+            let reference = reference_records(&res, 0, 64);
+            for (precision, tol) in [(Precision::F64, 1e-6), (Precision::F32, 2e-4)] {
+                let got = batches(&mut CpuKernel::new(&res, precision).unwrap(), &res);
+                let opts = VerifyOptions { mode: CheckMode::Pathwise, path_tolerance: tol, ..VerifyOptions::default() };
+                let report = compare(&res, &got, &reference, &opts);
+                let worst = report.max_rel.iter().copied().fold(0.0, f64::max);
+                println!("{scheme} {graph} of {agents} {precision:?}: worst Φ deviation {worst:.2e}");
+                assert!(report.passed(), "{scheme} on the {graph} of {agents} in {precision:?}: {:?}", report.failures);
+            }
+        }
+    }
+}
+
 #[test]
 fn schemes_differ_from_each_other() {
     // The agreement above has teeth: the four schemes give four different paths.

@@ -1,7 +1,7 @@
-//! The CPU backends as kernels of the batch driver: small formations on the lane kernel
-//! ([`super::lanes`], 8 or 16 paths at a time, vectorized, `f32` or `f64`), large ones on
-//! the twin of the large kernel ([`CpuKernel`]); the one-path twins of the WGSL kernels
-//! ([`TwinKernel`]); and the `f64` reference integrator ([`ReferenceKernel`]). All run in
+//! The CPU backends as kernels of the batch driver: every formation on the lane kernel
+//! ([`super::lanes`], 8 or 16 paths at a time, vectorized, `f32` or `f64`; [`CpuKernel`]);
+//! the one-path twins of the WGSL kernels ([`TwinKernel`]); and the `f64` reference
+//! integrator ([`ReferenceKernel`]). All run in
 //! parallel over paths (rayon). Each path is independent and its noise a pure function
 //! of (seed, path, step, edge), so the thread count and the batch size never change a
 //! number.
@@ -26,16 +26,18 @@ pub const CPU_BATCH_PATHS: u32 = 4096;
 /// Paths per batch of the reference backend (default batch size).
 pub const REFERENCE_BATCH_PATHS: u32 = 256;
 
-/// The most memory a default batch's per-path checkpoint Φ may take (256 MiB): with many
-/// checkpoints (`--checkpoints 1e6` is 4 MB a path) batches get fewer paths.
-pub const BATCH_PHI_BYTES: u64 = 256 << 20;
+/// The most memory a default batch's per-path results may take (256 MiB): with many
+/// checkpoints (`--checkpoints 1e6` is 4 MB a path) or many agents (a 100 000-agent star
+/// in the plane is 1.6 MB a path in `f32`) batches get fewer paths.
+pub const BATCH_BYTES: u64 = 256 << 20;
 
 /// A default batch of at most `paths` paths, fewer where its checkpoint Φ at
-/// `bytes_per_value` bytes each would pass [`BATCH_PHI_BYTES`], never under 64 paths
-/// (eight lane groups of 8, enough to keep the threads busy).
-pub fn batch_within_memory(res: &Resolved, paths: u32, bytes_per_value: u64) -> u32 {
-    let per_path = res.grid.n_checkpoints() as u64 * bytes_per_value;
-    (BATCH_PHI_BYTES / per_path.max(1)).clamp(64, paths as u64) as u32
+/// `bytes_per_phi` bytes a value and its configurations at `bytes_per_coord` bytes a
+/// coordinate would pass [`BATCH_BYTES`], never under 64 paths (eight lane groups of 8,
+/// enough to keep the threads busy).
+pub fn batch_within_memory(res: &Resolved, paths: u32, bytes_per_phi: u64, bytes_per_coord: u64) -> u32 {
+    let per_path = res.grid.n_checkpoints() as u64 * bytes_per_phi + res.system.n_coords() as u64 * bytes_per_coord;
+    (BATCH_BYTES / per_path.max(1)).clamp(64, paths as u64) as u32
 }
 
 /// Arithmetic of the CPU backend.
@@ -59,8 +61,7 @@ impl Precision {
     }
 }
 
-/// The CPU backend: the lane kernel for small formations, the large kernel's twin
-/// otherwise (always `f32`, as the GPU).
+/// The CPU backend: the lane kernel, for formations of any size, in `f32` or `f64`.
 #[derive(Clone, Copy, Debug)]
 pub struct CpuKernel {
     /// Arithmetic of the lane kernel (default: f32).
@@ -79,7 +80,7 @@ impl CpuKernel {
     /// The backend in `precision` on the best instruction set of this CPU; refuses a
     /// scenario whose constants do not fit the `f32` kernels.
     pub fn new(res: &Resolved, precision: Precision) -> Result<Self> {
-        if precision == Precision::F32 || !is_small(&res.system) {
+        if precision == Precision::F32 {
             check_fits_f32(res)?;
         }
         Ok(CpuKernel { precision, isa: Isa::detect() })
@@ -88,13 +89,16 @@ impl CpuKernel {
 
 impl PathKernel for CpuKernel {
     fn default_batch(&self, res: &Resolved) -> u32 {
-        batch_within_memory(res, CPU_BATCH_PATHS, 4)
+        // A lane group's Φ and configuration (in the kernel's precision), then the
+        // batch's f32 copies of both.
+        let precision_bytes = match self.precision {
+            Precision::F32 => 4,
+            Precision::F64 => 8,
+        };
+        batch_within_memory(res, CPU_BATCH_PATHS, 8, precision_bytes + 4)
     }
 
     fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
-        if !is_small(&res.system) {
-            return run_twins(res, offset, init, progress);
-        }
         match (self.precision, self.isa.lanes()) {
             (Precision::F32, LANES_512) => run_lanes::<f32, LANES_512>(self.isa, res, offset, init, progress),
             (Precision::F64, LANES_512) => run_lanes::<f64, LANES_512>(self.isa, res, offset, init, progress),
@@ -184,7 +188,8 @@ pub struct TwinKernel;
 
 impl PathKernel for TwinKernel {
     fn default_batch(&self, res: &Resolved) -> u32 {
-        batch_within_memory(res, CPU_BATCH_PATHS, 4)
+        // Φ and the configurations are written in place, in f32.
+        batch_within_memory(res, CPU_BATCH_PATHS, 4, 4)
     }
 
     fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
@@ -240,8 +245,8 @@ pub struct ReferenceKernel;
 
 impl PathKernel for ReferenceKernel {
     fn default_batch(&self, res: &Resolved) -> u32 {
-        // Each path's record holds its f64 Φ, and the batch their f32 copy.
-        batch_within_memory(res, REFERENCE_BATCH_PATHS, 12)
+        // Each path's record holds its f64 Φ and final state, and the batch their f32 copies.
+        batch_within_memory(res, REFERENCE_BATCH_PATHS, 12, 12)
     }
 
     fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
@@ -287,7 +292,7 @@ pub fn batch_from_records(res: &Resolved, offset: u32, records: &[PathRecord]) -
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernel::{drive_all, CellParams};
+    use crate::kernel::{drive_all, CellParams, SMALL_MAX_AGENTS};
     use crate::model::Scheme;
     use crate::scenario::Scenario;
 
@@ -307,15 +312,41 @@ mod tests {
     #[test]
     fn many_checkpoints_make_default_batches_smaller_within_their_memory() {
         let with = |checkpoints: u32| Scenario { t_end: 50_000.0, checkpoints, ..Scenario::default() }.resolve().unwrap();
-        let cpu = CpuKernel::default();
-        assert_eq!(cpu.default_batch(&with(100)), CPU_BATCH_PATHS, "the default 101 checkpoints: 404 bytes a path");
-        // 1e5 + 1 checkpoints of 4 bytes: 256 MiB holds 671 paths.
-        assert_eq!(cpu.default_batch(&with(100_000)), 671);
-        assert_eq!(cpu.default_batch(&with(1_000_000)), 67);
-        assert_eq!(cpu.default_batch(&with(10_000_000)), 64, "never under 64 paths");
+        let cpu = CpuKernel { precision: Precision::F32, isa: Isa::Scalar };
+        assert_eq!(cpu.default_batch(&with(100)), CPU_BATCH_PATHS, "the default 101 checkpoints: 888 bytes a path");
+        // 1e5 + 1 checkpoints of 8 bytes (the lane group's and the batch's) and 10
+        // coordinates of 4 + 4: 256 MiB holds 335 paths.
+        assert_eq!(cpu.default_batch(&with(100_000)), 335);
+        assert_eq!(cpu.default_batch(&with(500_000)), 67);
+        assert_eq!(cpu.default_batch(&with(1_000_000)), 64, "never under 64 paths");
+        // 4 bytes each, in place: 400 044 bytes a path.
         assert_eq!(TwinKernel.default_batch(&with(100_000)), 671);
         assert_eq!(ReferenceKernel.default_batch(&with(100)), REFERENCE_BATCH_PATHS);
         assert_eq!(ReferenceKernel.default_batch(&with(100_000)), 223);
+    }
+
+    #[test]
+    fn large_formations_make_default_batches_smaller_within_their_memory() {
+        // 100 000 agents in the plane: 200 000 coordinates a path.
+        let star = Scenario {
+            graph: "star".parse().unwrap(),
+            agents: Some(100_000),
+            targets: "polygon".parse().unwrap(),
+            init: "gaussian".parse().unwrap(),
+            ..Scenario::default()
+        }
+        .resolve()
+        .unwrap();
+        let (f32_kernel, f64_kernel) = (
+            CpuKernel { precision: Precision::F32, ..CpuKernel::default() },
+            CpuKernel { precision: Precision::F64, ..CpuKernel::default() },
+        );
+        // 101 checkpoints × 8 + 200 000 × (4 + 4) = 1 600 808 bytes: 167 paths in 256 MiB.
+        assert_eq!(f32_kernel.default_batch(&star), 167);
+        // × (8 + 4): 2 400 808 bytes, 111 paths.
+        assert_eq!(f64_kernel.default_batch(&star), 111);
+        assert_eq!(TwinKernel.default_batch(&star), 335);
+        assert_eq!(ReferenceKernel.default_batch(&star), 111);
     }
 
     /// The twins run a batch of several sweep cells as the shaders do (invocation `local`
@@ -371,15 +402,17 @@ mod tests {
 
     /// Every instruction set this CPU has (forced one by one), and the one-path twin,
     /// give the same bits for every path, whatever the lane count and the batch split —
-    /// on the compiled-in paper graphs and on a graph known only at run time, for every
-    /// scheme.
+    /// on the compiled-in paper graphs, on a graph known only at run time and on a large
+    /// formation (more agents than the small kernel takes), for every scheme.
     #[test]
     fn every_instruction_set_gives_the_same_bits() {
         let base =
             Scenario { paths: 37, t_end: 30.0, checkpoints: 6, init: "gaussian:0.5".parse().unwrap(), dt: 0.05, ..Scenario::default() };
         let tree =
             Scenario { graph: "tree".parse().unwrap(), agents: Some(7), dim: Some(3), targets: "random".parse().unwrap(), ..base.clone() };
-        for scenario in [base.clone(), Scenario { graph: "star".parse().unwrap(), ..base.clone() }, tree] {
+        let large_tree = Scenario { agents: Some(SMALL_MAX_AGENTS + 9), targets: "random:4".parse().unwrap(), ..tree.clone() };
+        assert!(!is_small(&large_tree.resolve().unwrap().system));
+        for scenario in [base.clone(), Scenario { graph: "star".parse().unwrap(), ..base.clone() }, tree, large_tree] {
             for scheme in Scheme::ALL {
                 check_isas(&Scenario { scheme, ..scenario.clone() }.resolve().unwrap());
             }
@@ -462,9 +495,10 @@ mod tests {
                     );
                 }
             }
-            if precision == Precision::F32 {
+            if precision == Precision::F32 && is_small(&res.system) {
                 // The twin's Φ(T) is summed in f64 from its f32 state, the lane kernel's is
-                // its f32 Φ widened: compare everything else.
+                // its f32 Φ widened: compare everything else. (A large formation's twin
+                // sums each agent's edges in its own order, as `em_large.wgsl` does.)
                 let twin = concat(&batches(&mut TwinKernel, &res, 37));
                 assert!(
                     (&twin.0, &twin.1, &twin.2) == (&scalar.0, &scalar.1, &scalar.2),

@@ -1,7 +1,10 @@
-//! The fast CPU backend for small formations: the small kernel's step (`em_small`)
-//! laid out across `L` paths at a time (structure of arrays: [`LANES`] = 8 on portable
-//! code and AVX2, [`LANES_512`] = 16 in AVX-512's 512-bit registers), so that every loop
-//! runs over lanes and the compiler vectorizes it; in `f32` (as the GPU) or `f64`.
+//! The fast CPU backend, for formations of every size: the small kernel's step
+//! (`em_small`) laid out across `L` paths at a time (structure of arrays: [`LANES`] = 8
+//! on portable code and AVX2, [`LANES_512`] = 16 in AVX-512's 512-bit registers), so that
+//! every loop runs over lanes and the compiler vectorizes it; in `f32` (as the GPU) or
+//! `f64`. A formation too large for the small GPU kernel runs the same step over its
+//! edge list held at run time (each edge's increment added to both ends in edge order,
+//! as for any graph that is not compiled in).
 //!
 //! The noise is the same Philox stream, lane by lane (`normal4_lanes` is `rng::normal4`
 //! for `L` consecutive paths; its 32×32→64 multiplies are 64-bit products, which give the

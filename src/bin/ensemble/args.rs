@@ -125,7 +125,7 @@ pub struct EngineArgs {
     #[arg(long, value_enum)]
     pub precision: Option<Precision>,
     /// Paths per batch [default: the backend's: adapter limits on a GPU, 4096 on the CPU,
-    /// fewer where so many checkpoints would take more than 256 MiB a batch]
+    /// fewer where so many checkpoints or agents would take more than 256 MiB a batch]
     #[arg(long, value_parser = whole::<u32>)]
     pub batch: Option<u32>,
 }
