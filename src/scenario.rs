@@ -176,6 +176,29 @@ impl Resolved {
     }
 }
 
+impl Resolved {
+    /// What to tell the user when dt is too long for the target formation to be stable
+    /// (dt·λ_max ≥ 2 for the drift linearized at the targets, see
+    /// [`crate::model::stability`]): no path can settle at the targets then. None when dt
+    /// is short enough (or a large formation's bound on λ_max cannot tell).
+    pub fn step_note(&self) -> Option<String> {
+        let dt = self.grid.dt;
+        let rate = crate::model::stability::unstable_step_rate(&self.system, dt)?;
+        Some(format!(
+            "note: dt = {} is too long for the target formation to hold: linearized at the targets the drift's fastest rate is λ_max = {}, and with dt·λ_max = {} ≥ 2 every scheme pushes the paths away from the targets, so none can settle there; steps below 2/λ_max = {} can",
+            show_num(dt),
+            show_3(rate),
+            show_3(dt * rate),
+            show_3(2.0 / rate)
+        ))
+    }
+}
+
+/// Three significant digits (a computed rate, not a user's number).
+fn show_3(x: f64) -> String {
+    show_num(format!("{x:.2e}").parse().unwrap_or(x))
+}
+
 fn positive(field: &str, v: f64, allowed: &str) -> Result<()> {
     if v.is_finite() && v > 0.0 {
         Ok(())

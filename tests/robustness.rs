@@ -439,6 +439,48 @@ fn a_horizon_between_two_steps_is_told_and_short_runs_take_the_default_checkpoin
     bad_input(&["--paths", "4", "--checkpoints", "0"], "invalid --checkpoints: 0");
 }
 
+/// A step too long for the target formation to hold (dt·λ_max ≥ 2 for the drift
+/// linearized at the targets) is told before the run (not under --quiet), on run and
+/// sweep alike, and it is what it says: from next to the targets, without noise, paths
+/// at that step leave them while paths at half the step stay. The paper's examples at
+/// their step say nothing.
+#[test]
+fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
+    let near =
+        ["--paths", "8", "--graph", "star", "--agents", "40", "--targets", "random:3", "--init", "gaussian:0.01", "--schedule", "none"];
+    let run = |dt: &str, extra: &[&str]| ensemble_ok(&[&near[..], &["--t-end", "20", "--dt", dt, "--backend", "cpu"], extra].concat());
+    // This star's λ_max is 25.2 (2/λ_max = 0.0794).
+    let (out, err) = run("0.1", &[]);
+    assert!(
+        err.contains("note: dt = 0.1 is too long for the target formation to hold")
+            && err.contains("λ_max = 25.2, and with dt·λ_max = 2.52 ≥ 2")
+            && err.contains("steps below 2/λ_max = 0.0794 can"),
+        "{err}"
+    );
+    assert!(out.contains("ε = 0.1             0 paths"), "{out}");
+    let (out, err) = run("0.05", &[]);
+    assert!(!err.contains("too long"), "{err}");
+    assert!(out.contains("ε = 0.1             8 paths"), "{out}");
+    let (_, err) = run("0.1", &["--quiet"]);
+    assert!(err.is_empty(), "{err}");
+    // A sweep names its cells whose step is too long.
+    let dir = tmp_absent("step-note");
+    let (_, err) = ensemble_ok(
+        &[&["sweep"][..], &near[..], &["--t-end", "1", "--dt", "0.05,0.1", "--backend", "cpu", "--out", &dir.display().to_string()]]
+            .concat(),
+    );
+    assert!(
+        err.contains("note: in 1 of 2 cells dt is too long for the target formation to hold")
+            && err.contains("cell 1 (dt = 0.1, 2/λ_max = 0.0794)"),
+        "{err}"
+    );
+    // The paper's examples at their dt = 0.05 are well within the limit.
+    for preset in ["paper-star", "paper-circle"] {
+        let (_, err) = ensemble_ok(&["--preset", preset, "--paths", "2", "--t-end", "1", "--backend", "cpu"]);
+        assert!(!err.contains("too long"), "{preset}: {err}");
+    }
+}
+
 /// A stdout that cannot be written (`> FILE` on a full disk; /dev/full answers every
 /// write with ENOSPC) fails the command, said once on stderr, after it wrote its files;
 /// a stderr that cannot be written fails nothing.

@@ -6,6 +6,7 @@ pub mod formation;
 pub mod graph;
 pub mod schedule;
 pub mod scheme;
+pub mod stability;
 
 pub use formation::{InitSpec, InitialCondition, TargetSpec, Targets};
 pub use graph::{Graph, GraphSpec};

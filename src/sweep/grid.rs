@@ -265,6 +265,33 @@ impl Grid {
         (0..self.len()).map(|k| self.scenario(base, k)?.resolve()).collect()
     }
 
+    /// One notice for the cells whose dt is too long for their target formation to hold
+    /// ([`Resolved::step_note`]), naming the first three; None when there are none.
+    pub fn step_note(&self, cells: &[Resolved]) -> Option<String> {
+        let unstable: Vec<String> = cells
+            .iter()
+            .enumerate()
+            .filter_map(|(k, cell)| {
+                let rate = crate::model::stability::unstable_step_rate(&cell.system, cell.grid.dt)?;
+                Some(format!(
+                    "cell {k} (dt = {}, 2/λ_max = {})",
+                    show_num(cell.grid.dt),
+                    show_num(format!("{:.2e}", 2.0 / rate).parse().ok()?)
+                ))
+            })
+            .collect();
+        if unstable.is_empty() {
+            return None;
+        }
+        let more = if unstable.len() > 3 { format!(", and {} more", unstable.len() - 3) } else { String::new() };
+        Some(format!(
+            "note: in {} of {} cells dt is too long for the target formation to hold (dt·λ_max ≥ 2 for the drift linearized at the targets), so no path of theirs can settle there: {}{more}",
+            unstable.len(),
+            cells.len(),
+            unstable[..unstable.len().min(3)].join("; ")
+        ))
+    }
+
     /// One notice for the cells whose `--t-end` is not a whole number of steps of their dt
     /// (each ends at the nearest whole step, so the horizons differ from the one asked
     /// for), naming the first three; None when there are none, or with `--horizon-c2`,

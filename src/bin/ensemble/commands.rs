@@ -111,7 +111,7 @@ fn run_options(e: &EngineArgs, quiet: bool) -> RunOptions {
 }
 
 /// The flags' scenario resolved, with a notice (unless `quiet`) where its horizon is not
-/// a whole number of steps.
+/// a whole number of steps or its step too long for the targets to be stable.
 fn resolve(scenario: &ScenarioArgs, quiet: bool) -> Result<Resolved> {
     resolve_told(&scenario.scenario()?, quiet)
 }
@@ -120,6 +120,7 @@ fn resolve(scenario: &ScenarioArgs, quiet: bool) -> Result<Resolved> {
 fn resolve_told(asked: &Scenario, quiet: bool) -> Result<Resolved> {
     let res = asked.resolve()?;
     tell(res.horizon_note(asked.t_end), quiet);
+    tell(res.step_note(), quiet);
     Ok(res)
 }
 
@@ -507,6 +508,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     use formation_ensemble::sweep::{estimate_cost, load_finished, run_sweep, SweepOptions};
     let (base, grid, cells) = sweep_setup(args)?;
     tell(grid.horizon_note(&base, &cells)?, args.quiet);
+    tell(grid.step_note(&cells), args.quiet);
     if args.max_cells == Some(0) {
         return Err(bad("--max-cells", "0".into(), "an integer ≥ 1 (leave it out to run every cell)"));
     }
@@ -862,6 +864,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             EngineArgs { backend: engine.backend, ..cli.args.engine.clone() }.check()?;
             let (base, grid, cells) = sweep_setup(&cli.args)?;
             tell(grid.horizon_note(&base, &cells)?, args.quiet);
+            tell(grid.step_note(&cells), args.quiet);
             if args.shards as usize > grid.len() {
                 return Err(bad(
                     "--shards",
