@@ -29,20 +29,25 @@ fn near_target(graph: &str, scheme: Scheme) -> Resolved {
     .unwrap()
 }
 
+/// The CPU backend in `f64` (within 1e-6) and `f32` (within 2e-4) against the reference,
+/// path by path, on the 64 paths of `res` (`what` names it in messages).
+fn agrees_with_the_reference(res: &Resolved, what: &str) {
+    let reference = reference_records(res, 0, 64);
+    for (precision, tol) in [(Precision::F64, 1e-6), (Precision::F32, 2e-4)] {
+        let got = batches(&mut CpuKernel::new(res, precision).unwrap(), res);
+        let opts = VerifyOptions { mode: CheckMode::Pathwise, path_tolerance: tol, ..VerifyOptions::default() };
+        let report = compare(res, &got, &reference, &opts);
+        let worst = report.max_rel.iter().copied().fold(0.0, f64::max);
+        println!("{what} {precision:?}: worst Φ deviation {worst:.2e}");
+        assert!(report.passed(), "{what} in {precision:?}: {:?}", report.failures);
+    }
+}
+
 #[test]
 fn every_scheme_agrees_with_the_reference_path_by_path() {
     for scheme in Scheme::ALL {
         for graph in ["star", "circle", "path"] {
-            let res = near_target(graph, scheme);
-            let reference = reference_records(&res, 0, 64);
-            for (precision, tol) in [(Precision::F64, 1e-6), (Precision::F32, 2e-4)] {
-                let got = batches(&mut CpuKernel::new(&res, precision).unwrap(), &res);
-                let opts = VerifyOptions { mode: CheckMode::Pathwise, path_tolerance: tol, ..VerifyOptions::default() };
-                let report = compare(&res, &got, &reference, &opts);
-                let worst = report.max_rel.iter().copied().fold(0.0, f64::max);
-                println!("{scheme} {graph} {precision:?}: worst Φ deviation {worst:.2e}");
-                assert!(report.passed(), "{scheme} on the {graph} in {precision:?}: {:?}", report.failures);
-            }
+            agrees_with_the_reference(&near_target(graph, scheme), &format!("{scheme} on the {graph}"));
         }
     }
 }
@@ -59,15 +64,7 @@ fn large_formations_agree_with_the_reference_in_either_precision() {
                 .resolve()
                 .unwrap();
             assert!(!formation_ensemble::kernel::is_small(&res.system));
-            let reference = reference_records(&res, 0, 64);
-            for (precision, tol) in [(Precision::F64, 1e-6), (Precision::F32, 2e-4)] {
-                let got = batches(&mut CpuKernel::new(&res, precision).unwrap(), &res);
-                let opts = VerifyOptions { mode: CheckMode::Pathwise, path_tolerance: tol, ..VerifyOptions::default() };
-                let report = compare(&res, &got, &reference, &opts);
-                let worst = report.max_rel.iter().copied().fold(0.0, f64::max);
-                println!("{scheme} {graph} of {agents} {precision:?}: worst Φ deviation {worst:.2e}");
-                assert!(report.passed(), "{scheme} on the {graph} of {agents} in {precision:?}: {:?}", report.failures);
-            }
+            agrees_with_the_reference(&res, &format!("{scheme} on the {graph} of {agents}"));
         }
     }
 }
