@@ -9,7 +9,7 @@
 use super::em_common::{sigma_schedule, Real};
 use super::em_large::em_large;
 use super::em_small::em_small;
-use super::lanes::{advance_group, GroupRun, Isa, LaneGroup, LaneShape, Sigma, LANES, LANES_512, STEPS_PER_CHUNK};
+use super::lanes::{advance_group, steps_per_chunk, GroupRun, Isa, LaneGroup, LaneShape, Sigma, LANES, LANES_512};
 use super::reference::{simulate_paths, PathRecord};
 use crate::error::{Error, Result};
 use crate::kernel::{
@@ -99,11 +99,12 @@ impl PathKernel for CpuKernel {
     }
 
     fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+        let chunk = steps_per_chunk(res.system.graph.n_edges());
         match (self.precision, self.isa.lanes()) {
-            (Precision::F32, LANES_512) => run_lanes::<f32, LANES_512>(self.isa, res, offset, init, progress),
-            (Precision::F64, LANES_512) => run_lanes::<f64, LANES_512>(self.isa, res, offset, init, progress),
-            (Precision::F32, _) => run_lanes::<f32, LANES>(self.isa, res, offset, init, progress),
-            (Precision::F64, _) => run_lanes::<f64, LANES>(self.isa, res, offset, init, progress),
+            (Precision::F32, LANES_512) => run_lanes::<f32, LANES_512>(self.isa, res, offset, init, progress, chunk),
+            (Precision::F64, LANES_512) => run_lanes::<f64, LANES_512>(self.isa, res, offset, init, progress, chunk),
+            (Precision::F32, _) => run_lanes::<f32, LANES>(self.isa, res, offset, init, progress, chunk),
+            (Precision::F64, _) => run_lanes::<f64, LANES>(self.isa, res, offset, init, progress, chunk),
         }
     }
 }
@@ -127,7 +128,16 @@ fn sigma_fn<T: Real>(res: &Resolved) -> impl Fn(u32) -> T + Sync {
     }
 }
 
-fn run_lanes<T: Real, const L: usize>(isa: Isa, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+/// A batch on the lane kernel in chunks of `chunk` steps (a multiple of
+/// [`crate::rng::NOISE_GROUP_ALIGN`]; the backend's is [`steps_per_chunk`]).
+fn run_lanes<T: Real, const L: usize>(
+    isa: Isa,
+    res: &Resolved,
+    offset: u32,
+    init: &[f64],
+    progress: &Progress<'_>,
+    chunk: u32,
+) -> Result<BatchResult> {
     let sh = LaneShape::<T>::new(res);
     let base = base_params(res);
     let sigma = sigma_fn::<T>(res);
@@ -137,7 +147,7 @@ fn run_lanes<T: Real, const L: usize>(isa: Isa, res: &Resolved, offset: u32, ini
         Some(t) => Sigma::Table(t),
         None => Sigma::Fn(&sigma),
     };
-    let run = GroupRun { sh: &sh, base: &base, sigma, progress };
+    let run = GroupRun { sh: &sh, base: &base, sigma, progress, chunk };
     let nc = res.system.n_coords();
     let n_ck = res.grid.n_checkpoints();
     let n = (init.len() / nc) as u32;
@@ -208,6 +218,7 @@ fn run_twins(res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>)
     let base = base_params(res);
     let cells = [cell_params(res)];
     let total = res.grid.steps;
+    let chunk = steps_per_chunk(res.system.graph.n_edges());
     let mut state: Vec<f32> = init.iter().map(|&v| v as f32).collect();
     let mut stats = vec![PathStats::fresh(); n];
     let mut phi = vec![0f32; n * n_ck];
@@ -220,7 +231,7 @@ fn run_twins(res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>)
             if stopped.load(Ordering::Relaxed) {
                 return;
             }
-            let c = STEPS_PER_CHUNK.min(total - step);
+            let c = chunk.min(total - step);
             let params = EmParams { path_offset: offset + k as u32, n_paths: 1, step_begin: step, step_count: c, ..base };
             match &small {
                 Some(sh) => em_small(sh, &params, &cells, 0, a, st, ph),
@@ -292,6 +303,7 @@ pub fn batch_from_records(res: &Resolved, offset: u32, records: &[PathRecord]) -
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cpu::lanes::STEPS_PER_CHUNK;
     use crate::kernel::{drive_all, CellParams, SMALL_MAX_AGENTS};
     use crate::model::Scheme;
     use crate::scenario::Scenario;
@@ -400,8 +412,8 @@ mod tests {
         assert!(run(true, &[&cells[1]]).0 == alone.final_state);
     }
 
-    /// Every instruction set this CPU has (forced one by one), and the one-path twin,
-    /// give the same bits for every path, whatever the lane count and the batch split —
+    /// Every instruction set this CPU has (forced one by one), and on small formations
+    /// the one-path twin, give the same bits for every path, whatever the lane count and the batch split —
     /// on the compiled-in paper graphs, on a graph known only at run time and on a large
     /// formation (more agents than the small kernel takes), for every scheme.
     #[test]
@@ -435,6 +447,39 @@ mod tests {
                 .count();
             assert!(failed > 0 && failed < 37, "{}: {failed} of 37 paths failed, not some", res.scenario.graph);
             check_isas(&res);
+        }
+    }
+
+    /// Chunks of any length give the same bits (each starts on a noise-group boundary, and
+    /// averaged noise carries its window across them), on a compiled-in graph, a run-time
+    /// one and a large formation; a large formation's chunks are short.
+    #[test]
+    fn chunks_of_any_length_give_the_same_bits() {
+        assert_eq!(steps_per_chunk(5), STEPS_PER_CHUNK);
+        assert_eq!(steps_per_chunk(1000), 260);
+        assert_eq!(steps_per_chunk(99_999), 4);
+        assert_eq!(steps_per_chunk(10_000_000), 4, "at least one noise group");
+        let base =
+            Scenario { paths: 11, t_end: 7.5, checkpoints: 5, init: "gaussian:0.5".parse().unwrap(), dt: 0.05, ..Scenario::default() };
+        let large = Scenario {
+            graph: "tree".parse().unwrap(),
+            agents: Some(SMALL_MAX_AGENTS + 9),
+            targets: "random:4".parse().unwrap(),
+            ..base.clone()
+        };
+        for scenario in [base.clone(), Scenario { graph: "path".parse().unwrap(), ..base.clone() }, large] {
+            for scheme in [Scheme::Em, Scheme::LmHeun] {
+                let res = Scenario { scheme, ..scenario.clone() }.resolve().unwrap();
+                let init = crate::kernel::sample_initial_conditions(&res, 0, 11);
+                let bits = |chunk: u32| {
+                    let b = run_lanes::<f32, LANES>(Isa::detect(), &res, 0, &init, &|_| true, chunk).unwrap();
+                    concat(&[b])
+                };
+                let whole = bits(STEPS_PER_CHUNK);
+                for chunk in [4, 12, 148] {
+                    assert!(bits(chunk) == whole, "{} {scheme}: chunks of {chunk} steps change the bits", res.scenario.graph);
+                }
+            }
         }
     }
 

@@ -812,10 +812,23 @@ impl<T: Copy> Sigma<'_, T> {
     }
 }
 
-/// Steps per progress report (a multiple of [`rng::NOISE_GROUP_ALIGN`], so that every
-/// chunk starts on a noise-group boundary).
+/// Steps per progress report at most (a multiple of [`rng::NOISE_GROUP_ALIGN`], so that
+/// every chunk starts on a noise-group boundary).
 pub const STEPS_PER_CHUNK: u32 = 2048;
 const _: () = assert!(STEPS_PER_CHUNK.is_multiple_of(rng::NOISE_GROUP_ALIGN));
+
+/// Edge-steps per chunk at most (2^18): a large formation's chunks are shorter than
+/// [`STEPS_PER_CHUNK`], so that its progress and a stop request are seen every few
+/// milliseconds (a 100 000-agent star's 2048 steps of 8 lanes took about 37 s).
+pub const CHUNK_EDGE_STEPS: u64 = 1 << 18;
+
+/// Steps per chunk (per progress report) for a graph of `n_edges` edges:
+/// [`STEPS_PER_CHUNK`], or as many whole multiples of [`rng::NOISE_GROUP_ALIGN`] as
+/// [`CHUNK_EDGE_STEPS`] holds, at least one. Chunks never change a number.
+pub fn steps_per_chunk(n_edges: usize) -> u32 {
+    let fit = (CHUNK_EDGE_STEPS / n_edges.max(1) as u64).min(STEPS_PER_CHUNK as u64) as u32;
+    (fit / rng::NOISE_GROUP_ALIGN * rng::NOISE_GROUP_ALIGN).max(rng::NOISE_GROUP_ALIGN)
+}
 
 /// The most normals of one noise group of a compiled-in graph (the circle's: 5 edges × 4 steps).
 const FIXED_GROUP_NORMALS: usize = {
@@ -838,10 +851,13 @@ pub struct GroupRun<'a, T> {
     pub sigma: Sigma<'a, T>,
     /// Gets path-steps done; false stops the run.
     pub progress: &'a Progress<'a>,
+    /// Steps per chunk: a multiple of [`rng::NOISE_GROUP_ALIGN`] (default for a graph:
+    /// [`steps_per_chunk`]).
+    pub chunk: u32,
 }
 
 /// Advances a lane group (first path `path0`) through every step of the run, in chunks
-/// of [`STEPS_PER_CHUNK`], compiled for `isa` where the CPU has it (else the portable
+/// of `run.chunk` steps, compiled for `isa` where the CPU has it (else the portable
 /// code, same bits); false when `progress` asked to stop.
 pub fn advance_group<T: Real, const L: usize>(
     isa: Isa,
@@ -922,7 +938,7 @@ fn advance_fixed<T: Real, const L: usize, const NC: usize, const E: usize, const
     ok
 }
 
-/// Every step of the run in chunks of [`STEPS_PER_CHUNK`], reporting progress after each.
+/// Every step of the run in chunks of `run.chunk` steps, reporting progress after each.
 #[inline(always)]
 fn advance_chunks<T: Real, const L: usize, G: Topology, const SIMD: bool>(
     topo: &G,
@@ -937,7 +953,7 @@ fn advance_chunks<T: Real, const L: usize, G: Topology, const SIMD: bool>(
     let total = run.base.total_steps;
     let mut step = 0;
     while step < total {
-        let c = STEPS_PER_CHUNK.min(total - step);
+        let c = run.chunk.min(total - step);
         let params = EmParams { path_offset: path0, step_begin: step, step_count: c, ..*run.base };
         match run.sh.scheme {
             Scheme::Em => em_lanes::<T, L, G, false, false, SIMD>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
