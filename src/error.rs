@@ -90,10 +90,16 @@ pub fn show_num(x: f64) -> String {
 /// rounding to 12 significant digits, so that the last bits of rounding noise do not
 /// print (0.9, not 0.8999999999999999).
 pub fn show_rounded(x: f64) -> String {
+    show_in_digits(x, 12)
+}
+
+/// `x` rounded to `digits` significant digits (at least 1), shown as [`show_num`] does: a
+/// computed rate as `25.2`, not `25.19703…`.
+pub fn show_in_digits(x: f64, digits: usize) -> String {
     if x == 0.0 || !x.is_finite() {
         return show_num(x);
     }
-    show_num(format!("{x:.11e}").parse().unwrap_or(x))
+    show_num(format!("{x:.*e}", digits.max(1) - 1).parse().unwrap_or(x))
 }
 
 /// `n` things in words: `1 cell`, `2 cells` (`noun` is the singular; the plural adds s).

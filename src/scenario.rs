@@ -1,7 +1,7 @@
 //! A scenario: every option of a run, with documented defaults that reproduce the
 //! paper's setting, and its resolution into the model's objects.
 
-use crate::error::{show_num, Error, Result};
+use crate::error::{show_in_digits, show_num, Error, Result};
 use crate::model::{Cooling, GraphSpec, InitSpec, InitialCondition, Schedule, Scheme, System, TargetSpec, Targets};
 
 /// What `--eps` allows, as every refusal of it says.
@@ -174,9 +174,7 @@ impl Resolved {
             crate::error::show_rounded(got)
         ))
     }
-}
 
-impl Resolved {
     /// What to tell the user when dt is too long for the target formation to be stable
     /// (dt·λ_max ≥ 2 for the drift linearized at the targets, see
     /// [`crate::model::stability`]): no path can settle at the targets then. None when dt
@@ -187,16 +185,11 @@ impl Resolved {
         Some(format!(
             "note: dt = {} is too long for the target formation to hold: linearized at the targets the drift's fastest rate is λ_max = {}, and with dt·λ_max = {} ≥ 2 every scheme pushes the paths away from the targets, so none can settle there; steps below 2/λ_max = {} can",
             show_num(dt),
-            show_3(rate),
-            show_3(dt * rate),
-            show_3(2.0 / rate)
+            show_in_digits(rate, 3),
+            show_in_digits(dt * rate, 3),
+            show_in_digits(2.0 / rate, 3)
         ))
     }
-}
-
-/// Three significant digits (a computed rate, not a user's number).
-fn show_3(x: f64) -> String {
-    show_num(format!("{x:.2e}").parse().unwrap_or(x))
 }
 
 fn positive(field: &str, v: f64, allowed: &str) -> Result<()> {

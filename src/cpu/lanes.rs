@@ -819,7 +819,8 @@ const _: () = assert!(STEPS_PER_CHUNK.is_multiple_of(rng::NOISE_GROUP_ALIGN));
 
 /// Edge-steps per chunk at most (2^18): a large formation's chunks are shorter than
 /// [`STEPS_PER_CHUNK`], so that its progress and a stop request are seen every few
-/// milliseconds (a 100 000-agent star's 2048 steps of 8 lanes took about 37 s).
+/// milliseconds (2048 steps of 8 lanes of a 100 000-agent star would take about 37 s at
+/// the 880 path-steps/s measured on two AMD EPYC cores).
 pub const CHUNK_EDGE_STEPS: u64 = 1 << 18;
 
 /// Steps per chunk (per progress report) for a graph of `n_edges` edges:

@@ -11,8 +11,9 @@
 //! no path can settle there, whatever the noise (the noise of eq. (SGS) is additive
 //! near the targets and leaves the condition as it is).
 
+use super::equations::target_edge_vector;
 use super::System;
-use nalgebra::{DMatrix, SymmetricEigen};
+use nalgebra::{DMatrix, Matrix3, SymmetricEigen};
 
 /// Formations of at most this many coordinates N·n get λ_max(M) from the dense matrix's
 /// eigenvalues (nalgebra); larger ones a lower bound from power iteration.
@@ -26,29 +27,38 @@ pub const POWER_ITERATIONS: usize = 2000;
 /// what a note before a run may cost, about a second on one core.
 pub const POWER_WORK: usize = 200_000_000;
 
-/// The projection P of eq. (DEFIU) linearized at the target edge `e` = b_j − b_i
-/// (n × n, row-major in a 3 × 3 array): eeᵀ/|e|², or the identity where e = 0.
-fn target_edge_projection(e: &[f64]) -> [[f64; 3]; 3] {
-    let n2: f64 = e.iter().map(|v| v * v).sum();
-    let mut p = [[0.0; 3]; 3];
-    for r in 0..e.len() {
-        for c in 0..e.len() {
-            p[r][c] = if n2 > 0.0 { e[r] * e[c] / n2 } else { (r == c) as u8 as f64 };
-        }
+/// The projection P_ij of eq. (DEFIU) linearized at target edge `k` (e = b_j − b_i):
+/// eeᵀ/|e|², or the identity where e = 0 (only its first n rows and columns are read).
+fn target_edge_projection(sys: &System, k: usize) -> Matrix3<f64> {
+    let e = target_edge_vector(sys, k);
+    let n2 = e.norm_squared();
+    if n2 > 0.0 {
+        e * e.transpose() / n2
+    } else {
+        Matrix3::identity()
     }
-    p
+}
+
+/// Every edge's [`target_edge_projection`], in edge order.
+fn target_edge_projections(sys: &System) -> Vec<Matrix3<f64>> {
+    (0..sys.graph.n_edges()).map(|k| target_edge_projection(sys, k)).collect()
 }
 
 /// The drift of eq. (MODEL) linearized at the targets, applied to a deviation `x`
 /// (flat, agent-major): `out = M x`, so that dx/dt = −`out`.
 pub fn linearized_drift_at_targets(sys: &System, x: &[f64], out: &mut [f64]) {
+    apply_drift_matrix(sys, &target_edge_projections(sys), x, out);
+}
+
+/// `out = M x` from the edges' projections `p` (computed once for all of power
+/// iteration's products).
+fn apply_drift_matrix(sys: &System, p: &[Matrix3<f64>], x: &[f64], out: &mut [f64]) {
     let dim = sys.dim();
     out.iter_mut().for_each(|v| *v = 0.0);
-    for (k, &(i, j)) in sys.graph.edges().iter().enumerate() {
+    for (&(i, j), p) in sys.graph.edges().iter().zip(p) {
         let (i, j) = (i as usize, j as usize);
-        let p = target_edge_projection(&sys.target_edges[k * dim..(k + 1) * dim]);
         for r in 0..dim {
-            let pd: f64 = (0..dim).map(|c| p[r][c] * (x[i * dim + c] - x[j * dim + c])).sum();
+            let pd: f64 = (0..dim).map(|c| p[(r, c)] * (x[i * dim + c] - x[j * dim + c])).sum();
             out[i * dim + r] += pd;
             out[j * dim + r] -= pd;
         }
@@ -59,15 +69,14 @@ pub fn linearized_drift_at_targets(sys: &System, x: &[f64], out: &mut [f64]) {
 fn dense_drift_matrix(sys: &System) -> DMatrix<f64> {
     let (dim, nc) = (sys.dim(), sys.n_coords());
     let mut m = DMatrix::zeros(nc, nc);
-    for (k, &(i, j)) in sys.graph.edges().iter().enumerate() {
+    for (&(i, j), p) in sys.graph.edges().iter().zip(target_edge_projections(sys)) {
         let (i, j) = (i as usize, j as usize);
-        let p = target_edge_projection(&sys.target_edges[k * dim..(k + 1) * dim]);
         for r in 0..dim {
             for c in 0..dim {
-                m[(i * dim + r, i * dim + c)] += p[r][c];
-                m[(j * dim + r, j * dim + c)] += p[r][c];
-                m[(i * dim + r, j * dim + c)] -= p[r][c];
-                m[(j * dim + r, i * dim + c)] -= p[r][c];
+                m[(i * dim + r, i * dim + c)] += p[(r, c)];
+                m[(j * dim + r, j * dim + c)] += p[(r, c)];
+                m[(i * dim + r, j * dim + c)] -= p[(r, c)];
+                m[(j * dim + r, i * dim + c)] -= p[(r, c)];
             }
         }
     }
@@ -84,6 +93,7 @@ pub fn power_iteration_rate(sys: &System) -> f64 {
     // Irrational steps of the golden ratio: no coordinate zero, no pattern the graph shares.
     let mut x: Vec<f64> = (0..nc).map(|k| 0.5 + ((k as f64 + 1.0) * 0.618_033_988_749_895).fract()).collect();
     let mut y = vec![0.0; nc];
+    let projections = target_edge_projections(sys);
     let mut rate = 0.0;
     for _ in 0..iterations {
         let norm = x.iter().map(|v| v * v).sum::<f64>().sqrt();
@@ -91,7 +101,7 @@ pub fn power_iteration_rate(sys: &System) -> f64 {
             return 0.0;
         }
         x.iter_mut().for_each(|v| *v /= norm);
-        linearized_drift_at_targets(sys, &x, &mut y);
+        apply_drift_matrix(sys, &projections, &x, &mut y);
         let next: f64 = x.iter().zip(&y).map(|(a, b)| a * b).sum();
         std::mem::swap(&mut x, &mut y);
         let settled = (next - rate).abs() <= 1e-10 * next.abs();

@@ -273,11 +273,7 @@ impl Grid {
             .enumerate()
             .filter_map(|(k, cell)| {
                 let rate = crate::model::stability::unstable_step_rate(&cell.system, cell.grid.dt)?;
-                Some(format!(
-                    "cell {k} (dt = {}, 2/λ_max = {})",
-                    show_num(cell.grid.dt),
-                    show_num(format!("{:.2e}", 2.0 / rate).parse().ok()?)
-                ))
+                Some(format!("cell {k} (dt = {}, 2/λ_max = {})", show_num(cell.grid.dt), crate::error::show_in_digits(2.0 / rate, 3)))
             })
             .collect();
         if unstable.is_empty() {
