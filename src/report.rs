@@ -282,6 +282,11 @@ pub struct Summary {
     pub files: Files,
     /// The step-size check (`--dt-check`), when asked for.
     pub dt_check: Option<DtCheck>,
+    /// Where dt is too long for the target formation to hold (dt·λ_max ≥ 2 for the drift
+    /// linearized at the targets: [`crate::model::stability`]), its numbers; null where it
+    /// is short enough (and in files written before it was recorded).
+    #[serde(default)]
+    pub unstable_step: Option<crate::model::stability::UnstableStep>,
 }
 
 /// One ε of the step-size check.
@@ -447,6 +452,7 @@ pub fn summarize(res: &Resolved, backend: BackendInfo, out: &RunOutput, baseline
         deterministic: baseline,
         files,
         dt_check: None,
+        unstable_step: res.unstable_step(),
     }
 }
 
@@ -537,6 +543,10 @@ pub fn summary_text(s: &Summary) -> String {
             }
         }
         t += &format!("  note: {}\n", b.note);
+    }
+    if let Some(u) = &s.unstable_step {
+        t += &u.note();
+        t.push('\n');
     }
     t
 }

@@ -1,7 +1,7 @@
 //! A scenario: every option of a run, with documented defaults that reproduce the
 //! paper's setting, and its resolution into the model's objects.
 
-use crate::error::{show_in_digits, show_num, Error, Result};
+use crate::error::{show_num, Error, Result};
 use crate::model::{Cooling, GraphSpec, InitSpec, InitialCondition, Schedule, Scheme, System, TargetSpec, Targets};
 
 /// What `--eps` allows, as every refusal of it says.
@@ -180,15 +180,13 @@ impl Resolved {
     /// [`crate::model::stability`]): no path can settle at the targets then. None when dt
     /// is short enough (or a large formation's bound on λ_max cannot tell).
     pub fn step_note(&self) -> Option<String> {
-        let dt = self.grid.dt;
-        let rate = crate::model::stability::unstable_step_rate(&self.system, dt)?;
-        Some(format!(
-            "note: dt = {} is too long for the target formation to hold: linearized at the targets the drift's fastest rate is λ_max = {}, and with dt·λ_max = {} ≥ 2 every scheme pushes the paths away from the targets, so none can settle there; steps below 2/λ_max = {} can",
-            show_num(dt),
-            show_in_digits(rate, 3),
-            show_in_digits(dt * rate, 3),
-            show_in_digits(2.0 / rate, 3)
-        ))
+        self.unstable_step().map(|u| u.note())
+    }
+
+    /// [`crate::model::stability::unstable_step`] of this system and step: what
+    /// [`Resolved::step_note`] tells and `summary.json` records.
+    pub fn unstable_step(&self) -> Option<crate::model::stability::UnstableStep> {
+        crate::model::stability::unstable_step(&self.system, self.grid.dt)
     }
 }
 

@@ -91,6 +91,88 @@ fn out_dir_holds_summary_json_and_csvs_with_documented_columns() {
     assert!(std::fs::read_dir(&dir).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().ends_with(".tmp")));
 }
 
+/// Every key path of a JSON value, as the schema doc names them: objects' keys joined
+/// by `.`, `[]` after a key whose value is an array of objects (`convergence[].eps`).
+fn key_paths(v: &serde_json::Value, at: &str, out: &mut std::collections::BTreeSet<String>) {
+    let join = |k: &str| if at.is_empty() { k.to_string() } else { format!("{at}.{k}") };
+    if let serde_json::Value::Object(m) = v {
+        for (k, x) in m {
+            match x {
+                serde_json::Value::Array(items) if items.iter().any(|i| i.is_object()) => {
+                    let p = join(&format!("{k}[]"));
+                    out.insert(p.clone());
+                    items.iter().for_each(|i| key_paths(i, &p, out));
+                }
+                _ => {
+                    out.insert(join(k));
+                    key_paths(x, &join(k), out);
+                }
+            }
+        }
+    }
+}
+
+/// `docs/summary-schema.md` names every key `summary.json` can hold: each key path is
+/// the key of a row (`run.dt`) or a prefix of rows' keys (`run`), or a row's key is a
+/// prefix of it and the row names the rest (`final_phi` … `q05`; `deterministic.runs[]` …
+/// `near_collisions[]`, `edge`).
+/// The runs between them write every optional part: the deterministic baseline, the
+/// step-size check, paths.csv, and a step too long for the targets.
+#[test]
+fn every_key_of_summary_json_is_named_in_its_schema_doc() {
+    let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/summary-schema.md")).unwrap();
+    let rows: Vec<(Vec<String>, &str)> = doc
+        .lines()
+        .filter(|l| l.starts_with("| `"))
+        .map(|l| {
+            let key_cell = l.split(" | ").next().unwrap();
+            (key_cell.split('`').skip(1).step_by(2).map(str::to_string).collect(), l)
+        })
+        .collect();
+    let named = |path: &str| -> bool {
+        // An object whose keys have rows of their own (`run` of `run.dt`) is named by them.
+        if rows.iter().any(|(keys, _)| keys.iter().any(|k| k.starts_with(&format!("{path}.")))) {
+            return true;
+        }
+        let parts: Vec<&str> = path.split('.').collect();
+        (1..=parts.len()).any(|n| {
+            let (prefix, rest) = (parts[..n].join("."), &parts[n..]);
+            rows.iter().any(|(keys, row)| keys.contains(&prefix) && rest.iter().all(|r| row.contains(&format!("`{r}`"))))
+        })
+    };
+    let mut paths = std::collections::BTreeSet::new();
+    let (a, b) = (tmpdir("schema-doc"), tmpdir("schema-doc-unstable"));
+    let fixed = ["--paths", "20", "--graph", "circle", "--t-end", "20", "--dt", "0.02", "--dt-check", "--save-paths"];
+    let unstable = [
+        "--paths",
+        "4",
+        "--graph",
+        "star",
+        "--agents",
+        "40",
+        "--targets",
+        "random:3",
+        "--init",
+        "gaussian:0.01",
+        "--t-end",
+        "2",
+        "--dt",
+        "0.1",
+    ];
+    for (dir, args) in [(&a, &fixed[..]), (&b, &unstable[..])] {
+        ensemble_ok(&[args, &["--backend", "cpu", "--quiet", "--out", &dir.display().to_string()]].concat());
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+        key_paths(&json, "", &mut paths);
+    }
+    for must in ["deterministic.runs[].near_collisions[].edge", "dt_check.rows[].moved", "unstable_step.dt_lambda_max", "files.paths"] {
+        assert!(paths.contains(must), "the runs wrote no {must}: {paths:?}");
+    }
+    let missing: Vec<&String> = paths.iter().filter(|p| !named(p)).collect();
+    assert!(missing.is_empty(), "docs/summary-schema.md does not name {missing:?}");
+    // The check can fail: a key the doc does not have.
+    assert!(!named("unstable_step.lambda_min") && !named("no_such_key"));
+}
+
 #[test]
 fn same_seed_same_summary_on_any_thread_count_and_batch_size() {
     let mut seen = Vec::new();

@@ -461,8 +461,23 @@ fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
     let (out, err) = run("0.05", &[]);
     assert!(!err.contains("too long"), "{err}");
     assert!(out.contains("ε = 0.1             8 paths"), "{out}");
-    let (_, err) = run("0.1", &["--quiet"]);
+    // --quiet prints no notice, but the summary says it and summary.json records it.
+    let (dir, stable) = (tmp_absent("step-summary"), tmp_absent("step-summary-stable"));
+    let (out, err) = run("0.1", &["--quiet", "--out", &dir.display().to_string()]);
     assert!(err.is_empty(), "{err}");
+    assert!(out.contains("note: dt = 0.1 is too long for the target formation to hold"), "{out}");
+    let recorded = |dir: &std::path::Path| -> serde_json::Value {
+        let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+        s["unstable_step"].clone()
+    };
+    let u = recorded(&dir);
+    assert_eq!(u["dt"], 0.1);
+    let (lambda, product, below) =
+        (u["lambda_max"].as_f64().unwrap(), u["dt_lambda_max"].as_f64().unwrap(), u["stable_below"].as_f64().unwrap());
+    assert!((lambda - 25.2).abs() < 0.05 && (product - 0.1 * lambda).abs() < 1e-12 && (below - 2.0 / lambda).abs() < 1e-12, "{u}");
+    let (out, _) = run("0.05", &["--quiet", "--out", &stable.display().to_string()]);
+    assert!(!out.contains("too long"), "{out}");
+    assert!(recorded(&stable).is_null());
     // A sweep names its cells whose step is too long.
     let dir = tmp_absent("step-note");
     let (_, err) = ensemble_ok(

@@ -142,6 +142,42 @@ pub fn unstable_step_rate(sys: &System, dt: f64) -> Option<f64> {
     (dt * rate >= 2.0).then_some(rate)
 }
 
+/// A step too long for the target formation to hold, with its numbers: what the step
+/// note says and `summary.json` records (`unstable_step`).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct UnstableStep {
+    /// The step dt.
+    pub dt: f64,
+    /// λ_max(M) of the drift linearized at the targets.
+    pub lambda_max: f64,
+    /// dt·λ_max (≥ 2).
+    pub dt_lambda_max: f64,
+    /// 2/λ_max: the steps below it let the targets hold.
+    pub stable_below: f64,
+}
+
+/// [`unstable_step_rate`] with its numbers: None where `dt` is short enough (or a large
+/// formation's lower bound on λ_max cannot tell).
+pub fn unstable_step(sys: &System, dt: f64) -> Option<UnstableStep> {
+    let rate = unstable_step_rate(sys, dt)?;
+    Some(UnstableStep { dt, lambda_max: rate, dt_lambda_max: dt * rate, stable_below: 2.0 / rate })
+}
+
+impl UnstableStep {
+    /// The notice: which step, λ_max, dt·λ_max and the steps that would do (λ_max and
+    /// what follows from it in 3 significant digits).
+    pub fn note(&self) -> String {
+        use crate::error::{show_in_digits, show_num};
+        format!(
+            "note: dt = {} is too long for the target formation to hold: linearized at the targets the drift's fastest rate is λ_max = {}, and with dt·λ_max = {} ≥ 2 every scheme pushes the paths away from the targets, so none can settle there; steps below 2/λ_max = {} can",
+            show_num(self.dt),
+            show_in_digits(self.lambda_max, 3),
+            show_in_digits(self.dt_lambda_max, 3),
+            show_in_digits(self.stable_below, 3)
+        )
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -272,8 +272,8 @@ impl Grid {
             .iter()
             .enumerate()
             .filter_map(|(k, cell)| {
-                let rate = crate::model::stability::unstable_step_rate(&cell.system, cell.grid.dt)?;
-                Some(format!("cell {k} (dt = {}, 2/λ_max = {})", show_num(cell.grid.dt), crate::error::show_in_digits(2.0 / rate, 3)))
+                let u = cell.unstable_step()?;
+                Some(format!("cell {k} (dt = {}, 2/λ_max = {})", show_num(u.dt), crate::error::show_in_digits(u.stable_below, 3)))
             })
             .collect();
         if unstable.is_empty() {
