@@ -55,28 +55,38 @@ fn resumed_sweep_equals_an_uninterrupted_one() {
     for row in rows_without_wall(&a).iter().skip(1) {
         assert_eq!(row.split(',').nth(backend_col), Some("cpu f32"), "{row}");
     }
-    // A sweep.csv written before the backend column resumes: its rows keep an empty one.
-    let c = tmp_absent("c");
-    std::fs::create_dir_all(&c).unwrap();
-    std::fs::copy(a.join("sweep.json"), c.join("sweep.json")).unwrap();
-    let drop_backend = |l: &str| {
-        let f: Vec<&str> = l.split(',').collect();
-        [&f[..backend_col], &f[backend_col + 1..]].concat().join(",")
-    };
-    let old: Vec<String> = std::fs::read_to_string(a.join("sweep.csv")).unwrap().lines().take(1 + 2 * 3).map(drop_backend).collect();
-    std::fs::write(c.join("sweep.csv"), old.join("\n") + "\n").unwrap();
-    let out = run(&c, &["--resume"]);
-    assert!(out.contains("4 run now, 2 already done"), "{out}");
-    let (ra, rc) = (rows_without_wall(&a), rows_without_wall(&c));
-    assert_eq!(ra.len(), rc.len());
-    for (k, (x, y)) in ra.iter().zip(&rc).enumerate() {
-        if (1..=6).contains(&k) {
-            assert_eq!(drop_backend(x), drop_backend(y));
-            assert_eq!(y.split(',').nth(backend_col), Some(""), "{y}");
-        } else {
-            assert_eq!(x, y);
+    // A sweep.csv written before the unstable_step column (and before the backend column
+    // too) resumes: its rows keep those fields empty.
+    let columns: Vec<&str> = formation_ensemble::sweep::SWEEP_COLUMNS.split(',').collect();
+    for (name, dropped) in [("c", &["unstable_step"][..]), ("c-older", &["unstable_step", "backend"])] {
+        let c = tmp_absent(name);
+        std::fs::create_dir_all(&c).unwrap();
+        std::fs::copy(a.join("sweep.json"), c.join("sweep.json")).unwrap();
+        let drop = |l: &str| {
+            let kept: Vec<&str> = l.split(',').zip(&columns).filter(|(_, c)| !dropped.contains(c)).map(|(f, _)| f).collect();
+            kept.join(",")
+        };
+        let old: Vec<String> = std::fs::read_to_string(a.join("sweep.csv")).unwrap().lines().take(1 + 2 * 3).map(drop).collect();
+        std::fs::write(c.join("sweep.csv"), old.join("\n") + "\n").unwrap();
+        let out = run(&c, &["--resume"]);
+        assert!(out.contains("4 run now, 2 already done"), "{name}: {out}");
+        let (ra, rc) = (rows_without_wall(&a), rows_without_wall(&c));
+        assert_eq!(ra.len(), rc.len());
+        for (k, (x, y)) in ra.iter().zip(&rc).enumerate() {
+            if (1..=6).contains(&k) {
+                assert_eq!(drop(x), drop(y));
+                for d in dropped {
+                    let col = columns.iter().position(|c| c == d).unwrap();
+                    assert_eq!(y.split(',').nth(col), Some(""), "{name}: {y}");
+                }
+            } else {
+                assert_eq!(x, y);
+            }
         }
     }
+    // This grid's steps are short enough for its targets.
+    let unstable_col = columns.iter().position(|c| *c == "unstable_step").unwrap();
+    assert!(rows_without_wall(&a).iter().skip(1).all(|r| r.split(',').nth(unstable_col) == Some("false")));
     // The columns, and the plot with its numbers.
     let header = std::fs::read_to_string(a.join("sweep.csv")).unwrap().lines().next().unwrap().to_string();
     assert_eq!(header, formation_ensemble::sweep::SWEEP_COLUMNS);

@@ -10,11 +10,25 @@ use crate::stats::Accumulator;
 use std::path::Path;
 
 /// The header of `sweep.csv`.
-pub const SWEEP_COLUMNS: &str = "cell,graph,agents,dim,init,schedule,c1,c2,dt,scheme,t_end,seed,paths,eps,converged,probability,wilson95_lo,wilson95_hi,probability_half_dt,z_half_dt,moved_half_dt,hit_time_q10,hit_time_q50,hit_time_q90,final_phi_q05,final_phi_q50,final_phi_q95,failed,scenario_hash,backend,wall_s";
+pub const SWEEP_COLUMNS: &str = "cell,graph,agents,dim,init,schedule,c1,c2,dt,scheme,t_end,seed,paths,eps,converged,probability,wilson95_lo,wilson95_hi,probability_half_dt,z_half_dt,moved_half_dt,hit_time_q10,hit_time_q50,hit_time_q90,final_phi_q05,final_phi_q50,final_phi_q95,failed,unstable_step,scenario_hash,backend,wall_s";
 
-/// The header of a `sweep.csv` written before the `backend` column (its rows are read
-/// with that field empty: not recorded).
-const SWEEP_COLUMNS_WITHOUT_BACKEND: &str = "cell,graph,agents,dim,init,schedule,c1,c2,dt,scheme,t_end,seed,paths,eps,converged,probability,wilson95_lo,wilson95_hi,probability_half_dt,z_half_dt,moved_half_dt,hit_time_q10,hit_time_q50,hit_time_q90,final_phi_q05,final_phi_q50,final_phi_q95,failed,scenario_hash,wall_s";
+/// The headers of `sweep.csv` files written by earlier versions, newest first: before the
+/// `unstable_step` column, and before the `backend` column too. Their rows are read with
+/// the missing fields empty (not recorded).
+const EARLIER_SWEEP_COLUMNS: [&str; 2] = [
+    "cell,graph,agents,dim,init,schedule,c1,c2,dt,scheme,t_end,seed,paths,eps,converged,probability,wilson95_lo,wilson95_hi,probability_half_dt,z_half_dt,moved_half_dt,hit_time_q10,hit_time_q50,hit_time_q90,final_phi_q05,final_phi_q50,final_phi_q95,failed,scenario_hash,backend,wall_s",
+    "cell,graph,agents,dim,init,schedule,c1,c2,dt,scheme,t_end,seed,paths,eps,converged,probability,wilson95_lo,wilson95_hi,probability_half_dt,z_half_dt,moved_half_dt,hit_time_q10,hit_time_q50,hit_time_q90,final_phi_q05,final_phi_q50,final_phi_q95,failed,scenario_hash,wall_s",
+];
+
+/// For a `sweep.csv` header `header` (this version's or an earlier one), where each of
+/// this version's columns is in its rows (None: not in them, read as empty).
+fn columns_of_header(header: &str) -> Option<Vec<Option<usize>>> {
+    if header != SWEEP_COLUMNS && !EARLIER_SWEEP_COLUMNS.contains(&header) {
+        return None;
+    }
+    let theirs: Vec<&str> = header.split(',').collect();
+    Some(SWEEP_COLUMNS.split(',').map(|c| theirs.iter().position(|t| *t == c)).collect())
+}
 
 fn num(x: f64) -> String {
     if x.is_finite() {
@@ -26,8 +40,12 @@ fn num(x: f64) -> String {
 
 /// The rows of one finished cell, one per ε; with the cell's step-size check (`sweep
 /// --dt-check`) the probability at dt/2, its z and whether it moved (else empty);
-/// `backend` is [`crate::report::BackendInfo::arithmetic`] of the backend that ran it.
-pub fn cell_rows(cell: usize, s: &Scenario, acc: &Accumulator, check: Option<&DtCheck>, backend: &str, wall_s: f64) -> Vec<String> {
+/// `unstable_step` whether the cell's dt is too long for its targets to hold
+/// ([`Resolved::unstable_step`]); `backend` is [`crate::report::BackendInfo::arithmetic`]
+/// of the backend that ran it.
+pub fn cell_rows(cell: usize, res: &Resolved, acc: &Accumulator, check: Option<&DtCheck>, backend: &str, wall_s: f64) -> Vec<String> {
+    let s = &res.scenario;
+    let unstable = res.unstable_step().is_some();
     let fq = acc.final_quantiles();
     (0..acc.eps.len())
         .map(|k| {
@@ -38,7 +56,7 @@ pub fn cell_rows(cell: usize, s: &Scenario, acc: &Accumulator, check: Option<&Dt
                 format!("{},{},{}", num(r.p_half), num(r.z), r.moved)
             });
             format!(
-                "{cell},{},{},{},{},{},{},{},{},{},{},{},{},{},{c},{},{},{},{half},{},{},{},{},{},{},{},{},{},{:.3}",
+                "{cell},{},{},{},{},{},{},{},{},{},{},{},{},{},{c},{},{},{},{half},{},{},{},{},{},{},{},{unstable},{},{},{:.3}",
                 s.graph,
                 s.agents.unwrap_or(0),
                 s.dim.unwrap_or(0),
@@ -75,16 +93,15 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
     let text =
         std::fs::read_to_string(path).map_err(|source| Error::Read { field: "--resume".into(), path: path.to_path_buf(), err: source })?;
     let mut lines = text.lines();
-    let header = lines.next();
-    let without_backend = header == Some(SWEEP_COLUMNS_WITHOUT_BACKEND);
-    if header != Some(SWEEP_COLUMNS) && !without_backend {
+    let header = lines.next().unwrap_or("");
+    let Some(columns) = columns_of_header(header) else {
         return Err(Error::FileContent {
             field: "--resume".into(),
             path: path.to_path_buf(),
             line: 1,
-            problem: "not a sweep.csv of this version (its header differs)".into(),
+            problem: "not a sweep.csv of this version or an earlier one (its header differs)".into(),
         });
-    }
+    };
     if !text.is_empty() && !text.ends_with('\n') {
         let last = text.lines().count();
         return Err(Error::FileContent {
@@ -95,19 +112,18 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
         });
     }
     let mut cells: Vec<CellRows> = Vec::new();
+    let width = header.split(',').count();
     for (k, line) in lines.enumerate() {
-        // An older file's row gets an empty backend before its wall time.
-        let line = match (without_backend, line.rsplit_once(',')) {
-            (true, Some((head, wall))) => format!("{head},,{wall}"),
-            _ => line.to_string(),
-        };
-        let line = line.as_str();
-        let fields: Vec<&str> = line.split(',').collect();
         let bad =
             |problem: &str| Error::FileContent { field: "--resume".into(), path: path.to_path_buf(), line: k + 2, problem: problem.into() };
-        if fields.len() != SWEEP_COLUMNS.split(',').count() {
+        let theirs: Vec<&str> = line.split(',').collect();
+        if theirs.len() != width {
             return Err(bad("malformed row (wrong number of columns)"));
         }
+        // An earlier version's row in this version's columns, those it lacks empty.
+        let line = columns.iter().map(|c| c.map_or("", |i| theirs[i])).collect::<Vec<&str>>().join(",");
+        let line = line.as_str();
+        let fields: Vec<&str> = line.split(',').collect();
         let cell: usize = fields[0].parse().map_err(|_| bad("malformed row (cell is not an index)"))?;
         if fields[EPS_COLUMN].parse::<f64>().is_err() {
             return Err(bad("malformed row (eps is not a number)"));
@@ -136,9 +152,9 @@ pub const EPS_COLUMN: usize = 13;
 /// The column of the probability at dt/2 (empty unless the sweep ran `--dt-check`).
 pub const HALF_DT_COLUMN: usize = 18;
 /// The column of the cell's scenario hash.
-const HASH_COLUMN: usize = 28;
+const HASH_COLUMN: usize = 29;
 /// The column of the backend's arithmetic.
-const BACKEND_COLUMN: usize = 29;
+const BACKEND_COLUMN: usize = 30;
 
 /// The sweep's table.
 pub const SWEEP_FILE: &str = "sweep.csv";
@@ -353,20 +369,29 @@ mod tests {
         assert_eq!(cols[HALF_DT_COLUMN], "probability_half_dt");
         assert_eq!(cols[HASH_COLUMN], "scenario_hash");
         assert_eq!(cols[BACKEND_COLUMN], "backend");
-        let s = Scenario::default();
+        assert_eq!(cols[HASH_COLUMN - 1], "unstable_step");
+        let res = Scenario::default().resolve().unwrap();
+        let s = &res.scenario;
         let acc = Accumulator::new(&s.eps, 0.05, s.dt, 10, 2);
-        for row in cell_rows(3, &s, &acc, None, "gpu f32 on a, b", 1.0) {
+        for row in cell_rows(3, &res, &acc, None, "gpu f32 on a, b", 1.0) {
             assert_eq!(row.split(',').count(), cols.len(), "{row}");
-            assert!(row.ends_with(",gpu f32 on a; b,1.000"), "{row}");
+            assert!(row.ends_with(",false,{},gpu f32 on a; b,1.000".replace("{}", &s.hash_hex()).as_str()), "{row}");
         }
         let cells: Vec<CellRows> = ["cpu f32", "", "gpu f32 on a", "cpu f32"]
             .iter()
             .enumerate()
-            .map(|(k, b)| (k, String::new(), cell_rows(k, &s, &acc, None, b, 1.0)))
+            .map(|(k, b)| (k, String::new(), cell_rows(k, &res, &acc, None, b, 1.0)))
             .collect();
         assert_eq!(row_backends(&cells), ["cpu f32", "gpu f32 on a"], "distinct, in order, an empty one not counted");
-        // A file from before the backend column reads with that field empty.
-        let old: Vec<&str> = SWEEP_COLUMNS_WITHOUT_BACKEND.split(',').collect();
-        assert_eq!(old, cols.iter().filter(|c| **c != "backend").copied().collect::<Vec<_>>());
+        // The earlier headers are this one without the columns added since, and their
+        // rows read with those fields empty.
+        for (header, added) in EARLIER_SWEEP_COLUMNS.iter().zip([&["unstable_step"][..], &["unstable_step", "backend"]]) {
+            let old: Vec<&str> = header.split(',').collect();
+            assert_eq!(old, cols.iter().filter(|c| !added.contains(c)).copied().collect::<Vec<_>>());
+            let at = columns_of_header(header).unwrap();
+            assert_eq!(at.iter().filter(|c| c.is_none()).count(), added.len());
+            assert!(added.iter().all(|a| at[cols.iter().position(|c| c == a).unwrap()].is_none()));
+        }
+        assert!(columns_of_header("cell,graph").is_none());
     }
 }

@@ -350,7 +350,7 @@ pub fn run_sweep(
             remove_partial(dir, *k);
             (opts.on_cell)(*k, &res.scenario, &out.acc, check.as_ref());
             done.retain(|(c, _, _)| c != k);
-            done.push((*k, hash.clone(), cell_rows(*k, &res.scenario, &out.acc, check.as_ref(), &backend, out.wall_s)));
+            done.push((*k, hash.clone(), cell_rows(*k, res, &out.acc, check.as_ref(), &backend, out.wall_s)));
             report.ran += 1;
         }
         // The group's finished cells, written together (they finished together).
