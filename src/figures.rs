@@ -238,6 +238,19 @@ pub fn check_plot_eps(plot_eps: Option<f64>, eps: &[f64]) -> Result<()> {
     }
 }
 
+/// The caption's note on the cells whose dt is too long for their targets to hold (their
+/// `unstable_step` is true): empty when none is, or the file predates the column.
+fn unstable_cells_note(header: &[&str], rows: &[Vec<&str>]) -> String {
+    let col = |name: &str| header.iter().position(|h| *h == name);
+    let (Some(u), Some(c)) = (col("unstable_step"), col("cell")) else { return String::new() };
+    let all: std::collections::BTreeSet<&str> = rows.iter().map(|r| r[c]).collect();
+    let unstable: std::collections::BTreeSet<&str> = rows.iter().filter(|r| r[u] == "true").map(|r| r[c]).collect();
+    match unstable.len() {
+        0 => String::new(),
+        n => format!("; {n} of {} cells: dt too long for the targets", all.len()),
+    }
+}
+
 /// The sweep's plot (`sweep_plot.{png,svg,csv}`): P(Φ(T) < ε) against the first numeric swept parameter, one line per
 /// combination of the other swept values, with the 95% intervals.
 pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
@@ -317,8 +330,9 @@ pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, 
     let chart = ProbabilityChart {
         title: format!("P(Φ(T) < {eps}) against {}", x_param.name()),
         caption: format!(
-            "sweep of {}; 95% Wilson intervals; common random numbers across cells",
-            swept.iter().map(|p| p.name()).collect::<Vec<_>>().join(" × ")
+            "sweep of {}; 95% Wilson intervals; common random numbers across cells{}",
+            swept.iter().map(|p| p.name()).collect::<Vec<_>>().join(" × "),
+            unstable_cells_note(&header, &rows)
         ),
         x_desc: x_param.name().into(),
         y_desc: format!("P(Φ(T) < {eps})"),
@@ -372,9 +386,10 @@ fn plot_sweep_heatmap(
     let chart = plot::Heatmap {
         title: format!("P(Φ(T) < {eps})"),
         caption: format!(
-            "sweep of {} × {}; the 95% intervals are in sweep_plot.csv; common random numbers across cells",
+            "sweep of {} × {}; 95% intervals in sweep_plot.csv; common random numbers across cells{}",
             px.name(),
-            py.name()
+            py.name(),
+            unstable_cells_note(header, rows)
         ),
         x_desc: px.name().into(),
         y_desc: py.name().into(),

@@ -494,6 +494,9 @@ fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
     let col = formation_ensemble::sweep::SWEEP_COLUMNS.split(',').position(|c| c == "unstable_step").unwrap();
     let flags: Vec<(&str, &str)> = csv.lines().skip(1).map(|r| (r.split(',').next().unwrap(), r.split(',').nth(col).unwrap())).collect();
     assert_eq!(flags, [("0", "false"), ("0", "false"), ("0", "false"), ("1", "true"), ("1", "true"), ("1", "true")], "{csv}");
+    // and its plot's caption says it.
+    let svg = std::fs::read_to_string(dir.join("sweep_plot.svg")).unwrap();
+    assert!(svg.contains("common random numbers across cells; 1 of 2 cells: dt too long for the targets"), "{svg}");
     // The paper's examples at their dt = 0.05 are well within the limit.
     for preset in ["paper-star", "paper-circle"] {
         let (_, err) = ensemble_ok(&["--preset", preset, "--paths", "2", "--t-end", "1", "--backend", "cpu"]);
