@@ -394,4 +394,42 @@ mod tests {
         }
         assert!(columns_of_header("cell,graph").is_none());
     }
+
+    #[test]
+    fn a_sweep_csv_of_no_version_is_refused_and_an_earlier_ones_rows_read_in_this_ones_columns() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(SWEEP_FILE);
+        std::fs::write(&path, "cell,graph\n0,circle\n").unwrap();
+        let e = read_sweep(&path).unwrap_err();
+        assert!(e.is_bad_input());
+        assert!(e.to_string().contains("line 1: not a sweep.csv of this version or an earlier one"), "{e}");
+        // A row of the oldest layout, its fields moved to this layout's columns.
+        let cols: Vec<&str> = SWEEP_COLUMNS.split(',').collect();
+        let oldest: Vec<&str> = EARLIER_SWEEP_COLUMNS[1].split(',').collect();
+        let row: Vec<String> = oldest
+            .iter()
+            .map(|c| {
+                if *c == "cell" {
+                    "4".into()
+                } else if *c == "eps" {
+                    "0.1".into()
+                } else {
+                    format!("<{c}>")
+                }
+            })
+            .collect();
+        std::fs::write(&path, format!("{}\n{}\n", EARLIER_SWEEP_COLUMNS[1], row.join(","))).unwrap();
+        let cells = read_sweep(&path).unwrap();
+        assert_eq!((cells.len(), cells[0].0, cells[0].1.as_str()), (1, 4, "<scenario_hash>"));
+        let fields: Vec<&str> = cells[0].2[0].split(',').collect();
+        for (c, f) in cols.iter().zip(&fields) {
+            let want = match *c {
+                "cell" => "4".to_string(),
+                "eps" => "0.1".to_string(),
+                "unstable_step" | "backend" => String::new(),
+                c => format!("<{c}>"),
+            };
+            assert_eq!(*f, want, "column {c}");
+        }
+    }
 }
