@@ -155,6 +155,10 @@ pub struct Resolved {
     pub grid: TimeGrid,
     /// What is recorded along each path.
     pub record: RecordOptions,
+    /// [`Resolved::unstable_step`], computed at its first call: the note before a run, its
+    /// summary and a sweep's rows all ask, and a large formation's λ_max costs up to a
+    /// second of power iteration.
+    unstable_step: std::sync::OnceLock<Option<crate::model::stability::UnstableStep>>,
 }
 
 impl Resolved {
@@ -186,7 +190,7 @@ impl Resolved {
     /// [`crate::model::stability::unstable_step`] of this system and step: what
     /// [`Resolved::step_note`] tells and `summary.json` records.
     pub fn unstable_step(&self) -> Option<crate::model::stability::UnstableStep> {
-        crate::model::stability::unstable_step(&self.system, self.grid.dt)
+        *self.unstable_step.get_or_init(|| crate::model::stability::unstable_step(&self.system, self.grid.dt))
     }
 }
 
@@ -349,7 +353,7 @@ impl Scenario {
         scenario.t_end = steps as f64 * self.dt;
         // More checkpoints than steps is every step (the default 100 on a short run).
         scenario.checkpoints = self.checkpoints.min(steps);
-        Ok(Resolved { scenario, system, init, grid, record })
+        Ok(Resolved { scenario, system, init, grid, record, unstable_step: std::sync::OnceLock::new() })
     }
 }
 

@@ -121,9 +121,8 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
             return Err(bad("malformed row (wrong number of columns)"));
         }
         // An earlier version's row in this version's columns, those it lacks empty.
-        let line = columns.iter().map(|c| c.map_or("", |i| theirs[i])).collect::<Vec<&str>>().join(",");
-        let line = line.as_str();
-        let fields: Vec<&str> = line.split(',').collect();
+        let fields: Vec<&str> = columns.iter().map(|c| c.map_or("", |i| theirs[i])).collect();
+        let line = fields.join(",");
         let cell: usize = fields[0].parse().map_err(|_| bad("malformed row (cell is not an index)"))?;
         if fields[EPS_COLUMN].parse::<f64>().is_err() {
             return Err(bad("malformed row (eps is not a number)"));
@@ -134,13 +133,13 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
                 if *h != hash {
                     return Err(bad("rows of one cell with different scenario hashes"));
                 }
-                rows.push(line.to_string())
+                rows.push(line)
             }
             _ => {
                 if cells.iter().any(|(c, _, _)| *c == cell) {
                     return Err(bad("a cell's rows are not together (cell repeated)"));
                 }
-                cells.push((cell, hash, vec![line.to_string()]))
+                cells.push((cell, hash, vec![line]))
             }
         }
     }
