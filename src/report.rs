@@ -113,6 +113,40 @@ impl BackendInfo {
     }
 }
 
+/// A number of `summary.json`: as serde_json writes it (not finite: `null`, the schema's
+/// undefined number, such as a quantile of no paths), and `null` read back as NaN, so that
+/// the file of a run whose every path failed reads back (for `--resume` and `plot`).
+mod null_as_nan {
+    use serde::{Deserialize, Deserializer, Serializer};
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() {
+            s.serialize_f64(*v)
+        } else {
+            s.serialize_none()
+        }
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    }
+}
+
+/// [`null_as_nan`] for each number of a fixed-size array.
+mod nulls_as_nan {
+    use serde::{Deserialize, Deserializer, Serializer};
+    pub fn serialize<S: Serializer, const N: usize>(v: &[f64; N], s: S) -> Result<S::Ok, S::Error> {
+        s.collect_seq(v.iter().map(|x| x.is_finite().then_some(*x)))
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>, const N: usize>(d: D) -> Result<[f64; N], D::Error> {
+        let v = Vec::<Option<f64>>::deserialize(d)?;
+        let n = v.len();
+        v.into_iter()
+            .map(|x| x.unwrap_or(f64::NAN))
+            .collect::<Vec<_>>()
+            .try_into()
+            .map_err(|_| serde::de::Error::invalid_length(n, &format!("{N} numbers").as_str()))
+    }
+}
+
 /// Counts, times and rates of a run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunInfo {
@@ -127,14 +161,18 @@ pub struct RunInfo {
     /// Steps per path.
     pub steps: u32,
     /// Step length.
+    #[serde(with = "null_as_nan")]
     pub dt: f64,
     /// Horizon T = steps·dt.
+    #[serde(with = "null_as_nan")]
     pub t_end: f64,
     /// The seed.
     pub seed: u64,
     /// Wall time, seconds.
+    #[serde(with = "null_as_nan")]
     pub wall_s: f64,
     /// Completed path-steps per second.
+    #[serde(with = "null_as_nan")]
     pub path_steps_per_s: f64,
 }
 
@@ -142,10 +180,13 @@ pub struct RunInfo {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct HitQuantiles {
     /// 10%.
+    #[serde(with = "null_as_nan")]
     pub q10: f64,
     /// Median.
+    #[serde(with = "null_as_nan")]
     pub q50: f64,
     /// 90%.
+    #[serde(with = "null_as_nan")]
     pub q90: f64,
 }
 
@@ -153,12 +194,15 @@ pub struct HitQuantiles {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ConvergenceInfo {
     /// The threshold.
+    #[serde(with = "null_as_nan")]
     pub eps: f64,
     /// Paths with Φ(T) < ε.
     pub converged: u64,
     /// converged / paths_completed.
+    #[serde(with = "null_as_nan")]
     pub probability: f64,
     /// 95% Wilson score interval of the probability.
+    #[serde(with = "nulls_as_nan")]
     pub wilson95: [f64; 2],
     /// Paths that were below ε at some checkpointed step (not necessarily at T).
     pub ever_reached: u64,
@@ -170,20 +214,28 @@ pub struct ConvergenceInfo {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PhiQuantiles {
     /// Smallest.
+    #[serde(with = "null_as_nan")]
     pub min: f64,
     /// 5%.
+    #[serde(with = "null_as_nan")]
     pub q05: f64,
     /// 25%.
+    #[serde(with = "null_as_nan")]
     pub q25: f64,
     /// Median.
+    #[serde(with = "null_as_nan")]
     pub q50: f64,
     /// 75%.
+    #[serde(with = "null_as_nan")]
     pub q75: f64,
     /// 95%.
+    #[serde(with = "null_as_nan")]
     pub q95: f64,
     /// Largest.
+    #[serde(with = "null_as_nan")]
     pub max: f64,
     /// Mean.
+    #[serde(with = "null_as_nan")]
     pub mean: f64,
 }
 
@@ -191,12 +243,15 @@ pub struct PhiQuantiles {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CollisionInfo {
     /// An edge shorter than this is a near-collision.
+    #[serde(with = "null_as_nan")]
     pub threshold: f64,
     /// Paths whose minimum edge length fell below it.
     pub near_collision_paths: u64,
     /// Their fraction of the completed paths that did not fail.
+    #[serde(with = "null_as_nan")]
     pub fraction: f64,
     /// min, 5/50/95%, max of each path's minimum edge length.
+    #[serde(with = "nulls_as_nan")]
     pub min_edge_length: [f64; 5],
 }
 
@@ -208,8 +263,10 @@ pub struct NearCollisionInfo {
     /// Its agents (0-based).
     pub agents: [u32; 2],
     /// When it was shortest.
+    #[serde(with = "null_as_nan")]
     pub time: f64,
     /// Its shortest length.
+    #[serde(with = "null_as_nan")]
     pub length: f64,
 }
 
@@ -219,8 +276,10 @@ pub struct DeterministicRun {
     /// `euler`, `rk4` or `dopri5`.
     pub integrator: String,
     /// Where Φ settled.
+    #[serde(with = "null_as_nan")]
     pub final_phi: f64,
     /// Shortest edge seen.
+    #[serde(with = "null_as_nan")]
     pub min_edge_length: f64,
     /// Number of near-collisions.
     pub near_collision_count: usize,
@@ -293,16 +352,22 @@ pub struct Summary {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DtCheckRow {
     /// The threshold.
+    #[serde(with = "null_as_nan")]
     pub eps: f64,
     /// Probability at dt and its 95% interval.
+    #[serde(with = "null_as_nan")]
     pub p_dt: f64,
     /// 95% Wilson interval at dt.
+    #[serde(with = "nulls_as_nan")]
     pub ci_dt: [f64; 2],
     /// Probability at dt/2.
+    #[serde(with = "null_as_nan")]
     pub p_half: f64,
     /// 95% Wilson interval at dt/2.
+    #[serde(with = "nulls_as_nan")]
     pub ci_half: [f64; 2],
     /// p(dt/2) − p(dt) in units of its standard error (two independent proportions).
+    #[serde(with = "null_as_nan")]
     pub z: f64,
     /// |z| > 1.96: halving dt moved the answer beyond the intervals.
     pub moved: bool,
@@ -312,6 +377,7 @@ pub struct DtCheckRow {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DtCheck {
     /// The step of the main run.
+    #[serde(with = "null_as_nan")]
     pub dt: f64,
     /// Per ε.
     pub rows: Vec<DtCheckRow>,
@@ -510,20 +576,26 @@ pub fn summary_text(s: &Summary) -> String {
         );
     }
     let f = &s.final_phi;
-    t += &format!(
-        "final Φ: min {:.3e}, 5% {:.3e}, 25% {:.3e}, median {:.3e}, 75% {:.3e}, 95% {:.3e}, max {:.3e}, mean {:.3e}\n",
-        f.min, f.q05, f.q25, f.q50, f.q75, f.q95, f.max, f.mean
-    );
     let c = &s.collisions;
-    t += &format!(
-        "near-collisions (an edge shorter than {}): {} paths ({:.1}%); minimum edge length 5/50/95%: {:.2e} / {:.2e} / {:.2e}\n",
-        c.threshold,
-        c.near_collision_paths,
-        100.0 * c.fraction,
-        c.min_edge_length[1],
-        c.min_edge_length[2],
-        c.min_edge_length[3]
-    );
+    // Failed paths have no Φ(T) or minimum edge length: quantiles of none are NaN.
+    if r.failed >= r.paths_completed {
+        t += "final Φ: none (no path finished without failing)\n";
+        t += &format!("near-collisions (an edge shorter than {}): none measured (no path finished without failing)\n", c.threshold);
+    } else {
+        t += &format!(
+            "final Φ: min {:.3e}, 5% {:.3e}, 25% {:.3e}, median {:.3e}, 75% {:.3e}, 95% {:.3e}, max {:.3e}, mean {:.3e}\n",
+            f.min, f.q05, f.q25, f.q50, f.q75, f.q95, f.max, f.mean
+        );
+        t += &format!(
+            "near-collisions (an edge shorter than {}): {} paths ({:.1}%); minimum edge length 5/50/95%: {:.2e} / {:.2e} / {:.2e}\n",
+            c.threshold,
+            c.near_collision_paths,
+            100.0 * c.fraction,
+            c.min_edge_length[1],
+            c.min_edge_length[2],
+            c.min_edge_length[3]
+        );
+    }
     if let Some(b) = &s.deterministic {
         t += "deterministic system (no noise) from the same a(0) — the baseline annealing must beat:\n";
         for d in &b.runs {
@@ -587,6 +659,29 @@ mod tests {
 
     fn info(kind: &str, description: &str, adapter: Option<&str>, precision: &str) -> BackendInfo {
         BackendInfo { kind: kind.into(), description: description.into(), adapter: adapter.map(Into::into), precision: precision.into() }
+    }
+
+    /// Undefined numbers are written as serde_json writes a non-finite f64 (`null`) and
+    /// read back as NaN; numbers round-trip exactly; an array of the wrong length is refused.
+    #[test]
+    fn undefined_numbers_are_null_in_the_file_and_nan_read_back() {
+        let c = CollisionInfo {
+            threshold: 0.05,
+            near_collision_paths: 0,
+            fraction: f64::NAN,
+            min_edge_length: [f64::NAN, 0.1 + 0.2, f64::INFINITY, f64::NEG_INFINITY, 1e-300],
+        };
+        let text = serde_json::to_string(&c).unwrap();
+        assert_eq!(
+            text,
+            r#"{"threshold":0.05,"near_collision_paths":0,"fraction":null,"min_edge_length":[null,0.30000000000000004,null,null,1e-300]}"#
+        );
+        let back: CollisionInfo = serde_json::from_str(&text).unwrap();
+        assert!(back.fraction.is_nan() && back.min_edge_length[0].is_nan() && back.min_edge_length[2].is_nan());
+        assert_eq!((back.threshold, back.min_edge_length[1], back.min_edge_length[4]), (0.05, 0.1 + 0.2, 1e-300));
+        let short = r#"{"threshold":0.05,"near_collision_paths":0,"fraction":1,"min_edge_length":[1,2]}"#;
+        let e = serde_json::from_str::<CollisionInfo>(short).unwrap_err().to_string();
+        assert!(e.contains("invalid length 2, expected 5 numbers"), "{e}");
     }
 
     #[test]
