@@ -83,9 +83,12 @@ pub fn final_phi_bars(acc: &Accumulator, caption: &str) -> Bars {
     }
 }
 
+/// A run's figure caption: its scenario, and where its step is too long for the targets
+/// (`summary.json`'s `unstable_step`), that too, so that a figure drawn from a `--quiet`
+/// run still says it.
 fn caption(s: &Summary) -> String {
     let sc = &s.scenario;
-    format!(
+    let mut c = format!(
         "{} (N = {}), c1 = {}, c2 = {}, schedule {}, dt = {}, T = {}, {} paths, seed {}, {}",
         sc.graph,
         sc.agents.unwrap_or(0),
@@ -97,7 +100,11 @@ fn caption(s: &Summary) -> String {
         s.run.paths_completed,
         s.run.seed,
         s.backend.kind
-    )
+    );
+    if let Some(u) = &s.unstable_step {
+        c += &format!("; dt too long for the targets (2/λ_max = {})", crate::error::show_in_digits(u.stable_below, 3));
+    }
+    c
 }
 
 /// The figures of a run directory ([`plot_run`]), each `NAME.png` and/or `NAME.svg` (as

@@ -478,6 +478,45 @@ fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
     let (out, _) = run("0.05", &["--quiet", "--out", &stable.display().to_string()]);
     assert!(!out.contains("too long"), "{out}");
     assert!(recorded(&stable).is_null());
+    // Every path of that run left the targets and failed, so its summary.json has null
+    // quantiles: `--resume` reads it back as the complete run it is.
+    let (again, _) = run("0.1", &["--quiet", "--out", &dir.display().to_string(), "--resume"]);
+    assert!(
+        again.contains("paths: 8 of 8, 8 failed")
+            && again.contains("final Φ: none (no path finished without failing)")
+            && !again.contains("NaN"),
+        "{again}"
+    );
+    // The figures drawn from the run say it in their caption (from summary.json).
+    for (d, unstable) in [(&dir, true), (&stable, false)] {
+        ensemble_ok(&["plot", &d.display().to_string(), "--format", "svg", "--quiet"]);
+        let svg = std::fs::read_to_string(d.join("phi_band.svg")).unwrap();
+        assert_eq!(svg.contains("; dt too long for the targets (2/λ_max = 0.0794)"), unstable, "{svg}");
+    }
+    let fig = tmp_absent("step-figure");
+    ensemble_ok(&[
+        "figure",
+        "paper-star",
+        "--dt",
+        "1",
+        "--paths",
+        "2",
+        "--backend",
+        "cpu",
+        "--format",
+        "svg",
+        "--quiet",
+        "--out",
+        &fig.display().to_string(),
+    ]);
+    let svg = std::fs::read_to_string(fig.join("paper-star.svg")).unwrap();
+    assert!(svg.contains("; dt too long for the targets (2/λ_max = 0.667)"), "{svg}");
+    // verify's report says it too, --quiet or not: the paths it compares left the targets.
+    let o = ensemble(&[&["verify"][..], &near[..], &["--t-end", "2", "--dt", "0.1", "--backend", "cpu", "--quiet"]].concat());
+    let (out, err) = text(&o);
+    assert!(out.contains("note: dt = 0.1 is too long for the target formation to hold"), "{out}{err}");
+    let o = ensemble(&[&["verify"][..], &near[..], &["--t-end", "2", "--dt", "0.05", "--backend", "cpu", "--quiet"]].concat());
+    assert!(o.status.success() && !text(&o).0.contains("too long"), "{:?}", text(&o));
     // A sweep names its cells whose step is too long.
     let dir = tmp_absent("step-note");
     let (_, err) = ensemble_ok(

@@ -758,6 +758,11 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
         );
     }
     outln!("  final Φ: Kolmogorov–Smirnov D = {:.4}, p = {:.3}", report.ks.0, report.ks.1);
+    // As a run's summary ends with it, under --quiet too: a step this long may be why
+    // the two disagree.
+    if let Some(u) = res.unstable_step() {
+        outln!("{}", u.note());
+    }
     let mut failures = report.failures.clone();
     if words.1 > 0 {
         failures.push(format!("{} raw Philox words differ", words.1));
