@@ -600,9 +600,9 @@ pub fn summary_text(s: &Summary) -> String {
         t += "deterministic system (no noise) from the same a(0) — the baseline annealing must beat:\n";
         for d in &b.runs {
             t += &format!(
-                "  {:<7} settles at Φ = {:.6} (min edge length {:.2e}, {} near-collision(s){})\n",
+                "  {:<7} settles at Φ = {} (min edge length {:.2e}, {} near-collision(s){})\n",
                 d.integrator,
-                d.final_phi,
+                settled_phi(d.final_phi),
                 d.min_edge_length,
                 d.near_collision_count,
                 if d.failed { ", FAILED" } else { "" }
@@ -623,6 +623,17 @@ pub fn summary_text(s: &Summary) -> String {
     t
 }
 
+/// Where a deterministic run's Φ ended, as the reports print it: six decimals, in exponent
+/// form from 10⁶ on (a run that a step too long throws off the targets ends near 1e171,
+/// which six decimals wrote out in 180 digits).
+fn settled_phi(x: f64) -> String {
+    if x.abs() < 1e6 || !x.is_finite() {
+        format!("{x:.6}")
+    } else {
+        format!("{x:.6e}")
+    }
+}
+
 /// The report of the noise-free system from one a(0) (`--schedule none` with a fixed
 /// a(0)): the three integrators and their near-collisions.
 pub fn deterministic_text(res: &Resolved, b: &Baseline) -> String {
@@ -639,8 +650,12 @@ pub fn deterministic_text(res: &Resolved, b: &Baseline) -> String {
     t += "deterministic system (no noise):\n";
     for d in &b.runs {
         t += &format!(
-            "  {:<7} settles at Φ = {:.6} (min edge length {:.2e}, {} near-collision(s))\n",
-            d.integrator, d.final_phi, d.min_edge_length, d.near_collision_count
+            "  {:<7} settles at Φ = {} (min edge length {:.2e}, {} near-collision(s){})\n",
+            d.integrator,
+            settled_phi(d.final_phi),
+            d.min_edge_length,
+            d.near_collision_count,
+            if d.failed { ", FAILED" } else { "" }
         );
         for n in d.near_collisions.iter().take(8) {
             t += &format!(
@@ -659,6 +674,14 @@ mod tests {
 
     fn info(kind: &str, description: &str, adapter: Option<&str>, precision: &str) -> BackendInfo {
         BackendInfo { kind: kind.into(), description: description.into(), adapter: adapter.map(Into::into), precision: precision.into() }
+    }
+
+    #[test]
+    fn a_settled_phi_is_six_decimals_or_in_exponent_form_when_large() {
+        assert_eq!(settled_phi(4.985851), "4.985851");
+        assert_eq!(settled_phi(999_999.5), "999999.500000");
+        assert_eq!(settled_phi(2.066_478_833e171), "2.066479e171");
+        assert_eq!((settled_phi(f64::INFINITY), settled_phi(f64::NAN)), ("inf".to_string(), "NaN".to_string()));
     }
 
     /// Undefined numbers are written as serde_json writes a non-finite f64 (`null`) and
