@@ -112,10 +112,16 @@ pub struct VerifyReport {
     pub min_edge_max_rel: f64,
     /// Paths whose failed flags differ.
     pub failed_mismatch: u64,
+    /// Paths compared path by path: those that failed on neither side (with none, the
+    /// deviations are empty: maxima 0, medians NaN).
+    pub compared_paths: u64,
     /// Per-ε fractions.
     pub fractions: Vec<FractionCheck>,
-    /// Kolmogorov–Smirnov statistic and p-value on final Φ.
+    /// Kolmogorov–Smirnov statistic and p-value on final Φ (NaN when a side has no path
+    /// that finished without failing).
     pub ks: (f64, f64),
+    /// The paths the test compares, those that did not fail: (engine, reference).
+    pub ks_paths: (usize, usize),
     /// What failed; empty when the check passed.
     pub failures: Vec<String>,
 }
@@ -185,7 +191,7 @@ pub fn compare(res: &Resolved, batches: &[BatchResult], reference: &[PathRecord]
     let times = res.grid.checkpoint_times();
     let mut devs: Vec<Vec<f64>> = vec![Vec::new(); n_ck];
     let mut min_edge_max_rel = 0f64;
-    let mut failed_mismatch = 0u64;
+    let (mut failed_mismatch, mut compared_paths) = (0u64, 0u64);
     let new_acc = || crate::runner::new_accumulator(res);
     let (mut eng, mut cpu) = (new_acc(), new_acc());
     let mut p = 0usize;
@@ -198,6 +204,7 @@ pub fn compare(res: &Resolved, batches: &[BatchResult], reference: &[PathRecord]
                 failed_mismatch += 1;
             }
             if st.failed == 0 && !r.failed {
+                compared_paths += 1;
                 for (c, dev) in devs.iter_mut().enumerate().take(r.phi.len().min(n_ck)) {
                     dev.push(rel(b.phi[k * n_ck + c] as f64, r.phi[c]));
                 }
@@ -267,7 +274,21 @@ pub fn compare(res: &Resolved, batches: &[BatchResult], reference: &[PathRecord]
             }
         }
     }
-    VerifyReport { mode, reason, times, max_rel, median_rel, min_edge_max_rel, failed_mismatch, fractions, ks, failures }
+    let ks_paths = (engine_finals.len(), ref_finals.len());
+    VerifyReport {
+        mode,
+        reason,
+        times,
+        max_rel,
+        median_rel,
+        min_edge_max_rel,
+        failed_mismatch,
+        compared_paths,
+        fractions,
+        ks,
+        ks_paths,
+        failures,
+    }
 }
 
 /// Evaluates on the GPU the raw Philox words of the first paths, steps and edge blocks of

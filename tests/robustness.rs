@@ -515,6 +515,19 @@ fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
     let o = ensemble(&[&["verify"][..], &near[..], &["--t-end", "2", "--dt", "0.1", "--backend", "cpu", "--quiet"]].concat());
     let (out, err) = text(&o);
     assert!(out.contains("note: dt = 0.1 is too long for the target formation to hold"), "{out}{err}");
+    // Longer, f32 overflows where f64 does not: no final Φ of the engine to test.
+    let o = ensemble(&[&["verify"][..], &near[..], &["--t-end", "20", "--dt", "0.1", "--backend", "cpu", "--quiet"]].concat());
+    let (out, err) = text(&o);
+    assert!(
+        out.contains("final Φ: Kolmogorov–Smirnov not computed (0 cpu f32 and 8 reference paths finished without failing)")
+            && out.contains("FAIL: 8 path(s) failed on one side only")
+            && out.contains(
+                "relative deviation of Φ per path (cpu f32 vs the f64 reference): none compared (no path finished without failing on both)"
+            )
+            && !out.contains("NaN")
+            && o.status.code() == Some(1),
+        "{out}{err}"
+    );
     let o = ensemble(&[&["verify"][..], &near[..], &["--t-end", "2", "--dt", "0.05", "--backend", "cpu", "--quiet"]].concat());
     assert!(o.status.success() && !text(&o).0.contains("too long"), "{:?}", text(&o));
     // A sweep names its cells whose step is too long.

@@ -735,15 +735,19 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     }
     // The engine's own name: verify runs on whichever backend was chosen.
     let label = format!("{} {}", engine.kind(), engine.precision().name());
-    outln!("relative deviation of Φ per path ({label} vs the f64 reference):");
-    outln!("  {:>10}  {:>10}  {:>10}", "t", "max", "median");
-    let step = (report.times.len() / 10).max(1);
-    let last = report.times.len() - 1;
-    let rows = (0..last).step_by(step).chain(std::iter::once(last));
-    for k in rows {
-        outln!("  {:>10.2}  {:>10.3e}  {:>10.3e}", report.times[k], report.max_rel[k], report.median_rel[k]);
+    if report.compared_paths == 0 {
+        outln!("relative deviation of Φ per path ({label} vs the f64 reference): none compared (no path finished without failing on both)");
+    } else {
+        outln!("relative deviation of Φ per path ({label} vs the f64 reference):");
+        outln!("  {:>10}  {:>10}  {:>10}", "t", "max", "median");
+        let step = (report.times.len() / 10).max(1);
+        let last = report.times.len() - 1;
+        let rows = (0..last).step_by(step).chain(std::iter::once(last));
+        for k in rows {
+            outln!("  {:>10.2}  {:>10.3e}  {:>10.3e}", report.times[k], report.max_rel[k], report.median_rel[k]);
+        }
+        outln!("  minimum edge length: max relative deviation {:.3e}", report.min_edge_max_rel);
     }
-    outln!("  minimum edge length: max relative deviation {:.3e}", report.min_edge_max_rel);
     for f in &report.fractions {
         outln!(
             "  ε = {:<8} {label} {:.4} ({:.4}–{:.4})  reference {:.4} ({:.4}–{:.4}){}",
@@ -757,7 +761,13 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
             if f.agree { "" } else { "  DISAGREE" }
         );
     }
-    outln!("  final Φ: Kolmogorov–Smirnov D = {:.4}, p = {:.3}", report.ks.0, report.ks.1);
+    if report.ks.0.is_nan() {
+        // A side with no path that finished: nothing to compare.
+        let (n, m) = report.ks_paths;
+        outln!("  final Φ: Kolmogorov–Smirnov not computed ({n} {label} and {m} reference paths finished without failing)");
+    } else {
+        outln!("  final Φ: Kolmogorov–Smirnov D = {:.4}, p = {:.3}", report.ks.0, report.ks.1);
+    }
     // As a run's summary ends with it, under --quiet too: a step this long may be why
     // the two disagree.
     if let Some(u) = res.unstable_step() {
