@@ -179,6 +179,29 @@ impl Resolved {
         ))
     }
 
+    /// What to tell the user when the targets of an edge coincide (the first three named):
+    /// the paths can only approach such a formation through a collision. None when no
+    /// edge's targets do.
+    pub fn coincident_targets_note(&self) -> Option<String> {
+        let edges = self.system.coincident_target_edges();
+        if edges.is_empty() {
+            return None;
+        }
+        let named: Vec<String> = edges
+            .iter()
+            .take(3)
+            .map(|&e| {
+                let (i, j) = self.system.graph.edges()[e];
+                format!("edge {e} = ({i}, {j})")
+            })
+            .collect();
+        let more = if edges.len() > 3 { format!(" and {} more", edges.len() - 3) } else { String::new() };
+        Some(format!(
+            "note: the targets of {}{more} coincide: at the target formation those agents collide, where u_ij is 0 by definition and the noise λ_ij = σ(t)/|a_i − a_j| has no bound, so paths can only approach it (targets apart on every edge avoid this)",
+            named.join(", ")
+        ))
+    }
+
     /// What to tell the user when dt is too long for the target formation to be stable
     /// (dt·λ_max ≥ 2 for the drift linearized at the targets, see
     /// [`crate::model::stability`]): no path can settle at the targets then. None when dt

@@ -556,6 +556,40 @@ fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
     }
 }
 
+/// Targets that put both ends of an edge on one point are told (the formation is a
+/// collision), before a run or a sweep, not under --quiet; targets apart say nothing.
+#[test]
+fn coincident_targets_of_an_edge_are_told() {
+    let dir = tmpdir("coincident-targets");
+    let (same, apart) = (dir.join("same.txt"), dir.join("apart.txt"));
+    std::fs::write(&same, "0 0\n1 1\n1 1\n2 0\n").unwrap();
+    std::fs::write(&apart, "0 0\n1 1\n2 1\n3 0\n").unwrap();
+    let args = |file: &std::path::Path| {
+        let t = format!("file:{}", file.display());
+        ["--graph", "path", "--agents", "4", "--init", "gaussian:0.3", "--paths", "4", "--t-end", "1", "--backend", "cpu"]
+            .iter()
+            .map(|s| s.to_string())
+            .chain(["--targets".to_string(), t])
+            .collect::<Vec<String>>()
+    };
+    let run = |file: &std::path::Path, extra: &[&str]| {
+        let a = args(file);
+        let mut v: Vec<&str> = extra.to_vec();
+        v.extend(a.iter().map(String::as_str));
+        ensemble_ok(&v)
+    };
+    let (_, err) = run(&same, &[]);
+    assert!(err.contains("note: the targets of edge 1 = (1, 2) coincide: at the target formation those agents collide"), "{err}");
+    let (_, err) = run(&same, &["sweep", "--c1", "0.1,0.2", "--out", &dir.join("sweep").display().to_string()]);
+    assert!(err.contains("note: the targets of edge 1 = (1, 2) coincide"), "{err}");
+    let o = ensemble(&[&["verify"][..], &args(&same).iter().map(String::as_str).collect::<Vec<_>>()].concat());
+    assert!(text(&o).1.contains("note: the targets of edge 1 = (1, 2) coincide"), "{:?}", text(&o));
+    let (_, err) = run(&same, &["--quiet"]);
+    assert!(!err.contains("coincide"), "{err}");
+    let (_, err) = run(&apart, &[]);
+    assert!(!err.contains("coincide"), "{err}");
+}
+
 /// A stdout that cannot be written (`> FILE` on a full disk; /dev/full answers every
 /// write with ENOSPC) fails the command, said once on stderr, after it wrote its files;
 /// a stderr that cannot be written fails nothing.

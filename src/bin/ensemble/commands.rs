@@ -121,6 +121,7 @@ fn resolve_told(asked: &Scenario, quiet: bool) -> Result<Resolved> {
     let res = asked.resolve()?;
     tell(res.horizon_note(asked.t_end), quiet);
     tell(res.step_note(), quiet);
+    tell(res.coincident_targets_note(), quiet);
     Ok(res)
 }
 
@@ -509,6 +510,8 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     let (base, grid, cells) = sweep_setup(args)?;
     tell(grid.horizon_note(&base, &cells)?, args.quiet);
     tell(grid.step_note(&cells), args.quiet);
+    // Only a targets file can put two targets on one point, and it is every cell's.
+    tell(cells.first().and_then(|c| c.coincident_targets_note()), args.quiet);
     if args.max_cells == Some(0) {
         return Err(bad("--max-cells", "0".into(), "an integer ≥ 1 (leave it out to run every cell)"));
     }
