@@ -197,7 +197,7 @@ impl Resolved {
             .collect();
         let more = if edges.len() > 3 { format!(" and {} more", edges.len() - 3) } else { String::new() };
         Some(format!(
-            "note: the targets of {}{more} coincide: at the target formation those agents collide, where u_ij is 0 by definition and the noise λ_ij = σ(t)/|a_i − a_j| has no bound, so paths can only approach it (targets apart on every edge avoid this)",
+            "note: the targets of {}{more} coincide: at the target formation those agents collide, where u_ij is 0 by definition and the noise λ_ij = σ(t)/|a_i − a_j| grows without bound as they approach, so paths can only approach it (targets apart on every edge avoid this)",
             named.join(", ")
         ))
     }

@@ -84,8 +84,8 @@ impl System {
     }
 
     /// The edges whose two targets coincide (b_i = b_j): reaching the targets means a
-    /// collision of their agents, where eq. (LAW) defines u_ij as 0 and the noise
-    /// λ_ij = σ(t)/|a_i − a_j| has no bound.
+    /// collision of their agents, where eq. (DEFIU) defines u_ij as 0 and the noise
+    /// λ_ij = σ(t)/|a_i − a_j| (eq. LAMBDA) grows without bound on the way.
     pub fn coincident_target_edges(&self) -> Vec<usize> {
         let d = self.dim();
         (0..self.graph.n_edges()).filter(|&e| self.target_edges[e * d..(e + 1) * d].iter().all(|&x| x == 0.0)).collect()
