@@ -512,7 +512,8 @@ pub fn summarize(res: &Resolved, backend: BackendInfo, out: &RunOutput, baseline
         collisions: CollisionInfo {
             threshold: acc.collision_threshold,
             near_collision_paths: acc.near_collision_paths,
-            fraction: acc.near_collision_paths as f64 / ok.max(1) as f64,
+            // Of no path that finished, undefined (null), as the quantiles beside it.
+            fraction: if ok > 0 { acc.near_collision_paths as f64 / ok as f64 } else { f64::NAN },
             min_edge_length: [acc.min_edge_min, mq[0], mq[1], mq[2], acc.min_edge_max],
         },
         deterministic: baseline,

@@ -552,8 +552,9 @@ pub fn timeseries_csv(res: &Resolved, acc: &Accumulator) -> String {
         let q = |p: f64| cp.phi.quantile(p, cp.min, cp.max);
         let mean = if n > 0 { cp.sum.value() / n as f64 } else { f64::NAN };
         t += &format!("{time},{n},{},{},{},{},{},{}", num(q(0.05)), num(q(0.25)), num(q(0.5)), num(q(0.75)), num(q(0.95)), num(mean));
+        // Of no paths (all failed before this checkpoint) the fraction is undefined: empty.
         for &b in &cp.below {
-            t += &format!(",{}", num(b as f64 / n.max(1) as f64));
+            t += &format!(",{}", num(if n > 0 { b as f64 / n as f64 } else { f64::NAN }));
         }
         t.push('\n');
     }

@@ -481,6 +481,8 @@ fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
     // Every path of that run left the targets and failed, so its summary.json has null
     // quantiles: `--resume` reads it back as the complete run it is.
     let (again, _) = run("0.1", &["--quiet", "--out", &dir.display().to_string(), "--resume"]);
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    assert!(s["final_phi"]["q50"].is_null() && s["collisions"]["fraction"].is_null(), "{}", s["collisions"]);
     assert!(
         again.contains("paths: 8 of 8, 8 failed")
             && again.contains("final Φ: none (no path finished without failing)")
@@ -554,6 +556,46 @@ fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
         let (_, err) = ensemble_ok(&["--preset", preset, "--paths", "2", "--t-end", "1", "--backend", "cpu"]);
         assert!(!err.contains("too long"), "{preset}: {err}");
     }
+}
+
+/// A checkpoint that every path failed before counts no path in `timeseries.csv`: its
+/// quantiles, mean and fractions below ε are empty (undefined), not 0; the checkpoints
+/// before have them all.
+#[test]
+fn a_checkpoint_no_path_reached_has_empty_cells_in_timeseries_csv() {
+    let dir = tmp_absent("all-failed-timeseries");
+    // The 40-agent star's step limit is 0.0794: at dt 0.2 every path overflows within T.
+    ensemble_ok(&[
+        "--paths",
+        "8",
+        "--graph",
+        "star",
+        "--agents",
+        "40",
+        "--targets",
+        "random:3",
+        "--init",
+        "gaussian:0.01",
+        "--schedule",
+        "none",
+        "--t-end",
+        "100",
+        "--dt",
+        "0.2",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        &dir.display().to_string(),
+    ]);
+    let csv = std::fs::read_to_string(dir.join("timeseries.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows[0][1], "8", "{csv}");
+    assert!(rows[0][2..].iter().all(|f| !f.is_empty()), "{csv}");
+    let last = rows.last().unwrap();
+    assert_eq!((last[0], last[1]), ("100", "0"), "{csv}");
+    assert_eq!(last.len(), 11, "{csv}");
+    assert!(last[2..].iter().all(|f| f.is_empty()), "{csv}");
 }
 
 /// Targets that put both ends of an edge on one point are told (the formation is a
