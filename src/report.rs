@@ -600,26 +600,30 @@ pub fn summary_text(s: &Summary) -> String {
     if let Some(b) = &s.deterministic {
         t += "deterministic system (no noise) from the same a(0) — the baseline annealing must beat:\n";
         for d in &b.runs {
-            t += &format!(
-                "  {:<7} settles at Φ = {} (min edge length {:.2e}, {} near-collision(s){})\n",
-                d.integrator,
-                settled_phi(d.final_phi),
-                d.min_edge_length,
-                d.near_collision_count,
-                if d.failed { ", FAILED" } else { "" }
-            );
-            for n in d.near_collisions.iter().take(6) {
-                t += &format!(
-                    "          edge {} = ({}, {}) came within {:.2e} at t = {:.3}\n",
-                    n.edge, n.agents[0], n.agents[1], n.length, n.time
-                );
-            }
+            t += &deterministic_run_text(d, 6);
         }
         t += &format!("  note: {}\n", b.note);
     }
     if let Some(u) = &s.unstable_step {
         t += &u.note();
         t.push('\n');
+    }
+    t
+}
+
+/// A deterministic run's lines of a report: where Φ settled, its shortest edge, and its
+/// first `shown` near-collisions.
+fn deterministic_run_text(d: &DeterministicRun, shown: usize) -> String {
+    let mut t = format!(
+        "  {:<7} settles at Φ = {} (min edge length {:.2e}, {} near-collision(s){})\n",
+        d.integrator,
+        settled_phi(d.final_phi),
+        d.min_edge_length,
+        d.near_collision_count,
+        if d.failed { ", FAILED" } else { "" }
+    );
+    for n in d.near_collisions.iter().take(shown) {
+        t += &format!("          edge {} = ({}, {}) came within {:.2e} at t = {:.3}\n", n.edge, n.agents[0], n.agents[1], n.length, n.time);
     }
     t
 }
@@ -650,20 +654,7 @@ pub fn deterministic_text(res: &Resolved, b: &Baseline) -> String {
     );
     t += "deterministic system (no noise):\n";
     for d in &b.runs {
-        t += &format!(
-            "  {:<7} settles at Φ = {} (min edge length {:.2e}, {} near-collision(s){})\n",
-            d.integrator,
-            settled_phi(d.final_phi),
-            d.min_edge_length,
-            d.near_collision_count,
-            if d.failed { ", FAILED" } else { "" }
-        );
-        for n in d.near_collisions.iter().take(8) {
-            t += &format!(
-                "          edge {} = ({}, {}) came within {:.2e} at t = {:.3}\n",
-                n.edge, n.agents[0], n.agents[1], n.length, n.time
-            );
-        }
+        t += &deterministic_run_text(d, 8);
     }
     t += &format!("  note: {}\n", b.note);
     t

@@ -446,8 +446,7 @@ fn a_horizon_between_two_steps_is_told_and_short_runs_take_the_default_checkpoin
 /// their step say nothing.
 #[test]
 fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
-    let near =
-        ["--paths", "8", "--graph", "star", "--agents", "40", "--targets", "random:3", "--init", "gaussian:0.01", "--schedule", "none"];
+    let near = NEAR_STAR;
     let run = |dt: &str, extra: &[&str]| ensemble_ok(&[&near[..], &["--t-end", "20", "--dt", dt, "--backend", "cpu"], extra].concat());
     // This star's λ_max is 25.2 (2/λ_max = 0.0794).
     let (out, err) = run("0.1", &[]);
@@ -565,29 +564,8 @@ fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
 fn a_checkpoint_no_path_reached_has_empty_cells_in_timeseries_csv() {
     let dir = tmp_absent("all-failed-timeseries");
     // The 40-agent star's step limit is 0.0794: at dt 0.2 every path overflows within T.
-    ensemble_ok(&[
-        "--paths",
-        "8",
-        "--graph",
-        "star",
-        "--agents",
-        "40",
-        "--targets",
-        "random:3",
-        "--init",
-        "gaussian:0.01",
-        "--schedule",
-        "none",
-        "--t-end",
-        "100",
-        "--dt",
-        "0.2",
-        "--backend",
-        "cpu",
-        "--quiet",
-        "--out",
-        &dir.display().to_string(),
-    ]);
+    let out = dir.display().to_string();
+    ensemble_ok(&[&NEAR_STAR[..], &["--t-end", "100", "--dt", "0.2", "--backend", "cpu", "--quiet", "--out", &out]].concat());
     let csv = std::fs::read_to_string(dir.join("timeseries.csv")).unwrap();
     let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
     assert_eq!(rows[0][1], "8", "{csv}");

@@ -8,6 +8,12 @@ use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+/// A 40-agent star with `random:3` targets, 8 paths starting 0.01 from them, no noise:
+/// its drift linearized at the targets has λ_max = 25.2, so steps from 2/λ_max = 0.0794 on
+/// throw every path off the targets (and, long enough, into overflow).
+pub const NEAR_STAR: [&str; 12] =
+    ["--paths", "8", "--graph", "star", "--agents", "40", "--targets", "random:3", "--init", "gaussian:0.01", "--schedule", "none"];
+
 /// Runs the `ensemble` binary with `args`.
 pub fn ensemble(args: &[&str]) -> Output {
     ensemble_with_env(args, &[])
