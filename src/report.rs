@@ -139,11 +139,8 @@ mod nulls_as_nan {
     pub fn deserialize<'de, D: Deserializer<'de>, const N: usize>(d: D) -> Result<[f64; N], D::Error> {
         let v = Vec::<Option<f64>>::deserialize(d)?;
         let n = v.len();
-        v.into_iter()
-            .map(|x| x.unwrap_or(f64::NAN))
-            .collect::<Vec<_>>()
-            .try_into()
-            .map_err(|_| serde::de::Error::invalid_length(n, &format!("{N} numbers").as_str()))
+        let a: [Option<f64>; N] = v.try_into().map_err(|_| serde::de::Error::invalid_length(n, &format!("{N} numbers").as_str()))?;
+        Ok(a.map(|x| x.unwrap_or(f64::NAN)))
     }
 }
 

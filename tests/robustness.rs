@@ -602,6 +602,19 @@ fn coincident_targets_of_an_edge_are_told() {
     assert!(err.contains("note: the targets of edge 1 = (1, 2) coincide: at the target formation those agents collide"), "{err}");
     let (_, err) = run(&same, &["sweep", "--c1", "0.1,0.2", "--out", &dir.join("sweep").display().to_string()]);
     assert!(err.contains("note: the targets of edge 1 = (1, 2) coincide"), "{err}");
+    let slurm = dir.join("slurm").display().to_string();
+    let job = dir.join("slurm-run").display().to_string();
+    let (_, err) = run(&same, &["slurm", "--shards", "2", "--out", &job]);
+    assert!(err.contains("note: the targets of edge 1 = (1, 2) coincide"), "{err}");
+    let sweep_args: Vec<String> = args(&same).into_iter().filter(|a| a != "--backend" && a != "cpu").collect();
+    let (_, err) = ensemble_ok(
+        &[
+            &["slurm", "--shards", "2", "--out", &slurm, "sweep", "--c1", "0.1,0.2"][..],
+            &sweep_args.iter().map(String::as_str).collect::<Vec<_>>(),
+        ]
+        .concat(),
+    );
+    assert!(err.contains("note: the targets of edge 1 = (1, 2) coincide"), "{err}");
     let o = ensemble(&[&["verify"][..], &args(&same).iter().map(String::as_str).collect::<Vec<_>>()].concat());
     assert!(text(&o).1.contains("note: the targets of edge 1 = (1, 2) coincide"), "{:?}", text(&o));
     let (_, err) = run(&same, &["--quiet"]);

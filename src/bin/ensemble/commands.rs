@@ -504,14 +504,21 @@ fn duration(secs: f64) -> String {
     }
 }
 
+/// A sweep's notices before it runs (unless `quiet`), as [`resolve_told`]'s for one
+/// scenario: horizons between two steps, steps too long, targets on one point (only a
+/// targets file can do that, and it is every cell's, so the first cell tells).
+fn tell_sweep_notes(base: &Scenario, grid: &formation_ensemble::sweep::Grid, cells: &[Resolved], quiet: bool) -> Result<()> {
+    tell(grid.horizon_note(base, cells)?, quiet);
+    tell(grid.step_note(cells), quiet);
+    tell(cells.first().and_then(|c| c.coincident_targets_note()), quiet);
+    Ok(())
+}
+
 /// `ensemble sweep`.
 pub fn sweep(args: &SweepArgs) -> Result<()> {
     use formation_ensemble::sweep::{estimate_cost, load_finished, run_sweep, SweepOptions};
     let (base, grid, cells) = sweep_setup(args)?;
-    tell(grid.horizon_note(&base, &cells)?, args.quiet);
-    tell(grid.step_note(&cells), args.quiet);
-    // Only a targets file can put two targets on one point, and it is every cell's.
-    tell(cells.first().and_then(|c| c.coincident_targets_note()), args.quiet);
+    tell_sweep_notes(&base, &grid, &cells, args.quiet)?;
     if args.max_cells == Some(0) {
         return Err(bad("--max-cells", "0".into(), "an integer ≥ 1 (leave it out to run every cell)"));
     }
@@ -773,8 +780,8 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     }
     // As a run's summary ends with it, under --quiet too: a step this long may be why
     // the two disagree.
-    if let Some(u) = res.unstable_step() {
-        outln!("{}", u.note());
+    if let Some(note) = res.step_note() {
+        outln!("{note}");
     }
     let mut failures = report.failures.clone();
     if words.1 > 0 {
@@ -881,8 +888,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             // The tasks' backend is the one before `sweep`.
             EngineArgs { backend: engine.backend, ..cli.args.engine.clone() }.check()?;
             let (base, grid, cells) = sweep_setup(&cli.args)?;
-            tell(grid.horizon_note(&base, &cells)?, args.quiet);
-            tell(grid.step_note(&cells), args.quiet);
+            tell_sweep_notes(&base, &grid, &cells, args.quiet)?;
             if args.shards as usize > grid.len() {
                 return Err(bad(
                     "--shards",
