@@ -162,6 +162,16 @@ impl Engine {
         }
     }
 
+    /// Refuses a scenario this engine's arithmetic cannot hold (on the `f32` ones,
+    /// [`crate::kernel::check_fits_f32`]), so that a sweep can check every cell before
+    /// anything runs.
+    pub fn check_fits(&self, res: &Resolved) -> Result<()> {
+        match self.precision() {
+            Precision::F32 => crate::kernel::check_fits_f32(res),
+            Precision::F64 => Ok(()),
+        }
+    }
+
     /// The arithmetic: `f32` or `f64`.
     pub fn precision(&self) -> Precision {
         match self {
@@ -494,6 +504,19 @@ fn run_cells_gpu(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The `f32` engine refuses what its kernels cannot hold, the `f64` ones run it; a
+    /// sweep's cells go through this before any of them runs.
+    #[test]
+    fn only_the_f32_engines_refuse_constants_beyond_f32() {
+        let res = crate::scenario::Scenario { c2: 1e39, t_end: 1.0, dt: 0.05, ..Default::default() }.resolve().unwrap();
+        let e = Engine::Cpu(Precision::F32).check_fits(&res).unwrap_err();
+        assert!(e.is_bad_input() && e.to_string().contains("invalid --c2"), "{e}");
+        assert!(Engine::Cpu(Precision::F64).check_fits(&res).is_ok());
+        assert!(Engine::Reference.check_fits(&res).is_ok());
+        let fine = crate::scenario::Scenario { c2: 1e38, ..res.scenario.clone() }.resolve().unwrap();
+        assert!(Engine::Cpu(Precision::F32).check_fits(&fine).is_ok());
+    }
 
     #[test]
     fn rates_print_as_in_the_summary_and_the_bar_fits_the_terminal() {

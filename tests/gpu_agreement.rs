@@ -443,6 +443,10 @@ fn sweep_cells_in_one_dispatch_are_each_the_cell_run_alone() {
     let other = Scenario { dt: 0.1, ..base.clone() }.resolve().unwrap();
     let err = run_cells(&ctx, &[&cells[0], &other], 0, 10, None, &GpuRunOptions::default(), &|_| true, &mut |_, _| Ok(()));
     assert!(matches!(err, Err(formation_ensemble::Error::Invalid { .. })), "{:?}", err.err());
+    // So is a later cell whose c2 the f32 kernel cannot hold (cell 0 is the kernel's).
+    let past_f32 = Scenario { c2: 1e39, ..base.clone() }.resolve().unwrap();
+    let err = run_cells(&ctx, &[&cells[0], &past_f32], 0, 10, None, &GpuRunOptions::default(), &|_| true, &mut |_, _| Ok(()));
+    assert!(err.as_ref().is_err_and(|e| e.to_string().contains("invalid --c2")), "{:?}", err.err());
     // Through the runner: all three cells as run alone; a stop request mid-group leaves
     // every cell of the group partial (so a sweep writes none of them).
     let engine = Engine::Gpu(Box::new(ctx));

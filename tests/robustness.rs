@@ -404,6 +404,65 @@ fn engine_options_the_backend_would_not_use_are_refused_before_anything_is_writt
     assert!(out.contains("backend: cpu (f64,") && !err.contains("no hardware GPU"), "{out}{err}");
 }
 
+/// Constants finite in `f64` but not in the `f32` kernels are refused by every command
+/// that would run them there, naming the option, before anything is written (c2 = 1e39
+/// made σ(0) = c1·exp(−∞·0) NaN, so every path failed, and the log schedule's c2·t past
+/// `f32` made σ 0); `--precision f64` and the reference run them.
+#[test]
+fn constants_beyond_f32_are_refused_before_anything_is_written_and_f64_runs_them() {
+    let dir = tmp_absent("beyond-f32");
+    let d = dir.display().to_string();
+    let quick = ["--paths", "16", "--dt", "0.05"];
+    // The options, the backend (before `sweep` in a slurm sweep job) and the message.
+    let mut cases: Vec<(Vec<&str>, Vec<&str>, &str)> = vec![
+        (vec!["--c2", "1e39", "--t-end", "1"], vec![], "invalid --c2: 1e39 does not fit in single precision (allowed: c2 < 3.4028235e38"),
+        (vec!["--c1", "1e39", "--t-end", "1"], vec![], "invalid --c1: 1e39 does not fit"),
+        (vec!["--schedule", "log", "--c2", "1e38", "--t-end", "10"], vec![], "invalid --c2: c2·T = 1e39 does not fit"),
+        (vec!["--t-end", "1e39", "--dt", "1e30"], vec![], "invalid --t-end: 1e39 does not fit"),
+        (vec!["--t-end", "2e39", "--dt", "1e39"], vec![], "invalid --dt: 1e39 does not fit"),
+    ];
+    #[cfg(feature = "gpu")]
+    cases.push((vec!["--c2", "1e39", "--t-end", "1"], vec!["--backend", "gpu"], "invalid --c2: 1e39 does not fit"));
+    for (flags, backend, needle) in &cases {
+        // The last --dt given wins nowhere: quick's is left out where the case has its own.
+        let quick = if flags.contains(&"--dt") { &quick[..2] } else { &quick[..] };
+        for sub in [&[][..], &["sweep"][..], &["verify"][..]] {
+            let mut args = sub.to_vec();
+            args.extend(quick);
+            args.extend(flags);
+            args.extend(backend);
+            if sub.first() != Some(&"verify") {
+                args.extend(["--out", &d]);
+            }
+            bad_input(&args, needle);
+            assert!(!dir.exists(), "{args:?} created --out");
+        }
+        let mut args = vec!["slurm", "--shards", "2", "--out", &d];
+        args.extend(quick);
+        args.extend(flags);
+        args.extend(backend);
+        bad_input(&args, needle);
+        let mut sweep_job = vec!["slurm", "--shards", "1", "--out", &d];
+        sweep_job.extend(backend);
+        sweep_job.push("sweep");
+        sweep_job.extend(quick);
+        sweep_job.extend(flags);
+        bad_input(&sweep_job, needle);
+        assert!(!dir.exists(), "{args:?} wrote scripts");
+    }
+    // A sweep refuses before its first cell runs, whichever cell cannot.
+    bad_input(&["sweep", "--out", &d, "--paths", "16", "--dt", "0.05", "--t-end", "1", "--c2", "1e-3,1e39"], "invalid --c2: 1e39");
+    assert!(!dir.exists());
+    // In f64 the same c2 cools the noise to 0 after the first step, and no path fails.
+    for engine in [&["--precision", "f64"][..], &["--backend", "reference"][..]] {
+        let mut args = vec!["--c2", "1e39", "--t-end", "1"];
+        args.extend(quick);
+        args.extend(engine);
+        let (out, _) = ensemble_ok(&args);
+        assert!(out.contains("paths: 16 of 16, 0 failed"), "{args:?}: {out}");
+    }
+}
+
 #[test]
 fn a_horizon_between_two_steps_is_told_and_short_runs_take_the_default_checkpoints() {
     // T = 1 at dt = 0.3: 3 steps, to T = 0.9, said once (and not under --quiet); the

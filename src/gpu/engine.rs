@@ -930,6 +930,10 @@ pub fn run_cells(
             "cells that share one kernel and time grid",
         ));
     }
+    // The kernel checks cell 0; the others' c1 and c2 go to it too.
+    for c in cells {
+        check_fits_f32(c)?;
+    }
     let mut k = GpuKernel::new(ctx, res, opts)?;
     k.cells = cells.iter().map(|c| cell_params(c)).collect();
     let per_cell = batch.unwrap_or_else(|| default_batch_paths(count as u64 * cells.len() as u64, u32::MAX) / cells.len() as u32);

@@ -57,10 +57,44 @@ pub fn is_small(sys: &System) -> bool {
     sys.n_agents() <= SMALL_MAX_AGENTS && sys.graph.n_edges() <= SMALL_MAX_EDGES
 }
 
-/// The `f32` kernels hold the targets (and a fixed a(0)) in single precision: refuses a
-/// value that is finite in `f64` but not in `f32`, naming the option.
+/// The `f32` kernels hold the targets (and a fixed a(0)), the schedule's constants and the
+/// time grid in single precision: refuses a value that is finite in `f64` but not in
+/// `f32`, naming the option. (An infinite c2 made σ(0) = c1·exp(−∞·0) NaN, so every path
+/// failed; a c2·t past `f32` made the log schedule's σ 0 instead of c1/√ln(c2·t).)
 pub fn check_fits_f32(res: &Resolved) -> Result<()> {
     let fits = |x: f64| (x as f32).is_finite();
+    let refuse = |field: &str, what: String, allowed: &str| {
+        Error::invalid(
+            field,
+            format!("{what} does not fit in single precision"),
+            format!("{allowed} < {:e} for the f32 backends (--backend cpu --precision f64 or reference run it)", f32::MAX),
+        )
+    };
+    let cooling = &res.system.cooling;
+    let noisy = !cooling.is_deterministic();
+    if noisy && !fits(cooling.c1) {
+        return Err(refuse("--c1", crate::error::show_num(cooling.c1), "c1"));
+    }
+    let uses_c2 = noisy && matches!(cooling.schedule, crate::model::Schedule::Exp | crate::model::Schedule::Log);
+    if uses_c2 && !fits(cooling.c2) {
+        return Err(refuse("--c2", crate::error::show_num(cooling.c2), "c2"));
+    }
+    let dt = res.grid.dt;
+    if !fits(dt) {
+        return Err(refuse("--dt", crate::error::show_num(dt), "dt"));
+    }
+    // The kernels' time of the last step, as they compute it (step·dt in f32).
+    let t_last = res.grid.steps as f32 * dt as f32;
+    if !t_last.is_finite() {
+        return Err(refuse("--t-end", crate::error::show_rounded(res.grid.t_end()), "T"));
+    }
+    if uses_c2 && cooling.schedule == crate::model::Schedule::Log && !(std::f32::consts::E + cooling.c2 as f32 * t_last).is_finite() {
+        return Err(refuse(
+            "--c2",
+            format!("c2·T = {}", crate::error::show_in_digits(cooling.c2 * res.grid.t_end(), 3)),
+            "c2·T (the log schedule's ln(e + c2·t))",
+        ));
+    }
     if let Some(x) = res.system.targets.b.iter().find(|&&x| !fits(x)) {
         return Err(Error::invalid(
             "--targets",
@@ -328,5 +362,43 @@ mod tests {
         assert!(e.is_bad_input() && e.to_string().contains("--targets"), "{e}");
         let ok = Scenario::default().resolve().unwrap();
         assert!(check_fits_f32(&ok).is_ok());
+    }
+
+    /// The schedule's constants and the time grid are checked as the targets are: each
+    /// just past `f32` is refused naming its option, each just inside (and a c2 or c1 that
+    /// the schedule does not use) runs.
+    #[test]
+    fn schedule_constants_and_time_beyond_f32_are_refused() {
+        use crate::model::Schedule;
+        let past = 1e39;
+        let field = |s: Scenario| {
+            check_fits_f32(&s.resolve().unwrap()).err().map(|e| {
+                assert!(e.is_bad_input() && e.to_string().contains("single precision"), "{e}");
+                e.to_string().split(':').next().unwrap().to_string()
+            })
+        };
+        let base = Scenario { t_end: 1.0, dt: 0.05, ..Scenario::default() };
+        assert_eq!(field(Scenario { c2: past, ..base.clone() }).as_deref(), Some("invalid --c2"));
+        assert_eq!(field(Scenario { c2: past, schedule: Schedule::Log, ..base.clone() }).as_deref(), Some("invalid --c2"));
+        assert_eq!(field(Scenario { c1: past, ..base.clone() }).as_deref(), Some("invalid --c1"));
+        assert_eq!(field(Scenario { dt: past, t_end: 2.0 * past, ..base.clone() }).as_deref(), Some("invalid --dt"));
+        // Each step fits, the horizon does not.
+        assert_eq!(field(Scenario { dt: 1e30, t_end: 1e39, ..base.clone() }).as_deref(), Some("invalid --t-end"));
+        // The log schedule's c2·t past f32 with c2 and T inside it.
+        let log_over = Scenario { c2: 1e30, t_end: 1e10, dt: 10.0, schedule: Schedule::Log, ..base.clone() };
+        assert_eq!(field(log_over.clone()).as_deref(), Some("invalid --c2"));
+        // The same c2 and T with exp: exp(−c2·t) is 0 there in any precision.
+        assert_eq!(field(Scenario { schedule: Schedule::Exp, ..log_over }), None);
+        for fine in [
+            Scenario { c2: 3e38, ..base.clone() },
+            Scenario { c1: 3e38, ..base.clone() },
+            Scenario { dt: 1e30, t_end: 1e32, ..base.clone() },
+            // Constants a schedule does not read.
+            Scenario { c2: past, schedule: Schedule::Constant, ..base.clone() },
+            Scenario { c1: 0.0, c2: past, ..base.clone() },
+            Scenario { c1: past, schedule: Schedule::None, ..base.clone() },
+        ] {
+            assert_eq!(field(fine.clone()), None, "{fine:?}");
+        }
     }
 }

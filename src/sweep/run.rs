@@ -201,6 +201,10 @@ pub fn run_sweep(
     let mut report =
         SweepReport { cells: cells.len(), ran: 0, skipped: 0, groups: 0, partial: false, kept: Vec::new(), backends: Vec::new() };
     check_memory(cells)?;
+    // A cell that cannot run on this engine is refused before any cell runs.
+    for res in cells {
+        engine.check_fits(res)?;
+    }
     dir.write_json(SWEEP_META, &SweepMeta::new(base, grid, cells, opts.shard), true)?;
     // The cells this run must compute, in grid order.
     let mut pending = Vec::new();

@@ -136,6 +136,17 @@ impl EngineArgs {
         self.precision.unwrap_or_default()
     }
 
+    /// Refuses a scenario the arithmetic these options run in cannot hold (the `f32`
+    /// kernels' [`formation_ensemble::kernel::check_fits_f32`]; nothing on the `f64`
+    /// reference or `--precision f64`), before anything is written or run (and for a
+    /// `slurm` job, which runs elsewhere, before its scripts are).
+    pub fn check_fits(&self, res: &formation_ensemble::scenario::Resolved) -> anyhow::Result<()> {
+        if self.backend == BackendChoice::Reference || self.precision() == Precision::F64 {
+            return Ok(());
+        }
+        Ok(formation_ensemble::kernel::check_fits_f32(res)?)
+    }
+
     /// Refuses a --batch of 0 and an --adapter or --precision the backend would not use
     /// ([`BackendChoice::check`]; an explicit f32 with the f64 reference), before anything
     /// is written.

@@ -150,6 +150,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
         out!("{}", report::deterministic_text(&res, &report::baseline(&b)));
         return Ok(());
     }
+    args.engine.check_fits(&res)?;
     let quiet = args.quiet;
     // The stop on a signal is in place before anything is written or run.
     let opts = run_options(&args.engine, quiet);
@@ -420,6 +421,7 @@ pub fn figure(args: &FigureArgs) -> Result<()> {
     scenario.checkpoints = 500;
     let res = resolve_told(&scenario, args.quiet)?;
     args.engine.check()?;
+    args.engine.check_fits(&res)?;
     // The stop on a signal is in place before anything is written or run.
     let run = run_options(&args.engine, args.quiet);
     let out = RunDir::create(&args.out, "--out")?;
@@ -523,6 +525,9 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         return Err(bad("--max-cells", "0".into(), "an integer ≥ 1 (leave it out to run every cell)"));
     }
     args.engine.check()?;
+    for res in &cells {
+        args.engine.check_fits(res)?;
+    }
     let quiet = args.quiet;
     // The stop on a signal is in place before anything is written or run.
     let opts = run_options(&args.engine, quiet);
@@ -708,6 +713,7 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     verify_opts.check()?;
     let res = resolve(&args.scenario, args.quiet)?;
     formation_ensemble::verify::check_memory(&res)?;
+    args.engine.check_fits(&res)?;
     let engine = choose_engine(&args.engine, args.quiet)?;
     outln!("{}", report::scenario_line(&res.scenario));
     outln!("backend: {}", engine.describe());
@@ -832,6 +838,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             args.figure.options()?;
             engine.check()?;
             let res = resolve(&args.scenario, args.quiet)?;
+            engine.check_fits(&res)?;
             formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "scenario", &res.scenario.hash_hex(), |p| {
                 formation_ensemble::shard::read_shard(p).ok().map(|s| (s.scenario_hash, s.shard.spec))
             })?;
@@ -886,8 +893,12 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             let cli = SweepCli::try_parse_from(with_negative_values_joined(&check))
                 .map_err(|e| bad("slurm sweep", e.to_string().trim().to_string(), "the options of `ensemble sweep`"))?;
             // The tasks' backend is the one before `sweep`.
-            EngineArgs { backend: engine.backend, ..cli.args.engine.clone() }.check()?;
+            let tasks_engine = EngineArgs { backend: engine.backend, ..cli.args.engine.clone() };
+            tasks_engine.check()?;
             let (base, grid, cells) = sweep_setup(&cli.args)?;
+            for res in &cells {
+                tasks_engine.check_fits(res)?;
+            }
             tell_sweep_notes(&base, &grid, &cells, args.quiet)?;
             if args.shards as usize > grid.len() {
                 return Err(bad(
