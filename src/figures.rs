@@ -1,7 +1,7 @@
 //! The figures of a run directory (`ensemble plot DIR`, `--plot`) and the paper's two
 //! figures (`ensemble figure paper-star|paper-circle`), built from what a run writes.
 
-use crate::error::Result;
+use crate::error::{show_num, Result};
 use crate::plot::{self, Bars, FigureOptions, FormationPicture, Line, PhiChart, ProbabilityChart};
 use crate::report::Summary;
 use crate::rundir::RunDir;
@@ -55,7 +55,7 @@ pub fn hit_time_bars(acc: &Accumulator, caption: &str) -> Bars {
         caption: caption.into(),
         x_desc: "t".into(),
         log_x: false,
-        series: acc.eps.iter().map(|e| format!("ε = {e}")).collect(),
+        series: acc.eps.iter().map(|&e| format!("ε = {}", show_num(e))).collect(),
         bars,
     }
 }
@@ -92,10 +92,10 @@ fn caption(s: &Summary) -> String {
         "{} (N = {}), c1 = {}, c2 = {}, schedule {}, dt = {}, T = {}, {} paths, seed {}, {}",
         sc.graph,
         sc.agents.unwrap_or(0),
-        sc.c1,
-        sc.c2,
+        show_num(sc.c1),
+        show_num(sc.c2),
         sc.schedule,
-        s.run.dt,
+        show_num(s.run.dt),
         crate::error::show_rounded(s.run.t_end),
         s.run.paths_completed,
         s.run.seed,
@@ -321,7 +321,7 @@ pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, 
     let mut series: Vec<(String, Vec<[f64; 4]>)> = Vec::new();
     for r in rows.iter().filter(|r| r[eps_col].parse::<f64>().ok() == Some(eps)) {
         let name = if others.is_empty() {
-            format!("ε = {eps}")
+            format!("ε = {}", show_num(eps))
         } else {
             others.iter().map(|&c| format!("{}={}", header[c], r[c])).collect::<Vec<_>>().join("; ")
         };

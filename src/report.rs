@@ -2,6 +2,7 @@
 //! `docs/summary-schema.md`), how it is built from a run's statistics, and its text.
 
 use crate::cpu::reference::DeterministicBaselines;
+use crate::error::show_num;
 use crate::runner::{Engine, RunOutput};
 use crate::scenario::{Resolved, Scenario};
 use crate::stats::Accumulator;
@@ -405,11 +406,12 @@ pub fn dt_check(dt: f64, at_dt: &Accumulator, at_half: &Accumulator) -> DtCheck 
 
 /// The step-size check as text.
 pub fn dt_check_text(c: &DtCheck) -> String {
-    let mut t = format!("step-size check: dt = {} against dt/2 = {} (same seed, independent noise):\n", c.dt, c.dt / 2.0);
+    let mut t =
+        format!("step-size check: dt = {} against dt/2 = {} (same seed, independent noise):\n", show_num(c.dt), show_num(c.dt / 2.0));
     for r in &c.rows {
         t += &format!(
             "  ε = {:<8} p = {:.4} ({:.4}–{:.4}) at dt, {:.4} ({:.4}–{:.4}) at dt/2: z = {:+.2}{}\n",
-            r.eps,
+            show_num(r.eps),
             r.p_dt,
             r.ci_dt[0],
             r.ci_dt[1],
@@ -531,10 +533,10 @@ pub fn scenario_line(sc: &Scenario) -> String {
         sc.targets,
         sc.init,
         sc.schedule,
-        sc.c1,
-        sc.c2,
+        show_num(sc.c1),
+        show_num(sc.c2),
         crate::error::show_rounded(sc.t_end),
-        sc.dt,
+        show_num(sc.dt),
         sc.scheme,
         sc.seed
     )
@@ -570,7 +572,12 @@ pub fn summary_text(s: &Summary) -> String {
         };
         t += &format!(
             "  ε = {:<8} {:>8} paths, p = {:.4} (95% CI {:.4}–{:.4}); {}\n",
-            c.eps, c.converged, c.probability, c.wilson95[0], c.wilson95[1], hits
+            show_num(c.eps),
+            c.converged,
+            c.probability,
+            c.wilson95[0],
+            c.wilson95[1],
+            hits
         );
     }
     let f = &s.final_phi;
@@ -578,7 +585,10 @@ pub fn summary_text(s: &Summary) -> String {
     // Failed paths have no Φ(T) or minimum edge length: quantiles of none are NaN.
     if r.failed >= r.paths_completed {
         t += "final Φ: none (no path finished without failing)\n";
-        t += &format!("near-collisions (an edge shorter than {}): none measured (no path finished without failing)\n", c.threshold);
+        t += &format!(
+            "near-collisions (an edge shorter than {}): none measured (no path finished without failing)\n",
+            show_num(c.threshold)
+        );
     } else {
         t += &format!(
             "final Φ: min {:.3e}, 5% {:.3e}, 25% {:.3e}, median {:.3e}, 75% {:.3e}, 95% {:.3e}, max {:.3e}, mean {:.3e}\n",
@@ -586,7 +596,7 @@ pub fn summary_text(s: &Summary) -> String {
         );
         t += &format!(
             "near-collisions (an edge shorter than {}): {} paths ({:.1}%); minimum edge length 5/50/95%: {:.2e} / {:.2e} / {:.2e}\n",
-            c.threshold,
+            show_num(c.threshold),
             c.near_collision_paths,
             100.0 * c.fraction,
             c.min_edge_length[1],

@@ -263,7 +263,9 @@ pub fn compare(res: &Resolved, batches: &[BatchResult], reference: &[PathRecord]
             for f in fractions.iter().filter(|f| !f.agree) {
                 failures.push(format!(
                     "ε = {}: fractions {:.4} (engine) and {:.4} (reference) are not inside each other's 95% intervals",
-                    f.eps, f.engine.0, f.reference.0
+                    crate::error::show_num(f.eps),
+                    f.engine.0,
+                    f.reference.0
                 ));
             }
             if ks.1 < opts.ks_alpha {

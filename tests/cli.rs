@@ -526,3 +526,46 @@ fn no_stray_layer_errors_without_a_desktop_session() {
         assert!(!err.contains("XDG_RUNTIME_DIR"), "{args:?} printed the layer's error: {err}");
     }
 }
+
+/// Numbers far from 1 print in exponent form wherever a run shows them — the scenario
+/// line (c1, c2, dt), the ε and near-collision lines, the step-size check and the
+/// figures' captions and legends — not as 0.000…01 with fifty zeros.
+#[test]
+fn numbers_far_from_one_print_in_exponent_form() {
+    let dir = tmp_absent("exponent-form");
+    let d = dir.display().to_string();
+    let (out, err) = ensemble_ok(&[
+        "--paths",
+        "8",
+        "--t-end",
+        "0.1",
+        "--dt",
+        "1e-5",
+        "--c1",
+        "1e-9",
+        "--c2",
+        "1e20",
+        "--eps",
+        "1e-50,0.1",
+        "--collision-threshold",
+        "1e-20",
+        "--dt-check",
+        "--out",
+        &d,
+        "--plot",
+        "--format",
+        "svg",
+    ]);
+    assert!(out.contains("(c1 = 1e-9, c2 = 1e20), T = 0.1, dt = 1e-5, scheme"), "{out}");
+    assert!(out.contains("  ε = 1e-50 ") && out.contains("(an edge shorter than 1e-20)"), "{out}");
+    assert!(out.contains("step-size check: dt = 1e-5 against dt/2 = 5e-6"), "{out}");
+    assert!(err.contains("rerunning at dt = 5e-6"), "{err}");
+    let svgs: String = std::fs::read_dir(&*dir)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.path().extension().is_some_and(|x| x == "svg"))
+        .map(|e| std::fs::read_to_string(e.path()).unwrap())
+        .collect();
+    assert!(svgs.contains("c1 = 1e-9, c2 = 1e20") && svgs.contains("dt = 1e-5") && svgs.contains("ε = 1e-50"), "captions and legends");
+    assert!(!format!("{out}{err}{svgs}").contains("0000000000"), "{out}{err}");
+}

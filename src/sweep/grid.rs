@@ -242,7 +242,7 @@ impl Grid {
         }
         if let Some(k) = self.horizon_c2 {
             if s.c2.is_nan() || s.c2 <= 0.0 {
-                return Err(Error::invalid("--horizon-c2", format!("c2 = {} in a cell", s.c2), "c2 > 0 in every cell"));
+                return Err(Error::invalid("--horizon-c2", format!("c2 = {} in a cell", show_num(s.c2)), "c2 > 0 in every cell"));
             }
             s.t_end = k / s.c2;
         }

@@ -4,7 +4,7 @@
 use crate::args::*;
 use anyhow::{Context, Result};
 use clap::Parser;
-use formation_ensemble::error::counted;
+use formation_ensemble::error::{counted, show_num};
 use formation_ensemble::job::{earlier_run, run_ensemble, step_size_check, Earlier};
 use formation_ensemble::report::{self, summary_text, DtCheck, Summary};
 use formation_ensemble::rundir::{self, RunDir};
@@ -252,7 +252,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
 /// when a stop request ended it.
 fn dt_check_now(res: &Resolved, engine: &Engine, opts: &RunOptions, at_dt: &Accumulator, quiet: bool) -> Result<Option<DtCheck>> {
     if !quiet {
-        errln!("step-size check: rerunning at dt = {}", res.grid.dt / 2.0);
+        errln!("step-size check: rerunning at dt = {}", show_num(res.grid.dt / 2.0));
     }
     match step_size_check(res, engine, opts, at_dt) {
         Err(Error::Interrupted) => Ok(None),
@@ -767,7 +767,7 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     for f in &report.fractions {
         outln!(
             "  ε = {:<8} {label} {:.4} ({:.4}–{:.4})  reference {:.4} ({:.4}–{:.4}){}",
-            f.eps,
+            show_num(f.eps),
             f.engine.0,
             f.engine.1 .0,
             f.engine.1 .1,
