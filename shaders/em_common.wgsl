@@ -72,6 +72,23 @@ fn eps_at(params: Params, k: u32) -> f32 {
     return params.eps[k / 4u][k % 4u];
 }
 
+// The checkpoint that `done` steps complete: one every checkpoint_every steps, and the
+// last step's (so that the time series ends at T); NEVER after any other step.
+fn checkpoint_at(params: Params, done: u32) -> u32 {
+    if (done == params.total_steps) {
+        return params.n_checkpoints - 1u;
+    }
+    if (done % params.checkpoint_every == 0u) {
+        return done / params.checkpoint_every;
+    }
+    return NEVER;
+}
+
+// Steps from `done` steps to the next checkpoint (0 at the last step).
+fn steps_to_checkpoint(params: Params, done: u32) -> u32 {
+    return min(params.checkpoint_every - done % params.checkpoint_every, params.total_steps - done);
+}
+
 // The cooling schedule sigma(t) of a cell: 0 exp (eq. LAMBDA), 1 none, 2 constant, 3 log.
 fn sigma_schedule(params: Params, cell: Cell, t: f32) -> f32 {
     switch params.schedule {

@@ -323,8 +323,9 @@ fn em_large(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
                 wg_failed = 1u;
             } else {
                 record_hits(params, total, step + 1u, &st);
-                if ((step + 1u) % params.checkpoint_every == 0u) {
-                    phi_ck[local * params.n_checkpoints + (step + 1u) / params.checkpoint_every] = total;
+                let k = checkpoint_at(params, step + 1u);
+                if (k != NEVER) {
+                    phi_ck[local * params.n_checkpoints + k] = total;
                 }
             }
         }

@@ -135,7 +135,7 @@ fn group_step(a: ptr<function, array<f32, N_COORDS>>, zw: ptr<function, array<f3
             phi_ck[local * params.n_checkpoints + *ck] = phi;
         }
         *ck += 1u;
-        *until_ck = params.checkpoint_every;
+        *until_ck = steps_to_checkpoint(params, step + 1u);
     }
 }
 
@@ -163,7 +163,7 @@ fn em_small(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     // The next checkpoint, tracked by countdown (an integer division per step is costly).
     var ck = params.step_begin / params.checkpoint_every + 1u;
-    var until_ck = ck * params.checkpoint_every - params.step_begin;
+    var until_ck = steps_to_checkpoint(params, params.step_begin);
     // A dispatch starts on a noise-group boundary (the host's step counts are multiples
     // of NOISE_GROUP_ALIGN), so it runs whole groups (the last one perhaps cut short).
     var zw: array<f32, GROUP_WINDOW>;

@@ -41,8 +41,9 @@ pub struct Scenario {
     pub dt: f64,
     /// Time-stepping scheme: em, lm, heun or lm-heun (default: em; see [`Scheme`]).
     pub scheme: Scheme,
-    /// Number of Φ checkpoints after t = 0, at most one per step: a run of fewer steps
-    /// records Φ at every step (default: 100).
+    /// Number of Φ checkpoints after t = 0, at most one per step: Φ is recorded every
+    /// ⌊steps/checkpoints⌋ steps and at T, and a run of fewer steps records it at every
+    /// step (default: 100).
     #[serde(deserialize_with = "crate::whole::deserialize")]
     pub checkpoints: u32,
     /// Seed of every random stream (default: 1).
@@ -108,7 +109,7 @@ impl Default for RecordOptions {
 }
 
 /// The fixed time grid of a run: `steps` steps of length `dt`, Φ recorded every
-/// `checkpoint_every` steps (at steps 0, c, 2c, … ≤ steps).
+/// `checkpoint_every` steps and at the last (at steps 0, c, 2c, … ≤ steps, and `steps`).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TimeGrid {
     /// Step length (default: 0.005).
@@ -131,14 +132,25 @@ impl TimeGrid {
         self.steps as f64 * self.dt
     }
 
-    /// The number of checkpoints (steps 0, c, 2c, …).
+    /// The number of checkpoints (steps 0, c, 2c, … and the last step, so that the time
+    /// series ends at T also where c does not divide the steps).
     pub fn n_checkpoints(&self) -> usize {
-        (self.steps / self.checkpoint_every) as usize + 1
+        (self.steps / self.checkpoint_every) as usize + 1 + usize::from(!self.steps.is_multiple_of(self.checkpoint_every))
+    }
+
+    /// Whether Φ is recorded after `step` steps (as the kernels decide it).
+    pub fn is_checkpoint(&self, step: u32) -> bool {
+        step.is_multiple_of(self.checkpoint_every) || step == self.steps
+    }
+
+    /// The step of checkpoint `k`.
+    pub fn checkpoint_step(&self, k: usize) -> u32 {
+        (k as u64 * self.checkpoint_every as u64).min(self.steps as u64) as u32
     }
 
     /// The checkpoint times.
     pub fn checkpoint_times(&self) -> Vec<f64> {
-        (0..self.n_checkpoints()).map(|k| (k as u64 * self.checkpoint_every as u64) as f64 * self.dt).collect()
+        (0..self.n_checkpoints()).map(|k| self.checkpoint_step(k) as f64 * self.dt).collect()
     }
 }
 

@@ -594,3 +594,29 @@ fn a_dispatch_cut_short_by_the_driver_is_an_error_even_when_a_later_one_complete
         }
     }
 }
+
+/// Both WGSL kernels record Φ at T where the checkpoint spacing does not divide the steps
+/// (2000 steps, 7 checkpoints: every 285 steps and at step 2000), across dispatch and
+/// batch boundaries: the last checkpoint is each path's Φ(T), and every checkpoint the
+/// twin's within the drivers' rounding.
+#[test]
+fn the_kernels_record_the_last_step_where_the_checkpoints_do_not_divide_the_steps() {
+    let Some(ctx) = test_context() else { return };
+    let res = Scenario { paths: 100, checkpoints: 7, ..near_target("circle", 5, None, "paper").scenario }.resolve().unwrap();
+    let n_ck = res.grid.n_checkpoints();
+    assert_eq!((res.grid.steps, res.grid.checkpoint_every, n_ck), (2000, 285, 9));
+    let twin = concat(&cpu_batches(&mut TwinKernel, &res, 30));
+    for kind in [KernelKind::Small, KernelKind::Large] {
+        let opts = GpuRunOptions { kernel: Some(kind), max_batch_paths: Some(30), target_dispatch_ms: 0.5, ..Default::default() };
+        let batches = gpu_batches(&ctx, &res, &opts);
+        for b in &batches {
+            for p in 0..b.n_paths as usize {
+                let last = b.phi[p * n_ck + n_ck - 1] as f64;
+                assert!((last - b.final_phi[p]).abs() <= 1e-6 * b.final_phi[p], "{kind:?}: Φ(T) {} but {last}", b.final_phi[p]);
+            }
+        }
+        let gpu = concat(&batches);
+        let (worst, median) = deviations(&gpu.1, &twin.1);
+        assert!(worst < 1e-4 && median < 1e-5, "{kind:?}: the GPU's checkpoints and the twin's differ by {worst:e} (median {median:e})");
+    }
+}

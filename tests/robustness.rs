@@ -414,6 +414,7 @@ fn constants_beyond_f32_are_refused_before_anything_is_written_and_f64_runs_them
     let d = dir.display().to_string();
     let quick = ["--paths", "16", "--dt", "0.05"];
     // The options, the backend (before `sweep` in a slurm sweep job) and the message.
+    #[cfg_attr(not(feature = "gpu"), allow(unused_mut))]
     let mut cases: Vec<(Vec<&str>, Vec<&str>, &str)> = vec![
         (vec!["--c2", "1e39", "--t-end", "1"], vec![], "invalid --c2: 1e39 does not fit in single precision (allowed: c2 < 3.4028235e38"),
         (vec!["--c1", "1e39", "--t-end", "1"], vec![], "invalid --c1: 1e39 does not fit"),

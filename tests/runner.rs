@@ -244,3 +244,74 @@ fn a_stop_during_the_step_size_check_keeps_the_finished_run() {
     checked["dt_check"] = serde_json::Value::Null;
     assert_eq!(checked, summary);
 }
+
+/// Φ is recorded at T also where the checkpoint spacing does not divide the steps (10
+/// steps, 3 checkpoints: steps 0, 3, 6, 9 and 10): on every CPU engine the last
+/// checkpoint is each path's Φ(T), the lane kernel's the twin's bits, and the run's
+/// `timeseries.csv` ends at T with the summary's fractions.
+#[test]
+fn the_time_series_ends_at_t_where_the_checkpoints_do_not_divide_the_steps() {
+    use formation_ensemble::cpu::backend::{CpuKernel, ReferenceKernel, TwinKernel};
+    use formation_ensemble::kernel::{drive_all, PathKernel};
+    let s = Scenario { paths: 20, t_end: 0.5, dt: 0.05, checkpoints: 3, init: "gaussian:0.3".parse().unwrap(), ..Scenario::default() };
+    let res = s.resolve().unwrap();
+    assert_eq!((res.grid.steps, res.grid.checkpoint_every, res.grid.n_checkpoints()), (10, 3, 5));
+    assert_eq!((0..5).map(|k| res.grid.checkpoint_step(k)).collect::<Vec<_>>(), [0, 3, 6, 9, 10]);
+    // Where the spacing divides the steps, no checkpoint is added.
+    let even = Scenario { checkpoints: 5, ..s.clone() }.resolve().unwrap();
+    assert_eq!((even.grid.n_checkpoints(), even.grid.checkpoint_step(5)), (6, 10));
+    let kernels: Vec<(&str, Box<dyn PathKernel>)> = vec![
+        ("cpu f32", Box::new(CpuKernel::new(&res, Precision::F32).unwrap())),
+        ("cpu f64", Box::new(CpuKernel::new(&res, Precision::F64).unwrap())),
+        ("twin", Box::new(TwinKernel)),
+        ("reference", Box::new(ReferenceKernel)),
+    ];
+    let mut phis = Vec::new();
+    for (name, mut kernel) in kernels {
+        let batches = drive_all(&res, kernel.as_mut(), Some(8)).unwrap();
+        let mut phi: Vec<f32> = Vec::new();
+        for b in &batches {
+            for p in 0..b.n_paths as usize {
+                let ck = &b.phi[p * 5..(p + 1) * 5];
+                let at_t = b.final_phi[p];
+                assert!((ck[4] as f64 - at_t).abs() <= 1e-6 * at_t, "{name}: path {p}: Φ(T) {at_t} but the last checkpoint {}", ck[4]);
+                assert_ne!(ck[3], ck[4], "{name}: the last checkpoint repeats step 9's");
+            }
+            phi.extend(&b.phi);
+        }
+        phis.push(phi);
+    }
+    assert!(phis[0] == phis[2], "the lane kernel and the twin differ");
+    let dir = tmp_absent("ends-at-t");
+    let d = dir.display().to_string();
+    ensemble_ok(&[
+        "--paths",
+        "20",
+        "--t-end",
+        "0.5",
+        "--dt",
+        "0.05",
+        "--checkpoints",
+        "3",
+        "--init",
+        "gaussian:0.3",
+        "--eps",
+        "1,0.5",
+        "--out",
+        &d,
+    ]);
+    let csv = std::fs::read_to_string(dir.join("timeseries.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    let t: Vec<f64> = rows.iter().map(|r| r[0].parse().unwrap()).collect();
+    assert_eq!(t.len(), 5, "{csv}");
+    for (got, want) in t.iter().zip([0.0, 0.15, 0.3, 0.45, 0.5]) {
+        assert!((got - want).abs() < 1e-12, "{t:?}");
+    }
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    for (k, c) in summary["convergence"].as_array().unwrap().iter().enumerate() {
+        let at_t: f64 = rows[4][8 + k].parse().unwrap();
+        assert_eq!(at_t, c["probability"].as_f64().unwrap(), "ε = {}: {csv}", c["eps"]);
+    }
+    // The check has teeth: the fractions at T are neither 0 nor 1.
+    assert!(rows[4][8..].iter().all(|f| f.parse::<f64>().is_ok_and(|f| f > 0.0 && f < 1.0)), "{csv}");
+}

@@ -84,6 +84,25 @@ pub fn eps_at(params: &EmParams, k: usize) -> f32 {
     params.eps[k / 4][k % 4]
 }
 
+/// The checkpoint that `done` steps complete: one every `checkpoint_every` steps, and the
+/// last step's (so that the time series ends at T); [`NEVER`] after any other step.
+#[inline]
+pub fn checkpoint_at(params: &EmParams, done: u32) -> u32 {
+    if done == params.total_steps {
+        return params.n_checkpoints - 1;
+    }
+    if done.is_multiple_of(params.checkpoint_every) {
+        return done / params.checkpoint_every;
+    }
+    NEVER
+}
+
+/// Steps from `done` steps to the next checkpoint (0 at the last step).
+#[inline]
+pub fn steps_to_checkpoint(params: &EmParams, done: u32) -> u32 {
+    (params.checkpoint_every - done % params.checkpoint_every).min(params.total_steps - done)
+}
+
 /// The cooling schedule σ(t) of a cell: 0 exp (eq. LAMBDA), 1 none, 2 constant, 3 log.
 #[inline]
 pub fn sigma_schedule(params: &EmParams, cell: &CellParams, t: f32) -> f32 {

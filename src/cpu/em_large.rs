@@ -7,7 +7,7 @@
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
 use super::em_common::*;
-use crate::kernel::{CellParams, EmParams, LargeShape, PathStats, HUB_SEGMENT, LARGE_WORKGROUP};
+use crate::kernel::{CellParams, EmParams, LargeShape, PathStats, HUB_SEGMENT, LARGE_WORKGROUP, NEVER};
 
 const WORKGROUP: usize = LARGE_WORKGROUP as usize;
 
@@ -326,8 +326,9 @@ pub fn em_large(
             break;
         }
         record_hits(params, sh.n_eps, total, step + 1, st);
-        if (step + 1).is_multiple_of(params.checkpoint_every) {
-            phi_ck[local * n_ck + ((step + 1) / params.checkpoint_every) as usize] = total;
+        let k = checkpoint_at(params, step + 1);
+        if k != NEVER {
+            phi_ck[local * n_ck + k as usize] = total;
         }
     }
     check_ran_every_step(params, st);

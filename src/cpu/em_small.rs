@@ -232,7 +232,7 @@ pub fn group_step(
             bk.phi_ck[bk.local * params.n_checkpoints as usize + bk.ck as usize] = phi;
         }
         bk.ck += 1;
-        bk.until_ck = params.checkpoint_every;
+        bk.until_ck = steps_to_checkpoint(params, step + 1);
     }
 }
 
@@ -286,7 +286,7 @@ pub fn em_small(
         record_hits(params, sh.n_eps, phi0, 0, st);
     }
     let ck = params.step_begin / params.checkpoint_every + 1;
-    let until_ck = ck * params.checkpoint_every - params.step_begin;
+    let until_ck = steps_to_checkpoint(params, params.step_begin);
     // A chunk starts on a noise-group boundary, so it runs whole groups (the last one
     // perhaps cut short).
     let steps_per_group = rng::noise_group_steps(sh.edges.len());

@@ -20,7 +20,7 @@
 // Indexed loops over lanes are what the vectorizer wants here.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
-use super::em_common::{control_law_u_of_dot, edge_coefficient, heun_corrector, noise_amplitude_lambda, Real};
+use super::em_common::{checkpoint_at, control_law_u_of_dot, edge_coefficient, heun_corrector, noise_amplitude_lambda, Real};
 use super::em_small::shift_window;
 use crate::kernel::shape::target_edge_padded;
 use crate::kernel::{EmParams, PathStats, Progress, NEVER};
@@ -651,7 +651,6 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
         }
         st.record_hits(sh, &phi0, 0);
     }
-    let ce = params.checkpoint_every;
     // A chunk starts on a noise-group boundary: each group is drawn at its first step
     // (with averaged noise the next group too, carried over, so that every group is
     // drawn once, as Euler–Maruyama draws it).
@@ -717,8 +716,9 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
             st.failed[l] |= !phi[l].is_finite() as u32;
         }
         st.record_hits(sh, &phi, step + 1);
-        if (step + 1).is_multiple_of(ce) {
-            let k = ((step + 1) / ce) as usize;
+        let k = checkpoint_at(params, step + 1);
+        if k != NEVER {
+            let k = k as usize;
             for l in 0..active {
                 if st.failed[l] == 0 {
                     phi_ck[l][k] = phi[l].to_f64() as f32;

@@ -206,7 +206,7 @@ pub fn simulate_sde_path(
         }
         rec.rec.steps += 1;
         let done = step + 1;
-        if !rec.observe(done as f64 * grid.dt, a.as_slice(), done % grid.checkpoint_every == 0) {
+        if !rec.observe(done as f64 * grid.dt, a.as_slice(), grid.is_checkpoint(done)) {
             break;
         }
     }
@@ -272,7 +272,7 @@ pub fn integrate_fixed(sys: &System, a0: &[f64], method: FixedMethod, grid: &Tim
         }
         rec.rec.steps += 1;
         let done = step + 1;
-        if !rec.observe(done as f64 * grid.dt, a.as_slice(), done % grid.checkpoint_every == 0) {
+        if !rec.observe(done as f64 * grid.dt, a.as_slice(), grid.is_checkpoint(done)) {
             break;
         }
     }
