@@ -282,6 +282,30 @@ fn the_time_series_ends_at_t_where_the_checkpoints_do_not_divide_the_steps() {
         phis.push(phi);
     }
     assert!(phis[0] == phis[2], "the lane kernel and the twin differ");
+    // A formation the lane kernel runs from run-time tables, and its large twin.
+    let big = Scenario {
+        graph: "circle".parse().unwrap(),
+        agents: Some(40),
+        targets: "polygon".parse().unwrap(),
+        init: "gaussian:0.1".parse().unwrap(),
+        ..s.clone()
+    }
+    .resolve()
+    .unwrap();
+    assert_eq!(big.grid.n_checkpoints(), 5);
+    for (name, mut kernel) in
+        [("cpu f32", Box::new(CpuKernel::new(&big, Precision::F32).unwrap()) as Box<dyn PathKernel>), ("twin", Box::new(TwinKernel))]
+    {
+        for b in drive_all(&big, kernel.as_mut(), Some(8)).unwrap() {
+            for p in 0..b.n_paths as usize {
+                let (last, at_t) = (b.phi[p * 5 + 4] as f64, b.final_phi[p]);
+                assert!(
+                    (last - at_t).abs() <= 1e-6 * at_t && b.phi[p * 5 + 3] != b.phi[p * 5 + 4],
+                    "{name}, 40 agents: Φ(T) {at_t}, last checkpoint {last}"
+                );
+            }
+        }
+    }
     let dir = tmp_absent("ends-at-t");
     let d = dir.display().to_string();
     ensemble_ok(&[

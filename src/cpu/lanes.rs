@@ -20,7 +20,7 @@
 // Indexed loops over lanes are what the vectorizer wants here.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
-use super::em_common::{checkpoint_at, control_law_u_of_dot, edge_coefficient, heun_corrector, noise_amplitude_lambda, Real};
+use super::em_common::{control_law_u_of_dot, edge_coefficient, heun_corrector, noise_amplitude_lambda, Real};
 use super::em_small::shift_window;
 use crate::kernel::shape::target_edge_padded;
 use crate::kernel::{EmParams, PathStats, Progress, NEVER};
@@ -656,6 +656,7 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
     // drawn once, as Euler–Maruyama draws it).
     let steps_per_group = rng::noise_group_steps(g.edges().len());
     debug_assert_eq!(params.step_begin % steps_per_group, 0, "a chunk must start on a noise-group boundary");
+    let ce = params.checkpoint_every;
     for s in 0..params.step_count {
         let step = params.step_begin + s;
         if step.is_multiple_of(steps_per_group) {
@@ -716,9 +717,8 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
             st.failed[l] |= !phi[l].is_finite() as u32;
         }
         st.record_hits(sh, &phi, step + 1);
-        let k = checkpoint_at(params, step + 1);
-        if k != NEVER {
-            let k = k as usize;
+        if (step + 1).is_multiple_of(ce) {
+            let k = ((step + 1) / ce) as usize;
             for l in 0..active {
                 if st.failed[l] == 0 {
                     phi_ck[l][k] = phi[l].to_f64() as f32;
@@ -726,7 +726,19 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
             }
         }
     }
-    if params.step_begin + params.step_count == params.total_steps {
+    let ends_run = params.step_begin + params.step_count == params.total_steps;
+    if ends_run && !params.total_steps.is_multiple_of(ce) {
+        // The last step's checkpoint where the spacing does not divide the steps (the
+        // twins' `checkpoint_at`), after the loop so that the loop stays as it was (a
+        // test in it cost 2–12%): Φ of the final state is the last step's, bit for bit.
+        let phi = lyapunov_phi(sh, a);
+        for l in 0..active {
+            if st.failed[l] == 0 {
+                phi_ck[l][params.n_checkpoints as usize - 1] = phi[l].to_f64() as f32;
+            }
+        }
+    }
+    if ends_run {
         let m = min_edge_length(g, a);
         for l in 0..L {
             if st.failed[l] == 0 && m[l] < st.min_edge[l] {
