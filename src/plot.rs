@@ -575,7 +575,10 @@ pub struct Bars {
     pub bars: Vec<(usize, f64, f64, u64)>,
 }
 
-const PALETTE: [(u8, u8, u8); 6] = [(30, 60, 160), (200, 60, 40), (40, 150, 70), (150, 80, 170), (220, 150, 30), (60, 160, 180)];
+/// The series' colours, one for each of a run's thresholds at least (more series, as a
+/// sweep's, take them again in turn).
+const PALETTE: [(u8, u8, u8); 8] =
+    [(30, 60, 160), (200, 60, 40), (40, 150, 70), (150, 80, 170), (220, 150, 30), (60, 160, 180), (110, 110, 110), (230, 100, 170)];
 
 fn draw_bars_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters::coord::ranged1d::ValueFormatter<f64>>(
     upper: &DrawingArea<DB, Shift>,
@@ -852,6 +855,15 @@ pub fn heatmap_chart(dir: &Path, name: &str, c: &Heatmap, opts: &FigureOptions) 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A run's figures tell every threshold apart: as many distinct colours as ε may have.
+    #[test]
+    fn every_threshold_has_its_own_colour() {
+        assert!(PALETTE.len() >= crate::scenario::MAX_THRESHOLDS);
+        for (k, c) in PALETTE.iter().enumerate() {
+            assert!(!PALETTE[..k].contains(c), "colour {k} repeats");
+        }
+    }
 
     #[test]
     fn a_figure_that_cannot_be_put_in_place_leaves_no_temporary_and_names_its_file() {

@@ -108,6 +108,9 @@ impl Default for RecordOptions {
     }
 }
 
+/// The most thresholds ε a run takes (the kernels' per-path first-hit steps).
+pub const MAX_THRESHOLDS: usize = 8;
+
 /// The fixed time grid of a run: `steps` steps of length `dt`, Φ recorded every
 /// `checkpoint_every` steps and at the last (at steps 0, c, 2c, … ≤ steps, and `steps`).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -344,8 +347,8 @@ impl Scenario {
                 EPS_ALLOWED,
             ));
         }
-        if self.eps.len() > 8 {
-            return Err(Error::invalid("--eps", format!("{} thresholds", self.eps.len()), "at most 8 thresholds"));
+        if self.eps.len() > MAX_THRESHOLDS {
+            return Err(Error::invalid("--eps", format!("{} thresholds", self.eps.len()), format!("at most {MAX_THRESHOLDS} thresholds")));
         }
         positive("--collision-threshold", self.collision_threshold, "a finite number > 0")?;
         if !(self.rtol.is_finite() && self.rtol > 0.0 && self.rtol < 1.0) {
