@@ -569,3 +569,33 @@ fn numbers_far_from_one_print_in_exponent_form() {
     assert!(svgs.contains("c1 = 1e-9, c2 = 1e20") && svgs.contains("dt = 1e-5") && svgs.contains("ε = 1e-50"), "captions and legends");
     assert!(!format!("{out}{err}{svgs}").contains("0000000000"), "{out}{err}");
 }
+
+/// The noise-free report has no files and no step-size check: where they are asked for
+/// (--out, --shard, --dt-check) the run is an ensemble, whose summary ends with the
+/// report, and its files are written (they were silently not, exit 0).
+#[test]
+fn a_noise_free_run_asked_for_files_runs_as_an_ensemble_and_writes_them() {
+    let quick = ["--graph", "star", "--schedule", "none", "--t-end", "5", "--dt", "0.05", "--paths", "8"];
+    let dir = tmp_absent("noise-free-out");
+    let d = dir.display().to_string();
+    let mut args = quick.to_vec();
+    args.extend(["--out", &d, "--plot", "--format", "svg"]);
+    let (out, _) = ensemble_ok(&args);
+    assert!(out.contains("paths: 8 of 8, 0 failed") && out.contains("rk4     settles at Φ ="), "{out}");
+    for f in ["summary.json", "timeseries.csv", "stats.json", "phi_band.svg"] {
+        assert!(dir.join(f).is_file(), "{f} not written");
+    }
+    let shard = tmp_absent("noise-free-shard");
+    let s = shard.display().to_string();
+    let mut args = quick.to_vec();
+    args.extend(["--shard", "1/2", "--out", &s]);
+    ensemble_ok(&args);
+    assert!(shard.join("shard.json").is_file(), "shard.json not written");
+    let mut args = quick.to_vec();
+    args.push("--dt-check");
+    let (out, _) = ensemble_ok(&args);
+    assert!(out.contains("step-size check: dt = 0.05 against dt/2 = 0.025"), "{out}");
+    // Alone it is the report, as before.
+    let (out, _) = ensemble_ok(&quick);
+    assert!(out.starts_with("scenario:") && out.contains("deterministic system (no noise):") && !out.contains("paths: 8"), "{out}");
+}

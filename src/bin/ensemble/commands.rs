@@ -144,8 +144,13 @@ pub fn run(args: &RunArgs) -> Result<()> {
         return Ok(());
     }
     // The noise-free system from one a(0): the three integrators and their
-    // near-collisions. (From random a(0) it runs as an ensemble like any other.)
-    if let (true, formation_ensemble::model::InitialCondition::Fixed(a0)) = (res.system.cooling.is_deterministic(), &res.init) {
+    // near-collisions. (From random a(0) it runs as an ensemble like any other, and so
+    // it does where files or a step-size check are asked for, which the report has not:
+    // --out, --shard and --dt-check.)
+    let report_only = args.out.is_none() && args.shard.is_none() && !args.dt_check;
+    if let (true, true, formation_ensemble::model::InitialCondition::Fixed(a0)) =
+        (report_only, res.system.cooling.is_deterministic(), &res.init)
+    {
         let b = formation_ensemble::cpu::reference::DeterministicBaselines::run(&res, a0);
         out!("{}", report::deterministic_text(&res, &report::baseline(&b)));
         return Ok(());
