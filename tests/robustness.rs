@@ -369,10 +369,30 @@ fn a_cpu_only_build_refuses_the_gpu_clearly() {
     assert!(out.contains("backend: cpu") && err.contains("running on the CPU"), "{out}{err}");
 }
 
+/// Requires the bad-input exit and `needle` from a run, a sweep (`sweep_args` after
+/// `sweep`), `verify` and a `slurm` run job, each given `opts`, and that none of them
+/// created `dir`, their `--out`.
+fn refused_before_anything_is_written(dir: &Path, sweep_args: &[&str], opts: &[&str], needle: &str) {
+    let d = dir.display().to_string();
+    let sweep: Vec<&str> = std::iter::once("sweep").chain(sweep_args.iter().copied()).collect();
+    for sub in [&[][..], &sweep[..], &["verify"][..]] {
+        let mut args = sub.to_vec();
+        args.extend(opts);
+        if sub.first() != Some(&"verify") {
+            args.extend(["--out", &d]);
+        }
+        bad_input(&args, needle);
+        assert!(!dir.exists(), "{args:?} created --out");
+    }
+    let mut args = vec!["slurm", "--shards", "2", "--out", &d];
+    args.extend(opts);
+    bad_input(&args, needle);
+    assert!(!dir.exists(), "{args:?} wrote scripts");
+}
+
 #[test]
 fn engine_options_the_backend_would_not_use_are_refused_before_anything_is_written() {
     let dir = tmp_absent("engine-flags");
-    let d = dir.display().to_string();
     let quick = &QUICK[..10];
     for (flags, needle) in [
         (&["--backend", "cpu", "--adapter", "llvm"][..], "invalid --adapter: 'llvm' with --backend cpu"),
@@ -381,21 +401,8 @@ fn engine_options_the_backend_would_not_use_are_refused_before_anything_is_writt
         (&["--adapter", "llvm", "--precision", "f64"][..], "f64 with --adapter"),
         (&["--backend", "reference", "--precision", "f32"][..], "invalid --precision: f32 with --backend reference"),
     ] {
-        for sub in [&[][..], &["sweep", "--c1", "0.1,0.2"][..], &["verify"][..]] {
-            let mut args = sub.to_vec();
-            args.extend(quick);
-            args.extend(flags);
-            if sub.first() != Some(&"verify") {
-                args.extend(["--out", &d]);
-            }
-            bad_input(&args, needle);
-            assert!(!dir.exists(), "{args:?} created --out");
-        }
-        let mut args = vec!["slurm", "--shards", "2", "--out", &d];
-        args.extend(quick);
-        args.extend(flags);
-        bad_input(&args, needle);
-        assert!(!dir.exists(), "{args:?} wrote scripts");
+        let opts: Vec<&str> = quick.iter().chain(flags).copied().collect();
+        refused_before_anything_is_written(&dir, &["--c1", "0.1,0.2"], &opts, needle);
     }
     // f64 is the CPU's: auto runs it there, without looking for a GPU (no fallback notice).
     let mut args = quick.to_vec();
@@ -427,29 +434,15 @@ fn constants_beyond_f32_are_refused_before_anything_is_written_and_f64_runs_them
     for (flags, backend, needle) in &cases {
         // The last --dt given wins nowhere: quick's is left out where the case has its own.
         let quick = if flags.contains(&"--dt") { &quick[..2] } else { &quick[..] };
-        for sub in [&[][..], &["sweep"][..], &["verify"][..]] {
-            let mut args = sub.to_vec();
-            args.extend(quick);
-            args.extend(flags);
-            args.extend(backend);
-            if sub.first() != Some(&"verify") {
-                args.extend(["--out", &d]);
-            }
-            bad_input(&args, needle);
-            assert!(!dir.exists(), "{args:?} created --out");
-        }
-        let mut args = vec!["slurm", "--shards", "2", "--out", &d];
-        args.extend(quick);
-        args.extend(flags);
-        args.extend(backend);
-        bad_input(&args, needle);
+        let opts: Vec<&str> = quick.iter().chain(flags).chain(backend).copied().collect();
+        refused_before_anything_is_written(&dir, &[], &opts, needle);
         let mut sweep_job = vec!["slurm", "--shards", "1", "--out", &d];
         sweep_job.extend(backend);
         sweep_job.push("sweep");
         sweep_job.extend(quick);
         sweep_job.extend(flags);
         bad_input(&sweep_job, needle);
-        assert!(!dir.exists(), "{args:?} wrote scripts");
+        assert!(!dir.exists(), "{sweep_job:?} wrote scripts");
     }
     // A sweep refuses before its first cell runs, whichever cell cannot.
     bad_input(&["sweep", "--out", &d, "--paths", "16", "--dt", "0.05", "--t-end", "1", "--c2", "1e-3,1e39"], "invalid --c2: 1e39");
