@@ -582,8 +582,8 @@ pub struct ScenarioArgs {
     /// averaging), heun (trapezoidal drift), lm-heun (both) [default: em]
     #[arg(long)]
     pub scheme: Option<Scheme>,
-    /// Number of Φ checkpoints after t = 0: Φ every ⌊steps/N⌋ steps and at T, at most one
-    /// per step (more records every step) [default: 100]
+    /// Number of Φ checkpoints after t = 0: Φ is recorded every ⌊steps/CHECKPOINTS⌋ steps
+    /// and at T, at most once per step (more records every step) [default: 100]
     #[arg(long, value_parser = whole::<u32>)]
     pub checkpoints: Option<u32>,
     /// Seed of all random streams [default: 1]
