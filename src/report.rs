@@ -2,7 +2,7 @@
 //! `docs/summary-schema.md`), how it is built from a run's statistics, and its text.
 
 use crate::cpu::reference::DeterministicBaselines;
-use crate::error::show_num;
+use crate::error::{counted, show_num};
 use crate::runner::{Engine, RunOutput};
 use crate::scenario::{Resolved, Scenario};
 use crate::stats::Accumulator;
@@ -566,7 +566,13 @@ pub fn summary_text(s: &Summary) -> String {
     for c in &s.convergence {
         let hits = match &c.first_hit_time {
             Some(h) => {
-                format!("first Φ < ε at t = {:.1} / {:.1} / {:.1} (10/50/90%, {} paths got there)", h.q10, h.q50, h.q90, c.ever_reached)
+                format!(
+                    "first Φ < ε at t = {:.1} / {:.1} / {:.1} (10/50/90%, {} got there)",
+                    h.q10,
+                    h.q50,
+                    h.q90,
+                    counted(c.ever_reached, "path")
+                )
             }
             None => "never below ε".into(),
         };
@@ -595,9 +601,9 @@ pub fn summary_text(s: &Summary) -> String {
             f.min, f.q05, f.q25, f.q50, f.q75, f.q95, f.max, f.mean
         );
         t += &format!(
-            "near-collisions (an edge shorter than {}): {} paths ({:.1}%); minimum edge length 5/50/95%: {:.2e} / {:.2e} / {:.2e}\n",
+            "near-collisions (an edge shorter than {}): {} ({:.1}%); minimum edge length 5/50/95%: {:.2e} / {:.2e} / {:.2e}\n",
             show_num(c.threshold),
-            c.near_collision_paths,
+            counted(c.near_collision_paths, "path"),
             100.0 * c.fraction,
             c.min_edge_length[1],
             c.min_edge_length[2],

@@ -599,3 +599,10 @@ fn a_noise_free_run_asked_for_files_runs_as_an_ensemble_and_writes_them() {
     let (out, _) = ensemble_ok(&quick);
     assert!(out.starts_with("scenario:") && out.contains("deterministic system (no noise):") && !out.contains("paths: 8"), "{out}");
 }
+
+/// One path is one path in the summary's sentences.
+#[test]
+fn one_path_is_counted_in_the_singular() {
+    let (out, _) = ensemble_ok(&["--paths", "1", "--t-end", "2", "--dt", "0.05", "--eps", "5,1", "--collision-threshold", "1", "--quiet"]);
+    assert!(out.contains("(10/50/90%, 1 path got there)") && out.contains("): 1 path (100.0%);"), "{out}");
+}
