@@ -428,6 +428,12 @@ fn constants_beyond_f32_are_refused_before_anything_is_written_and_f64_runs_them
         (vec!["--schedule", "log", "--c2", "1e38", "--t-end", "10"], vec![], "invalid --c2: c2·T = 1e39 does not fit"),
         (vec!["--t-end", "1e39", "--dt", "1e30"], vec![], "invalid --t-end: 1e39 does not fit"),
         (vec!["--t-end", "2e39", "--dt", "1e39"], vec![], "invalid --dt: 1e39 does not fit"),
+        (
+            vec!["--init", "gaussian:1e36", "--t-end", "1"],
+            vec![],
+            "invalid --init: gaussian σ = 1e36 gives a mean Φ(a(0)) of 8e72, which does not fit",
+        ),
+        (vec!["--targets", "polygon:1e19", "--t-end", "1"], vec![], "invalid --init: Φ(a(0)) = 5e38 does not fit"),
     ];
     #[cfg(feature = "gpu")]
     cases.push((vec!["--c2", "1e39", "--t-end", "1"], vec!["--backend", "gpu"], "invalid --c2: 1e39 does not fit"));
@@ -447,14 +453,39 @@ fn constants_beyond_f32_are_refused_before_anything_is_written_and_f64_runs_them
     // A sweep refuses before its first cell runs, whichever cell cannot.
     bad_input(&["sweep", "--out", &d, "--paths", "16", "--dt", "0.05", "--t-end", "1", "--c2", "1e-3,1e39"], "invalid --c2: 1e39");
     assert!(!dir.exists());
-    // In f64 the same c2 cools the noise to 0 after the first step, and no path fails.
+    bad_input(
+        &["sweep", "--out", &d, "--paths", "16", "--dt", "0.05", "--t-end", "1", "--init", "gaussian", "--init-spread", "0.1,1e36"],
+        "invalid --init: gaussian σ = 1e36",
+    );
+    assert!(!dir.exists());
+    // In f64 the same c2 cools the noise to 0 after the first step, and no path fails; nor
+    // does one from a(0) with Φ past f32.
     for engine in [&["--precision", "f64"][..], &["--backend", "reference"][..]] {
-        let mut args = vec!["--c2", "1e39", "--t-end", "1"];
-        args.extend(quick);
-        args.extend(engine);
-        let (out, _) = ensemble_ok(&args);
-        assert!(out.contains("paths: 16 of 16, 0 failed"), "{args:?}: {out}");
+        for model in [&["--c2", "1e39"][..], &["--init", "gaussian:1e36"][..]] {
+            let mut args = vec!["--t-end", "1"];
+            args.extend(model);
+            args.extend(quick);
+            args.extend(engine);
+            let (out, _) = ensemble_ok(&args);
+            assert!(out.contains("paths: 16 of 16, 0 failed"), "{args:?}: {out}");
+        }
     }
+    // A gaussian a(0) whose mean Φ fits (σ = 4.6e18: 8σ² = 1.7e38) runs, and the f32 kernel
+    // fails the paths of its tail whose Φ = σ²·χ²₈ does not fit, as many as
+    // P(χ²₈ > x) = e^(−x/2)·Σ_{k<4} (x/2)^k/k! says (within 4 standard deviations). The
+    // kernel tests Φ after each step; at dt = 5e-4 the first step shrinks it by under 0.4%.
+    let sigma = 4.6e18f64;
+    let half_x = f64::from(f32::MAX) / (sigma * sigma) / 2.0;
+    let tail = (-half_x).exp() * (1.0 + half_x + half_x.powi(2) / 2.0 + half_x.powi(3) / 6.0);
+    let (out, _) = ensemble_ok(&["--init", "gaussian:4.6e18", "--t-end", "0.01", "--dt", "5e-4", "--paths", "2000", "--backend", "cpu"]);
+    let failed: f64 = out
+        .split("paths: 2000 of 2000, ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{out}"));
+    let (mean, sd) = (2000.0 * tail, (2000.0 * tail * (1.0 - tail)).sqrt());
+    assert!((failed - mean).abs() < 4.0 * sd, "{failed} failed, expected {mean:.1} ± {sd:.1}: {out}");
 }
 
 #[test]

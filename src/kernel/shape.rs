@@ -111,6 +111,30 @@ pub fn check_fits_f32(res: &Resolved) -> Result<()> {
             ));
         }
     }
+    // A path whose Φ(a(0)) overflows f32 fails at once, however far Φ would fall: refused
+    // where a(0) is fixed, and where a random a(0)'s mean Φ does (its paths beyond f32
+    // in the tail fail and are counted as failed).
+    let phi0 = res.init.mean_initial_phi(&res.system.targets);
+    if !fits(phi0) {
+        let what = match &res.init {
+            crate::model::InitialCondition::Fixed(_) => format!("Φ(a(0)) = {}", crate::error::show_in_digits(phi0, 3)),
+            crate::model::InitialCondition::Gaussian { sigma } => {
+                format!(
+                    "gaussian σ = {} gives a mean Φ(a(0)) of {}, which",
+                    crate::error::show_num(*sigma),
+                    crate::error::show_in_digits(phi0, 3)
+                )
+            }
+            crate::model::InitialCondition::Box { half } => {
+                format!(
+                    "box half-width {} gives a mean Φ(a(0)) of {}, which",
+                    crate::error::show_num(*half),
+                    crate::error::show_in_digits(phi0, 3)
+                )
+            }
+        };
+        return Err(refuse("--init", what, "Φ(a(0))"));
+    }
     Ok(())
 }
 
@@ -362,6 +386,30 @@ mod tests {
         assert!(e.is_bad_input() && e.to_string().contains("--targets"), "{e}");
         let ok = Scenario::default().resolve().unwrap();
         assert!(check_fits_f32(&ok).is_ok());
+    }
+
+    /// Φ(a(0)) past `f32` (which fails every path at once in the `f32` kernels, however far
+    /// Φ would fall) is refused for a fixed a(0), and for a random one whose mean Φ is;
+    /// one just inside runs.
+    #[test]
+    fn an_initial_phi_beyond_f32_is_refused() {
+        let check = |targets: &str, init: &str| {
+            let s = Scenario { targets: targets.parse().unwrap(), init: init.parse().unwrap(), ..Scenario::default() };
+            check_fits_f32(&s.resolve().unwrap()).err().map(|e| {
+                assert!(e.is_bad_input() && e.to_string().starts_with("invalid --init: "), "{e}");
+                e.to_string()
+            })
+        };
+        // The paper's a(0) against a pentagon of radius 1e19: Φ ≈ 5·1e38.
+        let e = check("polygon:1e19", "paper").unwrap();
+        assert!(e.contains("Φ(a(0)) = 5e38 does not fit in single precision"), "{e}");
+        // Gaussian: mean n(N−1)σ² = 8σ²; box: 8h²/3 (plus the paper targets' own spread).
+        let e = check("paper", "gaussian:1e19").unwrap();
+        assert!(e.contains("gaussian σ = 1e19 gives a mean Φ(a(0)) of 8e38, which does not fit"), "{e}");
+        assert!(check("paper", "box:1.2e19").unwrap().contains("box half-width 1.2e19 gives a mean Φ(a(0)) of 3.84e38"));
+        for fine in [("polygon:5e18", "paper"), ("paper", "gaussian:6e18"), ("paper", "box:1e19")] {
+            assert_eq!(check(fine.0, fine.1), None, "{fine:?}");
+        }
     }
 
     /// The schedule's constants and the time grid are checked as the targets are: each

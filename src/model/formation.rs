@@ -8,6 +8,7 @@
 //! `a(0)` whose centroid differs is refused unless recentring is asked for.
 
 use crate::error::{Error, Result};
+use crate::model::equations::lyapunov_phi;
 use crate::rng;
 use rand::distr::Uniform;
 use rand::Rng;
@@ -281,7 +282,6 @@ impl InitialCondition {
     /// unless `recentre` asks to shift it there.
     pub fn build(spec: &InitSpec, targets: &Targets, recentre: bool) -> Result<Self> {
         let (n, d) = (targets.n_agents(), targets.dim);
-        let tc = centroid(&targets.b, d);
         match spec {
             InitSpec::Paper => {
                 if n != 5 || d != 2 {
@@ -292,7 +292,7 @@ impl InitialCondition {
                     ));
                 }
                 let mut a: Vec<f64> = PAPER_INIT1.iter().flatten().copied().collect();
-                check_or_recentre("--init", &mut a, d, &tc, false)?;
+                check_or_recentre("--init", &mut a, targets, false)?;
                 Ok(InitialCondition::Fixed(a))
             }
             // Specs parsed from text are positive already; a sweep's --init-spread is not.
@@ -301,7 +301,7 @@ impl InitialCondition {
             InitSpec::File { path } => {
                 let rows = read_positions("--init", Path::new(path), Some(n), Some(d))?;
                 let mut a: Vec<f64> = rows.into_iter().flatten().collect();
-                check_or_recentre("--init", &mut a, d, &tc, recentre)?;
+                check_or_recentre("--init", &mut a, targets, recentre)?;
                 Ok(InitialCondition::Fixed(a))
             }
         }
@@ -310,6 +310,23 @@ impl InitialCondition {
     /// True when every path starts from the same a(0).
     pub fn is_fixed(&self) -> bool {
         matches!(self, InitialCondition::Fixed(_))
+    }
+
+    /// Eq. (PSIEQ) at t = 0, `Φ(a(0))`, or its mean over paths for a random a(0): `n(N−1)σ²`
+    /// for `gaussian` (b plus noise, recentred), `Σ|b_i − b̄|² + n(N−1)h²/3` for `box`.
+    pub fn mean_initial_phi(&self, targets: &Targets) -> f64 {
+        let (d, n) = (targets.dim, targets.n_agents());
+        // Recentring removes one agent's worth of the spread: Σ_i |x_i − x̄|² has mean (N−1)·n·var.
+        let spread_terms = (d * (n - 1)) as f64;
+        match self {
+            InitialCondition::Fixed(a) => lyapunov_phi(a, &targets.b),
+            InitialCondition::Gaussian { sigma } => spread_terms * sigma * sigma,
+            InitialCondition::Box { half } => {
+                let tc = centroid(&targets.b, d);
+                let about_centroid: f64 = targets.b.iter().enumerate().map(|(k, b)| (b - tc[k % d]).powi(2)).sum();
+                about_centroid + spread_terms * half * half / 3.0
+            }
+        }
     }
 
     /// Path `path`'s initial condition: a pure function of (seed, path).
@@ -346,20 +363,33 @@ fn spread(what: &str, x: f64) -> Result<f64> {
     }
 }
 
+/// A point as `(0.1, 0)`, each coordinate to 6 significant digits.
+fn show_point(x: &[f64]) -> String {
+    let parts: Vec<String> = x.iter().map(|&v| crate::error::show_in_digits(v, 6)).collect();
+    format!("({})", parts.join(", "))
+}
+
 /// Refuses (or, when asked, removes) a centroid mismatch between `a` and the targets.
-fn check_or_recentre(field: &str, a: &mut [f64], dim: usize, target_centroid: &[f64], recentre: bool) -> Result<()> {
+fn check_or_recentre(field: &str, a: &mut [f64], targets: &Targets, recentre: bool) -> Result<()> {
+    let dim = targets.dim;
+    let target_centroid = centroid(&targets.b, dim);
     let c = centroid(a, dim);
-    let off: f64 = c.iter().zip(target_centroid).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
-    let scale = a.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+    let off: f64 = c.iter().zip(&target_centroid).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+    // Rounding of the larger of the two formations (a polygon of radius 1e5 sums to a
+    // centroid 4e-12 off zero) is no mismatch.
+    let scale = a.iter().chain(&targets.b).fold(1.0f64, |m, v| m.max(v.abs()));
     if off > 1e-12 * scale {
         if recentre {
-            shift_centroid(a, dim, target_centroid);
+            shift_centroid(a, dim, &target_centroid);
         } else {
             return Err(Error::invalid(
                 field,
                 format!(
-                    "the centroid of a(0) is {c:?}, {off:.6} away from the target centroid {target_centroid:?}; \
-                     the centroid never moves (Theorem 2), so these targets cannot be reached"
+                    "the centroid of a(0) is {}, {} away from the target centroid {}; \
+                     the centroid never moves (Theorem 2), so these targets cannot be reached",
+                    show_point(&c),
+                    crate::error::show_in_digits(off, 6),
+                    show_point(&target_centroid)
                 ),
                 "an a(0) with the targets' centroid, or --recentre to shift it there",
             ));
@@ -371,6 +401,24 @@ fn check_or_recentre(field: &str, a: &mut [f64], dim: usize, target_centroid: &[
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The mean Φ(a(0)) of a random a(0) is the mean of the sampled paths' Φ (within four
+    /// standard errors over 20 000 paths), and a fixed a(0)'s is its Φ.
+    #[test]
+    fn the_mean_initial_phi_is_the_sampled_paths_mean() {
+        let t = Targets::build(&TargetSpec::Paper, 5, None, 0).unwrap();
+        for spec in [InitSpec::Gaussian { sigma: 0.7 }, InitSpec::Box { half: 3.0 }] {
+            let init = InitialCondition::build(&spec, &t, false).unwrap();
+            let phis: Vec<f64> = (0..20_000).map(|p| lyapunov_phi(&init.sample(&t, 5, p), &t.b)).collect();
+            let n = phis.len() as f64;
+            let mean = phis.iter().sum::<f64>() / n;
+            let se = (phis.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0) / n).sqrt();
+            let want = init.mean_initial_phi(&t);
+            assert!((mean - want).abs() < 4.0 * se, "{spec:?}: sampled {mean} ± {se}, formula {want}");
+        }
+        let fixed = InitialCondition::build(&InitSpec::Paper, &t, false).unwrap();
+        assert_eq!(fixed.mean_initial_phi(&t), lyapunov_phi(&fixed.sample(&t, 0, 0), &t.b));
+    }
 
     #[test]
     fn paper_preset_is_centred() {
@@ -399,10 +447,24 @@ mod tests {
         let t = Targets::build(&TargetSpec::Paper, 5, None, 0).unwrap();
         let mut a: Vec<f64> = PAPER_INIT1.iter().flatten().copied().collect();
         a[0] += 0.5;
-        let e = check_or_recentre("--init", &mut a.clone(), 2, &centroid(&t.b, 2), false).unwrap_err();
-        assert!(e.to_string().contains("0.100000 away"), "{e}");
-        check_or_recentre("--init", &mut a, 2, &centroid(&t.b, 2), true).unwrap();
+        let e = check_or_recentre("--init", &mut a.clone(), &t, false).unwrap_err();
+        assert!(e.to_string().contains("the centroid of a(0) is (0.1, 0), 0.1 away from the target centroid (0, 0)"), "{e}");
+        check_or_recentre("--init", &mut a, &t, true).unwrap();
         assert!(centroid(&a, 2).iter().all(|c| c.abs() < 1e-12));
+    }
+
+    /// Large polygon targets sum to a centroid off zero by their rounding only: the paper's
+    /// a(0) (centroid 0) is theirs, while one off by a millionth of their radius is not.
+    #[test]
+    fn the_centroid_check_allows_the_rounding_of_large_targets() {
+        for radius in [1e5, 1e9, 1e19] {
+            let t = Targets::build(&TargetSpec::Polygon { radius }, 5, None, 0).unwrap();
+            assert!(centroid(&t.b, 2).iter().any(|&c| c != 0.0), "radius {radius}: the centroid rounds to exactly 0");
+            InitialCondition::build(&InitSpec::Paper, &t, false).unwrap_or_else(|e| panic!("radius {radius}: {e}"));
+            let mut off: Vec<f64> = PAPER_INIT1.iter().flatten().copied().collect();
+            off[0] += 5.0 * radius * 1e-6;
+            assert!(check_or_recentre("--init", &mut off, &t, false).is_err(), "radius {radius}");
+        }
     }
 
     #[test]
