@@ -135,7 +135,7 @@ pub const MAX_AGENTS: usize = 1 << 24;
 
 fn check_size(n: usize, min: usize, what: &str) -> Result<()> {
     if n < min {
-        return Err(Error::invalid("--agents", format!("{n} agents for a {what}"), format!("N ≥ {min}")));
+        return Err(Error::invalid("--agents", format!("{} for a {what}", crate::error::counted(n as u64, "agent")), format!("N ≥ {min}")));
     }
     if n > MAX_AGENTS {
         return Err(Error::invalid("--agents", format!("{n} agents"), format!("at most {MAX_AGENTS}")));
@@ -392,8 +392,9 @@ mod tests {
         assert!(Graph::new(3, vec![(0, 1), (1, 1)], "x").unwrap_err().to_string().contains("self-loop"));
         assert!(Graph::new(3, vec![(0, 1), (1, 0), (1, 2)], "x").unwrap_err().to_string().contains("twice"));
         assert!(Graph::new(3, vec![(0, 1), (1, 3)], "x").unwrap_err().to_string().contains("out of range"));
-        assert!(Graph::star(1).unwrap_err().to_string().contains("--agents"));
-        assert!(Graph::circle(2).is_err());
+        // Too few agents, said in words ("1 agent", "2 agents").
+        assert_eq!(Graph::star(1).unwrap_err().to_string(), "invalid --agents: 1 agent for a star (allowed: N ≥ 2)");
+        assert_eq!(Graph::circle(2).unwrap_err().to_string(), "invalid --agents: 2 agents for a circle (allowed: N ≥ 3)");
         assert!("ring".parse::<GraphSpec>().is_err());
     }
 
