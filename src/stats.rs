@@ -1065,8 +1065,14 @@ pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
     sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
 }
 
-/// The two-sample Kolmogorov–Smirnov statistic D and its asymptotic p-value (with
-/// Stephens' small-sample correction). NaNs are ignored.
+/// Largest `n·m` for which [`ks_two_sample`] computes the exact p-value (about 10 ms);
+/// beyond it the asymptotic one is close (3% of itself at 3000 paths against 3000).
+pub const KS_EXACT_MAX_PRODUCT: usize = 10_000_000;
+
+/// The two-sample Kolmogorov–Smirnov statistic D and its p-value: exact (for samples
+/// without ties, [`ks_exact_p`]) where `n·m ≤` [`KS_EXACT_MAX_PRODUCT`], else asymptotic
+/// with Stephens' small-sample correction, which is too small for a few paths (1 path
+/// against 1 gave 0.29 where any two distinct values give D = 1, p = 1). NaNs are ignored.
 pub fn ks_two_sample(a: &[f64], b: &[f64]) -> (f64, f64) {
     let mut x: Vec<f64> = a.iter().copied().filter(|v| !v.is_nan()).collect();
     let mut y: Vec<f64> = b.iter().copied().filter(|v| !v.is_nan()).collect();
@@ -1087,9 +1093,43 @@ pub fn ks_two_sample(a: &[f64], b: &[f64]) -> (f64, f64) {
         }
         d = d.max((i as f64 / n as f64 - j as f64 / m as f64).abs());
     }
+    if n.saturating_mul(m) <= KS_EXACT_MAX_PRODUCT {
+        return (d, ks_exact_p(d, n, m));
+    }
     let en = ((n * m) as f64 / (n + m) as f64).sqrt();
     let lambda = (en + 0.12 + 0.11 / en) * d;
     (d, kolmogorov_q(lambda))
+}
+
+/// P(D ≥ d) for two samples of sizes `n` and `m` from one continuous distribution: one
+/// minus the chance that the merged, sorted sample, read as a walk that takes the `n`
+/// and `m` values in random order (each ordering of the C(n+m, n) alike), keeps the two
+/// empirical distributions closer than `d` at every step (O(n·m); probabilities rather
+/// than path counts, so that nothing overflows or underflows where it matters).
+pub fn ks_exact_p(d: f64, n: usize, m: usize) -> f64 {
+    if n == 0 || m == 0 {
+        return f64::NAN;
+    }
+    // D takes values k/(n·m): anything at or above d, less rounding, counts as reaching d.
+    let (nf, mf) = (n as f64, m as f64);
+    let q = (0.5 + (d * nf * mf - 1e-7).floor()) / (nf * mf);
+    let inside = |i: usize, j: usize| (i as f64 / nf - j as f64 / mf).abs() <= q;
+    // u[j]: the chance of reaching (i, j) inside the band, row i over row i − 1.
+    let mut u = vec![0.0f64; m + 1];
+    for i in 0..=n {
+        for j in 0..=m {
+            if !inside(i, j) {
+                u[j] = 0.0;
+                continue;
+            }
+            // From (i − 1, j) by an x: n − i + 1 x's and m − j y's were left.
+            let from_x = if i > 0 { u[j] * (n - i + 1) as f64 / (n - i + 1 + m - j) as f64 } else { 0.0 };
+            // From (i, j − 1) by a y: n − i x's and m − j + 1 y's were left.
+            let from_y = if j > 0 { u[j - 1] * (m - j + 1) as f64 / (n - i + m - j + 1) as f64 } else { 0.0 };
+            u[j] = if i == 0 && j == 0 { 1.0 } else { from_x + from_y };
+        }
+    }
+    (1.0 - u[m]).clamp(0.0, 1.0)
 }
 
 /// Q_KS(λ) = 2 Σ_{k≥1} (−1)^{k−1} exp(−2k²λ²), the Kolmogorov survival function.
@@ -1493,6 +1533,48 @@ mod tests {
         assert!((kolmogorov_q(1.358) - 0.05).abs() < 1e-3);
         assert!((kolmogorov_q(1.628) - 0.01).abs() < 5e-4);
         assert_eq!(kolmogorov_q(0.0), 1.0);
+    }
+
+    /// The exact p-value is the share of the C(n+m, n) labellings of n+m distinct values
+    /// whose D reaches the observed one, counted here by brute force, and for n = m the
+    /// closed form 2 Σ_j (−1)^(j−1) C(2n, n − jk)/C(2n, n) at D = k/n; 1 path against 1
+    /// (D = 1) is p = 1; at the exact limit the asymptotic value is within 5%.
+    #[test]
+    fn the_exact_ks_p_value_counts_the_orderings() {
+        let brute = |n: usize, m: usize, d_obs: f64| {
+            let (mut reach, mut all) = (0u64, 0u64);
+            for mask in 0u32..(1 << (n + m)) {
+                if mask.count_ones() as usize != n {
+                    continue;
+                }
+                let x: Vec<f64> = (0..n + m).filter(|k| mask >> k & 1 == 1).map(|k| k as f64).collect();
+                let y: Vec<f64> = (0..n + m).filter(|k| mask >> k & 1 == 0).map(|k| k as f64).collect();
+                all += 1;
+                reach += (ks_two_sample(&x, &y).0 >= d_obs - 1e-12) as u64;
+            }
+            reach as f64 / all as f64
+        };
+        for (n, m) in [(1, 1), (2, 3), (5, 5), (4, 7), (6, 6)] {
+            let mut ds: Vec<f64> =
+                (0..=n * m).map(|k| k as f64 / (n * m) as f64).filter(|&d| d * n.min(m) as f64 >= 0.999 / n.max(m) as f64).collect();
+            ds.dedup();
+            for d in ds {
+                let (want, got) = (brute(n, m, d), ks_exact_p(d, n, m));
+                assert!((want - got).abs() < 1e-12, "n {n}, m {m}, D {d}: {got}, counted {want}");
+            }
+        }
+        // Through ks_two_sample: two single values, and the textbook 5 against 5 at D = 3/5.
+        assert_eq!(ks_two_sample(&[1.0], &[2.0]), (1.0, 1.0));
+        let (d, p) = ks_two_sample(&[1.0, 2.0, 3.0, 6.0, 8.0], &[4.0, 5.0, 7.0, 9.0, 10.0]);
+        assert!((d - 0.6).abs() < 1e-12 && (p - 0.357_142_857).abs() < 1e-6, "{d} {p}");
+        // 3000 against 3000 (n·m = 9e6, near the exact limit) at D = 120/3000: the closed
+        // form (0.016451582006744136, by exact integer sums) and the asymptotic value.
+        let (n, d) = (3000usize, 0.04);
+        let exact = ks_exact_p(d, n, n);
+        assert!((exact / 0.016_451_582_006_744_136 - 1.0).abs() < 1e-10, "{exact}");
+        let en = (n as f64 / 2.0).sqrt();
+        let asymptotic = kolmogorov_q((en + 0.12 + 0.11 / en) * d);
+        assert!((asymptotic / exact - 1.0).abs() < 0.05, "exact {exact}, asymptotic {asymptotic}");
     }
 
     #[test]
