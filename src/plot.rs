@@ -211,6 +211,10 @@ fn log_light_lines(lo: f64, hi: f64) -> usize {
     ((100 * d - 1) / MESH_LABELS).min(10)
 }
 
+/// A log axis over the positive finite `values`: from the decade at or below the smallest
+/// to the one at or above the largest (at least one decade), widened by a part in 10^9 at
+/// each end so that plotters, which finds its ticks from `ln` quotients, puts one at both
+/// decades (at exactly 1e-3 it started at 1e-2). Plotters draws no tick below 2.2e-16.
 fn log_range(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for v in values.filter(|v| v.is_finite() && *v > 0.0) {
@@ -222,7 +226,7 @@ fn log_range(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
     }
     let lo = 10f64.powf(lo.log10().floor());
     let hi = 10f64.powf(hi.log10().ceil()).max(lo * 10.0);
-    lo..hi
+    lo * (1.0 - 1e-9)..hi * (1.0 + 1e-9)
 }
 
 /// A tick value in at most three significant digits, without binary noise ("0.3", not
@@ -904,6 +908,33 @@ mod tests {
             *per.entry((v.log10() + 1e-9).floor() as i32).or_insert(0) += 1;
         }
         per
+    }
+
+    #[test]
+    fn a_log_axis_is_labelled_at_both_of_its_decades() {
+        // The Φ chart's axis runs from the decade below its lowest value to the one above
+        // its highest; plotters finds its first tick as 10^ceil(ln lo / ln 10), which for
+        // lo = 1e-3 is 1e-2 (the quotient is −2.9999999999999996): the circle's figure at
+        // dt = 0.05 had no label at its bottom edge. (Below 2.2e-16 plotters draws no
+        // ticks at all.)
+        use plotters::coord::ranged1d::{BoldPoints, Ranged};
+        let mut missed = Vec::new();
+        for low in -15..20 {
+            for span in 1..6 {
+                let values = [2.0 * 10f64.powi(low), 0.5 * 10f64.powi(low + span)];
+                let r = log_range(values.into_iter());
+                let axis = plotters::coord::combinators::LogCoord::<f64>::from(r.clone().log_scale());
+                let ticks: Vec<f64> = axis.key_points(BoldPoints(MESH_LABELS));
+                let has = |v: f64| ticks.iter().any(|t| (t / v - 1.0).abs() < 1e-9);
+                if !(has(10f64.powi(low)) && has(10f64.powi(low + span))) {
+                    missed.push((low, span, ticks));
+                }
+                assert!(r.start <= values[0] && values[1] <= r.end, "{r:?} holds {values:?}");
+                let near = |a: f64, b: f64| (a / b - 1.0).abs() < 1e-8;
+                assert!(near(r.start, 10f64.powi(low)) && near(r.end, 10f64.powi(low + span)), "{r:?}");
+            }
+        }
+        assert!(missed.is_empty(), "decades without a tick at an end: {missed:?}");
     }
 
     #[test]
