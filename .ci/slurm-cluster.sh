@@ -93,7 +93,7 @@ cmp "$WORK/single/paths.csv" "$WORK/run/merged/paths.csv"
 
 # A sweep (4 cells) as 2 array tasks plus the merge, against the same sweep in one process.
 SWEEP=(--graph star,circle --c2 0.02,0.05 --horizon-c2 3 --dt 0.05 --paths 64 --init gaussian:0.6)
-"$BIN" slurm --shards 2 --partition ci --time 00:10:00 --backend cpu --save-paths --out "$WORK/sweep" --submit sweep "${SWEEP[@]}"
+"$BIN" slurm --shards 2 --partition ci --time 0-00:10 --backend cpu --save-paths --out "$WORK/sweep" --submit sweep "${SWEEP[@]}"
 "$BIN" sweep "${SWEEP[@]}" --backend cpu --save-paths --quiet --out "$WORK/sweep-single" > /dev/null
 for _ in $(seq 180); do
   [ -f "$WORK/sweep/merged/sweep.csv" ] && [ -z "$(squeue -h 2>/dev/null)" ] && break

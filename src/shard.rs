@@ -585,10 +585,51 @@ pub struct SlurmOptions {
     pub partition: Option<String>,
     /// `--gpus-per-task` (default: none).
     pub gpus_per_task: Option<u32>,
-    /// `--time` limit of each task, HH:MM:SS (default: the cluster's).
+    /// `--time` limit of each task, in one of sbatch's forms ([`check_slurm_time`];
+    /// default: the cluster's).
     pub time: Option<String>,
     /// `--backend` of the tasks (default: auto).
     pub backend: String,
+}
+
+/// The time limit forms sbatch documents, as the error names them.
+const SLURM_TIME_FORMS: &str = "a time limit as sbatch takes it: minutes, minutes:seconds, hours:minutes:seconds, days-hours, \
+     days-hours:minutes or days-hours:minutes:seconds, in digits, e.g. 02:00:00 or 2-12 (minutes and seconds below 60 after \
+     the first field, hours below 24 after days)";
+
+/// Refuses a `--time` that is none of sbatch's forms ([`SLURM_TIME_FORMS`]), or a
+/// minute or second of 60 and above, or an hour of 24 and above after days, where it
+/// does not lead: sbatch would refuse the job only at submission, or read a typo.
+pub fn check_slurm_time(t: &str) -> Result<()> {
+    let bad = |why: String| Error::invalid("--time", format!("'{t}' {why}"), SLURM_TIME_FORMS);
+    let (days, rest) = match t.split_once('-') {
+        Some((d, rest)) => (Some(d), rest),
+        None => (None, t),
+    };
+    let fields: Vec<&str> = rest.split(':').collect();
+    let all: Vec<&str> = days.into_iter().chain(fields.iter().copied()).collect();
+    if all.iter().any(|f| f.is_empty() || !f.chars().all(|c| c.is_ascii_digit())) {
+        return Err(bad("is not of that form".into()));
+    }
+    // Each field's name and bound (None: the leading field, which has none).
+    let names: &[(&str, Option<u64>)] = match (days.is_some(), fields.len()) {
+        (false, 1) => &[("minutes", None)],
+        (false, 2) => &[("minutes", None), ("seconds", Some(60))],
+        (false, 3) => &[("hours", None), ("minutes", Some(60)), ("seconds", Some(60))],
+        (true, 1) => &[("days", None), ("hours", Some(24))],
+        (true, 2) => &[("days", None), ("hours", Some(24)), ("minutes", Some(60))],
+        (true, 3) => &[("days", None), ("hours", Some(24)), ("minutes", Some(60)), ("seconds", Some(60))],
+        _ => return Err(bad("is not of that form".into())),
+    };
+    for (f, (name, bound)) in all.iter().zip(names) {
+        let v: u64 = f.parse().map_err(|_| bad(format!("has too many digits in its {name}")))?;
+        if let Some(b) = bound {
+            if v >= *b {
+                return Err(bad(format!("has {v} {name}")));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// A value for an `#SBATCH` line as sbatch reads it: in double quotes, since unquoted
@@ -681,10 +722,7 @@ pub fn check_slurm_shards(
 /// the two scripts.
 pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &SlurmOptions) -> Result<(PathBuf, PathBuf)> {
     if let Some(t) = &o.time {
-        let ok = t.split(':').count() == 3 && t.split(':').all(|f| !f.is_empty() && f.chars().all(|c| c.is_ascii_digit()));
-        if !ok {
-            return Err(Error::invalid("--time", format!("'{t}'"), "HH:MM:SS, e.g. 02:00:00"));
-        }
+        check_slurm_time(t)?;
     }
     let io = |source| Error::Io { field: "--out".into(), path: dir.to_path_buf(), err: source };
     std::fs::create_dir_all(dir).map_err(io)?;
@@ -753,6 +791,31 @@ mod tests {
         // Whitespace and `#` inside the quotes; `"` and `\` escaped.
         assert_eq!(sbatch_value(r#"/a b/c#d/e"f\g"#), r#""/a b/c#d/e\"f\\g""#);
         assert_eq!(log_pattern(Path::new("/runs/100%/x"), "shard-%a.log"), "/runs/100%%/x/shard-%a.log");
+    }
+
+    #[test]
+    fn time_limits_take_sbatchs_forms() {
+        for t in ["90", "0", "90:30", "01:30:00", "48:00:00", "2-12", "2-12:30", "0-00:10:00", "1-23:59:59"] {
+            assert!(check_slurm_time(t).is_ok(), "{t}");
+        }
+        for (t, why) in [
+            ("1:60:00", "has 60 minutes"),
+            ("1:00:60", "has 60 seconds"),
+            ("90:75", "has 75 seconds"),
+            ("1-24", "has 24 hours"),
+            ("1-2:3:4:5", "is not of that form"),
+            ("1:2:3:4", "is not of that form"),
+            ("90min", "is not of that form"),
+            ("1--2", "is not of that form"),
+            ("-1", "is not of that form"),
+            ("1:", "is not of that form"),
+            ("", "is not of that form"),
+            (" 1", "is not of that form"),
+            ("99999999999999999999", "has too many digits in its minutes"),
+        ] {
+            let e = check_slurm_time(t).unwrap_err().to_string();
+            assert!(e.contains(&format!("'{t}' {why}")) && e.contains("days-hours:minutes:seconds"), "{t}: {e}");
+        }
     }
 
     #[test]

@@ -349,6 +349,21 @@ fn slurm_scripts_run_an_array_and_a_dependent_merge() {
     assert!(scen.contains("paths = 1000") && scen.contains("graph = \"star\""));
     let o = ensemble(&["slurm", "--shards", "2", "--time", "90min", "--out", &d]);
     assert_eq!(o.status.code(), Some(2));
+    // sbatch's days form is written as given; a minute of 60 is refused before anything
+    // is written.
+    let days = tmp_absent("slurm-days");
+    let o = ensemble(&["slurm", "--shards", "2", "--time", "2-12:30", "--out", &days.display().to_string()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(std::fs::read_to_string(days.join("shards.sbatch")).unwrap().contains("#SBATCH --time=2-12:30\n"));
+    let typo = tmp_absent("slurm-typo");
+    let o = ensemble(&["slurm", "--shards", "2", "--time", "1:60:00", "--out", &typo.display().to_string()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("invalid --time: '1:60:00' has 60 minutes"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(!typo.exists(), "nothing written");
 }
 
 /// Runs the scripts `ensemble slurm` wrote as Slurm would (each array task with its

@@ -271,7 +271,8 @@ pub struct SlurmArgs {
     /// GPUs per array task
     #[arg(long, value_parser = whole::<u32>)]
     pub gpus_per_task: Option<u32>,
-    /// Time limit per task, HH:MM:SS
+    /// Time limit per task, as sbatch takes it: minutes, minutes:seconds,
+    /// hours:minutes:seconds, days-hours, days-hours:minutes or days-hours:minutes:seconds
     #[arg(long)]
     pub time: Option<String>,
     /// The tasks' --backend, --adapter, --precision and --batch, as `run` takes them
