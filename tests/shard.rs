@@ -364,6 +364,21 @@ fn slurm_scripts_run_an_array_and_a_dependent_merge() {
         String::from_utf8_lossy(&o.stderr)
     );
     assert!(!typo.exists(), "nothing written");
+    // What sbatch would refuse only at submission, and tasks without paths, are refused
+    // before anything is written.
+    for (extra, needle) in [
+        (&["--shards", "2", "--gpus-per-task", "0"][..], "invalid --gpus-per-task: 0 (allowed: an integer ≥ 1"),
+        (&["--shards", "2", "--partition", " "][..], "invalid --partition: an empty name"),
+        (&["--paths", "3", "--shards", "4"][..], "invalid --shards: 4 for 3 paths (allowed: at most one shard per path)"),
+    ] {
+        let mut args = vec!["slurm", "--out", typo.to_str().unwrap()];
+        args.extend(extra);
+        let o = ensemble(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(needle), "{args:?}: {err}");
+        assert!(!typo.exists(), "{args:?} wrote scripts");
+    }
 }
 
 /// Runs the scripts `ensemble slurm` wrote as Slurm would (each array task with its

@@ -829,6 +829,14 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
     if args.shards == 0 {
         return Err(bad("--shards", "0".into(), "an integer ≥ 1"));
     }
+    // Options that ask for nothing (no GPUs: leave the option out; no partition), which
+    // sbatch would question, if at all, only when the job is submitted.
+    if args.gpus_per_task == Some(0) {
+        return Err(bad("--gpus-per-task", "0".into(), "an integer ≥ 1 (leave it out for tasks without GPUs)"));
+    }
+    if args.partition.as_deref().is_some_and(|p| p.trim().is_empty()) {
+        return Err(bad("--partition", "an empty name".into(), "a partition's name (leave it out for the cluster's default)"));
+    }
     let exe = std::env::current_exe().context("cannot locate the ensemble binary")?;
     let engine = &args.engine;
     let opts = SlurmOptions {
@@ -844,6 +852,15 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             engine.check()?;
             let res = resolve(&args.scenario, args.quiet)?;
             engine.check_fits(&res)?;
+            // As a sweep has at most one shard per cell: a task without paths would only
+            // wait in the queue.
+            if args.shards as u64 > res.scenario.paths {
+                return Err(bad(
+                    "--shards",
+                    format!("{} for {}", args.shards, counted(res.scenario.paths, "path")),
+                    "at most one shard per path",
+                ));
+            }
             formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "scenario", &res.scenario.hash_hex(), |p| {
                 formation_ensemble::shard::read_shard(p).ok().map(|s| (s.scenario_hash, s.shard.spec))
             })?;
