@@ -216,7 +216,11 @@ impl RunDir {
     /// An existing run directory, for reading; `field` names the argument.
     pub fn open(path: &Path, field: &str) -> Result<RunDir> {
         if !path.is_dir() {
-            return Err(Error::invalid(field, format!("{} is not a directory", path.display()), "the --out directory of a run"));
+            return Err(Error::invalid(
+                field,
+                format!("{} is not a directory", path.display()),
+                "an existing directory: the --out of a run, a shard, a merge or a sweep",
+            ));
         }
         Ok(RunDir::at(path, field, None))
     }
@@ -716,6 +720,24 @@ mod tests {
         let mut n: Vec<String> = std::fs::read_dir(path).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
         n.sort();
         n
+    }
+
+    #[test]
+    fn opening_what_is_no_directory_names_the_field_and_what_it_may_be() {
+        // The readers of runs, shards, merges and sweeps share this check: it said "the
+        // --out directory of a run" to `plot` of a sweep's path too.
+        let tmp = tempfile::tempdir().unwrap();
+        let file = tmp.path().join("file");
+        std::fs::write(&file, "").unwrap();
+        for path in [tmp.path().join("gone"), file] {
+            let e = RunDir::open(&path, "sweep DIR").err().unwrap();
+            let text = e.to_string();
+            assert!(e.is_bad_input() && text.starts_with("invalid sweep DIR: "), "{text}");
+            assert!(
+                text.ends_with("is not a directory (allowed: an existing directory: the --out of a run, a shard, a merge or a sweep)"),
+                "{text}"
+            );
+        }
     }
 
     #[test]
