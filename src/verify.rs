@@ -238,7 +238,10 @@ pub fn compare(res: &Resolved, batches: &[BatchResult], reference: &[PathRecord]
         CheckMode::Auto if near == 0 => (CheckMode::Pathwise, format!("no reference path came within {thr} of a collision")),
         CheckMode::Auto => (
             CheckMode::Distribution,
-            format!("{near} of {} reference paths came within {thr} of a collision, where f32 and f64 paths part ways", reference.len()),
+            format!(
+                "{near} of {} reference paths came within {thr} of a collision, where the engine's and the reference's paths part ways",
+                reference.len()
+            ),
         ),
         m => (m, "requested".to_string()),
     };
@@ -332,5 +335,31 @@ mod tests {
         for m in CheckMode::value_variants() {
             assert_eq!(m.name(), m.to_possible_value().unwrap().get_name());
         }
+    }
+
+    /// An engine's checkpoint Φ and minimum edge lengths come as `f32`
+    /// ([`BatchResult::phi`]), also from an `f64` engine: the reference's own batches
+    /// deviate from its records by that rounding alone (at most 2^-24 relative, the
+    /// floor `verify --precision f64` shows), while Φ(T) is kept in `f64` exactly.
+    #[test]
+    fn an_engines_checkpoints_are_compared_through_f32_and_its_final_phi_exactly() {
+        let res = crate::scenario::Scenario {
+            paths: 12,
+            t_end: 5.0,
+            dt: 0.05,
+            checkpoints: 5,
+            init: "gaussian:0.5".parse().unwrap(),
+            ..Default::default()
+        }
+        .resolve()
+        .unwrap();
+        let reference = reference_records(&res, 0, 12);
+        let own = batch_from_records(&res, 0, &reference);
+        let r = compare(&res, &[own], &reference, &VerifyOptions::default());
+        let floor = 2f64.powi(-24);
+        assert!(r.max_rel.iter().all(|&d| d <= floor) && r.max_rel.iter().any(|&d| d > 0.0), "{:?}", r.max_rel);
+        assert!(r.min_edge_max_rel <= floor, "{}", r.min_edge_max_rel);
+        assert_eq!((r.ks.0, r.failed_mismatch, r.compared_paths), (0.0, 0, 12));
+        assert!(r.passed(), "{:?}", r.failures);
     }
 }

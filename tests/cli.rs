@@ -500,6 +500,17 @@ fn verify_passes_for_every_scheme_on_the_cpu() {
     }
 }
 
+/// `verify --backend reference` would compare the reference with itself: refused, naming
+/// the backends it takes, before anything runs.
+#[test]
+fn verify_refuses_the_reference_against_itself() {
+    let o = Command::new(env!("CARGO_BIN_EXE_ensemble")).args(["verify", "--backend", "reference", "--paths", "4"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("invalid --backend: reference with verify") && err.contains("(allowed: auto, gpu or cpu"), "{err}");
+    assert!(o.stdout.is_empty(), "nothing ran: {}", String::from_utf8_lossy(&o.stdout));
+}
+
 /// Without a desktop session (no `XDG_RUNTIME_DIR`: containers, ssh, Slurm), looking for
 /// an adapter prints nothing of Mesa's device-selection layer, whose failed attempt to
 /// reach a Wayland compositor would print `error: XDG_RUNTIME_DIR is invalid or not set`

@@ -716,6 +716,16 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     let verify_opts = VerifyOptions { mode: args.mode, path_tolerance: args.tolerance, ks_alpha: args.ks_alpha };
     // Before the run, not after it.
     verify_opts.check()?;
+    // The engine's own options first, as every subcommand checks them.
+    args.engine.check()?;
+    if args.engine.backend == formation_ensemble::runner::BackendChoice::Reference {
+        // The reference against itself: the same bits on both sides, nothing checked.
+        return Err(bad(
+            "--backend",
+            "reference with verify, which compares a backend with the reference: the reference against itself checks nothing".into(),
+            "auto, gpu or cpu (verify runs the reference beside it)",
+        ));
+    }
     let res = resolve(&args.scenario, args.quiet)?;
     formation_ensemble::verify::check_memory(&res)?;
     args.engine.check_fits(&res)?;
