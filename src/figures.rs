@@ -78,7 +78,7 @@ pub fn final_phi_bars(acc: &Accumulator, caption: &str) -> Bars {
         caption: caption.into(),
         x_desc: "Φ(T) (log bins, 10 per decade)".into(),
         log_x: true,
-        series: vec![format!("{} paths", acc.ok())],
+        series: vec![crate::error::counted(acc.ok(), "path")],
         bars,
     }
 }
@@ -89,7 +89,7 @@ pub fn final_phi_bars(acc: &Accumulator, caption: &str) -> Bars {
 fn caption(s: &Summary) -> String {
     let sc = &s.scenario;
     let mut c = format!(
-        "{} (N = {}), c1 = {}, c2 = {}, schedule {}, dt = {}, T = {}, {} paths, seed {}, {}",
+        "{} (N = {}), c1 = {}, c2 = {}, schedule {}, dt = {}, T = {}, {}, seed {}, {}",
         sc.graph,
         sc.agents.unwrap_or(0),
         show_num(sc.c1),
@@ -97,7 +97,7 @@ fn caption(s: &Summary) -> String {
         sc.schedule,
         show_num(s.run.dt),
         crate::error::show_rounded(s.run.t_end),
-        s.run.paths_completed,
+        crate::error::counted(s.run.paths_completed, "path"),
         s.run.seed,
         s.backend.kind
     );

@@ -551,12 +551,12 @@ pub fn summary_text(s: &Summary) -> String {
     t.push('\n');
     t += &format!("backend: {}\n", s.backend.description);
     t += &format!(
-        "paths: {} of {}{}, {} failed; {} steps each; wall {:.2} s ({:.3e} path-steps/s); {} {}\n",
+        "paths: {} of {}{}, {} failed; {} each; wall {:.2} s ({:.3e} path-steps/s); {} {}\n",
         r.paths_completed,
         r.paths_requested,
         if r.partial { " (PARTIAL: interrupted)" } else { "" },
         r.failed,
-        r.steps,
+        crate::error::counted(r.steps, "step"),
         r.wall_s,
         r.path_steps_per_s,
         s.program.name,

@@ -616,4 +616,13 @@ fn a_noise_free_run_asked_for_files_runs_as_an_ensemble_and_writes_them() {
 fn one_path_is_counted_in_the_singular() {
     let (out, _) = ensemble_ok(&["--paths", "1", "--t-end", "2", "--dt", "0.05", "--eps", "5,1", "--collision-threshold", "1", "--quiet"]);
     assert!(out.contains("(10/50/90%, 1 path got there)") && out.contains("): 1 path (100.0%);"), "{out}");
+    // And in the notices of run and figure.
+    let (out, err) = ensemble_ok(&["--paths", "1", "--t-end", "0.05", "--dt", "0.05", "--backend", "cpu"]);
+    assert!(err.contains("running 1 path × 1 step on cpu") && out.contains(", 0 failed; 1 step each;"), "{out}{err}");
+    let dir = tmp_absent("one-path-figure");
+    let d = dir.display().to_string();
+    let (_, err) = ensemble_ok(&["figure", "paper-star", "--paths", "1", "--dt", "1", "--backend", "cpu", "--format", "svg", "--out", &d]);
+    assert!(err.contains("figure paper-star: 1 path × 5000 steps on cpu"), "{err}");
+    let svg = std::fs::read_to_string(dir.join("paper-star.svg")).unwrap();
+    assert!(svg.contains("T = 5000, 1 path, seed 1"), "the caption counts one path");
 }

@@ -192,14 +192,16 @@ pub fn run(args: &RunArgs) -> Result<()> {
     if !quiet {
         match &from {
             Some(c) => errln!(
-                "resuming: {} of {} paths had finished; running the other {} paths × {} steps on {}",
+                "resuming: {} of {} had finished; running the other {} × {} on {}",
                 c.paths_done,
-                res.scenario.paths,
-                res.scenario.paths - c.paths_done,
-                res.grid.steps,
+                counted(res.scenario.paths, "path"),
+                counted(res.scenario.paths - c.paths_done, "path"),
+                counted(res.grid.steps, "step"),
                 engine.describe()
             ),
-            None => errln!("running {} paths × {} steps on {}", res.scenario.paths, res.grid.steps, engine.describe()),
+            None => {
+                errln!("running {} × {} on {}", counted(res.scenario.paths, "path"), counted(res.grid.steps, "step"), engine.describe())
+            }
         }
     }
     if let Some(d) = &dir {
@@ -281,7 +283,11 @@ fn keep_complete(
     mut s: Summary,
 ) -> Result<()> {
     if !args.quiet {
-        errln!("note: {} already holds this run, complete ({} paths); no path runs again", dir.path().display(), s.run.paths_completed);
+        errln!(
+            "note: {} already holds this run, complete ({}); no path runs again",
+            dir.path().display(),
+            counted(s.run.paths_completed, "path")
+        );
     }
     out!("{}", summary_text(&s));
     if let Some(check) = &s.dt_check {
@@ -432,7 +438,13 @@ pub fn figure(args: &FigureArgs) -> Result<()> {
     let out = RunDir::create(&args.out, "--out")?;
     let engine = choose_engine(&args.engine, args.quiet)?;
     if !args.quiet {
-        errln!("figure {}: {} paths × {} steps on {}", args.name, res.scenario.paths, res.grid.steps, engine.describe());
+        errln!(
+            "figure {}: {} × {} on {}",
+            args.name,
+            counted(res.scenario.paths, "path"),
+            counted(res.grid.steps, "step"),
+            engine.describe()
+        );
     }
     // Stopped before or after its first batch, the figure (of every path) is not drawn.
     let ens = match run_ensemble(&res, &engine, &run, None, false, None) {
@@ -699,7 +711,7 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
                 merged.summary.backend.description
             );
         }
-        errln!("merged {} shards into {}", shards.len(), out.display());
+        errln!("merged {} into {}", counted(shards.len() as u64, "shard"), out.display());
     }
     if args.plot {
         let dir = RunDir::open_to_add(out, "merge OUT")?;
