@@ -625,4 +625,25 @@ fn one_path_is_counted_in_the_singular() {
     assert!(err.contains("figure paper-star: 1 path × 5000 steps on cpu"), "{err}");
     let svg = std::fs::read_to_string(dir.join("paper-star.svg")).unwrap();
     assert!(svg.contains("T = 5000, 1 path, seed 1"), "the caption counts one path");
+    // A small sweep's estimate in digits and words ("4.000e1 path-steps, about 0 s").
+    let sweep = tmp_absent("one-path-sweep");
+    let d = sweep.display().to_string();
+    let (_, err) = ensemble_ok(&[
+        "sweep",
+        "--preset",
+        "paper-circle",
+        "--paths",
+        "1",
+        "--t-end",
+        "1",
+        "--dt",
+        "0.05",
+        "--c2",
+        "0.1,0.2",
+        "--backend",
+        "cpu",
+        "--out",
+        &d,
+    ]);
+    assert!(err.contains("sweep: 2 cells, 40 path-steps, under a second on cpu"), "{err}");
 }

@@ -513,6 +513,25 @@ fn sweep_setup(args: &SweepArgs) -> Result<(Scenario, formation_ensemble::sweep:
     Ok((base, grid, cells))
 }
 
+/// An estimated wall time in words: "under a second", "about 40 s", "about 12 min",
+/// "about 3.5 h".
+fn about(secs: f64) -> String {
+    if secs < 0.5 {
+        "under a second".into()
+    } else {
+        format!("about {}", duration(secs))
+    }
+}
+
+/// A count in digits below a million, else in exponent form: "40", "1.000e10".
+fn count_in_words(n: u64) -> String {
+    if n < 1_000_000 {
+        n.to_string()
+    } else {
+        format!("{:.3e}", n as f64)
+    }
+}
+
 fn duration(secs: f64) -> String {
     if secs < 120.0 {
         format!("{secs:.0} s")
@@ -559,10 +578,10 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     };
     if !quiet {
         errln!(
-            "sweep: {}, {:.3e} path-steps, about {} on {} ({:.2e} path-steps/s measured)",
+            "sweep: {}, {} path-steps, {} on {} ({:.2e} path-steps/s measured)",
             counted(cells.len() as u64, "cell"),
-            cost.path_steps as f64,
-            duration(cost.seconds()),
+            count_in_words(cost.path_steps),
+            about(cost.seconds()),
             engine.describe(),
             cost.rate
         );
