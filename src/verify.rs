@@ -1,5 +1,5 @@
-//! GPU-versus-CPU agreement: the same paths on an `f32` engine and on the `f64` reference,
-//! compared path by path and in distribution.
+//! GPU-versus-CPU agreement: the same paths on an engine (the GPU's or the CPU's `f32`, or
+//! the CPU's `f64`) and on the `f64` reference, compared path by path and in distribution.
 //!
 //! # What agreement can mean
 //! Annealed paths pass near collisions, where the direction of an edge is discontinuous

@@ -116,22 +116,15 @@ pub fn check_fits_f32(res: &Resolved) -> Result<()> {
     // in the tail fail and are counted as failed).
     let phi0 = res.init.mean_initial_phi(&res.system.targets);
     if !fits(phi0) {
-        let what = match &res.init {
-            crate::model::InitialCondition::Fixed(_) => format!("Φ(a(0)) = {}", crate::error::show_in_digits(phi0, 3)),
-            crate::model::InitialCondition::Gaussian { sigma } => {
-                format!(
-                    "gaussian σ = {} gives a mean Φ(a(0)) of {}, which",
-                    crate::error::show_num(*sigma),
-                    crate::error::show_in_digits(phi0, 3)
-                )
-            }
-            crate::model::InitialCondition::Box { half } => {
-                format!(
-                    "box half-width {} gives a mean Φ(a(0)) of {}, which",
-                    crate::error::show_num(*half),
-                    crate::error::show_in_digits(phi0, 3)
-                )
-            }
+        let phi0_text = crate::error::show_in_digits(phi0, 3);
+        let spread = match &res.init {
+            crate::model::InitialCondition::Fixed(_) => None,
+            crate::model::InitialCondition::Gaussian { sigma } => Some(("gaussian σ =", *sigma)),
+            crate::model::InitialCondition::Box { half } => Some(("box half-width", *half)),
+        };
+        let what = match spread {
+            None => format!("Φ(a(0)) = {phi0_text}"),
+            Some((name, x)) => format!("{name} {} gives a mean Φ(a(0)) of {phi0_text}, which", crate::error::show_num(x)),
         };
         return Err(refuse("--init", what, "Φ(a(0))"));
     }

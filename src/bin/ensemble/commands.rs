@@ -524,7 +524,7 @@ fn about(secs: f64) -> String {
 }
 
 /// A count in digits below a million, else in exponent form: "40", "1.000e10".
-fn count_in_words(n: u64) -> String {
+fn show_count(n: u64) -> String {
     if n < 1_000_000 {
         n.to_string()
     } else {
@@ -580,7 +580,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         errln!(
             "sweep: {}, {} path-steps, {} on {} ({:.2e} path-steps/s measured)",
             counted(cells.len() as u64, "cell"),
-            count_in_words(cost.path_steps),
+            show_count(cost.path_steps),
             about(cost.seconds()),
             engine.describe(),
             cost.rate
