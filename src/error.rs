@@ -67,6 +67,26 @@ impl Error {
         Error::Invalid { field: field.into(), problem: problem.into(), allowed: allowed.into() }
     }
 
+    /// [`Error::FileContent`] for a JSON file this tool wrote that does not parse: the line
+    /// and column once (serde_json's message repeats them), and whether the text is no
+    /// JSON, ends early or is JSON of another shape.
+    pub fn json_file(field: impl Into<String>, path: PathBuf, e: &serde_json::Error) -> Self {
+        let text = e.to_string();
+        // serde_json ends a positioned message with " at line L column C".
+        let msg = match text.rfind(" at line ") {
+            Some(at) if e.line() > 0 => &text[..at],
+            _ => &text[..],
+        };
+        let column = if e.line() > 0 { format!(", column {}", e.column()) } else { String::new() };
+        let problem = match e.classify() {
+            serde_json::error::Category::Syntax => format!("not valid JSON ({msg}{column})"),
+            serde_json::error::Category::Eof => format!("the file ends early, cut off or half-written ({msg})"),
+            serde_json::error::Category::Data => format!("not of the format this version writes ({msg}{column})"),
+            serde_json::error::Category::Io => msg.to_string(),
+        };
+        Error::FileContent { field: field.into(), path, line: e.line(), problem }
+    }
+
     /// True when the error is the user's input (exit status 2) rather than a failure.
     pub fn is_bad_input(&self) -> bool {
         matches!(self, Error::Invalid { .. } | Error::FileContent { .. } | Error::Read { .. })
@@ -139,6 +159,32 @@ mod tests {
         assert_eq!(show_bytes(300 << 30), "300 GiB");
         assert_eq!(show_bytes(300 << 40), "300 TiB");
         assert_eq!(show_bytes(5000 << 40), "5000 TiB");
+    }
+
+    #[test]
+    fn a_json_file_that_does_not_parse_says_where_once_and_what_it_is() {
+        #[derive(Debug, serde::Deserialize)]
+        #[allow(dead_code)]
+        struct Shape {
+            schema: String,
+        }
+        let say = |text: &str| {
+            let e = serde_json::from_str::<Shape>(text).unwrap_err();
+            Error::json_file("merge SHARD", PathBuf::from("s/shard.json"), &e).to_string()
+        };
+        assert_eq!(say("garbage"), "merge SHARD file s/shard.json: line 1: not valid JSON (expected value, column 1)");
+        assert_eq!(
+            say("{}"),
+            "merge SHARD file s/shard.json: line 1: not of the format this version writes (missing field `schema`, column 2)"
+        );
+        assert_eq!(
+            say("{\n\"schema\": \"formation-ens"),
+            "merge SHARD file s/shard.json: line 2: the file ends early, cut off or half-written (EOF while parsing a string)"
+        );
+        assert_eq!(
+            say("{\"schema\": 5}"),
+            "merge SHARD file s/shard.json: line 1: not of the format this version writes (invalid type: integer `5`, expected a string, column 12)"
+        );
     }
 
     #[test]

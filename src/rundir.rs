@@ -353,7 +353,7 @@ impl RunDir {
     /// Reads and parses a JSON file; a malformed one is bad input naming the file and line.
     pub fn read_json<T: serde::de::DeserializeOwned>(&self, name: &str) -> Result<T> {
         let text = self.read(name)?;
-        serde_json::from_str(&text).map_err(|e| self.malformed(name, e.line(), e.to_string()))
+        serde_json::from_str(&text).map_err(|e| Error::json_file(&self.field, self.file(name), &e))
     }
 
     fn malformed(&self, name: &str, line: usize, problem: impl Into<String>) -> Error {

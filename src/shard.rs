@@ -153,12 +153,7 @@ pub fn read_shard(path: &Path) -> Result<ShardFile> {
     }
     let text =
         std::fs::read_to_string(&file).map_err(|source| Error::Read { field: "merge SHARD".into(), path: file.clone(), err: source })?;
-    let s: ShardFile = serde_json::from_str(&text).map_err(|e| Error::FileContent {
-        field: "merge SHARD".into(),
-        path: file.clone(),
-        line: e.line(),
-        problem: e.to_string(),
-    })?;
+    let s: ShardFile = serde_json::from_str(&text).map_err(|e| Error::json_file("merge SHARD", file.clone(), &e))?;
     if s.schema != SHARD_SCHEMA {
         return Err(Error::FileContent {
             field: "merge SHARD".into(),

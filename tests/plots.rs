@@ -267,7 +267,17 @@ fn missing_or_malformed_run_directories_fail_clearly() {
     let o = ensemble(&["plot", &dir.display().to_string()]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("summary.json"), "{err}");
+    assert!(err.contains("summary.json: line 1: not of the format this version writes (invalid type: integer `3`"), "{err}");
+    for (text, says) in [
+        ("{ \"schema\": \"formation", "summary.json: line 1: the file ends early, cut off or half-written"),
+        ("not json", "summary.json: line 1: not valid JSON (expected ident, column 2)"),
+    ] {
+        std::fs::write(dir.join("summary.json"), text).unwrap();
+        let o = ensemble(&["plot", &dir.display().to_string()]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(says), "{err}");
+    }
     // A shard's directory says to plot the merge.
     let shard = tmp_absent("a-shard");
     let s = shard.display().to_string();
