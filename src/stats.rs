@@ -170,7 +170,14 @@ impl LogHistogram {
     }
 
     /// Adds `count` values to a slot (see [`LogHistogram::n_slots`]).
+    #[inline]
     pub fn add_to_slot(&mut self, slot: usize, count: u64) {
+        // A bin the span already holds (most values, once a few are in): no growth, and
+        // no bounds of the bins to compute.
+        if let Some(c) = slot.checked_sub(1 + self.first).and_then(|i| self.counts.get_mut(i)) {
+            *c += count;
+            return;
+        }
         match slot {
             // Nothing to add: the span stays that of the bins with counts.
             _ if count == 0 => {}
@@ -301,6 +308,13 @@ impl F32Slots {
             return 0;
         }
         let mut k = self.start[(bits >> 16) as usize] as usize;
+        // One step as arithmetic, not a branch: whether a value passes its bucket's
+        // threshold is a coin toss the branch predictor lost (a fifth of binning a run's
+        // checkpoints). The default bins put at most one threshold in a bucket (a bucket
+        // spans 2^(1/128), a bin 10^(1/100)), so the loop after it rarely runs.
+        if let Some(&t) = self.thresholds.get(k) {
+            k += (x >= t) as usize;
+        }
         while k < self.thresholds.len() && x >= self.thresholds[k] {
             k += 1;
         }
@@ -382,15 +396,30 @@ impl FixedSum {
     const SCALE: f64 = 4_294_967_296.0;
     const LIMBS: usize = 18;
 
-    /// Adds a finite value (rounded to 2^-32); a non-finite one adds nothing.
-    pub fn add(&mut self, x: f64) {
+    /// `x` in 2^-32 units, rounded half away from zero, where |x·2³²| < 2⁵² (below about
+    /// 1e6); None beyond (and for non-finite `x`). An `i128` holds 2⁷⁵ such terms.
+    #[inline(always)]
+    pub fn small_units(x: f64) -> Option<i64> {
         let v = x * Self::SCALE;
         // round() (half away from zero) without its libm call, which was an eighth of
         // adding a checkpoint: below 2⁵² through i64 and the exact fraction.
         if v.abs() < 4_503_599_627_370_496.0 {
             let t = v as i64;
             let f = v - t as f64;
-            let t = t + (f >= 0.5) as i64 - (f <= -0.5) as i64;
+            Some(t + (f >= 0.5) as i64 - (f <= -0.5) as i64)
+        } else {
+            None
+        }
+    }
+
+    /// Adds `units` 2^-32 units exactly (a sum of [`FixedSum::small_units`]).
+    pub fn add_units(&mut self, units: i128) {
+        self.add_wide(0, units.unsigned_abs(), units < 0);
+    }
+
+    /// Adds a finite value (rounded to 2^-32); a non-finite one adds nothing.
+    pub fn add(&mut self, x: f64) {
+        if let Some(t) = Self::small_units(x) {
             self.add_wide(0, t.unsigned_abs() as u128, t < 0);
             return;
         }
@@ -698,21 +727,15 @@ pub struct Accumulator {
     pub near_collision_paths: u64,
 }
 
-/// Adds one path's Φ at checkpoints `first ..` to `block`, those checkpoints' statistics
-/// (only those it reached, when it failed).
-fn add_checkpoint_range(
-    block: &mut [CheckpointStats],
-    first: usize,
-    eps: &[f64],
-    slots: &F32Slots,
-    row: &PathRow<'_>,
-    checkpoint_every: u64,
-) {
-    for (i, cp) in block.iter_mut().enumerate() {
-        let k = first + i;
+/// Adds checkpoint `k`'s Φ of the paths `rows` to `cp` (of a failed path only when it
+/// reached `k`). The sum of the small values is kept in an `i128` (exact) and the
+/// extremes in locals, added to `cp` once for all the rows.
+fn add_checkpoint_rows(cp: &mut CheckpointStats, k: usize, eps: &[f64], slots: &F32Slots, rows: &[PathRow<'_>], checkpoint_every: u64) {
+    let (mut units, mut min, mut max) = (0i128, cp.min, cp.max);
+    for row in rows {
         // A failed path's checkpoints from its failing step on were never written.
         if row.failed && (k as u64) * checkpoint_every >= row.final_step {
-            break;
+            continue;
         }
         let x = row.phi[k];
         if !x.is_finite() {
@@ -720,13 +743,18 @@ fn add_checkpoint_range(
         }
         let phi = x as f64;
         cp.phi.add_to_slot(slots.slot(x), 1);
-        cp.sum.add(phi);
-        cp.min = cp.min.min(phi);
-        cp.max = cp.max.max(phi);
+        match FixedSum::small_units(phi) {
+            Some(t) => units += t as i128,
+            None => cp.sum.add(phi),
+        }
+        min = min.min(phi);
+        max = max.max(phi);
         for (b, &e) in cp.below.iter_mut().zip(eps) {
             *b += (phi < e) as u64;
         }
     }
+    cp.sum.add_units(units);
+    (cp.min, cp.max) = (min, max);
 }
 
 /// One path's numbers, as any backend reports them.
@@ -793,15 +821,21 @@ impl Accumulator {
         // 64 checkpoints' bins fit in a core's L2, and each path's 64 values are four
         // cache lines (16 went 1.1x slower at 1e5 checkpoints, 256 no faster). The blocks
         // are independent, so they are shared out among the threads with no copy of the
-        // bins.
+        // bins. Within a block, ROWS paths at a time, one checkpoint after the other, so
+        // that each checkpoint's bins and sums stay in registers and L1 over those paths
+        // (path by path through the block: 1.1x slower with 1000 checkpoints; a tile of
+        // the values copied checkpoint by checkpoint first: no faster).
         use rayon::prelude::*;
         const BLOCK: usize = 64;
+        const ROWS: usize = 128;
         let Some(first) = self.checkpoints.first() else { return };
         let slots = first.phi.f32_slots();
         let eps = &self.eps;
         self.checkpoints.par_chunks_mut(BLOCK).enumerate().for_each(|(b, block)| {
-            for row in rows {
-                add_checkpoint_range(block, b * BLOCK, eps, &slots, row, checkpoint_every);
+            for chunk in rows.chunks(ROWS) {
+                for (i, cp) in block.iter_mut().enumerate() {
+                    add_checkpoint_rows(cp, b * BLOCK + i, eps, &slots, chunk, checkpoint_every);
+                }
             }
         });
     }
@@ -1312,6 +1346,15 @@ mod tests {
             s.add(x);
             let expected = if v.is_nan() { 0 } else { (x * FixedSum::SCALE).round() as i128 };
             assert_eq!(s.units(), Some(expected), "{v}");
+            // The small values' units, summed apart and added at once, are the same.
+            if let Some(t) = FixedSum::small_units(x) {
+                let mut apart = FixedSum::default();
+                apart.add_units(t as i128 + expected);
+                s.add(x);
+                assert_eq!(apart, s, "{v}");
+            } else {
+                assert!(v.is_nan() || v.abs() >= 4503599627370496.0, "{v} has small units");
+            }
         }
     }
 
@@ -1402,8 +1445,9 @@ mod tests {
 
     #[test]
     fn checkpoints_added_together_count_as_added_one_path_at_a_time() {
-        // Paths of 150 checkpoints (blocks of 64, the last one partial), some failed part
-        // way, with values across the bins, zeros and non-finite ones among them.
+        // 300 paths (chunks of 128, the last one partial) of 150 checkpoints (blocks of 64,
+        // the last one partial), some failed part way, with values across the bins (small
+        // ones summed in an i128, from 2^20 on one by one), zeros and non-finite ones.
         let (n_ck, every) = (150usize, 5u64);
         let phi: Vec<Vec<f32>> = (0..300u32)
             .map(|p| {
