@@ -727,34 +727,55 @@ pub struct Accumulator {
     pub near_collision_paths: u64,
 }
 
-/// Adds checkpoint `k`'s Φ of the paths `rows` to `cp` (of a failed path only when it
-/// reached `k`). The sum of the small values is kept in an `i128` (exact) and the
-/// extremes in locals, added to `cp` once for all the rows.
-fn add_checkpoint_rows(cp: &mut CheckpointStats, k: usize, eps: &[f64], slots: &F32Slots, rows: &[PathRow<'_>], checkpoint_every: u64) {
-    let (mut units, mut min, mut max) = (0i128, cp.min, cp.max);
-    for row in rows {
+/// Paths binned together at one checkpoint ([`Accumulator::add_checkpoints_of`]).
+const ROWS: usize = 128;
+
+/// Adds checkpoint `k`'s Φ of the paths `rows` (at most [`ROWS`]) to `cp` (of a failed
+/// path only when it reached `k`). The values are gathered first, then binned, their
+/// extremes and below-ε counts taken in `f32` (exact: `f32` to `f64` keeps the order,
+/// and `below_f32` decides as the `f64` compare) and their small terms summed in an
+/// `i128` (exact), each in a loop of its own.
+fn add_checkpoint_rows(
+    cp: &mut CheckpointStats,
+    k: usize,
+    below_f32: &[f32],
+    slots: &F32Slots,
+    rows: &[PathRow<'_>],
+    checkpoint_every: u64,
+) {
+    let mut buf = [0f32; ROWS];
+    let mut n = 0;
+    for row in &rows[..rows.len().min(ROWS)] {
         // A failed path's checkpoints from its failing step on were never written.
         if row.failed && (k as u64) * checkpoint_every >= row.final_step {
             continue;
         }
         let x = row.phi[k];
-        if !x.is_finite() {
-            continue;
-        }
-        let phi = x as f64;
+        buf[n] = x;
+        n += x.is_finite() as usize;
+    }
+    let xs = &buf[..n];
+    for &x in xs {
         cp.phi.add_to_slot(slots.slot(x), 1);
-        match FixedSum::small_units(phi) {
+    }
+    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+    for &x in xs {
+        lo = if x < lo { x } else { lo };
+        hi = if x > hi { x } else { hi };
+    }
+    cp.min = cp.min.min(lo as f64);
+    cp.max = cp.max.max(hi as f64);
+    for (b, &t) in cp.below.iter_mut().zip(below_f32) {
+        *b += xs.iter().map(|&x| (x < t) as u64).sum::<u64>();
+    }
+    let mut units = 0i128;
+    for &x in xs {
+        match FixedSum::small_units(x as f64) {
             Some(t) => units += t as i128,
-            None => cp.sum.add(phi),
-        }
-        min = min.min(phi);
-        max = max.max(phi);
-        for (b, &e) in cp.below.iter_mut().zip(eps) {
-            *b += (phi < e) as u64;
+            None => cp.sum.add(x as f64),
         }
     }
     cp.sum.add_units(units);
-    (cp.min, cp.max) = (min, max);
 }
 
 /// One path's numbers, as any backend reports them.
@@ -818,23 +839,26 @@ impl Accumulator {
     /// long run's many checkpoints was a cache miss, and adding 1e5 checkpoints took ten
     /// times as long as stepping the paths.
     pub fn add_checkpoints_of(&mut self, rows: &[PathRow<'_>], checkpoint_every: u64) {
-        // 64 checkpoints' bins fit in a core's L2, and each path's 64 values are four
-        // cache lines (16 went 1.1x slower at 1e5 checkpoints, 256 no faster). The blocks
-        // are independent, so they are shared out among the threads with no copy of the
-        // bins. Within a block, ROWS paths at a time, one checkpoint after the other, so
+        // Up to 64 checkpoints' bins fit in a core's L2, and each path's 64 values are
+        // four cache lines (16 went 1.1x slower at 1e5 checkpoints, 256 no faster). The
+        // blocks are independent, so they are shared out among the threads with no copy
+        // of the bins; there are a multiple of the threads of them, of equal size (101
+        // checkpoints in blocks of 64 and 37 kept one of two threads idle a third of the
+        // time). Within a block, ROWS paths at a time, one checkpoint after the other, so
         // that each checkpoint's bins and sums stay in registers and L1 over those paths
         // (path by path through the block: 1.1x slower with 1000 checkpoints; a tile of
         // the values copied checkpoint by checkpoint first: no faster).
         use rayon::prelude::*;
-        const BLOCK: usize = 64;
-        const ROWS: usize = 128;
+        let n = self.checkpoints.len();
         let Some(first) = self.checkpoints.first() else { return };
+        let blocks = n.div_ceil(64).next_multiple_of(rayon::current_num_threads().max(1));
+        let block_len = n.div_ceil(blocks);
         let slots = first.phi.f32_slots();
-        let eps = &self.eps;
-        self.checkpoints.par_chunks_mut(BLOCK).enumerate().for_each(|(b, block)| {
+        let below: Vec<f32> = self.eps.iter().map(|&e| f32_below_threshold(e)).collect();
+        self.checkpoints.par_chunks_mut(block_len).enumerate().for_each(|(b, block)| {
             for chunk in rows.chunks(ROWS) {
                 for (i, cp) in block.iter_mut().enumerate() {
-                    add_checkpoint_rows(cp, b * BLOCK + i, eps, &slots, chunk, checkpoint_every);
+                    add_checkpoint_rows(cp, b * block_len + i, &below, &slots, chunk, checkpoint_every);
                 }
             }
         });
@@ -1493,8 +1517,15 @@ mod tests {
                 }
             }
         }
+        let empty = together.clone();
         together.add_checkpoints_of(&rows, every);
         assert_eq!(together, one_by_one);
+        // The blocks of checkpoints depend on the threads; the statistics do not.
+        for threads in [1, 3, 7] {
+            let mut other = empty.clone();
+            rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| other.add_checkpoints_of(&rows, every));
+            assert_eq!(other, one_by_one, "{threads} threads");
+        }
         assert!(together.checkpoints.iter().all(|c| c.phi.total() > 0));
         assert!(together.checkpoints[149].phi.total() < together.checkpoints[0].phi.total());
     }
