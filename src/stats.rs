@@ -743,9 +743,10 @@ fn add_checkpoint_rows(
     rows: &[PathRow<'_>],
     checkpoint_every: u64,
 ) {
+    assert!(rows.len() <= ROWS, "{} paths in one chunk", rows.len());
     let mut buf = [0f32; ROWS];
     let mut n = 0;
-    for row in &rows[..rows.len().min(ROWS)] {
+    for row in rows {
         // A failed path's checkpoints from its failing step on were never written.
         if row.failed && (k as u64) * checkpoint_every >= row.final_step {
             continue;
@@ -1469,9 +1470,10 @@ mod tests {
 
     #[test]
     fn checkpoints_added_together_count_as_added_one_path_at_a_time() {
-        // 300 paths (chunks of 128, the last one partial) of 150 checkpoints (blocks of 64,
-        // the last one partial), some failed part way, with values across the bins (small
-        // ones summed in an i128, from 2^20 on one by one), zeros and non-finite ones.
+        // 300 paths (chunks of 128, the last one partial) of 150 checkpoints (in blocks
+        // that depend on the threads, the last one shorter), some failed part way, with
+        // values across the bins (small ones summed in an i128, from 2^20 on one by one),
+        // zeros and non-finite ones.
         let (n_ck, every) = (150usize, 5u64);
         let phi: Vec<Vec<f32>> = (0..300u32)
             .map(|p| {
