@@ -71,25 +71,30 @@ impl Error {
     /// and column once (serde_json's message repeats them), and whether the text is no
     /// JSON, ends early or is JSON of another shape.
     pub fn json_file(field: impl Into<String>, path: PathBuf, e: &serde_json::Error) -> Self {
-        let text = e.to_string();
-        // serde_json ends a positioned message with " at line L column C".
-        let msg = match text.rfind(" at line ") {
-            Some(at) if e.line() > 0 => &text[..at],
-            _ => &text[..],
-        };
-        let column = if e.line() > 0 { format!(", column {}", e.column()) } else { String::new() };
-        let problem = match e.classify() {
-            serde_json::error::Category::Syntax => format!("not valid JSON ({msg}{column})"),
-            serde_json::error::Category::Eof => format!("the file ends early, cut off or half-written ({msg})"),
-            serde_json::error::Category::Data => format!("not of the format this version writes ({msg}{column})"),
-            serde_json::error::Category::Io => msg.to_string(),
-        };
-        Error::FileContent { field: field.into(), path, line: e.line(), problem }
+        Error::FileContent { field: field.into(), path, line: e.line(), problem: json_problem(e) }
     }
 
     /// True when the error is the user's input (exit status 2) rather than a failure.
     pub fn is_bad_input(&self) -> bool {
         matches!(self, Error::Invalid { .. } | Error::FileContent { .. } | Error::Read { .. })
+    }
+}
+
+/// What [`Error::json_file`] says of a JSON file that does not parse, without its line:
+/// the column, and whether the text is no JSON, ends early or is JSON of another shape.
+pub fn json_problem(e: &serde_json::Error) -> String {
+    let text = e.to_string();
+    // serde_json ends a positioned message with " at line L column C".
+    let msg = match text.rfind(" at line ") {
+        Some(at) if e.line() > 0 => &text[..at],
+        _ => &text[..],
+    };
+    let column = if e.line() > 0 { format!(", column {}", e.column()) } else { String::new() };
+    match e.classify() {
+        serde_json::error::Category::Syntax => format!("not valid JSON ({msg}{column})"),
+        serde_json::error::Category::Eof => format!("the file ends early, cut off or half-written ({msg})"),
+        serde_json::error::Category::Data => format!("not of the format this version writes ({msg}{column})"),
+        serde_json::error::Category::Io => msg.to_string(),
     }
 }
 
@@ -122,6 +127,21 @@ pub fn show_in_digits(x: f64, digits: usize) -> String {
     show_num(format!("{x:.*e}", digits.max(1) - 1).parse().unwrap_or(x))
 }
 
+/// A time `step·dt` as the CSV files write it (`timeseries.csv`, `paths.csv`, a figure's
+/// CSV): 15 significant digits, which give back the decimal the user meant (3 × 0.1 is
+/// 0.3, not 0.30000000000000004) wherever it has no more digits than that, since the
+/// product is off by at most two rounding errors of a double (a quarter of the last digit).
+pub fn show_time(t: f64) -> String {
+    // Most times are their double's shortest form already: kept without a round trip
+    // (a million paths' rows in `paths.csv`).
+    let plain = format!("{t}");
+    let digits = plain.bytes().skip_while(|b| matches!(b, b'0' | b'.' | b'-')).filter(u8::is_ascii_digit).count();
+    if (1e-4..1e12).contains(&t.abs()) && digits <= 15 {
+        return plain;
+    }
+    show_in_digits(t, 15)
+}
+
 /// `n` things in words: `1 cell`, `2 cells` (`noun` is the singular; the plural adds s).
 pub fn counted(n: impl Into<u64>, noun: &str) -> String {
     let n = n.into();
@@ -148,6 +168,35 @@ pub fn show_bytes(n: u64) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn times_on_the_grid_show_the_decimal_the_user_meant() {
+        // Step k of dt = m·10^-d is the decimal k·m·10^-d, written here from integers.
+        let exact = |k: u64, m: u64, d: usize| {
+            let digits = format!("{:0>width$}", k * m, width = d + 1);
+            let (int, frac) = digits.split_at(digits.len() - d);
+            let frac = frac.trim_end_matches('0');
+            if frac.is_empty() {
+                int.to_string()
+            } else {
+                format!("{int}.{frac}")
+            }
+        };
+        assert_eq!(format!("{}", 3.0 * 0.1), "0.30000000000000004", "the case this is for");
+        for (m, d) in [(1, 1), (5, 2), (5, 3), (3, 3), (7, 2), (1, 3), (25, 4), (123, 5)] {
+            let dt: f64 = format!("{m}e-{d}").parse().unwrap();
+            for k in (0..1_000_000u64).step_by(997).chain([1, 2, 3, 999_999, 1_000_000]) {
+                // Below 1e-4 the times are written in exponent form; compare the values.
+                let (got, want) = (show_time(k as f64 * dt), exact(k, m, d));
+                if k as f64 * dt >= 1e-4 || k == 0 {
+                    assert_eq!(got, want, "step {k} of dt = {dt}");
+                } else {
+                    assert_eq!(got.parse::<f64>().unwrap(), want.parse::<f64>().unwrap(), "step {k} of dt = {dt}");
+                }
+            }
+        }
+        assert_eq!(show_time(1e-5 * 3.0), "3e-5");
+    }
 
     #[test]
     fn sizes_show_in_the_unit_that_keeps_them_readable() {

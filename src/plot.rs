@@ -417,7 +417,7 @@ pub fn phi_chart(dir: &Path, name: &str, c: &PhiChart, opts: &FigureOptions) -> 
     }
     csv.push('\n');
     for (k, r) in c.band.iter().enumerate() {
-        csv += &format!("{},{},{},{},{},{}", r[0], num(r[1]), num(r[2]), num(r[3]), num(r[4]), num(r[5]));
+        csv += &format!("{},{},{},{},{},{}", crate::error::show_time(r[0]), num(r[1]), num(r[2]), num(r[3]), num(r[4]), num(r[5]));
         for l in &c.lines {
             csv += &format!(",{}", l.points.get(k).map_or(String::new(), |p| num(p.1)));
         }

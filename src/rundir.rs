@@ -5,7 +5,7 @@
 //! directory and renamed into place, so an interrupted run never leaves a half-written
 //! file that looks whole.
 
-use crate::error::{Error, Result};
+use crate::error::{show_time, Error, Result};
 use crate::kernel::{BatchResult, NEVER};
 use crate::plot::FormationPicture;
 use crate::report::Summary;
@@ -555,6 +555,7 @@ pub fn timeseries_csv(res: &Resolved, acc: &Accumulator) -> String {
         let n = cp.phi.total();
         let q = |p: f64| cp.phi.quantile(p, cp.min, cp.max);
         let mean = if n > 0 { cp.sum.value() / n as f64 } else { f64::NAN };
+        let time = show_time(time);
         t += &format!("{time},{n},{},{},{},{},{},{}", num(q(0.05)), num(q(0.25)), num(q(0.5)), num(q(0.75)), num(q(0.95)), num(mean));
         // Of no paths (all failed before this checkpoint) the fraction is undefined: empty.
         for &b in &cp.below {
@@ -666,7 +667,7 @@ impl PathsCsv {
             t += &format!("{},{}", b.path_offset as u64 + k as u64, if failed { String::new() } else { format!("{:e}", b.final_phi[k]) });
             for e in 0..res.record.eps.len() {
                 let h = st.hit_step[e];
-                t += &if h == NEVER || failed { ",".to_string() } else { format!(",{}", h as f64 * res.grid.dt) };
+                t += &if h == NEVER || failed { ",".to_string() } else { format!(",{}", show_time(h as f64 * res.grid.dt)) };
             }
             t += &format!(",{:e},{}\n", st.min_edge, failed as u8);
         }

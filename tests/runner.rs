@@ -323,13 +323,20 @@ fn the_time_series_ends_at_t_where_the_checkpoints_do_not_divide_the_steps() {
         "1,0.5",
         "--out",
         &d,
+        "--save-paths",
     ]);
     let csv = std::fs::read_to_string(dir.join("timeseries.csv")).unwrap();
     let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
-    let t: Vec<f64> = rows.iter().map(|r| r[0].parse().unwrap()).collect();
-    assert_eq!(t.len(), 5, "{csv}");
-    for (got, want) in t.iter().zip([0.0, 0.15, 0.3, 0.45, 0.5]) {
-        assert!((got - want).abs() < 1e-12, "{t:?}");
+    // The times as the user's grid has them (3 × 0.05 is 0.15000000000000002 in doubles).
+    let t: Vec<&str> = rows.iter().map(|r| r[0]).collect();
+    assert_eq!(t, ["0", "0.15", "0.3", "0.45", "0.5"], "{csv}");
+    // So are the paths' first times below ε: steps of 0.05, at most two decimals.
+    let paths = std::fs::read_to_string(dir.join("paths.csv")).unwrap();
+    let hits: Vec<&str> = paths.lines().skip(1).flat_map(|l| l.split(',').skip(2).take(2)).filter(|h| !h.is_empty()).collect();
+    assert!(!hits.is_empty(), "{paths}");
+    for h in hits {
+        let steps = (h.parse::<f64>().unwrap() / 0.05).round() as u64;
+        assert_eq!(h, format!("{}", steps as f64 / 20.0), "{paths}");
     }
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     for (k, c) in summary["convergence"].as_array().unwrap().iter().enumerate() {
