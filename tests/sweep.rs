@@ -785,7 +785,8 @@ fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
         format!("note: the {done} kept paths of cell 1 ran on cpu f32, this sweep on cpu f64, so its 3000 paths run again from the start");
     assert!(err.contains(&says), "{err}");
     let err = noted(&t, &[]);
-    assert!(err.contains("note: cell 1's cell-1.partial.json cannot be read (") && err.contains("so its 3000 paths run again"), "{err}");
+    let says = "note: cell 1's cell-1.partial.json cannot be read, line 1: the file ends early, cut off or half-written (EOF while parsing a value), so its 3000 paths run again from the start";
+    assert!(err.contains(says), "{err}");
     assert!(!torn.join("cell-1.partial.json").exists() && !copy.join("cell-1.partial.json").exists());
     // Resumed: cell 1 runs its other paths, to the sweep of an uninterrupted run.
     let (out, _) = ensemble_ok(&[&at(&args, &s)[..], &["--resume"]].concat());

@@ -99,7 +99,10 @@ fn partial_state(
     let text = std::fs::read_to_string(dir.file(&json)).ok()?;
     let p: CellPartial = match serde_json::from_str(&text) {
         Ok(p) => p,
-        Err(e) => return Some(Err(format!("cell {k}'s {json} cannot be read ({e})"))),
+        Err(e) => {
+            let line = if e.line() > 0 { format!("line {}: ", e.line()) } else { String::new() };
+            return Some(Err(format!("cell {k}'s {json} cannot be read, {line}{}", crate::error::json_problem(&e))));
+        }
     };
     let n = p.paths_done;
     let here = crate::report::BackendInfo::of(engine);
