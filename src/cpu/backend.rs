@@ -152,18 +152,22 @@ fn run_lanes<T: Real, const L: usize>(
     let n_ck = res.grid.n_checkpoints();
     let n = (init.len() / nc) as u32;
     let stopped = AtomicBool::new(false);
-    let done: Vec<(LaneGroup<T, L>, Vec<Vec<f32>>)> = (0..n)
-        .step_by(L)
-        .collect::<Vec<_>>()
-        .into_par_iter()
-        .map(|g0| {
-            let active = (n - g0).min(L as u32) as usize;
+    // Each lane group writes its paths' checkpoints straight into the batch's rows (path
+    // after path, as the GPU's): no per-path buffers to allocate and copy (one run of a
+    // million paths × 10 steps allocated nine per group).
+    debug_assert!(n_ck >= 1, "the start is always a checkpoint");
+    let mut phi = vec![0f32; n as usize * n_ck];
+    let done: Vec<LaneGroup<T, L>> = phi
+        .par_chunks_mut(L * n_ck)
+        .enumerate()
+        .map(|(k, ph)| {
+            let g0 = (k * L) as u32;
+            let active = ph.len() / n_ck;
             let mut g = LaneGroup::new(&sh, &init[g0 as usize * nc..(g0 as usize + active) * nc], active);
-            let mut ph = vec![vec![0f32; n_ck]; L];
-            if !stopped.load(Ordering::Relaxed) && !advance_group(isa, &run, &mut g, &mut ph, offset + g0) {
+            if !stopped.load(Ordering::Relaxed) && !advance_group(isa, &run, &mut g, ph, offset + g0) {
                 stopped.store(true, Ordering::Relaxed);
             }
-            (g, ph)
+            g
         })
         .collect();
     if stopped.into_inner() {
@@ -174,17 +178,16 @@ fn run_lanes<T: Real, const L: usize>(
         n_paths: n,
         final_state: Vec::with_capacity(n as usize * nc),
         stats: Vec::with_capacity(n as usize),
-        phi: Vec::with_capacity(n as usize * n_ck),
+        phi,
         final_phi: Vec::with_capacity(n as usize),
         binned: None,
     };
-    for (g, ph) in done {
-        let phi = g.lyapunov_phi(&sh);
-        for l in 0..g.active {
+    for g in done {
+        let final_phi = g.lyapunov_phi(&sh);
+        for (l, phi) in final_phi.iter().enumerate().take(g.active) {
             out.final_state.extend((0..nc).map(|c| g.a[c][l].to_f64() as f32));
             out.stats.push(g.stats(l));
-            out.phi.extend(&ph[l]);
-            out.final_phi.push(phi[l].to_f64());
+            out.final_phi.push(phi.to_f64());
         }
     }
     Ok(out)

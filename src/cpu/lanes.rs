@@ -628,7 +628,7 @@ fn drift_lanes<T: Real, const L: usize, G: Topology>(sh: &LaneShape<T>, g: &G, a
 }
 
 /// Advances lanes `a` by `params.step_count` steps from `params.step_begin`, recording Φ
-/// checkpoints into `phi_ck[lane][k]`: the small kernel's main loop, for the scheme
+/// checkpoints into `phi_ck[lane · n_checkpoints + k]` (the active lanes' rows): the small kernel's main loop, for the scheme
 /// `AVG` (averaged noise) × `TRAP` (trapezoidal drift).
 #[inline(always)]
 fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bool, const SIMD: bool>(
@@ -640,14 +640,15 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
     sc: &mut Scratch<'_, T, L>,
     st: &mut LaneStats<T, L>,
     active: usize,
-    phi_ck: &mut [Vec<f32>],
+    phi_ck: &mut [f32],
 ) {
     let key = [params.seed_lo, params.seed_hi];
+    let n_ck = params.n_checkpoints as usize;
     let path0 = params.path_offset;
     if params.step_begin == 0 {
         let phi0 = lyapunov_phi(sh, a);
         for l in 0..active {
-            phi_ck[l][0] = phi0[l].to_f64() as f32;
+            phi_ck[l * n_ck] = phi0[l].to_f64() as f32;
         }
         st.record_hits(sh, &phi0, 0);
     }
@@ -721,7 +722,7 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
             let k = ((step + 1) / ce) as usize;
             for l in 0..active {
                 if st.failed[l] == 0 {
-                    phi_ck[l][k] = phi[l].to_f64() as f32;
+                    phi_ck[l * n_ck + k] = phi[l].to_f64() as f32;
                 }
             }
         }
@@ -734,7 +735,7 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
         let phi = lyapunov_phi(sh, a);
         for l in 0..active {
             if st.failed[l] == 0 {
-                phi_ck[l][params.n_checkpoints as usize - 1] = phi[l].to_f64() as f32;
+                phi_ck[l * n_ck + n_ck - 1] = phi[l].to_f64() as f32;
             }
         }
     }
@@ -871,12 +872,13 @@ pub struct GroupRun<'a, T> {
 
 /// Advances a lane group (first path `path0`) through every step of the run, in chunks
 /// of `run.chunk` steps, compiled for `isa` where the CPU has it (else the portable
-/// code, same bits); false when `progress` asked to stop.
+/// code, same bits), its active lanes' Φ checkpoints into `ph` (lane after lane,
+/// `n_checkpoints` each); false when `progress` asked to stop.
 pub fn advance_group<T: Real, const L: usize>(
     isa: Isa,
     run: &GroupRun<'_, T>,
     g: &mut LaneGroup<T, L>,
-    ph: &mut [Vec<f32>],
+    ph: &mut [f32],
     path0: u32,
 ) -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -900,7 +902,7 @@ macro_rules! advance_group_with {
     ($name:ident, $features:literal) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
-        fn $name<T: Real, const L: usize>(run: &GroupRun<'_, T>, g: &mut LaneGroup<T, L>, ph: &mut [Vec<f32>], path0: u32) -> bool {
+        fn $name<T: Real, const L: usize>(run: &GroupRun<'_, T>, g: &mut LaneGroup<T, L>, ph: &mut [f32], path0: u32) -> bool {
             advance_group_on::<T, L, true>(run, g, ph, path0)
         }
     };
@@ -912,7 +914,7 @@ advance_group_with!(advance_group_avx512, "avx512f,avx512vl,avx512dq,avx512bw");
 fn advance_group_on<T: Real, const L: usize, const SIMD: bool>(
     run: &GroupRun<'_, T>,
     g: &mut LaneGroup<T, L>,
-    ph: &mut [Vec<f32>],
+    ph: &mut [f32],
     path0: u32,
 ) -> bool {
     match run.sh.preset {
@@ -937,7 +939,7 @@ fn advance_fixed<T: Real, const L: usize, const NC: usize, const E: usize, const
     topo: Fixed<2, NC, E>,
     run: &GroupRun<'_, T>,
     g: &mut LaneGroup<T, L>,
-    ph: &mut [Vec<f32>],
+    ph: &mut [f32],
     path0: u32,
 ) -> bool {
     let mut a = [[T::ZERO; L]; NC];
@@ -960,7 +962,7 @@ fn advance_chunks<T: Real, const L: usize, G: Topology, const SIMD: bool>(
     sc: &mut Scratch<'_, T, L>,
     st: &mut LaneStats<T, L>,
     active: usize,
-    ph: &mut [Vec<f32>],
+    ph: &mut [f32],
     path0: u32,
 ) -> bool {
     let total = run.base.total_steps;
