@@ -312,7 +312,7 @@ impl<T: Real> LaneShape<T> {
     }
 
     fn dynamic(&self) -> Dynamic<'_> {
-        Dynamic { dim: self.dim, edges: &self.edges }
+        Dynamic::new(self.dim, self.n_coords, &self.edges)
     }
 
     /// The constants of a resolved scenario.
@@ -338,9 +338,17 @@ impl<T: Real> LaneShape<T> {
 /// Where the kernel reads the graph: sizes and edges known at run time ([`Dynamic`]), or
 /// fixed at compile time for the preset graphs ([`Fixed`]), so that every index is a
 /// constant and the configuration can live in registers. Both run the same code.
-pub trait Topology: Copy {
+///
+/// # Safety
+/// Every edge (i, j) has both ends below `n_coords() / dim()`: the kernel reads and
+/// writes agents' rows of a configuration of `n_coords()` rows without bounds checks
+/// (one check per coordinate and end had cost 5% of a circle step). Both implementations
+/// check it when they are built.
+pub unsafe trait Topology: Copy {
     /// Space dimension n.
     fn dim(&self) -> usize;
+    /// Rows of the configuration, N·n.
+    fn n_coords(&self) -> usize;
     /// The edges (i, j).
     fn edges(&self) -> &[(usize, usize)];
 }
@@ -349,13 +357,29 @@ pub trait Topology: Copy {
 #[derive(Clone, Copy, Debug)]
 pub struct Dynamic<'a> {
     dim: usize,
+    n_coords: usize,
     edges: &'a [(usize, usize)],
 }
 
-impl Topology for Dynamic<'_> {
+impl<'a> Dynamic<'a> {
+    /// # Panics
+    /// If an edge has an end past the `n_coords / dim` agents (a [`Graph`](crate::model::graph::Graph)'s never has).
+    fn new(dim: usize, n_coords: usize, edges: &'a [(usize, usize)]) -> Self {
+        let agents = n_coords / dim.max(1);
+        assert!(edges.iter().all(|&(i, j)| i < agents && j < agents), "an edge's end past the {agents} agents");
+        Dynamic { dim, n_coords, edges }
+    }
+}
+
+// SAFETY: `Dynamic::new`, its only constructor, checks every edge.
+unsafe impl Topology for Dynamic<'_> {
     #[inline(always)]
     fn dim(&self) -> usize {
         self.dim
+    }
+    #[inline(always)]
+    fn n_coords(&self) -> usize {
+        self.n_coords
     }
     #[inline(always)]
     fn edges(&self) -> &[(usize, usize)] {
@@ -368,16 +392,41 @@ impl Topology for Dynamic<'_> {
 #[derive(Clone, Copy, Debug)]
 pub struct Fixed<const DIM: usize, const NC: usize, const E: usize>(&'static [(usize, usize); E]);
 
-impl<const DIM: usize, const NC: usize, const E: usize> Topology for Fixed<DIM, NC, E> {
+impl<const DIM: usize, const NC: usize, const E: usize> Fixed<DIM, NC, E> {
+    /// # Panics
+    /// If an edge has an end past the `NC / DIM` agents: at compile time, since each
+    /// one is a constant ([`CIRCLE`], [`STAR`]).
+    const fn new(edges: &'static [(usize, usize); E]) -> Self {
+        let mut e = 0;
+        while e < E {
+            assert!(edges[e].0 < NC / DIM && edges[e].1 < NC / DIM, "an edge's end past the agents");
+            e += 1;
+        }
+        Fixed(edges)
+    }
+}
+
+// SAFETY: `Fixed::new` checks every edge; the kernel builds them only as the constants
+// `CIRCLE` and `STAR`.
+unsafe impl<const DIM: usize, const NC: usize, const E: usize> Topology for Fixed<DIM, NC, E> {
     #[inline(always)]
     fn dim(&self) -> usize {
         DIM
+    }
+    #[inline(always)]
+    fn n_coords(&self) -> usize {
+        NC
     }
     #[inline(always)]
     fn edges(&self) -> &[(usize, usize)] {
         self.0
     }
 }
+
+/// The paper's circle compiled in (five agents in the plane).
+const CIRCLE: Fixed<2, 10, 5> = Fixed::new(&PAPER_CIRCLE);
+/// The paper's star compiled in.
+const STAR: Fixed<2, 10, 4> = Fixed::new(&PAPER_STAR);
 
 /// The paper's star (eq. STAR), five agents in the plane.
 const PAPER_STAR: [(usize, usize); 4] = [(0, 1), (0, 2), (0, 3), (0, 4)];
@@ -521,14 +570,27 @@ struct Scratch<'s, T, const L: usize> {
 }
 
 /// Edge (i, j)'s vector d = a_j − a_i per lane, |d|² and <b_j − b_i, d> (`te`).
+///
+/// # Safety
+/// `(i + 1)·dim` and `(j + 1)·dim` are at most `a.len()` (an edge of a [`Topology`]
+/// whose rows `a` holds).
 #[inline(always)]
-fn edge_geometry<T: Real, const L: usize>(a: &[[T; L]], dim: usize, i: usize, j: usize, te: &[T; 3]) -> ([[T; L]; 3], [T; L], [T; L]) {
+unsafe fn edge_geometry<T: Real, const L: usize>(
+    a: &[[T; L]],
+    dim: usize,
+    i: usize,
+    j: usize,
+    te: &[T; 3],
+) -> ([[T; L]; 3], [T; L], [T; L]) {
+    debug_assert!((i.max(j) + 1) * dim <= a.len());
     let mut d = [[T::ZERO; L]; 3];
     let mut len2 = [T::ZERO; L];
     let mut dot = [T::ZERO; L];
-    for k in 0..dim {
+    for k in 0..dim.min(3) {
+        // SAFETY: rows i·dim + k and j·dim + k (k < dim) exist, by the caller's contract.
+        let (ai, aj) = unsafe { (a.get_unchecked(i * dim + k), a.get_unchecked(j * dim + k)) };
         for l in 0..L {
-            let dk = a[j * dim + k][l] - a[i * dim + k][l];
+            let dk = aj[l] - ai[l];
             d[k][l] = dk;
             len2[l] = len2[l] + dk * dk;
             // The first term as it is (0 + x would cost an add, since it turns −0 into
@@ -540,15 +602,32 @@ fn edge_geometry<T: Real, const L: usize>(a: &[[T; L]], dim: usize, i: usize, j:
 }
 
 /// −coef·d to agent i and +coef·d to agent j, lane by lane (the twins' order).
+///
+/// # Safety
+/// `(i + 1)·dim` and `(j + 1)·dim` are at most `out.len()` (an edge of a [`Topology`]
+/// whose rows `out` holds).
 #[inline(always)]
-fn add_to_edge_ends<T: Real, const L: usize>(out: &mut [[T; L]], dim: usize, i: usize, j: usize, coef: &[T; L], d: &[[T; L]; 3]) {
-    for k in 0..dim {
+unsafe fn add_to_edge_ends<T: Real, const L: usize>(out: &mut [[T; L]], dim: usize, i: usize, j: usize, coef: &[T; L], d: &[[T; L]; 3]) {
+    debug_assert!((i.max(j) + 1) * dim <= out.len());
+    for k in 0..dim.min(3) {
         for l in 0..L {
             let v = coef[l] * d[k][l];
-            out[i * dim + k][l] = out[i * dim + k][l] - v;
-            out[j * dim + k][l] = out[j * dim + k][l] + v;
+            // SAFETY: rows i·dim + k and j·dim + k (k < dim) exist, by the caller's contract.
+            unsafe {
+                let oi = out.get_unchecked_mut(i * dim + k);
+                oi[l] = oi[l] - v;
+                let oj = out.get_unchecked_mut(j * dim + k);
+                oj[l] = oj[l] + v;
+            }
         }
     }
+}
+
+/// Whether `rows` holds a configuration of `g` (its edges' rows then exist: see
+/// [`Topology`]).
+#[inline(always)]
+fn holds_rows<G: Topology, T>(g: &G, rows: &[T]) -> bool {
+    rows.len() >= g.n_coords()
 }
 
 /// Eq. (SGS): one step's increments of every lane into `sc.inc` (and with `TRAP` the
@@ -574,6 +653,8 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
             *v = [T::ZERO; L];
         }
     }
+    // Once a step, so that the edges' rows are read and written unchecked.
+    assert!(holds_rows(g, a) && holds_rows(g, sc.inc) && (!TRAP || holds_rows(g, sc.drift)), "a configuration of the topology's rows");
     let mut shortest = [T::MAX; L];
     for (e, &(i, j)) in edges.iter().enumerate() {
         let k = gs * n + e;
@@ -588,7 +669,8 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
         } else {
             sc.zw[k]
         };
-        let (d, len2, dot) = edge_geometry(a, dim, i, j, &sh.target_edge[e]);
+        // SAFETY: (i, j) is an edge of `g` and `a` holds its rows (asserted above).
+        let (d, len2, dot) = unsafe { edge_geometry(a, dim, i, j, &sh.target_edge[e]) };
         let mut coef = [T::ZERO; L];
         let mut ud = [T::ZERO; L];
         for l in 0..L {
@@ -601,9 +683,11 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
             coef[l] = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), sh.dt, T::from_f32(xi[l]));
             ud[l] = u * sh.dt;
         }
-        add_to_edge_ends(sc.inc, dim, i, j, &coef, &d);
+        // SAFETY: as above, for the increments and the drift part.
+        unsafe { add_to_edge_ends(sc.inc, dim, i, j, &coef, &d) };
         if TRAP {
-            add_to_edge_ends(sc.drift, dim, i, j, &ud, &d);
+            // SAFETY: as above.
+            unsafe { add_to_edge_ends(sc.drift, dim, i, j, &ud, &d) };
         }
     }
     shortest
@@ -617,13 +701,16 @@ fn drift_lanes<T: Real, const L: usize, G: Topology>(sh: &LaneShape<T>, g: &G, a
     for v in out.iter_mut() {
         *v = [T::ZERO; L];
     }
+    assert!(holds_rows(g, a) && holds_rows(g, out), "a configuration of the topology's rows");
     for (e, &(i, j)) in g.edges().iter().enumerate() {
-        let (d, len2, dot) = edge_geometry(a, dim, i, j, &sh.target_edge[e]);
+        // SAFETY: (i, j) is an edge of `g`, and `a` and `out` hold its rows (asserted above).
+        let (d, len2, dot) = unsafe { edge_geometry(a, dim, i, j, &sh.target_edge[e]) };
         let mut ud = [T::ZERO; L];
         for l in 0..L {
             ud[l] = control_law_u_of_dot(dot[l], len2[l]) * sh.dt;
         }
-        add_to_edge_ends(out, dim, i, j, &ud, &d);
+        // SAFETY: as above.
+        unsafe { add_to_edge_ends(out, dim, i, j, &ud, &d) };
     }
 }
 
@@ -918,8 +1005,8 @@ fn advance_group_on<T: Real, const L: usize, const SIMD: bool>(
     path0: u32,
 ) -> bool {
     match run.sh.preset {
-        Some(Preset::PaperStar) => advance_fixed::<T, L, 10, 4, SIMD>(Fixed(&PAPER_STAR), run, g, ph, path0),
-        Some(Preset::PaperCircle) => advance_fixed::<T, L, 10, 5, SIMD>(Fixed(&PAPER_CIRCLE), run, g, ph, path0),
+        Some(Preset::PaperStar) => advance_fixed::<T, L, 10, 4, SIMD>(STAR, run, g, ph, path0),
+        Some(Preset::PaperCircle) => advance_fixed::<T, L, 10, 5, SIMD>(CIRCLE, run, g, ph, path0),
         None => {
             let nc = run.sh.n_coords;
             let per_group = 4 * rng::noise_group_blocks(run.sh.edges.len()) as usize;
@@ -987,6 +1074,22 @@ fn advance_chunks<T: Real, const L: usize, G: Topology, const SIMD: bool>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The kernel reads a topology's rows unchecked, so a run-time graph with an edge past
+    /// its agents is refused when the topology is built.
+    #[test]
+    #[should_panic(expected = "an edge's end past the 3 agents")]
+    fn a_run_time_topology_refuses_an_edge_past_its_agents() {
+        let edges = [(0, 1), (1, 3)];
+        let _ = Dynamic::new(2, 6, &edges);
+    }
+
+    #[test]
+    fn a_run_time_topology_takes_edges_within_its_agents() {
+        let edges = [(0, 1), (1, 2)];
+        let t = Dynamic::new(2, 6, &edges);
+        assert_eq!((t.dim(), t.n_coords(), t.edges()), (2, 6, &edges[..]));
+    }
 
     /// The 8-lane generator (AVX2 intrinsics where the CPU has AVX2, with `SIMD`; the
     /// portable code without) gives the scalar stream's bits.
