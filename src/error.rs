@@ -17,7 +17,7 @@ pub enum Error {
         allowed: String,
     },
     /// A line of an input file could not be used.
-    #[error("{field} file {}: {}{problem}", path.display(), if *line > 0 { format!("line {line}: ") } else { String::new() })]
+    #[error("{field} file {}: {}{problem}", path.display(), line_prefix(*line))]
     FileContent {
         /// The option that named the file.
         field: String,
@@ -77,6 +77,16 @@ impl Error {
     /// True when the error is the user's input (exit status 2) rather than a failure.
     pub fn is_bad_input(&self) -> bool {
         matches!(self, Error::Invalid { .. } | Error::FileContent { .. } | Error::Read { .. })
+    }
+}
+
+/// `line L: ` before what is wrong on line L of a file (nothing for 0, a file with no
+/// line to name), as [`Error::FileContent`] writes it.
+pub fn line_prefix(line: usize) -> String {
+    if line > 0 {
+        format!("line {line}: ")
+    } else {
+        String::new()
     }
 }
 

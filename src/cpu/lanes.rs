@@ -335,98 +335,107 @@ impl<T: Real> LaneShape<T> {
     }
 }
 
-/// Where the kernel reads the graph: sizes and edges known at run time ([`Dynamic`]), or
-/// fixed at compile time for the preset graphs ([`Fixed`]), so that every index is a
-/// constant and the configuration can live in registers. Both run the same code.
-///
-/// # Safety
-/// Every edge (i, j) has both ends below `n_coords() / dim()`: the kernel reads and
-/// writes agents' rows of a configuration of `n_coords()` rows without bounds checks
-/// (one check per coordinate and end had cost 5% of a circle step). Both implementations
-/// check it when they are built.
-pub unsafe trait Topology: Copy {
-    /// Space dimension n.
-    fn dim(&self) -> usize;
-    /// Rows of the configuration, N·n.
-    fn n_coords(&self) -> usize;
-    /// The edges (i, j).
-    fn edges(&self) -> &[(usize, usize)];
-}
+pub use topology::{Dynamic, Fixed, Topology};
+use topology::{CIRCLE, STAR};
 
-/// A graph known at run time.
-#[derive(Clone, Copy, Debug)]
-pub struct Dynamic<'a> {
-    dim: usize,
-    n_coords: usize,
-    edges: &'a [(usize, usize)],
-}
-
-impl<'a> Dynamic<'a> {
-    /// # Panics
-    /// If an edge has an end past the `n_coords / dim` agents (a [`Graph`](crate::model::graph::Graph)'s never has).
-    fn new(dim: usize, n_coords: usize, edges: &'a [(usize, usize)]) -> Self {
-        let agents = n_coords / dim.max(1);
-        assert!(edges.iter().all(|&(i, j)| i < agents && j < agents), "an edge's end past the {agents} agents");
-        Dynamic { dim, n_coords, edges }
+/// The graph as the kernel reads it, in a module of its own so that a topology is only
+/// built through the constructors that check its edges (the kernel relies on them).
+mod topology {
+    /// Where the kernel reads the graph: sizes and edges known at run time ([`Dynamic`]), or
+    /// fixed at compile time for the preset graphs ([`Fixed`]), so that every index is a
+    /// constant and the configuration can live in registers. Both run the same code.
+    ///
+    /// # Safety
+    /// Every edge (i, j) has both ends below `n_coords() / dim()`: the kernel reads and
+    /// writes agents' rows of a configuration of `n_coords()` rows without bounds checks
+    /// (one check per coordinate and end had cost 5% of a circle step). Both implementations
+    /// check it when they are built.
+    pub unsafe trait Topology: Copy {
+        /// Space dimension n.
+        fn dim(&self) -> usize;
+        /// Rows of the configuration, N·n.
+        fn n_coords(&self) -> usize;
+        /// The edges (i, j).
+        fn edges(&self) -> &[(usize, usize)];
     }
-}
 
-// SAFETY: `Dynamic::new`, its only constructor, checks every edge.
-unsafe impl Topology for Dynamic<'_> {
-    #[inline(always)]
-    fn dim(&self) -> usize {
-        self.dim
+    /// A graph known at run time.
+    #[derive(Clone, Copy, Debug)]
+    pub struct Dynamic<'a> {
+        dim: usize,
+        n_coords: usize,
+        edges: &'a [(usize, usize)],
     }
-    #[inline(always)]
-    fn n_coords(&self) -> usize {
-        self.n_coords
-    }
-    #[inline(always)]
-    fn edges(&self) -> &[(usize, usize)] {
-        self.edges
-    }
-}
 
-/// A graph fixed at compile time: `DIM`, `NC` = N·n (the size of the arrays it runs on)
-/// and its `E` edges as constants.
-#[derive(Clone, Copy, Debug)]
-pub struct Fixed<const DIM: usize, const NC: usize, const E: usize>(&'static [(usize, usize); E]);
-
-impl<const DIM: usize, const NC: usize, const E: usize> Fixed<DIM, NC, E> {
-    /// # Panics
-    /// If an edge has an end past the `NC / DIM` agents: at compile time, since each
-    /// one is a constant ([`CIRCLE`], [`STAR`]).
-    const fn new(edges: &'static [(usize, usize); E]) -> Self {
-        let mut e = 0;
-        while e < E {
-            assert!(edges[e].0 < NC / DIM && edges[e].1 < NC / DIM, "an edge's end past the agents");
-            e += 1;
+    impl<'a> Dynamic<'a> {
+        /// # Panics
+        /// If an edge has an end past the `n_coords / dim` agents (a
+        /// [`Graph`](crate::model::graph::Graph)'s never has).
+        pub(super) fn new(dim: usize, n_coords: usize, edges: &'a [(usize, usize)]) -> Self {
+            let agents = n_coords / dim.max(1);
+            assert!(edges.iter().all(|&(i, j)| i < agents && j < agents), "an edge's end past the {agents} agents");
+            Dynamic { dim, n_coords, edges }
         }
-        Fixed(edges)
     }
-}
 
-// SAFETY: `Fixed::new` checks every edge; the kernel builds them only as the constants
-// `CIRCLE` and `STAR`.
-unsafe impl<const DIM: usize, const NC: usize, const E: usize> Topology for Fixed<DIM, NC, E> {
-    #[inline(always)]
-    fn dim(&self) -> usize {
-        DIM
+    // SAFETY: `Dynamic::new`, its only constructor (the fields are private to this
+    // module), checks every edge.
+    unsafe impl Topology for Dynamic<'_> {
+        #[inline(always)]
+        fn dim(&self) -> usize {
+            self.dim
+        }
+        #[inline(always)]
+        fn n_coords(&self) -> usize {
+            self.n_coords
+        }
+        #[inline(always)]
+        fn edges(&self) -> &[(usize, usize)] {
+            self.edges
+        }
     }
-    #[inline(always)]
-    fn n_coords(&self) -> usize {
-        NC
-    }
-    #[inline(always)]
-    fn edges(&self) -> &[(usize, usize)] {
-        self.0
-    }
-}
 
-/// The paper's circle compiled in (five agents in the plane).
-const CIRCLE: Fixed<2, 10, 5> = Fixed::new(&PAPER_CIRCLE);
-/// The paper's star compiled in.
-const STAR: Fixed<2, 10, 4> = Fixed::new(&PAPER_STAR);
+    /// A graph fixed at compile time: `DIM`, `NC` = N·n (the size of the arrays it runs on)
+    /// and its `E` edges as constants.
+    #[derive(Clone, Copy, Debug)]
+    pub struct Fixed<const DIM: usize, const NC: usize, const E: usize>(&'static [(usize, usize); E]);
+
+    impl<const DIM: usize, const NC: usize, const E: usize> Fixed<DIM, NC, E> {
+        /// # Panics
+        /// If an edge has an end past the `NC / DIM` agents: at compile time, since each
+        /// one is a constant ([`CIRCLE`], [`STAR`]).
+        const fn new(edges: &'static [(usize, usize); E]) -> Self {
+            let mut e = 0;
+            while e < E {
+                assert!(edges[e].0 < NC / DIM && edges[e].1 < NC / DIM, "an edge's end past the agents");
+                e += 1;
+            }
+            Fixed(edges)
+        }
+    }
+
+    // SAFETY: `Fixed::new`, its only constructor (the field is private to this module),
+    // checks every edge.
+    unsafe impl<const DIM: usize, const NC: usize, const E: usize> Topology for Fixed<DIM, NC, E> {
+        #[inline(always)]
+        fn dim(&self) -> usize {
+            DIM
+        }
+        #[inline(always)]
+        fn n_coords(&self) -> usize {
+            NC
+        }
+        #[inline(always)]
+        fn edges(&self) -> &[(usize, usize)] {
+            self.0
+        }
+    }
+
+    /// The paper's circle compiled in (five agents in the plane).
+    pub(super) const CIRCLE: Fixed<2, 10, 5> = Fixed::new(&super::PAPER_CIRCLE);
+    /// The paper's star compiled in.
+    pub(super) const STAR: Fixed<2, 10, 4> = Fixed::new(&super::PAPER_STAR);
+}
 
 /// The paper's star (eq. STAR), five agents in the plane.
 const PAPER_STAR: [(usize, usize); 4] = [(0, 1), (0, 2), (0, 3), (0, 4)];
@@ -586,6 +595,7 @@ unsafe fn edge_geometry<T: Real, const L: usize>(
     let mut d = [[T::ZERO; L]; 3];
     let mut len2 = [T::ZERO; L];
     let mut dot = [T::ZERO; L];
+    // dim ≤ 3 always: the bound lets the compiler drop d[k]'s check.
     for k in 0..dim.min(3) {
         // SAFETY: rows i·dim + k and j·dim + k (k < dim) exist, by the caller's contract.
         let (ai, aj) = unsafe { (a.get_unchecked(i * dim + k), a.get_unchecked(j * dim + k)) };
@@ -609,6 +619,7 @@ unsafe fn edge_geometry<T: Real, const L: usize>(
 #[inline(always)]
 unsafe fn add_to_edge_ends<T: Real, const L: usize>(out: &mut [[T; L]], dim: usize, i: usize, j: usize, coef: &[T; L], d: &[[T; L]; 3]) {
     debug_assert!((i.max(j) + 1) * dim <= out.len());
+    // dim ≤ 3 always: as in `edge_geometry`.
     for k in 0..dim.min(3) {
         for l in 0..L {
             let v = coef[l] * d[k][l];
@@ -715,8 +726,9 @@ fn drift_lanes<T: Real, const L: usize, G: Topology>(sh: &LaneShape<T>, g: &G, a
 }
 
 /// Advances lanes `a` by `params.step_count` steps from `params.step_begin`, recording Φ
-/// checkpoints into `phi_ck[lane · n_checkpoints + k]` (the active lanes' rows): the small kernel's main loop, for the scheme
-/// `AVG` (averaged noise) × `TRAP` (trapezoidal drift).
+/// checkpoints into `phi_ck[lane · n_checkpoints + k]` (the active lanes' rows): the
+/// small kernel's main loop, for the scheme `AVG` (averaged noise) × `TRAP` (trapezoidal
+/// drift).
 #[inline(always)]
 fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bool, const SIMD: bool>(
     sh: &LaneShape<T>,

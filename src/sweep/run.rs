@@ -100,8 +100,8 @@ fn partial_state(
     let p: CellPartial = match serde_json::from_str(&text) {
         Ok(p) => p,
         Err(e) => {
-            let line = if e.line() > 0 { format!("line {}: ", e.line()) } else { String::new() };
-            return Some(Err(format!("cell {k}'s {json} cannot be read, {line}{}", crate::error::json_problem(&e))));
+            let (line, problem) = (crate::error::line_prefix(e.line()), crate::error::json_problem(&e));
+            return Some(Err(format!("cell {k}'s {json} cannot be read, {line}{problem}")));
         }
     };
     let n = p.paths_done;
