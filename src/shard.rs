@@ -31,11 +31,13 @@ pub struct ShardSpec {
 impl std::str::FromStr for ShardSpec {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self> {
-        let bad = || Error::invalid("--shard", format!("'{s}'"), "K/M with 0 ≤ K < M, e.g. 0/4 (K is SLURM_ARRAY_TASK_ID)");
-        let (k, m) = s.split_once('/').ok_or_else(bad)?;
-        let (index, count): (u32, u32) = (k.trim().parse().map_err(|_| bad())?, m.trim().parse().map_err(|_| bad())?);
-        if count == 0 || index >= count {
-            return Err(bad());
+        let bad = |problem: String| Error::invalid("--shard", problem, "K/M with 0 ≤ K < M, e.g. 0/4 (K is SLURM_ARRAY_TASK_ID)");
+        let (k, m) = s.split_once('/').ok_or_else(|| bad(format!("no '/' between K and M in '{s}'")))?;
+        let whole =
+            |name: &str, t: &str| t.trim().parse::<u32>().map_err(|_| bad(format!("{name} '{t}' is not a whole number below 2^32")));
+        let (index, count) = (whole("K", k)?, whole("M", m)?);
+        if index >= count {
+            return Err(bad(format!("K = {index} is not below M = {count}")));
         }
         Ok(ShardSpec { index, count })
     }
@@ -776,7 +778,15 @@ mod tests {
             }
             assert_eq!(next, paths);
         }
-        assert!("4/4".parse::<ShardSpec>().is_err() && "1/0".parse::<ShardSpec>().is_err() && "x".parse::<ShardSpec>().is_err());
+        for (text, problem) in [
+            ("4/4", "K = 4 is not below M = 4"),
+            ("1/0", "K = 1 is not below M = 0"),
+            ("x", "no '/' between K and M in 'x'"),
+            ("1/-2", "M '-2' is not a whole number below 2^32"),
+        ] {
+            let e = text.parse::<ShardSpec>().unwrap_err().to_string();
+            assert!(e.starts_with(&format!("invalid --shard: {problem} (allowed: K/M")), "{e}");
+        }
         assert_eq!("2/5".parse::<ShardSpec>().unwrap(), ShardSpec { index: 2, count: 5 });
     }
 

@@ -277,6 +277,34 @@ fn counts_take_exponent_form_and_say_what_they_allow() {
 }
 
 #[test]
+fn a_value_the_library_parses_is_refused_naming_its_option_once() {
+    let dir = tmpdir("spec-values");
+    let out = dir.join("out");
+    let o = out.display().to_string();
+    // Clap names the option and the value; what follows is the library's problem and
+    // what is allowed, not its whole message (which would say "invalid --graph" again).
+    for (args, problem) in [
+        (vec!["run", "--graph", "ring"], "unknown graph 'ring' (allowed: star, circle"),
+        (vec!["run", "--targets", "polygon:-1"], "'-1' in 'polygon:-1' is not a positive finite number (allowed: paper, polygon"),
+        (vec!["run", "--init", "gauss"], "unknown initial condition 'gauss' (allowed: paper, gaussian"),
+        (vec!["run", "--schedule", "linear"], "unknown schedule 'linear' (allowed: exp"),
+        (vec!["verify", "--scheme", "rk4"], "unknown scheme 'rk4' (allowed: em"),
+        (vec!["run", "--shard", "3/2", "--out", &o], "K = 3 is not below M = 2 (allowed: K/M with 0 ≤ K < M"),
+        (vec!["run", "--shard", "3", "--out", &o], "no '/' between K and M in '3' (allowed: K/M"),
+        (vec!["run", "--shard", "x/4", "--out", &o], "K 'x' is not a whole number below 2^32 (allowed: K/M"),
+        (vec!["sweep", "--init", "gauss", "--c1", "0.1,0.2", "--out", &o], "unknown initial condition 'gauss'"),
+        (vec!["sweep", "--shard", "2/2", "--c1", "0.1,0.2", "--out", &o], "K = 2 is not below M = 2"),
+    ] {
+        // Each case's option and value come right after the subcommand.
+        let (flag, value) = (args[1], args[2]);
+        let err = bad_input(&args, &format!("invalid value '{value}' for '{flag} <"));
+        assert!(err.contains(&format!("'{value}' for '{flag} <{}>': {problem}", flag[2..].to_uppercase())), "{err}");
+        assert_eq!(err.matches("invalid").count(), 1, "{err}");
+    }
+    assert!(!out.exists(), "a refused command wrote {}", out.display());
+}
+
+#[test]
 fn every_subcommand_that_computes_takes_the_same_flags() {
     let dir = tmpdir("flags");
     let run = dir.join("run").display().to_string();

@@ -84,6 +84,17 @@ fn threshold(text: &str) -> std::result::Result<f64, String> {
     Err(format!("{problem} (allowed: {EPS_ALLOWED})"))
 }
 
+/// A value the library parses (`value_parser = spec::<T>`: graphs, targets, initial
+/// conditions, schedules, schemes, shards). Clap's message already names the option and
+/// the value, so only what was wrong and what is allowed follow it, not the library's
+/// whole message, which would name the option a second time.
+fn spec<T: std::str::FromStr<Err = Error>>(text: &str) -> std::result::Result<T, String> {
+    text.parse().map_err(|e| match e {
+        Error::Invalid { problem, allowed, .. } => format!("{problem} (allowed: {allowed})"),
+        other => other.to_string(),
+    })
+}
+
 /// Where a scenario starts from, before the other options override it.
 #[derive(Args, Debug, Clone, Default, PartialEq)]
 pub struct ScenarioSource {
@@ -342,10 +353,10 @@ pub struct SweepArgs {
     #[arg(long, value_parser = whole::<u32>)]
     pub checkpoints: Option<u32>,
     /// Initial condition of the base (e.g. gaussian:0.5, to sweep --init-spread)
-    #[arg(long)]
+    #[arg(long, value_parser = spec::<InitSpec>)]
     pub init: Option<InitSpec>,
     /// Targets of the base
-    #[arg(long)]
+    #[arg(long, value_parser = spec::<TargetSpec>)]
     pub targets: Option<TargetSpec>,
     /// Seed of the random tree and random targets in every cell [default: the base's]
     #[arg(long = "graph-seed", value_parser = whole::<u64>)]
@@ -409,7 +420,7 @@ pub struct SweepArgs {
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
     pub cells_per_dispatch: Option<u32>,
     /// Run only the cells k with k mod M = K (for a job array; `ensemble merge` joins them)
-    #[arg(long)]
+    #[arg(long, value_parser = spec::<formation_ensemble::shard::ShardSpec>)]
     pub shard: Option<formation_ensemble::shard::ShardSpec>,
     /// The ε whose probability the plot shows [default: 0.01 if it is among --eps, else the first ε]
     #[arg(long)]
@@ -495,7 +506,7 @@ pub struct FigureArgs {
     #[arg(long, default_value_t = 0.005)]
     pub dt: f64,
     /// Time-stepping scheme: em, lm, heun, lm-heun
-    #[arg(long, default_value = "em")]
+    #[arg(long, default_value = "em", value_parser = spec::<Scheme>)]
     pub scheme: Scheme,
     /// Seed
     #[arg(long, value_parser = whole::<u64>, default_value_t = 1)]
@@ -542,7 +553,7 @@ pub struct ScenarioArgs {
     pub paths: Option<u64>,
     /// Interaction graph: star, circle, path, complete, tree (random, from --graph-seed), or
     /// file:PATH (an edge list, `i j` per line, 0-based, # comments) [default: circle]
-    #[arg(long)]
+    #[arg(long, value_parser = spec::<GraphSpec>)]
     pub graph: Option<GraphSpec>,
     /// Number of agents N ≥ 2 (3 for a circle) [default: 5; a file graph takes its own]
     #[arg(long, value_parser = whole::<usize>)]
@@ -552,11 +563,11 @@ pub struct ScenarioArgs {
     pub dim: Option<usize>,
     /// Targets b: paper (the paper's five), polygon[:RADIUS] (regular, 2-D),
     /// random[:SCALE] (normals, centroid 0), file:PATH (N lines of n numbers) [default: paper]
-    #[arg(long)]
+    #[arg(long, value_parser = spec::<TargetSpec>)]
     pub targets: Option<TargetSpec>,
     /// Initial condition a(0): paper (eq. INIT1), gaussian[:SIGMA] (targets plus noise, per
     /// path), box[:HALF] (uniform, per path), file:PATH (N lines of n numbers) [default: paper]
-    #[arg(long)]
+    #[arg(long, value_parser = spec::<InitSpec>)]
     pub init: Option<InitSpec>,
     /// Shift a file's a(0) onto the targets' centroid instead of refusing a mismatch
     #[arg(long)]
@@ -571,7 +582,7 @@ pub struct ScenarioArgs {
     pub c2: Option<f64>,
     /// Cooling schedule σ(t): exp (c1·exp(−c2·t), the paper's), none (deterministic),
     /// constant (c1), log (c1/sqrt(ln(e + c2·t))) [default: exp]
-    #[arg(long)]
+    #[arg(long, value_parser = spec::<Schedule>)]
     pub schedule: Option<Schedule>,
     /// Horizon T > 0 [default: 5000]
     #[arg(long = "t-end")]
@@ -581,7 +592,7 @@ pub struct ScenarioArgs {
     pub dt: Option<f64>,
     /// Time-stepping scheme: em (Euler–Maruyama), lm (Leimkuhler–Matthews noise
     /// averaging), heun (trapezoidal drift), lm-heun (both) [default: em]
-    #[arg(long)]
+    #[arg(long, value_parser = spec::<Scheme>)]
     pub scheme: Option<Scheme>,
     /// Number of Φ checkpoints after t = 0: Φ is recorded every ⌊steps/CHECKPOINTS⌋ steps
     /// and at T, at most once per step (more records every step) [default: 100]
@@ -643,7 +654,7 @@ pub struct RunArgs {
     pub plot: bool,
     /// Run only shard K of M (paths split into M contiguous slices) and write its
     /// statistics to --out/shard.json for `ensemble merge`; K is e.g. $SLURM_ARRAY_TASK_ID
-    #[arg(long, requires = "out", conflicts_with_all = ["plot", "dt_check"])]
+    #[arg(long, requires = "out", conflicts_with_all = ["plot", "dt_check"], value_parser = spec::<formation_ensemble::shard::ShardSpec>)]
     pub shard: Option<formation_ensemble::shard::ShardSpec>,
     /// Continue the interrupted run in --out (the same options): run only the paths it
     /// had not finished and write what one run of every path writes; a complete run
