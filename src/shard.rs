@@ -594,8 +594,9 @@ const SLURM_TIME_FORMS: &str = "a time limit as sbatch takes it: minutes, minute
      days-hours:minutes or days-hours:minutes:seconds, in digits, e.g. 02:00:00 or 2-12 (minutes and seconds below 60 after \
      the first field, hours below 24 after days)";
 
-/// Refuses a `--time` that is none of sbatch's forms ([`SLURM_TIME_FORMS`]), or a
-/// minute or second of 60 and above, or an hour of 24 and above after days, where it
+/// Refuses a `--time` that is none of sbatch's forms (minutes, minutes:seconds,
+/// hours:minutes:seconds, days-hours, days-hours:minutes, days-hours:minutes:seconds), or
+/// a minute or second of 60 and above, or an hour of 24 and above after days, where it
 /// does not lead: sbatch would refuse the job only at submission, or read a typo.
 pub fn check_slurm_time(t: &str) -> Result<()> {
     let bad = |why: String| Error::invalid("--time", format!("'{t}' {why}"), SLURM_TIME_FORMS);
