@@ -177,10 +177,17 @@ fn every_key_of_summary_json_is_named_in_its_schema_doc() {
 fn same_seed_same_summary_on_any_thread_count_and_batch_size() {
     let mut seen = Vec::new();
     // 3100 paths: a 4096-path batch is accumulated in 2 or 3 parallel chunks, a 17-path
-    // batch in one.
-    for (threads, batch) in [("1", "3"), ("2", "4096"), ("3", "4096"), ("2", "17")] {
+    // batch in one. The thread count from --threads or from RAYON_NUM_THREADS (which
+    // --threads overrides).
+    for (threads, batch, flag) in [("1", "3", true), ("2", "4096", false), ("3", "4096", true), ("2", "17", false)] {
         let dir = tmpdir(&format!("det-{threads}-{batch}"));
-        let o = Command::new(env!("CARGO_BIN_EXE_ensemble"))
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_ensemble"));
+        if flag {
+            cmd.args(["--threads", threads]).env("RAYON_NUM_THREADS", "2");
+        } else {
+            cmd.env("RAYON_NUM_THREADS", threads);
+        }
+        let o = cmd
             .args([
                 "--paths",
                 "3100",
@@ -199,10 +206,9 @@ fn same_seed_same_summary_on_any_thread_count_and_batch_size() {
                 &dir.display().to_string(),
                 "--save-paths",
             ])
-            .env("RAYON_NUM_THREADS", threads)
             .output()
             .unwrap();
-        assert!(o.status.success());
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
         // Everything but the timing and the thread count in the description.
         let desc = json["backend"]["description"].as_str().unwrap().to_string();
@@ -298,6 +304,12 @@ fn bad_input_names_the_field_and_exits_2() {
         (vec!["--dim".into(), "4".into(), "--targets".into(), "random".into(), "--init".into(), "gaussian".into()], "--dim"),
         (vec!["--eps".into(), "0.1,-2".into()], "--eps"),
         (vec!["--batch".into(), "0".into()], "--batch"),
+        (vec!["--threads".into(), "0".into()], "invalid --threads: 0 (allowed: an integer from 1 to 4096"),
+        (vec!["--threads".into(), "4097".into()], "invalid --threads: 4097"),
+        (
+            vec!["sweep".into(), "--c2".into(), "0.1,0.2".into(), "--out".into(), p(&dir.join("no-sweep")), "--threads".into(), "0".into()],
+            "invalid --threads: 0",
+        ),
         (vec!["--rtol".into(), "2".into()], "--rtol"),
         (vec!["--preset".into(), "paper-triangle".into()], "--preset"),
         (vec!["--scheme".into(), "rk4".into()], "--scheme"),
@@ -315,6 +327,8 @@ fn bad_input_names_the_field_and_exits_2() {
         assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
         assert!(err.contains(needle), "{args:?}: expected '{needle}' in: {err}");
     }
+    // The sweep refused for its --threads wrote nothing.
+    assert!(!dir.join("no-sweep").exists());
 }
 
 #[test]

@@ -405,13 +405,13 @@ fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
     assert!(!dir.exists());
     // The engine options reach the tasks: f64 (so the numbers below are the f64 run's)
     // and the batch.
-    args.extend(["--plot", "--format", "svg", "--save-paths", "--precision", "f64", "--batch", "50"]);
+    args.extend(["--plot", "--format", "svg", "--save-paths", "--precision", "f64", "--batch", "50", "--threads", "2"]);
     let o = ensemble(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let merge = std::fs::read_to_string(dir.join("merge.sbatch")).unwrap();
     assert!(merge.contains(" merge --plot --format=svg --width=900 --height=560 "), "{merge}");
     let scripts = std::fs::read_to_string(dir.join("shards.sbatch")).unwrap();
-    assert!(scripts.contains("--backend auto --precision f64 --batch 50 --save-paths"), "{scripts}");
+    assert!(scripts.contains("--backend auto --precision f64 --batch 50 --threads 2 --save-paths"), "{scripts}");
     // The tasks on this machine: the CPU (`auto` would take a software adapter).
     std::fs::write(dir.join("shards.sbatch"), scripts.replace("--backend auto", "--backend cpu")).unwrap();
     run_scripts(&dir, 3);
@@ -521,6 +521,8 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     bad(&["sweep", "--no-such-option", "1"], "--no-such-option");
     // The engine options before `sweep` reach its tasks; once, and as the backend takes them.
     bad(&["--batch", "5", "sweep", "--c2", "0.01,0.02,0.03", "--batch=6"], "--batch given both before and after `sweep`");
+    bad(&["--threads", "2", "sweep", "--c2", "0.01,0.02,0.03", "--threads", "3"], "--threads given both before and after `sweep`");
+    bad(&["--threads", "0", "sweep", "--c2", "0.01,0.02,0.03"], "invalid --threads: 0");
     bad(&["--backend", "cpu", "sweep", "--c2", "0.01,0.02,0.03", "--adapter", "x"], "--adapter: 'x' with --backend cpu");
     bad(&["--backend", "gpu", "--precision", "f64", "sweep", "--c2", "0.01,0.02,0.03"], "f64 with --backend gpu");
     let d = tmp_absent("slurm-sweep-engine");
@@ -532,6 +534,8 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
         &d.display().to_string(),
         "--batch",
         "5",
+        "--threads",
+        "2",
         "--save-paths",
         "sweep",
         "--c2",
@@ -539,7 +543,7 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let script = std::fs::read_to_string(d.join("shards.sbatch")).unwrap();
-    assert!(script.contains(" sweep --c2 0.01,0.02,0.03 --batch 5 --save-paths --shard"), "{script}");
+    assert!(script.contains(" sweep --c2 0.01,0.02,0.03 --batch 5 --threads 2 --save-paths --shard"), "{script}");
 }
 
 #[test]

@@ -139,7 +139,16 @@ pub struct EngineArgs {
     /// fewer where so many checkpoints or agents would take more than 256 MiB a batch]
     #[arg(long, value_parser = whole::<u32>)]
     pub batch: Option<u32>,
+    /// Worker threads for the work on the CPU: the CPU backend, the reference, the
+    /// deterministic runs and the statistics (results do not depend on it) [default:
+    /// RAYON_NUM_THREADS where set, else every CPU this process may use]
+    #[arg(long, value_parser = whole::<usize>)]
+    pub threads: Option<usize>,
 }
+
+/// The most --threads takes (more than any machine's CPUs; a typo's 10^6 threads would
+/// only exhaust the process).
+pub const MAX_THREADS: usize = 4096;
 
 impl EngineArgs {
     /// --precision, or its default (f32).
@@ -165,6 +174,7 @@ impl EngineArgs {
         if self.batch == Some(0) {
             return Err(bad("--batch", "0".into(), "an integer ≥ 1"));
         }
+        self.check_threads()?;
         if (self.backend, self.precision) == (BackendChoice::Reference, Some(Precision::F32)) {
             return Err(bad(
                 "--precision",
@@ -173,6 +183,29 @@ impl EngineArgs {
             ));
         }
         Ok(self.backend.check(self.adapter.as_deref(), self.precision())?)
+    }
+
+    /// Refuses a --threads of 0 or past [`MAX_THREADS`].
+    fn check_threads(&self) -> anyhow::Result<()> {
+        match self.threads {
+            Some(n) if !(1..=MAX_THREADS).contains(&n) => Err(bad(
+                "--threads",
+                n.to_string(),
+                &format!("an integer from 1 to {MAX_THREADS}; leave it out for every CPU this process may use"),
+            )),
+            _ => Ok(()),
+        }
+    }
+
+    /// Starts this process's worker threads as --threads asks, before any parallel work
+    /// has started them (the other engine options are checked where each subcommand
+    /// checks them).
+    pub fn install_threads(&self) -> anyhow::Result<()> {
+        self.check_threads()?;
+        if let Some(n) = self.threads {
+            rayon::ThreadPoolBuilder::new().num_threads(n).build_global().map_err(|e| anyhow::anyhow!("--threads {n}: {e}"))?;
+        }
+        Ok(())
     }
 }
 
@@ -192,6 +225,21 @@ pub struct Cli {
     pub command: Option<Command>,
     #[command(flatten)]
     pub run: RunArgs,
+}
+
+impl Cli {
+    /// The engine options of the command that runs paths in this process (`slurm`'s are
+    /// its tasks', which run elsewhere).
+    pub fn engine(&self) -> Option<&EngineArgs> {
+        match &self.command {
+            None => Some(&self.run.engine),
+            Some(Command::Run(a)) => Some(&a.engine),
+            Some(Command::Verify(a)) => Some(&a.engine),
+            Some(Command::Figure(a)) => Some(&a.engine),
+            Some(Command::Sweep(a)) => Some(&a.engine),
+            Some(Command::Adapters | Command::Plot(_) | Command::Merge(_) | Command::Slurm(_)) => None,
+        }
+    }
 }
 
 #[derive(Subcommand, Debug)]
@@ -286,7 +334,7 @@ pub struct SlurmArgs {
     /// hours:minutes:seconds, days-hours, days-hours:minutes or days-hours:minutes:seconds
     #[arg(long)]
     pub time: Option<String>,
-    /// The tasks' --backend, --adapter, --precision and --batch, as `run` takes them
+    /// The tasks' --backend, --adapter, --precision, --batch and --threads, as `run` takes them
     #[command(flatten)]
     pub engine: EngineArgs,
     /// No notices; only what was written (and submitted)
@@ -318,7 +366,8 @@ pub enum SlurmJobArgs {
     /// options]`; each task runs the cells k with k mod M = K, the merge job joins them
     /// into DIR/merged/sweep.csv and draws the plot. The sweep's own --out, --shard,
     /// --resume, --max-cells, --backend and --quiet are set by the tasks; --adapter,
-    /// --precision, --batch and --save-paths go before or after `sweep`, not both.
+    /// --precision, --batch, --threads and --save-paths go before or after `sweep`, not
+    /// both.
     Sweep {
         /// The options of `ensemble sweep`
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]

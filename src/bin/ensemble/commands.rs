@@ -945,7 +945,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
                     return Err(bad(
                         "slurm sweep",
                         format!("{} given both before and after `sweep`", flag[0]),
-                        "--adapter, --precision, --batch and --save-paths once, before or after `sweep`",
+                        "--adapter, --precision, --batch, --threads and --save-paths once, before or after `sweep`",
                     ));
                 }
                 tokens.extend(flag);
@@ -1006,6 +1006,9 @@ fn engine_task_args(e: &EngineArgs) -> Vec<Vec<String>> {
     }
     if let Some(b) = e.batch {
         out.push(vec!["--batch".to_string(), b.to_string()]);
+    }
+    if let Some(n) = e.threads {
+        out.push(vec!["--threads".to_string(), n.to_string()]);
     }
     out
 }

@@ -25,7 +25,9 @@ fn main() {
     #[cfg(feature = "gpu")]
     formation_ensemble::gpu::context::quiet_device_select_without_session();
     let cli = Cli::parse_from(args::with_negative_values_joined(std::env::args_os()));
-    let result = match cli.command {
+    // The worker threads first: anything parallel would start rayon's default pool.
+    let threads = cli.engine().map_or(Ok(()), |e| e.install_threads());
+    let result = threads.and_then(|()| match cli.command {
         Some(Command::Run(a)) => commands::run(&a),
         None => commands::run(&cli.run),
         Some(Command::Verify(v)) => commands::verify(&v),
@@ -35,7 +37,7 @@ fn main() {
         Some(Command::Sweep(w)) => commands::sweep(&w),
         Some(Command::Merge(m)) => commands::merge(&m),
         Some(Command::Slurm(a)) => commands::slurm(&a),
-    };
+    });
     // Results that did not reach stdout (a full disk under `> FILE`) fail the command,
     // which has still written its files.
     let lost = commands::stdout_lost();
