@@ -70,7 +70,9 @@ run_all() {
     mkdir -p "$out"
     out=$(cd "$out" && pwd)
     [ -d "$dir/bin" ] || { echo "$0: no $dir/bin: run '$0 prepare' where cargo is, and carry $dir" >&2; exit 2; }
-    if ! ldconfig -p | grep -q 'libvulkan\.so\.1'; then
+    # grep reads all of ldconfig's output (-q could stop it early, and pipefail would
+    # then count ldconfig's SIGPIPE as no loader).
+    if ! ldconfig -p | grep 'libvulkan\.so\.1' > /dev/null; then
         [ "$(id -u)" = 0 ] || { echo "$0: no Vulkan loader, and installing $dir/gl needs root" >&2; exit 2; }
         for f in "$dir"/gl/*.deb; do dpkg -x "$f" /; done
         ldconfig
