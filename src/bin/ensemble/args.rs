@@ -140,7 +140,7 @@ pub struct EngineArgs {
     #[arg(long, value_parser = whole::<u32>)]
     pub batch: Option<u32>,
     /// Worker threads for the work on the CPU: the CPU backend, the reference, the
-    /// deterministic runs and the statistics (results do not depend on it) [default:
+    /// initial conditions and the statistics (results do not depend on it) [default:
     /// RAYON_NUM_THREADS where set, else every CPU this process may use]
     #[arg(long, value_parser = whole::<usize>)]
     pub threads: Option<usize>,
@@ -148,7 +148,7 @@ pub struct EngineArgs {
 
 /// The most --threads takes (more than any machine's CPUs; a typo's 10^6 threads would
 /// only exhaust the process).
-pub const MAX_THREADS: usize = 4096;
+const MAX_THREADS: usize = 4096;
 
 impl EngineArgs {
     /// --precision, or its default (f32).

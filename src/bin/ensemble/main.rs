@@ -26,7 +26,7 @@ fn main() {
     formation_ensemble::gpu::context::quiet_device_select_without_session();
     let cli = Cli::parse_from(args::with_negative_values_joined(std::env::args_os()));
     // The worker threads first: anything parallel would start rayon's default pool.
-    let threads = cli.engine().map_or(Ok(()), |e| e.install_threads());
+    let threads = cli.engine().map_or(Ok(()), args::EngineArgs::install_threads);
     let result = threads.and_then(|()| match cli.command {
         Some(Command::Run(a)) => commands::run(&a),
         None => commands::run(&cli.run),
