@@ -376,7 +376,7 @@ fn every_subcommand_that_computes_takes_the_same_flags() {
     assert!(!out.contains("when swept"), "{out}");
     for sub in ["sweep", "figure", "verify", "slurm"] {
         let (out, _) = ensemble_ok(&[sub, "--help"]);
-        for flag in ["--backend", "--adapter", "--precision", "--batch", "--quiet"] {
+        for flag in ["--backend", "--adapter", "--precision", "--batch", "--threads", "--quiet"] {
             assert!(out.contains(flag), "{sub} --help lacks {flag}");
         }
     }
