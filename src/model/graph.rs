@@ -297,7 +297,15 @@ impl Graph {
             if fields.len() != 2 {
                 return Err(bad(k + 1, format!("expected two agent indices `i j`, found {} field(s)", fields.len())));
             }
-            let idx = |s: &str| s.parse::<u32>().map_err(|_| bad(k + 1, format!("'{s}' is not a non-negative integer agent index")));
+            // An index in digits but past the largest system is named on its line, not as
+            // "not an integer" (nor only later, as too many agents on no line).
+            let too_large = |s: &str| bad(k + 1, format!("agent index {s} is too large (allowed: 0 ..= {})", MAX_AGENTS - 1));
+            let idx = |s: &str| match s.parse::<u64>() {
+                Ok(i) if i < MAX_AGENTS as u64 => Ok(i as u32),
+                Ok(_) => Err(too_large(s)),
+                Err(_) if !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit()) => Err(too_large(s)),
+                Err(_) => Err(bad(k + 1, format!("'{s}' is not a non-negative integer agent index"))),
+            };
             edges.push((idx(fields[0])?, idx(fields[1])?));
             lines.push(k + 1);
         }
@@ -435,5 +443,9 @@ mod tests {
         assert!(e.contains("disconnected"), "{e}");
         let e = Graph::parse_edge_list("0 1 2\n", p).unwrap_err().to_string();
         assert!(e.contains("two agent indices"), "{e}");
+        for big in ["16777216", "4294967296", "99999999999999999999999"] {
+            let e = Graph::parse_edge_list(&format!("0 1\n1 {big}\n"), p).unwrap_err().to_string();
+            assert!(e.contains("line 2") && e.contains("too large") && e.contains("0 ..= 16777215"), "{e}");
+        }
     }
 }
