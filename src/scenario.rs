@@ -217,6 +217,40 @@ impl Resolved {
         ))
     }
 
+    /// What to tell the user when a(0), the same for every path, puts both agents of an
+    /// edge at one point (the first three named): u_ij and λ_ij are 0 there by definition,
+    /// so such an edge adds nothing while they coincide, and where every agent starts at
+    /// one point no agent ever moves. None when no edge's agents coincide or a(0) is drawn
+    /// per path (where that has probability 0).
+    pub fn coincident_start_note(&self) -> Option<String> {
+        let InitialCondition::Fixed(a0) = &self.init else { return None };
+        let edges = self.system.coincident_edges(a0);
+        if edges.is_empty() {
+            return None;
+        }
+        if edges.len() == self.system.graph.n_edges() {
+            // A connected graph with every edge's ends at one point: all agents at one point.
+            return Some(format!(
+                "note: a(0) puts every agent at one point, where u_ij and λ_ij are 0 by definition (eqs. DEFIU and LAMBDA): no agent ever moves, and every path stays at Φ = {}",
+                crate::error::show_rounded(crate::model::equations::lyapunov_phi(a0, &self.system.targets.b))
+            ));
+        }
+        let named: Vec<String> = edges
+            .iter()
+            .take(3)
+            .map(|&e| {
+                let (i, j) = self.system.graph.edges()[e];
+                format!("edge {e} = ({i}, {j})")
+            })
+            .collect();
+        let more = if edges.len() > 3 { format!(" and {} more", edges.len() - 3) } else { String::new() };
+        let which = if edges.len() == 1 { "" } else { "each of " };
+        Some(format!(
+            "note: a(0) puts both agents of {which}{}{more} at one point, where u_ij and λ_ij are 0 by definition (eqs. DEFIU and LAMBDA): such an edge adds nothing until the agents' other edges move them apart",
+            named.join(", ")
+        ))
+    }
+
     /// What to tell the user when dt is too long for the target formation to be stable
     /// (dt·λ_max ≥ 2 for the drift linearized at the targets, see
     /// [`crate::model::stability`]): no path can settle at the targets then. None when dt
@@ -398,6 +432,36 @@ impl Scenario {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn agents_of_an_edge_at_one_point_in_a0_are_told() {
+        let mut r = Scenario::default().resolve().unwrap();
+        assert_eq!(r.coincident_start_note(), None, "INIT1 has no two agents at one point");
+        let InitialCondition::Fixed(paper) = r.init.clone() else { panic!("INIT1 is fixed") };
+        // Agent 1 moved onto agent 0: the circle's edge 0 = (0, 1) only.
+        let mut a0 = paper.clone();
+        a0[2..4].copy_from_slice(&paper[0..2]);
+        r.init = InitialCondition::Fixed(a0);
+        let note = r.coincident_start_note().unwrap();
+        assert!(note.contains("both agents of edge 0 = (0, 1) at one point") && !note.contains("more"), "{note}");
+        // Agents 0, 1, 2 at one point: edges 0 and 1, and no third (edge 4 = (0, 4) is apart).
+        let mut a0 = paper.clone();
+        for k in 1..3 {
+            a0.copy_within(0..2, 2 * k);
+        }
+        r.init = InitialCondition::Fixed(a0);
+        let note = r.coincident_start_note().unwrap();
+        assert!(note.contains("both agents of each of edge 0 = (0, 1), edge 1 = (1, 2) at one point"), "{note}");
+        // Every agent at one point: none ever moves; Φ is that of a(0).
+        let a0 = vec![0.0; 10];
+        let phi = crate::model::equations::lyapunov_phi(&a0, &r.system.targets.b);
+        r.init = InitialCondition::Fixed(a0);
+        let note = r.coincident_start_note().unwrap();
+        assert!(note.contains("every agent at one point") && note.contains(&format!("Φ = {}", crate::error::show_rounded(phi))), "{note}");
+        // A random a(0) is drawn per path: no note.
+        r.init = InitialCondition::Gaussian { sigma: 0.5 };
+        assert_eq!(r.coincident_start_note(), None);
+    }
 
     #[test]
     fn defaults_are_the_papers_circle() {

@@ -735,6 +735,48 @@ fn coincident_targets_of_an_edge_are_told() {
     assert!(!err.contains("coincide"), "{err}");
 }
 
+/// An a(0) that puts the agents of an edge at one point is told before the run (u_ij and
+/// λ_ij are 0 there); with every agent at one point no path moves, so every path's final
+/// Φ is Φ(a(0)), the note's.
+#[test]
+fn agents_of_an_edge_at_one_point_in_a0_are_told() {
+    let dir = tmpdir("coincident-start");
+    let (one, apart) = (dir.join("one.txt"), dir.join("apart.txt"));
+    // The paper's targets have centroid 0, so a(0) all at the origin needs no --recentre.
+    std::fs::write(&one, "0 0\n0 0\n0 0\n0 0\n0 0\n").unwrap();
+    std::fs::write(&apart, "0 0\n1 0\n0 1\n-1 0\n0 -1\n").unwrap();
+    let init = |f: &std::path::Path| format!("file:{}", f.display());
+    let out = dir.join("run");
+    let (one_init, apart_init) = (init(&one), init(&apart));
+    let common = ["--paths", "16", "--t-end", "2", "--backend", "cpu"];
+    let (_, err) = ensemble_ok(&[&common[..], &["--init", &one_init, "--out", &out.display().to_string()]].concat());
+    assert!(err.contains("note: a(0) puts every agent at one point"), "{err}");
+    let phi0 = {
+        // Φ(0) = Σ|b_i|² for a(0) = 0.
+        let start = err.find("every path stays at Φ = ").unwrap() + "every path stays at Φ = ".len();
+        err[start..].split_whitespace().next().unwrap().parse::<f64>().unwrap()
+    };
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    for q in ["min", "max"] {
+        let v = s["final_phi"][q].as_f64().unwrap();
+        assert!((v - phi0).abs() <= 1e-6 * phi0, "final Φ {q} {v} against the note's {phi0}");
+    }
+    let (_, err) = ensemble_ok(
+        &[&["sweep", "--c1", "0.1,0.2", "--out", &dir.join("sweep").display().to_string()][..], &common, &["--init", &one_init]].concat(),
+    );
+    assert!(err.contains("note: a(0) puts every agent at one point"), "{err}");
+    let (_, err) = ensemble_ok(
+        &[&["slurm", "--shards", "2", "--out", &dir.join("slurm").display().to_string()][..], &common, &["--init", &one_init]].concat(),
+    );
+    assert!(err.contains("note: a(0) puts every agent at one point"), "{err}");
+    let o = ensemble(&[&["verify"][..], &common, &["--init", &one_init]].concat());
+    assert!(text(&o).1.contains("note: a(0) puts every agent at one point"), "{:?}", text(&o));
+    let (_, err) = ensemble_ok(&[&common[..], &["--init", &one_init, "--quiet"]].concat());
+    assert!(!err.contains("one point"), "{err}");
+    let (_, err) = ensemble_ok(&[&common[..], &["--init", &apart_init]].concat());
+    assert!(!err.contains("one point"), "{err}");
+}
+
 /// A stdout that cannot be written (`> FILE` on a full disk; /dev/full answers every
 /// write with ENOSPC) fails the command, said once on stderr, after it wrote its files;
 /// a stderr that cannot be written fails nothing.

@@ -90,4 +90,15 @@ impl System {
         let d = self.dim();
         (0..self.graph.n_edges()).filter(|&e| self.target_edges[e * d..(e + 1) * d].iter().all(|&x| x == 0.0)).collect()
     }
+
+    /// The edges whose two agents are at one point in the configuration `a` (a_i = a_j),
+    /// where eqs. (DEFIU) and (LAMBDA) define u_ij and λ_ij as 0: such an edge moves
+    /// neither of its agents while they coincide.
+    pub fn coincident_edges(&self, a: &[f64]) -> Vec<usize> {
+        let d = self.dim();
+        let edges = self.graph.edges();
+        (0..edges.len())
+            .filter(|&e| equations::edge_vector(a, d, edges[e].0 as usize, edges[e].1 as usize) == nalgebra::Vector3::zeros())
+            .collect()
+    }
 }

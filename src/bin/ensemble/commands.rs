@@ -122,6 +122,7 @@ fn resolve_told(asked: &Scenario, quiet: bool) -> Result<Resolved> {
     tell(res.horizon_note(asked.t_end), quiet);
     tell(res.step_note(), quiet);
     tell(res.coincident_targets_note(), quiet);
+    tell(res.coincident_start_note(), quiet);
     Ok(res)
 }
 
@@ -544,11 +545,13 @@ fn duration(secs: f64) -> String {
 
 /// A sweep's notices before it runs (unless `quiet`), as [`resolve_told`]'s for one
 /// scenario: horizons between two steps, steps too long, targets on one point (only a
-/// targets file can do that, and it is every cell's, so the first cell tells).
+/// targets file can do that, and it is every cell's, so the first cell tells), agents of
+/// an edge at one point in a(0) (the first cell whose graph has such an edge tells).
 fn tell_sweep_notes(base: &Scenario, grid: &formation_ensemble::sweep::Grid, cells: &[Resolved], quiet: bool) -> Result<()> {
     tell(grid.horizon_note(base, cells)?, quiet);
     tell(grid.step_note(cells), quiet);
     tell(cells.first().and_then(|c| c.coincident_targets_note()), quiet);
+    tell(cells.iter().find_map(|c| c.coincident_start_note()), quiet);
     Ok(())
 }
 
