@@ -202,18 +202,9 @@ impl Resolved {
         if edges.is_empty() {
             return None;
         }
-        let named: Vec<String> = edges
-            .iter()
-            .take(3)
-            .map(|&e| {
-                let (i, j) = self.system.graph.edges()[e];
-                format!("edge {e} = ({i}, {j})")
-            })
-            .collect();
-        let more = if edges.len() > 3 { format!(" and {} more", edges.len() - 3) } else { String::new() };
         Some(format!(
-            "note: the targets of {}{more} coincide: at the target formation those agents collide, where u_ij is 0 by definition and the noise λ_ij = σ(t)/|a_i − a_j| grows without bound as they approach, so paths can only approach it (targets apart on every edge avoid this)",
-            named.join(", ")
+            "note: the targets of {} coincide: at the target formation those agents collide, where u_ij is 0 by definition and the noise λ_ij = σ(t)/|a_i − a_j| grows without bound as they approach, so paths can only approach it (targets apart on every edge avoid this)",
+            self.first_edges_named(&edges)
         ))
     }
 
@@ -235,6 +226,15 @@ impl Resolved {
                 crate::error::show_rounded(crate::model::equations::lyapunov_phi(a0, &self.system.targets.b))
             ));
         }
+        let which = if edges.len() == 1 { "" } else { "each of " };
+        Some(format!(
+            "note: a(0) puts both agents of {which}{} at one point, where u_ij and λ_ij are 0 by definition (eqs. DEFIU and LAMBDA): such an edge adds nothing until the agents' other edges move them apart",
+            self.first_edges_named(&edges)
+        ))
+    }
+
+    /// The first three of `edges` as `edge 1 = (1, 2)`, then how many more there are.
+    fn first_edges_named(&self, edges: &[usize]) -> String {
         let named: Vec<String> = edges
             .iter()
             .take(3)
@@ -244,11 +244,7 @@ impl Resolved {
             })
             .collect();
         let more = if edges.len() > 3 { format!(" and {} more", edges.len() - 3) } else { String::new() };
-        let which = if edges.len() == 1 { "" } else { "each of " };
-        Some(format!(
-            "note: a(0) puts both agents of {which}{}{more} at one point, where u_ij and λ_ij are 0 by definition (eqs. DEFIU and LAMBDA): such an edge adds nothing until the agents' other edges move them apart",
-            named.join(", ")
-        ))
+        format!("{}{more}", named.join(", "))
     }
 
     /// What to tell the user when dt is too long for the target formation to be stable
