@@ -226,7 +226,18 @@ fn log_range(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
     }
     let lo = 10f64.powf(lo.log10().floor());
     let hi = 10f64.powf(hi.log10().ceil()).max(lo * 10.0);
-    lo * (1.0 - 1e-9)..hi * (1.0 + 1e-9)
+    lo_within_log_span(lo, hi) * (1.0 - 1e-9)..hi * (1.0 + 1e-9)
+}
+
+/// The most decades a log axis spans: plotters counts an axis' decades from the quotient
+/// hi/lo, and where that overflowed f64 (more than 308 decades, e.g. 1e-320..1) it looped
+/// for ever (`LogCoord::key_points`).
+const LOG_AXIS_MAX_DECADES: i32 = 300;
+
+/// The low end of a log axis from `lo` to `hi`, raised where it would span more than
+/// [`LOG_AXIS_MAX_DECADES`] or be subnormal.
+fn lo_within_log_span(lo: f64, hi: f64) -> f64 {
+    lo.max(hi * 10f64.powi(-LOG_AXIS_MAX_DECADES)).max(f64::MIN_POSITIVE)
 }
 
 /// A tick value in at most three significant digits, without binary noise ("0.3", not
@@ -530,7 +541,10 @@ where
             let (lo, hi) = (x.start / 2.0, x.end * 2.0);
             let label = |v: &f64| log_tick_label(*v, lo, hi);
             let x = plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale());
-            draw_probability_in(upper, c, x, &label, log_light_lines(lo, hi))?;
+            match off_axis_told(c, lo) {
+                Some(told) => draw_probability_in(upper, &told, x, &label, log_light_lines(lo, hi))?,
+                None => draw_probability_in(upper, c, x, &label, log_light_lines(lo, hi))?,
+            }
         } else {
             let lo = xs().fold(f64::INFINITY, f64::min);
             let hi = xs().fold(f64::NEG_INFINITY, f64::max);
@@ -546,6 +560,17 @@ where
             draw_probability_in(upper, c, x, &|v| linear_tick_label(*v), LINEAR_LIGHT_LINES)?;
         }
         Ok(())
+    })
+}
+
+/// `c` with its x label saying how many of its values lie below `lo`, the low end of its
+/// log axis (more decades below the largest than [`LOG_AXIS_MAX_DECADES`]), so that they
+/// are not left out unsaid; None when none does.
+fn off_axis_told(c: &ProbabilityChart, lo: f64) -> Option<ProbabilityChart> {
+    let below = c.series.iter().flat_map(|(_, r)| r.iter()).filter(|r| r[0] < lo).count();
+    (below > 0).then(|| ProbabilityChart {
+        x_desc: format!("{} ({} below {} off the axis)", c.x_desc, crate::error::counted(below as u64, "value"), short_number(lo)),
+        ..c.clone()
     })
 }
 
@@ -626,7 +651,7 @@ where
         let hi = c.bars.iter().map(|b| b.2).fold(f64::NEG_INFINITY, f64::max);
         let (lo, hi) = if lo.is_finite() && hi > lo { (lo, hi) } else { (0.0, 1.0) };
         if c.log_x {
-            let lo = lo.max(1e-300);
+            let lo = lo_within_log_span(lo.max(1e-300), hi);
             let label = |v: &f64| log_tick_label(*v, lo, hi);
             let x = plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale());
             draw_bars_in(upper, c, x, &label, log_light_lines(lo, hi))?;
@@ -908,6 +933,38 @@ mod tests {
             *per.entry((v.log10() + 1e-9).floor() as i32).or_insert(0) += 1;
         }
         per
+    }
+
+    #[test]
+    fn a_log_axis_over_more_decades_than_f64_spans_is_drawn_and_says_what_it_leaves_off() {
+        // 1e-320..1 made plotters' tick count hi/lo overflow and its loop run for ever: a
+        // sweep of c1 over 1e-320..1:log:3 never finished drawing its plot.
+        for (lo, hi) in [(1e-320, 1.0), (f64::MIN_POSITIVE, f64::MAX / 10.0), (1e-300, 1e300), (1e-3, 1.0)] {
+            let r = log_range([lo, hi].into_iter());
+            assert!((r.end / r.start).is_finite() && (r.end / r.start).log10() <= LOG_AXIS_MAX_DECADES as f64 + 1e-6, "{lo}..{hi}: {r:?}");
+            assert!(r.start.is_normal() && r.end >= hi, "{lo}..{hi}: {r:?}");
+        }
+        assert_eq!(log_range([1e-3, 1.0].into_iter()).start, 1e-3 * (1.0 - 1e-9), "a span within the limit keeps its low end");
+        let rows = vec![[1e-320, 0.0, 0.0, 0.1], [1e-160, 0.2, 0.1, 0.3], [1.0, 0.4, 0.3, 0.5]];
+        let chart = ProbabilityChart {
+            title: "t".into(),
+            caption: "c".into(),
+            x_desc: "c1".into(),
+            y_desc: "p".into(),
+            log_x: true,
+            series: vec![("ε = 0.1".into(), rows)],
+            x_labels: vec![],
+        };
+        let lo = log_range(chart.series[0].1.iter().map(|r| r[0])).start / 2.0;
+        assert_eq!(off_axis_told(&chart, lo).unwrap().x_desc, format!("c1 (1 value below {} off the axis)", short_number(lo)));
+        assert_eq!(off_axis_told(&chart, 1e-400), None);
+        // Drawn in a thread, so that a regression fails here instead of hanging the tests.
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().to_path_buf();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || tx.send(probability_chart(&dir, "p", &chart, &FigureOptions::default()).map(|f| f.len())));
+        let drawn = rx.recv_timeout(std::time::Duration::from_secs(120)).expect("the chart is drawn within 2 minutes");
+        assert!(drawn.unwrap() >= 1 && tmp.path().join("p.png").exists());
     }
 
     #[test]
