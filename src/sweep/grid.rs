@@ -90,11 +90,14 @@ impl std::fmt::Display for Value {
     }
 }
 
+/// The most values one range (`lo..hi:N`) makes.
+const MAX_RANGE_VALUES: usize = 10_000;
+
 /// Parses a list (`a,b,c`) or a range (`lo..hi:N`, `lo..hi:lin:N`, `lo..hi:log:N`).
 pub fn parse_values(param: Param, text: &str) -> Result<Vec<Value>> {
     let field = format!("--{}", param.name());
     let allowed = if param.numeric() {
-        "a comma-separated list (0.1,0.5) or a range lo..hi:N, lo..hi:lin:N or lo..hi:log:N (N ≥ 2; log needs lo > 0)"
+        "a comma-separated list (0.1,0.5) or a range lo..hi:N, lo..hi:lin:N or lo..hi:log:N (N from 2 to 10000; log needs lo > 0)"
     } else {
         "a comma-separated list"
     };
@@ -114,9 +117,11 @@ pub fn parse_values(param: Param, text: &str) -> Result<Vec<Value>> {
         };
         let num = |s: &str| s.trim().parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| bad(format!("'{s}' is not a number")));
         let (lo, hi) = (num(lo)?, num(hi)?);
-        let n: usize = n.trim().parse().ok().filter(|&n| n >= 2).ok_or_else(|| bad(format!("'{n}' is not a count ≥ 2")))?;
-        if n > 10_000 {
-            return Err(bad(format!("{n} values")));
+        // A count as every other count is read (digits or exponent form: 1e3).
+        let n: usize =
+            crate::whole::parse::<usize>(n).ok().filter(|&n| n >= 2).ok_or_else(|| bad(format!("'{}' is not a count ≥ 2", n.trim())))?;
+        if n > MAX_RANGE_VALUES {
+            return Err(bad(format!("{n} values in one range, more than {MAX_RANGE_VALUES}")));
         }
         let values = match kind {
             "lin" => (0..n).map(|k| round_sig(lo + (hi - lo) * k as f64 / (n - 1) as f64)).collect::<Vec<_>>(),
@@ -332,6 +337,9 @@ mod tests {
         let v = parse_values(Param::C2, "1e-4..1e-1:log:4").unwrap();
         assert_eq!(v, vec![Value::Num(1e-4), Value::Num(1e-3), Value::Num(1e-2), Value::Num(1e-1)]);
         assert_eq!(parse_values(Param::Dt, "0.1..0.3:3").unwrap(), vec![Value::Num(0.1), Value::Num(0.2), Value::Num(0.3)]);
+        // The count in exponent form, as every count: 1e1 is 10 values.
+        assert_eq!(parse_values(Param::C1, "0.1..1:lin:1e1").unwrap(), parse_values(Param::C1, "0.1..1:lin:10").unwrap());
+        assert_eq!(parse_values(Param::C1, "0.1..1:1e4").unwrap().len(), MAX_RANGE_VALUES);
         assert_eq!(parse_values(Param::Graph, "star,circle").unwrap(), vec![Value::Word("star".into()), Value::Word("circle".into())]);
     }
 
@@ -353,6 +361,11 @@ mod tests {
             let e = parse_values(p, text).unwrap_err().to_string();
             assert!(e.contains(&format!("--{}", p.name())), "{text}: {e}");
         }
+        // Too many values say the limit; a count that is no whole number says so.
+        let e = parse_values(Param::C1, "0.1..0.5:1e9").unwrap_err().to_string();
+        assert!(e.contains("1000000000 values in one range, more than 10000") && e.contains("N from 2 to 10000"), "{e}");
+        let e = parse_values(Param::C1, "0.1..0.5:2.5").unwrap_err().to_string();
+        assert!(e.contains("'2.5' is not a count ≥ 2"), "{e}");
     }
 
     #[test]
