@@ -541,10 +541,8 @@ where
             let (lo, hi) = (x.start / 2.0, x.end * 2.0);
             let label = |v: &f64| log_tick_label(*v, lo, hi);
             let x = plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale());
-            match off_axis_told(c, lo) {
-                Some(told) => draw_probability_in(upper, &told, x, &label, log_light_lines(lo, hi))?,
-                None => draw_probability_in(upper, c, x, &label, log_light_lines(lo, hi))?,
-            }
+            let told = off_axis_told(c, lo);
+            draw_probability_in(upper, told.as_ref().unwrap_or(c), x, &label, log_light_lines(lo, hi))?;
         } else {
             let lo = xs().fold(f64::INFINITY, f64::min);
             let hi = xs().fold(f64::NEG_INFINITY, f64::max);

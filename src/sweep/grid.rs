@@ -97,11 +97,11 @@ const MAX_RANGE_VALUES: usize = 10_000;
 pub fn parse_values(param: Param, text: &str) -> Result<Vec<Value>> {
     let field = format!("--{}", param.name());
     let allowed = if param.numeric() {
-        "a comma-separated list (0.1,0.5) or a range lo..hi:N, lo..hi:lin:N or lo..hi:log:N (N from 2 to 10000; log needs lo > 0)"
+        format!("a comma-separated list (0.1,0.5) or a range lo..hi:N, lo..hi:lin:N or lo..hi:log:N (N from 2 to {MAX_RANGE_VALUES}; log needs lo > 0)")
     } else {
-        "a comma-separated list"
+        "a comma-separated list".to_string()
     };
-    let bad = |problem: String| Error::invalid(field.clone(), problem, allowed);
+    let bad = |problem: String| Error::invalid(field.clone(), problem, allowed.as_str());
     if text.trim().is_empty() {
         return Err(bad("an empty list".into()));
     }
