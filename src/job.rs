@@ -2,7 +2,7 @@
 //! the paths (streaming `paths.csv`), build the report with the deterministic baselines,
 //! the optional step-size check at dt/2, and write the run directory.
 
-use crate::cpu::reference::{trace_path, DeterministicBaselines};
+use crate::cpu::reference::{trace_path, DeterministicBaselines, PathRecord};
 use crate::error::{Error, Result};
 use crate::figures::{formation_picture, FORMATION_FINALS};
 use crate::kernel::BatchResult;
@@ -25,6 +25,8 @@ pub struct Ensemble {
     pub sample_phi: Vec<f32>,
     /// The noise-free runs, when every path starts from the same a(0).
     pub baselines: Option<DeterministicBaselines>,
+    /// Path 0 traced by the `f64` reference for `formation.json` (2-D), once it is written.
+    traced: std::cell::OnceCell<PathRecord>,
 }
 
 /// The paths an interrupted run finished, as its directory holds them: what `run
@@ -120,8 +122,12 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
     if acc.paths != done || done == 0 || done >= res.scenario.paths {
         return Err(bad(STATS_FILE, format!("{} paths, but summary.json says {done} of {} finished", acc.paths, res.scenario.paths)));
     }
+    // Only the finished paths' (formation.json goes into place before summary.json, so a
+    // save cut between them leaves one more path's state there, which runs again).
     let finals = match dir.read_formation()? {
-        Some(f) => f.finals.iter().enumerate().map(|(p, xy)| (p as u32, xy.iter().flatten().copied().collect())).collect(),
+        Some(f) => {
+            f.finals.iter().take(done as usize).enumerate().map(|(p, xy)| (p as u32, xy.iter().flatten().copied().collect())).collect()
+        }
         None => Vec::new(),
     };
     Ok(Earlier::Partial(Box::new(Continued { paths_done: done, acc, finals, wall_s: s.run.wall_s, paths_csv: had_paths })))
@@ -167,8 +173,11 @@ pub(crate) fn scenario_differences(there: &Scenario, here: &Scenario) -> Vec<Str
 /// streams `paths.csv` into `dir` (refused before any path runs when the disk cannot hold
 /// it). With `from`, only the paths after those of the interrupted run it describes,
 /// whose statistics, final states, wall time and `paths.csv` rows the report then
-/// includes: the same numbers as one run of every path. Nothing else is written here:
-/// see [`Ensemble::write`].
+/// includes: the same numbers as one run of every path. With `dir` and
+/// [`RunOptions::save_every`], the run's progress is saved into `dir` as it goes
+/// ([`RunDir::save_point`]): the files a stop at that batch would write, so that a process
+/// killed outright leaves an interrupted run that `--resume` continues. Nothing else is
+/// written here: see [`Ensemble::write`].
 pub fn run_ensemble(
     res: &Resolved,
     engine: &Engine,
@@ -178,52 +187,81 @@ pub fn run_ensemble(
     from: Option<&Continued>,
 ) -> Result<Ensemble> {
     let done = from.map_or(0, |c| c.paths_done);
-    let mut paths_csv = match (dir, save_paths) {
+    let paths_csv = match (dir, save_paths) {
         (Some(d), true) => {
             check_disk(res, d, res.scenario.paths)?;
             let mut w = d.paths_csv(&res.record.eps)?;
             if let Some(c) = from.filter(|c| c.paths_csv) {
-                w.append_part(&d.file(PATHS_FILE), 0, c.paths_done, "--resume", None)?;
+                w.append_saved(&d.file(PATHS_FILE), 0, c.paths_done, "--resume")?;
             }
             Some(w)
         }
         _ => None,
     };
-    let mut finals: Vec<(u32, Vec<f64>)> = from.map(|c| c.finals.clone()).unwrap_or_default();
+    // Shared by the batches' sink and the saves.
+    let paths_csv = std::cell::RefCell::new(paths_csv);
+    let finals = std::cell::RefCell::new(from.map(|c| c.finals.clone()).unwrap_or_default());
     let mut sample_phi = Vec::new();
+    let mut baselines: Option<Option<DeterministicBaselines>> = None;
+    let traced = std::cell::OnceCell::new();
     let n_ck = res.grid.n_checkpoints();
     let opts = &RunOptions { range: from.map(|_| (done as u32, (res.scenario.paths - done) as u32)).or(opts.range), ..opts.clone() };
-    let mut output = runner::run(res, engine, opts, &mut |b| {
-        if b.path_offset == 0 && b.n_paths > 0 {
-            sample_phi = b.phi[..n_ck].to_vec();
+    let with_kept = |out: RunOutput| match from {
+        Some(c) => RunOutput::after(&c.acc, c.paths_done, c.wall_s, out),
+        None => out,
+    };
+    let mut save = |p: &runner::Progress<'_>| -> Result<()> {
+        let Some(d) = dir else { return Ok(()) };
+        if let Some(w) = paths_csv.borrow_mut().as_mut() {
+            w.save_copy_in(d, PATHS_FILE)?;
         }
-        collect_finals(res, b, &mut finals);
-        match &mut paths_csv {
-            Some(w) => w.write_batch(res, b),
-            None => Ok(()),
+        let b = baselines.get_or_insert_with(|| deterministic_baselines(res));
+        let ens = Ensemble::of(res, engine, with_kept(p.output()), finals.borrow().clone(), Vec::new(), b.clone(), dir, save_paths);
+        if res.system.dim() == 2 {
+            // Path 0's trace is the same at every save: computed once.
+            let _ = ens.traced.set(traced.get_or_init(|| trace_path(res, 0)).clone());
         }
-    })?;
+        ens.write(res, d)?;
+        d.save_point()
+    };
+    let output = runner::run_saving(
+        res,
+        engine,
+        opts,
+        &mut |b| {
+            if b.path_offset == 0 && b.n_paths > 0 {
+                sample_phi = b.phi[..n_ck].to_vec();
+            }
+            collect_finals(res, b, &mut finals.borrow_mut());
+            match paths_csv.borrow_mut().as_mut() {
+                Some(w) => w.write_batch(res, b),
+                None => Ok(()),
+            }
+        },
+        &mut save,
+    )?;
     if output.partial && output.paths_done == 0 {
         // Dropping the unfinished paths.csv removes its temporary file.
         return Err(Error::Interrupted);
     }
-    if let Some(c) = from {
-        output = RunOutput::after(&c.acc, c.paths_done, c.wall_s, output);
-    }
-    if let (Some(w), Some(d)) = (paths_csv, dir) {
+    let output = with_kept(output);
+    if let (Some(w), Some(d)) = (paths_csv.into_inner(), dir) {
         w.finish_in(d, PATHS_FILE)?;
     }
-    let baselines = match &res.init {
+    let baselines = baselines.unwrap_or_else(|| deterministic_baselines(res));
+    let ens = Ensemble::of(res, engine, output, finals.into_inner(), sample_phi, baselines, dir, save_paths);
+    if let Some(t) = traced.into_inner() {
+        let _ = ens.traced.set(t);
+    }
+    Ok(ens)
+}
+
+/// The noise-free runs of [`Ensemble::baselines`]: from a(0) when every path starts there.
+fn deterministic_baselines(res: &Resolved) -> Option<DeterministicBaselines> {
+    match &res.init {
         InitialCondition::Fixed(a0) => Some(DeterministicBaselines::run(res, a0)),
         _ => None,
-    };
-    let files = Files {
-        timeseries: dir.map(|_| TIMESERIES_FILE.to_string()),
-        paths: (dir.is_some() && save_paths).then(|| PATHS_FILE.to_string()),
-    };
-    let summary = report::summarize(res, BackendInfo::of(engine), &output, baselines.as_ref().map(report::baseline), files);
-    let finals = first_finals(finals).unwrap_or_default();
-    Ok(Ensemble { output, summary, finals, sample_phi, baselines })
+    }
 }
 
 /// Keeps the final states (path, state) of a batch's paths among the first
@@ -252,7 +290,17 @@ pub fn write_formation(res: &Resolved, dir: &RunDir, finals: &[Vec<f64>], baseli
     if res.system.dim() != 2 {
         return Ok(());
     }
-    let traced = trace_path(res, 0);
+    write_formation_traced(res, dir, finals, baselines, &trace_path(res, 0))
+}
+
+/// [`write_formation`] with path 0 already traced.
+fn write_formation_traced(
+    res: &Resolved,
+    dir: &RunDir,
+    finals: &[Vec<f64>],
+    baselines: Option<&DeterministicBaselines>,
+    traced: &PathRecord,
+) -> Result<()> {
     let rk4 = baselines.map(|b| b.rk4.final_state.as_slice());
     match formation_picture(res, finals, &traced.states, rk4) {
         Some(f) => dir.write_formation(&f),
@@ -281,11 +329,38 @@ pub fn check_disk(res: &Resolved, dir: &RunDir, paths: u64) -> Result<()> {
 }
 
 impl Ensemble {
-    /// Writes `timeseries.csv`, `stats.json`, `formation.json` (2-D) and `summary.json`.
+    /// The report of `output` (paths `finals` collected by [`collect_finals`]), written
+    /// into `dir` if any (with `paths.csv` where `save_paths`).
+    #[allow(clippy::too_many_arguments)]
+    fn of(
+        res: &Resolved,
+        engine: &Engine,
+        output: RunOutput,
+        finals: Vec<(u32, Vec<f64>)>,
+        sample_phi: Vec<f32>,
+        baselines: Option<DeterministicBaselines>,
+        dir: Option<&RunDir>,
+        save_paths: bool,
+    ) -> Ensemble {
+        let files = Files {
+            timeseries: dir.map(|_| TIMESERIES_FILE.to_string()),
+            paths: (dir.is_some() && save_paths).then(|| PATHS_FILE.to_string()),
+        };
+        let summary = report::summarize(res, BackendInfo::of(engine), &output, baselines.as_ref().map(report::baseline), files);
+        let finals = first_finals(finals).unwrap_or_default();
+        Ensemble { output, summary, finals, sample_phi, baselines, traced: std::cell::OnceCell::new() }
+    }
+
+    /// Writes `formation.json` (2-D), `timeseries.csv`, `stats.json` and `summary.json`, in
+    /// that order: staged, they go into place in it, `summary.json` last, which says how
+    /// many paths the others hold.
     pub fn write(&self, res: &Resolved, dir: &RunDir) -> Result<()> {
+        if res.system.dim() == 2 {
+            let traced = self.traced.get_or_init(|| trace_path(res, 0));
+            write_formation_traced(res, dir, &self.finals, self.baselines.as_ref(), traced)?;
+        }
         dir.write_timeseries(res, &self.output.acc)?;
         dir.write_stats(&self.output.acc)?;
-        write_formation(res, dir, &self.finals, self.baselines.as_ref())?;
         dir.write_summary(&self.summary)
     }
 }

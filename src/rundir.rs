@@ -200,6 +200,15 @@ impl RunDir {
         self.write_json(MANIFEST_FILE, &Manifest { files: written }, true)
     }
 
+    /// Saves a run's progress: puts the files staged so far in place and writes the
+    /// manifest as [`RunDir::finish_run`] does, then stages the run's next writes again
+    /// ([`RunDir::stage_writes`]). The directory then holds an interrupted run, whole.
+    pub fn save_point(&self) -> Result<()> {
+        self.finish_run()?;
+        self.stage_writes();
+        Ok(())
+    }
+
     /// Adds files to the manifest of the run already in this directory (the figures
     /// `ensemble plot` draws).
     pub fn add_to_manifest(&self, paths: &[PathBuf]) -> Result<()> {
@@ -599,7 +608,8 @@ const ROWS_PER_TICK: u64 = 4096;
 impl PathsCsv {
     /// Starts the file with its header.
     pub fn create(path: &Path, eps: &[f64]) -> Result<Self> {
-        let tmp = temp_name(path);
+        // Not temp_name(path): a saved copy of the rows so far goes through that one.
+        let tmp = temp_name(&path.with_file_name(format!("{}.rows", path.file_name().unwrap_or_default().to_string_lossy())));
         let io = |source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source };
         let mut w = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(io)?);
         let header = Self::header(eps);
@@ -621,6 +631,28 @@ impl PathsCsv {
     /// names the part in errors. The rows are copied as they are, so the merged file is
     /// the one a run of all paths writes. `bar`, if any, counts the rows.
     pub fn append_part(&mut self, part: &Path, first: u64, count: u64, field: &str, bar: Option<&indicatif::ProgressBar>) -> Result<()> {
+        self.append_rows(part, first, count, field, bar, true)
+    }
+
+    /// Appends the rows of paths `first .. first + count` of an interrupted run's
+    /// `paths.csv` (a `--resume`, a shard's rerun, a sweep cell's), as
+    /// [`PathsCsv::append_part`] does but for rows after them, which are left out: a save
+    /// of its progress cut off between its files ([`RunDir::save_point`] puts `paths.csv`
+    /// in place before the file that says how many paths finished) leaves the rows of
+    /// paths that count says nothing of, and they run again.
+    pub fn append_saved(&mut self, part: &Path, first: u64, count: u64, field: &str) -> Result<()> {
+        self.append_rows(part, first, count, field, None, false)
+    }
+
+    fn append_rows(
+        &mut self,
+        part: &Path,
+        first: u64,
+        count: u64,
+        field: &str,
+        bar: Option<&indicatif::ProgressBar>,
+        whole: bool,
+    ) -> Result<()> {
         use std::io::BufRead;
         let bad = |line: usize, problem: String| Error::FileContent { field: field.into(), path: part.to_path_buf(), line, problem };
         let f = std::fs::File::open(part).map_err(|source| Error::Read { field: field.into(), path: part.to_path_buf(), err: source })?;
@@ -652,7 +684,7 @@ impl PathsCsv {
         if let Some(bar) = bar {
             bar.inc(count % ROWS_PER_TICK);
         }
-        if read(&mut r, &mut line)? != 0 {
+        if whole && read(&mut r, &mut line)? != 0 {
             return Err(bad(count as usize + 2, format!("more rows than its {count} paths")));
         }
         Ok(())
@@ -672,6 +704,24 @@ impl PathsCsv {
             t += &format!(",{:e},{}\n", st.min_edge, failed as u8);
         }
         self.w.write_all(t.as_bytes()).map_err(|source| Error::Io { field: "--save-paths".into(), path: self.path.clone(), err: source })
+    }
+
+    /// Flushes the rows so far and puts a copy of them in place in `dir` as `name` (at
+    /// once, or with the run's other files when `dir` stages its writes): a run's saved
+    /// progress ([`RunDir::save_point`]). The file goes on growing.
+    pub fn save_copy_in(&mut self, dir: &RunDir, name: &str) -> Result<()> {
+        let path = self.path.clone();
+        self.w.flush().map_err(|source| Error::Io { field: "--save-paths".into(), path, err: source })?;
+        dir.copy_in(&self.tmp, name)
+    }
+
+    /// As [`PathsCsv::save_copy_in`], to `path` outside a run directory's bookkeeping (a
+    /// stopped sweep cell's rows, kept for its resume), atomically.
+    pub fn save_copy_as(&mut self, path: &Path) -> Result<()> {
+        let io = |source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source };
+        self.w.flush().map_err(io)?;
+        let tmp = copy_temporary("--save-paths", &self.tmp, path)?;
+        rename_or_remove("--save-paths", &tmp, path)
     }
 
     /// Flushes and renames the file into place.
@@ -895,5 +945,51 @@ mod tests {
         // A refused part leaves no paths.csv behind.
         std::fs::remove_file(tmp.path().join("out/paths.csv")).unwrap();
         assert!(err(&good, 5, 3).contains("3 rows") && !tmp.path().join("out/paths.csv").exists());
+        // An interrupted run's saved rows: the first ones, those after them left out (a
+        // save cut between its files); the same checks otherwise.
+        let saved = |first: u64, count: u64| {
+            let dir = RunDir::create(&tmp.path().join("out"), "--out").unwrap();
+            let mut w = dir.paths_csv(&[0.1]).unwrap();
+            w.append_saved(&part, first, count, "--resume").map(|_| w.finish().unwrap()).map_err(|e| e.to_string())
+        };
+        std::fs::write(&part, &good).unwrap();
+        assert_eq!(saved(5, 1), Ok(()));
+        assert_eq!(std::fs::read_to_string(tmp.path().join("out/paths.csv")).unwrap(), format!("{header}{}", row(5)));
+        assert!(saved(5, 3).unwrap_err().contains("ends after 2 of its 3 rows"));
+        assert!(saved(6, 1).unwrap_err().contains("row 1 is not path 6"));
+    }
+
+    /// A run's saved progress: the staged files in place with the manifest, the rows so
+    /// far copied beside the file still being written, and the next writes staged again.
+    #[test]
+    fn a_save_point_puts_the_files_so_far_in_place_and_stages_the_rest() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("run");
+        let dir = RunDir::create(&path, "--out").unwrap();
+        dir.stage_writes();
+        let mut rows = dir.paths_csv(&[0.1]).unwrap();
+        rows.w.write_all(b"0,1e-1,,2e-2,0\n").unwrap();
+        rows.save_copy_in(&dir, PATHS_FILE).unwrap();
+        dir.write("summary.json", b"first").unwrap();
+        let placed = || names_in(&path).into_iter().filter(|n| !n.starts_with('.')).collect::<Vec<_>>();
+        assert!(placed().is_empty(), "{:?}", names_in(&path));
+        dir.save_point().unwrap();
+        let first = format!("{}0,1e-1,,2e-2,0\n", PathsCsv::header(&[0.1]));
+        assert_eq!(std::fs::read_to_string(path.join(PATHS_FILE)).unwrap(), first);
+        assert_eq!(placed(), [MANIFEST_FILE, PATHS_FILE, "summary.json"]);
+        // The rows go on; the next writes wait for the run's end.
+        rows.w.write_all(b"1,2e-1,,2e-2,0\n").unwrap();
+        dir.write("summary.json", b"second").unwrap();
+        assert_eq!(std::fs::read(path.join("summary.json")).unwrap(), b"first");
+        rows.finish_in(&dir, PATHS_FILE).unwrap();
+        dir.finish_run().unwrap();
+        assert_eq!(std::fs::read(path.join("summary.json")).unwrap(), b"second");
+        assert_eq!(std::fs::read_to_string(path.join(PATHS_FILE)).unwrap(), first + "1,2e-1,,2e-2,0\n");
+        // A sweep cell's copy goes straight into place.
+        let mut cell = PathsCsv::create(&path.join("paths-cell-0.csv"), &[0.1]).unwrap();
+        cell.save_copy_as(&path.join("paths-cell-0.partial.csv")).unwrap();
+        assert_eq!(std::fs::read_to_string(path.join("paths-cell-0.partial.csv")).unwrap(), PathsCsv::header(&[0.1]));
+        drop(cell);
+        assert_eq!(names_in(&path), [MANIFEST_FILE, "paths-cell-0.partial.csv", PATHS_FILE, "summary.json"]);
     }
 }

@@ -14,7 +14,7 @@ use crate::scenario::Resolved;
 use crate::stats::{Accumulator, PathRow};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 /// Where the paths are computed.
 pub enum Engine {
@@ -221,6 +221,64 @@ pub struct RunOptions {
     /// Hand `sink` every path's checkpoint Φ (default: false: a batch binned on the
     /// device carries only its first path's; the statistics are the same bits).
     pub per_path_phi: bool,
+    /// Hand [`run_saving`]'s `save` what the run has finished, after a batch, once this
+    /// long has passed since the start or the last save ([`SaveClock`]), so that a process
+    /// killed outright keeps it (default: never).
+    pub save_every: Option<Duration>,
+}
+
+/// How often the command line saves a run's progress unless told (`--save-every`): a
+/// minute, so that a killed run loses at most about that much of its paths' work.
+pub const DEFAULT_SAVE_EVERY: Duration = Duration::from_secs(60);
+
+/// A save takes at most this share of a run: the next one waits at least this many times
+/// as long as the last one took.
+pub const SAVE_COST_FACTOR: u32 = 20;
+
+/// When the next save of a run's progress is due ([`RunOptions::save_every`]): `every`
+/// after the start or the end of the last save, and never sooner than
+/// [`SAVE_COST_FACTOR`] times that save's own time, so that saving a large `paths.csv`
+/// again and again costs at most about 5% of the run.
+#[derive(Clone, Copy, Debug)]
+pub struct SaveClock {
+    every: Duration,
+    last: Instant,
+    wait: Duration,
+}
+
+impl SaveClock {
+    /// The clock of a run started at `start`.
+    pub fn new(every: Duration, start: Instant) -> Self {
+        SaveClock { every, last: start, wait: every }
+    }
+
+    /// Whether a save is due at `now`.
+    pub fn due(&self, now: Instant) -> bool {
+        now.saturating_duration_since(self.last) >= self.wait
+    }
+
+    /// A save that took `cost` ended at `now`.
+    pub fn saved(&mut self, now: Instant, cost: Duration) {
+        self.last = now;
+        self.wait = self.every.max(cost.saturating_mul(SAVE_COST_FACTOR));
+    }
+}
+
+/// What a run has finished so far, handed to [`run_saving`]'s `save`.
+pub struct Progress<'a> {
+    /// The statistics of the paths finished.
+    pub acc: &'a Accumulator,
+    /// The paths finished: the run's first ones, in batches.
+    pub paths_done: u64,
+    /// Wall time since the run started, seconds.
+    pub wall_s: f64,
+}
+
+impl Progress<'_> {
+    /// As the output of a run stopped here (partial).
+    pub fn output(&self) -> RunOutput {
+        RunOutput { acc: self.acc.clone(), paths_done: self.paths_done, partial: true, wall_s: self.wall_s }
+    }
 }
 
 /// What a run produced.
@@ -386,6 +444,20 @@ pub fn check_statistics_memory(cells: &[&Resolved]) -> Result<()> {
 /// every finished batch in path order (for `paths.csv`). A stop request ends the run after
 /// the batches already finished, which are kept, and marks it partial.
 pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn FnMut(&BatchResult) -> Result<()>) -> Result<RunOutput> {
+    run_saving(res, engine, opts, sink, &mut |_| Ok(()))
+}
+
+/// [`run`], handing `save` what the run has finished after a batch (once `sink` has seen
+/// it) whenever [`RunOptions::save_every`] says a save is due: never after the last batch
+/// (the run's own end follows) nor once a stop is asked for (the stop writes what
+/// finished). An error from `save` ends the run with that error.
+pub fn run_saving(
+    res: &Resolved,
+    engine: &Engine,
+    opts: &RunOptions,
+    sink: &mut dyn FnMut(&BatchResult) -> Result<()>,
+    save: &mut dyn FnMut(&Progress<'_>) -> Result<()>,
+) -> Result<RunOutput> {
     let (first, count) = opts.range.unwrap_or((0, res.scenario.paths as u32));
     check_statistics_memory(&[res])?;
     let mut acc = new_accumulator(res);
@@ -413,10 +485,18 @@ pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn Fn
     };
     let mut paths_done = 0u64;
     let start = Instant::now();
+    let mut clock = opts.save_every.map(|every| SaveClock::new(every, start));
+    let stopped = || opts.stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed));
     let mut on_batch = |b: BatchResult| -> Result<()> {
         accumulate(res, &mut acc, &b);
         paths_done += b.n_paths as u64;
-        sink(&b)
+        sink(&b)?;
+        if let Some(c) = clock.as_mut().filter(|c| paths_done < count as u64 && !stopped() && c.due(Instant::now())) {
+            let began = Instant::now();
+            save(&Progress { acc: &acc, paths_done, wall_s: start.elapsed().as_secs_f64() })?;
+            c.saved(Instant::now(), began.elapsed());
+        }
+        Ok(())
     };
     let result =
         engine.kernel(res, opts.per_path_phi).and_then(|mut k| drive(res, k.as_mut(), first, count, opts.batch, &progress, &mut on_batch));
@@ -516,6 +596,25 @@ mod tests {
         assert!(Engine::Reference.check_fits(&res).is_ok());
         let fine = crate::scenario::Scenario { c2: 1e38, ..res.scenario.clone() }.resolve().unwrap();
         assert!(Engine::Cpu(Precision::F32).check_fits(&fine).is_ok());
+    }
+
+    #[test]
+    fn saves_are_due_every_interval_and_never_sooner_than_twenty_times_their_cost() {
+        let t0 = Instant::now();
+        let s = |x: f64| Duration::from_secs_f64(x);
+        let mut c = SaveClock::new(s(60.0), t0);
+        assert!(!c.due(t0) && !c.due(t0 + s(59.9)) && c.due(t0 + s(60.0)));
+        // A save of 1 s ending at 61 s: the next one a minute later.
+        c.saved(t0 + s(61.0), s(1.0));
+        assert!(!c.due(t0 + s(120.9)) && c.due(t0 + s(121.0)));
+        // A save of 10 s (a large paths.csv): the next one 200 s after it.
+        c.saved(t0 + s(131.0), s(10.0));
+        assert!(!c.due(t0 + s(330.9)) && c.due(t0 + s(331.0)));
+        // Every batch, where saving costs nothing; still 20 times a save's cost.
+        let mut c = SaveClock::new(Duration::ZERO, t0);
+        assert!(c.due(t0));
+        c.saved(t0 + s(0.01), s(0.01));
+        assert!(!c.due(t0 + s(0.2)) && c.due(t0 + s(0.21)));
     }
 
     #[test]

@@ -384,38 +384,24 @@ pub fn run_shard(
     // paths.csv and shard.json go into place together: a shard that cannot write both
     // keeps what the directory held.
     dir.stage_writes();
-    let mut paths_csv = if save_paths {
+    let paths_csv = if save_paths {
         crate::job::check_disk(res, dir, count as u64)?;
         let mut w = dir.paths_csv(&res.record.eps)?;
         if before > 0 {
-            w.append_part(&dir.file(PATHS_FILE), first as u64, before as u64, "--shard", None)?;
+            w.append_saved(&dir.file(PATHS_FILE), first as u64, before as u64, "--shard")?;
         }
         Some(w)
     } else {
         None
     };
-    let mut finals = kept.as_ref().map(|k| k.finals.clone()).unwrap_or_default();
-    let rest = RunOptions { range: Some((first + before, count - before)), ..opts.clone() };
-    let mut out = crate::runner::run(res, engine, &rest, &mut |b| {
-        crate::job::collect_finals(res, b, &mut finals);
-        match &mut paths_csv {
-            Some(w) => w.write_batch(res, b),
-            None => Ok(()),
-        }
-    })?;
-    if out.partial && out.paths_done == 0 {
-        // Nothing more finished: the directory stays as it was (dropping the unfinished
-        // paths.csv removes its temporary file).
-        return Err(Error::Interrupted);
-    }
-    if let Some(k) = &kept {
-        out = RunOutput::after(&k.stats, before as u64, k.wall_s, out);
-    }
-    if let Some(w) = paths_csv {
-        w.finish_in(dir, PATHS_FILE)?;
-    }
-    let partial = out.partial;
-    let shard = ShardFile {
+    // Shared by the batches' sink and the saves.
+    let paths_csv = std::cell::RefCell::new(paths_csv);
+    let finals = std::cell::RefCell::new(kept.as_ref().map(|k| k.finals.clone()).unwrap_or_default());
+    let with_kept = |out: RunOutput| match &kept {
+        Some(k) => RunOutput::after(&k.stats, before as u64, k.wall_s, out),
+        None => out,
+    };
+    let shard_file = |out: RunOutput, finals: Vec<(u32, Vec<f64>)>| ShardFile {
         schema: SHARD_SCHEMA.into(),
         program: Program::this(),
         scenario: res.scenario.clone(),
@@ -424,11 +410,43 @@ pub fn run_shard(
         shard: ShardInfo { spec, first_path: first, paths: count },
         backend: BackendInfo::of(engine),
         wall_s: out.wall_s,
+        paths_done: out.partial.then_some(out.paths_done as u32),
         stats: out.acc,
         finals,
         paths_file: save_paths.then(|| PATHS_FILE.to_string()),
-        paths_done: partial.then_some(out.paths_done as u32),
     };
+    let rest = RunOptions { range: Some((first + before, count - before)), ..opts.clone() };
+    let out = crate::runner::run_saving(
+        res,
+        engine,
+        &rest,
+        &mut |b| {
+            crate::job::collect_finals(res, b, &mut finals.borrow_mut());
+            match paths_csv.borrow_mut().as_mut() {
+                Some(w) => w.write_batch(res, b),
+                None => Ok(()),
+            }
+        },
+        // The shard a stop here would leave: its rerun continues it.
+        &mut |p| {
+            if let Some(w) = paths_csv.borrow_mut().as_mut() {
+                w.save_copy_in(dir, PATHS_FILE)?;
+            }
+            dir.write_json(SHARD_FILE, &shard_file(with_kept(p.output()), finals.borrow().clone()), false)?;
+            dir.save_point()
+        },
+    )?;
+    if out.partial && out.paths_done == 0 {
+        // Nothing more finished: the directory stays as it was (dropping the unfinished
+        // paths.csv removes its temporary file).
+        return Err(Error::Interrupted);
+    }
+    let out = with_kept(out);
+    if let Some(w) = paths_csv.into_inner() {
+        w.finish_in(dir, PATHS_FILE)?;
+    }
+    let partial = out.partial;
+    let shard = shard_file(out, finals.into_inner());
     dir.write_json(SHARD_FILE, &shard, false)?;
     dir.finish_run()?;
     Ok(if partial { ShardOutcome::Stopped(Box::new(shard)) } else { ShardOutcome::Written(Box::new(shard)) })

@@ -186,6 +186,69 @@ fn stop_and_resume(backend: &str, refusals: bool) {
     assert!(std::fs::read(stopped.join("paths.csv")).unwrap() == std::fs::read(whole.join("paths.csv")).unwrap());
 }
 
+/// A run killed outright (SIGKILL: no handler runs, as when a node is lost or the OOM
+/// killer ends it) keeps what its last save of progress held: an interrupted run, which
+/// `--resume` continues to the files of one run; and the saves change nothing in what a
+/// run writes.
+#[test]
+#[cfg(unix)]
+fn a_run_killed_outright_keeps_its_last_save_and_resume_continues_it() {
+    use std::os::unix::process::ExitStatusExt;
+    let (killed, whole) = (tmp_absent("killed"), tmp_absent("killed-whole"));
+    let (k, w) = (killed.display().to_string(), whole.display().to_string());
+    let args = ["--paths", "4000", "--batch", "64", "--t-end", "100", "--backend", "cpu", "--save-paths", "--quiet"];
+    fn at<'a>(args: &[&'a str], out: &'a str, more: &[&'a str]) -> Vec<&'a str> {
+        [args, &["--out", out], more].concat()
+    }
+    // Saved after every batch, killed once a save is in place.
+    let o = ensemble_signalled_when(&at(&args, &k, &["--save-every", "0"]), libc::SIGKILL, |_| killed.join("summary.json").exists());
+    assert_eq!(o.status.signal(), Some(libc::SIGKILL), "the run ended before the kill: {}", String::from_utf8_lossy(&o.stderr));
+    let saved = summary_without_times(&killed);
+    let done = saved["run"]["paths_completed"].as_u64().unwrap();
+    assert_eq!(saved["run"]["partial"], true);
+    assert!(done > 0 && done < 4000 && done.is_multiple_of(64), "saved after {done} paths: choose a run the kill stops midway");
+    // At least those paths' rows (a save cut between its files holds some more).
+    let rows = std::fs::read_to_string(killed.join("paths.csv")).unwrap().lines().count() as u64 - 1;
+    assert!(rows >= done, "{rows} rows for {done} paths");
+    // Resumed: the files of one run that was neither killed nor saved, byte for byte
+    // (summary.json but for its wall time), and no temporary of the killed one left.
+    let (resumed, _) = ensemble_ok(&at(&args, &k, &["--resume"]));
+    let (one, _) = ensemble_ok(&at(&args, &w, &["--save-every", "1e9"]));
+    let no_wall = |t: &str| t.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>().join("\n");
+    assert_eq!(no_wall(&resumed), no_wall(&one));
+    for f in ["paths.csv", "stats.json", "timeseries.csv", "formation.json", "manifest.json"] {
+        assert!(std::fs::read(killed.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+    }
+    assert_eq!(summary_without_times(&killed), summary_without_times(&whole));
+    assert_eq!(dir_contents(&killed).keys().collect::<Vec<_>>(), dir_contents(&whole).keys().collect::<Vec<_>>());
+    // A run saved after every batch and never killed writes the same files.
+    let (saving, _) = ensemble_ok(&at(&args, &k, &["--save-every", "0"]));
+    assert_eq!(no_wall(&saving), no_wall(&one));
+    for f in ["paths.csv", "stats.json", "timeseries.csv", "formation.json"] {
+        assert!(std::fs::read(killed.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+    }
+    assert_eq!(summary_without_times(&killed), summary_without_times(&whole));
+}
+
+/// A run killed outright during its step-size check keeps the finished run, saved before
+/// the check began; `--resume --dt-check` adds the check.
+#[test]
+#[cfg(unix)]
+fn a_run_killed_in_its_step_size_check_keeps_the_finished_run() {
+    use std::os::unix::process::ExitStatusExt;
+    let dir = tmp_absent("check-killed");
+    let d = dir.display().to_string();
+    let args = ["--paths", "20000", "--t-end", "100", "--dt", "0.05", "--backend", "cpu", "--dt-check", "--out", &d];
+    let o = ensemble_signalled_when(&args, libc::SIGKILL, |err| err.contains("step-size check: rerunning"));
+    assert_eq!(o.status.signal(), Some(libc::SIGKILL), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary = summary_without_times(&dir);
+    assert_eq!((summary["run"]["paths_completed"].as_u64(), summary["run"]["partial"].as_bool()), (Some(20000), Some(false)));
+    assert!(summary["dt_check"].is_null());
+    let (again, _) = ensemble_ok(&[&args[..], &["--resume", "--quiet"]].concat());
+    assert!(again.contains("step-size check: dt = 0.05 against dt/2 = 0.025"), "{again}");
+    assert!(summary_without_times(&dir)["dt_check"].is_object());
+}
+
 #[test]
 fn resuming_a_complete_run_keeps_it_and_adds_a_missing_step_size_check() {
     let dir = tmp_absent("resume-complete");

@@ -405,13 +405,26 @@ fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
     assert!(!dir.exists());
     // The engine options reach the tasks: f64 (so the numbers below are the f64 run's)
     // and the batch.
-    args.extend(["--plot", "--format", "svg", "--save-paths", "--precision", "f64", "--batch", "50", "--threads", "2"]);
+    args.extend([
+        "--plot",
+        "--format",
+        "svg",
+        "--save-paths",
+        "--precision",
+        "f64",
+        "--batch",
+        "50",
+        "--threads",
+        "2",
+        "--save-every",
+        "30",
+    ]);
     let o = ensemble(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let merge = std::fs::read_to_string(dir.join("merge.sbatch")).unwrap();
     assert!(merge.contains(" merge --plot --format=svg --width=900 --height=560 "), "{merge}");
     let scripts = std::fs::read_to_string(dir.join("shards.sbatch")).unwrap();
-    assert!(scripts.contains("--backend auto --precision f64 --batch 50 --threads 2 --save-paths"), "{scripts}");
+    assert!(scripts.contains("--backend auto --precision f64 --batch 50 --threads 2 --save-paths --save-every 30"), "{scripts}");
     // The tasks on this machine: the CPU (`auto` would take a software adapter).
     std::fs::write(dir.join("shards.sbatch"), scripts.replace("--backend auto", "--backend cpu")).unwrap();
     run_scripts(&dir, 3);
@@ -523,6 +536,8 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     bad(&["--batch", "5", "sweep", "--c2", "0.01,0.02,0.03", "--batch=6"], "--batch given both before and after `sweep`");
     bad(&["--threads", "2", "sweep", "--c2", "0.01,0.02,0.03", "--threads", "3"], "--threads given both before and after `sweep`");
     bad(&["--threads", "0", "sweep", "--c2", "0.01,0.02,0.03"], "invalid --threads: 0");
+    bad(&["--save-every", "5", "sweep", "--c2", "0.01,0.02,0.03", "--save-every=6"], "--save-every given both before and after `sweep`");
+    bad(&["sweep", "--c2", "0.01,0.02,0.03", "--save-every", "-1"], "is negative");
     bad(&["--backend", "cpu", "sweep", "--c2", "0.01,0.02,0.03", "--adapter", "x"], "--adapter: 'x' with --backend cpu");
     bad(&["--backend", "gpu", "--precision", "f64", "sweep", "--c2", "0.01,0.02,0.03"], "f64 with --backend gpu");
     let d = tmp_absent("slurm-sweep-engine");
@@ -537,13 +552,15 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
         "--threads",
         "2",
         "--save-paths",
+        "--save-every",
+        "0.5",
         "sweep",
         "--c2",
         "0.01,0.02,0.03",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let script = std::fs::read_to_string(d.join("shards.sbatch")).unwrap();
-    assert!(script.contains(" sweep --c2 0.01,0.02,0.03 --batch 5 --threads 2 --save-paths --shard"), "{script}");
+    assert!(script.contains(" sweep --c2 0.01,0.02,0.03 --batch 5 --threads 2 --save-paths --save-every 0.5 --shard"), "{script}");
 }
 
 #[test]
@@ -580,6 +597,36 @@ fn an_interrupted_shard_keeps_its_finished_paths_and_its_rerun_runs_the_others()
     assert_eq!(shard_json(&stopped), shard_json(&whole));
     assert!(shard_json(&stopped).get("paths_done").is_none());
     assert!(std::fs::read(stopped.join("paths.csv")).unwrap() == std::fs::read(whole.join("paths.csv")).unwrap());
+}
+
+/// A shard killed outright (a lost node: no handler runs) keeps what its last save of
+/// progress held, and its rerun runs the other paths, to an uninterrupted shard.
+#[test]
+#[cfg(unix)]
+fn a_shard_killed_outright_keeps_its_last_save_and_its_rerun_runs_the_others() {
+    use std::os::unix::process::ExitStatusExt;
+    let (killed, whole) = (tmp_absent("shard-killed"), tmp_absent("shard-killed-whole"));
+    let (k, w) = (killed.display().to_string(), whole.display().to_string());
+    let args = ["--paths", "3000", "--batch", "64", "--t-end", "200", "--backend", "cpu", "--save-paths", "--quiet", "--shard", "0/2"];
+    let shard_json = |d: &Path| -> serde_json::Value {
+        let mut j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("shard.json")).unwrap()).unwrap();
+        j["wall_s"] = 0.into();
+        j
+    };
+    let o = ensemble_signalled_when(&[&args[..], &["--out", &k, "--save-every", "0"]].concat(), libc::SIGKILL, |_| {
+        killed.join("shard.json").exists()
+    });
+    assert_eq!(o.status.signal(), Some(libc::SIGKILL), "{}", String::from_utf8_lossy(&o.stderr));
+    let done = shard_json(&killed)["paths_done"].as_u64().expect("paths_done in a saved shard.json");
+    assert!(done > 0 && done < 1500 && done.is_multiple_of(64), "saved after {done} paths: choose a shard the kill stops midway");
+    let rows = std::fs::read_to_string(killed.join("paths.csv")).unwrap().lines().count() as u64 - 1;
+    assert!(rows >= done, "{rows} rows for {done} paths");
+    let (out, _) = ensemble_ok(&[&args[..], &["--out", &k]].concat());
+    assert!(out.contains("paths 0..1500 done"), "{out}");
+    ensemble_ok(&[&args[..], &["--out", &w]].concat());
+    assert_eq!(shard_json(&killed), shard_json(&whole));
+    assert!(std::fs::read(killed.join("paths.csv")).unwrap() == std::fs::read(whole.join("paths.csv")).unwrap());
+    assert_eq!(dir_contents(&killed).keys().collect::<Vec<_>>(), dir_contents(&whole).keys().collect::<Vec<_>>());
 }
 
 #[cfg(unix)]

@@ -725,6 +725,50 @@ fn a_sweep_saves_each_cells_paths() {
     assert_eq!(std::fs::read(merged.join("paths-cell-1.csv")).unwrap(), cell1);
 }
 
+/// A sweep killed outright (no handler runs) keeps its finished cells and what the last
+/// save of its running cell held; `--resume` continues that cell, to the sweep of an
+/// uninterrupted run.
+#[test]
+#[cfg(unix)]
+fn a_sweep_killed_outright_keeps_its_running_cells_last_save_and_resume_continues_it() {
+    use std::os::unix::process::ExitStatusExt;
+    let (killed, whole) = (tmp_absent("sweep-killed"), tmp_absent("sweep-killed-whole"));
+    let (k, w) = (killed.display().to_string(), whole.display().to_string());
+    let args = [
+        "sweep",
+        "--c2",
+        "0.001,0.002",
+        "--paths",
+        "3000",
+        "--batch",
+        "64",
+        "--t-end",
+        "200",
+        "--backend",
+        "cpu",
+        "--save-paths",
+        "--quiet",
+    ];
+    let o = ensemble_signalled_when(&[&args[..], &["--out", &k, "--save-every", "0"]].concat(), libc::SIGKILL, |_| {
+        killed.join("cell-1.partial.json").exists()
+    });
+    assert_eq!(o.status.signal(), Some(libc::SIGKILL), "{}", String::from_utf8_lossy(&o.stderr));
+    let kept: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(killed.join("cell-1.partial.json")).unwrap()).unwrap();
+    let done = kept["paths_done"].as_u64().unwrap();
+    assert!(done > 0 && done < 3000 && done.is_multiple_of(64), "saved after {done} paths");
+    assert_eq!(rows_without_wall(&killed).len(), 4, "cell 0's rows (a header and three ε)");
+    // Not without --resume: what finished would be lost.
+    bad_input(&[&args[..], &["--out", &k]].concat(), "sweep.csv already exists");
+    let (out, _) = ensemble_ok(&[&args[..], &["--out", &k, "--resume"]].concat());
+    assert!(out.contains("1 run now, 1 already done"), "{out}");
+    ensemble_ok(&[&args[..], &["--out", &w]].concat());
+    assert_eq!(rows_without_wall(&killed), rows_without_wall(&whole));
+    for f in ["paths-cell-0.csv", "paths-cell-1.csv"] {
+        assert!(std::fs::read(killed.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+    }
+    assert_eq!(dir_contents(&killed).keys().collect::<Vec<_>>(), dir_contents(&whole).keys().collect::<Vec<_>>());
+}
+
 #[test]
 #[cfg(unix)]
 fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {

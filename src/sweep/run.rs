@@ -128,6 +128,21 @@ fn partial_state(
     Some(Err(why))
 }
 
+/// What a cell stopped with `out` keeps ([`CELL_PARTIAL_PATTERN`]); `rows` when its
+/// finished paths' rows are kept beside it.
+fn cell_partial(hash: &str, engine: &Engine, out: &runner::RunOutput, rows: bool) -> CellPartial {
+    CellPartial {
+        schema: CELL_PARTIAL_SCHEMA.into(),
+        scenario_hash: hash.to_string(),
+        stream_version: crate::rng::STREAM_VERSION,
+        backend: crate::report::BackendInfo::of(engine),
+        paths_done: out.paths_done,
+        wall_s: out.wall_s,
+        stats: out.acc.clone(),
+        rows,
+    }
+}
+
 /// Removes cell `k`'s partial state (it finished, or starts again).
 fn remove_partial(dir: &RunDir, k: usize) {
     let (json, rows) = partial_names(k);
@@ -285,31 +300,53 @@ pub fn run_sweep(
         for (k, _) in &group {
             writers.push(opts.save_paths.then(|| PathsCsv::create(&dir.file(&cell_paths_name(*k)), &cells[*k].record.eps)).transpose()?);
         }
-        let outs = match &from {
-            Some(p) => {
-                let (k, res) = (group[0].0, members[0]);
-                if let Some(w) = &mut writers[0] {
-                    w.append_part(&dir.file(&partial_names(k).1), 0, p.paths_done, "--resume", None)?;
-                }
-                if let Some(b) = &opts.run.bar {
-                    b.inc(p.paths_done * res.grid.steps as u64);
-                }
-                let rest = res.scenario.paths - p.paths_done;
-                let out = if rest == 0 {
-                    runner::RunOutput { acc: runner::new_accumulator(res), paths_done: 0, partial: false, wall_s: 0.0 }
-                } else {
-                    let range = RunOptions { range: Some((p.paths_done as u32, rest as u32)), ..ropts.clone() };
-                    runner::run(res, engine, &range, &mut |b| match &mut writers[0] {
+        let outs = if group.len() == 1 {
+            // One cell (always so on the CPU and lavapipe): its progress is saved as it
+            // goes, as a stop would keep it, so that a sweep killed outright resumes it.
+            let ((k, hash), res) = (group[0], members[0]);
+            let done = from.as_ref().map_or(0, |p| p.paths_done);
+            if let (Some(p), Some(w)) = (&from, &mut writers[0]) {
+                w.append_saved(&dir.file(&partial_names(*k).1), 0, p.paths_done, "--resume")?;
+            }
+            if let (Some(b), true) = (&opts.run.bar, done > 0) {
+                b.inc(done * res.grid.steps as u64);
+            }
+            let with_kept = |out: runner::RunOutput| match &from {
+                Some(p) => runner::RunOutput::after(&p.stats, p.paths_done, p.wall_s, out),
+                None => out,
+            };
+            let rest = res.scenario.paths - done;
+            let out = if rest == 0 {
+                runner::RunOutput { acc: runner::new_accumulator(res), paths_done: 0, partial: false, wall_s: 0.0 }
+            } else {
+                let writer = std::cell::RefCell::new(writers.pop().flatten());
+                let range = RunOptions { range: Some((done as u32, rest as u32)), ..ropts.clone() };
+                let out = runner::run_saving(
+                    res,
+                    engine,
+                    &range,
+                    &mut |b| match writer.borrow_mut().as_mut() {
                         Some(w) => w.write_batch(res, b),
                         None => Ok(()),
-                    })?
-                };
-                vec![runner::RunOutput::after(&p.stats, p.paths_done, p.wall_s, out)]
-            }
-            None => runner::run_cells_with(&members, engine, &ropts, &mut |c, b| match &mut writers[c] {
+                    },
+                    &mut |p| {
+                        let (json, rows) = partial_names(*k);
+                        let mut w = writer.borrow_mut();
+                        if let Some(w) = w.as_mut() {
+                            w.save_copy_as(&dir.file(&rows))?;
+                        }
+                        dir.write_json(&json, &cell_partial(hash, engine, &with_kept(p.output()), w.is_some()), false)
+                    },
+                )?;
+                writers.push(writer.into_inner());
+                out
+            };
+            vec![with_kept(out)]
+        } else {
+            runner::run_cells_with(&members, engine, &ropts, &mut |c, b| match &mut writers[c] {
                 Some(w) => w.write_batch(members[c], b),
                 None => Ok(()),
-            })?,
+            })?
         };
         report.groups += 1;
         // With --dt-check, the group's reruns at dt/2 share their dispatches too.
@@ -333,16 +370,7 @@ pub fn run_sweep(
                 // kept for --resume.
                 if out.paths_done > 0 {
                     let (json, rows) = partial_names(*k);
-                    let kept = CellPartial {
-                        schema: CELL_PARTIAL_SCHEMA.into(),
-                        scenario_hash: hash.clone(),
-                        stream_version: crate::rng::STREAM_VERSION,
-                        backend: crate::report::BackendInfo::of(engine),
-                        paths_done: out.paths_done,
-                        wall_s: out.wall_s,
-                        stats: out.acc.clone(),
-                        rows: writer.is_some(),
-                    };
+                    let kept = cell_partial(hash, engine, out, writer.is_some());
                     if let Some(w) = writer {
                         w.finish_as(&dir.file(&rows))?;
                     }

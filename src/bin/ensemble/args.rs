@@ -84,6 +84,46 @@ fn threshold(text: &str) -> std::result::Result<f64, String> {
     Err(format!("{problem} (allowed: {EPS_ALLOWED})"))
 }
 
+/// `--save-every` (`value_parser = seconds`): a number of seconds ≥ 0.
+fn seconds(text: &str) -> std::result::Result<std::time::Duration, String> {
+    const ALLOWED: &str = "a number of seconds ≥ 0, e.g. 60 or 0.5 (0 saves after every batch)";
+    let problem = match text.trim().parse::<f64>() {
+        Ok(v) if v >= 0.0 => match std::time::Duration::try_from_secs_f64(v) {
+            Ok(d) => return Ok(d),
+            Err(_) => format!("'{text}' is more seconds than a duration holds"),
+        },
+        Ok(v) if v.is_nan() => format!("'{text}' is not a number"),
+        Ok(_) => format!("'{text}' is negative"),
+        Err(_) => format!("'{text}' is not a number"),
+    };
+    Err(format!("{problem} (allowed: {ALLOWED})"))
+}
+
+/// How a run that writes a directory saves its progress as it goes (`run --out`, a
+/// shard, a sweep's cells, and the tasks of `slurm`).
+#[derive(Args, Debug, Clone, Default, PartialEq)]
+pub struct SaveArgs {
+    /// Save what has finished into the output directory after a batch once this many
+    /// seconds have passed since the start or the last save (never sooner than 20 times
+    /// the last save took), so that a process killed outright (SIGKILL, a lost node)
+    /// leaves an interrupted run that --resume continues (a shard's rerun, a sweep's
+    /// --resume); 0 saves after every batch [default: 60]
+    #[arg(long = "save-every", value_name = "SECONDS", value_parser = seconds, requires = "out")]
+    pub save_every: Option<std::time::Duration>,
+}
+
+impl SaveArgs {
+    /// --save-every, or its default.
+    pub fn every(&self) -> std::time::Duration {
+        self.save_every.unwrap_or(formation_ensemble::runner::DEFAULT_SAVE_EVERY)
+    }
+
+    /// The flag and value to hand on to a task (`slurm`), where given.
+    pub fn task_args(&self) -> Option<Vec<String>> {
+        self.save_every.map(|d| vec!["--save-every".to_string(), d.as_secs_f64().to_string()])
+    }
+}
+
 /// A value the library parses (`value_parser = spec::<T>`: graphs, targets, initial
 /// conditions, schedules, schemes, shards). Clap's message already names the option and
 /// the value, so only what was wrong and what is allowed follow it, not the library's
@@ -353,6 +393,9 @@ pub struct SlurmArgs {
     /// copied into merged/)
     #[arg(long)]
     pub save_paths: bool,
+    /// The tasks' --save-every, as `run` and `sweep` take it
+    #[command(flatten)]
+    pub save: SaveArgs,
     #[command(flatten)]
     pub figure: FigureFlags,
     /// Shard a sweep instead of one ensemble
@@ -366,8 +409,8 @@ pub enum SlurmJobArgs {
     /// options]`; each task runs the cells k with k mod M = K, the merge job joins them
     /// into DIR/merged/sweep.csv and draws the plot. The sweep's own --out, --shard,
     /// --resume, --max-cells, --backend and --quiet are set by the tasks; --adapter,
-    /// --precision, --batch, --threads and --save-paths go before or after `sweep`, not
-    /// both.
+    /// --precision, --batch, --threads, --save-paths and --save-every go before or after
+    /// `sweep`, not both.
     Sweep {
         /// The options of `ensemble sweep`
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
@@ -479,6 +522,8 @@ pub struct SweepArgs {
     /// No progress bar and no notices
     #[arg(long)]
     pub quiet: bool,
+    #[command(flatten)]
+    pub save: SaveArgs,
     #[command(flatten)]
     pub figure: FigureFlags,
 }
@@ -721,6 +766,8 @@ pub struct RunArgs {
     #[arg(long)]
     pub quiet: bool,
     #[command(flatten)]
+    pub save: SaveArgs,
+    #[command(flatten)]
     pub figure: FigureFlags,
 }
 
@@ -758,6 +805,26 @@ mod tests {
         let svg = FigureFlags { format: formation_ensemble::plot::Format::Svg, ..FigureFlags::default() };
         assert!(svg.check_used(true, "--plot").is_ok());
         assert!(svg.check_used(false, "--plot").unwrap_err().to_string().contains("given without --plot"));
+    }
+
+    #[test]
+    fn save_every_takes_seconds_from_zero_and_says_what_it_allows() {
+        let every = |args: &[&str]| Cli::try_parse_from([&["ensemble", "--out", "d"], args].concat()).map(|c| c.run.save.every());
+        // Only a run that writes a directory saves into it.
+        let e = Cli::try_parse_from(["ensemble", "--save-every", "5"]).unwrap_err().to_string();
+        assert!(e.contains("--out"), "{e}");
+        assert_eq!(every(&[]).unwrap(), formation_ensemble::runner::DEFAULT_SAVE_EVERY);
+        assert_eq!(formation_ensemble::runner::DEFAULT_SAVE_EVERY, std::time::Duration::from_secs(60), "the help says 60");
+        assert_eq!(every(&["--save-every", "0"]).unwrap(), std::time::Duration::ZERO);
+        assert_eq!(every(&["--save-every", "2.5"]).unwrap(), std::time::Duration::from_millis(2500));
+        for (v, says) in [("-1", "is negative"), ("x", "is not a number"), ("NaN", "is not a number"), ("inf", "more seconds than")] {
+            let e = every(&["--save-every", v]).unwrap_err().to_string();
+            assert!(e.contains(says) && e.contains("allowed: a number of seconds ≥ 0"), "{v}: {e}");
+        }
+        let sweep = SweepCli::try_parse_from(["ensemble sweep", "--out", "d", "--save-every", "5"]).unwrap();
+        assert_eq!(sweep.args.save.every(), std::time::Duration::from_secs(5));
+        assert_eq!(sweep.args.save.task_args(), Some(vec!["--save-every".to_string(), "5".to_string()]));
+        assert_eq!(SaveArgs::default().task_args(), None);
     }
 
     #[test]

@@ -159,7 +159,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
     args.engine.check_fits(&res)?;
     let quiet = args.quiet;
     // The stop on a signal is in place before anything is written or run.
-    let opts = run_options(&args.engine, quiet);
+    let opts = RunOptions { save_every: Some(args.save.every()), ..run_options(&args.engine, quiet) };
     let dir = args.out.as_deref().map(|d| RunDir::create(d, "--out")).transpose()?;
     if let Some(d) = &dir {
         d.check_holds_none(formation_ensemble::sweep::csv::SWEEP_FILES)?;
@@ -221,7 +221,14 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let partial = ens.output.partial;
     let mut check_stopped = false;
     if args.dt_check && !partial {
+        if let Some(dir) = &dir {
+            // Saved before the check, which takes as long as the run again: a process
+            // killed in it keeps the finished run (--resume --dt-check adds the check).
+            ens.write(&res, dir)?;
+            dir.save_point()?;
+        }
         // A stop during the check keeps the finished run: it is written without the check.
+        let opts = RunOptions { save_every: None, ..opts.clone() };
         ens.summary.dt_check = dt_check_now(&res, &engine, &opts, &ens.output.acc, quiet)?;
         check_stopped = ens.summary.dt_check.is_none();
     }
@@ -569,7 +576,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     }
     let quiet = args.quiet;
     // The stop on a signal is in place before anything is written or run.
-    let opts = run_options(&args.engine, quiet);
+    let opts = RunOptions { save_every: Some(args.save.every()), ..run_options(&args.engine, quiet) };
     let dir = RunDir::create(&args.out, "sweep --out")?;
     dir.check_holds_none(rundir::RUN_FILES)?;
     // A torn or foreign sweep.csv is refused before the pilot run.
@@ -917,6 +924,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             if args.save_paths {
                 task.push("--save-paths".into());
             }
+            task.extend(args.save.task_args().unwrap_or_default());
             write_slurm(&args.out, &SlurmJob::Run { scenario: &res.scenario, task: &task, merge: &merge }, args.shards, &exe, &opts)?
         }
         Some(SlurmJobArgs::Sweep { args: tokens }) => {
@@ -943,12 +951,13 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             if args.save_paths {
                 before.push(vec!["--save-paths".into()]);
             }
+            before.extend(args.save.task_args());
             for flag in before {
                 if tokens.iter().any(|t| t.split('=').next() == Some(flag[0].as_str())) {
                     return Err(bad(
                         "slurm sweep",
                         format!("{} given both before and after `sweep`", flag[0]),
-                        "--adapter, --precision, --batch, --threads and --save-paths once, before or after `sweep`",
+                        "--adapter, --precision, --batch, --threads, --save-paths and --save-every once, before or after `sweep`",
                     ));
                 }
                 tokens.extend(flag);
