@@ -265,6 +265,7 @@ impl SaveClock {
 }
 
 /// What a run has finished so far, handed to [`run_saving`]'s `save`.
+#[derive(Clone)]
 pub struct Progress<'a> {
     /// The statistics of the paths finished.
     pub acc: &'a Accumulator,
@@ -529,11 +530,29 @@ pub fn run_cells_with(
     opts: &RunOptions,
     sink: &mut dyn FnMut(usize, &BatchResult) -> Result<()>,
 ) -> Result<Vec<RunOutput>> {
+    run_cells_saving(cells, engine, opts, sink, &mut |_| Ok(()))
+}
+
+/// The `save` of [`run_cells_saving`]: the cells' progress, each with its index.
+pub type SaveCells<'a> = dyn FnMut(&[(usize, Progress<'_>)]) -> Result<()> + 'a;
+
+/// [`run_cells_with`], handing `save` what the cells have finished, each with its index
+/// among `cells`, whenever [`RunOptions::save_every`] says a save is due (as
+/// [`run_saving`] does): on a GPU every cell of the group after the same batch (each with
+/// an equal share of the wall time so far), elsewhere the one cell running.
+pub fn run_cells_saving(
+    cells: &[&Resolved],
+    engine: &Engine,
+    opts: &RunOptions,
+    sink: &mut dyn FnMut(usize, &BatchResult) -> Result<()>,
+    save: &mut SaveCells<'_>,
+) -> Result<Vec<RunOutput>> {
     #[cfg(feature = "gpu")]
     if let (Engine::Gpu(ctx), true) = (engine, cells.len() > 1) {
-        return run_cells_gpu(cells, ctx, opts, sink);
+        return run_cells_gpu(cells, ctx, opts, sink, save);
     }
-    cells.iter().enumerate().map(|(c, res)| run(res, engine, &RunOptions { range: None, ..opts.clone() }, &mut |b| sink(c, b))).collect()
+    let one = RunOptions { range: None, ..opts.clone() };
+    cells.iter().enumerate().map(|(c, res)| run_saving(res, engine, &one, &mut |b| sink(c, b), &mut |p| save(&[(c, p.clone())]))).collect()
 }
 
 #[cfg(feature = "gpu")]
@@ -542,6 +561,7 @@ fn run_cells_gpu(
     ctx: &GpuContext,
     opts: &RunOptions,
     sink: &mut dyn FnMut(usize, &BatchResult) -> Result<()>,
+    save: &mut SaveCells<'_>,
 ) -> Result<Vec<RunOutput>> {
     let res = cells[0];
     let count = res.scenario.paths as u32;
@@ -560,11 +580,24 @@ fn run_cells_gpu(
         !stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed))
     };
     let start = Instant::now();
+    let mut clock = opts.save_every.map(|every| SaveClock::new(every, start));
     let result =
         crate::gpu::engine::run_cells(ctx, cells, 0, count, opts.batch, &gpu_run_options(opts.per_path_phi), &progress, &mut |c, b| {
             accumulate(cells[c], &mut accs[c], &b);
             done[c] += b.n_paths as u64;
-            sink(c, &b)
+            sink(c, &b)?;
+            // After the batch's last cell every cell holds the same paths.
+            let stopped = stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed));
+            if let Some(k) = clock.as_mut().filter(|k| c + 1 == cells.len() && done[c] < count as u64 && !stopped && k.due(Instant::now()))
+            {
+                let began = Instant::now();
+                let wall_s = start.elapsed().as_secs_f64() / cells.len() as f64;
+                let all: Vec<(usize, Progress<'_>)> =
+                    accs.iter().zip(&done).enumerate().map(|(i, (acc, &paths_done))| (i, Progress { acc, paths_done, wall_s })).collect();
+                save(&all)?;
+                k.saved(Instant::now(), began.elapsed());
+            }
+            Ok(())
         });
     if let (Some(b), None) = (&bar, &opts.bar) {
         b.finish_and_clear();

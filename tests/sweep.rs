@@ -556,6 +556,59 @@ fn dt_check_reruns_each_cell_at_half_the_step_and_records_it() {
     assert!(with(&["--resume"]).contains("0 run now, 2 already done"));
 }
 
+/// Cells sharing a GPU dispatch save their progress together, after the same batch: a
+/// sweep killed outright keeps each cell's last save, and `--resume` continues each cell
+/// on its own, to the sweep of an uninterrupted run (the same bits as the group's).
+#[test]
+#[cfg(all(unix, feature = "gpu"))]
+fn cells_sharing_a_dispatch_killed_outright_keep_their_last_save_and_resume_continues_them() {
+    use std::os::unix::process::ExitStatusExt;
+    if test_context().is_none() {
+        return;
+    }
+    let (killed, whole) = (tmp_absent("cells-killed"), tmp_absent("cells-killed-whole"));
+    let (k, w) = (killed.display().to_string(), whole.display().to_string());
+    let args = [
+        "sweep",
+        "--c1",
+        "0.2,0.6",
+        "--paths",
+        "2000",
+        "--batch",
+        "64",
+        "--t-end",
+        "200",
+        "--dt",
+        "0.05",
+        "--backend",
+        "gpu",
+        "--cells-per-dispatch",
+        "2",
+        "--save-paths",
+        "--quiet",
+    ];
+    let o = ensemble_signalled_when(&[&args[..], &["--out", &k, "--save-every", "0"]].concat(), libc::SIGKILL, |_| {
+        killed.join("cell-1.partial.json").exists()
+    });
+    assert_eq!(o.status.signal(), Some(libc::SIGKILL), "the sweep ended before the kill: {}", String::from_utf8_lossy(&o.stderr));
+    let done = |c: usize| {
+        let kept: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(killed.join(format!("cell-{c}.partial.json"))).unwrap()).unwrap();
+        kept["paths_done"].as_u64().unwrap()
+    };
+    let (d0, d1) = (done(0), done(1));
+    assert!(d0 > 0 && d0 < 2000 && d0.is_multiple_of(64) && d1 <= d0 && d1 + 64 >= d0, "saved after {d0} and {d1} paths");
+    assert!(!killed.join("sweep.csv").exists());
+    let (out, _) = ensemble_ok(&[&args[..], &["--out", &k, "--resume"]].concat());
+    assert!(out.contains("2 run now"), "{out}");
+    ensemble_ok(&[&args[..], &["--out", &w]].concat());
+    assert_eq!(rows_without_wall(&killed), rows_without_wall(&whole));
+    for f in ["paths-cell-0.csv", "paths-cell-1.csv"] {
+        assert!(std::fs::read(killed.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+    }
+    assert_eq!(dir_contents(&killed).keys().collect::<Vec<_>>(), dir_contents(&whole).keys().collect::<Vec<_>>());
+}
+
 /// On a GPU, cells that differ only in c1 and c2 share dispatches (by default, and as
 /// many as --cells-per-dispatch allows), and so do their reruns at dt/2: the same
 /// sweep.csv as one cell at a time, also when stopped and resumed mid-grid. Cells of

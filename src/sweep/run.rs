@@ -300,9 +300,10 @@ pub fn run_sweep(
         for (k, _) in &group {
             writers.push(opts.save_paths.then(|| PathsCsv::create(&dir.file(&cell_paths_name(*k)), &cells[*k].record.eps)).transpose()?);
         }
+        // Each cell's progress is saved as it goes, as a stop would keep it, so that a sweep
+        // killed outright resumes it.
         let outs = if group.len() == 1 {
-            // One cell (always so on the CPU and lavapipe): its progress is saved as it
-            // goes, as a stop would keep it, so that a sweep killed outright resumes it.
+            // One cell (always so on the CPU and lavapipe), perhaps from kept paths.
             let ((k, hash), res) = (group[0], members[0]);
             let done = from.as_ref().map_or(0, |p| p.paths_done);
             if let (Some(p), Some(w)) = (&from, &mut writers[0]) {
@@ -343,10 +344,31 @@ pub fn run_sweep(
             };
             vec![with_kept(out)]
         } else {
-            runner::run_cells_with(&members, engine, &ropts, &mut |c, b| match &mut writers[c] {
-                Some(w) => w.write_batch(members[c], b),
-                None => Ok(()),
-            })?
+            // Cells sharing a GPU dispatch: each one's progress saved after the same batch.
+            let shared = std::cell::RefCell::new(std::mem::take(&mut writers));
+            let outs = runner::run_cells_saving(
+                &members,
+                engine,
+                &ropts,
+                &mut |c, b| match &mut shared.borrow_mut()[c] {
+                    Some(w) => w.write_batch(members[c], b),
+                    None => Ok(()),
+                },
+                &mut |cells| {
+                    for (c, p) in cells {
+                        let (k, hash) = group[*c];
+                        let (json, rows) = partial_names(*k);
+                        let mut w = shared.borrow_mut();
+                        if let Some(w) = w[*c].as_mut() {
+                            w.save_copy_as(&dir.file(&rows))?;
+                        }
+                        dir.write_json(&json, &cell_partial(hash, engine, &p.output(), w[*c].is_some()), false)?;
+                    }
+                    Ok(())
+                },
+            )?;
+            writers = shared.into_inner();
+            outs
         };
         report.groups += 1;
         // With --dt-check, the group's reruns at dt/2 share their dispatches too.
