@@ -13,6 +13,25 @@ fn rows_without_wall(dir: &std::path::Path) -> Vec<String> {
     text.lines().map(|l| l.rsplit_once(',').unwrap().0.to_string()).collect()
 }
 
+/// Two cells of 3000 circle paths in batches of 64 with their rows: long enough for a
+/// signal to stop the second midway.
+const TWO_CELLS: [&str; 12] =
+    ["sweep", "--c2", "0.001,0.002", "--paths", "3000", "--batch", "64", "--t-end", "200", "--backend", "cpu", "--save-paths"];
+
+/// `args` (two cells) resumed in `cut`, whose first cell finished, against the same sweep
+/// run whole in `whole`: the cells' rows and paths files alike, no kept paths left.
+fn resumes_to_the_whole_sweep(args: &[&str], cut: &Path, whole: &Path) {
+    let (c, w) = (cut.display().to_string(), whole.display().to_string());
+    let (out, _) = ensemble_ok(&[args, &["--quiet", "--out", &c, "--resume"]].concat());
+    assert!(out.contains("1 run now, 1 already done"), "{out}");
+    ensemble_ok(&[args, &["--quiet", "--out", &w]].concat());
+    assert_eq!(rows_without_wall(cut), rows_without_wall(whole));
+    for f in ["paths-cell-0.csv", "paths-cell-1.csv"] {
+        assert!(std::fs::read(cut.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+    }
+    assert!(!cut.join("cell-1.partial.json").exists() && !cut.join("paths-cell-1.partial.csv").exists());
+}
+
 const GRID: [&str; 14] = [
     "sweep",
     "--preset",
@@ -786,23 +805,9 @@ fn a_sweep_saves_each_cells_paths() {
 fn a_sweep_killed_outright_keeps_its_running_cells_last_save_and_resume_continues_it() {
     use std::os::unix::process::ExitStatusExt;
     let (killed, whole) = (tmp_absent("sweep-killed"), tmp_absent("sweep-killed-whole"));
-    let (k, w) = (killed.display().to_string(), whole.display().to_string());
-    let args = [
-        "sweep",
-        "--c2",
-        "0.001,0.002",
-        "--paths",
-        "3000",
-        "--batch",
-        "64",
-        "--t-end",
-        "200",
-        "--backend",
-        "cpu",
-        "--save-paths",
-        "--quiet",
-    ];
-    let o = ensemble_signalled_when(&[&args[..], &["--out", &k, "--save-every", "0"]].concat(), libc::SIGKILL, |_| {
+    let k = killed.display().to_string();
+    let args = TWO_CELLS;
+    let o = ensemble_signalled_when(&[&args[..], &["--quiet", "--out", &k, "--save-every", "0"]].concat(), libc::SIGKILL, |_| {
         killed.join("cell-1.partial.json").exists()
     });
     assert_eq!(o.status.signal(), Some(libc::SIGKILL), "{}", String::from_utf8_lossy(&o.stderr));
@@ -812,13 +817,7 @@ fn a_sweep_killed_outright_keeps_its_running_cells_last_save_and_resume_continue
     assert_eq!(rows_without_wall(&killed).len(), 4, "cell 0's rows (a header and three ε)");
     // Not without --resume: what finished would be lost.
     bad_input(&[&args[..], &["--out", &k]].concat(), "sweep.csv already exists");
-    let (out, _) = ensemble_ok(&[&args[..], &["--out", &k, "--resume"]].concat());
-    assert!(out.contains("1 run now, 1 already done"), "{out}");
-    ensemble_ok(&[&args[..], &["--out", &w]].concat());
-    assert_eq!(rows_without_wall(&killed), rows_without_wall(&whole));
-    for f in ["paths-cell-0.csv", "paths-cell-1.csv"] {
-        assert!(std::fs::read(killed.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
-    }
+    resumes_to_the_whole_sweep(&args, &killed, &whole);
     assert_eq!(dir_contents(&killed).keys().collect::<Vec<_>>(), dir_contents(&whole).keys().collect::<Vec<_>>());
 }
 
@@ -826,8 +825,8 @@ fn a_sweep_killed_outright_keeps_its_running_cells_last_save_and_resume_continue
 #[cfg(unix)]
 fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
     let (stopped, whole) = (tmp_absent("sweep-stopped"), tmp_absent("sweep-whole"));
-    let (s, w) = (stopped.display().to_string(), whole.display().to_string());
-    let args = ["sweep", "--c2", "0.001,0.002", "--paths", "3000", "--batch", "64", "--t-end", "200", "--backend", "cpu", "--save-paths"];
+    let s = stopped.display().to_string();
+    let args = TWO_CELLS;
     fn at<'a>(args: &[&'a str], d: &'a str) -> Vec<&'a str> {
         [args, &["--quiet", "--out", d]].concat()
     }
@@ -886,14 +885,7 @@ fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
     assert!(err.contains(says), "{err}");
     assert!(!torn.join("cell-1.partial.json").exists() && !copy.join("cell-1.partial.json").exists());
     // Resumed: cell 1 runs its other paths, to the sweep of an uninterrupted run.
-    let (out, _) = ensemble_ok(&[&at(&args, &s)[..], &["--resume"]].concat());
-    assert!(out.contains("1 run now, 1 already done"), "{out}");
-    ensemble_ok(&at(&args, &w));
-    assert_eq!(rows_without_wall(&stopped), rows_without_wall(&whole));
-    for f in ["paths-cell-0.csv", "paths-cell-1.csv"] {
-        assert!(std::fs::read(stopped.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
-    }
-    assert!(!stopped.join("cell-1.partial.json").exists() && !stopped.join("paths-cell-1.partial.csv").exists());
+    resumes_to_the_whole_sweep(&args, &stopped, &whole);
     // Stopped in its first cell, a sweep names no sweep.csv it has not written.
     let first = tmp_absent("sweep-first");
     let f = first.display().to_string();
@@ -1001,22 +993,7 @@ fn a_sweep_stopped_in_a_step_size_check_keeps_the_cells_paths_and_resume_runs_th
 fn a_directory_a_sweep_is_writing_is_refused_to_a_second_process() {
     let dir = tmp_absent("sweep-busy");
     let d = dir.display().to_string();
-    let args = [
-        "sweep",
-        "--c2",
-        "0.001,0.002",
-        "--paths",
-        "3000",
-        "--batch",
-        "64",
-        "--t-end",
-        "200",
-        "--backend",
-        "cpu",
-        "--save-paths",
-        "--out",
-        &d,
-    ];
+    let args = [&TWO_CELLS[..], &["--out", &d]].concat();
     let mut second = None;
     let o = ensemble_signalled_when(&args, libc::SIGTERM, |_| {
         if !temp_file_growing(&dir, "paths-cell-0.csv", 0) {
