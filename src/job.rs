@@ -175,9 +175,10 @@ pub(crate) fn scenario_differences(there: &Scenario, here: &Scenario) -> Vec<Str
 /// whose statistics, final states, wall time and `paths.csv` rows the report then
 /// includes: the same numbers as one run of every path. With `dir` and
 /// [`RunOptions::save_every`], the run's progress is saved into `dir` as it goes
-/// ([`RunDir::save_point`]): the files a stop at that batch would write, so that a process
-/// killed outright leaves an interrupted run that `--resume` continues. Nothing else is
-/// written here: see [`Ensemble::write`].
+/// ([`RunDir::save_progress`]): the files a stop at that batch would write, so that a
+/// process killed outright leaves an interrupted run that `--resume` continues (a save
+/// that fails is told in [`RunOutput::unsaved`]). Nothing else is written here: see
+/// [`Ensemble::write`].
 pub fn run_ensemble(
     res: &Resolved,
     engine: &Engine,
@@ -212,17 +213,18 @@ pub fn run_ensemble(
     };
     let mut save = |p: &runner::Progress<'_>| -> Result<()> {
         let Some(d) = dir else { return Ok(()) };
-        if let Some(w) = paths_csv.borrow_mut().as_mut() {
-            w.save_copy_in(d, PATHS_FILE)?;
-        }
-        let b = baselines.get_or_insert_with(|| deterministic_baselines(res));
-        let ens = Ensemble::of(res, engine, with_kept(p.output()), finals.borrow().clone(), Vec::new(), b.clone(), dir, save_paths);
-        if res.system.dim() == 2 {
-            // Path 0's trace is the same at every save: computed once.
-            let _ = ens.traced.set(traced.get_or_init(|| trace_path(res, 0)).clone());
-        }
-        ens.write(res, d)?;
-        d.save_point()
+        d.save_progress(|| {
+            if let Some(w) = paths_csv.borrow_mut().as_mut() {
+                w.save_copy_in(d, PATHS_FILE)?;
+            }
+            let b = baselines.get_or_insert_with(|| deterministic_baselines(res));
+            let ens = Ensemble::of(res, engine, with_kept(p.output()), finals.borrow().clone(), Vec::new(), b.clone(), dir, save_paths);
+            if res.system.dim() == 2 {
+                // Path 0's trace is the same at every save: computed once.
+                let _ = ens.traced.set(traced.get_or_init(|| trace_path(res, 0)).clone());
+            }
+            ens.write(res, d)
+        })
     };
     let output = runner::run_saving(
         res,

@@ -200,13 +200,34 @@ impl RunDir {
         self.write_json(MANIFEST_FILE, &Manifest { files: written }, true)
     }
 
-    /// Saves a run's progress: puts the files staged so far in place and writes the
-    /// manifest as [`RunDir::finish_run`] does, then stages the run's next writes again
-    /// ([`RunDir::stage_writes`]). The directory then holds an interrupted run, whole.
-    pub fn save_point(&self) -> Result<()> {
-        self.finish_run()?;
+    /// Saves a run's progress: `write` writes its files (staged, [`RunDir::stage_writes`]),
+    /// which then go into place with the manifest as [`RunDir::finish_run`] puts them, and
+    /// the run's next writes are staged again. The directory then holds an interrupted run,
+    /// whole. A save that fails (a full disk) removes the temporaries it had written and
+    /// leaves the directory as the last save left it.
+    pub fn save_progress(&self, write: impl FnOnce() -> Result<()>) -> Result<()> {
         self.stage_writes();
-        Ok(())
+        let before: Vec<PathBuf> = self.staged_temporaries();
+        let saved = write().and_then(|()| self.finish_run());
+        if saved.is_err() {
+            // Only the save's own: files staged before it (a finished paths.csv) stay.
+            if let Some(staged) = self.staged.lock().unwrap_or_else(|p| p.into_inner()).as_mut() {
+                staged.retain(|(tmp, _)| {
+                    let earlier = before.contains(tmp);
+                    if !earlier {
+                        let _ = std::fs::remove_file(tmp);
+                    }
+                    earlier
+                });
+            }
+        }
+        self.stage_writes();
+        saved
+    }
+
+    /// The temporary files staged now.
+    fn staged_temporaries(&self) -> Vec<PathBuf> {
+        self.staged.lock().unwrap_or_else(|p| p.into_inner()).iter().flatten().map(|(tmp, _)| tmp.clone()).collect()
     }
 
     /// Adds files to the manifest of the run already in this directory (the figures
@@ -321,7 +342,13 @@ impl RunDir {
     fn put(&self, tmp: PathBuf, path: PathBuf) -> Result<()> {
         match self.staged.lock().unwrap_or_else(|p| p.into_inner()).as_mut() {
             Some(staged) => {
-                staged.retain(|(_, p)| *p != path);
+                // A file written again replaces its earlier temporary, which goes.
+                if let Some(i) = staged.iter().position(|(_, p)| *p == path) {
+                    let (old, _) = staged.remove(i);
+                    if old != tmp {
+                        let _ = std::fs::remove_file(old);
+                    }
+                }
                 staged.push((tmp, path));
                 Ok(())
             }
@@ -637,7 +664,7 @@ impl PathsCsv {
     /// Appends the rows of paths `first .. first + count` of an interrupted run's
     /// `paths.csv` (a `--resume`, a shard's rerun, a sweep cell's), as
     /// [`PathsCsv::append_part`] does but for rows after them, which are left out: a save
-    /// of its progress cut off between its files ([`RunDir::save_point`] puts `paths.csv`
+    /// of its progress cut off between its files ([`RunDir::save_progress`] puts `paths.csv`
     /// in place before the file that says how many paths finished) leaves the rows of
     /// paths that count says nothing of, and they run again.
     pub fn append_saved(&mut self, part: &Path, first: u64, count: u64, field: &str) -> Result<()> {
@@ -708,7 +735,7 @@ impl PathsCsv {
 
     /// Flushes the rows so far and puts a copy of them in place in `dir` as `name` (at
     /// once, or with the run's other files when `dir` stages its writes): a run's saved
-    /// progress ([`RunDir::save_point`]). The file goes on growing.
+    /// progress ([`RunDir::save_progress`]). The file goes on growing.
     pub fn save_copy_in(&mut self, dir: &RunDir, name: &str) -> Result<()> {
         let path = self.path.clone();
         self.w.flush().map_err(|source| Error::Io { field: "--save-paths".into(), path, err: source })?;
@@ -962,7 +989,7 @@ mod tests {
     /// A run's saved progress: the staged files in place with the manifest, the rows so
     /// far copied beside the file still being written, and the next writes staged again.
     #[test]
-    fn a_save_point_puts_the_files_so_far_in_place_and_stages_the_rest() {
+    fn a_save_puts_the_files_so_far_in_place_and_stages_the_rest() {
         let tmp = tempfile::tempdir().unwrap();
         let path = tmp.path().join("run");
         let dir = RunDir::create(&path, "--out").unwrap();
@@ -970,10 +997,13 @@ mod tests {
         let mut rows = dir.paths_csv(&[0.1]).unwrap();
         rows.w.write_all(b"0,1e-1,,2e-2,0\n").unwrap();
         rows.save_copy_in(&dir, PATHS_FILE).unwrap();
-        dir.write("summary.json", b"first").unwrap();
         let placed = || names_in(&path).into_iter().filter(|n| !n.starts_with('.')).collect::<Vec<_>>();
-        assert!(placed().is_empty(), "{:?}", names_in(&path));
-        dir.save_point().unwrap();
+        dir.save_progress(|| {
+            dir.write("summary.json", b"first")?;
+            assert!(placed().is_empty(), "{:?}", names_in(&path));
+            Ok(())
+        })
+        .unwrap();
         let first = format!("{}0,1e-1,,2e-2,0\n", PathsCsv::header(&[0.1]));
         assert_eq!(std::fs::read_to_string(path.join(PATHS_FILE)).unwrap(), first);
         assert_eq!(placed(), [MANIFEST_FILE, PATHS_FILE, "summary.json"]);
@@ -982,8 +1012,23 @@ mod tests {
         dir.write("summary.json", b"second").unwrap();
         assert_eq!(std::fs::read(path.join("summary.json")).unwrap(), b"first");
         rows.finish_in(&dir, PATHS_FILE).unwrap();
+        // A save that fails (here at its second file) removes its own temporaries, keeps
+        // what was staged before it, and leaves the last save in place.
+        let failed = dir.save_progress(|| {
+            dir.write("stats.json", b"third")?;
+            Err(Error::Io { field: "--out".into(), path: path.join("x"), err: std::io::Error::other("disk full") })
+        });
+        assert!(failed.unwrap_err().to_string().contains("disk full"));
+        assert_eq!(std::fs::read(path.join("summary.json")).unwrap(), b"first");
+        assert_eq!(
+            names_in(&path).iter().filter(|n| n.starts_with('.')).count(),
+            2,
+            "the staged summary and paths.csv: {:?}",
+            names_in(&path)
+        );
         dir.finish_run().unwrap();
         assert_eq!(std::fs::read(path.join("summary.json")).unwrap(), b"second");
+        assert!(!path.join("stats.json").exists());
         assert_eq!(std::fs::read_to_string(path.join(PATHS_FILE)).unwrap(), first + "1,2e-1,,2e-2,0\n");
         // A sweep cell's copy goes straight into place.
         let mut cell = PathsCsv::create(&path.join("paths-cell-0.csv"), &[0.1]).unwrap();

@@ -264,6 +264,13 @@ impl SaveClock {
     }
 }
 
+/// The note on a run whose progress could not be saved ([`RunOutput::unsaved`], `why`).
+pub fn unsaved_note(why: &str) -> String {
+    format!(
+        "note: saving the run's progress failed ({why}), so it went on without saving again: a process killed before its end would have lost what had finished"
+    )
+}
+
 /// What a run has finished so far, handed to [`run_saving`]'s `save`.
 #[derive(Clone)]
 pub struct Progress<'a> {
@@ -278,7 +285,7 @@ pub struct Progress<'a> {
 impl Progress<'_> {
     /// As the output of a run stopped here (partial).
     pub fn output(&self) -> RunOutput {
-        RunOutput { acc: self.acc.clone(), paths_done: self.paths_done, partial: true, wall_s: self.wall_s }
+        RunOutput { acc: self.acc.clone(), paths_done: self.paths_done, partial: true, wall_s: self.wall_s, unsaved: None }
     }
 }
 
@@ -292,6 +299,9 @@ pub struct RunOutput {
     pub partial: bool,
     /// Wall time, seconds.
     pub wall_s: f64,
+    /// Why saving the run's progress stopped, where a save failed (a full disk): the run
+    /// went on to its end without saving again (default: None).
+    pub unsaved: Option<String>,
 }
 
 /// Checks statistics kept from an interrupted run of `res` (a `--resume`, a shard's or a
@@ -308,7 +318,13 @@ impl RunOutput {
     pub fn after(kept: &Accumulator, kept_paths: u64, kept_wall_s: f64, rest: RunOutput) -> RunOutput {
         let mut acc = kept.clone();
         acc.merge(&rest.acc);
-        RunOutput { acc, paths_done: kept_paths + rest.paths_done, partial: rest.partial, wall_s: kept_wall_s + rest.wall_s }
+        RunOutput {
+            acc,
+            paths_done: kept_paths + rest.paths_done,
+            partial: rest.partial,
+            wall_s: kept_wall_s + rest.wall_s,
+            unsaved: rest.unsaved,
+        }
     }
 }
 
@@ -451,7 +467,8 @@ pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn Fn
 /// [`run`], handing `save` what the run has finished after a batch (once `sink` has seen
 /// it) whenever [`RunOptions::save_every`] says a save is due: never after the last batch
 /// (the run's own end follows) nor once a stop is asked for (the stop writes what
-/// finished). An error from `save` ends the run with that error.
+/// finished). A save that fails (a full disk) does not end the run, which goes on
+/// without saving again and says why in [`RunOutput::unsaved`].
 pub fn run_saving(
     res: &Resolved,
     engine: &Engine,
@@ -487,6 +504,7 @@ pub fn run_saving(
     let mut paths_done = 0u64;
     let start = Instant::now();
     let mut clock = opts.save_every.map(|every| SaveClock::new(every, start));
+    let mut unsaved = None;
     let stopped = || opts.stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed));
     let mut on_batch = |b: BatchResult| -> Result<()> {
         accumulate(res, &mut acc, &b);
@@ -494,8 +512,13 @@ pub fn run_saving(
         sink(&b)?;
         if let Some(c) = clock.as_mut().filter(|c| paths_done < count as u64 && !stopped() && c.due(Instant::now())) {
             let began = Instant::now();
-            save(&Progress { acc: &acc, paths_done, wall_s: start.elapsed().as_secs_f64() })?;
-            c.saved(Instant::now(), began.elapsed());
+            match save(&Progress { acc: &acc, paths_done, wall_s: start.elapsed().as_secs_f64() }) {
+                Ok(()) => c.saved(Instant::now(), began.elapsed()),
+                Err(e) => {
+                    unsaved = Some(e.to_string());
+                    clock = None;
+                }
+            }
         }
         Ok(())
     };
@@ -509,7 +532,7 @@ pub fn run_saving(
         Err(Error::Interrupted) => true,
         Err(e) => return Err(e),
     };
-    Ok(RunOutput { acc, paths_done, partial, wall_s: start.elapsed().as_secs_f64() })
+    Ok(RunOutput { acc, paths_done, partial, wall_s: start.elapsed().as_secs_f64(), unsaved })
 }
 
 /// Runs several sweep cells that share a dispatch
@@ -581,6 +604,7 @@ fn run_cells_gpu(
     };
     let start = Instant::now();
     let mut clock = opts.save_every.map(|every| SaveClock::new(every, start));
+    let mut unsaved = None;
     let result =
         crate::gpu::engine::run_cells(ctx, cells, 0, count, opts.batch, &gpu_run_options(opts.per_path_phi), &progress, &mut |c, b| {
             accumulate(cells[c], &mut accs[c], &b);
@@ -594,8 +618,13 @@ fn run_cells_gpu(
                 let wall_s = start.elapsed().as_secs_f64() / cells.len() as f64;
                 let all: Vec<(usize, Progress<'_>)> =
                     accs.iter().zip(&done).enumerate().map(|(i, (acc, &paths_done))| (i, Progress { acc, paths_done, wall_s })).collect();
-                save(&all)?;
-                k.saved(Instant::now(), began.elapsed());
+                match save(&all) {
+                    Ok(()) => k.saved(Instant::now(), began.elapsed()),
+                    Err(e) => {
+                        unsaved = Some(e.to_string());
+                        clock = None;
+                    }
+                }
             }
             Ok(())
         });
@@ -610,7 +639,7 @@ fn run_cells_gpu(
     Ok(accs
         .into_iter()
         .zip(done)
-        .map(|(acc, paths_done)| RunOutput { acc, paths_done, partial: paths_done < count as u64, wall_s })
+        .map(|(acc, paths_done)| RunOutput { acc, paths_done, partial: paths_done < count as u64, wall_s, unsaved: unsaved.clone() })
         .collect())
 }
 
@@ -648,6 +677,39 @@ mod tests {
         assert!(c.due(t0));
         c.saved(t0 + s(0.01), s(0.01));
         assert!(!c.due(t0 + s(0.2)) && c.due(t0 + s(0.21)));
+    }
+
+    /// Saves see the paths finished so far, never the run's end; one that fails stops the
+    /// saving, not the run, and says why; neither changes the statistics.
+    #[test]
+    fn saves_see_the_finished_batches_and_a_failed_one_stops_only_the_saving() {
+        let res = crate::scenario::Scenario { paths: 40, t_end: 1.0, dt: 0.05, ..Default::default() }.resolve().unwrap();
+        let engine = Engine::Cpu(Precision::F32);
+        let opts = RunOptions { batch: Some(8), save_every: Some(Duration::ZERO), ..RunOptions::default() };
+        let plain = run(&res, &engine, &RunOptions { batch: Some(8), ..RunOptions::default() }, &mut |_| Ok(())).unwrap();
+        let mut seen = Vec::new();
+        let saving = run_saving(&res, &engine, &opts, &mut |_| Ok(()), &mut |p| {
+            assert_eq!(p.acc.paths, p.paths_done);
+            assert!(p.output().partial);
+            seen.push(p.paths_done);
+            Ok(())
+        })
+        .unwrap();
+        // The first after the first batch; the others as the saves' cost allows, never
+        // after the last batch.
+        assert!(seen[0] == 8 && seen.windows(2).all(|w| w[0] < w[1]), "{seen:?}");
+        assert!(seen.iter().all(|&n| n % 8 == 0 && n < 40), "{seen:?}");
+        assert_eq!((saving.acc, saving.unsaved), (plain.acc.clone(), None));
+        let mut calls = 0;
+        let failing = run_saving(&res, &engine, &opts, &mut |_| Ok(()), &mut |_| {
+            calls += 1;
+            Err(Error::invalid("--out", "disk full".to_string(), "room"))
+        })
+        .unwrap();
+        assert_eq!((calls, failing.paths_done, failing.partial), (1, 40, false));
+        assert!(failing.unsaved.as_deref().is_some_and(|w| w.contains("disk full")), "{:?}", failing.unsaved);
+        assert!(unsaved_note("disk full").contains("saving the run's progress failed (disk full)"));
+        assert_eq!(failing.acc, plain.acc);
     }
 
     #[test]

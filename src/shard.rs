@@ -429,11 +429,12 @@ pub fn run_shard(
         },
         // The shard a stop here would leave: its rerun continues it.
         &mut |p| {
-            if let Some(w) = paths_csv.borrow_mut().as_mut() {
-                w.save_copy_in(dir, PATHS_FILE)?;
-            }
-            dir.write_json(SHARD_FILE, &shard_file(with_kept(p.output()), finals.borrow().clone()), false)?;
-            dir.save_point()
+            dir.save_progress(|| {
+                if let Some(w) = paths_csv.borrow_mut().as_mut() {
+                    w.save_copy_in(dir, PATHS_FILE)?;
+                }
+                dir.write_json(SHARD_FILE, &shard_file(with_kept(p.output()), finals.borrow().clone()), false)
+            })
         },
     )?;
     if out.partial && out.paths_done == 0 {
@@ -442,6 +443,9 @@ pub fn run_shard(
         return Err(Error::Interrupted);
     }
     let out = with_kept(out);
+    if let Some(why) = &out.unsaved {
+        notice(crate::runner::unsaved_note(why));
+    }
     if let Some(w) = paths_csv.into_inner() {
         w.finish_in(dir, PATHS_FILE)?;
     }
@@ -500,7 +504,7 @@ pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_path
         crate::model::InitialCondition::Fixed(a0) => Some(DeterministicBaselines::run(&res, a0)),
         _ => None,
     };
-    let output = RunOutput { paths_done: acc.paths, acc, partial: false, wall_s };
+    let output = RunOutput { paths_done: acc.paths, acc, partial: false, wall_s, unsaved: None };
     let files = Files { timeseries: Some(TIMESERIES_FILE.into()), paths: parts.is_some().then(|| PATHS_FILE.into()) };
     let mut summary = crate::report::summarize(&res, backend, &output, baselines.as_ref().map(crate::report::baseline), files);
     summary.stream_version = stream_version;

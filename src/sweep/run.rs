@@ -47,7 +47,8 @@ pub struct SweepOptions<'a> {
     pub resume: bool,
     /// Hears, before anything runs, why a cell's kept paths cannot continue (another
     /// backend's arithmetic, rows `save_paths` needs and they lack, an unreadable file):
-    /// that cell runs from the start.
+    /// that cell runs from the start; and, after a cell, why saving its progress failed
+    /// ([`runner::unsaved_note`]).
     pub notice: &'a mut dyn FnMut(String),
 }
 
@@ -318,7 +319,7 @@ pub fn run_sweep(
             };
             let rest = res.scenario.paths - done;
             let out = if rest == 0 {
-                runner::RunOutput { acc: runner::new_accumulator(res), paths_done: 0, partial: false, wall_s: 0.0 }
+                runner::RunOutput { acc: runner::new_accumulator(res), paths_done: 0, partial: false, wall_s: 0.0, unsaved: None }
             } else {
                 let writer = std::cell::RefCell::new(writers.pop().flatten());
                 let range = RunOptions { range: Some((done as u32, rest as u32)), ..ropts.clone() };
@@ -383,6 +384,9 @@ pub fn run_sweep(
         } else {
             vec![None; group.len()]
         };
+        if let Some(why) = outs.iter().find_map(|o| o.unsaved.as_deref()) {
+            (opts.notice)(runner::unsaved_note(why));
+        }
         let ran_before = report.ran;
         for (((&(k, hash), out), check), writer) in group.iter().zip(&outs).zip(checks).zip(writers) {
             let res = &cells[*k];

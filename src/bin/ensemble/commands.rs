@@ -218,14 +218,19 @@ pub fn run(args: &RunArgs) -> Result<()> {
         r => r?,
     };
     out!("{}", summary_text(&ens.summary));
+    tell(ens.output.unsaved.as_deref().map(formation_ensemble::runner::unsaved_note), quiet);
     let partial = ens.output.partial;
     let mut check_stopped = false;
     if args.dt_check && !partial {
         if let Some(dir) = &dir {
             // Saved before the check, which takes as long as the run again: a process
             // killed in it keeps the finished run (--resume --dt-check adds the check).
-            ens.write(&res, dir)?;
-            dir.save_point()?;
+            if let Err(e) = dir.save_progress(|| ens.write(&res, dir)) {
+                tell(
+                    Some(format!("note: the finished run could not be saved before the step-size check ({e}); it is written after it")),
+                    quiet,
+                );
+            }
         }
         // A stop during the check keeps the finished run: it is written without the check.
         let opts = RunOptions { save_every: None, ..opts.clone() };
