@@ -152,7 +152,8 @@ pub struct RunInfo {
     pub paths_requested: u64,
     /// Paths that finished (equal to the request unless `partial`).
     pub paths_completed: u64,
-    /// True when the run was interrupted; the numbers cover the completed paths only.
+    /// True when the run was interrupted, and in a save of a run still going
+    /// (`--save-every`); the numbers cover the completed paths only.
     pub partial: bool,
     /// Paths with non-finite values (counted, never averaged).
     pub failed: u64,
