@@ -207,6 +207,10 @@ pub fn run_ensemble(
     let traced = std::cell::OnceCell::new();
     let n_ck = res.grid.n_checkpoints();
     let opts = &RunOptions { range: from.map(|_| (done as u32, (res.scenario.paths - done) as u32)).or(opts.range), ..opts.clone() };
+    let files = Files {
+        timeseries: dir.map(|_| TIMESERIES_FILE.to_string()),
+        paths: (dir.is_some() && save_paths).then(|| PATHS_FILE.to_string()),
+    };
     let with_kept = |out: RunOutput| match from {
         Some(c) => RunOutput::after(&c.acc, c.paths_done, c.wall_s, out),
         None => out,
@@ -218,7 +222,7 @@ pub fn run_ensemble(
                 w.save_copy_in(d, PATHS_FILE)?;
             }
             let b = baselines.get_or_insert_with(|| deterministic_baselines(res));
-            let ens = Ensemble::of(res, engine, with_kept(p.output()), finals.borrow().clone(), Vec::new(), b.clone(), dir, save_paths);
+            let ens = Ensemble::of(res, engine, with_kept(p.output()), finals.borrow().clone(), Vec::new(), b.clone(), files.clone());
             if res.system.dim() == 2 {
                 // Path 0's trace is the same at every save: computed once.
                 let _ = ens.traced.set(traced.get_or_init(|| trace_path(res, 0)).clone());
@@ -251,7 +255,7 @@ pub fn run_ensemble(
         w.finish_in(d, PATHS_FILE)?;
     }
     let baselines = baselines.unwrap_or_else(|| deterministic_baselines(res));
-    let ens = Ensemble::of(res, engine, output, finals.into_inner(), sample_phi, baselines, dir, save_paths);
+    let ens = Ensemble::of(res, engine, output, finals.into_inner(), sample_phi, baselines, files);
     if let Some(t) = traced.into_inner() {
         let _ = ens.traced.set(t);
     }
@@ -259,7 +263,7 @@ pub fn run_ensemble(
 }
 
 /// The noise-free runs of [`Ensemble::baselines`]: from a(0) when every path starts there.
-fn deterministic_baselines(res: &Resolved) -> Option<DeterministicBaselines> {
+pub(crate) fn deterministic_baselines(res: &Resolved) -> Option<DeterministicBaselines> {
     match &res.init {
         InitialCondition::Fixed(a0) => Some(DeterministicBaselines::run(res, a0)),
         _ => None,
@@ -331,9 +335,8 @@ pub fn check_disk(res: &Resolved, dir: &RunDir, paths: u64) -> Result<()> {
 }
 
 impl Ensemble {
-    /// The report of `output` (paths `finals` collected by [`collect_finals`]), written
-    /// into `dir` if any (with `paths.csv` where `save_paths`).
-    #[allow(clippy::too_many_arguments)]
+    /// The report of `output` (paths `finals` collected by [`collect_finals`]), whose
+    /// files are `files`.
     fn of(
         res: &Resolved,
         engine: &Engine,
@@ -341,13 +344,8 @@ impl Ensemble {
         finals: Vec<(u32, Vec<f64>)>,
         sample_phi: Vec<f32>,
         baselines: Option<DeterministicBaselines>,
-        dir: Option<&RunDir>,
-        save_paths: bool,
+        files: Files,
     ) -> Ensemble {
-        let files = Files {
-            timeseries: dir.map(|_| TIMESERIES_FILE.to_string()),
-            paths: (dir.is_some() && save_paths).then(|| PATHS_FILE.to_string()),
-        };
         let summary = report::summarize(res, BackendInfo::of(engine), &output, baselines.as_ref().map(report::baseline), files);
         let finals = first_finals(finals).unwrap_or_default();
         Ensemble { output, summary, finals, sample_phi, baselines, traced: std::cell::OnceCell::new() }

@@ -737,18 +737,21 @@ impl PathsCsv {
     /// once, or with the run's other files when `dir` stages its writes): a run's saved
     /// progress ([`RunDir::save_progress`]). The file goes on growing.
     pub fn save_copy_in(&mut self, dir: &RunDir, name: &str) -> Result<()> {
-        let path = self.path.clone();
-        self.w.flush().map_err(|source| Error::Io { field: "--save-paths".into(), path, err: source })?;
+        self.flush(&dir.file(name))?;
         dir.copy_in(&self.tmp, name)
     }
 
     /// As [`PathsCsv::save_copy_in`], to `path` outside a run directory's bookkeeping (a
     /// stopped sweep cell's rows, kept for its resume), atomically.
     pub fn save_copy_as(&mut self, path: &Path) -> Result<()> {
-        let io = |source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source };
-        self.w.flush().map_err(io)?;
+        self.flush(path)?;
         let tmp = copy_temporary("--save-paths", &self.tmp, path)?;
         rename_or_remove("--save-paths", &tmp, path)
+    }
+
+    /// Flushes the rows written so far to the temporary file; `path` names it in errors.
+    fn flush(&mut self, path: &Path) -> Result<()> {
+        self.w.flush().map_err(|source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source })
     }
 
     /// Flushes and renames the file into place.
@@ -777,9 +780,8 @@ impl PathsCsv {
     /// Flushes and syncs the temporary file, whose fate is then the caller's (a failure
     /// leaves it to the drop, which removes it); `path` names it in errors.
     fn flush_synced(&mut self, path: &Path) -> Result<()> {
-        let io = |source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source };
-        self.w.flush().map_err(io)?;
-        self.w.get_ref().sync_all().map_err(io)?;
+        self.flush(path)?;
+        self.w.get_ref().sync_all().map_err(|source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source })?;
         self.finished = true;
         Ok(())
     }

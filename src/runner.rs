@@ -264,6 +264,34 @@ impl SaveClock {
     }
 }
 
+/// A run's saving of its progress ([`RunOptions::save_every`]): when the next save is
+/// due, and why saving stopped where a save failed.
+struct Saving {
+    clock: Option<SaveClock>,
+    unsaved: Option<String>,
+}
+
+impl Saving {
+    fn new(every: Option<Duration>, start: Instant) -> Self {
+        Saving { clock: every.map(|every| SaveClock::new(every, start)), unsaved: None }
+    }
+
+    /// Runs `save` where `may` (paths are left and no stop was asked for) and a save is
+    /// due. One that fails ends the saving, its error kept for [`RunOutput::unsaved`]: the
+    /// run goes on.
+    fn offer(&mut self, may: bool, save: impl FnOnce() -> Result<()>) {
+        let Some(clock) = self.clock.as_mut().filter(|c| may && c.due(Instant::now())) else { return };
+        let began = Instant::now();
+        match save() {
+            Ok(()) => clock.saved(Instant::now(), began.elapsed()),
+            Err(e) => {
+                self.unsaved = Some(e.to_string());
+                self.clock = None;
+            }
+        }
+    }
+}
+
 /// The note on a run whose progress could not be saved ([`RunOutput::unsaved`], `why`).
 pub fn unsaved_note(why: &str) -> String {
     format!(
@@ -503,23 +531,15 @@ pub fn run_saving(
     };
     let mut paths_done = 0u64;
     let start = Instant::now();
-    let mut clock = opts.save_every.map(|every| SaveClock::new(every, start));
-    let mut unsaved = None;
+    let mut saving = Saving::new(opts.save_every, start);
     let stopped = || opts.stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed));
     let mut on_batch = |b: BatchResult| -> Result<()> {
         accumulate(res, &mut acc, &b);
         paths_done += b.n_paths as u64;
         sink(&b)?;
-        if let Some(c) = clock.as_mut().filter(|c| paths_done < count as u64 && !stopped() && c.due(Instant::now())) {
-            let began = Instant::now();
-            match save(&Progress { acc: &acc, paths_done, wall_s: start.elapsed().as_secs_f64() }) {
-                Ok(()) => c.saved(Instant::now(), began.elapsed()),
-                Err(e) => {
-                    unsaved = Some(e.to_string());
-                    clock = None;
-                }
-            }
-        }
+        saving.offer(paths_done < count as u64 && !stopped(), || {
+            save(&Progress { acc: &acc, paths_done, wall_s: start.elapsed().as_secs_f64() })
+        });
         Ok(())
     };
     let result =
@@ -532,7 +552,7 @@ pub fn run_saving(
         Err(Error::Interrupted) => true,
         Err(e) => return Err(e),
     };
-    Ok(RunOutput { acc, paths_done, partial, wall_s: start.elapsed().as_secs_f64(), unsaved })
+    Ok(RunOutput { acc, paths_done, partial, wall_s: start.elapsed().as_secs_f64(), unsaved: saving.unsaved })
 }
 
 /// Runs several sweep cells that share a dispatch
@@ -603,8 +623,7 @@ fn run_cells_gpu(
         !stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed))
     };
     let start = Instant::now();
-    let mut clock = opts.save_every.map(|every| SaveClock::new(every, start));
-    let mut unsaved = None;
+    let mut saving = Saving::new(opts.save_every, start);
     let result =
         crate::gpu::engine::run_cells(ctx, cells, 0, count, opts.batch, &gpu_run_options(opts.per_path_phi), &progress, &mut |c, b| {
             accumulate(cells[c], &mut accs[c], &b);
@@ -612,20 +631,12 @@ fn run_cells_gpu(
             sink(c, &b)?;
             // After the batch's last cell every cell holds the same paths.
             let stopped = stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed));
-            if let Some(k) = clock.as_mut().filter(|k| c + 1 == cells.len() && done[c] < count as u64 && !stopped && k.due(Instant::now()))
-            {
-                let began = Instant::now();
+            saving.offer(c + 1 == cells.len() && done[c] < count as u64 && !stopped, || {
                 let wall_s = start.elapsed().as_secs_f64() / cells.len() as f64;
                 let all: Vec<(usize, Progress<'_>)> =
                     accs.iter().zip(&done).enumerate().map(|(i, (acc, &paths_done))| (i, Progress { acc, paths_done, wall_s })).collect();
-                match save(&all) {
-                    Ok(()) => k.saved(Instant::now(), began.elapsed()),
-                    Err(e) => {
-                        unsaved = Some(e.to_string());
-                        clock = None;
-                    }
-                }
-            }
+                save(&all)
+            });
             Ok(())
         });
     if let (Some(b), None) = (&bar, &opts.bar) {
@@ -639,7 +650,7 @@ fn run_cells_gpu(
     Ok(accs
         .into_iter()
         .zip(done)
-        .map(|(acc, paths_done)| RunOutput { acc, paths_done, partial: paths_done < count as u64, wall_s, unsaved: unsaved.clone() })
+        .map(|(acc, paths_done)| RunOutput { acc, paths_done, partial: paths_done < count as u64, wall_s, unsaved: saving.unsaved.clone() })
         .collect())
 }
 

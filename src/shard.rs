@@ -4,7 +4,6 @@
 //! (seed, path) and the statistics are fixed-bin histograms and integer sums. Also the
 //! Slurm job-array scripts that run the shards and the merge on a cluster.
 
-use crate::cpu::reference::DeterministicBaselines;
 use crate::error::{Error, Result};
 use crate::report::{BackendInfo, Files, Program, Summary};
 use crate::rundir::{RunDir, PATHS_FILE, TIMESERIES_FILE};
@@ -500,10 +499,7 @@ pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_path
     if let Some(parts) = &parts {
         join_paths(&res, &out, parts, progress_bar)?;
     }
-    let baselines = match &res.init {
-        crate::model::InitialCondition::Fixed(a0) => Some(DeterministicBaselines::run(&res, a0)),
-        _ => None,
-    };
+    let baselines = crate::job::deterministic_baselines(&res);
     let output = RunOutput { paths_done: acc.paths, acc, partial: false, wall_s, unsaved: None };
     let files = Files { timeseries: Some(TIMESERIES_FILE.into()), paths: parts.is_some().then(|| PATHS_FILE.into()) };
     let mut summary = crate::report::summarize(&res, backend, &output, baselines.as_ref().map(crate::report::baseline), files);

@@ -144,6 +144,25 @@ fn cell_partial(hash: &str, engine: &Engine, out: &runner::RunOutput, rows: bool
     }
 }
 
+/// Saves cell `k`'s progress `out` as a stop keeps it, while it runs: a copy of its
+/// finished paths' rows where it writes them (`rows_so_far`), then its
+/// [`CELL_PARTIAL_PATTERN`] file, which says how many there are.
+fn save_cell(
+    dir: &RunDir,
+    k: usize,
+    hash: &str,
+    engine: &Engine,
+    out: &runner::RunOutput,
+    rows_so_far: Option<&mut PathsCsv>,
+) -> Result<()> {
+    let (json, rows) = partial_names(k);
+    let has_rows = rows_so_far.is_some();
+    if let Some(w) = rows_so_far {
+        w.save_copy_as(&dir.file(&rows))?;
+    }
+    dir.write_json(&json, &cell_partial(hash, engine, out, has_rows), false)
+}
+
 /// Removes cell `k`'s partial state (it finished, or starts again).
 fn remove_partial(dir: &RunDir, k: usize) {
     let (json, rows) = partial_names(k);
@@ -331,14 +350,7 @@ pub fn run_sweep(
                         Some(w) => w.write_batch(res, b),
                         None => Ok(()),
                     },
-                    &mut |p| {
-                        let (json, rows) = partial_names(*k);
-                        let mut w = writer.borrow_mut();
-                        if let Some(w) = w.as_mut() {
-                            w.save_copy_as(&dir.file(&rows))?;
-                        }
-                        dir.write_json(&json, &cell_partial(hash, engine, &with_kept(p.output()), w.is_some()), false)
-                    },
+                    &mut |p| save_cell(dir, *k, hash, engine, &with_kept(p.output()), writer.borrow_mut().as_mut()),
                 )?;
                 writers.push(writer.into_inner());
                 out
@@ -358,12 +370,7 @@ pub fn run_sweep(
                 &mut |cells| {
                     for (c, p) in cells {
                         let (k, hash) = group[*c];
-                        let (json, rows) = partial_names(*k);
-                        let mut w = shared.borrow_mut();
-                        if let Some(w) = w[*c].as_mut() {
-                            w.save_copy_as(&dir.file(&rows))?;
-                        }
-                        dir.write_json(&json, &cell_partial(hash, engine, &p.output(), w[*c].is_some()), false)?;
+                        save_cell(dir, *k, hash, engine, &p.output(), shared.borrow_mut()[*c].as_mut())?;
                     }
                     Ok(())
                 },

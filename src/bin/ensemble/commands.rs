@@ -233,7 +233,6 @@ pub fn run(args: &RunArgs) -> Result<()> {
             }
         }
         // A stop during the check keeps the finished run: it is written without the check.
-        let opts = RunOptions { save_every: None, ..opts.clone() };
         ens.summary.dt_check = dt_check_now(&res, &engine, &opts, &ens.output.acc, quiet)?;
         check_stopped = ens.summary.dt_check.is_none();
     }
