@@ -70,7 +70,16 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
     let s: Summary = dir.read_json(SUMMARY_FILE)?;
     let there = dir.path().display();
     let refuse = |problem: String, allowed: &str| Err(Error::invalid("--resume", problem, allowed));
-    if s.scenario_hash != res.scenario.hash_hex() || s.scenario != res.scenario {
+    if s.scenario_hash != res.hash_hex() || s.scenario != res.scenario {
+        if s.scenario == res.scenario {
+            return refuse(
+                format!(
+                    "{there} holds a run of these options whose input files read otherwise ({})",
+                    inputs_differ(&s.inputs, res, ["there", "here"])
+                ),
+                "the input files as the run read them (its summary.json has their values' hashes), or another --out",
+            );
+        }
         let differ = scenario_differences(&s.scenario, &res.scenario);
         return refuse(
             format!("{there} holds a run of another scenario ({})", differ.join("; ")),
@@ -139,7 +148,7 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
 /// as the user asked).
 pub fn replaced_interrupted_note(res: &Resolved, dir: &RunDir) -> Option<String> {
     let s: Summary = dir.read_json(SUMMARY_FILE).ok()?;
-    (s.run.partial && s.scenario_hash == res.scenario.hash_hex()).then(|| {
+    (s.run.partial && s.scenario_hash == res.hash_hex()).then(|| {
         format!(
             "note: {} holds an interrupted run of this scenario ({} of {} paths finished); this run replaces it and runs every path (--resume continues it instead)",
             dir.path().display(),
@@ -147,6 +156,20 @@ pub fn replaced_interrupted_note(res: &Resolved, dir: &RunDir) -> Option<String>
             s.run.paths_requested
         )
     })
+}
+
+/// How the input files a run read (`there`) differ from what `res` read, for a refusal:
+/// [`crate::scenario::input_differences`] with `names`, and where the run recorded none,
+/// that it was written before input files' values were recorded.
+pub(crate) fn inputs_differ(there: &[crate::scenario::InputFile], res: &Resolved, names: [&str; 2]) -> String {
+    let differ = crate::scenario::input_differences(there, &res.inputs, names);
+    if differ.is_empty() {
+        "the same values, another hash".into()
+    } else if there.is_empty() {
+        format!("{}; it was written by a build that did not record them", differ.join("; "))
+    } else {
+        differ.join("; ")
+    }
 }
 
 /// The keys of two scenarios' TOML whose values differ, as `key: A there, B here`.

@@ -318,8 +318,13 @@ pub struct Summary {
     pub program: Program,
     /// The fully resolved scenario.
     pub scenario: Scenario,
-    /// FNV-1a hash of the scenario's TOML.
+    /// FNV-1a hash of the scenario's TOML, continued over `inputs` where there are any
+    /// ([`Resolved::hash_hex`]).
     pub scenario_hash: String,
+    /// What the run read from its input files (a `file:` graph, targets or a(0)); absent
+    /// where it reads none (and in files written before it was recorded).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub inputs: Vec<crate::scenario::InputFile>,
     /// The noise-stream layout the numbers were drawn with ([`crate::rng::STREAM_VERSION`];
     /// files written before it was recorded read as 1).
     #[serde(default = "crate::rng::stream_version_1")]
@@ -471,7 +476,8 @@ pub fn summarize(res: &Resolved, backend: BackendInfo, out: &RunOutput, baseline
         schema: SUMMARY_SCHEMA.into(),
         program: Program::this(),
         scenario: res.scenario.clone(),
-        scenario_hash: res.scenario.hash_hex(),
+        scenario_hash: res.hash_hex(),
+        inputs: res.inputs.clone(),
         stream_version: crate::rng::STREAM_VERSION,
         backend,
         run: RunInfo {

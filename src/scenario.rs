@@ -157,11 +157,72 @@ impl TimeGrid {
     }
 }
 
+/// FNV-1a (64-bit) of `bytes`, continuing from `h` (start from [`FNV_OFFSET`]).
+pub(crate) fn fnv1a64(mut h: u64, bytes: &[u8]) -> u64 {
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// FNV-1a's offset basis.
+pub(crate) const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// What a run read from one of its input files (`--graph`, `--targets` or `--init`
+/// `file:PATH`): the scenario names only the path, so this is what tells a run of the
+/// file's present contents from one of the contents it had (a `--resume`, a shard's
+/// rerun, a merge and a sweep's resume refuse the second).
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct InputFile {
+    /// The scenario key: `graph`, `targets` or `init`.
+    pub key: String,
+    /// The option's value, `file:PATH`.
+    pub spec: String,
+    /// FNV-1a (64-bit, hex) of the values read: the edges in file order, or the
+    /// coordinates as `f64` bits (a(0) after `--recentre`); comments and spacing do not
+    /// change it, any changed value does.
+    pub values_fnv1a: String,
+}
+
+impl InputFile {
+    fn of(key: &str, spec: String, words: impl Iterator<Item = u64>) -> InputFile {
+        let h = words.fold(FNV_OFFSET, |h, w| fnv1a64(h, &w.to_le_bytes()));
+        InputFile { key: key.into(), spec, values_fnv1a: format!("{h:016x}") }
+    }
+}
+
+/// How the input files read `there` differ from those read `here`, one line per file
+/// (key and path) whose values differ: `--KEY SPEC: values FNV NAME0, FNV NAME1` with
+/// `names` (e.g. `["there", "here"]`; a file only one side read is `not read` on the
+/// other).
+pub fn input_differences(there: &[InputFile], here: &[InputFile], names: [&str; 2]) -> Vec<String> {
+    let mut seen: Vec<(&str, &str)> = Vec::new();
+    let mut out = Vec::new();
+    for f in there.iter().chain(here) {
+        let id = (f.key.as_str(), f.spec.as_str());
+        if seen.contains(&id) {
+            continue;
+        }
+        seen.push(id);
+        let find = |side: &[InputFile]| side.iter().find(|g| (g.key.as_str(), g.spec.as_str()) == id).map(|g| g.values_fnv1a.clone());
+        let (a, b) = (find(there), find(here));
+        if a != b {
+            let show = |h: Option<String>| h.unwrap_or_else(|| "not read".into());
+            out.push(format!("--{} {}: values {} {}, {} {}", f.key, f.spec, show(a), names[0], show(b), names[1]));
+        }
+    }
+    out
+}
+
 /// A scenario turned into the objects the integrators use.
 #[derive(Clone, Debug)]
 pub struct Resolved {
     /// The scenario it came from.
     pub scenario: Scenario,
+    /// What it read from its input files, in the order graph, targets, init (empty when
+    /// it reads none).
+    pub inputs: Vec<InputFile>,
     /// Graph, targets and schedule.
     pub system: System,
     /// Each path's initial condition.
@@ -177,6 +238,20 @@ pub struct Resolved {
 }
 
 impl Resolved {
+    /// The run's identity: [`Scenario::hash_hex`] where it reads no input file, else the
+    /// same hash continued over what it read ([`InputFile`]), so that runs of one path
+    /// with other contents never pass for one another.
+    pub fn hash_hex(&self) -> String {
+        if self.inputs.is_empty() {
+            return self.scenario.hash_hex();
+        }
+        let mut h = fnv1a64(FNV_OFFSET, self.scenario.to_toml().as_bytes());
+        for f in &self.inputs {
+            h = fnv1a64(h, format!("\n# input {} {} {}", f.key, f.spec, f.values_fnv1a).as_bytes());
+        }
+        format!("{h:016x}")
+    }
+
     /// What to tell the user when the horizon asked for, `asked`, is not a whole number of
     /// steps of dt: the run takes the nearest whole number and ends there; None when it is.
     pub fn horizon_note(&self, asked: f64) -> Option<String> {
@@ -323,12 +398,7 @@ impl Scenario {
 
     /// A stable hash of the scenario (FNV-1a of its TOML), to recognize runs of the same one.
     pub fn hash_hex(&self) -> String {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        for b in self.to_toml().bytes() {
-            h ^= b as u64;
-            h = h.wrapping_mul(0x0000_0100_0000_01b3);
-        }
-        format!("{h:016x}")
+        format!("{:016x}", fnv1a64(FNV_OFFSET, self.to_toml().as_bytes()))
     }
 
     /// Checks every field and builds the model; errors name the offending option.
@@ -421,7 +491,24 @@ impl Scenario {
         scenario.t_end = steps as f64 * self.dt;
         // More checkpoints than steps is every step (the default 100 on a short run).
         scenario.checkpoints = self.checkpoints.min(steps);
-        Ok(Resolved { scenario, system, init, grid, record, unstable_step: std::sync::OnceLock::new() })
+        let mut inputs = Vec::new();
+        if let GraphSpec::File(p) = &self.graph {
+            let g = &system.graph;
+            let words = std::iter::once(g.n_agents() as u64).chain(g.edges().iter().map(|&(i, j)| (i as u64) << 32 | j as u64));
+            inputs.push(InputFile::of("graph", format!("file:{p}"), words));
+        }
+        if let TargetSpec::File { path } = &self.targets {
+            let b = &system.targets;
+            inputs.push(InputFile::of(
+                "targets",
+                format!("file:{path}"),
+                std::iter::once(b.dim as u64).chain(b.b.iter().map(|x| x.to_bits())),
+            ));
+        }
+        if let (InitSpec::File { path }, InitialCondition::Fixed(a)) = (&self.init, &init) {
+            inputs.push(InputFile::of("init", format!("file:{path}"), a.iter().map(|x| x.to_bits())));
+        }
+        Ok(Resolved { scenario, inputs, system, init, grid, record, unstable_step: std::sync::OnceLock::new() })
     }
 }
 
@@ -548,6 +635,59 @@ mod tests {
         let back = Scenario::from_toml_str(&text, std::path::Path::new("x.toml")).unwrap();
         assert_eq!(back, r.scenario);
         assert_eq!(back.resolve().unwrap().system.graph, r.system.graph);
+    }
+
+    #[test]
+    fn input_files_are_known_by_the_values_read_from_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = |name: &str, text: &str| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, text).unwrap();
+            p.display().to_string()
+        };
+        let (graph, targets, init) =
+            (file("g.txt", "0 1\n1 2\n2 3\n"), file("b.txt", "0 0\n1 0\n2 0\n3 0\n"), file("a.txt", "0 1\n1 1\n2 1\n3 1\n"));
+        let s = Scenario {
+            graph: GraphSpec::File(graph.clone()),
+            targets: TargetSpec::File { path: targets.clone() },
+            init: InitSpec::File { path: init.clone() },
+            recentre: true,
+            ..Scenario::default()
+        };
+        let res = s.resolve().unwrap();
+        let keys: Vec<(&str, String)> = res.inputs.iter().map(|f| (f.key.as_str(), f.spec.clone())).collect();
+        assert_eq!(keys, [("graph", format!("file:{graph}")), ("targets", format!("file:{targets}")), ("init", format!("file:{init}"))]);
+        assert_ne!(res.hash_hex(), res.scenario.hash_hex(), "the values are part of the identity");
+        // Comments and spacing read as the same values; any other value does not.
+        file("g.txt", "# the path\n0   1\n\n1 2 # middle\n2 3\n");
+        assert_eq!(s.resolve().unwrap().hash_hex(), res.hash_hex());
+        for (name, text, key) in [
+            ("g.txt", "0 1\n1 3\n2 3\n", "graph"),
+            ("b.txt", "0 0\n1 0\n2 0.5\n3 -0.5\n", "targets"),
+            ("a.txt", "0 1\n1 1\n2 1\n3 2\n", "init"),
+        ] {
+            let before = std::fs::read_to_string(dir.path().join(name)).unwrap();
+            file(name, text);
+            let other = s.resolve().unwrap();
+            assert_eq!(other.scenario, res.scenario);
+            assert_ne!(other.hash_hex(), res.hash_hex(), "{key}");
+            let differ = input_differences(&res.inputs, &other.inputs, ["there", "here"]);
+            assert_eq!(differ.len(), 1, "{differ:?}");
+            assert!(
+                differ[0].starts_with(&format!("--{key} file:")) && differ[0].contains(" there, ") && differ[0].ends_with(" here"),
+                "{differ:?}"
+            );
+            file(name, &before);
+        }
+        assert_eq!(s.resolve().unwrap().hash_hex(), res.hash_hex());
+        // A scenario that reads no file keeps the scenario's own hash (runs written before
+        // input files were recorded stay continuable).
+        let plain = Scenario::default().resolve().unwrap();
+        assert!(plain.inputs.is_empty());
+        assert_eq!(plain.hash_hex(), plain.scenario.hash_hex());
+        let only_there = input_differences(&res.inputs, &[], ["there", "here"]);
+        assert_eq!(only_there.len(), 3);
+        assert!(only_there.iter().all(|d| d.ends_with("not read here")), "{only_there:?}");
     }
 
     #[test]

@@ -82,8 +82,12 @@ pub struct ShardFile {
     #[serde(default = "crate::rng::stream_version_1")]
     pub stream_version: u32,
 
-    /// Its hash.
+    /// Its hash, continued over `inputs` where there are any ([`Resolved::hash_hex`]).
     pub scenario_hash: String,
+    /// What the shard read from its input files (a `file:` graph, targets or a(0)); absent
+    /// where it reads none (and in files written before it was recorded).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub inputs: Vec<crate::scenario::InputFile>,
     /// Which shard.
     pub shard: ShardInfo,
     /// The backend that ran it.
@@ -236,6 +240,24 @@ pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, 
             "whole shards: rerun its task (the same `--shard` command into the same directory runs the paths it lacks)",
         ));
     }
+    // Shards of one scenario whose input files read otherwise are told as such, not as
+    // shards of two scenarios.
+    if let [(p0, s0), rest @ ..] = shards {
+        if let Some((p, s)) = rest.iter().find(|(_, s)| s.scenario == s0.scenario && s.inputs != s0.inputs) {
+            let names = [format!("in {}", p0.display()), format!("in {}", p.display())];
+            let differ = crate::scenario::input_differences(&s0.inputs, &s.inputs, [&names[0], &names[1]]);
+            return Err(Error::invalid(
+                "merge SHARD",
+                format!(
+                    "{} and {} ran the same options on input files that read otherwise ({})",
+                    p0.display(),
+                    p.display(),
+                    differ.join("; ")
+                ),
+                "shards that read the same input files (rerun the odd ones)",
+            ));
+        }
+    }
     let entries: Vec<(&Path, &str, ShardSpec)> =
         shards.iter().map(|(p, s)| (p.as_path(), s.scenario_hash.as_str(), s.shard.spec)).collect();
     let order = check_split(&entries, "scenario")?;
@@ -263,6 +285,18 @@ pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, 
     // Every shard's numbers must fit the scenario and the shard's own path count, so that
     // a damaged or edited file is refused by name rather than merged into nonsense.
     let res = first.scenario.resolve()?;
+    // The merge computes the deterministic baselines and the formation picture from the
+    // input files as they read now: they must be what the shards read.
+    if res.hash_hex() != first.scenario_hash {
+        return Err(Error::invalid(
+            "merge SHARD",
+            format!(
+                "the shards' input files read otherwise now than when the shards ran ({})",
+                crate::job::inputs_differ(&first.inputs, &res, ["in the shards", "now"])
+            ),
+            "the input files as the shards read them (their shard.json has their values' hashes), in the directory the shards ran in",
+        ));
+    }
     let fresh = crate::runner::new_accumulator(&res);
     for (p, s) in shards {
         let file = shard_json(p);
@@ -330,7 +364,7 @@ pub fn run_shard(
     let mut kept: Option<ShardFile> = None;
     if file.exists() {
         let done = read_shard(&file)?;
-        if done.scenario_hash == res.scenario.hash_hex() && done.shard.spec == spec {
+        if done.scenario_hash == res.hash_hex() && done.shard.spec == spec {
             let has_paths = done.paths_csv(dir.path()).is_some_and(|p| p.exists());
             match done.paths_done {
                 None if !save_paths || has_paths => return Ok(ShardOutcome::AlreadyDone),
@@ -370,6 +404,16 @@ pub fn run_shard(
                     }
                 }
             }
+        } else if done.scenario == res.scenario && done.shard.spec == spec {
+            return Err(Error::invalid(
+                "--shard",
+                format!(
+                    "{} holds shard {spec} of these options, whose input files read otherwise ({})",
+                    file.display(),
+                    crate::job::inputs_differ(&done.inputs, res, ["there", "here"])
+                ),
+                "the input files as the shard read them (its shard.json has their values' hashes), or an empty directory",
+            ));
         } else {
             return Err(Error::invalid(
                 "--shard",
@@ -404,7 +448,8 @@ pub fn run_shard(
         schema: SHARD_SCHEMA.into(),
         program: Program::this(),
         scenario: res.scenario.clone(),
-        scenario_hash: res.scenario.hash_hex(),
+        scenario_hash: res.hash_hex(),
+        inputs: res.inputs.clone(),
         stream_version: crate::rng::STREAM_VERSION,
         shard: ShardInfo { spec, first_path: first, paths: count },
         backend: BackendInfo::of(engine),

@@ -266,6 +266,23 @@ fn scenario_files_presets_and_dump_round_trip() {
     let (_, err) = text(&o);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("cooling") && err.contains("line 2"), "{err}");
+    // A file: path in a scenario file is read relative to the working directory, as on
+    // the command line (not relative to the scenario file).
+    std::fs::create_dir_all(dir.join("sub")).unwrap();
+    std::fs::write(dir.join("edges.txt"), "0 1\n1 2\n2 3\n3 4\n").unwrap();
+    std::fs::write(dir.join("sub/s.toml"), "graph = \"file:edges.txt\"\npaths = 4\nt_end = 1\n").unwrap();
+    let run_in = |cwd: &std::path::Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_ensemble"))
+            .args(["--scenario", &dir.join("sub/s.toml").display().to_string(), "--backend", "cpu", "--quiet"])
+            .current_dir(cwd)
+            .output()
+            .unwrap()
+    };
+    let o = run_in(&dir);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run_in(&dir.join("sub"));
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--graph: cannot read edges.txt"), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 #[test]

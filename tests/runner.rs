@@ -409,3 +409,33 @@ fn the_time_series_ends_at_t_where_the_checkpoints_do_not_divide_the_steps() {
     // The check has teeth: the fractions at T are neither 0 nor 1.
     assert!(rows[4][8..].iter().all(|f| f.parse::<f64>().is_ok_and(|f| f > 0.0 && f < 1.0)), "{csv}");
 }
+
+#[test]
+fn a_resume_refuses_a_run_whose_input_file_reads_otherwise_now() {
+    let dir = tmpdir("resume-inputs");
+    let (init, out) = (dir.join("a0.txt"), dir.join("run"));
+    let a0 = "-1 0.5\n1 0.5\n1.2 -0.3\n0.1 -1\n-1.3 0.3\n";
+    std::fs::write(&init, a0).unwrap();
+    let spec = format!("file:{}", init.display());
+    let o = out.display().to_string();
+    let args = ["--init", spec.as_str(), "--recentre", "--paths", "40", "--t-end", "5", "--backend", "cpu", "--quiet", "--out", o.as_str()];
+    ensemble_ok(&args);
+    let before = dir_contents(&out);
+    let summary: serde_json::Value = serde_json::from_slice(&before["summary.json"]).unwrap();
+    assert_eq!(summary["inputs"][0]["key"], "init");
+    let resume = [&args[..], &["--resume"]].concat();
+    // Another a(0) under the same name: its paths are not this run's.
+    std::fs::write(&init, a0.replace("0.1 -1", "0.1 -1.5")).unwrap();
+    let err = bad_input(&resume, "holds a run of these options whose input files read otherwise");
+    assert!(err.contains(&format!("--init {spec}: values ")) && err.contains(" there, "), "{err}");
+    assert_eq!(dir_contents(&out), before, "a refused resume changed the run");
+    // The same values with a comment: the run it was, kept as it is.
+    std::fs::write(&init, format!("# INIT\n{a0}")).unwrap();
+    ensemble_ok(&resume);
+    assert_eq!(dir_contents(&out)["stats.json"], before["stats.json"]);
+    // A scenario of no input file records none.
+    let plain = dir.join("plain").display().to_string();
+    ensemble_ok(&["--paths", "8", "--t-end", "1", "--backend", "cpu", "--quiet", "--out", &plain]);
+    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("plain/summary.json")).unwrap()).unwrap();
+    assert!(s.get("inputs").is_none(), "{s}");
+}

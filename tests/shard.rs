@@ -673,3 +673,56 @@ fn an_interrupted_shard_that_cannot_continue_says_why_and_runs_again_from_the_st
     assert_eq!(shard_json(&stopped), shard_json(&whole));
     assert!(std::fs::read(stopped.join("paths.csv")).unwrap() == std::fs::read(whole.join("paths.csv")).unwrap());
 }
+
+#[test]
+fn shards_whose_input_file_read_otherwise_are_refused_by_name() {
+    let base = tmpdir("inputs");
+    let edges = base.join("edges.txt");
+    let (path_graph, star) = ("0 1\n1 2\n2 3\n3 4\n", "0 1\n0 2\n0 3\n0 4\n");
+    let graph = format!("file:{}", edges.display());
+    let shard = |k: u32, out: &Path| {
+        let (spec, out) = (format!("{k}/2"), out.display().to_string());
+        ensemble(&["--graph", &graph, "--paths", "40", "--t-end", "5", "--backend", "cpu", "--quiet", "--shard", &spec, "--out", &out])
+    };
+    let (s0, s1, merged) = (base.join("s0"), base.join("s1"), base.join("merged"));
+    std::fs::write(&edges, path_graph).unwrap();
+    assert!(shard(0, &s0).status.success());
+    std::fs::write(&edges, star).unwrap();
+    assert!(shard(1, &s1).status.success());
+    let merge = || ensemble(&["merge", "--quiet", merged.to_str().unwrap(), s0.to_str().unwrap(), s1.to_str().unwrap()]);
+    // Two systems under one path: never merged into one.
+    let o = merge();
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("ran the same options on input files that read otherwise") && err.contains(&format!("--graph {graph}: values ")),
+        "{err}"
+    );
+    assert!(!merged.exists());
+    // The shard's rerun does not take its kept statistics for the file as it reads now.
+    let kept = std::fs::read(s0.join("shard.json")).unwrap();
+    let o = shard(0, &s0);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("holds shard 0/2 of these options, whose input files read otherwise") && err.contains(" there, "), "{err}");
+    assert_eq!(kept, std::fs::read(s0.join("shard.json")).unwrap());
+    // Shards of one reading merge; they record what they read.
+    std::fs::remove_dir_all(&s0).unwrap();
+    assert!(shard(0, &s0).status.success());
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(s0.join("shard.json")).unwrap()).unwrap();
+    assert_eq!(j["inputs"][0]["key"], "graph");
+    assert_eq!(j["inputs"][0]["spec"], graph.as_str());
+    // Edited since, the file would give the merge's baselines of another system.
+    std::fs::write(&edges, path_graph).unwrap();
+    let o = merge();
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("input files read otherwise now than when the shards ran") && err.contains(" in the shards, "), "{err}");
+    assert!(!merged.exists());
+    // Comments and spacing are not values: as the shards read it again.
+    std::fs::write(&edges, format!("# a star\n{}", star.replace(' ', "   "))).unwrap();
+    assert!(merge().status.success());
+    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(merged.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["inputs"], j["inputs"]);
+    assert_eq!(s["scenario_hash"], j["scenario_hash"]);
+}

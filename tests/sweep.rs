@@ -1032,3 +1032,23 @@ fn a_running_sweep_can_be_plotted_and_a_running_run_cannot() {
     bad_input(&["plot", &r], "is being written by another ensemble process");
     assert!(!run.join("phi_band.png").exists());
 }
+
+#[test]
+fn a_sweep_resume_refuses_cells_whose_input_file_reads_otherwise_now() {
+    let dir = tmpdir("sweep-inputs");
+    let (edges, out) = (dir.join("edges.txt"), dir.join("sweep"));
+    std::fs::write(&edges, "0 1\n1 2\n2 3\n3 4\n").unwrap();
+    let graph = format!("file:{}", edges.display());
+    let o = out.display().to_string();
+    let args = ["sweep", "--graph", &graph, "--c2", "0.001,0.01", "--paths", "16", "--t-end", "5", "--out", &o, "--quiet"];
+    let args = [&args[..], &["--backend", "cpu"]].concat();
+    ensemble_ok(&args);
+    let before = dir_contents(&out);
+    let meta: serde_json::Value = serde_json::from_slice(&before["sweep.json"]).unwrap();
+    assert_eq!(meta["inputs"].as_array().map(Vec::len), Some(1), "each file once: {meta}");
+    std::fs::write(&edges, "0 1\n0 2\n0 3\n0 4\n").unwrap();
+    let resume = [&args[..], &["--resume"]].concat();
+    let err = bad_input(&resume, "holds another sweep");
+    assert!(err.contains(&format!("--graph {graph}: values ")) && err.contains(" there, "), "{err}");
+    assert_eq!(dir_contents(&out), before, "a refused resume changed the sweep");
+}

@@ -80,7 +80,7 @@ pub fn cell_rows(cell: usize, res: &Resolved, acc: &Accumulator, check: Option<&
                 num(fq[3]),
                 num(fq[5]),
                 acc.failed,
-                s.hash_hex(),
+                res.hash_hex(),
                 backend.replace(',', ";"),
                 wall_s
             )
@@ -202,8 +202,13 @@ pub struct SweepMeta {
     pub axes: Vec<(String, Vec<String>)>,
     /// T = K/c2 per cell, when set.
     pub horizon_c2: Option<f64>,
-    /// FNV-1a hash of all cells' scenario hashes: the sweep's identity.
+    /// FNV-1a hash of all cells' scenario hashes ([`Resolved::hash_hex`]): the sweep's
+    /// identity.
     pub grid_hash: String,
+    /// What its cells read from input files (`file:` graphs, targets or a(0)), each file
+    /// once; absent where they read none (and in files written before it was recorded).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub inputs: Vec<crate::scenario::InputFile>,
     /// Number of cells.
     pub cells: usize,
     /// Which shard this directory holds (none: all cells).
@@ -218,11 +223,11 @@ impl SweepMeta {
 
     /// The description of a sweep of `cells` on `base` (this shard of it, if any).
     pub fn new(base: &Scenario, grid: &Grid, cells: &[Resolved], shard: Option<ShardSpec>) -> Self {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        for c in cells {
-            for b in c.scenario.hash_hex().bytes() {
-                h ^= b as u64;
-                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        let h = cells.iter().fold(crate::scenario::FNV_OFFSET, |h, c| crate::scenario::fnv1a64(h, c.hash_hex().as_bytes()));
+        let mut inputs: Vec<crate::scenario::InputFile> = Vec::new();
+        for f in cells.iter().flat_map(|c| &c.inputs) {
+            if !inputs.contains(f) {
+                inputs.push(f.clone());
             }
         }
         SweepMeta {
@@ -232,6 +237,7 @@ impl SweepMeta {
             axes: grid.axes.iter().map(|(p, v)| (p.name().to_string(), v.iter().map(|x| x.to_string()).collect())).collect(),
             horizon_c2: grid.horizon_c2,
             grid_hash: format!("{h:016x}"),
+            inputs,
             cells: cells.len(),
             shard,
         }
@@ -264,6 +270,9 @@ impl SweepMeta {
         if self.shard != here.shard {
             let show = |s: Option<ShardSpec>| s.map_or_else(|| "none".to_string(), |s| s.to_string());
             differ.push(format!("--shard: {} there, {} here", show(self.shard), show(here.shard)));
+        }
+        if differ.is_empty() {
+            differ = crate::scenario::input_differences(&self.inputs, &here.inputs, ["there", "here"]);
         }
         if differ.is_empty() {
             differ.push("the same options, other cells (written by another version of this program)".into());

@@ -109,8 +109,8 @@ fn partial_state(
     let here = crate::report::BackendInfo::of(engine);
     let why = if p.schema != CELL_PARTIAL_SCHEMA {
         format!("cell {k}'s {json} is of another format ({})", p.schema)
-    } else if p.scenario_hash != res.scenario.hash_hex() {
-        format!("the {n} kept paths of cell {k} are of another scenario")
+    } else if p.scenario_hash != res.hash_hex() {
+        format!("the {n} kept paths of cell {k} are of another scenario (or input files that read otherwise)")
     } else if p.stream_version != crate::rng::STREAM_VERSION {
         format!(
             "the {n} kept paths of cell {k} were drawn with noise-stream version {}, this program draws version {}",
@@ -250,7 +250,7 @@ pub fn run_sweep(
         if opts.shard.is_some_and(|s| k as u32 % s.count != s.index) {
             continue;
         }
-        let hash = res.scenario.hash_hex();
+        let hash = res.hash_hex();
         // Done only when every ε row of the cell is there (a file cut at a line boundary
         // can hold some of them).
         // With --dt-check, only a checked cell is done.
@@ -474,7 +474,7 @@ pub fn load_finished(dir: &RunDir, resume: bool, here: &SweepMeta) -> Result<Vec
             return Err(Error::invalid(
                 "--resume",
                 format!("{} holds another sweep ({})", dir.path().display(), differ.join("; ")),
-                "the options of the sweep it continues (its sweep.json has them), or another --out",
+                "the options and input files of the sweep it continues (its sweep.json has them and their values' hashes), or another --out",
             ));
         }
     }

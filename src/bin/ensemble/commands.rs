@@ -916,7 +916,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
                     "at most one shard per path",
                 ));
             }
-            formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "scenario", &res.scenario.hash_hex(), |p| {
+            formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "scenario", &res.hash_hex(), |p| {
                 formation_ensemble::shard::read_shard(p).ok().map(|s| (s.scenario_hash, s.shard.spec))
             })?;
             let mut merge = Vec::new();
