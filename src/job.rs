@@ -389,9 +389,18 @@ impl Ensemble {
 }
 
 /// The scenario at dt/2 (same seed, the same horizon in twice the steps): the rerun of
-/// the step-size check.
+/// the step-size check. It reads the input files again, so one edited since the run read
+/// it is refused: the check would compare two systems.
 pub fn half_step(res: &Resolved) -> Result<Resolved> {
-    Scenario { dt: res.scenario.dt / 2.0, ..res.scenario.clone() }.resolve()
+    let half = Scenario { dt: res.scenario.dt / 2.0, ..res.scenario.clone() }.resolve()?;
+    if half.inputs != res.inputs {
+        return Err(Error::invalid(
+            "--dt-check",
+            format!("the input files read otherwise at dt/2 than at dt ({})", inputs_differ(&res.inputs, &half, ["at dt", "at dt/2"])),
+            "input files left as they are until the step-size check has run",
+        ));
+    }
+    Ok(half)
 }
 
 /// The step-size check: reruns the scenario at dt/2 (same seed) on `engine` and compares
@@ -408,6 +417,20 @@ pub fn step_size_check(res: &Resolved, engine: &Engine, opts: &RunOptions, at_dt
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_step_size_check_refuses_an_input_file_edited_since_the_run_read_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let edges = dir.path().join("edges.txt");
+        std::fs::write(&edges, "0 1\n1 2\n2 3\n3 4\n").unwrap();
+        let s = Scenario { graph: crate::model::GraphSpec::File(edges.display().to_string()), t_end: 1.0, ..Scenario::default() };
+        let res = s.resolve().unwrap();
+        let half = half_step(&res).unwrap();
+        assert_eq!((half.inputs.clone(), half.grid.steps), (res.inputs.clone(), 2 * res.grid.steps));
+        std::fs::write(&edges, "0 1\n0 2\n0 3\n0 4\n").unwrap();
+        let e = half_step(&res).unwrap_err().to_string();
+        assert!(e.contains("--dt-check") && e.contains("read otherwise at dt/2 than at dt") && e.contains(" at dt, "), "{e}");
+    }
 
     #[test]
     fn first_finals_are_the_first_paths_in_order_or_none() {
