@@ -86,3 +86,30 @@ fn seeds_differ() {
     assert_ne!(rng::edge_normal(1, 0, 0, 0, 4), rng::edge_normal(2, 0, 0, 0, 4));
     assert_ne!(rng::edge_normal(1 << 32, 0, 0, 0, 4), rng::edge_normal(0, 0, 0, 0, 4));
 }
+
+/// The host-side streams' first values: a random tree's parents, random targets and the
+/// Gaussian and box initial conditions, for one seed (and one path), as bits. These are
+/// this layout's values, not published vectors: the draws go through `rand`'s and
+/// `rand_distr`'s algorithms, and a dependency update that changed one of them would
+/// change these streams under the same noise-stream version, letting `--resume` and
+/// `merge` join paths of two layouts. A failure here means [`rng::STREAM_VERSION`] (and
+/// the README's stream description) must change with them.
+#[test]
+fn host_streams_known_answers() {
+    use formation_ensemble::model::{Graph, InitSpec, InitialCondition, TargetSpec, Targets};
+    let tree = Graph::random_tree(9, 7).unwrap();
+    let parents: Vec<u32> = tree.edges().iter().map(|&(p, _)| p).collect();
+    let targets = Targets::build(&TargetSpec::Random { scale: 1.0 }, 3, Some(2), 7).unwrap();
+    let gaussian = InitialCondition::build(&InitSpec::Gaussian { sigma: 0.5 }, &targets, false).unwrap().sample(&targets, 7, 11);
+    let boxed = InitialCondition::build(&InitSpec::Box { half: 2.0 }, &targets, false).unwrap().sample(&targets, 7, 11);
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<u64>>();
+    assert_eq!(parents, [0, 0, 1, 3, 4, 2, 3, 2], "the random tree's parents");
+    let want_targets =
+        [0xbfb150a1b5e91d20, 0x3fc247621b616b17, 0x3f7ff0364850e9c0, 0x3fe309a864b57484, 0x3faea33ca2c81d10, 0xbfe79b80eb8dcf4a];
+    assert_eq!(bits(&targets.b), want_targets, "random targets");
+    let want_gaussian =
+        [0x3fa0c3b34065e235, 0x3fcddd91fe57b77c, 0xbfb4166191f15546, 0x3fb86c5239588a18, 0x3fa7690fe37cc865, 0xbfd509dd8d81fe44];
+    assert_eq!(bits(&gaussian), want_gaussian, "gaussian a(0) of path 11");
+    let want_box = [0x3fd9f2406d308906, 0x3ff280e48439fb54, 0xbfd2f5f149e1ed7a, 0xbff870434f052b6f, 0xbfbbf13c8d3a6e26, 0x3fd7bd7b2b2cc068];
+    assert_eq!(bits(&boxed), want_box, "box a(0) of path 11");
+}
