@@ -179,9 +179,9 @@ pub struct InputFile {
     pub key: String,
     /// The option's value, `file:PATH`.
     pub spec: String,
-    /// FNV-1a (64-bit, hex) of the values read: the edges in file order, or the
-    /// coordinates as `f64` bits (a(0) after `--recentre`); comments and spacing do not
-    /// change it, any changed value does.
+    /// FNV-1a (64-bit, hex) of the values read: the agent count and the edges in file
+    /// order, or the coordinates as `f64` bits (the targets' after their dimension; a(0)
+    /// after `--recentre`); comments and spacing do not change it, any changed value does.
     pub values_fnv1a: String,
 }
 
