@@ -562,27 +562,17 @@ pub fn run_saving(
 /// run with others gets an equal share of their wall time. A stop request ends the run
 /// after the batches already finished and marks every unfinished cell partial.
 pub fn run_cells(cells: &[&Resolved], engine: &Engine, opts: &RunOptions) -> Result<Vec<RunOutput>> {
-    run_cells_with(cells, engine, opts, &mut |_, _| Ok(()))
-}
-
-/// [`run_cells`], handing each batch to `sink` with the index of its cell among `cells`
-/// (a cell's batches in path order, as [`run`] hands them).
-pub fn run_cells_with(
-    cells: &[&Resolved],
-    engine: &Engine,
-    opts: &RunOptions,
-    sink: &mut dyn FnMut(usize, &BatchResult) -> Result<()>,
-) -> Result<Vec<RunOutput>> {
-    run_cells_saving(cells, engine, opts, sink, &mut |_| Ok(()))
+    run_cells_saving(cells, engine, opts, &mut |_, _| Ok(()), &mut |_| Ok(()))
 }
 
 /// The `save` of [`run_cells_saving`]: the cells' progress, each with its index.
 pub type SaveCells<'a> = dyn FnMut(&[(usize, Progress<'_>)]) -> Result<()> + 'a;
 
-/// [`run_cells_with`], handing `save` what the cells have finished, each with its index
-/// among `cells`, whenever [`RunOptions::save_every`] says a save is due (as
-/// [`run_saving`] does): on a GPU every cell of the group after the same batch (each with
-/// an equal share of the wall time so far), elsewhere the one cell running.
+/// [`run_cells`], handing each batch to `sink` with the index of its cell among `cells`
+/// (a cell's batches in path order, as [`run`] hands them), and `save` what the cells
+/// have finished, each with its index, whenever [`RunOptions::save_every`] says a save is
+/// due (as [`run_saving`] does): on a GPU every cell of the group after the same batch
+/// (each with an equal share of the wall time so far), elsewhere the one cell running.
 pub fn run_cells_saving(
     cells: &[&Resolved],
     engine: &Engine,

@@ -229,9 +229,10 @@ pub fn check_out_apart(out: &Path, field: &str, shards: &[PathBuf]) -> Result<()
 }
 
 /// Checks that the shards are one ensemble, each shard exactly once, and merges them.
-/// Returns the scenario, the merged statistics, the shards' backend
+/// Returns the resolved scenario (its input files read once, here, and checked against
+/// what the shards read), the merged statistics, the shards' backend
 /// ([`BackendInfo::of_shards`]), the longest wall time and the stream version.
-pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, BackendInfo, f64, u32)> {
+pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Resolved, Accumulator, BackendInfo, f64, u32)> {
     // An interrupted shard first: its rerun is what it needs, whatever else is missing.
     if let Some((p, s, k)) = shards.iter().find_map(|(p, s)| s.paths_done.map(|k| (p, s, k))) {
         return Err(Error::invalid(
@@ -326,7 +327,7 @@ pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Scenario, Accumulator, 
         ));
     }
     let backends: Vec<(u32, &BackendInfo)> = order.iter().map(|&k| (shards[k].1.shard.spec.index, &shards[k].1.backend)).collect();
-    Ok((first.scenario.clone(), acc, BackendInfo::of_shards(&backends), wall, first.stream_version))
+    Ok((res, acc, BackendInfo::of_shards(&backends), wall, first.stream_version))
 }
 
 /// What [`run_shard`] did.
@@ -520,7 +521,7 @@ pub struct Merged {
 /// copied: a damaged one is refused before any file of the merge is written into `out`).
 pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_paths: bool, progress_bar: bool) -> Result<Merged> {
     let shards = shard_paths.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<Result<Vec<_>>>()?;
-    let (scenario, acc, backend, wall_s, stream_version) = merge(&shards)?;
+    let (res, acc, backend, wall_s, stream_version) = merge(&shards)?;
     check_out_apart(out, field, shard_paths)?;
     if out.join(SHARD_FILE).exists() {
         return Err(Error::invalid(
@@ -540,7 +541,6 @@ pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_path
     out.check_holds_none(crate::sweep::csv::SWEEP_FILES)?;
     // All of the merge's files or none: an earlier merge in OUT stays whole otherwise.
     out.stage_writes();
-    let res = scenario.resolve()?;
     if let Some(parts) = &parts {
         join_paths(&res, &out, parts, progress_bar)?;
     }
@@ -552,7 +552,7 @@ pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_path
     out.write_timeseries(&res, &output.acc)?;
     out.write_stats(&output.acc)?;
     let finals = crate::job::first_finals(shards.iter().flat_map(|(_, s)| s.finals.iter().cloned()).collect());
-    let expected = (scenario.paths as usize).min(crate::figures::FORMATION_FINALS);
+    let expected = (res.scenario.paths as usize).min(crate::figures::FORMATION_FINALS);
     if let Some(finals) = finals.filter(|f| f.len() == expected) {
         crate::job::write_formation(&res, &out, &finals, baselines.as_ref())?;
     }
