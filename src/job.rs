@@ -131,8 +131,8 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
     if acc.paths != done || done == 0 || done >= res.scenario.paths {
         return Err(bad(STATS_FILE, format!("{} paths, but summary.json says {done} of {} finished", acc.paths, res.scenario.paths)));
     }
-    // Only the finished paths' (formation.json goes into place before summary.json, so a
-    // save cut between them leaves one more path's state there, which runs again).
+    // Only the finished paths' (formation.json holds the first paths' states whatever
+    // their number; a save cut between its files is completed when the directory opens).
     let finals = match dir.read_formation()? {
         Some(f) => {
             f.finals.iter().take(done as usize).enumerate().map(|(p, xy)| (p as u32, xy.iter().flatten().copied().collect())).collect()
@@ -430,6 +430,62 @@ mod tests {
         std::fs::write(&edges, "0 1\n0 2\n0 3\n0 4\n").unwrap();
         let e = half_step(&res).unwrap_err().to_string();
         assert!(e.contains("--dt-check") && e.contains("read otherwise at dt/2 than at dt") && e.contains(" at dt, "), "{e}");
+    }
+
+    /// A run killed in the middle of a save, its new `stats.json` in place beside the
+    /// `summary.json` of the save before (which `--resume` refused as malformed), is
+    /// continued: the next opening completes the cut save, and the resumed run ends with
+    /// the statistics of one uninterrupted run.
+    #[test]
+    fn a_run_killed_between_the_files_of_a_save_resumes_to_the_uninterrupted_statistics() {
+        use std::sync::{atomic::AtomicBool, atomic::Ordering, Arc};
+        let res = Scenario { paths: 64, t_end: 1.0, dt: 0.05, ..Scenario::default() }.resolve().unwrap();
+        let engine = Engine::Cpu(crate::cpu::backend::Precision::F32);
+        let batched = RunOptions { batch: Some(8), ..RunOptions::default() };
+        let whole = run_ensemble(&res, &engine, &batched, None, false, None).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("run");
+        // An interrupted run (stopped after its first batch): a summary of some paths.
+        let stop = Arc::new(AtomicBool::new(false));
+        let stopped = RunOptions { stop: Some(stop.clone()), ..batched.clone() };
+        let dir = RunDir::create(&path, "--out").unwrap();
+        dir.stage_writes();
+        let first = runner::run(&res, &engine, &stopped, &mut |_| {
+            stop.store(true, Ordering::SeqCst);
+            Ok(())
+        })
+        .unwrap();
+        assert!(first.partial && first.paths_done < 48, "{}", first.paths_done);
+        let first = Ensemble::of(
+            &res,
+            &engine,
+            first,
+            Vec::new(),
+            Vec::new(),
+            deterministic_baselines(&res),
+            Files { timeseries: Some(TIMESERIES_FILE.into()), paths: None },
+        );
+        first.write(&res, &dir).unwrap();
+        dir.finish_run().unwrap();
+        drop(dir);
+        // Its resumption saves after its first batch, and is killed before that save's
+        // summary.json goes into place.
+        let saving = RunOptions { save_every: Some(std::time::Duration::ZERO), ..batched.clone() };
+        let dir = RunDir::create(&path, "--out").unwrap();
+        dir.stage_writes();
+        let Earlier::Partial(c) = earlier_run(&res, &dir, &engine, false).unwrap() else { panic!("no partial run") };
+        let before = c.paths_done;
+        crate::rundir::cut::arm(SUMMARY_FILE, 0);
+        let cut =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_ensemble(&res, &engine, &saving, Some(&dir), false, Some(&c))));
+        assert!(cut.is_err(), "the save was cut");
+        drop(dir);
+        let dir = RunDir::create(&path, "--out").unwrap();
+        dir.stage_writes();
+        let Earlier::Partial(c) = earlier_run(&res, &dir, &engine, false).unwrap() else { panic!("no partial run") };
+        assert!(c.paths_done > before, "the cut save's {} paths, after {before}", c.paths_done);
+        let resumed = run_ensemble(&res, &engine, &batched, Some(&dir), false, Some(&c)).unwrap();
+        assert_eq!((resumed.output.paths_done, &resumed.output.acc), (64, &whole.output.acc));
     }
 
     #[test]

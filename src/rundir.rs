@@ -3,7 +3,8 @@
 //! mergeable statistics), `formation.json` (2-D runs), with `--save-paths` `paths.csv`,
 //! and for a shard `shard.json`. Every file is written to a temporary name in the same
 //! directory and renamed into place, so an interrupted run never leaves a half-written
-//! file that looks whole.
+//! file that looks whole; a save's files go into place as one commit (`.commit.json`),
+//! which the next opening completes where a kill cut it.
 
 use crate::error::{show_time, Error, Result};
 use crate::kernel::{BatchResult, NEVER};
@@ -31,6 +32,21 @@ pub const PATHS_FILE: &str = "paths.csv";
 
 /// `manifest.json`: the files the last run wrote into the directory.
 pub const MANIFEST_FILE: &str = "manifest.json";
+
+/// `.commit.json`: a save's renames and removals while they are being made
+/// ([`RunDir::finish_run`]); one left by a process killed meanwhile is completed by the
+/// next process that opens the directory, so the directory holds the whole save, never
+/// its new `stats.json` beside the summary before it.
+const COMMIT_FILE: &str = ".commit.json";
+
+/// `.commit.json`: what a save puts into place, by plain file name in the directory.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+struct Commit {
+    /// (temporary, final name), in order.
+    renames: Vec<(String, String)>,
+    /// The earlier run's files that the save does not write, removed after the renames.
+    removals: Vec<String>,
+}
 
 /// What a directory held before manifests were written: a run's own file names and the
 /// stems of its figures (each with `.png`, `.svg`, `.csv`).
@@ -104,6 +120,8 @@ impl RunDir {
         })?;
         let dir = RunDir::at(path, field, lock_directory(path, field)?);
         dir.check_writable()?;
+        // Before the stale temporaries go: a cut save's are still to be put in place.
+        dir.complete_cut_save()?;
         dir.remove_stale_temporaries();
         Ok(dir)
     }
@@ -187,17 +205,16 @@ impl RunDir {
     /// Ends a run: puts its staged files in place ([`RunDir::stage_writes`]), removes the
     /// files of the directory's previous run that this run did not write, and writes
     /// `manifest.json` listing this run's files.
+    /// All of it is one commit ([`RunDir::commit_staged`]): a process killed in the middle
+    /// leaves a directory that the next process to open it completes.
     pub fn finish_run(&self) -> Result<()> {
-        self.commit_staged()?;
         let written = self.written.lock().unwrap_or_else(|p| p.into_inner()).clone();
-        for old in self.previous_manifest().files {
-            // Only plain names inside the directory, never a path elsewhere.
-            let plain = !old.is_empty() && !old.contains(['/', '\\']) && old != ".." && old != ".";
-            if plain && !written.contains(&old) {
-                let _ = std::fs::remove_file(self.file(&old));
-            }
-        }
-        self.write_json(MANIFEST_FILE, &Manifest { files: written }, true)
+        let removals = self.previous_manifest().files.into_iter().filter(|old| plain_name(old) && !written.contains(old)).collect();
+        let text =
+            serde_json::to_string_pretty(&Manifest { files: written }).map_err(|e| self.io(MANIFEST_FILE, std::io::Error::other(e)))?;
+        self.stage_writes();
+        self.write(MANIFEST_FILE, text.as_bytes())?;
+        self.commit(removals)
     }
 
     /// Saves a run's progress: `write` writes its files (staged, [`RunDir::stage_writes`]),
@@ -252,7 +269,16 @@ impl RunDir {
                 "an existing directory: the --out of a run, a shard, a merge or a sweep",
             ));
         }
-        Ok(RunDir::at(path, field, None))
+        let dir = RunDir::at(path, field, None);
+        // A save cut by a kill is completed where no process writes the directory now (its
+        // lock is free); under a live writer, or where the file system has no locks to
+        // tell, the reader sees what the writer left so far.
+        if dir.file(COMMIT_FILE).exists() {
+            if let Ok(Some(lock)) = lock_directory(path, field) {
+                RunDir::at(path, field, Some(lock)).complete_cut_save()?;
+            }
+        }
+        Ok(dir)
     }
 
     fn at(path: &Path, field: &str, lock: Option<DirLock>) -> RunDir {
@@ -265,6 +291,7 @@ impl RunDir {
     pub fn open_to_add(path: &Path, field: &str) -> Result<RunDir> {
         let mut dir = RunDir::open(path, field)?;
         dir._lock = lock_directory(path, field)?;
+        dir.complete_cut_save()?;
         Ok(dir)
     }
 
@@ -356,21 +383,79 @@ impl RunDir {
         }
     }
 
-    /// Renames the staged files into place ([`RunDir::stage_writes`]) and ends staging;
-    /// [`RunDir::finish_run`] does it before the manifest, a directory that keeps none (a
-    /// merged sweep) on its own.
+    /// Renames the staged files into place ([`RunDir::stage_writes`]) and ends staging, as
+    /// one commit ([`RunDir::finish_run`] does it with the manifest; a directory that keeps
+    /// none, a merged sweep, on its own).
     pub fn commit_staged(&self) -> Result<()> {
-        let staged = self.staged.lock().unwrap_or_else(|p| p.into_inner()).take().unwrap_or_default();
-        let mut pending = staged.into_iter();
-        for (tmp, path) in pending.by_ref() {
-            if let Err(e) = rename_or_remove(&self.field, &tmp, &path) {
-                for (tmp, _) in pending {
-                    let _ = std::fs::remove_file(tmp);
-                }
-                return Err(e);
+        self.commit(Vec::new())
+    }
+
+    /// Puts the staged files in place and then removes `removals`, through `.commit.json`:
+    /// written (synced) before the first rename and removed after the last, so a process
+    /// killed in between leaves what the next one to open the directory completes
+    /// ([`RunDir::complete_cut_save`]). Where `.commit.json` cannot be written (a full
+    /// disk) nothing is renamed and the staged files stay staged (the caller's clean-up
+    /// removes them); where a rename fails, the commit stays for the next process to
+    /// complete.
+    fn commit(&self, removals: Vec<String>) -> Result<()> {
+        let staged = self.staged.lock().unwrap_or_else(|p| p.into_inner()).clone().unwrap_or_default();
+        if staged.is_empty() && removals.is_empty() {
+            self.staged.lock().unwrap_or_else(|p| p.into_inner()).take();
+            return Ok(());
+        }
+        let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let commit = Commit { renames: staged.iter().map(|(tmp, path)| (name(tmp), name(path))).collect(), removals };
+        let text = serde_json::to_string(&commit).map_err(|e| self.io(COMMIT_FILE, std::io::Error::other(e)))?;
+        write_atomic_as(&self.field, &self.file(COMMIT_FILE), text.as_bytes())?;
+        sync_directory(&self.path);
+        self.staged.lock().unwrap_or_else(|p| p.into_inner()).take();
+        self.apply(&commit)
+    }
+
+    /// Makes `commit`'s renames (those whose temporary is still there: a cut commit made
+    /// the others) and removals, then removes `.commit.json`.
+    fn apply(&self, commit: &Commit) -> Result<()> {
+        for (tmp, name) in &commit.renames {
+            #[cfg(test)]
+            cut::before(name);
+            let tmp = self.file(tmp);
+            if tmp.exists() {
+                std::fs::rename(&tmp, self.file(name)).map_err(|e| self.io(name, e))?;
             }
         }
-        Ok(())
+        for old in &commit.removals {
+            let _ = std::fs::remove_file(self.file(old));
+        }
+        sync_directory(&self.path);
+        std::fs::remove_file(self.file(COMMIT_FILE)).map_err(|e| self.io(COMMIT_FILE, e))
+    }
+
+    /// Completes the save of a process killed while it put its files in place (the
+    /// `.commit.json` it left), so that the directory holds that save whole. Only with the
+    /// directory's lock held (or where the file system has none): never a live writer's.
+    fn complete_cut_save(&self) -> Result<()> {
+        let path = self.file(COMMIT_FILE);
+        if !path.exists() {
+            return Ok(());
+        }
+        let text = std::fs::read_to_string(&path).map_err(|e| self.io(COMMIT_FILE, e))?;
+        let commit: Commit = serde_json::from_str(&text).map_err(|e| self.malformed(COMMIT_FILE, e.line(), e.to_string()))?;
+        let bad = commit.renames.iter().flat_map(|(t, n)| [t, n]).chain(&commit.removals).find(|n| !plain_name(n));
+        if let Some(n) = bad {
+            return Err(self.malformed(COMMIT_FILE, 1, format!("'{n}' is not a file name in the directory")));
+        }
+        self.apply(&commit).map_err(|e| {
+            Error::invalid(
+                &self.field,
+                format!("{} holds a save cut off by a kill ({COMMIT_FILE}) that cannot be completed: {e}", self.path.display()),
+                "a directory this user can write, so that opening it completes the save",
+            )
+        })
+    }
+
+    /// An I/O error on the directory's file `name`.
+    fn io(&self, name: &str, err: std::io::Error) -> Error {
+        Error::Io { field: self.field.clone(), path: self.file(name), err }
     }
 
     /// Writes a JSON file atomically (pretty when `pretty`).
@@ -490,6 +575,52 @@ fn lock_directory(path: &Path, field: &str) -> Result<Option<DirLock>> {
             "another directory, or this one once that process has finished (or was stopped)",
         )),
         Err(std::fs::TryLockError::Error(_)) => Ok(None),
+    }
+}
+
+/// A process killed in the middle of a save, for tests: [`cut::arm`] makes this thread's
+/// commit panic before a chosen rename, and the unwinding leaves the directory as a kill
+/// there would (the commit's temporaries and `.commit.json` stay; the lock goes).
+#[cfg(test)]
+pub(crate) mod cut {
+    use std::cell::RefCell;
+
+    thread_local!(static AT: RefCell<Option<(String, usize)>> = const { RefCell::new(None) });
+
+    /// Cuts this thread's commit before it renames `name` into place, after `skip` such
+    /// renames have gone through.
+    pub(crate) fn arm(name: &str, skip: usize) {
+        AT.with(|a| *a.borrow_mut() = Some((name.to_string(), skip)));
+    }
+
+    pub(super) fn before(name: &str) {
+        let hit = AT.with(|a| {
+            let mut a = a.borrow_mut();
+            match a.as_mut() {
+                Some((n, 0)) if n == name => a.take().is_some(),
+                Some((n, skip)) if n == name => {
+                    *skip -= 1;
+                    false
+                }
+                _ => false,
+            }
+        });
+        if hit {
+            panic!("cut before {name} went into place");
+        }
+    }
+}
+
+/// Whether `name` is a plain file name (inside the directory, never a path elsewhere).
+fn plain_name(name: &str) -> bool {
+    !name.is_empty() && !name.contains(['/', '\\']) && name != ".." && name != "."
+}
+
+/// Syncs a directory's entries (its renames) to disk, where the platform can (best effort:
+/// the files themselves are synced before they are renamed).
+fn sync_directory(path: &Path) {
+    if let Ok(d) = std::fs::File::open(path) {
+        let _ = d.sync_all();
     }
 }
 
@@ -867,6 +998,76 @@ mod tests {
         assert_eq!(std::fs::read_to_string(path.join(PATHS_FILE)).unwrap(), PathsCsv::header(&[0.1]));
         // c.txt was the earlier run's only.
         assert_eq!(names_in(&path), ["a.txt", "b.txt", MANIFEST_FILE, PATHS_FILE]);
+    }
+
+    /// A process killed in the middle of a save's renames (before any of its files, or
+    /// between any two) leaves the directory that the next process to open it completes:
+    /// every file of that save in place, the earlier run's others removed, nothing else.
+    /// Under a live writer a reader completes nothing.
+    #[test]
+    fn a_save_cut_between_its_renames_is_completed_by_the_next_opening() {
+        let tmp = tempfile::tempdir().unwrap();
+        let names = ["stats.json", "summary.json", MANIFEST_FILE];
+        for (k, cut_at) in names.iter().enumerate() {
+            for reopen in ["create", "open", "open_to_add", "read_shard"] {
+                let path = tmp.path().join(format!("run-{k}-{reopen}"));
+                let old = RunDir::create(&path, "--out").unwrap();
+                for name in ["stats.json", "summary.json", "old.txt"] {
+                    old.write(name, b"old").unwrap();
+                }
+                old.finish_run().unwrap();
+                drop(old);
+                let dir = RunDir::create(&path, "--out").unwrap();
+                super::cut::arm(cut_at, 0);
+                let cut = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    dir.save_progress(|| {
+                        dir.write("stats.json", b"new")?;
+                        dir.write("summary.json", b"new")
+                    })
+                }));
+                assert!(cut.is_err(), "the save was cut before {cut_at}");
+                drop(dir);
+                // Cut: the files before the cut are new, the rest old, the commit left.
+                for (j, name) in names[..2].iter().enumerate() {
+                    let want: &[u8] = if j < k { b"new" } else { b"old" };
+                    assert_eq!(std::fs::read(path.join(name)).unwrap(), want, "{name}, cut before {cut_at}");
+                }
+                assert!(path.join(COMMIT_FILE).exists());
+                // A reader beside a live writer completes nothing.
+                let writer = std::fs::File::open(&path).unwrap();
+                writer.try_lock().unwrap();
+                RunDir::open(&path, "plot DIR").unwrap();
+                assert!(path.join(COMMIT_FILE).exists(), "completed under a live writer");
+                writer.unlock().unwrap();
+                match reopen {
+                    "create" => drop(RunDir::create(&path, "--out").unwrap()),
+                    "open" => drop(RunDir::open(&path, "plot DIR").unwrap()),
+                    "open_to_add" => drop(RunDir::open_to_add(&path, "plot DIR").unwrap()),
+                    // A merge's reading of a shard (this is a run's directory: refused
+                    // after the completion).
+                    _ => assert!(crate::shard::read_shard(&path).unwrap_err().to_string().contains("not a shard")),
+                }
+                for name in &names[..2] {
+                    assert_eq!(std::fs::read(path.join(name)).unwrap(), b"new", "{name}, cut before {cut_at}, then {reopen}");
+                }
+                assert_eq!(names_in(&path), [MANIFEST_FILE, "stats.json", "summary.json"], "cut before {cut_at}, then {reopen}");
+                let m: Manifest = serde_json::from_slice(&std::fs::read(path.join(MANIFEST_FILE)).unwrap()).unwrap();
+                assert_eq!(m.files, ["stats.json", "summary.json"]);
+            }
+        }
+        // A commit that names a path elsewhere is refused, not followed.
+        let path = tmp.path().join("bad");
+        std::fs::create_dir(&path).unwrap();
+        std::fs::write(path.join(COMMIT_FILE), r#"{"renames":[["../x","y"]],"removals":[]}"#).unwrap();
+        let e = RunDir::create(&path, "--out").unwrap_err().to_string();
+        assert!(e.contains(COMMIT_FILE) && e.contains("'../x' is not a file name"), "{e}");
+        // One that cannot be completed (here its file's place is a directory) says so.
+        let path = tmp.path().join("stuck");
+        std::fs::create_dir_all(path.join("x/y")).unwrap();
+        std::fs::write(path.join(".x.1.tmp"), b"x").unwrap();
+        std::fs::write(path.join(COMMIT_FILE), r#"{"renames":[[".x.1.tmp","x"]],"removals":[]}"#).unwrap();
+        let e = RunDir::open(&path, "plot DIR").unwrap_err().to_string();
+        assert!(e.contains("plot DIR") && e.contains("holds a save cut off by a kill (.commit.json) that cannot be completed"), "{e}");
     }
 
     #[test]

@@ -141,6 +141,10 @@ fn shard_json(path: &Path) -> PathBuf {
 /// Reads a shard from its directory (or its `shard.json` itself).
 pub fn read_shard(path: &Path) -> Result<ShardFile> {
     let file = shard_json(path);
+    if path.is_dir() {
+        // Completes a save of the shard cut by a kill, as every opening of a run does.
+        crate::rundir::RunDir::open(path, "merge SHARD")?;
+    }
     if path.is_dir() && !file.exists() {
         // Say what the directory is instead, when it is something else this tool wrote.
         let what = if path.join(crate::sweep::SWEEP_META).exists() {
