@@ -389,18 +389,11 @@ impl Ensemble {
 }
 
 /// The scenario at dt/2 (same seed, the same horizon in twice the steps): the rerun of
-/// the step-size check. It reads the input files again, so one edited since the run read
-/// it is refused: the check would compare two systems.
+/// the step-size check, on the run's own system and a(0) ([`Resolved::with_dt`]): its
+/// input files are not read again, so the check compares one system at two steps even
+/// where a file was edited since the run read it.
 pub fn half_step(res: &Resolved) -> Result<Resolved> {
-    let half = Scenario { dt: res.scenario.dt / 2.0, ..res.scenario.clone() }.resolve()?;
-    if half.inputs != res.inputs {
-        return Err(Error::invalid(
-            "--dt-check",
-            format!("the input files read otherwise at dt/2 than at dt ({})", inputs_differ(&res.inputs, &half, ["at dt", "at dt/2"])),
-            "input files left as they are until the step-size check has run",
-        ));
-    }
-    Ok(half)
+    res.with_dt(res.scenario.dt / 2.0)
 }
 
 /// The step-size check: reruns the scenario at dt/2 (same seed) on `engine` and compares
@@ -418,18 +411,44 @@ pub fn step_size_check(res: &Resolved, engine: &Engine, opts: &RunOptions, at_dt
 mod tests {
     use super::*;
 
+    /// The rerun at dt/2 is the scenario resolved at dt/2, on the system the run read:
+    /// a file edited since changes nothing in it.
     #[test]
-    fn the_step_size_check_refuses_an_input_file_edited_since_the_run_read_it() {
+    fn the_step_size_check_reruns_the_system_the_run_read() {
         let dir = tempfile::tempdir().unwrap();
-        let edges = dir.path().join("edges.txt");
+        let (edges, b) = (dir.path().join("edges.txt"), dir.path().join("b.txt"));
         std::fs::write(&edges, "0 1\n1 2\n2 3\n3 4\n").unwrap();
-        let s = Scenario { graph: crate::model::GraphSpec::File(edges.display().to_string()), t_end: 1.0, ..Scenario::default() };
-        let res = s.resolve().unwrap();
-        let half = half_step(&res).unwrap();
-        assert_eq!((half.inputs.clone(), half.grid.steps), (res.inputs.clone(), 2 * res.grid.steps));
+        std::fs::write(&b, "0 0\n1 0\n2 0\n3 0\n4 0\n").unwrap();
+        let file = |p: &std::path::Path| p.display().to_string();
+        let files = Scenario {
+            graph: crate::model::GraphSpec::File(file(&edges)),
+            targets: crate::model::TargetSpec::File { path: file(&b) },
+            init: crate::model::InitSpec::Gaussian { sigma: 0.5 },
+            t_end: 1.0,
+            dt: 0.03,
+            checkpoints: 40,
+            ..Scenario::default()
+        };
+        for s in [files, Scenario { graph: crate::model::GraphSpec::Tree, t_end: 2.0, ..Scenario::default() }] {
+            let res = s.resolve().unwrap();
+            let half = half_step(&res).unwrap();
+            let again = Scenario { dt: res.scenario.dt / 2.0, ..res.scenario.clone() }.resolve().unwrap();
+            assert_eq!((half.grid, half.hash_hex(), &half.scenario), (again.grid, again.hash_hex(), &again.scenario));
+            assert_eq!(
+                (half.grid.steps, half.grid.t_end(), half.scenario.checkpoints),
+                (2 * res.grid.steps, res.grid.t_end(), res.scenario.checkpoints)
+            );
+            assert_eq!(
+                (half.system.graph.edges(), &half.system.targets.b, &half.init),
+                (again.system.graph.edges(), &again.system.targets.b, &again.init)
+            );
+        }
+        // Edited after the run read them: the rerun is of the run's system still.
         std::fs::write(&edges, "0 1\n0 2\n0 3\n0 4\n").unwrap();
-        let e = half_step(&res).unwrap_err().to_string();
-        assert!(e.contains("--dt-check") && e.contains("read otherwise at dt/2 than at dt") && e.contains(" at dt, "), "{e}");
+        let res = Scenario { graph: crate::model::GraphSpec::File(file(&edges)), t_end: 1.0, ..Scenario::default() }.resolve().unwrap();
+        std::fs::write(&edges, "0 1\n1 2\n2 3\n3 4\n").unwrap();
+        let half = half_step(&res).unwrap();
+        assert_eq!((half.system.graph.edges(), &half.inputs), (res.system.graph.edges(), &res.inputs));
     }
 
     /// A run killed in the middle of a save, its new `stats.json` in place beside the

@@ -252,6 +252,25 @@ impl Resolved {
         format!("{h:016x}")
     }
 
+    /// The same run on the grid of step `dt` (the same horizon, to the nearest whole step):
+    /// the system, a(0) and input files as this one has them, so nothing is read or built
+    /// again; equal to resolving the scenario with `dt` where the input files have not
+    /// changed since. The rerun of the step-size check.
+    pub fn with_dt(&self, dt: f64) -> Result<Resolved> {
+        let mut scenario = Scenario { dt, ..self.scenario.clone() };
+        let grid = scenario.time_grid()?;
+        scenario.fill_grid(&grid);
+        Ok(Resolved {
+            scenario,
+            inputs: self.inputs.clone(),
+            system: self.system.clone(),
+            init: self.init.clone(),
+            grid,
+            record: self.record.clone(),
+            unstable_step: std::sync::OnceLock::new(),
+        })
+    }
+
     /// What to tell the user when the horizon asked for, `asked`, is not a whole number of
     /// steps of dt: the run takes the nearest whole number and ends there; None when it is.
     pub fn horizon_note(&self, asked: f64) -> Option<String> {
@@ -401,18 +420,9 @@ impl Scenario {
         format!("{:016x}", fnv1a64(FNV_OFFSET, self.to_toml().as_bytes()))
     }
 
-    /// Checks every field and builds the model; errors name the offending option.
-    pub fn resolve(&self) -> Result<Resolved> {
-        if self.paths == 0 {
-            return Err(Error::invalid("--paths", "0", "an integer ≥ 1"));
-        }
-        if self.paths > u32::MAX as u64 {
-            return Err(Error::invalid(
-                "--paths",
-                format!("{}", self.paths),
-                "at most 2^32 − 1 paths (the Philox path counter is 32 bits)",
-            ));
-        }
+    /// The time grid of `dt` and `t_end` (the nearest whole number of steps), checked;
+    /// errors name the offending option.
+    fn time_grid(&self) -> Result<TimeGrid> {
         positive("--dt", self.dt, "a finite number > 0")?;
         positive("--t-end", self.t_end, "a finite number > 0")?;
         if self.dt > self.t_end {
@@ -434,6 +444,22 @@ impl Scenario {
         if self.checkpoints == 0 {
             return Err(Error::invalid("--checkpoints", "0", "an integer ≥ 1 (a number above the steps records every step)"));
         }
+        Ok(TimeGrid { dt: self.dt, steps, checkpoint_every: (steps / self.checkpoints).max(1) })
+    }
+
+    /// Checks every field and builds the model; errors name the offending option.
+    pub fn resolve(&self) -> Result<Resolved> {
+        if self.paths == 0 {
+            return Err(Error::invalid("--paths", "0", "an integer ≥ 1"));
+        }
+        if self.paths > u32::MAX as u64 {
+            return Err(Error::invalid(
+                "--paths",
+                format!("{}", self.paths),
+                "at most 2^32 − 1 paths (the Philox path counter is 32 bits)",
+            ));
+        }
+        let grid = self.time_grid()?;
         if self.eps.is_empty() {
             return Err(Error::invalid("--eps", "no threshold", EPS_ALLOWED));
         }
@@ -481,16 +507,13 @@ impl Scenario {
         };
         let init = InitialCondition::build(&self.init, &targets, self.recentre)?;
         let system = System::new(graph, targets, cooling)?;
-        let grid = TimeGrid { dt: self.dt, steps, checkpoint_every: (steps / self.checkpoints).max(1) };
         let record = RecordOptions { eps: self.eps.clone(), collision_threshold: self.collision_threshold, ..RecordOptions::default() };
         let mut scenario = self.clone();
         // Fill in what the defaults decided, so the scenario repeats the run exactly.
         scenario.agents = Some(graph_n(&system));
         scenario.dim = Some(system.dim());
         scenario.graph_seed = Some(graph_seed);
-        scenario.t_end = steps as f64 * self.dt;
-        // More checkpoints than steps is every step (the default 100 on a short run).
-        scenario.checkpoints = self.checkpoints.min(steps);
+        scenario.fill_grid(&grid);
         let mut inputs = Vec::new();
         if let GraphSpec::File(p) = &self.graph {
             let g = &system.graph;
@@ -509,6 +532,14 @@ impl Scenario {
             inputs.push(InputFile::of("init", format!("file:{path}"), a.iter().map(|x| x.to_bits())));
         }
         Ok(Resolved { scenario, inputs, system, init, grid, record, unstable_step: std::sync::OnceLock::new() })
+    }
+
+    /// Fills in what `grid` decided, so the scenario repeats it exactly: the horizon its
+    /// whole number of steps reaches, and no more checkpoints than steps (more is every
+    /// step: the default 100 on a short run).
+    fn fill_grid(&mut self, grid: &TimeGrid) {
+        self.t_end = grid.steps as f64 * grid.dt;
+        self.checkpoints = self.checkpoints.min(grid.steps);
     }
 }
 
