@@ -62,9 +62,15 @@ for _ in $(seq 60); do
 done
 sinfo
 
-# The ensemble as 4 array tasks plus the merge, and the same ensemble in one process.
-SCEN=(--paths 400 --graph circle --init gaussian:0.8 --dt 0.05 --t-end 100 --seed 7)
-"$BIN" slurm "${SCEN[@]}" --shards 4 --partition ci --time 00:10:00 --backend cpu --save-paths --out "$WORK/run" --submit
+# The ensemble as 4 array tasks plus the merge, and the same ensemble in one process. Its
+# graph is a file named relative to the directory the scripts are written from, and the
+# scripts are submitted by hand from another directory: the tasks read the same file
+# (#SBATCH --chdir). The sweep below is submitted by --submit.
+cd "$WORK"
+printf '0 1\n1 2\n2 3\n3 4\n4 0\n' > edges.txt
+SCEN=(--paths 400 --graph file:edges.txt --init gaussian:0.8 --dt 0.05 --t-end 100 --seed 7)
+"$BIN" slurm "${SCEN[@]}" --shards 4 --partition ci --time 00:10:00 --backend cpu --save-paths --out run
+(cd / && id="$(sbatch --parsable "$WORK/run/shards.sbatch")" && sbatch --dependency=afterok:"${id%%;*}" "$WORK/run/merge.sbatch")
 "$BIN" "${SCEN[@]}" --backend cpu --quiet --save-paths --out "$WORK/single" > /dev/null
 for _ in $(seq 180); do
   [ -f "$WORK/run/merged/summary.json" ] && [ -z "$(squeue -h 2>/dev/null)" ] && break

@@ -710,8 +710,16 @@ fn log_pattern(dir: &Path, name: &str) -> String {
     format!("{}/{name}", dir.display().to_string().replace('%', "%%"))
 }
 
-fn sbatch_header(name: &str, o: &SlurmOptions, log: &str) -> String {
-    let mut h = format!("#!/bin/bash\n#SBATCH --job-name={name}\n#SBATCH --output={}\n", sbatch_value(log));
+/// The `#SBATCH` lines of a job `name` logging to `log`, run in `cwd`: the directory the
+/// scripts were written from, so that the relative paths they were given (a `file:` input
+/// in `scenario.toml`, a sweep's `--scenario`) read the same files wherever the scripts
+/// are submitted from.
+fn sbatch_header(name: &str, o: &SlurmOptions, log: &str, cwd: &Path) -> String {
+    let mut h = format!(
+        "#!/bin/bash\n#SBATCH --job-name={name}\n#SBATCH --output={}\n#SBATCH --chdir={}\n",
+        sbatch_value(log),
+        sbatch_value(&cwd.display().to_string())
+    );
     if let Some(p) = &o.partition {
         h += &format!("#SBATCH --partition={}\n", sbatch_value(p));
     }
@@ -784,7 +792,7 @@ pub fn check_slurm_shards(
 /// Writes `DIR/shards.sbatch` (a job array of `count` tasks, each running shard
 /// `$SLURM_ARRAY_TASK_ID` into `DIR/shard-K`) and `DIR/merge.sbatch` (the merge into
 /// `DIR/merged`), and for an ensemble `DIR/scenario.toml`, which the tasks read; returns
-/// the two scripts.
+/// the two scripts. Both run in the working directory of this process (`--chdir`).
 pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &SlurmOptions) -> Result<(PathBuf, PathBuf)> {
     if let Some(t) = &o.time {
         check_slurm_time(t)?;
@@ -792,6 +800,7 @@ pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &Slurm
     let io = |source| Error::Io { field: "--out".into(), path: dir.to_path_buf(), err: source };
     std::fs::create_dir_all(dir).map_err(io)?;
     let dir = std::path::absolute(dir).map_err(io)?;
+    let cwd = std::env::current_dir().map_err(io)?;
     let exe_w = sh_word(&exe.display().to_string());
     let dir_w = sh_word(&dir.display().to_string());
     let task = match job {
@@ -811,7 +820,7 @@ pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &Slurm
             o.backend
         ),
     };
-    let mut shards = sbatch_header("fe-shards", o, &log_pattern(&dir, "shard-%a.log"));
+    let mut shards = sbatch_header("fe-shards", o, &log_pattern(&dir, "shard-%a.log"), &cwd);
     shards += &format!("#SBATCH --array=0-{}\n", count - 1);
     if let Some(g) = o.gpus_per_task {
         shards += &format!("#SBATCH --gpus-per-task={g}\n");
@@ -820,7 +829,7 @@ pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &Slurm
     shards += &task;
     let (SlurmJob::Run { merge, .. } | SlurmJob::Sweep { merge, .. }) = job;
     let merge_opts: String = merge.iter().map(|a| format!(" {}", sh_word(a))).collect();
-    let mut merge = sbatch_header("fe-merge", o, &log_pattern(&dir, "merge.log"));
+    let mut merge = sbatch_header("fe-merge", o, &log_pattern(&dir, "merge.log"), &cwd);
     merge += &format!(
         "# Merges the {count} shards once the array has succeeded (submitted with --dependency=afterok).\nset -euo pipefail\n{exe_w} merge{merge_opts} {dir_w}/merged {}\n",
         (0..count).map(|k| format!("{dir_w}/shard-{k}")).collect::<Vec<_>>().join(" ")

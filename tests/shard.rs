@@ -343,6 +343,9 @@ fn slurm_scripts_run_an_array_and_a_dependent_merge() {
     }
     let merge = std::fs::read_to_string(dir.join("merge.sbatch")).unwrap();
     assert!(merge.contains(" merge ") && merge.contains("shard-3"), "{merge}");
+    // Both run where the scripts were written, wherever they are submitted from.
+    let chdir = format!("#SBATCH --chdir=\"{}\"\n", std::env::current_dir().unwrap().display());
+    assert!(array.contains(&chdir) && merge.contains(&chdir), "{chdir}:\n{array}\n{merge}");
     assert!(String::from_utf8_lossy(&o.stdout).contains("--dependency=afterok"));
     // The scenario the tasks read is the resolved one.
     let scen = std::fs::read_to_string(dir.join("scenario.toml")).unwrap();
