@@ -458,13 +458,14 @@ mod tests {
     #[test]
     fn a_run_killed_between_the_files_of_a_save_resumes_to_the_uninterrupted_statistics() {
         use std::sync::{atomic::AtomicBool, atomic::Ordering, Arc};
-        let res = Scenario { paths: 64, t_end: 1.0, dt: 0.05, ..Scenario::default() }.resolve().unwrap();
+        let res = Scenario { paths: 640, t_end: 1.0, dt: 0.05, ..Scenario::default() }.resolve().unwrap();
         let engine = Engine::Cpu(crate::cpu::backend::Precision::F32);
         let batched = RunOptions { batch: Some(8), ..RunOptions::default() };
         let whole = run_ensemble(&res, &engine, &batched, None, false, None).unwrap();
         let tmp = tempfile::tempdir().unwrap();
         let path = tmp.path().join("run");
-        // An interrupted run (stopped after its first batch): a summary of some paths.
+        // An interrupted run (stopped after its first batch, with those in flight beside
+        // it on other threads): a summary of some paths, far from all.
         let stop = Arc::new(AtomicBool::new(false));
         let stopped = RunOptions { stop: Some(stop.clone()), ..batched.clone() };
         let dir = RunDir::create(&path, "--out").unwrap();
@@ -474,7 +475,7 @@ mod tests {
             Ok(())
         })
         .unwrap();
-        assert!(first.partial && first.paths_done < 48, "{}", first.paths_done);
+        assert!(first.partial && first.paths_done < 320, "{}", first.paths_done);
         let first = Ensemble::of(
             &res,
             &engine,
@@ -504,7 +505,7 @@ mod tests {
         let Earlier::Partial(c) = earlier_run(&res, &dir, &engine, false).unwrap() else { panic!("no partial run") };
         assert!(c.paths_done > before, "the cut save's {} paths, after {before}", c.paths_done);
         let resumed = run_ensemble(&res, &engine, &batched, Some(&dir), false, Some(&c)).unwrap();
-        assert_eq!((resumed.output.paths_done, &resumed.output.acc), (64, &whole.output.acc));
+        assert_eq!((resumed.output.paths_done, &resumed.output.acc), (640, &whole.output.acc));
     }
 
     #[test]

@@ -427,7 +427,10 @@ impl RunDir {
             let _ = std::fs::remove_file(self.file(old));
         }
         sync_directory(&self.path);
-        std::fs::remove_file(self.file(COMMIT_FILE)).map_err(|e| self.io(COMMIT_FILE, e))
+        match std::fs::remove_file(self.file(COMMIT_FILE)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(self.io(COMMIT_FILE, e)),
+            _ => Ok(()),
+        }
     }
 
     /// Completes the save of a process killed while it put its files in place (the
