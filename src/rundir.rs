@@ -976,16 +976,20 @@ mod tests {
         drop(copy);
     }
 
+    /// Leaves at `path` a finished run of the files `names`, each holding `old`.
+    fn old_run(path: &Path, names: &[&str]) {
+        let old = RunDir::create(path, "--out").unwrap();
+        for name in names {
+            old.write(name, b"old").unwrap();
+        }
+        old.finish_run().unwrap();
+    }
+
     #[test]
     fn staged_files_go_into_place_together_at_finish_run() {
         let tmp = tempfile::tempdir().unwrap();
         let path = tmp.path().join("run");
-        let old = RunDir::create(&path, "--out").unwrap();
-        for name in ["a.txt", "b.txt", "c.txt"] {
-            old.write(name, b"old").unwrap();
-        }
-        old.finish_run().unwrap();
-        drop(old);
+        old_run(&path, &["a.txt", "b.txt", "c.txt"]);
         let dir = RunDir::create(&path, "--out").unwrap();
         dir.stage_writes();
         dir.write("a.txt", b"new a").unwrap();
@@ -1014,12 +1018,7 @@ mod tests {
         for (k, cut_at) in names.iter().enumerate() {
             for reopen in ["create", "open", "open_to_add", "read_shard"] {
                 let path = tmp.path().join(format!("run-{k}-{reopen}"));
-                let old = RunDir::create(&path, "--out").unwrap();
-                for name in ["stats.json", "summary.json", "old.txt"] {
-                    old.write(name, b"old").unwrap();
-                }
-                old.finish_run().unwrap();
-                drop(old);
+                old_run(&path, &["stats.json", "summary.json", "old.txt"]);
                 let dir = RunDir::create(&path, "--out").unwrap();
                 super::cut::arm(cut_at, 0);
                 let cut = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
