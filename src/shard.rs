@@ -138,6 +138,16 @@ fn shard_json(path: &Path) -> PathBuf {
     }
 }
 
+/// What differs between the run of shard `s` and the run `res`, as `key: A there, B
+/// here`: the scenario's keys, or where they are the same, the input files' values.
+pub fn shard_differences(s: &ShardFile, res: &Resolved) -> Vec<String> {
+    if s.scenario == res.scenario {
+        crate::scenario::input_differences(&s.inputs, &res.inputs, ["there", "here"])
+    } else {
+        crate::job::scenario_differences(&s.scenario, &res.scenario)
+    }
+}
+
 /// Reads a shard from its directory (or its `shard.json` itself).
 pub fn read_shard(path: &Path) -> Result<ShardFile> {
     let file = shard_json(path);
@@ -756,14 +766,15 @@ pub fn sh_word(w: &str) -> String {
 /// Refuses a Slurm directory whose `shard-K` directories hold the shards of another job
 /// (another `what`, e.g. scenario, than `id`, or another number of shards than `count`),
 /// before any script is written: every task would fail on its directory. `found` reads
-/// the identity and shard of a directory (None where it holds no shard). Shards of this
-/// same job are fine: its tasks keep them.
+/// the identity and shard of a directory, with what differs from this job as `key: A
+/// there, B here` (None where it holds no shard). Shards of this same job are fine: its
+/// tasks keep them.
 pub fn check_slurm_shards(
     dir: &Path,
     count: u32,
     what: &str,
     id: &str,
-    found: impl Fn(&Path) -> Option<(String, ShardSpec)>,
+    found: impl Fn(&Path) -> Option<(String, ShardSpec, Vec<String>)>,
 ) -> Result<()> {
     let Ok(entries) = std::fs::read_dir(dir) else { return Ok(()) };
     let mut names: Vec<PathBuf> = entries
@@ -776,11 +787,12 @@ pub fn check_slurm_shards(
         .collect();
     names.sort();
     for p in names {
-        if let Some((other, spec)) = found(&p) {
+        if let Some((other, spec, differ)) = found(&p) {
             if other != id || spec.count != count {
+                let differ = if other != id && !differ.is_empty() { format!(" ({})", differ.join("; ")) } else { String::new() };
                 return Err(Error::invalid(
                     "--out",
-                    format!("{} holds shard {spec} of {what} {other}, not one of this {what} {id} in {count} shards", p.display()),
+                    format!("{} holds shard {spec} of {what} {other}{differ}, not one of this {what} {id} in {count} shards", p.display()),
                     "a new --out (or the same job as before: its finished shards are kept)",
                 ));
             }

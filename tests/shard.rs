@@ -454,6 +454,7 @@ fn slurm_scripts_of_an_ensemble_merge_into_one_run() {
     let scripts = std::fs::read(dir.join("shards.sbatch")).unwrap();
     for (extra, needle) in [
         (vec!["--shards", "3", "--seed", "9"], "shard-0 holds shard 0/3 of scenario "),
+        (vec!["--shards", "3", "--seed", "9"], "(graph_seed: 1 there, 9 here; seed: 1 there, 9 here), not one of this scenario"),
         (vec!["--shards", "4"], "not one of this scenario"),
     ] {
         let o = ensemble(&[&base[..], &extra[..], &SCENARIO[..SCENARIO.len() - 2]].concat());
@@ -513,6 +514,7 @@ fn slurm_scripts_of_a_sweep_merge_into_the_whole_sweep() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("shard-0 holds shard 0/3 of sweep ") && err.contains("not one of this sweep"), "{err}");
+    assert!(err.contains("(--c2: 0.02,0.05 there, 0.02,0.06 here), not one"), "{err}");
     assert_eq!(std::fs::read(dir.join("shards.sbatch")).unwrap(), scripts);
 
     // What cannot work is refused before anything is written, naming the option.
@@ -709,6 +711,17 @@ fn shards_whose_input_file_read_otherwise_are_refused_by_name() {
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("holds shard 0/2 of these options, whose input files read otherwise") && err.contains(" there, "), "{err}");
     assert_eq!(kept, std::fs::read(s0.join("shard.json")).unwrap());
+    // Nor does a Slurm job into a directory that holds it: the file is named.
+    let job = base.join("job");
+    std::fs::create_dir_all(job.join("shard-0")).unwrap();
+    for f in std::fs::read_dir(&s0).unwrap().flatten() {
+        std::fs::copy(f.path(), job.join("shard-0").join(f.file_name())).unwrap();
+    }
+    let o = ensemble(&["slurm", "--graph", &graph, "--paths", "40", "--t-end", "5", "--shards", "2", "--out", job.to_str().unwrap()]);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains(&format!("(--graph {graph}: values ")) && err.contains(" there, ") && err.contains(" here), not one"), "{err}");
+    assert!(!job.join("shards.sbatch").exists());
     // Shards of one reading merge; they record what they read.
     std::fs::remove_dir_all(&s0).unwrap();
     assert!(shard(0, &s0).status.success());

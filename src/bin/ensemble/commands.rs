@@ -917,7 +917,8 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
                 ));
             }
             formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "scenario", &res.hash_hex(), |p| {
-                formation_ensemble::shard::read_shard(p).ok().map(|s| (s.scenario_hash, s.shard.spec))
+                let s = formation_ensemble::shard::read_shard(p).ok()?;
+                Some((s.scenario_hash.clone(), s.shard.spec, formation_ensemble::shard::shard_differences(&s, &res)))
             })?;
             let mut merge = Vec::new();
             if args.plot {
@@ -988,7 +989,9 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             }
             let id = formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, None).grid_hash;
             formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "sweep", &id, |p| {
-                formation_ensemble::sweep::read_meta(p, "slurm --out").ok().map(|m| (m.grid_hash.clone(), m.shard_spec()))
+                let m = formation_ensemble::sweep::read_meta(p, "slurm --out").ok()?;
+                let here = formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, m.shard);
+                Some((m.grid_hash.clone(), m.shard_spec(), m.differences(&here)))
             })?;
             // The merge job draws the plot the sweep asks for.
             let merge = merge_figure_args(&cli.args);
