@@ -114,7 +114,7 @@ fn every_option_the_readme_mentions_is_taken_by_the_command_that_takes_it() {
     // The other programs' options the README names: cargo's and sbatch's, and the
     // throughput bench's (which its source must take).
     let cargo_and_sbatch =
-        ["--release", "--all-targets", "--bench", "--no-default-features", "--path", "--check", "--array", "--dependency"];
+        ["--release", "--all-targets", "--bench", "--no-default-features", "--path", "--check", "--array", "--dependency", "--chdir"];
     let bench = std::fs::read_to_string(root().join("benches/throughput.rs")).unwrap();
     let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
     let unknown: Vec<String> = long_options(&readme)
