@@ -588,7 +588,7 @@ fn numbers_far_from_one_print_in_exponent_form() {
         "--c2",
         "1e20",
         "--eps",
-        "1e-50,0.1",
+        "1e-30,0.1",
         "--collision-threshold",
         "1e-20",
         "--dt-check",
@@ -599,7 +599,7 @@ fn numbers_far_from_one_print_in_exponent_form() {
         "svg",
     ]);
     assert!(out.contains("(c1 = 1e-9, c2 = 1e20), T = 0.1, dt = 1e-5, scheme"), "{out}");
-    assert!(out.contains("  ε = 1e-50 ") && out.contains("(an edge shorter than 1e-20)"), "{out}");
+    assert!(out.contains("  ε = 1e-30 ") && out.contains("(an edge shorter than 1e-20)"), "{out}");
     assert!(out.contains("step-size check: dt = 1e-5 against dt/2 = 5e-6"), "{out}");
     assert!(err.contains("rerunning at dt = 5e-6"), "{err}");
     let svgs: String = std::fs::read_dir(&*dir)
@@ -608,7 +608,7 @@ fn numbers_far_from_one_print_in_exponent_form() {
         .filter(|e| e.path().extension().is_some_and(|x| x == "svg"))
         .map(|e| std::fs::read_to_string(e.path()).unwrap())
         .collect();
-    assert!(svgs.contains("c1 = 1e-9, c2 = 1e20") && svgs.contains("dt = 1e-5") && svgs.contains("ε = 1e-50"), "captions and legends");
+    assert!(svgs.contains("c1 = 1e-9, c2 = 1e20") && svgs.contains("dt = 1e-5") && svgs.contains("ε = 1e-30"), "captions and legends");
     assert!(!format!("{out}{err}{svgs}").contains("0000000000"), "{out}{err}");
 }
 

@@ -462,6 +462,7 @@ fn constants_beyond_f32_are_refused_before_anything_is_written_and_f64_runs_them
             "invalid --init: gaussian σ = 1e36 gives a mean Φ(a(0)) of 8e72, which does not fit",
         ),
         (vec!["--targets", "polygon:1e19", "--t-end", "1"], vec![], "invalid --init: Φ(a(0)) = 5e38 does not fit"),
+        (vec!["--eps", "0.1,1e-50", "--t-end", "1"], vec![], "invalid --eps: 1e-50 is below single precision's smallest normal number"),
     ];
     #[cfg(feature = "gpu")]
     cases.push((vec!["--c2", "1e39", "--t-end", "1"], vec!["--backend", "gpu"], "invalid --c2: 1e39 does not fit"));

@@ -25,6 +25,10 @@ pub trait Real:
     fn from_f32(x: f32) -> Self;
     /// Conversion from a parameter's `f64`.
     fn from_f64(x: f64) -> Self;
+    /// The threshold `t` for which `x < t` decides `(x as f64) < e` exactly, for every `x`
+    /// of this type (for `f32` [`crate::stats::f32_below_threshold`]: `e` rounded to the
+    /// nearest `f32` may lie below it, and an `e` below the smallest `f32` rounds to 0).
+    fn below_threshold(e: f64) -> Self;
     /// Widening for reports.
     fn to_f64(self) -> f64;
     /// Square root.
@@ -36,7 +40,7 @@ pub trait Real:
 }
 
 macro_rules! impl_real {
-    ($t:ty) => {
+    ($t:ty, $below:expr) => {
         impl Real for $t {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
@@ -49,6 +53,10 @@ macro_rules! impl_real {
             #[inline(always)]
             fn from_f64(x: f64) -> Self {
                 x as $t
+            }
+            #[inline(always)]
+            fn below_threshold(e: f64) -> Self {
+                $below(e)
             }
             #[inline(always)]
             fn to_f64(self) -> f64 {
@@ -69,8 +77,8 @@ macro_rules! impl_real {
         }
     };
 }
-impl_real!(f32);
-impl_real!(f64);
+impl_real!(f32, crate::stats::f32_below_threshold);
+impl_real!(f64, std::convert::identity);
 
 /// Not NaN and not infinite, by bits (as the shader tests it).
 #[inline]

@@ -326,7 +326,7 @@ impl<T: Real> LaneShape<T> {
             target: sys.targets.b.iter().map(|&v| T::from_f64(v)).collect(),
             target_edge: (0..sys.graph.n_edges()).map(|e| target_edge_padded(sys, e, T::from_f64)).collect(),
             n_eps: res.record.eps.len(),
-            eps: res.record.eps.iter().map(|&e| T::from_f64(e)).collect(),
+            eps: res.record.eps.iter().map(|&e| T::below_threshold(e)).collect(),
             dt: T::from_f64(res.grid.dt),
             collision_threshold: T::from_f64(res.record.collision_threshold),
             preset: Self::preset(dim, sys.graph.edges()),
@@ -1086,6 +1086,19 @@ fn advance_chunks<T: Real, const L: usize, G: Topology, const SIMD: bool>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The lanes' thresholds are the base parameters' (the GPU's and the scalar twin's):
+    /// Φ < ε as the `f64` comparison of Φ decides it, in `f32` also where ε's nearest
+    /// `f32` lies below it.
+    #[test]
+    fn the_lane_thresholds_decide_phi_below_eps_as_f64_does() {
+        let eps = vec![1.0f64.next_up(), 0.5];
+        let res = crate::scenario::Scenario { eps: eps.clone(), t_end: 1.0, ..Default::default() }.resolve().unwrap();
+        let params = crate::kernel::base_params(&res).eps[0];
+        assert_eq!(LaneShape::<f32>::new(&res).eps, params[..2]);
+        assert!(LaneShape::<f32>::new(&res).eps[0] > 1.0);
+        assert_eq!(LaneShape::<f64>::new(&res).eps, eps);
+    }
 
     /// The kernel reads a topology's rows unchecked, so a run-time graph with an edge past
     /// its agents is refused when the topology is built.

@@ -52,7 +52,10 @@ pub fn base_params(res: &Resolved) -> EmParams {
     let s = &res.scenario;
     let mut eps = [[0f32; 4]; 2];
     for (k, &e) in res.record.eps.iter().enumerate() {
-        eps[k / 4][k % 4] = e as f32;
+        // Φ < ε as the f64 comparison of the f32 Φ decides it, as the checkpoints' counts
+        // do: ε rounded to the nearest f32 can lie below it (an ε below the smallest f32
+        // rounds to 0, and no Φ, 0 included, was ever below it).
+        eps[k / 4][k % 4] = crate::stats::f32_below_threshold(e);
     }
     EmParams {
         seed_lo: s.seed as u32,

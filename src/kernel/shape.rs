@@ -83,6 +83,16 @@ pub fn check_fits_f32(res: &Resolved) -> Result<()> {
     if !fits(dt) {
         return Err(refuse("--dt", crate::error::show_num(dt), "dt"));
     }
+    // Below the smallest normal f32, Φ < ε is decided among subnormals, which a GPU may
+    // flush to 0 (WGSL allows it), and an ε below the smallest f32 rounds to 0 itself.
+    let normal = f32::MIN_POSITIVE as f64;
+    if let Some(&e) = res.record.eps.iter().find(|&&e| e < normal) {
+        return Err(Error::invalid(
+            "--eps",
+            format!("{} is below single precision's smallest normal number", crate::error::show_num(e)),
+            format!("ε ≥ {:e} for the f32 backends (--backend cpu --precision f64 or reference run it)", f32::MIN_POSITIVE),
+        ));
+    }
     // The kernels' time of the last step, as they compute it (step·dt in f32).
     let t_last = res.grid.steps as f32 * dt as f32;
     if !t_last.is_finite() {
@@ -368,6 +378,29 @@ mod tests {
         let [ha, hs, sa, _] = sh.hub_offsets();
         assert_eq!((sh.n_hubs, sh.n_segments), (1, 2));
         assert_eq!((sh.graph[ha], &sh.graph[hs..hs + 2], &sh.graph[sa..sa + 2]), (300, &[0u32, 2][..], &[300u32, 300][..]));
+    }
+
+    /// A threshold below the smallest normal `f32` is refused on the `f32` backends; the
+    /// kernels' thresholds decide `Φ < ε` as the `f64` comparison of the `f32` Φ does,
+    /// also where ε's nearest `f32` lies below it (1 + 2^−52 rounds to 1, and Φ = 1 is
+    /// below it).
+    #[test]
+    fn thresholds_decide_phi_below_eps_as_f64_does_and_subnormal_ones_are_refused() {
+        let with_eps = |eps: Vec<f64>| Scenario { eps, t_end: 1.0, ..Scenario::default() }.resolve().unwrap();
+        let e = check_fits_f32(&with_eps(vec![0.1, 1e-39])).unwrap_err();
+        assert!(e.is_bad_input(), "{e}");
+        assert!(
+            e.to_string()
+                .starts_with("invalid --eps: 1e-39 is below single precision's smallest normal number (allowed: ε ≥ 1.1754944e-38"),
+            "{e}"
+        );
+        assert!(check_fits_f32(&with_eps(vec![f32::MIN_POSITIVE as f64, 1e-3])).is_ok());
+        let above_one = 1.0f64.next_up();
+        let res = with_eps(vec![above_one, 0.5]);
+        // The GPU's and the scalar twin's thresholds (the lane kernel's: its own test).
+        let t = crate::kernel::base_params(&res).eps[0];
+        assert!(1.0f32 < t[0] && (1.0f32.next_up() as f64) >= above_one, "{t:?}");
+        assert_eq!(t[1], 0.5);
     }
 
     #[test]

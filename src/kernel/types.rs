@@ -41,7 +41,7 @@ pub struct EmParams {
     /// Time-stepping scheme ([`crate::model::Scheme::code`]: bit 0 averaged noise, bit 1
     /// trapezoidal drift).
     pub scheme: u32,
-    /// Thresholds ε (unused slots are 0).
+    /// Thresholds ε, each as the `f32` that decides `Φ < ε` exactly ([`crate::stats::f32_below_threshold`]; unused slots are 0).
     pub eps: [[f32; 4]; 2],
 }
 
