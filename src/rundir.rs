@@ -210,10 +210,8 @@ impl RunDir {
     pub fn finish_run(&self) -> Result<()> {
         let written = self.written.lock().unwrap_or_else(|p| p.into_inner()).clone();
         let removals = self.previous_manifest().files.into_iter().filter(|old| plain_name(old) && !written.contains(old)).collect();
-        let text =
-            serde_json::to_string_pretty(&Manifest { files: written }).map_err(|e| self.io(MANIFEST_FILE, std::io::Error::other(e)))?;
         self.stage_writes();
-        self.write(MANIFEST_FILE, text.as_bytes())?;
+        self.write_json(MANIFEST_FILE, &Manifest { files: written }, true)?;
         self.commit(removals)
     }
 

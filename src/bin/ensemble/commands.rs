@@ -918,7 +918,8 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             }
             formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "scenario", &res.hash_hex(), |p| {
                 let s = formation_ensemble::shard::read_shard(p).ok()?;
-                Some((s.scenario_hash.clone(), s.shard.spec, formation_ensemble::shard::shard_differences(&s, &res)))
+                let differ = formation_ensemble::shard::shard_differences(&s, &res);
+                Some((s.scenario_hash, s.shard.spec, differ))
             })?;
             let mut merge = Vec::new();
             if args.plot {
@@ -987,11 +988,12 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
                     "at most one shard per cell",
                 ));
             }
-            let id = formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, None).grid_hash;
-            formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "sweep", &id, |p| {
+            // Described once (every cell's hash); each shard's own is the same but its shard.
+            let here = formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, None);
+            formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "sweep", &here.grid_hash, |p| {
                 let m = formation_ensemble::sweep::read_meta(p, "slurm --out").ok()?;
-                let here = formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, m.shard);
-                Some((m.grid_hash.clone(), m.shard_spec(), m.differences(&here)))
+                let differ = m.differences(&formation_ensemble::sweep::SweepMeta { shard: m.shard, ..here.clone() });
+                Some((m.grid_hash.clone(), m.shard_spec(), differ))
             })?;
             // The merge job draws the plot the sweep asks for.
             let merge = merge_figure_args(&cli.args);
