@@ -140,7 +140,7 @@ fn shard_json(path: &Path) -> PathBuf {
 
 /// What differs between the run of shard `s` and the run `res`, as `key: A there, B
 /// here`: the scenario's keys, or where they are the same, the input files' values (as
-/// a shard's rerun tells them, [`crate::job::inputs_differ`]).
+/// a shard's rerun tells them, `job::inputs_differ`).
 pub fn shard_differences(s: &ShardFile, res: &Resolved) -> Vec<String> {
     if s.scenario == res.scenario {
         vec![crate::job::inputs_differ(&s.inputs, res, ["there", "here"])]
