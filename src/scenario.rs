@@ -327,6 +327,27 @@ impl Resolved {
         ))
     }
 
+    /// What to tell the user of an `f32` backend when a(0), the same for every path and
+    /// rounded to `f32` as those backends start from it, puts both agents of an edge at one
+    /// point that `f64` keeps apart (the first three named): there the `f32` backends start
+    /// with u_ij and λ_ij 0 on that edge and the `f64` ones do not. None when no edge's
+    /// agents meet by the rounding (agents at one point in `f64` already are
+    /// [`Resolved::coincident_start_note`]'s) or a(0) is drawn per path.
+    pub fn f32_coincident_start_note(&self) -> Option<String> {
+        let InitialCondition::Fixed(a0) = &self.init else { return None };
+        let rounded: Vec<f64> = a0.iter().map(|&v| v as f32 as f64).collect();
+        let apart = self.system.coincident_edges(a0);
+        let edges: Vec<usize> = self.system.coincident_edges(&rounded).into_iter().filter(|e| !apart.contains(e)).collect();
+        if edges.is_empty() {
+            return None;
+        }
+        let which = if edges.len() == 1 { "" } else { "each of " };
+        Some(format!(
+            "note: a(0) puts both agents of {which}{} closer than single precision tells apart: the f32 backends, which start from a(0) rounded to f32, start them at one point, where u_ij and λ_ij are 0 by definition (eqs. DEFIU and LAMBDA), and the f64 ones (--backend cpu --precision f64, or reference) keep them apart",
+            self.first_edges_named(&edges)
+        ))
+    }
+
     /// The first three of `edges` as `edge 1 = (1, 2)`, then how many more there are.
     fn first_edges_named(&self, edges: &[usize]) -> String {
         let named: Vec<String> = edges
@@ -575,6 +596,30 @@ mod tests {
         // A random a(0) is drawn per path: no note.
         r.init = InitialCondition::Gaussian { sigma: 0.5 };
         assert_eq!(r.coincident_start_note(), None);
+    }
+
+    #[test]
+    fn agents_of_an_edge_that_f32_puts_at_one_point_are_told() {
+        let mut r = Scenario::default().resolve().unwrap();
+        assert_eq!(r.f32_coincident_start_note(), None, "INIT1's agents are apart in f32");
+        let InitialCondition::Fixed(paper) = r.init.clone() else { panic!("INIT1 is fixed") };
+        // Agent 2 a rounding error of f64 but not of f32 away from agent 1: edge 1 = (1, 2).
+        let mut a0 = paper.clone();
+        a0[4] = paper[2] + 1e-3 * (paper[2] as f32).abs() as f64 * f32::EPSILON as f64;
+        a0[5] = paper[3];
+        assert_ne!(a0[4], paper[2]);
+        assert_eq!(a0[4] as f32, paper[2] as f32);
+        r.init = InitialCondition::Fixed(a0.clone());
+        assert_eq!(r.coincident_start_note(), None, "apart in f64");
+        let note = r.f32_coincident_start_note().unwrap();
+        assert!(note.contains("both agents of edge 1 = (1, 2) closer than single precision tells apart"), "{note}");
+        // Agents at one point in f64 already are the other note's, not this one's.
+        a0[4] = paper[2];
+        r.init = InitialCondition::Fixed(a0);
+        assert!(r.coincident_start_note().is_some());
+        assert_eq!(r.f32_coincident_start_note(), None);
+        r.init = InitialCondition::Box { half: 1.0 };
+        assert_eq!(r.f32_coincident_start_note(), None);
     }
 
     #[test]

@@ -778,6 +778,49 @@ fn agents_of_an_edge_at_one_point_in_a0_are_told() {
     assert!(!err.contains("one point"), "{err}");
 }
 
+/// An a(0) whose agents of an edge are apart in f64 but one point in f32 is told on the
+/// f32 backends, which start them there (the run's shortest edge is 0), and not on the f64
+/// ones, which keep them apart.
+#[test]
+fn agents_that_f32_puts_at_one_point_are_told_on_the_f32_backends() {
+    let dir = tmpdir("f32-coincident-start");
+    let file = dir.join("a0.txt");
+    // Agents 1 and 2 are 1e-8 apart: f64 tells them apart, f32 (spacing 6e-8 here) does not.
+    std::fs::write(&file, "0 0\n1 0\n1.00000001 0\n0 1\n0.5 0.5\n").unwrap();
+    let init = format!("file:{}", file.display());
+    let common = ["--graph", "path", "--init", &init, "--recentre", "--paths", "16", "--t-end", "1"];
+    const NOTE: &str = "note: a(0) puts both agents of edge 1 = (1, 2) closer than single precision tells apart";
+    let shortest = |extra: &[&str]| {
+        let out = dir.join(format!("run{}", extra.len())).display().to_string();
+        let (_, err) = ensemble_ok(&[&common[..], extra, &["--out", &out]].concat());
+        let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(Path::new(&out).join("summary.json")).unwrap()).unwrap();
+        (err, s["collisions"]["min_edge_length"][4].as_f64().unwrap())
+    };
+    let (err, f32_max) = shortest(&["--backend", "cpu"]);
+    assert!(err.contains(NOTE), "{err}");
+    assert_eq!(f32_max, 0.0, "every f32 path starts edge 1 at length 0");
+    for f64_args in [&["--backend", "cpu", "--precision", "f64"][..], &["--backend", "reference"]] {
+        let (err, shortest) = shortest(f64_args);
+        assert!(!err.contains("single precision"), "{f64_args:?}: {err}");
+        assert!(shortest > 0.0, "{f64_args:?}: an f64 path's edge 1 starts 1e-8 long");
+    }
+    let (_, err) = ensemble_ok(&[&common[..], &["--backend", "cpu", "--quiet"]].concat());
+    assert!(!err.contains("single precision"), "{err}");
+    let sweep = dir.join("sweep").display().to_string();
+    let (_, err) = ensemble_ok(&[&["sweep", "--c1", "0.1,0.2", "--backend", "cpu", "--out", &sweep][..], &common].concat());
+    assert!(err.contains(NOTE), "{err}");
+    let slurm = dir.join("slurm").display().to_string();
+    let (_, err) = ensemble_ok(&[&["slurm", "--shards", "2", "--backend", "cpu", "--out", &slurm][..], &common].concat());
+    assert!(err.contains(NOTE), "{err}");
+    let slurm_sweep = dir.join("slurm-sweep").display().to_string();
+    let (_, err) = ensemble_ok(
+        &[&["slurm", "--shards", "2", "--backend", "cpu", "--out", &slurm_sweep, "sweep", "--c1", "0.1,0.2"][..], &common].concat(),
+    );
+    assert!(err.contains(NOTE), "{err}");
+    let o = ensemble(&[&["verify", "--backend", "cpu"][..], &common].concat());
+    assert!(text(&o).1.contains(NOTE), "{:?}", text(&o));
+}
+
 /// A stdout that cannot be written (`> FILE` on a full disk; /dev/full answers every
 /// write with ENOSPC) fails the command, said once on stderr, after it wrote its files;
 /// a stderr that cannot be written fails nothing.

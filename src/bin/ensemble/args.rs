@@ -207,6 +207,16 @@ impl EngineArgs {
         Ok(formation_ensemble::kernel::check_fits_f32(res)?)
     }
 
+    /// What the arithmetic these options run in tells the user of `res` before it runs:
+    /// on the `f32` kernels, agents of an edge that a(0) rounded to `f32` puts at one point
+    /// ([`formation_ensemble::scenario::Resolved::f32_coincident_start_note`]).
+    pub fn precision_note(&self, res: &formation_ensemble::scenario::Resolved) -> Option<String> {
+        if self.backend == BackendChoice::Reference || self.precision() == Precision::F64 {
+            return None;
+        }
+        res.f32_coincident_start_note()
+    }
+
     /// Refuses a --batch of 0 and an --adapter or --precision the backend would not use
     /// ([`BackendChoice::check`]; an explicit f32 with the f64 reference), before anything
     /// is written.

@@ -157,6 +157,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
         return Ok(());
     }
     args.engine.check_fits(&res)?;
+    tell(args.engine.precision_note(&res), args.quiet);
     let quiet = args.quiet;
     // The stop on a signal is in place before anything is written or run.
     let opts = RunOptions { save_every: Some(args.save.every()), ..run_options(&args.engine, quiet) };
@@ -445,6 +446,7 @@ pub fn figure(args: &FigureArgs) -> Result<()> {
     let res = resolve_told(&scenario, args.quiet)?;
     args.engine.check()?;
     args.engine.check_fits(&res)?;
+    tell(args.engine.precision_note(&res), args.quiet);
     // The stop on a signal is in place before anything is written or run.
     let run = run_options(&args.engine, args.quiet);
     let out = RunDir::create(&args.out, "--out")?;
@@ -578,6 +580,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     for res in &cells {
         args.engine.check_fits(res)?;
     }
+    tell(cells.iter().find_map(|c| args.engine.precision_note(c)), args.quiet);
     let quiet = args.quiet;
     // The stop on a signal is in place before anything is written or run.
     let opts = RunOptions { save_every: Some(args.save.every()), ..run_options(&args.engine, quiet) };
@@ -774,6 +777,7 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
     let res = resolve(&args.scenario, args.quiet)?;
     formation_ensemble::verify::check_memory(&res)?;
     args.engine.check_fits(&res)?;
+    tell(args.engine.precision_note(&res), args.quiet);
     let engine = choose_engine(&args.engine, args.quiet)?;
     outln!("{}", report::scenario_line(&res.scenario));
     outln!("backend: {}", engine.describe());
@@ -907,6 +911,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             engine.check()?;
             let res = resolve(&args.scenario, args.quiet)?;
             engine.check_fits(&res)?;
+            tell(engine.precision_note(&res), args.quiet);
             // As a sweep has at most one shard per cell: a task without paths would only
             // wait in the queue.
             if args.shards as u64 > res.scenario.paths {
@@ -981,6 +986,7 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
                 tasks_engine.check_fits(res)?;
             }
             tell_sweep_notes(&base, &grid, &cells, args.quiet)?;
+            tell(cells.iter().find_map(|c| tasks_engine.precision_note(c)), args.quiet);
             if args.shards as usize > grid.len() {
                 return Err(bad(
                     "--shards",
