@@ -3,7 +3,7 @@
 //! the optional step-size check at dt/2, and write the run directory.
 
 use crate::cpu::reference::{trace_path, DeterministicBaselines, PathRecord};
-use crate::error::{Error, Result};
+use crate::error::{counted, Error, Result};
 use crate::figures::{formation_picture, FORMATION_FINALS};
 use crate::kernel::BatchResult;
 use crate::model::InitialCondition;
@@ -44,9 +44,13 @@ pub struct Continued {
     pub wall_s: f64,
     /// True when it wrote their rows into `paths.csv`.
     pub paths_csv: bool,
+    /// The paths it was asked for (`--paths`): fewer than this run's where this run adds
+    /// paths to it.
+    pub paths_requested: u64,
 }
 
-/// What `run --resume` found in the run directory.
+/// What `run --resume` found in the run directory (a complete run of fewer paths of the
+/// same scenario is [`Earlier::Partial`]: its paths are this run's first).
 #[derive(Clone, Debug)]
 pub enum Earlier {
     /// No run: every path runs.
@@ -58,9 +62,11 @@ pub enum Earlier {
 }
 
 /// Reads the run in `dir` for `run --resume` on `engine` (with `save_paths`, as this run
-/// asks): nothing, a complete run, or an interrupted one to continue. Refused (field
+/// asks): nothing, a complete run, or one to continue: interrupted, or of the same
+/// scenario with fewer paths (a path's noise and a(0) depend on its index only, so that
+/// run's paths are this one's first and the rest are added to them). Refused (field
 /// `--resume`), before anything runs, when the directory's run is of another scenario
-/// (naming the keys that differ), of another noise stream, ran on a backend of other
+/// (naming the keys that differ; more paths than this run's among them), of another noise stream, ran on a backend of other
 /// arithmetic (the continued paths would not be the bits of one run), or wrote
 /// `paths.csv` where this run does not ask for it, or the other way round.
 pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bool) -> Result<Earlier> {
@@ -70,7 +76,25 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
     let s: Summary = dir.read_json(SUMMARY_FILE)?;
     let there = dir.path().display();
     let refuse = |problem: String, allowed: &str| Err(Error::invalid("--resume", problem, allowed));
-    if s.scenario_hash != res.hash_hex() || s.scenario != res.scenario {
+    let requested = s.scenario.paths;
+    // The run as this one would be with its --paths.
+    let with_its_paths = res.with_paths(requested);
+    let same_but_paths = s.scenario_hash == with_its_paths.hash_hex() && s.scenario == with_its_paths.scenario;
+    // Another --paths of the same scenario: its finished paths are this run's first.
+    let adds_paths = same_but_paths && requested != res.scenario.paths;
+    let finished = s.run.paths_completed;
+    if adds_paths && finished >= res.scenario.paths {
+        return refuse(
+            format!(
+                "{there} holds {} of a run of {}, and this run asks for {}",
+                counted(finished, "finished path"),
+                requested,
+                counted(res.scenario.paths, "path")
+            ),
+            &format!("--paths {requested} (the run it continues) or any number above {finished}, which adds paths to it; or another --out"),
+        );
+    }
+    if !adds_paths && (s.scenario_hash != res.hash_hex() || s.scenario != res.scenario) {
         if s.scenario == res.scenario {
             return refuse(
                 format!(
@@ -106,7 +130,7 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
     let had_paths = s.files.paths.is_some();
     // A complete run keeps its paths.csv whatever this run asks; only one without it
     // cannot give what --save-paths asks.
-    if !s.run.partial && (had_paths || !save_paths) {
+    if !s.run.partial && !adds_paths && (had_paths || !save_paths) {
         return Ok(Earlier::Complete(Box::new(s)));
     }
     if had_paths != save_paths {
@@ -139,7 +163,14 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
         }
         None => Vec::new(),
     };
-    Ok(Earlier::Partial(Box::new(Continued { paths_done: done, acc, finals, wall_s: s.run.wall_s, paths_csv: had_paths })))
+    Ok(Earlier::Partial(Box::new(Continued {
+        paths_done: done,
+        acc,
+        finals,
+        wall_s: s.run.wall_s,
+        paths_csv: had_paths,
+        paths_requested: requested,
+    })))
 }
 
 /// For a run without `--resume` into `dir`: when `dir` holds an interrupted run of the
@@ -455,39 +486,45 @@ mod tests {
     /// `summary.json` of the save before (which `--resume` refused as malformed), is
     /// continued: the next opening completes the cut save, and the resumed run ends with
     /// the statistics of one uninterrupted run.
+    /// Writes into `path` a run of `res` on `engine` in batches of 8 paths, stopped after
+    /// its first batch (with those in flight beside it on other threads): an interrupted
+    /// run of some paths, far from all, whose number it returns.
+    fn interrupted_run(res: &Resolved, engine: &Engine, path: &std::path::Path) -> u64 {
+        use std::sync::{atomic::AtomicBool, atomic::Ordering, Arc};
+        let stop = Arc::new(AtomicBool::new(false));
+        let stopped = RunOptions { batch: Some(8), stop: Some(stop.clone()), ..RunOptions::default() };
+        let dir = RunDir::create(path, "--out").unwrap();
+        dir.stage_writes();
+        let first = runner::run(res, engine, &stopped, &mut |_| {
+            stop.store(true, Ordering::SeqCst);
+            Ok(())
+        })
+        .unwrap();
+        assert!(first.partial && first.paths_done < res.scenario.paths / 2, "{}", first.paths_done);
+        let done = first.paths_done;
+        let first = Ensemble::of(
+            res,
+            engine,
+            first,
+            Vec::new(),
+            Vec::new(),
+            deterministic_baselines(res),
+            Files { timeseries: Some(TIMESERIES_FILE.into()), paths: None },
+        );
+        first.write(res, &dir).unwrap();
+        dir.finish_run().unwrap();
+        done
+    }
+
     #[test]
     fn a_run_killed_between_the_files_of_a_save_resumes_to_the_uninterrupted_statistics() {
-        use std::sync::{atomic::AtomicBool, atomic::Ordering, Arc};
         let res = Scenario { paths: 640, t_end: 1.0, dt: 0.05, ..Scenario::default() }.resolve().unwrap();
         let engine = Engine::Cpu(crate::cpu::backend::Precision::F32);
         let batched = RunOptions { batch: Some(8), ..RunOptions::default() };
         let whole = run_ensemble(&res, &engine, &batched, None, false, None).unwrap();
         let tmp = tempfile::tempdir().unwrap();
         let path = tmp.path().join("run");
-        // An interrupted run (stopped after its first batch, with those in flight beside
-        // it on other threads): a summary of some paths, far from all.
-        let stop = Arc::new(AtomicBool::new(false));
-        let stopped = RunOptions { stop: Some(stop.clone()), ..batched.clone() };
-        let dir = RunDir::create(&path, "--out").unwrap();
-        dir.stage_writes();
-        let first = runner::run(&res, &engine, &stopped, &mut |_| {
-            stop.store(true, Ordering::SeqCst);
-            Ok(())
-        })
-        .unwrap();
-        assert!(first.partial && first.paths_done < 320, "{}", first.paths_done);
-        let first = Ensemble::of(
-            &res,
-            &engine,
-            first,
-            Vec::new(),
-            Vec::new(),
-            deterministic_baselines(&res),
-            Files { timeseries: Some(TIMESERIES_FILE.into()), paths: None },
-        );
-        first.write(&res, &dir).unwrap();
-        dir.finish_run().unwrap();
-        drop(dir);
+        interrupted_run(&res, &engine, &path);
         // Its resumption saves after its first batch, and is killed before that save's
         // summary.json goes into place.
         let saving = RunOptions { save_every: Some(std::time::Duration::ZERO), ..batched.clone() };
@@ -506,6 +543,38 @@ mod tests {
         assert!(c.paths_done > before, "the cut save's {} paths, after {before}", c.paths_done);
         let resumed = run_ensemble(&res, &engine, &batched, Some(&dir), false, Some(&c)).unwrap();
         assert_eq!((resumed.output.paths_done, &resumed.output.acc), (640, &whole.output.acc));
+    }
+
+    /// An interrupted run resumed with more paths (or fewer, but more than it finished)
+    /// ends with the statistics of one run of that many; fewer than it finished are
+    /// refused.
+    #[test]
+    fn an_interrupted_run_resumed_with_another_paths_count_ends_as_one_run_of_that_many() {
+        let res = Scenario { paths: 640, t_end: 1.0, dt: 0.05, ..Scenario::default() }.resolve().unwrap();
+        let engine = Engine::Cpu(crate::cpu::backend::Precision::F32);
+        let batched = RunOptions { batch: Some(8), ..RunOptions::default() };
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("run");
+        let done = interrupted_run(&res, &engine, &path);
+        for paths in [1000, 320] {
+            let more = res.with_paths(paths);
+            let whole = run_ensemble(&more, &engine, &batched, None, false, None).unwrap();
+            let copy = tmp.path().join(format!("copy-{paths}"));
+            std::fs::create_dir(&copy).unwrap();
+            for f in [SUMMARY_FILE, STATS_FILE, TIMESERIES_FILE, crate::rundir::FORMATION_FILE] {
+                std::fs::copy(path.join(f), copy.join(f)).unwrap();
+            }
+            let dir = RunDir::create(&copy, "--out").unwrap();
+            let Earlier::Partial(c) = earlier_run(&more, &dir, &engine, false).unwrap() else { panic!("not continued") };
+            assert_eq!((c.paths_done, c.paths_requested), (done, 640));
+            let resumed = run_ensemble(&more, &engine, &batched, Some(&dir), false, Some(&c)).unwrap();
+            assert_eq!((resumed.output.paths_done, &resumed.output.acc), (paths, &whole.output.acc));
+        }
+        let dir = RunDir::create(&path, "--out").unwrap();
+        let Err(e) = earlier_run(&res.with_paths(done), &dir, &engine, false) else { panic!("as many paths as finished continued") };
+        let e = e.to_string();
+        assert!(e.contains(&format!("holds {done} finished paths of a run of 640, and this run asks for {done} paths")), "{e}");
+        assert!(e.contains(&format!("any number above {done}")), "{e}");
     }
 
     #[test]

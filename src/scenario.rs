@@ -271,6 +271,13 @@ impl Resolved {
         })
     }
 
+    /// The same run with `paths` paths: each path's noise and a(0) depend on its index
+    /// only, so the first paths of either are the same. (How `--resume` recognizes a run
+    /// it adds paths to.)
+    pub fn with_paths(&self, paths: u64) -> Resolved {
+        Resolved { scenario: Scenario { paths, ..self.scenario.clone() }, ..self.clone() }
+    }
+
     /// What to tell the user when the horizon asked for, `asked`, is not a whole number of
     /// steps of dt: the run takes the nearest whole number and ends there; None when it is.
     pub fn horizon_note(&self, asked: f64) -> Option<String> {

@@ -249,6 +249,46 @@ fn a_run_killed_in_its_step_size_check_keeps_the_finished_run() {
     assert!(summary_without_times(&dir)["dt_check"].is_object());
 }
 
+/// A complete run resumed with a larger --paths runs only the paths it lacks, to the
+/// files of one run of them all; a --paths no larger than its finished paths is refused,
+/// the run as it was.
+#[test]
+fn resuming_with_more_paths_adds_them_to_the_files_of_one_run() {
+    let (grown, whole) = (tmp_absent("resume-more"), tmp_absent("resume-more-whole"));
+    let (g, w) = (grown.display().to_string(), whole.display().to_string());
+    let args = |paths: &'static str, out: &str| -> Vec<String> {
+        ["--paths", paths, "--t-end", "20", "--dt", "0.05", "--backend", "cpu", "--save-paths", "--out", out]
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let run = |a: Vec<String>, more: &[&str]| {
+        let mut v: Vec<&str> = a.iter().map(String::as_str).collect();
+        v.extend(more);
+        ensemble_ok(&v)
+    };
+    run(args("300", &g), &["--quiet"]);
+    let (grown_text, err) = run(args("700", &g), &["--resume"]);
+    assert!(
+        err.contains("resuming: 300 of 700 paths had finished (in a run of 300 paths, --paths 700 here); running the other 400 paths"),
+        "{err}"
+    );
+    let (one, _) = run(args("700", &w), &["--quiet"]);
+    let no_wall = |t: &str| t.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>().join("\n");
+    assert_eq!(no_wall(&grown_text), no_wall(&one));
+    for f in ["paths.csv", "stats.json", "timeseries.csv", "formation.json"] {
+        assert!(std::fs::read(grown.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+    }
+    assert_eq!(summary_without_times(&grown), summary_without_times(&whole));
+    let before = std::fs::read(grown.join("summary.json")).unwrap();
+    let fewer: Vec<String> = args("500", &g).into_iter().chain(["--resume".to_string()]).collect();
+    bad_input(
+        &fewer.iter().map(String::as_str).collect::<Vec<_>>(),
+        "holds 700 finished paths of a run of 700, and this run asks for 500 paths (allowed: --paths 700 (the run it continues) or any number above 700",
+    );
+    assert_eq!(std::fs::read(grown.join("summary.json")).unwrap(), before, "a refused resume changed the run");
+}
+
 #[test]
 fn resuming_a_complete_run_keeps_it_and_adds_a_missing_step_size_check() {
     let dir = tmp_absent("resume-complete");

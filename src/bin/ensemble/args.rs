@@ -762,7 +762,8 @@ pub struct RunArgs {
     pub shard: Option<formation_ensemble::shard::ShardSpec>,
     /// Continue the interrupted run in --out (the same options): run only the paths it
     /// had not finished and write what one run of every path writes; a complete run
-    /// there is kept, and no run there runs every path
+    /// there is kept, a larger --paths adds paths to it (its paths are the first of the
+    /// larger run), and no run there runs every path
     #[arg(long, requires = "out", conflicts_with = "shard")]
     pub resume: bool,
     /// Print the fully resolved scenario as TOML and exit

@@ -194,9 +194,14 @@ pub fn run(args: &RunArgs) -> Result<()> {
     if !quiet {
         match &from {
             Some(c) => errln!(
-                "resuming: {} of {} had finished; running the other {} × {} on {}",
+                "resuming: {} of {} had finished{}; running the other {} × {} on {}",
                 c.paths_done,
                 counted(res.scenario.paths, "path"),
+                if c.paths_requested == res.scenario.paths {
+                    String::new()
+                } else {
+                    format!(" (in a run of {}, --paths {} here)", counted(c.paths_requested, "path"), res.scenario.paths)
+                },
                 counted(res.scenario.paths - c.paths_done, "path"),
                 counted(res.grid.steps, "step"),
                 engine.describe()
