@@ -77,11 +77,8 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
     let there = dir.path().display();
     let refuse = |problem: String, allowed: &str| Err(Error::invalid("--resume", problem, allowed));
     let requested = s.scenario.paths;
-    // The run as this one would be with its --paths.
-    let with_its_paths = res.with_paths(requested);
-    let same_but_paths = s.scenario_hash == with_its_paths.hash_hex() && s.scenario == with_its_paths.scenario;
     // Another --paths of the same scenario: its finished paths are this run's first.
-    let adds_paths = same_but_paths && requested != res.scenario.paths;
+    let adds_paths = requested != res.scenario.paths && same_but_paths(&s, res);
     let finished = s.run.paths_completed;
     if adds_paths && finished >= res.scenario.paths {
         return refuse(
@@ -173,18 +170,35 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
     })))
 }
 
-/// For a run without `--resume` into `dir`: when `dir` holds an interrupted run of the
-/// same scenario, a note that this run replaces it and runs its finished paths again
-/// (`--resume` would continue it); None otherwise (a run of another scenario is replaced
-/// as the user asked).
+/// True when the run `s` describes is of `res`'s scenario and input files but for its
+/// number of paths (perhaps the same).
+fn same_but_paths(s: &Summary, res: &Resolved) -> bool {
+    let with_its_paths = res.with_paths(s.scenario.paths);
+    s.scenario_hash == with_its_paths.hash_hex() && s.scenario == with_its_paths.scenario
+}
+
+/// For a run without `--resume` into `dir`: when `dir` holds a run that `--resume` would
+/// continue (an interrupted run of the same scenario, or one of fewer paths than this
+/// run's, whose finished paths it would keep), a note that this run replaces it and runs
+/// its finished paths again; None otherwise (a complete run of this scenario, or a run
+/// of another, is replaced as the user asked).
 pub fn replaced_interrupted_note(res: &Resolved, dir: &RunDir) -> Option<String> {
     let s: Summary = dir.read_json(SUMMARY_FILE).ok()?;
-    (s.run.partial && s.scenario_hash == res.hash_hex()).then(|| {
+    let (done, paths) = (s.run.paths_completed, res.scenario.paths);
+    if !same_but_paths(&s, res) || done >= paths || done == 0 {
+        return None;
+    }
+    let there = dir.path().display();
+    Some(if s.scenario.paths == paths {
         format!(
-            "note: {} holds an interrupted run of this scenario ({} of {} paths finished); this run replaces it and runs every path (--resume continues it instead)",
-            dir.path().display(),
-            s.run.paths_completed,
+            "note: {there} holds an interrupted run of this scenario ({done} of {} paths finished); this run replaces it and runs every path (--resume continues it instead)",
             s.run.paths_requested
+        )
+    } else {
+        format!(
+            "note: {there} holds a run of this scenario with --paths {} ({done} finished); this run replaces it and runs every path (--resume instead keeps those and runs the other {})",
+            s.scenario.paths,
+            paths - done
         )
     })
 }

@@ -287,6 +287,13 @@ fn resuming_with_more_paths_adds_them_to_the_files_of_one_run() {
         "holds 700 finished paths of a run of 700, and this run asks for 500 paths (allowed: --paths 700 (the run it continues) or any number above 700",
     );
     assert_eq!(std::fs::read(grown.join("summary.json")).unwrap(), before, "a refused resume changed the run");
+    // Without --resume, a larger run replaces it, after a note of what --resume keeps.
+    let (_, err) = run(args("1000", &g), &[]);
+    assert!(
+        err.contains("holds a run of this scenario with --paths 700 (700 finished); this run replaces it and runs every path (--resume instead keeps those and runs the other 300)"),
+        "{err}"
+    );
+    assert_eq!(summary_without_times(&grown)["run"]["paths_completed"], 1000);
 }
 
 #[test]
