@@ -287,6 +287,19 @@ fn resuming_with_more_paths_adds_them_to_the_files_of_one_run() {
         "holds 700 finished paths of a run of 700, and this run asks for 500 paths (allowed: --paths 700 (the run it continues) or any number above 700",
     );
     assert_eq!(std::fs::read(grown.join("summary.json")).unwrap(), before, "a refused resume changed the run");
+    // The merge of a job's shards is such a run too.
+    let merged = tmp_absent("resume-more-merged");
+    let m = merged.display().to_string();
+    let shard_dirs: Vec<_> = (0..2).map(|k| tmp_absent(&format!("resume-more-shard{k}"))).collect();
+    let shards: Vec<String> = shard_dirs.iter().map(|d| d.display().to_string()).collect();
+    for (k, d) in shards.iter().enumerate() {
+        run(args("300", d), &["--quiet", "--shard", &format!("{k}/2")]);
+    }
+    ensemble_ok(&["merge", "--quiet", &m, &shards[0], &shards[1]]);
+    run(args("700", &m), &["--quiet", "--resume"]);
+    for f in ["paths.csv", "stats.json", "timeseries.csv", "formation.json"] {
+        assert!(std::fs::read(merged.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "merged, then resumed: {f} differs");
+    }
     // Without --resume, a larger run replaces it, after a note of what --resume keeps.
     let (_, err) = run(args("1000", &g), &[]);
     assert!(
