@@ -66,9 +66,10 @@ pub enum Earlier {
 /// scenario with fewer paths (a path's noise and a(0) depend on its index only, so that
 /// run's paths are this one's first and the rest are added to them). Refused (field
 /// `--resume`), before anything runs, when the directory's run is of another scenario
-/// (naming the keys that differ; more paths than this run's among them), of another noise stream, ran on a backend of other
-/// arithmetic (the continued paths would not be the bits of one run), or wrote
-/// `paths.csv` where this run does not ask for it, or the other way round.
+/// (naming the keys that differ), asks for no more paths than it finished, is of another
+/// noise stream, ran on a backend of other arithmetic (the continued paths would not be
+/// the bits of one run), or wrote `paths.csv` where this run does not ask for it, or the
+/// other way round.
 pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bool) -> Result<Earlier> {
     if !dir.file(SUMMARY_FILE).exists() {
         return Ok(Earlier::Nothing);
@@ -496,10 +497,6 @@ mod tests {
         assert_eq!((half.system.graph.edges(), &half.inputs), (res.system.graph.edges(), &res.inputs));
     }
 
-    /// A run killed in the middle of a save, its new `stats.json` in place beside the
-    /// `summary.json` of the save before (which `--resume` refused as malformed), is
-    /// continued: the next opening completes the cut save, and the resumed run ends with
-    /// the statistics of one uninterrupted run.
     /// Writes into `path` a run of `res` on `engine` in batches of 8 paths, stopped after
     /// its first batch (with those in flight beside it on other threads): an interrupted
     /// run of some paths, far from all, whose number it returns.
@@ -530,6 +527,10 @@ mod tests {
         done
     }
 
+    /// A run killed in the middle of a save, its new `stats.json` in place beside the
+    /// `summary.json` of the save before (which `--resume` refused as malformed), is
+    /// continued: the next opening completes the cut save, and the resumed run ends with
+    /// the statistics of one uninterrupted run.
     #[test]
     fn a_run_killed_between_the_files_of_a_save_resumes_to_the_uninterrupted_statistics() {
         let res = Scenario { paths: 640, t_end: 1.0, dt: 0.05, ..Scenario::default() }.resolve().unwrap();
