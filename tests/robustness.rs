@@ -462,6 +462,11 @@ fn constants_beyond_f32_are_refused_before_anything_is_written_and_f64_runs_them
             "invalid --init: gaussian σ = 1e36 gives a mean Φ(a(0)) of 8e72, which does not fit",
         ),
         (vec!["--targets", "polygon:1e19", "--t-end", "1"], vec![], "invalid --init: Φ(a(0)) = 5e38 does not fit"),
+        (
+            vec!["--targets", "polygon:1e20", "--init", "gaussian:1", "--t-end", "1"],
+            vec![],
+            "invalid --targets: the target edge 0 = (0, 1) is 1.18e20 long: its square does not fit",
+        ),
         (vec!["--eps", "0.1,1e-50", "--t-end", "1"], vec![], "invalid --eps: 1e-50 is below single precision's smallest normal number"),
     ];
     #[cfg(feature = "gpu")]
@@ -488,9 +493,9 @@ fn constants_beyond_f32_are_refused_before_anything_is_written_and_f64_runs_them
     );
     assert!(!dir.exists());
     // In f64 the same c2 cools the noise to 0 after the first step, and no path fails; nor
-    // does one from a(0) with Φ past f32.
+    // does one from a(0) with Φ past f32, nor one among target edges whose squares are.
     for engine in [&["--precision", "f64"][..], &["--backend", "reference"][..]] {
-        for model in [&["--c2", "1e39"][..], &["--init", "gaussian:1e36"][..]] {
+        for model in [&["--c2", "1e39"][..], &["--init", "gaussian:1e36"], &["--targets", "polygon:1e20", "--init", "gaussian:1"]] {
             let mut args = vec!["--t-end", "1"];
             args.extend(model);
             args.extend(quick);

@@ -112,6 +112,17 @@ pub fn check_fits_f32(res: &Resolved) -> Result<()> {
             format!("|b| < {:e} for the f32 backends (--backend cpu --precision f64 or reference run it)", f32::MAX),
         ));
     }
+    // u_ij divides <b_j − b_i, a_j − a_i> by |a_j − a_i|² (eq. DEFIU), both about
+    // |b_j − b_i|² near the targets: where that square overflows f32, every path fails.
+    let sys = &res.system;
+    let too_long = |length: &dyn Fn(usize) -> f64| (0..sys.graph.n_edges()).map(|e| (e, length(e))).find(|&(_, l)| !fits(l * l));
+    let named = |e: usize, l: f64| {
+        let (i, j) = sys.graph.edges()[e];
+        format!("edge {e} = ({i}, {j}) is {} long: its square", crate::error::show_in_digits(l, 3))
+    };
+    if let Some((e, l)) = too_long(&|e| crate::model::equations::target_edge_vector(sys, e).norm()) {
+        return Err(refuse("--targets", format!("the target {}", named(e, l)), "|b_j − b_i|²"));
+    }
     if let crate::model::InitialCondition::Fixed(a0) = &res.init {
         if let Some(x) = a0.iter().find(|&&x| !fits(x)) {
             return Err(Error::invalid(
@@ -119,6 +130,11 @@ pub fn check_fits_f32(res: &Resolved) -> Result<()> {
                 format!("coordinate {x:e} does not fit in single precision"),
                 format!("|a(0)| < {:e} for the f32 backends (--backend cpu --precision f64 or reference run it)", f32::MAX),
             ));
+        }
+        let edges = sys.graph.edges();
+        let length = |e: usize| crate::model::equations::edge_vector(a0, sys.dim(), edges[e].0 as usize, edges[e].1 as usize).norm();
+        if let Some((e, l)) = too_long(&length) {
+            return Err(refuse("--init", format!("a(0)'s {}", named(e, l)), "|a_j(0) − a_i(0)|²"));
         }
     }
     // A path whose Φ(a(0)) overflows f32 fails at once, however far Φ would fall: refused
@@ -412,6 +428,45 @@ mod tests {
         assert!(e.is_bad_input() && e.to_string().contains("--targets"), "{e}");
         let ok = Scenario::default().resolve().unwrap();
         assert!(check_fits_f32(&ok).is_ok());
+    }
+
+    /// An edge whose squared length overflows `f32`, among the targets or in a fixed a(0),
+    /// is refused (the `f32` kernels failed every such path, where `f64` ran them); one
+    /// just inside runs, and fails no path.
+    #[test]
+    fn edges_whose_square_overflows_f32_are_refused() {
+        let check = |targets: &str, init: &str| {
+            let s =
+                Scenario { targets: targets.parse().unwrap(), init: init.parse().unwrap(), t_end: 1.0, paths: 16, ..Scenario::default() };
+            let res = s.resolve().unwrap();
+            check_fits_f32(&res).map(|_| res).map_err(|e| {
+                assert!(e.is_bad_input(), "{e}");
+                e.to_string()
+            })
+        };
+        // A pentagon of radius 1e20: sides 2·sin(36°)·1e20 = 1.18e20, squares 1.4e40.
+        let e = check("polygon:1e20", "gaussian:1").unwrap_err();
+        assert!(
+            e.starts_with("invalid --targets: the target edge 0 = (0, 1) is 1.18e20 long: its square does not fit in single precision (allowed: |b_j − b_i|² < 3.4028235e38"),
+            "{e}"
+        );
+        // Radius 1.5e19: sides 1.76e19, squares 3.1e38.
+        let res = check("polygon:1.5e19", "gaussian:1").unwrap();
+        let out = crate::runner::run(
+            &res,
+            &crate::runner::Engine::Cpu(crate::cpu::backend::Precision::F32),
+            &Default::default(),
+            &mut |_| Ok(()),
+        )
+        .unwrap();
+        assert_eq!((out.paths_done, out.acc.failed), (16, 0));
+        // A fixed a(0) with agents 3 and 4 at ±1e20 on the x axis (centroid 0, the
+        // targets'): the circle's edge 2 = (2, 3) is the first that long.
+        let dir = tempfile::tempdir().unwrap();
+        let a0 = dir.path().join("a0.txt");
+        std::fs::write(&a0, "0 0\n0 1\n0 -1\n1e20 0\n-1e20 0\n").unwrap();
+        let e = check("paper", &format!("file:{}", a0.display())).unwrap_err();
+        assert!(e.starts_with("invalid --init: a(0)'s edge 2 = (2, 3) is 1e20 long: its square does not fit"), "{e}");
     }
 
     /// Φ(a(0)) past `f32` (which fails every path at once in the `f32` kernels, however far
