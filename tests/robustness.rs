@@ -795,19 +795,21 @@ fn agents_that_f32_puts_at_one_point_are_told_on_the_f32_backends() {
     let init = format!("file:{}", file.display());
     let common = ["--graph", "path", "--init", &init, "--recentre", "--paths", "16", "--t-end", "1"];
     const NOTE: &str = "note: a(0) puts both agents of edge 1 = (1, 2) closer than single precision tells apart";
+    // The smallest and the largest of the paths' shortest edges.
     let shortest = |extra: &[&str]| {
-        let out = dir.join(format!("run{}", extra.len())).display().to_string();
+        let out = dir.join(extra.join("-")).display().to_string();
         let (_, err) = ensemble_ok(&[&common[..], extra, &["--out", &out]].concat());
         let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(Path::new(&out).join("summary.json")).unwrap()).unwrap();
-        (err, s["collisions"]["min_edge_length"][4].as_f64().unwrap())
+        let q = |k: usize| s["collisions"]["min_edge_length"][k].as_f64().unwrap();
+        (err, q(0), q(4))
     };
-    let (err, f32_max) = shortest(&["--backend", "cpu"]);
+    let (err, _, f32_max) = shortest(&["--backend", "cpu"]);
     assert!(err.contains(NOTE), "{err}");
     assert_eq!(f32_max, 0.0, "every f32 path starts edge 1 at length 0");
     for f64_args in [&["--backend", "cpu", "--precision", "f64"][..], &["--backend", "reference"]] {
-        let (err, shortest) = shortest(f64_args);
+        let (err, f64_min, _) = shortest(f64_args);
         assert!(!err.contains("single precision"), "{f64_args:?}: {err}");
-        assert!(shortest > 0.0, "{f64_args:?}: an f64 path's edge 1 starts 1e-8 long");
+        assert!(f64_min > 0.0, "{f64_args:?}: every f64 path's edge 1 starts 1e-8 long");
     }
     let (_, err) = ensemble_ok(&[&common[..], &["--backend", "cpu", "--quiet"]].concat());
     assert!(!err.contains("single precision"), "{err}");
