@@ -115,12 +115,16 @@ pub fn check_fits_f32(res: &Resolved) -> Result<()> {
     // u_ij divides <b_j − b_i, a_j − a_i> by |a_j − a_i|² (eq. DEFIU), both about
     // |b_j − b_i|² near the targets: where that square overflows f32, every path fails.
     let sys = &res.system;
-    let too_long = |length: &dyn Fn(usize) -> f64| (0..sys.graph.n_edges()).map(|e| (e, length(e))).find(|&(_, l)| !fits(l * l));
+    let too_long = |a: &[f64]| {
+        let mut lengths = vec![0.0; sys.graph.n_edges()];
+        crate::model::equations::edge_lengths(sys, a, &mut lengths);
+        lengths.into_iter().enumerate().find(|&(_, l)| !fits(l * l))
+    };
     let named = |e: usize, l: f64| {
         let (i, j) = sys.graph.edges()[e];
         format!("edge {e} = ({i}, {j}) is {} long: its square", crate::error::show_in_digits(l, 3))
     };
-    if let Some((e, l)) = too_long(&|e| crate::model::equations::target_edge_vector(sys, e).norm()) {
+    if let Some((e, l)) = too_long(&sys.targets.b) {
         return Err(refuse("--targets", format!("the target {}", named(e, l)), "|b_j − b_i|²"));
     }
     if let crate::model::InitialCondition::Fixed(a0) = &res.init {
@@ -131,9 +135,7 @@ pub fn check_fits_f32(res: &Resolved) -> Result<()> {
                 format!("|a(0)| < {:e} for the f32 backends (--backend cpu --precision f64 or reference run it)", f32::MAX),
             ));
         }
-        let edges = sys.graph.edges();
-        let length = |e: usize| crate::model::equations::edge_vector(a0, sys.dim(), edges[e].0 as usize, edges[e].1 as usize).norm();
-        if let Some((e, l)) = too_long(&length) {
+        if let Some((e, l)) = too_long(a0) {
             return Err(refuse("--init", format!("a(0)'s {}", named(e, l)), "|a_j(0) − a_i(0)|²"));
         }
     }

@@ -201,20 +201,23 @@ impl EngineArgs {
     /// reference or `--precision f64`), before anything is written or run (and for a
     /// `slurm` job, which runs elsewhere, before its scripts are).
     pub fn check_fits(&self, res: &formation_ensemble::scenario::Resolved) -> anyhow::Result<()> {
-        if self.backend == BackendChoice::Reference || self.precision() == Precision::F64 {
+        if !self.runs_f32() {
             return Ok(());
         }
         Ok(formation_ensemble::kernel::check_fits_f32(res)?)
+    }
+
+    /// True when these options run the `f32` kernels (`cpu`, `gpu` or `auto`, unless
+    /// `--precision f64`).
+    fn runs_f32(&self) -> bool {
+        self.backend != BackendChoice::Reference && self.precision() == Precision::F32
     }
 
     /// What the arithmetic these options run in tells the user of `res` before it runs:
     /// on the `f32` kernels, agents of an edge that a(0) rounded to `f32` puts at one point
     /// ([`formation_ensemble::scenario::Resolved::f32_coincident_start_note`]).
     pub fn precision_note(&self, res: &formation_ensemble::scenario::Resolved) -> Option<String> {
-        if self.backend == BackendChoice::Reference || self.precision() == Precision::F64 {
-            return None;
-        }
-        res.f32_coincident_start_note()
+        self.runs_f32().then(|| res.f32_coincident_start_note()).flatten()
     }
 
     /// Refuses a --batch of 0 and an --adapter or --precision the backend would not use
