@@ -380,21 +380,49 @@ impl StepHistogram {
     }
 }
 
-/// A sum of reals in fixed point (2^-32 units): each term rounded to a multiple of 2^-32
-/// (half away from zero), then added exactly, so the sum does not depend on the order.
-/// Its 1152 bits (two's complement) hold any finite `f64` term, 2^1024 and less, with
-/// room for 2^95 of them: a path whose Φ blows up to 1e32 without overflowing counts at
-/// its value (an `i128` of 2^-32 units held Φ up to 4e28 and wrapped beyond, so the
-/// reported mean came out as any number, negative ones included).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct FixedSum {
+/// A sum of reals in fixed point, in units of 2^-`FRAC`, held in `LIMBS` 64-bit limbs (two's
+/// complement): each term rounded to a multiple of the unit (half away from zero), then
+/// added exactly, so the sum does not depend on the order. [`FixedSum`] and [`ExactSum`]
+/// are the two in use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ScaledSum<const LIMBS: usize, const FRAC: u32> {
     /// Little-endian 64-bit limbs.
-    limbs: [u64; FixedSum::LIMBS],
+    limbs: [u64; LIMBS],
+}
+
+/// A sum in 2^-32 units, the checkpoints' Σ Φ (the GPU adds the same units as four
+/// 32-bit limbs). Its 1152 bits hold any finite `f64` term, 2^1024 and less, with room for
+/// 2^95 of them: a path whose Φ blows up to 1e32 without overflowing counts at its value
+/// (an `i128` of 2^-32 units held Φ up to 4e28 and wrapped beyond, so the reported mean
+/// came out as any number, negative ones included).
+pub type FixedSum = ScaledSum<18, 32>;
+
+/// An exact sum of `f64` terms: units of 2^-1074, `f64`'s smallest step, so that no term
+/// is rounded, in 2240 bits (any finite `f64` with room for 2^141 of them). Σ Φ(T), whose
+/// mean in 2^-32 units came out as 0 for paths that all ended near Φ = 1e-27.
+pub type ExactSum = ScaledSum<35, 1074>;
+
+impl<const LIMBS: usize, const FRAC: u32> Default for ScaledSum<LIMBS, FRAC> {
+    fn default() -> Self {
+        ScaledSum { limbs: [0; LIMBS] }
+    }
+}
+
+/// 2^e as an `f64`, exactly (subnormal down to 2^-1074, 0 below, ∞ above 2^1023).
+fn pow2(e: i32) -> f64 {
+    if e > 1023 {
+        f64::INFINITY
+    } else if e >= -1022 {
+        f64::from_bits(((e + 1023) as u64) << 52)
+    } else if e >= -1074 {
+        f64::from_bits(1 << (e + 1074))
+    } else {
+        0.0
+    }
 }
 
 impl FixedSum {
     const SCALE: f64 = 4_294_967_296.0;
-    const LIMBS: usize = 18;
 
     /// `x` in 2^-32 units, rounded half away from zero, where |x·2³²| < 2⁵² (below about
     /// 1e6); None beyond (and for non-finite `x`). An `i128` holds 2⁷⁵ such terms.
@@ -412,32 +440,50 @@ impl FixedSum {
         }
     }
 
-    /// Adds `units` 2^-32 units exactly (a sum of [`FixedSum::small_units`]).
+    /// A sum of `units` 2^-32 units (a device's limbs).
+    pub fn from_units(units: u128) -> Self {
+        let mut s = FixedSum::default();
+        s.limbs[0] = units as u64;
+        s.limbs[1] = (units >> 64) as u64;
+        s
+    }
+}
+
+impl<const LIMBS: usize, const FRAC: u32> ScaledSum<LIMBS, FRAC> {
+    /// The most bits a valid sum of at most 2^64 finite `f64` terms (below 2^1024 each) takes.
+    pub const MAX_BITS: u32 = 1024 + FRAC + 64;
+
+    /// Adds `units` units exactly (a sum of [`FixedSum::small_units`]).
     pub fn add_units(&mut self, units: i128) {
         self.add_wide(0, units.unsigned_abs(), units < 0);
     }
 
-    /// Adds a finite value (rounded to 2^-32); a non-finite one adds nothing.
+    /// Adds a finite value (rounded to the unit, half away from zero); a non-finite one
+    /// adds nothing.
     pub fn add(&mut self, x: f64) {
-        if let Some(t) = Self::small_units(x) {
-            self.add_wide(0, t.unsigned_abs() as u128, t < 0);
-            return;
-        }
         if !x.is_finite() {
             return;
         }
-        // From 2⁵² on x·2³² is whole: its mantissa shifted by its exponent (taken from
-        // x's bits, since x·2³² itself overflows near f64::MAX).
+        // |x| = mant·2^(exp − 1075) (exp ≥ 1; a subnormal's is 1 without the hidden bit),
+        // so |x| in units is mant·2^(exp − 1075 + FRAC): a shift left, or right with rounding.
         let bits = x.to_bits();
-        let exp = ((bits >> 52) & 0x7ff) as i64;
-        let mant = (bits & ((1 << 52) - 1)) | (1 << 52);
-        // x = mant·2^(exp − 1075), so x·2³² = mant·2^(exp − 1043), a shift ≥ 0 here.
-        let shift = (exp - 1043) as usize;
-        self.add_wide(shift / 64, (mant as u128) << (shift % 64), x < 0.0);
+        let field = ((bits >> 52) & 0x7ff) as i64;
+        let mant = (bits & ((1 << 52) - 1)) | (((field > 0) as u64) << 52);
+        let shift = field.max(1) - 1075 + FRAC as i64;
+        let negative = x < 0.0;
+        if shift >= 0 {
+            let shift = shift as usize;
+            self.add_wide(shift / 64, (mant as u128) << (shift % 64), negative);
+        } else {
+            // mant < 2^53, so from 54 places on even the half is above it: 0.
+            let right = (-shift) as u32;
+            let q = if right > 53 { 0 } else { (mant >> right) + ((mant >> (right - 1)) & 1) };
+            self.add_wide(0, q as u128, negative);
+        }
     }
 
     /// Adds (`negative`: subtracts) `wide` units at limb `limb` and up, carrying
-    /// (borrowing) only as far as there is a carry: a term touches two limbs, not all 18.
+    /// (borrowing) only as far as there is a carry: a term touches two limbs, not all.
     fn add_wide(&mut self, limb: usize, wide: u128, negative: bool) {
         let parts = [wide as u64, (wide >> 64) as u64];
         let mut carry = false;
@@ -451,23 +497,15 @@ impl FixedSum {
     }
 
     /// Adds another sum.
-    pub fn merge(&mut self, other: &FixedSum) {
+    pub fn merge(&mut self, other: &Self) {
         let mut carry = false;
         for (a, &b) in self.limbs.iter_mut().zip(&other.limbs) {
             (*a, carry) = adc(*a, b, carry);
         }
     }
 
-    /// A sum of `units` 2^-32 units (a device's limbs).
-    pub fn from_units(units: u128) -> Self {
-        let mut s = FixedSum::default();
-        s.limbs[0] = units as u64;
-        s.limbs[1] = (units >> 64) as u64;
-        s
-    }
-
     fn negated(&self) -> Self {
-        let mut n = FixedSum { limbs: self.limbs.map(|l| !l) };
+        let mut n = ScaledSum { limbs: self.limbs.map(|l| !l) };
         n.add_wide(0, 1, false);
         n
     }
@@ -483,17 +521,17 @@ impl FixedSum {
 
     /// Whether the sum is below zero.
     pub fn is_negative(&self) -> bool {
-        self.limbs[Self::LIMBS - 1] >> 63 != 0
+        self.limbs[LIMBS - 1] >> 63 != 0
     }
 
-    /// Whether |sum| in 2^-32 units takes more than `bits` bits.
+    /// Whether |sum| in units takes more than `bits` bits.
     pub fn exceeds_bits(&self, bits: u32) -> bool {
         let m = self.magnitude();
         let top = m.limbs.iter().rposition(|&l| l != 0).map_or(0, |i| 64 * i as u32 + 64 - m.limbs[i].leading_zeros());
         top > bits
     }
 
-    /// The sum in 2^-32 units, where it fits an `i128`.
+    /// The sum in units, where it fits an `i128`.
     pub fn units(&self) -> Option<i128> {
         let fill = if self.is_negative() { u64::MAX } else { 0 };
         let v = (self.limbs[1] as i128) << 64 | self.limbs[0] as i128;
@@ -512,7 +550,7 @@ impl FixedSum {
             .enumerate()
             .rev()
             .filter(|(_, &l)| l != 0)
-            .fold(0.0f64, |acc, (i, &l)| acc + l as f64 * 2f64.powi(64 * i as i32 - 32));
+            .fold(0.0f64, |acc, (i, &l)| acc + l as f64 * pow2(64 * i as i32 - FRAC as i32));
         if self.is_negative() {
             -v
         } else {
@@ -520,7 +558,7 @@ impl FixedSum {
         }
     }
 
-    /// |sum| as decimal digits, in 2^-32 units.
+    /// |sum| as decimal digits, in units.
     fn magnitude_digits(&self) -> String {
         let mut m = self.magnitude().limbs;
         const CHUNK: u64 = 10_000_000_000_000_000_000;
@@ -545,6 +583,65 @@ impl FixedSum {
             }
         }
     }
+
+    /// The sum of `digits` (an optional `-`, then decimal digits) units of 2^-`unit`,
+    /// `unit` ≤ `FRAC` (a coarser unit converts exactly); None when that is no such sum or
+    /// does not fit.
+    fn from_digits(text: &str, unit: u32) -> Option<Self> {
+        let (negative, digits) = match text.strip_prefix('-') {
+            Some(rest) => (true, rest),
+            None => (false, text),
+        };
+        if unit > FRAC || digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) || digits.len() > 20 * LIMBS {
+            return None;
+        }
+        let mut m = [0u64; LIMBS];
+        for chunk in digits.as_bytes().chunks(19) {
+            let (mul, add) = (10u128.pow(chunk.len() as u32), std::str::from_utf8(chunk).ok()?.parse::<u64>().ok()? as u128);
+            let mut carry = add;
+            for l in m.iter_mut() {
+                let cur = *l as u128 * mul + carry;
+                *l = cur as u64;
+                carry = cur >> 64;
+            }
+            if carry != 0 {
+                return None;
+            }
+        }
+        // To this sum's units: a shift left by FRAC − unit bits, nothing shifted out.
+        let shift = (FRAC - unit) as usize;
+        let (whole, part) = (shift / 64, shift % 64);
+        if whole >= LIMBS {
+            return m.iter().all(|&l| l == 0).then(Self::default);
+        }
+        if m[LIMBS.saturating_sub(whole)..].iter().any(|&l| l != 0) {
+            return None;
+        }
+        let mut out = [0u64; LIMBS];
+        for i in (whole..LIMBS).rev() {
+            let lo = m[i - whole];
+            let below = if part > 0 && i > whole { m[i - whole - 1] >> (64 - part) } else { 0 };
+            out[i] = if part > 0 { lo << part | below } else { lo };
+        }
+        if part > 0 && m[LIMBS - 1 - whole] >> (64 - part) != 0 {
+            return None;
+        }
+        let s = ScaledSum { limbs: out };
+        if s.limbs[LIMBS - 1] >> 63 != 0 {
+            return None;
+        }
+        Some(if negative { s.negated() } else { s })
+    }
+}
+
+/// Whether `x` can be a sum of paths' Φ: not negative, within [`ScaledSum::MAX_BITS`]
+/// (terms below 2^1024, at most 2^64 of them); else why not, naming the field `what`.
+fn sum_ok<const LIMBS: usize, const FRAC: u32>(x: &ScaledSum<LIMBS, FRAC>, what: &str) -> std::result::Result<(), String> {
+    if x.is_negative() || x.exceeds_bits(ScaledSum::<LIMBS, FRAC>::MAX_BITS) {
+        Err(format!("{what}: {:e} is not a sum of paths' Φ", x.value()))
+    } else {
+        Ok(())
+    }
 }
 
 /// a + b + carry and the carry out (`u64::carrying_add`, which is newer than our MSRV).
@@ -561,41 +658,43 @@ fn sbb(a: u64, b: u64, borrow: bool) -> (u64, bool) {
     (d, b1 || b2)
 }
 
-/// A [`FixedSum`] in JSON: its 2^-32 units as a decimal string (an `i128`'s digits for
-/// every sum an `i128` held, so files written before read back the same).
-impl Serialize for FixedSum {
+/// A [`ScaledSum`] in JSON: a sum in 2^-32 units ([`FixedSum`]) as its units' decimal
+/// digits (an `i128`'s digits for every sum an `i128` held, so files written before read
+/// back the same); one in other units as `{"unit_exp": -FRAC, "units": "digits"}`. Either
+/// form reads into a sum of the same or finer units (Σ Φ(T), once in 2^-32 units, reads
+/// from the files written then as the same value in 2^-1074 units).
+impl<const LIMBS: usize, const FRAC: u32> Serialize for ScaledSum<LIMBS, FRAC> {
     fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
         let sign = if self.is_negative() { "-" } else { "" };
-        s.serialize_str(&format!("{sign}{}", self.magnitude_digits()))
+        let digits = format!("{sign}{}", self.magnitude_digits());
+        if FRAC == 32 {
+            s.serialize_str(&digits)
+        } else {
+            use serde::ser::SerializeStruct;
+            let mut st = s.serialize_struct("ScaledSum", 2)?;
+            st.serialize_field("unit_exp", &-(FRAC as i64))?;
+            st.serialize_field("units", &digits)?;
+            st.end()
+        }
     }
 }
 
-impl<'de> Deserialize<'de> for FixedSum {
+impl<'de, const LIMBS: usize, const FRAC: u32> Deserialize<'de> for ScaledSum<LIMBS, FRAC> {
     fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        let text = String::deserialize(d)?;
-        let (negative, digits) = match text.strip_prefix('-') {
-            Some(rest) => (true, rest),
-            None => (false, text.as_str()),
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Form {
+            Digits(String),
+            Scaled { unit_exp: i64, units: String },
+        }
+        let (text, unit_exp) = match Form::deserialize(d)? {
+            Form::Digits(t) => (t, -32),
+            Form::Scaled { unit_exp, units } => (units, unit_exp),
         };
-        let bad = || serde::de::Error::custom(format!("'{text}' is not a sum in 2^-32 units"));
-        if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) || digits.len() > 400 {
-            return Err(bad());
-        }
-        let mut m = [0u64; FixedSum::LIMBS];
-        for chunk in digits.as_bytes().chunks(19) {
-            let (mul, add) = (10u128.pow(chunk.len() as u32), std::str::from_utf8(chunk).unwrap().parse::<u64>().unwrap() as u128);
-            let mut carry = add;
-            for l in m.iter_mut() {
-                let cur = *l as u128 * mul + carry;
-                *l = cur as u64;
-                carry = cur >> 64;
-            }
-            if carry != 0 || m[FixedSum::LIMBS - 1] >> 63 != 0 {
-                return Err(bad());
-            }
-        }
-        let s = FixedSum { limbs: m };
-        Ok(if negative { s.negated() } else { s })
+        let unit = unit_exp.checked_neg().and_then(|u| u32::try_from(u).ok()).filter(|&u| u <= FRAC);
+        unit.and_then(|u| Self::from_digits(&text, u)).ok_or_else(|| {
+            serde::de::Error::custom(format!("'{text}' is not a sum in 2^{unit_exp} units (allowed: units of 2^-{FRAC} or coarser)"))
+        })
     }
 }
 
@@ -703,8 +802,8 @@ pub struct Accumulator {
     pub checkpoints: Vec<CheckpointStats>,
     /// Φ(T) of the paths that did not fail.
     pub final_phi: LogHistogram,
-    /// Σ Φ(T).
-    pub final_sum: FixedSum,
+    /// Σ Φ(T), exactly.
+    pub final_sum: ExactSum,
     /// Smallest Φ(T).
     #[serde(with = "ext_f64")]
     pub final_min: f64,
@@ -809,7 +908,7 @@ impl Accumulator {
             failed: 0,
             checkpoints: vec![cp; n_checkpoints],
             final_phi: LogHistogram::default(),
-            final_sum: FixedSum::default(),
+            final_sum: ExactSum::default(),
             final_min: f64::INFINITY,
             final_max: f64::NEG_INFINITY,
             converged: vec![0; eps.len()],
@@ -914,7 +1013,7 @@ impl Accumulator {
         for h in [&mut e.final_phi, &mut e.min_edge] {
             *h = h.cleared();
         }
-        e.final_sum = FixedSum::default();
+        e.final_sum = ExactSum::default();
         e.final_min = f64::INFINITY;
         e.final_max = f64::NEG_INFINITY;
         e.converged.iter_mut().for_each(|c| *c = 0);
@@ -971,14 +1070,6 @@ impl Accumulator {
                 ));
             }
             total(counts, &[h.underflow, h.overflow], what)
-        };
-        let sum_ok = |x: &FixedSum, what: &str| {
-            // Terms below 2^1056 units, at most 2^64 of them.
-            if x.is_negative() || x.exceeds_bits(1120) {
-                Err(format!("{what}: {:e} is not a sum of paths' Φ", x.value()))
-            } else {
-                Ok(())
-            }
         };
         let at_most = |v: u64, max: u64, what: &str| if v > max { Err(format!("{what} = {v} exceeds {max}")) } else { Ok(()) };
         let n_eps = self.eps.len();
@@ -1437,6 +1528,94 @@ mod tests {
         assert_eq!(serde_json::from_str::<FixedSum>(r#""-170141183460469231731687303715884105728""#).unwrap().units(), Some(i128::MIN));
         for bad in [r#""""#, r#""-""#, r#""12a""#, r#""+5""#, r#""1e5""#, &format!(r#""{}""#, "9".repeat(400))] {
             assert!(serde_json::from_str::<FixedSum>(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn exact_sums_keep_every_bit_of_every_term_in_any_order() {
+        // Φ(T) of paths that all ended near 1e-27 (a sum in 2^-32 units rounded each to 0),
+        // with subnormals, f64's largest and a blown-up path's.
+        let xs = [1.078e-27, 1.192e-27, 5e-324, 2.2250738585072014e-308, 1.7976931348623157e308, 3.0552221e34, 0.75, 1e-12];
+        let sum_of = |order: &[usize]| {
+            let mut s = ExactSum::default();
+            order.iter().for_each(|&i| s.add(xs[i]));
+            s
+        };
+        let forward = sum_of(&[0, 1, 2, 3, 4, 5, 6, 7]);
+        assert_eq!(sum_of(&[7, 4, 6, 5, 3, 1, 0, 2]), forward);
+        let mut halves = sum_of(&[1, 3, 5, 7]);
+        halves.merge(&sum_of(&[0, 2, 4, 6]));
+        assert_eq!(halves, forward);
+        assert_eq!(forward.value(), f64::MAX);
+        assert!(!forward.exceeds_bits(ExactSum::MAX_BITS));
+        // The small ones alone: their real sum, and each single term exactly.
+        let tiny = sum_of(&[0, 1]);
+        assert!((tiny.value() / (1.078e-27 + 1.192e-27) - 1.0).abs() < 1e-15, "{:e}", tiny.value());
+        for &x in &xs[..4] {
+            assert_eq!(sum_of(&[xs.iter().position(|&y| y == x).unwrap()]).value(), x);
+        }
+        assert_eq!(sum_of(&[2]).units(), Some(1));
+        // Their negatives take it back to 0; non-finite terms add nothing.
+        let mut back = forward;
+        xs.iter().for_each(|&x| back.add(-x));
+        back.add(f64::NAN);
+        back.add(f64::NEG_INFINITY);
+        assert_eq!(back, ExactSum::default());
+        back.add(-5e-324);
+        assert!(back.is_negative() && back.value() == -5e-324);
+        // A sum in 2^-32 units rounds the same terms away.
+        let mut coarse = FixedSum::default();
+        coarse.add(1.078e-27);
+        assert_eq!(coarse, FixedSum::default());
+    }
+
+    #[test]
+    fn fixed_sums_of_any_unit_round_half_away_from_zero() {
+        // 2^-32 units through the bits as through the fast path.
+        for x in [1.5 / FixedSum::SCALE, 2.5 / FixedSum::SCALE, -2.5 / FixedSum::SCALE, 0.49999 / FixedSum::SCALE, 3e-20, 1e-300, 5e-324] {
+            let mut s = FixedSum::default();
+            s.add(x);
+            assert_eq!(s.units(), FixedSum::small_units(x).map(|t| t as i128), "{x:e}");
+        }
+        // 2^-1074 units: every finite f64 is whole.
+        let mut s = ExactSum::default();
+        s.add(3.0 * 5e-324);
+        assert_eq!(s.units(), Some(3));
+    }
+
+    #[test]
+    fn exact_sums_are_written_with_their_unit_and_read_files_written_in_2_pow_minus_32() {
+        let mut s = ExactSum::default();
+        s.add(1.078e-27);
+        s.add(6.2266206e34);
+        let text = serde_json::to_string(&s).unwrap();
+        assert!(text.starts_with(r#"{"unit_exp":-1074,"units":""#), "{text}");
+        assert_eq!(serde_json::from_str::<ExactSum>(&text).unwrap(), s);
+        let mut negative = ExactSum::default();
+        negative.add(-1.5e300);
+        assert_eq!(serde_json::from_str::<ExactSum>(&serde_json::to_string(&negative).unwrap()).unwrap(), negative);
+        // Σ Φ(T) as files wrote it before (2^-32 units): the same value, exactly.
+        for x in [0.75, 6.2266206e34, 1.7976931348623157e308] {
+            let mut old = FixedSum::default();
+            old.add(x);
+            old.add(x);
+            let mut new = ExactSum::default();
+            new.add(x);
+            new.add(x);
+            assert_eq!(serde_json::from_str::<ExactSum>(&serde_json::to_string(&old).unwrap()).unwrap(), new, "{x}");
+        }
+        assert_eq!(serde_json::from_str::<ExactSum>(r#""-3221225472""#).unwrap().value(), -0.75);
+        // A finer unit than the sum's, or digits that do not fit, are refused.
+        let e = serde_json::from_str::<FixedSum>(r#"{"unit_exp":-1074,"units":"1"}"#).unwrap_err().to_string();
+        assert!(e.contains("'1' is not a sum in 2^-1074 units (allowed: units of 2^-32 or coarser)"), "{e}");
+        for bad in [
+            r#"{"unit_exp":-1074,"units":"12a"}"#.to_string(),
+            r#"{"unit_exp":-9223372036854775808,"units":"1"}"#.to_string(),
+            r#"{"unit_exp":5,"units":"1"}"#.to_string(),
+            format!(r#"{{"unit_exp":-1074,"units":"{}"}}"#, "9".repeat(680)),
+            format!(r#""{}""#, "9".repeat(365)),
+        ] {
+            assert!(serde_json::from_str::<ExactSum>(&bad).is_err(), "{bad}");
         }
     }
 

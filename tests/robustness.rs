@@ -1009,6 +1009,69 @@ fn the_mean_of_blown_up_paths_lies_within_their_values() {
     }
 }
 
+/// Paths that reach their targets to rounding (one dimension, a path graph, no noise, the
+/// centroid at the targets'): Φ(T) near 1e-27 in `f64` and near 3e-10 in `f32`. The mean
+/// lies within the values it averages on every backend (the GPU's where there is an
+/// adapter); in 2^-32 units, where each term
+/// was rounded, it came out as 0 in `f64` and as 2.3e-10 (one unit) below every `f32` path's
+/// Φ. Two shards merge into the same mean as one run.
+#[test]
+fn the_mean_of_paths_that_end_far_below_2_pow_minus_32_lies_within_their_values() {
+    let base = tmpdir("tiny-phi");
+    let scenario = [
+        "--graph",
+        "path",
+        "--dim",
+        "1",
+        "--targets",
+        "random",
+        "--c1",
+        "0",
+        "--init",
+        "gaussian:0.1",
+        "--recentre",
+        "--paths",
+        "8",
+        "--t-end",
+        "200",
+    ];
+    let final_phi = |dir: &Path| {
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+        let f = &json["final_phi"];
+        (f["min"].as_f64().unwrap(), f["mean"].as_f64().unwrap(), f["max"].as_f64().unwrap())
+    };
+    #[allow(unused_mut)]
+    let mut engines =
+        vec![("f64", ["--precision", "f64"], 1e-20), ("reference", ["--backend", "reference"], 1e-20), ("f32", ["--backend", "cpu"], 1e-8)];
+    #[cfg(feature = "gpu")]
+    if test_context().is_some() {
+        engines.push(("gpu", ["--backend", "gpu"], 1e-8));
+    }
+    for (name, engine, below) in engines {
+        let out = base.join(name);
+        let mut args = scenario.to_vec();
+        args.extend(engine);
+        args.extend(["--quiet", "--out", out.to_str().unwrap()]);
+        ensemble_ok(&args);
+        let (min, mean, max) = final_phi(&out);
+        assert!(min > 0.0 && max < below && min <= mean && mean <= max, "{name}: final Φ {min:e} / {mean:e} / {max:e}");
+    }
+    let shards: Vec<String> = (0..2)
+        .map(|k| {
+            let dir = base.join(format!("s{k}")).display().to_string();
+            let spec = format!("{k}/2");
+            let mut args = scenario.to_vec();
+            args.extend(["--precision", "f64", "--quiet", "--shard", &spec, "--out", &dir]);
+            ensemble_ok(&args);
+            dir
+        })
+        .collect();
+    let merged = base.join("merged");
+    ensemble_ok(&["merge", merged.to_str().unwrap(), &shards[0], &shards[1], "--quiet"]);
+    assert_eq!(std::fs::read(merged.join("stats.json")).unwrap(), std::fs::read(base.join("f64").join("stats.json")).unwrap());
+    assert_eq!(final_phi(&merged), final_phi(&base.join("f64")));
+}
+
 /// A formation 3000 wide has Φ of 1e8 to 1e9: its quantiles spread over its values, on
 /// the CPU and (binned there below 1e8, on the host from there up) the GPU. Every Φ above
 /// 1e8 used to share the histogram's overflow bin, where each quantile came out as the
