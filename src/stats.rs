@@ -1474,22 +1474,30 @@ mod tests {
         }
     }
 
+    /// The terms `xs[i]` for `i` in `order`, added one by one.
+    fn sum_in_order<const L: usize, const F: u32>(xs: &[f64], order: &[usize]) -> ScaledSum<L, F> {
+        let mut s = ScaledSum::default();
+        order.iter().for_each(|&i| s.add(xs[i]));
+        s
+    }
+
+    /// The sum of 8 terms, checked to be the same bits backwards-shuffled and as two merged halves.
+    fn order_free_sum<const L: usize, const F: u32>(xs: &[f64; 8]) -> ScaledSum<L, F> {
+        let forward = sum_in_order(xs, &[0, 1, 2, 3, 4, 5, 6, 7]);
+        assert_eq!(sum_in_order(xs, &[7, 4, 6, 5, 3, 1, 0, 2]), forward);
+        let mut halves: ScaledSum<L, F> = sum_in_order(xs, &[1, 3, 5, 7]);
+        halves.merge(&sum_in_order(xs, &[0, 2, 4, 6]));
+        assert_eq!(halves, forward);
+        forward
+    }
+
     #[test]
     fn fixed_sums_hold_any_finite_value_in_any_order() {
         // Φ of blown-up paths (past 4e28, where an i128 of 2^-32 units wrapped), with
         // ordinary ones, f64's largest and a value with bits below 2^-32.
         let xs = [3.0552221e34, 6.2266206e34, 18.5, 1e-12, 1.7976931348623157e308, 2.5, 4.1e28, 1.0 + 2f64.powi(-40)];
-        let sum_of = |order: &[usize]| {
-            let mut s = FixedSum::default();
-            order.iter().for_each(|&i| s.add(xs[i]));
-            s
-        };
-        let forward = sum_of(&[0, 1, 2, 3, 4, 5, 6, 7]);
-        assert_eq!(sum_of(&[7, 4, 6, 5, 3, 1, 0, 2]), forward);
-        // Two halves merged give the same bits.
-        let mut halves = sum_of(&[1, 3, 5, 7]);
-        halves.merge(&sum_of(&[0, 2, 4, 6]));
-        assert_eq!(halves, forward);
+        let sum_of = |order: &[usize]| sum_in_order::<18, 32>(&xs, order);
+        let forward: FixedSum = order_free_sum(&xs);
         // Without f64::MAX the value is the real sum, to f64's precision.
         let finite = sum_of(&[0, 1, 2, 3, 5, 6, 7]);
         let exact = 3.0552221e34 + 6.2266206e34 + 4.1e28 + 22.0;
@@ -1536,16 +1544,8 @@ mod tests {
         // Φ(T) of paths that all ended near 1e-27 (a sum in 2^-32 units rounded each to 0),
         // with subnormals, f64's largest and a blown-up path's.
         let xs = [1.078e-27, 1.192e-27, 5e-324, 2.2250738585072014e-308, 1.7976931348623157e308, 3.0552221e34, 0.75, 1e-12];
-        let sum_of = |order: &[usize]| {
-            let mut s = ExactSum::default();
-            order.iter().for_each(|&i| s.add(xs[i]));
-            s
-        };
-        let forward = sum_of(&[0, 1, 2, 3, 4, 5, 6, 7]);
-        assert_eq!(sum_of(&[7, 4, 6, 5, 3, 1, 0, 2]), forward);
-        let mut halves = sum_of(&[1, 3, 5, 7]);
-        halves.merge(&sum_of(&[0, 2, 4, 6]));
-        assert_eq!(halves, forward);
+        let sum_of = |order: &[usize]| sum_in_order::<35, 1074>(&xs, order);
+        let forward: ExactSum = order_free_sum(&xs);
         assert_eq!(forward.value(), f64::MAX);
         assert!(!forward.exceeds_bits(ExactSum::MAX_BITS));
         // The small ones alone: their real sum, and each single term exactly.

@@ -951,6 +951,25 @@ fn a_run_and_a_sweep_never_share_a_directory() {
     assert!(before == after, "a refused command changed a directory");
 }
 
+/// `scenario` with `engine` run as shards 0/2 and 1/2 under `base` and merged: the merge's
+/// directory.
+fn merged_halves(base: &Path, scenario: &[&str], engine: &[&str]) -> std::path::PathBuf {
+    let shards: Vec<String> = (0..2)
+        .map(|k| {
+            let dir = base.join(format!("s{k}")).display().to_string();
+            let spec = format!("{k}/2");
+            let mut args = scenario.to_vec();
+            args.extend(engine);
+            args.extend(["--quiet", "--shard", &spec, "--out", &dir]);
+            ensemble_ok(&args);
+            dir
+        })
+        .collect();
+    let merged = base.join("merged");
+    ensemble_ok(&["merge", merged.to_str().unwrap(), &shards[0], &shards[1], "--quiet"]);
+    merged
+}
+
 /// Paths that blew up to Φ ~ 1e34 without overflowing f32 (a complete graph of 40 agents at
 /// too long a step): the mean of final Φ and of Φ at every checkpoint lies within the
 /// values it averages. It came out as −2.3e-10 when Φ passed 4e28 (the fixed-point sum
@@ -992,18 +1011,7 @@ fn the_mean_of_blown_up_paths_lies_within_their_values() {
         }
         assert!(csv.lines().last().unwrap().split(',').nth(col("mean")).unwrap().parse::<f64>().unwrap() > 1e30);
     }
-    let shards: Vec<String> = (0..2)
-        .map(|k| {
-            let dir = base.join(format!("s{k}")).display().to_string();
-            let spec = format!("{k}/2");
-            let mut args = scenario.to_vec();
-            args.extend(["--backend", "cpu", "--quiet", "--shard", &spec, "--out", &dir]);
-            ensemble_ok(&args);
-            dir
-        })
-        .collect();
-    let merged = base.join("merged");
-    ensemble_ok(&["merge", merged.to_str().unwrap(), &shards[0], &shards[1], "--quiet"]);
+    let merged = merged_halves(&base, &scenario, &["--backend", "cpu"]);
     for file in ["stats.json", "timeseries.csv"] {
         assert_eq!(std::fs::read(merged.join(file)).unwrap(), std::fs::read(base.join("cpu").join(file)).unwrap(), "{file}");
     }
@@ -1056,18 +1064,7 @@ fn the_mean_of_paths_that_end_far_below_2_pow_minus_32_lies_within_their_values(
         let (min, mean, max) = final_phi(&out);
         assert!(min > 0.0 && max < below && min <= mean && mean <= max, "{name}: final Φ {min:e} / {mean:e} / {max:e}");
     }
-    let shards: Vec<String> = (0..2)
-        .map(|k| {
-            let dir = base.join(format!("s{k}")).display().to_string();
-            let spec = format!("{k}/2");
-            let mut args = scenario.to_vec();
-            args.extend(["--precision", "f64", "--quiet", "--shard", &spec, "--out", &dir]);
-            ensemble_ok(&args);
-            dir
-        })
-        .collect();
-    let merged = base.join("merged");
-    ensemble_ok(&["merge", merged.to_str().unwrap(), &shards[0], &shards[1], "--quiet"]);
+    let merged = merged_halves(&base, &scenario, &["--precision", "f64"]);
     assert_eq!(std::fs::read(merged.join("stats.json")).unwrap(), std::fs::read(base.join("f64").join("stats.json")).unwrap());
     assert_eq!(final_phi(&merged), final_phi(&base.join("f64")));
 }
