@@ -526,9 +526,7 @@ impl<const LIMBS: usize, const FRAC: u32> ScaledSum<LIMBS, FRAC> {
 
     /// Whether |sum| in units takes more than `bits` bits.
     pub fn exceeds_bits(&self, bits: u32) -> bool {
-        let m = self.magnitude();
-        let top = m.limbs.iter().rposition(|&l| l != 0).map_or(0, |i| 64 * i as u32 + 64 - m.limbs[i].leading_zeros());
-        top > bits
+        bit_length(&self.magnitude().limbs) > bits
     }
 
     /// The sum in units, where it fits an `i128`.
@@ -608,30 +606,29 @@ impl<const LIMBS: usize, const FRAC: u32> ScaledSum<LIMBS, FRAC> {
                 return None;
             }
         }
-        // To this sum's units: a shift left by FRAC − unit bits, nothing shifted out.
+        // To this sum's units: a shift left by FRAC − unit bits, below the sign bit.
         let shift = (FRAC - unit) as usize;
+        let len = bit_length(&m) as usize;
+        if len == 0 {
+            return Some(Self::default());
+        }
+        if len + shift > 64 * LIMBS - 1 {
+            return None;
+        }
         let (whole, part) = (shift / 64, shift % 64);
-        if whole >= LIMBS {
-            return m.iter().all(|&l| l == 0).then(Self::default);
-        }
-        if m[LIMBS.saturating_sub(whole)..].iter().any(|&l| l != 0) {
-            return None;
-        }
         let mut out = [0u64; LIMBS];
-        for i in (whole..LIMBS).rev() {
-            let lo = m[i - whole];
+        for i in whole..LIMBS {
             let below = if part > 0 && i > whole { m[i - whole - 1] >> (64 - part) } else { 0 };
-            out[i] = if part > 0 { lo << part | below } else { lo };
-        }
-        if part > 0 && m[LIMBS - 1 - whole] >> (64 - part) != 0 {
-            return None;
+            out[i] = m[i - whole] << part | below;
         }
         let s = ScaledSum { limbs: out };
-        if s.limbs[LIMBS - 1] >> 63 != 0 {
-            return None;
-        }
         Some(if negative { s.negated() } else { s })
     }
+}
+
+/// The bits a little-endian number of 64-bit limbs takes (0 for 0).
+fn bit_length(limbs: &[u64]) -> u32 {
+    limbs.iter().rposition(|&l| l != 0).map_or(0, |i| 64 * i as u32 + 64 - limbs[i].leading_zeros())
 }
 
 /// Whether `x` can be a sum of paths' Φ: not negative, within [`ScaledSum::MAX_BITS`]
