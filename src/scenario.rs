@@ -12,7 +12,7 @@ pub const EPS_ALLOWED: &str = "a comma-separated list of distinct positive numbe
 #[serde(default, deny_unknown_fields)]
 pub struct Scenario {
     /// Number of sample paths (default: 1000).
-    #[serde(deserialize_with = "crate::whole::deserialize")]
+    #[serde(deserialize_with = "crate::whole::deserialize_paths")]
     pub paths: u64,
     /// The interaction graph (default: circle).
     pub graph: GraphSpec,
@@ -37,7 +37,7 @@ pub struct Scenario {
     pub c2: f64,
     /// Horizon T (default: 5000).
     pub t_end: f64,
-    /// Step length dt (default: 0.005; see the README on why it is this small).
+    /// Step length dt (default: 0.005, ten times finer than the paper's 0.05; docs/numerics.md says why).
     pub dt: f64,
     /// Time-stepping scheme: em, lm, heun or lm-heun (default: em; see [`Scheme`]).
     pub scheme: Scheme,

@@ -21,54 +21,100 @@ impl WholeNumber for usize {
     const MAX: u64 = usize::MAX as u64;
 }
 
-/// The values `T` takes, in words.
-fn range<T: WholeNumber>() -> String {
-    let exponent = if T::MAX > EXACT { ", or e.g. 1e6 up to 2^53" } else { " or e.g. 1e6" };
-    format!("a whole number 0 ..= {}, in digits{exponent}", T::MAX)
+/// The whole numbers a count or seed may take: `lo ..= hi`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Bounds {
+    /// The smallest.
+    pub lo: u64,
+    /// The largest.
+    pub hi: u64,
 }
 
-/// What `T` allows (the end of every error).
-fn allowed<T: WholeNumber>() -> String {
-    format!("(allowed: {})", range::<T>())
-}
-
-/// `v` as `T`, or "too large".
-fn fit<T: WholeNumber>(v: u64) -> Result<T, String> {
-    T::try_from(v).map_err(|_| format!("too large {}", allowed::<T>()))
-}
-
-/// A number read as a float (`1e6`, `2.5e3`) as `T`: finite, not negative, whole, at
-/// most 2^53 (beyond it exponent form could stand for a rounded integer).
-pub fn from_f64<T: WholeNumber>(x: f64) -> Result<T, String> {
-    match x {
-        x if !x.is_finite() => Err(format!("not a finite number {}", allowed::<T>())),
-        x if x < 0.0 => Err(format!("negative {}", allowed::<T>())),
-        x if x.fract() != 0.0 => Err(format!("not a whole number {}", allowed::<T>())),
-        x if x <= EXACT as f64 => fit(x as u64),
-        _ => Err(format!("too large for exponent form {}", allowed::<T>())),
+impl Bounds {
+    /// Every value of `T`.
+    pub const fn of<T: WholeNumber>() -> Self {
+        Bounds { lo: 0, hi: T::MAX }
     }
+
+    /// The values in words.
+    fn range(self) -> String {
+        let exponent = if self.hi > EXACT { ", or e.g. 1e6 up to 2^53" } else { " or e.g. 1e6" };
+        format!("a whole number {} ..= {}, in digits{exponent}", self.lo, self.hi)
+    }
+
+    /// What the bounds allow (the end of every error).
+    fn allowed(self) -> String {
+        format!("(allowed: {})", self.range())
+    }
+
+    /// `v`, or "too large"/"too small".
+    fn fit(self, v: u64) -> Result<u64, String> {
+        match v {
+            v if v > self.hi => Err(format!("too large {}", self.allowed())),
+            v if v < self.lo => Err(format!("too small {}", self.allowed())),
+            v => Ok(v),
+        }
+    }
+
+    /// A number read as a float (`1e6`, `2.5e3`): finite, not negative, whole, at most
+    /// 2^53 (beyond it exponent form could stand for a rounded integer), within bounds.
+    fn of_float(self, x: f64) -> Result<u64, String> {
+        match x {
+            x if !x.is_finite() => Err(format!("not a finite number {}", self.allowed())),
+            x if x < 0.0 => Err(format!("negative {}", self.allowed())),
+            x if x.fract() != 0.0 => Err(format!("not a whole number {}", self.allowed())),
+            x if x <= EXACT as f64 => self.fit(x as u64),
+            _ => Err(format!("too large for exponent form {}", self.allowed())),
+        }
+    }
+
+    /// A count or seed from text: digits (exact up to `u64`'s maximum), or a whole number
+    /// in decimal or exponent form up to 2^53 (`1e6`, `2.5e3`), within bounds.
+    pub fn parse(self, s: &str) -> Result<u64, String> {
+        let t = s.trim();
+        if let Ok(v) = t.parse::<u64>() {
+            return self.fit(v);
+        }
+        match t.parse::<f64>() {
+            // Digits past u64's range parse as a float.
+            Ok(x) if x.is_finite() && x > EXACT as f64 && t.bytes().all(|b| b.is_ascii_digit()) => {
+                Err(format!("too large {}", self.allowed()))
+            }
+            Ok(x) => self.of_float(x),
+            Err(_) => Err(format!("not a number {}", self.allowed())),
+        }
+    }
+}
+
+/// A path count: 1 ..= 2^32 − 1 (the Philox path counter is 32 bits).
+pub const PATHS: Bounds = Bounds { lo: 1, hi: u32::MAX as u64 };
+
+/// `v` as `T` (within `T`'s bounds).
+fn to<T: WholeNumber>(v: u64) -> T {
+    T::try_from(v).ok().expect("a value within T's bounds")
 }
 
 /// A count or seed from text: digits (exact up to `T`'s maximum), or a whole number in
 /// decimal or exponent form up to 2^53 (`1e6`, `2.5e3`), within `T`'s range.
 pub fn parse<T: WholeNumber>(s: &str) -> Result<T, String> {
-    let t = s.trim();
-    if let Ok(v) = t.parse::<u64>() {
-        return fit(v);
-    }
-    match t.parse::<f64>() {
-        // Digits past u64's range parse as a float.
-        Ok(x) if x.is_finite() && x > EXACT as f64 && t.bytes().all(|b| b.is_ascii_digit()) => Err(format!("too large {}", allowed::<T>())),
-        Ok(x) => from_f64(x),
-        Err(_) => Err(format!("not a number {}", allowed::<T>())),
-    }
+    Bounds::of::<T>().parse(s).map(to)
+}
+
+/// A path count from text ([`PATHS`]), as [`parse`] reads it.
+pub fn parse_paths(s: &str) -> Result<u64, String> {
+    PATHS.parse(s)
 }
 
 /// Reads a count or seed from a scenario file or JSON: an integer, or a float that is a
-/// whole number (`paths = 1e6` in TOML), with [`from_f64`]'s rules
+/// whole number (`paths = 1e6` in TOML), with [`parse`]'s rules for a float
 /// (`#[serde(deserialize_with = "crate::whole::deserialize")]`).
 pub fn deserialize<'de, D: serde::Deserializer<'de>, T: WholeNumber>(d: D) -> Result<T, D::Error> {
-    d.deserialize_any(Visitor(std::marker::PhantomData))
+    d.deserialize_any(Visitor(Bounds::of::<T>())).map(to)
+}
+
+/// [`deserialize`] for a path count ([`PATHS`]).
+pub fn deserialize_paths<'de, D: serde::Deserializer<'de>>(d: D) -> Result<u64, D::Error> {
+    d.deserialize_any(Visitor(PATHS))
 }
 
 /// [`deserialize`] for an optional count or seed (absent or `null`: none).
@@ -92,24 +138,25 @@ pub fn deserialize_option<'de, D: serde::Deserializer<'de>, T: WholeNumber>(d: D
     d.deserialize_option(Opt(std::marker::PhantomData))
 }
 
-struct Visitor<T>(std::marker::PhantomData<T>);
+/// Reads a whole number within its bounds.
+struct Visitor(Bounds);
 
-impl<'de, T: WholeNumber> serde::de::Visitor<'de> for Visitor<T> {
-    type Value = T;
+impl<'de> serde::de::Visitor<'de> for Visitor {
+    type Value = u64;
     fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-        f.write_str(&range::<T>())
+        f.write_str(&self.0.range())
     }
-    fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<T, E> {
-        fit(v).map_err(E::custom)
+    fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<u64, E> {
+        self.0.fit(v).map_err(E::custom)
     }
-    fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<T, E> {
+    fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<u64, E> {
         match u64::try_from(v) {
-            Ok(v) => fit(v).map_err(E::custom),
-            Err(_) => Err(E::custom(format!("negative {}", allowed::<T>()))),
+            Ok(v) => self.0.fit(v).map_err(E::custom),
+            Err(_) => Err(E::custom(format!("negative {}", self.0.allowed()))),
         }
     }
-    fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<T, E> {
-        from_f64(v).map_err(E::custom)
+    fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<u64, E> {
+        self.0.of_float(v).map_err(E::custom)
     }
 }
 
@@ -147,6 +194,27 @@ mod tests {
             parse::<u64>("18446744073709551616").unwrap_err(),
             "too large (allowed: a whole number 0 ..= 18446744073709551615, in digits, or e.g. 1e6 up to 2^53)"
         );
+    }
+
+    #[test]
+    fn a_path_count_says_its_own_range() {
+        assert_eq!(parse_paths("1e6"), Ok(1_000_000));
+        assert_eq!(parse_paths("4294967295"), Ok(u32::MAX as u64));
+        for (text, problem) in [("1.5", "not a whole number"), ("0", "too small"), ("4294967296", "too large"), ("-2", "negative")] {
+            let e = parse_paths(text).unwrap_err();
+            assert!(e.starts_with(problem), "{text}: {e}");
+            assert!(e.ends_with("(allowed: a whole number 1 ..= 4294967295, in digits or e.g. 1e6)"), "{text}: {e}");
+        }
+        #[derive(serde::Deserialize)]
+        struct P {
+            #[serde(deserialize_with = "deserialize_paths")]
+            paths: u64,
+        }
+        let read = |t: &str| toml::from_str::<P>(t).map(|p| p.paths).map_err(|e| e.message().to_string());
+        assert_eq!(read("paths = 1e4"), Ok(10_000));
+        let e = read("paths = 2.5").unwrap_err();
+        assert!(e.starts_with("not a whole number (allowed: a whole number 1 ..= 4294967295"), "{e}");
+        assert!(read("paths = 0").unwrap_err().starts_with("too small"));
     }
 
     #[derive(serde::Deserialize, Debug)]

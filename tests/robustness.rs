@@ -255,7 +255,9 @@ fn counts_take_exponent_form_and_say_what_they_allow() {
         ("--batch", "x", "not a number"),
     ] {
         let err = bad_input(&["run", flag, value], &format!("invalid value '{value}' for '{flag} "));
-        assert!(err.contains(&format!(": {problem} (allowed: a whole number 0 ..= ")), "{err}");
+        // Each option's own range: a path count starts at 1 and ends at 2^32 − 1.
+        let lo = if flag == "--paths" { "1 ..= 4294967295" } else { "0 ..= " };
+        assert!(err.contains(&format!(": {problem} (allowed: a whole number {lo}")), "{err}");
     }
     // A scenario file takes the same forms (TOML reads 1e2 as a float) and says the same.
     let dir = tmpdir("whole-toml");
@@ -270,8 +272,9 @@ fn counts_take_exponent_form_and_say_what_they_allow() {
     {
         std::fs::write(&file, text).unwrap();
         let line = text.lines().count();
+        let lo = if text.starts_with("paths") { "1 ..= 4294967295" } else { "0 ..= " };
         let err =
-            bad_input(&["--scenario", file.to_str().unwrap()], &format!("s.toml: line {line}: {problem} (allowed: a whole number 0 ..= "));
+            bad_input(&["--scenario", file.to_str().unwrap()], &format!("s.toml: line {line}: {problem} (allowed: a whole number {lo}"));
         assert!(!err.contains("expected u"), "{err}");
     }
 }

@@ -66,6 +66,7 @@ where
 /// A count or seed (`value_parser = whole::<T>`): digits, or e.g. `1e6`, as scenario
 /// files take them ([`formation_ensemble::whole::parse`]).
 pub use formation_ensemble::whole::parse as whole;
+use formation_ensemble::whole::parse_paths;
 
 /// One threshold of `--eps` (`value_parser = threshold`): a number, with an error for an
 /// empty item (`0.1,,0.01`, a trailing comma) that says so instead of the float parser's
@@ -82,6 +83,14 @@ fn threshold(text: &str) -> std::result::Result<f64, String> {
         },
     };
     Err(format!("{problem} (allowed: {EPS_ALLOWED})"))
+}
+
+/// A real-valued option (`value_parser = number("…")`), with an error that says what
+/// was typed and what the option allows, where the float parser's says "invalid float
+/// literal". The option's range is checked again where it is used (a scenario file's
+/// values too).
+fn number(allowed: &'static str) -> impl Fn(&str) -> std::result::Result<f64, String> + Clone + Send + Sync + 'static {
+    move |text: &str| text.trim().parse::<f64>().map_err(|_| format!("'{text}' is not a number (allowed: {allowed})"))
 }
 
 /// `--save-every` (`value_parser = seconds`): a number of seconds ≥ 0.
@@ -102,6 +111,7 @@ fn seconds(text: &str) -> std::result::Result<std::time::Duration, String> {
 /// How a run that writes a directory saves its progress as it goes (`run --out`, a
 /// shard, a sweep's cells, and the tasks of `slurm`).
 #[derive(Args, Debug, Clone, Default, PartialEq)]
+#[command(next_help_heading = "Outputs")]
 pub struct SaveArgs {
     /// Save what has finished into the output directory after a batch once this many
     /// seconds have passed since the start or the last save (never sooner than 20 times
@@ -137,6 +147,7 @@ fn spec<T: std::str::FromStr<Err = Error>>(text: &str) -> std::result::Result<T,
 
 /// Where a scenario starts from, before the other options override it.
 #[derive(Args, Debug, Clone, Default, PartialEq)]
+#[command(next_help_heading = "Scenario")]
 pub struct ScenarioSource {
     /// Start from a built-in scenario: paper-star or paper-circle (the paper's examples)
     #[arg(long, conflicts_with = "scenario")]
@@ -160,6 +171,7 @@ impl ScenarioSource {
 
 /// Where and how the paths are computed.
 #[derive(Args, Debug, Clone, Default, PartialEq)]
+#[command(next_help_heading = "Engine and precision")]
 pub struct EngineArgs {
     /// Where to compute: auto (a hardware GPU if one is found, else the CPU), gpu (any
     /// adapter, software ones included), cpu (all cores), reference (the f64 reference
@@ -262,9 +274,41 @@ impl EngineArgs {
     }
 }
 
+/// The examples at the end of `ensemble --help` and `ensemble run --help`.
+const RUN_EXAMPLES: &str = "\
+Examples:
+  ensemble --paths 10000 --graph circle              the main job: the paper's circle
+  ensemble --preset paper-star --out runs/star --plot
+  ensemble --scenario my.toml --c2 0.0005 --dt-check
+  ensemble --graph tree --agents 8 --targets random --init box:2 --dump-scenario > my.toml
+  ensemble --preset paper-circle --out runs/circle --resume   continue an interrupted run
+
+The guide: docs/guide.md";
+
+/// The examples at the end of `ensemble sweep --help`.
+const SWEEP_EXAMPLES: &str = "\
+Examples:
+  ensemble sweep --preset paper-star --graph star,circle --c2 1e-4..1e-1:log:13 \\
+      --horizon-c2 5 --paths 500 --dt-check --out study
+  ensemble sweep --preset paper-circle --dt 0.05,0.025,0.01 --scheme em,lm --out steps
+  ensemble sweep ... --out study --resume          continue an interrupted sweep
+
+A list is a,b,c; a range is lo..hi:N (evenly spaced, also lo..hi:lin:N) or lo..hi:log:N.";
+
+/// The examples at the end of `ensemble slurm --help`.
+const SLURM_EXAMPLES: &str = "\
+Examples:
+  ensemble slurm --preset paper-circle --paths 1e8 --shards 100 --time 02:00:00 \\
+      --partition gpu --gpus-per-task 1 --backend gpu --out run --submit
+  ensemble slurm --shards 13 --time 04:00:00 --out study --submit \\
+      sweep --preset paper-star --graph star,circle --c2 1e-4..1e-1:log:13 --horizon-c2 5
+
+Without --submit the two sbatch commands are printed. Cluster guide: docs/cluster.md";
+
 #[derive(Parser, Debug)]
 #[command(
     name = "ensemble",
+    after_help = RUN_EXAMPLES,
     version,
     about = "Ensembles of the annealed decentralized formation-control system (X. Chen)",
     long_about = "Simulates many independent sample paths of da_i = Σ_j (u_ij dt + λ_ij dw_ij)(a_i − a_j) \
@@ -298,6 +342,7 @@ impl Cli {
 #[derive(Subcommand, Debug)]
 pub enum Command {
     /// Run an ensemble (the default when no subcommand is given).
+    #[command(after_help = RUN_EXAMPLES)]
     Run(RunArgs),
     /// Run the same paths on the chosen backend (--backend; the GPU where there is one)
     /// and on the f64 CPU reference and compare them; exits with status 1 when they
@@ -314,6 +359,7 @@ pub enum Command {
     Figure(FigureArgs),
     /// Run an ensemble for every cell of a parameter grid into DIR/sweep.csv (one row per
     /// cell and ε), resumable, with a plot of the probability against the swept parameter.
+    #[command(after_help = SWEEP_EXAMPLES)]
     Sweep(SweepArgs),
     /// Merge the shards of one ensemble or one sweep (directories written by --shard K/M)
     /// into OUT: for an ensemble the same summary.json, timeseries.csv, stats.json and
@@ -321,6 +367,7 @@ pub enum Command {
     Merge(MergeArgs),
     /// Write (and with --submit, submit) a Slurm job array running the shards of an
     /// ensemble, and a merge job that runs after it succeeded.
+    #[command(after_help = SLURM_EXAMPLES)]
     Slurm(SlurmArgs),
 }
 
@@ -343,7 +390,7 @@ pub struct MergeArgs {
     pub plot: bool,
     /// For sweep shards: the ε whose probability the plot shows [default: 0.01 if it is
     /// among the sweep's --eps, else the first ε]
-    #[arg(long)]
+    #[arg(long, value_parser = number("one of the thresholds ε, e.g. 0.01"))]
     pub plot_eps: Option<f64>,
     /// Leave the shards' paths.csv (--save-paths; a sweep's paths-cell-K.csv) out of the
     /// merge: only the statistics
@@ -372,39 +419,39 @@ pub struct SlurmArgs {
     #[command(flatten)]
     pub scenario: ScenarioArgs,
     /// Number of array tasks (shards)
-    #[arg(long, value_parser = whole::<u32>)]
+    #[arg(long, help_heading = "Slurm", value_parser = whole::<u32>)]
     pub shards: u32,
     /// Directory for the scripts, the shards (shard-K) and the merged result (merged)
-    #[arg(long)]
+    #[arg(long, help_heading = "Slurm")]
     pub out: PathBuf,
     /// Slurm partition
-    #[arg(long)]
+    #[arg(long, help_heading = "Slurm")]
     pub partition: Option<String>,
     /// GPUs per array task
-    #[arg(long, value_parser = whole::<u32>)]
+    #[arg(long, help_heading = "Slurm", value_parser = whole::<u32>)]
     pub gpus_per_task: Option<u32>,
     /// Time limit per task, as sbatch takes it: minutes, minutes:seconds,
     /// hours:minutes:seconds, days-hours, days-hours:minutes or days-hours:minutes:seconds
-    #[arg(long)]
+    #[arg(long, help_heading = "Slurm")]
     pub time: Option<String>,
     /// The tasks' --backend, --adapter, --precision, --batch and --threads, as `run` takes them
     #[command(flatten)]
     pub engine: EngineArgs,
     /// No notices; only what was written (and submitted)
-    #[arg(long)]
+    #[arg(long, help_heading = "Run")]
     pub quiet: bool,
     /// Submit the array and the merge job (sbatch) instead of only writing them
-    #[arg(long)]
+    #[arg(long, help_heading = "Slurm")]
     pub submit: bool,
     /// The merge job also draws the merged ensemble's figures (--format, --width,
     /// --height), as `run --plot` does (a sweep's merge always draws its plot: give its
     /// options after `sweep`)
-    #[arg(long)]
+    #[arg(long, help_heading = "Outputs")]
     pub plot: bool,
     /// Each task also writes its paths' paths.csv (as run --save-paths does), which the
     /// merge job joins into merged/paths.csv (for a sweep: each cell's paths-cell-K.csv,
     /// copied into merged/)
-    #[arg(long)]
+    #[arg(long, help_heading = "Outputs")]
     pub save_paths: bool,
     /// The tasks' --save-every, as `run` and `sweep` take it
     #[command(flatten)]
@@ -446,94 +493,95 @@ pub struct SweepArgs {
     #[command(flatten)]
     pub source: ScenarioSource,
     /// Paths per cell [default: the base's]
-    #[arg(long, value_parser = whole::<u64>)]
+    #[arg(long, help_heading = "Base scenario", value_parser = parse_paths)]
     pub paths: Option<u64>,
     /// Seed of every cell (common random numbers) [default: the base's]
-    #[arg(long, value_parser = whole::<u64>)]
+    #[arg(long, help_heading = "Base scenario", value_parser = whole::<u64>)]
     pub seed: Option<u64>,
     /// Thresholds ε [default: the base's]
-    #[arg(long, value_delimiter = ',', value_parser = threshold)]
+    #[arg(long, help_heading = "Base scenario", value_delimiter = ',', value_parser = threshold)]
     pub eps: Option<Vec<f64>>,
     /// Number of Φ checkpoints after t = 0 in every cell [default: the base's]
-    #[arg(long, value_parser = whole::<u32>)]
+    #[arg(long, help_heading = "Base scenario", value_parser = whole::<u32>)]
     pub checkpoints: Option<u32>,
     /// Initial condition of the base (e.g. gaussian:0.5, to sweep --init-spread)
-    #[arg(long, value_parser = spec::<InitSpec>)]
+    #[arg(long, help_heading = "Base scenario", value_parser = spec::<InitSpec>)]
     pub init: Option<InitSpec>,
     /// Targets of the base
-    #[arg(long, value_parser = spec::<TargetSpec>)]
+    #[arg(long, help_heading = "Base scenario", value_parser = spec::<TargetSpec>)]
     pub targets: Option<TargetSpec>,
     /// Seed of the random tree and random targets in every cell [default: the base's]
-    #[arg(long = "graph-seed", value_parser = whole::<u64>)]
+    #[arg(long = "graph-seed", help_heading = "Base scenario", value_parser = whole::<u64>)]
     pub graph_seed: Option<u64>,
     /// Shift a file's a(0) onto the targets' centroid instead of refusing a mismatch
-    #[arg(long)]
+    #[arg(long, help_heading = "Base scenario")]
     pub recentre: bool,
-    /// Graphs, e.g. star,circle
-    #[arg(long)]
+    /// Graphs to sweep, e.g. star,circle
+    #[arg(long, help_heading = "Swept parameters")]
     pub graph: Option<String>,
-    /// Numbers of agents
-    #[arg(long)]
+    /// Numbers of agents N to sweep, e.g. 5,10,20
+    #[arg(long, help_heading = "Swept parameters")]
     pub agents: Option<String>,
-    /// Dimensions
-    #[arg(long)]
+    /// Space dimensions n to sweep, e.g. 1,2,3
+    #[arg(long, help_heading = "Swept parameters")]
     pub dim: Option<String>,
-    /// Schedules, e.g. none,exp
-    #[arg(long)]
+    /// Cooling schedules to sweep, e.g. none,exp
+    #[arg(long, help_heading = "Swept parameters")]
     pub schedule: Option<String>,
-    /// Noise levels c1
-    #[arg(long)]
+    /// Noise levels c1 to sweep, e.g. 0.25,0.5,1
+    #[arg(long, help_heading = "Swept parameters")]
     pub c1: Option<String>,
-    /// Cooling rates c2, e.g. 1e-4..1e-1:log:13
-    #[arg(long)]
+    /// Cooling rates c2 to sweep, e.g. 1e-4..1e-1:log:13
+    #[arg(long, help_heading = "Swept parameters")]
     pub c2: Option<String>,
-    /// Initial-condition spreads (σ of gaussian, half-width of box)
-    #[arg(long = "init-spread")]
+    /// Initial-condition spreads to sweep (σ of a gaussian a(0), half-width of a box), e.g.
+    /// 0.1..1:4
+    #[arg(long = "init-spread", help_heading = "Swept parameters")]
     pub init_spread: Option<String>,
-    /// Step lengths
-    #[arg(long)]
+    /// Step lengths dt to sweep (each cell runs at one dt), e.g. 0.01,0.005,0.0025
+    #[arg(long, help_heading = "Swept parameters")]
     pub dt: Option<String>,
-    /// Time-stepping schemes, e.g. em,lm,heun
-    #[arg(long)]
+    /// Time-stepping schemes to sweep, e.g. em,lm,heun
+    #[arg(long, help_heading = "Swept parameters")]
     pub scheme: Option<String>,
-    /// Horizons
-    #[arg(long = "t-end", conflicts_with = "horizon_c2")]
+    /// Horizons T to sweep, e.g. 2500,5000
+    #[arg(long = "t-end", help_heading = "Swept parameters", conflicts_with = "horizon_c2")]
     pub t_end: Option<String>,
     /// Horizon T = K/c2 in every cell (the noise falls to c1·e^−K), e.g. 5
-    #[arg(long = "horizon-c2")]
+    #[arg(long = "horizon-c2", help_heading = "Swept parameters", value_parser = number("a finite number > 0, e.g. 5"))]
     pub horizon_c2: Option<f64>,
     /// Output directory (sweep.csv, and the plot sweep_plot.png/.svg/.csv)
-    #[arg(long)]
+    #[arg(long, help_heading = "Outputs")]
     pub out: PathBuf,
     /// Continue the sweep in --out, skipping cells already in sweep.csv
-    #[arg(long)]
+    #[arg(long, help_heading = "Outputs")]
     pub resume: bool,
     /// Also run every cell at dt/2 (same seed) and record in sweep.csv whether its
     /// probabilities moved beyond their 95% intervals (costs twice the sweep again)
-    #[arg(long)]
+    #[arg(long, help_heading = "Outputs")]
     pub dt_check: bool,
     /// Also write each cell's paths.csv (one row per path, as run --save-paths) as
     /// paths-cell-K.csv; with --resume a finished cell without one runs again
-    #[arg(long)]
+    #[arg(long, help_heading = "Outputs")]
     pub save_paths: bool,
     /// Stop after this many newly run cells (to split a long sweep into sessions)
-    #[arg(long, value_parser = whole::<usize>)]
+    #[arg(long, help_heading = "Outputs", value_parser = whole::<usize>)]
     pub max_cells: Option<usize>,
     /// On a GPU, run up to this many consecutive cells that differ only in c1, c2 or the
     /// initial spread in one dispatch (the same numbers as one at a time) [default: on a
     /// hardware GPU enough cells for 2^18 paths per dispatch, at most 64; else 1]
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    #[arg(long, help_heading = "Engine and precision", value_parser = clap::value_parser!(u32).range(1..=4096))]
     pub cells_per_dispatch: Option<u32>,
     /// Run only the cells k with k mod M = K (for a job array; `ensemble merge` joins them)
-    #[arg(long, value_parser = spec::<formation_ensemble::shard::ShardSpec>)]
+    #[arg(long, help_heading = "Outputs", value_parser = spec::<formation_ensemble::shard::ShardSpec>)]
     pub shard: Option<formation_ensemble::shard::ShardSpec>,
     /// The ε whose probability the plot shows [default: 0.01 if it is among --eps, else the first ε]
-    #[arg(long)]
+    #[arg(long, help_heading = "Outputs", value_parser = number("one of the thresholds ε, e.g. 0.01"))]
     pub plot_eps: Option<f64>,
     #[command(flatten)]
     pub engine: EngineArgs,
     /// No progress bar and no notices
-    #[arg(long)]
+    #[arg(long, help_heading = "Run")]
     pub quiet: bool,
     #[command(flatten)]
     pub save: SaveArgs,
@@ -544,6 +592,7 @@ pub struct SweepArgs {
 /// The figure options every subcommand that draws takes (`plot`, `figure`, `sweep`,
 /// `run --plot`, `merge`).
 #[derive(Args, Debug, Clone, PartialEq)]
+#[command(next_help_heading = "Figures")]
 pub struct FigureFlags {
     /// Image format(s)
     #[arg(long, value_enum, default_value_t = FigureOptions::default().format)]
@@ -596,7 +645,7 @@ pub struct PlotArgs {
     pub quiet: bool,
     /// For a sweep: the ε whose probability the plot shows [default: 0.01 if it is among
     /// the sweep's --eps, else the first ε]
-    #[arg(long)]
+    #[arg(long, value_parser = number("one of the thresholds ε, e.g. 0.01"))]
     pub plot_eps: Option<f64>,
     #[command(flatten)]
     pub figure: FigureFlags,
@@ -607,10 +656,10 @@ pub struct FigureArgs {
     /// paper-star (Figure 1) or paper-circle (Figure 2)
     pub name: String,
     /// Paths of the ensemble behind the band
-    #[arg(long, value_parser = whole::<u64>, default_value_t = 1000)]
+    #[arg(long, value_parser = parse_paths, default_value_t = 1000)]
     pub paths: u64,
     /// Step length
-    #[arg(long, default_value_t = 0.005)]
+    #[arg(long, default_value_t = 0.005, value_parser = number("a finite number > 0, e.g. 0.005"))]
     pub dt: f64,
     /// Time-stepping scheme: em, lm, heun, lm-heun
     #[arg(long, default_value = "em", value_parser = spec::<Scheme>)]
@@ -637,26 +686,27 @@ pub struct VerifyArgs {
     #[command(flatten)]
     pub engine: EngineArgs,
     /// No progress bar and no notices; only the report
-    #[arg(long)]
+    #[arg(long, help_heading = "Run")]
     pub quiet: bool,
     /// auto: pathwise when no reference path nears a collision, else distribution;
     /// pathwise: every path's Φ within --tolerance of the reference; distribution:
     /// convergence fractions within each other's 95% intervals and a KS test on final Φ
-    #[arg(long, value_enum, default_value = "auto")]
+    #[arg(long, help_heading = "Comparison", value_enum, default_value = "auto")]
     pub mode: formation_ensemble::verify::CheckMode,
     /// Largest relative deviation of Φ per path and checkpoint in pathwise mode
-    #[arg(long, default_value_t = 2e-4)]
+    #[arg(long, help_heading = "Comparison", default_value_t = 2e-4, value_parser = number("a finite number > 0, e.g. 2e-4"))]
     pub tolerance: f64,
     /// Level of the Kolmogorov–Smirnov test in distribution mode
-    #[arg(long, default_value_t = 0.01)]
+    #[arg(long, help_heading = "Comparison", default_value_t = 0.01, value_parser = number("a level in (0, 1), e.g. 0.01"))]
     pub ks_alpha: f64,
 }
 
 /// Options that define the scenario; every one defaults to the paper's setting.
 #[derive(Args, Debug, Clone, Default, PartialEq)]
+#[command(next_help_heading = "Scenario")]
 pub struct ScenarioArgs {
-    /// Number of sample paths [default: 1000]
-    #[arg(long, value_parser = whole::<u64>)]
+    /// Number of sample paths [default: 1000; the presets: 10000]
+    #[arg(long, value_parser = parse_paths)]
     pub paths: Option<u64>,
     /// Interaction graph: star, circle, path, complete, tree (random, from --graph-seed), or
     /// file:PATH (an edge list, `i j` per line, 0-based, # comments) [default: circle]
@@ -682,20 +732,20 @@ pub struct ScenarioArgs {
     #[command(flatten)]
     pub source: ScenarioSource,
     /// Noise level c1 ≥ 0 [default: 0.5]
-    #[arg(long)]
+    #[arg(long, value_parser = number("a finite number ≥ 0, e.g. 0.5"))]
     pub c1: Option<f64>,
     /// Cooling rate c2 ≥ 0 [default: 0.001]
-    #[arg(long)]
+    #[arg(long, value_parser = number("a finite number ≥ 0, e.g. 0.001"))]
     pub c2: Option<f64>,
     /// Cooling schedule σ(t): exp (c1·exp(−c2·t), the paper's), none (deterministic),
     /// constant (c1), log (c1/sqrt(ln(e + c2·t))) [default: exp]
     #[arg(long, value_parser = spec::<Schedule>)]
     pub schedule: Option<Schedule>,
     /// Horizon T > 0 [default: 5000]
-    #[arg(long = "t-end")]
+    #[arg(long = "t-end", value_parser = number("a finite number > 0, e.g. 5000"))]
     pub t_end: Option<f64>,
-    /// Step length dt > 0 [default: 0.005]
-    #[arg(long)]
+    /// Step length dt > 0 [default: 0.005, ten times finer than the paper's 0.05]
+    #[arg(long, value_parser = number("a finite number > 0, e.g. 0.005"))]
     pub dt: Option<f64>,
     /// Time-stepping scheme: em (Euler–Maruyama), lm (Leimkuhler–Matthews noise
     /// averaging), heun (trapezoidal drift), lm-heun (both) [default: em]
@@ -715,11 +765,11 @@ pub struct ScenarioArgs {
     #[arg(long, value_delimiter = ',', value_parser = threshold)]
     pub eps: Option<Vec<f64>>,
     /// Edge length below which a near-collision is recorded [default: 0.05]
-    #[arg(long = "collision-threshold")]
+    #[arg(long = "collision-threshold", value_parser = number("a finite number > 0, e.g. 0.05"))]
     pub collision_threshold: Option<f64>,
     /// Relative tolerance of the adaptive (Dormand–Prince 5(4)) deterministic baseline;
     /// the absolute tolerance is 1% of it [default: 1e-8]
-    #[arg(long)]
+    #[arg(long, value_parser = number("a number in (0, 1), e.g. 1e-8"))]
     pub rtol: Option<f64>,
 }
 
@@ -749,35 +799,35 @@ pub struct RunArgs {
     #[command(flatten)]
     pub engine: EngineArgs,
     /// Directory for summary.json and timeseries.csv (created if missing)
-    #[arg(long)]
+    #[arg(long, help_heading = "Outputs")]
     pub out: Option<PathBuf>,
     /// Also write paths.csv (one row per path) to --out (with --shard the shard's paths,
     /// which `ensemble merge` joins into one)
-    #[arg(long, requires = "out")]
+    #[arg(long, help_heading = "Outputs", requires = "out")]
     pub save_paths: bool,
     /// Also draw the run's figures into --out (--format, --width, --height), as `ensemble
     /// plot` does
-    #[arg(long, requires = "out")]
+    #[arg(long, help_heading = "Outputs", requires = "out")]
     pub plot: bool,
     /// Run only shard K of M (paths split into M contiguous slices) and write its
     /// statistics to --out/shard.json for `ensemble merge`; K is e.g. $SLURM_ARRAY_TASK_ID
-    #[arg(long, requires = "out", conflicts_with_all = ["plot", "dt_check"], value_parser = spec::<formation_ensemble::shard::ShardSpec>)]
+    #[arg(long, help_heading = "Outputs", requires = "out", conflicts_with_all = ["plot", "dt_check"], value_parser = spec::<formation_ensemble::shard::ShardSpec>)]
     pub shard: Option<formation_ensemble::shard::ShardSpec>,
     /// Continue the interrupted run in --out (the same options): run only the paths it
     /// had not finished and write what one run of every path writes; a complete run
     /// there is kept, a larger --paths adds paths to it (its paths are the first of the
     /// larger run), and no run there runs every path
-    #[arg(long, requires = "out", conflicts_with = "shard")]
+    #[arg(long, help_heading = "Outputs", requires = "out", conflicts_with = "shard")]
     pub resume: bool,
     /// Print the fully resolved scenario as TOML and exit
-    #[arg(long)]
+    #[arg(long, help_heading = "Run")]
     pub dump_scenario: bool,
     /// Also run the scenario at dt/2 (same seed) and report whether the convergence
     /// probabilities move beyond their 95% intervals (costs twice the run again)
-    #[arg(long)]
+    #[arg(long, help_heading = "Run")]
     pub dt_check: bool,
     /// No progress bar and no notices; only the summary
-    #[arg(long)]
+    #[arg(long, help_heading = "Run")]
     pub quiet: bool,
     #[command(flatten)]
     pub save: SaveArgs,
