@@ -28,3 +28,13 @@ pub mod verify;
 pub mod whole;
 
 pub use error::{Error, Result};
+
+/// The unit tests' GPU contexts, like the binary, run without Mesa's device-select layer
+/// where there is no desktop session (see
+/// [`gpu::context::quiet_device_select_without_session`]); before main, while no other
+/// thread can read the environment.
+#[cfg(all(test, feature = "gpu"))]
+#[ctor::ctor(unsafe)]
+fn quiet_device_select_before_main() {
+    gpu::context::quiet_device_select_without_session();
+}

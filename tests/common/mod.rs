@@ -14,6 +14,17 @@ use std::process::{Command, Output};
 pub const NEAR_STAR: [&str; 12] =
     ["--paths", "8", "--graph", "star", "--agents", "40", "--targets", "random:3", "--init", "gaussian:0.01", "--schedule", "none"];
 
+/// Turns Mesa's Vulkan device-select layer off in this test process where there is no
+/// desktop session, by the binary's rule
+/// ([`formation_ensemble::gpu::context::quiet_device_select_without_session`]), so the
+/// in-process GPU tests print no "XDG_RUNTIME_DIR is invalid" lines. It runs before
+/// main, while no other thread can read the environment.
+#[cfg(feature = "gpu")]
+#[ctor::ctor(unsafe)]
+fn quiet_device_select_before_main() {
+    formation_ensemble::gpu::context::quiet_device_select_without_session();
+}
+
 /// Runs the `ensemble` binary with `args`.
 pub fn ensemble(args: &[&str]) -> Output {
     ensemble_with_env(args, &[])
