@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# The README's worked study: P(Φ(T) < 0.01) against the cooling rate c2, from 1e-4 to
+# The worked study of docs/numerics.md: P(Φ(T) < 0.01) against the cooling rate c2, from 1e-4 to
 # 1e-1, for the paper's star and circle (INIT1, c1 = 0.5), each cell run until the noise
 # has fallen to c1·e^-5 (T = 5/c2), at dt = 0.005 with every cell rerun at dt/2 (the
 # step-size check's columns of sweep.csv). Writes study-c2/sweep.csv and
 # study-c2/sweep_plot.*. The star's three slowest coolings, where the check at dt = 0.005
 # moved the answer, run again at dt = 0.0025 with their own check into
-# study-c2/finer/sweep.csv. Rerun with --resume after an interruption. About 18 minutes
+# study-c2/finer/sweep.csv. Rerun with --resume after an interruption. About 10 to 20 minutes
 # on 2 CPU cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The README's scheme study: P(Φ(T) < 0.1 / 0.01 / 0.001) for the paper's star and
+# The scheme study of docs/numerics.md: P(Φ(T) < 0.1 / 0.01 / 0.001) for the paper's star and
 # circle (INIT1, c1 = 0.5, c2 = 0.001, T = 5000) against the time-stepping scheme and the
 # step, 4000 paths per cell:
 #   study-schemes/coarse   every scheme at dt 0.05, 0.025, 0.01;
@@ -12,7 +12,7 @@
 #   study-schemes/ts-*     the star's run directories (timeseries.csv: the fraction of
 #                          paths below each ε at every checkpoint) for em at 0.0025,
 #                          em at 0.05 and lm at 0.05;
-# then study-schemes/table.md and study-schemes/timeseries.md, the README's tables. Rerun
+# then study-schemes/table.md and study-schemes/timeseries.md, the tables of docs/numerics.md. Rerun
 # with --resume after an interruption (the sweeps continue; the three runs rerun).
 # About 30 minutes on 2 CPU cores.
 set -euo pipefail

@@ -1,5 +1,5 @@
 //! The report of a run: the schema of `summary.json` (documented in
-//! `docs/summary-schema.md`), how it is built from a run's statistics, and its text.
+//! `docs/output-formats.md`), how it is built from a run's statistics, and its text.
 
 use crate::cpu::reference::DeterministicBaselines;
 use crate::error::{counted, show_num};

@@ -112,7 +112,7 @@ fn key_paths(v: &serde_json::Value, at: &str, out: &mut std::collections::BTreeS
     }
 }
 
-/// `docs/summary-schema.md` names every key `summary.json` can hold: each key path is
+/// `docs/output-formats.md`'s `summary.json` section names every key the file can hold: each key path is
 /// the key of a row (`run.dt`) or a prefix of rows' keys (`run`), or a row's key is a
 /// prefix of it and the row names the rest (`final_phi` … `q05`; `deterministic.runs[]` …
 /// `near_collisions[]`, `edge`).
@@ -120,7 +120,8 @@ fn key_paths(v: &serde_json::Value, at: &str, out: &mut std::collections::BTreeS
 /// step-size check, paths.csv, and a step too long for the targets.
 #[test]
 fn every_key_of_summary_json_is_named_in_its_schema_doc() {
-    let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/summary-schema.md")).unwrap();
+    let formats = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/output-formats.md")).unwrap();
+    let doc = formats.split("\n## `summary.json`").nth(1).and_then(|s| s.split("\n## ").next()).expect("a summary.json section");
     let rows: Vec<(Vec<String>, &str)> = doc
         .lines()
         .filter(|l| l.starts_with("| `"))
@@ -168,7 +169,7 @@ fn every_key_of_summary_json_is_named_in_its_schema_doc() {
         assert!(paths.contains(must), "the runs wrote no {must}: {paths:?}");
     }
     let missing: Vec<&String> = paths.iter().filter(|p| !named(p)).collect();
-    assert!(missing.is_empty(), "docs/summary-schema.md does not name {missing:?}");
+    assert!(missing.is_empty(), "docs/output-formats.md does not name {missing:?}");
     // The check can fail: a key the doc does not have.
     assert!(!named("unstable_step.lambda_min") && !named("no_such_key"));
 }
@@ -236,6 +237,13 @@ fn scenario_files_presets_and_dump_round_trip() {
         let b = ensemble(&["--preset", name, "--dump-scenario"]);
         assert!(a.status.success() && b.status.success());
         assert_eq!(a.stdout, b.stdout, "{file} differs from --preset {name}");
+        // Each key the dump prints is written out in the shipped file, so a reader sees
+        // every setting (a key left to its default would hide it).
+        let keys = |t: &str| -> Vec<String> {
+            t.lines().filter(|l| !l.starts_with('#')).filter_map(|l| l.split_once(" = ")).map(|(k, _)| k.to_string()).collect()
+        };
+        let shipped = std::fs::read_to_string(&file).unwrap();
+        assert_eq!(keys(&shipped), keys(&String::from_utf8_lossy(&b.stdout)), "{file} lacks a key --dump-scenario prints");
     }
     // A dumped scenario repeats the run exactly; the command line overrides the file.
     let o = ensemble(&[
@@ -546,6 +554,17 @@ fn verify_refuses_the_reference_against_itself() {
 /// an adapter prints nothing of Mesa's device-selection layer, whose failed attempt to
 /// reach a Wayland compositor would print `error: XDG_RUNTIME_DIR is invalid or not set`
 /// twice (lines that read as this program's errors).
+/// The test processes quiet the layer by the binary's rule before main (the in-process
+/// GPU tests would otherwise print its error once per context): without a session one of
+/// the variables that configure it is set here.
+#[test]
+#[cfg(feature = "gpu")]
+fn the_test_processes_quiet_the_device_select_layer_as_the_binary_does() {
+    let session = std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| d.to_string_lossy().starts_with('/'));
+    let configured = ["NODEVICE_SELECT", "MESA_VK_DEVICE_SELECT", "DRI_PRIME"].iter().any(|v| std::env::var_os(v).is_some());
+    assert!(session || configured, "no desktop session, yet the device-select layer is left on in this test process");
+}
+
 #[test]
 fn no_stray_layer_errors_without_a_desktop_session() {
     let layer = ["/usr/share/vulkan/implicit_layer.d", "/etc/vulkan/implicit_layer.d"]

@@ -1,6 +1,7 @@
 //! The README and `docs/` name only what exists: every test (or field) they cite by name
-//! is in the source, and every command-line option they mention is one that `ensemble`
-//! (or, for the few they name, cargo, `sbatch` or the throughput bench) takes.
+//! is in the source, every command-line option they mention is one that `ensemble` (or,
+//! for the few they name, cargo, `sbatch` or the throughput bench) takes, and every
+//! `ensemble SUBCOMMAND` they show is one it has.
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -98,9 +99,8 @@ fn long_options(text: &str) -> BTreeSet<String> {
     out
 }
 
-#[test]
-fn every_option_the_readme_mentions_is_taken_by_the_command_that_takes_it() {
-    // Everything `ensemble` and its subcommands take, from their help.
+/// `ensemble` and every subcommand's help, concatenated.
+fn every_help() -> String {
     let mut help = String::new();
     for sub in
         [&[][..], &["run"], &["verify"], &["plot"], &["figure"], &["sweep"], &["merge"], &["slurm"], &["slurm", "sweep"], &["adapters"]]
@@ -109,19 +109,99 @@ fn every_option_the_readme_mentions_is_taken_by_the_command_that_takes_it() {
         assert!(o.status.success(), "{sub:?} --help");
         help.push_str(&String::from_utf8_lossy(&o.stdout));
     }
-    let taken = long_options(&help);
+    help
+}
+
+#[test]
+fn every_option_the_docs_mention_is_taken_by_the_command_that_takes_it() {
+    let taken = long_options(&every_help());
     assert!(taken.contains("--paths") && taken.contains("--dt-check") && taken.contains("--horizon-c2"), "{taken:?}");
-    // The other programs' options the README names: cargo's and sbatch's, and the
+    // The other programs' options the documents name: cargo's and sbatch's, and the
     // throughput bench's (which its source must take).
-    let cargo_and_sbatch =
-        ["--release", "--all-targets", "--bench", "--no-default-features", "--path", "--check", "--array", "--dependency", "--chdir"];
+    let cargo_and_sbatch = [
+        "--release",
+        "--all-targets",
+        "--bench",
+        "--test",
+        "--no-default-features",
+        "--path",
+        "--check",
+        "--array",
+        "--dependency",
+        "--chdir",
+    ];
     let bench = std::fs::read_to_string(root().join("benches/throughput.rs")).unwrap();
-    let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
-    let unknown: Vec<String> = long_options(&readme)
-        .into_iter()
-        .filter(|o| !taken.contains(o) && !cargo_and_sbatch.contains(&o.as_str()) && !bench.contains(&format!("\"{o}\"")))
-        .collect();
-    assert!(unknown.is_empty(), "the README mentions options nothing takes: {unknown:?}");
+    let mut unknown = Vec::new();
+    for (file, text) in docs() {
+        for o in long_options(&text) {
+            if !taken.contains(&o) && !cargo_and_sbatch.contains(&o.as_str()) && !bench.contains(&format!("\"{o}\"")) {
+                unknown.push(format!("{file}: {o}"));
+            }
+        }
+    }
+    assert!(unknown.is_empty(), "the docs mention options nothing takes: {unknown:?}");
     // The check can fail.
     assert!(!taken.contains("--no-such-option") && long_options("a --b-c x--y").into_iter().eq(["--b-c".to_string()]));
+}
+
+/// The code in `text`: its inline code spans and its indented or fenced code lines.
+fn code_of(text: &str) -> Vec<String> {
+    let mut code: Vec<String> = text.split('`').skip(1).step_by(2).map(str::to_string).collect();
+    let mut fenced = false;
+    for line in text.lines() {
+        if line.starts_with("```") {
+            fenced = !fenced;
+        } else if fenced || line.starts_with("    ") {
+            code.push(line.to_string());
+        }
+    }
+    code
+}
+
+/// The words that follow `ensemble ` in `code` where a subcommand would stand: not an
+/// option, a placeholder in capitals (`SUBCOMMAND`), or an ellipsis.
+fn subcommands_shown(code: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    for (i, _) in code.match_indices("ensemble ") {
+        if code[..i].ends_with(|c: char| c.is_alphanumeric() || c == '-' || c == '_' || c == '/') {
+            continue;
+        }
+        let word: String = code[i + "ensemble ".len()..].chars().take_while(|c| !c.is_whitespace()).collect();
+        if word.starts_with(|c: char| c.is_ascii_lowercase()) {
+            out.push(word);
+        }
+    }
+    out
+}
+
+#[test]
+fn every_subcommand_the_docs_show_is_one_ensemble_has() {
+    let help = every_help();
+    let commands: Vec<&str> = help
+        .split("Commands:")
+        .nth(1)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .take_while(|l| l.starts_with("  "))
+        .filter_map(|l| l.split_whitespace().next())
+        .collect();
+    assert!(commands.contains(&"sweep") && commands.contains(&"slurm") && commands.contains(&"help"), "{commands:?}");
+    let mut unknown = Vec::new();
+    let mut shown = 0;
+    for (file, text) in docs() {
+        for code in code_of(&text) {
+            for word in subcommands_shown(&code) {
+                shown += 1;
+                if !commands.contains(&word.as_str()) {
+                    unknown.push(format!("{file}: ensemble {word}"));
+                }
+            }
+        }
+    }
+    assert!(shown > 20, "only {shown} subcommands found: the pattern no longer matches the docs");
+    assert!(unknown.is_empty(), "the docs show subcommands ensemble does not have: {unknown:?}");
+    // The check can fail, and reads only code.
+    assert_eq!(subcommands_shown("ensemble swep --out d; formation-ensemble run"), ["swep"]);
+    assert!(code_of("an ensemble for every cell").is_empty());
 }

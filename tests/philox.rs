@@ -93,7 +93,7 @@ fn seeds_differ() {
 /// `rand_distr`'s algorithms, and a dependency update that changed one of them would
 /// change these streams under the same noise-stream version, letting `--resume` and
 /// `merge` join paths of two layouts. A failure here means [`rng::STREAM_VERSION`] (and
-/// the README's stream description) must change with them.
+/// the stream description in docs/architecture.md) must change with them.
 #[test]
 fn host_streams_known_answers() {
     use formation_ensemble::model::{Graph, InitSpec, InitialCondition, TargetSpec, Targets};

@@ -114,7 +114,7 @@ fn stationary_phi(graph: &str, scheme: Scheme, dt: f64) -> f64 {
 /// linear relaxation) Euler–Maruyama's stationary Φ grows with the step (by about 2% at
 /// dt 0.05 and 18% at dt 0.2 against dt 0.005, on both graphs), the averaged scheme's
 /// does not. Small at the paper's dt 0.05: this is not where its step-size bias comes
-/// from (see the README).
+/// from (see docs/numerics.md).
 #[test]
 fn averaged_noise_keeps_the_stationary_spread_at_large_steps() {
     for graph in ["star", "circle"] {
