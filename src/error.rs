@@ -175,6 +175,18 @@ pub fn show_bytes(n: u64) -> String {
     }
 }
 
+/// The text of an input file (`field` names the option that gave it), without the byte
+/// order mark some editors put first: it is no part of the content, and would make the
+/// first line's first value unreadable with nothing visible to say why.
+pub fn read_text(field: &str, path: &std::path::Path) -> Result<String> {
+    let text =
+        std::fs::read_to_string(path).map_err(|source| Error::Read { field: field.into(), path: path.to_path_buf(), err: source })?;
+    Ok(match text.strip_prefix('\u{feff}') {
+        Some(rest) => rest.to_string(),
+        None => text,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -204,6 +204,37 @@ pub fn replaced_interrupted_note(res: &Resolved, dir: &RunDir) -> Option<String>
     })
 }
 
+/// Refuses, unless `overwrite`, a run or merge without `--resume` into `dir` (named by
+/// `field`) where `dir` holds a run of another scenario, complete or interrupted: the new
+/// run would delete its files, `paths.csv` included, so one mistyped option would lose
+/// it. A run of this scenario but for its number of paths is not refused: replacing it
+/// loses nothing a rerun cannot give bit for bit ([`replaced_interrupted_note`] says what
+/// `--resume` would keep).
+pub fn check_replaces(res: &Resolved, dir: &RunDir, field: &str, overwrite: bool) -> Result<()> {
+    if overwrite || !dir.file(SUMMARY_FILE).exists() {
+        return Ok(());
+    }
+    let s: Summary = dir.read_json(SUMMARY_FILE)?;
+    if same_but_paths(&s, res) {
+        return Ok(());
+    }
+    let differ = if s.scenario == res.scenario {
+        inputs_differ(&s.inputs, res, ["there", "here"])
+    } else {
+        scenario_differences(&s.scenario, &res.scenario).join("; ")
+    };
+    let what = if s.run.partial {
+        format!("an interrupted run ({} of {} finished)", s.run.paths_completed, counted(s.run.paths_requested, "path"))
+    } else {
+        format!("a complete run of {}", counted(s.run.paths_completed, "path"))
+    };
+    Err(Error::invalid(
+        field,
+        format!("{} holds {what} of another scenario ({differ}), which this would replace", dir.path().display()),
+        "--overwrite to replace it, or another directory (its summary.json holds its options, to --resume it)",
+    ))
+}
+
 /// How the input files a run read (`there`) differ from what `res` read, for a refusal:
 /// [`crate::scenario::input_differences`] with `names`, and where the run recorded none,
 /// that it was written before input files' values were recorded.

@@ -120,10 +120,31 @@ impl RunDir {
         })?;
         let dir = RunDir::at(path, field, lock_directory(path, field)?);
         dir.check_writable()?;
+        let figures: Vec<String> =
+            LEGACY_FIGURES.iter().flat_map(|stem| ["png", "svg", "csv"].map(|ext| format!("{stem}.{ext}"))).collect();
+        let names = LEGACY_FILES.iter().copied().chain([MANIFEST_FILE, COMMIT_FILE]).chain(figures.iter().map(String::as_str));
+        dir.check_names_are_files(&names.collect::<Vec<_>>())?;
         // Before the stale temporaries go: a cut save's are still to be put in place.
         dir.complete_cut_save()?;
         dir.remove_stale_temporaries();
         Ok(dir)
+    }
+
+    /// Refuses the directory where one of `names`, which a run writes as files, is taken
+    /// by something else (a directory, a link): the run would otherwise do all its work
+    /// and fail at its end, in the middle of putting its files into place.
+    pub fn check_names_are_files(&self, names: &[&str]) -> Result<()> {
+        for name in names {
+            let p = self.file(name);
+            if std::fs::symlink_metadata(&p).is_ok_and(|m| !m.is_file()) {
+                return Err(Error::invalid(
+                    &self.field,
+                    format!("{} is not a plain file, and this writes a file of that name", p.display()),
+                    "a directory where the files it writes are plain files or absent: move that one away, or another directory",
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// Refuses a directory this process cannot write into (bad input), by creating and

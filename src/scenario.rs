@@ -413,11 +413,7 @@ impl Scenario {
 
     /// Reads a TOML scenario file; unknown keys and bad values are errors naming the key.
     pub fn from_toml_file(path: &std::path::Path) -> Result<Scenario> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
-            field: "--scenario".into(),
-            path: path.to_path_buf(),
-            err: source,
-        })?;
+        let text = crate::error::read_text("--scenario", path)?;
         Self::from_toml_str(&text, path)
     }
 

@@ -534,17 +534,29 @@ pub struct Merged {
 /// shard wrote one). The shards are checked before `out` is created, so a refused merge
 /// leaves nothing behind (the rows of the shards' `paths.csv` are checked as they are
 /// copied: a damaged one is refused before any file of the merge is written into `out`).
-pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_paths: bool, progress_bar: bool) -> Result<Merged> {
-    let shards = shard_paths.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<Result<Vec<_>>>()?;
-    let (res, acc, backend, wall_s, stream_version) = merge(&shards)?;
+pub fn merge_into(
+    out: &Path,
+    field: &str,
+    shard_paths: &[PathBuf],
+    without_paths: bool,
+    overwrite: bool,
+    progress_bar: bool,
+) -> Result<Merged> {
+    // Before the shards' checks: `merge s0 s1 s2` takes s0 as OUT, and the shards would be
+    // reported missing where the output was left out.
     check_out_apart(out, field, shard_paths)?;
     if out.join(SHARD_FILE).exists() {
         return Err(Error::invalid(
             field,
-            format!("{} holds a shard ({SHARD_FILE}), which the merge would delete", out.display()),
-            "a directory of its own for the merged result, e.g. run/merged",
+            format!(
+                "{} holds a shard ({SHARD_FILE}), which the merge would delete; it is taken as OUT, the directory given first",
+                out.display()
+            ),
+            "OUT first, a directory of its own for the merged result: `ensemble merge run/merged run/shard-*`",
         ));
     }
+    let shards = shard_paths.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<Result<Vec<_>>>()?;
+    let (res, acc, backend, wall_s, stream_version) = merge(&shards)?;
     let one_arithmetic = shards.iter().all(|(_, s)| s.backend.same_arithmetic(&shards[0].1.backend));
     let parts = if without_paths { None } else { paths_parts(&shards)? };
     if let Some(parts) = &parts {
@@ -554,6 +566,7 @@ pub fn merge_into(out: &Path, field: &str, shard_paths: &[PathBuf], without_path
     }
     let out = RunDir::create(out, field)?;
     out.check_holds_none(crate::sweep::csv::SWEEP_FILES)?;
+    crate::job::check_replaces(&res, &out, field, overwrite)?;
     // All of the merge's files or none: an earlier merge in OUT stays whole otherwise.
     out.stage_writes();
     if let Some(parts) = &parts {

@@ -200,8 +200,8 @@ fn figures_drawn_before_one_that_fails_belong_to_the_run() {
     }
     assert!(!manifest.contains("final_phi.svg") && !dir.join("formation.png").exists(), "{manifest}");
     std::fs::remove_dir(dir.join("final_phi.svg")).unwrap();
-    // The next run (another scenario, no figures) leaves none of them.
-    let o = ensemble(&[&run[..], &["--c2", "0.002"]].concat());
+    // The next run (another scenario, no figures, asked to replace it) leaves none of them.
+    let o = ensemble(&[&run[..], &["--c2", "0.002", "--overwrite"]].concat());
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for f in ["phi_band.png", "phi_band.csv", "hit_times.svg", "final_phi.png"] {
         assert!(!dir.join(f).exists(), "{f} of the earlier run left beside the new one");

@@ -27,7 +27,8 @@ fn a_reused_out_directory_holds_only_the_last_runs_files() {
     assert!(dir.join("paths.csv").exists() && dir.join("formation.json").exists() && dir.join("phi_band.png").exists());
     std::fs::write(dir.join("notes.txt"), "mine").unwrap();
     let mut second = QUICK.to_vec();
-    second.extend(["--targets", "random", "--dim", "3", "--quiet", "--out", &d]);
+    // Another scenario: replacing it is asked for.
+    second.extend(["--targets", "random", "--dim", "3", "--quiet", "--overwrite", "--out", &d]);
     ensemble_ok(&second);
     let have = names(&dir);
     assert_eq!(have, ["manifest.json", "notes.txt", "stats.json", "summary.json", "timeseries.csv"], "{have:?}");
@@ -1120,4 +1121,104 @@ fn a_large_formations_quantiles_spread_over_its_values() {
         // t, paths, q05, q25, q50, q75, q95, …
         assert!(last[2..7].windows(2).all(|w| w[0] < w[1]), "{backend}: {last:?}");
     }
+}
+
+/// A run, a shard or a merge without `--resume` into a directory that holds a run of
+/// another scenario is refused before anything runs, naming what differs, and leaves the
+/// directory as it was (one mistyped `--seed` replaced a night's run without a word);
+/// `--overwrite` replaces it. A run of the same scenario with other paths is replaced as
+/// before, after the note of what `--resume` would keep.
+#[test]
+fn a_run_of_another_scenario_is_replaced_only_with_overwrite() {
+    fn args(v: &[String]) -> Vec<&str> {
+        v.iter().map(String::as_str).collect()
+    }
+    let (dir, shards) = (tmpdir("overwrite"), tmpdir("overwrite-shards"));
+    let d = dir.display().to_string();
+    let quick = ["--paths", "40", "--t-end", "5", "--dt", "0.05", "--backend", "cpu", "--quiet", "--save-paths"];
+    let into = |extra: &[&str], out: &str| -> Vec<String> {
+        [&quick[..], extra, &["--out", out]].concat().iter().map(|s| s.to_string()).collect()
+    };
+    ensemble_ok(&args(&into(&["--seed", "1"], &d)));
+    let before = dir_contents(&dir);
+    let refused = "holds a complete run of 40 paths of another scenario (graph_seed: 1 there, 2 here; seed: 1 there, 2 here)";
+    let err = bad_input(&args(&into(&["--seed", "2"], &d)), refused);
+    assert!(err.contains("--overwrite"), "{err}");
+    bad_input(&args(&into(&["--seed", "2", "--shard", "0/2"], &d)), refused);
+    // The merge of another scenario's shards too.
+    let parts: Vec<String> = (0..2).map(|k| shards.join(format!("s{k}")).display().to_string()).collect();
+    for (k, p) in parts.iter().enumerate() {
+        ensemble_ok(&args(&into(&["--seed", "2", "--shard", &format!("{k}/2")], p)));
+    }
+    let merge = ["merge", "--quiet", &d, &parts[0], &parts[1]];
+    bad_input(&merge, "holds a complete run of 40 paths of another scenario (graph_seed: 1 there, 2 here; seed: 1 there, 2 here)");
+    assert_eq!(dir_contents(&dir), before, "a refused command touched the directory");
+    // --overwrite replaces it; so does the merge with it.
+    ensemble_ok(&args(&into(&["--seed", "3", "--overwrite"], &d)));
+    let summary = std::fs::read_to_string(dir.join("summary.json")).unwrap();
+    assert!(summary.contains("\"seed\": 3"), "{summary}");
+    ensemble_ok(&[&merge[..], &["--overwrite"]].concat());
+    assert!(std::fs::read_to_string(dir.join("summary.json")).unwrap().contains("\"seed\": 2"));
+    // The same scenario with more paths needs no --overwrite.
+    let mut more = into(&["--seed", "2"], &d);
+    more[1] = "60".into();
+    ensemble_ok(&args(&more));
+    assert!(std::fs::read_to_string(dir.join("summary.json")).unwrap().contains("\"paths_completed\": 60"));
+}
+
+/// A directory (or anything but a plain file) at a name a run or sweep writes is refused
+/// before any path runs, with nothing written: the run used to do all its work and fail
+/// in the middle of its commit, leaving `.commit.json`, temporaries and a mix of files.
+#[test]
+fn a_non_file_at_an_output_name_is_refused_before_anything_runs() {
+    let quick = ["--paths", "8", "--t-end", "1", "--dt", "0.05", "--backend", "cpu", "--quiet", "--save-paths"];
+    for name in ["summary.json", "paths.csv", "stats.json", "timeseries.csv", "manifest.json", "phi_band.png"] {
+        let dir = tmpdir("non-file-name");
+        std::fs::create_dir(dir.join(name)).unwrap();
+        let before = dir_contents(&dir);
+        let d = dir.display().to_string();
+        let err = bad_input(&[&quick[..], &["--out", &d, "--plot"]].concat(), &format!("{name} is not a plain file"));
+        assert!(err.contains("invalid --out"), "{err}");
+        assert_eq!(dir_contents(&dir), before, "{name}: something was written");
+        assert_eq!(std::fs::read_dir(&*dir).unwrap().count(), 1, "{name}: only the directory in the way");
+    }
+    let dir = tmpdir("non-file-sweep");
+    std::fs::create_dir(dir.join("sweep.csv")).unwrap();
+    let d = dir.display().to_string();
+    bad_input(
+        &["sweep", "--paths", "4", "--t-end", "1", "--dt", "0.05", "--c2", "0.01,0.02", "--quiet", "--out", &d],
+        "sweep.csv is not a plain file",
+    );
+    assert_eq!(std::fs::read_dir(&*dir).unwrap().count(), 1, "the sweep wrote something");
+}
+
+/// Messages that named what the user did not do now say what they did and what is
+/// allowed: a merge whose output was left out (its first shard is taken as OUT), a
+/// `--horizon-c2` that is no positive number (reported as an invalid `--t-end`), and a
+/// graph file saved with a byte order mark (its first index was "not a non-negative
+/// integer", the mark invisible), which now reads as the file's content.
+#[test]
+fn unclear_messages_say_what_the_user_did_and_what_is_allowed() {
+    let dir = tmpdir("unclear");
+    let quick = ["--paths", "9", "--t-end", "1", "--dt", "0.05", "--backend", "cpu", "--quiet"];
+    let shards: Vec<String> = (0..3).map(|k| dir.join(format!("s{k}")).display().to_string()).collect();
+    for (k, s) in shards.iter().enumerate() {
+        ensemble_ok(&[&quick[..], &["--shard", &format!("{k}/3"), "--out", s]].concat());
+    }
+    let err = bad_input(&["merge", &shards[0], &shards[1], &shards[2]], "it is taken as OUT, the directory given first");
+    assert!(!err.contains("missing"), "{err}");
+    let o = dir.join("sweep").display().to_string();
+    for k in ["0", "-5", "nan"] {
+        let err = bad_input(&["sweep", "--c2", "0.01,0.02", "--horizon-c2", k, "--paths", "4", "--out", &o], "invalid --horizon-c2");
+        assert!(!err.contains("--t-end"), "{k}: {err}");
+    }
+    let graph = dir.join("bom.txt");
+    std::fs::write(&graph, "\u{feff}0 1\n1 2\n2 3\n3 4\n").unwrap();
+    let with_bom = format!("file:{}", graph.display());
+    std::fs::write(dir.join("plain.txt"), "0 1\n1 2\n2 3\n3 4\n").unwrap();
+    let plain = format!("file:{}", dir.join("plain.txt").display());
+    let (a, _) = ensemble_ok(&[&quick[..], &["--graph", &with_bom]].concat());
+    let (b, _) = ensemble_ok(&[&quick[..], &["--graph", &plain]].concat());
+    let body = |s: &str| s.lines().filter(|l| !l.contains("wall") && !l.contains("graph file:")).collect::<Vec<_>>().join("\n");
+    assert_eq!(body(&a), body(&b), "a byte order mark changed the graph");
 }

@@ -138,8 +138,7 @@ impl std::fmt::Display for InitSpec {
 
 /// Reads N rows of `dim` finite numbers (whitespace separated, `#` comments).
 pub fn read_positions(field: &str, path: &Path, n_agents: Option<usize>, dim: Option<usize>) -> Result<Vec<Vec<f64>>> {
-    let text =
-        std::fs::read_to_string(path).map_err(|source| Error::Read { field: field.into(), path: path.to_path_buf(), err: source })?;
+    let text = crate::error::read_text(field, path)?;
     parse_positions(field, &text, path, n_agents, dim)
 }
 

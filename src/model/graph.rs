@@ -275,11 +275,7 @@ impl Graph {
     /// Reads an edge list: one `i j` pair per line (0-based), `#` starts a comment, blank
     /// lines are skipped. The agent count is the largest index plus one.
     pub fn from_edge_list_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
-            field: "--graph".into(),
-            path: path.to_path_buf(),
-            err: source,
-        })?;
+        let text = crate::error::read_text("--graph", path)?;
         Self::parse_edge_list(&text, path)
     }
 

@@ -165,6 +165,9 @@ pub const SWEEP_META: &str = "sweep.json";
 /// beside it ([`crate::rundir::RunDir::check_holds_none`]).
 pub const SWEEP_FILES: &[(&str, &str)] = &[(SWEEP_META, "a sweep")];
 
+/// The files of fixed name a sweep writes: `sweep.csv`, `sweep.json` and its plot.
+pub const SWEEP_OUTPUTS: [&str; 5] = [SWEEP_FILE, SWEEP_META, "sweep_plot.png", "sweep_plot.svg", "sweep_plot.csv"];
+
 /// How the cells' `paths.csv` are named in a sweep directory, K the cell's number
 /// (`sweep --save-paths`; [`cell_paths_name`]).
 pub const CELL_PATHS_PATTERN: &str = "paths-cell-K.csv";

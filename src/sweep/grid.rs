@@ -246,6 +246,9 @@ impl Grid {
             }
         }
         if let Some(k) = self.horizon_c2 {
+            if !(k.is_finite() && k > 0.0) {
+                return Err(Error::invalid("--horizon-c2", show_num(k), "a finite number K > 0 (T = K/c2), e.g. 5"));
+            }
             if s.c2.is_nan() || s.c2 <= 0.0 {
                 return Err(Error::invalid("--horizon-c2", format!("c2 = {} in a cell", show_num(s.c2)), "c2 > 0 in every cell"));
             }

@@ -643,6 +643,7 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
     }
     let out = RunDir::create(out, field)?;
     out.check_holds_none(crate::rundir::RUN_FILES)?;
+    out.check_names_are_files(&crate::sweep::csv::SWEEP_OUTPUTS)?;
     // The cells' files, sweep.csv and sweep.json go into place together: a merge that
     // cannot write them all (a full disk) leaves OUT as it was.
     out.stage_writes();

@@ -396,6 +396,9 @@ pub struct MergeArgs {
     /// merge: only the statistics
     #[arg(long)]
     pub no_paths: bool,
+    /// Replace a run of another scenario in OUT, which is refused without it
+    #[arg(long)]
+    pub overwrite: bool,
     #[command(flatten)]
     pub figure: FigureFlags,
 }
@@ -819,6 +822,10 @@ pub struct RunArgs {
     /// larger run), and no run there runs every path
     #[arg(long, help_heading = "Outputs", requires = "out", conflicts_with = "shard")]
     pub resume: bool,
+    /// Replace a run of another scenario in --out, which is refused without it (its
+    /// files, paths.csv included, would be deleted)
+    #[arg(long, help_heading = "Outputs", requires = "out", conflicts_with = "resume")]
+    pub overwrite: bool,
     /// Print the fully resolved scenario as TOML and exit
     #[arg(long, help_heading = "Run")]
     pub dump_scenario: bool,

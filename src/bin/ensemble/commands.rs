@@ -164,6 +164,9 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let dir = args.out.as_deref().map(|d| RunDir::create(d, "--out")).transpose()?;
     if let Some(d) = &dir {
         d.check_holds_none(formation_ensemble::sweep::csv::SWEEP_FILES)?;
+        if !args.resume {
+            formation_ensemble::job::check_replaces(&res, d, "--out", args.overwrite)?;
+        }
     }
     let engine = choose_engine(&args.engine, quiet)?;
     if let Some(spec) = args.shard {
@@ -590,6 +593,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     // The stop on a signal is in place before anything is written or run.
     let opts = RunOptions { save_every: Some(args.save.every()), ..run_options(&args.engine, quiet) };
     let dir = RunDir::create(&args.out, "sweep --out")?;
+    dir.check_names_are_files(&formation_ensemble::sweep::csv::SWEEP_OUTPUTS)?;
     dir.check_holds_none(rundir::RUN_FILES)?;
     // A torn or foreign sweep.csv is refused before the pilot run.
     let finished = load_finished(&dir, args.resume, &formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, args.shard))?;
@@ -743,7 +747,7 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
     args.figure.check_used(args.plot, "--plot")?;
     // A bar for the join of the shards' paths.csv, which can be gigabytes.
     let bar = !quiet && std::io::stderr().is_terminal();
-    let merged = formation_ensemble::shard::merge_into(out, "merge OUT", shards, args.no_paths, bar)?;
+    let merged = formation_ensemble::shard::merge_into(out, "merge OUT", shards, args.no_paths, args.overwrite, bar)?;
     out!("{}", summary_text(&merged.summary));
     if !quiet {
         if !merged.one_arithmetic {
