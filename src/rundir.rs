@@ -53,11 +53,37 @@ struct Commit {
 const LEGACY_FILES: [&str; 6] = [SUMMARY_FILE, TIMESERIES_FILE, STATS_FILE, FORMATION_FILE, PATHS_FILE, "shard.json"];
 const LEGACY_FIGURES: [&str; 5] = ["phi_band", "convergence", "hit_times", "final_phi", "formation"];
 
+/// `manifest.json`'s marker: a manifest without it (of another program, or of a build
+/// before manifests carried it) proves nothing about the files it lists.
+pub const MANIFEST_SCHEMA: &str = "formation-ensemble/manifest/v1";
+
 /// `manifest.json`.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Manifest {
+    /// [`MANIFEST_SCHEMA`]; None in a manifest this build did not write.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub schema: Option<String>,
     /// The files of the run in this directory, relative to it.
     pub files: Vec<String>,
+    /// Each file's SHA-256 (hex) as the run wrote it: what shows the next run that a file
+    /// is still this program's before it replaces or removes it.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub sha256: std::collections::BTreeMap<String, String>,
+}
+
+/// The names of the files a run, shard or merge writes into its directory: the only ones
+/// a manifest of an earlier build may list.
+fn run_file_names() -> impl Iterator<Item = String> {
+    let figures = LEGACY_FIGURES.iter().flat_map(|stem| ["png", "svg", "csv"].map(|ext| format!("{stem}.{ext}")));
+    LEGACY_FILES.iter().map(|s| s.to_string()).chain(figures)
+}
+
+/// The SHA-256 of the file at `path`, in hex.
+fn sha256_hex(path: &Path) -> std::io::Result<String> {
+    use sha2::Digest;
+    let mut hasher = sha2::Sha256::new();
+    std::io::copy(&mut std::fs::File::open(path)?, &mut hasher)?;
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
 /// A run's output directory. A run into a directory that held another run leaves only
@@ -120,10 +146,8 @@ impl RunDir {
         })?;
         let dir = RunDir::at(path, field, lock_directory(path, field)?);
         dir.check_writable()?;
-        let figures: Vec<String> =
-            LEGACY_FIGURES.iter().flat_map(|stem| ["png", "svg", "csv"].map(|ext| format!("{stem}.{ext}"))).collect();
-        let names = LEGACY_FILES.iter().copied().chain([MANIFEST_FILE, COMMIT_FILE]).chain(figures.iter().map(String::as_str));
-        dir.check_names_are_files(&names.collect::<Vec<_>>())?;
+        let names: Vec<String> = run_file_names().chain([MANIFEST_FILE.to_string(), COMMIT_FILE.to_string()]).collect();
+        dir.check_names_are_files(&names.iter().map(String::as_str).collect::<Vec<_>>())?;
         // Before the stale temporaries go: a cut save's are still to be put in place.
         dir.complete_cut_save()?;
         dir.remove_stale_temporaries();
@@ -143,6 +167,64 @@ impl RunDir {
                     "a directory where the files it writes are plain files or absent: move that one away, or another directory",
                 ));
             }
+        }
+        Ok(())
+    }
+
+    /// Refuses, before anything in it is replaced or removed, a run directory whose files
+    /// this program cannot show are its own: a `manifest.json` it did not write (without
+    /// its marker and naming a file no run writes, or naming a path outside the
+    /// directory), a file the manifest lists that is not as its run left it (edited, or
+    /// another file put in its place), or a file at a name a run writes that no manifest
+    /// lists. A directory of a build before manifests (a `summary.json` or `shard.json`
+    /// and no manifest) is taken as it was.
+    pub fn check_owned(&self) -> Result<()> {
+        let refuse = |problem: String| {
+            Err(Error::invalid(&self.field, problem, "a directory that a run of this program wrote, or a new one (or move that file away)"))
+        };
+        let manifest = self.file(MANIFEST_FILE);
+        let listed = if manifest.exists() {
+            let m: Manifest = self.read_json(MANIFEST_FILE)?;
+            if let Some(n) = m.files.iter().find(|n| !plain_name(n)) {
+                return refuse(format!("{} lists '{n}', which is no file of the directory", manifest.display()));
+            }
+            match m.schema.as_deref() {
+                Some(MANIFEST_SCHEMA) => {
+                    for name in &m.files {
+                        let p = self.file(name);
+                        if std::fs::symlink_metadata(&p).is_err() {
+                            continue;
+                        }
+                        let now = sha256_hex(&p).map_err(|e| self.io(name, e))?;
+                        if m.sha256.get(name) != Some(&now) {
+                            return refuse(format!(
+                                "{} is not as the run that wrote it left it (changed since, or another file put in its place)",
+                                p.display()
+                            ));
+                        }
+                    }
+                }
+                None => {
+                    let names: Vec<String> = run_file_names().collect();
+                    if let Some(n) = m.files.iter().find(|n| !names.contains(n)) {
+                        return refuse(format!(
+                            "{} was not written by this program: it lists {n}, which no run writes",
+                            manifest.display()
+                        ));
+                    }
+                }
+                Some(other) => return refuse(format!("{} is of another format ({other})", manifest.display())),
+            }
+            m.files
+        } else if self.file(SUMMARY_FILE).exists() || self.file(crate::shard::SHARD_FILE).exists() {
+            return Ok(());
+        } else {
+            Vec::new()
+        };
+        // A directory there is in the way (and refused where a run is to write), not replaced.
+        let replaceable = |n: &str| std::fs::symlink_metadata(self.file(n)).is_ok_and(|m| !m.is_dir());
+        if let Some(n) = run_file_names().find(|n| !listed.contains(n) && replaceable(n)) {
+            return refuse(format!("{} is not a file of a run there: no manifest.json lists it", self.file(&n).display()));
         }
         Ok(())
     }
@@ -216,11 +298,33 @@ impl RunDir {
         if !self.file(SUMMARY_FILE).exists() && !self.file("shard.json").exists() {
             return Manifest::default();
         }
-        let mut files: Vec<String> = LEGACY_FILES.iter().map(|s| s.to_string()).collect();
-        for stem in LEGACY_FIGURES {
-            files.extend(["png", "svg", "csv"].map(|ext| format!("{stem}.{ext}")));
+        Manifest { files: run_file_names().collect(), ..Manifest::default() }
+    }
+
+    /// The manifest of `files`, each with its SHA-256: `known`'s where it has one and the
+    /// file was not written by this process, else the hash of what this process wrote (its
+    /// staged temporary where it has one, else the file in place).
+    fn manifest_of(&self, files: Vec<String>, known: &std::collections::BTreeMap<String, String>) -> Result<Manifest> {
+        let staged: Vec<(PathBuf, PathBuf)> = self.staged.lock().unwrap_or_else(|p| p.into_inner()).clone().unwrap_or_default();
+        let written = self.written.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let mut sha256 = std::collections::BTreeMap::new();
+        for name in &files {
+            let path = self.file(name);
+            let digest = match (known.get(name), written.contains(name)) {
+                (Some(d), false) => d.clone(),
+                _ => {
+                    let staged_as = staged.iter().find(|(_, p)| p.file_name().is_some_and(|n| n == name.as_str()));
+                    let at = staged_as.map_or(path.clone(), |(tmp, _)| tmp.clone());
+                    match sha256_hex(&at) {
+                        Ok(d) => d,
+                        Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+                        Err(e) => return Err(self.io(name, e)),
+                    }
+                }
+            };
+            sha256.insert(name.clone(), digest);
         }
-        Manifest { files }
+        Ok(Manifest { schema: Some(MANIFEST_SCHEMA.into()), files, sha256 })
     }
 
     /// Ends a run: puts its staged files in place ([`RunDir::stage_writes`]), removes the
@@ -232,7 +336,8 @@ impl RunDir {
         let written = self.written.lock().unwrap_or_else(|p| p.into_inner()).clone();
         let removals = self.previous_manifest().files.into_iter().filter(|old| plain_name(old) && !written.contains(old)).collect();
         self.stage_writes();
-        self.write_json(MANIFEST_FILE, &Manifest { files: written }, true)?;
+        let manifest = self.manifest_of(written, &Default::default())?;
+        self.write_json(MANIFEST_FILE, &manifest, true)?;
         self.commit(removals)
     }
 
@@ -269,13 +374,17 @@ impl RunDir {
     /// Adds files to the manifest of the run already in this directory (the figures
     /// `ensemble plot` draws).
     pub fn add_to_manifest(&self, paths: &[PathBuf]) -> Result<()> {
-        let mut m = self.previous_manifest();
         self.record_paths(paths);
+        if self.written.lock().unwrap_or_else(|p| p.into_inner()).is_empty() {
+            return Ok(());
+        }
+        let mut m = self.previous_manifest();
         for n in self.written.lock().unwrap_or_else(|p| p.into_inner()).iter() {
             if !m.files.contains(n) {
                 m.files.push(n.clone());
             }
         }
+        let m = self.manifest_of(m.files, &m.sha256)?;
         self.write_json(MANIFEST_FILE, &m, true)
     }
 
@@ -311,6 +420,7 @@ impl RunDir {
         let mut dir = RunDir::open(path, field)?;
         dir._lock = lock_directory(path, field)?;
         dir.complete_cut_save()?;
+        dir.check_owned()?;
         Ok(dir)
     }
 

@@ -566,6 +566,7 @@ pub fn merge_into(
     }
     let out = RunDir::create(out, field)?;
     out.check_holds_none(crate::sweep::csv::SWEEP_FILES)?;
+    out.check_owned()?;
     crate::job::check_replaces(&res, &out, field, overwrite)?;
     // All of the merge's files or none: an earlier merge in OUT stays whole otherwise.
     out.stage_writes();

@@ -1222,3 +1222,61 @@ fn unclear_messages_say_what_the_user_did_and_what_is_allowed() {
     let body = |s: &str| s.lines().filter(|l| !l.contains("wall") && !l.contains("graph file:")).collect::<Vec<_>>().join("\n");
     assert_eq!(body(&a), body(&b), "a byte order mark changed the graph");
 }
+
+/// The tool replaces or removes only files it can show it wrote: a `manifest.json` it did
+/// not write made a run (and `merge`) delete the files it listed; now that directory is
+/// refused with nothing touched. A file its manifest lists that was edited since, or a
+/// file at a run's name that no manifest lists, is refused the same way (`--resume` and
+/// `plot` included), while a manifest of an earlier build, which lists only a run's
+/// files, is taken as it was.
+#[test]
+fn a_directory_is_refused_where_files_are_not_provably_the_runs() {
+    let base = tmpdir("ownership");
+    let quick = ["--paths", "20", "--t-end", "2", "--dt", "0.05", "--backend", "cpu", "--quiet"];
+    let foreign = base.join("foreign");
+    std::fs::create_dir(&foreign).unwrap();
+    std::fs::write(foreign.join("data.csv"), "precious\n").unwrap();
+    std::fs::write(foreign.join("manifest.json"), r#"{"name":"x","files":["data.csv"]}"#).unwrap();
+    let before = dir_contents(&foreign);
+    let f = foreign.display().to_string();
+    bad_input(&[&quick[..], &["--out", &f]].concat(), "was not written by this program: it lists data.csv");
+    let shards: Vec<String> = (0..2).map(|k| base.join(format!("s{k}")).display().to_string()).collect();
+    for (k, s) in shards.iter().enumerate() {
+        ensemble_ok(&[&quick[..], &["--shard", &format!("{k}/2"), "--out", s]].concat());
+    }
+    bad_input(&["merge", "--quiet", &f, &shards[0], &shards[1]], "was not written by this program");
+    assert_eq!(dir_contents(&foreign), before, "a refused command touched the user's files");
+
+    // A file the run wrote, edited since: a rerun, --resume and plot refuse it by name.
+    let run = base.join("run");
+    let r = run.display().to_string();
+    let args = [&quick[..], &["--save-paths", "--out", &r]].concat();
+    ensemble_ok(&args);
+    let ts = run.join("timeseries.csv");
+    let mut edited = std::fs::read_to_string(&ts).unwrap();
+    edited.push_str("# mine\n");
+    std::fs::write(&ts, &edited).unwrap();
+    let before = dir_contents(&run);
+    let changed = "timeseries.csv is not as the run that wrote it left it";
+    bad_input(&args, changed);
+    bad_input(&[&args[..], &["--resume"]].concat(), changed);
+    bad_input(&["plot", &r, "--quiet"], changed);
+    assert_eq!(dir_contents(&run), before);
+
+    // A file at a run's name that no manifest lists is the user's.
+    let fresh = base.join("fresh");
+    std::fs::create_dir(&fresh).unwrap();
+    std::fs::write(fresh.join("paths.csv"), "mine\n").unwrap();
+    bad_input(&[&quick[..], &["--out", &fresh.display().to_string()]].concat(), "paths.csv is not a file of a run there");
+    assert_eq!(std::fs::read_to_string(fresh.join("paths.csv")).unwrap(), "mine\n");
+
+    // An earlier build's manifest (no marker, a run's files only) is taken as it was.
+    std::fs::write(&ts, edited.trim_end_matches("# mine\n")).unwrap();
+    let listed = ["paths.csv", "formation.json", "timeseries.csv", "stats.json", "summary.json"];
+    std::fs::write(run.join("manifest.json"), serde_json::json!({ "files": listed }).to_string()).unwrap();
+    ensemble_ok(&[&quick[..], &["--out", &r]].concat());
+    assert!(!run.join("paths.csv").exists(), "the earlier run's paths.csv stayed beside the new run");
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["schema"], "formation-ensemble/manifest/v1");
+    assert_eq!(m["sha256"].as_object().unwrap().len(), m["files"].as_array().unwrap().len(), "{m}");
+}

@@ -105,6 +105,13 @@ fn huge_save_paths_request_is_refused_before_running() {
 }
 
 /// summary.json without its wall times (which differ between any two runs).
+/// A run's `manifest.json` but for `summary.json`'s hash, which covers its wall time.
+fn manifest_without_times(dir: &std::path::Path) -> serde_json::Value {
+    let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    json["sha256"].as_object_mut().unwrap().remove("summary.json").expect("summary.json's hash");
+    json
+}
+
 fn summary_without_times(dir: &std::path::Path) -> serde_json::Value {
     let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     let run = json["run"].as_object_mut().unwrap();
@@ -216,10 +223,11 @@ fn a_run_killed_outright_keeps_its_last_save_and_resume_continues_it() {
     let (one, _) = ensemble_ok(&at(&args, &w, &["--save-every", "1e9"]));
     let no_wall = |t: &str| t.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>().join("\n");
     assert_eq!(no_wall(&resumed), no_wall(&one));
-    for f in ["paths.csv", "stats.json", "timeseries.csv", "formation.json", "manifest.json"] {
+    for f in ["paths.csv", "stats.json", "timeseries.csv", "formation.json"] {
         assert!(std::fs::read(killed.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
     }
     assert_eq!(summary_without_times(&killed), summary_without_times(&whole));
+    assert_eq!(manifest_without_times(&killed), manifest_without_times(&whole));
     assert_eq!(dir_contents(&killed).keys().collect::<Vec<_>>(), dir_contents(&whole).keys().collect::<Vec<_>>());
     // A run saved after every batch and never killed writes the same files.
     let (saving, _) = ensemble_ok(&at(&args, &k, &["--save-every", "0"]));

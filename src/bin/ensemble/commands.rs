@@ -164,6 +164,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let dir = args.out.as_deref().map(|d| RunDir::create(d, "--out")).transpose()?;
     if let Some(d) = &dir {
         d.check_holds_none(formation_ensemble::sweep::csv::SWEEP_FILES)?;
+        d.check_owned()?;
         if !args.resume {
             formation_ensemble::job::check_replaces(&res, d, "--out", args.overwrite)?;
         }
