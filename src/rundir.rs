@@ -532,6 +532,7 @@ impl RunDir {
             self.staged.lock().unwrap_or_else(|p| p.into_inner()).take();
             return Ok(());
         }
+        self.check_same_directory()?;
         let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         let commit = Commit { renames: staged.iter().map(|(tmp, path)| (name(tmp), name(path))).collect(), removals };
         let text = serde_json::to_string(&commit).map_err(|e| self.io(COMMIT_FILE, std::io::Error::other(e)))?;
@@ -539,6 +540,23 @@ impl RunDir {
         sync_directory(&self.path);
         self.staged.lock().unwrap_or_else(|p| p.into_inner()).take();
         self.apply(&commit)
+    }
+
+    /// Refuses to put files into place when the directory at this run's path is no longer
+    /// the one it locked (moved away, and another put at its path): its files would land
+    /// in that other directory, perhaps another run's.
+    fn check_same_directory(&self) -> Result<()> {
+        #[cfg(unix)]
+        if let Some(lock) = &self._lock {
+            use std::os::unix::fs::MetadataExt;
+            let held = lock.0.metadata().map_err(|e| self.io(".", e))?;
+            let here = std::fs::metadata(&self.path);
+            if !here.is_ok_and(|m| (m.dev(), m.ino()) == (held.dev(), held.ino())) {
+                let moved = "the directory was moved or replaced while this process wrote it: nothing more is put into place there";
+                return Err(Error::Io { field: self.field.clone(), path: self.path.clone(), err: std::io::Error::other(moved) });
+            }
+        }
+        Ok(())
     }
 
     /// Makes `commit`'s renames (those whose temporary is still there: a cut commit made

@@ -507,3 +507,31 @@ fn a_resume_refuses_a_run_whose_input_file_reads_otherwise_now() {
     let s: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("plain/summary.json")).unwrap()).unwrap();
     assert!(s.get("inputs").is_none(), "{s}");
 }
+
+/// A run writes only into the directory it locked: moved away while it runs, and another
+/// directory put at its path, the run fails at its next commit (status 1, saying so)
+/// instead of putting its files into the directory now at the path, and leaves nothing
+/// there; the moved directory keeps the last save.
+#[test]
+#[cfg(unix)]
+fn a_run_whose_directory_is_moved_away_writes_nothing_into_the_one_now_there() {
+    let base = tmpdir("moved-away");
+    let (out, moved) = (base.join("out"), base.join("moved"));
+    let o = out.display().to_string();
+    let args = ["--paths", "20000", "--batch", "64", "--t-end", "500", "--backend", "cpu", "--quiet", "--save-every", "0", "--out", &o];
+    // Signal 0 is no signal: the move is the point.
+    let done = ensemble_signalled_when(&args, 0, |_| {
+        let saved = out.join("summary.json").exists();
+        if saved {
+            std::fs::rename(&out, &moved).unwrap();
+            std::fs::create_dir(&out).unwrap();
+        }
+        saved
+    });
+    let err = String::from_utf8_lossy(&done.stderr);
+    assert!(moved.join("summary.json").exists(), "the run ended before its directory was moved: {err}");
+    assert_eq!(done.status.code(), Some(1), "{err}");
+    assert!(err.contains("moved or replaced"), "{err}");
+    let left: Vec<_> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert!(left.is_empty(), "files put into the directory now at the path: {left:?}");
+}
