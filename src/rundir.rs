@@ -102,6 +102,10 @@ pub struct RunDir {
     /// ([`RunDir::create`]; released when dropped); None for a reader ([`RunDir::open`])
     /// or where the file system cannot lock.
     _lock: Option<DirLock>,
+    /// The directories [`RunDir::create`] made for it, the deepest first, each with its
+    /// identity: removed when dropped while still empty (and still the one made, not
+    /// another put at its path), so that a refused or failed request leaves none.
+    created: Vec<(PathBuf, Option<(u64, u64)>)>,
 }
 
 /// A directory's exclusive advisory lock ([`lock_directory`]), released when dropped.
@@ -127,6 +131,12 @@ impl Drop for RunDir {
                 let _ = std::fs::remove_file(tmp);
             }
         }
+        // remove_dir removes only an empty directory: one that holds anything stays.
+        for (d, made) in &self.created {
+            if identity(d) != *made || std::fs::remove_dir(d).is_err() {
+                break;
+            }
+        }
     }
 }
 
@@ -141,10 +151,13 @@ impl RunDir {
                 "a directory (created if missing)",
             ));
         }
+        let missing: Vec<PathBuf> =
+            path.ancestors().take_while(|a| !a.as_os_str().is_empty() && !a.exists()).map(Path::to_path_buf).collect();
         std::fs::create_dir_all(path).map_err(|source| {
             Error::invalid(field, format!("cannot create {}: {source}", path.display()), "a directory this user can create and write")
         })?;
-        let dir = RunDir::at(path, field, lock_directory(path, field)?);
+        let mut dir = RunDir::at(path, field, lock_directory(path, field)?);
+        dir.created = missing.into_iter().map(|d| (d.clone(), identity(&d))).collect();
         dir.check_writable()?;
         let names: Vec<String> = run_file_names().chain([MANIFEST_FILE.to_string(), COMMIT_FILE.to_string()]).collect();
         dir.check_names_are_files(&names.iter().map(String::as_str).collect::<Vec<_>>())?;
@@ -410,7 +423,14 @@ impl RunDir {
     }
 
     fn at(path: &Path, field: &str, lock: Option<DirLock>) -> RunDir {
-        RunDir { path: path.to_path_buf(), field: field.into(), written: Default::default(), staged: Default::default(), _lock: lock }
+        RunDir {
+            path: path.to_path_buf(),
+            field: field.into(),
+            written: Default::default(),
+            staged: Default::default(),
+            _lock: lock,
+            created: Vec::new(),
+        }
     }
 
     /// An existing run directory to add files to (`ensemble plot`'s figures): as
@@ -422,6 +442,12 @@ impl RunDir {
         dir.complete_cut_save()?;
         dir.check_owned()?;
         Ok(dir)
+    }
+
+    /// True when another process holds this directory's lock: a run writing it (perhaps
+    /// with nothing saved there yet).
+    pub fn is_being_written(&self) -> bool {
+        lock_directory(&self.path, &self.field).is_err()
     }
 
     /// The directory.
@@ -550,8 +576,7 @@ impl RunDir {
         if let Some(lock) = &self._lock {
             use std::os::unix::fs::MetadataExt;
             let held = lock.0.metadata().map_err(|e| self.io(".", e))?;
-            let here = std::fs::metadata(&self.path);
-            if !here.is_ok_and(|m| (m.dev(), m.ino()) == (held.dev(), held.ino())) {
+            if identity(&self.path) != Some((held.dev(), held.ino())) {
                 let moved = "the directory was moved or replaced while this process wrote it: nothing more is put into place there";
                 return Err(Error::Io { field: self.field.clone(), path: self.path.clone(), err: std::io::Error::other(moved) });
             }
@@ -715,6 +740,21 @@ impl RunDir {
 /// the same directory (two sweeps resuming it at once, two runs given one `--out`) is
 /// refused instead of the two overwriting each other's files. None where the directory
 /// cannot be opened as a file or its file system has no locks (nothing refused there).
+/// The device and inode of the directory at `path` (None where unknown: gone, or not
+/// Unix), to tell a directory from another put at its path.
+fn identity(path: &Path) -> Option<(u64, u64)> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        std::fs::metadata(path).ok().map(|m| (m.dev(), m.ino()))
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = path;
+        None
+    }
+}
+
 fn lock_directory(path: &Path, field: &str) -> Result<Option<DirLock>> {
     let Ok(handle) = std::fs::File::open(path) else { return Ok(None) };
     match handle.try_lock() {
@@ -1105,6 +1145,8 @@ mod tests {
     fn a_directory_is_written_by_one_run_at_a_time() {
         let tmp = tempfile::tempdir().unwrap();
         let path = tmp.path().join("run");
+        // Made here: a directory a RunDir made goes with it when it is dropped empty.
+        std::fs::create_dir(&path).unwrap();
         let first = RunDir::create(&path, "sweep --out").unwrap();
         let e = RunDir::create(&path, "sweep --out").unwrap_err();
         assert!(e.is_bad_input() && e.to_string().contains("is being written by another ensemble process"), "{e}");
@@ -1121,6 +1163,21 @@ mod tests {
         drop(writer);
         RunDir::create(&path, "sweep --out").unwrap();
         drop(copy);
+    }
+
+    #[test]
+    fn directories_made_for_a_run_that_wrote_nothing_go_with_it() {
+        let tmp = tempfile::tempdir().unwrap();
+        let deep = tmp.path().join("a").join("b");
+        drop(RunDir::create(&deep, "--out").unwrap());
+        assert!(!tmp.path().join("a").exists(), "the directories made for nothing stayed");
+        let kept = RunDir::create(&deep, "--out").unwrap();
+        kept.write("x.txt", b"x").unwrap();
+        drop(kept);
+        assert!(deep.join("x.txt").exists());
+        // A directory that was there stays, empty or not.
+        drop(RunDir::create(tmp.path(), "--out").unwrap());
+        assert!(tmp.path().exists());
     }
 
     /// Leaves at `path` a finished run of the files `names`, each holding `old`.

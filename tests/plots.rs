@@ -253,7 +253,7 @@ fn a_stopped_figure_says_it_was_not_drawn() {
     let (out, err) = text(&o);
     assert_eq!(o.status.code(), Some(1), "{out}{err}");
     assert!(err.contains("error: interrupted: the figure was not drawn"), "{err}");
-    assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0, "a figure file was written");
+    assert!(!dir.exists(), "a figure file was written, or the directory made for it left");
 }
 
 #[test]

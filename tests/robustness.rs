@@ -903,8 +903,9 @@ fn checkpoints_whose_statistics_cannot_fit_in_memory_are_refused_before_anything
         let err = bad_input(args, "invalid --checkpoints: 1000000000 checkpoints may need");
         assert!(err.contains("TiB of memory for their statistics, but") && err.contains("each takes up to 42 KiB of memory"), "{err}");
     }
-    assert_eq!(std::fs::read_dir(&run).unwrap().count(), 0, "the run wrote nothing");
-    assert_eq!(std::fs::read_dir(&sweep).unwrap().count(), 0, "the sweep wrote nothing, not even sweep.json");
+    // Not even the directories they made are left.
+    assert!(!run.exists(), "the run left its directory");
+    assert!(!sweep.exists(), "the sweep left its directory (or sweep.json in it)");
     // verify keeps every path's checkpoints from both backends: refused before it runs
     // (its statistics alone, 10^5 checkpoints of 19 KiB, would fit).
     let o = ensemble(&["verify", "--paths", "1e8", "--t-end", "500", "--checkpoints", "1e5", "--backend", "cpu"]);
@@ -1279,4 +1280,28 @@ fn a_directory_is_refused_where_files_are_not_provably_the_runs() {
     let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(m["schema"], "formation-ensemble/manifest/v1");
     assert_eq!(m["sha256"].as_object().unwrap().len(), m["files"].as_array().unwrap().len(), "{m}");
+}
+
+/// A request refused or failed after its directory was made leaves no directory it made
+/// (a fresh run that failed left its empty --out, parents included), and a sweep whose
+/// paths files would not fit is refused before it writes sweep.json.
+#[test]
+fn a_refused_request_leaves_no_directory_it_created_and_writes_nothing() {
+    let base = tmpdir("refused-leaves-nothing");
+    let out = base.join("new").join("deep");
+    let o = out.display().to_string();
+    // paths.csv for 4e9 paths needs some 200 GB.
+    let huge = ["--paths", "4e9", "--t-end", "1", "--dt", "0.05", "--backend", "cpu", "--quiet", "--save-paths"];
+    bad_input(&[&huge[..], &["--out", &o]].concat(), "needs about");
+    assert!(!base.join("new").exists(), "the refused run left the directories it made");
+    let sweep = base.join("sweep");
+    let s = sweep.display().to_string();
+    let args = ["sweep", "--c2", "0.01,0.02", "--paths", "4e9", "--t-end", "1", "--dt", "0.05", "--save-paths", "--quiet", "--out", &s];
+    bad_input(&args, "needs about");
+    assert!(!sweep.exists(), "the refused sweep left its directory (or sweep.json in it)");
+    // A directory that was there stays, and so does what it held.
+    std::fs::create_dir(&sweep).unwrap();
+    std::fs::write(sweep.join("notes.txt"), "mine").unwrap();
+    bad_input(&args, "needs about");
+    assert_eq!(std::fs::read_dir(&sweep).unwrap().count(), 1, "the refused sweep wrote into the directory");
 }

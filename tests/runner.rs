@@ -535,3 +535,26 @@ fn a_run_whose_directory_is_moved_away_writes_nothing_into_the_one_now_there() {
     let left: Vec<_> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name()).collect();
     assert!(left.is_empty(), "files put into the directory now at the path: {left:?}");
 }
+
+/// `plot` of a directory a run is writing before its first save says so (it said the
+/// directory held neither a run nor a sweep).
+#[test]
+#[cfg(unix)]
+fn plot_of_a_run_before_its_first_save_says_it_is_being_written() {
+    let dir = tmp_absent("plot-before-save");
+    let d = dir.display().to_string();
+    let args = ["--paths", "20000", "--t-end", "500", "--backend", "cpu", "--save-every", "1e9", "--out", &d];
+    let mut said = None;
+    let o = ensemble_signalled_when(&args, libc::SIGTERM, |err| {
+        if !err.contains("running") {
+            return false;
+        }
+        said = Some(ensemble(&["plot", &d]));
+        true
+    });
+    let plot = said.expect("the run ended before it was plotted");
+    let (_, err) = text(&plot);
+    assert_eq!(plot.status.code(), Some(2), "{err}");
+    assert!(err.contains("is being written by another ensemble process, which has saved nothing there yet"), "{err}");
+    assert_ne!(o.status.code(), Some(0), "the run was stopped");
+}

@@ -912,7 +912,7 @@ fn a_sweep_stopped_in_its_cost_estimate_says_so_and_writes_nothing() {
     assert_eq!(o.status.code(), Some(1), "{out}{err}");
     assert!(err.contains("interrupted during the sweep's cost estimate, before any cell ran: nothing was written"), "{err}");
     assert!(!err.contains("path-steps") && out.is_empty(), "{out}{err}");
-    assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0, "nothing written");
+    assert!(!dir.exists(), "nothing written, not even the directory it made");
 }
 
 /// A sweep stopped in a cell's step-size check keeps the cell's paths (all of them) and

@@ -243,7 +243,6 @@ pub fn run_sweep(
     for res in cells {
         engine.check_fits(res)?;
     }
-    dir.write_json(SWEEP_META, &SweepMeta::new(base, grid, cells, opts.shard), true)?;
     // The cells this run must compute, in grid order.
     let mut pending = Vec::new();
     for (k, res) in cells.iter().enumerate() {
@@ -274,6 +273,8 @@ pub fn run_sweep(
         // The cells share their thresholds, so every row has the same size.
         crate::job::check_disk(&cells[*k], dir, pending.iter().map(|(k, _)| cells[*k].scenario.paths).sum())?;
     }
+    // Only once nothing is left to refuse: a refused sweep writes nothing.
+    dir.write_json(SWEEP_META, &SweepMeta::new(base, grid, cells, opts.shard), true)?;
     // The kept paths of interrupted cells that continue; why the others cannot is said
     // before anything runs (those cells run from the start).
     let mut kept = std::collections::BTreeMap::new();

@@ -413,6 +413,13 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
                 "the directory `ensemble merge` wrote from all the shards (or `merge --plot`)",
             ));
         }
+        if dir.is_being_written() {
+            return Err(bad(
+                "plot DIR",
+                format!("{} is being written by another ensemble process, which has saved nothing there yet", dir.path().display()),
+                "the directory once the run has saved its progress (--save-every, default 60 s) or finished",
+            ));
+        }
         return Err(bad(
             "plot DIR",
             format!("{} holds neither a run ({}) nor a sweep ({SWEEP_META})", dir.path().display(), rundir::SUMMARY_FILE),
