@@ -29,7 +29,9 @@ fn rate(engine: &Engine, scenario: &Scenario, paths: u64) -> f64 {
 
 /// The first value of a /proc/cpuinfo field (Linux), e.g. `model name`.
 fn cpuinfo_field<'a>(cpuinfo: &'a str, name: &str) -> Option<&'a str> {
-    cpuinfo.lines().find_map(|l| l.split_once(':').filter(|(k, _)| k.trim() == name).map(|(_, v)| v.trim()))
+    cpuinfo
+        .lines()
+        .find_map(|l| l.split_once(':').filter(|(k, _)| k.trim() == name).map(|(_, v)| v.trim()))
 }
 
 /// The machine of the figures: the CPU's model, and its logical CPUs and cores (from the
@@ -75,20 +77,35 @@ fn main() {
         Some(ctx) => {
             let name = format!("gpu ({})", ctx.describe());
             let engine = Engine::Gpu(Box::new(ctx));
-            let _ = rate(&engine, &Scenario { t_end: 0.05, checkpoints: 1, ..scenario.clone() }, 64); // compiles the pipeline
+            let _ =
+                rate(&engine, &Scenario { t_end: 0.05, checkpoints: 1, ..scenario.clone() }, 64); // compiles the pipeline
             if let Engine::Gpu(ctx) = &engine {
                 let m = ctx.philox_mul().map_or("none", |m| m.name());
-                let timed: Vec<String> = ctx.philox_timings().iter().map(|(m, s)| format!("{} {s:.3} s", m.name())).collect();
-                println!("  gpu: Philox multiply {m} (measured among {:?}: {})", ctx.philox_muls(), timed.join(", "));
+                let timed: Vec<String> = ctx
+                    .philox_timings()
+                    .iter()
+                    .map(|(m, s)| format!("{} {s:.3} s", m.name()))
+                    .collect();
+                println!(
+                    "  gpu: Philox multiply {m} (measured among {:?}: {})",
+                    ctx.philox_muls(),
+                    timed.join(", ")
+                );
                 // What a batch copies back to the host, per path: every path's checkpoint Φ,
                 // and binned on the device (the default for batches of this size).
-                use formation_ensemble::gpu::engine::{run_paths, CheckpointReadback, GpuRunOptions};
-                let res = Scenario { paths, t_end: 0.05 * 40.0, ..scenario.clone() }.resolve().expect("scenario");
+                use formation_ensemble::gpu::engine::{
+                    run_paths, CheckpointReadback, GpuRunOptions,
+                };
+                let res = Scenario { paths, t_end: 0.05 * 40.0, ..scenario.clone() }
+                    .resolve()
+                    .expect("scenario");
                 let read = |checkpoints| {
                     let opts = GpuRunOptions { checkpoints, ..Default::default() };
-                    run_paths(ctx, &res, 0, paths as u32, &opts, &|_| true, &mut |_| Ok(())).expect("gpu run")
+                    run_paths(ctx, &res, 0, paths as u32, &opts, &|_| true, &mut |_| Ok(()))
+                        .expect("gpu run")
                 };
-                let (per_path, auto) = (read(CheckpointReadback::PerPath), read(CheckpointReadback::Auto));
+                let (per_path, auto) =
+                    (read(CheckpointReadback::PerPath), read(CheckpointReadback::Auto));
                 println!(
                     "  gpu: bytes read back per path at {} checkpoints: {:.0} with every path's Φ, {:.1} as run ({} of {} batches binned on the device)",
                     res.grid.n_checkpoints(),
@@ -121,8 +138,13 @@ fn main() {
     if let Some((_, gpu @ Engine::Gpu(_), _)) = engines.get(3) {
         use formation_ensemble::runner::run_cells;
         let n = (paths / 8).max(1);
-        let cells: Vec<_> =
-            (1..=8).map(|k| Scenario { paths: n, c1: 0.1 * k as f64, ..scenario.clone() }.resolve().expect("scenario")).collect();
+        let cells: Vec<_> = (1..=8)
+            .map(|k| {
+                Scenario { paths: n, c1: 0.1 * k as f64, ..scenario.clone() }
+                    .resolve()
+                    .expect("scenario")
+            })
+            .collect();
         let refs: Vec<_> = cells.iter().collect();
         let total = 8.0 * n as f64 * cells[0].grid.steps as f64;
         let timed = |together: bool| {
@@ -157,7 +179,11 @@ fn main() {
         }
     }
     for (scheme, r) in Scheme::ALL.iter().zip(&best) {
-        println!("  cpu (f32) {:<8} {r:10.3e} path-steps/s  {:5.2}× em", scheme.name(), r / best[0]);
+        println!(
+            "  cpu (f32) {:<8} {r:10.3e} path-steps/s  {:5.2}× em",
+            scheme.name(),
+            r / best[0]
+        );
     }
     // A formation too large for the small kernel, on the CPU backend's lane kernel and
     // on the large kernel's one-path f32 twin (what the backend ran before), as a ratio:
@@ -187,7 +213,8 @@ fn main() {
         let mut best = [0f64; 2];
         for _ in 0..reps {
             best[0] = best[0].max(timed(&mut TwinKernel));
-            best[1] = best[1].max(timed(&mut CpuKernel::new(&res, Precision::F32).expect("cpu kernel")));
+            best[1] =
+                best[1].max(timed(&mut CpuKernel::new(&res, Precision::F32).expect("cpu kernel")));
         }
         println!(
             "  cpu (f32), 1000-agent circle: {:.3e} path-steps/s on the lane kernel, {:.3e} on the large twin ({:.1}×)",
@@ -206,6 +233,10 @@ fn main() {
             best[0] = best[0].max(one.install(|| rate(&cpu, &scenario, paths)));
             best[1] = best[1].max(rate(&cpu, &scenario, paths));
         }
-        println!("  cpu (f32) on 1 thread {:10.3e} path-steps/s, on {threads}: {:.2}× that", best[0], best[1] / best[0]);
+        println!(
+            "  cpu (f32) on 1 thread {:10.3e} path-steps/s, on {threads}: {:.2}× that",
+            best[0],
+            best[1] / best[0]
+        );
     }
 }

@@ -63,7 +63,11 @@ pub enum Error {
 
 impl Error {
     /// Shorthand for [`Error::Invalid`].
-    pub fn invalid(field: impl Into<String>, problem: impl Into<String>, allowed: impl Into<String>) -> Self {
+    pub fn invalid(
+        field: impl Into<String>,
+        problem: impl Into<String>,
+        allowed: impl Into<String>,
+    ) -> Self {
         Error::Invalid { field: field.into(), problem: problem.into(), allowed: allowed.into() }
     }
 
@@ -102,8 +106,12 @@ pub fn json_problem(e: &serde_json::Error) -> String {
     let column = if e.line() > 0 { format!(", column {}", e.column()) } else { String::new() };
     match e.classify() {
         serde_json::error::Category::Syntax => format!("not valid JSON ({msg}{column})"),
-        serde_json::error::Category::Eof => format!("the file ends early, cut off or half-written ({msg})"),
-        serde_json::error::Category::Data => format!("not of the format this version writes ({msg}{column})"),
+        serde_json::error::Category::Eof => {
+            format!("the file ends early, cut off or half-written ({msg})")
+        }
+        serde_json::error::Category::Data => {
+            format!("not of the format this version writes ({msg}{column})")
+        }
         serde_json::error::Category::Io => msg.to_string(),
     }
 }
@@ -145,7 +153,11 @@ pub fn show_time(t: f64) -> String {
     // Most times are their double's shortest form already: kept without a round trip
     // (a million paths' rows in `paths.csv`).
     let plain = format!("{t}");
-    let digits = plain.bytes().skip_while(|b| matches!(b, b'0' | b'.' | b'-')).filter(u8::is_ascii_digit).count();
+    let digits = plain
+        .bytes()
+        .skip_while(|b| matches!(b, b'0' | b'.' | b'-'))
+        .filter(u8::is_ascii_digit)
+        .count();
     if (1e-4..1e12).contains(&t.abs()) && digits <= 15 {
         return plain;
     }
@@ -179,8 +191,11 @@ pub fn show_bytes(n: u64) -> String {
 /// order mark some editors put first: it is no part of the content, and would make the
 /// first line's first value unreadable with nothing visible to say why.
 pub fn read_text(field: &str, path: &std::path::Path) -> Result<String> {
-    let text =
-        std::fs::read_to_string(path).map_err(|source| Error::Read { field: field.into(), path: path.to_path_buf(), err: source })?;
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
+        field: field.into(),
+        path: path.to_path_buf(),
+        err: source,
+    })?;
     Ok(match text.strip_prefix('\u{feff}') {
         Some(rest) => rest.to_string(),
         None => text,
@@ -213,7 +228,11 @@ mod tests {
                 if k as f64 * dt >= 1e-4 || k == 0 {
                     assert_eq!(got, want, "step {k} of dt = {dt}");
                 } else {
-                    assert_eq!(got.parse::<f64>().unwrap(), want.parse::<f64>().unwrap(), "step {k} of dt = {dt}");
+                    assert_eq!(
+                        got.parse::<f64>().unwrap(),
+                        want.parse::<f64>().unwrap(),
+                        "step {k} of dt = {dt}"
+                    );
                 }
             }
         }
@@ -243,7 +262,10 @@ mod tests {
             let e = serde_json::from_str::<Shape>(text).unwrap_err();
             Error::json_file("merge SHARD", PathBuf::from("s/shard.json"), &e).to_string()
         };
-        assert_eq!(say("garbage"), "merge SHARD file s/shard.json: line 1: not valid JSON (expected value, column 1)");
+        assert_eq!(
+            say("garbage"),
+            "merge SHARD file s/shard.json: line 1: not valid JSON (expected value, column 1)"
+        );
         assert_eq!(
             say("{}"),
             "merge SHARD file s/shard.json: line 1: not of the format this version writes (missing field `schema`, column 2)"

@@ -102,7 +102,10 @@ fn caption(s: &Summary) -> String {
         s.backend.kind
     );
     if let Some(u) = &s.unstable_step {
-        c += &format!("; dt too long for the targets (2/λ_max = {})", crate::error::show_in_digits(u.stable_below, 3));
+        c += &format!(
+            "; dt too long for the targets (2/λ_max = {})",
+            crate::error::show_in_digits(u.stable_below, 3)
+        );
     }
     c
 }
@@ -110,7 +113,8 @@ fn caption(s: &Summary) -> String {
 /// The figures of a run directory ([`plot_run`]), each `NAME.png` and/or `NAME.svg` (as
 /// `--format` asks) with its numbers in `NAME.csv`; `formation` only where the run wrote
 /// `formation.json`.
-pub const RUN_FIGURES: [&str; 5] = ["phi_band", "convergence", "hit_times", "final_phi", "formation"];
+pub const RUN_FIGURES: [&str; 5] =
+    ["phi_band", "convergence", "hit_times", "final_phi", "formation"];
 
 /// Draws every figure of a run directory into it and adds them to its manifest; returns
 /// the files written. Where one cannot be drawn (a full disk), those drawn before it are
@@ -142,10 +146,19 @@ fn draw_run(dir: &RunDir, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
     files.extend(plot::phi_chart(
         dir,
         band_name,
-        &PhiChart { title: "Φ(t) over the ensemble".into(), caption: cap.clone(), band, lines: vec![] },
+        &PhiChart {
+            title: "Φ(t) over the ensemble".into(),
+            caption: cap.clone(),
+            band,
+            lines: vec![],
+        },
         opts,
     )?);
-    let rows = summary.convergence.iter().map(|c| [c.eps, c.probability, c.wilson95[0], c.wilson95[1]]).collect();
+    let rows = summary
+        .convergence
+        .iter()
+        .map(|c| [c.eps, c.probability, c.wilson95[0], c.wilson95[1]])
+        .collect();
     let chart = ProbabilityChart {
         title: "Convergence probability".into(),
         caption: cap.clone(),
@@ -195,7 +208,10 @@ pub fn paper_figure(
         .collect();
     let figure = if res.system.graph.name() == "star" { 1 } else { 2 };
     let chart = PhiChart {
-        title: format!("Figure {figure}: |p(t) − q|² on the {}, from INIT1", res.system.graph.name()),
+        title: format!(
+            "Figure {figure}: |p(t) − q|² on the {}, from INIT1",
+            res.system.graph.name()
+        ),
         caption: caption(summary),
         band,
         lines: vec![
@@ -208,7 +224,11 @@ pub fn paper_figure(
             Line {
                 label: "one annealed path".into(),
                 color: (200, 40, 40),
-                points: times.iter().zip(curves.sample_path).map(|(&t, &p)| (t, p as f64)).collect(),
+                points: times
+                    .iter()
+                    .zip(curves.sample_path)
+                    .map(|(&t, &p)| (t, p as f64))
+                    .collect(),
                 width: 1,
             },
         ],
@@ -239,7 +259,10 @@ pub fn check_plot_eps(plot_eps: Option<f64>, eps: &[f64]) -> Result<()> {
         Some(e) if !eps.contains(&e) => Err(crate::Error::invalid(
             "--plot-eps",
             format!("{} is not one of the sweep's thresholds", crate::error::show_num(e)),
-            format!("one of --eps: {}", eps.iter().map(|e| crate::error::show_num(*e)).collect::<Vec<_>>().join(", ")),
+            format!(
+                "one of --eps: {}",
+                eps.iter().map(|e| crate::error::show_num(*e)).collect::<Vec<_>>().join(", ")
+            ),
         )),
         _ => Ok(()),
     }
@@ -251,7 +274,8 @@ fn unstable_cells_note(header: &[&str], rows: &[Vec<&str>]) -> String {
     let col = |name: &str| header.iter().position(|h| *h == name);
     let (Some(u), Some(c)) = (col("unstable_step"), col("cell")) else { return String::new() };
     let all: std::collections::BTreeSet<&str> = rows.iter().map(|r| r[c]).collect();
-    let unstable: std::collections::BTreeSet<&str> = rows.iter().filter(|r| r[u] == "true").map(|r| r[c]).collect();
+    let unstable: std::collections::BTreeSet<&str> =
+        rows.iter().filter(|r| r[u] == "true").map(|r| r[c]).collect();
     match unstable.len() {
         0 => String::new(),
         n => format!("; {n} of {} cells: dt too long for the targets", all.len()),
@@ -260,22 +284,32 @@ fn unstable_cells_note(header: &[&str], rows: &[Vec<&str>]) -> String {
 
 /// The sweep's plot (`sweep_plot.{png,svg,csv}`): P(Φ(T) < ε) against the first numeric swept parameter, one line per
 /// combination of the other swept values, with the 95% intervals.
-pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
+pub fn plot_sweep(
+    dir: &Path,
+    grid: &crate::sweep::Grid,
+    plot_eps: Option<f64>,
+    opts: &FigureOptions,
+) -> Result<Vec<PathBuf>> {
     let rd = RunDir::open(dir, "sweep DIR")?;
     let text = rd.read("sweep.csv")?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
     let col = |name: &str| {
-        header
-            .iter()
-            .position(|h| *h == name)
-            .ok_or_else(|| RunDir::malformed_at(dir, "sweep DIR", "sweep.csv", 1, format!("no column '{name}'")))
+        header.iter().position(|h| *h == name).ok_or_else(|| {
+            RunDir::malformed_at(dir, "sweep DIR", "sweep.csv", 1, format!("no column '{name}'"))
+        })
     };
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
     // Every row as wide as the header, so that the columns below index every row (a
     // damaged file handed to `ensemble plot`).
     if let Some(k) = rows.iter().position(|r| r.len() != header.len()) {
-        return Err(RunDir::malformed_at(dir, "sweep DIR", "sweep.csv", k + 2, "malformed row (wrong number of columns)"));
+        return Err(RunDir::malformed_at(
+            dir,
+            "sweep DIR",
+            "sweep.csv",
+            k + 2,
+            "malformed row (wrong number of columns)",
+        ));
     }
     let eps_col = col("eps")?;
     let mut eps_values: Vec<f64> = Vec::new();
@@ -306,10 +340,18 @@ pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, 
     let x_labels: Vec<String> = if x_param.numeric() {
         Vec::new()
     } else {
-        grid.axes.iter().find(|(p, _)| *p == x_param).map(|(_, v)| v.iter().map(|v| v.to_string()).collect()).unwrap_or_default()
+        grid.axes
+            .iter()
+            .find(|(p, _)| *p == x_param)
+            .map(|(_, v)| v.iter().map(|v| v.to_string()).collect())
+            .unwrap_or_default()
     };
     let (pc, lo, hi) = (col("probability")?, col("wilson95_lo")?, col("wilson95_hi")?);
-    let others: Vec<usize> = swept.iter().filter(|p| **p != x_param).map(|p| col(sweep_column(*p))).collect::<Result<_>>()?;
+    let others: Vec<usize> = swept
+        .iter()
+        .filter(|p| **p != x_param)
+        .map(|p| col(sweep_column(*p)))
+        .collect::<Result<_>>()?;
     let x_of = |r: &[&str]| -> f64 {
         let v = r[xc];
         if x_param.numeric() {
@@ -333,7 +375,8 @@ pub fn plot_sweep(dir: &Path, grid: &crate::sweep::Grid, plot_eps: Option<f64>, 
         }
     }
     let xs: Vec<f64> = series.iter().flat_map(|(_, v)| v.iter().map(|p| p[0])).collect();
-    let (xmin, xmax) = xs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+    let (xmin, xmax) =
+        xs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
     let chart = ProbabilityChart {
         title: format!("P(Φ(T) < {eps}) against {}", x_param.name()),
         caption: format!(
@@ -363,17 +406,17 @@ fn plot_sweep_heatmap(
     opts: &FigureOptions,
 ) -> Result<Vec<PathBuf>> {
     let col = |name: &str| {
-        header
-            .iter()
-            .position(|h| *h == name)
-            .ok_or_else(|| RunDir::malformed_at(dir, "sweep DIR", "sweep.csv", 1, format!("no column '{name}'")))
+        header.iter().position(|h| *h == name).ok_or_else(|| {
+            RunDir::malformed_at(dir, "sweep DIR", "sweep.csv", 1, format!("no column '{name}'"))
+        })
     };
     let (xc, yc) = (col(sweep_column(px))?, col(sweep_column(py))?);
     let (pc, lo, hi) = (col("probability")?, col("wilson95_lo")?, col("wilson95_hi")?);
     let value = |v: &str| v.rsplit(':').next().unwrap_or(v).parse::<f64>().unwrap_or(f64::NAN);
     let mut xs: Vec<f64> = Vec::new();
     let mut ys: Vec<f64> = Vec::new();
-    let selected: Vec<&Vec<&str>> = rows.iter().filter(|r| r[eps_col].parse::<f64>().ok() == Some(eps)).collect();
+    let selected: Vec<&Vec<&str>> =
+        rows.iter().filter(|r| r[eps_col].parse::<f64>().ok() == Some(eps)).collect();
     for r in &selected {
         let (x, y) = (value(r[xc]), value(r[yc]));
         if !xs.contains(&x) {

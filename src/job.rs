@@ -70,7 +70,12 @@ pub enum Earlier {
 /// noise stream, ran on a backend of other arithmetic (the continued paths would not be
 /// the bits of one run), or wrote `paths.csv` where this run does not ask for it, or the
 /// other way round.
-pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bool) -> Result<Earlier> {
+pub fn earlier_run(
+    res: &Resolved,
+    dir: &RunDir,
+    engine: &Engine,
+    save_paths: bool,
+) -> Result<Earlier> {
     if !dir.file(SUMMARY_FILE).exists() {
         return Ok(Earlier::Nothing);
     }
@@ -121,7 +126,11 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
     let here = BackendInfo::of(engine);
     if !s.backend.same_arithmetic(&here) {
         return refuse(
-            format!("{there} holds paths of {}, this run is on {}", s.backend.arithmetic(), here.arithmetic()),
+            format!(
+                "{there} holds paths of {}, this run is on {}",
+                s.backend.arithmetic(),
+                here.arithmetic()
+            ),
             "the backend, precision and adapter of the run it continues",
         );
     }
@@ -148,17 +157,29 @@ pub fn earlier_run(res: &Resolved, dir: &RunDir, engine: &Engine, save_paths: bo
     }
     let acc = dir.read_stats()?;
     let done = s.run.paths_completed;
-    let bad = |name: &str, problem: String| RunDir::malformed_at(dir.path(), "--resume", name, 0, problem);
+    let bad = |name: &str, problem: String| {
+        RunDir::malformed_at(dir.path(), "--resume", name, 0, problem)
+    };
     runner::new_accumulator(res).check_same_bins(&acc).map_err(|e| bad(STATS_FILE, e))?;
     if acc.paths != done || done == 0 || done >= res.scenario.paths {
-        return Err(bad(STATS_FILE, format!("{} paths, but summary.json says {done} of {} finished", acc.paths, res.scenario.paths)));
+        return Err(bad(
+            STATS_FILE,
+            format!(
+                "{} paths, but summary.json says {done} of {} finished",
+                acc.paths, res.scenario.paths
+            ),
+        ));
     }
     // Only the finished paths' (formation.json holds the first paths' states whatever
     // their number; a save cut between its files is completed when the directory opens).
     let finals = match dir.read_formation()? {
-        Some(f) => {
-            f.finals.iter().take(done as usize).enumerate().map(|(p, xy)| (p as u32, xy.iter().flatten().copied().collect())).collect()
-        }
+        Some(f) => f
+            .finals
+            .iter()
+            .take(done as usize)
+            .enumerate()
+            .map(|(p, xy)| (p as u32, xy.iter().flatten().copied().collect()))
+            .collect(),
         None => Vec::new(),
     };
     Ok(Earlier::Partial(Box::new(Continued {
@@ -224,7 +245,11 @@ pub fn check_replaces(res: &Resolved, dir: &RunDir, field: &str, overwrite: bool
         scenario_differences(&s.scenario, &res.scenario).join("; ")
     };
     let what = if s.run.partial {
-        format!("an interrupted run ({} of {} finished)", s.run.paths_completed, counted(s.run.paths_requested, "path"))
+        format!(
+            "an interrupted run ({} of {} finished)",
+            s.run.paths_completed,
+            counted(s.run.paths_requested, "path")
+        )
     } else {
         format!("a complete run of {}", counted(s.run.paths_completed, "path"))
     };
@@ -238,7 +263,11 @@ pub fn check_replaces(res: &Resolved, dir: &RunDir, field: &str, overwrite: bool
 /// How the input files a run read (`there`) differ from what `res` read, for a refusal:
 /// [`crate::scenario::input_differences`] with `names`, and where the run recorded none,
 /// that it was written before input files' values were recorded.
-pub(crate) fn inputs_differ(there: &[crate::scenario::InputFile], res: &Resolved, names: [&str; 2]) -> String {
+pub(crate) fn inputs_differ(
+    there: &[crate::scenario::InputFile],
+    res: &Resolved,
+    names: [&str; 2],
+) -> String {
     let differ = crate::scenario::input_differences(there, &res.inputs, names);
     if differ.is_empty() {
         "the same values, another hash".into()
@@ -252,7 +281,11 @@ pub(crate) fn inputs_differ(there: &[crate::scenario::InputFile], res: &Resolved
 /// The keys of two scenarios' TOML whose values differ, as `key: A there, B here`.
 pub(crate) fn scenario_differences(there: &Scenario, here: &Scenario) -> Vec<String> {
     let table = |s: &Scenario| -> std::collections::BTreeMap<String, String> {
-        s.to_toml().lines().filter_map(|l| l.split_once(" = ")).map(|(k, v)| (k.to_string(), v.to_string())).collect()
+        s.to_toml()
+            .lines()
+            .filter_map(|l| l.split_once(" = "))
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect()
     };
     let (a, b) = (table(there), table(here));
     let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
@@ -260,7 +293,9 @@ pub(crate) fn scenario_differences(there: &Scenario, here: &Scenario) -> Vec<Str
     let differ: Vec<String> = keys
         .into_iter()
         .filter(|k| a.get(*k) != b.get(*k))
-        .map(|k| format!("{k}: {} there, {} here", a.get(k).unwrap_or(&none), b.get(k).unwrap_or(&none)))
+        .map(|k| {
+            format!("{k}: {} there, {} here", a.get(k).unwrap_or(&none), b.get(k).unwrap_or(&none))
+        })
         .collect();
     if differ.is_empty() {
         vec!["the same options, another hash".into()]
@@ -306,7 +341,10 @@ pub fn run_ensemble(
     let mut baselines: Option<Option<DeterministicBaselines>> = None;
     let traced = std::cell::OnceCell::new();
     let n_ck = res.grid.n_checkpoints();
-    let opts = &RunOptions { range: from.map(|_| (done as u32, (res.scenario.paths - done) as u32)).or(opts.range), ..opts.clone() };
+    let opts = &RunOptions {
+        range: from.map(|_| (done as u32, (res.scenario.paths - done) as u32)).or(opts.range),
+        ..opts.clone()
+    };
     let files = Files {
         timeseries: dir.map(|_| TIMESERIES_FILE.to_string()),
         paths: (dir.is_some() && save_paths).then(|| PATHS_FILE.to_string()),
@@ -322,7 +360,15 @@ pub fn run_ensemble(
                 w.save_copy_in(d, PATHS_FILE)?;
             }
             let b = baselines.get_or_insert_with(|| deterministic_baselines(res));
-            let ens = Ensemble::of(res, engine, with_kept(p.output()), finals.borrow().clone(), Vec::new(), b.clone(), files.clone());
+            let ens = Ensemble::of(
+                res,
+                engine,
+                with_kept(p.output()),
+                finals.borrow().clone(),
+                Vec::new(),
+                b.clone(),
+                files.clone(),
+            );
             if res.system.dim() == 2 {
                 // Path 0's trace is the same at every save: computed once.
                 let _ = ens.traced.set(traced.get_or_init(|| trace_path(res, 0)).clone());
@@ -377,7 +423,10 @@ pub fn collect_finals(res: &Resolved, b: &BatchResult, finals: &mut Vec<(u32, Ve
     for k in 0..b.n_paths as usize {
         let path = b.path_offset as usize + k;
         if path < FORMATION_FINALS {
-            finals.push((path as u32, b.final_state[k * nc..(k + 1) * nc].iter().map(|&v| v as f64).collect()));
+            finals.push((
+                path as u32,
+                b.final_state[k * nc..(k + 1) * nc].iter().map(|&v| v as f64).collect(),
+            ));
         }
     }
 }
@@ -387,12 +436,21 @@ pub fn collect_finals(res: &Resolved, b: &BatchResult, finals: &mut Vec<(u32, Ve
 /// exactly the first paths, each once.
 pub fn first_finals(mut finals: Vec<(u32, Vec<f64>)>) -> Option<Vec<Vec<f64>>> {
     finals.sort_by_key(|(p, _)| *p);
-    finals.iter().enumerate().all(|(k, (p, _))| *p as usize == k).then(|| finals.into_iter().map(|(_, f)| f).collect())
+    finals
+        .iter()
+        .enumerate()
+        .all(|(k, (p, _))| *p as usize == k)
+        .then(|| finals.into_iter().map(|(_, f)| f).collect())
 }
 
 /// Writes `formation.json` of a 2-D scenario: `finals` the first paths' final states,
 /// path 0 traced again by the `f64` reference, and the RK4 plateau when a(0) is shared.
-pub fn write_formation(res: &Resolved, dir: &RunDir, finals: &[Vec<f64>], baselines: Option<&DeterministicBaselines>) -> Result<()> {
+pub fn write_formation(
+    res: &Resolved,
+    dir: &RunDir,
+    finals: &[Vec<f64>],
+    baselines: Option<&DeterministicBaselines>,
+) -> Result<()> {
     if res.system.dim() != 2 {
         return Ok(());
     }
@@ -446,9 +504,22 @@ impl Ensemble {
         baselines: Option<DeterministicBaselines>,
         files: Files,
     ) -> Ensemble {
-        let summary = report::summarize(res, BackendInfo::of(engine), &output, baselines.as_ref().map(report::baseline), files);
+        let summary = report::summarize(
+            res,
+            BackendInfo::of(engine),
+            &output,
+            baselines.as_ref().map(report::baseline),
+            files,
+        );
         let finals = first_finals(finals).unwrap_or_default();
-        Ensemble { output, summary, finals, sample_phi, baselines, traced: std::cell::OnceCell::new() }
+        Ensemble {
+            output,
+            summary,
+            finals,
+            sample_phi,
+            baselines,
+            traced: std::cell::OnceCell::new(),
+        }
     }
 
     /// Writes `formation.json` (2-D), `timeseries.csv`, `stats.json` and `summary.json`, in
@@ -475,7 +546,12 @@ pub fn half_step(res: &Resolved) -> Result<Resolved> {
 
 /// The step-size check: reruns the scenario at dt/2 (same seed) on `engine` and compares
 /// its convergence probabilities with `at_dt`'s.
-pub fn step_size_check(res: &Resolved, engine: &Engine, opts: &RunOptions, at_dt: &Accumulator) -> Result<DtCheck> {
+pub fn step_size_check(
+    res: &Resolved,
+    engine: &Engine,
+    opts: &RunOptions,
+    at_dt: &Accumulator,
+) -> Result<DtCheck> {
     let half = half_step(res)?;
     let out = runner::run(&half, engine, opts, &mut |_| Ok(()))?;
     if out.partial {
@@ -506,11 +582,18 @@ mod tests {
             checkpoints: 40,
             ..Scenario::default()
         };
-        for s in [files, Scenario { graph: crate::model::GraphSpec::Tree, t_end: 2.0, ..Scenario::default() }] {
+        for s in [
+            files,
+            Scenario { graph: crate::model::GraphSpec::Tree, t_end: 2.0, ..Scenario::default() },
+        ] {
             let res = s.resolve().unwrap();
             let half = half_step(&res).unwrap();
-            let again = Scenario { dt: res.scenario.dt / 2.0, ..res.scenario.clone() }.resolve().unwrap();
-            assert_eq!((half.grid, half.hash_hex(), &half.scenario), (again.grid, again.hash_hex(), &again.scenario));
+            let again =
+                Scenario { dt: res.scenario.dt / 2.0, ..res.scenario.clone() }.resolve().unwrap();
+            assert_eq!(
+                (half.grid, half.hash_hex(), &half.scenario),
+                (again.grid, again.hash_hex(), &again.scenario)
+            );
             assert_eq!(
                 (half.grid.steps, half.grid.t_end(), half.scenario.checkpoints),
                 (2 * res.grid.steps, res.grid.t_end(), res.scenario.checkpoints)
@@ -522,10 +605,19 @@ mod tests {
         }
         // Edited after the run read them: the rerun is of the run's system still.
         std::fs::write(&edges, "0 1\n0 2\n0 3\n0 4\n").unwrap();
-        let res = Scenario { graph: crate::model::GraphSpec::File(file(&edges)), t_end: 1.0, ..Scenario::default() }.resolve().unwrap();
+        let res = Scenario {
+            graph: crate::model::GraphSpec::File(file(&edges)),
+            t_end: 1.0,
+            ..Scenario::default()
+        }
+        .resolve()
+        .unwrap();
         std::fs::write(&edges, "0 1\n1 2\n2 3\n3 4\n").unwrap();
         let half = half_step(&res).unwrap();
-        assert_eq!((half.system.graph.edges(), &half.inputs), (res.system.graph.edges(), &res.inputs));
+        assert_eq!(
+            (half.system.graph.edges(), &half.inputs),
+            (res.system.graph.edges(), &res.inputs)
+        );
     }
 
     /// Writes into `path` a run of `res` on `engine` in batches of 8 paths, stopped after
@@ -534,7 +626,8 @@ mod tests {
     fn interrupted_run(res: &Resolved, engine: &Engine, path: &std::path::Path) -> u64 {
         use std::sync::{atomic::AtomicBool, atomic::Ordering, Arc};
         let stop = Arc::new(AtomicBool::new(false));
-        let stopped = RunOptions { batch: Some(8), stop: Some(stop.clone()), ..RunOptions::default() };
+        let stopped =
+            RunOptions { batch: Some(8), stop: Some(stop.clone()), ..RunOptions::default() };
         let dir = RunDir::create(path, "--out").unwrap();
         dir.stage_writes();
         let first = runner::run(res, engine, &stopped, &mut |_| {
@@ -564,7 +657,8 @@ mod tests {
     /// the statistics of one uninterrupted run.
     #[test]
     fn a_run_killed_between_the_files_of_a_save_resumes_to_the_uninterrupted_statistics() {
-        let res = Scenario { paths: 640, t_end: 1.0, dt: 0.05, ..Scenario::default() }.resolve().unwrap();
+        let res =
+            Scenario { paths: 640, t_end: 1.0, dt: 0.05, ..Scenario::default() }.resolve().unwrap();
         let engine = Engine::Cpu(crate::cpu::backend::Precision::F32);
         let batched = RunOptions { batch: Some(8), ..RunOptions::default() };
         let whole = run_ensemble(&res, &engine, &batched, None, false, None).unwrap();
@@ -576,16 +670,21 @@ mod tests {
         let saving = RunOptions { save_every: Some(std::time::Duration::ZERO), ..batched.clone() };
         let dir = RunDir::create(&path, "--out").unwrap();
         dir.stage_writes();
-        let Earlier::Partial(c) = earlier_run(&res, &dir, &engine, false).unwrap() else { panic!("no partial run") };
+        let Earlier::Partial(c) = earlier_run(&res, &dir, &engine, false).unwrap() else {
+            panic!("no partial run")
+        };
         let before = c.paths_done;
         crate::rundir::cut::arm(SUMMARY_FILE, 0);
-        let cut =
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_ensemble(&res, &engine, &saving, Some(&dir), false, Some(&c))));
+        let cut = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            run_ensemble(&res, &engine, &saving, Some(&dir), false, Some(&c))
+        }));
         assert!(cut.is_err(), "the save was cut");
         drop(dir);
         let dir = RunDir::create(&path, "--out").unwrap();
         dir.stage_writes();
-        let Earlier::Partial(c) = earlier_run(&res, &dir, &engine, false).unwrap() else { panic!("no partial run") };
+        let Earlier::Partial(c) = earlier_run(&res, &dir, &engine, false).unwrap() else {
+            panic!("no partial run")
+        };
         assert!(c.paths_done > before, "the cut save's {} paths, after {before}", c.paths_done);
         let resumed = run_ensemble(&res, &engine, &batched, Some(&dir), false, Some(&c)).unwrap();
         assert_eq!((resumed.output.paths_done, &resumed.output.acc), (640, &whole.output.acc));
@@ -596,7 +695,8 @@ mod tests {
     /// refused.
     #[test]
     fn an_interrupted_run_resumed_with_another_paths_count_ends_as_one_run_of_that_many() {
-        let res = Scenario { paths: 640, t_end: 1.0, dt: 0.05, ..Scenario::default() }.resolve().unwrap();
+        let res =
+            Scenario { paths: 640, t_end: 1.0, dt: 0.05, ..Scenario::default() }.resolve().unwrap();
         let engine = Engine::Cpu(crate::cpu::backend::Precision::F32);
         let batched = RunOptions { batch: Some(8), ..RunOptions::default() };
         let tmp = tempfile::tempdir().unwrap();
@@ -611,15 +711,28 @@ mod tests {
                 std::fs::copy(path.join(f), copy.join(f)).unwrap();
             }
             let dir = RunDir::create(&copy, "--out").unwrap();
-            let Earlier::Partial(c) = earlier_run(&more, &dir, &engine, false).unwrap() else { panic!("not continued") };
+            let Earlier::Partial(c) = earlier_run(&more, &dir, &engine, false).unwrap() else {
+                panic!("not continued")
+            };
             assert_eq!((c.paths_done, c.paths_requested), (done, 640));
-            let resumed = run_ensemble(&more, &engine, &batched, Some(&dir), false, Some(&c)).unwrap();
-            assert_eq!((resumed.output.paths_done, &resumed.output.acc), (paths, &whole.output.acc));
+            let resumed =
+                run_ensemble(&more, &engine, &batched, Some(&dir), false, Some(&c)).unwrap();
+            assert_eq!(
+                (resumed.output.paths_done, &resumed.output.acc),
+                (paths, &whole.output.acc)
+            );
         }
         let dir = RunDir::create(&path, "--out").unwrap();
-        let Err(e) = earlier_run(&res.with_paths(done), &dir, &engine, false) else { panic!("as many paths as finished continued") };
+        let Err(e) = earlier_run(&res.with_paths(done), &dir, &engine, false) else {
+            panic!("as many paths as finished continued")
+        };
         let e = e.to_string();
-        assert!(e.contains(&format!("holds {done} finished paths of a run of 640, and this run asks for {done} paths")), "{e}");
+        assert!(
+            e.contains(&format!(
+                "holds {done} finished paths of a run of 640, and this run asks for {done} paths"
+            )),
+            "{e}"
+        );
         assert!(e.contains(&format!("any number above {done}")), "{e}");
     }
 
@@ -627,7 +740,10 @@ mod tests {
     fn first_finals_are_the_first_paths_in_order_or_none() {
         let f = |p: u32| (p, vec![p as f64]);
         // From two shards, in any order.
-        assert_eq!(first_finals(vec![f(5), f(3), f(4), f(0), f(1), f(2)]), Some((0..6).map(|p| vec![p as f64]).collect()));
+        assert_eq!(
+            first_finals(vec![f(5), f(3), f(4), f(0), f(1), f(2)]),
+            Some((0..6).map(|p| vec![p as f64]).collect())
+        );
         assert_eq!(first_finals(Vec::new()), Some(Vec::new()));
         assert_eq!(first_finals(vec![f(1), f(2)]), None, "path 0 missing");
         assert_eq!(first_finals(vec![f(0), f(0), f(1)]), None, "path 0 twice");
@@ -637,7 +753,10 @@ mod tests {
     fn scenario_differences_name_each_key_with_both_values() {
         let a = Scenario::default();
         let b = Scenario { c2: 0.002, paths: 7, ..Scenario::default() };
-        assert_eq!(scenario_differences(&a, &b), ["c2: 0.001 there, 0.002 here", "paths: 1000 there, 7 here"]);
+        assert_eq!(
+            scenario_differences(&a, &b),
+            ["c2: 0.001 there, 0.002 here", "paths: 1000 there, 7 here"]
+        );
         assert_eq!(scenario_differences(&a, &a), ["the same options, another hash"]);
     }
 }

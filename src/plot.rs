@@ -10,7 +10,17 @@ use std::path::{Path, PathBuf};
 use std::sync::Once;
 
 /// Image formats.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Format {
     /// PNG only.
@@ -95,7 +105,11 @@ macro_rules! render {
                     e => e,
                 });
                 let placed = drawn.and_then(|()| {
-                    std::fs::rename(&tmp, &path).map_err(|source| Error::Io { field: "plot".into(), path: path.clone(), err: source })
+                    std::fs::rename(&tmp, &path).map_err(|source| Error::Io {
+                        field: "plot".into(),
+                        path: path.clone(),
+                        err: source,
+                    })
                 });
                 if let Err(e) = placed {
                     let _ = std::fs::remove_file(&tmp);
@@ -122,7 +136,9 @@ where
     let h = root.dim_in_pixel().1;
     let (upper, lower) = root.split_vertically(h.saturating_sub(28));
     body(&upper)?;
-    lower.draw_text(caption, &("sans-serif", 14).into_text_style(&lower), (12, 6)).map_err(plot_err)?;
+    lower
+        .draw_text(caption, &("sans-serif", 14).into_text_style(&lower), (12, 6))
+        .map_err(plot_err)?;
     root.present().map_err(plot_err)?;
     Ok(())
 }
@@ -146,7 +162,12 @@ where
 }
 
 /// Writes a chart's numbers as `dir/name.csv` beside its pictures; returns every file.
-fn with_csv(dir: &Path, name: &str, csv: &str, pictures: Result<Vec<PathBuf>>) -> Result<Vec<PathBuf>> {
+fn with_csv(
+    dir: &Path,
+    name: &str,
+    csv: &str,
+    pictures: Result<Vec<PathBuf>>,
+) -> Result<Vec<PathBuf>> {
     let mut files = pictures?;
     let path = dir.join(format!("{name}.csv"));
     write_csv(&path, csv)?;
@@ -190,7 +211,11 @@ fn chart_frame<'a, 'b, DB: DrawingBackend>(
     y_area: u32,
 ) -> ChartBuilder<'a, 'b, DB> {
     let mut b = ChartBuilder::on(upper);
-    b.caption(title, ("sans-serif", 22)).margin(12).margin_right(28).x_label_area_size(x_area).y_label_area_size(y_area);
+    b.caption(title, ("sans-serif", 22))
+        .margin(12)
+        .margin_right(28)
+        .x_label_area_size(x_area)
+        .y_label_area_size(y_area);
     b
 }
 
@@ -332,7 +357,10 @@ fn log_tick_label(v: f64, lo: f64, hi: f64) -> String {
     let few = if lo > 0.0 && hi.is_finite() {
         let mut n = 0;
         for k in (lo.log10().floor() as i32)..=(hi.log10().ceil() as i32) {
-            n += [1.0, 2.0, 5.0].iter().filter(|m| (lo..=hi).contains(&(*m * 10f64.powi(k)))).count();
+            n += [1.0, 2.0, 5.0]
+                .iter()
+                .filter(|m| (lo..=hi).contains(&(*m * 10f64.powi(k))))
+                .count();
         }
         n < 2
     } else {
@@ -350,10 +378,22 @@ where
     DB::ErrorType: 'static,
 {
     framed(root, &c.caption, |upper| {
-        let t_max =
-            c.band.iter().map(|r| r[0]).chain(c.lines.iter().flat_map(|l| l.points.iter().map(|p| p.0))).fold(0f64, f64::max).max(1e-9);
-        let y = log_range(c.band.iter().flat_map(|r| r[1..].to_vec()).chain(c.lines.iter().flat_map(|l| l.points.iter().map(|p| p.1))));
-        let mut chart = chart_frame(upper, &c.title, 40, 70).build_cartesian_2d(0f64..t_max, y.clone().log_scale()).map_err(plot_err)?;
+        let t_max = c
+            .band
+            .iter()
+            .map(|r| r[0])
+            .chain(c.lines.iter().flat_map(|l| l.points.iter().map(|p| p.0)))
+            .fold(0f64, f64::max)
+            .max(1e-9);
+        let y = log_range(
+            c.band
+                .iter()
+                .flat_map(|r| r[1..].to_vec())
+                .chain(c.lines.iter().flat_map(|l| l.points.iter().map(|p| p.1))),
+        );
+        let mut chart = chart_frame(upper, &c.title, 40, 70)
+            .build_cartesian_2d(0f64..t_max, y.clone().log_scale())
+            .map_err(plot_err)?;
         chart
             .configure_mesh()
             .x_desc("t")
@@ -365,36 +405,65 @@ where
             .map_err(plot_err)?;
         let clamp = |v: f64| v.max(y.start).min(y.end);
         let band = |lo: usize, hi: usize| -> Vec<(f64, f64)> {
-            let mut pts: Vec<(f64, f64)> = c.band.iter().filter(|r| r[lo].is_finite()).map(|r| (r[0], clamp(r[hi]))).collect();
-            pts.extend(c.band.iter().rev().filter(|r| r[lo].is_finite()).map(|r| (r[0], clamp(r[lo]))));
+            let mut pts: Vec<(f64, f64)> =
+                c.band.iter().filter(|r| r[lo].is_finite()).map(|r| (r[0], clamp(r[hi]))).collect();
+            pts.extend(
+                c.band.iter().rev().filter(|r| r[lo].is_finite()).map(|r| (r[0], clamp(r[lo]))),
+            );
             pts
         };
         if !c.band.is_empty() {
             chart
-                .draw_series(std::iter::once(Polygon::new(band(1, 5), RGBColor(70, 110, 200).mix(0.18).filled())))
+                .draw_series(std::iter::once(Polygon::new(
+                    band(1, 5),
+                    RGBColor(70, 110, 200).mix(0.18).filled(),
+                )))
                 .map_err(plot_err)?
                 .label("ensemble 5–95%")
-                .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 18, y + 5)], RGBColor(70, 110, 200).mix(0.18).filled()));
+                .legend(|(x, y)| {
+                    Rectangle::new(
+                        [(x, y - 5), (x + 18, y + 5)],
+                        RGBColor(70, 110, 200).mix(0.18).filled(),
+                    )
+                });
             chart
-                .draw_series(std::iter::once(Polygon::new(band(2, 4), RGBColor(70, 110, 200).mix(0.35).filled())))
+                .draw_series(std::iter::once(Polygon::new(
+                    band(2, 4),
+                    RGBColor(70, 110, 200).mix(0.35).filled(),
+                )))
                 .map_err(plot_err)?
                 .label("ensemble 25–75%")
-                .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 18, y + 5)], RGBColor(70, 110, 200).mix(0.35).filled()));
+                .legend(|(x, y)| {
+                    Rectangle::new(
+                        [(x, y - 5), (x + 18, y + 5)],
+                        RGBColor(70, 110, 200).mix(0.35).filled(),
+                    )
+                });
             let blue = RGBColor(30, 60, 160);
             chart
-                .draw_series(LineSeries::new(c.band.iter().filter(|r| r[3].is_finite()).map(|r| (r[0], clamp(r[3]))), blue.stroke_width(2)))
+                .draw_series(LineSeries::new(
+                    c.band.iter().filter(|r| r[3].is_finite()).map(|r| (r[0], clamp(r[3]))),
+                    blue.stroke_width(2),
+                ))
                 .map_err(plot_err)?
                 .label("ensemble median")
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], blue.stroke_width(2)));
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], blue.stroke_width(2))
+                });
         }
         for l in &c.lines {
             let col = RGBColor(l.color.0, l.color.1, l.color.2);
             let w = l.width;
             chart
-                .draw_series(LineSeries::new(l.points.iter().filter(|p| p.1.is_finite()).map(|p| (p.0, clamp(p.1))), col.stroke_width(w)))
+                .draw_series(LineSeries::new(
+                    l.points.iter().filter(|p| p.1.is_finite()).map(|p| (p.0, clamp(p.1))),
+                    col.stroke_width(w),
+                ))
                 .map_err(plot_err)?
                 .label(l.label.as_str())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(w)));
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(w))
+                });
         }
         draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         Ok(())
@@ -403,7 +472,10 @@ where
 
 /// A column name from a legend label: lowercase ASCII words joined by `_`.
 fn csv_name(label: &str) -> String {
-    let mapped: String = label.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { ' ' }).collect();
+    let mapped: String = label
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { ' ' })
+        .collect();
     mapped.split_whitespace().collect::<Vec<_>>().join("_")
 }
 
@@ -421,14 +493,27 @@ fn num(x: f64) -> String {
 
 /// Writes the Φ chart as `name.{png,svg}` and its numbers as `name.csv`
 /// (`t,q05,q25,q50,q75,q95` and one column per extra line, on the band's times).
-pub fn phi_chart(dir: &Path, name: &str, c: &PhiChart, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
+pub fn phi_chart(
+    dir: &Path,
+    name: &str,
+    c: &PhiChart,
+    opts: &FigureOptions,
+) -> Result<Vec<PathBuf>> {
     let mut csv = String::from("t,q05,q25,q50,q75,q95");
     for l in &c.lines {
         csv += &format!(",{}", csv_name(&l.label));
     }
     csv.push('\n');
     for (k, r) in c.band.iter().enumerate() {
-        csv += &format!("{},{},{},{},{},{}", crate::error::show_time(r[0]), num(r[1]), num(r[2]), num(r[3]), num(r[4]), num(r[5]));
+        csv += &format!(
+            "{},{},{},{},{},{}",
+            crate::error::show_time(r[0]),
+            num(r[1]),
+            num(r[2]),
+            num(r[3]),
+            num(r[4]),
+            num(r[5])
+        );
         for l in &c.lines {
             csv += &format!(",{}", l.points.get(k).map_or(String::new(), |p| num(p.1)));
         }
@@ -461,12 +546,17 @@ pub struct ProbabilityChart {
 
 /// The probability chart over categories: one slot per label, each series' markers and
 /// intervals side by side within the slot.
-fn draw_probability_categories<DB: DrawingBackend>(upper: &DrawingArea<DB, Shift>, c: &ProbabilityChart) -> Result<()>
+fn draw_probability_categories<DB: DrawingBackend>(
+    upper: &DrawingArea<DB, Shift>,
+    c: &ProbabilityChart,
+) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
     let n = c.x_labels.len() as i32;
-    let mut chart = chart_frame(upper, &c.title, 40, 60).build_cartesian_2d(-0.5f64..(n as f64 - 0.5), 0f64..1.0).map_err(plot_err)?;
+    let mut chart = chart_frame(upper, &c.title, 40, 60)
+        .build_cartesian_2d(-0.5f64..(n as f64 - 0.5), 0f64..1.0)
+        .map_err(plot_err)?;
     let label = |x: &f64| slot_label(*x, 0.0, &c.x_labels);
     chart
         .configure_mesh()
@@ -485,7 +575,9 @@ where
         let col = RGBColor(r, g, b);
         let dx = offset(si);
         chart
-            .draw_series(rows.iter().map(|r| ErrorBar::new_vertical(r[0] + dx, r[2], r[1], r[3], col.stroke_width(2), 10)))
+            .draw_series(rows.iter().map(|r| {
+                ErrorBar::new_vertical(r[0] + dx, r[2], r[1], r[3], col.stroke_width(2), 10)
+            }))
             .map_err(plot_err)?;
         chart
             .draw_series(rows.iter().map(|r| Circle::new((r[0] + dx, r[1]), 5, col.filled())))
@@ -496,7 +588,10 @@ where
     draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)
 }
 
-fn draw_probability_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters::coord::ranged1d::ValueFormatter<f64>>(
+fn draw_probability_in<
+    DB: DrawingBackend,
+    X: Ranged<ValueType = f64> + plotters::coord::ranged1d::ValueFormatter<f64>,
+>(
     upper: &DrawingArea<DB, Shift>,
     c: &ProbabilityChart,
     x: X,
@@ -506,7 +601,8 @@ fn draw_probability_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters
 where
     DB::ErrorType: 'static,
 {
-    let mut chart = chart_frame(upper, &c.title, 40, 60).build_cartesian_2d(x, 0f64..1.0).map_err(plot_err)?;
+    let mut chart =
+        chart_frame(upper, &c.title, 40, 60).build_cartesian_2d(x, 0f64..1.0).map_err(plot_err)?;
     let mut mesh = chart.configure_mesh();
     mesh.x_desc(c.x_desc.as_str()).y_desc(c.y_desc.as_str());
     mesh.x_label_formatter(x_label).x_max_light_lines(x_light_lines);
@@ -515,10 +611,17 @@ where
         let (r, g, b) = PALETTE[si % PALETTE.len()];
         let col = RGBColor(r, g, b);
         chart
-            .draw_series(rows.iter().map(|r| ErrorBar::new_vertical(r[0], r[2], r[1], r[3], col.stroke_width(2), 10)))
+            .draw_series(
+                rows.iter().map(|r| {
+                    ErrorBar::new_vertical(r[0], r[2], r[1], r[3], col.stroke_width(2), 10)
+                }),
+            )
             .map_err(plot_err)?;
         chart
-            .draw_series(LineSeries::new(rows.iter().map(|r| (r[0], r[1])), col.stroke_width(2)).point_size(4))
+            .draw_series(
+                LineSeries::new(rows.iter().map(|r| (r[0], r[1])), col.stroke_width(2))
+                    .point_size(4),
+            )
             .map_err(plot_err)?
             .label(name.as_str())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], col.stroke_width(2)));
@@ -527,7 +630,10 @@ where
     Ok(())
 }
 
-fn draw_probability<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, c: &ProbabilityChart) -> Result<()>
+fn draw_probability<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    c: &ProbabilityChart,
+) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
@@ -542,7 +648,13 @@ where
             let label = |v: &f64| log_tick_label(*v, lo, hi);
             let x = plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale());
             let told = off_axis_told(c, lo);
-            draw_probability_in(upper, told.as_ref().unwrap_or(c), x, &label, log_light_lines(lo, hi))?;
+            draw_probability_in(
+                upper,
+                told.as_ref().unwrap_or(c),
+                x,
+                &label,
+                log_light_lines(lo, hi),
+            )?;
         } else {
             let lo = xs().fold(f64::INFINITY, f64::min);
             let hi = xs().fold(f64::NEG_INFINITY, f64::max);
@@ -567,18 +679,33 @@ where
 fn off_axis_told(c: &ProbabilityChart, lo: f64) -> Option<ProbabilityChart> {
     let below = c.series.iter().flat_map(|(_, r)| r.iter()).filter(|r| r[0] < lo).count();
     (below > 0).then(|| ProbabilityChart {
-        x_desc: format!("{} ({} below {} off the axis)", c.x_desc, crate::error::counted(below as u64, "value"), short_number(lo)),
+        x_desc: format!(
+            "{} ({} below {} off the axis)",
+            c.x_desc,
+            crate::error::counted(below as u64, "value"),
+            short_number(lo)
+        ),
         ..c.clone()
     })
 }
 
 /// Writes a probability chart and `name.csv` (`series,x,probability,wilson95_lo,wilson95_hi`).
-pub fn probability_chart(dir: &Path, name: &str, c: &ProbabilityChart, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
+pub fn probability_chart(
+    dir: &Path,
+    name: &str,
+    c: &ProbabilityChart,
+    opts: &FigureOptions,
+) -> Result<Vec<PathBuf>> {
     let mut csv = String::from("series,x,probability,wilson95_lo,wilson95_hi\n");
     for (n, rows) in &c.series {
         for r in rows {
             // A category by its name.
-            let x = c.x_labels.get(r[0] as usize).filter(|_| r[0] >= 0.0).cloned().unwrap_or_else(|| r[0].to_string());
+            let x = c
+                .x_labels
+                .get(r[0] as usize)
+                .filter(|_| r[0] >= 0.0)
+                .cloned()
+                .unwrap_or_else(|| r[0].to_string());
             csv += &format!("{n},{x},{},{},{}\n", r[1], r[2], r[3]);
         }
     }
@@ -604,10 +731,21 @@ pub struct Bars {
 
 /// The series' colours, one for each of a run's thresholds at least (more series, as a
 /// sweep's, take them again in turn).
-const PALETTE: [(u8, u8, u8); 8] =
-    [(30, 60, 160), (200, 60, 40), (40, 150, 70), (150, 80, 170), (220, 150, 30), (60, 160, 180), (110, 110, 110), (230, 100, 170)];
+const PALETTE: [(u8, u8, u8); 8] = [
+    (30, 60, 160),
+    (200, 60, 40),
+    (40, 150, 70),
+    (150, 80, 170),
+    (220, 150, 30),
+    (60, 160, 180),
+    (110, 110, 110),
+    (230, 100, 170),
+];
 
-fn draw_bars_in<DB: DrawingBackend, X: Ranged<ValueType = f64> + plotters::coord::ranged1d::ValueFormatter<f64>>(
+fn draw_bars_in<
+    DB: DrawingBackend,
+    X: Ranged<ValueType = f64> + plotters::coord::ranged1d::ValueFormatter<f64>,
+>(
     upper: &DrawingArea<DB, Shift>,
     c: &Bars,
     x: X,
@@ -620,7 +758,8 @@ where
     // Counts on an integer axis, so that its ticks are whole numbers of paths.
     let max = c.bars.iter().map(|b| b.3).max().unwrap_or(1).max(1);
     let top = max + (max / 10).max(1);
-    let mut chart = chart_frame(upper, &c.title, 40, 60).build_cartesian_2d(x, 0u64..top).map_err(plot_err)?;
+    let mut chart =
+        chart_frame(upper, &c.title, 40, 60).build_cartesian_2d(x, 0u64..top).map_err(plot_err)?;
     let mut mesh = chart.configure_mesh();
     mesh.x_desc(c.x_desc.as_str()).y_desc("paths");
     mesh.x_label_formatter(x_label).x_max_light_lines(x_light_lines);
@@ -630,11 +769,16 @@ where
         let col = RGBColor(r, g, b);
         chart
             .draw_series(
-                c.bars.iter().filter(|b| b.0 == si && b.3 > 0).map(|b| Rectangle::new([(b.1, 0), (b.2, b.3)], col.mix(0.45).filled())),
+                c.bars
+                    .iter()
+                    .filter(|b| b.0 == si && b.3 > 0)
+                    .map(|b| Rectangle::new([(b.1, 0), (b.2, b.3)], col.mix(0.45).filled())),
             )
             .map_err(plot_err)?
             .label(name.as_str())
-            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 18, y + 5)], col.mix(0.45).filled()));
+            .legend(move |(x, y)| {
+                Rectangle::new([(x, y - 5), (x + 18, y + 5)], col.mix(0.45).filled())
+            });
     }
     draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
     Ok(())
@@ -654,7 +798,13 @@ where
             let x = plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale());
             draw_bars_in(upper, c, x, &label, log_light_lines(lo, hi))?;
         } else {
-            draw_bars_in(upper, c, plotters::coord::types::RangedCoordf64::from(lo..hi), &|v| linear_tick_label(*v), LINEAR_LIGHT_LINES)?;
+            draw_bars_in(
+                upper,
+                c,
+                plotters::coord::types::RangedCoordf64::from(lo..hi),
+                &|v| linear_tick_label(*v),
+                LINEAR_LIGHT_LINES,
+            )?;
         }
         Ok(())
     })
@@ -687,7 +837,12 @@ pub struct FormationPicture {
     pub trajectory: Vec<Vec<[f64; 2]>>,
 }
 
-fn draw_formation<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &FormationPicture, title: &str, caption: &str) -> Result<()>
+fn draw_formation<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    f: &FormationPicture,
+    title: &str,
+    caption: &str,
+) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
@@ -699,7 +854,8 @@ where
             .chain(f.finals.iter().flatten())
             .chain(f.trajectory.iter().flatten())
             .chain(f.deterministic.iter().flatten());
-        let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        let (mut x0, mut x1, mut y0, mut y1) =
+            (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
         for p in all {
             x0 = x0.min(p[0]);
             x1 = x1.max(p[0]);
@@ -707,8 +863,9 @@ where
             y1 = y1.max(p[1]);
         }
         let pad = 0.08 * (x1 - x0).max(y1 - y0).max(1e-6);
-        let mut chart =
-            chart_frame(upper, title, 35, 45).build_cartesian_2d((x0 - pad)..(x1 + pad), (y0 - pad)..(y1 + pad)).map_err(plot_err)?;
+        let mut chart = chart_frame(upper, title, 35, 45)
+            .build_cartesian_2d((x0 - pad)..(x1 + pad), (y0 - pad)..(y1 + pad))
+            .map_err(plot_err)?;
         chart
             .configure_mesh()
             .x_desc("x")
@@ -721,28 +878,40 @@ where
         chart
             .draw_series(f.edges.iter().map(|&(i, j)| {
                 PathElement::new(
-                    vec![(f.targets[i as usize][0], f.targets[i as usize][1]), (f.targets[j as usize][0], f.targets[j as usize][1])],
+                    vec![
+                        (f.targets[i as usize][0], f.targets[i as usize][1]),
+                        (f.targets[j as usize][0], f.targets[j as usize][1]),
+                    ],
                     grey.stroke_width(2),
                 )
             }))
             .map_err(plot_err)?;
         let traj_col = RGBColor(220, 150, 30);
         for agent in 0..f.targets.len() {
-            let pts: Vec<(f64, f64)> = f.trajectory.iter().filter_map(|c| c.get(agent)).map(|p| (p[0], p[1])).collect();
-            let s = chart.draw_series(LineSeries::new(pts, traj_col.mix(0.7).stroke_width(1))).map_err(plot_err)?;
+            let pts: Vec<(f64, f64)> =
+                f.trajectory.iter().filter_map(|c| c.get(agent)).map(|p| (p[0], p[1])).collect();
+            let s = chart
+                .draw_series(LineSeries::new(pts, traj_col.mix(0.7).stroke_width(1)))
+                .map_err(plot_err)?;
             if agent == 0 {
-                s.label("trajectory of path 0").legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], traj_col.stroke_width(2)));
+                s.label("trajectory of path 0").legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], traj_col.stroke_width(2))
+                });
             }
         }
         let fin = RGBColor(40, 150, 70);
         chart
-            .draw_series(f.finals.iter().flatten().map(|p| Circle::new((p[0], p[1]), 3, fin.filled())))
+            .draw_series(
+                f.finals.iter().flatten().map(|p| Circle::new((p[0], p[1]), 3, fin.filled())),
+            )
             .map_err(plot_err)?
             .label("final positions (annealed paths)")
             .legend(move |(x, y)| Circle::new((x + 9, y), 3, fin.filled()));
         let init = RGBColor(30, 60, 160);
         chart
-            .draw_series(f.initial.iter().map(|p| Circle::new((p[0], p[1]), 6, init.stroke_width(2))))
+            .draw_series(
+                f.initial.iter().map(|p| Circle::new((p[0], p[1]), 6, init.stroke_width(2))),
+            )
             .map_err(plot_err)?
             .label("initial positions a(0)")
             .legend(move |(x, y)| Circle::new((x + 9, y), 6, init.stroke_width(2)));
@@ -756,11 +925,19 @@ where
         }
         chart
             .draw_series(f.targets.iter().map(|p| {
-                Rectangle::new([(p[0] - pad * 0.12, p[1] - pad * 0.12), (p[0] + pad * 0.12, p[1] + pad * 0.12)], BLACK.stroke_width(2))
+                Rectangle::new(
+                    [
+                        (p[0] - pad * 0.12, p[1] - pad * 0.12),
+                        (p[0] + pad * 0.12, p[1] + pad * 0.12),
+                    ],
+                    BLACK.stroke_width(2),
+                )
             }))
             .map_err(plot_err)?
             .label("targets b and the graph's edges")
-            .legend(|(x, y)| Rectangle::new([(x + 3, y - 5), (x + 13, y + 5)], BLACK.stroke_width(2)));
+            .legend(|(x, y)| {
+                Rectangle::new([(x + 3, y - 5), (x + 13, y + 5)], BLACK.stroke_width(2))
+            });
         chart
             .configure_series_labels()
             .position(SeriesLabelPosition::UpperRight)
@@ -799,7 +976,12 @@ pub fn formation_chart(
     for (k, c) in f.trajectory.iter().enumerate() {
         rows("trajectory", k, c);
     }
-    with_csv(dir, name, &csv, render!(dir, name, opts, |root| draw_formation(root, f, title, caption)))
+    with_csv(
+        dir,
+        name,
+        &csv,
+        render!(dir, name, opts, |root| draw_formation(root, f, title, caption)),
+    )
 }
 
 /// A probability over a grid of two parameters, one coloured cell per grid cell.
@@ -836,7 +1018,9 @@ where
         let (nx, ny) = (c.xs.len(), c.ys.len());
         let xs = distinct_labels(&c.xs);
         let ys = distinct_labels(&c.ys);
-        let mut chart = chart_frame(upper, &c.title, 40, 70).build_cartesian_2d(0f64..nx as f64, 0f64..ny as f64).map_err(plot_err)?;
+        let mut chart = chart_frame(upper, &c.title, 40, 70)
+            .build_cartesian_2d(0f64..nx as f64, 0f64..ny as f64)
+            .map_err(plot_err)?;
         chart
             .configure_mesh()
             .disable_mesh()
@@ -852,7 +1036,10 @@ where
             for (xi, cell) in row.iter().enumerate() {
                 let (x, y) = (xi as f64, yi as f64);
                 chart
-                    .draw_series(std::iter::once(Rectangle::new([(x, y), (x + 1.0, y + 1.0)], heat_color(cell[0]).filled())))
+                    .draw_series(std::iter::once(Rectangle::new(
+                        [(x, y), (x + 1.0, y + 1.0)],
+                        heat_color(cell[0]).filled(),
+                    )))
                     .map_err(plot_err)?;
                 let ink = if cell[0] > 0.55 { WHITE } else { BLACK };
                 chart
@@ -869,11 +1056,23 @@ where
 }
 
 /// Writes a heatmap and `name.csv` (`x,y,probability,wilson95_lo,wilson95_hi`).
-pub fn heatmap_chart(dir: &Path, name: &str, c: &Heatmap, opts: &FigureOptions) -> Result<Vec<PathBuf>> {
+pub fn heatmap_chart(
+    dir: &Path,
+    name: &str,
+    c: &Heatmap,
+    opts: &FigureOptions,
+) -> Result<Vec<PathBuf>> {
     let mut csv = String::from("x,y,probability,wilson95_lo,wilson95_hi\n");
     for (yi, row) in c.cells.iter().enumerate() {
         for (xi, cell) in row.iter().enumerate() {
-            csv += &format!("{},{},{},{},{}\n", c.xs[xi], c.ys[yi], num(cell[0]), num(cell[1]), num(cell[2]));
+            csv += &format!(
+                "{},{},{},{},{}\n",
+                c.xs[xi],
+                c.ys[yi],
+                num(cell[0]),
+                num(cell[1]),
+                num(cell[2])
+            );
         }
     }
     with_csv(dir, name, &csv, render!(dir, name, opts, |root| draw_heatmap(root, c)))
@@ -907,8 +1106,10 @@ mod tests {
         std::fs::create_dir(tmp.path().join("b.svg")).unwrap();
         let e = bars_chart(tmp.path(), "b", &bars, &FigureOptions::default()).unwrap_err();
         assert!(e.to_string().contains("b.svg"), "{e}");
-        let mut left: Vec<String> =
-            std::fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        let mut left: Vec<String> = std::fs::read_dir(tmp.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
         left.sort();
         assert_eq!(left, ["b.png", "b.svg"], "the PNG drawn before, no temporary");
         // Drawing into a directory that is gone fails naming the figure's file.
@@ -923,7 +1124,8 @@ mod tests {
     fn grid_lines_per_decade(lo: f64, hi: f64) -> std::collections::BTreeMap<i32, usize> {
         use plotters::coord::ranged1d::{LightPoints, Ranged};
         let axis = plotters::coord::combinators::LogCoord::<f64>::from((lo..hi).log_scale());
-        let mut points: Vec<f64> = axis.key_points(LightPoints::new(MESH_LABELS, MESH_LABELS * log_light_lines(lo, hi)));
+        let mut points: Vec<f64> =
+            axis.key_points(LightPoints::new(MESH_LABELS, MESH_LABELS * log_light_lines(lo, hi)));
         points.sort_by(f64::total_cmp);
         points.dedup_by(|a, b| (*a / *b - 1.0).abs() < 1e-9);
         let mut per = std::collections::BTreeMap::new();
@@ -937,12 +1139,22 @@ mod tests {
     fn a_log_axis_over_more_decades_than_f64_spans_is_drawn_and_says_what_it_leaves_off() {
         // 1e-320..1 made plotters' tick count hi/lo overflow and its loop run for ever: a
         // sweep of c1 over 1e-320..1:log:3 never finished drawing its plot.
-        for (lo, hi) in [(1e-320, 1.0), (f64::MIN_POSITIVE, f64::MAX / 10.0), (1e-300, 1e300), (1e-3, 1.0)] {
+        for (lo, hi) in
+            [(1e-320, 1.0), (f64::MIN_POSITIVE, f64::MAX / 10.0), (1e-300, 1e300), (1e-3, 1.0)]
+        {
             let r = log_range([lo, hi].into_iter());
-            assert!((r.end / r.start).is_finite() && (r.end / r.start).log10() <= LOG_AXIS_MAX_DECADES as f64 + 1e-6, "{lo}..{hi}: {r:?}");
+            assert!(
+                (r.end / r.start).is_finite()
+                    && (r.end / r.start).log10() <= LOG_AXIS_MAX_DECADES as f64 + 1e-6,
+                "{lo}..{hi}: {r:?}"
+            );
             assert!(r.start.is_normal() && r.end >= hi, "{lo}..{hi}: {r:?}");
         }
-        assert_eq!(log_range([1e-3, 1.0].into_iter()).start, 1e-3 * (1.0 - 1e-9), "a span within the limit keeps its low end");
+        assert_eq!(
+            log_range([1e-3, 1.0].into_iter()).start,
+            1e-3 * (1.0 - 1e-9),
+            "a span within the limit keeps its low end"
+        );
         let rows = vec![[1e-320, 0.0, 0.0, 0.1], [1e-160, 0.2, 0.1, 0.3], [1.0, 0.4, 0.3, 0.5]];
         let chart = ProbabilityChart {
             title: "t".into(),
@@ -954,14 +1166,23 @@ mod tests {
             x_labels: vec![],
         };
         let lo = log_range(chart.series[0].1.iter().map(|r| r[0])).start / 2.0;
-        assert_eq!(off_axis_told(&chart, lo).unwrap().x_desc, format!("c1 (1 value below {} off the axis)", short_number(lo)));
+        assert_eq!(
+            off_axis_told(&chart, lo).unwrap().x_desc,
+            format!("c1 (1 value below {} off the axis)", short_number(lo))
+        );
         assert_eq!(off_axis_told(&chart, 1e-400), None);
         // Drawn in a thread, so that a regression fails here instead of hanging the tests.
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().to_path_buf();
         let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || tx.send(probability_chart(&dir, "p", &chart, &FigureOptions::default()).map(|f| f.len())));
-        let drawn = rx.recv_timeout(std::time::Duration::from_secs(120)).expect("the chart is drawn within 2 minutes");
+        std::thread::spawn(move || {
+            tx.send(
+                probability_chart(&dir, "p", &chart, &FigureOptions::default()).map(|f| f.len()),
+            )
+        });
+        let drawn = rx
+            .recv_timeout(std::time::Duration::from_secs(120))
+            .expect("the chart is drawn within 2 minutes");
         assert!(drawn.unwrap() >= 1 && tmp.path().join("p.png").exists());
     }
 
@@ -978,7 +1199,8 @@ mod tests {
             for span in 1..6 {
                 let values = [2.0 * 10f64.powi(low), 0.5 * 10f64.powi(low + span)];
                 let r = log_range(values.into_iter());
-                let axis = plotters::coord::combinators::LogCoord::<f64>::from(r.clone().log_scale());
+                let axis =
+                    plotters::coord::combinators::LogCoord::<f64>::from(r.clone().log_scale());
                 let ticks: Vec<f64> = axis.key_points(BoldPoints(MESH_LABELS));
                 let has = |v: f64| ticks.iter().any(|t| (t / v - 1.0).abs() < 1e-9);
                 if !(has(10f64.powi(low)) && has(10f64.powi(low + span))) {
@@ -986,7 +1208,10 @@ mod tests {
                 }
                 assert!(r.start <= values[0] && values[1] <= r.end, "{r:?} holds {values:?}");
                 let near = |a: f64, b: f64| (a / b - 1.0).abs() < 1e-8;
-                assert!(near(r.start, 10f64.powi(low)) && near(r.end, 10f64.powi(low + span)), "{r:?}");
+                assert!(
+                    near(r.start, 10f64.powi(low)) && near(r.end, 10f64.powi(low + span)),
+                    "{r:?}"
+                );
             }
         }
         assert!(missed.is_empty(), "decades without a tick at an end: {missed:?}");
@@ -996,7 +1221,9 @@ mod tests {
     fn a_log_axis_has_at_most_the_nine_light_lines_of_a_decade() {
         // Φ(T) of the star at T = 200 spans 0.045 .. 3.3: with plotters' default limit
         // each of its decades got 99 evenly spaced lines (the bold one and 99 light).
-        for (lo, hi) in [(0.045, 3.3), (0.5, 0.9), (1e-3, 1.0), (0.02, 2.0), (1e-16, 1e38), (3e-7, 4e-6)] {
+        for (lo, hi) in
+            [(0.045, 3.3), (0.5, 0.9), (1e-3, 1.0), (0.02, 2.0), (1e-16, 1e38), (3e-7, 4e-6)]
+        {
             let per = grid_lines_per_decade(lo, hi);
             assert!(per.values().all(|&n| n <= 9), "{lo}..{hi}: {per:?}");
             // A decade the axis holds whole still gets its light lines: 1, 2, …, 9 × 10^k.
@@ -1034,7 +1261,10 @@ mod tests {
     #[test]
     fn grid_labels_are_short_but_tell_the_values_apart() {
         let log7: Vec<f64> = (0..7).map(|k| 10f64.powf(-4.0 + 0.5 * k as f64)).collect();
-        assert_eq!(distinct_labels(&log7), ["1e-4", "3.16e-4", "0.001", "0.00316", "0.01", "0.0316", "0.1"]);
+        assert_eq!(
+            distinct_labels(&log7),
+            ["1e-4", "3.16e-4", "0.001", "0.00316", "0.01", "0.0316", "0.1"]
+        );
         // Three and four digits would print 0.001 twice.
         assert_eq!(distinct_labels(&[0.001, 0.0010004, 0.002]), ["0.001", "0.0010004", "0.002"]);
         // A repeated value is not a reason for more digits.
@@ -1056,6 +1286,11 @@ mod tests {
         assert_eq!(log_tick_label(0.4, 0.3, 0.45), "0.4");
         // One 1-2-5 tick (0.5 in 0.45 ..= 0.9) is not enough either.
         assert_eq!(log_tick_label(0.7000000000000001, 0.45, 0.9), "0.7");
-        assert!(is_one_two_five(5e-9) && is_one_two_five(100.0) && !is_one_two_five(3.0) && !is_one_two_five(0.0));
+        assert!(
+            is_one_two_five(5e-9)
+                && is_one_two_five(100.0)
+                && !is_one_two_five(3.0)
+                && !is_one_two_five(0.0)
+        );
     }
 }

@@ -55,7 +55,8 @@ impl BackendInfo {
     /// same bits on both: the same kind, precision and adapter (thread counts and the
     /// lane kernel's instruction set change no bits).
     pub fn same_arithmetic(&self, other: &BackendInfo) -> bool {
-        (&self.kind, &self.precision, &self.adapter) == (&other.kind, &other.precision, &other.adapter)
+        (&self.kind, &self.precision, &self.adapter)
+            == (&other.kind, &other.precision, &other.adapter)
     }
 
     /// What decides a path's bits, in one CSV field: kind, precision and adapter
@@ -74,7 +75,12 @@ impl BackendInfo {
     /// distinct description with the shards that ran on it.
     pub fn of_shards(shards: &[(u32, &BackendInfo)]) -> BackendInfo {
         let Some(&(_, first)) = shards.first() else {
-            return BackendInfo { kind: "mixed".into(), description: "no shards".into(), adapter: None, precision: "mixed".into() };
+            return BackendInfo {
+                kind: "mixed".into(),
+                description: "no shards".into(),
+                adapter: None,
+                precision: "mixed".into(),
+            };
         };
         let common = |f: &dyn Fn(&BackendInfo) -> &String| {
             if shards.iter().all(|(_, b)| f(b) == f(first)) {
@@ -110,7 +116,12 @@ impl BackendInfo {
         } else {
             Some(adapters.join("; ")).filter(|a| !a.is_empty())
         };
-        BackendInfo { kind: common(&|b| &b.kind), description, adapter, precision: common(&|b| &b.precision) }
+        BackendInfo {
+            kind: common(&|b| &b.kind),
+            description,
+            adapter,
+            precision: common(&|b| &b.precision),
+        }
     }
 }
 
@@ -137,10 +148,14 @@ mod nulls_as_nan {
     pub fn serialize<S: Serializer, const N: usize>(v: &[f64; N], s: S) -> Result<S::Ok, S::Error> {
         s.collect_seq(v.iter().map(|x| x.is_finite().then_some(*x)))
     }
-    pub fn deserialize<'de, D: Deserializer<'de>, const N: usize>(d: D) -> Result<[f64; N], D::Error> {
+    pub fn deserialize<'de, D: Deserializer<'de>, const N: usize>(
+        d: D,
+    ) -> Result<[f64; N], D::Error> {
         let v = Vec::<Option<f64>>::deserialize(d)?;
         let n = v.len();
-        let a: [Option<f64>; N] = v.try_into().map_err(|_| serde::de::Error::invalid_length(n, &format!("{N} numbers").as_str()))?;
+        let a: [Option<f64>; N] = v
+            .try_into()
+            .map_err(|_| serde::de::Error::invalid_length(n, &format!("{N} numbers").as_str()))?;
         Ok(a.map(|x| x.unwrap_or(f64::NAN)))
     }
 }
@@ -412,8 +427,11 @@ pub fn dt_check(dt: f64, at_dt: &Accumulator, at_half: &Accumulator) -> DtCheck 
 
 /// The step-size check as text.
 pub fn dt_check_text(c: &DtCheck) -> String {
-    let mut t =
-        format!("step-size check: dt = {} against dt/2 = {} (same seed, independent noise):\n", show_num(c.dt), show_num(c.dt / 2.0));
+    let mut t = format!(
+        "step-size check: dt = {} against dt/2 = {} (same seed, independent noise):\n",
+        show_num(c.dt),
+        show_num(c.dt / 2.0)
+    );
     for r in &c.rows {
         t += &format!(
             "  ε = {:<8} p = {:.4} ({:.4}–{:.4}) at dt, {:.4} ({:.4}–{:.4}) at dt/2: z = {:+.2}{}\n",
@@ -452,7 +470,12 @@ pub fn baseline(b: &DeterministicBaselines) -> Baseline {
                     .near_collisions
                     .iter()
                     .take(20)
-                    .map(|c| NearCollisionInfo { edge: c.edge, agents: [c.agents.0, c.agents.1], time: c.time, length: c.length })
+                    .map(|c| NearCollisionInfo {
+                        edge: c.edge,
+                        agents: [c.agents.0, c.agents.1],
+                        time: c.time,
+                        length: c.length,
+                    })
                     .collect(),
                 failed: r.failed,
             })
@@ -467,7 +490,13 @@ pub fn baseline(b: &DeterministicBaselines) -> Baseline {
 }
 
 /// Builds the summary of a run.
-pub fn summarize(res: &Resolved, backend: BackendInfo, out: &RunOutput, baseline: Option<Baseline>, files: Files) -> Summary {
+pub fn summarize(
+    res: &Resolved,
+    backend: BackendInfo,
+    out: &RunOutput,
+    baseline: Option<Baseline>,
+    files: Files,
+) -> Summary {
     let acc = &out.acc;
     let q = acc.final_quantiles();
     let mq = acc.min_edge_quantiles();
@@ -501,7 +530,11 @@ pub fn summarize(res: &Resolved, backend: BackendInfo, out: &RunOutput, baseline
                     probability: p,
                     wilson95: [ci.0, ci.1],
                     ever_reached: acc.hits[k].total(),
-                    first_hit_time: acc.hit_time_quantiles(k).map(|[a, b, c]| HitQuantiles { q10: a, q50: b, q90: c }),
+                    first_hit_time: acc.hit_time_quantiles(k).map(|[a, b, c]| HitQuantiles {
+                        q10: a,
+                        q50: b,
+                        q90: c,
+                    }),
                 }
             })
             .collect(),
@@ -643,7 +676,10 @@ fn deterministic_run_text(d: &DeterministicRun, shown: usize) -> String {
         if d.failed { ", FAILED" } else { "" }
     );
     for n in d.near_collisions.iter().take(shown) {
-        t += &format!("          edge {} = ({}, {}) came within {:.2e} at t = {:.3}\n", n.edge, n.agents[0], n.agents[1], n.length, n.time);
+        t += &format!(
+            "          edge {} = ({}, {}) came within {:.2e} at t = {:.3}\n",
+            n.edge, n.agents[0], n.agents[1], n.length, n.time
+        );
     }
     t
 }
@@ -685,7 +721,12 @@ mod tests {
     use super::*;
 
     fn info(kind: &str, description: &str, adapter: Option<&str>, precision: &str) -> BackendInfo {
-        BackendInfo { kind: kind.into(), description: description.into(), adapter: adapter.map(Into::into), precision: precision.into() }
+        BackendInfo {
+            kind: kind.into(),
+            description: description.into(),
+            adapter: adapter.map(Into::into),
+            precision: precision.into(),
+        }
     }
 
     #[test]
@@ -693,7 +734,10 @@ mod tests {
         assert_eq!(settled_phi(4.985851), "4.985851");
         assert_eq!(settled_phi(999_999.5), "999999.500000");
         assert_eq!(settled_phi(2.066_478_833e171), "2.066479e171");
-        assert_eq!((settled_phi(f64::INFINITY), settled_phi(f64::NAN)), ("inf".to_string(), "NaN".to_string()));
+        assert_eq!(
+            (settled_phi(f64::INFINITY), settled_phi(f64::NAN)),
+            ("inf".to_string(), "NaN".to_string())
+        );
     }
 
     /// Undefined numbers are written as serde_json writes a non-finite f64 (`null`) and
@@ -712,9 +756,17 @@ mod tests {
             r#"{"threshold":0.05,"near_collision_paths":0,"fraction":null,"min_edge_length":[null,0.30000000000000004,null,null,1e-300]}"#
         );
         let back: CollisionInfo = serde_json::from_str(&text).unwrap();
-        assert!(back.fraction.is_nan() && back.min_edge_length[0].is_nan() && back.min_edge_length[2].is_nan());
-        assert_eq!((back.threshold, back.min_edge_length[1], back.min_edge_length[4]), (0.05, 0.1 + 0.2, 1e-300));
-        let short = r#"{"threshold":0.05,"near_collision_paths":0,"fraction":1,"min_edge_length":[1,2]}"#;
+        assert!(
+            back.fraction.is_nan()
+                && back.min_edge_length[0].is_nan()
+                && back.min_edge_length[2].is_nan()
+        );
+        assert_eq!(
+            (back.threshold, back.min_edge_length[1], back.min_edge_length[4]),
+            (0.05, 0.1 + 0.2, 1e-300)
+        );
+        let short =
+            r#"{"threshold":0.05,"near_collision_paths":0,"fraction":1,"min_edge_length":[1,2]}"#;
         let e = serde_json::from_str::<CollisionInfo>(short).unwrap_err().to_string();
         assert!(e.contains("invalid length 2, expected 5 numbers"), "{e}");
     }
@@ -727,15 +779,32 @@ mod tests {
         let f64 = info("reference", "cpu-reference (f64, 2 threads)", None, "f64");
         assert_eq!(BackendInfo::of_shards(&[(0, &cpu2), (1, &cpu2)]), cpu2);
         // Thread counts and instruction sets change no bits: listed, but one arithmetic.
-        assert!(cpu2.same_arithmetic(&cpu16) && !cpu2.same_arithmetic(&gpu) && !cpu2.same_arithmetic(&f64));
-        assert_eq!((cpu2.arithmetic(), cpu16.arithmetic()), ("cpu f32".to_string(), "cpu f32".to_string()));
-        let lavapipe = info("gpu", "gpu: llvmpipe", Some("llvmpipe (LLVM 15.0.6, 256 bits)"), "f32");
+        assert!(
+            cpu2.same_arithmetic(&cpu16)
+                && !cpu2.same_arithmetic(&gpu)
+                && !cpu2.same_arithmetic(&f64)
+        );
+        assert_eq!(
+            (cpu2.arithmetic(), cpu16.arithmetic()),
+            ("cpu f32".to_string(), "cpu f32".to_string())
+        );
+        let lavapipe =
+            info("gpu", "gpu: llvmpipe", Some("llvmpipe (LLVM 15.0.6, 256 bits)"), "f32");
         assert_eq!(lavapipe.arithmetic(), "gpu f32 on llvmpipe (LLVM 15.0.6; 256 bits)");
         let m = BackendInfo::of_shards(&[(0, &cpu2), (1, &cpu16), (2, &cpu2)]);
-        assert_eq!((m.kind.as_str(), m.precision.as_str(), m.adapter.as_deref()), ("cpu", "f32", None));
-        assert_eq!(m.description, "cpu (f32, avx2, 2 threads) for shards 0, 2; cpu (f32, avx512, 16 threads) for shard 1");
+        assert_eq!(
+            (m.kind.as_str(), m.precision.as_str(), m.adapter.as_deref()),
+            ("cpu", "f32", None)
+        );
+        assert_eq!(
+            m.description,
+            "cpu (f32, avx2, 2 threads) for shards 0, 2; cpu (f32, avx512, 16 threads) for shard 1"
+        );
         let m = BackendInfo::of_shards(&[(0, &gpu), (1, &f64), (2, &cpu2)]);
-        assert_eq!((m.kind.as_str(), m.precision.as_str(), m.adapter.as_deref()), ("mixed", "mixed", Some("H100")));
+        assert_eq!(
+            (m.kind.as_str(), m.precision.as_str(), m.adapter.as_deref()),
+            ("mixed", "mixed", Some("H100"))
+        );
         assert_eq!(
             m.description,
             "gpu: H100 for shard 0; cpu-reference (f64, 2 threads) for shard 1; cpu (f32, avx2, 2 threads) for shard 2"

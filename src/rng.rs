@@ -432,7 +432,11 @@ mod tests {
             for step in 0..9 {
                 edge_normals(42, 7, step, &mut z);
                 for (e, &ze) in z.iter().enumerate() {
-                    assert_eq!(ze.to_bits(), edge_normal(42, 7, step, e as u32, n).to_bits(), "E = {n}, step {step}, edge {e}");
+                    assert_eq!(
+                        ze.to_bits(),
+                        edge_normal(42, 7, step, e as u32, n).to_bits(),
+                        "E = {n}, step {step}, edge {e}"
+                    );
                 }
             }
         }
@@ -455,7 +459,10 @@ mod tests {
                 edge_normals(5, 3, step, &mut z);
                 seen.extend(z);
             }
-            assert_eq!(seen.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), group.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+            assert_eq!(
+                seen.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                group.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+            );
             assert_eq!(noise_group_blocks(n) as usize * 4, half);
         }
         // Edge counts that 4 divides keep the counter (path, step, edge / 4, 0).
@@ -474,7 +481,8 @@ mod tests {
         use rand_core::{RngCore, SeedableRng};
         let (seed, path, stream) = (0x0123_4567_89ab_cdefu64, 77u32, STREAM_INIT);
         let mut r = PhiloxRng::new(seed, path, stream);
-        let want: Vec<u32> = (0..3u32).flat_map(|b| philox4x32_10([path, 0, b, stream], seed_key(seed))).collect();
+        let want: Vec<u32> =
+            (0..3u32).flat_map(|b| philox4x32_10([path, 0, b, stream], seed_key(seed))).collect();
         let got: Vec<u32> = (0..12).map(|_| r.next_u32()).collect();
         assert_eq!(got, want);
         // The seed bytes give the same stream, and next_u64 is two words, low first.

@@ -20,7 +20,8 @@ pub const SUMMARY_FILE: &str = "summary.json";
 
 /// The files that mark a run's (or a shard's) directory, with what they are: a sweep is
 /// never written beside them ([`RunDir::check_holds_none`]).
-pub const RUN_FILES: &[(&str, &str)] = &[(SUMMARY_FILE, "a run"), (crate::shard::SHARD_FILE, "a shard of a run")];
+pub const RUN_FILES: &[(&str, &str)] =
+    &[(SUMMARY_FILE, "a run"), (crate::shard::SHARD_FILE, "a shard of a run")];
 /// `timeseries.csv`.
 pub const TIMESERIES_FILE: &str = "timeseries.csv";
 /// `stats.json`: the mergeable statistics behind the summary and the figures.
@@ -50,8 +51,10 @@ struct Commit {
 
 /// What a directory held before manifests were written: a run's own file names and the
 /// stems of its figures (each with `.png`, `.svg`, `.csv`).
-const LEGACY_FILES: [&str; 6] = [SUMMARY_FILE, TIMESERIES_FILE, STATS_FILE, FORMATION_FILE, PATHS_FILE, "shard.json"];
-const LEGACY_FIGURES: [&str; 5] = ["phi_band", "convergence", "hit_times", "final_phi", "formation"];
+const LEGACY_FILES: [&str; 6] =
+    [SUMMARY_FILE, TIMESERIES_FILE, STATS_FILE, FORMATION_FILE, PATHS_FILE, "shard.json"];
+const LEGACY_FIGURES: [&str; 5] =
+    ["phi_band", "convergence", "hit_times", "final_phi", "formation"];
 
 /// `manifest.json`'s marker: a manifest without it (of another program, or of a build
 /// before manifests carried it) proves nothing about the files it lists.
@@ -74,7 +77,9 @@ pub struct Manifest {
 /// The names of the files a run, shard or merge writes into its directory: the only ones
 /// a manifest of an earlier build may list.
 fn run_file_names() -> impl Iterator<Item = String> {
-    let figures = LEGACY_FIGURES.iter().flat_map(|stem| ["png", "svg", "csv"].map(|ext| format!("{stem}.{ext}")));
+    let figures = LEGACY_FIGURES
+        .iter()
+        .flat_map(|stem| ["png", "svg", "csv"].map(|ext| format!("{stem}.{ext}")));
     LEGACY_FILES.iter().map(|s| s.to_string()).chain(figures)
 }
 
@@ -151,15 +156,23 @@ impl RunDir {
                 "a directory (created if missing)",
             ));
         }
-        let missing: Vec<PathBuf> =
-            path.ancestors().take_while(|a| !a.as_os_str().is_empty() && !a.exists()).map(Path::to_path_buf).collect();
+        let missing: Vec<PathBuf> = path
+            .ancestors()
+            .take_while(|a| !a.as_os_str().is_empty() && !a.exists())
+            .map(Path::to_path_buf)
+            .collect();
         std::fs::create_dir_all(path).map_err(|source| {
-            Error::invalid(field, format!("cannot create {}: {source}", path.display()), "a directory this user can create and write")
+            Error::invalid(
+                field,
+                format!("cannot create {}: {source}", path.display()),
+                "a directory this user can create and write",
+            )
         })?;
         let mut dir = RunDir::at(path, field, lock_directory(path, field)?);
         dir.created = missing.into_iter().map(|d| (d.clone(), identity(&d))).collect();
         dir.check_writable()?;
-        let names: Vec<String> = run_file_names().chain([MANIFEST_FILE.to_string(), COMMIT_FILE.to_string()]).collect();
+        let names: Vec<String> =
+            run_file_names().chain([MANIFEST_FILE.to_string(), COMMIT_FILE.to_string()]).collect();
         dir.check_names_are_files(&names.iter().map(String::as_str).collect::<Vec<_>>())?;
         // Before the stale temporaries go: a cut save's are still to be put in place.
         dir.complete_cut_save()?;
@@ -199,7 +212,10 @@ impl RunDir {
         let listed = if manifest.exists() {
             let m: Manifest = self.read_json(MANIFEST_FILE)?;
             if let Some(n) = m.files.iter().find(|n| !plain_name(n)) {
-                return refuse(format!("{} lists '{n}', which is no file of the directory", manifest.display()));
+                return refuse(format!(
+                    "{} lists '{n}', which is no file of the directory",
+                    manifest.display()
+                ));
             }
             match m.schema.as_deref() {
                 Some(MANIFEST_SCHEMA) => {
@@ -226,7 +242,9 @@ impl RunDir {
                         ));
                     }
                 }
-                Some(other) => return refuse(format!("{} is of another format ({other})", manifest.display())),
+                Some(other) => {
+                    return refuse(format!("{} is of another format ({other})", manifest.display()))
+                }
             }
             m.files
         } else if self.file(SUMMARY_FILE).exists() || self.file(crate::shard::SHARD_FILE).exists() {
@@ -235,9 +253,13 @@ impl RunDir {
             Vec::new()
         };
         // A directory there is in the way (and refused where a run is to write), not replaced.
-        let replaceable = |n: &str| std::fs::symlink_metadata(self.file(n)).is_ok_and(|m| !m.is_dir());
+        let replaceable =
+            |n: &str| std::fs::symlink_metadata(self.file(n)).is_ok_and(|m| !m.is_dir());
         if let Some(n) = run_file_names().find(|n| !listed.contains(n) && replaceable(n)) {
-            return refuse(format!("{} is not a file of a run there: no manifest.json lists it", self.file(&n).display()));
+            return refuse(format!(
+                "{} is not a file of a run there: no manifest.json lists it",
+                self.file(&n).display()
+            ));
         }
         Ok(())
     }
@@ -251,7 +273,11 @@ impl RunDir {
             std::fs::remove_file(&probe)
         });
         r.map_err(|source| {
-            Error::invalid(&self.field, format!("{} is not writable: {source}", self.path.display()), "a directory this user can write")
+            Error::invalid(
+                &self.field,
+                format!("{} is not writable: {source}", self.path.display()),
+                "a directory this user can write",
+            )
         })
     }
 
@@ -317,8 +343,13 @@ impl RunDir {
     /// The manifest of `files`, each with its SHA-256: `known`'s where it has one and the
     /// file was not written by this process, else the hash of what this process wrote (its
     /// staged temporary where it has one, else the file in place).
-    fn manifest_of(&self, files: Vec<String>, known: &std::collections::BTreeMap<String, String>) -> Result<Manifest> {
-        let staged: Vec<(PathBuf, PathBuf)> = self.staged.lock().unwrap_or_else(|p| p.into_inner()).clone().unwrap_or_default();
+    fn manifest_of(
+        &self,
+        files: Vec<String>,
+        known: &std::collections::BTreeMap<String, String>,
+    ) -> Result<Manifest> {
+        let staged: Vec<(PathBuf, PathBuf)> =
+            self.staged.lock().unwrap_or_else(|p| p.into_inner()).clone().unwrap_or_default();
         let written = self.written.lock().unwrap_or_else(|p| p.into_inner()).clone();
         let mut sha256 = std::collections::BTreeMap::new();
         for name in &files {
@@ -326,7 +357,9 @@ impl RunDir {
             let digest = match (known.get(name), written.contains(name)) {
                 (Some(d), false) => d.clone(),
                 _ => {
-                    let staged_as = staged.iter().find(|(_, p)| p.file_name().is_some_and(|n| n == name.as_str()));
+                    let staged_as = staged
+                        .iter()
+                        .find(|(_, p)| p.file_name().is_some_and(|n| n == name.as_str()));
                     let at = staged_as.map_or(path.clone(), |(tmp, _)| tmp.clone());
                     match sha256_hex(&at) {
                         Ok(d) => d,
@@ -347,7 +380,12 @@ impl RunDir {
     /// leaves a directory that the next process to open it completes.
     pub fn finish_run(&self) -> Result<()> {
         let written = self.written.lock().unwrap_or_else(|p| p.into_inner()).clone();
-        let removals = self.previous_manifest().files.into_iter().filter(|old| plain_name(old) && !written.contains(old)).collect();
+        let removals = self
+            .previous_manifest()
+            .files
+            .into_iter()
+            .filter(|old| plain_name(old) && !written.contains(old))
+            .collect();
         self.stage_writes();
         let manifest = self.manifest_of(written, &Default::default())?;
         self.write_json(MANIFEST_FILE, &manifest, true)?;
@@ -381,7 +419,13 @@ impl RunDir {
 
     /// The temporary files staged now.
     fn staged_temporaries(&self) -> Vec<PathBuf> {
-        self.staged.lock().unwrap_or_else(|p| p.into_inner()).iter().flatten().map(|(tmp, _)| tmp.clone()).collect()
+        self.staged
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .flatten()
+            .map(|(tmp, _)| tmp.clone())
+            .collect()
     }
 
     /// Adds files to the manifest of the run already in this directory (the figures
@@ -475,13 +519,19 @@ impl RunDir {
         what: &str,
         instead: &str,
     ) -> Result<()> {
-        let need: u64 = files.into_iter().map(|f| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0)).sum();
+        let need: u64 =
+            files.into_iter().map(|f| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0)).sum();
         let abs = std::path::absolute(out).unwrap_or_else(|_| out.to_path_buf());
         let free = abs.ancestors().find(|p| p.exists()).and_then(|p| fs4::available_space(p).ok());
         match free {
             Some(free) if need > free => Err(Error::invalid(
                 field,
-                format!("{what} take {} but {} has {} free", crate::error::show_bytes(need), out.display(), crate::error::show_bytes(free)),
+                format!(
+                    "{what} take {} but {} has {} free",
+                    crate::error::show_bytes(need),
+                    out.display(),
+                    crate::error::show_bytes(free)
+                ),
                 instead,
             )),
             _ => Ok(()),
@@ -553,15 +603,21 @@ impl RunDir {
     /// removes them); where a rename fails, the commit stays for the next process to
     /// complete.
     fn commit(&self, removals: Vec<String>) -> Result<()> {
-        let staged = self.staged.lock().unwrap_or_else(|p| p.into_inner()).clone().unwrap_or_default();
+        let staged =
+            self.staged.lock().unwrap_or_else(|p| p.into_inner()).clone().unwrap_or_default();
         if staged.is_empty() && removals.is_empty() {
             self.staged.lock().unwrap_or_else(|p| p.into_inner()).take();
             return Ok(());
         }
         self.check_same_directory()?;
-        let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let commit = Commit { renames: staged.iter().map(|(tmp, path)| (name(tmp), name(path))).collect(), removals };
-        let text = serde_json::to_string(&commit).map_err(|e| self.io(COMMIT_FILE, std::io::Error::other(e)))?;
+        let name =
+            |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let commit = Commit {
+            renames: staged.iter().map(|(tmp, path)| (name(tmp), name(path))).collect(),
+            removals,
+        };
+        let text = serde_json::to_string(&commit)
+            .map_err(|e| self.io(COMMIT_FILE, std::io::Error::other(e)))?;
         write_atomic_as(&self.field, &self.file(COMMIT_FILE), text.as_bytes())?;
         sync_directory(&self.path);
         self.staged.lock().unwrap_or_else(|p| p.into_inner()).take();
@@ -578,7 +634,11 @@ impl RunDir {
             let held = lock.0.metadata().map_err(|e| self.io(".", e))?;
             if identity(&self.path) != Some((held.dev(), held.ino())) {
                 let moved = "the directory was moved or replaced while this process wrote it: nothing more is put into place there";
-                return Err(Error::Io { field: self.field.clone(), path: self.path.clone(), err: std::io::Error::other(moved) });
+                return Err(Error::Io {
+                    field: self.field.clone(),
+                    path: self.path.clone(),
+                    err: std::io::Error::other(moved),
+                });
             }
         }
         Ok(())
@@ -614,10 +674,20 @@ impl RunDir {
             return Ok(());
         }
         let text = std::fs::read_to_string(&path).map_err(|e| self.io(COMMIT_FILE, e))?;
-        let commit: Commit = serde_json::from_str(&text).map_err(|e| self.malformed(COMMIT_FILE, e.line(), e.to_string()))?;
-        let bad = commit.renames.iter().flat_map(|(t, n)| [t, n]).chain(&commit.removals).find(|n| !plain_name(n));
+        let commit: Commit = serde_json::from_str(&text)
+            .map_err(|e| self.malformed(COMMIT_FILE, e.line(), e.to_string()))?;
+        let bad = commit
+            .renames
+            .iter()
+            .flat_map(|(t, n)| [t, n])
+            .chain(&commit.removals)
+            .find(|n| !plain_name(n));
         if let Some(n) = bad {
-            return Err(self.malformed(COMMIT_FILE, 1, format!("'{n}' is not a file name in the directory")));
+            return Err(self.malformed(
+                COMMIT_FILE,
+                1,
+                format!("'{n}' is not a file name in the directory"),
+            ));
         }
         self.apply(&commit).map_err(|e| {
             Error::invalid(
@@ -634,16 +704,30 @@ impl RunDir {
     }
 
     /// Writes a JSON file atomically (pretty when `pretty`).
-    pub fn write_json<T: serde::Serialize>(&self, name: &str, value: &T, pretty: bool) -> Result<()> {
-        let text = if pretty { serde_json::to_string_pretty(value) } else { serde_json::to_string(value) };
-        let text = text.map_err(|e| Error::Io { field: self.field.clone(), path: self.file(name), err: std::io::Error::other(e) })?;
+    pub fn write_json<T: serde::Serialize>(
+        &self,
+        name: &str,
+        value: &T,
+        pretty: bool,
+    ) -> Result<()> {
+        let text =
+            if pretty { serde_json::to_string_pretty(value) } else { serde_json::to_string(value) };
+        let text = text.map_err(|e| Error::Io {
+            field: self.field.clone(),
+            path: self.file(name),
+            err: std::io::Error::other(e),
+        })?;
         self.write(name, text.as_bytes())
     }
 
     /// Reads a file as text.
     pub fn read(&self, name: &str) -> Result<String> {
         let path = self.file(name);
-        std::fs::read_to_string(&path).map_err(|source| Error::Read { field: self.field.clone(), path, err: source })
+        std::fs::read_to_string(&path).map_err(|source| Error::Read {
+            field: self.field.clone(),
+            path,
+            err: source,
+        })
     }
 
     /// Reads and parses a JSON file; a malformed one is bad input naming the file and line.
@@ -657,8 +741,19 @@ impl RunDir {
     }
 
     /// The error for line `line` of file `name` in directory `dir` (named by `field`).
-    pub fn malformed_at(dir: &Path, field: &str, name: &str, line: usize, problem: impl Into<String>) -> Error {
-        Error::FileContent { field: field.into(), path: dir.join(name), line, problem: problem.into() }
+    pub fn malformed_at(
+        dir: &Path,
+        field: &str,
+        name: &str,
+        line: usize,
+        problem: impl Into<String>,
+    ) -> Error {
+        Error::FileContent {
+            field: field.into(),
+            path: dir.join(name),
+            line,
+            problem: problem.into(),
+        }
     }
 
     /// Writes `summary.json`.
@@ -707,18 +802,26 @@ impl RunDir {
         let text = self.read(name)?;
         let mut lines = text.lines();
         let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-        let col = |c: &str| header.iter().position(|h| *h == c).ok_or_else(|| self.malformed(name, 1, format!("no column '{c}'")));
+        let col = |c: &str| {
+            header
+                .iter()
+                .position(|h| *h == c)
+                .ok_or_else(|| self.malformed(name, 1, format!("no column '{c}'")))
+        };
         let idx = [col("t")?, col("q05")?, col("q25")?, col("q50")?, col("q75")?, col("q95")?];
         let mut rows = Vec::new();
         for (k, line) in lines.enumerate() {
             let fields: Vec<&str> = line.split(',').collect();
             let mut r = [f64::NAN; 6];
             for (slot, &i) in r.iter_mut().zip(&idx) {
-                let f = fields.get(i).ok_or_else(|| self.malformed(name, k + 2, "too few columns"))?;
+                let f =
+                    fields.get(i).ok_or_else(|| self.malformed(name, k + 2, "too few columns"))?;
                 *slot = if f.is_empty() {
                     f64::NAN
                 } else {
-                    f.parse().map_err(|_| self.malformed(name, k + 2, format!("'{f}' is not a number")))?
+                    f.parse().map_err(|_| {
+                        self.malformed(name, k + 2, format!("'{f}' is not a number"))
+                    })?
                 };
             }
             rows.push(r);
@@ -837,7 +940,12 @@ fn write_temporary(field: &str, path: &Path, bytes: &[u8]) -> Result<PathBuf> {
 
 /// The temporary `tmp` for `path` when it was written whole (`written`), else removed and
 /// the error, naming `path`.
-fn kept_or_removed(field: &str, tmp: PathBuf, path: &Path, written: std::io::Result<()>) -> Result<PathBuf> {
+fn kept_or_removed(
+    field: &str,
+    tmp: PathBuf,
+    path: &Path,
+    written: std::io::Result<()>,
+) -> Result<PathBuf> {
     match written {
         Ok(()) => Ok(tmp),
         Err(source) => {
@@ -861,7 +969,9 @@ fn copy_temporary(field: &str, from: &Path, to: &Path) -> Result<PathBuf> {
     let tmp = temp_name(to);
     let copied = match std::fs::copy(from, &tmp) {
         Ok(_) => std::fs::File::open(&tmp).and_then(|f| f.sync_all()),
-        Err(source) if !from.is_file() => return Err(Error::Read { field: field.into(), path: from.to_path_buf(), err: source }),
+        Err(source) if !from.is_file() => {
+            return Err(Error::Read { field: field.into(), path: from.to_path_buf(), err: source })
+        }
         Err(source) => Err(source),
     };
     kept_or_removed(field, tmp, to, copied)
@@ -913,7 +1023,15 @@ pub fn timeseries_csv(res: &Resolved, acc: &Accumulator) -> String {
         let q = |p: f64| cp.phi.quantile(p, cp.min, cp.max);
         let mean = if n > 0 { cp.sum.value() / n as f64 } else { f64::NAN };
         let time = show_time(time);
-        t += &format!("{time},{n},{},{},{},{},{},{}", num(q(0.05)), num(q(0.25)), num(q(0.5)), num(q(0.75)), num(q(0.95)), num(mean));
+        t += &format!(
+            "{time},{n},{},{},{},{},{},{}",
+            num(q(0.05)),
+            num(q(0.25)),
+            num(q(0.5)),
+            num(q(0.75)),
+            num(q(0.95)),
+            num(mean)
+        );
         // Of no paths (all failed before this checkpoint) the fraction is undefined: empty.
         for &b in &cp.below {
             t += &format!(",{}", num(if n > 0 { b as f64 / n as f64 } else { f64::NAN }));
@@ -957,8 +1075,15 @@ impl PathsCsv {
     /// Starts the file with its header.
     pub fn create(path: &Path, eps: &[f64]) -> Result<Self> {
         // Not temp_name(path): a saved copy of the rows so far goes through that one.
-        let tmp = temp_name(&path.with_file_name(format!("{}.rows", path.file_name().unwrap_or_default().to_string_lossy())));
-        let io = |source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source };
+        let tmp = temp_name(&path.with_file_name(format!(
+            "{}.rows",
+            path.file_name().unwrap_or_default().to_string_lossy()
+        )));
+        let io = |source| Error::Io {
+            field: "--save-paths".into(),
+            path: path.to_path_buf(),
+            err: source,
+        };
         let mut w = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(io)?);
         let header = Self::header(eps);
         w.write_all(header.as_bytes()).map_err(io)?;
@@ -978,7 +1103,14 @@ impl PathsCsv {
     /// header and exactly the rows of paths `first .. first + count` in order; `field`
     /// names the part in errors. The rows are copied as they are, so the merged file is
     /// the one a run of all paths writes. `bar`, if any, counts the rows.
-    pub fn append_part(&mut self, part: &Path, first: u64, count: u64, field: &str, bar: Option<&indicatif::ProgressBar>) -> Result<()> {
+    pub fn append_part(
+        &mut self,
+        part: &Path,
+        first: u64,
+        count: u64,
+        field: &str,
+        bar: Option<&indicatif::ProgressBar>,
+    ) -> Result<()> {
         self.append_rows(part, first, count, field, bar, true)
     }
 
@@ -1002,19 +1134,36 @@ impl PathsCsv {
         whole: bool,
     ) -> Result<()> {
         use std::io::BufRead;
-        let bad = |line: usize, problem: String| Error::FileContent { field: field.into(), path: part.to_path_buf(), line, problem };
-        let f = std::fs::File::open(part).map_err(|source| Error::Read { field: field.into(), path: part.to_path_buf(), err: source })?;
+        let bad = |line: usize, problem: String| Error::FileContent {
+            field: field.into(),
+            path: part.to_path_buf(),
+            line,
+            problem,
+        };
+        let f = std::fs::File::open(part).map_err(|source| Error::Read {
+            field: field.into(),
+            path: part.to_path_buf(),
+            err: source,
+        })?;
         let mut r = std::io::BufReader::new(f);
         let mut line = String::new();
         let read = |r: &mut std::io::BufReader<std::fs::File>, line: &mut String| {
             line.clear();
-            r.read_line(line).map_err(|source| Error::Read { field: field.into(), path: part.to_path_buf(), err: source })
+            r.read_line(line).map_err(|source| Error::Read {
+                field: field.into(),
+                path: part.to_path_buf(),
+                err: source,
+            })
         };
         read(&mut r, &mut line)?;
         if line != self.header {
-            return Err(bad(1, format!("header '{}', expected '{}'", line.trim_end(), self.header.trim_end())));
+            return Err(bad(
+                1,
+                format!("header '{}', expected '{}'", line.trim_end(), self.header.trim_end()),
+            ));
         }
-        let out = |source| Error::Io { field: "merge OUT".into(), path: self.path.clone(), err: source };
+        let out =
+            |source| Error::Io { field: "merge OUT".into(), path: self.path.clone(), err: source };
         for k in 0..count {
             if read(&mut r, &mut line)? == 0 || !line.ends_with('\n') {
                 return Err(bad(k as usize + 2, format!("ends after {k} of its {count} rows")));
@@ -1044,14 +1193,26 @@ impl PathsCsv {
         for k in 0..b.n_paths as usize {
             let st = &b.stats[k];
             let failed = st.failed != 0 || !b.final_phi[k].is_finite();
-            t += &format!("{},{}", b.path_offset as u64 + k as u64, if failed { String::new() } else { format!("{:e}", b.final_phi[k]) });
+            t += &format!(
+                "{},{}",
+                b.path_offset as u64 + k as u64,
+                if failed { String::new() } else { format!("{:e}", b.final_phi[k]) }
+            );
             for e in 0..res.record.eps.len() {
                 let h = st.hit_step[e];
-                t += &if h == NEVER || failed { ",".to_string() } else { format!(",{}", show_time(h as f64 * res.grid.dt)) };
+                t += &if h == NEVER || failed {
+                    ",".to_string()
+                } else {
+                    format!(",{}", show_time(h as f64 * res.grid.dt))
+                };
             }
             t += &format!(",{:e},{}\n", st.min_edge, failed as u8);
         }
-        self.w.write_all(t.as_bytes()).map_err(|source| Error::Io { field: "--save-paths".into(), path: self.path.clone(), err: source })
+        self.w.write_all(t.as_bytes()).map_err(|source| Error::Io {
+            field: "--save-paths".into(),
+            path: self.path.clone(),
+            err: source,
+        })
     }
 
     /// Flushes the rows so far and puts a copy of them in place in `dir` as `name` (at
@@ -1072,7 +1233,11 @@ impl PathsCsv {
 
     /// Flushes the rows written so far to the temporary file; `path` names it in errors.
     fn flush(&mut self, path: &Path) -> Result<()> {
-        self.w.flush().map_err(|source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source })
+        self.w.flush().map_err(|source| Error::Io {
+            field: "--save-paths".into(),
+            path: path.to_path_buf(),
+            err: source,
+        })
     }
 
     /// Flushes and renames the file into place.
@@ -1102,7 +1267,11 @@ impl PathsCsv {
     /// leaves it to the drop, which removes it); `path` names it in errors.
     fn flush_synced(&mut self, path: &Path) -> Result<()> {
         self.flush(path)?;
-        self.w.get_ref().sync_all().map_err(|source| Error::Io { field: "--save-paths".into(), path: path.to_path_buf(), err: source })?;
+        self.w.get_ref().sync_all().map_err(|source| Error::Io {
+            field: "--save-paths".into(),
+            path: path.to_path_buf(),
+            err: source,
+        })?;
         self.finished = true;
         Ok(())
     }
@@ -1118,7 +1287,10 @@ mod tests {
     use super::*;
 
     fn names_in(path: &Path) -> Vec<String> {
-        let mut n: Vec<String> = std::fs::read_dir(path).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        let mut n: Vec<String> = std::fs::read_dir(path)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
         n.sort();
         n
     }
@@ -1149,10 +1321,17 @@ mod tests {
         std::fs::create_dir(&path).unwrap();
         let first = RunDir::create(&path, "sweep --out").unwrap();
         let e = RunDir::create(&path, "sweep --out").unwrap_err();
-        assert!(e.is_bad_input() && e.to_string().contains("is being written by another ensemble process"), "{e}");
+        assert!(
+            e.is_bad_input()
+                && e.to_string().contains("is being written by another ensemble process"),
+            "{e}"
+        );
         // Readers are not refused, one adding files is, and the lock goes with the writer.
         RunDir::open(&path, "plot DIR").unwrap();
-        assert!(RunDir::open_to_add(&path, "plot DIR").unwrap_err().to_string().contains("another ensemble process"));
+        assert!(RunDir::open_to_add(&path, "plot DIR")
+            .unwrap_err()
+            .to_string()
+            .contains("another ensemble process"));
         drop(first);
         RunDir::create(&path, "sweep --out").unwrap();
         assert_eq!(names_in(&path), Vec::<String>::new(), "no lock file is left");
@@ -1206,7 +1385,10 @@ mod tests {
         dir.finish_run().unwrap();
         assert_eq!(std::fs::read(path.join("a.txt")).unwrap(), b"new a");
         assert_eq!(std::fs::read(path.join("b.txt")).unwrap(), b"new b");
-        assert_eq!(std::fs::read_to_string(path.join(PATHS_FILE)).unwrap(), PathsCsv::header(&[0.1]));
+        assert_eq!(
+            std::fs::read_to_string(path.join(PATHS_FILE)).unwrap(),
+            PathsCsv::header(&[0.1])
+        );
         // c.txt was the earlier run's only.
         assert_eq!(names_in(&path), ["a.txt", "b.txt", MANIFEST_FILE, PATHS_FILE]);
     }
@@ -1236,7 +1418,11 @@ mod tests {
                 // Cut: the files before the cut are new, the rest old, the commit left.
                 for (j, name) in names[..2].iter().enumerate() {
                     let want: &[u8] = if j < k { b"new" } else { b"old" };
-                    assert_eq!(std::fs::read(path.join(name)).unwrap(), want, "{name}, cut before {cut_at}");
+                    assert_eq!(
+                        std::fs::read(path.join(name)).unwrap(),
+                        want,
+                        "{name}, cut before {cut_at}"
+                    );
                 }
                 assert!(path.join(COMMIT_FILE).exists());
                 // A reader beside a live writer completes nothing.
@@ -1251,29 +1437,50 @@ mod tests {
                     "open_to_add" => drop(RunDir::open_to_add(&path, "plot DIR").unwrap()),
                     // A merge's reading of a shard (this is a run's directory: refused
                     // after the completion).
-                    _ => assert!(crate::shard::read_shard(&path).unwrap_err().to_string().contains("not a shard")),
+                    _ => assert!(crate::shard::read_shard(&path)
+                        .unwrap_err()
+                        .to_string()
+                        .contains("not a shard")),
                 }
                 for name in &names[..2] {
-                    assert_eq!(std::fs::read(path.join(name)).unwrap(), b"new", "{name}, cut before {cut_at}, then {reopen}");
+                    assert_eq!(
+                        std::fs::read(path.join(name)).unwrap(),
+                        b"new",
+                        "{name}, cut before {cut_at}, then {reopen}"
+                    );
                 }
-                assert_eq!(names_in(&path), [MANIFEST_FILE, "stats.json", "summary.json"], "cut before {cut_at}, then {reopen}");
-                let m: Manifest = serde_json::from_slice(&std::fs::read(path.join(MANIFEST_FILE)).unwrap()).unwrap();
+                assert_eq!(
+                    names_in(&path),
+                    [MANIFEST_FILE, "stats.json", "summary.json"],
+                    "cut before {cut_at}, then {reopen}"
+                );
+                let m: Manifest =
+                    serde_json::from_slice(&std::fs::read(path.join(MANIFEST_FILE)).unwrap())
+                        .unwrap();
                 assert_eq!(m.files, ["stats.json", "summary.json"]);
             }
         }
         // A commit that names a path elsewhere is refused, not followed.
         let path = tmp.path().join("bad");
         std::fs::create_dir(&path).unwrap();
-        std::fs::write(path.join(COMMIT_FILE), r#"{"renames":[["../x","y"]],"removals":[]}"#).unwrap();
+        std::fs::write(path.join(COMMIT_FILE), r#"{"renames":[["../x","y"]],"removals":[]}"#)
+            .unwrap();
         let e = RunDir::create(&path, "--out").unwrap_err().to_string();
         assert!(e.contains(COMMIT_FILE) && e.contains("'../x' is not a file name"), "{e}");
         // One that cannot be completed (here its file's place is a directory) says so.
         let path = tmp.path().join("stuck");
         std::fs::create_dir_all(path.join("x/y")).unwrap();
         std::fs::write(path.join(".x.1.tmp"), b"x").unwrap();
-        std::fs::write(path.join(COMMIT_FILE), r#"{"renames":[[".x.1.tmp","x"]],"removals":[]}"#).unwrap();
+        std::fs::write(path.join(COMMIT_FILE), r#"{"renames":[[".x.1.tmp","x"]],"removals":[]}"#)
+            .unwrap();
         let e = RunDir::open(&path, "plot DIR").unwrap_err().to_string();
-        assert!(e.contains("plot DIR") && e.contains("holds a save cut off by a kill (.commit.json) that cannot be completed"), "{e}");
+        assert!(
+            e.contains("plot DIR")
+                && e.contains(
+                    "holds a save cut off by a kill (.commit.json) that cannot be completed"
+                ),
+            "{e}"
+        );
     }
 
     #[test]
@@ -1302,7 +1509,11 @@ mod tests {
         let plain = RunDir::create(&path, "--out").unwrap();
         std::fs::create_dir(path.join("d.txt")).unwrap();
         plain.write("d.txt", b"d").unwrap_err();
-        assert_eq!(names_in(&path), ["a.txt", "b.txt", "d.txt", MANIFEST_FILE], "only the directory in d.txt's way");
+        assert_eq!(
+            names_in(&path),
+            ["a.txt", "b.txt", "d.txt", MANIFEST_FILE],
+            "only the directory in d.txt's way"
+        );
     }
 
     #[test]
@@ -1323,7 +1534,8 @@ mod tests {
         drop(dir.paths_csv(&[0.1]).unwrap());
         assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 0);
         dir.paths_csv(&[0.1]).unwrap().finish().unwrap();
-        let names: Vec<_> = std::fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        let names: Vec<_> =
+            std::fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(names, [PATHS_FILE]);
     }
 
@@ -1336,12 +1548,24 @@ mod tests {
         let free = fs4::available_space(tmp.path()).unwrap();
         std::fs::File::create(&huge).unwrap().set_len(free + (1 << 20)).unwrap();
         std::fs::write(&small, "x").unwrap();
-        let e = RunDir::check_space_before(&out, [small.as_path(), huge.as_path()], "merge OUT", "the files", "more disk")
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("invalid merge OUT: the files take") && e.contains("not/yet/there has") && e.contains("more disk"), "{e}");
+        let e = RunDir::check_space_before(
+            &out,
+            [small.as_path(), huge.as_path()],
+            "merge OUT",
+            "the files",
+            "more disk",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("invalid merge OUT: the files take")
+                && e.contains("not/yet/there has")
+                && e.contains("more disk"),
+            "{e}"
+        );
         assert!(!tmp.path().join("not").exists());
-        RunDir::check_space_before(&out, [small.as_path()], "merge OUT", "the files", "more disk").unwrap();
+        RunDir::check_space_before(&out, [small.as_path()], "merge OUT", "the files", "more disk")
+            .unwrap();
     }
 
     #[test]
@@ -1354,7 +1578,9 @@ mod tests {
             std::fs::write(&part, text).unwrap();
             let dir = RunDir::create(&tmp.path().join("out"), "merge OUT").unwrap();
             let mut w = dir.paths_csv(&[0.1]).unwrap();
-            w.append_part(&part, first, count, "merge SHARD", None).map(|_| w.finish().unwrap()).map_err(|e| e.to_string())
+            w.append_part(&part, first, count, "merge SHARD", None)
+                .map(|_| w.finish().unwrap())
+                .map_err(|e| e.to_string())
         };
         let good = format!("{header}{}{}", row(5), row(6));
         assert_eq!(join(&good, 5, 2), Ok(()));
@@ -1386,11 +1612,16 @@ mod tests {
         let saved = |first: u64, count: u64| {
             let dir = RunDir::create(&tmp.path().join("out"), "--out").unwrap();
             let mut w = dir.paths_csv(&[0.1]).unwrap();
-            w.append_saved(&part, first, count, "--resume").map(|_| w.finish().unwrap()).map_err(|e| e.to_string())
+            w.append_saved(&part, first, count, "--resume")
+                .map(|_| w.finish().unwrap())
+                .map_err(|e| e.to_string())
         };
         std::fs::write(&part, &good).unwrap();
         assert_eq!(saved(5, 1), Ok(()));
-        assert_eq!(std::fs::read_to_string(tmp.path().join("out/paths.csv")).unwrap(), format!("{header}{}", row(5)));
+        assert_eq!(
+            std::fs::read_to_string(tmp.path().join("out/paths.csv")).unwrap(),
+            format!("{header}{}", row(5))
+        );
         assert!(saved(5, 3).unwrap_err().contains("ends after 2 of its 3 rows"));
         assert!(saved(6, 1).unwrap_err().contains("row 1 is not path 6"));
     }
@@ -1406,7 +1637,8 @@ mod tests {
         let mut rows = dir.paths_csv(&[0.1]).unwrap();
         rows.w.write_all(b"0,1e-1,,2e-2,0\n").unwrap();
         rows.save_copy_in(&dir, PATHS_FILE).unwrap();
-        let placed = || names_in(&path).into_iter().filter(|n| !n.starts_with('.')).collect::<Vec<_>>();
+        let placed =
+            || names_in(&path).into_iter().filter(|n| !n.starts_with('.')).collect::<Vec<_>>();
         dir.save_progress(|| {
             dir.write("summary.json", b"first")?;
             assert!(placed().is_empty(), "{:?}", names_in(&path));
@@ -1425,7 +1657,11 @@ mod tests {
         // what was staged before it, and leaves the last save in place.
         let failed = dir.save_progress(|| {
             dir.write("stats.json", b"third")?;
-            Err(Error::Io { field: "--out".into(), path: path.join("x"), err: std::io::Error::other("disk full") })
+            Err(Error::Io {
+                field: "--out".into(),
+                path: path.join("x"),
+                err: std::io::Error::other("disk full"),
+            })
         });
         assert!(failed.unwrap_err().to_string().contains("disk full"));
         assert_eq!(std::fs::read(path.join("summary.json")).unwrap(), b"first");
@@ -1438,12 +1674,21 @@ mod tests {
         dir.finish_run().unwrap();
         assert_eq!(std::fs::read(path.join("summary.json")).unwrap(), b"second");
         assert!(!path.join("stats.json").exists());
-        assert_eq!(std::fs::read_to_string(path.join(PATHS_FILE)).unwrap(), first + "1,2e-1,,2e-2,0\n");
+        assert_eq!(
+            std::fs::read_to_string(path.join(PATHS_FILE)).unwrap(),
+            first + "1,2e-1,,2e-2,0\n"
+        );
         // A sweep cell's copy goes straight into place.
         let mut cell = PathsCsv::create(&path.join("paths-cell-0.csv"), &[0.1]).unwrap();
         cell.save_copy_as(&path.join("paths-cell-0.partial.csv")).unwrap();
-        assert_eq!(std::fs::read_to_string(path.join("paths-cell-0.partial.csv")).unwrap(), PathsCsv::header(&[0.1]));
+        assert_eq!(
+            std::fs::read_to_string(path.join("paths-cell-0.partial.csv")).unwrap(),
+            PathsCsv::header(&[0.1])
+        );
         drop(cell);
-        assert_eq!(names_in(&path), [MANIFEST_FILE, "paths-cell-0.partial.csv", PATHS_FILE, "summary.json"]);
+        assert_eq!(
+            names_in(&path),
+            [MANIFEST_FILE, "paths-cell-0.partial.csv", PATHS_FILE, "summary.json"]
+        );
     }
 }

@@ -28,7 +28,17 @@ pub enum Engine {
 }
 
 /// The `--backend` choices.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum BackendChoice {
     /// A hardware GPU if one is found, else the CPU (with a one-line notice).
@@ -78,34 +88,39 @@ impl BackendChoice {
 
 /// What a build without the `gpu` feature says when a GPU is asked for.
 #[cfg(not(feature = "gpu"))]
-pub const NO_GPU_BUILD: &str = "this ensemble was built without the `gpu` feature (cargo build --no-default-features)";
+pub const NO_GPU_BUILD: &str =
+    "this ensemble was built without the `gpu` feature (cargo build --no-default-features)";
 
 impl Engine {
     /// Resolves `--backend`, `--adapter` and `--precision` (checked by
     /// [`BackendChoice::check`]; auto with f64 is the CPU). `notice` receives the
     /// one-line message printed when `auto` falls back to the CPU.
-    pub fn choose(backend: BackendChoice, adapter: Option<&str>, precision: Precision, notice: &mut dyn FnMut(String)) -> Result<Engine> {
+    pub fn choose(
+        backend: BackendChoice,
+        adapter: Option<&str>,
+        precision: Precision,
+        notice: &mut dyn FnMut(String),
+    ) -> Result<Engine> {
         backend.check(adapter, precision)?;
         match backend {
             BackendChoice::Reference => Ok(Engine::Reference),
             BackendChoice::Cpu => Ok(Engine::Cpu(precision)),
             BackendChoice::Auto if precision == Precision::F64 => Ok(Engine::Cpu(precision)),
-            BackendChoice::Auto if adapter.is_none() => {
-                match Self::gpu(adapter, false) {
-                    Ok(e) => Ok(e),
-                    Err(_) => {
-                        notice("note: no hardware GPU adapter found; running on the CPU (--backend gpu uses a software adapter such as lavapipe)".into());
-                        Ok(Engine::Cpu(precision))
-                    }
+            BackendChoice::Auto if adapter.is_none() => match Self::gpu(adapter, false) {
+                Ok(e) => Ok(e),
+                Err(_) => {
+                    notice("note: no hardware GPU adapter found; running on the CPU (--backend gpu uses a software adapter such as lavapipe)".into());
+                    Ok(Engine::Cpu(precision))
                 }
-            }
+            },
             _ => Self::gpu(adapter, true),
         }
     }
 
     #[cfg(feature = "gpu")]
     fn gpu(adapter: Option<&str>, allow_software: bool) -> Result<Engine> {
-        GpuContext::new(&AdapterChoice { name: adapter.map(str::to_string), allow_software }).map(|c| Engine::Gpu(Box::new(c)))
+        GpuContext::new(&AdapterChoice { name: adapter.map(str::to_string), allow_software })
+            .map(|c| Engine::Gpu(Box::new(c)))
     }
 
     #[cfg(not(feature = "gpu"))]
@@ -138,7 +153,12 @@ impl Engine {
             Engine::Gpu(ctx) => format!("gpu: {}", ctx.describe()),
             // The instruction set the lane kernel picks on this CPU, so that every figure
             // says what ran it.
-            Engine::Cpu(p) => format!("cpu ({}, {}, {})", p.name(), crate::cpu::lanes::Isa::detect().name(), threads()),
+            Engine::Cpu(p) => format!(
+                "cpu ({}, {}, {})",
+                p.name(),
+                crate::cpu::lanes::Isa::detect().name(),
+                threads()
+            ),
             Engine::Reference => format!("cpu-reference (f64, {})", threads()),
         }
     }
@@ -187,13 +207,20 @@ impl Engine {
 /// on the device where that reads back less.
 #[cfg(feature = "gpu")]
 fn gpu_run_options(per_path_phi: bool) -> GpuRunOptions {
-    let checkpoints = if per_path_phi { CheckpointReadback::PerPath } else { CheckpointReadback::Auto };
+    let checkpoints =
+        if per_path_phi { CheckpointReadback::PerPath } else { CheckpointReadback::Auto };
     GpuRunOptions { checkpoints, ..GpuRunOptions::default() }
 }
 
 /// An empty accumulator for `res`'s thresholds, collision threshold and time grid.
 pub fn new_accumulator(res: &Resolved) -> Accumulator {
-    Accumulator::new(&res.record.eps, res.record.collision_threshold, res.grid.dt, res.grid.steps as u64, res.grid.n_checkpoints())
+    Accumulator::new(
+        &res.record.eps,
+        res.record.collision_threshold,
+        res.grid.dt,
+        res.grid.steps as u64,
+        res.grid.n_checkpoints(),
+    )
 }
 
 /// The worker threads, as the descriptions say it: "1 thread", "2 threads".
@@ -280,7 +307,9 @@ impl Saving {
     /// due. One that fails ends the saving, its error kept for [`RunOutput::unsaved`]: the
     /// run goes on.
     fn offer(&mut self, may: bool, save: impl FnOnce() -> Result<()>) {
-        let Some(clock) = self.clock.as_mut().filter(|c| may && c.due(Instant::now())) else { return };
+        let Some(clock) = self.clock.as_mut().filter(|c| may && c.due(Instant::now())) else {
+            return;
+        };
         let began = Instant::now();
         match save() {
             Ok(()) => clock.saved(Instant::now(), began.elapsed()),
@@ -313,7 +342,13 @@ pub struct Progress<'a> {
 impl Progress<'_> {
     /// As the output of a run stopped here (partial).
     pub fn output(&self) -> RunOutput {
-        RunOutput { acc: self.acc.clone(), paths_done: self.paths_done, partial: true, wall_s: self.wall_s, unsaved: None }
+        RunOutput {
+            acc: self.acc.clone(),
+            paths_done: self.paths_done,
+            partial: true,
+            wall_s: self.wall_s,
+            unsaved: None,
+        }
     }
 }
 
@@ -334,7 +369,11 @@ pub struct RunOutput {
 
 /// Checks statistics kept from an interrupted run of `res` (a `--resume`, a shard's or a
 /// sweep cell's rerun): the scenario's bins, and counts that fit `paths` paths.
-pub fn check_kept(res: &Resolved, kept: &Accumulator, paths: u64) -> std::result::Result<(), String> {
+pub fn check_kept(
+    res: &Resolved,
+    kept: &Accumulator,
+    paths: u64,
+) -> std::result::Result<(), String> {
     new_accumulator(res).check_same_bins(kept)?;
     kept.validate(paths)
 }
@@ -343,7 +382,12 @@ impl RunOutput {
     /// The paths `kept` from an interrupted run (its first `kept_paths`, in `kept_wall_s`
     /// seconds) followed by `rest`, the run of the others: the statistics are exact sums
     /// and counts, so the same as one run of every path.
-    pub fn after(kept: &Accumulator, kept_paths: u64, kept_wall_s: f64, rest: RunOutput) -> RunOutput {
+    pub fn after(
+        kept: &Accumulator,
+        kept_paths: u64,
+        kept_wall_s: f64,
+        rest: RunOutput,
+    ) -> RunOutput {
         let mut acc = kept.clone();
         acc.merge(&rest.acc);
         RunOutput {
@@ -388,10 +432,11 @@ pub fn progress_bar(total: u64, paths: bool) -> indicatif::ProgressBar {
 /// The progress bar of a job counted in rows, `total` of them (the merge's join of the
 /// shards' `paths.csv`), as wide as the terminal like [`progress_style`]'s.
 pub fn row_progress_bar(total: u64) -> indicatif::ProgressBar {
-    let style =
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{wide_bar}] {percent:>3}% {human_pos}/{human_len} rows, eta {eta}")
-            .expect("progress template")
-            .progress_chars("=> ");
+    let style = indicatif::ProgressStyle::with_template(
+        "{elapsed_precise} [{wide_bar}] {percent:>3}% {human_pos}/{human_len} rows, eta {eta}",
+    )
+    .expect("progress template")
+    .progress_chars("=> ");
     indicatif::ProgressBar::new(total).with_style(style)
 }
 
@@ -420,7 +465,12 @@ pub fn accumulate(res: &Resolved, acc: &mut Accumulator, b: &BatchResult) {
 }
 
 /// Path `k` of the batch as a row (no checkpoints where the device binned them).
-fn path_row<'a>(b: &'a BatchResult, n_ck: usize, k: usize, hit_step: &'a [Option<u64>]) -> PathRow<'a> {
+fn path_row<'a>(
+    b: &'a BatchResult,
+    n_ck: usize,
+    k: usize,
+    hit_step: &'a [Option<u64>],
+) -> PathRow<'a> {
     let st = &b.stats[k];
     PathRow {
         phi: if b.binned.is_some() { &[] } else { &b.phi[k * n_ck..(k + 1) * n_ck] },
@@ -488,7 +538,12 @@ pub fn check_statistics_memory(cells: &[&Resolved]) -> Result<()> {
 /// Runs the scenario's paths on `engine`, reducing them into an accumulator; `sink` sees
 /// every finished batch in path order (for `paths.csv`). A stop request ends the run after
 /// the batches already finished, which are kept, and marks it partial.
-pub fn run(res: &Resolved, engine: &Engine, opts: &RunOptions, sink: &mut dyn FnMut(&BatchResult) -> Result<()>) -> Result<RunOutput> {
+pub fn run(
+    res: &Resolved,
+    engine: &Engine,
+    opts: &RunOptions,
+    sink: &mut dyn FnMut(&BatchResult) -> Result<()>,
+) -> Result<RunOutput> {
     run_saving(res, engine, opts, sink, &mut |_| Ok(()))
 }
 
@@ -542,8 +597,9 @@ pub fn run_saving(
         });
         Ok(())
     };
-    let result =
-        engine.kernel(res, opts.per_path_phi).and_then(|mut k| drive(res, k.as_mut(), first, count, opts.batch, &progress, &mut on_batch));
+    let result = engine.kernel(res, opts.per_path_phi).and_then(|mut k| {
+        drive(res, k.as_mut(), first, count, opts.batch, &progress, &mut on_batch)
+    });
     if let (Some(b), true) = (&bar, own) {
         b.finish_and_clear();
     }
@@ -552,7 +608,13 @@ pub fn run_saving(
         Err(Error::Interrupted) => true,
         Err(e) => return Err(e),
     };
-    Ok(RunOutput { acc, paths_done, partial, wall_s: start.elapsed().as_secs_f64(), unsaved: saving.unsaved })
+    Ok(RunOutput {
+        acc,
+        paths_done,
+        partial,
+        wall_s: start.elapsed().as_secs_f64(),
+        unsaved: saving.unsaved,
+    })
 }
 
 /// Runs several sweep cells that share a dispatch
@@ -561,7 +623,11 @@ pub fn run_saving(
 /// after another with [`run`]. Each cell's statistics are the same bits either way. A cell
 /// run with others gets an equal share of their wall time. A stop request ends the run
 /// after the batches already finished and marks every unfinished cell partial.
-pub fn run_cells(cells: &[&Resolved], engine: &Engine, opts: &RunOptions) -> Result<Vec<RunOutput>> {
+pub fn run_cells(
+    cells: &[&Resolved],
+    engine: &Engine,
+    opts: &RunOptions,
+) -> Result<Vec<RunOutput>> {
     run_cells_saving(cells, engine, opts, &mut |_, _| Ok(()), &mut |_| Ok(()))
 }
 
@@ -585,7 +651,13 @@ pub fn run_cells_saving(
         return run_cells_gpu(cells, ctx, opts, sink, save);
     }
     let one = RunOptions { range: None, ..opts.clone() };
-    cells.iter().enumerate().map(|(c, res)| run_saving(res, engine, &one, &mut |b| sink(c, b), &mut |p| save(&[(c, p.clone())]))).collect()
+    cells
+        .iter()
+        .enumerate()
+        .map(|(c, res)| {
+            run_saving(res, engine, &one, &mut |b| sink(c, b), &mut |p| save(&[(c, p.clone())]))
+        })
+        .collect()
 }
 
 #[cfg(feature = "gpu")]
@@ -602,10 +674,10 @@ fn run_cells_gpu(
     let mut accs: Vec<Accumulator> = cells.iter().map(|r| new_accumulator(r)).collect();
     let mut done = vec![0u64; cells.len()];
     let stop = opts.stop.clone();
-    let bar = opts
-        .bar
-        .clone()
-        .or_else(|| opts.progress_bar.then(|| progress_bar(count as u64 * cells.len() as u64 * res.grid.steps as u64, false)));
+    let bar = opts.bar.clone().or_else(|| {
+        opts.progress_bar
+            .then(|| progress_bar(count as u64 * cells.len() as u64 * res.grid.steps as u64, false))
+    });
     let progress = |n: u64| {
         if let Some(b) = &bar {
             b.inc(n);
@@ -614,8 +686,15 @@ fn run_cells_gpu(
     };
     let start = Instant::now();
     let mut saving = Saving::new(opts.save_every, start);
-    let result =
-        crate::gpu::engine::run_cells(ctx, cells, 0, count, opts.batch, &gpu_run_options(opts.per_path_phi), &progress, &mut |c, b| {
+    let result = crate::gpu::engine::run_cells(
+        ctx,
+        cells,
+        0,
+        count,
+        opts.batch,
+        &gpu_run_options(opts.per_path_phi),
+        &progress,
+        &mut |c, b| {
             accumulate(cells[c], &mut accs[c], &b);
             done[c] += b.n_paths as u64;
             sink(c, &b)?;
@@ -623,12 +702,17 @@ fn run_cells_gpu(
             let stopped = stop.as_ref().is_some_and(|s| s.load(Ordering::Relaxed));
             saving.offer(c + 1 == cells.len() && done[c] < count as u64 && !stopped, || {
                 let wall_s = start.elapsed().as_secs_f64() / cells.len() as f64;
-                let all: Vec<(usize, Progress<'_>)> =
-                    accs.iter().zip(&done).enumerate().map(|(i, (acc, &paths_done))| (i, Progress { acc, paths_done, wall_s })).collect();
+                let all: Vec<(usize, Progress<'_>)> = accs
+                    .iter()
+                    .zip(&done)
+                    .enumerate()
+                    .map(|(i, (acc, &paths_done))| (i, Progress { acc, paths_done, wall_s }))
+                    .collect();
                 save(&all)
             });
             Ok(())
-        });
+        },
+    );
     if let (Some(b), None) = (&bar, &opts.bar) {
         b.finish_and_clear();
     }
@@ -640,7 +724,13 @@ fn run_cells_gpu(
     Ok(accs
         .into_iter()
         .zip(done)
-        .map(|(acc, paths_done)| RunOutput { acc, paths_done, partial: paths_done < count as u64, wall_s, unsaved: saving.unsaved.clone() })
+        .map(|(acc, paths_done)| RunOutput {
+            acc,
+            paths_done,
+            partial: paths_done < count as u64,
+            wall_s,
+            unsaved: saving.unsaved.clone(),
+        })
         .collect())
 }
 
@@ -652,12 +742,16 @@ mod tests {
     /// sweep's cells go through this before any of them runs.
     #[test]
     fn only_the_f32_engines_refuse_constants_beyond_f32() {
-        let res = crate::scenario::Scenario { c2: 1e39, t_end: 1.0, dt: 0.05, ..Default::default() }.resolve().unwrap();
+        let res =
+            crate::scenario::Scenario { c2: 1e39, t_end: 1.0, dt: 0.05, ..Default::default() }
+                .resolve()
+                .unwrap();
         let e = Engine::Cpu(Precision::F32).check_fits(&res).unwrap_err();
         assert!(e.is_bad_input() && e.to_string().contains("invalid --c2"), "{e}");
         assert!(Engine::Cpu(Precision::F64).check_fits(&res).is_ok());
         assert!(Engine::Reference.check_fits(&res).is_ok());
-        let fine = crate::scenario::Scenario { c2: 1e38, ..res.scenario.clone() }.resolve().unwrap();
+        let fine =
+            crate::scenario::Scenario { c2: 1e38, ..res.scenario.clone() }.resolve().unwrap();
         assert!(Engine::Cpu(Precision::F32).check_fits(&fine).is_ok());
     }
 
@@ -684,10 +778,23 @@ mod tests {
     /// saving, not the run, and says why; neither changes the statistics.
     #[test]
     fn saves_see_the_finished_batches_and_a_failed_one_stops_only_the_saving() {
-        let res = crate::scenario::Scenario { paths: 40, t_end: 1.0, dt: 0.05, ..Default::default() }.resolve().unwrap();
+        let res =
+            crate::scenario::Scenario { paths: 40, t_end: 1.0, dt: 0.05, ..Default::default() }
+                .resolve()
+                .unwrap();
         let engine = Engine::Cpu(Precision::F32);
-        let opts = RunOptions { batch: Some(8), save_every: Some(Duration::ZERO), ..RunOptions::default() };
-        let plain = run(&res, &engine, &RunOptions { batch: Some(8), ..RunOptions::default() }, &mut |_| Ok(())).unwrap();
+        let opts = RunOptions {
+            batch: Some(8),
+            save_every: Some(Duration::ZERO),
+            ..RunOptions::default()
+        };
+        let plain = run(
+            &res,
+            &engine,
+            &RunOptions { batch: Some(8), ..RunOptions::default() },
+            &mut |_| Ok(()),
+        )
+        .unwrap();
         let mut seen = Vec::new();
         let saving = run_saving(&res, &engine, &opts, &mut |_| Ok(()), &mut |p| {
             assert_eq!(p.acc.paths, p.paths_done);
@@ -708,7 +815,11 @@ mod tests {
         })
         .unwrap();
         assert_eq!((calls, failing.paths_done, failing.partial), (1, 40, false));
-        assert!(failing.unsaved.as_deref().is_some_and(|w| w.contains("disk full")), "{:?}", failing.unsaved);
+        assert!(
+            failing.unsaved.as_deref().is_some_and(|w| w.contains("disk full")),
+            "{:?}",
+            failing.unsaved
+        );
         assert!(unsaved_note("disk full").contains("saving the run's progress failed (disk full)"));
         assert_eq!(failing.acc, plain.acc);
     }
@@ -729,7 +840,11 @@ mod tests {
             let screen = term.contents();
             let line = screen.lines().next().unwrap_or("");
             assert!(line.contains("path-steps/s") && line.contains("123456 paths"), "{screen:?}");
-            assert!(line.chars().count() <= cols as usize, "{} columns on a {cols}-column terminal: {line}", line.chars().count());
+            assert!(
+                line.chars().count() <= cols as usize,
+                "{} columns on a {cols}-column terminal: {line}",
+                line.chars().count()
+            );
         }
     }
 }

@@ -2,10 +2,13 @@
 //! paper's setting, and its resolution into the model's objects.
 
 use crate::error::{show_num, Error, Result};
-use crate::model::{Cooling, GraphSpec, InitSpec, InitialCondition, Schedule, Scheme, System, TargetSpec, Targets};
+use crate::model::{
+    Cooling, GraphSpec, InitSpec, InitialCondition, Schedule, Scheme, System, TargetSpec, Targets,
+};
 
 /// What `--eps` allows, as every refusal of it says.
-pub const EPS_ALLOWED: &str = "a comma-separated list of distinct positive numbers, e.g. 0.1,0.01,0.001";
+pub const EPS_ALLOWED: &str =
+    "a comma-separated list of distinct positive numbers, e.g. 0.1,0.01,0.001";
 
 /// Everything that defines an ensemble run.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -104,7 +107,12 @@ pub struct RecordOptions {
 
 impl Default for RecordOptions {
     fn default() -> Self {
-        RecordOptions { eps: vec![0.1, 0.01, 0.001], collision_threshold: 0.05, max_events: 1000, record_states: false }
+        RecordOptions {
+            eps: vec![0.1, 0.01, 0.001],
+            collision_threshold: 0.05,
+            max_events: 1000,
+            record_states: false,
+        }
     }
 }
 
@@ -138,7 +146,9 @@ impl TimeGrid {
     /// The number of checkpoints (steps 0, c, 2c, … and the last step, so that the time
     /// series ends at T also where c does not divide the steps).
     pub fn n_checkpoints(&self) -> usize {
-        (self.steps / self.checkpoint_every) as usize + 1 + usize::from(!self.steps.is_multiple_of(self.checkpoint_every))
+        (self.steps / self.checkpoint_every) as usize
+            + 1
+            + usize::from(!self.steps.is_multiple_of(self.checkpoint_every))
     }
 
     /// Whether Φ is recorded after `step` steps (as the kernels decide it).
@@ -205,11 +215,23 @@ pub fn input_differences(there: &[InputFile], here: &[InputFile], names: [&str; 
             continue;
         }
         seen.push(id);
-        let find = |side: &[InputFile]| side.iter().find(|g| (g.key.as_str(), g.spec.as_str()) == id).map(|g| g.values_fnv1a.clone());
+        let find = |side: &[InputFile]| {
+            side.iter()
+                .find(|g| (g.key.as_str(), g.spec.as_str()) == id)
+                .map(|g| g.values_fnv1a.clone())
+        };
         let (a, b) = (find(there), find(here));
         if a != b {
             let show = |h: Option<String>| h.unwrap_or_else(|| "not read".into());
-            out.push(format!("--{} {}: values {} {}, {} {}", f.key, f.spec, show(a), names[0], show(b), names[1]));
+            out.push(format!(
+                "--{} {}: values {} {}, {} {}",
+                f.key,
+                f.spec,
+                show(a),
+                names[0],
+                show(b),
+                names[1]
+            ));
         }
     }
     out
@@ -344,7 +366,12 @@ impl Resolved {
         let InitialCondition::Fixed(a0) = &self.init else { return None };
         let rounded: Vec<f64> = a0.iter().map(|&v| v as f32 as f64).collect();
         let apart = self.system.coincident_edges(a0);
-        let edges: Vec<usize> = self.system.coincident_edges(&rounded).into_iter().filter(|e| !apart.contains(e)).collect();
+        let edges: Vec<usize> = self
+            .system
+            .coincident_edges(&rounded)
+            .into_iter()
+            .filter(|e| !apart.contains(e))
+            .collect();
         if edges.is_empty() {
             return None;
         }
@@ -365,7 +392,8 @@ impl Resolved {
                 format!("edge {e} = ({i}, {j})")
             })
             .collect();
-        let more = if edges.len() > 3 { format!(" and {} more", edges.len() - 3) } else { String::new() };
+        let more =
+            if edges.len() > 3 { format!(" and {} more", edges.len() - 3) } else { String::new() };
         format!("{}{more}", named.join(", "))
     }
 
@@ -380,7 +408,9 @@ impl Resolved {
     /// [`crate::model::stability::unstable_step`] of this system and step: what
     /// [`Resolved::step_note`] tells and `summary.json` records.
     pub fn unstable_step(&self) -> Option<crate::model::stability::UnstableStep> {
-        *self.unstable_step.get_or_init(|| crate::model::stability::unstable_step(&self.system, self.grid.dt))
+        *self
+            .unstable_step
+            .get_or_init(|| crate::model::stability::unstable_step(&self.system, self.grid.dt))
     }
 }
 
@@ -406,7 +436,13 @@ impl Scenario {
         let graph = match name {
             "paper-star" => GraphSpec::Star,
             "paper-circle" => GraphSpec::Circle,
-            _ => return Err(Error::invalid("--preset", format!("unknown preset '{name}'"), PRESETS.join(", "))),
+            _ => {
+                return Err(Error::invalid(
+                    "--preset",
+                    format!("unknown preset '{name}'"),
+                    PRESETS.join(", "),
+                ))
+            }
         };
         Ok(Scenario { paths: 10_000, graph, ..Scenario::default() })
     }
@@ -421,7 +457,12 @@ impl Scenario {
     pub fn from_toml_str(text: &str, path: &std::path::Path) -> Result<Scenario> {
         toml::from_str(text).map_err(|e| {
             let line = e.span().map(|r| text[..r.start].matches('\n').count() + 1).unwrap_or(0);
-            Error::FileContent { field: "--scenario".into(), path: path.to_path_buf(), line, problem: e.message().to_string() }
+            Error::FileContent {
+                field: "--scenario".into(),
+                path: path.to_path_buf(),
+                line,
+                problem: e.message().to_string(),
+            }
         })
     }
 
@@ -435,7 +476,8 @@ impl Scenario {
     /// condition), so that both compile to the same kernel, step on the same grid and
     /// draw the same paths' noise.
     pub fn shares_dispatch(&self, other: &Scenario) -> bool {
-        let strip = |s: &Scenario| Scenario { c1: 0.0, c2: 0.0, init: InitSpec::Paper, ..s.clone() };
+        let strip =
+            |s: &Scenario| Scenario { c1: 0.0, c2: 0.0, init: InitSpec::Paper, ..s.clone() };
         strip(self) == strip(other)
     }
 
@@ -466,7 +508,11 @@ impl Scenario {
         }
         let steps = steps as u32;
         if self.checkpoints == 0 {
-            return Err(Error::invalid("--checkpoints", "0", "an integer ≥ 1 (a number above the steps records every step)"));
+            return Err(Error::invalid(
+                "--checkpoints",
+                "0",
+                "an integer ≥ 1 (a number above the steps records every step)",
+            ));
         }
         Ok(TimeGrid { dt: self.dt, steps, checkpoint_every: (steps / self.checkpoints).max(1) })
     }
@@ -488,21 +534,39 @@ impl Scenario {
             return Err(Error::invalid("--eps", "no threshold", EPS_ALLOWED));
         }
         if let Some(e) = self.eps.iter().find(|e| !(e.is_finite() && **e > 0.0)) {
-            return Err(Error::invalid("--eps", format!("{} is not a finite positive number", show_num(*e)), EPS_ALLOWED));
-        }
-        if let Some((k, e)) = self.eps.iter().enumerate().find(|(k, e)| self.eps[..*k].contains(e)) {
             return Err(Error::invalid(
                 "--eps",
-                format!("{} is given twice (threshold {} of {})", show_num(*e), k + 1, self.eps.len()),
+                format!("{} is not a finite positive number", show_num(*e)),
+                EPS_ALLOWED,
+            ));
+        }
+        if let Some((k, e)) = self.eps.iter().enumerate().find(|(k, e)| self.eps[..*k].contains(e))
+        {
+            return Err(Error::invalid(
+                "--eps",
+                format!(
+                    "{} is given twice (threshold {} of {})",
+                    show_num(*e),
+                    k + 1,
+                    self.eps.len()
+                ),
                 EPS_ALLOWED,
             ));
         }
         if self.eps.len() > MAX_THRESHOLDS {
-            return Err(Error::invalid("--eps", format!("{} thresholds", self.eps.len()), format!("at most {MAX_THRESHOLDS} thresholds")));
+            return Err(Error::invalid(
+                "--eps",
+                format!("{} thresholds", self.eps.len()),
+                format!("at most {MAX_THRESHOLDS} thresholds"),
+            ));
         }
         positive("--collision-threshold", self.collision_threshold, "a finite number > 0")?;
         if !(self.rtol.is_finite() && self.rtol > 0.0 && self.rtol < 1.0) {
-            return Err(Error::invalid("--rtol", show_num(self.rtol), "a number in (0, 1), e.g. 1e-8"));
+            return Err(Error::invalid(
+                "--rtol",
+                show_num(self.rtol),
+                "a number in (0, 1), e.g. 1e-8",
+            ));
         }
         if let Some(d) = self.dim {
             if !(1..=3).contains(&d) {
@@ -523,7 +587,8 @@ impl Scenario {
             GraphSpec::File(_) => None,
             _ => agents.filter(|n| (2..=crate::model::graph::MAX_AGENTS).contains(n)),
         };
-        let early = known.map(|n| Targets::build(&self.targets, n, self.dim, graph_seed)).transpose()?;
+        let early =
+            known.map(|n| Targets::build(&self.targets, n, self.dim, graph_seed)).transpose()?;
         let graph = self.graph.build(agents, graph_seed)?;
         let targets = match early {
             Some(t) => t,
@@ -531,7 +596,11 @@ impl Scenario {
         };
         let init = InitialCondition::build(&self.init, &targets, self.recentre)?;
         let system = System::new(graph, targets, cooling)?;
-        let record = RecordOptions { eps: self.eps.clone(), collision_threshold: self.collision_threshold, ..RecordOptions::default() };
+        let record = RecordOptions {
+            eps: self.eps.clone(),
+            collision_threshold: self.collision_threshold,
+            ..RecordOptions::default()
+        };
         let mut scenario = self.clone();
         // Fill in what the defaults decided, so the scenario repeats the run exactly.
         scenario.agents = Some(graph_n(&system));
@@ -541,7 +610,8 @@ impl Scenario {
         let mut inputs = Vec::new();
         if let GraphSpec::File(p) = &self.graph {
             let g = &system.graph;
-            let words = std::iter::once(g.n_agents() as u64).chain(g.edges().iter().map(|&(i, j)| (i as u64) << 32 | j as u64));
+            let words = std::iter::once(g.n_agents() as u64)
+                .chain(g.edges().iter().map(|&(i, j)| (i as u64) << 32 | j as u64));
             inputs.push(InputFile::of("graph", format!("file:{p}"), words));
         }
         if let TargetSpec::File { path } = &self.targets {
@@ -553,9 +623,21 @@ impl Scenario {
             ));
         }
         if let (InitSpec::File { path }, InitialCondition::Fixed(a)) = (&self.init, &init) {
-            inputs.push(InputFile::of("init", format!("file:{path}"), a.iter().map(|x| x.to_bits())));
+            inputs.push(InputFile::of(
+                "init",
+                format!("file:{path}"),
+                a.iter().map(|x| x.to_bits()),
+            ));
         }
-        Ok(Resolved { scenario, inputs, system, init, grid, record, unstable_step: std::sync::OnceLock::new() })
+        Ok(Resolved {
+            scenario,
+            inputs,
+            system,
+            init,
+            grid,
+            record,
+            unstable_step: std::sync::OnceLock::new(),
+        })
     }
 
     /// Fills in what `grid` decided, so the scenario repeats it exactly: the horizon its
@@ -581,7 +663,10 @@ mod tests {
         a0[2..4].copy_from_slice(&paper[0..2]);
         r.init = InitialCondition::Fixed(a0);
         let note = r.coincident_start_note().unwrap();
-        assert!(note.contains("both agents of edge 0 = (0, 1) at one point") && !note.contains("more"), "{note}");
+        assert!(
+            note.contains("both agents of edge 0 = (0, 1) at one point") && !note.contains("more"),
+            "{note}"
+        );
         // Agents 0, 1, 2 at one point: edges 0 and 1, and no third (edge 4 = (0, 4) is apart).
         let mut a0 = paper.clone();
         for k in 1..3 {
@@ -589,13 +674,20 @@ mod tests {
         }
         r.init = InitialCondition::Fixed(a0);
         let note = r.coincident_start_note().unwrap();
-        assert!(note.contains("both agents of each of edge 0 = (0, 1), edge 1 = (1, 2) at one point"), "{note}");
+        assert!(
+            note.contains("both agents of each of edge 0 = (0, 1), edge 1 = (1, 2) at one point"),
+            "{note}"
+        );
         // Every agent at one point: none ever moves; Φ is that of a(0).
         let a0 = vec![0.0; 10];
         let phi = crate::model::equations::lyapunov_phi(&a0, &r.system.targets.b);
         r.init = InitialCondition::Fixed(a0);
         let note = r.coincident_start_note().unwrap();
-        assert!(note.contains("every agent at one point") && note.contains(&format!("Φ = {}", crate::error::show_rounded(phi))), "{note}");
+        assert!(
+            note.contains("every agent at one point")
+                && note.contains(&format!("Φ = {}", crate::error::show_rounded(phi))),
+            "{note}"
+        );
         // A random a(0) is drawn per path: no note.
         r.init = InitialCondition::Gaussian { sigma: 0.5 };
         assert_eq!(r.coincident_start_note(), None);
@@ -615,7 +707,12 @@ mod tests {
         r.init = InitialCondition::Fixed(a0.clone());
         assert_eq!(r.coincident_start_note(), None, "apart in f64");
         let note = r.f32_coincident_start_note().unwrap();
-        assert!(note.contains("both agents of edge 1 = (1, 2) closer than single precision tells apart"), "{note}");
+        assert!(
+            note.contains(
+                "both agents of edge 1 = (1, 2) closer than single precision tells apart"
+            ),
+            "{note}"
+        );
         // Agents at one point in f64 already are the other note's, not this one's.
         a0[4] = paper[2];
         r.init = InitialCondition::Fixed(a0);
@@ -639,16 +736,23 @@ mod tests {
         // A complete graph of 5000 agents is refused, but the paper's targets for it are
         // the first mistake told: the targets are built before the graph.
         let bad = |graph: &str, agents| {
-            Scenario { graph: graph.parse().unwrap(), agents: Some(agents), ..Scenario::default() }.resolve().unwrap_err().to_string()
+            Scenario { graph: graph.parse().unwrap(), agents: Some(agents), ..Scenario::default() }
+                .resolve()
+                .unwrap_err()
+                .to_string()
         };
         let e = bad("complete", 5000);
         assert!(e.contains("invalid --targets") && e.contains("not 5000 agents"), "{e}");
         // The graph's own errors stand where the targets are fine or cannot be built first.
-        let e =
-            Scenario { graph: "complete".parse().unwrap(), agents: Some(5000), targets: "random".parse().unwrap(), ..Scenario::default() }
-                .resolve()
-                .unwrap_err()
-                .to_string();
+        let e = Scenario {
+            graph: "complete".parse().unwrap(),
+            agents: Some(5000),
+            targets: "random".parse().unwrap(),
+            ..Scenario::default()
+        }
+        .resolve()
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("invalid --agents") && e.contains("N ≤ 4096"), "{e}");
         let e = bad("star", 1);
         assert!(e.contains("invalid --agents") && e.contains("N ≥ 2"), "{e}");
@@ -662,7 +766,13 @@ mod tests {
                 ..Scenario::default()
             };
             let r = s.resolve().unwrap();
-            let late = Targets::build(&s.targets, r.system.graph.n_agents(), None, r.scenario.graph_seed.unwrap()).unwrap();
+            let late = Targets::build(
+                &s.targets,
+                r.system.graph.n_agents(),
+                None,
+                r.scenario.graph_seed.unwrap(),
+            )
+            .unwrap();
             assert_eq!(r.system.targets.b, late.b, "{graph}");
         }
     }
@@ -672,8 +782,13 @@ mod tests {
         let asked = Scenario { t_end: 1.0, dt: 0.3, checkpoints: 3, ..Scenario::default() };
         let r = asked.resolve().unwrap();
         assert_eq!(r.grid.steps, 3);
-        let note = r.horizon_note(asked.t_end).expect("T = 1 is not a whole number of steps of 0.3");
-        assert!(note.contains("T = 1 is 3.33 steps of dt = 0.3") && note.ends_with("3 steps, and ends at T = 0.9"), "{note}");
+        let note =
+            r.horizon_note(asked.t_end).expect("T = 1 is not a whole number of steps of 0.3");
+        assert!(
+            note.contains("T = 1 is 3.33 steps of dt = 0.3")
+                && note.ends_with("3 steps, and ends at T = 0.9"),
+            "{note}"
+        );
         // A whole number of steps, up to the rounding of steps·dt, says nothing.
         for (t_end, dt) in [(5000.0, 0.005), (0.9, 0.3), (27777.775, 0.005), (1.0, 0.1)] {
             let asked = Scenario { t_end, dt, checkpoints: 1, ..Scenario::default() };
@@ -690,9 +805,15 @@ mod tests {
         assert_eq!(r.scenario.checkpoints, 20);
         assert_eq!(r.scenario.resolve().unwrap().grid, r.grid);
         // Fewer checkpoints than steps are kept as given.
-        let r = Scenario { t_end: 1.0, dt: 0.05, checkpoints: 4, ..Scenario::default() }.resolve().unwrap();
-        assert_eq!((r.scenario.checkpoints, r.grid.checkpoint_every, r.grid.n_checkpoints()), (4, 5, 5));
-        let e = Scenario { checkpoints: 0, ..Scenario::default() }.resolve().unwrap_err().to_string();
+        let r = Scenario { t_end: 1.0, dt: 0.05, checkpoints: 4, ..Scenario::default() }
+            .resolve()
+            .unwrap();
+        assert_eq!(
+            (r.scenario.checkpoints, r.grid.checkpoint_every, r.grid.n_checkpoints()),
+            (4, 5, 5)
+        );
+        let e =
+            Scenario { checkpoints: 0, ..Scenario::default() }.resolve().unwrap_err().to_string();
         assert!(e.contains("--checkpoints") && e.contains("≥ 1"), "{e}");
     }
 
@@ -710,7 +831,10 @@ mod tests {
         assert_eq!(r.scenario.dim, Some(2));
         assert_eq!(r.scenario.graph_seed, Some(1));
         let text = r.scenario.to_toml();
-        assert!(text.contains("graph = \"tree\"") && text.contains("init = \"gaussian:0.3\""), "{text}");
+        assert!(
+            text.contains("graph = \"tree\"") && text.contains("init = \"gaussian:0.3\""),
+            "{text}"
+        );
         let back = Scenario::from_toml_str(&text, std::path::Path::new("x.toml")).unwrap();
         assert_eq!(back, r.scenario);
         assert_eq!(back.resolve().unwrap().system.graph, r.system.graph);
@@ -724,8 +848,11 @@ mod tests {
             std::fs::write(&p, text).unwrap();
             p.display().to_string()
         };
-        let (graph, targets, init) =
-            (file("g.txt", "0 1\n1 2\n2 3\n"), file("b.txt", "0 0\n1 0\n2 0\n3 0\n"), file("a.txt", "0 1\n1 1\n2 1\n3 1\n"));
+        let (graph, targets, init) = (
+            file("g.txt", "0 1\n1 2\n2 3\n"),
+            file("b.txt", "0 0\n1 0\n2 0\n3 0\n"),
+            file("a.txt", "0 1\n1 1\n2 1\n3 1\n"),
+        );
         let s = Scenario {
             graph: GraphSpec::File(graph.clone()),
             targets: TargetSpec::File { path: targets.clone() },
@@ -734,8 +861,16 @@ mod tests {
             ..Scenario::default()
         };
         let res = s.resolve().unwrap();
-        let keys: Vec<(&str, String)> = res.inputs.iter().map(|f| (f.key.as_str(), f.spec.clone())).collect();
-        assert_eq!(keys, [("graph", format!("file:{graph}")), ("targets", format!("file:{targets}")), ("init", format!("file:{init}"))]);
+        let keys: Vec<(&str, String)> =
+            res.inputs.iter().map(|f| (f.key.as_str(), f.spec.clone())).collect();
+        assert_eq!(
+            keys,
+            [
+                ("graph", format!("file:{graph}")),
+                ("targets", format!("file:{targets}")),
+                ("init", format!("file:{init}"))
+            ]
+        );
         assert_ne!(res.hash_hex(), res.scenario.hash_hex(), "the values are part of the identity");
         // Comments and spacing read as the same values; any other value does not.
         file("g.txt", "# the path\n0   1\n\n1 2 # middle\n2 3\n");
@@ -753,7 +888,9 @@ mod tests {
             let differ = input_differences(&res.inputs, &other.inputs, ["there", "here"]);
             assert_eq!(differ.len(), 1, "{differ:?}");
             assert!(
-                differ[0].starts_with(&format!("--{key} file:")) && differ[0].contains(" there, ") && differ[0].ends_with(" here"),
+                differ[0].starts_with(&format!("--{key} file:"))
+                    && differ[0].contains(" there, ")
+                    && differ[0].ends_with(" here"),
                 "{differ:?}"
             );
             file(name, &before);
@@ -772,7 +909,8 @@ mod tests {
     #[test]
     fn toml_errors_name_the_key_and_line() {
         let p = std::path::Path::new("s.toml");
-        let e = Scenario::from_toml_str("paths = 10\ngraf = \"star\"\n", p).unwrap_err().to_string();
+        let e =
+            Scenario::from_toml_str("paths = 10\ngraf = \"star\"\n", p).unwrap_err().to_string();
         assert!(e.contains("graf") && e.contains("line 2"), "{e}");
         let e = Scenario::from_toml_str("graph = \"ring\"\n", p).unwrap_err().to_string();
         assert!(e.contains("unknown graph"), "{e}");
@@ -788,7 +926,10 @@ mod tests {
             (Scenario { dt: f64::NAN, ..Default::default() }, "--dt"),
             (Scenario { t_end: -1.0, ..Default::default() }, "--t-end"),
             (Scenario { eps: vec![0.1, -1.0], ..Default::default() }, "--eps"),
-            (Scenario { agents: Some(1), graph: GraphSpec::Star, ..Default::default() }, "--agents"),
+            (
+                Scenario { agents: Some(1), graph: GraphSpec::Star, ..Default::default() },
+                "--agents",
+            ),
             (Scenario { agents: Some(6), ..Default::default() }, "--targets"),
             (Scenario { dim: Some(4), ..Default::default() }, "--dim"),
             (Scenario { c1: -0.5, ..Default::default() }, "--c1"),

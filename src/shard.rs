@@ -30,10 +30,20 @@ pub struct ShardSpec {
 impl std::str::FromStr for ShardSpec {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self> {
-        let bad = |problem: String| Error::invalid("--shard", problem, "K/M with 0 ≤ K < M, e.g. 0/4 (K is SLURM_ARRAY_TASK_ID)");
-        let (k, m) = s.split_once('/').ok_or_else(|| bad(format!("no '/' between K and M in '{s}'")))?;
-        let whole =
-            |name: &str, t: &str| t.trim().parse::<u32>().map_err(|_| bad(format!("{name} '{t}' is not a whole number below 2^32")));
+        let bad = |problem: String| {
+            Error::invalid(
+                "--shard",
+                problem,
+                "K/M with 0 ≤ K < M, e.g. 0/4 (K is SLURM_ARRAY_TASK_ID)",
+            )
+        };
+        let (k, m) =
+            s.split_once('/').ok_or_else(|| bad(format!("no '/' between K and M in '{s}'")))?;
+        let whole = |name: &str, t: &str| {
+            t.trim()
+                .parse::<u32>()
+                .map_err(|_| bad(format!("{name} '{t}' is not a whole number below 2^32")))
+        };
         let (index, count) = (whole("K", k)?, whole("M", m)?);
         if index >= count {
             return Err(bad(format!("K = {index} is not below M = {count}")));
@@ -171,9 +181,13 @@ pub fn read_shard(path: &Path) -> Result<ShardFile> {
             "the --out directories of `ensemble --shard K/M` (or all of one sweep's `sweep --shard K/M`)",
         ));
     }
-    let text =
-        std::fs::read_to_string(&file).map_err(|source| Error::Read { field: "merge SHARD".into(), path: file.clone(), err: source })?;
-    let s: ShardFile = serde_json::from_str(&text).map_err(|e| Error::json_file("merge SHARD", file.clone(), &e))?;
+    let text = std::fs::read_to_string(&file).map_err(|source| Error::Read {
+        field: "merge SHARD".into(),
+        path: file.clone(),
+        err: source,
+    })?;
+    let s: ShardFile = serde_json::from_str(&text)
+        .map_err(|e| Error::json_file("merge SHARD", file.clone(), &e))?;
     if s.schema != SHARD_SCHEMA {
         return Err(Error::FileContent {
             field: "merge SHARD".into(),
@@ -191,7 +205,11 @@ pub fn read_shard(path: &Path) -> Result<ShardFile> {
 /// entries in shard order.
 pub fn check_split(entries: &[(&Path, &str, ShardSpec)], what: &str) -> Result<Vec<usize>> {
     let Some(&(p0, id0, spec0)) = entries.first() else {
-        return Err(Error::invalid("merge SHARD", "no shards given", "the shard directories of one ensemble or sweep"));
+        return Err(Error::invalid(
+            "merge SHARD",
+            "no shards given",
+            "the shard directories of one ensemble or sweep",
+        ));
     };
     let m = spec0.count;
     let mut by_index: Vec<Option<usize>> = vec![None; m as usize];
@@ -213,15 +231,28 @@ pub fn check_split(entries: &[(&Path, &str, ShardSpec)], what: &str) -> Result<V
         if let Some(prev) = by_index[spec.index as usize] {
             return Err(Error::invalid(
                 "merge SHARD",
-                format!("shard {spec} appears twice: {} and {}", entries[prev].0.display(), p.display()),
+                format!(
+                    "shard {spec} appears twice: {} and {}",
+                    entries[prev].0.display(),
+                    p.display()
+                ),
                 "each shard once",
             ));
         }
         by_index[spec.index as usize] = Some(pos);
     }
-    let missing: Vec<String> = by_index.iter().enumerate().filter(|(_, e)| e.is_none()).map(|(k, _)| format!("{k}/{m}")).collect();
+    let missing: Vec<String> = by_index
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| e.is_none())
+        .map(|(k, _)| format!("{k}/{m}"))
+        .collect();
     if !missing.is_empty() {
-        return Err(Error::invalid("merge SHARD", format!("shard(s) {} missing", missing.join(", ")), format!("all {m} shards")));
+        return Err(Error::invalid(
+            "merge SHARD",
+            format!("shard(s) {} missing", missing.join(", ")),
+            format!("all {m} shards"),
+        ));
     }
     Ok(by_index.into_iter().flatten().collect())
 }
@@ -247,7 +278,9 @@ pub fn check_out_apart(out: &Path, field: &str, shards: &[PathBuf]) -> Result<()
 /// Returns the resolved scenario (its input files read once, here, and checked against
 /// what the shards read), the merged statistics, the shards' backend
 /// ([`BackendInfo::of_shards`]), the longest wall time and the stream version.
-pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Resolved, Accumulator, BackendInfo, f64, u32)> {
+pub fn merge(
+    shards: &[(PathBuf, ShardFile)],
+) -> Result<(Resolved, Accumulator, BackendInfo, f64, u32)> {
     // An interrupted shard first: its rerun is what it needs, whatever else is missing.
     if let Some((p, s, k)) = shards.iter().find_map(|(p, s)| s.paths_done.map(|k| (p, s, k))) {
         return Err(Error::invalid(
@@ -259,9 +292,12 @@ pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Resolved, Accumulator, 
     // Shards of one scenario whose input files read otherwise are told as such, not as
     // shards of two scenarios.
     if let [(p0, s0), rest @ ..] = shards {
-        if let Some((p, s)) = rest.iter().find(|(_, s)| s.scenario == s0.scenario && s.inputs != s0.inputs) {
+        if let Some((p, s)) =
+            rest.iter().find(|(_, s)| s.scenario == s0.scenario && s.inputs != s0.inputs)
+        {
             let names = [format!("in {}", p0.display()), format!("in {}", p.display())];
-            let differ = crate::scenario::input_differences(&s0.inputs, &s.inputs, [&names[0], &names[1]]);
+            let differ =
+                crate::scenario::input_differences(&s0.inputs, &s.inputs, [&names[0], &names[1]]);
             return Err(Error::invalid(
                 "merge SHARD",
                 format!(
@@ -316,7 +352,12 @@ pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Resolved, Accumulator, 
     let fresh = crate::runner::new_accumulator(&res);
     for (p, s) in shards {
         let file = shard_json(p);
-        let bad = |problem: String| Error::FileContent { field: "merge SHARD".into(), path: file.clone(), line: 0, problem };
+        let bad = |problem: String| Error::FileContent {
+            field: "merge SHARD".into(),
+            path: file.clone(),
+            line: 0,
+            problem,
+        };
         let (lo, n) = s.shard.spec.range(first.scenario.paths);
         if (s.shard.first_path, s.shard.paths) != (lo, n) {
             return Err(bad(format!(
@@ -341,7 +382,8 @@ pub fn merge(shards: &[(PathBuf, ShardFile)]) -> Result<(Resolved, Accumulator, 
             "complete shards",
         ));
     }
-    let backends: Vec<(u32, &BackendInfo)> = order.iter().map(|&k| (shards[k].1.shard.spec.index, &shards[k].1.backend)).collect();
+    let backends: Vec<(u32, &BackendInfo)> =
+        order.iter().map(|&k| (shards[k].1.shard.spec.index, &shards[k].1.backend)).collect();
     Ok((res, acc, BackendInfo::of_shards(&backends), wall, first.stream_version))
 }
 
@@ -433,7 +475,12 @@ pub fn run_shard(
         } else {
             return Err(Error::invalid(
                 "--shard",
-                format!("{} holds shard {} of scenario {}", file.display(), done.shard.spec, done.scenario_hash),
+                format!(
+                    "{} holds shard {} of scenario {}",
+                    file.display(),
+                    done.shard.spec,
+                    done.scenario_hash
+                ),
                 "an empty directory per shard",
             ));
         }
@@ -455,7 +502,8 @@ pub fn run_shard(
     };
     // Shared by the batches' sink and the saves.
     let paths_csv = std::cell::RefCell::new(paths_csv);
-    let finals = std::cell::RefCell::new(kept.as_ref().map(|k| k.finals.clone()).unwrap_or_default());
+    let finals =
+        std::cell::RefCell::new(kept.as_ref().map(|k| k.finals.clone()).unwrap_or_default());
     let with_kept = |out: RunOutput| match &kept {
         Some(k) => RunOutput::after(&k.stats, before as u64, k.wall_s, out),
         None => out,
@@ -493,7 +541,11 @@ pub fn run_shard(
                 if let Some(w) = paths_csv.borrow_mut().as_mut() {
                     w.save_copy_in(dir, PATHS_FILE)?;
                 }
-                dir.write_json(SHARD_FILE, &shard_file(with_kept(p.output()), finals.borrow().clone()), false)
+                dir.write_json(
+                    SHARD_FILE,
+                    &shard_file(with_kept(p.output()), finals.borrow().clone()),
+                    false,
+                )
             })
         },
     )?;
@@ -513,7 +565,11 @@ pub fn run_shard(
     let shard = shard_file(out, finals.into_inner());
     dir.write_json(SHARD_FILE, &shard, false)?;
     dir.finish_run()?;
-    Ok(if partial { ShardOutcome::Stopped(Box::new(shard)) } else { ShardOutcome::Written(Box::new(shard)) })
+    Ok(if partial {
+        ShardOutcome::Stopped(Box::new(shard))
+    } else {
+        ShardOutcome::Written(Box::new(shard))
+    })
 }
 
 /// What [`merge_into`] wrote.
@@ -555,9 +611,11 @@ pub fn merge_into(
             "OUT first, a directory of its own for the merged result: `ensemble merge run/merged run/shard-*`",
         ));
     }
-    let shards = shard_paths.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<Result<Vec<_>>>()?;
+    let shards =
+        shard_paths.iter().map(|p| Ok((p.clone(), read_shard(p)?))).collect::<Result<Vec<_>>>()?;
     let (res, acc, backend, wall_s, stream_version) = merge(&shards)?;
-    let one_arithmetic = shards.iter().all(|(_, s)| s.backend.same_arithmetic(&shards[0].1.backend));
+    let one_arithmetic =
+        shards.iter().all(|(_, s)| s.backend.same_arithmetic(&shards[0].1.backend));
     let parts = if without_paths { None } else { paths_parts(&shards)? };
     if let Some(parts) = &parts {
         let files = parts.iter().map(|(f, _, _)| f.as_path());
@@ -575,12 +633,23 @@ pub fn merge_into(
     }
     let baselines = crate::job::deterministic_baselines(&res);
     let output = RunOutput { paths_done: acc.paths, acc, partial: false, wall_s, unsaved: None };
-    let files = Files { timeseries: Some(TIMESERIES_FILE.into()), paths: parts.is_some().then(|| PATHS_FILE.into()) };
-    let mut summary = crate::report::summarize(&res, backend, &output, baselines.as_ref().map(crate::report::baseline), files);
+    let files = Files {
+        timeseries: Some(TIMESERIES_FILE.into()),
+        paths: parts.is_some().then(|| PATHS_FILE.into()),
+    };
+    let mut summary = crate::report::summarize(
+        &res,
+        backend,
+        &output,
+        baselines.as_ref().map(crate::report::baseline),
+        files,
+    );
     summary.stream_version = stream_version;
     out.write_timeseries(&res, &output.acc)?;
     out.write_stats(&output.acc)?;
-    let finals = crate::job::first_finals(shards.iter().flat_map(|(_, s)| s.finals.iter().cloned()).collect());
+    let finals = crate::job::first_finals(
+        shards.iter().flat_map(|(_, s)| s.finals.iter().cloned()).collect(),
+    );
     let expected = (res.scenario.paths as usize).min(crate::figures::FORMATION_FINALS);
     if let Some(finals) = finals.filter(|f| f.len() == expected) {
         crate::job::write_formation(&res, &out, &finals, baselines.as_ref())?;
@@ -594,12 +663,17 @@ pub fn merge_into(
 /// every shard wrote one; None when none did; refused when only some did, or when one
 /// is missing.
 fn paths_parts(shards: &[(PathBuf, ShardFile)]) -> Result<Option<Vec<(PathBuf, u64, u64)>>> {
-    let with: Vec<&Path> = shards.iter().filter(|(_, s)| s.paths_file.is_some()).map(|(p, _)| p.as_path()).collect();
+    let with: Vec<&Path> =
+        shards.iter().filter(|(_, s)| s.paths_file.is_some()).map(|(p, _)| p.as_path()).collect();
     if with.is_empty() {
         return Ok(None);
     }
     if with.len() < shards.len() {
-        let without: Vec<String> = shards.iter().filter(|(_, s)| s.paths_file.is_none()).map(|(p, _)| p.display().to_string()).collect();
+        let without: Vec<String> = shards
+            .iter()
+            .filter(|(_, s)| s.paths_file.is_none())
+            .map(|(p, _)| p.display().to_string())
+            .collect();
         return Err(Error::invalid(
             "merge SHARD",
             format!("{} wrote paths.csv (--save-paths) but {} did not", with[0].display(), without.join(", ")),
@@ -632,9 +706,15 @@ fn paths_parts(shards: &[(PathBuf, ShardFile)]) -> Result<Option<Vec<(PathBuf, u
 
 /// Joins the shards' `paths.csv` into `out`'s (its disk checked before `out` was
 /// created); with `progress_bar`, a bar counts the rows.
-fn join_paths(res: &Resolved, out: &RunDir, parts: &[(PathBuf, u64, u64)], progress_bar: bool) -> Result<()> {
+fn join_paths(
+    res: &Resolved,
+    out: &RunDir,
+    parts: &[(PathBuf, u64, u64)],
+    progress_bar: bool,
+) -> Result<()> {
     let mut w = out.paths_csv(&res.record.eps)?;
-    let bar = progress_bar.then(|| crate::runner::row_progress_bar(parts.iter().map(|p| p.2).sum()));
+    let bar =
+        progress_bar.then(|| crate::runner::row_progress_bar(parts.iter().map(|p| p.2).sum()));
     for (file, first, count) in parts {
         w.append_part(file, *first, *count, "merge SHARD", bar.as_ref())?;
     }
@@ -648,16 +728,27 @@ fn join_paths(res: &Resolved, out: &RunDir, parts: &[(PathBuf, u64, u64)], progr
 /// array; returns the two job ids.
 pub fn submit_slurm(array: &Path, merge_job: &Path) -> Result<(String, String)> {
     let sbatch = |extra: &[String], script: &Path| -> Result<String> {
-        let o = std::process::Command::new("sbatch").arg("--parsable").args(extra).arg(script).output().map_err(|e| Error::Io {
-            field: "--submit".into(),
-            path: "sbatch".into(),
-            err: std::io::Error::new(e.kind(), format!("cannot run sbatch (is Slurm installed and on PATH?): {e}")),
-        })?;
+        let o = std::process::Command::new("sbatch")
+            .arg("--parsable")
+            .args(extra)
+            .arg(script)
+            .output()
+            .map_err(|e| Error::Io {
+                field: "--submit".into(),
+                path: "sbatch".into(),
+                err: std::io::Error::new(
+                    e.kind(),
+                    format!("cannot run sbatch (is Slurm installed and on PATH?): {e}"),
+                ),
+            })?;
         if !o.status.success() {
             return Err(Error::Io {
                 field: "--submit".into(),
                 path: script.to_path_buf(),
-                err: std::io::Error::other(format!("sbatch failed: {}", String::from_utf8_lossy(&o.stderr).trim())),
+                err: std::io::Error::other(format!(
+                    "sbatch failed: {}",
+                    String::from_utf8_lossy(&o.stderr).trim()
+                )),
             });
         }
         Ok(String::from_utf8_lossy(&o.stdout).trim().split(';').next().unwrap_or("").to_string())
@@ -708,7 +799,9 @@ pub fn check_slurm_time(t: &str) -> Result<()> {
         (false, 3) => &[("hours", None), ("minutes", Some(60)), ("seconds", Some(60))],
         (true, 1) => &[("days", None), ("hours", Some(24))],
         (true, 2) => &[("days", None), ("hours", Some(24)), ("minutes", Some(60))],
-        (true, 3) => &[("days", None), ("hours", Some(24)), ("minutes", Some(60)), ("seconds", Some(60))],
+        (true, 3) => {
+            &[("days", None), ("hours", Some(24)), ("minutes", Some(60)), ("seconds", Some(60))]
+        }
         _ => return Err(bad("is not of that form".into())),
     };
     for (f, (name, bound)) in all.iter().zip(names) {
@@ -770,7 +863,8 @@ pub enum SlurmJob<'a> {
 
 /// One word for bash: as it is when it holds nothing bash would interpret, else quoted.
 pub fn sh_word(w: &str) -> String {
-    let plain = !w.is_empty() && w.chars().all(|c| c.is_ascii_alphanumeric() || "_-./:,=+@%".contains(c));
+    let plain =
+        !w.is_empty() && w.chars().all(|c| c.is_ascii_alphanumeric() || "_-./:,=+@%".contains(c));
     if plain {
         w.to_string()
     } else {
@@ -797,14 +891,21 @@ pub fn check_slurm_shards(
         .map(|e| e.path())
         .filter(|p| {
             p.is_dir()
-                && p.file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_prefix("shard-")).is_some_and(|k| k.parse::<u32>().is_ok())
+                && p.file_name()
+                    .and_then(|n| n.to_str())
+                    .and_then(|n| n.strip_prefix("shard-"))
+                    .is_some_and(|k| k.parse::<u32>().is_ok())
         })
         .collect();
     names.sort();
     for p in names {
         if let Some((other, spec, differ)) = found(&p) {
             if other != id || spec.count != count {
-                let differ = if other != id && !differ.is_empty() { format!(" ({})", differ.join("; ")) } else { String::new() };
+                let differ = if other != id && !differ.is_empty() {
+                    format!(" ({})", differ.join("; "))
+                } else {
+                    String::new()
+                };
                 return Err(Error::invalid(
                     "--out",
                     format!("{} holds shard {spec} of {what} {other}{differ}, not one of this {what} {id} in {count} shards", p.display()),
@@ -820,7 +921,13 @@ pub fn check_slurm_shards(
 /// `$SLURM_ARRAY_TASK_ID` into `DIR/shard-K`) and `DIR/merge.sbatch` (the merge into
 /// `DIR/merged`), and for an ensemble `DIR/scenario.toml`, which the tasks read; returns
 /// the two scripts. Both run in the working directory of this process (`--chdir`).
-pub fn write_slurm(dir: &Path, job: &SlurmJob, count: u32, exe: &Path, o: &SlurmOptions) -> Result<(PathBuf, PathBuf)> {
+pub fn write_slurm(
+    dir: &Path,
+    job: &SlurmJob,
+    count: u32,
+    exe: &Path,
+    o: &SlurmOptions,
+) -> Result<(PathBuf, PathBuf)> {
     if let Some(t) = &o.time {
         check_slurm_time(t)?;
     }
@@ -899,12 +1006,25 @@ mod tests {
         assert_eq!(sbatch_value("/plain/dir/shard-%a.log"), "\"/plain/dir/shard-%a.log\"");
         // Whitespace and `#` inside the quotes; `"` and `\` escaped.
         assert_eq!(sbatch_value(r#"/a b/c#d/e"f\g"#), r#""/a b/c#d/e\"f\\g""#);
-        assert_eq!(log_pattern(Path::new("/runs/100%/x"), "shard-%a.log"), "/runs/100%%/x/shard-%a.log");
+        assert_eq!(
+            log_pattern(Path::new("/runs/100%/x"), "shard-%a.log"),
+            "/runs/100%%/x/shard-%a.log"
+        );
     }
 
     #[test]
     fn time_limits_take_sbatchs_forms() {
-        for t in ["90", "0", "90:30", "01:30:00", "48:00:00", "2-12", "2-12:30", "0-00:10:00", "1-23:59:59"] {
+        for t in [
+            "90",
+            "0",
+            "90:30",
+            "01:30:00",
+            "48:00:00",
+            "2-12",
+            "2-12:30",
+            "0-00:10:00",
+            "1-23:59:59",
+        ] {
             assert!(check_slurm_time(t).is_ok(), "{t}");
         }
         for (t, why) in [
@@ -923,14 +1043,23 @@ mod tests {
             ("99999999999999999999", "has too many digits in its minutes"),
         ] {
             let e = check_slurm_time(t).unwrap_err().to_string();
-            assert!(e.contains(&format!("'{t}' {why}")) && e.contains("days-hours:minutes:seconds"), "{t}: {e}");
+            assert!(
+                e.contains(&format!("'{t}' {why}")) && e.contains("days-hours:minutes:seconds"),
+                "{t}: {e}"
+            );
         }
     }
 
     #[test]
     fn shell_words_survive_bash() {
-        for w in ["plain/path-1.toml", "1e-4..1e-1:log:13", "with space", "it's", "$HOME", "a\"b", ""] {
-            let out = std::process::Command::new("bash").arg("-c").arg(format!("printf %s {}", sh_word(w))).output().unwrap();
+        for w in
+            ["plain/path-1.toml", "1e-4..1e-1:log:13", "with space", "it's", "$HOME", "a\"b", ""]
+        {
+            let out = std::process::Command::new("bash")
+                .arg("-c")
+                .arg(format!("printf %s {}", sh_word(w)))
+                .output()
+                .unwrap();
             assert_eq!(String::from_utf8_lossy(&out.stdout), w, "{}", sh_word(w));
         }
     }

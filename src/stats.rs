@@ -83,13 +83,22 @@ impl Default for LogHistogram {
 impl LogHistogram {
     /// Empty bins.
     pub fn new(lo_exp: i32, hi_exp: i32, per_decade: u32) -> Self {
-        LogHistogram { lo_exp, hi_exp, per_decade, first: 0, counts: Vec::new(), underflow: 0, overflow: 0 }
+        LogHistogram {
+            lo_exp,
+            hi_exp,
+            per_decade,
+            first: 0,
+            counts: Vec::new(),
+            underflow: 0,
+            overflow: 0,
+        }
     }
 
     /// Number of regular bins, `(hi_exp − lo_exp) · per_decade` (0 for bins that make no
     /// sense, which [`Accumulator::validate`] names).
     pub fn n_bins(&self) -> usize {
-        ((self.hi_exp as i64 - self.lo_exp as i64) * self.per_decade as i64).clamp(0, 1 << 40) as usize
+        ((self.hi_exp as i64 - self.lo_exp as i64) * self.per_decade as i64).clamp(0, 1 << 40)
+            as usize
     }
 
     /// The regular bins held: the first one's index and the counts from it on (the first
@@ -234,7 +243,11 @@ impl LogHistogram {
 
     /// Adds another histogram with the same bins.
     pub fn merge(&mut self, other: &LogHistogram) {
-        assert_eq!((self.lo_exp, self.hi_exp, self.per_decade), (other.lo_exp, other.hi_exp, other.per_decade), "histogram bins differ");
+        assert_eq!(
+            (self.lo_exp, self.hi_exp, self.per_decade),
+            (other.lo_exp, other.hi_exp, other.per_decade),
+            "histogram bins differ"
+        );
         self.underflow += other.underflow;
         self.overflow += other.overflow;
         if other.counts.is_empty() {
@@ -295,8 +308,9 @@ impl F32Slots {
     pub fn of(h: &LogHistogram) -> Self {
         let thresholds = h.f32_thresholds();
         assert!(thresholds.len() < u16::MAX as usize, "too many bins for the table");
-        let start =
-            (0..=(f32::INFINITY.to_bits() >> 16)).map(|i| thresholds.partition_point(|&u| u <= f32::from_bits(i << 16)) as u16).collect();
+        let start = (0..=(f32::INFINITY.to_bits() >> 16))
+            .map(|i| thresholds.partition_point(|&u| u <= f32::from_bits(i << 16)) as u16)
+            .collect();
         F32Slots { thresholds, start }
     }
 
@@ -351,7 +365,11 @@ impl StepHistogram {
 
     /// Adds another histogram with the same bins.
     pub fn merge(&mut self, other: &StepHistogram) {
-        assert_eq!((self.width, self.counts.len()), (other.width, other.counts.len()), "histogram bins differ");
+        assert_eq!(
+            (self.width, self.counts.len()),
+            (other.width, other.counts.len()),
+            "histogram bins differ"
+        );
         for (a, b) in self.counts.iter_mut().zip(&other.counts) {
             *a += b;
         }
@@ -590,12 +608,19 @@ impl<const LIMBS: usize, const FRAC: u32> ScaledSum<LIMBS, FRAC> {
             Some(rest) => (true, rest),
             None => (false, text),
         };
-        if unit > FRAC || digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) || digits.len() > 20 * LIMBS {
+        if unit > FRAC
+            || digits.is_empty()
+            || !digits.bytes().all(|b| b.is_ascii_digit())
+            || digits.len() > 20 * LIMBS
+        {
             return None;
         }
         let mut m = [0u64; LIMBS];
         for chunk in digits.as_bytes().chunks(19) {
-            let (mul, add) = (10u128.pow(chunk.len() as u32), std::str::from_utf8(chunk).ok()?.parse::<u64>().ok()? as u128);
+            let (mul, add) = (
+                10u128.pow(chunk.len() as u32),
+                std::str::from_utf8(chunk).ok()?.parse::<u64>().ok()? as u128,
+            );
             let mut carry = add;
             for l in m.iter_mut() {
                 let cur = *l as u128 * mul + carry;
@@ -633,7 +658,10 @@ fn bit_length(limbs: &[u64]) -> u32 {
 
 /// Whether `x` can be a sum of paths' Φ: not negative, within [`ScaledSum::MAX_BITS`]
 /// (terms below 2^1024, at most 2^64 of them); else why not, naming the field `what`.
-fn sum_ok<const LIMBS: usize, const FRAC: u32>(x: &ScaledSum<LIMBS, FRAC>, what: &str) -> std::result::Result<(), String> {
+fn sum_ok<const LIMBS: usize, const FRAC: u32>(
+    x: &ScaledSum<LIMBS, FRAC>,
+    what: &str,
+) -> std::result::Result<(), String> {
     if x.is_negative() || x.exceeds_bits(ScaledSum::<LIMBS, FRAC>::MAX_BITS) {
         Err(format!("{what}: {:e} is not a sum of paths' Φ", x.value()))
     } else {
@@ -688,7 +716,8 @@ impl<'de, const LIMBS: usize, const FRAC: u32> Deserialize<'de> for ScaledSum<LI
             Form::Digits(t) => (t, -32),
             Form::Scaled { unit_exp, units } => (units, unit_exp),
         };
-        let unit = unit_exp.checked_neg().and_then(|u| u32::try_from(u).ok()).filter(|&u| u <= FRAC);
+        let unit =
+            unit_exp.checked_neg().and_then(|u| u32::try_from(u).ok()).filter(|&u| u <= FRAC);
         unit.and_then(|u| Self::from_digits(&text, u)).ok_or_else(|| {
             serde::de::Error::custom(format!("'{text}' is not a sum in 2^{unit_exp} units (allowed: units of 2^-{FRAC} or coarser)"))
         })
@@ -895,7 +924,13 @@ pub struct PathRow<'a> {
 impl Accumulator {
     /// An empty accumulator for `n_checkpoints` checkpoints of every `checkpoint_every`
     /// steps, `steps` in all.
-    pub fn new(eps: &[f64], collision_threshold: f64, dt: f64, steps: u64, n_checkpoints: usize) -> Self {
+    pub fn new(
+        eps: &[f64],
+        collision_threshold: f64,
+        dt: f64,
+        steps: u64,
+        n_checkpoints: usize,
+    ) -> Self {
         let cp = CheckpointStats::empty(eps.len());
         Accumulator {
             eps: eps.to_vec(),
@@ -955,7 +990,14 @@ impl Accumulator {
         self.checkpoints.par_chunks_mut(block_len).enumerate().for_each(|(b, block)| {
             for chunk in rows.chunks(ROWS) {
                 for (i, cp) in block.iter_mut().enumerate() {
-                    add_checkpoint_rows(cp, b * block_len + i, &below, &slots, chunk, checkpoint_every);
+                    add_checkpoint_rows(
+                        cp,
+                        b * block_len + i,
+                        &below,
+                        &slots,
+                        chunk,
+                        checkpoint_every,
+                    );
                 }
             }
         });
@@ -1048,13 +1090,21 @@ impl Accumulator {
     /// the paths allow, every histogram's total its count, every array of its length.
     /// Returns the field and what is wrong (for a file read back, e.g. a shard).
     pub fn validate(&self, paths: u64) -> std::result::Result<(), String> {
-        let total = |counts: &[u64], extra: &[u64], what: &str| -> std::result::Result<u64, String> {
-            counts.iter().chain(extra).try_fold(0u64, |a, &c| a.checked_add(c)).ok_or_else(|| format!("{what}: counts overflow"))
-        };
+        let total =
+            |counts: &[u64], extra: &[u64], what: &str| -> std::result::Result<u64, String> {
+                counts
+                    .iter()
+                    .chain(extra)
+                    .try_fold(0u64, |a, &c| a.checked_add(c))
+                    .ok_or_else(|| format!("{what}: counts overflow"))
+            };
         let log_ok = |h: &LogHistogram, what: &str| -> std::result::Result<u64, String> {
             let expected = (h.hi_exp as i64 - h.lo_exp as i64) * h.per_decade as i64;
             if h.per_decade == 0 || expected <= 0 || expected > 1 << 20 {
-                return Err(format!("{what}: no bins for exponents {}..{} at {} per decade", h.lo_exp, h.hi_exp, h.per_decade));
+                return Err(format!(
+                    "{what}: no bins for exponents {}..{} at {} per decade",
+                    h.lo_exp, h.hi_exp, h.per_decade
+                ));
             }
             let (first, counts) = h.span();
             if first.saturating_add(counts.len()) as i64 > expected {
@@ -1068,13 +1118,23 @@ impl Accumulator {
             }
             total(counts, &[h.underflow, h.overflow], what)
         };
-        let at_most = |v: u64, max: u64, what: &str| if v > max { Err(format!("{what} = {v} exceeds {max}")) } else { Ok(()) };
+        let at_most = |v: u64, max: u64, what: &str| {
+            if v > max {
+                Err(format!("{what} = {v} exceeds {max}"))
+            } else {
+                Ok(())
+            }
+        };
         let n_eps = self.eps.len();
         if self.paths != paths {
             return Err(format!("paths = {} where the file holds {paths}", self.paths));
         }
         if self.converged.len() != n_eps || self.hits.len() != n_eps {
-            return Err(format!("converged/hits hold {}/{} entries for {n_eps} thresholds", self.converged.len(), self.hits.len()));
+            return Err(format!(
+                "converged/hits hold {}/{} entries for {n_eps} thresholds",
+                self.converged.len(),
+                self.hits.len()
+            ));
         }
         at_most(self.failed, paths, "failed")?;
         let ok = paths - self.failed;
@@ -1094,13 +1154,20 @@ impl Accumulator {
             if h.width == 0 || h.counts.is_empty() {
                 return Err(format!("hits[{k}]: {} bins of width {}", h.counts.len(), h.width));
             }
-            at_most(total(&h.counts, &[], &format!("hits[{k}]"))?, ok, &format!("hits[{k}] total"))?;
+            at_most(
+                total(&h.counts, &[], &format!("hits[{k}]"))?,
+                ok,
+                &format!("hits[{k}] total"),
+            )?;
         }
         for (c, cp) in self.checkpoints.iter().enumerate() {
             let n = log_ok(&cp.phi, &format!("checkpoints[{c}].phi"))?;
             at_most(n, paths, &format!("checkpoints[{c}].phi total"))?;
             if cp.below.len() != n_eps {
-                return Err(format!("checkpoints[{c}].below holds {} entries for {n_eps} thresholds", cp.below.len()));
+                return Err(format!(
+                    "checkpoints[{c}].below holds {} entries for {n_eps} thresholds",
+                    cp.below.len()
+                ));
             }
             for (k, &b) in cp.below.iter().enumerate() {
                 at_most(b, n, &format!("checkpoints[{c}].below[{k}]"))?;
@@ -1116,7 +1183,10 @@ impl Accumulator {
         let shape = |a: &Accumulator| {
             (
                 a.eps.clone(),
-                a.checkpoints.iter().map(|c| (c.phi.lo_exp, c.phi.hi_exp, c.phi.per_decade)).collect::<Vec<_>>(),
+                a.checkpoints
+                    .iter()
+                    .map(|c| (c.phi.lo_exp, c.phi.hi_exp, c.phi.per_decade))
+                    .collect::<Vec<_>>(),
                 (a.final_phi.lo_exp, a.final_phi.hi_exp, a.final_phi.per_decade),
                 (a.min_edge.lo_exp, a.min_edge.hi_exp, a.min_edge.per_decade),
                 a.hits.iter().map(|h| (h.width, h.counts.len())).collect::<Vec<_>>(),
@@ -1125,16 +1195,26 @@ impl Accumulator {
         if shape(self) != shape(other) {
             // Φ's bins are this build's, not the scenario's: say so where they differ.
             let bins = |h: &LogHistogram| (h.lo_exp, h.hi_exp, h.per_decade);
-            if let Some(h) = other.checkpoints.iter().map(|c| &c.phi).chain([&other.final_phi]).find(|h| bins(h) != bins(&self.final_phi)) {
+            if let Some(h) = other
+                .checkpoints
+                .iter()
+                .map(|c| &c.phi)
+                .chain([&other.final_phi])
+                .find(|h| bins(h) != bins(&self.final_phi))
+            {
                 return Err(format!(
                     "its Φ histograms have bins from 1e{} to 1e{} at {} per decade where this version's run from 1e{} to 1e{} at {} \
                      (written by another version of formation-ensemble: run it again with this one)",
                     h.lo_exp, h.hi_exp, h.per_decade, self.final_phi.lo_exp, self.final_phi.hi_exp, self.final_phi.per_decade
                 ));
             }
-            return Err("its thresholds, checkpoints or histogram bins differ from the scenario's".into());
+            return Err(
+                "its thresholds, checkpoints or histogram bins differ from the scenario's".into()
+            );
         }
-        if self.dt.to_bits() != other.dt.to_bits() || self.collision_threshold.to_bits() != other.collision_threshold.to_bits() {
+        if self.dt.to_bits() != other.dt.to_bits()
+            || self.collision_threshold.to_bits() != other.collision_threshold.to_bits()
+        {
             return Err("its dt or collision threshold differs from the scenario's".into());
         }
         Ok(())
@@ -1270,9 +1350,14 @@ pub fn ks_exact_p(d: f64, n: usize, m: usize) -> f64 {
                 continue;
             }
             // From (i − 1, j) by an x: n − i + 1 x's and m − j y's were left.
-            let from_x = if i > 0 { u[j] * (n - i + 1) as f64 / (n - i + 1 + m - j) as f64 } else { 0.0 };
+            let from_x =
+                if i > 0 { u[j] * (n - i + 1) as f64 / (n - i + 1 + m - j) as f64 } else { 0.0 };
             // From (i, j − 1) by a y: n − i x's and m − j + 1 y's were left.
-            let from_y = if j > 0 { u[j - 1] * (m - j + 1) as f64 / (n - i + m - j + 1) as f64 } else { 0.0 };
+            let from_y = if j > 0 {
+                u[j - 1] * (m - j + 1) as f64 / (n - i + m - j + 1) as f64
+            } else {
+                0.0
+            };
             u[j] = if i == 0 && j == 0 { 1.0 } else { from_x + from_y };
         }
     }
@@ -1365,7 +1450,11 @@ mod tests {
         }
         let (first, counts) = h.span();
         assert_eq!(first, 1600);
-        assert!(counts.len() <= 100 && counts[0] > 0 && counts[counts.len() - 1] > 0, "{}", counts.len());
+        assert!(
+            counts.len() <= 100 && counts[0] > 0 && counts[counts.len() - 1] > 0,
+            "{}",
+            counts.len()
+        );
         // A count below the span and one above widen it; counts of 0 do not.
         let mut wide = h.clone();
         wide.add(1e-3);
@@ -1374,7 +1463,10 @@ mod tests {
         wide.add_to_slot(2300, 0);
         assert_eq!(wide.span().0, 1300);
         assert_eq!(wide.span().0 + wide.span().1.len(), 2001);
-        assert_eq!((wide.count(1300), wide.count(2000), wide.count(1450), wide.total()), (1, 1, 0, 502));
+        assert_eq!(
+            (wide.count(1300), wide.count(2000), wide.count(1450), wide.total()),
+            (1, 1, 0, 502)
+        );
         // Merging in either order gives the same fields, so the same file.
         let mut low = LogHistogram::default();
         low.add(1e-3);
@@ -1388,7 +1480,10 @@ mod tests {
         assert_eq!(a, wide);
         assert_eq!(b, wide);
         assert_eq!(serde_json::to_string(&a).unwrap(), serde_json::to_string(&b).unwrap());
-        assert_eq!(serde_json::from_str::<LogHistogram>(&serde_json::to_string(&a).unwrap()).unwrap(), a);
+        assert_eq!(
+            serde_json::from_str::<LogHistogram>(&serde_json::to_string(&a).unwrap()).unwrap(),
+            a
+        );
     }
 
     #[test]
@@ -1401,7 +1496,9 @@ mod tests {
         h.add(3e-7);
         h.add(0.0);
         let dense: Vec<u64> = (0..h.n_bins()).map(|k| h.count(k)).collect();
-        let old = format!(r#"{{"lo_exp":-16,"hi_exp":38,"per_decade":100,"counts":{dense:?},"underflow":1,"overflow":0}}"#);
+        let old = format!(
+            r#"{{"lo_exp":-16,"hi_exp":38,"per_decade":100,"counts":{dense:?},"underflow":1,"overflow":0}}"#
+        );
         let read: LogHistogram = serde_json::from_str(&old).unwrap();
         assert_eq!(read, h);
         // Zero ends and an empty histogram too.
@@ -1437,7 +1534,17 @@ mod tests {
     #[test]
     fn counts_past_the_last_bin_are_refused_by_name() {
         let mut acc = Accumulator::new(&[0.1], 0.05, 0.01, 100, 2);
-        acc.add(&PathRow { phi: &[0.5, 0.05], final_phi: 0.05, hit_step: &[Some(3)], min_edge: 0.5, failed: false, final_step: 100 }, 50);
+        acc.add(
+            &PathRow {
+                phi: &[0.5, 0.05],
+                final_phi: 0.05,
+                hit_step: &[Some(3)],
+                min_edge: 0.5,
+                failed: false,
+                final_step: 100,
+            },
+            50,
+        );
         acc.validate(1).unwrap();
         let mut text = serde_json::to_value(&acc).unwrap();
         text["checkpoints"][1]["phi"]["first"] = serde_json::json!(5400);
@@ -1452,7 +1559,17 @@ mod tests {
             let v = (k * 7919 - 4_000_000) as f64 + 0.5;
             [v, v - 1e-6, v + 1e-6, v.next_up(), v.next_down()]
         });
-        let edges = [0.0, -0.0, 4503599627370495.5, 4503599627370496.0, -4503599627370495.5, 9.3e18, -9.3e18, 1e30, f64::NAN];
+        let edges = [
+            0.0,
+            -0.0,
+            4503599627370495.5,
+            4503599627370496.0,
+            -4503599627370495.5,
+            9.3e18,
+            -9.3e18,
+            1e30,
+            f64::NAN,
+        ];
         for v in halves.chain(edges) {
             let x = v / FixedSum::SCALE;
             let mut s = FixedSum::default();
@@ -1492,15 +1609,35 @@ mod tests {
     fn fixed_sums_hold_any_finite_value_in_any_order() {
         // Φ of blown-up paths (past 4e28, where an i128 of 2^-32 units wrapped), with
         // ordinary ones, f64's largest and a value with bits below 2^-32.
-        let xs = [3.0552221e34, 6.2266206e34, 18.5, 1e-12, 1.7976931348623157e308, 2.5, 4.1e28, 1.0 + 2f64.powi(-40)];
+        let xs = [
+            3.0552221e34,
+            6.2266206e34,
+            18.5,
+            1e-12,
+            1.7976931348623157e308,
+            2.5,
+            4.1e28,
+            1.0 + 2f64.powi(-40),
+        ];
         let sum_of = |order: &[usize]| sum_in_order::<18, 32>(&xs, order);
         let forward: FixedSum = order_free_sum(&xs);
         // Without f64::MAX the value is the real sum, to f64's precision.
         let finite = sum_of(&[0, 1, 2, 3, 5, 6, 7]);
         let exact = 3.0552221e34 + 6.2266206e34 + 4.1e28 + 22.0;
         assert!((finite.value() / exact - 1.0).abs() < 1e-15, "{}", finite.value());
-        assert!(!finite.is_negative() && finite.units().is_none() && finite.exceeds_bits(140) && !finite.exceeds_bits(160));
-        assert!(forward.value() == f64::MAX && forward.exceeds_bits(1050) && !forward.exceeds_bits(1100), "{}", forward.value());
+        assert!(
+            !finite.is_negative()
+                && finite.units().is_none()
+                && finite.exceeds_bits(140)
+                && !finite.exceeds_bits(160)
+        );
+        assert!(
+            forward.value() == f64::MAX
+                && forward.exceeds_bits(1050)
+                && !forward.exceeds_bits(1100),
+            "{}",
+            forward.value()
+        );
         // Adding the negatives takes it back to 0 (non-finite values add nothing).
         let mut back = finite;
         [0, 1, 2, 3, 5, 6, 7].iter().for_each(|&i| back.add(-xs[i]));
@@ -1527,11 +1664,29 @@ mod tests {
         let mut small = FixedSum::default();
         small.add(0.75);
         assert_eq!(serde_json::to_string(&small).unwrap(), r#""3221225472""#);
-        assert_eq!(serde_json::to_string(&big).unwrap(), r#""267431318415998971635235508796889329022533632""#);
-        assert_eq!(serde_json::to_string(&FixedSum::from_units(u128::MAX)).unwrap(), format!(r#""{}""#, u128::MAX));
+        assert_eq!(
+            serde_json::to_string(&big).unwrap(),
+            r#""267431318415998971635235508796889329022533632""#
+        );
+        assert_eq!(
+            serde_json::to_string(&FixedSum::from_units(u128::MAX)).unwrap(),
+            format!(r#""{}""#, u128::MAX)
+        );
         // Files written when the sum was an i128 hold its digits.
-        assert_eq!(serde_json::from_str::<FixedSum>(r#""-170141183460469231731687303715884105728""#).unwrap().units(), Some(i128::MIN));
-        for bad in [r#""""#, r#""-""#, r#""12a""#, r#""+5""#, r#""1e5""#, &format!(r#""{}""#, "9".repeat(400))] {
+        assert_eq!(
+            serde_json::from_str::<FixedSum>(r#""-170141183460469231731687303715884105728""#)
+                .unwrap()
+                .units(),
+            Some(i128::MIN)
+        );
+        for bad in [
+            r#""""#,
+            r#""-""#,
+            r#""12a""#,
+            r#""+5""#,
+            r#""1e5""#,
+            &format!(r#""{}""#, "9".repeat(400)),
+        ] {
             assert!(serde_json::from_str::<FixedSum>(bad).is_err(), "{bad}");
         }
     }
@@ -1540,7 +1695,16 @@ mod tests {
     fn exact_sums_keep_every_bit_of_every_term_in_any_order() {
         // Φ(T) of paths that all ended near 1e-27 (a sum in 2^-32 units rounded each to 0),
         // with subnormals, f64's largest and a blown-up path's.
-        let xs = [1.078e-27, 1.192e-27, 5e-324, 2.2250738585072014e-308, 1.7976931348623157e308, 3.0552221e34, 0.75, 1e-12];
+        let xs = [
+            1.078e-27,
+            1.192e-27,
+            5e-324,
+            2.2250738585072014e-308,
+            1.7976931348623157e308,
+            3.0552221e34,
+            0.75,
+            1e-12,
+        ];
         let sum_of = |order: &[usize]| sum_in_order::<35, 1074>(&xs, order);
         let forward: ExactSum = order_free_sum(&xs);
         assert_eq!(forward.value(), f64::MAX);
@@ -1569,7 +1733,15 @@ mod tests {
     #[test]
     fn fixed_sums_of_any_unit_round_half_away_from_zero() {
         // 2^-32 units through the bits as through the fast path.
-        for x in [1.5 / FixedSum::SCALE, 2.5 / FixedSum::SCALE, -2.5 / FixedSum::SCALE, 0.49999 / FixedSum::SCALE, 3e-20, 1e-300, 5e-324] {
+        for x in [
+            1.5 / FixedSum::SCALE,
+            2.5 / FixedSum::SCALE,
+            -2.5 / FixedSum::SCALE,
+            0.49999 / FixedSum::SCALE,
+            3e-20,
+            1e-300,
+            5e-324,
+        ] {
             let mut s = FixedSum::default();
             s.add(x);
             assert_eq!(s.units(), FixedSum::small_units(x).map(|t| t as i128), "{x:e}");
@@ -1590,7 +1762,10 @@ mod tests {
         assert_eq!(serde_json::from_str::<ExactSum>(&text).unwrap(), s);
         let mut negative = ExactSum::default();
         negative.add(-1.5e300);
-        assert_eq!(serde_json::from_str::<ExactSum>(&serde_json::to_string(&negative).unwrap()).unwrap(), negative);
+        assert_eq!(
+            serde_json::from_str::<ExactSum>(&serde_json::to_string(&negative).unwrap()).unwrap(),
+            negative
+        );
         // Σ Φ(T) as files wrote it before (2^-32 units): the same value, exactly.
         for x in [0.75, 6.2266206e34, 1.7976931348623157e308] {
             let mut old = FixedSum::default();
@@ -1599,12 +1774,21 @@ mod tests {
             let mut new = ExactSum::default();
             new.add(x);
             new.add(x);
-            assert_eq!(serde_json::from_str::<ExactSum>(&serde_json::to_string(&old).unwrap()).unwrap(), new, "{x}");
+            assert_eq!(
+                serde_json::from_str::<ExactSum>(&serde_json::to_string(&old).unwrap()).unwrap(),
+                new,
+                "{x}"
+            );
         }
         assert_eq!(serde_json::from_str::<ExactSum>(r#""-3221225472""#).unwrap().value(), -0.75);
         // A finer unit than the sum's, or digits that do not fit, are refused.
-        let e = serde_json::from_str::<FixedSum>(r#"{"unit_exp":-1074,"units":"1"}"#).unwrap_err().to_string();
-        assert!(e.contains("'1' is not a sum in 2^-1074 units (allowed: units of 2^-32 or coarser)"), "{e}");
+        let e = serde_json::from_str::<FixedSum>(r#"{"unit_exp":-1074,"units":"1"}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("'1' is not a sum in 2^-1074 units (allowed: units of 2^-32 or coarser)"),
+            "{e}"
+        );
         for bad in [
             r#"{"unit_exp":-1074,"units":"12a"}"#.to_string(),
             r#"{"unit_exp":-9223372036854775808,"units":"1"}"#.to_string(),
@@ -1629,7 +1813,10 @@ mod tests {
         }
         // …across the whole range, subnormals, ∞ and each table cell's first value
         // included, and what underflows.
-        for b in (0..=f32::INFINITY.to_bits()).step_by(4099).chain((0..=f32::INFINITY.to_bits()).step_by(1 << 16)) {
+        for b in (0..=f32::INFINITY.to_bits())
+            .step_by(4099)
+            .chain((0..=f32::INFINITY.to_bits()).step_by(1 << 16))
+        {
             let x = f32::from_bits(b);
             assert_eq!(table.slot(x), h.slot(x as f64), "{x:e}");
         }
@@ -1701,7 +1888,11 @@ mod tests {
         // The blocks of checkpoints depend on the threads; the statistics do not.
         for threads in [1, 3, 7] {
             let mut other = empty.clone();
-            rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| other.add_checkpoints_of(&rows, every));
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| other.add_checkpoints_of(&rows, every));
             assert_eq!(other, one_by_one, "{threads} threads");
         }
         assert!(together.checkpoints.iter().all(|c| c.phi.total() > 0));
@@ -1713,7 +1904,9 @@ mod tests {
         for e in [0.1, 0.01, 1e-3, 0.5, 1.0, 1e-40, 3.5e38, 1e300] {
             let t = f32_below_threshold(e);
             for d in -3i64..=3 {
-                let x = f32::from_bits((t.to_bits() as i64 + d).clamp(0, f32::INFINITY.to_bits() as i64) as u32);
+                let x = f32::from_bits(
+                    (t.to_bits() as i64 + d).clamp(0, f32::INFINITY.to_bits() as i64) as u32,
+                );
                 assert_eq!(x < t, (x as f64) < e, "{x:e} vs {e:e}");
             }
         }
@@ -1737,11 +1930,27 @@ mod tests {
         let rows: Vec<(Vec<f32>, f64, Vec<Option<u64>>, f64, bool)> = (0..500)
             .map(|k| {
                 let x = ((k * 7919) % 1000) as f64 / 1000.0;
-                (vec![1.0 + x as f32, x as f32, (x * x) as f32], x * x * 0.01, vec![Some(k % 50), None], 0.01 + x, k % 97 == 0)
+                (
+                    vec![1.0 + x as f32, x as f32, (x * x) as f32],
+                    x * x * 0.01,
+                    vec![Some(k % 50), None],
+                    0.01 + x,
+                    k % 97 == 0,
+                )
             })
             .collect();
         let add = |acc: &mut Accumulator, r: &(Vec<f32>, f64, Vec<Option<u64>>, f64, bool)| {
-            acc.add(&PathRow { phi: &r.0, final_phi: r.1, hit_step: &r.2, min_edge: r.3, failed: r.4, final_step: 100 }, 50)
+            acc.add(
+                &PathRow {
+                    phi: &r.0,
+                    final_phi: r.1,
+                    hit_step: &r.2,
+                    min_edge: r.3,
+                    failed: r.4,
+                    final_step: 100,
+                },
+                50,
+            )
         };
         let mut whole = Accumulator::new(&[0.01, 0.001], 0.05, 0.1, 100, 3);
         rows.iter().for_each(|r| add(&mut whole, r));
@@ -1753,9 +1962,11 @@ mod tests {
         assert!(b == whole, "merged and whole accumulations differ");
         // An empty accumulator (infinite minima) survives JSON.
         let empty = Accumulator::new(&[0.01], 0.05, 0.1, 100, 3);
-        let back: Accumulator = serde_json::from_str(&serde_json::to_string(&empty).unwrap()).unwrap();
+        let back: Accumulator =
+            serde_json::from_str(&serde_json::to_string(&empty).unwrap()).unwrap();
         assert!(back == empty, "an empty accumulator changed in JSON");
-        let back: Accumulator = serde_json::from_str(&serde_json::to_string(&whole).unwrap()).unwrap();
+        let back: Accumulator =
+            serde_json::from_str(&serde_json::to_string(&whole).unwrap()).unwrap();
         assert!(back == whole, "an accumulator changed in JSON");
         assert_eq!(whole.failed, 6);
     }
@@ -1800,16 +2011,20 @@ mod tests {
                 if mask.count_ones() as usize != n {
                     continue;
                 }
-                let x: Vec<f64> = (0..n + m).filter(|k| mask >> k & 1 == 1).map(|k| k as f64).collect();
-                let y: Vec<f64> = (0..n + m).filter(|k| mask >> k & 1 == 0).map(|k| k as f64).collect();
+                let x: Vec<f64> =
+                    (0..n + m).filter(|k| mask >> k & 1 == 1).map(|k| k as f64).collect();
+                let y: Vec<f64> =
+                    (0..n + m).filter(|k| mask >> k & 1 == 0).map(|k| k as f64).collect();
                 all += 1;
                 reach += (ks_two_sample(&x, &y).0 >= d_obs - 1e-12) as u64;
             }
             reach as f64 / all as f64
         };
         for (n, m) in [(1, 1), (2, 3), (5, 5), (4, 7), (6, 6)] {
-            let mut ds: Vec<f64> =
-                (0..=n * m).map(|k| k as f64 / (n * m) as f64).filter(|&d| d * n.min(m) as f64 >= 0.999 / n.max(m) as f64).collect();
+            let mut ds: Vec<f64> = (0..=n * m)
+                .map(|k| k as f64 / (n * m) as f64)
+                .filter(|&d| d * n.min(m) as f64 >= 0.999 / n.max(m) as f64)
+                .collect();
             ds.dedup();
             for d in ds {
                 let (want, got) = (brute(n, m, d), ks_exact_p(d, n, m));

@@ -26,7 +26,9 @@ use crate::scenario::Resolved;
 use crate::stats::ks_two_sample;
 
 /// Which check to apply.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum CheckMode {
     /// Pathwise when no reference path nears a collision, else distribution.
@@ -73,10 +75,18 @@ impl VerifyOptions {
     pub fn check(&self) -> crate::error::Result<()> {
         use crate::error::Error;
         if !(self.path_tolerance.is_finite() && self.path_tolerance > 0.0) {
-            return Err(Error::invalid("--tolerance", crate::error::show_num(self.path_tolerance), "a finite number > 0, e.g. 2e-4"));
+            return Err(Error::invalid(
+                "--tolerance",
+                crate::error::show_num(self.path_tolerance),
+                "a finite number > 0, e.g. 2e-4",
+            ));
         }
         if !(self.ks_alpha > 0.0 && self.ks_alpha < 1.0) {
-            return Err(Error::invalid("--ks-alpha", crate::error::show_num(self.ks_alpha), "a level in (0, 1), e.g. 0.01"));
+            return Err(Error::invalid(
+                "--ks-alpha",
+                crate::error::show_num(self.ks_alpha),
+                "a level in (0, 1), e.g. 0.01",
+            ));
         }
         Ok(())
     }
@@ -140,7 +150,8 @@ impl VerifyReport {
 pub fn memory_bytes(res: &Resolved) -> u64 {
     let checkpoints = res.grid.n_checkpoints() as u64;
     let coords = res.system.n_coords() as u64;
-    let per_path = checkpoints * (4 + 8 + 8) + coords * (4 + 8) + std::mem::size_of::<PathRecord>() as u64;
+    let per_path =
+        checkpoints * (4 + 8 + 8) + coords * (4 + 8) + std::mem::size_of::<PathRecord>() as u64;
     res.scenario.paths * per_path + crate::runner::statistics_bytes(res)
 }
 
@@ -172,7 +183,12 @@ pub fn reference_records(res: &Resolved, first: u32, count: u32) -> Vec<PathReco
 
 /// [`reference_records`] reporting path-steps done to `progress`; None when it asked
 /// to stop.
-pub fn reference_records_with(res: &Resolved, first: u32, count: u32, progress: &Progress<'_>) -> Option<Vec<PathRecord>> {
+pub fn reference_records_with(
+    res: &Resolved,
+    first: u32,
+    count: u32,
+    progress: &Progress<'_>,
+) -> Option<Vec<PathRecord>> {
     simulate_paths(res, first, &sample_initial_conditions(res, first, count), progress)
 }
 
@@ -186,7 +202,12 @@ fn rel(a: f64, b: f64) -> f64 {
 
 /// Compares an engine's batches (in path order, from path 0) with reference records of
 /// the same paths.
-pub fn compare(res: &Resolved, batches: &[BatchResult], reference: &[PathRecord], opts: &VerifyOptions) -> VerifyReport {
+pub fn compare(
+    res: &Resolved,
+    batches: &[BatchResult],
+    reference: &[PathRecord],
+    opts: &VerifyOptions,
+) -> VerifyReport {
     let n_ck = res.grid.n_checkpoints();
     let times = res.grid.checkpoint_times();
     let mut devs: Vec<Vec<f64>> = vec![Vec::new(); n_ck];
@@ -225,12 +246,22 @@ pub fn compare(res: &Resolved, batches: &[BatchResult], reference: &[PathRecord]
             let (_, pg, cg) = eng.convergence(k);
             let (_, pc, cc) = cpu.convergence(k);
             let inside = |x: f64, ci: (f64, f64)| x >= ci.0 - 1e-12 && x <= ci.1 + 1e-12;
-            FractionCheck { eps: res.record.eps[k], engine: (pg, cg), reference: (pc, cc), agree: inside(pg, cc) && inside(pc, cg) }
+            FractionCheck {
+                eps: res.record.eps[k],
+                engine: (pg, cg),
+                reference: (pc, cc),
+                agree: inside(pg, cc) && inside(pc, cg),
+            }
         })
         .collect();
-    let engine_finals: Vec<f64> =
-        batches.iter().flat_map(|b| b.final_phi.iter().zip(&b.stats).filter(|(_, st)| st.failed == 0).map(|(&f, _)| f)).collect();
-    let ref_finals: Vec<f64> = reference.iter().filter(|r| !r.failed).map(|r| r.final_phi).collect();
+    let engine_finals: Vec<f64> = batches
+        .iter()
+        .flat_map(|b| {
+            b.final_phi.iter().zip(&b.stats).filter(|(_, st)| st.failed == 0).map(|(&f, _)| f)
+        })
+        .collect();
+    let ref_finals: Vec<f64> =
+        reference.iter().filter(|r| !r.failed).map(|r| r.final_phi).collect();
     let ks = ks_two_sample(&engine_finals, &ref_finals);
     let thr = res.record.collision_threshold;
     let near = reference.iter().filter(|r| r.min_edge_length < thr).count();
@@ -253,7 +284,10 @@ pub fn compare(res: &Resolved, batches: &[BatchResult], reference: &[PathRecord]
         CheckMode::Pathwise => {
             let worst = max_rel.iter().copied().fold(0.0, f64::max);
             if worst > opts.path_tolerance {
-                failures.push(format!("Φ deviates by up to {worst:.3e} relative (tolerance {:.1e})", opts.path_tolerance));
+                failures.push(format!(
+                    "Φ deviates by up to {worst:.3e} relative (tolerance {:.1e})",
+                    opts.path_tolerance
+                ));
             }
             if min_edge_max_rel > opts.path_tolerance {
                 failures.push(format!(
@@ -309,7 +343,11 @@ pub fn philox_check(ctx: &crate::gpu::GpuContext, res: &Resolved) -> crate::Resu
     for p in 0..paths {
         for s in 0..steps {
             for b in 0..blocks.min(16) {
-                queries.push(PhiloxQuery { ctr: [p, s, b, crate::rng::STREAM_NOISE], key, pad: [0; 2] });
+                queries.push(PhiloxQuery {
+                    ctr: [p, s, b, crate::rng::STREAM_NOISE],
+                    key,
+                    pad: [0; 2],
+                });
             }
         }
     }
@@ -357,7 +395,11 @@ mod tests {
         let own = batch_from_records(&res, 0, &reference);
         let r = compare(&res, &[own], &reference, &VerifyOptions::default());
         let floor = 2f64.powi(-24);
-        assert!(r.max_rel.iter().all(|&d| d <= floor) && r.max_rel.iter().any(|&d| d > 0.0), "{:?}", r.max_rel);
+        assert!(
+            r.max_rel.iter().all(|&d| d <= floor) && r.max_rel.iter().any(|&d| d > 0.0),
+            "{:?}",
+            r.max_rel
+        );
         assert!(r.min_edge_max_rel <= floor, "{}", r.min_edge_max_rel);
         assert_eq!((r.ks.0, r.failed_mismatch, r.compared_paths), (0.0, 0, 12));
         assert!(r.passed(), "{:?}", r.failures);

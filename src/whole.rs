@@ -118,7 +118,9 @@ pub fn deserialize_paths<'de, D: serde::Deserializer<'de>>(d: D) -> Result<u64, 
 }
 
 /// [`deserialize`] for an optional count or seed (absent or `null`: none).
-pub fn deserialize_option<'de, D: serde::Deserializer<'de>, T: WholeNumber>(d: D) -> Result<Option<T>, D::Error> {
+pub fn deserialize_option<'de, D: serde::Deserializer<'de>, T: WholeNumber>(
+    d: D,
+) -> Result<Option<T>, D::Error> {
     struct Opt<T>(std::marker::PhantomData<T>);
     impl<'de, T: WholeNumber> serde::de::Visitor<'de> for Opt<T> {
         type Value = Option<T>;
@@ -186,7 +188,10 @@ mod tests {
         ] {
             let e = parse::<u32>(text).unwrap_err();
             assert!(e.starts_with(problem), "{text}: {e}");
-            assert!(e.contains("(allowed: a whole number 0 ..= 4294967295, in digits or e.g. 1e6)"), "{text}: {e}");
+            assert!(
+                e.contains("(allowed: a whole number 0 ..= 4294967295, in digits or e.g. 1e6)"),
+                "{text}: {e}"
+            );
         }
         // Past 2^53 exponent form could stand for a rounded integer; digits are exact.
         assert!(parse::<u64>("1e16").unwrap_err().starts_with("too large for exponent form"));
@@ -200,20 +205,32 @@ mod tests {
     fn a_path_count_says_its_own_range() {
         assert_eq!(parse_paths("1e6"), Ok(1_000_000));
         assert_eq!(parse_paths("4294967295"), Ok(u32::MAX as u64));
-        for (text, problem) in [("1.5", "not a whole number"), ("0", "too small"), ("4294967296", "too large"), ("-2", "negative")] {
+        for (text, problem) in [
+            ("1.5", "not a whole number"),
+            ("0", "too small"),
+            ("4294967296", "too large"),
+            ("-2", "negative"),
+        ] {
             let e = parse_paths(text).unwrap_err();
             assert!(e.starts_with(problem), "{text}: {e}");
-            assert!(e.ends_with("(allowed: a whole number 1 ..= 4294967295, in digits or e.g. 1e6)"), "{text}: {e}");
+            assert!(
+                e.ends_with("(allowed: a whole number 1 ..= 4294967295, in digits or e.g. 1e6)"),
+                "{text}: {e}"
+            );
         }
         #[derive(serde::Deserialize)]
         struct P {
             #[serde(deserialize_with = "deserialize_paths")]
             paths: u64,
         }
-        let read = |t: &str| toml::from_str::<P>(t).map(|p| p.paths).map_err(|e| e.message().to_string());
+        let read =
+            |t: &str| toml::from_str::<P>(t).map(|p| p.paths).map_err(|e| e.message().to_string());
         assert_eq!(read("paths = 1e4"), Ok(10_000));
         let e = read("paths = 2.5").unwrap_err();
-        assert!(e.starts_with("not a whole number (allowed: a whole number 1 ..= 4294967295"), "{e}");
+        assert!(
+            e.starts_with("not a whole number (allowed: a whole number 1 ..= 4294967295"),
+            "{e}"
+        );
         assert!(read("paths = 0").unwrap_err().starts_with("too small"));
     }
 
@@ -227,15 +244,23 @@ mod tests {
 
     #[test]
     fn files_take_the_same_whole_numbers_as_the_command_line() {
-        let read = |t: &str| toml::from_str::<Counts>(t).map(|c| (c.n, c.m)).map_err(|e| e.message().to_string());
+        let read = |t: &str| {
+            toml::from_str::<Counts>(t).map(|c| (c.n, c.m)).map_err(|e| e.message().to_string())
+        };
         assert_eq!(read("n = 1e6"), Ok((1_000_000, None)));
         assert_eq!(read("n = 7\nm = 2.5e3"), Ok((7, Some(2500))));
         assert_eq!(read("n = 1_000"), Ok((1000, None)));
-        for (text, problem) in
-            [("n = 1.5", "not a whole number"), ("n = -3", "negative"), ("n = 5e9", "too large"), ("n = 1\nm = -1.0", "negative")]
-        {
+        for (text, problem) in [
+            ("n = 1.5", "not a whole number"),
+            ("n = -3", "negative"),
+            ("n = 5e9", "too large"),
+            ("n = 1\nm = -1.0", "negative"),
+        ] {
             let e = read(text).unwrap_err();
-            assert!(e.starts_with(problem) && e.contains("(allowed: a whole number"), "{text}: {e}");
+            assert!(
+                e.starts_with(problem) && e.contains("(allowed: a whole number"),
+                "{text}: {e}"
+            );
         }
         assert!(read("n = \"10\"").unwrap_err().contains("expected a whole number"));
         let json: Counts = serde_json::from_str(r#"{"n": 12, "m": null}"#).unwrap();

@@ -9,13 +9,30 @@ use std::process::Command;
 #[test]
 fn small_run_prints_a_summary() {
     for backend in ["cpu", "reference"] {
-        let o = ensemble(&["--paths", "8", "--graph", "circle", "--t-end", "50", "--quiet", "--backend", backend]);
+        let o = ensemble(&[
+            "--paths",
+            "8",
+            "--graph",
+            "circle",
+            "--t-end",
+            "50",
+            "--quiet",
+            "--backend",
+            backend,
+        ]);
         let (out, err) = text(&o);
         assert!(o.status.success(), "{err}");
         assert!(out.contains("paths: 8 of 8, 0 failed"), "{out}");
         assert!(out.contains("ε = 0.01"), "{out}");
         assert!(out.contains("deterministic system"), "{out}");
-        assert!(out.contains(if backend == "cpu" { "backend: cpu (f32" } else { "backend: cpu-reference (f64" }), "{out}");
+        assert!(
+            out.contains(if backend == "cpu" {
+                "backend: cpu (f32"
+            } else {
+                "backend: cpu-reference (f64"
+            }),
+            "{out}"
+        );
         if backend == "cpu" {
             // The instruction set the lane kernel ran on is named.
             let isa = formation_ensemble::cpu::lanes::Isa::detect().name();
@@ -48,7 +65,8 @@ fn out_dir_holds_summary_json_and_csvs_with_documented_columns() {
     ]);
     let (_, err) = text(&o);
     assert!(o.status.success(), "{err}");
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     for key in [
         "schema",
         "program",
@@ -77,18 +95,29 @@ fn out_dir_holds_summary_json_and_csvs_with_documented_columns() {
     assert!(json["deterministic"]["runs"].as_array().unwrap().len() == 3);
     let ts = std::fs::read_to_string(dir.join("timeseries.csv")).unwrap();
     let mut lines = ts.lines();
-    assert_eq!(lines.next().unwrap(), "t,paths,q05,q25,q50,q75,q95,mean,frac_below_0.5,frac_below_0.1");
+    assert_eq!(
+        lines.next().unwrap(),
+        "t,paths,q05,q25,q50,q75,q95,mean,frac_below_0.5,frac_below_0.1"
+    );
     assert_eq!(lines.count(), 11);
     let paths = std::fs::read_to_string(dir.join("paths.csv")).unwrap();
     let mut lines = paths.lines();
-    assert_eq!(lines.next().unwrap(), "path,final_phi,hit_time_0.5,hit_time_0.1,min_edge_length,failed");
+    assert_eq!(
+        lines.next().unwrap(),
+        "path,final_phi,hit_time_0.5,hit_time_0.1,min_edge_length,failed"
+    );
     let rows: Vec<&str> = lines.collect();
     assert_eq!(rows.len(), 40);
     // paths.csv and summary.json tell the same story.
-    let converged = rows.iter().filter(|r| r.split(',').nth(1).unwrap().parse::<f64>().unwrap() < 0.5).count();
+    let converged =
+        rows.iter().filter(|r| r.split(',').nth(1).unwrap().parse::<f64>().unwrap() < 0.5).count();
     assert_eq!(json["convergence"][0]["converged"], converged as u64);
     // No temporary files are left behind.
-    assert!(std::fs::read_dir(&dir).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().ends_with(".tmp")));
+    assert!(std::fs::read_dir(&dir).unwrap().all(|e| !e
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .ends_with(".tmp")));
 }
 
 /// Every key path of a JSON value, as the schema doc names them: objects' keys joined
@@ -120,8 +149,14 @@ fn key_paths(v: &serde_json::Value, at: &str, out: &mut std::collections::BTreeS
 /// step-size check, paths.csv, and a step too long for the targets.
 #[test]
 fn every_key_of_summary_json_is_named_in_its_schema_doc() {
-    let formats = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/output-formats.md")).unwrap();
-    let doc = formats.split("\n## `summary.json`").nth(1).and_then(|s| s.split("\n## ").next()).expect("a summary.json section");
+    let formats =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/output-formats.md"))
+            .unwrap();
+    let doc = formats
+        .split("\n## `summary.json`")
+        .nth(1)
+        .and_then(|s| s.split("\n## ").next())
+        .expect("a summary.json section");
     let rows: Vec<(Vec<String>, &str)> = doc
         .lines()
         .filter(|l| l.starts_with("| `"))
@@ -138,12 +173,25 @@ fn every_key_of_summary_json_is_named_in_its_schema_doc() {
         let parts: Vec<&str> = path.split('.').collect();
         (1..=parts.len()).any(|n| {
             let (prefix, rest) = (parts[..n].join("."), &parts[n..]);
-            rows.iter().any(|(keys, row)| keys.contains(&prefix) && rest.iter().all(|r| row.contains(&format!("`{r}`"))))
+            rows.iter().any(|(keys, row)| {
+                keys.contains(&prefix) && rest.iter().all(|r| row.contains(&format!("`{r}`")))
+            })
         })
     };
     let mut paths = std::collections::BTreeSet::new();
     let (a, b) = (tmpdir("schema-doc"), tmpdir("schema-doc-unstable"));
-    let fixed = ["--paths", "20", "--graph", "circle", "--t-end", "20", "--dt", "0.02", "--dt-check", "--save-paths"];
+    let fixed = [
+        "--paths",
+        "20",
+        "--graph",
+        "circle",
+        "--t-end",
+        "20",
+        "--dt",
+        "0.02",
+        "--dt-check",
+        "--save-paths",
+    ];
     let unstable = [
         "--paths",
         "4",
@@ -161,11 +209,20 @@ fn every_key_of_summary_json_is_named_in_its_schema_doc() {
         "0.1",
     ];
     for (dir, args) in [(&a, &fixed[..]), (&b, &unstable[..])] {
-        ensemble_ok(&[args, &["--backend", "cpu", "--quiet", "--out", &dir.display().to_string()]].concat());
-        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+        ensemble_ok(
+            &[args, &["--backend", "cpu", "--quiet", "--out", &dir.display().to_string()]].concat(),
+        );
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
+                .unwrap();
         key_paths(&json, "", &mut paths);
     }
-    for must in ["deterministic.runs[].near_collisions[].edge", "dt_check.rows[].moved", "unstable_step.dt_lambda_max", "files.paths"] {
+    for must in [
+        "deterministic.runs[].near_collisions[].edge",
+        "dt_check.rows[].moved",
+        "unstable_step.dt_lambda_max",
+        "files.paths",
+    ] {
         assert!(paths.contains(must), "the runs wrote no {must}: {paths:?}");
     }
     let missing: Vec<&String> = paths.iter().filter(|p| !named(p)).collect();
@@ -180,7 +237,9 @@ fn same_seed_same_summary_on_any_thread_count_and_batch_size() {
     // 3100 paths: a 4096-path batch is accumulated in 2 or 3 parallel chunks, a 17-path
     // batch in one. The thread count from --threads or from RAYON_NUM_THREADS (which
     // --threads overrides).
-    for (threads, batch, flag) in [("1", "3", true), ("2", "4096", false), ("3", "4096", true), ("2", "17", false)] {
+    for (threads, batch, flag) in
+        [("1", "3", true), ("2", "4096", false), ("3", "4096", true), ("2", "17", false)]
+    {
         let dir = tmpdir(&format!("det-{threads}-{batch}"));
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_ensemble"));
         if flag {
@@ -210,10 +269,16 @@ fn same_seed_same_summary_on_any_thread_count_and_batch_size() {
             .output()
             .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+        let mut json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
+                .unwrap();
         // Everything but the timing and the thread count in the description.
         let desc = json["backend"]["description"].as_str().unwrap().to_string();
-        let says = if threads == "1" { ", 1 thread)".to_string() } else { format!(", {threads} threads)") };
+        let says = if threads == "1" {
+            ", 1 thread)".to_string()
+        } else {
+            format!(", {threads} threads)")
+        };
         assert!(desc.ends_with(&says), "{desc}");
         json["run"]["wall_s"] = 0.into();
         json["run"]["path_steps_per_s"] = 0.into();
@@ -240,10 +305,18 @@ fn scenario_files_presets_and_dump_round_trip() {
         // Each key the dump prints is written out in the shipped file, so a reader sees
         // every setting (a key left to its default would hide it).
         let keys = |t: &str| -> Vec<String> {
-            t.lines().filter(|l| !l.starts_with('#')).filter_map(|l| l.split_once(" = ")).map(|(k, _)| k.to_string()).collect()
+            t.lines()
+                .filter(|l| !l.starts_with('#'))
+                .filter_map(|l| l.split_once(" = "))
+                .map(|(k, _)| k.to_string())
+                .collect()
         };
         let shipped = std::fs::read_to_string(&file).unwrap();
-        assert_eq!(keys(&shipped), keys(&String::from_utf8_lossy(&b.stdout)), "{file} lacks a key --dump-scenario prints");
+        assert_eq!(
+            keys(&shipped),
+            keys(&String::from_utf8_lossy(&b.stdout)),
+            "{file} lacks a key --dump-scenario prints"
+        );
     }
     // A dumped scenario repeats the run exactly; the command line overrides the file.
     let o = ensemble(&[
@@ -266,7 +339,8 @@ fn scenario_files_presets_and_dump_round_trip() {
     std::fs::write(&file, &toml_text).unwrap();
     let again = ensemble(&["--scenario", &file.display().to_string(), "--dump-scenario"]);
     assert_eq!(String::from_utf8(again.stdout).unwrap(), toml_text);
-    let over = ensemble(&["--scenario", &file.display().to_string(), "--c2", "0.5", "--dump-scenario"]);
+    let over =
+        ensemble(&["--scenario", &file.display().to_string(), "--c2", "0.5", "--dump-scenario"]);
     assert!(String::from_utf8(over.stdout).unwrap().contains("c2 = 0.5"));
     // A bad key names itself and its line.
     std::fs::write(&file, "paths = 10\ncooling = 3\n").unwrap();
@@ -278,10 +352,17 @@ fn scenario_files_presets_and_dump_round_trip() {
     // the command line (not relative to the scenario file).
     std::fs::create_dir_all(dir.join("sub")).unwrap();
     std::fs::write(dir.join("edges.txt"), "0 1\n1 2\n2 3\n3 4\n").unwrap();
-    std::fs::write(dir.join("sub/s.toml"), "graph = \"file:edges.txt\"\npaths = 4\nt_end = 1\n").unwrap();
+    std::fs::write(dir.join("sub/s.toml"), "graph = \"file:edges.txt\"\npaths = 4\nt_end = 1\n")
+        .unwrap();
     let run_in = |cwd: &std::path::Path| {
         std::process::Command::new(env!("CARGO_BIN_EXE_ensemble"))
-            .args(["--scenario", &dir.join("sub/s.toml").display().to_string(), "--backend", "cpu", "--quiet"])
+            .args([
+                "--scenario",
+                &dir.join("sub/s.toml").display().to_string(),
+                "--backend",
+                "cpu",
+                "--quiet",
+            ])
             .current_dir(cwd)
             .output()
             .unwrap()
@@ -290,7 +371,11 @@ fn scenario_files_presets_and_dump_round_trip() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let o = run_in(&dir.join("sub"));
     assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--graph: cannot read edges.txt"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--graph: cannot read edges.txt"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 }
 
 #[test]
@@ -326,13 +411,34 @@ fn bad_input_names_the_field_and_exits_2() {
         (vec!["--paths".into(), "0".into()], "--paths"),
         (vec!["--init".into(), format!("file:{}", p(&nan_init))], "not a finite number"),
         (vec!["--init".into(), format!("file:{}", p(&wrong_dim))], "dimension is 2"),
-        (vec!["--dim".into(), "4".into(), "--targets".into(), "random".into(), "--init".into(), "gaussian".into()], "--dim"),
+        (
+            vec![
+                "--dim".into(),
+                "4".into(),
+                "--targets".into(),
+                "random".into(),
+                "--init".into(),
+                "gaussian".into(),
+            ],
+            "--dim",
+        ),
         (vec!["--eps".into(), "0.1,-2".into()], "--eps"),
         (vec!["--batch".into(), "0".into()], "--batch"),
-        (vec!["--threads".into(), "0".into()], "invalid --threads: 0 (allowed: an integer from 1 to 4096"),
+        (
+            vec!["--threads".into(), "0".into()],
+            "invalid --threads: 0 (allowed: an integer from 1 to 4096",
+        ),
         (vec!["--threads".into(), "4097".into()], "invalid --threads: 4097"),
         (
-            vec!["sweep".into(), "--c2".into(), "0.1,0.2".into(), "--out".into(), p(&dir.join("no-sweep")), "--threads".into(), "0".into()],
+            vec![
+                "sweep".into(),
+                "--c2".into(),
+                "0.1,0.2".into(),
+                "--out".into(),
+                p(&dir.join("no-sweep")),
+                "--threads".into(),
+                "0".into(),
+            ],
             "invalid --threads: 0",
         ),
         (vec!["--rtol".into(), "2".into()], "--rtol"),
@@ -341,7 +447,14 @@ fn bad_input_names_the_field_and_exits_2() {
         (vec!["--scenario".into(), "/no/such/file.toml".into()], "--scenario"),
         // Finite in f64, infinite in the f32 kernels: refused, not a panic.
         (
-            vec!["--targets".into(), "polygon:1e39".into(), "--init".into(), "gaussian:1".into(), "--backend".into(), "cpu".into()],
+            vec![
+                "--targets".into(),
+                "polygon:1e39".into(),
+                "--init".into(),
+                "gaussian:1".into(),
+                "--backend".into(),
+                "cpu".into(),
+            ],
             "--targets",
         ),
     ];
@@ -380,12 +493,27 @@ fn help_lists_every_option_with_its_default() {
     ] {
         assert!(out.contains(opt), "--help lacks {opt}");
     }
-    assert!(out.contains("[default: 0.5]") && out.contains("[default: 0.001]") && out.contains("[default: circle]"));
+    assert!(
+        out.contains("[default: 0.5]")
+            && out.contains("[default: 0.001]")
+            && out.contains("[default: circle]")
+    );
 }
 
 /// A circle near its target with little noise: no path nears a collision, so `verify`
 /// checks path by path.
-const NEAR_TARGET: [&str; 10] = ["--graph", "circle", "--init", "gaussian:0.05", "--c1", "0.1", "--t-end", "50", "--dt", "0.05"];
+const NEAR_TARGET: [&str; 10] = [
+    "--graph",
+    "circle",
+    "--init",
+    "gaussian:0.05",
+    "--c1",
+    "0.1",
+    "--t-end",
+    "50",
+    "--dt",
+    "0.05",
+];
 
 #[test]
 #[cfg(feature = "gpu")]
@@ -451,7 +579,8 @@ fn dt_check_reports_a_step_size_that_moves_the_answer_and_one_that_does_not() {
     let (out, err) = text(&o);
     assert!(o.status.success(), "{err}");
     assert!(out.contains("MOVED") && out.contains("not converged in dt"), "{out}");
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     assert_eq!(json["dt_check"]["stable"], false);
     assert_eq!(json["dt_check"]["rows"].as_array().unwrap().len(), 2);
     // Near the target with little noise every path converges at both steps.
@@ -509,7 +638,9 @@ fn scheme_is_recorded_and_changes_the_paths() {
         let o = ensemble(&args);
         let (stdout, err) = text(&o);
         assert!(o.status.success(), "{scheme}: {err}");
-        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap())
+                .unwrap();
         (stdout, json)
     };
     let (em_out, em) = run("em", &[]);
@@ -522,7 +653,17 @@ fn scheme_is_recorded_and_changes_the_paths() {
     // Scenario files take the key too.
     let toml = dir.join("s.toml");
     std::fs::write(&toml, "scheme = \"heun\"\ngraph = \"star\"\n").unwrap();
-    let (out, _) = ensemble_ok(&["--scenario", &toml.display().to_string(), "--paths", "8", "--t-end", "5", "--quiet", "--backend", "cpu"]);
+    let (out, _) = ensemble_ok(&[
+        "--scenario",
+        &toml.display().to_string(),
+        "--paths",
+        "8",
+        "--t-end",
+        "5",
+        "--quiet",
+        "--backend",
+        "cpu",
+    ]);
     assert!(out.contains("scheme heun,"), "{out}");
 }
 
@@ -531,10 +672,14 @@ fn scheme_is_recorded_and_changes_the_paths() {
 #[test]
 fn verify_passes_for_every_scheme_on_the_cpu() {
     for scheme in ["em", "lm", "heun", "lm-heun"] {
-        let mut args = vec!["verify", "--backend", "cpu", "--paths", "32", "--scheme", scheme, "--quiet"];
+        let mut args =
+            vec!["verify", "--backend", "cpu", "--paths", "32", "--scheme", scheme, "--quiet"];
         args.extend(NEAR_TARGET);
         let (out, _) = ensemble_ok(&args);
-        assert!(out.contains("check: pathwise") && out.contains("agreement: PASS"), "{scheme}: {out}");
+        assert!(
+            out.contains("check: pathwise") && out.contains("agreement: PASS"),
+            "{scheme}: {out}"
+        );
         assert!(out.contains(&format!("scheme {scheme},")), "{scheme}: {out}");
     }
 }
@@ -543,10 +688,17 @@ fn verify_passes_for_every_scheme_on_the_cpu() {
 /// the backends it takes, before anything runs.
 #[test]
 fn verify_refuses_the_reference_against_itself() {
-    let o = Command::new(env!("CARGO_BIN_EXE_ensemble")).args(["verify", "--backend", "reference", "--paths", "4"]).output().unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_ensemble"))
+        .args(["verify", "--backend", "reference", "--paths", "4"])
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("invalid --backend: reference with verify") && err.contains("(allowed: auto, gpu or cpu"), "{err}");
+    assert!(
+        err.contains("invalid --backend: reference with verify")
+            && err.contains("(allowed: auto, gpu or cpu"),
+        "{err}"
+    );
     assert!(o.stdout.is_empty(), "nothing ran: {}", String::from_utf8_lossy(&o.stdout));
 }
 
@@ -560,9 +712,15 @@ fn verify_refuses_the_reference_against_itself() {
 #[test]
 #[cfg(feature = "gpu")]
 fn the_test_processes_quiet_the_device_select_layer_as_the_binary_does() {
-    let session = std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| d.to_string_lossy().starts_with('/'));
-    let configured = ["NODEVICE_SELECT", "MESA_VK_DEVICE_SELECT", "DRI_PRIME"].iter().any(|v| std::env::var_os(v).is_some());
-    assert!(session || configured, "no desktop session, yet the device-select layer is left on in this test process");
+    let session =
+        std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| d.to_string_lossy().starts_with('/'));
+    let configured = ["NODEVICE_SELECT", "MESA_VK_DEVICE_SELECT", "DRI_PRIME"]
+        .iter()
+        .any(|v| std::env::var_os(v).is_some());
+    assert!(
+        session || configured,
+        "no desktop session, yet the device-select layer is left on in this test process"
+    );
 }
 
 #[test]
@@ -571,7 +729,9 @@ fn no_stray_layer_errors_without_a_desktop_session() {
         .iter()
         .any(|d| std::path::Path::new(d).join("VkLayer_MESA_device_select.json").exists());
     if !layer {
-        println!("note: Mesa's device-select layer is not installed here, so it cannot print anything");
+        println!(
+            "note: Mesa's device-select layer is not installed here, so it cannot print anything"
+        );
     }
     for args in [&["adapters"][..], &["--paths", "8", "--t-end", "1", "--quiet"]] {
         let o = Command::new(env!("CARGO_BIN_EXE_ensemble"))
@@ -627,7 +787,12 @@ fn numbers_far_from_one_print_in_exponent_form() {
         .filter(|e| e.path().extension().is_some_and(|x| x == "svg"))
         .map(|e| std::fs::read_to_string(e.path()).unwrap())
         .collect();
-    assert!(svgs.contains("c1 = 1e-9, c2 = 1e20") && svgs.contains("dt = 1e-5") && svgs.contains("ε = 1e-30"), "captions and legends");
+    assert!(
+        svgs.contains("c1 = 1e-9, c2 = 1e20")
+            && svgs.contains("dt = 1e-5")
+            && svgs.contains("ε = 1e-30"),
+        "captions and legends"
+    );
     assert!(!format!("{out}{err}{svgs}").contains("0000000000"), "{out}{err}");
 }
 
@@ -636,13 +801,17 @@ fn numbers_far_from_one_print_in_exponent_form() {
 /// report, and its files are written (they were silently not, exit 0).
 #[test]
 fn a_noise_free_run_asked_for_files_runs_as_an_ensemble_and_writes_them() {
-    let quick = ["--graph", "star", "--schedule", "none", "--t-end", "5", "--dt", "0.05", "--paths", "8"];
+    let quick =
+        ["--graph", "star", "--schedule", "none", "--t-end", "5", "--dt", "0.05", "--paths", "8"];
     let dir = tmp_absent("noise-free-out");
     let d = dir.display().to_string();
     let mut args = quick.to_vec();
     args.extend(["--out", &d, "--plot", "--format", "svg"]);
     let (out, _) = ensemble_ok(&args);
-    assert!(out.contains("paths: 8 of 8, 0 failed") && out.contains("rk4     settles at Φ ="), "{out}");
+    assert!(
+        out.contains("paths: 8 of 8, 0 failed") && out.contains("rk4     settles at Φ ="),
+        "{out}"
+    );
     for f in ["summary.json", "timeseries.csv", "stats.json", "phi_band.svg"] {
         assert!(dir.join(f).is_file(), "{f} not written");
     }
@@ -658,20 +827,57 @@ fn a_noise_free_run_asked_for_files_runs_as_an_ensemble_and_writes_them() {
     assert!(out.contains("step-size check: dt = 0.05 against dt/2 = 0.025"), "{out}");
     // Alone it is the report, as before.
     let (out, _) = ensemble_ok(&quick);
-    assert!(out.starts_with("scenario:") && out.contains("deterministic system (no noise):") && !out.contains("paths: 8"), "{out}");
+    assert!(
+        out.starts_with("scenario:")
+            && out.contains("deterministic system (no noise):")
+            && !out.contains("paths: 8"),
+        "{out}"
+    );
 }
 
 /// One path is one path in the summary's sentences.
 #[test]
 fn one_path_is_counted_in_the_singular() {
-    let (out, _) = ensemble_ok(&["--paths", "1", "--t-end", "2", "--dt", "0.05", "--eps", "5,1", "--collision-threshold", "1", "--quiet"]);
-    assert!(out.contains("(10/50/90%, 1 path got there)") && out.contains("): 1 path (100.0%);"), "{out}");
+    let (out, _) = ensemble_ok(&[
+        "--paths",
+        "1",
+        "--t-end",
+        "2",
+        "--dt",
+        "0.05",
+        "--eps",
+        "5,1",
+        "--collision-threshold",
+        "1",
+        "--quiet",
+    ]);
+    assert!(
+        out.contains("(10/50/90%, 1 path got there)") && out.contains("): 1 path (100.0%);"),
+        "{out}"
+    );
     // And in the notices of run and figure.
-    let (out, err) = ensemble_ok(&["--paths", "1", "--t-end", "0.05", "--dt", "0.05", "--backend", "cpu"]);
-    assert!(err.contains("running 1 path × 1 step on cpu") && out.contains(", 0 failed; 1 step each;"), "{out}{err}");
+    let (out, err) =
+        ensemble_ok(&["--paths", "1", "--t-end", "0.05", "--dt", "0.05", "--backend", "cpu"]);
+    assert!(
+        err.contains("running 1 path × 1 step on cpu") && out.contains(", 0 failed; 1 step each;"),
+        "{out}{err}"
+    );
     let dir = tmp_absent("one-path-figure");
     let d = dir.display().to_string();
-    let (_, err) = ensemble_ok(&["figure", "paper-star", "--paths", "1", "--dt", "1", "--backend", "cpu", "--format", "svg", "--out", &d]);
+    let (_, err) = ensemble_ok(&[
+        "figure",
+        "paper-star",
+        "--paths",
+        "1",
+        "--dt",
+        "1",
+        "--backend",
+        "cpu",
+        "--format",
+        "svg",
+        "--out",
+        &d,
+    ]);
     assert!(err.contains("figure paper-star: 1 path × 5000 steps on cpu"), "{err}");
     let svg = std::fs::read_to_string(dir.join("paper-star.svg")).unwrap();
     assert!(svg.contains("T = 5000, 1 path, seed 1"), "the caption counts one path");

@@ -20,7 +20,15 @@ fn docs() -> Vec<(String, String)> {
         .collect();
     under.sort();
     files.extend(under);
-    files.into_iter().map(|p| (p.strip_prefix(root()).unwrap().display().to_string(), std::fs::read_to_string(&p).unwrap())).collect()
+    files
+        .into_iter()
+        .map(|p| {
+            (
+                p.strip_prefix(root()).unwrap().display().to_string(),
+                std::fs::read_to_string(&p).unwrap(),
+            )
+        })
+        .collect()
 }
 
 /// Every `.rs` file below `dir`, concatenated, but for this one (whose examples and
@@ -46,7 +54,9 @@ fn cited_names(text: &str) -> BTreeSet<String> {
         .step_by(2)
         .filter(|s| {
             s.split('_').count() >= 3
-                && s.split('_').all(|w| !w.is_empty() && w.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit()))
+                && s.split('_').all(|w| {
+                    !w.is_empty() && w.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit())
+                })
                 && s.starts_with(|c: char| c.is_ascii_lowercase())
         })
         .map(str::to_string)
@@ -91,7 +101,10 @@ fn long_options(text: &str) -> BTreeSet<String> {
         if text[..i].ends_with(|c: char| c.is_alphanumeric() || c == '-' || c == '_') {
             continue;
         }
-        let name: String = text[i + 2..].chars().take_while(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || *c == '-').collect();
+        let name: String = text[i + 2..]
+            .chars()
+            .take_while(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || *c == '-')
+            .collect();
         if name.starts_with(|c: char| c.is_ascii_lowercase()) {
             out.insert(format!("--{}", name.trim_end_matches('-')));
         }
@@ -102,10 +115,23 @@ fn long_options(text: &str) -> BTreeSet<String> {
 /// `ensemble` and every subcommand's help, concatenated.
 fn every_help() -> String {
     let mut help = String::new();
-    for sub in
-        [&[][..], &["run"], &["verify"], &["plot"], &["figure"], &["sweep"], &["merge"], &["slurm"], &["slurm", "sweep"], &["adapters"]]
-    {
-        let o = std::process::Command::new(env!("CARGO_BIN_EXE_ensemble")).args(sub).arg("--help").output().unwrap();
+    for sub in [
+        &[][..],
+        &["run"],
+        &["verify"],
+        &["plot"],
+        &["figure"],
+        &["sweep"],
+        &["merge"],
+        &["slurm"],
+        &["slurm", "sweep"],
+        &["adapters"],
+    ] {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_ensemble"))
+            .args(sub)
+            .arg("--help")
+            .output()
+            .unwrap();
         assert!(o.status.success(), "{sub:?} --help");
         help.push_str(&String::from_utf8_lossy(&o.stdout));
     }
@@ -115,7 +141,10 @@ fn every_help() -> String {
 #[test]
 fn every_option_the_docs_mention_is_taken_by_the_command_that_takes_it() {
     let taken = long_options(&every_help());
-    assert!(taken.contains("--paths") && taken.contains("--dt-check") && taken.contains("--horizon-c2"), "{taken:?}");
+    assert!(
+        taken.contains("--paths") && taken.contains("--dt-check") && taken.contains("--horizon-c2"),
+        "{taken:?}"
+    );
     // The other programs' options the documents name: cargo's and sbatch's, and the
     // throughput bench's (which its source must take).
     let cargo_and_sbatch = [
@@ -134,14 +163,20 @@ fn every_option_the_docs_mention_is_taken_by_the_command_that_takes_it() {
     let mut unknown = Vec::new();
     for (file, text) in docs() {
         for o in long_options(&text) {
-            if !taken.contains(&o) && !cargo_and_sbatch.contains(&o.as_str()) && !bench.contains(&format!("\"{o}\"")) {
+            if !taken.contains(&o)
+                && !cargo_and_sbatch.contains(&o.as_str())
+                && !bench.contains(&format!("\"{o}\""))
+            {
                 unknown.push(format!("{file}: {o}"));
             }
         }
     }
     assert!(unknown.is_empty(), "the docs mention options nothing takes: {unknown:?}");
     // The check can fail.
-    assert!(!taken.contains("--no-such-option") && long_options("a --b-c x--y").into_iter().eq(["--b-c".to_string()]));
+    assert!(
+        !taken.contains("--no-such-option")
+            && long_options("a --b-c x--y").into_iter().eq(["--b-c".to_string()])
+    );
 }
 
 /// The code in `text`: its inline code spans and its indented or fenced code lines.
@@ -166,7 +201,8 @@ fn subcommands_shown(code: &str) -> Vec<String> {
         if code[..i].ends_with(|c: char| c.is_alphanumeric() || c == '-' || c == '_' || c == '/') {
             continue;
         }
-        let word: String = code[i + "ensemble ".len()..].chars().take_while(|c| !c.is_whitespace()).collect();
+        let word: String =
+            code[i + "ensemble ".len()..].chars().take_while(|c| !c.is_whitespace()).collect();
         if word.starts_with(|c: char| c.is_ascii_lowercase()) {
             out.push(word);
         }
@@ -186,7 +222,10 @@ fn every_subcommand_the_docs_show_is_one_ensemble_has() {
         .take_while(|l| l.starts_with("  "))
         .filter_map(|l| l.split_whitespace().next())
         .collect();
-    assert!(commands.contains(&"sweep") && commands.contains(&"slurm") && commands.contains(&"help"), "{commands:?}");
+    assert!(
+        commands.contains(&"sweep") && commands.contains(&"slurm") && commands.contains(&"help"),
+        "{commands:?}"
+    );
     let mut unknown = Vec::new();
     let mut shown = 0;
     for (file, text) in docs() {

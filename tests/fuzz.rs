@@ -46,10 +46,15 @@ fn mutate(text: &[u8], r: &mut StdRng) -> Vec<u8> {
                 t.splice(at..at, piece);
             }
             5 => {
-                let digits: String = (0..r.random_range(1..12)).map(|_| char::from(b'0' + r.random_range(0..10u8))).collect();
+                let digits: String = (0..r.random_range(1..12))
+                    .map(|_| char::from(b'0' + r.random_range(0..10u8)))
+                    .collect();
                 t.splice(at..at, digits.bytes());
             }
-            6 => t.insert(at, [b',', b'\n', b'{', b'}', b'[', b']', b'"', b':', b' '][r.random_range(0..9)]),
+            6 => t.insert(
+                at,
+                [b',', b'\n', b'{', b'}', b'[', b']', b'"', b':', b' '][r.random_range(0..9)],
+            ),
             _ => t = (0..r.random_range(0..200)).map(|_| r.random()).collect(),
         }
     }
@@ -67,7 +72,11 @@ fn fuzz(name: &str, seed_text: &[u8], seed: u64, mut f: impl FnMut(&[u8])) {
     for k in 0..MUTATIONS {
         let input = mutate(seed_text, &mut r);
         let out = catch_unwind(AssertUnwindSafe(|| f(&input)));
-        assert!(out.is_ok(), "{name}: mutation {k} panicked on input {:?}", String::from_utf8_lossy(&input));
+        assert!(
+            out.is_ok(),
+            "{name}: mutation {k} panicked on input {:?}",
+            String::from_utf8_lossy(&input)
+        );
     }
 }
 
@@ -150,7 +159,19 @@ fn run_directory_files_never_panic_the_readers() {
 fn sweep_csv_never_panics_resume_or_merge() {
     let dir = tmp_absent("fuzz-sweep");
     let d = dir.display().to_string();
-    let mut args = vec!["sweep", "--paths", "16", "--graph", "star,circle", "--c1", "0.3,0.5", "--init", "gaussian:0.5", "--dt", "0.05"];
+    let mut args = vec![
+        "sweep",
+        "--paths",
+        "16",
+        "--graph",
+        "star,circle",
+        "--c1",
+        "0.3,0.5",
+        "--init",
+        "gaussian:0.5",
+        "--dt",
+        "0.05",
+    ];
     args.extend(["--t-end", "5"]);
     args.extend(["--checkpoints", "2", "--backend", "cpu", "--quiet", "--out", &d]);
     ensemble_ok(&args);
@@ -162,7 +183,11 @@ fn sweep_csv_never_panics_resume_or_merge() {
     });
     // The sweep's plot, as `ensemble plot DIR` draws it from whatever sweep.csv holds.
     let grid = formation_ensemble::sweep::read_meta(&dir, "DIR").unwrap().grid().unwrap();
-    let opts = formation_ensemble::plot::FigureOptions { width: 200, height: 150, format: formation_ensemble::plot::Format::Svg };
+    let opts = formation_ensemble::plot::FigureOptions {
+        width: 200,
+        height: 150,
+        format: formation_ensemble::plot::Format::Svg,
+    };
     fuzz("sweep.csv plot", &original, 9, |input| {
         std::fs::write(dir.join("sweep.csv"), input).unwrap();
         let _ = formation_ensemble::figures::plot_sweep(&dir, &grid, None, &opts);
@@ -194,6 +219,12 @@ fn scenario_graph_and_position_files_never_panic() {
     });
     let positions = b"0 0\n1 1\n-1 1\n1 -1\n-1 -1\n";
     fuzz("position file", positions, 8, |input| {
-        let _ = parse_positions("--init", &text_of(input.to_vec()), Path::new("p.txt"), Some(5), Some(2));
+        let _ = parse_positions(
+            "--init",
+            &text_of(input.to_vec()),
+            Path::new("p.txt"),
+            Some(5),
+            Some(2),
+        );
     });
 }

@@ -16,12 +16,20 @@ fn gpu_philox_matches_rust_bit_for_bit() {
     let mut queries = vec![
         PhiloxQuery { ctr: [0; 4], key: [0; 2], pad: [0; 2] },
         PhiloxQuery { ctr: [u32::MAX; 4], key: [u32::MAX; 2], pad: [0; 2] },
-        PhiloxQuery { ctr: [0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344], key: [0xa4093822, 0x299f31d0], pad: [0; 2] },
+        PhiloxQuery {
+            ctr: [0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344],
+            key: [0xa4093822, 0x299f31d0],
+            pad: [0; 2],
+        },
     ];
     // The noise layout itself: several seeds, paths, steps and edge blocks.
     for k in 0..20_000u32 {
         let seed = [1u64, 2016, u64::MAX - 7][(k % 3) as usize];
-        queries.push(PhiloxQuery { ctr: [k * 7919, k / 3, k % 5, rng::STREAM_NOISE], key: rng::seed_key(seed), pad: [0; 2] });
+        queries.push(PhiloxQuery {
+            ctr: [k * 7919, k / 3, k % 5, rng::STREAM_NOISE],
+            key: rng::seed_key(seed),
+            pad: [0; 2],
+        });
     }
     let out = philox_words(&ctx, &queries).unwrap();
     let (words, normals) = (&out.words, &out.normals);
@@ -37,7 +45,13 @@ fn gpu_philox_matches_rust_bit_for_bit() {
     let mut worst = 0f32;
     for (i, q) in queries.iter().enumerate() {
         assert_eq!(words[i], rng::philox4x32_10(q.ctr, q.key), "query {i}");
-        let cpu = rng::normal4(((q.key[1] as u64) << 32) | q.key[0] as u64, q.ctr[0], q.ctr[1], q.ctr[2], q.ctr[3]);
+        let cpu = rng::normal4(
+            ((q.key[1] as u64) << 32) | q.key[0] as u64,
+            q.ctr[0],
+            q.ctr[1],
+            q.ctr[2],
+            q.ctr[3],
+        );
         for k in 0..4 {
             let (g, c) = (normals[i][k], cpu[k]);
             if g.to_bits() == c.to_bits() {
@@ -49,7 +63,10 @@ fn gpu_philox_matches_rust_bit_for_bit() {
         }
     }
     let total = queries.len() * 4;
-    println!("{}: {exact}/{total} normals bit-identical, worst relative difference {worst:e}", ctx.describe());
+    println!(
+        "{}: {exact}/{total} normals bit-identical, worst relative difference {worst:e}",
+        ctx.describe()
+    );
     assert!(worst < 4.0 * f32::EPSILON, "normals differ by {worst:e} relative");
     // Most are identical; the rest differ in the last bits where the driver fused a
     // multiply-add or rounded sqrt differently (measured on lavapipe: 81% identical).
@@ -62,7 +79,11 @@ fn gpu_philox_matches_rust_bit_for_bit() {
 fn both_philox_multiplies_give_the_same_bits() {
     let Some(ctx) = test_context() else { return };
     let queries: Vec<PhiloxQuery> = (0..50_000u32)
-        .map(|k| PhiloxQuery { ctr: [k.wrapping_mul(2_654_435_761), k, k ^ 0xdead_beef, k % 4], key: [k, !k], pad: [0; 2] })
+        .map(|k| PhiloxQuery {
+            ctr: [k.wrapping_mul(2_654_435_761), k, k ^ 0xdead_beef, k % 4],
+            key: [k, !k],
+            pad: [0; 2],
+        })
         .collect();
     let muls = ctx.philox_muls();
     println!("{}: multiplies {:?}", ctx.describe(), muls);

@@ -37,10 +37,14 @@ fn lyapunov_decreases_along_rk4_solutions() {
     let mut checked_fd = 0;
     for (gk, g) in graphs.into_iter().enumerate() {
         for dim in [2, 3] {
-            let targets = Targets::build(&TargetSpec::Random { scale: 1.0 }, 6, Some(dim), 10 + gk as u64).unwrap();
+            let targets =
+                Targets::build(&TargetSpec::Random { scale: 1.0 }, 6, Some(dim), 10 + gk as u64)
+                    .unwrap();
             let sys = system(g.clone(), targets.clone(), deterministic());
             for path in 0..4 {
-                let mut a = DVector::from_vec(InitialCondition::Gaussian { sigma: 0.4 }.sample(&targets, 77, path));
+                let mut a = DVector::from_vec(
+                    InitialCondition::Gaussian { sigma: 0.4 }.sample(&targets, 77, path),
+                );
                 let mut work = rk4_work(a.len());
                 let h = 0.005;
                 let mut phi = lyapunov_phi(a.as_slice(), &targets.b);
@@ -50,7 +54,8 @@ fn lyapunov_decreases_along_rk4_solutions() {
                     let next = lyapunov_phi(a.as_slice(), &targets.b);
                     // Where an edge is nearly collapsed the field is discontinuous and a
                     // fixed step can overshoot; Theorem 1 concerns the smooth flow.
-                    let smooth = min_edge(&sys, before.as_slice()).min(min_edge(&sys, a.as_slice())) > 0.05;
+                    let smooth =
+                        min_edge(&sys, before.as_slice()).min(min_edge(&sys, a.as_slice())) > 0.05;
                     if smooth {
                         assert!(
                             next <= phi * (1.0 + 1e-12) + 1e-15,
@@ -64,9 +69,14 @@ fn lyapunov_decreases_along_rk4_solutions() {
                         let (mut fwd, mut bwd) = (before.clone(), before.clone());
                         rk4_step(&sys, &mut fwd, eps, &mut work);
                         rk4_step(&sys, &mut bwd, -eps, &mut work);
-                        let fd = (lyapunov_phi(fwd.as_slice(), &targets.b) - lyapunov_phi(bwd.as_slice(), &targets.b)) / (2.0 * eps);
+                        let fd = (lyapunov_phi(fwd.as_slice(), &targets.b)
+                            - lyapunov_phi(bwd.as_slice(), &targets.b))
+                            / (2.0 * eps);
                         let exact = lyapunov_derivative(&sys, before.as_slice());
-                        assert!((fd - exact).abs() <= 1e-6 * exact.abs().max(1e-3), "dΦ/dt {exact} vs finite difference {fd}");
+                        assert!(
+                            (fd - exact).abs() <= 1e-6 * exact.abs().max(1e-3),
+                            "dΦ/dt {exact} vs finite difference {fd}"
+                        );
                         checked_fd += 1;
                     }
                     phi = next;
@@ -109,7 +119,8 @@ fn tree_runs_end_on_the_equilibrium_spheres() {
         for dim in [1, 2, 3] {
             let n = 5 + seed as usize;
             let g = Graph::random_tree(n, seed).unwrap();
-            let targets = Targets::build(&TargetSpec::Random { scale: 1.0 }, n, Some(dim), seed).unwrap();
+            let targets =
+                Targets::build(&TargetSpec::Random { scale: 1.0 }, n, Some(dim), seed).unwrap();
             let sys = system(g, targets.clone(), deterministic());
             let a0 = InitialCondition::Gaussian { sigma: 0.8 }.sample(&targets, seed, dim as u32);
             // RK4 at a fixed step: its fixed points are exactly the equilibria of eq. MODEL,
@@ -166,7 +177,10 @@ fn paper_examples_star_and_circle() {
             let half = r.phi[r.phi.len() / 2];
             assert!((half - r.final_phi).abs() < 1e-6 * r.final_phi);
             assert!(!r.near_collisions.is_empty(), "{}: no near-collision reported", g.name());
-            assert!(r.near_collisions.iter().all(|c| c.time < 20.0 && c.length < opts.collision_threshold));
+            assert!(r
+                .near_collisions
+                .iter()
+                .all(|c| c.time < 20.0 && c.length < opts.collision_threshold));
             plateaus.push(r.final_phi);
         }
         let floor = plateaus.iter().copied().fold(f64::INFINITY, f64::min);
@@ -180,6 +194,11 @@ fn paper_examples_star_and_circle() {
                 !r.failed && r.final_phi < 0.1 * floor
             })
             .count();
-        assert!(below >= paths as usize * 4 / 5, "{}: only {below}/{paths} annealed paths below {}", g.name(), 0.1 * floor);
+        assert!(
+            below >= paths as usize * 4 / 5,
+            "{}: only {below}/{paths} annealed paths below {}",
+            g.name(),
+            0.1 * floor
+        );
     }
 }

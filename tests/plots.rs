@@ -15,7 +15,10 @@ fn ensemble(args: &[&str]) -> Output {
     let fonts = tmpdir("fonts");
     let conf = fonts.join("fonts.conf");
     std::fs::write(&conf, "<?xml version=\"1.0\"?>\n<fontconfig></fontconfig>\n").unwrap();
-    ensemble_with_env(args, &[("FONTCONFIG_FILE", conf.as_os_str()), ("XDG_DATA_HOME", "/nonexistent".as_ref())])
+    ensemble_with_env(
+        args,
+        &[("FONTCONFIG_FILE", conf.as_os_str()), ("XDG_DATA_HOME", "/nonexistent".as_ref())],
+    )
 }
 
 #[test]
@@ -52,7 +55,11 @@ fn csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
 }
 
 fn column(data: &(Vec<String>, Vec<Vec<String>>), name: &str) -> Vec<f64> {
-    let i = data.0.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name} in {:?}", data.0));
+    let i = data
+        .0
+        .iter()
+        .position(|h| h == name)
+        .unwrap_or_else(|| panic!("no column {name} in {:?}", data.0));
     data.1.iter().map(|r| r[i].parse().unwrap_or(f64::NAN)).collect()
 }
 
@@ -122,22 +129,33 @@ fn every_result_is_a_picture_with_its_numbers_beside_it() {
     for q in ["t", "q05", "q25", "q50", "q75", "q95"] {
         let (a, b) = (column(&band, q), column(&ts, q));
         assert_eq!(a.len(), b.len());
-        assert!(a.iter().zip(&b).all(|(x, y)| (x.is_nan() && y.is_nan()) || (x - y).abs() <= 1e-12 * y.abs()), "{q} differs");
+        assert!(
+            a.iter()
+                .zip(&b)
+                .all(|(x, y)| (x.is_nan() && y.is_nan()) || (x - y).abs() <= 1e-12 * y.abs()),
+            "{q} differs"
+        );
     }
     // The convergence CSV is summary.json's.
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     let conv = csv(&dir.join("convergence.csv"));
     for (k, p) in column(&conv, "probability").iter().enumerate() {
         assert_eq!(*p, json["convergence"][k]["probability"].as_f64().unwrap());
-        assert_eq!(column(&conv, "wilson95_lo")[k], json["convergence"][k]["wilson95"][0].as_f64().unwrap());
+        assert_eq!(
+            column(&conv, "wilson95_lo")[k],
+            json["convergence"][k]["wilson95"][0].as_f64().unwrap()
+        );
     }
     // The final-Φ histogram counts every path that did not fail, the hitting-time one
     // every path that got below each ε.
     let fin = csv(&dir.join("final_phi.csv"));
-    let ok = json["run"]["paths_completed"].as_u64().unwrap() - json["run"]["failed"].as_u64().unwrap();
+    let ok =
+        json["run"]["paths_completed"].as_u64().unwrap() - json["run"]["failed"].as_u64().unwrap();
     assert_eq!(column(&fin, "count").iter().sum::<f64>() as u64, ok);
     let hits = csv(&dir.join("hit_times.csv"));
-    let per_eps: f64 = hits.1.iter().filter(|r| r[0] == "ε = 0.5").map(|r| r[3].parse::<f64>().unwrap()).sum();
+    let per_eps: f64 =
+        hits.1.iter().filter(|r| r[0] == "ε = 0.5").map(|r| r[3].parse::<f64>().unwrap()).sum();
     assert_eq!(per_eps as u64, json["convergence"][0]["ever_reached"].as_u64().unwrap());
     // The formation CSV has the five targets, a(0), the deterministic run and a trajectory.
     let f = std::fs::read_to_string(dir.join("formation.csv")).unwrap();
@@ -151,14 +169,31 @@ fn every_result_is_a_picture_with_its_numbers_beside_it() {
 fn run_plot_takes_the_figure_options_and_refuses_them_without_plot() {
     let dir = tmp_absent("run-plot-svg");
     let d = dir.display().to_string();
-    let run = ["--paths", "40", "--graph", "star", "--dt", "0.05", "--t-end", "50", "--backend", "cpu", "--quiet", "--out", &d];
+    let run = [
+        "--paths",
+        "40",
+        "--graph",
+        "star",
+        "--dt",
+        "0.05",
+        "--t-end",
+        "50",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        &d,
+    ];
     // Without --plot the options would do nothing: refused before the run writes anything.
     let mut args = run.to_vec();
     args.extend(["--format", "svg"]);
     let o = ensemble(&args);
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("--format/--width/--height") && err.contains("given without --plot"), "{err}");
+    assert!(
+        err.contains("--format/--width/--height") && err.contains("given without --plot"),
+        "{err}"
+    );
     assert!(!dir.exists(), "a refused run wrote {d}");
     // A bad size is refused before the run, not after it.
     let mut args = run.to_vec();
@@ -187,7 +222,21 @@ fn run_plot_takes_the_figure_options_and_refuses_them_without_plot() {
 fn figures_drawn_before_one_that_fails_belong_to_the_run() {
     let dir = tmp_absent("plot-fails");
     let d = dir.display().to_string();
-    let run = ["--paths", "40", "--graph", "star", "--dt", "0.05", "--t-end", "50", "--backend", "cpu", "--quiet", "--out", &d];
+    let run = [
+        "--paths",
+        "40",
+        "--graph",
+        "star",
+        "--dt",
+        "0.05",
+        "--t-end",
+        "50",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        &d,
+    ];
     let o = ensemble(&run);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     std::fs::create_dir(dir.join("final_phi.svg")).unwrap();
@@ -196,9 +245,15 @@ fn figures_drawn_before_one_that_fails_belong_to_the_run() {
     assert!(!o.status.success() && err.contains("final_phi.svg"), "{err}");
     let manifest = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
     for f in ["phi_band.png", "phi_band.csv", "hit_times.svg", "final_phi.png"] {
-        assert!(dir.join(f).is_file() && manifest.contains(&format!("\"{f}\"")), "{f} not listed: {manifest}");
+        assert!(
+            dir.join(f).is_file() && manifest.contains(&format!("\"{f}\"")),
+            "{f} not listed: {manifest}"
+        );
     }
-    assert!(!manifest.contains("final_phi.svg") && !dir.join("formation.png").exists(), "{manifest}");
+    assert!(
+        !manifest.contains("final_phi.svg") && !dir.join("formation.png").exists(),
+        "{manifest}"
+    );
     std::fs::remove_dir(dir.join("final_phi.svg")).unwrap();
     // The next run (another scenario, no figures, asked to replace it) leaves none of them.
     let o = ensemble(&[&run[..], &["--c2", "0.002", "--overwrite"]].concat());
@@ -232,7 +287,10 @@ fn paper_figure_comes_out_of_one_command() {
     assert!(png_title_ink(&dir.join("paper-star.png"), 800, 500) > 0.002);
     assert!(std::fs::read_to_string(dir.join("paper-star.svg")).unwrap().contains("Figure 1"));
     let data = csv(&dir.join("paper-star.csv"));
-    assert_eq!(data.0, ["t", "q05", "q25", "q50", "q75", "q95", "deterministic_rk4", "one_annealed_path"]);
+    assert_eq!(
+        data.0,
+        ["t", "q05", "q25", "q50", "q75", "q95", "deterministic_rk4", "one_annealed_path"]
+    );
     let det = column(&data, "deterministic_rk4");
     let path = column(&data, "one_annealed_path");
     assert_eq!(det[0], 32.0, "Φ of INIT1");
@@ -269,7 +327,10 @@ fn missing_or_malformed_run_directories_fail_clearly() {
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("summary.json: line 1: not of the format this version writes (invalid type: integer `3`"), "{err}");
     for (text, says) in [
-        ("{ \"schema\": \"formation", "summary.json: line 1: the file ends early, cut off or half-written"),
+        (
+            "{ \"schema\": \"formation",
+            "summary.json: line 1: the file ends early, cut off or half-written",
+        ),
         ("not json", "summary.json: line 1: not valid JSON (expected ident, column 2)"),
     ] {
         std::fs::write(dir.join("summary.json"), text).unwrap();
@@ -281,7 +342,21 @@ fn missing_or_malformed_run_directories_fail_clearly() {
     // A shard's directory says to plot the merge.
     let shard = tmp_absent("a-shard");
     let s = shard.display().to_string();
-    ensemble_ok(&["--paths", "20", "--t-end", "5", "--dt", "0.05", "--backend", "cpu", "--quiet", "--shard", "0/2", "--out", &s]);
+    ensemble_ok(&[
+        "--paths",
+        "20",
+        "--t-end",
+        "5",
+        "--dt",
+        "0.05",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--shard",
+        "0/2",
+        "--out",
+        &s,
+    ]);
     let o = ensemble(&["plot", &s]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");

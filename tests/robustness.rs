@@ -7,11 +7,26 @@ use common::*;
 
 use std::path::Path;
 
-const QUICK: [&str; 12] =
-    ["--paths", "40", "--init", "gaussian:0.5", "--dt", "0.05", "--t-end", "5", "--checkpoints", "5", "--backend", "cpu"];
+const QUICK: [&str; 12] = [
+    "--paths",
+    "40",
+    "--init",
+    "gaussian:0.5",
+    "--dt",
+    "0.05",
+    "--t-end",
+    "5",
+    "--checkpoints",
+    "5",
+    "--backend",
+    "cpu",
+];
 
 fn names(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     v.sort();
     v
 }
@@ -24,27 +39,38 @@ fn a_reused_out_directory_holds_only_the_last_runs_files() {
     let mut first = QUICK.to_vec();
     first.extend(["--quiet", "--save-paths", "--plot", "--out", &d]);
     ensemble_ok(&first);
-    assert!(dir.join("paths.csv").exists() && dir.join("formation.json").exists() && dir.join("phi_band.png").exists());
+    assert!(
+        dir.join("paths.csv").exists()
+            && dir.join("formation.json").exists()
+            && dir.join("phi_band.png").exists()
+    );
     std::fs::write(dir.join("notes.txt"), "mine").unwrap();
     let mut second = QUICK.to_vec();
     // Another scenario: replacing it is asked for.
     second.extend(["--targets", "random", "--dim", "3", "--quiet", "--overwrite", "--out", &d]);
     ensemble_ok(&second);
     let have = names(&dir);
-    assert_eq!(have, ["manifest.json", "notes.txt", "stats.json", "summary.json", "timeseries.csv"], "{have:?}");
-    let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        have,
+        ["manifest.json", "notes.txt", "stats.json", "summary.json", "timeseries.csv"],
+        "{have:?}"
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["files"].as_array().unwrap().len(), 3);
     // Plotting it draws no formation (the 3-D run has none) and records its figures.
     let (out, _) = ensemble_ok(&["plot", &d, "--quiet"]);
     assert!(!out.contains("formation") && !dir.join("formation.png").exists(), "{out}");
-    let manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
     assert!(manifest["files"].as_array().unwrap().iter().any(|f| f == "phi_band.png"));
 }
 
 #[test]
 fn merge_refuses_counts_that_no_shard_could_hold() {
     let base = tmpdir("merge-counts");
-    let dirs: Vec<String> = (0..2).map(|k| base.join(format!("s{k}")).display().to_string()).collect();
+    let dirs: Vec<String> =
+        (0..2).map(|k| base.join(format!("s{k}")).display().to_string()).collect();
     for (k, d) in dirs.iter().enumerate() {
         let mut args = QUICK.to_vec();
         let spec = format!("{k}/2");
@@ -52,7 +78,8 @@ fn merge_refuses_counts_that_no_shard_could_hold() {
         ensemble_ok(&args);
     }
     let file = Path::new(&dirs[1]).join("shard.json");
-    let mut j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+    let mut j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
     j["stats"]["converged"][0] = 5000.into();
     std::fs::write(&file, j.to_string()).unwrap();
     let out = base.join("merged").display().to_string();
@@ -67,8 +94,21 @@ fn merge_refuses_counts_that_no_shard_could_hold() {
 
 #[test]
 fn resume_counts_a_cell_done_only_with_all_its_rows_and_refuses_a_torn_file_first() {
-    let sweep =
-        ["sweep", "--paths", "16", "--graph", "star,circle", "--init", "gaussian:0.5", "--dt", "0.05", "--t-end", "5", "--backend", "cpu"];
+    let sweep = [
+        "sweep",
+        "--paths",
+        "16",
+        "--graph",
+        "star,circle",
+        "--init",
+        "gaussian:0.5",
+        "--dt",
+        "0.05",
+        "--t-end",
+        "5",
+        "--backend",
+        "cpu",
+    ];
     let whole = tmp_absent("sw-whole");
     let cut = tmp_absent("sw-cut");
     for d in [&whole, &cut] {
@@ -88,7 +128,11 @@ fn resume_counts_a_cell_done_only_with_all_its_rows_and_refuses_a_torn_file_firs
     let (out, _) = ensemble_ok(&a);
     assert!(out.contains("1 run now, 1 already done"), "{out}");
     let rows = |p: &Path| -> Vec<String> {
-        std::fs::read_to_string(p.join("sweep.csv")).unwrap().lines().map(|l| l.rsplit_once(',').unwrap().0.to_string()).collect()
+        std::fs::read_to_string(p.join("sweep.csv"))
+            .unwrap()
+            .lines()
+            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .collect()
     };
     assert_eq!(rows(&whole), rows(&cut));
     // A line cut in the middle is reported before the pilot run's cost estimate.
@@ -129,7 +173,10 @@ fn an_unwritable_out_directory_is_refused_before_any_path_runs() {
         a.extend(["--out", &d]);
         bad_input(&a, "not writable");
         assert!(started.elapsed().as_secs() < 20, "it ran before refusing");
-        bad_input(&["sweep", "--paths", "1000000", "--c1", "0.1,0.2", "--quiet", "--out", &d], "not writable");
+        bad_input(
+            &["sweep", "--paths", "1000000", "--c1", "0.1,0.2", "--quiet", "--out", &d],
+            "not writable",
+        );
         bad_input(&["figure", "paper-star", "--quiet", "--out", &d], "not writable");
     }
 }
@@ -147,7 +194,18 @@ fn interrupted_and_killed_runs_leave_no_temporaries_behind() {
     // SIGINT before the first batch finishes: nothing written, no temporary left.
     let d = dir.display().to_string();
     let o = ensemble_interrupted_after(
-        &["--paths", "100000", "--batch", "100000", "--backend", "cpu", "--quiet", "--save-paths", "--out", &d],
+        &[
+            "--paths",
+            "100000",
+            "--batch",
+            "100000",
+            "--backend",
+            "cpu",
+            "--quiet",
+            "--save-paths",
+            "--out",
+            &d,
+        ],
         1500,
     );
     let err = String::from_utf8_lossy(&o.stderr);
@@ -168,7 +226,10 @@ fn graph_file_errors_name_their_line_and_the_components() {
         let p = dir.join(name);
         std::fs::write(&p, text).unwrap();
         let g = format!("file:{}", p.display());
-        let err = bad_input(&["--graph", &g, "--targets", "random", "--init", "gaussian", "--quiet"], needle);
+        let err = bad_input(
+            &["--graph", &g, "--targets", "random", "--init", "gaussian", "--quiet"],
+            needle,
+        );
         assert!(!err.contains("line 0"), "{err}");
     }
 }
@@ -191,9 +252,15 @@ fn messages_and_exit_codes() {
     assert!(!err.contains("[0.0]"), "{err}");
     // An empty item, a word and an overflow are named as such, in run and sweep alike.
     for sub in [&["run"][..], &["sweep", "--c1", "0.1,0.2", "--out", &f]] {
-        bad_input(&[sub, &["--eps", "0.1,"]].concat(), "an empty threshold (two commas in a row, or one at either end)");
+        bad_input(
+            &[sub, &["--eps", "0.1,"]].concat(),
+            "an empty threshold (two commas in a row, or one at either end)",
+        );
         bad_input(&[sub, &["--eps", "0.1,,0.01"]].concat(), "an empty threshold");
-        bad_input(&[sub, &["--eps", "0.1,ten"]].concat(), "'ten' is not a number (allowed: a comma-separated list");
+        bad_input(
+            &[sub, &["--eps", "0.1,ten"]].concat(),
+            "'ten' is not a number (allowed: a comma-separated list",
+        );
         bad_input(&[sub, &["--eps", "1e400"]].concat(), "'1e400' is not a finite number");
     }
     // An empty shard is allowed, with a notice.
@@ -212,7 +279,10 @@ fn a_negative_value_reaches_the_options_own_check_in_every_subcommand() {
     // Lists, ranges and infinities that start with `-` are the option's values, not
     // unknown arguments, before and after a subcommand and in a sweep handed to Slurm.
     bad_input(&["--eps", "-0.1,0.01"], "invalid --eps: -0.1 is not a finite positive number");
-    bad_input(&["run", "--eps", "-0.1,0.01"], "invalid --eps: -0.1 is not a finite positive number");
+    bad_input(
+        &["run", "--eps", "-0.1,0.01"],
+        "invalid --eps: -0.1 is not a finite positive number",
+    );
     bad_input(&["run", "--c1", "-inf"], "invalid --c1: -inf");
     bad_input(&["verify", "--c2", "-.5"], "invalid --c2: -0.5");
     // verify's own thresholds, refused before its run (which would have passed or failed
@@ -229,7 +299,10 @@ fn a_negative_value_reaches_the_options_own_check_in_every_subcommand() {
     bad_input(&["figure", "paper-circle", "--dt", "-3", "--out", &o], "invalid --dt: -3");
     bad_input(&["sweep", "--c2", "-1..1:3", "--out", &o], "invalid --c2: -1");
     bad_input(&["sweep", "--t-end", "-5,10", "--out", &o], "invalid --t-end: -5");
-    bad_input(&["slurm", "--shards", "2", "--out", &o, "sweep", "--c1", "-1,2"], "invalid --c1: -1");
+    bad_input(
+        &["slurm", "--shards", "2", "--out", &o, "sweep", "--c1", "-1,2"],
+        "invalid --c1: -1",
+    );
     // An option without its value is still said to be one.
     bad_input(&["run", "--eps", "--paths", "10"], "a value is required for '--eps");
     assert!(!out.exists(), "a refused command wrote {}", out.display());
@@ -255,7 +328,8 @@ fn counts_take_exponent_form_and_say_what_they_allow() {
         ("--checkpoints", "1e10", "too large"),
         ("--batch", "x", "not a number"),
     ] {
-        let err = bad_input(&["run", flag, value], &format!("invalid value '{value}' for '{flag} "));
+        let err =
+            bad_input(&["run", flag, value], &format!("invalid value '{value}' for '{flag} "));
         // Each option's own range: a path count starts at 1 and ends at 2^32 − 1.
         let lo = if flag == "--paths" { "1 ..= 4294967295" } else { "0 ..= " };
         assert!(err.contains(&format!(": {problem} (allowed: a whole number {lo}")), "{err}");
@@ -263,19 +337,24 @@ fn counts_take_exponent_form_and_say_what_they_allow() {
     // A scenario file takes the same forms (TOML reads 1e2 as a float) and says the same.
     let dir = tmpdir("whole-toml");
     let file = dir.join("s.toml");
-    std::fs::write(&file, "paths = 1e2\nseed = 7.0\ncheckpoints = 2e1\ngraph_seed = 3e0\n").unwrap();
+    std::fs::write(&file, "paths = 1e2\nseed = 7.0\ncheckpoints = 2e1\ngraph_seed = 3e0\n")
+        .unwrap();
     let (toml, _) = ensemble_ok(&["--scenario", file.to_str().unwrap(), "--dump-scenario"]);
     for line in ["paths = 100", "seed = 7", "checkpoints = 20", "graph_seed = 3"] {
         assert!(toml.lines().any(|l| l == line), "{line} not in {toml}");
     }
-    for (text, problem) in
-        [("paths = 1.5", "not a whole number"), ("seed = 1\nagents = -5", "negative"), ("checkpoints = 1e10", "too large")]
-    {
+    for (text, problem) in [
+        ("paths = 1.5", "not a whole number"),
+        ("seed = 1\nagents = -5", "negative"),
+        ("checkpoints = 1e10", "too large"),
+    ] {
         std::fs::write(&file, text).unwrap();
         let line = text.lines().count();
         let lo = if text.starts_with("paths") { "1 ..= 4294967295" } else { "0 ..= " };
-        let err =
-            bad_input(&["--scenario", file.to_str().unwrap()], &format!("s.toml: line {line}: {problem} (allowed: a whole number {lo}"));
+        let err = bad_input(
+            &["--scenario", file.to_str().unwrap()],
+            &format!("s.toml: line {line}: {problem} (allowed: a whole number {lo}"),
+        );
         assert!(!err.contains("expected u"), "{err}");
     }
 }
@@ -289,20 +368,44 @@ fn a_value_the_library_parses_is_refused_naming_its_option_once() {
     // what is allowed, not its whole message (which would say "invalid --graph" again).
     for (args, problem) in [
         (vec!["run", "--graph", "ring"], "unknown graph 'ring' (allowed: star, circle"),
-        (vec!["run", "--targets", "polygon:-1"], "'-1' in 'polygon:-1' is not a positive finite number (allowed: paper, polygon"),
-        (vec!["run", "--init", "gauss"], "unknown initial condition 'gauss' (allowed: paper, gaussian"),
+        (
+            vec!["run", "--targets", "polygon:-1"],
+            "'-1' in 'polygon:-1' is not a positive finite number (allowed: paper, polygon",
+        ),
+        (
+            vec!["run", "--init", "gauss"],
+            "unknown initial condition 'gauss' (allowed: paper, gaussian",
+        ),
         (vec!["run", "--schedule", "linear"], "unknown schedule 'linear' (allowed: exp"),
         (vec!["verify", "--scheme", "rk4"], "unknown scheme 'rk4' (allowed: em"),
-        (vec!["run", "--shard", "3/2", "--out", &o], "K = 3 is not below M = 2 (allowed: K/M with 0 ≤ K < M"),
+        (
+            vec!["run", "--shard", "3/2", "--out", &o],
+            "K = 3 is not below M = 2 (allowed: K/M with 0 ≤ K < M",
+        ),
         (vec!["run", "--shard", "3", "--out", &o], "no '/' between K and M in '3' (allowed: K/M"),
-        (vec!["run", "--shard", "x/4", "--out", &o], "K 'x' is not a whole number below 2^32 (allowed: K/M"),
-        (vec!["sweep", "--init", "gauss", "--c1", "0.1,0.2", "--out", &o], "unknown initial condition 'gauss'"),
-        (vec!["sweep", "--shard", "2/2", "--c1", "0.1,0.2", "--out", &o], "K = 2 is not below M = 2"),
+        (
+            vec!["run", "--shard", "x/4", "--out", &o],
+            "K 'x' is not a whole number below 2^32 (allowed: K/M",
+        ),
+        (
+            vec!["sweep", "--init", "gauss", "--c1", "0.1,0.2", "--out", &o],
+            "unknown initial condition 'gauss'",
+        ),
+        (
+            vec!["sweep", "--shard", "2/2", "--c1", "0.1,0.2", "--out", &o],
+            "K = 2 is not below M = 2",
+        ),
     ] {
         // Each case's option and value come right after the subcommand.
         let (flag, value) = (args[1], args[2]);
         let err = bad_input(&args, &format!("invalid value '{value}' for '{flag} <"));
-        assert!(err.contains(&format!("'{value}' for '{flag} <{}>': {problem}", flag[2..].to_uppercase())), "{err}");
+        assert!(
+            err.contains(&format!(
+                "'{value}' for '{flag} <{}>': {problem}",
+                flag[2..].to_uppercase()
+            )),
+            "{err}"
+        );
         assert_eq!(err.matches("invalid").count(), 1, "{err}");
     }
     assert!(!out.exists(), "a refused command wrote {}", out.display());
@@ -345,8 +448,21 @@ fn every_subcommand_that_computes_takes_the_same_flags() {
     let csv = std::fs::read_to_string(Path::new(&sweep).join("sweep.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 2 * 3);
     let fig = dir.join("fig").display().to_string();
-    let (_, err) =
-        ensemble_ok(&["figure", "paper-star", "--paths", "8", "--dt", "0.5", "--backend", "cpu", "--batch", "4", "--quiet", "--out", &fig]);
+    let (_, err) = ensemble_ok(&[
+        "figure",
+        "paper-star",
+        "--paths",
+        "8",
+        "--dt",
+        "0.5",
+        "--backend",
+        "cpu",
+        "--batch",
+        "4",
+        "--quiet",
+        "--out",
+        &fig,
+    ]);
     assert!(err.is_empty(), "{err}");
     let (out, err) = ensemble_ok(&[
         "verify",
@@ -366,7 +482,12 @@ fn every_subcommand_that_computes_takes_the_same_flags() {
     ]);
     assert!(out.contains("agreement: PASS") && out.contains("backend: cpu"), "{out}{err}");
     // The report names the backend that ran, not the GPU.
-    assert!(out.contains("(cpu f32 vs the f64 reference)") && out.contains(" cpu f32 0.") && !out.contains("GPU"), "{out}");
+    assert!(
+        out.contains("(cpu f32 vs the f64 reference)")
+            && out.contains(" cpu f32 0.")
+            && !out.contains("GPU"),
+        "{out}"
+    );
     assert!(err.is_empty(), "{err}");
     let merged = dir.join("merged").display().to_string();
     let s0 = dir.join("s0").display().to_string();
@@ -404,7 +525,12 @@ fn a_cpu_only_build_refuses_the_gpu_clearly() {
 /// Requires the bad-input exit and `needle` from a run, a sweep (`sweep_args` after
 /// `sweep`), `verify` and a `slurm` run job, each given `opts`, and that none of them
 /// created `dir`, their `--out`.
-fn refused_before_anything_is_written(dir: &Path, sweep_args: &[&str], opts: &[&str], needle: &str) {
+fn refused_before_anything_is_written(
+    dir: &Path,
+    sweep_args: &[&str],
+    opts: &[&str],
+    needle: &str,
+) {
     let d = dir.display().to_string();
     let sweep: Vec<&str> = std::iter::once("sweep").chain(sweep_args.iter().copied()).collect();
     for sub in [&[][..], &sweep[..], &["verify"][..]] {
@@ -427,11 +553,20 @@ fn engine_options_the_backend_would_not_use_are_refused_before_anything_is_writt
     let dir = tmp_absent("engine-flags");
     let quick = &QUICK[..10];
     for (flags, needle) in [
-        (&["--backend", "cpu", "--adapter", "llvm"][..], "invalid --adapter: 'llvm' with --backend cpu"),
+        (
+            &["--backend", "cpu", "--adapter", "llvm"][..],
+            "invalid --adapter: 'llvm' with --backend cpu",
+        ),
         (&["--backend", "reference", "--adapter", "llvm"][..], "with --backend reference"),
-        (&["--backend", "gpu", "--precision", "f64"][..], "invalid --precision: f64 with --backend gpu"),
+        (
+            &["--backend", "gpu", "--precision", "f64"][..],
+            "invalid --precision: f64 with --backend gpu",
+        ),
         (&["--adapter", "llvm", "--precision", "f64"][..], "f64 with --adapter"),
-        (&["--backend", "reference", "--precision", "f32"][..], "invalid --precision: f32 with --backend reference"),
+        (
+            &["--backend", "reference", "--precision", "f32"][..],
+            "invalid --precision: f32 with --backend reference",
+        ),
     ] {
         let opts: Vec<&str> = quick.iter().chain(flags).copied().collect();
         refused_before_anything_is_written(&dir, &["--c1", "0.1,0.2"], &opts, needle);
@@ -474,7 +609,11 @@ fn constants_beyond_f32_are_refused_before_anything_is_written_and_f64_runs_them
         (vec!["--eps", "0.1,1e-50", "--t-end", "1"], vec![], "invalid --eps: 1e-50 is below single precision's smallest normal number"),
     ];
     #[cfg(feature = "gpu")]
-    cases.push((vec!["--c2", "1e39", "--t-end", "1"], vec!["--backend", "gpu"], "invalid --c2: 1e39 does not fit"));
+    cases.push((
+        vec!["--c2", "1e39", "--t-end", "1"],
+        vec!["--backend", "gpu"],
+        "invalid --c2: 1e39 does not fit",
+    ));
     for (flags, backend, needle) in &cases {
         // The last --dt given wins nowhere: quick's is left out where the case has its own.
         let quick = if flags.contains(&"--dt") { &quick[..2] } else { &quick[..] };
@@ -489,17 +628,50 @@ fn constants_beyond_f32_are_refused_before_anything_is_written_and_f64_runs_them
         assert!(!dir.exists(), "{sweep_job:?} wrote scripts");
     }
     // A sweep refuses before its first cell runs, whichever cell cannot.
-    bad_input(&["sweep", "--out", &d, "--paths", "16", "--dt", "0.05", "--t-end", "1", "--c2", "1e-3,1e39"], "invalid --c2: 1e39");
+    bad_input(
+        &[
+            "sweep",
+            "--out",
+            &d,
+            "--paths",
+            "16",
+            "--dt",
+            "0.05",
+            "--t-end",
+            "1",
+            "--c2",
+            "1e-3,1e39",
+        ],
+        "invalid --c2: 1e39",
+    );
     assert!(!dir.exists());
     bad_input(
-        &["sweep", "--out", &d, "--paths", "16", "--dt", "0.05", "--t-end", "1", "--init", "gaussian", "--init-spread", "0.1,1e36"],
+        &[
+            "sweep",
+            "--out",
+            &d,
+            "--paths",
+            "16",
+            "--dt",
+            "0.05",
+            "--t-end",
+            "1",
+            "--init",
+            "gaussian",
+            "--init-spread",
+            "0.1,1e36",
+        ],
         "invalid --init: gaussian σ = 1e36",
     );
     assert!(!dir.exists());
     // In f64 the same c2 cools the noise to 0 after the first step, and no path fails; nor
     // does one from a(0) with Φ past f32, nor one among target edges whose squares are.
     for engine in [&["--precision", "f64"][..], &["--backend", "reference"][..]] {
-        for model in [&["--c2", "1e39"][..], &["--init", "gaussian:1e36"], &["--targets", "polygon:1e20", "--init", "gaussian:1"]] {
+        for model in [
+            &["--c2", "1e39"][..],
+            &["--init", "gaussian:1e36"],
+            &["--targets", "polygon:1e20", "--init", "gaussian:1"],
+        ] {
             let mut args = vec!["--t-end", "1"];
             args.extend(model);
             args.extend(quick);
@@ -515,7 +687,18 @@ fn constants_beyond_f32_are_refused_before_anything_is_written_and_f64_runs_them
     let sigma = 4.6e18f64;
     let half_x = f64::from(f32::MAX) / (sigma * sigma) / 2.0;
     let tail = (-half_x).exp() * (1.0 + half_x + half_x.powi(2) / 2.0 + half_x.powi(3) / 6.0);
-    let (out, _) = ensemble_ok(&["--init", "gaussian:4.6e18", "--t-end", "0.01", "--dt", "5e-4", "--paths", "2000", "--backend", "cpu"]);
+    let (out, _) = ensemble_ok(&[
+        "--init",
+        "gaussian:4.6e18",
+        "--t-end",
+        "0.01",
+        "--dt",
+        "5e-4",
+        "--paths",
+        "2000",
+        "--backend",
+        "cpu",
+    ]);
     let failed: f64 = out
         .split("paths: 2000 of 2000, ")
         .nth(1)
@@ -523,7 +706,10 @@ fn constants_beyond_f32_are_refused_before_anything_is_written_and_f64_runs_them
         .and_then(|n| n.parse().ok())
         .unwrap_or_else(|| panic!("{out}"));
     let (mean, sd) = (2000.0 * tail, (2000.0 * tail * (1.0 - tail)).sqrt());
-    assert!((failed - mean).abs() < 4.0 * sd, "{failed} failed, expected {mean:.1} ± {sd:.1}: {out}");
+    assert!(
+        (failed - mean).abs() < 4.0 * sd,
+        "{failed} failed, expected {mean:.1} ± {sd:.1}: {out}"
+    );
 }
 
 #[test]
@@ -546,16 +732,38 @@ fn a_horizon_between_two_steps_is_told_and_short_runs_take_the_default_checkpoin
     let d = d.display().to_string();
     let slurm = [&["slurm", "--shards", "2", "--out", &d][..], &args[..]].concat();
     let (out, err) = ensemble_ok(&slurm);
-    assert!(err.contains("the run takes the nearest whole number, 3 steps") && out.starts_with("wrote "), "{out}{err}");
+    assert!(
+        err.contains("the run takes the nearest whole number, 3 steps")
+            && out.starts_with("wrote "),
+        "{out}{err}"
+    );
     let (out, err) = ensemble_ok(&[&slurm[..], &["--quiet"]].concat());
-    assert!(err.is_empty() && out.starts_with("wrote ") && out.contains("submit with:"), "{out}{err}");
+    assert!(
+        err.is_empty() && out.starts_with("wrote ") && out.contains("submit with:"),
+        "{out}{err}"
+    );
     // And figure, whose T is the paper's 5000.
     let fig = tmp_absent("figure-horizon");
-    let (_, err) =
-        ensemble_ok(&["figure", "paper-star", "--dt", "0.3", "--paths", "2", "--backend", "cpu", "--out", &fig.display().to_string()]);
-    assert!(err.contains("note: T = 5000 is 16666.67 steps of dt = 0.3;") && err.contains("16667 steps, and ends at T = 5000.1"), "{err}");
+    let (_, err) = ensemble_ok(&[
+        "figure",
+        "paper-star",
+        "--dt",
+        "0.3",
+        "--paths",
+        "2",
+        "--backend",
+        "cpu",
+        "--out",
+        &fig.display().to_string(),
+    ]);
+    assert!(
+        err.contains("note: T = 5000 is 16666.67 steps of dt = 0.3;")
+            && err.contains("16667 steps, and ends at T = 5000.1"),
+        "{err}"
+    );
     // A whole number of steps says nothing.
-    let (_, err) = ensemble_ok(&["--paths", "4", "--t-end", "0.9", "--dt", "0.3", "--backend", "cpu"]);
+    let (_, err) =
+        ensemble_ok(&["--paths", "4", "--t-end", "0.9", "--dt", "0.3", "--backend", "cpu"]);
     assert!(!err.contains("steps of dt"), "{err}");
     // An explicit 0 is still refused.
     bad_input(&["--paths", "4", "--checkpoints", "0"], "invalid --checkpoints: 0");
@@ -569,7 +777,11 @@ fn a_horizon_between_two_steps_is_told_and_short_runs_take_the_default_checkpoin
 #[test]
 fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
     let near = NEAR_STAR;
-    let run = |dt: &str, extra: &[&str]| ensemble_ok(&[&near[..], &["--t-end", "20", "--dt", dt, "--backend", "cpu"], extra].concat());
+    let run = |dt: &str, extra: &[&str]| {
+        ensemble_ok(
+            &[&near[..], &["--t-end", "20", "--dt", dt, "--backend", "cpu"], extra].concat(),
+        )
+    };
     // This star's λ_max is 25.2 (2/λ_max = 0.0794).
     let (out, err) = run("0.1", &[]);
     assert!(
@@ -588,22 +800,37 @@ fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
     assert!(err.is_empty(), "{err}");
     assert!(out.contains("note: dt = 0.1 is too long for the target formation to hold"), "{out}");
     let recorded = |dir: &std::path::Path| -> serde_json::Value {
-        let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
+                .unwrap();
         s["unstable_step"].clone()
     };
     let u = recorded(&dir);
     assert_eq!(u["dt"], 0.1);
-    let (lambda, product, below) =
-        (u["lambda_max"].as_f64().unwrap(), u["dt_lambda_max"].as_f64().unwrap(), u["stable_below"].as_f64().unwrap());
-    assert!((lambda - 25.2).abs() < 0.05 && (product - 0.1 * lambda).abs() < 1e-12 && (below - 2.0 / lambda).abs() < 1e-12, "{u}");
+    let (lambda, product, below) = (
+        u["lambda_max"].as_f64().unwrap(),
+        u["dt_lambda_max"].as_f64().unwrap(),
+        u["stable_below"].as_f64().unwrap(),
+    );
+    assert!(
+        (lambda - 25.2).abs() < 0.05
+            && (product - 0.1 * lambda).abs() < 1e-12
+            && (below - 2.0 / lambda).abs() < 1e-12,
+        "{u}"
+    );
     let (out, _) = run("0.05", &["--quiet", "--out", &stable.display().to_string()]);
     assert!(!out.contains("too long"), "{out}");
     assert!(recorded(&stable).is_null());
     // Every path of that run left the targets and failed, so its summary.json has null
     // quantiles: `--resume` reads it back as the complete run it is.
     let (again, _) = run("0.1", &["--quiet", "--out", &dir.display().to_string(), "--resume"]);
-    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
-    assert!(s["final_phi"]["q50"].is_null() && s["collisions"]["fraction"].is_null(), "{}", s["collisions"]);
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    assert!(
+        s["final_phi"]["q50"].is_null() && s["collisions"]["fraction"].is_null(),
+        "{}",
+        s["collisions"]
+    );
     assert!(
         again.contains("paths: 8 of 8, 8 failed")
             && again.contains("final Φ: none (no path finished without failing)")
@@ -614,7 +841,11 @@ fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
     for (d, unstable) in [(&dir, true), (&stable, false)] {
         ensemble_ok(&["plot", &d.display().to_string(), "--format", "svg", "--quiet"]);
         let svg = std::fs::read_to_string(d.join("phi_band.svg")).unwrap();
-        assert_eq!(svg.contains("; dt too long for the targets (2/λ_max = 0.0794)"), unstable, "{svg}");
+        assert_eq!(
+            svg.contains("; dt too long for the targets (2/λ_max = 0.0794)"),
+            unstable,
+            "{svg}"
+        );
     }
     let fig = tmp_absent("step-figure");
     ensemble_ok(&[
@@ -635,11 +866,28 @@ fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
     let svg = std::fs::read_to_string(fig.join("paper-star.svg")).unwrap();
     assert!(svg.contains("; dt too long for the targets (2/λ_max = 0.667)"), "{svg}");
     // verify's report says it too, --quiet or not: the paths it compares left the targets.
-    let o = ensemble(&[&["verify"][..], &near[..], &["--t-end", "2", "--dt", "0.1", "--backend", "cpu", "--quiet"]].concat());
+    let o = ensemble(
+        &[
+            &["verify"][..],
+            &near[..],
+            &["--t-end", "2", "--dt", "0.1", "--backend", "cpu", "--quiet"],
+        ]
+        .concat(),
+    );
     let (out, err) = text(&o);
-    assert!(out.contains("note: dt = 0.1 is too long for the target formation to hold"), "{out}{err}");
+    assert!(
+        out.contains("note: dt = 0.1 is too long for the target formation to hold"),
+        "{out}{err}"
+    );
     // Longer, f32 overflows where f64 does not: no final Φ of the engine to test.
-    let o = ensemble(&[&["verify"][..], &near[..], &["--t-end", "20", "--dt", "0.1", "--backend", "cpu", "--quiet"]].concat());
+    let o = ensemble(
+        &[
+            &["verify"][..],
+            &near[..],
+            &["--t-end", "20", "--dt", "0.1", "--backend", "cpu", "--quiet"],
+        ]
+        .concat(),
+    );
     let (out, err) = text(&o);
     assert!(
         out.contains("final Φ: Kolmogorov–Smirnov not computed (0 cpu f32 and 8 reference paths finished without failing)")
@@ -651,13 +899,33 @@ fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
             && o.status.code() == Some(1),
         "{out}{err}"
     );
-    let o = ensemble(&[&["verify"][..], &near[..], &["--t-end", "2", "--dt", "0.05", "--backend", "cpu", "--quiet"]].concat());
+    let o = ensemble(
+        &[
+            &["verify"][..],
+            &near[..],
+            &["--t-end", "2", "--dt", "0.05", "--backend", "cpu", "--quiet"],
+        ]
+        .concat(),
+    );
     assert!(o.status.success() && !text(&o).0.contains("too long"), "{:?}", text(&o));
     // A sweep names its cells whose step is too long.
     let dir = tmp_absent("step-note");
     let (_, err) = ensemble_ok(
-        &[&["sweep"][..], &near[..], &["--t-end", "1", "--dt", "0.05,0.1", "--backend", "cpu", "--out", &dir.display().to_string()]]
-            .concat(),
+        &[
+            &["sweep"][..],
+            &near[..],
+            &[
+                "--t-end",
+                "1",
+                "--dt",
+                "0.05,0.1",
+                "--backend",
+                "cpu",
+                "--out",
+                &dir.display().to_string(),
+            ],
+        ]
+        .concat(),
     );
     assert!(
         err.contains("note: in 1 of 2 cells dt is too long for the target formation to hold")
@@ -666,15 +934,39 @@ fn a_step_too_long_for_the_targets_is_told_and_its_paths_leave_them() {
     );
     // sweep.csv records it per cell.
     let csv = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
-    let col = formation_ensemble::sweep::SWEEP_COLUMNS.split(',').position(|c| c == "unstable_step").unwrap();
-    let flags: Vec<(&str, &str)> = csv.lines().skip(1).map(|r| (r.split(',').next().unwrap(), r.split(',').nth(col).unwrap())).collect();
-    assert_eq!(flags, [("0", "false"), ("0", "false"), ("0", "false"), ("1", "true"), ("1", "true"), ("1", "true")], "{csv}");
+    let col = formation_ensemble::sweep::SWEEP_COLUMNS
+        .split(',')
+        .position(|c| c == "unstable_step")
+        .unwrap();
+    let flags: Vec<(&str, &str)> = csv
+        .lines()
+        .skip(1)
+        .map(|r| (r.split(',').next().unwrap(), r.split(',').nth(col).unwrap()))
+        .collect();
+    assert_eq!(
+        flags,
+        [
+            ("0", "false"),
+            ("0", "false"),
+            ("0", "false"),
+            ("1", "true"),
+            ("1", "true"),
+            ("1", "true")
+        ],
+        "{csv}"
+    );
     // and its plot's caption says it.
     let svg = std::fs::read_to_string(dir.join("sweep_plot.svg")).unwrap();
-    assert!(svg.contains("common random numbers across cells; 1 of 2 cells: dt too long for the targets"), "{svg}");
+    assert!(
+        svg.contains(
+            "common random numbers across cells; 1 of 2 cells: dt too long for the targets"
+        ),
+        "{svg}"
+    );
     // The paper's examples at their dt = 0.05 are well within the limit.
     for preset in ["paper-star", "paper-circle"] {
-        let (_, err) = ensemble_ok(&["--preset", preset, "--paths", "2", "--t-end", "1", "--backend", "cpu"]);
+        let (_, err) =
+            ensemble_ok(&["--preset", preset, "--paths", "2", "--t-end", "1", "--backend", "cpu"]);
         assert!(!err.contains("too long"), "{preset}: {err}");
     }
 }
@@ -687,7 +979,13 @@ fn a_checkpoint_no_path_reached_has_empty_cells_in_timeseries_csv() {
     let dir = tmp_absent("all-failed-timeseries");
     // The 40-agent star's step limit is 0.0794: at dt 0.2 every path overflows within T.
     let out = dir.display().to_string();
-    ensemble_ok(&[&NEAR_STAR[..], &["--t-end", "100", "--dt", "0.2", "--backend", "cpu", "--quiet", "--out", &out]].concat());
+    ensemble_ok(
+        &[
+            &NEAR_STAR[..],
+            &["--t-end", "100", "--dt", "0.2", "--backend", "cpu", "--quiet", "--out", &out],
+        ]
+        .concat(),
+    );
     let csv = std::fs::read_to_string(dir.join("timeseries.csv")).unwrap();
     let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
     assert_eq!(rows[0][1], "8", "{csv}");
@@ -708,11 +1006,24 @@ fn coincident_targets_of_an_edge_are_told() {
     std::fs::write(&apart, "0 0\n1 1\n2 1\n3 0\n").unwrap();
     let args = |file: &std::path::Path| {
         let t = format!("file:{}", file.display());
-        ["--graph", "path", "--agents", "4", "--init", "gaussian:0.3", "--paths", "4", "--t-end", "1", "--backend", "cpu"]
-            .iter()
-            .map(|s| s.to_string())
-            .chain(["--targets".to_string(), t])
-            .collect::<Vec<String>>()
+        [
+            "--graph",
+            "path",
+            "--agents",
+            "4",
+            "--init",
+            "gaussian:0.3",
+            "--paths",
+            "4",
+            "--t-end",
+            "1",
+            "--backend",
+            "cpu",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .chain(["--targets".to_string(), t])
+        .collect::<Vec<String>>()
     };
     let run = |file: &std::path::Path, extra: &[&str]| {
         let a = args(file);
@@ -722,13 +1033,17 @@ fn coincident_targets_of_an_edge_are_told() {
     };
     let (_, err) = run(&same, &[]);
     assert!(err.contains("note: the targets of edge 1 = (1, 2) coincide: at the target formation those agents collide"), "{err}");
-    let (_, err) = run(&same, &["sweep", "--c1", "0.1,0.2", "--out", &dir.join("sweep").display().to_string()]);
+    let (_, err) = run(
+        &same,
+        &["sweep", "--c1", "0.1,0.2", "--out", &dir.join("sweep").display().to_string()],
+    );
     assert!(err.contains("note: the targets of edge 1 = (1, 2) coincide"), "{err}");
     let slurm = dir.join("slurm").display().to_string();
     let job = dir.join("slurm-run").display().to_string();
     let (_, err) = run(&same, &["slurm", "--shards", "2", "--out", &job]);
     assert!(err.contains("note: the targets of edge 1 = (1, 2) coincide"), "{err}");
-    let sweep_args: Vec<String> = args(&same).into_iter().filter(|a| a != "--backend" && a != "cpu").collect();
+    let sweep_args: Vec<String> =
+        args(&same).into_iter().filter(|a| a != "--backend" && a != "cpu").collect();
     let (_, err) = ensemble_ok(
         &[
             &["slurm", "--shards", "2", "--out", &slurm, "sweep", "--c1", "0.1,0.2"][..],
@@ -737,7 +1052,9 @@ fn coincident_targets_of_an_edge_are_told() {
         .concat(),
     );
     assert!(err.contains("note: the targets of edge 1 = (1, 2) coincide"), "{err}");
-    let o = ensemble(&[&["verify"][..], &args(&same).iter().map(String::as_str).collect::<Vec<_>>()].concat());
+    let o = ensemble(
+        &[&["verify"][..], &args(&same).iter().map(String::as_str).collect::<Vec<_>>()].concat(),
+    );
     assert!(text(&o).1.contains("note: the targets of edge 1 = (1, 2) coincide"), "{:?}", text(&o));
     let (_, err) = run(&same, &["--quiet"]);
     assert!(!err.contains("coincide"), "{err}");
@@ -759,24 +1076,38 @@ fn agents_of_an_edge_at_one_point_in_a0_are_told() {
     let out = dir.join("run");
     let (one_init, apart_init) = (init(&one), init(&apart));
     let common = ["--paths", "16", "--t-end", "2", "--backend", "cpu"];
-    let (_, err) = ensemble_ok(&[&common[..], &["--init", &one_init, "--out", &out.display().to_string()]].concat());
+    let (_, err) = ensemble_ok(
+        &[&common[..], &["--init", &one_init, "--out", &out.display().to_string()]].concat(),
+    );
     assert!(err.contains("note: a(0) puts every agent at one point"), "{err}");
     let phi0 = {
         // Φ(0) = Σ|b_i|² for a(0) = 0.
-        let start = err.find("every path stays at Φ = ").unwrap() + "every path stays at Φ = ".len();
+        let start =
+            err.find("every path stays at Φ = ").unwrap() + "every path stays at Φ = ".len();
         err[start..].split_whitespace().next().unwrap().parse::<f64>().unwrap()
     };
-    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     for q in ["min", "max"] {
         let v = s["final_phi"][q].as_f64().unwrap();
         assert!((v - phi0).abs() <= 1e-6 * phi0, "final Φ {q} {v} against the note's {phi0}");
     }
     let (_, err) = ensemble_ok(
-        &[&["sweep", "--c1", "0.1,0.2", "--out", &dir.join("sweep").display().to_string()][..], &common, &["--init", &one_init]].concat(),
+        &[
+            &["sweep", "--c1", "0.1,0.2", "--out", &dir.join("sweep").display().to_string()][..],
+            &common,
+            &["--init", &one_init],
+        ]
+        .concat(),
     );
     assert!(err.contains("note: a(0) puts every agent at one point"), "{err}");
     let (_, err) = ensemble_ok(
-        &[&["slurm", "--shards", "2", "--out", &dir.join("slurm").display().to_string()][..], &common, &["--init", &one_init]].concat(),
+        &[
+            &["slurm", "--shards", "2", "--out", &dir.join("slurm").display().to_string()][..],
+            &common,
+            &["--init", &one_init],
+        ]
+        .concat(),
     );
     assert!(err.contains("note: a(0) puts every agent at one point"), "{err}");
     let o = ensemble(&[&["verify"][..], &common, &["--init", &one_init]].concat());
@@ -797,13 +1128,18 @@ fn agents_that_f32_puts_at_one_point_are_told_on_the_f32_backends() {
     // Agents 1 and 2 are 1e-8 apart: f64 tells them apart, f32 (spacing 6e-8 here) does not.
     std::fs::write(&file, "0 0\n1 0\n1.00000001 0\n0 1\n0.5 0.5\n").unwrap();
     let init = format!("file:{}", file.display());
-    let common = ["--graph", "path", "--init", &init, "--recentre", "--paths", "16", "--t-end", "1"];
-    const NOTE: &str = "note: a(0) puts both agents of edge 1 = (1, 2) closer than single precision tells apart";
+    let common =
+        ["--graph", "path", "--init", &init, "--recentre", "--paths", "16", "--t-end", "1"];
+    const NOTE: &str =
+        "note: a(0) puts both agents of edge 1 = (1, 2) closer than single precision tells apart";
     // The smallest and the largest of the paths' shortest edges.
     let shortest = |extra: &[&str]| {
         let out = dir.join(extra.join("-")).display().to_string();
         let (_, err) = ensemble_ok(&[&common[..], extra, &["--out", &out]].concat());
-        let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(Path::new(&out).join("summary.json")).unwrap()).unwrap();
+        let s: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(Path::new(&out).join("summary.json")).unwrap(),
+        )
+        .unwrap();
         let q = |k: usize| s["collisions"]["min_edge_length"][k].as_f64().unwrap();
         (err, q(0), q(4))
     };
@@ -818,14 +1154,33 @@ fn agents_that_f32_puts_at_one_point_are_told_on_the_f32_backends() {
     let (_, err) = ensemble_ok(&[&common[..], &["--backend", "cpu", "--quiet"]].concat());
     assert!(!err.contains("single precision"), "{err}");
     let sweep = dir.join("sweep").display().to_string();
-    let (_, err) = ensemble_ok(&[&["sweep", "--c1", "0.1,0.2", "--backend", "cpu", "--out", &sweep][..], &common].concat());
+    let (_, err) = ensemble_ok(
+        &[&["sweep", "--c1", "0.1,0.2", "--backend", "cpu", "--out", &sweep][..], &common].concat(),
+    );
     assert!(err.contains(NOTE), "{err}");
     let slurm = dir.join("slurm").display().to_string();
-    let (_, err) = ensemble_ok(&[&["slurm", "--shards", "2", "--backend", "cpu", "--out", &slurm][..], &common].concat());
+    let (_, err) = ensemble_ok(
+        &[&["slurm", "--shards", "2", "--backend", "cpu", "--out", &slurm][..], &common].concat(),
+    );
     assert!(err.contains(NOTE), "{err}");
     let slurm_sweep = dir.join("slurm-sweep").display().to_string();
     let (_, err) = ensemble_ok(
-        &[&["slurm", "--shards", "2", "--backend", "cpu", "--out", &slurm_sweep, "sweep", "--c1", "0.1,0.2"][..], &common].concat(),
+        &[
+            &[
+                "slurm",
+                "--shards",
+                "2",
+                "--backend",
+                "cpu",
+                "--out",
+                &slurm_sweep,
+                "sweep",
+                "--c1",
+                "0.1,0.2",
+            ][..],
+            &common,
+        ]
+        .concat(),
     );
     assert!(err.contains(NOTE), "{err}");
     let o = ensemble(&[&["verify", "--backend", "cpu"][..], &common].concat());
@@ -845,10 +1200,18 @@ fn a_stdout_that_cannot_be_written_fails_the_command_after_its_files_a_stderr_no
     run.extend(["--paths", "200", "--out", &d]);
     for args in [&run[..], &["--dump-scenario"][..]] {
         let full = std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap();
-        let o = Command::new(env!("CARGO_BIN_EXE_ensemble")).args(args).stdout(Stdio::from(full)).output().unwrap();
+        let o = Command::new(env!("CARGO_BIN_EXE_ensemble"))
+            .args(args)
+            .stdout(Stdio::from(full))
+            .output()
+            .unwrap();
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(1), "{args:?}: {err}");
-        assert_eq!(err.matches("cannot write to stdout: No space left on device").count(), 1, "said once: {err}");
+        assert_eq!(
+            err.matches("cannot write to stdout: No space left on device").count(),
+            1,
+            "said once: {err}"
+        );
         assert!(err.contains("the results printed to stdout are incomplete"), "{err}");
     }
     assert!(dir.join("summary.json").exists() && dir.join("stats.json").exists());
@@ -859,7 +1222,11 @@ fn a_stdout_that_cannot_be_written_fails_the_command_after_its_files_a_stderr_no
     let d = other.display().to_string();
     run.extend(["--paths", "200", "--out", &d]);
     let full = std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap();
-    let o = Command::new(env!("CARGO_BIN_EXE_ensemble")).args(&run).stderr(Stdio::from(full)).output().unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_ensemble"))
+        .args(&run)
+        .stderr(Stdio::from(full))
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{:?}", o.status);
     assert!(String::from_utf8_lossy(&o.stdout).contains("convergence, Φ(T) < ε"));
     assert!(other.join("summary.json").exists());
@@ -877,10 +1244,30 @@ fn a_closed_stdout_does_not_stop_the_command_or_lose_its_files() {
     let s = sweep.display().to_string();
     let mut run = QUICK[2..].to_vec();
     run.extend(["--paths", "2000", "--out", &d]);
-    let sweep_args = ["sweep", "--c1", "0.1,0.2", "--paths", "500", "--dt", "0.05", "--t-end", "5", "--backend", "cpu", "--out", &s];
-    for (args, file) in [(&run[..], dir.join("summary.json")), (&sweep_args[..], sweep.join("sweep_plot.csv"))] {
-        let mut child =
-            Command::new(env!("CARGO_BIN_EXE_ensemble")).args(args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let sweep_args = [
+        "sweep",
+        "--c1",
+        "0.1,0.2",
+        "--paths",
+        "500",
+        "--dt",
+        "0.05",
+        "--t-end",
+        "5",
+        "--backend",
+        "cpu",
+        "--out",
+        &s,
+    ];
+    for (args, file) in
+        [(&run[..], dir.join("summary.json")), (&sweep_args[..], sweep.join("sweep_plot.csv"))]
+    {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_ensemble"))
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
         // The read end closed before the command prints anything.
         drop(child.stdout.take());
         let o = child.wait_with_output().unwrap();
@@ -898,17 +1285,45 @@ fn a_closed_stdout_does_not_stop_the_command_or_lose_its_files() {
 fn checkpoints_whose_statistics_cannot_fit_in_memory_are_refused_before_anything_is_written() {
     let (run, sweep) = (tmp_absent("huge-checkpoints"), tmp_absent("huge-checkpoints-sweep"));
     let (r, s) = (run.display().to_string(), sweep.display().to_string());
-    let huge = ["--paths", "10", "--t-end", "1e6", "--dt", "0.001", "--checkpoints", "1e9", "--backend", "cpu"];
-    for args in [&[&huge[..], &["--out", &r]].concat()[..], &[&["sweep", "--c1", "0.1,0.2", "--out", &s], &huge[..]].concat()[..]] {
+    let huge = [
+        "--paths",
+        "10",
+        "--t-end",
+        "1e6",
+        "--dt",
+        "0.001",
+        "--checkpoints",
+        "1e9",
+        "--backend",
+        "cpu",
+    ];
+    for args in [
+        &[&huge[..], &["--out", &r]].concat()[..],
+        &[&["sweep", "--c1", "0.1,0.2", "--out", &s], &huge[..]].concat()[..],
+    ] {
         let err = bad_input(args, "invalid --checkpoints: 1000000000 checkpoints may need");
-        assert!(err.contains("TiB of memory for their statistics, but") && err.contains("each takes up to 42 KiB of memory"), "{err}");
+        assert!(
+            err.contains("TiB of memory for their statistics, but")
+                && err.contains("each takes up to 42 KiB of memory"),
+            "{err}"
+        );
     }
     // Not even the directories they made are left.
     assert!(!run.exists(), "the run left its directory");
     assert!(!sweep.exists(), "the sweep left its directory (or sweep.json in it)");
     // verify keeps every path's checkpoints from both backends: refused before it runs
     // (its statistics alone, 10^5 checkpoints of 19 KiB, would fit).
-    let o = ensemble(&["verify", "--paths", "1e8", "--t-end", "500", "--checkpoints", "1e5", "--backend", "cpu"]);
+    let o = ensemble(&[
+        "verify",
+        "--paths",
+        "1e8",
+        "--t-end",
+        "500",
+        "--checkpoints",
+        "1e5",
+        "--backend",
+        "cpu",
+    ]);
     let (out, err) = text(&o);
     assert_eq!(o.status.code(), Some(2), "{out}{err}");
     assert!(
@@ -1003,10 +1418,16 @@ fn the_mean_of_blown_up_paths_lies_within_their_values() {
         let mut args = scenario.to_vec();
         args.extend(["--backend", backend, "--quiet", "--out", out.to_str().unwrap()]);
         ensemble_ok(&args);
-        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap())
+                .unwrap();
         let f = &json["final_phi"];
-        let (min, mean, max) = (f["min"].as_f64().unwrap(), f["mean"].as_f64().unwrap(), f["max"].as_f64().unwrap());
-        assert!(min > 1e30 && min <= mean && mean <= max, "{backend}: final Φ {min:e} / {mean:e} / {max:e}");
+        let (min, mean, max) =
+            (f["min"].as_f64().unwrap(), f["mean"].as_f64().unwrap(), f["max"].as_f64().unwrap());
+        assert!(
+            min > 1e30 && min <= mean && mean <= max,
+            "{backend}: final Φ {min:e} / {mean:e} / {max:e}"
+        );
         let csv = std::fs::read_to_string(out.join("timeseries.csv")).unwrap();
         let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
         let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
@@ -1014,11 +1435,25 @@ fn the_mean_of_blown_up_paths_lies_within_their_values() {
             let v: Vec<f64> = line.split(',').map(|x| x.parse().unwrap()).collect();
             assert!(v[col("mean")] >= v[col("q05")] * (1.0 - 1e-6), "{backend}: {line}");
         }
-        assert!(csv.lines().last().unwrap().split(',').nth(col("mean")).unwrap().parse::<f64>().unwrap() > 1e30);
+        assert!(
+            csv.lines()
+                .last()
+                .unwrap()
+                .split(',')
+                .nth(col("mean"))
+                .unwrap()
+                .parse::<f64>()
+                .unwrap()
+                > 1e30
+        );
     }
     let merged = merged_halves(&base, &scenario, &["--backend", "cpu"]);
     for file in ["stats.json", "timeseries.csv"] {
-        assert_eq!(std::fs::read(merged.join(file)).unwrap(), std::fs::read(base.join("cpu").join(file)).unwrap(), "{file}");
+        assert_eq!(
+            std::fs::read(merged.join(file)).unwrap(),
+            std::fs::read(base.join("cpu").join(file)).unwrap(),
+            "{file}"
+        );
     }
 }
 
@@ -1049,13 +1484,18 @@ fn the_mean_of_paths_that_end_far_below_2_pow_minus_32_lies_within_their_values(
         "200",
     ];
     let final_phi = |dir: &Path| {
-        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
+                .unwrap();
         let f = &json["final_phi"];
         (f["min"].as_f64().unwrap(), f["mean"].as_f64().unwrap(), f["max"].as_f64().unwrap())
     };
     #[allow(unused_mut)]
-    let mut engines =
-        vec![("f64", ["--precision", "f64"], 1e-20), ("reference", ["--backend", "reference"], 1e-20), ("f32", ["--backend", "cpu"], 1e-8)];
+    let mut engines = vec![
+        ("f64", ["--precision", "f64"], 1e-20),
+        ("reference", ["--backend", "reference"], 1e-20),
+        ("f32", ["--backend", "cpu"], 1e-8),
+    ];
     #[cfg(feature = "gpu")]
     if test_context().is_some() {
         engines.push(("gpu", ["--backend", "gpu"], 1e-8));
@@ -1067,10 +1507,16 @@ fn the_mean_of_paths_that_end_far_below_2_pow_minus_32_lies_within_their_values(
         args.extend(["--quiet", "--out", out.to_str().unwrap()]);
         ensemble_ok(&args);
         let (min, mean, max) = final_phi(&out);
-        assert!(min > 0.0 && max < below && min <= mean && mean <= max, "{name}: final Φ {min:e} / {mean:e} / {max:e}");
+        assert!(
+            min > 0.0 && max < below && min <= mean && mean <= max,
+            "{name}: final Φ {min:e} / {mean:e} / {max:e}"
+        );
     }
     let merged = merged_halves(&base, &scenario, &["--precision", "f64"]);
-    assert_eq!(std::fs::read(merged.join("stats.json")).unwrap(), std::fs::read(base.join("f64").join("stats.json")).unwrap());
+    assert_eq!(
+        std::fs::read(merged.join("stats.json")).unwrap(),
+        std::fs::read(base.join("f64").join("stats.json")).unwrap()
+    );
     assert_eq!(final_phi(&merged), final_phi(&base.join("f64")));
 }
 
@@ -1112,13 +1558,19 @@ fn a_large_formations_quantiles_spread_over_its_values() {
             "--out",
             out.to_str().unwrap(),
         ]);
-        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap())
+                .unwrap();
         let f = &json["final_phi"];
-        let q: Vec<f64> = ["min", "q05", "q25", "q50", "q75", "q95", "max"].iter().map(|k| f[k].as_f64().unwrap()).collect();
+        let q: Vec<f64> = ["min", "q05", "q25", "q50", "q75", "q95", "max"]
+            .iter()
+            .map(|k| f[k].as_f64().unwrap())
+            .collect();
         assert!(q[0] > 1e8, "{backend}: {q:?}");
         assert!(q.windows(2).all(|w| w[0] < w[1]), "{backend}: final Φ quantiles {q:?}");
         let csv = std::fs::read_to_string(out.join("timeseries.csv")).unwrap();
-        let last: Vec<f64> = csv.lines().last().unwrap().split(',').map(|x| x.parse().unwrap()).collect();
+        let last: Vec<f64> =
+            csv.lines().last().unwrap().split(',').map(|x| x.parse().unwrap()).collect();
         // t, paths, q05, q25, q50, q75, q95, …
         assert!(last[2..7].windows(2).all(|w| w[0] < w[1]), "{backend}: {last:?}");
     }
@@ -1136,7 +1588,18 @@ fn a_run_of_another_scenario_is_replaced_only_with_overwrite() {
     }
     let (dir, shards) = (tmpdir("overwrite"), tmpdir("overwrite-shards"));
     let d = dir.display().to_string();
-    let quick = ["--paths", "40", "--t-end", "5", "--dt", "0.05", "--backend", "cpu", "--quiet", "--save-paths"];
+    let quick = [
+        "--paths",
+        "40",
+        "--t-end",
+        "5",
+        "--dt",
+        "0.05",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--save-paths",
+    ];
     let into = |extra: &[&str], out: &str| -> Vec<String> {
         [&quick[..], extra, &["--out", out]].concat().iter().map(|s| s.to_string()).collect()
     };
@@ -1147,7 +1610,8 @@ fn a_run_of_another_scenario_is_replaced_only_with_overwrite() {
     assert!(err.contains("--overwrite"), "{err}");
     bad_input(&args(&into(&["--seed", "2", "--shard", "0/2"], &d)), refused);
     // The merge of another scenario's shards too.
-    let parts: Vec<String> = (0..2).map(|k| shards.join(format!("s{k}")).display().to_string()).collect();
+    let parts: Vec<String> =
+        (0..2).map(|k| shards.join(format!("s{k}")).display().to_string()).collect();
     for (k, p) in parts.iter().enumerate() {
         ensemble_ok(&args(&into(&["--seed", "2", "--shard", &format!("{k}/2")], p)));
     }
@@ -1164,7 +1628,9 @@ fn a_run_of_another_scenario_is_replaced_only_with_overwrite() {
     let mut more = into(&["--seed", "2"], &d);
     more[1] = "60".into();
     ensemble_ok(&args(&more));
-    assert!(std::fs::read_to_string(dir.join("summary.json")).unwrap().contains("\"paths_completed\": 60"));
+    assert!(std::fs::read_to_string(dir.join("summary.json"))
+        .unwrap()
+        .contains("\"paths_completed\": 60"));
 }
 
 /// A directory (or anything but a plain file) at a name a run or sweep writes is refused
@@ -1172,22 +1638,60 @@ fn a_run_of_another_scenario_is_replaced_only_with_overwrite() {
 /// in the middle of its commit, leaving `.commit.json`, temporaries and a mix of files.
 #[test]
 fn a_non_file_at_an_output_name_is_refused_before_anything_runs() {
-    let quick = ["--paths", "8", "--t-end", "1", "--dt", "0.05", "--backend", "cpu", "--quiet", "--save-paths"];
-    for name in ["summary.json", "paths.csv", "stats.json", "timeseries.csv", "manifest.json", "phi_band.png"] {
+    let quick = [
+        "--paths",
+        "8",
+        "--t-end",
+        "1",
+        "--dt",
+        "0.05",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--save-paths",
+    ];
+    for name in [
+        "summary.json",
+        "paths.csv",
+        "stats.json",
+        "timeseries.csv",
+        "manifest.json",
+        "phi_band.png",
+    ] {
         let dir = tmpdir("non-file-name");
         std::fs::create_dir(dir.join(name)).unwrap();
         let before = dir_contents(&dir);
         let d = dir.display().to_string();
-        let err = bad_input(&[&quick[..], &["--out", &d, "--plot"]].concat(), &format!("{name} is not a plain file"));
+        let err = bad_input(
+            &[&quick[..], &["--out", &d, "--plot"]].concat(),
+            &format!("{name} is not a plain file"),
+        );
         assert!(err.contains("invalid --out"), "{err}");
         assert_eq!(dir_contents(&dir), before, "{name}: something was written");
-        assert_eq!(std::fs::read_dir(&*dir).unwrap().count(), 1, "{name}: only the directory in the way");
+        assert_eq!(
+            std::fs::read_dir(&*dir).unwrap().count(),
+            1,
+            "{name}: only the directory in the way"
+        );
     }
     let dir = tmpdir("non-file-sweep");
     std::fs::create_dir(dir.join("sweep.csv")).unwrap();
     let d = dir.display().to_string();
     bad_input(
-        &["sweep", "--paths", "4", "--t-end", "1", "--dt", "0.05", "--c2", "0.01,0.02", "--quiet", "--out", &d],
+        &[
+            "sweep",
+            "--paths",
+            "4",
+            "--t-end",
+            "1",
+            "--dt",
+            "0.05",
+            "--c2",
+            "0.01,0.02",
+            "--quiet",
+            "--out",
+            &d,
+        ],
         "sweep.csv is not a plain file",
     );
     assert_eq!(std::fs::read_dir(&*dir).unwrap().count(), 1, "the sweep wrote something");
@@ -1202,15 +1706,22 @@ fn a_non_file_at_an_output_name_is_refused_before_anything_runs() {
 fn unclear_messages_say_what_the_user_did_and_what_is_allowed() {
     let dir = tmpdir("unclear");
     let quick = ["--paths", "9", "--t-end", "1", "--dt", "0.05", "--backend", "cpu", "--quiet"];
-    let shards: Vec<String> = (0..3).map(|k| dir.join(format!("s{k}")).display().to_string()).collect();
+    let shards: Vec<String> =
+        (0..3).map(|k| dir.join(format!("s{k}")).display().to_string()).collect();
     for (k, s) in shards.iter().enumerate() {
         ensemble_ok(&[&quick[..], &["--shard", &format!("{k}/3"), "--out", s]].concat());
     }
-    let err = bad_input(&["merge", &shards[0], &shards[1], &shards[2]], "it is taken as OUT, the directory given first");
+    let err = bad_input(
+        &["merge", &shards[0], &shards[1], &shards[2]],
+        "it is taken as OUT, the directory given first",
+    );
     assert!(!err.contains("missing"), "{err}");
     let o = dir.join("sweep").display().to_string();
     for k in ["0", "-5", "nan"] {
-        let err = bad_input(&["sweep", "--c2", "0.01,0.02", "--horizon-c2", k, "--paths", "4", "--out", &o], "invalid --horizon-c2");
+        let err = bad_input(
+            &["sweep", "--c2", "0.01,0.02", "--horizon-c2", k, "--paths", "4", "--out", &o],
+            "invalid --horizon-c2",
+        );
         assert!(!err.contains("--t-end"), "{k}: {err}");
     }
     let graph = dir.join("bom.txt");
@@ -1220,7 +1731,12 @@ fn unclear_messages_say_what_the_user_did_and_what_is_allowed() {
     let plain = format!("file:{}", dir.join("plain.txt").display());
     let (a, _) = ensemble_ok(&[&quick[..], &["--graph", &with_bom]].concat());
     let (b, _) = ensemble_ok(&[&quick[..], &["--graph", &plain]].concat());
-    let body = |s: &str| s.lines().filter(|l| !l.contains("wall") && !l.contains("graph file:")).collect::<Vec<_>>().join("\n");
+    let body = |s: &str| {
+        s.lines()
+            .filter(|l| !l.contains("wall") && !l.contains("graph file:"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
     assert_eq!(body(&a), body(&b), "a byte order mark changed the graph");
 }
 
@@ -1240,8 +1756,12 @@ fn a_directory_is_refused_where_files_are_not_provably_the_runs() {
     std::fs::write(foreign.join("manifest.json"), r#"{"name":"x","files":["data.csv"]}"#).unwrap();
     let before = dir_contents(&foreign);
     let f = foreign.display().to_string();
-    bad_input(&[&quick[..], &["--out", &f]].concat(), "was not written by this program: it lists data.csv");
-    let shards: Vec<String> = (0..2).map(|k| base.join(format!("s{k}")).display().to_string()).collect();
+    bad_input(
+        &[&quick[..], &["--out", &f]].concat(),
+        "was not written by this program: it lists data.csv",
+    );
+    let shards: Vec<String> =
+        (0..2).map(|k| base.join(format!("s{k}")).display().to_string()).collect();
     for (k, s) in shards.iter().enumerate() {
         ensemble_ok(&[&quick[..], &["--shard", &format!("{k}/2"), "--out", s]].concat());
     }
@@ -1268,16 +1788,24 @@ fn a_directory_is_refused_where_files_are_not_provably_the_runs() {
     let fresh = base.join("fresh");
     std::fs::create_dir(&fresh).unwrap();
     std::fs::write(fresh.join("paths.csv"), "mine\n").unwrap();
-    bad_input(&[&quick[..], &["--out", &fresh.display().to_string()]].concat(), "paths.csv is not a file of a run there");
+    bad_input(
+        &[&quick[..], &["--out", &fresh.display().to_string()]].concat(),
+        "paths.csv is not a file of a run there",
+    );
     assert_eq!(std::fs::read_to_string(fresh.join("paths.csv")).unwrap(), "mine\n");
 
     // An earlier build's manifest (no marker, a run's files only) is taken as it was.
     std::fs::write(&ts, edited.trim_end_matches("# mine\n")).unwrap();
     let listed = ["paths.csv", "formation.json", "timeseries.csv", "stats.json", "summary.json"];
-    std::fs::write(run.join("manifest.json"), serde_json::json!({ "files": listed }).to_string()).unwrap();
+    std::fs::write(run.join("manifest.json"), serde_json::json!({ "files": listed }).to_string())
+        .unwrap();
     ensemble_ok(&[&quick[..], &["--out", &r]].concat());
-    assert!(!run.join("paths.csv").exists(), "the earlier run's paths.csv stayed beside the new run");
-    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("manifest.json")).unwrap()).unwrap();
+    assert!(
+        !run.join("paths.csv").exists(),
+        "the earlier run's paths.csv stayed beside the new run"
+    );
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(m["schema"], "formation-ensemble/manifest/v1");
     assert_eq!(m["sha256"].as_object().unwrap().len(), m["files"].as_array().unwrap().len(), "{m}");
 }
@@ -1291,17 +1819,46 @@ fn a_refused_request_leaves_no_directory_it_created_and_writes_nothing() {
     let out = base.join("new").join("deep");
     let o = out.display().to_string();
     // paths.csv for 4e9 paths needs some 200 GB.
-    let huge = ["--paths", "4e9", "--t-end", "1", "--dt", "0.05", "--backend", "cpu", "--quiet", "--save-paths"];
+    let huge = [
+        "--paths",
+        "4e9",
+        "--t-end",
+        "1",
+        "--dt",
+        "0.05",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--save-paths",
+    ];
     bad_input(&[&huge[..], &["--out", &o]].concat(), "needs about");
     assert!(!base.join("new").exists(), "the refused run left the directories it made");
     let sweep = base.join("sweep");
     let s = sweep.display().to_string();
-    let args = ["sweep", "--c2", "0.01,0.02", "--paths", "4e9", "--t-end", "1", "--dt", "0.05", "--save-paths", "--quiet", "--out", &s];
+    let args = [
+        "sweep",
+        "--c2",
+        "0.01,0.02",
+        "--paths",
+        "4e9",
+        "--t-end",
+        "1",
+        "--dt",
+        "0.05",
+        "--save-paths",
+        "--quiet",
+        "--out",
+        &s,
+    ];
     bad_input(&args, "needs about");
     assert!(!sweep.exists(), "the refused sweep left its directory (or sweep.json in it)");
     // A directory that was there stays, and so does what it held.
     std::fs::create_dir(&sweep).unwrap();
     std::fs::write(sweep.join("notes.txt"), "mine").unwrap();
     bad_input(&args, "needs about");
-    assert_eq!(std::fs::read_dir(&sweep).unwrap().count(), 1, "the refused sweep wrote into the directory");
+    assert_eq!(
+        std::fs::read_dir(&sweep).unwrap().count(),
+        1,
+        "the refused sweep wrote into the directory"
+    );
 }

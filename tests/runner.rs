@@ -62,20 +62,38 @@ fn sigterm_and_sighup_stop_a_run_as_ctrl_c_does_and_a_second_signal_at_once() {
         let dir = tmp_absent("runner-term");
         let d = dir.display().to_string();
         let o = ensemble_signalled(
-            &["--paths", "2000000", "--batch", "64", "--t-end", "50", "--backend", "cpu", "--quiet", "--save-paths", "--out", &d],
+            &[
+                "--paths",
+                "2000000",
+                "--batch",
+                "64",
+                "--t-end",
+                "50",
+                "--backend",
+                "cpu",
+                "--quiet",
+                "--save-paths",
+                "--out",
+                &d,
+            ],
             &[(1500, signal), (1, signal)],
         );
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(1), "signal {signal}: {err}");
         assert!(err.contains("interrupted"), "{err}");
-        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
+                .unwrap();
         assert_eq!(json["run"]["partial"], true);
         let done = json["run"]["paths_completed"].as_u64().unwrap();
         let rows = std::fs::read_to_string(dir.join("paths.csv")).unwrap().lines().count() - 1;
         assert!(done > 0 && done < 2_000_000 && done.is_multiple_of(64), "{done}");
         assert_eq!(rows as u64, done, "paths.csv holds exactly the finished paths");
-        let temps: Vec<_> =
-            std::fs::read_dir(&dir).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().ends_with(".tmp")).collect();
+        let temps: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+            .collect();
         assert!(temps.is_empty(), "{temps:?}");
     }
     // The reference backend stops between paths; with paths of 2e7 steps the first
@@ -83,7 +101,17 @@ fn sigterm_and_sighup_stop_a_run_as_ctrl_c_does_and_a_second_signal_at_once() {
     // twin of the first sent at once) ends the process at once (130, not the interrupted
     // run's 1 after its path).
     let o = ensemble_signalled(
-        &["--paths", "4", "--t-end", "100000", "--backend", "reference", "--quiet", "--checkpoints", "10"],
+        &[
+            "--paths",
+            "4",
+            "--t-end",
+            "100000",
+            "--backend",
+            "reference",
+            "--quiet",
+            "--checkpoints",
+            "10",
+        ],
         &[(1000, libc::SIGINT), (1, libc::SIGINT), (700, libc::SIGTERM)],
     );
     let err = String::from_utf8_lossy(&o.stderr);
@@ -95,25 +123,39 @@ fn sigterm_and_sighup_stop_a_run_as_ctrl_c_does_and_a_second_signal_at_once() {
 fn huge_save_paths_request_is_refused_before_running() {
     let dir = tmp_absent("runner-huge");
     let o = Command::new(env!("CARGO_BIN_EXE_ensemble"))
-        .args(["--paths", "4294967295", "--save-paths", "--out", &dir.display().to_string(), "--quiet"])
+        .args([
+            "--paths",
+            "4294967295",
+            "--save-paths",
+            "--out",
+            &dir.display().to_string(),
+            "--quiet",
+        ])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("--save-paths") && err.contains("paths needs about 360 GiB but") && err.contains("GiB free"), "{err}");
+    assert!(
+        err.contains("--save-paths")
+            && err.contains("paths needs about 360 GiB but")
+            && err.contains("GiB free"),
+        "{err}"
+    );
     assert!(!dir.join("summary.json").exists() && !dir.join("paths.csv").exists());
 }
 
 /// summary.json without its wall times (which differ between any two runs).
 /// A run's `manifest.json` but for `summary.json`'s hash, which covers its wall time.
 fn manifest_without_times(dir: &std::path::Path) -> serde_json::Value {
-    let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
     json["sha256"].as_object_mut().unwrap().remove("summary.json").expect("summary.json's hash");
     json
 }
 
 fn summary_without_times(dir: &std::path::Path) -> serde_json::Value {
-    let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     let run = json["run"].as_object_mut().unwrap();
     run.remove("wall_s");
     run.remove("path_steps_per_s");
@@ -141,56 +183,99 @@ fn an_interrupted_gpu_run_resumes_to_the_files_of_one_run() {
 fn stop_and_resume(backend: &str, refusals: bool) {
     let (stopped, whole) = (tmp_absent("resume-stopped"), tmp_absent("resume-whole"));
     let (s, w) = (stopped.display().to_string(), whole.display().to_string());
-    let args = ["--paths", "4000", "--batch", "64", "--t-end", "100", "--backend", backend, "--save-paths", "--quiet"];
+    let args = [
+        "--paths",
+        "4000",
+        "--batch",
+        "64",
+        "--t-end",
+        "100",
+        "--backend",
+        backend,
+        "--save-paths",
+        "--quiet",
+    ];
     fn with<'a>(args: &[&'a str], out: &'a str, more: &[&'a str]) -> Vec<&'a str> {
         [args, &["--out", out], more].concat()
     }
     // Stopped once batches have finished (their rows reach the disk).
-    let o = ensemble_signalled_when(&with(&args, &s, &[]), libc::SIGTERM, |_| temp_file_growing(&stopped, "paths.csv", 8192));
+    let o = ensemble_signalled_when(&with(&args, &s, &[]), libc::SIGTERM, |_| {
+        temp_file_growing(&stopped, "paths.csv", 8192)
+    });
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("(--resume continues it)"), "{err}");
     let done = summary_without_times(&stopped)["run"]["paths_completed"].as_u64().unwrap();
-    assert!(done > 0 && done < 4000, "stopped after {done} paths: choose a run that the signal stops midway");
+    assert!(
+        done > 0 && done < 4000,
+        "stopped after {done} paths: choose a run that the signal stops midway"
+    );
     // Refused before anything runs, the directory as it was: another scenario (naming
     // the keys), another arithmetic, or paths.csv where the run had none or the other
     // way round.
     if refusals {
         let before = std::fs::read(stopped.join("summary.json")).unwrap();
         let resume = with(&args, &s, &["--resume"]);
-        let on_reference: Vec<&str> = resume.iter().map(|&a| if a == "cpu" { "reference" } else { a }).collect();
-        bad_input(&[&resume[..], &["--c2", "0.002"]].concat(), "another scenario (c2: 0.001 there, 0.002 here)");
-        bad_input(&[&resume[..], &["--precision", "f64"]].concat(), "holds paths of cpu f32, this run is on cpu f64");
+        let on_reference: Vec<&str> =
+            resume.iter().map(|&a| if a == "cpu" { "reference" } else { a }).collect();
+        bad_input(
+            &[&resume[..], &["--c2", "0.002"]].concat(),
+            "another scenario (c2: 0.001 there, 0.002 here)",
+        );
+        bad_input(
+            &[&resume[..], &["--precision", "f64"]].concat(),
+            "holds paths of cpu f32, this run is on cpu f64",
+        );
         bad_input(&on_reference, "holds paths of cpu f32, this run is on reference f64");
-        let no_paths: Vec<&str> = with(&args, &s, &["--resume"]).into_iter().filter(|a| *a != "--save-paths").collect();
-        bad_input(&no_paths, "holds the finished paths' rows in paths.csv, and this run is without --save-paths");
-        assert_eq!(std::fs::read(stopped.join("summary.json")).unwrap(), before, "a refused resume changed the run");
+        let no_paths: Vec<&str> =
+            with(&args, &s, &["--resume"]).into_iter().filter(|a| *a != "--save-paths").collect();
+        bad_input(
+            &no_paths,
+            "holds the finished paths' rows in paths.csv, and this run is without --save-paths",
+        );
+        assert_eq!(
+            std::fs::read(stopped.join("summary.json")).unwrap(),
+            before,
+            "a refused resume changed the run"
+        );
         // Without --resume, a copy is replaced by a run of every path, with a note saying so.
         let copy = tmp_absent("resume-replaced");
         let c = copy.display().to_string();
         copy_dir(&stopped, &copy);
-        let loud: Vec<&str> = with(&args, &c, &[]).into_iter().filter(|a| *a != "--quiet").collect();
+        let loud: Vec<&str> =
+            with(&args, &c, &[]).into_iter().filter(|a| *a != "--quiet").collect();
         let (_, err) = ensemble_ok(&loud);
         let says = format!("holds an interrupted run of this scenario ({done} of 4000 paths finished); this run replaces it and runs every path (--resume continues it instead)");
         assert!(err.contains(&says), "{err}");
         assert_eq!(summary_without_times(&copy)["run"]["paths_completed"], 4000);
         let (_, err) = ensemble_ok(&loud);
-        assert!(!err.contains("interrupted run"), "a complete run is replaced without a note: {err}");
+        assert!(
+            !err.contains("interrupted run"),
+            "a complete run is replaced without a note: {err}"
+        );
     }
     // Resumed: the files of one uninterrupted run, byte for byte (summary.json but for
     // its wall time), whatever the batches in between.
     let (resumed, _) = ensemble_ok(&with(&args, &s, &["--resume"]));
     let (one, _) = ensemble_ok(&with(&args, &w, &[]));
-    let no_wall = |t: &str| t.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>().join("\n");
+    let no_wall =
+        |t: &str| t.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>().join("\n");
     assert_eq!(no_wall(&resumed), no_wall(&one));
     for f in ["paths.csv", "stats.json", "timeseries.csv", "formation.json"] {
-        assert!(std::fs::read(stopped.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+        assert!(
+            std::fs::read(stopped.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(),
+            "{f} differs"
+        );
     }
     assert_eq!(summary_without_times(&stopped), summary_without_times(&whole));
     assert_eq!(summary_without_times(&stopped)["run"]["partial"], false);
     // Complete now: resumed without --save-paths, it is kept with its paths.csv.
-    let no_paths: Vec<&str> = with(&args, &s, &["--resume"]).into_iter().filter(|a| *a != "--save-paths").collect();
+    let no_paths: Vec<&str> =
+        with(&args, &s, &["--resume"]).into_iter().filter(|a| *a != "--save-paths").collect();
     ensemble_ok(&no_paths);
-    assert!(std::fs::read(stopped.join("paths.csv")).unwrap() == std::fs::read(whole.join("paths.csv")).unwrap());
+    assert!(
+        std::fs::read(stopped.join("paths.csv")).unwrap()
+            == std::fs::read(whole.join("paths.csv")).unwrap()
+    );
 }
 
 /// A run killed outright (SIGKILL: no handler runs, as when a node is lost or the OOM
@@ -203,37 +288,69 @@ fn a_run_killed_outright_keeps_its_last_save_and_resume_continues_it() {
     use std::os::unix::process::ExitStatusExt;
     let (killed, whole) = (tmp_absent("killed"), tmp_absent("killed-whole"));
     let (k, w) = (killed.display().to_string(), whole.display().to_string());
-    let args = ["--paths", "4000", "--batch", "64", "--t-end", "100", "--backend", "cpu", "--save-paths", "--quiet"];
+    let args = [
+        "--paths",
+        "4000",
+        "--batch",
+        "64",
+        "--t-end",
+        "100",
+        "--backend",
+        "cpu",
+        "--save-paths",
+        "--quiet",
+    ];
     fn at<'a>(args: &[&'a str], out: &'a str, more: &[&'a str]) -> Vec<&'a str> {
         [args, &["--out", out], more].concat()
     }
     // Saved after every batch, killed once a save is in place.
-    let o = ensemble_signalled_when(&at(&args, &k, &["--save-every", "0"]), libc::SIGKILL, |_| killed.join("summary.json").exists());
-    assert_eq!(o.status.signal(), Some(libc::SIGKILL), "the run ended before the kill: {}", String::from_utf8_lossy(&o.stderr));
+    let o = ensemble_signalled_when(&at(&args, &k, &["--save-every", "0"]), libc::SIGKILL, |_| {
+        killed.join("summary.json").exists()
+    });
+    assert_eq!(
+        o.status.signal(),
+        Some(libc::SIGKILL),
+        "the run ended before the kill: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let saved = summary_without_times(&killed);
     let done = saved["run"]["paths_completed"].as_u64().unwrap();
     assert_eq!(saved["run"]["partial"], true);
-    assert!(done > 0 && done < 4000 && done.is_multiple_of(64), "saved after {done} paths: choose a run the kill stops midway");
+    assert!(
+        done > 0 && done < 4000 && done.is_multiple_of(64),
+        "saved after {done} paths: choose a run the kill stops midway"
+    );
     // At least those paths' rows (a save cut between its files holds some more).
-    let rows = std::fs::read_to_string(killed.join("paths.csv")).unwrap().lines().count() as u64 - 1;
+    let rows =
+        std::fs::read_to_string(killed.join("paths.csv")).unwrap().lines().count() as u64 - 1;
     assert!(rows >= done, "{rows} rows for {done} paths");
     // Resumed: the files of one run that was neither killed nor saved, byte for byte
     // (summary.json but for its wall time), and no temporary of the killed one left.
     let (resumed, _) = ensemble_ok(&at(&args, &k, &["--resume"]));
     let (one, _) = ensemble_ok(&at(&args, &w, &["--save-every", "1e9"]));
-    let no_wall = |t: &str| t.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>().join("\n");
+    let no_wall =
+        |t: &str| t.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>().join("\n");
     assert_eq!(no_wall(&resumed), no_wall(&one));
     for f in ["paths.csv", "stats.json", "timeseries.csv", "formation.json"] {
-        assert!(std::fs::read(killed.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+        assert!(
+            std::fs::read(killed.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(),
+            "{f} differs"
+        );
     }
     assert_eq!(summary_without_times(&killed), summary_without_times(&whole));
     assert_eq!(manifest_without_times(&killed), manifest_without_times(&whole));
-    assert_eq!(dir_contents(&killed).keys().collect::<Vec<_>>(), dir_contents(&whole).keys().collect::<Vec<_>>());
+    assert_eq!(
+        dir_contents(&killed).keys().collect::<Vec<_>>(),
+        dir_contents(&whole).keys().collect::<Vec<_>>()
+    );
     // A run saved after every batch and never killed writes the same files.
     let (saving, _) = ensemble_ok(&at(&args, &k, &["--save-every", "0"]));
     assert_eq!(no_wall(&saving), no_wall(&one));
     for f in ["paths.csv", "stats.json", "timeseries.csv", "formation.json"] {
-        assert!(std::fs::read(killed.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+        assert!(
+            std::fs::read(killed.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(),
+            "{f} differs"
+        );
     }
     assert_eq!(summary_without_times(&killed), summary_without_times(&whole));
 }
@@ -246,11 +363,28 @@ fn a_run_killed_in_its_step_size_check_keeps_the_finished_run() {
     use std::os::unix::process::ExitStatusExt;
     let dir = tmp_absent("check-killed");
     let d = dir.display().to_string();
-    let args = ["--paths", "20000", "--t-end", "100", "--dt", "0.05", "--backend", "cpu", "--dt-check", "--out", &d];
-    let o = ensemble_signalled_when(&args, libc::SIGKILL, |err| err.contains("step-size check: rerunning"));
+    let args = [
+        "--paths",
+        "20000",
+        "--t-end",
+        "100",
+        "--dt",
+        "0.05",
+        "--backend",
+        "cpu",
+        "--dt-check",
+        "--out",
+        &d,
+    ];
+    let o = ensemble_signalled_when(&args, libc::SIGKILL, |err| {
+        err.contains("step-size check: rerunning")
+    });
     assert_eq!(o.status.signal(), Some(libc::SIGKILL), "{}", String::from_utf8_lossy(&o.stderr));
     let summary = summary_without_times(&dir);
-    assert_eq!((summary["run"]["paths_completed"].as_u64(), summary["run"]["partial"].as_bool()), (Some(20000), Some(false)));
+    assert_eq!(
+        (summary["run"]["paths_completed"].as_u64(), summary["run"]["partial"].as_bool()),
+        (Some(20000), Some(false))
+    );
     assert!(summary["dt_check"].is_null());
     let (again, _) = ensemble_ok(&[&args[..], &["--resume", "--quiet"]].concat());
     assert!(again.contains("step-size check: dt = 0.05 against dt/2 = 0.025"), "{again}");
@@ -265,10 +399,22 @@ fn resuming_with_more_paths_adds_them_to_the_files_of_one_run() {
     let (grown, whole) = (tmp_absent("resume-more"), tmp_absent("resume-more-whole"));
     let (g, w) = (grown.display().to_string(), whole.display().to_string());
     let args = |paths: &'static str, out: &str| -> Vec<String> {
-        ["--paths", paths, "--t-end", "20", "--dt", "0.05", "--backend", "cpu", "--save-paths", "--out", out]
-            .iter()
-            .map(|s| s.to_string())
-            .collect()
+        [
+            "--paths",
+            paths,
+            "--t-end",
+            "20",
+            "--dt",
+            "0.05",
+            "--backend",
+            "cpu",
+            "--save-paths",
+            "--out",
+            out,
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
     };
     let run = |a: Vec<String>, more: &[&str]| {
         let mut v: Vec<&str> = a.iter().map(String::as_str).collect();
@@ -282,10 +428,14 @@ fn resuming_with_more_paths_adds_them_to_the_files_of_one_run() {
         "{err}"
     );
     let (one, _) = run(args("700", &w), &["--quiet"]);
-    let no_wall = |t: &str| t.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>().join("\n");
+    let no_wall =
+        |t: &str| t.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>().join("\n");
     assert_eq!(no_wall(&grown_text), no_wall(&one));
     for f in ["paths.csv", "stats.json", "timeseries.csv", "formation.json"] {
-        assert!(std::fs::read(grown.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+        assert!(
+            std::fs::read(grown.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(),
+            "{f} differs"
+        );
     }
     assert_eq!(summary_without_times(&grown), summary_without_times(&whole));
     let before = std::fs::read(grown.join("summary.json")).unwrap();
@@ -294,7 +444,11 @@ fn resuming_with_more_paths_adds_them_to_the_files_of_one_run() {
         &fewer.iter().map(String::as_str).collect::<Vec<_>>(),
         "holds 700 finished paths of a run of 700, and this run asks for 500 paths (allowed: --paths 700 (the run it continues) or any number above 700",
     );
-    assert_eq!(std::fs::read(grown.join("summary.json")).unwrap(), before, "a refused resume changed the run");
+    assert_eq!(
+        std::fs::read(grown.join("summary.json")).unwrap(),
+        before,
+        "a refused resume changed the run"
+    );
     // The merge of a job's shards is such a run too.
     let merged = tmp_absent("resume-more-merged");
     let m = merged.display().to_string();
@@ -306,7 +460,10 @@ fn resuming_with_more_paths_adds_them_to_the_files_of_one_run() {
     ensemble_ok(&["merge", "--quiet", &m, &shards[0], &shards[1]]);
     run(args("700", &m), &["--quiet", "--resume"]);
     for f in ["paths.csv", "stats.json", "timeseries.csv", "formation.json"] {
-        assert!(std::fs::read(merged.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "merged, then resumed: {f} differs");
+        assert!(
+            std::fs::read(merged.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(),
+            "merged, then resumed: {f} differs"
+        );
     }
     // Without --resume, a larger run replaces it, after a note of what --resume keeps.
     let (_, err) = run(args("1000", &g), &[]);
@@ -321,7 +478,19 @@ fn resuming_with_more_paths_adds_them_to_the_files_of_one_run() {
 fn resuming_a_complete_run_keeps_it_and_adds_a_missing_step_size_check() {
     let dir = tmp_absent("resume-complete");
     let d = dir.display().to_string();
-    let args = ["--paths", "300", "--t-end", "20", "--dt", "0.05", "--backend", "cpu", "--quiet", "--out", &d];
+    let args = [
+        "--paths",
+        "300",
+        "--t-end",
+        "20",
+        "--dt",
+        "0.05",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        &d,
+    ];
     let (first, _) = ensemble_ok(&args);
     let stats = std::fs::read(dir.join("stats.json")).unwrap();
     let summary = summary_without_times(&dir);
@@ -331,7 +500,10 @@ fn resuming_a_complete_run_keeps_it_and_adds_a_missing_step_size_check() {
     assert!(err.is_empty(), "{err}");
     assert_eq!(std::fs::read(dir.join("stats.json")).unwrap(), stats);
     // paths.csv for a complete run without one needs its paths run again.
-    bad_input(&[&args[..], &["--resume", "--save-paths"]].concat(), "holds no paths.csv of the finished paths");
+    bad_input(
+        &[&args[..], &["--resume", "--save-paths"]].concat(),
+        "holds no paths.csv of the finished paths",
+    );
     // --dt-check adds the check the run lacked, and keeps every file of the run.
     let (checked, _) = ensemble_ok(&[&args[..], &["--resume", "--dt-check"]].concat());
     assert!(checked.starts_with(&first) && checked.contains("dt/2"), "{checked}");
@@ -345,8 +517,20 @@ fn resuming_a_complete_run_keeps_it_and_adds_a_missing_step_size_check() {
     // And an empty directory runs every path.
     let fresh = tmp_absent("resume-fresh");
     let f = fresh.display().to_string();
-    let (all, _) =
-        ensemble_ok(&["--paths", "300", "--t-end", "20", "--dt", "0.05", "--backend", "cpu", "--quiet", "--out", &f, "--resume"]);
+    let (all, _) = ensemble_ok(&[
+        "--paths",
+        "300",
+        "--t-end",
+        "20",
+        "--dt",
+        "0.05",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        &f,
+        "--resume",
+    ]);
     assert_eq!(
         all.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>(),
         first.lines().filter(|l| !l.starts_with("paths:")).collect::<Vec<_>>()
@@ -358,13 +542,30 @@ fn resuming_a_complete_run_keeps_it_and_adds_a_missing_step_size_check() {
 fn a_stop_during_the_step_size_check_keeps_the_finished_run() {
     let dir = tmp_absent("check-stopped");
     let d = dir.display().to_string();
-    let args = ["--paths", "20000", "--t-end", "100", "--dt", "0.05", "--backend", "cpu", "--dt-check", "--out", &d];
-    let o = ensemble_signalled_when(&args, libc::SIGTERM, |err| err.contains("step-size check: rerunning"));
+    let args = [
+        "--paths",
+        "20000",
+        "--t-end",
+        "100",
+        "--dt",
+        "0.05",
+        "--backend",
+        "cpu",
+        "--dt-check",
+        "--out",
+        &d,
+    ];
+    let o = ensemble_signalled_when(&args, libc::SIGTERM, |err| {
+        err.contains("step-size check: rerunning")
+    });
     let (out, err) = text(&o);
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(err.contains("interrupted during the step-size check: the run is written without it (--resume --dt-check adds it)"), "{err}");
     let summary = summary_without_times(&dir);
-    assert_eq!((summary["run"]["paths_completed"].as_u64(), summary["run"]["partial"].as_bool()), (Some(20000), Some(false)));
+    assert_eq!(
+        (summary["run"]["paths_completed"].as_u64(), summary["run"]["partial"].as_bool()),
+        (Some(20000), Some(false))
+    );
     assert!(summary["dt_check"].is_null());
     assert!(out.contains("convergence") && !out.contains("step-size check"), "{out}");
     // --resume --dt-check runs the check alone and adds it.
@@ -384,7 +585,14 @@ fn a_stop_during_the_step_size_check_keeps_the_finished_run() {
 fn the_time_series_ends_at_t_where_the_checkpoints_do_not_divide_the_steps() {
     use formation_ensemble::cpu::backend::{CpuKernel, ReferenceKernel, TwinKernel};
     use formation_ensemble::kernel::{drive_all, PathKernel};
-    let s = Scenario { paths: 20, t_end: 0.5, dt: 0.05, checkpoints: 3, init: "gaussian:0.3".parse().unwrap(), ..Scenario::default() };
+    let s = Scenario {
+        paths: 20,
+        t_end: 0.5,
+        dt: 0.05,
+        checkpoints: 3,
+        init: "gaussian:0.3".parse().unwrap(),
+        ..Scenario::default()
+    };
     let res = s.resolve().unwrap();
     assert_eq!((res.grid.steps, res.grid.checkpoint_every, res.grid.n_checkpoints()), (10, 3, 5));
     assert_eq!((0..5).map(|k| res.grid.checkpoint_step(k)).collect::<Vec<_>>(), [0, 3, 6, 9, 10]);
@@ -405,7 +613,11 @@ fn the_time_series_ends_at_t_where_the_checkpoints_do_not_divide_the_steps() {
             for p in 0..b.n_paths as usize {
                 let ck = &b.phi[p * 5..(p + 1) * 5];
                 let at_t = b.final_phi[p];
-                assert!((ck[4] as f64 - at_t).abs() <= 1e-6 * at_t, "{name}: path {p}: Φ(T) {at_t} but the last checkpoint {}", ck[4]);
+                assert!(
+                    (ck[4] as f64 - at_t).abs() <= 1e-6 * at_t,
+                    "{name}: path {p}: Φ(T) {at_t} but the last checkpoint {}",
+                    ck[4]
+                );
                 assert_ne!(ck[3], ck[4], "{name}: the last checkpoint repeats step 9's");
             }
             phi.extend(&b.phi);
@@ -424,9 +636,10 @@ fn the_time_series_ends_at_t_where_the_checkpoints_do_not_divide_the_steps() {
     .resolve()
     .unwrap();
     assert_eq!(big.grid.n_checkpoints(), 5);
-    for (name, mut kernel) in
-        [("cpu f32", Box::new(CpuKernel::new(&big, Precision::F32).unwrap()) as Box<dyn PathKernel>), ("twin", Box::new(TwinKernel))]
-    {
+    for (name, mut kernel) in [
+        ("cpu f32", Box::new(CpuKernel::new(&big, Precision::F32).unwrap()) as Box<dyn PathKernel>),
+        ("twin", Box::new(TwinKernel)),
+    ] {
         for b in drive_all(&big, kernel.as_mut(), Some(8)).unwrap() {
             for p in 0..b.n_paths as usize {
                 let (last, at_t) = (b.phi[p * 5 + 4] as f64, b.final_phi[p]);
@@ -463,19 +676,28 @@ fn the_time_series_ends_at_t_where_the_checkpoints_do_not_divide_the_steps() {
     assert_eq!(t, ["0", "0.15", "0.3", "0.45", "0.5"], "{csv}");
     // So are the paths' first times below ε: steps of 0.05, at most two decimals.
     let paths = std::fs::read_to_string(dir.join("paths.csv")).unwrap();
-    let hits: Vec<&str> = paths.lines().skip(1).flat_map(|l| l.split(',').skip(2).take(2)).filter(|h| !h.is_empty()).collect();
+    let hits: Vec<&str> = paths
+        .lines()
+        .skip(1)
+        .flat_map(|l| l.split(',').skip(2).take(2))
+        .filter(|h| !h.is_empty())
+        .collect();
     assert!(!hits.is_empty(), "{paths}");
     for h in hits {
         let steps = (h.parse::<f64>().unwrap() / 0.05).round() as u64;
         assert_eq!(h, format!("{}", steps as f64 / 20.0), "{paths}");
     }
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     for (k, c) in summary["convergence"].as_array().unwrap().iter().enumerate() {
         let at_t: f64 = rows[4][8 + k].parse().unwrap();
         assert_eq!(at_t, c["probability"].as_f64().unwrap(), "ε = {}: {csv}", c["eps"]);
     }
     // The check has teeth: the fractions at T are neither 0 nor 1.
-    assert!(rows[4][8..].iter().all(|f| f.parse::<f64>().is_ok_and(|f| f > 0.0 && f < 1.0)), "{csv}");
+    assert!(
+        rows[4][8..].iter().all(|f| f.parse::<f64>().is_ok_and(|f| f > 0.0 && f < 1.0)),
+        "{csv}"
+    );
 }
 
 #[test]
@@ -486,7 +708,20 @@ fn a_resume_refuses_a_run_whose_input_file_reads_otherwise_now() {
     std::fs::write(&init, a0).unwrap();
     let spec = format!("file:{}", init.display());
     let o = out.display().to_string();
-    let args = ["--init", spec.as_str(), "--recentre", "--paths", "40", "--t-end", "5", "--backend", "cpu", "--quiet", "--out", o.as_str()];
+    let args = [
+        "--init",
+        spec.as_str(),
+        "--recentre",
+        "--paths",
+        "40",
+        "--t-end",
+        "5",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        o.as_str(),
+    ];
     ensemble_ok(&args);
     let before = dir_contents(&out);
     let summary: serde_json::Value = serde_json::from_slice(&before["summary.json"]).unwrap();
@@ -504,7 +739,8 @@ fn a_resume_refuses_a_run_whose_input_file_reads_otherwise_now() {
     // A scenario of no input file records none.
     let plain = dir.join("plain").display().to_string();
     ensemble_ok(&["--paths", "8", "--t-end", "1", "--backend", "cpu", "--quiet", "--out", &plain]);
-    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("plain/summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("plain/summary.json")).unwrap()).unwrap();
     assert!(s.get("inputs").is_none(), "{s}");
 }
 
@@ -518,7 +754,21 @@ fn a_run_whose_directory_is_moved_away_writes_nothing_into_the_one_now_there() {
     let base = tmpdir("moved-away");
     let (out, moved) = (base.join("out"), base.join("moved"));
     let o = out.display().to_string();
-    let args = ["--paths", "20000", "--batch", "64", "--t-end", "500", "--backend", "cpu", "--quiet", "--save-every", "0", "--out", &o];
+    let args = [
+        "--paths",
+        "20000",
+        "--batch",
+        "64",
+        "--t-end",
+        "500",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--save-every",
+        "0",
+        "--out",
+        &o,
+    ];
     // Signal 0 is no signal: the move is the point.
     let done = ensemble_signalled_when(&args, 0, |_| {
         let saved = out.join("summary.json").exists();
@@ -529,7 +779,10 @@ fn a_run_whose_directory_is_moved_away_writes_nothing_into_the_one_now_there() {
         saved
     });
     let err = String::from_utf8_lossy(&done.stderr);
-    assert!(moved.join("summary.json").exists(), "the run ended before its directory was moved: {err}");
+    assert!(
+        moved.join("summary.json").exists(),
+        "the run ended before its directory was moved: {err}"
+    );
     assert_eq!(done.status.code(), Some(1), "{err}");
     assert!(err.contains("moved or replaced"), "{err}");
     let left: Vec<_> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name()).collect();
@@ -543,7 +796,18 @@ fn a_run_whose_directory_is_moved_away_writes_nothing_into_the_one_now_there() {
 fn plot_of_a_run_before_its_first_save_says_it_is_being_written() {
     let dir = tmp_absent("plot-before-save");
     let d = dir.display().to_string();
-    let args = ["--paths", "20000", "--t-end", "500", "--backend", "cpu", "--save-every", "1e9", "--out", &d];
+    let args = [
+        "--paths",
+        "20000",
+        "--t-end",
+        "500",
+        "--backend",
+        "cpu",
+        "--save-every",
+        "1e9",
+        "--out",
+        &d,
+    ];
     let mut said = None;
     let o = ensemble_signalled_when(&args, libc::SIGTERM, |err| {
         if !err.contains("running") {
@@ -555,6 +819,11 @@ fn plot_of_a_run_before_its_first_save_says_it_is_being_written() {
     let plot = said.expect("the run ended before it was plotted");
     let (_, err) = text(&plot);
     assert_eq!(plot.status.code(), Some(2), "{err}");
-    assert!(err.contains("is being written by another ensemble process, which has saved nothing there yet"), "{err}");
+    assert!(
+        err.contains(
+            "is being written by another ensemble process, which has saved nothing there yet"
+        ),
+        "{err}"
+    );
     assert_ne!(o.status.code(), Some(0), "the run was stopped");
 }

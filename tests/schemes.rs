@@ -35,7 +35,11 @@ fn agrees_with_the_reference(res: &Resolved, what: &str) {
     let reference = reference_records(res, 0, 64);
     for (precision, tol) in [(Precision::F64, 1e-6), (Precision::F32, 2e-4)] {
         let got = batches(&mut CpuKernel::new(res, precision).unwrap(), res);
-        let opts = VerifyOptions { mode: CheckMode::Pathwise, path_tolerance: tol, ..VerifyOptions::default() };
+        let opts = VerifyOptions {
+            mode: CheckMode::Pathwise,
+            path_tolerance: tol,
+            ..VerifyOptions::default()
+        };
         let report = compare(res, &got, &reference, &opts);
         let worst = report.max_rel.iter().copied().fold(0.0, f64::max);
         println!("{what} {precision:?}: worst Φ deviation {worst:.2e}");
@@ -47,7 +51,10 @@ fn agrees_with_the_reference(res: &Resolved, what: &str) {
 fn every_scheme_agrees_with_the_reference_path_by_path() {
     for scheme in Scheme::ALL {
         for graph in ["star", "circle", "path"] {
-            agrees_with_the_reference(&near_target(graph, scheme), &format!("{scheme} on the {graph}"));
+            agrees_with_the_reference(
+                &near_target(graph, scheme),
+                &format!("{scheme} on the {graph}"),
+            );
         }
     }
 }
@@ -60,9 +67,13 @@ fn every_scheme_agrees_with_the_reference_path_by_path() {
 fn large_formations_agree_with_the_reference_in_either_precision() {
     for scheme in Scheme::ALL {
         for (graph, agents) in [("circle", 40), ("path", 60)] {
-            let res = Scenario { agents: Some(agents), targets: "polygon:6".parse().unwrap(), ..near_target(graph, scheme).scenario }
-                .resolve()
-                .unwrap();
+            let res = Scenario {
+                agents: Some(agents),
+                targets: "polygon:6".parse().unwrap(),
+                ..near_target(graph, scheme).scenario
+            }
+            .resolve()
+            .unwrap();
             assert!(!formation_ensemble::kernel::is_small(&res.system));
             agrees_with_the_reference(&res, &format!("{scheme} on the {graph} of {agents}"));
         }
@@ -72,11 +83,21 @@ fn large_formations_agree_with_the_reference_in_either_precision() {
 #[test]
 fn schemes_differ_from_each_other() {
     // The agreement above has teeth: the four schemes give four different paths.
-    let finals: Vec<Vec<f64>> =
-        Scheme::ALL.iter().map(|&s| reference_records(&near_target("star", s), 0, 4).iter().map(|r| r.final_phi).collect()).collect();
+    let finals: Vec<Vec<f64>> = Scheme::ALL
+        .iter()
+        .map(|&s| {
+            reference_records(&near_target("star", s), 0, 4).iter().map(|r| r.final_phi).collect()
+        })
+        .collect();
     for i in 0..4 {
         for j in i + 1..4 {
-            assert_ne!(finals[i], finals[j], "{} and {} gave the same paths", Scheme::ALL[i], Scheme::ALL[j]);
+            assert_ne!(
+                finals[i],
+                finals[j],
+                "{} and {} gave the same paths",
+                Scheme::ALL[i],
+                Scheme::ALL[j]
+            );
         }
     }
 }

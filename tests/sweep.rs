@@ -15,8 +15,20 @@ fn rows_without_wall(dir: &std::path::Path) -> Vec<String> {
 
 /// Two cells of 3000 circle paths in batches of 64 with their rows: long enough for a
 /// signal to stop the second midway.
-const TWO_CELLS: [&str; 12] =
-    ["sweep", "--c2", "0.001,0.002", "--paths", "3000", "--batch", "64", "--t-end", "200", "--backend", "cpu", "--save-paths"];
+const TWO_CELLS: [&str; 12] = [
+    "sweep",
+    "--c2",
+    "0.001,0.002",
+    "--paths",
+    "3000",
+    "--batch",
+    "64",
+    "--t-end",
+    "200",
+    "--backend",
+    "cpu",
+    "--save-paths",
+];
 
 /// `args` (two cells) resumed in `cut`, whose first cell finished, against the same sweep
 /// run whole in `whole`: the cells' rows and paths files alike, no kept paths left.
@@ -27,9 +39,14 @@ fn resumes_to_the_whole_sweep(args: &[&str], cut: &Path, whole: &Path) {
     ensemble_ok(&[args, &["--quiet", "--out", &w]].concat());
     assert_eq!(rows_without_wall(cut), rows_without_wall(whole));
     for f in ["paths-cell-0.csv", "paths-cell-1.csv"] {
-        assert!(std::fs::read(cut.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+        assert!(
+            std::fs::read(cut.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(),
+            "{f} differs"
+        );
     }
-    assert!(!cut.join("cell-1.partial.json").exists() && !cut.join("paths-cell-1.partial.csv").exists());
+    assert!(
+        !cut.join("cell-1.partial.json").exists() && !cut.join("paths-cell-1.partial.csv").exists()
+    );
 }
 
 const GRID: [&str; 14] = [
@@ -70,22 +87,35 @@ fn resumed_sweep_equals_an_uninterrupted_one() {
     assert!(out.contains("4 run now, 2 already done"), "{out}");
     assert_eq!(rows_without_wall(&a), rows_without_wall(&b));
     // Each row names the arithmetic that computed it.
-    let backend_col = formation_ensemble::sweep::SWEEP_COLUMNS.split(',').position(|c| c == "backend").unwrap();
+    let backend_col =
+        formation_ensemble::sweep::SWEEP_COLUMNS.split(',').position(|c| c == "backend").unwrap();
     for row in rows_without_wall(&a).iter().skip(1) {
         assert_eq!(row.split(',').nth(backend_col), Some("cpu f32"), "{row}");
     }
     // A sweep.csv written before the unstable_step column (and before the backend column
     // too) resumes: its rows keep those fields empty.
     let columns: Vec<&str> = formation_ensemble::sweep::SWEEP_COLUMNS.split(',').collect();
-    for (name, dropped) in [("c", &["unstable_step"][..]), ("c-older", &["unstable_step", "backend"])] {
+    for (name, dropped) in
+        [("c", &["unstable_step"][..]), ("c-older", &["unstable_step", "backend"])]
+    {
         let c = tmp_absent(name);
         std::fs::create_dir_all(&c).unwrap();
         std::fs::copy(a.join("sweep.json"), c.join("sweep.json")).unwrap();
         let drop = |l: &str| {
-            let kept: Vec<&str> = l.split(',').zip(&columns).filter(|(_, c)| !dropped.contains(c)).map(|(f, _)| f).collect();
+            let kept: Vec<&str> = l
+                .split(',')
+                .zip(&columns)
+                .filter(|(_, c)| !dropped.contains(c))
+                .map(|(f, _)| f)
+                .collect();
             kept.join(",")
         };
-        let old: Vec<String> = std::fs::read_to_string(a.join("sweep.csv")).unwrap().lines().take(1 + 2 * 3).map(drop).collect();
+        let old: Vec<String> = std::fs::read_to_string(a.join("sweep.csv"))
+            .unwrap()
+            .lines()
+            .take(1 + 2 * 3)
+            .map(drop)
+            .collect();
         std::fs::write(c.join("sweep.csv"), old.join("\n") + "\n").unwrap();
         let out = run(&c, &["--resume"]);
         assert!(out.contains("4 run now, 2 already done"), "{name}: {out}");
@@ -105,9 +135,13 @@ fn resumed_sweep_equals_an_uninterrupted_one() {
     }
     // This grid's steps are short enough for its targets.
     let unstable_col = columns.iter().position(|c| *c == "unstable_step").unwrap();
-    assert!(rows_without_wall(&a).iter().skip(1).all(|r| r.split(',').nth(unstable_col) == Some("false")));
+    assert!(rows_without_wall(&a)
+        .iter()
+        .skip(1)
+        .all(|r| r.split(',').nth(unstable_col) == Some("false")));
     // The columns, and the plot with its numbers.
-    let header = std::fs::read_to_string(a.join("sweep.csv")).unwrap().lines().next().unwrap().to_string();
+    let header =
+        std::fs::read_to_string(a.join("sweep.csv")).unwrap().lines().next().unwrap().to_string();
     assert_eq!(header, formation_ensemble::sweep::SWEEP_COLUMNS);
     for f in ["sweep_plot.png", "sweep_plot.svg", "sweep_plot.csv"] {
         assert!(a.join(f).exists(), "{f}");
@@ -137,9 +171,11 @@ fn a_sweep_resumed_on_another_backend_says_so() {
     assert!(!err.contains("different arithmetic"), "{err}");
     let (_, err) = run(&["--resume", "--precision", "f64"]);
     assert!(err.contains("different arithmetic (cpu f32, cpu f64;"), "{err}");
-    let col = formation_ensemble::sweep::SWEEP_COLUMNS.split(',').position(|c| c == "backend").unwrap();
+    let col =
+        formation_ensemble::sweep::SWEEP_COLUMNS.split(',').position(|c| c == "backend").unwrap();
     let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
-    let backends: Vec<&str> = text.lines().skip(1).map(|l| l.split(',').nth(col).unwrap()).collect();
+    let backends: Vec<&str> =
+        text.lines().skip(1).map(|l| l.split(',').nth(col).unwrap()).collect();
     assert_eq!(backends, [vec!["cpu f32"; 6], vec!["cpu f64"; 12]].concat());
 }
 
@@ -205,7 +241,20 @@ fn bad_grids_are_refused_before_anything_runs() {
     ] {
         let dir = tmp_absent("bad");
         let d = dir.display().to_string();
-        let o = ensemble(&["sweep", "--preset", "paper-star", flag, value, "--paths", "8", "--quiet", "--backend", "cpu", "--out", &d]);
+        let o = ensemble(&[
+            "sweep",
+            "--preset",
+            "paper-star",
+            flag,
+            value,
+            "--paths",
+            "8",
+            "--quiet",
+            "--backend",
+            "cpu",
+            "--out",
+            &d,
+        ]);
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{flag} {value}: {err}");
         assert!(err.contains(needle), "{flag} {value}: {err}");
@@ -218,8 +267,28 @@ fn plot_redraws_a_sweep_finished_or_not_at_any_of_its_thresholds() {
     let dir = tmp_absent("plot-sweep");
     let d = dir.display().to_string();
     let sweep = |extra: &[&str]| {
-        let mut args = vec!["sweep", "--preset", "paper-star", "--c2", "0.001,0.01,0.1", "--horizon-c2", "3", "--dt", "0.05"];
-        args.extend(["--paths", "24", "--eps", "0.5,0.1,0.01", "--backend", "cpu", "--quiet", "--out", &d]);
+        let mut args = vec![
+            "sweep",
+            "--preset",
+            "paper-star",
+            "--c2",
+            "0.001,0.01,0.1",
+            "--horizon-c2",
+            "3",
+            "--dt",
+            "0.05",
+        ];
+        args.extend([
+            "--paths",
+            "24",
+            "--eps",
+            "0.5,0.1,0.01",
+            "--backend",
+            "cpu",
+            "--quiet",
+            "--out",
+            &d,
+        ]);
         args.extend(extra);
         ensemble(&args)
     };
@@ -235,7 +304,12 @@ fn plot_redraws_a_sweep_finished_or_not_at_any_of_its_thresholds() {
     let (out, _) = ensemble_ok(&["plot", &d, "--quiet"]);
     assert!(out.contains("sweep_plot.png") && out.contains("sweep_plot.svg"), "{out}");
     let points = |dir: &Path| -> Vec<String> {
-        std::fs::read_to_string(dir.join("sweep_plot.csv")).unwrap().lines().skip(1).map(String::from).collect()
+        std::fs::read_to_string(dir.join("sweep_plot.csv"))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(String::from)
+            .collect()
     };
     let so_far = points(&dir);
     assert_eq!(so_far.len(), 2, "{so_far:?}");
@@ -253,17 +327,34 @@ fn plot_redraws_a_sweep_finished_or_not_at_any_of_its_thresholds() {
     // neither, are bad input naming what is wrong.
     let o = ensemble(&["plot", &d, "--plot-eps", "0.001"]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("invalid --plot-eps: 0.001 is not one of the sweep's thresholds"));
+    assert!(String::from_utf8_lossy(&o.stderr)
+        .contains("invalid --plot-eps: 0.001 is not one of the sweep's thresholds"));
     let run = tmp_absent("plot-sweep-run");
     let r = run.display().to_string();
-    ensemble_ok(&["--paths", "8", "--t-end", "5", "--dt", "0.05", "--checkpoints", "5", "--backend", "cpu", "--quiet", "--out", &r]);
+    ensemble_ok(&[
+        "--paths",
+        "8",
+        "--t-end",
+        "5",
+        "--dt",
+        "0.05",
+        "--checkpoints",
+        "5",
+        "--backend",
+        "cpu",
+        "--quiet",
+        "--out",
+        &r,
+    ]);
     let o = ensemble(&["plot", &r, "--plot-eps", "0.01"]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("invalid --plot-eps: given for the run directory"));
+    assert!(String::from_utf8_lossy(&o.stderr)
+        .contains("invalid --plot-eps: given for the run directory"));
     let empty = tmpdir("plot-sweep-empty");
     let o = ensemble(&["plot", empty.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("holds neither a run (summary.json) nor a sweep (sweep.json)"));
+    assert!(String::from_utf8_lossy(&o.stderr)
+        .contains("holds neither a run (summary.json) nor a sweep (sweep.json)"));
 }
 
 #[test]
@@ -299,7 +390,8 @@ fn two_numeric_parameters_give_a_heatmap() {
     // The log grid's middle value, 0.0031622776601683794, is labelled short enough to fit
     // beside the axis.
     let svg = std::fs::read_to_string(dir.join("sweep_plot.svg")).unwrap();
-    let labels: Vec<&str> = svg.split("</text>").filter_map(|t| t.rsplit('>').next()).map(str::trim).collect();
+    let labels: Vec<&str> =
+        svg.split("</text>").filter_map(|t| t.rsplit('>').next()).map(str::trim).collect();
     for want in ["0.001", "0.00316", "0.01", "0.2", "0.5"] {
         assert!(labels.contains(&want), "no label {want} in {labels:?}");
     }
@@ -347,8 +439,14 @@ fn sweep_shards_merge_into_the_whole_sweep() {
     ensemble_ok(&args);
     assert!(again.join("sweep_plot.svg").exists() && !again.join("sweep_plot.png").exists());
     ensemble_ok(&["plot", whole.to_str().unwrap(), "--plot-eps", "0.1", "--quiet"]);
-    assert_eq!(std::fs::read(whole.join("sweep_plot.csv")).unwrap(), std::fs::read(again.join("sweep_plot.csv")).unwrap());
-    assert_ne!(std::fs::read(merged.join("sweep_plot.csv")).unwrap(), std::fs::read(again.join("sweep_plot.csv")).unwrap());
+    assert_eq!(
+        std::fs::read(whole.join("sweep_plot.csv")).unwrap(),
+        std::fs::read(again.join("sweep_plot.csv")).unwrap()
+    );
+    assert_ne!(
+        std::fs::read(merged.join("sweep_plot.csv")).unwrap(),
+        std::fs::read(again.join("sweep_plot.csv")).unwrap()
+    );
     assert!(!String::from_utf8_lossy(&o.stderr).contains("different arithmetic"));
     // One shard's directory draws its own cells' plot with `plot`.
     assert!(!parts[0].join("sweep_plot.csv").exists());
@@ -358,8 +456,13 @@ fn sweep_shards_merge_into_the_whole_sweep() {
     let f64_part = tmp_absent("sw-part1-f64");
     run(&f64_part, &["--shard", "1/3", "--precision", "f64"]);
     let mixed = tmp_absent("sw-mixed");
-    let o =
-        ensemble(&["merge", mixed.to_str().unwrap(), parts[0].to_str().unwrap(), f64_part.to_str().unwrap(), parts[2].to_str().unwrap()]);
+    let o = ensemble(&[
+        "merge",
+        mixed.to_str().unwrap(),
+        parts[0].to_str().unwrap(),
+        f64_part.to_str().unwrap(),
+        parts[2].to_str().unwrap(),
+    ]);
     assert!(o.status.success());
     assert!(
         String::from_utf8_lossy(&o.stderr).contains("different arithmetic (cpu f32, cpu f64;"),
@@ -367,7 +470,12 @@ fn sweep_shards_merge_into_the_whole_sweep() {
         String::from_utf8_lossy(&o.stderr)
     );
     // A missing shard is named.
-    let o = ensemble(&["merge", merged.to_str().unwrap(), parts[0].to_str().unwrap(), parts[2].to_str().unwrap()]);
+    let o = ensemble(&[
+        "merge",
+        merged.to_str().unwrap(),
+        parts[0].to_str().unwrap(),
+        parts[2].to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("1/3 missing"));
     // OUT forgotten: the first shard would become OUT, or OUT is another shard; both are
@@ -376,7 +484,10 @@ fn sweep_shards_merge_into_the_whole_sweep() {
     let before = std::fs::read(parts[0].join("sweep.csv")).unwrap();
     for (args, needle) in [
         (vec!["merge", p(0), p(0), p(1), p(2)], "is the shard"),
-        (vec!["merge", f64_part.to_str().unwrap(), p(0), p(1), p(2)], "holds shard 1/3 of a sweep, which the merge would replace"),
+        (
+            vec!["merge", f64_part.to_str().unwrap(), p(0), p(1), p(2)],
+            "holds shard 1/3 of a sweep, which the merge would replace",
+        ),
     ] {
         let o = ensemble(&args);
         let err = String::from_utf8_lossy(&o.stderr);
@@ -438,32 +549,61 @@ fn plot_and_sweep_rows(dir: &Path) -> (Triples, Triples) {
     let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
     let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
     let c = |name: &str| header.iter().position(|&h| h == name).unwrap();
-    let rows = text.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).filter(|r| r[c("eps")] == "0.01");
-    (plot.collect(), rows.map(|r| (r[c("scheme")].to_string(), r[c("graph")].to_string(), r[c("probability")].to_string())).collect())
+    let rows = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect::<Vec<_>>())
+        .filter(|r| r[c("eps")] == "0.01");
+    (
+        plot.collect(),
+        rows.map(|r| {
+            (r[c("scheme")].to_string(), r[c("graph")].to_string(), r[c("probability")].to_string())
+        })
+        .collect(),
+    )
 }
 
 /// `--graph-seed` reaches every cell: a cell of a sweep of random trees is the run of
 /// the same options, and another graph seed another scenario.
 #[test]
 fn the_graph_seed_reaches_every_cell() {
-    let tree = ["--graph", "tree", "--agents", "6", "--targets", "random", "--init", "gaussian:0.5"];
+    let tree =
+        ["--graph", "tree", "--agents", "6", "--targets", "random", "--init", "gaussian:0.5"];
     let rest = ["--dt", "0.05", "--t-end", "100", "--paths", "64", "--backend", "cpu", "--quiet"];
     let sweep = |seed: &str| {
         let dir = tmp_absent("graph-seed");
         let d = dir.display().to_string();
-        ensemble_ok(&[&["sweep"], &tree[..], &["--graph-seed", seed, "--c1", "0.3,0.5"], &rest, &["--out", &d]].concat());
+        ensemble_ok(
+            &[
+                &["sweep"],
+                &tree[..],
+                &["--graph-seed", seed, "--c1", "0.3,0.5"],
+                &rest,
+                &["--out", &d],
+            ]
+            .concat(),
+        );
         let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
-        let header: Vec<String> = text.lines().next().unwrap().split(',').map(String::from).collect();
+        let header: Vec<String> =
+            text.lines().next().unwrap().split(',').map(String::from).collect();
         let col = |name: &str| header.iter().position(|h| h == name).unwrap();
         let row: Vec<String> = text.lines().nth(1).unwrap().split(',').map(String::from).collect();
-        (row[col("c1")].clone(), row[col("eps")].clone(), row[col("converged")].clone(), row[col("scenario_hash")].clone())
+        (
+            row[col("c1")].clone(),
+            row[col("eps")].clone(),
+            row[col("converged")].clone(),
+            row[col("scenario_hash")].clone(),
+        )
     };
     let (c1, eps, converged, hash) = sweep("3");
     assert_eq!((c1.as_str(), eps.as_str()), ("0.3", "0.1"));
     let run = tmp_absent("graph-seed-run");
     let r = run.display().to_string();
-    ensemble_ok(&[&tree[..], &["--graph-seed", "3", "--c1", "0.3"], &rest, &["--out", &r]].concat());
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+    ensemble_ok(
+        &[&tree[..], &["--graph-seed", "3", "--c1", "0.3"], &rest, &["--out", &r]].concat(),
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["scenario_hash"].as_str().unwrap(), hash);
     assert_eq!(summary["convergence"][0]["converged"].as_u64().unwrap().to_string(), converged);
     assert_ne!(sweep("4").3, hash, "another graph seed, another tree and targets");
@@ -478,7 +618,10 @@ fn a_sweep_takes_recentre() {
     std::fs::write(&a0, "0 0\n1 0\n0 1\n1 1\n3 3\n").unwrap();
     let init = format!("file:{}", a0.display());
     let d = dir.display().to_string();
-    let args = ["sweep", "--init", &init, "--c1", "0.3,0.5", "--paths", "8", "--t-end", "10", "--dt", "0.05"];
+    let args = [
+        "sweep", "--init", &init, "--c1", "0.3,0.5", "--paths", "8", "--t-end", "10", "--dt",
+        "0.05",
+    ];
     let tail = ["--backend", "cpu", "--quiet", "--out", &d];
     let o = ensemble(&[&args[..], &tail].concat());
     let err = String::from_utf8_lossy(&o.stderr);
@@ -492,7 +635,20 @@ fn a_sweep_takes_recentre() {
 fn a_sweep_of_graphs_or_schemes_only_is_plotted_by_category() {
     let dir = tmpdir("sweep-categories");
     let d = dir.display().to_string();
-    let base = ["sweep", "--init", "gaussian:0.2", "--c2", "0.02", "--t-end", "150", "--dt", "0.05", "--paths", "60", "--quiet"];
+    let base = [
+        "sweep",
+        "--init",
+        "gaussian:0.2",
+        "--c2",
+        "0.02",
+        "--t-end",
+        "150",
+        "--dt",
+        "0.05",
+        "--paths",
+        "60",
+        "--quiet",
+    ];
     let run = |extra: &[&str]| {
         let mut a = base.to_vec();
         a.extend(["--backend", "cpu", "--out", &d]);
@@ -502,18 +658,28 @@ fn a_sweep_of_graphs_or_schemes_only_is_plotted_by_category() {
     // Schemes only: one point per scheme, named, in the order given (not NaN).
     run(&["--scheme", "lm,em,heun"]);
     let (plot, cells) = plot_and_sweep_rows(&dir);
-    assert_eq!(plot.iter().map(|r| r.1.as_str()).collect::<Vec<_>>(), ["lm", "em", "heun"], "{plot:?}");
+    assert_eq!(
+        plot.iter().map(|r| r.1.as_str()).collect::<Vec<_>>(),
+        ["lm", "em", "heun"],
+        "{plot:?}"
+    );
     for (p, c) in plot.iter().zip(&cells) {
         assert_eq!((&p.1, &p.2), (&c.0, &c.2), "the plot's probability is the cell's");
     }
-    assert!(cells.iter().any(|c| c.2 != "0"), "{cells:?}: nothing converged, the check would be empty");
+    assert!(
+        cells.iter().any(|c| c.2 != "0"),
+        "{cells:?}: nothing converged, the check would be empty"
+    );
     // Graphs × schemes: categories on x, one series per scheme (no heatmap of words).
     std::fs::remove_dir_all(&dir).unwrap();
     run(&["--graph", "star,circle", "--scheme", "em,lm"]);
     let (plot, cells) = plot_and_sweep_rows(&dir);
     assert_eq!(plot.len(), 4, "{plot:?}");
     for c in &cells {
-        assert!(plot.contains(&(format!("scheme={}", c.0), c.1.clone(), c.2.clone())), "{c:?} not in {plot:?}");
+        assert!(
+            plot.contains(&(format!("scheme={}", c.0), c.1.clone(), c.2.clone())),
+            "{c:?} not in {plot:?}"
+        );
     }
     // A scheme beside one numeric parameter: lines against it, one per scheme.
     std::fs::remove_dir_all(&dir).unwrap();
@@ -545,7 +711,10 @@ fn a_sweep_of_graphs_or_schemes_only_is_plotted_by_category() {
 fn dt_check_reruns_each_cell_at_half_the_step_and_records_it() {
     let dir = tmpdir("sweep-dtcheck");
     let d = dir.display().to_string();
-    let grid = ["sweep", "--graph", "star", "--dt", "0.2,0.1", "--t-end", "400", "--c2", "0.01", "--eps", "0.1,0.05", "--paths", "200"];
+    let grid = [
+        "sweep", "--graph", "star", "--dt", "0.2,0.1", "--t-end", "400", "--c2", "0.01", "--eps",
+        "0.1,0.05", "--paths", "200",
+    ];
     let with = |extra: &[&str]| {
         let mut a = grid.to_vec();
         a.extend(["--quiet", "--backend", "cpu", "--out", &d]);
@@ -606,26 +775,44 @@ fn cells_sharing_a_dispatch_killed_outright_keep_their_last_save_and_resume_cont
         "--save-paths",
         "--quiet",
     ];
-    let o = ensemble_signalled_when(&[&args[..], &["--out", &k, "--save-every", "0"]].concat(), libc::SIGKILL, |_| {
-        killed.join("cell-1.partial.json").exists()
-    });
-    assert_eq!(o.status.signal(), Some(libc::SIGKILL), "the sweep ended before the kill: {}", String::from_utf8_lossy(&o.stderr));
+    let o = ensemble_signalled_when(
+        &[&args[..], &["--out", &k, "--save-every", "0"]].concat(),
+        libc::SIGKILL,
+        |_| killed.join("cell-1.partial.json").exists(),
+    );
+    assert_eq!(
+        o.status.signal(),
+        Some(libc::SIGKILL),
+        "the sweep ended before the kill: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let done = |c: usize| {
-        let kept: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(killed.join(format!("cell-{c}.partial.json"))).unwrap()).unwrap();
+        let kept: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(killed.join(format!("cell-{c}.partial.json"))).unwrap(),
+        )
+        .unwrap();
         kept["paths_done"].as_u64().unwrap()
     };
     let (d0, d1) = (done(0), done(1));
-    assert!(d0 > 0 && d0 < 2000 && d0.is_multiple_of(64) && d1 <= d0 && d1 + 64 >= d0, "saved after {d0} and {d1} paths");
+    assert!(
+        d0 > 0 && d0 < 2000 && d0.is_multiple_of(64) && d1 <= d0 && d1 + 64 >= d0,
+        "saved after {d0} and {d1} paths"
+    );
     assert!(!killed.join("sweep.csv").exists());
     let (out, _) = ensemble_ok(&[&args[..], &["--out", &k, "--resume"]].concat());
     assert!(out.contains("2 run now"), "{out}");
     ensemble_ok(&[&args[..], &["--out", &w]].concat());
     assert_eq!(rows_without_wall(&killed), rows_without_wall(&whole));
     for f in ["paths-cell-0.csv", "paths-cell-1.csv"] {
-        assert!(std::fs::read(killed.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(), "{f} differs");
+        assert!(
+            std::fs::read(killed.join(f)).unwrap() == std::fs::read(whole.join(f)).unwrap(),
+            "{f} differs"
+        );
     }
-    assert_eq!(dir_contents(&killed).keys().collect::<Vec<_>>(), dir_contents(&whole).keys().collect::<Vec<_>>());
+    assert_eq!(
+        dir_contents(&killed).keys().collect::<Vec<_>>(),
+        dir_contents(&whole).keys().collect::<Vec<_>>()
+    );
 }
 
 /// On a GPU, cells that differ only in c1 and c2 share dispatches (by default, and as
@@ -682,21 +869,36 @@ fn cells_sharing_a_dispatch_give_the_same_sweep_as_one_at_a_time() {
     let out = run(&three, &["--cells-per-dispatch", "3", "--max-cells", "5"]);
     assert!(out.contains("5 run now (in 3 groups") && out.contains("stopped early"), "{out}");
     let out = run(&three, &["--cells-per-dispatch", "3", "--resume"]);
-    assert!(out.contains("3 run now (in 1 group sharing") && out.contains("5 already done"), "{out}");
+    assert!(
+        out.contains("3 run now (in 1 group sharing") && out.contains("5 already done"),
+        "{out}"
+    );
     assert_eq!(rows_without_wall(&one), rows_without_wall(&three));
     // Each cell's paths, streamed from the group's batches, are the cell's run alone.
     for k in 0..8 {
         let name = formation_ensemble::sweep::cell_paths_name(k);
         let alone = std::fs::read(one.join(&name)).unwrap();
         assert_eq!(alone.iter().filter(|b| **b == b'\n').count(), 301, "cell {k}");
-        assert!(std::fs::read(all.join(&name)).unwrap() == alone && std::fs::read(three.join(&name)).unwrap() == alone, "cell {k}");
+        assert!(
+            std::fs::read(all.join(&name)).unwrap() == alone
+                && std::fs::read(three.join(&name)).unwrap() == alone,
+            "cell {k}"
+        );
     }
     // Not trivially: every cell was checked at dt/2, and the cells' answers differ.
     let rows = rows_without_wall(&one);
     assert!(rows[1..].iter().all(|r| !r.split(',').nth(18).unwrap().is_empty()), "{rows:?}");
     assert_ne!(rows[1].split(',').nth(24), rows[4].split(',').nth(24), "{rows:?}");
     // A group size of 0 is refused.
-    let o = ensemble(&["sweep", "--c1", "0.2,0.6", "--cells-per-dispatch", "0", "--out", &one.display().to_string()]);
+    let o = ensemble(&[
+        "sweep",
+        "--c1",
+        "0.2,0.6",
+        "--cells-per-dispatch",
+        "0",
+        "--out",
+        &one.display().to_string(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--cells-per-dispatch"));
 }
@@ -707,7 +909,19 @@ fn cells_sharing_a_dispatch_give_the_same_sweep_as_one_at_a_time() {
 fn a_sweep_tells_which_cells_horizon_moved() {
     let dir = tmp_absent("horizon");
     let d = dir.display().to_string();
-    let args = ["sweep", "--dt", "0.3,0.25", "--t-end", "1", "--paths", "4", "--backend", "cpu", "--out", &d];
+    let args = [
+        "sweep",
+        "--dt",
+        "0.3,0.25",
+        "--t-end",
+        "1",
+        "--paths",
+        "4",
+        "--backend",
+        "cpu",
+        "--out",
+        &d,
+    ];
     let (_, err) = ensemble_ok(&args);
     assert!(
         err.contains("note: in 1 of 2 cells T is not a whole number of steps of dt")
@@ -720,8 +934,21 @@ fn a_sweep_tells_which_cells_horizon_moved() {
     // --horizon-c2 rounds T = K/c2 by design and says nothing.
     let other = tmp_absent("horizon-c2");
     let o = other.display().to_string();
-    let (_, err) =
-        ensemble_ok(&["sweep", "--c2", "0.3,0.7", "--horizon-c2", "5", "--dt", "0.5", "--paths", "4", "--backend", "cpu", "--out", &o]);
+    let (_, err) = ensemble_ok(&[
+        "sweep",
+        "--c2",
+        "0.3,0.7",
+        "--horizon-c2",
+        "5",
+        "--dt",
+        "0.5",
+        "--paths",
+        "4",
+        "--backend",
+        "cpu",
+        "--out",
+        &o,
+    ]);
     assert!(!err.contains("whole number of steps"), "{err}");
 }
 
@@ -730,8 +957,21 @@ fn a_sweep_tells_which_cells_horizon_moved() {
 /// of such a sweep merge with every cell's file, and only some of them is refused.
 #[test]
 fn a_sweep_saves_each_cells_paths() {
-    const CELLS: [&str; 13] =
-        ["sweep", "--c1", "0.1,0.3", "--paths", "50", "--init", "gaussian:0.5", "--t-end", "5", "--dt", "0.05", "--checkpoints", "5"];
+    const CELLS: [&str; 13] = [
+        "sweep",
+        "--c1",
+        "0.1,0.3",
+        "--paths",
+        "50",
+        "--init",
+        "gaussian:0.5",
+        "--t-end",
+        "5",
+        "--dt",
+        "0.05",
+        "--checkpoints",
+        "5",
+    ];
     let sweep = |dir: &Path, extra: &[&str]| {
         let d = dir.display().to_string();
         ensemble_ok(&[&CELLS[..], &["--backend", "cpu", "--quiet", "--out", &d], extra].concat()).0
@@ -739,11 +979,20 @@ fn a_sweep_saves_each_cells_paths() {
     let (whole, alone) = (tmp_absent("sp-whole"), tmp_absent("sp-alone"));
     let out = sweep(&whole, &["--save-paths", "--max-cells", "1"]);
     assert!(out.contains("paths-cell-K.csv (each finished cell's paths, K = 0..1)"), "{out}");
-    assert!(whole.join("paths-cell-0.csv").exists() && !whole.join("paths-cell-1.csv").exists(), "only the cell that ran");
+    assert!(
+        whole.join("paths-cell-0.csv").exists() && !whole.join("paths-cell-1.csv").exists(),
+        "only the cell that ran"
+    );
     let out = sweep(&whole, &["--save-paths", "--resume"]);
     assert!(out.contains("1 run now, 1 already done"), "{out}");
     let a = alone.display().to_string();
-    ensemble_ok(&[&CELLS[3..], &["--c1", "0.3", "--backend", "cpu", "--quiet", "--save-paths", "--out", &a]].concat());
+    ensemble_ok(
+        &[
+            &CELLS[3..],
+            &["--c1", "0.3", "--backend", "cpu", "--quiet", "--save-paths", "--out", &a],
+        ]
+        .concat(),
+    );
     let cell1 = std::fs::read(whole.join("paths-cell-1.csv")).unwrap();
     assert_eq!(cell1, std::fs::read(alone.join("paths.csv")).unwrap());
     // A finished cell that lost its file runs again to write it; without --save-paths
@@ -765,7 +1014,11 @@ fn a_sweep_saves_each_cells_paths() {
     assert!(out.contains("paths-cell-K.csv (each cell's paths)"), "{out}");
     for k in 0..2 {
         let name = format!("paths-cell-{k}.csv");
-        assert_eq!(std::fs::read(merged.join(&name)).unwrap(), std::fs::read(whole.join(&name)).unwrap(), "{name}");
+        assert_eq!(
+            std::fs::read(merged.join(&name)).unwrap(),
+            std::fs::read(whole.join(&name)).unwrap(),
+            "{name}"
+        );
     }
     // A shard without its cells' files: refused, naming them; --no-paths merges sweep.csv alone.
     std::fs::remove_file(parts[1].join("paths-cell-1.csv")).unwrap();
@@ -774,7 +1027,10 @@ fn a_sweep_saves_each_cells_paths() {
     let o = ensemble(&["merge", &g, &shards[0], &shards[1]]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("1 cell has its paths-cell-K.csv (sweep --save-paths) but cell 1 has none"), "{err}");
+    assert!(
+        err.contains("1 cell has its paths-cell-K.csv (sweep --save-paths) but cell 1 has none"),
+        "{err}"
+    );
     assert!(!again.exists(), "a refused merge creates nothing");
     ensemble_ok(&["merge", &g, &shards[0], &shards[1], "--no-paths", "--quiet"]);
     assert!(again.join("sweep.csv").exists() && !again.join("paths-cell-0.csv").exists());
@@ -807,18 +1063,25 @@ fn a_sweep_killed_outright_keeps_its_running_cells_last_save_and_resume_continue
     let (killed, whole) = (tmp_absent("sweep-killed"), tmp_absent("sweep-killed-whole"));
     let k = killed.display().to_string();
     let args = TWO_CELLS;
-    let o = ensemble_signalled_when(&[&args[..], &["--quiet", "--out", &k, "--save-every", "0"]].concat(), libc::SIGKILL, |_| {
-        killed.join("cell-1.partial.json").exists()
-    });
+    let o = ensemble_signalled_when(
+        &[&args[..], &["--quiet", "--out", &k, "--save-every", "0"]].concat(),
+        libc::SIGKILL,
+        |_| killed.join("cell-1.partial.json").exists(),
+    );
     assert_eq!(o.status.signal(), Some(libc::SIGKILL), "{}", String::from_utf8_lossy(&o.stderr));
-    let kept: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(killed.join("cell-1.partial.json")).unwrap()).unwrap();
+    let kept: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(killed.join("cell-1.partial.json")).unwrap())
+            .unwrap();
     let done = kept["paths_done"].as_u64().unwrap();
     assert!(done > 0 && done < 3000 && done.is_multiple_of(64), "saved after {done} paths");
     assert_eq!(rows_without_wall(&killed).len(), 4, "cell 0's rows (a header and three ε)");
     // Not without --resume: what finished would be lost.
     bad_input(&[&args[..], &["--out", &k]].concat(), "sweep.csv already exists");
     resumes_to_the_whole_sweep(&args, &killed, &whole);
-    assert_eq!(dir_contents(&killed).keys().collect::<Vec<_>>(), dir_contents(&whole).keys().collect::<Vec<_>>());
+    assert_eq!(
+        dir_contents(&killed).keys().collect::<Vec<_>>(),
+        dir_contents(&whole).keys().collect::<Vec<_>>()
+    );
 }
 
 #[test]
@@ -836,12 +1099,20 @@ fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
     });
     let (out, err) = text(&o);
     assert_eq!(o.status.code(), Some(1), "a sweep stopped by a signal fails: {out}{err}");
-    assert!(out.contains("1 run now") && err.contains("interrupted: the sweep stopped"), "{out}{err}");
+    assert!(
+        out.contains("1 run now") && err.contains("interrupted: the sweep stopped"),
+        "{out}{err}"
+    );
     assert!(err.contains("cell 1: stopped after"), "{err}");
-    let kept: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(stopped.join("cell-1.partial.json")).unwrap()).unwrap();
+    let kept: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(stopped.join("cell-1.partial.json")).unwrap(),
+    )
+    .unwrap();
     let done = kept["paths_done"].as_u64().unwrap();
     assert!(done > 0 && done < 3000, "{done}");
-    let rows = std::fs::read_to_string(stopped.join("paths-cell-1.partial.csv")).unwrap().lines().count() - 1;
+    let rows =
+        std::fs::read_to_string(stopped.join("paths-cell-1.partial.csv")).unwrap().lines().count()
+            - 1;
     assert_eq!(rows as u64, done);
     // What cannot continue the kept paths, on copies of the stopped sweep. Another grid,
     // and a sweep without --resume (also with only the kept cell, no sweep.csv), are
@@ -856,13 +1127,22 @@ fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
         a
     };
     assert_eq!((args[2], args[4]), ("0.001,0.002", "3000"));
-    bad_input(&with(2, "0.001,0.003"), "holds another sweep (--c2: 0.001,0.002 there, 0.001,0.003 here)");
+    bad_input(
+        &with(2, "0.001,0.003"),
+        "holds another sweep (--c2: 0.001,0.002 there, 0.001,0.003 here)",
+    );
     bad_input(&with(4, "2000"), "(base paths: 3000 there, 2000 here)");
-    bad_input(&[&at(&args, &c)[..], &["--resume", "--shard", "0/2"]].concat(), "(--shard: none there, 0/2 here)");
+    bad_input(
+        &[&at(&args, &c)[..], &["--resume", "--shard", "0/2"]].concat(),
+        "(--shard: none there, 0/2 here)",
+    );
     bad_input(&at(&args, &c), "sweep.csv already exists");
     std::fs::remove_file(copy.join("sweep.csv")).unwrap();
     bad_input(&at(&args, &c), "holds the kept paths of an interrupted sweep");
-    assert!(dir_contents(&copy).len() == before.len() - 1 && dir_contents(&copy).iter().all(|(f, b)| before[f] == *b));
+    assert!(
+        dir_contents(&copy).len() == before.len() - 1
+            && dir_contents(&copy).iter().all(|(f, b)| before[f] == *b)
+    );
     // Kept paths of other arithmetic, or an unreadable kept file, are said to run again.
     let (copy, torn) = (tmp_absent("sweep-stopped-f64"), tmp_absent("sweep-stopped-torn"));
     let (c, t) = (copy.display().to_string(), torn.display().to_string());
@@ -883,14 +1163,17 @@ fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
     let err = noted(&t, &[]);
     let says = "note: cell 1's cell-1.partial.json cannot be read, line 1: the file ends early, cut off or half-written (EOF while parsing a value), so its 3000 paths run again from the start";
     assert!(err.contains(says), "{err}");
-    assert!(!torn.join("cell-1.partial.json").exists() && !copy.join("cell-1.partial.json").exists());
+    assert!(
+        !torn.join("cell-1.partial.json").exists() && !copy.join("cell-1.partial.json").exists()
+    );
     // Resumed: cell 1 runs its other paths, to the sweep of an uninterrupted run.
     resumes_to_the_whole_sweep(&args, &stopped, &whole);
     // Stopped in its first cell, a sweep names no sweep.csv it has not written.
     let first = tmp_absent("sweep-first");
     let f = first.display().to_string();
-    let o =
-        ensemble_signalled_when(&[&args[..], &["--out", &f]].concat(), libc::SIGTERM, |_| temp_file_growing(&first, "paths-cell-0.csv", 0));
+    let o = ensemble_signalled_when(&[&args[..], &["--out", &f]].concat(), libc::SIGTERM, |_| {
+        temp_file_growing(&first, "paths-cell-0.csv", 0)
+    });
     let (out, err) = text(&o);
     assert_eq!(o.status.code(), Some(1), "{out}{err}");
     assert!(out.contains("0 run now, 0 already done (stopped early: --resume continues); no cell finished yet, so no sweep.csv"), "{out}");
@@ -904,8 +1187,21 @@ fn a_stopped_sweep_keeps_its_part_done_cell_and_resume_continues_it() {
 fn a_sweep_stopped_in_its_cost_estimate_says_so_and_writes_nothing() {
     let dir = tmp_absent("sweep-pilot-stopped");
     let d = dir.display().to_string();
-    let args = ["sweep", "--graph", "circle", "--agents", "2000", "--targets", "polygon", "--init", "gaussian:0.5", "--c2", "0.01,0.02"];
-    let args = [&args[..], &["--paths", "2000", "--t-end", "100", "--backend", "cpu", "--out", &d]].concat();
+    let args = [
+        "sweep",
+        "--graph",
+        "circle",
+        "--agents",
+        "2000",
+        "--targets",
+        "polygon",
+        "--init",
+        "gaussian:0.5",
+        "--c2",
+        "0.01,0.02",
+    ];
+    let args = [&args[..], &["--paths", "2000", "--t-end", "100", "--backend", "cpu", "--out", &d]]
+        .concat();
     // The directory exists before the pilot starts, and the stop is in place before it.
     let o = ensemble_signalled_when(&args, libc::SIGINT, |_| dir.exists());
     let (out, err) = text(&o);
@@ -925,7 +1221,9 @@ fn a_sweep_stopped_in_a_step_size_check_keeps_the_cells_paths_and_resume_runs_th
     use formation_ensemble::rundir::RunDir;
     use formation_ensemble::runner::{Engine, RunOptions};
     use formation_ensemble::scenario::Scenario;
-    use formation_ensemble::sweep::{load_finished, parse_values, run_sweep, Grid, Param, SweepOptions};
+    use formation_ensemble::sweep::{
+        load_finished, parse_values, run_sweep, Grid, Param, SweepOptions,
+    };
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::Arc;
     let base = Scenario { paths: 1000, t_end: 100.0, ..Scenario::default() };
@@ -948,11 +1246,24 @@ fn a_sweep_stopped_in_a_step_size_check_keeps_the_cells_paths_and_resume_runs_th
             })
         });
         let mut on_cell =
-            |_: usize, _: &Scenario, _: &formation_ensemble::stats::Accumulator, _: Option<&formation_ensemble::report::DtCheck>| {};
+            |_: usize,
+             _: &Scenario,
+             _: &formation_ensemble::stats::Accumulator,
+             _: Option<&formation_ensemble::report::DtCheck>| {};
         let opts = SweepOptions {
-            finished: load_finished(&dir, resume, &formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, None)).unwrap(),
+            finished: load_finished(
+                &dir,
+                resume,
+                &formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, None),
+            )
+            .unwrap(),
             max_cells: None,
-            run: RunOptions { batch: Some(32), stop: Some(stop), bar: Some(bar.clone()), ..RunOptions::default() },
+            run: RunOptions {
+                batch: Some(32),
+                stop: Some(stop),
+                bar: Some(bar.clone()),
+                ..RunOptions::default()
+            },
             on_cell: &mut on_cell,
             shard: None,
             dt_check: true,
@@ -973,15 +1284,26 @@ fn a_sweep_stopped_in_a_step_size_check_keeps_the_cells_paths_and_resume_runs_th
     assert!(report.partial && report.ran == 0, "stopped in the check: {} ran", report.ran);
     assert_eq!(report.kept, vec![(0, 1000, 1000)], "the cell's paths are all kept");
     assert!(!stopped.join("sweep.csv").exists() && !stopped.join("paths-cell-0.csv").exists());
-    let rows = std::fs::read_to_string(stopped.join("paths-cell-0.partial.csv")).unwrap().lines().count() - 1;
+    let rows =
+        std::fs::read_to_string(stopped.join("paths-cell-0.partial.csv")).unwrap().lines().count()
+            - 1;
     assert_eq!(rows, 1000);
     let report = sweep(&stopped, false, true);
     assert!(!report.partial && report.ran == 1, "resumed");
     sweep(&whole, false, false);
     assert_eq!(rows_without_wall(&stopped), rows_without_wall(&whole));
-    assert!(rows_without_wall(&whole)[1].split(',').any(|v| v == "true" || v == "false"), "the row holds a check");
-    assert!(std::fs::read(stopped.join("paths-cell-0.csv")).unwrap() == std::fs::read(whole.join("paths-cell-0.csv")).unwrap());
-    assert!(!stopped.join("cell-0.partial.json").exists() && !stopped.join("paths-cell-0.partial.csv").exists());
+    assert!(
+        rows_without_wall(&whole)[1].split(',').any(|v| v == "true" || v == "false"),
+        "the row holds a check"
+    );
+    assert!(
+        std::fs::read(stopped.join("paths-cell-0.csv")).unwrap()
+            == std::fs::read(whole.join("paths-cell-0.csv")).unwrap()
+    );
+    assert!(
+        !stopped.join("cell-0.partial.json").exists()
+            && !stopped.join("paths-cell-0.partial.csv").exists()
+    );
 }
 
 /// Two processes never write one directory: a second sweep (or run) into the directory
@@ -999,16 +1321,26 @@ fn a_directory_a_sweep_is_writing_is_refused_to_a_second_process() {
         if !temp_file_growing(&dir, "paths-cell-0.csv", 0) {
             return false;
         }
-        second =
-            Some((ensemble(&[&args[..], &["--resume", "--quiet"]].concat()), ensemble(&["run", "--paths", "10", "--out", &d, "--quiet"])));
+        second = Some((
+            ensemble(&[&args[..], &["--resume", "--quiet"]].concat()),
+            ensemble(&["run", "--paths", "10", "--out", &d, "--quiet"]),
+        ));
         true
     });
-    assert_eq!(o.status.code(), Some(1), "the first sweep, stopped: {}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "the first sweep, stopped: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let (sweep, run) = second.expect("the second commands ran while the sweep did");
     for o in [sweep, run] {
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{err}");
-        assert!(err.contains(&format!("{d} is being written by another ensemble process")), "{err}");
+        assert!(
+            err.contains(&format!("{d} is being written by another ensemble process")),
+            "{err}"
+        );
     }
     ensemble_ok(&[&args[..], &["--resume", "--quiet"]].concat());
     assert!(dir.join("sweep.csv").exists());
@@ -1026,7 +1358,8 @@ fn a_running_sweep_can_be_plotted_and_a_running_run_cannot() {
     ensemble_ok(&[&["sweep", "--c2", "0.01,0.02", "--out", &s][..], &small[..]].concat());
     ensemble_ok(&[&["run", "--out", &r][..], &small[..]].concat());
     std::fs::remove_file(sweep.join("sweep_plot.png")).unwrap();
-    let _writers = (RunDir::create(&sweep, "sweep --out").unwrap(), RunDir::create(&run, "--out").unwrap());
+    let _writers =
+        (RunDir::create(&sweep, "sweep --out").unwrap(), RunDir::create(&run, "--out").unwrap());
     let (out, _) = ensemble_ok(&["plot", &s]);
     assert!(out.contains("sweep_plot.png") && sweep.join("sweep_plot.png").exists(), "{out}");
     bad_input(&["plot", &r], "is being written by another ensemble process");
@@ -1040,7 +1373,20 @@ fn a_sweep_resume_refuses_cells_whose_input_file_reads_otherwise_now() {
     std::fs::write(&edges, "0 1\n1 2\n2 3\n3 4\n").unwrap();
     let graph = format!("file:{}", edges.display());
     let o = out.display().to_string();
-    let args = ["sweep", "--graph", &graph, "--c2", "0.001,0.01", "--paths", "16", "--t-end", "5", "--out", &o, "--quiet"];
+    let args = [
+        "sweep",
+        "--graph",
+        &graph,
+        "--c2",
+        "0.001,0.01",
+        "--paths",
+        "16",
+        "--t-end",
+        "5",
+        "--out",
+        &o,
+        "--quiet",
+    ];
     let args = [&args[..], &["--backend", "cpu"]].concat();
     ensemble_ok(&args);
     let before = dir_contents(&out);
@@ -1049,6 +1395,9 @@ fn a_sweep_resume_refuses_cells_whose_input_file_reads_otherwise_now() {
     std::fs::write(&edges, "0 1\n0 2\n0 3\n0 4\n").unwrap();
     let resume = [&args[..], &["--resume"]].concat();
     let err = bad_input(&resume, "holds another sweep");
-    assert!(err.contains(&format!("--graph {graph}: values ")) && err.contains(" there, "), "{err}");
+    assert!(
+        err.contains(&format!("--graph {graph}: values ")) && err.contains(" there, "),
+        "{err}"
+    );
     assert_eq!(dir_contents(&out), before, "a refused resume changed the sweep");
 }

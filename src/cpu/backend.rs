@@ -9,12 +9,14 @@
 use super::em_common::{sigma_schedule, Real};
 use super::em_large::em_large;
 use super::em_small::em_small;
-use super::lanes::{advance_group, steps_per_chunk, GroupRun, Isa, LaneGroup, LaneShape, Sigma, LANES, LANES_512};
+use super::lanes::{
+    advance_group, steps_per_chunk, GroupRun, Isa, LaneGroup, LaneShape, Sigma, LANES, LANES_512,
+};
 use super::reference::{simulate_paths, PathRecord};
 use crate::error::{Error, Result};
 use crate::kernel::{
-    base_params, cell_params, check_fits_f32, final_phi_of, is_small, BatchResult, EmParams, LargeShape, PathKernel, PathStats, Progress,
-    SmallShape, NEVER,
+    base_params, cell_params, check_fits_f32, final_phi_of, is_small, BatchResult, EmParams,
+    LargeShape, PathKernel, PathStats, Progress, SmallShape, NEVER,
 };
 use crate::scenario::Resolved;
 use rayon::prelude::*;
@@ -35,13 +37,29 @@ pub const BATCH_BYTES: u64 = 256 << 20;
 /// `bytes_per_phi` bytes a value and its configurations at `bytes_per_coord` bytes a
 /// coordinate would pass [`BATCH_BYTES`], never under 64 paths (eight lane groups of 8,
 /// enough to keep the threads busy).
-pub fn batch_within_memory(res: &Resolved, paths: u32, bytes_per_phi: u64, bytes_per_coord: u64) -> u32 {
-    let per_path = res.grid.n_checkpoints() as u64 * bytes_per_phi + res.system.n_coords() as u64 * bytes_per_coord;
+pub fn batch_within_memory(
+    res: &Resolved,
+    paths: u32,
+    bytes_per_phi: u64,
+    bytes_per_coord: u64,
+) -> u32 {
+    let per_path = res.grid.n_checkpoints() as u64 * bytes_per_phi
+        + res.system.n_coords() as u64 * bytes_per_coord;
     (BATCH_BYTES / per_path.max(1)).clamp(64, paths as u64) as u32
 }
 
 /// Arithmetic of the CPU backend.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     /// Single precision, as the GPU (default).
@@ -98,13 +116,27 @@ impl PathKernel for CpuKernel {
         batch_within_memory(res, CPU_BATCH_PATHS, 8, precision_bytes + 4)
     }
 
-    fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+    fn run_batch(
+        &mut self,
+        res: &Resolved,
+        offset: u32,
+        init: &[f64],
+        progress: &Progress<'_>,
+    ) -> Result<BatchResult> {
         let chunk = steps_per_chunk(res.system.graph.n_edges());
         match (self.precision, self.isa.lanes()) {
-            (Precision::F32, LANES_512) => run_lanes::<f32, LANES_512>(self.isa, res, offset, init, progress, chunk),
-            (Precision::F64, LANES_512) => run_lanes::<f64, LANES_512>(self.isa, res, offset, init, progress, chunk),
-            (Precision::F32, _) => run_lanes::<f32, LANES>(self.isa, res, offset, init, progress, chunk),
-            (Precision::F64, _) => run_lanes::<f64, LANES>(self.isa, res, offset, init, progress, chunk),
+            (Precision::F32, LANES_512) => {
+                run_lanes::<f32, LANES_512>(self.isa, res, offset, init, progress, chunk)
+            }
+            (Precision::F64, LANES_512) => {
+                run_lanes::<f64, LANES_512>(self.isa, res, offset, init, progress, chunk)
+            }
+            (Precision::F32, _) => {
+                run_lanes::<f32, LANES>(self.isa, res, offset, init, progress, chunk)
+            }
+            (Precision::F64, _) => {
+                run_lanes::<f64, LANES>(self.isa, res, offset, init, progress, chunk)
+            }
         }
     }
 }
@@ -142,7 +174,8 @@ fn run_lanes<T: Real, const L: usize>(
     let base = base_params(res);
     let sigma = sigma_fn::<T>(res);
     // Tabulated once per batch and shared by its lane groups, up to 2^23 steps (32 MiB in f32).
-    let table: Option<Vec<T>> = (res.grid.steps <= SIGMA_TABLE_MAX_STEPS).then(|| (0..res.grid.steps).map(&sigma).collect());
+    let table: Option<Vec<T>> = (res.grid.steps <= SIGMA_TABLE_MAX_STEPS)
+        .then(|| (0..res.grid.steps).map(&sigma).collect());
     let sigma = match &table {
         Some(t) => Sigma::Table(t),
         None => Sigma::Fn(&sigma),
@@ -163,8 +196,11 @@ fn run_lanes<T: Real, const L: usize>(
         .map(|(k, ph)| {
             let g0 = (k * L) as u32;
             let active = ph.len() / n_ck;
-            let mut g = LaneGroup::new(&sh, &init[g0 as usize * nc..(g0 as usize + active) * nc], active);
-            if !stopped.load(Ordering::Relaxed) && !advance_group(isa, &run, &mut g, ph, offset + g0) {
+            let mut g =
+                LaneGroup::new(&sh, &init[g0 as usize * nc..(g0 as usize + active) * nc], active);
+            if !stopped.load(Ordering::Relaxed)
+                && !advance_group(isa, &run, &mut g, ph, offset + g0)
+            {
                 stopped.store(true, Ordering::Relaxed);
             }
             g
@@ -205,13 +241,24 @@ impl PathKernel for TwinKernel {
         batch_within_memory(res, CPU_BATCH_PATHS, 4, 4)
     }
 
-    fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+    fn run_batch(
+        &mut self,
+        res: &Resolved,
+        offset: u32,
+        init: &[f64],
+        progress: &Progress<'_>,
+    ) -> Result<BatchResult> {
         check_fits_f32(res)?;
         run_twins(res, offset, init, progress)
     }
 }
 
-fn run_twins(res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+fn run_twins(
+    res: &Resolved,
+    offset: u32,
+    init: &[f64],
+    progress: &Progress<'_>,
+) -> Result<BatchResult> {
     let n_eps = res.record.eps.len();
     let small = is_small(&res.system).then(|| SmallShape::new(&res.system, n_eps));
     let large = LargeShape::new(&res.system, n_eps);
@@ -227,30 +274,49 @@ fn run_twins(res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>)
     let mut phi = vec![0f32; n * n_ck];
     let stopped = AtomicBool::new(false);
     // Each path runs in chunks of steps, exactly like the GPU's dispatches.
-    state.par_chunks_mut(nc).zip(stats.par_iter_mut()).zip(phi.par_chunks_mut(n_ck)).enumerate().for_each(|(k, ((a, st), ph))| {
-        let mut edge_inc = vec![0f32; large.scratch_per_path()];
-        let mut step = 0;
-        while step < total {
-            if stopped.load(Ordering::Relaxed) {
-                return;
+    state
+        .par_chunks_mut(nc)
+        .zip(stats.par_iter_mut())
+        .zip(phi.par_chunks_mut(n_ck))
+        .enumerate()
+        .for_each(|(k, ((a, st), ph))| {
+            let mut edge_inc = vec![0f32; large.scratch_per_path()];
+            let mut step = 0;
+            while step < total {
+                if stopped.load(Ordering::Relaxed) {
+                    return;
+                }
+                let c = chunk.min(total - step);
+                let params = EmParams {
+                    path_offset: offset + k as u32,
+                    n_paths: 1,
+                    step_begin: step,
+                    step_count: c,
+                    ..base
+                };
+                match &small {
+                    Some(sh) => em_small(sh, &params, &cells, 0, a, st, ph),
+                    None => em_large(&large, &params, &cells, 0, a, st, ph, &mut edge_inc),
+                }
+                step += c;
+                if !progress(c as u64) {
+                    stopped.store(true, Ordering::Relaxed);
+                }
             }
-            let c = chunk.min(total - step);
-            let params = EmParams { path_offset: offset + k as u32, n_paths: 1, step_begin: step, step_count: c, ..base };
-            match &small {
-                Some(sh) => em_small(sh, &params, &cells, 0, a, st, ph),
-                None => em_large(&large, &params, &cells, 0, a, st, ph, &mut edge_inc),
-            }
-            step += c;
-            if !progress(c as u64) {
-                stopped.store(true, Ordering::Relaxed);
-            }
-        }
-    });
+        });
     if stopped.into_inner() {
         return Err(Error::Interrupted);
     }
     let final_phi = final_phi_of(res, &state);
-    Ok(BatchResult { path_offset: offset, n_paths: n as u32, final_state: state, stats, phi, final_phi, binned: None })
+    Ok(BatchResult {
+        path_offset: offset,
+        n_paths: n as u32,
+        final_state: state,
+        stats,
+        phi,
+        final_phi,
+        binned: None,
+    })
 }
 
 /// The `f64` reference integrator as a backend, one path per task.
@@ -263,7 +329,13 @@ impl PathKernel for ReferenceKernel {
         batch_within_memory(res, REFERENCE_BATCH_PATHS, 12, 12)
     }
 
-    fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+    fn run_batch(
+        &mut self,
+        res: &Resolved,
+        offset: u32,
+        init: &[f64],
+        progress: &Progress<'_>,
+    ) -> Result<BatchResult> {
         let records = simulate_paths(res, offset, init, progress).ok_or(Error::Interrupted)?;
         Ok(batch_from_records(res, offset, &records))
     }
@@ -326,9 +398,15 @@ mod tests {
 
     #[test]
     fn many_checkpoints_make_default_batches_smaller_within_their_memory() {
-        let with = |checkpoints: u32| Scenario { t_end: 50_000.0, checkpoints, ..Scenario::default() }.resolve().unwrap();
+        let with = |checkpoints: u32| {
+            Scenario { t_end: 50_000.0, checkpoints, ..Scenario::default() }.resolve().unwrap()
+        };
         let cpu = CpuKernel { precision: Precision::F32, isa: Isa::Scalar };
-        assert_eq!(cpu.default_batch(&with(100)), CPU_BATCH_PATHS, "the default 101 checkpoints: 888 bytes a path");
+        assert_eq!(
+            cpu.default_batch(&with(100)),
+            CPU_BATCH_PATHS,
+            "the default 101 checkpoints: 888 bytes a path"
+        );
         // 1e5 + 1 checkpoints of 8 bytes (the lane group's and the batch's) and 10
         // coordinates of 4 + 4: 256 MiB holds 335 paths.
         assert_eq!(cpu.default_batch(&with(100_000)), 335);
@@ -369,16 +447,29 @@ mod tests {
     /// paths are the cell run alone, on the small and the large twin.
     #[test]
     fn the_twins_index_sweep_cells_as_the_shaders_do() {
-        let base =
-            Scenario { paths: 6, t_end: 5.0, checkpoints: 4, dt: 0.05, init: "gaussian:0.3".parse().unwrap(), ..Scenario::default() };
-        let cells: Vec<Resolved> = [Scenario { c1: 0.1, ..base.clone() }, Scenario { c1: 0.9, c2: 0.3, ..base.clone() }]
-            .iter()
-            .map(|s| s.resolve().unwrap())
-            .collect();
+        let base = Scenario {
+            paths: 6,
+            t_end: 5.0,
+            checkpoints: 4,
+            dt: 0.05,
+            init: "gaussian:0.3".parse().unwrap(),
+            ..Scenario::default()
+        };
+        let cells: Vec<Resolved> =
+            [Scenario { c1: 0.1, ..base.clone() }, Scenario { c1: 0.9, c2: 0.3, ..base.clone() }]
+                .iter()
+                .map(|s| s.resolve().unwrap())
+                .collect();
         let res = &cells[0];
         let (nc, n_ck, n) = (res.system.n_coords(), res.grid.n_checkpoints(), 6usize);
-        let params =
-            EmParams { path_offset: 0, n_paths: n as u32, n_cells: 2, step_begin: 0, step_count: res.grid.steps, ..base_params(res) };
+        let params = EmParams {
+            path_offset: 0,
+            n_paths: n as u32,
+            n_cells: 2,
+            step_begin: 0,
+            step_count: res.grid.steps,
+            ..base_params(res)
+        };
         let small = SmallShape::new(&res.system, res.record.eps.len());
         let large = LargeShape::new(&res.system, res.record.eps.len());
         // One batch of `cells` on the small or the large twin: states, statistics, checkpoints.
@@ -386,8 +477,11 @@ mod tests {
             let k = cells.len();
             let params = EmParams { n_cells: k as u32, ..params };
             let cells_p: Vec<CellParams> = cells.iter().map(|c| cell_params(c)).collect();
-            let mut state: Vec<f32> =
-                cells.iter().flat_map(|c| crate::kernel::sample_initial_conditions(c, 0, n as u32)).map(|v| v as f32).collect();
+            let mut state: Vec<f32> = cells
+                .iter()
+                .flat_map(|c| crate::kernel::sample_initial_conditions(c, 0, n as u32))
+                .map(|v| v as f32)
+                .collect();
             let mut stats = vec![PathStats::fresh(); k * n];
             let mut phi = vec![0f32; k * n * n_ck];
             let mut edge_inc = vec![0f32; large.scratch_per_path()];
@@ -395,7 +489,16 @@ mod tests {
                 if use_small {
                     em_small(&small, &params, &cells_p, local, &mut state, st, &mut phi);
                 } else {
-                    em_large(&large, &params, &cells_p, local, &mut state, st, &mut phi, &mut edge_inc);
+                    em_large(
+                        &large,
+                        &params,
+                        &cells_p,
+                        local,
+                        &mut state,
+                        st,
+                        &mut phi,
+                        &mut edge_inc,
+                    );
                 }
             }
             (state, stats, phi)
@@ -404,14 +507,29 @@ mod tests {
             let (state, stats, phi) = run(use_small, &[&cells[0], &cells[1]]);
             for (c, cell) in cells.iter().enumerate() {
                 let alone = run(use_small, &[cell]);
-                assert!(state[c * n * nc..(c + 1) * n * nc] == alone.0[..], "small {use_small}: cell {c}'s states");
-                assert!(stats[c * n..(c + 1) * n] == alone.1[..], "small {use_small}: cell {c}'s statistics");
-                assert!(phi[c * n * n_ck..(c + 1) * n * n_ck] == alone.2[..], "small {use_small}: cell {c}'s checkpoints");
+                assert!(
+                    state[c * n * nc..(c + 1) * n * nc] == alone.0[..],
+                    "small {use_small}: cell {c}'s states"
+                );
+                assert!(
+                    stats[c * n..(c + 1) * n] == alone.1[..],
+                    "small {use_small}: cell {c}'s statistics"
+                );
+                assert!(
+                    phi[c * n * n_ck..(c + 1) * n * n_ck] == alone.2[..],
+                    "small {use_small}: cell {c}'s checkpoints"
+                );
             }
             assert!(state[..n * nc] != state[n * nc..], "the two cells' paths differ");
         }
         // Alone, the small twin's batch is the backend's one-path twin.
-        let alone = run_twins(&cells[1], 0, &crate::kernel::sample_initial_conditions(&cells[1], 0, n as u32), &|_| true).unwrap();
+        let alone = run_twins(
+            &cells[1],
+            0,
+            &crate::kernel::sample_initial_conditions(&cells[1], 0, n as u32),
+            &|_| true,
+        )
+        .unwrap();
         assert!(run(true, &[&cells[1]]).0 == alone.final_state);
     }
 
@@ -421,13 +539,33 @@ mod tests {
     /// formation (more agents than the small kernel takes), for every scheme.
     #[test]
     fn every_instruction_set_gives_the_same_bits() {
-        let base =
-            Scenario { paths: 37, t_end: 30.0, checkpoints: 6, init: "gaussian:0.5".parse().unwrap(), dt: 0.05, ..Scenario::default() };
-        let tree =
-            Scenario { graph: "tree".parse().unwrap(), agents: Some(7), dim: Some(3), targets: "random".parse().unwrap(), ..base.clone() };
-        let large_tree = Scenario { agents: Some(SMALL_MAX_AGENTS + 9), targets: "random:4".parse().unwrap(), ..tree.clone() };
+        let base = Scenario {
+            paths: 37,
+            t_end: 30.0,
+            checkpoints: 6,
+            init: "gaussian:0.5".parse().unwrap(),
+            dt: 0.05,
+            ..Scenario::default()
+        };
+        let tree = Scenario {
+            graph: "tree".parse().unwrap(),
+            agents: Some(7),
+            dim: Some(3),
+            targets: "random".parse().unwrap(),
+            ..base.clone()
+        };
+        let large_tree = Scenario {
+            agents: Some(SMALL_MAX_AGENTS + 9),
+            targets: "random:4".parse().unwrap(),
+            ..tree.clone()
+        };
         assert!(!is_small(&large_tree.resolve().unwrap().system));
-        for scenario in [base.clone(), Scenario { graph: "star".parse().unwrap(), ..base.clone() }, tree, large_tree] {
+        for scenario in [
+            base.clone(),
+            Scenario { graph: "star".parse().unwrap(), ..base.clone() },
+            tree,
+            large_tree,
+        ] {
             for scheme in Scheme::ALL {
                 check_isas(&Scenario { scheme, ..scenario.clone() }.resolve().unwrap());
             }
@@ -441,14 +579,24 @@ mod tests {
             init: init.parse().unwrap(),
             ..base.clone()
         };
-        for scenario in [blow_up("circle", 0.85, "gaussian:1"), blow_up("star", 0.65, "gaussian:0.2")] {
+        for scenario in
+            [blow_up("circle", 0.85, "gaussian:1"), blow_up("star", 0.65, "gaussian:0.2")]
+        {
             let res = scenario.resolve().unwrap();
-            let failed = concat(&batches(&mut CpuKernel { precision: Precision::F32, isa: Isa::Scalar }, &res, 37))
-                .2
-                .iter()
-                .filter(|s| s.failed != 0)
-                .count();
-            assert!(failed > 0 && failed < 37, "{}: {failed} of 37 paths failed, not some", res.scenario.graph);
+            let failed = concat(&batches(
+                &mut CpuKernel { precision: Precision::F32, isa: Isa::Scalar },
+                &res,
+                37,
+            ))
+            .2
+            .iter()
+            .filter(|s| s.failed != 0)
+            .count();
+            assert!(
+                failed > 0 && failed < 37,
+                "{}: {failed} of 37 paths failed, not some",
+                res.scenario.graph
+            );
             check_isas(&res);
         }
     }
@@ -462,25 +610,39 @@ mod tests {
         assert_eq!(steps_per_chunk(1000), 260);
         assert_eq!(steps_per_chunk(99_999), 4);
         assert_eq!(steps_per_chunk(10_000_000), 4, "at least one noise group");
-        let base =
-            Scenario { paths: 11, t_end: 7.5, checkpoints: 5, init: "gaussian:0.5".parse().unwrap(), dt: 0.05, ..Scenario::default() };
+        let base = Scenario {
+            paths: 11,
+            t_end: 7.5,
+            checkpoints: 5,
+            init: "gaussian:0.5".parse().unwrap(),
+            dt: 0.05,
+            ..Scenario::default()
+        };
         let large = Scenario {
             graph: "tree".parse().unwrap(),
             agents: Some(SMALL_MAX_AGENTS + 9),
             targets: "random:4".parse().unwrap(),
             ..base.clone()
         };
-        for scenario in [base.clone(), Scenario { graph: "path".parse().unwrap(), ..base.clone() }, large] {
+        for scenario in
+            [base.clone(), Scenario { graph: "path".parse().unwrap(), ..base.clone() }, large]
+        {
             for scheme in [Scheme::Em, Scheme::LmHeun] {
                 let res = Scenario { scheme, ..scenario.clone() }.resolve().unwrap();
                 let init = crate::kernel::sample_initial_conditions(&res, 0, 11);
                 let bits = |chunk: u32| {
-                    let b = run_lanes::<f32, LANES>(Isa::detect(), &res, 0, &init, &|_| true, chunk).unwrap();
+                    let b =
+                        run_lanes::<f32, LANES>(Isa::detect(), &res, 0, &init, &|_| true, chunk)
+                            .unwrap();
                     concat(&[b])
                 };
                 let whole = bits(STEPS_PER_CHUNK);
                 for chunk in [4, 12, 148] {
-                    assert!(bits(chunk) == whole, "{} {scheme}: chunks of {chunk} steps change the bits", res.scenario.graph);
+                    assert!(
+                        bits(chunk) == whole,
+                        "{} {scheme}: chunks of {chunk} steps change the bits",
+                        res.scenario.graph
+                    );
                 }
             }
         }
@@ -493,7 +655,12 @@ mod tests {
     /// both slots). A segment left out moves Φ by far more than the tolerance.
     #[test]
     fn hub_segments_sum_a_hubs_edges_as_the_reference_does() {
-        for (agents, dim, scheme) in [(200, 2, Scheme::Em), (300, 2, Scheme::Em), (700, 3, Scheme::LmHeun), (1500, 2, Scheme::Em)] {
+        for (agents, dim, scheme) in [
+            (200, 2, Scheme::Em),
+            (300, 2, Scheme::Em),
+            (700, 3, Scheme::LmHeun),
+            (1500, 2, Scheme::Em),
+        ] {
             let res = Scenario {
                 paths: 3,
                 graph: "star".parse().unwrap(),
@@ -510,7 +677,10 @@ mod tests {
             .resolve()
             .unwrap();
             let sh = crate::kernel::LargeShape::new(&res.system, res.record.eps.len());
-            assert_eq!(sh.n_segments, (agents - 1).div_ceil(crate::kernel::HUB_SEGMENT) * (agents > 257) as usize);
+            assert_eq!(
+                sh.n_segments,
+                (agents - 1).div_ceil(crate::kernel::HUB_SEGMENT) * (agents > 257) as usize
+            );
             let twin = batches(&mut TwinKernel, &res, 3);
             let reference = batches(&mut ReferenceKernel, &res, 3);
             let (t, r) = (&twin[0].phi, &reference[0].phi);
@@ -519,7 +689,10 @@ mod tests {
                 worst = worst.max((a - b).abs() / b.abs());
             }
             println!("star of {agents}, {scheme}: twin against the reference, worst relative Φ deviation {worst:e}");
-            assert!(worst < 2e-5, "star of {agents}, {scheme}: Φ deviates by {worst:e}: {t:?} against {r:?}");
+            assert!(
+                worst < 2e-5,
+                "star of {agents}, {scheme}: Φ deviates by {worst:e}: {t:?} against {r:?}"
+            );
             assert!((t[4] - t[0]).abs() > 1e-3 * t[0], "the formation moved: {t:?}");
         }
     }

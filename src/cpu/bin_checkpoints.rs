@@ -6,7 +6,9 @@
 // Indexed loops on purpose: they mirror the WGSL line for line.
 #![allow(clippy::needless_range_loop)]
 
-use crate::kernel::bins::{order_key, BinLayout, BIN_WORKGROUP, FAILED_WORD, FINAL_STEP_WORD, PATH_STATS_WORDS, SUM_LIMBS};
+use crate::kernel::bins::{
+    order_key, BinLayout, BIN_WORKGROUP, FAILED_WORD, FINAL_STEP_WORD, PATH_STATS_WORDS, SUM_LIMBS,
+};
 use crate::kernel::{BinParams, PathStats};
 
 /// What one dispatch reads: the batch's statistics and Φ as words, the slot thresholds.
@@ -169,7 +171,12 @@ pub fn bin_checkpoints(inp: &BinInputs<'_>, grid: (u32, u32), bins: &mut [u32]) 
                     p += BIN_WORKGROUP;
                 }
             }
-            flush_workgroup_bins(l, &wg_bins, bins, (cell * params.n_checkpoints + ck) as usize * l.stride());
+            flush_workgroup_bins(
+                l,
+                &wg_bins,
+                bins,
+                (cell * params.n_checkpoints + ck) as usize * l.stride(),
+            );
         }
     }
 }
@@ -185,9 +192,15 @@ pub fn bin_batch(
     layout: BinLayout,
 ) -> Vec<u32> {
     // WebGPU's default limit of workgroups per grid dimension (the grid changes no word).
-    let (params, grid) = crate::kernel::bins::bin_params(res, stats.len() as u32 / n_cells.max(1), n_cells, 65_535);
-    let inp =
-        BinInputs { params: &params, stats_words: bytemuck::cast_slice(stats), phi_bits: bytemuck::cast_slice(phi), thresholds, layout };
+    let (params, grid) =
+        crate::kernel::bins::bin_params(res, stats.len() as u32 / n_cells.max(1), n_cells, 65_535);
+    let inp = BinInputs {
+        params: &params,
+        stats_words: bytemuck::cast_slice(stats),
+        phi_bits: bytemuck::cast_slice(phi),
+        thresholds,
+        layout,
+    };
     let mut bins = layout.empty(n_cells.max(1) as usize * params.n_checkpoints as usize);
     bin_checkpoints(&inp, grid, &mut bins);
     bins
@@ -200,7 +213,18 @@ pub fn bin_batch(
 pub fn probe_values(thresholds: &[f32], below: &[f32], n: usize, seed: u64) -> Vec<f32> {
     use rand::{Rng, SeedableRng};
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let special = [0.0f32, -0.0, 1e-45, 1e-39, f32::MIN_POSITIVE, f32::NAN, f32::INFINITY, 1.8446743e19, 1.8446744e19, 3e38];
+    let special = [
+        0.0f32,
+        -0.0,
+        1e-45,
+        1e-39,
+        f32::MIN_POSITIVE,
+        f32::NAN,
+        f32::INFINITY,
+        1.8446743e19,
+        1.8446744e19,
+        3e38,
+    ];
     (0..n)
         .map(|_| match rng.random_range(0..10) {
             0..=2 => {
@@ -225,7 +249,16 @@ mod tests {
     use crate::stats::{f32_below_threshold, Accumulator, LogHistogram, PathRow};
 
     fn scenario(paths: u64) -> Resolved {
-        Scenario { paths, t_end: 1.0, dt: 0.05, checkpoints: 5, eps: vec![0.1, 1e-3, 2.5e-7], ..Scenario::default() }.resolve().unwrap()
+        Scenario {
+            paths,
+            t_end: 1.0,
+            dt: 0.05,
+            checkpoints: 5,
+            eps: vec![0.1, 1e-3, 2.5e-7],
+            ..Scenario::default()
+        }
+        .resolve()
+        .unwrap()
     }
 
     /// Statistics where every seventh path failed at some step.
@@ -247,7 +280,8 @@ mod tests {
     /// The host's reduction of the same values.
     fn host(res: &Resolved, stats: &[PathStats], phi: &[f32]) -> Accumulator {
         let n_ck = res.grid.n_checkpoints();
-        let mut acc = Accumulator::new(&res.record.eps, 0.05, res.grid.dt, res.grid.steps as u64, n_ck);
+        let mut acc =
+            Accumulator::new(&res.record.eps, 0.05, res.grid.dt, res.grid.steps as u64, n_ck);
         let hits = vec![None; res.record.eps.len()];
         for (k, st) in stats.iter().enumerate() {
             let row = PathRow {
@@ -296,11 +330,21 @@ mod tests {
         let per_cell = n_ck * layout.stride();
         assert_eq!(words.len(), 3 * per_cell);
         for c in 0..3 {
-            let alone =
-                bin_batch(&res, 1, &stats[c * third..(c + 1) * third], &phi[c * third * n_ck..(c + 1) * third * n_ck], &thresholds, layout);
+            let alone = bin_batch(
+                &res,
+                1,
+                &stats[c * third..(c + 1) * third],
+                &phi[c * third * n_ck..(c + 1) * third * n_ck],
+                &thresholds,
+                layout,
+            );
             assert_eq!(words[c * per_cell..(c + 1) * per_cell], alone[..], "cell {c}");
         }
-        assert_ne!(words[..per_cell], words[per_cell..2 * per_cell], "the cells hold different values");
+        assert_ne!(
+            words[..per_cell],
+            words[per_cell..2 * per_cell],
+            "the cells hold different values"
+        );
     }
 
     #[test]
@@ -317,10 +361,14 @@ mod tests {
         // and none from the last threshold (1e8) up.
         let top = thresholds[thresholds.len() - 1];
         let mut phi = probe_values(&thresholds, &below, n * n_ck, 5);
-        phi.iter_mut().filter(|x| x.is_nan() || x.abs() >= top || x.is_sign_negative()).for_each(|x| *x = top.next_down());
+        phi.iter_mut()
+            .filter(|x| x.is_nan() || x.abs() >= top || x.is_sign_negative())
+            .for_each(|x| *x = top.next_down());
         let stats = stats_of(n, res.grid.steps);
         let words = bin_batch(&res, 1, &stats, &phi, &thresholds, layout);
-        let decoded = layout.decode(&words, &h, res.record.eps.len()).expect("all values below the device's last slot");
+        let decoded = layout
+            .decode(&words, &h, res.record.eps.len())
+            .expect("all values below the device's last slot");
         assert_eq!(decoded, host(&res, &stats, &phi).checkpoints);
         // One value of 1e8 or more (the last threshold itself is 1e8): the host reduces.
         assert_eq!(top as f64, 1e8);
@@ -332,7 +380,11 @@ mod tests {
             // Binned with all the host's slots, it is the host's reduction.
             let full = BinLayout::of(&h);
             let words = bin_batch(&res, 1, &stats, &phi, &h.f32_thresholds(), full);
-            assert_eq!(full.decode(&words, &h, res.record.eps.len()).unwrap(), host(&res, &stats, &phi).checkpoints, "{big}");
+            assert_eq!(
+                full.decode(&words, &h, res.record.eps.len()).unwrap(),
+                host(&res, &stats, &phi).checkpoints,
+                "{big}"
+            );
         }
     }
 
@@ -358,7 +410,18 @@ mod tests {
 
     #[test]
     fn limbs_carry_and_round_as_fixed_sum_does() {
-        for x in [0.0f32, 1e-45, 1.1641532e-10, 2.3283064e-10, 3.4924597e-10, 0.5, 1.0, 3.7, 1e10, 1.8446743e19] {
+        for x in [
+            0.0f32,
+            1e-45,
+            1.1641532e-10,
+            2.3283064e-10,
+            3.4924597e-10,
+            0.5,
+            1.0,
+            3.7,
+            1e10,
+            1.8446743e19,
+        ] {
             let limbs = fixed_point_limbs(x.to_bits());
             let v = limbs.iter().rev().fold(0u128, |a, &l| (a << 32) | l as u128);
             let mut f = crate::stats::FixedSum::default();

@@ -11,7 +11,16 @@ use std::ops::{Add, Div, Mul, Sub};
 
 /// The arithmetic the CPU kernels need, for `f32` and `f64`.
 pub trait Real:
-    Copy + Default + PartialOrd + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Div<Output = Self> + Send + Sync + 'static
+    Copy
+    + Default
+    + PartialOrd
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Div<Output = Self>
+    + Send
+    + Sync
+    + 'static
 {
     /// 0.
     const ZERO: Self;
@@ -208,7 +217,14 @@ pub fn scheme_normal(params: &EmParams, now: f32, next: f32) -> f32 {
 /// The normals of edges `first_edge .. first_edge + 3` at step `step` as the scheme uses
 /// them.
 #[inline]
-pub fn noise4(params: &EmParams, key: u64, path: u32, step: u32, first_edge: u32, n_edges: usize) -> [f32; 4] {
+pub fn noise4(
+    params: &EmParams,
+    key: u64,
+    path: u32,
+    step: u32,
+    first_edge: u32,
+    n_edges: usize,
+) -> [f32; 4] {
     let z = step_normals4(key, path, step, first_edge, n_edges);
     if !averaged_noise(params) {
         return z;

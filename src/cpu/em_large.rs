@@ -7,7 +7,9 @@
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
 use super::em_common::*;
-use crate::kernel::{CellParams, EmParams, LargeShape, PathStats, HUB_SEGMENT, LARGE_WORKGROUP, NEVER};
+use crate::kernel::{
+    CellParams, EmParams, LargeShape, PathStats, HUB_SEGMENT, LARGE_WORKGROUP, NEVER,
+};
 
 const WORKGROUP: usize = LARGE_WORKGROUP as usize;
 
@@ -52,12 +54,14 @@ pub fn edge_phase(
         for (q, &zq) in z.iter().enumerate() {
             let e = 4 * b + q;
             if e < sh.n_edges {
-                let d = sub(load_agent(sh, a, sh.graph[ej + e]), load_agent(sh, a, sh.graph[ei + e]));
+                let d =
+                    sub(load_agent(sh, a, sh.graph[ej + e]), load_agent(sh, a, sh.graph[ei + e]));
                 let len2 = dot(d, d);
                 let len = len2.sqrt();
                 shortest = shortest.min(len);
                 let u = control_law_u(d, target_edge(sh, e), len2);
-                let coef = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), params.dt, zq);
+                let coef =
+                    edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), params.dt, zq);
                 for k in 0..sh.dim {
                     edge_inc[e * sh.dim + k] = coef * d[k];
                 }
@@ -75,7 +79,14 @@ pub fn edge_phase(
 }
 
 /// The signed sum of slot `slot`'s edge vectors over CSR slots `begin..end` of agent `i`.
-fn csr_sum(sh: &LargeShape, edge_inc: &[f32], slot: usize, i: usize, begin: u32, end: u32) -> [f32; 3] {
+fn csr_sum(
+    sh: &LargeShape,
+    edge_inc: &[f32],
+    slot: usize,
+    i: usize,
+    begin: u32,
+    end: u32,
+) -> [f32; 3] {
     let [ei, _, _, ce] = sh.offsets();
     let mut sum = [0f32; 3];
     for s in begin..end {
@@ -152,7 +163,15 @@ pub fn agent_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &mut [f32], lid: us
 /// Agent `i`'s new position written: its summed increment `sum` added, or with
 /// `corrector` Heun's corrector of its summed drifts (`sum` at the predicted point, `at_x`
 /// at the start); returns `phi` plus its share of eq. (PSIEQ).
-fn move_agent(sh: &LargeShape, a: &mut [f32], i: usize, sum: [f32; 3], at_x: [f32; 3], corrector: bool, phi: f32) -> f32 {
+fn move_agent(
+    sh: &LargeShape,
+    a: &mut [f32],
+    i: usize,
+    sum: [f32; 3],
+    at_x: [f32; 3],
+    corrector: bool,
+    phi: f32,
+) -> f32 {
     let mut total = phi;
     for k in 0..sh.dim {
         let ak = a[i * sh.dim + k];
@@ -167,13 +186,27 @@ fn move_agent(sh: &LargeShape, a: &mut [f32], i: usize, sum: [f32; 3], at_x: [f3
 /// Phase 3 (formations with hubs) for invocation `lid`: its hubs add their segments'
 /// partial sums (with `corrector`, Heun's corrector of both slots'); returns their share
 /// of eq. (PSIEQ).
-pub fn hub_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize, corrector: bool) -> f32 {
+pub fn hub_phase(
+    sh: &LargeShape,
+    a: &mut [f32],
+    edge_inc: &[f32],
+    lid: usize,
+    corrector: bool,
+) -> f32 {
     let ha = sh.hub_offsets()[0];
     let mut phi = 0f32;
     let mut h = lid;
     while h < sh.n_hubs {
         let at_x = if corrector { hub_sum(sh, edge_inc, 1, h) } else { [0f32; 3] };
-        phi = move_agent(sh, a, sh.graph[ha + h] as usize, hub_sum(sh, edge_inc, 0, h), at_x, corrector, phi);
+        phi = move_agent(
+            sh,
+            a,
+            sh.graph[ha + h] as usize,
+            hub_sum(sh, edge_inc, 0, h),
+            at_x,
+            corrector,
+            phi,
+        );
         h += WORKGROUP;
     }
     phi
@@ -181,7 +214,13 @@ pub fn hub_phase(sh: &LargeShape, a: &mut [f32], edge_inc: &[f32], lid: usize, c
 
 /// Heun's second drift evaluation for invocation `lid`: slot A of each of its edges
 /// becomes the edge's drift part (u dt) d at the predicted point.
-pub fn drift_phase(sh: &LargeShape, params: &EmParams, a: &[f32], edge_inc: &mut [f32], lid: usize) {
+pub fn drift_phase(
+    sh: &LargeShape,
+    params: &EmParams,
+    a: &[f32],
+    edge_inc: &mut [f32],
+    lid: usize,
+) {
     let [ei, ej, _, _] = sh.offsets();
     let mut e = lid;
     while e < sh.n_edges {

@@ -81,7 +81,15 @@ pub fn edge_update(
 /// The drift part of one edge's increment, (u dt) d (−to agent i, + to agent j): Heun's
 /// second drift evaluation.
 #[inline]
-pub fn edge_drift(sh: &SmallShape, params: &EmParams, a: &[f32], out: &mut [f32], i: u32, j: u32, e: [f32; 3]) {
+pub fn edge_drift(
+    sh: &SmallShape,
+    params: &EmParams,
+    a: &[f32],
+    out: &mut [f32],
+    i: u32,
+    j: u32,
+    e: [f32; 3],
+) {
     let d = sub(load_agent(sh, a, j), load_agent(sh, a, i));
     let ud = control_law_u(d, e, dot(d, d)) * params.dt;
     for k in 0..sh.dim {
@@ -109,7 +117,18 @@ pub fn em_edges(
     for (e, &(i, j)) in sh.edges.iter().enumerate() {
         // This step's normal and the next step's (in the next group after the last step).
         let xi = scheme_normal(params, zw[k + e], zw[k + n + e]);
-        shortest = shortest.min(edge_update(sh, params, a, inc, drift, i, j, sh.target_edge[e], xi, sigma_sqrt_dt));
+        shortest = shortest.min(edge_update(
+            sh,
+            params,
+            a,
+            inc,
+            drift,
+            i,
+            j,
+            sh.target_edge[e],
+            xi,
+            sigma_sqrt_dt,
+        ));
     }
     shortest
 }
@@ -290,7 +309,11 @@ pub fn em_small(
     // A chunk starts on a noise-group boundary, so it runs whole groups (the last one
     // perhaps cut short).
     let steps_per_group = rng::noise_group_steps(sh.edges.len());
-    debug_assert_eq!(params.step_begin % steps_per_group, 0, "a chunk must start on a noise-group boundary");
+    debug_assert_eq!(
+        params.step_begin % steps_per_group,
+        0,
+        "a chunk must start on a noise-group boundary"
+    );
     let per_group = (4 * rng::noise_group_blocks(sh.edges.len()) as usize).max(4);
     let mut zw = [0f32; 2 * GROUP_NORMALS_MAX];
     let zw = &mut zw[..2 * per_group];

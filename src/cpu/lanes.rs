@@ -20,7 +20,9 @@
 // Indexed loops over lanes are what the vectorizer wants here.
 #![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 
-use super::em_common::{control_law_u_of_dot, edge_coefficient, heun_corrector, noise_amplitude_lambda, Real};
+use super::em_common::{
+    control_law_u_of_dot, edge_coefficient, heun_corrector, noise_amplitude_lambda, Real,
+};
 use super::em_small::shift_window;
 use crate::kernel::shape::target_edge_padded;
 use crate::kernel::{EmParams, PathStats, Progress, NEVER};
@@ -50,7 +52,13 @@ fn mulhilo_lanes<const L: usize>(m: u32, b: &[u32; L]) -> ([u32; L], [u32; L]) {
 
 /// `rng::philox4x32_10` for `L` counters that differ only in their first word.
 #[inline(always)]
-fn philox_lanes<const L: usize>(c0: [u32; L], c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [[u32; L]; 4] {
+fn philox_lanes<const L: usize>(
+    c0: [u32; L],
+    c1: u32,
+    c2: u32,
+    c3: u32,
+    key: [u32; 2],
+) -> [[u32; L]; 4] {
     let mut c = [c0, [c1; L], [c2; L], [c3; L]];
     let mut k = key;
     for round in 0..10 {
@@ -76,7 +84,13 @@ fn philox_lanes<const L: usize>(c0: [u32; L], c1: u32, c2: u32, c3: u32, key: [u
 /// vectors, not the portable code) and the CPU has AVX2 (same bits; the compiler's own
 /// code for the 32×32→64 multiplies widens, multiplies and packs back each round).
 #[inline(always)]
-fn philox_any_lanes<const L: usize, const SIMD: bool>(c0: [u32; L], c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [[u32; L]; 4] {
+fn philox_any_lanes<const L: usize, const SIMD: bool>(
+    c0: [u32; L],
+    c1: u32,
+    c2: u32,
+    c3: u32,
+    key: [u32; 2],
+) -> [[u32; L]; 4] {
     #[cfg(target_arch = "x86_64")]
     {
         if L == LANES_512 && is_x86_feature_detected!("avx512f") {
@@ -95,7 +109,10 @@ fn philox_any_lanes<const L: usize, const SIMD: bool>(c0: [u32; L], c1: u32, c2:
 /// checked) lanes: the counters copied in and the words out, copies the compiler removes.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-fn as_lanes<const L: usize, const M: usize>(c0: &[u32; L], generate: impl FnOnce(&[u32; M]) -> [[u32; M]; 4]) -> [[u32; L]; 4] {
+fn as_lanes<const L: usize, const M: usize>(
+    c0: &[u32; L],
+    generate: impl FnOnce(&[u32; M]) -> [[u32; M]; 4],
+) -> [[u32; L]; 4] {
     let mut c = [0u32; M];
     c.copy_from_slice(c0);
     let w = generate(&c);
@@ -121,7 +138,10 @@ fn philox8_avx2(c0: &[u32; LANES], c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> 
     let (m0, m1) = (set1(PHILOX_M0), set1(PHILOX_M1));
     let mut k = key;
     let x0: __m256i = bytemuck::cast(*c0);
-    let x = [_mm256_cvtepu32_epi64(_mm256_castsi256_si128(x0)), _mm256_cvtepu32_epi64(_mm256_extracti128_si256::<1>(x0))];
+    let x = [
+        _mm256_cvtepu32_epi64(_mm256_castsi256_si128(x0)),
+        _mm256_cvtepu32_epi64(_mm256_extracti128_si256::<1>(x0)),
+    ];
     // Rounds 0 and 1 as in `philox16_avx512`.
     let (h1, l1) = scalar(PHILOX_M1, c2);
     let r0_0 = h1 ^ c1 ^ k[0];
@@ -133,7 +153,12 @@ fn philox8_avx2(c0: &[u32; LANES], c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> 
         let p0 = _mm256_mul_epu32(m0, x);
         let r0_2 = _mm256_xor_si256(_mm256_srli_epi64::<32>(p0), r0_2x);
         let p1 = _mm256_mul_epu32(m1, r0_2);
-        *c = [_mm256_xor_si256(_mm256_srli_epi64::<32>(p1), set1(l1 ^ k[0])), p1, _mm256_xor_si256(set1(h0 ^ k[1]), p0), set1(l0)];
+        *c = [
+            _mm256_xor_si256(_mm256_srli_epi64::<32>(p1), set1(l1 ^ k[0])),
+            p1,
+            _mm256_xor_si256(set1(h0 ^ k[1]), p0),
+            set1(l0),
+        ];
     }
     for _ in 2..10 {
         k = [k[0].wrapping_add(PHILOX_W0), k[1].wrapping_add(PHILOX_W1)];
@@ -171,7 +196,13 @@ fn philox8_avx2(c0: &[u32; LANES], c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-fn philox16_avx512(c0: &[u32; LANES_512], c1: u32, c2: u32, c3: u32, key: [u32; 2]) -> [[u32; LANES_512]; 4] {
+fn philox16_avx512(
+    c0: &[u32; LANES_512],
+    c1: u32,
+    c2: u32,
+    c3: u32,
+    key: [u32; 2],
+) -> [[u32; LANES_512]; 4] {
     use std::arch::x86_64::*;
     let scalar = |m: u32, x: u32| {
         let p = m as u64 * x as u64;
@@ -182,7 +213,10 @@ fn philox16_avx512(c0: &[u32; LANES_512], c1: u32, c2: u32, c3: u32, key: [u32; 
     let mut k = key;
     // Word 0 widened into its two halves.
     let x0: __m512i = bytemuck::cast(*c0);
-    let x = [_mm512_cvtepu32_epi64(_mm512_castsi512_si256(x0)), _mm512_cvtepu32_epi64(_mm512_extracti64x4_epi64::<1>(x0))];
+    let x = [
+        _mm512_cvtepu32_epi64(_mm512_castsi512_si256(x0)),
+        _mm512_cvtepu32_epi64(_mm512_extracti64x4_epi64::<1>(x0)),
+    ];
     // Round 0: words 1–3 are lane-uniform.
     let (h1, l1) = scalar(PHILOX_M1, c2);
     let r0_0 = h1 ^ c1 ^ k[0];
@@ -195,7 +229,12 @@ fn philox16_avx512(c0: &[u32; LANES_512], c1: u32, c2: u32, c3: u32, key: [u32; 
         let p0 = _mm512_mul_epu32(m0, x);
         let r0_2 = _mm512_xor_si512(_mm512_srli_epi64::<32>(p0), r0_2x);
         let p1 = _mm512_mul_epu32(m1, r0_2);
-        *c = [_mm512_xor_si512(_mm512_srli_epi64::<32>(p1), set1(l1 ^ k[0])), p1, _mm512_xor_si512(set1(h0 ^ k[1]), p0), set1(l0)];
+        *c = [
+            _mm512_xor_si512(_mm512_srli_epi64::<32>(p1), set1(l1 ^ k[0])),
+            p1,
+            _mm512_xor_si512(set1(h0 ^ k[1]), p0),
+            set1(l0),
+        ];
     }
     for _ in 2..10 {
         k = [k[0].wrapping_add(PHILOX_W0), k[1].wrapping_add(PHILOX_W1)];
@@ -235,7 +274,12 @@ fn box_muller_lanes<const L: usize>(w0: &[u32; L], w1: &[u32; L]) -> ([f32; L], 
 /// The Philox words of noise block `block` of group `group` for paths `path0 .. path0 + L`
 /// (the words `rng::normal4` transforms): `[q][lane]`.
 #[inline(always)]
-fn block_words_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u32, group: u32, block: u32) -> [[u32; L]; 4] {
+fn block_words_lanes<const L: usize, const SIMD: bool>(
+    key: [u32; 2],
+    path0: u32,
+    group: u32,
+    block: u32,
+) -> [[u32; L]; 4] {
     let mut c0 = [0u32; L];
     for (l, c) in c0.iter_mut().enumerate() {
         *c = path0.wrapping_add(l as u32);
@@ -245,7 +289,12 @@ fn block_words_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u32
 
 /// `rng::normal4` for paths `path0 .. path0 + L`: `[q][lane]`.
 #[inline(always)]
-fn normal4_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u32, group: u32, block: u32) -> [[f32; L]; 4] {
+fn normal4_lanes<const L: usize, const SIMD: bool>(
+    key: [u32; 2],
+    path0: u32,
+    group: u32,
+    block: u32,
+) -> [[f32; L]; 4] {
     let w = block_words_lanes::<L, SIMD>(key, path0, group, block);
     let (z0, z1) = box_muller_lanes(&w[0], &w[1]);
     let (z2, z3) = box_muller_lanes(&w[2], &w[3]);
@@ -255,7 +304,12 @@ fn normal4_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u32, gr
 /// `rng::group_normals` for paths `path0 .. path0 + L`: noise group `group`'s normals in
 /// consumption order, `out[k][lane]`.
 #[inline(always)]
-fn group_normals_lanes<const L: usize, const SIMD: bool>(key: [u32; 2], path0: u32, group: u32, out: &mut [[f32; L]]) {
+fn group_normals_lanes<const L: usize, const SIMD: bool>(
+    key: [u32; 2],
+    path0: u32,
+    group: u32,
+    out: &mut [[f32; L]],
+) {
     if out.len() == 4 || L != LANES {
         // Block by block: with one block (the star) 1.2× faster than the split below on
         // AVX2; the 16-lane AVX-512 code keeps the form it was measured in.
@@ -300,7 +354,9 @@ impl<T: Real> LaneShape<T> {
     /// The compiled-in graph this is, if any (same edges in the same order, in 2-D).
     fn preset(dim: usize, edges: &[(u32, u32)]) -> Option<Preset> {
         let same = |p: &[(usize, usize)]| {
-            dim == 2 && edges.len() == p.len() && edges.iter().zip(p).all(|(a, b)| (a.0 as usize, a.1 as usize) == *b)
+            dim == 2
+                && edges.len() == p.len()
+                && edges.iter().zip(p).all(|(a, b)| (a.0 as usize, a.1 as usize) == *b)
         };
         if same(&PAPER_STAR) {
             Some(Preset::PaperStar)
@@ -324,7 +380,9 @@ impl<T: Real> LaneShape<T> {
             n_coords: sys.n_coords(),
             edges: sys.graph.edges().iter().map(|&(i, j)| (i as usize, j as usize)).collect(),
             target: sys.targets.b.iter().map(|&v| T::from_f64(v)).collect(),
-            target_edge: (0..sys.graph.n_edges()).map(|e| target_edge_padded(sys, e, T::from_f64)).collect(),
+            target_edge: (0..sys.graph.n_edges())
+                .map(|e| target_edge_padded(sys, e, T::from_f64))
+                .collect(),
             n_eps: res.record.eps.len(),
             eps: res.record.eps.iter().map(|&e| T::below_threshold(e)).collect(),
             dt: T::from_f64(res.grid.dt),
@@ -373,7 +431,10 @@ mod topology {
         /// [`Graph`](crate::model::graph::Graph)'s never has).
         pub(super) fn new(dim: usize, n_coords: usize, edges: &'a [(usize, usize)]) -> Self {
             let agents = n_coords / dim.max(1);
-            assert!(edges.iter().all(|&(i, j)| i < agents && j < agents), "an edge's end past the {agents} agents");
+            assert!(
+                edges.iter().all(|&(i, j)| i < agents && j < agents),
+                "an edge's end past the {agents} agents"
+            );
             Dynamic { dim, n_coords, edges }
         }
     }
@@ -398,7 +459,9 @@ mod topology {
     /// A graph fixed at compile time: `DIM`, `NC` = N·n (the size of the arrays it runs on)
     /// and its `E` edges as constants.
     #[derive(Clone, Copy, Debug)]
-    pub struct Fixed<const DIM: usize, const NC: usize, const E: usize>(&'static [(usize, usize); E]);
+    pub struct Fixed<const DIM: usize, const NC: usize, const E: usize>(
+        &'static [(usize, usize); E],
+    );
 
     impl<const DIM: usize, const NC: usize, const E: usize> Fixed<DIM, NC, E> {
         /// # Panics
@@ -407,7 +470,10 @@ mod topology {
         const fn new(edges: &'static [(usize, usize); E]) -> Self {
             let mut e = 0;
             while e < E {
-                assert!(edges[e].0 < NC / DIM && edges[e].1 < NC / DIM, "an edge's end past the agents");
+                assert!(
+                    edges[e].0 < NC / DIM && edges[e].1 < NC / DIM,
+                    "an edge's end past the agents"
+                );
                 e += 1;
             }
             Fixed(edges)
@@ -617,7 +683,14 @@ unsafe fn edge_geometry<T: Real, const L: usize>(
 /// `(i + 1)·dim` and `(j + 1)·dim` are at most `out.len()` (an edge of a [`Topology`]
 /// whose rows `out` holds).
 #[inline(always)]
-unsafe fn add_to_edge_ends<T: Real, const L: usize>(out: &mut [[T; L]], dim: usize, i: usize, j: usize, coef: &[T; L], d: &[[T; L]; 3]) {
+unsafe fn add_to_edge_ends<T: Real, const L: usize>(
+    out: &mut [[T; L]],
+    dim: usize,
+    i: usize,
+    j: usize,
+    coef: &[T; L],
+    d: &[[T; L]; 3],
+) {
     debug_assert!((i.max(j) + 1) * dim <= out.len());
     // dim ≤ 3 always: as in `edge_geometry`.
     for k in 0..dim.min(3) {
@@ -665,7 +738,10 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
         }
     }
     // Once a step, so that the edges' rows are read and written unchecked.
-    assert!(holds_rows(g, a) && holds_rows(g, sc.inc) && (!TRAP || holds_rows(g, sc.drift)), "a configuration of the topology's rows");
+    assert!(
+        holds_rows(g, a) && holds_rows(g, sc.inc) && (!TRAP || holds_rows(g, sc.drift)),
+        "a configuration of the topology's rows"
+    );
     let mut shortest = [T::MAX; L];
     for (e, &(i, j)) in edges.iter().enumerate() {
         let k = gs * n + e;
@@ -691,7 +767,12 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
             }
             // The twin's eq. (DEFIU) and (LAMBDA), lane by lane.
             let u = control_law_u_of_dot(dot[l], len2[l]);
-            coef[l] = edge_coefficient(u, noise_amplitude_lambda(sigma_sqrt_dt, len), sh.dt, T::from_f32(xi[l]));
+            coef[l] = edge_coefficient(
+                u,
+                noise_amplitude_lambda(sigma_sqrt_dt, len),
+                sh.dt,
+                T::from_f32(xi[l]),
+            );
             ud[l] = u * sh.dt;
         }
         // SAFETY: as above, for the increments and the drift part.
@@ -707,7 +788,12 @@ fn em_step<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bo
 /// The drift part (u dt) d of every edge at `a`, summed into `out` (Heun's second drift
 /// evaluation; the twin's `drift_edges`).
 #[inline(always)]
-fn drift_lanes<T: Real, const L: usize, G: Topology>(sh: &LaneShape<T>, g: &G, a: &[[T; L]], out: &mut [[T; L]]) {
+fn drift_lanes<T: Real, const L: usize, G: Topology>(
+    sh: &LaneShape<T>,
+    g: &G,
+    a: &[[T; L]],
+    out: &mut [[T; L]],
+) {
     let dim = g.dim();
     for v in out.iter_mut() {
         *v = [T::ZERO; L];
@@ -730,7 +816,14 @@ fn drift_lanes<T: Real, const L: usize, G: Topology>(sh: &LaneShape<T>, g: &G, a
 /// small kernel's main loop, for the scheme `AVG` (averaged noise) × `TRAP` (trapezoidal
 /// drift).
 #[inline(always)]
-fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: bool, const SIMD: bool>(
+fn em_lanes<
+    T: Real,
+    const L: usize,
+    G: Topology,
+    const AVG: bool,
+    const TRAP: bool,
+    const SIMD: bool,
+>(
     sh: &LaneShape<T>,
     g: &G,
     params: &EmParams,
@@ -755,7 +848,11 @@ fn em_lanes<T: Real, const L: usize, G: Topology, const AVG: bool, const TRAP: b
     // (with averaged noise the next group too, carried over, so that every group is
     // drawn once, as Euler–Maruyama draws it).
     let steps_per_group = rng::noise_group_steps(g.edges().len());
-    debug_assert_eq!(params.step_begin % steps_per_group, 0, "a chunk must start on a noise-group boundary");
+    debug_assert_eq!(
+        params.step_begin % steps_per_group,
+        0,
+        "a chunk must start on a noise-group boundary"
+    );
     let ce = params.checkpoint_every;
     for s in 0..params.step_count {
         let step = params.step_begin + s;
@@ -945,7 +1042,10 @@ pub fn steps_per_chunk(n_edges: usize) -> u32 {
 
 /// The most normals of one noise group of a compiled-in graph (the circle's: 5 edges × 4 steps).
 const FIXED_GROUP_NORMALS: usize = {
-    let (star, circle) = (4 * rng::noise_group_blocks(PAPER_STAR.len()), 4 * rng::noise_group_blocks(PAPER_CIRCLE.len()));
+    let (star, circle) = (
+        4 * rng::noise_group_blocks(PAPER_STAR.len()),
+        4 * rng::noise_group_blocks(PAPER_CIRCLE.len()),
+    );
     if star > circle {
         star as usize
     } else {
@@ -1001,7 +1101,12 @@ macro_rules! advance_group_with {
     ($name:ident, $features:literal) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
-        fn $name<T: Real, const L: usize>(run: &GroupRun<'_, T>, g: &mut LaneGroup<T, L>, ph: &mut [f32], path0: u32) -> bool {
+        fn $name<T: Real, const L: usize>(
+            run: &GroupRun<'_, T>,
+            g: &mut LaneGroup<T, L>,
+            ph: &mut [f32],
+            path0: u32,
+        ) -> bool {
             advance_group_on::<T, L, true>(run, g, ph, path0)
         }
     };
@@ -1022,11 +1127,21 @@ fn advance_group_on<T: Real, const L: usize, const SIMD: bool>(
         None => {
             let nc = run.sh.n_coords;
             let per_group = 4 * rng::noise_group_blocks(run.sh.edges.len()) as usize;
-            let (mut inc, mut drift, mut xbar) = (vec![[T::ZERO; L]; nc], vec![[T::ZERO; L]; nc], vec![[T::ZERO; L]; nc]);
+            let (mut inc, mut drift, mut xbar) =
+                (vec![[T::ZERO; L]; nc], vec![[T::ZERO; L]; nc], vec![[T::ZERO; L]; nc]);
             let mut zw = vec![[0f32; L]; 2 * per_group];
             let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar, zw: &mut zw };
             let (a, st, active) = (&mut g.a, &mut g.st, g.active);
-            advance_chunks::<T, L, _, SIMD>(&run.sh.dynamic(), run, a, &mut sc, st, active, ph, path0)
+            advance_chunks::<T, L, _, SIMD>(
+                &run.sh.dynamic(),
+                run,
+                a,
+                &mut sc,
+                st,
+                active,
+                ph,
+                path0,
+            )
         }
     }
 }
@@ -1043,11 +1158,15 @@ fn advance_fixed<T: Real, const L: usize, const NC: usize, const E: usize, const
 ) -> bool {
     let mut a = [[T::ZERO; L]; NC];
     a.copy_from_slice(&g.a);
-    let (mut inc, mut drift, mut xbar) = ([[T::ZERO; L]; NC], [[T::ZERO; L]; NC], [[T::ZERO; L]; NC]);
+    let (mut inc, mut drift, mut xbar) =
+        ([[T::ZERO; L]; NC], [[T::ZERO; L]; NC], [[T::ZERO; L]; NC]);
     let per_group = 4 * rng::noise_group_blocks(E) as usize;
     let mut zw = [[0f32; L]; 2 * FIXED_GROUP_NORMALS];
-    let mut sc = Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar, zw: &mut zw[..2 * per_group] };
-    let ok = advance_chunks::<T, L, _, SIMD>(&topo, run, &mut a, &mut sc, &mut g.st, g.active, ph, path0);
+    let mut sc =
+        Scratch { inc: &mut inc, drift: &mut drift, xbar: &mut xbar, zw: &mut zw[..2 * per_group] };
+    let ok = advance_chunks::<T, L, _, SIMD>(
+        &topo, run, &mut a, &mut sc, &mut g.st, g.active, ph, path0,
+    );
     g.a.copy_from_slice(&a);
     ok
 }
@@ -1070,10 +1189,18 @@ fn advance_chunks<T: Real, const L: usize, G: Topology, const SIMD: bool>(
         let c = run.chunk.min(total - step);
         let params = EmParams { path_offset: path0, step_begin: step, step_count: c, ..*run.base };
         match run.sh.scheme {
-            Scheme::Em => em_lanes::<T, L, G, false, false, SIMD>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
-            Scheme::Lm => em_lanes::<T, L, G, true, false, SIMD>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
-            Scheme::Heun => em_lanes::<T, L, G, false, true, SIMD>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
-            Scheme::LmHeun => em_lanes::<T, L, G, true, true, SIMD>(run.sh, topo, &params, &run.sigma, a, sc, st, active, ph),
+            Scheme::Em => em_lanes::<T, L, G, false, false, SIMD>(
+                run.sh, topo, &params, &run.sigma, a, sc, st, active, ph,
+            ),
+            Scheme::Lm => em_lanes::<T, L, G, true, false, SIMD>(
+                run.sh, topo, &params, &run.sigma, a, sc, st, active, ph,
+            ),
+            Scheme::Heun => em_lanes::<T, L, G, false, true, SIMD>(
+                run.sh, topo, &params, &run.sigma, a, sc, st, active, ph,
+            ),
+            Scheme::LmHeun => em_lanes::<T, L, G, true, true, SIMD>(
+                run.sh, topo, &params, &run.sigma, a, sc, st, active, ph,
+            ),
         }
         step += c;
         if !(run.progress)(c as u64 * active as u64) {
@@ -1093,7 +1220,9 @@ mod tests {
     #[test]
     fn the_lane_thresholds_decide_phi_below_eps_as_f64_does() {
         let eps = vec![1.0f64.next_up(), 0.5];
-        let res = crate::scenario::Scenario { eps: eps.clone(), t_end: 1.0, ..Default::default() }.resolve().unwrap();
+        let res = crate::scenario::Scenario { eps: eps.clone(), t_end: 1.0, ..Default::default() }
+            .resolve()
+            .unwrap();
         let params = crate::kernel::base_params(&res).eps[0];
         assert_eq!(LaneShape::<f32>::new(&res).eps, params[..2]);
         assert!(LaneShape::<f32>::new(&res).eps[0] > 1.0);
@@ -1120,16 +1249,28 @@ mod tests {
     /// portable code without) gives the scalar stream's bits.
     #[test]
     fn eight_lane_normals_equal_the_scalar_stream() {
-        for (seed, path0, step, block) in [(7u64, 0u32, 0u32, 0u32), (2016, 999, 78, 2), (u64::MAX, u32::MAX - 5, 9, 4)] {
+        for (seed, path0, step, block) in
+            [(7u64, 0u32, 0u32, 0u32), (2016, 999, 78, 2), (u64::MAX, u32::MAX - 5, 9, 4)]
+        {
             let (simd, portable) = (
                 normal4_lanes::<LANES, true>(rng::seed_key(seed), path0, step, block),
                 normal4_lanes::<LANES, false>(rng::seed_key(seed), path0, step, block),
             );
             for l in 0..LANES {
-                let want = rng::normal4(seed, path0.wrapping_add(l as u32), step, block, rng::STREAM_NOISE);
+                let want = rng::normal4(
+                    seed,
+                    path0.wrapping_add(l as u32),
+                    step,
+                    block,
+                    rng::STREAM_NOISE,
+                );
                 for q in 0..4 {
                     assert_eq!(simd[q][l].to_bits(), want[q].to_bits(), "SIMD lane {l} normal {q}");
-                    assert_eq!(portable[q][l].to_bits(), want[q].to_bits(), "portable lane {l} normal {q}");
+                    assert_eq!(
+                        portable[q][l].to_bits(),
+                        want[q].to_bits(),
+                        "portable lane {l} normal {q}"
+                    );
                 }
             }
         }
@@ -1137,10 +1278,18 @@ mod tests {
 
     #[test]
     fn lane_normals_equal_the_scalar_stream() {
-        for (seed, path0, step, block) in [(1u64, 0u32, 0u32, 0u32), (2016, 1000, 77, 3), (u64::MAX, u32::MAX - 3, 5, 1)] {
+        for (seed, path0, step, block) in
+            [(1u64, 0u32, 0u32, 0u32), (2016, 1000, 77, 3), (u64::MAX, u32::MAX - 3, 5, 1)]
+        {
             let z = normal4_lanes::<LANES_512, true>(rng::seed_key(seed), path0, step, block);
             for l in 0..LANES_512 {
-                let want = rng::normal4(seed, path0.wrapping_add(l as u32), step, block, rng::STREAM_NOISE);
+                let want = rng::normal4(
+                    seed,
+                    path0.wrapping_add(l as u32),
+                    step,
+                    block,
+                    rng::STREAM_NOISE,
+                );
                 for q in 0..4 {
                     assert_eq!(z[q][l].to_bits(), want[q].to_bits(), "lane {l} normal {q}");
                 }

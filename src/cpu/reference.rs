@@ -15,7 +15,9 @@
 //! through a collision and can settle at different equilibria: every record lists its
 //! near-collisions so that a report can say so.
 
-use crate::model::equations::{edge_lengths, lyapunov_phi, model_drift, sgs_euler_maruyama_step, sgs_heun_step};
+use crate::model::equations::{
+    edge_lengths, lyapunov_phi, model_drift, sgs_euler_maruyama_step, sgs_heun_step,
+};
 use crate::model::scheme::averaged_normal;
 use crate::model::{Scheme, System};
 use crate::rng;
@@ -147,7 +149,12 @@ impl<'a> Recorder<'a> {
     fn close_event(&mut self, edge: usize, time: f64, length: f64) {
         self.rec.near_collision_count += 1;
         if self.rec.near_collisions.len() < self.opts.max_events {
-            self.rec.near_collisions.push(NearCollision { edge, agents: self.sys.graph.edges()[edge], time, length });
+            self.rec.near_collisions.push(NearCollision {
+                edge,
+                agents: self.sys.graph.edges()[edge],
+                time,
+                length,
+            });
         }
     }
 
@@ -200,9 +207,25 @@ pub fn simulate_sde_path(
         }
         xi.iter_mut().zip(&xi32).for_each(|(x, z)| *x = *z as f64);
         if scheme.trapezoidal_drift() {
-            sgs_heun_step(sys, a.as_mut_slice(), t, grid.dt, xi.as_slice(), scratch.as_mut_slice(), f0.as_mut_slice(), f1.as_mut_slice());
+            sgs_heun_step(
+                sys,
+                a.as_mut_slice(),
+                t,
+                grid.dt,
+                xi.as_slice(),
+                scratch.as_mut_slice(),
+                f0.as_mut_slice(),
+                f1.as_mut_slice(),
+            );
         } else {
-            sgs_euler_maruyama_step(sys, a.as_mut_slice(), t, grid.dt, xi.as_slice(), scratch.as_mut_slice());
+            sgs_euler_maruyama_step(
+                sys,
+                a.as_mut_slice(),
+                t,
+                grid.dt,
+                xi.as_slice(),
+                scratch.as_mut_slice(),
+            );
         }
         rec.rec.steps += 1;
         let done = step + 1;
@@ -258,7 +281,13 @@ pub fn rk4_step(sys: &System, a: &mut DVector<f64>, h: f64, work: &mut Rk4Work) 
 }
 
 /// The deterministic system (eq. MODEL) from `a0` on a fixed grid.
-pub fn integrate_fixed(sys: &System, a0: &[f64], method: FixedMethod, grid: &TimeGrid, opts: &RecordOptions) -> PathRecord {
+pub fn integrate_fixed(
+    sys: &System,
+    a0: &[f64],
+    method: FixedMethod,
+    grid: &TimeGrid,
+    opts: &RecordOptions,
+) -> PathRecord {
     let mut a = DVector::from_column_slice(a0);
     let mut work = rk4_work(a0.len());
     let mut rec = Recorder::new(sys, opts, a0);
@@ -309,11 +338,25 @@ const DP_A: [[f64; 6]; 7] = [
     [35.0 / 384.0, 0.0, 500.0 / 1113.0, 125.0 / 192.0, -2187.0 / 6784.0, 11.0 / 84.0],
 ];
 /// Fifth-order minus fourth-order weights: the embedded error estimate.
-const DP_E: [f64; 7] = [71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 / 339200.0, 22.0 / 525.0, -1.0 / 40.0];
+const DP_E: [f64; 7] = [
+    71.0 / 57600.0,
+    0.0,
+    -71.0 / 16695.0,
+    71.0 / 1920.0,
+    -17253.0 / 339200.0,
+    22.0 / 525.0,
+    -1.0 / 40.0,
+];
 
 /// The deterministic system (eq. MODEL) from `a0` by adaptive Dormand–Prince 5(4),
 /// landing exactly on the checkpoint times of `grid` (its `dt` only sets them).
-pub fn integrate_adaptive(sys: &System, a0: &[f64], grid: &TimeGrid, adapt: &AdaptiveOptions, opts: &RecordOptions) -> PathRecord {
+pub fn integrate_adaptive(
+    sys: &System,
+    a0: &[f64],
+    grid: &TimeGrid,
+    adapt: &AdaptiveOptions,
+    opts: &RecordOptions,
+) -> PathRecord {
     let n = a0.len();
     let mut a = DVector::from_column_slice(a0);
     let mut k: [DVector<f64>; 7] = std::array::from_fn(|_| DVector::zeros(n));
@@ -380,7 +423,12 @@ pub fn integrate_adaptive(sys: &System, a0: &[f64], grid: &TimeGrid, adapt: &Ada
 
 /// Paths `first ..` of a run from their initial conditions `init` (flat, `N·n` each), in
 /// parallel; `progress` gets path-steps done and may return false to stop (then None).
-pub fn simulate_paths(res: &Resolved, first: u32, init: &[f64], progress: &crate::kernel::Progress<'_>) -> Option<Vec<PathRecord>> {
+pub fn simulate_paths(
+    res: &Resolved,
+    first: u32,
+    init: &[f64],
+    progress: &crate::kernel::Progress<'_>,
+) -> Option<Vec<PathRecord>> {
     use rayon::prelude::*;
     use std::sync::atomic::{AtomicBool, Ordering};
     let stopped = AtomicBool::new(false);
@@ -391,7 +439,15 @@ pub fn simulate_paths(res: &Resolved, first: u32, init: &[f64], progress: &crate
             if stopped.load(Ordering::Relaxed) {
                 return None;
             }
-            let r = simulate_sde_path(&res.system, a0, res.scenario.seed, first + k as u32, &res.grid, res.scenario.scheme, &res.record);
+            let r = simulate_sde_path(
+                &res.system,
+                a0,
+                res.scenario.seed,
+                first + k as u32,
+                &res.grid,
+                res.scenario.scheme,
+                &res.record,
+            );
             if !progress(res.grid.steps as u64) {
                 stopped.store(true, Ordering::Relaxed);
             }
@@ -409,7 +465,15 @@ pub fn simulate_paths(res: &Resolved, first: u32, init: &[f64], progress: &crate
 pub fn trace_path(res: &Resolved, path: u32) -> PathRecord {
     let a0 = res.init.sample(&res.system.targets, res.scenario.seed, path);
     let opts = RecordOptions { record_states: true, ..res.record.clone() };
-    simulate_sde_path(&res.system, &a0, res.scenario.seed, path, &res.grid, res.scenario.scheme, &opts)
+    simulate_sde_path(
+        &res.system,
+        &a0,
+        res.scenario.seed,
+        path,
+        &res.grid,
+        res.scenario.scheme,
+        &opts,
+    )
 }
 
 /// The deterministic (noise-free) runs from one initial condition by three integrators:
@@ -431,7 +495,11 @@ impl DeterministicBaselines {
     pub fn run(res: &Resolved, a0: &[f64]) -> Self {
         let mut sys = res.system.clone();
         sys.cooling.schedule = crate::model::Schedule::None;
-        let adapt = AdaptiveOptions { rtol: res.scenario.rtol, atol: res.scenario.rtol * 1e-2, ..AdaptiveOptions::default() };
+        let adapt = AdaptiveOptions {
+            rtol: res.scenario.rtol,
+            atol: res.scenario.rtol * 1e-2,
+            ..AdaptiveOptions::default()
+        };
         DeterministicBaselines {
             euler: integrate_fixed(&sys, a0, FixedMethod::Euler, &res.grid, &res.record),
             rk4: integrate_fixed(&sys, a0, FixedMethod::Rk4, &res.grid, &res.record),

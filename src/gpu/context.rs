@@ -16,7 +16,8 @@ pub struct AdapterChoice {
 }
 
 /// How to get an adapter, for error messages.
-pub const NO_ADAPTER_HELP: &str = "no usable GPU adapter was found. On Linux without a GPU, install the software \
+pub const NO_ADAPTER_HELP: &str =
+    "no usable GPU adapter was found. On Linux without a GPU, install the software \
      Vulkan adapter (`apt-get install mesa-vulkan-drivers`, which provides lavapipe); check with \
      `ensemble adapters`. WGPU_BACKEND (e.g. vulkan, metal, dx12) restricts the backends searched";
 
@@ -52,8 +53,11 @@ pub struct GpuContext {
 /// It sets `NODEVICE_SELECT=1`, so call it first thing in `main`, before any thread exists
 /// (the environment is not safe to change while other threads read it).
 pub fn quiet_device_select_without_session() {
-    let session = std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| d.to_string_lossy().starts_with('/'));
-    let configured = ["NODEVICE_SELECT", "MESA_VK_DEVICE_SELECT", "DRI_PRIME"].iter().any(|v| std::env::var_os(v).is_some());
+    let session =
+        std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| d.to_string_lossy().starts_with('/'));
+    let configured = ["NODEVICE_SELECT", "MESA_VK_DEVICE_SELECT", "DRI_PRIME"]
+        .iter()
+        .any(|v| std::env::var_os(v).is_some());
     if !session && !configured {
         std::env::set_var("NODEVICE_SELECT", "1");
     }
@@ -88,7 +92,10 @@ pub fn list_adapters() -> Vec<wgpu::AdapterInfo> {
 
 /// A one-line description of an adapter.
 pub fn describe_adapter(info: &wgpu::AdapterInfo) -> String {
-    format!("{} ({:?}, {:?}, driver {} {})", info.name, info.device_type, info.backend, info.driver, info.driver_info)
+    format!(
+        "{} ({:?}, {:?}, driver {} {})",
+        info.name, info.device_type, info.backend, info.driver, info.driver_info
+    )
 }
 
 impl GpuContext {
@@ -107,24 +114,35 @@ impl GpuContext {
         let adapter = match &choice.name {
             Some(name) => {
                 let want = name.to_lowercase();
-                let pos = adapters.iter().position(|a| a.get_info().name.to_lowercase().contains(&want));
+                let pos =
+                    adapters.iter().position(|a| a.get_info().name.to_lowercase().contains(&want));
                 match pos {
                     Some(p) => adapters.swap_remove(p),
                     None => {
                         return Err(Error::invalid(
                             "--adapter",
                             format!("no adapter name contains '{name}'"),
-                            if seen.is_empty() { "(no adapters found)".to_string() } else { seen.join(", ") },
+                            if seen.is_empty() {
+                                "(no adapters found)".to_string()
+                            } else {
+                                seen.join(", ")
+                            },
                         ))
                     }
                 }
             }
             None => {
-                let pos = adapters.iter().position(|a| choice.allow_software || !is_software(&a.get_info()));
+                let pos = adapters
+                    .iter()
+                    .position(|a| choice.allow_software || !is_software(&a.get_info()));
                 match pos {
                     Some(p) => adapters.swap_remove(p),
                     None => {
-                        let extra = if seen.is_empty() { String::new() } else { format!(" (software adapters seen: {})", seen.join(", ")) };
+                        let extra = if seen.is_empty() {
+                            String::new()
+                        } else {
+                            format!(" (software adapters seen: {})", seen.join(", "))
+                        };
                         return Err(Error::Gpu(format!("{NO_ADAPTER_HELP}{extra}")));
                     }
                 }
@@ -135,7 +153,11 @@ impl GpuContext {
         let int64 = adapter.features().contains(wgpu::Features::SHADER_INT64);
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("formation-ensemble"),
-            required_features: if int64 { wgpu::Features::SHADER_INT64 } else { wgpu::Features::empty() },
+            required_features: if int64 {
+                wgpu::Features::SHADER_INT64
+            } else {
+                wgpu::Features::empty()
+            },
             required_limits: limits.clone(),
             experimental_features: wgpu::ExperimentalFeatures::disabled(),
             memory_hints: wgpu::MemoryHints::Performance,
@@ -211,18 +233,28 @@ impl GpuContext {
     }
 
     /// The compute pipeline of a composed WGSL source, compiled once and cached.
-    pub fn pipeline(&self, label: &str, source: &str, entry: &str) -> Result<Arc<wgpu::ComputePipeline>> {
+    pub fn pipeline(
+        &self,
+        label: &str,
+        source: &str,
+        entry: &str,
+    ) -> Result<Arc<wgpu::ComputePipeline>> {
         let key = format!("{entry}\n{source}");
         if let Some(p) = self.pipelines.lock().expect("pipeline cache").get(&key) {
             return Ok(p.clone());
         }
         // Validate with naga first: its messages are clearer than a device error.
-        let caps = if self.int64 { crate::gpu::shaders::PhiloxMul::Int64.capabilities() } else { naga::valid::Capabilities::default() };
+        let caps = if self.int64 {
+            crate::gpu::shaders::PhiloxMul::Int64.capabilities()
+        } else {
+            naga::valid::Capabilities::default()
+        };
         crate::gpu::shaders::validate_with(source, caps)?;
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let module = self
-            .device
-            .create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(label), source: wgpu::ShaderSource::Wgsl(source.into()) });
+        let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(label),
+            source: wgpu::ShaderSource::Wgsl(source.into()),
+        });
         let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some(label),
             layout: None,
@@ -241,7 +273,10 @@ impl GpuContext {
 
     /// Blocks until the queue is idle.
     pub fn wait(&self) -> Result<()> {
-        self.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map(|_| ())
+            .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))
     }
 
     /// Blocks until the submission `index` (and every one before it) has completed and
@@ -255,7 +290,12 @@ impl GpuContext {
 
     /// Encodes a copy of the first `len` values of `src` into a new host-readable buffer;
     /// after the submit, [`Staged::map`] it.
-    pub fn encode_copy_out<T: bytemuck::Pod>(&self, enc: &mut wgpu::CommandEncoder, src: &wgpu::Buffer, len: usize) -> Staged {
+    pub fn encode_copy_out<T: bytemuck::Pod>(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        src: &wgpu::Buffer,
+        len: usize,
+    ) -> Staged {
         self.encode_copy_ranges_out::<T>(enc, src, &[(0, len)])
     }
 
@@ -284,8 +324,14 @@ impl GpuContext {
     }
 
     /// Copies a storage buffer back to the host.
-    pub fn read_buffer<T: bytemuck::Pod>(&self, buffer: &wgpu::Buffer, len: usize) -> Result<Vec<T>> {
-        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
+    pub fn read_buffer<T: bytemuck::Pod>(
+        &self,
+        buffer: &wgpu::Buffer,
+        len: usize,
+    ) -> Result<Vec<T>> {
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
         let mut staged = self.encode_copy_out::<T>(&mut enc, buffer, len);
         let index = self.queue.submit([enc.finish()]);
         staged.map();
@@ -294,14 +340,24 @@ impl GpuContext {
     }
 
     /// A storage buffer holding `data`.
-    pub fn storage_buffer<T: bytemuck::Pod>(&self, label: &str, data: &[T], read_back: bool) -> wgpu::Buffer {
+    pub fn storage_buffer<T: bytemuck::Pod>(
+        &self,
+        label: &str,
+        data: &[T],
+        read_back: bool,
+    ) -> wgpu::Buffer {
         let bytes: &[u8] = bytemuck::cast_slice(data);
         let size = (bytes.len() as u64).max(4).next_multiple_of(4);
         let mut usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST;
         if read_back {
             usage |= wgpu::BufferUsages::COPY_SRC;
         }
-        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: false });
+        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size,
+            usage,
+            mapped_at_creation: false,
+        });
         if !bytes.is_empty() {
             self.queue.write_buffer(&buffer, 0, bytes);
         }
@@ -331,11 +387,20 @@ impl Staged {
 
     /// The copied values; the filling submission must have completed and been waited for.
     pub fn read<T: bytemuck::Pod>(self) -> Result<Vec<T>> {
-        let rx = self.mapped.as_ref().ok_or_else(|| Error::Gpu("a readback buffer was read before it was mapped".into()))?;
+        let rx = self
+            .mapped
+            .as_ref()
+            .ok_or_else(|| Error::Gpu("a readback buffer was read before it was mapped".into()))?;
         rx.try_recv()
-            .map_err(|_| Error::Gpu("a readback buffer was read before its submission completed".into()))?
+            .map_err(|_| {
+                Error::Gpu("a readback buffer was read before its submission completed".into())
+            })?
             .map_err(|e| Error::Gpu(format!("mapping a readback buffer: {e}")))?;
-        let view = self.buffer.slice(..).get_mapped_range().map_err(|e| Error::Gpu(format!("reading a readback buffer: {e}")))?;
+        let view = self
+            .buffer
+            .slice(..)
+            .get_mapped_range()
+            .map_err(|e| Error::Gpu(format!("reading a readback buffer: {e}")))?;
         let out = bytemuck::cast_slice::<u8, T>(&view[..self.bytes as usize]).to_vec();
         drop(view);
         self.buffer.unmap();

@@ -11,8 +11,9 @@ use super::shaders::{self, PhiloxMul};
 use crate::error::{Error, Result};
 use crate::kernel::bins::{self, BinLayout};
 use crate::kernel::{
-    base_params, cell_params, check_fits_f32, drive, final_phi_of, sample_initial_conditions, split_batches, BatchResult, BinParams,
-    CellParams, EmParams, KernelKind, LargeShape, PathKernel, PathStats, PhiloxQuery, Progress, SmallShape, CUT_SHORT, HUB_SEGMENT,
+    base_params, cell_params, check_fits_f32, drive, final_phi_of, sample_initial_conditions,
+    split_batches, BatchResult, BinParams, CellParams, EmParams, KernelKind, LargeShape,
+    PathKernel, PathStats, PhiloxQuery, Progress, SmallShape, CUT_SHORT, HUB_SEGMENT,
     SMALL_WORKGROUP,
 };
 use crate::rng;
@@ -91,14 +92,26 @@ impl BinKernel {
         if (layout.stride() * 4) as u64 > ctx.limits.max_compute_workgroup_storage_size as u64 {
             return Ok(None);
         }
-        let pipeline = ctx.pipeline("bin_checkpoints", &shaders::bin_checkpoints_source(&layout), "bin_checkpoints")?;
+        let pipeline = ctx.pipeline(
+            "bin_checkpoints",
+            &shaders::bin_checkpoints_source(&layout),
+            "bin_checkpoints",
+        )?;
         let thresholds = ctx.storage_buffer("thresholds", &layout.thresholds(&template), false);
         Ok(Some(BinKernel { pipeline, thresholds, layout, template }))
     }
 
     /// Encodes the binning of a batch (after its last Euler–Maruyama dispatch).
-    pub fn encode(&self, enc: &mut wgpu::CommandEncoder, bind_group: &wgpu::BindGroup, grid: (u32, u32)) {
-        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("bin_checkpoints"), timestamp_writes: None });
+    pub fn encode(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        bind_group: &wgpu::BindGroup,
+        grid: (u32, u32),
+    ) {
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("bin_checkpoints"),
+            timestamp_writes: None,
+        });
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, bind_group, &[]);
         pass.dispatch_workgroups(grid.0, grid.1, 1);
@@ -106,8 +119,17 @@ impl BinKernel {
 
     /// The buffers and bind group that bin a batch of `n_cells` cells of `n` paths each
     /// whose statistics and Φ are in `stats` and `phi`.
-    fn batch(&self, ctx: &GpuContext, res: &Resolved, n: u32, n_cells: u32, stats: &wgpu::Buffer, phi: &wgpu::Buffer) -> BatchBins {
-        let (params, grid) = bins::bin_params(res, n, n_cells, ctx.limits.max_compute_workgroups_per_dimension);
+    fn batch(
+        &self,
+        ctx: &GpuContext,
+        res: &Resolved,
+        n: u32,
+        n_cells: u32,
+        stats: &wgpu::Buffer,
+        phi: &wgpu::Buffer,
+    ) -> BatchBins {
+        let (params, grid) =
+            bins::bin_params(res, n, n_cells, ctx.limits.max_compute_workgroups_per_dimension);
         let params_buf = ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("bin_params"),
             size: std::mem::size_of::<BinParams>() as u64,
@@ -125,16 +147,27 @@ impl BinKernel {
             wgpu::BindGroupEntry { binding: 4, resource: words.as_entire_binding() },
         ];
         let layout = self.pipeline.get_bind_group_layout(0);
-        let bind_group =
-            ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some("bin_checkpoints"), layout: &layout, entries: &entries });
+        let bind_group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("bin_checkpoints"),
+            layout: &layout,
+            entries: &entries,
+        });
         BatchBins { _params: params_buf, words, n_words: empty.len(), bind_group, grid }
     }
 
     /// Whether a batch of `n_cells` cells of `n` paths each is binned under `mode`: the
     /// words must fit one buffer, and under auto be fewer than the paths' values.
-    pub fn bins_batch(&self, ctx: &GpuContext, mode: CheckpointReadback, n: u32, n_cells: u32, n_checkpoints: usize) -> bool {
+    pub fn bins_batch(
+        &self,
+        ctx: &GpuContext,
+        mode: CheckpointReadback,
+        n: u32,
+        n_cells: u32,
+        n_checkpoints: usize,
+    ) -> bool {
         let bytes = (n_cells as usize * n_checkpoints * self.layout.stride() * 4) as u64;
-        let fits = bytes <= ctx.limits.max_storage_buffer_binding_size.min(ctx.limits.max_buffer_size);
+        let fits =
+            bytes <= ctx.limits.max_storage_buffer_binding_size.min(ctx.limits.max_buffer_size);
         match mode {
             CheckpointReadback::PerPath => false,
             CheckpointReadback::Binned => fits,
@@ -191,9 +224,12 @@ pub fn csr_loop_iterations(sh: &LargeShape) -> (u64, u64) {
     let w = crate::kernel::LARGE_WORKGROUP as usize;
     let degree = |i: usize| if sh.is_hub(i) { 0 } else { sh.degree(i) as u64 };
     let rounds = sh.n_agents.div_ceil(w);
-    let agents: u64 = (0..rounds).map(|r| (r * w..((r + 1) * w).min(sh.n_agents)).map(degree).max().unwrap_or(0)).sum();
+    let agents: u64 = (0..rounds)
+        .map(|r| (r * w..((r + 1) * w).min(sh.n_agents)).map(degree).max().unwrap_or(0))
+        .sum();
     let hs = sh.hub_offsets()[1];
-    let per_hub: Vec<u64> = (0..sh.n_hubs).map(|h| (sh.graph[hs + h + 1] - sh.graph[hs + h]) as u64).collect();
+    let per_hub: Vec<u64> =
+        (0..sh.n_hubs).map(|h| (sh.graph[hs + h + 1] - sh.graph[hs + h]) as u64).collect();
     let hubs: u64 = per_hub.chunks(w).map(|r| r.iter().copied().max().unwrap_or(0)).sum();
     let segments = (sh.n_segments.div_ceil(w) * HUB_SEGMENT) as u64;
     (agents + hubs, segments)
@@ -219,7 +255,8 @@ impl EmKernel {
     /// (the edge's vector, the agents it moves, Heun's second drift), per ε, per noise
     /// block, and for the large kernel per agent's edges and the workgroup reduction.
     pub fn loop_iterations_per_step(&self, n_eps: usize) -> u64 {
-        let (c, e, d, n_eps) = (self.n_coords as u64, self.n_edges as u64, self.dim as u64, n_eps as u64);
+        let (c, e, d, n_eps) =
+            (self.n_coords as u64, self.n_edges as u64, self.dim as u64, n_eps as u64);
         let per = match self.kind {
             KernelKind::Small => 6 * c + e * (8 * d + 4) + n_eps + 8,
             // One workgroup per path: an invocation handles every W-th noise block (its
@@ -231,11 +268,18 @@ impl EmKernel {
             // in its corrector; then the workgroup reduction and the ε loop.
             KernelKind::Large => {
                 let w = crate::kernel::LARGE_WORKGROUP as u64;
-                let (blocks, agents, edges) = (e.div_ceil(4).div_ceil(w), (c / d.max(1)).div_ceil(w), e.div_ceil(w));
-                let agent_phase = (agents + self.csr_iterations + self.segment_iterations) * (1 + d);
+                let (blocks, agents, edges) =
+                    (e.div_ceil(4).div_ceil(w), (c / d.max(1)).div_ceil(w), e.div_ceil(w));
+                let agent_phase =
+                    (agents + self.csr_iterations + self.segment_iterations) * (1 + d);
                 let corrector = agent_phase + self.segment_iterations * (1 + d);
                 let heun = if self.trapezoidal { edges * (1 + 3 * d) + corrector } else { 0 };
-                1 + blocks * (9 + 4 * (1 + 5 * d)) + agent_phase + heun + (w.ilog2() as u64 + 1) + n_eps + 1
+                1 + blocks * (9 + 4 * (1 + 5 * d))
+                    + agent_phase
+                    + heun
+                    + (w.ilog2() as u64 + 1)
+                    + n_eps
+                    + 1
             }
         };
         per.max(1)
@@ -245,7 +289,8 @@ impl EmKernel {
     /// shortest edge before the first step and after the last, loading and storing the
     /// configuration), counted as [`EmKernel::loop_iterations_per_step`] counts.
     pub fn loop_iterations_per_dispatch(&self, n_eps: usize) -> u64 {
-        let (c, e, d, n_eps) = (self.n_coords as u64, self.n_edges as u64, self.dim as u64, n_eps as u64);
+        let (c, e, d, n_eps) =
+            (self.n_coords as u64, self.n_edges as u64, self.dim as u64, n_eps as u64);
         match self.kind {
             // Load, Φ and store, the shortest edge, the first noise group and ε: fewer
             // loops than a step has.
@@ -262,7 +307,8 @@ impl EmKernel {
     /// The most steps one dispatch may run under a driver's loop limit of `limit`
     /// iterations per invocation (at least 0).
     pub fn steps_within_loop_limit(&self, limit: u64, n_eps: usize) -> u64 {
-        limit.saturating_sub(self.loop_iterations_per_dispatch(n_eps)) / self.loop_iterations_per_step(n_eps)
+        limit.saturating_sub(self.loop_iterations_per_dispatch(n_eps))
+            / self.loop_iterations_per_step(n_eps)
     }
 
     /// Compiles (or fetches from the cache) the kernel for `res`'s system with the
@@ -273,26 +319,44 @@ impl EmKernel {
     }
 
     /// [`EmKernel::new`] with a given Philox multiply.
-    pub fn with_mul(ctx: &GpuContext, res: &Resolved, kind: Option<KernelKind>, mul: PhiloxMul) -> Result<Self> {
+    pub fn with_mul(
+        ctx: &GpuContext,
+        res: &Resolved,
+        kind: Option<KernelKind>,
+        mul: PhiloxMul,
+    ) -> Result<Self> {
         check_fits_f32(res)?;
         let sys = &res.system;
         let n_eps = res.record.eps.len();
         let kind = KernelKind::check(kind.unwrap_or(KernelKind::for_system(sys)), sys)?;
-        let (pipeline, large_inputs, (csr_iterations, segment_iterations), scratch_per_path) = match kind {
-            KernelKind::Small => (
-                ctx.pipeline("em_small", &shaders::em_small_source(&SmallShape::new(sys, n_eps), mul, res.scenario.scheme), "em_small")?,
-                None,
-                (0, 0),
-                0,
-            ),
-            KernelKind::Large => {
-                let sh = LargeShape::new(sys, n_eps);
-                let g = ctx.storage_buffer("graph", &sh.graph, false);
-                let t = ctx.storage_buffer("targets", &sh.targets, false);
-                let pipeline = ctx.pipeline("em_large", &shaders::em_large_source(&sh, mul, res.scenario.scheme), "em_large")?;
-                (pipeline, Some((g, t)), csr_loop_iterations(&sh), sh.scratch_per_path())
-            }
-        };
+        let (pipeline, large_inputs, (csr_iterations, segment_iterations), scratch_per_path) =
+            match kind {
+                KernelKind::Small => (
+                    ctx.pipeline(
+                        "em_small",
+                        &shaders::em_small_source(
+                            &SmallShape::new(sys, n_eps),
+                            mul,
+                            res.scenario.scheme,
+                        ),
+                        "em_small",
+                    )?,
+                    None,
+                    (0, 0),
+                    0,
+                ),
+                KernelKind::Large => {
+                    let sh = LargeShape::new(sys, n_eps);
+                    let g = ctx.storage_buffer("graph", &sh.graph, false);
+                    let t = ctx.storage_buffer("targets", &sh.targets, false);
+                    let pipeline = ctx.pipeline(
+                        "em_large",
+                        &shaders::em_large_source(&sh, mul, res.scenario.scheme),
+                        "em_large",
+                    )?;
+                    (pipeline, Some((g, t)), csr_loop_iterations(&sh), sh.scratch_per_path())
+                }
+            };
         Ok(EmKernel {
             kind,
             pipeline,
@@ -309,7 +373,8 @@ impl EmKernel {
 
     /// Device bytes one path needs.
     pub fn bytes_per_path(&self, n_checkpoints: usize) -> u64 {
-        let mut b = (self.n_coords * 4 + std::mem::size_of::<PathStats>() + n_checkpoints * 4) as u64;
+        let mut b =
+            (self.n_coords * 4 + std::mem::size_of::<PathStats>() + n_checkpoints * 4) as u64;
         if self.kind == KernelKind::Large {
             b += (self.scratch_per_path * 4) as u64;
         }
@@ -330,8 +395,16 @@ impl EmKernel {
     }
 
     /// Encodes one dispatch over the batch's buffers.
-    pub fn encode(&self, enc: &mut wgpu::CommandEncoder, bind_group: &wgpu::BindGroup, grid: (u32, u32)) {
-        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("em"), timestamp_writes: None });
+    pub fn encode(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        bind_group: &wgpu::BindGroup,
+        grid: (u32, u32),
+    ) {
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("em"),
+            timestamp_writes: None,
+        });
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, bind_group, &[]);
         pass.dispatch_workgroups(grid.0, grid.1, 1);
@@ -349,9 +422,14 @@ impl EmKernel {
         if let (Some((g, t)), Some(scratch)) = (&self.large_inputs, &bufs.edge_inc) {
             entries.push(wgpu::BindGroupEntry { binding: 4, resource: g.as_entire_binding() });
             entries.push(wgpu::BindGroupEntry { binding: 5, resource: t.as_entire_binding() });
-            entries.push(wgpu::BindGroupEntry { binding: 6, resource: scratch.as_entire_binding() });
+            entries
+                .push(wgpu::BindGroupEntry { binding: 6, resource: scratch.as_entire_binding() });
         }
-        ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some("em"), layout: &layout, entries: &entries })
+        ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("em"),
+            layout: &layout,
+            entries: &entries,
+        })
     }
 }
 
@@ -378,7 +456,12 @@ pub fn default_batch_paths(paths: u64, max: u32) -> u32 {
 }
 
 /// The largest batch the adapter's limits, the memory budget and the options allow.
-pub fn batch_paths(ctx: &GpuContext, kernel: &EmKernel, res: &Resolved, opts: &GpuRunOptions) -> u32 {
+pub fn batch_paths(
+    ctx: &GpuContext,
+    kernel: &EmKernel,
+    res: &Resolved,
+    opts: &GpuRunOptions,
+) -> u32 {
     let n_ck = res.grid.n_checkpoints();
     let max_binding = ctx.limits.max_storage_buffer_binding_size.min(ctx.limits.max_buffer_size);
     let per_buffer = [
@@ -452,8 +535,13 @@ pub fn choose_philox_mul(ctx: &GpuContext) -> Result<PhiloxMul> {
         return Ok(muls[0]);
     }
     let circle = crate::scenario::Scenario::preset("paper-circle")?;
-    let probe =
-        crate::scenario::Scenario { paths: PROBE_PATHS, t_end: circle.dt * PROBE_STEPS as f64, checkpoints: 1, ..circle }.resolve()?;
+    let probe = crate::scenario::Scenario {
+        paths: PROBE_PATHS,
+        t_end: circle.dt * PROBE_STEPS as f64,
+        checkpoints: 1,
+        ..circle
+    }
+    .resolve()?;
     let init = crate::kernel::sample_initial_conditions(&probe, 0, PROBE_PATHS as u32);
     let mut kernels = Vec::new();
     for &m in &muls {
@@ -462,7 +550,11 @@ pub fn choose_philox_mul(ctx: &GpuContext) -> Result<PhiloxMul> {
             EmKernel::with_mul(ctx, &probe, Some(KernelKind::Small), m)?,
             &probe,
             // The multiply alone is timed: no binning (the same work for both), one dispatch.
-            &GpuRunOptions { checkpoints: CheckpointReadback::PerPath, dispatch_steps: Some(PROBE_STEPS), ..GpuRunOptions::default() },
+            &GpuRunOptions {
+                checkpoints: CheckpointReadback::PerPath,
+                dispatch_steps: Some(PROBE_STEPS),
+                ..GpuRunOptions::default()
+            },
         )?;
         k.run_batch(&probe, 0, &init, &|_| true)?; // warm-up: pipeline creation, first dispatch
         kernels.push((m, k, f64::INFINITY));
@@ -475,7 +567,8 @@ pub fn choose_philox_mul(ctx: &GpuContext) -> Result<PhiloxMul> {
             *best = best.min(t0.elapsed().as_secs_f64());
         }
     }
-    let timings: Vec<(PhiloxMul, f64)> = kernels.into_iter().map(|(m, _, best)| (m, best)).collect();
+    let timings: Vec<(PhiloxMul, f64)> =
+        kernels.into_iter().map(|(m, _, best)| (m, best)).collect();
     let chosen = timings.iter().min_by(|a, b| a.1.total_cmp(&b.1)).expect("two multiplies timed").0;
     ctx.set_philox_timings(timings);
     ctx.set_philox_mul(chosen)?;
@@ -509,7 +602,12 @@ impl<'a> GpuKernel<'a> {
 
     /// The backend around a compiled kernel (and the binning kernel, unless every path's
     /// checkpoints are asked for).
-    pub fn with_kernel(ctx: &'a GpuContext, kernel: EmKernel, res: &Resolved, opts: &GpuRunOptions) -> Result<Self> {
+    pub fn with_kernel(
+        ctx: &'a GpuContext,
+        kernel: EmKernel,
+        res: &Resolved,
+        opts: &GpuRunOptions,
+    ) -> Result<Self> {
         let batch = batch_paths(ctx, &kernel, res, opts);
         let info = GpuRunInfo {
             batches: 0,
@@ -523,13 +621,30 @@ impl<'a> GpuKernel<'a> {
         };
         // Without the binning kernel (an adapter with too little workgroup memory) every
         // batch comes back per path: slower to read, the same numbers.
-        let bins = if opts.checkpoints == CheckpointReadback::PerPath { None } else { BinKernel::new(ctx)? };
-        Ok(GpuKernel { ctx, kernel, cells: vec![cell_params(res)], bins, opts: opts.clone(), lengths: None, info })
+        let bins = if opts.checkpoints == CheckpointReadback::PerPath {
+            None
+        } else {
+            BinKernel::new(ctx)?
+        };
+        Ok(GpuKernel {
+            ctx,
+            kernel,
+            cells: vec![cell_params(res)],
+            bins,
+            opts: opts.clone(),
+            lengths: None,
+            info,
+        })
     }
 
     /// Paths of each cell per batch at most: the invocation limit shared by the cells.
     fn max_cell_batch(&self, res: &Resolved) -> u32 {
-        let n = batch_paths(self.ctx, &self.kernel, res, &GpuRunOptions { max_batch_paths: None, ..self.opts.clone() });
+        let n = batch_paths(
+            self.ctx,
+            &self.kernel,
+            res,
+            &GpuRunOptions { max_batch_paths: None, ..self.opts.clone() },
+        );
         (n / self.cells.len() as u32).max(1)
     }
 }
@@ -559,7 +674,13 @@ impl DispatchLength {
     /// Starts at `first` steps (rounded to a noise group), never beyond `max_steps`,
     /// aiming at dispatches of `target_s` seconds.
     pub fn new(first: u32, max_steps: u32, target_s: f64) -> Self {
-        DispatchLength { target_s, max_steps, next: noise_aligned(first.min(max_steps)), last: None, other: None }
+        DispatchLength {
+            target_s,
+            max_steps,
+            next: noise_aligned(first.min(max_steps)),
+            last: None,
+            other: None,
+        }
     }
 
     /// Steps of the next dispatch (a positive multiple of [`rng::NOISE_GROUP_ALIGN`]).
@@ -582,10 +703,15 @@ impl DispatchLength {
         }
         self.last = Some((steps, secs.max(1e-6)));
         let (fixed, per_step) = self.fit().unwrap_or((0.0, secs.max(1e-6) / steps.max(1) as f64));
-        let ideal = ((self.target_s - fixed).max(3.0 * fixed).min(MAX_DISPATCH_S - fixed)) / per_step;
+        let ideal =
+            ((self.target_s - fixed).max(3.0 * fixed).min(MAX_DISPATCH_S - fixed)) / per_step;
         let mut next = ideal.min(4.0 * steps as f64).max(1.0) as u32;
         let shortest = steps <= rng::NOISE_GROUP_ALIGN;
-        if self.other.is_none() && noise_aligned(next) <= steps && (secs < 2.0 * self.target_s || shortest) && secs < MAX_PROBE_S {
+        if self.other.is_none()
+            && noise_aligned(next) <= steps
+            && (secs < 2.0 * self.target_s || shortest)
+            && secs < MAX_PROBE_S
+        {
             // One length so far, and about on target (or as short as a dispatch can be):
             // time a longer one to see the fixed part.
             next = 2 * steps;
@@ -629,7 +755,10 @@ struct Readback {
 
 impl Readback {
     fn map(&mut self) {
-        [&mut self.state, &mut self.stats, &mut self.phi].into_iter().chain(self.bins.as_mut()).for_each(Staged::map);
+        [&mut self.state, &mut self.stats, &mut self.phi]
+            .into_iter()
+            .chain(self.bins.as_mut())
+            .for_each(Staged::map);
     }
 }
 
@@ -667,8 +796,9 @@ impl GpuKernel<'_> {
             state: ctx.storage_buffer("state", &a0, true),
             stats: ctx.storage_buffer("stats", &vec![PathStats::fresh(); total], true),
             phi: ctx.storage_buffer("phi", &vec![0f32; total * n_ck], true),
-            edge_inc: (kernel.kind == KernelKind::Large)
-                .then(|| ctx.storage_buffer("edge_inc", &vec![0f32; total * kernel.scratch_per_path], false)),
+            edge_inc: (kernel.kind == KernelKind::Large).then(|| {
+                ctx.storage_buffer("edge_inc", &vec![0f32; total * kernel.scratch_per_path], false)
+            }),
         };
         let bind_group = kernel.bind_group(ctx, &bufs);
         let grid = kernel.grid(ctx, total as u32);
@@ -678,7 +808,18 @@ impl GpuKernel<'_> {
             .filter(|k| k.bins_batch(ctx, self.opts.checkpoints, n, n_cells, n_ck))
             .map(|k| k.batch(ctx, res, n, n_cells, &bufs.stats, &bufs.phi));
         let base = EmParams { n_cells, ..base_params(res) };
-        DeviceBatch { offset, n, n_cells, bufs, bind_group, grid, base, submitted_steps: 0, bins, readback: None }
+        DeviceBatch {
+            offset,
+            n,
+            n_cells,
+            bufs,
+            bind_group,
+            grid,
+            base,
+            submitted_steps: 0,
+            bins,
+            readback: None,
+        }
     }
 
     /// Submits the batch's next dispatch (the adapted number of steps, on a noise-group
@@ -691,15 +832,22 @@ impl GpuKernel<'_> {
             .get_or_insert_with(|| {
                 // Start small enough that even a slow adapter returns quickly, then adapt.
                 let edges = res.system.graph.n_edges().max(1) as u64;
-                let first = ((1u64 << 22) / (b.n as u64 * b.n_cells as u64 * edges)).clamp(1, total_steps as u64) as u32;
+                let first = ((1u64 << 22) / (b.n as u64 * b.n_cells as u64 * edges))
+                    .clamp(1, total_steps as u64) as u32;
                 // Under a driver's loop limit.
                 let max_steps = loop_iteration_limit(ctx).map_or(total_steps, |limit| {
-                    kernel.steps_within_loop_limit(limit, res.record.eps.len()).min(total_steps as u64) as u32
+                    kernel
+                        .steps_within_loop_limit(limit, res.record.eps.len())
+                        .min(total_steps as u64) as u32
                 });
                 DispatchLength::new(first, max_steps.max(1), self.opts.target_dispatch_ms / 1e3)
             })
             .next();
-        let count = self.opts.dispatch_steps.map_or(per_dispatch, noise_aligned).min(total_steps - b.submitted_steps);
+        let count = self
+            .opts
+            .dispatch_steps
+            .map_or(per_dispatch, noise_aligned)
+            .min(total_steps - b.submitted_steps);
         let params = EmParams {
             path_offset: b.offset,
             n_paths: b.n,
@@ -709,7 +857,9 @@ impl GpuKernel<'_> {
             ..b.base
         };
         ctx.queue.write_buffer(&b.bufs.params, 0, bytemuck::bytes_of(&params));
-        let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("em") });
+        let mut enc = ctx
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("em") });
         kernel.encode(&mut enc, &b.bind_group, (b.grid.0, b.grid.1));
         b.submitted_steps += count;
         let last_of_batch = b.submitted_steps == total_steps;
@@ -724,12 +874,16 @@ impl GpuKernel<'_> {
                 // Binned, each cell's first path's values still come back (a sample path for
                 // figures).
                 phi: if b.bins.is_some() {
-                    let firsts: Vec<(usize, usize)> = (0..b.n_cells as usize).map(|c| (c * b.n as usize * n_ck, n_ck)).collect();
+                    let firsts: Vec<(usize, usize)> =
+                        (0..b.n_cells as usize).map(|c| (c * b.n as usize * n_ck, n_ck)).collect();
                     ctx.encode_copy_ranges_out::<f32>(&mut enc, &b.bufs.phi, &firsts)
                 } else {
                     ctx.encode_copy_out::<f32>(&mut enc, &b.bufs.phi, n * n_ck)
                 },
-                bins: b.bins.as_ref().map(|bb| ctx.encode_copy_out::<u32>(&mut enc, &bb.words, bb.n_words)),
+                bins: b
+                    .bins
+                    .as_ref()
+                    .map(|bb| ctx.encode_copy_out::<u32>(&mut enc, &bb.words, bb.n_words)),
             });
         }
         let at = Instant::now();
@@ -737,7 +891,13 @@ impl GpuKernel<'_> {
         if let Some(r) = &mut b.readback {
             r.map();
         }
-        Submitted { index, path_steps: b.n as u64 * b.n_cells as u64 * count as u64, steps: count, last_of_batch, at }
+        Submitted {
+            index,
+            path_steps: b.n as u64 * b.n_cells as u64 * count as u64,
+            steps: count,
+            last_of_batch,
+            at,
+        }
     }
 
     /// Counts a dispatch of `steps` steps that took `secs` and adapts the later ones.
@@ -751,12 +911,17 @@ impl GpuKernel<'_> {
 
     /// A batch whose last dispatch has completed, read back: one result per cell.
     fn finish(&mut self, res: &Resolved, mut b: DeviceBatch) -> Result<Vec<BatchResult>> {
-        let r = b.readback.take().ok_or_else(|| Error::Gpu("a batch was read back before its last dispatch".into()))?;
+        let r = b
+            .readback
+            .take()
+            .ok_or_else(|| Error::Gpu("a batch was read back before its last dispatch".into()))?;
         let final_state: Vec<f32> = r.state.read()?;
         let stats: Vec<PathStats> = r.stats.read()?;
         // Every path that did not fail ran every step of every dispatch: a driver that ends
         // a kernel's loops early (see LLVMPIPE_LOOP_ITERATIONS) must not pass for a result.
-        if let Some(st) = stats.iter().find(|st| st.failed == CUT_SHORT || (st.failed == 0 && st.final_step != res.grid.steps)) {
+        if let Some(st) = stats.iter().find(|st| {
+            st.failed == CUT_SHORT || (st.failed == 0 && st.final_step != res.grid.steps)
+        }) {
             return Err(Error::Gpu(format!(
                 "the adapter stopped a path after step {} of {} without a failure: its driver ended the kernel's loops early (llvmpipe \
                  ends them after {LLVMPIPE_LOOP_ITERATIONS} loop iterations per invocation); nothing of this batch is used (the CPU backend, --backend cpu, runs it)",
@@ -765,7 +930,9 @@ impl GpuKernel<'_> {
         }
         let phi: Vec<f32> = r.phi.read()?;
         let final_phi = final_phi_of(res, &final_state);
-        let mut bytes = std::mem::size_of_val(&final_state[..]) + std::mem::size_of_val(&stats[..]) + std::mem::size_of_val(&phi[..]);
+        let mut bytes = std::mem::size_of_val(&final_state[..])
+            + std::mem::size_of_val(&stats[..])
+            + std::mem::size_of_val(&phi[..]);
         let (n, n_ck, nc) = (b.n as usize, res.grid.n_checkpoints(), self.kernel.n_coords);
         let words: Option<Vec<u32>> = r.bins.map(|w| w.read()).transpose()?;
         if let Some(w) = &words {
@@ -776,20 +943,28 @@ impl GpuKernel<'_> {
         for c in 0..b.n_cells as usize {
             let paths = c * n..(c + 1) * n;
             let mut binned = None;
-            let mut cell_phi =
-                if words.is_some() { phi[c * n_ck..(c + 1) * n_ck].to_vec() } else { phi[paths.start * n_ck..paths.end * n_ck].to_vec() };
+            let mut cell_phi = if words.is_some() {
+                phi[c * n_ck..(c + 1) * n_ck].to_vec()
+            } else {
+                phi[paths.start * n_ck..paths.end * n_ck].to_vec()
+            };
             if let (Some(k), Some(w)) = (&self.bins, &words) {
                 let per_cell = n_ck * k.layout.stride();
                 // The device skips a failed path's later checkpoints by its `failed` flag; the
                 // host also counts a path as failed when its final Φ is not finite.
-                let same_failures =
-                    stats[paths.clone()].iter().zip(&final_phi[paths.clone()]).all(|(st, f)| st.failed != 0 || f.is_finite());
-                binned = k.decode(&w[c * per_cell..(c + 1) * per_cell], res.record.eps.len()).filter(|_| same_failures);
+                let same_failures = stats[paths.clone()]
+                    .iter()
+                    .zip(&final_phi[paths.clone()])
+                    .all(|(st, f)| st.failed != 0 || f.is_finite());
+                binned = k
+                    .decode(&w[c * per_cell..(c + 1) * per_cell], res.record.eps.len())
+                    .filter(|_| same_failures);
                 if binned.is_none() {
                     // A value the words cannot hold exactly: reduce every path's values on
                     // the host (read once for all the batch's cells).
                     if all_phi.is_none() {
-                        let v: Vec<f32> = self.ctx.read_buffer(&b.bufs.phi, b.n_cells as usize * n * n_ck)?;
+                        let v: Vec<f32> =
+                            self.ctx.read_buffer(&b.bufs.phi, b.n_cells as usize * n * n_ck)?;
                         bytes += std::mem::size_of_val(&v[..]);
                         all_phi = Some(v);
                     }
@@ -830,7 +1005,8 @@ impl GpuKernel<'_> {
     ) -> Result<()> {
         let total_steps = res.grid.steps;
         if let Some(n) = batches.iter().map(|b| b.1).max() {
-            self.info.batch_paths = if self.info.batches == 0 { n } else { self.info.batch_paths.max(n) };
+            self.info.batch_paths =
+                if self.info.batches == 0 { n } else { self.info.batch_paths.max(n) };
         }
         let mut resident: std::collections::VecDeque<DeviceBatch> = Default::default();
         let mut queued: std::collections::VecDeque<Submitted> = Default::default();
@@ -877,7 +1053,13 @@ impl PathKernel for GpuKernel<'_> {
         self.max_cell_batch(res)
     }
 
-    fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult> {
+    fn run_batch(
+        &mut self,
+        res: &Resolved,
+        offset: u32,
+        init: &[f64],
+        progress: &Progress<'_>,
+    ) -> Result<BatchResult> {
         self.cells = vec![cell_params(res)];
         let n = (init.len() / self.kernel.n_coords) as u32;
         let mut out = None;
@@ -896,9 +1078,13 @@ impl PathKernel for GpuKernel<'_> {
         on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
     ) -> Result<()> {
         self.cells = vec![cell_params(res)];
-        self.run_queued(res, batches, &mut |k| sample_initial_conditions(res, batches[k].0, batches[k].1), progress, &mut |_, b| {
-            on_batch(b)
-        })
+        self.run_queued(
+            res,
+            batches,
+            &mut |k| sample_initial_conditions(res, batches[k].0, batches[k].1),
+            progress,
+            &mut |_, b| on_batch(b),
+        )
     }
 }
 
@@ -936,7 +1122,9 @@ pub fn run_cells(
     }
     let mut k = GpuKernel::new(ctx, res, opts)?;
     k.cells = cells.iter().map(|c| cell_params(c)).collect();
-    let per_cell = batch.unwrap_or_else(|| default_batch_paths(count as u64 * cells.len() as u64, u32::MAX) / cells.len() as u32);
+    let per_cell = batch.unwrap_or_else(|| {
+        default_batch_paths(count as u64 * cells.len() as u64, u32::MAX) / cells.len() as u32
+    });
     let batches = split_batches(first, count, per_cell.min(k.max_cell_batch(res)).max(1));
     k.run_queued(
         res,
@@ -972,15 +1160,24 @@ pub fn run_paths(
 /// of equally many paths one after another) on the device and returns the words
 /// (`shaders/bin_checkpoints.wgsl`; for the check against the CPU twin,
 /// [`crate::cpu::bin_checkpoints`]).
-pub fn bin_on_device(ctx: &GpuContext, res: &Resolved, n_cells: u32, stats: &[PathStats], phi: &[f32]) -> Result<Vec<u32>> {
-    let k =
-        BinKernel::new(ctx)?.ok_or_else(|| Error::Gpu(format!("{} has too little workgroup memory to bin checkpoints", ctx.info.name)))?;
+pub fn bin_on_device(
+    ctx: &GpuContext,
+    res: &Resolved,
+    n_cells: u32,
+    stats: &[PathStats],
+    phi: &[f32],
+) -> Result<Vec<u32>> {
+    let k = BinKernel::new(ctx)?.ok_or_else(|| {
+        Error::Gpu(format!("{} has too little workgroup memory to bin checkpoints", ctx.info.name))
+    })?;
     let n_cells = n_cells.max(1);
     let n = stats.len() as u32 / n_cells;
     let stats_buf = ctx.storage_buffer("stats", stats, false);
     let phi_buf = ctx.storage_buffer("phi", phi, false);
     let bb = k.batch(ctx, res, n, n_cells, &stats_buf, &phi_buf);
-    let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("bin_checkpoints") });
+    let mut enc = ctx
+        .device
+        .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("bin_checkpoints") });
     k.encode(&mut enc, &bb.bind_group, bb.grid);
     ctx.queue.submit([enc.finish()]);
     ctx.read_buffer(&bb.words, n_cells as usize * res.grid.n_checkpoints() * k.layout.stride())
@@ -1002,8 +1199,13 @@ pub fn philox_words(ctx: &GpuContext, queries: &[PhiloxQuery]) -> Result<PhiloxO
 }
 
 /// [`philox_words`] with a given Philox multiply.
-pub fn philox_words_with(ctx: &GpuContext, queries: &[PhiloxQuery], mul: PhiloxMul) -> Result<PhiloxOutputs> {
-    let pipeline = ctx.pipeline("philox_words", &shaders::philox_words_source(mul), "philox_words")?;
+pub fn philox_words_with(
+    ctx: &GpuContext,
+    queries: &[PhiloxQuery],
+    mul: PhiloxMul,
+) -> Result<PhiloxOutputs> {
+    let pipeline =
+        ctx.pipeline("philox_words", &shaders::philox_words_source(mul), "philox_words")?;
     let n = queries.len();
     let q = ctx.storage_buffer("queries", queries, false);
     let w = ctx.storage_buffer("words", &vec![[0u32; 4]; n], true);
@@ -1017,9 +1219,14 @@ pub fn philox_words_with(ctx: &GpuContext, queries: &[PhiloxQuery], mul: PhiloxM
             wgpu::BindGroupEntry { binding: 2, resource: z.as_entire_binding() },
         ],
     });
-    let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("philox_words") });
+    let mut enc = ctx
+        .device
+        .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("philox_words") });
     {
-        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("philox_words"), timestamp_writes: None });
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("philox_words"),
+            timestamp_writes: None,
+        });
         pass.set_pipeline(&pipeline);
         pass.set_bind_group(0, &bg, &[]);
         pass.dispatch_workgroups((n as u32).div_ceil(64), 1, 1);

@@ -39,7 +39,9 @@ impl PhiloxMul {
     pub fn capabilities(self) -> naga::valid::Capabilities {
         match self {
             PhiloxMul::Halves => naga::valid::Capabilities::default(),
-            PhiloxMul::Int64 => naga::valid::Capabilities::default() | naga::valid::Capabilities::SHADER_INT64,
+            PhiloxMul::Int64 => {
+                naga::valid::Capabilities::default() | naga::valid::Capabilities::SHADER_INT64
+            }
         }
     }
 
@@ -90,7 +92,14 @@ fn array_f32(name: &str, values: impl Iterator<Item = f32>, len: usize) -> Strin
     format!("const {name} = array<f32, {len}>({});\n", body.join(", "))
 }
 
-fn size_header(n_agents: usize, dim: usize, n_edges: usize, n_eps: usize, workgroup: u32, scheme: Scheme) -> String {
+fn size_header(
+    n_agents: usize,
+    dim: usize,
+    n_edges: usize,
+    n_eps: usize,
+    workgroup: u32,
+    scheme: Scheme,
+) -> String {
     // N_BLOCKS: Philox blocks of four edges.
     let mut h = String::new();
     writeln!(h, "// Generated for N = {n_agents}, n = {dim}, |E| = {n_edges}.").unwrap();
@@ -241,8 +250,12 @@ pub fn validate(source: &str) -> Result<(naga::Module, naga::valid::ModuleInfo)>
 }
 
 /// [`validate`] with extra capabilities (e.g. `SHADER_INT64` for [`PhiloxMul::Int64`]).
-pub fn validate_with(source: &str, capabilities: naga::valid::Capabilities) -> Result<(naga::Module, naga::valid::ModuleInfo)> {
-    let module = naga::front::wgsl::parse_str(source).map_err(|e| Error::Gpu(format!("WGSL parse error: {}", e.emit_to_string(source))))?;
+pub fn validate_with(
+    source: &str,
+    capabilities: naga::valid::Capabilities,
+) -> Result<(naga::Module, naga::valid::ModuleInfo)> {
+    let module = naga::front::wgsl::parse_str(source)
+        .map_err(|e| Error::Gpu(format!("WGSL parse error: {}", e.emit_to_string(source))))?;
     let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), capabilities)
         .validate(&module)
         .map_err(|e| Error::Gpu(format!("WGSL validation error: {}", e.emit_to_string(source))))?;
@@ -253,7 +266,11 @@ pub fn validate_with(source: &str, capabilities: naga::valid::Capabilities) -> R
 pub fn struct_size(module: &naga::Module, name: &str) -> Option<u32> {
     let mut layouter = naga::proc::Layouter::default();
     layouter.update(module.to_ctx()).ok()?;
-    module.types.iter().find(|(_, ty)| ty.name.as_deref() == Some(name)).map(|(handle, _)| layouter[handle].size)
+    module
+        .types
+        .iter()
+        .find(|(_, ty)| ty.name.as_deref() == Some(name))
+        .map(|(handle, _)| layouter[handle].size)
 }
 
 #[cfg(test)]
@@ -293,13 +310,21 @@ mod tests {
             for sys in systems() {
                 for scheme in Scheme::ALL {
                     if is_small(&sys) {
-                        validate_with(&em_small_source(&SmallShape::new(&sys, 3), mul, scheme), caps).unwrap();
+                        validate_with(
+                            &em_small_source(&SmallShape::new(&sys, 3), mul, scheme),
+                            caps,
+                        )
+                        .unwrap();
                     }
-                    validate_with(&em_large_source(&LargeShape::new(&sys, 3), mul, scheme), caps).unwrap();
+                    validate_with(&em_large_source(&LargeShape::new(&sys, 3), mul, scheme), caps)
+                        .unwrap();
                 }
             }
         }
-        validate(&bin_checkpoints_source(&BinLayout::device(&crate::stats::LogHistogram::default()))).unwrap();
+        validate(&bin_checkpoints_source(&BinLayout::device(
+            &crate::stats::LogHistogram::default(),
+        )))
+        .unwrap();
         // The 64-bit product needs the capability: without it naga refuses the module.
         assert!(validate(&philox_words_source(PhiloxMul::Int64)).is_err());
     }
@@ -307,24 +332,40 @@ mod tests {
     #[test]
     fn pod_structs_match_their_wgsl_twins() {
         let sys = &systems()[0];
-        let (m, _) = validate(&em_small_source(&SmallShape::new(sys, 3), PhiloxMul::Halves, Scheme::Em)).unwrap();
+        let (m, _) =
+            validate(&em_small_source(&SmallShape::new(sys, 3), PhiloxMul::Halves, Scheme::Em))
+                .unwrap();
         assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
         assert_eq!(struct_size(&m, "PathStats"), Some(std::mem::size_of::<PathStats>() as u32));
-        assert_eq!(struct_size(&m, "Cell"), Some(std::mem::size_of::<crate::kernel::CellParams>() as u32));
-        let (m, _) = validate(&em_large_source(&LargeShape::new(sys, 3), PhiloxMul::Halves, Scheme::LmHeun)).unwrap();
+        assert_eq!(
+            struct_size(&m, "Cell"),
+            Some(std::mem::size_of::<crate::kernel::CellParams>() as u32)
+        );
+        let (m, _) =
+            validate(&em_large_source(&LargeShape::new(sys, 3), PhiloxMul::Halves, Scheme::LmHeun))
+                .unwrap();
         assert_eq!(struct_size(&m, "Params"), Some(std::mem::size_of::<EmParams>() as u32));
         let (m, _) = validate(&philox_words_source(PhiloxMul::Halves)).unwrap();
         assert_eq!(struct_size(&m, "PhiloxQuery"), Some(std::mem::size_of::<PhiloxQuery>() as u32));
-        let (m, _) = validate(&bin_checkpoints_source(&BinLayout::device(&crate::stats::LogHistogram::default()))).unwrap();
+        let (m, _) = validate(&bin_checkpoints_source(&BinLayout::device(
+            &crate::stats::LogHistogram::default(),
+        )))
+        .unwrap();
         assert_eq!(struct_size(&m, "BinParams"), Some(std::mem::size_of::<BinParams>() as u32));
     }
 
     #[test]
     fn path_stats_markers_match_their_wgsl_twins() {
         let sys = &systems()[0];
-        let (m, _) = validate(&em_small_source(&SmallShape::new(sys, 3), PhiloxMul::Halves, Scheme::Em)).unwrap();
+        let (m, _) =
+            validate(&em_small_source(&SmallShape::new(sys, 3), PhiloxMul::Halves, Scheme::Em))
+                .unwrap();
         let constant = |name: &str| {
-            let (_, c) = m.constants.iter().find(|(_, c)| c.name.as_deref() == Some(name)).unwrap_or_else(|| panic!("no {name}"));
+            let (_, c) = m
+                .constants
+                .iter()
+                .find(|(_, c)| c.name.as_deref() == Some(name))
+                .unwrap_or_else(|| panic!("no {name}"));
             match m.global_expressions[c.init] {
                 naga::Expression::Literal(naga::Literal::U32(v)) => v,
                 ref other => panic!("{name}: {other:?}"),
@@ -356,9 +397,15 @@ mod tests {
         // WGSL reads a decimal literal as an abstract float (f64) and then rounds it to
         // f32; Rust rounds straight to f32. Check that no constant lands on a double
         // rounding where the two differ.
-        for src in
-            [PHILOX_WGSL, PHILOX_MUL_HALVES_WGSL, PHILOX_MUL_INT64_WGSL, EM_COMMON_WGSL, EM_SMALL_WGSL, EM_LARGE_WGSL, BIN_CHECKPOINTS_WGSL]
-        {
+        for src in [
+            PHILOX_WGSL,
+            PHILOX_MUL_HALVES_WGSL,
+            PHILOX_MUL_INT64_WGSL,
+            EM_COMMON_WGSL,
+            EM_SMALL_WGSL,
+            EM_LARGE_WGSL,
+            BIN_CHECKPOINTS_WGSL,
+        ] {
             for tok in src.split(|c: char| !(c.is_ascii_alphanumeric() || c == '.' || c == '-')) {
                 let t = tok.trim_start_matches('-');
                 if t.contains('.') && t.chars().next().is_some_and(|c| c.is_ascii_digit()) {

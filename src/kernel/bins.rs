@@ -35,7 +35,12 @@ pub const FINAL_STEP_WORD: usize = std::mem::offset_of!(PathStats, final_step) /
 /// The binning kernel's parameters for a batch of `n_cells` cells of `n_paths` paths each
 /// (of `res`'s grid and thresholds), and its grid of workgroups (`x` at most
 /// `max_per_dimension`).
-pub fn bin_params(res: &Resolved, n_paths: u32, n_cells: u32, max_per_dimension: u32) -> (BinParams, (u32, u32)) {
+pub fn bin_params(
+    res: &Resolved,
+    n_paths: u32,
+    n_cells: u32,
+    max_per_dimension: u32,
+) -> (BinParams, (u32, u32)) {
     let n_ck = res.grid.n_checkpoints() as u32;
     let groups_per_checkpoint = n_paths.div_ceil(BIN_PATHS_PER_GROUP).max(1);
     let total = groups_per_checkpoint as u64 * n_ck as u64 * n_cells.max(1) as u64;
@@ -137,7 +142,12 @@ impl BinLayout {
     /// thresholds; None when a value was outside the exact range, or, where the layout
     /// holds fewer slots than `template` ([`BinLayout::device`]), in its last slot (then
     /// the caller reduces the per-path values itself).
-    pub fn decode(&self, words: &[u32], template: &LogHistogram, n_eps: usize) -> Option<Vec<CheckpointStats>> {
+    pub fn decode(
+        &self,
+        words: &[u32],
+        template: &LogHistogram,
+        n_eps: usize,
+    ) -> Option<Vec<CheckpointStats>> {
         assert!(template.n_slots() >= self.n_slots, "histogram bins differ from the layout");
         let truncated = template.n_slots() > self.n_slots;
         assert_eq!(words.len() % self.stride(), 0, "not a whole number of checkpoints");
@@ -154,14 +164,28 @@ impl BinLayout {
                 for (slot, &c) in w[..self.n_slots].iter().enumerate() {
                     phi.add_to_slot(slot, c as u64);
                 }
-                let sum = w[self.sum()..self.below()].iter().rev().fold(0u128, |acc, &limb| (acc << 32) | limb as u128);
+                let sum = w[self.sum()..self.below()]
+                    .iter()
+                    .rev()
+                    .fold(0u128, |acc, &limb| (acc << 32) | limb as u128);
                 let empty = phi.total() == 0;
                 Some(CheckpointStats {
                     phi,
                     sum: FixedSum::from_units(sum),
-                    below: w[self.below()..self.below() + n_eps].iter().map(|&c| c as u64).collect(),
-                    min: if empty { f64::INFINITY } else { f32::from_bits(value_of_order_key(w[self.min()])) as f64 },
-                    max: if empty { f64::NEG_INFINITY } else { f32::from_bits(value_of_order_key(w[self.max()])) as f64 },
+                    below: w[self.below()..self.below() + n_eps]
+                        .iter()
+                        .map(|&c| c as u64)
+                        .collect(),
+                    min: if empty {
+                        f64::INFINITY
+                    } else {
+                        f32::from_bits(value_of_order_key(w[self.min()])) as f64
+                    },
+                    max: if empty {
+                        f64::NEG_INFINITY
+                    } else {
+                        f32::from_bits(value_of_order_key(w[self.max()])) as f64
+                    },
                 })
             })
             .collect()
@@ -193,7 +217,19 @@ mod tests {
 
     #[test]
     fn order_keys_order_as_the_values_and_invert() {
-        let xs = [f32::NEG_INFINITY, -3.5, -1e-40, -0.0, 0.0, 1e-40, 1e-16, 0.5, 1.0, 3e38, f32::INFINITY];
+        let xs = [
+            f32::NEG_INFINITY,
+            -3.5,
+            -1e-40,
+            -0.0,
+            0.0,
+            1e-40,
+            1e-16,
+            0.5,
+            1.0,
+            3e38,
+            f32::INFINITY,
+        ];
         for w in xs.windows(2) {
             assert!(order_key(w[0].to_bits()) < order_key(w[1].to_bits()), "{} vs {}", w[0], w[1]);
         }

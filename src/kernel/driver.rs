@@ -27,7 +27,13 @@ pub trait PathKernel {
     /// Runs paths `offset .. offset + n` from `init` (`n × N·n`, as sampled in `f64`).
     /// `progress` is called with path-steps done; when it returns false the kernel stops
     /// and returns [`crate::Error::Interrupted`].
-    fn run_batch(&mut self, res: &Resolved, offset: u32, init: &[f64], progress: &Progress<'_>) -> Result<BatchResult>;
+    fn run_batch(
+        &mut self,
+        res: &Resolved,
+        offset: u32,
+        init: &[f64],
+        progress: &Progress<'_>,
+    ) -> Result<BatchResult>;
 
     /// Runs the batches `(first path, paths)` in order, handing each finished one to
     /// `on_batch`: by default one at a time (sample its initial conditions, run it, hand
@@ -50,7 +56,10 @@ pub trait PathKernel {
 
 /// The initial conditions of paths `first .. first + n`, flat (`n × N·n`).
 pub fn sample_initial_conditions(res: &Resolved, first: u32, n: u32) -> Vec<f64> {
-    (first..first + n).into_par_iter().flat_map_iter(|p| res.init.sample(&res.system.targets, res.scenario.seed, p)).collect()
+    (first..first + n)
+        .into_par_iter()
+        .flat_map_iter(|p| res.init.sample(&res.system.targets, res.scenario.seed, p))
+        .collect()
 }
 
 /// Runs paths `first .. first + count` on `kernel` in batches of `batch` paths (default:
@@ -65,11 +74,16 @@ pub fn drive(
     progress: &Progress<'_>,
     on_batch: &mut dyn FnMut(BatchResult) -> Result<()>,
 ) -> Result<()> {
-    let batch = batch.unwrap_or_else(|| kernel.default_batch(res)).min(kernel.max_batch(res)).max(1);
+    let batch =
+        batch.unwrap_or_else(|| kernel.default_batch(res)).min(kernel.max_batch(res)).max(1);
     let batches = split_batches(first, count, batch);
     let mut next = 0;
     kernel.run_batches(res, &batches, progress, &mut |b| {
-        assert_eq!((b.path_offset, b.n_paths), batches[next], "a backend handed on a batch out of order");
+        assert_eq!(
+            (b.path_offset, b.n_paths),
+            batches[next],
+            "a backend handed on a batch out of order"
+        );
         next += 1;
         on_batch(b)
     })
@@ -92,7 +106,11 @@ pub fn split_batches(first: u32, count: u32, batch: u32) -> Vec<(u32, u32)> {
 /// Every path of the run (`0 .. paths`) on `kernel` in batches of `batch` (default: the
 /// kernel's choice), the batches collected in path order (for tests and checks that
 /// need the raw results).
-pub fn drive_all(res: &Resolved, kernel: &mut dyn PathKernel, batch: Option<u32>) -> Result<Vec<BatchResult>> {
+pub fn drive_all(
+    res: &Resolved,
+    kernel: &mut dyn PathKernel,
+    batch: Option<u32>,
+) -> Result<Vec<BatchResult>> {
     let mut out = Vec::new();
     drive(res, kernel, 0, res.scenario.paths as u32, batch, &|_| true, &mut |b| {
         out.push(b);
@@ -111,6 +129,9 @@ mod tests {
         assert_eq!(split_batches(0, 7, 100), vec![(0, 7)]);
         assert!(split_batches(3, 0, 5).is_empty());
         // The last path index u32::MAX − 1 still fits.
-        assert_eq!(split_batches(u32::MAX - 3, 3, 2), vec![(u32::MAX - 3, 2), (u32::MAX - 1, 2 - 1)]);
+        assert_eq!(
+            split_batches(u32::MAX - 3, 3, 2),
+            vec![(u32::MAX - 3, 2), (u32::MAX - 1, 2 - 1)]
+        );
     }
 }

@@ -11,10 +11,12 @@ pub mod driver;
 pub mod shape;
 pub mod types;
 
-pub use driver::{drive, drive_all, sample_initial_conditions, split_batches, PathKernel, Progress};
+pub use driver::{
+    drive, drive_all, sample_initial_conditions, split_batches, PathKernel, Progress,
+};
 pub use shape::{
-    check_fits_f32, is_small, KernelKind, LargeShape, SmallShape, HUB_SEGMENT, LARGE_WORKGROUP, SMALL_MAX_AGENTS, SMALL_MAX_EDGES,
-    SMALL_WORKGROUP,
+    check_fits_f32, is_small, KernelKind, LargeShape, SmallShape, HUB_SEGMENT, LARGE_WORKGROUP,
+    SMALL_MAX_AGENTS, SMALL_MAX_EDGES, SMALL_WORKGROUP,
 };
 pub use types::{BinParams, CellParams, EmParams, PathStats, PhiloxQuery, CUT_SHORT, NEVER};
 
@@ -44,7 +46,10 @@ pub struct BatchResult {
 /// Φ(T) of each `f32` final configuration, summed in `f64` against the `f64` targets.
 pub fn final_phi_of(res: &Resolved, final_state: &[f32]) -> Vec<f64> {
     let b = &res.system.targets.b;
-    final_state.chunks(res.system.n_coords()).map(|a| a.iter().zip(b).map(|(&x, &y)| (x as f64 - y).powi(2)).sum()).collect()
+    final_state
+        .chunks(res.system.n_coords())
+        .map(|a| a.iter().zip(b).map(|(&x, &y)| (x as f64 - y).powi(2)).sum())
+        .collect()
 }
 
 /// The parameters of a run, before the per-dispatch fields are filled in.

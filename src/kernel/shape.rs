@@ -44,7 +44,11 @@ impl KernelKind {
         if kind == KernelKind::Small && !is_small(sys) {
             return Err(Error::invalid(
                 "kernel",
-                format!("{} agents, {} edges for the small kernel", sys.n_agents(), sys.graph.n_edges()),
+                format!(
+                    "{} agents, {} edges for the small kernel",
+                    sys.n_agents(),
+                    sys.graph.n_edges()
+                ),
                 format!("at most {SMALL_MAX_AGENTS} agents and {SMALL_MAX_EDGES} edges"),
             ));
         }
@@ -75,7 +79,8 @@ pub fn check_fits_f32(res: &Resolved) -> Result<()> {
     if noisy && !fits(cooling.c1) {
         return Err(refuse("--c1", crate::error::show_num(cooling.c1), "c1"));
     }
-    let uses_c2 = noisy && matches!(cooling.schedule, crate::model::Schedule::Exp | crate::model::Schedule::Log);
+    let uses_c2 = noisy
+        && matches!(cooling.schedule, crate::model::Schedule::Exp | crate::model::Schedule::Log);
     if uses_c2 && !fits(cooling.c2) {
         return Err(refuse("--c2", crate::error::show_num(cooling.c2), "c2"));
     }
@@ -89,8 +94,14 @@ pub fn check_fits_f32(res: &Resolved) -> Result<()> {
     if let Some(&e) = res.record.eps.iter().find(|&&e| e < normal) {
         return Err(Error::invalid(
             "--eps",
-            format!("{} is below single precision's smallest normal number", crate::error::show_num(e)),
-            format!("ε ≥ {:e} for the f32 backends (--backend cpu --precision f64 or reference run it)", f32::MIN_POSITIVE),
+            format!(
+                "{} is below single precision's smallest normal number",
+                crate::error::show_num(e)
+            ),
+            format!(
+                "ε ≥ {:e} for the f32 backends (--backend cpu --precision f64 or reference run it)",
+                f32::MIN_POSITIVE
+            ),
         ));
     }
     // The kernels' time of the last step, as they compute it (step·dt in f32).
@@ -98,7 +109,10 @@ pub fn check_fits_f32(res: &Resolved) -> Result<()> {
     if !t_last.is_finite() {
         return Err(refuse("--t-end", crate::error::show_rounded(res.grid.t_end()), "T"));
     }
-    if uses_c2 && cooling.schedule == crate::model::Schedule::Log && !(std::f32::consts::E + cooling.c2 as f32 * t_last).is_finite() {
+    if uses_c2
+        && cooling.schedule == crate::model::Schedule::Log
+        && !(std::f32::consts::E + cooling.c2 as f32 * t_last).is_finite()
+    {
         return Err(refuse(
             "--c2",
             format!("c2·T = {}", crate::error::show_in_digits(cooling.c2 * res.grid.t_end(), 3)),
@@ -152,7 +166,10 @@ pub fn check_fits_f32(res: &Resolved) -> Result<()> {
         };
         let what = match spread {
             None => format!("Φ(a(0)) = {phi0_text}"),
-            Some((name, x)) => format!("{name} {} gives a mean Φ(a(0)) of {phi0_text}, which", crate::error::show_num(x)),
+            Some((name, x)) => format!(
+                "{name} {} gives a mean Φ(a(0)) of {phi0_text}, which",
+                crate::error::show_num(x)
+            ),
         };
         return Err(refuse("--init", what, "Φ(a(0))"));
     }
@@ -160,7 +177,11 @@ pub fn check_fits_f32(res: &Resolved) -> Result<()> {
 }
 
 /// Target edge vector `b_j − b_i` of edge `e`, padded with zeros to three components.
-pub fn target_edge_padded<T: Copy + Default>(sys: &System, e: usize, conv: impl Fn(f64) -> T) -> [T; 3] {
+pub fn target_edge_padded<T: Copy + Default>(
+    sys: &System,
+    e: usize,
+    conv: impl Fn(f64) -> T,
+) -> [T; 3] {
     let dim = sys.dim();
     let mut t = [T::default(); 3];
     for (k, tk) in t.iter_mut().enumerate().take(dim) {
@@ -194,7 +215,9 @@ impl SmallShape {
             n_coords: sys.n_coords(),
             edges: sys.graph.edges().to_vec(),
             target: sys.targets.b.iter().map(|&v| v as f32).collect(),
-            target_edge: (0..sys.graph.n_edges()).map(|e| target_edge_padded(sys, e, |v| v as f32)).collect(),
+            target_edge: (0..sys.graph.n_edges())
+                .map(|e| target_edge_padded(sys, e, |v| v as f32))
+                .collect(),
             n_eps,
         }
     }
@@ -241,7 +264,16 @@ impl LargeShape {
         graph.extend(&hubs.segment_begin);
         let mut targets: Vec<f32> = sys.targets.b.iter().map(|&v| v as f32).collect();
         targets.extend(sys.target_edges.iter().map(|&v| v as f32));
-        LargeShape { n_agents: sys.n_agents(), dim: sys.dim(), n_edges: sys.graph.n_edges(), graph, n_hubs, n_segments, targets, n_eps }
+        LargeShape {
+            n_agents: sys.n_agents(),
+            dim: sys.dim(),
+            n_edges: sys.graph.n_edges(),
+            graph,
+            n_hubs,
+            n_segments,
+            targets,
+            n_eps,
+        }
     }
 
     /// Offsets in [`LargeShape::graph`] of `edge_i`, `edge_j`, the CSR offsets and the CSR
@@ -299,7 +331,12 @@ fn is_hub_degree(degree: u32) -> bool {
 }
 
 fn hub_segments(csr_offsets: &[u32]) -> HubSegments {
-    let mut h = HubSegments { agent: vec![], first_segment: vec![], segment_agent: vec![], segment_begin: vec![] };
+    let mut h = HubSegments {
+        agent: vec![],
+        first_segment: vec![],
+        segment_agent: vec![],
+        segment_begin: vec![],
+    };
     for (i, w) in csr_offsets.windows(2).enumerate() {
         if is_hub_degree(w[1] - w[0]) {
             h.agent.push(i as u32);
@@ -362,7 +399,10 @@ mod tests {
         assert_eq!(&sh.graph[hs..hs + 2], &[0, 3]);
         assert_eq!(&sh.graph[sa..sa + 3], &[0, 0, 0]);
         let first = sh.graph[co];
-        assert_eq!(&sh.graph[sb..sb + 3], &[first, first + HUB_SEGMENT as u32, first + 2 * HUB_SEGMENT as u32]);
+        assert_eq!(
+            &sh.graph[sb..sb + 3],
+            &[first, first + HUB_SEGMENT as u32, first + 2 * HUB_SEGMENT as u32]
+        );
         assert!(sh.is_hub(0) && !sh.is_hub(1));
         assert_eq!(sh.scratch_per_path(), 2 * (2 * HUB_SEGMENT + 88 + 3) * 2);
 
@@ -395,7 +435,10 @@ mod tests {
         assert!(!sh.is_hub(0) && sh.is_hub(300));
         let [ha, hs, sa, _] = sh.hub_offsets();
         assert_eq!((sh.n_hubs, sh.n_segments), (1, 2));
-        assert_eq!((sh.graph[ha], &sh.graph[hs..hs + 2], &sh.graph[sa..sa + 2]), (300, &[0u32, 2][..], &[300u32, 300][..]));
+        assert_eq!(
+            (sh.graph[ha], &sh.graph[hs..hs + 2], &sh.graph[sa..sa + 2]),
+            (300, &[0u32, 2][..], &[300u32, 300][..])
+        );
     }
 
     /// A threshold below the smallest normal `f32` is refused on the `f32` backends; the
@@ -404,7 +447,8 @@ mod tests {
     /// below it).
     #[test]
     fn thresholds_decide_phi_below_eps_as_f64_does_and_subnormal_ones_are_refused() {
-        let with_eps = |eps: Vec<f64>| Scenario { eps, t_end: 1.0, ..Scenario::default() }.resolve().unwrap();
+        let with_eps =
+            |eps: Vec<f64>| Scenario { eps, t_end: 1.0, ..Scenario::default() }.resolve().unwrap();
         let e = check_fits_f32(&with_eps(vec![0.1, 1e-39])).unwrap_err();
         assert!(e.is_bad_input(), "{e}");
         assert!(
@@ -423,9 +467,13 @@ mod tests {
 
     #[test]
     fn targets_beyond_f32_are_refused_not_a_panic() {
-        let res = Scenario { targets: "polygon:1e39".parse().unwrap(), init: "gaussian:1".parse().unwrap(), ..Scenario::default() }
-            .resolve()
-            .unwrap();
+        let res = Scenario {
+            targets: "polygon:1e39".parse().unwrap(),
+            init: "gaussian:1".parse().unwrap(),
+            ..Scenario::default()
+        }
+        .resolve()
+        .unwrap();
         let e = check_fits_f32(&res).unwrap_err();
         assert!(e.is_bad_input() && e.to_string().contains("--targets"), "{e}");
         let ok = Scenario::default().resolve().unwrap();
@@ -438,8 +486,13 @@ mod tests {
     #[test]
     fn edges_whose_square_overflows_f32_are_refused() {
         let check = |targets: &str, init: &str| {
-            let s =
-                Scenario { targets: targets.parse().unwrap(), init: init.parse().unwrap(), t_end: 1.0, paths: 16, ..Scenario::default() };
+            let s = Scenario {
+                targets: targets.parse().unwrap(),
+                init: init.parse().unwrap(),
+                t_end: 1.0,
+                paths: 16,
+                ..Scenario::default()
+            };
             let res = s.resolve().unwrap();
             check_fits_f32(&res).map(|_| res).map_err(|e| {
                 assert!(e.is_bad_input(), "{e}");
@@ -468,7 +521,12 @@ mod tests {
         let a0 = dir.path().join("a0.txt");
         std::fs::write(&a0, "0 0\n0 1\n0 -1\n1e20 0\n-1e20 0\n").unwrap();
         let e = check("paper", &format!("file:{}", a0.display())).unwrap_err();
-        assert!(e.starts_with("invalid --init: a(0)'s edge 2 = (2, 3) is 1e20 long: its square does not fit"), "{e}");
+        assert!(
+            e.starts_with(
+                "invalid --init: a(0)'s edge 2 = (2, 3) is 1e20 long: its square does not fit"
+            ),
+            "{e}"
+        );
     }
 
     /// Φ(a(0)) past `f32` (which fails every path at once in the `f32` kernels, however far
@@ -477,7 +535,11 @@ mod tests {
     #[test]
     fn an_initial_phi_beyond_f32_is_refused() {
         let check = |targets: &str, init: &str| {
-            let s = Scenario { targets: targets.parse().unwrap(), init: init.parse().unwrap(), ..Scenario::default() };
+            let s = Scenario {
+                targets: targets.parse().unwrap(),
+                init: init.parse().unwrap(),
+                ..Scenario::default()
+            };
             check_fits_f32(&s.resolve().unwrap()).err().map(|e| {
                 assert!(e.is_bad_input() && e.to_string().starts_with("invalid --init: "), "{e}");
                 e.to_string()
@@ -488,8 +550,13 @@ mod tests {
         assert!(e.contains("Φ(a(0)) = 5e38 does not fit in single precision"), "{e}");
         // Gaussian: mean n(N−1)σ² = 8σ²; box: 8h²/3 (plus the paper targets' own spread).
         let e = check("paper", "gaussian:1e19").unwrap();
-        assert!(e.contains("gaussian σ = 1e19 gives a mean Φ(a(0)) of 8e38, which does not fit"), "{e}");
-        assert!(check("paper", "box:1.2e19").unwrap().contains("box half-width 1.2e19 gives a mean Φ(a(0)) of 3.84e38"));
+        assert!(
+            e.contains("gaussian σ = 1e19 gives a mean Φ(a(0)) of 8e38, which does not fit"),
+            "{e}"
+        );
+        assert!(check("paper", "box:1.2e19")
+            .unwrap()
+            .contains("box half-width 1.2e19 gives a mean Φ(a(0)) of 3.84e38"));
         for fine in [("polygon:5e18", "paper"), ("paper", "gaussian:6e18"), ("paper", "box:1e19")] {
             assert_eq!(check(fine.0, fine.1), None, "{fine:?}");
         }
@@ -510,13 +577,23 @@ mod tests {
         };
         let base = Scenario { t_end: 1.0, dt: 0.05, ..Scenario::default() };
         assert_eq!(field(Scenario { c2: past, ..base.clone() }).as_deref(), Some("invalid --c2"));
-        assert_eq!(field(Scenario { c2: past, schedule: Schedule::Log, ..base.clone() }).as_deref(), Some("invalid --c2"));
+        assert_eq!(
+            field(Scenario { c2: past, schedule: Schedule::Log, ..base.clone() }).as_deref(),
+            Some("invalid --c2")
+        );
         assert_eq!(field(Scenario { c1: past, ..base.clone() }).as_deref(), Some("invalid --c1"));
-        assert_eq!(field(Scenario { dt: past, t_end: 2.0 * past, ..base.clone() }).as_deref(), Some("invalid --dt"));
+        assert_eq!(
+            field(Scenario { dt: past, t_end: 2.0 * past, ..base.clone() }).as_deref(),
+            Some("invalid --dt")
+        );
         // Each step fits, the horizon does not.
-        assert_eq!(field(Scenario { dt: 1e30, t_end: 1e39, ..base.clone() }).as_deref(), Some("invalid --t-end"));
+        assert_eq!(
+            field(Scenario { dt: 1e30, t_end: 1e39, ..base.clone() }).as_deref(),
+            Some("invalid --t-end")
+        );
         // The log schedule's c2·t past f32 with c2 and T inside it.
-        let log_over = Scenario { c2: 1e30, t_end: 1e10, dt: 10.0, schedule: Schedule::Log, ..base.clone() };
+        let log_over =
+            Scenario { c2: 1e30, t_end: 1e10, dt: 10.0, schedule: Schedule::Log, ..base.clone() };
         assert_eq!(field(log_over.clone()).as_deref(), Some("invalid --c2"));
         // The same c2 and T with exp: exp(−c2·t) is 0 there in any precision.
         assert_eq!(field(Scenario { schedule: Schedule::Exp, ..log_over }), None);

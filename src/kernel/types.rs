@@ -88,7 +88,13 @@ const _: () = assert!(CUT_SHORT > 1);
 impl PathStats {
     /// The state of a path before its first step.
     pub fn fresh() -> Self {
-        PathStats { min_edge: f32::MAX, failed: 0, near_collision_steps: 0, final_step: 0, hit_step: [NEVER; 8] }
+        PathStats {
+            min_edge: f32::MAX,
+            failed: 0,
+            near_collision_steps: 0,
+            final_step: 0,
+            hit_step: [NEVER; 8],
+        }
     }
 }
 

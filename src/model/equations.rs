@@ -95,7 +95,14 @@ pub fn noise_amplitude_lambda(sigma_t: f64, d: &Vector3<f64>) -> f64 {
 /// `a_i ← a_i + Σ_j (u_ij dt + λ_ij √dt ξ_ij)(a_i − a_j)`, with one standard normal
 /// `xi[e]` per edge, shared by both ends (so the centroid never moves). Every increment
 /// is computed from the state at `t`. `scratch` has the length of `a`.
-pub fn sgs_euler_maruyama_step(sys: &System, a: &mut [f64], t: f64, dt: f64, xi: &[f64], scratch: &mut [f64]) {
+pub fn sgs_euler_maruyama_step(
+    sys: &System,
+    a: &mut [f64],
+    t: f64,
+    dt: f64,
+    xi: &[f64],
+    scratch: &mut [f64],
+) {
     let dim = sys.dim();
     let sigma_t = sys.cooling.sigma(t);
     let sqrt_dt = dt.sqrt();
@@ -115,7 +122,16 @@ pub fn sgs_euler_maruyama_step(sys: &System, a: &mut [f64], t: f64, dt: f64, xi:
 /// the noise term is the Euler–Maruyama one, `g(a)·ΔW`. `f0` and `f1` have the length of `a`.
 // One argument per buffer, as the kernels' twins have them.
 #[allow(clippy::too_many_arguments)]
-pub fn sgs_heun_step(sys: &System, a: &mut [f64], t: f64, dt: f64, xi: &[f64], scratch: &mut [f64], f0: &mut [f64], f1: &mut [f64]) {
+pub fn sgs_heun_step(
+    sys: &System,
+    a: &mut [f64],
+    t: f64,
+    dt: f64,
+    xi: &[f64],
+    scratch: &mut [f64],
+    f0: &mut [f64],
+    f1: &mut [f64],
+) {
     model_drift(sys, a, f0);
     sgs_euler_maruyama_step(sys, a, t, dt, xi, scratch);
     model_drift(sys, a, f1);
@@ -214,7 +230,9 @@ mod tests {
             a
         };
         let exact = run(1e-4, true);
-        let err = |h, heun| run(h, heun).iter().zip(&exact).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        let err = |h, heun| {
+            run(h, heun).iter().zip(&exact).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+        };
         let heun_ratio = err(0.02, true) / err(0.01, true);
         let em_ratio = err(0.02, false) / err(0.01, false);
         assert!((3.5..4.5).contains(&heun_ratio), "Heun error ratio {heun_ratio}");

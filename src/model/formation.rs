@@ -16,10 +16,12 @@ use rand_distr::StandardNormal;
 use std::path::Path;
 
 /// The paper's targets b_1..b_5 in R² (Section 4, "Examples").
-pub const PAPER_TARGETS: [[f64; 2]; 5] = [[0.0, 0.0], [-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]];
+pub const PAPER_TARGETS: [[f64; 2]; 5] =
+    [[0.0, 0.0], [-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]];
 
 /// The paper's initial condition a_1(0)..a_5(0) (eq. INIT1).
-pub const PAPER_INIT1: [[f64; 2]; 5] = [[1.0, 2.0], [-2.0, -1.0], [1.0, -1.0], [3.0, -2.0], [-3.0, 2.0]];
+pub const PAPER_INIT1: [[f64; 2]; 5] =
+    [[1.0, 2.0], [-2.0, -1.0], [1.0, -1.0], [3.0, -2.0], [-3.0, 2.0]];
 
 /// How the targets are chosen.
 #[derive(Clone, Debug, PartialEq)]
@@ -68,12 +70,22 @@ pub enum InitSpec {
 crate::serde_via_str!(TargetSpec);
 crate::serde_via_str!(InitSpec);
 
-fn parse_param(field: &str, spec: &str, value: Option<&str>, default: f64, allowed: &str) -> Result<f64> {
+fn parse_param(
+    field: &str,
+    spec: &str,
+    value: Option<&str>,
+    default: f64,
+    allowed: &str,
+) -> Result<f64> {
     match value {
         None => Ok(default),
         Some(v) => match v.parse::<f64>() {
             Ok(x) if x.is_finite() && x > 0.0 => Ok(x),
-            _ => Err(Error::invalid(field, format!("'{v}' in '{spec}' is not a positive finite number"), allowed)),
+            _ => Err(Error::invalid(
+                field,
+                format!("'{v}' in '{spec}' is not a positive finite number"),
+                allowed,
+            )),
         },
     }
 }
@@ -88,9 +100,15 @@ impl std::str::FromStr for TargetSpec {
         };
         match head {
             "paper" if tail.is_none() => Ok(TargetSpec::Paper),
-            "polygon" => Ok(TargetSpec::Polygon { radius: parse_param("--targets", s, tail, 1.0, ALLOWED)? }),
-            "random" => Ok(TargetSpec::Random { scale: parse_param("--targets", s, tail, 1.0, ALLOWED)? }),
-            "file" if tail.is_some_and(|t| !t.is_empty()) => Ok(TargetSpec::File { path: tail.unwrap_or_default().to_string() }),
+            "polygon" => {
+                Ok(TargetSpec::Polygon { radius: parse_param("--targets", s, tail, 1.0, ALLOWED)? })
+            }
+            "random" => {
+                Ok(TargetSpec::Random { scale: parse_param("--targets", s, tail, 1.0, ALLOWED)? })
+            }
+            "file" if tail.is_some_and(|t| !t.is_empty()) => {
+                Ok(TargetSpec::File { path: tail.unwrap_or_default().to_string() })
+            }
             _ => Err(Error::invalid("--targets", format!("unknown targets '{s}'"), ALLOWED)),
         }
     }
@@ -117,9 +135,13 @@ impl std::str::FromStr for InitSpec {
         };
         match head {
             "paper" if tail.is_none() => Ok(InitSpec::Paper),
-            "gaussian" => Ok(InitSpec::Gaussian { sigma: parse_param("--init", s, tail, 0.5, ALLOWED)? }),
+            "gaussian" => {
+                Ok(InitSpec::Gaussian { sigma: parse_param("--init", s, tail, 0.5, ALLOWED)? })
+            }
             "box" => Ok(InitSpec::Box { half: parse_param("--init", s, tail, 2.0, ALLOWED)? }),
-            "file" if tail.is_some_and(|t| !t.is_empty()) => Ok(InitSpec::File { path: tail.unwrap_or_default().to_string() }),
+            "file" if tail.is_some_and(|t| !t.is_empty()) => {
+                Ok(InitSpec::File { path: tail.unwrap_or_default().to_string() })
+            }
             _ => Err(Error::invalid("--init", format!("unknown initial condition '{s}'"), ALLOWED)),
         }
     }
@@ -137,14 +159,30 @@ impl std::fmt::Display for InitSpec {
 }
 
 /// Reads N rows of `dim` finite numbers (whitespace separated, `#` comments).
-pub fn read_positions(field: &str, path: &Path, n_agents: Option<usize>, dim: Option<usize>) -> Result<Vec<Vec<f64>>> {
+pub fn read_positions(
+    field: &str,
+    path: &Path,
+    n_agents: Option<usize>,
+    dim: Option<usize>,
+) -> Result<Vec<Vec<f64>>> {
     let text = crate::error::read_text(field, path)?;
     parse_positions(field, &text, path, n_agents, dim)
 }
 
 /// Parses the text of a positions file (see [`read_positions`]).
-pub fn parse_positions(field: &str, text: &str, path: &Path, n_agents: Option<usize>, dim: Option<usize>) -> Result<Vec<Vec<f64>>> {
-    let bad = |line: usize, problem: String| Error::FileContent { field: field.into(), path: path.to_path_buf(), line, problem };
+pub fn parse_positions(
+    field: &str,
+    text: &str,
+    path: &Path,
+    n_agents: Option<usize>,
+    dim: Option<usize>,
+) -> Result<Vec<Vec<f64>>> {
+    let bad = |line: usize, problem: String| Error::FileContent {
+        field: field.into(),
+        path: path.to_path_buf(),
+        line,
+        problem,
+    };
     let mut rows: Vec<Vec<f64>> = Vec::new();
     for (k, raw) in text.lines().enumerate() {
         let line = raw.split('#').next().unwrap_or("").trim();
@@ -160,7 +198,10 @@ pub fn parse_positions(field: &str, text: &str, path: &Path, n_agents: Option<us
         }
         let want = dim.or(rows.first().map(Vec::len)).unwrap_or(row.len());
         if row.len() != want {
-            return Err(bad(k + 1, format!("{} coordinate(s) where the dimension is {want}", row.len())));
+            return Err(bad(
+                k + 1,
+                format!("{} coordinate(s) where the dimension is {want}", row.len()),
+            ));
         }
         if !(1..=3).contains(&row.len()) {
             return Err(bad(k + 1, format!("dimension {} (allowed: 1, 2 or 3)", row.len())));
@@ -172,7 +213,10 @@ pub fn parse_positions(field: &str, text: &str, path: &Path, n_agents: Option<us
     }
     if let Some(n) = n_agents {
         if rows.len() != n {
-            return Err(bad(0, format!("{} agents in the file where the graph has {n}", rows.len())));
+            return Err(bad(
+                0,
+                format!("{} agents in the file where the graph has {n}", rows.len()),
+            ));
         }
     }
     Ok(rows)
@@ -213,14 +257,22 @@ fn check_dim(dim: usize) -> Result<()> {
 
 impl Targets {
     /// Builds the targets for `n_agents` agents in dimension `dim` (`None`: the spec's own).
-    pub fn build(spec: &TargetSpec, n_agents: usize, dim: Option<usize>, seed: u64) -> Result<Self> {
+    pub fn build(
+        spec: &TargetSpec,
+        n_agents: usize,
+        dim: Option<usize>,
+        seed: u64,
+    ) -> Result<Self> {
         let n = n_agents;
         match spec {
             TargetSpec::Paper => {
                 if n != 5 || dim.is_some_and(|d| d != 2) {
                     return Err(Error::invalid(
                         "--targets",
-                        format!("the paper's targets are 5 agents in 2-D, not {n} agents in {}-D", dim.unwrap_or(2)),
+                        format!(
+                            "the paper's targets are 5 agents in 2-D, not {n} agents in {}-D",
+                            dim.unwrap_or(2)
+                        ),
                         "--agents 5 --dim 2 with --targets paper, or polygon/random/file",
                     ));
                 }
@@ -228,7 +280,11 @@ impl Targets {
             }
             TargetSpec::Polygon { radius } => {
                 if dim.is_some_and(|d| d != 2) {
-                    return Err(Error::invalid("--targets", "polygon targets are planar", "--dim 2 with polygon"));
+                    return Err(Error::invalid(
+                        "--targets",
+                        "polygon targets are planar",
+                        "--dim 2 with polygon",
+                    ));
                 }
                 let b = (0..n)
                     .flat_map(|k| {
@@ -242,7 +298,8 @@ impl Targets {
                 let d = dim.unwrap_or(2);
                 check_dim(d)?;
                 let mut r = rng::PhiloxRng::new(seed, 0, rng::STREAM_TARGETS);
-                let mut b: Vec<f64> = (0..n * d).map(|_| scale * r.sample::<f64, _>(StandardNormal)).collect();
+                let mut b: Vec<f64> =
+                    (0..n * d).map(|_| scale * r.sample::<f64, _>(StandardNormal)).collect();
                 shift_centroid(&mut b, d, &vec![0.0; d]);
                 Ok(Targets { dim: d, b })
             }
@@ -295,8 +352,12 @@ impl InitialCondition {
                 Ok(InitialCondition::Fixed(a))
             }
             // Specs parsed from text are positive already; a sweep's --init-spread is not.
-            InitSpec::Gaussian { sigma } => Ok(InitialCondition::Gaussian { sigma: spread("σ of gaussian", *sigma)? }),
-            InitSpec::Box { half } => Ok(InitialCondition::Box { half: spread("half-width of box", *half)? }),
+            InitSpec::Gaussian { sigma } => {
+                Ok(InitialCondition::Gaussian { sigma: spread("σ of gaussian", *sigma)? })
+            }
+            InitSpec::Box { half } => {
+                Ok(InitialCondition::Box { half: spread("half-width of box", *half)? })
+            }
             InitSpec::File { path } => {
                 let rows = read_positions("--init", Path::new(path), Some(n), Some(d))?;
                 let mut a: Vec<f64> = rows.into_iter().flatten().collect();
@@ -322,7 +383,8 @@ impl InitialCondition {
             InitialCondition::Gaussian { sigma } => spread_terms * sigma * sigma,
             InitialCondition::Box { half } => {
                 let tc = centroid(&targets.b, d);
-                let about_centroid: f64 = targets.b.iter().enumerate().map(|(k, b)| (b - tc[k % d]).powi(2)).sum();
+                let about_centroid: f64 =
+                    targets.b.iter().enumerate().map(|(k, b)| (b - tc[k % d]).powi(2)).sum();
                 about_centroid + spread_terms * half * half / 3.0
             }
         }
@@ -335,13 +397,18 @@ impl InitialCondition {
             InitialCondition::Fixed(a) => a.clone(),
             InitialCondition::Gaussian { sigma } => {
                 let mut r = rng::PhiloxRng::new(seed, path, rng::STREAM_INIT);
-                let mut a: Vec<f64> = targets.b.iter().map(|b| b + sigma * r.sample::<f64, _>(StandardNormal)).collect();
+                let mut a: Vec<f64> = targets
+                    .b
+                    .iter()
+                    .map(|b| b + sigma * r.sample::<f64, _>(StandardNormal))
+                    .collect();
                 shift_centroid(&mut a, d, &centroid(&targets.b, d));
                 a
             }
             InitialCondition::Box { half } => {
                 let mut r = rng::PhiloxRng::new(seed, path, rng::STREAM_INIT);
-                let box_ = Uniform::new_inclusive(-half, *half).expect("half > 0 and finite, checked in build()");
+                let box_ = Uniform::new_inclusive(-half, *half)
+                    .expect("half > 0 and finite, checked in build()");
                 let mut a: Vec<f64> = (0..targets.b.len()).map(|_| r.sample(box_)).collect();
                 shift_centroid(&mut a, d, &centroid(&targets.b, d));
                 a
@@ -408,12 +475,16 @@ mod tests {
         let t = Targets::build(&TargetSpec::Paper, 5, None, 0).unwrap();
         for spec in [InitSpec::Gaussian { sigma: 0.7 }, InitSpec::Box { half: 3.0 }] {
             let init = InitialCondition::build(&spec, &t, false).unwrap();
-            let phis: Vec<f64> = (0..20_000).map(|p| lyapunov_phi(&init.sample(&t, 5, p), &t.b)).collect();
+            let phis: Vec<f64> =
+                (0..20_000).map(|p| lyapunov_phi(&init.sample(&t, 5, p), &t.b)).collect();
             let n = phis.len() as f64;
             let mean = phis.iter().sum::<f64>() / n;
             let se = (phis.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0) / n).sqrt();
             let want = init.mean_initial_phi(&t);
-            assert!((mean - want).abs() < 4.0 * se, "{spec:?}: sampled {mean} ± {se}, formula {want}");
+            assert!(
+                (mean - want).abs() < 4.0 * se,
+                "{spec:?}: sampled {mean} ± {se}, formula {want}"
+            );
         }
         let fixed = InitialCondition::build(&InitSpec::Paper, &t, false).unwrap();
         assert_eq!(fixed.mean_initial_phi(&t), lyapunov_phi(&fixed.sample(&t, 0, 0), &t.b));
@@ -430,7 +501,8 @@ mod tests {
     #[test]
     fn random_initial_conditions_share_the_target_centroid() {
         let t = Targets::build(&TargetSpec::Random { scale: 2.0 }, 7, Some(3), 9).unwrap();
-        for init in [InitialCondition::Gaussian { sigma: 0.7 }, InitialCondition::Box { half: 3.0 }] {
+        for init in [InitialCondition::Gaussian { sigma: 0.7 }, InitialCondition::Box { half: 3.0 }]
+        {
             let a = init.sample(&t, 5, 11);
             let (ca, cb) = (centroid(&a, 3), centroid(&t.b, 3));
             for k in 0..3 {
@@ -447,7 +519,12 @@ mod tests {
         let mut a: Vec<f64> = PAPER_INIT1.iter().flatten().copied().collect();
         a[0] += 0.5;
         let e = check_or_recentre("--init", &mut a.clone(), &t, false).unwrap_err();
-        assert!(e.to_string().contains("the centroid of a(0) is (0.1, 0), 0.1 away from the target centroid (0, 0)"), "{e}");
+        assert!(
+            e.to_string().contains(
+                "the centroid of a(0) is (0.1, 0), 0.1 away from the target centroid (0, 0)"
+            ),
+            "{e}"
+        );
         check_or_recentre("--init", &mut a, &t, true).unwrap();
         assert!(centroid(&a, 2).iter().all(|c| c.abs() < 1e-12));
     }
@@ -458,8 +535,12 @@ mod tests {
     fn the_centroid_check_allows_the_rounding_of_large_targets() {
         for radius in [1e5, 1e9, 1e19] {
             let t = Targets::build(&TargetSpec::Polygon { radius }, 5, None, 0).unwrap();
-            assert!(centroid(&t.b, 2).iter().any(|&c| c != 0.0), "radius {radius}: the centroid rounds to exactly 0");
-            InitialCondition::build(&InitSpec::Paper, &t, false).unwrap_or_else(|e| panic!("radius {radius}: {e}"));
+            assert!(
+                centroid(&t.b, 2).iter().any(|&c| c != 0.0),
+                "radius {radius}: the centroid rounds to exactly 0"
+            );
+            InitialCondition::build(&InitSpec::Paper, &t, false)
+                .unwrap_or_else(|e| panic!("radius {radius}: {e}"));
             let mut off: Vec<f64> = PAPER_INIT1.iter().flatten().copied().collect();
             off[0] += 5.0 * radius * 1e-6;
             assert!(check_or_recentre("--init", &mut off, &t, false).is_err(), "radius {radius}");
@@ -480,7 +561,10 @@ mod tests {
 
     #[test]
     fn specs_parse() {
-        assert_eq!("gaussian:0.25".parse::<InitSpec>().unwrap(), InitSpec::Gaussian { sigma: 0.25 });
+        assert_eq!(
+            "gaussian:0.25".parse::<InitSpec>().unwrap(),
+            InitSpec::Gaussian { sigma: 0.25 }
+        );
         assert_eq!("polygon".parse::<TargetSpec>().unwrap(), TargetSpec::Polygon { radius: 1.0 });
         assert!("gaussian:-1".parse::<InitSpec>().is_err());
         assert!("blob".parse::<TargetSpec>().is_err());

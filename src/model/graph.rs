@@ -88,7 +88,9 @@ impl GraphSpec {
     /// Builds the graph on `n_agents` vertices; `seed` drives the random tree.
     /// A file graph takes its size from the file and checks it against `n_agents` when given.
     pub fn build(&self, n_agents: Option<usize>, seed: u64) -> Result<Graph> {
-        let need = |n: Option<usize>| n.ok_or_else(|| Error::invalid("--agents", "missing", "an integer N ≥ 2"));
+        let need = |n: Option<usize>| {
+            n.ok_or_else(|| Error::invalid("--agents", "missing", "an integer N ≥ 2"))
+        };
         match self {
             GraphSpec::Star => Graph::star(need(n_agents)?),
             GraphSpec::Circle => Graph::circle(need(n_agents)?),
@@ -135,10 +137,18 @@ pub const MAX_AGENTS: usize = 1 << 24;
 
 fn check_size(n: usize, min: usize, what: &str) -> Result<()> {
     if n < min {
-        return Err(Error::invalid("--agents", format!("{} for a {what}", crate::error::counted(n as u64, "agent")), format!("N ≥ {min}")));
+        return Err(Error::invalid(
+            "--agents",
+            format!("{} for a {what}", crate::error::counted(n as u64, "agent")),
+            format!("N ≥ {min}"),
+        ));
     }
     if n > MAX_AGENTS {
-        return Err(Error::invalid("--agents", format!("{n} agents"), format!("at most {MAX_AGENTS}")));
+        return Err(Error::invalid(
+            "--agents",
+            format!("{n} agents"),
+            format!("at most {MAX_AGENTS}"),
+        ));
     }
     Ok(())
 }
@@ -151,7 +161,9 @@ impl Graph {
         let g = Graph { n_agents, edges, name: name.into() };
         match g.problem() {
             None => Ok(g),
-            Some(GraphProblem { problem, allowed, .. }) => Err(Error::invalid("--graph", problem, allowed)),
+            Some(GraphProblem { problem, allowed, .. }) => {
+                Err(Error::invalid("--graph", problem, allowed))
+            }
         }
     }
 
@@ -162,7 +174,9 @@ impl Graph {
         let n_agents = self.n_agents;
         let mut seen = std::collections::HashMap::with_capacity(self.edges.len());
         for (k, &(i, j)) in self.edges.iter().enumerate() {
-            let at = |problem: String, allowed: String| Some(GraphProblem { edge: Some(k), problem, allowed });
+            let at = |problem: String, allowed: String| {
+                Some(GraphProblem { edge: Some(k), problem, allowed })
+            };
             if i as usize >= n_agents || j as usize >= n_agents {
                 return at(
                     format!("edge {k} = ({i}, {j}) has an index out of range"),
@@ -170,7 +184,10 @@ impl Graph {
                 );
             }
             if i == j {
-                return at(format!("edge {k} = ({i}, {j}) is a self-loop"), "edges between two different agents".into());
+                return at(
+                    format!("edge {k} = ({i}, {j}) is a self-loop"),
+                    "edges between two different agents".into(),
+                );
             }
             if let Some(first) = seen.insert((i.min(j), i.max(j)), k) {
                 return at(
@@ -181,11 +198,20 @@ impl Graph {
         }
         let components = self.components();
         if components.len() > 1 {
-            let shown: Vec<String> = components.iter().take(4).map(|c| describe_component(c)).collect();
-            let more = if components.len() > 4 { format!(" and {} more", components.len() - 4) } else { String::new() };
+            let shown: Vec<String> =
+                components.iter().take(4).map(|c| describe_component(c)).collect();
+            let more = if components.len() > 4 {
+                format!(" and {} more", components.len() - 4)
+            } else {
+                String::new()
+            };
             return Some(GraphProblem {
                 edge: None,
-                problem: format!("the graph is disconnected: {} components, {}{more}", components.len(), shown.join(", ")),
+                problem: format!(
+                    "the graph is disconnected: {} components, {}{more}",
+                    components.len(),
+                    shown.join(", ")
+                ),
                 allowed: "a connected graph".into(),
             });
         }
@@ -281,7 +307,12 @@ impl Graph {
 
     /// Parses the text of an edge-list file (see [`Graph::from_edge_list_file`]).
     pub fn parse_edge_list(text: &str, path: &Path) -> Result<Self> {
-        let bad = |line: usize, problem: String| Error::FileContent { field: "--graph".into(), path: path.to_path_buf(), line, problem };
+        let bad = |line: usize, problem: String| Error::FileContent {
+            field: "--graph".into(),
+            path: path.to_path_buf(),
+            line,
+            problem,
+        };
         let mut edges = Vec::new();
         let mut lines = Vec::new();
         for (k, raw) in text.lines().enumerate() {
@@ -291,16 +322,28 @@ impl Graph {
             }
             let fields: Vec<&str> = line.split_whitespace().collect();
             if fields.len() != 2 {
-                return Err(bad(k + 1, format!("expected two agent indices `i j`, found {} field(s)", fields.len())));
+                return Err(bad(
+                    k + 1,
+                    format!("expected two agent indices `i j`, found {} field(s)", fields.len()),
+                ));
             }
             // An index in digits but past the largest system is named on its line, not as
             // "not an integer" (nor only later, as too many agents on no line).
-            let too_large = |s: &str| bad(k + 1, format!("agent index {s} is too large (allowed: 0 ..= {})", MAX_AGENTS - 1));
+            let too_large = |s: &str| {
+                bad(
+                    k + 1,
+                    format!("agent index {s} is too large (allowed: 0 ..= {})", MAX_AGENTS - 1),
+                )
+            };
             let idx = |s: &str| match s.parse::<u64>() {
                 Ok(i) if i < MAX_AGENTS as u64 => Ok(i as u32),
                 Ok(_) => Err(too_large(s)),
-                Err(_) if !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit()) => Err(too_large(s)),
-                Err(_) => Err(bad(k + 1, format!("'{s}' is not a non-negative integer agent index"))),
+                Err(_) if !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit()) => {
+                    Err(too_large(s))
+                }
+                Err(_) => {
+                    Err(bad(k + 1, format!("'{s}' is not a non-negative integer agent index")))
+                }
             };
             edges.push((idx(fields[0])?, idx(fields[1])?));
             lines.push(k + 1);
@@ -310,7 +353,9 @@ impl Graph {
         }
         let n = edges.iter().map(|&(i, j)| i.max(j)).max().unwrap_or(0) as usize + 1;
         check_size(n, 2, "graph").map_err(|e| match e {
-            Error::Invalid { problem, allowed, .. } => bad(0, format!("the largest agent index makes {problem} (allowed: {allowed})")),
+            Error::Invalid { problem, allowed, .. } => {
+                bad(0, format!("the largest agent index makes {problem} (allowed: {allowed})"))
+            }
             other => other,
         })?;
         let g = Graph { n_agents: n, edges, name: format!("file:{}", path.display()) };
@@ -393,12 +438,27 @@ mod tests {
     #[test]
     fn rejects_bad_graphs() {
         assert!(Graph::new(3, vec![(0, 1)], "x").unwrap_err().to_string().contains("disconnected"));
-        assert!(Graph::new(3, vec![(0, 1), (1, 1)], "x").unwrap_err().to_string().contains("self-loop"));
-        assert!(Graph::new(3, vec![(0, 1), (1, 0), (1, 2)], "x").unwrap_err().to_string().contains("twice"));
-        assert!(Graph::new(3, vec![(0, 1), (1, 3)], "x").unwrap_err().to_string().contains("out of range"));
+        assert!(Graph::new(3, vec![(0, 1), (1, 1)], "x")
+            .unwrap_err()
+            .to_string()
+            .contains("self-loop"));
+        assert!(Graph::new(3, vec![(0, 1), (1, 0), (1, 2)], "x")
+            .unwrap_err()
+            .to_string()
+            .contains("twice"));
+        assert!(Graph::new(3, vec![(0, 1), (1, 3)], "x")
+            .unwrap_err()
+            .to_string()
+            .contains("out of range"));
         // Too few agents, said in words ("1 agent", "2 agents").
-        assert_eq!(Graph::star(1).unwrap_err().to_string(), "invalid --agents: 1 agent for a star (allowed: N ≥ 2)");
-        assert_eq!(Graph::circle(2).unwrap_err().to_string(), "invalid --agents: 2 agents for a circle (allowed: N ≥ 3)");
+        assert_eq!(
+            Graph::star(1).unwrap_err().to_string(),
+            "invalid --agents: 1 agent for a star (allowed: N ≥ 2)"
+        );
+        assert_eq!(
+            Graph::circle(2).unwrap_err().to_string(),
+            "invalid --agents: 2 agents for a circle (allowed: N ≥ 3)"
+        );
         assert!("ring".parse::<GraphSpec>().is_err());
     }
 
@@ -441,7 +501,10 @@ mod tests {
         assert!(e.contains("two agent indices"), "{e}");
         for big in ["16777216", "4294967296", "99999999999999999999999"] {
             let e = Graph::parse_edge_list(&format!("0 1\n1 {big}\n"), p).unwrap_err().to_string();
-            assert!(e.contains("line 2") && e.contains("too large") && e.contains("0 ..= 16777215"), "{e}");
+            assert!(
+                e.contains("line 2") && e.contains("too large") && e.contains("0 ..= 16777215"),
+                "{e}"
+            );
         }
     }
 }

@@ -21,12 +21,17 @@ use crate::error::{Error, Result};
 macro_rules! serde_via_str {
     ($t:ty) => {
         impl serde::Serialize for $t {
-            fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+            fn serialize<S: serde::Serializer>(
+                &self,
+                s: S,
+            ) -> std::result::Result<S::Ok, S::Error> {
                 s.collect_str(self)
             }
         }
         impl<'de> serde::Deserialize<'de> for $t {
-            fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+            fn deserialize<D: serde::Deserializer<'de>>(
+                d: D,
+            ) -> std::result::Result<Self, D::Error> {
                 let s = <String as serde::Deserialize>::deserialize(d)?;
                 s.parse().map_err(serde::de::Error::custom)
             }
@@ -53,7 +58,11 @@ impl System {
         if graph.n_agents() != targets.n_agents() {
             return Err(Error::invalid(
                 "--targets",
-                format!("{} targets for a graph of {} agents", targets.n_agents(), graph.n_agents()),
+                format!(
+                    "{} targets for a graph of {} agents",
+                    targets.n_agents(),
+                    graph.n_agents()
+                ),
                 "one target per agent",
             ));
         }
@@ -88,7 +97,9 @@ impl System {
     /// λ_ij = σ(t)/|a_i − a_j| (eq. LAMBDA) grows without bound on the way.
     pub fn coincident_target_edges(&self) -> Vec<usize> {
         let d = self.dim();
-        (0..self.graph.n_edges()).filter(|&e| self.target_edges[e * d..(e + 1) * d].iter().all(|&x| x == 0.0)).collect()
+        (0..self.graph.n_edges())
+            .filter(|&e| self.target_edges[e * d..(e + 1) * d].iter().all(|&x| x == 0.0))
+            .collect()
     }
 
     /// The edges whose two agents are at one point in the configuration `a` (a_i = a_j),
@@ -98,7 +109,10 @@ impl System {
         let d = self.dim();
         let edges = self.graph.edges();
         (0..edges.len())
-            .filter(|&e| equations::edge_vector(a, d, edges[e].0 as usize, edges[e].1 as usize) == nalgebra::Vector3::zeros())
+            .filter(|&e| {
+                equations::edge_vector(a, d, edges[e].0 as usize, edges[e].1 as usize)
+                    == nalgebra::Vector3::zeros()
+            })
             .collect()
     }
 }

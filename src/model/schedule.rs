@@ -68,7 +68,11 @@ impl Cooling {
     pub fn validate(&self) -> Result<()> {
         for (field, v) in [("--c1", self.c1), ("--c2", self.c2)] {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(Error::invalid(field, crate::error::show_num(v), "a finite number ≥ 0"));
+                return Err(Error::invalid(
+                    field,
+                    crate::error::show_num(v),
+                    "a finite number ≥ 0",
+                ));
             }
         }
         Ok(())

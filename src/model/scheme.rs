@@ -64,7 +64,8 @@ impl Scheme {
 
     /// The kernels' code: [`SCHEME_AVERAGED_NOISE`] | [`SCHEME_TRAPEZOIDAL_DRIFT`].
     pub fn code(self) -> u32 {
-        (self.averaged_noise() as u32) * SCHEME_AVERAGED_NOISE + (self.trapezoidal_drift() as u32) * SCHEME_TRAPEZOIDAL_DRIFT
+        (self.averaged_noise() as u32) * SCHEME_AVERAGED_NOISE
+            + (self.trapezoidal_drift() as u32) * SCHEME_TRAPEZOIDAL_DRIFT
     }
 
     /// Drift evaluations per step.

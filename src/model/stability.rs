@@ -89,9 +89,11 @@ fn dense_drift_matrix(sys: &System) -> DMatrix<f64> {
 /// quotient never exceeds λ_max).
 pub fn power_iteration_rate(sys: &System) -> f64 {
     let nc = sys.n_coords();
-    let iterations = (POWER_WORK / (sys.graph.n_edges() * sys.dim()).max(1)).clamp(50, POWER_ITERATIONS);
+    let iterations =
+        (POWER_WORK / (sys.graph.n_edges() * sys.dim()).max(1)).clamp(50, POWER_ITERATIONS);
     // Irrational steps of the golden ratio: no coordinate zero, no pattern the graph shares.
-    let mut x: Vec<f64> = (0..nc).map(|k| 0.5 + ((k as f64 + 1.0) * 0.618_033_988_749_895).fract()).collect();
+    let mut x: Vec<f64> =
+        (0..nc).map(|k| 0.5 + ((k as f64 + 1.0) * 0.618_033_988_749_895).fract()).collect();
     let mut y = vec![0.0; nc];
     let projections = target_edge_projections(sys);
     let mut rate = 0.0;
@@ -185,14 +187,20 @@ mod tests {
     use crate::model::{Cooling, Graph, Schedule, TargetSpec, Targets};
 
     fn system(graph: Graph, dim: usize, seed: u64) -> System {
-        let targets = Targets::build(&"random:3".parse().unwrap(), graph.n_agents(), Some(dim), seed).unwrap();
+        let targets =
+            Targets::build(&"random:3".parse().unwrap(), graph.n_agents(), Some(dim), seed)
+                .unwrap();
         System::new(graph, targets, Cooling::default()).unwrap()
     }
 
     /// The linearization is eq. (MODEL)'s drift near the targets: f(b + εx)/ε → −M x.
     #[test]
     fn the_linearized_drift_is_the_models_near_the_targets() {
-        for (graph, dim) in [(Graph::star(7).unwrap(), 2), (Graph::circle(9).unwrap(), 3), (Graph::complete(5).unwrap(), 1)] {
+        for (graph, dim) in [
+            (Graph::star(7).unwrap(), 2),
+            (Graph::circle(9).unwrap(), 3),
+            (Graph::complete(5).unwrap(), 1),
+        ] {
             let sys = system(graph, dim, 3);
             let nc = sys.n_coords();
             let x: Vec<f64> = (0..nc).map(|k| ((k * 7919) % 13) as f64 / 13.0 - 0.5).collect();
@@ -203,7 +211,12 @@ mod tests {
             model_drift(&sys, &a, &mut f);
             let scale = mx.iter().map(|v| v.abs()).fold(0.0, f64::max);
             for (got, want) in f.iter().zip(&mx) {
-                assert!((got / eps + want).abs() < 1e-5 * scale, "{}-D {}: {got:e}/ε against −{want:e}", dim, sys.graph.name());
+                assert!(
+                    (got / eps + want).abs() < 1e-5 * scale,
+                    "{}-D {}: {got:e}/ε against −{want:e}",
+                    dim,
+                    sys.graph.name()
+                );
             }
         }
     }
@@ -212,8 +225,17 @@ mod tests {
     /// limits (0.667 and 0.739) are thirteen times the paper's dt = 0.05.
     #[test]
     fn the_papers_examples_are_stable_at_their_step() {
-        let paper = |graph: Graph| System::new(graph, Targets::build(&TargetSpec::Paper, 5, None, 0).unwrap(), Cooling::default()).unwrap();
-        for (sys, want) in [(paper(Graph::star(5).unwrap()), 3.0), (paper(Graph::circle(5).unwrap()), 2.71)] {
+        let paper = |graph: Graph| {
+            System::new(
+                graph,
+                Targets::build(&TargetSpec::Paper, 5, None, 0).unwrap(),
+                Cooling::default(),
+            )
+            .unwrap()
+        };
+        for (sys, want) in
+            [(paper(Graph::star(5).unwrap()), 3.0), (paper(Graph::circle(5).unwrap()), 2.71)]
+        {
             let rate = largest_drift_rate(&sys);
             assert!((rate - want).abs() < 0.005, "{}: λ_max {rate}", sys.graph.name());
             assert_eq!(unstable_step_rate(&sys, 0.05), None);
@@ -224,12 +246,24 @@ mod tests {
     /// Power iteration finds the dense eigenvalue, and neither passes the bound 2·(largest degree).
     #[test]
     fn power_iteration_finds_the_largest_rate() {
-        for (graph, dim) in [(Graph::star(60).unwrap(), 2), (Graph::circle(40).unwrap(), 3), (Graph::random_tree(80, 5).unwrap(), 2)] {
+        for (graph, dim) in [
+            (Graph::star(60).unwrap(), 2),
+            (Graph::circle(40).unwrap(), 3),
+            (Graph::random_tree(80, 5).unwrap(), 2),
+        ] {
             let sys = system(graph, dim, 11);
             let exact = largest_drift_rate(&sys);
             let power = power_iteration_rate(&sys);
-            println!("{} in {dim}-D: λ_max {exact} (power iteration {power}, bound {})", sys.graph.name(), drift_rate_bound(&sys));
-            assert!(power <= exact * (1.0 + 1e-12) && power > exact * (1.0 - 1e-3), "{}: {power} against {exact}", sys.graph.name());
+            println!(
+                "{} in {dim}-D: λ_max {exact} (power iteration {power}, bound {})",
+                sys.graph.name(),
+                drift_rate_bound(&sys)
+            );
+            assert!(
+                power <= exact * (1.0 + 1e-12) && power > exact * (1.0 - 1e-3),
+                "{}: {power} against {exact}",
+                sys.graph.name()
+            );
             assert!(exact <= drift_rate_bound(&sys) * (1.0 + 1e-12));
         }
     }
@@ -239,10 +273,19 @@ mod tests {
     /// 0.97 of the limit bring Φ down, at 1.03 of it Φ grows a thousandfold and more.
     #[test]
     fn below_the_step_limit_paths_settle_and_above_it_they_leave() {
-        let sys = System { cooling: Cooling { schedule: Schedule::None, ..Cooling::default() }, ..system(Graph::star(30).unwrap(), 2, 2) };
+        let sys = System {
+            cooling: Cooling { schedule: Schedule::None, ..Cooling::default() },
+            ..system(Graph::star(30).unwrap(), 2, 2)
+        };
         let limit = 2.0 / largest_drift_rate(&sys);
         let nc = sys.n_coords();
-        let start: Vec<f64> = sys.targets.b.iter().enumerate().map(|(k, b)| b + 1e-4 * (((k * 31) % 7) as f64 - 3.0)).collect();
+        let start: Vec<f64> = sys
+            .targets
+            .b
+            .iter()
+            .enumerate()
+            .map(|(k, b)| b + 1e-4 * (((k * 31) % 7) as f64 - 3.0))
+            .collect();
         for heun in [false, true] {
             let run = |dt: f64| {
                 let mut a = start.clone();
@@ -252,7 +295,9 @@ mod tests {
                     if heun {
                         sgs_heun_step(&sys, &mut a, 0.0, dt, &xi, &mut s, &mut f0, &mut f1);
                     } else {
-                        crate::model::equations::sgs_euler_maruyama_step(&sys, &mut a, 0.0, dt, &xi, &mut s);
+                        crate::model::equations::sgs_euler_maruyama_step(
+                            &sys, &mut a, 0.0, dt, &xi, &mut s,
+                        );
                     }
                 }
                 lyapunov_phi(&a, &sys.targets.b)
@@ -262,7 +307,10 @@ mod tests {
             println!("heun {heun}: limit {limit:e}, Φ {phi0:e} → {below:e} below, {above:e} above");
             // Below, the fast modes die out (the slow ones, along the targets' null
             // directions, barely move in 400 steps); above, the fastest grows.
-            assert!(below < phi0 && above > 1e3 * phi0, "heun {heun}: Φ {phi0:e} → {below:e} / {above:e}");
+            assert!(
+                below < phi0 && above > 1e3 * phi0,
+                "heun {heun}: Φ {phi0:e} → {below:e} / {above:e}"
+            );
             assert_eq!(unstable_step_rate(&sys, 0.97 * limit), None);
             assert!(unstable_step_rate(&sys, 1.03 * limit).is_some());
         }

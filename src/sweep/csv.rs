@@ -43,7 +43,14 @@ fn num(x: f64) -> String {
 /// `unstable_step` whether the cell's dt is too long for its targets to hold
 /// ([`Resolved::unstable_step`]); `backend` is [`crate::report::BackendInfo::arithmetic`]
 /// of the backend that ran it.
-pub fn cell_rows(cell: usize, res: &Resolved, acc: &Accumulator, check: Option<&DtCheck>, backend: &str, wall_s: f64) -> Vec<String> {
+pub fn cell_rows(
+    cell: usize,
+    res: &Resolved,
+    acc: &Accumulator,
+    check: Option<&DtCheck>,
+    backend: &str,
+    wall_s: f64,
+) -> Vec<String> {
     let s = &res.scenario;
     let unstable = res.unstable_step().is_some();
     let fq = acc.final_quantiles();
@@ -90,8 +97,11 @@ pub fn cell_rows(cell: usize, res: &Resolved, acc: &Accumulator, check: Option<&
 
 /// The finished cells of an existing `sweep.csv`: (cell index, scenario hash, its rows).
 pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
-    let text =
-        std::fs::read_to_string(path).map_err(|source| Error::Read { field: "--resume".into(), path: path.to_path_buf(), err: source })?;
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
+        field: "--resume".into(),
+        path: path.to_path_buf(),
+        err: source,
+    })?;
     let mut lines = text.lines();
     let header = lines.next().unwrap_or("");
     let Some(columns) = columns_of_header(header) else {
@@ -99,7 +109,8 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
             field: "--resume".into(),
             path: path.to_path_buf(),
             line: 1,
-            problem: "not a sweep.csv of this version or an earlier one (its header differs)".into(),
+            problem: "not a sweep.csv of this version or an earlier one (its header differs)"
+                .into(),
         });
     };
     if !text.is_empty() && !text.ends_with('\n') {
@@ -114,8 +125,12 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
     let mut cells: Vec<CellRows> = Vec::new();
     let width = header.split(',').count();
     for (k, line) in lines.enumerate() {
-        let bad =
-            |problem: &str| Error::FileContent { field: "--resume".into(), path: path.to_path_buf(), line: k + 2, problem: problem.into() };
+        let bad = |problem: &str| Error::FileContent {
+            field: "--resume".into(),
+            path: path.to_path_buf(),
+            line: k + 2,
+            problem: problem.into(),
+        };
         let theirs: Vec<&str> = line.split(',').collect();
         if theirs.len() != width {
             return Err(bad("malformed row (wrong number of columns)"));
@@ -123,7 +138,8 @@ pub fn read_sweep(path: &Path) -> Result<Vec<CellRows>> {
         // An earlier version's row in this version's columns, those it lacks empty.
         let fields: Vec<&str> = columns.iter().map(|c| c.map_or("", |i| theirs[i])).collect();
         let line = fields.join(",");
-        let cell: usize = fields[0].parse().map_err(|_| bad("malformed row (cell is not an index)"))?;
+        let cell: usize =
+            fields[0].parse().map_err(|_| bad("malformed row (cell is not an index)"))?;
         if fields[EPS_COLUMN].parse::<f64>().is_err() {
             return Err(bad("malformed row (eps is not a number)"));
         }
@@ -166,7 +182,8 @@ pub const SWEEP_META: &str = "sweep.json";
 pub const SWEEP_FILES: &[(&str, &str)] = &[(SWEEP_META, "a sweep")];
 
 /// The files of fixed name a sweep writes: `sweep.csv`, `sweep.json` and its plot.
-pub const SWEEP_OUTPUTS: [&str; 5] = [SWEEP_FILE, SWEEP_META, "sweep_plot.png", "sweep_plot.svg", "sweep_plot.csv"];
+pub const SWEEP_OUTPUTS: [&str; 5] =
+    [SWEEP_FILE, SWEEP_META, "sweep_plot.png", "sweep_plot.svg", "sweep_plot.csv"];
 
 /// How the cells' `paths.csv` are named in a sweep directory, K the cell's number
 /// (`sweep --save-paths`; [`cell_paths_name`]).
@@ -226,7 +243,9 @@ impl SweepMeta {
 
     /// The description of a sweep of `cells` on `base` (this shard of it, if any).
     pub fn new(base: &Scenario, grid: &Grid, cells: &[Resolved], shard: Option<ShardSpec>) -> Self {
-        let h = cells.iter().fold(crate::scenario::FNV_OFFSET, |h, c| crate::scenario::fnv1a64(h, c.hash_hex().as_bytes()));
+        let h = cells.iter().fold(crate::scenario::FNV_OFFSET, |h, c| {
+            crate::scenario::fnv1a64(h, c.hash_hex().as_bytes())
+        });
         let mut inputs: Vec<crate::scenario::InputFile> = Vec::new();
         for f in cells.iter().flat_map(|c| &c.inputs) {
             if !inputs.contains(f) {
@@ -237,7 +256,11 @@ impl SweepMeta {
             schema: "formation-ensemble/sweep/v1".into(),
             base: base.clone(),
             stream_version: crate::rng::STREAM_VERSION,
-            axes: grid.axes.iter().map(|(p, v)| (p.name().to_string(), v.iter().map(|x| x.to_string()).collect())).collect(),
+            axes: grid
+                .axes
+                .iter()
+                .map(|(p, v)| (p.name().to_string(), v.iter().map(|x| x.to_string()).collect()))
+                .collect(),
             horizon_c2: grid.horizon_c2,
             grid_hash: format!("{h:016x}"),
             inputs,
@@ -250,12 +273,17 @@ impl SweepMeta {
     /// this one, as `key: A there, B here` (the base's keys, the swept parameters, the
     /// horizon and the shard); empty when both are the same sweep.
     pub fn differences(&self, here: &SweepMeta) -> Vec<String> {
-        if self.grid_hash == here.grid_hash && self.shard == here.shard && self.cells == here.cells {
+        if self.grid_hash == here.grid_hash && self.shard == here.shard && self.cells == here.cells
+        {
             return Vec::new();
         }
         let mut differ: Vec<String> = Vec::new();
         if self.base != here.base {
-            differ.extend(crate::job::scenario_differences(&self.base, &here.base).into_iter().map(|d| format!("base {d}")));
+            differ.extend(
+                crate::job::scenario_differences(&self.base, &here.base)
+                    .into_iter()
+                    .map(|d| format!("base {d}")),
+            );
         }
         let axes = |m: &SweepMeta| -> std::collections::BTreeMap<String, String> {
             m.axes.iter().map(|(p, v)| (p.clone(), v.join(","))).collect()
@@ -264,21 +292,33 @@ impl SweepMeta {
         let names: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
         let unswept = "not swept".to_string();
         for n in names.into_iter().filter(|n| a.get(*n) != b.get(*n)) {
-            differ.push(format!("--{n}: {} there, {} here", a.get(n).unwrap_or(&unswept), b.get(n).unwrap_or(&unswept)));
+            differ.push(format!(
+                "--{n}: {} there, {} here",
+                a.get(n).unwrap_or(&unswept),
+                b.get(n).unwrap_or(&unswept)
+            ));
         }
         let show = |h: Option<f64>| h.map_or_else(|| "none".to_string(), |k| k.to_string());
         if self.horizon_c2 != here.horizon_c2 {
-            differ.push(format!("--horizon-c2: {} there, {} here", show(self.horizon_c2), show(here.horizon_c2)));
+            differ.push(format!(
+                "--horizon-c2: {} there, {} here",
+                show(self.horizon_c2),
+                show(here.horizon_c2)
+            ));
         }
         if self.shard != here.shard {
-            let show = |s: Option<ShardSpec>| s.map_or_else(|| "none".to_string(), |s| s.to_string());
+            let show =
+                |s: Option<ShardSpec>| s.map_or_else(|| "none".to_string(), |s| s.to_string());
             differ.push(format!("--shard: {} there, {} here", show(self.shard), show(here.shard)));
         }
         if differ.is_empty() {
-            differ = crate::scenario::input_differences(&self.inputs, &here.inputs, ["there", "here"]);
+            differ =
+                crate::scenario::input_differences(&self.inputs, &here.inputs, ["there", "here"]);
         }
         if differ.is_empty() {
-            differ.push("the same options, other cells (written by another version of this program)".into());
+            differ.push(
+                "the same options, other cells (written by another version of this program)".into(),
+            );
         }
         differ
     }
@@ -287,8 +327,13 @@ impl SweepMeta {
     pub fn grid(&self) -> Result<Grid> {
         let mut g = Grid { horizon_c2: self.horizon_c2, ..Grid::default() };
         for (name, values) in &self.axes {
-            let p = Param::from_name(name)
-                .ok_or_else(|| Error::invalid("sweep.json", format!("unknown parameter '{name}'"), "the parameters of `ensemble sweep`"))?;
+            let p = Param::from_name(name).ok_or_else(|| {
+                Error::invalid(
+                    "sweep.json",
+                    format!("unknown parameter '{name}'"),
+                    "the parameters of `ensemble sweep`",
+                )
+            })?;
             g.set(p, parse_values(p, &values.join(","))?);
         }
         Ok(g)
@@ -342,7 +387,9 @@ mod tests {
     fn cell_paths_names_read_back() {
         assert_eq!(cell_paths_name(17), "paths-cell-17.csv");
         assert_eq!(cell_of_paths_name("paths-cell-17.csv"), Some(17));
-        for other in ["paths.csv", "paths-cell-.csv", "paths-cell-x.csv", ".paths-cell-3.csv.99.tmp"] {
+        for other in
+            ["paths.csv", "paths-cell-.csv", "paths-cell-x.csv", ".paths-cell-3.csv.99.tmp"]
+        {
             assert_eq!(cell_of_paths_name(other), None, "{other}");
         }
     }
@@ -350,7 +397,10 @@ mod tests {
     #[test]
     fn two_sweeps_differ_in_what_their_options_change() {
         let base = Scenario { paths: 10, ..Scenario::default() };
-        let meta = |base: &Scenario, axes: &[(Param, &str)], horizon: Option<f64>, shard: Option<ShardSpec>| {
+        let meta = |base: &Scenario,
+                    axes: &[(Param, &str)],
+                    horizon: Option<f64>,
+                    shard: Option<ShardSpec>| {
             let mut g = Grid { horizon_c2: horizon, ..Grid::default() };
             for (p, v) in axes {
                 g.set(*p, crate::sweep::parse_values(*p, v).unwrap());
@@ -361,11 +411,19 @@ mod tests {
         assert!(there.differences(&there.clone()).is_empty());
         let here = meta(&base, &[(Param::C2, "0.01,0.02"), (Param::Graph, "star")], None, None);
         assert_eq!(there.differences(&here), ["--graph: not swept there, star here"]);
-        let here =
-            meta(&Scenario { seed: 7, ..base.clone() }, &[(Param::C2, "0.01,0.02")], Some(4.0), Some(ShardSpec { index: 1, count: 2 }));
+        let here = meta(
+            &Scenario { seed: 7, ..base.clone() },
+            &[(Param::C2, "0.01,0.02")],
+            Some(4.0),
+            Some(ShardSpec { index: 1, count: 2 }),
+        );
         assert_eq!(
             there.differences(&here),
-            ["base seed: 1 there, 7 here", "--horizon-c2: none there, 4 here", "--shard: none there, 1/2 here"]
+            [
+                "base seed: 1 there, 7 here",
+                "--horizon-c2: none there, 4 here",
+                "--shard: none there, 1/2 here"
+            ]
         );
         // The same options whose cells hash otherwise (another program version).
         let other = SweepMeta { grid_hash: "0".into(), ..there.clone() };
@@ -386,19 +444,34 @@ mod tests {
         let acc = Accumulator::new(&s.eps, 0.05, s.dt, 10, 2);
         for row in cell_rows(3, &res, &acc, None, "gpu f32 on a, b", 1.0) {
             assert_eq!(row.split(',').count(), cols.len(), "{row}");
-            assert!(row.ends_with(",false,{},gpu f32 on a; b,1.000".replace("{}", &s.hash_hex()).as_str()), "{row}");
+            assert!(
+                row.ends_with(
+                    ",false,{},gpu f32 on a; b,1.000".replace("{}", &s.hash_hex()).as_str()
+                ),
+                "{row}"
+            );
         }
         let cells: Vec<CellRows> = ["cpu f32", "", "gpu f32 on a", "cpu f32"]
             .iter()
             .enumerate()
             .map(|(k, b)| (k, String::new(), cell_rows(k, &res, &acc, None, b, 1.0)))
             .collect();
-        assert_eq!(row_backends(&cells), ["cpu f32", "gpu f32 on a"], "distinct, in order, an empty one not counted");
+        assert_eq!(
+            row_backends(&cells),
+            ["cpu f32", "gpu f32 on a"],
+            "distinct, in order, an empty one not counted"
+        );
         // The earlier headers are this one without the columns added since, and their
         // rows read with those fields empty.
-        for (header, added) in EARLIER_SWEEP_COLUMNS.iter().zip([&["unstable_step"][..], &["unstable_step", "backend"]]) {
+        for (header, added) in EARLIER_SWEEP_COLUMNS
+            .iter()
+            .zip([&["unstable_step"][..], &["unstable_step", "backend"]])
+        {
             let old: Vec<&str> = header.split(',').collect();
-            assert_eq!(old, cols.iter().filter(|c| !added.contains(c)).copied().collect::<Vec<_>>());
+            assert_eq!(
+                old,
+                cols.iter().filter(|c| !added.contains(c)).copied().collect::<Vec<_>>()
+            );
             let at = columns_of_header(header).unwrap();
             assert_eq!(at.iter().filter(|c| c.is_none()).count(), added.len());
             assert!(added.iter().all(|a| at[cols.iter().position(|c| c == a).unwrap()].is_none()));
@@ -413,7 +486,10 @@ mod tests {
         std::fs::write(&path, "cell,graph\n0,circle\n").unwrap();
         let e = read_sweep(&path).unwrap_err();
         assert!(e.is_bad_input());
-        assert!(e.to_string().contains("line 1: not a sweep.csv of this version or an earlier one"), "{e}");
+        assert!(
+            e.to_string().contains("line 1: not a sweep.csv of this version or an earlier one"),
+            "{e}"
+        );
         // A row of the oldest layout, its fields moved to this layout's columns.
         let cols: Vec<&str> = SWEEP_COLUMNS.split(',').collect();
         let oldest: Vec<&str> = EARLIER_SWEEP_COLUMNS[1].split(',').collect();
@@ -429,7 +505,8 @@ mod tests {
                 }
             })
             .collect();
-        std::fs::write(&path, format!("{}\n{}\n", EARLIER_SWEEP_COLUMNS[1], row.join(","))).unwrap();
+        std::fs::write(&path, format!("{}\n{}\n", EARLIER_SWEEP_COLUMNS[1], row.join(",")))
+            .unwrap();
         let cells = read_sweep(&path).unwrap();
         assert_eq!((cells.len(), cells[0].0, cells[0].1.as_str()), (1, 4, "<scenario_hash>"));
         let fields: Vec<&str> = cells[0].2[0].split(',').collect();

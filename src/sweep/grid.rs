@@ -115,21 +115,38 @@ pub fn parse_values(param: Param, text: &str) -> Result<Vec<Value>> {
             [hi, kind, n] => (*hi, *kind, *n),
             _ => return Err(bad(format!("'{text}' is not lo..hi:N or lo..hi:lin|log:N"))),
         };
-        let num = |s: &str| s.trim().parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| bad(format!("'{s}' is not a number")));
+        let num = |s: &str| {
+            s.trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| bad(format!("'{s}' is not a number")))
+        };
         let (lo, hi) = (num(lo)?, num(hi)?);
         // A count as every other count is read (digits or exponent form: 1e3).
-        let n: usize =
-            crate::whole::parse::<usize>(n).ok().filter(|&n| n >= 2).ok_or_else(|| bad(format!("'{}' is not a count ≥ 2", n.trim())))?;
+        let n: usize = crate::whole::parse::<usize>(n)
+            .ok()
+            .filter(|&n| n >= 2)
+            .ok_or_else(|| bad(format!("'{}' is not a count ≥ 2", n.trim())))?;
         if n > MAX_RANGE_VALUES {
             return Err(bad(format!("{n} values in one range, more than {MAX_RANGE_VALUES}")));
         }
         let values = match kind {
-            "lin" => (0..n).map(|k| round_sig(lo + (hi - lo) * k as f64 / (n - 1) as f64)).collect::<Vec<_>>(),
+            "lin" => (0..n)
+                .map(|k| round_sig(lo + (hi - lo) * k as f64 / (n - 1) as f64))
+                .collect::<Vec<_>>(),
             "log" => {
                 if lo <= 0.0 || hi <= 0.0 {
                     return Err(bad(format!("a log range needs lo, hi > 0, not {lo}..{hi}")));
                 }
-                (0..n).map(|k| 10f64.powf(lo.log10() + (hi.log10() - lo.log10()) * k as f64 / (n - 1) as f64)).map(round_sig).collect()
+                (0..n)
+                    .map(|k| {
+                        10f64.powf(
+                            lo.log10() + (hi.log10() - lo.log10()) * k as f64 / (n - 1) as f64,
+                        )
+                    })
+                    .map(round_sig)
+                    .collect()
             }
             other => return Err(bad(format!("'{other}' is neither lin nor log"))),
         };
@@ -140,7 +157,11 @@ pub fn parse_values(param: Param, text: &str) -> Result<Vec<Value>> {
         .map(|t| {
             let t = t.trim();
             if param.numeric() {
-                t.parse::<f64>().ok().filter(|v| v.is_finite()).map(Value::Num).ok_or_else(|| bad(format!("'{t}' is not a number")))
+                t.parse::<f64>()
+                    .ok()
+                    .filter(|v| v.is_finite())
+                    .map(Value::Num)
+                    .ok_or_else(|| bad(format!("'{t}' is not a number")))
             } else if t.is_empty() {
                 Err(bad("an empty item".into()))
             } else {
@@ -247,10 +268,18 @@ impl Grid {
         }
         if let Some(k) = self.horizon_c2 {
             if !(k.is_finite() && k > 0.0) {
-                return Err(Error::invalid("--horizon-c2", show_num(k), "a finite number K > 0 (T = K/c2), e.g. 5"));
+                return Err(Error::invalid(
+                    "--horizon-c2",
+                    show_num(k),
+                    "a finite number K > 0 (T = K/c2), e.g. 5",
+                ));
             }
             if s.c2.is_nan() || s.c2 <= 0.0 {
-                return Err(Error::invalid("--horizon-c2", format!("c2 = {} in a cell", show_num(s.c2)), "c2 > 0 in every cell"));
+                return Err(Error::invalid(
+                    "--horizon-c2",
+                    format!("c2 = {} in a cell", show_num(s.c2)),
+                    "c2 > 0 in every cell",
+                ));
             }
             s.t_end = k / s.c2;
         }
@@ -281,13 +310,21 @@ impl Grid {
             .enumerate()
             .filter_map(|(k, cell)| {
                 let u = cell.unstable_step()?;
-                Some(format!("cell {k} (dt = {}, 2/λ_max = {})", show_num(u.dt), crate::error::show_in_digits(u.stable_below, 3)))
+                Some(format!(
+                    "cell {k} (dt = {}, 2/λ_max = {})",
+                    show_num(u.dt),
+                    crate::error::show_in_digits(u.stable_below, 3)
+                ))
             })
             .collect();
         if unstable.is_empty() {
             return None;
         }
-        let more = if unstable.len() > 3 { format!(", and {} more", unstable.len() - 3) } else { String::new() };
+        let more = if unstable.len() > 3 {
+            format!(", and {} more", unstable.len() - 3)
+        } else {
+            String::new()
+        };
         Some(format!(
             "note: in {} of {} cells dt is too long for the target formation to hold (dt·λ_max ≥ 2 for the drift linearized at the targets), so no path of theirs can settle there: {}{more}",
             unstable.len(),
@@ -320,7 +357,8 @@ impl Grid {
         if moved.is_empty() {
             return Ok(None);
         }
-        let more = if moved.len() > 3 { format!(", and {} more", moved.len() - 3) } else { String::new() };
+        let more =
+            if moved.len() > 3 { format!(", and {} more", moved.len() - 3) } else { String::new() };
         Ok(Some(format!(
             "note: in {} of {} cells T is not a whole number of steps of dt, so the cell ends at the nearest whole step: {}{more} (sweep.csv's t_end is each cell's horizon)",
             moved.len(),
@@ -336,14 +374,26 @@ mod tests {
 
     #[test]
     fn lists_and_ranges_parse() {
-        assert_eq!(parse_values(Param::C1, "0.1,0.5").unwrap(), vec![Value::Num(0.1), Value::Num(0.5)]);
+        assert_eq!(
+            parse_values(Param::C1, "0.1,0.5").unwrap(),
+            vec![Value::Num(0.1), Value::Num(0.5)]
+        );
         let v = parse_values(Param::C2, "1e-4..1e-1:log:4").unwrap();
         assert_eq!(v, vec![Value::Num(1e-4), Value::Num(1e-3), Value::Num(1e-2), Value::Num(1e-1)]);
-        assert_eq!(parse_values(Param::Dt, "0.1..0.3:3").unwrap(), vec![Value::Num(0.1), Value::Num(0.2), Value::Num(0.3)]);
+        assert_eq!(
+            parse_values(Param::Dt, "0.1..0.3:3").unwrap(),
+            vec![Value::Num(0.1), Value::Num(0.2), Value::Num(0.3)]
+        );
         // The count in exponent form, as every count: 1e1 is 10 values.
-        assert_eq!(parse_values(Param::C1, "0.1..1:lin:1e1").unwrap(), parse_values(Param::C1, "0.1..1:lin:10").unwrap());
+        assert_eq!(
+            parse_values(Param::C1, "0.1..1:lin:1e1").unwrap(),
+            parse_values(Param::C1, "0.1..1:lin:10").unwrap()
+        );
         assert_eq!(parse_values(Param::C1, "0.1..1:1e4").unwrap().len(), MAX_RANGE_VALUES);
-        assert_eq!(parse_values(Param::Graph, "star,circle").unwrap(), vec![Value::Word("star".into()), Value::Word("circle".into())]);
+        assert_eq!(
+            parse_values(Param::Graph, "star,circle").unwrap(),
+            vec![Value::Word("star".into()), Value::Word("circle".into())]
+        );
     }
 
     #[test]
@@ -366,7 +416,11 @@ mod tests {
         }
         // Too many values say the limit; a count that is no whole number says so.
         let e = parse_values(Param::C1, "0.1..0.5:1e9").unwrap_err().to_string();
-        assert!(e.contains("1000000000 values in one range, more than 10000") && e.contains("N from 2 to 10000"), "{e}");
+        assert!(
+            e.contains("1000000000 values in one range, more than 10000")
+                && e.contains("N from 2 to 10000"),
+            "{e}"
+        );
         let e = parse_values(Param::C1, "0.1..0.5:2.5").unwrap_err().to_string();
         assert!(e.contains("'2.5' is not a count ≥ 2"), "{e}");
     }
@@ -374,7 +428,10 @@ mod tests {
     #[test]
     fn a_value_given_twice_is_refused_by_its_place() {
         let e = parse_values(Param::Agents, "4,5,4.0").unwrap_err().to_string();
-        assert!(e.contains("--agents") && e.contains("4 is given twice (values 1 and 3 of 3)"), "{e}");
+        assert!(
+            e.contains("--agents") && e.contains("4 is given twice (values 1 and 3 of 3)"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -383,14 +440,24 @@ mod tests {
         g.set(Param::Graph, parse_values(Param::Graph, "star,circle").unwrap());
         g.set(Param::C2, parse_values(Param::C2, "0.001,0.01,0.1").unwrap());
         assert_eq!(g.len(), 6);
-        assert_eq!(g.cell(1), vec![(Param::Graph, Value::Word("star".into())), (Param::C2, Value::Num(0.01))]);
-        assert_eq!(g.cell(3), vec![(Param::Graph, Value::Word("circle".into())), (Param::C2, Value::Num(0.001))]);
+        assert_eq!(
+            g.cell(1),
+            vec![(Param::Graph, Value::Word("star".into())), (Param::C2, Value::Num(0.01))]
+        );
+        assert_eq!(
+            g.cell(3),
+            vec![(Param::Graph, Value::Word("circle".into())), (Param::C2, Value::Num(0.001))]
+        );
         g.horizon_c2 = Some(5.0);
         let s = g.scenario(&Scenario::default(), 5).unwrap();
         assert_eq!((s.graph.to_string().as_str(), s.c2, s.t_end), ("circle", 0.1, 50.0));
         let mut g = Grid::default();
         g.set(Param::InitSpread, vec![Value::Num(0.3)]);
-        assert!(g.scenario(&Scenario::default(), 0).unwrap_err().to_string().contains("--init-spread"));
+        assert!(g
+            .scenario(&Scenario::default(), 0)
+            .unwrap_err()
+            .to_string()
+            .contains("--init-spread"));
     }
 
     #[test]
@@ -400,9 +467,15 @@ mod tests {
         g.set(Param::Dt, parse_values(Param::Dt, "0.3,0.25,0.4,0.45,0.35").unwrap());
         let cells = g.resolve_cells(&base).unwrap();
         let note = g.horizon_note(&base, &cells).unwrap().expect("four cells end early or late");
-        assert!(note.starts_with("note: in 4 of 5 cells T is not a whole number of steps of dt"), "{note}");
+        assert!(
+            note.starts_with("note: in 4 of 5 cells T is not a whole number of steps of dt"),
+            "{note}"
+        );
         assert!(note.contains(": cell 0 (dt = 0.3) ends at T = 0.9 for 1; cell 2 (dt = 0.4) ends at T = 1.2 for 1;"), "{note}");
-        assert!(note.contains("cell 3 (dt = 0.45) ends at T = 0.9 for 1, and 1 more (sweep.csv"), "{note}");
+        assert!(
+            note.contains("cell 3 (dt = 0.45) ends at T = 0.9 for 1, and 1 more (sweep.csv"),
+            "{note}"
+        );
         g.set(Param::Dt, parse_values(Param::Dt, "0.25,0.5").unwrap());
         assert_eq!(g.horizon_note(&base, &g.resolve_cells(&base).unwrap()).unwrap(), None);
         // T = K/c2 is rounded by design: no note.
@@ -410,7 +483,10 @@ mod tests {
         g.set(Param::C2, parse_values(Param::C2, "0.3,0.7").unwrap());
         let base = Scenario { dt: 0.5, checkpoints: 2, ..Scenario::default() };
         let cells = g.resolve_cells(&base).unwrap();
-        assert!(cells[0].horizon_note(5.0 / 0.3).is_some(), "16.67 is not a whole number of steps of 0.5");
+        assert!(
+            cells[0].horizon_note(5.0 / 0.3).is_some(),
+            "16.67 is not a whole number of steps of 0.5"
+        );
         assert_eq!(g.horizon_note(&base, &cells).unwrap(), None);
     }
 }

@@ -15,9 +15,11 @@ pub mod grid;
 pub mod run;
 
 pub use csv::{
-    cell_paths_name, cell_rows, read_meta, read_sweep, row_backends, SweepMeta, CELL_PATHS_PATTERN, SWEEP_COLUMNS, SWEEP_FILE, SWEEP_META,
+    cell_paths_name, cell_rows, read_meta, read_sweep, row_backends, SweepMeta, CELL_PATHS_PATTERN,
+    SWEEP_COLUMNS, SWEEP_FILE, SWEEP_META,
 };
 pub use grid::{parse_values, Grid, Param, Value};
 pub use run::{
-    auto_cells_per_dispatch, estimate_cost, load_finished, merge_sweep, run_sweep, CostEstimate, MergedSweep, SweepOptions, SweepReport,
+    auto_cells_per_dispatch, estimate_cost, load_finished, merge_sweep, run_sweep, CostEstimate,
+    MergedSweep, SweepOptions, SweepReport,
 };

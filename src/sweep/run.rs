@@ -3,8 +3,9 @@
 //! and the merge of a sweep's shards.
 
 use super::csv::{
-    cell_in_name, cell_of_paths_name, cell_paths_name, cell_rows, read_meta, read_sweep, sweep_text, write_sweep, CellRows, SweepMeta,
-    CELL_PATHS_PATTERN, EPS_COLUMN, HALF_DT_COLUMN, SWEEP_FILE, SWEEP_META,
+    cell_in_name, cell_of_paths_name, cell_paths_name, cell_rows, read_meta, read_sweep,
+    sweep_text, write_sweep, CellRows, SweepMeta, CELL_PATHS_PATTERN, EPS_COLUMN, HALF_DT_COLUMN,
+    SWEEP_FILE, SWEEP_META,
 };
 use super::grid::Grid;
 use crate::error::{Error, Result};
@@ -17,7 +18,8 @@ use crate::stats::Accumulator;
 use std::path::{Path, PathBuf};
 
 /// Called with each finished cell's index, scenario, statistics and step-size check.
-pub type OnCell<'a> = dyn FnMut(usize, &Scenario, &Accumulator, Option<&crate::report::DtCheck>) + 'a;
+pub type OnCell<'a> =
+    dyn FnMut(usize, &Scenario, &Accumulator, Option<&crate::report::DtCheck>) + 'a;
 
 /// Options of a sweep.
 pub struct SweepOptions<'a> {
@@ -101,7 +103,8 @@ fn partial_state(
     let p: CellPartial = match serde_json::from_str(&text) {
         Ok(p) => p,
         Err(e) => {
-            let (line, problem) = (crate::error::line_prefix(e.line()), crate::error::json_problem(&e));
+            let (line, problem) =
+                (crate::error::line_prefix(e.line()), crate::error::json_problem(&e));
             return Some(Err(format!("cell {k}'s {json} cannot be read, {line}{problem}")));
         }
     };
@@ -118,7 +121,11 @@ fn partial_state(
             crate::rng::STREAM_VERSION
         )
     } else if !p.backend.same_arithmetic(&here) {
-        format!("the {n} kept paths of cell {k} ran on {}, this sweep on {}", p.backend.arithmetic(), here.arithmetic())
+        format!(
+            "the {n} kept paths of cell {k} ran on {}, this sweep on {}",
+            p.backend.arithmetic(),
+            here.arithmetic()
+        )
     } else if n == 0 || n > res.scenario.paths || runner::check_kept(res, &p.stats, n).is_err() {
         format!("cell {k}'s {json} holds statistics that do not fit its {n} kept paths")
     } else if save_paths && !(p.rows && dir.file(&rows).exists()) {
@@ -236,8 +243,15 @@ pub fn run_sweep(
     let path = dir.file(SWEEP_FILE);
     let backend = crate::report::BackendInfo::of(engine).arithmetic();
     let mut done = opts.finished;
-    let mut report =
-        SweepReport { cells: cells.len(), ran: 0, skipped: 0, groups: 0, partial: false, kept: Vec::new(), backends: Vec::new() };
+    let mut report = SweepReport {
+        cells: cells.len(),
+        ran: 0,
+        skipped: 0,
+        groups: 0,
+        partial: false,
+        kept: Vec::new(),
+        backends: Vec::new(),
+    };
     check_memory(cells)?;
     // A cell that cannot run on this engine is refused before any cell runs.
     for res in cells {
@@ -257,10 +271,13 @@ pub fn run_sweep(
             rows.len() == res.scenario.eps.len()
                 && rows.iter().zip(&res.scenario.eps).all(|(r, e)| {
                     r.split(',').nth(EPS_COLUMN).and_then(|v| v.parse::<f64>().ok()) == Some(*e)
-                        && (!opts.dt_check || r.split(',').nth(HALF_DT_COLUMN).is_some_and(|v| !v.is_empty()))
+                        && (!opts.dt_check
+                            || r.split(',').nth(HALF_DT_COLUMN).is_some_and(|v| !v.is_empty()))
                 })
         };
-        if done.iter().any(|(c, h, rows)| *c == k && *h == hash && complete(rows)) && (!opts.save_paths || has_paths(dir, k, res)) {
+        if done.iter().any(|(c, h, rows)| *c == k && *h == hash && complete(rows))
+            && (!opts.save_paths || has_paths(dir, k, res))
+        {
             report.skipped += 1;
             if let Some(b) = &opts.run.bar {
                 b.inc(cell_cost(res, opts.dt_check));
@@ -271,7 +288,11 @@ pub fn run_sweep(
     }
     if let (true, Some((k, _))) = (opts.save_paths, pending.first()) {
         // The cells share their thresholds, so every row has the same size.
-        crate::job::check_disk(&cells[*k], dir, pending.iter().map(|(k, _)| cells[*k].scenario.paths).sum())?;
+        crate::job::check_disk(
+            &cells[*k],
+            dir,
+            pending.iter().map(|(k, _)| cells[*k].scenario.paths).sum(),
+        )?;
     }
     // Only once nothing is left to refuse: a refused sweep writes nothing.
     dir.write_json(SWEEP_META, &SweepMeta::new(base, grid, cells, opts.shard), true)?;
@@ -283,7 +304,10 @@ pub fn run_sweep(
             Some(Ok(p)) => {
                 kept.insert(*k, p);
             }
-            Some(Err(why)) => (opts.notice)(format!("note: {why}, so its {} paths run again from the start", cells[*k].scenario.paths)),
+            Some(Err(why)) => (opts.notice)(format!(
+                "note: {why}, so its {} paths run again from the start",
+                cells[*k].scenario.paths
+            )),
             None => {}
         }
     }
@@ -309,7 +333,9 @@ pub fn run_sweep(
         } else {
             pending[next..]
                 .iter()
-                .take_while(|(k, _)| cells[*k].scenario.shares_dispatch(first) && !kept.contains_key(k))
+                .take_while(|(k, _)| {
+                    cells[*k].scenario.shares_dispatch(first) && !kept.contains_key(k)
+                })
                 .take(room)
                 .collect()
         };
@@ -319,7 +345,13 @@ pub fn run_sweep(
         // place only when the cell is written to sweep.csv.
         let mut writers: Vec<Option<PathsCsv>> = Vec::new();
         for (k, _) in &group {
-            writers.push(opts.save_paths.then(|| PathsCsv::create(&dir.file(&cell_paths_name(*k)), &cells[*k].record.eps)).transpose()?);
+            writers.push(
+                opts.save_paths
+                    .then(|| {
+                        PathsCsv::create(&dir.file(&cell_paths_name(*k)), &cells[*k].record.eps)
+                    })
+                    .transpose()?,
+            );
         }
         // Each cell's progress is saved as it goes, as a stop would keep it, so that a sweep
         // killed outright resumes it.
@@ -339,7 +371,13 @@ pub fn run_sweep(
             };
             let rest = res.scenario.paths - done;
             let out = if rest == 0 {
-                runner::RunOutput { acc: runner::new_accumulator(res), paths_done: 0, partial: false, wall_s: 0.0, unsaved: None }
+                runner::RunOutput {
+                    acc: runner::new_accumulator(res),
+                    paths_done: 0,
+                    partial: false,
+                    wall_s: 0.0,
+                    unsaved: None,
+                }
             } else {
                 let writer = std::cell::RefCell::new(writers.pop().flatten());
                 let range = RunOptions { range: Some((done as u32, rest as u32)), ..ropts.clone() };
@@ -351,7 +389,16 @@ pub fn run_sweep(
                         Some(w) => w.write_batch(res, b),
                         None => Ok(()),
                     },
-                    &mut |p| save_cell(dir, *k, hash, engine, &with_kept(p.output()), writer.borrow_mut().as_mut()),
+                    &mut |p| {
+                        save_cell(
+                            dir,
+                            *k,
+                            hash,
+                            engine,
+                            &with_kept(p.output()),
+                            writer.borrow_mut().as_mut(),
+                        )
+                    },
                 )?;
                 writers.push(writer.into_inner());
                 out
@@ -371,7 +418,14 @@ pub fn run_sweep(
                 &mut |cells| {
                     for (c, p) in cells {
                         let (k, hash) = group[*c];
-                        save_cell(dir, *k, hash, engine, &p.output(), shared.borrow_mut()[*c].as_mut())?;
+                        save_cell(
+                            dir,
+                            *k,
+                            hash,
+                            engine,
+                            &p.output(),
+                            shared.borrow_mut()[*c].as_mut(),
+                        )?;
                     }
                     Ok(())
                 },
@@ -382,12 +436,15 @@ pub fn run_sweep(
         report.groups += 1;
         // With --dt-check, the group's reruns at dt/2 share their dispatches too.
         let checks: Vec<Option<DtCheck>> = if opts.dt_check && outs.iter().all(|o| !o.partial) {
-            let halves: Vec<Resolved> = members.iter().map(|r| crate::job::half_step(r)).collect::<Result<_>>()?;
+            let halves: Vec<Resolved> =
+                members.iter().map(|r| crate::job::half_step(r)).collect::<Result<_>>()?;
             let halves: Vec<&Resolved> = halves.iter().collect();
             runner::run_cells(&halves, engine, &ropts)?
                 .iter()
                 .zip(members.iter().zip(&outs))
-                .map(|(h, (r, o))| (!h.partial).then(|| crate::report::dt_check(r.grid.dt, &o.acc, &h.acc)))
+                .map(|(h, (r, o))| {
+                    (!h.partial).then(|| crate::report::dt_check(r.grid.dt, &o.acc, &h.acc))
+                })
                 .collect()
         } else {
             vec![None; group.len()]
@@ -396,7 +453,8 @@ pub fn run_sweep(
             (opts.notice)(runner::unsaved_note(why));
         }
         let ran_before = report.ran;
-        for (((&(k, hash), out), check), writer) in group.iter().zip(&outs).zip(checks).zip(writers) {
+        for (((&(k, hash), out), check), writer) in group.iter().zip(&outs).zip(checks).zip(writers)
+        {
             let res = &cells[*k];
             if out.partial || (opts.dt_check && check.is_none()) {
                 report.partial = true;
@@ -419,7 +477,11 @@ pub fn run_sweep(
             remove_partial(dir, *k);
             (opts.on_cell)(*k, &res.scenario, &out.acc, check.as_ref());
             done.retain(|(c, _, _)| c != k);
-            done.push((*k, hash.clone(), cell_rows(*k, res, &out.acc, check.as_ref(), &backend, out.wall_s)));
+            done.push((
+                *k,
+                hash.clone(),
+                cell_rows(*k, res, &out.acc, check.as_ref(), &backend, out.wall_s),
+            ));
             report.ran += 1;
         }
         // The group's finished cells, written together (they finished together).
@@ -444,7 +506,8 @@ fn has_paths(dir: &RunDir, k: usize, res: &Resolved) -> bool {
         return false;
     };
     let mut first = String::new();
-    std::io::BufReader::new(f).read_line(&mut first).is_ok() && first == PathsCsv::header(&res.record.eps)
+    std::io::BufReader::new(f).read_line(&mut first).is_ok()
+        && first == PathsCsv::header(&res.record.eps)
 }
 
 /// The finished cells of the sweep in `dir` to resume (`resume`) as the sweep `here`,
@@ -464,11 +527,20 @@ pub fn load_finished(dir: &RunDir, resume: bool, here: &SweepMeta) -> Result<Vec
             format!("{} already exists", path.display())
         } else {
             let name = dir.file(&partial_names(kept[0]).0);
-            format!("{} holds the kept paths of an interrupted sweep ({})", dir.path().display(), name.display())
+            format!(
+                "{} holds the kept paths of an interrupted sweep ({})",
+                dir.path().display(),
+                name.display()
+            )
         };
-        return Err(Error::invalid("sweep --out", what, "--resume to continue it, or another directory"));
+        return Err(Error::invalid(
+            "sweep --out",
+            what,
+            "--resume to continue it, or another directory",
+        ));
     }
-    let there = dir.file(SWEEP_META).exists().then(|| read_meta(dir.path(), "--resume")).transpose()?;
+    let there =
+        dir.file(SWEEP_META).exists().then(|| read_meta(dir.path(), "--resume")).transpose()?;
     if let Some(there) = &there {
         let differ = there.differences(here);
         if !differ.is_empty() {
@@ -554,7 +626,9 @@ pub fn estimate_cost(
         return Ok(CostEstimate { path_steps, rate: 1.0 });
     };
     let s = &first.scenario;
-    let pilot = Scenario { paths: 256.min(s.paths), t_end: s.dt * 2000.0, checkpoints: 1, ..s.clone() }.resolve()?;
+    let pilot =
+        Scenario { paths: 256.min(s.paths), t_end: s.dt * 2000.0, checkpoints: 1, ..s.clone() }
+            .resolve()?;
     // Twice, the faster counting: on a GPU the first run also compiles the kernel and
     // times the Philox multiplies (on lavapipe, once, it estimated 17 s for a sweep of
     // 1.2 s; twice, 0.2 s of kernel time).
@@ -574,21 +648,35 @@ pub fn estimate_cost(
 /// in errors): all shards of the same grid, each once, every cell present, checked
 /// before `out` is created; the cells' `paths.csv` are copied beside it when every cell
 /// has one (refused when only some do), unless `without_paths`.
-pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: bool) -> Result<MergedSweep> {
-    let metas: Vec<SweepMeta> = shards.iter().map(|d| read_meta(d, "merge SHARD")).collect::<Result<_>>()?;
-    let entries: Vec<(&Path, &str, ShardSpec)> =
-        shards.iter().zip(&metas).map(|(d, m)| (d.as_path(), m.grid_hash.as_str(), m.shard_spec())).collect();
+pub fn merge_sweep(
+    out: &Path,
+    field: &str,
+    shards: &[PathBuf],
+    without_paths: bool,
+) -> Result<MergedSweep> {
+    let metas: Vec<SweepMeta> =
+        shards.iter().map(|d| read_meta(d, "merge SHARD")).collect::<Result<_>>()?;
+    let entries: Vec<(&Path, &str, ShardSpec)> = shards
+        .iter()
+        .zip(&metas)
+        .map(|(d, m)| (d.as_path(), m.grid_hash.as_str(), m.shard_spec()))
+        .collect();
     check_split(&entries, "sweep")?;
     crate::shard::check_out_apart(out, field, shards)?;
     if let Some(spec) = read_meta(out, field).ok().and_then(|m| m.shard) {
         return Err(Error::invalid(
             field,
-            format!("{} holds shard {spec} of a sweep, which the merge would replace", out.display()),
+            format!(
+                "{} holds shard {spec} of a sweep, which the merge would replace",
+                out.display()
+            ),
             "a directory of its own for the merged sweep, e.g. study/merged",
         ));
     }
     let first = &metas[0];
-    if let Some((d, m)) = shards.iter().zip(&metas).find(|(_, m)| m.stream_version != first.stream_version) {
+    if let Some((d, m)) =
+        shards.iter().zip(&metas).find(|(_, m)| m.stream_version != first.stream_version)
+    {
         return Err(Error::invalid(
             "merge SHARD",
             format!(
@@ -612,7 +700,8 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
     cells.retain(|((c, _, rows), _)| rows.len() == n_eps && *c < first.cells);
     cells.dedup_by_key(|((c, _, _), _)| *c);
     let have: Vec<usize> = cells.iter().map(|((c, _, _), _)| *c).collect();
-    let absent: Vec<String> = (0..first.cells).filter(|k| !have.contains(k)).map(|k| k.to_string()).collect();
+    let absent: Vec<String> =
+        (0..first.cells).filter(|k| !have.contains(k)).map(|k| k.to_string()).collect();
     if !absent.is_empty() {
         return Err(Error::invalid(
             "merge SHARD",
@@ -621,13 +710,16 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
         ));
     }
     // The cells' paths.csv (sweep --save-paths): all of them or none.
-    let parts: Vec<(usize, PathBuf)> = cells.iter().map(|((c, _, _), d)| (*c, d.join(cell_paths_name(*c)))).collect();
-    let without: Vec<String> = parts.iter().filter(|(_, f)| !f.is_file()).map(|(c, _)| c.to_string()).collect();
+    let parts: Vec<(usize, PathBuf)> =
+        cells.iter().map(|((c, _, _), d)| (*c, d.join(cell_paths_name(*c)))).collect();
+    let without: Vec<String> =
+        parts.iter().filter(|(_, f)| !f.is_file()).map(|(c, _)| c.to_string()).collect();
     let with = parts.len() - without.len();
     let copy = !without_paths && with > 0;
     if copy && with < parts.len() {
         let have = if with == 1 { "has its" } else { "have their" };
-        let (cells_none, none) = if without.len() == 1 { ("cell", "has") } else { ("cells", "have") };
+        let (cells_none, none) =
+            if without.len() == 1 { ("cell", "has") } else { ("cells", "have") };
         return Err(Error::invalid(
             "merge SHARD",
             format!(
@@ -640,7 +732,13 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
     }
     if copy {
         let instead = "more disk, or merge --no-paths (sweep.csv needs no per-path storage)";
-        RunDir::check_space_before(out, parts.iter().map(|(_, f)| f.as_path()), field, "the cells' paths.csv", instead)?;
+        RunDir::check_space_before(
+            out,
+            parts.iter().map(|(_, f)| f.as_path()),
+            field,
+            "the cells' paths.csv",
+            instead,
+        )?;
     }
     let out = RunDir::create(out, field)?;
     out.check_holds_none(crate::rundir::RUN_FILES)?;
@@ -662,7 +760,11 @@ pub fn merge_sweep(out: &Path, field: &str, shards: &[PathBuf], without_paths: b
         for k in 0..stale_cells(out.path()) {
             let f = out.file(&cell_paths_name(k));
             if f.is_file() {
-                std::fs::remove_file(&f).map_err(|err| Error::Io { field: field.into(), path: f, err })?;
+                std::fs::remove_file(&f).map_err(|err| Error::Io {
+                    field: field.into(),
+                    path: f,
+                    err,
+                })?;
             }
         }
     }
@@ -674,7 +776,11 @@ fn stale_cells(dir: &Path) -> usize {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return 0;
     };
-    entries.filter_map(|e| cell_of_paths_name(e.ok()?.file_name().to_str()?)).map(|k| k + 1).max().unwrap_or(0)
+    entries
+        .filter_map(|e| cell_of_paths_name(e.ok()?.file_name().to_str()?))
+        .map(|k| k + 1)
+        .max()
+        .unwrap_or(0)
 }
 
 /// What [`merge_sweep`] wrote.
@@ -699,6 +805,10 @@ mod tests {
         assert_eq!(cells_to_fill_a_device(1_000), 64, "at most 64");
         assert_eq!(cells_to_fill_a_device(1 << 18), 1);
         assert_eq!(cells_to_fill_a_device(1 << 22), 1);
-        assert_eq!(auto_cells_per_dispatch(&Engine::Cpu(crate::cpu::backend::Precision::F32), 1_000), 1, "the CPU runs cells alone");
+        assert_eq!(
+            auto_cells_per_dispatch(&Engine::Cpu(crate::cpu::backend::Precision::F32), 1_000),
+            1,
+            "the CPU runs cells alone"
+        );
     }
 }

@@ -11,8 +11,20 @@ use std::process::{Command, Output};
 /// A 40-agent star with `random:3` targets, 8 paths starting 0.01 from them, no noise:
 /// its drift linearized at the targets has λ_max = 25.2, so steps from 2/λ_max = 0.0794 on
 /// throw every path off the targets (and, long enough, into overflow).
-pub const NEAR_STAR: [&str; 12] =
-    ["--paths", "8", "--graph", "star", "--agents", "40", "--targets", "random:3", "--init", "gaussian:0.01", "--schedule", "none"];
+pub const NEAR_STAR: [&str; 12] = [
+    "--paths",
+    "8",
+    "--graph",
+    "star",
+    "--agents",
+    "40",
+    "--targets",
+    "random:3",
+    "--init",
+    "gaussian:0.01",
+    "--schedule",
+    "none",
+];
 
 /// Turns Mesa's Vulkan device-select layer off in this test process where there is no
 /// desktop session, by the binary's rule
@@ -78,7 +90,11 @@ pub fn ensemble_signalled(args: &[&str], signals: &[(u64, i32)]) -> Output {
 /// that ends first (or after two minutes) gets no signal, which the caller's checks
 /// then catch. Returns what it printed and its status.
 #[cfg(unix)]
-pub fn ensemble_signalled_when(args: &[&str], signal: i32, mut ready: impl FnMut(&str) -> bool) -> Output {
+pub fn ensemble_signalled_when(
+    args: &[&str],
+    signal: i32,
+    mut ready: impl FnMut(&str) -> bool,
+) -> Output {
     use std::io::BufRead;
     use std::process::Stdio;
     use std::sync::{Arc, Mutex};
@@ -120,7 +136,9 @@ pub fn temp_file_growing(dir: &Path, name: &str, bytes: u64) -> bool {
     let prefix = format!(".{name}.");
     std::fs::read_dir(dir).into_iter().flatten().flatten().any(|e| {
         let n = e.file_name().to_string_lossy().into_owned();
-        n.starts_with(&prefix) && n.ends_with(".tmp") && e.metadata().is_ok_and(|m| m.len() >= bytes)
+        n.starts_with(&prefix)
+            && n.ends_with(".tmp")
+            && e.metadata().is_ok_and(|m| m.len() >= bytes)
     })
 }
 
@@ -155,7 +173,10 @@ pub fn copy_dir(from: &Path, to: &Path) {
 
 /// Standard output and standard error as text.
 pub fn text(o: &Output) -> (String, String) {
-    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+    (
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
 }
 
 /// A path inside a fresh temporary directory, removed with everything in it on drop.
@@ -185,7 +206,10 @@ impl TestDir {
 }
 
 fn test_root(name: &str) -> tempfile::TempDir {
-    tempfile::Builder::new().prefix(&format!("fe-{name}-")).tempdir().expect("create a temporary directory")
+    tempfile::Builder::new()
+        .prefix(&format!("fe-{name}-"))
+        .tempdir()
+        .expect("create a temporary directory")
 }
 
 /// An empty directory that exists.
@@ -210,7 +234,10 @@ pub fn tmp_absent(name: &str) -> TestDir {
 #[cfg(feature = "gpu")]
 pub fn test_context() -> Option<formation_ensemble::gpu::GpuContext> {
     use formation_ensemble::gpu::{AdapterChoice, GpuContext};
-    match GpuContext::new(&AdapterChoice { name: std::env::var("FORMATION_ADAPTER").ok(), allow_software: true }) {
+    match GpuContext::new(&AdapterChoice {
+        name: std::env::var("FORMATION_ADAPTER").ok(),
+        allow_software: true,
+    }) {
         Ok(ctx) => Some(ctx),
         Err(e) => {
             if gpu_required() {

@@ -89,8 +89,14 @@ fn threshold(text: &str) -> std::result::Result<f64, String> {
 /// was typed and what the option allows, where the float parser's says "invalid float
 /// literal". The option's range is checked again where it is used (a scenario file's
 /// values too).
-fn number(allowed: &'static str) -> impl Fn(&str) -> std::result::Result<f64, String> + Clone + Send + Sync + 'static {
-    move |text: &str| text.trim().parse::<f64>().map_err(|_| format!("'{text}' is not a number (allowed: {allowed})"))
+fn number(
+    allowed: &'static str,
+) -> impl Fn(&str) -> std::result::Result<f64, String> + Clone + Send + Sync + 'static {
+    move |text: &str| {
+        text.trim()
+            .parse::<f64>()
+            .map_err(|_| format!("'{text}' is not a number (allowed: {allowed})"))
+    }
 }
 
 /// `--save-every` (`value_parser = seconds`): a number of seconds ≥ 0.
@@ -268,7 +274,10 @@ impl EngineArgs {
     pub fn install_threads(&self) -> anyhow::Result<()> {
         self.check_threads()?;
         if let Some(n) = self.threads {
-            rayon::ThreadPoolBuilder::new().num_threads(n).build_global().map_err(|e| anyhow::anyhow!("--threads {n}: {e}"))?;
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build_global()
+                .map_err(|e| anyhow::anyhow!("--threads {n}: {e}"))?;
         }
         Ok(())
     }
@@ -334,7 +343,9 @@ impl Cli {
             Some(Command::Verify(a)) => Some(&a.engine),
             Some(Command::Figure(a)) => Some(&a.engine),
             Some(Command::Sweep(a)) => Some(&a.engine),
-            Some(Command::Adapters | Command::Plot(_) | Command::Merge(_) | Command::Slurm(_)) => None,
+            Some(Command::Adapters | Command::Plot(_) | Command::Merge(_) | Command::Slurm(_)) => {
+                None
+            }
         }
     }
 }
@@ -372,7 +383,9 @@ pub enum Command {
 }
 
 #[derive(Args, Debug, Clone)]
-#[command(override_usage = "ensemble merge [OPTIONS] <OUT> <SHARDS>...\n       ensemble merge [OPTIONS] --out <OUT> <SHARDS>...")]
+#[command(
+    override_usage = "ensemble merge [OPTIONS] <OUT> <SHARDS>...\n       ensemble merge [OPTIONS] --out <OUT> <SHARDS>..."
+)]
 pub struct MergeArgs {
     /// Output directory, as run and sweep take it (instead of the first of PATHS)
     #[arg(long = "out", value_name = "OUT")]
@@ -411,7 +424,11 @@ impl MergeArgs {
             None => (self.paths[0].clone(), &self.paths[1..]),
         };
         if shards.is_empty() {
-            return Err(bad("merge SHARD", "no shard directory given".into(), "OUT, then one or more shard directories"));
+            return Err(bad(
+                "merge SHARD",
+                "no shard directory given".into(),
+                "OUT, then one or more shard directories",
+            ));
         }
         Ok((out, shards))
     }
@@ -632,7 +649,11 @@ impl FigureFlags {
 
     pub fn options(&self) -> Result<FigureOptions> {
         if !(100..=8000).contains(&self.width) || !(100..=8000).contains(&self.height) {
-            return Err(bad("--width/--height", format!("{}×{}", self.width, self.height), "100 ..= 8000 pixels each"));
+            return Err(bad(
+                "--width/--height",
+                format!("{}×{}", self.width, self.height),
+                "100 ..= 8000 pixels each",
+            ));
         }
         Ok(FigureOptions { width: self.width, height: self.height, format: self.format })
     }
@@ -783,7 +804,23 @@ impl ScenarioArgs {
         macro_rules! set {
             ($($f:ident),*) => { $( if let Some(v) = self.$f.clone() { s.$f = v; } )* };
         }
-        set!(paths, graph, targets, init, c1, c2, schedule, t_end, dt, scheme, checkpoints, seed, eps, collision_threshold, rtol);
+        set!(
+            paths,
+            graph,
+            targets,
+            init,
+            c1,
+            c2,
+            schedule,
+            t_end,
+            dt,
+            scheme,
+            checkpoints,
+            seed,
+            eps,
+            collision_threshold,
+            rtol
+        );
         macro_rules! set_opt {
             ($($f:ident),*) => { $( if self.$f.is_some() { s.$f = self.$f; } )* };
         }
@@ -853,13 +890,22 @@ mod tests {
     #[test]
     fn a_negative_value_is_joined_to_its_long_option_and_nothing_else_moves() {
         assert_eq!(
-            joined(&["ensemble", "sweep", "--c2", "-1..1:3", "--quiet", "--c1", "-.5", "--eps", "-0.1,0.2"]),
+            joined(&[
+                "ensemble", "sweep", "--c2", "-1..1:3", "--quiet", "--c1", "-.5", "--eps",
+                "-0.1,0.2"
+            ]),
             ["ensemble", "sweep", "--c2=-1..1:3", "--quiet", "--c1=-.5", "--eps=-0.1,0.2"]
         );
-        assert_eq!(joined(&["ensemble", "--c1", "-inf", "--t-end", "-NaN"]), ["ensemble", "--c1=-inf", "--t-end=-NaN"]);
+        assert_eq!(
+            joined(&["ensemble", "--c1", "-inf", "--t-end", "-NaN"]),
+            ["ensemble", "--c1=-inf", "--t-end=-NaN"]
+        );
         // Not negative numbers: options, an option's own `=` value, a short option, and
         // anything after `--`.
-        let kept = ["ensemble", "--eps", "--paths", "10", "--dt=-1", "-h", "--seed", "-x", "--", "--c1", "-1"];
+        let kept = [
+            "ensemble", "--eps", "--paths", "10", "--dt=-1", "-h", "--seed", "-x", "--", "--c1",
+            "-1",
+        ];
         assert_eq!(joined(&kept), kept);
     }
 
@@ -870,41 +916,81 @@ mod tests {
         let Some(Command::Plot(plot)) = cli.command else { panic!("not a plot") };
         assert_eq!(plot.figure, FigureFlags::default());
         let o = plot.figure.options().unwrap();
-        assert_eq!((o.width, o.height, o.format), (900, 560, formation_ensemble::plot::Format::Both));
-        assert_eq!(Cli::try_parse_from(["ensemble", "--paths", "5"]).unwrap().run.figure, FigureFlags::default());
+        assert_eq!(
+            (o.width, o.height, o.format),
+            (900, 560, formation_ensemble::plot::Format::Both)
+        );
+        assert_eq!(
+            Cli::try_parse_from(["ensemble", "--paths", "5"]).unwrap().run.figure,
+            FigureFlags::default()
+        );
         assert!(FigureFlags::default().check_used(false, "--plot").is_ok());
-        let svg = FigureFlags { format: formation_ensemble::plot::Format::Svg, ..FigureFlags::default() };
+        let svg =
+            FigureFlags { format: formation_ensemble::plot::Format::Svg, ..FigureFlags::default() };
         assert!(svg.check_used(true, "--plot").is_ok());
-        assert!(svg.check_used(false, "--plot").unwrap_err().to_string().contains("given without --plot"));
+        assert!(svg
+            .check_used(false, "--plot")
+            .unwrap_err()
+            .to_string()
+            .contains("given without --plot"));
     }
 
     #[test]
     fn save_every_takes_seconds_from_zero_and_says_what_it_allows() {
-        let every = |args: &[&str]| Cli::try_parse_from([&["ensemble", "--out", "d"], args].concat()).map(|c| c.run.save.every());
+        let every = |args: &[&str]| {
+            Cli::try_parse_from([&["ensemble", "--out", "d"], args].concat())
+                .map(|c| c.run.save.every())
+        };
         // Only a run that writes a directory saves into it.
         let e = Cli::try_parse_from(["ensemble", "--save-every", "5"]).unwrap_err().to_string();
         assert!(e.contains("--out"), "{e}");
         assert_eq!(every(&[]).unwrap(), formation_ensemble::runner::DEFAULT_SAVE_EVERY);
-        assert_eq!(formation_ensemble::runner::DEFAULT_SAVE_EVERY, std::time::Duration::from_secs(60), "the help says 60");
+        assert_eq!(
+            formation_ensemble::runner::DEFAULT_SAVE_EVERY,
+            std::time::Duration::from_secs(60),
+            "the help says 60"
+        );
         assert_eq!(every(&["--save-every", "0"]).unwrap(), std::time::Duration::ZERO);
-        assert_eq!(every(&["--save-every", "2.5"]).unwrap(), std::time::Duration::from_millis(2500));
-        for (v, says) in [("-1", "is negative"), ("x", "is not a number"), ("NaN", "is not a number"), ("inf", "more seconds than")] {
+        assert_eq!(
+            every(&["--save-every", "2.5"]).unwrap(),
+            std::time::Duration::from_millis(2500)
+        );
+        for (v, says) in [
+            ("-1", "is negative"),
+            ("x", "is not a number"),
+            ("NaN", "is not a number"),
+            ("inf", "more seconds than"),
+        ] {
             let e = every(&["--save-every", v]).unwrap_err().to_string();
             assert!(e.contains(says) && e.contains("allowed: a number of seconds ≥ 0"), "{v}: {e}");
         }
-        let sweep = SweepCli::try_parse_from(["ensemble sweep", "--out", "d", "--save-every", "5"]).unwrap();
+        let sweep = SweepCli::try_parse_from(["ensemble sweep", "--out", "d", "--save-every", "5"])
+            .unwrap();
         assert_eq!(sweep.args.save.every(), std::time::Duration::from_secs(5));
-        assert_eq!(sweep.args.save.task_args(), Some(vec!["--save-every".to_string(), "5".to_string()]));
+        assert_eq!(
+            sweep.args.save.task_args(),
+            Some(vec!["--save-every".to_string(), "5".to_string()])
+        );
         assert_eq!(SaveArgs::default().task_args(), None);
     }
 
     #[test]
     fn joined_negative_values_reach_the_options_checks() {
-        let cli = Cli::try_parse_from(with_negative_values_joined(["ensemble", "run", "--c2", "-1", "--eps", "-0.1,0.2"])).unwrap();
+        let cli = Cli::try_parse_from(with_negative_values_joined([
+            "ensemble", "run", "--c2", "-1", "--eps", "-0.1,0.2",
+        ]))
+        .unwrap();
         let Some(Command::Run(run)) = cli.command else { panic!("not a run") };
         assert_eq!(run.scenario.c2, Some(-1.0));
         assert_eq!(run.scenario.eps, Some(vec![-0.1, 0.2]));
-        let sweep = SweepCli::try_parse_from(with_negative_values_joined(["ensemble sweep", "--out", "d", "--c2", "-1..1:3"])).unwrap();
+        let sweep = SweepCli::try_parse_from(with_negative_values_joined([
+            "ensemble sweep",
+            "--out",
+            "d",
+            "--c2",
+            "-1..1:3",
+        ]))
+        .unwrap();
         assert_eq!(sweep.args.c2.as_deref(), Some("-1..1:3"));
     }
 }

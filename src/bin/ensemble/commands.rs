@@ -160,7 +160,8 @@ pub fn run(args: &RunArgs) -> Result<()> {
     tell(args.engine.precision_note(&res), args.quiet);
     let quiet = args.quiet;
     // The stop on a signal is in place before anything is written or run.
-    let opts = RunOptions { save_every: Some(args.save.every()), ..run_options(&args.engine, quiet) };
+    let opts =
+        RunOptions { save_every: Some(args.save.every()), ..run_options(&args.engine, quiet) };
     let dir = args.out.as_deref().map(|d| RunDir::create(d, "--out")).transpose()?;
     if let Some(d) = &dir {
         d.check_holds_none(formation_ensemble::sweep::csv::SWEEP_FILES)?;
@@ -178,7 +179,15 @@ pub fn run(args: &RunArgs) -> Result<()> {
                 spec.count
             );
         }
-        return shard(&res, &engine, spec, dir.as_ref().expect("clap requires --out with --shard"), &opts, args.save_paths, quiet);
+        return shard(
+            &res,
+            &engine,
+            spec,
+            dir.as_ref().expect("clap requires --out with --shard"),
+            &opts,
+            args.save_paths,
+            quiet,
+        );
     }
     let earlier = match &dir {
         Some(d) if args.resume => earlier_run(&res, d, &engine, args.save_paths)?,
@@ -190,7 +199,15 @@ pub fn run(args: &RunArgs) -> Result<()> {
     };
     let from = match earlier {
         Earlier::Complete(s) => {
-            return keep_complete(args, &figure, &res, &engine, &opts, dir.as_ref().expect("--resume requires --out"), *s)
+            return keep_complete(
+                args,
+                &figure,
+                &res,
+                &engine,
+                &opts,
+                dir.as_ref().expect("--resume requires --out"),
+                *s,
+            )
         }
         Earlier::Partial(c) => Some(*c),
         Earlier::Nothing => None,
@@ -204,14 +221,23 @@ pub fn run(args: &RunArgs) -> Result<()> {
                 if c.paths_requested == res.scenario.paths {
                     String::new()
                 } else {
-                    format!(" (in a run of {}, --paths {} here)", counted(c.paths_requested, "path"), res.scenario.paths)
+                    format!(
+                        " (in a run of {}, --paths {} here)",
+                        counted(c.paths_requested, "path"),
+                        res.scenario.paths
+                    )
                 },
                 counted(res.scenario.paths - c.paths_done, "path"),
                 counted(res.grid.steps, "step"),
                 engine.describe()
             ),
             None => {
-                errln!("running {} × {} on {}", counted(res.scenario.paths, "path"), counted(res.grid.steps, "step"), engine.describe())
+                errln!(
+                    "running {} × {} on {}",
+                    counted(res.scenario.paths, "path"),
+                    counted(res.grid.steps, "step"),
+                    engine.describe()
+                )
             }
         }
     }
@@ -220,11 +246,20 @@ pub fn run(args: &RunArgs) -> Result<()> {
         // them all (a full disk) leaves --out as it was.
         d.stage_writes();
     }
-    let mut ens = match run_ensemble(&res, &engine, &opts, dir.as_ref(), args.save_paths, from.as_ref()) {
+    let mut ens = match run_ensemble(
+        &res,
+        &engine,
+        &opts,
+        dir.as_ref(),
+        args.save_paths,
+        from.as_ref(),
+    ) {
         Err(Error::Interrupted) if from.is_some() => {
             anyhow::bail!("interrupted before any further batch of paths finished: the run in --out is as it was (resume it again)")
         }
-        Err(Error::Interrupted) => anyhow::bail!("interrupted before any batch of paths finished: nothing was written"),
+        Err(Error::Interrupted) => {
+            anyhow::bail!("interrupted before any batch of paths finished: nothing was written")
+        }
         r => r?,
     };
     out!("{}", summary_text(&ens.summary));
@@ -250,7 +285,11 @@ pub fn run(args: &RunArgs) -> Result<()> {
         ens.write(&res, dir)?;
         dir.finish_run()?;
         if !quiet {
-            errln!("wrote {}{}", dir.path().display(), if partial { " (partial: marked in summary.json)" } else { "" });
+            errln!(
+                "wrote {}{}",
+                dir.path().display(),
+                if partial { " (partial: marked in summary.json)" } else { "" }
+            );
         }
         // Drawn from the files in place; figures that cannot be written leave the run whole.
         if args.plot {
@@ -263,7 +302,11 @@ pub fn run(args: &RunArgs) -> Result<()> {
     if check_stopped {
         anyhow::bail!(
             "interrupted during the step-size check: {}",
-            if dir.is_some() { "the run is written without it (--resume --dt-check adds it)" } else { "the run's summary above is whole" }
+            if dir.is_some() {
+                "the run is written without it (--resume --dt-check adds it)"
+            } else {
+                "the run's summary above is whole"
+            }
         );
     }
     if partial {
@@ -279,7 +322,13 @@ pub fn run(args: &RunArgs) -> Result<()> {
 
 /// The step-size check of a finished run whose statistics are `at_dt`, printed; None
 /// when a stop request ended it.
-fn dt_check_now(res: &Resolved, engine: &Engine, opts: &RunOptions, at_dt: &Accumulator, quiet: bool) -> Result<Option<DtCheck>> {
+fn dt_check_now(
+    res: &Resolved,
+    engine: &Engine,
+    opts: &RunOptions,
+    at_dt: &Accumulator,
+    quiet: bool,
+) -> Result<Option<DtCheck>> {
     if !quiet {
         errln!("step-size check: rerunning at dt = {}", show_num(res.grid.dt / 2.0));
     }
@@ -333,7 +382,15 @@ fn keep_complete(
     Ok(())
 }
 
-fn shard(res: &Resolved, engine: &Engine, spec: ShardSpec, dir: &RunDir, opts: &RunOptions, save_paths: bool, quiet: bool) -> Result<()> {
+fn shard(
+    res: &Resolved,
+    engine: &Engine,
+    spec: ShardSpec,
+    dir: &RunDir,
+    opts: &RunOptions,
+    save_paths: bool,
+    quiet: bool,
+) -> Result<()> {
     match formation_ensemble::shard::run_shard(res, engine, spec, dir, opts, save_paths, &mut |n| tell(Some(n), quiet)) {
         Ok(ShardOutcome::AlreadyDone) => {
             outln!("shard {spec} is already done: {}", dir.file(formation_ensemble::shard::SHARD_FILE).display())
@@ -422,7 +479,11 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
         }
         return Err(bad(
             "plot DIR",
-            format!("{} holds neither a run ({}) nor a sweep ({SWEEP_META})", dir.path().display(), rundir::SUMMARY_FILE),
+            format!(
+                "{} holds neither a run ({}) nor a sweep ({SWEEP_META})",
+                dir.path().display(),
+                rundir::SUMMARY_FILE
+            ),
             "the --out directory of a run, a merge or a sweep",
         ));
     }
@@ -432,16 +493,26 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
         if !dir.file(SWEEP_FILE).exists() {
             return Err(bad(
                 "plot DIR",
-                format!("the sweep in {} has no finished cell yet (no {SWEEP_FILE})", dir.path().display()),
+                format!(
+                    "the sweep in {} has no finished cell yet (no {SWEEP_FILE})",
+                    dir.path().display()
+                ),
                 "a sweep with at least one finished cell",
             ));
         }
         let grid = read_meta(dir.path(), "plot DIR")?.grid()?;
-        print_sweep_plot(&figures::plot_sweep(dir.path(), &grid, args.plot_eps, &opts)?, args.quiet);
+        print_sweep_plot(
+            &figures::plot_sweep(dir.path(), &grid, args.plot_eps, &opts)?,
+            args.quiet,
+        );
         return Ok(());
     }
     if args.plot_eps.is_some() {
-        return Err(bad("--plot-eps", format!("given for the run directory {}", dir.path().display()), "only with a sweep directory"));
+        return Err(bad(
+            "--plot-eps",
+            format!("given for the run directory {}", dir.path().display()),
+            "only with a sweep directory",
+        ));
     }
     let dir = RunDir::open_to_add(&args.dir, "plot DIR")?;
     let files = figures::plot_run(&dir, &opts)?;
@@ -452,8 +523,8 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
 /// `ensemble figure NAME`.
 pub fn figure(args: &FigureArgs) -> Result<()> {
     let opts = args.figure.options()?;
-    let mut scenario =
-        Scenario::preset(&args.name).map_err(|_| bad("figure NAME", format!("'{}'", args.name), "paper-star, paper-circle"))?;
+    let mut scenario = Scenario::preset(&args.name)
+        .map_err(|_| bad("figure NAME", format!("'{}'", args.name), "paper-star, paper-circle"))?;
     scenario.paths = args.paths;
     scenario.dt = args.dt;
     scenario.scheme = args.scheme;
@@ -484,15 +555,28 @@ pub fn figure(args: &FigureArgs) -> Result<()> {
     let Some(ens) = ens.filter(|e| !e.output.partial) else {
         anyhow::bail!("interrupted: the figure was not drawn");
     };
-    let (sample, deterministic) = (ens.sample_phi.as_slice(), &ens.baselines.as_ref().expect("the paper's presets share INIT1").rk4.phi);
+    let (sample, deterministic) = (
+        ens.sample_phi.as_slice(),
+        &ens.baselines.as_ref().expect("the paper's presets share INIT1").rk4.phi,
+    );
     let curves = figures::PaperCurves { sample_path: sample, deterministic };
-    print_files(&figures::paper_figure(&res, &ens.summary, &ens.output.acc, &curves, out.path(), &args.name, &opts)?);
+    print_files(&figures::paper_figure(
+        &res,
+        &ens.summary,
+        &ens.output.acc,
+        &curves,
+        out.path(),
+        &args.name,
+        &opts,
+    )?);
     Ok(())
 }
 
 /// `ensemble sweep`: the base scenario and every cell resolved (a bad cell is refused
 /// before anything runs).
-fn sweep_setup(args: &SweepArgs) -> Result<(Scenario, formation_ensemble::sweep::Grid, Vec<Resolved>)> {
+fn sweep_setup(
+    args: &SweepArgs,
+) -> Result<(Scenario, formation_ensemble::sweep::Grid, Vec<Resolved>)> {
     use formation_ensemble::sweep::{parse_values, Grid, Param};
     let mut base = args.source.base()?;
     if let Some(v) = args.paths {
@@ -576,7 +660,12 @@ fn duration(secs: f64) -> String {
 /// scenario: horizons between two steps, steps too long, targets on one point (only a
 /// targets file can do that, and it is every cell's, so the first cell tells), agents of
 /// an edge at one point in a(0) (the first cell whose graph has such an edge tells).
-fn tell_sweep_notes(base: &Scenario, grid: &formation_ensemble::sweep::Grid, cells: &[Resolved], quiet: bool) -> Result<()> {
+fn tell_sweep_notes(
+    base: &Scenario,
+    grid: &formation_ensemble::sweep::Grid,
+    cells: &[Resolved],
+    quiet: bool,
+) -> Result<()> {
     tell(grid.horizon_note(base, cells)?, quiet);
     tell(grid.step_note(cells), quiet);
     tell(cells.first().and_then(|c| c.coincident_targets_note()), quiet);
@@ -590,7 +679,11 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     let (base, grid, cells) = sweep_setup(args)?;
     tell_sweep_notes(&base, &grid, &cells, args.quiet)?;
     if args.max_cells == Some(0) {
-        return Err(bad("--max-cells", "0".into(), "an integer ≥ 1 (leave it out to run every cell)"));
+        return Err(bad(
+            "--max-cells",
+            "0".into(),
+            "an integer ≥ 1 (leave it out to run every cell)",
+        ));
     }
     args.engine.check()?;
     for res in &cells {
@@ -599,12 +692,17 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     tell(cells.iter().find_map(|c| args.engine.precision_note(c)), args.quiet);
     let quiet = args.quiet;
     // The stop on a signal is in place before anything is written or run.
-    let opts = RunOptions { save_every: Some(args.save.every()), ..run_options(&args.engine, quiet) };
+    let opts =
+        RunOptions { save_every: Some(args.save.every()), ..run_options(&args.engine, quiet) };
     let dir = RunDir::create(&args.out, "sweep --out")?;
     dir.check_names_are_files(&formation_ensemble::sweep::csv::SWEEP_OUTPUTS)?;
     dir.check_holds_none(rundir::RUN_FILES)?;
     // A torn or foreign sweep.csv is refused before the pilot run.
-    let finished = load_finished(&dir, args.resume, &formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, args.shard))?;
+    let finished = load_finished(
+        &dir,
+        args.resume,
+        &formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, args.shard),
+    )?;
     let engine = choose_engine(&args.engine, quiet)?;
     let cost = match estimate_cost(&cells, &engine, args.dt_check, opts.stop.clone()) {
         Err(Error::Interrupted) => anyhow::bail!("interrupted during the sweep's cost estimate, before any cell ran: nothing was written"),
@@ -620,10 +718,13 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             cost.rate
         );
     }
-    let bar = opts.progress_bar.then(|| formation_ensemble::runner::progress_bar(cost.path_steps, false));
+    let bar =
+        opts.progress_bar.then(|| formation_ensemble::runner::progress_bar(cost.path_steps, false));
     let mut on_cell = |k: usize, s: &Scenario, acc: &Accumulator, check: Option<&DtCheck>| {
         if !quiet {
-            let summary: Vec<String> = (0..acc.eps.len()).map(|e| format!("P(Φ<{}) = {:.3}", acc.eps[e], acc.convergence(e).1)).collect();
+            let summary: Vec<String> = (0..acc.eps.len())
+                .map(|e| format!("P(Φ<{}) = {:.3}", acc.eps[e], acc.convergence(e).1))
+                .collect();
             let verdict = match check {
                 Some(c) if c.stable => "; dt/2 did not move it",
                 Some(_) => "; dt/2 MOVED it",
@@ -659,7 +760,12 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             shard: args.shard,
             dt_check: args.dt_check,
             cells_per_dispatch: args.cells_per_dispatch.map_or_else(
-                || formation_ensemble::sweep::auto_cells_per_dispatch(&engine, cells.first().map_or(1, |c| c.scenario.paths)),
+                || {
+                    formation_ensemble::sweep::auto_cells_per_dispatch(
+                        &engine,
+                        cells.first().map_or(1, |c| c.scenario.paths),
+                    )
+                },
                 |n| n as usize,
             ),
             save_paths: args.save_paths,
@@ -695,7 +801,11 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         report.ran,
         report.skipped,
         if report.partial { " (stopped early: --resume continues)" } else { "" },
-        if written { csv.display().to_string() } else { "no cell finished yet, so no sweep.csv".into() }
+        if written {
+            csv.display().to_string()
+        } else {
+            "no cell finished yet, so no sweep.csv".into()
+        }
     );
     if args.save_paths && written {
         outln!(
@@ -709,12 +819,17 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         errln!("note: {}", mixed_cells_note(&report.backends));
     }
     if !report.partial && args.shard.is_none() {
-        print_sweep_plot(&figures::plot_sweep(dir.path(), &grid, args.plot_eps, &args.figure.options()?)?, args.quiet);
+        print_sweep_plot(
+            &figures::plot_sweep(dir.path(), &grid, args.plot_eps, &args.figure.options()?)?,
+            args.quiet,
+        );
     }
     // Stopped by a signal, not by --max-cells: a failure, as for a run (a Slurm task
     // stopped by its time limit must not let the merge job start).
     if report.partial && stop_on_signal().load(Ordering::Relaxed) {
-        anyhow::bail!("interrupted: the sweep stopped before its grid was done (--resume continues it)");
+        anyhow::bail!(
+            "interrupted: the sweep stopped before its grid was done (--resume continues it)"
+        );
     }
     Ok(())
 }
@@ -738,24 +853,39 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
         // Checked before anything is merged; merge_sweep checks that every shard has
         // the first's grid, and so its thresholds.
         figures::check_plot_eps(args.plot_eps, &read_meta(&shards[0], "merge SHARD")?.base.eps)?;
-        let merged = formation_ensemble::sweep::merge_sweep(out, "merge OUT", shards, args.no_paths)?;
+        let merged =
+            formation_ensemble::sweep::merge_sweep(out, "merge OUT", shards, args.no_paths)?;
         if merged.backends.len() > 1 && !quiet {
             errln!("note: {}", mixed_cells_note(&merged.backends));
         }
         outln!("merged {} sweep shards into {}", shards.len(), out.join(SWEEP_FILE).display());
         if merged.cell_paths {
-            outln!("{} (each cell's paths)", out.join(formation_ensemble::sweep::CELL_PATHS_PATTERN).display());
+            outln!(
+                "{} (each cell's paths)",
+                out.join(formation_ensemble::sweep::CELL_PATHS_PATTERN).display()
+            );
         }
         print_sweep_plot(&figures::plot_sweep(out, &merged.grid, args.plot_eps, &figure)?, quiet);
         return Ok(());
     }
     if args.plot_eps.is_some() {
-        return Err(bad("--plot-eps", "given for the shards of an ensemble".into(), "only when merging the shards of a sweep"));
+        return Err(bad(
+            "--plot-eps",
+            "given for the shards of an ensemble".into(),
+            "only when merging the shards of a sweep",
+        ));
     }
     args.figure.check_used(args.plot, "--plot")?;
     // A bar for the join of the shards' paths.csv, which can be gigabytes.
     let bar = !quiet && std::io::stderr().is_terminal();
-    let merged = formation_ensemble::shard::merge_into(out, "merge OUT", shards, args.no_paths, args.overwrite, bar)?;
+    let merged = formation_ensemble::shard::merge_into(
+        out,
+        "merge OUT",
+        shards,
+        args.no_paths,
+        args.overwrite,
+        bar,
+    )?;
     out!("{}", summary_text(&merged.summary));
     if !quiet {
         if !merged.one_arithmetic {
@@ -778,7 +908,8 @@ pub fn merge(args: &MergeArgs) -> Result<()> {
 /// `ensemble verify`.
 pub fn verify(args: &VerifyArgs) -> Result<()> {
     use formation_ensemble::verify::{compare, reference_records_with, VerifyOptions};
-    let verify_opts = VerifyOptions { mode: args.mode, path_tolerance: args.tolerance, ks_alpha: args.ks_alpha };
+    let verify_opts =
+        VerifyOptions { mode: args.mode, path_tolerance: args.tolerance, ks_alpha: args.ks_alpha };
     // Before the run, not after it.
     verify_opts.check()?;
     // The engine's own options first, as every subcommand checks them.
@@ -841,7 +972,12 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
         let last = report.times.len() - 1;
         let rows = (0..last).step_by(step).chain(std::iter::once(last));
         for k in rows {
-            outln!("  {:>10.2}  {:>10.3e}  {:>10.3e}", report.times[k], report.max_rel[k], report.median_rel[k]);
+            outln!(
+                "  {:>10.2}  {:>10.3e}  {:>10.3e}",
+                report.times[k],
+                report.max_rel[k],
+                report.median_rel[k]
+            );
         }
         outln!("  minimum edge length: max relative deviation {:.3e}", report.min_edge_max_rel);
     }
@@ -881,7 +1017,10 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
         for f in &failures {
             outln!("  FAIL: {f}");
         }
-        anyhow::bail!("{label} and the f64 reference disagree beyond the tolerance ({} problem(s))", failures.len())
+        anyhow::bail!(
+            "{label} and the f64 reference disagree beyond the tolerance ({} problem(s))",
+            failures.len()
+        )
     }
 }
 
@@ -908,10 +1047,18 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
     // Options that ask for nothing (no GPUs: leave the option out; no partition), which
     // sbatch would question, if at all, only when the job is submitted.
     if args.gpus_per_task == Some(0) {
-        return Err(bad("--gpus-per-task", "0".into(), "an integer ≥ 1 (leave it out for tasks without GPUs)"));
+        return Err(bad(
+            "--gpus-per-task",
+            "0".into(),
+            "an integer ≥ 1 (leave it out for tasks without GPUs)",
+        ));
     }
     if args.partition.as_deref().is_some_and(|p| p.trim().is_empty()) {
-        return Err(bad("--partition", "an empty name".into(), "a partition's name (leave it out for the cluster's default)"));
+        return Err(bad(
+            "--partition",
+            "an empty name".into(),
+            "a partition's name (leave it out for the cluster's default)",
+        ));
     }
     let exe = std::env::current_exe().context("cannot locate the ensemble binary")?;
     let engine = &args.engine;
@@ -938,11 +1085,17 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
                     "at most one shard per path",
                 ));
             }
-            formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "scenario", &res.hash_hex(), |p| {
-                let s = formation_ensemble::shard::read_shard(p).ok()?;
-                let differ = formation_ensemble::shard::shard_differences(&s, &res);
-                Some((s.scenario_hash, s.shard.spec, differ))
-            })?;
+            formation_ensemble::shard::check_slurm_shards(
+                &args.out,
+                args.shards,
+                "scenario",
+                &res.hash_hex(),
+                |p| {
+                    let s = formation_ensemble::shard::read_shard(p).ok()?;
+                    let differ = formation_ensemble::shard::shard_differences(&s, &res);
+                    Some((s.scenario_hash, s.shard.spec, differ))
+                },
+            )?;
             let mut merge = Vec::new();
             if args.plot {
                 merge.push("--plot".to_string());
@@ -953,7 +1106,13 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
                 task.push("--save-paths".into());
             }
             task.extend(args.save.task_args().unwrap_or_default());
-            write_slurm(&args.out, &SlurmJob::Run { scenario: &res.scenario, task: &task, merge: &merge }, args.shards, &exe, &opts)?
+            write_slurm(
+                &args.out,
+                &SlurmJob::Run { scenario: &res.scenario, task: &task, merge: &merge },
+                args.shards,
+                &exe,
+                &opts,
+            )?
         }
         Some(SlurmJobArgs::Sweep { args: tokens }) => {
             if args.plot || args.figure != FigureFlags::default() {
@@ -993,8 +1152,14 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             let mut check = vec!["ensemble sweep".to_string()];
             check.extend(tokens.iter().cloned());
             check.extend(["--out".to_string(), args.out.join("shard-0").display().to_string()]);
-            let cli = SweepCli::try_parse_from(with_negative_values_joined(&check))
-                .map_err(|e| bad("slurm sweep", e.to_string().trim().to_string(), "the options of `ensemble sweep`"))?;
+            let cli =
+                SweepCli::try_parse_from(with_negative_values_joined(&check)).map_err(|e| {
+                    bad(
+                        "slurm sweep",
+                        e.to_string().trim().to_string(),
+                        "the options of `ensemble sweep`",
+                    )
+                })?;
             // The tasks' backend is the one before `sweep`.
             let tasks_engine = EngineArgs { backend: engine.backend, ..cli.args.engine.clone() };
             tasks_engine.check()?;
@@ -1007,26 +1172,50 @@ pub fn slurm(args: &SlurmArgs) -> Result<()> {
             if args.shards as usize > grid.len() {
                 return Err(bad(
                     "--shards",
-                    format!("{} for a sweep of {}", args.shards, counted(grid.len() as u64, "cell")),
+                    format!(
+                        "{} for a sweep of {}",
+                        args.shards,
+                        counted(grid.len() as u64, "cell")
+                    ),
                     "at most one shard per cell",
                 ));
             }
             // Described once (every cell's hash); each shard's own is the same but its shard.
             let here = formation_ensemble::sweep::SweepMeta::new(&base, &grid, &cells, None);
-            formation_ensemble::shard::check_slurm_shards(&args.out, args.shards, "sweep", &here.grid_hash, |p| {
-                let m = formation_ensemble::sweep::read_meta(p, "slurm --out").ok()?;
-                let differ = m.differences(&formation_ensemble::sweep::SweepMeta { shard: m.shard, ..here.clone() });
-                Some((m.grid_hash.clone(), m.shard_spec(), differ))
-            })?;
+            formation_ensemble::shard::check_slurm_shards(
+                &args.out,
+                args.shards,
+                "sweep",
+                &here.grid_hash,
+                |p| {
+                    let m = formation_ensemble::sweep::read_meta(p, "slurm --out").ok()?;
+                    let differ = m.differences(&formation_ensemble::sweep::SweepMeta {
+                        shard: m.shard,
+                        ..here.clone()
+                    });
+                    Some((m.grid_hash.clone(), m.shard_spec(), differ))
+                },
+            )?;
             // The merge job draws the plot the sweep asks for.
             let merge = merge_figure_args(&cli.args);
-            write_slurm(&args.out, &SlurmJob::Sweep { task: &tokens, merge: &merge }, args.shards, &exe, &opts)?
+            write_slurm(
+                &args.out,
+                &SlurmJob::Sweep { task: &tokens, merge: &merge },
+                args.shards,
+                &exe,
+                &opts,
+            )?
         }
     };
     outln!("wrote {} and {}", array.display(), merge_job.display());
     if !args.submit {
-        let word = |p: &std::path::Path| formation_ensemble::shard::sh_word(&p.display().to_string());
-        outln!("submit with: id=$(sbatch --parsable {}) && sbatch --dependency=afterok:$id {}", word(&array), word(&merge_job));
+        let word =
+            |p: &std::path::Path| formation_ensemble::shard::sh_word(&p.display().to_string());
+        outln!(
+            "submit with: id=$(sbatch --parsable {}) && sbatch --dependency=afterok:$id {}",
+            word(&array),
+            word(&merge_job)
+        );
         return Ok(());
     }
     let (id, mid) = formation_ensemble::shard::submit_slurm(&array, &merge_job)?;
@@ -1045,7 +1234,9 @@ fn engine_task_args(e: &EngineArgs) -> Vec<Vec<String>> {
     if let Some(a) = &e.adapter {
         out.push(vec!["--adapter".to_string(), a.clone()]);
     }
-    if let Some(p) = e.precision.filter(|p| *p != formation_ensemble::cpu::backend::Precision::default()) {
+    if let Some(p) =
+        e.precision.filter(|p| *p != formation_ensemble::cpu::backend::Precision::default())
+    {
         out.push(vec!["--precision".to_string(), p.name().to_string()]);
     }
     if let Some(b) = e.batch {
@@ -1075,11 +1266,16 @@ fn figure_args(f: &FigureFlags) -> Vec<String> {
     }
     use clap::ValueEnum;
     let format = f.format.to_possible_value().expect("every format has a name");
-    vec![format!("--format={}", format.get_name()), format!("--width={}", f.width), format!("--height={}", f.height)]
+    vec![
+        format!("--format={}", format.get_name()),
+        format!("--width={}", f.width),
+        format!("--height={}", f.height),
+    ]
 }
 
 fn sweep_task_args(tokens: &[String]) -> Result<Vec<String>> {
-    const SET_BY_TASKS: [&str; 6] = ["--out", "--shard", "--resume", "--max-cells", "--backend", "--quiet"];
+    const SET_BY_TASKS: [&str; 6] =
+        ["--out", "--shard", "--resume", "--max-cells", "--backend", "--quiet"];
     let mut out = Vec::with_capacity(tokens.len());
     let mut it = tokens.iter();
     while let Some(t) = it.next() {
@@ -1101,7 +1297,8 @@ fn sweep_task_args(tokens: &[String]) -> Result<Vec<String>> {
         };
         match file {
             Some(f) => {
-                let abs = std::path::absolute(&f).with_context(|| format!("--scenario: cannot resolve {f}"))?;
+                let abs = std::path::absolute(&f)
+                    .with_context(|| format!("--scenario: cannot resolve {f}"))?;
                 out.extend(["--scenario".to_string(), abs.display().to_string()]);
             }
             None => out.push(t.clone()),

@@ -42,7 +42,8 @@ fn main() {
     // which has still written its files.
     let lost = commands::stdout_lost();
     if let Err(e) = result {
-        let bad_input = e.chain().any(|c| c.downcast_ref::<Error>().is_some_and(Error::is_bad_input));
+        let bad_input =
+            e.chain().any(|c| c.downcast_ref::<Error>().is_some_and(Error::is_bad_input));
         errln!("error: {e:#}");
         std::process::exit(if bad_input { 2 } else { 1 });
     }
