@@ -247,7 +247,7 @@ impl RunDir {
                 }
             }
             m.files
-        } else if self.file(SUMMARY_FILE).exists() || self.file(crate::shard::SHARD_FILE).exists() {
+        } else if self.holds_run_files() {
             return Ok(());
         } else {
             Vec::new()
@@ -328,13 +328,19 @@ impl RunDir {
         }
     }
 
+    /// True when the directory holds a run's or a shard's own file (`summary.json`,
+    /// `shard.json`): without a manifest, a run of a build before manifests.
+    fn holds_run_files(&self) -> bool {
+        RUN_FILES.iter().any(|(name, _)| self.file(name).exists())
+    }
+
     /// The manifest this directory holds: `manifest.json`, or for a directory written
     /// before manifests existed, the run files it holds by name.
     fn previous_manifest(&self) -> Manifest {
         if let Ok(m) = self.read_json::<Manifest>(MANIFEST_FILE) {
             return m;
         }
-        if !self.file(SUMMARY_FILE).exists() && !self.file("shard.json").exists() {
+        if !self.holds_run_files() {
             return Manifest::default();
         }
         Manifest { files: run_file_names().collect(), ..Manifest::default() }
@@ -432,13 +438,14 @@ impl RunDir {
     /// `ensemble plot` draws).
     pub fn add_to_manifest(&self, paths: &[PathBuf]) -> Result<()> {
         self.record_paths(paths);
-        if self.written.lock().unwrap_or_else(|p| p.into_inner()).is_empty() {
+        let written = self.written.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        if written.is_empty() {
             return Ok(());
         }
         let mut m = self.previous_manifest();
-        for n in self.written.lock().unwrap_or_else(|p| p.into_inner()).iter() {
-            if !m.files.contains(n) {
-                m.files.push(n.clone());
+        for n in written {
+            if !m.files.contains(&n) {
+                m.files.push(n);
             }
         }
         let m = self.manifest_of(m.files, &m.sha256)?;
